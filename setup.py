@@ -1,0 +1,34 @@
+import os
+from glob import glob
+
+from setuptools import find_packages, setup
+
+PACKAGE = 'piezoworm_ros'
+VERSION = '0.1.0'  # keep equal to package.xml <version> (test/test_packaging.py checks)
+
+# os.path.exists: skip dangling links that colcon --symlink-install leaves in
+# build/ after a config file is deleted.
+setup(
+    name=PACKAGE,
+    version=VERSION,
+    packages=find_packages(exclude=['test', 'test.*']),
+    data_files=[
+        ('share/ament_index/resource_index/packages', ['resource/' + PACKAGE]),
+        ('share/' + PACKAGE, ['package.xml']),
+        (os.path.join('share', PACKAGE, 'config'), [f for f in glob('config/*.yaml') if os.path.exists(f)]),
+    ],
+    install_requires=['setuptools'],
+    zip_safe=True,
+    maintainer='piezoworm_ros developers',
+    maintainer_email='dev@piezoworm.invalid',
+    description='ROS 2 driver, controller and bench for an inchworm piezo XY stage.',
+    license='Apache-2.0',
+    tests_require=['pytest'],
+    entry_points={
+        'console_scripts': [
+            'axis_node = piezoworm_ros.axis_node:main',
+            'stage_node = piezoworm_ros.stage_node:main',
+            'piezoworm_bench = piezoworm_ros.bench:main',
+        ],
+    },
+)
