@@ -1,0 +1,65 @@
+# piezoworm_ros: two-command setup on a plain machine (Python 3.11, a C compiler, CMake).
+#   make demo   set up, then show the package is alive
+#   make test   set up, then run the whole test suite (what .ci/run calls)
+SHELL := /bin/bash
+.SHELLFLAGS := -eo pipefail -c
+.DEFAULT_GOAL := demo
+
+PYTHON ?= python3.11
+VENV   := $(CURDIR)/.venv
+VPY    := $(VENV)/bin/python
+PYTEST_ARGS ?=
+
+REQ_STAMP   := $(VENV)/.stamp-requirements
+BUILD_STAMP := $(CURDIR)/install/.stamp-build
+
+# Everything colcon builds from. A content change is seen through the files'
+# mtimes; an added or removed file through the sorted file list, kept in
+# $(LIST_STAMP) and rewritten (when make reads this file) only when it differs.
+BUILD_SOURCES := $(sort package.xml setup.py setup.cfg resource/piezoworm_ros \
+  $(shell find piezoworm_ros piezoworm_interfaces config \
+            -name __pycache__ -prune -o -type f ! -name '*.pyc' -print 2>/dev/null))
+LIST_STAMP := $(CURDIR)/install/.stamp-sources
+ifeq ($(filter clean,$(MAKECMDGOALS)),)
+ifneq ($(BUILD_SOURCES),$(strip $(shell cat $(LIST_STAMP) 2>/dev/null)))
+$(shell mkdir -p $(dir $(LIST_STAMP)) && echo '$(BUILD_SOURCES)' > $(LIST_STAMP))
+endif
+endif
+
+# Underlay = the venv prefix (ROS_WHEELS.md fix-up 1); DDS stays on this machine.
+ROS_ENV := AMENT_PREFIX_PATH=$(VENV) CMAKE_PREFIX_PATH=$(VENV) \
+           PATH=$(VENV)/bin:$$PATH ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST
+
+.PHONY: setup test demo clean
+
+setup: $(BUILD_STAMP)
+
+$(VPY):
+	$(PYTHON) -m venv $(VENV)
+
+# Install the pinned wheels only when requirements.txt changed, then apply
+# the CMake fix-up (ROS_WHEELS.md fix-up 2, idempotent).
+$(REQ_STAMP): requirements.txt tools/fix_ros_wheels.py | $(VPY)
+	$(VPY) -m pip install --disable-pip-version-check -q -r requirements.txt
+	$(VPY) tools/fix_ros_wheels.py $(VENV)
+	touch $@
+
+$(LIST_STAMP): ;
+
+# --symlink-install: edits to existing Python files need no rebuild.
+$(BUILD_STAMP): $(REQ_STAMP) $(LIST_STAMP) $(BUILD_SOURCES)
+	$(ROS_ENV) $(VENV)/bin/colcon build --symlink-install \
+	  --base-paths . piezoworm_interfaces \
+	  --event-handlers console_cohesion- summary+ status- \
+	  --cmake-args -DPython3_EXECUTABLE=$(VPY)
+	touch $@
+
+test: setup
+	source ./env.sh && pytest test/ $(PYTEST_ARGS)
+
+demo: setup
+	source ./env.sh && ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST python tools/demo.py
+
+clean:
+	rm -rf build install log .venv .pytest_cache
+	find . -name __pycache__ -type d -prune -exec rm -rf {} +

@@ -1,0 +1,30 @@
+# Source from bash:  source env.sh   (from any directory; works under set -u)
+# Gives a working shell: the .venv, the ROS underlay paths (the venv prefix),
+# the colcon overlay install/setup.bash (if built) and local-only DDS discovery.
+_pw_root="$(cd "$(dirname "${BASH_SOURCE[0]:-$0}")" && pwd)"
+if [ ! -x "$_pw_root/.venv/bin/python" ]; then
+  echo "env.sh: $_pw_root/.venv missing; run 'make setup' first" >&2
+else
+  # shellcheck disable=SC1091
+  VIRTUAL_ENV_DISABLE_PROMPT="${VIRTUAL_ENV_DISABLE_PROMPT:-1}" . "$_pw_root/.venv/bin/activate"
+  _pw_prefix="$_pw_root/.venv"
+  case ":${AMENT_PREFIX_PATH:-}:" in
+    *":$_pw_prefix:"*) ;;
+    *) export AMENT_PREFIX_PATH="$_pw_prefix${AMENT_PREFIX_PATH:+:$AMENT_PREFIX_PATH}" ;;
+  esac
+  case ":${CMAKE_PREFIX_PATH:-}:" in
+    *":$_pw_prefix:"*) ;;
+    *) export CMAKE_PREFIX_PATH="$_pw_prefix${CMAKE_PREFIX_PATH:+:$CMAKE_PREFIX_PATH}" ;;
+  esac
+  if [ -f "$_pw_root/install/setup.bash" ]; then
+    # colcon's setup scripts read unset variables; relax -u while sourcing.
+    case $- in *u*) _pw_u=1; set +u ;; *) _pw_u=0 ;; esac
+    # shellcheck disable=SC1091
+    . "$_pw_root/install/setup.bash"
+    if [ "$_pw_u" = 1 ]; then set -u; fi
+    unset _pw_u
+  fi
+  unset _pw_prefix
+fi
+export ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST
+unset _pw_root
