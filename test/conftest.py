@@ -1,0 +1,84 @@
+"""Shared test setup: keep DDS on this machine and on a test-only domain.
+
+Both variables are set here, at import time, before any test module imports
+rclpy, so the tests are safe however pytest is started. Child processes
+inherit them through ``os.environ`` (see the ``run_python`` / ``spawn_python``
+fixtures, which also pass the same environment explicitly).
+"""
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+if os.environ.get('PIEZOWORM_TEST_DOMAIN_ID'):
+    os.environ['ROS_DOMAIN_ID'] = str(int(os.environ['PIEZOWORM_TEST_DOMAIN_ID']))
+else:
+    os.environ['ROS_DOMAIN_ID'] = str(os.getpid() % 100 + 1)  # 1..100
+os.environ['PIEZOWORM_TEST_DOMAIN_ID'] = os.environ['ROS_DOMAIN_ID']  # children: same domain
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+TEST_DIR = REPO_ROOT / 'test'
+INSTALL_DIR = REPO_ROOT / 'install'
+
+
+def child_env(extra=None):
+    """The environment for child processes: this one, plus ``extra``."""
+    env = dict(os.environ)
+    env.update(extra or {})
+    return env
+
+
+@pytest.fixture
+def run_python():
+    """Run a Python snippet in a subprocess with the tests' environment.
+
+    ``run_python(code, *args, timeout=60, env=None)`` returns the
+    ``subprocess.CompletedProcess`` (text mode, stdout/stderr captured).
+    """
+    def run(code, *args, timeout=60.0, env=None):
+        return subprocess.run(
+            [sys.executable, '-c', code, *map(str, args)],
+            cwd=str(REPO_ROOT), env=child_env(env), capture_output=True, text=True,
+            timeout=timeout)
+    return run
+
+
+@pytest.fixture
+def spawn_python():
+    """Start a Python script or snippet in the background; killed after the test.
+
+    ``spawn_python(script_path_or_None, *args, code=None, env=None)`` returns a
+    ``subprocess.Popen`` (text mode, stdout piped, stderr piped).
+    """
+    procs = []
+
+    def spawn(script=None, *args, code=None, env=None):
+        cmd = [sys.executable, '-u']
+        cmd += ['-c', code] if code is not None else [str(script)]
+        cmd += [str(a) for a in args]
+        proc = subprocess.Popen(cmd, cwd=str(REPO_ROOT), env=child_env(env),
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        procs.append(proc)
+        return proc
+
+    yield spawn
+    for proc in procs:
+        kill(proc)
+
+
+def kill(proc, timeout=5.0):
+    """Terminate ``proc`` (SIGINT, then SIGKILL); return (stdout, stderr)."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)
+        try:
+            return proc.communicate(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+    try:
+        return proc.communicate(timeout=timeout)
+    except (subprocess.TimeoutExpired, ValueError):
+        return '', ''
