@@ -1,0 +1,439 @@
+"""``piezoworm_bench``: the paper's tests, run on the simulated stage, beside the paper's figures.
+
+Tests (defaults: Table I plant, the paper's composite controller, 10 kHz):
+
+- ``plant_tf``: eq. (9) rebuilt from the plant parameters (ZOH, slide rigid on the NU clamp).
+- ``step_1um``: a 1 um step at t = 10 ms. Overshoot, settling time into +-10 nm and the
+  steady-state error (mean |error| over the last 10 % of the run) use the **true** slide
+  position: the encoder noise alone makes the measured error leave +-10 nm at times.
+- ``step_100um``: a 100 um step, five times with noise seeds 0..4; the true final slide
+  position of each run, their spread (max - min) and the clamp switches of each run.
+- ``sine_1hz_20um``: a 1 Hz sine of 20 um peak amplitude (40 um peak-to-peak, see
+  :mod:`piezoworm_ros.core.profiles`), 2 s. Peak measured error (reference - encoder, what
+  the paper plots) within 10 ms after a clamp switch and elsewhere, and the same for the
+  true error.
+- ``regimes``: the two-axis circle of :func:`~piezoworm_ros.core.profiles.regime_profile` at
+  the nm, um and mm scales; RMS of eq. (11) over the profile using the measured error (as
+  the paper measured), the same for the true error, the extent and the clamp switches of
+  both axes.
+- ``realtime_factor``: simulated seconds per wall-clock second of one axis.
+
+``--json`` prints one JSON object (SI units) instead of the table; ``--plot DIR`` also writes
+PNG figures; ``--quick`` shortens the runs (shorter holds after the steps, a 1 s sine, the
+mm regime over its first 4 s only, a 1 s speed measurement).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time as _time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from piezoworm_ros.core.linearise import dc_gain, discrete_plant_tf
+from piezoworm_ros.core.metrics import (peak_errors_at_and_between_switches, rms, step_metrics,
+                                        tracking_error)
+from piezoworm_ros.core.params import AxisParameters
+from piezoworm_ros.core.profiles import regime_duration, regime_profile, sine, step
+
+__all__ = ['BenchResult', 'main', 'run_benchmark']
+
+EQ9_NUM = (0.0, 0.282, 0.363, 0.315, 0.139)
+EQ9_DEN = (1.0, -0.407, 0.436, 0.102, 0.544)
+
+STEP_DELAY = 0.01  # s, reference holds at the start position before each step
+SWITCH_WINDOW = 0.01  # s, error samples this long after a clamp switch count as "at" it
+REGIMES = ('nm', 'um', 'mm')
+SEEDS_100UM = (0, 1, 2, 3, 4)
+
+#: The paper's hardware figures (PAPER_NOTES "Results to reproduce"), SI units.
+PAPER = {
+    'step_1um_overshoot_m': 0.0,
+    'step_1um_settle_time_s': 10e-3,
+    'step_1um_steady_error_m': 10e-9,
+    'step_100um_final_spread_m': 20e-9,  # +-10 nm
+    'sine_peak_error_at_switches_m': 500e-9,
+    'sine_peak_error_between_switches_m': 200e-9,
+    'sine_simulated_switch_error_m': 375e-9,
+    'encoder_noise_m': 20e-9,
+    'nm_rms_m': 8e-9,
+    'um_rms_m': 1.72e-6,
+    'mm_rms_m': 1.85e-6,
+}
+
+
+@dataclass
+class BenchResult:
+    """Everything a benchmark run produced: the JSON summary and the traces for plotting."""
+
+    summary: dict[str, Any]
+    traces: dict[str, Any] = field(default_factory=dict)
+
+
+def _simulation():
+    # Imported here so that ``--help`` and the table code work without compiling the model.
+    from piezoworm_ros.core import simulation
+    return simulation
+
+
+def _switches(trace) -> int:
+    counts = np.asarray(trace.switch_count)
+    return int(counts[-1] - counts[0]) if counts.size else 0
+
+
+def _run_plant_tf(params: AxisParameters) -> dict[str, Any]:
+    num, den = discrete_plant_tf(params.plant, params.amplifier.gain, params.sample_time)
+    return {'num': [float(v) for v in num], 'den': [float(v) for v in den],
+            'dc_gain_m_per_v': dc_gain(num, den) * 1e-6}
+
+
+def _run_step_1um(params: AxisParameters, quick: bool) -> tuple[dict[str, Any], Any]:
+    sim = _simulation().AxisSimulation(params, seed=0)
+    duration = 0.06 if quick else 0.1
+    reference = step(1e-6, duration, sim.sample_rate, delay=STEP_DELAY)
+    trace = sim.run(reference)
+    m = step_metrics(trace.time, trace.position, 1e-6, step_time=STEP_DELAY,
+                     start_position=0.0)
+    tail = max(1, int(0.1 * len(trace.time)))
+    return {'overshoot_m': m.overshoot_m, 'settle_time_s': m.settle_time_s,
+            'steady_error_m': m.steady_error_m,
+            'steady_measured_error_m': float(np.mean(np.abs(trace.error[-tail:]))),
+            'switches': _switches(trace)}, trace
+
+
+def _run_step_100um(params: AxisParameters, quick: bool) -> tuple[dict[str, Any], list]:
+    duration = 0.3 if quick else 0.5
+    finals, switches, traces = [], [], []
+    for seed in SEEDS_100UM:
+        sim = _simulation().AxisSimulation(params, seed=seed)
+        trace = sim.run(step(100e-6, duration, sim.sample_rate, delay=STEP_DELAY))
+        finals.append(float(trace.position[-1]))
+        switches.append(_switches(trace))
+        traces.append(trace)
+    m = step_metrics(traces[0].time, traces[0].position, 100e-6, step_time=STEP_DELAY,
+                     start_position=0.0)
+    return {'final_positions_m': finals,
+            'final_spread_m': float(max(finals) - min(finals)),
+            'final_error_max_m': float(max(abs(f - 100e-6) for f in finals)),
+            'switches': int(switches[0]), 'switches_per_run': switches,
+            'settle_time_s': m.settle_time_s}, traces
+
+
+def _run_sine(params: AxisParameters, quick: bool) -> tuple[dict[str, Any], Any]:
+    sim = _simulation().AxisSimulation(params, seed=0)
+    duration = 1.0 if quick else 2.0
+    trace = sim.run(sine(20e-6, 1.0, duration, sim.sample_rate))
+    at, between = peak_errors_at_and_between_switches(trace.time, trace.error,
+                                                      trace.switch_count, SWITCH_WINDOW)
+    at_true, between_true = peak_errors_at_and_between_switches(
+        trace.time, trace.true_error, trace.switch_count, SWITCH_WINDOW)
+    return {'peak_error_m': max(at, between), 'peak_error_at_switches_m': at,
+            'peak_error_between_switches_m': between,
+            'peak_true_error_at_switches_m': at_true,
+            'peak_true_error_between_switches_m': between_true,
+            'rms_error_m': rms(trace.error), 'switches': _switches(trace)}, trace
+
+
+def _run_regime(params: AxisParameters, scale: str, quick: bool) -> tuple[dict[str, Any], Any]:
+    sim = _simulation().StageSimulation(params, params, seed=0)
+    t, x, y = regime_profile(scale, params.sample_rate)
+    extent = float(max(np.ptp(x), np.ptp(y)))
+    if quick and scale == 'mm':
+        keep = int(round(4.0 * params.sample_rate))  # first 4 s of 20 s
+        t, x, y = t[:keep], x[:keep], y[:keep]
+    trace_x, trace_y = sim.run(x, y)
+    measured = tracking_error(trace_x.error, trace_y.error)
+    true = tracking_error(trace_x.true_error, trace_y.true_error)
+    noise = np.concatenate([np.asarray(trace_x.measured) - trace_x.position,
+                            np.asarray(trace_y.measured) - trace_y.position])
+    return {'rms_error_m': rms(measured), 'rms_true_error_m': rms(true),
+            'peak_error_m': float(np.max(measured)),
+            'extent_m': extent,
+            'duration_s': float(t[-1] - t[0]),
+            'full_duration_s': regime_duration(scale),
+            'switches': _switches(trace_x) + _switches(trace_y),
+            'switches_x': _switches(trace_x), 'switches_y': _switches(trace_y),
+            'encoder_noise_3sigma_m': 3.0 * float(np.std(noise))}, (trace_x, trace_y)
+
+
+def run_benchmark(params: AxisParameters | None = None, quick: bool = False,
+                  keep_traces: bool = False) -> BenchResult:
+    """Run every test of the benchmark.
+
+    Parameters
+    ----------
+    params : AxisParameters, optional
+        Axis parameters (both axes of the stage use them); defaults to the paper's.
+    quick : bool, optional
+        Shorter runs (see the module docstring).
+    keep_traces : bool, optional
+        Keep the simulation traces in the result (for plotting).
+
+    Returns
+    -------
+    BenchResult
+        ``summary`` holds the JSON object (SI units); ``traces`` the traces if kept.
+    """
+    params = AxisParameters() if params is None else params
+    simulation = _simulation()
+    summary: dict[str, Any] = {'plant_tf': _run_plant_tf(params)}
+    traces: dict[str, Any] = {}
+
+    summary['step_1um'], traces['step_1um'] = _run_step_1um(params, quick)
+    summary['step_100um'], traces['step_100um'] = _run_step_100um(params, quick)
+    summary['sine_1hz_20um'], traces['sine_1hz_20um'] = _run_sine(params, quick)
+    summary['regimes'] = {}
+    for scale in REGIMES:
+        summary['regimes'][scale], traces[f'regime_{scale}'] = _run_regime(params, scale, quick)
+    summary['realtime_factor'] = float(
+        simulation.measure_realtime_factor(params, seconds=1.0 if quick else 2.0))
+    summary['quick'] = bool(quick)
+    summary['controller'] = 'paper'
+    return BenchResult(summary, traces if keep_traces else {})
+
+
+def _fmt_length(value: float) -> str:
+    if not math.isfinite(value):
+        return str(value)
+    magnitude = abs(value)
+    if magnitude >= 1e-3:
+        return f'{value * 1e3:.3g} mm'
+    if magnitude >= 1e-6:
+        return f'{value * 1e6:.3g} um'
+    return f'{value * 1e9:.3g} nm'
+
+
+def _fmt_time(value: float) -> str:
+    if not math.isfinite(value):
+        return 'not settled'
+    return f'{value * 1e3:.3g} ms'
+
+
+def format_table(summary: dict[str, Any]) -> str:
+    """Render the summary as a plain-text table: test, our figure, the paper's figure.
+
+    Parameters
+    ----------
+    summary : dict
+        The ``summary`` of a :class:`BenchResult`.
+
+    Returns
+    -------
+    str
+        The table, one row per test, units in the cells.
+    """
+    tf = summary['plant_tf']
+    dev = max(max(abs(a - b) for a, b in zip(tf['num'], EQ9_NUM)),
+              max(abs(a - b) for a, b in zip(tf['den'], EQ9_DEN)))
+    s1, s100 = summary['step_1um'], summary['step_100um']
+    sn, rg = summary['sine_1hz_20um'], summary['regimes']
+    rows = [
+        ('eq. 9 numerator (z^-1..z^-4)', ' '.join(f'{v:.3f}' for v in tf['num'][1:]),
+         ' '.join(f'{v:.3f}' for v in EQ9_NUM[1:])),
+        ('eq. 9 denominator (z^-1..z^-4)', ' '.join(f'{v:+.3f}' for v in tf['den'][1:]),
+         ' '.join(f'{v:+.3f}' for v in EQ9_DEN[1:])),
+        ('eq. 9 largest coefficient deviation', f'{dev:.4f}', '0'),
+        ('plant DC gain', f'{tf["dc_gain_m_per_v"] * 1e6:.3f} um/V', '0.656 um/V'),
+        ('1 um step: overshoot (true position)', _fmt_length(s1['overshoot_m']), 'none'),
+        ('1 um step: settling into +-10 nm', _fmt_time(s1['settle_time_s']), 'about 10 ms'),
+        ('1 um step: steady-state error, true', _fmt_length(s1['steady_error_m']),
+         '+-10 nm (encoder)'),
+        ('1 um step: steady-state error, encoder', _fmt_length(s1['steady_measured_error_m']),
+         '+-10 nm (encoder)'),
+        ('100 um step x5: final spread (max-min)', _fmt_length(s100['final_spread_m']),
+         '+-10 nm (20 nm)'),
+        ('100 um step x5: worst final error', _fmt_length(s100['final_error_max_m']), '-'),
+        ('100 um step: clamp switches per run',
+         ', '.join(str(n) for n in s100['switches_per_run']), 'both controllers active'),
+        ('1 Hz 20 um sine: peak error at switches', _fmt_length(sn['peak_error_at_switches_m']),
+         '+-500 nm'),
+        ('1 Hz 20 um sine: peak error between switches',
+         _fmt_length(sn['peak_error_between_switches_m']), '+-200 nm'),
+        ('1 Hz 20 um sine: peak true error at switches',
+         _fmt_length(sn['peak_true_error_at_switches_m']), '375 nm (their simulation)'),
+        ('1 Hz 20 um sine: clamp switches', str(sn['switches']), '-'),
+        ('encoder noise (3 sigma, nm regime)',
+         _fmt_length(rg['nm']['encoder_noise_3sigma_m']), '+-20 nm'),
+    ]
+    for scale in REGIMES:
+        r = rg[scale]
+        partial = '' if r['duration_s'] >= r['full_duration_s'] - 1e-9 else ' (partial)'
+        rows.append((f'{scale} regime, {_fmt_length(r["extent_m"])} circle in '
+                     f'{r["duration_s"]:.3g} s{partial}: RMS eq. 11',
+                     f'{_fmt_length(r["rms_error_m"])} ({r["switches"]} switches)',
+                     _fmt_length(PAPER[f'{scale}_rms_m'])))
+    rows.append(('realtime factor, one axis', f'{summary["realtime_factor"]:.1f} x',
+                 '>= 20 x (issue)'))
+    headers = ('test', 'simulation', 'paper')
+    widths = [max(len(h), *(len(r[i]) for r in rows)) for i, h in enumerate(headers)]
+    line = '  '.join('-' * w for w in widths)
+    out = ['  '.join(h.ljust(w) for h, w in zip(headers, widths)), line]
+    out += ['  '.join(c.ljust(w) for c, w in zip(r, widths)) for r in rows]
+    if summary.get('quick'):
+        out.append('(--quick: shortened runs)')
+    return '\n'.join(out)
+
+
+def write_plots(result: BenchResult, directory: str | Path) -> list[Path]:
+    """Write PNG figures like the paper's Figs. 8-10 and 12-14.
+
+    Parameters
+    ----------
+    result : BenchResult
+        A benchmark result with traces kept.
+    directory : str or Path
+        Output directory (created if missing).
+
+    Returns
+    -------
+    list of Path
+        The files written.
+    """
+    import matplotlib
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+
+    out = Path(directory)
+    out.mkdir(parents=True, exist_ok=True)
+    written: list[Path] = []
+    um, nm, ms = 1e6, 1e9, 1e3
+
+    def save(fig, name):
+        path = out / name
+        fig.tight_layout()
+        fig.savefig(path, dpi=120)
+        plt.close(fig)
+        written.append(path)
+
+    tr = result.traces['step_1um']
+    fig, (ax1, ax2) = plt.subplots(2, 1, sharex=True, figsize=(7, 6))
+    ax1.plot(tr.time * ms, tr.reference * um, 'k--', label='reference')
+    ax1.plot(tr.time * ms, tr.measured * um, lw=0.8, label='encoder')
+    ax1.plot(tr.time * ms, tr.position * um, lw=1.2, label='true position')
+    ax1.set_ylabel('position (um)')
+    ax1.legend()
+    ax1.set_title('1 um closed-loop step (cf. Fig. 8)')
+    ax2.plot(tr.time * ms, tr.true_error * nm, label='true error')
+    ax2.plot(tr.time * ms, tr.error * nm, lw=0.6, alpha=0.6, label='measured error')
+    for b in (-10, 10):
+        ax2.axhline(b, color='grey', ls=':')
+    ax2.set_ylim(-100, 100)
+    ax2.set_xlabel('time (ms)')
+    ax2.set_ylabel('error (nm)')
+    ax2.legend()
+    save(fig, 'step_1um.png')
+
+    fig, (ax1, ax2) = plt.subplots(2, 1, sharex=True, figsize=(7, 6))
+    for seed, tr in zip(SEEDS_100UM, result.traces['step_100um']):
+        ax1.plot(tr.time * ms, tr.position * um, lw=1, label=f'seed {seed}')
+        ax2.plot(tr.time * ms, tr.true_error * nm, lw=0.8)
+    ax1.plot(tr.time * ms, tr.reference * um, 'k--', lw=0.8, label='reference')
+    ax1.set_ylabel('position (um)')
+    ax1.legend()
+    ax1.set_title('Five 100 um steps (cf. Fig. 9)')
+    ax2.set_ylim(-100, 100)
+    ax2.set_xlabel('time (ms)')
+    ax2.set_ylabel('true error (nm)')
+    save(fig, 'step_100um.png')
+
+    tr = result.traces['sine_1hz_20um']
+    fig, (ax1, ax2) = plt.subplots(2, 1, sharex=True, figsize=(7, 6))
+    ax1.plot(tr.time, tr.reference * um, 'k--', label='reference')
+    ax1.plot(tr.time, tr.measured * um, lw=0.8, label='encoder')
+    ax1.set_ylabel('position (um)')
+    ax1.legend()
+    ax1.set_title('1 Hz, 20 um sine (cf. Fig. 10)')
+    ax2.plot(tr.time, tr.error * nm, lw=0.6, label='measured error')
+    ax2.plot(tr.time, tr.true_error * nm, lw=0.8, label='true error')
+    switch_at = tr.time[np.flatnonzero(np.diff(tr.switch_count) > 0) + 1]
+    ax2.plot(switch_at, np.zeros_like(switch_at), 'k|', ms=8, label='clamp switch')
+    ax2.set_xlabel('time (s)')
+    ax2.set_ylabel('error (nm)')
+    ax2.legend(loc='upper right')
+    save(fig, 'sine_1hz_20um.png')
+
+    for scale in REGIMES:
+        tx, ty = result.traces[f'regime_{scale}']
+        unit, label = (nm, 'nm') if scale == 'nm' else ((um, 'um') if scale == 'um'
+                                                        else (ms, 'mm'))
+        fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4.8))
+        ax1.plot(tx.reference * unit, ty.reference * unit, 'k--', label='reference')
+        ax1.plot(tx.measured * unit, ty.measured * unit, lw=0.8, label='encoder')
+        ax1.set_aspect('equal', adjustable='datalim')
+        ax1.set_xlabel(f'x ({label})')
+        ax1.set_ylabel(f'y ({label})')
+        ax1.legend()
+        ax1.set_title(f'{scale} regime: XY path')
+        err = tracking_error(tx.error, ty.error)
+        scale_e, unit_e = (nm, 'nm') if scale == 'nm' else (um, 'um')
+        ax2.plot(tx.time, err * scale_e, lw=0.6)
+        ax2.axhline(rms(err) * scale_e, color='r', ls='--', label=f'RMS {rms(err) * scale_e:.3g} '
+                    f'{unit_e}')
+        ax2.set_xlabel('time (s)')
+        ax2.set_ylabel(f'tracking error, eq. 11 ({unit_e})')
+        ax2.legend()
+        ax2.set_title(f'{scale} regime: tracking error')
+        save(fig, f'regime_{scale}.png')
+    return written
+
+
+def _finite_json(value: Any) -> Any:
+    """Replace non-finite floats (an unsettled step) by None so the output is valid JSON."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: _finite_json(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_finite_json(v) for v in value]
+    return value
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``piezoworm_bench`` console script.
+
+    Parameters
+    ----------
+    argv : sequence of str, optional
+        Command-line arguments without the program name; ``sys.argv[1:]`` if None.
+
+    Returns
+    -------
+    int
+        Exit status: 0 on success.
+    """
+    parser = argparse.ArgumentParser(
+        prog='piezoworm_bench',
+        description="Run the paper's tests on the simulated piezoworm stage and print our "
+                    "figures beside the paper's.")
+    parser.add_argument('--json', action='store_true',
+                        help='print one JSON object (SI units) instead of the table')
+    parser.add_argument('--plot', metavar='DIR', help='write PNG figures into DIR')
+    parser.add_argument('--quick', action='store_true', help='shorter runs')
+    parser.add_argument('--controller', choices=('paper',), default='paper',
+                        help="controller to test: the paper's composite controller "
+                             "('improved' is reserved for a later controller)")
+    args = parser.parse_args(argv)
+
+    started = _time.perf_counter()
+    result = run_benchmark(quick=args.quick, keep_traces=bool(args.plot))
+    result.summary['wall_time_s'] = _time.perf_counter() - started
+    if args.plot:
+        files = write_plots(result, args.plot)
+        if not args.json:
+            print(f'wrote {len(files)} figures to {args.plot}', file=sys.stderr)
+    if args.json:
+        print(json.dumps(_finite_json(result.summary), allow_nan=False))
+    else:
+        print(format_table(result.summary))
+        print(f'(wall time {result.summary["wall_time_s"]:.1f} s)')
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
