@@ -230,8 +230,10 @@ def regime_profile(scale: str | float, sample_rate: float,
     """
     extent = regime_extent(scale)
     sample_rate = _check_positive('sample_rate', sample_rate)
-    duration = regime_duration(extent) if duration is None else _check_positive('duration',
-                                                                                 duration)
+    if duration is None:
+        duration = regime_duration(extent)
+    else:
+        duration = _check_positive('duration', duration)
     count = int(round(duration * sample_rate)) + 1
     if count < 11:
         raise ParameterError(f'duration: {duration!r} s gives fewer than 10 sample periods at '
