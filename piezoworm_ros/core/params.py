@@ -1,0 +1,288 @@
+"""Parameters of one piezoworm axis: plant, amplifiers, encoder, controller, sampling.
+
+Every number of the model is a field of a frozen dataclass, with its unit and a
+one-line description in the field's metadata (the ROS nodes build their parameter
+descriptors from it). Defaults are Table I of the paper as read in PAPER_NOTES.md,
+in SI units. Each class validates itself on construction and raises
+:class:`~piezoworm_ros.core.errors.ParameterError` naming the offending field.
+
+A whole axis is described by :class:`AxisParameters`; :meth:`AxisParameters.to_flat`
+and :meth:`AxisParameters.from_flat` map it to and from dotted names such as
+``plant.slide_mass``, which is how the nodes expose them as ROS parameters.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from typing import Any, Mapping
+
+from piezoworm_ros.core.errors import ParameterError
+
+
+def _param(default: Any, unit: str, description: str, *, low: float | None = None,
+           high: float | None = None) -> Any:
+    """Declare a dataclass field with its unit, description and documented range."""
+    return field(default=default, metadata={
+        'unit': unit, 'description': description, 'low': low, 'high': high})
+
+
+def _require(name: str, ok: bool, message: str) -> None:
+    if not ok:
+        raise ParameterError(f'{name}: {message}')
+
+
+def _check_finite_fields(obj: Any, prefix: str) -> None:
+    """Refuse non-finite numbers and values outside the documented range of each field."""
+    for f in dataclasses.fields(obj):
+        value = getattr(obj, f.name)
+        name = prefix + f.name
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            continue
+        _require(name, math.isfinite(value), f'must be finite, got {value!r}')
+        low, high = f.metadata.get('low'), f.metadata.get('high')
+        if low is not None:
+            _require(name, value >= low, f'must be >= {low:g}, got {value!r}')
+        if high is not None:
+            _require(name, value <= high, f'must be <= {high:g}, got {value!r}')
+
+
+_POSITIVE = 1e-300
+
+
+@dataclass(frozen=True)
+class PlantParameters:
+    """Lumped model of one actuator and its slide (eqs. 1-7, Table I), SI units."""
+
+    nu_clamp_mass: float = _param(0.045, 'kg', 'mass of the normally-unclamped clamp',
+                                  low=_POSITIVE)
+    nc_clamp_mass: float = _param(0.045, 'kg', 'mass of the normally-clamped clamp',
+                                  low=_POSITIVE)
+    nu_flexure_stiffness: float = _param(37e6, 'N/m', 'return flexure stiffness, NU clamp',
+                                         low=_POSITIVE)
+    nc_flexure_stiffness: float = _param(37e6, 'N/m', 'return flexure stiffness, NC clamp',
+                                         low=_POSITIVE)
+    nu_flexure_damping: float = _param(258.0, 'N s/m', 'return flexure damping, NU clamp',
+                                       low=0.0)
+    nc_flexure_damping: float = _param(258.0, 'N s/m', 'return flexure damping, NC clamp',
+                                       low=0.0)
+    nu_friction_slope: float = _param(0.0533, 'N/V',
+                                      'NU clamp friction capacity per volt above its threshold',
+                                      low=_POSITIVE)
+    nc_friction_slope: float = _param(-0.0533, 'N/V',
+                                      'NC clamp friction capacity slope (negative: it grips '
+                                      'below its threshold)', high=-_POSITIVE)
+    nu_threshold_voltage: float = _param(20.0, 'V', 'clamp voltage at which the NU clamp '
+                                         'starts to grip (gap threshold)', low=0.0)
+    nc_threshold_voltage: float = _param(180.0, 'V', 'clamp voltage at which the NC clamp '
+                                         'lets go (gap threshold)', low=0.0)
+    slide_mass: float = _param(0.685, 'kg', 'slide plus payload (plus any carried axis)',
+                               low=_POSITIVE)
+    extender_stiffness: float = _param(38e6, 'N/m', 'extender piezostack stiffness k_p',
+                                       low=_POSITIVE)
+    extender_free_stroke: float = _param(19.5e-6, 'm', 'extender free expansion at max_voltage',
+                                         low=_POSITIVE)
+    max_voltage: float = _param(200.0, 'V', 'piezo voltage of the full free stroke',
+                                low=_POSITIVE)
+    stick_velocity: float = _param(1e-6, 'm/s', 'relative clamp-slide speed below which a '
+                                   'clamp that reaches zero slip is taken as stuck (v_0)',
+                                   low=_POSITIVE)
+
+    def __post_init__(self) -> None:
+        _check_finite_fields(self, 'plant.')
+        _require('plant.nc_threshold_voltage', self.nu_threshold_voltage < self.nc_threshold_voltage,
+                 f'must be above plant.nu_threshold_voltage ({self.nu_threshold_voltage:g} V) so '
+                 f'that both clamps grip during a switch, got {self.nc_threshold_voltage:g} V')
+        _require('plant.nc_threshold_voltage', self.nc_threshold_voltage <= self.max_voltage,
+                 f'must not exceed plant.max_voltage ({self.max_voltage:g} V), '
+                 f'got {self.nc_threshold_voltage:g} V')
+
+    @property
+    def extender_force_per_volt(self) -> float:
+        """Blocked force of the extender per piezo volt, k_p L_max / V_max (N/V)."""
+        return self.extender_stiffness * self.extender_free_stroke / self.max_voltage
+
+    def nu_capacity(self, clamp_voltage: float) -> float:
+        """Friction capacity of the NU clamp at a clamp voltage, eq. (7a) (N)."""
+        return max(0.0, self.nu_friction_slope * (clamp_voltage - self.nu_threshold_voltage))
+
+    def nc_capacity(self, clamp_voltage: float) -> float:
+        """Friction capacity of the NC clamp at a clamp voltage, eq. (7b) (N)."""
+        return max(0.0, self.nc_friction_slope * (clamp_voltage - self.nc_threshold_voltage))
+
+
+@dataclass(frozen=True)
+class AmplifierParameters:
+    """The two piezo amplifiers of an axis (gain 20, 0-200 V, current-limited slew)."""
+
+    gain: float = _param(20.0, 'V/V', 'amplifier gain from control signal to piezo volts',
+                         low=_POSITIVE)
+    max_output_voltage: float = _param(200.0, 'V', 'amplifier output saturation',
+                                       low=_POSITIVE)
+    # 1 A peak into the ~2 uF clamp stack: slew = I / C = pi * 800 Hz * 200 Vpp.
+    clamp_slew_rate: float = _param(math.pi * 800.0 * 200.0, 'V/s',
+                                    'clamp amplifier slew limit (1 A, 800 Hz full swing: '
+                                    'about 0.4 ms for 0-200 V)', low=_POSITIVE)
+    extender_slew_rate: float = _param(math.pi * 800.0 * 200.0, 'V/s',
+                                       'extender amplifier slew limit', low=_POSITIVE)
+
+    def __post_init__(self) -> None:
+        _check_finite_fields(self, 'amplifier.')
+
+    @property
+    def clamp_switch_time(self) -> float:
+        """Time of a full 0 to max_output_voltage clamp swing (s)."""
+        return self.max_output_voltage / self.clamp_slew_rate
+
+
+@dataclass(frozen=True)
+class EncoderParameters:
+    """The slide's linear encoder: quantisation and measurement noise."""
+
+    resolution: float = _param(10e-9, 'm', 'encoder resolution (quantisation step)',
+                               low=_POSITIVE)
+    # The paper's noise floor of about +-20 nm is read as a 3-sigma band.
+    noise_std: float = _param(6.5e-9, 'm', 'standard deviation of white position noise '
+                              'before quantisation', low=0.0)
+
+    def __post_init__(self) -> None:
+        _check_finite_fields(self, 'encoder.')
+
+
+@dataclass(frozen=True)
+class RegulatorParameters:
+    """Regulatory controller, eq. (10): K (1 + b1 z^-1 + b2 z^-2) / (1 + a1 z^-1 + a2 z^-2).
+
+    The error enters in metres and the extender signal leaves in signal volts, so the gain
+    is in V/m (3.132 V/um in the paper). The NC regulator is the negative of this one.
+    """
+
+    gain: float = _param(3.132e6, 'V/m', 'regulator gain K (eq. 10), NU clamp engaged')
+    numerator_1: float = _param(-1.5192, '1', 'regulator numerator coefficient of z^-1')
+    numerator_2: float = _param(0.5772, '1', 'regulator numerator coefficient of z^-2')
+    denominator_1: float = _param(-0.8357, '1', 'regulator denominator coefficient of z^-1')
+    denominator_2: float = _param(-0.1643, '1', 'regulator denominator coefficient of z^-2')
+
+    def __post_init__(self) -> None:
+        _check_finite_fields(self, 'regulator.')
+        _require('regulator.gain', self.gain != 0.0, 'must not be zero')
+
+
+@dataclass(frozen=True)
+class SupervisorParameters:
+    """Supervisory controller, eq. (8), with hysteretic extender limits (signal volts).
+
+    A switch at the upper limit widens the upper limit to ``widened_upper`` until the
+    extender signal falls below ``upper_limit - restore_margin``; likewise at the lower
+    limit. ``signal_min <= widened_lower <= lower_limit < upper_limit <= widened_upper
+    <= signal_max`` must hold.
+    """
+
+    signal_min: float = _param(0.0, 'V', 'lowest extender signal')
+    signal_max: float = _param(10.0, 'V', 'highest extender signal')
+    lower_limit: float = _param(2.0, 'V', 'initial lower switching limit u_LL')
+    upper_limit: float = _param(8.0, 'V', 'initial upper switching limit u_UL')
+    widened_lower: float = _param(0.0, 'V', 'lower limit after a switch at the lower limit')
+    widened_upper: float = _param(10.0, 'V', 'upper limit after a switch at the upper limit')
+    restore_margin: float = _param(1.0, 'V', 'how far the extender signal must come back '
+                                   'inside a widened limit before it is restored', low=_POSITIVE)
+    initial_extender_signal: float = _param(5.0, 'V', 'extender signal at start-up')
+    start_on_nu: bool = _param(True, '', 'start with the NU clamp engaged (clamp signal 10 V); '
+                               'false starts on the NC clamp (0 V)')
+
+    def __post_init__(self) -> None:
+        _check_finite_fields(self, 'supervisor.')
+        order = [('signal_min', self.signal_min), ('widened_lower', self.widened_lower),
+                 ('lower_limit', self.lower_limit), ('upper_limit', self.upper_limit),
+                 ('widened_upper', self.widened_upper), ('signal_max', self.signal_max)]
+        for (name_a, a), (name_b, b) in zip(order, order[1:]):
+            strict = name_a == 'lower_limit'
+            ok = a < b if strict else a <= b
+            _require(f'supervisor.{name_b}', ok,
+                     f'must be {">" if strict else ">="} supervisor.{name_a} ({a:g} V), got {b:g} V')
+        _require('supervisor.restore_margin',
+                 self.lower_limit + self.restore_margin <= self.upper_limit - self.restore_margin,
+                 f'{self.restore_margin:g} V is too wide for limits {self.lower_limit:g} V and '
+                 f'{self.upper_limit:g} V')
+        _require('supervisor.initial_extender_signal',
+                 self.lower_limit <= self.initial_extender_signal <= self.upper_limit,
+                 f'must lie within the switching limits [{self.lower_limit:g}, '
+                 f'{self.upper_limit:g}] V, got {self.initial_extender_signal:g} V')
+
+
+@dataclass(frozen=True)
+class AxisParameters:
+    """Everything one simulated axis needs: sampling, plant, amplifiers, encoder, controller."""
+
+    sample_rate: float = _param(10_000.0, 'Hz', 'controller sample rate (zero-order hold)',
+                                low=_POSITIVE)
+    plant: PlantParameters = field(default_factory=PlantParameters)
+    amplifier: AmplifierParameters = field(default_factory=AmplifierParameters)
+    encoder: EncoderParameters = field(default_factory=EncoderParameters)
+    regulator: RegulatorParameters = field(default_factory=RegulatorParameters)
+    supervisor: SupervisorParameters = field(default_factory=SupervisorParameters)
+
+    def __post_init__(self) -> None:
+        _check_finite_fields(self, '')
+        signal_to_volts = self.amplifier.gain * self.supervisor.signal_max
+        _require('amplifier.gain', signal_to_volts <= self.amplifier.max_output_voltage * (1 + 1e-12),
+                 f'{self.amplifier.gain:g} V/V times supervisor.signal_max '
+                 f'({self.supervisor.signal_max:g} V) exceeds amplifier.max_output_voltage '
+                 f'({self.amplifier.max_output_voltage:g} V)')
+
+    @property
+    def sample_time(self) -> float:
+        """Sampling period (s)."""
+        return 1.0 / self.sample_rate
+
+    _GROUPS = ('plant', 'amplifier', 'encoder', 'regulator', 'supervisor')
+
+    def to_flat(self) -> dict[str, float | bool]:
+        """Return every number as ``{'group.field': value}`` (plus ``sample_rate``)."""
+        flat: dict[str, float | bool] = {'sample_rate': self.sample_rate}
+        for group in self._GROUPS:
+            for f in dataclasses.fields(getattr(self, group)):
+                flat[f'{group}.{f.name}'] = getattr(getattr(self, group), f.name)
+        return flat
+
+    @classmethod
+    def from_flat(cls, values: Mapping[str, float | bool],
+                  base: 'AxisParameters | None' = None) -> 'AxisParameters':
+        """Build parameters from dotted names, starting from ``base`` (defaults if None).
+
+        Raises
+        ------
+        ParameterError
+            For an unknown name or any value the groups refuse.
+        """
+        base = base if base is not None else cls()
+        changes: dict[str, dict[str, Any]] = {group: {} for group in cls._GROUPS}
+        top: dict[str, Any] = {}
+        for name, value in values.items():
+            group, _, key = name.partition('.')
+            if not key and group == 'sample_rate':
+                top['sample_rate'] = float(value)
+                continue
+            if group not in changes or key not in {f.name for f in
+                                                   dataclasses.fields(getattr(base, group))}:
+                raise ParameterError(f'{name}: unknown axis parameter')
+            changes[group][key] = value
+        groups = {group: dataclasses.replace(getattr(base, group), **kv)
+                  for group, kv in changes.items() if kv}
+        return dataclasses.replace(base, **top, **groups)
+
+    @classmethod
+    def describe(cls) -> dict[str, dict[str, Any]]:
+        """Unit, description and range of every flat parameter name."""
+        out: dict[str, dict[str, Any]] = {}
+        for f in dataclasses.fields(cls):
+            if f.name == 'sample_rate':
+                out['sample_rate'] = dict(f.metadata)
+        for group, group_cls in (('plant', PlantParameters), ('amplifier', AmplifierParameters),
+                                 ('encoder', EncoderParameters),
+                                 ('regulator', RegulatorParameters),
+                                 ('supervisor', SupervisorParameters)):
+            for f in dataclasses.fields(group_cls):
+                out[f'{group}.{f.name}'] = dict(f.metadata)
+        return out
