@@ -1,0 +1,165 @@
+"""Composite controller of one axis: supervisory clamp switching plus regulatory control.
+
+Regulatory controller, eq. (10)
+    ``u[k] = -a1 u[k-1] - a2 u[k-2] + s K (e[k] + b1 e[k-1] + b2 e[k-2])`` with ``s = +1``
+    while the NU clamp is engaged and ``s = -1`` on the NC clamp (C_NC = -C_NU). Both
+    regulators see the same error and output history every sample, so nothing is
+    re-initialised at a switch. The output is the extender signal, saturated to the
+    current switching limits: the history holds the saturated value (anti-windup).
+
+Supervisory controller, eq. (8)
+    Switch clamps when ``u[k-1]`` sits at the upper limit and ``e s > 0``, or at the lower
+    limit and ``e s < 0``. Hysteresis (the rule this package uses): a switch at the
+    upper limit moves that limit to ``widened_upper`` (default 10 V) until the extender
+    signal falls below ``upper_limit - restore_margin`` (default 8 - 1 = 7 V); the lower
+    limit likewise (to 0 V until above 3 V). The switch commands the clamp signal to
+    10 V (NU) or 0 V (NC); the amplifier slews it.
+
+The step is compiled with numba (:func:`controller_step`), so the closed-loop simulation
+and the ROS node's live loop run the very same code. :class:`CompositeController` wraps
+it for Python callers.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from piezoworm_ros.core.params import RegulatorParameters, SupervisorParameters
+
+# Controller state vector (float64[10]).
+(C_U1, C_U2, C_E1, C_E2, C_SIGN, C_UPPER, C_LOWER, C_CLAMP, C_SWITCHES, C_FROZEN) = range(10)
+N_CONTROLLER_STATE = 10
+# Controller parameter vector (float64[12]).
+(K_GAIN, K_B1, K_B2, K_A1, K_A2, K_LOWER, K_UPPER, K_WIDE_LOWER, K_WIDE_UPPER, K_MARGIN,
+ K_SIGNAL_MIN, K_SIGNAL_MAX) = range(12)
+N_CONTROLLER_PARAMS = 12
+
+
+def controller_vectors(regulator: RegulatorParameters,
+                       supervisor: SupervisorParameters) -> tuple[np.ndarray, np.ndarray]:
+    """Return (parameter vector, initial state vector) for :func:`controller_step`."""
+    k = np.zeros(N_CONTROLLER_PARAMS)
+    k[K_GAIN] = regulator.gain
+    k[K_B1], k[K_B2] = regulator.numerator_1, regulator.numerator_2
+    k[K_A1], k[K_A2] = regulator.denominator_1, regulator.denominator_2
+    k[K_LOWER], k[K_UPPER] = supervisor.lower_limit, supervisor.upper_limit
+    k[K_WIDE_LOWER], k[K_WIDE_UPPER] = supervisor.widened_lower, supervisor.widened_upper
+    k[K_MARGIN] = supervisor.restore_margin
+    k[K_SIGNAL_MIN], k[K_SIGNAL_MAX] = supervisor.signal_min, supervisor.signal_max
+    c = np.zeros(N_CONTROLLER_STATE)
+    c[C_U1] = c[C_U2] = supervisor.initial_extender_signal
+    c[C_SIGN] = 1.0 if supervisor.start_on_nu else -1.0
+    c[C_UPPER], c[C_LOWER] = supervisor.upper_limit, supervisor.lower_limit
+    c[C_CLAMP] = supervisor.signal_max if supervisor.start_on_nu else supervisor.signal_min
+    return k, c
+
+
+@njit(cache=True)
+def controller_step(c, k, reference, measured):
+    """One sample of the composite controller; returns (extender_signal, clamp_signal).
+
+    ``c`` (state) is updated in place. A frozen controller (``c[C_FROZEN] != 0``) holds
+    its last extender signal and puts out the clamp signal stored in ``c[C_CLAMP]``.
+    """
+    if c[C_FROZEN] != 0.0:
+        return c[C_U1], c[C_CLAMP]
+    e = reference - measured
+    s = c[C_SIGN]
+    u_prev = c[C_U1]
+    # supervisor, eq. (8)
+    if u_prev >= c[C_UPPER] and e * s > 0.0:
+        s = -s
+        c[C_UPPER] = k[K_WIDE_UPPER]
+        c[C_SWITCHES] += 1.0
+    elif u_prev <= c[C_LOWER] and e * s < 0.0:
+        s = -s
+        c[C_LOWER] = k[K_WIDE_LOWER]
+        c[C_SWITCHES] += 1.0
+    c[C_SIGN] = s
+    c[C_CLAMP] = k[K_SIGNAL_MAX] if s > 0.0 else k[K_SIGNAL_MIN]
+    # hysteresis: restore a widened limit once the signal is back inside by the margin
+    if c[C_UPPER] > k[K_UPPER] and u_prev < k[K_UPPER] - k[K_MARGIN]:
+        c[C_UPPER] = k[K_UPPER]
+    if c[C_LOWER] < k[K_LOWER] and u_prev > k[K_LOWER] + k[K_MARGIN]:
+        c[C_LOWER] = k[K_LOWER]
+    # regulator, eq. (10)
+    u = (-k[K_A1] * c[C_U1] - k[K_A2] * c[C_U2]
+         + s * k[K_GAIN] * (e + k[K_B1] * c[C_E1] + k[K_B2] * c[C_E2]))
+    u = min(max(u, c[C_LOWER]), c[C_UPPER])
+    c[C_U2] = c[C_U1]
+    c[C_U1] = u
+    c[C_E2] = c[C_E1]
+    c[C_E1] = e
+    return u, c[C_CLAMP]
+
+
+class CompositeController:
+    """The paper's composite controller for one axis, stepped once per sample.
+
+    Parameters
+    ----------
+    regulator : RegulatorParameters
+        Coefficients of eq. (10).
+    supervisor : SupervisorParameters
+        Switching limits of eq. (8) and their hysteresis.
+    """
+
+    def __init__(self, regulator: RegulatorParameters | None = None,
+                 supervisor: SupervisorParameters | None = None) -> None:
+        self.regulator = regulator or RegulatorParameters()
+        self.supervisor = supervisor or SupervisorParameters()
+        self.params, self.state = controller_vectors(self.regulator, self.supervisor)
+
+    def step(self, reference: float, measured: float) -> tuple[float, float]:
+        """Compute (extender_signal, clamp_signal) in volts from positions in metres."""
+        return controller_step(self.state, self.params, float(reference), float(measured))
+
+    def reset(self) -> None:
+        """Return to the start-up state (initial limits, clamp and extender signal)."""
+        self.params, self.state = controller_vectors(self.regulator, self.supervisor)
+
+    def freeze(self, clamp_signal: float | None = None) -> None:
+        """Hold the extender signal; put out ``clamp_signal`` (default: keep the current one)."""
+        if clamp_signal is not None:
+            self.state[C_CLAMP] = clamp_signal
+        self.state[C_FROZEN] = 1.0
+
+    def resume(self, reference: float, measured: float) -> None:
+        """Leave the frozen state without a jump: the regulator history restarts at rest.
+
+        The error history is set to the current error so the next step applies no
+        derivative kick, and the regulator continues on the clamp that holds now (the
+        clamp signal is not switched, so a fault's fail-safe NC clamp stays engaged).
+        """
+        error = float(reference) - float(measured)
+        self.state[C_E1] = self.state[C_E2] = error
+        self.state[C_U2] = self.state[C_U1]
+        middle = 0.5 * (self.supervisor.signal_min + self.supervisor.signal_max)
+        self.state[C_SIGN] = 1.0 if self.state[C_CLAMP] >= middle else -1.0
+        self.state[C_FROZEN] = 0.0
+
+    @property
+    def frozen(self) -> bool:
+        """True while the controller holds its outputs."""
+        return bool(self.state[C_FROZEN])
+
+    @property
+    def extender_signal(self) -> float:
+        """Last extender signal (V)."""
+        return float(self.state[C_U1])
+
+    @property
+    def clamp_signal(self) -> float:
+        """Commanded clamp signal (V)."""
+        return float(self.state[C_CLAMP])
+
+    @property
+    def nu_engaged(self) -> bool:
+        """True while the regulator acts through the NU clamp."""
+        return bool(self.state[C_SIGN] > 0)
+
+    @property
+    def switch_count(self) -> int:
+        """Clamp switches commanded since start-up."""
+        return int(self.state[C_SWITCHES])

@@ -1,0 +1,228 @@
+"""Closed-loop simulation of one axis and of the two-axis stage.
+
+One sample at ``t_k``: the encoder reads the slide (quantised, with seeded white noise),
+the composite controller computes the extender and clamp signals, and the plant advances
+to ``t_{k+1}`` with those signals held (zero-order hold) through the slewing amplifiers.
+The whole loop is compiled (numba), using the same :func:`controller_step` and
+:func:`advance_sample` that the ROS node's live loop calls.
+
+The two-axis stage bolts the upper axis (y) onto the lower axis' slide (x): the lower
+slide carries the upper axis' mass (``carried_mass``). The axes are orthogonal in this
+model, so no other force couples them; each has its own controller and noise stream.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time as _time
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit
+
+from piezoworm_ros.core import plant as _plant
+from piezoworm_ros.core.controller import CompositeController, controller_step
+from piezoworm_ros.core.errors import ParameterError
+from piezoworm_ros.core.params import AxisParameters
+from piezoworm_ros.core.plant import PiezowormPlant, advance_sample, quantise
+
+CLAMP_NC = 0
+CLAMP_NU = 1
+CLAMP_SWITCHING = 2
+
+#: Mass the lower axis carries besides its own slide: the upper axis' slide and payload
+#: (0.685 kg), its two clamps (0.09 kg) and an assumed actuator body plus adapter plate
+#: (0.3 kg). The paper gives no figure; it is a parameter of :class:`StageSimulation`.
+DEFAULT_CARRIED_MASS = 1.075
+
+
+@dataclass
+class AxisTrace:
+    """Samples of one closed-loop run, one entry per sample (SI units)."""
+
+    time: np.ndarray
+    reference: np.ndarray
+    position: np.ndarray
+    measured: np.ndarray
+    velocity: np.ndarray
+    extender_signal: np.ndarray
+    clamp_signal: np.ndarray
+    clamp_voltage: np.ndarray
+    engaged_clamp: np.ndarray
+    switch_count: np.ndarray
+
+    @property
+    def error(self) -> np.ndarray:
+        """Reference minus encoder reading (m): what the controller and the nodes see."""
+        return self.reference - self.measured
+
+    @property
+    def true_error(self) -> np.ndarray:
+        """Reference minus true slide position (m)."""
+        return self.reference - self.position
+
+
+def engaged_clamp(clamp_voltage: np.ndarray | float, nu_threshold: float,
+                  nc_threshold: float) -> np.ndarray:
+    """Which clamp holds at a clamp voltage: CLAMP_NU, CLAMP_NC or CLAMP_SWITCHING (both)."""
+    v = np.asarray(clamp_voltage, dtype=float)
+    out = np.full(v.shape, CLAMP_SWITCHING, dtype=np.uint8)
+    out[v >= nc_threshold] = CLAMP_NU
+    out[v <= nu_threshold] = CLAMP_NC
+    return out
+
+
+@njit(cache=True)
+def _run_closed_loop(state, contact, scal, phi, g1b, g2b, fq, fu, work, cstate, cparams,
+                     resolution, reference, noise, load, out_position, out_measured,
+                     out_velocity, out_extender, out_clamp, out_clamp_voltage, out_switches):
+    for i in range(reference.shape[0]):
+        out_position[i] = state[_plant.X_S]
+        out_velocity[i] = state[_plant.V_S]
+        out_clamp_voltage[i] = state[_plant.V_C_OUT]
+        measured = quantise(state[_plant.X_S], noise[i], resolution)
+        out_measured[i] = measured
+        u_ext, u_clamp = controller_step(cstate, cparams, reference[i], measured)
+        out_extender[i] = u_ext
+        out_clamp[i] = u_clamp
+        out_switches[i] = cstate[8]
+        advance_sample(state, contact, scal, phi, g1b, g2b, fq, fu, work, u_ext, u_clamp,
+                       load[i])
+
+
+class AxisSimulation:
+    """One axis under the composite controller, from rest at position 0.
+
+    Parameters
+    ----------
+    params : AxisParameters, optional
+        Everything about the axis; defaults are the paper's.
+    seed : int
+        Seed of the encoder-noise generator; equal seeds give equal runs.
+    initial_position : float
+        Slide position at start (m); the controller starts holding it.
+    """
+
+    def __init__(self, params: AxisParameters | None = None, seed: int = 0,
+                 initial_position: float = 0.0) -> None:
+        self.params = params if params is not None else AxisParameters()
+        sup = self.params.supervisor
+        self.controller = CompositeController(self.params.regulator, sup)
+        self.plant = PiezowormPlant(
+            self.params.plant, self.params.amplifier, self.params.sample_time,
+            extender_signal=sup.initial_extender_signal,
+            clamp_signal=sup.signal_max if sup.start_on_nu else sup.signal_min)
+        self.plant.reset(sup.initial_extender_signal,
+                         sup.signal_max if sup.start_on_nu else sup.signal_min,
+                         slide_position=initial_position)
+        self.rng = np.random.default_rng(seed)
+        self.sample_index = 0
+
+    @property
+    def sample_rate(self) -> float:
+        """Sample rate (Hz)."""
+        return self.params.sample_rate
+
+    @property
+    def sample_time(self) -> float:
+        """Sample period (s)."""
+        return self.params.sample_time
+
+    @property
+    def time(self) -> float:
+        """Simulated time of the next sample (s)."""
+        return self.sample_index * self.params.sample_time
+
+    def run(self, reference: np.ndarray, load_force: float | np.ndarray = 0.0) -> AxisTrace:
+        """Run one sample per reference value (m), continuing from the current state.
+
+        Parameters
+        ----------
+        reference : ndarray
+            Position reference of each sample (m); must be finite.
+        load_force : float or ndarray
+            External force on the slide (N), constant or one value per sample.
+
+        Returns
+        -------
+        AxisTrace
+            The samples of this run.
+        """
+        reference = np.ascontiguousarray(reference, dtype=float).ravel()
+        n = reference.shape[0]
+        if not np.all(np.isfinite(reference)):
+            raise ParameterError('reference: every sample must be finite')
+        load = np.ascontiguousarray(np.broadcast_to(np.asarray(load_force, dtype=float), (n,)))
+        if not np.all(np.isfinite(load)):
+            raise ParameterError('load_force: must be finite')
+        noise = self.rng.normal(0.0, 1.0, n) * self.params.encoder.noise_std
+        out = {name: np.empty(n) for name in
+               ('position', 'measured', 'velocity', 'extender_signal', 'clamp_signal',
+                'clamp_voltage')}
+        switches = np.empty(n)
+        p = self.plant
+        _run_closed_loop(p.state, p.contact, p.scalars, p.phi, p.g1b, p.g2b, p.fq, p.fu,
+                         p.work, self.controller.state, self.controller.params,
+                         self.params.encoder.resolution, reference, noise, load,
+                         out['position'], out['measured'], out['velocity'],
+                         out['extender_signal'], out['clamp_signal'], out['clamp_voltage'],
+                         switches)
+        times = (self.sample_index + np.arange(n)) * self.params.sample_time
+        self.sample_index += n
+        pp = self.params.plant
+        return AxisTrace(time=times, reference=reference,
+                         engaged_clamp=engaged_clamp(out['clamp_voltage'],
+                                                     pp.nu_threshold_voltage,
+                                                     pp.nc_threshold_voltage),
+                         switch_count=switches.astype(np.int64), **out)
+
+
+class StageSimulation:
+    """The two-axis stage: axis y rides on the slide of axis x.
+
+    Parameters
+    ----------
+    params_x, params_y : AxisParameters, optional
+        The axes as if alone; the lower axis' slide mass is increased by ``carried_mass``.
+    seed : int
+        Seed; the axes use independent noise streams derived from it.
+    carried_mass : float
+        Mass of the upper axis that the lower slide carries (kg).
+    """
+
+    def __init__(self, params_x: AxisParameters | None = None,
+                 params_y: AxisParameters | None = None, seed: int = 0,
+                 carried_mass: float = DEFAULT_CARRIED_MASS) -> None:
+        if not np.isfinite(carried_mass) or carried_mass < 0.0:
+            raise ParameterError(f'carried_mass: must be finite and >= 0, got {carried_mass!r}')
+        params_x = params_x if params_x is not None else AxisParameters()
+        params_y = params_y if params_y is not None else AxisParameters()
+        lower_plant = dataclasses.replace(
+            params_x.plant, slide_mass=params_x.plant.slide_mass + carried_mass)
+        seeds = np.random.SeedSequence(seed).spawn(2)
+        self.x = AxisSimulation(dataclasses.replace(params_x, plant=lower_plant),
+                                seed=int(seeds[0].generate_state(1)[0]))
+        self.y = AxisSimulation(params_y, seed=int(seeds[1].generate_state(1)[0]))
+
+    def run(self, reference_x: np.ndarray,
+            reference_y: np.ndarray) -> tuple[AxisTrace, AxisTrace]:
+        """Run both axes over their references (m, one value per sample each)."""
+        if np.shape(reference_x) != np.shape(reference_y):
+            raise ParameterError('reference_x and reference_y must have the same length')
+        return self.x.run(reference_x), self.y.run(reference_y)
+
+
+def measure_realtime_factor(params: AxisParameters | None = None,
+                            seconds: float = 2.0) -> float:
+    """Simulated seconds per wall-clock second for one axis tracking a 1 Hz, 20 um sine.
+
+    The run includes clamp switches (the expensive events); compilation is excluded.
+    """
+    sim = AxisSimulation(params)
+    n = int(round(seconds * sim.sample_rate))
+    t = np.arange(n) * sim.sample_time
+    reference = 10e-6 * (1.0 - np.cos(2.0 * np.pi * t))
+    sim.run(reference[:10])  # compile / warm up
+    start = _time.perf_counter()
+    sim.run(reference)
+    return seconds / (_time.perf_counter() - start)
