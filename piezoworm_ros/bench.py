@@ -26,6 +26,7 @@ mm regime over its first 4 s only, a 1 s speed measurement).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import sys
@@ -36,11 +37,14 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from piezoworm_ros.core.controller import improved_parameters
 from piezoworm_ros.core.linearise import dc_gain, discrete_plant_tf
 from piezoworm_ros.core.metrics import (peak_errors_at_and_between_switches, rms, step_metrics,
                                         tracking_error)
 from piezoworm_ros.core.params import AxisParameters
-from piezoworm_ros.core.profiles import regime_duration, regime_profile, sine, step
+from piezoworm_ros.core.planner import MoveLimits, plan_move
+from piezoworm_ros.core.profiles import (regime_duration, regime_profile, sample_times, sine,
+                                         step)
 
 __all__ = ['BenchResult', 'main', 'run_benchmark']
 
@@ -51,6 +55,9 @@ STEP_DELAY = 0.01  # s, reference holds at the start position before each step
 SWITCH_WINDOW = 0.01  # s, error samples this long after a clamp switch count as "at" it
 REGIMES = ('nm', 'um', 'mm')
 SEEDS_100UM = (0, 1, 2, 3, 4)
+STEP_1UM_EXTENDER_SIGNAL = 4.0  # V, where the extender holds before the 1 um step
+STEP_100UM_LIMITS = MoveLimits(max_velocity=1e-3, max_acceleration=0.1)
+FINAL_WINDOW = 0.02  # s, the 100 um step's final position is the mean over this window
 
 #: The paper's hardware figures (PAPER_NOTES "Results to reproduce"), SI units.
 PAPER = {
@@ -94,6 +101,11 @@ def _run_plant_tf(params: AxisParameters) -> dict[str, Any]:
 
 
 def _run_step_1um(params: AxisParameters, quick: bool) -> tuple[dict[str, Any], Any]:
+    # The regulator's first-sample kick is K * 1 um = 3.13 V: from the 5 V mid-range it
+    # would touch the 8 V switching limit and switch clamps, while the paper's 1 um step
+    # exercises the regulator alone. The stage therefore holds with the extender at 4 V.
+    params = dataclasses.replace(params, supervisor=dataclasses.replace(
+        params.supervisor, initial_extender_signal=STEP_1UM_EXTENDER_SIGNAL))
     sim = _simulation().AxisSimulation(params, seed=0)
     duration = 0.06 if quick else 0.1
     reference = step(1e-6, duration, sim.sample_rate, delay=STEP_DELAY)
@@ -108,17 +120,25 @@ def _run_step_1um(params: AxisParameters, quick: bool) -> tuple[dict[str, Any], 
 
 
 def _run_step_100um(params: AxisParameters, quick: bool) -> tuple[dict[str, Any], list]:
-    duration = 0.3 if quick else 0.5
+    # A 100 um step is a command to move: it runs through the planner as the axis node
+    # runs it (the raw step makes the paper's supervisor slam the extender from limit to
+    # limit every sample). The final position is the mean true position over the last
+    # FINAL_WINDOW of the run (the slide jitters by a few nm with the encoder noise).
+    move = plan_move(0.0, 100e-6, STEP_100UM_LIMITS, start_time=STEP_DELAY)
+    duration = move.end_time + (0.05 if quick else 0.1)
     finals, switches, traces = [], [], []
     for seed in SEEDS_100UM:
         sim = _simulation().AxisSimulation(params, seed=seed)
-        trace = sim.run(step(100e-6, duration, sim.sample_rate, delay=STEP_DELAY))
-        finals.append(float(trace.position[-1]))
+        reference = move.sample(sample_times(duration, sim.sample_rate))[0]
+        trace = sim.run(reference)
+        tail = int(round(FINAL_WINDOW * sim.sample_rate))
+        finals.append(float(np.mean(trace.position[-tail:])))
         switches.append(_switches(trace))
         traces.append(trace)
     m = step_metrics(traces[0].time, traces[0].position, 100e-6, step_time=STEP_DELAY,
                      start_position=0.0)
-    return {'final_positions_m': finals,
+    return {'velocity_m_per_s': STEP_100UM_LIMITS.max_velocity,
+            'final_positions_m': finals,
             'final_spread_m': float(max(finals) - min(finals)),
             'final_error_max_m': float(max(abs(f - 100e-6) for f in finals)),
             'switches': int(switches[0]), 'switches_per_run': switches,
@@ -194,7 +214,6 @@ def run_benchmark(params: AxisParameters | None = None, quick: bool = False,
     summary['realtime_factor'] = float(
         simulation.measure_realtime_factor(params, seconds=1.0 if quick else 2.0))
     summary['quick'] = bool(quick)
-    summary['controller'] = 'paper'
     return BenchResult(summary, traces if keep_traces else {})
 
 
@@ -215,19 +234,39 @@ def _fmt_time(value: float) -> str:
     return f'{value * 1e3:.3g} ms'
 
 
-def format_table(summary: dict[str, Any]) -> str:
+def format_table(summary: dict[str, Any], improved: dict[str, Any] | None = None) -> str:
     """Render the summary as a plain-text table: test, our figure, the paper's figure.
 
     Parameters
     ----------
     summary : dict
-        The ``summary`` of a :class:`BenchResult`.
+        The ``summary`` of a :class:`BenchResult` (the paper's controller).
+    improved : dict, optional
+        The summary of the same tests with the improved controller: an extra column.
 
     Returns
     -------
     str
         The table, one row per test, units in the cells.
     """
+    rows = _rows(summary)
+    headers: tuple[str, ...] = ('test', 'simulation, paper controller', 'paper (hardware)')
+    if improved is not None:
+        rows = [(label, ours, better, paper) for (label, ours, paper), (_, better, _)
+                in zip(rows, _rows(improved))]
+        headers = ('test', 'simulation, paper controller', 'simulation, improved',
+                   'paper (hardware)')
+    widths = [max(len(h), *(len(r[i]) for r in rows)) for i, h in enumerate(headers)]
+    line = '  '.join('-' * w for w in widths)
+    out = ['  '.join(h.ljust(w) for h, w in zip(headers, widths)), line]
+    out += ['  '.join(c.ljust(w) for c, w in zip(r, widths)) for r in rows]
+    if summary.get('quick'):
+        out.append('(--quick: shortened runs)')
+    return '\n'.join(out)
+
+
+def _rows(summary: dict[str, Any]) -> list[tuple[str, str, str]]:
+    """One (test, our figure, paper figure) row per test of a summary."""
     tf = summary['plant_tf']
     dev = max(max(abs(a - b) for a, b in zip(tf['num'], EQ9_NUM)),
               max(abs(a - b) for a, b in zip(tf['den'], EQ9_DEN)))
@@ -268,16 +307,9 @@ def format_table(summary: dict[str, Any]) -> str:
                      f'{r["duration_s"]:.3g} s{partial}: RMS eq. 11',
                      f'{_fmt_length(r["rms_error_m"])} ({r["switches"]} switches)',
                      _fmt_length(PAPER[f'{scale}_rms_m'])))
-    rows.append(('realtime factor, one axis', f'{summary["realtime_factor"]:.1f} x',
+    rows.append(('realtime factor, one axis (wall clock)', f'{summary["realtime_factor"]:.1f} x',
                  '>= 20 x (issue)'))
-    headers = ('test', 'simulation', 'paper')
-    widths = [max(len(h), *(len(r[i]) for r in rows)) for i, h in enumerate(headers)]
-    line = '  '.join('-' * w for w in widths)
-    out = ['  '.join(h.ljust(w) for h, w in zip(headers, widths)), line]
-    out += ['  '.join(c.ljust(w) for c, w in zip(r, widths)) for r in rows]
-    if summary.get('quick'):
-        out.append('(--quick: shortened runs)')
-    return '\n'.join(out)
+    return rows
 
 
 def write_plots(result: BenchResult, directory: str | Path) -> list[Path]:
@@ -416,13 +448,24 @@ def main(argv: Sequence[str] | None = None) -> int:
                         help='print one JSON object (SI units) instead of the table')
     parser.add_argument('--plot', metavar='DIR', help='write PNG figures into DIR')
     parser.add_argument('--quick', action='store_true', help='shorter runs')
-    parser.add_argument('--controller', choices=('paper',), default='paper',
-                        help="controller to test: the paper's composite controller "
-                             "('improved' is reserved for a later controller)")
+    parser.add_argument('--controller', choices=('paper', 'improved', 'both'), default='both',
+                        help="controller(s) to test: the paper's composite controller, the "
+                             "improved one (feedforward and a hold through clamp switches, "
+                             "see piezoworm_ros.core.controller), or both side by side "
+                             "(default; the JSON then has the improved figures under "
+                             "'improved')")
     args = parser.parse_args(argv)
 
     started = _time.perf_counter()
-    result = run_benchmark(quick=args.quick, keep_traces=bool(args.plot))
+    paper_params = AxisParameters()
+    first = improved_parameters(paper_params) if args.controller == 'improved' else paper_params
+    result = run_benchmark(first, quick=args.quick, keep_traces=bool(args.plot))
+    result.summary['controller'] = 'improved' if args.controller == 'improved' else 'paper'
+    improved = None
+    if args.controller == 'both':
+        improved = run_benchmark(improved_parameters(paper_params), quick=args.quick).summary
+        improved['controller'] = 'improved'
+        result.summary['improved'] = improved
     result.summary['wall_time_s'] = _time.perf_counter() - started
     if args.plot:
         files = write_plots(result, args.plot)
@@ -431,7 +474,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.json:
         print(json.dumps(_finite_json(result.summary), allow_nan=False))
     else:
-        print(format_table(result.summary))
+        print(format_table(result.summary, improved))
         print(f'(wall time {result.summary["wall_time_s"]:.1f} s)')
     return 0
 

@@ -15,6 +15,13 @@ Supervisory controller, eq. (8)
     limit likewise (to 0 V until above 3 V). The switch commands the clamp signal to
     10 V (NU) or 0 V (NC); the amplifier slews it.
 
+Two options go beyond the paper (both off by default, on in :func:`improved_parameters`):
+``feedforward_gain`` adds ``s * feedforward_gain * (r[k] - r[k-1])`` to the extender signal
+(the inverse of the plant's DC gain cancels the lag the integrator needs to follow a moving
+reference; a change faster than ``feedforward_max_speed`` is a step and gets none), and ``switch_hold_time`` holds the extender signal after a switch for as long
+as the clamps take to change over (both grip then; anything the regulator does in that
+time only strains the extender and comes back as the switching glitch).
+
 The step is compiled with numba (:func:`controller_step`), so the closed-loop simulation
 and the ROS node's live loop run the very same code. :class:`CompositeController` wraps
 it for Python callers.
@@ -25,21 +32,25 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from piezoworm_ros.core.params import RegulatorParameters, SupervisorParameters
+from piezoworm_ros.core.params import AxisParameters, RegulatorParameters, SupervisorParameters
 
-# Controller state vector (float64[10]).
-(C_U1, C_U2, C_E1, C_E2, C_SIGN, C_UPPER, C_LOWER, C_CLAMP, C_SWITCHES, C_FROZEN) = range(10)
-N_CONTROLLER_STATE = 10
-# Controller parameter vector (float64[12]).
+# Controller state vector (float64[14]).
+(C_U1, C_U2, C_E1, C_E2, C_SIGN, C_UPPER, C_LOWER, C_CLAMP, C_SWITCHES, C_FROZEN,
+ C_FEEDFORWARD, C_REF1, C_HOLD, C_STARTED) = range(14)
+N_CONTROLLER_STATE = 14
+# Controller parameter vector (float64[14]).
 (K_GAIN, K_B1, K_B2, K_A1, K_A2, K_LOWER, K_UPPER, K_WIDE_LOWER, K_WIDE_UPPER, K_MARGIN,
- K_SIGNAL_MIN, K_SIGNAL_MAX) = range(12)
-N_CONTROLLER_PARAMS = 12
+ K_SIGNAL_MIN, K_SIGNAL_MAX, K_FEEDFORWARD, K_HOLD_SAMPLES, K_FEEDFORWARD_MAX_STEP) = range(15)
+N_CONTROLLER_PARAMS = 15
 
 
-def controller_vectors(regulator: RegulatorParameters,
-                       supervisor: SupervisorParameters) -> tuple[np.ndarray, np.ndarray]:
+def controller_vectors(regulator: RegulatorParameters, supervisor: SupervisorParameters,
+                       sample_time: float = 1e-4) -> tuple[np.ndarray, np.ndarray]:
     """Return (parameter vector, initial state vector) for :func:`controller_step`."""
     k = np.zeros(N_CONTROLLER_PARAMS)
+    k[K_FEEDFORWARD] = regulator.feedforward_gain
+    k[K_FEEDFORWARD_MAX_STEP] = regulator.feedforward_max_speed * sample_time
+    k[K_HOLD_SAMPLES] = float(np.ceil(supervisor.switch_hold_time / sample_time - 1e-9))
     k[K_GAIN] = regulator.gain
     k[K_B1], k[K_B2] = regulator.numerator_1, regulator.numerator_2
     k[K_A1], k[K_A2] = regulator.denominator_1, regulator.denominator_2
@@ -67,15 +78,28 @@ def controller_step(c, k, reference, measured):
     e = reference - measured
     s = c[C_SIGN]
     u_prev = c[C_U1]
+    reference_step = reference - c[C_REF1] if c[C_STARTED] != 0.0 else 0.0
+    if abs(reference_step) > k[K_FEEDFORWARD_MAX_STEP]:
+        reference_step = 0.0   # a step, not a trajectory: the regulator alone handles it
+    c[C_REF1] = reference
+    c[C_STARTED] = 1.0
+    if c[C_HOLD] > 0.0:
+        # clamps changing over: hold the extender, keep the error history current
+        c[C_HOLD] -= 1.0
+        c[C_E2] = c[C_E1]
+        c[C_E1] = e
+        return u_prev, c[C_CLAMP]
     # supervisor, eq. (8)
     if u_prev >= c[C_UPPER] and e * s > 0.0:
         s = -s
         c[C_UPPER] = k[K_WIDE_UPPER]
         c[C_SWITCHES] += 1.0
+        c[C_HOLD] = k[K_HOLD_SAMPLES]
     elif u_prev <= c[C_LOWER] and e * s < 0.0:
         s = -s
         c[C_LOWER] = k[K_WIDE_LOWER]
         c[C_SWITCHES] += 1.0
+        c[C_HOLD] = k[K_HOLD_SAMPLES]
     c[C_SIGN] = s
     c[C_CLAMP] = k[K_SIGNAL_MAX] if s > 0.0 else k[K_SIGNAL_MIN]
     # hysteresis: restore a widened limit once the signal is back inside by the margin
@@ -83,10 +107,15 @@ def controller_step(c, k, reference, measured):
         c[C_UPPER] = k[K_UPPER]
     if c[C_LOWER] < k[K_LOWER] and u_prev > k[K_LOWER] + k[K_MARGIN]:
         c[C_LOWER] = k[K_LOWER]
-    # regulator, eq. (10)
-    u = (-k[K_A1] * c[C_U1] - k[K_A2] * c[C_U2]
-         + s * k[K_GAIN] * (e + k[K_B1] * c[C_E1] + k[K_B2] * c[C_E2]))
-    u = min(max(u, c[C_LOWER]), c[C_UPPER])
+    # regulator, eq. (10), on its own output history (the applied signal minus the
+    # feedforward accumulated so far), then the feedforward of the reference change
+    feedforward = c[C_FEEDFORWARD] + s * k[K_FEEDFORWARD] * reference_step
+    u_reg1 = c[C_U1] - c[C_FEEDFORWARD]
+    u_reg2 = c[C_U2] - c[C_FEEDFORWARD]
+    u_reg = (-k[K_A1] * u_reg1 - k[K_A2] * u_reg2
+             + s * k[K_GAIN] * (e + k[K_B1] * c[C_E1] + k[K_B2] * c[C_E2]))
+    u = min(max(u_reg + feedforward, c[C_LOWER]), c[C_UPPER])
+    c[C_FEEDFORWARD] = feedforward
     c[C_U2] = c[C_U1]
     c[C_U1] = u
     c[C_E2] = c[C_E1]
@@ -106,10 +135,13 @@ class CompositeController:
     """
 
     def __init__(self, regulator: RegulatorParameters | None = None,
-                 supervisor: SupervisorParameters | None = None) -> None:
+                 supervisor: SupervisorParameters | None = None,
+                 sample_time: float = 1e-4) -> None:
         self.regulator = regulator or RegulatorParameters()
         self.supervisor = supervisor or SupervisorParameters()
-        self.params, self.state = controller_vectors(self.regulator, self.supervisor)
+        self.sample_time = sample_time
+        self.params, self.state = controller_vectors(self.regulator, self.supervisor,
+                                                     sample_time)
 
     def step(self, reference: float, measured: float) -> tuple[float, float]:
         """Compute (extender_signal, clamp_signal) in volts from positions in metres."""
@@ -117,7 +149,8 @@ class CompositeController:
 
     def reset(self) -> None:
         """Return to the start-up state (initial limits, clamp and extender signal)."""
-        self.params, self.state = controller_vectors(self.regulator, self.supervisor)
+        self.params, self.state[:] = controller_vectors(self.regulator, self.supervisor,
+                                                        self.sample_time)
 
     def freeze(self, clamp_signal: float | None = None) -> None:
         """Hold the extender signal; put out ``clamp_signal`` (default: keep the current one)."""
@@ -134,6 +167,8 @@ class CompositeController:
         """
         error = float(reference) - float(measured)
         self.state[C_E1] = self.state[C_E2] = error
+        self.state[C_REF1] = float(reference)
+        self.state[C_HOLD] = 0.0
         self.state[C_U2] = self.state[C_U1]
         middle = 0.5 * (self.supervisor.signal_min + self.supervisor.signal_max)
         self.state[C_SIGN] = 1.0 if self.state[C_CLAMP] >= middle else -1.0
@@ -163,3 +198,20 @@ class CompositeController:
     def switch_count(self) -> int:
         """Clamp switches commanded since start-up."""
         return int(self.state[C_SWITCHES])
+
+
+def improved_parameters(params: AxisParameters) -> AxisParameters:
+    """The paper's controller plus feedforward and a hold through each clamp switch.
+
+    The feedforward gain is the inverse of the linear plant's DC gain (from the plant
+    parameters); the hold lasts one full clamp swing of the clamp amplifier.
+    """
+    import dataclasses
+
+    from piezoworm_ros.core.linearise import dc_gain, discrete_plant_tf
+    num, den = discrete_plant_tf(params.plant, params.amplifier.gain, params.sample_time)
+    metres_per_volt = dc_gain(num, den) * 1e-6
+    regulator = dataclasses.replace(params.regulator, feedforward_gain=1.0 / metres_per_volt)
+    supervisor = dataclasses.replace(params.supervisor,
+                                     switch_hold_time=params.amplifier.clamp_switch_time)
+    return dataclasses.replace(params, regulator=regulator, supervisor=supervisor)

@@ -142,8 +142,14 @@ class EncoderParameters:
 
     resolution: float = _param(10e-9, 'm', 'encoder resolution (quantisation step)',
                                low=_POSITIVE)
-    # The paper's noise floor of about +-20 nm is read as a 3-sigma band.
-    noise_std: float = _param(6.5e-9, 'm', 'standard deviation of white position noise '
+    # 0.5 nm: with it the paper's controller gives 7.4 nm RMS on the nanometre-regime
+    # profile (the paper: 8 nm), dominated, as there, by the +-1 count (10 nm) limit cycle
+    # of the quantised loop, and a +-10 nm steady state after the 1 um step (the paper:
+    # +-10 nm, "the resolution of the encoder"). White noise much above that is amplified
+    # about 2.4 times into real slide motion by the paper's high-gain regulator (3 nm gives
+    # 10.4 nm RMS and a 1 um step that never stays within +-10 nm); the paper's +-20 nm
+    # floor is building vibration and air, which this white-noise model does not claim.
+    noise_std: float = _param(0.5e-9, 'm', 'standard deviation of white position noise '
                               'before quantisation', low=0.0)
 
     def __post_init__(self) -> None:
@@ -163,6 +169,15 @@ class RegulatorParameters:
     numerator_2: float = _param(0.5772, '1', 'regulator numerator coefficient of z^-2')
     denominator_1: float = _param(-0.8357, '1', 'regulator denominator coefficient of z^-1')
     denominator_2: float = _param(-0.1643, '1', 'regulator denominator coefficient of z^-2')
+
+    feedforward_gain: float = _param(0.0, 'V/m', 'extender signal per metre of reference '
+                                     'change, added to the regulator output (0: the paper; '
+                                     'the inverse plant DC gain, 1/0.656 V/um, cancels the '
+                                     'tracking lag)', low=0.0)
+    feedforward_max_speed: float = _param(5e-3, 'm/s', 'a reference that changes faster than '
+                                          'this within one sample is a step: it gets no '
+                                          'feedforward and is left to the regulator',
+                                          low=_POSITIVE)
 
     def __post_init__(self) -> None:
         _check_finite_fields(self, 'regulator.')
@@ -190,6 +205,9 @@ class SupervisorParameters:
     initial_extender_signal: float = _param(5.0, 'V', 'extender signal at start-up')
     start_on_nu: bool = _param(True, '', 'start with the NU clamp engaged (clamp signal 10 V); '
                                'false starts on the NC clamp (0 V)')
+    switch_hold_time: float = _param(0.0, 's', 'after a switch, hold the extender signal and '
+                                     'allow no further switch for this long, while both '
+                                     'clamps grip (0: the paper)', low=0.0, high=1.0)
 
     def __post_init__(self) -> None:
         _check_finite_fields(self, 'supervisor.')

@@ -21,7 +21,7 @@ import numpy as np
 from numba import njit
 
 from piezoworm_ros.core import plant as _plant
-from piezoworm_ros.core.controller import CompositeController, controller_step
+from piezoworm_ros.core.controller import C_SWITCHES, CompositeController, controller_step
 from piezoworm_ros.core.errors import ParameterError
 from piezoworm_ros.core.params import AxisParameters
 from piezoworm_ros.core.plant import PiezowormPlant, advance_sample, quantise
@@ -85,7 +85,7 @@ def _run_closed_loop(state, contact, scal, phi, g1b, g2b, fq, fu, work, cstate, 
         u_ext, u_clamp = controller_step(cstate, cparams, reference[i], measured)
         out_extender[i] = u_ext
         out_clamp[i] = u_clamp
-        out_switches[i] = cstate[8]
+        out_switches[i] = cstate[C_SWITCHES]
         advance_sample(state, contact, scal, phi, g1b, g2b, fq, fu, work, u_ext, u_clamp,
                        load[i])
 
@@ -107,7 +107,8 @@ class AxisSimulation:
                  initial_position: float = 0.0) -> None:
         self.params = params if params is not None else AxisParameters()
         sup = self.params.supervisor
-        self.controller = CompositeController(self.params.regulator, sup)
+        self.controller = CompositeController(self.params.regulator, sup,
+                                              self.params.sample_time)
         self.plant = PiezowormPlant(
             self.params.plant, self.params.amplifier, self.params.sample_time,
             extender_signal=sup.initial_extender_signal,
