@@ -1,10 +1,843 @@
-"""Placeholder for the `stage_node` console script (implemented in a later issue)."""
+"""``stage_node``: XY planning and streaming for the axis nodes, actions, profile topics.
+
+    ros2 run piezoworm_ros stage_node --ros-args -r __node:=stage [--params-file config/stage.yaml]
+
+One job at a time (a ``~/move_to`` or ``~/follow_profile`` goal, or a ``~/profile`` /
+``~/path`` message): the node plans it in the core (:mod:`piezoworm_ros.core.planner`,
+:mod:`piezoworm_ros.core.stage_planner`) from the setpoints the axes hold, and streams each
+axis' part to ``/<axis>/trajectory`` as ``trajectory_msgs/JointTrajectory`` chunks:
+
+- one time base for all axes: the node's ROS clock; a chunk's points carry absolute times
+  ``header.stamp + time_from_start`` on a grid of ``point_period`` shared by all chunks of a
+  job, and the motion starts ``start_delay`` after planning;
+- every ``chunk_period`` the node sends the points from the last point already sent (so the
+  newer chunk replaces the older one from a point they share) up to ``lookahead`` ahead of
+  now; the axes therefore always hold ``lookahead - chunk_period`` of future points, and a
+  stream that stops (job finished, node gone) holds its last point.
+
+A new job preempts the active one (a goal is aborted with the reason): streaming stops, both
+axes are stopped through ``/<axis>/stop`` (controlled) and the new job is planned from where
+they then hold. A cancel does the same and ends the goal canceled. If an axis reports
+``MODE_FAULT`` or publishes no state for ``axis_timeout``, the job is aborted with that
+reason, the other axes are stopped and ``~/state`` shows ``MODE_FAULT`` and the reason.
+
+Tracking error (``FollowProfile`` result, ``~/state``): eq. (11) from the axes' own state
+streams (``AxisState.error`` = setpoint - measured position, at ``AxisState.header.stamp``)
+over the profile's first to last point, pairing each sample of the first axis with the
+nearest-in-time sample of the other axis within ``pair_tolerance``
+(:class:`~piezoworm_ros.core.stage_planner.TrackingAccumulator`).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
 import sys
+import threading
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import rclpy
+from action_msgs.msg import GoalStatus  # noqa: F401  (documented statuses)
+from builtin_interfaces.msg import Duration, Time
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from nav_msgs.msg import Path
+from rcl_interfaces.msg import (FloatingPointRange, ParameterDescriptor, ParameterType,
+                                SetParametersResult)
+from rclpy.action import ActionServer, CancelResponse, GoalResponse
+from rclpy.callback_groups import ReentrantCallbackGroup
+from rclpy.exceptions import InvalidParameterValueException, ParameterException
+from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.node import Node
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from std_srvs.srv import Trigger
+from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
+
+from piezoworm_interfaces.action import FollowProfile, MoveStage
+from piezoworm_interfaces.msg import AxisState, StageState
+from piezoworm_ros.core.planner import MoveLimits, PlanningError, TimedProfile, \
+    time_parameterise_path
+from piezoworm_ros.core.stage_planner import (StagePlan, TrackingAccumulator,
+                                              plan_stage_move, plan_stage_profile)
+
+LOOP_PERIOD = 0.01        # s, period of a job's loop (streaming checks, completion, faults)
+FEEDBACK_PERIOD = 0.05    # s, action feedback at 20 Hz
+DIAGNOSTICS_PERIOD = 1.0  # s
+STOP_CALL_TIMEOUT = 2.0   # s, bound on each /<axis>/stop call
+HOLD_WAIT = 1.0           # s, bound on waiting for the axes to hold after a stop
+END_MARGIN = 1.0          # s, bound on waiting for the last state samples of a profile
+
+#: name: (default, type, description, (low, high) or None, read_only)
+_GLOBAL_PARAMS = {
+    'path_speed': (1e-4, 'double', 'speed along a ~/path, m/s', (1e-9, 0.1)),
+    'chunk_period': (0.05, 'double', 'period of the streamed trajectory chunks, s',
+                     (0.005, 1.0)),
+    'lookahead': (0.5, 'double', 'how far ahead of now the streamed points reach, s '
+                  '(>= 2 chunk_period)', (0.02, 10.0)),
+    'point_period': (1e-3, 'double', 'spacing of the streamed points, s', (1e-4, 0.1)),
+    'start_delay': (0.1, 'double', 'time from planning a job to its first motion, s',
+                    (0.01, 2.0)),
+    'state_rate_hz': (50.0, 'double', 'rate of ~/state, Hz', (1.0, 1000.0)),
+    'axis_timeout': (0.5, 'double', 'an axis with no state for this long is lost, s',
+                     (0.01, 60.0)),
+    'tolerance': (1e-7, 'double', 'default ~/move_to tolerance (distance to the goal), m',
+                  (1e-9, 1e-3)),
+    'settle_time': (0.05, 'double', '~/move_to succeeds once within tolerance this long, s',
+                    (0.0, 10.0)),
+    'settle_timeout': (2.0, 'double', '~/move_to aborts if not settled this long after the '
+                       'planned arrival, s', (0.01, 60.0)),
+    'approach_dwell': (0.2, 'double', 'hold at a profile\'s first point after an approach '
+                       'move before the profile starts, s', (0.0, 10.0)),
+    'pair_tolerance': (0.005, 'double', 'largest time offset of paired x/y state samples '
+                       'for eq. 11, s', (1e-5, 1.0)),
+}
+_AXIS_PARAMS = {
+    'max_velocity': (1e-3, 'double', 'velocity limit, m/s', (1e-9, 1.0)),
+    'max_acceleration': (1e-2, 'double', 'acceleration limit, m/s^2', (1e-9, 100.0)),
+    'max_jerk': (1.0, 'double', 'jerk limit, m/s^3; 0 = acceleration-limited', (0.0, 1e6)),
+    'travel_min': (-0.025, 'double', 'lower soft travel limit, m', (-1.0, 1.0)),
+    'travel_max': (0.025, 'double', 'upper soft travel limit, m', (-1.0, 1.0)),
+}
 
 
-def main(argv=None):
-    print('stage_node: not implemented yet (issue 5)', file=sys.stderr)
-    return 2
+def _now_s(node: Node) -> float:
+    return node.get_clock().now().nanoseconds * 1e-9
+
+
+def _to_time(t: float) -> Time:
+    ns = int(round(t * 1e9))
+    return Time(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
+
+
+def _to_duration(t: float) -> Duration:
+    ns = int(round(t * 1e9))
+    return Duration(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
+
+
+def _stamp_s(stamp) -> float:
+    return stamp.sec + stamp.nanosec * 1e-9
+
+
+def profile_from_trajectory(msg: JointTrajectory, axes: list[str], limits, travel) -> TimedProfile:
+    """A validated :class:`TimedProfile` (columns in ``axes`` order) from a trajectory.
+
+    Joints must name exactly the axes (any order); each point needs one position per
+    joint; ``time_from_start`` is relative to the profile's start; velocities,
+    accelerations and ``header.stamp`` are ignored. Raises PlanningError with the reason.
+    """
+    names = list(msg.joint_names)
+    if len(names) != len(set(names)) or sorted(names) != sorted(axes):
+        raise PlanningError(f'joint_names {names} must name the axes {axes} once each '
+                            f'(any order)')
+    if len(msg.points) < 2:
+        raise PlanningError(f'a profile needs at least 2 points, got {len(msg.points)}')
+    order = [names.index(a) for a in axes]
+    times = np.empty(len(msg.points))
+    pos = np.empty((len(msg.points), len(axes)))
+    for k, pt in enumerate(msg.points):
+        if len(pt.positions) != len(names):
+            raise PlanningError(f'point {k} has {len(pt.positions)} positions for '
+                                f'{len(names)} joints')
+        times[k] = pt.time_from_start.sec + pt.time_from_start.nanosec * 1e-9
+        pos[k] = [pt.positions[i] for i in order]
+    return TimedProfile(times, pos, limits, travel, axis_names=axes)
+
+
+def profile_from_path(msg: Path, axes: list[str], speed: float, limits, travel,
+                      point_period: float) -> TimedProfile:
+    """A :class:`TimedProfile` along a ``nav_msgs/Path`` (pose x, y -> the two axes) at ``speed``.
+
+    Stop-at-corner timing of :func:`time_parameterise_path`; orientation, z and the frame
+    are ignored. Raises PlanningError with the reason.
+    """
+    if len(axes) != 2:
+        raise PlanningError(f'a path needs exactly 2 axes, the stage has {len(axes)}')
+    if len(msg.poses) < 2:
+        raise PlanningError(f'a path needs at least 2 poses, got {len(msg.poses)}')
+    pts = np.array([[p.pose.position.x, p.pose.position.y] for p in msg.poses], dtype=float)
+    prof = time_parameterise_path(pts, speed, limits, sample_period=point_period)
+    if prof.times.size < 2:
+        raise PlanningError('a path needs at least 2 distinct poses')
+    return TimedProfile(prof.times, prof.positions, limits, travel, axis_names=axes)
+
+
+@dataclass
+class Job:
+    """One thing the stage does: a move or a profile, from a goal or a topic."""
+
+    kind: str                      # 'move' or 'profile'
+    source: str                    # 'move_to', 'follow_profile', 'profile topic', 'path topic'
+    goal_handle: object = None
+    target: np.ndarray | None = None
+    profile: TimedProfile | None = None
+    max_velocity: float = 0.0
+    tolerance: float = 0.0
+    error: str = ''                # validation failure: the job aborts at once with it
+    stop_reason: str = ''          # set to end the job early (preempted, stopped, shutdown)
+    plan: StagePlan | None = None
+    accumulator: TrackingAccumulator | None = None
+    done: threading.Event = field(default_factory=threading.Event)
+    seq: int = 0                   # creation order of the active jobs
+
+
+class StageNode(Node):
+    """The stage node (see the module docstring)."""
+
+    def __init__(self, node_name: str = 'stage', **kwargs) -> None:
+        super().__init__(node_name, **kwargs)
+        self._cb = ReentrantCallbackGroup()
+        self._lock = threading.RLock()       # axis states, active job, counters
+        self._goal_lock = threading.Lock()   # terminal calls on goal handles
+        self._job: Job | None = None
+        self._last_job: Job | None = None
+        self._shutting_down = False
+        self._refused = 0
+        self._last_refusal = ''
+        self._last_abort = ''
+        self._chunks_sent = 0
+        self._late_chunks = 0
+        self._jobs_done = 0
+        self._seq = 0
+        self._running: list[Job] = []        # jobs made active and not yet ended
+        self._jobs_by_goal: dict[bytes, Job] = {}
+
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+        self.declare_parameter('axes', ['x', 'y'], ParameterDescriptor(
+            type=ParameterType.PARAMETER_STRING_ARRAY, read_only=True,
+            description='names of the axis nodes (the first is StageState.x, the second y); '
+                        'also the joint names of profiles'))
+        self.axes = list(self.get_parameter('axes').value)
+        decls = []
+        for name, (default, _, desc, rng) in _GLOBAL_PARAMS.items():
+            decls.append((name, default, self._descriptor(desc, rng)))
+        for axis in self.axes:
+            for name, (default, _, desc, rng) in _AXIS_PARAMS.items():
+                decls.append((f'{axis}.{name}', default,
+                              self._descriptor(f'axis {axis}: {desc}', rng)))
+        self.declare_parameters('', decls)
+
+        self._axis_state: dict[str, AxisState | None] = {a: None for a in self.axes}
+        self._axis_rx: dict[str, float] = {a: -math.inf for a in self.axes}  # monotonic
+        reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
+                              history=HistoryPolicy.KEEP_LAST)
+        best_effort = QoSProfile(depth=50, reliability=ReliabilityPolicy.BEST_EFFORT,
+                                 history=HistoryPolicy.KEEP_LAST)
+        self._traj_pub = {a: self.create_publisher(JointTrajectory, f'/{a}/trajectory', reliable)
+                          for a in self.axes}
+        self._stop_cli = {a: self.create_client(Trigger, f'/{a}/stop', callback_group=self._cb)
+                          for a in self.axes}
+        for i, a in enumerate(self.axes):
+            self.create_subscription(AxisState, f'/{a}/state',
+                                     lambda msg, i=i: self._on_axis_state(i, msg),
+                                     best_effort, callback_group=self._cb)
+        self._state_pub = self.create_publisher(StageState, '~/state', 10)
+        self._diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
+        self.create_subscription(JointTrajectory, '~/profile', self._on_profile_msg, 10,
+                                 callback_group=self._cb)
+        self.create_subscription(Path, '~/path', self._on_path_msg, 10, callback_group=self._cb)
+        self.create_service(Trigger, '~/stop', self._on_stop, callback_group=self._cb)
+        self._move_server = ActionServer(
+            self, MoveStage, '~/move_to', execute_callback=self._execute_goal,
+            goal_callback=lambda req: GoalResponse.ACCEPT,
+            handle_accepted_callback=lambda gh: self._accept_goal(gh, 'move_to'),
+            cancel_callback=lambda gh: CancelResponse.ACCEPT, callback_group=self._cb)
+        self._follow_server = ActionServer(
+            self, FollowProfile, '~/follow_profile', execute_callback=self._execute_goal,
+            goal_callback=lambda req: GoalResponse.ACCEPT,
+            handle_accepted_callback=lambda gh: self._accept_goal(gh, 'follow_profile'),
+            cancel_callback=lambda gh: CancelResponse.ACCEPT, callback_group=self._cb)
+        self._state_timer = self.create_timer(1.0 / self._p('state_rate_hz'),
+                                              self._publish_state, callback_group=self._cb)
+        self.create_timer(DIAGNOSTICS_PERIOD, self._publish_diagnostics, callback_group=self._cb)
+        self.get_logger().info(f'stage on axes {self.axes}: streaming chunks every '
+                               f'{self._p("chunk_period")} s, {self._p("lookahead")} s ahead')
+
+    # ------------------------------------------------------------------ parameters
+
+    @staticmethod
+    def _descriptor(description: str, rng) -> ParameterDescriptor:
+        d = ParameterDescriptor(type=ParameterType.PARAMETER_DOUBLE, description=description)
+        if rng is not None:
+            d.floating_point_range = [FloatingPointRange(from_value=float(rng[0]),
+                                                         to_value=float(rng[1]), step=0.0)]
+        return d
+
+    def _p(self, name: str) -> float:
+        return self.get_parameter(name).value
+
+    def _on_set_parameters(self, params) -> SetParametersResult:
+        proposed = {}
+        for p in params:
+            if p.name == 'axes':
+                axes = list(p.value) if p.value is not None else []
+                if (len(axes) != 2 or len(set(axes)) != 2
+                        or not all(isinstance(a, str) and a.isidentifier() for a in axes)):
+                    return SetParametersResult(
+                        successful=False, reason=f'axes must be 2 distinct names (letters, '
+                        f'digits, _), got {axes}')
+                continue
+            value = p.value
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                return SetParametersResult(successful=False,
+                                           reason=f'{p.name} must be a number, got {value!r}')
+            if not math.isfinite(value):
+                return SetParametersResult(successful=False,
+                                           reason=f'{p.name} must be finite, got {value!r}')
+            proposed[p.name] = float(value)
+
+        def value(name):
+            if name in proposed:
+                return proposed[name]
+            if self.has_parameter(name):
+                return self.get_parameter(name).value
+            default = _GLOBAL_PARAMS.get(name) or _AXIS_PARAMS.get(name.split('.')[-1])
+            return default[0]
+
+        for name, v in proposed.items():
+            base = name.split('.')[-1] if '.' in name else name
+            spec = _GLOBAL_PARAMS.get(name) or _AXIS_PARAMS.get(base)
+            if spec is not None and spec[3] is not None and not spec[3][0] <= v <= spec[3][1]:
+                return SetParametersResult(successful=False, reason=(
+                    f'{name} = {v!r} is outside [{spec[3][0]!r}, {spec[3][1]!r}]'))
+        if value('lookahead') < 2.0 * value('chunk_period'):
+            return SetParametersResult(successful=False, reason=(
+                f'lookahead ({value("lookahead")!r} s) must be at least twice chunk_period '
+                f'({value("chunk_period")!r} s) so that the axes never run dry'))
+        if value('point_period') > value('chunk_period'):
+            return SetParametersResult(successful=False, reason=(
+                f'point_period ({value("point_period")!r} s) must not exceed chunk_period '
+                f'({value("chunk_period")!r} s)'))
+        for axis in getattr(self, 'axes', []) or []:
+            lo, hi = value(f'{axis}.travel_min'), value(f'{axis}.travel_max')
+            if not lo < hi:
+                return SetParametersResult(successful=False, reason=(
+                    f'{axis}.travel_min ({lo!r} m) must be below {axis}.travel_max ({hi!r} m)'))
+        if 'state_rate_hz' in proposed and hasattr(self, '_state_timer'):
+            rate = proposed['state_rate_hz']
+            self.destroy_timer(self._state_timer)
+            self._state_timer = self.create_timer(1.0 / rate, self._publish_state,
+                                                  callback_group=self._cb)
+        return SetParametersResult(successful=True)
+
+    def limits(self, max_velocity: float = 0.0) -> list[MoveLimits]:
+        """The axes' MoveLimits from the parameters, velocity capped by ``max_velocity`` > 0."""
+        out = []
+        for a in self.axes:
+            v = self._p(f'{a}.max_velocity')
+            if max_velocity > 0.0:
+                v = min(v, max_velocity)
+            jerk = self._p(f'{a}.max_jerk')
+            out.append(MoveLimits(v, self._p(f'{a}.max_acceleration'),
+                                  jerk if jerk > 0.0 else math.inf))
+        return out
+
+    def travel(self) -> list[tuple[float, float]]:
+        """The axes' soft travel ranges, m."""
+        return [(self._p(f'{a}.travel_min'), self._p(f'{a}.travel_max')) for a in self.axes]
+
+    # ------------------------------------------------------------------ axis states
+
+    def _on_axis_state(self, index: int, msg: AxisState) -> None:
+        axis = self.axes[index]
+        with self._lock:
+            self._axis_state[axis] = msg
+            self._axis_rx[axis] = time.monotonic()
+            job = self._job
+        if job is not None and job.accumulator is not None:
+            with self._lock:
+                job.accumulator.add(index, _stamp_s(msg.header.stamp), msg.error)
+
+    def axis_problem(self, require_seen: bool = True) -> str:
+        """Why the axes cannot be used now ('' if they can): fault, timeout, never seen."""
+        now = time.monotonic()
+        timeout = self._p('axis_timeout')
+        with self._lock:
+            for a in self.axes:
+                st = self._axis_state[a]
+                if st is None:
+                    if require_seen:
+                        return f'axis {a}: no state received on /{a}/state yet'
+                    continue
+                age = now - self._axis_rx[a]
+                if age > timeout:
+                    return (f'axis {a}: no state for {age:.2f} s (axis_timeout '
+                            f'{timeout:g} s)')
+                if st.mode == AxisState.MODE_FAULT:
+                    return f'axis {a} fault: {st.fault or "(no reason given)"}'
+        return ''
+
+    def _faulty_axes(self) -> set[str]:
+        now = time.monotonic()
+        timeout = self._p('axis_timeout')
+        with self._lock:
+            return {a for a in self.axes
+                    if self._axis_state[a] is None or now - self._axis_rx[a] > timeout
+                    or self._axis_state[a].mode == AxisState.MODE_FAULT}
+
+    def _states(self) -> list[AxisState]:
+        with self._lock:
+            return [self._axis_state[a] for a in self.axes]
+
+    # ------------------------------------------------------------------ axis commands
+
+    def stop_axes(self, axes=None) -> str:
+        """Call /<axis>/stop on ``axes`` (default all); '' or the failures."""
+        futures = {}
+        for a in axes if axes is not None else self.axes:
+            cli = self._stop_cli[a]
+            if not cli.service_is_ready():
+                futures[a] = None
+                continue
+            futures[a] = cli.call_async(Trigger.Request())
+        deadline = time.monotonic() + STOP_CALL_TIMEOUT
+        problems = []
+        for a, fut in futures.items():
+            if fut is None:
+                problems.append(f'/{a}/stop not available')
+                continue
+            while not fut.done() and time.monotonic() < deadline:
+                time.sleep(0.005)
+            if not fut.done():
+                problems.append(f'/{a}/stop timed out')
+            elif fut.result() is None or not fut.result().success:
+                res = fut.result()
+                problems.append(f'/{a}/stop refused: {res.message if res else "no response"}')
+        return '; '.join(problems)
+
+    def _wait_holding(self, timeout: float = HOLD_WAIT) -> None:
+        """Wait (bounded) until no axis is moving or tracking a stream any more."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline and not self._shutting_down:
+            states = self._states()
+            if all(s is not None and s.mode not in (AxisState.MODE_MOVING,)
+                   and abs(s.velocity) < 1e-6 for s in states):
+                return
+            time.sleep(0.01)
+
+    def _send_chunk(self, plan: StagePlan, k_from: int, t_to: float) -> int:
+        times, pos, k_last = plan.chunk(k_from, t_to)
+        stamp = float(times[0])
+        header_stamp = _to_time(stamp)
+        for i, a in enumerate(self.axes):
+            msg = JointTrajectory()
+            msg.header.stamp = header_stamp
+            msg.header.frame_id = 'stage'
+            msg.joint_names = [a]
+            msg.points = [JointTrajectoryPoint(positions=[float(p)],
+                                               time_from_start=_to_duration(t - stamp))
+                          for t, p in zip(times, pos[i])]
+            self._traj_pub[a].publish(msg)
+        with self._lock:
+            self._chunks_sent += 1
+        return k_last
+
+    # ------------------------------------------------------------------ jobs
+
+    def _preempt(self, job: Job, reason: str) -> None:
+        """Make ``job`` the active job; the previous one ends with ``reason``."""
+        with self._lock:
+            old = self._job
+            self._job = job
+            self._seq += 1
+            job.seq = self._seq
+            self._running.append(job)
+        if old is not None:
+            old.stop_reason = reason
+            self._terminate(old, 'abort')
+
+    def _terminate(self, job: Job, how: str) -> bool:
+        """Exactly one terminal call per goal: abort / succeed / canceled if still active."""
+        gh = job.goal_handle
+        if gh is None:
+            return True
+        with self._goal_lock:
+            if not gh.is_active:
+                return False
+            getattr(gh, {'abort': 'abort', 'succeed': 'succeed', 'cancel': 'canceled'}[how])()
+            return True
+
+    def _validate(self, job: Job) -> None:
+        """Fill job.error for a request that must be refused (cheap checks, no motion)."""
+        try:
+            if job.kind == 'move':
+                if not (math.isfinite(job.max_velocity) and job.max_velocity >= 0.0):
+                    raise PlanningError(f'max_velocity must be finite and >= 0 (0 = default), '
+                                        f'got {job.max_velocity!r} m/s')
+                if not (math.isfinite(job.tolerance) and job.tolerance >= 0.0):
+                    raise PlanningError(f'tolerance must be finite and >= 0 (0 = default), '
+                                        f'got {job.tolerance!r} m')
+                for a, v, (lo, hi) in zip(self.axes, map(float, job.target), self.travel()):
+                    if not math.isfinite(v):
+                        raise PlanningError(f'target {a} must be finite, got {v!r}')
+                    if not lo <= v <= hi:
+                        raise PlanningError(f'target {a} = {v:.9g} m is outside travel '
+                                            f'[{lo:.9g}, {hi:.9g}] m')
+        except PlanningError as exc:
+            job.error = str(exc)
+
+    def _accept_goal(self, goal_handle, action: str) -> None:
+        req = goal_handle.request
+        if action == 'move_to':
+            job = Job('move', 'move_to', goal_handle, target=np.array([req.x, req.y]),
+                      max_velocity=req.max_velocity, tolerance=req.tolerance)
+            if len(self.axes) != 2:
+                job.error = f'MoveStage needs 2 axes, the stage has {len(self.axes)}'
+            self._validate(job)
+        else:
+            job = Job('profile', 'follow_profile', goal_handle)
+            try:
+                job.profile = profile_from_trajectory(req.profile, self.axes, self.limits(),
+                                                      self.travel())
+            except PlanningError as exc:
+                job.error = f'refused profile: {exc}'
+        self._jobs_by_goal[bytes(goal_handle.goal_id.uuid)] = job
+        if not job.error:
+            # single goal: a valid new goal preempts (aborts) the active one
+            self._preempt(job, f'preempted by a new {action} goal')
+        goal_handle.execute()
+
+    def _execute_goal(self, goal_handle):
+        job = self._jobs_by_goal.pop(bytes(goal_handle.goal_id.uuid))
+        result_type = MoveStage.Result if job.kind == 'move' else FollowProfile.Result
+        if job.error:
+            self.get_logger().warning(f'{job.source} goal refused: {job.error}')
+            self._terminate(job, 'abort')
+            return result_type(success=False, message=job.error)
+        outcome, fields = self._run_job(job)
+        self._terminate(job, outcome)
+        return result_type(**fields)
+
+    def _refuse_topic(self, what: str, reason: str) -> None:
+        with self._lock:
+            self._refused += 1
+            self._last_refusal = f'{what}: {reason}'
+        self.get_logger().warning(f'refused {what}: {reason}', throttle_duration_sec=1.0)
+
+    def _on_profile_msg(self, msg: JointTrajectory) -> None:
+        try:
+            prof = profile_from_trajectory(msg, self.axes, self.limits(), self.travel())
+        except PlanningError as exc:
+            self._refuse_topic('~/profile message', str(exc))
+            return
+        self._start_topic_job(Job('profile', 'profile topic', profile=prof))
+
+    def _on_path_msg(self, msg: Path) -> None:
+        try:
+            prof = profile_from_path(msg, self.axes, self._p('path_speed'), self.limits(),
+                                     self.travel(), self._p('point_period'))
+        except PlanningError as exc:
+            self._refuse_topic('~/path message', str(exc))
+            return
+        self._start_topic_job(Job('profile', 'path topic', profile=prof))
+
+    def _start_topic_job(self, job: Job) -> None:
+        self._preempt(job, f'preempted by a {job.source} message')
+        threading.Thread(target=self._run_topic_job, args=(job,), daemon=True,
+                         name=f'stage {job.source}').start()
+
+    def _run_topic_job(self, job: Job) -> None:
+        outcome, fields = self._run_job(job)
+        level = self.get_logger().info if outcome == 'succeed' else self.get_logger().warning
+        level(f'{job.source}: {fields.get("message", outcome)}')
+
+    def _on_stop(self, request, response):
+        with self._lock:
+            job = self._job
+        if job is not None and not job.done.is_set():
+            job.stop_reason = 'stopped by ~/stop'
+            self._terminate(job, 'abort')
+            job.done.wait(STOP_CALL_TIMEOUT + HOLD_WAIT + 1.0)
+        problems = self.stop_axes()
+        response.success = not problems
+        response.message = problems or 'stage stopped, axes holding'
+        return response
+
+    def _run_job(self, job: Job) -> tuple[str, dict]:
+        """Run a job to its end; returns (terminal call, result fields)."""
+        try:
+            return self._run_job_inner(job)
+        except Exception as exc:  # never leave a goal without its terminal call
+            self.get_logger().error(f'{job.source}: internal error: {exc!r}')
+            self.stop_axes()
+            return 'abort', {'success': False, 'message': f'internal error: {exc!r}'}
+        finally:
+            with self._lock:
+                if self._job is job:
+                    self._job = None
+                self._last_job = job
+                self._jobs_done += 1
+            job.done.set()
+
+    def _wait_previous(self, job: Job) -> None:
+        """Wait (bounded) until every job created before ``job`` has ended."""
+        deadline = time.monotonic() + STOP_CALL_TIMEOUT + HOLD_WAIT + 1.0
+        while time.monotonic() < deadline and not job.stop_reason:
+            with self._lock:
+                if not any(j.seq < job.seq for j in self._running):
+                    return
+            time.sleep(0.005)
+
+    def _ended(self, job: Job, how: str, message: str, extra: dict) -> tuple[str, dict]:
+        if how != 'succeed':
+            with self._lock:
+                self._last_abort = f'{job.source}: {message}'
+        fields = dict(extra, success=(how == 'succeed'), message=message)
+        return how, fields
+
+    def _result_fields(self, job: Job, t_start: float) -> dict:
+        states = self._states()
+        if job.kind == 'move':
+            x = states[0].position if states[0] else math.nan
+            y = states[1].position if states[1] else math.nan
+            tgt = job.target
+            return {'final_x': x, 'final_y': y,
+                    'final_error': math.hypot(x - tgt[0], y - tgt[1]),
+                    'elapsed': _now_s(self) - t_start}
+        acc = job.accumulator
+        return {'rms_error': acc.rms if acc else 0.0, 'max_error': acc.max_error if acc else 0.0,
+                'duration': job.profile.duration if job.profile else 0.0,
+                'samples': acc.count if acc else 0}
+
+    def _run_job_inner(self, job: Job) -> tuple[str, dict]:
+        try:
+            return self._run_job_body(job)
+        finally:
+            with self._lock:
+                if job in self._running:
+                    self._running.remove(job)
+
+    def _run_job_body(self, job: Job) -> tuple[str, dict]:
+        t_start = _now_s(self)
+        self._wait_previous(job)
+        if job.stop_reason:
+            return self._ended(job, 'abort', job.stop_reason, {})
+        problem = self.axis_problem()
+        if problem:
+            return self._ended(job, 'abort', problem, {})
+        states = self._states()
+        start = [s.setpoint for s in states]
+        t0 = _now_s(self) + self._p('start_delay')
+        try:
+            if job.kind == 'move':
+                plan = plan_stage_move(start, job.target, self.limits(job.max_velocity), t0,
+                                       self.travel(), self.axes, self._p('point_period'))
+            else:
+                plan = plan_stage_profile(start, job.profile, self.limits(), t0,
+                                          self._p('approach_dwell'), self._p('point_period'))
+        except PlanningError as exc:
+            return self._ended(job, 'abort', f'planning failed: {exc}', {})
+        job.plan = plan
+        if job.kind == 'profile':
+            with self._lock:
+                job.accumulator = TrackingAccumulator(len(self.axes), plan.track_start,
+                                                      plan.track_end, self._p('pair_tolerance'))
+        tolerance = job.tolerance if job.tolerance > 0.0 else self._p('tolerance')
+        settle_time = self._p('settle_time')
+        chunk_period = self._p('chunk_period')
+        lookahead = self._p('lookahead')
+        k_next = plan.first_index()
+        k_end = plan.last_index()
+        last_chunk = -math.inf
+        last_feedback = -math.inf
+        settled_since = None
+        streaming = True
+        while True:
+            now = _now_s(self)
+            mono = time.monotonic()
+            # ---- end early: preempted / stopped / shutdown / cancel / axis fault
+            if self._shutting_down and not job.stop_reason:
+                job.stop_reason = 'stage node shutting down'
+            if job.stop_reason:
+                self.stop_axes()
+                self._wait_holding()
+                return self._ended(job, 'abort', job.stop_reason,
+                                   self._result_fields(job, t_start))
+            gh = job.goal_handle
+            if gh is not None and gh.is_cancel_requested:
+                problems = self.stop_axes()
+                self._wait_holding()
+                msg = 'canceled: axes stopped' + (f' ({problems})' if problems else '')
+                return self._ended(job, 'cancel', msg, self._result_fields(job, t_start))
+            problem = self.axis_problem()
+            if problem:
+                others = [a for a in self.axes if a not in self._faulty_axes()]
+                self.stop_axes(others)
+                self.get_logger().error(f'{job.source} aborted: {problem}')
+                return self._ended(job, 'abort', problem, self._result_fields(job, t_start))
+            # ---- stream
+            if streaming and mono - last_chunk >= chunk_period:
+                if last_chunk > -math.inf and mono - last_chunk > 2.0 * chunk_period:
+                    with self._lock:
+                        self._late_chunks += 1
+                k_next = self._send_chunk(plan, k_next, now + lookahead)
+                last_chunk = mono
+                streaming = k_next < k_end
+            # ---- feedback
+            states = self._states()
+            if gh is not None and mono - last_feedback >= FEEDBACK_PERIOD:
+                last_feedback = mono
+                self._feedback(job, states, now)
+            # ---- completion
+            if not streaming and now >= plan.end_time:
+                if job.kind == 'move':
+                    d = math.hypot(states[0].position - job.target[0],
+                                   states[1].position - job.target[1])
+                    if d <= tolerance:
+                        settled_since = now if settled_since is None else settled_since
+                        if now - settled_since >= settle_time:
+                            return self._ended(job, 'succeed',
+                                               f'arrived within {tolerance:.3g} m',
+                                               self._result_fields(job, t_start))
+                    else:
+                        settled_since = None
+                    if now > plan.end_time + self._p('settle_timeout'):
+                        return self._ended(
+                            job, 'abort', f'not within tolerance {tolerance:.3g} m '
+                            f'{self._p("settle_timeout"):g} s after the planned arrival '
+                            f'(distance {d:.3g} m)', self._result_fields(job, t_start))
+                else:
+                    stamps = [_stamp_s(s.header.stamp) for s in states]
+                    margin = self._p('pair_tolerance')
+                    if min(stamps) > plan.track_end + margin or now > plan.track_end + END_MARGIN:
+                        with self._lock:
+                            job.accumulator.finish()
+                        acc = job.accumulator
+                        fields = self._result_fields(job, t_start)
+                        if acc.count == 0:
+                            return self._ended(job, 'abort', 'profile done but no state samples '
+                                               'could be paired for eq. 11', fields)
+                        return self._ended(job, 'succeed', (
+                            f'profile done: RMS {acc.rms:.3g} m, max {acc.max_error:.3g} m '
+                            f'over {acc.count} samples'), fields)
+            time.sleep(LOOP_PERIOD)
+
+    def _feedback(self, job: Job, states, now: float) -> None:
+        if any(s is None for s in states):
+            return
+        if job.kind == 'move':
+            fb = MoveStage.Feedback(x=states[0].position, y=states[1].position,
+                                    remaining=math.hypot(states[0].position - job.target[0],
+                                                         states[1].position - job.target[1]))
+        else:
+            acc = job.accumulator
+            current = math.sqrt(sum(s.error ** 2 for s in states))
+            fb = FollowProfile.Feedback(progress=job.plan.progress(now), tracking_error=current,
+                                        rms_error=acc.rms if acc else 0.0)
+        try:
+            job.goal_handle.publish_feedback(fb)
+        except Exception:  # goal ended concurrently
+            pass
+
+    # ------------------------------------------------------------------ state, diagnostics
+
+    def _publish_state(self) -> None:
+        states = self._states()
+        msg = StageState()
+        msg.header.stamp = self.get_clock().now().to_msg()
+        msg.header.frame_id = 'stage'
+        if len(states) >= 2 and states[0] is not None and states[1] is not None:
+            msg.x, msg.y = states[0].position, states[1].position
+            msg.setpoint_x, msg.setpoint_y = states[0].setpoint, states[1].setpoint
+            msg.error_x, msg.error_y = states[0].error, states[1].error
+            msg.tracking_error = math.hypot(msg.error_x, msg.error_y)
+        with self._lock:
+            job = self._job
+            last = self._last_job
+        shown = job or last
+        if shown is not None and shown.accumulator is not None:
+            msg.rms_error = shown.accumulator.rms
+        problem = self.axis_problem(require_seen=False)
+        if problem:
+            msg.mode, msg.fault = StageState.MODE_FAULT, problem
+        elif any(s is None for s in states):
+            msg.mode = StageState.MODE_IDLE
+            msg.fault = ''
+        elif job is not None:
+            msg.mode = StageState.MODE_MOVING if job.kind == 'move' else StageState.MODE_PROFILE
+        else:
+            msg.mode = StageState.MODE_HOLDING
+        if job is not None and job.plan is not None:
+            msg.progress = job.plan.progress(_now_s(self))
+        elif last is not None and last.plan is not None:
+            msg.progress = last.plan.progress(_now_s(self))
+        self._state_pub.publish(msg)
+
+    def _publish_diagnostics(self) -> None:
+        problem = self.axis_problem()
+        with self._lock:
+            job = self._job
+            values = {
+                'axes': ','.join(self.axes),
+                'active job': job.source if job else 'none',
+                'jobs done': str(self._jobs_done),
+                'chunks sent': str(self._chunks_sent),
+                'late chunks': str(self._late_chunks),
+                'refused messages': str(self._refused),
+                'last refusal': self._last_refusal,
+                'last abort': self._last_abort,
+            }
+            now = time.monotonic()
+            for a in self.axes:
+                age = now - self._axis_rx[a]
+                values[f'{a} state age (s)'] = f'{age:.3f}' if math.isfinite(age) else 'never'
+        status = DiagnosticStatus(name=f'{self.get_name()}: stage', hardware_id='piezoworm stage')
+        if problem:
+            status.level, status.message = DiagnosticStatus.ERROR, problem
+        elif self._late_chunks:
+            status.level, status.message = DiagnosticStatus.WARN, 'late trajectory chunks'
+        else:
+            status.level, status.message = DiagnosticStatus.OK, 'ok'
+        status.values = [KeyValue(key=k, value=v) for k, v in values.items()]
+        arr = DiagnosticArray(status=[status])
+        arr.header.stamp = self.get_clock().now().to_msg()
+        self._diag_pub.publish(arr)
+
+    def shutdown(self, timeout: float = 1.5) -> None:
+        """End the active job (aborting its goal) before the node is destroyed."""
+        self._shutting_down = True
+        with self._lock:
+            job = self._job
+        if job is not None:
+            job.stop_reason = job.stop_reason or 'stage node shutting down'
+            self._terminate(job, 'abort')
+            job.done.wait(timeout)
+
+
+@contextlib.contextmanager
+def _ros_initialised(args):
+    """``with rclpy.init(args=args):`` where rclpy returns a context manager, else the same."""
+    handle = rclpy.init(args=args)
+    if hasattr(handle, '__enter__'):  # rclpy >= 8 (Kilted): init returns a context manager
+        with handle:
+            yield
+        return
+    try:
+        yield
+    finally:
+        rclpy.try_shutdown()
+
+
+def main(args=None) -> int:
+    """Entry point of the ``stage_node`` console script."""
+    try:
+        with _ros_initialised(args):
+            try:
+                node = StageNode()
+            except (InvalidParameterValueException, ParameterException) as exc:
+                print(f'stage_node: bad parameter: {exc}', file=sys.stderr)
+                return 2
+            executor = MultiThreadedExecutor(num_threads=8)
+            executor.add_node(node)
+            try:
+                executor.spin()
+            finally:
+                node.shutdown()
+                executor.shutdown(timeout_sec=1.0)
+                node.destroy_node()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    return 0
 
 
 if __name__ == '__main__':

@@ -1,0 +1,172 @@
+"""The stage node's pieces in this process, with a MultiThreadedExecutor and bounded waits.
+
+No axis nodes run here: what is tested needs none (parameter refusal, refusal of bad goals
+and messages with their reasons, the state topic saying the axes are missing).
+"""
+import math
+import threading
+import time
+
+import pytest
+import rclpy
+from builtin_interfaces.msg import Duration
+from geometry_msgs.msg import PoseStamped
+from nav_msgs.msg import Path
+from rclpy.action import ActionClient
+from rclpy.context import Context
+from rclpy.executors import MultiThreadedExecutor
+from rclpy.parameter import Parameter
+from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
+
+from piezoworm_interfaces.action import FollowProfile, MoveStage
+from piezoworm_interfaces.msg import StageState
+from piezoworm_ros.stage_node import StageNode
+
+WAIT = 10.0  # s, bound on every wait
+
+
+@pytest.fixture(scope='module')
+def ros():
+    context = Context()
+    rclpy.init(context=context)
+    node = StageNode('stage_inproc', context=context)
+    client = rclpy.create_node('stage_inproc_client', context=context)
+    executor = MultiThreadedExecutor(num_threads=6, context=context)
+    executor.add_node(node)
+    executor.add_node(client)
+    spinner = threading.Thread(target=executor.spin, daemon=True)
+    spinner.start()
+    yield node, client
+    node.shutdown()
+    executor.shutdown(timeout_sec=2.0)
+    node.destroy_node()
+    client.destroy_node()
+    context.try_shutdown()
+    spinner.join(timeout=2.0)
+
+
+def wait_future(future, timeout=WAIT):
+    deadline = time.monotonic() + timeout
+    while not future.done() and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert future.done(), 'timed out'
+    return future.result()
+
+
+def run_goal(client, action, name, goal):
+    ac = ActionClient(client, action, name)
+    try:
+        assert ac.wait_for_server(timeout_sec=WAIT)
+        handle = wait_future(ac.send_goal_async(goal))
+        assert handle.accepted
+        return wait_future(handle.get_result_async())
+    finally:
+        ac.destroy()
+
+
+def trajectory(names, points):
+    msg = JointTrajectory(joint_names=list(names))
+    for t, pos in points:
+        ns = int(round(t * 1e9))
+        msg.points.append(JointTrajectoryPoint(
+            positions=list(pos), time_from_start=Duration(sec=ns // 10**9, nanosec=ns % 10**9)))
+    return msg
+
+
+@pytest.mark.parametrize('name, value, reason', [
+    ('lookahead', 0.06, 'at least twice chunk_period'),
+    ('chunk_period', math.nan, 'chunk_period'),
+    ('state_rate_hz', 0.0, 'state_rate_hz'),
+    ('x.travel_min', 0.03, 'must be below x.travel_max'),
+    ('y.max_velocity', -1.0, 'y.max_velocity'),
+    ('point_period', 0.09, 'must not exceed chunk_period'),
+])
+def test_bad_parameters_are_refused_with_a_reason(ros, name, value, reason):
+    node, _ = ros
+    before = node.get_parameter(name).value
+    result = node.set_parameters([Parameter(name, value=value)])[0]
+    assert not result.successful
+    assert reason in result.reason
+    assert node.get_parameter(name).value == before
+
+
+def test_wrong_type_and_read_only_axes_are_refused(ros):
+    node, _ = ros
+    assert not node.set_parameters([Parameter('path_speed', value='fast')])[0].successful
+    assert not node.set_parameters([Parameter('axes', value=['a', 'b'])])[0].successful
+    assert node.axes == ['x', 'y']
+
+
+def test_good_parameter_is_taken(ros):
+    node, _ = ros
+    assert node.set_parameters([Parameter('path_speed', value=2e-4)])[0].successful
+    assert node.get_parameter('path_speed').value == 2e-4
+    assert node.set_parameters([Parameter('state_rate_hz', value=40.0)])[0].successful
+
+
+GOOD = [(0.0, (0.0, 0.0)), (0.5, (1e-6, 1e-6)), (1.0, (0.0, 0.0))]
+
+
+@pytest.mark.parametrize('names, points, reason', [
+    (['x', 'z'], GOOD, "joint_names ['x', 'z'] must name the axes"),
+    (['x', 'x'], GOOD, 'once each'),
+    (['x', 'y'], GOOD[:1], 'at least 2 points'),
+    (['x', 'y'], [(0.0, (0.0, 0.0)), (0.5, (math.nan, 0.0))], 'must be finite'),
+    (['x', 'y'], [(0.0, (0.0, 0.0)), (0.5, (1e-6, 0.0)), (0.5, (0.0, 0.0))],
+     'strictly increasing'),
+    (['x', 'y'], [(0.0, (0.0, 0.0)), (1.0, (0.0, 0.03))], 'outside travel'),
+    (['x', 'y'], [(0.0, (0.0, 0.0)), (0.01, (1e-3, 0.0))], 'exceeding max_velocity'),
+    (['x', 'y'], [(0.0, (0.0,)), (1.0, (0.0, 0.0))], 'point 0 has 1 positions for 2 joints'),
+])
+def test_bad_profile_goal_is_aborted_with_the_reason(ros, names, points, reason):
+    _, client = ros
+    goal = FollowProfile.Goal(profile=trajectory(names, points))
+    res = run_goal(client, FollowProfile, '/stage_inproc/follow_profile', goal)
+    assert res.status == 6  # GoalStatus.STATUS_ABORTED
+    assert not res.result.success
+    assert reason in res.result.message
+
+
+@pytest.mark.parametrize('goal, reason', [
+    (MoveStage.Goal(x=math.nan, y=0.0), 'target x must be finite'),
+    (MoveStage.Goal(x=0.0, y=0.03), 'target y = 0.03 m is outside travel'),
+    (MoveStage.Goal(x=0.0, y=0.0, max_velocity=-1.0), 'max_velocity must be'),
+    (MoveStage.Goal(x=0.0, y=0.0, tolerance=-1e-9), 'tolerance must be'),
+])
+def test_bad_move_goal_is_aborted_with_the_reason(ros, goal, reason):
+    _, client = ros
+    res = run_goal(client, MoveStage, '/stage_inproc/move_to', goal)
+    assert res.status == 6
+    assert reason in res.result.message
+
+
+def test_good_goal_without_axes_is_aborted_saying_which_axis_is_missing(ros):
+    _, client = ros
+    res = run_goal(client, MoveStage, '/stage_inproc/move_to', MoveStage.Goal(x=1e-6, y=0.0))
+    assert res.status == 6
+    assert 'axis x: no state received on /x/state' in res.result.message
+
+
+def test_bad_topic_messages_are_counted_and_state_shows_missing_axes(ros):
+    node, client = ros
+    states = []
+    sub = client.create_subscription(StageState, '/stage_inproc/state', states.append, 10)
+    prof_pub = client.create_publisher(JointTrajectory, '/stage_inproc/profile', 10)
+    path_pub = client.create_publisher(Path, '/stage_inproc/path', 10)
+    before = node._refused
+    deadline = time.monotonic() + WAIT
+    while (prof_pub.get_subscription_count() == 0 or path_pub.get_subscription_count() == 0) \
+            and time.monotonic() < deadline:
+        time.sleep(0.01)
+    prof_pub.publish(trajectory(['x'], GOOD))
+    path = Path()
+    path.poses = [PoseStamped()]
+    path_pub.publish(path)
+    while node._refused < before + 2 and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert node._refused == before + 2
+    assert 'at least 2 poses' in node._last_refusal
+    while not states and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert states and states[-1].mode == StageState.MODE_IDLE
+    client.destroy_subscription(sub)
