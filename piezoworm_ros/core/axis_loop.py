@@ -1,0 +1,835 @@
+"""The live control loop of one axis, in its own thread, paced to the wall clock.
+
+ROS-free. :class:`AxisLoop` owns an :class:`~piezoworm_ros.core.backend.AxisBackend` and a
+:class:`~piezoworm_ros.core.controller.CompositeController` and runs them at the sample
+rate (10 kHz by default) in a thread of its own, never inside a ROS callback.
+
+Timing
+------
+The loop's time base is ``time.monotonic() - t0`` (s), ``t0`` taken at :meth:`AxisLoop.start`;
+sample ``k`` is due at ``k / sample_rate``. The thread wakes every ``batch_period``
+(1 ms by default) and runs *all samples due since the last batch*, each with the reference
+valid at that sample's own time (the reference is computed vectorised for the batch, then
+one Python iteration per sample does ``read -> controller -> write``). A batch that starts
+more than ``batch_period`` after its slot counts as *late*; the largest delay is the worst
+lateness. If the loop falls more than ``max_lag`` (20 ms) behind, it does not simulate the
+backlog: it drops the samples older than one batch (counted in ``skipped_samples``), so the
+plant sees that gap as time that did not pass while the reference continues on wall-clock
+time (a step in the reference of at most the distance travelled meanwhile). With a
+``clocked`` backend (a real-time I/O link that paces the samples) the loop does not sleep.
+
+The mapping to ROS time is fixed at start: ``loop_time = ros_time - ros_time_at_start``
+(:meth:`AxisLoop.to_loop_time`, :meth:`AxisLoop.to_ros_time`), with ``ros_time_at_start``
+the node clock's time at loop start. Trajectory stamps are mapped with it.
+
+Reference sources (one :class:`ReferenceGenerator`)
+---------------------------------------------------
+* hold: a constant position (startup, after a move or stop, after a fault or disable);
+* setpoint: go to a position now, rate- and acceleration-limited (per-sample limiter);
+* trajectory: a :class:`~piezoworm_ros.core.planner.TimedProfile` on the loop time base,
+  interpolated at every sample. A newer trajectory replaces the one in progress from its
+  first point's time on (:meth:`TimedProfile.spliced`); before that time the old one
+  continues. When the stream runs dry (after the last point) the last point is held.
+  A trajectory that follows another source must start where the reference is (within the
+  following-error limit), otherwise it is refused;
+* move: :func:`~piezoworm_ros.core.planner.plan_move` (jerk-limited) from the reference's
+  state; if the reference is moving, a :func:`plan_stop` comes first, then the move;
+* stop: :func:`plan_stop` (acceleration-limited) from the reference's state, then hold.
+
+Faults
+------
+Following error above its limit (checked every sample), a backend error, or a stall (over
+``stall_time`` the error grew above ``stall_min_error`` with no progress while the clamps
+switched or the extender sat at a limit) put the loop in ``MODE_FAULT``: the extender signal
+is frozen, the clamp signal goes to 0 V (the normally-clamped clamp holds, the fail-safe),
+the reason is kept, and motion commands are refused until :meth:`AxisLoop.reset_fault`.
+
+Threads: every command (move, setpoint, ...) is executed by the loop thread at the start of
+the next batch; the caller waits for it (a few ms) and gets its result or its exception.
+:meth:`AxisLoop.snapshot` and :meth:`AxisLoop.stats` return immutable objects replaced
+once per batch, so readers never block the loop.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from dataclasses import dataclass, replace
+from typing import Any, Callable
+
+import numpy as np
+
+from piezoworm_ros.core.backend import ACTIVE, AxisBackend
+from piezoworm_ros.core.controller import (C_CLAMP, C_SWITCHES, C_U1, C_U2, CompositeController,
+                                           controller_step)
+from piezoworm_ros.core.errors import BackendError, ParameterError, PiezowormError
+from piezoworm_ros.core.params import AxisParameters
+from piezoworm_ros.core.planner import (MoveLimits, PlanningError, TimedProfile, plan_move,
+                                        plan_stop)
+from piezoworm_ros.core.simulation import engaged_clamp
+
+# Modes (equal to piezoworm_interfaces/AxisState MODE_*).
+MODE_DISABLED = 0
+MODE_HOLDING = 1
+MODE_TRACKING = 2
+MODE_MOVING = 3
+MODE_FAULT = 4
+
+MODE_NAMES = {MODE_DISABLED: 'disabled', MODE_HOLDING: 'holding', MODE_TRACKING: 'tracking',
+              MODE_MOVING: 'moving', MODE_FAULT: 'fault'}
+
+
+class MotionRefused(PiezowormError):
+    """A motion command cannot be executed now (fault, disabled, bad input)."""
+
+
+def _finite(name: str, value: Any) -> float:
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise ParameterError(f'{name}: must be a number, got {value!r}') from None
+    if not math.isfinite(v):
+        raise ParameterError(f'{name}: must be finite, got {v!r}')
+    return v
+
+
+@dataclass(frozen=True)
+class LoopLimits:
+    """Limits of the live loop (SI units); validated on construction."""
+
+    travel_min: float = -25e-3
+    travel_max: float = 25e-3
+    max_velocity: float = 1e-3
+    max_acceleration: float = 0.05
+    max_jerk: float = 5.0
+    following_error_limit: float = 20e-6
+    stall_time: float = 0.1
+    stall_min_error: float = 1e-6
+
+    def __post_init__(self) -> None:
+        for name in ('travel_min', 'travel_max', 'max_velocity', 'max_acceleration',
+                     'max_jerk', 'following_error_limit', 'stall_time', 'stall_min_error'):
+            _finite(name, getattr(self, name))
+        if not self.travel_min < self.travel_max:
+            raise ParameterError(f'travel_min ({self.travel_min:g} m) must be below '
+                                 f'travel_max ({self.travel_max:g} m)')
+        for name in ('max_velocity', 'max_acceleration', 'max_jerk', 'following_error_limit',
+                     'stall_time', 'stall_min_error'):
+            if getattr(self, name) <= 0.0:
+                raise ParameterError(f'{name}: must be > 0, got {getattr(self, name)!r}')
+
+    def move_limits(self, max_velocity: float | None = None) -> MoveLimits:
+        """Planner limits, optionally with a lower velocity."""
+        return MoveLimits(max_velocity or self.max_velocity, self.max_acceleration,
+                          self.max_jerk)
+
+    def check_position(self, name: str, value: Any) -> float:
+        """``value`` as a finite float inside the travel, or ParameterError."""
+        v = _finite(name, value)
+        if not self.travel_min <= v <= self.travel_max:
+            raise ParameterError(f'{name}: {v:.9g} m is outside the travel limits '
+                                 f'[{self.travel_min:.9g}, {self.travel_max:.9g}] m')
+        return v
+
+
+@dataclass(frozen=True)
+class Snapshot:
+    """State of the loop after its last batch (SI units; volts for signals)."""
+
+    time: float = 0.0
+    position: float = 0.0
+    setpoint: float = 0.0
+    error: float = 0.0
+    velocity: float = 0.0
+    extender_signal: float = 0.0
+    clamp_signal: float = 0.0
+    engaged_clamp: int = 0
+    switch_count: int = 0
+    mode: int = MODE_HOLDING
+    fault: str = ''
+    enabled: bool = True
+    move_id: int = 0
+    move_settled: bool = False
+    backend_status: str = 'ok'
+    running: bool = False
+
+
+@dataclass(frozen=True)
+class LoopStats:
+    """Timing of the loop. Rates in Hz, times in s."""
+
+    nominal_rate: float = 0.0
+    achieved_rate: float = 0.0      # samples per wall second over the last ~1 s
+    samples: int = 0
+    batches: int = 0
+    late_batches: int = 0
+    worst_lateness: float = 0.0
+    skipped_samples: int = 0
+    elapsed: float = 0.0
+
+
+class _Chain:
+    """MoveProfiles one after the other (a stop, then a move)."""
+
+    def __init__(self, *profiles: Any) -> None:
+        self.profiles = profiles
+        self.end_time = profiles[-1].end_time
+        self.end_position = profiles[-1].end_position
+
+    def sample(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        t = np.asarray(t, dtype=float)
+        pos, vel, acc = (np.array(a, dtype=float) for a in self.profiles[0].sample(t))
+        for prof in self.profiles[1:]:
+            mask = t >= prof.start_time
+            if np.any(mask):
+                p, v, a = prof.sample(t[mask])
+                pos[mask], vel[mask], acc[mask] = p, v, a
+        return pos, vel, acc
+
+
+HOLD, SETPOINT, PROFILE, TRAJECTORY = 'hold', 'setpoint', 'profile', 'trajectory'
+
+
+class ReferenceGenerator:
+    """All reference sources of one axis; sampled by the loop thread only."""
+
+    def __init__(self, position: float, limits: LoopLimits, sample_time: float) -> None:
+        self.kind = HOLD
+        self.hold_position = float(position)
+        self.limits = limits
+        self.sample_time = sample_time
+        self.profile: Any = None          # MoveProfile or _Chain
+        self.trajectory: TimedProfile | None = None
+        self.pending: TimedProfile | None = None   # trajectory waiting for its first time
+        self.sp_pos = self.sp_vel = self.sp_target = 0.0
+        self.sp_vmax = limits.max_velocity
+        self.last = float(position)
+
+    # -- what the reference is doing at time t ------------------------------------------
+    def state_at(self, t: float) -> tuple[float, float, float]:
+        """Reference (position, velocity, acceleration) at loop time ``t``."""
+        if self.kind == PROFILE:
+            p, v, a = self.profile.sample(np.array([t]))
+            return float(p[0]), float(v[0]), float(a[0])
+        if self.kind == TRAJECTORY:
+            h = 1e-3
+            p = self.trajectory.sample(np.array([t - h, t, t + h]))[0]
+            return float(p[1]), float((p[2] - p[0]) / (2 * h)), \
+                float((p[2] - 2 * p[1] + p[0]) / h ** 2)
+        if self.kind == SETPOINT:
+            return self.sp_pos, self.sp_vel, 0.0
+        return self.hold_position, 0.0, 0.0
+
+    @property
+    def mode(self) -> int:
+        if self.kind == PROFILE:
+            return MODE_MOVING
+        if self.kind in (TRAJECTORY, SETPOINT) or self.pending is not None:
+            return MODE_TRACKING
+        return MODE_HOLDING
+
+    # -- source changes (loop thread) ----------------------------------------------------
+    def hold(self, position: float) -> None:
+        self.kind, self.hold_position = HOLD, float(position)
+        self.last = self.hold_position
+        self.profile = self.trajectory = self.pending = None
+
+    def _moving_state(self, t: float) -> tuple[float, float, float]:
+        p, v, a = self.state_at(t)
+        if abs(v) < 1e-12:
+            v = 0.0
+        return p, v, a
+
+    def move(self, t: float, target: float, limits: MoveLimits) -> Any:
+        p, v, a = self._moving_state(t)
+        if v != 0.0:
+            stop = plan_stop(p, v, a, limits, t)
+            prof = _Chain(stop, plan_move(stop.end_position, target, limits, stop.end_time))
+        else:
+            prof = plan_move(p, target, limits, t)
+        self.kind, self.profile = PROFILE, prof
+        self.trajectory = self.pending = None
+        return prof
+
+    def stop(self, t: float, limits: MoveLimits) -> Any:
+        p, v, a = self._moving_state(t)
+        prof = plan_stop(p, v, a, limits, t)
+        self.kind, self.profile = PROFILE, prof
+        self.trajectory = self.pending = None
+        return prof
+
+    def setpoint(self, t: float, target: float, max_velocity: float) -> None:
+        p, v, _ = self._moving_state(t)
+        if self.kind != SETPOINT:
+            self.sp_pos, self.sp_vel = p, v
+        self.kind, self.sp_target, self.sp_vmax = SETPOINT, float(target), max_velocity
+        self.profile = self.trajectory = self.pending = None
+
+    def add_trajectory(self, t: float, newer: TimedProfile, jump_limit: float) -> None:
+        if self.kind == TRAJECTORY:
+            self.trajectory = self.trajectory.spliced(newer)
+            return
+        if self.pending is not None:
+            newer = self.pending.spliced(newer)
+        t_switch = max(t, newer.start_time)
+        p_now = self.state_at(t_switch)[0] if t_switch > t else self.state_at(t)[0]
+        jump = abs(float(newer.sample(t_switch)[0]) - p_now)
+        if jump > jump_limit:
+            raise PlanningError(
+                f'trajectory starts {jump:.3g} m away from the reference ({p_now:.9g} m) at '
+                f't = {t_switch:.6g} s; more than the following-error limit {jump_limit:.3g} m')
+        if newer.start_time <= t:
+            self.kind, self.trajectory = TRAJECTORY, newer
+            self.profile = None
+            self.pending = None
+        else:
+            self.pending = newer
+
+    # -- sampling --------------------------------------------------------------------------
+    def sample(self, times: np.ndarray) -> list[float]:
+        """Reference at each sample time of a batch (loop thread)."""
+        if self.pending is not None and times[-1] >= self.pending.start_time:
+            split = int(np.searchsorted(times, self.pending.start_time))
+            first = self.sample(times[:split]) if split > 0 else []
+            self.kind, self.trajectory, self.pending = TRAJECTORY, self.pending, None
+            self.profile = None
+            return first + self.sample(times[split:])
+        kind = self.kind
+        if kind == HOLD:
+            out = [self.hold_position] * len(times)
+        elif kind == PROFILE:
+            prof = self.profile
+            pos = prof.sample(times)[0]
+            out = pos.tolist()
+            if times[-1] >= prof.end_time:
+                self.hold(prof.end_position)
+        elif kind == TRAJECTORY:
+            traj = self.trajectory
+            out = traj.sample(times)[0].tolist()
+            if times[-1] >= traj.end_time:
+                self.hold(float(traj.positions[-1, 0]))   # the stream ran dry
+        else:
+            out = self._limit(len(times))
+        if out:
+            self.last = out[-1]
+        return out
+
+    def _limit(self, n: int) -> list[float]:
+        """Rate- and acceleration-limited approach to the setpoint, one step per sample."""
+        p, v, target = self.sp_pos, self.sp_vel, self.sp_target
+        vmax, amax, dt = self.sp_vmax, self.limits.max_acceleration, self.sample_time
+        dv = amax * dt
+        out = [0.0] * n
+        for i in range(n):
+            d = target - p
+            if abs(d) <= abs(v) * dt + 0.5 * dv * dt and abs(v) <= dv:
+                p, v = target, 0.0
+            else:
+                v_des = math.copysign(min(vmax, math.sqrt(2.0 * amax * abs(d))), d)
+                v_new = v + min(max(v_des - v, -dv), dv)
+                p += 0.5 * (v + v_new) * dt
+                v = v_new
+            out[i] = p
+        self.sp_pos, self.sp_vel = p, v
+        if p == target and v == 0.0:
+            self.hold(target)
+        return out
+
+
+@dataclass
+class _Move:
+    move_id: int
+    target: float
+    tolerance: float
+    settle_time: float
+    end_time: float
+    settle_start: float | None = None
+    settled: bool = False
+
+
+class AxisLoop:
+    """Live control loop of one axis (see the module docstring).
+
+    Parameters
+    ----------
+    backend : AxisBackend
+        Configured (or configured here with ``params``) backend; the loop activates it.
+    params : AxisParameters
+        Sample rate, controller and supervisor.
+    limits : LoopLimits
+        Travel, default move limits, following-error and stall limits.
+    batch_period : float
+        Wall-clock period of the batches (s).
+    max_lag : float
+        Backlog beyond which samples are dropped instead of simulated (s).
+    clock : callable
+        Monotonic clock (s).
+    """
+
+    def __init__(self, backend: AxisBackend, params: AxisParameters,
+                 limits: LoopLimits | None = None, batch_period: float = 1e-3,
+                 max_lag: float = 0.02, clock: Callable[[], float] = time.monotonic,
+                 name: str = 'axis') -> None:
+        self.backend = backend
+        self.params = params
+        self.limits = limits or LoopLimits()
+        self.name = name
+        self.batch_period = float(batch_period)
+        self.max_lag = float(max_lag)
+        self.clock = clock
+        self.sample_time = params.sample_time
+        if backend.lifecycle_state == 'unconfigured':
+            backend.configure(params)
+        self.controller = CompositeController(params.regulator, params.supervisor)
+        self._fail_safe_clamp = params.supervisor.signal_min
+        self._ref = ReferenceGenerator(0.0, self.limits, self.sample_time)
+        self._k = 0
+        self._t0 = 0.0
+        self._ros_t0 = 0.0
+        self._thread: threading.Thread | None = None
+        self._stop_event = threading.Event()
+        self._cmd_lock = threading.Lock()
+        self._commands: list[tuple[Callable[[float], Any], threading.Event, list]] = []
+        self._fault = ''
+        self._enabled = True
+        self._move: _Move | None = None
+        self._move_counter = 0
+        self._stall: tuple[float, float, float, int] | None = None
+        self._stall_saturated = False
+        self._velocity = 0.0
+        self._last_mean: float | None = None
+        self._last_m = 0.0
+        self._snapshot = Snapshot()
+        self._stats = LoopStats(nominal_rate=params.sample_rate)
+        self._late = 0
+        self._worst = 0.0
+        self._skipped = 0
+        self._batches = 0
+        self._win = (0.0, 0)
+        self._rate = 0.0
+
+    # ------------------------------------------------------------------ time base
+    @property
+    def ros_time_at_start(self) -> float:
+        """ROS time (s) that corresponds to loop time 0."""
+        return self._ros_t0
+
+    def now(self) -> float:
+        """Current loop time (s)."""
+        return self.clock() - self._t0
+
+    def to_loop_time(self, ros_seconds: float) -> float:
+        """Map a ROS time (s) to the loop's time base."""
+        return ros_seconds - self._ros_t0
+
+    def to_ros_time(self, loop_seconds: float) -> float:
+        """Map a loop time (s) to ROS time."""
+        return loop_seconds + self._ros_t0
+
+    # ------------------------------------------------------------------ lifecycle
+    @property
+    def running(self) -> bool:
+        return self._thread is not None and self._thread.is_alive()
+
+    def warm_up(self) -> None:
+        """Compile the controller and backend kernels (numba; ~10 s the first time)."""
+        controller_step(self.controller.state.copy(), self.controller.params, 0.0, 0.0)
+        self.backend.warm_up()
+
+    def start(self, ros_time_at_start: float = 0.0) -> None:
+        """Activate the backend, hold the current position and start the thread."""
+        if self.running:
+            raise BackendError('loop already running')
+        self.warm_up()
+        if self.backend.lifecycle_state != ACTIVE:
+            self.backend.activate()
+        self._ros_t0 = float(ros_time_at_start)
+        self._t0 = self.clock()
+        self._k = 0
+        try:
+            position = self.backend.read(0.0)
+        except BackendError as exc:
+            position = 0.0
+            self._enter_fault(f'backend: {exc}', 0.0)
+        self._ref.hold(position)
+        self._last_m = position
+        self._publish(0.0, position, position, 0)
+        self._stop_event.clear()
+        self._thread = threading.Thread(target=self._run, name=f'axis_loop_{self.name}',
+                                        daemon=True)
+        self._thread.start()
+
+    def stop(self, timeout: float = 1.0) -> None:
+        """Stop the thread, write the fail-safe (clamp 0 V) and deactivate the backend."""
+        self._stop_event.set()
+        if self._thread is not None:
+            self._thread.join(timeout)
+        self._thread = None
+        if self.backend.lifecycle_state == ACTIVE:
+            try:
+                self.backend.write(self.now(), self.controller.extender_signal,
+                                   self._fail_safe_clamp)
+            except BackendError:
+                pass
+            self.backend.deactivate()
+        self._snapshot = replace(self._snapshot, running=False)
+
+    # ------------------------------------------------------------------ reading
+    def snapshot(self) -> Snapshot:
+        """State after the last batch (thread-safe, never blocks)."""
+        return self._snapshot
+
+    def stats(self) -> LoopStats:
+        """Timing statistics (thread-safe, never blocks)."""
+        return self._stats
+
+    # ------------------------------------------------------------------ commands
+    def _call(self, fn: Callable[[float], Any], timeout: float = 2.0) -> Any:
+        """Run ``fn(t_batch)`` in the loop thread at the next batch; return its result."""
+        if not self.running:
+            return fn(self._k * self.sample_time)
+        done = threading.Event()
+        box: list = []
+        with self._cmd_lock:
+            self._commands.append((fn, done, box))
+        if not done.wait(timeout):
+            raise BackendError(f'axis loop {self.name} did not answer within {timeout:g} s')
+        if box and isinstance(box[0], BaseException):
+            raise box[0]
+        return box[0] if box else None
+
+    def _check_motion(self) -> None:
+        if self._fault:
+            raise MotionRefused(f'axis is in fault ({self._fault}); call reset_fault first')
+        if not self._enabled:
+            raise MotionRefused('axis is disabled; enable it first')
+
+    def move_to(self, target: float, max_velocity: float | None = None,
+                tolerance: float = 50e-9, settle_time: float = 0.02) -> int:
+        """Start a jerk-limited point-to-point move; returns its move id.
+
+        The move is settled (``snapshot().move_settled``) once the profile has ended and
+        the batch-mean error stayed within ``tolerance`` for ``settle_time``.
+        """
+        target = self.limits.check_position('target', target)
+        tolerance = _finite('tolerance', tolerance)
+        settle_time = _finite('settle_time', settle_time)
+        if tolerance <= 0.0:
+            raise ParameterError(f'tolerance: must be > 0, got {tolerance!r} m')
+        if settle_time < 0.0:
+            raise ParameterError(f'settle_time: must be >= 0, got {settle_time!r} s')
+        if max_velocity is not None:
+            max_velocity = _finite('max_velocity', max_velocity)
+            if max_velocity <= 0.0:
+                raise ParameterError(f'max_velocity: must be > 0, got {max_velocity!r} m/s')
+            if max_velocity > self.limits.max_velocity:
+                raise ParameterError(
+                    f'max_velocity: {max_velocity:g} m/s exceeds the axis limit '
+                    f'{self.limits.max_velocity:g} m/s')
+
+        def apply(t: float) -> int:
+            self._check_motion()
+            prof = self._ref.move(t, target, self.limits.move_limits(max_velocity))
+            self._move_counter += 1
+            self._move = _Move(self._move_counter, target, tolerance, settle_time,
+                               prof.end_time)
+            return self._move_counter
+        return self._call(apply)
+
+    def set_setpoint(self, position: float) -> None:
+        """Go to ``position`` now, rate- and acceleration-limited."""
+        position = self.limits.check_position('setpoint', position)
+
+        def apply(t: float) -> None:
+            self._check_motion()
+            self._move = None
+            self._ref.setpoint(t, position, self.limits.max_velocity)
+        self._call(apply)
+
+    def send_trajectory(self, times: Any, positions: Any) -> None:
+        """Stream a trajectory: ``times`` on the loop time base (s), ``positions`` (m)."""
+        lim = self.limits
+        pos = np.asarray(positions, dtype=float).reshape(-1, 1)
+        # Checked: finite, strictly increasing, travel, max_velocity. The acceleration of a
+        # streamed trajectory is the sender's business (finite differences of sparse
+        # chunks would refuse good joins), hence the practically infinite acceleration.
+        profile = TimedProfile(np.asarray(times, dtype=float), pos,
+                               limits=[MoveLimits(lim.max_velocity * (1 + 1e-6), 1e12)],
+                               travel=[(lim.travel_min, lim.travel_max)],
+                               axis_names=[self.name])
+
+        def apply(t: float) -> None:
+            self._check_motion()
+            if profile.end_time < t:
+                raise PlanningError(f'trajectory ends at t = {profile.end_time:.6g} s, '
+                                    f'before now ({t:.6g} s on the loop time base)')
+            self._move = None
+            self._ref.add_trajectory(t, profile, lim.following_error_limit)
+        self._call(apply)
+
+    def stop_motion(self) -> None:
+        """Controlled (acceleration-limited) stop, then hold."""
+        def apply(t: float) -> None:
+            self._move = None
+            if not self._fault and self._enabled:
+                self._ref.stop(t, self.limits.move_limits())
+        self._call(apply)
+
+    def set_enabled(self, enabled: bool) -> None:
+        """Enable (hold where the axis is) or disable (freeze, clamp 0 V)."""
+        def apply(t: float) -> None:
+            enabled_ = bool(enabled)
+            if enabled_ == self._enabled:
+                return
+            self._enabled = enabled_
+            self._move = None
+            m = self._last_m
+            self._ref.hold(m)
+            if self._fault:
+                return
+            if enabled_:
+                self.controller.resume(m, m)
+            else:
+                self.controller.freeze(self._fail_safe_clamp)
+        self._call(apply)
+
+    def reset_fault(self) -> str:
+        """Clear the fault and hold where the axis is; returns a message.
+
+        Raises MotionRefused if the backend still reports an error.
+        """
+        def apply(t: float) -> str:
+            if not self._fault:
+                return 'no fault to reset'
+            status = self.backend.clear_error()
+            if not status.ok:
+                raise MotionRefused(f'backend still in error: {status.reason}')
+            old = self._fault
+            self._fault = ''
+            self._stall = None
+            m = self._last_m
+            try:
+                m = self.backend.read(t)
+            except BackendError as exc:
+                self._fault = f'backend: {exc}'
+                raise MotionRefused(self._fault) from None
+            self._ref.hold(m)
+            if self._enabled:
+                self.controller.resume(m, m)
+            return f'fault reset (was: {old}); holding at {m:.9g} m'
+        return self._call(apply)
+
+    def trigger_fault(self, reason: str) -> None:
+        """Put the axis in fault from outside (e.g. the node's watchdog)."""
+        self._call(lambda t: self._enter_fault(str(reason), t))
+
+    def set_limits(self, limits: LoopLimits) -> None:
+        """Replace the limits (applied at the next batch)."""
+        def apply(t: float) -> None:
+            self.limits = limits
+            self._ref.limits = limits
+        self._call(apply)
+
+    def set_controller_parameters(self, params: AxisParameters) -> None:
+        """New regulator/supervisor coefficients, taken over without a jump."""
+        def apply(t: float) -> None:
+            old = self.controller
+            new = CompositeController(params.regulator, params.supervisor)
+            new.state[C_U1] = new.state[C_U2] = old.state[C_U1]
+            new.state[C_CLAMP] = old.state[C_CLAMP]
+            new.state[C_SWITCHES] = old.state[C_SWITCHES]
+            frozen = old.frozen
+            new.resume(self._ref.last, self._last_m)
+            if frozen:
+                new.freeze()
+            self.controller = new
+            self.params = params
+            self._fail_safe_clamp = params.supervisor.signal_min
+        self._call(apply)
+
+    # ------------------------------------------------------------------ loop thread
+    def _enter_fault(self, reason: str, t: float) -> None:
+        if self._fault:
+            return
+        self._fault = reason
+        self._move = None
+        self._stall = None
+        self.controller.freeze(self._fail_safe_clamp)
+        self._ref.hold(self._last_m)
+
+    def _run_commands(self, t: float) -> None:
+        with self._cmd_lock:
+            commands, self._commands = self._commands, []
+        for fn, done, box in commands:
+            try:
+                box.append(fn(t))
+            except BaseException as exc:   # handed to the caller
+                box.append(exc)
+            done.set()
+
+    def _run(self) -> None:
+        ts = self.sample_time
+        bp = self.batch_period
+        per_batch = max(1, int(round(bp / ts)))
+        clocked = self.backend.clocked
+        next_wake = bp
+        win_t, win_k = 0.0, 0
+        try:
+            while not self._stop_event.is_set():
+                now = self.now()
+                if not clocked:
+                    if now < next_wake:
+                        time.sleep(next_wake - now)
+                        now = self.now()
+                    lateness = now - next_wake
+                    if lateness > self._worst:
+                        self._worst = lateness
+                    if lateness > bp:
+                        self._late += 1
+                    next_wake += bp
+                    if next_wake <= now:
+                        next_wake = (math.floor(now / bp) + 1) * bp
+                    last_due = int(now / ts)
+                    n = last_due - self._k + 1
+                    if n <= 0:
+                        continue
+                    if now - self._k * ts > self.max_lag:
+                        skip = n - per_batch
+                        self._k += skip
+                        self._skipped += skip
+                        n = per_batch
+                else:
+                    n = per_batch
+                self._batch(n)
+                self._batches += 1
+                if now - win_t >= 1.0:
+                    self._rate = (self._k - win_k) / (now - win_t)
+                    win_t, win_k = now, self._k
+                self._stats = LoopStats(self.params.sample_rate, self._rate, self._k,
+                                        self._batches, self._late, self._worst,
+                                        self._skipped, now)
+        finally:
+            # answer any waiting caller so nobody blocks on a dead loop
+            with self._cmd_lock:
+                commands, self._commands = self._commands, []
+            for _, done, box in commands:
+                box.append(BackendError(f'axis loop {self.name} stopped'))
+                done.set()
+
+    def _batch(self, n: int) -> None:
+        ts = self.sample_time
+        k0 = self._k
+        t0 = k0 * ts
+        if self._commands:
+            self._run_commands(t0)
+        times = (k0 + np.arange(n)) * ts
+        refs = self._ref.sample(times)
+        ctrl = self.controller
+        cstate, cparams = ctrl.state, ctrl.params
+        read, write = self.backend.read, self.backend.write
+        check = not self._fault and self._enabled
+        lim = self.limits.following_error_limit if check else math.inf
+        total = 0.0
+        m = self._last_m
+        r = refs[-1]
+        i = 0
+        try:
+            for i in range(n):
+                t = t0 + i * ts
+                m = read(t)
+                r = refs[i]
+                e = r - m
+                if e > lim or e < -lim:
+                    self._last_m = m
+                    self._enter_fault(f'following error {e:.3g} m exceeds the limit '
+                                      f'{lim:.3g} m at {m:.9g} m (setpoint {r:.9g} m)', t)
+                    lim = math.inf
+                u, c = controller_step(cstate, cparams, r, m)
+                write(t, u, c)
+                total += m
+            i = n
+        except BackendError as exc:
+            self._last_m = m
+            self._enter_fault(f'backend: {exc}', t0 + i * ts)
+            try:
+                write(t0 + i * ts, ctrl.extender_signal, self._fail_safe_clamp)
+            except BackendError:
+                pass
+        self._k = k0 + n
+        self._last_m = m
+        done = max(i, 1)
+        mean = total / done if i > 0 else m
+        t_end = t0 + (n - 1) * ts
+        if self._last_mean is not None and i > 0:
+            raw = (mean - self._last_mean) / (n * ts)
+            self._velocity += 0.2 * (raw - self._velocity)
+        self._last_mean = mean if i > 0 else self._last_mean
+        if not self._fault and self._enabled:
+            self._supervise(t_end, r, m, mean)
+        elif not self._enabled and not self._fault:
+            self._ref.hold(m)
+        self._publish(t_end, m, self._ref.last, ctrl.switch_count)
+
+    def _supervise(self, t: float, r: float, m: float, mean: float) -> None:
+        """Settling of the active move and stall detection (once per batch)."""
+        mv = self._move
+        if mv is not None and not mv.settled:
+            if t >= mv.end_time and abs(mv.target - mean) <= mv.tolerance:
+                if mv.settle_start is None:
+                    mv.settle_start = t
+                if t - mv.settle_start >= mv.settle_time:
+                    mv.settled = True
+            else:
+                mv.settle_start = None
+        lim = self.limits
+        e = r - m
+        if abs(e) <= lim.stall_min_error:
+            self._stall = None
+            return
+        ctrl = self.controller
+        sup = self.params.supervisor
+        u = ctrl.extender_signal
+        if self._stall is None:
+            self._stall = (t, abs(e), m, ctrl.switch_count)
+            self._stall_saturated = False
+            return
+        if u <= sup.lower_limit or u >= sup.upper_limit:
+            self._stall_saturated = True
+        t_s, e_s, m_s, sw_s = self._stall
+        if t - t_s < lim.stall_time:
+            return
+        switching = ctrl.switch_count > sw_s
+        progress = (m - m_s) * math.copysign(1.0, e)
+        if abs(e) > e_s and progress < lim.stall_min_error and (switching or
+                                                                self._stall_saturated):
+            why = 'clamps switching' if switching else 'extender at its limit'
+            self._enter_fault(
+                f'stall: error grew from {e_s:.3g} m to {abs(e):.3g} m in {t - t_s:.3g} s '
+                f'with no progress ({why})', t)
+            return
+        self._stall = (t, abs(e), m, ctrl.switch_count)
+        self._stall_saturated = False
+
+    def _publish(self, t: float, m: float, setpoint: float, switches: int) -> None:
+        ctrl = self.controller
+        pp = self.params.plant
+        fault = self._fault
+        mode = MODE_FAULT if fault else (MODE_DISABLED if not self._enabled else
+                                         self._ref.mode)
+        mv = self._move
+        status = self.backend.status
+        try:
+            clamp_v = self.backend.clamp_voltage()
+        except BackendError:
+            clamp_v = 0.0
+        self._snapshot = Snapshot(
+            time=t, position=m, setpoint=setpoint, error=setpoint - m,
+            velocity=self._velocity, extender_signal=ctrl.extender_signal,
+            clamp_signal=ctrl.clamp_signal,
+            engaged_clamp=int(engaged_clamp(clamp_v, pp.nu_threshold_voltage,
+                                            pp.nc_threshold_voltage)),
+            switch_count=switches, mode=mode, fault=fault, enabled=self._enabled,
+            move_id=mv.move_id if mv is not None else 0,
+            move_settled=bool(mv is not None and mv.settled),
+            backend_status=str(status), running=self._thread is not None)
