@@ -213,6 +213,8 @@ def run_benchmark(params: AxisParameters | None = None, quick: bool = False,
         summary['regimes'][scale], traces[f'regime_{scale}'] = _run_regime(params, scale, quick)
     summary['realtime_factor'] = float(
         simulation.measure_realtime_factor(params, seconds=1.0 if quick else 2.0))
+    summary['realtime_factor_cpu'] = float(simulation.measure_realtime_factor(
+        params, seconds=1.0 if quick else 2.0, clock=_time.thread_time))
     summary['quick'] = bool(quick)
     return BenchResult(summary, traces if keep_traces else {})
 
@@ -307,8 +309,10 @@ def _rows(summary: dict[str, Any]) -> list[tuple[str, str, str]]:
                      f'{r["duration_s"]:.3g} s{partial}: RMS eq. 11',
                      f'{_fmt_length(r["rms_error_m"])} ({r["switches"]} switches)',
                      _fmt_length(PAPER[f'{scale}_rms_m'])))
-    rows.append(('realtime factor, one axis (wall clock)', f'{summary["realtime_factor"]:.1f} x',
-                 '>= 20 x (issue)'))
+    rows.append(('realtime factor, one axis (wall clock, median)',
+                 f'{summary["realtime_factor"]:.1f} x', '>= 20 x (issue)'))
+    rows.append(('realtime factor, one axis (own CPU time, median)',
+                 f'{summary["realtime_factor_cpu"]:.1f} x', '>= 20 x (issue)'))
     return rows
 
 

@@ -31,6 +31,8 @@ The hot loop is compiled with numba; :class:`PiezowormPlant` wraps it for Python
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import scipy.linalg
 from numba import njit
@@ -267,7 +269,8 @@ def _resolve(q, contact, scal, fq, fu, v_ext, cap_nu, cap_nc, load):
         worst_excess = scal[P_FORCE_TOL]
         for i in range(2):
             if contact[CONTACT_NU + i] == STUCK:
-                excess = abs(f[i]) - caps[i]
+                # a clamp with no capacity is open, whatever force it would carry
+                excess = abs(f[i]) - caps[i] if caps[i] > 0.0 else math.inf
                 if excess > worst_excess:
                     worst, worst_excess = i, excess
         if worst >= 0:

@@ -213,17 +213,26 @@ class StageSimulation:
         return self.x.run(reference_x), self.y.run(reference_y)
 
 
-def measure_realtime_factor(params: AxisParameters | None = None,
-                            seconds: float = 2.0) -> float:
-    """Simulated seconds per wall-clock second for one axis tracking a 1 Hz, 20 um sine.
+def measure_realtime_factor(params: AxisParameters | None = None, seconds: float = 2.0,
+                            repeats: int = 5, clock=_time.perf_counter) -> float:
+    """Simulated seconds per clock second for one axis tracking a 1 Hz, 20 um sine.
 
     The run includes clamp switches (the expensive events); compilation is excluded.
+    ``seconds`` of simulation are split into ``repeats`` consecutive runs and the median
+    speed is returned, so that one burst of load from another process on a shared machine
+    does not decide the figure. ``clock`` may be ``time.thread_time`` to count only this
+    thread's CPU time.
     """
+    if repeats < 1 or not seconds > 0:
+        raise ParameterError('measure_realtime_factor: seconds > 0 and repeats >= 1 needed')
     sim = AxisSimulation(params)
-    n = int(round(seconds * sim.sample_rate))
-    t = np.arange(n) * sim.sample_time
-    reference = 10e-6 * (1.0 - np.cos(2.0 * np.pi * t))
-    sim.run(reference[:10])  # compile / warm up
-    start = _time.perf_counter()
-    sim.run(reference)
-    return seconds / (_time.perf_counter() - start)
+    n = max(1, int(round(seconds * sim.sample_rate / repeats)))
+    sim.run(np.zeros(10))  # compile / warm up
+    factors = []
+    for r in range(repeats):
+        t = (sim.sample_index + np.arange(n)) * sim.sample_time
+        reference = 20e-6 * (1.0 - np.cos(2.0 * np.pi * t))
+        start = clock()
+        sim.run(reference)
+        factors.append(n * sim.sample_time / max(clock() - start, 1e-9))
+    return float(np.median(factors))
