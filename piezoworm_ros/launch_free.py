@@ -22,6 +22,7 @@ numba compiles the simulation kernels on first use.
 from __future__ import annotations
 
 import importlib
+import json
 import math
 import os
 import signal
@@ -69,7 +70,7 @@ def format_parameter(value: Any) -> str:
         return text
     if isinstance(value, (list, tuple)):
         return '[' + ', '.join(format_parameter(v) for v in value) + ']'
-    return str(value)
+    return json.dumps(str(value))  # quoted: YAML would read y, n, on, off as booleans
 
 
 def node_command(executable: str, name: str, parameters: Mapping[str, Any] | None = None,

@@ -406,14 +406,17 @@ class StageNode(Node):
         return '; '.join(problems)
 
     def _wait_holding(self, timeout: float = HOLD_WAIT) -> None:
-        """Wait (bounded) until no axis is moving or tracking a stream any more."""
+        """Wait (bounded) until every axis reports, in a state stamped from now on, that it
+        holds (the controlled stop is over) or cannot move (fault, disabled)."""
+        since = _now_s(self)
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline and not self._shutting_down:
             states = self._states()
-            if all(s is not None and s.mode not in (AxisState.MODE_MOVING,)
-                   and abs(s.velocity) < 1e-6 for s in states):
+            if all(s is not None and _stamp_s(s.header.stamp) >= since
+                   and s.mode in (AxisState.MODE_HOLDING, AxisState.MODE_FAULT,
+                                  AxisState.MODE_DISABLED) for s in states):
                 return
-            time.sleep(0.01)
+            time.sleep(0.005)
 
     def _send_chunk(self, plan: StagePlan, k_from: int, t_to: float) -> int:
         times, pos, k_last = plan.chunk(k_from, t_to)
