@@ -182,6 +182,37 @@ def _run_regime(params: AxisParameters, scale: str, quick: bool) -> tuple[dict[s
             'encoder_noise_3sigma_m': 3.0 * float(np.std(noise))}, (trace_x, trace_y)
 
 
+def reference_integration(params: AxisParameters, samples: int = 300) -> dict[str, Any]:
+    """Fast integrator against the ``solve_ivp`` reference, on recorded control signals.
+
+    The first ``samples`` samples of the 100 um move and of the 1 Hz sine (each with clamp
+    switches and slip) are run closed loop; their extender and clamp signals are then
+    replayed open loop through both integrators from the same initial state. Returns the
+    RMS and maximum difference of slide position (m) and the switches covered.
+    """
+    from piezoworm_ros.core.plant import PiezowormPlant
+    from piezoworm_ros.core.reference_model import replay
+
+    move = plan_move(0.0, 100e-6, STEP_100UM_LIMITS, start_time=STEP_DELAY)
+    rate = params.sample_rate
+    duration = samples / rate
+    cases = {'step_100um': move.sample(sample_times(duration, rate))[0],
+             'sine_1hz_20um': sine(20e-6, 1.0, duration, rate)}
+    out: dict[str, Any] = {}
+    for name, reference in cases.items():
+        sim = _simulation().AxisSimulation(params, seed=0)
+        start = PiezowormPlant(params.plant, params.amplifier, params.sample_time)
+        start.state[:], start.contact[:] = sim.plant.state, sim.plant.contact
+        trace = sim.run(reference)
+        fast, ref = replay(params.plant, params.amplifier, params.sample_time, start,
+                           trace.extender_signal, trace.clamp_signal)
+        diff = fast - ref
+        out[name] = {'rms_difference_m': rms(diff), 'max_difference_m': float(np.max(np.abs(diff))),
+                     'samples': int(len(reference)), 'switches': _switches(trace),
+                     'travel_m': float(np.ptp(ref))}
+    return out
+
+
 def run_benchmark(params: AxisParameters | None = None, quick: bool = False,
                   keep_traces: bool = False) -> BenchResult:
     """Run every test of the benchmark.
@@ -452,6 +483,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                         help='print one JSON object (SI units) instead of the table')
     parser.add_argument('--plot', metavar='DIR', help='write PNG figures into DIR')
     parser.add_argument('--quick', action='store_true', help='shorter runs')
+    parser.add_argument('--reference', action='store_true',
+                        help='also check the fast integrator against a solve_ivp reference '
+                             'integration (slow: about a minute)')
     parser.add_argument('--controller', choices=('paper', 'improved', 'both'), default='both',
                         help="controller(s) to test: the paper's composite controller, the "
                              "improved one (feedforward and a hold through clamp switches, "
@@ -470,6 +504,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         improved = run_benchmark(improved_parameters(paper_params), quick=args.quick).summary
         improved['controller'] = 'improved'
         result.summary['improved'] = improved
+    if args.reference:
+        result.summary['reference_integration'] = reference_integration(paper_params)
     result.summary['wall_time_s'] = _time.perf_counter() - started
     if args.plot:
         files = write_plots(result, args.plot)
@@ -479,6 +515,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(json.dumps(_finite_json(result.summary), allow_nan=False))
     else:
         print(format_table(result.summary, improved))
+        for name, r in result.summary.get('reference_integration', {}).items():
+            print(f'fast vs solve_ivp reference, {name} ({r["samples"]} samples, '
+                  f'{r["switches"]} switches, {_fmt_length(r["travel_m"])} travel): '
+                  f'RMS {_fmt_length(r["rms_difference_m"])}, '
+                  f'max {_fmt_length(r["max_difference_m"])}')
         print(f'(wall time {result.summary["wall_time_s"]:.1f} s)')
     return 0
 
