@@ -3,7 +3,8 @@
 Tests (defaults: Table I plant, the paper's composite controller, 10 kHz):
 
 - ``plant_tf``: eq. (9) rebuilt from the plant parameters (ZOH, slide rigid on the NU clamp).
-- ``step_1um``: a 1 um step at t = 10 ms. Overshoot, settling time into +-10 nm and the
+- ``step_1um``: a 1 um step at t = 10 ms, five noise seeds (medians, and the worst seed).
+  Overshoot, settling time into +-10 nm and the
   steady-state error (mean |error| over the last 10 % of the run) use the **true** slide
   position: the encoder noise alone makes the measured error leave +-10 nm at times.
 - ``step_100um``: a 100 um step, five times with noise seeds 0..4; the true final slide
@@ -54,7 +55,7 @@ EQ9_DEN = (1.0, -0.407, 0.436, 0.102, 0.544)
 STEP_DELAY = 0.01  # s, reference holds at the start position before each step
 SWITCH_WINDOW = 0.01  # s, error samples this long after a clamp switch count as "at" it
 REGIMES = ('nm', 'um', 'mm')
-SEEDS_100UM = (0, 1, 2, 3, 4)
+SEEDS = (0, 1, 2, 3, 4)  # noise seeds of the repeated step tests
 STEP_1UM_EXTENDER_SIGNAL = 4.0  # V, where the extender holds before the 1 um step
 STEP_100UM_LIMITS = MoveLimits(max_velocity=1e-3, max_acceleration=0.1)
 FINAL_WINDOW = 0.02  # s, the 100 um step's final position is the mean over this window
@@ -106,17 +107,26 @@ def _run_step_1um(params: AxisParameters, quick: bool) -> tuple[dict[str, Any], 
     # exercises the regulator alone. The stage therefore holds with the extender at 4 V.
     params = dataclasses.replace(params, supervisor=dataclasses.replace(
         params.supervisor, initial_extender_signal=STEP_1UM_EXTENDER_SIGNAL))
-    sim = _simulation().AxisSimulation(params, seed=0)
     duration = 0.06 if quick else 0.1
-    reference = step(1e-6, duration, sim.sample_rate, delay=STEP_DELAY)
-    trace = sim.run(reference)
-    m = step_metrics(trace.time, trace.position, 1e-6, step_time=STEP_DELAY,
-                     start_position=0.0)
-    tail = max(1, int(0.1 * len(trace.time)))
-    return {'overshoot_m': m.overshoot_m, 'settle_time_s': m.settle_time_s,
-            'steady_error_m': m.steady_error_m,
-            'steady_measured_error_m': float(np.mean(np.abs(trace.error[-tail:]))),
-            'switches': _switches(trace)}, trace
+    metrics, measured, switches, traces = [], [], [], []
+    for seed in SEEDS:
+        sim = _simulation().AxisSimulation(params, seed=seed)
+        trace = sim.run(step(1e-6, duration, sim.sample_rate, delay=STEP_DELAY))
+        metrics.append(step_metrics(trace.time, trace.position, 1e-6, step_time=STEP_DELAY,
+                                    start_position=0.0))
+        tail = max(1, int(0.1 * len(trace.time)))
+        measured.append(float(np.mean(np.abs(trace.error[-tail:]))))
+        switches.append(_switches(trace))
+        traces.append(trace)
+    # medians over the noise seeds (one seed's limit cycle can carry the slide just past
+    # +-10 nm for a while); the worst seed is reported beside them
+    return {'overshoot_m': float(np.median([m.overshoot_m for m in metrics])),
+            'settle_time_s': float(np.median([m.settle_time_s for m in metrics])),
+            'steady_error_m': float(np.median([m.steady_error_m for m in metrics])),
+            'steady_measured_error_m': float(np.median(measured)),
+            'worst_overshoot_m': float(max(m.overshoot_m for m in metrics)),
+            'worst_settle_time_s': float(max(m.settle_time_s for m in metrics)),
+            'seeds': len(SEEDS), 'switches': int(max(switches))}, traces[0]
 
 
 def _run_step_100um(params: AxisParameters, quick: bool) -> tuple[dict[str, Any], list]:
@@ -127,7 +137,7 @@ def _run_step_100um(params: AxisParameters, quick: bool) -> tuple[dict[str, Any]
     move = plan_move(0.0, 100e-6, STEP_100UM_LIMITS, start_time=STEP_DELAY)
     duration = move.end_time + (0.05 if quick else 0.1)
     finals, switches, traces = [], [], []
-    for seed in SEEDS_100UM:
+    for seed in SEEDS:
         sim = _simulation().AxisSimulation(params, seed=seed)
         reference = move.sample(sample_times(duration, sim.sample_rate))[0]
         trace = sim.run(reference)
@@ -312,8 +322,11 @@ def _rows(summary: dict[str, Any]) -> list[tuple[str, str, str]]:
          ' '.join(f'{v:+.3f}' for v in EQ9_DEN[1:])),
         ('eq. 9 largest coefficient deviation', f'{dev:.4f}', '0'),
         ('plant DC gain', f'{tf["dc_gain_m_per_v"] * 1e6:.3f} um/V', '0.656 um/V'),
-        ('1 um step: overshoot (true position)', _fmt_length(s1['overshoot_m']), 'none'),
-        ('1 um step: settling into +-10 nm', _fmt_time(s1['settle_time_s']), 'about 10 ms'),
+        ('1 um step x5: overshoot, median (worst)',
+         f"{_fmt_length(s1['overshoot_m'])} ({_fmt_length(s1['worst_overshoot_m'])})", 'none'),
+        ('1 um step x5: settling into +-10 nm, median (worst)',
+         f"{_fmt_time(s1['settle_time_s'])} ({_fmt_time(s1['worst_settle_time_s'])})",
+         'about 10 ms'),
         ('1 um step: steady-state error, true', _fmt_length(s1['steady_error_m']),
          '+-10 nm (encoder)'),
         ('1 um step: steady-state error, encoder', _fmt_length(s1['steady_measured_error_m']),
@@ -397,7 +410,7 @@ def write_plots(result: BenchResult, directory: str | Path) -> list[Path]:
     save(fig, 'step_1um.png')
 
     fig, (ax1, ax2) = plt.subplots(2, 1, sharex=True, figsize=(7, 6))
-    for seed, tr in zip(SEEDS_100UM, result.traces['step_100um']):
+    for seed, tr in zip(SEEDS, result.traces['step_100um']):
         ax1.plot(tr.time * ms, tr.position * um, lw=1, label=f'seed {seed}')
         ax2.plot(tr.time * ms, tr.true_error * nm, lw=0.8)
     ax1.plot(tr.time * ms, tr.reference * um, 'k--', lw=0.8, label='reference')

@@ -20,7 +20,7 @@ def _is_count(v):
 
 def test_quick_json_run(capsys):
     """``main(['--json', '--quick'])`` prints one JSON object with every key, finite values."""
-    status = bench.main(['--json', '--quick'])
+    status = bench.main(['--json', '--quick', '--controller', 'paper'])
     text = capsys.readouterr().out
     assert status == 0
     lines = [line for line in text.splitlines() if line.strip()]
@@ -78,7 +78,8 @@ def _summary(settle=0.006):
         'plant_tf': {'num': list(bench.EQ9_NUM), 'den': list(bench.EQ9_DEN),
                      'dc_gain_m_per_v': 0.656e-6},
         'step_1um': {'overshoot_m': 0.0, 'settle_time_s': settle, 'steady_error_m': 3e-9,
-                     'steady_measured_error_m': 5e-9},
+                     'steady_measured_error_m': 5e-9, 'worst_overshoot_m': 2e-9,
+                     'worst_settle_time_s': settle},
         'step_100um': {'final_positions_m': [1e-4] * 5, 'final_spread_m': 0.0,
                        'final_error_max_m': 0.0, 'switches': 30, 'switches_per_run': [30] * 5},
         'sine_1hz_20um': {'peak_error_m': 4e-7, 'peak_error_at_switches_m': 4e-7,
@@ -87,6 +88,7 @@ def _summary(settle=0.006):
         'regimes': {'nm': dict(regime), 'um': dict(regime, extent_m=2e-5),
                     'mm': dict(regime, extent_m=2e-3)},
         'realtime_factor': 42.0,
+        'realtime_factor_cpu': 43.0,
     }
 
 
@@ -109,3 +111,15 @@ def test_help_exits_cleanly(capsys):
         bench.main(['--help'])
     assert exc.value.code == 0
     assert '--json' in capsys.readouterr().out
+
+
+def test_improved_controller_beats_the_paper_controller(capsys):
+    """Same plant, same noise: the improved controller tracks the um regime better."""
+    assert bench.main(['--json', '--quick', '--controller', 'both']) == 0
+    data = json.loads(capsys.readouterr().out)
+    improved = data['improved']
+    assert improved['controller'] == 'improved' and data['controller'] == 'paper'
+    for scale in ('um', 'mm'):
+        assert improved['regimes'][scale]['rms_error_m'] < \
+            0.5 * data['regimes'][scale]['rms_error_m'], scale
+    assert improved['sine_1hz_20um']['peak_error_m'] < data['sine_1hz_20um']['peak_error_m']
