@@ -1,10 +1,584 @@
-"""Placeholder for the `axis_node` console script (implemented in a later issue)."""
+"""axis_node: one piezoworm actuator under the composite controller, live.
+
+    ros2 run piezoworm_ros axis_node --ros-args -r __node:=x [--params-file config/stage.yaml]
+
+The node name is the axis name (joint name in ``/joint_states``, ``AxisState.axis``). The
+10 kHz loop (:class:`~piezoworm_ros.core.axis_loop.AxisLoop`) runs in its own thread; the
+ROS side only exchanges commands and snapshots with it. With the simulated backend
+(``backend: sim``) the node starts enabled and holding the slide where it is (0 m).
+
+Interface (relative to the node): ``~/state`` (AxisState, ``state_rate_hz``),
+``/joint_states``, ``/diagnostics`` (1 Hz), ``~/setpoint`` (Float64), ``~/trajectory``
+(JointTrajectory), ``~/move_to`` (MoveAxis action), ``~/enable`` (SetBool), ``~/stop`` and
+``~/reset_fault`` (Trigger). See the README for the rules.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
 import sys
+import threading
+import time
+from dataclasses import dataclass
+
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rcl_interfaces.msg import (FloatingPointRange, ParameterDescriptor, ParameterType,
+                                SetParametersResult)
+from rclpy.action import ActionServer, CancelResponse, GoalResponse
+from rclpy.callback_groups import ReentrantCallbackGroup
+from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.node import Node
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64
+from std_srvs.srv import SetBool, Trigger
+from trajectory_msgs.msg import JointTrajectory
+
+from piezoworm_interfaces.action import MoveAxis
+from piezoworm_interfaces.msg import AxisState
+from piezoworm_ros.core.axis_loop import MODE_MOVING, MODE_NAMES, AxisLoop, LoopLimits
+from piezoworm_ros.core.backend import SimulatedBackend
+from piezoworm_ros.core.errors import ParameterError, PiezowormError
+from piezoworm_ros.core.params import AxisParameters
+
+# Node-level parameters: name -> (default, description with unit, (low, high) or None).
+NODE_PARAMS = {
+    'backend': ('sim', 'axis backend: sim (the simulated plant); startup only', None),
+    'sample_rate_hz': (10_000.0, 'control sample rate, Hz (AxisParameters.sample_rate); '
+                       'startup only', (100.0, 100_000.0)),
+    'batch_period': (1e-3, 'wall-clock period of the loop batches, s; startup only',
+                     (1e-4, 0.01)),
+    'state_rate_hz': (200.0, 'rate of ~/state and /joint_states, Hz', (1.0, 1000.0)),
+    'feedback_rate_hz': (20.0, 'rate of move_to feedback, Hz', (10.0, 200.0)),
+    'travel_min': (-25e-3, 'soft travel limit, low end, m', (-1.0, 1.0)),
+    'travel_max': (25e-3, 'soft travel limit, high end, m', (-1.0, 1.0)),
+    'max_velocity': (1e-3, 'default and highest move velocity, m/s', (1e-9, 1.0)),
+    'max_acceleration': (0.05, 'move and stop acceleration, m/s^2', (1e-6, 100.0)),
+    'max_jerk': (5.0, 'move jerk, m/s^3', (1e-3, 1e6)),
+    'tolerance': (50e-9, 'default move_to tolerance, m', (1e-10, 1e-3)),
+    'settle_time': (0.05, 'default move_to settle time, s', (0.0, 10.0)),
+    'settle_timeout': (2.0, 'move_to aborts if not settled this long after the planned '
+                       'arrival, s', (0.01, 60.0)),
+    'following_error_limit': (20e-6, 'following error that faults the axis, m',
+                              (1e-9, 1e-2)),
+    'stall_time': (0.1, 'window of the stall check, s', (1e-3, 10.0)),
+    'stall_min_error': (1e-6, 'error above which the stall check runs, m', (1e-9, 1e-2)),
+    'sim.load_force': (0.0, 'simulated external force on the slide, N (live)',
+                       (-1000.0, 1000.0)),
+    'sim.seed': (0, 'seed of the simulated encoder noise; startup only', None),
+}
+STARTUP_ONLY_NODE = {'backend', 'sample_rate_hz', 'batch_period', 'sim.seed'}
+LIMIT_NAMES = ('travel_min', 'travel_max', 'max_velocity', 'max_acceleration', 'max_jerk',
+               'following_error_limit', 'stall_time', 'stall_min_error')
+LIVE_GROUPS = ('regulator.', 'supervisor.')   # AxisParameters groups that apply live
+BACKENDS = ('sim',)
 
 
-def main(argv=None):
-    print('axis_node: not implemented yet (issue 4)', file=sys.stderr)
-    return 2
+def _flat_names() -> list[str]:
+    return [n for n in AxisParameters.describe() if n != 'sample_rate']
+
+
+def _stamp(seconds: float):
+    from builtin_interfaces.msg import Time
+    sec = math.floor(seconds)
+    return Time(sec=int(sec), nanosec=min(int((seconds - sec) * 1e9), 999_999_999))
+
+
+@dataclass
+class GoalSpec:
+    """A move_to goal as read at acceptance (parameters read once)."""
+
+    target: float = 0.0
+    max_velocity: float | None = None
+    tolerance: float = 0.0
+    settle_time: float = 0.0
+    settle_timeout: float = 0.0
+    error: str = ''
+
+
+class AxisNode(Node):
+    """One axis: parameters, the live loop, topics, the move_to action and services."""
+
+    def __init__(self, **kwargs) -> None:
+        super().__init__('axis', **kwargs)
+        self.axis = self.get_name()
+        self._cb = ReentrantCallbackGroup()
+        self._closing = False
+        self._declare()
+        self.axis_params, self.limits = self._startup_config()
+        seed = int(self.get_parameter('sim.seed').value)
+        self.backend = SimulatedBackend(self.axis_params, seed=seed)
+        self.backend.set_load_force(float(self.get_parameter('sim.load_force').value))
+        self.loop = AxisLoop(self.backend, self.axis_params, self.limits,
+                             batch_period=float(self.get_parameter('batch_period').value),
+                             name=self.axis)
+        self.loop.warm_up()   # numba compiles on first use: before the loop's clock starts
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+
+        self._goal_lock = threading.Lock()
+        self._active_goal = None
+        self._goal_specs: dict[bytes, GoalSpec] = {}
+        self._abort_reason: dict[bytes, str] = {}
+        self._refused = {'setpoint': 0, 'trajectory': 0}
+        self._last_refusal = ''
+
+        self._state_pub = self.create_publisher(AxisState, '~/state', 10)
+        self._joint_pub = self.create_publisher(JointState, '/joint_states', 10)
+        self._diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
+        self.create_subscription(Float64, '~/setpoint', self._on_setpoint, 10,
+                                 callback_group=self._cb)
+        self.create_subscription(JointTrajectory, '~/trajectory', self._on_trajectory, 10,
+                                 callback_group=self._cb)
+        self.create_service(SetBool, '~/enable', self._on_enable, callback_group=self._cb)
+        self.create_service(Trigger, '~/stop', self._on_stop, callback_group=self._cb)
+        self.create_service(Trigger, '~/reset_fault', self._on_reset_fault,
+                            callback_group=self._cb)
+        self._action = ActionServer(
+            self, MoveAxis, '~/move_to', execute_callback=self._execute,
+            goal_callback=lambda goal: GoalResponse.ACCEPT,
+            handle_accepted_callback=self._on_accepted,
+            cancel_callback=lambda handle: CancelResponse.ACCEPT, callback_group=self._cb)
+
+        self.loop.start(self.get_clock().now().nanoseconds * 1e-9)
+        # ~/state and /joint_states come from a thread of their own, paced with
+        # time.monotonic: rclpy timers in a busy MultiThreadedExecutor fall short of 200 Hz.
+        self._state_period = 1.0 / float(self.get_parameter('state_rate_hz').value)
+        self._state_stop = threading.Event()
+        self._state_thread = threading.Thread(target=self._state_loop,
+                                              name=f'axis_state_{self.axis}', daemon=True)
+        self._state_thread.start()
+        self.create_timer(1.0, self._publish_diagnostics, callback_group=self._cb)
+        self.get_logger().info(
+            f'axis {self.axis}: backend {self.get_parameter("backend").value}, '
+            f'{self.axis_params.sample_rate:g} Hz, enabled and holding at '
+            f'{self.loop.snapshot().position:.9g} m')
+
+    # ------------------------------------------------------------------ parameters
+    def _declare(self) -> None:
+        decls = []
+        for name, (default, desc, rng) in NODE_PARAMS.items():
+            decls.append((name, default, self._descriptor(name, default, desc, rng)))
+        describe = AxisParameters.describe()
+        defaults = AxisParameters().to_flat()
+        for name in _flat_names():
+            meta = describe[name]
+            unit = f' [{meta["unit"]}]' if meta.get('unit') else ''
+            low, high = meta.get('low'), meta.get('high')
+            rng = None if low is None and high is None else (low, high)
+            decls.append((name, defaults[name],
+                          self._descriptor(name, defaults[name], meta['description'] + unit,
+                                           rng)))
+        self.declare_parameters('', decls)
+
+    @staticmethod
+    def _descriptor(name, default, description, rng) -> ParameterDescriptor:
+        if isinstance(default, bool):
+            ptype = ParameterType.PARAMETER_BOOL
+        elif isinstance(default, int):
+            ptype = ParameterType.PARAMETER_INTEGER
+        elif isinstance(default, float):
+            ptype = ParameterType.PARAMETER_DOUBLE
+        else:
+            ptype = ParameterType.PARAMETER_STRING
+        d = ParameterDescriptor(name=name, type=ptype, description=description)
+        if rng is not None and ptype == ParameterType.PARAMETER_DOUBLE:
+            low, high = rng
+            d.floating_point_range = [FloatingPointRange(
+                from_value=-math.inf if low is None else float(low),
+                to_value=math.inf if high is None else float(high), step=0.0)]
+        return d
+
+    def _values(self, changes: dict | None = None) -> dict:
+        values = {name: p.value for name, p in self._parameters.items()}
+        values.update(changes or {})
+        return values
+
+    def _build(self, values: dict, base: AxisParameters | None) -> tuple[AxisParameters,
+                                                                         LoopLimits]:
+        """Validate a complete set of values; raises ParameterError with the reason."""
+        if values['backend'] not in BACKENDS:
+            raise ParameterError(f'backend: unknown backend {values["backend"]!r} '
+                                 f'(available: {", ".join(BACKENDS)})')
+        flat = {name: values[name] for name in _flat_names()}
+        flat['sample_rate'] = values['sample_rate_hz']
+        params = AxisParameters.from_flat(flat, base=base)
+        limits = LoopLimits(**{name: float(values[name]) for name in LIMIT_NAMES})
+        for name in ('tolerance', 'settle_time', 'settle_timeout', 'state_rate_hz',
+                     'feedback_rate_hz', 'batch_period', 'sim.load_force'):
+            v = float(values[name])
+            lo, hi = NODE_PARAMS[name][2]
+            if not (math.isfinite(v) and lo <= v <= hi):
+                raise ParameterError(f'{name}: must be within [{lo:g}, {hi:g}], got {v!r}')
+        if float(values['tolerance']) <= 0.0:
+            raise ParameterError('tolerance: must be > 0')
+        return params, limits
+
+    def _startup_config(self) -> tuple[AxisParameters, LoopLimits]:
+        return self._build(self._values(), None)
+
+    def _on_set_parameters(self, params) -> SetParametersResult:
+        changes = {p.name: p.value for p in params}
+        try:
+            new_params, new_limits = self._build(self._values(changes), self.axis_params)
+        except (PiezowormError, ValueError, TypeError, KeyError) as exc:
+            return SetParametersResult(successful=False, reason=str(exc))
+        current = self._values()
+        for name, value in changes.items():
+            if value == current.get(name):
+                continue
+            startup_only = name in STARTUP_ONLY_NODE or (
+                '.' in name and not name.startswith(LIVE_GROUPS) and not
+                name.startswith('sim.'))
+            if startup_only:
+                return SetParametersResult(
+                    successful=False,
+                    reason=f'{name}: read at startup only (the loop and the simulated plant '
+                           f'are built from it); set it in the params file and restart')
+        # everything validated: apply all at once
+        try:
+            if any(n.startswith(LIVE_GROUPS) for n in changes):
+                self.loop.set_controller_parameters(new_params)
+            if new_limits != self.limits:
+                self.loop.set_limits(new_limits)
+            if 'sim.load_force' in changes:
+                self.backend.set_load_force(float(changes['sim.load_force']))
+        except PiezowormError as exc:
+            return SetParametersResult(successful=False, reason=str(exc))
+        self.axis_params, self.limits = new_params, new_limits
+        if 'state_rate_hz' in changes:
+            self._state_period = 1.0 / float(changes['state_rate_hz'])
+        return SetParametersResult(successful=True)
+
+    def _param(self, name):
+        return self.get_parameter(name).value
+
+    # ------------------------------------------------------------------ state output
+    def _state_loop(self) -> None:
+        next_t = time.monotonic()
+        while not self._state_stop.is_set():
+            next_t += self._state_period
+            delay = next_t - time.monotonic()
+            if delay > 0.0:
+                self._state_stop.wait(delay)
+            else:
+                next_t = time.monotonic()   # fell behind: do not burst
+            try:
+                self._publish_state()
+            except Exception:   # context shut down underneath: stop quietly
+                if not rclpy.ok(context=self.context):
+                    return
+
+    def _publish_state(self) -> None:
+        if self._closing:
+            return
+        s = self.loop.snapshot()
+        stamp = _stamp(self.loop.to_ros_time(s.time))
+        msg = AxisState(axis=self.axis, position=s.position, setpoint=s.setpoint,
+                        error=s.error, velocity=s.velocity,
+                        extender_signal=s.extender_signal, clamp_signal=s.clamp_signal,
+                        engaged_clamp=s.engaged_clamp, switch_count=s.switch_count,
+                        mode=s.mode, fault=s.fault)
+        msg.header.stamp = stamp
+        msg.header.frame_id = self.axis
+        self._state_pub.publish(msg)
+        js = JointState(name=[self.axis], position=[s.position], velocity=[s.velocity])
+        js.header.stamp = stamp
+        self._joint_pub.publish(js)
+
+    def _publish_diagnostics(self) -> None:
+        if self._closing:
+            return
+        s, st = self.loop.snapshot(), self.loop.stats()
+        status = DiagnosticStatus(name=f'{self.get_fully_qualified_name()}: axis loop',
+                                  hardware_id=self.axis)
+        if s.fault:
+            status.level, status.message = DiagnosticStatus.ERROR, f'fault: {s.fault}'
+        elif st.achieved_rate and st.achieved_rate < 0.95 * st.nominal_rate:
+            status.level, status.message = DiagnosticStatus.WARN, 'loop rate below nominal'
+        else:
+            status.level, status.message = DiagnosticStatus.OK, MODE_NAMES[s.mode]
+        values = {
+            'achieved_rate_hz': f'{st.achieved_rate:.1f}',
+            'nominal_rate_hz': f'{st.nominal_rate:.1f}',
+            'late_batches': str(st.late_batches),
+            'worst_lateness_ms': f'{st.worst_lateness * 1e3:.3f}',
+            'skipped_samples': str(st.skipped_samples),
+            'samples': str(st.samples),
+            'mode': MODE_NAMES[s.mode],
+            'fault': s.fault,
+            'backend': s.backend_status,
+            'switch_count': str(s.switch_count),
+            'refused_setpoints': str(self._refused['setpoint']),
+            'refused_trajectories': str(self._refused['trajectory']),
+            'last_refusal': self._last_refusal,
+        }
+        status.values = [KeyValue(key=k, value=v) for k, v in values.items()]
+        arr = DiagnosticArray(status=[status])
+        arr.header.stamp = self.get_clock().now().to_msg()
+        self._diag_pub.publish(arr)
+
+    # ------------------------------------------------------------------ topics
+    def _refuse(self, kind: str, reason: str) -> None:
+        self._refused[kind] += 1
+        self._last_refusal = f'{kind}: {reason}'
+        self.get_logger().warning(f'refused {kind}: {reason}', throttle_duration_sec=1.0)
+
+    def _supersede_goal(self, reason: str) -> None:
+        with self._goal_lock:
+            gh = self._active_goal
+            if gh is not None and gh.is_active:
+                self._abort_reason[bytes(gh.goal_id.uuid)] = reason
+                gh.abort()
+            self._active_goal = None
+
+    def _on_setpoint(self, msg: Float64) -> None:
+        try:
+            self.limits.check_position('setpoint', msg.data)
+            snap = self.loop.snapshot()
+            if snap.fault or not snap.enabled:
+                self.loop.set_setpoint(msg.data)   # raises MotionRefused with the reason
+            self._supersede_goal('superseded by a ~/setpoint message')
+            self.loop.set_setpoint(msg.data)
+        except PiezowormError as exc:
+            self._refuse('setpoint', str(exc))
+
+    def _on_trajectory(self, msg: JointTrajectory) -> None:
+        try:
+            if list(msg.joint_names) != [self.axis]:
+                raise ParameterError(f'joint_names must be [{self.axis!r}], got '
+                                     f'{list(msg.joint_names)!r}')
+            if not msg.points:
+                raise ParameterError('trajectory has no points')
+            stamp = msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
+            if stamp == 0.0:
+                stamp = self.get_clock().now().nanoseconds * 1e-9   # 0 = start now
+            t0 = self.loop.to_loop_time(stamp)
+            times, positions = [], []
+            for k, pt in enumerate(msg.points):
+                if len(pt.positions) != 1:
+                    raise ParameterError(f'point {k} has {len(pt.positions)} positions, '
+                                         f'expected 1 (joint {self.axis!r})')
+                times.append(t0 + pt.time_from_start.sec + pt.time_from_start.nanosec * 1e-9)
+                positions.append(pt.positions[0])
+            if times[0] < 0.0:
+                raise ParameterError(f'trajectory starts {-times[0]:.3g} s before the node '
+                                     'started')
+            self.loop.send_trajectory(times, positions)   # validates (PlanningError)
+            self._supersede_goal('superseded by a ~/trajectory message')
+        except PiezowormError as exc:
+            self._refuse('trajectory', str(exc))
+
+    # ------------------------------------------------------------------ services
+    def _on_enable(self, request, response):
+        snap = self.loop.snapshot()
+        if request.data and snap.fault:
+            response.success = False
+            response.message = f'in fault ({snap.fault}); call ~/reset_fault first'
+            return response
+        if not request.data:
+            self._supersede_goal('axis disabled by ~/enable')
+        try:
+            self.loop.set_enabled(request.data)
+        except PiezowormError as exc:
+            response.success, response.message = False, str(exc)
+            return response
+        snap = self.loop.snapshot()
+        response.success = True
+        response.message = (f'enabled, holding at {snap.position:.9g} m' if request.data else
+                            'disabled: controller frozen, clamp signal 0 V (NC clamp holds)')
+        return response
+
+    def _on_stop(self, request, response):
+        self._supersede_goal('stopped by ~/stop')
+        try:
+            self.loop.stop_motion()
+        except PiezowormError as exc:
+            response.success, response.message = False, str(exc)
+            return response
+        response.success = True
+        response.message = 'controlled stop, then hold'
+        return response
+
+    def _on_reset_fault(self, request, response):
+        try:
+            response.message = self.loop.reset_fault()
+            response.success = True
+        except PiezowormError as exc:
+            response.success, response.message = False, str(exc)
+        return response
+
+    # ------------------------------------------------------------------ action
+    def _goal_spec(self, goal) -> GoalSpec:
+        """Read the goal and the goal parameters once, at acceptance."""
+        spec = GoalSpec(settle_timeout=float(self._param('settle_timeout')))
+        try:
+            spec.target = self.limits.check_position('target', goal.target)
+            for name in ('max_velocity', 'tolerance', 'settle_time'):
+                v = float(getattr(goal, name))
+                if not math.isfinite(v):
+                    raise ParameterError(f'{name}: must be finite, got {v!r}')
+                if v < 0.0:
+                    raise ParameterError(f'{name}: must be >= 0 (0 = node default), got {v!r}')
+            if goal.max_velocity > self.limits.max_velocity:
+                raise ParameterError(f'max_velocity: {goal.max_velocity:g} m/s exceeds the '
+                                     f'axis limit {self.limits.max_velocity:g} m/s')
+            spec.max_velocity = goal.max_velocity or None
+            spec.tolerance = goal.tolerance or float(self._param('tolerance'))
+            spec.settle_time = goal.settle_time or float(self._param('settle_time'))
+            snap = self.loop.snapshot()
+            if snap.fault:
+                raise ParameterError(f'axis is in fault ({snap.fault}); call ~/reset_fault')
+            if not snap.enabled:
+                raise ParameterError('axis is disabled; call ~/enable first')
+        except (PiezowormError, ValueError) as exc:
+            spec.error = str(exc)
+        return spec
+
+    def _on_accepted(self, goal_handle) -> None:
+        spec = self._goal_spec(goal_handle.request)
+        key = bytes(goal_handle.goal_id.uuid)
+        self._goal_specs[key] = spec
+        if not spec.error:
+            with self._goal_lock:
+                old = self._active_goal
+                if old is not None and old.is_active:
+                    self._abort_reason[bytes(old.goal_id.uuid)] = 'preempted by a newer goal'
+                    old.abort()
+                self._active_goal = goal_handle
+        goal_handle.execute()
+
+    def _finish(self, goal_handle, how: str, result, message: str, t0: float):
+        """The single terminal call of a goal (under the goal lock)."""
+        snap = self.loop.snapshot()
+        spec = self._goal_specs.get(bytes(goal_handle.goal_id.uuid))
+        target = spec.target if spec else 0.0
+        result.final_position = snap.position
+        result.final_error = target - snap.position
+        result.elapsed = time.monotonic() - t0
+        result.message = message
+        with self._goal_lock:
+            if goal_handle.is_active:
+                try:
+                    getattr(goal_handle, how)()
+                except Exception:   # context shut down underneath
+                    pass
+            if self._active_goal is goal_handle:
+                self._active_goal = None
+        self._goal_specs.pop(bytes(goal_handle.goal_id.uuid), None)
+        if how != 'succeed':
+            self.get_logger().info(f'move_to {target:.9g} m: {message}')
+        return result
+
+    def _execute(self, goal_handle):
+        t0 = time.monotonic()
+        key = bytes(goal_handle.goal_id.uuid)
+        spec = self._goal_specs.get(key) or GoalSpec(error='goal was not accepted properly')
+        result = MoveAxis.Result(success=False)
+        if spec.error:
+            return self._finish(goal_handle, 'abort', result, f'refused: {spec.error}', t0)
+        try:
+            ticket = self.loop.move_to(spec.target, spec.max_velocity, spec.tolerance,
+                                       spec.settle_time)
+        except PiezowormError as exc:
+            return self._finish(goal_handle, 'abort', result, f'refused: {exc}', t0)
+        deadline_loop = ticket.end_time + spec.settle_time + spec.settle_timeout
+        period = 1.0 / float(self._param('feedback_rate_hz'))
+        while True:
+            snap = self.loop.snapshot()
+            if not goal_handle.is_active:   # aborted by preemption, stop, setpoint, ...
+                result.message = self._abort_reason.pop(key, 'aborted')
+                return self._finish(goal_handle, 'abort', result, result.message, t0)
+            if self._closing or not rclpy.ok(context=self.context):
+                return self._finish(goal_handle, 'abort', result, 'node shutting down', t0)
+            if goal_handle.is_cancel_requested:
+                self.loop.stop_motion()
+                end = time.monotonic() + 3.0
+                while self.loop.snapshot().mode == MODE_MOVING and time.monotonic() < end:
+                    time.sleep(0.005)
+                snap = self.loop.snapshot()
+                return self._finish(goal_handle, 'canceled', result,
+                                    f'canceled: controlled stop, holding at '
+                                    f'{snap.setpoint:.9g} m', t0)
+            if snap.fault:
+                return self._finish(goal_handle, 'abort', result, f'fault: {snap.fault}', t0)
+            if snap.time < ticket.start_time:   # snapshot older than the move's start
+                time.sleep(0.002)
+                continue
+            if snap.move_id != ticket.move_id:
+                reason = self._abort_reason.pop(key, 'superseded by another command')
+                return self._finish(goal_handle, 'abort', result, reason, t0)
+            if snap.move_settled:
+                result.success = True
+                return self._finish(goal_handle, 'succeed', result,
+                                    f'reached {spec.target:.9g} m within '
+                                    f'{spec.tolerance:.3g} m', t0)
+            if snap.time > deadline_loop:
+                return self._finish(goal_handle, 'abort', result,
+                                    f'not settled within {spec.tolerance:.3g} m by '
+                                    f'{spec.settle_timeout:g} s after arrival '
+                                    f'(error {spec.target - snap.position:.3g} m)', t0)
+            goal_handle.publish_feedback(MoveAxis.Feedback(
+                position=snap.position, error=spec.target - snap.position,
+                remaining=abs(spec.target - snap.position)))
+            time.sleep(period)
+
+    # ------------------------------------------------------------------ shutdown
+    def close(self) -> None:
+        """Stop taking commands, end the goals, stop the loop and deactivate the backend."""
+        if self._closing:
+            return
+        self._closing = True
+        self._state_stop.set()
+        self._state_thread.join(1.0)
+        end = time.monotonic() + 0.5
+        while self._active_goal is not None and time.monotonic() < end:
+            time.sleep(0.01)
+        self.loop.stop()
+
+    def destroy_node(self) -> None:
+        self.close()
+        super().destroy_node()
+
+
+@contextlib.contextmanager
+def ros_init(args=None):
+    """``with rclpy.init(args=args):`` on every rclpy.
+
+    rclpy >= 8 returns a context manager from ``init()``; Jazzy's rclpy 7.1 returns None,
+    so the context is shut down here on exit.
+    """
+    manager = rclpy.init(args=args)
+    if manager is not None:
+        with manager:
+            yield
+        return
+    try:
+        yield
+    finally:
+        rclpy.try_shutdown()
+
+
+def main(args=None) -> int:
+    sys.setswitchinterval(0.001)   # the loop thread must get the GIL back within ~1 ms
+    try:
+        with ros_init(args=args):
+            try:
+                node = AxisNode()
+            except Exception as exc:   # bad parameters: say why and exit
+                print(f'axis_node: {exc}', file=sys.stderr)
+                return 1
+            executor = MultiThreadedExecutor(num_threads=6)
+            executor.add_node(node)
+            try:
+                executor.spin()
+            finally:
+                node.close()
+                executor.shutdown(timeout_sec=0.5)
+                node.destroy_node()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    return 0
 
 
 if __name__ == '__main__':

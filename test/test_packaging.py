@@ -12,7 +12,7 @@ from conftest import INSTALL_DIR, REPO_ROOT, child_env
 PKG = 'piezoworm_ros'
 SCRIPTS = ['axis_node', 'stage_node', 'piezoworm_bench']
 # Console scripts that are still placeholders; remove a name when its issue lands.
-PLACEHOLDERS = {'axis_node': 'issue 4'}
+PLACEHOLDERS = {}
 DEPENDS = ['rclpy', 'std_msgs', 'std_srvs', 'sensor_msgs', 'geometry_msgs', 'trajectory_msgs',
            'nav_msgs', 'diagnostic_msgs', 'piezoworm_interfaces', 'python3-numpy',
            'python3-scipy']

@@ -12,13 +12,15 @@ sample ``k`` is due at ``k / sample_rate``. The thread wakes every ``batch_perio
 valid at that sample's own time (the reference is computed vectorised for the batch, then
 one Python iteration per sample does ``read -> controller -> write``). A batch that starts
 more than ``batch_period`` after its slot counts as *late*; the largest delay is the worst
-lateness. If the loop falls more than ``max_lag`` (20 ms) behind, it does not simulate the
-backlog: it drops the samples older than one batch (counted in ``skipped_samples``), so the
-plant sees that gap as time that did not pass while the reference continues on wall-clock
-time (a step in the reference of at most the distance travelled meanwhile). With a
+lateness. A backlog of up to ``max_lag`` (20 ms) is caught up (samples run faster than
+real time for a batch or two). If the loop falls further behind, it does not simulate the
+backlog: the time base pauses for the gap (``t0`` and the ROS mapping shift by it; the
+dropped samples are counted in ``skipped_samples``) and only the last batch is run, so
+plant and reference both see the gap as time that did not pass, with no jump in the
+reference; trajectory points already received arrive that much later. With a
 ``clocked`` backend (a real-time I/O link that paces the samples) the loop does not sleep.
 
-The mapping to ROS time is fixed at start: ``loop_time = ros_time - ros_time_at_start``
+The mapping to ROS time is set at start (and shifts only by such gaps): ``loop_time = ros_time - ros_time_at_start``
 (:meth:`AxisLoop.to_loop_time`, :meth:`AxisLoop.to_ros_time`), with ``ros_time_at_start``
 the node clock's time at loop start. Trajectory stamps are mapped with it.
 
@@ -337,6 +339,15 @@ class ReferenceGenerator:
         return out
 
 
+@dataclass(frozen=True)
+class MoveTicket:
+    """A started move: its id (see ``Snapshot.move_id``) and planned times (loop time)."""
+
+    move_id: int
+    start_time: float
+    end_time: float
+
+
 @dataclass
 class _Move:
     move_id: int
@@ -506,8 +517,8 @@ class AxisLoop:
             raise MotionRefused('axis is disabled; enable it first')
 
     def move_to(self, target: float, max_velocity: float | None = None,
-                tolerance: float = 50e-9, settle_time: float = 0.02) -> int:
-        """Start a jerk-limited point-to-point move; returns its move id.
+                tolerance: float = 50e-9, settle_time: float = 0.02) -> 'MoveTicket':
+        """Start a jerk-limited point-to-point move; returns its id, start and end time.
 
         The move is settled (``snapshot().move_settled``) once the profile has ended and
         the batch-mean error stayed within ``tolerance`` for ``settle_time``.
@@ -528,13 +539,13 @@ class AxisLoop:
                     f'max_velocity: {max_velocity:g} m/s exceeds the axis limit '
                     f'{self.limits.max_velocity:g} m/s')
 
-        def apply(t: float) -> int:
+        def apply(t: float) -> MoveTicket:
             self._check_motion()
             prof = self._ref.move(t, target, self.limits.move_limits(max_velocity))
             self._move_counter += 1
             self._move = _Move(self._move_counter, target, tolerance, settle_time,
                                prof.end_time)
-            return self._move_counter
+            return MoveTicket(self._move_counter, t, prof.end_time)
         return self._call(apply)
 
     def set_setpoint(self, position: float) -> None:
@@ -695,8 +706,15 @@ class AxisLoop:
                     if n <= 0:
                         continue
                     if now - self._k * ts > self.max_lag:
+                        # Far behind: pause the time base instead of simulating the
+                        # backlog (or jumping the reference): loop time, and with it the
+                        # ROS mapping, shifts by the gap; only the last batch is run.
                         skip = n - per_batch
-                        self._k += skip
+                        gap = skip * ts
+                        self._t0 += gap
+                        self._ros_t0 += gap
+                        next_wake -= gap
+                        now -= gap
                         self._skipped += skip
                         n = per_batch
                 else:

@@ -1,0 +1,187 @@
+"""AxisLoop: the live loop in its thread (wall clock), moves, trajectories, stop, faults."""
+import math
+import time
+
+import numpy as np
+import pytest
+
+from piezoworm_ros.core.axis_loop import (MODE_DISABLED, MODE_FAULT, MODE_HOLDING,
+                                          MODE_MOVING, MODE_TRACKING, AxisLoop, LoopLimits,
+                                          MotionRefused, ReferenceGenerator)
+from piezoworm_ros.core.backend import SimulatedBackend
+from piezoworm_ros.core.errors import ParameterError
+from piezoworm_ros.core.params import AxisParameters
+from piezoworm_ros.core.planner import PlanningError, TimedProfile
+
+
+def wait_for(pred, timeout=5.0, period=0.005):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if pred():
+            return True
+        time.sleep(period)
+    return pred()
+
+
+@pytest.fixture
+def loop():
+    params = AxisParameters()
+    backend = SimulatedBackend(params, seed=5)
+    lp = AxisLoop(backend, params, LoopLimits(), name='x')
+    lp.start(ros_time_at_start=1000.0)
+    assert wait_for(lambda: lp.snapshot().time > 0.01, 60.0)   # first run compiles
+    yield lp
+    lp.stop()
+    assert backend.lifecycle_state == 'inactive'
+
+
+def test_limits_validate():
+    with pytest.raises(ParameterError, match='travel_min'):
+        LoopLimits(travel_min=1e-3, travel_max=-1e-3)
+    with pytest.raises(ParameterError, match='max_velocity'):
+        LoopLimits(max_velocity=-1.0)
+    with pytest.raises(ParameterError, match='finite'):
+        LoopLimits(following_error_limit=math.nan)
+
+
+def test_starts_holding_and_keeps_the_rate(loop):
+    snap = loop.snapshot()
+    assert snap.mode == MODE_HOLDING and snap.enabled and not snap.fault
+    assert loop.to_loop_time(1000.5) == pytest.approx(0.5)
+    assert loop.to_ros_time(0.25) == pytest.approx(1000.25)
+    time.sleep(1.2)
+    st = loop.stats()
+    assert st.achieved_rate == pytest.approx(10_000.0, rel=0.1), st
+    assert st.samples >= 10_000
+
+
+def test_follows_a_move_and_settles(loop):
+    ticket = loop.move_to(200e-6, tolerance=50e-9, settle_time=0.02)
+    assert wait_for(lambda: loop.snapshot().mode == MODE_MOVING, 1.0)
+    assert wait_for(lambda: loop.snapshot().move_settled, 5.0), loop.snapshot()
+    snap = loop.snapshot()
+    assert snap.move_id == ticket.move_id
+    assert abs(snap.position - 200e-6) <= 50e-9
+    assert snap.mode == MODE_HOLDING
+    time.sleep(0.1)
+    assert abs(loop.snapshot().position - 200e-6) <= 50e-9
+
+
+def test_bad_moves_are_refused(loop):
+    with pytest.raises(ParameterError, match='finite'):
+        loop.move_to(math.inf)
+    with pytest.raises(ParameterError, match='outside the travel'):
+        loop.move_to(0.03)
+    with pytest.raises(ParameterError, match='tolerance'):
+        loop.move_to(1e-6, tolerance=-1.0)
+    with pytest.raises(ParameterError, match='max_velocity'):
+        loop.move_to(1e-6, max_velocity=-1.0)
+    assert loop.snapshot().mode == MODE_HOLDING
+
+
+def test_trajectory_splices_and_holds_when_dry(loop):
+    t = loop.now() + 0.05
+    times = t + np.linspace(0.0, 0.2, 21)
+    loop.send_trajectory(times, np.linspace(0.0, 50e-6, 21))
+    assert wait_for(lambda: loop.snapshot().mode == MODE_TRACKING, 0.5)
+    # newer chunk from t + 0.1 on: goes back to 0 instead of on to 50 um
+    times2 = t + 0.1 + np.linspace(0.0, 0.2, 21)
+    loop.send_trajectory(times2, np.linspace(25e-6, 0.0, 21))
+    assert wait_for(lambda: loop.now() > t + 0.35, 2.0)
+    assert wait_for(lambda: loop.snapshot().mode == MODE_HOLDING, 1.0)
+    snap = loop.snapshot()
+    assert snap.setpoint == 0.0                       # the last point is held
+    assert abs(snap.position) < 1e-7
+
+
+def test_trajectory_refusals(loop):
+    with pytest.raises(PlanningError):
+        loop.send_trajectory([1.0, 0.5], [0.0, 0.0])      # not increasing
+    with pytest.raises(PlanningError):
+        loop.send_trajectory([], [])                      # empty
+    with pytest.raises(PlanningError, match='away from the reference'):
+        t = loop.now() + 0.01
+        loop.send_trajectory([t, t + 1.0], [1e-3, 1e-3])  # jump
+    with pytest.raises(PlanningError, match='before now'):
+        loop.send_trajectory([0.0, 0.001], [0.0, 0.0])
+
+
+def test_setpoint_is_rate_limited(loop):
+    loop.set_setpoint(100e-6)
+    time.sleep(0.02)
+    snap = loop.snapshot()
+    assert snap.mode == MODE_TRACKING
+    assert 0.0 < snap.setpoint < 100e-6          # not there at once
+    assert wait_for(lambda: loop.snapshot().mode == MODE_HOLDING, 2.0)
+    assert loop.snapshot().setpoint == 100e-6
+
+
+def test_stop_is_controlled(loop):
+    loop.move_to(5e-3)
+    time.sleep(0.5)
+    moving = loop.snapshot()
+    assert moving.mode == MODE_MOVING and moving.velocity > 1e-4
+    loop.stop_motion()
+    assert wait_for(lambda: loop.snapshot().mode == MODE_HOLDING, 1.0)
+    stopped = loop.snapshot()
+    assert stopped.setpoint < 1e-3 and stopped.move_id == 0
+    time.sleep(0.1)
+    assert abs(loop.snapshot().position - stopped.setpoint) < 1e-6
+
+
+def test_fault_freezes_with_clamp_at_zero_and_reset(loop):
+    loop.backend.set_load_force(15.0)   # more than the clamps can hold
+    assert wait_for(lambda: loop.snapshot().mode == MODE_FAULT, 1.0)
+    snap = loop.snapshot()
+    assert snap.clamp_signal == 0.0
+    assert 'following error' in snap.fault or 'stall' in snap.fault
+    frozen = snap.extender_signal
+    time.sleep(0.05)
+    assert loop.snapshot().extender_signal == frozen
+    with pytest.raises(MotionRefused, match='fault'):
+        loop.move_to(0.0)
+    with pytest.raises(MotionRefused, match='fault'):
+        loop.set_setpoint(0.0)
+    loop.backend.set_load_force(0.0)
+    assert wait_for(lambda: abs(loop.snapshot().velocity) < 1e-6, 3.0)
+    msg = loop.reset_fault()
+    assert 'fault reset' in msg
+    time.sleep(0.1)
+    snap = loop.snapshot()
+    assert snap.mode == MODE_HOLDING and not snap.fault
+    assert abs(snap.error) < 1e-6
+
+
+def test_backend_error_faults_and_needs_recovery(loop):
+    loop.backend.inject_error('link lost')
+    assert wait_for(lambda: loop.snapshot().mode == MODE_FAULT, 1.0)
+    assert 'link lost' in loop.snapshot().fault
+    loop.backend.clear_error()
+    loop.reset_fault()
+    assert wait_for(lambda: loop.snapshot().mode == MODE_HOLDING, 1.0)
+
+
+def test_disable_freezes_and_enable_holds(loop):
+    loop.set_enabled(False)
+    assert wait_for(lambda: loop.snapshot().mode == MODE_DISABLED, 1.0)
+    assert loop.snapshot().clamp_signal == 0.0
+    with pytest.raises(MotionRefused, match='disabled'):
+        loop.move_to(1e-6)
+    loop.set_enabled(True)
+    assert wait_for(lambda: loop.snapshot().mode == MODE_HOLDING, 1.0)
+
+
+def test_reference_generator_chains_a_stop_before_a_new_move():
+    limits = LoopLimits()
+    gen = ReferenceGenerator(0.0, limits, 1e-4)
+    gen.move(0.0, 5e-3, limits.move_limits())
+    gen.sample(np.arange(0, 5000) * 1e-4)           # moving at 0.5 s
+    p, v, _ = gen.state_at(0.5)
+    assert v > 0
+    gen.move(0.5, 0.0, limits.move_limits())        # reverse: stop first, then back
+    t = 0.5 + np.arange(0, 40000) * 1e-4
+    ref = np.array(gen.sample(t))
+    vel = np.diff(ref) / 1e-4
+    assert np.max(np.abs(vel)) <= limits.max_velocity * 1.001
+    assert ref[-1] == 0.0
+    assert isinstance(TimedProfile([0.0], [[0.0]]), TimedProfile)
