@@ -561,16 +561,19 @@ def ros_init(args=None):
 
 def main(args=None) -> int:
     sys.setswitchinterval(0.001)   # the loop thread must get the GIL back within ~1 ms
+    node = None
     try:
         with ros_init(args=args):
+            executor = MultiThreadedExecutor(num_threads=6)
             try:
                 node = AxisNode()
             except Exception as exc:   # bad parameters: say why and exit
+                if not rclpy.ok():
+                    return 0           # SIGINT/SIGTERM during startup
                 print(f'axis_node: {exc}', file=sys.stderr)
                 return 1
-            executor = MultiThreadedExecutor(num_threads=6)
-            executor.add_node(node)
             try:
+                executor.add_node(node)
                 executor.spin()
             finally:
                 node.close()
@@ -578,6 +581,12 @@ def main(args=None) -> int:
                 node.destroy_node()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except Exception:
+        if rclpy.ok():
+            raise
+    finally:
+        if node is not None:
+            node.close()   # idempotent: the loop is stopped and the backend deactivated
     return 0
 
 

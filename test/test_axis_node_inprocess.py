@@ -1,0 +1,111 @@
+"""In-process tests of the axis node's pieces with a MultiThreadedExecutor (bounded spins)."""
+import math
+import threading
+import time
+
+import pytest
+import rclpy
+from rclpy.executors import MultiThreadedExecutor
+from rclpy.parameter import Parameter
+from std_msgs.msg import Float64
+
+from piezoworm_ros.axis_node import AxisNode
+from piezoworm_interfaces.msg import AxisState
+
+
+@pytest.fixture(scope='module')
+def running():
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx)
+    node = AxisNode(context=ctx, cli_args=['--ros-args', '-r', '__node:=inproc_x'])
+    peer = rclpy.create_node('inproc_peer', context=ctx)
+    executor = MultiThreadedExecutor(num_threads=4, context=ctx)
+    executor.add_node(node)
+    executor.add_node(peer)
+    stop = threading.Event()
+
+    def spin():
+        while not stop.is_set() and rclpy.ok(context=ctx):
+            executor.spin_once(timeout_sec=0.05)   # bounded spins
+    thread = threading.Thread(target=spin, daemon=True)
+    thread.start()
+    try:
+        yield node, peer
+    finally:
+        stop.set()
+        thread.join(2.0)
+        executor.shutdown(timeout_sec=1.0)
+        node.destroy_node()
+        assert node.backend.lifecycle_state == 'inactive'
+        peer.destroy_node()
+        rclpy.try_shutdown(context=ctx)
+
+
+def test_name_descriptors_and_defaults(running):
+    node, _ = running
+    assert node.axis == 'inproc_x'
+    assert node.get_parameter('state_rate_hz').value >= 200.0
+    assert node.get_parameter('travel_min').value == -25e-3
+    d = node.describe_parameter('plant.slide_mass')
+    assert 'kg' in d.description and d.floating_point_range[0].from_value > 0.0
+    d = node.describe_parameter('max_velocity')
+    assert 'm/s' in d.description
+    assert node.has_parameter('supervisor.start_on_nu')
+    assert node.has_parameter('sim.seed') and node.has_parameter('sim.load_force')
+
+
+@pytest.mark.parametrize('name, value, words', [
+    ('max_velocity', -1.0, ''),                        # descriptor range
+    ('travel_min', 0.03, 'travel_min'),                # above travel_max
+    ('regulator.gain', 0.0, 'must not be zero'),       # AxisParameters validation
+    ('supervisor.lower_limit', 9.0, 'supervisor'),
+    ('plant.slide_mass', 1.0, 'startup only'),         # valid but not live
+    ('backend', 'hardware', 'backend'),
+    ('tolerance', 0.0, ''),
+])
+def test_parameter_refusal(running, name, value, words):
+    node, _ = running
+    before = node.get_parameter(name).value
+    result = node.set_parameters([Parameter(name, value=value)])[0]
+    assert not result.successful
+    assert words in result.reason
+    assert node.get_parameter(name).value == before
+
+
+def test_refusal_is_never_half_applied(running):
+    node, _ = running
+    before = node.get_parameter('max_velocity').value
+    result = node.set_parameters_atomically([Parameter('max_velocity', value=0.5e-3),
+                                             Parameter('travel_max', value=-0.03)])
+    assert not result.successful
+    assert node.get_parameter('max_velocity').value == before
+    assert node.limits.max_velocity == before
+
+
+def test_good_parameter_applies_live(running):
+    node, _ = running
+    result = node.set_parameters([Parameter('following_error_limit', value=30e-6)])[0]
+    assert result.successful, result.reason
+    deadline = time.monotonic() + 1.0
+    while node.loop.limits.following_error_limit != 30e-6 and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert node.loop.limits.following_error_limit == 30e-6
+    result = node.set_parameters([Parameter('regulator.gain', value=3.0e6)])[0]
+    assert result.successful, result.reason
+
+
+def test_bad_setpoint_is_refused_and_counted(running):
+    node, peer = running
+    pub = peer.create_publisher(Float64, '/inproc_x/setpoint', 10)
+    deadline = time.monotonic() + 5.0
+    while pub.get_subscription_count() == 0 and time.monotonic() < deadline:
+        time.sleep(0.01)
+    before = node._refused['setpoint']
+    pub.publish(Float64(data=math.nan))
+    pub.publish(Float64(data=1.0))
+    deadline = time.monotonic() + 3.0
+    while node._refused['setpoint'] < before + 2 and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert node._refused['setpoint'] == before + 2
+    assert 'travel' in node._last_refusal
+    assert node.loop.snapshot().mode == AxisState.MODE_HOLDING

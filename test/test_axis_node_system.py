@@ -1,0 +1,393 @@
+"""System tests: the INSTALLED axis_node executable as a process, talked to over DDS.
+
+The node is started exactly as a user would (``axis_node --ros-args -r __node:=x``), once
+for the module (module-scoped fixture); the shutdown tests start their own processes.
+DDS stays on this machine and on the tests' own domain (conftest).
+"""
+import math
+import signal
+import subprocess
+import threading
+import time
+
+import pytest
+import rclpy
+from action_msgs.msg import GoalStatus
+from diagnostic_msgs.msg import DiagnosticArray
+from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
+from rcl_interfaces.srv import SetParameters
+from rclpy.action import ActionClient
+from rclpy.executors import SingleThreadedExecutor
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64
+from std_srvs.srv import SetBool, Trigger
+from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
+
+from conftest import INSTALL_DIR, child_env
+from piezoworm_interfaces.action import MoveAxis
+from piezoworm_interfaces.msg import AxisState
+
+EXE = INSTALL_DIR / 'piezoworm_ros' / 'lib' / 'piezoworm_ros' / 'axis_node'
+READY_TIMEOUT = 60.0   # numba compiles the kernels on the first run
+
+
+def start_node(name='x', *params):
+    cmd = [str(EXE), '--ros-args', '-r', f'__node:={name}']
+    for p in params:
+        cmd += ['-p', p]
+    return subprocess.Popen(cmd, env=child_env({'PYTHONUNBUFFERED': '1'}),
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+def stop_process(proc, sig=signal.SIGINT, timeout=5.0):
+    """Send ``sig``; return (seconds to exit, output)."""
+    t0 = time.monotonic()
+    if proc.poll() is None:
+        proc.send_signal(sig)
+    try:
+        out, _ = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        out, _ = proc.communicate(timeout=5.0)
+    return time.monotonic() - t0, out
+
+
+class Client:
+    """A test-side ROS node spun in a background thread."""
+
+    def __init__(self, axis='x'):
+        self.axis = axis
+        self.context = rclpy.Context()
+        rclpy.init(context=self.context)
+        self.node = rclpy.create_node(f'test_client_{axis}', context=self.context)
+        self.states, self.joints, self.diags = [], [], []
+        self.lock = threading.Lock()
+        n = self.node
+        n.create_subscription(AxisState, f'/{axis}/state', self._add(self.states), 50)
+        n.create_subscription(JointState, '/joint_states', self._add(self.joints), 50)
+        n.create_subscription(DiagnosticArray, '/diagnostics', self._add(self.diags), 10)
+        self.setpoint_pub = n.create_publisher(Float64, f'/{axis}/setpoint', 10)
+        self.traj_pub = n.create_publisher(JointTrajectory, f'/{axis}/trajectory', 10)
+        self.move_client = ActionClient(n, MoveAxis, f'/{axis}/move_to')
+        self.services = {name: n.create_client(kind, f'/{axis}/{name}') for name, kind in
+                         (('enable', SetBool), ('stop', Trigger), ('reset_fault', Trigger))}
+        self.param_client = n.create_client(SetParameters, f'/{axis}/set_parameters')
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(n)
+        self.thread = threading.Thread(target=self._spin, daemon=True)
+        self.thread.start()
+
+    def _spin(self):
+        try:
+            self.executor.spin()
+        except Exception:
+            pass
+
+    def _add(self, store):
+        def cb(msg):
+            with self.lock:
+                store.append((time.monotonic(), msg))
+                if len(store) > 5000:
+                    del store[:1000]
+        return cb
+
+    def close(self):
+        self.executor.shutdown(timeout_sec=1.0)
+        self.node.destroy_node()
+        rclpy.try_shutdown(context=self.context)
+        self.thread.join(2.0)
+
+    # -- helpers -----------------------------------------------------------------
+    def state(self):
+        with self.lock:
+            return self.states[-1][1] if self.states else None
+
+    def wait_state(self, pred, timeout=5.0):
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            s = self.state()
+            if s is not None and pred(s):
+                return s
+            time.sleep(0.005)
+        return None
+
+    @staticmethod
+    def wait_future(future, timeout=10.0):
+        end = time.monotonic() + timeout
+        while not future.done() and time.monotonic() < end:
+            time.sleep(0.002)
+        assert future.done(), 'no answer within %g s' % timeout
+        return future.result()
+
+    def send_goal(self, target, **fields):
+        assert self.move_client.wait_for_server(timeout_sec=10.0)
+        feedback = []
+        fut = self.move_client.send_goal_async(MoveAxis.Goal(target=target, **fields),
+                                               feedback_callback=feedback.append)
+        handle = self.wait_future(fut)
+        assert handle.accepted
+        return handle, feedback
+
+    def result(self, handle, timeout=30.0):
+        res = self.wait_future(handle.get_result_async(), timeout)
+        return res.status, res.result
+
+    def move(self, target, timeout=30.0, **fields):
+        handle, feedback = self.send_goal(target, **fields)
+        status, result = self.result(handle, timeout)
+        return status, result, feedback
+
+    def call(self, name, request=None, timeout=5.0):
+        client = self.services[name]
+        assert client.wait_for_service(timeout_sec=5.0)
+        if request is None:
+            request = SetBool.Request(data=True) if name == 'enable' else Trigger.Request()
+        return self.wait_future(client.call_async(request), timeout)
+
+    def set_param(self, name, value):
+        assert self.param_client.wait_for_service(timeout_sec=5.0)
+        if isinstance(value, float):
+            pv = ParameterValue(type=ParameterType.PARAMETER_DOUBLE, double_value=value)
+        else:
+            pv = ParameterValue(type=ParameterType.PARAMETER_STRING, string_value=str(value))
+        req = SetParameters.Request(parameters=[Parameter(name=name, value=pv)])
+        return self.wait_future(self.param_client.call_async(req)).results[0]
+
+    def diag_values(self, since):
+        with self.lock:
+            items = [m for t, m in self.diags if t >= since]
+        for msg in reversed(items):
+            for st in msg.status:
+                if st.hardware_id == self.axis:
+                    return {kv.key: kv.value for kv in st.values}
+        return None
+
+
+@pytest.fixture(scope='module')
+def node():
+    proc = start_node('x')
+    client = Client('x')
+    try:
+        first = client.wait_state(lambda s: True, READY_TIMEOUT)
+        if first is None:
+            _, out = stop_process(proc)
+            pytest.fail(f'axis_node x not ready within {READY_TIMEOUT} s:\n{out}')
+        yield proc, client
+    finally:
+        client.close()
+        stop_process(proc)
+
+
+def holding(s):
+    return s.mode == AxisState.MODE_HOLDING
+
+
+def test_starts_enabled_and_holding(node):
+    _, c = node
+    s = c.wait_state(holding)
+    assert s is not None and s.axis == 'x' and s.fault == ''
+    assert s.header.frame_id == 'x'
+
+
+def test_state_and_joint_states_rates(node):
+    _, c = node
+    time.sleep(0.2)
+    t0 = time.monotonic()
+    time.sleep(2.0)
+    with c.lock:
+        n_state = sum(1 for t, _ in c.states if t >= t0)
+        joints = [m for t, m in c.joints if t >= t0 and list(m.name) == ['x']]
+    # state_rate_hz = 200; the bound leaves room for a loaded 2-core machine
+    assert n_state / 2.0 >= 120.0, n_state
+    assert len(joints) / 2.0 >= 120.0, len(joints)
+    assert len(joints[-1].position) == 1 and len(joints[-1].velocity) == 1
+
+
+def test_move_1mm_succeeds_within_tolerance_and_holds(node):
+    _, c = node
+    start = c.wait_state(holding).position
+    status, result, feedback = c.move(start + 1e-3)
+    assert status == GoalStatus.STATUS_SUCCEEDED, result.message
+    assert result.success and abs(result.final_error) <= 50e-9
+    assert len(feedback) >= 10 * result.elapsed * 0.8    # >= 10 Hz feedback
+    time.sleep(0.3)
+    s = c.state()
+    assert s.mode == AxisState.MODE_HOLDING
+    assert abs(s.position - (start + 1e-3)) <= 50e-9
+
+
+def test_move_1um(node):
+    _, c = node
+    start = c.wait_state(holding).setpoint
+    status, result, _ = c.move(start + 1e-6)
+    assert status == GoalStatus.STATUS_SUCCEEDED, result.message
+    assert abs(result.final_position - (start + 1e-6)) <= 50e-9
+
+
+def test_cancel_stops_the_axis(node):
+    _, c = node
+    start = c.wait_state(holding).setpoint
+    handle, _ = c.send_goal(start + 10e-3)
+    assert c.wait_state(lambda s: s.mode == AxisState.MODE_MOVING and s.velocity > 1e-4,
+                        3.0) is not None
+    c.wait_future(handle.cancel_goal_async())
+    status, result = c.result(handle)
+    assert status == GoalStatus.STATUS_CANCELED, result.message
+    s = c.wait_state(holding, 2.0)
+    assert s is not None
+    assert start < s.position < start + 5e-3
+    time.sleep(0.2)
+    assert abs(c.state().position - s.position) < 1e-6
+    assert abs(c.state().velocity) < 1e-5
+
+
+def test_new_goal_preempts_the_old_one(node):
+    _, c = node
+    start = c.wait_state(holding).setpoint
+    first, _ = c.send_goal(start + 8e-3)
+    time.sleep(0.3)
+    second, _ = c.send_goal(start + 0.2e-3)
+    status1, result1 = c.result(first)
+    assert status1 == GoalStatus.STATUS_ABORTED
+    assert 'preempted' in result1.message
+    status2, result2 = c.result(second)
+    assert status2 == GoalStatus.STATUS_SUCCEEDED, result2.message
+    assert abs(result2.final_position - (start + 0.2e-3)) <= 50e-9
+
+
+@pytest.mark.parametrize('fields, words', [
+    (dict(target=math.nan), 'finite'),
+    (dict(target=math.inf), 'finite'),
+    (dict(target=0.03), 'outside the travel'),
+    (dict(target=0.0, max_velocity=-1e-3), 'max_velocity'),
+    (dict(target=0.0, tolerance=-1e-9), 'tolerance'),
+    (dict(target=0.0, settle_time=math.nan), 'settle_time'),
+])
+def test_bad_goals_are_refused_and_the_axis_does_not_move(node, fields, words):
+    _, c = node
+    before = c.wait_state(holding)
+    target = fields.pop('target')
+    status, result, _ = c.move(target, **fields)
+    assert status == GoalStatus.STATUS_ABORTED
+    assert not result.success and words in result.message
+    time.sleep(0.05)
+    after = c.state()
+    assert after.mode == AxisState.MODE_HOLDING and after.setpoint == before.setpoint
+
+
+def test_bad_topic_input_is_refused_and_counted(node):
+    proc, c = node
+    before = c.wait_state(holding)
+    t0 = time.monotonic()
+    for value in (math.nan, math.inf, 0.5):
+        c.setpoint_pub.publish(Float64(data=value))
+    bad = []
+    empty = JointTrajectory(joint_names=['x'])
+    bad.append(empty)
+    wrong = JointTrajectory(joint_names=['y'])
+    wrong.points = [JointTrajectoryPoint(positions=[0.0])]
+    bad.append(wrong)
+    non_mono = JointTrajectory(joint_names=['x'])
+    for sec, pos in ((1, 0.0), (0, 0.0)):
+        pt = JointTrajectoryPoint(positions=[pos])
+        pt.time_from_start.sec = sec
+        non_mono.points.append(pt)
+    bad.append(non_mono)
+    nan_pt = JointTrajectory(joint_names=['x'])
+    nan_pt.points = [JointTrajectoryPoint(positions=[math.nan])]
+    bad.append(nan_pt)
+    for msg in bad:
+        c.traj_pub.publish(msg)
+    deadline = time.monotonic() + 4.0
+    values = None
+    while time.monotonic() < deadline:
+        values = c.diag_values(t0)
+        if values and int(values['refused_setpoints']) >= 3 and \
+                int(values['refused_trajectories']) >= 4:
+            break
+        time.sleep(0.1)
+    assert values is not None
+    assert int(values['refused_setpoints']) >= 3
+    assert int(values['refused_trajectories']) >= 4
+    assert proc.poll() is None
+    s = c.state()
+    assert s.setpoint == before.setpoint and s.mode == AxisState.MODE_HOLDING
+
+
+def test_setpoint_and_trajectory_move_the_axis(node):
+    _, c = node
+    start = c.wait_state(holding).setpoint
+    c.setpoint_pub.publish(Float64(data=start + 20e-6))
+    s = c.wait_state(lambda s: holding(s) and abs(s.setpoint - start - 20e-6) < 1e-12, 3.0)
+    assert s is not None
+    traj = JointTrajectory(joint_names=['x'])        # stamp 0 = start now
+    for k in range(11):
+        pt = JointTrajectoryPoint(positions=[start + 20e-6 - k * 2e-6])
+        pt.time_from_start.nanosec = 20_000_000 * k
+        traj.points.append(pt)
+    c.traj_pub.publish(traj)
+    assert c.wait_state(lambda s: s.mode == AxisState.MODE_TRACKING, 2.0) is not None
+    s = c.wait_state(lambda s: holding(s) and abs(s.setpoint - start) < 1e-12, 3.0)
+    assert s is not None                              # dry stream: last point held
+
+
+def test_fault_by_overload_and_reset(node):
+    proc, c = node
+    res = c.set_param('sim.load_force', 15.0)         # clamps hold about 9.6 N
+    assert res.successful, res.reason
+    s = c.wait_state(lambda s: s.mode == AxisState.MODE_FAULT, 3.0)
+    assert s is not None and s.fault
+    assert s.clamp_signal == 0.0
+    status, result, _ = c.move(0.0)
+    assert status == GoalStatus.STATUS_ABORTED and 'fault' in result.message
+    assert not c.call('enable').success
+    assert c.set_param('sim.load_force', 0.0).successful
+    assert c.wait_state(lambda s: abs(s.velocity) < 1e-6, 5.0) is not None
+    time.sleep(0.1)
+    reply = c.call('reset_fault')
+    assert reply.success, reply.message
+    s = c.wait_state(holding, 2.0)
+    assert s is not None and s.fault == ''
+    status, result, _ = c.move(s.position + 10e-6)
+    assert status == GoalStatus.STATUS_SUCCEEDED, result.message
+    assert proc.poll() is None
+
+
+def test_bad_parameter_is_refused_over_ros(node):
+    _, c = node
+    res = c.set_param('max_velocity', -1.0)
+    assert not res.successful
+    res = c.set_param('backend', 'hardware')
+    assert not res.successful and 'backend' in res.reason
+
+
+def test_disable_stop_and_enable(node):
+    _, c = node
+    start = c.wait_state(holding).setpoint
+    handle, _ = c.send_goal(start + 5e-3)
+    time.sleep(0.2)
+    assert c.call('stop').success
+    status, result = c.result(handle)
+    assert status == GoalStatus.STATUS_ABORTED and 'stop' in result.message
+    assert c.wait_state(holding, 2.0) is not None
+    assert c.call('enable', SetBool.Request(data=False)).success
+    s = c.wait_state(lambda s: s.mode == AxisState.MODE_DISABLED, 2.0)
+    assert s is not None and s.clamp_signal == 0.0
+    status, result, _ = c.move(start)
+    assert status == GoalStatus.STATUS_ABORTED and 'disabled' in result.message
+    assert c.call('enable', SetBool.Request(data=True)).success
+    assert c.wait_state(holding, 2.0) is not None
+
+
+@pytest.mark.parametrize('sig', [signal.SIGINT, signal.SIGTERM])
+def test_shutdown_is_clean_and_fast(sig):
+    proc = start_node('x_shutdown_%d' % sig)
+    client = Client('x_shutdown_%d' % sig)
+    try:
+        assert client.wait_state(lambda s: True, READY_TIMEOUT) is not None
+        seconds, out = stop_process(proc, sig)
+    finally:
+        client.close()
+    assert proc.returncode == 0, out
+    assert seconds < 2.0, (seconds, out)
+    assert 'Traceback' not in out, out
