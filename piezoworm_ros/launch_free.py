@@ -106,6 +106,7 @@ def wait_for_message(topic: str, timeout: float, msg_type=None,
     context = Context()
     rclpy.init(context=context)
     got = []
+    node = executor = None
     try:
         node = rclpy.create_node('launch_free_wait_%d' % os.getpid(), context=context,
                                  enable_rosout=False, start_parameter_services=False)
@@ -134,7 +135,11 @@ def wait_for_message(topic: str, timeout: float, msg_type=None,
                 return None
             executor.spin_once(timeout_sec=0.1)
         return got[0] if got else None
-    finally:
+    finally:  # destroy the node (its DDS participant) before the context
+        if executor is not None:
+            executor.shutdown(timeout_sec=1.0)
+        if node is not None:
+            node.destroy_node()
         context.try_shutdown()
 
 

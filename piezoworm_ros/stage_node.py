@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+import signal
 import sys
 import threading
 import time
@@ -50,6 +51,7 @@ from rclpy.callback_groups import ReentrantCallbackGroup
 from rclpy.exceptions import InvalidParameterValueException, ParameterException
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.node import Node
+from rclpy.signals import SignalHandlerOptions
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
@@ -66,7 +68,9 @@ FEEDBACK_PERIOD = 0.05    # s, action feedback at 20 Hz
 DIAGNOSTICS_PERIOD = 1.0  # s
 STOP_CALL_TIMEOUT = 2.0   # s, bound on each /<axis>/stop call
 HOLD_WAIT = 1.0           # s, bound on waiting for the axes to hold after a stop
-END_MARGIN = 1.0          # s, bound on waiting for the last state samples of a profile
+SHUTDOWN_WAIT = 1.2      # s, bound on ending the active job at shutdown
+STOP_AFTER_CHUNK = 0.03   # s, a stop call waits this long after the last chunk sent
+LAG_LIMIT = 10.0          # s, how far the axes' state time may lag before a job is abandoned
 
 #: name: (default, type, description, (low, high) or None, read_only)
 _GLOBAL_PARAMS = {
@@ -198,6 +202,7 @@ class StageNode(Node):
         self._chunks_sent = 0
         self._late_chunks = 0
         self._jobs_done = 0
+        self._last_chunk_mono = -math.inf
         self._seq = 0
         self._running: list[Job] = []        # jobs made active and not yet ended
         self._jobs_by_goal: dict[bytes, Job] = {}
@@ -382,7 +387,15 @@ class StageNode(Node):
     # ------------------------------------------------------------------ axis commands
 
     def stop_axes(self, axes=None) -> str:
-        """Call /<axis>/stop on ``axes`` (default all); '' or the failures."""
+        """Call /<axis>/stop on ``axes`` (default all); '' or the failures.
+
+        Waits until the last trajectory chunk is ``STOP_AFTER_CHUNK`` old first: the chunk
+        (topic) and the stop (service) travel separately, and a chunk that overtook the
+        stop would be taken up by the stopped axis.
+        """
+        wait = self._last_chunk_mono + STOP_AFTER_CHUNK - time.monotonic()
+        if wait > 0.0:
+            time.sleep(wait)
         futures = {}
         for a in axes if axes is not None else self.axes:
             cli = self._stop_cli[a]
@@ -406,15 +419,16 @@ class StageNode(Node):
         return '; '.join(problems)
 
     def _wait_holding(self, timeout: float = HOLD_WAIT) -> None:
-        """Wait (bounded) until every axis reports, in a state stamped from now on, that it
-        holds (the controlled stop is over) or cannot move (fault, disabled)."""
-        since = _now_s(self)
+        """Wait (bounded) until every axis reports, in a state newer than the ones seen at the
+        call, that it holds (the controlled stop is over) or cannot move (fault, disabled)."""
+        since = [_stamp_s(s.header.stamp) if s is not None else -math.inf
+                 for s in self._states()]  # each axis: only states newer than these count
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline and not self._shutting_down:
             states = self._states()
-            if all(s is not None and _stamp_s(s.header.stamp) >= since
+            if all(s is not None and _stamp_s(s.header.stamp) > t0
                    and s.mode in (AxisState.MODE_HOLDING, AxisState.MODE_FAULT,
-                                  AxisState.MODE_DISABLED) for s in states):
+                                  AxisState.MODE_DISABLED) for s, t0 in zip(states, since)):
                 return
             time.sleep(0.005)
 
@@ -433,6 +447,7 @@ class StageNode(Node):
             self._traj_pub[a].publish(msg)
         with self._lock:
             self._chunks_sent += 1
+            self._last_chunk_mono = time.monotonic()
         return k_last
 
     # ------------------------------------------------------------------ jobs
@@ -681,38 +696,44 @@ class StageNode(Node):
             if gh is not None and mono - last_feedback >= FEEDBACK_PERIOD:
                 last_feedback = mono
                 self._feedback(job, states, now)
-            # ---- completion
-            if not streaming and now >= plan.end_time:
+            # ---- completion, judged on the axes' own time (their state stamps): an axis
+            # whose loop paused runs the stream later than the stage's clock
+            axis_time = min(_stamp_s(s.header.stamp) for s in states)
+            if not streaming and axis_time >= plan.end_time:
                 if job.kind == 'move':
                     d = math.hypot(states[0].position - job.target[0],
                                    states[1].position - job.target[1])
                     if d <= tolerance:
-                        settled_since = now if settled_since is None else settled_since
-                        if now - settled_since >= settle_time:
+                        if settled_since is None:
+                            settled_since = axis_time
+                        if axis_time - settled_since >= settle_time:
                             return self._ended(job, 'succeed',
                                                f'arrived within {tolerance:.3g} m',
                                                self._result_fields(job, t_start))
                     else:
                         settled_since = None
-                    if now > plan.end_time + self._p('settle_timeout'):
+                    if axis_time > plan.end_time + self._p('settle_timeout'):
                         return self._ended(
                             job, 'abort', f'not within tolerance {tolerance:.3g} m '
                             f'{self._p("settle_timeout"):g} s after the planned arrival '
                             f'(distance {d:.3g} m)', self._result_fields(job, t_start))
-                else:
-                    stamps = [_stamp_s(s.header.stamp) for s in states]
-                    margin = self._p('pair_tolerance')
-                    if min(stamps) > plan.track_end + margin or now > plan.track_end + END_MARGIN:
-                        with self._lock:
-                            job.accumulator.finish()
-                        acc = job.accumulator
-                        fields = self._result_fields(job, t_start)
-                        if acc.count == 0:
-                            return self._ended(job, 'abort', 'profile done but no state samples '
-                                               'could be paired for eq. 11', fields)
-                        return self._ended(job, 'succeed', (
-                            f'profile done: RMS {acc.rms:.3g} m, max {acc.max_error:.3g} m '
-                            f'over {acc.count} samples'), fields)
+                elif axis_time > plan.track_end + self._p('pair_tolerance'):
+                    with self._lock:
+                        job.accumulator.finish()
+                    acc = job.accumulator
+                    fields = self._result_fields(job, t_start)
+                    if acc.count == 0:
+                        return self._ended(job, 'abort', 'profile done but no state samples '
+                                           'could be paired for eq. 11', fields)
+                    return self._ended(job, 'succeed', (
+                        f'profile done: RMS {acc.rms:.3g} m, max {acc.max_error:.3g} m '
+                        f'over {acc.count} samples'), fields)
+            if not streaming and now > plan.end_time + self._p('settle_timeout') + LAG_LIMIT:
+                self.stop_axes()
+                return self._ended(job, 'abort', (
+                    f'the axes\' state time ({axis_time:.3f} s) did not reach the end of the '
+                    f'job ({plan.end_time:.3f} s) {LAG_LIMIT:g} s after it was due'),
+                    self._result_fields(job, t_start))
             time.sleep(LOOP_PERIOD)
 
     def _feedback(self, job: Job, states, now: float) -> None:
@@ -725,7 +746,7 @@ class StageNode(Node):
         else:
             acc = job.accumulator
             current = math.sqrt(sum(s.error ** 2 for s in states))
-            fb = FollowProfile.Feedback(progress=job.plan.progress(now), tracking_error=current,
+            fb = FollowProfile.Feedback(progress=job.plan.progress(min(_stamp_s(s.header.stamp) for s in states)), tracking_error=current,
                                         rms_error=acc.rms if acc else 0.0)
         try:
             job.goal_handle.publish_feedback(fb)
@@ -796,21 +817,31 @@ class StageNode(Node):
         arr.header.stamp = self.get_clock().now().to_msg()
         self._diag_pub.publish(arr)
 
-    def shutdown(self, timeout: float = 1.5) -> None:
-        """End the active job (aborting its goal) before the node is destroyed."""
+    def shutdown(self) -> None:
+        """Begin shutting down: the active job ends (its goal aborted), stopping the axes."""
         self._shutting_down = True
         with self._lock:
             job = self._job
         if job is not None:
             job.stop_reason = job.stop_reason or 'stage node shutting down'
             self._terminate(job, 'abort')
-            job.done.wait(timeout)
+
+    @property
+    def busy(self) -> bool:
+        """Whether a job is still running."""
+        with self._lock:
+            return bool(self._running)
 
 
 @contextlib.contextmanager
 def _ros_initialised(args):
-    """``with rclpy.init(args=args):`` where rclpy returns a context manager, else the same."""
-    handle = rclpy.init(args=args)
+    """``with rclpy.init(args=args):`` where rclpy returns a context manager, else the same.
+
+    rclpy's own signal handlers are not installed: :func:`main` handles SIGINT and SIGTERM
+    itself, so that a signal ends the spin loop between callbacks (rclpy 7 can otherwise
+    fail inside the executor's wait set once its handler has shut the context down).
+    """
+    handle = rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     if hasattr(handle, '__enter__'):  # rclpy >= 8 (Kilted): init returns a context manager
         with handle:
             yield
@@ -822,7 +853,13 @@ def _ros_initialised(args):
 
 
 def main(args=None) -> int:
-    """Entry point of the ``stage_node`` console script."""
+    """Entry point of the ``stage_node`` console script (SIGINT / SIGTERM: clean exit 0)."""
+    stop = threading.Event()
+
+    def on_signal(signum, frame):
+        stop.set()
+
+    previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
         with _ros_initialised(args):
             try:
@@ -833,13 +870,20 @@ def main(args=None) -> int:
             executor = MultiThreadedExecutor(num_threads=8)
             executor.add_node(node)
             try:
-                executor.spin()
+                while not stop.is_set() and rclpy.ok():
+                    executor.spin_once(timeout_sec=0.1)
             finally:
                 node.shutdown()
-                executor.shutdown(timeout_sec=1.0)
+                deadline = time.monotonic() + SHUTDOWN_WAIT
+                while node.busy and time.monotonic() < deadline and rclpy.ok():
+                    executor.spin_once(timeout_sec=0.02)  # serves the /<axis>/stop calls
+                executor.shutdown(timeout_sec=0.5)
                 node.destroy_node()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
     return 0
 
 

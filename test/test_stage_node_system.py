@@ -1,0 +1,449 @@
+"""The stage node against the INSTALLED axis and stage executables, as processes, over DDS.
+
+One set of node processes (x, y: simulated backends; stage) for the whole module, started
+launch-free by :mod:`piezoworm_ros.launch_free`. The tests run in file order: the
+nanometre-scale profile comes first, from the axes' start-up state (extender mid-stroke, as
+in the core benchmark), and the axis-fault test comes last. Every wait is bounded.
+"""
+import math
+import threading
+import time
+
+import numpy as np
+import pytest
+import rclpy
+from action_msgs.msg import GoalStatus
+from builtin_interfaces.msg import Duration
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import PoseStamped
+from nav_msgs.msg import Path
+from rcl_interfaces.msg import Parameter as ParameterMsg
+from rcl_interfaces.msg import ParameterType, ParameterValue
+from rcl_interfaces.srv import SetParameters
+from rclpy.action import ActionClient
+from rclpy.context import Context
+from rclpy.executors import MultiThreadedExecutor
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from std_srvs.srv import Trigger
+from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
+
+from conftest import REPO_ROOT
+from piezoworm_interfaces.action import FollowProfile, MoveStage
+from piezoworm_interfaces.msg import AxisState, StageState
+from piezoworm_ros.core.metrics import rms, tracking_error
+from piezoworm_ros.core.planner import MoveLimits, TimedProfile, time_parameterise_path
+from piezoworm_ros.core.profiles import regime_profile
+from piezoworm_ros.launch_free import NodeSet
+
+CONFIG = REPO_ROOT / 'config' / 'stage.yaml'
+AXIS_RATE = 500.0    # Hz, axis state rate used here (dense enough for eq. 11 statistics)
+WAIT = 30.0          # s, bound on goal acceptance, results after their planned duration
+PROFILE_RATE = 1000.0
+
+
+def to_duration(t):
+    ns = int(round(t * 1e9))
+    return Duration(sec=ns // 10**9, nanosec=ns % 10**9)
+
+
+def trajectory(times, xs, ys, names=('x', 'y')):
+    msg = JointTrajectory(joint_names=list(names))
+    msg.points = [JointTrajectoryPoint(positions=[float(a), float(b)],
+                                       time_from_start=to_duration(float(t)))
+                  for t, a, b in zip(times, xs, ys)]
+    return msg
+
+
+def stamp(msg):
+    return msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
+
+
+class Client:
+    """A client node in its own context, spun by a MultiThreadedExecutor in a thread."""
+
+    def __init__(self):
+        self.context = Context()
+        rclpy.init(context=self.context)
+        self.node = rclpy.create_node('stage_system_test', context=self.context)
+        self.lock = threading.Lock()
+        self.axis = {'x': [], 'y': []}
+        self.stage = []
+        self.diagnostics = []
+        qos = QoSProfile(depth=200, reliability=ReliabilityPolicy.BEST_EFFORT)
+        for a in ('x', 'y'):
+            self.node.create_subscription(AxisState, f'/{a}/state',
+                                          lambda m, a=a: self._add(self.axis[a], m), qos)
+        self.node.create_subscription(StageState, '/stage/state',
+                                      lambda m: self._add(self.stage, m), 50)
+        self.node.create_subscription(DiagnosticArray, '/diagnostics',
+                                      lambda m: self._add(self.diagnostics, m), 50)
+        self.follow = ActionClient(self.node, FollowProfile, '/stage/follow_profile')
+        self.move = ActionClient(self.node, MoveStage, '/stage/move_to')
+        self.stop_cli = self.node.create_client(Trigger, '/stage/stop')
+        self.profile_pub = self.node.create_publisher(JointTrajectory, '/stage/profile', 10)
+        self.path_pub = self.node.create_publisher(Path, '/stage/path', 10)
+        self.executor = MultiThreadedExecutor(num_threads=4, context=self.context)
+        self.executor.add_node(self.node)
+        self.thread = threading.Thread(target=self.executor.spin, daemon=True)
+        self.thread.start()
+
+    def _add(self, store, msg):
+        with self.lock:
+            store.append(msg)
+            if len(store) > 100000:
+                del store[:50000]
+
+    def close(self):
+        self.executor.shutdown(timeout_sec=2.0)
+        self.node.destroy_node()
+        self.context.try_shutdown()
+
+    # -- helpers
+    def wait(self, future, timeout=WAIT):
+        deadline = time.monotonic() + timeout
+        while not future.done() and time.monotonic() < deadline:
+            time.sleep(0.005)
+        assert future.done(), f'no answer within {timeout} s'
+        return future.result()
+
+    def until(self, predicate, timeout=WAIT, what='condition'):
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if predicate():
+                return
+            time.sleep(0.01)
+        raise AssertionError(f'{what} not reached within {timeout} s')
+
+    def send(self, client, goal):
+        assert client.wait_for_server(timeout_sec=WAIT)
+        handle = self.wait(client.send_goal_async(goal))
+        assert handle.accepted
+        return handle
+
+    def run(self, client, goal, timeout=WAIT):
+        handle = self.send(client, goal)
+        res = self.wait(handle.get_result_async(), timeout)
+        return res.status, res.result
+
+    def latest(self, axis):
+        with self.lock:
+            return self.axis[axis][-1]
+
+    def stage_state(self):
+        with self.lock:
+            return self.stage[-1]
+
+    def here(self):
+        return self.latest('x').setpoint, self.latest('y').setpoint
+
+    def mark(self):
+        with self.lock:
+            return {a: len(v) for a, v in self.axis.items()}
+
+    def since(self, mark):
+        with self.lock:
+            return {a: list(v[mark[a]:]) for a, v in self.axis.items()}
+
+    def holding(self):
+        self.until(lambda: self.stage and self.stage_state().mode == StageState.MODE_HOLDING
+                   and all(self.latest(a).mode == AxisState.MODE_HOLDING for a in 'xy'),
+                   what='stage and axes holding')
+
+    def set_parameter(self, node, name, value):
+        cli = self.node.create_client(SetParameters, f'/{node}/set_parameters')
+        try:
+            assert cli.wait_for_service(timeout_sec=WAIT)
+            if isinstance(value, float):
+                pv = ParameterValue(type=ParameterType.PARAMETER_DOUBLE, double_value=value)
+            else:
+                pv = ParameterValue(type=ParameterType.PARAMETER_STRING, string_value=str(value))
+            req = SetParameters.Request(parameters=[ParameterMsg(name=name, value=pv)])
+            return self.wait(cli.call_async(req)).results[0]
+        finally:
+            self.node.destroy_client(cli)
+
+    def call_trigger(self, service):
+        cli = self.node.create_client(Trigger, service)
+        try:
+            assert cli.wait_for_service(timeout_sec=WAIT)
+            return self.wait(cli.call_async(Trigger.Request()))
+        finally:
+            self.node.destroy_client(cli)
+
+
+@pytest.fixture(scope='module')
+def stage(tmp_path_factory):
+    nodes = NodeSet(log_dir=tmp_path_factory.mktemp('stage_nodes'))
+    for axis in ('x', 'y'):
+        nodes.add('axis_node', axis, params_file=CONFIG,
+                  parameters={'state_rate_hz': AXIS_RATE})
+    nodes.add('stage_node', 'stage', params_file=CONFIG,
+              ready_when=lambda m: m.mode == StageState.MODE_HOLDING)
+    client = None
+    try:
+        nodes.start()
+        client = Client()
+        client.until(lambda: client.stage and all(client.axis[a] for a in 'xy'),
+                     what='states at the client')
+        yield client
+    finally:
+        if client is not None:
+            client.close()
+        statuses = nodes.stop()
+    for name, status in statuses.items():
+        assert status == 0, f'{name} exited with {status}:\n{nodes[name].log()}'
+
+
+@pytest.fixture(scope='module')
+def bench():
+    """The core benchmark's in-process regime figures (same code as piezoworm_bench)."""
+    from piezoworm_ros import bench as core_bench
+    from piezoworm_ros.core.params import AxisParameters
+    params = AxisParameters()
+    return {s: core_bench._run_regime(params, s, quick=False)[0] for s in ('nm', 'um')}
+
+
+def in_process_rms(times, xs, ys):
+    """RMS of eq. 11 of the same profile on the core's StageSimulation (10 kHz, from rest)."""
+    from piezoworm_ros.core.params import AxisParameters
+    from piezoworm_ros.core.simulation import StageSimulation
+    params = AxisParameters()
+    prof = TimedProfile(times, np.column_stack([xs, ys]))
+    t = np.arange(0.0, times[-1] + 1e-12, params.sample_time)
+    ref = prof.sample(t)
+    sim = StageSimulation(params, params, seed=0)
+    tx, ty = sim.run(ref[0] - ref[0][0], ref[1] - ref[1][0])
+    return rms(tracking_error(tx.error, ty.error))
+
+
+def regime_goal(scale, start):
+    t, x, y = regime_profile(scale, PROFILE_RATE)
+    return FollowProfile.Goal(profile=trajectory(t, start[0] + x, start[1] + y))
+
+
+# ----------------------------------------------------------------------------- tests
+
+def test_nanometre_profile_tracks_without_a_clamp_switch(stage, bench):
+    stage.holding()
+    before = {a: stage.latest(a).switch_count for a in 'xy'}
+    status, res = stage.run(stage.follow, regime_goal('nm', stage.here()))
+    assert status == GoalStatus.STATUS_SUCCEEDED, res.message
+    after = {a: stage.latest(a).switch_count for a in 'xy'}
+    assert after == before, 'a clamp switched during a 200 nm circle'
+    assert res.samples >= 10  # of 0.2 s x AXIS_RATE; fewer arrive on a loaded machine
+    assert res.duration == pytest.approx(0.2, abs=1e-3)
+    assert abs(res.rms_error - bench['nm']['rms_error_m']) <= 2e-9 + 0.1 * bench['nm'][
+        'rms_error_m'], (res.rms_error, bench['nm'])
+    assert res.max_error >= res.rms_error
+
+
+def test_coordinated_move_starts_and_arrives_together(stage):
+    stage.holding()
+    x0, y0 = stage.here()
+    target = (x0 + 2e-4, y0 - 1e-4)
+    mark = stage.mark()
+    status, res = stage.run(stage.move, MoveStage.Goal(x=target[0], y=target[1]))
+    assert status == GoalStatus.STATUS_SUCCEEDED, res.message
+    assert res.final_error <= 1e-7
+    assert (res.final_x, res.final_y) == pytest.approx(target, abs=1e-7)
+    seen = stage.since(mark)
+    starts, ends = [], []
+    for a, p0, p1 in (('x', x0, target[0]), ('y', y0, target[1])):
+        t = np.array([stamp(m) for m in seen[a]])
+        sp = np.array([m.setpoint for m in seen[a]])
+        moving = np.flatnonzero(np.abs(sp - p0) > 1e-9)
+        arrived = np.flatnonzero(np.abs(sp - p1) < 1e-9)
+        assert moving.size and arrived.size, (a, p0, p1, sp[:3], sp[-3:])
+        starts.append(t[moving[0]])
+        ends.append(t[arrived[0]])
+    assert abs(starts[0] - starts[1]) < 0.02
+    assert abs(ends[0] - ends[1]) < 0.02
+
+
+def test_circle_profile_rms_within_the_core_benchmark(stage, bench):
+    stage.holding()
+    status, res = stage.run(stage.follow, regime_goal('um', stage.here()))
+    assert status == GoalStatus.STATUS_SUCCEEDED, res.message
+    b = bench['um']['rms_error_m']
+    assert res.rms_error <= 1.1 * b, (res.rms_error, b)
+    assert res.samples >= 100
+
+
+def test_polyline_profile_rms_within_the_core_simulation_of_it(stage):
+    stage.holding()
+    x0, y0 = stage.here()
+    side, t_side = 20e-6, 1.0
+    corners = np.array([[0, 0], [1, 0], [1, 1], [0, 1], [0, 0]]) * side
+    # 25 points per side: a straight polyline with rests at the corners
+    times, pts = [], []
+    for k in range(4):
+        for s in np.linspace(0.0, 1.0, 26)[:-1] if k < 3 else np.linspace(0.0, 1.0, 26):
+            u = 0.5 - 0.5 * math.cos(math.pi * s)  # rest at each corner
+            times.append((k + s) * t_side)
+            pts.append(corners[k] + u * (corners[k + 1] - corners[k]))
+    times, pts = np.array(times), np.array(pts)
+    expected = in_process_rms(times, pts[:, 0], pts[:, 1])
+    goal = FollowProfile.Goal(profile=trajectory(times, x0 + pts[:, 0], y0 + pts[:, 1]))
+    status, res = stage.run(stage.follow, goal)
+    assert status == GoalStatus.STATUS_SUCCEEDED, res.message
+    assert res.rms_error <= 1.1 * expected + 2e-9, (res.rms_error, expected)
+    stage.until(lambda: stage.here() == pytest.approx((x0, y0), abs=1e-12), 5.0, 'back')
+
+
+def test_path_at_a_speed(stage):
+    stage.holding()
+    speed = 5e-5
+    assert stage.set_parameter('stage', 'path_speed', speed).successful
+    x0, y0 = stage.here()
+    verts = np.array([[x0, y0], [x0 + 3e-5, y0], [x0 + 3e-5, y0 + 3e-5]])
+    limits = [MoveLimits(1e-3, 1e-2, 1.0)] * 2
+    expected = time_parameterise_path(verts, speed, limits).duration
+    msg = Path()
+    for vx, vy in verts:
+        pose = PoseStamped()
+        pose.pose.position.x, pose.pose.position.y = float(vx), float(vy)
+        msg.poses.append(pose)
+    mark = stage.mark()
+    stage.path_pub.publish(msg)
+    stage.until(lambda: stage.stage_state().mode == StageState.MODE_PROFILE, 5.0, 'profile')
+    stage.until(lambda: stage.stage_state().mode == StageState.MODE_HOLDING, expected + 10,
+                'path done')
+    seen = stage.since(mark)
+    t = np.array([stamp(m) for m in seen['x']])
+    sx = np.array([m.setpoint for m in seen['x']])
+    ty = np.array([stamp(m) for m in seen['y']])
+    sy = np.array([m.setpoint for m in seen['y']])
+    start = t[np.flatnonzero(np.abs(sx - x0) > 1e-10)[0]]
+    end = ty[np.flatnonzero(np.abs(sy - (y0 + 3e-5)) < 1e-10)[0]]
+    assert end - start == pytest.approx(expected, abs=0.05)
+    dt = np.diff(t)
+    vx = np.abs(np.diff(sx))[dt > 1e-4] / dt[dt > 1e-4]
+    assert vx.max() <= speed * 1.1
+    stage.until(lambda: stage.here() == pytest.approx((x0 + 3e-5, y0 + 3e-5), abs=1e-12),
+                5.0, 'at the last pose')
+
+
+def test_new_goal_preempts_the_active_one(stage):
+    stage.holding()
+    x0, y0 = stage.here()
+    first = stage.send(stage.move, MoveStage.Goal(x=x0 + 2e-3, y=y0, max_velocity=5e-4))
+    stage.until(lambda: stage.latest('x').setpoint > x0 + 2e-5, 10.0, 'moving')
+    status, res = stage.run(stage.move, MoveStage.Goal(x=x0, y=y0 + 1e-5))
+    old = stage.wait(first.get_result_async())
+    assert old.status == GoalStatus.STATUS_ABORTED
+    assert 'preempted' in old.result.message
+    assert status == GoalStatus.STATUS_SUCCEEDED, res.message
+    assert (res.final_x, res.final_y) == pytest.approx((x0, y0 + 1e-5), abs=1e-7)
+
+
+def test_cancel_stops_both_axes_controlled(stage):
+    stage.holding()
+    x0, y0 = stage.here()
+    handle = stage.send(stage.move, MoveStage.Goal(x=x0 + 2e-3, y=y0 + 2e-3, max_velocity=5e-4))
+    stage.until(lambda: stage.latest('x').setpoint > x0 + 5e-5, 10.0, 'moving')
+    stage.wait(handle.cancel_goal_async())
+    res = stage.wait(handle.get_result_async())
+    assert res.status == GoalStatus.STATUS_CANCELED
+    assert 'canceled' in res.result.message
+    stage.holding()
+    here = stage.here()
+    time.sleep(0.3)
+    assert stage.here() == here  # holds
+    assert 1e-5 < here[0] - x0 < 1.5e-3  # stopped on the way, not at the goal
+
+
+def test_stop_service_aborts_the_goal(stage):
+    stage.holding()
+    x0, y0 = stage.here()
+    handle = stage.send(stage.move, MoveStage.Goal(x=x0 - 1e-3, y=y0, max_velocity=5e-4))
+    stage.until(lambda: stage.latest('x').setpoint < x0 - 2e-5, 10.0, 'moving')
+    answer = stage.call_trigger('/stage/stop')
+    assert answer.success, answer.message
+    res = stage.wait(handle.get_result_async())
+    assert res.status == GoalStatus.STATUS_ABORTED
+    assert 'stopped by ~/stop' in res.result.message
+    stage.holding()
+
+
+BAD_PROFILES = [
+    (('x', 'z'), [(0.0, 0, 0), (1.0, 1e-6, 0)], 'must name the axes'),
+    (('x', 'y'), [(0.0, 0, 0)], 'at least 2 points'),
+    (('x', 'y'), [(0.0, 0, 0), (1.0, math.inf, 0)], 'must be finite'),
+    (('x', 'y'), [(0.0, 0, 0), (1.0, 1e-6, 0), (0.5, 0, 0)], 'strictly increasing'),
+    (('x', 'y'), [(0.0, 0, 0), (1.0, 0.0, -0.03)], 'outside travel'),
+    (('x', 'y'), [(0.0, 0, 0), (0.001, 1e-4, 0)], 'exceeding max_velocity'),
+]
+BAD_MOVES = [
+    (dict(x=math.nan, y=0.0), 'target x must be finite'),
+    (dict(x=0.0, y=0.026), 'outside travel'),
+    (dict(x=0.0, y=0.0, max_velocity=-1e-3), 'max_velocity must be'),
+    (dict(x=0.0, y=0.0, tolerance=math.nan), 'tolerance must be'),
+]
+
+
+def test_every_bad_input_is_refused_with_a_message_and_nothing_moves(stage):
+    stage.holding()
+    here = stage.here()
+    for names, pts, reason in BAD_PROFILES:
+        t = [p[0] for p in pts]
+        msg = trajectory(t, [p[1] for p in pts], [p[2] for p in pts], names)
+        status, res = stage.run(stage.follow, FollowProfile.Goal(profile=msg))
+        assert status == GoalStatus.STATUS_ABORTED and reason in res.message, res.message
+    for fields, reason in BAD_MOVES:
+        status, res = stage.run(stage.move, MoveStage.Goal(**fields))
+        assert status == GoalStatus.STATUS_ABORTED and reason in res.message, res.message
+    # topics: refused, counted in /diagnostics
+    n = len(stage.diagnostics)
+    stage.profile_pub.publish(trajectory([0.0, 1.0], [0, 1e-6], [0, 0], ('y', 'q')))
+    stage.path_pub.publish(Path())
+    for name, value, reason in (('lookahead', 0.05, 'twice chunk_period'),
+                                ('axis_timeout', -1.0, 'axis_timeout'),
+                                ('path_speed', 'fast', 'type')):
+        result = stage.set_parameter('stage', name, value)
+        assert not result.successful and reason in result.reason, result.reason
+
+    def refused():
+        for arr in stage.diagnostics[n:]:
+            for s in arr.status:
+                kv = {v.key: v.value for v in s.values}
+                if int(kv.get('refused messages', 0)) >= 2 and 'at least 2 poses' in kv.get(
+                        'last refusal', ''):
+                    return True
+        return False
+    stage.until(refused, 5.0, 'refusals counted in /diagnostics')
+    time.sleep(0.2)
+    assert stage.here() == here
+    assert stage.stage_state().mode == StageState.MODE_HOLDING
+
+
+def test_profile_topic_is_executed(stage):
+    stage.holding()
+    x0, y0 = stage.here()
+    t, x, y = regime_profile(10e-6, 200.0, duration=1.0)
+    stage.profile_pub.publish(trajectory(t, x0 + x, y0 + y))
+    stage.until(lambda: stage.stage_state().mode == StageState.MODE_PROFILE, 5.0, 'profile')
+    stage.until(lambda: stage.stage_state().mode == StageState.MODE_HOLDING, 10.0, 'done')
+    st = stage.stage_state()
+    assert 0.0 < st.rms_error < 1e-6
+    stage.until(lambda: stage.here() == pytest.approx((x0, y0), abs=1e-12), 5.0, 'back')
+
+
+def test_axis_fault_during_a_profile_aborts_with_the_reason(stage):
+    """Last test of the module: the overloaded simulated slide slides away in the fault."""
+    stage.holding()
+    x0, y0 = stage.here()
+    handle = stage.send(stage.follow, regime_goal('um', (x0, y0)))
+    time.sleep(0.5)
+    try:
+        assert stage.set_parameter('x', 'sim.load_force', 20.0).successful
+        res = stage.wait(handle.get_result_async(), 10.0)
+    finally:
+        stage.set_parameter('x', 'sim.load_force', 0.0)
+    assert res.status == GoalStatus.STATUS_ABORTED
+    assert 'axis x fault' in res.result.message, res.result.message
+    stage.until(lambda: stage.stage_state().mode == StageState.MODE_FAULT, 5.0, 'stage fault')
+    assert stage.stage_state().fault.startswith('axis x fault')
+    stage.until(lambda: stage.latest('y').mode == AxisState.MODE_HOLDING, 5.0, 'y stopped')
+    # a goal while x is faulted is aborted with the reason
+    status, res = stage.run(stage.move, MoveStage.Goal(x=x0, y=y0))
+    assert status == GoalStatus.STATUS_ABORTED and 'axis x fault' in res.message
