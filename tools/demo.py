@@ -1,54 +1,311 @@
 #!/usr/bin/env python3
-"""Placeholder demo: show the package is alive (the stage issue replaces it).
+"""End-to-end demo: axis nodes x and y and the stage node as processes, over DDS, no launch.
 
-Imports the interfaces, creates a node, publishes one AxisState on
-``demo/axis_state``, receives it on a subscription of the same node and prints it.
-Run via ``make demo`` (or ``source env.sh && python tools/demo.py``).
+    make demo                        # or: source env.sh && python tools/demo.py [--out DIR]
+
+1. Starts ``axis_node`` as ``x`` and ``y`` (simulated backends) and ``stage_node`` as
+   ``stage`` with ``config/stage.yaml`` (:mod:`piezoworm_ros.launch_free`), waits for them.
+2. Runs the core's three regime profiles (``profiles.regime_profile``: one circle at the
+   'nm', 'um' and 'mm' scales, sent as a ``JointTrajectory`` sampled at 1 kHz from where
+   the stage stands) through ``/stage/follow_profile``, the nm one first, from the axes'
+   start-up state (as in the benchmark, whose nm run has no clamp switch), then a
+   point-to-point ``/stage/move_to``.
+3. Prints a table: RMS tracking error (eq. 11) per regime measured through ROS (the
+   FollowProfile result), the core benchmark's in-process figure for the same profile
+   (``bench`` regime run on ``StageSimulation``, 10 kHz, all samples), the paper's
+   figure, and whether the ROS figure is within 10 % (2 nm in the nm regime) of the
+   benchmark's.
+4. Writes plots (XY path and tracking error against time per regime) into ``--out``
+   (default ``demo_out/``) and stops the nodes (SIGINT; their exit statuses are checked).
+
+Exit status 0 only if every goal succeeded, every node started and stopped cleanly and every
+regime met the criterion.
 """
+from __future__ import annotations
+
+import argparse
+import math
 import os
 import sys
+import threading
 import time
+from pathlib import Path
 
 os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'  # never leave this machine
 
+import numpy as np  # noqa: E402
 import rclpy  # noqa: E402
-from rclpy.executors import SingleThreadedExecutor  # noqa: E402
+from builtin_interfaces.msg import Duration  # noqa: E402
+from rclpy.action import ActionClient  # noqa: E402
+from rclpy.context import Context  # noqa: E402
+from rclpy.executors import MultiThreadedExecutor  # noqa: E402
+from rclpy.qos import QoSProfile, ReliabilityPolicy  # noqa: E402
+from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint  # noqa: E402
 
-import piezoworm_ros  # noqa: E402
-from piezoworm_interfaces.action import FollowProfile, MoveAxis, MoveStage  # noqa: E402
+from piezoworm_interfaces.action import FollowProfile, MoveStage  # noqa: E402
 from piezoworm_interfaces.msg import AxisState, StageState  # noqa: E402
+from piezoworm_ros.core.profiles import regime_duration, regime_profile  # noqa: E402
+from piezoworm_ros.core.stage_planner import TrackingAccumulator  # noqa: E402
+from piezoworm_ros.launch_free import NodeSet  # noqa: E402
+
+REPO = Path(__file__).resolve().parent.parent
+CONFIG = REPO / 'config' / 'stage.yaml'
+PROFILE_RATE = 1000.0  # Hz, points per second of the profiles sent to the stage
+PAPER_RMS = {'nm': 8e-9, 'um': 1.72e-6, 'mm': 1.85e-6}
+REGIMES = ('nm', 'um', 'mm')
+MOVE_TARGET = (1e-3, 0.5e-3)  # m
+AXIS_PARAMETERS = {'state_rate_hz': 1000.0}  # dense state streams: more eq. 11 samples
+SETTLE = 2.0  # s, wait after start-up before the first profile
 
 
-def main():
-    print('piezoworm_ros %s, interfaces: %s' % (piezoworm_ros.__version__, ', '.join(
-        t.__name__ for t in (AxisState, StageState, MoveAxis, MoveStage, FollowProfile))))
-    rclpy.init()
-    node = rclpy.create_node('piezoworm_demo')
-    received = []
+def fmt_len(v: float) -> str:
+    if not math.isfinite(v):
+        return str(v)
+    a = abs(v)
+    if a >= 1e-3:
+        return f'{v * 1e3:.3g} mm'
+    if a >= 1e-6:
+        return f'{v * 1e6:.3g} um'
+    return f'{v * 1e9:.3g} nm'
+
+
+def bench_figures() -> dict:
+    """The core benchmark's regime figures, computed in this process (same code as the bench)."""
+    from piezoworm_ros import bench
+    from piezoworm_ros.core.params import AxisParameters
+    params = AxisParameters()
+    return {s: bench._run_regime(params, s, quick=False)[0] for s in REGIMES}
+
+
+def criterion(scale: str, ros_rms: float, bench_rms: float) -> tuple[bool, str]:
+    """Within 10 % of the benchmark, or within 2 nm in the nm regime."""
+    diff = ros_rms - bench_rms
+    if scale == 'nm':
+        return abs(diff) <= 2e-9 or abs(diff) <= 0.1 * bench_rms, '<= 2 nm'
+    return abs(diff) <= 0.1 * bench_rms, '<= 10 %'
+
+
+def to_duration(t: float) -> Duration:
+    ns = int(round(t * 1e9))
+    return Duration(sec=ns // 10**9, nanosec=ns % 10**9)
+
+
+def regime_trajectory(scale: str, start: tuple[float, float]) -> JointTrajectory:
+    t, x, y = regime_profile(scale, PROFILE_RATE)
+    msg = JointTrajectory(joint_names=['x', 'y'])
+    msg.points = [JointTrajectoryPoint(positions=[start[0] + float(a), start[1] + float(b)],
+                                       time_from_start=to_duration(float(ti)))
+                  for ti, a, b in zip(t, x, y)]
+    return msg
+
+
+class Recorder:
+    """Axis and stage states seen by the demo (for plots and switch counts)."""
+
+    def __init__(self, node):
+        self.lock = threading.Lock()
+        self.axis = {'x': [], 'y': []}
+        self.stage = None
+        self.recording = False
+        qos = QoSProfile(depth=100, reliability=ReliabilityPolicy.BEST_EFFORT)
+        for a in ('x', 'y'):
+            node.create_subscription(AxisState, f'/{a}/state',
+                                     lambda m, a=a: self._on_axis(a, m), qos)
+        node.create_subscription(StageState, '/stage/state', self._on_stage, 10)
+
+    def _on_axis(self, axis, msg):
+        with self.lock:
+            self.latest_axis = getattr(self, 'latest_axis', {})
+            self.latest_axis[axis] = msg
+            if self.recording:
+                self.axis[axis].append((msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9,
+                                        msg.position, msg.setpoint, msg.error, msg.switch_count))
+
+    def _on_stage(self, msg):
+        self.stage = msg
+
+    def start(self):
+        with self.lock:
+            self.axis = {'x': [], 'y': []}
+            self.recording = True
+
+    def stop(self):
+        with self.lock:
+            self.recording = False
+            return {a: np.array(v) if v else np.zeros((0, 5)) for a, v in self.axis.items()}
+
+
+def wait(future, timeout):
+    deadline = time.monotonic() + timeout
+    while not future.done() and time.monotonic() < deadline:
+        time.sleep(0.01)
+    return future.result() if future.done() else None
+
+
+def run_goal(client: ActionClient, goal, timeout: float):
+    handle = wait(client.send_goal_async(goal), 30.0)
+    if handle is None or not handle.accepted:
+        return None, 'goal not accepted'
+    res = wait(handle.get_result_async(), timeout)
+    if res is None:
+        return None, f'no result within {timeout:.0f} s'
+    return res.result, res.result.message
+
+
+def plot_regime(out: Path, scale: str, traces: dict, ros_rms: float) -> Path:
+    import matplotlib
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+    unit, label = {'nm': (1e9, 'nm'), 'um': (1e6, 'um'), 'mm': (1e3, 'mm')}[scale]
+    eunit, elabel = (1e9, 'nm') if scale != 'mm' else (1e6, 'um')
+    tx, ty = traces['x'], traces['y']
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4.8))
+    if len(tx) and len(ty):
+        # pair each x sample with the y sample nearest in time (state stamps)
+        k = np.clip(np.searchsorted(ty[:, 0], tx[:, 0]), 1, len(ty) - 1)
+        k -= (tx[:, 0] - ty[k - 1, 0]) < (ty[k, 0] - tx[:, 0])
+        pair = ty[k]
+        ax1.plot(tx[:, 2] * unit, pair[:, 2] * unit, 'k--', lw=1, label='setpoint')
+        ax1.plot(tx[:, 1] * unit, pair[:, 1] * unit, lw=0.8, label='encoder (axis state)')
+        acc = TrackingAccumulator(2, -math.inf, math.inf, 0.005, keep=True)
+        for row in tx:
+            acc.add(0, row[0], row[3])
+        for row in ty:
+            acc.add(1, row[0], row[3])
+        acc.finish()
+        t0 = tx[0, 0]
+        ax2.plot(np.array(acc.times) - t0, np.array(acc.errors) * eunit, lw=0.6)
+    ax2.axhline(ros_rms * eunit, color='r', ls='--',
+                label=f'RMS over the profile {ros_rms * eunit:.3g} {elabel}')
+    ax1.set_aspect('equal', adjustable='datalim')
+    ax1.set_xlabel(f'x ({label})')
+    ax1.set_ylabel(f'y ({label})')
+    ax1.legend()
+    ax1.set_title(f'{scale} regime through ROS: XY path')
+    ax2.set_xlabel('time (s, axis state stamps, from the goal)')
+    ax2.set_ylabel(f'tracking error, eq. 11 ({elabel})')
+    ax2.legend()
+    ax2.set_title(f'{scale} regime: tracking error (approach included)')
+    fig.tight_layout()
+    path = out / f'regime_{scale}.png'
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split('\n')[0])
+    ap.add_argument('--out', default='demo_out', help='folder for the plots (default demo_out/)')
+    args = ap.parse_args(argv)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    failures = []
+
+    print('computing the core benchmark figures in-process ...', flush=True)
+    bench = bench_figures()
+
+    nodes = NodeSet(log_dir=out / 'logs')
+    nodes.add('axis_node', 'x', params_file=CONFIG, parameters=AXIS_PARAMETERS)
+    nodes.add('axis_node', 'y', params_file=CONFIG, parameters=AXIS_PARAMETERS)
+    nodes.add('stage_node', 'stage', params_file=CONFIG,
+              ready_when=lambda m: m.mode == StageState.MODE_HOLDING)
+    results = {}
+    context = Context()
     try:
-        pub = node.create_publisher(AxisState, 'demo/axis_state', 10)
-        node.create_subscription(AxisState, 'demo/axis_state', received.append, 10)
-        msg = AxisState(axis='x', position=1.25e-6, setpoint=1.5e-6, error=0.25e-6,
-                        velocity=1e-5, extender_signal=4.2, clamp_signal=10.0,
-                        engaged_clamp=AxisState.CLAMP_NC, switch_count=3,
-                        mode=AxisState.MODE_HOLDING)
-        msg.header.frame_id = 'x'
-        executor = SingleThreadedExecutor()
+        print('starting x, y, stage (first start compiles the simulation, ~20 s) ...',
+              flush=True)
+        t = time.monotonic()
+        nodes.start()
+        print(f'nodes ready after {time.monotonic() - t:.1f} s (logs in {nodes.log_dir})')
+        rclpy.init(context=context)
+        node = rclpy.create_node('piezoworm_demo', context=context)
+        executor = MultiThreadedExecutor(num_threads=4, context=context)
         executor.add_node(node)
-        deadline = time.monotonic() + 5.0
-        while not received and time.monotonic() < deadline:
-            msg.header.stamp = node.get_clock().now().to_msg()
-            pub.publish(msg)
-            executor.spin_once(timeout_sec=0.1)
-        if not received:
-            print('demo: no AxisState received within 5 s', file=sys.stderr)
-            return 1
-        print('published and received on /demo/axis_state:')
-        print(received[0])
-        return 0
-    finally:
+        spinner = threading.Thread(target=executor.spin, daemon=True)
+        spinner.start()
+        rec = Recorder(node)
+        follow = ActionClient(node, FollowProfile, '/stage/follow_profile')
+        move = ActionClient(node, MoveStage, '/stage/move_to')
+        if not (follow.wait_for_server(timeout_sec=20) and move.wait_for_server(timeout_sec=20)):
+            raise RuntimeError('stage actions not available')
+        deadline = time.monotonic() + 10
+        while rec.stage is None and time.monotonic() < deadline:
+            time.sleep(0.05)
+        time.sleep(SETTLE)  # let the freshly started nodes settle (first DDS traffic, JIT)
+
+        for scale in REGIMES:
+            st = rec.stage
+            start = (st.setpoint_x, st.setpoint_y)
+            goal = FollowProfile.Goal(profile=regime_trajectory(scale, start))
+            print(f'{scale} regime: {len(goal.profile.points)} points, '
+                  f'{regime_duration(scale):.3g} s ...', flush=True)
+            rec.start()
+            res, message = run_goal(follow, goal, regime_duration(scale) + 60.0)
+            traces = rec.stop()
+            switches = {a: int(tr[-1, 4] - tr[0, 4]) if len(tr) else -1
+                        for a, tr in traces.items()}
+            if res is None or not res.success:
+                failures.append(f'{scale} regime: {message}')
+                print(f'  FAILED: {message}')
+                continue
+            results[scale] = (res, switches)
+            print(f'  {message}; clamp switches x {switches["x"]}, y {switches["y"]}')
+            print(f'  wrote {plot_regime(out, scale, traces, res.rms_error)}')
+
+        print(f'point-to-point move to ({fmt_len(MOVE_TARGET[0])}, {fmt_len(MOVE_TARGET[1])}) '
+              '...', flush=True)
+        res, message = run_goal(move, MoveStage.Goal(x=MOVE_TARGET[0], y=MOVE_TARGET[1]), 60.0)
+        if res is None or not res.success:
+            failures.append(f'move_to: {message}')
+            print(f'  FAILED: {message}')
+        else:
+            print(f'  {message}: final ({fmt_len(res.final_x)}, {fmt_len(res.final_y)}), '
+                  f'error {fmt_len(res.final_error)}, {res.elapsed:.3f} s')
+        follow.destroy()
+        move.destroy()
+        executor.shutdown(timeout_sec=2.0)
         node.destroy_node()
-        rclpy.shutdown()
+    except Exception as exc:  # report, stop the nodes, fail
+        failures.append(f'{type(exc).__name__}: {exc}')
+        print(f'demo error: {exc}', file=sys.stderr)
+    finally:
+        context.try_shutdown()
+        statuses = nodes.stop()
+    for name, status in statuses.items():
+        if status != 0:
+            failures.append(f'node {name} exited with status {status}')
+
+    rows = [('regime', 'ROS follow_profile RMS', 'samples', 'switches x/y',
+             'core bench RMS', 'difference', 'criterion', 'ok', 'paper')]
+    for scale in REGIMES:
+        b = bench[scale]['rms_error_m']
+        if scale not in results:
+            rows.append((scale, 'failed', '-', '-', fmt_len(b), '-', '-', 'NO',
+                         fmt_len(PAPER_RMS[scale])))
+            continue
+        res, sw = results[scale]
+        ok, rule = criterion(scale, res.rms_error, b)
+        diff = res.rms_error - b
+        rows.append((scale, fmt_len(res.rms_error), str(res.samples), f'{sw["x"]}/{sw["y"]}',
+                     f'{fmt_len(b)} ({bench[scale]["switches"]} sw)',
+                     f'{fmt_len(diff)} ({100 * diff / b:+.1f} %)', rule, 'yes' if ok else 'NO',
+                     fmt_len(PAPER_RMS[scale])))
+        if not ok:
+            failures.append(f'{scale} regime: ROS RMS {fmt_len(res.rms_error)} vs bench '
+                            f'{fmt_len(b)} ({rule} not met)')
+    widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
+    print()
+    print('RMS tracking error (eq. 11) of the regime circles')
+    for k, r in enumerate(rows):
+        print('  '.join(c.ljust(w) for c, w in zip(r, widths)))
+        if k == 0:
+            print('  '.join('-' * w for w in widths))
+    print(f'plots in {out}/; node exit statuses {statuses}')
+    if failures:
+        print('FAILED:\n  ' + '\n  '.join(failures))
+        return 1
+    print('demo OK')
+    return 0
 
 
 if __name__ == '__main__':
