@@ -16,7 +16,10 @@ Interface (relative to the node): ``~/state`` (AxisState, ``state_rate_hz``),
 from __future__ import annotations
 
 import contextlib
+import faulthandler
 import math
+import os
+import signal
 import sys
 import threading
 import time
@@ -560,7 +563,24 @@ def ros_init(args=None):
 
 
 def main(args=None) -> int:
+    """Console script ``axis_node``; returns the exit status.
+
+    Run as the console script (``args`` None), the process ends with ``os._exit`` once
+    the node is down (loop stopped, backend deactivated, context shut down): on this
+    machine the interpreter's final garbage collection of the ROS/numba objects was seen
+    taking several seconds, which broke the "shutdown in under 2 s" promise.
+    """
+    code = _run(args)
+    if args is None:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+    return code
+
+
+def _run(args=None) -> int:
     sys.setswitchinterval(0.001)   # the loop thread must get the GIL back within ~1 ms
+    faulthandler.register(signal.SIGUSR1, all_threads=True)   # debugging aid: dump stacks
     node = None
     try:
         with ros_init(args=args):
