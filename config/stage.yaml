@@ -2,11 +2,144 @@
 #   ros2 run piezoworm_ros axis_node --ros-args -r __node:=x --params-file config/stage.yaml
 #   ros2 run piezoworm_ros axis_node --ros-args -r __node:=y --params-file config/stage.yaml
 #   ros2 run piezoworm_ros stage_node --ros-args -r __node:=stage --params-file config/stage.yaml
-# Placeholder: the axis_node and stage_node issues fill in their parameters here later.
 x:
-  ros__parameters: {}
+  # axis_node (issue 4), axis x: the node's defaults, SI units. "startup only"
+  # parameters are read once; changing one at runtime is refused with a reason.
+  ros__parameters:
+    backend: "sim"                      # axis backend: sim (the simulated plant); startup only
+    sample_rate_hz: 10000.0             # control sample rate, Hz (AxisParameters.sample_rate); startup only
+    batch_period: 0.001                 # wall-clock period of the loop batches, s; startup only
+    state_rate_hz: 200.0                # rate of ~/state and /joint_states, Hz
+    feedback_rate_hz: 20.0              # rate of move_to feedback, Hz
+    travel_min: -0.025                  # soft travel limit, low end, m
+    travel_max: 0.025                   # soft travel limit, high end, m
+    max_velocity: 0.001                 # default and highest move velocity, m/s
+    max_acceleration: 0.05              # move and stop acceleration, m/s^2
+    max_jerk: 5.0                       # move jerk, m/s^3
+    tolerance: 5.0e-08                  # default move_to tolerance, m
+    settle_time: 0.05                   # default move_to settle time, s
+    settle_timeout: 2.0                 # move_to aborts if not settled this long after the planned arrival, s
+    following_error_limit: 2.0e-05      # following error that faults the axis, m
+    stall_time: 0.1                     # window of the stall check, s
+    stall_min_error: 1.0e-06            # error above which the stall check runs, m
+    sim:                                # simulated backend (backend: sim)
+      load_force: 0.0                   # simulated external force on the slide, N (live)
+      seed: 0                           # seed of the simulated encoder noise; startup only
+    # Model and controller (piezoworm_ros/core/params.py, AxisParameters flat names
+    # <group>.<field>); the defaults come from the core, uncomment to override. plant,
+    # amplifier, encoder: startup only; regulator, supervisor: applied live.
+    # plant:
+    #   nu_clamp_mass: 0.045            # mass of the normally-unclamped clamp [kg]
+    #   nc_clamp_mass: 0.045            # mass of the normally-clamped clamp [kg]
+    #   nu_flexure_stiffness: 37000000.0  # return flexure stiffness, NU clamp [N/m]
+    #   nc_flexure_stiffness: 37000000.0  # return flexure stiffness, NC clamp [N/m]
+    #   nu_flexure_damping: 258.0       # return flexure damping, NU clamp [N s/m]
+    #   nc_flexure_damping: 258.0       # return flexure damping, NC clamp [N s/m]
+    #   nu_friction_slope: 0.0533       # NU clamp friction capacity per volt above its threshold [N/V]
+    #   nc_friction_slope: -0.0533      # NC clamp friction capacity slope (negative: it grips below its threshold) [N/V]
+    #   nu_threshold_voltage: 20.0      # clamp voltage at which the NU clamp starts to grip (gap threshold) [V]
+    #   nc_threshold_voltage: 180.0     # clamp voltage at which the NC clamp lets go (gap threshold) [V]
+    #   slide_mass: 0.685               # slide plus payload (plus any carried axis) [kg]
+    #   extender_stiffness: 38000000.0  # extender piezostack stiffness k_p [N/m]
+    #   extender_free_stroke: 1.95e-05  # extender free expansion at max_voltage [m]
+    #   max_voltage: 200.0              # piezo voltage of the full free stroke [V]
+    #   stick_velocity: 1.0e-06         # relative clamp-slide speed below which a clamp that reaches zero slip is taken as stuck (v_0) [m/s]
+    # amplifier:
+    #   gain: 20.0                      # amplifier gain from control signal to piezo volts [V/V]
+    #   max_output_voltage: 200.0       # amplifier output saturation [V]
+    #   clamp_slew_rate: 502654.8245743669  # clamp amplifier slew limit (1 A, 800 Hz full swing: about 0.4 ms for 0-200 V) [V/s]
+    #   extender_slew_rate: 502654.8245743669  # extender amplifier slew limit [V/s]
+    # encoder:
+    #   resolution: 1.0e-08             # encoder resolution (quantisation step) [m]
+    #   noise_std: 5.0e-10              # standard deviation of white position noise before quantisation [m]
+    # regulator:
+    #   gain: 3132000.0                 # regulator gain K (eq. 10), NU clamp engaged [V/m]
+    #   numerator_1: -1.5192            # regulator numerator coefficient of z^-1 [1]
+    #   numerator_2: 0.5772             # regulator numerator coefficient of z^-2 [1]
+    #   denominator_1: -0.8357          # regulator denominator coefficient of z^-1 [1]
+    #   denominator_2: -0.1643          # regulator denominator coefficient of z^-2 [1]
+    #   feedforward_gain: 0.0           # extender signal per metre of reference change, added to the regulator output (0: the paper; the inverse plant DC gain, 1/0.656 V/um, cancels the tracking lag) [V/m]
+    #   feedforward_max_speed: 0.005    # a reference that changes faster than this within one sample is a step: it gets no feedforward and is left to the regulator [m/s]
+    # supervisor:
+    #   signal_min: 0.0                 # lowest extender signal [V]
+    #   signal_max: 10.0                # highest extender signal [V]
+    #   lower_limit: 2.0                # initial lower switching limit u_LL [V]
+    #   upper_limit: 8.0                # initial upper switching limit u_UL [V]
+    #   widened_lower: 0.0              # lower limit after a switch at the lower limit [V]
+    #   widened_upper: 10.0             # upper limit after a switch at the upper limit [V]
+    #   restore_margin: 1.0             # how far the extender signal must come back inside a widened limit before it is restored [V]
+    #   initial_extender_signal: 5.0    # extender signal at start-up [V]
+    #   start_on_nu: true               # start with the NU clamp engaged (clamp signal 10 V); false starts on the NC clamp (0 V)
+    #   switch_hold_time: 0.0           # after a switch, hold the extender signal and allow no further switch for this long, while both clamps grip (0: the paper) [s]
 y:
-  ros__parameters: {}
+  # axis_node (issue 4), axis y: the node's defaults, SI units. "startup only"
+  # parameters are read once; changing one at runtime is refused with a reason.
+  ros__parameters:
+    backend: "sim"                      # axis backend: sim (the simulated plant); startup only
+    sample_rate_hz: 10000.0             # control sample rate, Hz (AxisParameters.sample_rate); startup only
+    batch_period: 0.001                 # wall-clock period of the loop batches, s; startup only
+    state_rate_hz: 200.0                # rate of ~/state and /joint_states, Hz
+    feedback_rate_hz: 20.0              # rate of move_to feedback, Hz
+    travel_min: -0.025                  # soft travel limit, low end, m
+    travel_max: 0.025                   # soft travel limit, high end, m
+    max_velocity: 0.001                 # default and highest move velocity, m/s
+    max_acceleration: 0.05              # move and stop acceleration, m/s^2
+    max_jerk: 5.0                       # move jerk, m/s^3
+    tolerance: 5.0e-08                  # default move_to tolerance, m
+    settle_time: 0.05                   # default move_to settle time, s
+    settle_timeout: 2.0                 # move_to aborts if not settled this long after the planned arrival, s
+    following_error_limit: 2.0e-05      # following error that faults the axis, m
+    stall_time: 0.1                     # window of the stall check, s
+    stall_min_error: 1.0e-06            # error above which the stall check runs, m
+    sim:                                # simulated backend (backend: sim)
+      load_force: 0.0                   # simulated external force on the slide, N (live)
+      seed: 0                           # seed of the simulated encoder noise; startup only
+    # Model and controller (piezoworm_ros/core/params.py, AxisParameters flat names
+    # <group>.<field>); the defaults come from the core, uncomment to override. plant,
+    # amplifier, encoder: startup only; regulator, supervisor: applied live.
+    # plant:
+    #   nu_clamp_mass: 0.045            # mass of the normally-unclamped clamp [kg]
+    #   nc_clamp_mass: 0.045            # mass of the normally-clamped clamp [kg]
+    #   nu_flexure_stiffness: 37000000.0  # return flexure stiffness, NU clamp [N/m]
+    #   nc_flexure_stiffness: 37000000.0  # return flexure stiffness, NC clamp [N/m]
+    #   nu_flexure_damping: 258.0       # return flexure damping, NU clamp [N s/m]
+    #   nc_flexure_damping: 258.0       # return flexure damping, NC clamp [N s/m]
+    #   nu_friction_slope: 0.0533       # NU clamp friction capacity per volt above its threshold [N/V]
+    #   nc_friction_slope: -0.0533      # NC clamp friction capacity slope (negative: it grips below its threshold) [N/V]
+    #   nu_threshold_voltage: 20.0      # clamp voltage at which the NU clamp starts to grip (gap threshold) [V]
+    #   nc_threshold_voltage: 180.0     # clamp voltage at which the NC clamp lets go (gap threshold) [V]
+    #   slide_mass: 0.685               # slide plus payload (plus any carried axis) [kg]
+    #   extender_stiffness: 38000000.0  # extender piezostack stiffness k_p [N/m]
+    #   extender_free_stroke: 1.95e-05  # extender free expansion at max_voltage [m]
+    #   max_voltage: 200.0              # piezo voltage of the full free stroke [V]
+    #   stick_velocity: 1.0e-06         # relative clamp-slide speed below which a clamp that reaches zero slip is taken as stuck (v_0) [m/s]
+    # amplifier:
+    #   gain: 20.0                      # amplifier gain from control signal to piezo volts [V/V]
+    #   max_output_voltage: 200.0       # amplifier output saturation [V]
+    #   clamp_slew_rate: 502654.8245743669  # clamp amplifier slew limit (1 A, 800 Hz full swing: about 0.4 ms for 0-200 V) [V/s]
+    #   extender_slew_rate: 502654.8245743669  # extender amplifier slew limit [V/s]
+    # encoder:
+    #   resolution: 1.0e-08             # encoder resolution (quantisation step) [m]
+    #   noise_std: 5.0e-10              # standard deviation of white position noise before quantisation [m]
+    # regulator:
+    #   gain: 3132000.0                 # regulator gain K (eq. 10), NU clamp engaged [V/m]
+    #   numerator_1: -1.5192            # regulator numerator coefficient of z^-1 [1]
+    #   numerator_2: 0.5772             # regulator numerator coefficient of z^-2 [1]
+    #   denominator_1: -0.8357          # regulator denominator coefficient of z^-1 [1]
+    #   denominator_2: -0.1643          # regulator denominator coefficient of z^-2 [1]
+    #   feedforward_gain: 0.0           # extender signal per metre of reference change, added to the regulator output (0: the paper; the inverse plant DC gain, 1/0.656 V/um, cancels the tracking lag) [V/m]
+    #   feedforward_max_speed: 0.005    # a reference that changes faster than this within one sample is a step: it gets no feedforward and is left to the regulator [m/s]
+    # supervisor:
+    #   signal_min: 0.0                 # lowest extender signal [V]
+    #   signal_max: 10.0                # highest extender signal [V]
+    #   lower_limit: 2.0                # initial lower switching limit u_LL [V]
+    #   upper_limit: 8.0                # initial upper switching limit u_UL [V]
+    #   widened_lower: 0.0              # lower limit after a switch at the lower limit [V]
+    #   widened_upper: 10.0             # upper limit after a switch at the upper limit [V]
+    #   restore_margin: 1.0             # how far the extender signal must come back inside a widened limit before it is restored [V]
+    #   initial_extender_signal: 5.0    # extender signal at start-up [V]
+    #   start_on_nu: true               # start with the NU clamp engaged (clamp signal 10 V); false starts on the NC clamp (0 V)
+    #   switch_hold_time: 0.0           # after a switch, hold the extender signal and allow no further switch for this long, while both clamps grip (0: the paper) [s]
 stage:
   # stage_node (issue 5); these are the node's defaults. Units SI (m, m/s, s, Hz).
   ros__parameters:

@@ -28,11 +28,14 @@ from piezoworm_interfaces.action import MoveAxis
 from piezoworm_interfaces.msg import AxisState
 
 EXE = INSTALL_DIR / 'piezoworm_ros' / 'lib' / 'piezoworm_ros' / 'axis_node'
+CONFIG = INSTALL_DIR / 'piezoworm_ros' / 'share' / 'piezoworm_ros' / 'config' / 'stage.yaml'
 READY_TIMEOUT = 60.0   # numba compiles the kernels on the first run
 
 
-def start_node(name='x', *params):
+def start_node(name='x', *params, params_file=None):
     cmd = [str(EXE), '--ros-args', '-r', f'__node:={name}']
+    if params_file is not None:
+        cmd += ['--params-file', str(params_file)]
     for p in params:
         cmd += ['-p', p]
     return subprocess.Popen(cmd, env=child_env({'PYTHONUNBUFFERED': '1'}),
@@ -380,11 +383,18 @@ def test_disable_stop_and_enable(node):
 
 
 @pytest.mark.parametrize('sig', [signal.SIGINT, signal.SIGTERM])
-def test_shutdown_is_clean_and_fast(sig):
-    proc = start_node('x_shutdown_%d' % sig)
-    client = Client('x_shutdown_%d' % sig)
+def test_shutdown_is_clean_and_fast(sig, tmp_path):
+    name = 'x_shutdown_%d' % sig
+    # the installed config, its x section renamed for this node
+    text = CONFIG.read_text()
+    assert '\nx:\n' in text
+    params_file = tmp_path / 'stage.yaml'
+    params_file.write_text(text.replace('\nx:\n', '\n%s:\n' % name, 1))
+    proc = start_node(name, params_file=params_file)
+    client = Client(name)
     try:
-        assert client.wait_state(lambda s: True, READY_TIMEOUT) is not None
+        first = client.wait_state(lambda s: True, READY_TIMEOUT)
+        assert first is not None, stop_process(proc)[1]
         seconds, out = stop_process(proc, sig)
     finally:
         client.close()
