@@ -63,3 +63,8 @@ demo: setup
 clean:
 	rm -rf build install log .venv .pytest_cache
 	find . -name __pycache__ -type d -prune -exec rm -rf {} +
+
+# Two live axis nodes for 60 s: control rate, lateness, state rate, move times, CPU.
+.PHONY: bench-axis
+bench-axis: setup
+	source ./env.sh && python tools/bench_axis_nodes.py $(BENCH_ARGS)
