@@ -196,6 +196,7 @@ class StageNode(Node):
         self._job: Job | None = None
         self._last_job: Job | None = None
         self._shutting_down = False
+        self._closing = False                # set just before the node is destroyed
         self._refused = 0
         self._last_refusal = ''
         self._last_abort = ''
@@ -756,6 +757,8 @@ class StageNode(Node):
     # ------------------------------------------------------------------ state, diagnostics
 
     def _publish_state(self) -> None:
+        if self._closing:
+            return
         states = self._states()
         msg = StageState()
         msg.header.stamp = self.get_clock().now().to_msg()
@@ -788,6 +791,8 @@ class StageNode(Node):
         self._state_pub.publish(msg)
 
     def _publish_diagnostics(self) -> None:
+        if self._closing:
+            return
         problem = self.axis_problem()
         with self._lock:
             job = self._job
@@ -877,8 +882,11 @@ def main(args=None) -> int:
                 deadline = time.monotonic() + SHUTDOWN_WAIT
                 while node.busy and time.monotonic() < deadline and rclpy.ok():
                     executor.spin_once(timeout_sec=0.02)  # serves the /<axis>/stop calls
-                executor.shutdown(timeout_sec=0.5)
+                node._closing = True
+                executor.remove_node(node)
+                time.sleep(0.05)  # callbacks already dispatched see _closing and return
                 node.destroy_node()
+                executor.shutdown(timeout_sec=0.5)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
