@@ -36,6 +36,7 @@ import signal
 import sys
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -70,6 +71,8 @@ STOP_CALL_TIMEOUT = 2.0   # s, bound on each /<axis>/stop call
 HOLD_WAIT = 1.0           # s, bound on waiting for the axes to hold after a stop
 SHUTDOWN_WAIT = 1.2      # s, bound on ending the active job at shutdown
 STOP_AFTER_CHUNK = 0.03   # s, a stop call waits this long after the last chunk sent
+LAG_WINDOW = 200          # state samples over which an axis' time lag is taken (min)
+LAG_SPREAD_WARN = 0.01    # s, warn when the axes' time lags differ by more
 LAG_LIMIT = 10.0          # s, how far the axes' state time may lag before a job is abandoned
 
 #: name: (default, type, description, (low, high) or None, read_only)
@@ -225,6 +228,8 @@ class StageNode(Node):
 
         self._axis_state: dict[str, AxisState | None] = {a: None for a in self.axes}
         self._axis_rx: dict[str, float] = {a: -math.inf for a in self.axes}  # monotonic
+        # how far each axis' state stamps are behind this node's clock (recent samples)
+        self._axis_lag = {a: deque(maxlen=LAG_WINDOW) for a in self.axes}
         reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
                               history=HistoryPolicy.KEEP_LAST)
         best_effort = QoSProfile(depth=50, reliability=ReliabilityPolicy.BEST_EFFORT,
@@ -346,9 +351,11 @@ class StageNode(Node):
 
     def _on_axis_state(self, index: int, msg: AxisState) -> None:
         axis = self.axes[index]
+        lag = _now_s(self) - _stamp_s(msg.header.stamp)
         with self._lock:
             self._axis_state[axis] = msg
             self._axis_rx[axis] = time.monotonic()
+            self._axis_lag[axis].append(lag)
             job = self._job
         if job is not None and job.accumulator is not None:
             with self._lock:
@@ -807,12 +814,21 @@ class StageNode(Node):
                 'last abort': self._last_abort,
             }
             now = time.monotonic()
+            lags = {}
             for a in self.axes:
                 age = now - self._axis_rx[a]
                 values[f'{a} state age (s)'] = f'{age:.3f}' if math.isfinite(age) else 'never'
+                if self._axis_lag[a]:
+                    lags[a] = min(self._axis_lag[a])  # transport delay filtered out
+                    values[f'{a} time lag (s)'] = f'{lags[a]:.4f}'
+        spread = max(lags.values()) - min(lags.values()) if len(lags) > 1 else 0.0
         status = DiagnosticStatus(name=f'{self.get_name()}: stage', hardware_id='piezoworm stage')
         if problem:
             status.level, status.message = DiagnosticStatus.ERROR, problem
+        elif spread > LAG_SPREAD_WARN:
+            status.level, status.message = DiagnosticStatus.WARN, (
+                f'the axes\' time bases differ by {spread:.3f} s (an axis loop paused): '
+                'streamed motion is out of step between the axes')
         elif self._late_chunks:
             status.level, status.message = DiagnosticStatus.WARN, 'late trajectory chunks'
         else:

@@ -36,6 +36,7 @@ os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'  # never leave this ma
 import numpy as np  # noqa: E402
 import rclpy  # noqa: E402
 from builtin_interfaces.msg import Duration  # noqa: E402
+from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
 from rclpy.action import ActionClient  # noqa: E402
 from rclpy.context import Context  # noqa: E402
 from rclpy.executors import MultiThreadedExecutor  # noqa: E402
@@ -112,6 +113,13 @@ class Recorder:
             node.create_subscription(AxisState, f'/{a}/state',
                                      lambda m, a=a: self._on_axis(a, m), qos)
         node.create_subscription(StageState, '/stage/state', self._on_stage, 10)
+        node.create_subscription(DiagnosticArray, '/diagnostics', self._on_diag, 10)
+        self.stage_diag = None
+
+    def _on_diag(self, msg):
+        for status in msg.status:
+            if status.name.startswith('stage'):
+                self.stage_diag = status
 
     def _on_axis(self, axis, msg):
         with self.lock:
@@ -261,6 +269,12 @@ def main(argv=None) -> int:
         else:
             print(f'  {message}: final ({fmt_len(res.final_x)}, {fmt_len(res.final_y)}), '
                   f'error {fmt_len(res.final_error)}, {res.elapsed:.3f} s')
+        diag = rec.stage_diag
+        if diag is not None:
+            kv = {v.key: v.value for v in diag.values}
+            print(f'stage diagnostics: {diag.message}; state time lag behind the stage\'s clock: '
+                  f'x {kv.get("x time lag (s)", "?")} s, y {kv.get("y time lag (s)", "?")} s; '
+                  f'chunks sent {kv.get("chunks sent")}, late {kv.get("late chunks")}')
         follow.destroy()
         move.destroy()
         executor.shutdown(timeout_sec=2.0)
