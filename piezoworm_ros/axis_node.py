@@ -307,6 +307,8 @@ class AxisNode(Node):
             'late_batches': str(st.late_batches),
             'worst_lateness_ms': f'{st.worst_lateness * 1e3:.3f}',
             'skipped_samples': str(st.skipped_samples),
+            'late_batches_last_s': str(st.window_late_batches),
+            'worst_lateness_last_s_ms': f'{st.window_worst_lateness * 1e3:.3f}',
             'samples': str(st.samples),
             'mode': MODE_NAMES[s.mode],
             'fault': s.fault,

@@ -49,6 +49,7 @@ class Axis:
         self.diag = {}
         self.latencies, self.moves = [], {1e-3: [], 10e-3: []}
         self.failures = []
+        self.window, self.measuring = [], False
         self.watch = None          # (start position, sent time, result list)
         node.create_subscription(AxisState, f'/{name}/state', self.on_state, 100)
         self.client = ActionClient(node, MoveAxis, f'/{name}/move_to')
@@ -103,7 +104,11 @@ def main():
     def on_diag(msg):
         for st in msg.status:
             if st.hardware_id in axes:
-                axes[st.hardware_id].diag = {kv.key: kv.value for kv in st.values}
+                a = axes[st.hardware_id]
+                a.diag = {kv.key: kv.value for kv in st.values}
+                if a.measuring:
+                    a.window.append((int(a.diag.get('late_batches_last_s', 0)),
+                                     float(a.diag.get('worst_lateness_last_s_ms', 0.0))))
     node.create_subscription(DiagnosticArray, '/diagnostics', on_diag, 10)
     executor = MultiThreadedExecutor(num_threads=3)
     executor.add_node(node)
@@ -122,6 +127,8 @@ def main():
         count0 = {a.name: a.state_count for a in axes.values()}
         samples0 = {}
         t0 = time.monotonic()
+        for a in axes.values():
+            a.measuring = True
         drivers = [threading.Thread(target=a.drive, args=(stop,), daemon=True)
                    for a in axes.values()]
         for d in drivers:
@@ -130,6 +137,8 @@ def main():
         elapsed = time.monotonic() - t0
         cpu1 = {p.name: cpu_seconds(p.proc.pid) for p in procs}
         counts = {a.name: a.state_count - count0[a.name] for a in axes.values()}
+        for a in axes.values():
+            a.measuring = False
         stop.set()
         time.sleep(1.5)    # one more diagnostics message
         print(f'two axis nodes, {elapsed:.1f} s, {os.cpu_count()} CPUs, load average '
@@ -141,8 +150,13 @@ def main():
             print(f'  control rate     {float(d.get("achieved_rate_hz", "nan")):9.1f} Hz '
                   f'(nominal {float(d.get("nominal_rate_hz", "nan")):.0f} Hz), '
                   f'{d.get("samples", "?")} samples, skipped {d.get("skipped_samples", "?")}')
-            print(f'  late batches     {d.get("late_batches", "?")}, worst lateness '
-                  f'{d.get("worst_lateness_ms", "?")} ms')
+            print(f'  late batches     {d.get("late_batches", "?")} of {d.get("samples", "?")} '
+                  f'samples / 10 since start (late = > 1 ms behind its slot), worst lateness '
+                  f'{d.get("worst_lateness_ms", "?")} ms (startup included)')
+            w = a.window
+            if w:
+                print(f'  during the run   {sum(x[0] for x in w)} late batches, worst lateness '
+                      f'{max(x[1] for x in w):.3f} ms (from the 1 s diagnostics windows)')
             print(f'  state rate       {counts[a.name] / elapsed:9.1f} Hz')
             if a.latencies:
                 print(f'  move_to latency  median {statistics.median(a.latencies) * 1e3:.1f} ms, '

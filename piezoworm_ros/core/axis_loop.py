@@ -169,6 +169,8 @@ class LoopStats:
     worst_lateness: float = 0.0
     skipped_samples: int = 0
     elapsed: float = 0.0
+    window_late_batches: int = 0     # late batches in the last ~1 s window
+    window_worst_lateness: float = 0.0
 
 
 class _Chain:
@@ -685,7 +687,9 @@ class AxisLoop:
         per_batch = max(1, int(round(bp / ts)))
         clocked = self.backend.clocked
         next_wake = bp
-        win_t, win_k = 0.0, 0
+        win_t, win_k, win_late = 0.0, 0, 0
+        self._worst_window = 0.0
+        self._win_result = (0, 0.0)
         try:
             while not self._stop_event.is_set():
                 now = self.now()
@@ -696,6 +700,8 @@ class AxisLoop:
                     lateness = now - next_wake
                     if lateness > self._worst:
                         self._worst = lateness
+                    if lateness > self._worst_window:
+                        self._worst_window = lateness
                     if lateness > bp:
                         self._late += 1
                     next_wake += bp
@@ -724,9 +730,11 @@ class AxisLoop:
                 if now - win_t >= 1.0:
                     self._rate = (self._k - win_k) / (now - win_t)
                     win_t, win_k = now, self._k
+                    self._win_result = (self._late - win_late, self._worst_window)
+                    win_late, self._worst_window = self._late, 0.0
                 self._stats = LoopStats(self.params.sample_rate, self._rate, self._k,
                                         self._batches, self._late, self._worst,
-                                        self._skipped, now)
+                                        self._skipped, now, *self._win_result)
         finally:
             # answer any waiting caller so nobody blocks on a dead loop
             with self._cmd_lock:
