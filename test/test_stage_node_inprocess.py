@@ -170,3 +170,21 @@ def test_bad_topic_messages_are_counted_and_state_shows_missing_axes(ros):
         time.sleep(0.01)
     assert states and states[-1].mode == StageState.MODE_IDLE
     client.destroy_subscription(sub)
+
+
+def test_profile_joints_in_any_order_and_path_conversion():
+    from piezoworm_ros.core.planner import MoveLimits
+    from piezoworm_ros.stage_node import profile_from_path, profile_from_trajectory
+    lim = [MoveLimits(1e-3, 1e-2, 1.0)] * 2
+    travel = [(-0.025, 0.025)] * 2
+    msg = trajectory(['y', 'x'], [(0.0, (1e-6, 2e-6)), (1.0, (3e-6, 4e-6))])
+    prof = profile_from_trajectory(msg, ['x', 'y'], lim, travel)
+    assert prof.positions.tolist() == [[2e-6, 1e-6], [4e-6, 3e-6]]
+    path = Path()
+    for x, y in ((0.0, 0.0), (1e-5, 0.0), (1e-5, 1e-5)):
+        pose = PoseStamped()
+        pose.pose.position.x, pose.pose.position.y = x, y
+        path.poses.append(pose)
+    prof = profile_from_path(path, ['x', 'y'], 1e-4, lim, travel, 1e-3)
+    assert prof.positions[-1].tolist() == [1e-5, 1e-5]
+    assert prof.duration >= 2e-5 / 1e-4  # never faster than the path speed

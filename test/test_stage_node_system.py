@@ -39,6 +39,7 @@ CONFIG = REPO_ROOT / 'config' / 'stage.yaml'
 AXIS_RATE = 500.0    # Hz, axis state rate used here (dense enough for eq. 11 statistics)
 WAIT = 30.0          # s, bound on goal acceptance, results after their planned duration
 PROFILE_RATE = 1000.0
+SYNC_SLACK = 0.03     # s, see test_coordinated_move_starts_and_arrives_together
 
 
 def to_duration(t):
@@ -262,10 +263,11 @@ def test_coordinated_move_starts_and_arrives_together(stage):
         sp = np.array([m.setpoint for m in seen[a]])
         starts.append(event_window(t, np.abs(sp - p0) > 1e-9))
         ends.append(event_window(t, np.abs(sp - p1) < 1e-9))
-    # the axes' start (arrival) windows overlap: they start (arrive) together, on the axes'
-    # time base (state stamps), to within the state sampling and 5 ms
+    # the axes' start (arrival) windows overlap: they start (arrive) together on the axes'
+    # time base (state stamps), to within the state sampling and SYNC_SLACK (an axis loop
+    # that falls behind pauses its time base, which shifts its stamps against the stream)
     for (a0, a1), (b0, b1) in (starts, ends):
-        assert a0 - 0.005 <= b1 and b0 - 0.005 <= a1, (starts, ends)
+        assert a0 - SYNC_SLACK <= b1 and b0 - SYNC_SLACK <= a1, (starts, ends)
 
 
 def test_stage_state_at_its_rate(stage):
