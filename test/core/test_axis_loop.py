@@ -188,3 +188,20 @@ def test_reference_generator_chains_a_stop_before_a_new_move():
     assert np.max(np.abs(vel)) <= limits.max_velocity * 1.001
     assert ref[-1] == 0.0
     assert isinstance(TimedProfile([0.0], [[0.0]]), TimedProfile)
+
+
+def test_stall_is_detected_when_the_following_error_limit_is_out_of_reach():
+    params = AxisParameters()
+    backend = SimulatedBackend(params, seed=2)
+    limits = LoopLimits(following_error_limit=1.0, stall_time=0.02)   # never reached
+    lp = AxisLoop(backend, params, limits, name='s')
+    lp.start()
+    try:
+        assert wait_for(lambda: lp.snapshot().time > 0.01, 60.0)
+        backend.set_load_force(12.0)        # the clamps hold about 9.6 N: the slide slides
+        assert wait_for(lambda: lp.snapshot().mode == MODE_FAULT, 2.0), lp.snapshot()
+        snap = lp.snapshot()
+        assert snap.fault.startswith('stall'), snap.fault
+        assert snap.clamp_signal == 0.0
+    finally:
+        lp.stop()
