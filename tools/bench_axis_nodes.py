@@ -49,7 +49,7 @@ class Axis:
         self.diag = {}
         self.latencies, self.moves = [], {1e-3: [], 10e-3: []}
         self.failures = []
-        self.window, self.measuring = [], False
+        self.window, self.measuring, self.diag0 = [], False, None
         self.watch = None          # (start position, sent time, result list)
         node.create_subscription(AxisState, f'/{name}/state', self.on_state, 100)
         self.client = ActionClient(node, MoveAxis, f'/{name}/move_to')
@@ -107,8 +107,9 @@ def main():
                 a = axes[st.hardware_id]
                 a.diag = {kv.key: kv.value for kv in st.values}
                 if a.measuring:
-                    a.window.append((int(a.diag.get('late_batches_last_s', 0)),
-                                     float(a.diag.get('worst_lateness_last_s_ms', 0.0))))
+                    if a.diag0 is None:
+                        a.diag0 = a.diag
+                    a.window.append(float(a.diag.get('worst_lateness_last_s_ms', 0.0)))
     node.create_subscription(DiagnosticArray, '/diagnostics', on_diag, 10)
     executor = MultiThreadedExecutor(num_threads=3)
     executor.add_node(node)
@@ -154,9 +155,12 @@ def main():
                   f'samples / 10 since start (late = > 1 ms behind its slot), worst lateness '
                   f'{d.get("worst_lateness_ms", "?")} ms (startup included)')
             w = a.window
-            if w:
-                print(f'  during the run   {sum(x[0] for x in w)} late batches, worst lateness '
-                      f'{max(x[1] for x in w):.3f} ms (from the 1 s diagnostics windows)')
+            if w and a.diag0:
+                late = int(d.get('late_batches', 0)) - int(a.diag0.get('late_batches', 0))
+                skipped = int(d.get('skipped_samples', 0)) - int(a.diag0.get('skipped_samples', 0))
+                run = int(d.get('samples', 0)) - int(a.diag0.get('samples', 0))
+                print(f'  during the run   {run / elapsed:9.1f} samples/s, {late} late batches, '
+                      f'{skipped} samples skipped, worst lateness {max(w):.3f} ms')
             print(f'  state rate       {counts[a.name] / elapsed:9.1f} Hz')
             if a.latencies:
                 print(f'  move_to latency  median {statistics.median(a.latencies) * 1e3:.1f} ms, '

@@ -162,14 +162,14 @@ class LoopStats:
     """Timing of the loop. Rates in Hz, times in s."""
 
     nominal_rate: float = 0.0
-    achieved_rate: float = 0.0      # samples per wall second over the last ~1 s
+    achieved_rate: float = 0.0      # samples run per wall-clock second over the last ~1 s
     samples: int = 0
     batches: int = 0
     late_batches: int = 0
     worst_lateness: float = 0.0
     skipped_samples: int = 0
-    elapsed: float = 0.0
-    window_late_batches: int = 0     # late batches in the last ~1 s window
+    elapsed: float = 0.0             # wall-clock time since start
+    window_late_batches: int = 0     # late batches in the last ~1 s (wall clock) window
     window_worst_lateness: float = 0.0
 
 
@@ -399,6 +399,7 @@ class AxisLoop:
         self._ref = ReferenceGenerator(0.0, self.limits, self.sample_time)
         self._k = 0
         self._t0 = 0.0
+        self._wall0 = 0.0
         self._ros_t0 = 0.0
         self._thread: threading.Thread | None = None
         self._stop_event = threading.Event()
@@ -459,6 +460,7 @@ class AxisLoop:
             self.backend.activate()
         self._ros_t0 = float(ros_time_at_start)
         self._t0 = self.clock()
+        self._wall0 = self._t0
         self._k = 0
         try:
             position = self.backend.read(0.0)
@@ -687,7 +689,7 @@ class AxisLoop:
         per_batch = max(1, int(round(bp / ts)))
         clocked = self.backend.clocked
         next_wake = bp
-        win_t, win_k, win_late = 0.0, 0, 0
+        win_t, win_k, win_late = self.clock(), self._k, 0
         self._worst_window = 0.0
         self._win_result = (0, 0.0)
         try:
@@ -727,14 +729,16 @@ class AxisLoop:
                     n = per_batch
                 self._batch(n)
                 self._batches += 1
-                if now - win_t >= 1.0:
-                    self._rate = (self._k - win_k) / (now - win_t)
-                    win_t, win_k = now, self._k
+                wall = self.clock()   # rates against wall time, not the (pausable) loop time
+                if wall - win_t >= 1.0:
+                    self._rate = (self._k - win_k) / (wall - win_t)
+                    win_t, win_k = wall, self._k
                     self._win_result = (self._late - win_late, self._worst_window)
                     win_late, self._worst_window = self._late, 0.0
                 self._stats = LoopStats(self.params.sample_rate, self._rate, self._k,
                                         self._batches, self._late, self._worst,
-                                        self._skipped, now, *self._win_result)
+                                        self._skipped, wall - self._wall0,
+                                        *self._win_result)
         finally:
             # answer any waiting caller so nobody blocks on a dead loop
             with self._cmd_lock:
