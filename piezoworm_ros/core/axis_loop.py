@@ -727,7 +727,18 @@ class AxisLoop:
                         n = per_batch
                 else:
                     n = per_batch
-                self._batch(n)
+                try:
+                    self._batch(n)
+                except Exception as exc:   # a bug must not leave the axis uncontrolled
+                    self._k += n
+                    self._enter_fault(f'internal error in the axis loop: {exc!r}', now)
+                    try:
+                        self.backend.write(now, self.controller.extender_signal,
+                                           self._fail_safe_clamp)
+                    except Exception:
+                        pass
+                    self._publish(now, self._last_m, self._ref.last,
+                                  self.controller.switch_count)
                 self._batches += 1
                 wall = self.clock()   # rates against wall time, not the (pausable) loop time
                 if wall - win_t >= 1.0:
