@@ -12,12 +12,14 @@ sample ``k`` is due at ``k / sample_rate``. The thread wakes every ``batch_perio
 valid at that sample's own time (the reference is computed vectorised for the batch, then
 one Python iteration per sample does ``read -> controller -> write``). A batch that starts
 more than ``batch_period`` after its slot counts as *late*; the largest delay is the worst
-lateness. A backlog of up to ``max_lag`` (20 ms) is caught up (samples run faster than
-real time for a batch or two). If the loop falls further behind, it does not simulate the
-backlog: the time base pauses for the gap (``t0`` and the ROS mapping shift by it; the
-dropped samples are counted in ``skipped_samples``) and only the last batch is run, so
-plant and reference both see the gap as time that did not pass, with no jump in the
-reference; trajectory points already received arrive that much later. With a
+lateness. A backlog of up to ``max_lag`` (0.2 s) is caught up: the loop runs the
+overdue samples faster than real time, at most ``max_chunk`` (10 ms of samples) per
+iteration without sleeping, so the axis stays on the ROS time base (both axes of a stage
+stay in step). If the loop falls further behind, it does not simulate that backlog: the
+time base pauses for the excess (``t0`` and the ROS mapping shift by it; the dropped samples
+are counted in ``skipped_samples``), so plant and reference both see it as time that did
+not pass, with no jump in the reference; trajectory points already received then arrive
+that much later. With a
 ``clocked`` backend (a real-time I/O link that paces the samples) the loop does not sleep.
 
 The mapping to ROS time is set at start (and shifts only by such gaps): ``loop_time = ros_time - ros_time_at_start``
@@ -375,14 +377,16 @@ class AxisLoop:
     batch_period : float
         Wall-clock period of the batches (s).
     max_lag : float
-        Backlog beyond which samples are dropped instead of simulated (s).
+        Backlog that is caught up (s); beyond it the time base pauses for the excess.
+    max_chunk : float
+        Most samples run in one iteration while catching up (s of samples).
     clock : callable
         Monotonic clock (s).
     """
 
     def __init__(self, backend: AxisBackend, params: AxisParameters,
                  limits: LoopLimits | None = None, batch_period: float = 1e-3,
-                 max_lag: float = 0.02, clock: Callable[[], float] = time.monotonic,
+                 max_lag: float = 0.2, max_chunk: float = 0.01, clock: Callable[[], float] = time.monotonic,
                  name: str = 'axis') -> None:
         self.backend = backend
         self.params = params
@@ -390,6 +394,7 @@ class AxisLoop:
         self.name = name
         self.batch_period = float(batch_period)
         self.max_lag = float(max_lag)
+        self.max_chunk = float(max_chunk)
         self.clock = clock
         self.sample_time = params.sample_time
         if backend.lifecycle_state == 'unconfigured':
@@ -688,6 +693,8 @@ class AxisLoop:
         bp = self.batch_period
         per_batch = max(1, int(round(bp / ts)))
         clocked = self.backend.clocked
+        max_lag_samples = max(per_batch, int(round(self.max_lag / ts)))
+        max_chunk = max(per_batch, int(round(self.max_chunk / ts)))
         next_wake = bp
         win_t, win_k, win_late = self.clock(), self._k, 0
         self._worst_window = 0.0
@@ -713,18 +720,21 @@ class AxisLoop:
                     n = last_due - self._k + 1
                     if n <= 0:
                         continue
-                    if now - self._k * ts > self.max_lag:
-                        # Far behind: pause the time base instead of simulating the
-                        # backlog (or jumping the reference): loop time, and with it the
-                        # ROS mapping, shifts by the gap; only the last batch is run.
-                        skip = n - per_batch
+                    if n > max_lag_samples:
+                        # Far behind: pause the time base for the excess instead of
+                        # simulating it (or jumping the reference): loop time, and with it
+                        # the ROS mapping, shifts by the gap.
+                        skip = n - max_lag_samples
                         gap = skip * ts
                         self._t0 += gap
                         self._ros_t0 += gap
                         next_wake -= gap
                         now -= gap
                         self._skipped += skip
-                        n = per_batch
+                        n = max_lag_samples
+                    if n > max_chunk:
+                        n = max_chunk          # catch up over the next iterations
+                        next_wake = now        # ... without sleeping
                 else:
                     n = per_batch
                 try:
