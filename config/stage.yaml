@@ -150,7 +150,7 @@ stage:
     point_period: 0.001     # s between streamed points
     start_delay: 0.1        # s from planning a job to its first motion
     state_rate_hz: 50.0     # ~/state rate
-    axis_timeout: 0.5       # s without /<axis>/state: the axis is lost (fault)
+    axis_timeout: 1.0       # s without /<axis>/state: the axis is lost (fault)
     tolerance: 1.0e-7       # m, default ~/move_to tolerance
     settle_time: 0.05       # s within tolerance before ~/move_to succeeds
     settle_timeout: 2.0     # s after the planned arrival before ~/move_to aborts

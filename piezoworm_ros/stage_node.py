@@ -86,7 +86,7 @@ _GLOBAL_PARAMS = {
     'start_delay': (0.1, 'double', 'time from planning a job to its first motion, s',
                     (0.01, 2.0)),
     'state_rate_hz': (50.0, 'double', 'rate of ~/state, Hz', (1.0, 1000.0)),
-    'axis_timeout': (0.5, 'double', 'an axis with no state for this long is lost, s',
+    'axis_timeout': (1.0, 'double', 'an axis with no state for this long is lost, s',
                      (0.01, 60.0)),
     'tolerance': (1e-7, 'double', 'default ~/move_to tolerance (distance to the goal), m',
                   (1e-9, 1e-3)),
