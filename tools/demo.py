@@ -115,11 +115,15 @@ class Recorder:
         node.create_subscription(StageState, '/stage/state', self._on_stage, 10)
         node.create_subscription(DiagnosticArray, '/diagnostics', self._on_diag, 10)
         self.stage_diag = None
+        self.axis_diag = {}
 
     def _on_diag(self, msg):
         for status in msg.status:
             if status.name.startswith('stage'):
                 self.stage_diag = status
+            name = status.name.lstrip('/').split(':')[0]
+            if name in ('x', 'y'):
+                self.axis_diag[name] = {v.key: v.value for v in status.values}
 
     def _on_axis(self, axis, msg):
         with self.lock:
@@ -275,6 +279,9 @@ def main(argv=None) -> int:
             print(f'stage diagnostics: {diag.message}; state time lag behind the stage\'s clock: '
                   f'x {kv.get("x time lag (s)", "?")} s, y {kv.get("y time lag (s)", "?")} s; '
                   f'chunks sent {kv.get("chunks sent")}, late {kv.get("late chunks")}')
+        skipped = {a: d.get('skipped_samples', '?') for a, d in sorted(rec.axis_diag.items())}
+        print(f'axis loops: skipped samples {skipped} (a loop that falls behind pauses its '
+              'time base; the streamed reference then steps)')
         follow.destroy()
         move.destroy()
         executor.shutdown(timeout_sec=2.0)
