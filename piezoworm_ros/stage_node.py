@@ -41,7 +41,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import rclpy
-from action_msgs.msg import GoalStatus  # noqa: F401  (documented statuses)
 from builtin_interfaces.msg import Duration, Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from nav_msgs.msg import Path
@@ -52,8 +51,8 @@ from rclpy.callback_groups import ReentrantCallbackGroup
 from rclpy.exceptions import InvalidParameterValueException, ParameterException
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.node import Node
-from rclpy.signals import SignalHandlerOptions
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.signals import SignalHandlerOptions
 from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
@@ -70,6 +69,7 @@ DIAGNOSTICS_PERIOD = 1.0  # s
 STOP_CALL_TIMEOUT = 2.0   # s, bound on each /<axis>/stop call
 HOLD_WAIT = 1.0           # s, bound on waiting for the axes to hold after a stop
 SHUTDOWN_WAIT = 1.2      # s, bound on ending the active job at shutdown
+STOP_STAMP_MARGIN = 0.002  # s, transport delay allowed for in _wait_holding
 STOP_AFTER_CHUNK = 0.03   # s, a stop call waits this long after the last chunk sent
 LAG_WINDOW = 200          # state samples over which an axis' time lag is taken (min)
 LAG_SPREAD_WARN = 0.01    # s, warn when the axes' time lags differ by more
@@ -232,7 +232,8 @@ class StageNode(Node):
         self._axis_lag = {a: deque(maxlen=LAG_WINDOW) for a in self.axes}
         reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
                               history=HistoryPolicy.KEEP_LAST)
-        best_effort = QoSProfile(depth=50, reliability=ReliabilityPolicy.BEST_EFFORT,
+        # shallow queue: under load this node sees recent states rather than a backlog
+        best_effort = QoSProfile(depth=5, reliability=ReliabilityPolicy.BEST_EFFORT,
                                  history=HistoryPolicy.KEEP_LAST)
         self._traj_pub = {a: self.create_publisher(JointTrajectory, f'/{a}/trajectory', reliable)
                           for a in self.axes}
@@ -429,8 +430,16 @@ class StageNode(Node):
     def _wait_holding(self, timeout: float = HOLD_WAIT) -> None:
         """Wait (bounded) until every axis reports, in a state newer than the ones seen at the
         call, that it holds (the controlled stop is over) or cannot move (fault, disabled)."""
-        since = [_stamp_s(s.header.stamp) if s is not None else -math.inf
-                 for s in self._states()]  # each axis: only states newer than these count
+        # only states stamped after the stop count: at the stop's answer the axis' time is at
+        # least the stage's clock minus that axis' time lag (a backlog of older states in
+        # this node's queue must not pass for "holding")
+        now = _now_s(self)
+        since = []
+        with self._lock:
+            for a, s in zip(self.axes, (self._axis_state[a] for a in self.axes)):
+                t = _stamp_s(s.header.stamp) if s is not None else -math.inf
+                lag = min(self._axis_lag[a]) if self._axis_lag[a] else 0.0
+                since.append(max(t, now - lag - STOP_STAMP_MARGIN))
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline and not self._shutting_down:
             states = self._states()
@@ -754,8 +763,9 @@ class StageNode(Node):
         else:
             acc = job.accumulator
             current = math.sqrt(sum(s.error ** 2 for s in states))
-            fb = FollowProfile.Feedback(progress=job.plan.progress(min(_stamp_s(s.header.stamp) for s in states)), tracking_error=current,
-                                        rms_error=acc.rms if acc else 0.0)
+            axis_time = min(_stamp_s(s.header.stamp) for s in states)
+            fb = FollowProfile.Feedback(progress=job.plan.progress(axis_time),
+                                        tracking_error=current, rms_error=acc.rms if acc else 0.0)
         try:
             job.goal_handle.publish_feedback(fb)
         except Exception:  # goal ended concurrently

@@ -394,7 +394,8 @@ def test_path_at_a_speed(stage):
     start = event_window(t, np.abs(sx - x0) > 1e-10)
     end = event_window(ty, np.abs(sy - (y0 + 3e-5)) < 1e-10)
     # the duration lies between the shortest and the longest reading the samples allow
-    assert end[0] - start[1] - 0.01 <= expected <= end[1] - start[0] + 0.01, (start, end)
+    assert end[0] - start[1] - SYNC_SLACK <= expected <= end[1] - start[0] + SYNC_SLACK, (
+        start, end)
     dt = np.diff(t)
     vx = np.abs(np.diff(sx))[dt > 1e-4] / dt[dt > 1e-4]
     assert vx.max() <= speed * 1.1
