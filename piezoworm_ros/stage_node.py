@@ -232,8 +232,9 @@ class StageNode(Node):
         self._axis_lag = {a: deque(maxlen=LAG_WINDOW) for a in self.axes}
         reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
                               history=HistoryPolicy.KEEP_LAST)
-        # shallow queue: under load this node sees recent states rather than a backlog
-        best_effort = QoSProfile(depth=5, reliability=ReliabilityPolicy.BEST_EFFORT,
+        # a deep queue keeps the samples for eq. 11 when this node falls behind; decisions
+        # on fresh states use the stamps (see _wait_holding)
+        best_effort = QoSProfile(depth=50, reliability=ReliabilityPolicy.BEST_EFFORT,
                                  history=HistoryPolicy.KEEP_LAST)
         self._traj_pub = {a: self.create_publisher(JointTrajectory, f'/{a}/trajectory', reliable)
                           for a in self.axes}
