@@ -9,7 +9,9 @@
    'nm', 'um' and 'mm' scales, sent as a ``JointTrajectory`` sampled at 1 kHz from where
    the stage stands) through ``/stage/follow_profile``, the nm one first, from the axes'
    start-up state (as in the benchmark, whose nm run has no clamp switch), then a
-   point-to-point ``/stage/move_to``.
+   point-to-point ``/stage/move_to``. The 0.2 s nm circle is run ``REPEATS['nm']`` times and
+   the samples of the runs are pooled (RMS over all of them): one run gives only a few
+   dozen state samples.
 3. Prints a table: RMS tracking error (eq. 11) per regime measured through ROS (the
    FollowProfile result), the core benchmark's in-process figure for the same profile
    (``bench`` regime run on ``StageSimulation``, 10 kHz, all samples), the paper's
@@ -57,6 +59,8 @@ REGIMES = ('nm', 'um', 'mm')
 MOVE_TARGET = (1e-3, 0.5e-3)  # m
 AXIS_PARAMETERS = {'state_rate_hz': 1000.0}  # dense state streams: more eq. 11 samples
 SETTLE = 2.0  # s, wait after start-up before the first profile
+#: runs of a regime, their samples pooled: the 0.2 s nm circle gives few state samples per run
+REPEATS = {'nm': 5}
 
 
 def fmt_len(v: float) -> str:
@@ -145,6 +149,17 @@ class Recorder:
         with self.lock:
             self.recording = False
             return {a: np.array(v) if v else np.zeros((0, 5)) for a, v in self.axis.items()}
+
+
+def pooled(runs):
+    """One result from repeated runs of a profile: RMS over all their samples pooled."""
+    n = sum(r.samples for r, _ in runs)
+    res = FollowProfile.Result(
+        success=True, samples=n, duration=runs[0][0].duration,
+        rms_error=math.sqrt(sum(r.samples * r.rms_error ** 2 for r, _ in runs) / n),
+        max_error=max(r.max_error for r, _ in runs))
+    switches = {a: sum(sw[a] for _, sw in runs) for a in ('x', 'y')}
+    return res, switches, len(runs)
 
 
 def wait(future, timeout):
@@ -246,23 +261,29 @@ def main(argv=None) -> int:
         time.sleep(SETTLE)  # let the freshly started nodes settle (first DDS traffic, JIT)
 
         for scale in REGIMES:
-            st = rec.stage
-            start = (st.setpoint_x, st.setpoint_y)
-            goal = FollowProfile.Goal(profile=regime_trajectory(scale, start))
-            print(f'{scale} regime: {len(goal.profile.points)} points, '
-                  f'{regime_duration(scale):.3g} s ...', flush=True)
-            rec.start()
-            res, message = run_goal(follow, goal, regime_duration(scale) + 60.0)
-            traces = rec.stop()
-            switches = {a: int(tr[-1, 4] - tr[0, 4]) if len(tr) else -1
-                        for a, tr in traces.items()}
-            if res is None or not res.success:
-                failures.append(f'{scale} regime: {message}')
-                print(f'  FAILED: {message}')
-                continue
-            results[scale] = (res, switches)
-            print(f'  {message}; clamp switches x {switches["x"]}, y {switches["y"]}')
-            print(f'  wrote {plot_regime(out, scale, traces, res.rms_error)}')
+            runs = []
+            for rep in range(REPEATS.get(scale, 1)):
+                st = rec.stage
+                start = (st.setpoint_x, st.setpoint_y)
+                goal = FollowProfile.Goal(profile=regime_trajectory(scale, start))
+                print(f'{scale} regime{f" run {rep + 1}" if REPEATS.get(scale, 1) > 1 else ""}: '
+                      f'{len(goal.profile.points)} points, {regime_duration(scale):.3g} s ...',
+                      flush=True)
+                rec.start()
+                res, message = run_goal(follow, goal, regime_duration(scale) + 60.0)
+                traces = rec.stop()
+                switches = {a: int(tr[-1, 4] - tr[0, 4]) if len(tr) else -1
+                            for a, tr in traces.items()}
+                if res is None or not res.success:
+                    failures.append(f'{scale} regime: {message}')
+                    print(f'  FAILED: {message}')
+                    break
+                runs.append((res, switches))
+                print(f'  {message}; clamp switches x {switches["x"]}, y {switches["y"]}')
+                if rep == 0:
+                    print(f'  wrote {plot_regime(out, scale, traces, res.rms_error)}')
+            else:
+                results[scale] = pooled(runs)
 
         print(f'point-to-point move to ({fmt_len(MOVE_TARGET[0])}, {fmt_len(MOVE_TARGET[1])}) '
               '...', flush=True)
@@ -304,10 +325,11 @@ def main(argv=None) -> int:
             rows.append((scale, 'failed', '-', '-', fmt_len(b), '-', '-', 'NO',
                          fmt_len(PAPER_RMS[scale])))
             continue
-        res, sw = results[scale]
+        res, sw, n_runs = results[scale]
         ok, rule = criterion(scale, res.rms_error, b)
         diff = res.rms_error - b
-        rows.append((scale, fmt_len(res.rms_error), str(res.samples), f'{sw["x"]}/{sw["y"]}',
+        rows.append((scale + (f' ({n_runs} runs)' if n_runs > 1 else ''), fmt_len(res.rms_error),
+                     str(res.samples), f'{sw["x"]}/{sw["y"]}',
                      f'{fmt_len(b)} ({bench[scale]["switches"]} sw)',
                      f'{fmt_len(diff)} ({100 * diff / b:+.1f} %)', rule, 'yes' if ok else 'NO',
                      fmt_len(PAPER_RMS[scale])))
