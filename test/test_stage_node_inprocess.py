@@ -38,9 +38,13 @@ def ros():
     spinner.start()
     yield node, client
     node.shutdown()
-    executor.shutdown(timeout_sec=2.0)
+    node._closing = True
+    executor.remove_node(node)
+    executor.remove_node(client)
+    time.sleep(0.05)
     node.destroy_node()
     client.destroy_node()
+    executor.shutdown(timeout_sec=2.0)
     context.try_shutdown()
     spinner.join(timeout=2.0)
 

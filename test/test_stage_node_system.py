@@ -100,8 +100,10 @@ class Client:
                 del store[:50000]
 
     def close(self):
-        self.executor.shutdown(timeout_sec=2.0)
+        self.executor.remove_node(self.node)
+        time.sleep(0.05)
         self.node.destroy_node()
+        self.executor.shutdown(timeout_sec=2.0)
         self.context.try_shutdown()
 
     # -- helpers
