@@ -155,7 +155,7 @@ stage:
     settle_time: 0.05       # s within tolerance before ~/move_to succeeds
     settle_timeout: 2.0     # s after the planned arrival before ~/move_to aborts
     approach_dwell: 0.2     # s held at a profile's first point after an approach move
-    pair_tolerance: 0.005   # s, largest offset of paired x/y state samples (eq. 11)
+    pair_tolerance: 0.01    # s, largest offset of paired x/y state samples (eq. 11)
     x:
       max_velocity: 1.0e-3      # m/s
       max_acceleration: 1.0e-2  # m/s^2

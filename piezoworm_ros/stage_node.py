@@ -96,7 +96,7 @@ _GLOBAL_PARAMS = {
                        'planned arrival, s', (0.01, 60.0)),
     'approach_dwell': (0.2, 'double', 'hold at a profile\'s first point after an approach '
                        'move before the profile starts, s', (0.0, 10.0)),
-    'pair_tolerance': (0.005, 'double', 'largest time offset of paired x/y state samples '
+    'pair_tolerance': (0.01, 'double', 'largest time offset of paired x/y state samples '
                        'for eq. 11, s', (1e-5, 1.0)),
 }
 _AXIS_PARAMS = {

@@ -200,9 +200,13 @@ class Client:
 @pytest.fixture(scope='module')
 def stage(tmp_path_factory):
     nodes = NodeSet(log_dir=tmp_path_factory.mktemp('stage_nodes'))
+    from piezoworm_ros.core.params import AxisParameters
+    from piezoworm_ros.core.simulation import DEFAULT_CARRIED_MASS
     for axis in ('x', 'y'):
-        nodes.add('axis_node', axis, params_file=CONFIG,
-                  parameters={'state_rate_hz': AXIS_RATE})
+        params = {'state_rate_hz': AXIS_RATE}
+        if axis == 'x':  # x carries y, as in the core's StageSimulation
+            params['plant.slide_mass'] = AxisParameters().plant.slide_mass + DEFAULT_CARRIED_MASS
+        nodes.add('axis_node', axis, params_file=CONFIG, parameters=params)
     nodes.add('stage_node', 'stage', params_file=CONFIG, parameters={'axis_timeout': 2.0},
               ready_when=lambda m: m.mode == StageState.MODE_HOLDING)
     client = None

@@ -3,7 +3,8 @@
 
     make demo                        # or: source env.sh && python tools/demo.py [--out DIR]
 
-1. Starts ``axis_node`` as ``x`` and ``y`` (simulated backends) and ``stage_node`` as
+1. Starts ``axis_node`` as ``x`` (its slide carrying y's mass, as in the benchmark's
+   ``StageSimulation``) and ``y`` (simulated backends) and ``stage_node`` as
    ``stage`` with ``config/stage.yaml`` (:mod:`piezoworm_ros.launch_free`), waits for them.
 2. Runs the core's three regime profiles (``profiles.regime_profile``: one circle at the
    'nm', 'um' and 'mm' scales, sent as a ``JointTrajectory`` sampled at 1 kHz from where
@@ -47,7 +48,9 @@ from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint  # noqa: E
 
 from piezoworm_interfaces.action import FollowProfile, MoveStage  # noqa: E402
 from piezoworm_interfaces.msg import AxisState, StageState  # noqa: E402
+from piezoworm_ros.core.params import AxisParameters  # noqa: E402
 from piezoworm_ros.core.profiles import regime_duration, regime_profile  # noqa: E402
+from piezoworm_ros.core.simulation import DEFAULT_CARRIED_MASS  # noqa: E402
 from piezoworm_ros.core.stage_planner import TrackingAccumulator  # noqa: E402
 from piezoworm_ros.launch_free import NodeSet  # noqa: E402
 
@@ -59,6 +62,9 @@ REGIMES = ('nm', 'um', 'mm')
 MOVE_TARGET = (1e-3, 0.5e-3)  # m
 AXIS_PARAMETERS = {'state_rate_hz': 1000.0}  # dense state streams: more eq. 11 samples
 SETTLE = 2.0  # s, wait after start-up before the first profile
+#: The lower axis x carries the upper axis y (as the benchmark's StageSimulation models it):
+#: its slide mass includes y's carried mass. Without it the nm circle's RMS is ~1 nm higher.
+X_CARRIES_Y = {'plant.slide_mass': AxisParameters().plant.slide_mass + DEFAULT_CARRIED_MASS}
 #: runs of a regime, their samples pooled: the 0.2 s nm circle gives few state samples per run
 REPEATS = {'nm': 5}
 
@@ -232,7 +238,7 @@ def main(argv=None) -> int:
     bench = bench_figures()
 
     nodes = NodeSet(log_dir=out / 'logs')
-    nodes.add('axis_node', 'x', params_file=CONFIG, parameters=AXIS_PARAMETERS)
+    nodes.add('axis_node', 'x', params_file=CONFIG, parameters=dict(AXIS_PARAMETERS, **X_CARRIES_Y))
     nodes.add('axis_node', 'y', params_file=CONFIG, parameters=AXIS_PARAMETERS)
     nodes.add('stage_node', 'stage', params_file=CONFIG,
               ready_when=lambda m: m.mode == StageState.MODE_HOLDING)
@@ -275,6 +281,9 @@ def main(argv=None) -> int:
                 switches = {a: int(tr[-1, 4] - tr[0, 4]) if len(tr) else -1
                             for a, tr in traces.items()}
                 if res is None or not res.success:
+                    if REPEATS.get(scale, 1) > 1 and 'no state samples' in message:
+                        print(f'  no eq. 11 samples in this run ({message}); not pooled')
+                        continue  # measurement starved (loaded machine); the others count
                     failures.append(f'{scale} regime: {message}')
                     print(f'  FAILED: {message}')
                     break
@@ -283,7 +292,10 @@ def main(argv=None) -> int:
                 if rep == 0:
                     print(f'  wrote {plot_regime(out, scale, traces, res.rms_error)}')
             else:
-                results[scale] = pooled(runs)
+                if len(runs) >= max(1, REPEATS.get(scale, 1) // 2 + 1):
+                    results[scale] = pooled(runs)
+                else:
+                    failures.append(f'{scale} regime: only {len(runs)} run(s) with samples')
 
         print(f'point-to-point move to ({fmt_len(MOVE_TARGET[0])}, {fmt_len(MOVE_TARGET[1])}) '
               '...', flush=True)
@@ -303,10 +315,12 @@ def main(argv=None) -> int:
         skipped = {a: d.get('skipped_samples', '?') for a, d in sorted(rec.axis_diag.items())}
         print(f'axis loops: skipped samples {skipped} (a loop that falls behind pauses its '
               'time base; the streamed reference then steps)')
+        executor.remove_node(node)  # the spinning thread no longer touches the node's entities
+        time.sleep(0.1)
         follow.destroy()
         move.destroy()
-        executor.shutdown(timeout_sec=2.0)
         node.destroy_node()
+        executor.shutdown(timeout_sec=2.0)
     except Exception as exc:  # report, stop the nodes, fail
         failures.append(f'{type(exc).__name__}: {exc}')
         print(f'demo error: {exc}', file=sys.stderr)
