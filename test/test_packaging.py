@@ -12,7 +12,6 @@ from conftest import INSTALL_DIR, REPO_ROOT, child_env
 PKG = 'piezoworm_ros'
 SCRIPTS = ['axis_node', 'stage_node', 'piezoworm_bench']
 # Console scripts that are still placeholders; remove a name when its issue lands.
-PLACEHOLDERS = {}
 DEPENDS = ['rclpy', 'std_msgs', 'std_srvs', 'sensor_msgs', 'geometry_msgs', 'trajectory_msgs',
            'nav_msgs', 'diagnostic_msgs', 'piezoworm_interfaces', 'python3-numpy',
            'python3-scipy']
@@ -96,15 +95,6 @@ def test_console_script_installed(script):
     path = INSTALL_DIR / PKG / 'lib' / PKG / script
     assert path.is_file(), '%s missing: run make setup' % path
     assert os.access(path, os.X_OK)
-
-
-@pytest.mark.parametrize('script', sorted(PLACEHOLDERS))
-def test_placeholder_exits_nonzero_with_a_message(script):
-    path = INSTALL_DIR / PKG / 'lib' / PKG / script
-    out = subprocess.run([str(path)], env=child_env(), capture_output=True, text=True,
-                         timeout=60)
-    assert out.returncode != 0
-    assert '%s: not implemented yet (%s)' % (script, PLACEHOLDERS[script]) in out.stderr
 
 
 def test_config_has_a_section_per_node():
