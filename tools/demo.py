@@ -243,6 +243,7 @@ def main(argv=None) -> int:
     nodes.add('stage_node', 'stage', params_file=CONFIG,
               ready_when=lambda m: m.mode == StageState.MODE_HOLDING)
     results = {}
+    skipped = {}
     context = Context()
     try:
         print('starting x, y, stage (first start compiles the simulation, ~20 s) ...',
@@ -349,7 +350,10 @@ def main(argv=None) -> int:
                      fmt_len(PAPER_RMS[scale])))
         if not ok:
             failures.append(f'{scale} regime: ROS RMS {fmt_len(res.rms_error)} vs bench '
-                            f'{fmt_len(b)} ({rule} not met)')
+                            f'{fmt_len(b)} ({rule} not met)' + (
+                                f'; the axis loops skipped samples {skipped} (paused time '
+                                'bases step the streamed reference)' if any(
+                                    str(v) not in ('0', '?') for v in skipped.values()) else ''))
     widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
     print()
     print('RMS tracking error (eq. 11) of the regime circles')
