@@ -143,7 +143,8 @@ class AxisNode(Node):
             handle_accepted_callback=self._on_accepted,
             cancel_callback=lambda handle: CancelResponse.ACCEPT, callback_group=self._cb)
 
-        self.loop.start(self.get_clock().now().nanoseconds * 1e-9)
+        # the ROS time of loop time 0 is read when the loop's clock starts, after activation
+        self.loop.start(lambda: self.get_clock().now().nanoseconds * 1e-9)
         # ~/state and /joint_states come from a thread of their own, paced with
         # time.monotonic: rclpy timers in a busy MultiThreadedExecutor fall short of 200 Hz.
         self._state_period = 1.0 / float(self.get_parameter('state_rate_hz').value)

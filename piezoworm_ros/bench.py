@@ -47,7 +47,7 @@ from piezoworm_ros.core.planner import MoveLimits, plan_move
 from piezoworm_ros.core.profiles import (regime_duration, regime_profile, sample_times, sine,
                                          step)
 
-__all__ = ['BenchResult', 'main', 'run_benchmark']
+__all__ = ['BenchResult', 'main', 'run_benchmark', 'run_regime']
 
 EQ9_NUM = (0.0, 0.282, 0.363, 0.315, 0.139)
 EQ9_DEN = (1.0, -0.407, 0.436, 0.102, 0.544)
@@ -170,7 +170,12 @@ def _run_sine(params: AxisParameters, quick: bool) -> tuple[dict[str, Any], Any]
             'rms_error_m': rms(trace.error), 'switches': _switches(trace)}, trace
 
 
-def _run_regime(params: AxisParameters, scale: str, quick: bool) -> tuple[dict[str, Any], Any]:
+def run_regime(params: AxisParameters, scale: str, quick: bool) -> tuple[dict[str, Any], Any]:
+    """Run one regime profile on the in-process stage; return (figures, (trace_x, trace_y)).
+
+    The figures are the ones ``piezoworm_bench`` reports (RMS of eq. 11 over the measured
+    error, its true-position twin, extent, switches); the demo compares the ROS path to them.
+    """
     sim = _simulation().StageSimulation(params, params, seed=0)
     t, x, y = regime_profile(scale, params.sample_rate)
     extent = float(max(np.ptp(x), np.ptp(y)))
@@ -251,7 +256,7 @@ def run_benchmark(params: AxisParameters | None = None, quick: bool = False,
     summary['sine_1hz_20um'], traces['sine_1hz_20um'] = _run_sine(params, quick)
     summary['regimes'] = {}
     for scale in REGIMES:
-        summary['regimes'][scale], traces[f'regime_{scale}'] = _run_regime(params, scale, quick)
+        summary['regimes'][scale], traces[f'regime_{scale}'] = run_regime(params, scale, quick)
     summary['realtime_factor'] = float(
         simulation.measure_realtime_factor(params, seconds=1.0 if quick else 2.0))
     summary['realtime_factor_cpu'] = float(simulation.measure_realtime_factor(

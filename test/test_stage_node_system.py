@@ -231,7 +231,7 @@ def bench():
     from piezoworm_ros import bench as core_bench
     from piezoworm_ros.core.params import AxisParameters
     params = AxisParameters()
-    return {s: core_bench._run_regime(params, s, quick=False)[0] for s in ('nm', 'um')}
+    return {s: core_bench.run_regime(params, s, quick=False)[0] for s in ('nm', 'um')}
 
 
 def in_process_rms(times, xs, ys):

@@ -85,7 +85,7 @@ def bench_figures() -> dict:
     from piezoworm_ros import bench
     from piezoworm_ros.core.params import AxisParameters
     params = AxisParameters()
-    return {s: bench._run_regime(params, s, quick=False)[0] for s in REGIMES}
+    return {s: bench.run_regime(params, s, quick=False)[0] for s in REGIMES}
 
 
 def criterion(scale: str, ros_rms: float, bench_rms: float) -> tuple[bool, str]:

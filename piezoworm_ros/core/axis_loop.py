@@ -456,14 +456,20 @@ class AxisLoop:
         controller_step(self.controller.state.copy(), self.controller.params, 0.0, 0.0)
         self.backend.warm_up()
 
-    def start(self, ros_time_at_start: float = 0.0) -> None:
-        """Activate the backend, hold the current position and start the thread."""
+    def start(self, ros_time_at_start: float | Callable[[], float] = 0.0) -> None:
+        """Activate the backend, hold the current position and start the thread.
+
+        ``ros_time_at_start`` is the ROS time (s) of loop time 0, or a clock to read it
+        from; a clock is read at the instant the loop's own clock starts (after warm-up
+        and activation, which take a while), so that loop time and ROS time agree.
+        """
         if self.running:
             raise BackendError('loop already running')
         self.warm_up()
         if self.backend.lifecycle_state != ACTIVE:
             self.backend.activate()
-        self._ros_t0 = float(ros_time_at_start)
+        self._ros_t0 = float(ros_time_at_start() if callable(ros_time_at_start)
+                             else ros_time_at_start)
         self._t0 = self.clock()
         self._wall0 = self._t0
         self._k = 0

@@ -205,3 +205,23 @@ def test_stall_is_detected_when_the_following_error_limit_is_out_of_reach():
         assert snap.clamp_signal == 0.0
     finally:
         lp.stop()
+
+
+def test_ros_clock_is_read_when_the_loop_clock_starts():
+    """A clock passed to start() is read after warm-up and activation, not before."""
+    params = AxisParameters()
+    backend = SimulatedBackend(params, seed=5)
+    lp = AxisLoop(backend, params, LoopLimits(), name='x')
+    reads = []
+
+    def ros_clock():
+        reads.append(backend.lifecycle_state)
+        return 500.0
+
+    lp.start(ros_time_at_start=ros_clock)
+    try:
+        assert reads == ['active']
+        assert lp.to_ros_time(0.0) == pytest.approx(500.0)
+        assert lp.ros_time_at_start == pytest.approx(500.0)
+    finally:
+        lp.stop()
