@@ -15,7 +15,6 @@ Interface (relative to the node): ``~/state`` (AxisState, ``state_rate_hz``),
 
 from __future__ import annotations
 
-import contextlib
 import faulthandler
 import math
 import os
@@ -44,6 +43,7 @@ from piezoworm_ros.core.axis_loop import MODE_MOVING, MODE_NAMES, AxisLoop, Loop
 from piezoworm_ros.core.backend import SimulatedBackend
 from piezoworm_ros.core.errors import ParameterError, PiezowormError
 from piezoworm_ros.core.params import AxisParameters
+from piezoworm_ros.ros_context import ros_context
 
 # Node-level parameters: name -> (default, description with unit, (low, high) or None).
 NODE_PARAMS = {
@@ -547,24 +547,6 @@ class AxisNode(Node):
         super().destroy_node()
 
 
-@contextlib.contextmanager
-def ros_init(args=None):
-    """``with rclpy.init(args=args):`` on every rclpy.
-
-    rclpy >= 8 returns a context manager from ``init()``; Jazzy's rclpy 7.1 returns None,
-    so the context is shut down here on exit.
-    """
-    manager = rclpy.init(args=args)
-    if manager is not None:
-        with manager:
-            yield
-        return
-    try:
-        yield
-    finally:
-        rclpy.try_shutdown()
-
-
 def main(args=None) -> int:
     """Console script ``axis_node``; returns the exit status.
 
@@ -586,7 +568,7 @@ def _run(args=None) -> int:
     faulthandler.register(signal.SIGUSR1, all_threads=True)   # debugging aid: dump stacks
     node = None
     try:
-        with ros_init(args=args):
+        with ros_context(args=args):
             executor = MultiThreadedExecutor(num_threads=6)
             try:
                 node = AxisNode()

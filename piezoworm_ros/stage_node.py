@@ -30,7 +30,6 @@ nearest-in-time sample of the other axis within ``pair_tolerance``
 
 from __future__ import annotations
 
-import contextlib
 import math
 import signal
 import sys
@@ -62,6 +61,7 @@ from piezoworm_ros.core.planner import MoveLimits, PlanningError, TimedProfile, 
     time_parameterise_path
 from piezoworm_ros.core.stage_planner import (StagePlan, TrackingAccumulator,
                                               plan_stage_move, plan_stage_profile)
+from piezoworm_ros.ros_context import ros_context
 
 LOOP_PERIOD = 0.01        # s, period of a job's loop (streaming checks, completion, faults)
 FEEDBACK_PERIOD = 0.05    # s, action feedback at 20 Hz
@@ -865,25 +865,6 @@ class StageNode(Node):
             return bool(self._running)
 
 
-@contextlib.contextmanager
-def _ros_initialised(args):
-    """``with rclpy.init(args=args):`` where rclpy returns a context manager, else the same.
-
-    rclpy's own signal handlers are not installed: :func:`main` handles SIGINT and SIGTERM
-    itself, so that a signal ends the spin loop between callbacks (rclpy 7 can otherwise
-    fail inside the executor's wait set once its handler has shut the context down).
-    """
-    handle = rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
-    if hasattr(handle, '__enter__'):  # rclpy >= 8 (Kilted): init returns a context manager
-        with handle:
-            yield
-        return
-    try:
-        yield
-    finally:
-        rclpy.try_shutdown()
-
-
 def main(args=None) -> int:
     """Entry point of the ``stage_node`` console script (SIGINT / SIGTERM: clean exit 0)."""
     stop = threading.Event()
@@ -893,7 +874,10 @@ def main(args=None) -> int:
 
     previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
-        with _ros_initialised(args):
+        # rclpy's own signal handlers stay off: main() handles SIGINT and SIGTERM itself, so
+        # that a signal ends the spin loop between callbacks (rclpy 7 can otherwise fail
+        # inside the executor's wait set once its handler has shut the context down)
+        with ros_context(args, signal_handler_options=SignalHandlerOptions.NO):
             try:
                 node = StageNode()
             except (InvalidParameterValueException, ParameterException) as exc:

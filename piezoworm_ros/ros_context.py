@@ -1,0 +1,25 @@
+"""One way for the nodes' ``main()`` to enter and leave an rclpy context."""
+
+import contextlib
+from typing import Any, Iterator
+
+import rclpy
+
+
+@contextlib.contextmanager
+def ros_context(args: Any = None, **init_kwargs: Any) -> Iterator[None]:
+    """``with rclpy.init(args=args):`` on every rclpy.
+
+    rclpy >= 8 returns a context manager from ``init()``; Jazzy's rclpy 7.1 returns None,
+    so the context is shut down here on exit. ``init_kwargs`` go to ``rclpy.init`` (for
+    example ``signal_handler_options``).
+    """
+    handle = rclpy.init(args=args, **init_kwargs)
+    if hasattr(handle, '__enter__'):
+        with handle:
+            yield
+        return
+    try:
+        yield
+    finally:
+        rclpy.try_shutdown()
