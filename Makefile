@@ -55,7 +55,7 @@ $(BUILD_STAMP): $(REQ_STAMP) $(LIST_STAMP) $(BUILD_SOURCES)
 	touch $@
 
 test: setup
-	source ./env.sh && pytest test/ $(PYTEST_ARGS)
+	source ./env.sh && tools/run_tests.sh $(PYTEST_ARGS)
 
 demo: setup
 	source ./env.sh && ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST python tools/demo.py
