@@ -47,7 +47,7 @@ from piezoworm_ros.core.planner import MoveLimits, plan_move
 from piezoworm_ros.core.profiles import (regime_duration, regime_profile, sample_times, sine,
                                          step)
 
-__all__ = ['BenchResult', 'main', 'run_benchmark', 'run_regime']
+__all__ = ['BenchResult', 'main', 'format_length', 'run_benchmark', 'run_regime']
 
 EQ9_NUM = (0.0, 0.282, 0.363, 0.315, 0.139)
 EQ9_DEN = (1.0, -0.407, 0.436, 0.102, 0.544)
@@ -265,7 +265,8 @@ def run_benchmark(params: AxisParameters | None = None, quick: bool = False,
     return BenchResult(summary, traces if keep_traces else {})
 
 
-def _fmt_length(value: float) -> str:
+def format_length(value: float) -> str:
+    """A length in m as text in mm, um or nm with three significant digits."""
     if not math.isfinite(value):
         return str(value)
     magnitude = abs(value)
@@ -328,36 +329,36 @@ def _rows(summary: dict[str, Any]) -> list[tuple[str, str, str]]:
         ('eq. 9 largest coefficient deviation', f'{dev:.4f}', '0'),
         ('plant DC gain', f'{tf["dc_gain_m_per_v"] * 1e6:.3f} um/V', '0.656 um/V'),
         ('1 um step x5: overshoot, median (worst)',
-         f"{_fmt_length(s1['overshoot_m'])} ({_fmt_length(s1['worst_overshoot_m'])})", 'none'),
+         f"{format_length(s1['overshoot_m'])} ({format_length(s1['worst_overshoot_m'])})", 'none'),
         ('1 um step x5: settling into +-10 nm, median (worst)',
          f"{_fmt_time(s1['settle_time_s'])} ({_fmt_time(s1['worst_settle_time_s'])})",
          'about 10 ms'),
-        ('1 um step: steady-state error, true', _fmt_length(s1['steady_error_m']),
+        ('1 um step: steady-state error, true', format_length(s1['steady_error_m']),
          '+-10 nm (encoder)'),
-        ('1 um step: steady-state error, encoder', _fmt_length(s1['steady_measured_error_m']),
+        ('1 um step: steady-state error, encoder', format_length(s1['steady_measured_error_m']),
          '+-10 nm (encoder)'),
-        ('100 um step x5: final spread (max-min)', _fmt_length(s100['final_spread_m']),
+        ('100 um step x5: final spread (max-min)', format_length(s100['final_spread_m']),
          '+-10 nm (20 nm)'),
-        ('100 um step x5: worst final error', _fmt_length(s100['final_error_max_m']), '-'),
+        ('100 um step x5: worst final error', format_length(s100['final_error_max_m']), '-'),
         ('100 um step: clamp switches per run',
          ', '.join(str(n) for n in s100['switches_per_run']), 'both controllers active'),
-        ('1 Hz 20 um sine: peak error at switches', _fmt_length(sn['peak_error_at_switches_m']),
+        ('1 Hz 20 um sine: peak error at switches', format_length(sn['peak_error_at_switches_m']),
          '+-500 nm'),
         ('1 Hz 20 um sine: peak error between switches',
-         _fmt_length(sn['peak_error_between_switches_m']), '+-200 nm'),
+         format_length(sn['peak_error_between_switches_m']), '+-200 nm'),
         ('1 Hz 20 um sine: peak true error at switches',
-         _fmt_length(sn['peak_true_error_at_switches_m']), '375 nm (their simulation)'),
+         format_length(sn['peak_true_error_at_switches_m']), '375 nm (their simulation)'),
         ('1 Hz 20 um sine: clamp switches', str(sn['switches']), '-'),
         ('encoder noise (3 sigma, nm regime)',
-         _fmt_length(rg['nm']['encoder_noise_3sigma_m']), '+-20 nm'),
+         format_length(rg['nm']['encoder_noise_3sigma_m']), '+-20 nm'),
     ]
     for scale in REGIMES:
         r = rg[scale]
         partial = '' if r['duration_s'] >= r['full_duration_s'] - 1e-9 else ' (partial)'
-        rows.append((f'{scale} regime, {_fmt_length(r["extent_m"])} circle in '
+        rows.append((f'{scale} regime, {format_length(r["extent_m"])} circle in '
                      f'{r["duration_s"]:.3g} s{partial}: RMS eq. 11',
-                     f'{_fmt_length(r["rms_error_m"])} ({r["switches"]} switches)',
-                     _fmt_length(PAPER[f'{scale}_rms_m'])))
+                     f'{format_length(r["rms_error_m"])} ({r["switches"]} switches)',
+                     format_length(PAPER[f'{scale}_rms_m'])))
     rows.append(('realtime factor, one axis (wall clock, median)',
                  f'{summary["realtime_factor"]:.1f} x', '>= 20 x (issue)'))
     rows.append(('realtime factor, one axis (own CPU time, median)',
@@ -535,9 +536,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(format_table(result.summary, improved))
         for name, r in result.summary.get('reference_integration', {}).items():
             print(f'fast vs solve_ivp reference, {name} ({r["samples"]} samples, '
-                  f'{r["switches"]} switches, {_fmt_length(r["travel_m"])} travel): '
-                  f'RMS {_fmt_length(r["rms_difference_m"])}, '
-                  f'max {_fmt_length(r["max_difference_m"])}')
+                  f'{r["switches"]} switches, {format_length(r["travel_m"])} travel): '
+                  f'RMS {format_length(r["rms_difference_m"])}, '
+                  f'max {format_length(r["max_difference_m"])}')
         print(f'(wall time {result.summary["wall_time_s"]:.1f} s)')
     return 0
 

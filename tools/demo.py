@@ -69,15 +69,7 @@ X_CARRIES_Y = {'plant.slide_mass': AxisParameters().plant.slide_mass + DEFAULT_C
 REPEATS = {'nm': 5}
 
 
-def fmt_len(v: float) -> str:
-    if not math.isfinite(v):
-        return str(v)
-    a = abs(v)
-    if a >= 1e-3:
-        return f'{v * 1e3:.3g} mm'
-    if a >= 1e-6:
-        return f'{v * 1e6:.3g} um'
-    return f'{v * 1e9:.3g} nm'
+from piezoworm_ros.bench import format_length as fmt_len  # noqa: E402
 
 
 def bench_figures() -> dict:
