@@ -8,7 +8,7 @@ x:
   ros__parameters:
     backend: "sim"                      # axis backend: sim (the simulated plant); startup only
     sample_rate_hz: 10000.0             # control sample rate, Hz (AxisParameters.sample_rate); startup only
-    batch_period: 0.001                 # wall-clock period of the loop batches, s; startup only
+    batch_period: 0.002                 # wall-clock period of the loop batches, s; startup only
     state_rate_hz: 200.0                # rate of ~/state and /joint_states, Hz
     feedback_rate_hz: 20.0              # rate of move_to feedback, Hz
     travel_min: -0.025                  # soft travel limit, low end, m
@@ -77,7 +77,7 @@ y:
   ros__parameters:
     backend: "sim"                      # axis backend: sim (the simulated plant); startup only
     sample_rate_hz: 10000.0             # control sample rate, Hz (AxisParameters.sample_rate); startup only
-    batch_period: 0.001                 # wall-clock period of the loop batches, s; startup only
+    batch_period: 0.002                 # wall-clock period of the loop batches, s; startup only
     state_rate_hz: 200.0                # rate of ~/state and /joint_states, Hz
     feedback_rate_hz: 20.0              # rate of move_to feedback, Hz
     travel_min: -0.025                  # soft travel limit, low end, m

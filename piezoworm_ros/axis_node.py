@@ -50,7 +50,7 @@ NODE_PARAMS = {
     'backend': ('sim', 'axis backend: sim (the simulated plant); startup only', None),
     'sample_rate_hz': (10_000.0, 'control sample rate, Hz (AxisParameters.sample_rate); '
                        'startup only', (100.0, 100_000.0)),
-    'batch_period': (1e-3, 'wall-clock period of the loop batches, s; startup only',
+    'batch_period': (2e-3, 'wall-clock period of the loop batches, s; startup only',
                      (1e-4, 0.01)),
     'state_rate_hz': (200.0, 'rate of ~/state and /joint_states, Hz', (1.0, 1000.0)),
     'feedback_rate_hz': (20.0, 'rate of move_to feedback, Hz', (10.0, 200.0)),

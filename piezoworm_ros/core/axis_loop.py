@@ -8,11 +8,12 @@ Timing
 ------
 The loop's time base is ``time.monotonic() - t0`` (s), ``t0`` taken at :meth:`AxisLoop.start`;
 sample ``k`` is due at ``k / sample_rate``. The thread wakes every ``batch_period``
-(1 ms by default) and runs *all samples due since the last batch*, each with the reference
+(2 ms by default) and runs *all samples due since the last batch*, each with the reference
 valid at that sample's own time (the reference is computed vectorised for the batch, then
-one Python iteration per sample does ``read -> controller -> write``). A batch that starts
+:meth:`~piezoworm_ros.core.backend.AxisBackend.run_samples` does ``read -> controller ->
+write`` per sample; the simulated backend runs it compiled). A batch that starts
 more than ``batch_period`` after its slot counts as *late*; the largest delay is the worst
-lateness. A backlog of up to ``max_lag`` (0.2 s) is caught up: the loop runs the
+lateness. A backlog of up to ``max_lag`` (1 s) is caught up: the loop runs the
 overdue samples faster than real time, at most ``max_chunk`` (10 ms of samples) per
 iteration without sleeping, so the axis stays on the ROS time base (both axes of a stage
 stay in step). If the loop falls further behind, it does not simulate that backlog: the
@@ -385,9 +386,9 @@ class AxisLoop:
     """
 
     def __init__(self, backend: AxisBackend, params: AxisParameters,
-                 limits: LoopLimits | None = None, batch_period: float = 1e-3,
-                 max_lag: float = 0.2, max_chunk: float = 0.01, clock: Callable[[], float] = time.monotonic,
-                 name: str = 'axis') -> None:
+                 limits: LoopLimits | None = None, batch_period: float = 2e-3,
+                 max_lag: float = 1.0, max_chunk: float = 0.01,
+                 clock: Callable[[], float] = time.monotonic, name: str = 'axis') -> None:
         self.backend = backend
         self.params = params
         self.limits = limits or LoopLimits()
@@ -781,38 +782,38 @@ class AxisLoop:
         if self._commands:
             self._run_commands(t0)
         times = (k0 + np.arange(n)) * ts
-        refs = self._ref.sample(times)
+        refs = np.array(self._ref.sample(times), dtype=float)
         ctrl = self.controller
-        cstate, cparams = ctrl.state, ctrl.params
-        read, write = self.backend.read, self.backend.write
         check = not self._fault and self._enabled
         lim = self.limits.following_error_limit if check else math.inf
         total = 0.0
         m = self._last_m
-        r = refs[-1]
-        i = 0
-        try:
-            for i in range(n):
-                t = t0 + i * ts
-                m = read(t)
-                r = refs[i]
-                e = r - m
-                if e > lim or e < -lim:
-                    self._last_m = m
-                    self._enter_fault(f'following error {e:.3g} m exceeds the limit '
-                                      f'{lim:.3g} m at {m:.9g} m (setpoint {r:.9g} m)', t)
-                    lim = math.inf
-                u, c = controller_step(cstate, cparams, r, m)
-                write(t, u, c)
-                total += m
-            i = n
-        except BackendError as exc:
-            self._last_m = m
-            self._enter_fault(f'backend: {exc}', t0 + i * ts)
-            try:
-                write(t0 + i * ts, ctrl.extender_signal, self._fail_safe_clamp)
-            except BackendError:
-                pass
+        i = 0                      # samples run
+        while i < n:
+            run = self.backend.run_samples(t0 + i * ts, ts, refs[i:], ctrl.state,
+                                           ctrl.params, lim)
+            if run.completed:
+                m = run.last_reading
+            i += run.completed
+            total += run.reading_sum
+            if run.error is not None:
+                self._last_m = m
+                self._enter_fault(f'backend: {run.error}', t0 + i * ts)
+                try:
+                    self.backend.write(t0 + i * ts, ctrl.extender_signal,
+                                       self._fail_safe_clamp)
+                except BackendError:
+                    pass
+                break
+            if run.limit_exceeded:
+                # the controller is frozen from the next sample on (one sample after the
+                # reading that exceeded the limit)
+                self._last_m = m
+                self._enter_fault(f'following error {refs[i - 1] - m:.3g} m exceeds the '
+                                  f'limit {lim:.3g} m at {m:.9g} m (setpoint '
+                                  f'{refs[i - 1]:.9g} m)', t0 + (i - 1) * ts)
+                lim = math.inf
+        r = refs[i - 1] if i > 0 else refs[-1]
         self._k = k0 + n
         self._last_m = m
         done = max(i, 1)

@@ -42,15 +42,42 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from piezoworm_ros.core.controller import CompositeController, controller_step
 from piezoworm_ros.core.errors import BackendError
 from piezoworm_ros.core.params import AxisParameters
 from piezoworm_ros.core.plant import PiezowormPlant, quantise
+from piezoworm_ros.core.simulation import closed_loop_kernel
 
 UNCONFIGURED = 'unconfigured'
 INACTIVE = 'inactive'
 ACTIVE = 'active'
 
 _NOISE_BLOCK = 4096
+
+
+@dataclass(frozen=True)
+class SampleRun:
+    """What :meth:`AxisBackend.run_samples` did.
+
+    Attributes
+    ----------
+    completed : int
+        Samples run to the end (read, controller step, write).
+    last_reading : float
+        Encoder reading of the last sample read, m (nan if none).
+    reading_sum : float
+        Sum of the readings of the completed samples, m.
+    limit_exceeded : bool
+        The run stopped because the following error of its last sample exceeded the limit.
+    error : BackendError or None
+        Raised by ``read``/``write`` at sample ``completed``; the run stopped there.
+    """
+
+    completed: int
+    last_reading: float
+    reading_sum: float
+    limit_exceeded: bool = False
+    error: BackendError | None = None
 
 
 @dataclass(frozen=True)
@@ -149,6 +176,40 @@ class AxisBackend(abc.ABC):
         self._last_clamp_signal = clamp_signal
         self._write(t, extender_signal, clamp_signal)
 
+    def run_samples(self, t0: float, sample_time: float, references: np.ndarray,
+                    controller_state: np.ndarray, controller_params: np.ndarray,
+                    error_limit: float) -> SampleRun:
+        """Run consecutive closed-loop samples: per sample ``read``, controller, ``write``.
+
+        Sample ``i`` is at ``t0 + i * sample_time`` with position reference
+        ``references[i]`` (m); the controller is
+        :func:`~piezoworm_ros.core.controller.controller_step` on the given state and
+        parameter arrays (updated in place). The run stops after the first sample whose
+        following error ``|reference - reading|`` exceeds ``error_limit`` (m; ``inf``:
+        never), or at a :class:`BackendError` of ``read``/``write`` (returned, not raised).
+
+        This is the live loop's hot path. The default calls :meth:`read` and
+        :meth:`write` once per sample; a backend may override it with a faster
+        equivalent (the simulated one runs the same sequence compiled).
+        """
+        total = 0.0
+        reading = math.nan
+        read, write = self.read, self.write
+        for i in range(len(references)):
+            t = t0 + i * sample_time
+            try:
+                reading = read(t)
+                extender, clamp = controller_step(controller_state, controller_params,
+                                                  references[i], reading)
+                write(t, extender, clamp)
+            except BackendError as exc:
+                return SampleRun(i, reading, total, error=exc)
+            total += reading
+            following_error = references[i] - reading
+            if following_error > error_limit or following_error < -error_limit:
+                return SampleRun(i + 1, reading, total, limit_exceeded=True)
+        return SampleRun(len(references), reading, total)
+
     def warm_up(self) -> None:
         """Compile / prime whatever ``read``/``write`` use, without touching the outputs."""
 
@@ -202,8 +263,10 @@ class SimulatedBackend(AxisBackend):
         self._load_force = 0.0
         self._injected: str | None = None
         self._rng = np.random.default_rng(self.seed)
-        self._noise: list[float] = []
+        self._noise = np.zeros(_NOISE_BLOCK)
         self._noise_index = 0
+        self._load = np.zeros(_NOISE_BLOCK)   # per-sample load force of run_samples, N
+        self._out = np.zeros((7, _NOISE_BLOCK))  # run_samples' per-sample outputs
         self._resolution = 1.0
         self._noise_std = 0.0
         if params is not None:
@@ -232,9 +295,15 @@ class SimulatedBackend(AxisBackend):
         spare.step(p.supervisor.initial_extender_signal, p.supervisor.signal_max, 0.0)
         spare.step(p.supervisor.initial_extender_signal, p.supervisor.signal_min, 0.0)
         quantise(spare.slide_position, 0.0, self._resolution)
+        controller = CompositeController(p.regulator, p.supervisor, p.sample_time)
+        one = np.zeros(1)
+        closed_loop_kernel(spare.state, spare.contact, spare.scalars, spare.phi, spare.g1b,
+                           spare.g2b, spare.fq, spare.fu, spare.work, controller.state,
+                           controller.params, self._resolution, one, one, one, math.inf,
+                           *np.zeros((7, 1)))
 
     def _refill_noise(self) -> None:
-        self._noise = (self._rng.standard_normal(_NOISE_BLOCK) * self._noise_std).tolist()
+        self._noise = self._rng.standard_normal(_NOISE_BLOCK) * self._noise_std
         self._noise_index = 0
 
     def _on_deactivate(self) -> None:
@@ -261,6 +330,40 @@ class SimulatedBackend(AxisBackend):
             raise BackendError(self._injected)
         self.plant.step(extender_signal, clamp_signal, self._load_force)
 
+    def run_samples(self, t0: float, sample_time: float, references: np.ndarray,
+                    controller_state: np.ndarray, controller_params: np.ndarray,
+                    error_limit: float) -> SampleRun:
+        """As :meth:`AxisBackend.run_samples`, compiled (the same encoder noise, the same
+        plant steps, the same result as the per-sample ``read``/``write``)."""
+        if self._lifecycle != ACTIVE:
+            return SampleRun(0, math.nan, 0.0, error=BackendError(
+                f'read: backend is {self._lifecycle}, not active'))
+        if self._injected is not None:
+            return SampleRun(0, math.nan, 0.0, error=BackendError(self._injected))
+        references = np.ascontiguousarray(references, dtype=float)
+        n = references.shape[0]
+        p = self.plant
+        out = self._out
+        done, total, reading = 0, 0.0, math.nan
+        while done < n:
+            if self._noise_index >= _NOISE_BLOCK:
+                self._refill_noise()
+            first = self._noise_index
+            k = min(n - done, _NOISE_BLOCK - first)
+            ran = closed_loop_kernel(
+                p.state, p.contact, p.scalars, p.phi, p.g1b, p.g2b, p.fq, p.fu, p.work,
+                controller_state, controller_params, self._resolution,
+                references[done:done + k], self._noise[first:first + k], self._load[:k],
+                float(error_limit), out[0], out[1], out[2], out[3], out[4], out[5], out[6])
+            self._noise_index = first + ran
+            done += ran
+            total += float(out[1, :ran].sum())
+            reading = float(out[1, ran - 1])
+            self._last_clamp_signal = float(out[4, ran - 1])
+            if abs(references[done - 1] - reading) > error_limit:
+                return SampleRun(done, reading, total, limit_exceeded=True)
+        return SampleRun(done, reading, total)
+
     # -- simulation only -------------------------------------------------------------
     def set_load_force(self, newtons: float) -> None:
         """External force on the slide (N) from the next sample on (fault tests)."""
@@ -268,6 +371,7 @@ class SimulatedBackend(AxisBackend):
         if not math.isfinite(value):
             raise BackendError(f'set_load_force: must be finite, got {value!r}')
         self._load_force = value
+        self._load[:] = value
 
     @property
     def load_force(self) -> float:

@@ -63,8 +63,15 @@ class AxisTrace:
 
 
 def engaged_clamp(clamp_voltage: np.ndarray | float, nu_threshold: float,
-                  nc_threshold: float) -> np.ndarray:
-    """Which clamp holds at a clamp voltage: CLAMP_NU, CLAMP_NC or CLAMP_SWITCHING (both)."""
+                  nc_threshold: float) -> np.ndarray | int:
+    """Which clamp holds at a clamp voltage: CLAMP_NU, CLAMP_NC or CLAMP_SWITCHING (both).
+
+    An array (uint8) for an array of voltages, an int for one float.
+    """
+    if isinstance(clamp_voltage, float):   # one voltage (the live loop, every batch)
+        if clamp_voltage >= nc_threshold:
+            return CLAMP_NU
+        return CLAMP_NC if clamp_voltage <= nu_threshold else CLAMP_SWITCHING
     v = np.asarray(clamp_voltage, dtype=float)
     out = np.full(v.shape, CLAMP_SWITCHING, dtype=np.uint8)
     out[v >= nc_threshold] = CLAMP_NU
@@ -73,10 +80,21 @@ def engaged_clamp(clamp_voltage: np.ndarray | float, nu_threshold: float,
 
 
 @njit(cache=True)
-def _run_closed_loop(state, contact, scal, phi, g1b, g2b, fq, fu, work, cstate, cparams,
-                     resolution, reference, noise, load, out_position, out_measured,
-                     out_velocity, out_extender, out_clamp, out_clamp_voltage, out_switches):
-    for i in range(reference.shape[0]):
+def closed_loop_kernel(state, contact, scal, phi, g1b, g2b, fq, fu, work, cstate, cparams,
+                       resolution, reference, noise, load, error_limit, out_position,
+                       out_measured, out_velocity, out_extender, out_clamp, out_clamp_voltage,
+                       out_switches):
+    """Run closed-loop samples: encoder read, :func:`controller_step`, :func:`advance_sample`.
+
+    One sample per ``reference`` value, with that sample's ``noise`` (m) and ``load`` (N);
+    the ``out_*`` arrays (at least as long) receive each sample's values. The run stops
+    after the first sample whose following error ``|reference - measured|`` exceeds
+    ``error_limit`` (``inf``: never). Returns the number of samples run. Shared by
+    :class:`AxisSimulation` and the simulated backend of the live loop
+    (:meth:`~piezoworm_ros.core.backend.SimulatedBackend.run_samples`).
+    """
+    n = reference.shape[0]
+    for i in range(n):
         out_position[i] = state[_plant.X_S]
         out_velocity[i] = state[_plant.V_S]
         out_clamp_voltage[i] = state[_plant.V_C_OUT]
@@ -88,6 +106,10 @@ def _run_closed_loop(state, contact, scal, phi, g1b, g2b, fq, fu, work, cstate, 
         out_switches[i] = cstate[C_SWITCHES]
         advance_sample(state, contact, scal, phi, g1b, g2b, fq, fu, work, u_ext, u_clamp,
                        load[i])
+        following_error = reference[i] - measured
+        if following_error > error_limit or following_error < -error_limit:
+            return i + 1
+    return n
 
 
 class AxisSimulation:
@@ -162,12 +184,12 @@ class AxisSimulation:
                 'clamp_voltage')}
         switches = np.empty(n)
         p = self.plant
-        _run_closed_loop(p.state, p.contact, p.scalars, p.phi, p.g1b, p.g2b, p.fq, p.fu,
-                         p.work, self.controller.state, self.controller.params,
-                         self.params.encoder.resolution, reference, noise, load,
-                         out['position'], out['measured'], out['velocity'],
-                         out['extender_signal'], out['clamp_signal'], out['clamp_voltage'],
-                         switches)
+        closed_loop_kernel(p.state, p.contact, p.scalars, p.phi, p.g1b, p.g2b, p.fq, p.fu,
+                           p.work, self.controller.state, self.controller.params,
+                           self.params.encoder.resolution, reference, noise, load, np.inf,
+                           out['position'], out['measured'], out['velocity'],
+                           out['extender_signal'], out['clamp_signal'], out['clamp_voltage'],
+                           switches)
         times = (self.sample_index + np.arange(n)) * self.params.sample_time
         self.sample_index += n
         pp = self.params.plant

@@ -225,3 +225,28 @@ def test_ros_clock_is_read_when_the_loop_clock_starts():
         assert lp.ros_time_at_start == pytest.approx(500.0)
     finally:
         lp.stop()
+
+
+@pytest.mark.parametrize('stall, skipped', [(0.5, 0.0), (3.0, 2.0)])
+def test_a_stalled_loop_catches_up_to_max_lag_and_pauses_beyond(stall, skipped):
+    """A backlog up to max_lag (1 s) is run faster than real time; beyond, time pauses."""
+    offset = [0.0]
+
+    def clock():                       # the wall clock, with a jump for the stall
+        return time.monotonic() + offset[0]
+
+    params = AxisParameters()
+    lp = AxisLoop(SimulatedBackend(params, seed=5), params, LoopLimits(), clock=clock,
+                  max_lag=1.0, name='x')
+    lp.start(ros_time_at_start=100.0)
+    try:
+        assert wait_for(lambda: lp.snapshot().time > 0.01, 60.0)
+        offset[0] += stall
+        assert wait_for(lambda: lp.stats().samples / 10_000.0 > lp.now() - 0.05, 5.0)
+        st = lp.stats()
+        assert st.skipped_samples / 10_000.0 == pytest.approx(skipped, abs=0.01)
+        # the ROS mapping moves by the pause: the loop's time stays on ROS time otherwise
+        assert lp.to_ros_time(0.0) == pytest.approx(100.0 + skipped, abs=0.01)
+        assert lp.snapshot().mode == MODE_HOLDING and not lp.snapshot().fault
+    finally:
+        lp.stop()

@@ -1,10 +1,13 @@
-"""SimulatedBackend: lifecycle, encoder model, one plant sample per write."""
+"""SimulatedBackend: lifecycle, encoder model, one plant sample per write, batched samples."""
 import math
 
+import numpy as np
 import pytest
+from numpy.testing import assert_allclose
 
 from piezoworm_ros.core.backend import (ACTIVE, INACTIVE, UNCONFIGURED, AxisBackend,
                                         BackendStatus, SimulatedBackend)
+from piezoworm_ros.core.controller import CompositeController
 from piezoworm_ros.core.errors import BackendError
 from piezoworm_ros.core.params import AxisParameters
 
@@ -99,3 +102,71 @@ def test_deactivate_leaves_the_fail_safe_clamp_signal(params):
     b.write(0.0, 5.0, 10.0)
     b.deactivate()
     assert AxisBackend.clamp_voltage(b) == 0.0
+
+
+def _step_reference(params, n):
+    """A 30 um step and back: the controller switches clamps (the plant's events)."""
+    ref = np.zeros(n)
+    ref[n // 5:3 * n // 5] = 30e-6
+    return ref
+
+
+def _run_in_pieces(backend, run, params, references, limit=math.inf, piece=37):
+    """Run ``references`` through ``run`` in pieces; the readings' sum and the stops."""
+    controller = CompositeController(params.regulator, params.supervisor, params.sample_time)
+    total, done, stops = 0.0, 0, []
+    while done < references.size:
+        chunk = references[done:done + piece]
+        res = run(backend, done * params.sample_time, params.sample_time, chunk,
+                  controller.state, controller.params, limit)
+        assert res.error is None
+        total += res.reading_sum
+        done += res.completed
+        if res.limit_exceeded:
+            stops.append((done, res.last_reading))
+    return total, stops, controller
+
+
+def test_compiled_run_samples_equals_read_and_write_per_sample(params):
+    """The simulated backend's compiled batch is the generic read/controller/write loop."""
+    refs = _step_reference(params, 9000)   # crosses two noise blocks
+    fast, slow = SimulatedBackend(params, seed=3), SimulatedBackend(params, seed=3)
+    fast.activate()
+    slow.activate()
+    sum_fast, _, c_fast = _run_in_pieces(fast, SimulatedBackend.run_samples, params, refs)
+    sum_slow, _, c_slow = _run_in_pieces(slow, AxisBackend.run_samples, params, refs)
+    assert c_slow.switch_count >= 2                    # the run exercised clamp switches
+    assert sum_fast == pytest.approx(sum_slow, rel=1e-12)
+    assert_allclose(fast.plant.state, slow.plant.state, rtol=1e-12, atol=1e-15)
+    assert_allclose(c_fast.state, c_slow.state, rtol=1e-12, atol=1e-15)
+    assert fast.read(0.0) == slow.read(0.0)            # same place in the noise stream
+    assert fast.clamp_voltage() == pytest.approx(slow.clamp_voltage())
+
+
+@pytest.mark.parametrize('run', [SimulatedBackend.run_samples, AxisBackend.run_samples],
+                         ids=['compiled', 'per-sample'])
+def test_run_samples_stops_after_the_sample_over_the_error_limit(params, run):
+    refs = _step_reference(params, 2000)
+    b = SimulatedBackend(params, seed=1)
+    b.activate()
+    _, stops, _ = _run_in_pieces(b, run, params, refs, limit=10e-6)
+    # the step is the first sample 30 um away: the run stops right after it, then again
+    # after every following sample still over the limit
+    first, reading = stops[0]
+    assert first == refs.size // 5 + 1
+    assert abs(refs[first - 1] - reading) > 10e-6
+
+
+@pytest.mark.parametrize('run', [SimulatedBackend.run_samples, AxisBackend.run_samples],
+                         ids=['compiled', 'per-sample'])
+def test_run_samples_returns_a_backend_error(params, run):
+    b = SimulatedBackend(params)
+    b.activate()
+    b.inject_error('encoder cable')
+    c = CompositeController(params.regulator, params.supervisor, params.sample_time)
+    res = run(b, 0.0, params.sample_time, np.zeros(5), c.state, c.params, math.inf)
+    assert res.completed == 0 and not res.limit_exceeded
+    assert isinstance(res.error, BackendError) and 'encoder cable' in str(res.error)
+    b.deactivate()
+    res = run(b, 0.0, params.sample_time, np.zeros(5), c.state, c.params, math.inf)
+    assert res.completed == 0 and 'not active' in str(res.error)
