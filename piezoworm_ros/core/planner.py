@@ -587,6 +587,11 @@ def _pchip_slopes(times: np.ndarray, positions: np.ndarray) -> np.ndarray:
     return slopes
 
 
+#: Points of a profile closer than this to a splicing profile's first point are the same
+#: point (:meth:`TimedProfile.spliced`), s.
+SPLICE_TIME_TOLERANCE = 1e-6
+
+
 class TimedProfile:
     """A validated sequence of timed multi-axis points, interpolated in between.
 
@@ -824,9 +829,13 @@ class TimedProfile:
     def spliced(self, newer: TimedProfile) -> TimedProfile:
         """This profile up to the first point of ``newer``, then ``newer``.
 
-        Points of this profile at or after ``newer.times[0]`` are replaced. The result is
-        validated against this profile's limits and travel, so an infeasible join is
-        refused.
+        Points of this profile at or after ``newer.times[0] - SPLICE_TIME_TOLERANCE`` are
+        replaced: a streamed chunk that starts at a point the previous chunk ended with
+        carries that point's time with the rounding of its own stamp (absolute times near
+        1.8e9 s as float carry about 0.24 us), and keeping both copies would put a
+        sub-microsecond segment into the interpolation, which brings the PCHIP to rest at
+        every join. The result is validated against this profile's limits and travel, so
+        an infeasible join is refused.
 
         Parameters
         ----------
@@ -848,7 +857,7 @@ class TimedProfile:
         if newer.n_axes != self.n_axes:
             raise PlanningError(
                 f'newer profile has {newer.n_axes} axes, this one has {self.n_axes}')
-        keep = self._times < newer.times[0]
+        keep = self._times < newer.times[0] - SPLICE_TIME_TOLERANCE
         return TimedProfile(np.concatenate([self._times[keep], newer.times]),
                             np.concatenate([self._positions[keep], newer.positions]),
                             self._limits, self._travel, axis_names=self._axis_names)

@@ -415,6 +415,25 @@ def test_spliced_replaces_from_first_point_of_newer_profile():
         old.spliced(TimedProfile([0.2], [[0.0, 0.0]]))
 
 
+
+def test_spliced_chunks_with_rounded_join_times_interpolate_as_one_profile():
+    """Chunks that share a join point whose time differs by float rounding (stamps near
+    1.8e9 s) splice into the profile the points describe: no stop at the joins."""
+    t_abs0 = 1_797_277_328.0                 # a ROS time, s, as the axis node sees one
+    grid = np.arange(0, 401) * 1e-3          # 1 ms points of a 0.5 mm/s ramp
+    pos = 5e-4 * grid
+    whole = TimedProfile(grid, pos[:, None])
+    spliced = None
+    for first in range(0, 400, 50):          # chunks of 51 points, sharing their ends
+        k = np.arange(first, min(first + 51, 401))
+        stamp = t_abs0 + grid[first] + 3.3e-7 * (first // 50 % 3)   # rounded differently
+        times = (stamp - t_abs0) + (grid[k] - grid[first])
+        chunk = TimedProfile(times, pos[k, None])
+        spliced = chunk if spliced is None else spliced.spliced(chunk)
+    assert spliced.times.size == grid.size
+    t = np.linspace(0.001, 0.399, 2000)
+    assert_allclose(spliced.sample(t)[0][0], whole.sample(t)[0][0], atol=1e-9)
+
 # ----------------------------------------------------------------------------- paths
 
 PATH_LIMITS = [MoveLimits(0.01, 0.2, 20.0), MoveLimits(0.005, 0.1)]
