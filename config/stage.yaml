@@ -22,6 +22,7 @@ x:
     following_error_limit: 2.0e-05      # following error that faults the axis, m
     stall_time: 0.1                     # window of the stall check, s
     stall_min_error: 1.0e-06            # error above which the stall check runs, m
+    join_tolerance: 1.0e-06             # a trajectory that follows another source (hold, move) must start within this of the reference, m
     sim:                                # simulated backend (backend: sim)
       load_force: 0.0                   # simulated external force on the slide, N (live)
       seed: 0                           # seed of the simulated encoder noise; startup only
@@ -91,6 +92,7 @@ y:
     following_error_limit: 2.0e-05      # following error that faults the axis, m
     stall_time: 0.1                     # window of the stall check, s
     stall_min_error: 1.0e-06            # error above which the stall check runs, m
+    join_tolerance: 1.0e-06             # a trajectory that follows another source (hold, move) must start within this of the reference, m
     sim:                                # simulated backend (backend: sim)
       load_force: 0.0                   # simulated external force on the slide, N (live)
       seed: 0                           # seed of the simulated encoder noise; startup only
@@ -148,7 +150,7 @@ stage:
     chunk_period: 0.05      # s between streamed trajectory chunks
     lookahead: 0.5          # s of future points the axes hold (>= 2 chunk_period)
     point_period: 0.001     # s between streamed points
-    start_delay: 0.1        # s from planning a job to its first motion
+    start_delay: 0.2        # s from planning a job to its first motion
     state_rate_hz: 50.0     # ~/state rate
     axis_timeout: 1.0       # s without /<axis>/state: the axis is lost (fault)
     tolerance: 1.0e-7       # m, default ~/move_to tolerance
@@ -156,6 +158,7 @@ stage:
     settle_timeout: 2.0     # s after the planned arrival before ~/move_to aborts
     approach_dwell: 0.2     # s held at a profile's first point after an approach move
     pair_tolerance: 0.01    # s, largest offset of paired x/y state samples (eq. 11)
+    plan_tolerance: 1.0e-6  # m, a job aborts when an axis' setpoint stays this far off the streamed plan for 0.1 s
     x:
       max_velocity: 1.0e-3      # m/s
       max_acceleration: 1.0e-2  # m/s^2

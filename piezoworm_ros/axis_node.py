@@ -67,13 +67,15 @@ NODE_PARAMS = {
                               (1e-9, 1e-2)),
     'stall_time': (0.1, 'window of the stall check, s', (1e-3, 10.0)),
     'stall_min_error': (1e-6, 'error above which the stall check runs, m', (1e-9, 1e-2)),
+    'join_tolerance': (1e-6, 'a trajectory that follows another source (hold, move) must '
+                       'start within this of the reference, m', (1e-9, 1e-2)),
     'sim.load_force': (0.0, 'simulated external force on the slide, N (live)',
                        (-1000.0, 1000.0)),
     'sim.seed': (0, 'seed of the simulated encoder noise; startup only', None),
 }
 STARTUP_ONLY_NODE = {'backend', 'sample_rate_hz', 'batch_period', 'sim.seed'}
 LIMIT_NAMES = ('travel_min', 'travel_max', 'max_velocity', 'max_acceleration', 'max_jerk',
-               'following_error_limit', 'stall_time', 'stall_min_error')
+               'following_error_limit', 'stall_time', 'stall_min_error', 'join_tolerance')
 LIVE_GROUPS = ('regulator.', 'supervisor.')   # AxisParameters groups that apply live
 BACKENDS = ('sim',)
 

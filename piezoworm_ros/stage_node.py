@@ -12,8 +12,14 @@ axis' part to ``/<axis>/trajectory`` as ``trajectory_msgs/JointTrajectory`` chun
   job, and the motion starts ``start_delay`` after planning;
 - every ``chunk_period`` the node sends the points from the last point already sent (so the
   newer chunk replaces the older one from a point they share) up to ``lookahead`` ahead of
-  now; the axes therefore always hold ``lookahead - chunk_period`` of future points, and a
-  stream that stops (job finished, node gone) holds its last point.
+  now (the first job's first chunk only to ``2 chunk_period`` past the start, so that it
+  arrives quickly, and the rest right after it); the axes therefore hold up to ``lookahead - chunk_period`` of future points,
+  and a stream that stops (job finished, node gone) holds its last point;
+- before planning, the node waits for states the axes sent after the job was taken up that
+  show them holding (bounded; else the job aborts with what they showed), and plans from
+  their setpoints; during the job it checks that each axis' setpoint at its state's stamp
+  is the plan's (``plan_tolerance``, 0.1 s), so an axis that refused a chunk or whose loop
+  paused (CPU starvation) aborts the job with that reason instead of ending it off target.
 
 A new job preempts the active one (a goal is aborted with the reason): streaming stops, both
 axes are stopped through ``/<axis>/stop`` (controlled) and the new job is planned from where
@@ -57,6 +63,7 @@ from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 from piezoworm_interfaces.action import FollowProfile, MoveStage
 from piezoworm_interfaces.msg import AxisState, StageState
+from piezoworm_ros.core.axis_loop import MODE_NAMES
 from piezoworm_ros.core.planner import MoveLimits, PlanningError, TimedProfile, \
     time_parameterise_path
 from piezoworm_ros.core.stage_planner import (StagePlan, TrackingAccumulator,
@@ -68,12 +75,14 @@ FEEDBACK_PERIOD = 0.05    # s, action feedback at 20 Hz
 DIAGNOSTICS_PERIOD = 1.0  # s
 STOP_CALL_TIMEOUT = 2.0   # s, bound on each /<axis>/stop call
 HOLD_WAIT = 1.0           # s, bound on waiting for the axes to hold after a stop
+START_HOLD_WAIT = 2.0     # s, bound on waiting for fresh holding states before planning
 SHUTDOWN_WAIT = 1.2      # s, bound on ending the active job at shutdown
 STOP_STAMP_MARGIN = 0.002  # s, transport delay allowed for in _wait_holding
 STOP_AFTER_CHUNK = 0.03   # s, a stop call waits this long after the last chunk sent
 LAG_WINDOW = 200          # state samples over which an axis' time lag is taken (min)
 LAG_SPREAD_WARN = 0.01    # s, warn when the axes' time lags differ by more
 LAG_LIMIT = 10.0          # s, how far the axes' state time may lag before a job is abandoned
+PLAN_DEVIATION_TIME = 0.1  # s of axis time off the streamed plan before a job is aborted
 
 #: name: (default, type, description, (low, high) or None, read_only)
 _GLOBAL_PARAMS = {
@@ -83,7 +92,7 @@ _GLOBAL_PARAMS = {
     'lookahead': (0.5, 'double', 'how far ahead of now the streamed points reach, s '
                   '(>= 2 chunk_period)', (0.02, 10.0)),
     'point_period': (1e-3, 'double', 'spacing of the streamed points, s', (1e-4, 0.1)),
-    'start_delay': (0.1, 'double', 'time from planning a job to its first motion, s',
+    'start_delay': (0.2, 'double', 'time from planning a job to its first motion, s',
                     (0.01, 2.0)),
     'state_rate_hz': (50.0, 'double', 'rate of ~/state, Hz', (1.0, 1000.0)),
     'axis_timeout': (1.0, 'double', 'an axis with no state for this long is lost, s',
@@ -98,6 +107,9 @@ _GLOBAL_PARAMS = {
                        'move before the profile starts, s', (0.0, 10.0)),
     'pair_tolerance': (0.01, 'double', 'largest time offset of paired x/y state samples '
                        'for eq. 11, s', (1e-5, 1.0)),
+    'plan_tolerance': (1e-6, 'double', 'a job aborts when an axis\' setpoint stays further '
+                       'than this from the streamed plan (at the states\' stamps) for 0.1 s, m',
+                       (1e-10, 1e-3)),
 }
 _AXIS_PARAMS = {
     'max_velocity': (1e-3, 'double', 'velocity limit, m/s', (1e-9, 1.0)),
@@ -207,6 +219,7 @@ class StageNode(Node):
         self._late_chunks = 0
         self._jobs_done = 0
         self._last_chunk_mono = -math.inf
+        self._worst_plan_deviation = 0.0     # of the jobs so far, m
         self._seq = 0
         self._running: list[Job] = []        # jobs made active and not yet ended
         self._jobs_by_goal: dict[bytes, Job] = {}
@@ -352,10 +365,16 @@ class StageNode(Node):
     # ------------------------------------------------------------------ axis states
 
     def _on_axis_state(self, index: int, msg: AxisState) -> None:
+        """Keep the newest state of the axis (by stamp) and feed the active job's eq. 11."""
         axis = self.axes[index]
-        lag = _now_s(self) - _stamp_s(msg.header.stamp)
+        stamp = _stamp_s(msg.header.stamp)
+        lag = _now_s(self) - stamp
         with self._lock:
-            self._axis_state[axis] = msg
+            # callbacks run on several threads: an older message handled late must not
+            # replace a newer one (jobs plan from the latest setpoints)
+            held = self._axis_state[axis]
+            if held is None or stamp > _stamp_s(held.header.stamp):
+                self._axis_state[axis] = msg
             self._axis_rx[axis] = time.monotonic()
             self._axis_lag[axis].append(lag)
             job = self._job
@@ -428,9 +447,12 @@ class StageNode(Node):
                 problems.append(f'/{a}/stop refused: {res.message if res else "no response"}')
         return '; '.join(problems)
 
-    def _wait_holding(self, timeout: float = HOLD_WAIT) -> None:
+    def _wait_holding(self, timeout: float = HOLD_WAIT) -> str:
         """Wait (bounded) until every axis reports, in a state newer than the ones seen at the
-        call, that it holds (the controlled stop is over) or cannot move (fault, disabled)."""
+        call, that it holds (the controlled stop is over) or cannot move (fault, disabled).
+
+        Returns '' once they do, else what the axes showed when the time was up.
+        """
         # only states stamped after the stop count: at the stop's answer the axis' time is at
         # least the stage's clock minus that axis' time lag (a backlog of older states in
         # this node's queue must not pass for "holding")
@@ -447,8 +469,14 @@ class StageNode(Node):
             if all(s is not None and _stamp_s(s.header.stamp) > t0
                    and s.mode in (AxisState.MODE_HOLDING, AxisState.MODE_FAULT,
                                   AxisState.MODE_DISABLED) for s, t0 in zip(states, since)):
-                return
+                return ''
             time.sleep(0.005)
+        now = _now_s(self)
+        return '; '.join(
+            f'axis {a}: ' + ('no state' if s is None else
+                             f'{MODE_NAMES.get(s.mode, s.mode)}, latest state {now - _stamp_s(s.header.stamp):.3f} s '
+                             f'old (needed: after {now - t0:.3f} s ago)')
+            for a, s, t0 in zip(self.axes, self._states(), since))
 
     def _send_chunk(self, plan: StagePlan, k_from: int, t_to: float) -> int:
         times, pos, k_last = plan.chunk(k_from, t_to)
@@ -651,6 +679,12 @@ class StageNode(Node):
         problem = self.axis_problem()
         if problem:
             return self._ended(job, 'abort', problem, {})
+        # plan from states the axes sent after now (less their usual lag): after a stop, or
+        # an axis loop catching up on a backlog, older ones show a setpoint it has left
+        not_holding = self._wait_holding(START_HOLD_WAIT)
+        if not_holding:
+            return self._ended(job, 'abort', f'the axes do not hold still at the start of the '
+                               f'job ({not_holding})', {})
         states = self._states()
         start = [s.setpoint for s in states]
         t0 = _now_s(self) + self._p('start_delay')
@@ -677,6 +711,7 @@ class StageNode(Node):
         last_chunk = -math.inf
         last_feedback = -math.inf
         settled_since = None
+        off_since: dict[str, float] = {}     # axis -> stamp since which it is off the plan
         streaming = True
         while True:
             now = _now_s(self)
@@ -701,12 +736,26 @@ class StageNode(Node):
                 self.stop_axes(others)
                 self.get_logger().error(f'{job.source} aborted: {problem}')
                 return self._ended(job, 'abort', problem, self._result_fields(job, t_start))
+            states = self._states()
+            off_plan = self._off_plan(plan, states, off_since)
+            if off_plan:
+                self.stop_axes()
+                self._wait_holding()
+                self.get_logger().error(f'{job.source} aborted: {off_plan}')
+                return self._ended(job, 'abort', off_plan, self._result_fields(job, t_start))
             # ---- stream
             if streaming and mono - last_chunk >= chunk_period:
                 if last_chunk > -math.inf and mono - last_chunk > 2.0 * chunk_period:
                     with self._lock:
                         self._late_chunks += 1
-                k_next = self._send_chunk(plan, k_next, now + lookahead)
+                if last_chunk == -math.inf:
+                    # first a short chunk: a long one takes tens of ms to build, send and
+                    # take in, and the first must reach the axes before the motion starts;
+                    # right after it the rest of the lookahead
+                    k_next = self._send_chunk(plan, k_next, min(
+                        now + lookahead, plan.start_time + 2.0 * chunk_period))
+                if k_next < k_end:
+                    k_next = self._send_chunk(plan, k_next, now + lookahead)
                 last_chunk = mono
                 streaming = k_next < k_end
             # ---- feedback
@@ -725,6 +774,8 @@ class StageNode(Node):
                         if settled_since is None:
                             settled_since = axis_time
                         if axis_time - settled_since >= settle_time:
+                            if gh is not None:
+                                self._feedback(job, states, now)   # the final one
                             return self._ended(job, 'succeed',
                                                f'arrived within {tolerance:.3g} m',
                                                self._result_fields(job, t_start))
@@ -743,6 +794,8 @@ class StageNode(Node):
                     if acc.count == 0:
                         return self._ended(job, 'abort', 'profile done but no state samples '
                                            'could be paired for eq. 11', fields)
+                    if gh is not None:
+                        self._feedback(job, states, now)   # the final one: progress 1
                     return self._ended(job, 'succeed', (
                         f'profile done: RMS {acc.rms:.3g} m, max {acc.max_error:.3g} m '
                         f'over {acc.count} samples'), fields)
@@ -753,6 +806,38 @@ class StageNode(Node):
                     f'job ({plan.end_time:.3f} s) {LAG_LIMIT:g} s after it was due'),
                     self._result_fields(job, t_start))
             time.sleep(LOOP_PERIOD)
+
+    def _off_plan(self, plan: StagePlan, states, off_since: dict[str, float]) -> str:
+        """Why an axis does not follow the streamed plan ('' if every axis does).
+
+        An axis runs the streamed points on its own loop time, mapped from the stamps, and
+        stamps its state with the same mapping: its setpoint at a state's stamp is the
+        plan at that time (measured: within 1e-10 m on moves, 1e-11 m to 1.3e-8 m on a
+        20 um circle). A refused chunk (the axis holds), a stream that ran dry, a paused
+        loop time base (the axis runs the stream late) or another command to the axis
+        break that for good; a first chunk that reaches the axis after its start time
+        only for a moment (the axis then joins the plan where it is). So an axis counts
+        as off the plan once it has been further than ``plan_tolerance`` from it for
+        ``PLAN_DEVIATION_TIME`` of its own time (``off_since`` keeps since when).
+        """
+        tolerance = self._p('plan_tolerance')
+        for i, (axis, st) in enumerate(zip(self.axes, states)):
+            t = _stamp_s(st.header.stamp)
+            expected = float(plan.sample(t)[i])
+            deviation = st.setpoint - expected
+            if abs(deviation) > self._worst_plan_deviation:
+                self._worst_plan_deviation = abs(deviation)
+            if abs(deviation) <= tolerance:
+                off_since.pop(axis, None)
+                continue
+            since = off_since.setdefault(axis, t)
+            if t - since >= PLAN_DEVIATION_TIME:
+                return (f'axis {axis} is off the streamed plan: setpoint {st.setpoint:.9g} m '
+                        f'at t = {t:.3f} s where the plan is at {expected:.9g} m '
+                        f'({deviation:+.3g} m, for {t - since:.3f} s; plan_tolerance '
+                        f'{tolerance:g} m); its loop paused (CPU starvation) or it refused '
+                        f'a chunk or another command (see /diagnostics)')
+        return ''
 
     def _feedback(self, job: Job, states, now: float) -> None:
         if any(s is None for s in states):
@@ -823,6 +908,7 @@ class StageNode(Node):
                 'refused messages': str(self._refused),
                 'last refusal': self._last_refusal,
                 'last abort': self._last_abort,
+                'worst plan deviation (m)': f'{self._worst_plan_deviation:.3g}',
             }
             now = time.monotonic()
             lags = {}

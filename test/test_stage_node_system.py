@@ -7,6 +7,8 @@ in the core benchmark), and the axis-fault test comes last. Every wait is bounde
 """
 import functools
 import math
+import os
+import signal
 import threading
 import time
 
@@ -154,9 +156,13 @@ class Client:
             return {a: list(v[mark[a]:]) for a, v in self.axis.items()}
 
     def holding(self):
-        self.until(lambda: self.stage and self.stage_state().mode == StageState.MODE_HOLDING
-                   and all(self.latest(a).mode == AxisState.MODE_HOLDING for a in 'xy'),
-                   what='stage and axes holding')
+        def still():
+            faults = {a: self.latest(a).fault for a in 'xy'
+                      if self.latest(a).mode == AxisState.MODE_FAULT}
+            assert not faults, f'axis fault (an earlier test left it): {faults}'
+            return (self.stage and self.stage_state().mode == StageState.MODE_HOLDING
+                    and all(self.latest(a).mode == AxisState.MODE_HOLDING for a in 'xy'))
+        self.until(still, what='stage and axes holding')
 
     def set_parameter(self, node, name, value):
         cli = self.node.create_client(SetParameters, f'/{node}/set_parameters')
@@ -198,8 +204,14 @@ class Client:
 
 
 @pytest.fixture(scope='module')
-def stage(tmp_path_factory):
-    nodes = NodeSet(log_dir=tmp_path_factory.mktemp('stage_nodes'))
+def stage_nodes(tmp_path_factory):
+    """The x, y and stage processes (module scope; see ``stage``)."""
+    return NodeSet(log_dir=tmp_path_factory.mktemp('stage_nodes'))
+
+
+@pytest.fixture(scope='module')
+def stage(stage_nodes):
+    nodes = stage_nodes
     from piezoworm_ros.core.params import AxisParameters
     from piezoworm_ros.core.simulation import DEFAULT_CARRIED_MASS
     for axis in ('x', 'y'):
@@ -223,6 +235,22 @@ def stage(tmp_path_factory):
         statuses = nodes.stop()
     for name, status in statuses.items():
         assert status == 0, f'{name} exited with {status}:\n{nodes[name].log()}'
+
+
+@pytest.fixture(autouse=True)
+def no_axis_left_in_fault(request):
+    """After each test: an axis left in fault fails that test (at teardown) and is reset,
+    so that one failure does not take the following tests with it."""
+    yield
+    if 'stage' not in request.fixturenames:
+        return
+    client = request.getfixturevalue('stage')
+    faults = {a: client.latest(a).fault for a in 'xy'
+              if client.latest(a).mode == AxisState.MODE_FAULT}
+    for a in faults:
+        client.set_parameter(a, 'sim.load_force', 0.0)
+        client.call_trigger(f'/{a}/reset_fault')
+    assert not faults, f'the test left axes in fault (now reset): {faults}'
 
 
 @pytest.fixture(scope='module')
@@ -343,7 +371,9 @@ def test_circle_profile_rms_within_the_core_benchmark(stage, bench):
     elapsed = time.monotonic() - started
     assert status == GoalStatus.STATUS_SUCCEEDED, res.message
     assert len(feedback) >= 10.0 * 0.8 * elapsed, (len(feedback), elapsed)  # >= 10 Hz
-    assert feedback[-1].feedback.progress == pytest.approx(1.0, abs=0.05)
+    # the final feedback (progress 1) is sent before the result, on another channel
+    stage.until(lambda: feedback[-1].feedback.progress == pytest.approx(1.0, abs=1e-6), 2.0,
+                'final feedback')
     b = bench['um']['rms_error_m']
     assert res.rms_error <= 1.1 * b, (res.rms_error, b)
     assert res.samples >= 100
@@ -516,6 +546,28 @@ def test_profile_topic_is_executed(stage):
     stage.until(lambda: stage.here() == pytest.approx((x0, y0), abs=1e-12), 5.0, 'back')
 
 
+
+def test_a_stalled_axis_aborts_the_move_off_plan_and_the_stage_recovers(stage, stage_nodes):
+    """x's process stopped for 1.5 s mid-move: its loop pauses 0.5 s of time base (beyond
+    the 1 s it catches up) and runs the stream late; the stage sees it off the plan,
+    aborts with the reason, stops both axes, and the next goal works."""
+    stage.holding()
+    x0, y0 = stage.here()
+    handle = stage.send(stage.move, MoveStage.Goal(x=x0 + 1e-3, y=y0 + 5e-4, max_velocity=5e-4))
+    stage.until(lambda: stage.latest('x').setpoint > x0 + 5e-5, 10.0, 'moving')
+    pid = stage_nodes['x'].proc.pid
+    os.kill(pid, signal.SIGSTOP)
+    try:
+        time.sleep(1.5)
+    finally:
+        os.kill(pid, signal.SIGCONT)
+    res = stage.wait(handle.get_result_async())
+    assert res.status == GoalStatus.STATUS_ABORTED
+    assert 'axis x is off the streamed plan' in res.result.message, res.result.message
+    stage.holding()
+    status, res = stage.run(stage.move, MoveStage.Goal(x=x0, y=y0))
+    assert status == GoalStatus.STATUS_SUCCEEDED, res.message
+
 @tolerate_axis_pauses
 def test_axis_fault_during_a_profile_aborts_with_the_reason(stage):
     """Last test of the module: the overloaded simulated slide slides away in the fault."""
@@ -536,3 +588,9 @@ def test_axis_fault_during_a_profile_aborts_with_the_reason(stage):
     # a goal while x is faulted is aborted with the reason
     status, res = stage.run(stage.move, MoveStage.Goal(x=x0, y=y0))
     assert status == GoalStatus.STATUS_ABORTED and 'axis x fault' in res.message
+    # after the reset the stage holds again
+    stage.until(lambda: abs(stage.latest('x').velocity) < 1e-6, 5.0, 'x at rest')
+    answer = stage.call_trigger('/x/reset_fault')
+    assert answer.success, answer.message
+    stage.until(lambda: stage.latest('x').mode != AxisState.MODE_FAULT, 5.0, 'fault cleared')
+    stage.holding()

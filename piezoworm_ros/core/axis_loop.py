@@ -35,8 +35,10 @@ Reference sources (one :class:`ReferenceGenerator`)
   interpolated at every sample. A newer trajectory replaces the one in progress from its
   first point's time on (:meth:`TimedProfile.spliced`); before that time the old one
   continues. When the stream runs dry (after the last point) the last point is held.
-  A trajectory that follows another source must start where the reference is (within the
-  following-error limit), otherwise it is refused;
+  A trajectory that follows another source must start where the reference is (within
+  ``join_tolerance``, 1 um: a larger step of the reference makes the supervisor switch
+  clamps hard and can fault the axis), otherwise it is refused; so is one that arrives
+  after its first point's time once the reference it would join has moved on by more;
 * move: :func:`~piezoworm_ros.core.planner.plan_move` (jerk-limited) from the reference's
   state; if the reference is moving, a :func:`plan_stop` comes first, then the move;
 * stop: :func:`plan_stop` (acceleration-limited) from the reference's state, then hold.
@@ -111,16 +113,18 @@ class LoopLimits:
     following_error_limit: float = 20e-6
     stall_time: float = 0.1
     stall_min_error: float = 1e-6
+    join_tolerance: float = 1e-6
 
     def __post_init__(self) -> None:
         for name in ('travel_min', 'travel_max', 'max_velocity', 'max_acceleration',
-                     'max_jerk', 'following_error_limit', 'stall_time', 'stall_min_error'):
+                     'max_jerk', 'following_error_limit', 'stall_time', 'stall_min_error',
+                     'join_tolerance'):
             _finite(name, getattr(self, name))
         if not self.travel_min < self.travel_max:
             raise ParameterError(f'travel_min ({self.travel_min:g} m) must be below '
                                  f'travel_max ({self.travel_max:g} m)')
         for name in ('max_velocity', 'max_acceleration', 'max_jerk', 'following_error_limit',
-                     'stall_time', 'stall_min_error'):
+                     'stall_time', 'stall_min_error', 'join_tolerance'):
             if getattr(self, name) <= 0.0:
                 raise ParameterError(f'{name}: must be > 0, got {getattr(self, name)!r}')
 
@@ -283,9 +287,11 @@ class ReferenceGenerator:
         p_now = self.state_at(t_switch)[0] if t_switch > t else self.state_at(t)[0]
         jump = abs(float(newer.sample(t_switch)[0]) - p_now)
         if jump > jump_limit:
+            late = f' (it arrived {t - newer.start_time:.3g} s after its first point)' if (
+                newer.start_time < t) else ''
             raise PlanningError(
                 f'trajectory starts {jump:.3g} m away from the reference ({p_now:.9g} m) at '
-                f't = {t_switch:.6g} s; more than the following-error limit {jump_limit:.3g} m')
+                f't = {t_switch:.6g} s{late}; more than join_tolerance {jump_limit:.3g} m')
         if newer.start_time <= t:
             self.kind, self.trajectory = TRAJECTORY, newer
             self.profile = None
@@ -592,7 +598,7 @@ class AxisLoop:
                 raise PlanningError(f'trajectory ends at t = {profile.end_time:.6g} s, '
                                     f'before now ({t:.6g} s on the loop time base)')
             self._move = None
-            self._ref.add_trajectory(t, profile, lim.following_error_limit)
+            self._ref.add_trajectory(t, profile, lim.join_tolerance)
         self._call(apply)
 
     def stop_motion(self) -> None:

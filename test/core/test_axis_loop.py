@@ -109,6 +109,20 @@ def test_trajectory_refusals(loop):
         loop.send_trajectory([0.0, 0.001], [0.0, 0.0])
 
 
+def test_a_trajectory_that_arrives_late_joins_only_within_join_tolerance(loop):
+    time.sleep(0.2)
+    here = loop.snapshot().setpoint
+    t = loop.now()
+    # started 0.1 s ago at the hold, half-way (20 um) by now: too far on to join
+    with pytest.raises(PlanningError, match=r'arrived 0\.\d+ s after its first point'):
+        loop.send_trajectory([t - 0.1, t + 0.1], [here, here + 40e-6])
+    assert loop.snapshot().mode == MODE_HOLDING
+    # 0.02 s late on a slow one: nanometres on, joined
+    t = loop.now()
+    loop.send_trajectory([t - 0.02, t + 2.0], [here, here + 10e-6])
+    assert wait_for(lambda: loop.snapshot().mode == MODE_TRACKING, 1.0)
+
+
 def test_setpoint_is_rate_limited(loop):
     loop.set_setpoint(100e-6)
     time.sleep(0.02)
