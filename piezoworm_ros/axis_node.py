@@ -358,10 +358,10 @@ class AxisNode(Node):
                                      f'{list(msg.joint_names)!r}')
             if not msg.points:
                 raise ParameterError('trajectory has no points')
-            stamp = msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
-            if stamp == 0.0:
-                stamp = self.get_clock().now().nanoseconds * 1e-9   # 0 = start now
-            t0 = self.loop.to_loop_time(stamp)
+            sec, nanosec = msg.header.stamp.sec, msg.header.stamp.nanosec
+            if sec == 0 and nanosec == 0:                           # 0 = start now
+                sec, nanosec = divmod(self.get_clock().now().nanoseconds, 10**9)
+            t0 = self.loop.to_loop_time(sec, nanosec)
             times, positions = [], []
             for k, pt in enumerate(msg.points):
                 if len(pt.positions) != 1:

@@ -577,9 +577,10 @@ def test_axis_fault_during_a_profile_aborts_with_the_reason(stage):
     time.sleep(0.5)
     try:
         assert stage.set_parameter('x', 'sim.load_force', 20.0).successful
-        res = stage.wait(handle.get_result_async(), 10.0)
-    finally:
+        stage.until(lambda: stage.latest('x').mode == AxisState.MODE_FAULT, 10.0, 'x fault')
+    finally:   # off again at once: the unclamped slide slides while the load is on
         stage.set_parameter('x', 'sim.load_force', 0.0)
+    res = stage.wait(handle.get_result_async(), 10.0)
     assert res.status == GoalStatus.STATUS_ABORTED
     assert 'axis x fault' in res.result.message, res.result.message
     stage.until(lambda: stage.stage_state().mode == StageState.MODE_FAULT, 5.0, 'stage fault')
@@ -592,5 +593,7 @@ def test_axis_fault_during_a_profile_aborts_with_the_reason(stage):
     stage.until(lambda: abs(stage.latest('x').velocity) < 1e-6, 5.0, 'x at rest')
     answer = stage.call_trigger('/x/reset_fault')
     assert answer.success, answer.message
-    stage.until(lambda: stage.latest('x').mode != AxisState.MODE_FAULT, 5.0, 'fault cleared')
+    reset_at = time.time()   # the axes stamp their states with the system (ROS) clock
+    stage.until(lambda: stamp(stage.latest('x')) > reset_at
+                and stage.latest('x').mode == AxisState.MODE_HOLDING, 5.0, 'x holding again')
     stage.holding()

@@ -445,9 +445,15 @@ class AxisLoop:
         """Current loop time (s)."""
         return self.clock() - self._t0
 
-    def to_loop_time(self, ros_seconds: float) -> float:
-        """Map a ROS time (s) to the loop's time base."""
-        return ros_seconds - self._ros_t0
+    def to_loop_time(self, ros_seconds: float, nanoseconds: int = 0) -> float:
+        """Map a ROS time, ``ros_seconds`` (s) plus ``nanoseconds``, to the loop's time base.
+
+        Pass a stamp as its two fields (``sec``, ``nanosec``): the difference is then taken
+        before any sum near 1.8e9 s is rounded to a float (0.24 us steps), so streamed
+        points keep their spacing exactly.
+        """
+        whole = math.floor(self._ros_t0)
+        return (ros_seconds - whole) + (nanoseconds * 1e-9 - (self._ros_t0 - whole))
 
     def to_ros_time(self, loop_seconds: float) -> float:
         """Map a loop time (s) to ROS time."""

@@ -48,6 +48,7 @@ def test_starts_holding_and_keeps_the_rate(loop):
     snap = loop.snapshot()
     assert snap.mode == MODE_HOLDING and snap.enabled and not snap.fault
     assert loop.to_loop_time(1000.5) == pytest.approx(0.5)
+    assert loop.to_loop_time(1000, 250_000_001) == 0.250000001
     assert loop.to_ros_time(0.25) == pytest.approx(1000.25)
     time.sleep(1.2)
     st = loop.stats()
@@ -262,5 +263,22 @@ def test_a_stalled_loop_catches_up_to_max_lag_and_pauses_beyond(stall, skipped):
         # the ROS mapping moves by the pause: the loop's time stays on ROS time otherwise
         assert lp.to_ros_time(0.0) == pytest.approx(100.0 + skipped, abs=0.01)
         assert lp.snapshot().mode == MODE_HOLDING and not lp.snapshot().fault
+    finally:
+        lp.stop()
+
+
+def test_stamps_map_to_loop_time_without_rounding_to_a_large_float():
+    """Stamps near 1.8e9 s, passed as (sec, nanosec), keep their spacing exactly."""
+    params = AxisParameters()
+    lp = AxisLoop(SimulatedBackend(params), params, LoopLimits(), name='x')
+    lp.start(ros_time_at_start=1_797_277_328.123456)
+    try:
+        a = lp.to_loop_time(1_797_277_330, 999_999_000)
+        b = lp.to_loop_time(1_797_277_331, 0)
+        assert b - a == pytest.approx(1e-6, abs=1e-13)
+        # the same through one float of the whole stamp is off by a good part of 0.24 us
+        naive = (1_797_277_331.0 - lp.ros_time_at_start) - (1_797_277_330.999999
+                                                            - lp.ros_time_at_start)
+        assert abs(naive - 1e-6) > 1e-8
     finally:
         lp.stop()
