@@ -57,10 +57,6 @@ $(BUILD_STAMP): $(REQ_STAMP) $(LIST_STAMP) $(BUILD_SOURCES)
 test: setup
 	source ./env.sh && tools/run_tests.sh $(PYTEST_ARGS)
 
-# Not in `make test` for now (flaky on a loaded machine; see tools/run_tests.sh).
-test-stage-system: setup
-	source ./env.sh && tools/run_tests.sh --stage-system $(PYTEST_ARGS)
-
 demo: setup
 	source ./env.sh && ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST python tools/demo.py
 
@@ -69,6 +65,6 @@ clean:
 	find . -name __pycache__ -type d -prune -exec rm -rf {} +
 
 # Two live axis nodes for 60 s: control rate, lateness, state rate, move times, CPU.
-.PHONY: bench-axis test-stage-system
+.PHONY: bench-axis
 bench-axis: setup
 	source ./env.sh && python tools/bench_axis_nodes.py $(BENCH_ARGS)
