@@ -284,12 +284,11 @@ def event_window(t, after):
 def tolerate_axis_pauses(test):
     """Turn a failed check into an xfail (with the failure) if an axis loop paused meanwhile.
 
-    The axis node's loop, when it falls far behind (CPU starvation), pauses its time base:
-    trajectory chunks received after the pause are mapped with a shifted offset, which puts
-    a step of (speed x pause) into the stream, or gets the chunk refused, or silences the
-    state stream. On an overloaded machine that can fail a stage check through no fault of
-    the stage; the test then reports it as an expected failure naming the skipped samples,
-    instead of passing or failing silently.
+    The axis node's loop, when it falls more than 1 s behind (CPU starvation), pauses its
+    time base: it then runs the stream late, the stage aborts the job (the axis is off the
+    streamed plan), and a check of the test fails through no fault of the stage. The test
+    then reports an expected failure naming the skipped samples, instead of passing or
+    failing silently (test_a_stalled_axis_... checks that abort on purpose).
     """
     @functools.wraps(test)
     def run(stage, *args, **kwargs):

@@ -306,8 +306,8 @@ def main(argv=None) -> int:
                   f'x {kv.get("x time lag (s)", "?")} s, y {kv.get("y time lag (s)", "?")} s; '
                   f'chunks sent {kv.get("chunks sent")}, late {kv.get("late chunks")}')
         skipped = {a: d.get('skipped_samples', '?') for a, d in sorted(rec.axis_diag.items())}
-        print(f'axis loops: skipped samples {skipped} (a loop that falls behind pauses its '
-              'time base; the streamed reference then steps)')
+        print(f'axis loops: skipped samples {skipped} (a loop more than 1 s behind pauses its '
+              'time base; the stage then aborts the job: the axis is off the streamed plan)')
         executor.remove_node(node)  # the spinning thread no longer touches the node's entities
         time.sleep(0.1)
         follow.destroy()
@@ -344,7 +344,7 @@ def main(argv=None) -> int:
             failures.append(f'{scale} regime: ROS RMS {fmt_len(res.rms_error)} vs bench '
                             f'{fmt_len(b)} ({rule} not met)' + (
                                 f'; the axis loops skipped samples {skipped} (paused time '
-                                'bases step the streamed reference)' if any(
+                                'bases: CPU starvation)' if any(
                                     str(v) not in ('0', '?') for v in skipped.values()) else ''))
     widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
     print()
