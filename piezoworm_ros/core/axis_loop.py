@@ -70,7 +70,8 @@ import numpy as np
 from piezoworm_ros.core.backend import ACTIVE, AxisBackend
 from piezoworm_ros.core.controller import (C_CLAMP, C_SWITCHES, C_U1, C_U2, CompositeController,
                                            controller_step)
-from piezoworm_ros.core.errors import BackendError, ParameterError, PiezowormError
+from piezoworm_ros.core.errors import (BackendError, ParameterError, PiezowormError,
+                                       finite_float)
 from piezoworm_ros.core.params import AxisParameters
 from piezoworm_ros.core.planner import (MoveLimits, PlanningError, TimedProfile, plan_move,
                                         plan_stop)
@@ -91,16 +92,6 @@ class MotionRefused(PiezowormError):
     """A motion command cannot be executed now (fault, disabled, bad input)."""
 
 
-def _finite(name: str, value: Any) -> float:
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        raise ParameterError(f'{name}: must be a number, got {value!r}') from None
-    if not math.isfinite(v):
-        raise ParameterError(f'{name}: must be finite, got {v!r}')
-    return v
-
-
 @dataclass(frozen=True)
 class LoopLimits:
     """Limits of the live loop (SI units); validated on construction."""
@@ -119,7 +110,7 @@ class LoopLimits:
         for name in ('travel_min', 'travel_max', 'max_velocity', 'max_acceleration',
                      'max_jerk', 'following_error_limit', 'stall_time', 'stall_min_error',
                      'join_tolerance'):
-            _finite(name, getattr(self, name))
+            finite_float(name, getattr(self, name))
         if not self.travel_min < self.travel_max:
             raise ParameterError(f'travel_min ({self.travel_min:g} m) must be below '
                                  f'travel_max ({self.travel_max:g} m)')
@@ -135,7 +126,7 @@ class LoopLimits:
 
     def check_position(self, name: str, value: Any) -> float:
         """``value`` as a finite float inside the travel, or ParameterError."""
-        v = _finite(name, value)
+        v = finite_float(name, value)
         if not self.travel_min <= v <= self.travel_max:
             raise ParameterError(f'{name}: {v:.9g} m is outside the travel limits '
                                  f'[{self.travel_min:.9g}, {self.travel_max:.9g}] m')
@@ -552,14 +543,14 @@ class AxisLoop:
         the batch-mean error stayed within ``tolerance`` for ``settle_time``.
         """
         target = self.limits.check_position('target', target)
-        tolerance = _finite('tolerance', tolerance)
-        settle_time = _finite('settle_time', settle_time)
+        tolerance = finite_float('tolerance', tolerance)
+        settle_time = finite_float('settle_time', settle_time)
         if tolerance <= 0.0:
             raise ParameterError(f'tolerance: must be > 0, got {tolerance!r} m')
         if settle_time < 0.0:
             raise ParameterError(f'settle_time: must be >= 0, got {settle_time!r} s')
         if max_velocity is not None:
-            max_velocity = _finite('max_velocity', max_velocity)
+            max_velocity = finite_float('max_velocity', max_velocity)
             if max_velocity <= 0.0:
                 raise ParameterError(f'max_velocity: must be > 0, got {max_velocity!r} m/s')
             if max_velocity > self.limits.max_velocity:

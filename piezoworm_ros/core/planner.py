@@ -36,7 +36,7 @@ from typing import Sequence
 
 import numpy as np
 
-from piezoworm_ros.core.errors import PiezowormError
+from piezoworm_ros.core.errors import PiezowormError, finite_float
 
 __all__ = [
     'PlanningError',
@@ -64,15 +64,7 @@ class PlanningError(PiezowormError, ValueError):
 
 def _finite_float(name: str, value: object) -> float:
     """Return ``value`` as a float, or raise :class:`PlanningError` naming ``name``."""
-    if isinstance(value, bool):
-        raise PlanningError(f'{name} must be a number, got {value!r}')
-    try:
-        result = float(value)  # type: ignore[arg-type]
-    except (TypeError, ValueError):
-        raise PlanningError(f'{name} must be a number, got {value!r}') from None
-    if not math.isfinite(result):
-        raise PlanningError(f'{name} must be finite, got {result!r}')
-    return result
+    return finite_float(name, value, PlanningError)
 
 
 # --------------------------------------------------------------------------------------
