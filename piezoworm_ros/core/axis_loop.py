@@ -68,8 +68,7 @@ from typing import Any, Callable
 import numpy as np
 
 from piezoworm_ros.core.backend import ACTIVE, AxisBackend
-from piezoworm_ros.core.controller import (C_CLAMP, C_SWITCHES, C_U1, C_U2, CompositeController,
-                                           controller_step)
+from piezoworm_ros.core.controller import CompositeController, controller_step
 from piezoworm_ros.core.errors import (BackendError, ParameterError, PiezowormError,
                                        finite_float)
 from piezoworm_ros.core.params import AxisParameters
@@ -397,7 +396,8 @@ class AxisLoop:
         self.sample_time = params.sample_time
         if backend.lifecycle_state == 'unconfigured':
             backend.configure(params)
-        self.controller = CompositeController(params.regulator, params.supervisor)
+        self.controller = CompositeController(params.regulator, params.supervisor,
+                                              params.sample_time)
         self._fail_safe_clamp = params.supervisor.signal_min
         self._ref = ReferenceGenerator(0.0, self.limits, self.sample_time)
         self._k = 0
@@ -664,15 +664,9 @@ class AxisLoop:
     def set_controller_parameters(self, params: AxisParameters) -> None:
         """New regulator/supervisor coefficients, taken over without a jump."""
         def apply(t: float) -> None:
-            old = self.controller
-            new = CompositeController(params.regulator, params.supervisor)
-            new.state[C_U1] = new.state[C_U2] = old.state[C_U1]
-            new.state[C_CLAMP] = old.state[C_CLAMP]
-            new.state[C_SWITCHES] = old.state[C_SWITCHES]
-            frozen = old.frozen
-            new.resume(self._ref.last, self._last_m)
-            if frozen:
-                new.freeze()
+            new = CompositeController(params.regulator, params.supervisor,
+                                      params.sample_time)
+            new.take_over(self.controller, self._ref.last, self._last_m)
             self.controller = new
             self.params = params
             self._fail_safe_clamp = params.supervisor.signal_min

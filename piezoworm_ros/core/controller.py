@@ -174,6 +174,21 @@ class CompositeController:
         self.state[C_SIGN] = 1.0 if self.state[C_CLAMP] >= middle else -1.0
         self.state[C_FROZEN] = 0.0
 
+    def take_over(self, old: 'CompositeController', reference: float,
+                  measured: float) -> None:
+        """Continue where ``old`` is (its signals, clamp, switch count), without a jump.
+
+        For new coefficients at run time: the extender and clamp signals and the switch
+        count carry over, the regulator history restarts at rest as in :meth:`resume`,
+        and a frozen ``old`` stays frozen.
+        """
+        self.state[C_U1] = self.state[C_U2] = old.state[C_U1]
+        self.state[C_CLAMP] = old.state[C_CLAMP]
+        self.state[C_SWITCHES] = old.state[C_SWITCHES]
+        self.resume(reference, measured)
+        if old.frozen:
+            self.freeze()
+
     @property
     def frozen(self) -> bool:
         """True while the controller holds its outputs."""

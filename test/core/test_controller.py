@@ -148,3 +148,20 @@ def test_reset_restores_startup():
         c.step(0.3 * UM, 0.0)
     c.reset()
     assert c.extender_signal == 5.0 and c.nu_engaged and c.switch_count == 0
+
+
+@pytest.mark.parametrize('frozen', [False, True])
+def test_take_over_continues_the_signals_without_a_jump(frozen):
+    old = CompositeController()
+    for k in range(400):                      # a ramp far enough to switch clamps
+        old.step(k * 0.05 * UM, 0.0)
+    assert old.switch_count >= 1
+    if frozen:
+        old.freeze()
+    gentler = dataclasses.replace(RegulatorParameters(), gain=0.5 * RegulatorParameters().gain)
+    new = CompositeController(gentler, SupervisorParameters())
+    new.take_over(old, reference=1.0 * UM, measured=1.0 * UM)
+    assert (new.extender_signal, new.clamp_signal) == (old.extender_signal, old.clamp_signal)
+    assert new.switch_count == old.switch_count and new.frozen == frozen
+    u, clamp = new.step(1.0 * UM, 1.0 * UM)  # at rest on the reference: no kick
+    assert u == pytest.approx(old.extender_signal, abs=1e-12) and clamp == old.clamp_signal
