@@ -1,6 +1,7 @@
 # Source from bash:  source env.sh   (from any directory; works under set -u)
 # Gives a working shell: the .venv, the ROS underlay paths (the venv prefix),
-# the colcon overlay install/setup.bash (if built) and local-only DDS discovery.
+# the colcon overlay install/setup.bash (if built), the package's executables on PATH
+# and local-only DDS discovery.
 _pw_root="$(cd "$(dirname "${BASH_SOURCE[0]:-$0}")" && pwd)"
 if [ ! -x "$_pw_root/.venv/bin/python" ]; then
   echo "env.sh: $_pw_root/.venv missing; run 'make setup' first" >&2
@@ -24,6 +25,16 @@ else
     if [ "$_pw_u" = 1 ]; then set -u; fi
     unset _pw_u
   fi
+  # the package's executables (axis_node, stage_node, piezoworm_bench), where `ros2 run`
+  # looks for them: the PyPI wheels have no ros2 command line
+  _pw_bin="$_pw_root/install/piezoworm_ros/lib/piezoworm_ros"
+  if [ -d "$_pw_bin" ]; then
+    case ":$PATH:" in
+      *":$_pw_bin:"*) ;;
+      *) export PATH="$_pw_bin:$PATH" ;;
+    esac
+  fi
+  unset _pw_bin
   unset _pw_prefix
 fi
 export ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST

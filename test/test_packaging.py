@@ -95,6 +95,10 @@ def test_console_script_installed(script):
     path = INSTALL_DIR / PKG / 'lib' / PKG / script
     assert path.is_file(), '%s missing: run make setup' % path
     assert os.access(path, os.X_OK)
+    # env.sh puts it on PATH (the README's commands run it by name)
+    found = subprocess.run(['bash', '-c', f'source {REPO_ROOT / "env.sh"} && command -v {script}'],
+                           capture_output=True, text=True, timeout=60)
+    assert found.stdout.strip() == str(path), found
 
 
 def test_config_has_a_section_per_node():

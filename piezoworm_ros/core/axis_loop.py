@@ -190,6 +190,8 @@ class _Chain:
 
 
 HOLD, SETPOINT, PROFILE, TRAJECTORY = 'hold', 'setpoint', 'profile', 'trajectory'
+#: How much of a streamed trajectory's past the reference keeps (state_at looks 1 ms back), s.
+TRAJECTORY_MEMORY = 0.1
 
 
 class ReferenceGenerator:
@@ -269,7 +271,8 @@ class ReferenceGenerator:
 
     def add_trajectory(self, t: float, newer: TimedProfile, jump_limit: float) -> None:
         if self.kind == TRAJECTORY:
-            self.trajectory = self.trajectory.spliced(newer)
+            # the past beyond TRAJECTORY_MEMORY is dropped (splicing stays O(chunk))
+            self.trajectory = self.trajectory.spliced(newer, t - TRAJECTORY_MEMORY)
             return
         if self.pending is not None:
             newer = self.pending.spliced(newer)

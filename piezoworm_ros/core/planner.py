@@ -818,7 +818,7 @@ class TimedProfile:
         out[flat >= times[-1]] = pos[-1]
         return out.T.reshape((self.n_axes,) + t.shape)
 
-    def spliced(self, newer: TimedProfile) -> TimedProfile:
+    def spliced(self, newer: TimedProfile, keep_after: float = -math.inf) -> TimedProfile:
         """This profile up to the first point of ``newer``, then ``newer``.
 
         Points of this profile at or after ``newer.times[0] - SPLICE_TIME_TOLERANCE`` are
@@ -833,6 +833,11 @@ class TimedProfile:
         ----------
         newer : TimedProfile
             The profile that replaces this one from its first point's time on.
+        keep_after : float
+            Points of this profile before this time (s) are dropped, all but the last one
+            before the segment that contains it, so the profile from ``keep_after`` on is
+            interpolated exactly as without dropping (a stream that is spliced for hours
+            stays short).
 
         Returns
         -------
@@ -850,6 +855,10 @@ class TimedProfile:
             raise PlanningError(
                 f'newer profile has {newer.n_axes} axes, this one has {self.n_axes}')
         keep = self._times < newer.times[0] - SPLICE_TIME_TOLERANCE
+        # the PCHIP slope at a point depends on its neighbours: keep the point before the
+        # segment that contains keep_after as the (zero-slope) first point
+        first = max(int(np.searchsorted(self._times, keep_after, side='right')) - 2, 0)
+        keep[:first] = False
         return TimedProfile(np.concatenate([self._times[keep], newer.times]),
                             np.concatenate([self._positions[keep], newer.positions]),
                             self._limits, self._travel, axis_names=self._axis_names)

@@ -558,3 +558,16 @@ def test_arc_points_refuse_bad_input(args, match):
 def test_circle_points_refuse_too_few_segments():
     with pytest.raises(PlanningError, match='n must be an integer >= 3'):
         circle_points([0.0, 0.0], 1.0, 2)
+
+
+def test_spliced_with_keep_after_drops_the_past_and_interpolates_the_rest_the_same():
+    t = np.arange(0, 201) * 1e-3
+    pos = (2e-5 * np.sin(2 * np.pi * t))[:, None]
+    old = TimedProfile(t[:150], pos[:150])
+    newer = TimedProfile(t[120:], pos[120:])
+    whole = old.spliced(newer)
+    short = old.spliced(newer, keep_after=0.1)
+    assert short.times[0] < 0.1 and short.times.size < 105
+    tt = np.linspace(0.1, 0.2, 777)
+    assert_allclose(short.sample(tt)[0], whole.sample(tt)[0], rtol=0, atol=1e-18)
+    assert old.spliced(newer, keep_after=-1.0).times.size == whole.times.size
