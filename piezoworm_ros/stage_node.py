@@ -124,14 +124,22 @@ def _now_s(node: Node) -> float:
     return node.get_clock().now().nanoseconds * 1e-9
 
 
+def _split_ns(t: float) -> tuple[int, int]:
+    """(seconds, nanoseconds) of ``t`` to the nanosecond: ``t * 1e9`` near 1.8e18 would
+    round to 256 ns, so the whole seconds are split off first (exactly)."""
+    sec = math.floor(t)
+    ns = int(round((t - sec) * 1e9))
+    return (sec + 1, ns - 1_000_000_000) if ns >= 1_000_000_000 else (sec, ns)
+
+
 def _to_time(t: float) -> Time:
-    ns = int(round(t * 1e9))
-    return Time(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
+    sec, ns = _split_ns(t)
+    return Time(sec=sec, nanosec=ns)
 
 
 def _to_duration(t: float) -> Duration:
-    ns = int(round(t * 1e9))
-    return Duration(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
+    sec, ns = _split_ns(t)
+    return Duration(sec=sec, nanosec=ns)
 
 
 def _stamp_s(stamp) -> float:

@@ -7,6 +7,7 @@ import math
 import threading
 import time
 
+import numpy as np
 import pytest
 import rclpy
 from builtin_interfaces.msg import Duration
@@ -20,7 +21,7 @@ from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 from piezoworm_interfaces.action import FollowProfile, MoveStage
 from piezoworm_interfaces.msg import StageState
-from piezoworm_ros.stage_node import StageNode
+from piezoworm_ros.stage_node import StageNode, _to_time
 
 WAIT = 10.0  # s, bound on every wait
 
@@ -192,3 +193,14 @@ def test_profile_joints_in_any_order_and_path_conversion():
     prof = profile_from_path(path, ['x', 'y'], 1e-4, lim, travel, 1e-3)
     assert prof.positions[-1].tolist() == [1e-5, 1e-5]
     assert prof.duration >= 2e-5 / 1e-4  # never faster than the path speed
+
+
+def test_stream_stamps_are_exact_to_the_nanosecond_near_1_8e9_s():
+    """A stamp is its time to the nanosecond (t * 1e9 as one float near 1.8e18 rounds to
+    256 ns: chunk joins then carry up to 2.6e-4 of a 1 ms spacing, enough to refuse a
+    chunk planned at max_velocity)."""
+    for t in 1_797_280_728.0 + np.random.default_rng(0).uniform(0.0, 100.0, 500):
+        st = _to_time(float(t))
+        whole = math.floor(t)
+        error = (st.sec - whole) + (st.nanosec * 1e-9 - (t - whole))   # exact difference
+        assert abs(error) <= 0.5e-9 + 1e-15 and 0 <= st.nanosec < 10**9, (t, st)

@@ -584,11 +584,13 @@ class AxisLoop:
         """Stream a trajectory: ``times`` on the loop time base (s), ``positions`` (m)."""
         lim = self.limits
         pos = np.asarray(positions, dtype=float).reshape(-1, 1)
-        # Checked: finite, strictly increasing, travel, max_velocity. The acceleration of a
-        # streamed trajectory is the sender's business (finite differences of sparse
-        # chunks would refuse good joins), hence the practically infinite acceleration.
+        # Checked: finite, strictly increasing, travel, max_velocity (with 1e-4 to spare:
+        # a sender that plans at the limit sends times to the nanosecond, which is 1e-5 of
+        # a 0.1 ms point spacing). The acceleration of a streamed trajectory is the
+        # sender's business (finite differences of sparse chunks would refuse good
+        # joins), hence the practically infinite acceleration.
         profile = TimedProfile(np.asarray(times, dtype=float), pos,
-                               limits=[MoveLimits(lim.max_velocity * (1 + 1e-6), 1e12)],
+                               limits=[MoveLimits(lim.max_velocity * (1 + 1e-4), 1e12)],
                                travel=[(lim.travel_min, lim.travel_max)],
                                axis_names=[self.name])
 
