@@ -253,9 +253,10 @@ class StageNode(Node):
         self._axis_lag = {a: deque(maxlen=LAG_WINDOW) for a in self.axes}
         reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
                               history=HistoryPolicy.KEEP_LAST)
-        # a deep queue keeps the samples for eq. 11 when this node falls behind; decisions
-        # on fresh states use the stamps (see _wait_holding)
-        best_effort = QoSProfile(depth=50, reliability=ReliabilityPolicy.BEST_EFFORT,
+        # a deep queue (5 s of states at 200 Hz) keeps the samples for eq. 11 when this
+        # node falls behind (depth 50 lost over half of them at a load average of 8);
+        # decisions on fresh states use the stamps (see _wait_holding)
+        best_effort = QoSProfile(depth=1000, reliability=ReliabilityPolicy.BEST_EFFORT,
                                  history=HistoryPolicy.KEEP_LAST)
         self._traj_pub = {a: self.create_publisher(JointTrajectory, f'/{a}/trajectory', reliable)
                           for a in self.axes}
