@@ -79,7 +79,9 @@ START_HOLD_WAIT = 2.0     # s, bound on waiting for fresh holding states before 
 SHUTDOWN_WAIT = 1.2      # s, bound on ending the active job at shutdown
 STOP_STAMP_MARGIN = 0.002  # s, transport delay allowed for in _wait_holding
 STOP_AFTER_CHUNK = 0.03   # s, a stop call waits this long after the last chunk sent
-LAG_WINDOW = 200          # state samples over which an axis' time lag is taken (min)
+LAG_WINDOW = 6000         # state samples (30 s at 200 Hz) over which an axis' time lag is
+                          # taken (min): long, so that a backlog of this node's own cannot
+                          # pass for lag and let old states pass for fresh ones
 LAG_SPREAD_WARN = 0.01    # s, warn when the axes' time lags differ by more
 LAG_LIMIT = 10.0          # s, how far the axes' state time may lag before a job is abandoned
 PLAN_DEVIATION_TIME = 0.1  # s of axis time off the streamed plan before a job is aborted
@@ -253,10 +255,11 @@ class StageNode(Node):
         self._axis_lag = {a: deque(maxlen=LAG_WINDOW) for a in self.axes}
         reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
                               history=HistoryPolicy.KEEP_LAST)
-        # a deep queue (5 s of states at 200 Hz) keeps the samples for eq. 11 when this
+        # a deep queue (2 s of states at 200 Hz) keeps the samples for eq. 11 when this
         # node falls behind (depth 50 lost over half of them at a load average of 8);
-        # decisions on fresh states use the stamps (see _wait_holding)
-        best_effort = QoSProfile(depth=1000, reliability=ReliabilityPolicy.BEST_EFFORT,
+        # decisions on fresh states use the stamps (see _wait_holding); a deeper one
+        # would leave the node working through seconds of old states
+        best_effort = QoSProfile(depth=400, reliability=ReliabilityPolicy.BEST_EFFORT,
                                  history=HistoryPolicy.KEEP_LAST)
         self._traj_pub = {a: self.create_publisher(JointTrajectory, f'/{a}/trajectory', reliable)
                           for a in self.axes}
