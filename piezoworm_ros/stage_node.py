@@ -82,7 +82,6 @@ STOP_AFTER_CHUNK = 0.03   # s, a stop call waits this long after the last chunk 
 LAG_WINDOW = 6000         # state samples (30 s at 200 Hz) over which an axis' time lag is
                           # taken (min): long, so that a backlog of this node's own cannot
                           # pass for lag and let old states pass for fresh ones
-LAG_SPREAD_WARN = 0.01    # s, warn when the axes' time lags differ by more
 LAG_LIMIT = 10.0          # s, how far the axes' state time may lag before a job is abandoned
 PLAN_DEVIATION_TIME = 0.1  # s of axis time off the streamed plan before a job is aborted
 
@@ -928,16 +927,13 @@ class StageNode(Node):
                 age = now - self._axis_rx[a]
                 values[f'{a} state age (s)'] = f'{age:.3f}' if math.isfinite(age) else 'never'
                 if self._axis_lag[a]:
-                    lags[a] = min(self._axis_lag[a])  # transport delay filtered out
+                    # the least delay from an axis' stamp to here over the window; an
+                    # axis out of step with its stream shows in the plan check instead
+                    lags[a] = min(self._axis_lag[a])
                     values[f'{a} time lag (s)'] = f'{lags[a]:.4f}'
-        spread = max(lags.values()) - min(lags.values()) if len(lags) > 1 else 0.0
         status = DiagnosticStatus(name=f'{self.get_name()}: stage', hardware_id='piezoworm stage')
         if problem:
             status.level, status.message = DiagnosticStatus.ERROR, problem
-        elif spread > LAG_SPREAD_WARN:
-            status.level, status.message = DiagnosticStatus.WARN, (
-                f'the axes\' time bases differ by {spread:.3f} s (an axis loop paused): '
-                'streamed motion is out of step between the axes')
         elif self._late_chunks:
             status.level, status.message = DiagnosticStatus.WARN, 'late trajectory chunks'
         else:
