@@ -29,7 +29,7 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import (FloatingPointRange, ParameterDescriptor, ParameterType,
                                 SetParametersResult)
 from rclpy.action import ActionServer, CancelResponse, GoalResponse
-from rclpy.callback_groups import ReentrantCallbackGroup
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
@@ -109,6 +109,10 @@ class AxisNode(Node):
         super().__init__('axis', **kwargs)
         self.axis = self.get_name()
         self._cb = ReentrantCallbackGroup()
+        # streamed commands one at a time, in arrival order: two chunks taken on two
+        # threads could be applied the wrong way round (the older one then replaces the
+        # newer one from its first point on)
+        self._stream_cb = MutuallyExclusiveCallbackGroup()
         self._closing = False
         self._declare()
         self.axis_params, self.limits = self._startup_config()
@@ -132,9 +136,9 @@ class AxisNode(Node):
         self._joint_pub = self.create_publisher(JointState, '/joint_states', 10)
         self._diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
         self.create_subscription(Float64, '~/setpoint', self._on_setpoint, 10,
-                                 callback_group=self._cb)
+                                 callback_group=self._stream_cb)
         self.create_subscription(JointTrajectory, '~/trajectory', self._on_trajectory, 10,
-                                 callback_group=self._cb)
+                                 callback_group=self._stream_cb)
         self.create_service(SetBool, '~/enable', self._on_enable, callback_group=self._cb)
         self.create_service(Trigger, '~/stop', self._on_stop, callback_group=self._cb)
         self.create_service(Trigger, '~/reset_fault', self._on_reset_fault,

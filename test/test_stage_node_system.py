@@ -336,7 +336,10 @@ def test_coordinated_move_starts_and_arrives_together(stage):
     assert status == GoalStatus.STATUS_SUCCEEDED, res.message
     assert res.final_error <= 1e-7
     assert (res.final_x, res.final_y) == pytest.approx(target, abs=1e-7)
-    stage.until(lambda: stage.here() == pytest.approx(target, abs=1e-12), 5.0, 'arrived')
+    try:
+        stage.until(lambda: stage.here() == pytest.approx(target, abs=1e-12), 5.0, 'arrived')
+    except AssertionError as exc:
+        raise AssertionError(f'{exc}: setpoints {stage.here()}, target {target}') from None
     seen = stage.since(mark)
     starts, ends = [], []
     for a, p0, p1 in (('x', x0, target[0]), ('y', y0, target[1])):
