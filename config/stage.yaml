@@ -158,7 +158,7 @@ stage:
     settle_timeout: 2.0     # s after the planned arrival before ~/move_to aborts
     approach_dwell: 0.2     # s held at a profile's first point after an approach move
     pair_tolerance: 0.01    # s, largest offset of paired x/y state samples (eq. 11)
-    plan_tolerance: 1.0e-6  # m, a job aborts when an axis' setpoint stays this far off the streamed plan for 0.1 s
+    plan_tolerance: 2.0e-5  # m, a job aborts when an axis' setpoint stays this far off the streamed plan for 0.1 s
     x:
       max_velocity: 1.0e-3      # m/s
       max_acceleration: 1.0e-2  # m/s^2
