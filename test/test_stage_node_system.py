@@ -313,17 +313,24 @@ def regime_goal(scale, start):
 
 @tolerate_axis_pauses
 def test_nanometre_profile_tracks_without_a_clamp_switch(stage, bench):
+    """Three runs of the 0.2 s, 200 nm circle, pooled as the demo pools five (one run has
+    about 40 samples per axis at 200 Hz, and far fewer get paired on a loaded machine)."""
     stage.holding()
     before = {a: stage.latest(a).switch_count for a in 'xy'}
-    status, res = stage.run(stage.follow, regime_goal('nm', stage.here()))
-    assert status == GoalStatus.STATUS_SUCCEEDED, res.message
+    runs = []
+    for _ in range(3):
+        status, res = stage.run(stage.follow, regime_goal('nm', stage.here()))
+        assert status == GoalStatus.STATUS_SUCCEEDED, res.message
+        assert res.duration == pytest.approx(0.2, abs=1e-3)
+        assert res.max_error >= res.rms_error
+        runs.append((res.rms_error, res.samples))
     after = {a: stage.latest(a).switch_count for a in 'xy'}
     assert after == before, 'a clamp switched during a 200 nm circle'
-    assert res.samples >= 10  # of 0.2 s x AXIS_RATE; fewer arrive on a loaded machine
-    assert res.duration == pytest.approx(0.2, abs=1e-3)
+    samples = sum(n for _, n in runs)
+    assert samples >= 10, runs
+    pooled = math.sqrt(sum(r * r * n for r, n in runs) / samples)
     # nanometre tracking; the demo compares it with the benchmark closely (more samples)
-    assert res.rms_error <= 2.0 * bench['nm']['rms_error_m'] + 2e-9, (res.rms_error, bench['nm'])
-    assert res.max_error >= res.rms_error
+    assert pooled <= 2.0 * bench['nm']['rms_error_m'] + 2e-9, (runs, bench['nm'])
 
 
 @tolerate_axis_pauses
