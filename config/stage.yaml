@@ -150,7 +150,7 @@ stage:
     chunk_period: 0.05      # s between streamed trajectory chunks
     lookahead: 0.5          # s of future points the axes hold (>= 2 chunk_period)
     point_period: 0.001     # s between streamed points
-    start_delay: 0.2        # s from planning a job to its first motion
+    start_delay: 0.5        # s from planning a job to its first motion
     state_rate_hz: 50.0     # ~/state rate
     axis_timeout: 1.0       # s without /<axis>/state: the axis is lost (fault)
     tolerance: 1.0e-7       # m, default ~/move_to tolerance

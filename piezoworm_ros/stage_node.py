@@ -93,7 +93,7 @@ _GLOBAL_PARAMS = {
     'lookahead': (0.5, 'double', 'how far ahead of now the streamed points reach, s '
                   '(>= 2 chunk_period)', (0.02, 10.0)),
     'point_period': (1e-3, 'double', 'spacing of the streamed points, s', (1e-4, 0.1)),
-    'start_delay': (0.2, 'double', 'time from planning a job to its first motion, s',
+    'start_delay': (0.5, 'double', 'time from planning a job to its first motion, s',
                     (0.01, 2.0)),
     'state_rate_hz': (50.0, 'double', 'rate of ~/state, Hz', (1.0, 1000.0)),
     'axis_timeout': (1.0, 'double', 'an axis with no state for this long is lost, s',
