@@ -12,9 +12,10 @@ axis' part to ``/<axis>/trajectory`` as ``trajectory_msgs/JointTrajectory`` chun
   job, and the motion starts ``start_delay`` after planning;
 - every ``chunk_period`` the node sends the points from the last point already sent (so the
   newer chunk replaces the older one from a point they share) up to ``lookahead`` ahead of
-  now (the first job's first chunk only to ``2 chunk_period`` past the start, so that it
-  arrives quickly, and the rest right after it); the axes therefore hold up to ``lookahead - chunk_period`` of future points,
-  and a stream that stops (job finished, node gone) holds its last point;
+  now (a job's first chunk only to ``2 chunk_period`` past the start, so that it arrives
+  quickly, and the rest right after it); the axes therefore hold up to
+  ``lookahead - chunk_period`` of future points, and a stream that stops (job finished,
+  node gone) holds its last point;
 - before planning, the node waits for states the axes sent after the job was taken up that
   show them holding (bounded; else the job aborts with what they showed), and plans from
   their setpoints; during the job it checks that each axis' setpoint at its state's stamp
@@ -485,8 +486,9 @@ class StageNode(Node):
         now = _now_s(self)
         return '; '.join(
             f'axis {a}: ' + ('no state' if s is None else
-                             f'{MODE_NAMES.get(s.mode, s.mode)}, latest state {now - _stamp_s(s.header.stamp):.3f} s '
-                             f'old (needed: after {now - t0:.3f} s ago)')
+                             f'{MODE_NAMES.get(s.mode, s.mode)}, latest state '
+                             f'{now - _stamp_s(s.header.stamp):.3f} s old (needed: after '
+                             f'{now - t0:.3f} s ago)')
             for a, s, t0 in zip(self.axes, self._states(), since))
 
     def _send_chunk(self, plan: StagePlan, k_from: int, t_to: float) -> int:
@@ -769,8 +771,7 @@ class StageNode(Node):
                     k_next = self._send_chunk(plan, k_next, now + lookahead)
                 last_chunk = mono
                 streaming = k_next < k_end
-            # ---- feedback
-            states = self._states()
+            # ---- feedback (on the states read for the plan check above)
             if gh is not None and mono - last_feedback >= FEEDBACK_PERIOD:
                 last_feedback = mono
                 self._feedback(job, states, now)
@@ -825,9 +826,11 @@ class StageNode(Node):
         stamps its state with the same mapping: its setpoint at a state's stamp is the
         plan at that time (measured: within 1e-10 m on moves, 1e-11 m to 1.3e-8 m on a
         20 um circle; once, under heavy load, 4.7 um ahead for 0.13 s at the start of the
-        2 mm circle, cause not found yet: hence the default tolerance of 20 um). A refused chunk (the axis holds), a stream that ran dry, a paused
-        loop time base (the axis runs the stream late) or another command to the axis
-        break that for good; a first chunk that reaches the axis after its start time
+        2 mm circle, cause not found yet: hence the default tolerance of 20 um).
+
+        A refused chunk (the axis holds), a stream that ran dry, a paused loop time base
+        (the axis runs the stream late) or another command to the axis break that for
+        good; a first chunk that reaches the axis a little after its start time breaks it
         only for a moment (the axis then joins the plan where it is). So an axis counts
         as off the plan once it has been further than ``plan_tolerance`` from it for
         ``PLAN_DEVIATION_TIME`` of its own time (``off_since`` keeps since when).
@@ -923,15 +926,13 @@ class StageNode(Node):
                 'worst plan deviation (m)': f'{self._worst_plan_deviation:.3g}',
             }
             now = time.monotonic()
-            lags = {}
             for a in self.axes:
                 age = now - self._axis_rx[a]
                 values[f'{a} state age (s)'] = f'{age:.3f}' if math.isfinite(age) else 'never'
                 if self._axis_lag[a]:
                     # the least delay from an axis' stamp to here over the window; an
                     # axis out of step with its stream shows in the plan check instead
-                    lags[a] = min(self._axis_lag[a])
-                    values[f'{a} time lag (s)'] = f'{lags[a]:.4f}'
+                    values[f'{a} time lag (s)'] = f'{min(self._axis_lag[a]):.4f}'
         status = DiagnosticStatus(name=f'{self.get_name()}: stage', hardware_id='piezoworm stage')
         if problem:
             status.level, status.message = DiagnosticStatus.ERROR, problem

@@ -33,7 +33,7 @@ from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 from conftest import REPO_ROOT
 from piezoworm_interfaces.action import FollowProfile, MoveStage
 from piezoworm_interfaces.msg import AxisState, StageState
-from piezoworm_ros.core.metrics import rms, tracking_error
+from piezoworm_ros.core.metrics import pooled_rms, rms, tracking_error
 from piezoworm_ros.core.planner import MoveLimits, TimedProfile, time_parameterise_path
 from piezoworm_ros.core.profiles import regime_profile
 from piezoworm_ros.launch_free import NodeSet
@@ -213,11 +213,11 @@ def stage_nodes(tmp_path_factory):
 def stage(stage_nodes):
     nodes = stage_nodes
     from piezoworm_ros.core.params import AxisParameters
-    from piezoworm_ros.core.simulation import DEFAULT_CARRIED_MASS
+    from piezoworm_ros.core.simulation import lower_axis_plant
     for axis in ('x', 'y'):
         params = {'state_rate_hz': AXIS_RATE}
         if axis == 'x':  # x carries y, as in the core's StageSimulation
-            params['plant.slide_mass'] = AxisParameters().plant.slide_mass + DEFAULT_CARRIED_MASS
+            params['plant.slide_mass'] = lower_axis_plant(AxisParameters()).slide_mass
         nodes.add('axis_node', axis, params_file=CONFIG, parameters=params)
     nodes.add('stage_node', 'stage', params_file=CONFIG, parameters={'axis_timeout': 2.0},
               ready_when=lambda m: m.mode == StageState.MODE_HOLDING)
@@ -328,7 +328,7 @@ def test_nanometre_profile_tracks_without_a_clamp_switch(stage, bench):
     assert after == before, 'a clamp switched during a 200 nm circle'
     samples = sum(n for _, n in runs)
     assert samples >= 10, runs
-    pooled = math.sqrt(sum(r * r * n for r, n in runs) / samples)
+    pooled = pooled_rms([r for r, _ in runs], [n for _, n in runs])
     # nanometre tracking; the demo compares it with the benchmark closely (more samples)
     assert pooled <= 2.0 * bench['nm']['rms_error_m'] + 2e-9, (runs, bench['nm'])
 

@@ -50,7 +50,8 @@ from piezoworm_interfaces.action import FollowProfile, MoveStage  # noqa: E402
 from piezoworm_interfaces.msg import AxisState, StageState  # noqa: E402
 from piezoworm_ros.core.params import AxisParameters  # noqa: E402
 from piezoworm_ros.core.profiles import regime_duration, regime_profile  # noqa: E402
-from piezoworm_ros.core.simulation import DEFAULT_CARRIED_MASS  # noqa: E402
+from piezoworm_ros.core.metrics import pooled_rms  # noqa: E402
+from piezoworm_ros.core.simulation import lower_axis_plant  # noqa: E402
 from piezoworm_ros.core.stage_planner import TrackingAccumulator  # noqa: E402
 from piezoworm_ros.launch_free import NodeSet  # noqa: E402
 
@@ -64,7 +65,7 @@ AXIS_PARAMETERS = {'state_rate_hz': 1000.0}  # dense state streams: more eq. 11 
 SETTLE = 2.0  # s, wait after start-up before the first profile
 #: The lower axis x carries the upper axis y (as the benchmark's StageSimulation models it):
 #: its slide mass includes y's carried mass. Without it the nm circle's RMS is ~1 nm higher.
-X_CARRIES_Y = {'plant.slide_mass': AxisParameters().plant.slide_mass + DEFAULT_CARRIED_MASS}
+X_CARRIES_Y = {'plant.slide_mass': lower_axis_plant(AxisParameters()).slide_mass}
 #: runs of a regime, their samples pooled: the 0.2 s nm circle gives few state samples per run
 REPEATS = {'nm': 5}
 
@@ -151,10 +152,9 @@ class Recorder:
 
 def pooled(runs):
     """One result from repeated runs of a profile: RMS over all their samples pooled."""
-    n = sum(r.samples for r, _ in runs)
     res = FollowProfile.Result(
-        success=True, samples=n, duration=runs[0][0].duration,
-        rms_error=math.sqrt(sum(r.samples * r.rms_error ** 2 for r, _ in runs) / n),
+        success=True, samples=sum(r.samples for r, _ in runs), duration=runs[0][0].duration,
+        rms_error=pooled_rms([r.rms_error for r, _ in runs], [r.samples for r, _ in runs]),
         max_error=max(r.max_error for r, _ in runs))
     switches = {a: sum(sw[a] for _, sw in runs) for a in ('x', 'y')}
     return res, switches, len(runs)

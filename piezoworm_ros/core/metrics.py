@@ -6,7 +6,7 @@ All inputs and outputs are in SI units (seconds, metres).
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
+from typing import NamedTuple, Sequence
 
 import numpy as np
 
@@ -128,6 +128,28 @@ def rms(x: np.ndarray) -> float:
     """
     x = _as_1d('x', np.ravel(x))
     return float(np.sqrt(np.mean(np.square(x))))
+
+
+def pooled_rms(rms_values: Sequence[float], counts: Sequence[int]) -> float:
+    """RMS over the samples of several runs, from each run's RMS and sample count.
+
+    Parameters
+    ----------
+    rms_values : sequence of float
+        RMS of each run (any unit).
+    counts : sequence of int
+        Number of samples of each run (their sum must be > 0).
+
+    Returns
+    -------
+    float
+        ``sqrt(sum(n_k rms_k^2) / sum(n_k))``, in the unit of the RMS values.
+    """
+    total = int(sum(counts))
+    if len(rms_values) != len(counts) or total <= 0:
+        raise ParameterError(f'pooled_rms: need as many counts as RMS values and samples > 0, '
+                         f'got {len(rms_values)} values, counts {list(counts)}')
+    return math.sqrt(sum(n * r * r for r, n in zip(rms_values, counts)) / total)
 
 
 def tracking_error(ex: np.ndarray, ey: np.ndarray) -> np.ndarray:

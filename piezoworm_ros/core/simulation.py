@@ -23,7 +23,7 @@ from numba import njit
 from piezoworm_ros.core import plant as _plant
 from piezoworm_ros.core.controller import C_SWITCHES, CompositeController, controller_step
 from piezoworm_ros.core.errors import ParameterError
-from piezoworm_ros.core.params import AxisParameters
+from piezoworm_ros.core.params import AxisParameters, PlantParameters
 from piezoworm_ros.core.plant import PiezowormPlant, advance_sample, quantise
 
 CLAMP_NC = 0
@@ -200,6 +200,17 @@ class AxisSimulation:
                          switch_count=switches.astype(np.int64), **out)
 
 
+def lower_axis_plant(params: AxisParameters,
+                     carried_mass: float = DEFAULT_CARRIED_MASS) -> PlantParameters:
+    """The lower axis' plant: its slide also carries the upper axis (``carried_mass``, kg).
+
+    The ROS nodes get the same through the parameter ``plant.slide_mass`` of axis x.
+    """
+    if not np.isfinite(carried_mass) or carried_mass < 0.0:
+        raise ParameterError(f'carried_mass: must be finite and >= 0, got {carried_mass!r}')
+    return dataclasses.replace(params.plant, slide_mass=params.plant.slide_mass + carried_mass)
+
+
 class StageSimulation:
     """The two-axis stage: axis y rides on the slide of axis x.
 
@@ -216,12 +227,9 @@ class StageSimulation:
     def __init__(self, params_x: AxisParameters | None = None,
                  params_y: AxisParameters | None = None, seed: int = 0,
                  carried_mass: float = DEFAULT_CARRIED_MASS) -> None:
-        if not np.isfinite(carried_mass) or carried_mass < 0.0:
-            raise ParameterError(f'carried_mass: must be finite and >= 0, got {carried_mass!r}')
         params_x = params_x if params_x is not None else AxisParameters()
         params_y = params_y if params_y is not None else AxisParameters()
-        lower_plant = dataclasses.replace(
-            params_x.plant, slide_mass=params_x.plant.slide_mass + carried_mass)
+        lower_plant = lower_axis_plant(params_x, carried_mass)
         seeds = np.random.SeedSequence(seed).spawn(2)
         self.x = AxisSimulation(dataclasses.replace(params_x, plant=lower_plant),
                                 seed=int(seeds[0].generate_state(1)[0]))

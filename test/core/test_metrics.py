@@ -7,8 +7,8 @@ import pytest
 from numpy.testing import assert_allclose
 
 from piezoworm_ros.core.errors import ParameterError
-from piezoworm_ros.core.metrics import (StepMetrics, peak_errors_at_and_between_switches, rms,
-                                        step_metrics, tracking_error)
+from piezoworm_ros.core.metrics import (StepMetrics, peak_errors_at_and_between_switches,
+                                        pooled_rms, rms, step_metrics, tracking_error)
 
 FS = 10_000.0
 
@@ -130,3 +130,11 @@ def test_sample_just_past_window_is_between():
 def test_invalid_arguments(call, name):
     with pytest.raises(ParameterError, match=name):
         call()
+
+
+def test_pooled_rms_is_the_rms_of_all_samples_together():
+    a, b = np.array([1.0, -2.0, 3.0]), np.array([0.5, 4.0])
+    pooled = pooled_rms([rms(a), rms(b)], [a.size, b.size])
+    np.testing.assert_allclose(pooled, rms(np.concatenate([a, b])), rtol=1e-15)
+    with pytest.raises(ParameterError, match='samples > 0'):
+        pooled_rms([1.0], [0])

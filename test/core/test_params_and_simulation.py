@@ -96,3 +96,14 @@ def test_stage_lower_axis_carries_the_upper_axis():
         StageSimulation(carried_mass=-1.0)
     tx, ty = stage.run(np.full(200, 0.1e-6), np.full(200, -0.1e-6))
     assert tx.position[-1] > 0 > ty.position[-1]
+
+
+def test_lower_axis_plant_adds_the_carried_mass_and_the_stage_uses_it():
+    from piezoworm_ros.core.simulation import (DEFAULT_CARRIED_MASS, StageSimulation,
+                                               lower_axis_plant)
+    params = AxisParameters()
+    lower = lower_axis_plant(params)
+    assert lower.slide_mass == params.plant.slide_mass + DEFAULT_CARRIED_MASS
+    assert StageSimulation(params, params).x.params.plant == lower
+    with pytest.raises(ParameterError, match='carried_mass'):
+        lower_axis_plant(params, -1.0)
