@@ -30,7 +30,7 @@ endif
 ROS_ENV := AMENT_PREFIX_PATH=$(VENV) CMAKE_PREFIX_PATH=$(VENV) \
            PATH=$(VENV)/bin:$$PATH ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST
 
-.PHONY: setup test demo clean
+.PHONY: setup test test-unit test-node test-system demo clean
 
 setup: $(BUILD_STAMP)
 
@@ -56,6 +56,11 @@ $(BUILD_STAMP): $(REQ_STAMP) $(LIST_STAMP) $(BUILD_SOURCES)
 
 test: setup
 	source ./env.sh && tools/run_tests.sh $(PYTEST_ARGS)
+
+# One tier of the suite (pytest markers, test/conftest.py): unit = ROS-free core on
+# made-up time; node = nodes in-process; system = installed executables over DDS.
+test-unit test-node test-system: test-%: setup
+	source ./env.sh && tools/run_tests.sh -m $* $(PYTEST_ARGS)
 
 demo: setup
 	source ./env.sh && ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST python tools/demo.py

@@ -6,14 +6,17 @@ find_package(rosidl_default_generators REQUIRED)
 find_package(std_msgs REQUIRED)
 find_package(trajectory_msgs REQUIRED)
 find_package(action_msgs REQUIRED)
+find_package(builtin_interfaces REQUIRED)
 
 rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/AxisState.msg"
+  "msg/AxisSamples.msg"
   "msg/StageState.msg"
   "action/MoveAxis.action"
   "action/MoveStage.action"
   "action/FollowProfile.action"
-  DEPENDENCIES std_msgs trajectory_msgs action_msgs
+  "action/Home.action"
+  DEPENDENCIES builtin_interfaces std_msgs trajectory_msgs action_msgs
 )
 
 ament_export_dependencies(rosidl_default_runtime)

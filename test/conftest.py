@@ -82,3 +82,25 @@ def kill(proc, timeout=5.0):
         return proc.communicate(timeout=timeout)
     except (subprocess.TimeoutExpired, ValueError):
         return '', ''
+
+
+TIERS = ('unit', 'node', 'system')
+
+
+def pytest_configure(config):
+    config.addinivalue_line('markers', 'unit: ROS-free core on made-up time, no processes')
+    config.addinivalue_line('markers', 'node: ROS nodes in this process, over the real middleware')
+    config.addinivalue_line('markers', 'system: installed executables as processes, over DDS')
+
+
+def pytest_collection_modifyitems(config, items):
+    """Every test belongs to exactly one tier (module-level ``pytestmark``), so that
+    ``make test-unit`` and friends select the whole suite between them."""
+    wrong = []
+    for item in items:
+        tiers = {m.name for m in item.iter_markers() if m.name in TIERS}
+        if len(tiers) != 1:
+            wrong.append('%s: tiers %s' % (item.nodeid, sorted(tiers) or 'none'))
+    if wrong:
+        raise pytest.UsageError('each test needs exactly one of the markers %s:\n  %s'
+                                % (', '.join(TIERS), '\n  '.join(wrong)))

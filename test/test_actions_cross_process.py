@@ -21,6 +21,8 @@ from trajectory_msgs.msg import JointTrajectoryPoint
 from conftest import TEST_DIR, kill
 from piezoworm_interfaces.action import FollowProfile, MoveAxis, MoveStage
 
+pytestmark = pytest.mark.system
+
 SERVER = TEST_DIR / 'action_server_child.py'
 WAIT = 20.0  # s, upper bound for each stage (start, discovery, goal, result)
 

@@ -12,6 +12,8 @@ from std_msgs.msg import Float64
 from piezoworm_ros.axis_node import AxisNode
 from piezoworm_interfaces.msg import AxisState
 
+pytestmark = pytest.mark.node
+
 
 @pytest.fixture(scope='module')
 def running():

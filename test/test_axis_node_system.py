@@ -27,6 +27,8 @@ from conftest import INSTALL_DIR, child_env
 from piezoworm_interfaces.action import MoveAxis
 from piezoworm_interfaces.msg import AxisState
 
+pytestmark = pytest.mark.system
+
 EXE = INSTALL_DIR / 'piezoworm_ros' / 'lib' / 'piezoworm_ros' / 'axis_node'
 CONFIG = INSTALL_DIR / 'piezoworm_ros' / 'share' / 'piezoworm_ros' / 'config' / 'stage.yaml'
 READY_TIMEOUT = 60.0   # numba compiles the kernels on the first run

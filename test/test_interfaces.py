@@ -5,10 +5,13 @@ import math
 import pytest
 from rclpy.serialization import deserialize_message, serialize_message
 
-from piezoworm_interfaces.action import FollowProfile, MoveAxis, MoveStage
-from piezoworm_interfaces.msg import AxisState, StageState
+from piezoworm_interfaces.action import FollowProfile, Home, MoveAxis, MoveStage
+from piezoworm_interfaces.msg import AxisSamples, AxisState, StageState
 
-ACTIONS = {'MoveAxis': MoveAxis, 'MoveStage': MoveStage, 'FollowProfile': FollowProfile}
+pytestmark = pytest.mark.unit
+
+ACTIONS = {'MoveAxis': MoveAxis, 'MoveStage': MoveStage, 'FollowProfile': FollowProfile,
+           'Home': Home}
 
 
 def _action_types():
@@ -29,14 +32,21 @@ def _action_types():
     return out
 
 
-ALL_TYPES = [('AxisState', AxisState), ('StageState', StageState)] + _action_types()
+ALL_TYPES = [('AxisState', AxisState), ('AxisSamples', AxisSamples),
+             ('StageState', StageState)] + _action_types()
 
 # Fields the issue requires (a type may add more): name -> ROS type.
 F, U8, U32, S, B = 'double', 'uint8', 'uint32', 'string', 'boolean'
 REQUIRED_FIELDS = {
     AxisState: dict(header='std_msgs/Header', axis=S, position=F, setpoint=F, error=F,
                     velocity=F, extender_signal=F, clamp_signal=F, engaged_clamp=U8,
-                    switch_count=U32, mode=U8, fault=S),
+                    switch_count=U32, mode=U8, fault=S, homed=B),
+    AxisSamples: dict(header='std_msgs/Header', axis=S,
+                      first_sample_time='builtin_interfaces/Time', sample_period=F,
+                      first_index='uint64', gap=U32, position='sequence<double>',
+                      setpoint='sequence<double>', error='sequence<double>',
+                      extender_signal='sequence<double>', clamp_signal='sequence<double>',
+                      engaged_clamp='sequence<uint8>'),
     StageState: dict(header='std_msgs/Header', x=F, y=F, setpoint_x=F, setpoint_y=F,
                      error_x=F, error_y=F, tracking_error=F, rms_error=F, progress=F,
                      mode=U8, fault=S),
@@ -51,6 +61,9 @@ REQUIRED_FIELDS = {
     FollowProfile.Result: dict(success=B, rms_error=F, max_error=F, duration=F,
                                samples=U32, message=S),
     FollowProfile.Feedback: dict(progress=F, tracking_error=F, rms_error=F),
+    Home.Goal: dict(direction='int8', max_velocity=F),
+    Home.Result: dict(success=B, index_position=F, message=S),
+    Home.Feedback: dict(position=F),
 }
 
 INT_TYPES = {'uint8', 'int8', 'uint16', 'int16', 'uint32', 'int32', 'uint64', 'int64',
@@ -83,6 +96,8 @@ def fill(msg, seed=1):
             value = ['x', 'y']
         elif typ.startswith('sequence<') and typ[9:-1] in FLOAT_TYPES:
             value = [k * 1e-6, -k * 2e-6]
+        elif typ.startswith('sequence<') and typ[9:-1] in INT_TYPES:
+            value = [k % 4 + 1, (k + 1) % 4 + 1]
         elif typ.startswith('sequence<'):
             cls = _msg_class(typ[9:-1])
             value = [fill(cls(), seed=k + 10 * j) for j in range(2)]

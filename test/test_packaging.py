@@ -9,6 +9,8 @@ import pytest
 
 from conftest import INSTALL_DIR, REPO_ROOT, child_env
 
+pytestmark = pytest.mark.system
+
 PKG = 'piezoworm_ros'
 SCRIPTS = ['axis_node', 'stage_node', 'piezoworm_bench']
 # Console scripts that are still placeholders; remove a name when its issue lands.

@@ -23,6 +23,8 @@ from piezoworm_interfaces.action import FollowProfile, MoveStage
 from piezoworm_interfaces.msg import StageState
 from piezoworm_ros.stage_node import StageNode, _to_time
 
+pytestmark = pytest.mark.node
+
 WAIT = 10.0  # s, bound on every wait
 
 

@@ -38,6 +38,8 @@ from piezoworm_ros.core.planner import MoveLimits, TimedProfile, time_parameteri
 from piezoworm_ros.core.profiles import regime_profile
 from piezoworm_ros.launch_free import NodeSet
 
+pytestmark = pytest.mark.system
+
 CONFIG = REPO_ROOT / 'config' / 'stage.yaml'
 AXIS_RATE = 200.0    # Hz, axis state rate used here (the default; less load)
 WAIT = 30.0          # s, bound on goal acceptance, results after their planned duration

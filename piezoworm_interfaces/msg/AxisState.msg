@@ -24,3 +24,4 @@ uint8 engaged_clamp       # one of CLAMP_*
 uint32 switch_count       # number of clamp switches since start
 uint8 mode                # one of MODE_*
 string fault              # empty when healthy
+bool homed                # axis zero referenced (index found by ~/home); true where homing is not required

@@ -13,6 +13,8 @@ from piezoworm_ros.core.errors import ParameterError
 from piezoworm_ros.core.params import AxisParameters
 from piezoworm_ros.core.planner import PlanningError, TimedProfile
 
+pytestmark = pytest.mark.unit
+
 
 def wait_for(pred, timeout=5.0, period=0.005):
     end = time.monotonic() + timeout

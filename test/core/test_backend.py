@@ -11,6 +11,8 @@ from piezoworm_ros.core.controller import CompositeController
 from piezoworm_ros.core.errors import BackendError
 from piezoworm_ros.core.params import AxisParameters
 
+pytestmark = pytest.mark.unit
+
 
 @pytest.fixture(scope='module')
 def params():

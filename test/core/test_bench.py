@@ -7,6 +7,8 @@ import pytest
 
 from piezoworm_ros import bench
 
+pytestmark = pytest.mark.unit
+
 REGIME_KEYS = ('rms_error_m', 'extent_m', 'switches')
 
 

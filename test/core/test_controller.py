@@ -9,6 +9,8 @@ from numpy.testing import assert_allclose
 from piezoworm_ros.core.controller import CompositeController, improved_parameters
 from piezoworm_ros.core.params import AxisParameters, RegulatorParameters, SupervisorParameters
 
+pytestmark = pytest.mark.unit
+
 UM = 1e-6
 
 

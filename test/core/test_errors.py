@@ -7,6 +7,8 @@ import pytest
 from piezoworm_ros.core.errors import BackendError, ParameterError, finite_float
 from piezoworm_ros.core.planner import PlanningError
 
+pytestmark = pytest.mark.unit
+
 
 @pytest.mark.parametrize('value, expected', [(1, 1.0), (2.5, 2.5), (np.float32(0.5), 0.5),
                                              ('3e-6', 3e-6)])

@@ -11,6 +11,8 @@ from piezoworm_ros.core.errors import ParameterError
 from piezoworm_ros.core.linearise import continuous_state_space, dc_gain, discrete_plant_tf
 from piezoworm_ros.core.params import PlantParameters
 
+pytestmark = pytest.mark.unit
+
 EQ9_NUM = [0.0, 0.282, 0.363, 0.315, 0.139]
 EQ9_DEN = [1.0, -0.407, 0.436, 0.102, 0.544]
 

@@ -10,6 +10,8 @@ from piezoworm_ros.core.errors import ParameterError
 from piezoworm_ros.core.metrics import (StepMetrics, peak_errors_at_and_between_switches,
                                         pooled_rms, rms, step_metrics, tracking_error)
 
+pytestmark = pytest.mark.unit
+
 FS = 10_000.0
 
 

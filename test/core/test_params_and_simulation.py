@@ -12,6 +12,8 @@ from piezoworm_ros.core.params import (AmplifierParameters, AxisParameters, Enco
 from piezoworm_ros.core.simulation import (CLAMP_NC, CLAMP_NU, CLAMP_SWITCHING, AxisSimulation,
                                            StageSimulation, engaged_clamp)
 
+pytestmark = pytest.mark.unit
+
 
 @pytest.mark.parametrize('factory, name', [
     (lambda: PlantParameters(slide_mass=-0.1), 'plant.slide_mass'),

@@ -11,6 +11,8 @@ from piezoworm_ros.core.planner import (
     CoordinatedMove, MoveLimits, MoveProfile, PlanningError, TimedProfile, arc_points,
     circle_points, plan_coordinated_move, plan_move, plan_stop, time_parameterise_path)
 
+pytestmark = pytest.mark.unit
+
 JERK = MoveLimits(max_velocity=0.01, max_acceleration=0.5, max_jerk=50.0)
 TRAPEZOID = MoveLimits(max_velocity=0.01, max_acceleration=0.5)
 # max_velocity * max_jerk < max_acceleration**2: velocity limit hit before acceleration.

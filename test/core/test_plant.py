@@ -13,6 +13,8 @@ from piezoworm_ros.core.params import AmplifierParameters, PlantParameters
 from piezoworm_ros.core.plant import PiezowormPlant
 from piezoworm_ros.core.reference_model import replay
 
+pytestmark = pytest.mark.unit
+
 H = 1e-4
 FAST_AMP = AmplifierParameters(extender_slew_rate=1e12, clamp_slew_rate=1e12)
 

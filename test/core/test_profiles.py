@@ -8,6 +8,8 @@ from piezoworm_ros.core.errors import ParameterError
 from piezoworm_ros.core.profiles import (REGIME_EXTENTS, regime_duration, regime_profile,
                                          sample_times, sine, step)
 
+pytestmark = pytest.mark.unit
+
 FS = 10_000.0
 STROKE = 3.9e-6  # one 2 V -> 8 V extender stroke (eq. 9 DC gain 0.656 um/V times 6 V)
 

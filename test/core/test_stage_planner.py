@@ -9,6 +9,8 @@ from piezoworm_ros.core.planner import MoveLimits, PlanningError, TimedProfile
 from piezoworm_ros.core.stage_planner import (TrackingAccumulator, plan_stage_move,
                                               plan_stage_profile)
 
+pytestmark = pytest.mark.unit
+
 LIM = [MoveLimits(1e-3, 1e-2, 1.0), MoveLimits(1e-3, 1e-2, 1.0)]
 
 
