@@ -139,8 +139,12 @@ def test_round_trip_default_and_filled(cls):
     back = deserialize_message(data, cls)
     assert_fields_equal(msg, back, cls.__name__)
     assert back == msg
-    # A second round trip gives the same bytes.
-    assert serialize_message(back) == data
+    # A second round trip gives the same message and length. Not the same bytes: CDR's
+    # alignment padding is left uninitialised by the serializer (the same AxisState
+    # serialized 3000 times gave two byte strings, differing only at padding offsets).
+    again = serialize_message(back)
+    assert len(again) == len(data)
+    assert deserialize_message(again, cls) == msg
 
 
 @pytest.mark.parametrize('cls', list(REQUIRED_FIELDS), ids=lambda c: c.__qualname__)
