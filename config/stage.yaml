@@ -10,6 +10,7 @@ x:
     sample_rate_hz: 10000.0             # control sample rate, Hz (AxisParameters.sample_rate); startup only
     batch_period: 0.002                 # wall-clock period of the loop batches, s; startup only
     state_rate_hz: 200.0                # rate of ~/state and /joint_states, Hz
+    samples_rate_hz: 100.0              # rate of ~/samples messages (every control sample in order), Hz
     feedback_rate_hz: 20.0              # rate of move_to feedback, Hz
     travel_min: -0.025                  # soft travel limit, low end, m
     travel_max: 0.025                   # soft travel limit, high end, m
@@ -80,6 +81,7 @@ y:
     sample_rate_hz: 10000.0             # control sample rate, Hz (AxisParameters.sample_rate); startup only
     batch_period: 0.002                 # wall-clock period of the loop batches, s; startup only
     state_rate_hz: 200.0                # rate of ~/state and /joint_states, Hz
+    samples_rate_hz: 100.0              # rate of ~/samples messages (every control sample in order), Hz
     feedback_rate_hz: 20.0              # rate of move_to feedback, Hz
     travel_min: -0.025                  # soft travel limit, low end, m
     travel_max: 0.025                   # soft travel limit, high end, m

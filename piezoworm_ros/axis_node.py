@@ -8,13 +8,15 @@ ROS side only exchanges commands and snapshots with it. With the simulated backe
 (``backend: sim``) the node starts enabled and holding the slide where it is (0 m).
 
 Interface (relative to the node): ``~/state`` (AxisState, ``state_rate_hz``),
-``/joint_states``, ``/diagnostics`` (1 Hz), ``~/setpoint`` (Float64), ``~/trajectory``
-(JointTrajectory), ``~/move_to`` (MoveAxis action), ``~/enable`` (SetBool), ``~/stop`` and
-``~/reset_fault`` (Trigger). See the README for the rules.
+``~/samples`` (AxisSamples: every control sample, ``samples_rate_hz``), ``/joint_states``,
+``/diagnostics`` (1 Hz), ``~/setpoint`` (Float64), ``~/trajectory`` (JointTrajectory),
+``~/move_to`` (MoveAxis action), ``~/enable`` (SetBool), ``~/stop`` and ``~/reset_fault``
+(Trigger). See the README for the rules.
 """
 
 from __future__ import annotations
 
+import array
 import faulthandler
 import math
 import os
@@ -24,6 +26,7 @@ import threading
 import time
 from dataclasses import dataclass
 
+import numpy as np
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import (FloatingPointRange, ParameterDescriptor, ParameterType,
@@ -38,7 +41,7 @@ from std_srvs.srv import SetBool, Trigger
 from trajectory_msgs.msg import JointTrajectory
 
 from piezoworm_interfaces.action import MoveAxis
-from piezoworm_interfaces.msg import AxisState
+from piezoworm_interfaces.msg import AxisSamples, AxisState
 from piezoworm_ros.core.axis_loop import MODE_MOVING, MODE_NAMES, AxisLoop, LoopLimits
 from piezoworm_ros.core.backend import SimulatedBackend
 from piezoworm_ros.core.errors import ParameterError, PiezowormError
@@ -53,6 +56,9 @@ NODE_PARAMS = {
     'batch_period': (2e-3, 'wall-clock period of the loop batches, s; startup only',
                      (1e-4, 0.01)),
     'state_rate_hz': (200.0, 'rate of ~/state and /joint_states, Hz', (1.0, 1000.0)),
+    'samples_rate_hz': (100.0, 'rate of ~/samples messages (every control sample in '
+                        'order: sample_rate_hz / samples_rate_hz per message), Hz',
+                        (1.0, 1000.0)),
     'feedback_rate_hz': (20.0, 'rate of move_to feedback, Hz', (10.0, 200.0)),
     'travel_min': (-25e-3, 'soft travel limit, low end, m', (-1.0, 1.0)),
     'travel_max': (25e-3, 'soft travel limit, high end, m', (-1.0, 1.0)),
@@ -84,10 +90,24 @@ def _flat_names() -> list[str]:
     return [n for n in AxisParameters.describe() if n != 'sample_rate']
 
 
-def _stamp(seconds: float):
+def _stamp_ns(nanoseconds: int):
     from builtin_interfaces.msg import Time
-    sec = math.floor(seconds)
-    return Time(sec=int(sec), nanosec=min(int((seconds - sec) * 1e9), 999_999_999))
+    sec, nanosec = divmod(int(nanoseconds), 10**9)
+    return Time(sec=sec, nanosec=nanosec)
+
+
+def _doubles(values) -> array.array:
+    """A float64 array as the ``array.array('d')`` a message's float64[] field takes as is."""
+    out = array.array('d')
+    out.frombytes(np.ascontiguousarray(values, dtype=np.float64).tobytes())
+    return out
+
+
+def _bytes(values) -> array.array:
+    """A uint8 array as the ``array.array('B')`` of a message's uint8[] field."""
+    out = array.array('B')
+    out.frombytes(np.ascontiguousarray(values, dtype=np.uint8).tobytes())
+    return out
 
 
 @dataclass
@@ -124,6 +144,7 @@ class AxisNode(Node):
                              name=self.axis)
         self.loop.warm_up()   # numba compiles on first use: before the loop's clock starts
         self.add_on_set_parameters_callback(self._on_set_parameters)
+        self._homed = True   # the simulated slide needs no homing (AxisState.homed)
 
         self._goal_lock = threading.Lock()
         self._active_goal = None
@@ -133,6 +154,10 @@ class AxisNode(Node):
         self._last_refusal = ''
 
         self._state_pub = self.create_publisher(AxisState, '~/state', 10)
+        # deep enough for 1 s of messages: a subscriber's short stall must not lose samples
+        self._samples_pub = self.create_publisher(AxisSamples, '~/samples', 100)
+        self._samples_next = 0   # stream index of the next sample to publish
+        self._samples_gaps = 0   # samples missing from ~/samples (AxisSamples.gap) so far
         self._joint_pub = self.create_publisher(JointState, '/joint_states', 10)
         self._diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
         self.create_subscription(Float64, '~/setpoint', self._on_setpoint, 10,
@@ -154,6 +179,7 @@ class AxisNode(Node):
         # ~/state and /joint_states come from a thread of their own, paced with
         # time.monotonic: rclpy timers in a busy MultiThreadedExecutor fall short of 200 Hz.
         self._state_period = 1.0 / float(self.get_parameter('state_rate_hz').value)
+        self._samples_period = 1.0 / float(self.get_parameter('samples_rate_hz').value)
         self._state_stop = threading.Event()
         self._state_thread = threading.Thread(target=self._state_loop,
                                               name=f'axis_state_{self.axis}', daemon=True)
@@ -215,7 +241,7 @@ class AxisNode(Node):
         params = AxisParameters.from_flat(flat, base=base)
         limits = LoopLimits(**{name: float(values[name]) for name in LIMIT_NAMES})
         for name in ('tolerance', 'settle_time', 'settle_timeout', 'state_rate_hz',
-                     'feedback_rate_hz', 'batch_period', 'sim.load_force'):
+                     'samples_rate_hz', 'feedback_rate_hz', 'batch_period', 'sim.load_force'):
             v = float(values[name])
             lo, hi = NODE_PARAMS[name][2]
             if not (math.isfinite(v) and lo <= v <= hi):
@@ -258,6 +284,8 @@ class AxisNode(Node):
         self.axis_params, self.limits = new_params, new_limits
         if 'state_rate_hz' in changes:
             self._state_period = 1.0 / float(changes['state_rate_hz'])
+        if 'samples_rate_hz' in changes:
+            self._samples_period = 1.0 / float(changes['samples_rate_hz'])
         return SetParametersResult(successful=True)
 
     def _param(self, name):
@@ -265,16 +293,22 @@ class AxisNode(Node):
 
     # ------------------------------------------------------------------ state output
     def _state_loop(self) -> None:
-        next_t = time.monotonic()
+        """~/state at state_rate_hz and ~/samples at samples_rate_hz, on one thread."""
+        now = time.monotonic()
+        next_state, next_samples = now + self._state_period, now + self._samples_period
         while not self._state_stop.is_set():
-            next_t += self._state_period
-            delay = next_t - time.monotonic()
+            delay = min(next_state, next_samples) - time.monotonic()
             if delay > 0.0:
                 self._state_stop.wait(delay)
-            else:
-                next_t = time.monotonic()   # fell behind: do not burst
+            now = time.monotonic()
             try:
-                self._publish_state()
+                if now >= next_samples:
+                    self._publish_samples()
+                    next_samples = max(next_samples + self._samples_period, now)
+                if now >= next_state:
+                    self._publish_state()
+                    # fell behind: do not burst
+                    next_state = max(next_state + self._state_period, now)
             except Exception:   # context shut down underneath: stop quietly
                 if not rclpy.ok(context=self.context):
                     return
@@ -283,18 +317,47 @@ class AxisNode(Node):
         if self._closing:
             return
         s = self.loop.snapshot()
-        stamp = _stamp(self.loop.to_ros_time(s.time))
+        stamp = _stamp_ns(self.loop.time_ns(s.index))
         msg = AxisState(axis=self.axis, position=s.position, setpoint=s.setpoint,
                         error=s.error, velocity=s.velocity,
                         extender_signal=s.extender_signal, clamp_signal=s.clamp_signal,
                         engaged_clamp=s.engaged_clamp, switch_count=s.switch_count,
-                        mode=s.mode, fault=s.fault)
+                        mode=s.mode, fault=s.fault, homed=self._homed)
         msg.header.stamp = stamp
         msg.header.frame_id = self.axis
         self._state_pub.publish(msg)
         js = JointState(name=[self.axis], position=[s.position], velocity=[s.velocity])
         js.header.stamp = stamp
         self._joint_pub.publish(js)
+
+    def _publish_samples(self) -> None:
+        """Every sample since the last message, in messages of at most two periods' worth."""
+        if self._closing:
+            return
+        ring = self.loop.samples
+        per_message = max(1, round(2.0 * self._samples_period / ring.sample_period))
+        while True:
+            block = ring.read_since(self._samples_next, limit=per_message)
+            n = len(block)
+            if n == 0:
+                return
+            last = block.first_index + n - 1
+            msg = AxisSamples(
+                axis=self.axis, sample_period=ring.sample_period,
+                first_index=block.first_index, gap=block.gap, mode=int(block.mode[-1]),
+                homed=self._homed, switch_count=int(block.switch_count[-1]),
+                position=_doubles(block.position), setpoint=_doubles(block.setpoint),
+                error=_doubles(block.error), extender_signal=_doubles(block.extender_signal),
+                clamp_signal=_doubles(block.clamp_signal),
+                engaged_clamp=_bytes(block.engaged_clamp))
+            msg.first_sample_time = _stamp_ns(ring.time_ns(block.first_index))
+            msg.header.stamp = _stamp_ns(ring.time_ns(last))
+            msg.header.frame_id = self.axis
+            self._samples_pub.publish(msg)
+            self._samples_next = last + 1
+            self._samples_gaps += block.gap
+            if n < per_message:
+                return
 
     def _publish_diagnostics(self) -> None:
         if self._closing:
@@ -314,6 +377,7 @@ class AxisNode(Node):
             'late_batches': str(st.late_batches),
             'worst_lateness_ms': f'{st.worst_lateness * 1e3:.3f}',
             'skipped_samples': str(st.skipped_samples),
+            'samples_stream_gaps': str(self._samples_gaps),
             'late_batches_last_s': str(st.window_late_batches),
             'worst_lateness_last_s_ms': f'{st.window_worst_lateness * 1e3:.3f}',
             'samples': str(st.samples),

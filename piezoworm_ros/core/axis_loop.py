@@ -51,6 +51,15 @@ switched or the extender sat at a limit) put the loop in ``MODE_FAULT``: the ext
 is frozen, the clamp signal goes to 0 V (the normally-clamped clamp holds, the fail-safe),
 the reason is kept, and motion commands are refused until :meth:`AxisLoop.reset_fault`.
 
+Sample stream
+-------------
+Every sample run is written to :attr:`AxisLoop.samples` (a
+:class:`~piezoworm_ros.core.sample_stream.SampleRing`, 2 s deep): reading, reference,
+extender and clamp signals, engaged clamp, mode, switch count. Its index is the loop's
+sample count plus the samples skipped by pauses of the time base, so stream sample ``i``
+is at ROS time :meth:`AxisLoop.time_ns` ``(i)`` and a pause shows as a gap;
+:attr:`Snapshot.index` is the index of the snapshot's sample (its ROS time is the stamp).
+
 Threads: every command (move, setpoint, ...) is executed by the loop thread at the start of
 the next batch; the caller waits for it (a few ms) and gets its result or its exception.
 :meth:`AxisLoop.snapshot` and :meth:`AxisLoop.stats` return immutable objects replaced
@@ -74,6 +83,7 @@ from piezoworm_ros.core.errors import (BackendError, ParameterError, PiezowormEr
 from piezoworm_ros.core.params import AxisParameters
 from piezoworm_ros.core.planner import (MoveLimits, PlanningError, TimedProfile, plan_move,
                                         plan_stop)
+from piezoworm_ros.core.sample_stream import SampleRing
 from piezoworm_ros.core.simulation import engaged_clamp
 
 # Modes (equal to piezoworm_interfaces/AxisState MODE_*).
@@ -152,6 +162,7 @@ class Snapshot:
     move_settled: bool = False
     backend_status: str = 'ok'
     running: bool = False
+    index: int = 0                   # stream index of this sample (see AxisLoop.samples)
 
 
 @dataclass(frozen=True)
@@ -382,12 +393,15 @@ class AxisLoop:
         Most samples run in one iteration while catching up (s of samples).
     clock : callable
         Monotonic clock (s).
+    sample_memory : float
+        How much of the sample stream :attr:`samples` keeps for its readers (s).
     """
 
     def __init__(self, backend: AxisBackend, params: AxisParameters,
                  limits: LoopLimits | None = None, batch_period: float = 2e-3,
                  max_lag: float = 1.0, max_chunk: float = 0.01,
-                 clock: Callable[[], float] = time.monotonic, name: str = 'axis') -> None:
+                 clock: Callable[[], float] = time.monotonic, name: str = 'axis',
+                 sample_memory: float = 2.0) -> None:
         self.backend = backend
         self.params = params
         self.limits = limits or LoopLimits()
@@ -428,6 +442,10 @@ class AxisLoop:
         self._batches = 0
         self._win = (0.0, 0)
         self._rate = 0.0
+        #: Every sample run, numbered on the ROS time grid (see :meth:`time_ns`).
+        self.samples = SampleRing(max(1, int(round(sample_memory * params.sample_rate))))
+        self._record = np.zeros((5, max(1, int(round(self.max_chunk / self.sample_time)),
+                                     int(round(self.batch_period / self.sample_time)))))
 
     # ------------------------------------------------------------------ time base
     @property
@@ -452,6 +470,18 @@ class AxisLoop:
     def to_ros_time(self, loop_seconds: float) -> float:
         """Map a loop time (s) to ROS time."""
         return loop_seconds + self._ros_t0
+
+    def stream_index(self, k: int) -> int:
+        """Stream index of the loop's sample ``k``: ``k`` plus the samples skipped so far.
+
+        The stream numbers samples on the ROS time grid (sample ``i`` at
+        :meth:`time_ns` ``(i)``), so a pause of the time base is a jump of the index.
+        """
+        return k + self._skipped
+
+    def time_ns(self, index: int) -> int:
+        """ROS time (ns) of stream sample ``index``; the stamp of ``~/state`` and the stream."""
+        return self.samples.time_ns(index)
 
     # ------------------------------------------------------------------ lifecycle
     @property
@@ -478,6 +508,7 @@ class AxisLoop:
         self._ros_t0 = float(ros_time_at_start() if callable(ros_time_at_start)
                              else ros_time_at_start)
         self._t0 = self.clock()
+        self.samples.set_time_base(round(self._ros_t0 * 1e9), self.sample_time)
         self._wall0 = self._t0
         self._k = 0
         try:
@@ -791,9 +822,12 @@ class AxisLoop:
         total = 0.0
         m = self._last_m
         i = 0                      # samples run
+        if self._record.shape[1] < n:
+            self._record = np.zeros((5, n))
+        record = self._record
         while i < n:
             run = self.backend.run_samples(t0 + i * ts, ts, refs[i:], ctrl.state,
-                                           ctrl.params, lim)
+                                           ctrl.params, lim, record[:, i:])
             if run.completed:
                 m = run.last_reading
             i += run.completed
@@ -816,6 +850,15 @@ class AxisLoop:
                                   f'{refs[i - 1]:.9g} m)', t0 + (i - 1) * ts)
                 lim = math.inf
         r = refs[i - 1] if i > 0 else refs[-1]
+        if i < n:   # not run (fault): the held reading and outputs, the fail-safe clamp
+            record[0, i:n] = m
+            record[1, i:n] = ctrl.extender_signal
+            record[2, i:n] = ctrl.clamp_signal
+            try:
+                record[3, i:n] = self.backend.clamp_voltage()
+            except BackendError:
+                record[3, i:n] = 0.0
+            record[4, i:n] = ctrl.switch_count
         self._k = k0 + n
         self._last_m = m
         done = max(i, 1)
@@ -829,7 +872,17 @@ class AxisLoop:
             self._supervise(t_end, r, m, mean)
         elif not self._enabled and not self._fault:
             self._ref.hold(m)
+        pp = self.params.plant
+        self.samples.write(self.stream_index(k0), record[0, :n], refs, record[1, :n],
+                           record[2, :n], engaged_clamp(record[3, :n], pp.nu_threshold_voltage,
+                                                        pp.nc_threshold_voltage),
+                           self._mode(), record[4, :n])
         self._publish(t_end, m, self._ref.last, ctrl.switch_count)
+
+    def _mode(self) -> int:
+        if self._fault:
+            return MODE_FAULT
+        return MODE_DISABLED if not self._enabled else self._ref.mode
 
     def _supervise(self, t: float, r: float, m: float, mean: float) -> None:
         """Settling of the active move and stall detection (once per batch)."""
@@ -875,8 +928,7 @@ class AxisLoop:
         ctrl = self.controller
         pp = self.params.plant
         fault = self._fault
-        mode = MODE_FAULT if fault else (MODE_DISABLED if not self._enabled else
-                                         self._ref.mode)
+        mode = self._mode()
         mv = self._move
         status = self.backend.status
         try:
@@ -892,4 +944,5 @@ class AxisLoop:
             switch_count=switches, mode=mode, fault=fault, enabled=self._enabled,
             move_id=mv.move_id if mv is not None else 0,
             move_settled=bool(mv is not None and mv.settled),
-            backend_status=str(status), running=self._thread is not None)
+            backend_status=str(status), running=self._thread is not None,
+            index=self.stream_index(max(self._k - 1, 0)))

@@ -42,7 +42,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from piezoworm_ros.core.controller import CompositeController, controller_step
+from piezoworm_ros.core.controller import C_SWITCHES, CompositeController, controller_step
 from piezoworm_ros.core.errors import BackendError
 from piezoworm_ros.core.params import AxisParameters
 from piezoworm_ros.core.plant import PiezowormPlant, quantise
@@ -178,7 +178,7 @@ class AxisBackend(abc.ABC):
 
     def run_samples(self, t0: float, sample_time: float, references: np.ndarray,
                     controller_state: np.ndarray, controller_params: np.ndarray,
-                    error_limit: float) -> SampleRun:
+                    error_limit: float, record: np.ndarray | None = None) -> SampleRun:
         """Run consecutive closed-loop samples: per sample ``read``, controller, ``write``.
 
         Sample ``i`` is at ``t0 + i * sample_time`` with position reference
@@ -187,6 +187,10 @@ class AxisBackend(abc.ABC):
         parameter arrays (updated in place). The run stops after the first sample whose
         following error ``|reference - reading|`` exceeds ``error_limit`` (m; ``inf``:
         never), or at a :class:`BackendError` of ``read``/``write`` (returned, not raised).
+        ``record``, if given (shape ``(5, >= len(references))``), receives per completed
+        sample its reading (m), extender and clamp signals (V), the clamp amplifier's
+        output voltage at the sample (V, before the sample's write) and the controller's
+        clamp switch count after it.
 
         This is the live loop's hot path. The default calls :meth:`read` and
         :meth:`write` once per sample; a backend may override it with a faster
@@ -201,6 +205,9 @@ class AxisBackend(abc.ABC):
                 reading = read(t)
                 extender, clamp = controller_step(controller_state, controller_params,
                                                   references[i], reading)
+                if record is not None:   # the clamp voltage at the sample, before the write
+                    record[:, i] = (reading, extender, clamp, self.clamp_voltage(),
+                                    controller_state[C_SWITCHES])
                 write(t, extender, clamp)
             except BackendError as exc:
                 return SampleRun(i, reading, total, error=exc)
@@ -332,7 +339,7 @@ class SimulatedBackend(AxisBackend):
 
     def run_samples(self, t0: float, sample_time: float, references: np.ndarray,
                     controller_state: np.ndarray, controller_params: np.ndarray,
-                    error_limit: float) -> SampleRun:
+                    error_limit: float, record: np.ndarray | None = None) -> SampleRun:
         """As :meth:`AxisBackend.run_samples`, compiled (the same encoder noise, the same
         plant steps, the same result as the per-sample ``read``/``write``)."""
         if self._lifecycle != ACTIVE:
@@ -356,6 +363,10 @@ class SimulatedBackend(AxisBackend):
                 references[done:done + k], self._noise[first:first + k], self._load[:k],
                 float(error_limit), out[0], out[1], out[2], out[3], out[4], out[5], out[6])
             self._noise_index = first + ran
+            if record is not None:
+                record[0, done:done + ran] = out[1, :ran]
+                record[1:3, done:done + ran] = out[3:5, :ran]
+                record[3:5, done:done + ran] = out[5:7, :ran]
             done += ran
             total += float(out[1, :ran].sum())
             reading = float(out[1, ran - 1])

@@ -284,3 +284,45 @@ def test_stamps_map_to_loop_time_without_rounding_to_a_large_float():
         assert abs(naive - 1e-6) > 1e-8
     finally:
         lp.stop()
+
+
+def test_the_sample_stream_holds_every_sample_and_marks_a_pause_as_a_gap():
+    """Every sample run is in ``samples``, numbered on the ROS time grid; a pause jumps."""
+    offset = [0.0]
+
+    def clock():
+        return time.monotonic() + offset[0]
+
+    params = AxisParameters()
+    lp = AxisLoop(SimulatedBackend(params, seed=5), params, LoopLimits(), clock=clock,
+                  max_lag=1.0, name='x')
+    lp.start(ros_time_at_start=100.0)
+    try:
+        assert wait_for(lambda: lp.snapshot().time > 0.01, 60.0)
+        before = lp.samples.end_index
+        offset[0] += 3.0                     # a 3 s stall: 2 s of it are not simulated
+        assert wait_for(lambda: lp.stats().samples / 10_000.0 > lp.now() - 0.05, 5.0)
+        st = lp.stats()
+        snap = lp.snapshot()
+        ring = lp.samples
+        # the loop ran samples 0..samples-1; the stream numbers them with the skip added
+        assert ring.end_index == snap.index + 1
+        assert ring.written == snap.index + 1 - st.skipped_samples
+        assert lp.time_ns(snap.index) == pytest.approx(lp.to_ros_time(snap.time) * 1e9,
+                                                       abs=1e3)
+        since, seen, gaps = before, 0, 0
+        while True:
+            block = ring.read_since(since)
+            if not len(block):
+                break
+            seen += len(block)
+            gaps += block.gap
+            since = block.first_index + len(block)
+        assert since == ring.end_index
+        assert gaps == st.skipped_samples > 0   # the pause is a gap, of its exact size
+        assert seen == min(ring.end_index - before - gaps, ring.capacity)
+        assert block.position.size == 0
+        last = ring.read_since(snap.index)
+        assert last.position[0] == snap.position and last.setpoint[0] == snap.setpoint
+    finally:
+        lp.stop()
