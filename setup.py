@@ -30,5 +30,9 @@ setup(
             'stage_node = piezoworm_ros.stage_node:main',
             'piezoworm_bench = piezoworm_ros.bench:main',
         ],
+        # the backend registry (piezoworm_ros.core.backend.load_backend): name = module:class
+        'piezoworm_ros.backends': [
+            'sim = piezoworm_ros.core.sim_backend:SimulatedBackend',
+        ],
     },
 )

@@ -43,14 +43,16 @@ from trajectory_msgs.msg import JointTrajectory
 from piezoworm_interfaces.action import MoveAxis
 from piezoworm_interfaces.msg import AxisSamples, AxisState
 from piezoworm_ros.core.axis_loop import MODE_MOVING, MODE_NAMES, AxisLoop, LoopLimits
-from piezoworm_ros.core.backend import SimulatedBackend
+from piezoworm_ros.core.backend import AxisBackend, load_backend
 from piezoworm_ros.core.errors import ParameterError, PiezowormError
 from piezoworm_ros.core.params import AxisParameters
 from piezoworm_ros.ros_context import ros_context
 
 # Node-level parameters: name -> (default, description with unit, (low, high) or None).
 NODE_PARAMS = {
-    'backend': ('sim', 'axis backend: sim (the simulated plant); startup only', None),
+    'backend': ('sim', 'axis backend, a name registered in the piezoworm_ros.backends entry '
+                'points (sim: the simulated plant); its settings are <backend>.<name>; '
+                'startup only', None),
     'sample_rate_hz': (10_000.0, 'control sample rate, Hz (AxisParameters.sample_rate); '
                        'startup only', (100.0, 100_000.0)),
     'batch_period': (2e-3, 'wall-clock period of the loop batches, s; startup only',
@@ -75,15 +77,11 @@ NODE_PARAMS = {
     'stall_min_error': (1e-6, 'error above which the stall check runs, m', (1e-9, 1e-2)),
     'join_tolerance': (1e-6, 'a trajectory that follows another source (hold, move) must '
                        'start within this of the reference, m', (1e-9, 1e-2)),
-    'sim.load_force': (0.0, 'simulated external force on the slide, N (live)',
-                       (-1000.0, 1000.0)),
-    'sim.seed': (0, 'seed of the simulated encoder noise; startup only', None),
 }
-STARTUP_ONLY_NODE = {'backend', 'sample_rate_hz', 'batch_period', 'sim.seed'}
+STARTUP_ONLY_NODE = {'backend', 'sample_rate_hz', 'batch_period'}
 LIMIT_NAMES = ('travel_min', 'travel_max', 'max_velocity', 'max_acceleration', 'max_jerk',
                'following_error_limit', 'stall_time', 'stall_min_error', 'join_tolerance')
 LIVE_GROUPS = ('regulator.', 'supervisor.')   # AxisParameters groups that apply live
-BACKENDS = ('sim',)
 
 
 def _flat_names() -> list[str]:
@@ -136,9 +134,10 @@ class AxisNode(Node):
         self._closing = False
         self._declare()
         self.axis_params, self.limits = self._startup_config()
-        seed = int(self.get_parameter('sim.seed').value)
-        self.backend = SimulatedBackend(self.axis_params, seed=seed)
-        self.backend.set_load_force(float(self.get_parameter('sim.load_force').value))
+        values = self._backend_values(self._values())
+        self.backend = self._backend_cls.create(values)
+        self.backend.configure(self._backend_cls.settings_from(values, self.axis_params),
+                               self.axis_params.sample_rate)
         self.loop = AxisLoop(self.backend, self.axis_params, self.limits,
                              batch_period=float(self.get_parameter('batch_period').value),
                              name=self.axis)
@@ -195,6 +194,18 @@ class AxisNode(Node):
         decls = []
         for name, (default, desc, rng) in NODE_PARAMS.items():
             decls.append((name, default, self._descriptor(name, default, desc, rng)))
+        self.declare_parameters('', decls)
+        decls = []
+        # the backend, found by name in the registry, brings its own settings
+        self._backend_name = str(self.get_parameter('backend').value)
+        try:
+            self._backend_cls: type[AxisBackend] = load_backend(self._backend_name)
+        except PiezowormError as exc:
+            raise ParameterError(f'backend: {exc}') from None
+        for key, spec in self._backend_cls.parameters.items():
+            rng = None if spec.low is None and spec.high is None else (spec.low, spec.high)
+            decls.append((f'{self._backend_name}.{key}', spec.default,
+                          self._descriptor(key, spec.default, spec.description, rng)))
         describe = AxisParameters.describe()
         defaults = AxisParameters().to_flat()
         for name in _flat_names():
@@ -233,15 +244,24 @@ class AxisNode(Node):
     def _build(self, values: dict, base: AxisParameters | None) -> tuple[AxisParameters,
                                                                          LoopLimits]:
         """Validate a complete set of values; raises ParameterError with the reason."""
-        if values['backend'] not in BACKENDS:
-            raise ParameterError(f'backend: unknown backend {values["backend"]!r} '
-                                 f'(available: {", ".join(BACKENDS)})')
+        if values['backend'] != self._backend_name:
+            raise ParameterError(f'backend: read at startup only (running '
+                                 f'{self._backend_name!r}); set it in the params file and '
+                                 f'restart')
+        for key, v in self._backend_values(values).items():
+            spec = self._backend_cls.parameters[key]
+            if isinstance(spec.default, float):
+                lo = -math.inf if spec.low is None else spec.low
+                hi = math.inf if spec.high is None else spec.high
+                if not (math.isfinite(v) and lo <= v <= hi):
+                    raise ParameterError(f'{self._backend_name}.{key}: must be finite and '
+                                         f'within [{lo:g}, {hi:g}], got {v!r}')
         flat = {name: values[name] for name in _flat_names()}
         flat['sample_rate'] = values['sample_rate_hz']
         params = AxisParameters.from_flat(flat, base=base)
         limits = LoopLimits(**{name: float(values[name]) for name in LIMIT_NAMES})
         for name in ('tolerance', 'settle_time', 'settle_timeout', 'state_rate_hz',
-                     'samples_rate_hz', 'feedback_rate_hz', 'batch_period', 'sim.load_force'):
+                     'samples_rate_hz', 'feedback_rate_hz', 'batch_period'):
             v = float(values[name])
             lo, hi = NODE_PARAMS[name][2]
             if not (math.isfinite(v) and lo <= v <= hi):
@@ -263,9 +283,12 @@ class AxisNode(Node):
         for name, value in changes.items():
             if value == current.get(name):
                 continue
-            startup_only = name in STARTUP_ONLY_NODE or (
-                '.' in name and not name.startswith(LIVE_GROUPS) and not
-                name.startswith('sim.'))
+            backend_key = self._backend_key(name)
+            if backend_key is not None:
+                startup_only = not self._backend_cls.parameters[backend_key].live
+            else:
+                startup_only = name in STARTUP_ONLY_NODE or (
+                    '.' in name and not name.startswith(LIVE_GROUPS))
             if startup_only:
                 return SetParametersResult(
                     successful=False,
@@ -277,8 +300,10 @@ class AxisNode(Node):
                 self.loop.set_controller_parameters(new_params)
             if new_limits != self.limits:
                 self.loop.set_limits(new_limits)
-            if 'sim.load_force' in changes:
-                self.backend.set_load_force(float(changes['sim.load_force']))
+            for name, value in changes.items():
+                key = self._backend_key(name)
+                if key is not None and value != current.get(name):
+                    self.backend.apply_setting(key, value)
         except PiezowormError as exc:
             return SetParametersResult(successful=False, reason=str(exc))
         self.axis_params, self.limits = new_params, new_limits
@@ -287,6 +312,18 @@ class AxisNode(Node):
         if 'samples_rate_hz' in changes:
             self._samples_period = 1.0 / float(changes['samples_rate_hz'])
         return SetParametersResult(successful=True)
+
+    def _backend_key(self, name: str) -> str | None:
+        """The backend setting a parameter name is (``<backend>.<key>``), or None."""
+        prefix = self._backend_name + '.'
+        if name.startswith(prefix) and name[len(prefix):] in self._backend_cls.parameters:
+            return name[len(prefix):]
+        return None
+
+    def _backend_values(self, values: dict) -> dict:
+        """The backend's settings among the parameter values, keyed without prefix."""
+        return {key: values[f'{self._backend_name}.{key}']
+                for key in self._backend_cls.parameters}
 
     def _param(self, name):
         return self.get_parameter(name).value

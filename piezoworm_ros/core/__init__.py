@@ -6,11 +6,14 @@ The compiled kernels (numba, ``cache=True``) call each other across modules, and
 cache only notices changes to the file that defines the cached function itself. So that
 an edited or upgraded kernel is never run from a stale cache, the cache directory is named
 after a hash of every kernel source file (``$PIEZOWORM_NUMBA_CACHE`` or
-``$XDG_CACHE_HOME/piezoworm_ros``, default ``~/.cache/piezoworm_ros``).
+``$XDG_CACHE_HOME/piezoworm_ros``, default ``~/.cache/piezoworm_ros``). numba is not
+imported here (a driver that imports only :mod:`piezoworm_ros.core.backend` stays light):
+the directory goes to ``NUMBA_CACHE_DIR``, which numba reads when it is first imported.
 """
 
 import hashlib
 import os
+import sys
 from pathlib import Path
 
 _KERNEL_SOURCES = ('plant.py', 'controller.py', 'simulation.py')
@@ -28,8 +31,11 @@ def _kernel_cache_dir() -> str:
 
 
 def _configure_numba_cache() -> None:
-    import numba.core.config
-    numba.core.config.CACHE_DIR = _kernel_cache_dir()
+    if 'numba' in sys.modules:   # imported already: too late for the environment
+        import numba.core.config
+        numba.core.config.CACHE_DIR = _kernel_cache_dir()
+    else:
+        os.environ['NUMBA_CACHE_DIR'] = _kernel_cache_dir()
 
 
 _configure_numba_cache()

@@ -1,6 +1,6 @@
 """The live control loop of one axis, in its own thread, paced to the wall clock.
 
-ROS-free. :class:`AxisLoop` owns an :class:`~piezoworm_ros.core.backend.AxisBackend` and a
+ROS-free. :class:`AxisLoop` drives an :class:`~piezoworm_ros.core.backend.AxisBackend` and a
 :class:`~piezoworm_ros.core.controller.CompositeController` and runs them at the sample
 rate (10 kHz by default) in a thread of its own, never inside a ROS callback.
 
@@ -10,8 +10,9 @@ The loop's time base is ``time.monotonic() - t0`` (s), ``t0`` taken at :meth:`Ax
 sample ``k`` is due at ``k / sample_rate``. The thread wakes every ``batch_period``
 (2 ms by default) and runs *all samples due since the last batch*, each with the reference
 valid at that sample's own time (the reference is computed vectorised for the batch, then
-:meth:`~piezoworm_ros.core.backend.AxisBackend.run_samples` does ``read -> controller ->
-write`` per sample; the simulated backend runs it compiled). A batch that starts
+:func:`~piezoworm_ros.core.sample_batch.run_samples_per_sample` does ``read -> controller ->
+write`` per sample, or the backend's own equivalent if it offers one: the simulated backend
+runs it compiled). A batch that starts
 more than ``batch_period`` after its slot counts as *late*; the largest delay is the worst
 lateness. A backlog of up to ``max_lag`` (1 s) is caught up: the loop runs the
 overdue samples faster than real time, at most ``max_chunk`` (10 ms of samples) per
@@ -83,6 +84,7 @@ from piezoworm_ros.core.errors import (BackendError, ParameterError, PiezowormEr
 from piezoworm_ros.core.params import AxisParameters
 from piezoworm_ros.core.planner import (MoveLimits, PlanningError, TimedProfile, plan_move,
                                         plan_stop)
+from piezoworm_ros.core.sample_batch import RECORD_ROWS, SampleBatches, run_samples_per_sample
 from piezoworm_ros.core.sample_stream import SampleRing
 from piezoworm_ros.core.simulation import engaged_clamp
 
@@ -380,7 +382,8 @@ class AxisLoop:
     Parameters
     ----------
     backend : AxisBackend
-        Configured (or configured here with ``params``) backend; the loop activates it.
+        Configured backend (one whose settings are the ``params`` themselves, as the
+        simulated one's, is configured here if need be); the loop activates it.
     params : AxisParameters
         Sample rate, controller and supervisor.
     limits : LoopLimits
@@ -412,7 +415,15 @@ class AxisLoop:
         self.clock = clock
         self.sample_time = params.sample_time
         if backend.lifecycle_state == 'unconfigured':
-            backend.configure(params)
+            if not isinstance(params, backend.settings_type):
+                raise BackendError('backend is not configured')
+            backend.configure(params, params.sample_rate)
+        if isinstance(backend, SampleBatches):   # the backend's own fast path
+            self._run_samples = backend.run_samples
+        else:
+            def generic(*args):
+                return run_samples_per_sample(backend, *args)
+            self._run_samples = generic
         self.controller = CompositeController(params.regulator, params.supervisor,
                                               params.sample_time)
         self._fail_safe_clamp = params.supervisor.signal_min
@@ -444,7 +455,8 @@ class AxisLoop:
         self._rate = 0.0
         #: Every sample run, numbered on the ROS time grid (see :meth:`time_ns`).
         self.samples = SampleRing(max(1, int(round(sample_memory * params.sample_rate))))
-        self._record = np.zeros((5, max(1, int(round(self.max_chunk / self.sample_time)),
+        self._last_clamp_v = 0.0
+        self._record = np.zeros((RECORD_ROWS, max(1, int(round(self.max_chunk / self.sample_time)),
                                      int(round(self.batch_period / self.sample_time)))))
 
     # ------------------------------------------------------------------ time base
@@ -512,7 +524,10 @@ class AxisLoop:
         self._wall0 = self._t0
         self._k = 0
         try:
-            position = self.backend.read(0.0)
+            latched = self.backend.read(0.0)
+            position = latched.position
+            self._last_clamp_v = self._clamp_voltage(latched.clamp_voltage,
+                                                     self.controller.clamp_signal)
         except BackendError as exc:
             position = 0.0
             self._enter_fault(f'backend: {exc}', 0.0)
@@ -676,7 +691,7 @@ class AxisLoop:
             self._stall = None
             m = self._last_m
             try:
-                m = self.backend.read(t)
+                m = self.backend.read(t).position
             except BackendError as exc:
                 self._fault = f'backend: {exc}'
                 raise MotionRefused(self._fault) from None
@@ -823,11 +838,11 @@ class AxisLoop:
         m = self._last_m
         i = 0                      # samples run
         if self._record.shape[1] < n:
-            self._record = np.zeros((5, n))
+            self._record = np.zeros((RECORD_ROWS, n))
         record = self._record
         while i < n:
-            run = self.backend.run_samples(t0 + i * ts, ts, refs[i:], ctrl.state,
-                                           ctrl.params, lim, record[:, i:])
+            run = self._run_samples(t0 + i * ts, ts, refs[i:], ctrl.state, ctrl.params, lim,
+                                    record[:, i:])
             if run.completed:
                 m = run.last_reading
             i += run.completed
@@ -854,10 +869,7 @@ class AxisLoop:
             record[0, i:n] = m
             record[1, i:n] = ctrl.extender_signal
             record[2, i:n] = ctrl.clamp_signal
-            try:
-                record[3, i:n] = self.backend.clamp_voltage()
-            except BackendError:
-                record[3, i:n] = 0.0
+            record[3, i:n] = math.nan
             record[4, i:n] = ctrl.switch_count
         self._k = k0 + n
         self._last_m = m
@@ -872,12 +884,25 @@ class AxisLoop:
             self._supervise(t_end, r, m, mean)
         elif not self._enabled and not self._fault:
             self._ref.hold(m)
+        volts = record[3, :n]
+        unmeasured = np.isnan(volts)
+        if unmeasured.any():
+            volts[unmeasured] = self._clamp_voltage(math.nan, record[2, :n][unmeasured])
+        self._last_clamp_v = float(volts[-1])
         pp = self.params.plant
         self.samples.write(self.stream_index(k0), record[0, :n], refs, record[1, :n],
                            record[2, :n], engaged_clamp(record[3, :n], pp.nu_threshold_voltage,
                                                         pp.nc_threshold_voltage),
                            self._mode(), record[4, :n])
         self._publish(t_end, m, self._ref.last, ctrl.switch_count)
+
+    def _clamp_voltage(self, measured, clamp_signal):
+        """The measured clamp voltage, or (nan) the amplifier's output for the signal."""
+        if not np.all(np.isnan(measured)):
+            return measured
+        amp = self.params.amplifier
+        return np.clip(np.asarray(clamp_signal, dtype=float) * amp.gain, 0.0,
+                       amp.max_output_voltage)
 
     def _mode(self) -> int:
         if self._fault:
@@ -931,10 +956,7 @@ class AxisLoop:
         mode = self._mode()
         mv = self._move
         status = self.backend.status
-        try:
-            clamp_v = self.backend.clamp_voltage()
-        except BackendError:
-            clamp_v = 0.0
+        clamp_v = float(self._last_clamp_v)
         self._snapshot = Snapshot(
             time=t, position=m, setpoint=setpoint, error=setpoint - m,
             velocity=self._velocity, extender_signal=ctrl.extender_signal,

@@ -8,7 +8,7 @@ import pytest
 from piezoworm_ros.core.axis_loop import (MODE_DISABLED, MODE_FAULT, MODE_HOLDING,
                                           MODE_MOVING, MODE_TRACKING, AxisLoop, LoopLimits,
                                           MotionRefused, ReferenceGenerator)
-from piezoworm_ros.core.backend import SimulatedBackend
+from piezoworm_ros.core.sim_backend import SimulatedBackend
 from piezoworm_ros.core.errors import ParameterError
 from piezoworm_ros.core.params import AxisParameters
 from piezoworm_ros.core.planner import PlanningError, TimedProfile
@@ -302,6 +302,7 @@ def test_the_sample_stream_holds_every_sample_and_marks_a_pause_as_a_gap():
         before = lp.samples.end_index
         offset[0] += 3.0                     # a 3 s stall: 2 s of it are not simulated
         assert wait_for(lambda: lp.stats().samples / 10_000.0 > lp.now() - 0.05, 5.0)
+        lp.stop()                            # stats, snapshot and stream now hold still
         st = lp.stats()
         snap = lp.snapshot()
         ring = lp.samples

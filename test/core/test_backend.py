@@ -1,12 +1,16 @@
-"""SimulatedBackend: lifecycle, encoder model, one plant sample per write, batched samples."""
+"""The backend interface and the simulated backend: lifecycle, encoder model, one plant
+sample per write, batched samples (the compiled fast path equals the generic one)."""
 import math
 
 import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
-from piezoworm_ros.core.backend import (ACTIVE, INACTIVE, UNCONFIGURED, AxisBackend,
-                                        BackendStatus, SimulatedBackend)
+from piezoworm_ros.core.backend import (ACTIVE, INACTIVE, STATUS_INDEX_LATCHED,
+                                        STATUS_WATCHDOG_TRIPPED, UNCONFIGURED, AxisBackend,
+                                        BackendStatus, HookResult, Reading, load_backend)
+from piezoworm_ros.core.sample_batch import run_samples_per_sample
+from piezoworm_ros.core.sim_backend import SimulatedBackend
 from piezoworm_ros.core.controller import CompositeController
 from piezoworm_ros.core.errors import BackendError
 from piezoworm_ros.core.params import AxisParameters
@@ -62,7 +66,7 @@ def test_encoder_is_quantised_and_seeded(params):
     def readings(seed):
         b = SimulatedBackend(params, seed=seed, initial_position=1.234567e-6)
         b.activate()
-        return [b.read(i * params.sample_time) for i in range(200)]
+        return [b.read(i * params.sample_time).position for i in range(200)]
     a, b, c = readings(3), readings(3), readings(4)
     res = params.encoder.resolution
     assert a == b
@@ -103,7 +107,7 @@ def test_deactivate_leaves_the_fail_safe_clamp_signal(params):
     b.activate()
     b.write(0.0, 5.0, 10.0)
     b.deactivate()
-    assert AxisBackend.clamp_voltage(b) == 0.0
+    assert b.last_clamp_signal == 0.0
 
 
 def _step_reference(params, n):
@@ -136,7 +140,7 @@ def test_compiled_run_samples_equals_read_and_write_per_sample(params):
     fast.activate()
     slow.activate()
     sum_fast, _, c_fast = _run_in_pieces(fast, SimulatedBackend.run_samples, params, refs)
-    sum_slow, _, c_slow = _run_in_pieces(slow, AxisBackend.run_samples, params, refs)
+    sum_slow, _, c_slow = _run_in_pieces(slow, run_samples_per_sample, params, refs)
     assert c_slow.switch_count >= 2                    # the run exercised clamp switches
     assert sum_fast == pytest.approx(sum_slow, rel=1e-12)
     assert_allclose(fast.plant.state, slow.plant.state, rtol=1e-12, atol=1e-15)
@@ -145,7 +149,7 @@ def test_compiled_run_samples_equals_read_and_write_per_sample(params):
     assert fast.clamp_voltage() == pytest.approx(slow.clamp_voltage())
 
 
-@pytest.mark.parametrize('run', [SimulatedBackend.run_samples, AxisBackend.run_samples],
+@pytest.mark.parametrize('run', [SimulatedBackend.run_samples, run_samples_per_sample],
                          ids=['compiled', 'per-sample'])
 def test_run_samples_stops_after_the_sample_over_the_error_limit(params, run):
     refs = _step_reference(params, 2000)
@@ -159,7 +163,7 @@ def test_run_samples_stops_after_the_sample_over_the_error_limit(params, run):
     assert abs(refs[first - 1] - reading) > 10e-6
 
 
-@pytest.mark.parametrize('run', [SimulatedBackend.run_samples, AxisBackend.run_samples],
+@pytest.mark.parametrize('run', [SimulatedBackend.run_samples, run_samples_per_sample],
                          ids=['compiled', 'per-sample'])
 def test_run_samples_returns_a_backend_error(params, run):
     b = SimulatedBackend(params)
@@ -172,3 +176,77 @@ def test_run_samples_returns_a_backend_error(params, run):
     b.deactivate()
     res = run(b, 0.0, params.sample_time, np.zeros(5), c.state, c.params, math.inf)
     assert res.completed == 0 and 'not active' in str(res.error)
+
+
+class _Recorder(AxisBackend):
+    """A minimal driver: only the base interface, its own dict settings."""
+
+    def __init__(self, configure_result=None):
+        super().__init__()
+        self.configure_result = configure_result
+        self.calls = []
+
+    def _on_configure(self, settings, sample_rate):
+        self.calls.append(('configure', settings, sample_rate))
+        return self.configure_result or HookResult.success()
+
+    def _read(self, t):
+        return Reading(1e-6 * t, STATUS_INDEX_LATCHED)
+
+    def _write(self, t, extender_signal, clamp_signal):
+        self.calls.append(('write', t, extender_signal, clamp_signal))
+
+
+def test_a_driver_implements_only_io_with_explicit_hook_results():
+    b = _Recorder()
+    b.configure({'port': 'loopback'}, 10_000.0)
+    b.activate()
+    assert b.read(2.0) == Reading(2e-6, STATUS_INDEX_LATCHED)
+    assert math.isnan(b.read(0.0).clamp_voltage)   # not measured by this driver
+    b.write(0.0, 5.0, 10.0)
+    assert b.last_clamp_signal == 10.0 and b.last_extender_signal == 5.0
+    b.deactivate()
+    assert b.last_clamp_signal == 0.0              # the fail-safe
+    b.cleanup()
+    assert b.lifecycle_state == UNCONFIGURED
+    assert b.calls[0] == ('configure', {'port': 'loopback'}, 10_000.0)
+    refused = _Recorder(HookResult.failure('no answer from the device'))
+    with pytest.raises(BackendError, match='configure: no answer from the device'):
+        refused.configure({})
+    assert refused.lifecycle_state == UNCONFIGURED
+    with pytest.raises(BackendError, match='expected dict'):
+        _Recorder().configure(AxisParameters())
+    with pytest.raises(BackendError, match='not a live setting'):
+        b.apply_setting('port', 'x')
+
+
+def test_the_generic_batch_path_faults_on_a_reading_with_a_fault_bit(params):
+    class Faulty(_Recorder):
+        def _read(self, t):
+            if t > 2.5e-4:
+                self._status = BackendStatus.error('watchdog tripped')
+                return Reading(0.0, STATUS_WATCHDOG_TRIPPED)
+            return Reading(0.0)
+    b = Faulty()
+    b.configure({})
+    b.activate()
+    c = CompositeController(params.regulator, params.supervisor, params.sample_time)
+    record = np.zeros((5, 10))
+    res = run_samples_per_sample(b, 0.0, 1e-4, np.zeros(10), c.state, c.params, math.inf,
+                                 record)
+    assert res.completed == 3 and 'watchdog tripped' in str(res.error)
+    assert np.isnan(record[3, :3]).all()           # unmeasured clamp voltage stays nan
+    assert [call[0] for call in b.calls].count('write') == 3
+
+
+def test_the_base_module_is_light_and_the_registry_finds_the_sim(run_python):
+    out = run_python(
+        'import sys\n'
+        'import piezoworm_ros.core.backend as b\n'
+        'heavy = [m for m in ("numpy", "numba", "rclpy") if m in sys.modules]\n'
+        'print(heavy, b.backend_names(), b.load_backend("sim").__name__)\n')
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.startswith('[] ')                 # no heavy import for a driver
+    assert "'sim'" in out.stdout and out.stdout.strip().endswith('SimulatedBackend')
+    with pytest.raises(BackendError, match=r"unknown backend 'nope' \(available: .*sim"):
+        load_backend('nope')
