@@ -9,6 +9,9 @@ x:
     backend: "sim"                      # axis backend: sim (the simulated plant); startup only
     sample_rate_hz: 10000.0             # control sample rate, Hz (AxisParameters.sample_rate); startup only
     batch_period: 0.002                 # wall-clock period of the loop batches, s; startup only
+    autostart: true                     # walk the managed node to active at start; false: unconfigured until asked; startup only
+    realtime_priority: 10               # SCHED_FIFO priority of the loop thread (1-99), 0 = normal scheduling; startup only
+    loop_cpu: -1                        # CPU the loop process is pinned to, -1 = any; startup only
     state_rate_hz: 200.0                # rate of ~/state and /joint_states, Hz
     samples_rate_hz: 100.0              # rate of ~/samples messages (every control sample in order), Hz
     feedback_rate_hz: 20.0              # rate of move_to feedback, Hz
@@ -80,6 +83,9 @@ y:
     backend: "sim"                      # axis backend: sim (the simulated plant); startup only
     sample_rate_hz: 10000.0             # control sample rate, Hz (AxisParameters.sample_rate); startup only
     batch_period: 0.002                 # wall-clock period of the loop batches, s; startup only
+    autostart: true                     # walk the managed node to active at start; false: unconfigured until asked; startup only
+    realtime_priority: 10               # SCHED_FIFO priority of the loop thread (1-99), 0 = normal scheduling; startup only
+    loop_cpu: -1                        # CPU the loop process is pinned to, -1 = any; startup only
     state_rate_hz: 200.0                # rate of ~/state and /joint_states, Hz
     samples_rate_hz: 100.0              # rate of ~/samples messages (every control sample in order), Hz
     feedback_rate_hz: 20.0              # rate of move_to feedback, Hz

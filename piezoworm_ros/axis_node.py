@@ -24,7 +24,7 @@ import signal
 import sys
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import rclpy
@@ -34,7 +34,7 @@ from rcl_interfaces.msg import (FloatingPointRange, ParameterDescriptor, Paramet
 from rclpy.action import ActionServer, CancelResponse, GoalResponse
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
-from rclpy.node import Node
+from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64
 from std_srvs.srv import SetBool, Trigger
@@ -42,10 +42,12 @@ from trajectory_msgs.msg import JointTrajectory
 
 from piezoworm_interfaces.action import MoveAxis
 from piezoworm_interfaces.msg import AxisSamples, AxisState
-from piezoworm_ros.core.axis_loop import MODE_MOVING, MODE_NAMES, AxisLoop, LoopLimits
+from piezoworm_ros.core.axis_loop import (MODE_DISABLED, MODE_MOVING, MODE_NAMES, LoopLimits,
+                                          LoopStats, MotionRefused, Snapshot)
 from piezoworm_ros.core.backend import AxisBackend, load_backend
 from piezoworm_ros.core.errors import ParameterError, PiezowormError
 from piezoworm_ros.core.params import AxisParameters
+from piezoworm_ros.loop_process import LoopConfig, LoopProcess, RemoteBackend, RemoteLoop
 from piezoworm_ros.ros_context import ros_context
 
 # Node-level parameters: name -> (default, description with unit, (low, high) or None).
@@ -57,6 +59,13 @@ NODE_PARAMS = {
                        'startup only', (100.0, 100_000.0)),
     'batch_period': (2e-3, 'wall-clock period of the loop batches, s; startup only',
                      (1e-4, 0.01)),
+    'autostart': (True, 'walk the managed node to active at start (configure, activate); '
+                  'false: unconfigured until asked through the lifecycle services; '
+                  'startup only', None),
+    'realtime_priority': (10, 'SCHED_FIFO priority of the loop thread in the loop process '
+                          '(1-99), 0 = normal scheduling; granted or refused is in '
+                          '/diagnostics; startup only', (0, 99)),
+    'loop_cpu': (-1, 'CPU the loop process is pinned to, -1 = any; startup only', (-1, 1023)),
     'state_rate_hz': (200.0, 'rate of ~/state and /joint_states, Hz', (1.0, 1000.0)),
     'samples_rate_hz': (100.0, 'rate of ~/samples messages (every control sample in '
                         'order: sample_rate_hz / samples_rate_hz per message), Hz',
@@ -78,7 +87,10 @@ NODE_PARAMS = {
     'join_tolerance': (1e-6, 'a trajectory that follows another source (hold, move) must '
                        'start within this of the reference, m', (1e-9, 1e-2)),
 }
-STARTUP_ONLY_NODE = {'backend', 'sample_rate_hz', 'batch_period'}
+STARTUP_ONLY_NODE = {'backend', 'sample_rate_hz', 'batch_period', 'autostart',
+                     'realtime_priority', 'loop_cpu'}
+#: How much of the sample stream the shared ring keeps for ~/samples, s.
+SAMPLE_MEMORY = 2.0
 LIMIT_NAMES = ('travel_min', 'travel_max', 'max_velocity', 'max_acceleration', 'max_jerk',
                'following_error_limit', 'stall_time', 'stall_min_error', 'join_tolerance')
 LIVE_GROUPS = ('regulator.', 'supervisor.')   # AxisParameters groups that apply live
@@ -120,11 +132,41 @@ class GoalSpec:
     error: str = ''
 
 
-class AxisNode(Node):
-    """One axis: parameters, the live loop, topics, the move_to action and services."""
+class _NoLoop:
+    """Stands for the loop while the node is not configured: nothing runs, motion refused."""
+
+    samples = None
+    limits = None
+
+    def __init__(self, why: str) -> None:
+        self.why = why
+
+    def snapshot(self) -> Snapshot:
+        return Snapshot(mode=MODE_DISABLED, enabled=False)
+
+    def stats(self) -> LoopStats:
+        return LoopStats()
+
+    def __getattr__(self, name: str):
+        def refuse(*args, **kwargs):
+            raise MotionRefused(self.why)
+        return refuse
+
+
+class AxisNode(LifecycleNode):
+    """One axis: a managed node with parameters, topics, the move_to action and services;
+    the loop runs in a process of its own (:mod:`piezoworm_ros.loop_process`).
+
+    Lifecycle: configure = start the loop process, build the backend, connect and
+    handshake; activate = arm and hold; deactivate = fail-safe (clamp 0 V); cleanup =
+    disconnect and end the loop process. With ``autostart`` it walks itself to active.
+    """
 
     def __init__(self, **kwargs) -> None:
+        # the lifecycle services are in the node's default (mutually exclusive) group: one
+        # transition at a time
         super().__init__('axis', **kwargs)
+        self._transition_error = ''
         self.axis = self.get_name()
         self._cb = ReentrantCallbackGroup()
         # streamed commands one at a time, in arrival order: two chunks taken on two
@@ -134,16 +176,13 @@ class AxisNode(Node):
         self._closing = False
         self._declare()
         self.axis_params, self.limits = self._startup_config()
-        values = self._backend_values(self._values())
-        self.backend = self._backend_cls.create(values)
-        self.backend.configure(self._backend_cls.settings_from(values, self.axis_params),
-                               self.axis_params.sample_rate)
-        self.loop = AxisLoop(self.backend, self.axis_params, self.limits,
-                             batch_period=float(self.get_parameter('batch_period').value),
-                             name=self.axis)
-        self.loop.warm_up()   # numba compiles on first use: before the loop's clock starts
+        self._process: LoopProcess | None = None
+        self.loop = _NoLoop('axis node is unconfigured (lifecycle); configure and activate it')
+        self.backend: RemoteBackend | None = None
+        self._process_info: dict = {}
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self._homed = True   # the simulated slide needs no homing (AxisState.homed)
+        self._loop_lost = False
 
         self._goal_lock = threading.Lock()
         self._active_goal = None
@@ -173,8 +212,6 @@ class AxisNode(Node):
             handle_accepted_callback=self._on_accepted,
             cancel_callback=lambda handle: CancelResponse.ACCEPT, callback_group=self._cb)
 
-        # the ROS time of loop time 0 is read when the loop's clock starts, after activation
-        self.loop.start(lambda: self.get_clock().now().nanoseconds * 1e-9)
         # ~/state and /joint_states come from a thread of their own, paced with
         # time.monotonic: rclpy timers in a busy MultiThreadedExecutor fall short of 200 Hz.
         self._state_period = 1.0 / float(self.get_parameter('state_rate_hz').value)
@@ -184,10 +221,95 @@ class AxisNode(Node):
                                               name=f'axis_state_{self.axis}', daemon=True)
         self._state_thread.start()
         self.create_timer(1.0, self._publish_diagnostics, callback_group=self._cb)
-        self.get_logger().info(
-            f'axis {self.axis}: backend {self.get_parameter("backend").value}, '
-            f'{self.axis_params.sample_rate:g} Hz, enabled and holding at '
-            f'{self.loop.snapshot().position:.9g} m')
+        if self._param('autostart'):
+            for step in (self.trigger_configure, self.trigger_activate):
+                if step() != TransitionCallbackReturn.SUCCESS:
+                    self.close()
+                    raise PiezowormError(f'autostart: {self._transition_error}')
+            self.get_logger().info(
+                f'axis {self.axis}: backend {self._backend_name}, '
+                f'{self.axis_params.sample_rate:g} Hz, loop process {self._process.pid}, '
+                f'enabled and holding at {self.loop.snapshot().position:.9g} m')
+        else:
+            self.get_logger().info(f'axis {self.axis}: unconfigured (autostart false)')
+
+    # ------------------------------------------------------------------ lifecycle
+    def _loop_config(self) -> LoopConfig:
+        cpu = int(self._param('loop_cpu'))
+        return LoopConfig(
+            name=self.axis, backend=self._backend_name,
+            backend_values=self._backend_values(self._values()),
+            axis_parameters=self.axis_params, limits=self.limits,
+            batch_period=float(self._param('batch_period')),
+            sample_memory=SAMPLE_MEMORY,
+            realtime_priority=int(self._param('realtime_priority')),
+            cpu_affinity=() if cpu < 0 else (cpu,))
+
+    def _fail(self, what: str, exc: BaseException) -> TransitionCallbackReturn:
+        self._transition_error = f'{what}: {exc}'
+        self.get_logger().error(self._transition_error)
+        return TransitionCallbackReturn.FAILURE
+
+    def on_configure(self, state) -> TransitionCallbackReturn:
+        """Start the loop process; it builds the backend, connects and handshakes."""
+        capacity = int(round(SAMPLE_MEMORY * self.axis_params.sample_rate))
+        process = LoopProcess(self.axis, capacity)
+        try:
+            self._process_info = process.request('configure', self._loop_config(),
+                                                 timeout=120.0)   # first run compiles
+        except (PiezowormError, ValueError) as exc:
+            process.close()
+            return self._fail('configure', exc)
+        self._process = process
+        self.backend = RemoteBackend(process)
+        loop = RemoteLoop(process, self.limits)
+        loop.accepting = False
+        self.loop = loop
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_activate(self, state) -> TransitionCallbackReturn:
+        """Arm the backend and hold where the axis is."""
+        # loop time 0 = the ROS time when the loop's clock starts (CLOCK_MONOTONIC is shared)
+        offset = self.get_clock().now().nanoseconds * 1e-9 - time.monotonic()
+        try:
+            self._process.request('activate', offset)
+        except PiezowormError as exc:
+            return self._fail('activate', exc)
+        self.loop.accepting = True
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_deactivate(self, state) -> TransitionCallbackReturn:
+        """Fail-safe: end the goal, stop the loop, clamp 0 V, backend inactive."""
+        self.loop.accepting = False
+        self._supersede_goal('axis deactivated (lifecycle)')
+        try:
+            self._process.request('deactivate')
+        except PiezowormError as exc:
+            return self._fail('deactivate', exc)
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_cleanup(self, state) -> TransitionCallbackReturn:
+        """Disconnect the backend and end the loop process."""
+        self._end_process('cleanup')
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_shutdown(self, state) -> TransitionCallbackReturn:
+        self._supersede_goal('node shutting down')
+        self._end_process('exit')
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_error(self, state) -> TransitionCallbackReturn:
+        self._end_process('exit')
+        return TransitionCallbackReturn.SUCCESS
+
+    def _end_process(self, kind: str) -> None:
+        process, self._process = self._process, None
+        if process is None:
+            return
+        self.loop = _NoLoop(f'axis node is unconfigured (lifecycle, after {kind})')
+        state = process.close(kind)
+        if self.backend is not None:
+            self.backend.ended(state)
 
     # ------------------------------------------------------------------ parameters
     def _declare(self) -> None:
@@ -266,6 +388,10 @@ class AxisNode(Node):
             lo, hi = NODE_PARAMS[name][2]
             if not (math.isfinite(v) and lo <= v <= hi):
                 raise ParameterError(f'{name}: must be within [{lo:g}, {hi:g}], got {v!r}')
+        for name in ('realtime_priority', 'loop_cpu'):
+            v, (lo, hi) = values[name], NODE_PARAMS[name][2]
+            if not lo <= v <= hi:
+                raise ParameterError(f'{name}: must be within [{lo}, {hi}], got {v!r}')
         if float(values['tolerance']) <= 0.0:
             raise ParameterError('tolerance: must be > 0')
         return params, limits
@@ -296,14 +422,15 @@ class AxisNode(Node):
                            f'are built from it); set it in the params file and restart')
         # everything validated: apply all at once
         try:
-            if any(n.startswith(LIVE_GROUPS) for n in changes):
-                self.loop.set_controller_parameters(new_params)
-            if new_limits != self.limits:
-                self.loop.set_limits(new_limits)
-            for name, value in changes.items():
-                key = self._backend_key(name)
-                if key is not None and value != current.get(name):
-                    self.backend.apply_setting(key, value)
+            if self._process is not None:   # else taken at configure
+                if any(n.startswith(LIVE_GROUPS) for n in changes):
+                    self.loop.set_controller_parameters(new_params)
+                if new_limits != self.limits:
+                    self.loop.set_limits(new_limits)
+                for name, value in changes.items():
+                    key = self._backend_key(name)
+                    if key is not None and value != current.get(name):
+                        self.backend.apply_setting(key, value)
         except PiezowormError as exc:
             return SetParametersResult(successful=False, reason=str(exc))
         self.axis_params, self.limits = new_params, new_limits
@@ -351,9 +478,15 @@ class AxisNode(Node):
                     return
 
     def _publish_state(self) -> None:
-        if self._closing:
+        if self._closing or self._process is None:
             return
+        if not self._process.alive and not self._loop_lost:
+            self._loop_lost = True
+            self.get_logger().error(f'axis {self.axis}: the loop process is gone (exit status '
+                                    f'{self._process.proc.poll()}); axis in fault')
         s = self.loop.snapshot()
+        if not self.loop.accepting and not s.fault:   # inactive: nothing drives the axis
+            s = replace(s, mode=MODE_DISABLED)
         stamp = _stamp_ns(self.loop.time_ns(s.index))
         msg = AxisState(axis=self.axis, position=s.position, setpoint=s.setpoint,
                         error=s.error, velocity=s.velocity,
@@ -372,6 +505,8 @@ class AxisNode(Node):
         if self._closing:
             return
         ring = self.loop.samples
+        if ring is None:
+            return
         per_message = max(1, round(2.0 * self._samples_period / ring.sample_period))
         while True:
             block = ring.read_since(self._samples_next, limit=per_message)
@@ -421,6 +556,15 @@ class AxisNode(Node):
             'mode': MODE_NAMES[s.mode],
             'fault': s.fault,
             'backend': s.backend_status,
+            'lifecycle': self._state_machine.current_state[1],
+            'backend_lifecycle': (self.backend.lifecycle_state if self.backend is not None
+                                  else 'unconfigured'),
+            'loop_process': (str(self._process.pid) if self._process is not None and
+                             self._process.alive else 'none'),
+            # what the OS granted the loop process: reported either way
+            **{f'loop_{key}': str(value) for key, value in
+               (self.loop.info if isinstance(self.loop, RemoteLoop) else {}).items()
+               if key in ('scheduling', 'cpu_affinity', 'gc')},
             'switch_count': str(s.switch_count),
             'refused_setpoints': str(self._refused['setpoint']),
             'refused_trajectories': str(self._refused['trajectory']),
@@ -647,7 +791,7 @@ class AxisNode(Node):
         end = time.monotonic() + 0.5
         while self._active_goal is not None and time.monotonic() < end:
             time.sleep(0.01)
-        self.loop.stop()
+        self._end_process('exit')   # the loop stops in the fail-safe, the backend inactive
 
     def destroy_node(self) -> None:
         self.close()

@@ -99,6 +99,18 @@ MODE_NAMES = {MODE_DISABLED: 'disabled', MODE_HOLDING: 'holding', MODE_TRACKING:
               MODE_MOVING: 'moving', MODE_FAULT: 'fault'}
 
 
+def ros_to_loop_time(ros_time_at_start: float, ros_seconds: float,
+                     nanoseconds: int = 0) -> float:
+    """A ROS time, ``ros_seconds`` (s) plus ``nanoseconds``, on a loop's time base.
+
+    Pass a stamp as its two fields (``sec``, ``nanosec``): the difference is then taken
+    before any sum near 1.8e9 s is rounded to a float (0.24 us steps), so streamed points
+    keep their spacing exactly.
+    """
+    whole = math.floor(ros_time_at_start)
+    return (ros_seconds - whole) + (nanoseconds * 1e-9 - (ros_time_at_start - whole))
+
+
 class MotionRefused(PiezowormError):
     """A motion command cannot be executed now (fault, disabled, bad input)."""
 
@@ -398,13 +410,20 @@ class AxisLoop:
         Monotonic clock (s).
     sample_memory : float
         How much of the sample stream :attr:`samples` keeps for its readers (s).
+    sample_buffer : writable buffer, optional
+        Where the stream lives (a shared-memory block for readers in another process; at
+        least ``ring_nbytes(round(sample_memory * sample_rate))`` bytes).
+    on_batch : callable, optional
+        Called by the loop thread after every batch (and after start and stop), e.g. to
+        publish :meth:`snapshot` and :meth:`stats` to another process.
     """
 
     def __init__(self, backend: AxisBackend, params: AxisParameters,
                  limits: LoopLimits | None = None, batch_period: float = 2e-3,
                  max_lag: float = 1.0, max_chunk: float = 0.01,
                  clock: Callable[[], float] = time.monotonic, name: str = 'axis',
-                 sample_memory: float = 2.0) -> None:
+                 sample_memory: float = 2.0, sample_buffer=None,
+                 on_batch: Callable[[], None] | None = None) -> None:
         self.backend = backend
         self.params = params
         self.limits = limits or LoopLimits()
@@ -454,7 +473,10 @@ class AxisLoop:
         self._win = (0.0, 0)
         self._rate = 0.0
         #: Every sample run, numbered on the ROS time grid (see :meth:`time_ns`).
-        self.samples = SampleRing(max(1, int(round(sample_memory * params.sample_rate))))
+        self.samples = SampleRing(max(1, int(round(sample_memory * params.sample_rate))),
+                                  sample_buffer)
+        self._index_offset = 0   # stream index minus loop sample count (pauses, restarts)
+        self.on_batch = on_batch
         self._last_clamp_v = 0.0
         self._record = np.zeros((RECORD_ROWS, max(1, int(round(self.max_chunk / self.sample_time)),
                                      int(round(self.batch_period / self.sample_time)))))
@@ -472,12 +494,9 @@ class AxisLoop:
     def to_loop_time(self, ros_seconds: float, nanoseconds: int = 0) -> float:
         """Map a ROS time, ``ros_seconds`` (s) plus ``nanoseconds``, to the loop's time base.
 
-        Pass a stamp as its two fields (``sec``, ``nanosec``): the difference is then taken
-        before any sum near 1.8e9 s is rounded to a float (0.24 us steps), so streamed
-        points keep their spacing exactly.
+        See :func:`ros_to_loop_time`.
         """
-        whole = math.floor(self._ros_t0)
-        return (ros_seconds - whole) + (nanoseconds * 1e-9 - (self._ros_t0 - whole))
+        return ros_to_loop_time(self._ros_t0, ros_seconds, nanoseconds)
 
     def to_ros_time(self, loop_seconds: float) -> float:
         """Map a loop time (s) to ROS time."""
@@ -489,7 +508,7 @@ class AxisLoop:
         The stream numbers samples on the ROS time grid (sample ``i`` at
         :meth:`time_ns` ``(i)``), so a pause of the time base is a jump of the index.
         """
-        return k + self._skipped
+        return k + self._index_offset
 
     def time_ns(self, index: int) -> int:
         """ROS time (ns) of stream sample ``index``; the stamp of ``~/state`` and the stream."""
@@ -520,7 +539,13 @@ class AxisLoop:
         self._ros_t0 = float(ros_time_at_start() if callable(ros_time_at_start)
                              else ros_time_at_start)
         self._t0 = self.clock()
-        self.samples.set_time_base(round(self._ros_t0 * 1e9), self.sample_time)
+        ring = self.samples
+        if ring.end_index == 0:
+            ring.set_time_base(round(self._ros_t0 * 1e9), self.sample_time)
+            self._index_offset = 0
+        else:   # a restart continues the stream's grid: the time stopped is a gap
+            since = (round(self._ros_t0 * 1e9) - ring.time_ns(0)) * 1e-9 / self.sample_time
+            self._index_offset = max(ring.end_index, math.ceil(since))
         self._wall0 = self._t0
         self._k = 0
         try:
@@ -534,6 +559,8 @@ class AxisLoop:
         self._ref.hold(position)
         self._last_m = position
         self._publish(0.0, position, position, 0)
+        if self.on_batch is not None:
+            self.on_batch()
         self._stop_event.clear()
         self._thread = threading.Thread(target=self._run, name=f'axis_loop_{self.name}',
                                         daemon=True)
@@ -553,6 +580,8 @@ class AxisLoop:
                 pass
             self.backend.deactivate()
         self._snapshot = replace(self._snapshot, running=False)
+        if self.on_batch is not None:
+            self.on_batch()
 
     # ------------------------------------------------------------------ reading
     def snapshot(self) -> Snapshot:
@@ -786,6 +815,7 @@ class AxisLoop:
                         next_wake -= gap
                         now -= gap
                         self._skipped += skip
+                        self._index_offset += skip
                         n = max_lag_samples
                     if n > max_chunk:
                         n = max_chunk          # catch up over the next iterations
@@ -815,6 +845,8 @@ class AxisLoop:
                                         self._batches, self._late, self._worst,
                                         self._skipped, wall - self._wall0,
                                         *self._win_result)
+                if self.on_batch is not None:
+                    self.on_batch()
         finally:
             # answer any waiting caller so nobody blocks on a dead loop
             with self._cmd_lock:

@@ -1,0 +1,159 @@
+"""System tests: the managed axis node and its loop process (the installed executable).
+
+Lifecycle transitions through the standard ``lifecycle_msgs`` services with their effects
+on the backend; ``autostart`` false; the loop process imports no rclpy; the node killed
+with SIGKILL: the loop process writes the fail-safe within 50 ms and exits.
+"""
+import os
+import re
+import signal
+import time
+
+import pytest
+from lifecycle_msgs.msg import State, Transition
+from lifecycle_msgs.srv import ChangeState, GetState
+from std_msgs.msg import Float64
+
+from test_axis_node_system import Client, start_node, stop_process, READY_TIMEOUT
+
+pytestmark = pytest.mark.system
+
+
+def children(pid):
+    """PIDs of the direct children of ``pid``."""
+    out = []
+    for task in os.listdir(f'/proc/{pid}/task'):
+        with open(f'/proc/{pid}/task/{task}/children') as f:
+            out += [int(p) for p in f.read().split()]
+    return out
+
+
+def alive(pid):
+    try:
+        with open(f'/proc/{pid}/stat') as f:
+            return f.read().rsplit(')', 1)[1].split()[0] != 'Z'
+    except FileNotFoundError:
+        return False
+
+
+def wait_until(pred, timeout):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        value = pred()
+        if value:
+            return value
+        time.sleep(0.01)
+    return pred()
+
+
+class Lifecycle(Client):
+    def __init__(self, axis):
+        super().__init__(axis)
+        self.change = self.node.create_client(ChangeState, f'/{axis}/change_state')
+        self.get = self.node.create_client(GetState, f'/{axis}/get_state')
+
+    def state_label(self):
+        assert self.get.wait_for_service(timeout_sec=READY_TIMEOUT)
+        return self.wait_future(self.get.call_async(GetState.Request())).current_state.label
+
+    def transition(self, transition_id, timeout=READY_TIMEOUT):
+        assert self.change.wait_for_service(timeout_sec=10.0)
+        req = ChangeState.Request(transition=Transition(id=transition_id))
+        return self.wait_future(self.change.call_async(req), timeout).success
+
+    def diag(self, key, since):
+        """The newest value of ``key`` in this axis' /diagnostics received after ``since``."""
+        with self.lock:
+            for t, arr in reversed(self.diags):
+                if t < since:
+                    break
+                for status in arr.status:
+                    if status.hardware_id == self.axis:
+                        values = {kv.key: kv.value for kv in status.values}
+                        if key in values:
+                            return values[key]
+        return None
+
+    def wait_diag(self, key, value, timeout=5.0):
+        since = time.monotonic()
+        return wait_until(lambda: self.diag(key, since) == value, timeout)
+
+
+def test_lifecycle_transitions_drive_the_backend():
+    proc = start_node('lc_x', 'autostart:=false')
+    client = Lifecycle('lc_x')
+    try:
+        assert client.state_label() == 'unconfigured'
+        time.sleep(1.0)
+        assert client.state() is None                 # nothing runs: no ~/state
+        assert children(proc.pid) == []               # and no loop process
+        assert client.wait_diag('backend_lifecycle', 'unconfigured')
+
+        assert client.transition(Transition.TRANSITION_CONFIGURE)
+        assert client.state_label() == 'inactive'
+        (loop_pid,) = children(proc.pid)
+        assert client.wait_diag('backend_lifecycle', 'inactive')
+        assert client.wait_diag('loop_process', str(loop_pid))
+        with open(f'/proc/{loop_pid}/maps') as f:
+            assert 'rclpy' not in f.read()            # the loop process has no ROS in it
+
+        assert client.transition(Transition.TRANSITION_ACTIVATE)
+        assert client.state_label() == 'active'
+        assert client.wait_diag('backend_lifecycle', 'active')
+        assert client.wait_state(lambda s: s.mode == s.MODE_HOLDING, 10.0)
+        client.setpoint_pub.publish(Float64(data=2e-6))
+        assert client.wait_state(lambda s: abs(s.position - 2e-6) < 0.2e-6, 10.0)
+        # what the OS granted the loop thread is reported, granted or not
+        assert re.search(r'SCHED_FIFO|SCHED_OTHER',
+                         wait_until(lambda: client.diag('loop_scheduling', 0.0), 3.0) or '')
+
+        assert client.transition(Transition.TRANSITION_DEACTIVATE)
+        assert client.wait_diag('backend_lifecycle', 'inactive')   # fail-safe, not driven
+        assert client.wait_state(lambda s: s.mode == s.MODE_DISABLED, 5.0)
+        before = client.state().position
+        client.setpoint_pub.publish(Float64(data=5e-6))             # refused while inactive
+        time.sleep(0.5)
+        assert abs(client.state().position - before) < 0.2e-6
+        assert wait_until(lambda: 'inactive' in (client.diag('last_refusal', 0.0) or ''), 3.0)
+
+        assert client.transition(Transition.TRANSITION_ACTIVATE)    # and back again
+        assert client.wait_diag('backend_lifecycle', 'active')
+        assert client.transition(Transition.TRANSITION_DEACTIVATE)
+        assert client.transition(Transition.TRANSITION_CLEANUP)
+        assert client.state_label() == 'unconfigured'
+        assert wait_until(lambda: not alive(loop_pid), 5.0)        # disconnected, ended
+        assert client.wait_diag('backend_lifecycle', 'unconfigured')
+
+        assert client.transition(Transition.TRANSITION_UNCONFIGURED_SHUTDOWN)
+        assert client.state_label() == 'finalized'
+    finally:
+        client.close()
+        stop_process(proc)
+
+
+def test_autostart_walks_to_active_and_a_killed_node_leaves_the_axis_fail_safe():
+    proc = start_node('kill_x')
+    client = Lifecycle('kill_x')
+    try:
+        assert client.state_label() == 'active'
+        assert client.wait_state(lambda s: s.mode == s.MODE_HOLDING, READY_TIMEOUT)
+        (loop_pid,) = children(proc.pid)
+        # on the NU clamp: the clamp signal is up until the fail-safe takes it to 0 V
+        assert client.wait_state(lambda s: s.clamp_signal > 5.0, 5.0)
+        t_kill = time.monotonic()     # CLOCK_MONOTONIC: the same clock in every process
+        os.kill(proc.pid, signal.SIGKILL)
+        assert wait_until(lambda: not alive(loop_pid), 5.0), 'the loop process lives on'
+        _, out = stop_process(proc)
+        line = [ln for ln in out.splitlines() if ln.startswith(f'loop process {loop_pid}:')]
+        assert line, out
+        found = re.search(r'fail-safe at monotonic ([0-9.]+) s: clamp signal ([-0-9.e]+) V',
+                          line[0])
+        assert found, line[0]
+        t_safe, clamp = float(found.group(1)), float(found.group(2))
+        assert clamp == 0.0                           # the last clamp signal written
+        assert 'backend inactive' in line[0]
+        assert 0.0 <= t_safe - t_kill < 0.05, f'noticed after {t_safe - t_kill:.3f} s'
+    finally:
+        client.close()
+        if proc.poll() is None:
+            stop_process(proc)
