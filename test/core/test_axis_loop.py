@@ -260,6 +260,7 @@ def test_a_stalled_loop_catches_up_to_max_lag_and_pauses_beyond(stall, skipped):
         assert wait_for(lambda: lp.snapshot().time > 0.01, 60.0)
         offset[0] += stall
         assert wait_for(lambda: lp.stats().samples / 10_000.0 > lp.now() - 0.05, 5.0)
+        lp.stop()   # the figures below must come from one moment of the loop
         st = lp.stats()
         assert st.skipped_samples / 10_000.0 == pytest.approx(skipped, abs=0.01)
         # the ROS mapping moves by the pause: the loop's time stays on ROS time otherwise
@@ -302,6 +303,7 @@ def test_the_sample_stream_holds_every_sample_and_marks_a_pause_as_a_gap():
         before = lp.samples.end_index
         offset[0] += 3.0                     # a 3 s stall: 2 s of it are not simulated
         assert wait_for(lambda: lp.stats().samples / 10_000.0 > lp.now() - 0.05, 5.0)
+        lp.stop()   # the figures below must come from one moment of the loop
         st = lp.stats()
         snap = lp.snapshot()
         ring = lp.samples
