@@ -287,8 +287,11 @@ def test_bad_topic_input_is_refused_and_counted(node):
     for value in (math.nan, math.inf, 0.5):
         c.setpoint_pub.publish(Float64(data=value))
     bad = []
-    empty = JointTrajectory(joint_names=['x'])
-    bad.append(empty)
+    # (an empty trajectory is no longer bad input: it is a controlled stop, as in
+    # joint_trajectory_controller; a point with two positions for one joint is)
+    two_positions = JointTrajectory(joint_names=['x'])
+    two_positions.points = [JointTrajectoryPoint(positions=[0.0, 0.0])]
+    bad.append(two_positions)
     wrong = JointTrajectory(joint_names=['y'])
     wrong.points = [JointTrajectoryPoint(positions=[0.0])]
     bad.append(wrong)
