@@ -145,11 +145,18 @@ class _Server:
         return info
 
     def _set_realtime(self) -> None:
-        """Run once in the loop thread (SCHED_FIFO is per thread on Linux)."""
+        """Run once in the loop thread (SCHED_FIFO is per thread on Linux).
+
+        The process' main thread (the requests) gets the same priority: it takes the GIL
+        now and then, and preempted by ordinary work while holding it, it would stall the
+        loop thread (priority inversion through the GIL).
+        """
         if self._priority <= 0:
             return
+        param = os.sched_param(self._priority)
         try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self._priority))
+            os.sched_setscheduler(0, os.SCHED_FIFO, param)
+            os.sched_setscheduler(threading.main_thread().native_id, os.SCHED_FIFO, param)
             self.info['scheduling'] = f'SCHED_FIFO priority {self._priority}'
         except (OSError, AttributeError) as exc:
             self.info['scheduling'] = f'SCHED_FIFO refused ({exc}); SCHED_OTHER'
@@ -264,6 +271,8 @@ def main(argv: list[str] | None = None) -> int:
     # Ctrl-C in a terminal reaches the whole process group: the node decides, the loop
     # follows (or notices the node gone). SIGTERM to this process alone: fail-safe, exit.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    # a request (main thread) holding the GIL hands it to the loop thread within 0.5 ms
+    sys.setswitchinterval(0.0005)
     conn = Connection(conn_fd)
     shm = mmap.mmap(shm_fd, _layout(capacity)[1])
     server = _Server(conn, shm, capacity)

@@ -2,11 +2,13 @@
 
 Lifecycle transitions through the standard ``lifecycle_msgs`` services with their effects
 on the backend; ``autostart`` false; the loop process imports no rclpy; the node killed
-with SIGKILL: the loop process writes the fail-safe within 50 ms and exits.
+with SIGKILL: the loop process writes the fail-safe within 50 ms and exits; a backend from
+another package (``test/backend_plugin``), found through its entry point and used.
 """
 import os
 import re
 import signal
+import subprocess
 import time
 
 import pytest
@@ -14,7 +16,8 @@ from lifecycle_msgs.msg import State, Transition
 from lifecycle_msgs.srv import ChangeState, GetState
 from std_msgs.msg import Float64
 
-from test_axis_node_system import Client, start_node, stop_process, READY_TIMEOUT
+from conftest import TEST_DIR, child_env
+from test_axis_node_system import EXE, READY_TIMEOUT, Client, start_node, stop_process
 
 pytestmark = pytest.mark.system
 
@@ -157,3 +160,37 @@ def test_autostart_walks_to_active_and_a_killed_node_leaves_the_axis_fail_safe()
         client.close()
         if proc.poll() is None:
             stop_process(proc)
+
+
+PLUGIN_DIR = TEST_DIR / 'backend_plugin'
+
+
+def start_with_plugin(name, *params):
+    cmd = [str(EXE), '--ros-args', '-r', f'__node:={name}', '-p', 'backend:=test_double']
+    for p in params:
+        cmd += ['-p', p]
+    path = os.pathsep.join([str(PLUGIN_DIR)] + [p for p in [os.environ.get('PYTHONPATH')]
+                                                if p])
+    return subprocess.Popen(cmd, env=child_env({'PYTHONPATH': path, 'PYTHONUNBUFFERED': '1'}),
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+def test_an_out_of_tree_backend_is_found_through_its_entry_point_and_used():
+    proc = start_with_plugin('plug_x', 'test_double.position:=1.25e-6')
+    client = Lifecycle('plug_x')
+    try:
+        # the node declared the backend's own settings and the loop reads its slide
+        state = client.wait_state(lambda s: s.position == 1.25e-6, READY_TIMEOUT)
+        assert state is not None, stop_process(proc)[1]
+        assert state.mode == state.MODE_HOLDING and not state.fault
+        assert client.wait_diag('backend_lifecycle', 'active')
+    finally:
+        client.close()
+        stop_process(proc)
+
+
+def test_a_backend_that_refuses_to_configure_stops_the_node_with_its_reason():
+    proc = start_with_plugin('plug_bad', 'test_double.port:=ttyS9')
+    out, _ = proc.communicate(timeout=READY_TIMEOUT)
+    assert proc.returncode == 1, out
+    assert "configure: no device at 'ttyS9'" in out

@@ -1,186 +1,247 @@
 #!/usr/bin/env python3
-"""Benchmark (not a test): two axis nodes (x and y) live on this machine.
+"""Benchmark (not a test): the axis loops while the stage streams the mm-regime circle.
 
-    source env.sh && python tools/bench_axis_nodes.py [--seconds 60]    (or: make bench-axis)
+    source env.sh && python tools/bench_axis_nodes.py [--seconds 60]    (or: make bench-axis,
+    make bench-axis BENCH_ARGS='--seconds 600' for the target run)
 
-Starts the installed ``axis_node`` twice (``-r __node:=x`` and ``-r __node:=y``), then for
-``--seconds`` drives both axes with alternating 1 mm and 10 mm moves (``~/move_to``) and
-reports, per node: achieved control rate against the nominal 10 kHz, late batches and the
-worst lateness (from ``/diagnostics``), ``~/state`` rate, move_to latency from sending the
-goal to the first motion of the slide (first ``~/state`` whose position left the start by
-more than 50 nm), time of the 1 mm and 10 mm moves (goal sent to result), and CPU per node
-(utime + stime from ``/proc/<pid>/stat`` over the measured window).
-DDS stays on this machine (ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST).
+Starts the installed ``axis_node`` as ``x`` and ``y`` and ``stage_node`` as ``stage`` with
+``config/stage.yaml`` (:mod:`piezoworm_ros.launch_free`), then for ``--seconds`` sends the
+mm-regime circle (``profiles.regime_profile('mm')``, 20 s, 2 mm across) to
+``/stage/follow_profile`` again and again, and reports over that window:
+
+* per axis and in total: achieved control rate (samples run per second, from the loop's own
+  count in ``/diagnostics``), late batches (a batch more than 1 ms behind its slot) and the
+  worst lateness, skipped samples;
+* the age of ``~/state`` and of ``~/samples`` at a separate subscriber (a process of its own
+  with a single-threaded executor, ``--ages``: receipt time on its ROS clock minus the
+  stamp of the newest sample): median and p99;
+* CPU of every process (the axis nodes, their loop processes, the stage node) and of the
+  three nodes together, as % of one core (utime + stime from ``/proc/<pid>/stat``);
+* what the loop processes were granted (scheduling, CPU affinity), and the profiles run.
+
+DDS stays on this machine (ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST). Figures on a machine
+shared with other work are pessimistic: the load average is printed with them.
 """
 import argparse
+import json
 import os
-import statistics
+import subprocess
 import sys
 import threading
 import time
+from pathlib import Path
 
 os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
 
+import numpy as np  # noqa: E402
 import rclpy  # noqa: E402
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
-from piezoworm_ros.action_client import ActionClient  # noqa: E402
-from rclpy.executors import MultiThreadedExecutor  # noqa: E402
+from rclpy.executors import MultiThreadedExecutor, SingleThreadedExecutor  # noqa: E402
 
-from piezoworm_interfaces.action import MoveAxis  # noqa: E402
-from piezoworm_interfaces.msg import AxisState  # noqa: E402
-from piezoworm_ros.launch_free import NodeProcess  # noqa: E402
+from piezoworm_interfaces.action import FollowProfile  # noqa: E402
+from piezoworm_interfaces.msg import AxisSamples, AxisState, StageState  # noqa: E402
+from piezoworm_ros.action_client import ActionClient  # noqa: E402
+from piezoworm_ros.launch_free import NodeSet  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from demo import CONFIG, regime_trajectory, run_goal  # noqa: E402
+from piezoworm_ros.core.profiles import regime_duration  # noqa: E402
 
 AXES = ('x', 'y')
 TICKS = os.sysconf('SC_CLK_TCK')
 
 
 def cpu_seconds(pid):
-    with open(f'/proc/{pid}/stat') as f:
-        fields = f.read().rsplit(')', 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / TICKS   # utime + stime
+    """utime + stime of a process (s), or None once it is gone."""
+    try:
+        with open(f'/proc/{pid}/stat') as f:
+            fields = f.read().rsplit(')', 1)[1].split()
+    except FileNotFoundError:
+        return None
+    return (int(fields[11]) + int(fields[12])) / TICKS
 
 
-class Axis:
-    def __init__(self, node, name):
-        self.name = name
+def children(pid):
+    out = []
+    for task in os.listdir(f'/proc/{pid}/task'):
+        with open(f'/proc/{pid}/task/{task}/children') as f:
+            out += [int(p) for p in f.read().split()]
+    return out
+
+
+def stamp_ns(stamp):
+    return stamp.sec * 10**9 + stamp.nanosec
+
+
+def measure_ages(seconds: float) -> int:
+    """``--ages SECONDS``: subscribe for that long, print the ages (s) as JSON."""
+    rclpy.init()
+    node = rclpy.create_node('bench_axis_ages')
+    ages = {f'{a} {kind}': [] for a in AXES for kind in ('state', 'samples')}
+
+    def keep(key):
+        def cb(msg):
+            now = node.get_clock().now().nanoseconds
+            ages[key].append((now - stamp_ns(msg.header.stamp)) * 1e-9)
+        return cb
+    for a in AXES:
+        node.create_subscription(AxisState, f'/{a}/state', keep(f'{a} state'), 100)
+        node.create_subscription(AxisSamples, f'/{a}/samples', keep(f'{a} samples'), 100)
+    executor = SingleThreadedExecutor()
+    executor.add_node(node)
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        executor.spin_once(timeout_sec=0.05)
+    print(json.dumps(ages), flush=True)
+    node.destroy_node()
+    rclpy.try_shutdown()
+    return 0
+
+
+class Watch:
+    """What the bench sees of the axes and the stage (diagnostics, stage state)."""
+
+    def __init__(self, node):
         self.lock = threading.Lock()
-        self.state = None
-        self.state_count = 0
-        self.diag = {}
-        self.latencies, self.moves = [], {1e-3: [], 10e-3: []}
-        self.failures = []
-        self.window, self.measuring, self.diag0 = [], False, None
-        self.watch = None          # (start position, sent time, result list)
-        node.create_subscription(AxisState, f'/{name}/state', self.on_state, 100)
-        self.client = ActionClient(node, MoveAxis, f'/{name}/move_to')
+        self.diag = {a: [] for a in AXES}   # (receipt time, values)
+        self.stage = None
+        node.create_subscription(DiagnosticArray, '/diagnostics', self._on_diag, 50)
+        node.create_subscription(StageState, '/stage/state', self._on_stage, 10)
 
-    def on_state(self, msg):
-        with self.lock:
-            self.state = msg
-            self.state_count += 1
-            w = self.watch
-            if w is not None and abs(msg.position - w[0]) > 50e-9:
-                self.latencies.append(time.monotonic() - w[1])
-                self.watch = None
+    def _on_diag(self, msg):
+        now = time.monotonic()
+        for st in msg.status:
+            if st.hardware_id in AXES:
+                values = {kv.key: kv.value for kv in st.values}
+                with self.lock:
+                    self.diag[st.hardware_id].append((now, values))
 
-    def move(self, distance, sign):
+    def window(self, axis, t0, t1):
+        """The diagnostics received in [t0, t1 + 1.1 s] (each covers the second before)."""
         with self.lock:
-            start = self.state.position
-        sent = time.monotonic()
-        with self.lock:
-            self.watch = (start, sent)
-        fut = self.client.send_goal_async(MoveAxis.Goal(target=start + sign * distance))
-        while not fut.done():
-            time.sleep(0.001)
-        handle = fut.result()
-        res = handle.get_result_async()
-        while not res.done():
-            time.sleep(0.002)
-        r = res.result().result
-        if r.success:
-            self.moves[distance].append(time.monotonic() - sent)
-        else:
-            self.failures.append(r.message)
+            return [(t, v) for t, v in self.diag[axis] if t0 <= t <= t1 + 1.1]
 
-    def drive(self, stop):
-        k = 0
-        while not stop.is_set():
-            distance = 1e-3 if k % 2 == 0 else 10e-3
-            self.move(distance, 1.0 if (k // 2) % 2 == 0 else -1.0)
-            k += 1
+    def _on_stage(self, msg):
+        self.stage = msg
+
+    def diag_of(self, axis):
+        with self.lock:
+            return dict(self.diag[axis][-1][1]) if self.diag[axis] else {}
+
+
+def drive(follow, watch, stop, outcomes):
+    """The mm circle through /stage/follow_profile, again and again, until ``stop``."""
+    while not stop.is_set():
+        st = watch.stage
+        goal = FollowProfile.Goal(profile=regime_trajectory('mm', (st.setpoint_x,
+                                                                   st.setpoint_y)))
+        res, message = run_goal(follow, goal, regime_duration('mm') + 60.0)
+        outcomes.append((res is not None and res.success, message))
+
+
+def pct(values, q):
+    return float(np.percentile(np.asarray(values), q)) if values else float('nan')
 
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split('\n')[1])
-    ap.add_argument('--seconds', type=float, default=60.0)
+    ap.add_argument('--seconds', type=float, default=60.0,
+                    help='measured window, s (600 for the target run)')
+    ap.add_argument('--ages', type=float, default=None, help=argparse.SUPPRESS)
     args = ap.parse_args()
-    procs = [NodeProcess('axis_node', a) for a in AXES]
-    for p in procs:
-        p.start()
+    if args.ages is not None:
+        return measure_ages(args.ages)
+    nodes = NodeSet()
+    for a in AXES:
+        nodes.add('axis_node', a, params_file=CONFIG)
+    nodes.add('stage_node', 'stage', params_file=CONFIG,
+              ready_when=lambda m: m.mode == StageState.MODE_HOLDING)
     rclpy.init()
     node = rclpy.create_node('bench_axis_nodes')
-    axes = {a: Axis(node, a) for a in AXES}
-
-    def on_diag(msg):
-        for st in msg.status:
-            if st.hardware_id in axes:
-                a = axes[st.hardware_id]
-                a.diag = {kv.key: kv.value for kv in st.values}
-                if a.measuring:
-                    if a.diag0 is None:
-                        a.diag0 = a.diag
-                    a.window.append(float(a.diag.get('worst_lateness_last_s_ms', 0.0)))
-    node.create_subscription(DiagnosticArray, '/diagnostics', on_diag, 10)
+    watch = Watch(node)
+    follow = ActionClient(node, FollowProfile, '/stage/follow_profile')
     executor = MultiThreadedExecutor(num_threads=3)
     executor.add_node(node)
     spin = threading.Thread(target=executor.spin, daemon=True)
     spin.start()
     try:
-        for p in procs:
-            p.wait_ready()
-        for a in axes.values():
-            a.client.wait_for_server(timeout_sec=10.0)
-            while a.state is None:
-                time.sleep(0.01)
-        time.sleep(1.0)
-        stop = threading.Event()
-        cpu0 = {p.name: cpu_seconds(p.proc.pid) for p in procs}
-        count0 = {a.name: a.state_count for a in axes.values()}
-        samples0 = {}
+        print('starting x, y, stage ...', flush=True)
+        nodes.start()
+        if not follow.wait_for_server(timeout_sec=20.0):
+            raise RuntimeError('/stage/follow_profile not available')
+        while watch.stage is None or any(not watch.diag_of(a) for a in AXES):
+            time.sleep(0.05)
+        time.sleep(2.0)
+        procs = {f'{a} node': nodes[a].proc.pid for a in AXES}
+        for a in AXES:
+            for pid in children(nodes[a].proc.pid):
+                procs[f'{a} loop'] = pid
+        procs['stage node'] = nodes['stage'].proc.pid
+        stop, outcomes = threading.Event(), []
+        driver = threading.Thread(target=drive, args=(follow, watch, stop, outcomes),
+                                  daemon=True)
+        driver.start()
+        time.sleep(1.0)                      # the first profile is under way
+        ages_proc = subprocess.Popen([sys.executable, __file__, '--ages', str(args.seconds)],
+                                     stdout=subprocess.PIPE, text=True)
+        cpu0 = {name: cpu_seconds(pid) for name, pid in procs.items()}
         t0 = time.monotonic()
-        for a in axes.values():
-            a.measuring = True
-        drivers = [threading.Thread(target=a.drive, args=(stop,), daemon=True)
-                   for a in axes.values()]
-        for d in drivers:
-            d.start()
         time.sleep(args.seconds)
-        elapsed = time.monotonic() - t0
-        cpu1 = {p.name: cpu_seconds(p.proc.pid) for p in procs}
-        counts = {a.name: a.state_count - count0[a.name] for a in axes.values()}
-        for a in axes.values():
-            a.measuring = False
+        t1 = time.monotonic()
+        elapsed = t1 - t0
+        cpu1 = {name: cpu_seconds(pid) for name, pid in procs.items()}
+        time.sleep(1.2)                      # one more diagnostics message
         stop.set()
-        time.sleep(1.5)    # one more diagnostics message
-        print(f'two axis nodes, {elapsed:.1f} s, {os.cpu_count()} CPUs, load average '
-              f'{os.getloadavg()[0]:.2f}')
-        for p in procs:
-            a = axes[p.name]
-            d = a.diag
-            print(f'--- axis {a.name}')
-            print(f'  control rate     {float(d.get("achieved_rate_hz", "nan")):9.1f} Hz '
-                  f'(nominal {float(d.get("nominal_rate_hz", "nan")):.0f} Hz), '
-                  f'{d.get("samples", "?")} samples, skipped {d.get("skipped_samples", "?")}')
-            print(f'  late batches     {d.get("late_batches", "?")} of {d.get("samples", "?")} '
-                  f'samples / 10 since start (late = > 1 ms behind its slot), worst lateness '
-                  f'{d.get("worst_lateness_ms", "?")} ms (startup included)')
-            w = a.window
-            if w and a.diag0:
-                late = int(d.get('late_batches', 0)) - int(a.diag0.get('late_batches', 0))
-                skipped = int(d.get('skipped_samples', 0)) - int(a.diag0.get('skipped_samples', 0))
-                run = int(d.get('samples', 0)) - int(a.diag0.get('samples', 0))
-                print(f'  during the run   {run / elapsed:9.1f} samples/s, {late} late batches, '
-                      f'{skipped} samples skipped, worst lateness {max(w):.3f} ms')
-            print(f'  state rate       {counts[a.name] / elapsed:9.1f} Hz')
-            if a.latencies:
-                print(f'  move_to latency  median {statistics.median(a.latencies) * 1e3:.1f} ms, '
-                      f'max {max(a.latencies) * 1e3:.1f} ms (goal sent -> first motion), '
-                      f'n={len(a.latencies)}')
-            for dist, times in a.moves.items():
-                if times:
-                    print(f'  {dist * 1e3:4.0f} mm move     median {statistics.median(times):.3f} s, '
-                          f'max {max(times):.3f} s, n={len(times)}')
-            if a.failures:
-                print(f'  failed moves     {len(a.failures)}: {a.failures[:3]}')
-            print(f'  CPU              {100.0 * (cpu1[p.name] - cpu0[p.name]) / elapsed:5.1f} % '
-                  f'of one core')
-        del samples0
+        ages = json.loads(ages_proc.communicate(timeout=60.0)[0].strip().splitlines()[-1])
+
+        print(f'two axes and the stage streaming the mm circle, {elapsed:.1f} s, '
+              f'{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.2f} (1 min)')
+        total_samples = total_late = total_skipped = 0
+        worst = 0.0
+        total_rate = 0.0
+        for a in AXES:
+            diags = watch.window(a, t0, t1)
+            (ta, d0), (tb, d1) = diags[0], diags[-1]
+            run = int(d1['samples']) - int(d0['samples'])
+            rate = run / (tb - ta)           # between two diagnostics of the loop
+            late = int(d1['late_batches']) - int(d0['late_batches'])
+            skipped = int(d1['skipped_samples']) - int(d0['skipped_samples'])
+            worst_a = max(float(v['worst_lateness_last_s_ms']) for _, v in diags[1:])
+            total_samples, total_late, total_skipped = (total_samples + run,
+                                                        total_late + late,
+                                                        total_skipped + skipped)
+            total_rate += rate
+            worst = max(worst, worst_a)
+            print(f'--- axis {a}: loop process {procs.get(f"{a} loop", "?")}, '
+                  f'{d1.get("loop_scheduling", "?")}, CPUs {d1.get("loop_cpu_affinity", "?")}')
+            print(f'  control rate      {rate:9.1f} samples/s (nominal '
+                  f'{float(d1["nominal_rate_hz"]):.0f}; {run} samples in {tb - ta:.1f} s), '
+                  f'skipped {skipped}')
+            print(f'  late batches      {late} (> 1 ms), worst lateness {worst_a:.3f} ms')
+            for kind in ('state', 'samples'):
+                seen = ages[f'{a} {kind}']
+                print(f'  ~/{kind:<8} age   median {pct(seen, 50) * 1e3:6.2f} ms, p99 '
+                      f'{pct(seen, 99) * 1e3:6.2f} ms, n={len(seen)}')
+        print('--- total')
+        print(f'  control rate      {total_rate:9.1f} samples/s (two axes), '
+              f'skipped {total_skipped}')
+        print(f'  late batches      {total_late} (> 1 ms), worst lateness {worst:.3f} ms')
+        cpu = {}
+        for name in procs:
+            if cpu0[name] is not None and cpu1[name] is not None:
+                cpu[name] = 100.0 * (cpu1[name] - cpu0[name]) / elapsed
+        print('  CPU (% of one core) ' + ', '.join(f'{n} {v:.1f}' for n, v in cpu.items()))
+        print(f'  CPU of the three nodes together {sum(cpu.values()):.1f} % of one core')
+        ok = sum(1 for s, _ in outcomes if s)
+        print(f'  profiles          {len(outcomes)} ended, {ok} succeeded' +
+              (f'; failures: {[m for s, m in outcomes if not s][:3]}' if ok < len(outcomes)
+               else ''))
     finally:
+        follow.destroy()
         executor.shutdown(timeout_sec=1.0)
         node.destroy_node()
         rclpy.try_shutdown()
-        for p in procs:
-            p.stop()
+        nodes.stop()
     return 0
 
 
