@@ -564,7 +564,7 @@ class AxisNode(LifecycleNode):
             # what the OS granted the loop process: reported either way
             **{f'loop_{key}': str(value) for key, value in
                (self.loop.info if isinstance(self.loop, RemoteLoop) else {}).items()
-               if key in ('scheduling', 'cpu_affinity', 'gc')},
+               if key in ('scheduling', 'cpu_affinity', 'gc', 'memory')},
             'switch_count': str(s.switch_count),
             'refused_setpoints': str(self._refused['setpoint']),
             'refused_trajectories': str(self._refused['trajectory']),

@@ -18,9 +18,11 @@ In the loop process the garbage collector is frozen and disabled once the loop i
 for ``SCHED_FIFO`` at ``realtime_priority`` and for the CPUs of ``cpu_affinity``; what the
 OS granted or refused is reported (:attr:`LoopProcess.info`, the node's ``/diagnostics``).
 
-If the node process dies, its end of the socket closes: the loop process sees it at once
-(it waits on the socket with a 5 ms timeout, and checks its parent), writes the fail-safe
-(clamp signal 0 V), deactivates the backend, logs one line and exits. If the loop process
+If the node process dies, the write end of a *lifeline* pipe that only the node holds
+closes: the loop thread itself checks the pipe after every batch (no lock, no GIL handoff
+to another thread) and writes the fail-safe (clamp signal 0 V) at once; the main thread
+(which also sees the request socket close, and watches its parent every 5 ms) then
+deactivates the backend, logs one line and exits. If the loop process
 dies, the node sees the socket close and faults the axis (a device's watchdog covers the
 outputs).
 """
@@ -32,6 +34,7 @@ import math
 import mmap
 import os
 import pickle
+import select
 import signal
 import socket
 import subprocess
@@ -86,8 +89,11 @@ def _layout(capacity: int) -> tuple[int, int]:
 class _Server:
     """The loop process: builds the backend and the loop, serves the node's requests."""
 
-    def __init__(self, conn: Connection, shm: mmap.mmap, capacity: int) -> None:
+    def __init__(self, conn: Connection, shm: mmap.mmap, capacity: int,
+                 lifeline: int) -> None:
         self.conn = conn
+        self.lifeline = lifeline
+        self.node_gone_at: float | None = None   # monotonic time the loop thread saw it
         self.shm = shm
         self.capacity = capacity
         self.box = SharedBox(shm, 0, _BOX_BYTES)
@@ -125,6 +131,7 @@ class _Server:
         gc.freeze()      # what exists now is never scanned again
         gc.disable()     # and nothing the loop allocates needs the cycle collector
         self.info['gc'] = 'frozen and disabled in the loop process'
+        self.info['memory'] = _lock_memory() if cfg.realtime_priority > 0 else 'not locked'
         self.publish()
         return dict(self.info)
 
@@ -166,10 +173,16 @@ class _Server:
         first = [True]
         publish = self.publish
 
+        lifeline = [self.lifeline]
+
         def on_batch() -> None:
             if first[0]:
                 first[0] = False
                 self._set_realtime()
+            if select.select(lifeline, (), (), 0.0)[0]:   # readable = EOF: the node is gone
+                if self.node_gone_at is None:
+                    self.node_gone_at = time.monotonic()
+                    loop.write_fail_safe()
             publish()
         loop.on_batch = on_batch
         loop.start(lambda: time.monotonic() + ros_minus_monotonic)
@@ -205,6 +218,8 @@ class _Server:
             except (EOFError, OSError):
                 return self.fail_safe('the node closed its link (node process gone)')
             if request is None:
+                if self.node_gone_at is not None:
+                    return self.fail_safe('the node closed its lifeline (node process gone)')
                 if os.getppid() != self.parent:
                     return self.fail_safe('the node process is gone')
                 continue
@@ -241,7 +256,7 @@ class _Server:
 
     def fail_safe(self, why: str) -> int:
         """The node is gone: clamp 0 V, backend deactivated, say so, exit."""
-        t_seen = time.monotonic()
+        t_seen = time.monotonic() if self.node_gone_at is None else self.node_gone_at
         clamp = extender = math.nan
         if self.loop is not None:
             if self.backend.lifecycle_state == 'active':
@@ -256,6 +271,18 @@ class _Server:
         return 0
 
 
+def _lock_memory() -> str:
+    """mlockall: no page fault (and no wait on the kernel's paging) in the loop."""
+    import ctypes
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        if libc.mlockall(1 | 2) != 0:             # MCL_CURRENT | MCL_FUTURE
+            return f'mlockall refused ({os.strerror(ctypes.get_errno())})'
+    except (OSError, AttributeError) as exc:
+        return f'mlockall unavailable ({exc})'
+    return 'locked (mlockall)'
+
+
 def _picklable(exc: BaseException) -> BaseException:
     try:
         pickle.dumps(exc)
@@ -265,17 +292,21 @@ def _picklable(exc: BaseException) -> BaseException:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m piezoworm_ros.loop_process CONN_FD SHM_FD CAPACITY`` (started by the node)."""
+    """``python -m piezoworm_ros.loop_process CONN_FD SHM_FD CAPACITY LIFELINE_FD`` (started by
+    the node)."""
     args = sys.argv[1:] if argv is None else argv
-    conn_fd, shm_fd, capacity = int(args[0]), int(args[1]), int(args[2])
+    conn_fd, shm_fd, capacity, lifeline = (int(a) for a in args[:4])
     # Ctrl-C in a terminal reaches the whole process group: the node decides, the loop
     # follows (or notices the node gone). SIGTERM to this process alone: fail-safe, exit.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     # a request (main thread) holding the GIL hands it to the loop thread within 0.5 ms
     sys.setswitchinterval(0.0005)
     conn = Connection(conn_fd)
-    shm = mmap.mmap(shm_fd, _layout(capacity)[1])
-    server = _Server(conn, shm, capacity)
+    # every page of the shared block mapped now: a page fault in the loop thread would wait
+    # on kernel locks that the node's own (ordinary priority) work may hold
+    shm = mmap.mmap(shm_fd, _layout(capacity)[1],
+                    flags=mmap.MAP_SHARED | getattr(mmap, 'MAP_POPULATE', 0))
+    server = _Server(conn, shm, capacity, lifeline)
 
     def on_term(signum, frame):
         raise SystemExit(server.fail_safe(f'signal {signum}'))
@@ -311,12 +342,15 @@ class LoopProcess:
         ours, theirs = socket.socketpair()
         self._conn = Connection(ours.detach())
         child_fd = theirs.detach()
-        env = dict(os.environ)
+        # the lifeline: only this process holds the write end; it closes when we die
+        life_read, self._lifeline = os.pipe()
         self.proc = subprocess.Popen(
             [sys.executable, '-m', 'piezoworm_ros.loop_process', str(child_fd),
-             str(self._shm_fd), str(self.capacity)],
-            pass_fds=(child_fd, self._shm_fd), env=env, close_fds=True)
+             str(self._shm_fd), str(self.capacity), str(life_read)],
+            pass_fds=(child_fd, self._shm_fd, life_read), env=dict(os.environ),
+            close_fds=True)
         os.close(child_fd)
+        os.close(life_read)
         self._lock = threading.Lock()
         self.closed = False
         self.last: LoopShared | None = None
@@ -380,10 +414,11 @@ class LoopProcess:
         return state
 
     def __del__(self) -> None:
-        try:
-            os.close(self._shm_fd)
-        except (OSError, AttributeError):
-            pass
+        for fd in ('_shm_fd', '_lifeline'):
+            try:
+                os.close(getattr(self, fd))
+            except (OSError, AttributeError):
+                pass
 
 
 class RemoteLoop:

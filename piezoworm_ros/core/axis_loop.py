@@ -573,15 +573,22 @@ class AxisLoop:
             self._thread.join(timeout)
         self._thread = None
         if self.backend.lifecycle_state == ACTIVE:
+            self.write_fail_safe()
+            self.backend.deactivate()
+        self._snapshot = replace(self._snapshot, running=False)
+        if self.on_batch is not None:
+            self.on_batch()
+
+    def write_fail_safe(self) -> None:
+        """Write the fail-safe now (clamp 0 V, extender held) and let the thread end after
+        this batch; from the loop thread itself (``on_batch``) too. :meth:`stop` follows."""
+        self._stop_event.set()
+        if self.backend.lifecycle_state == ACTIVE:
             try:
                 self.backend.write(self.now(), self.controller.extender_signal,
                                    self._fail_safe_clamp)
             except BackendError:
                 pass
-            self.backend.deactivate()
-        self._snapshot = replace(self._snapshot, running=False)
-        if self.on_batch is not None:
-            self.on_batch()
 
     # ------------------------------------------------------------------ reading
     def snapshot(self) -> Snapshot:
