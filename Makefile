@@ -69,7 +69,8 @@ clean:
 	rm -rf build install log .venv .pytest_cache
 	find . -name __pycache__ -type d -prune -exec rm -rf {} +
 
-# Two live axis nodes for 60 s: control rate, lateness, state rate, move times, CPU.
+# x, y and the stage streaming the mm circle for 60 s (BENCH_ARGS='--seconds 600'): control
+# rate, late batches, state/samples age at a separate subscriber, CPU of every process.
 .PHONY: bench-axis
 bench-axis: setup
 	source ./env.sh && python tools/bench_axis_nodes.py $(BENCH_ARGS)

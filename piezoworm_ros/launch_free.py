@@ -214,6 +214,16 @@ class NodeProcess:
         return self.returncode
 
 
+def child_pids(pid: int) -> list[int]:
+    """PIDs of the direct children of process ``pid`` (Linux ``/proc``), e.g. an axis
+    node's loop process."""
+    out = []
+    for task in os.listdir(f'/proc/{pid}/task'):
+        with open(f'/proc/{pid}/task/{task}/children') as f:
+            out += [int(p) for p in f.read().split()]
+    return out
+
+
 class NodeSet:
     """Several :class:`NodeProcess` started together and stopped together (context manager)."""
 

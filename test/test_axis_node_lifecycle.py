@@ -17,18 +17,10 @@ from lifecycle_msgs.srv import ChangeState, GetState
 from std_msgs.msg import Float64
 
 from conftest import TEST_DIR, child_env
+from piezoworm_ros.launch_free import child_pids
 from test_axis_node_system import EXE, READY_TIMEOUT, Client, start_node, stop_process
 
 pytestmark = pytest.mark.system
-
-
-def children(pid):
-    """PIDs of the direct children of ``pid``."""
-    out = []
-    for task in os.listdir(f'/proc/{pid}/task'):
-        with open(f'/proc/{pid}/task/{task}/children') as f:
-            out += [int(p) for p in f.read().split()]
-    return out
 
 
 def alive(pid):
@@ -89,12 +81,12 @@ def test_lifecycle_transitions_drive_the_backend():
         assert client.state_label() == 'unconfigured'
         time.sleep(1.0)
         assert client.state() is None                 # nothing runs: no ~/state
-        assert children(proc.pid) == []               # and no loop process
+        assert child_pids(proc.pid) == []               # and no loop process
         assert client.wait_diag('backend_lifecycle', 'unconfigured')
 
         assert client.transition(Transition.TRANSITION_CONFIGURE)
         assert client.state_label() == 'inactive'
-        (loop_pid,) = children(proc.pid)
+        (loop_pid,) = child_pids(proc.pid)
         assert client.wait_diag('backend_lifecycle', 'inactive')
         assert client.wait_diag('loop_process', str(loop_pid))
         with open(f'/proc/{loop_pid}/maps') as f:
@@ -140,7 +132,7 @@ def test_autostart_walks_to_active_and_a_killed_node_leaves_the_axis_fail_safe()
     try:
         assert client.state_label() == 'active'
         assert client.wait_state(lambda s: s.mode == s.MODE_HOLDING, READY_TIMEOUT)
-        (loop_pid,) = children(proc.pid)
+        (loop_pid,) = child_pids(proc.pid)
         # on the NU clamp: the clamp signal is up until the fail-safe takes it to 0 V
         assert client.wait_state(lambda s: s.clamp_signal > 5.0, 5.0)
         t_kill = time.monotonic()     # CLOCK_MONOTONIC: the same clock in every process

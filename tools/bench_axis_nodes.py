@@ -41,7 +41,7 @@ from rclpy.executors import MultiThreadedExecutor, SingleThreadedExecutor  # noq
 from piezoworm_interfaces.action import FollowProfile  # noqa: E402
 from piezoworm_interfaces.msg import AxisSamples, AxisState, StageState  # noqa: E402
 from piezoworm_ros.action_client import ActionClient  # noqa: E402
-from piezoworm_ros.launch_free import NodeSet  # noqa: E402
+from piezoworm_ros.launch_free import NodeSet, child_pids  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from demo import CONFIG, regime_trajectory, run_goal  # noqa: E402
@@ -59,14 +59,6 @@ def cpu_seconds(pid):
     except FileNotFoundError:
         return None
     return (int(fields[11]) + int(fields[12])) / TICKS
-
-
-def children(pid):
-    out = []
-    for task in os.listdir(f'/proc/{pid}/task'):
-        with open(f'/proc/{pid}/task/{task}/children') as f:
-            out += [int(p) for p in f.read().split()]
-    return out
 
 
 def stamp_ns(stamp):
@@ -174,7 +166,7 @@ def main():
         time.sleep(2.0)
         procs = {f'{a} node': nodes[a].proc.pid for a in AXES}
         for a in AXES:
-            for pid in children(nodes[a].proc.pid):
+            for pid in child_pids(nodes[a].proc.pid):
                 procs[f'{a} loop'] = pid
         procs['stage node'] = nodes['stage'].proc.pid
         stop, outcomes = threading.Event(), []

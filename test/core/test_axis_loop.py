@@ -244,18 +244,25 @@ def test_ros_clock_is_read_when_the_loop_clock_starts():
         lp.stop()
 
 
-@pytest.mark.parametrize('stall, skipped', [(0.5, 0.0), (3.0, 2.0)])
-def test_a_stalled_loop_catches_up_to_max_lag_and_pauses_beyond(stall, skipped):
-    """A backlog up to max_lag (1 s) is run faster than real time; beyond, time pauses."""
+def _stallable_loop():
+    """A started loop (max_lag 1 s, ROS time 100 s at start) on the wall clock plus
+    ``offset[0]``: raising the offset stalls the loop by as much."""
     offset = [0.0]
 
-    def clock():                       # the wall clock, with a jump for the stall
+    def clock():
         return time.monotonic() + offset[0]
 
     params = AxisParameters()
     lp = AxisLoop(SimulatedBackend(params, seed=5), params, LoopLimits(), clock=clock,
                   max_lag=1.0, name='x')
     lp.start(ros_time_at_start=100.0)
+    return lp, offset
+
+
+@pytest.mark.parametrize('stall, skipped', [(0.5, 0.0), (3.0, 2.0)])
+def test_a_stalled_loop_catches_up_to_max_lag_and_pauses_beyond(stall, skipped):
+    """A backlog up to max_lag (1 s) is run faster than real time; beyond, time pauses."""
+    lp, offset = _stallable_loop()
     try:
         assert wait_for(lambda: lp.snapshot().time > 0.01, 60.0)
         offset[0] += stall
@@ -289,15 +296,7 @@ def test_stamps_map_to_loop_time_without_rounding_to_a_large_float():
 
 def test_the_sample_stream_holds_every_sample_and_marks_a_pause_as_a_gap():
     """Every sample run is in ``samples``, numbered on the ROS time grid; a pause jumps."""
-    offset = [0.0]
-
-    def clock():
-        return time.monotonic() + offset[0]
-
-    params = AxisParameters()
-    lp = AxisLoop(SimulatedBackend(params, seed=5), params, LoopLimits(), clock=clock,
-                  max_lag=1.0, name='x')
-    lp.start(ros_time_at_start=100.0)
+    lp, offset = _stallable_loop()
     try:
         assert wait_for(lambda: lp.snapshot().time > 0.01, 60.0)
         before = lp.samples.end_index
