@@ -50,8 +50,7 @@ import rclpy
 from builtin_interfaces.msg import Duration, Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from nav_msgs.msg import Path
-from rcl_interfaces.msg import (FloatingPointRange, ParameterDescriptor, ParameterType,
-                                SetParametersResult)
+from rcl_interfaces.msg import SetParametersResult
 from rclpy.action import ActionServer, CancelResponse, GoalResponse
 from rclpy.callback_groups import ReentrantCallbackGroup
 from rclpy.exceptions import InvalidParameterValueException, ParameterException
@@ -69,6 +68,7 @@ from piezoworm_ros.core.planner import MoveLimits, PlanningError, TimedProfile, 
     time_parameterise_path
 from piezoworm_ros.core.stage_planner import (StagePlan, TrackingAccumulator,
                                               plan_stage_move, plan_stage_profile)
+from piezoworm_ros.parameter_schema import ParameterSchema, ParamSpec
 from piezoworm_ros.ros_context import ros_context
 
 LOOP_PERIOD = 0.01        # s, period of a job's loop (streaming checks, completion, faults)
@@ -86,40 +86,69 @@ LAG_WINDOW = 6000         # state samples (30 s at 200 Hz) over which an axis' t
 LAG_LIMIT = 10.0          # s, how far the axes' state time may lag before a job is abandoned
 PLAN_DEVIATION_TIME = 0.1  # s of axis time off the streamed plan before a job is aborted
 
-#: name: (default, type, description, (low, high) or None, read_only)
-_GLOBAL_PARAMS = {
-    'path_speed': (1e-4, 'double', 'speed along a ~/path, m/s', (1e-9, 0.1)),
-    'chunk_period': (0.05, 'double', 'period of the streamed trajectory chunks, s',
-                     (0.005, 1.0)),
-    'lookahead': (0.5, 'double', 'how far ahead of now the streamed points reach, s '
-                  '(>= 2 chunk_period)', (0.02, 10.0)),
-    'point_period': (1e-3, 'double', 'spacing of the streamed points, s', (1e-4, 0.1)),
-    'start_delay': (0.5, 'double', 'time from planning a job to its first motion, s',
-                    (0.01, 2.0)),
-    'state_rate_hz': (50.0, 'double', 'rate of ~/state, Hz', (1.0, 1000.0)),
-    'axis_timeout': (1.0, 'double', 'an axis with no state for this long is lost, s',
-                     (0.01, 60.0)),
-    'tolerance': (1e-7, 'double', 'default ~/move_to tolerance (distance to the goal), m',
-                  (1e-9, 1e-3)),
-    'settle_time': (0.05, 'double', '~/move_to succeeds once within tolerance this long, s',
-                    (0.0, 10.0)),
-    'settle_timeout': (2.0, 'double', '~/move_to aborts if not settled this long after the '
-                       'planned arrival, s', (0.01, 60.0)),
-    'approach_dwell': (0.2, 'double', 'hold at a profile\'s first point after an approach '
-                       'move before the profile starts, s', (0.0, 10.0)),
-    'pair_tolerance': (0.01, 'double', 'largest time offset of paired x/y state samples '
-                       'for eq. 11, s', (1e-5, 1.0)),
-    'plan_tolerance': (2e-5, 'double', 'a job aborts when an axis\' setpoint stays further '
-                       'than this from the streamed plan (at the states\' stamps) for 0.1 s, m',
-                       (1e-10, 1e-3)),
-}
-_AXIS_PARAMS = {
-    'max_velocity': (1e-3, 'double', 'velocity limit, m/s', (1e-9, 1.0)),
-    'max_acceleration': (1e-2, 'double', 'acceleration limit, m/s^2', (1e-9, 100.0)),
-    'max_jerk': (1.0, 'double', 'jerk limit, m/s^3; 0 = acceleration-limited', (0.0, 1e6)),
-    'travel_min': (-0.025, 'double', 'lower soft travel limit, m', (-1.0, 1.0)),
-    'travel_max': (0.025, 'double', 'upper soft travel limit, m', (-1.0, 1.0)),
-}
+AXES_SPEC = ParamSpec('axes', ['x', 'y'], 'names of the axis nodes (the first is '
+                      'StageState.x, the second y); also the joint names of profiles',
+                      read_only=True)
+_GLOBAL_SPECS = [
+    ParamSpec('path_speed', 1e-4, 'speed along a ~/path, m/s', (1e-9, 0.1)),
+    ParamSpec('chunk_period', 0.05, 'period of the streamed trajectory chunks, s', (0.005, 1.0)),
+    ParamSpec('lookahead', 0.5, 'how far ahead of now the streamed points reach, s '
+              '(>= 2 chunk_period)', (0.02, 10.0)),
+    ParamSpec('point_period', 1e-3, 'spacing of the streamed points, s', (1e-4, 0.1)),
+    ParamSpec('start_delay', 0.5, 'time from planning a job to its first motion, s',
+              (0.01, 2.0)),
+    ParamSpec('state_rate_hz', 50.0, 'rate of ~/state, Hz', (1.0, 1000.0)),
+    ParamSpec('axis_timeout', 1.0, 'an axis with no state for this long is lost, s',
+              (0.01, 60.0)),
+    ParamSpec('tolerance', 1e-7, 'default ~/move_to tolerance (distance to the goal), m',
+              (1e-9, 1e-3)),
+    ParamSpec('settle_time', 0.05, 'a job succeeds once within tolerance of its last point '
+              'this long, s', (0.0, 10.0)),
+    ParamSpec('settle_timeout', 2.0, 'a job aborts if not settled this long after the '
+              'planned arrival, s', (0.01, 60.0)),
+    ParamSpec('approach_dwell', 0.2, 'hold at a profile\'s first point after an approach move '
+              'before the profile starts, s', (0.0, 10.0)),
+    ParamSpec('pair_tolerance', 0.01, 'largest time offset of paired x/y state samples for '
+              'eq. 11, s', (1e-5, 1.0)),
+    ParamSpec('plan_tolerance', 2e-5, 'a job aborts when an axis\' setpoint stays further than '
+              'this from the streamed plan (at the states\' stamps) for 0.1 s, m',
+              (1e-10, 1e-3)),
+]
+#: per-axis parameters, declared as <axis>.<name>
+_AXIS_SPECS = [
+    ParamSpec('max_velocity', 1e-3, 'velocity limit, m/s', (1e-9, 1.0)),
+    ParamSpec('max_acceleration', 1e-2, 'acceleration limit, m/s^2', (1e-9, 100.0)),
+    ParamSpec('max_jerk', 1.0, 'jerk limit, m/s^3; 0 = acceleration-limited', (0.0, 1e6)),
+    ParamSpec('travel_min', -0.025, 'lower soft travel limit, m', (-1.0, 1.0)),
+    ParamSpec('travel_max', 0.025, 'upper soft travel limit, m', (-1.0, 1.0)),
+]
+
+
+def _stage_rules(axes: list[str]):
+    """The cross-parameter rules of the stage's parameters."""
+    def rules(v) -> str:
+        if v['lookahead'] < 2.0 * v['chunk_period']:
+            return (f'lookahead ({v["lookahead"]!r} s) must be at least twice chunk_period '
+                    f'({v["chunk_period"]!r} s) so that the axes never run dry')
+        if v['point_period'] > v['chunk_period']:
+            return (f'point_period ({v["point_period"]!r} s) must not exceed chunk_period '
+                    f'({v["chunk_period"]!r} s)')
+        for axis in axes:
+            lo, hi = v[f'{axis}.travel_min'], v[f'{axis}.travel_max']
+            if not lo < hi:
+                return (f'{axis}.travel_min ({lo!r} m) must be below {axis}.travel_max '
+                        f'({hi!r} m)')
+        return ''
+    return rules
+
+
+def stage_schema(axes: list[str]) -> ParameterSchema:
+    """The stage node's parameters for ``axes`` (``axes`` itself is declared first)."""
+    specs = list(_GLOBAL_SPECS)
+    for axis in axes:
+        specs += [ParamSpec(f'{axis}.{s.name}', s.default, f'axis {axis}: {s.description}',
+                            s.range) for s in _AXIS_SPECS]
+    return ParameterSchema(specs, _stage_rules(axes))
 
 
 def _now_s(node: Node) -> float:
@@ -235,19 +264,10 @@ class StageNode(Node):
         self._jobs_by_goal: dict[bytes, Job] = {}
 
         self.add_on_set_parameters_callback(self._on_set_parameters)
-        self.declare_parameter('axes', ['x', 'y'], ParameterDescriptor(
-            type=ParameterType.PARAMETER_STRING_ARRAY, read_only=True,
-            description='names of the axis nodes (the first is StageState.x, the second y); '
-                        'also the joint names of profiles'))
+        self.declare_parameter(AXES_SPEC.name, AXES_SPEC.default, AXES_SPEC.descriptor())
         self.axes = list(self.get_parameter('axes').value)
-        decls = []
-        for name, (default, _, desc, rng) in _GLOBAL_PARAMS.items():
-            decls.append((name, default, self._descriptor(desc, rng)))
-        for axis in self.axes:
-            for name, (default, _, desc, rng) in _AXIS_PARAMS.items():
-                decls.append((f'{axis}.{name}', default,
-                              self._descriptor(f'axis {axis}: {desc}', rng)))
-        self.declare_parameters('', decls)
+        self._schema = stage_schema(self.axes)
+        self._schema.declare(self)
 
         self._axis_state: dict[str, AxisState | None] = {a: None for a in self.axes}
         self._axis_rx: dict[str, float] = {a: -math.inf for a in self.axes}  # monotonic
@@ -293,66 +313,25 @@ class StageNode(Node):
 
     # ------------------------------------------------------------------ parameters
 
-    @staticmethod
-    def _descriptor(description: str, rng) -> ParameterDescriptor:
-        d = ParameterDescriptor(type=ParameterType.PARAMETER_DOUBLE, description=description)
-        if rng is not None:
-            d.floating_point_range = [FloatingPointRange(from_value=float(rng[0]),
-                                                         to_value=float(rng[1]), step=0.0)]
-        return d
-
     def _p(self, name: str) -> float:
         return self.get_parameter(name).value
 
     def _on_set_parameters(self, params) -> SetParametersResult:
-        proposed = {}
-        for p in params:
-            if p.name == 'axes':
-                axes = list(p.value) if p.value is not None else []
-                if (len(axes) != 2 or len(set(axes)) != 2
-                        or not all(isinstance(a, str) and a.isidentifier() for a in axes)):
-                    return SetParametersResult(
-                        successful=False, reason=f'axes must be 2 distinct names (letters, '
-                        f'digits, _), got {axes}')
-                continue
-            value = p.value
-            if isinstance(value, bool) or not isinstance(value, (int, float)):
-                return SetParametersResult(successful=False,
-                                           reason=f'{p.name} must be a number, got {value!r}')
-            if not math.isfinite(value):
-                return SetParametersResult(successful=False,
-                                           reason=f'{p.name} must be finite, got {value!r}')
-            proposed[p.name] = float(value)
-
-        def value(name):
-            if name in proposed:
-                return proposed[name]
-            if self.has_parameter(name):
-                return self.get_parameter(name).value
-            default = _GLOBAL_PARAMS.get(name) or _AXIS_PARAMS.get(name.split('.')[-1])
-            return default[0]
-
-        for name, v in proposed.items():
-            base = name.split('.')[-1] if '.' in name else name
-            spec = _GLOBAL_PARAMS.get(name) or _AXIS_PARAMS.get(base)
-            if spec is not None and spec[3] is not None and not spec[3][0] <= v <= spec[3][1]:
-                return SetParametersResult(successful=False, reason=(
-                    f'{name} = {v!r} is outside [{spec[3][0]!r}, {spec[3][1]!r}]'))
-        if value('lookahead') < 2.0 * value('chunk_period'):
-            return SetParametersResult(successful=False, reason=(
-                f'lookahead ({value("lookahead")!r} s) must be at least twice chunk_period '
-                f'({value("chunk_period")!r} s) so that the axes never run dry'))
-        if value('point_period') > value('chunk_period'):
-            return SetParametersResult(successful=False, reason=(
-                f'point_period ({value("point_period")!r} s) must not exceed chunk_period '
-                f'({value("chunk_period")!r} s)'))
-        for axis in getattr(self, 'axes', []) or []:
-            lo, hi = value(f'{axis}.travel_min'), value(f'{axis}.travel_max')
-            if not lo < hi:
-                return SetParametersResult(successful=False, reason=(
-                    f'{axis}.travel_min ({lo!r} m) must be below {axis}.travel_max ({hi!r} m)'))
+        proposed = {p.name: p.value for p in params}
+        if 'axes' in proposed:
+            axes = list(proposed.pop('axes') or [])
+            if (len(axes) != 2 or len(set(axes)) != 2
+                    or not all(isinstance(a, str) and a.isidentifier() for a in axes)):
+                return SetParametersResult(
+                    successful=False, reason=f'axes must be 2 distinct names (letters, '
+                    f'digits, _), got {axes}')
+        schema = getattr(self, '_schema', None)
+        if schema is not None:
+            reason = schema.check(proposed, schema.values(self))
+            if reason:
+                return SetParametersResult(successful=False, reason=reason)
         if 'state_rate_hz' in proposed and hasattr(self, '_state_timer'):
-            rate = proposed['state_rate_hz']
+            rate = float(proposed['state_rate_hz'])
             self.destroy_timer(self._state_timer)
             self._state_timer = self.create_timer(1.0 / rate, self._publish_state,
                                                   callback_group=self._cb)

@@ -1,0 +1,43 @@
+"""The one way to turn seconds into ROS stamps and back, to the nanosecond.
+
+``t * 1e9`` near 1.8e9 s has a spacing of 256 ns as a float, so the whole seconds are split
+off first; the fraction is rounded to the nearest nanosecond (never truncated, which would
+make ``stamp -> seconds -> stamp`` lose a nanosecond).
+"""
+
+from __future__ import annotations
+
+import math
+
+from builtin_interfaces.msg import Duration, Time
+
+__all__ = ['split_ns', 'to_time', 'to_duration', 'seconds', 'now_s']
+
+
+def split_ns(t: float) -> tuple[int, int]:
+    """(whole seconds, nanoseconds in [0, 1e9)) of ``t`` seconds, rounded to 1 ns."""
+    sec = math.floor(t)
+    ns = int(round((t - sec) * 1e9))
+    return (sec + 1, ns - 1_000_000_000) if ns >= 1_000_000_000 else (sec, ns)
+
+
+def to_time(t: float) -> Time:
+    """``builtin_interfaces/Time`` of ``t`` seconds."""
+    sec, ns = split_ns(t)
+    return Time(sec=sec, nanosec=ns)
+
+
+def to_duration(t: float) -> Duration:
+    """``builtin_interfaces/Duration`` of ``t`` seconds."""
+    sec, ns = split_ns(t)
+    return Duration(sec=sec, nanosec=ns)
+
+
+def seconds(stamp) -> float:
+    """Seconds of a ``Time`` or ``Duration`` message."""
+    return stamp.sec + stamp.nanosec * 1e-9
+
+
+def now_s(node) -> float:
+    """The node's ROS clock now, s."""
+    return node.get_clock().now().nanoseconds * 1e-9
