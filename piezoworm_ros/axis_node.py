@@ -357,11 +357,15 @@ class AxisNode(Node):
 
     def _on_trajectory(self, msg: JointTrajectory) -> None:
         try:
+            if not msg.points and list(msg.joint_names) in ([], [self.axis]):
+                # as joint_trajectory_controller: an empty trajectory stops (controlled)
+                # and drops what was streamed; it is ordered with the chunks before it
+                self._supersede_goal('stopped by an empty ~/trajectory')
+                self.loop.stop_motion()
+                return
             if list(msg.joint_names) != [self.axis]:
                 raise ParameterError(f'joint_names must be [{self.axis!r}], got '
                                      f'{list(msg.joint_names)!r}')
-            if not msg.points:
-                raise ParameterError('trajectory has no points')
             sec, nanosec = msg.header.stamp.sec, msg.header.stamp.nanosec
             if sec == 0 and nanosec == 0:                           # 0 = start now
                 sec, nanosec = divmod(self.get_clock().now().nanoseconds, 10**9)
