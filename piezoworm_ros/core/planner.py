@@ -587,7 +587,9 @@ SPLICE_TIME_TOLERANCE = 1e-6
 class TimedProfile:
     """A validated sequence of timed multi-axis points, interpolated in between.
 
-    Interpolation is a monotone piecewise-cubic Hermite (PCHIP) per axis: it passes
+    Interpolation is a cubic Hermite per axis through every point, with the given
+    ``velocities`` as the knot slopes when there are any; otherwise it is a monotone
+    piecewise-cubic Hermite (PCHIP) per axis: it passes
     through every point, is continuous in position and velocity (C1), and never
     overshoots: on each segment the position stays between the segment's two end
     points. The knot slopes are zero at the first and last point, so the profile starts
@@ -611,6 +613,10 @@ class TimedProfile:
         Per-axis travel range, m; every point must lie within ``[low, high]``.
     axis_names : sequence of str, optional
         Names used in error messages (default ``axis 0``, ``axis 1``, ...).
+    velocities : array_like, shape (N, n_axes), optional
+        Velocities at the points, m/s (finite, within ``max_velocity``): cubic Hermite
+        interpolation with these slopes (it may overshoot between points, as the caller's
+        velocities ask).
 
     Raises
     ------
@@ -628,7 +634,8 @@ class TimedProfile:
     def __init__(self, times: np.ndarray, positions: np.ndarray,
                  limits: Sequence[MoveLimits] | None = None,
                  travel: Sequence[tuple[float, float]] | None = None,
-                 *, axis_names: Sequence[str] | None = None) -> None:
+                 *, axis_names: Sequence[str] | None = None,
+                 velocities: np.ndarray | None = None) -> None:
         try:
             t = np.array(times, dtype=float)
             p = np.array(positions, dtype=float)
@@ -677,7 +684,27 @@ class TimedProfile:
         self._times = t
         self._positions = p
         self._axis_names = None if axis_names is None else tuple(axis_names)
-        self._slopes = _pchip_slopes(t, p)
+        if velocities is None:
+            self._slopes = _pchip_slopes(t, p)
+        else:
+            v = np.array(velocities, dtype=float)
+            if v.shape != p.shape:
+                raise PlanningError(f'velocities must have the shape of positions {p.shape}, '
+                                    f'got {v.shape}')
+            bad_k, bad_i = np.nonzero(~np.isfinite(v))
+            if bad_k.size:
+                raise PlanningError(f'velocity of point {bad_k[0]} on {names[bad_i[0]]} must '
+                                    f'be finite, got {float(v[bad_k[0], bad_i[0]])!r}')
+            if limits is not None:
+                vmax = np.array([lim.max_velocity for lim in self._limits])
+                over_k, over_i = np.nonzero(np.abs(v) > vmax)
+                if over_k.size:
+                    k, i = over_k[0], over_i[0]
+                    raise PlanningError(f'velocity of point {k} on {names[i]} '
+                                        f'{float(v[k, i]):.6g} m/s exceeds max_velocity '
+                                        f'{vmax[i]:.6g} m/s')
+            v.flags.writeable = False
+            self._slopes = v
 
     @staticmethod
     def _check_travel(travel: Sequence[tuple[float, float]], p: np.ndarray, t: np.ndarray,

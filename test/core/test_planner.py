@@ -573,3 +573,26 @@ def test_spliced_with_keep_after_drops_the_past_and_interpolates_the_rest_the_sa
     tt = np.linspace(0.1, 0.2, 777)
     assert_allclose(short.sample(tt)[0], whole.sample(tt)[0], rtol=0, atol=1e-18)
     assert old.spliced(newer, keep_after=-1.0).times.size == whole.times.size
+
+
+def test_timed_profile_with_velocities_is_the_cubic_hermite_through_them():
+    lim = [MoveLimits(1e-3, 1e-2, 1.0)]
+    times, pos, vel = [0.0, 1.0, 2.0], [[0.0], [5e-4], [0.0]], [[0.0], [2e-4], [0.0]]
+    prof = TimedProfile(times, pos, lim, velocities=vel)
+    np.testing.assert_allclose(prof.sample(np.array(times))[0], [0.0, 5e-4, 0.0], atol=1e-18)
+    h = 1e-6
+    slope = (prof.sample(1.0 + h)[0] - prof.sample(1.0 - h)[0]) / (2 * h)
+    np.testing.assert_allclose(slope, 2e-4, rtol=1e-4)
+    # segment 0 of the Hermite cubic at its middle: (p0 + p1) / 2 + h (v0 - v1) / 8
+    np.testing.assert_allclose(prof.sample(0.5)[0], 2.5e-4 + (0.0 - 2e-4) / 8, rtol=1e-12)
+
+
+@pytest.mark.parametrize('vel, reason', [
+    ([[0.0], [math.nan]], 'velocity of point 1 on axis 0 must be finite'),
+    ([[0.0], [2e-3]], 'exceeds max_velocity'),
+    ([[0.0]], 'velocities must have the shape'),
+])
+def test_timed_profile_refuses_bad_velocities(vel, reason):
+    with pytest.raises(PlanningError, match=reason):
+        TimedProfile([0.0, 1.0], [[0.0], [1e-4]], [MoveLimits(1e-3, 1e-2, 1.0)],
+                     velocities=vel)
