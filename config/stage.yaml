@@ -150,15 +150,16 @@ stage:
     chunk_period: 0.05      # s between streamed trajectory chunks
     lookahead: 0.5          # s of future points the axes hold (>= 2 chunk_period)
     point_period: 0.001     # s between streamed points
-    start_delay: 0.5        # s from planning a job to its first motion
+    start_delay: 0.1        # s from planning a job to its first motion
     state_rate_hz: 50.0     # ~/state rate
-    axis_timeout: 1.0       # s without /<axis>/state: the axis is lost (fault)
-    tolerance: 1.0e-7       # m, default ~/move_to tolerance
-    settle_time: 0.05       # s within tolerance before ~/move_to succeeds
-    settle_timeout: 2.0     # s after the planned arrival before ~/move_to aborts
+    axis_timeout: 0.3       # s without /<axis>/state: the axis is lost (fault)
+    tolerance: 1.0e-7       # m, a job has arrived within this distance of its last point
+    settle_time: 0.05       # s within tolerance (setpoint exactly the last point) before a job succeeds
+    settle_timeout: 2.0     # s after the planned arrival before a job that has not arrived aborts
     approach_dwell: 0.2     # s held at a profile's first point after an approach move
-    pair_tolerance: 0.01    # s, largest offset of paired x/y state samples (eq. 11)
-    plan_tolerance: 2.0e-5  # m, a job aborts when an axis' setpoint stays this far off the streamed plan for 0.1 s
+    pair_tolerance: 0.01    # s, largest offset of paired x/y state samples (eq. 11 without ~/samples)
+    plan_tolerance: 1.0e-6  # m, a job aborts when an axis' setpoint stays this far off the streamed plan for 0.1 s
+    max_clock_offset: 0.02  # s, jobs are refused while an axis' clock offset (state receipt - stamp) exceeds this
     x:
       max_velocity: 1.0e-3      # m/s
       max_acceleration: 1.0e-2  # m/s^2

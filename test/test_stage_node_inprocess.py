@@ -1,4 +1,4 @@
-"""The stage node's pieces in this process, with a MultiThreadedExecutor and bounded waits.
+"""The stage node in this process (its own single-threaded executor), bounded waits.
 
 No axis nodes run here: what is tested needs none (parameter refusal, refusal of bad goals
 and messages with their reasons, the state topic saying the axes are missing).
@@ -15,13 +15,14 @@ from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Path
 from piezoworm_ros.action_client import ActionClient
 from rclpy.context import Context
-from rclpy.executors import MultiThreadedExecutor
+from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 from piezoworm_interfaces.action import FollowProfile, MoveStage
 from piezoworm_interfaces.msg import StageState
-from piezoworm_ros.stage_node import StageNode, _to_time
+from piezoworm_ros.ros_time import to_time
+from piezoworm_ros.stage_node import StageNode
 
 pytestmark = pytest.mark.node
 
@@ -34,22 +35,24 @@ def ros():
     rclpy.init(context=context)
     node = StageNode('stage_inproc', context=context)
     client = rclpy.create_node('stage_inproc_client', context=context)
-    executor = MultiThreadedExecutor(num_threads=6, context=context)
-    executor.add_node(node)
-    executor.add_node(client)
-    spinner = threading.Thread(target=executor.spin, daemon=True)
-    spinner.start()
+    executors = [SingleThreadedExecutor(context=context) for _ in range(2)]
+    executors[0].add_node(node)
+    executors[1].add_node(client)
+    spinners = [threading.Thread(target=ex.spin, daemon=True) for ex in executors]
+    for spinner in spinners:
+        spinner.start()
     yield node, client
-    node.shutdown()
     node._closing = True
-    executor.remove_node(node)
-    executor.remove_node(client)
+    for ex, n in zip(executors, (node, client)):
+        ex.remove_node(n)
     time.sleep(0.05)
     node.destroy_node()
     client.destroy_node()
-    executor.shutdown(timeout_sec=2.0)
+    for ex in executors:
+        ex.shutdown(timeout_sec=2.0)
     context.try_shutdown()
-    spinner.join(timeout=2.0)
+    for spinner in spinners:
+        spinner.join(timeout=2.0)
 
 
 def wait_future(future, timeout=WAIT):
@@ -60,13 +63,12 @@ def wait_future(future, timeout=WAIT):
     return future.result()
 
 
-def run_goal(client, action, name, goal):
+def send_goal(client, action, name, goal):
+    """The goal handle (accepted or not)."""
     ac = ActionClient(client, action, name)
     try:
         assert ac.wait_for_server(timeout_sec=WAIT)
-        handle = wait_future(ac.send_goal_async(goal))
-        assert handle.accepted
-        return wait_future(handle.get_result_async())
+        return wait_future(ac.send_goal_async(goal))
     finally:
         ac.destroy()
 
@@ -125,13 +127,13 @@ GOOD = [(0.0, (0.0, 0.0)), (0.5, (1e-6, 1e-6)), (1.0, (0.0, 0.0))]
     (['x', 'y'], [(0.0, (0.0, 0.0)), (0.01, (1e-3, 0.0))], 'exceeding max_velocity'),
     (['x', 'y'], [(0.0, (0.0,)), (1.0, (0.0, 0.0))], 'point 0 has 1 positions for 2 joints'),
 ])
-def test_bad_profile_goal_is_aborted_with_the_reason(ros, names, points, reason):
-    _, client = ros
+def test_bad_profile_goal_is_rejected_with_the_reason(ros, names, points, reason):
+    node, client = ros
     goal = FollowProfile.Goal(profile=trajectory(names, points))
-    res = run_goal(client, FollowProfile, '/stage_inproc/follow_profile', goal)
-    assert res.status == 6  # GoalStatus.STATUS_ABORTED
-    assert not res.result.success
-    assert reason in res.result.message
+    handle = send_goal(client, FollowProfile, '/stage_inproc/follow_profile', goal)
+    assert not handle.accepted
+    assert node._last_refusal.startswith('follow_profile goal: ')
+    assert reason in node._last_refusal
 
 
 @pytest.mark.parametrize('goal, reason', [
@@ -139,19 +141,21 @@ def test_bad_profile_goal_is_aborted_with_the_reason(ros, names, points, reason)
     (MoveStage.Goal(x=0.0, y=0.03), 'target y = 0.03 m is outside travel'),
     (MoveStage.Goal(x=0.0, y=0.0, max_velocity=-1.0), 'max_velocity must be'),
     (MoveStage.Goal(x=0.0, y=0.0, tolerance=-1e-9), 'tolerance must be'),
+    (MoveStage.Goal(x=0.0, y=0.0, max_velocity=1e-300), 'max_velocity must be 0 (default)'),
+    (MoveStage.Goal(x=0.0, y=0.0, max_velocity=math.inf), 'max_velocity must be'),
 ])
-def test_bad_move_goal_is_aborted_with_the_reason(ros, goal, reason):
-    _, client = ros
-    res = run_goal(client, MoveStage, '/stage_inproc/move_to', goal)
-    assert res.status == 6
-    assert reason in res.result.message
+def test_bad_move_goal_is_rejected_with_the_reason(ros, goal, reason):
+    node, client = ros
+    handle = send_goal(client, MoveStage, '/stage_inproc/move_to', goal)
+    assert not handle.accepted
+    assert reason in node._last_refusal
 
 
-def test_good_goal_without_axes_is_aborted_saying_which_axis_is_missing(ros):
-    _, client = ros
-    res = run_goal(client, MoveStage, '/stage_inproc/move_to', MoveStage.Goal(x=1e-6, y=0.0))
-    assert res.status == 6
-    assert 'axis x: no state received on /x/state' in res.result.message
+def test_good_goal_without_axes_is_rejected_saying_which_axis_is_missing(ros):
+    node, client = ros
+    handle = send_goal(client, MoveStage, '/stage_inproc/move_to', MoveStage.Goal(x=1e-6, y=0.0))
+    assert not handle.accepted
+    assert 'axis x: no state received on /x/state' in node._last_refusal
 
 
 def test_bad_topic_messages_are_counted_and_state_shows_missing_axes(ros):
@@ -202,7 +206,49 @@ def test_stream_stamps_are_exact_to_the_nanosecond_near_1_8e9_s():
     256 ns: chunk joins then carry up to 2.6e-4 of a 1 ms spacing, enough to refuse a
     chunk planned at max_velocity)."""
     for t in 1_797_280_728.0 + np.random.default_rng(0).uniform(0.0, 100.0, 500):
-        st = _to_time(float(t))
+        st = to_time(float(t))
         whole = math.floor(t)
         error = (st.sec - whole) + (st.nanosec * 1e-9 - (t - whole))   # exact difference
         assert abs(error) <= 0.5e-9 + 1e-15 and 0 <= st.nanosec < 10**9, (t, st)
+
+
+@pytest.mark.parametrize('x, reason', [
+    (1e6, 'pose 1: x = 1000000.0 m is not within travel'),
+    (1.0, 'pose 1: x = 1.0 m is not within travel'),
+    (math.nan, 'pose 1: x = nan m'),
+])
+def test_path_beyond_travel_is_refused_before_any_point_is_built(x, reason):
+    from piezoworm_ros.core.planner import MoveLimits, PlanningError
+    from piezoworm_ros.stage_node import profile_from_path
+    path = Path()
+    for px in (0.0, x):
+        pose = PoseStamped()
+        pose.pose.position.x = px
+        path.poses.append(pose)
+    t0 = time.process_time()
+    with pytest.raises(PlanningError, match=reason.replace('(', r'\(')):
+        profile_from_path(path, ['x', 'y'], 1e-4, [MoveLimits(1e-3, 1e-2, 1.0)] * 2,
+                          [(-0.025, 0.025)] * 2, 1e-3)
+    assert time.process_time() - t0 < 0.5    # nothing built: far from a second of CPU
+
+
+def test_a_path_message_at_1e6_m_is_refused_and_the_node_lives_on(ros):
+    node, client = ros
+    pub = client.create_publisher(Path, '/stage_inproc/path', 10)
+    deadline = time.monotonic() + WAIT
+    while pub.get_subscription_count() == 0 and time.monotonic() < deadline:
+        time.sleep(0.01)
+    before = node._refused
+    path = Path()
+    for px in (0.0, 1e6):
+        pose = PoseStamped()
+        pose.pose.position.x = px
+        path.poses.append(pose)
+    pub.publish(path)
+    while node._refused == before and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert 'not within travel' in node._last_refusal
+    handle = send_goal(client, MoveStage, '/stage_inproc/move_to',
+                       MoveStage.Goal(x=math.nan, y=0.0))
+    assert not handle.accepted       # still answering
+    client.destroy_publisher(pub)

@@ -138,6 +138,16 @@ class Client:
         res = self.wait(handle.get_result_async(), timeout)
         return res.status, res.result
 
+    def last_refusal(self, since=0):
+        """The stage's 'last refusal' in the newest /diagnostics after the first ``since``."""
+        with self.lock:
+            arrays = list(self.diagnostics[since:])
+        for arr in reversed(arrays):
+            for st in arr.status:
+                if st.name.startswith('stage'):
+                    return {v.key: v.value for v in st.values}.get('last refusal', '')
+        return ''
+
     def latest(self, axis):
         with self.lock:
             return self.axis[axis][-1]
@@ -506,20 +516,24 @@ BAD_MOVES = [
     (dict(x=0.0, y=0.026), 'outside travel'),
     (dict(x=0.0, y=0.0, max_velocity=-1e-3), 'max_velocity must be'),
     (dict(x=0.0, y=0.0, tolerance=math.nan), 'tolerance must be'),
+    (dict(x=0.0, y=0.0, max_velocity=1e-300), 'max_velocity must be 0 (default)'),
 ]
 
 
 def test_every_bad_input_is_refused_with_a_message_and_nothing_moves(stage):
     stage.holding()
     here = stage.here()
-    for names, pts, reason in BAD_PROFILES:
-        t = [p[0] for p in pts]
-        msg = trajectory(t, [p[1] for p in pts], [p[2] for p in pts], names)
-        status, res = stage.run(stage.follow, FollowProfile.Goal(profile=msg))
-        assert status == GoalStatus.STATUS_ABORTED and reason in res.message, res.message
-    for fields, reason in BAD_MOVES:
-        status, res = stage.run(stage.move, MoveStage.Goal(**fields))
-        assert status == GoalStatus.STATUS_ABORTED and reason in res.message, res.message
+    goals = [(stage.follow, FollowProfile.Goal(profile=trajectory(
+        [p[0] for p in pts], [p[1] for p in pts], [p[2] for p in pts], names)), reason)
+        for names, pts, reason in BAD_PROFILES]
+    goals += [(stage.move, MoveStage.Goal(**fields), reason) for fields, reason in BAD_MOVES]
+    for client, goal, reason in goals:
+        n = len(stage.diagnostics)
+        assert client.wait_for_server(timeout_sec=WAIT)
+        handle = stage.wait(client.send_goal_async(goal))
+        assert not handle.accepted, reason
+        stage.until(lambda: stage.last_refusal(n).endswith(reason) or reason in
+                    stage.last_refusal(n), 5.0, f'refusal {reason!r} in /diagnostics')
     # topics: refused, counted in /diagnostics
     n = len(stage.diagnostics)
     stage.profile_pub.publish(trajectory([0.0, 1.0], [0, 1e-6], [0, 0], ('y', 'q')))
@@ -593,13 +607,18 @@ def test_axis_fault_during_a_profile_aborts_with_the_reason(stage):
         stage.set_parameter('x', 'sim.load_force', 0.0)
     res = stage.wait(handle.get_result_async(), 10.0)
     assert res.status == GoalStatus.STATUS_ABORTED
-    assert 'axis x fault' in res.result.message, res.result.message
+    # the load drags x's setpoint off the plan (its loop falls behind) before the
+    # following error faults it: either is the reason, naming x
+    assert res.result.message.startswith(('axis x fault', 'axis x is off the streamed plan')), \
+        res.result.message
     stage.until(lambda: stage.stage_state().mode == StageState.MODE_FAULT, 5.0, 'stage fault')
     assert stage.stage_state().fault.startswith('axis x fault')
     stage.until(lambda: stage.latest('y').mode == AxisState.MODE_HOLDING, 5.0, 'y stopped')
-    # a goal while x is faulted is aborted with the reason
-    status, res = stage.run(stage.move, MoveStage.Goal(x=x0, y=y0))
-    assert status == GoalStatus.STATUS_ABORTED and 'axis x fault' in res.message
+    # a goal while x is faulted is rejected with the reason
+    n = len(stage.diagnostics)
+    handle = stage.wait(stage.move.send_goal_async(MoveStage.Goal(x=x0, y=y0)))
+    assert not handle.accepted
+    stage.until(lambda: 'axis x fault' in stage.last_refusal(n), 5.0, 'refusal shown')
     # after the reset the stage holds again
     stage.until(lambda: abs(stage.latest('x').velocity) < 1e-6, 5.0, 'x at rest')
     answer = stage.call_trigger('/x/reset_fault')
