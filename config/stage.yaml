@@ -152,7 +152,7 @@ stage:
     point_period: 0.001     # s between streamed points
     start_delay: 0.1        # s from planning a job to its first motion
     state_rate_hz: 50.0     # ~/state rate
-    axis_timeout: 0.3       # s without /<axis>/state: the axis is lost (fault)
+    axis_timeout: 0.45      # s without /<axis>/state during a job's motion: the axis is lost (fault)
     tolerance: 1.0e-7       # m, a job has arrived within this distance of its last point
     settle_time: 0.05       # s within tolerance (setpoint exactly the last point) before a job succeeds
     settle_timeout: 2.0     # s after the planned arrival before a job that has not arrived aborts

@@ -84,7 +84,7 @@ _GLOBAL_SPECS = [
     ParamSpec('start_delay', 0.1, 'time from planning a job to its first motion, s',
               (0.01, 2.0)),
     ParamSpec('state_rate_hz', 50.0, 'rate of ~/state, Hz', (1.0, 1000.0)),
-    ParamSpec('axis_timeout', 0.3, 'an axis with no state for this long is lost, s',
+    ParamSpec('axis_timeout', 0.45, 'an axis with no state for this long is lost, s',
               (0.01, 60.0)),
     ParamSpec('tolerance', 1e-7, 'default distance to a job\'s last point within which it has '
               'arrived, m', (1e-9, 1e-3)),
@@ -406,8 +406,9 @@ class StageNode(Node):
             views.append(link.view)
         return views
 
-    def _axis_problem(self) -> str:
-        """Why a job cannot be taken now ('' if it can)."""
+    def _axis_problem(self, stale: bool = False) -> str:
+        """Why a job cannot be taken now ('' if it can); ``stale``: an axis silent for
+        ``axis_timeout`` counts too (a job itself waits for fresh states before it plans)."""
         now = now_s(self)
         timeout = self._p('axis_timeout')
         limit = self._p('max_clock_offset')
@@ -415,7 +416,7 @@ class StageNode(Node):
             v = link.view
             if v is None:
                 return f'axis {link.name}: no state received on /{link.name}/state yet'
-            if now - v.received > timeout:
+            if stale and now - v.received > timeout:
                 return f'axis {link.name}: no state for {now - v.received:.2f} s'
             if v.mode == AxisState.MODE_FAULT:
                 return f'axis {link.name} fault: {v.fault or "(no reason given)"}'
@@ -700,7 +701,7 @@ class StageNode(Node):
             msg.rms_error = acc.rms if acc is not None else 0.0
             if shown.plan is not None:
                 msg.progress = shown.plan.progress(now_s(self))
-        problem = self._axis_problem()
+        problem = self._axis_problem(stale=True)
         if any(v is None for v in views):
             msg.mode = StageState.MODE_IDLE
         elif problem:
@@ -714,7 +715,7 @@ class StageNode(Node):
     def _publish_diagnostics(self) -> None:
         if self._closing:
             return
-        problem = self._axis_problem()
+        problem = self._axis_problem(stale=True)
         job = self._active.job if self._active is not None else None
         values = {
             'axes': ','.join(self.axes),

@@ -167,10 +167,14 @@ def wait(future, timeout):
     return future.result() if future.done() else None
 
 
-def run_goal(client: ActionClient, goal, timeout: float):
+def run_goal(client: ActionClient, goal, timeout: float, rec):
     handle = wait(client.send_goal_async(goal), 30.0)
     if handle is None or not handle.accepted:
-        return None, 'goal not accepted'
+        time.sleep(1.1)   # the stage's next /diagnostics names the reason
+        diag = rec.stage_diag
+        reason = ({v.key: v.value for v in diag.values}.get('last refusal', '?')
+                  if diag is not None else '?')
+        return None, f'goal rejected ({reason})'
     res = wait(handle.get_result_async(), timeout)
     if res is None:
         return None, f'no result within {timeout:.0f} s'
@@ -269,12 +273,12 @@ def main(argv=None) -> int:
                       f'{len(goal.profile.points)} points, {regime_duration(scale):.3g} s ...',
                       flush=True)
                 rec.start()
-                res, message = run_goal(follow, goal, regime_duration(scale) + 60.0)
+                res, message = run_goal(follow, goal, regime_duration(scale) + 60.0, rec)
                 traces = rec.stop()
                 switches = {a: int(tr[-1, 4] - tr[0, 4]) if len(tr) else -1
                             for a, tr in traces.items()}
                 if res is None or not res.success:
-                    if REPEATS.get(scale, 1) > 1 and 'no state samples' in message:
+                    if REPEATS.get(scale, 1) > 1 and 'no samples for eq. 11' in message:
                         print(f'  no eq. 11 samples in this run ({message}); not pooled')
                         continue  # measurement starved (loaded machine); the others count
                     failures.append(f'{scale} regime: {message}')
@@ -292,7 +296,8 @@ def main(argv=None) -> int:
 
         print(f'point-to-point move to ({fmt_len(MOVE_TARGET[0])}, {fmt_len(MOVE_TARGET[1])}) '
               '...', flush=True)
-        res, message = run_goal(move, MoveStage.Goal(x=MOVE_TARGET[0], y=MOVE_TARGET[1]), 60.0)
+        res, message = run_goal(move, MoveStage.Goal(x=MOVE_TARGET[0], y=MOVE_TARGET[1]), 60.0,
+                                rec)
         if res is None or not res.success:
             failures.append(f'move_to: {message}')
             print(f'  FAILED: {message}')
@@ -302,9 +307,14 @@ def main(argv=None) -> int:
         diag = rec.stage_diag
         if diag is not None:
             kv = {v.key: v.value for v in diag.values}
-            print(f'stage diagnostics: {diag.message}; state time lag behind the stage\'s clock: '
-                  f'x {kv.get("x time lag (s)", "?")} s, y {kv.get("y time lag (s)", "?")} s; '
-                  f'chunks sent {kv.get("chunks sent")}, late {kv.get("late chunks")}')
+            print(f'stage diagnostics: {diag.message}; chunks sent {kv.get("chunks sent")}, '
+                  f'late {kv.get("late chunks")}')
+            for a in 'xy':
+                print(f'  {a}: state age on receipt median / p99 '
+                      f'{kv.get(f"{a} state age median / p99 (ms)", "?")} ms, of the newest '
+                      f'state a job step used {kv.get(f"{a} used state age median / p99 (ms)")}'
+                      f' ms, samples age {kv.get(f"{a} samples age median / p99 (ms)")} ms, '
+                      f'clock offset {kv.get(f"{a} clock offset (ms)")} ms')
         skipped = {a: d.get('skipped_samples', '?') for a, d in sorted(rec.axis_diag.items())}
         print(f'axis loops: skipped samples {skipped} (a loop more than 1 s behind pauses its '
               'time base; the stage then aborts the job: the axis is off the streamed plan)')

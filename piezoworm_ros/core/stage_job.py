@@ -26,9 +26,9 @@ Phases of a job:
    stayed within ``tolerance`` of it for ``settle_time``; otherwise, ``settle_timeout`` after
    the planned end, it aborts with what the axes showed.
 
-At any time: an axis that reports a fault, or that has sent no state for ``axis_timeout``
-(while the stage itself was stepped regularly), aborts the job and the other axes are
-stopped; :meth:`StageJob.cancel` and :meth:`StageJob.preempt` stop every axis and end the
+At any time: an axis that reports a fault, or (while streaming or arriving) that has sent
+no state for ``axis_timeout`` while the stage itself was stepped regularly, aborts the job
+and the other axes are stopped; :meth:`StageJob.cancel` and :meth:`StageJob.preempt` stop every axis and end the
 job (``cancel`` once the axes hold, bounded by ``hold_wait``).
 
 Eq. (11) over a profile's window is accumulated from every control sample of the axes
@@ -98,7 +98,7 @@ class JobSettings:
     chunk_period: float = 0.05
     lookahead: float = 0.5
     start_delay: float = 0.1
-    axis_timeout: float = 0.3
+    axis_timeout: float = 0.45
     tolerance: float = 1e-7
     settle_time: float = 0.05
     settle_timeout: float = 2.0
@@ -342,8 +342,8 @@ class StageJob:
             if not self._holding(views):
                 if now - self._stop_time > s.hold_wait:
                     return self._finish(actions, 'abort', 'the axes do not hold still '
-                                        f'{s.hold_wait:g} s after a stop ({self._show(views)})',
-                                        now, views)
+                                        f'{s.hold_wait:g} s after a stop '
+                                        f'({self._show(views, now=now)})', now, views)
                 return
             self._start(now, views)
         if self.phase == 'stream':
@@ -451,9 +451,11 @@ class StageJob:
             elif v.mode == MODE_FAULT:
                 bad.add(i)
                 reasons.append(f'axis {self.names[i]} fault: {v.fault or "(no reason given)"}')
-            elif now - v.received > s.axis_timeout and not stepped_late:
+            elif (now - v.received > s.axis_timeout and not stepped_late
+                  and self.phase in ('stream', 'arrive')):
                 # a stage that was itself not stepped for a while has not read its queue
-                # yet: it judges silence at the next regular step
+                # yet: it judges silence at the next regular step. Before the motion the
+                # stop phase waits for fresh states instead (bounded by hold_wait)
                 bad.add(i)
                 reasons.append(f'axis {self.names[i]}: no state for {now - v.received:.2f} s '
                                f'(axis_timeout {s.axis_timeout:g} s)')
@@ -484,7 +486,7 @@ class StageJob:
                         f'chunk, its loop paused, or another command reached it')
         return ''
 
-    def _show(self, views: list, target=None) -> str:
+    def _show(self, views: list, target=None, now: float | None = None) -> str:
         parts = []
         for i, v in enumerate(views):
             if v is None:
@@ -492,6 +494,8 @@ class StageJob:
                 continue
             text = (f'{self.names[i]}: {MODE_NAMES.get(v.mode, v.mode)}, setpoint '
                     f'{v.setpoint:.9g} m, position {v.position:.9g} m')
+            if now is not None:
+                text += f', latest state {now - v.stamp:.3f} s old'
             if target is not None:
                 text += f' (last point {target[i]:.9g} m)'
             parts.append(text)

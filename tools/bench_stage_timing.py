@@ -1,0 +1,182 @@
+"""Age of the axes' ``~/state`` and ``~/samples`` at a separate subscriber and in the stage.
+
+Starts x, y and the stage (config/stage.yaml) as processes, optionally runs profiles through
+``/stage/follow_profile`` meanwhile, and prints for each axis the age (receipt time minus the
+stamp of the newest sample) median / p99 / max, the largest gap between states, and the
+stage's own figures from ``/diagnostics`` (ages of what it received and what its job steps
+used, clock offset), and the CPU time of the stage process (idle and during profiles).
+
+    python tools/bench_stage_timing.py [--seconds 20] [--axis-rate 200] [--profiles 3]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+import rclpy  # noqa: E402
+from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
+from rclpy.context import Context  # noqa: E402
+from rclpy.executors import SingleThreadedExecutor  # noqa: E402
+from rclpy.qos import QoSProfile, ReliabilityPolicy  # noqa: E402
+
+from piezoworm_interfaces.action import FollowProfile  # noqa: E402
+from piezoworm_interfaces.msg import AxisSamples, AxisState, StageState  # noqa: E402
+from piezoworm_ros.action_client import ActionClient  # noqa: E402
+from piezoworm_ros.core.profiles import regime_profile  # noqa: E402
+from piezoworm_ros.launch_free import NodeSet  # noqa: E402
+from piezoworm_ros.ros_time import seconds, to_duration  # noqa: E402
+
+CONFIG = REPO / 'config' / 'stage.yaml'
+
+
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU time of a process, s."""
+    with open(f'/proc/{pid}/stat') as f:
+        fields = f.read().rsplit(')', 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf('SC_CLK_TCK')
+
+
+def rss_mb(pid: int) -> float:
+    """Resident set size of a process, MB."""
+    with open(f'/proc/{pid}/status') as f:
+        for line in f:
+            if line.startswith('VmRSS:'):
+                return int(line.split()[1]) / 1024.0
+    return float('nan')
+
+
+def stats(values) -> str:
+    if not values:
+        return 'none'
+    a = np.asarray(values) * 1e3
+    return f'median {np.median(a):.2f} ms, p99 {np.percentile(a, 99):.2f} ms, max {a.max():.1f} ms'
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split('\n')[0])
+    ap.add_argument('--seconds', type=float, default=20.0, help='idle measurement, s')
+    ap.add_argument('--axis-rate', type=float, default=200.0, help='axis state rate, Hz')
+    ap.add_argument('--profiles', type=int, default=3, help='um circles run after idling')
+    args = ap.parse_args()
+
+    nodes = NodeSet(log_dir=REPO / 'demo_out' / 'timing_logs')
+    for a in 'xy':
+        nodes.add('axis_node', a, params_file=CONFIG, parameters={'state_rate_hz': args.axis_rate})
+    nodes.add('stage_node', 'stage', params_file=CONFIG,
+              ready_when=lambda m: m.mode == StageState.MODE_HOLDING)
+    lock = threading.Lock()
+    ages = {a: [] for a in 'xy'}
+    sample_ages = {a: [] for a in 'xy'}
+    last_rx = {a: None for a in 'xy'}
+    gaps = {a: 0.0 for a in 'xy'}
+    diag = {}
+    latest = {}
+    context = Context()
+    nodes.start()
+    try:
+        rclpy.init(context=context)
+        node = rclpy.create_node('stage_timing', context=context)
+        qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT)
+
+        def on_state(a, msg):
+            now = time.time()
+            with lock:
+                ages[a].append(now - seconds(msg.header.stamp))
+                if last_rx[a] is not None:
+                    gaps[a] = max(gaps[a], now - last_rx[a])
+                last_rx[a] = now
+                latest[a] = msg
+
+        def on_samples(a, msg):
+            with lock:
+                sample_ages[a].append(time.time() - seconds(msg.header.stamp))
+
+        def on_diag(msg):
+            for st in msg.status:
+                if st.name.startswith('stage'):
+                    with lock:
+                        diag.update({v.key: v.value for v in st.values})
+        for a in 'xy':
+            node.create_subscription(AxisState, f'/{a}/state',
+                                     lambda m, a=a: on_state(a, m), qos)
+            node.create_subscription(AxisSamples, f'/{a}/samples',
+                                     lambda m, a=a: on_samples(a, m), qos)
+        node.create_subscription(DiagnosticArray, '/diagnostics', on_diag, 10)
+        executor = SingleThreadedExecutor(context=context)
+        executor.add_node(node)
+        threading.Thread(target=executor.spin, daemon=True).start()
+        pid = nodes['stage'].proc.pid
+        time.sleep(2.0)
+        with lock:
+            for a in 'xy':
+                ages[a].clear()
+                gaps[a] = 0.0
+        c0, t0, m0 = cpu_seconds(pid), time.monotonic(), rss_mb(pid)
+        time.sleep(args.seconds)
+        idle_cpu = (cpu_seconds(pid) - c0) / (time.monotonic() - t0)
+        print(f'stage idle: CPU {idle_cpu * 100:.1f} % of a core over {args.seconds:g} s, '
+              f'RSS {m0:.1f} -> {rss_mb(pid):.1f} MB')
+        with lock:
+            for a in 'xy':
+                print(f'{a} idle: state age at a separate subscriber {stats(ages[a])}; '
+                      f'largest gap {gaps[a] * 1e3:.1f} ms; samples age {stats(sample_ages[a])}')
+                ages[a].clear()
+                sample_ages[a].clear()
+                gaps[a] = 0.0
+        if args.profiles:
+            follow = ActionClient(node, FollowProfile, '/stage/follow_profile')
+            assert follow.wait_for_server(timeout_sec=10.0)
+            c0, t0 = cpu_seconds(pid), time.monotonic()
+            for k in range(args.profiles):
+                with lock:
+                    x0, y0 = latest['x'].setpoint, latest['y'].setpoint
+                t, x, y = regime_profile(10e-6, 1000.0)
+                goal = FollowProfile.Goal()
+                goal.profile.joint_names = ['x', 'y']
+                from trajectory_msgs.msg import JointTrajectoryPoint
+                goal.profile.points = [JointTrajectoryPoint(
+                    positions=[float(x0 + a), float(y0 + b)], time_from_start=to_duration(
+                        float(ti))) for ti, a, b in zip(t, x, y)]
+                fut = follow.send_goal_async(goal)
+                while not fut.done():
+                    time.sleep(0.01)
+                handle = fut.result()
+                if not handle.accepted:
+                    print(f'profile {k}: rejected ({diag.get("last refusal")})')
+                    continue
+                res = handle.get_result_async()
+                while not res.done():
+                    time.sleep(0.01)
+                r = res.result().result
+                print(f'profile {k}: {r.message}')
+            busy_cpu = (cpu_seconds(pid) - c0) / (time.monotonic() - t0)
+            print(f'stage during profiles: CPU {busy_cpu * 100:.1f} % of a core')
+            with lock:
+                for a in 'xy':
+                    print(f'{a} during profiles: state age {stats(ages[a])}; largest gap '
+                          f'{gaps[a] * 1e3:.1f} ms; samples age {stats(sample_ages[a])}')
+        time.sleep(1.2)
+        with lock:
+            for key, value in sorted(diag.items()):
+                if 'age' in key or 'offset' in key or 'gaps' in key:
+                    print(f'stage diagnostics: {key}: {value}')
+        executor.shutdown(timeout_sec=1.0)
+        node.destroy_node()
+    finally:
+        context.try_shutdown()
+        print(f'exit statuses {nodes.stop()}')
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
