@@ -49,7 +49,6 @@ from rclpy.node import Node
 from rclpy.parameter_client import AsyncParameterClient
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
-from rclpy.task import Future
 from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
@@ -238,11 +237,10 @@ def _percentiles(values) -> str:
 
 @dataclass
 class ActiveJob:
-    """A job and what the node needs to end it: its goal handle and future, if a goal."""
+    """A job and its goal handle (None for a topic job)."""
 
     job: StageJob
     goal_handle: object = None
-    future: Future | None = None
 
 
 class StageNode(Node):
@@ -253,7 +251,6 @@ class StageNode(Node):
         self._active: ActiveJob | None = None
         self._last_job: StageJob | None = None
         self._pending_specs: dict[int, StageJob] = {}      # by id(goal request)
-        self._goal_jobs: dict[bytes, ActiveJob] = {}        # by goal id, until executed
         self._refused = 0
         self._last_refusal = ''
         self._last_abort = ''
@@ -273,10 +270,11 @@ class StageNode(Node):
         # chunks and stops: reliable, in order; a queue deep enough for a burst of chunks
         reliable = QoSProfile(depth=20, reliability=ReliabilityPolicy.RELIABLE,
                               history=HistoryPolicy.KEEP_LAST)
-        # states: only the newest matters; samples: every one, a second deep
+        # states: only the newest matters; samples: every one (reliable, as the axes publish
+        # them), two seconds deep
         latest = QoSProfile(depth=5, reliability=ReliabilityPolicy.BEST_EFFORT,
                             history=HistoryPolicy.KEEP_LAST)
-        every = QoSProfile(depth=100, reliability=ReliabilityPolicy.BEST_EFFORT,
+        every = QoSProfile(depth=200, reliability=ReliabilityPolicy.RELIABLE,
                            history=HistoryPolicy.KEEP_LAST)
         self._traj_pub = [self.create_publisher(JointTrajectory, f'/{a}/trajectory', reliable)
                           for a in self.axes]
@@ -521,10 +519,10 @@ class StageNode(Node):
 
     def _on_accepted(self, goal_handle) -> None:
         job = self._pending_specs.pop(id(goal_handle.request))
-        active = ActiveJob(job, goal_handle, Future())
-        self._goal_jobs[bytes(goal_handle.goal_id.uuid)] = active
-        self._activate(active, f'preempted by a new {job.source} goal')
-        goal_handle.execute()
+        # the goal is executed (its one terminal call made and its result returned) when
+        # its job finishes: an execute callback that awaited the job would be polled by
+        # rclpy's executor at every spin (a busy loop of a core while a job runs)
+        self._activate(ActiveJob(job, goal_handle), f'preempted by a new {job.source} goal')
 
     def _on_cancel(self, goal_handle) -> CancelResponse:
         active = self._active
@@ -533,11 +531,20 @@ class StageNode(Node):
         active.job.cancel('canceled')
         return CancelResponse.ACCEPT
 
-    async def _execute(self, goal_handle):
-        active = self._goal_jobs.pop(bytes(goal_handle.goal_id.uuid))
-        result_type = (MoveStage.Result if isinstance(goal_handle.request, MoveStage.Goal)
-                       else FollowProfile.Result)
-        fin: Finish = await active.future
+    @staticmethod
+    def _result_type(goal_handle):
+        return (MoveStage.Result if isinstance(goal_handle.request, MoveStage.Goal)
+                else FollowProfile.Result)
+
+    def _execute(self, goal_handle):
+        """The action servers' default execute callback, which the node never triggers
+        (each goal is executed with its job's outcome, see :meth:`_complete`)."""
+        goal_handle.abort()
+        return self._result_type(goal_handle)(success=False, message='not run by a job')
+
+    def _complete(self, goal_handle, fin: Finish):
+        """Execute callback of a goal whose job has finished: its one terminal call."""
+        result_type = self._result_type(goal_handle)
         if fin.outcome == 'succeed':
             goal_handle.succeed()
         elif fin.outcome == 'cancel' and goal_handle.is_cancel_requested:
@@ -673,8 +680,8 @@ class StageNode(Node):
         self._late_chunks += job.late_chunks
         if fin.outcome != 'succeed':
             self._last_abort = f'{job.source}: {fin.message}'
-        if active.future is not None:
-            active.future.set_result(fin)
+        if active.goal_handle is not None:
+            active.goal_handle.execute(lambda gh, fin=fin: self._complete(gh, fin))
         elif fin.outcome == 'succeed':
             self.get_logger().info(f'{job.source}: {fin.message}')
         else:
@@ -765,6 +772,16 @@ class StageNode(Node):
         return self._active is not None
 
 
+def _executor():
+    """rclpy's events executor (C++: about a fifth of the single-threaded executor's CPU
+    time per message) where this rclpy has it, else the single-threaded executor."""
+    try:
+        from rclpy.experimental import EventsExecutor
+    except ImportError:
+        return SingleThreadedExecutor()
+    return EventsExecutor()
+
+
 def main(args=None) -> int:
     """Entry point of the ``stage_node`` console script (SIGINT / SIGTERM: clean exit 0)."""
     stop = []
@@ -782,7 +799,7 @@ def main(args=None) -> int:
             except (InvalidParameterValueException, ParameterException) as exc:
                 print(f'stage_node: bad parameter: {exc}', file=sys.stderr)
                 return 2
-            executor = SingleThreadedExecutor()
+            executor = _executor()
             executor.add_node(node)
             try:
                 while not stop and rclpy.ok():
