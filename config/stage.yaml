@@ -2,6 +2,10 @@
 #   ros2 run piezoworm_ros axis_node --ros-args -r __node:=x --params-file config/stage.yaml
 #   ros2 run piezoworm_ros axis_node --ros-args -r __node:=y --params-file config/stage.yaml
 #   ros2 run piezoworm_ros stage_node --ros-args -r __node:=stage --params-file config/stage.yaml
+# "/**" holds what every node shares; a node's own section below overrides it.
+/**:
+  ros__parameters:
+    use_sim_time: false                 # every node runs on the system clock (the stage and the axes compare stamps)
 x:
   # axis_node (issue 4), axis x: the node's defaults, SI units. "startup only"
   # parameters are read once; changing one at runtime is refused with a reason.

@@ -5,7 +5,6 @@ launch-free by :mod:`piezoworm_ros.launch_free`. The tests run in file order: th
 nanometre-scale profile comes first, from the axes' start-up state (extender mid-stroke, as
 in the core benchmark), and the axis-fault test comes last. Every wait is bounded.
 """
-import functools
 import math
 import os
 import signal
@@ -81,7 +80,6 @@ class Client:
                                           lambda m, a=a: self._add(self.axis[a], m), qos)
         self.node.create_subscription(StageState, '/stage/state',
                                       lambda m: self._add(self.stage, m), 50)
-        self.diagnostics_rx = []
         self.node.create_subscription(DiagnosticArray, '/diagnostics', self._on_diag, 50)
         self.follow = ActionClient(self.node, FollowProfile, '/stage/follow_profile')
         self.move = ActionClient(self.node, MoveStage, '/stage/move_to')
@@ -95,7 +93,6 @@ class Client:
 
     def _on_diag(self, msg):
         self._add(self.diagnostics, msg)
-        self._add(self.diagnostics_rx, (time.monotonic(), msg))
 
     def _add(self, store, msg):
         with self.lock:
@@ -189,23 +186,6 @@ class Client:
         finally:
             self.node.destroy_client(cli)
 
-    def skipped_samples(self, after=None):
-        """Per axis, 'skipped_samples' of its latest /diagnostics (received after ``after``)."""
-        def latest():
-            out = {}
-            with self.lock:
-                for rx, arr in reversed(self.diagnostics_rx):
-                    if after is not None and rx <= after:
-                        break
-                    for st in arr.status:
-                        name = st.name.lstrip('/').split(':')[0]
-                        if name in ('x', 'y') and name not in out:
-                            out[name] = int({v.key: v.value for v in st.values}.get(
-                                'skipped_samples', 0))
-            return out
-        self.until(lambda: len(latest()) == 2, 5.0, 'axis diagnostics')
-        return latest()
-
     def call_trigger(self, service):
         cli = self.node.create_client(Trigger, service)
         try:
@@ -231,6 +211,8 @@ def stage(stage_nodes):
         if axis == 'x':  # x carries y, as in the core's StageSimulation
             params['plant.slide_mass'] = lower_axis_plant(AxisParameters()).slide_mass
         nodes.add('axis_node', axis, params_file=CONFIG, parameters=params)
+    # axis_timeout 2 s: test_a_stalled_axis_... stops x for 1.5 s to see the stage catch a
+    # loop that ran the stream late (off the plan); a lost axis is test_stage_node_faults_...
     nodes.add('stage_node', 'stage', params_file=CONFIG, parameters={'axis_timeout': 2.0},
               ready_when=lambda m: m.mode == StageState.MODE_HOLDING)
     client = None
@@ -293,29 +275,6 @@ def event_window(t, after):
     return (t[k - 1] if k > 0 else -math.inf), t[k]
 
 
-def tolerate_axis_pauses(test):
-    """Turn a failed check into an xfail (with the failure) if an axis loop paused meanwhile.
-
-    The axis node's loop, when it falls more than 1 s behind (CPU starvation), pauses its
-    time base: it then runs the stream late, the stage aborts the job (the axis is off the
-    streamed plan), and a check of the test fails through no fault of the stage. The test
-    then reports an expected failure naming the skipped samples, instead of passing or
-    failing silently (test_a_stalled_axis_... checks that abort on purpose).
-    """
-    @functools.wraps(test)
-    def run(stage, *args, **kwargs):
-        before = stage.skipped_samples()
-        try:
-            return test(stage, *args, **kwargs)
-        except AssertionError as exc:
-            after = stage.skipped_samples(after=time.monotonic())
-            paused = {a: after[a] - before[a] for a in after if after[a] > before.get(a, 0)}
-            if paused:
-                pytest.xfail(f'axis loop(s) paused (skipped samples {paused}): {exc}')
-            raise
-    return run
-
-
 def regime_goal(scale, start):
     t, x, y = regime_profile(scale, PROFILE_RATE)
     return FollowProfile.Goal(profile=trajectory(t, start[0] + x, start[1] + y))
@@ -323,7 +282,6 @@ def regime_goal(scale, start):
 
 # ----------------------------------------------------------------------------- tests
 
-@tolerate_axis_pauses
 def test_nanometre_profile_tracks_without_a_clamp_switch(stage, bench):
     """Three runs of the 0.2 s, 200 nm circle, pooled as the demo pools five (one run has
     about 40 samples per axis at 200 Hz, and far fewer get paired on a loaded machine)."""
@@ -345,7 +303,6 @@ def test_nanometre_profile_tracks_without_a_clamp_switch(stage, bench):
     assert pooled <= 2.0 * bench['nm']['rms_error_m'] + 2e-9, (runs, bench['nm'])
 
 
-@tolerate_axis_pauses
 def test_coordinated_move_starts_and_arrives_together(stage):
     stage.holding()
     x0, y0 = stage.here()
@@ -373,7 +330,6 @@ def test_coordinated_move_starts_and_arrives_together(stage):
         assert a0 - SYNC_SLACK <= b1 and b0 - SYNC_SLACK <= a1, (starts, ends)
 
 
-@tolerate_axis_pauses
 def test_stage_state_at_its_rate(stage):
     n = len(stage.stage)
     time.sleep(1.0)
@@ -383,7 +339,6 @@ def test_stage_state_at_its_rate(stage):
     assert st.x == stage.latest('x').position or abs(st.x - stage.latest('x').position) < 1e-6
 
 
-@tolerate_axis_pauses
 def test_circle_profile_rms_within_the_core_benchmark(stage, bench):
     stage.holding()
     feedback = []
@@ -400,7 +355,6 @@ def test_circle_profile_rms_within_the_core_benchmark(stage, bench):
     assert res.samples >= 100
 
 
-@tolerate_axis_pauses
 def test_polyline_profile_rms_within_the_core_simulation_of_it(stage):
     stage.holding()
     x0, y0 = stage.here()
@@ -422,7 +376,6 @@ def test_polyline_profile_rms_within_the_core_simulation_of_it(stage):
     stage.until(lambda: stage.here() == pytest.approx((x0, y0), abs=1e-12), 5.0, 'back')
 
 
-@tolerate_axis_pauses
 def test_path_at_a_speed(stage):
     stage.holding()
     speed = 5e-5
@@ -458,7 +411,6 @@ def test_path_at_a_speed(stage):
     assert vx.max() <= speed * 1.1
 
 
-@tolerate_axis_pauses
 def test_new_goal_preempts_the_active_one(stage):
     stage.holding()
     x0, y0 = stage.here()
@@ -472,7 +424,6 @@ def test_new_goal_preempts_the_active_one(stage):
     assert (res.final_x, res.final_y) == pytest.approx((x0, y0 + 1e-5), abs=1e-7)
 
 
-@tolerate_axis_pauses
 def test_cancel_stops_both_axes_controlled(stage):
     stage.holding()
     x0, y0 = stage.here()
@@ -489,7 +440,6 @@ def test_cancel_stops_both_axes_controlled(stage):
     assert 1e-5 < here[0] - x0 < 1.5e-3  # stopped on the way, not at the goal
 
 
-@tolerate_axis_pauses
 def test_stop_service_aborts_the_goal(stage):
     stage.holding()
     x0, y0 = stage.here()
@@ -558,7 +508,6 @@ def test_every_bad_input_is_refused_with_a_message_and_nothing_moves(stage):
     assert stage.stage_state().mode == StageState.MODE_HOLDING
 
 
-@tolerate_axis_pauses
 def test_profile_topic_is_executed(stage):
     stage.holding()
     x0, y0 = stage.here()
@@ -569,7 +518,6 @@ def test_profile_topic_is_executed(stage):
     st = stage.stage_state()
     assert 0.0 < st.rms_error < 1e-6
     stage.until(lambda: stage.here() == pytest.approx((x0, y0), abs=1e-12), 5.0, 'back')
-
 
 
 def test_a_stalled_axis_aborts_the_move_off_plan_and_the_stage_recovers(stage, stage_nodes):
@@ -593,7 +541,7 @@ def test_a_stalled_axis_aborts_the_move_off_plan_and_the_stage_recovers(stage, s
     status, res = stage.run(stage.move, MoveStage.Goal(x=x0, y=y0))
     assert status == GoalStatus.STATUS_SUCCEEDED, res.message
 
-@tolerate_axis_pauses
+
 def test_axis_fault_during_a_profile_aborts_with_the_reason(stage):
     """Last test of the module: the overloaded simulated slide slides away in the fault."""
     stage.holding()

@@ -234,7 +234,8 @@ def main(argv=None) -> int:
     bench = bench_figures()
 
     nodes = NodeSet(log_dir=out / 'logs')
-    nodes.add('axis_node', 'x', params_file=CONFIG, parameters=dict(AXIS_PARAMETERS, **X_CARRIES_Y))
+    nodes.add('axis_node', 'x', params_file=CONFIG,
+              parameters=dict(AXIS_PARAMETERS, **X_CARRIES_Y))
     nodes.add('axis_node', 'y', params_file=CONFIG, parameters=AXIS_PARAMETERS)
     nodes.add('stage_node', 'stage', params_file=CONFIG,
               ready_when=lambda m: m.mode == StageState.MODE_HOLDING)

@@ -28,8 +28,8 @@ Phases of a job:
 
 At any time: an axis that reports a fault, or (while streaming or arriving) that has sent
 no state for ``axis_timeout`` while the stage itself was stepped regularly, aborts the job
-and the other axes are stopped; :meth:`StageJob.cancel` and :meth:`StageJob.preempt` stop every axis and end the
-job (``cancel`` once the axes hold, bounded by ``hold_wait``).
+and the other axes are stopped; :meth:`StageJob.cancel` and :meth:`StageJob.preempt` stop
+every axis and end the job (``cancel`` once the axes hold, bounded by ``hold_wait``).
 
 Eq. (11) over a profile's window is accumulated from every control sample of the axes
 (:class:`SampleBlock`, on the axes' common sample grid) when they send them, else from

@@ -12,7 +12,7 @@ import math
 import numpy as np
 import pytest
 
-from piezoworm_ros.core.axis_loop import MODE_FAULT, MODE_HOLDING, MODE_MOVING, MODE_TRACKING
+from piezoworm_ros.core.axis_loop import MODE_FAULT, MODE_HOLDING, MODE_TRACKING
 from piezoworm_ros.core.planner import MoveLimits, PlanningError, TimedProfile
 from piezoworm_ros.core.stage_job import (AxisView, Feedback, Finish, JobSettings,
                                           SampleBlock, SampleTracker, SendChunk, StageJob,
