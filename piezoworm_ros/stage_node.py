@@ -479,15 +479,8 @@ class StageNode(Node):
         dwell, point_period = self._p('approach_dwell'), self._p('point_period')
 
         def planner(start, t0):
-            plan = plan_stage_profile(start, prof, limits, t0, dwell, point_period)
-            if start_stamp > 0.0:
-                shift = start_stamp - plan.profile_origin
-                if shift < 0.0:
-                    raise PlanningError(f'the profile is stamped to start at {start_stamp:.6f} s '
-                                        f'but its first point cannot be reached before '
-                                        f'{plan.profile_origin:.6f} s')
-                plan = plan_stage_profile(start, prof, limits, t0 + shift, dwell, point_period)
-            return plan
+            return plan_stage_profile(start, prof, limits, t0, dwell, point_period,
+                                      start_stamp if start_stamp > 0.0 else None)
         return StageJob(PROFILE, source, planner, self.settings(), len(self.axes), self.axes)
 
     def _profile_spec(self, msg: JointTrajectory, source: str) -> StageJob:

@@ -10,7 +10,6 @@ import time
 import numpy as np
 import pytest
 import rclpy
-from builtin_interfaces.msg import Duration
 from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Path
 from piezoworm_ros.action_client import ActionClient
@@ -21,7 +20,7 @@ from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 from piezoworm_interfaces.action import FollowProfile, MoveStage
 from piezoworm_interfaces.msg import StageState
-from piezoworm_ros.ros_time import to_time
+from piezoworm_ros.ros_time import to_duration, to_time
 from piezoworm_ros.stage_node import StageNode
 
 pytestmark = pytest.mark.node
@@ -76,9 +75,8 @@ def send_goal(client, action, name, goal):
 def trajectory(names, points):
     msg = JointTrajectory(joint_names=list(names))
     for t, pos in points:
-        ns = int(round(t * 1e9))
-        msg.points.append(JointTrajectoryPoint(
-            positions=list(pos), time_from_start=Duration(sec=ns // 10**9, nanosec=ns % 10**9)))
+        msg.points.append(JointTrajectoryPoint(positions=list(pos),
+                                               time_from_start=to_duration(t)))
     return msg
 
 

@@ -15,7 +15,6 @@ import numpy as np
 import pytest
 import rclpy
 from action_msgs.msg import GoalStatus
-from builtin_interfaces.msg import Duration
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Path
@@ -31,11 +30,12 @@ from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 from conftest import REPO_ROOT
 from piezoworm_interfaces.action import FollowProfile, MoveStage
-from piezoworm_interfaces.msg import AxisState, StageState
+from piezoworm_interfaces.msg import AxisSamples, AxisState, StageState
 from piezoworm_ros.core.metrics import pooled_rms, rms, tracking_error
 from piezoworm_ros.core.planner import MoveLimits, TimedProfile, time_parameterise_path
 from piezoworm_ros.core.profiles import regime_profile
 from piezoworm_ros.launch_free import NodeSet
+from piezoworm_ros.ros_time import seconds, to_duration, to_time
 
 pytestmark = pytest.mark.system
 
@@ -44,11 +44,6 @@ AXIS_RATE = 200.0    # Hz, axis state rate used here (the default; less load)
 WAIT = 30.0          # s, bound on goal acceptance, results after their planned duration
 PROFILE_RATE = 1000.0
 SYNC_SLACK = 0.03     # s, see test_coordinated_move_starts_and_arrives_together
-
-
-def to_duration(t):
-    ns = int(round(t * 1e9))
-    return Duration(sec=ns // 10**9, nanosec=ns % 10**9)
 
 
 def trajectory(times, xs, ys, names=('x', 'y')):
@@ -506,6 +501,42 @@ def test_every_bad_input_is_refused_with_a_message_and_nothing_moves(stage):
     time.sleep(0.2)
     assert stage.here() == here
     assert stage.stage_state().mode == StageState.MODE_HOLDING
+
+
+def test_profile_stamped_in_the_future_starts_at_its_stamp(stage):
+    """header.stamp 2 s ahead: the axes' every-sample stream shows the setpoint leaving the
+    first point within 1 ms of the stamp (a ramp: the first sample off it is the start)."""
+    stage.holding()
+    x0, y0 = stage.here()
+    samples = []
+    sub = stage.node.create_subscription(
+        AxisSamples, '/y/samples', samples.append,
+        QoSProfile(depth=200, reliability=ReliabilityPolicy.RELIABLE))
+    try:
+        t = np.linspace(0.0, 0.5, 501)
+        msg = trajectory(t, np.full(t.size, x0), y0 + 20e-6 * t / 0.5)
+        start = time.time() + 2.0
+        msg.header.stamp = to_time(start)
+        status, res = stage.run(stage.follow, FollowProfile.Goal(profile=msg))
+        assert status == GoalStatus.STATUS_SUCCEEDED, res.message
+    finally:
+        stage.node.destroy_subscription(sub)
+    times = np.concatenate([seconds(m.first_sample_time) + m.sample_period
+                            * np.arange(len(m.setpoint)) for m in samples])
+    setpoint = np.concatenate([np.asarray(m.setpoint) for m in samples])
+    first_off = times[np.argmax(np.abs(setpoint - y0) > 1e-12)]
+    assert abs(first_off - start) <= 1e-3, first_off - start
+
+
+def test_profile_stamped_wholly_in_the_past_is_rejected(stage):
+    t = np.linspace(0.0, 0.5, 51)
+    x0, y0 = stage.here()
+    msg = trajectory(t, np.full(t.size, x0), np.full(t.size, y0))
+    msg.header.stamp = to_time(time.time() - 5.0)
+    n = len(stage.diagnostics)
+    handle = stage.wait(stage.follow.send_goal_async(FollowProfile.Goal(profile=msg)))
+    assert not handle.accepted
+    stage.until(lambda: 'ended' in stage.last_refusal(n), 5.0, 'refusal shown')
 
 
 def test_profile_topic_is_executed(stage):

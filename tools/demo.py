@@ -38,7 +38,6 @@ os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'  # never leave this ma
 
 import numpy as np  # noqa: E402
 import rclpy  # noqa: E402
-from builtin_interfaces.msg import Duration  # noqa: E402
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
 from piezoworm_ros.action_client import ActionClient  # noqa: E402
 from rclpy.context import Context  # noqa: E402
@@ -71,6 +70,7 @@ REPEATS = {'nm': 5}
 
 
 from piezoworm_ros.bench import format_length as fmt_len  # noqa: E402
+from piezoworm_ros.ros_time import to_duration  # noqa: E402
 
 
 def bench_figures() -> dict:
@@ -87,11 +87,6 @@ def criterion(scale: str, ros_rms: float, bench_rms: float) -> tuple[bool, str]:
     if scale == 'nm':
         return abs(diff) <= 2e-9 or abs(diff) <= 0.1 * bench_rms, '<= 2 nm'
     return abs(diff) <= 0.1 * bench_rms, '<= 10 %'
-
-
-def to_duration(t: float) -> Duration:
-    ns = int(round(t * 1e9))
-    return Duration(sec=ns // 10**9, nanosec=ns % 10**9)
 
 
 def regime_trajectory(scale: str, start: tuple[float, float]) -> JointTrajectory:

@@ -181,15 +181,28 @@ def plan_stage_move(start: Sequence[float], target: Sequence[float],
 
 def plan_stage_profile(start: Sequence[float], profile: TimedProfile,
                        limits: Sequence[MoveLimits], start_time: float,
-                       dwell: float = 0.0, point_period: float = 1e-3) -> StagePlan:
+                       dwell: float = 0.0, point_period: float = 1e-3,
+                       profile_origin: float | None = None) -> StagePlan:
     """Approach ``profile``'s first point from ``start``, dwell, then follow the profile.
 
     With ``start`` already at the first point (the approach has zero length) there is no
-    dwell: the profile's time 0 is ``start_time``.
+    dwell: the profile's time 0 is ``start_time``. With ``profile_origin`` the profile's
+    time 0 is put there instead (a profile scheduled at a given time), the approach ending
+    ``dwell`` before it; PlanningError if the approach, started at ``start_time``, cannot be
+    done by then.
     """
     start_arr = _check_start(start, profile.n_axes)
     move = plan_coordinated_move(start_arr, profile.positions[0], limits, start_time)
-    return StagePlan(move, profile, dwell if move.duration > 0.0 else 0.0, point_period)
+    plan = StagePlan(move, profile, dwell if move.duration > 0.0 else 0.0, point_period)
+    if profile_origin is None:
+        return plan
+    shift = profile_origin - plan.profile_origin
+    if not shift >= 0.0:
+        raise PlanningError(f'the profile is scheduled to start at {profile_origin:.6f} s but '
+                            f'its first point cannot be reached before '
+                            f'{plan.profile_origin:.6f} s')
+    move = plan_coordinated_move(start_arr, profile.positions[0], limits, start_time + shift)
+    return StagePlan(move, profile, plan.profile_origin - plan.approach.end_time, point_period)
 
 
 class TrackingAccumulator:

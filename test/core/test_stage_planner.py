@@ -87,3 +87,23 @@ def test_accumulator_drops_samples_without_a_partner_in_tolerance():
     acc.finish()
     assert acc.count == 2 and acc.unpaired == 8
     assert acc.rms == pytest.approx(math.sqrt(2) * 1e-9)
+
+
+@pytest.mark.parametrize('start', [[0.0, 0.0], [5e-6, -5e-6]])
+def test_profile_scheduled_at_a_time_starts_there_after_its_approach(start):
+    prof = TimedProfile([0.0, 1.0], [[0.0, 0.0], [1e-6, 1e-6]], LIM)
+    plan = plan_stage_profile(start, prof, LIM, start_time=100.0, dwell=0.2,
+                              profile_origin=102.0)
+    assert plan.track_start == 102.0 and plan.track_end == 103.0
+    assert plan.approach.end_time <= 102.0
+    np.testing.assert_allclose(plan.sample(102.0), [0.0, 0.0], atol=1e-15)
+    np.testing.assert_allclose(plan.sample(plan.start_time - 1e-3), start, atol=1e-15)
+    # the grid has a point exactly at the scheduled start
+    times, _, _ = plan.chunk(plan.grid_index(102.0), 102.01)
+    assert times[0] == 102.0
+
+
+def test_profile_scheduled_too_soon_for_its_approach_is_refused():
+    prof = TimedProfile([0.0, 1.0], [[1e-3, 0.0], [1e-3, 1e-6]], LIM)
+    with pytest.raises(PlanningError, match='cannot be reached before'):
+        plan_stage_profile([0.0, 0.0], prof, LIM, start_time=100.0, profile_origin=100.5)
