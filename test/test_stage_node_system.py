@@ -539,6 +539,29 @@ def test_profile_stamped_wholly_in_the_past_is_rejected(stage):
     stage.until(lambda: 'ended' in stage.last_refusal(n), 5.0, 'refusal shown')
 
 
+def test_a_far_future_trajectory_on_an_axis_does_not_lock_the_stage_out(stage):
+    """/x/trajectory stamped 1000 s ahead leaves x tracking (waiting for it); the next stage
+    job stops it first (dropping those points) and runs."""
+    stage.holding()
+    x0, y0 = stage.here()
+    pub = stage.node.create_publisher(JointTrajectory, '/x/trajectory', 10)
+    try:
+        stage.until(lambda: pub.get_subscription_count() > 0, 5.0, '/x/trajectory subscriber')
+        msg = JointTrajectory(joint_names=['x'])
+        msg.header.stamp = to_time(time.time() + 1000.0)
+        msg.points = [JointTrajectoryPoint(positions=[x0], time_from_start=to_duration(0.0)),
+                      JointTrajectoryPoint(positions=[x0 + 1e-6],
+                                           time_from_start=to_duration(1.0))]
+        pub.publish(msg)
+        stage.until(lambda: stage.latest('x').mode == AxisState.MODE_TRACKING, 5.0, 'pending')
+    finally:
+        stage.node.destroy_publisher(pub)
+    status, res = stage.run(stage.move, MoveStage.Goal(x=x0 + 1e-5, y=y0))
+    assert status == GoalStatus.STATUS_SUCCEEDED, res.message
+    status, res = stage.run(stage.move, MoveStage.Goal(x=x0, y=y0))
+    assert status == GoalStatus.STATUS_SUCCEEDED, res.message
+
+
 def test_profile_topic_is_executed(stage):
     stage.holding()
     x0, y0 = stage.here()

@@ -16,7 +16,7 @@
 3. Prints a table: RMS tracking error (eq. 11) per regime measured through ROS (the
    FollowProfile result), the core benchmark's in-process figure for the same profile
    (``bench`` regime run on ``StageSimulation``, 10 kHz, all samples), the paper's
-   figure, and whether the ROS figure is within 10 % (2 nm in the nm regime) of the
+   figure, and whether the ROS figure is within 2 % (0.5 nm in the nm regime) of the
    benchmark's.
 4. Writes plots (XY path and tracking error against time per regime) into ``--out``
    (default ``demo_out/``) and stops the nodes (SIGINT; their exit statuses are checked).
@@ -60,7 +60,7 @@ PROFILE_RATE = 1000.0  # Hz, points per second of the profiles sent to the stage
 PAPER_RMS = {'nm': 8e-9, 'um': 1.72e-6, 'mm': 1.85e-6}
 REGIMES = ('nm', 'um', 'mm')
 MOVE_TARGET = (1e-3, 0.5e-3)  # m
-AXIS_PARAMETERS = {'state_rate_hz': 1000.0}  # dense state streams: more eq. 11 samples
+AXIS_PARAMETERS: dict = {}   # the config's: eq. 11 comes from every sample (~/samples)
 SETTLE = 2.0  # s, wait after start-up before the first profile
 #: The lower axis x carries the upper axis y (as the benchmark's StageSimulation models it):
 #: its slide mass includes y's carried mass. Without it the nm circle's RMS is ~1 nm higher.
@@ -82,11 +82,12 @@ def bench_figures() -> dict:
 
 
 def criterion(scale: str, ros_rms: float, bench_rms: float) -> tuple[bool, str]:
-    """Within 10 % of the benchmark, or within 2 nm in the nm regime."""
+    """Within 2 % of the benchmark, or within 0.5 nm in the nm regime (the ROS figure is
+    eq. 11 over every control sample, as the benchmark's)."""
     diff = ros_rms - bench_rms
     if scale == 'nm':
-        return abs(diff) <= 2e-9 or abs(diff) <= 0.1 * bench_rms, '<= 2 nm'
-    return abs(diff) <= 0.1 * bench_rms, '<= 10 %'
+        return abs(diff) <= 0.5e-9 or abs(diff) <= 0.02 * bench_rms, '<= 0.5 nm'
+    return abs(diff) <= 0.02 * bench_rms, '<= 2 %'
 
 
 def regime_trajectory(scale: str, start: tuple[float, float]) -> JointTrajectory:

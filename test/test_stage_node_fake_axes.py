@@ -1,0 +1,123 @@
+"""The stage node in this process against fake axis nodes in this process (real middleware).
+
+The fake axes (``fa``, ``fb``) declare the limit parameters an axis node has, publish
+holding states (optionally stamped in the past, as an axis with an offset clock would) and
+record what reaches their ``~/trajectory``.
+"""
+import re
+import threading
+import time
+
+import pytest
+import rclpy
+from rclpy.context import Context
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from trajectory_msgs.msg import JointTrajectory
+
+from piezoworm_interfaces.action import MoveStage
+from piezoworm_interfaces.msg import AxisState
+from piezoworm_ros.action_client import ActionClient
+from piezoworm_ros.ros_time import to_time
+from piezoworm_ros.stage_node import StageNode
+
+pytestmark = pytest.mark.node
+
+WAIT = 10.0
+
+
+class FakeAxis:
+    def __init__(self, name, context, max_velocity=1e-3, clock_offset=0.0):
+        self.node = rclpy.create_node(name, context=context)
+        for pname, value in (('max_velocity', max_velocity), ('max_acceleration', 0.05),
+                             ('travel_min', -0.025), ('travel_max', 0.025)):
+            self.node.declare_parameter(pname, value)
+        self.name = name
+        self.clock_offset = clock_offset
+        self.received = []
+        self.pub = self.node.create_publisher(
+            AxisState, '~/state', QoSProfile(depth=5, reliability=ReliabilityPolicy.RELIABLE))
+        self.node.create_subscription(JointTrajectory, '~/trajectory', self.received.append, 50)
+        self.node.create_timer(0.005, self.publish)
+
+    def publish(self):
+        msg = AxisState(axis=self.name, mode=AxisState.MODE_HOLDING)
+        msg.header.stamp = to_time(time.time() - self.clock_offset)
+        self.pub.publish(msg)
+
+
+@pytest.fixture
+def rig(request):
+    options = getattr(request, 'param', {})
+    context = Context()
+    rclpy.init(context=context)
+    from rclpy.parameter import Parameter
+    stage = StageNode('stage_fake', context=context,
+                      parameter_overrides=[Parameter('axes', value=['fa', 'fb'])])
+    axes = [FakeAxis('fa', context, **options), FakeAxis('fb', context)]
+    client = rclpy.create_node('stage_fake_client', context=context)
+    executors = [SingleThreadedExecutor(context=context) for _ in range(4)]
+    for ex, node in zip(executors, [stage, axes[0].node, axes[1].node, client]):
+        ex.add_node(node)
+    threads = [threading.Thread(target=ex.spin, daemon=True) for ex in executors]
+    for t in threads:
+        t.start()
+    yield stage, axes, client
+    stage._closing = True
+    for ex in executors:
+        ex.shutdown(timeout_sec=1.0)
+    context.try_shutdown()
+
+
+def until(predicate, what):
+    deadline = time.monotonic() + WAIT
+    while time.monotonic() < deadline:
+        if predicate():
+            return
+        time.sleep(0.01)
+    raise AssertionError(f'{what} not reached within {WAIT} s')
+
+
+def send_move(client, x=1e-5, y=0.0):
+    ac = ActionClient(client, MoveStage, '/stage_fake/move_to')
+    assert ac.wait_for_server(timeout_sec=WAIT)
+    future = ac.send_goal_async(MoveStage.Goal(x=x, y=y))
+    until(future.done, 'goal response')
+    return ac, future.result()
+
+
+def test_a_job_stops_the_axes_first_then_streams_in_the_same_channel(rig):
+    stage, axes, client = rig
+    until(lambda: all(link.limits is not None for link in stage._links), 'axis limits read')
+    ac, handle = send_move(client)
+    assert handle.accepted
+    until(lambda: len(axes[0].received) >= 2, 'stop and a chunk')
+    first, second = axes[0].received[:2]
+    assert first.points == [] and list(first.joint_names) == ['fa']     # the stop
+    assert len(second.points) >= 2 and list(second.joint_names) == ['fa']
+    ac.destroy()
+
+
+@pytest.mark.parametrize('rig', [{'max_velocity': 5e-4}], indirect=True)
+def test_planning_limits_above_an_axis_own_are_refused_with_the_reason(rig):
+    stage, axes, client = rig
+    until(lambda: stage._links[0].limits is not None, 'axis limits read')
+    ac, handle = send_move(client)
+    assert not handle.accepted
+    assert "fa.max_velocity = 0.001 exceeds the axis node's max_velocity = 0.0005" in \
+        stage._last_refusal
+    assert axes[0].received == []
+    ac.destroy()
+
+
+@pytest.mark.parametrize('rig', [{'clock_offset': 0.2}], indirect=True)
+def test_an_axis_clock_offset_beyond_the_limit_is_refused_with_the_figure(rig):
+    stage, axes, client = rig
+    until(lambda: stage._links[0].view is not None, 'states')
+    time.sleep(0.2)
+    ac, handle = send_move(client)
+    assert not handle.accepted
+    assert re.search(r'axis fa: clock offset \+20\d\.\d ms', stage._last_refusal), \
+        stage._last_refusal
+    assert 'exceeds max_clock_offset 20 ms' in stage._last_refusal
+    ac.destroy()
