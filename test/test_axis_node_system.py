@@ -286,9 +286,7 @@ def test_bad_topic_input_is_refused_and_counted(node):
     t0 = time.monotonic()
     for value in (math.nan, math.inf, 0.5):
         c.setpoint_pub.publish(Float64(data=value))
-    bad = []
-    empty = JointTrajectory(joint_names=['x'])
-    bad.append(empty)
+    bad = []   # (an empty trajectory is a controlled stop, as joint_trajectory_controller's)
     wrong = JointTrajectory(joint_names=['y'])
     wrong.points = [JointTrajectoryPoint(positions=[0.0])]
     bad.append(wrong)
@@ -308,12 +306,12 @@ def test_bad_topic_input_is_refused_and_counted(node):
     while time.monotonic() < deadline:
         values = c.diag_values(t0)
         if values and int(values['refused_setpoints']) >= 3 and \
-                int(values['refused_trajectories']) >= 4:
+                int(values['refused_trajectories']) >= 3:
             break
         time.sleep(0.1)
     assert values is not None
     assert int(values['refused_setpoints']) >= 3
-    assert int(values['refused_trajectories']) >= 4
+    assert int(values['refused_trajectories']) >= 3
     assert proc.poll() is None
     s = c.state()
     assert s.setpoint == before.setpoint and s.mode == AxisState.MODE_HOLDING
