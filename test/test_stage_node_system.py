@@ -206,9 +206,7 @@ def stage(stage_nodes):
         if axis == 'x':  # x carries y, as in the core's StageSimulation
             params['plant.slide_mass'] = lower_axis_plant(AxisParameters()).slide_mass
         nodes.add('axis_node', axis, params_file=CONFIG, parameters=params)
-    # axis_timeout 2 s: test_a_stalled_axis_... stops x for 1.5 s to see the stage catch a
-    # loop that ran the stream late (off the plan); a lost axis is test_stage_node_faults_...
-    nodes.add('stage_node', 'stage', params_file=CONFIG, parameters={'axis_timeout': 2.0},
+    nodes.add('stage_node', 'stage', params_file=CONFIG,
               ready_when=lambda m: m.mode == StageState.MODE_HOLDING)
     client = None
     try:
@@ -577,10 +575,16 @@ def test_profile_topic_is_executed(stage):
 def test_a_stalled_axis_aborts_the_move_off_plan_and_the_stage_recovers(stage, stage_nodes):
     """x's process stopped for 1.5 s mid-move: its loop pauses 0.5 s of time base (beyond
     the 1 s it catches up) and runs the stream late; the stage sees it off the plan,
-    aborts with the reason, stops both axes, and the next goal works."""
+    aborts with the reason, stops both axes, and the next goal works. (axis_timeout 2 s for
+    this job: a lost axis is test_stage_node_faults_system's.)"""
     stage.holding()
     x0, y0 = stage.here()
-    handle = stage.send(stage.move, MoveStage.Goal(x=x0 + 1e-3, y=y0 + 5e-4, max_velocity=5e-4))
+    assert stage.set_parameter('stage', 'axis_timeout', 2.0).successful
+    try:
+        handle = stage.send(stage.move, MoveStage.Goal(x=x0 + 1e-3, y=y0 + 5e-4,
+                                                       max_velocity=5e-4))
+    finally:   # a job keeps the settings it was created with
+        assert stage.set_parameter('stage', 'axis_timeout', 0.45).successful
     stage.until(lambda: stage.latest('x').setpoint > x0 + 5e-5, 10.0, 'moving')
     pid = stage_nodes['x'].proc.pid
     os.kill(pid, signal.SIGSTOP)
