@@ -523,6 +523,7 @@ def test_profile_stamped_in_the_future_starts_at_its_stamp(stage):
                             * np.arange(len(m.setpoint)) for m in samples])
     setpoint = np.concatenate([np.asarray(m.setpoint) for m in samples])
     first_off = times[np.argmax(np.abs(setpoint - y0) > 1e-12)]
+    print(f'first sample off the first point {(first_off - start) * 1e3:+.3f} ms from the stamp')
     assert abs(first_off - start) <= 1e-3, first_off - start
 
 
