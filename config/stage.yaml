@@ -2,6 +2,10 @@
 #   ros2 run piezoworm_ros axis_node --ros-args -r __node:=x --params-file config/stage.yaml
 #   ros2 run piezoworm_ros axis_node --ros-args -r __node:=y --params-file config/stage.yaml
 #   ros2 run piezoworm_ros stage_node --ros-args -r __node:=stage --params-file config/stage.yaml
+# "/**" holds what every node shares; a node's own section below overrides it.
+/**:
+  ros__parameters:
+    use_sim_time: false                 # every node runs on the system clock (the stage and the axes compare stamps)
 x:
   # axis_node (issue 4), axis x: the node's defaults, SI units. "startup only"
   # parameters are read once; changing one at runtime is refused with a reason.
@@ -158,15 +162,16 @@ stage:
     chunk_period: 0.05      # s between streamed trajectory chunks
     lookahead: 0.5          # s of future points the axes hold (>= 2 chunk_period)
     point_period: 0.001     # s between streamed points
-    start_delay: 0.5        # s from planning a job to its first motion
+    start_delay: 0.1        # s from planning a job to its first motion
     state_rate_hz: 50.0     # ~/state rate
-    axis_timeout: 1.0       # s without /<axis>/state: the axis is lost (fault)
-    tolerance: 1.0e-7       # m, default ~/move_to tolerance
-    settle_time: 0.05       # s within tolerance before ~/move_to succeeds
-    settle_timeout: 2.0     # s after the planned arrival before ~/move_to aborts
+    axis_timeout: 0.45      # s without /<axis>/state during a job's motion: the axis is lost (fault)
+    tolerance: 1.0e-7       # m, a job has arrived within this distance of its last point
+    settle_time: 0.05       # s within tolerance (setpoint exactly the last point) before a job succeeds
+    settle_timeout: 2.0     # s after the planned arrival before a job that has not arrived aborts
     approach_dwell: 0.2     # s held at a profile's first point after an approach move
-    pair_tolerance: 0.01    # s, largest offset of paired x/y state samples (eq. 11)
-    plan_tolerance: 2.0e-5  # m, a job aborts when an axis' setpoint stays this far off the streamed plan for 0.1 s
+    pair_tolerance: 0.01    # s, largest offset of paired x/y state samples (eq. 11 without ~/samples)
+    plan_tolerance: 1.0e-6  # m, a job aborts when an axis' setpoint stays this far off the streamed plan for 0.1 s
+    max_clock_offset: 0.02  # s, jobs are refused while an axis' clock offset (state receipt - stamp) exceeds this
     x:
       max_velocity: 1.0e-3      # m/s
       max_acceleration: 1.0e-2  # m/s^2

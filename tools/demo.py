@@ -16,7 +16,7 @@
 3. Prints a table: RMS tracking error (eq. 11) per regime measured through ROS (the
    FollowProfile result), the core benchmark's in-process figure for the same profile
    (``bench`` regime run on ``StageSimulation``, 10 kHz, all samples), the paper's
-   figure, and whether the ROS figure is within 10 % (2 nm in the nm regime) of the
+   figure, and whether the ROS figure is within 2 % (0.5 nm in the nm regime) of the
    benchmark's.
 4. Writes plots (XY path and tracking error against time per regime) into ``--out``
    (default ``demo_out/``) and stops the nodes (SIGINT; their exit statuses are checked).
@@ -38,7 +38,6 @@ os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'  # never leave this ma
 
 import numpy as np  # noqa: E402
 import rclpy  # noqa: E402
-from builtin_interfaces.msg import Duration  # noqa: E402
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
 from piezoworm_ros.action_client import ActionClient  # noqa: E402
 from rclpy.context import Context  # noqa: E402
@@ -61,7 +60,7 @@ PROFILE_RATE = 1000.0  # Hz, points per second of the profiles sent to the stage
 PAPER_RMS = {'nm': 8e-9, 'um': 1.72e-6, 'mm': 1.85e-6}
 REGIMES = ('nm', 'um', 'mm')
 MOVE_TARGET = (1e-3, 0.5e-3)  # m
-AXIS_PARAMETERS = {'state_rate_hz': 1000.0}  # dense state streams: more eq. 11 samples
+AXIS_PARAMETERS: dict = {}   # the config's: eq. 11 comes from every sample (~/samples)
 SETTLE = 2.0  # s, wait after start-up before the first profile
 #: The lower axis x carries the upper axis y (as the benchmark's StageSimulation models it):
 #: its slide mass includes y's carried mass. Without it the nm circle's RMS is ~1 nm higher.
@@ -71,6 +70,7 @@ REPEATS = {'nm': 5}
 
 
 from piezoworm_ros.bench import format_length as fmt_len  # noqa: E402
+from piezoworm_ros.ros_time import to_duration  # noqa: E402
 
 
 def bench_figures() -> dict:
@@ -82,16 +82,12 @@ def bench_figures() -> dict:
 
 
 def criterion(scale: str, ros_rms: float, bench_rms: float) -> tuple[bool, str]:
-    """Within 10 % of the benchmark, or within 2 nm in the nm regime."""
+    """Within 2 % of the benchmark, or within 0.5 nm in the nm regime (the ROS figure is
+    eq. 11 over every control sample, as the benchmark's)."""
     diff = ros_rms - bench_rms
     if scale == 'nm':
-        return abs(diff) <= 2e-9 or abs(diff) <= 0.1 * bench_rms, '<= 2 nm'
-    return abs(diff) <= 0.1 * bench_rms, '<= 10 %'
-
-
-def to_duration(t: float) -> Duration:
-    ns = int(round(t * 1e9))
-    return Duration(sec=ns // 10**9, nanosec=ns % 10**9)
+        return abs(diff) <= 0.5e-9 or abs(diff) <= 0.02 * bench_rms, '<= 0.5 nm'
+    return abs(diff) <= 0.02 * bench_rms, '<= 2 %'
 
 
 def regime_trajectory(scale: str, start: tuple[float, float]) -> JointTrajectory:
@@ -167,10 +163,14 @@ def wait(future, timeout):
     return future.result() if future.done() else None
 
 
-def run_goal(client: ActionClient, goal, timeout: float):
+def run_goal(client: ActionClient, goal, timeout: float, rec):
     handle = wait(client.send_goal_async(goal), 30.0)
     if handle is None or not handle.accepted:
-        return None, 'goal not accepted'
+        time.sleep(1.1)   # the stage's next /diagnostics names the reason
+        diag = rec.stage_diag
+        reason = ({v.key: v.value for v in diag.values}.get('last refusal', '?')
+                  if diag is not None else '?')
+        return None, f'goal rejected ({reason})'
     res = wait(handle.get_result_async(), timeout)
     if res is None:
         return None, f'no result within {timeout:.0f} s'
@@ -230,7 +230,8 @@ def main(argv=None) -> int:
     bench = bench_figures()
 
     nodes = NodeSet(log_dir=out / 'logs')
-    nodes.add('axis_node', 'x', params_file=CONFIG, parameters=dict(AXIS_PARAMETERS, **X_CARRIES_Y))
+    nodes.add('axis_node', 'x', params_file=CONFIG,
+              parameters=dict(AXIS_PARAMETERS, **X_CARRIES_Y))
     nodes.add('axis_node', 'y', params_file=CONFIG, parameters=AXIS_PARAMETERS)
     nodes.add('stage_node', 'stage', params_file=CONFIG,
               ready_when=lambda m: m.mode == StageState.MODE_HOLDING)
@@ -269,12 +270,12 @@ def main(argv=None) -> int:
                       f'{len(goal.profile.points)} points, {regime_duration(scale):.3g} s ...',
                       flush=True)
                 rec.start()
-                res, message = run_goal(follow, goal, regime_duration(scale) + 60.0)
+                res, message = run_goal(follow, goal, regime_duration(scale) + 60.0, rec)
                 traces = rec.stop()
                 switches = {a: int(tr[-1, 4] - tr[0, 4]) if len(tr) else -1
                             for a, tr in traces.items()}
                 if res is None or not res.success:
-                    if REPEATS.get(scale, 1) > 1 and 'no state samples' in message:
+                    if REPEATS.get(scale, 1) > 1 and 'no samples for eq. 11' in message:
                         print(f'  no eq. 11 samples in this run ({message}); not pooled')
                         continue  # measurement starved (loaded machine); the others count
                     failures.append(f'{scale} regime: {message}')
@@ -292,7 +293,8 @@ def main(argv=None) -> int:
 
         print(f'point-to-point move to ({fmt_len(MOVE_TARGET[0])}, {fmt_len(MOVE_TARGET[1])}) '
               '...', flush=True)
-        res, message = run_goal(move, MoveStage.Goal(x=MOVE_TARGET[0], y=MOVE_TARGET[1]), 60.0)
+        res, message = run_goal(move, MoveStage.Goal(x=MOVE_TARGET[0], y=MOVE_TARGET[1]), 60.0,
+                                rec)
         if res is None or not res.success:
             failures.append(f'move_to: {message}')
             print(f'  FAILED: {message}')
@@ -302,9 +304,14 @@ def main(argv=None) -> int:
         diag = rec.stage_diag
         if diag is not None:
             kv = {v.key: v.value for v in diag.values}
-            print(f'stage diagnostics: {diag.message}; state time lag behind the stage\'s clock: '
-                  f'x {kv.get("x time lag (s)", "?")} s, y {kv.get("y time lag (s)", "?")} s; '
-                  f'chunks sent {kv.get("chunks sent")}, late {kv.get("late chunks")}')
+            print(f'stage diagnostics: {diag.message}; chunks sent {kv.get("chunks sent")}, '
+                  f'late {kv.get("late chunks")}')
+            for a in 'xy':
+                print(f'  {a}: state age on receipt median / p99 '
+                      f'{kv.get(f"{a} state age median / p99 (ms)", "?")} ms, of the newest '
+                      f'state a job step used {kv.get(f"{a} used state age median / p99 (ms)")}'
+                      f' ms, samples age {kv.get(f"{a} samples age median / p99 (ms)")} ms, '
+                      f'clock offset {kv.get(f"{a} clock offset (ms)")} ms')
         skipped = {a: d.get('skipped_samples', '?') for a, d in sorted(rec.axis_diag.items())}
         print(f'axis loops: skipped samples {skipped} (a loop more than 1 s behind pauses its '
               'time base; the stage then aborts the job: the axis is off the streamed plan)')
