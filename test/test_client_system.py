@@ -1,0 +1,185 @@
+"""piezoworm_ros.client.StageClient against the installed x, y and stage nodes, as processes.
+
+One node set for the module (launch-free, simulated backends). Every method is used once
+against the real nodes, plus a refused goal, a timeout, a cancel and a stage that is absent.
+"""
+import time
+
+import numpy as np
+import pytest
+
+from conftest import REPO_ROOT
+from piezoworm_interfaces.msg import AxisState, StageState
+from piezoworm_ros.client import Job, Result, StageClient, StageClientError, \
+    trajectory_from_arrays
+from piezoworm_ros.launch_free import NodeSet
+
+pytestmark = [pytest.mark.system, pytest.mark.timeout(300)]
+
+CONFIG = REPO_ROOT / 'config' / 'stage.yaml'
+
+
+@pytest.fixture(scope='module')
+def stage(tmp_path_factory):
+    nodes = NodeSet(log_dir=tmp_path_factory.mktemp('client_nodes'))
+    nodes.add('axis_node', 'x', params_file=CONFIG)
+    nodes.add('axis_node', 'y', params_file=CONFIG)
+    nodes.add('stage_node', 'stage', params_file=CONFIG,
+              ready_when=lambda m: m.mode == StageState.MODE_HOLDING)
+    client = None
+    try:
+        nodes.start()
+        client = StageClient(timeout=30.0)
+        yield client
+    finally:
+        if client is not None:
+            client.close()
+        statuses = nodes.stop()
+    for name, status in statuses.items():
+        assert status == 0, f'{name} exited with {status}:\n{nodes[name].log()}'
+
+
+def holding(stage):
+    """Wait until the stage holds again; the current setpoints (x, y)."""
+    deadline = time.monotonic() + 30.0
+    while time.monotonic() < deadline:
+        snap = stage.state()
+        if snap.stage.mode == StageState.MODE_HOLDING and all(
+                s.mode == AxisState.MODE_HOLDING for s in snap.axes.values()):
+            return snap.axes['x'].setpoint, snap.axes['y'].setpoint
+        time.sleep(0.05)
+    raise AssertionError(f'stage not holding: {stage.state().mode_name}')
+
+
+def line_profile(start, length=2e-5, duration=1.0, rate=1000.0):
+    t = np.arange(0.0, duration + 1e-9, 1.0 / rate)
+    s = length * (1.0 - np.cos(np.pi * t / duration)) / 2.0
+    return t, start[0] + s, start[1] - s
+
+
+def test_wait_ready_and_state(stage):
+    snap = stage.wait_ready(60.0)
+    assert snap.stage.mode == StageState.MODE_HOLDING
+    assert set(snap.axes) == {'x', 'y'}
+    assert snap.mode_name == 'HOLDING'
+    state = stage.state()
+    assert state.axes['x'].axis == 'x' and state.axes['y'].axis == 'y'
+
+
+def test_move_to_arrives_and_reports_figures(stage):
+    x0, y0 = holding(stage)
+    target = (x0 + 1e-4, y0 - 5e-5)
+    res = stage.move_to(*target, max_velocity=5e-4, tolerance=2e-7)
+    assert isinstance(res, Result) and res.success and res.status == 'succeeded'
+    assert (res.final_x, res.final_y) == pytest.approx(target, abs=2e-7)
+    assert res.final_error <= 2e-7
+    assert res.elapsed > 0.1  # 100 um at <= 0.5 mm/s
+    with pytest.raises(AttributeError, match='no figure'):
+        res.rms_error
+
+
+def test_move_to_async_gives_feedback_then_the_result(stage):
+    x0, y0 = holding(stage)
+    job = stage.move_to_async(x0 - 2e-4, y0)
+    assert isinstance(job, Job)
+    deadline = time.monotonic() + 30.0
+    while job.feedback() is None and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert job.feedback() is not None and job.feedback().remaining >= 0.0
+    res = job.result(30.0)
+    assert job.done() and res.success
+    assert res.final_x == pytest.approx(x0 - 2e-4, abs=1e-7)
+
+
+@pytest.mark.parametrize('form', ['arrays', 'rows', 'trajectory'])
+def test_follow_a_profile_in_each_form(stage, form):
+    start = holding(stage)
+    t, x, y = line_profile(start)
+    profile = {'arrays': (t, x, y), 'rows': np.column_stack([t, x, y]),
+               'trajectory': trajectory_from_arrays(t, x, y)}[form]
+    res = stage.follow(profile)
+    assert res.success, res.message
+    assert res.duration == pytest.approx(1.0, abs=1e-3)
+    assert res.samples > 10
+    assert 0.0 < res.rms_error <= res.max_error < 2e-6
+
+
+def test_follow_path_travels_a_square(stage):
+    x0, y0 = holding(stage)
+    side = 1e-5
+    points = np.array([[x0, y0], [x0 + side, y0], [x0 + side, y0 + side], [x0, y0 + side],
+                       [x0, y0]])
+    res = stage.follow_path(points, speed=1e-4)
+    assert res.success, res.message
+    assert res.duration >= 4 * side / 1e-4  # four sides at <= 0.1 mm/s, stopping at corners
+    assert res.samples > 10
+    after = holding(stage)
+    assert after == pytest.approx((x0, y0), abs=1e-9)
+
+
+def test_a_refused_goal_raises_with_the_stage_reason(stage):
+    holding(stage)
+    with pytest.raises(StageClientError, match='travel') as exc:
+        stage.move_to(1.0, 0.0)  # 1 m: beyond the 25 mm soft travel
+    assert exc.value.result is not None
+    assert exc.value.result.status == 'aborted' and not exc.value.result.success
+
+
+def test_a_bad_profile_raises_before_anything_is_sent(stage):
+    with pytest.raises(StageClientError, match='not finite'):
+        stage.follow(([0.0, 1.0], [0.0, float('nan')], [0.0, 0.0]))
+    with pytest.raises(StageClientError, match='one length'):
+        stage.follow(([0.0, 1.0], [0.0], [0.0, 0.0]))
+
+
+def test_a_timeout_raises_and_cancels_the_goal(stage):
+    start = holding(stage)
+    t, x, y = line_profile(start, duration=5.0)
+    began = time.monotonic()
+    with pytest.raises(StageClientError, match='no result within 1 s'):
+        stage.follow((t, x, y), timeout=1.0)
+    holding(stage)
+    # canceled: the stage holds again before the 5 s profile (plus its start delay) is over
+    assert time.monotonic() - began < 5.0
+
+
+def test_cancel_ends_the_goal_canceled(stage):
+    start = holding(stage)
+    job = stage.follow_async(line_profile(start, duration=5.0))
+    deadline = time.monotonic() + 30.0
+    while job.feedback() is None and time.monotonic() < deadline:
+        time.sleep(0.01)
+    res = job.cancel()
+    assert job.done()
+    assert res.status == 'canceled' and not res.success
+    with pytest.raises(StageClientError, match='canceled'):
+        job.result(0.0)
+    holding(stage)
+
+
+def test_stop_aborts_the_running_job(stage):
+    start = holding(stage)
+    job = stage.follow_async(line_profile(start, duration=5.0))
+    deadline = time.monotonic() + 30.0
+    while job.feedback() is None and time.monotonic() < deadline:
+        time.sleep(0.01)
+    res = stage.stop()
+    assert res.success and res.status == 'done'
+    with pytest.raises(StageClientError, match='aborted'):
+        job.result(10.0)
+    holding(stage)
+
+
+def test_home_without_homing_raises_clearly(stage):
+    with pytest.raises(StageClientError, match='no homing'):
+        stage.home()
+
+
+def test_an_absent_stage_times_out_clearly():
+    with StageClient(stage='no_such_stage', timeout=1.0) as client:
+        began = time.monotonic()
+        with pytest.raises(StageClientError, match='no action server'):
+            client.wait_ready(1.0)
+        with pytest.raises(StageClientError, match='no action server'):
+            client.move_to(0.0, 0.0)
+        assert time.monotonic() - began < 10.0
