@@ -18,6 +18,14 @@
   <depend>piezoworm_interfaces</depend>
   <depend>python3-numpy</depend>
   <depend>python3-scipy</depend>
+  <!-- imported at run time beside the ROS packages (rosdep keys) -->
+  <exec_depend>python3-numba</exec_depend>
+  <exec_depend>python3-matplotlib</exec_depend>
+  <exec_depend>python3-rosbags-pip</exec_depend>
+  <exec_depend>python3-rich</exec_depend>
+  <exec_depend>ament_index_python</exec_depend>
+  <exec_depend>builtin_interfaces</exec_depend>
+  <exec_depend>rcl_interfaces</exec_depend>
 
   <test_depend>python3-pytest</test_depend>
 

@@ -16,6 +16,8 @@ setup(
         ('share/ament_index/resource_index/packages', ['resource/' + PACKAGE]),
         ('share/' + PACKAGE, ['package.xml']),
         (os.path.join('share', PACKAGE, 'config'), [f for f in glob('config/*.yaml') if os.path.exists(f)]),
+        (os.path.join('share', PACKAGE, 'launch'),
+         [f for f in glob('launch/*.launch.xml') if os.path.exists(f)]),
     ],
     install_requires=['setuptools'],
     zip_safe=True,
@@ -29,6 +31,7 @@ setup(
             'axis_node = piezoworm_ros.axis_node:main',
             'stage_node = piezoworm_ros.stage_node:main',
             'piezoworm_bench = piezoworm_ros.bench:main',
+            'piezoworm = piezoworm_ros.cli:main',
         ],
     },
 )

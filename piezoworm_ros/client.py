@@ -159,6 +159,35 @@ def _trajectory_duration(msg) -> float:
     return last.sec + last.nanosec * 1e-9
 
 
+class Spinner:
+    """Spins one node's executor in a daemon thread until :meth:`stop` (then joined).
+
+    rclpy 7.1's ``Executor.shutdown`` does not wait for the callback in progress, which then
+    fails on destroyed entities (printed at exit as "exception was never retrieved"); here
+    the thread is stopped and joined first, so nothing runs when the node is destroyed.
+    """
+
+    def __init__(self, node, context, name: str) -> None:
+        from rclpy.executors import SingleThreadedExecutor
+        self.executor = SingleThreadedExecutor(context=context)
+        self.executor.add_node(node)
+        self._node = node
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._spin, daemon=True, name=name)
+        self._thread.start()
+
+    def _spin(self) -> None:
+        while not self._stop.is_set():
+            self.executor.spin_once(timeout_sec=0.05)
+
+    def stop(self) -> None:
+        """Stop spinning and wait for the thread; the node can be destroyed after this."""
+        self._stop.set()
+        self._thread.join(5.0)
+        self.executor.remove_node(self._node)
+        self.executor.shutdown(timeout_sec=0.0)
+
+
 class Job:
     """A running request to the stage (a goal, or a service call).
 
@@ -265,8 +294,8 @@ class StageClient:
                  timeout: float = DEFAULT_TIMEOUT, node_name: str = 'piezoworm_client') -> None:
         import rclpy
         from rclpy.context import Context
-        from rclpy.executors import MultiThreadedExecutor
         from rclpy.qos import QoSProfile, ReliabilityPolicy
+        from rclpy.signals import SignalHandlerOptions
 
         from piezoworm_interfaces.action import FollowProfile, MoveStage
         from piezoworm_interfaces.msg import AxisState, StageState
@@ -282,7 +311,9 @@ class StageClient:
         self._state_listeners: list[Callable[[Any], None]] = []
         self._closed = False
         self._context = Context()
-        rclpy.init(context=self._context)
+        # no rclpy signal handlers: Ctrl-C stays the caller's KeyboardInterrupt and the
+        # context stays up, so that the caller can still cancel its job
+        rclpy.init(context=self._context, signal_handler_options=SignalHandlerOptions.NO)
         try:
             self.node = rclpy.create_node(f'{node_name}_{os.getpid()}_{id(self) % 100000}',
                                           context=self._context,
@@ -296,11 +327,7 @@ class StageClient:
             self._move = ActionClient(self.node, MoveStage, self._name('move_to'))
             self._follow = ActionClient(self.node, FollowProfile, self._name('follow_profile'))
             self._home_action = None
-            self._executor = MultiThreadedExecutor(num_threads=2, context=self._context)
-            self._executor.add_node(self.node)
-            self._thread = threading.Thread(target=self._executor.spin, daemon=True,
-                                            name='piezoworm_client')
-            self._thread.start()
+            self._spinner = Spinner(self.node, self._context, 'piezoworm_client')
         except Exception:
             self._context.try_shutdown()
             raise
@@ -315,11 +342,9 @@ class StageClient:
         if self._closed:
             return
         self._closed = True
-        self._executor.remove_node(self.node)
-        self._executor.shutdown(timeout_sec=2.0)
+        self._spinner.stop()
         self.node.destroy_node()
         self._context.try_shutdown()
-        self._thread.join(2.0)
 
     def __enter__(self) -> StageClient:
         return self
@@ -351,7 +376,8 @@ class StageClient:
             with self._lock:
                 if self._stage_state is None or len(self._axis_state) < len(self.axes):
                     return None
-                return StageSnapshot(self._stage_state, dict(self._axis_state))
+                return StageSnapshot(self._stage_state,
+                                     {a: self._axis_state[a] for a in self.axes})
         snapshot = self._until(latest, timeout)
         if snapshot is None:
             with self._lock:

@@ -108,3 +108,27 @@ def test_config_has_a_section_per_node():
     data = yaml.safe_load((REPO_ROOT / 'config' / 'stage.yaml').read_text())
     for node in ('x', 'y', 'stage'):
         assert isinstance(data[node]['ros__parameters'], dict), node
+
+
+# third-party modules the package imports -> their rosdep keys in package.xml
+IMPORT_KEYS = {'numpy': 'python3-numpy', 'scipy': 'python3-scipy', 'numba': 'python3-numba',
+               'matplotlib': 'python3-matplotlib', 'rosbags': 'python3-rosbags-pip',
+               'rich': 'python3-rich'}
+
+
+def test_package_xml_names_every_module_the_package_imports():
+    import sys
+    keys = {d.text for d in package_xml() if d.tag in ('depend', 'exec_depend')}
+    imported = set()
+    for path in (REPO_ROOT / PKG).rglob('*.py'):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Import):
+                imported |= {a.name.split('.')[0] for a in node.names}
+            elif isinstance(node, ast.ImportFrom) and node.level == 0:
+                imported.add(node.module.split('.')[0])
+    missing = []
+    for module in sorted(imported - set(sys.stdlib_module_names) - {PKG, '__future__'}):
+        key = IMPORT_KEYS.get(module, module)  # ROS packages: the key is the package name
+        if key not in keys:
+            missing.append(f'{module} ({key})')
+    assert not missing, f'package.xml lacks {missing}'
