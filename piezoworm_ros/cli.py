@@ -266,10 +266,8 @@ def cmd_record(args) -> int:
 
 def cmd_report(args) -> int:
     """Plots, a table and index.html from BAG."""
-    from piezoworm_ros.report import write_report
-    bag = Path(args.bag)
-    out = Path(args.out) if args.out else bag.parent / f'{bag.name}_report'
-    index = write_report(bag, out)
+    from piezoworm_ros.report import default_report_dir, write_report
+    index = write_report(args.bag, args.out or default_report_dir(args.bag), stage=args.stage)
     print(f'wrote {index}')
     return 0
 

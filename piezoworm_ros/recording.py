@@ -26,6 +26,7 @@ from __future__ import annotations
 import importlib
 import os
 import queue
+import shutil
 import threading
 import time
 from pathlib import Path
@@ -88,14 +89,21 @@ class BagRecorder:
     on_topic : callable, optional
         Called with (topic, type name) when the recording of a topic starts (from the
         recorder's thread).
+    replace : bool
+        Replace an existing bag at ``path`` (a folder with a ``metadata.yaml``; anything
+        else there is refused).
     """
 
     def __init__(self, path: str | os.PathLike, axes: Sequence[str] = ('x', 'y'),
                  stage: str = 'stage', topics: Iterable[str] | None = None,
-                 on_topic: Callable[[str, str], None] | None = None) -> None:
+                 on_topic: Callable[[str, str], None] | None = None,
+                 replace: bool = False) -> None:
         from rosbags.rosbag2 import StoragePlugin, Writer, WriterError
 
         self.path = Path(path)
+        self.axes, self.stage = tuple(axes), stage
+        if replace and (self.path / 'metadata.yaml').is_file():
+            shutil.rmtree(self.path)
         self.topics = list(topics) if topics is not None else wanted_topics(axes, stage)
         self._on_topic = on_topic
         self._typestore = bag_typestore()
@@ -219,6 +227,13 @@ class BagRecorder:
             raise RecordingError(f'{self.path}: a message could not be written: '
                                  f'{self._write_error}')
         return self.counts
+
+    def close_with_report(self) -> str:
+        """Close the bag, write its report beside it; a line saying where both are."""
+        from piezoworm_ros.report import default_report_dir, write_report
+        total = sum(self.close().values())
+        index = write_report(self.path, default_report_dir(self.path), self.axes, self.stage)
+        return f'bag {self.path} ({total} messages), report {index}'
 
     def __enter__(self) -> BagRecorder:
         return self

@@ -29,7 +29,7 @@ import numpy as np
 
 from piezoworm_ros.recording import ACTIONS, RecordingError, read_bag
 
-__all__ = ['AxisSeries', 'Job', 'find_jobs', 'load_bag', 'write_report']
+__all__ = ['AxisSeries', 'Job', 'default_report_dir', 'find_jobs', 'load_bag', 'write_report']
 
 PAIR_TOLERANCE = 0.01  # s, as the stage's pair_tolerance default
 _GOAL_STATUS = {4: 'succeeded', 5: 'canceled', 6: 'aborted'}
@@ -287,6 +287,12 @@ def _plot_job(out: Path, job: Job, data: BagData) -> list[str]:
 def _fmt(value: float) -> str:
     from piezoworm_ros.bench import format_length
     return format_length(value) if math.isfinite(value) else '-'
+
+
+def default_report_dir(bag: str | os.PathLike) -> Path:
+    """``<bag>_report`` beside the bag."""
+    bag = Path(bag)
+    return bag.parent / f'{bag.name}_report'
 
 
 def write_report(bag: str | os.PathLike, out: str | os.PathLike,

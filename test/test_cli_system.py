@@ -7,6 +7,7 @@ import signal
 import subprocess
 import threading
 import time
+from collections import Counter
 
 import numpy as np
 import pytest
@@ -230,10 +231,11 @@ def test_recording_a_20_s_circle_holds_every_state_and_the_report_links_its_file
     for topic, stamps in in_bag.items():
         assert len(stamps) > 1000 if topic != '/stage/state' else len(stamps) > 500
         lo, hi = stamps[0], stamps[-1]
-        seen = [s for s in counter.stamps[topic] if lo <= s <= hi]
-        # every message another subscriber received in the bag's span is in the bag
-        assert sorted(stamps) == sorted(set(stamps)), f'{topic}: duplicates'
-        assert set(seen) <= set(stamps), f'{topic}: {len(set(seen) - set(stamps))} missing'
+        seen = Counter(s for s in counter.stamps[topic] if lo <= s <= hi)
+        # every message another subscriber received in the bag's span is in the bag (as
+        # often: a starved axis loop publishes its last sample's stamp more than once)
+        missing = seen - Counter(stamps)
+        assert not missing, f'{topic}: {sum(missing.values())} of {sum(seen.values())} missing'
 
     proc = run('report', bag)
     assert proc.returncode == 0, proc.stderr
