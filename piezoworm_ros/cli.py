@@ -300,13 +300,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument('x', type=length, metavar='X')
     p.add_argument('y', type=length, metavar='Y')
     p.add_argument('--speed', type=speed, default=0.0,
-                   help='m/s or 1mm/s (default: the axes\' limits)')
+                   help="m/s or 1mm/s (default: the axes' limits)")
     p.add_argument('--tolerance', type=length, default=0.0,
-                   help='m or 100nm (default: the stage\'s)')
+                   help="m or 100nm (default: the stage's)")
     p = command('follow', cmd_follow, 'follow a profile: CSV of t, x, y or a JSON trajectory')
     p.add_argument('file', metavar='FILE')
-    command('stop', cmd_stop, 'abort the stage\'s job and hold')
-    p = command('record', cmd_record, 'record the stage\'s topics to a rosbag2 (MCAP) BAG')
+    command('stop', cmd_stop, "abort the stage's job and hold")
+    p = command('record', cmd_record, "record the stage's topics to a rosbag2 (MCAP) BAG")
     p.add_argument('bag', metavar='BAG')
     p.add_argument('--duration', type=float, default=0.0, help='s (default: until Ctrl-C)')
     p = command('report', cmd_report, 'plots, a table and index.html from a recorded BAG')

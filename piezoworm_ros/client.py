@@ -517,9 +517,10 @@ class StageClient:
                           f'{duration:g} s)', planned=duration)
 
     def follow(self, profile, timeout: float | None = None) -> Result:
-        """Follow a timed XY profile: a ``JointTrajectory`` (joints = the axes), a tuple of
-        arrays ``(t, x, y)`` (s from the start, m absolute) or an (N, 3) array of rows t, x, y.
+        """Follow a timed XY profile.
 
+        ``profile`` is a ``JointTrajectory`` (joints = the axes), a tuple of arrays
+        ``(t, x, y)`` (s from the start, m absolute) or an (N, 3) array of rows t, x, y.
         The stage approaches the first point first if it is not there. Returns the result
         (``rms_error``, ``max_error`` of eq. 11, ``duration``, ``samples``); raises
         :class:`StageClientError` if the stage refused or aborted it or it did not end
@@ -528,9 +529,11 @@ class StageClient:
         return self._wait(self.follow_async(profile), timeout)
 
     def path_profile(self, points, speed: float):
-        """The timed profile (JointTrajectory) the stage would follow along ``points`` (an
-        (N, 2) array, m) at ``speed`` m/s: stop-at-corner timing within the stage's axis
-        limits (read from the stage's parameters), as the stage times its ``~/path``."""
+        """Time a polyline as the stage times its ``~/path``; a JointTrajectory.
+
+        ``points`` is an (N, 2) array (m), ``speed`` m/s: stop-at-corner timing within the
+        stage's axis limits (read from the stage's parameters).
+        """
         from piezoworm_ros.core.planner import MoveLimits, PlanningError, \
             time_parameterise_path
         params = self._stage_parameters(
@@ -557,8 +560,10 @@ class StageClient:
         return self.follow_async(self.path_profile(points, speed))
 
     def follow_path(self, points, speed: float, timeout: float | None = None) -> Result:
-        """Travel the polyline ``points`` ((N, 2) array of x, y in m) at ``speed`` m/s,
-        stopping at each corner, as a profile (so the result has its RMS error)."""
+        """Travel the polyline ``points`` ((N, 2) array of x, y in m) at ``speed`` m/s.
+
+        It stops at each corner and is sent as a profile, so the result has its RMS error.
+        """
         return self._wait(self.follow_path_async(points, speed), timeout)
 
     def home_async(self, direction: int = 0, max_velocity: float = 0.0) -> Job:
@@ -592,8 +597,10 @@ class StageClient:
 
     def home(self, direction: int = 0, max_velocity: float = 0.0,
              timeout: float | None = None) -> Result:
-        """Reference the stage's axes through ``/<stage>/home`` (see the module docstring);
-        raises :class:`StageClientError` if the stage has no homing or it failed."""
+        """Reference the stage's axes through ``/<stage>/home`` (see the module docstring).
+
+        Raises :class:`StageClientError` if the stage has no homing or homing failed.
+        """
         return self._wait(self.home_async(direction, max_velocity), timeout)
 
     # ------------------------------------------------------------------ services

@@ -56,8 +56,11 @@ def wanted_topics(axes: Sequence[str] = ('x', 'y'), stage: str = 'stage') -> lis
 
 
 def bag_typestore():
-    """The rosbags type store of ROS 2 Jazzy plus the installed ``piezoworm_interfaces``
-    messages (read from their ``.msg`` files, so the bag embeds the real definitions)."""
+    """Return the rosbags type store of ROS 2 Jazzy plus ``piezoworm_interfaces``.
+
+    The project's messages are read from their installed ``.msg`` files, so that the bag
+    embeds the real definitions.
+    """
     from ament_index_python.packages import get_package_share_directory
     from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
@@ -244,8 +247,11 @@ class BagRecorder:
 
 def read_bag(path: str | os.PathLike,
              topics: Iterable[str] | None = None) -> Iterator[tuple[str, int, object]]:
-    """``(topic, receive time ns, message)`` of a bag in time order, messages deserialised
-    with the definitions embedded in the bag (``rosbags`` message classes, same fields)."""
+    """Yield ``(topic, receive time ns, message)`` of a bag in time order.
+
+    Messages are deserialised with the definitions embedded in the bag (``rosbags`` message
+    classes, with the fields of the ROS messages).
+    """
     from rosbags.highlevel import AnyReader, AnyReaderError
     from rosbags.rosbag2 import ReaderError
     try:

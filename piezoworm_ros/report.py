@@ -9,7 +9,8 @@ For each job:
 - ``job_<n>_error.png``: eq. 11 (the tracking error) against time, clamp switches marked;
 - ``job_<n>_axes.png``: per axis, error, extender signal and clamp signal against time;
 
-and the table (job, kind, duration, RMS, max, switches, result) in ``index.html`` and
+and the table (job, kind, duration, RMS and max of eq. 11 over the whole job, switches, result,
+the stage's own RMS of a profile from its `/<stage>/state`) in ``index.html`` and
 ``jobs.csv``. Axis data come from ``/<axis>/samples`` (every control sample) when the bag has
 them, else from ``/<axis>/state``. Eq. 11 pairs each x sample with the nearest-in-time y
 sample (:class:`piezoworm_ros.core.stage_planner.TrackingAccumulator`, as the stage does).
@@ -80,6 +81,7 @@ class BagData:
     axes: dict[str, AxisSeries]
     stage_t: np.ndarray
     stage_mode: np.ndarray
+    stage_rms: np.ndarray  # StageState.rms_error: the stage's RMS of the active/last profile
     statuses: dict[str, list[tuple[float, str, int]]]  # action -> (stamp, goal id, status)
     counts: dict[str, int]
 
@@ -112,7 +114,9 @@ def _series_from_samples(msgs) -> AxisSeries:
 def _series_from_states(msgs) -> AxisSeries:
     t = np.array([_seconds(m.header.stamp) for m in msgs])
     count = np.array([m.switch_count for m in msgs], dtype=float)
-    sw = t[1:][np.diff(count) > 0] if len(count) > 1 else np.zeros(0)
+    # one entry per switch: a state may count several since the previous one
+    sw = np.repeat(t[1:], np.clip(np.diff(count), 0, None).astype(int)) if len(count) > 1 \
+        else np.zeros(0)
     col = (lambda name: np.array([getattr(m, name) for m in msgs], dtype=float))
     return AxisSeries('state', t, col('position'), col('setpoint'), col('error'),
                       col('extender_signal'), col('clamp_signal'), sw)
@@ -122,7 +126,7 @@ def load_bag(path: str | os.PathLike, axes: Sequence[str] = ('x', 'y'),
              stage: str = 'stage') -> BagData:
     """Read the report's data from the bag at ``path`` (RecordingError if unreadable)."""
     samples, states = defaultdict(list), defaultdict(list)
-    stage_t, stage_mode, counts = [], [], defaultdict(int)
+    stage_t, stage_mode, stage_rms, counts = [], [], [], defaultdict(int)
     statuses: dict[str, list] = defaultdict(list)
     status_topics = {f'/{stage}/{a}/_action/status': a for a in ACTIONS}
     for topic, _, msg in read_bag(path):
@@ -135,6 +139,7 @@ def load_bag(path: str | os.PathLike, axes: Sequence[str] = ('x', 'y'),
         elif topic == f'/{stage}/state':
             stage_t.append(_seconds(msg.header.stamp))
             stage_mode.append(msg.mode)
+            stage_rms.append(msg.rms_error)
         elif topic in status_topics:
             for st in msg.status_list:
                 goal = bytes(st.goal_info.goal_id.uuid).hex()
@@ -147,8 +152,8 @@ def load_bag(path: str | os.PathLike, axes: Sequence[str] = ('x', 'y'),
             series[a] = _series_from_samples(samples[a])
         elif states[a]:
             series[a] = _series_from_states(states[a])
-    return BagData(series, np.array(stage_t), np.array(stage_mode, dtype=int), dict(statuses),
-                   dict(counts))
+    return BagData(series, np.array(stage_t), np.array(stage_mode, dtype=int),
+                   np.array(stage_rms), dict(statuses), dict(counts))
 
 
 def find_jobs(data: BagData) -> list[Job]:
@@ -315,20 +320,26 @@ def write_report(bag: str | os.PathLike, out: str | os.PathLike,
                 rms = mx = math.nan
         switches = '/'.join(str(len(data.axes[a].window(job.start, job.end).switches))
                             for a in names)
-        job.figures = {'rms': rms, 'max': mx, 'switches': switches}
+        # the stage's own figure (StageState.rms_error at the job's end): the profile's
+        # first to last point only, where the RMS above covers the whole job
+        at_end = np.flatnonzero(data.stage_t <= job.end)
+        stage_rms = (float(data.stage_rms[at_end[-1]])
+                     if job.kind != 'move_to' and at_end.size else math.nan)
+        job.figures = {'rms': rms, 'max': mx, 'switches': switches, 'stage_rms': stage_rms}
         files = _plot_job(out, job, data)
-        rows.append((job.index, job.kind, job.end - job.start, rms, mx, switches, job.result))
+        rows.append((job.index, job.kind, job.end - job.start, rms, mx, switches, job.result,
+                     stage_rms))
         images = ''.join(f'<img src="{html.escape(f)}" alt="{html.escape(f)}">' for f in files)
         sections.append(f'<h2 id="job{job.index}">job {job.index}: {html.escape(job.kind)}, '
                         f'{html.escape(job.result)}</h2>\n<div>{images}</div>')
     with open(out / 'jobs.csv', 'w') as f:
-        f.write('job,kind,duration_s,rms_m,max_m,switches,result\n')
+        f.write('job,kind,duration_s,rms_m,max_m,switches,result,stage_rms_m\n')
         for r in rows:
-            f.write(f'{r[0]},{r[1]},{r[2]:.6g},{r[3]:.6g},{r[4]:.6g},{r[5]},{r[6]}\n')
+            f.write(f'{r[0]},{r[1]},{r[2]:.6g},{r[3]:.6g},{r[4]:.6g},{r[5]},{r[6]},{r[7]:.6g}\n')
     table = '\n'.join(
         f'<tr><td><a href="#job{r[0]}">{r[0]}</a></td><td>{html.escape(r[1])}</td>'
         f'<td>{r[2]:.3f} s</td><td>{_fmt(r[3])}</td><td>{_fmt(r[4])}</td>'
-        f'<td>{r[5]}</td><td>{html.escape(r[6])}</td></tr>' for r in rows)
+        f'<td>{r[5]}</td><td>{html.escape(r[6])}</td><td>{_fmt(r[7])}</td></tr>' for r in rows)
     sources = ', '.join(f'{a}: /{a}/{s.source}' for a, s in data.axes.items()) or 'none'
     counts = ', '.join(f'{html.escape(t)} {n}' for t, n in sorted(data.counts.items()))
     page = f"""<!DOCTYPE html>
@@ -338,9 +349,10 @@ td,th{{border:1px solid #999;padding:2px 8px;text-align:right}} img{{max-width:1
 </head><body>
 <h1>piezoworm report: {html.escape(str(bag))}</h1>
 <p>{len(jobs)} jobs; axis data from {html.escape(sources)}. Messages: {counts}.
-Table also in <a href="jobs.csv">jobs.csv</a>.</p>
+Table also in <a href="jobs.csv">jobs.csv</a>. RMS and max: eq. 11 over the whole job
+(approach and dwell included); stage's RMS: the stage's figure over the profile's points.</p>
 <table><tr><th>job</th><th>kind</th><th>duration</th><th>RMS (eq. 11)</th><th>max</th>
-<th>switches {'/'.join(names)}</th><th>result</th></tr>
+<th>switches {'/'.join(names)}</th><th>result</th><th>stage's RMS</th></tr>
 {table}
 </table>
 {''.join(sections)}

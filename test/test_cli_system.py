@@ -1,6 +1,9 @@
-"""The ``piezoworm`` console script, run as processes: errors without nodes, then against
-nodes started by ``piezoworm up`` itself, a recording of a 20 s mm circle (stopped with
-SIGTERM, read back, counts compared), a recording stopped with SIGINT, and the report."""
+"""The ``piezoworm`` console script, run as processes.
+
+Errors without nodes; then against nodes started by ``piezoworm up`` itself: each command, a
+recording of a 20 s mm circle (stopped with SIGTERM, read back, counts compared), a recording
+stopped with SIGINT, and the report of the circle's bag.
+"""
 import json
 import re
 import signal
@@ -168,8 +171,8 @@ def test_follow_a_file(up, tmp_path, fmt):
     y = -5e-5 + 0.0 * t
     path = tmp_path / f'profile.{fmt}'
     if fmt == 'csv':
-        path.write_text('t,x,y\n' + ''.join(f'{a},{b},{c}\n' for a, b, c in zip(t.tolist(), x.tolist(),
-                                                                 y.tolist())))
+        rows = zip(t.tolist(), x.tolist(), y.tolist())
+        path.write_text('t,x,y\n' + ''.join(f'{a},{b},{c}\n' for a, b, c in rows))
     else:
         path.write_text(json.dumps({'t': t.tolist(), 'x': x.tolist(), 'y': y.tolist()}))
     proc = run('follow', path)
@@ -249,7 +252,7 @@ def test_recording_a_20_s_circle_holds_every_state_and_the_report_links_its_file
     assert 'follow_profile' in page and result in page
     rows = (index.parent / 'jobs.csv').read_text().splitlines()[1:]
     assert [r.split(',')[1] for r in rows][-1:] == ['follow_profile'], rows
-    assert rows[-1].endswith(result), rows
+    assert rows[-1].split(',')[6] == result, rows
 
 
 def test_a_recording_stopped_with_sigint_is_readable(up, tmp_path):

@@ -110,8 +110,11 @@ def test_an_existing_bag_is_not_overwritten_and_a_folder_is_not_a_bag(tmp_path):
 
 
 def test_report_of_a_recorded_job_links_files_that_exist(publisher_node, tmp_path):
-    """A synthetic job: a goal accepted and succeeded on the status stream, a 1 s line on
-    both axes' sample streams with two clamp switches on q, the stage moving meanwhile."""
+    """Report a synthetic job: one goal, 1 s of samples, two clamp switches.
+
+    The goal is executing, then succeeded, on the status stream; both axes' sample streams
+    follow a 1 s line, with two clamp switches on q; the stage's state shows a profile.
+    """
     reliable = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
     latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                          durability=DurabilityPolicy.TRANSIENT_LOCAL)
@@ -168,9 +171,10 @@ def test_report_of_a_recorded_job_links_files_that_exist(publisher_node, tmp_pat
     for link in links:
         assert (index.parent / link).is_file(), link
     rows = (index.parent / 'jobs.csv').read_text().splitlines()
-    assert rows[0] == 'job,kind,duration_s,rms_m,max_m,switches,result'
+    assert rows[0] == 'job,kind,duration_s,rms_m,max_m,switches,result,stage_rms_m'
     assert len(rows) == 2
-    job, kind, duration, rms, mx, switches, result = rows[1].split(',')
+    job, kind, duration, rms, mx, switches, result, stage_rms = rows[1].split(',')
+    assert float(stage_rms) == 0.0  # as published
     assert (job, kind, switches, result) == ('1', 'follow_profile', '2/0', 'succeeded')
     assert float(duration) == pytest.approx(1.0, abs=0.01)
     expected = np.sqrt(np.mean(err['q'] ** 2 + err['r'] ** 2))
