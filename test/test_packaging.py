@@ -12,7 +12,7 @@ from conftest import INSTALL_DIR, REPO_ROOT, child_env
 pytestmark = pytest.mark.system
 
 PKG = 'piezoworm_ros'
-SCRIPTS = ['axis_node', 'stage_node', 'piezoworm_bench']
+SCRIPTS = ['axis_node', 'stage_node', 'piezoworm_bench', 'piezoworm']
 # Console scripts that are still placeholders; remove a name when its issue lands.
 DEPENDS = ['rclpy', 'std_msgs', 'std_srvs', 'sensor_msgs', 'geometry_msgs', 'trajectory_msgs',
            'nav_msgs', 'diagnostic_msgs', 'piezoworm_interfaces', 'python3-numpy',
@@ -65,7 +65,8 @@ def test_setup_py_declares_the_console_scripts():
     text = (REPO_ROOT / 'setup.py').read_text()
     for script, target in [('axis_node', 'piezoworm_ros.axis_node:main'),
                            ('stage_node', 'piezoworm_ros.stage_node:main'),
-                           ('piezoworm_bench', 'piezoworm_ros.bench:main')]:
+                           ('piezoworm_bench', 'piezoworm_ros.bench:main'),
+                           ('piezoworm', 'piezoworm_ros.cli:main')]:
         assert "'%s = %s'" % (script, target) in text
 
 
@@ -90,6 +91,7 @@ def test_ament_index_marker_and_config_installed():
     assert (share / 'ament_index' / 'resource_index' / 'packages' / PKG).exists()
     assert (share / PKG / 'package.xml').exists()
     assert (share / PKG / 'config' / 'stage.yaml').exists()
+    assert (share / PKG / 'launch' / 'stage.launch.xml').exists()
 
 
 @pytest.mark.parametrize('script', SCRIPTS)
