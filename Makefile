@@ -63,7 +63,7 @@ test-unit test-node test-system: test-%: setup
 	source ./env.sh && tools/run_tests.sh -m $* $(PYTEST_ARGS)
 
 demo: setup
-	source ./env.sh && ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST python tools/demo.py
+	source ./env.sh && ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST python tools/demo.py --record demo_out/bag
 
 clean:
 	rm -rf build install log .venv .pytest_cache

@@ -54,6 +54,7 @@ from piezoworm_ros.core.metrics import pooled_rms  # noqa: E402
 from piezoworm_ros.core.simulation import lower_axis_plant  # noqa: E402
 from piezoworm_ros.core.stage_planner import TrackingAccumulator  # noqa: E402
 from piezoworm_ros.launch_free import NodeSet  # noqa: E402
+from piezoworm_ros.recording import BagRecorder  # noqa: E402
 
 REPO = Path(__file__).resolve().parent.parent
 CONFIG = REPO / 'config' / 'stage.yaml'
@@ -221,6 +222,8 @@ def plot_regime(out: Path, scale: str, traces: dict, ros_rms: float) -> Path:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split('\n')[0])
     ap.add_argument('--out', default='demo_out', help='folder for the plots (default demo_out/)')
+    ap.add_argument('--record', metavar='OUT', help='record a rosbag2 (MCAP) bag to OUT '
+                    '(an earlier bag there is replaced) and write its report beside it')
     args = ap.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -237,12 +240,14 @@ def main(argv=None) -> int:
     results = {}
     skipped = {}
     context = Context()
+    recorder = None
     try:
         print('starting x, y, stage (first start compiles the simulation, ~20 s) ...',
               flush=True)
         t = time.monotonic()
         nodes.start()
         print(f'nodes ready after {time.monotonic() - t:.1f} s (logs in {nodes.log_dir})')
+        recorder = BagRecorder(args.record, replace=True) if args.record else None
         rclpy.init(context=context)
         node = rclpy.create_node('piezoworm_demo', context=context)
         executor = MultiThreadedExecutor(num_threads=4, context=context)
@@ -320,6 +325,11 @@ def main(argv=None) -> int:
     finally:
         context.try_shutdown()
         statuses = nodes.stop()
+    try:
+        if recorder is not None:
+            print(recorder.close_with_report())
+    except Exception as exc:  # the bag or its report could not be written
+        failures.append(f'recording: {exc}')
     for name, status in statuses.items():
         if status != 0:
             failures.append(f'node {name} exited with status {status}')
