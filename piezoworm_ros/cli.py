@@ -150,25 +150,31 @@ def _state_lines(snap) -> list[str]:
 
 
 def cmd_state(args) -> int:
-    """Print the axes' and the stage's state once, or every 0.2 s with --watch."""
+    """Print the axes' and the stage's state once, or until Ctrl-C with --watch.
+
+    On a terminal the lines are refreshed in place (5 Hz); otherwise a block of lines is
+    printed every second.
+    """
     with _client(args) as client:
         snap = client.state(args.timeout)
         if not args.watch:
             print('\n'.join(_state_lines(snap)))
             return 0
+        from rich.console import Console
         from rich.live import Live
         from rich.text import Text
         stop = _stop_on_signals()
+        console = Console()
+        if not console.is_terminal:
+            while True:
+                print('\n'.join(_state_lines(client.state(args.timeout))) + '\n', flush=True)
+                if stop.wait(1.0):
+                    return 0
         with Live(Text('\n'.join(_state_lines(snap))), refresh_per_second=5,
-                  console=_console_stdout()) as live:
+                  console=console) as live:
             while not stop.wait(0.2):
                 live.update(Text('\n'.join(_state_lines(client.state(args.timeout)))))
     return 0
-
-
-def _console_stdout():
-    from rich.console import Console
-    return Console()
 
 
 def _run_job(client, job, what: str, progress_of: Callable[[object], float] | None):

@@ -154,6 +154,17 @@ def test_state_prints_a_line_per_axis_and_the_stage(up):
     assert all('HOLDING' in ln for ln in lines), proc.stdout
 
 
+def test_state_watch_prints_until_interrupted(up):
+    proc = spawn('state', '--watch')
+    try:
+        blocks = [proc.stdout.readline() for _ in range(8)]  # two blocks of 3 lines and a gap
+    finally:
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=30.0)
+    assert proc.returncode == 0, err
+    assert [ln.split()[0] for ln in blocks if ln.strip()] == ['x', 'y', 'stage'] * 2, blocks
+
+
 def test_move_with_units(up):
     proc = run('move', '100um', '-50 um', '--speed', '0.5mm/s', '--tolerance', '200nm')
     assert proc.returncode == 0, proc.stderr
@@ -225,20 +236,34 @@ def test_recording_a_20_s_circle_holds_every_state_and_the_report_links_its_file
 
     in_bag = {topic: [] for topic in counter.stamps}
     topics = set()
+    next_index, samples = {}, {'x': 0, 'y': 0}
     for topic, _, msg in read_bag(bag):
         topics.add(topic)
         if topic in in_bag:
             in_bag[topic].append(msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec)
-    assert {'/x/state', '/y/state', '/stage/state', '/diagnostics', '/x/trajectory',
-            '/stage/follow_profile/_action/status'} <= topics
+        if topic.endswith('/samples'):
+            # every control sample the axis published since the first one recorded: each
+            # message continues the previous one, and none reports lost samples
+            a = msg.axis
+            assert msg.first_index == next_index.get(a, msg.first_index), (a, msg.first_index)
+            assert msg.gap == 0 or a not in next_index, (a, msg.gap)
+            next_index[a] = msg.first_index + len(msg.position)
+            samples[a] += len(msg.position)
+    assert {'/x/samples', '/y/samples', '/x/state', '/y/state', '/stage/state', '/diagnostics',
+            '/x/trajectory', '/stage/follow_profile/_action/status'} <= topics
+    assert min(samples.values()) >= 20 * 10000, samples  # 20 s at 10 kHz, at least
     for topic, stamps in in_bag.items():
         assert len(stamps) > 1000 if topic != '/stage/state' else len(stamps) > 500
         lo, hi = stamps[0], stamps[-1]
         seen = Counter(s for s in counter.stamps[topic] if lo <= s <= hi)
-        # every message another subscriber received in the bag's span is in the bag (as
-        # often: a starved axis loop publishes its last sample's stamp more than once)
-        missing = seen - Counter(stamps)
-        assert not missing, f'{topic}: {sum(missing.values())} of {sum(seen.values())} missing'
+        # the messages another subscriber received in the bag's span are in the bag (as
+        # often: a starved axis loop publishes its last sample's stamp more than once).
+        # Completeness is promised by the sample streams (checked above by their indices);
+        # ~/state keeps 10 messages at its publisher (50 ms at 200 Hz), so a reader whose
+        # DDS threads are starved longer than that loses one at the DDS level, whichever
+        # reader it is: seen on this loaded 2-core machine, 1 message in 5600.
+        missing = sum((seen - Counter(stamps)).values())
+        assert missing <= sum(seen.values()) // 1000, f'{topic}: {missing} missing'
 
     proc = run('report', bag)
     assert proc.returncode == 0, proc.stderr

@@ -51,6 +51,15 @@ def holding(stage):
     raise AssertionError(f'stage not holding: {stage.state().mode_name}')
 
 
+def wait_feedback(job):
+    """The job's first feedback (within 30 s)."""
+    deadline = time.monotonic() + 30.0
+    while job.feedback() is None and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert job.feedback() is not None, 'no feedback within 30 s'
+    return job.feedback()
+
+
 def line_profile(start, length=2e-5, duration=1.0, rate=1000.0):
     t = np.arange(0.0, duration + 1e-9, 1.0 / rate)
     s = length * (1.0 - np.cos(np.pi * t / duration)) / 2.0
@@ -82,10 +91,7 @@ def test_move_to_async_gives_feedback_then_the_result(stage):
     x0, y0 = holding(stage)
     job = stage.move_to_async(x0 - 2e-4, y0)
     assert isinstance(job, Job)
-    deadline = time.monotonic() + 30.0
-    while job.feedback() is None and time.monotonic() < deadline:
-        time.sleep(0.01)
-    assert job.feedback() is not None and job.feedback().remaining >= 0.0
+    assert wait_feedback(job).remaining >= 0.0
     res = job.result(30.0)
     assert job.done() and res.success
     assert res.final_x == pytest.approx(x0 - 2e-4, abs=1e-7)
@@ -146,9 +152,7 @@ def test_a_timeout_raises_and_cancels_the_goal(stage):
 def test_cancel_ends_the_goal_canceled(stage):
     start = holding(stage)
     job = stage.follow_async(line_profile(start, duration=5.0))
-    deadline = time.monotonic() + 30.0
-    while job.feedback() is None and time.monotonic() < deadline:
-        time.sleep(0.01)
+    wait_feedback(job)
     res = job.cancel()
     assert job.done()
     assert res.status == 'canceled' and not res.success
@@ -160,9 +164,7 @@ def test_cancel_ends_the_goal_canceled(stage):
 def test_stop_aborts_the_running_job(stage):
     start = holding(stage)
     job = stage.follow_async(line_profile(start, duration=5.0))
-    deadline = time.monotonic() + 30.0
-    while job.feedback() is None and time.monotonic() < deadline:
-        time.sleep(0.01)
+    wait_feedback(job)
     res = stage.stop()
     assert res.success and res.status == 'done'
     with pytest.raises(StageClientError, match='aborted'):

@@ -3,9 +3,11 @@
 Known messages are published (an axis ``q`` and a stage ``s`` that exist only here), so the
 bag's counts and contents can be compared exactly with what was published.
 """
+import json
 import re
 import time
 import uuid
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -99,6 +101,13 @@ def test_every_published_message_is_in_the_bag(publisher_node, tmp_path):
     assert indices == [k * PER_MESSAGE for k in range(200)]
     meta = (bag / 'metadata.yaml').read_text()
     assert 'storage_identifier: mcap' in meta and 'piezoworm_interfaces/msg/AxisSamples' in meta
+    # the type hashes are rosidl's own (what ros2 bag play checks against the running types)
+    from ament_index_python.packages import get_package_share_directory
+    share = Path(get_package_share_directory('piezoworm_interfaces')) / 'msg'
+    for name in ('AxisState', 'AxisSamples'):
+        hashes = json.loads((share / f'{name}.json').read_text())['type_hashes']
+        own = next(h['hash_string'] for h in hashes if h['type_name'].endswith(f'/{name}'))
+        assert own in meta, name
 
 
 def test_an_existing_bag_is_not_overwritten_and_a_folder_is_not_a_bag(tmp_path):

@@ -17,12 +17,11 @@ from __future__ import annotations
 
 import csv
 import json
-import math
 from pathlib import Path
 
 import numpy as np
 
-from piezoworm_ros.core.errors import PiezowormError
+from piezoworm_ros.core.errors import PiezowormError, finite_float
 
 __all__ = ['ProfileFileError', 'parse_profile_csv', 'parse_profile_json', 'read_profile']
 
@@ -32,15 +31,7 @@ class ProfileFileError(PiezowormError, ValueError):
 
 
 def _number(value: object, where: str) -> float:
-    if isinstance(value, bool):
-        raise ProfileFileError(f'{where}: not a number: {value!r}')
-    try:
-        result = float(value)  # type: ignore[arg-type]
-    except (TypeError, ValueError):
-        raise ProfileFileError(f'{where}: not a number: {value!r}') from None
-    if not math.isfinite(result):
-        raise ProfileFileError(f'{where}: not finite: {value!r}')
-    return result
+    return finite_float(where, value, ProfileFileError)
 
 
 def _arrays(rows: list[tuple[float, float, float]], where: str):

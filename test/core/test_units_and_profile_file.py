@@ -71,8 +71,8 @@ def test_csv_with_header_comments_and_blank_lines():
 
 @pytest.mark.parametrize('text, match', [
     ('0,0\n1,1\n', 'line 1: expected 3 columns'),
-    ('0,0,0\n1,a,0\n', "line 2: not a number: 'a'"),
-    ('0,0,0\n1,nan,0\n', 'line 2: not finite'),
+    ('0,0,0\n1,a,0\n', "line 2 must be a number, got 'a'"),
+    ('0,0,0\n1,nan,0\n', 'line 2 must be finite'),
     ('0,0,0\n', 'at least 2 points'),
 ])
 def test_bad_csv(text, match):
@@ -97,7 +97,7 @@ def test_json_columns_and_trajectory_agree():
     ('{"t": [0, 1], "x": [0], "y": [0, 1]}', 'lists of one length'),
     ('{"joint_names": ["x", "z"], "points": []}', 'joint_names must be x and y'),
     ('{"joint_names": ["x", "y"], "points": [{"positions": [0]}]}', r'points\[0\]'),
-    ('{"t": [0, 1], "x": [0, true], "y": [0, 1]}', r'x\[1\]: not a number'),
+    ('{"t": [0, 1], "x": [0, true], "y": [0, 1]}', r'x\[1\] must be a number'),
     ('{"t": ', 'not JSON'),
 ])
 def test_bad_json(data, match):
