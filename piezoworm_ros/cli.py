@@ -103,8 +103,13 @@ def cmd_up(args) -> int:
             began = time.monotonic()
             nodes.start()
     except (RuntimeError, FileNotFoundError) as exc:
+        # the reason is usually the last line a node that exited wrote
+        dead = [n for n in nodes.nodes if n.proc is not None and not n.running]
         nodes.stop()
-        raise CliError(str(exc).splitlines()[0] + f' (logs in {nodes.log_dir})') from None
+        last = ([ln for ln in dead[0].log().splitlines() if ln.strip()] or [''])[-1] if dead \
+            else ''
+        raise CliError(str(exc).splitlines()[0] + (f': {last.strip()}' if last else '')
+                       + f' (logs in {nodes.log_dir})') from None
     print(f'ready after {time.monotonic() - began:.1f} s; Ctrl-C stops the nodes', flush=True)
     while not stop.wait(0.2):
         dead = [n.name for n in nodes.nodes if not n.running]

@@ -68,11 +68,25 @@ def one_error_line(proc, command):
     (['report', 'no_such_bag'], 1, 'no such bag'),
     (['up', '--config', 'no_such.yaml'], 1, 'no such config file'),
     (['move', '1mm'], 2, 'required'),
+    (['record', REPO_ROOT / 'launch'], 1, 'exists already'),
 ])
 def test_bad_input_is_one_line_and_a_non_zero_status(args, code, match):
     proc = run(*args)
     assert proc.returncode == code, (proc.stdout, proc.stderr)
     assert match in one_error_line(proc, args[0])
+
+
+def test_up_with_a_parameter_the_axis_refuses_names_the_reason(tmp_path):
+    config = tmp_path / 'bad.yaml'
+    text = CONFIG.read_text()
+    assert 'following_error_limit: 2.0e-05' in text
+    config.write_text(text.replace('following_error_limit: 2.0e-05',
+                                   'following_error_limit: -1.0', 1))  # x's section
+    proc = run('up', '--config', config, '--log-dir', tmp_path / 'logs', timeout=180.0)
+    assert proc.returncode == 1
+    line = one_error_line(proc, 'up')
+    assert 'node x (axis_node) not ready' in line
+    assert 'following_error_limit' in line.split('not ready')[1], line  # the node's reason
 
 
 def test_state_without_a_stage_fails_within_its_timeout():
