@@ -15,8 +15,10 @@ a writer thread, so that a subscription callback never waits for the disk.
 What is recorded (:func:`wanted_topics`): per axis ``/<axis>/samples`` (every control
 sample, once the axis node publishes it), ``/<axis>/state`` and ``/<axis>/trajectory`` (the
 setpoints the stage streams), ``/<stage>/state``, ``/diagnostics``, and the jobs: goals given
-as topics (``/<stage>/profile``, ``/<stage>/path``) and each action's goal status stream
-(``/<stage>/<action>/_action/status``: every goal's id, acceptance stamp and end status).
+as topics (``/<stage>/profile``, ``/<stage>/path``), each action's goal status stream
+(``/<stage>/<action>/_action/status``: every goal's id, acceptance stamp and end status) and
+its feedback (``.../_action/feedback``). Goals and results of actions travel as services,
+which a recorder does not see.
 The graph is scanned every ``SCAN_PERIOD`` so a topic that appears later is recorded from
 then on. Each subscription has the reliability of the topic's publishers and a deep queue.
 """
@@ -51,7 +53,8 @@ def wanted_topics(axes: Sequence[str] = ('x', 'y'), stage: str = 'stage') -> lis
     for a in axes:
         topics += [f'/{a}/samples', f'/{a}/state', f'/{a}/trajectory']
     topics += [f'/{stage}/state', '/diagnostics', f'/{stage}/profile', f'/{stage}/path']
-    topics += [f'/{stage}/{action}/_action/status' for action in ACTIONS]
+    topics += [f'/{stage}/{action}/_action/{stream}' for action in ACTIONS
+               for stream in ('status', 'feedback')]
     return topics
 
 
@@ -76,7 +79,36 @@ def bag_typestore():
 
 def _message_class(type_name: str):
     pkg, kind, name = type_name.split('/')
-    return getattr(importlib.import_module(f'{pkg}.{kind}'), name)
+    module = importlib.import_module(f'{pkg}.{kind}')
+    if kind == 'action' and name.endswith('_FeedbackMessage'):
+        return getattr(module, name[:-len('_FeedbackMessage')]).Impl.FeedbackMessage
+    return getattr(module, name)
+
+
+_SEPARATOR = '=' * 80 + '\n'
+
+
+def action_feedback_definition(type_name: str) -> tuple[str, str]:
+    """Return (definition, RIHS01 hash) of an action's ``<Action>_FeedbackMessage`` type.
+
+    The definition is the ``ros2msg`` text rosbag2 embeds (the message, then each nested
+    type after a separator line), made from the installed ``.action`` file; the hash is
+    rosidl's own, from the installed type description (``<Action>.json``).
+    """
+    import json
+
+    from ament_index_python.packages import get_package_share_directory
+    pkg, _, name = type_name.split('/')
+    action = name[:-len('_FeedbackMessage')]
+    share = Path(get_package_share_directory(pkg)) / 'action'
+    feedback = (share / f'{action}.action').read_text().split('---')[2].strip()
+    hashes = json.loads((share / f'{action}.json').read_text())['type_hashes']
+    rihs01 = next(h['hash_string'] for h in hashes if h['type_name'] == type_name)
+    nested = f'{pkg}/action/{action}_Feedback'
+    text = (f'unique_identifier_msgs/UUID goal_id\n{nested} feedback\n'
+            f'{_SEPARATOR}MSG: {nested}\n{feedback}\n'
+            f'{_SEPARATOR}MSG: unique_identifier_msgs/UUID\nuint8[16] uuid\n')
+    return text, rihs01
 
 
 class BagRecorder:
@@ -192,7 +224,11 @@ class BagRecorder:
                 return
             kind, topic, payload = item
             try:
-                if kind == 'connection':
+                if kind == 'connection' and payload.endswith('_FeedbackMessage'):
+                    msgdef, rihs01 = action_feedback_definition(payload)
+                    self._connections[topic] = self._writer.add_connection(
+                        topic, payload, msgdef=msgdef, rihs01=rihs01)
+                elif kind == 'connection':
                     self._connections[topic] = self._writer.add_connection(
                         topic, payload, typestore=self._typestore)
                 else:

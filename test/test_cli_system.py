@@ -257,10 +257,11 @@ def test_recording_a_20_s_circle_holds_every_state_and_the_report_links_its_file
             in_bag[topic].append(msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec)
         if topic.endswith('/samples'):
             # every control sample the axis published since the first one recorded: each
-            # message continues the previous one, and none reports lost samples
+            # message continues the previous one, but for the samples the axis itself
+            # reports lost (gap: its sample ring overran on a starved machine)
             a = msg.axis
-            assert msg.first_index == next_index.get(a, msg.first_index), (a, msg.first_index)
-            assert msg.gap == 0 or a not in next_index, (a, msg.gap)
+            expected = next_index.get(a, msg.first_index - msg.gap) + msg.gap
+            assert msg.first_index == expected, (a, msg.first_index, expected, msg.gap)
             next_index[a] = msg.first_index + len(msg.position)
             samples[a] += len(msg.position)
     assert {'/x/samples', '/y/samples', '/x/state', '/y/state', '/stage/state', '/diagnostics',

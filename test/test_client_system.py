@@ -141,12 +141,11 @@ def test_a_bad_profile_raises_before_anything_is_sent(stage):
 def test_a_timeout_raises_and_cancels_the_goal(stage):
     start = holding(stage)
     t, x, y = line_profile(start, duration=5.0)
-    began = time.monotonic()
     with pytest.raises(StageClientError, match='no result within 1 s'):
         stage.follow((t, x, y), timeout=1.0)
-    holding(stage)
-    # canceled: the stage holds again before the 5 s profile (plus its start delay) is over
-    assert time.monotonic() - began < 5.0
+    # canceled: the stage stopped early in the 20 um line (at 1 s of 5 s: about 2 um along)
+    x_end, _ = holding(stage)
+    assert x_end - start[0] < 10e-6, (start, x_end)
 
 
 def test_cancel_ends_the_goal_canceled(stage):

@@ -58,8 +58,43 @@ def stamp(t):
 def test_wanted_topics():
     assert wanted_topics(('q',), 's') == [
         '/q/samples', '/q/state', '/q/trajectory', '/s/state', '/diagnostics', '/s/profile',
-        '/s/path', '/s/move_to/_action/status', '/s/follow_profile/_action/status',
-        '/s/home/_action/status']
+        '/s/path', '/s/move_to/_action/status', '/s/move_to/_action/feedback',
+        '/s/follow_profile/_action/status', '/s/follow_profile/_action/feedback',
+        '/s/home/_action/status', '/s/home/_action/feedback']
+
+
+def test_action_feedback_is_recorded_with_its_definition(publisher_node, tmp_path):
+    from piezoworm_interfaces.action import FollowProfile
+    message = FollowProfile.Impl.FeedbackMessage
+    pub = publisher_node.create_publisher(message, '/s/follow_profile/_action/feedback', 10)
+    goal = np.frombuffer(uuid.uuid4().bytes, dtype=np.uint8)
+    bag = tmp_path / 'feedback'
+    recorder = BagRecorder(bag, axes=(), stage='s')
+    try:
+        wait_subscribed(recorder, ['/s/follow_profile/_action/feedback'])
+        for k in range(20):
+            msg = message()
+            msg.goal_id.uuid = goal
+            msg.feedback.progress = k / 19
+            msg.feedback.tracking_error = 1e-9 * k
+            pub.publish(msg)
+            time.sleep(0.005)
+        deadline = time.monotonic() + 10.0
+        while recorder.counts.get('/s/follow_profile/_action/feedback', 0) < 20 \
+                and time.monotonic() < deadline:
+            time.sleep(0.05)
+    finally:
+        recorder.close()
+    got = [m for _, _, m in read_bag(bag, topics=['/s/follow_profile/_action/feedback'])]
+    assert [m.feedback.progress for m in got] == [k / 19 for k in range(20)]
+    assert bytes(got[0].goal_id.uuid) == goal.tobytes()
+    assert_allclose([m.feedback.tracking_error for m in got], 1e-9 * np.arange(20))
+    from ament_index_python.packages import get_package_share_directory
+    share = Path(get_package_share_directory('piezoworm_interfaces')) / 'action'
+    hashes = json.loads((share / 'FollowProfile.json').read_text())['type_hashes']
+    own = next(h['hash_string'] for h in hashes
+               if h['type_name'] == 'piezoworm_interfaces/action/FollowProfile_FeedbackMessage')
+    assert own in (bag / 'metadata.yaml').read_text()
 
 
 def test_every_published_message_is_in_the_bag(publisher_node, tmp_path):
