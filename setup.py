@@ -33,5 +33,9 @@ setup(
             'piezoworm_bench = piezoworm_ros.bench:main',
             'piezoworm = piezoworm_ros.cli:main',
         ],
+        # the backend registry (piezoworm_ros.core.backend.load_backend): name = module:class
+        'piezoworm_ros.backends': [
+            'sim = piezoworm_ros.core.sim_backend:SimulatedBackend',
+        ],
     },
 )
