@@ -12,7 +12,7 @@ from conftest import INSTALL_DIR, REPO_ROOT, child_env
 pytestmark = pytest.mark.system
 
 PKG = 'piezoworm_ros'
-SCRIPTS = ['axis_node', 'stage_node', 'piezoworm_bench']
+SCRIPTS = ['axis_node', 'stage_node', 'piezoworm_bench', 'piezoworm']
 # Console scripts that are still placeholders; remove a name when its issue lands.
 DEPENDS = ['rclpy', 'std_msgs', 'std_srvs', 'sensor_msgs', 'geometry_msgs', 'trajectory_msgs',
            'nav_msgs', 'diagnostic_msgs', 'piezoworm_interfaces', 'python3-numpy',
@@ -65,7 +65,8 @@ def test_setup_py_declares_the_console_scripts():
     text = (REPO_ROOT / 'setup.py').read_text()
     for script, target in [('axis_node', 'piezoworm_ros.axis_node:main'),
                            ('stage_node', 'piezoworm_ros.stage_node:main'),
-                           ('piezoworm_bench', 'piezoworm_ros.bench:main')]:
+                           ('piezoworm_bench', 'piezoworm_ros.bench:main'),
+                           ('piezoworm', 'piezoworm_ros.cli:main')]:
         assert "'%s = %s'" % (script, target) in text
 
 
@@ -90,6 +91,7 @@ def test_ament_index_marker_and_config_installed():
     assert (share / 'ament_index' / 'resource_index' / 'packages' / PKG).exists()
     assert (share / PKG / 'package.xml').exists()
     assert (share / PKG / 'config' / 'stage.yaml').exists()
+    assert (share / PKG / 'launch' / 'stage.launch.xml').exists()
 
 
 @pytest.mark.parametrize('script', SCRIPTS)
@@ -108,3 +110,27 @@ def test_config_has_a_section_per_node():
     data = yaml.safe_load((REPO_ROOT / 'config' / 'stage.yaml').read_text())
     for node in ('x', 'y', 'stage'):
         assert isinstance(data[node]['ros__parameters'], dict), node
+
+
+# third-party modules the package imports -> their rosdep keys in package.xml
+IMPORT_KEYS = {'numpy': 'python3-numpy', 'scipy': 'python3-scipy', 'numba': 'python3-numba',
+               'matplotlib': 'python3-matplotlib', 'rosbags': 'python3-rosbags-pip',
+               'rich': 'python3-rich'}
+
+
+def test_package_xml_names_every_module_the_package_imports():
+    import sys
+    keys = {d.text for d in package_xml() if d.tag in ('depend', 'exec_depend')}
+    imported = set()
+    for path in (REPO_ROOT / PKG).rglob('*.py'):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Import):
+                imported |= {a.name.split('.')[0] for a in node.names}
+            elif isinstance(node, ast.ImportFrom) and node.level == 0:
+                imported.add(node.module.split('.')[0])
+    missing = []
+    for module in sorted(imported - set(sys.stdlib_module_names) - {PKG, '__future__'}):
+        key = IMPORT_KEYS.get(module, module)  # ROS packages: the key is the package name
+        if key not in keys:
+            missing.append(f'{module} ({key})')
+    assert not missing, f'package.xml lacks {missing}'
