@@ -1,0 +1,363 @@
+"""README.md's "ROS interface" and "Parameters" tables against the running nodes, both ways.
+
+The installed x, y and stage executables run as processes (launch-free, ``config/stage.yaml``).
+Every row of the tables must name endpoints and parameters the nodes created, and every
+endpoint and parameter they created must be in a row, so that the tables cannot drift.
+
+Row forms understood: a Name cell with several names (``/<axis>/state``, ``/<axis>/samples``),
+``~/name`` resolved per node, ``<axis>`` expanded to the stage's ``axes``; a Parameter cell
+with several names (``tolerance``, ``settle_time``), ``<axis>.name`` and families
+(``plant.*``: at least one parameter, and it covers every parameter with that prefix). The
+endpoints and parameters every rclpy node has are left out (the README says which, below the
+interface table): :data:`STANDARD_SERVICES`, :data:`STANDARD_TOPICS`, action internals
+(``.../_action/...``), :data:`STANDARD_PARAMETERS`.
+"""
+from __future__ import annotations
+
+import re
+import time
+from dataclasses import dataclass
+
+import pytest
+import rclpy
+from rclpy.action import get_action_server_names_and_types_by_node
+from rclpy.context import Context
+from rclpy.executors import SingleThreadedExecutor
+from rclpy._rclpy_pybind11 import NodeNameNonExistentError
+from rclpy.parameter_client import AsyncParameterClient
+
+from conftest import REPO_ROOT
+from piezoworm_interfaces.msg import StageState
+from piezoworm_ros.launch_free import NodeSet
+
+pytestmark = pytest.mark.system
+
+README = REPO_ROOT / 'README.md'
+CONFIG = REPO_ROOT / 'config' / 'stage.yaml'
+NODES = ('x', 'y', 'stage')
+#: the parameter services every rclpy node offers (and an AsyncParameterClient is a client of)
+PARAMETER_SERVICES = ('describe_parameters', 'get_parameter_types', 'get_parameters',
+                      'list_parameters', 'set_parameters', 'set_parameters_atomically')
+STANDARD_SERVICES = PARAMETER_SERVICES + ('get_type_description',)
+STANDARD_TOPICS = ('/rosout', '/parameter_events')
+STANDARD_PARAMETERS = ('use_sim_time', 'start_type_description_service')
+#: README "Kind" -> the graph query it is checked against
+KINDS = ('publisher', 'subscription', 'service', 'action server', 'parameter client')
+GRAPH_SETTLE = 2.0  # s the graph of a node must stay unchanged to count as complete
+GRAPH_TIMEOUT = 30.0  # s
+
+
+# ---------------------------------------------------------------------------- README parsing
+
+@dataclass(frozen=True)
+class Row:
+    """One table row: its line number in README.md and its cells by column header."""
+
+    line: int
+    cells: dict
+
+    def where(self) -> str:
+        return f'README.md line {self.line} ({" | ".join(list(self.cells.values())[:3])})'
+
+
+def table_after(heading: str) -> list[Row]:
+    """The rows of the first Markdown table after the ``## heading`` line."""
+    lines = README.read_text().splitlines()
+    try:
+        start = lines.index(f'## {heading}')
+    except ValueError:
+        pytest.fail(f'README.md has no "## {heading}" section')
+    header = None
+    rows = []
+    for number, line in enumerate(lines[start + 1:], start + 2):
+        if line.startswith('## '):
+            break
+        if not line.startswith('|'):
+            if header is not None:
+                break
+            continue
+        cells = [c.strip() for c in line.strip().strip('|').split('|')]
+        if header is None:
+            header = cells
+        elif set(line) <= set('|- '):
+            continue
+        else:
+            assert len(cells) == len(header), (
+                f'README.md line {number}: {len(cells)} cells, the "{heading}" table has '
+                f'{len(header)} columns ({" | ".join(header)})')
+            rows.append(Row(number, dict(zip(header, cells))))
+    assert rows, f'README.md: no table under "## {heading}"'
+    return rows
+
+
+def code_spans(cell: str) -> list[str]:
+    """The `backticked` items of a cell."""
+    return re.findall(r'`([^`]+)`', cell)
+
+
+def row_nodes(row: Row) -> list[str]:
+    """The node names of a row's Node cell (``x``, ``y`` (``axis_node``) -> x, y)."""
+    names = code_spans(re.sub(r'\(.*?\)', '', row.cells['Node']))
+    assert names, f'{row.where()}: no node named in the Node cell'
+    for name in names:
+        assert name in NODES, f'{row.where()}: unknown node {name!r} (nodes: {NODES})'
+    return names
+
+
+def expand_axes(name: str, axes: list[str]) -> list[str]:
+    """``<axis>`` in a name, once per axis of the stage."""
+    return [name.replace('<axis>', a) for a in axes] if '<axis>' in name else [name]
+
+
+def resolve(name: str, node: str) -> str:
+    """A README name as the graph shows it: ``~/x`` -> ``/<node>/x``."""
+    if name.startswith('~/'):
+        return f'/{node}/{name[2:]}'
+    return name if name.startswith('/') else f'/{name}'
+
+
+def type_matches(documented: str, actual: str) -> bool:
+    """``pkg/Name`` or ``Name`` (README) against ``pkg/msg/Name`` (graph)."""
+    pkg, _, leaf = actual.rpartition('/')
+    if '/' in documented:
+        return documented == f'{pkg.split("/")[0]}/{leaf}'
+    return documented == leaf
+
+
+# ---------------------------------------------------------------------------- the running nodes
+
+@dataclass
+class NodeGraph:
+    """What one node created, by kind: resolved name -> list of types."""
+
+    endpoints: dict
+    parameters: dict  # name -> ParameterType value
+
+
+def graph_of(probe, name: str) -> dict:
+    return {
+        'publisher': dict(probe.get_publisher_names_and_types_by_node(name, '/')),
+        'subscription': dict(probe.get_subscriber_names_and_types_by_node(name, '/')),
+        'service': dict(probe.get_service_names_and_types_by_node(name, '/')),
+        'client': dict(probe.get_client_names_and_types_by_node(name, '/')),
+        'action server': dict(get_action_server_names_and_types_by_node(probe, name, '/')),
+    }
+
+
+def settled_graph(probe, name: str) -> dict:
+    """The node's endpoints once they have stopped changing for ``GRAPH_SETTLE`` s."""
+    deadline = time.monotonic() + GRAPH_TIMEOUT
+    last, since = None, time.monotonic()
+    while time.monotonic() < deadline:
+        try:
+            graph = graph_of(probe, name)
+        except NodeNameNonExistentError:  # not discovered yet
+            graph = None
+        if graph != last:
+            last, since = graph, time.monotonic()
+        elif graph and graph['publisher'] and time.monotonic() - since >= GRAPH_SETTLE:
+            return graph
+        time.sleep(0.2)
+    pytest.fail(f'the ROS graph of node /{name} did not settle within {GRAPH_TIMEOUT:g} s')
+
+
+def wait_future(executor, future, what: str, timeout: float = 10.0):
+    executor.spin_until_future_complete(future, timeout_sec=timeout)
+    assert future.done(), f'{what}: no answer within {timeout:g} s'
+    return future.result()
+
+
+def declared_parameters(probe, executor, name: str) -> dict:
+    """Every parameter node ``name`` declared: name -> ParameterType."""
+    client = AsyncParameterClient(probe, name)  # its clients go with the probe node
+    assert client.wait_for_services(10.0), f'/{name}: no parameter services'
+    names = list(wait_future(executor, client.list_parameters([], 0),
+                             f'/{name}/list_parameters').result.names)
+    described = wait_future(executor, client.describe_parameters(names),
+                            f'/{name}/describe_parameters').descriptors
+    return {d.name: d.type for d in described}
+
+
+@pytest.fixture(scope='module')
+def running(tmp_path_factory):
+    """name -> NodeGraph of the running x, y and stage nodes."""
+    nodes = NodeSet(log_dir=tmp_path_factory.mktemp('readme_nodes'))
+    nodes.add('axis_node', 'x', params_file=CONFIG)
+    nodes.add('axis_node', 'y', params_file=CONFIG)
+    nodes.add('stage_node', 'stage', params_file=CONFIG,
+              ready_when=lambda m: m.mode == StageState.MODE_HOLDING)
+    context = Context()
+    graphs = {}
+    try:
+        nodes.start()
+        rclpy.init(context=context)
+        probe = rclpy.create_node('readme_tables_probe', context=context,
+                                  start_parameter_services=False, enable_rosout=False)
+        executor = SingleThreadedExecutor(context=context)
+        executor.add_node(probe)
+        for name in NODES:
+            graphs[name] = NodeGraph(settled_graph(probe, name),
+                                     declared_parameters(probe, executor, name))
+        executor.shutdown(timeout_sec=1.0)
+        probe.destroy_node()
+    finally:
+        context.try_shutdown()
+        statuses = nodes.stop()
+    for name, status in statuses.items():
+        assert status == 0, f'{name} exited with {status}:\n{nodes[name].log()}'
+    return graphs
+
+
+def stage_axes(running) -> list[str]:
+    """The stage's ``axes`` (what ``<axis>`` stands for), from its node's subscriptions."""
+    subs = running['stage'].endpoints['subscription']
+    axes = sorted(n.split('/')[1] for n in subs if n.endswith('/state') and n != '/stage/state')
+    assert axes, 'the stage subscribes to no /<axis>/state'
+    return axes
+
+
+def is_standard(kind: str, name: str, node: str) -> bool:
+    """An endpoint every rclpy node (or action server) has, not listed in the README."""
+    if '/_action/' in name:
+        return True
+    if kind in ('publisher', 'subscription'):
+        return name in STANDARD_TOPICS
+    if kind == 'service':
+        return name in {f'/{node}/{s}' for s in STANDARD_SERVICES}
+    return False
+
+
+# ---------------------------------------------------------------------------- the checks
+
+def documented_endpoints(running) -> tuple[dict, list[str]]:
+    """(node, kind) -> {resolved name: (row, type or None)} from the ROS interface table."""
+    axes = stage_axes(running)
+    documented: dict = {}
+    problems = []
+    for row in table_after('ROS interface'):
+        kind = row.cells['Kind']
+        names = code_spans(row.cells['Name'])
+        if not names:  # a row of notes on the rows above (no endpoint of its own)
+            continue
+        if kind not in KINDS:
+            problems.append(f'{row.where()}: unknown Kind {kind!r} (one of {KINDS})')
+            continue
+        types = code_spans(row.cells['Type'])
+        if types and len(types) not in (1, len(names)):
+            problems.append(f'{row.where()}: {len(names)} names but {len(types)} types')
+            continue
+        for node in row_nodes(row):
+            for i, name in enumerate(names):
+                typ = (types[0] if len(types) == 1 else types[i]) if types else None
+                for one in expand_axes(name, axes):
+                    documented.setdefault((node, kind), {})[resolve(one, node)] = (row, typ)
+    return documented, problems
+
+
+def test_every_documented_endpoint_exists(running):
+    documented, problems = documented_endpoints(running)
+    for (node, kind), entries in sorted(documented.items()):
+        graph = running[node].endpoints
+        for name, (row, typ) in sorted(entries.items()):
+            if kind == 'parameter client':
+                target = name.rsplit('/', 1)[0]
+                have = {n for n in graph['client'] if n.rsplit('/', 1)[0] == target}
+                if name not in have:
+                    problems.append(f'{row.where()}: node /{node} has no parameter client of '
+                                    f'{name} (its clients: {sorted(graph["client"]) or "none"})')
+                continue
+            if name not in graph[kind]:
+                own = sorted(n for n in graph[kind] if not is_standard(kind, n, node))
+                problems.append(f'{row.where()}: node /{node} has no {kind} {name} '
+                                f'(its {kind}s, standard ones left out: {own or "none"})')
+            elif typ is not None and not any(type_matches(typ, t) for t in graph[kind][name]):
+                problems.append(f'{row.where()}: node /{node} {kind} {name} has type '
+                                f'{graph[kind][name]}, the README says {typ}')
+    if problems:
+        pytest.fail('README ROS interface table vs the nodes:\n  ' + '\n  '.join(problems))
+
+
+def test_every_endpoint_is_documented(running):
+    documented, problems = documented_endpoints(running)
+    for node, graph in running.items():
+        for kind in ('publisher', 'subscription', 'service', 'action server'):
+            listed = documented.get((node, kind), {})
+            for name, types in sorted(graph.endpoints[kind].items()):
+                if name not in listed and not is_standard(kind, name, node):
+                    problems.append(f'node /{node}: {kind} {name} ({", ".join(types)}) is not '
+                                    'in the README ROS interface table')
+        # a parameter client of a node is a client of all its parameter services
+        targets = {n.rsplit('/', 1)[0] for n in documented.get((node, 'parameter client'), {})}
+        for name, types in sorted(graph.endpoints['client'].items()):
+            target, _, service = name.rpartition('/')
+            if not (target in targets and service in PARAMETER_SERVICES):
+                problems.append(f'node /{node}: client {name} ({", ".join(types)}) is not in '
+                                'the README ROS interface table')
+    if problems:
+        pytest.fail('README ROS interface table vs the nodes:\n  ' + '\n  '.join(problems))
+
+
+PARAMETER_TYPES = {  # README Type -> rcl_interfaces ParameterType values
+    'bool': 1, 'integer': 2, 'double': 3, 'string': 4, 'bool[]': 6, 'integer[]': 7,
+    'double[]': 8, 'string[]': 9,
+}
+
+
+def documented_parameters(running) -> tuple[list, list[str]]:
+    """[(row, node, name or family prefix ending in '.', allowed types)], problems."""
+    axes = stage_axes(running)
+    entries, problems = [], []
+    for row in table_after('Parameters'):
+        allowed = set()
+        for word in row.cells['Type'].split('/'):
+            if word.strip() not in PARAMETER_TYPES:
+                problems.append(f'{row.where()}: unknown Type {word.strip()!r} '
+                                f'(one of {", ".join(PARAMETER_TYPES)}, or several with /)')
+            else:
+                allowed.add(PARAMETER_TYPES[word.strip()])
+        names = code_spans(row.cells['Parameter'])
+        if not names:
+            problems.append(f'{row.where()}: no parameter named')
+        for node in row_nodes(row):
+            for name in names:
+                for one in expand_axes(name, axes):
+                    entries.append((row, node, one[:-1] if one.endswith('.*') else one,
+                                    allowed))
+    return entries, problems
+
+
+def covers(entry_name: str, parameter: str) -> bool:
+    return parameter == entry_name or (entry_name.endswith('.')
+                                       and parameter.startswith(entry_name))
+
+
+def test_every_documented_parameter_is_declared(running):
+    entries, problems = documented_parameters(running)
+    for row, node, name, allowed in entries:
+        declared = running[node].parameters
+        matching = {p: t for p, t in declared.items() if covers(name, p)}
+        shown = name + '*' if name.endswith('.') else name
+        if not matching:
+            problems.append(f'{row.where()}: node /{node} declares no parameter {shown}')
+            continue
+        wrong = sorted(p for p, t in matching.items() if t not in allowed)
+        if wrong:
+            problems.append(f'{row.where()}: node /{node} parameter(s) {", ".join(wrong)} have '
+                            f'type {sorted({matching[p] for p in wrong})}, the README says '
+                            f'{row.cells["Type"]}')
+    if problems:
+        pytest.fail('README Parameters table vs the nodes:\n  ' + '\n  '.join(problems))
+
+
+def test_every_declared_parameter_is_documented(running):
+    entries, problems = documented_parameters(running)
+    for node, graph in running.items():
+        names = [name for _, n, name, _ in entries if n == node]
+        for parameter in sorted(graph.parameters):
+            if parameter in STANDARD_PARAMETERS:
+                continue
+            if not any(covers(name, parameter) for name in names):
+                problems.append(f'node /{node}: parameter {parameter} is not in the README '
+                                'Parameters table')
+    if problems:
+        pytest.fail('README Parameters table vs the nodes:\n  ' + '\n  '.join(problems))
