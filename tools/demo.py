@@ -10,7 +10,8 @@
    'nm', 'um' and 'mm' scales, sent as a ``JointTrajectory`` sampled at 1 kHz from where
    the stage stands) through ``/stage/follow_profile``, the nm one first, from the axes'
    start-up state (as in the benchmark, whose nm run has no clamp switch), then a
-   point-to-point ``/stage/move_to``. The 0.2 s nm circle is run ``REPEATS['nm']`` times and
+   point-to-point ``/stage/move_to``, both through :class:`piezoworm_ros.client.StageClient`
+   (``follow`` and ``move_to``). The 0.2 s nm circle is run ``REPEATS['nm']`` times and
    the samples of the runs are pooled (RMS over all of them): one run gives only a few
    dozen state samples.
 3. Prints a table: RMS tracking error (eq. 11) per regime measured through ROS (the
@@ -37,16 +38,12 @@ from pathlib import Path
 os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'  # never leave this machine
 
 import numpy as np  # noqa: E402
-import rclpy  # noqa: E402
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
-from piezoworm_ros.action_client import ActionClient  # noqa: E402
-from rclpy.context import Context  # noqa: E402
-from rclpy.executors import MultiThreadedExecutor  # noqa: E402
 from rclpy.qos import QoSProfile, ReliabilityPolicy  # noqa: E402
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint  # noqa: E402
 
-from piezoworm_interfaces.action import FollowProfile, MoveStage  # noqa: E402
 from piezoworm_interfaces.msg import AxisState, StageState  # noqa: E402
+from piezoworm_ros.client import Result, StageClient, StageClientError  # noqa: E402
 from piezoworm_ros.core.params import AxisParameters  # noqa: E402
 from piezoworm_ros.core.profiles import regime_duration, regime_profile  # noqa: E402
 from piezoworm_ros.core.metrics import pooled_rms  # noqa: E402
@@ -101,18 +98,19 @@ def regime_trajectory(scale: str, start: tuple[float, float]) -> JointTrajectory
 
 
 class Recorder:
-    """Axis and stage states seen by the demo (for plots and switch counts)."""
+    """Axis states and diagnostics seen by the demo (for plots, switch counts, the report).
+
+    Its subscriptions live on the :class:`StageClient`'s node, spun by the client's thread.
+    """
 
     def __init__(self, node):
         self.lock = threading.Lock()
         self.axis = {'x': [], 'y': []}
-        self.stage = None
         self.recording = False
         qos = QoSProfile(depth=100, reliability=ReliabilityPolicy.BEST_EFFORT)
         for a in ('x', 'y'):
             node.create_subscription(AxisState, f'/{a}/state',
                                      lambda m, a=a: self._on_axis(a, m), qos)
-        node.create_subscription(StageState, '/stage/state', self._on_stage, 10)
         node.create_subscription(DiagnosticArray, '/diagnostics', self._on_diag, 10)
         self.stage_diag = None
         self.axis_diag = {}
@@ -133,9 +131,6 @@ class Recorder:
                 self.axis[axis].append((msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9,
                                         msg.position, msg.setpoint, msg.error, msg.switch_count))
 
-    def _on_stage(self, msg):
-        self.stage = msg
-
     def start(self):
         with self.lock:
             self.axis = {'x': [], 'y': []}
@@ -149,33 +144,29 @@ class Recorder:
 
 def pooled(runs):
     """One result from repeated runs of a profile: RMS over all their samples pooled."""
-    res = FollowProfile.Result(
-        success=True, samples=sum(r.samples for r, _ in runs), duration=runs[0][0].duration,
+    res = Result(True, 'pooled', 'succeeded', figures=dict(
+        samples=sum(r.samples for r, _ in runs), duration=runs[0][0].duration,
         rms_error=pooled_rms([r.rms_error for r, _ in runs], [r.samples for r, _ in runs]),
-        max_error=max(r.max_error for r, _ in runs))
+        max_error=max(r.max_error for r, _ in runs)))
     switches = {a: sum(sw[a] for _, sw in runs) for a in ('x', 'y')}
     return res, switches, len(runs)
 
 
-def wait(future, timeout):
-    deadline = time.monotonic() + timeout
-    while not future.done() and time.monotonic() < deadline:
-        time.sleep(0.01)
-    return future.result() if future.done() else None
-
-
-def run_goal(client: ActionClient, goal, timeout: float, rec):
-    handle = wait(client.send_goal_async(goal), 30.0)
-    if handle is None or not handle.accepted:
-        time.sleep(1.1)   # the stage's next /diagnostics names the reason
-        diag = rec.stage_diag
-        reason = ({v.key: v.value for v in diag.values}.get('last refusal', '?')
-                  if diag is not None else '?')
-        return None, f'goal rejected ({reason})'
-    res = wait(handle.get_result_async(), timeout)
-    if res is None:
-        return None, f'no result within {timeout:.0f} s'
-    return res.result, res.result.message
+def run_goal(request, rec):
+    """``request()`` (a blocking StageClient call): (its Result or None, the message)."""
+    try:
+        res = request()
+    except StageClientError as exc:
+        res = exc.result
+        if res is None:  # no answer in time (the client canceled the goal), no server
+            return None, str(exc)
+        if res.status == 'rejected':
+            time.sleep(1.1)   # the stage's next /diagnostics names the reason
+            diag = rec.stage_diag
+            reason = ({v.key: v.value for v in diag.values}.get('last refusal', '?')
+                      if diag is not None else '?')
+            return None, f'goal rejected ({reason})'
+    return res, res.message
 
 
 def plot_regime(out: Path, scale: str, traces: dict, ros_rms: float) -> Path:
@@ -240,7 +231,7 @@ def main(argv=None) -> int:
               ready_when=lambda m: m.mode == StageState.MODE_HOLDING)
     results = {}
     skipped = {}
-    context = Context()
+    stage = None
     recorder = None
     try:
         print('starting x, y, stage (first start compiles the simulation, ~20 s) ...',
@@ -249,33 +240,23 @@ def main(argv=None) -> int:
         nodes.start()
         print(f'nodes ready after {time.monotonic() - t:.1f} s (logs in {nodes.log_dir})')
         recorder = BagRecorder(args.record, replace=True) if args.record else None
-        rclpy.init(context=context)
-        node = rclpy.create_node('piezoworm_demo', context=context)
-        executor = MultiThreadedExecutor(num_threads=4, context=context)
-        executor.add_node(node)
-        spinner = threading.Thread(target=executor.spin, daemon=True)
-        spinner.start()
-        rec = Recorder(node)
-        follow = ActionClient(node, FollowProfile, '/stage/follow_profile')
-        move = ActionClient(node, MoveStage, '/stage/move_to')
-        if not (follow.wait_for_server(timeout_sec=20) and move.wait_for_server(timeout_sec=20)):
-            raise RuntimeError('stage actions not available')
-        deadline = time.monotonic() + 10
-        while rec.stage is None and time.monotonic() < deadline:
-            time.sleep(0.05)
+        stage = StageClient(timeout=60.0, node_name='piezoworm_demo')
+        rec = Recorder(stage.node)
+        stage.wait_ready(20.0)
         time.sleep(SETTLE)  # let the freshly started nodes settle (first DDS traffic, JIT)
 
         for scale in REGIMES:
             runs = []
             for rep in range(REPEATS.get(scale, 1)):
-                st = rec.stage
+                st = stage.state().stage
                 start = (st.setpoint_x, st.setpoint_y)
-                goal = FollowProfile.Goal(profile=regime_trajectory(scale, start))
+                profile = regime_trajectory(scale, start)
                 print(f'{scale} regime{f" run {rep + 1}" if REPEATS.get(scale, 1) > 1 else ""}: '
-                      f'{len(goal.profile.points)} points, {regime_duration(scale):.3g} s ...',
+                      f'{len(profile.points)} points, {regime_duration(scale):.3g} s ...',
                       flush=True)
                 rec.start()
-                res, message = run_goal(follow, goal, regime_duration(scale) + 60.0, rec)
+                res, message = run_goal(
+                    lambda: stage.follow(profile, timeout=regime_duration(scale) + 60.0), rec)
                 traces = rec.stop()
                 switches = {a: int(tr[-1, 4] - tr[0, 4]) if len(tr) else -1
                             for a, tr in traces.items()}
@@ -298,8 +279,7 @@ def main(argv=None) -> int:
 
         print(f'point-to-point move to ({fmt_len(MOVE_TARGET[0])}, {fmt_len(MOVE_TARGET[1])}) '
               '...', flush=True)
-        res, message = run_goal(move, MoveStage.Goal(x=MOVE_TARGET[0], y=MOVE_TARGET[1]), 60.0,
-                                rec)
+        res, message = run_goal(lambda: stage.move_to(*MOVE_TARGET, timeout=60.0), rec)
         if res is None or not res.success:
             failures.append(f'move_to: {message}')
             print(f'  FAILED: {message}')
@@ -320,17 +300,12 @@ def main(argv=None) -> int:
         skipped = {a: d.get('skipped_samples', '?') for a, d in sorted(rec.axis_diag.items())}
         print(f'axis loops: skipped samples {skipped} (a loop more than 1 s behind pauses its '
               'time base; the stage then aborts the job: the axis is off the streamed plan)')
-        executor.remove_node(node)  # the spinning thread no longer touches the node's entities
-        time.sleep(0.1)
-        follow.destroy()
-        move.destroy()
-        node.destroy_node()
-        executor.shutdown(timeout_sec=2.0)
     except Exception as exc:  # report, stop the nodes, fail
         failures.append(f'{type(exc).__name__}: {exc}')
         print(f'demo error: {exc}', file=sys.stderr)
     finally:
-        context.try_shutdown()
+        if stage is not None:
+            stage.close()
         statuses = nodes.stop()
     try:
         if recorder is not None:
