@@ -22,6 +22,17 @@ reference; a change faster than ``feedforward_max_speed`` is a step and gets non
 as the clamps take to change over (both grip then; anything the regulator does in that
 time only strains the extender and comes back as the switching glitch).
 
+Two more parts make the switching-aware controller (:func:`switching_aware_parameters`;
+both off by default): ``inverse_hysteresis_width`` passes the extender signal through the
+exact inverse of a Prandtl-Ishlinskii model of the extender's hysteresis
+(:mod:`~piezoworm_ros.core.hysteresis`) so the regulator sees a linear plant, and
+``glitch_learning_gain`` learns, from the axis' own errors, one feedforward sequence of
+extender signal per kind of clamp switch (to NU or to NC, at the upper or the lower limit)
+over ``glitch_window`` after the switch: after every switch of a kind its sequence moves
+by ``gain * s * e`` (``e`` the error ``GLITCH_LEAD`` samples later), so the repeatable
+part of the change-over error (the clamps' glitch and the hand-over transient) is learnt
+away over a few dozen switches while the regulator keeps the rest.
+
 The step is compiled with numba (:func:`controller_step`), so the closed-loop simulation
 and the ROS node's live loop run the very same code. :class:`CompositeController` wraps
 it for Python callers.
@@ -32,22 +43,43 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from piezoworm_ros.core.hysteresis import pi_inverse, pi_vectors
 from piezoworm_ros.core.params import AxisParameters, RegulatorParameters, SupervisorParameters
 
-# Controller state vector (float64[14]).
+# Controller state vector: this header (float64[18]), then the learnt change-over
+# feedforward (GLITCH_KINDS sequences of K_GLITCH_SAMPLES values), then the plays of the
+# inverse hysteresis model.
 (C_U1, C_U2, C_E1, C_E2, C_SIGN, C_UPPER, C_LOWER, C_CLAMP, C_SWITCHES, C_FROZEN,
- C_FEEDFORWARD, C_REF1, C_HOLD, C_STARTED) = range(14)
-N_CONTROLLER_STATE = 14
-# Controller parameter vector (float64[14]).
+ C_FEEDFORWARD, C_REF1, C_HOLD, C_STARTED, C_SINCE_SWITCH, C_SWITCH_KIND, C_COMMAND,
+ C_SPARE) = range(18)
+N_CONTROLLER_STATE = 18
+# Controller parameter vector: this header (float64[17]), then the inverse hysteresis
+# model's parameter vector (piezoworm_ros.core.hysteresis).
 (K_GAIN, K_B1, K_B2, K_A1, K_A2, K_LOWER, K_UPPER, K_WIDE_LOWER, K_WIDE_UPPER, K_MARGIN,
- K_SIGNAL_MIN, K_SIGNAL_MAX, K_FEEDFORWARD, K_HOLD_SAMPLES, K_FEEDFORWARD_MAX_STEP) = range(15)
-N_CONTROLLER_PARAMS = 15
+ K_SIGNAL_MIN, K_SIGNAL_MAX, K_FEEDFORWARD, K_HOLD_SAMPLES, K_FEEDFORWARD_MAX_STEP,
+ K_GLITCH_LEARN, K_GLITCH_SAMPLES) = range(17)
+N_CONTROLLER_PARAMS = 17
+#: Kinds of clamp switch with a change-over feedforward of their own: (to NU or to NC) x
+#: (at the upper or the lower limit).
+GLITCH_KINDS = 4
+#: The error a change-over feedforward value shapes shows this many samples later (the
+#: zero-order hold plus the extender's response).
+GLITCH_LEAD = 2
 
 
 def controller_vectors(regulator: RegulatorParameters, supervisor: SupervisorParameters,
                        sample_time: float = 1e-4) -> tuple[np.ndarray, np.ndarray]:
     """Return (parameter vector, initial state vector) for :func:`controller_step`."""
-    k = np.zeros(N_CONTROLLER_PARAMS)
+    hyst_k, hyst_plays = pi_vectors(regulator.inverse_hysteresis_width,
+                                    regulator.inverse_hysteresis_operators,
+                                    supervisor.signal_max, supervisor.initial_extender_signal)
+    glitch_samples = 0
+    if supervisor.glitch_learning_gain > 0.0:
+        glitch_samples = int(np.ceil(supervisor.glitch_window / sample_time - 1e-9))
+    k = np.zeros(N_CONTROLLER_PARAMS + hyst_k.size)
+    k[N_CONTROLLER_PARAMS:] = hyst_k
+    k[K_GLITCH_LEARN] = supervisor.glitch_learning_gain
+    k[K_GLITCH_SAMPLES] = glitch_samples
     k[K_FEEDFORWARD] = regulator.feedforward_gain
     k[K_FEEDFORWARD_MAX_STEP] = regulator.feedforward_max_speed * sample_time
     k[K_HOLD_SAMPLES] = float(np.ceil(supervisor.switch_hold_time / sample_time - 1e-9))
@@ -58,8 +90,11 @@ def controller_vectors(regulator: RegulatorParameters, supervisor: SupervisorPar
     k[K_WIDE_LOWER], k[K_WIDE_UPPER] = supervisor.widened_lower, supervisor.widened_upper
     k[K_MARGIN] = supervisor.restore_margin
     k[K_SIGNAL_MIN], k[K_SIGNAL_MAX] = supervisor.signal_min, supervisor.signal_max
-    c = np.zeros(N_CONTROLLER_STATE)
-    c[C_U1] = c[C_U2] = supervisor.initial_extender_signal
+    tables = GLITCH_KINDS * glitch_samples
+    c = np.zeros(N_CONTROLLER_STATE + tables + hyst_plays.size)
+    c[N_CONTROLLER_STATE + tables:] = hyst_plays
+    c[C_SINCE_SWITCH] = glitch_samples   # no switch yet: no change-over feedforward
+    c[C_U1] = c[C_U2] = c[C_COMMAND] = supervisor.initial_extender_signal
     c[C_SIGN] = 1.0 if supervisor.start_on_nu else -1.0
     c[C_UPPER], c[C_LOWER] = supervisor.upper_limit, supervisor.lower_limit
     c[C_CLAMP] = supervisor.signal_max if supervisor.start_on_nu else supervisor.signal_min
@@ -74,7 +109,7 @@ def controller_step(c, k, reference, measured):
     its last extender signal and puts out the clamp signal stored in ``c[C_CLAMP]``.
     """
     if c[C_FROZEN] != 0.0:
-        return c[C_U1], c[C_CLAMP]
+        return c[C_COMMAND], c[C_CLAMP]
     e = reference - measured
     s = c[C_SIGN]
     u_prev = c[C_U1]
@@ -88,18 +123,20 @@ def controller_step(c, k, reference, measured):
         c[C_HOLD] -= 1.0
         c[C_E2] = c[C_E1]
         c[C_E1] = e
-        return u_prev, c[C_CLAMP]
+        return _command(c, k, u_prev, e), c[C_CLAMP]
     # supervisor, eq. (8)
     if u_prev >= c[C_UPPER] and e * s > 0.0:
         s = -s
         c[C_UPPER] = k[K_WIDE_UPPER]
         c[C_SWITCHES] += 1.0
         c[C_HOLD] = k[K_HOLD_SAMPLES]
+        _start_changeover(c, s, 1.0)
     elif u_prev <= c[C_LOWER] and e * s < 0.0:
         s = -s
         c[C_LOWER] = k[K_WIDE_LOWER]
         c[C_SWITCHES] += 1.0
         c[C_HOLD] = k[K_HOLD_SAMPLES]
+        _start_changeover(c, s, 0.0)
     c[C_SIGN] = s
     c[C_CLAMP] = k[K_SIGNAL_MAX] if s > 0.0 else k[K_SIGNAL_MIN]
     # hysteresis: restore a widened limit once the signal is back inside by the margin
@@ -120,7 +157,36 @@ def controller_step(c, k, reference, measured):
     c[C_U1] = u
     c[C_E2] = c[C_E1]
     c[C_E1] = e
-    return u, c[C_CLAMP]
+    return _command(c, k, u, e), c[C_CLAMP]
+
+
+@njit(cache=True)
+def _start_changeover(c, new_sign, at_upper):
+    """Start the change-over feedforward of the switch just commanded."""
+    c[C_SINCE_SWITCH] = 0.0
+    c[C_SWITCH_KIND] = 2.0 * (new_sign > 0.0) + at_upper
+
+
+@njit(cache=True)
+def _command(c, k, u, e):
+    """The extender command for the regulator's signal ``u``: plus the learnt change-over
+    feedforward, through the inverse hysteresis model (both identity when off)."""
+    samples = k[K_GLITCH_SAMPLES]
+    out = u
+    if c[C_SINCE_SWITCH] < samples:
+        j = int(c[C_SINCE_SWITCH])
+        base = N_CONTROLLER_STATE + int(c[C_SWITCH_KIND] * samples)
+        if j >= GLITCH_LEAD:
+            # this error shows the feedforward applied GLITCH_LEAD samples ago
+            c[base + j - GLITCH_LEAD] += k[K_GLITCH_LEARN] * c[C_SIGN] * e
+        out = min(max(u + c[base + j], k[K_SIGNAL_MIN]), k[K_SIGNAL_MAX])
+        c[C_SINCE_SWITCH] += 1.0
+    if k[N_CONTROLLER_PARAMS] != 0.0:
+        plays = c[N_CONTROLLER_STATE + int(GLITCH_KINDS * samples):]
+        out = pi_inverse(k[N_CONTROLLER_PARAMS:], plays, c[C_COMMAND], out)
+        out = min(max(out, k[K_SIGNAL_MIN]), k[K_SIGNAL_MAX])
+    c[C_COMMAND] = out
+    return out
 
 
 class CompositeController:
@@ -183,7 +249,11 @@ class CompositeController:
         and a frozen ``old`` stays frozen.
         """
         self.state[C_U1] = self.state[C_U2] = old.state[C_U1]
+        self.state[C_COMMAND] = old.state[C_COMMAND]
         self.state[C_CLAMP] = old.state[C_CLAMP]
+        if old.state.shape == self.state.shape:
+            # the same switching-aware layout: keep what was learnt and the model's plays
+            self.state[N_CONTROLLER_STATE:] = old.state[N_CONTROLLER_STATE:]
         self.state[C_SWITCHES] = old.state[C_SWITCHES]
         self.resume(reference, measured)
         if old.frozen:
@@ -196,8 +266,8 @@ class CompositeController:
 
     @property
     def extender_signal(self) -> float:
-        """Last extender signal (V)."""
-        return float(self.state[C_U1])
+        """Last extender signal put out (V)."""
+        return float(self.state[C_COMMAND])
 
     @property
     def clamp_signal(self) -> float:

@@ -33,6 +33,11 @@ def _require(name: str, ok: bool, message: str) -> None:
         raise ParameterError(f'{name}: {message}')
 
 
+def _require_integer(name: str, value: Any) -> None:
+    _require(name, not isinstance(value, bool) and float(value) == int(value),
+             f'must be a whole number, got {value!r}')
+
+
 def _check_finite_fields(obj: Any, prefix: str) -> None:
     """Refuse non-finite numbers and values outside the documented range of each field."""
     for f in dataclasses.fields(obj):
@@ -178,9 +183,17 @@ class RegulatorParameters:
                                           'this within one sample is a step: it gets no '
                                           'feedforward and is left to the regulator',
                                           low=_POSITIVE)
+    inverse_hysteresis_width: float = _param(0.0, '1', 'loop width (fraction of the stroke) '
+                                             'of the extender hysteresis the controller '
+                                             'inverts as feedforward (0: none, the paper)',
+                                             low=0.0, high=0.3)
+    inverse_hysteresis_operators: int = _param(8, '1', 'play operators of the inverted '
+                                               'hysteresis model', low=1, high=32)
 
     def __post_init__(self) -> None:
         _check_finite_fields(self, 'regulator.')
+        _require_integer('regulator.inverse_hysteresis_operators',
+                         self.inverse_hysteresis_operators)
         _require('regulator.gain', self.gain != 0.0, 'must not be zero')
 
 
@@ -208,6 +221,12 @@ class SupervisorParameters:
     switch_hold_time: float = _param(0.0, 's', 'after a switch, hold the extender signal and '
                                      'allow no further switch for this long, while both '
                                      'clamps grip (0: the paper)', low=0.0, high=1.0)
+    glitch_learning_gain: float = _param(0.0, 'V/m', 'extender signal learnt per metre of '
+                                         'error after a clamp switch, per switch, into the '
+                                         'change-over feedforward of that kind of switch '
+                                         '(0: none, the paper)', low=0.0, high=1e8)
+    glitch_window: float = _param(10e-3, 's', 'how long after a switch the learnt '
+                                  'change-over feedforward acts', low=_POSITIVE, high=0.05)
 
     def __post_init__(self) -> None:
         _check_finite_fields(self, 'supervisor.')
@@ -230,6 +249,87 @@ class SupervisorParameters:
 
 
 @dataclass(frozen=True)
+class DisturbanceParameters:
+    """Floor vibration and air: a band-limited random force on the slide (lab model).
+
+    White noise through a second-order band-pass filter (centre ``center_frequency``, -3 dB
+    width ``bandwidth``), scaled to ``force_rms``; seeded from the axis' noise seed on a
+    stream of its own. ``force_rms = 0`` is off (the ideal model).
+    """
+
+    force_rms: float = _param(0.0, 'N', 'RMS of the disturbance force on the slide (0: off)',
+                              low=0.0, high=100.0)
+    center_frequency: float = _param(60.0, 'Hz', 'centre of the disturbance band',
+                                     low=1.0, high=2000.0)
+    bandwidth: float = _param(80.0, 'Hz', '-3 dB width of the disturbance band',
+                              low=1.0, high=2000.0)
+
+    def __post_init__(self) -> None:
+        _check_finite_fields(self, 'disturbance.')
+        _require('disturbance.bandwidth', self.bandwidth < 2.0 * self.center_frequency,
+                 f'must be below twice disturbance.center_frequency '
+                 f'({2.0 * self.center_frequency:g} Hz), got {self.bandwidth:g} Hz')
+
+
+@dataclass(frozen=True)
+class HysteresisParameters:
+    """Rate-independent hysteresis of the extender stack (lab model).
+
+    A Prandtl-Ishlinskii operator on the extender signal (:mod:`~piezoworm_ros.core.
+    hysteresis`); ``width`` is the major loop's width at mid-stroke as a fraction of the
+    stroke. ``width = 0`` is off (the ideal model).
+    """
+
+    width: float = _param(0.0, '1', 'major-loop width of the extender hysteresis, fraction '
+                          'of the stroke (0: off)', low=0.0, high=0.3)
+    operators: int = _param(8, '1', 'play operators of the hysteresis model', low=1, high=32)
+
+    def __post_init__(self) -> None:
+        _check_finite_fields(self, 'hysteresis.')
+        _require_integer('hysteresis.operators', self.operators)
+
+
+@dataclass(frozen=True)
+class GlitchParameters:
+    """The clamps' change-over glitch: each pad's preload pushes the slide as it grips.
+
+    While a clamp's grip builds up or falls away (its friction capacity between zero and
+    full), the tangential part of its preload pushes the slide with ``F b(g)``, ``g`` the
+    grip fraction (capacity over full capacity) and ``b(g) = 4 g (1 - g)``: zero open and
+    fully gripped, ``F`` at half grip. The two clamps differ (asymmetry); the sign is the
+    direction of the push. Both 0 is off (the ideal model).
+    """
+
+    nu_preload_force: float = _param(0.0, 'N', 'peak push of the NU clamp on the slide '
+                                     'while it grips or lets go (0: off)',
+                                     low=-50.0, high=50.0)
+    nc_preload_force: float = _param(0.0, 'N', 'peak push of the NC clamp on the slide '
+                                     'while it grips or lets go (0: off)',
+                                     low=-50.0, high=50.0)
+
+    def __post_init__(self) -> None:
+        _check_finite_fields(self, 'glitch.')
+
+
+@dataclass(frozen=True)
+class CouplingParameters:
+    """Cross-coupling of the stacked axes (two-axis stage only; lab model).
+
+    The upper axis (y) is mounted ``non_orthogonality`` off square on the lower slide (x),
+    so each axis' slide acceleration pushes the other: ``F_x = -c a_y`` and ``F_y = -c a_x``
+    with ``c = m_y sin(angle)`` (the symmetric off-diagonal term of the stage's mass
+    matrix). The upper axis' value is used; 0 is off (the ideal model).
+    """
+
+    non_orthogonality: float = _param(0.0, 'rad', 'angle by which the upper axis is off '
+                                      'square to the lower one (0: off)',
+                                      low=-0.1, high=0.1)
+
+    def __post_init__(self) -> None:
+        _check_finite_fields(self, 'coupling.')
+
+
+@dataclass(frozen=True)
 class AxisParameters:
     """Everything one simulated axis needs: sampling, plant, amplifiers, encoder, controller."""
 
@@ -240,6 +340,10 @@ class AxisParameters:
     encoder: EncoderParameters = field(default_factory=EncoderParameters)
     regulator: RegulatorParameters = field(default_factory=RegulatorParameters)
     supervisor: SupervisorParameters = field(default_factory=SupervisorParameters)
+    disturbance: DisturbanceParameters = field(default_factory=DisturbanceParameters)
+    hysteresis: HysteresisParameters = field(default_factory=HysteresisParameters)
+    glitch: GlitchParameters = field(default_factory=GlitchParameters)
+    coupling: CouplingParameters = field(default_factory=CouplingParameters)
 
     def __post_init__(self) -> None:
         _check_finite_fields(self, '')
@@ -254,7 +358,10 @@ class AxisParameters:
         """Sampling period (s)."""
         return 1.0 / self.sample_rate
 
-    _GROUPS = ('plant', 'amplifier', 'encoder', 'regulator', 'supervisor')
+    _GROUPS = ('plant', 'amplifier', 'encoder', 'regulator', 'supervisor', 'disturbance',
+               'hysteresis', 'glitch', 'coupling')
+    #: The groups of the lab model's effects (all off by default: the ideal model).
+    LAB_GROUPS = ('disturbance', 'hysteresis', 'glitch', 'coupling')
 
     def to_flat(self) -> dict[str, float | bool]:
         """Return every number as ``{'group.field': value}`` (plus ``sample_rate``)."""
@@ -297,10 +404,9 @@ class AxisParameters:
         for f in dataclasses.fields(cls):
             if f.name == 'sample_rate':
                 out['sample_rate'] = dict(f.metadata)
-        for group, group_cls in (('plant', PlantParameters), ('amplifier', AmplifierParameters),
-                                 ('encoder', EncoderParameters),
-                                 ('regulator', RegulatorParameters),
-                                 ('supervisor', SupervisorParameters)):
-            for f in dataclasses.fields(group_cls):
+        types = {f.name: f.default_factory for f in dataclasses.fields(cls)
+                 if f.name in cls._GROUPS}
+        for group in cls._GROUPS:
+            for f in dataclasses.fields(types[group]):
                 out[f'{group}.{f.name}'] = dict(f.metadata)
         return out

@@ -7,13 +7,22 @@ The whole loop is compiled (numba), using the same :func:`controller_step` and
 :func:`advance_sample` that the ROS node's live loop calls.
 
 The two-axis stage bolts the upper axis (y) onto the lower axis' slide (x): the lower
-slide carries the upper axis' mass (``carried_mass``). The axes are orthogonal in this
-model, so no other force couples them; each has its own controller and noise stream.
+slide carries the upper axis' mass (``carried_mass``). In the ideal model the axes are
+orthogonal, so no other force couples them; each has its own controller and noise stream.
+
+The lab model's effects (:mod:`~piezoworm_ros.core.lab_model`) enter here, around the
+unchanged controller and plant step (:func:`lab_sample`): the extender signal passes the
+hysteresis operator before the plant, the slide feels the disturbance force, the clamps'
+change-over glitch (from the clamp voltage at the start of the sample, held over it) and,
+on the stage, the other axis' coupling force (from its slide's acceleration over the
+previous sample). With every effect off they add nothing: :class:`AxisSimulation` and
+:class:`StageSimulation` then reproduce :func:`closed_loop_kernel` exactly.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
 import time as _time
 from dataclasses import dataclass
 
@@ -23,6 +32,8 @@ from numba import njit
 from piezoworm_ros.core import plant as _plant
 from piezoworm_ros.core.controller import C_SWITCHES, CompositeController, controller_step
 from piezoworm_ros.core.errors import ParameterError
+from piezoworm_ros.core.hysteresis import pi_apply, pi_vectors
+from piezoworm_ros.core.lab_model import BandLimitedDisturbance, glitch_force, glitch_vector
 from piezoworm_ros.core.params import AxisParameters, PlantParameters
 from piezoworm_ros.core.plant import PiezowormPlant, advance_sample, quantise
 
@@ -112,6 +123,75 @@ def closed_loop_kernel(state, contact, scal, phi, g1b, g2b, fq, fu, work, cstate
     return n
 
 
+# Rows of the output matrix of the lab kernels.
+(OUT_POSITION, OUT_MEASURED, OUT_VELOCITY, OUT_EXTENDER, OUT_CLAMP, OUT_CLAMP_VOLTAGE,
+ OUT_SWITCHES) = range(7)
+OUT_ROWS = 7
+_OUT_NAMES = ('position', 'measured', 'velocity', 'extender_signal', 'clamp_signal',
+              'clamp_voltage')
+
+
+@njit(cache=True)
+def lab_sample(i, state, contact, scal, phi, g1b, g2b, fq, fu, work, cstate, cparams,
+               resolution, reference, noise, force, hyst, plays, glitch, out):
+    """One closed-loop sample with the lab effects; writes column ``i`` of ``out``.
+
+    As one sample of :func:`closed_loop_kernel`, except that the extender signal passes
+    the hysteresis operator (``hyst``, ``plays``) and the slide also feels ``force`` (N)
+    plus the clamps' glitch force. Returns the following error ``reference - measured``.
+    """
+    out[OUT_POSITION, i] = state[_plant.X_S]
+    out[OUT_VELOCITY, i] = state[_plant.V_S]
+    out[OUT_CLAMP_VOLTAGE, i] = state[_plant.V_C_OUT]
+    measured = quantise(state[_plant.X_S], noise, resolution)
+    out[OUT_MEASURED, i] = measured
+    u_ext, u_clamp = controller_step(cstate, cparams, reference, measured)
+    out[OUT_EXTENDER, i] = u_ext
+    out[OUT_CLAMP, i] = u_clamp
+    out[OUT_SWITCHES, i] = cstate[C_SWITCHES]
+    force = force + glitch_force(glitch, state[_plant.V_C_OUT])
+    advance_sample(state, contact, scal, phi, g1b, g2b, fq, fu, work,
+                   pi_apply(hyst, plays, u_ext), u_clamp, force)
+    return reference - measured
+
+
+@njit(cache=True)
+def lab_closed_loop_kernel(state, contact, scal, phi, g1b, g2b, fq, fu, work, cstate,
+                           cparams, resolution, reference, noise, force, hyst, plays, glitch,
+                           out):
+    """Run one axis' samples with the lab effects (:func:`lab_sample`), into ``out``."""
+    for i in range(reference.shape[0]):
+        lab_sample(i, state, contact, scal, phi, g1b, g2b, fq, fu, work, cstate, cparams,
+                   resolution, reference[i], noise[i], force[i], hyst, plays, glitch, out)
+
+
+@njit(cache=True)
+def stage_closed_loop_kernel(px, py, cx, cy, resolution_x, resolution_y, ref_x, ref_y,
+                             noise_x, noise_y, force_x, force_y, hyst_x, plays_x, hyst_y,
+                             plays_y, glitch_x, glitch_y, coupling, previous_velocity,
+                             out_x, out_y):
+    """Run both axes of the stage sample by sample, coupled (:func:`lab_sample` each).
+
+    ``px``/``py`` are the plants' (state, contact, scalars, phi, g1b, g2b, fq, fu, work)
+    tuples and ``cx``/``cy`` the controllers' (state, params). Each slide gets the force
+    ``-coupling * a_other``, ``a_other`` the other slide's mean acceleration over the
+    previous sample (``previous_velocity`` holds the slides' velocities one sample back
+    and is updated, so runs continue).
+    """
+    h = px[2][_plant.P_SAMPLE_TIME]
+    for i in range(ref_x.shape[0]):
+        vx, vy = px[0][_plant.V_S], py[0][_plant.V_S]
+        ax = (vx - previous_velocity[0]) / h
+        ay = (vy - previous_velocity[1]) / h
+        previous_velocity[0], previous_velocity[1] = vx, vy
+        lab_sample(i, px[0], px[1], px[2], px[3], px[4], px[5], px[6], px[7], px[8],
+                   cx[0], cx[1], resolution_x, ref_x[i], noise_x[i],
+                   force_x[i] - coupling * ay, hyst_x, plays_x, glitch_x, out_x)
+        lab_sample(i, py[0], py[1], py[2], py[3], py[4], py[5], py[6], py[7], py[8],
+                   cy[0], cy[1], resolution_y, ref_y[i], noise_y[i],
+                   force_y[i] - coupling * ax, hyst_y, plays_y, glitch_y, out_y)
+
+
 class AxisSimulation:
     """One axis under the composite controller, from rest at position 0.
 
@@ -140,6 +220,18 @@ class AxisSimulation:
                          slide_position=initial_position)
         self.rng = np.random.default_rng(seed)
         self.sample_index = 0
+        # lab effects (identity / zero when off); the hysteresis operator puts out the
+        # initial signal unchanged, so the plant's start-up equilibrium holds
+        hyst = self.params.hysteresis
+        self.hysteresis, self.hysteresis_plays = pi_vectors(
+            hyst.width, hyst.operators, sup.signal_max, sup.initial_extender_signal)
+        self.glitch = glitch_vector(self.params.glitch, self.params.plant,
+                                    self.params.amplifier)
+        self.disturbance = None
+        if self.params.disturbance.force_rms > 0.0:
+            stream = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(1,)))
+            self.disturbance = BandLimitedDisturbance(self.params.disturbance,
+                                                      self.params.sample_rate, stream)
 
     @property
     def sample_rate(self) -> float:
@@ -171,6 +263,18 @@ class AxisSimulation:
         AxisTrace
             The samples of this run.
         """
+        reference, noise, force = self._inputs(reference, load_force)
+        out = np.empty((OUT_ROWS, reference.shape[0]))
+        p = self.plant
+        lab_closed_loop_kernel(p.state, p.contact, p.scalars, p.phi, p.g1b, p.g2b, p.fq, p.fu,
+                               p.work, self.controller.state, self.controller.params,
+                               self.params.encoder.resolution, reference, noise, force,
+                               self.hysteresis, self.hysteresis_plays, self.glitch, out)
+        return self._trace(reference, out)
+
+    def _inputs(self, reference: np.ndarray,
+                load_force: float | np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Checked reference, this run's encoder noise (m) and slide force (N) per sample."""
         reference = np.ascontiguousarray(reference, dtype=float).ravel()
         n = reference.shape[0]
         if not np.all(np.isfinite(reference)):
@@ -179,25 +283,26 @@ class AxisSimulation:
         if not np.all(np.isfinite(load)):
             raise ParameterError('load_force: must be finite')
         noise = self.rng.normal(0.0, 1.0, n) * self.params.encoder.noise_std
-        out = {name: np.empty(n) for name in
-               ('position', 'measured', 'velocity', 'extender_signal', 'clamp_signal',
-                'clamp_voltage')}
-        switches = np.empty(n)
-        p = self.plant
-        closed_loop_kernel(p.state, p.contact, p.scalars, p.phi, p.g1b, p.g2b, p.fq, p.fu,
-                           p.work, self.controller.state, self.controller.params,
-                           self.params.encoder.resolution, reference, noise, load, np.inf,
-                           out['position'], out['measured'], out['velocity'],
-                           out['extender_signal'], out['clamp_signal'], out['clamp_voltage'],
-                           switches)
+        if self.disturbance is not None:
+            load = load + self.disturbance.sample(n)
+        return reference, noise, load
+
+    def _trace(self, reference: np.ndarray, out: np.ndarray) -> AxisTrace:
+        """The trace of a run from the kernel's output matrix; advances the sample clock."""
+        n = reference.shape[0]
         times = (self.sample_index + np.arange(n)) * self.params.sample_time
         self.sample_index += n
         pp = self.params.plant
+        columns = {name: out[row] for row, name in enumerate(_OUT_NAMES)}
         return AxisTrace(time=times, reference=reference,
-                         engaged_clamp=engaged_clamp(out['clamp_voltage'],
+                         engaged_clamp=engaged_clamp(out[OUT_CLAMP_VOLTAGE],
                                                      pp.nu_threshold_voltage,
                                                      pp.nc_threshold_voltage),
-                         switch_count=switches.astype(np.int64), **out)
+                         switch_count=out[OUT_SWITCHES].astype(np.int64), **columns)
+
+    def _kernel_plant(self) -> tuple:
+        p = self.plant
+        return (p.state, p.contact, p.scalars, p.phi, p.g1b, p.g2b, p.fq, p.fu, p.work)
 
 
 def lower_axis_plant(params: AxisParameters,
@@ -234,13 +339,38 @@ class StageSimulation:
         self.x = AxisSimulation(dataclasses.replace(params_x, plant=lower_plant),
                                 seed=int(seeds[0].generate_state(1)[0]))
         self.y = AxisSimulation(params_y, seed=int(seeds[1].generate_state(1)[0]))
+        self.coupling = stage_coupling(params_y)
+        self.previous_velocity = np.array([self.x.plant.slide_velocity,
+                                           self.y.plant.slide_velocity])
 
     def run(self, reference_x: np.ndarray,
             reference_y: np.ndarray) -> tuple[AxisTrace, AxisTrace]:
         """Run both axes over their references (m, one value per sample each)."""
         if np.shape(reference_x) != np.shape(reference_y):
             raise ParameterError('reference_x and reference_y must have the same length')
-        return self.x.run(reference_x), self.y.run(reference_y)
+        ref_x, noise_x, force_x = self.x._inputs(reference_x, 0.0)
+        ref_y, noise_y, force_y = self.y._inputs(reference_y, 0.0)
+        out_x = np.empty((OUT_ROWS, ref_x.shape[0]))
+        out_y = np.empty((OUT_ROWS, ref_y.shape[0]))
+        stage_closed_loop_kernel(
+            self.x._kernel_plant(), self.y._kernel_plant(),
+            (self.x.controller.state, self.x.controller.params),
+            (self.y.controller.state, self.y.controller.params),
+            self.x.params.encoder.resolution, self.y.params.encoder.resolution,
+            ref_x, ref_y, noise_x, noise_y, force_x, force_y,
+            self.x.hysteresis, self.x.hysteresis_plays, self.y.hysteresis,
+            self.y.hysteresis_plays, self.x.glitch, self.y.glitch, self.coupling,
+            self.previous_velocity, out_x, out_y)
+        return self.x._trace(ref_x, out_x), self.y._trace(ref_y, out_y)
+
+
+def stage_coupling(params_y: AxisParameters) -> float:
+    """Coupling coefficient of the stacked axes, ``m_y sin(angle)`` (kg).
+
+    ``m_y`` is the upper axis' slide mass and ``angle`` its ``coupling.non_orthogonality``:
+    the off-diagonal term of the stage's mass matrix, the same both ways.
+    """
+    return params_y.plant.slide_mass * math.sin(params_y.coupling.non_orthogonality)
 
 
 def measure_realtime_factor(params: AxisParameters | None = None, seconds: float = 2.0,
