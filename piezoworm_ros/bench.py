@@ -19,9 +19,16 @@ Tests (defaults: Table I plant, the paper's composite controller, 10 kHz):
   both axes.
 - ``realtime_factor``: simulated seconds per wall-clock second of one axis.
 
-``--json`` prints one JSON object (SI units) instead of the table; ``--plot DIR`` also writes
-PNG figures; ``--quick`` shortens the runs (shorter holds after the steps, a 1 s sine, the
-mm regime over its first 4 s only, a 1 s speed measurement).
+``--model ideal|lab|both`` picks the plant (:mod:`piezoworm_ros.core.lab_model`): ``ideal``
+(the default, the paper's lumped model), ``lab`` (with the rig's error sources) or both.
+``--controller`` picks the controllers: the paper's (figures at the top level), the
+improved one (under ``improved``) and the switching-aware one (under ``switching_aware``);
+by default all three run. ``--json`` prints one JSON object (SI units) instead of the
+table: one model's figures at the top level, or ``{"ideal": {...}, "lab": {...}}`` for
+``--model both``. ``--plot DIR`` also writes PNG figures (of the first model, plus the sine
+with its switching instants per controller on ``lab``); ``--quick`` shortens the runs
+(shorter holds after the steps, a 1 s sine, the mm regime over its first 4 s only, a 1 s
+speed measurement).
 """
 
 from __future__ import annotations
@@ -39,6 +46,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from piezoworm_ros.core.controller import improved_parameters
+from piezoworm_ros.core.lab_model import MODELS, model_parameters, switching_aware_parameters
 from piezoworm_ros.core.linearise import dc_gain, discrete_plant_tf
 from piezoworm_ros.core.metrics import (peak_errors_at_and_between_switches, rms, step_metrics,
                                         tracking_error)
@@ -283,28 +291,35 @@ def _fmt_time(value: float) -> str:
     return f'{value * 1e3:.3g} ms'
 
 
-def format_table(summary: dict[str, Any], improved: dict[str, Any] | None = None) -> str:
-    """Render the summary as a plain-text table: test, our figure, the paper's figure.
+def format_table(summary: dict[str, Any], improved: dict[str, Any] | None = None,
+                 switching_aware: dict[str, Any] | None = None, model: str = '') -> str:
+    """Render the summary as a plain-text table: test, our figures, the paper's figure.
 
     Parameters
     ----------
     summary : dict
         The ``summary`` of a :class:`BenchResult` (the paper's controller).
-    improved : dict, optional
-        The summary of the same tests with the improved controller: an extra column.
+    improved, switching_aware : dict, optional
+        The summaries of the same tests with the improved and the switching-aware
+        controller: a column each.
+    model : str, optional
+        The plant model's name, for the column headers.
 
     Returns
     -------
     str
         The table, one row per test, units in the cells.
     """
-    rows = _rows(summary)
-    headers: tuple[str, ...] = ('test', 'simulation, paper controller', 'paper (hardware)')
+    where = f'{model} model' if model else 'simulation'
+    columns = [(f'{where}, paper controller', summary)]
     if improved is not None:
-        rows = [(label, ours, better, paper) for (label, ours, paper), (_, better, _)
-                in zip(rows, _rows(improved))]
-        headers = ('test', 'simulation, paper controller', 'simulation, improved',
-                   'paper (hardware)')
+        columns.append((f'{where}, improved', improved))
+    if switching_aware is not None:
+        columns.append((f'{where}, switching-aware', switching_aware))
+    per_column = [_rows(col) for _, col in columns]
+    rows = [(label, *(r[i][1] for r in per_column), paper)
+            for i, (label, _, paper) in enumerate(per_column[0])]
+    headers: tuple[str, ...] = ('test', *(name for name, _ in columns), 'paper (hardware)')
     widths = [max(len(h), *(len(r[i]) for r in rows)) for i, h in enumerate(headers)]
     line = '  '.join('-' * w for w in widths)
     out = ['  '.join(h.ljust(w) for h, w in zip(headers, widths)), line]
@@ -505,42 +520,114 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument('--reference', action='store_true',
                         help='also check the fast integrator against a solve_ivp reference '
                              'integration (slow: about a minute)')
-    parser.add_argument('--controller', choices=('paper', 'improved', 'both'), default='both',
+    parser.add_argument('--controller', choices=('paper', 'improved', 'switching_aware', 'both',
+                                                 'all'), default='all',
                         help="controller(s) to test: the paper's composite controller, the "
                              "improved one (feedforward and a hold through clamp switches, "
-                             "see piezoworm_ros.core.controller), or both side by side "
-                             "(default; the JSON then has the improved figures under "
-                             "'improved')")
+                             "see piezoworm_ros.core.controller), the switching-aware one "
+                             "(improved plus inverse-hysteresis feedforward, see "
+                             "piezoworm_ros.core.lab_model), 'both' (paper and improved) or "
+                             "'all' (default; the JSON then has the improved figures under "
+                             "'improved' and the switching-aware ones under "
+                             "'switching_aware')")
+    parser.add_argument('--model', choices=(*MODELS, 'both'), default='ideal',
+                        help="plant model: 'ideal' (default, the paper's lumped model), "
+                             "'lab' (with the rig's error sources, docs/lab_model.md) or "
+                             "'both' (the JSON then nests them as {'ideal': ..., 'lab': ...})")
     args = parser.parse_args(argv)
 
     started = _time.perf_counter()
-    paper_params = AxisParameters()
-    first = improved_parameters(paper_params) if args.controller == 'improved' else paper_params
-    result = run_benchmark(first, quick=args.quick, keep_traces=bool(args.plot))
-    result.summary['controller'] = 'improved' if args.controller == 'improved' else 'paper'
-    improved = None
-    if args.controller == 'both':
-        improved = run_benchmark(improved_parameters(paper_params), quick=args.quick).summary
-        improved['controller'] = 'improved'
-        result.summary['improved'] = improved
+    models = MODELS if args.model == 'both' else (args.model,)
+    results = {model: run_models_controllers(model, args.controller, args.quick,
+                                             keep_traces=bool(args.plot))
+               for model in models}
     if args.reference:
-        result.summary['reference_integration'] = reference_integration(paper_params)
-    result.summary['wall_time_s'] = _time.perf_counter() - started
+        results[models[0]][0].summary['reference_integration'] = reference_integration(
+            model_parameters(models[0]))
+    wall = _time.perf_counter() - started
+    for result, _ in results.values():
+        result.summary['wall_time_s'] = wall
     if args.plot:
-        files = write_plots(result, args.plot)
+        files = write_plots(results[models[0]][0], args.plot)
+        if 'lab' in results:
+            files.append(write_switching_plot(results['lab'][1], args.plot))
         if not args.json:
             print(f'wrote {len(files)} figures to {args.plot}', file=sys.stderr)
     if args.json:
-        print(json.dumps(_finite_json(result.summary), allow_nan=False))
+        out = {m: r.summary for m, (r, _) in results.items()}
+        print(json.dumps(_finite_json(out if args.model == 'both' else out[models[0]]),
+                         allow_nan=False))
     else:
-        print(format_table(result.summary, improved))
-        for name, r in result.summary.get('reference_integration', {}).items():
-            print(f'fast vs solve_ivp reference, {name} ({r["samples"]} samples, '
-                  f'{r["switches"]} switches, {format_length(r["travel_m"])} travel): '
-                  f'RMS {format_length(r["rms_difference_m"])}, '
-                  f'max {format_length(r["max_difference_m"])}')
-        print(f'(wall time {result.summary["wall_time_s"]:.1f} s)')
+        for model, (result, _) in results.items():
+            summary = result.summary
+            if args.model == 'both':
+                print(f'== {model} model ==')
+            print(format_table(summary, summary.get('improved'),
+                               summary.get('switching_aware'),
+                               model if args.model != 'ideal' else ''))
+            for name, r in summary.get('reference_integration', {}).items():
+                print(f'fast vs solve_ivp reference, {name} ({r["samples"]} samples, '
+                      f'{r["switches"]} switches, {format_length(r["travel_m"])} travel): '
+                      f'RMS {format_length(r["rms_difference_m"])}, '
+                      f'max {format_length(r["max_difference_m"])}')
+        print(f'(wall time {wall:.1f} s)')
     return 0
+
+
+def run_models_controllers(model: str, controllers: str, quick: bool,
+                           keep_traces: bool = False) -> tuple[BenchResult, dict[str, Any]]:
+    """Run the benchmark on one plant model for the chosen controllers.
+
+    Returns the result of the first controller (the others' summaries nested under
+    ``improved`` and ``switching_aware``, as ``piezoworm_bench`` prints them) and the sine
+    trace of each controller that ran, by controller name.
+    """
+    paper_params = model_parameters(model)
+    chosen = {'paper': ('paper',), 'improved': ('improved',),
+              'switching_aware': ('switching_aware',), 'both': ('paper', 'improved'),
+              'all': ('paper', 'improved', 'switching_aware')}[controllers]
+    params = {'paper': paper_params, 'improved': improved_parameters(paper_params),
+              'switching_aware': switching_aware_parameters(paper_params)}
+    first: BenchResult | None = None
+    sines: dict[str, Any] = {}
+    for name in chosen:
+        result = run_benchmark(params[name], quick=quick, keep_traces=True)
+        sines[name] = result.traces['sine_1hz_20um']
+        if not keep_traces:
+            result.traces = {}
+        result.summary['controller'] = name
+        if first is None:
+            first = result
+        else:
+            first.summary[name] = result.summary
+    assert first is not None
+    return first, sines
+
+
+def write_switching_plot(sines: dict[str, Any], directory: str | Path) -> Path:
+    """The 1 Hz sine's error with its switching instants, one panel per controller (lab)."""
+    import matplotlib
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+
+    out = Path(directory)
+    out.mkdir(parents=True, exist_ok=True)
+    fig, axes = plt.subplots(len(sines), 1, sharex=True, figsize=(8, 2.6 * len(sines)),
+                             squeeze=False)
+    for ax, (name, tr) in zip(axes[:, 0], sines.items()):
+        ax.plot(tr.time, tr.error * 1e9, lw=0.6, label='measured error')
+        switch_at = tr.time[np.flatnonzero(np.diff(tr.switch_count) > 0) + 1]
+        for t in switch_at:
+            ax.axvline(t, color='k', lw=0.4, alpha=0.4)
+        ax.set_ylabel('error (nm)')
+        ax.set_title(f'lab model, 1 Hz 20 um sine: {name} controller '
+                     f'({len(switch_at)} switches, grey lines)')
+    axes[-1, 0].set_xlabel('time (s)')
+    path = out / 'sine_switching_lab.png'
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
 
 
 if __name__ == '__main__':

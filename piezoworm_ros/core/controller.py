@@ -28,7 +28,7 @@ exact inverse of a Prandtl-Ishlinskii model of the extender's hysteresis
 (:mod:`~piezoworm_ros.core.hysteresis`) so the regulator sees a linear plant, and
 ``glitch_learning_gain`` learns, from the axis' own errors, one feedforward sequence of
 extender signal per kind of clamp switch (to NU or to NC, at the upper or the lower limit)
-over ``glitch_window`` after the switch: after every switch of a kind its sequence moves
+over ``glitch_window`` from the end of the switch's hold: after every switch of a kind its sequence moves
 by ``gain * s * e`` (``e`` the error ``GLITCH_LEAD`` samples later), so the repeatable
 part of the change-over error (the clamps' glitch and the hand-over transient) is learnt
 away over a few dozen switches while the regulator keeps the rest.
@@ -65,6 +65,9 @@ GLITCH_KINDS = 4
 #: The error a change-over feedforward value shapes shows this many samples later (the
 #: zero-order hold plus the extender's response).
 GLITCH_LEAD = 2
+#: Each learning update first forgets this fraction of the value it updates, so noise
+#: and switches unlike the others cannot accumulate (the Q filter of the learning law).
+GLITCH_FORGETTING = 0.05
 
 
 def controller_vectors(regulator: RegulatorParameters, supervisor: SupervisorParameters,
@@ -130,13 +133,13 @@ def controller_step(c, k, reference, measured):
         c[C_UPPER] = k[K_WIDE_UPPER]
         c[C_SWITCHES] += 1.0
         c[C_HOLD] = k[K_HOLD_SAMPLES]
-        _start_changeover(c, s, 1.0)
+        _start_changeover(c, k, s, 1.0)
     elif u_prev <= c[C_LOWER] and e * s < 0.0:
         s = -s
         c[C_LOWER] = k[K_WIDE_LOWER]
         c[C_SWITCHES] += 1.0
         c[C_HOLD] = k[K_HOLD_SAMPLES]
-        _start_changeover(c, s, 0.0)
+        _start_changeover(c, k, s, 0.0)
     c[C_SIGN] = s
     c[C_CLAMP] = k[K_SIGNAL_MAX] if s > 0.0 else k[K_SIGNAL_MIN]
     # hysteresis: restore a widened limit once the signal is back inside by the margin
@@ -161,9 +164,13 @@ def controller_step(c, k, reference, measured):
 
 
 @njit(cache=True)
-def _start_changeover(c, new_sign, at_upper):
-    """Start the change-over feedforward of the switch just commanded."""
-    c[C_SINCE_SWITCH] = 0.0
+def _start_changeover(c, k, new_sign, at_upper):
+    """Start the change-over feedforward of the switch just commanded.
+
+    It starts when the hold through the change-over ends: until the clamps have changed
+    over, the extender still moves the slide through the old clamp, with the other sign.
+    """
+    c[C_SINCE_SWITCH] = -k[K_HOLD_SAMPLES]
     c[C_SWITCH_KIND] = 2.0 * (new_sign > 0.0) + at_upper
 
 
@@ -173,12 +180,15 @@ def _command(c, k, u, e):
     feedforward, through the inverse hysteresis model (both identity when off)."""
     samples = k[K_GLITCH_SAMPLES]
     out = u
-    if c[C_SINCE_SWITCH] < samples:
+    if c[C_SINCE_SWITCH] < 0.0:
+        c[C_SINCE_SWITCH] += 1.0
+    elif c[C_SINCE_SWITCH] < samples:
         j = int(c[C_SINCE_SWITCH])
         base = N_CONTROLLER_STATE + int(c[C_SWITCH_KIND] * samples)
         if j >= GLITCH_LEAD:
             # this error shows the feedforward applied GLITCH_LEAD samples ago
-            c[base + j - GLITCH_LEAD] += k[K_GLITCH_LEARN] * c[C_SIGN] * e
+            i = base + j - GLITCH_LEAD
+            c[i] = (1.0 - GLITCH_FORGETTING) * c[i] + k[K_GLITCH_LEARN] * c[C_SIGN] * e
         out = min(max(u + c[base + j], k[K_SIGNAL_MIN]), k[K_SIGNAL_MAX])
         c[C_SINCE_SWITCH] += 1.0
     if k[N_CONTROLLER_PARAMS] != 0.0:

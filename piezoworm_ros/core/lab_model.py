@@ -33,15 +33,15 @@ from piezoworm_ros.core.params import (AmplifierParameters, AxisParameters,
                                        PlantParameters)
 
 __all__ = ['MODELS', 'BandLimitedDisturbance', 'glitch_force', 'glitch_vector',
-           'lab_parameters', 'model_parameters']
+           'lab_parameters', 'model_parameters', 'switching_aware_parameters']
 
 MODELS = ('ideal', 'lab')
 
 #: The lab model's effects (docs/lab_model.md gives the reason of every value).
-LAB_DISTURBANCE = DisturbanceParameters(force_rms=0.25, center_frequency=60.0,
-                                        bandwidth=80.0)
+LAB_DISTURBANCE = DisturbanceParameters(force_rms=0.0, displacement_rms=5.5e-9,
+                                        center_frequency=1.5, bandwidth=2.0)
 LAB_HYSTERESIS = HysteresisParameters(width=0.12, operators=8)
-LAB_GLITCH = GlitchParameters(nu_preload_force=6.0, nc_preload_force=-4.0)
+LAB_GLITCH = GlitchParameters(nu_preload_force=16.0, nc_preload_force=-11.0)
 LAB_COUPLING = CouplingParameters(non_orthogonality=math.radians(0.5))
 
 
@@ -106,26 +106,28 @@ def glitch_force(g, clamp_voltage):
 # ------------------------------------------------------------------------ disturbance
 
 class BandLimitedDisturbance:
-    """Band-limited random force: white noise through a second-order band-pass filter.
+    """Band-limited random signal: white noise through a second-order band-pass filter.
 
     The band is ``center_frequency -+ bandwidth / 2`` (a first-order Butterworth band-pass,
     so second order overall, -20 dB per decade on each side); the output is scaled so its
-    stationary RMS is ``force_rms``. The filter starts in its stationary state (one second
-    of noise is run through and dropped) and keeps its state across calls, so consecutive
+    stationary RMS is ``rms``. The filter starts in its stationary state (at least one
+    second, and five band-width time constants, of noise is run through and dropped) and keeps its state across calls, so consecutive
     calls continue one stream.
 
     Parameters
     ----------
     params : DisturbanceParameters
-        Amplitude and band.
+        The band.
     sample_rate : float
         Sample rate of the force values (Hz).
     rng : numpy.random.Generator
         The noise source (a stream of its own: the encoder noise is not disturbed).
+    rms : float
+        Stationary RMS of the output (N for a force, m for a displacement).
     """
 
     def __init__(self, params: DisturbanceParameters, sample_rate: float,
-                 rng: np.random.Generator) -> None:
+                 rng: np.random.Generator, rms: float) -> None:
         self.params = params
         self.rng = rng
         low = params.center_frequency - 0.5 * params.bandwidth
@@ -137,12 +139,62 @@ class BandLimitedDisturbance:
         impulse = np.zeros(int(20 * sample_rate / params.bandwidth) + 1000)
         impulse[0] = 1.0
         gain = math.sqrt(float(np.sum(scipy.signal.lfilter(self.b, self.a, impulse) ** 2)))
-        self.scale = params.force_rms / gain
+        self.scale = rms / gain
         self.zi = np.zeros(max(len(self.a), len(self.b)) - 1)
-        self.sample(int(sample_rate))
+        self.sample(int(sample_rate * max(1.0, 5.0 / params.bandwidth)))
 
     def sample(self, n: int) -> np.ndarray:
-        """The next ``n`` force values (N)."""
+        """The next ``n`` values."""
         white = self.rng.normal(0.0, 1.0, n)
         out, self.zi = scipy.signal.lfilter(self.b, self.a, white, zi=self.zi)
         return self.scale * out
+
+
+# ------------------------------------------------------------ switching-aware control
+
+#: Extender signal learnt per switch, as a fraction of the inverse plant DC gain times
+#: the error (docs/lab_model.md).
+GLITCH_LEARNING_FRACTION = 0.1
+#: Fraction of the identified hysteresis width the controller inverts (docs/lab_model.md:
+#: the whole width speeds the small-signal loop up to a limit cycle that slows the 1 um
+#: step's settling).
+INVERSE_HYSTERESIS_FRACTION = 0.5
+
+
+def switching_aware_parameters(params: AxisParameters, inverse_hysteresis: bool = True,
+                               glitch_learning: bool = False,
+                               improved: bool = True) -> AxisParameters:
+    """The switching-aware controller for ``params``' plant, each part switchable.
+
+    Parameters
+    ----------
+    params : AxisParameters
+        The axis (its plant, hysteresis and controller).
+    inverse_hysteresis : bool
+        Invert ``INVERSE_HYSTERESIS_FRACTION`` of the extender's hysteresis as
+        feedforward, the model identified as the plant's own (``hysteresis``; nothing to
+        invert on the ideal model).
+    glitch_learning : bool
+        Learn the change-over feedforward of each kind of switch from the axis' errors
+        (off by default: on ``lab`` it did not lower the error at switches, see
+        docs/lab_model.md).
+    improved : bool
+        Start from :func:`~piezoworm_ros.core.controller.improved_parameters` (reference
+        feedforward and the hold through each change-over).
+    """
+    from piezoworm_ros.core.controller import improved_parameters
+    from piezoworm_ros.core.linearise import dc_gain, discrete_plant_tf
+
+    out = improved_parameters(params) if improved else params
+    regulator, supervisor = out.regulator, out.supervisor
+    if inverse_hysteresis:
+        regulator = dataclasses.replace(
+            regulator,
+            inverse_hysteresis_width=INVERSE_HYSTERESIS_FRACTION * params.hysteresis.width,
+            inverse_hysteresis_operators=params.hysteresis.operators)
+    if glitch_learning:
+        num, den = discrete_plant_tf(params.plant, params.amplifier.gain, params.sample_time)
+        volts_per_metre = 1.0 / (dc_gain(num, den) * 1e-6)
+        supervisor = dataclasses.replace(
+            supervisor, glitch_learning_gain=GLITCH_LEARNING_FRACTION * volts_per_metre)
+    return dataclasses.replace(out, regulator=regulator, supervisor=supervisor)

@@ -250,19 +250,23 @@ class SupervisorParameters:
 
 @dataclass(frozen=True)
 class DisturbanceParameters:
-    """Floor vibration and air: a band-limited random force on the slide (lab model).
+    """Floor vibration and air: band-limited random force on the slide and encoder motion.
 
     White noise through a second-order band-pass filter (centre ``center_frequency``, -3 dB
-    width ``bandwidth``), scaled to ``force_rms``; seeded from the axis' noise seed on a
-    stream of its own. ``force_rms = 0`` is off (the ideal model).
+    width ``bandwidth``), scaled to ``force_rms`` (a force on the slide) and, from a second
+    stream, to ``displacement_rms`` (the encoder's read head moving against its scale,
+    added to the reading); seeded from the axis' noise seed on streams of their own. Both
+    0 is off (the ideal model).
     """
 
     force_rms: float = _param(0.0, 'N', 'RMS of the disturbance force on the slide (0: off)',
                               low=0.0, high=100.0)
+    displacement_rms: float = _param(0.0, 'm', 'RMS of the disturbance displacement of the '
+                                     'encoder reading (0: off)', low=0.0, high=1e-6)
     center_frequency: float = _param(60.0, 'Hz', 'centre of the disturbance band',
-                                     low=1.0, high=2000.0)
+                                     low=0.1, high=2000.0)
     bandwidth: float = _param(80.0, 'Hz', '-3 dB width of the disturbance band',
-                              low=1.0, high=2000.0)
+                              low=0.1, high=2000.0)
 
     def __post_init__(self) -> None:
         _check_finite_fields(self, 'disturbance.')

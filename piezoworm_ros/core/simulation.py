@@ -227,11 +227,16 @@ class AxisSimulation:
             hyst.width, hyst.operators, sup.signal_max, sup.initial_extender_signal)
         self.glitch = glitch_vector(self.params.glitch, self.params.plant,
                                     self.params.amplifier)
-        self.disturbance = None
-        if self.params.disturbance.force_rms > 0.0:
+        dist = self.params.disturbance
+        self.disturbance = self.encoder_disturbance = None
+        if dist.force_rms > 0.0:
             stream = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(1,)))
-            self.disturbance = BandLimitedDisturbance(self.params.disturbance,
-                                                      self.params.sample_rate, stream)
+            self.disturbance = BandLimitedDisturbance(dist, self.params.sample_rate, stream,
+                                                      dist.force_rms)
+        if dist.displacement_rms > 0.0:
+            stream = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(2,)))
+            self.encoder_disturbance = BandLimitedDisturbance(
+                dist, self.params.sample_rate, stream, dist.displacement_rms)
 
     @property
     def sample_rate(self) -> float:
@@ -285,6 +290,8 @@ class AxisSimulation:
         noise = self.rng.normal(0.0, 1.0, n) * self.params.encoder.noise_std
         if self.disturbance is not None:
             load = load + self.disturbance.sample(n)
+        if self.encoder_disturbance is not None:
+            noise = noise + self.encoder_disturbance.sample(n)
         return reference, noise, load
 
     def _trace(self, reference: np.ndarray, out: np.ndarray) -> AxisTrace:
