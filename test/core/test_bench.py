@@ -125,3 +125,31 @@ def test_improved_controller_beats_the_paper_controller(capsys):
         assert improved['regimes'][scale]['rms_error_m'] < \
             0.5 * data['regimes'][scale]['rms_error_m'], scale
     assert improved['sine_1hz_20um']['peak_error_m'] < data['sine_1hz_20um']['peak_error_m']
+
+
+def test_model_option_nests_the_same_layout(capsys, monkeypatch):
+    """``--model lab`` has ideal's layout; ``both`` nests them; three controllers by default."""
+    seen = []
+
+    def fake_run(params, quick=False, keep_traces=False):
+        seen.append(params)
+        return bench.BenchResult(_summary(), {'sine_1hz_20um': None})
+
+    monkeypatch.setattr(bench, 'run_benchmark', fake_run)
+    layouts = {}
+    for model in ('ideal', 'lab'):
+        assert bench.main(['--json', '--quick', '--model', model]) == 0
+        layouts[model] = json.loads(capsys.readouterr().out)
+    assert layouts['ideal'].keys() == layouts['lab'].keys()
+    assert layouts['ideal']['switching_aware']['controller'] == 'switching_aware'
+    assert layouts['ideal']['improved']['controller'] == 'improved'
+    assert layouts['ideal']['controller'] == 'paper'
+    assert len(seen) == 6
+    assert seen[0].hysteresis.width == 0.0 and seen[3].hysteresis.width > 0.0
+    assert bench.main(['--json', '--quick', '--model', 'both']) == 0
+    both = json.loads(capsys.readouterr().out)
+    assert set(both) == {'ideal', 'lab'}
+    assert both['lab'].keys() == layouts['lab'].keys()
+    assert bench.main(['--quick', '--model', 'lab']) == 0
+    table = capsys.readouterr().out
+    assert 'lab model, switching-aware' in table and 'lab model, paper controller' in table
