@@ -205,6 +205,33 @@ def run_regime(params: AxisParameters, scale: str, quick: bool) -> tuple[dict[st
             'encoder_noise_3sigma_m': 3.0 * float(np.std(noise))}, (trace_x, trace_y)
 
 
+ILC_PASSES = 6  # repetitions of the um circle under iterative learning control
+
+
+def run_ilc(params: AxisParameters, scale: str = 'um',
+            passes: int = ILC_PASSES) -> dict[str, Any]:
+    """Repeat one regime circle under reference-adjusting ILC; the RMS of each pass.
+
+    Every pass runs the whole circle (it starts and ends at rest at its start point) on
+    the same stage, continuing from the previous pass; after each pass each axis' learner
+    (:class:`~piezoworm_ros.core.ilc.ReferenceLearning`) updates the next reference from
+    the encoder readings. Pass 1 is the controller without learning.
+    """
+    from piezoworm_ros.core.ilc import ReferenceLearning
+
+    sim = _simulation().StageSimulation(params, params, seed=0)
+    _, x, y = regime_profile(scale, params.sample_rate)
+    learn_x = ReferenceLearning(x, params.sample_rate)
+    learn_y = ReferenceLearning(y, params.sample_rate)
+    errors = []
+    for _ in range(passes):
+        trace_x, trace_y = sim.run(learn_x.reference, learn_y.reference)
+        errors.append(rms(tracking_error(x - trace_x.measured, y - trace_y.measured)))
+        learn_x.update(trace_x.measured)
+        learn_y.update(trace_y.measured)
+    return {'scale': scale, 'passes': passes, 'rms_error_m': errors}
+
+
 def reference_integration(params: AxisParameters, samples: int = 300) -> dict[str, Any]:
     """Fast integrator against the ``solve_ivp`` reference, on recorded control signals.
 
@@ -551,6 +578,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         files = write_plots(results[models[0]][0], args.plot)
         if 'lab' in results:
             files.append(write_switching_plot(results['lab'][1], args.plot))
+            ilc = results['lab'][0].summary.get('switching_aware', {}).get('ilc_um')
+            if ilc:
+                files.append(write_ilc_plot(ilc, args.plot))
         if not args.json:
             print(f'wrote {len(files)} figures to {args.plot}', file=sys.stderr)
     if args.json:
@@ -565,6 +595,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(format_table(summary, summary.get('improved'),
                                summary.get('switching_aware'),
                                model if args.model != 'ideal' else ''))
+            ilc = summary.get('switching_aware', {}).get('ilc_um')
+            if ilc:
+                print(f'switching-aware + ILC, um circle repeated: RMS eq. 11 per pass ' +
+                      ', '.join(format_length(v) for v in ilc['rms_error_m']))
             for name, r in summary.get('reference_integration', {}).items():
                 print(f'fast vs solve_ivp reference, {name} ({r["samples"]} samples, '
                       f'{r["switches"]} switches, {format_length(r["travel_m"])} travel): '
@@ -593,6 +627,9 @@ def run_models_controllers(model: str, controllers: str, quick: bool,
     for name in chosen:
         result = run_benchmark(params[name], quick=quick, keep_traces=True)
         sines[name] = result.traces['sine_1hz_20um']
+        if name == 'switching_aware':
+            result.summary['ilc_um'] = run_ilc(params[name], 'um',
+                                               ILC_PASSES - 2 if quick else ILC_PASSES)
         if not keep_traces:
             result.traces = {}
         result.summary['controller'] = name
@@ -602,6 +639,28 @@ def run_models_controllers(model: str, controllers: str, quick: bool,
             first.summary[name] = result.summary
     assert first is not None
     return first, sines
+
+
+def write_ilc_plot(ilc: dict[str, Any], directory: str | Path) -> Path:
+    """The ILC convergence curve: RMS of eq. 11 per repetition of the circle (lab)."""
+    import matplotlib
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+
+    out = Path(directory)
+    out.mkdir(parents=True, exist_ok=True)
+    fig, ax = plt.subplots(figsize=(6, 4))
+    passes = np.arange(1, len(ilc['rms_error_m']) + 1)
+    ax.plot(passes, np.asarray(ilc['rms_error_m']) * 1e9, 'o-')
+    ax.set_xlabel('repetition')
+    ax.set_ylabel('RMS tracking error, eq. 11 (nm)')
+    ax.set_title(f"lab model, switching-aware + ILC: {ilc['scale']} circle repeated")
+    ax.set_ylim(bottom=0)
+    path = out / 'ilc_convergence_lab.png'
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
 
 
 def write_switching_plot(sines: dict[str, Any], directory: str | Path) -> Path:
