@@ -39,7 +39,7 @@ MODELS = ('ideal', 'lab')
 
 #: The lab model's effects (docs/lab_model.md gives the reason of every value).
 LAB_DISTURBANCE = DisturbanceParameters(force_rms=0.0, displacement_rms=5.5e-9,
-                                        center_frequency=1.5, bandwidth=2.0)
+                                        center_frequency=0.5, bandwidth=0.6)
 LAB_HYSTERESIS = HysteresisParameters(width=0.12, operators=8)
 LAB_GLITCH = GlitchParameters(nu_preload_force=16.0, nc_preload_force=-11.0)
 LAB_COUPLING = CouplingParameters(non_orthogonality=math.radians(0.5))

@@ -14,12 +14,13 @@ from piezoworm_ros.core.hysteresis import pi_apply, pi_inverse, pi_vectors, pi_w
 from piezoworm_ros.core.lab_model import (BandLimitedDisturbance, glitch_force, glitch_vector,
                                           lab_parameters, model_parameters,
                                           switching_aware_parameters)
-from piezoworm_ros.core.metrics import peak_errors_at_and_between_switches, rms, tracking_error
+from piezoworm_ros.core.metrics import (peak_errors_at_and_between_switches, rms, step_metrics,
+                                        tracking_error)
 from piezoworm_ros.core.params import (AxisParameters, CouplingParameters,
                                        DisturbanceParameters, GlitchParameters,
                                        HysteresisParameters)
 from piezoworm_ros.core.plant import PiezowormPlant
-from piezoworm_ros.core.profiles import regime_profile, sine
+from piezoworm_ros.core.profiles import regime_profile, sine, step
 from piezoworm_ros.core.simulation import (AxisSimulation, StageSimulation, closed_loop_kernel,
                                            stage_coupling)
 
@@ -278,5 +279,21 @@ def test_lab_calibration_short_run_is_within_25_percent_of_the_paper():
     _, x, y = regime_profile('nm', params.sample_rate)
     tx, ty = StageSimulation(params, params, seed=0).run(x, y)
     assert rms(tracking_error(tx.error, ty.error)) == pytest.approx(8e-9, rel=0.25)
-    noise = np.concatenate([tx.measured - tx.position, ty.measured - ty.position])
-    assert 3.0 * np.std(noise) == pytest.approx(20e-9, rel=0.25)
+    # the encoder floor at rest: the slow disturbance needs seconds to show its spread
+    rest = AxisSimulation(params, seed=0).run(np.zeros(int(10 * params.sample_rate)))
+    assert 3.0 * np.std(rest.measured - rest.position) == pytest.approx(20e-9, rel=0.25)
+
+
+def test_lab_calibration_1um_step_settles_in_about_10_ms():
+    params = dataclasses.replace(lab_parameters(), supervisor=dataclasses.replace(
+        lab_parameters().supervisor, initial_extender_signal=4.0))
+    settle, overshoot = [], []
+    for seed in range(5):
+        trace = AxisSimulation(params, seed=seed).run(step(1e-6, 0.1, params.sample_rate,
+                                                           delay=0.01))
+        m = step_metrics(trace.time, trace.position, 1e-6, step_time=0.01,
+                         start_position=0.0)
+        settle.append(m.settle_time_s)
+        overshoot.append(m.overshoot_m)
+    assert np.median(settle) == pytest.approx(10e-3, rel=0.25)
+    assert np.median(overshoot) < 20e-9   # the paper: none; the ideal model has 9 nm
