@@ -28,10 +28,11 @@ exact inverse of a Prandtl-Ishlinskii model of the extender's hysteresis
 (:mod:`~piezoworm_ros.core.hysteresis`) so the regulator sees a linear plant, and
 ``glitch_learning_gain`` learns, from the axis' own errors, one feedforward sequence of
 extender signal per kind of clamp switch (to NU or to NC, at the upper or the lower limit)
-over ``glitch_window`` from the end of the switch's hold: after every switch of a kind its sequence moves
-by ``gain * s * e`` (``e`` the error ``GLITCH_LEAD`` samples later), so the repeatable
-part of the change-over error (the clamps' glitch and the hand-over transient) is learnt
-away over a few dozen switches while the regulator keeps the rest.
+over ``glitch_window`` from the end of the switch's hold: after every switch of a kind its
+sequence moves by ``gain * s * e`` (``e`` the error ``GLITCH_LEAD`` samples later, less
+``GLITCH_FORGETTING`` of the old value), to learn the repeatable part of the change-over
+error over a few dozen switches. On the lab model it does not lower the error at switches
+(docs/lab_model.md), so the switching-aware controller leaves it off.
 
 The step is compiled with numba (:func:`controller_step`), so the closed-loop simulation
 and the ROS node's live loop run the very same code. :class:`CompositeController` wraps

@@ -111,8 +111,8 @@ class BandLimitedDisturbance:
     The band is ``center_frequency -+ bandwidth / 2`` (a first-order Butterworth band-pass,
     so second order overall, -20 dB per decade on each side); the output is scaled so its
     stationary RMS is ``rms``. The filter starts in its stationary state (at least one
-    second, and five band-width time constants, of noise is run through and dropped) and keeps its state across calls, so consecutive
-    calls continue one stream.
+    second, and five band-width time constants, of noise is run through and dropped) and
+    keeps its state across calls, so consecutive calls continue one stream.
 
     Parameters
     ----------
