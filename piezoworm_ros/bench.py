@@ -205,7 +205,10 @@ def run_regime(params: AxisParameters, scale: str, quick: bool) -> tuple[dict[st
             'encoder_noise_3sigma_m': 3.0 * float(np.std(noise))}, (trace_x, trace_y)
 
 
-ILC_PASSES = 6  # repetitions of the um circle under iterative learning control
+ILC_PASSES = 12  # repetitions of the um circle under iterative learning control
+#: The learning law of the bench's ILC: gain, Q filter cut-off (Hz), look-ahead (samples)
+#: and the passes whose median error is learnt (:class:`~piezoworm_ros.core.ilc.ReferenceLearning`).
+ILC_SETTINGS = {'gain': 0.5, 'cutoff': 50.0, 'lead': 2, 'memory': 3}
 
 
 def run_ilc(params: AxisParameters, scale: str = 'um',
@@ -214,22 +217,40 @@ def run_ilc(params: AxisParameters, scale: str = 'um',
 
     Every pass runs the whole circle (it starts and ends at rest at its start point) on
     the same stage, continuing from the previous pass; after each pass each axis' learner
-    (:class:`~piezoworm_ros.core.ilc.ReferenceLearning`) updates the next reference from
-    the encoder readings. Pass 1 is the controller without learning.
+    (:class:`~piezoworm_ros.core.ilc.ReferenceLearning`, :data:`ILC_SETTINGS`) updates the
+    next reference from the encoder readings. Pass 1 is the controller without learning.
+    The same number of passes without learning, on a stage of its own with the same seed,
+    gives the floor the learning cannot go below: ``non_repeatable_rms_m`` is the RMS
+    (eq. 11) of those passes' errors about their mean error, the part of the error that
+    differs from pass to pass.
     """
     from piezoworm_ros.core.ilc import ReferenceLearning
 
-    sim = _simulation().StageSimulation(params, params, seed=0)
     _, x, y = regime_profile(scale, params.sample_rate)
-    learn_x = ReferenceLearning(x, params.sample_rate)
-    learn_y = ReferenceLearning(y, params.sample_rate)
-    errors = []
-    for _ in range(passes):
-        trace_x, trace_y = sim.run(learn_x.reference, learn_y.reference)
-        errors.append(rms(tracking_error(x - trace_x.measured, y - trace_y.measured)))
-        learn_x.update(trace_x.measured)
-        learn_y.update(trace_y.measured)
-    return {'scale': scale, 'passes': passes, 'rms_error_m': errors}
+
+    def repeat(learn: bool) -> tuple[list[float], np.ndarray, np.ndarray]:
+        sim = _simulation().StageSimulation(params, params, seed=0)
+        learn_x = ReferenceLearning(x, params.sample_rate, **ILC_SETTINGS)
+        learn_y = ReferenceLearning(y, params.sample_rate, **ILC_SETTINGS)
+        errors, ex, ey = [], [], []
+        for _ in range(passes):
+            trace_x, trace_y = sim.run(learn_x.reference, learn_y.reference)
+            ex.append(x - trace_x.measured)
+            ey.append(y - trace_y.measured)
+            errors.append(rms(tracking_error(ex[-1], ey[-1])))
+            if learn:
+                learn_x.update(trace_x.measured)
+                learn_y.update(trace_y.measured)
+        return errors, np.asarray(ex), np.asarray(ey)
+
+    learnt, _, _ = repeat(True)
+    plain, ex, ey = repeat(False)
+    spread = [rms(tracking_error(a, b)) for a, b in zip(ex - ex.mean(axis=0),
+                                                         ey - ey.mean(axis=0))]
+    return {'scale': scale, 'passes': passes, 'rms_error_m': learnt,
+            'rms_error_no_learning_m': plain,
+            'non_repeatable_rms_m': rms(np.asarray(spread)),
+            'settings': dict(ILC_SETTINGS)}
 
 
 def reference_integration(params: AxisParameters, samples: int = 300) -> dict[str, Any]:
@@ -599,6 +620,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             if ilc:
                 print(f'switching-aware + ILC, um circle repeated: RMS eq. 11 per pass ' +
                       ', '.join(format_length(v) for v in ilc['rms_error_m']))
+                print('  the same passes without learning: ' +
+                      ', '.join(format_length(v) for v in ilc['rms_error_no_learning_m']) +
+                      f"; their non-repeatable part {format_length(ilc['non_repeatable_rms_m'])}")
             for name, r in summary.get('reference_integration', {}).items():
                 print(f'fast vs solve_ivp reference, {name} ({r["samples"]} samples, '
                       f'{r["switches"]} switches, {format_length(r["travel_m"])} travel): '
@@ -629,7 +653,7 @@ def run_models_controllers(model: str, controllers: str, quick: bool,
         sines[name] = result.traces['sine_1hz_20um']
         if name == 'switching_aware':
             result.summary['ilc_um'] = run_ilc(params[name], 'um',
-                                               ILC_PASSES - 2 if quick else ILC_PASSES)
+                                               ILC_PASSES // 2 if quick else ILC_PASSES)
         if not keep_traces:
             result.traces = {}
         result.summary['controller'] = name
@@ -651,7 +675,13 @@ def write_ilc_plot(ilc: dict[str, Any], directory: str | Path) -> Path:
     out.mkdir(parents=True, exist_ok=True)
     fig, ax = plt.subplots(figsize=(6, 4))
     passes = np.arange(1, len(ilc['rms_error_m']) + 1)
-    ax.plot(passes, np.asarray(ilc['rms_error_m']) * 1e9, 'o-')
+    ax.plot(passes, np.asarray(ilc['rms_error_m']) * 1e9, 'o-', label='with ILC')
+    if 'rms_error_no_learning_m' in ilc:
+        ax.plot(passes, np.asarray(ilc['rms_error_no_learning_m']) * 1e9, 's--', color='grey',
+                label='without learning')
+        ax.axhline(ilc['non_repeatable_rms_m'] * 1e9, color='k', lw=0.8,
+                   label='non-repeatable part (floor)')
+    ax.legend()
     ax.set_xlabel('repetition')
     ax.set_ylabel('RMS tracking error, eq. 11 (nm)')
     ax.set_title(f"lab model, switching-aware + ILC: {ilc['scale']} circle repeated")

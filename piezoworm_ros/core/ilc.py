@@ -6,10 +6,16 @@ works around any controller (the switching-aware one here) without touching it:
 
 .. math::
 
-    r_{j+1} = r^* + u_{j+1}, \\qquad u_{j+1} = Q\\left[u_j + \\gamma\\, e_j(\\cdot + d)\\right]
+    r_{j+1} = r^* + u_{j+1}, \\qquad
+    u_{j+1} = Q\\left[u_j + \\gamma\\, \\tilde e_j(\\cdot + d)\\right], \\qquad
+    \\tilde e_j = \\operatorname{median}(e_j, \\dots, e_{j-m+1})
 
 with ``r*`` the profile, ``e_j`` pass ``j``'s error (reference minus encoder, i.e. against
-the profile: ``r* - measured``), ``d = lead`` samples of look-ahead (the loop's delay),
+the profile: ``r* - measured``), ``m = memory`` the passes whose sample-by-sample median is
+learnt (``m = 1``: the plain law; ``m = 3`` learns only what repeats in at least two of the
+last three passes, so an event of one pass, such as a clamp change-over that comes a sample
+earlier or a burst of extra switches, is not learnt and played back into the next pass),
+``d = lead`` samples of look-ahead (the loop's delay),
 ``gamma`` the learning gain and ``Q`` a zero-phase low-pass filter (Butterworth, run
 forwards and backwards) that keeps the learning to the band where it converges and stops
 it from learning the noise (Bristow, Tharayil and Alleyne, "A survey of iterative learning
@@ -43,10 +49,12 @@ class ReferenceLearning:
         Look-ahead in samples (>= 0).
     cutoff : float
         Cut-off of the zero-phase Q filter (Hz), below the Nyquist frequency.
+    memory : int
+        Passes whose sample-by-sample median error is learnt (>= 1).
     """
 
     def __init__(self, profile: np.ndarray, sample_rate: float, gain: float = 0.5,
-                 lead: int = 2, cutoff: float = 100.0) -> None:
+                 lead: int = 2, cutoff: float = 100.0, memory: int = 1) -> None:
         self.profile = np.asarray(profile, dtype=float).copy()
         if self.profile.ndim != 1 or self.profile.size < 16 or \
                 not np.all(np.isfinite(self.profile)):
@@ -58,7 +66,10 @@ class ReferenceLearning:
         if not (math.isfinite(cutoff) and 0.0 < cutoff < 0.5 * sample_rate):
             raise ParameterError(f'cutoff: must be in (0, {0.5 * sample_rate:g}) Hz, '
                                  f'got {cutoff!r}')
-        self.gain, self.lead = float(gain), int(lead)
+        if memory < 1 or int(memory) != memory:
+            raise ParameterError(f'memory: must be a whole number >= 1, got {memory!r}')
+        self.gain, self.lead, self.memory = float(gain), int(lead), int(memory)
+        self._errors: list[np.ndarray] = []
         self.filter = scipy.signal.butter(2, cutoff, fs=sample_rate, output='sos')
         self.correction = np.zeros_like(self.profile)
 
@@ -72,7 +83,8 @@ class ReferenceLearning:
         measured = np.asarray(measured, dtype=float)
         if measured.shape != self.profile.shape or not np.all(np.isfinite(measured)):
             raise ParameterError('measured: one finite value per profile sample needed')
-        error = self.profile - measured
+        self._errors = (self._errors + [self.profile - measured])[-self.memory:]
+        error = np.median(self._errors, axis=0) if self.memory > 1 else self._errors[-1]
         shifted = np.empty_like(error)
         shifted[:error.size - self.lead] = error[self.lead:]
         shifted[error.size - self.lead:] = error[-1]

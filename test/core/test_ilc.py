@@ -47,3 +47,28 @@ def test_measured_must_match_the_profile():
         learner.update(np.zeros(99))
     with pytest.raises(ParameterError, match='measured'):
         learner.update(np.full(100, np.nan))
+
+
+@pytest.mark.parametrize('memory, learns_the_event', [(1, True), (3, False)])
+def test_memory_learns_only_what_repeats(memory, learns_the_event):
+    """An error that shows in one pass only is learnt by the plain law, not by the median."""
+    rate = 1000.0
+    profile = np.zeros(400)
+    event = np.zeros_like(profile)
+    event[200:210] = 50e-9   # one pass' burst, e.g. a change-over a sample late
+    learner = ReferenceLearning(profile, rate, gain=0.5, lead=0, cutoff=100.0, memory=memory)
+    learner.update(profile)          # clean pass
+    learner.update(profile)          # clean pass
+    learner.update(profile - event)  # the event: error +50 nm for 10 ms
+    learnt = float(np.max(np.abs(learner.correction)))
+    if learns_the_event:
+        assert learnt > 5e-9
+    else:
+        assert learnt == 0.0
+
+
+def test_memory_must_be_a_whole_number():
+    with pytest.raises(ParameterError, match='memory'):
+        ReferenceLearning(np.zeros(100), 1000.0, memory=0)
+    with pytest.raises(ParameterError, match='memory'):
+        ReferenceLearning(np.zeros(100), 1000.0, memory=2.5)
