@@ -207,7 +207,8 @@ def run_regime(params: AxisParameters, scale: str, quick: bool) -> tuple[dict[st
 
 ILC_PASSES = 12  # repetitions of the um circle under iterative learning control
 #: The learning law of the bench's ILC: gain, Q filter cut-off (Hz), look-ahead (samples)
-#: and the passes whose median error is learnt (:class:`~piezoworm_ros.core.ilc.ReferenceLearning`).
+#: and the passes whose median error is learnt
+#: (:class:`~piezoworm_ros.core.ilc.ReferenceLearning`).
 ILC_SETTINGS = {'gain': 0.5, 'cutoff': 50.0, 'lead': 2, 'memory': 3}
 
 
