@@ -654,7 +654,7 @@ def run_models_controllers(model: str, controllers: str, quick: bool,
         sines[name] = result.traces['sine_1hz_20um']
         if name == 'switching_aware':
             result.summary['ilc_um'] = run_ilc(params[name], 'um',
-                                               ILC_PASSES // 2 if quick else ILC_PASSES)
+                                               ILC_PASSES // 3 if quick else ILC_PASSES)
         if not keep_traces:
             result.traces = {}
         result.summary['controller'] = name

@@ -153,3 +153,17 @@ def test_model_option_nests_the_same_layout(capsys, monkeypatch):
     assert bench.main(['--quick', '--model', 'lab']) == 0
     table = capsys.readouterr().out
     assert 'lab model, switching-aware' in table and 'lab model, paper controller' in table
+
+
+def test_ilc_repeats_with_and_without_learning():
+    """Pass 1 is the same run either way; later passes differ only by what was learnt."""
+    from piezoworm_ros.core.lab_model import model_parameters, switching_aware_parameters
+
+    ilc = bench.run_ilc(switching_aware_parameters(model_parameters('ideal')), 'um', passes=2)
+    assert ilc['passes'] == 2 and len(ilc['rms_error_m']) == 2
+    assert len(ilc['rms_error_no_learning_m']) == 2
+    assert ilc['rms_error_m'][0] == ilc['rms_error_no_learning_m'][0]
+    assert ilc['rms_error_m'][1] != ilc['rms_error_no_learning_m'][1]
+    # the part that differs between passes is there (the encoder's noise) and below the total
+    assert 0.0 < ilc['non_repeatable_rms_m'] < max(ilc['rms_error_no_learning_m'])
+    assert ilc['settings'] == bench.ILC_SETTINGS
