@@ -8,13 +8,15 @@ ROS side only exchanges commands and snapshots with it. With the simulated backe
 (``backend: sim``) the node starts enabled and holding the slide where it is (0 m).
 
 Interface (relative to the node): ``~/state`` (AxisState, ``state_rate_hz``),
-``/joint_states``, ``/diagnostics`` (1 Hz), ``~/setpoint`` (Float64), ``~/trajectory``
-(JointTrajectory), ``~/move_to`` (MoveAxis action), ``~/enable`` (SetBool), ``~/stop`` and
-``~/reset_fault`` (Trigger). See the README for the rules.
+``~/samples`` (AxisSamples: every control sample, ``samples_rate_hz``), ``/joint_states``,
+``/diagnostics`` (1 Hz), ``~/setpoint`` (Float64), ``~/trajectory`` (JointTrajectory),
+``~/move_to`` (MoveAxis action), ``~/enable`` (SetBool), ``~/stop`` and ``~/reset_fault``
+(Trigger). See the README for the rules.
 """
 
 from __future__ import annotations
 
+import array
 import faulthandler
 import math
 import os
@@ -22,8 +24,9 @@ import signal
 import sys
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
+import numpy as np
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import (FloatingPointRange, ParameterDescriptor, ParameterType,
@@ -31,28 +34,42 @@ from rcl_interfaces.msg import (FloatingPointRange, ParameterDescriptor, Paramet
 from rclpy.action import ActionServer, CancelResponse, GoalResponse
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
-from rclpy.node import Node
+from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64
 from std_srvs.srv import SetBool, Trigger
 from trajectory_msgs.msg import JointTrajectory
 
 from piezoworm_interfaces.action import MoveAxis
-from piezoworm_interfaces.msg import AxisState
-from piezoworm_ros.core.axis_loop import MODE_MOVING, MODE_NAMES, AxisLoop, LoopLimits
-from piezoworm_ros.core.backend import SimulatedBackend
+from piezoworm_interfaces.msg import AxisSamples, AxisState
+from piezoworm_ros.core.axis_loop import (MODE_DISABLED, MODE_MOVING, MODE_NAMES, LoopLimits,
+                                          LoopStats, MotionRefused, Snapshot)
+from piezoworm_ros.core.backend import AxisBackend, load_backend
 from piezoworm_ros.core.errors import ParameterError, PiezowormError
 from piezoworm_ros.core.params import AxisParameters
+from piezoworm_ros.loop_process import LoopConfig, LoopProcess, RemoteBackend, RemoteLoop
 from piezoworm_ros.ros_context import ros_context
 
 # Node-level parameters: name -> (default, description with unit, (low, high) or None).
 NODE_PARAMS = {
-    'backend': ('sim', 'axis backend: sim (the simulated plant); startup only', None),
+    'backend': ('sim', 'axis backend, a name registered in the piezoworm_ros.backends entry '
+                'points (sim: the simulated plant); its settings are <backend>.<name>; '
+                'startup only', None),
     'sample_rate_hz': (10_000.0, 'control sample rate, Hz (AxisParameters.sample_rate); '
                        'startup only', (100.0, 100_000.0)),
     'batch_period': (2e-3, 'wall-clock period of the loop batches, s; startup only',
                      (1e-4, 0.01)),
+    'autostart': (True, 'walk the managed node to active at start (configure, activate); '
+                  'false: unconfigured until asked through the lifecycle services; '
+                  'startup only', None),
+    'realtime_priority': (10, 'SCHED_FIFO priority of the loop thread in the loop process '
+                          '(1-99), 0 = normal scheduling; granted or refused is in '
+                          '/diagnostics; startup only', (0, 99)),
+    'loop_cpu': (-1, 'CPU the loop process is pinned to, -1 = any; startup only', (-1, 1023)),
     'state_rate_hz': (200.0, 'rate of ~/state and /joint_states, Hz', (1.0, 1000.0)),
+    'samples_rate_hz': (100.0, 'rate of ~/samples messages (every control sample in '
+                        'order: sample_rate_hz / samples_rate_hz per message), Hz',
+                        (1.0, 1000.0)),
     'feedback_rate_hz': (20.0, 'rate of move_to feedback, Hz', (10.0, 200.0)),
     'travel_min': (-25e-3, 'soft travel limit, low end, m', (-1.0, 1.0)),
     'travel_max': (25e-3, 'soft travel limit, high end, m', (-1.0, 1.0)),
@@ -69,25 +86,38 @@ NODE_PARAMS = {
     'stall_min_error': (1e-6, 'error above which the stall check runs, m', (1e-9, 1e-2)),
     'join_tolerance': (1e-6, 'a trajectory that follows another source (hold, move) must '
                        'start within this of the reference, m', (1e-9, 1e-2)),
-    'sim.load_force': (0.0, 'simulated external force on the slide, N (live)',
-                       (-1000.0, 1000.0)),
-    'sim.seed': (0, 'seed of the simulated encoder noise; startup only', None),
 }
-STARTUP_ONLY_NODE = {'backend', 'sample_rate_hz', 'batch_period', 'sim.seed'}
+STARTUP_ONLY_NODE = {'backend', 'sample_rate_hz', 'batch_period', 'autostart',
+                     'realtime_priority', 'loop_cpu'}
+#: How much of the sample stream the shared ring keeps for ~/samples, s.
+SAMPLE_MEMORY = 2.0
 LIMIT_NAMES = ('travel_min', 'travel_max', 'max_velocity', 'max_acceleration', 'max_jerk',
                'following_error_limit', 'stall_time', 'stall_min_error', 'join_tolerance')
 LIVE_GROUPS = ('regulator.', 'supervisor.')   # AxisParameters groups that apply live
-BACKENDS = ('sim',)
 
 
 def _flat_names() -> list[str]:
     return [n for n in AxisParameters.describe() if n != 'sample_rate']
 
 
-def _stamp(seconds: float):
+def _stamp_ns(nanoseconds: int):
     from builtin_interfaces.msg import Time
-    sec = math.floor(seconds)
-    return Time(sec=int(sec), nanosec=min(int((seconds - sec) * 1e9), 999_999_999))
+    sec, nanosec = divmod(int(nanoseconds), 10**9)
+    return Time(sec=sec, nanosec=nanosec)
+
+
+def _doubles(values) -> array.array:
+    """A float64 array as the ``array.array('d')`` a message's float64[] field takes as is."""
+    out = array.array('d')
+    out.frombytes(np.ascontiguousarray(values, dtype=np.float64).tobytes())
+    return out
+
+
+def _bytes(values) -> array.array:
+    """A uint8 array as the ``array.array('B')`` of a message's uint8[] field."""
+    out = array.array('B')
+    out.frombytes(np.ascontiguousarray(values, dtype=np.uint8).tobytes())
+    return out
 
 
 @dataclass
@@ -102,11 +132,41 @@ class GoalSpec:
     error: str = ''
 
 
-class AxisNode(Node):
-    """One axis: parameters, the live loop, topics, the move_to action and services."""
+class _NoLoop:
+    """Stands for the loop while the node is not configured: nothing runs, motion refused."""
+
+    samples = None
+    limits = None
+
+    def __init__(self, why: str) -> None:
+        self.why = why
+
+    def snapshot(self) -> Snapshot:
+        return Snapshot(mode=MODE_DISABLED, enabled=False)
+
+    def stats(self) -> LoopStats:
+        return LoopStats()
+
+    def __getattr__(self, name: str):
+        def refuse(*args, **kwargs):
+            raise MotionRefused(self.why)
+        return refuse
+
+
+class AxisNode(LifecycleNode):
+    """One axis: a managed node with parameters, topics, the move_to action and services;
+    the loop runs in a process of its own (:mod:`piezoworm_ros.loop_process`).
+
+    Lifecycle: configure = start the loop process, build the backend, connect and
+    handshake; activate = arm and hold; deactivate = fail-safe (clamp 0 V); cleanup =
+    disconnect and end the loop process. With ``autostart`` it walks itself to active.
+    """
 
     def __init__(self, **kwargs) -> None:
+        # the lifecycle services are in the node's default (mutually exclusive) group: one
+        # transition at a time
         super().__init__('axis', **kwargs)
+        self._transition_error = ''
         self.axis = self.get_name()
         self._cb = ReentrantCallbackGroup()
         # streamed commands one at a time, in arrival order: two chunks taken on two
@@ -116,14 +176,13 @@ class AxisNode(Node):
         self._closing = False
         self._declare()
         self.axis_params, self.limits = self._startup_config()
-        seed = int(self.get_parameter('sim.seed').value)
-        self.backend = SimulatedBackend(self.axis_params, seed=seed)
-        self.backend.set_load_force(float(self.get_parameter('sim.load_force').value))
-        self.loop = AxisLoop(self.backend, self.axis_params, self.limits,
-                             batch_period=float(self.get_parameter('batch_period').value),
-                             name=self.axis)
-        self.loop.warm_up()   # numba compiles on first use: before the loop's clock starts
+        self._process: LoopProcess | None = None
+        self.loop = _NoLoop('axis node is unconfigured (lifecycle); configure and activate it')
+        self.backend: RemoteBackend | None = None
+        self._process_info: dict = {}
         self.add_on_set_parameters_callback(self._on_set_parameters)
+        self._homed = True   # the simulated slide needs no homing (AxisState.homed)
+        self._loop_lost = False
 
         self._goal_lock = threading.Lock()
         self._active_goal = None
@@ -133,6 +192,10 @@ class AxisNode(Node):
         self._last_refusal = ''
 
         self._state_pub = self.create_publisher(AxisState, '~/state', 10)
+        # deep enough for 1 s of messages: a subscriber's short stall must not lose samples
+        self._samples_pub = self.create_publisher(AxisSamples, '~/samples', 100)
+        self._samples_next = 0   # stream index of the next sample to publish
+        self._samples_gaps = 0   # samples missing from ~/samples (AxisSamples.gap) so far
         self._joint_pub = self.create_publisher(JointState, '/joint_states', 10)
         self._diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
         self.create_subscription(Float64, '~/setpoint', self._on_setpoint, 10,
@@ -149,26 +212,122 @@ class AxisNode(Node):
             handle_accepted_callback=self._on_accepted,
             cancel_callback=lambda handle: CancelResponse.ACCEPT, callback_group=self._cb)
 
-        # the ROS time of loop time 0 is read when the loop's clock starts, after activation
-        self.loop.start(lambda: self.get_clock().now().nanoseconds * 1e-9)
         # ~/state and /joint_states come from a thread of their own, paced with
         # time.monotonic: rclpy timers in a busy MultiThreadedExecutor fall short of 200 Hz.
         self._state_period = 1.0 / float(self.get_parameter('state_rate_hz').value)
+        self._samples_period = 1.0 / float(self.get_parameter('samples_rate_hz').value)
         self._state_stop = threading.Event()
         self._state_thread = threading.Thread(target=self._state_loop,
                                               name=f'axis_state_{self.axis}', daemon=True)
         self._state_thread.start()
         self.create_timer(1.0, self._publish_diagnostics, callback_group=self._cb)
-        self.get_logger().info(
-            f'axis {self.axis}: backend {self.get_parameter("backend").value}, '
-            f'{self.axis_params.sample_rate:g} Hz, enabled and holding at '
-            f'{self.loop.snapshot().position:.9g} m')
+        if self._param('autostart'):
+            for step in (self.trigger_configure, self.trigger_activate):
+                if step() != TransitionCallbackReturn.SUCCESS:
+                    self.close()
+                    raise PiezowormError(f'autostart: {self._transition_error}')
+            self.get_logger().info(
+                f'axis {self.axis}: backend {self._backend_name}, '
+                f'{self.axis_params.sample_rate:g} Hz, loop process {self._process.pid}, '
+                f'enabled and holding at {self.loop.snapshot().position:.9g} m')
+        else:
+            self.get_logger().info(f'axis {self.axis}: unconfigured (autostart false)')
+
+    # ------------------------------------------------------------------ lifecycle
+    def _loop_config(self) -> LoopConfig:
+        cpu = int(self._param('loop_cpu'))
+        return LoopConfig(
+            name=self.axis, backend=self._backend_name,
+            backend_values=self._backend_values(self._values()),
+            axis_parameters=self.axis_params, limits=self.limits,
+            batch_period=float(self._param('batch_period')),
+            sample_memory=SAMPLE_MEMORY,
+            realtime_priority=int(self._param('realtime_priority')),
+            cpu_affinity=() if cpu < 0 else (cpu,))
+
+    def _fail(self, what: str, exc: BaseException) -> TransitionCallbackReturn:
+        self._transition_error = f'{what}: {exc}'
+        self.get_logger().error(self._transition_error)
+        return TransitionCallbackReturn.FAILURE
+
+    def on_configure(self, state) -> TransitionCallbackReturn:
+        """Start the loop process; it builds the backend, connects and handshakes."""
+        capacity = int(round(SAMPLE_MEMORY * self.axis_params.sample_rate))
+        process = LoopProcess(self.axis, capacity)
+        try:
+            self._process_info = process.request('configure', self._loop_config(),
+                                                 timeout=120.0)   # first run compiles
+        except (PiezowormError, ValueError) as exc:
+            process.close()
+            return self._fail('configure', exc)
+        self._process = process
+        self.backend = RemoteBackend(process)
+        loop = RemoteLoop(process, self.limits)
+        loop.accepting = False
+        self.loop = loop
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_activate(self, state) -> TransitionCallbackReturn:
+        """Arm the backend and hold where the axis is."""
+        # loop time 0 = the ROS time when the loop's clock starts (CLOCK_MONOTONIC is shared)
+        offset = self.get_clock().now().nanoseconds * 1e-9 - time.monotonic()
+        try:
+            self._process.request('activate', offset)
+        except PiezowormError as exc:
+            return self._fail('activate', exc)
+        self.loop.accepting = True
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_deactivate(self, state) -> TransitionCallbackReturn:
+        """Fail-safe: end the goal, stop the loop, clamp 0 V, backend inactive."""
+        self.loop.accepting = False
+        self._supersede_goal('axis deactivated (lifecycle)')
+        try:
+            self._process.request('deactivate')
+        except PiezowormError as exc:
+            return self._fail('deactivate', exc)
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_cleanup(self, state) -> TransitionCallbackReturn:
+        """Disconnect the backend and end the loop process."""
+        self._end_process('cleanup')
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_shutdown(self, state) -> TransitionCallbackReturn:
+        self._supersede_goal('node shutting down')
+        self._end_process('exit')
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_error(self, state) -> TransitionCallbackReturn:
+        self._end_process('exit')
+        return TransitionCallbackReturn.SUCCESS
+
+    def _end_process(self, kind: str) -> None:
+        process, self._process = self._process, None
+        if process is None:
+            return
+        self.loop = _NoLoop(f'axis node is unconfigured (lifecycle, after {kind})')
+        state = process.close(kind)
+        if self.backend is not None:
+            self.backend.ended(state)
 
     # ------------------------------------------------------------------ parameters
     def _declare(self) -> None:
         decls = []
         for name, (default, desc, rng) in NODE_PARAMS.items():
             decls.append((name, default, self._descriptor(name, default, desc, rng)))
+        self.declare_parameters('', decls)
+        decls = []
+        # the backend, found by name in the registry, brings its own settings
+        self._backend_name = str(self.get_parameter('backend').value)
+        try:
+            self._backend_cls: type[AxisBackend] = load_backend(self._backend_name)
+        except PiezowormError as exc:
+            raise ParameterError(f'backend: {exc}') from None
+        for key, spec in self._backend_cls.parameters.items():
+            rng = None if spec.low is None and spec.high is None else (spec.low, spec.high)
+            decls.append((f'{self._backend_name}.{key}', spec.default,
+                          self._descriptor(key, spec.default, spec.description, rng)))
         describe = AxisParameters.describe()
         defaults = AxisParameters().to_flat()
         for name in _flat_names():
@@ -207,19 +366,32 @@ class AxisNode(Node):
     def _build(self, values: dict, base: AxisParameters | None) -> tuple[AxisParameters,
                                                                          LoopLimits]:
         """Validate a complete set of values; raises ParameterError with the reason."""
-        if values['backend'] not in BACKENDS:
-            raise ParameterError(f'backend: unknown backend {values["backend"]!r} '
-                                 f'(available: {", ".join(BACKENDS)})')
+        if values['backend'] != self._backend_name:
+            raise ParameterError(f'backend: read at startup only (running '
+                                 f'{self._backend_name!r}); set it in the params file and '
+                                 f'restart')
+        for key, v in self._backend_values(values).items():
+            spec = self._backend_cls.parameters[key]
+            if isinstance(spec.default, float):
+                lo = -math.inf if spec.low is None else spec.low
+                hi = math.inf if spec.high is None else spec.high
+                if not (math.isfinite(v) and lo <= v <= hi):
+                    raise ParameterError(f'{self._backend_name}.{key}: must be finite and '
+                                         f'within [{lo:g}, {hi:g}], got {v!r}')
         flat = {name: values[name] for name in _flat_names()}
         flat['sample_rate'] = values['sample_rate_hz']
         params = AxisParameters.from_flat(flat, base=base)
         limits = LoopLimits(**{name: float(values[name]) for name in LIMIT_NAMES})
         for name in ('tolerance', 'settle_time', 'settle_timeout', 'state_rate_hz',
-                     'feedback_rate_hz', 'batch_period', 'sim.load_force'):
+                     'samples_rate_hz', 'feedback_rate_hz', 'batch_period'):
             v = float(values[name])
             lo, hi = NODE_PARAMS[name][2]
             if not (math.isfinite(v) and lo <= v <= hi):
                 raise ParameterError(f'{name}: must be within [{lo:g}, {hi:g}], got {v!r}')
+        for name in ('realtime_priority', 'loop_cpu'):
+            v, (lo, hi) = values[name], NODE_PARAMS[name][2]
+            if not lo <= v <= hi:
+                raise ParameterError(f'{name}: must be within [{lo}, {hi}], got {v!r}')
         if float(values['tolerance']) <= 0.0:
             raise ParameterError('tolerance: must be > 0')
         return params, limits
@@ -237,9 +409,12 @@ class AxisNode(Node):
         for name, value in changes.items():
             if value == current.get(name):
                 continue
-            startup_only = name in STARTUP_ONLY_NODE or (
-                '.' in name and not name.startswith(LIVE_GROUPS) and not
-                name.startswith('sim.'))
+            backend_key = self._backend_key(name)
+            if backend_key is not None:
+                startup_only = not self._backend_cls.parameters[backend_key].live
+            else:
+                startup_only = name in STARTUP_ONLY_NODE or (
+                    '.' in name and not name.startswith(LIVE_GROUPS))
             if startup_only:
                 return SetParametersResult(
                     successful=False,
@@ -247,54 +422,114 @@ class AxisNode(Node):
                            f'are built from it); set it in the params file and restart')
         # everything validated: apply all at once
         try:
-            if any(n.startswith(LIVE_GROUPS) for n in changes):
-                self.loop.set_controller_parameters(new_params)
-            if new_limits != self.limits:
-                self.loop.set_limits(new_limits)
-            if 'sim.load_force' in changes:
-                self.backend.set_load_force(float(changes['sim.load_force']))
+            if self._process is not None:   # else taken at configure
+                if any(n.startswith(LIVE_GROUPS) for n in changes):
+                    self.loop.set_controller_parameters(new_params)
+                if new_limits != self.limits:
+                    self.loop.set_limits(new_limits)
+                for name, value in changes.items():
+                    key = self._backend_key(name)
+                    if key is not None and value != current.get(name):
+                        self.backend.apply_setting(key, value)
         except PiezowormError as exc:
             return SetParametersResult(successful=False, reason=str(exc))
         self.axis_params, self.limits = new_params, new_limits
         if 'state_rate_hz' in changes:
             self._state_period = 1.0 / float(changes['state_rate_hz'])
+        if 'samples_rate_hz' in changes:
+            self._samples_period = 1.0 / float(changes['samples_rate_hz'])
         return SetParametersResult(successful=True)
+
+    def _backend_key(self, name: str) -> str | None:
+        """The backend setting a parameter name is (``<backend>.<key>``), or None."""
+        prefix = self._backend_name + '.'
+        if name.startswith(prefix) and name[len(prefix):] in self._backend_cls.parameters:
+            return name[len(prefix):]
+        return None
+
+    def _backend_values(self, values: dict) -> dict:
+        """The backend's settings among the parameter values, keyed without prefix."""
+        return {key: values[f'{self._backend_name}.{key}']
+                for key in self._backend_cls.parameters}
 
     def _param(self, name):
         return self.get_parameter(name).value
 
     # ------------------------------------------------------------------ state output
     def _state_loop(self) -> None:
-        next_t = time.monotonic()
+        """~/state at state_rate_hz and ~/samples at samples_rate_hz, on one thread."""
+        now = time.monotonic()
+        next_state, next_samples = now + self._state_period, now + self._samples_period
         while not self._state_stop.is_set():
-            next_t += self._state_period
-            delay = next_t - time.monotonic()
+            delay = min(next_state, next_samples) - time.monotonic()
             if delay > 0.0:
                 self._state_stop.wait(delay)
-            else:
-                next_t = time.monotonic()   # fell behind: do not burst
+            now = time.monotonic()
             try:
-                self._publish_state()
+                if now >= next_samples:
+                    self._publish_samples()
+                    next_samples = max(next_samples + self._samples_period, now)
+                if now >= next_state:
+                    self._publish_state()
+                    # fell behind: do not burst
+                    next_state = max(next_state + self._state_period, now)
             except Exception:   # context shut down underneath: stop quietly
                 if not rclpy.ok(context=self.context):
                     return
 
     def _publish_state(self) -> None:
-        if self._closing:
+        if self._closing or self._process is None:
             return
+        if not self._process.alive and not self._loop_lost:
+            self._loop_lost = True
+            self.get_logger().error(f'axis {self.axis}: the loop process is gone (exit status '
+                                    f'{self._process.proc.poll()}); axis in fault')
         s = self.loop.snapshot()
-        stamp = _stamp(self.loop.to_ros_time(s.time))
+        if not self.loop.accepting and not s.fault:   # inactive: nothing drives the axis
+            s = replace(s, mode=MODE_DISABLED)
+        stamp = _stamp_ns(self.loop.time_ns(s.index))
         msg = AxisState(axis=self.axis, position=s.position, setpoint=s.setpoint,
                         error=s.error, velocity=s.velocity,
                         extender_signal=s.extender_signal, clamp_signal=s.clamp_signal,
                         engaged_clamp=s.engaged_clamp, switch_count=s.switch_count,
-                        mode=s.mode, fault=s.fault)
+                        mode=s.mode, fault=s.fault, homed=self._homed)
         msg.header.stamp = stamp
         msg.header.frame_id = self.axis
         self._state_pub.publish(msg)
         js = JointState(name=[self.axis], position=[s.position], velocity=[s.velocity])
         js.header.stamp = stamp
         self._joint_pub.publish(js)
+
+    def _publish_samples(self) -> None:
+        """Every sample since the last message, in messages of at most two periods' worth."""
+        if self._closing:
+            return
+        ring = self.loop.samples
+        if ring is None:
+            return
+        per_message = max(1, round(2.0 * self._samples_period / ring.sample_period))
+        while True:
+            block = ring.read_since(self._samples_next, limit=per_message)
+            n = len(block)
+            if n == 0:
+                return
+            last = block.first_index + n - 1
+            msg = AxisSamples(
+                axis=self.axis, sample_period=ring.sample_period,
+                first_index=block.first_index, gap=block.gap, mode=int(block.mode[-1]),
+                homed=self._homed, switch_count=int(block.switch_count[-1]),
+                position=_doubles(block.position), setpoint=_doubles(block.setpoint),
+                error=_doubles(block.error), extender_signal=_doubles(block.extender_signal),
+                clamp_signal=_doubles(block.clamp_signal),
+                engaged_clamp=_bytes(block.engaged_clamp))
+            msg.first_sample_time = _stamp_ns(ring.time_ns(block.first_index))
+            msg.header.stamp = _stamp_ns(ring.time_ns(last))
+            msg.header.frame_id = self.axis
+            self._samples_pub.publish(msg)
+            self._samples_next = last + 1
+            self._samples_gaps += block.gap
+            if n < per_message:
+                return
 
     def _publish_diagnostics(self) -> None:
         if self._closing:
@@ -314,12 +549,22 @@ class AxisNode(Node):
             'late_batches': str(st.late_batches),
             'worst_lateness_ms': f'{st.worst_lateness * 1e3:.3f}',
             'skipped_samples': str(st.skipped_samples),
+            'samples_stream_gaps': str(self._samples_gaps),
             'late_batches_last_s': str(st.window_late_batches),
             'worst_lateness_last_s_ms': f'{st.window_worst_lateness * 1e3:.3f}',
             'samples': str(st.samples),
             'mode': MODE_NAMES[s.mode],
             'fault': s.fault,
             'backend': s.backend_status,
+            'lifecycle': self._state_machine.current_state[1],
+            'backend_lifecycle': (self.backend.lifecycle_state if self.backend is not None
+                                  else 'unconfigured'),
+            'loop_process': (str(self._process.pid) if self._process is not None and
+                             self._process.alive else 'none'),
+            # what the OS granted the loop process: reported either way
+            **{f'loop_{key}': str(value) for key, value in
+               (self.loop.info if isinstance(self.loop, RemoteLoop) else {}).items()
+               if key in ('scheduling', 'cpu_affinity', 'gc', 'memory')},
             'switch_count': str(s.switch_count),
             'refused_setpoints': str(self._refused['setpoint']),
             'refused_trajectories': str(self._refused['trajectory']),
@@ -357,11 +602,15 @@ class AxisNode(Node):
 
     def _on_trajectory(self, msg: JointTrajectory) -> None:
         try:
+            if not msg.points and list(msg.joint_names) in ([], [self.axis]):
+                # as joint_trajectory_controller: an empty trajectory stops (controlled)
+                # and drops what was streamed; it is ordered with the chunks before it
+                self._supersede_goal('stopped by an empty ~/trajectory')
+                self.loop.stop_motion()
+                return
             if list(msg.joint_names) != [self.axis]:
                 raise ParameterError(f'joint_names must be [{self.axis!r}], got '
                                      f'{list(msg.joint_names)!r}')
-            if not msg.points:
-                raise ParameterError('trajectory has no points')
             sec, nanosec = msg.header.stamp.sec, msg.header.stamp.nanosec
             if sec == 0 and nanosec == 0:                           # 0 = start now
                 sec, nanosec = divmod(self.get_clock().now().nanoseconds, 10**9)
@@ -546,7 +795,7 @@ class AxisNode(Node):
         end = time.monotonic() + 0.5
         while self._active_goal is not None and time.monotonic() < end:
             time.sleep(0.01)
-        self.loop.stop()
+        self._end_process('exit')   # the loop stops in the fail-safe, the backend inactive
 
     def destroy_node(self) -> None:
         self.close()

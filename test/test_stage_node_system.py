@@ -5,7 +5,6 @@ launch-free by :mod:`piezoworm_ros.launch_free`. The tests run in file order: th
 nanometre-scale profile comes first, from the axes' start-up state (extender mid-stroke, as
 in the core benchmark), and the axis-fault test comes last. Every wait is bounded.
 """
-import functools
 import math
 import os
 import signal
@@ -16,7 +15,6 @@ import numpy as np
 import pytest
 import rclpy
 from action_msgs.msg import GoalStatus
-from builtin_interfaces.msg import Duration
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Path
@@ -32,11 +30,12 @@ from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 from conftest import REPO_ROOT
 from piezoworm_interfaces.action import FollowProfile, MoveStage
-from piezoworm_interfaces.msg import AxisState, StageState
+from piezoworm_interfaces.msg import AxisSamples, AxisState, StageState
 from piezoworm_ros.core.metrics import pooled_rms, rms, tracking_error
 from piezoworm_ros.core.planner import MoveLimits, TimedProfile, time_parameterise_path
 from piezoworm_ros.core.profiles import regime_profile
 from piezoworm_ros.launch_free import NodeSet
+from piezoworm_ros.ros_time import seconds, to_duration, to_time
 
 pytestmark = pytest.mark.system
 
@@ -45,11 +44,6 @@ AXIS_RATE = 200.0    # Hz, axis state rate used here (the default; less load)
 WAIT = 30.0          # s, bound on goal acceptance, results after their planned duration
 PROFILE_RATE = 1000.0
 SYNC_SLACK = 0.03     # s, see test_coordinated_move_starts_and_arrives_together
-
-
-def to_duration(t):
-    ns = int(round(t * 1e9))
-    return Duration(sec=ns // 10**9, nanosec=ns % 10**9)
 
 
 def trajectory(times, xs, ys, names=('x', 'y')):
@@ -81,7 +75,6 @@ class Client:
                                           lambda m, a=a: self._add(self.axis[a], m), qos)
         self.node.create_subscription(StageState, '/stage/state',
                                       lambda m: self._add(self.stage, m), 50)
-        self.diagnostics_rx = []
         self.node.create_subscription(DiagnosticArray, '/diagnostics', self._on_diag, 50)
         self.follow = ActionClient(self.node, FollowProfile, '/stage/follow_profile')
         self.move = ActionClient(self.node, MoveStage, '/stage/move_to')
@@ -95,7 +88,6 @@ class Client:
 
     def _on_diag(self, msg):
         self._add(self.diagnostics, msg)
-        self._add(self.diagnostics_rx, (time.monotonic(), msg))
 
     def _add(self, store, msg):
         with self.lock:
@@ -138,6 +130,16 @@ class Client:
         res = self.wait(handle.get_result_async(), timeout)
         return res.status, res.result
 
+    def last_refusal(self, since=0):
+        """The stage's 'last refusal' in the newest /diagnostics after the first ``since``."""
+        with self.lock:
+            arrays = list(self.diagnostics[since:])
+        for arr in reversed(arrays):
+            for st in arr.status:
+                if st.name.startswith('stage'):
+                    return {v.key: v.value for v in st.values}.get('last refusal', '')
+        return ''
+
     def latest(self, axis):
         with self.lock:
             return self.axis[axis][-1]
@@ -179,23 +181,6 @@ class Client:
         finally:
             self.node.destroy_client(cli)
 
-    def skipped_samples(self, after=None):
-        """Per axis, 'skipped_samples' of its latest /diagnostics (received after ``after``)."""
-        def latest():
-            out = {}
-            with self.lock:
-                for rx, arr in reversed(self.diagnostics_rx):
-                    if after is not None and rx <= after:
-                        break
-                    for st in arr.status:
-                        name = st.name.lstrip('/').split(':')[0]
-                        if name in ('x', 'y') and name not in out:
-                            out[name] = int({v.key: v.value for v in st.values}.get(
-                                'skipped_samples', 0))
-            return out
-        self.until(lambda: len(latest()) == 2, 5.0, 'axis diagnostics')
-        return latest()
-
     def call_trigger(self, service):
         cli = self.node.create_client(Trigger, service)
         try:
@@ -221,7 +206,7 @@ def stage(stage_nodes):
         if axis == 'x':  # x carries y, as in the core's StageSimulation
             params['plant.slide_mass'] = lower_axis_plant(AxisParameters()).slide_mass
         nodes.add('axis_node', axis, params_file=CONFIG, parameters=params)
-    nodes.add('stage_node', 'stage', params_file=CONFIG, parameters={'axis_timeout': 2.0},
+    nodes.add('stage_node', 'stage', params_file=CONFIG,
               ready_when=lambda m: m.mode == StageState.MODE_HOLDING)
     client = None
     try:
@@ -283,29 +268,6 @@ def event_window(t, after):
     return (t[k - 1] if k > 0 else -math.inf), t[k]
 
 
-def tolerate_axis_pauses(test):
-    """Turn a failed check into an xfail (with the failure) if an axis loop paused meanwhile.
-
-    The axis node's loop, when it falls more than 1 s behind (CPU starvation), pauses its
-    time base: it then runs the stream late, the stage aborts the job (the axis is off the
-    streamed plan), and a check of the test fails through no fault of the stage. The test
-    then reports an expected failure naming the skipped samples, instead of passing or
-    failing silently (test_a_stalled_axis_... checks that abort on purpose).
-    """
-    @functools.wraps(test)
-    def run(stage, *args, **kwargs):
-        before = stage.skipped_samples()
-        try:
-            return test(stage, *args, **kwargs)
-        except AssertionError as exc:
-            after = stage.skipped_samples(after=time.monotonic())
-            paused = {a: after[a] - before[a] for a in after if after[a] > before.get(a, 0)}
-            if paused:
-                pytest.xfail(f'axis loop(s) paused (skipped samples {paused}): {exc}')
-            raise
-    return run
-
-
 def regime_goal(scale, start):
     t, x, y = regime_profile(scale, PROFILE_RATE)
     return FollowProfile.Goal(profile=trajectory(t, start[0] + x, start[1] + y))
@@ -313,7 +275,6 @@ def regime_goal(scale, start):
 
 # ----------------------------------------------------------------------------- tests
 
-@tolerate_axis_pauses
 def test_nanometre_profile_tracks_without_a_clamp_switch(stage, bench):
     """Three runs of the 0.2 s, 200 nm circle, pooled as the demo pools five (one run has
     about 40 samples per axis at 200 Hz, and far fewer get paired on a loaded machine)."""
@@ -335,7 +296,6 @@ def test_nanometre_profile_tracks_without_a_clamp_switch(stage, bench):
     assert pooled <= 2.0 * bench['nm']['rms_error_m'] + 2e-9, (runs, bench['nm'])
 
 
-@tolerate_axis_pauses
 def test_coordinated_move_starts_and_arrives_together(stage):
     stage.holding()
     x0, y0 = stage.here()
@@ -363,7 +323,6 @@ def test_coordinated_move_starts_and_arrives_together(stage):
         assert a0 - SYNC_SLACK <= b1 and b0 - SYNC_SLACK <= a1, (starts, ends)
 
 
-@tolerate_axis_pauses
 def test_stage_state_at_its_rate(stage):
     n = len(stage.stage)
     time.sleep(1.0)
@@ -373,7 +332,6 @@ def test_stage_state_at_its_rate(stage):
     assert st.x == stage.latest('x').position or abs(st.x - stage.latest('x').position) < 1e-6
 
 
-@tolerate_axis_pauses
 def test_circle_profile_rms_within_the_core_benchmark(stage, bench):
     stage.holding()
     feedback = []
@@ -390,7 +348,6 @@ def test_circle_profile_rms_within_the_core_benchmark(stage, bench):
     assert res.samples >= 100
 
 
-@tolerate_axis_pauses
 def test_polyline_profile_rms_within_the_core_simulation_of_it(stage):
     stage.holding()
     x0, y0 = stage.here()
@@ -412,7 +369,6 @@ def test_polyline_profile_rms_within_the_core_simulation_of_it(stage):
     stage.until(lambda: stage.here() == pytest.approx((x0, y0), abs=1e-12), 5.0, 'back')
 
 
-@tolerate_axis_pauses
 def test_path_at_a_speed(stage):
     stage.holding()
     speed = 5e-5
@@ -448,7 +404,6 @@ def test_path_at_a_speed(stage):
     assert vx.max() <= speed * 1.1
 
 
-@tolerate_axis_pauses
 def test_new_goal_preempts_the_active_one(stage):
     stage.holding()
     x0, y0 = stage.here()
@@ -462,7 +417,6 @@ def test_new_goal_preempts_the_active_one(stage):
     assert (res.final_x, res.final_y) == pytest.approx((x0, y0 + 1e-5), abs=1e-7)
 
 
-@tolerate_axis_pauses
 def test_cancel_stops_both_axes_controlled(stage):
     stage.holding()
     x0, y0 = stage.here()
@@ -479,7 +433,6 @@ def test_cancel_stops_both_axes_controlled(stage):
     assert 1e-5 < here[0] - x0 < 1.5e-3  # stopped on the way, not at the goal
 
 
-@tolerate_axis_pauses
 def test_stop_service_aborts_the_goal(stage):
     stage.holding()
     x0, y0 = stage.here()
@@ -506,20 +459,24 @@ BAD_MOVES = [
     (dict(x=0.0, y=0.026), 'outside travel'),
     (dict(x=0.0, y=0.0, max_velocity=-1e-3), 'max_velocity must be'),
     (dict(x=0.0, y=0.0, tolerance=math.nan), 'tolerance must be'),
+    (dict(x=0.0, y=0.0, max_velocity=1e-300), 'max_velocity must be 0 (default)'),
 ]
 
 
 def test_every_bad_input_is_refused_with_a_message_and_nothing_moves(stage):
     stage.holding()
     here = stage.here()
-    for names, pts, reason in BAD_PROFILES:
-        t = [p[0] for p in pts]
-        msg = trajectory(t, [p[1] for p in pts], [p[2] for p in pts], names)
-        status, res = stage.run(stage.follow, FollowProfile.Goal(profile=msg))
-        assert status == GoalStatus.STATUS_ABORTED and reason in res.message, res.message
-    for fields, reason in BAD_MOVES:
-        status, res = stage.run(stage.move, MoveStage.Goal(**fields))
-        assert status == GoalStatus.STATUS_ABORTED and reason in res.message, res.message
+    goals = [(stage.follow, FollowProfile.Goal(profile=trajectory(
+        [p[0] for p in pts], [p[1] for p in pts], [p[2] for p in pts], names)), reason)
+        for names, pts, reason in BAD_PROFILES]
+    goals += [(stage.move, MoveStage.Goal(**fields), reason) for fields, reason in BAD_MOVES]
+    for client, goal, reason in goals:
+        n = len(stage.diagnostics)
+        assert client.wait_for_server(timeout_sec=WAIT)
+        handle = stage.wait(client.send_goal_async(goal))
+        assert not handle.accepted, reason
+        stage.until(lambda: stage.last_refusal(n).endswith(reason) or reason in
+                    stage.last_refusal(n), 5.0, f'refusal {reason!r} in /diagnostics')
     # topics: refused, counted in /diagnostics
     n = len(stage.diagnostics)
     stage.profile_pub.publish(trajectory([0.0, 1.0], [0, 1e-6], [0, 0], ('y', 'q')))
@@ -544,7 +501,66 @@ def test_every_bad_input_is_refused_with_a_message_and_nothing_moves(stage):
     assert stage.stage_state().mode == StageState.MODE_HOLDING
 
 
-@tolerate_axis_pauses
+def test_profile_stamped_in_the_future_starts_at_its_stamp(stage):
+    """header.stamp 2 s ahead: the axes' every-sample stream shows the setpoint leaving the
+    first point within 1 ms of the stamp (a ramp: the first sample off it is the start)."""
+    stage.holding()
+    x0, y0 = stage.here()
+    samples = []
+    sub = stage.node.create_subscription(
+        AxisSamples, '/y/samples', samples.append,
+        QoSProfile(depth=200, reliability=ReliabilityPolicy.RELIABLE))
+    try:
+        t = np.linspace(0.0, 0.5, 501)
+        msg = trajectory(t, np.full(t.size, x0), y0 + 20e-6 * t / 0.5)
+        start = time.time() + 2.0
+        msg.header.stamp = to_time(start)
+        status, res = stage.run(stage.follow, FollowProfile.Goal(profile=msg))
+        assert status == GoalStatus.STATUS_SUCCEEDED, res.message
+    finally:
+        stage.node.destroy_subscription(sub)
+    times = np.concatenate([seconds(m.first_sample_time) + m.sample_period
+                            * np.arange(len(m.setpoint)) for m in samples])
+    setpoint = np.concatenate([np.asarray(m.setpoint) for m in samples])
+    first_off = times[np.argmax(np.abs(setpoint - y0) > 1e-12)]
+    print(f'first sample off the first point {(first_off - start) * 1e3:+.3f} ms from the stamp')
+    assert abs(first_off - start) <= 1e-3, first_off - start
+
+
+def test_profile_stamped_wholly_in_the_past_is_rejected(stage):
+    t = np.linspace(0.0, 0.5, 51)
+    x0, y0 = stage.here()
+    msg = trajectory(t, np.full(t.size, x0), np.full(t.size, y0))
+    msg.header.stamp = to_time(time.time() - 5.0)
+    n = len(stage.diagnostics)
+    handle = stage.wait(stage.follow.send_goal_async(FollowProfile.Goal(profile=msg)))
+    assert not handle.accepted
+    stage.until(lambda: 'ended' in stage.last_refusal(n), 5.0, 'refusal shown')
+
+
+def test_a_far_future_trajectory_on_an_axis_does_not_lock_the_stage_out(stage):
+    """/x/trajectory stamped 1000 s ahead leaves x tracking (waiting for it); the next stage
+    job stops it first (dropping those points) and runs."""
+    stage.holding()
+    x0, y0 = stage.here()
+    pub = stage.node.create_publisher(JointTrajectory, '/x/trajectory', 10)
+    try:
+        stage.until(lambda: pub.get_subscription_count() > 0, 5.0, '/x/trajectory subscriber')
+        msg = JointTrajectory(joint_names=['x'])
+        msg.header.stamp = to_time(time.time() + 1000.0)
+        msg.points = [JointTrajectoryPoint(positions=[x0], time_from_start=to_duration(0.0)),
+                      JointTrajectoryPoint(positions=[x0 + 1e-6],
+                                           time_from_start=to_duration(1.0))]
+        pub.publish(msg)
+        stage.until(lambda: stage.latest('x').mode == AxisState.MODE_TRACKING, 5.0, 'pending')
+    finally:
+        stage.node.destroy_publisher(pub)
+    status, res = stage.run(stage.move, MoveStage.Goal(x=x0 + 1e-5, y=y0))
+    assert status == GoalStatus.STATUS_SUCCEEDED, res.message
+    status, res = stage.run(stage.move, MoveStage.Goal(x=x0, y=y0))
+    assert status == GoalStatus.STATUS_SUCCEEDED, res.message
+
+
 def test_profile_topic_is_executed(stage):
     stage.holding()
     x0, y0 = stage.here()
@@ -557,14 +573,19 @@ def test_profile_topic_is_executed(stage):
     stage.until(lambda: stage.here() == pytest.approx((x0, y0), abs=1e-12), 5.0, 'back')
 
 
-
 def test_a_stalled_axis_aborts_the_move_off_plan_and_the_stage_recovers(stage, stage_nodes):
     """x's process stopped for 1.5 s mid-move: its loop pauses 0.5 s of time base (beyond
     the 1 s it catches up) and runs the stream late; the stage sees it off the plan,
-    aborts with the reason, stops both axes, and the next goal works."""
+    aborts with the reason, stops both axes, and the next goal works. (axis_timeout 2 s for
+    this job: a lost axis is test_stage_node_faults_system's.)"""
     stage.holding()
     x0, y0 = stage.here()
-    handle = stage.send(stage.move, MoveStage.Goal(x=x0 + 1e-3, y=y0 + 5e-4, max_velocity=5e-4))
+    assert stage.set_parameter('stage', 'axis_timeout', 2.0).successful
+    try:
+        handle = stage.send(stage.move, MoveStage.Goal(x=x0 + 1e-3, y=y0 + 5e-4,
+                                                       max_velocity=5e-4))
+    finally:   # a job keeps the settings it was created with
+        assert stage.set_parameter('stage', 'axis_timeout', 0.45).successful
     stage.until(lambda: stage.latest('x').setpoint > x0 + 5e-5, 10.0, 'moving')
     pid = stage_nodes['x'].proc.pid
     os.kill(pid, signal.SIGSTOP)
@@ -579,7 +600,7 @@ def test_a_stalled_axis_aborts_the_move_off_plan_and_the_stage_recovers(stage, s
     status, res = stage.run(stage.move, MoveStage.Goal(x=x0, y=y0))
     assert status == GoalStatus.STATUS_SUCCEEDED, res.message
 
-@tolerate_axis_pauses
+
 def test_axis_fault_during_a_profile_aborts_with_the_reason(stage):
     """Last test of the module: the overloaded simulated slide slides away in the fault."""
     stage.holding()
@@ -593,13 +614,18 @@ def test_axis_fault_during_a_profile_aborts_with_the_reason(stage):
         stage.set_parameter('x', 'sim.load_force', 0.0)
     res = stage.wait(handle.get_result_async(), 10.0)
     assert res.status == GoalStatus.STATUS_ABORTED
-    assert 'axis x fault' in res.result.message, res.result.message
+    # the load drags x's setpoint off the plan (its loop falls behind) before the
+    # following error faults it: either is the reason, naming x
+    assert res.result.message.startswith(('axis x fault', 'axis x is off the streamed plan')), \
+        res.result.message
     stage.until(lambda: stage.stage_state().mode == StageState.MODE_FAULT, 5.0, 'stage fault')
     assert stage.stage_state().fault.startswith('axis x fault')
     stage.until(lambda: stage.latest('y').mode == AxisState.MODE_HOLDING, 5.0, 'y stopped')
-    # a goal while x is faulted is aborted with the reason
-    status, res = stage.run(stage.move, MoveStage.Goal(x=x0, y=y0))
-    assert status == GoalStatus.STATUS_ABORTED and 'axis x fault' in res.message
+    # a goal while x is faulted is rejected with the reason
+    n = len(stage.diagnostics)
+    handle = stage.wait(stage.move.send_goal_async(MoveStage.Goal(x=x0, y=y0)))
+    assert not handle.accepted
+    stage.until(lambda: 'axis x fault' in stage.last_refusal(n), 5.0, 'refusal shown')
     # after the reset the stage holds again
     stage.until(lambda: abs(stage.latest('x').velocity) < 1e-6, 5.0, 'x at rest')
     answer = stage.call_trigger('/x/reset_fault')
