@@ -94,6 +94,9 @@ SAMPLE_MEMORY = 2.0
 LIMIT_NAMES = ('travel_min', 'travel_max', 'max_velocity', 'max_acceleration', 'max_jerk',
                'following_error_limit', 'stall_time', 'stall_min_error', 'join_tolerance')
 LIVE_GROUPS = ('regulator.', 'supervisor.')   # AxisParameters groups that apply live
+#: The lab model's plant effects (core/lab_model.py): the simulated backend runs the ideal
+#: plant kernel, so these are refused away from their defaults (off) instead of ignored.
+LAB_EFFECT_GROUPS = ('disturbance.', 'hysteresis.', 'glitch.', 'coupling.')
 
 
 def _flat_names() -> list[str]:
@@ -379,6 +382,13 @@ class AxisNode(LifecycleNode):
                     raise ParameterError(f'{self._backend_name}.{key}: must be finite and '
                                          f'within [{lo:g}, {hi:g}], got {v!r}')
         flat = {name: values[name] for name in _flat_names()}
+        off = AxisParameters().to_flat()
+        for name, value in flat.items():
+            if name.startswith(LAB_EFFECT_GROUPS) and value != off[name]:
+                raise ParameterError(
+                    f'{name}: the axis node simulates the ideal plant; the lab model\'s '
+                    f'effects (disturbance, hysteresis, glitch, coupling) run in '
+                    f'piezoworm_bench --model lab, not here (leave {name} at {off[name]!r})')
         flat['sample_rate'] = values['sample_rate_hz']
         params = AxisParameters.from_flat(flat, base=base)
         limits = LoopLimits(**{name: float(values[name]) for name in LIMIT_NAMES})

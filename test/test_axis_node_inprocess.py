@@ -64,6 +64,7 @@ def test_name_descriptors_and_defaults(running):
     ('plant.slide_mass', 1.0, 'startup only'),         # valid but not live
     ('backend', 'hardware', 'backend'),
     ('tolerance', 0.0, ''),
+    ('hysteresis.width', 0.12, 'piezoworm_bench --model lab'),   # lab effect: not simulated
 ])
 def test_parameter_refusal(running, name, value, words):
     node, _ = running
