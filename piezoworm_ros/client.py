@@ -38,6 +38,7 @@ __all__ = ['Job', 'Result', 'StageClient', 'StageClientError', 'StageSnapshot',
 
 DEFAULT_TIMEOUT = 60.0  # s: goal answers, results beyond a job's planned duration
 DISCOVERY_TIMEOUT = 5.0  # s: how long a server that exists takes to be seen
+REFUSAL_WAIT = 1.0  # s: how long a rejected goal waits for its reason on ~/refusals
 POLL = 0.005  # s
 
 
@@ -63,7 +64,8 @@ class Result:
     message : str
         The stage's own words (why it failed, or a summary).
     status : str
-        ``succeeded``, ``aborted``, ``canceled`` (actions) or ``done`` (services).
+        ``succeeded``, ``aborted``, ``canceled``, ``rejected`` (actions: a rejected goal's
+        reason comes from the stage's ``~/refusals``) or ``done`` (services).
     figures : mapping
         The numeric fields of the action result in SI units (``rms_error``, ``max_error``,
         ``duration``, ``samples`` of a profile; ``final_x``, ``final_y``, ``final_error``,
@@ -297,6 +299,8 @@ class StageClient:
         from rclpy.qos import QoSProfile, ReliabilityPolicy
         from rclpy.signals import SignalHandlerOptions
 
+        from std_msgs.msg import String
+
         from piezoworm_interfaces.action import FollowProfile, MoveStage
         from piezoworm_interfaces.msg import AxisState, StageState
         from piezoworm_ros.action_client import ActionClient
@@ -324,6 +328,11 @@ class StageClient:
             for a in self.axes:
                 self.node.create_subscription(AxisState, f'/{a}/state',
                                               lambda m, a=a: self._on_axis(a, m), qos)
+            self._refusals: list[tuple[float, str]] = []   # (monotonic receipt, text)
+            self._refusal_arrived = threading.Condition(self._lock)
+            self.node.create_subscription(
+                String, self._name('refusals'), self._on_refusal,
+                QoSProfile(depth=20, reliability=ReliabilityPolicy.RELIABLE))
             self._move = ActionClient(self.node, MoveStage, self._name('move_to'))
             self._follow = ActionClient(self.node, FollowProfile, self._name('follow_profile'))
             self._home_action = None
@@ -334,6 +343,29 @@ class StageClient:
 
     def _name(self, leaf: str) -> str:
         return f'/{self.stage_name}/{leaf}'
+
+    def _on_refusal(self, msg) -> None:
+        with self._lock:
+            self._refusals = self._refusals[-19:] + [(time.monotonic(), msg.data)]
+            self._refusal_arrived.notify_all()
+
+    def _refusal_reason(self, action: str, since: float, wait: float) -> str:
+        """The stage's reason for rejecting an ``action`` goal sent at ``since``.
+
+        The reason travels on ``~/refusals``, beside the goal response: wait up to ``wait``
+        s for it; '' if none came.
+        """
+        prefix = f'{action} goal: '
+        deadline = time.monotonic() + wait
+        with self._lock:
+            while True:
+                for stamp, text in reversed(self._refusals):
+                    if stamp >= since and text.startswith(prefix):
+                        return text[len(prefix):]
+                left = deadline - time.monotonic()
+                if left <= 0.0:
+                    return ''
+                self._refusal_arrived.wait(left)
 
     # ------------------------------------------------------------------ life cycle
 
@@ -423,6 +455,7 @@ class StageClient:
             job._finish(error=StageClientError(
                 f'{what}: no action server {client._action_name} (is the stage node running?)'))
             return job
+        sent = time.monotonic()
         future = client.send_goal_async(goal, feedback_callback=job._set_feedback)
 
         def on_result(fut) -> None:
@@ -438,6 +471,14 @@ class StageClient:
                 job._finish(error=StageClientError(
                     f'{what} {result.status}: {result.message or "no reason given"}', result))
 
+        def rejected() -> None:
+            action = client._action_name.rsplit('/', 1)[-1]
+            reason = self._refusal_reason(action, sent, REFUSAL_WAIT)
+            job._finish(error=StageClientError(
+                f'{what} refused by {client._action_name}'
+                + (f': {reason}' if reason else ' (no reason received)'),
+                Result(False, reason or 'goal rejected', 'rejected')))
+
         def on_goal(fut) -> None:
             try:
                 handle = fut.result()
@@ -445,9 +486,8 @@ class StageClient:
                 job._finish(error=StageClientError(f'{what}: {exc}'))
                 return
             if not handle.accepted:
-                job._finish(error=StageClientError(
-                    f'{what} refused by {client._action_name}',
-                    Result(False, 'goal rejected', 'rejected')))
+                # not in this (the spin) thread: the reason arrives on another topic
+                threading.Thread(target=rejected, daemon=True).start()
                 return
             job._set_goal_handle(handle)
             handle.get_result_async().add_done_callback(on_result)

@@ -49,6 +49,7 @@ from rclpy.node import Node
 from rclpy.parameter_client import AsyncParameterClient
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
+from std_msgs.msg import String
 from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
@@ -286,6 +287,9 @@ class StageNode(Node):
         self._param_clients = [AsyncParameterClient(self, a) for a in self.axes]
         self._state_pub = self.create_publisher(StageState, '~/state', 10)
         self._diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
+        # a rejected goal carries no reason on the wire: each refusal is published here
+        # as it happens, so that a client can tell its user why
+        self._refusal_pub = self.create_publisher(String, '~/refusals', reliable)
         self.create_subscription(JointTrajectory, '~/profile', self._on_profile_msg, 10)
         self.create_subscription(Path, '~/path', self._on_path_msg, 10)
         self.create_service(Trigger, '~/stop', self._on_stop)
@@ -561,6 +565,7 @@ class StageNode(Node):
     def _refuse(self, what: str, reason: str) -> None:
         self._refused += 1
         self._last_refusal = f'{what}: {reason}'
+        self._refusal_pub.publish(String(data=self._last_refusal))
         self.get_logger().warning(f'refused {what}: {reason}', throttle_duration_sec=1.0)
 
     def _on_profile_msg(self, msg: JointTrajectory) -> None:

@@ -128,7 +128,7 @@ def test_a_refused_goal_raises_with_the_stage_reason(stage):
     with pytest.raises(StageClientError, match='travel') as exc:
         stage.move_to(1.0, 0.0)  # 1 m: beyond the 25 mm soft travel
     assert exc.value.result is not None
-    assert exc.value.result.status == 'aborted' and not exc.value.result.success
+    assert exc.value.result.status == 'rejected' and not exc.value.result.success
 
 
 def test_a_bad_profile_raises_before_anything_is_sent(stage):
