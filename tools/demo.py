@@ -152,7 +152,7 @@ def pooled(runs):
     return res, switches, len(runs)
 
 
-def run_goal(request, rec):
+def run_goal(request):
     """``request()`` (a blocking StageClient call): (its Result or None, the message)."""
     try:
         res = request()
@@ -160,12 +160,8 @@ def run_goal(request, rec):
         res = exc.result
         if res is None:  # no answer in time (the client canceled the goal), no server
             return None, str(exc)
-        if res.status == 'rejected':
-            time.sleep(1.1)   # the stage's next /diagnostics names the reason
-            diag = rec.stage_diag
-            reason = ({v.key: v.value for v in diag.values}.get('last refusal', '?')
-                      if diag is not None else '?')
-            return None, f'goal rejected ({reason})'
+        if res.status == 'rejected':  # the message is the stage's reason (~/refusals)
+            return None, f'goal rejected ({res.message})'
     return res, res.message
 
 
@@ -256,7 +252,7 @@ def main(argv=None) -> int:
                       flush=True)
                 rec.start()
                 res, message = run_goal(
-                    lambda: stage.follow(profile, timeout=regime_duration(scale) + 60.0), rec)
+                    lambda: stage.follow(profile, timeout=regime_duration(scale) + 60.0))
                 traces = rec.stop()
                 switches = {a: int(tr[-1, 4] - tr[0, 4]) if len(tr) else -1
                             for a, tr in traces.items()}
@@ -279,7 +275,7 @@ def main(argv=None) -> int:
 
         print(f'point-to-point move to ({fmt_len(MOVE_TARGET[0])}, {fmt_len(MOVE_TARGET[1])}) '
               '...', flush=True)
-        res, message = run_goal(lambda: stage.move_to(*MOVE_TARGET, timeout=60.0), rec)
+        res, message = run_goal(lambda: stage.move_to(*MOVE_TARGET, timeout=60.0))
         if res is None or not res.success:
             failures.append(f'move_to: {message}')
             print(f'  FAILED: {message}')
