@@ -301,6 +301,7 @@ PARAMETER_TYPES = {  # README Type -> rcl_interfaces ParameterType values
     'bool': 1, 'integer': 2, 'double': 3, 'string': 4, 'bool[]': 6, 'integer[]': 7,
     'double[]': 8, 'string[]': 9,
 }
+TYPE_NAMES = {v: k for k, v in PARAMETER_TYPES.items()}
 
 
 def documented_parameters(running) -> tuple[list, list[str]]:
@@ -343,7 +344,8 @@ def test_every_documented_parameter_is_declared(running):
         wrong = sorted(p for p, t in matching.items() if t not in allowed)
         if wrong:
             problems.append(f'{row.where()}: node /{node} parameter(s) {", ".join(wrong)} have '
-                            f'type {sorted({matching[p] for p in wrong})}, the README says '
+                            f'type {sorted({TYPE_NAMES[matching[p]] for p in wrong})}, '
+                            'the README says '
                             f'{row.cells["Type"]}')
     if problems:
         pytest.fail('README Parameters table vs the nodes:\n  ' + '\n  '.join(problems))
