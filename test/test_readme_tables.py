@@ -57,6 +57,7 @@ class Row:
     cells: dict
 
     def where(self) -> str:
+        """The row for a failure message: its line and first three cells."""
         return f'README.md line {self.line} ({" | ".join(list(self.cells.values())[:3])})'
 
 
@@ -135,6 +136,7 @@ class NodeGraph:
 
 
 def graph_of(probe, name: str) -> dict:
+    """Node ``/name``'s endpoints as the probe sees them now: kind -> {name: types}."""
     return {
         'publisher': dict(probe.get_publisher_names_and_types_by_node(name, '/')),
         'subscription': dict(probe.get_subscriber_names_and_types_by_node(name, '/')),
@@ -162,6 +164,7 @@ def settled_graph(probe, name: str) -> dict:
 
 
 def wait_future(executor, future, what: str, timeout: float = 10.0):
+    """Spin until ``future`` is done; its result (fails the test naming ``what``)."""
     executor.spin_until_future_complete(future, timeout_sec=timeout)
     assert future.done(), f'{what}: no answer within {timeout:g} s'
     return future.result()
@@ -328,6 +331,7 @@ def documented_parameters(running) -> tuple[list, list[str]]:
 
 
 def covers(entry_name: str, parameter: str) -> bool:
+    """A README entry (a name, or a family prefix ending in '.') covers ``parameter``."""
     return parameter == entry_name or (entry_name.endswith('.')
                                        and parameter.startswith(entry_name))
 
