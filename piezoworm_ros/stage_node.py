@@ -303,8 +303,10 @@ class StageNode(Node):
                          handle_accepted_callback=self._on_accepted,
                          cancel_callback=self._on_cancel),
         ]
+        # always running (a no-op without a job): rclpy's events executor can miss a timer
+        # that is reset after a cancel (the bug class of ros2/rclcpp#2889), and a job whose
+        # step timer never fires would hang, accepted and never moving
         self._step_timer = self.create_timer(STEP_PERIOD, self._step)
-        self._step_timer.cancel()      # runs only while there is a job
         self._state_timer = self.create_timer(1.0 / self._p('state_rate_hz'),
                                               self._publish_state)
         self.create_timer(DIAGNOSTICS_PERIOD, self._publish_diagnostics)
@@ -604,7 +606,6 @@ class StageNode(Node):
         if self._active is not None:
             self._end_active(reason)
         self._active = active
-        self._step_timer.reset()
         self._step()
 
     def _end_active(self, reason: str) -> None:
@@ -616,7 +617,6 @@ class StageNode(Node):
     def _step(self) -> None:
         active = self._active
         if active is None:
-            self._step_timer.cancel()
             return
         now = now_s(self)
         views = self._views()
@@ -672,7 +672,6 @@ class StageNode(Node):
         job = active.job
         if self._active is active:
             self._active = None
-            self._step_timer.cancel()
         self._last_job = job
         self._jobs_done += 1
         self._late_chunks += job.late_chunks
@@ -680,7 +679,7 @@ class StageNode(Node):
             self._last_abort = f'{job.source}: {fin.message}'
         if active.goal_handle is not None:
             active.goal_handle.execute(lambda gh, fin=fin: self._complete(gh, fin))
-        elif fin.outcome == 'succeed':
+        if fin.outcome == 'succeed':
             self.get_logger().info(f'{job.source}: {fin.message}')
         else:
             self.get_logger().warning(f'{job.source} {fin.outcome}: {fin.message}')
