@@ -1,0 +1,548 @@
+"""The wire protocol between the host and the stage's I/O device (ROS-free codec).
+
+``docs/device_protocol.md`` is the specification for firmware authors; this module is its
+executable form and the single source of the layouts. One frame per UDP datagram,
+little-endian, fixed layouts::
+
+    header (28 bytes) | payload (fixed per message type) | CRC-16/CCITT-FALSE (2 bytes)
+
+Every malformed input (wrong length, magic, version, type, CRC, a non-finite number, an
+out-of-range enumeration, a channel name that is not ASCII) raises :class:`ProtocolError`
+and nothing else, so a receiver needs one ``except`` to count and drop a bad datagram.
+
+:func:`encode` / :func:`decode` handle every message as a :class:`Frame`; the per-tick hot
+path uses :func:`encode_command` and :func:`decode_sample`, which produce and accept the
+same bytes without building objects.
+"""
+
+from __future__ import annotations
+
+import binascii
+import dataclasses
+import math
+import struct
+import zlib
+from dataclasses import dataclass
+from typing import ClassVar
+
+from piezoworm_ros.core.errors import PiezowormError
+
+#: First two bytes of every frame: ASCII ``PW`` (0x50, 0x57), read as a little-endian u16.
+MAGIC = 0x5750
+PROTOCOL_VERSION = 1
+
+# -- header: magic u16, version u8, type u8, channel u8, flags u8, payload length u16,
+#    session u32, seq u32, ack u32, tick u64
+HEADER = struct.Struct('<HBBBBHIIIQ')
+CRC = struct.Struct('<H')
+HEADER_SIZE = HEADER.size   # 28
+CRC_SIZE = CRC.size         # 2
+MAX_FRAME_SIZE = 128
+
+# -- message types
+HELLO = 0x01
+HELLO_ACK = 0x02
+CONFIG = 0x03
+ARM = 0x04
+DISARM = 0x05
+CLEAR_FAULT = 0x06
+REPLY = 0x07
+SAMPLE = 0x10
+COMMAND = 0x11
+HEARTBEAT = 0x12
+FAULT = 0x13
+
+# -- status bits (SAMPLE, HEARTBEAT, REPLY, FAULT)
+STATUS_ARMED = 1 << 0
+STATUS_CONFIGURED = 1 << 1
+STATUS_FAULT_LATCHED = 1 << 2
+STATUS_WATCHDOG_TRIPPED = 1 << 3
+STATUS_AMPLIFIER_FAULT = 1 << 4
+STATUS_LIMIT_POSITIVE = 1 << 5
+STATUS_LIMIT_NEGATIVE = 1 << 6
+STATUS_INDEX_LATCHED = 1 << 7
+STATUS_BITS = {
+    STATUS_ARMED: 'armed', STATUS_CONFIGURED: 'configured',
+    STATUS_FAULT_LATCHED: 'fault latched', STATUS_WATCHDOG_TRIPPED: 'watchdog tripped',
+    STATUS_AMPLIFIER_FAULT: 'amplifier fault', STATUS_LIMIT_POSITIVE: 'positive limit',
+    STATUS_LIMIT_NEGATIVE: 'negative limit', STATUS_INDEX_LATCHED: 'index latched',
+}
+
+# -- fault codes (SAMPLE.fault_code, HEARTBEAT.fault_code, FAULT.code)
+FAULT_NONE = 0
+FAULT_WATCHDOG = 1
+FAULT_AMPLIFIER = 2
+FAULT_LIMIT = 3
+FAULT_POWER_UP = 4
+FAULT_INTERNAL = 5
+FAULT_DISARMED = 6
+FAULT_NAMES = {
+    FAULT_NONE: 'none', FAULT_WATCHDOG: 'watchdog: no valid COMMAND within the timeout',
+    FAULT_AMPLIFIER: 'amplifier fault', FAULT_LIMIT: 'limit switch',
+    FAULT_POWER_UP: 'power-up (device started or rebooted)', FAULT_INTERNAL: 'internal error',
+    FAULT_DISARMED: 'disarmed by the host',
+}
+
+# -- HELLO_ACK.result and REPLY.result
+RESULT_OK = 0
+RESULT_UNKNOWN_CHANNEL = 1
+RESULT_CHANNEL_BUSY = 2
+RESULT_VERSION_MISMATCH = 3
+RESULT_NOT_CONFIGURED = 4
+RESULT_FAULT_LATCHED = 5
+RESULT_BAD_CONFIG = 6
+RESULT_NAMES = {
+    RESULT_OK: 'ok', RESULT_UNKNOWN_CHANNEL: 'unknown channel',
+    RESULT_CHANNEL_BUSY: 'channel armed by another host',
+    RESULT_VERSION_MISMATCH: 'protocol version or layout mismatch',
+    RESULT_NOT_CONFIGURED: 'channel not configured (send CONFIG first)',
+    RESULT_FAULT_LATCHED: 'fault latched (send CLEAR_FAULT first)',
+    RESULT_BAD_CONFIG: 'configuration out of range',
+}
+
+# -- CONFIG.safe_extender
+SAFE_EXTENDER_HOLD = 0
+SAFE_EXTENDER_RAMP = 1
+
+CHANNEL_NAME_SIZE = 16
+
+
+class ProtocolError(PiezowormError, ValueError):
+    """A datagram that is not a valid frame of this protocol (any reason)."""
+
+
+def crc16(data: bytes | bytearray | memoryview) -> int:
+    """CRC-16/CCITT-FALSE (poly 0x1021, init 0xFFFF, no reflection, no final xor)."""
+    return binascii.crc_hqx(data, 0xFFFF)
+
+
+# ----------------------------------------------------------------------------- messages
+
+@dataclass(frozen=True)
+class Message:
+    """Base of the payloads; each subclass has a ``TYPE`` and a fixed ``LAYOUT``."""
+
+    TYPE: ClassVar[int] = -1
+    LAYOUT: ClassVar[struct.Struct] = struct.Struct('<')
+
+    def _values(self) -> tuple:
+        return tuple(getattr(self, f.name) for f in dataclasses.fields(self))
+
+    def _check(self) -> None:
+        """Raise ProtocolError for a field value the layout cannot carry."""
+
+
+def _finite(name: str, value: float) -> None:
+    if not math.isfinite(value):
+        raise ProtocolError(f'{name} must be finite, got {value!r}')
+
+
+def _name_bytes(name: str) -> bytes:
+    try:
+        raw = name.encode('ascii')
+    except (UnicodeEncodeError, AttributeError):
+        raise ProtocolError(f'channel name must be ASCII, got {name!r}') from None
+    if not 0 < len(raw) <= CHANNEL_NAME_SIZE or b'\0' in raw:
+        raise ProtocolError(f'channel name must have 1-{CHANNEL_NAME_SIZE} characters, '
+                            f'got {name!r}')
+    return raw
+
+
+def _name_str(raw: bytes) -> str:
+    text = raw.rstrip(b'\0')
+    if not text or b'\0' in text or any(c < 0x20 or c > 0x7e for c in text):
+        raise ProtocolError(f'channel name is not printable ASCII: {raw!r}')
+    return text.decode('ascii')
+
+
+def _one_of(name: str, value: int, allowed) -> None:
+    if value not in allowed:
+        raise ProtocolError(f'{name}: unknown value {value}')
+
+
+@dataclass(frozen=True)
+class Hello(Message):
+    """Host -> device: open a session on the channel named ``channel_name``.
+
+    ``protocol_version`` and ``layout_hash`` are the host's; ``nonce`` is echoed in
+    HELLO_ACK so the host can match the answer to its request.
+    """
+
+    TYPE: ClassVar[int] = HELLO
+    LAYOUT: ClassVar[struct.Struct] = struct.Struct('<HHII16s')
+    protocol_version: int = PROTOCOL_VERSION
+    reserved: int = 0
+    layout_hash: int = 0
+    nonce: int = 0
+    channel_name: str = ''
+
+
+@dataclass(frozen=True)
+class HelloAck(Message):
+    """Device -> host: the answer to HELLO, the device's identity and a session token.
+
+    On any ``result`` but ``RESULT_OK`` the token is 0 and the session is not open; the
+    device's own ``protocol_version`` and ``layout_hash`` are always filled in.
+    """
+
+    TYPE: ClassVar[int] = HELLO_ACK
+    LAYOUT: ClassVar[struct.Struct] = struct.Struct('<HBBBxxxIIIIIIdd16s')
+    protocol_version: int = PROTOCOL_VERSION
+    result: int = RESULT_OK
+    channel_count: int = 1
+    index_support: int = 1
+    layout_hash: int = 0
+    session_token: int = 0
+    nonce: int = 0
+    device_id: int = 0
+    firmware_version: int = 0
+    boot_id: int = 0
+    sample_rate: float = 10_000.0
+    counts_per_metre: float = 1e8
+    channel_name: str = ''
+
+    def _check(self) -> None:
+        _one_of('HELLO_ACK.result', self.result, RESULT_NAMES)
+        _one_of('HELLO_ACK.index_support', self.index_support, (0, 1))
+        _finite('HELLO_ACK.sample_rate', self.sample_rate)
+        _finite('HELLO_ACK.counts_per_metre', self.counts_per_metre)
+        if self.sample_rate <= 0 or self.counts_per_metre <= 0:
+            raise ProtocolError('HELLO_ACK: sample_rate and counts_per_metre must be > 0')
+
+
+@dataclass(frozen=True)
+class Config(Message):
+    """Host -> device: the channel's watchdog, output limits and safe-state behaviour.
+
+    Signals are the amplifiers' input volts (0-10 V); ``ramp_rate`` (V/s) is how fast the
+    extender signal goes to ``extender_safe`` in the safe state with SAFE_EXTENDER_RAMP.
+    """
+
+    TYPE: ClassVar[int] = CONFIG
+    LAYOUT: ClassVar[struct.Struct] = struct.Struct('<IffffBxxxff')
+    watchdog_timeout_us: int = 2000
+    extender_min: float = 0.0
+    extender_max: float = 10.0
+    clamp_min: float = 0.0
+    clamp_max: float = 10.0
+    safe_extender: int = SAFE_EXTENDER_HOLD
+    ramp_rate: float = 1.0
+    extender_safe: float = 5.0
+
+    def _check(self) -> None:
+        for name in ('extender_min', 'extender_max', 'clamp_min', 'clamp_max', 'ramp_rate',
+                     'extender_safe'):
+            _finite(f'CONFIG.{name}', getattr(self, name))
+        _one_of('CONFIG.safe_extender', self.safe_extender,
+                (SAFE_EXTENDER_HOLD, SAFE_EXTENDER_RAMP))
+
+
+@dataclass(frozen=True)
+class Arm(Message):
+    """Host -> device: start applying COMMANDs on the channel (answered by REPLY)."""
+
+    TYPE: ClassVar[int] = ARM
+
+
+@dataclass(frozen=True)
+class Disarm(Message):
+    """Host -> device: go to the safe state now (answered by REPLY)."""
+
+    TYPE: ClassVar[int] = DISARM
+
+
+@dataclass(frozen=True)
+class ClearFault(Message):
+    """Host -> device: clear the latched fault; the channel stays disarmed."""
+
+    TYPE: ClassVar[int] = CLEAR_FAULT
+
+
+@dataclass(frozen=True)
+class Reply(Message):
+    """Device -> host: the outcome of CONFIG, ARM, DISARM or CLEAR_FAULT."""
+
+    TYPE: ClassVar[int] = REPLY
+    LAYOUT: ClassVar[struct.Struct] = struct.Struct('<BBH')
+    request_type: int = 0
+    result: int = RESULT_OK
+    status: int = 0
+
+    def _check(self) -> None:
+        _one_of('REPLY.request_type', self.request_type, (CONFIG, ARM, DISARM, CLEAR_FAULT))
+        _one_of('REPLY.result', self.result, RESULT_NAMES)
+
+
+@dataclass(frozen=True)
+class Sample(Message):
+    """Device -> host, every tick of an armed or configured channel.
+
+    ``encoder_count`` was latched at the tick in the header; ``index_count`` is the count
+    latched at the last index pulse (valid while STATUS_INDEX_LATCHED is set); the signals
+    are the ones the device applies now; ``late_commands`` counts COMMANDs that arrived
+    for a tick already past (ignored) since the session opened.
+    """
+
+    TYPE: ClassVar[int] = SAMPLE
+    LAYOUT: ClassVar[struct.Struct] = struct.Struct('<qqHBxffI')
+    encoder_count: int = 0
+    index_count: int = 0
+    status: int = 0
+    fault_code: int = FAULT_NONE
+    extender_signal: float = 0.0
+    clamp_signal: float = 0.0
+    late_commands: int = 0
+
+    def _check(self) -> None:
+        _one_of('SAMPLE.fault_code', self.fault_code, FAULT_NAMES)
+        _finite('SAMPLE.extender_signal', self.extender_signal)
+        _finite('SAMPLE.clamp_signal', self.clamp_signal)
+
+
+@dataclass(frozen=True)
+class Command(Message):
+    """Host -> device: the signals (V, 0-10) for the interval from tick ``for_tick``."""
+
+    TYPE: ClassVar[int] = COMMAND
+    LAYOUT: ClassVar[struct.Struct] = struct.Struct('<Qff')
+    for_tick: int = 0
+    extender_signal: float = 0.0
+    clamp_signal: float = 0.0
+
+    def _check(self) -> None:
+        _finite('COMMAND.extender_signal', self.extender_signal)
+        _finite('COMMAND.clamp_signal', self.clamp_signal)
+
+
+@dataclass(frozen=True)
+class Heartbeat(Message):
+    """Either way while a channel does not stream: liveness, status and the device's counters.
+
+    The device sends it every 100 ms on a session that is not armed; the host sends it
+    every 100 ms while it does not send COMMANDs (the counters are then 0).
+    """
+
+    TYPE: ClassVar[int] = HEARTBEAT
+    LAYOUT: ClassVar[struct.Struct] = struct.Struct('<HBxIII')
+    status: int = 0
+    fault_code: int = FAULT_NONE
+    late_commands: int = 0
+    foreign_frames: int = 0
+    crc_errors: int = 0
+
+    def _check(self) -> None:
+        _one_of('HEARTBEAT.fault_code', self.fault_code, FAULT_NAMES)
+
+
+@dataclass(frozen=True)
+class Fault(Message):
+    """Device -> host: a fault was latched (``code``), ``value_us`` a code-specific time
+    (watchdog: microseconds since the last valid COMMAND), ``text`` a short reason."""
+
+    TYPE: ClassVar[int] = FAULT
+    LAYOUT: ClassVar[struct.Struct] = struct.Struct('<BxHI32s')
+    code: int = FAULT_NONE
+    status: int = 0
+    value_us: int = 0
+    text: str = ''
+
+    def _check(self) -> None:
+        _one_of('FAULT.code', self.code, FAULT_NAMES)
+
+
+MESSAGE_TYPES: dict[int, type[Message]] = {
+    cls.TYPE: cls for cls in (Hello, HelloAck, Config, Arm, Disarm, ClearFault, Reply, Sample,
+                              Command, Heartbeat, Fault)}
+#: HELLO and HELLO_ACK keep their layout in every protocol version, so that two ends of
+#: different versions can still tell each other which version they speak.
+VERSION_FREE_TYPES = (HELLO, HELLO_ACK)
+
+
+def layout_description() -> str:
+    """The canonical text of every layout; :data:`LAYOUT_HASH` is its CRC-32 (zlib)."""
+    parts = [f'header:{HEADER.format}:magic,version,type,channel,flags,length,session,seq,'
+             f'ack,tick', f'crc:{CRC.format}:crc16-ccitt-false']
+    for type_id, cls in sorted(MESSAGE_TYPES.items()):
+        names = ','.join(f.name for f in dataclasses.fields(cls))
+        parts.append(f'{type_id:#04x}:{cls.__name__}:{cls.LAYOUT.format}:{names}')
+    return ';'.join(parts)
+
+
+LAYOUT_HASH = zlib.crc32(layout_description().encode('ascii'))
+
+
+# ----------------------------------------------------------------------------- frames
+
+@dataclass(frozen=True)
+class Frame:
+    """One datagram: header fields and the payload message.
+
+    Attributes
+    ----------
+    message : Message
+        The payload; its class gives the type.
+    channel : int
+        Channel index on the device (0 in HELLO: the name in the payload selects it).
+    session : int
+        Session token from HELLO_ACK (0 in HELLO and in a refusing HELLO_ACK).
+    seq : int
+        The sender's sequence number, +1 per frame sent on this session (mod 2**32).
+    ack : int
+        The last ``seq`` received from the peer (0: none yet).
+    tick : int
+        Device tick: the device's current tick; in host frames the tick of the latest
+        SAMPLE the host received.
+    version : int
+        Protocol version of the sender.
+    flags : int
+        Reserved, 0.
+    """
+
+    message: Message
+    channel: int = 0
+    session: int = 0
+    seq: int = 0
+    ack: int = 0
+    tick: int = 0
+    version: int = PROTOCOL_VERSION
+    flags: int = 0
+
+
+def _encode_payload(message: Message) -> bytes:
+    message._check()
+    values = []
+    for f in dataclasses.fields(message):
+        value = getattr(message, f.name)
+        values.append(_name_bytes(value) if f.name == 'channel_name'
+                      else value.encode('ascii', 'replace')[:32] if f.name == 'text'
+                      else value)
+    try:
+        return message.LAYOUT.pack(*values)
+    except struct.error as exc:
+        raise ProtocolError(f'{type(message).__name__}: {exc}') from None
+
+
+def encode(frame: Frame) -> bytes:
+    """The datagram of ``frame``; ProtocolError if a field does not fit its layout."""
+    if not isinstance(frame.message, Message) or frame.message.TYPE not in MESSAGE_TYPES:
+        raise ProtocolError(f'not a protocol message: {frame.message!r}')
+    payload = _encode_payload(frame.message)
+    try:
+        head = HEADER.pack(MAGIC, frame.version, frame.message.TYPE, frame.channel, frame.flags,
+                           len(payload), frame.session, frame.seq, frame.ack, frame.tick)
+    except struct.error as exc:
+        raise ProtocolError(f'header: {exc}') from None
+    body = head + payload
+    return body + CRC.pack(crc16(body))
+
+
+def _check_envelope(data: bytes) -> tuple:
+    """Length, magic, CRC and payload length; returns the unpacked header."""
+    if not isinstance(data, (bytes, bytearray, memoryview)):
+        raise ProtocolError(f'a frame is bytes, got {type(data).__name__}')
+    n = len(data)
+    if n < HEADER_SIZE + CRC_SIZE:
+        raise ProtocolError(f'frame too short: {n} bytes (header and CRC are '
+                            f'{HEADER_SIZE + CRC_SIZE})')
+    head = HEADER.unpack_from(data, 0)
+    if head[0] != MAGIC:
+        raise ProtocolError(f'bad magic {head[0]:#06x} (expected {MAGIC:#06x})')
+    if head[5] != n - HEADER_SIZE - CRC_SIZE:
+        raise ProtocolError(f'payload length {head[5]} does not match the datagram '
+                            f'({n} bytes)')
+    (crc,) = CRC.unpack_from(data, n - CRC_SIZE)
+    if crc != crc16(memoryview(data)[:n - CRC_SIZE]):
+        raise ProtocolError('CRC mismatch')
+    return head
+
+
+def decode(data: bytes) -> Frame:
+    """The frame in ``data``; ProtocolError for anything that is not a valid frame."""
+    head = _check_envelope(data)
+    _, version, type_id, channel, flags, length, session, seq, ack, tick = head
+    cls = MESSAGE_TYPES.get(type_id)
+    if cls is None:
+        raise ProtocolError(f'unknown message type {type_id:#04x}')
+    if version != PROTOCOL_VERSION and type_id not in VERSION_FREE_TYPES:
+        raise ProtocolError(f'protocol version {version} (this end speaks '
+                            f'{PROTOCOL_VERSION})')
+    if length != cls.LAYOUT.size:
+        raise ProtocolError(f'{cls.__name__} payload is {cls.LAYOUT.size} bytes, got {length}')
+    values = list(cls.LAYOUT.unpack_from(data, HEADER_SIZE))
+    fields = dataclasses.fields(cls)
+    for i, f in enumerate(fields):
+        if f.name == 'channel_name':
+            values[i] = _name_str(values[i])
+        elif f.name == 'text':
+            values[i] = values[i].rstrip(b'\0').decode('ascii', 'replace')
+    message = cls(*values)
+    message._check()
+    return Frame(message, channel, session, seq, ack, tick, version, flags)
+
+
+# ----------------------------------------------------------------------------- hot path
+
+_SAMPLE_LAYOUT = Sample.LAYOUT
+_COMMAND_LAYOUT = Command.LAYOUT
+_SAMPLE_FRAME_SIZE = HEADER_SIZE + _SAMPLE_LAYOUT.size + CRC_SIZE
+_COMMAND_BODY = struct.Struct('<HBBBBHIIIQQff')
+
+
+def encode_command(channel: int, session: int, seq: int, ack: int, tick: int, for_tick: int,
+                   extender_signal: float, clamp_signal: float) -> bytes:
+    """The COMMAND datagram (same bytes as :func:`encode` of a :class:`Command` frame).
+
+    The signals must be finite (the caller, the controller, guarantees it).
+    """
+    body = _COMMAND_BODY.pack(MAGIC, PROTOCOL_VERSION, COMMAND, channel, 0, _COMMAND_LAYOUT.size,
+                              session, seq, ack, tick, for_tick, extender_signal, clamp_signal)
+    return body + CRC.pack(crc16(body))
+
+
+def decode_sample(data: bytes) -> tuple[int, int, int, int, int, int, int, int, int, float,
+                                        float, int]:
+    """A SAMPLE datagram as a tuple, without building objects.
+
+    Returns ``(channel, session, seq, ack, tick, encoder_count, index_count, status,
+    fault_code, extender_signal, clamp_signal, late_commands)``; use :func:`decode` for
+    any frame that is not a SAMPLE.
+
+    Raises
+    ------
+    ProtocolError
+        If ``data`` is not a valid SAMPLE frame (including a valid frame of another type).
+    """
+    head = _check_envelope(data)
+    if head[2] != SAMPLE:
+        raise ProtocolError(f'not a SAMPLE: type {head[2]:#04x}')
+    if head[1] != PROTOCOL_VERSION:
+        raise ProtocolError(f'protocol version {head[1]} (this end speaks {PROTOCOL_VERSION})')
+    if len(data) != _SAMPLE_FRAME_SIZE:
+        raise ProtocolError(f'SAMPLE frame is {_SAMPLE_FRAME_SIZE} bytes, got {len(data)}')
+    count, index, status, fault, ext, clamp, late = _SAMPLE_LAYOUT.unpack_from(data,
+                                                                               HEADER_SIZE)
+    if fault not in FAULT_NAMES:
+        raise ProtocolError(f'SAMPLE.fault_code: unknown value {fault}')
+    if not (math.isfinite(ext) and math.isfinite(clamp)):
+        raise ProtocolError('SAMPLE signals must be finite')
+    return (head[3], head[6], head[7], head[8], head[9], count, index, status, fault, ext,
+            clamp, late)
+
+
+def frame_type(data: bytes) -> int:
+    """The type byte of a datagram (-1 if too short to have one); no validation."""
+    return data[3] if len(data) >= 4 else -1
+
+
+def status_text(status: int) -> str:
+    """The status bits as words (``'armed, configured'``; ``'none'`` if no bit is set)."""
+    words = [name for bit, name in STATUS_BITS.items() if status & bit]
+    return ', '.join(words) if words else 'none'
+
+
+def seq_gap(previous: int, current: int) -> int:
+    """Frames missing between two sequence numbers (mod 2**32; < 0: old or duplicate)."""
+    d = (current - previous) & 0xFFFFFFFF
+    if d >= 0x80000000:
+        return d - 0x100000000
+    return d - 1
