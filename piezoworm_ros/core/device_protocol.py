@@ -486,6 +486,8 @@ _SAMPLE_LAYOUT = Sample.LAYOUT
 _COMMAND_LAYOUT = Command.LAYOUT
 _SAMPLE_FRAME_SIZE = HEADER_SIZE + _SAMPLE_LAYOUT.size + CRC_SIZE
 _COMMAND_BODY = struct.Struct('<HBBBBHIIIQQff')
+_SAMPLE_BODY = struct.Struct('<HBBBBHIIIQqqHBxffI')
+_COMMAND_FRAME_SIZE = _COMMAND_BODY.size + CRC_SIZE
 
 
 def encode_command(channel: int, session: int, seq: int, ack: int, tick: int, for_tick: int,
@@ -527,6 +529,32 @@ def decode_sample(data: bytes) -> tuple[int, int, int, int, int, int, int, int, 
         raise ProtocolError('SAMPLE signals must be finite')
     return (head[3], head[6], head[7], head[8], head[9], count, index, status, fault, ext,
             clamp, late)
+
+
+def encode_sample(channel: int, session: int, seq: int, ack: int, tick: int,
+                  encoder_count: int, index_count: int, status: int, fault_code: int,
+                  extender_signal: float, clamp_signal: float, late_commands: int) -> bytes:
+    """The SAMPLE datagram (same bytes as :func:`encode` of a :class:`Sample` frame)."""
+    body = _SAMPLE_BODY.pack(MAGIC, PROTOCOL_VERSION, SAMPLE, channel, 0, _SAMPLE_LAYOUT.size,
+                             session, seq, ack, tick, encoder_count, index_count, status,
+                             fault_code, extender_signal, clamp_signal, late_commands)
+    return body + CRC.pack(crc16(body))
+
+
+def decode_command(data: bytes) -> tuple[int, int, int, int, int, int, float, float]:
+    """A COMMAND datagram as ``(channel, session, seq, ack, tick, for_tick, extender_signal,
+    clamp_signal)``; ProtocolError if ``data`` is not a valid COMMAND frame."""
+    head = _check_envelope(data)
+    if head[2] != COMMAND:
+        raise ProtocolError(f'not a COMMAND: type {head[2]:#04x}')
+    if head[1] != PROTOCOL_VERSION:
+        raise ProtocolError(f'protocol version {head[1]} (this end speaks {PROTOCOL_VERSION})')
+    if len(data) != _COMMAND_FRAME_SIZE:
+        raise ProtocolError(f'COMMAND frame is {_COMMAND_FRAME_SIZE} bytes, got {len(data)}')
+    for_tick, ext, clamp = _COMMAND_LAYOUT.unpack_from(data, HEADER_SIZE)
+    if not (math.isfinite(ext) and math.isfinite(clamp)):
+        raise ProtocolError('COMMAND signals must be finite')
+    return head[3], head[6], head[7], head[8], head[9], for_tick, ext, clamp
 
 
 def frame_type(data: bytes) -> int:

@@ -77,20 +77,23 @@ def test_every_frame_round_trips(frame):
                                              extender_signal=F32, clamp_signal=F32,
                                              late_commands=U32),
                  channel=U8, session=U32, seq=U32, ack=U32, tick=U64))
-def test_fast_sample_decoder_agrees_with_the_generic_one(frame):
+def test_fast_sample_codec_agrees_with_the_generic_one(frame):
     m = frame.message
     assert dp.decode_sample(dp.encode(frame)) == (
         frame.channel, frame.session, frame.seq, frame.ack, frame.tick, m.encoder_count,
         m.index_count, m.status, m.fault_code, m.extender_signal, m.clamp_signal,
         m.late_commands)
+    assert dp.encode_sample(frame.channel, frame.session, frame.seq, frame.ack, frame.tick,
+                            *dataclasses.astuple(m)) == dp.encode(frame)
 
 
 @given(U8, U32, U32, U32, U64, U64, F32, F32)
-def test_fast_command_encoder_gives_the_generic_bytes(channel, session, seq, ack, tick,
-                                                      for_tick, ext, clamp):
+def test_fast_command_codec_gives_the_generic_bytes(channel, session, seq, ack, tick,
+                                                    for_tick, ext, clamp):
     frame = dp.Frame(dp.Command(for_tick, ext, clamp), channel, session, seq, ack, tick)
-    assert dp.encode_command(channel, session, seq, ack, tick, for_tick, ext,
-                             clamp) == dp.encode(frame)
+    data = dp.encode_command(channel, session, seq, ack, tick, for_tick, ext, clamp)
+    assert data == dp.encode(frame)
+    assert dp.decode_command(data) == (channel, session, seq, ack, tick, for_tick, ext, clamp)
 
 
 def test_wire_layout_is_little_endian_and_fixed():
@@ -128,6 +131,8 @@ def test_malformed_frames_name_the_reason(mutate, reason):
         dp.decode(mutate(data))
     with pytest.raises(dp.ProtocolError, match=reason):
         dp.decode_sample(mutate(data))
+    with pytest.raises(dp.ProtocolError):
+        dp.decode_command(mutate(data))
 
 
 def _reframe(body: bytes) -> bytes:
@@ -175,7 +180,7 @@ def test_helpers():
 
 
 def _decode_or_protocol_error(data: bytes) -> None:
-    for fn in (dp.decode, dp.decode_sample):
+    for fn in (dp.decode, dp.decode_sample, dp.decode_command):
         try:
             fn(data)
         except dp.ProtocolError:
