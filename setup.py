@@ -29,6 +29,7 @@ setup(
             'axis_node = piezoworm_ros.axis_node:main',
             'stage_node = piezoworm_ros.stage_node:main',
             'piezoworm_bench = piezoworm_ros.bench:main',
+            'piezoworm_device_emulator = piezoworm_ros.device_emulator:main',
         ],
     },
 )

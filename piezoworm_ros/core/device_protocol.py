@@ -91,6 +91,7 @@ RESULT_VERSION_MISMATCH = 3
 RESULT_NOT_CONFIGURED = 4
 RESULT_FAULT_LATCHED = 5
 RESULT_BAD_CONFIG = 6
+RESULT_CAUSE_PRESENT = 7
 RESULT_NAMES = {
     RESULT_OK: 'ok', RESULT_UNKNOWN_CHANNEL: 'unknown channel',
     RESULT_CHANNEL_BUSY: 'channel armed by another host',
@@ -98,7 +99,9 @@ RESULT_NAMES = {
     RESULT_NOT_CONFIGURED: 'channel not configured (send CONFIG first)',
     RESULT_FAULT_LATCHED: 'fault latched (send CLEAR_FAULT first)',
     RESULT_BAD_CONFIG: 'configuration out of range',
+    RESULT_CAUSE_PRESENT: 'the fault\'s cause is still present',
 }
+REQUEST_NAMES = {CONFIG: 'CONFIG', ARM: 'ARM', DISARM: 'DISARM', CLEAR_FAULT: 'CLEAR_FAULT'}
 
 # -- CONFIG.safe_extender
 SAFE_EXTENDER_HOLD = 0
@@ -109,6 +112,10 @@ CHANNEL_NAME_SIZE = 16
 
 class ProtocolError(PiezowormError, ValueError):
     """A datagram that is not a valid frame of this protocol (any reason)."""
+
+
+class CrcError(ProtocolError):
+    """A frame whose CRC does not match its contents (receivers count these apart)."""
 
 
 def crc16(data: bytes | bytearray | memoryview) -> int:
@@ -452,7 +459,7 @@ def _check_envelope(data: bytes) -> tuple:
                             f'({n} bytes)')
     (crc,) = CRC.unpack_from(data, n - CRC_SIZE)
     if crc != crc16(memoryview(data)[:n - CRC_SIZE]):
-        raise ProtocolError('CRC mismatch')
+        raise CrcError('CRC mismatch')
     return head
 
 
