@@ -123,6 +123,7 @@ def test_layout_hash_follows_the_layouts():
     (lambda b: b[:10], 'too short'),
     (lambda b: b'XX' + b[2:], 'bad magic'),
     (lambda b: b[:-3] + bytes([b[-3] ^ 1]) + b[-2:], 'CRC mismatch'),
+    (lambda b: b[:-1] + bytes([b[-1] ^ 0x80]), 'CRC mismatch'),
     (lambda b: b + b'\0', 'payload length'),
 ])
 def test_malformed_frames_name_the_reason(mutate, reason):
@@ -133,6 +134,16 @@ def test_malformed_frames_name_the_reason(mutate, reason):
         dp.decode_sample(mutate(data))
     with pytest.raises(dp.ProtocolError):
         dp.decode_command(mutate(data))
+
+
+def test_crc_failures_are_told_apart():
+    data = bytearray(dp.encode(dp.Frame(dp.Arm())))
+    data[-1] ^= 1
+    with pytest.raises(dp.CrcError):
+        dp.decode(bytes(data))
+    with pytest.raises(dp.ProtocolError) as info:
+        dp.decode(b'XX' + bytes(data[2:]))
+    assert not isinstance(info.value, dp.CrcError)
 
 
 def _reframe(body: bytes) -> bytes:
