@@ -204,6 +204,7 @@ class DeviceLink:
         self.last_tick = -1
         self.armed = False
         self._last_command: bytes | None = None
+        self._answered_tick = -1
         self._last_command_seq = -1
         self._last_command_time = 0.0
         self._last_heartbeat = 0.0
@@ -320,6 +321,7 @@ class DeviceLink:
         self.armed = True
         self.last_tick = -1
         self._last_command = None
+        self._answered_tick = -1
 
     def disarm(self, timeout: float | None = None) -> None:
         """Safe state on the device now (clamp 0 V)."""
@@ -355,7 +357,7 @@ class DeviceLink:
 
     # -- the per-tick exchange -------------------------------------------------------
     def read_sample(self) -> LatchedSample:
-        """Block until the SAMPLE of a new tick arrives and return it.
+        """Block until the SAMPLE of a tick not answered yet arrives and return it.
 
         If several SAMPLEs are waiting (the host fell behind), the newest is returned and
         the older ones count as ``stale_samples``: answering an old tick would only give
@@ -387,10 +389,10 @@ class DeviceLink:
             newer = self._receive_sample(sock)
             if newer is None:
                 break
-            if newer is not _NOTHING:
+            if newer is not _NOTHING and newer.tick > sample.tick:
                 self.counters.stale_samples += 1
                 sample = newer
-        if self.last_tick >= 0:
+        if 0 <= self.last_tick < sample.tick:
             self.counters.missed_ticks += sample.tick - self.last_tick - 1
         self.last_tick = sample.tick
         self.counters.samples += 1
@@ -438,10 +440,14 @@ class DeviceLink:
         if fault != dp.FAULT_NONE or not status & dp.STATUS_ARMED:
             self.armed = False
             raise DeviceLinkError(fault_reason(fault, status))
-        if tick <= self.last_tick:
-            if tick == self.last_tick and self._last_command is not None:
-                sock.send(self._last_command)     # the device re-sent: answer again
-                c.resent_commands += 1
+        if tick < self.last_tick:
+            return _NOTHING
+        if tick == self.last_tick:
+            # the device re-sent the SAMPLE (lockstep: our COMMAND was lost, or not sent)
+            if self._answered_tick != tick:
+                return LatchedSample(tick, count, index, status, ext, clamp)
+            sock.send(self._last_command)
+            c.resent_commands += 1
             return _NOTHING
         return LatchedSample(tick, count, index, status, ext, clamp)
 
@@ -451,6 +457,7 @@ class DeviceLink:
         data = dp.encode_command(self.index, self.token, self.seq, self.last_seq_in,
                                  self.last_tick, self.last_tick, extender_signal, clamp_signal)
         self._last_command = data
+        self._answered_tick = self.last_tick
         self._last_command_seq = self.seq
         self._last_command_time = self.clock()
         self.counters.commands += 1
