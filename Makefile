@@ -73,3 +73,9 @@ clean:
 .PHONY: bench-axis
 bench-axis: setup
 	source ./env.sh && python tools/bench_axis_nodes.py $(BENCH_ARGS)
+
+# Two axes over the emulated I/O device (realtime, 60 s), then the fault figures.
+.PHONY: bench-device
+bench-device: setup
+	source ./env.sh && python tools/bench_device_link.py $(BENCH_ARGS) && \
+	  python tools/bench_device_link.py --faults

@@ -279,6 +279,7 @@ class DeviceEmulator:
                 self._flush_delayed(now)
             if self._tick_due(now):
                 self._advance_tick(now)
+                self._receive(0.0)      # even when behind: never starve the host's frames
                 continue
             if self.pace == 'lockstep' and now - self.last_sample_sent >= LOCKSTEP_RESEND:
                 self._resend_samples(now)

@@ -235,7 +235,6 @@ class DeviceLink:
         self._sock = sock
         self._reset_session()
         self.counters = LinkCounters()
-        self.round_trips.reset()
         try:
             info = self._handshake()
         except DeviceLinkError:
