@@ -60,8 +60,10 @@ class DeviceBackend(AxisBackend):
                     and low <= value <= high):
                 raise ParameterError(f'device.{name} must be in [{low:g}, {high:g}] s, '
                                      f'got {value!r}')
+        if isinstance(port, bool) or not isinstance(port, int) or not 0 < port < 65536:
+            raise ParameterError(f'device.port must be an integer in [1, 65535], got {port!r}')
         self.watchdog_timeout = float(watchdog_timeout)
-        self.link = DeviceLink(host, int(port), channel, connect_timeout, sample_timeout)
+        self.link = DeviceLink(host, port, channel, connect_timeout, sample_timeout)
         self.zero = 0.0
         self.homed = False
         self.notice = ''
