@@ -6,7 +6,7 @@ x:
   # axis_node (issue 4), axis x: the node's defaults, SI units. "startup only"
   # parameters are read once; changing one at runtime is refused with a reason.
   ros__parameters:
-    backend: "sim"                      # axis backend: sim (the simulated plant); startup only
+    backend: "sim"                      # axis backend: sim (the simulated plant) or device (the I/O device); startup only
     sample_rate_hz: 10000.0             # control sample rate, Hz (AxisParameters.sample_rate); startup only
     batch_period: 0.002                 # wall-clock period of the loop batches, s; startup only
     state_rate_hz: 200.0                # rate of ~/state and /joint_states, Hz
@@ -27,6 +27,13 @@ x:
     sim:                                # simulated backend (backend: sim)
       load_force: 0.0                   # simulated external force on the slide, N (live)
       seed: 0                           # seed of the simulated encoder noise; startup only
+    device:                             # the I/O device (backend: device; README "Hardware")
+      host: "127.0.0.1"                 # I/O device address; startup only
+      port: 47000                       # I/O device UDP port; startup only
+      channel: ""                       # the axis' channel name on the device ("": the node's name); startup only
+      watchdog_timeout: 0.002           # no command for this long: the device's safe state (clamp 0 V), s; startup only
+      connect_timeout: 1.0              # wait for the handshake and each request, s (<= 1.5); startup only
+      sample_timeout: 0.02              # no SAMPLE for this long faults the axis (link lost), s; startup only
     # Model and controller (piezoworm_ros/core/params.py, AxisParameters flat names
     # <group>.<field>); the defaults come from the core, uncomment to override. plant,
     # amplifier, encoder: startup only; regulator, supervisor: applied live.
@@ -77,7 +84,7 @@ y:
   # axis_node (issue 4), axis y: the node's defaults, SI units. "startup only"
   # parameters are read once; changing one at runtime is refused with a reason.
   ros__parameters:
-    backend: "sim"                      # axis backend: sim (the simulated plant); startup only
+    backend: "sim"                      # axis backend: sim (the simulated plant) or device (the I/O device); startup only
     sample_rate_hz: 10000.0             # control sample rate, Hz (AxisParameters.sample_rate); startup only
     batch_period: 0.002                 # wall-clock period of the loop batches, s; startup only
     state_rate_hz: 200.0                # rate of ~/state and /joint_states, Hz
@@ -98,6 +105,13 @@ y:
     sim:                                # simulated backend (backend: sim)
       load_force: 0.0                   # simulated external force on the slide, N (live)
       seed: 0                           # seed of the simulated encoder noise; startup only
+    device:                             # the I/O device (backend: device; README "Hardware")
+      host: "127.0.0.1"                 # I/O device address; startup only
+      port: 47000                       # I/O device UDP port; startup only
+      channel: ""                       # the axis' channel name on the device ("": the node's name); startup only
+      watchdog_timeout: 0.002           # no command for this long: the device's safe state (clamp 0 V), s; startup only
+      connect_timeout: 1.0              # wait for the handshake and each request, s (<= 1.5); startup only
+      sample_timeout: 0.02              # no SAMPLE for this long faults the axis (link lost), s; startup only
     # Model and controller (piezoworm_ros/core/params.py, AxisParameters flat names
     # <group>.<field>); the defaults come from the core, uncomment to override. plant,
     # amplifier, encoder: startup only; regulator, supervisor: applied live.

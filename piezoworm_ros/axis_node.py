@@ -44,13 +44,15 @@ from piezoworm_interfaces.action import MoveAxis
 from piezoworm_interfaces.msg import AxisSamples, AxisState
 from piezoworm_ros.core.axis_loop import MODE_MOVING, MODE_NAMES, AxisLoop, LoopLimits
 from piezoworm_ros.core.backend import SimulatedBackend
+from piezoworm_ros.core.device_backend import DeviceBackend
 from piezoworm_ros.core.errors import ParameterError, PiezowormError
 from piezoworm_ros.core.params import AxisParameters
 from piezoworm_ros.ros_context import ros_context
 
 # Node-level parameters: name -> (default, description with unit, (low, high) or None).
 NODE_PARAMS = {
-    'backend': ('sim', 'axis backend: sim (the simulated plant); startup only', None),
+    'backend': ('sim', 'axis backend: sim (the simulated plant) or device (the I/O device '
+                'over UDP, docs/device_protocol.md); startup only', None),
     'sample_rate_hz': (10_000.0, 'control sample rate, Hz (AxisParameters.sample_rate); '
                        'startup only', (100.0, 100_000.0)),
     'batch_period': (2e-3, 'wall-clock period of the loop batches, s; startup only',
@@ -78,12 +80,25 @@ NODE_PARAMS = {
     'sim.load_force': (0.0, 'simulated external force on the slide, N (live)',
                        (-1000.0, 1000.0)),
     'sim.seed': (0, 'seed of the simulated encoder noise; startup only', None),
+    'device.host': ('127.0.0.1', 'I/O device address (backend device); startup only', None),
+    'device.port': (47000, 'I/O device UDP port (backend device); startup only', None),
+    'device.channel': ('', "the axis' channel name on the device ('': the node's name); "
+                       'startup only', None),
+    'device.watchdog_timeout': (2e-3, "the device's watchdog: no command for this long puts "
+                                'the channel in its safe state (clamp 0 V), s; startup only',
+                                (1e-4, 1.0)),
+    'device.connect_timeout': (1.0, 'wait for the handshake and each request, s (reset_fault '
+                               'reconnects within it); startup only', (1e-3, 1.5)),
+    'device.sample_timeout': (0.02, 'no SAMPLE for this long faults the axis (link lost), s; '
+                              'startup only', (1e-3, 10.0)),
 }
-STARTUP_ONLY_NODE = {'backend', 'sample_rate_hz', 'batch_period', 'sim.seed'}
+STARTUP_ONLY_NODE = {'backend', 'sample_rate_hz', 'batch_period', 'sim.seed', 'device.host',
+                     'device.port', 'device.channel', 'device.watchdog_timeout',
+                     'device.connect_timeout', 'device.sample_timeout'}
 LIMIT_NAMES = ('travel_min', 'travel_max', 'max_velocity', 'max_acceleration', 'max_jerk',
                'following_error_limit', 'stall_time', 'stall_min_error', 'join_tolerance')
 LIVE_GROUPS = ('regulator.', 'supervisor.')   # AxisParameters groups that apply live
-BACKENDS = ('sim',)
+BACKENDS = ('sim', 'device')
 
 
 def _flat_names() -> list[str]:
@@ -136,15 +151,12 @@ class AxisNode(Node):
         self._closing = False
         self._declare()
         self.axis_params, self.limits = self._startup_config()
-        seed = int(self.get_parameter('sim.seed').value)
-        self.backend = SimulatedBackend(self.axis_params, seed=seed)
-        self.backend.set_load_force(float(self.get_parameter('sim.load_force').value))
+        self.backend = self._make_backend()
         self.loop = AxisLoop(self.backend, self.axis_params, self.limits,
                              batch_period=float(self.get_parameter('batch_period').value),
                              name=self.axis)
         self.loop.warm_up()   # numba compiles on first use: before the loop's clock starts
         self.add_on_set_parameters_callback(self._on_set_parameters)
-        self._homed = True   # the simulated slide needs no homing (AxisState.homed)
 
         self._goal_lock = threading.Lock()
         self._active_goal = None
@@ -189,6 +201,24 @@ class AxisNode(Node):
             f'axis {self.axis}: backend {self.get_parameter("backend").value}, '
             f'{self.axis_params.sample_rate:g} Hz, enabled and holding at '
             f'{self.loop.snapshot().position:.9g} m')
+
+    def _axis_homed(self) -> bool:
+        """AxisState.homed: the simulated slide needs no homing; a device's encoder does."""
+        return self.backend.homed if isinstance(self.backend, DeviceBackend) else True
+
+    def _make_backend(self):
+        """The backend the ``backend`` parameter names (the loop configures it)."""
+        param = self.get_parameter
+        if param('backend').value == 'device':
+            return DeviceBackend(str(param('device.host').value),
+                                 int(param('device.port').value),
+                                 str(param('device.channel').value) or self.axis,
+                                 float(param('device.watchdog_timeout').value),
+                                 float(param('device.connect_timeout').value),
+                                 float(param('device.sample_timeout').value))
+        backend = SimulatedBackend(self.axis_params, seed=int(param('sim.seed').value))
+        backend.set_load_force(float(param('sim.load_force').value))
+        return backend
 
     # ------------------------------------------------------------------ parameters
     def _declare(self) -> None:
@@ -277,7 +307,7 @@ class AxisNode(Node):
                 self.loop.set_controller_parameters(new_params)
             if new_limits != self.limits:
                 self.loop.set_limits(new_limits)
-            if 'sim.load_force' in changes:
+            if 'sim.load_force' in changes and isinstance(self.backend, SimulatedBackend):
                 self.backend.set_load_force(float(changes['sim.load_force']))
         except PiezowormError as exc:
             return SetParametersResult(successful=False, reason=str(exc))
@@ -322,7 +352,7 @@ class AxisNode(Node):
                         error=s.error, velocity=s.velocity,
                         extender_signal=s.extender_signal, clamp_signal=s.clamp_signal,
                         engaged_clamp=s.engaged_clamp, switch_count=s.switch_count,
-                        mode=s.mode, fault=s.fault, homed=self._homed)
+                        mode=s.mode, fault=s.fault, homed=self._axis_homed())
         msg.header.stamp = stamp
         msg.header.frame_id = self.axis
         self._state_pub.publish(msg)
@@ -345,7 +375,7 @@ class AxisNode(Node):
             msg = AxisSamples(
                 axis=self.axis, sample_period=ring.sample_period,
                 first_index=block.first_index, gap=block.gap, mode=int(block.mode[-1]),
-                homed=self._homed, switch_count=int(block.switch_count[-1]),
+                homed=self._axis_homed(), switch_count=int(block.switch_count[-1]),
                 position=_doubles(block.position), setpoint=_doubles(block.setpoint),
                 error=_doubles(block.error), extender_signal=_doubles(block.extender_signal),
                 clamp_signal=_doubles(block.clamp_signal),
@@ -389,6 +419,8 @@ class AxisNode(Node):
             'refused_trajectories': str(self._refused['trajectory']),
             'last_refusal': self._last_refusal,
         }
+        if isinstance(self.backend, DeviceBackend):
+            values.update(self.backend.diagnostics())
         status.values = [KeyValue(key=k, value=v) for k, v in values.items()]
         arr = DiagnosticArray(status=[status])
         arr.header.stamp = self.get_clock().now().to_msg()

@@ -1,0 +1,106 @@
+"""System test: the INSTALLED axis_node with ``backend: device`` on the installed emulator.
+
+Both are processes; the test talks to the node over DDS and watches the emulator's events.
+The emulator runs in lockstep with a 0.2 s watchdog: this checks function (the node drives
+the device, state and diagnostics show it, SIGKILL of the node trips the watchdog and the
+clamp goes to 0 V), not timing (tools/bench_device_link.py prints the figures).
+"""
+import shutil
+import signal
+import subprocess
+import threading
+import time
+
+import pytest
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray
+from rclpy.executors import SingleThreadedExecutor
+from std_msgs.msg import Float64
+
+from conftest import INSTALL_DIR, child_env
+from piezoworm_interfaces.msg import AxisState
+from piezoworm_ros.device_emulator import EmulatorProcess
+
+pytestmark = [pytest.mark.system, pytest.mark.timeout(240)]
+
+EXE = INSTALL_DIR / 'piezoworm_ros' / 'lib' / 'piezoworm_ros' / 'axis_node'
+EMULATOR = shutil.which('piezoworm_device_emulator')
+WATCHDOG = 0.2
+
+
+class Watcher:
+    """Subscribes to /x/state and /diagnostics in a background thread."""
+
+    def __init__(self):
+        self.context = rclpy.Context()
+        rclpy.init(context=self.context)
+        self.node = rclpy.create_node('device_test_client', context=self.context)
+        self.states, self.diags = [], []
+        self.node.create_subscription(AxisState, '/x/state', self.states.append, 50)
+        self.node.create_subscription(DiagnosticArray, '/diagnostics', self.diags.append, 10)
+        self.setpoint = self.node.create_publisher(Float64, '/x/setpoint', 10)
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+        self.thread = threading.Thread(target=self.executor.spin, daemon=True)
+        self.thread.start()
+
+    def wait(self, predicate, timeout):
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if predicate():
+                return True
+            time.sleep(0.02)
+        return predicate()
+
+    def close(self):
+        self.executor.shutdown()
+        self.node.destroy_node()
+        rclpy.shutdown(context=self.context)
+
+
+def test_axis_node_drives_the_device_and_sigkill_trips_the_watchdog():
+    assert EMULATOR, 'piezoworm_device_emulator is not installed (make setup)'
+    emu = EmulatorProcess(['--pace', 'lockstep', '--channels', 'x,y'], executable=EMULATOR)
+    cmd = [str(EXE), '--ros-args', '-r', '__node:=x', '-p', 'backend:=device',
+           '-p', f'device.port:={emu.port}', '-p', f'device.watchdog_timeout:={WATCHDOG}',
+           '-p', 'device.sample_timeout:=1.0']
+    node = subprocess.Popen(cmd, env=child_env({'PYTHONUNBUFFERED': '1'}),
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    watcher = Watcher()
+    try:
+        assert emu.wait_for('armed', timeout=90.0, channel='x'), node.poll()
+        assert watcher.wait(lambda: watcher.states, 30.0), 'no /x/state'
+        state = watcher.states[-1]
+        assert state.mode != AxisState.MODE_FAULT, state.fault
+        assert state.homed is False            # a device's encoder needs homing
+        start = state.position
+        watcher.setpoint.publish(Float64(data=start + 2e-6))
+        assert watcher.wait(lambda: abs(watcher.states[-1].position - start - 2e-6) < 50e-9,
+                            60.0), watcher.states[-1]
+        assert abs(emu.report('x')['position_m'] - start - 2e-6) < 50e-9
+
+        def device_diagnostics():
+            for arr in watcher.diags:
+                for status in arr.status:
+                    keys = {kv.key: kv.value for kv in status.values}
+                    if status.hardware_id == 'x' and 'link samples' in keys:
+                        return keys
+            return None
+        assert watcher.wait(lambda: device_diagnostics() is not None, 10.0)
+        keys = device_diagnostics()
+        assert int(keys['link samples']) > 0 and keys['homed'] == 'False'
+        assert 'round trip median (us)' in keys
+
+        mark = len(emu.events)
+        node.send_signal(signal.SIGKILL)
+        trip = emu.wait_for('watchdog_trip', timeout=10.0, after=mark, channel='x')
+        assert trip is not None
+        assert trip['since_last_command_ms'] >= WATCHDOG * 1e3
+        state = emu.report('x')
+        assert state['clamp_signal'] == 0.0 and not state['armed']
+    finally:
+        if node.poll() is None:
+            node.kill()
+        node.communicate(timeout=10)
+        watcher.close()
+        emu.stop()
