@@ -420,14 +420,10 @@ class DeviceEmulator:
 
     def _handle(self, data: bytes, address: tuple, now: float) -> None:
         if dp.frame_type(data) == dp.COMMAND:
-            try:
-                index, session, seq, _, _, for_tick, ext, clamp = dp.decode_command(data)
-            except dp.CrcError:
-                self.crc_errors += 1
+            command = self._decoded(dp.decode_command, data)
+            if command is None:
                 return
-            except dp.ProtocolError:
-                self.bad_frames += 1
-                return
+            index, session, seq, _, _, for_tick, ext, clamp = command
             ch = self._session_channel(index, session, seq, address)
             if ch is None or not ch.armed:
                 return
@@ -442,13 +438,8 @@ class DeviceEmulator:
             ch.commanded_tick = self.tick
             ch.last_command = now
             return
-        try:
-            frame = dp.decode(data)
-        except dp.CrcError:
-            self.crc_errors += 1
-            return
-        except dp.ProtocolError:
-            self.bad_frames += 1
+        frame = self._decoded(dp.decode, data)
+        if frame is None:
             return
         message = frame.message
         if isinstance(message, dp.Hello):
@@ -467,6 +458,16 @@ class DeviceEmulator:
             self._reply(ch, dp.DISARM, dp.RESULT_OK)
         elif isinstance(message, dp.ClearFault):
             self._reply(ch, dp.CLEAR_FAULT, self._clear_fault(ch))
+
+    def _decoded(self, decoder, data: bytes):
+        """``decoder(data)``, or None with the bad frame counted (CRC failures apart)."""
+        return dp.decode_or_none(decoder, data, self._count_bad_frame)
+
+    def _count_bad_frame(self, crc_failure: bool) -> None:
+        if crc_failure:
+            self.crc_errors += 1
+        else:
+            self.bad_frames += 1
 
     def _session_channel(self, index: int, session: int, seq: int,
                          address: tuple) -> Channel | None:

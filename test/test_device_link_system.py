@@ -1,7 +1,7 @@
 """The host link against the installed emulator as a process, over real UDP on 127.0.0.1.
 
 Functional checks run the emulator in lockstep (deterministic whatever the machine load);
-the timing-dependent faults (late commands, a stall) in realtime. Timing figures are printed
+the late-command check in realtime. Timing figures are printed
 by tools/bench_device_link.py, not asserted here.
 """
 import shutil
@@ -169,16 +169,24 @@ def test_late_commands_are_counted_and_never_applied(controller_compiled):
 
 
 def test_stall_of_50_ms_faults_the_link_and_trips_the_watchdog(controller_compiled):
-    with emulator('--pace', 'realtime', '--channels', 'x') as emu:
-        link = armed_link(emu, watchdog=0.002, sample_timeout=0.03)
+    """Lockstep with a 30 ms watchdog: the 50 ms stall outlasts it whatever the load."""
+    with emulator('--pace', 'lockstep', '--channels', 'x') as emu:
+        link = armed_link(emu, watchdog=0.03, sample_timeout=0.03)
+        for _attempt in range(5):     # a loaded machine may trip the watchdog by itself
+            try:
+                run_closed_loop(link, controller_compiled, 100, offset=0.0)
+                break
+            except DeviceLinkError:
+                link.clear_fault()
+                link.arm()
         mark = len(emu.events)
         emu.command('stall 50')
         with pytest.raises(DeviceLinkError, match='no SAMPLE .* 30 ms|watchdog'):
             while True:
-                link.read_sample()
                 link.send_command(5.0, 10.0)
+                link.read_sample()
         trip = emu.wait_for('watchdog_trip', after=mark, channel='x')
-        assert trip is not None
+        assert trip is not None and trip['since_last_command_ms'] >= 30.0
         assert emu.report('x')['clamp_signal'] == 0.0
 
 

@@ -174,8 +174,8 @@ def bench(args):
         f'{k} {(cpu1[k] - cpu0[k]) / window * 100:.0f} %' for k in pids))
     print(f'emulator: {trips} watchdog trips, {late_events} late commands, {overruns} ticks '
           f'skipped by its own overruns')
-    print('axis state age at a subscriber: not measured (the device backend is not wired '
-          'into axis_node yet)')
+    print('axis state age at a subscriber: not measured (this bench runs the loops without '
+          'ROS)')
 
 
 # ----------------------------------------------------------------------------- faults
@@ -241,7 +241,8 @@ def fault_device_kill(args):
         message = loop.reset_fault()
         refused = (f'; NOTE: the axis had faulted before the kill: {before[:80]}'
                    if before else '')
-        print(f'device killed (sample_timeout 50 ms): axis FAULT after {detected * 1e3:.1f} ms ({reason[:90]}...); '
+        print(f'device killed (sample_timeout 50 ms): axis FAULT after '
+              f'{detected * 1e3:.1f} ms ({reason[:90]}...); '
               f'after a restart reset_fault: "{message[:60]}..."; homed {backend.homed}; '
               f'notice: "{backend.notice}"{refused}')
     finally:

@@ -414,15 +414,11 @@ class DeviceLink:
             self._handle_other(data)
             return _NOTHING
         c = self.counters
-        try:
-            (channel, session, seq, ack, tick, count, index, status, fault, ext, clamp,
-             late) = dp.decode_sample(data)
-        except dp.CrcError:
-            c.crc_errors += 1
+        fields = self._decoded(dp.decode_sample, data)
+        if fields is None:
             return _NOTHING
-        except dp.ProtocolError:
-            c.malformed += 1
-            return _NOTHING
+        (channel, session, seq, ack, tick, count, index, status, fault, ext, clamp,
+         late) = fields
         if session != self.token or channel != self.index:
             c.foreign += 1
             return _NOTHING
@@ -497,16 +493,21 @@ class DeviceLink:
             return None
         return self._handle_other(data)
 
+    def _decoded(self, decoder, data: bytes):
+        """``decoder(data)``, or None with the bad frame counted (CRC failures apart)."""
+        return dp.decode_or_none(decoder, data, self._count_bad_frame)
+
+    def _count_bad_frame(self, crc_failure: bool) -> None:
+        if crc_failure:
+            self.counters.crc_errors += 1
+        else:
+            self.counters.malformed += 1
+
     def _handle_other(self, data: bytes) -> dp.Frame | None:
         """Decode and count a frame that is not a SAMPLE; raise on a FAULT while armed."""
         c = self.counters
-        try:
-            frame = dp.decode(data)
-        except dp.CrcError:
-            c.crc_errors += 1
-            return None
-        except dp.ProtocolError:
-            c.malformed += 1
+        frame = self._decoded(dp.decode, data)
+        if frame is None:
             return None
         m = frame.message
         if isinstance(m, dp.HelloAck):

@@ -497,6 +497,19 @@ _SAMPLE_BODY = struct.Struct('<HBBBBHIIIQqqHBxffI')
 _COMMAND_FRAME_SIZE = _COMMAND_BODY.size + CRC_SIZE
 
 
+def _fast_header(data: bytes, type_id: int, frame_size: int) -> tuple:
+    """The header of a frame that must be of ``type_id`` and ``frame_size`` bytes."""
+    head = _check_envelope(data)
+    name = MESSAGE_TYPES[type_id].__name__.upper()
+    if head[2] != type_id:
+        raise ProtocolError(f'not a {name}: type {head[2]:#04x}')
+    if head[1] != PROTOCOL_VERSION:
+        raise ProtocolError(f'protocol version {head[1]} (this end speaks {PROTOCOL_VERSION})')
+    if len(data) != frame_size:
+        raise ProtocolError(f'{name} frame is {frame_size} bytes, got {len(data)}')
+    return head
+
+
 def encode_command(channel: int, session: int, seq: int, ack: int, tick: int, for_tick: int,
                    extender_signal: float, clamp_signal: float) -> bytes:
     """The COMMAND datagram (same bytes as :func:`encode` of a :class:`Command` frame).
@@ -521,13 +534,7 @@ def decode_sample(data: bytes) -> tuple[int, int, int, int, int, int, int, int, 
     ProtocolError
         If ``data`` is not a valid SAMPLE frame (including a valid frame of another type).
     """
-    head = _check_envelope(data)
-    if head[2] != SAMPLE:
-        raise ProtocolError(f'not a SAMPLE: type {head[2]:#04x}')
-    if head[1] != PROTOCOL_VERSION:
-        raise ProtocolError(f'protocol version {head[1]} (this end speaks {PROTOCOL_VERSION})')
-    if len(data) != _SAMPLE_FRAME_SIZE:
-        raise ProtocolError(f'SAMPLE frame is {_SAMPLE_FRAME_SIZE} bytes, got {len(data)}')
+    head = _fast_header(data, SAMPLE, _SAMPLE_FRAME_SIZE)
     count, index, status, fault, ext, clamp, late = _SAMPLE_LAYOUT.unpack_from(data,
                                                                                HEADER_SIZE)
     if fault not in FAULT_NAMES:
@@ -551,17 +558,23 @@ def encode_sample(channel: int, session: int, seq: int, ack: int, tick: int,
 def decode_command(data: bytes) -> tuple[int, int, int, int, int, int, float, float]:
     """A COMMAND datagram as ``(channel, session, seq, ack, tick, for_tick, extender_signal,
     clamp_signal)``; ProtocolError if ``data`` is not a valid COMMAND frame."""
-    head = _check_envelope(data)
-    if head[2] != COMMAND:
-        raise ProtocolError(f'not a COMMAND: type {head[2]:#04x}')
-    if head[1] != PROTOCOL_VERSION:
-        raise ProtocolError(f'protocol version {head[1]} (this end speaks {PROTOCOL_VERSION})')
-    if len(data) != _COMMAND_FRAME_SIZE:
-        raise ProtocolError(f'COMMAND frame is {_COMMAND_FRAME_SIZE} bytes, got {len(data)}')
+    head = _fast_header(data, COMMAND, _COMMAND_FRAME_SIZE)
     for_tick, ext, clamp = _COMMAND_LAYOUT.unpack_from(data, HEADER_SIZE)
     if not (math.isfinite(ext) and math.isfinite(clamp)):
         raise ProtocolError('COMMAND signals must be finite')
     return head[3], head[6], head[7], head[8], head[9], for_tick, ext, clamp
+
+
+def decode_or_none(decoder, data: bytes, on_error):
+    """``decoder(data)``; on a ProtocolError ``on_error(is_crc_failure)`` and None.
+
+    For receivers that count bad frames (CRC failures apart) and drop them.
+    """
+    try:
+        return decoder(data)
+    except ProtocolError as exc:
+        on_error(isinstance(exc, CrcError))
+        return None
 
 
 def frame_type(data: bytes) -> int:

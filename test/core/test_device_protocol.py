@@ -10,6 +10,8 @@ from hypothesis import strategies as st
 from piezoworm_ros.core import device_protocol as dp
 
 pytestmark = pytest.mark.unit
+# deadline=None: the examples are fast, but this machine is shared; a timing limit per
+# example would test the load, not the codec
 
 F32 = st.floats(width=32, allow_nan=False, allow_infinity=False)
 U8 = st.integers(0, 0xFF)
@@ -63,7 +65,7 @@ def test_every_message_type_is_covered_by_the_strategy():
     assert set(MESSAGE_STRATEGIES) == set(dp.MESSAGE_TYPES.values())
 
 
-@settings(max_examples=2000, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=2000, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(FRAMES)
 def test_every_frame_round_trips(frame):
     data = dp.encode(frame)
@@ -72,6 +74,7 @@ def test_every_frame_round_trips(frame):
     assert dp.decode(data) == frame
 
 
+@settings(deadline=None)
 @given(st.builds(dp.Frame, message=st.builds(dp.Sample, encoder_count=I64, index_count=I64,
                                              status=U16, fault_code=FAULT_CODE,
                                              extender_signal=F32, clamp_signal=F32,
@@ -87,6 +90,7 @@ def test_fast_sample_codec_agrees_with_the_generic_one(frame):
                             *dataclasses.astuple(m)) == dp.encode(frame)
 
 
+@settings(deadline=None)
 @given(U8, U32, U32, U32, U64, U64, F32, F32)
 def test_fast_command_codec_gives_the_generic_bytes(channel, session, seq, ack, tick,
                                                     for_tick, ext, clamp):
@@ -198,13 +202,13 @@ def _decode_or_protocol_error(data: bytes) -> None:
             pass
 
 
-@settings(max_examples=3000, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=3000, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(st.binary(max_size=200))
 def test_random_bytes_raise_only_protocol_error(data):
     _decode_or_protocol_error(data)
 
 
-@settings(max_examples=3000, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=3000, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(FRAMES, st.lists(st.tuples(st.integers(0, 200), U8), min_size=1, max_size=6),
        st.booleans(), st.integers(0, 60))
 def test_mutated_frames_raise_only_protocol_error(frame, edits, fix_crc, cut):
@@ -233,3 +237,12 @@ def test_message_fields_are_documented_in_the_spec():
         for f in dataclasses.fields(cls):
             assert f'`{f.name}`' in doc, f'{cls.__name__}.{f.name}'
     assert f'{dp.LAYOUT_HASH:#010x}' in doc
+
+
+def test_decode_or_none_reports_the_kind_of_failure():
+    seen = []
+    good = dp.encode(dp.Frame(dp.Arm()))
+    assert dp.decode_or_none(dp.decode, good, seen.append) == dp.decode(good)
+    assert dp.decode_or_none(dp.decode, good[:-1] + bytes([good[-1] ^ 1]), seen.append) is None
+    assert dp.decode_or_none(dp.decode_sample, good, seen.append) is None
+    assert seen == [True, False]
