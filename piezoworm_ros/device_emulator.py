@@ -767,6 +767,19 @@ def main(argv: list[str] | None = None) -> int:
 
 
 
+def wait_until(predicate: Callable[[], bool], timeout: float, poll: float = 0.002) -> bool:
+    """Poll ``predicate`` until it is true or ``timeout`` s passed; its last value.
+
+    For scripts and tests that watch an emulator and the host side together.
+    """
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(poll)
+    return bool(predicate())
+
+
 class EmulatorProcess:
     """``piezoworm_device_emulator`` as a child process, for tests, benchmarks and the demo.
 

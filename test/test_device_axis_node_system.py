@@ -9,7 +9,6 @@ import shutil
 import signal
 import subprocess
 import threading
-import time
 
 import pytest
 import rclpy
@@ -19,7 +18,7 @@ from std_msgs.msg import Float64
 
 from conftest import INSTALL_DIR, child_env
 from piezoworm_interfaces.msg import AxisState
-from piezoworm_ros.device_emulator import EmulatorProcess
+from piezoworm_ros.device_emulator import EmulatorProcess, wait_until
 
 pytestmark = [pytest.mark.system, pytest.mark.timeout(240)]
 
@@ -44,14 +43,6 @@ class Watcher:
         self.thread = threading.Thread(target=self.executor.spin, daemon=True)
         self.thread.start()
 
-    def wait(self, predicate, timeout):
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            if predicate():
-                return True
-            time.sleep(0.02)
-        return predicate()
-
     def close(self):
         self.executor.shutdown()
         self.node.destroy_node()
@@ -69,13 +60,13 @@ def test_axis_node_drives_the_device_and_sigkill_trips_the_watchdog():
     watcher = Watcher()
     try:
         assert emu.wait_for('armed', timeout=90.0, channel='x'), node.poll()
-        assert watcher.wait(lambda: watcher.states, 30.0), 'no /x/state'
+        assert wait_until(lambda: watcher.states, 30.0), 'no /x/state'
         state = watcher.states[-1]
         assert state.mode != AxisState.MODE_FAULT, state.fault
         assert state.homed is False            # a device's encoder needs homing
         start = state.position
         watcher.setpoint.publish(Float64(data=start + 2e-6))
-        assert watcher.wait(lambda: abs(watcher.states[-1].position - start - 2e-6) < 50e-9,
+        assert wait_until(lambda: abs(watcher.states[-1].position - start - 2e-6) < 50e-9,
                             60.0), watcher.states[-1]
         assert abs(emu.report('x')['position_m'] - start - 2e-6) < 50e-9
 
@@ -86,7 +77,7 @@ def test_axis_node_drives_the_device_and_sigkill_trips_the_watchdog():
                     if status.hardware_id == 'x' and 'link samples' in keys:
                         return keys
             return None
-        assert watcher.wait(lambda: device_diagnostics() is not None, 10.0)
+        assert wait_until(lambda: device_diagnostics() is not None, 10.0)
         keys = device_diagnostics()
         assert int(keys['link samples']) > 0 and keys['homed'] == 'False'
         assert 'round trip median (us)' in keys

@@ -13,7 +13,7 @@ from piezoworm_ros.core.device_backend import DeviceBackend
 from piezoworm_ros.core.errors import BackendError
 from piezoworm_ros.core.homing import HomingSearch, HomingSettings
 from piezoworm_ros.core.params import AxisParameters
-from piezoworm_ros.device_emulator import EmulatorProcess
+from piezoworm_ros.device_emulator import EmulatorProcess, wait_until
 
 pytestmark = [pytest.mark.system, pytest.mark.timeout(180)]
 
@@ -25,15 +25,6 @@ def emulator(*args):
     assert EXECUTABLE, 'piezoworm_device_emulator is not installed (make setup)'
     return EmulatorProcess(['--pace', 'lockstep', '--channels', 'x', *args],
                            executable=EXECUTABLE)
-
-
-def wait_until(predicate, timeout):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.002)
-    return predicate()
 
 
 def test_loop_holds_and_moves_on_the_device_and_disarms_at_stop():

@@ -247,7 +247,8 @@ def test_amplifier_fault_is_reported_and_blocks_clear_fault(controller_compiled)
             while True:
                 link.send_command(5.0, 10.0)
                 link.read_sample()
-        with pytest.raises(DeviceLinkError, match="CLEAR_FAULT refused by the device: the fault's cause"):
+        with pytest.raises(DeviceLinkError,
+                           match="CLEAR_FAULT refused by the device: the fault's cause"):
             link.clear_fault()
         emu.command('amp_ok x')
         assert emu.wait_for('injected', what='amp_ok')

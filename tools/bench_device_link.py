@@ -36,7 +36,7 @@ from piezoworm_ros.core.device_backend import DeviceBackend
 from piezoworm_ros.core.errors import BackendError, PiezowormError
 from piezoworm_ros.core.params import AxisParameters
 from piezoworm_ros.core.profiles import regime_profile
-from piezoworm_ros.device_emulator import EmulatorProcess
+from piezoworm_ros.device_emulator import EmulatorProcess, wait_until
 
 TICKS = os.sysconf('SC_CLK_TCK')
 EMULATOR = shutil.which('piezoworm_device_emulator')
@@ -56,15 +56,6 @@ def circle(axis, seconds, point_rate=1000.0):
     times = np.concatenate([t[:-1] + k * t[-1] for k in range(laps)] + [[laps * t[-1]]])
     positions = np.concatenate([one[:-1]] * laps + [[one[-1]]])
     return times, positions
-
-
-def wait_until(predicate, timeout):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.002)
-    return predicate()
 
 
 def make_loop(port, axis, watchdog, sample_timeout=0.02, connect_timeout=1.0):
