@@ -58,6 +58,8 @@ HEARTBEAT_PERIOD = 0.1
 LOCKSTEP_RESEND = 1e-3
 MAX_CATCH_UP = 0.01           # s of ticks run back to back before the emulator skips ahead
 EVENT_SUMMARY_PERIOD = 0.5    # s between late/foreign/bad frame summaries
+REST_VELOCITY = 1e-12         # m/s: below it a disarmed plant is at rest (not stepped)
+IDLE_WAKE = 1e-3              # s: with no channel armed the loop wakes this often
 FIRMWARE_VERSION = 0x010000
 _NOISE_BLOCK = 4096
 
@@ -160,8 +162,25 @@ class Channel:
             s |= dp.STATUS_INDEX_LATCHED
         return s
 
+    def at_rest(self) -> bool:
+        """Plant still and the amplifiers at their targets: a tick would change nothing."""
+        q = self.plant.state
+        amp = self.params.amplifier
+        return (abs(q[1]) < REST_VELOCITY and abs(q[3]) < REST_VELOCITY
+                and abs(q[5]) < REST_VELOCITY
+                and abs(q[6] - min(max(self.extender_out * amp.gain, 0.0),
+                                   amp.max_output_voltage)) < 1e-9
+                and abs(q[7] - min(max(self.clamp_out * amp.gain, 0.0),
+                                   amp.max_output_voltage)) < 1e-9)
+
     def step(self, sample_rate: float) -> None:
-        """Advance the plant over one tick with the outputs held (the ramp of the safe state)."""
+        """Advance the plant over one tick with the outputs held (the ramp of the safe state).
+
+        A channel that is not armed and at rest is not stepped (nothing would change), which
+        keeps an idle emulator cheap.
+        """
+        if not self.armed and not self.ramp and self.at_rest():
+            return
         if self.ramp and self.config is not None:
             target = self.config.extender_safe
             delta = self.config.ramp_rate / sample_rate
@@ -283,7 +302,13 @@ class DeviceEmulator:
                 continue
             if self.pace == 'lockstep' and now - self.last_sample_sent >= LOCKSTEP_RESEND:
                 self._resend_samples(now)
-            wait = self._next_tick_time() - now if self._wall_paced() else LOCKSTEP_RESEND
+            if not any(ch.armed for ch in self.channels):
+                # nothing streams: run the ticks in small bursts (frames still wake it)
+                wait = max(self._next_tick_time() - now, IDLE_WAKE)
+            elif self.pace == 'realtime':
+                wait = self._next_tick_time() - now
+            else:
+                wait = LOCKSTEP_RESEND
             self._receive(max(0.0, min(wait, 0.002)))
         self.emit('stopped')
         self.sock.close()
