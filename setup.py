@@ -32,10 +32,12 @@ setup(
             'stage_node = piezoworm_ros.stage_node:main',
             'piezoworm_bench = piezoworm_ros.bench:main',
             'piezoworm = piezoworm_ros.cli:main',
+            'piezoworm_device_emulator = piezoworm_ros.device_emulator:main',
         ],
         # the backend registry (piezoworm_ros.core.backend.load_backend): name = module:class
         'piezoworm_ros.backends': [
             'sim = piezoworm_ros.core.sim_backend:SimulatedBackend',
+            'device = piezoworm_ros.core.device_backend:DeviceBackend',
         ],
     },
 )
