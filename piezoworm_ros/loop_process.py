@@ -78,6 +78,7 @@ class LoopShared:
     ros_time_at_start: float
     backend_lifecycle: str
     info: dict = field(default_factory=dict)
+    backend_homed: bool = True         # AxisBackend.homed
 
 
 def _layout(capacity: int) -> tuple[int, int]:
@@ -108,14 +109,15 @@ class _Server:
         loop = self.loop
         with self.box_lock:
             self.box.write(LoopShared(loop.snapshot(), loop.stats(), loop.ros_time_at_start,
-                                      self.backend.lifecycle_state, self.info))
+                                      self.backend.lifecycle_state, self.info,
+                                      self.backend.homed))
 
     # -- requests ----------------------------------------------------------------------
     def configure(self, cfg: LoopConfig) -> dict:
         from piezoworm_ros.core.axis_loop import AxisLoop
         from piezoworm_ros.core.backend import load_backend
         cls = load_backend(cfg.backend)
-        backend = cls.create(cfg.backend_values)
+        backend = cls.create(cfg.backend_values, cfg.name)
         backend.configure(cls.settings_from(cfg.backend_values, cfg.axis_parameters),
                           cfg.axis_parameters.sample_rate)
         offset, _ = _layout(self.capacity)
@@ -521,6 +523,16 @@ class RemoteBackend:
             return self._final
         shared = self._process.shared()
         return shared.backend_lifecycle if shared is not None else 'unconfigured'
+
+    @property
+    def homed(self) -> bool:
+        """The backend's ``homed`` in the state last read (the node reads it every batch)."""
+        last = self._process.last
+        return last.backend_homed if last is not None else False
+
+    def diagnostics(self) -> dict[str, str]:
+        """The backend's own ``/diagnostics`` figures (a request to the loop process)."""
+        return self._process.request('backend', 'diagnostics', ())
 
     def ended(self, state: str) -> None:
         """The loop process ended with the backend in ``state``."""

@@ -155,8 +155,9 @@ class AxisBackend(abc.ABC):
     parameters: ClassVar[dict[str, BackendParameter]] = {}
 
     @classmethod
-    def create(cls, values: dict[str, Any]) -> 'AxisBackend':
-        """A new backend from the values of its :attr:`parameters` (keys without prefix)."""
+    def create(cls, values: dict[str, Any], axis: str = '') -> 'AxisBackend':
+        """A new backend from the values of its :attr:`parameters` (keys without prefix)
+        for the axis named ``axis`` (the node's name)."""
         return cls()
 
     @classmethod
@@ -192,6 +193,15 @@ class AxisBackend(abc.ABC):
     def status(self) -> BackendStatus:
         """Current health (ok, or error with a reason)."""
         return self._status
+
+    @property
+    def homed(self) -> bool:
+        """The position's zero means something (False: an incremental encoder not homed)."""
+        return True
+
+    def diagnostics(self) -> dict[str, str]:
+        """The backend's own figures for the node's ``/diagnostics`` (name -> text)."""
+        return {}
 
     @property
     def last_clamp_signal(self) -> float:

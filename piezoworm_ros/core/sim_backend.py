@@ -52,7 +52,7 @@ class SimulatedBackend(AxisBackend):
     }
 
     @classmethod
-    def create(cls, values: dict) -> 'SimulatedBackend':
+    def create(cls, values: dict, axis: str = '') -> 'SimulatedBackend':
         return cls(seed=int(values.get('seed', 0)),
                    load_force=float(values.get('load_force', 0.0)))
 
