@@ -181,7 +181,6 @@ class AxisNode(LifecycleNode):
         self.backend: RemoteBackend | None = None
         self._process_info: dict = {}
         self.add_on_set_parameters_callback(self._on_set_parameters)
-        self._homed = True   # the simulated slide needs no homing (AxisState.homed)
         self._loop_lost = False
 
         self._goal_lock = threading.Lock()
@@ -492,13 +491,18 @@ class AxisNode(LifecycleNode):
                         error=s.error, velocity=s.velocity,
                         extender_signal=s.extender_signal, clamp_signal=s.clamp_signal,
                         engaged_clamp=s.engaged_clamp, switch_count=s.switch_count,
-                        mode=s.mode, fault=s.fault, homed=self._homed)
+                        mode=s.mode, fault=s.fault, homed=self._axis_homed())
         msg.header.stamp = stamp
         msg.header.frame_id = self.axis
         self._state_pub.publish(msg)
         js = JointState(name=[self.axis], position=[s.position], velocity=[s.velocity])
         js.header.stamp = stamp
         self._joint_pub.publish(js)
+
+    def _axis_homed(self) -> bool:
+        """AxisState.homed: the backend's (the simulated slide needs no homing, a device's
+        incremental encoder does)."""
+        return self.backend.homed if self.backend is not None else False
 
     def _publish_samples(self) -> None:
         """Every sample since the last message, in messages of at most two periods' worth."""
@@ -517,7 +521,7 @@ class AxisNode(LifecycleNode):
             msg = AxisSamples(
                 axis=self.axis, sample_period=ring.sample_period,
                 first_index=block.first_index, gap=block.gap, mode=int(block.mode[-1]),
-                homed=self._homed, switch_count=int(block.switch_count[-1]),
+                homed=self._axis_homed(), switch_count=int(block.switch_count[-1]),
                 position=_doubles(block.position), setpoint=_doubles(block.setpoint),
                 error=_doubles(block.error), extender_signal=_doubles(block.extender_signal),
                 clamp_signal=_doubles(block.clamp_signal),
@@ -570,6 +574,11 @@ class AxisNode(LifecycleNode):
             'refused_trajectories': str(self._refused['trajectory']),
             'last_refusal': self._last_refusal,
         }
+        if self.backend is not None and self._process is not None and self._process.alive:
+            try:   # the backend's own figures (a device's link counters, round trip)
+                values.update(self.backend.diagnostics())
+            except PiezowormError as exc:
+                values['backend_diagnostics'] = f'unavailable: {exc}'
         status.values = [KeyValue(key=k, value=v) for k, v in values.items()]
         arr = DiagnosticArray(status=[status])
         arr.header.stamp = self.get_clock().now().to_msg()
