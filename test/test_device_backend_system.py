@@ -120,9 +120,8 @@ def test_homing_over_the_device_finds_the_index_and_sets_zero():
         controller_step(c.state.copy(), c.params, 0.0, 0.0)
         backend.activate()
         position = backend.read(0.0).position
-        search = HomingSearch(position, 0.0, 1, HomingSettings(velocity=5e-4,
-                                                                acceleration=1e-2,
-                                                                home_offset=1e-6))
+        settings = HomingSettings(velocity=5e-4, acceleration=1e-2, home_offset=1e-6)
+        search = HomingSearch(position, 0.0, 1, settings)
         k = 0
         while not search.done and k < 20000:
             t = k * params.sample_time
