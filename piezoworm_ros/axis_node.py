@@ -49,6 +49,7 @@ from piezoworm_ros.core.errors import ParameterError, PiezowormError
 from piezoworm_ros.core.params import AxisParameters
 from piezoworm_ros.loop_process import LoopConfig, LoopProcess, RemoteBackend, RemoteLoop
 from piezoworm_ros.ros_context import ros_context
+from piezoworm_ros.ros_time import seconds, time_from_ns
 
 # Node-level parameters: name -> (default, description with unit, (low, high) or None).
 NODE_PARAMS = {
@@ -101,12 +102,6 @@ LAB_EFFECT_GROUPS = ('disturbance.', 'hysteresis.', 'glitch.', 'coupling.')
 
 def _flat_names() -> list[str]:
     return [n for n in AxisParameters.describe() if n != 'sample_rate']
-
-
-def _stamp_ns(nanoseconds: int):
-    from builtin_interfaces.msg import Time
-    sec, nanosec = divmod(int(nanoseconds), 10**9)
-    return Time(sec=sec, nanosec=nanosec)
 
 
 def _doubles(values) -> array.array:
@@ -496,7 +491,7 @@ class AxisNode(LifecycleNode):
         s = self.loop.snapshot()
         if not self.loop.accepting and not s.fault:   # inactive: nothing drives the axis
             s = replace(s, mode=MODE_DISABLED)
-        stamp = _stamp_ns(self.loop.time_ns(s.index))
+        stamp = time_from_ns(self.loop.time_ns(s.index))
         msg = AxisState(axis=self.axis, position=s.position, setpoint=s.setpoint,
                         error=s.error, velocity=s.velocity,
                         extender_signal=s.extender_signal, clamp_signal=s.clamp_signal,
@@ -536,8 +531,8 @@ class AxisNode(LifecycleNode):
                 error=_doubles(block.error), extender_signal=_doubles(block.extender_signal),
                 clamp_signal=_doubles(block.clamp_signal),
                 engaged_clamp=_bytes(block.engaged_clamp))
-            msg.first_sample_time = _stamp_ns(ring.time_ns(block.first_index))
-            msg.header.stamp = _stamp_ns(ring.time_ns(last))
+            msg.first_sample_time = time_from_ns(ring.time_ns(block.first_index))
+            msg.header.stamp = time_from_ns(ring.time_ns(last))
             msg.header.frame_id = self.axis
             self._samples_pub.publish(msg)
             self._samples_next = last + 1
@@ -639,7 +634,7 @@ class AxisNode(LifecycleNode):
                 if len(pt.positions) != 1:
                     raise ParameterError(f'point {k} has {len(pt.positions)} positions, '
                                          f'expected 1 (joint {self.axis!r})')
-                times.append(t0 + pt.time_from_start.sec + pt.time_from_start.nanosec * 1e-9)
+                times.append(t0 + seconds(pt.time_from_start))
                 positions.append(pt.positions[0])
             if times[0] < 0.0:
                 raise ParameterError(f'trajectory starts {-times[0]:.3g} s before the node '

@@ -120,12 +120,6 @@ def _result_from_action(status: int, msg: Any) -> Result:
                   status=_STATUS_NAMES.get(status, f'status {status}'), figures=figures)
 
 
-def _duration(seconds: float):
-    from builtin_interfaces.msg import Duration
-    ns = int(round(seconds * 1e9))
-    return Duration(sec=ns // 10**9, nanosec=ns % 10**9)
-
-
 def trajectory_from_arrays(t: Sequence[float], x: Sequence[float], y: Sequence[float],
                            joint_names: Sequence[str] = ('x', 'y')):
     """A ``trajectory_msgs/JointTrajectory`` of two joints from times (s) and positions (m).
@@ -136,6 +130,8 @@ def trajectory_from_arrays(t: Sequence[float], x: Sequence[float], y: Sequence[f
         If the arrays are not one-dimensional of one length, or hold a non-finite value.
     """
     from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
+
+    from piezoworm_ros.ros_time import to_duration
     try:
         arrays = [np.asarray(a, dtype=float) for a in (t, x, y)]
     except (TypeError, ValueError):
@@ -149,16 +145,14 @@ def trajectory_from_arrays(t: Sequence[float], x: Sequence[float], y: Sequence[f
             raise StageClientError(f'profile {name}[{k}] is not finite ({a[k]!r})')
     msg = JointTrajectory(joint_names=list(joint_names))
     msg.points = [JointTrajectoryPoint(positions=[float(a), float(b)],
-                                       time_from_start=_duration(float(ti)))
+                                       time_from_start=to_duration(float(ti)))
                   for ti, a, b in zip(*arrays)]
     return msg
 
 
 def _trajectory_duration(msg) -> float:
-    if not msg.points:
-        return 0.0
-    last = msg.points[-1].time_from_start
-    return last.sec + last.nanosec * 1e-9
+    from piezoworm_ros.ros_time import seconds
+    return seconds(msg.points[-1].time_from_start) if msg.points else 0.0
 
 
 class Spinner:

@@ -11,7 +11,7 @@ import math
 
 from builtin_interfaces.msg import Duration, Time
 
-__all__ = ['split_ns', 'to_time', 'to_duration', 'seconds', 'now_s']
+__all__ = ['split_ns', 'to_time', 'time_from_ns', 'to_duration', 'seconds', 'now_s']
 
 
 def split_ns(t: float) -> tuple[int, int]:
@@ -24,6 +24,12 @@ def split_ns(t: float) -> tuple[int, int]:
 def to_time(t: float) -> Time:
     """``builtin_interfaces/Time`` of ``t`` seconds."""
     sec, ns = split_ns(t)
+    return Time(sec=sec, nanosec=ns)
+
+
+def time_from_ns(nanoseconds: int) -> Time:
+    """``builtin_interfaces/Time`` of an integer count of nanoseconds (exact)."""
+    sec, ns = divmod(int(nanoseconds), 1_000_000_000)
     return Time(sec=sec, nanosec=ns)
 
 

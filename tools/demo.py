@@ -68,7 +68,7 @@ REPEATS = {'nm': 5}
 
 
 from piezoworm_ros.bench import format_length as fmt_len  # noqa: E402
-from piezoworm_ros.ros_time import to_duration  # noqa: E402
+from piezoworm_ros.ros_time import seconds, to_duration  # noqa: E402
 
 
 def bench_figures() -> dict:
@@ -128,7 +128,7 @@ class Recorder:
             self.latest_axis = getattr(self, 'latest_axis', {})
             self.latest_axis[axis] = msg
             if self.recording:
-                self.axis[axis].append((msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9,
+                self.axis[axis].append((seconds(msg.header.stamp),
                                         msg.position, msg.setpoint, msg.error, msg.switch_count))
 
     def start(self):
