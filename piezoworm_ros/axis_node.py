@@ -92,6 +92,9 @@ STARTUP_ONLY_NODE = {'backend', 'sample_rate_hz', 'batch_period', 'autostart',
                      'realtime_priority', 'loop_cpu'}
 #: How much of the sample stream the shared ring keeps for ~/samples, s.
 SAMPLE_MEMORY = 2.0
+#: Most ~/samples messages sent per samples period (two periods' worth each): a backlog
+#: drains at up to 20 times the sample rate, well within SAMPLE_MEMORY after a 1 s stall.
+SAMPLES_CATCH_UP = 10
 LIMIT_NAMES = ('travel_min', 'travel_max', 'max_velocity', 'max_acceleration', 'max_jerk',
                'following_error_limit', 'stall_time', 'stall_min_error', 'join_tolerance')
 LIVE_GROUPS = ('regulator.', 'supervisor.')   # AxisParameters groups that apply live
@@ -470,13 +473,15 @@ class AxisNode(LifecycleNode):
                 self._state_stop.wait(delay)
             now = time.monotonic()
             try:
-                if now >= next_samples:
-                    self._publish_samples()
-                    next_samples = max(next_samples + self._samples_period, now)
+                # the state first: after a stall (a stopped process, a starved machine) the
+                # newest state is what a supervisor waits for; the samples catch up after
                 if now >= next_state:
                     self._publish_state()
                     # fell behind: do not burst
                     next_state = max(next_state + self._state_period, now)
+                if now >= next_samples:
+                    self._publish_samples()
+                    next_samples = max(next_samples + self._samples_period, now)
             except Exception:   # context shut down underneath: stop quietly
                 if not rclpy.ok(context=self.context):
                     return
@@ -510,14 +515,18 @@ class AxisNode(LifecycleNode):
         return self.backend.homed if self.backend is not None else False
 
     def _publish_samples(self) -> None:
-        """Every sample since the last message, in messages of at most two periods' worth."""
+        """The samples since the last message, in messages of at most two periods' worth.
+
+        A backlog (after a stall) goes out at most ``SAMPLES_CATCH_UP`` messages per period,
+        so that the states in between stay on time; the ring holds ``SAMPLE_MEMORY`` s.
+        """
         if self._closing:
             return
         ring = self.loop.samples
         if ring is None:
             return
         per_message = max(1, round(2.0 * self._samples_period / ring.sample_period))
-        while True:
+        for _ in range(SAMPLES_CATCH_UP):
             block = ring.read_since(self._samples_next, limit=per_message)
             n = len(block)
             if n == 0:
