@@ -172,9 +172,11 @@ def test_an_out_of_tree_backend_is_found_through_its_entry_point_and_used():
     client = Lifecycle('plug_x')
     try:
         # the node declared the backend's own settings and the loop reads its slide
-        state = client.wait_state(lambda s: s.position == 1.25e-6, READY_TIMEOUT)
+        # (states between configure and activate read the slide too, as MODE_DISABLED)
+        state = client.wait_state(lambda s: s.position == 1.25e-6
+                                  and s.mode == s.MODE_HOLDING, READY_TIMEOUT)
         assert state is not None, stop_process(proc)[1]
-        assert state.mode == state.MODE_HOLDING and not state.fault
+        assert not state.fault
         assert client.wait_diag('backend_lifecycle', 'active')
     finally:
         client.close()

@@ -65,7 +65,16 @@ def recorded():
         setpoint.publish(Float64(data=500e-6))   # a move: values that change every sample
         time.sleep(SECONDS)
         after = loop.stats()
-        time.sleep(0.5)   # the last messages of the window arrive
+        # the last messages of the window arrive: on a loaded machine the publisher and this
+        # process's executor can trail the loop by a second or more
+        last = after.samples + after.skipped_samples - 1
+
+        def covered():
+            with lock:
+                return any(m.first_index + len(m.position) > last for m in samples[-50:])
+        deadline = time.monotonic() + 15.0
+        while not covered() and time.monotonic() < deadline:
+            time.sleep(0.02)
         recording.clear()
         with lock:
             yield {'samples': list(samples), 'states': list(states), 'before': before,

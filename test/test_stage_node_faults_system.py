@@ -172,7 +172,10 @@ def test_axis_stopped_for_2_s_does_not_move_on_the_aborted_job_when_it_resumes(r
     resumed = time.time()
     assert res.status == GoalStatus.STATUS_ABORTED
     assert res.result.message.startswith('axis x: no state for'), res.result.message
-    client.until(lambda: client.states['x'][-1][0] > resumed, 10.0, 'a state after resuming')
+    # by its stamp, not its receipt: a state published just before the SIGSTOP can still be
+    # in the node's send queue and arrive after the resume, with the position of then
+    client.until(lambda: seconds(client.latest('x').header.stamp) > resumed, 10.0,
+                 'a state sampled after resuming')
     at_resume = client.latest('x').setpoint
     client.until(lambda: client.latest('x').mode == AxisState.MODE_HOLDING
                  and client.states['x'][-1][0] > time.time() - 0.05, 10.0, 'x holding')

@@ -324,9 +324,14 @@ def test_coordinated_move_starts_and_arrives_together(stage):
 
 
 def test_stage_state_at_its_rate(stage):
-    n = len(stage.stage)
-    time.sleep(1.0)
-    assert len(stage.stage) - n >= 0.6 * 50.0  # state_rate_hz 50 (config/stage.yaml)
+    # counted by stamp over one second of the stage's clock, once that second has arrived:
+    # this process's executor can fall behind its subscriptions on a loaded machine
+    start = time.time()
+    stage.until(lambda: stamp(stage.stage_state()) > start + 1.0, 10.0, 'a second of states')
+    with stage.lock:
+        stamps = [stamp(m) for m in stage.stage]
+    in_window = [t for t in stamps if start <= t < start + 1.0]
+    assert len(in_window) >= 0.6 * 50.0, np.diff(in_window)  # state_rate_hz 50 (stage.yaml)
     st = stage.stage_state()
     assert st.mode == StageState.MODE_HOLDING and st.fault == ''
     assert st.x == stage.latest('x').position or abs(st.x - stage.latest('x').position) < 1e-6
