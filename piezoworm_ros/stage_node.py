@@ -217,16 +217,26 @@ class AxisLink:
     samples: list = field(default_factory=list)            # SampleBlocks not yet stepped
     state_ages: deque = field(default_factory=lambda: deque(maxlen=AGE_WINDOW))
     sample_ages: deque = field(default_factory=lambda: deque(maxlen=AGE_WINDOW))
-    receipts: deque = field(default_factory=lambda: deque(maxlen=AGE_WINDOW))  # (rx, age)
+    # (receipt, age) of the last OFFSET_WINDOW, ages increasing: its first is the least
+    offset_window: deque = field(default_factory=deque)
     used_ages: deque = field(default_factory=lambda: deque(maxlen=AGE_WINDOW))
     limits: dict | None = None                             # the axis node's own limits
     limits_asked: bool = False
     sample_gaps: int = 0
 
+    def note_receipt(self, received: float, age: float) -> None:
+        """Count a state received at ``received`` with ``age`` = receipt - stamp, s."""
+        window = self.offset_window
+        while window and window[-1][1] >= age:   # never the least while this one is newer
+            window.pop()
+        window.append((received, age))
+
     def clock_offset(self, now: float) -> float:
         """Least (receipt - stamp) of the states of the last OFFSET_WINDOW, s (nan: none)."""
-        recent = [age for rx, age in self.receipts if rx >= now - OFFSET_WINDOW]
-        return min(recent) if recent else math.nan
+        window = self.offset_window
+        while window and window[0][0] < now - OFFSET_WINDOW:
+            window.popleft()
+        return window[0][1] if window else math.nan
 
 
 def _percentiles(values) -> str:
@@ -367,7 +377,7 @@ class StageNode(Node):
         now = now_s(self)
         stamp = seconds(msg.header.stamp)
         link.state_ages.append(now - stamp)
-        link.receipts.append((now, now - stamp))
+        link.note_receipt(now, now - stamp)
         if link.view is not None and stamp <= link.view.stamp:
             return    # an older state handled late must not replace a newer one
         link.view = AxisView(stamp, now, msg.setpoint, msg.position, msg.mode, msg.fault)

@@ -10,6 +10,8 @@ import time
 import numpy as np
 import pytest
 import rclpy
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Path
 from piezoworm_ros.action_client import ActionClient
@@ -21,7 +23,7 @@ from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 from piezoworm_interfaces.action import FollowProfile, MoveStage
 from piezoworm_interfaces.msg import StageState
 from piezoworm_ros.ros_time import to_duration, to_time
-from piezoworm_ros.stage_node import StageNode
+from piezoworm_ros.stage_node import OFFSET_WINDOW, AxisLink, StageNode
 
 pytestmark = pytest.mark.node
 
@@ -250,3 +252,20 @@ def test_a_path_message_at_1e6_m_is_refused_and_the_node_lives_on(ros):
                        MoveStage.Goal(x=math.nan, y=0.0))
     assert not handle.accepted       # still answering
     client.destroy_publisher(pub)
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.tuples(st.floats(0.0, 0.5), st.floats(-0.1, 0.1)), min_size=1,
+                max_size=300), st.integers(0, 299))
+def test_the_clock_offset_is_the_least_age_of_the_last_window(steps, query_every):
+    """The sliding minimum equals the minimum over the receipts of the last OFFSET_WINDOW."""
+    link, now, seen = AxisLink('x'), 100.0, []
+    for k, (dt, age) in enumerate(steps):
+        now += dt
+        link.note_receipt(now, age)
+        seen.append((now, age))
+        if query_every and k % query_every == 0 or k == len(steps) - 1:
+            recent = [a for rx, a in seen if rx >= now - OFFSET_WINDOW]
+            expected = min(recent) if recent else math.nan
+            got = link.clock_offset(now)
+            assert got == expected or (math.isnan(got) and math.isnan(expected))
