@@ -134,13 +134,15 @@ def test_axis_killed_mid_profile_aborts_with_the_reason_and_the_other_axis_holds
     started(client, 'y')
     time.sleep(0.5)
     nodes['x'].proc.kill()
-    killed = time.monotonic()
+    killed, killed_at = time.monotonic(), time.time()
     res = client.wait(handle.get_result_async(), 10.0)
     took = time.monotonic() - killed
     assert res.status == GoalStatus.STATUS_ABORTED
     assert res.result.message.startswith('axis x: no state for'), res.result.message
     print(f'goal aborted {took:.3f} s after the SIGKILL of x')
-    assert took <= AXIS_TIMEOUT + 0.1, took
+    # the stage's log stamps say whether it saw the silence late or its answer came late
+    assert took <= AXIS_TIMEOUT + 0.1, (took, res.result.message, f'killed at {killed_at:.3f}',
+                                        nodes['stage'].log(1000))
     # y was stopped: it holds short of the end
     client.until(lambda: client.latest('y').mode == AxisState.MODE_HOLDING, 5.0, 'y holding')
     held = client.latest('y').setpoint

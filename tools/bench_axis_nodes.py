@@ -38,9 +38,8 @@ import rclpy  # noqa: E402
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
 from rclpy.executors import MultiThreadedExecutor, SingleThreadedExecutor  # noqa: E402
 
-from piezoworm_interfaces.action import FollowProfile  # noqa: E402
 from piezoworm_interfaces.msg import AxisSamples, AxisState, StageState  # noqa: E402
-from piezoworm_ros.action_client import ActionClient  # noqa: E402
+from piezoworm_ros.client import StageClient  # noqa: E402
 from piezoworm_ros.launch_free import NodeSet, child_pids  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -121,13 +120,13 @@ class Watch:
             return dict(self.diag[axis][-1][1]) if self.diag[axis] else {}
 
 
-def drive(follow, watch, stop, outcomes):
-    """The mm circle through /stage/follow_profile, again and again, until ``stop``."""
+def drive(stage, stop, outcomes):
+    """The mm circle through ``StageClient.follow``, again and again, until ``stop``."""
     while not stop.is_set():
-        st = watch.stage
-        goal = FollowProfile.Goal(profile=regime_trajectory('mm', (st.setpoint_x,
-                                                                   st.setpoint_y)))
-        res, message = run_goal(follow, goal, regime_duration('mm') + 60.0)
+        st = stage.state().stage
+        profile = regime_trajectory('mm', (st.setpoint_x, st.setpoint_y))
+        res, message = run_goal(
+            lambda: stage.follow(profile, timeout=regime_duration('mm') + 60.0))
         outcomes.append((res is not None and res.success, message))
 
 
@@ -151,7 +150,7 @@ def main():
     rclpy.init()
     node = rclpy.create_node('bench_axis_nodes')
     watch = Watch(node)
-    follow = ActionClient(node, FollowProfile, '/stage/follow_profile')
+    stage = None
     executor = MultiThreadedExecutor(num_threads=3)
     executor.add_node(node)
     spin = threading.Thread(target=executor.spin, daemon=True)
@@ -159,8 +158,8 @@ def main():
     try:
         print('starting x, y, stage ...', flush=True)
         nodes.start()
-        if not follow.wait_for_server(timeout_sec=20.0):
-            raise RuntimeError('/stage/follow_profile not available')
+        stage = StageClient(timeout=60.0, node_name='bench_axis_driver')
+        stage.wait_ready(20.0)
         while watch.stage is None or any(not watch.diag_of(a) for a in AXES):
             time.sleep(0.05)
         time.sleep(2.0)
@@ -170,7 +169,7 @@ def main():
                 procs[f'{a} loop'] = pid
         procs['stage node'] = nodes['stage'].proc.pid
         stop, outcomes = threading.Event(), []
-        driver = threading.Thread(target=drive, args=(follow, watch, stop, outcomes),
+        driver = threading.Thread(target=drive, args=(stage, stop, outcomes),
                                   daemon=True)
         driver.start()
         time.sleep(1.0)                      # the first profile is under way
@@ -229,7 +228,8 @@ def main():
               (f'; failures: {[m for s, m in outcomes if not s][:3]}' if ok < len(outcomes)
                else ''))
     finally:
-        follow.destroy()
+        if stage is not None:
+            stage.close()
         executor.shutdown(timeout_sec=1.0)
         node.destroy_node()
         rclpy.try_shutdown()
