@@ -1,5 +1,5 @@
-import os
 from glob import glob
+import os
 
 from setuptools import find_packages, setup
 
@@ -15,7 +15,8 @@ setup(
     data_files=[
         ('share/ament_index/resource_index/packages', ['resource/' + PACKAGE]),
         ('share/' + PACKAGE, ['package.xml']),
-        (os.path.join('share', PACKAGE, 'config'), [f for f in glob('config/*.yaml') if os.path.exists(f)]),
+        (os.path.join('share', PACKAGE, 'config'),
+         [f for f in glob('config/*.yaml') if os.path.exists(f)]),
         (os.path.join('share', PACKAGE, 'launch'),
          [f for f in glob('launch/*.launch.xml') if os.path.exists(f)]),
     ],

@@ -35,25 +35,23 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+from dataclasses import dataclass, field
 import json
 import math
+from pathlib import Path
 import sys
 import time as _time
-from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
-
 from piezoworm_ros.core.controller import improved_parameters
-from piezoworm_ros.core.lab_model import MODELS, model_parameters, switching_aware_parameters
+from piezoworm_ros.core.lab_model import model_parameters, MODELS, switching_aware_parameters
 from piezoworm_ros.core.linearise import dc_gain, discrete_plant_tf
 from piezoworm_ros.core.metrics import (peak_errors_at_and_between_switches, rms, step_metrics,
                                         tracking_error)
 from piezoworm_ros.core.params import AxisParameters
 from piezoworm_ros.core.planner import MoveLimits, plan_move
-from piezoworm_ros.core.profiles import (regime_duration, regime_profile, sample_times, sine,
-                                         step)
+from piezoworm_ros.core.profiles import regime_duration, regime_profile, sample_times, sine, step
 
 __all__ = ['BenchResult', 'main', 'format_length', 'run_benchmark', 'run_regime']
 
@@ -246,8 +244,8 @@ def run_ilc(params: AxisParameters, scale: str = 'um',
 
     learnt, _, _ = repeat(True)
     plain, ex, ey = repeat(False)
-    spread = [rms(tracking_error(a, b)) for a, b in zip(ex - ex.mean(axis=0),
-                                                         ey - ey.mean(axis=0))]
+    spread = [rms(tracking_error(a, b))
+              for a, b in zip(ex - ex.mean(axis=0), ey - ey.mean(axis=0))]
     return {'scale': scale, 'passes': passes, 'rms_error_m': learnt,
             'rms_error_no_learning_m': plain,
             'non_repeatable_rms_m': rms(np.asarray(spread)),
@@ -279,7 +277,8 @@ def reference_integration(params: AxisParameters, samples: int = 300) -> dict[st
         fast, ref = replay(params.plant, params.amplifier, params.sample_time, start,
                            trace.extender_signal, trace.clamp_signal)
         diff = fast - ref
-        out[name] = {'rms_difference_m': rms(diff), 'max_difference_m': float(np.max(np.abs(diff))),
+        out[name] = {'rms_difference_m': rms(diff),
+                     'max_difference_m': float(np.max(np.abs(diff))),
                      'samples': int(len(reference)), 'switches': _switches(trace),
                      'travel_m': float(np.ptp(ref))}
     return out
@@ -572,9 +571,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument('--controller', choices=('paper', 'improved', 'switching_aware', 'both',
                                                  'all'), default='all',
                         help="controller(s) to test: the paper's composite controller, the "
-                             "improved one (feedforward and a hold through clamp switches, "
-                             "see piezoworm_ros.core.controller), the switching-aware one "
-                             "(improved plus inverse-hysteresis feedforward, see "
+                             'improved one (feedforward and a hold through clamp switches, '
+                             'see piezoworm_ros.core.controller), the switching-aware one '
+                             '(improved plus inverse-hysteresis feedforward, see '
                              "piezoworm_ros.core.lab_model), 'both' (paper and improved) or "
                              "'all' (default; the JSON then has the improved figures under "
                              "'improved' and the switching-aware ones under "
@@ -619,7 +618,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                                model if args.model != 'ideal' else ''))
             ilc = summary.get('switching_aware', {}).get('ilc_um')
             if ilc:
-                print(f'switching-aware + ILC, um circle repeated: RMS eq. 11 per pass ' +
+                print('switching-aware + ILC, um circle repeated: RMS eq. 11 per pass ' +
                       ', '.join(format_length(v) for v in ilc['rms_error_m']))
                 print('  the same passes without learning: ' +
                       ', '.join(format_length(v) for v in ilc['rms_error_no_learning_m']) +

@@ -25,11 +25,11 @@ import importlib
 import json
 import math
 import os
+from pathlib import Path
 import signal
 import subprocess
 import tempfile
 import time
-from pathlib import Path
 from typing import Any, Callable, Mapping
 
 PACKAGE = 'piezoworm_ros'

@@ -27,11 +27,11 @@ from __future__ import annotations
 
 import importlib
 import os
+from pathlib import Path
 import queue
 import shutil
 import threading
 import time
-from pathlib import Path
 from typing import Callable, Iterable, Iterator, Sequence
 
 from piezoworm_ros.client import Spinner
@@ -65,7 +65,7 @@ def bag_typestore():
     embeds the real definitions.
     """
     from ament_index_python.packages import get_package_share_directory
-    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+    from rosbags.typesys import get_types_from_msg, get_typestore, Stores
 
     store = get_typestore(Stores.ROS2_JAZZY)
     share = Path(get_package_share_directory('piezoworm_interfaces')) / 'msg'

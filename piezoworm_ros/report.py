@@ -18,17 +18,16 @@ sample (:class:`piezoworm_ros.core.stage_planner.TrackingAccumulator`, as the st
 
 from __future__ import annotations
 
+from collections import defaultdict
+from dataclasses import dataclass, field
 import html
 import math
 import os
-from collections import defaultdict
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Sequence
 
 import numpy as np
-
-from piezoworm_ros.recording import ACTIONS, RecordingError, read_bag
+from piezoworm_ros.recording import ACTIONS, read_bag, RecordingError
 
 __all__ = ['AxisSeries', 'Job', 'default_report_dir', 'find_jobs', 'load_bag', 'write_report']
 

@@ -17,11 +17,10 @@ import time
 
 os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
 
+from piezoworm_interfaces.action import FollowProfile, MoveAxis, MoveStage  # noqa: E402
 import rclpy  # noqa: E402
 from rclpy.action import ActionServer  # noqa: E402
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor  # noqa: E402
-
-from piezoworm_interfaces.action import FollowProfile, MoveAxis, MoveStage  # noqa: E402
 
 ACTIONS = {'MoveAxis': MoveAxis, 'MoveStage': MoveStage, 'FollowProfile': FollowProfile}
 FEEDBACK_COUNT = 10

@@ -6,10 +6,10 @@ inherit them through ``os.environ`` (see the ``run_python`` / ``spawn_python``
 fixtures, which also pass the same environment explicitly).
 """
 import os
+from pathlib import Path
 import signal
 import subprocess
 import sys
-from pathlib import Path
 
 import pytest
 

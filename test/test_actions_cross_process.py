@@ -9,17 +9,16 @@ import select
 import sys
 import time
 
-import pytest
-import rclpy
 from action_msgs.msg import GoalStatus
 from builtin_interfaces.msg import Duration
+from conftest import kill, TEST_DIR
+from piezoworm_interfaces.action import FollowProfile, MoveAxis, MoveStage
 from piezoworm_ros.action_client import ActionClient
+import pytest
+import rclpy
 from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
 from trajectory_msgs.msg import JointTrajectoryPoint
-
-from conftest import TEST_DIR, kill
-from piezoworm_interfaces.action import FollowProfile, MoveAxis, MoveStage
 
 pytestmark = pytest.mark.system
 
@@ -120,7 +119,7 @@ def test_action_across_processes(name, spawn_python):
         while not feedback and time.monotonic() < deadline:
             executor.spin_once(timeout_sec=0.05)
         assert isinstance(wrapped.result, action.Result)
-        print("%s: %d feedback messages" % (name, len(feedback)))
+        print('%s: %d feedback messages' % (name, len(feedback)))
         check_result(name, goal, wrapped.result, feedback)
         client.destroy()
     finally:

@@ -2,11 +2,10 @@
 import importlib
 import math
 
-import pytest
-from rclpy.serialization import deserialize_message, serialize_message
-
 from piezoworm_interfaces.action import FollowProfile, Home, MoveAxis, MoveStage
 from piezoworm_interfaces.msg import AxisSamples, AxisState, StageState
+import pytest
+from rclpy.serialization import deserialize_message, serialize_message
 
 pytestmark = pytest.mark.unit
 
@@ -38,32 +37,33 @@ ALL_TYPES = [('AxisState', AxisState), ('AxisSamples', AxisSamples),
 # Fields the issue requires (a type may add more): name -> ROS type.
 F, U8, U32, S, B = 'double', 'uint8', 'uint32', 'string', 'boolean'
 REQUIRED_FIELDS = {
-    AxisState: dict(header='std_msgs/Header', axis=S, position=F, setpoint=F, error=F,
-                    velocity=F, extender_signal=F, clamp_signal=F, engaged_clamp=U8,
-                    switch_count=U32, mode=U8, fault=S, homed=B),
-    AxisSamples: dict(header='std_msgs/Header', axis=S,
-                      first_sample_time='builtin_interfaces/Time', sample_period=F,
-                      first_index='uint64', gap=U32, position='sequence<double>',
-                      setpoint='sequence<double>', error='sequence<double>',
-                      extender_signal='sequence<double>', clamp_signal='sequence<double>',
-                      engaged_clamp='sequence<uint8>'),
-    StageState: dict(header='std_msgs/Header', x=F, y=F, setpoint_x=F, setpoint_y=F,
-                     error_x=F, error_y=F, tracking_error=F, rms_error=F, progress=F,
-                     mode=U8, fault=S),
-    MoveAxis.Goal: dict(target=F, max_velocity=F, tolerance=F, settle_time=F),
-    MoveAxis.Result: dict(success=B, final_position=F, final_error=F, elapsed=F, message=S),
-    MoveAxis.Feedback: dict(position=F, error=F, remaining=F),
-    MoveStage.Goal: dict(x=F, y=F, max_velocity=F, tolerance=F),
-    MoveStage.Result: dict(success=B, final_x=F, final_y=F, final_error=F, elapsed=F,
-                           message=S),
-    MoveStage.Feedback: dict(x=F, y=F, remaining=F),
-    FollowProfile.Goal: dict(profile='trajectory_msgs/JointTrajectory'),
-    FollowProfile.Result: dict(success=B, rms_error=F, max_error=F, duration=F,
-                               samples=U32, message=S),
-    FollowProfile.Feedback: dict(progress=F, tracking_error=F, rms_error=F),
-    Home.Goal: dict(direction='int8', max_velocity=F),
-    Home.Result: dict(success=B, index_position=F, message=S),
-    Home.Feedback: dict(position=F),
+    AxisState: {'header': 'std_msgs/Header', 'axis': S, 'position': F, 'setpoint': F, 'error': F,
+                'velocity': F, 'extender_signal': F, 'clamp_signal': F, 'engaged_clamp': U8,
+                'switch_count': U32, 'mode': U8, 'fault': S, 'homed': B},
+    AxisSamples: {'header': 'std_msgs/Header', 'axis': S,
+                  'first_sample_time': 'builtin_interfaces/Time', 'sample_period': F,
+                  'first_index': 'uint64', 'gap': U32, 'position': 'sequence<double>',
+                  'setpoint': 'sequence<double>', 'error': 'sequence<double>',
+                  'extender_signal': 'sequence<double>', 'clamp_signal': 'sequence<double>',
+                  'engaged_clamp': 'sequence<uint8>'},
+    StageState: {'header': 'std_msgs/Header', 'x': F, 'y': F, 'setpoint_x': F, 'setpoint_y': F,
+                 'error_x': F, 'error_y': F, 'tracking_error': F, 'rms_error': F, 'progress': F,
+                 'mode': U8, 'fault': S},
+    MoveAxis.Goal: {'target': F, 'max_velocity': F, 'tolerance': F, 'settle_time': F},
+    MoveAxis.Result: {'success': B, 'final_position': F, 'final_error': F, 'elapsed': F,
+                      'message': S},
+    MoveAxis.Feedback: {'position': F, 'error': F, 'remaining': F},
+    MoveStage.Goal: {'x': F, 'y': F, 'max_velocity': F, 'tolerance': F},
+    MoveStage.Result: {'success': B, 'final_x': F, 'final_y': F, 'final_error': F, 'elapsed': F,
+                       'message': S},
+    MoveStage.Feedback: {'x': F, 'y': F, 'remaining': F},
+    FollowProfile.Goal: {'profile': 'trajectory_msgs/JointTrajectory'},
+    FollowProfile.Result: {'success': B, 'rms_error': F, 'max_error': F, 'duration': F,
+                           'samples': U32, 'message': S},
+    FollowProfile.Feedback: {'progress': F, 'tracking_error': F, 'rms_error': F},
+    Home.Goal: {'direction': 'int8', 'max_velocity': F},
+    Home.Result: {'success': B, 'index_position': F, 'message': S},
+    Home.Feedback: {'position': F},
 }
 
 INT_TYPES = {'uint8', 'int8', 'uint16', 'int16', 'uint32', 'int32', 'uint64', 'int64',

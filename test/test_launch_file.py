@@ -7,10 +7,9 @@ installed tree and the parameter file.
 import re
 import xml.etree.ElementTree as ET
 
+from conftest import INSTALL_DIR, REPO_ROOT
 import pytest
 import yaml
-
-from conftest import INSTALL_DIR, REPO_ROOT
 
 pytestmark = pytest.mark.system
 

@@ -5,9 +5,8 @@ import os
 import subprocess
 import xml.etree.ElementTree as ET
 
+from conftest import child_env, INSTALL_DIR, REPO_ROOT
 import pytest
-
-from conftest import INSTALL_DIR, REPO_ROOT, child_env
 
 pytestmark = pytest.mark.system
 

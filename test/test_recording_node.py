@@ -4,23 +4,22 @@ Known messages are published (an axis ``q`` and a stage ``s`` that exist only he
 bag's counts and contents can be compared exactly with what was published.
 """
 import json
+from pathlib import Path
 import re
 import time
 import uuid
-from pathlib import Path
 
+from action_msgs.msg import GoalStatus, GoalStatusArray
 import numpy as np
+from numpy.testing import assert_allclose
+from piezoworm_interfaces.msg import AxisSamples, AxisState, StageState
+from piezoworm_ros.recording import BagRecorder, read_bag, RecordingError, wanted_topics
+from piezoworm_ros.report import write_report
 import pytest
 import rclpy
-from action_msgs.msg import GoalStatus, GoalStatusArray
-from numpy.testing import assert_allclose
 from rclpy.context import Context
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import Header
-
-from piezoworm_interfaces.msg import AxisSamples, AxisState, StageState
-from piezoworm_ros.recording import BagRecorder, RecordingError, read_bag, wanted_topics
-from piezoworm_ros.report import write_report
 
 pytestmark = [pytest.mark.node, pytest.mark.timeout(120)]
 

@@ -25,26 +25,24 @@ shared with other work are pessimistic: the load average is printed with them.
 import argparse
 import json
 import os
+from pathlib import Path
 import subprocess
 import sys
 import threading
 import time
-from pathlib import Path
 
 os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-import numpy as np  # noqa: E402
-import rclpy  # noqa: E402
+from demo import CONFIG, regime_trajectory, run_goal  # noqa: E402
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
-from rclpy.executors import MultiThreadedExecutor, SingleThreadedExecutor  # noqa: E402
-
+import numpy as np  # noqa: E402
 from piezoworm_interfaces.msg import AxisSamples, AxisState, StageState  # noqa: E402
 from piezoworm_ros.client import StageClient  # noqa: E402
-from piezoworm_ros.launch_free import NodeSet, child_pids  # noqa: E402
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from demo import CONFIG, regime_trajectory, run_goal  # noqa: E402
 from piezoworm_ros.core.profiles import regime_duration  # noqa: E402
+from piezoworm_ros.launch_free import child_pids, NodeSet  # noqa: E402
+import rclpy  # noqa: E402
+from rclpy.executors import MultiThreadedExecutor, SingleThreadedExecutor  # noqa: E402
 
 AXES = ('x', 'y')
 TICKS = os.sysconf('SC_CLK_TCK')

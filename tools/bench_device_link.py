@@ -30,8 +30,7 @@ import sys
 import time
 
 import numpy as np
-
-from piezoworm_ros.core.axis_loop import MODE_FAULT, AxisLoop, LoopLimits
+from piezoworm_ros.core.axis_loop import AxisLoop, LoopLimits, MODE_FAULT
 from piezoworm_ros.core.device_backend import DeviceBackend
 from piezoworm_ros.core.errors import BackendError, PiezowormError
 from piezoworm_ros.core.params import AxisParameters

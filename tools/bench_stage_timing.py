@@ -13,28 +13,26 @@ from __future__ import annotations
 
 import argparse
 import os
+from pathlib import Path
 import sys
 import threading
 import time
-from pathlib import Path
-
-import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-import rclpy  # noqa: E402
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
-from rclpy.context import Context  # noqa: E402
-from rclpy.executors import SingleThreadedExecutor  # noqa: E402
-from rclpy.qos import QoSProfile, ReliabilityPolicy  # noqa: E402
-
+import numpy as np  # noqa: E402
 from piezoworm_interfaces.action import FollowProfile  # noqa: E402
 from piezoworm_interfaces.msg import AxisSamples, AxisState, StageState  # noqa: E402
 from piezoworm_ros.action_client import ActionClient  # noqa: E402
 from piezoworm_ros.core.profiles import regime_profile  # noqa: E402
 from piezoworm_ros.launch_free import NodeSet  # noqa: E402
 from piezoworm_ros.ros_time import seconds, to_duration  # noqa: E402
+import rclpy  # noqa: E402
+from rclpy.context import Context  # noqa: E402
+from rclpy.executors import SingleThreadedExecutor  # noqa: E402
+from rclpy.qos import QoSProfile, ReliabilityPolicy  # noqa: E402
 
 CONFIG = REPO / 'config' / 'stage.yaml'
 
@@ -77,8 +75,8 @@ def main() -> int:
     lock = threading.Lock()
     ages = {a: [] for a in 'xy'}
     sample_ages = {a: [] for a in 'xy'}
-    last_rx = {a: None for a in 'xy'}
-    gaps = {a: 0.0 for a in 'xy'}
+    last_rx = dict.fromkeys('xy')
+    gaps = dict.fromkeys('xy', 0.0)
     diag = {}
     latest = {}
     context = Context()

@@ -30,27 +30,28 @@ from __future__ import annotations
 import argparse
 import math
 import os
+from pathlib import Path
 import sys
 import threading
 import time
-from pathlib import Path
 
 os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'  # never leave this machine
 
-import numpy as np  # noqa: E402
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
-from rclpy.qos import QoSProfile, ReliabilityPolicy  # noqa: E402
-from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint  # noqa: E402
-
+import numpy as np  # noqa: E402
 from piezoworm_interfaces.msg import AxisState, StageState  # noqa: E402
+from piezoworm_ros.bench import format_length as fmt_len  # noqa: E402
 from piezoworm_ros.client import Result, StageClient, StageClientError  # noqa: E402
+from piezoworm_ros.core.metrics import pooled_rms  # noqa: E402
 from piezoworm_ros.core.params import AxisParameters  # noqa: E402
 from piezoworm_ros.core.profiles import regime_duration, regime_profile  # noqa: E402
-from piezoworm_ros.core.metrics import pooled_rms  # noqa: E402
 from piezoworm_ros.core.simulation import lower_axis_plant  # noqa: E402
 from piezoworm_ros.core.stage_planner import TrackingAccumulator  # noqa: E402
 from piezoworm_ros.launch_free import NodeSet  # noqa: E402
 from piezoworm_ros.recording import BagRecorder  # noqa: E402
+from piezoworm_ros.ros_time import seconds, to_duration  # noqa: E402
+from rclpy.qos import QoSProfile, ReliabilityPolicy  # noqa: E402
+from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint  # noqa: E402
 
 REPO = Path(__file__).resolve().parent.parent
 CONFIG = REPO / 'config' / 'stage.yaml'
@@ -65,10 +66,6 @@ SETTLE = 2.0  # s, wait after start-up before the first profile
 X_CARRIES_Y = {'plant.slide_mass': lower_axis_plant(AxisParameters()).slide_mass}
 #: runs of a regime, their samples pooled: the 0.2 s nm circle gives few state samples per run
 REPEATS = {'nm': 5}
-
-
-from piezoworm_ros.bench import format_length as fmt_len  # noqa: E402
-from piezoworm_ros.ros_time import seconds, to_duration  # noqa: E402
 
 
 def bench_figures() -> dict:
@@ -144,10 +141,10 @@ class Recorder:
 
 def pooled(runs):
     """One result from repeated runs of a profile: RMS over all their samples pooled."""
-    res = Result(True, 'pooled', 'succeeded', figures=dict(
-        samples=sum(r.samples for r, _ in runs), duration=runs[0][0].duration,
-        rms_error=pooled_rms([r.rms_error for r, _ in runs], [r.samples for r, _ in runs]),
-        max_error=max(r.max_error for r, _ in runs)))
+    res = Result(True, 'pooled', 'succeeded', figures={
+        'samples': sum(r.samples for r, _ in runs), 'duration': runs[0][0].duration,
+        'rms_error': pooled_rms([r.rms_error for r, _ in runs], [r.samples for r, _ in runs]),
+        'max_error': max(r.max_error for r, _ in runs)})
     switches = {a: sum(sw[a] for _, sw in runs) for a in ('x', 'y')}
     return res, switches, len(runs)
 

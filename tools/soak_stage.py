@@ -18,31 +18,28 @@ environment.
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 import sys
 import threading
 import time
-from pathlib import Path
-
-import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(REPO / 'tools'))
 
-import rclpy  # noqa: E402
+from bench_stage_timing import rss_mb  # noqa: E402
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
-from rclpy.context import Context  # noqa: E402
-from rclpy.executors import SingleThreadedExecutor  # noqa: E402
-from rclpy.qos import QoSProfile, ReliabilityPolicy  # noqa: E402
-from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint  # noqa: E402
-
+import numpy as np  # noqa: E402
 from piezoworm_interfaces.action import FollowProfile, MoveStage  # noqa: E402
 from piezoworm_interfaces.msg import AxisState, StageState  # noqa: E402
 from piezoworm_ros.action_client import ActionClient  # noqa: E402
 from piezoworm_ros.launch_free import NodeSet  # noqa: E402
 from piezoworm_ros.ros_time import to_duration  # noqa: E402
-
-sys.path.insert(0, str(REPO / 'tools'))
-from bench_stage_timing import rss_mb  # noqa: E402
+import rclpy  # noqa: E402
+from rclpy.context import Context  # noqa: E402
+from rclpy.executors import SingleThreadedExecutor  # noqa: E402
+from rclpy.qos import QoSProfile, ReliabilityPolicy  # noqa: E402
+from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint  # noqa: E402
 
 CONFIG = REPO / 'config' / 'stage.yaml'
 POSITION_TOLERANCE = 100e-9   # m, a success ends with both axes this close to the last point

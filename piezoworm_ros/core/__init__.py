@@ -13,8 +13,8 @@ the directory goes to ``NUMBA_CACHE_DIR``, which numba reads when it is first im
 
 import hashlib
 import os
-import sys
 from pathlib import Path
+import sys
 
 _KERNEL_SOURCES = ('plant.py', 'controller.py', 'simulation.py')
 

@@ -15,16 +15,15 @@ wait for the next tick, so it is at most a sample period plus the two network ho
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 import ipaddress
 import math
 import random
 import socket
 import time
-from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
-
 from piezoworm_ros.core import device_protocol as dp
 from piezoworm_ros.core.errors import BackendError
 
@@ -220,7 +219,7 @@ class DeviceLink:
         return (self.previous_boot_id is not None and self.info is not None
                 and self.info.boot_id != self.previous_boot_id)
 
-    def open(self) -> DeviceInfo:
+    def open(self) -> DeviceInfo:  # noqa: A003 (an open/close pair, as on a socket)
         """Open the socket and handshake; the channel stays disarmed."""
         self.close()
         try:

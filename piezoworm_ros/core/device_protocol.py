@@ -19,11 +19,11 @@ from __future__ import annotations
 
 import binascii
 import dataclasses
+from dataclasses import dataclass
 import math
 import struct
-import zlib
-from dataclasses import dataclass
 from typing import ClassVar
+import zlib
 
 from piezoworm_ros.core.errors import PiezowormError
 
@@ -99,7 +99,7 @@ RESULT_NAMES = {
     RESULT_NOT_CONFIGURED: 'channel not configured (send CONFIG first)',
     RESULT_FAULT_LATCHED: 'fault latched (send CLEAR_FAULT first)',
     RESULT_BAD_CONFIG: 'configuration out of range',
-    RESULT_CAUSE_PRESENT: 'the fault\'s cause is still present',
+    RESULT_CAUSE_PRESENT: "the fault's cause is still present",
 }
 REQUEST_NAMES = {CONFIG: 'CONFIG', ARM: 'ARM', DISARM: 'DISARM', CLEAR_FAULT: 'CLEAR_FAULT'}
 

@@ -38,9 +38,8 @@ outputs ``p_1 .. p_n``. ``n = 0`` is the identity (hysteresis off).
 
 from __future__ import annotations
 
-import numpy as np
 from numba import njit
-
+import numpy as np
 from piezoworm_ros.core.errors import ParameterError
 
 __all__ = ['pi_vectors', 'pi_apply', 'pi_inverse', 'pi_weights', 'major_loop_width']

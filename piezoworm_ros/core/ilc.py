@@ -27,9 +27,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
-import scipy.signal
-
 from piezoworm_ros.core.errors import ParameterError
+import scipy.signal
 
 __all__ = ['ReferenceLearning']
 

@@ -22,15 +22,13 @@ from __future__ import annotations
 import dataclasses
 import math
 
-import numpy as np
-import scipy.signal
 from numba import njit
-
+import numpy as np
 from piezoworm_ros.core.errors import ParameterError
-from piezoworm_ros.core.params import (AmplifierParameters, AxisParameters,
-                                       CouplingParameters, DisturbanceParameters,
-                                       GlitchParameters, HysteresisParameters,
-                                       PlantParameters)
+from piezoworm_ros.core.params import (AmplifierParameters, AxisParameters, CouplingParameters,
+                                       DisturbanceParameters, GlitchParameters,
+                                       HysteresisParameters, PlantParameters)
+import scipy.signal
 
 __all__ = ['MODELS', 'BandLimitedDisturbance', 'glitch_force', 'glitch_vector',
            'lab_parameters', 'model_parameters', 'switching_aware_parameters']

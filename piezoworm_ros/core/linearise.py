@@ -31,10 +31,9 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy.signal import cont2discrete, ss2tf
-
 from piezoworm_ros.core.errors import ParameterError
 from piezoworm_ros.core.params import PlantParameters
+from scipy.signal import cont2discrete, ss2tf
 
 __all__ = ['continuous_state_space', 'discrete_plant_tf', 'dc_gain']
 

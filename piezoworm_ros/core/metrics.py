@@ -9,7 +9,6 @@ import math
 from typing import NamedTuple, Sequence
 
 import numpy as np
-
 from piezoworm_ros.core.errors import ParameterError
 
 __all__ = ['StepMetrics', 'peak_errors_at_and_between_switches', 'rms', 'step_metrics',
@@ -148,7 +147,7 @@ def pooled_rms(rms_values: Sequence[float], counts: Sequence[int]) -> float:
     total = int(sum(counts))
     if len(rms_values) != len(counts) or total <= 0:
         raise ParameterError(f'pooled_rms: need as many counts as RMS values and samples > 0, '
-                         f'got {len(rms_values)} values, counts {list(counts)}')
+                             f'got {len(rms_values)} values, counts {list(counts)}')
     return math.sqrt(sum(n * r * r for r, n in zip(rms_values, counts)) / total)
 
 

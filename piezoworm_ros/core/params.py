@@ -14,8 +14,8 @@ and :meth:`AxisParameters.from_flat` map it to and from dotted names such as
 from __future__ import annotations
 
 import dataclasses
-import math
 from dataclasses import dataclass, field
+import math
 from typing import Any, Mapping
 
 from piezoworm_ros.core.errors import ParameterError
@@ -96,7 +96,8 @@ class PlantParameters:
 
     def __post_init__(self) -> None:
         _check_finite_fields(self, 'plant.')
-        _require('plant.nc_threshold_voltage', self.nu_threshold_voltage < self.nc_threshold_voltage,
+        _require('plant.nc_threshold_voltage',
+                 self.nu_threshold_voltage < self.nc_threshold_voltage,
                  f'must be above plant.nu_threshold_voltage ({self.nu_threshold_voltage:g} V) so '
                  f'that both clamps grip during a switch, got {self.nc_threshold_voltage:g} V')
         _require('plant.nc_threshold_voltage', self.nc_threshold_voltage <= self.max_voltage,
@@ -237,7 +238,8 @@ class SupervisorParameters:
             strict = name_a == 'lower_limit'
             ok = a < b if strict else a <= b
             _require(f'supervisor.{name_b}', ok,
-                     f'must be {">" if strict else ">="} supervisor.{name_a} ({a:g} V), got {b:g} V')
+                     f'must be {">" if strict else ">="} supervisor.{name_a} ({a:g} V), '
+                     f'got {b:g} V')
         _require('supervisor.restore_margin',
                  self.lower_limit + self.restore_margin <= self.upper_limit - self.restore_margin,
                  f'{self.restore_margin:g} V is too wide for limits {self.lower_limit:g} V and '
@@ -352,7 +354,8 @@ class AxisParameters:
     def __post_init__(self) -> None:
         _check_finite_fields(self, '')
         signal_to_volts = self.amplifier.gain * self.supervisor.signal_max
-        _require('amplifier.gain', signal_to_volts <= self.amplifier.max_output_voltage * (1 + 1e-12),
+        _require('amplifier.gain',
+                 signal_to_volts <= self.amplifier.max_output_voltage * (1 + 1e-12),
                  f'{self.amplifier.gain:g} V/V times supervisor.signal_max '
                  f'({self.supervisor.signal_max:g} V) exceeds amplifier.max_output_voltage '
                  f'({self.amplifier.max_output_voltage:g} V)')

@@ -30,13 +30,12 @@ Every refusal raises :class:`PlanningError` with a message naming the offending 
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
+import math
 from typing import Sequence
 
 import numpy as np
-
-from piezoworm_ros.core.errors import PiezowormError, finite_float
+from piezoworm_ros.core.errors import finite_float, PiezowormError
 
 __all__ = [
     'PlanningError',

@@ -33,11 +33,10 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
-import scipy.linalg
 from numba import njit
-
+import numpy as np
 from piezoworm_ros.core.params import AmplifierParameters, PlantParameters
+import scipy.linalg
 
 # Contact of one clamp.
 SLIP = 0

@@ -20,8 +20,7 @@ import json
 from pathlib import Path
 
 import numpy as np
-
-from piezoworm_ros.core.errors import PiezowormError, finite_float
+from piezoworm_ros.core.errors import finite_float, PiezowormError
 
 __all__ = ['ProfileFileError', 'parse_profile_csv', 'parse_profile_json', 'read_profile']
 

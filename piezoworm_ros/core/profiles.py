@@ -47,7 +47,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-
 from piezoworm_ros.core.errors import ParameterError
 
 __all__ = ['REGIME_EXTENTS', 'RAMP_FRACTION', 'regime_duration', 'regime_extent',

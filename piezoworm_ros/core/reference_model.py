@@ -14,11 +14,10 @@ Slow (seconds per simulated 10 ms); meant for tests and the benchmark, not for c
 from __future__ import annotations
 
 import numpy as np
-from scipy.integrate import solve_ivp
-
 from piezoworm_ros.core import plant as _plant
 from piezoworm_ros.core.params import AmplifierParameters, PlantParameters
-from piezoworm_ros.core.plant import PiezowormPlant, contact_mode_matrices
+from piezoworm_ros.core.plant import contact_mode_matrices, PiezowormPlant
+from scipy.integrate import solve_ivp
 
 
 class ReferencePlant:

@@ -9,13 +9,12 @@ is an optimisation the loop asks for, not part of the driver interface.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
+import math
 from typing import Protocol, runtime_checkable
 
 import numpy as np
-
-from piezoworm_ros.core.backend import FAULT_BITS, AxisBackend
+from piezoworm_ros.core.backend import AxisBackend, FAULT_BITS
 from piezoworm_ros.core.controller import C_SWITCHES, controller_step
 from piezoworm_ros.core.errors import BackendError
 

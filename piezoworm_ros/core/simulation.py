@@ -22,20 +22,19 @@ previous sample). With every effect off they add nothing: :class:`AxisSimulation
 from __future__ import annotations
 
 import dataclasses
+from dataclasses import dataclass
 import math
 import time as _time
-from dataclasses import dataclass
 
-import numpy as np
 from numba import njit
-
+import numpy as np
 from piezoworm_ros.core import plant as _plant
 from piezoworm_ros.core.controller import C_SWITCHES, CompositeController, controller_step
 from piezoworm_ros.core.errors import ParameterError
 from piezoworm_ros.core.hysteresis import pi_apply, pi_vectors
 from piezoworm_ros.core.lab_model import BandLimitedDisturbance, glitch_force, glitch_vector
 from piezoworm_ros.core.params import AxisParameters, PlantParameters
-from piezoworm_ros.core.plant import PiezowormPlant, advance_sample, quantise
+from piezoworm_ros.core.plant import advance_sample, PiezowormPlant, quantise
 
 CLAMP_NC = 0
 CLAMP_NU = 1

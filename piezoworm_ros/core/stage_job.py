@@ -38,14 +38,12 @@ their states (:class:`~piezoworm_ros.core.stage_planner.TrackingAccumulator`).
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
+import math
 from typing import Callable, Sequence
 
 import numpy as np
-
-from piezoworm_ros.core.axis_loop import (MODE_DISABLED, MODE_FAULT, MODE_HOLDING,
-                                          MODE_NAMES)
+from piezoworm_ros.core.axis_loop import MODE_DISABLED, MODE_FAULT, MODE_HOLDING, MODE_NAMES
 from piezoworm_ros.core.planner import PlanningError
 from piezoworm_ros.core.stage_planner import StagePlan, TrackingAccumulator
 

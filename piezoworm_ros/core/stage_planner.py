@@ -18,14 +18,13 @@ ROS-free (numpy only), SI units, absolute times on the stage's clock.
 
 from __future__ import annotations
 
-import math
 from collections import deque
+import math
 from typing import Sequence
 
 import numpy as np
-
-from piezoworm_ros.core.planner import (MoveLimits, PlanningError, TimedProfile,
-                                        plan_coordinated_move)
+from piezoworm_ros.core.planner import (MoveLimits, plan_coordinated_move, PlanningError,
+                                        TimedProfile)
 
 __all__ = ['StagePlan', 'TrackingAccumulator', 'plan_stage_move', 'plan_stage_profile']
 

@@ -5,8 +5,8 @@ Registered through the ``piezoworm_ros.backends`` entry point of the dist-info b
 every reading is the ``position`` setting, with ``STATUS_INDEX_LATCHED`` so a test can see
 that the node runs on this backend's readings.
 """
-from piezoworm_ros.core.backend import (STATUS_INDEX_LATCHED, AxisBackend, BackendParameter,
-                                        HookResult, Reading)
+from piezoworm_ros.core.backend import (AxisBackend, BackendParameter, HookResult, Reading,
+                                        STATUS_INDEX_LATCHED)
 
 
 class FixedSlideBackend(AxisBackend):

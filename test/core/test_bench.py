@@ -3,9 +3,8 @@
 import json
 import math
 
-import pytest
-
 from piezoworm_ros import bench
+import pytest
 
 pytestmark = pytest.mark.unit
 

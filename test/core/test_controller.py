@@ -3,11 +3,10 @@
 import dataclasses
 
 import numpy as np
-import pytest
 from numpy.testing import assert_allclose
-
 from piezoworm_ros.core.controller import CompositeController, improved_parameters
 from piezoworm_ros.core.params import AxisParameters, RegulatorParameters, SupervisorParameters
+import pytest
 
 pytestmark = pytest.mark.unit
 

@@ -2,16 +2,15 @@
 127.0.0.1): its settings, the Reading it makes of a SAMPLE, hook failures with the reason."""
 import math
 
-import pytest
 from numpy.testing import assert_allclose
-from test_device_link import ARMED, ScriptedDevice, in_thread
-
 from piezoworm_ros.core import backend as bk
 from piezoworm_ros.core import device_protocol as dp
 from piezoworm_ros.core.backend import BackendParameter, load_backend
-from piezoworm_ros.core.device_backend import READING_STATUS, DeviceBackend
+from piezoworm_ros.core.device_backend import DeviceBackend, READING_STATUS
 from piezoworm_ros.core.errors import BackendError, ParameterError
 from piezoworm_ros.core.params import AxisParameters
+import pytest
+from test_device_link import ARMED, in_thread, ScriptedDevice
 
 pytestmark = [pytest.mark.unit, pytest.mark.timeout(60)]
 

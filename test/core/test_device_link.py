@@ -6,10 +6,9 @@ import socket
 import threading
 import time
 
-import pytest
-
 from piezoworm_ros.core import device_protocol as dp
 from piezoworm_ros.core.device_link import ChannelConfig, DeviceLink, DeviceLinkError
+import pytest
 
 pytestmark = [pytest.mark.unit, pytest.mark.timeout(60)]
 

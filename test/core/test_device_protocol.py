@@ -3,11 +3,10 @@ import dataclasses
 import math
 import struct
 
-import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import given, HealthCheck, settings
 from hypothesis import strategies as st
-
 from piezoworm_ros.core import device_protocol as dp
+import pytest
 
 pytestmark = pytest.mark.unit
 # deadline=None: the examples are fast, but this machine is shared; a timing limit per
@@ -24,7 +23,6 @@ NAME = st.text(st.characters(min_codepoint=0x21, max_codepoint=0x7e), min_size=1
 FAULT_CODE = st.sampled_from(sorted(dp.FAULT_NAMES))
 RESULT = st.sampled_from(sorted(dp.RESULT_NAMES))
 POSITIVE = st.floats(1e-3, 1e12)
-
 
 
 def _builds(cls, **fields):

@@ -2,10 +2,9 @@
 import math
 
 import numpy as np
-import pytest
-
-from piezoworm_ros.core.errors import BackendError, ParameterError, finite_float
+from piezoworm_ros.core.errors import BackendError, finite_float, ParameterError
 from piezoworm_ros.core.planner import PlanningError
+import pytest
 
 pytestmark = pytest.mark.unit
 

@@ -1,11 +1,10 @@
 """Iterative learning control by reference adjustment."""
 
 import numpy as np
-import pytest
-import scipy.signal
-
 from piezoworm_ros.core.errors import ParameterError
 from piezoworm_ros.core.ilc import ReferenceLearning
+import pytest
+import scipy.signal
 
 pytestmark = pytest.mark.unit
 
@@ -32,9 +31,9 @@ def test_learning_converges_on_a_lagging_loop():
 
 
 @pytest.mark.parametrize('kwargs, name', [
-    (dict(gain=0.0), 'gain'), (dict(gain=1.5), 'gain'), (dict(lead=-1), 'lead'),
-    (dict(lead=1.5), 'lead'), (dict(cutoff=600.0), 'cutoff'),
-    (dict(cutoff=float('nan')), 'cutoff'),
+    ({'gain': 0.0}, 'gain'), ({'gain': 1.5}, 'gain'), ({'lead': -1}, 'lead'),
+    ({'lead': 1.5}, 'lead'), ({'cutoff': 600.0}, 'cutoff'),
+    ({'cutoff': float('nan')}, 'cutoff'),
 ])
 def test_bad_settings_are_refused(kwargs, name):
     with pytest.raises(ParameterError, match=name):

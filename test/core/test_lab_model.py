@@ -4,10 +4,7 @@ import dataclasses
 import math
 
 import numpy as np
-import pytest
-import scipy.signal
 from numpy.testing import assert_allclose
-
 from piezoworm_ros.core.controller import CompositeController
 from piezoworm_ros.core.errors import ParameterError
 from piezoworm_ros.core.hysteresis import pi_apply, pi_inverse, pi_vectors, pi_weights
@@ -16,13 +13,14 @@ from piezoworm_ros.core.lab_model import (BandLimitedDisturbance, glitch_force, 
                                           switching_aware_parameters)
 from piezoworm_ros.core.metrics import (peak_errors_at_and_between_switches, rms, step_metrics,
                                         tracking_error)
-from piezoworm_ros.core.params import (AxisParameters, CouplingParameters,
-                                       DisturbanceParameters, GlitchParameters,
-                                       HysteresisParameters)
+from piezoworm_ros.core.params import (AxisParameters, CouplingParameters, DisturbanceParameters,
+                                       GlitchParameters, HysteresisParameters)
 from piezoworm_ros.core.plant import PiezowormPlant
 from piezoworm_ros.core.profiles import regime_profile, sine, step
-from piezoworm_ros.core.simulation import (AxisSimulation, StageSimulation, closed_loop_kernel,
-                                           stage_coupling)
+from piezoworm_ros.core.simulation import (AxisSimulation, closed_loop_kernel, stage_coupling,
+                                           StageSimulation)
+import pytest
+import scipy.signal
 
 pytestmark = pytest.mark.unit
 

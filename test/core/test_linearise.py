@@ -3,13 +3,12 @@
 import dataclasses
 
 import numpy as np
-import pytest
 from numpy.testing import assert_allclose
-from scipy.signal import dlsim
-
 from piezoworm_ros.core.errors import ParameterError
 from piezoworm_ros.core.linearise import continuous_state_space, dc_gain, discrete_plant_tf
 from piezoworm_ros.core.params import PlantParameters
+import pytest
+from scipy.signal import dlsim
 
 pytestmark = pytest.mark.unit
 

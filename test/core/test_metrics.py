@@ -3,12 +3,11 @@
 import math
 
 import numpy as np
-import pytest
 from numpy.testing import assert_allclose
-
 from piezoworm_ros.core.errors import ParameterError
-from piezoworm_ros.core.metrics import (StepMetrics, peak_errors_at_and_between_switches,
-                                        pooled_rms, rms, step_metrics, tracking_error)
+from piezoworm_ros.core.metrics import (peak_errors_at_and_between_switches, pooled_rms, rms,
+                                        step_metrics, StepMetrics, tracking_error)
+import pytest
 
 pytestmark = pytest.mark.unit
 

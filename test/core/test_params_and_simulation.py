@@ -1,16 +1,14 @@
 """Parameter validation and the closed-loop simulation."""
 
-import dataclasses
 
 import numpy as np
-import pytest
 from numpy.testing import assert_allclose
-
 from piezoworm_ros.core.errors import ParameterError
 from piezoworm_ros.core.params import (AmplifierParameters, AxisParameters, EncoderParameters,
                                        PlantParameters, SupervisorParameters)
-from piezoworm_ros.core.simulation import (CLAMP_NC, CLAMP_NU, CLAMP_SWITCHING, AxisSimulation,
-                                           StageSimulation, engaged_clamp)
+from piezoworm_ros.core.simulation import (AxisSimulation, CLAMP_NC, CLAMP_NU, CLAMP_SWITCHING,
+                                           engaged_clamp, StageSimulation)
+import pytest
 
 pytestmark = pytest.mark.unit
 
@@ -101,8 +99,8 @@ def test_stage_lower_axis_carries_the_upper_axis():
 
 
 def test_lower_axis_plant_adds_the_carried_mass_and_the_stage_uses_it():
-    from piezoworm_ros.core.simulation import (DEFAULT_CARRIED_MASS, StageSimulation,
-                                               lower_axis_plant)
+    from piezoworm_ros.core.simulation import (DEFAULT_CARRIED_MASS, lower_axis_plant,
+                                               StageSimulation)
     params = AxisParameters()
     lower = lower_axis_plant(params)
     assert lower.slide_mass == params.plant.slide_mass + DEFAULT_CARRIED_MASS

@@ -3,13 +3,12 @@
 import math
 
 import numpy as np
-import pytest
 from numpy.testing import assert_allclose
-
 from piezoworm_ros.core.errors import PiezowormError
-from piezoworm_ros.core.planner import (
-    CoordinatedMove, MoveLimits, MoveProfile, PlanningError, TimedProfile, arc_points,
-    circle_points, plan_coordinated_move, plan_move, plan_stop, time_parameterise_path)
+from piezoworm_ros.core.planner import (arc_points, circle_points, CoordinatedMove, MoveLimits,
+                                        MoveProfile, plan_coordinated_move, plan_move, plan_stop,
+                                        PlanningError, time_parameterise_path, TimedProfile)
+import pytest
 
 pytestmark = pytest.mark.unit
 
@@ -34,13 +33,13 @@ def test_limits_default_jerk_is_infinite():
 
 
 @pytest.mark.parametrize('field, kwargs', [
-    ('max_velocity', dict(max_velocity=0.0, max_acceleration=1.0)),
-    ('max_velocity', dict(max_velocity=math.inf, max_acceleration=1.0)),
-    ('max_acceleration', dict(max_velocity=1.0, max_acceleration=-1.0)),
-    ('max_acceleration', dict(max_velocity=1.0, max_acceleration=math.nan)),
-    ('max_jerk', dict(max_velocity=1.0, max_acceleration=1.0, max_jerk=0.0)),
-    ('max_jerk', dict(max_velocity=1.0, max_acceleration=1.0, max_jerk=math.nan)),
-    ('max_velocity', dict(max_velocity='fast', max_acceleration=1.0)),
+    ('max_velocity', {'max_velocity': 0.0, 'max_acceleration': 1.0}),
+    ('max_velocity', {'max_velocity': math.inf, 'max_acceleration': 1.0}),
+    ('max_acceleration', {'max_velocity': 1.0, 'max_acceleration': -1.0}),
+    ('max_acceleration', {'max_velocity': 1.0, 'max_acceleration': math.nan}),
+    ('max_jerk', {'max_velocity': 1.0, 'max_acceleration': 1.0, 'max_jerk': 0.0}),
+    ('max_jerk', {'max_velocity': 1.0, 'max_acceleration': 1.0, 'max_jerk': math.nan}),
+    ('max_velocity', {'max_velocity': 'fast', 'max_acceleration': 1.0}),
 ])
 def test_limits_refuse_bad_fields(field, kwargs):
     with pytest.raises(PlanningError, match=field):
@@ -417,7 +416,6 @@ def test_spliced_replaces_from_first_point_of_newer_profile():
         old.spliced(TimedProfile([0.2], [[0.0, 0.0]]))
 
 
-
 def test_spliced_chunks_with_rounded_join_times_interpolate_as_one_profile():
     """Chunks that share a join point whose time differs by float rounding (stamps near
     1.8e9 s) splice into the profile the points describe: no stop at the joins."""
@@ -435,6 +433,7 @@ def test_spliced_chunks_with_rounded_join_times_interpolate_as_one_profile():
     assert spliced.times.size == grid.size
     t = np.linspace(0.001, 0.399, 2000)
     assert_allclose(spliced.sample(t)[0][0], whole.sample(t)[0][0], atol=1e-9)
+
 
 # ----------------------------------------------------------------------------- paths
 

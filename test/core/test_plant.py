@@ -3,15 +3,14 @@
 import dataclasses
 
 import numpy as np
-import pytest
-import scipy.signal
 from numpy.testing import assert_allclose
-
 from piezoworm_ros.core import plant as P
 from piezoworm_ros.core.linearise import discrete_plant_tf
 from piezoworm_ros.core.params import AmplifierParameters, PlantParameters
 from piezoworm_ros.core.plant import PiezowormPlant
 from piezoworm_ros.core.reference_model import replay
+import pytest
+import scipy.signal
 
 pytestmark = pytest.mark.unit
 
@@ -75,7 +74,8 @@ def test_clamp_capacity_follows_eq7(voltage, nu, nc):
 
 def stiffness_nu_holding(params):
     """Static stiffness of the slide with the NU clamp stuck and the NC clamp free."""
-    k, kp, knc = params.nu_flexure_stiffness, params.extender_stiffness, params.nc_flexure_stiffness
+    k, kp = params.nu_flexure_stiffness, params.extender_stiffness
+    knc = params.nc_flexure_stiffness
     return k + kp * knc / (kp + knc)
 
 

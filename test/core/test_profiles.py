@@ -1,12 +1,11 @@
 """Tests of the reference generators (steps, sines, the two-axis regime profile)."""
 
 import numpy as np
-import pytest
 from numpy.testing import assert_allclose
-
 from piezoworm_ros.core.errors import ParameterError
-from piezoworm_ros.core.profiles import (REGIME_EXTENTS, regime_duration, regime_profile,
+from piezoworm_ros.core.profiles import (regime_duration, REGIME_EXTENTS, regime_profile,
                                          sample_times, sine, step)
+import pytest
 
 pytestmark = pytest.mark.unit
 

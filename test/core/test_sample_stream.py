@@ -1,10 +1,9 @@
 """SampleRing: every sample written is read once, in order; what is lost is counted."""
-import numpy as np
-import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-
-from piezoworm_ros.core.sample_stream import SampleRing, ring_nbytes
+import numpy as np
+from piezoworm_ros.core.sample_stream import ring_nbytes, SampleRing
+import pytest
 
 pytestmark = pytest.mark.unit
 

@@ -10,14 +10,12 @@ control sample with it.
 import math
 
 import numpy as np
-import pytest
-
 from piezoworm_ros.core.axis_loop import MODE_FAULT, MODE_HOLDING, MODE_TRACKING
 from piezoworm_ros.core.planner import MoveLimits, PlanningError, TimedProfile
-from piezoworm_ros.core.stage_job import (AxisView, Feedback, Finish, JobSettings,
-                                          SampleBlock, SampleTracker, SendChunk, StageJob,
-                                          StopAxes)
+from piezoworm_ros.core.stage_job import (AxisView, Feedback, Finish, JobSettings, SampleBlock,
+                                          SampleTracker, SendChunk, StageJob, StopAxes)
 from piezoworm_ros.core.stage_planner import plan_stage_move, plan_stage_profile
+import pytest
 
 pytestmark = pytest.mark.unit
 
@@ -115,6 +113,7 @@ class FakeAxis:
 
 
 class Harness:
+
     def __init__(self, axes, transport=0.002):
         self.axes = axes
         self.t = 0.0

@@ -2,12 +2,11 @@
 import math
 
 import numpy as np
-import pytest
-
 from piezoworm_ros.core.metrics import rms, tracking_error
 from piezoworm_ros.core.planner import MoveLimits, PlanningError, TimedProfile
-from piezoworm_ros.core.stage_planner import (TrackingAccumulator, plan_stage_move,
-                                              plan_stage_profile)
+from piezoworm_ros.core.stage_planner import (plan_stage_move, plan_stage_profile,
+                                              TrackingAccumulator)
+import pytest
 
 pytestmark = pytest.mark.unit
 

@@ -2,14 +2,14 @@
 import json
 import math
 
+from hypothesis import given
+from hypothesis import strategies as st
 import numpy as np
-import pytest
-from hypothesis import given, strategies as st
 from numpy.testing import assert_allclose
-
-from piezoworm_ros.core.profile_file import ProfileFileError, parse_profile_csv, \
-    parse_profile_json, read_profile
-from piezoworm_ros.core.units import LENGTH_UNITS, UnitError, parse_length, parse_speed
+from piezoworm_ros.core.profile_file import (parse_profile_csv, parse_profile_json,
+                                             ProfileFileError, read_profile)
+from piezoworm_ros.core.units import LENGTH_UNITS, parse_length, parse_speed, UnitError
+import pytest
 
 pytestmark = pytest.mark.unit
 
