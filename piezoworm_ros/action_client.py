@@ -1,4 +1,5 @@
-"""An rclpy ``ActionClient`` without the goal-response race of rclpy 7.1 (ros2/rclpy#1123).
+"""
+An rclpy ``ActionClient`` without the goal-response race of rclpy 7.1 (ros2/rclpy#1123).
 
 In rclpy 7.1.6 ``send_goal_async`` sends the request first and registers it afterwards; an
 executor thread that takes and handles the response in between ignores it ("Ignoring
@@ -19,8 +20,11 @@ __all__ = ['ActionClient']
 
 
 class ActionClient(_RclpyActionClient):
-    """``rclpy.action.ActionClient`` whose requests are registered before any response is
-    handled (same constructor)."""
+    """
+    An ``rclpy.action.ActionClient`` that registers its requests before any response is handled.
+
+    Same constructor as ``rclpy.action.ActionClient``.
+    """
 
     def __init__(self, *args, **kwargs) -> None:
         self._request_lock = threading.RLock()

@@ -1,4 +1,5 @@
-"""``piezoworm_bench``: the paper's tests, run on the simulated stage, beside the paper's figures.
+"""
+``piezoworm_bench``: the paper's tests, run on the simulated stage, beside the paper's figures.
 
 Tests (defaults: Table I plant, the paper's composite controller, 10 kHz):
 
@@ -177,7 +178,8 @@ def _run_sine(params: AxisParameters, quick: bool) -> tuple[dict[str, Any], Any]
 
 
 def run_regime(params: AxisParameters, scale: str, quick: bool) -> tuple[dict[str, Any], Any]:
-    """Run one regime profile on the in-process stage; return (figures, (trace_x, trace_y)).
+    """
+    Run one regime profile on the in-process stage; return (figures, (trace_x, trace_y)).
 
     The figures are the ones ``piezoworm_bench`` reports (RMS of eq. 11 over the measured
     error, its true-position twin, extent, switches); the demo compares the ROS path to them.
@@ -212,7 +214,8 @@ ILC_SETTINGS = {'gain': 0.5, 'cutoff': 50.0, 'lead': 2, 'memory': 3}
 
 def run_ilc(params: AxisParameters, scale: str = 'um',
             passes: int = ILC_PASSES) -> dict[str, Any]:
-    """Repeat one regime circle under reference-adjusting ILC; the RMS of each pass.
+    """
+    Repeat one regime circle under reference-adjusting ILC; the RMS of each pass.
 
     Every pass runs the whole circle (it starts and ends at rest at its start point) on
     the same stage, continuing from the previous pass; after each pass each axis' learner
@@ -253,7 +256,8 @@ def run_ilc(params: AxisParameters, scale: str = 'um',
 
 
 def reference_integration(params: AxisParameters, samples: int = 300) -> dict[str, Any]:
-    """Fast integrator against the ``solve_ivp`` reference, on recorded control signals.
+    """
+    Fast integrator against the ``solve_ivp`` reference, on recorded control signals.
 
     The first ``samples`` samples of the 100 um move and of the 1 Hz sine (each with clamp
     switches and slip) are run closed loop; their extender and clamp signals are then
@@ -286,7 +290,8 @@ def reference_integration(params: AxisParameters, samples: int = 300) -> dict[st
 
 def run_benchmark(params: AxisParameters | None = None, quick: bool = False,
                   keep_traces: bool = False) -> BenchResult:
-    """Run every test of the benchmark.
+    """
+    Run every test of the benchmark.
 
     Parameters
     ----------
@@ -301,6 +306,7 @@ def run_benchmark(params: AxisParameters | None = None, quick: bool = False,
     -------
     BenchResult
         ``summary`` holds the JSON object (SI units); ``traces`` the traces if kept.
+
     """
     params = AxisParameters() if params is None else params
     simulation = _simulation()
@@ -322,7 +328,7 @@ def run_benchmark(params: AxisParameters | None = None, quick: bool = False,
 
 
 def format_length(value: float) -> str:
-    """A length in m as text in mm, um or nm with three significant digits."""
+    """Format a length in m as text in mm, um or nm with three significant digits."""
     if not math.isfinite(value):
         return str(value)
     magnitude = abs(value)
@@ -341,7 +347,8 @@ def _fmt_time(value: float) -> str:
 
 def format_table(summary: dict[str, Any], improved: dict[str, Any] | None = None,
                  switching_aware: dict[str, Any] | None = None, model: str = '') -> str:
-    """Render the summary as a plain-text table: test, our figures, the paper's figure.
+    """
+    Render the summary as a plain-text table: test, our figures, the paper's figure.
 
     Parameters
     ----------
@@ -357,6 +364,7 @@ def format_table(summary: dict[str, Any], improved: dict[str, Any] | None = None
     -------
     str
         The table, one row per test, units in the cells.
+
     """
     where = f'{model} model' if model else 'simulation'
     columns = [(f'{where}, paper controller', summary)]
@@ -430,7 +438,8 @@ def _rows(summary: dict[str, Any]) -> list[tuple[str, str, str]]:
 
 
 def write_plots(result: BenchResult, directory: str | Path) -> list[Path]:
-    """Write PNG figures like the paper's Figs. 8-10 and 12-14.
+    """
+    Write PNG figures like the paper's Figs. 8-10 and 12-14.
 
     Parameters
     ----------
@@ -443,6 +452,7 @@ def write_plots(result: BenchResult, directory: str | Path) -> list[Path]:
     -------
     list of Path
         The files written.
+
     """
     import matplotlib
     matplotlib.use('Agg')
@@ -545,7 +555,8 @@ def _finite_json(value: Any) -> Any:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of the ``piezoworm_bench`` console script.
+    """
+    Entry point of the ``piezoworm_bench`` console script.
 
     Parameters
     ----------
@@ -556,6 +567,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     -------
     int
         Exit status: 0 on success.
+
     """
     parser = argparse.ArgumentParser(
         prog='piezoworm_bench',
@@ -634,7 +646,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 def run_models_controllers(model: str, controllers: str, quick: bool,
                            keep_traces: bool = False) -> tuple[BenchResult, dict[str, Any]]:
-    """Run the benchmark on one plant model for the chosen controllers.
+    """
+    Run the benchmark on one plant model for the chosen controllers.
 
     Returns the result of the first controller (the others' summaries nested under
     ``improved`` and ``switching_aware``, as ``piezoworm_bench`` prints them) and the sine
@@ -666,7 +679,7 @@ def run_models_controllers(model: str, controllers: str, quick: bool,
 
 
 def write_ilc_plot(ilc: dict[str, Any], directory: str | Path) -> Path:
-    """The ILC convergence curve: RMS of eq. 11 per repetition of the circle (lab)."""
+    """Plot the ILC convergence curve: RMS of eq. 11 per repetition of the circle (lab)."""
     import matplotlib
     matplotlib.use('Agg')
     import matplotlib.pyplot as plt
@@ -694,7 +707,7 @@ def write_ilc_plot(ilc: dict[str, Any], directory: str | Path) -> Path:
 
 
 def write_switching_plot(sines: dict[str, Any], directory: str | Path) -> Path:
-    """The 1 Hz sine's error with its switching instants, one panel per controller (lab)."""
+    """Plot the 1 Hz sine's error with its switching instants, one panel per controller (lab)."""
     import matplotlib
     matplotlib.use('Agg')
     import matplotlib.pyplot as plt

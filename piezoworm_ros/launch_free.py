@@ -1,4 +1,5 @@
-"""Start the package's nodes as processes without ``launch``: for scripts and tests.
+"""
+Start the package's nodes as processes without ``launch``: for scripts and tests.
 
     from piezoworm_ros.launch_free import NodeSet
     with NodeSet() as nodes:
@@ -40,7 +41,7 @@ __all__ = ['NodeProcess', 'NodeSet', 'executable_path', 'format_parameter', 'nod
 
 
 def executable_path(executable: str) -> Path:
-    """The installed console script ``<prefix of piezoworm_ros>/lib/piezoworm_ros/<exe>``."""
+    """Return the path of console script ``<prefix of piezoworm_ros>/lib/piezoworm_ros/<exe>``."""
     try:
         from ament_index_python.packages import get_package_prefix
         prefix = Path(get_package_prefix(PACKAGE))
@@ -53,7 +54,7 @@ def executable_path(executable: str) -> Path:
 
 
 def format_parameter(value: Any) -> str:
-    """A parameter value as the YAML text ``-p key:=value`` expects."""
+    """Format a parameter value as the YAML text ``-p key:=value`` expects."""
     if isinstance(value, bool):
         return 'true' if value else 'false'
     if isinstance(value, int):
@@ -76,7 +77,7 @@ def format_parameter(value: Any) -> str:
 def node_command(executable: str, name: str, parameters: Mapping[str, Any] | None = None,
                  params_file: str | os.PathLike | None = None,
                  extra_ros_args: tuple[str, ...] = ()) -> list[str]:
-    """The command line that starts ``executable`` as node ``name``."""
+    """Build the command line that starts ``executable`` as node ``name``."""
     cmd = [str(executable_path(executable)), '--ros-args', '-r', f'__node:={name}']
     if params_file is not None:
         cmd += ['--params-file', str(params_file)]
@@ -93,7 +94,8 @@ def _message_type(type_name: str):
 def wait_for_message(topic: str, timeout: float, msg_type=None,
                      predicate: Callable[[Any], bool] | None = None,
                      alive: Callable[[], bool] | None = None):
-    """The first message on ``topic`` (satisfying ``predicate``), or None after ``timeout``.
+    """
+    Wait for the first message on ``topic`` (satisfying ``predicate``); None after ``timeout``.
 
     Uses its own rclpy context, so it works whether or not the caller initialised rclpy.
     ``alive()`` returning False ends the wait early (the publisher's process died).
@@ -179,7 +181,7 @@ class NodeProcess:
         return self.proc is not None and self.proc.poll() is None
 
     def log(self, tail: int = 4000) -> str:
-        """The last ``tail`` characters of the node's output."""
+        """Return the last ``tail`` characters of the node's output."""
         try:
             return self.log_path.read_text(errors='replace')[-tail:]
         except OSError:
@@ -215,8 +217,11 @@ class NodeProcess:
 
 
 def child_pids(pid: int) -> list[int]:
-    """PIDs of the direct children of process ``pid`` (Linux ``/proc``), e.g. an axis
-    node's loop process."""
+    """
+    List the PIDs of the direct children of process ``pid`` (Linux ``/proc``).
+
+    For example an axis node's loop process.
+    """
     out = []
     for task in os.listdir(f'/proc/{pid}/task'):
         with open(f'/proc/{pid}/task/{task}/children') as f:

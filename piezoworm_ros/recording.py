@@ -1,4 +1,5 @@
-"""Record the stage's topics to a rosbag2 directory in MCAP storage, and read one back.
+"""
+Record the stage's topics to a rosbag2 directory in MCAP storage, and read one back.
 
     from piezoworm_ros.recording import BagRecorder
     with BagRecorder('run1') as rec:    # records until the block ends
@@ -48,7 +49,7 @@ class RecordingError(RuntimeError):
 
 
 def wanted_topics(axes: Sequence[str] = ('x', 'y'), stage: str = 'stage') -> list[str]:
-    """The topics a recording of the stage holds (see the module docstring)."""
+    """List the topics a recording of the stage holds (see the module docstring)."""
     topics = []
     for a in axes:
         topics += [f'/{a}/samples', f'/{a}/state', f'/{a}/trajectory']
@@ -59,7 +60,8 @@ def wanted_topics(axes: Sequence[str] = ('x', 'y'), stage: str = 'stage') -> lis
 
 
 def bag_typestore():
-    """Return the rosbags type store of ROS 2 Jazzy plus ``piezoworm_interfaces``.
+    """
+    Return the rosbags type store of ROS 2 Jazzy plus ``piezoworm_interfaces``.
 
     The project's messages are read from their installed ``.msg`` files, so that the bag
     embeds the real definitions.
@@ -89,7 +91,8 @@ _SEPARATOR = '=' * 80 + '\n'
 
 
 def action_feedback_definition(type_name: str) -> tuple[str, str]:
-    """Return (definition, RIHS01 hash) of an action's ``<Action>_FeedbackMessage`` type.
+    """
+    Return (definition, RIHS01 hash) of an action's ``<Action>_FeedbackMessage`` type.
 
     The definition is the ``ros2msg`` text rosbag2 embeds (the message, then each nested
     type after a separator line), made from the installed ``.action`` file; the hash is
@@ -112,7 +115,8 @@ def action_feedback_definition(type_name: str) -> tuple[str, str]:
 
 
 class BagRecorder:
-    """Records the stage's topics into a new bag directory ``path`` (see the module docstring).
+    """
+    Records the stage's topics into a new bag directory ``path`` (see the module docstring).
 
     Parameters
     ----------
@@ -127,6 +131,7 @@ class BagRecorder:
     replace : bool
         Replace an existing bag at ``path`` (a folder with a ``metadata.yaml``; anything
         else there is refused).
+
     """
 
     def __init__(self, path: str | os.PathLike, axes: Sequence[str] = ('x', 'y'),
@@ -246,7 +251,8 @@ class BagRecorder:
             return dict(self._counts)
 
     def close(self) -> dict[str, int]:
-        """Stop recording, write what was received and close the bag (idempotent).
+        """
+        Stop recording, write what was received and close the bag (idempotent).
 
         Returns the message counts by topic; raises :class:`RecordingError` if a message
         could not be written.
@@ -283,7 +289,8 @@ class BagRecorder:
 
 def read_bag(path: str | os.PathLike,
              topics: Iterable[str] | None = None) -> Iterator[tuple[str, int, object]]:
-    """Yield ``(topic, receive time ns, message)`` of a bag in time order.
+    """
+    Yield ``(topic, receive time ns, message)`` of a bag in time order.
 
     Messages are deserialised with the definitions embedded in the bag (``rosbags`` message
     classes, with the fields of the ROS messages).

@@ -1,4 +1,5 @@
-"""``piezoworm report BAG``: plots, a table and one ``index.html`` from a recorded bag.
+"""
+``piezoworm report BAG``: plots, a table and one ``index.html`` from a recorded bag.
 
 Jobs are the goals seen on the stage's action status streams (``/<stage>/<action>/_action/
 status``: a goal from its first status to its end status); without any (jobs given as
@@ -54,7 +55,7 @@ class AxisSeries:
     switches: np.ndarray  # times of clamp switches
 
     def window(self, t0: float, t1: float) -> AxisSeries:
-        """The samples with ``t0 <= t <= t1``; switches in that window."""
+        """Return the samples with ``t0 <= t <= t1``; switches in that window."""
         k = (self.t >= t0) & (self.t <= t1)
         sw = self.switches[(self.switches >= t0) & (self.switches <= t1)]
         return AxisSeries(self.source, self.t[k], self.position[k], self.setpoint[k],
@@ -156,7 +157,7 @@ def load_bag(path: str | os.PathLike, axes: Sequence[str] = ('x', 'y'),
 
 
 def find_jobs(data: BagData) -> list[Job]:
-    """The jobs in the bag, in time order (see the module docstring)."""
+    """Find the jobs in the bag, in time order (see the module docstring)."""
     jobs = []
     for action, entries in data.statuses.items():
         by_goal: dict[str, dict] = {}
@@ -195,7 +196,7 @@ def _active_until(data: BagData, start: float) -> float:
 
 
 def tracking(x: AxisSeries, y: AxisSeries, t0: float, t1: float):
-    """``(times, eq. 11 errors, rms, max)`` of the x samples in [t0, t1] paired with y."""
+    """Return ``(times, eq. 11 errors, rms, max)`` of the x samples in [t0, t1] paired with y."""
     from piezoworm_ros.core.stage_planner import TrackingAccumulator
     acc = TrackingAccumulator(2, t0, t1, PAIR_TOLERANCE, keep=True)
     i = j = 0

@@ -8,7 +8,8 @@ import rclpy
 
 @contextlib.contextmanager
 def ros_context(args: Any = None, **init_kwargs: Any) -> Iterator[None]:
-    """``with rclpy.init(args=args):`` on every rclpy.
+    """
+    ``with rclpy.init(args=args):`` on every rclpy.
 
     rclpy >= 8 returns a context manager from ``init()``; Jazzy's rclpy 7.1 returns None,
     so the context is shut down here on exit. ``init_kwargs`` go to ``rclpy.init`` (for

@@ -1,4 +1,5 @@
-"""The one way to turn seconds into ROS stamps and back, to the nanosecond.
+"""
+The one way to turn seconds into ROS stamps and back, to the nanosecond.
 
 ``t * 1e9`` near 1.8e9 s has a spacing of 256 ns as a float, so the whole seconds are split
 off first; the fraction is rounded to the nearest nanosecond (never truncated, which would
@@ -45,5 +46,5 @@ def seconds(stamp) -> float:
 
 
 def now_s(node) -> float:
-    """The node's ROS clock now, s."""
+    """Return the node's ROS clock now, s."""
     return node.get_clock().now().nanoseconds * 1e-9

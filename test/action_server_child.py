@@ -1,5 +1,6 @@
 #!/usr/bin/env python3
-"""Test helper (not a test): serve one piezoworm_interfaces action in its own process.
+"""
+Test helper (not a test): serve one piezoworm_interfaces action in its own process.
 
     python test/action_server_child.py MoveAxis|MoveStage|FollowProfile
 
@@ -28,7 +29,7 @@ FEEDBACK_PERIOD = 0.05  # s
 
 
 def feedback_for(action, goal, k):
-    """The k-th of FEEDBACK_COUNT feedback messages (k = 1..FEEDBACK_COUNT)."""
+    """Build the k-th of FEEDBACK_COUNT feedback messages (k = 1..FEEDBACK_COUNT)."""
     f = k / FEEDBACK_COUNT
     if action is MoveAxis:
         pos = f * goal.target

@@ -1,4 +1,5 @@
-"""Shared test setup: keep DDS on this machine and on a test-only domain.
+"""
+Shared test setup: keep DDS on this machine and on a test-only domain.
 
 Both variables are set here, at import time, before any test module imports
 rclpy, so the tests are safe however pytest is started. Child processes
@@ -26,7 +27,7 @@ INSTALL_DIR = REPO_ROOT / 'install'
 
 
 def child_env(extra=None):
-    """The environment for child processes: this one, plus ``extra``."""
+    """Return the environment for child processes: this one, plus ``extra``."""
     env = dict(os.environ)
     env.update(extra or {})
     return env
@@ -34,7 +35,8 @@ def child_env(extra=None):
 
 @pytest.fixture
 def run_python():
-    """Run a Python snippet in a subprocess with the tests' environment.
+    """
+    Run a Python snippet in a subprocess with the tests' environment.
 
     ``run_python(code, *args, timeout=60, env=None)`` returns the
     ``subprocess.CompletedProcess`` (text mode, stdout/stderr captured).
@@ -49,7 +51,8 @@ def run_python():
 
 @pytest.fixture
 def spawn_python():
-    """Start a Python script or snippet in the background; killed after the test.
+    """
+    Start a Python script or snippet in the background; killed after the test.
 
     ``spawn_python(script_path_or_None, *args, code=None, env=None)`` returns a
     ``subprocess.Popen`` (text mode, stdout piped, stderr piped).
@@ -94,8 +97,11 @@ def pytest_configure(config):
 
 
 def pytest_collection_modifyitems(config, items):
-    """Every test belongs to exactly one tier (module-level ``pytestmark``), so that
-    ``make test-unit`` and friends select the whole suite between them."""
+    """
+    Refuse a test that is not in exactly one tier (module-level ``pytestmark``).
+
+    So ``make test-unit`` and friends select the whole suite between them.
+    """
     wrong = []
     for item in items:
         tiers = {m.name for m in item.iter_markers() if m.name in TIERS}

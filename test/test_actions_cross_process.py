@@ -1,4 +1,5 @@
-"""An action server in a child process and a client here talk over DDS, per action type.
+"""
+An action server in a child process and a client here talk over DDS, per action type.
 
 The server is test/action_server_child.py; it derives its feedback and result
 from the goal, so the checks below see data cross the process boundary both ways.

@@ -1,4 +1,5 @@
-"""launch/stage.launch.xml: parsed, and everything it names is installed.
+"""
+launch/stage.launch.xml: parsed, and everything it names is installed.
 
 There is no ``launch`` on PyPI, so the file is read as XML: its nodes (package, executable,
 name), its ``$(find-pkg-share ...)`` files and its arguments are checked against the
@@ -19,7 +20,7 @@ INSTALLED = INSTALL_DIR / PKG / 'share' / PKG / 'launch' / 'stage.launch.xml'
 
 
 def share(package):
-    """The installed share directory of ``package`` (this workspace's install/)."""
+    """Return the installed share directory of ``package`` (this workspace's install/)."""
     path = INSTALL_DIR / package / 'share' / package
     assert (INSTALL_DIR / package / 'share' / 'ament_index' / 'resource_index' / 'packages'
             / package).exists(), f'package {package} is not installed'

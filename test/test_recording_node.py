@@ -1,4 +1,5 @@
-"""BagRecorder and the report against publishers in this process, over the real middleware.
+"""
+BagRecorder and the report against publishers in this process, over the real middleware.
 
 Known messages are published (an axis ``q`` and a stage ``s`` that exist only here), so the
 bag's counts and contents can be compared exactly with what was published.
@@ -153,7 +154,8 @@ def test_an_existing_bag_is_not_overwritten_and_a_folder_is_not_a_bag(tmp_path):
 
 
 def test_report_of_a_recorded_job_links_files_that_exist(publisher_node, tmp_path):
-    """Report a synthetic job: one goal, 1 s of samples, two clamp switches.
+    """
+    Report a synthetic job: one goal, 1 s of samples, two clamp switches.
 
     The goal is executing, then succeeded, on the status stream; both axes' sample streams
     follow a 1 s line, with two clamp switches on q; the stage's state shows a profile.

@@ -1,5 +1,6 @@
 #!/usr/bin/env python3
-"""Benchmark (not a test): the axis loops while the stage streams the mm-regime circle.
+"""
+Benchmark (not a test): the axis loops while the stage streams the mm-regime circle.
 
     source env.sh && python tools/bench_axis_nodes.py [--seconds 60]    (or: make bench-axis,
     make bench-axis BENCH_ARGS='--seconds 600' for the target run)
@@ -49,7 +50,7 @@ TICKS = os.sysconf('SC_CLK_TCK')
 
 
 def cpu_seconds(pid):
-    """utime + stime of a process (s), or None once it is gone."""
+    """Return utime + stime of a process (s), or None once it is gone."""
     try:
         with open(f'/proc/{pid}/stat') as f:
             fields = f.read().rsplit(')', 1)[1].split()
@@ -106,7 +107,7 @@ class Watch:
                     self.diag[st.hardware_id].append((now, values))
 
     def window(self, axis, t0, t1):
-        """The diagnostics received in [t0, t1 + 1.1 s] (each covers the second before)."""
+        """Return the diagnostics received in [t0, t1 + 1.1 s] (each covers the second before)."""
         with self.lock:
             return [(t, v) for t, v in self.diag[axis] if t0 <= t <= t1 + 1.1]
 
@@ -119,7 +120,7 @@ class Watch:
 
 
 def drive(stage, stop, outcomes):
-    """The mm circle through ``StageClient.follow``, again and again, until ``stop``."""
+    """Drive the mm circle through ``StageClient.follow``, again and again, until ``stop``."""
     while not stop.is_set():
         st = stage.state().stage
         profile = regime_trajectory('mm', (st.setpoint_x, st.setpoint_y))
@@ -133,7 +134,7 @@ def pct(values, q):
 
 
 def main():
-    ap = argparse.ArgumentParser(description=__doc__.split('\n')[1])
+    ap = argparse.ArgumentParser(description=__doc__.strip().splitlines()[0])
     ap.add_argument('--seconds', type=float, default=60.0,
                     help='measured window, s (600 for the target run)')
     ap.add_argument('--ages', type=float, default=None, help=argparse.SUPPRESS)

@@ -1,5 +1,6 @@
 #!/usr/bin/env python3
-"""Benchmark (not a test): two axes over the emulated I/O device, and the fault figures.
+"""
+Benchmark (not a test): two axes over the emulated I/O device, and the fault figures.
 
     source env.sh && python tools/bench_device_link.py [--seconds 60] [--pace realtime]
     source env.sh && python tools/bench_device_link.py --faults        (or: make bench-device)
@@ -48,7 +49,7 @@ def cpu_seconds(pid):
 
 
 def circle(axis, seconds, point_rate=1000.0):
-    """The mm circle for ``axis`` repeated to cover ``seconds`` (times from 0, m)."""
+    """Build the mm circle for ``axis`` repeated to cover ``seconds`` (times from 0, m)."""
     t, x, y = regime_profile('mm', point_rate)
     one = x if axis == 'x' else y
     laps = max(1, int(math.ceil(seconds / t[-1])))
@@ -270,7 +271,7 @@ def fault_lossy_link(args):
 
 
 def fault_stall(args):
-    """A 50 ms stall of the device: the axis faults; the clamp goes to 0 V."""
+    """Stall the device for 50 ms: the axis faults; the clamp goes to 0 V."""
     emu = EmulatorProcess(['--channels', 'x', '--pace', args.pace], executable=EMULATOR)
     loop, backend = make_loop(emu.port, 'x', args.watchdog_ms * 1e-3)
     try:
@@ -314,7 +315,7 @@ SCENARIOS = {'hash': fault_hash, 'device-kill': fault_device_kill,
 
 
 def main():
-    parser = argparse.ArgumentParser(description=__doc__.split('\n')[0])
+    parser = argparse.ArgumentParser(description=__doc__.strip().splitlines()[0])
     parser.add_argument('--seconds', type=float, default=60.0)
     parser.add_argument('--pace', choices=('realtime', 'lockstep'), default='realtime')
     parser.add_argument('--watchdog-ms', type=float, default=2.0)

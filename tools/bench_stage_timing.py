@@ -1,4 +1,5 @@
-"""Age of the axes' ``~/state`` and ``~/samples`` at a separate subscriber and in the stage.
+"""
+Age of the axes' ``~/state`` and ``~/samples`` at a separate subscriber and in the stage.
 
 Starts x, y and the stage (config/stage.yaml) as processes, optionally runs profiles through
 ``/stage/follow_profile`` meanwhile, and prints for each axis the age (receipt time minus the
@@ -61,7 +62,7 @@ def stats(values) -> str:
 
 
 def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split('\n')[0])
+    ap = argparse.ArgumentParser(description=__doc__.strip().splitlines()[0])
     ap.add_argument('--seconds', type=float, default=20.0, help='idle measurement, s')
     ap.add_argument('--axis-rate', type=float, default=200.0, help='axis state rate, Hz')
     ap.add_argument('--profiles', type=int, default=3, help='um circles run after idling')

@@ -1,5 +1,6 @@
 #!/usr/bin/env python3
-"""End-to-end demo: axis nodes x and y and the stage node as processes, over DDS, no launch.
+"""
+End-to-end demo: axis nodes x and y and the stage node as processes, over DDS, no launch.
 
     make demo                        # or: source env.sh && python tools/demo.py [--out DIR]
 
@@ -69,7 +70,7 @@ REPEATS = {'nm': 5}
 
 
 def bench_figures() -> dict:
-    """The core benchmark's regime figures, computed in this process (same code as the bench)."""
+    """Compute the core benchmark's regime figures in this process (same code as the bench)."""
     from piezoworm_ros import bench
     from piezoworm_ros.core.params import AxisParameters
     params = AxisParameters()
@@ -77,8 +78,11 @@ def bench_figures() -> dict:
 
 
 def criterion(scale: str, ros_rms: float, bench_rms: float) -> tuple[bool, str]:
-    """Within 2 % of the benchmark, or within 0.5 nm in the nm regime (the ROS figure is
-    eq. 11 over every control sample, as the benchmark's)."""
+    """
+    Judge a ROS figure: within 2 % of the benchmark, or within 0.5 nm in the nm regime.
+
+    The ROS figure is eq. 11 over every control sample, as the benchmark's.
+    """
     diff = ros_rms - bench_rms
     if scale == 'nm':
         return abs(diff) <= 0.5e-9 or abs(diff) <= 0.02 * bench_rms, '<= 0.5 nm'
@@ -95,7 +99,8 @@ def regime_trajectory(scale: str, start: tuple[float, float]) -> JointTrajectory
 
 
 class Recorder:
-    """Axis states and diagnostics seen by the demo (for plots, switch counts, the report).
+    """
+    Axis states and diagnostics seen by the demo (for plots, switch counts, the report).
 
     Its subscriptions live on the :class:`StageClient`'s node, spun by the client's thread.
     """
@@ -204,7 +209,7 @@ def plot_regime(out: Path, scale: str, traces: dict, ros_rms: float) -> Path:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split('\n')[0])
+    ap = argparse.ArgumentParser(description=__doc__.strip().splitlines()[0])
     ap.add_argument('--out', default='demo_out', help='folder for the plots (default demo_out/)')
     ap.add_argument('--record', metavar='OUT', help='record a rosbag2 (MCAP) bag to OUT '
                     '(an earlier bag there is replaced) and write its report beside it')

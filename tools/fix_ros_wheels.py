@@ -1,5 +1,6 @@
 #!/usr/bin/env python3
-"""Fix up the ROS 2 Jazzy PyPI wheels so CMake can use them (idempotent).
+"""
+Fix up the ROS 2 Jazzy PyPI wheels so CMake can use them (idempotent).
 
 The wheels' exported CMake files (``<prefix>/share/*/cmake/*.cmake``) name the
 manylinux build prefix ``/opt/python/cp311-cp311`` for the Python and NumPy

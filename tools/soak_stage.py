@@ -1,4 +1,5 @@
-"""Soaks of the stage node against live axis nodes: random profiles and a long idle RSS watch.
+"""
+Soaks of the stage node against live axis nodes: random profiles and a long idle RSS watch.
 
     python tools/soak_stage.py profiles [--count 50] [--seed 1]
     python tools/soak_stage.py rss [--minutes 15] [--warmup 60]
@@ -104,7 +105,7 @@ class Client:
 
 
 def random_profile(rng, start) -> tuple[np.ndarray, np.ndarray]:
-    """A smooth closed-form profile from ``start`` (at rest at both ends), times and (N, 2)."""
+    """Build a smooth closed-form profile from ``start`` (at rest at both ends): times, (N, 2)."""
     f = rng.uniform(0.3, 1.0)
     periods = int(rng.integers(1, 3))
     duration = periods / f
@@ -212,7 +213,7 @@ def run_rss(client, pid: int, minutes: float, warmup: float) -> int:
 
 
 def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split('\n')[0])
+    ap = argparse.ArgumentParser(description=__doc__.strip().splitlines()[0])
     sub = ap.add_subparsers(dest='what', required=True)
     p = sub.add_parser('profiles')
     p.add_argument('--count', type=int, default=50)

@@ -1,4 +1,5 @@
-"""The host end of the device link: handshake, configuration, arming and the per-tick exchange.
+"""
+The host end of the device link: handshake, configuration, arming and the per-tick exchange.
 
 ROS-free and thread-free: one :class:`DeviceLink` owns one UDP socket and one session on one
 channel of the device (``docs/device_protocol.md``). The device is the clock:
@@ -145,7 +146,7 @@ class ChannelConfig:
 
 
 def fault_reason(code: int, status: int, text: str = '') -> str:
-    """A user-facing reason for a device fault code."""
+    """Return a user-facing reason for a device fault code."""
     what = {
         dp.FAULT_WATCHDOG: 'device watchdog tripped: no command reached the device in time '
                            '(host overloaded or link interrupted); the clamp holds the slide',
@@ -161,7 +162,8 @@ def fault_reason(code: int, status: int, text: str = '') -> str:
 
 
 class DeviceLink:
-    """One session on one channel of the device.
+    """
+    One session on one channel of the device.
 
     Parameters
     ----------
@@ -175,6 +177,7 @@ class DeviceLink:
         s without a valid SAMPLE (while armed) after which the link counts as lost.
     clock : callable
         Monotonic time source (s).
+
     """
 
     def __init__(self, host: str, port: int, channel: str, connect_timeout: float = 2.0,
@@ -215,7 +218,7 @@ class DeviceLink:
 
     @property
     def rebooted(self) -> bool:
-        """The device's boot id changed between the last two handshakes."""
+        """Whether the device's boot id changed between the last two handshakes."""
         return (self.previous_boot_id is not None and self.info is not None
                 and self.info.boot_id != self.previous_boot_id)
 
@@ -252,8 +255,11 @@ class DeviceLink:
         self.armed = False
 
     def reconnect(self) -> DeviceInfo:
-        """New socket, new HELLO (a new session); disarmed. :attr:`rebooted` tells if the
-        device restarted in between."""
+        """
+        Open a new socket and send a new HELLO (a new session); the channel stays disarmed.
+
+        :attr:`rebooted` tells if the device restarted in between.
+        """
         return self.open()
 
     def _handshake(self) -> DeviceInfo:
@@ -355,7 +361,8 @@ class DeviceLink:
 
     # -- the per-tick exchange -------------------------------------------------------
     def read_sample(self) -> LatchedSample:
-        """Block until the SAMPLE of a tick not answered yet arrives and return it.
+        """
+        Block until the SAMPLE of a tick not answered yet arrives and return it.
 
         If several SAMPLEs are waiting (the host fell behind), the newest is returned and
         the older ones count as ``stale_samples``: answering an old tick would only give
@@ -366,6 +373,7 @@ class DeviceLink:
         DeviceLinkError
             No valid SAMPLE within ``sample_timeout``, a FAULT from the device, or a
             SAMPLE/HEARTBEAT saying the channel is no longer armed.
+
         """
         sock = self._sock
         if sock is None or not self.armed:
@@ -397,8 +405,12 @@ class DeviceLink:
         return sample
 
     def _receive_sample(self, sock: socket.socket):
-        """One datagram: a SAMPLE of a new tick, ``_NOTHING`` (something else, handled),
-        or None when nothing arrived in time."""
+        """
+        Receive one datagram: a SAMPLE of a new tick, ``_NOTHING`` or None.
+
+        ``_NOTHING`` when something else arrived (and was handled), None when nothing
+        arrived in time.
+        """
         try:
             data = sock.recv(2048)
         except (socket.timeout, BlockingIOError):

@@ -1,4 +1,5 @@
-"""The wire protocol between the host and the stage's I/O device (ROS-free codec).
+"""
+The wire protocol between the host and the stage's I/O device (ROS-free codec).
 
 ``docs/device_protocol.md`` is the specification for firmware authors; this module is its
 executable form and the single source of the layouts. One frame per UDP datagram,
@@ -169,7 +170,8 @@ def _one_of(name: str, value: int, allowed) -> None:
 
 @dataclass(frozen=True)
 class Hello(Message):
-    """Host -> device: open a session on the channel named ``channel_name``.
+    """
+    Host -> device: open a session on the channel named ``channel_name``.
 
     ``protocol_version`` and ``layout_hash`` are the host's; ``nonce`` is echoed in
     HELLO_ACK so the host can match the answer to its request.
@@ -186,7 +188,8 @@ class Hello(Message):
 
 @dataclass(frozen=True)
 class HelloAck(Message):
-    """Device -> host: the answer to HELLO, the device's identity and a session token.
+    """
+    Device -> host: the answer to HELLO, the device's identity and a session token.
 
     On any ``result`` but ``RESULT_OK`` the token is 0 and the session is not open; the
     device's own ``protocol_version`` and ``layout_hash`` are always filled in.
@@ -219,7 +222,8 @@ class HelloAck(Message):
 
 @dataclass(frozen=True)
 class Config(Message):
-    """Host -> device: the channel's watchdog, output limits and safe-state behaviour.
+    """
+    Host -> device: the channel's watchdog, output limits and safe-state behaviour.
 
     Signals are the amplifiers' input volts (0-10 V); ``ramp_rate`` (V/s) is how fast the
     extender signal goes to ``extender_safe`` in the safe state with SAFE_EXTENDER_RAMP.
@@ -282,7 +286,8 @@ class Reply(Message):
 
 @dataclass(frozen=True)
 class Sample(Message):
-    """Device -> host, every tick of an armed or configured channel.
+    """
+    Device -> host, every tick of an armed or configured channel.
 
     ``encoder_count`` was latched at the tick in the header; ``index_count`` is the count
     latched at the last index pulse (valid while STATUS_INDEX_LATCHED is set); the signals
@@ -323,7 +328,8 @@ class Command(Message):
 
 @dataclass(frozen=True)
 class Heartbeat(Message):
-    """Either way while a channel does not stream: liveness, status and the device's counters.
+    """
+    Either way while a channel does not stream: liveness, status and the device's counters.
 
     The device sends it every 100 ms on a session that is not armed; the host sends it
     every 100 ms while it does not send COMMANDs (the counters are then 0).
@@ -343,8 +349,12 @@ class Heartbeat(Message):
 
 @dataclass(frozen=True)
 class Fault(Message):
-    """Device -> host: a fault was latched (``code``), ``value_us`` a code-specific time
-    (watchdog: microseconds since the last valid COMMAND), ``text`` a short reason."""
+    """
+    Device -> host: a fault was latched.
+
+    ``code`` says which, ``value_us`` is a code-specific time (watchdog: microseconds
+    since the last valid COMMAND), ``text`` a short reason.
+    """
 
     TYPE: ClassVar[int] = FAULT
     LAYOUT: ClassVar[struct.Struct] = struct.Struct('<BxHI32s')
@@ -366,7 +376,7 @@ VERSION_FREE_TYPES = (HELLO, HELLO_ACK)
 
 
 def layout_description() -> str:
-    """The canonical text of every layout; :data:`LAYOUT_HASH` is its CRC-32 (zlib)."""
+    """Return the canonical text of every layout; :data:`LAYOUT_HASH` is its CRC-32 (zlib)."""
     parts = [f'header:{HEADER.format}:magic,version,type,channel,flags,length,session,seq,'
              f'ack,tick', f'crc:{CRC.format}:crc16-ccitt-false']
     for type_id, cls in sorted(MESSAGE_TYPES.items()):
@@ -382,7 +392,8 @@ LAYOUT_HASH = zlib.crc32(layout_description().encode('ascii'))
 
 @dataclass(frozen=True)
 class Frame:
-    """One datagram: header fields and the payload message.
+    """
+    One datagram: header fields and the payload message.
 
     Attributes
     ----------
@@ -403,6 +414,7 @@ class Frame:
         Protocol version of the sender.
     flags : int
         Reserved, 0.
+
     """
 
     message: Message
@@ -430,7 +442,7 @@ def _encode_payload(message: Message) -> bytes:
 
 
 def encode(frame: Frame) -> bytes:
-    """The datagram of ``frame``; ProtocolError if a field does not fit its layout."""
+    """Encode ``frame`` as a datagram; ProtocolError if a field does not fit its layout."""
     if not isinstance(frame.message, Message) or frame.message.TYPE not in MESSAGE_TYPES:
         raise ProtocolError(f'not a protocol message: {frame.message!r}')
     payload = _encode_payload(frame.message)
@@ -464,7 +476,7 @@ def _check_envelope(data: bytes) -> tuple:
 
 
 def decode(data: bytes) -> Frame:
-    """The frame in ``data``; ProtocolError for anything that is not a valid frame."""
+    """Decode the frame in ``data``; ProtocolError for anything that is not a valid frame."""
     head = _check_envelope(data)
     _, version, type_id, channel, flags, length, session, seq, ack, tick = head
     cls = MESSAGE_TYPES.get(type_id)
@@ -498,7 +510,7 @@ _COMMAND_FRAME_SIZE = _COMMAND_BODY.size + CRC_SIZE
 
 
 def _fast_header(data: bytes, type_id: int, frame_size: int) -> tuple:
-    """The header of a frame that must be of ``type_id`` and ``frame_size`` bytes."""
+    """Read the header of a frame that must be of ``type_id`` and ``frame_size`` bytes."""
     head = _check_envelope(data)
     name = MESSAGE_TYPES[type_id].__name__.upper()
     if head[2] != type_id:
@@ -512,7 +524,8 @@ def _fast_header(data: bytes, type_id: int, frame_size: int) -> tuple:
 
 def encode_command(channel: int, session: int, seq: int, ack: int, tick: int, for_tick: int,
                    extender_signal: float, clamp_signal: float) -> bytes:
-    """The COMMAND datagram (same bytes as :func:`encode` of a :class:`Command` frame).
+    """
+    Encode a COMMAND datagram (same bytes as :func:`encode` of a :class:`Command` frame).
 
     The signals must be finite (the caller, the controller, guarantees it).
     """
@@ -523,7 +536,8 @@ def encode_command(channel: int, session: int, seq: int, ack: int, tick: int, fo
 
 def decode_sample(data: bytes) -> tuple[int, int, int, int, int, int, int, int, int, float,
                                         float, int]:
-    """A SAMPLE datagram as a tuple, without building objects.
+    """
+    Decode a SAMPLE datagram as a tuple, without building objects.
 
     Returns ``(channel, session, seq, ack, tick, encoder_count, index_count, status,
     fault_code, extender_signal, clamp_signal, late_commands)``; use :func:`decode` for
@@ -533,6 +547,7 @@ def decode_sample(data: bytes) -> tuple[int, int, int, int, int, int, int, int, 
     ------
     ProtocolError
         If ``data`` is not a valid SAMPLE frame (including a valid frame of another type).
+
     """
     head = _fast_header(data, SAMPLE, _SAMPLE_FRAME_SIZE)
     count, index, status, fault, ext, clamp, late = _SAMPLE_LAYOUT.unpack_from(data,
@@ -548,7 +563,7 @@ def decode_sample(data: bytes) -> tuple[int, int, int, int, int, int, int, int, 
 def encode_sample(channel: int, session: int, seq: int, ack: int, tick: int,
                   encoder_count: int, index_count: int, status: int, fault_code: int,
                   extender_signal: float, clamp_signal: float, late_commands: int) -> bytes:
-    """The SAMPLE datagram (same bytes as :func:`encode` of a :class:`Sample` frame)."""
+    """Encode a SAMPLE datagram (same bytes as :func:`encode` of a :class:`Sample` frame)."""
     body = _SAMPLE_BODY.pack(MAGIC, PROTOCOL_VERSION, SAMPLE, channel, 0, _SAMPLE_LAYOUT.size,
                              session, seq, ack, tick, encoder_count, index_count, status,
                              fault_code, extender_signal, clamp_signal, late_commands)
@@ -556,8 +571,12 @@ def encode_sample(channel: int, session: int, seq: int, ack: int, tick: int,
 
 
 def decode_command(data: bytes) -> tuple[int, int, int, int, int, int, float, float]:
-    """A COMMAND datagram as ``(channel, session, seq, ack, tick, for_tick, extender_signal,
-    clamp_signal)``; ProtocolError if ``data`` is not a valid COMMAND frame."""
+    """
+    Decode a COMMAND datagram as a tuple, without building objects.
+
+    The tuple is ``(channel, session, seq, ack, tick, for_tick, extender_signal,
+    clamp_signal)``; ProtocolError if ``data`` is not a valid COMMAND frame.
+    """
     head = _fast_header(data, COMMAND, _COMMAND_FRAME_SIZE)
     for_tick, ext, clamp = _COMMAND_LAYOUT.unpack_from(data, HEADER_SIZE)
     if not (math.isfinite(ext) and math.isfinite(clamp)):
@@ -566,7 +585,8 @@ def decode_command(data: bytes) -> tuple[int, int, int, int, int, int, float, fl
 
 
 def decode_or_none(decoder, data: bytes, on_error):
-    """``decoder(data)``; on a ProtocolError ``on_error(is_crc_failure)`` and None.
+    """
+    ``decoder(data)``; on a ProtocolError ``on_error(is_crc_failure)`` and None.
 
     For receivers that count bad frames (CRC failures apart) and drop them.
     """
@@ -578,12 +598,12 @@ def decode_or_none(decoder, data: bytes, on_error):
 
 
 def frame_type(data: bytes) -> int:
-    """The type byte of a datagram (-1 if too short to have one); no validation."""
+    """Return the type byte of a datagram (-1 if too short to have one); no validation."""
     return data[3] if len(data) >= 4 else -1
 
 
 def status_text(status: int) -> str:
-    """The status bits as words (``'armed, configured'``; ``'none'`` if no bit is set)."""
+    """Spell the status bits as words (``'armed, configured'``; ``'none'`` if no bit is set)."""
     words = [name for bit, name in STATUS_BITS.items() if status & bit]
     return ', '.join(words) if words else 'none'
 

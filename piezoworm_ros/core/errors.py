@@ -1,4 +1,5 @@
-"""Domain errors of the piezoworm core.
+"""
+Domain errors of the piezoworm core.
 
 Each error carries a precise message; the ROS nodes pass the message on unchanged (an
 aborted goal, a refused parameter, a failed service response).
@@ -21,7 +22,8 @@ class BackendError(PiezowormError, RuntimeError):
 
 def finite_float(name: str, value: object,
                  error: type[PiezowormError] = ParameterError) -> float:
-    """``value`` as a finite float, or ``error`` naming ``name`` (a bool is not a number).
+    """
+    ``value`` as a finite float, or ``error`` naming ``name`` (a bool is not a number).
 
     Parameters
     ----------
@@ -31,6 +33,7 @@ def finite_float(name: str, value: object,
         The value to check.
     error : type
         The :class:`PiezowormError` subclass to raise.
+
     """
     if isinstance(value, bool):
         raise error(f'{name} must be a number, got {value!r}')

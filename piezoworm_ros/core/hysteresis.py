@@ -1,4 +1,5 @@
-"""Rate-independent piezo hysteresis: a Prandtl-Ishlinskii operator and its exact inverse.
+r"""
+Rate-independent piezo hysteresis: a Prandtl-Ishlinskii operator and its exact inverse.
 
 The extender's expansion lags its voltage along a hysteresis loop (PZT stacks: 10-15 % of
 the stroke; Devasia, Eleftheriou and Moheimani, "A survey of control issues in
@@ -10,8 +11,8 @@ linear part plus ``n`` equal-weight play (backlash) operators,
 
 .. math::
 
-    p_i[k] = \\min(\\max(p_i[k-1], u[k] - r_i), u[k] + r_i), \\qquad
-    y[k] = w_0 u[k] + w \\sum_i p_i[k] + c
+    p_i[k] = \min(\max(p_i[k-1], u[k] - r_i), u[k] + r_i), \qquad
+    y[k] = w_0 u[k] + w \sum_i p_i[k] + c
 
 acting on the extender signal ``u`` (signal volts, span ``U = signal_max``) and giving the
 *effective* signal ``y`` that the linear plant model turns into force. The thresholds are
@@ -62,7 +63,8 @@ def pi_weights(width: float, operators: int) -> tuple[float, float]:
 
 def pi_vectors(width: float, operators: int, span: float,
                initial_signal: float) -> tuple[np.ndarray, np.ndarray]:
-    """Parameter vector and initial play state of a PI operator (see the module docstring).
+    """
+    Parameter vector and initial play state of a PI operator (see the module docstring).
 
     ``width == 0`` gives the identity (``n = 0``, no state).
     """
@@ -106,7 +108,8 @@ def pi_apply(k, plays, u):
 
 @njit(cache=True)
 def pi_inverse(k, plays, u_prev, target):
-    """Input that makes the operator put out ``target`` from its state; moves the plays.
+    """
+    Input that makes the operator put out ``target`` from its state; moves the plays.
 
     ``u_prev`` is the last input (the plays' state came from it); it starts the bracket.
     """

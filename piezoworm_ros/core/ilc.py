@@ -1,4 +1,5 @@
-"""Iterative learning control for repeated profiles, by reference adjustment.
+r"""
+Iterative learning control for repeated profiles, by reference adjustment.
 
 A lab raster scan repeats the same profile: the error of one pass tells the next pass
 what to correct. The learning acts on the reference the closed loop is given, so it
@@ -6,9 +7,9 @@ works around any controller (the switching-aware one here) without touching it:
 
 .. math::
 
-    r_{j+1} = r^* + u_{j+1}, \\qquad
-    u_{j+1} = Q\\left[u_j + \\gamma\\, \\tilde e_j(\\cdot + d)\\right], \\qquad
-    \\tilde e_j = \\operatorname{median}(e_j, \\dots, e_{j-m+1})
+    r_{j+1} = r^* + u_{j+1}, \qquad
+    u_{j+1} = Q\left[u_j + \gamma\, \tilde e_j(\cdot + d)\right], \qquad
+    \tilde e_j = \operatorname{median}(e_j, \dots, e_{j-m+1})
 
 with ``r*`` the profile, ``e_j`` pass ``j``'s error (reference minus encoder, i.e. against
 the profile: ``r* - measured``), ``m = memory`` the passes whose sample-by-sample median is
@@ -34,7 +35,8 @@ __all__ = ['ReferenceLearning']
 
 
 class ReferenceLearning:
-    """Learn a reference correction for one axis over repetitions of one profile.
+    """
+    Learn a reference correction for one axis over repetitions of one profile.
 
     Parameters
     ----------
@@ -50,6 +52,7 @@ class ReferenceLearning:
         Cut-off of the zero-phase Q filter (Hz), below the Nyquist frequency.
     memory : int
         Passes whose sample-by-sample median error is learnt (>= 1).
+
     """
 
     def __init__(self, profile: np.ndarray, sample_rate: float, gain: float = 0.5,
@@ -74,7 +77,7 @@ class ReferenceLearning:
 
     @property
     def reference(self) -> np.ndarray:
-        """The reference of the next pass (m)."""
+        """Next pass' reference, m."""
         return self.profile + self.correction
 
     def update(self, measured: np.ndarray) -> np.ndarray:

@@ -1,4 +1,5 @@
-"""The lab model: the ideal lumped plant plus the error sources of the paper's rig.
+"""
+The lab model: the ideal lumped plant plus the error sources of the paper's rig.
 
 ``model = 'ideal'`` is the paper's lumped model with ideal parts (every effect below off,
 the defaults of :class:`~piezoworm_ros.core.params.AxisParameters`); ``model = 'lab'``
@@ -44,14 +45,14 @@ LAB_COUPLING = CouplingParameters(non_orthogonality=math.radians(0.5))
 
 
 def lab_parameters(base: AxisParameters | None = None) -> AxisParameters:
-    """``base`` (default: the paper's axis) with every lab effect on at its lab value."""
+    """Return ``base`` (default: the paper's axis) with every lab effect on at its lab value."""
     base = base if base is not None else AxisParameters()
     return dataclasses.replace(base, disturbance=LAB_DISTURBANCE, hysteresis=LAB_HYSTERESIS,
                                glitch=LAB_GLITCH, coupling=LAB_COUPLING)
 
 
 def model_parameters(model: str, base: AxisParameters | None = None) -> AxisParameters:
-    """The axis parameters of a named model: ``'ideal'`` (``base`` as it is) or ``'lab'``."""
+    """Return the axis parameters of model ``'ideal'`` (``base`` as it is) or ``'lab'``."""
     if model not in MODELS:
         raise ParameterError(f'model: must be one of {", ".join(MODELS)}, got {model!r}')
     base = base if base is not None else AxisParameters()
@@ -66,7 +67,8 @@ G_NU_FORCE, G_NC_FORCE, G_NU_SLOPE, G_NU_THRESHOLD, G_NU_FULL, G_NC_SLOPE, \
 
 def glitch_vector(glitch: GlitchParameters, plant: PlantParameters,
                   amplifier: AmplifierParameters) -> np.ndarray:
-    """Pack the glitch for :func:`glitch_force` (float64[8]).
+    """
+    Pack the glitch for :func:`glitch_force` (float64[8]).
 
     A clamp's full capacity is its capacity at the end of the clamp voltage range that
     engages it: ``max_output_voltage`` for the NU clamp, 0 V for the NC clamp.
@@ -88,7 +90,8 @@ def _bump(capacity, full):
 
 @njit(cache=True)
 def glitch_force(g, clamp_voltage):
-    """Force of the clamps' preload on the slide at a clamp voltage (N).
+    """
+    Force of the clamps' preload on the slide at a clamp voltage (N).
 
     ``F_NU b(g_NU) + F_NC b(g_NC)`` with ``g`` each clamp's grip fraction and ``b(g) =
     4 g (1 - g)``; 0 with both forces 0.
@@ -104,7 +107,8 @@ def glitch_force(g, clamp_voltage):
 # ------------------------------------------------------------------------ disturbance
 
 class BandLimitedDisturbance:
-    """Band-limited random signal: white noise through a second-order band-pass filter.
+    """
+    Band-limited random signal: white noise through a second-order band-pass filter.
 
     The band is ``center_frequency -+ bandwidth / 2`` (a first-order Butterworth band-pass,
     so second order overall, -20 dB per decade on each side); the output is scaled so its
@@ -122,6 +126,7 @@ class BandLimitedDisturbance:
         The noise source (a stream of its own: the encoder noise is not disturbed).
     rms : float
         Stationary RMS of the output (N for a force, m for a displacement).
+
     """
 
     def __init__(self, params: DisturbanceParameters, sample_rate: float,
@@ -142,7 +147,7 @@ class BandLimitedDisturbance:
         self.sample(int(sample_rate * max(1.0, 5.0 / params.bandwidth)))
 
     def sample(self, n: int) -> np.ndarray:
-        """The next ``n`` values."""
+        """Draw the next ``n`` values."""
         white = self.rng.normal(0.0, 1.0, n)
         out, self.zi = scipy.signal.lfilter(self.b, self.a, white, zi=self.zi)
         return self.scale * out
@@ -162,7 +167,8 @@ INVERSE_HYSTERESIS_FRACTION = 0.5
 def switching_aware_parameters(params: AxisParameters, inverse_hysteresis: bool = True,
                                glitch_learning: bool = False,
                                improved: bool = True) -> AxisParameters:
-    """The switching-aware controller for ``params``' plant, each part switchable.
+    """
+    Build the switching-aware controller for ``params``' plant, each part switchable.
 
     Parameters
     ----------
@@ -179,6 +185,7 @@ def switching_aware_parameters(params: AxisParameters, inverse_hysteresis: bool 
     improved : bool
         Start from :func:`~piezoworm_ros.core.controller.improved_parameters` (reference
         feedforward and the hold through each change-over).
+
     """
     from piezoworm_ros.core.controller import improved_parameters
     from piezoworm_ros.core.linearise import dc_gain, discrete_plant_tf

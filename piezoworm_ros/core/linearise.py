@@ -1,4 +1,5 @@
-"""Linear model of one piezoworm axis while one clamp holds the slide, and its ZOH discretisation.
+r"""
+Linear model of one piezoworm axis while one clamp holds the slide, and its ZOH discretisation.
 
 While a clamp grips without slipping, the slide moves rigidly with that clamp and the
 model of eqs. (1)-(4) is linear. With the NU clamp engaged (the case of eq. 9) the
@@ -6,9 +7,9 @@ states are ``x_NU, v_NU, x_NC, v_NC`` and
 
 .. math::
 
-    (m_{NU} + m_s) \\ddot x_{NU} &= F_p - c_{NU} \\dot x_{NU} - k_{NU} x_{NU} \\\\
-    m_{NC} \\ddot x_{NC} &= -F_p - c_{NC} \\dot x_{NC} - k_{NC} x_{NC} \\\\
-    F_p &= \\frac{k_p L_{max}}{V_{max}} G_a u_{EXT} - k_p (x_{NU} - x_{NC})
+    (m_{NU} + m_s) \ddot x_{NU} &= F_p - c_{NU} \dot x_{NU} - k_{NU} x_{NU} \\
+    m_{NC} \ddot x_{NC} &= -F_p - c_{NC} \dot x_{NC} - k_{NC} x_{NC} \\
+    F_p &= \frac{k_p L_{max}}{V_{max}} G_a u_{EXT} - k_p (x_{NU} - x_{NC})
 
 with ``G_a`` the amplifier gain and ``u_EXT`` the extender signal in signal volts. The
 output is the slide position (``x_NU``). With the NC clamp engaged the roles swap
@@ -51,7 +52,8 @@ def continuous_state_space(
         engaged_clamp: str = 'NU',
         output_scale: float = 1.0,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Continuous linear model of one axis with the slide rigidly on one clamp.
+    """
+    Continuous linear model of one axis with the slide rigidly on one clamp.
 
     Parameters
     ----------
@@ -76,6 +78,7 @@ def continuous_state_space(
     ParameterError
         If ``amplifier_gain`` or ``output_scale`` is not a finite positive number, or
         ``engaged_clamp`` is neither 'NU' nor 'NC'.
+
     """
     _check_positive('amplifier_gain', amplifier_gain)
     _check_positive('output_scale', output_scale)
@@ -108,7 +111,8 @@ def discrete_plant_tf(
         sample_time: float = 1e-4,
         engaged_clamp: str = 'NU',
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Discrete plant of eq. (9): extender signal (V) to slide position (um), ZOH.
+    """
+    Discrete plant of eq. (9): extender signal (V) to slide position (um), ZOH.
 
     Parameters
     ----------
@@ -133,6 +137,7 @@ def discrete_plant_tf(
     ------
     ParameterError
         If ``sample_time`` or ``amplifier_gain`` is not a finite positive number.
+
     """
     _check_positive('sample_time', sample_time)
     a, b, c, d = continuous_state_space(plant, amplifier_gain, engaged_clamp, output_scale=1e6)
@@ -146,7 +151,8 @@ def discrete_plant_tf(
 
 
 def dc_gain(num: np.ndarray, den: np.ndarray) -> float:
-    """Steady-state gain of a discrete transfer function in powers of z^-1.
+    """
+    Steady-state gain of a discrete transfer function in powers of z^-1.
 
     Parameters
     ----------
@@ -162,6 +168,7 @@ def dc_gain(num: np.ndarray, den: np.ndarray) -> float:
     ------
     ZeroDivisionError
         If the transfer function has a pole at z = 1.
+
     """
     den_sum = float(np.sum(den))
     if den_sum == 0.0:

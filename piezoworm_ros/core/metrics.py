@@ -1,4 +1,5 @@
-"""Performance figures of the paper's tests: step response, RMS, eq. (11), switching peaks.
+"""
+Performance figures of the paper's tests: step response, RMS, eq. (11), switching peaks.
 
 All inputs and outputs are in SI units (seconds, metres).
 """
@@ -19,7 +20,8 @@ STEADY_WINDOW_FRACTION = 0.1
 
 
 class StepMetrics(NamedTuple):
-    """Figures of one step response.
+    """
+    Figures of one step response.
 
     Attributes
     ----------
@@ -30,6 +32,7 @@ class StepMetrics(NamedTuple):
         run (s); ``inf`` if the last sample is still outside the band.
     steady_error_m : float
         Mean absolute error over the last 10 % of the run (m).
+
     """
 
     overshoot_m: float
@@ -54,7 +57,8 @@ def _same_length(**arrays: np.ndarray) -> None:
 def step_metrics(time: np.ndarray, position: np.ndarray, target: float,
                  band: float = 10e-9, step_time: float | None = None,
                  start_position: float | None = None) -> StepMetrics:
-    """Overshoot, settling time and steady-state error of a step response.
+    """
+    Overshoot, settling time and steady-state error of a step response.
 
     Parameters
     ----------
@@ -82,6 +86,7 @@ def step_metrics(time: np.ndarray, position: np.ndarray, target: float,
         response is in band, ``inf`` if the last sample is out of band) and
         ``steady_error_m`` (mean ``|position - target|`` over the last 10 % of the samples
         after the step, at least one sample).
+
     """
     time = _as_1d('time', time)
     position = _as_1d('position', position)
@@ -113,7 +118,8 @@ def step_metrics(time: np.ndarray, position: np.ndarray, target: float,
 
 
 def rms(x: np.ndarray) -> float:
-    """Root mean square of a signal.
+    """
+    Root mean square of a signal.
 
     Parameters
     ----------
@@ -124,13 +130,15 @@ def rms(x: np.ndarray) -> float:
     -------
     float
         ``sqrt(mean(x ** 2))``, in the unit of ``x``.
+
     """
     x = _as_1d('x', np.ravel(x))
     return float(np.sqrt(np.mean(np.square(x))))
 
 
 def pooled_rms(rms_values: Sequence[float], counts: Sequence[int]) -> float:
-    """RMS over the samples of several runs, from each run's RMS and sample count.
+    """
+    RMS over the samples of several runs, from each run's RMS and sample count.
 
     Parameters
     ----------
@@ -143,6 +151,7 @@ def pooled_rms(rms_values: Sequence[float], counts: Sequence[int]) -> float:
     -------
     float
         ``sqrt(sum(n_k rms_k^2) / sum(n_k))``, in the unit of the RMS values.
+
     """
     total = int(sum(counts))
     if len(rms_values) != len(counts) or total <= 0:
@@ -152,7 +161,8 @@ def pooled_rms(rms_values: Sequence[float], counts: Sequence[int]) -> float:
 
 
 def tracking_error(ex: np.ndarray, ey: np.ndarray) -> np.ndarray:
-    """Two-axis tracking error of eq. (11), ``sqrt(e_x^2 + e_y^2)`` per sample.
+    """
+    Two-axis tracking error of eq. (11), ``sqrt(e_x^2 + e_y^2)`` per sample.
 
     Parameters
     ----------
@@ -164,6 +174,7 @@ def tracking_error(ex: np.ndarray, ey: np.ndarray) -> np.ndarray:
     numpy.ndarray
         Euclidean error magnitude (m) at each sample. Its :func:`rms` is the paper's
         RMS tracking error.
+
     """
     ex = _as_1d('ex', ex)
     ey = _as_1d('ey', ey)
@@ -174,7 +185,8 @@ def tracking_error(ex: np.ndarray, ey: np.ndarray) -> np.ndarray:
 def peak_errors_at_and_between_switches(time: np.ndarray, error: np.ndarray,
                                         switch_count: np.ndarray,
                                         window: float = 0.01) -> tuple[float, float]:
-    """Peak absolute error at clamp switches and between them.
+    """
+    Peak absolute error at clamp switches and between them.
 
     A sample is "at a switch" if it lies within ``window`` seconds after a sample where
     the cumulative switch count increased (``0 <= t - t_switch < window``); every other
@@ -197,6 +209,7 @@ def peak_errors_at_and_between_switches(time: np.ndarray, error: np.ndarray,
     peak_at, peak_between : float
         Largest ``|error|`` at and between switches (m); 0.0 for an empty set (no
         switch, or every sample near a switch).
+
     """
     time = _as_1d('time', time)
     error = _as_1d('error', error)

@@ -1,4 +1,5 @@
-"""Parameters of one piezoworm axis: plant, amplifiers, encoder, controller, sampling.
+"""
+Parameters of one piezoworm axis: plant, amplifiers, encoder, controller, sampling.
 
 Every number of the model is a field of a frozen dataclass, with its unit and a
 one-line description in the field's metadata (the ROS nodes build their parameter
@@ -164,7 +165,8 @@ class EncoderParameters:
 
 @dataclass(frozen=True)
 class RegulatorParameters:
-    """Regulatory controller, eq. (10): K (1 + b1 z^-1 + b2 z^-2) / (1 + a1 z^-1 + a2 z^-2).
+    """
+    Regulatory controller, eq. (10): K (1 + b1 z^-1 + b2 z^-2) / (1 + a1 z^-1 + a2 z^-2).
 
     The error enters in metres and the extender signal leaves in signal volts, so the gain
     is in V/m (3.132 V/um in the paper). The NC regulator is the negative of this one.
@@ -200,7 +202,8 @@ class RegulatorParameters:
 
 @dataclass(frozen=True)
 class SupervisorParameters:
-    """Supervisory controller, eq. (8), with hysteretic extender limits (signal volts).
+    """
+    Supervisory controller, eq. (8), with hysteretic extender limits (signal volts).
 
     A switch at the upper limit widens the upper limit to ``widened_upper`` until the
     extender signal falls below ``upper_limit - restore_margin``; likewise at the lower
@@ -252,7 +255,8 @@ class SupervisorParameters:
 
 @dataclass(frozen=True)
 class DisturbanceParameters:
-    """Floor vibration and air: band-limited random force on the slide and encoder motion.
+    """
+    Floor vibration and air: band-limited random force on the slide and encoder motion.
 
     White noise through a second-order band-pass filter (centre ``center_frequency``, -3 dB
     width ``bandwidth``), scaled to ``force_rms`` (a force on the slide) and, from a second
@@ -279,7 +283,8 @@ class DisturbanceParameters:
 
 @dataclass(frozen=True)
 class HysteresisParameters:
-    """Rate-independent hysteresis of the extender stack (lab model).
+    """
+    Rate-independent hysteresis of the extender stack (lab model).
 
     A Prandtl-Ishlinskii operator on the extender signal (:mod:`~piezoworm_ros.core.
     hysteresis`); ``width`` is the major loop's width at mid-stroke as a fraction of the
@@ -297,7 +302,8 @@ class HysteresisParameters:
 
 @dataclass(frozen=True)
 class GlitchParameters:
-    """The clamps' change-over glitch: each pad's preload pushes the slide as it grips.
+    """
+    The clamps' change-over glitch: each pad's preload pushes the slide as it grips.
 
     While a clamp's grip builds up or falls away (its friction capacity between zero and
     full), the tangential part of its preload pushes the slide with ``F b(g)``, ``g`` the
@@ -319,7 +325,8 @@ class GlitchParameters:
 
 @dataclass(frozen=True)
 class CouplingParameters:
-    """Cross-coupling of the stacked axes (two-axis stage only; lab model).
+    """
+    Cross-coupling of the stacked axes (two-axis stage only; lab model).
 
     The upper axis (y) is mounted ``non_orthogonality`` off square on the lower slide (x),
     so each axis' slide acceleration pushes the other: ``F_x = -c a_y`` and ``F_y = -c a_x``
@@ -362,7 +369,7 @@ class AxisParameters:
 
     @property
     def sample_time(self) -> float:
-        """Sampling period (s)."""
+        """Sample period (s)."""
         return 1.0 / self.sample_rate
 
     _GROUPS = ('plant', 'amplifier', 'encoder', 'regulator', 'supervisor', 'disturbance',
@@ -381,12 +388,14 @@ class AxisParameters:
     @classmethod
     def from_flat(cls, values: Mapping[str, float | bool],
                   base: 'AxisParameters | None' = None) -> 'AxisParameters':
-        """Build parameters from dotted names, starting from ``base`` (defaults if None).
+        """
+        Build parameters from dotted names, starting from ``base`` (defaults if None).
 
         Raises
         ------
         ParameterError
             For an unknown name or any value the groups refuse.
+
         """
         base = base if base is not None else cls()
         changes: dict[str, dict[str, Any]] = {group: {} for group in cls._GROUPS}
@@ -406,7 +415,7 @@ class AxisParameters:
 
     @classmethod
     def describe(cls) -> dict[str, dict[str, Any]]:
-        """Unit, description and range of every flat parameter name."""
+        """Return the unit, description and range of every flat parameter name."""
         out: dict[str, dict[str, Any]] = {}
         for f in dataclasses.fields(cls):
             if f.name == 'sample_rate':

@@ -1,4 +1,5 @@
-"""Motion planning for the piezoworm stage: moves, stops, timed profiles and paths.
+"""
+Motion planning for the piezoworm stage: moves, stops, timed profiles and paths.
 
 ROS-free: only numpy and the standard library. SI units throughout (metres, seconds).
 Both the axis node and the stage node call into this module; it never talks to hardware.
@@ -26,6 +27,7 @@ Public API
 Every profile object has ``start_time``, ``end_time``, ``duration`` and a vectorised
 ``sample(t)``; before ``start_time`` it holds its first position, after ``end_time`` its last.
 Every refusal raises :class:`PlanningError` with a message naming the offending value.
+
 """
 
 from __future__ import annotations
@@ -72,7 +74,8 @@ def _finite_float(name: str, value: object) -> float:
 
 @dataclass(frozen=True)
 class MoveLimits:
-    """Kinematic limits of one axis.
+    """
+    Kinematic limits of one axis.
 
     Parameters
     ----------
@@ -89,6 +92,7 @@ class MoveLimits:
     PlanningError
         If a field is not a number, not finite where required, or not positive; the
         message names the field.
+
     """
 
     max_velocity: float
@@ -112,7 +116,8 @@ class MoveLimits:
             object.__setattr__(self, name, value)
 
     def scaled_in_time(self, factor: float) -> MoveLimits:
-        """Limits under which the fastest move takes ``factor`` times longer.
+        """
+        Limits under which the fastest move takes ``factor`` times longer.
 
         Stretching a profile in time by ``factor`` divides velocity by ``factor``,
         acceleration by ``factor**2`` and jerk by ``factor**3``.
@@ -126,6 +131,7 @@ class MoveLimits:
         -------
         MoveLimits
             The scaled limits.
+
         """
         factor = _finite_float('time-scale factor', factor)
         if factor < 1.0:
@@ -157,7 +163,8 @@ def _check_limits_list(limits: object, n_axes: int) -> tuple[MoveLimits, ...]:
 # --------------------------------------------------------------------------------------
 
 class MoveProfile:
-    """Exact one-axis motion made of constant-jerk segments.
+    """
+    Exact one-axis motion made of constant-jerk segments.
 
     Within each segment the position is the cubic
     ``p0 + v0*dt + a0*dt**2/2 + j*dt**3/6``. The acceleration at the start of every segment
@@ -184,6 +191,7 @@ class MoveProfile:
     Usually built by :func:`plan_move` or :func:`plan_stop`. Before ``start_time``,
     :meth:`sample` returns ``(position, 0, 0)``; from ``end_time`` on,
     ``(end_position, 0, 0)``.
+
     """
 
     def __init__(self, start_time: float, position: float, velocity: float,
@@ -250,7 +258,8 @@ class MoveProfile:
         return self._end_position
 
     def sample(self, t: float | np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Position, velocity and acceleration at time(s) ``t``.
+        """
+        Position, velocity and acceleration at time(s) ``t``.
 
         Parameters
         ----------
@@ -261,6 +270,7 @@ class MoveProfile:
         -------
         position, velocity, acceleration : ndarray
             Each with the shape of ``t`` (0-d arrays for a scalar ``t``), in m, m/s, m/s^2.
+
         """
         t = np.asarray(t, dtype=float)
         tau = t - self._start_time
@@ -324,7 +334,8 @@ def _scurve_segments(distance: float, limits: MoveLimits) -> list[tuple[float, f
 
 def plan_move(start: float, target: float, limits: MoveLimits,
               start_time: float = 0.0) -> MoveProfile:
-    """Plan the fastest rest-to-rest move of one axis within its limits.
+    """
+    Plan the fastest rest-to-rest move of one axis within its limits.
 
     With a finite ``max_jerk`` the profile is the jerk-limited S-curve of up to seven
     constant-jerk segments (jerk up, constant acceleration, jerk down, cruise, and the
@@ -351,6 +362,7 @@ def plan_move(start: float, target: float, limits: MoveLimits,
     ------
     PlanningError
         If an input is not finite or ``limits`` is not a :class:`MoveLimits`.
+
     """
     start = _finite_float('start', start)
     target = _finite_float('target', target)
@@ -366,7 +378,8 @@ def plan_move(start: float, target: float, limits: MoveLimits,
 
 def plan_stop(position: float, velocity: float, acceleration: float, limits: MoveLimits,
               start_time: float) -> MoveProfile:
-    """Plan the quickest controlled stop of a moving axis (cancel and stop requests).
+    """
+    Plan the quickest controlled stop of a moving axis (cancel and stop requests).
 
     The stop is acceleration-limited: from ``start_time`` the acceleration steps to
     ``-sign(velocity) * max_acceleration`` and is held until the axis is at rest, which
@@ -398,6 +411,7 @@ def plan_stop(position: float, velocity: float, acceleration: float, limits: Mov
     ------
     PlanningError
         If an input is not finite or ``limits`` is not a :class:`MoveLimits`.
+
     """
     position = _finite_float('position', position)
     velocity = _finite_float('velocity', velocity)
@@ -416,7 +430,8 @@ def plan_stop(position: float, velocity: float, acceleration: float, limits: Mov
 # --------------------------------------------------------------------------------------
 
 class CoordinatedMove:
-    """Point-to-point moves of several axes that start and arrive together.
+    """
+    Point-to-point moves of several axes that start and arrive together.
 
     Parameters
     ----------
@@ -426,6 +441,7 @@ class CoordinatedMove:
     Notes
     -----
     Built by :func:`plan_coordinated_move`.
+
     """
 
     def __init__(self, axes: Sequence[MoveProfile]) -> None:
@@ -441,12 +457,12 @@ class CoordinatedMove:
 
     @property
     def axes(self) -> tuple[MoveProfile, ...]:
-        """The per-axis profiles."""
+        """Per-axis profiles."""
         return self._axes
 
     @property
     def n_axes(self) -> int:
-        """Number of axes."""
+        """Axis count."""
         return len(self._axes)
 
     @property
@@ -470,7 +486,8 @@ class CoordinatedMove:
         return np.array([axis.end_position for axis in self._axes])
 
     def sample(self, t: float | np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Positions, velocities and accelerations of all axes at time(s) ``t``.
+        """
+        Positions, velocities and accelerations of all axes at time(s) ``t``.
 
         Parameters
         ----------
@@ -481,6 +498,7 @@ class CoordinatedMove:
         -------
         position, velocity, acceleration : ndarray
             Each of shape ``(n_axes,) + np.shape(t)``, in m, m/s, m/s^2.
+
         """
         samples = [axis.sample(t) for axis in self._axes]
         return tuple(np.stack([s[i] for s in samples]) for i in range(3))  # type: ignore
@@ -502,7 +520,8 @@ def _check_vector(name: str, values: object) -> np.ndarray:
 def plan_coordinated_move(start: Sequence[float], target: Sequence[float],
                           limits: Sequence[MoveLimits],
                           start_time: float = 0.0) -> CoordinatedMove:
-    """Plan a move of several axes that start together and arrive together.
+    """
+    Plan a move of several axes that start together and arrive together.
 
     Method: each axis' fastest move (:func:`plan_move`) gives its duration ``T_i``; the
     move takes ``T = max T_i``. Every other axis is re-planned under its limits scaled for
@@ -531,6 +550,7 @@ def plan_coordinated_move(start: Sequence[float], target: Sequence[float],
     ------
     PlanningError
         If the lengths differ, a value is not finite, or a limit is not a MoveLimits.
+
     """
     start_arr = _check_vector('start', start)
     target_arr = _check_vector('target', target)
@@ -556,7 +576,8 @@ def plan_coordinated_move(start: Sequence[float], target: Sequence[float],
 # --------------------------------------------------------------------------------------
 
 def _pchip_slopes(times: np.ndarray, positions: np.ndarray) -> np.ndarray:
-    """Knot slopes of the monotone cubic Hermite interpolant, zero at both ends.
+    """
+    Knot slopes of the monotone cubic Hermite interpolant, zero at both ends.
 
     Interior slopes are the weighted harmonic mean of the adjacent secants (Fritsch and
     Butland, as in scipy's PchipInterpolator), zero where the secants change sign or one
@@ -584,7 +605,8 @@ SPLICE_TIME_TOLERANCE = 1e-6
 
 
 class TimedProfile:
-    """A validated sequence of timed multi-axis points, interpolated in between.
+    """
+    A validated sequence of timed multi-axis points, interpolated in between.
 
     Interpolation is a cubic Hermite per axis through every point, with the given
     ``velocities`` as the knot slopes when there are any; otherwise it is a monotone
@@ -628,6 +650,7 @@ class TimedProfile:
     -----
     To replace the tail of a trajectory in progress by a newer one, use :meth:`spliced`
     rather than switching between profiles, so that the join is interpolated too.
+
     """
 
     def __init__(self, times: np.ndarray, positions: np.ndarray,
@@ -771,27 +794,27 @@ class TimedProfile:
 
     @property
     def times(self) -> np.ndarray:
-        """The point times, s, shape ``(N,)`` (read-only)."""
+        """Point times, s, shape ``(N,)`` (read-only)."""
         return self._times
 
     @property
     def positions(self) -> np.ndarray:
-        """The point positions, m, shape ``(N, n_axes)`` (read-only)."""
+        """Point positions, m, shape ``(N, n_axes)`` (read-only)."""
         return self._positions
 
     @property
     def n_axes(self) -> int:
-        """Number of axes."""
+        """Axis count."""
         return self._positions.shape[1]
 
     @property
     def limits(self) -> tuple[MoveLimits, ...] | None:
-        """The limits the profile was validated against, or None."""
+        """Limits the profile was validated against, or None."""
         return self._limits
 
     @property
     def travel(self) -> tuple[tuple[float, float], ...] | None:
-        """The travel ranges the profile was validated against, or None."""
+        """Travel ranges the profile was validated against, or None."""
         return self._travel
 
     @property
@@ -810,7 +833,8 @@ class TimedProfile:
         return float(self._times[-1] - self._times[0])
 
     def sample(self, t: float | np.ndarray) -> np.ndarray:
-        """Interpolated positions at time(s) ``t``.
+        """
+        Interpolated positions at time(s) ``t``.
 
         Parameters
         ----------
@@ -821,6 +845,7 @@ class TimedProfile:
         -------
         ndarray
             Positions, m, of shape ``(n_axes,) + np.shape(t)``.
+
         """
         t = np.asarray(t, dtype=float)
         flat = t.reshape(-1)
@@ -845,7 +870,8 @@ class TimedProfile:
         return out.T.reshape((self.n_axes,) + t.shape)
 
     def spliced(self, newer: TimedProfile, keep_after: float = -math.inf) -> TimedProfile:
-        """This profile up to the first point of ``newer``, then ``newer``.
+        """
+        Return this profile up to the first point of ``newer``, then ``newer``.
 
         Points of this profile at or after ``newer.times[0] - SPLICE_TIME_TOLERANCE`` are
         replaced: a streamed chunk that starts at a point the previous chunk ended with
@@ -874,6 +900,7 @@ class TimedProfile:
         ------
         PlanningError
             If the axis counts differ or the combined profile is infeasible.
+
         """
         if not isinstance(newer, TimedProfile):
             raise PlanningError(f'newer must be a TimedProfile, got {type(newer).__name__}')
@@ -896,7 +923,8 @@ class TimedProfile:
 
 def time_parameterise_path(points: np.ndarray, speed: float, limits: Sequence[MoveLimits],
                            sample_period: float = 1e-3) -> TimedProfile:
-    """Time a polyline at a path speed, within per-axis limits, stopping at corners.
+    """
+    Time a polyline at a path speed, within per-axis limits, stopping at corners.
 
     Corner scheme: stop at every corner. Consecutive duplicate points are dropped and
     vertices where the direction does not change (collinear, same direction) are passed
@@ -929,6 +957,7 @@ def time_parameterise_path(points: np.ndarray, speed: float, limits: Sequence[Mo
     PlanningError
         If a point is not finite, the shape is wrong, ``speed`` or ``sample_period`` is
         not finite and positive, or the limits do not match the axes.
+
     """
     try:
         pts = np.array(points, dtype=float)
@@ -984,7 +1013,8 @@ def time_parameterise_path(points: np.ndarray, speed: float, limits: Sequence[Mo
 
 def arc_points(center: Sequence[float], radius: float, start_angle: float,
                end_angle: float, n: int) -> np.ndarray:
-    """Points of a circular arc in a plane.
+    """
+    Points of a circular arc in a plane.
 
     Parameters
     ----------
@@ -1002,6 +1032,7 @@ def arc_points(center: Sequence[float], radius: float, start_angle: float,
     -------
     ndarray, shape (n, 2)
         The points, m.
+
     """
     c = _check_vector('center', center)
     if c.size != 2:
@@ -1018,7 +1049,8 @@ def arc_points(center: Sequence[float], radius: float, start_angle: float,
 
 
 def circle_points(center: Sequence[float], radius: float, n: int) -> np.ndarray:
-    """Closed polyline of ``n`` segments on a circle, counter-clockwise from angle 0.
+    """
+    Build a closed polyline of ``n`` segments on a circle, counter-clockwise from angle 0.
 
     Parameters
     ----------
@@ -1033,6 +1065,7 @@ def circle_points(center: Sequence[float], radius: float, n: int) -> np.ndarray:
     -------
     ndarray, shape (n + 1, 2)
         The points, m; the last point equals the first exactly.
+
     """
     if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 3:
         raise PlanningError(f'n must be an integer >= 3, got {n!r}')

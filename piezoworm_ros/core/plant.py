@@ -1,4 +1,5 @@
-"""Nonlinear lumped model of one piezoworm actuator and its slide (eqs. 1-7).
+"""
+Nonlinear lumped model of one piezoworm actuator and its slide (eqs. 1-7).
 
 State ``q = [x_NU, v_NU, x_NC, v_NC, x_s, v_s]`` (m, m/s): the two clamp masses on their
 return flexures, and the slide (with payload). The extender piezostack couples the clamps
@@ -27,6 +28,7 @@ capacity (at a threshold crossing) is taken as already stuck; the velocities are
 merged conserving momentum.
 
 The hot loop is compiled with numba; :class:`PiezowormPlant` wraps it for Python callers.
+
 """
 
 from __future__ import annotations
@@ -69,7 +71,8 @@ def mode_index(nu_contact: int, nc_contact: int) -> int:
 def contact_mode_matrices(plant: PlantParameters, nu_contact: int,
                           nc_contact: int) -> tuple[np.ndarray, np.ndarray,
                                                     np.ndarray, np.ndarray]:
-    """Linear dynamics of one contact mode.
+    """
+    Linear dynamics of one contact mode.
 
     Parameters
     ----------
@@ -87,6 +90,7 @@ def contact_mode_matrices(plant: PlantParameters, nu_contact: int,
     Fq, Fu : ndarray (2, 6), (2, 4)
         Friction forces ``[F_NU, F_NC] = Fq q + Fu u`` (for a slipping clamp this
         returns its slip force input; for a stuck one the force the contact must carry).
+
     """
     p = plant
     alpha = p.extender_force_per_volt
@@ -130,7 +134,8 @@ def contact_mode_matrices(plant: PlantParameters, nu_contact: int,
 
 
 def build_tables(plant: PlantParameters, sample_time: float) -> dict[str, np.ndarray]:
-    """Precompute the exact step tables of every contact mode.
+    """
+    Precompute the exact step tables of every contact mode.
 
     For mode ``m`` and level ``j`` (step ``d = sample_time / 2**j``) the tables give
     ``q(d) = PHI q(0) + G1B u0 + G2B u1`` for an input ``u(t) = u0 + u1 t``.
@@ -294,7 +299,7 @@ def _step(out, q, m, tables_phi, tables_g1b, tables_g2b, level, u0, u1):
 
 @njit(cache=True)
 def _event(q_new, contact, scal, fq, fu, v_ext, cap_nu, cap_nc, load):
-    """True when the contact mode is no longer valid at the end of a step."""
+    """Tell whether the contact mode is no longer valid at the end of a step."""
     f_nu, f_nc = _friction(q_new, contact, fq, fu, v_ext, contact[SIGMA_NU] * cap_nu,
                            contact[SIGMA_NC] * cap_nc, load)
     tol = scal[P_FORCE_TOL]
@@ -391,7 +396,8 @@ def _slew(v0, target, rate):
 @njit(cache=True)
 def advance_sample(state, contact, scal, phi, g1b, g2b, fq, fu, work,
                    extender_signal, clamp_signal, load):
-    """Advance the plant by one sample with zero-order-hold control signals (volts).
+    """
+    Advance the plant by one sample with zero-order-hold control signals (volts).
 
     ``state`` and ``contact`` are updated in place; ``work`` is scratch (float64[32]).
     """
@@ -458,14 +464,15 @@ def advance_sample(state, contact, scal, phi, g1b, g2b, fq, fu, work,
 
 @njit(cache=True)
 def quantise(position, noise, resolution):
-    """Encoder reading: position plus noise, rounded to the encoder resolution."""
+    """Read the encoder: position plus noise, rounded to the encoder resolution."""
     return resolution * np.floor((position + noise) / resolution + 0.5)
 
 
 # ----------------------------------------------------------------------------- wrapper
 
 class PiezowormPlant:
-    """One actuator, its two amplifiers and its slide, stepped one sample at a time.
+    """
+    One actuator, its two amplifiers and its slide, stepped one sample at a time.
 
     Parameters
     ----------
@@ -478,6 +485,7 @@ class PiezowormPlant:
     extender_signal, clamp_signal : float
         Initial amplifier outputs in signal volts (0-10); the plant starts at rest in
         the equilibrium these voltages give with the clamps they engage.
+
     """
 
     def __init__(self, plant: PlantParameters, amplifier: AmplifierParameters,
@@ -532,10 +540,10 @@ class PiezowormPlant:
 
     @property
     def clamp_voltage(self) -> float:
-        """Common clamp amplifier output (V)."""
+        """Voltage at the common clamp amplifier output (V)."""
         return float(self.state[V_C_OUT])
 
     @property
     def extender_voltage(self) -> float:
-        """Extender amplifier output (V)."""
+        """Voltage at the extender amplifier output (V)."""
         return float(self.state[V_EXT_OUT])

@@ -1,4 +1,5 @@
-"""Timed XY profiles read from files: CSV rows of t, x, y or a JSON trajectory.
+"""
+Timed XY profiles read from files: CSV rows of t, x, y or a JSON trajectory.
 
 CSV: one row per point, ``t, x, y`` (s from the start, m absolute); an optional first row
 of column names (``t,x,y``, any case); blank lines and ``#`` comments are skipped.

@@ -1,4 +1,5 @@
-"""Reference generators for the paper's tests, sampled at the controller rate (metres).
+"""
+Reference generators for the paper's tests, sampled at the controller rate (metres).
 
 Every generator returns positions in metres, one value per sample, at times
 ``t = n / sample_rate`` for ``n = 0, 1, ...`` (see :func:`sample_times`).
@@ -40,6 +41,7 @@ regime     extent D     duration  cruise speed            clamp switches expecte
 
 The mm regime stays within [0, 2] mm x [-1, 1] mm and well below the stage's top speed
 of a few mm/s. A float ``scale`` is the extent ``D`` in metres, with the same duration rule.
+
 """
 
 from __future__ import annotations
@@ -83,7 +85,8 @@ def _check_finite(name: str, value: float) -> float:
 
 
 def sample_times(duration: float, sample_rate: float) -> np.ndarray:
-    """Sample instants ``n / sample_rate`` covering ``[0, duration)``.
+    """
+    Sample instants ``n / sample_rate`` covering ``[0, duration)``.
 
     Parameters
     ----------
@@ -96,6 +99,7 @@ def sample_times(duration: float, sample_rate: float) -> np.ndarray:
     -------
     numpy.ndarray
         ``round(duration * sample_rate)`` times in seconds (at least one).
+
     """
     duration = _check_positive('duration', duration)
     sample_rate = _check_positive('sample_rate', sample_rate)
@@ -105,7 +109,8 @@ def sample_times(duration: float, sample_rate: float) -> np.ndarray:
 
 def step(amplitude: float, duration: float, sample_rate: float,
          start_position: float = 0.0, delay: float = 0.0) -> np.ndarray:
-    """Step reference: ``start_position`` before ``delay``, then ``start_position + amplitude``.
+    """
+    Step reference: ``start_position`` before ``delay``, then ``start_position + amplitude``.
 
     Parameters
     ----------
@@ -124,6 +129,7 @@ def step(amplitude: float, duration: float, sample_rate: float,
     -------
     numpy.ndarray
         Reference positions in metres, one per sample.
+
     """
     amplitude = _check_finite('amplitude', amplitude)
     start_position = _check_finite('start_position', start_position)
@@ -140,7 +146,8 @@ def step(amplitude: float, duration: float, sample_rate: float,
 
 def sine(amplitude: float, frequency: float, duration: float, sample_rate: float,
          offset: float = 0.0) -> np.ndarray:
-    """Sine reference ``offset + amplitude * sin(2 pi frequency t)``.
+    """
+    Sine reference ``offset + amplitude * sin(2 pi frequency t)``.
 
     Parameters
     ----------
@@ -159,6 +166,7 @@ def sine(amplitude: float, frequency: float, duration: float, sample_rate: float
     -------
     numpy.ndarray
         Reference positions in metres, one per sample.
+
     """
     amplitude = _check_finite('amplitude', amplitude)
     frequency = _check_positive('frequency', frequency)
@@ -204,7 +212,8 @@ def _phase(t: np.ndarray, duration: float, ramp: float) -> np.ndarray:
 
 def regime_profile(scale: str | float, sample_rate: float,
                    duration: float | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The two-axis regime profile: one circle, started and stopped smoothly at the origin.
+    """
+    Build the two-axis regime profile: one circle, started and stopped smoothly at the origin.
 
     Parameters
     ----------
@@ -226,6 +235,7 @@ def regime_profile(scale: str | float, sample_rate: float,
     ------
     ParameterError
         For an unknown regime name or a non-positive scale, sample rate or duration.
+
     """
     extent = regime_extent(scale)
     sample_rate = _check_positive('sample_rate', sample_rate)

@@ -1,4 +1,5 @@
-"""High-accuracy reference integration of the plant, to check the fast integrator.
+"""
+High-accuracy reference integration of the plant, to check the fast integrator.
 
 The same hybrid model as :mod:`piezoworm_ros.core.plant` (same contact-mode matrices and
 the same mode logic, :func:`~piezoworm_ros.core.plant._resolve`), integrated instead with
@@ -21,7 +22,8 @@ from scipy.integrate import solve_ivp
 
 
 class ReferencePlant:
-    """The plant of :class:`PiezowormPlant`, integrated by ``solve_ivp``.
+    """
+    The plant of :class:`PiezowormPlant`, integrated by ``solve_ivp``.
 
     Parameters
     ----------
@@ -31,6 +33,7 @@ class ReferencePlant:
         Sample period of the held control signals (s).
     rtol : float
         Relative tolerance of the integration.
+
     """
 
     def __init__(self, plant: PlantParameters, amplifier: AmplifierParameters,
@@ -165,7 +168,8 @@ class ReferencePlant:
 def replay(plant: PlantParameters, amplifier: AmplifierParameters, sample_time: float,
            initial: PiezowormPlant, extender_signal: np.ndarray, clamp_signal: np.ndarray,
            load: float = 0.0, rtol: float = 1e-10) -> tuple[np.ndarray, np.ndarray]:
-    """Replay held control signals open loop through the fast and the reference plant.
+    """
+    Replay held control signals open loop through the fast and the reference plant.
 
     Parameters
     ----------
@@ -184,6 +188,7 @@ def replay(plant: PlantParameters, amplifier: AmplifierParameters, sample_time: 
     -------
     fast, reference : ndarray
         Slide position (m) at the start of every sample and after the last one.
+
     """
     fast = PiezowormPlant(plant, amplifier, sample_time)
     fast.state[:] = initial.state

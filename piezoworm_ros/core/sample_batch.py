@@ -1,4 +1,5 @@
-"""Closed-loop samples in batches: the loop's hot path, generic or a backend's fast path.
+"""
+Closed-loop samples in batches: the loop's hot path, generic or a backend's fast path.
 
 ROS-free. The loop runs each batch of samples through :func:`run_samples_per_sample`
 (per sample ``read``, :func:`~piezoworm_ros.core.controller.controller_step`, ``write``:
@@ -25,7 +26,8 @@ RECORD_ROWS = 5
 
 @dataclass(frozen=True)
 class SampleRun:
-    """What a batch run did.
+    """
+    What a batch run did.
 
     Attributes
     ----------
@@ -40,6 +42,7 @@ class SampleRun:
     error : BackendError or None
         Raised by ``read``/``write`` (or a fault bit of the reading) at sample
         ``completed``; the run stopped there.
+
     """
 
     completed: int
@@ -63,7 +66,8 @@ def run_samples_per_sample(backend: AxisBackend, t0: float, sample_time: float,
                            references: np.ndarray, controller_state: np.ndarray,
                            controller_params: np.ndarray, error_limit: float,
                            record: np.ndarray | None = None) -> SampleRun:
-    """Run consecutive closed-loop samples: per sample ``read``, controller, ``write``.
+    """
+    Run consecutive closed-loop samples: per sample ``read``, controller, ``write``.
 
     Sample ``i`` is at ``t0 + i * sample_time`` with position reference ``references[i]``
     (m); the controller is :func:`~piezoworm_ros.core.controller.controller_step` on the

@@ -1,4 +1,5 @@
-"""Every control sample of one axis, in a ring that one writer fills and readers drain.
+"""
+Every control sample of one axis, in a ring that one writer fills and readers drain.
 
 ROS-free. The live loop writes each sample it runs (:meth:`SampleRing.write`); the node
 drains the ring (:meth:`SampleRing.read_since`) and publishes the samples in order, with no
@@ -34,7 +35,8 @@ _END, _WRITTEN, _TIME0, _PERIOD = range(_HEADER_WORDS)
 
 @dataclass(frozen=True)
 class SampleBlock:
-    """Consecutive samples read from a ring.
+    """
+    Consecutive samples read from a ring.
 
     Attributes
     ----------
@@ -50,6 +52,7 @@ class SampleBlock:
         Per-sample loop mode (uint8, ``AxisState.MODE_*``).
     switch_count : numpy.ndarray
         Per-sample clamp switch count since start (uint32).
+
     """
 
     first_index: int
@@ -77,7 +80,8 @@ def ring_nbytes(capacity: int) -> int:
 
 
 class SampleRing:
-    """A ring of ``capacity`` samples over ``buffer`` (see the module docstring).
+    """
+    A ring of ``capacity`` samples over ``buffer`` (see the module docstring).
 
     Parameters
     ----------
@@ -87,6 +91,7 @@ class SampleRing:
         At least :func:`ring_nbytes` bytes (e.g. ``SharedMemory.buf``); a new zeroed
         ``bytearray`` if omitted. A reader attaches to the writer's buffer with the same
         ``capacity``.
+
     """
 
     def __init__(self, capacity: int, buffer=None) -> None:
@@ -139,14 +144,15 @@ class SampleRing:
 
     @property
     def written(self) -> int:
-        """Samples ever written (the end index minus the jumps of the index)."""
+        """Count of the samples ever written: the end index minus the jumps of the index."""
         return int(self._header[_WRITTEN])
 
     def write(self, first_index: int, position: np.ndarray, setpoint: np.ndarray,
               extender_signal: np.ndarray, clamp_signal: np.ndarray,
               engaged_clamp: np.ndarray, mode: np.ndarray | int,
               switch_count: np.ndarray | int) -> None:
-        """Append consecutive samples from stream index ``first_index`` on.
+        """
+        Append consecutive samples from stream index ``first_index`` on.
 
         ``first_index`` may be above :attr:`end_index` (a pause of the loop's time base):
         readers then see a gap. It must not be below it. ``mode`` and ``switch_count``
@@ -179,7 +185,8 @@ class SampleRing:
 
     # -- readers -----------------------------------------------------------------------
     def read_since(self, since: int, limit: int | None = None) -> SampleBlock:
-        """Samples from stream index ``since`` on (at most ``limit``), oldest first.
+        """
+        Read the samples from stream index ``since`` on (at most ``limit``), oldest first.
 
         Samples from ``since`` on that are missing (no longer in the ring, or skipped by an
         index jump of the writer) make the block start later; ``gap`` counts them. The

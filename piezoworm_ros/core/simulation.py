@@ -1,4 +1,5 @@
-"""Closed-loop simulation of one axis and of the two-axis stage.
+"""
+Closed-loop simulation of one axis and of the two-axis stage.
 
 One sample at ``t_k``: the encoder reads the slide (quantised, with seeded white noise),
 the composite controller computes the extender and clamp signals, and the plant advances
@@ -63,18 +64,19 @@ class AxisTrace:
 
     @property
     def error(self) -> np.ndarray:
-        """Reference minus encoder reading (m): what the controller and the nodes see."""
+        """Error seen by the controller and the nodes: reference minus encoder reading (m)."""
         return self.reference - self.measured
 
     @property
     def true_error(self) -> np.ndarray:
-        """Reference minus true slide position (m)."""
+        """Error against the slide's true position: reference minus true position (m)."""
         return self.reference - self.position
 
 
 def engaged_clamp(clamp_voltage: np.ndarray | float, nu_threshold: float,
                   nc_threshold: float) -> np.ndarray | int:
-    """Which clamp holds at a clamp voltage: CLAMP_NU, CLAMP_NC or CLAMP_SWITCHING (both).
+    """
+    Which clamp holds at a clamp voltage: CLAMP_NU, CLAMP_NC or CLAMP_SWITCHING (both).
 
     An array (uint8) for an array of voltages, an int for one float.
     """
@@ -94,7 +96,8 @@ def closed_loop_kernel(state, contact, scal, phi, g1b, g2b, fq, fu, work, cstate
                        resolution, reference, noise, load, error_limit, out_position,
                        out_measured, out_velocity, out_extender, out_clamp, out_clamp_voltage,
                        out_switches):
-    """Run closed-loop samples: encoder read, :func:`controller_step`, :func:`advance_sample`.
+    """
+    Run closed-loop samples: encoder read, :func:`controller_step`, :func:`advance_sample`.
 
     One sample per ``reference`` value, with that sample's ``noise`` (m) and ``load`` (N);
     the ``out_*`` arrays (at least as long) receive each sample's values. The run stops
@@ -133,7 +136,8 @@ _OUT_NAMES = ('position', 'measured', 'velocity', 'extender_signal', 'clamp_sign
 @njit(cache=True)
 def lab_sample(i, state, contact, scal, phi, g1b, g2b, fq, fu, work, cstate, cparams,
                resolution, reference, noise, force, hyst, plays, glitch, out):
-    """One closed-loop sample with the lab effects; writes column ``i`` of ``out``.
+    """
+    One closed-loop sample with the lab effects; writes column ``i`` of ``out``.
 
     As one sample of :func:`closed_loop_kernel`, except that the extender signal passes
     the hysteresis operator (``hyst``, ``plays``) and the slide also feels ``force`` (N)
@@ -169,7 +173,8 @@ def stage_closed_loop_kernel(px, py, cx, cy, resolution_x, resolution_y, ref_x, 
                              noise_x, noise_y, force_x, force_y, hyst_x, plays_x, hyst_y,
                              plays_y, glitch_x, glitch_y, coupling, previous_velocity,
                              out_x, out_y):
-    """Run both axes of the stage sample by sample, coupled (:func:`lab_sample` each).
+    """
+    Run both axes of the stage sample by sample, coupled (:func:`lab_sample` each).
 
     ``px``/``py`` are the plants' (state, contact, scalars, phi, g1b, g2b, fq, fu, work)
     tuples and ``cx``/``cy`` the controllers' (state, params). Each slide gets the force
@@ -192,7 +197,8 @@ def stage_closed_loop_kernel(px, py, cx, cy, resolution_x, resolution_y, ref_x, 
 
 
 class AxisSimulation:
-    """One axis under the composite controller, from rest at position 0.
+    """
+    One axis under the composite controller, from rest at position 0.
 
     Parameters
     ----------
@@ -202,6 +208,7 @@ class AxisSimulation:
         Seed of the encoder-noise generator; equal seeds give equal runs.
     initial_position : float
         Slide position at start (m); the controller starts holding it.
+
     """
 
     def __init__(self, params: AxisParameters | None = None, seed: int = 0,
@@ -249,11 +256,12 @@ class AxisSimulation:
 
     @property
     def time(self) -> float:
-        """Simulated time of the next sample (s)."""
+        """Time of the next sample (s, simulated)."""
         return self.sample_index * self.params.sample_time
 
     def run(self, reference: np.ndarray, load_force: float | np.ndarray = 0.0) -> AxisTrace:
-        """Run one sample per reference value (m), continuing from the current state.
+        """
+        Run one sample per reference value (m), continuing from the current state.
 
         Parameters
         ----------
@@ -266,6 +274,7 @@ class AxisSimulation:
         -------
         AxisTrace
             The samples of this run.
+
         """
         reference, noise, force = self._inputs(reference, load_force)
         out = np.empty((OUT_ROWS, reference.shape[0]))
@@ -278,7 +287,7 @@ class AxisSimulation:
 
     def _inputs(self, reference: np.ndarray,
                 load_force: float | np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Checked reference, this run's encoder noise (m) and slide force (N) per sample."""
+        """Check the reference; draw the run's encoder noise (m) and slide force (N) per sample."""
         reference = np.ascontiguousarray(reference, dtype=float).ravel()
         n = reference.shape[0]
         if not np.all(np.isfinite(reference)):
@@ -294,7 +303,7 @@ class AxisSimulation:
         return reference, noise, load
 
     def _trace(self, reference: np.ndarray, out: np.ndarray) -> AxisTrace:
-        """The trace of a run from the kernel's output matrix; advances the sample clock."""
+        """Build the trace of a run from the kernel's output matrix; advances the sample clock."""
         n = reference.shape[0]
         times = (self.sample_index + np.arange(n)) * self.params.sample_time
         self.sample_index += n
@@ -313,7 +322,8 @@ class AxisSimulation:
 
 def lower_axis_plant(params: AxisParameters,
                      carried_mass: float = DEFAULT_CARRIED_MASS) -> PlantParameters:
-    """The lower axis' plant: its slide also carries the upper axis (``carried_mass``, kg).
+    """
+    Return the lower axis' plant: its slide also carries the upper axis (``carried_mass``, kg).
 
     The ROS nodes get the same through the parameter ``plant.slide_mass`` of axis x.
     """
@@ -323,7 +333,8 @@ def lower_axis_plant(params: AxisParameters,
 
 
 class StageSimulation:
-    """The two-axis stage: axis y rides on the slide of axis x.
+    """
+    The two-axis stage: axis y rides on the slide of axis x.
 
     Parameters
     ----------
@@ -333,6 +344,7 @@ class StageSimulation:
         Seed; the axes use independent noise streams derived from it.
     carried_mass : float
         Mass of the upper axis that the lower slide carries (kg).
+
     """
 
     def __init__(self, params_x: AxisParameters | None = None,
@@ -371,7 +383,8 @@ class StageSimulation:
 
 
 def stage_coupling(params_y: AxisParameters) -> float:
-    """Coupling coefficient of the stacked axes, ``m_y sin(angle)`` (kg).
+    """
+    Coupling coefficient of the stacked axes, ``m_y sin(angle)`` (kg).
 
     ``m_y`` is the upper axis' slide mass and ``angle`` its ``coupling.non_orthogonality``:
     the off-diagonal term of the stage's mass matrix, the same both ways.
@@ -381,7 +394,8 @@ def stage_coupling(params_y: AxisParameters) -> float:
 
 def measure_realtime_factor(params: AxisParameters | None = None, seconds: float = 2.0,
                             repeats: int = 5, clock=_time.perf_counter) -> float:
-    """Simulated seconds per clock second for one axis tracking a 1 Hz, 20 um sine.
+    """
+    Measure simulated seconds per clock second for one axis tracking a 1 Hz, 20 um sine.
 
     The run includes clamp switches (the expensive events); compilation is excluded.
     ``seconds`` of simulation are split into ``repeats`` consecutive runs and the median

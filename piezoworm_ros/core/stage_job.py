@@ -1,4 +1,5 @@
-"""The stage's jobs (a move or a profile) as state machines stepped on given time.
+"""
+The stage's jobs (a move or a profile) as state machines stepped on given time.
 
 ROS-free. A job is created with what it must do and a planner; the stage node calls
 :meth:`StageJob.step` with the time and what it currently knows of every axis
@@ -68,7 +69,8 @@ class SampleBlock:
 
 @dataclass
 class AxisView:
-    """What the stage knows of one axis at a step.
+    """
+    What the stage knows of one axis at a step.
 
     ``stamp`` is the axis' time of its newest state, ``received`` the stage's time when that
     state arrived (both on the stage's clock time base, s). ``samples`` are the control
@@ -124,8 +126,12 @@ class StopAxes:
 
 @dataclass
 class Feedback:
-    """Progress: ``positions`` (m), ``remaining`` distance of a move (m), ``progress`` (0-1),
-    ``tracking_error`` (m, now) and ``rms_error`` (m, so far) of a profile."""
+    """
+    Progress of a job.
+
+    ``positions`` (m), ``remaining`` distance of a move (m), ``progress`` (0-1),
+    ``tracking_error`` (m, now) and ``rms_error`` (m, so far) of a profile.
+    """
 
     positions: list[float]
     remaining: float = 0.0
@@ -136,9 +142,12 @@ class Feedback:
 
 @dataclass
 class Finish:
-    """The job's outcome: ``succeed``, ``abort`` or ``cancel``, why, and the result fields
-    (``positions``, ``final_error``, ``elapsed``, and for a profile ``rms_error``,
-    ``max_error``, ``duration``, ``samples``)."""
+    """
+    The job's outcome: ``succeed``, ``abort`` or ``cancel``, why, and the result fields.
+
+    The fields are ``positions``, ``final_error``, ``elapsed``, and for a profile
+    ``rms_error``, ``max_error``, ``duration``, ``samples``.
+    """
 
     outcome: str
     message: str
@@ -146,7 +155,8 @@ class Finish:
 
 
 class SampleTracker:
-    """Eq. (11) sample by sample over a window, on the axes' common sample grid.
+    """
+    Eq. (11) sample by sample over a window, on the axes' common sample grid.
 
     Sample k of the grid is at ``start + k period`` for ``0 <= k < n`` with
     ``n = round((end - start) / period)``; an axis' sample is put on the nearest grid point.
@@ -225,7 +235,8 @@ class SampleTracker:
 
 
 class StageJob:
-    """One move or profile of the stage (see the module docstring).
+    """
+    One move or profile of the stage (see the module docstring).
 
     Parameters
     ----------
@@ -243,6 +254,7 @@ class StageJob:
         For messages.
     tolerance : float, optional
         Distance to the last point within which the job has arrived, m (0: the settings').
+
     """
 
     def __init__(self, kind: str, source: str, planner: Callable[[list, float], StagePlan],
@@ -292,7 +304,7 @@ class StageJob:
 
     @property
     def done(self) -> bool:
-        """The job has finished (:attr:`finished` holds the outcome)."""
+        """Whether the job has finished (:attr:`finished` holds the outcome)."""
         return self.finished is not None
 
     # ------------------------------------------------------------------ stepping
@@ -422,7 +434,7 @@ class StageJob:
         return None
 
     def _window_done(self) -> bool:
-        """A profile's eq. 11 window has been seen whole (samples or states)."""
+        """Tell whether a profile's eq. 11 window has been seen whole (samples or states)."""
         if self.kind != PROFILE:
             return True
         if self.samples is not None:

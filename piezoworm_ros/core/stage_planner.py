@@ -1,4 +1,5 @@
-"""What the stage node streams and measures, on top of :mod:`piezoworm_ros.core.planner`.
+"""
+What the stage node streams and measures, on top of :mod:`piezoworm_ros.core.planner`.
 
 ROS-free (numpy only), SI units, absolute times on the stage's clock.
 
@@ -30,7 +31,8 @@ __all__ = ['StagePlan', 'TrackingAccumulator', 'plan_stage_move', 'plan_stage_pr
 
 
 class StagePlan:
-    """An approach move, a dwell, then optionally a timed profile, on absolute time.
+    """
+    An approach move, a dwell, then optionally a timed profile, on absolute time.
 
     Parameters
     ----------
@@ -49,6 +51,7 @@ class StagePlan:
     Before ``start_time`` the plan holds its start, after ``end_time`` its last position.
     The tracking window (:attr:`track_start`, :attr:`track_end`) is the profile's first to
     last point; for a move it is ``None``.
+
     """
 
     def __init__(self, approach, profile: TimedProfile | None = None, dwell: float = 0.0,
@@ -81,7 +84,7 @@ class StagePlan:
 
     @property
     def n_axes(self) -> int:
-        """Number of axes."""
+        """Axis count."""
         return self.approach.n_axes
 
     @property
@@ -124,7 +127,8 @@ class StagePlan:
         return int(math.ceil((self.end_time - self._grid_origin) / self.point_period - 1e-9))
 
     def chunk(self, k_from: int, t_to: float) -> tuple[np.ndarray, np.ndarray, int]:
-        """Points from grid index ``k_from`` to the last grid point at or before ``t_to``.
+        """
+        Points from grid index ``k_from`` to the last grid point at or before ``t_to``.
 
         At least two points are returned (``k_from`` and the next), never beyond
         :meth:`last_index`.
@@ -137,6 +141,7 @@ class StagePlan:
             Positions, m.
         k_last : int
             Grid index of the last point (the next chunk starts there).
+
         """
         k_last = min(max(self.grid_index(t_to), k_from + 1), self.last_index())
         k_last = max(k_last, k_from)
@@ -157,7 +162,8 @@ def plan_stage_move(start: Sequence[float], target: Sequence[float],
                     travel: Sequence[tuple[float, float]] | None = None,
                     axis_names: Sequence[str] | None = None,
                     point_period: float = 1e-3) -> StagePlan:
-    """A coordinated point-to-point move of all axes from ``start`` to ``target``.
+    """
+    Plan a coordinated point-to-point move of all axes from ``start`` to ``target``.
 
     ``target`` is checked against ``travel`` (per-axis ``(low, high)``, m) first; the
     message names the axis.
@@ -182,7 +188,8 @@ def plan_stage_profile(start: Sequence[float], profile: TimedProfile,
                        limits: Sequence[MoveLimits], start_time: float,
                        dwell: float = 0.0, point_period: float = 1e-3,
                        profile_origin: float | None = None) -> StagePlan:
-    """Approach ``profile``'s first point from ``start``, dwell, then follow the profile.
+    """
+    Approach ``profile``'s first point from ``start``, dwell, then follow the profile.
 
     With ``start`` already at the first point (the approach has zero length) there is no
     dwell: the profile's time 0 is ``start_time``. With ``profile_origin`` the profile's
@@ -205,7 +212,8 @@ def plan_stage_profile(start: Sequence[float], profile: TimedProfile,
 
 
 class TrackingAccumulator:
-    """RMS and maximum of eq. (11) over a time window, from per-axis state samples.
+    """
+    RMS and maximum of eq. (11) over a time window, from per-axis state samples.
 
     Pairing: every sample of axis 0 whose time lies in ``[start, end]`` is paired with the
     nearest-in-time sample of each other axis; the pair counts only if every partner lies
@@ -226,6 +234,7 @@ class TrackingAccumulator:
         Largest time offset of a partner sample, s.
     keep : bool
         Keep the paired samples (:attr:`times`, :attr:`errors`) for plotting.
+
     """
 
     def __init__(self, n_axes: int, start: float, end: float, tolerance: float,

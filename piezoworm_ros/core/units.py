@@ -1,4 +1,5 @@
-"""Lengths and speeds typed by a person (``1mm``, ``500um``, ``20 nm``, ``1e-3``) to SI.
+"""
+Lengths and speeds typed by a person (``1mm``, ``500um``, ``20 nm``, ``1e-3``) to SI.
 
 A bare number is SI (m, or m/s for a speed). A unit may follow, with or without a space:
 ``m``, ``mm``, ``um`` (also ``µm``, ``μm``), ``nm``; a speed may add ``/s``. Anything else
@@ -45,10 +46,10 @@ def _parse(text: str, what: str, per_second: bool) -> float:
 
 
 def parse_length(text: str) -> float:
-    """A length in m from ``text`` (``'1mm'`` -> 0.001, ``'20 nm'`` -> 2e-8, ``'1e-3'``)."""
+    """Parse a length in m from ``text`` (``'1mm'`` -> 0.001, ``'20 nm'`` -> 2e-8, ``'1e-3'``)."""
     return _parse(text, 'length', per_second=False)
 
 
 def parse_speed(text: str) -> float:
-    """A speed in m/s from ``text`` (``'1mm/s'`` or ``'1mm'`` -> 0.001, ``'1e-4'``)."""
+    """Parse a speed in m/s from ``text`` (``'1mm/s'`` or ``'1mm'`` -> 0.001, ``'1e-4'``)."""
     return _parse(text, 'speed', per_second=True)

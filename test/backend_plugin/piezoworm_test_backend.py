@@ -1,4 +1,5 @@
-"""An out-of-tree backend, as a lab would write one: it knows only the base interface.
+"""
+An out-of-tree backend, as a lab would write one: it knows only the base interface.
 
 Registered through the ``piezoworm_ros.backends`` entry point of the dist-info beside it
 (put this directory on ``PYTHONPATH``); not part of piezoworm_ros. The slide does not move:

@@ -1,5 +1,9 @@
-"""DeviceBackend on the backend interface, against a scripted device in this process (UDP on
-127.0.0.1): its settings, the Reading it makes of a SAMPLE, hook failures with the reason."""
+"""
+DeviceBackend on the backend interface, against a scripted device in this process.
+
+The device talks UDP on 127.0.0.1. Checked: its settings, the Reading it makes of a SAMPLE,
+hook failures with the reason.
+"""
 import math
 
 from numpy.testing import assert_allclose

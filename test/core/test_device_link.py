@@ -1,5 +1,8 @@
-"""DeviceLink against a scripted device in this process (UDP on 127.0.0.1, made-up ticks):
-the handshake checks, and how each odd SAMPLE stream is counted."""
+"""
+DeviceLink against a scripted device in this process (UDP on 127.0.0.1, made-up ticks).
+
+Checked: the handshake checks, and how each odd SAMPLE stream is counted.
+"""
 import dataclasses
 import re
 import socket

@@ -210,8 +210,11 @@ def test_random_bytes_raise_only_protocol_error(data):
 @given(FRAMES, st.lists(st.tuples(st.integers(0, 200), U8), min_size=1, max_size=6),
        st.booleans(), st.integers(0, 60))
 def test_mutated_frames_raise_only_protocol_error(frame, edits, fix_crc, cut):
-    """Byte flips anywhere (optionally with a recomputed CRC, to reach the payload checks)
-    and truncations."""
+    """
+    Byte flips anywhere and truncations raise ProtocolError only.
+
+    The flips are made optionally with a recomputed CRC, to reach the payload checks.
+    """
     data = bytearray(dp.encode(frame))
     for position, value in edits:
         data[position % len(data)] = value

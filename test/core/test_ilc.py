@@ -10,7 +10,7 @@ pytestmark = pytest.mark.unit
 
 
 def _lagging_loop(reference, rate):
-    """A closed loop that lags: 50 Hz first order plus two samples of delay."""
+    """Build a closed loop that lags: 50 Hz first order plus two samples of delay."""
     b, a = scipy.signal.butter(1, 50.0, fs=rate)
     out = scipy.signal.lfilter(b, a, reference)
     return np.concatenate([np.full(2, reference[0]), out[:-2]])

@@ -36,7 +36,7 @@ OFF_EFFECTS = {
 
 
 def _today(params, reference, seed):
-    """The ideal model as it was: closed_loop_kernel on the plant and controller."""
+    """Return the ideal model as it was: closed_loop_kernel on the plant and controller."""
     sup = params.supervisor
     controller = CompositeController(params.regulator, sup, params.sample_time)
     plant = PiezowormPlant(params.plant, params.amplifier, params.sample_time,

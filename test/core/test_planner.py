@@ -417,8 +417,12 @@ def test_spliced_replaces_from_first_point_of_newer_profile():
 
 
 def test_spliced_chunks_with_rounded_join_times_interpolate_as_one_profile():
-    """Chunks that share a join point whose time differs by float rounding (stamps near
-    1.8e9 s) splice into the profile the points describe: no stop at the joins."""
+    """
+    Chunks with a join time that differs by float rounding splice into one profile.
+
+    The join points' times differ by rounding (stamps near 1.8e9 s); the spliced
+    profile is the one the points describe: no stop at the joins.
+    """
     t_abs0 = 1_797_277_328.0                 # a ROS time, s, as the axis node sees one
     grid = np.arange(0, 401) * 1e-3          # 1 ms points of a 0.5 mm/s ramp
     pos = 5e-4 * grid

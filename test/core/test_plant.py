@@ -73,7 +73,7 @@ def test_clamp_capacity_follows_eq7(voltage, nu, nc):
 
 
 def stiffness_nu_holding(params):
-    """Static stiffness of the slide with the NU clamp stuck and the NC clamp free."""
+    """Compute the static stiffness of the slide with the NU clamp stuck and the NC clamp free."""
     k, kp = params.nu_flexure_stiffness, params.extender_stiffness
     knc = params.nc_flexure_stiffness
     return k + kp * knc / (kp + knc)

@@ -1,4 +1,5 @@
-"""The stage job engine on fake axes and made-up time: every outcome and its reason.
+"""
+The stage job engine on fake axes and made-up time: every outcome and its reason.
 
 A fake axis behaves as the axis node does towards the stage: it takes chunks in order
 (a newer chunk replaces the older one from its first point; a chunk that does not join the
@@ -231,8 +232,12 @@ def test_feedback_is_sent_during_a_profile_with_progress_to_1():
 
 
 def test_stage_paused_near_the_end_never_reports_success_short_of_the_last_point():
-    """The reported case: the stage process stopped for 0.7 s shortly before a ramp's end,
-    the streams run dry, the axes hold short of the end and refuse the late chunks."""
+    """
+    A stage paused near the end never reports success short of the last point.
+
+    The reported case: the stage process stopped for 0.7 s shortly before a ramp's end,
+    the streams run dry, the axes hold short of the end and refuse the late chunks.
+    """
     axes = [FakeAxis(), FakeAxis()]
     h = Harness(axes)
     job = profile_job(ramp_profile())
