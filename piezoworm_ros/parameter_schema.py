@@ -7,15 +7,19 @@ cross-parameter rules), so that a change is refused with a reason and never half
 
     SCHEMA = ParameterSchema([
         ParamSpec('chunk_period', 0.05, 'period of the streamed chunks, s', (0.005, 1.0)),
+        ParamSpec('mass', 0.685, 'slide mass, kg', (1e-300, None)),   # open above
         ParamSpec('axes', ['x', 'y'], 'names of the axis nodes', read_only=True),
     ])
-    SCHEMA.declare(node)          # in __init__, after add_on_set_parameters_callback
-    # in the on-set-parameters callback (started=False while declaring, so that a
-    # parameter file may set startup-only parameters):
-    reason = SCHEMA.check({p.name: p.value for p in params}, SCHEMA.values(node), started)
+    SCHEMA.declare(node)
+    # the values read at startup, all together (a parameter file may set startup-only
+    # parameters, and the rules see the whole set):
+    reason = SCHEMA.check(SCHEMA.values(node), {}, started=False)
+    # in the on-set-parameters callback:
+    reason = SCHEMA.check({p.name: p.value for p in params}, SCHEMA.values(node))
 
 Types come from the defaults: ``bool``, ``int``, ``float`` (an ``int`` given for a ``float``
-is taken), ``str`` and lists of ``str`` or ``float``.
+is taken), ``str`` and lists of ``str`` or ``float``. A range is inclusive; ``None`` at
+either end leaves that end open.
 """
 
 from __future__ import annotations
@@ -31,6 +35,12 @@ __all__ = ['ParamSpec', 'ParameterSchema']
 
 _TYPES = {bool: ParameterType.PARAMETER_BOOL, int: ParameterType.PARAMETER_INTEGER,
           float: ParameterType.PARAMETER_DOUBLE, str: ParameterType.PARAMETER_STRING}
+#: the ends of an IntegerRange left open (a ROS integer parameter is an int64)
+_INT64_MIN, _INT64_MAX = -2**63, 2**63 - 1
+#: ParameterDescriptor.additional_constraints of what cannot change while the node runs
+READ_ONLY_CONSTRAINT = 'read-only: set at startup (parameter file, command line)'
+STARTUP_ONLY_CONSTRAINT = ('read at startup only: a later change is refused; set it in the '
+                           'parameter file and restart the node')
 
 
 @dataclass(frozen=True)
@@ -46,19 +56,27 @@ class ParamSpec:
     description : str
         What it is, with its unit.
     range : (low, high), optional
-        Inclusive range of a number.
+        Inclusive range of a number; ``None`` at an end leaves it open.
     read_only : bool
         Set at startup (parameter file, command line) only; ROS refuses later changes.
     startup_only : bool
-        Read once at startup; a later change is refused with that reason.
+        Read once at startup; a later change is refused with that reason (by
+        :meth:`ParameterSchema.check`, so that the reason says so, unlike ROS's read-only
+        refusal).
     """
 
     name: str
     default: Any
     description: str
-    range: tuple[float, float] | None = None
+    range: tuple[float | None, float | None] | None = None
     read_only: bool = False
     startup_only: bool = False
+
+    def __post_init__(self) -> None:
+        if self.range is not None:
+            low, high = self.range
+            if low is not None and high is not None and not low <= high:
+                raise ValueError(f'{self.name}: range {self.range!r} is empty')
 
     @property
     def kind(self) -> type:
@@ -66,7 +84,7 @@ class ParamSpec:
         return list if isinstance(self.default, (list, tuple)) else type(self.default)
 
     def descriptor(self) -> ParameterDescriptor:
-        """The ROS descriptor (type, description, range, read-only)."""
+        """The ROS descriptor (type, description, range, read-only or startup-only)."""
         if self.kind is list:
             if all(isinstance(v, str) for v in self.default):
                 ptype = ParameterType.PARAMETER_STRING_ARRAY
@@ -77,12 +95,20 @@ class ParamSpec:
         text = self.description + ('; startup only' if self.startup_only else '')
         d = ParameterDescriptor(name=self.name, type=ptype, description=text,
                                 read_only=self.read_only)
-        if self.range is not None and self.kind is float:
-            d.floating_point_range = [FloatingPointRange(
-                from_value=float(self.range[0]), to_value=float(self.range[1]), step=0.0)]
-        elif self.range is not None and self.kind is int:
-            d.integer_range = [IntegerRange(from_value=int(self.range[0]),
-                                            to_value=int(self.range[1]), step=1)]
+        if self.read_only:
+            d.additional_constraints = READ_ONLY_CONSTRAINT
+        elif self.startup_only:
+            d.additional_constraints = STARTUP_ONLY_CONSTRAINT
+        if self.range is not None:
+            low, high = self.range
+            if self.kind is float:
+                d.floating_point_range = [FloatingPointRange(
+                    from_value=-math.inf if low is None else float(low),
+                    to_value=math.inf if high is None else float(high), step=0.0)]
+            elif self.kind is int:
+                d.integer_range = [IntegerRange(
+                    from_value=_INT64_MIN if low is None else int(low),
+                    to_value=_INT64_MAX if high is None else int(high), step=1)]
         return d
 
     def check(self, value: Any) -> str:
@@ -101,8 +127,16 @@ class ParamSpec:
             return ''
         elif not isinstance(value, self.kind):
             return f'{self.name} must be a {self.kind.__name__}, got {value!r}'
-        if self.range is not None and not self.range[0] <= value <= self.range[1]:
-            return f'{self.name} = {value!r} is outside [{self.range[0]!r}, {self.range[1]!r}]'
+        if self.range is None:
+            return ''
+        low, high = self.range
+        if low is not None and high is not None:
+            if not low <= value <= high:
+                return f'{self.name} = {value!r} is outside [{low!r}, {high!r}]'
+        elif low is not None and not value >= low:
+            return f'{self.name} = {value!r} is below its least value {low!r}'
+        elif high is not None and not value <= high:
+            return f'{self.name} = {value!r} is above its greatest value {high!r}'
         return ''
 
 
@@ -115,7 +149,8 @@ class ParameterSchema:
         The parameters (unique names).
     rules : callable, optional
         ``rules(values) -> reason`` for what involves several parameters; ``values`` maps
-        every name to the value it would have after the change; '' accepts.
+        every name to the value it would have after the change (see :meth:`merged`); ''
+        accepts. It runs only once every value has passed its own spec.
     """
 
     def __init__(self, specs: Iterable[ParamSpec],
@@ -132,13 +167,28 @@ class ParameterSchema:
         return {n: s.default for n, s in self.specs.items()}
 
     def declare(self, node) -> None:
-        """Declare every parameter on ``node`` (overrides from the parameter file apply)."""
+        """Declare every parameter on ``node`` (overrides from the parameter file apply).
+
+        A parameter declared already (one the node reads first to build its schema, such as
+        the backend that brings its own settings) is left as it is.
+        """
         node.declare_parameters('', [(s.name, s.default, s.descriptor())
-                                     for s in self.specs.values()])
+                                     for s in self.specs.values()
+                                     if not node.has_parameter(s.name)])
 
     def values(self, node) -> dict[str, Any]:
         """Every parameter's current value on ``node``."""
         return {n: node.get_parameter(n).value for n in self.specs if node.has_parameter(n)}
+
+    def merged(self, proposed: Mapping[str, Any], current: Mapping[str, Any]) -> dict:
+        """Every parameter's value after the change ``proposed`` to ``current`` (missing
+        ones take their defaults; an ``int`` given for a ``float`` becomes a ``float``)."""
+        merged = dict(self.defaults())
+        merged.update(current)
+        merged.update({n: (float(v) if n in self.specs and self.specs[n].kind is float
+                           and isinstance(v, int) and not isinstance(v, bool) else v)
+                       for n, v in proposed.items()})
+        return merged
 
     def check(self, proposed: Mapping[str, Any], current: Mapping[str, Any],
               started: bool = True) -> str:
@@ -151,15 +201,13 @@ class ParameterSchema:
             spec = self.specs.get(name)
             if spec is None:
                 continue   # not ours (e.g. use_sim_time): ROS handles it
-            if started and spec.startup_only and value != current.get(name, spec.default):
-                return f'{name} is read at startup only; restart the node to change it'
+            now = current.get(name, spec.default)
+            if started and spec.startup_only and value != now:
+                return (f'{name}: read at startup only (running with {now!r}); set it in '
+                        'the parameter file and restart the node')
             reason = spec.check(value)
             if reason:
                 return reason
         if self.rules is None:
             return ''
-        merged = dict(self.defaults())
-        merged.update(current)
-        merged.update({n: (float(v) if n in self.specs and self.specs[n].kind is float
-                           else v) for n, v in proposed.items()})
-        return self.rules(merged)
+        return self.rules(self.merged(proposed, current))

@@ -1,9 +1,10 @@
-"""ParameterSchema: declaration on a real node, whole-change checks with reasons."""
-import math
+"""ParameterSchema on a real node: declaration, descriptors, whole-change refusals over ROS.
+
+The checks themselves, without a node: test_parameter_schema_checks.py.
+"""
 
 import pytest
 import rclpy
-from hypothesis import given, strategies as st
 from rclpy.context import Context
 from rclpy.parameter import Parameter
 
@@ -22,33 +23,9 @@ SCHEMA = ParameterSchema([
     ParamSpec('count', 3, 'a count', (1, 10)),
     ParamSpec('mode', 'sim', 'backend', startup_only=True),
     ParamSpec('names', ['x', 'y'], 'axis names', read_only=True),
+    ParamSpec('mass', 0.5, 'a mass, kg', (1e-300, None)),
+    ParamSpec('cpu', -1, 'a CPU, -1 = any', (-1, None)),
 ], rules)
-
-
-@pytest.mark.parametrize('proposed, reason', [
-    ({'low': math.nan}, 'low must be finite'),
-    ({'low': 'a'}, 'low must be a number'),
-    ({'low': True}, 'low must be a number'),
-    ({'low': 2.0}, 'outside [-1.0, 1.0]'),
-    ({'low': 0.6}, 'must be below high'),
-    ({'count': 1.5}, 'count must be an integer'),
-    ({'count': 11}, 'outside [1, 10]'),
-    ({'mode': 'hw'}, 'read at startup only'),
-])
-def test_bad_changes_are_refused_with_the_reason(proposed, reason):
-    assert reason in SCHEMA.check(proposed, SCHEMA.defaults())
-
-
-def test_good_change_and_a_change_that_is_only_valid_as_a_whole():
-    assert SCHEMA.check({'low': 0.7, 'high': 0.9}, SCHEMA.defaults()) == ''
-    assert SCHEMA.check({'low': 1}, {'high': 0.5}) != ''   # int taken as float, then ruled
-    assert SCHEMA.check({'mode': 'hw'}, SCHEMA.defaults(), started=False) == ''
-
-
-@given(st.floats(allow_nan=True, allow_infinity=True))
-def test_any_float_is_accepted_exactly_when_finite_and_in_range(x):
-    ok = math.isfinite(x) and -1.0 <= x <= 1.0 and x < 0.5
-    assert (SCHEMA.check({'low': x}, SCHEMA.defaults()) == '') == ok
 
 
 def test_declared_on_a_node_with_descriptors_and_refusal():
@@ -68,6 +45,16 @@ def test_declared_on_a_node_with_descriptors_and_refusal():
         res = node.set_parameters_atomically([Parameter('high', value=1.0),
                                               Parameter('low', value=0.9)])
         assert res.successful and node.get_parameter('low').value == 0.9
+        # one-sided ranges as ROS enforces them: open ends are infinite / int64
+        assert not node.set_parameters([Parameter('mass', value=0.0)])[0].successful
+        assert node.set_parameters([Parameter('mass', value=1e6)])[0].successful
+        assert not node.set_parameters([Parameter('cpu', value=-2)])[0].successful
+        assert node.set_parameters([Parameter('cpu', value=2**40)])[0].successful
+        # a change refused by the rules leaves the valid part unchanged too
+        res = node.set_parameters_atomically([Parameter('count', value=4),
+                                              Parameter('low', value=1.0)])
+        assert not res.successful and 'below high' in res.reason
+        assert node.get_parameter('count').value == 3
         node.destroy_node()
     finally:
         context.try_shutdown()
@@ -77,3 +64,19 @@ def _callback(node, params):
     from rcl_interfaces.msg import SetParametersResult
     reason = SCHEMA.check({p.name: p.value for p in params}, SCHEMA.values(node))
     return SetParametersResult(successful=not reason, reason=reason)
+
+
+def test_declare_leaves_a_parameter_declared_first_as_it_is():
+    context = Context()
+    rclpy.init(context=context)
+    try:
+        node = rclpy.create_node('schema_first_test', context=context,
+                                 parameter_overrides=[Parameter('mode', value='hw')])
+        spec = SCHEMA.specs['mode']
+        node.declare_parameter(spec.name, spec.default, spec.descriptor())
+        SCHEMA.declare(node)
+        assert node.get_parameter('mode').value == 'hw'
+        assert set(SCHEMA.values(node)) == set(SCHEMA.specs)
+        node.destroy_node()
+    finally:
+        context.try_shutdown()
