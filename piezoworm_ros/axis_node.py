@@ -25,12 +25,12 @@ import sys
 import threading
 import time
 from dataclasses import dataclass, replace
+from typing import Any, Mapping
 
 import numpy as np
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from rcl_interfaces.msg import (FloatingPointRange, ParameterDescriptor, ParameterType,
-                                SetParametersResult)
+from rcl_interfaces.msg import SetParametersResult
 from rclpy.action import ActionServer, CancelResponse, GoalResponse
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
@@ -48,48 +48,50 @@ from piezoworm_ros.core.backend import AxisBackend, load_backend
 from piezoworm_ros.core.errors import ParameterError, PiezowormError
 from piezoworm_ros.core.params import AxisParameters
 from piezoworm_ros.loop_process import LoopConfig, LoopProcess, RemoteBackend, RemoteLoop
+from piezoworm_ros.parameter_schema import ParameterSchema, ParamSpec
 from piezoworm_ros.ros_context import ros_context
 from piezoworm_ros.ros_time import seconds, time_from_ns
 
-# Node-level parameters: name -> (default, description with unit, (low, high) or None).
-NODE_PARAMS = {
-    'backend': ('sim', 'axis backend, a name registered in the piezoworm_ros.backends entry '
-                'points (sim: the simulated plant); its settings are <backend>.<name>; '
-                'startup only', None),
-    'sample_rate_hz': (10_000.0, 'control sample rate, Hz (AxisParameters.sample_rate); '
-                       'startup only', (100.0, 100_000.0)),
-    'batch_period': (2e-3, 'wall-clock period of the loop batches, s; startup only',
-                     (1e-4, 0.01)),
-    'autostart': (True, 'walk the managed node to active at start (configure, activate); '
-                  'false: unconfigured until asked through the lifecycle services; '
-                  'startup only', None),
-    'realtime_priority': (10, 'SCHED_FIFO priority of the loop thread in the loop process '
-                          '(1-99), 0 = normal scheduling; granted or refused is in '
-                          '/diagnostics; startup only', (0, 99)),
-    'loop_cpu': (-1, 'CPU the loop process is pinned to, -1 = any; startup only', (-1, 1023)),
-    'state_rate_hz': (200.0, 'rate of ~/state and /joint_states, Hz', (1.0, 1000.0)),
-    'samples_rate_hz': (100.0, 'rate of ~/samples messages (every control sample in '
-                        'order: sample_rate_hz / samples_rate_hz per message), Hz',
-                        (1.0, 1000.0)),
-    'feedback_rate_hz': (20.0, 'rate of move_to feedback, Hz', (10.0, 200.0)),
-    'travel_min': (-25e-3, 'soft travel limit, low end, m', (-1.0, 1.0)),
-    'travel_max': (25e-3, 'soft travel limit, high end, m', (-1.0, 1.0)),
-    'max_velocity': (1e-3, 'default and highest move velocity, m/s', (1e-9, 1.0)),
-    'max_acceleration': (0.05, 'move and stop acceleration, m/s^2', (1e-6, 100.0)),
-    'max_jerk': (5.0, 'move jerk, m/s^3', (1e-3, 1e6)),
-    'tolerance': (50e-9, 'default move_to tolerance, m', (1e-10, 1e-3)),
-    'settle_time': (0.05, 'default move_to settle time, s', (0.0, 10.0)),
-    'settle_timeout': (2.0, 'move_to aborts if not settled this long after the planned '
-                       'arrival, s', (0.01, 60.0)),
-    'following_error_limit': (20e-6, 'following error that faults the axis, m',
-                              (1e-9, 1e-2)),
-    'stall_time': (0.1, 'window of the stall check, s', (1e-3, 10.0)),
-    'stall_min_error': (1e-6, 'error above which the stall check runs, m', (1e-9, 1e-2)),
-    'join_tolerance': (1e-6, 'a trajectory that follows another source (hold, move) must '
-                       'start within this of the reference, m', (1e-9, 1e-2)),
-}
-STARTUP_ONLY_NODE = {'backend', 'sample_rate_hz', 'batch_period', 'autostart',
-                     'realtime_priority', 'loop_cpu'}
+#: Which backend drives the axis; declared first, since the backend brings its own settings.
+BACKEND_SPEC = ParamSpec(
+    'backend', 'sim', 'axis backend, a name registered in the piezoworm_ros.backends entry '
+    'points (sim: the simulated plant); its settings are <backend>.<name>', startup_only=True)
+#: The node's own parameters (axis_schema adds the backend's settings and AxisParameters).
+NODE_SPECS = [
+    BACKEND_SPEC,
+    ParamSpec('sample_rate_hz', 10_000.0, 'control sample rate, Hz (AxisParameters.sample_rate)',
+              (100.0, 100_000.0), startup_only=True),
+    ParamSpec('batch_period', 2e-3, 'wall-clock period of the loop batches, s', (1e-4, 0.01),
+              startup_only=True),
+    ParamSpec('autostart', True, 'walk the managed node to active at start (configure, '
+              'activate); false: unconfigured until asked through the lifecycle services',
+              startup_only=True),
+    ParamSpec('realtime_priority', 10, 'SCHED_FIFO priority of the loop thread in the loop '
+              'process (1-99), 0 = normal scheduling; granted or refused is in /diagnostics',
+              (0, 99), startup_only=True),
+    ParamSpec('loop_cpu', -1, 'CPU the loop process is pinned to, -1 = any', (-1, 1023),
+              startup_only=True),
+    ParamSpec('state_rate_hz', 200.0, 'rate of ~/state and /joint_states, Hz', (1.0, 1000.0)),
+    ParamSpec('samples_rate_hz', 100.0, 'rate of ~/samples messages (every control sample in '
+              'order: sample_rate_hz / samples_rate_hz per message), Hz', (1.0, 1000.0)),
+    ParamSpec('feedback_rate_hz', 20.0, 'rate of move_to feedback, Hz', (10.0, 200.0)),
+    ParamSpec('travel_min', -25e-3, 'soft travel limit, low end, m', (-1.0, 1.0)),
+    ParamSpec('travel_max', 25e-3, 'soft travel limit, high end, m', (-1.0, 1.0)),
+    ParamSpec('max_velocity', 1e-3, 'default and highest move velocity, m/s', (1e-9, 1.0)),
+    ParamSpec('max_acceleration', 0.05, 'move and stop acceleration, m/s^2', (1e-6, 100.0)),
+    ParamSpec('max_jerk', 5.0, 'move jerk, m/s^3', (1e-3, 1e6)),
+    ParamSpec('tolerance', 50e-9, 'default move_to tolerance, m', (1e-10, 1e-3)),
+    ParamSpec('settle_time', 0.05, 'default move_to settle time, s', (0.0, 10.0)),
+    ParamSpec('settle_timeout', 2.0, 'move_to aborts if not settled this long after the '
+              'planned arrival, s', (0.01, 60.0)),
+    ParamSpec('following_error_limit', 20e-6, 'following error that faults the axis, m',
+              (1e-9, 1e-2)),
+    ParamSpec('stall_time', 0.1, 'window of the stall check, s', (1e-3, 10.0)),
+    ParamSpec('stall_min_error', 1e-6, 'error above which the stall check runs, m',
+              (1e-9, 1e-2)),
+    ParamSpec('join_tolerance', 1e-6, 'a trajectory that follows another source (hold, move) '
+              'must start within this of the reference, m', (1e-9, 1e-2)),
+]
 #: How much of the sample stream the shared ring keeps for ~/samples, s.
 SAMPLE_MEMORY = 2.0
 #: Most ~/samples messages sent per samples period (two periods' worth each): a backlog
@@ -103,8 +105,70 @@ LIVE_GROUPS = ('regulator.', 'supervisor.')   # AxisParameters groups that apply
 LAB_EFFECT_GROUPS = ('disturbance.', 'hysteresis.', 'glitch.', 'coupling.')
 
 
-def _flat_names() -> list[str]:
-    return [n for n in AxisParameters.describe() if n != 'sample_rate']
+def axis_schema(backend_name: str, backend_cls: type[AxisBackend]) -> ParameterSchema:
+    """The axis node's parameters with the backend ``backend_name`` (class ``backend_cls``).
+
+    The node's own (:data:`NODE_SPECS`), the backend's settings as ``<backend>.<key>``
+    (startup only unless ``live``) and every :class:`AxisParameters` flat name but
+    ``sample_rate`` (that is ``sample_rate_hz``), startup only outside :data:`LIVE_GROUPS`
+    and :data:`LAB_EFFECT_GROUPS`; the rules are :func:`axis_config`'s refusals.
+    """
+    specs = list(NODE_SPECS)
+    for key, setting in backend_cls.parameters.items():
+        specs.append(ParamSpec(f'{backend_name}.{key}', setting.default, setting.description,
+                               _range(setting.low, setting.high),
+                               startup_only=not setting.live))
+    describe = AxisParameters.describe()
+    for name, default in AxisParameters().to_flat().items():
+        if name == 'sample_rate':
+            continue
+        meta = describe[name]
+        unit = f' [{meta["unit"]}]' if meta.get('unit') else ''
+        # the lab effects are not startup only: they cannot be switched on at all, and the
+        # rules say why
+        specs.append(ParamSpec(name, default, meta['description'] + unit,
+                               _range(meta.get('low'), meta.get('high')),
+                               startup_only=not name.startswith(LIVE_GROUPS
+                                                                + LAB_EFFECT_GROUPS)))
+    return ParameterSchema(specs, _axis_rules)
+
+
+def _range(low: float | None, high: float | None) -> tuple | None:
+    """A ParamSpec range from two optional ends (None: no range at all)."""
+    return None if low is None and high is None else (low, high)
+
+
+def axis_config(values: Mapping[str, Any]) -> tuple[AxisParameters, LoopLimits]:
+    """The axis model and the loop limits from every parameter's value.
+
+    Raises
+    ------
+    ParameterError
+        With the reason: a lab-model effect switched on (the simulated backend runs the
+        ideal plant kernel), what :meth:`AxisParameters.from_flat` or :class:`LoopLimits`
+        refuse (travel_min not below travel_max, inconsistent switching limits, ...).
+    """
+    off = AxisParameters().to_flat()
+    flat = {name: values[name] for name in off if name != 'sample_rate'}
+    for name, value in flat.items():
+        if name.startswith(LAB_EFFECT_GROUPS) and value != off[name]:
+            raise ParameterError(
+                f'{name}: the axis node simulates the ideal plant; the lab model\'s '
+                f'effects (disturbance, hysteresis, glitch, coupling) run in '
+                f'piezoworm_bench --model lab, not here (leave {name} at {off[name]!r})')
+    flat['sample_rate'] = values['sample_rate_hz']
+    params = AxisParameters.from_flat(flat)
+    limits = LoopLimits(**{name: float(values[name]) for name in LIMIT_NAMES})
+    return params, limits
+
+
+def _axis_rules(values: Mapping[str, Any]) -> str:
+    """The axis schema's cross-parameter rules: why :func:`axis_config` refuses, or ''."""
+    try:
+        axis_config(values)
+    except (ParameterError, TypeError) as exc:
+        return str(exc)
+    return ''
 
 
 def _doubles(values) -> array.array:
@@ -238,7 +302,7 @@ class AxisNode(LifecycleNode):
         cpu = int(self._param('loop_cpu'))
         return LoopConfig(
             name=self.axis, backend=self._backend_name,
-            backend_values=self._backend_values(self._values()),
+            backend_values=self._backend_values(self._schema.values(self)),
             axis_parameters=self.axis_params, limits=self.limits,
             batch_period=float(self._param('batch_period')),
             sample_memory=SAMPLE_MEMORY,
@@ -313,120 +377,32 @@ class AxisNode(LifecycleNode):
 
     # ------------------------------------------------------------------ parameters
     def _declare(self) -> None:
-        decls = []
-        for name, (default, desc, rng) in NODE_PARAMS.items():
-            decls.append((name, default, self._descriptor(name, default, desc, rng)))
-        self.declare_parameters('', decls)
-        decls = []
-        # the backend, found by name in the registry, brings its own settings
-        self._backend_name = str(self.get_parameter('backend').value)
+        """Declare the backend parameter, then the schema its backend completes."""
+        self.declare_parameter(BACKEND_SPEC.name, BACKEND_SPEC.default,
+                               BACKEND_SPEC.descriptor())
+        self._backend_name = str(self._param('backend'))
         try:
             self._backend_cls: type[AxisBackend] = load_backend(self._backend_name)
         except PiezowormError as exc:
             raise ParameterError(f'backend: {exc}') from None
-        for key, spec in self._backend_cls.parameters.items():
-            rng = None if spec.low is None and spec.high is None else (spec.low, spec.high)
-            decls.append((f'{self._backend_name}.{key}', spec.default,
-                          self._descriptor(key, spec.default, spec.description, rng)))
-        describe = AxisParameters.describe()
-        defaults = AxisParameters().to_flat()
-        for name in _flat_names():
-            meta = describe[name]
-            unit = f' [{meta["unit"]}]' if meta.get('unit') else ''
-            low, high = meta.get('low'), meta.get('high')
-            rng = None if low is None and high is None else (low, high)
-            decls.append((name, defaults[name],
-                          self._descriptor(name, defaults[name], meta['description'] + unit,
-                                           rng)))
-        self.declare_parameters('', decls)
-
-    @staticmethod
-    def _descriptor(name, default, description, rng) -> ParameterDescriptor:
-        if isinstance(default, bool):
-            ptype = ParameterType.PARAMETER_BOOL
-        elif isinstance(default, int):
-            ptype = ParameterType.PARAMETER_INTEGER
-        elif isinstance(default, float):
-            ptype = ParameterType.PARAMETER_DOUBLE
-        else:
-            ptype = ParameterType.PARAMETER_STRING
-        d = ParameterDescriptor(name=name, type=ptype, description=description)
-        if rng is not None and ptype == ParameterType.PARAMETER_DOUBLE:
-            low, high = rng
-            d.floating_point_range = [FloatingPointRange(
-                from_value=-math.inf if low is None else float(low),
-                to_value=math.inf if high is None else float(high), step=0.0)]
-        return d
-
-    def _values(self, changes: dict | None = None) -> dict:
-        values = {name: p.value for name, p in self._parameters.items()}
-        values.update(changes or {})
-        return values
-
-    def _build(self, values: dict, base: AxisParameters | None) -> tuple[AxisParameters,
-                                                                         LoopLimits]:
-        """Validate a complete set of values; raises ParameterError with the reason."""
-        if values['backend'] != self._backend_name:
-            raise ParameterError(f'backend: read at startup only (running '
-                                 f'{self._backend_name!r}); set it in the params file and '
-                                 f'restart')
-        for key, v in self._backend_values(values).items():
-            spec = self._backend_cls.parameters[key]
-            if isinstance(spec.default, float):
-                lo = -math.inf if spec.low is None else spec.low
-                hi = math.inf if spec.high is None else spec.high
-                if not (math.isfinite(v) and lo <= v <= hi):
-                    raise ParameterError(f'{self._backend_name}.{key}: must be finite and '
-                                         f'within [{lo:g}, {hi:g}], got {v!r}')
-        flat = {name: values[name] for name in _flat_names()}
-        off = AxisParameters().to_flat()
-        for name, value in flat.items():
-            if name.startswith(LAB_EFFECT_GROUPS) and value != off[name]:
-                raise ParameterError(
-                    f'{name}: the axis node simulates the ideal plant; the lab model\'s '
-                    f'effects (disturbance, hysteresis, glitch, coupling) run in '
-                    f'piezoworm_bench --model lab, not here (leave {name} at {off[name]!r})')
-        flat['sample_rate'] = values['sample_rate_hz']
-        params = AxisParameters.from_flat(flat, base=base)
-        limits = LoopLimits(**{name: float(values[name]) for name in LIMIT_NAMES})
-        for name in ('tolerance', 'settle_time', 'settle_timeout', 'state_rate_hz',
-                     'samples_rate_hz', 'feedback_rate_hz', 'batch_period'):
-            v = float(values[name])
-            lo, hi = NODE_PARAMS[name][2]
-            if not (math.isfinite(v) and lo <= v <= hi):
-                raise ParameterError(f'{name}: must be within [{lo:g}, {hi:g}], got {v!r}')
-        for name in ('realtime_priority', 'loop_cpu'):
-            v, (lo, hi) = values[name], NODE_PARAMS[name][2]
-            if not lo <= v <= hi:
-                raise ParameterError(f'{name}: must be within [{lo}, {hi}], got {v!r}')
-        if float(values['tolerance']) <= 0.0:
-            raise ParameterError('tolerance: must be > 0')
-        return params, limits
+        self._schema = axis_schema(self._backend_name, self._backend_cls)
+        self._schema.declare(self)
 
     def _startup_config(self) -> tuple[AxisParameters, LoopLimits]:
-        return self._build(self._values(), None)
+        """The values read at startup checked together; raises ParameterError with why."""
+        values = self._schema.values(self)
+        reason = self._schema.check(values, {}, started=False)
+        if reason:
+            raise ParameterError(reason)
+        return axis_config(self._schema.merged(values, {}))
 
     def _on_set_parameters(self, params) -> SetParametersResult:
         changes = {p.name: p.value for p in params}
-        try:
-            new_params, new_limits = self._build(self._values(changes), self.axis_params)
-        except (PiezowormError, ValueError, TypeError, KeyError) as exc:
-            return SetParametersResult(successful=False, reason=str(exc))
-        current = self._values()
-        for name, value in changes.items():
-            if value == current.get(name):
-                continue
-            backend_key = self._backend_key(name)
-            if backend_key is not None:
-                startup_only = not self._backend_cls.parameters[backend_key].live
-            else:
-                startup_only = name in STARTUP_ONLY_NODE or (
-                    '.' in name and not name.startswith(LIVE_GROUPS))
-            if startup_only:
-                return SetParametersResult(
-                    successful=False,
-                    reason=f'{name}: read at startup only (the loop and the simulated plant '
-                           f'are built from it); set it in the params file and restart')
+        current = self._schema.values(self)
+        reason = self._schema.check(changes, current)
+        if reason:
+            return SetParametersResult(successful=False, reason=reason)
+        new_params, new_limits = axis_config(self._schema.merged(changes, current))
         # everything validated: apply all at once
         try:
             if self._process is not None:   # else taken at configure

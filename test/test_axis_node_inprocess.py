@@ -10,6 +10,7 @@ from rclpy.parameter import Parameter
 from std_msgs.msg import Float64
 
 from piezoworm_ros.axis_node import AxisNode
+from piezoworm_ros.core.errors import ParameterError
 from piezoworm_interfaces.msg import AxisState
 
 pytestmark = pytest.mark.node
@@ -75,14 +76,63 @@ def test_parameter_refusal(running, name, value, words):
     assert node.get_parameter(name).value == before
 
 
-def test_refusal_is_never_half_applied(running):
+@pytest.mark.parametrize('name, value, words', [
+    ('travel_max', -0.03, 'must be below travel_max'),           # a rule
+    ('following_error_limit', 1.0, 'out of range'),             # the descriptor's range
+    ('stall_time', math.nan, 'out of range'),
+    ('plant.slide_mass', 1.0, 'startup only'),
+    ('glitch.nu_preload_force', 1.0, 'piezoworm_bench --model lab'),
+])
+def test_a_mixed_change_leaves_both_unchanged(running, name, value, words):
     node, _ = running
     before = node.get_parameter('max_velocity').value
+    other = node.get_parameter(name).value
+    loop_limits = node.loop.limits
     result = node.set_parameters_atomically([Parameter('max_velocity', value=0.5e-3),
-                                             Parameter('travel_max', value=-0.03)])
-    assert not result.successful
+                                             Parameter(name, value=value)])
+    assert not result.successful and words in result.reason, result.reason
     assert node.get_parameter('max_velocity').value == before
-    assert node.limits.max_velocity == before
+    assert node.get_parameter(name).value == other
+    assert node.limits.max_velocity == before and node.loop.limits == loop_limits
+
+
+@pytest.mark.parametrize('overrides, words', [
+    ({'travel_min': 0.03}, 'travel_min (0.03 m) must be below travel_max (0.025 m)'),
+    ({'regulator.gain': 0.0}, 'regulator.gain: must not be zero'),
+    ({'hysteresis.width': 0.1}, 'piezoworm_bench --model lab'),
+    ({'regulator.gain': math.nan}, 'regulator.gain must be finite'),
+    ({'backend': 'no_such_backend'}, 'backend: '),
+])
+def test_startup_values_the_schema_refuses_stop_the_node_with_the_reason(overrides, words):
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx)
+    try:
+        with pytest.raises(ParameterError) as info:
+            AxisNode(context=ctx, cli_args=['--ros-args', '-r', '__node:=inproc_bad'],
+                     parameter_overrides=[Parameter(n, value=v) for n, v in
+                                          dict(overrides, autostart=False).items()])
+        assert words in str(info.value)
+    finally:
+        rclpy.try_shutdown(context=ctx)
+
+
+def test_startup_values_are_checked_as_a_whole():
+    """travel_min 0.03 is refused against the default travel_max, taken with its own."""
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx)
+    try:
+        node = AxisNode(context=ctx, cli_args=['--ros-args', '-r', '__node:=inproc_whole'],
+                        parameter_overrides=[Parameter('autostart', value=False),
+                                             Parameter('travel_max', value=0.04),
+                                             Parameter('travel_min', value=0.03)])
+        assert (node.limits.travel_min, node.limits.travel_max) == (0.03, 0.04)
+        d = node.describe_parameter('plant.slide_mass')
+        assert d.description.endswith('; startup only') and 'restart' in \
+            d.additional_constraints
+        assert not node.describe_parameter('regulator.gain').additional_constraints
+        node.destroy_node()
+    finally:
+        rclpy.try_shutdown(context=ctx)
 
 
 def test_good_parameter_applies_live(running):

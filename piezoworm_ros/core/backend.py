@@ -128,7 +128,8 @@ class BackendParameter:
     """One driver setting as the node declares it (``<backend>.<name>``).
 
     ``default`` gives the type (bool, int, float or str); ``low``/``high`` bound a number;
-    ``live`` settings may change while active (:meth:`AxisBackend.apply_setting`).
+    ``live`` settings may change while active (:meth:`AxisBackend.apply_setting`); the
+    others are read at startup only (the node marks them so in their descriptors).
     """
 
     default: Any

@@ -81,18 +81,18 @@ class DeviceBackend(AxisBackend):
     clocked = True
     settings_type = AxisParameters
     parameters = {
-        'host': BackendParameter('127.0.0.1', "the I/O device's address; startup only"),
-        'port': BackendParameter(47000, "the I/O device's UDP port; startup only", 1, 65535),
+        'host': BackendParameter('127.0.0.1', "the I/O device's address"),
+        'port': BackendParameter(47000, "the I/O device's UDP port", 1, 65535),
         'channel': BackendParameter('', "the axis' channel name on the device ('': the "
-                                    "node's name); startup only"),
+                                    "node's name)"),
         'watchdog_timeout': BackendParameter(
             2e-3, "the device's watchdog: no command for this long puts the channel in its "
-            'safe state (clamp 0 V), s; startup only', 1e-4, 1.0),
+            'safe state (clamp 0 V), s', 1e-4, 1.0),
         'connect_timeout': BackendParameter(
             1.0, 'wait for the handshake and each request, s (~/reset_fault reconnects '
-            "within the loop's 2 s command timeout); startup only", 1e-3, 1.5),
+            "within the loop's 2 s command timeout)", 1e-3, 1.5),
         'sample_timeout': BackendParameter(
-            0.02, 'no SAMPLE for this long faults the axis (link lost), s; startup only',
+            0.02, 'no SAMPLE for this long faults the axis (link lost), s',
             1e-3, 10.0),
     }
 

@@ -46,7 +46,7 @@ class SimulatedBackend(AxisBackend):
 
     settings_type = AxisParameters
     parameters = {
-        'seed': BackendParameter(0, 'seed of the simulated encoder noise; startup only'),
+        'seed': BackendParameter(0, 'seed of the simulated encoder noise'),
         'load_force': BackendParameter(0.0, 'simulated external force on the slide, N (live)',
                                        -1000.0, 1000.0, live=True),
     }
