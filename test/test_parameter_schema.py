@@ -8,24 +8,9 @@ import rclpy
 from rclpy.context import Context
 from rclpy.parameter import Parameter
 
-from piezoworm_ros.parameter_schema import ParameterSchema, ParamSpec
+from test_parameter_schema_checks import SCHEMA   # the schema the unit tests check
 
 pytestmark = pytest.mark.node
-
-
-def rules(v):
-    return '' if v['low'] < v['high'] else f'low ({v["low"]!r}) must be below high'
-
-
-SCHEMA = ParameterSchema([
-    ParamSpec('low', 0.0, 'low end, m', (-1.0, 1.0)),
-    ParamSpec('high', 0.5, 'high end, m', (-1.0, 1.0)),
-    ParamSpec('count', 3, 'a count', (1, 10)),
-    ParamSpec('mode', 'sim', 'backend', startup_only=True),
-    ParamSpec('names', ['x', 'y'], 'axis names', read_only=True),
-    ParamSpec('mass', 0.5, 'a mass, kg', (1e-300, None)),
-    ParamSpec('cpu', -1, 'a CPU, -1 = any', (-1, None)),
-], rules)
 
 
 def test_declared_on_a_node_with_descriptors_and_refusal():
