@@ -390,11 +390,10 @@ class AxisNode(LifecycleNode):
 
     def _startup_config(self) -> tuple[AxisParameters, LoopLimits]:
         """The values read at startup checked together; raises ParameterError with why."""
-        values = self._schema.values(self)
-        reason = self._schema.check(values, {}, started=False)
+        reason = self._schema.startup_reason(self)
         if reason:
             raise ParameterError(reason)
-        return axis_config(self._schema.merged(values, {}))
+        return axis_config(self._schema.merged(self._schema.values(self), {}))
 
     def _on_set_parameters(self, params) -> SetParametersResult:
         changes = {p.name: p.value for p in params}

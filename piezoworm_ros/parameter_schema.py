@@ -10,11 +10,9 @@ cross-parameter rules), so that a change is refused with a reason and never half
         ParamSpec('mass', 0.685, 'slide mass, kg', (1e-300, None)),   # open above
         ParamSpec('axes', ['x', 'y'], 'names of the axis nodes', read_only=True),
     ])
-    SCHEMA.declare(node)
-    # the values read at startup, all together (a parameter file may set startup-only
-    # parameters, and the rules see the whole set):
-    reason = SCHEMA.check(SCHEMA.values(node), {}, started=False)
-    # in the on-set-parameters callback:
+    SCHEMA.declare(node)          # in __init__, the on-set-parameters callback not checking
+    reason = SCHEMA.startup_reason(node)   # the values read at startup, as a whole
+    # then, in the on-set-parameters callback:
     reason = SCHEMA.check({p.name: p.value for p in params}, SCHEMA.values(node))
 
 Types come from the defaults: ``bool``, ``int``, ``float`` (an ``int`` given for a ``float``
@@ -175,6 +173,16 @@ class ParameterSchema:
         node.declare_parameters('', [(s.name, s.default, s.descriptor())
                                      for s in self.specs.values()
                                      if not node.has_parameter(s.name)])
+
+    def startup_reason(self, node) -> str:
+        """Why the values ``node`` holds after :meth:`declare` must be refused, checked as a
+        whole ('' to take them).
+
+        Declaring calls a node's on-set-parameters callback once per parameter, so that the
+        rules there would see a parameter file's values against the defaults of those not
+        declared yet; a node declares with the descriptors' checks only, then calls this.
+        """
+        return self.check(self.values(node), {}, started=False)
 
     def values(self, node) -> dict[str, Any]:
         """Every parameter's current value on ``node``."""

@@ -55,6 +55,7 @@ from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 from piezoworm_interfaces.action import FollowProfile, MoveStage
 from piezoworm_interfaces.msg import AxisSamples, AxisState, StageState
+from piezoworm_ros.core.errors import ParameterError
 from piezoworm_ros.core.planner import MoveLimits, PlanningError, TimedProfile, \
     time_parameterise_path
 from piezoworm_ros.core.stage_job import (MOVE, PROFILE, AxisView, Feedback, Finish,
@@ -264,8 +265,14 @@ class StageNode(Node):
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.declare_parameter(AXES_SPEC.name, AXES_SPEC.default, AXES_SPEC.descriptor())
         self.axes = list(self.get_parameter('axes').value)
-        self._schema = stage_schema(self.axes)
-        self._schema.declare(self)
+        schema = stage_schema(self.axes)
+        # declared with the descriptors' checks only (the callback has no schema yet), then
+        # the parameter file's values are checked together
+        schema.declare(self)
+        reason = schema.startup_reason(self)
+        if reason:
+            raise ParameterError(reason)
+        self._schema = schema
         self._links = [AxisLink(a) for a in self.axes]
 
         # chunks and stops: reliable, in order; a queue deep enough for a burst of chunks
@@ -793,7 +800,7 @@ def main(args=None) -> int:
         with ros_context(args, signal_handler_options=SignalHandlerOptions.NO):
             try:
                 node = StageNode()
-            except (InvalidParameterValueException, ParameterException) as exc:
+            except (InvalidParameterValueException, ParameterException, ParameterError) as exc:
                 print(f'stage_node: bad parameter: {exc}', file=sys.stderr)
                 return 2
             executor = _executor()

@@ -65,3 +65,23 @@ def test_declare_leaves_a_parameter_declared_first_as_it_is():
         node.destroy_node()
     finally:
         context.try_shutdown()
+
+
+@pytest.mark.parametrize('overrides, reason', [
+    ({'low': 0.7, 'high': 0.9}, ''),          # refused one at a time against high's default
+    ({'low': 0.7}, 'must be below high'),
+    ({'mode': 'hw'}, ''),                     # startup only: taken at startup
+    ({'gain': float('nan')}, 'gain must be finite'),   # no range: only the check refuses it
+])
+def test_startup_reason_checks_the_declared_values_as_a_whole(overrides, reason):
+    context = Context()
+    rclpy.init(context=context)
+    try:
+        node = rclpy.create_node('schema_startup_test', context=context, parameter_overrides=[
+            Parameter(n, value=v) for n, v in overrides.items()])
+        SCHEMA.declare(node)
+        assert reason in SCHEMA.startup_reason(node) and bool(reason) == bool(
+            SCHEMA.startup_reason(node))
+        node.destroy_node()
+    finally:
+        context.try_shutdown()

@@ -14,12 +14,14 @@ from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Path
 from piezoworm_ros.action_client import ActionClient
 from rclpy.context import Context
+from rclpy.exceptions import InvalidParameterValueException
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 from piezoworm_interfaces.action import FollowProfile, MoveStage
 from piezoworm_interfaces.msg import StageState
+from piezoworm_ros.core.errors import ParameterError
 from piezoworm_ros.ros_time import to_duration, to_time
 from piezoworm_ros.stage_node import StageNode
 
@@ -109,6 +111,30 @@ def test_good_parameter_is_taken(ros):
     assert node.set_parameters([Parameter('path_speed', value=2e-4)])[0].successful
     assert node.get_parameter('path_speed').value == 2e-4
     assert node.set_parameters([Parameter('state_rate_hz', value=40.0)])[0].successful
+
+
+@pytest.mark.parametrize('overrides, reason', [
+    # consistent only together: each against the other's default would be refused
+    ({'chunk_period': 0.3, 'lookahead': 0.8}, ''),
+    ({'x.travel_min': 0.03, 'x.travel_max': 0.04}, ''),
+    ({'lookahead': 0.06}, 'at least twice chunk_period'),
+    ({'x.travel_max': -0.03}, 'must be below x.travel_max'),
+    ({'path_speed': math.nan}, 'out of range'),   # the descriptor's range, as declared
+])
+def test_startup_parameters_are_checked_as_a_whole(overrides, reason):
+    context = Context()
+    rclpy.init(context=context)
+    try:
+        params = [Parameter(n, value=v) for n, v in overrides.items()]
+        if reason:
+            with pytest.raises((ParameterError, InvalidParameterValueException), match=reason):
+                StageNode('stage_startup', context=context, parameter_overrides=params)
+            return
+        node = StageNode('stage_startup', context=context, parameter_overrides=params)
+        assert {n: node.get_parameter(n).value for n in overrides} == overrides
+        node.destroy_node()
+    finally:
+        context.try_shutdown()
 
 
 GOOD = [(0.0, (0.0, 0.0)), (0.5, (1e-6, 1e-6)), (1.0, (0.0, 0.0))]
