@@ -166,7 +166,7 @@ def _axis_rules(values: Mapping[str, Any]) -> str:
     """The axis schema's cross-parameter rules: why :func:`axis_config` refuses, or ''."""
     try:
         axis_config(values)
-    except (ParameterError, TypeError) as exc:
+    except (ValueError, TypeError) as exc:   # ParameterError, or a dataclass refusing a type
         return str(exc)
     return ''
 
