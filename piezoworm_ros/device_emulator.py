@@ -834,11 +834,32 @@ class EmulatorProcess:
                                      stderr=subprocess.PIPE, text=True, bufsize=1)
         self._reader = threading.Thread(target=self._read, daemon=True)
         self._reader.start()
+        # stderr drained as well: a full pipe would block the emulator on its next write
+        self._stderr_tail: collections.deque[str] = collections.deque(maxlen=40)
+        self._stderr_reader = threading.Thread(target=self._read_stderr, daemon=True)
+        self._stderr_reader.start()
         started = self.wait_for('started', timeout=start_timeout)
         if started is None:
             self.kill()
-            raise RuntimeError(f'emulator did not start: {self.proc.stderr.read()[-2000:]}')
+            self._stderr_reader.join(1.0)
+            raise RuntimeError(f'emulator did not start: {self.stderr_tail()}')
         self.port: int = started['port']
+
+    def _read_stderr(self) -> None:
+        for line in self.proc.stderr:
+            self._stderr_tail.append(line)
+
+    def stderr_tail(self) -> str:
+        """The emulator's last lines on stderr."""
+        return ''.join(self._stderr_tail)[-2000:]
+
+    def describe(self) -> str:
+        """Running or its exit status, the last events and stderr lines: for error messages."""
+        status = self.proc.poll()
+        with self._cond:
+            last = self.events[-5:]
+        return (f'emulator {"running" if status is None else f"exited with {status}"}; '
+                f'last events {last}; stderr {self.stderr_tail()!r}')
 
     def _read(self) -> None:
         for line in self.proc.stdout:

@@ -41,10 +41,13 @@ def emulator(*args):
 def armed_link(emu, channel='x', watchdog=LOCKSTEP_WATCHDOG, sample_timeout=SAMPLE_TIMEOUT):
     link = DeviceLink('127.0.0.1', emu.port, channel, connect_timeout=5.0,
                       sample_timeout=sample_timeout)
-    link.open()
-    link.configure(ChannelConfig(watchdog_timeout=watchdog))
-    link.clear_fault()
-    link.arm()
+    try:
+        link.open()
+        link.configure(ChannelConfig(watchdog_timeout=watchdog))
+        link.clear_fault()
+        link.arm()
+    except DeviceLinkError as exc:   # what the device was doing meanwhile
+        raise DeviceLinkError(f'{exc}; {emu.describe()}') from exc
     return link
 
 
