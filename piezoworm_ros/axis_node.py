@@ -42,11 +42,13 @@ from trajectory_msgs.msg import JointTrajectory
 
 from piezoworm_interfaces.action import MoveAxis
 from piezoworm_interfaces.msg import AxisSamples, AxisState
-from piezoworm_ros.core.axis_loop import (MODE_DISABLED, MODE_MOVING, MODE_NAMES, LoopLimits,
-                                          LoopStats, MotionRefused, Snapshot)
+from piezoworm_ros.core.axis_loop import (MODE_DISABLED, MODE_MOVING, MODE_NAMES,
+                                          MODE_TRACKING, LoopLimits, LoopStats,
+                                          MotionRefused, Snapshot)
 from piezoworm_ros.core.backend import AxisBackend, load_backend
 from piezoworm_ros.core.errors import ParameterError, PiezowormError
 from piezoworm_ros.core.params import AxisParameters
+from piezoworm_ros.core.stage_job import CHUNK_QUEUE_DEPTH
 from piezoworm_ros.loop_process import LoopConfig, LoopProcess, RemoteBackend, RemoteLoop
 from piezoworm_ros.parameter_schema import ParameterSchema, ParamSpec
 from piezoworm_ros.ros_context import ros_context
@@ -92,6 +94,9 @@ NODE_SPECS = [
     ParamSpec('join_tolerance', 1e-6, 'a trajectory that follows another source (hold, move) '
               'must start within this of the reference, m', (1e-9, 1e-2)),
 ]
+#: A chunk that starts this much after the previous one's end is not its continuation, s
+#: (a sender's chunks share the join point, to the rounding of their stamps).
+STREAM_JOIN_SLACK = 1e-6
 #: How much of the sample stream the shared ring keeps for ~/samples, s.
 SAMPLE_MEMORY = 2.0
 #: Most ~/samples messages sent per samples period (two periods' worth each): a backlog
@@ -264,8 +269,10 @@ class AxisNode(LifecycleNode):
         self._diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
         self.create_subscription(Float64, '~/setpoint', self._on_setpoint, 10,
                                  callback_group=self._stream_cb)
-        self.create_subscription(JointTrajectory, '~/trajectory', self._on_trajectory, 10,
-                                 callback_group=self._stream_cb)
+        self.create_subscription(JointTrajectory, '~/trajectory', self._on_trajectory,
+                                 CHUNK_QUEUE_DEPTH, callback_group=self._stream_cb)
+        self._stream_end: float | None = None   # loop time of the streamed trajectory's end
+        self._stream_gaps = 0   # chunks that started after the one before them ended
         self.create_service(SetBool, '~/enable', self._on_enable, callback_group=self._cb)
         self.create_service(Trigger, '~/stop', self._on_stop, callback_group=self._cb)
         self.create_service(Trigger, '~/reset_fault', self._on_reset_fault,
@@ -561,6 +568,7 @@ class AxisNode(LifecycleNode):
             'switch_count': str(s.switch_count),
             'refused_setpoints': str(self._refused['setpoint']),
             'refused_trajectories': str(self._refused['trajectory']),
+            'trajectory_gaps': str(self._stream_gaps),
             'last_refusal': self._last_refusal,
         }
         if self.backend is not None and self._process is not None and self._process.alive:
@@ -594,6 +602,7 @@ class AxisNode(LifecycleNode):
             if snap.fault or not snap.enabled:
                 self.loop.set_setpoint(msg.data)   # raises MotionRefused with the reason
             self._supersede_goal('superseded by a ~/setpoint message')
+            self._stream_end = None
             self.loop.set_setpoint(msg.data)
         except PiezowormError as exc:
             self._refuse('setpoint', str(exc))
@@ -604,6 +613,7 @@ class AxisNode(LifecycleNode):
                 # as joint_trajectory_controller: an empty trajectory stops (controlled)
                 # and drops what was streamed; it is ordered with the chunks before it
                 self._supersede_goal('stopped by an empty ~/trajectory')
+                self._stream_end = None
                 self.loop.stop_motion()
                 return
             if list(msg.joint_names) != [self.axis]:
@@ -623,10 +633,27 @@ class AxisNode(LifecycleNode):
             if times[0] < 0.0:
                 raise ParameterError(f'trajectory starts {-times[0]:.3g} s before the node '
                                      'started')
+            streaming = self.loop.snapshot().mode == MODE_TRACKING
             self.loop.send_trajectory(times, positions)   # validates (PlanningError)
             self._supersede_goal('superseded by a ~/trajectory message')
+            self._note_stream_join(streaming, times[0], times[-1])
         except PiezowormError as exc:
             self._refuse('trajectory', str(exc))
+
+    def _note_stream_join(self, streaming: bool, first: float, last: float) -> None:
+        """Count (and say) a chunk that starts after the one still in progress ends: a
+        chunk of the stream between them was lost or is late, and the reference is
+        interpolated across the hole."""
+        end, self._stream_end = self._stream_end, last
+        if not streaming or end is None or first <= end + STREAM_JOIN_SLACK:
+            return
+        sec, nanosec = divmod(self.get_clock().now().nanoseconds, 10**9)
+        if self.loop.to_loop_time(sec, nanosec) < end:   # the one before was still playing
+            self._stream_gaps += 1
+            self.get_logger().warning(
+                f'trajectory starts {first - end:.3g} s after the one in progress ends: a '
+                f'chunk of the stream was lost or is late; the reference is interpolated '
+                f'across the gap ({self._stream_gaps} such gaps so far)')
 
     # ------------------------------------------------------------------ services
     def _on_enable(self, request, response):
@@ -650,6 +677,7 @@ class AxisNode(LifecycleNode):
 
     def _on_stop(self, request, response):
         self._supersede_goal('stopped by ~/stop')
+        self._stream_end = None
         try:
             self.loop.stop_motion()
         except PiezowormError as exc:
@@ -736,6 +764,7 @@ class AxisNode(LifecycleNode):
         result = MoveAxis.Result(success=False)
         if spec.error:
             return self._finish(goal_handle, 'abort', result, f'refused: {spec.error}', t0)
+        self._stream_end = None
         try:
             ticket = self.loop.move_to(spec.target, spec.max_velocity, spec.tolerance,
                                        spec.settle_time)

@@ -58,9 +58,9 @@ from piezoworm_interfaces.msg import AxisSamples, AxisState, StageState
 from piezoworm_ros.core.errors import ParameterError
 from piezoworm_ros.core.planner import MoveLimits, PlanningError, TimedProfile, \
     time_parameterise_path
-from piezoworm_ros.core.stage_job import (MOVE, PROFILE, AxisView, Feedback, Finish,
-                                          JobSettings, SampleBlock, SendChunk, StageJob,
-                                          StopAxes)
+from piezoworm_ros.core.stage_job import (CHUNK_QUEUE_DEPTH, MOVE, PROFILE, AxisView,
+                                          Feedback, Finish, JobSettings, SampleBlock,
+                                          SendChunk, StageJob, StopAxes)
 from piezoworm_ros.core.stage_planner import plan_stage_move, plan_stage_profile
 from piezoworm_ros.parameter_schema import ParameterSchema, ParamSpec
 from piezoworm_ros.ros_context import ros_context
@@ -285,8 +285,8 @@ class StageNode(Node):
         self._schema = schema
         self._links = [AxisLink(a) for a in self.axes]
 
-        # chunks and stops: reliable, in order; a queue deep enough for a burst of chunks
-        reliable = QoSProfile(depth=20, reliability=ReliabilityPolicy.RELIABLE,
+        # chunks and stops: reliable, in order, as deep as the axis' queue
+        reliable = QoSProfile(depth=CHUNK_QUEUE_DEPTH, reliability=ReliabilityPolicy.RELIABLE,
                               history=HistoryPolicy.KEEP_LAST)
         # states: only the newest matters; samples: every one (reliable, as the axes publish
         # them), two seconds deep

@@ -162,3 +162,46 @@ def test_bad_setpoint_is_refused_and_counted(running):
     assert node._refused['setpoint'] == before + 2
     assert 'travel' in node._last_refusal
     assert node.loop.snapshot().mode == AxisState.MODE_HOLDING
+
+
+def test_a_hole_in_the_stream_is_counted_and_a_continuation_is_not(running):
+    """A chunk that starts after the one still playing ends (a chunk between them lost) is
+    counted in trajectory_gaps; one that starts where the previous one ends is not."""
+    from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
+
+    from piezoworm_ros.ros_time import to_duration, to_time
+    node, peer = running
+    pub = peer.create_publisher(JointTrajectory, '/inproc_x/trajectory', 10)
+    try:
+        deadline = time.monotonic() + 10.0
+        while pub.get_subscription_count() == 0 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        p0 = node.loop.snapshot().setpoint
+        refused, gaps = node._refused['trajectory'], node._stream_gaps
+        t0 = time.time() + 0.2
+
+        def chunk(start, end, p_start, p_end):
+            msg = JointTrajectory(joint_names=['inproc_x'])
+            msg.header.stamp = to_time(t0 + start)
+            msg.points = [JointTrajectoryPoint(positions=[p], time_from_start=to_duration(d))
+                          for p, d in ((p_start, 0.0), (p_end, end - start))]
+            pub.publish(msg)
+
+        def settled(count):
+            deadline = time.monotonic() + 5.0
+            while time.monotonic() < deadline:
+                if node._stream_gaps == count and node._refused['trajectory'] == refused:
+                    return True
+                time.sleep(0.01)
+            return False
+        chunk(0.0, 2.0, p0, p0 + 1e-7)
+        chunk(2.5, 3.0, p0 + 1e-7, p0 + 2e-7)        # 2.0-2.5 s missing: a hole
+        assert settled(gaps + 1), (node._stream_gaps, node._last_refusal)
+        chunk(3.0, 3.5, p0 + 2e-7, p0 + 1e-7)        # continues at the end: no hole
+        time.sleep(0.3)
+        assert settled(gaps + 1), (node._stream_gaps, node._last_refusal)
+        assert node._stream_gaps == gaps + 1
+    finally:
+        peer.destroy_publisher(pub)
+        stop = JointTrajectory(joint_names=['inproc_x'])
+        node._on_trajectory(stop)   # the stream ends (controlled stop)

@@ -49,12 +49,16 @@ from piezoworm_ros.core.axis_loop import (MODE_DISABLED, MODE_FAULT, MODE_HOLDIN
 from piezoworm_ros.core.planner import PlanningError
 from piezoworm_ros.core.stage_planner import StagePlan, TrackingAccumulator
 
-__all__ = ['AxisView', 'SampleBlock', 'JobSettings', 'SendChunk', 'StopAxes', 'Feedback',
-           'Finish', 'StageJob', 'SampleTracker', 'MOVE', 'PROFILE']
+__all__ = ['CHUNK_QUEUE_DEPTH', 'AxisView', 'SampleBlock', 'JobSettings', 'SendChunk',
+           'StopAxes', 'Feedback', 'Finish', 'StageJob', 'SampleTracker', 'MOVE', 'PROFILE']
 
 MOVE, PROFILE = 'move', 'profile'
 #: how exactly an axis' final setpoint must equal the job's last point, m (float rounding)
 SETPOINT_EXACT = 1e-12
+#: Chunks the queue of an axis' stream holds at either end (the depth of the reliable
+#: ``/<axis>/trajectory`` topic): 2.5 s of 20 Hz chunks, so that an axis node that stalls
+#: for a second loses none (a lost chunk is a hole the next one is spliced across).
+CHUNK_QUEUE_DEPTH = 50
 
 
 @dataclass
