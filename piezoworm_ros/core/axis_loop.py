@@ -42,7 +42,21 @@ Reference sources (one :class:`ReferenceGenerator`)
   after its first point's time once the reference it would join has moved on by more;
 * move: :func:`~piezoworm_ros.core.planner.plan_move` (jerk-limited) from the reference's
   state; if the reference is moving, a :func:`plan_stop` comes first, then the move;
-* stop: :func:`plan_stop` (acceleration-limited) from the reference's state, then hold.
+* stop: :func:`plan_stop` (acceleration-limited) from the reference's state, then hold;
+* homing: a :class:`~piezoworm_ros.core.homing.HomingSearch` from rest (see Homing).
+
+Homing
+------
+:meth:`AxisLoop.home` searches for the backend's encoder index mark: the reference moves
+at the homing velocity for at most the search range; once per batch the loop hands the
+backend's index latch to the search, which turns into a stop when the mark latched. When
+the axis has stopped, the backend's zero is set at the latched index position plus
+``home_offset`` (:meth:`AxisBackend.set_zero`), every position from then on is in the new
+frame, the axis holds where it is and :attr:`Snapshot.homed` becomes true. A stop, a fault,
+disabling, a new motion command or the range exhausted ends the search without a zero,
+with the reason (:attr:`Snapshot.homing`). With ``require_homing``, absolute motion
+(moves, setpoints, trajectories) is refused until the axis is homed (and again after a
+device lost its count: :attr:`AxisBackend.homed` false); stops and homing are allowed.
 
 Faults
 ------
@@ -81,6 +95,7 @@ from piezoworm_ros.core.backend import ACTIVE, AxisBackend
 from piezoworm_ros.core.controller import CompositeController, controller_step
 from piezoworm_ros.core.errors import (BackendError, ParameterError, PiezowormError,
                                        finite_float)
+from piezoworm_ros.core.homing import FAILED, HOMED, SEARCHING, HomingSearch, HomingSettings
 from piezoworm_ros.core.params import AxisParameters
 from piezoworm_ros.core.planner import (MoveLimits, PlanningError, TimedProfile, plan_move,
                                         plan_stop)
@@ -113,6 +128,15 @@ def ros_to_loop_time(ros_time_at_start: float, ros_seconds: float,
 
 class MotionRefused(PiezowormError):
     """A motion command cannot be executed now (fault, disabled, bad input)."""
+
+
+#: Why homing is refused while the reference moves.
+HOMING_WHILE_MOVING = 'axis is moving: stop it (or let the motion end) before homing'
+
+
+def not_homed_reason(axis: str) -> str:
+    """Why absolute motion is refused on an axis that must be homed first."""
+    return f'axis {axis} is not homed: call ~/home first (require_homing)'
 
 
 @dataclass(frozen=True)
@@ -157,6 +181,37 @@ class LoopLimits:
 
 
 @dataclass(frozen=True)
+class HomingStatus:
+    """The last homing run of an axis: its id, phase, and once ended, its outcome.
+
+    ``phase`` is one of :mod:`~piezoworm_ros.core.homing`'s ``SEARCHING``, ``STOPPING``,
+    ``HOMED``, ``FAILED``; ``index_position`` (m, in the frame before homing) is nan until
+    the mark latched; ``message`` says what happened (or why it failed).
+    """
+
+    homing_id: int
+    phase: str
+    index_position: float = math.nan
+    message: str = ''
+
+    @property
+    def done(self) -> bool:
+        return self.phase in (HOMED, FAILED)
+
+    @property
+    def success(self) -> bool:
+        return self.phase == HOMED
+
+
+@dataclass(frozen=True)
+class HomingTicket:
+    """A started homing run: its id (see :attr:`HomingStatus.homing_id`), start (loop time)."""
+
+    homing_id: int
+    start_time: float
+
+
+@dataclass(frozen=True)
 class Snapshot:
     """State of the loop after its last batch (SI units; volts for signals)."""
 
@@ -177,6 +232,8 @@ class Snapshot:
     backend_status: str = 'ok'
     running: bool = False
     index: int = 0                   # stream index of this sample (see AxisLoop.samples)
+    homed: bool = False              # the zero is referenced, or homing is not required
+    homing: HomingStatus | None = None   # the last homing run (None: none since start)
 
 
 @dataclass(frozen=True)
@@ -279,6 +336,12 @@ class ReferenceGenerator:
         self.kind, self.profile = PROFILE, prof
         self.trajectory = self.pending = None
         return prof
+
+    def follow(self, profile: Any) -> None:
+        """Follow ``profile`` (anything with ``sample``, ``end_time``, ``end_position``, e.g.
+        a homing search), then hold where it ends."""
+        self.kind, self.profile = PROFILE, profile
+        self.trajectory = self.pending = None
 
     def stop(self, t: float, limits: MoveLimits) -> Any:
         p, v, a = self._moving_state(t)
@@ -416,6 +479,9 @@ class AxisLoop:
     on_batch : callable, optional
         Called by the loop thread after every batch (and after start and stop), e.g. to
         publish :meth:`snapshot` and :meth:`stats` to another process.
+    require_homing : bool
+        Refuse absolute motion until :meth:`home` succeeded (see Homing in the module
+        docstring); without it the axis counts as homed when its backend does.
     """
 
     def __init__(self, backend: AxisBackend, params: AxisParameters,
@@ -423,7 +489,8 @@ class AxisLoop:
                  max_lag: float = 1.0, max_chunk: float = 0.01,
                  clock: Callable[[], float] = time.monotonic, name: str = 'axis',
                  sample_memory: float = 2.0, sample_buffer=None,
-                 on_batch: Callable[[], None] | None = None) -> None:
+                 on_batch: Callable[[], None] | None = None,
+                 require_homing: bool = False) -> None:
         self.backend = backend
         self.params = params
         self.limits = limits or LoopLimits()
@@ -478,6 +545,11 @@ class AxisLoop:
         self._index_offset = 0   # stream index minus loop sample count (pauses, restarts)
         self.on_batch = on_batch
         self._last_clamp_v = 0.0
+        self.require_homing = bool(require_homing)
+        self._homed_here = False     # home() succeeded (the backend may forget it: reboot)
+        self._homing: HomingSearch | None = None      # the search in progress
+        self._homing_status: HomingStatus | None = None
+        self._homing_counter = 0
         self._record = np.zeros((RECORD_ROWS, max(1, int(round(self.max_chunk / self.sample_time)),
                                      int(round(self.batch_period / self.sample_time)))))
 
@@ -534,6 +606,34 @@ class AxisLoop:
         if self.running:
             raise BackendError('loop already running')
         self.warm_up()
+        self._begin(ros_time_at_start)
+        self._stop_event.clear()
+        self._thread = threading.Thread(target=self._run, name=f'axis_loop_{self.name}',
+                                        daemon=True)
+        self._thread.start()
+
+    def step(self, samples: int) -> Snapshot:
+        """Run ``samples`` samples now in the calling thread, on the loop's sample time.
+
+        For offline use and tests on made-up time: no thread, no wall clock; commands
+        (:meth:`move_to`, :meth:`home`, ...) called between steps apply at once. The first
+        call activates the backend and holds where the axis is (as :meth:`start`, with
+        ROS time 0 at loop time 0). Returns the snapshot after the last batch.
+        """
+        if self.running:
+            raise BackendError('step: the loop thread is running; stop it first')
+        if self.backend.lifecycle_state != ACTIVE:
+            self._begin(0.0)
+        per_batch = max(1, int(round(self.batch_period / self.sample_time)))
+        left = int(samples)
+        while left > 0:
+            n = min(per_batch, left)
+            self._batch(n)
+            left -= n
+        return self._snapshot
+
+    def _begin(self, ros_time_at_start: float | Callable[[], float]) -> None:
+        """Activate the backend, set the time bases, hold where the axis is."""
         if self.backend.lifecycle_state != ACTIVE:
             self.backend.activate()
         self._ros_t0 = float(ros_time_at_start() if callable(ros_time_at_start)
@@ -561,10 +661,6 @@ class AxisLoop:
         self._publish(0.0, position, position, 0)
         if self.on_batch is not None:
             self.on_batch()
-        self._stop_event.clear()
-        self._thread = threading.Thread(target=self._run, name=f'axis_loop_{self.name}',
-                                        daemon=True)
-        self._thread.start()
 
     def stop(self, timeout: float = 1.0) -> None:
         """Stop the thread, write the fail-safe (clamp 0 V) and deactivate the backend."""
@@ -572,6 +668,7 @@ class AxisLoop:
         if self._thread is not None:
             self._thread.join(timeout)
         self._thread = None
+        self._end_homing(self._k * self.sample_time, 'axis loop stopped')
         if self.backend.lifecycle_state == ACTIVE:
             self.write_fail_safe()
             self.backend.deactivate()
@@ -614,11 +711,98 @@ class AxisLoop:
             raise box[0]
         return box[0] if box else None
 
-    def _check_motion(self) -> None:
+    def _check_motion(self, absolute: bool = True) -> None:
+        """MotionRefused unless the axis may move now (``absolute``: to a position)."""
         if self._fault:
             raise MotionRefused(f'axis is in fault ({self._fault}); call reset_fault first')
         if not self._enabled:
             raise MotionRefused('axis is disabled; enable it first')
+        if absolute and self.require_homing and not self._is_homed():
+            raise MotionRefused(not_homed_reason(self.name))
+
+    def _is_homed(self) -> bool:
+        return self.backend.homed and (self._homed_here or not self.require_homing)
+
+    @property
+    def homed(self) -> bool:
+        """The axis' zero is referenced (or homing is not required and the backend's is)."""
+        return self._is_homed()
+
+    def home(self, direction: int = 1, settings: HomingSettings | None = None) -> HomingTicket:
+        """Start a search for the index mark from rest (see Homing); returns its ticket.
+
+        ``direction`` is +1 or -1; ``settings`` the velocity (at most the axis'
+        ``max_velocity``), acceleration, search range and ``home_offset``. Follow it in
+        :attr:`Snapshot.homing`. Raises MotionRefused in fault, disabled, while the axis
+        moves, or if the backend has no index; ParameterError for bad input.
+        """
+        if direction not in (1, -1):
+            raise ParameterError(f'direction: must be +1 or -1, got {direction!r}')
+        settings = settings if settings is not None else HomingSettings()
+        if not isinstance(settings, HomingSettings):
+            raise ParameterError(f'settings: expected HomingSettings, got {settings!r}')
+        if settings.velocity > self.limits.max_velocity:
+            raise ParameterError(f'homing velocity {settings.velocity:g} m/s exceeds the axis '
+                                 f'limit max_velocity {self.limits.max_velocity:g} m/s')
+
+        def apply(t: float) -> HomingTicket:
+            self._check_motion(absolute=False)
+            p, v, _ = self._ref.state_at(t)
+            if abs(v) > 1e-12 or self._ref.pending is not None:
+                raise MotionRefused(HOMING_WHILE_MOVING)
+            try:
+                if self.backend.index_latched:
+                    self.backend.rearm_index()
+            except BackendError as exc:
+                raise MotionRefused(f'cannot home: {exc}') from None
+            search = HomingSearch(p, t, direction, settings)
+            self._move = None
+            self._ref.follow(search)
+            self._homing = search
+            self._homing_counter += 1
+            self._homing_status = HomingStatus(self._homing_counter, SEARCHING)
+            return HomingTicket(self._homing_counter, t)
+        return self._call(apply)
+
+    def _end_homing(self, t: float, reason: str) -> None:
+        """End the search in progress (if any) without a zero, with ``reason``."""
+        search = self._homing
+        if search is None:
+            return
+        search.abort(t, reason)
+        self._homing = None
+        self._homing_status = replace(self._homing_status, phase=FAILED,
+                                      index_position=search.index_position, message=reason)
+
+    def _step_homing(self, t: float) -> None:
+        """Hand the index latch to the search; on success set the zero there (loop thread)."""
+        search = self._homing
+        backend = self.backend
+        search.update(t, backend.index_latched, backend.index_position)
+        status = replace(self._homing_status, phase=search.phase,
+                         index_position=search.index_position)
+        if search.done:
+            self._homing = None
+            result = search.result
+            status = replace(status, message=result.message)
+            if result.success:
+                try:
+                    backend.set_zero(result.zero)
+                except BackendError as exc:
+                    status = replace(status, phase=FAILED, message=f'cannot set the zero: {exc}')
+                else:
+                    self._shift_frame(t, result.zero)
+                    self._homed_here = True
+        self._homing_status = status
+
+    def _shift_frame(self, t: float, zero: float) -> None:
+        """Positions are now ``old - zero``: hold where the axis is, in the new frame."""
+        self._ref.hold(self._ref.state_at(t)[0] - zero)
+        self.controller.shift_frame(-zero)
+        self._last_m -= zero
+        if self._last_mean is not None:
+            self._last_mean -= zero
+        self._stall = None
 
     def move_to(self, target: float, max_velocity: float | None = None,
                 tolerance: float = 50e-9, settle_time: float = 0.02) -> 'MoveTicket':
@@ -645,6 +829,7 @@ class AxisLoop:
 
         def apply(t: float) -> MoveTicket:
             self._check_motion()
+            self._end_homing(t, 'superseded by a move')
             prof = self._ref.move(t, target, self.limits.move_limits(max_velocity))
             self._move_counter += 1
             self._move = _Move(self._move_counter, target, tolerance, settle_time,
@@ -658,6 +843,7 @@ class AxisLoop:
 
         def apply(t: float) -> None:
             self._check_motion()
+            self._end_homing(t, 'superseded by a setpoint')
             self._move = None
             self._ref.setpoint(t, position, self.limits.max_velocity)
         self._call(apply)
@@ -683,12 +869,14 @@ class AxisLoop:
                                     f'before now ({t:.6g} s on the loop time base)')
             self._move = None
             self._ref.add_trajectory(t, profile, lim.join_tolerance)
+            self._end_homing(t, 'superseded by a trajectory')
         self._call(apply)
 
     def stop_motion(self) -> None:
         """Controlled (acceleration-limited) stop, then hold."""
         def apply(t: float) -> None:
             self._move = None
+            self._end_homing(t, 'stopped')
             if not self._fault and self._enabled:
                 self._ref.stop(t, self.limits.move_limits())
         self._call(apply)
@@ -701,6 +889,7 @@ class AxisLoop:
                 return
             self._enabled = enabled_
             self._move = None
+            self._end_homing(t, 'axis disabled')
             m = self._last_m
             self._ref.hold(m)
             if self._fault:
@@ -765,6 +954,7 @@ class AxisLoop:
             return
         self._fault = reason
         self._move = None
+        self._end_homing(t, f'fault: {reason}')
         self._stall = None
         self.controller.freeze(self._fail_safe_clamp)
         self._ref.hold(self._last_m)
@@ -868,6 +1058,8 @@ class AxisLoop:
         t0 = k0 * ts
         if self._commands:
             self._run_commands(t0)
+        if self._homing is not None:
+            self._step_homing(t0)
         times = (k0 + np.arange(n)) * ts
         refs = np.array(self._ref.sample(times), dtype=float)
         ctrl = self.controller
@@ -1006,4 +1198,5 @@ class AxisLoop:
             move_id=mv.move_id if mv is not None else 0,
             move_settled=bool(mv is not None and mv.settled),
             backend_status=str(status), running=self._thread is not None,
-            index=self.stream_index(max(self._k - 1, 0)))
+            index=self.stream_index(max(self._k - 1, 0)), homed=self._is_homed(),
+            homing=self._homing_status)

@@ -153,6 +153,9 @@ class AxisBackend(abc.ABC):
     settings_type: ClassVar[type] = dict
     #: Settings the node declares as ``<backend name>.<key>`` parameters.
     parameters: ClassVar[dict[str, BackendParameter]] = {}
+    #: The node's default of ``require_homing``: True where the zero means nothing until
+    #: the axis is homed (an incremental encoder on real hardware).
+    requires_homing: ClassVar[bool] = False
 
     @classmethod
     def create(cls, values: dict[str, Any], axis: str = '') -> 'AxisBackend':
@@ -198,6 +201,28 @@ class AxisBackend(abc.ABC):
     def homed(self) -> bool:
         """The position's zero means something (False: an incremental encoder not homed)."""
         return True
+
+    # -- homing (an encoder with an index mark) --------------------------------------
+    @property
+    def index_latched(self) -> bool:
+        """The encoder's index mark latched since :meth:`rearm_index` (or activation)."""
+        return False
+
+    @property
+    def index_position(self) -> float:
+        """Where the index latched, m, in the current frame (nan if it did not)."""
+        return math.nan
+
+    def rearm_index(self) -> None:
+        """Forget the index latch, so that the next crossing latches (start of homing)."""
+        raise BackendError(f'{type(self).__name__} has no encoder index: it cannot be homed')
+
+    def set_zero(self, zero: float) -> None:
+        """Make ``zero`` (m, in the current frame) the axis' zero; the axis is homed.
+
+        Positions read afterwards are ``old position - zero``.
+        """
+        raise BackendError(f'{type(self).__name__} has no encoder index: it cannot be homed')
 
     def diagnostics(self) -> dict[str, str]:
         """The backend's own figures for the node's ``/diagnostics`` (name -> text)."""

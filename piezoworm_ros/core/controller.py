@@ -251,6 +251,11 @@ class CompositeController:
         self.state[C_SIGN] = 1.0 if self.state[C_CLAMP] >= middle else -1.0
         self.state[C_FROZEN] = 0.0
 
+    def shift_frame(self, offset: float) -> None:
+        """Positions are now ``old + offset`` (m; a new zero): the reference history follows,
+        so the next step sees no reference step."""
+        self.state[C_REF1] += float(offset)
+
     def take_over(self, old: 'CompositeController', reference: float,
                   measured: float) -> None:
         """Continue where ``old`` is (its signals, clamp, switch count), without a jump.

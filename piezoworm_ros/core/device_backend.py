@@ -80,6 +80,7 @@ class DeviceBackend(AxisBackend):
 
     clocked = True
     settings_type = AxisParameters
+    requires_homing = True
     parameters = {
         'host': BackendParameter('127.0.0.1', "the I/O device's address; startup only"),
         'port': BackendParameter(47000, "the I/O device's UDP port; startup only", 1, 65535),
@@ -267,6 +268,7 @@ class DeviceBackend(AxisBackend):
 
     def rearm_index(self) -> None:
         """Re-arm the index latch (the device re-arms it on ARM): disarm and arm again."""
+        self._sample = None   # the latch of the samples before the re-arm is forgotten
         try:
             self.link.disarm(timeout=0.5)
             self.link.clear_fault()

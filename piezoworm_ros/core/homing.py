@@ -9,13 +9,18 @@ axis' zero is put at the latched position plus ``home_offset``.
 is the count of the mark's position, as an index pulse latches the counter where it fires).
 :class:`HomingSearch` is the procedure: call :meth:`HomingSearch.update` once per sample
 (or batch) with the time and what the index latch says, and feed the returned position
-reference to the controller.
+reference to the controller. It is also a profile (:meth:`HomingSearch.sample`,
+:attr:`HomingSearch.end_time`, :attr:`HomingSearch.end_position`, as
+:class:`~piezoworm_ros.core.planner.MoveProfile`), so that a loop can sample it for a
+whole batch; the plan it samples changes when the mark latches (the search becomes a stop).
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+
+import numpy as np
 
 from piezoworm_ros.core.errors import ParameterError, finite_float
 from piezoworm_ros.core.planner import MoveLimits, plan_move, plan_stop
@@ -153,6 +158,28 @@ class HomingSearch:
     def done(self) -> bool:
         """True once the search ended (homed or failed)."""
         return self.phase in (HOMED, FAILED)
+
+    @property
+    def index_position(self) -> float:
+        """Where the mark latched, m, in the search's frame (nan until it latched)."""
+        return self._index_position
+
+    @property
+    def end_time(self) -> float:
+        """When the current plan (the search, or the stop after the latch) ends, s."""
+        return self._profile.end_time
+
+    @property
+    def end_position(self) -> float:
+        """Where the current plan ends, m."""
+        return self._profile.end_position
+
+    def sample(self, t) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(position, velocity, acceleration) of the current plan at the times ``t`` (s).
+
+        Does not advance the search: :meth:`update` does.
+        """
+        return self._profile.sample(t)
 
     def update(self, t: float, index_latched: bool, index_position: float) -> float:
         """Advance to time ``t``; returns the position reference for ``t`` (m).

@@ -8,6 +8,12 @@ resolution. Its settings are the axis model itself (:class:`AxisParameters`).
 The loop asks it for its fast path (:class:`~piezoworm_ros.core.sample_batch.SampleBatches`):
 :meth:`SimulatedBackend.run_samples` runs a batch of closed-loop samples compiled, with
 the same encoder noise, plant steps and result as per-sample ``read``/``write``.
+
+The simulated scale has an encoder index mark (:class:`~piezoworm_ros.core.homing.IndexMark`
+at ``sim.index_position``, by default :data:`~piezoworm_ros.core.homing.DEFAULT_INDEX_POSITION`
+as on the emulated device), latched when the true slide crosses it, so that an axis on the
+simulation can be homed: :meth:`SimulatedBackend.set_zero` then shifts every position read
+(and every reference the fast path compares with them) by the new zero.
 """
 
 from __future__ import annotations
@@ -20,6 +26,7 @@ from piezoworm_ros.core.backend import (ACTIVE, AxisBackend, BackendParameter, B
                                         HookResult, Reading)
 from piezoworm_ros.core.controller import CompositeController
 from piezoworm_ros.core.errors import BackendError
+from piezoworm_ros.core.homing import DEFAULT_INDEX_POSITION, IndexMark
 from piezoworm_ros.core.params import AxisParameters
 from piezoworm_ros.core.plant import PiezowormPlant, quantise
 from piezoworm_ros.core.sample_batch import SampleRun
@@ -42,6 +49,10 @@ class SimulatedBackend(AxisBackend):
         Seed of the encoder-noise generator (numpy ``default_rng``).
     initial_position : float
         Slide position at configure (m).
+    load_force : float
+        External force on the slide (N).
+    index_position : float
+        Position of the encoder index mark on the slide's scale (m).
     """
 
     settings_type = AxisParameters
@@ -49,20 +60,29 @@ class SimulatedBackend(AxisBackend):
         'seed': BackendParameter(0, 'seed of the simulated encoder noise; startup only'),
         'load_force': BackendParameter(0.0, 'simulated external force on the slide, N (live)',
                                        -1000.0, 1000.0, live=True),
+        'index_position': BackendParameter(
+            DEFAULT_INDEX_POSITION, 'where the simulated encoder index mark is, m from the '
+            "slide's start position (homing finds it); startup only", -1.0, 1.0),
     }
 
     @classmethod
     def create(cls, values: dict, axis: str = '') -> 'SimulatedBackend':
         return cls(seed=int(values.get('seed', 0)),
-                   load_force=float(values.get('load_force', 0.0)))
+                   load_force=float(values.get('load_force', 0.0)),
+                   index_position=float(values.get('index_position', DEFAULT_INDEX_POSITION)))
 
     @classmethod
     def settings_from(cls, values: dict, axis_parameters: AxisParameters) -> AxisParameters:
         return axis_parameters   # the simulated plant is the axis model
 
     def __init__(self, params: AxisParameters | None = None, seed: int = 0,
-                 initial_position: float = 0.0, load_force: float = 0.0) -> None:
+                 initial_position: float = 0.0, load_force: float = 0.0,
+                 index_position: float = DEFAULT_INDEX_POSITION) -> None:
         super().__init__()
+        self.index_position_on_scale = float(index_position)
+        self.mark = IndexMark(self.index_position_on_scale)
+        #: The axis' zero on the slide's scale, m (set by homing): reading = slide - zero.
+        self.zero = 0.0
         self.seed = int(seed)
         self.initial_position = float(initial_position)
         self.plant: PiezowormPlant | None = None
@@ -98,6 +118,8 @@ class SimulatedBackend(AxisBackend):
         self._last_clamp_signal = clamp
         self._resolution = params.encoder.resolution
         self._noise_std = params.encoder.noise_std
+        self.mark = IndexMark(self.index_position_on_scale, self._resolution)
+        self.zero = 0.0
         self._rng = np.random.default_rng(self.seed)
         self._refill_noise()
         return HookResult.success()
@@ -146,13 +168,15 @@ class SimulatedBackend(AxisBackend):
             self._refill_noise()
             i = 0
         self._noise_index = i + 1
-        return Reading(quantise(self.plant.slide_position, self._noise[i], self._resolution),
-                       0, self.plant.clamp_voltage)
+        return Reading(quantise(self.plant.slide_position, self._noise[i], self._resolution)
+                       - self.zero, 0, self.plant.clamp_voltage)
 
     def _write(self, t: float, extender_signal: float, clamp_signal: float) -> None:
         if self._injected is not None:
             raise BackendError(self._injected)
+        before = self.plant.slide_position
         self.plant.step(extender_signal, clamp_signal, self._load_force)
+        self.mark.update(before, self.plant.slide_position)
 
     def run_samples(self, t0: float, sample_time: float, references: np.ndarray,
                     controller_state: np.ndarray, controller_params: np.ndarray,
@@ -164,7 +188,11 @@ class SimulatedBackend(AxisBackend):
                 f'read: backend is {self._lifecycle}, not active'))
         if self._injected is not None:
             return SampleRun(0, math.nan, 0.0, error=BackendError(self._injected))
+        zero = self.zero
+        # the kernel works on the slide's scale; readings and references are zero-relative
         references = np.ascontiguousarray(references, dtype=float)
+        if zero != 0.0:
+            references = references + zero
         n = references.shape[0]
         p = self.plant
         out = self._out
@@ -180,18 +208,46 @@ class SimulatedBackend(AxisBackend):
                 references[done:done + k], self._noise[first:first + k], self._load[:k],
                 float(error_limit), out[0], out[1], out[2], out[3], out[4], out[5], out[6])
             self._noise_index = first + ran
+            if not self.mark.latched:   # the true slide went over [min, max] of the run
+                path = out[0, :ran]
+                end = p.slide_position
+                self.mark.update(min(float(path.min()), end), max(float(path.max()), end))
             if record is not None:
-                record[0, done:done + ran] = out[1, :ran]
+                record[0, done:done + ran] = out[1, :ran] - zero
                 record[1:3, done:done + ran] = out[3:5, :ran]
                 record[3:5, done:done + ran] = out[5:7, :ran]
             done += ran
-            total += float(out[1, :ran].sum())
-            reading = float(out[1, ran - 1])
+            total += float(out[1, :ran].sum()) - ran * zero
+            reading = float(out[1, ran - 1]) - zero
             self._last_clamp_signal = float(out[4, ran - 1])
             self._last_extender_signal = float(out[3, ran - 1])
-            if abs(references[done - 1] - reading) > error_limit:
+            if abs(references[done - 1] - zero - reading) > error_limit:
                 return SampleRun(done, reading, total, limit_exceeded=True)
         return SampleRun(done, reading, total)
+
+    # -- homing ----------------------------------------------------------------------
+    @property
+    def index_latched(self) -> bool:
+        """The true slide crossed the index mark since :meth:`rearm_index` (or configure)."""
+        return self.mark.latched
+
+    @property
+    def index_position(self) -> float:
+        """Where the mark latched, m, in the current frame (nan if it did not)."""
+        if not self.mark.latched:
+            return math.nan
+        return self.mark.count * self.mark.resolution - self.zero
+
+    def rearm_index(self) -> None:
+        """Forget the latch: the next crossing of the mark latches."""
+        self.mark.rearm()
+
+    def set_zero(self, zero: float) -> None:
+        """Make ``zero`` (m, in the current frame) the axis' zero."""
+        value = float(zero)
+        if not math.isfinite(value):
+            raise BackendError(f'set_zero: must be finite, got {value!r}')
+        self.zero += value
 
     # -- simulation only -------------------------------------------------------------
     def set_load_force(self, newtons: float) -> None:
