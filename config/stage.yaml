@@ -31,9 +31,14 @@ x:
     stall_time: 0.1                     # window of the stall check, s
     stall_min_error: 1.0e-06            # error above which the stall check runs, m
     join_tolerance: 1.0e-06             # a trajectory that follows another source (hold, move) must start within this of the reference, m
+    # require_homing: not set here, so that it follows the backend (true for device, false for sim); startup only
+    home_offset: 0.0                    # the axis' zero is this far from the index mark (zero = index + home_offset), m
+    homing_velocity: 0.0001             # ~/home search velocity (goal max_velocity 0), m/s; at most max_velocity
+    homing_range: 0.03                  # how far ~/home searches for the index mark before it fails, m
     sim:                                # simulated backend (backend: sim)
       load_force: 0.0                   # simulated external force on the slide, N (live)
       seed: 0                           # seed of the simulated encoder noise; startup only
+      index_position: 0.001             # where the simulated encoder index mark is on the slide's scale, m; startup only
     device:                             # the I/O device (backend: device; README "Hardware")
       host: "127.0.0.1"                 # I/O device address; startup only
       port: 47000                       # I/O device UDP port; startup only
@@ -112,9 +117,14 @@ y:
     stall_time: 0.1                     # window of the stall check, s
     stall_min_error: 1.0e-06            # error above which the stall check runs, m
     join_tolerance: 1.0e-06             # a trajectory that follows another source (hold, move) must start within this of the reference, m
+    # require_homing: not set here, so that it follows the backend (true for device, false for sim); startup only
+    home_offset: 0.0                    # the axis' zero is this far from the index mark (zero = index + home_offset), m
+    homing_velocity: 0.0001             # ~/home search velocity (goal max_velocity 0), m/s; at most max_velocity
+    homing_range: 0.03                  # how far ~/home searches for the index mark before it fails, m
     sim:                                # simulated backend (backend: sim)
       load_force: 0.0                   # simulated external force on the slide, N (live)
       seed: 0                           # seed of the simulated encoder noise; startup only
+      index_position: 0.001             # where the simulated encoder index mark is on the slide's scale, m; startup only
     device:                             # the I/O device (backend: device; README "Hardware")
       host: "127.0.0.1"                 # I/O device address; startup only
       port: 47000                       # I/O device UDP port; startup only

@@ -10,8 +10,8 @@ ROS side only exchanges commands and snapshots with it. With the simulated backe
 Interface (relative to the node): ``~/state`` (AxisState, ``state_rate_hz``),
 ``~/samples`` (AxisSamples: every control sample, ``samples_rate_hz``), ``/joint_states``,
 ``/diagnostics`` (1 Hz), ``~/setpoint`` (Float64), ``~/trajectory`` (JointTrajectory),
-``~/move_to`` (MoveAxis action), ``~/enable`` (SetBool), ``~/stop`` and ``~/reset_fault``
-(Trigger). See the README for the rules.
+``~/move_to`` (MoveAxis action), ``~/home`` (Home action), ``~/enable`` (SetBool), ``~/stop``
+and ``~/reset_fault`` (Trigger). See the README for the rules.
 """
 
 from __future__ import annotations
@@ -40,12 +40,14 @@ from std_msgs.msg import Float64
 from std_srvs.srv import SetBool, Trigger
 from trajectory_msgs.msg import JointTrajectory
 
-from piezoworm_interfaces.action import MoveAxis
+from piezoworm_interfaces.action import Home, MoveAxis
 from piezoworm_interfaces.msg import AxisSamples, AxisState
-from piezoworm_ros.core.axis_loop import (MODE_DISABLED, MODE_MOVING, MODE_NAMES, LoopLimits,
-                                          LoopStats, MotionRefused, Snapshot)
+from piezoworm_ros.core.axis_loop import (HOMING_WHILE_MOVING, MODE_DISABLED, MODE_MOVING,
+                                          MODE_NAMES, MODE_TRACKING, LoopLimits, LoopStats,
+                                          MotionRefused, Snapshot, not_homed_reason)
 from piezoworm_ros.core.backend import AxisBackend, load_backend
 from piezoworm_ros.core.errors import ParameterError, PiezowormError
+from piezoworm_ros.core.homing import HomingSettings
 from piezoworm_ros.core.params import AxisParameters
 from piezoworm_ros.loop_process import LoopConfig, LoopProcess, RemoteBackend, RemoteLoop
 from piezoworm_ros.ros_context import ros_context
@@ -87,9 +89,20 @@ NODE_PARAMS = {
     'stall_min_error': (1e-6, 'error above which the stall check runs, m', (1e-9, 1e-2)),
     'join_tolerance': (1e-6, 'a trajectory that follows another source (hold, move) must '
                        'start within this of the reference, m', (1e-9, 1e-2)),
+    'require_homing': (False, 'refuse absolute moves, setpoints and trajectories until ~/home '
+                       "succeeded; default: the backend's (true for device, false for sim); "
+                       'startup only', None),
+    'home_offset': (0.0, "the axis' zero is this far from the index mark (zero = index + "
+                    'home_offset), m', (-1.0, 1.0)),
+    'homing_velocity': (1e-4, '~/home search velocity (goal max_velocity 0), m/s; at most '
+                        'max_velocity', (1e-9, 1.0)),
+    'homing_range': (0.03, 'how far ~/home searches for the index mark before it fails, m',
+                     (1e-6, 1.0)),
 }
+#: Node parameters whose default is the backend's (class attribute of the same meaning).
+BACKEND_DEFAULTS = {'require_homing': 'requires_homing'}
 STARTUP_ONLY_NODE = {'backend', 'sample_rate_hz', 'batch_period', 'autostart',
-                     'realtime_priority', 'loop_cpu'}
+                     'realtime_priority', 'loop_cpu', 'require_homing'}
 #: How much of the sample stream the shared ring keeps for ~/samples, s.
 SAMPLE_MEMORY = 2.0
 #: Most ~/samples messages sent per samples period (two periods' worth each): a backlog
@@ -130,6 +143,15 @@ class GoalSpec:
     tolerance: float = 0.0
     settle_time: float = 0.0
     settle_timeout: float = 0.0
+    error: str = ''
+
+
+@dataclass
+class HomeSpec:
+    """A ~/home goal as read at acceptance (parameters read once)."""
+
+    direction: int = 1
+    settings: HomingSettings | None = None
     error: str = ''
 
 
@@ -211,6 +233,11 @@ class AxisNode(LifecycleNode):
             goal_callback=lambda goal: GoalResponse.ACCEPT,
             handle_accepted_callback=self._on_accepted,
             cancel_callback=lambda handle: CancelResponse.ACCEPT, callback_group=self._cb)
+        self._home_action = ActionServer(
+            self, Home, '~/home', execute_callback=self._execute_home,
+            goal_callback=lambda goal: GoalResponse.ACCEPT,
+            handle_accepted_callback=self._on_home_accepted,
+            cancel_callback=lambda handle: CancelResponse.ACCEPT, callback_group=self._cb)
 
         # ~/state and /joint_states come from a thread of their own, paced with
         # time.monotonic: rclpy timers in a busy MultiThreadedExecutor fall short of 200 Hz.
@@ -243,7 +270,8 @@ class AxisNode(LifecycleNode):
             batch_period=float(self._param('batch_period')),
             sample_memory=SAMPLE_MEMORY,
             realtime_priority=int(self._param('realtime_priority')),
-            cpu_affinity=() if cpu < 0 else (cpu,))
+            cpu_affinity=() if cpu < 0 else (cpu,),
+            require_homing=bool(self._param('require_homing')))
 
     def _fail(self, what: str, exc: BaseException) -> TransitionCallbackReturn:
         self._transition_error = f'{what}: {exc}'
@@ -315,7 +343,8 @@ class AxisNode(LifecycleNode):
     def _declare(self) -> None:
         decls = []
         for name, (default, desc, rng) in NODE_PARAMS.items():
-            decls.append((name, default, self._descriptor(name, default, desc, rng)))
+            if name not in BACKEND_DEFAULTS:   # those follow once the backend is known
+                decls.append((name, default, self._descriptor(name, default, desc, rng)))
         self.declare_parameters('', decls)
         decls = []
         # the backend, found by name in the registry, brings its own settings
@@ -324,6 +353,10 @@ class AxisNode(LifecycleNode):
             self._backend_cls: type[AxisBackend] = load_backend(self._backend_name)
         except PiezowormError as exc:
             raise ParameterError(f'backend: {exc}') from None
+        for name, attribute in BACKEND_DEFAULTS.items():
+            _, desc, rng = NODE_PARAMS[name]
+            default = getattr(self._backend_cls, attribute)
+            decls.append((name, default, self._descriptor(name, default, desc, rng)))
         for key, spec in self._backend_cls.parameters.items():
             rng = None if spec.low is None and spec.high is None else (spec.low, spec.high)
             decls.append((f'{self._backend_name}.{key}', spec.default,
@@ -510,9 +543,10 @@ class AxisNode(LifecycleNode):
         self._joint_pub.publish(js)
 
     def _axis_homed(self) -> bool:
-        """AxisState.homed: the backend's (the simulated slide needs no homing, a device's
-        incremental encoder does)."""
-        return self.backend.homed if self.backend is not None else False
+        """AxisState.homed: the zero is referenced by ~/home, or homing is not required and
+        the backend's zero means something (the simulated slide's does; a device's
+        incremental encoder's does only after homing)."""
+        return self.loop.snapshot().homed
 
     def _publish_samples(self) -> None:
         """The samples since the last message, in messages of at most two periods' worth.
@@ -593,6 +627,13 @@ class AxisNode(LifecycleNode):
                 values.update(self.backend.diagnostics())
             except PiezowormError as exc:
                 values['backend_diagnostics'] = f'unavailable: {exc}'
+        values['homed'] = str(s.homed)   # the axis' (the backend's own may say otherwise)
+        values['require_homing'] = str(bool(self._param('require_homing')))
+        if s.homing is None:
+            values['homing'] = 'not run since start'
+        else:
+            values['homing'] = s.homing.phase + (f': {s.homing.message}' if s.homing.message
+                                                 else '')
         status.values = [KeyValue(key=k, value=v) for k, v in values.items()]
         arr = DiagnosticArray(status=[status])
         arr.header.stamp = self.get_clock().now().to_msg()
@@ -616,8 +657,10 @@ class AxisNode(LifecycleNode):
         try:
             self.limits.check_position('setpoint', msg.data)
             snap = self.loop.snapshot()
-            if snap.fault or not snap.enabled:
-                self.loop.set_setpoint(msg.data)   # raises MotionRefused with the reason
+            if snap.fault or not snap.enabled or (self._param('require_homing')
+                                                  and not snap.homed):
+                # refused (MotionRefused with the reason) before it ends the active goal
+                self.loop.set_setpoint(msg.data)
             self._supersede_goal('superseded by a ~/setpoint message')
             self.loop.set_setpoint(msg.data)
         except PiezowormError as exc:
@@ -715,12 +758,18 @@ class AxisNode(LifecycleNode):
                 raise ParameterError(f'axis is in fault ({snap.fault}); call ~/reset_fault')
             if not snap.enabled:
                 raise ParameterError('axis is disabled; call ~/enable first')
+            if self._param('require_homing') and not snap.homed:
+                raise ParameterError(not_homed_reason(self.axis))
         except (PiezowormError, ValueError) as exc:
             spec.error = str(exc)
         return spec
 
     def _on_accepted(self, goal_handle) -> None:
-        spec = self._goal_spec(goal_handle.request)
+        self._accept(goal_handle, self._goal_spec(goal_handle.request))
+
+    def _accept(self, goal_handle, spec) -> None:
+        """Keep the goal's spec; a valid goal becomes the active one (~/move_to and ~/home
+        share it: a newer goal of either preempts the older one)."""
         key = bytes(goal_handle.goal_id.uuid)
         self._goal_specs[key] = spec
         if not spec.error:
@@ -741,6 +790,13 @@ class AxisNode(LifecycleNode):
         result.final_error = target - snap.position
         result.elapsed = time.monotonic() - t0
         result.message = message
+        self._end_goal(goal_handle, how)
+        if how != 'succeed':
+            self.get_logger().info(f'move_to {target:.9g} m: {message}')
+        return result
+
+    def _end_goal(self, goal_handle, how: str) -> None:
+        """The goal's single terminal call (``succeed``, ``abort`` or ``canceled``)."""
         with self._goal_lock:
             if goal_handle.is_active:
                 try:
@@ -750,9 +806,6 @@ class AxisNode(LifecycleNode):
             if self._active_goal is goal_handle:
                 self._active_goal = None
         self._goal_specs.pop(bytes(goal_handle.goal_id.uuid), None)
-        if how != 'succeed':
-            self.get_logger().info(f'move_to {target:.9g} m: {message}')
-        return result
 
     def _execute(self, goal_handle):
         t0 = time.monotonic()
@@ -805,6 +858,86 @@ class AxisNode(LifecycleNode):
             goal_handle.publish_feedback(MoveAxis.Feedback(
                 position=snap.position, error=spec.target - snap.position,
                 remaining=abs(spec.target - snap.position)))
+            time.sleep(period)
+
+    # ------------------------------------------------------------------ homing action
+    def _home_spec(self, goal) -> HomeSpec:
+        """Read the ~/home goal and the homing parameters once, at acceptance."""
+        spec = HomeSpec()
+        try:
+            if goal.direction not in (-1, 0, 1):
+                raise ParameterError(f'direction: must be +1, -1 or 0 (default +1), got '
+                                     f'{goal.direction}')
+            spec.direction = goal.direction or 1
+            velocity = float(goal.max_velocity)
+            if not math.isfinite(velocity) or velocity < 0.0:
+                raise ParameterError(f'max_velocity: must be finite and >= 0 (0 = '
+                                     f'homing_velocity), got {velocity!r}')
+            velocity = velocity or float(self._param('homing_velocity'))
+            if velocity > self.limits.max_velocity:
+                raise ParameterError(f'max_velocity: {velocity:g} m/s exceeds the axis limit '
+                                     f'{self.limits.max_velocity:g} m/s')
+            spec.settings = HomingSettings(
+                velocity=velocity, acceleration=self.limits.max_acceleration,
+                max_travel=float(self._param('homing_range')),
+                home_offset=float(self._param('home_offset')))
+            snap = self.loop.snapshot()
+            if snap.fault:
+                raise ParameterError(f'axis is in fault ({snap.fault}); call ~/reset_fault')
+            if not snap.enabled:
+                raise ParameterError('axis is disabled; call ~/enable first')
+            if snap.mode in (MODE_MOVING, MODE_TRACKING):
+                raise ParameterError(HOMING_WHILE_MOVING)
+        except (PiezowormError, ValueError) as exc:
+            spec.error = str(exc)
+        return spec
+
+    def _on_home_accepted(self, goal_handle) -> None:
+        self._accept(goal_handle, self._home_spec(goal_handle.request))
+
+    def _finish_home(self, goal_handle, how: str, result, message: str):
+        result.message = message
+        self._end_goal(goal_handle, how)
+        self.get_logger().info(f'home: {message}')
+        return result
+
+    def _execute_home(self, goal_handle):
+        key = bytes(goal_handle.goal_id.uuid)
+        spec = self._goal_specs.get(key) or HomeSpec(error='goal was not accepted properly')
+        result = Home.Result(success=False, index_position=math.nan)
+        if spec.error:
+            return self._finish_home(goal_handle, 'abort', result, f'refused: {spec.error}')
+        try:
+            ticket = self.loop.home(spec.direction, spec.settings)
+        except PiezowormError as exc:
+            return self._finish_home(goal_handle, 'abort', result, f'refused: {exc}')
+        period = 1.0 / float(self._param('feedback_rate_hz'))
+        while True:
+            snap = self.loop.snapshot()
+            if not goal_handle.is_active:   # preempted, stopped, superseded, deactivated
+                return self._finish_home(goal_handle, 'abort', result,
+                                         self._abort_reason.pop(key, 'aborted'))
+            if self._closing or not rclpy.ok(context=self.context):
+                return self._finish_home(goal_handle, 'abort', result, 'node shutting down')
+            if goal_handle.is_cancel_requested:
+                self.loop.stop_motion()
+                return self._finish_home(goal_handle, 'canceled', result,
+                                         'canceled: controlled stop, not homed')
+            status = snap.homing
+            if status is None or status.homing_id < ticket.homing_id:
+                time.sleep(0.002)           # the snapshot is older than the command
+                continue
+            if status.homing_id != ticket.homing_id:
+                return self._finish_home(goal_handle, 'abort', result,
+                                         'superseded by another homing run')
+            if status.done:
+                result.index_position = status.index_position
+                if status.success:
+                    result.success = True
+                    return self._finish_home(goal_handle, 'succeed', result, status.message)
+                reason = self._abort_reason.pop(key, status.message)
+                return self._finish_home(goal_handle, 'abort', result, reason)
+            goal_handle.publish_feedback(Home.Feedback(position=snap.position))
             time.sleep(period)
 
     # ------------------------------------------------------------------ shutdown

@@ -67,6 +67,7 @@ class LoopConfig:
     sample_memory: float = 2.0
     realtime_priority: int = 0         # SCHED_FIFO priority of the loop thread; 0 = no
     cpu_affinity: tuple = ()           # CPUs of the loop process; () = any
+    require_homing: bool = False       # AxisLoop(require_homing=...)
 
 
 @dataclass(frozen=True)
@@ -78,7 +79,6 @@ class LoopShared:
     ros_time_at_start: float
     backend_lifecycle: str
     info: dict = field(default_factory=dict)
-    backend_homed: bool = True         # AxisBackend.homed
 
 
 def _layout(capacity: int) -> tuple[int, int]:
@@ -109,8 +109,7 @@ class _Server:
         loop = self.loop
         with self.box_lock:
             self.box.write(LoopShared(loop.snapshot(), loop.stats(), loop.ros_time_at_start,
-                                      self.backend.lifecycle_state, self.info,
-                                      self.backend.homed))
+                                      self.backend.lifecycle_state, self.info))
 
     # -- requests ----------------------------------------------------------------------
     def configure(self, cfg: LoopConfig) -> dict:
@@ -124,7 +123,8 @@ class _Server:
         loop = AxisLoop(backend, cfg.axis_parameters, cfg.limits,
                         batch_period=cfg.batch_period, name=cfg.name,
                         sample_memory=cfg.sample_memory,
-                        sample_buffer=memoryview(self.shm)[offset:])
+                        sample_buffer=memoryview(self.shm)[offset:],
+                        require_homing=cfg.require_homing)
         loop.warm_up()   # numba compiles on first use: before the loop's clock starts
         self.backend, self.loop = backend, loop
         self.info.update(self._place(cfg))
@@ -487,6 +487,10 @@ class RemoteLoop:
     def set_setpoint(self, position):
         return self._motion('set_setpoint', position)
 
+    def home(self, direction, settings):
+        """Start homing (:meth:`AxisLoop.home`); follow it in ``snapshot().homing``."""
+        return self._motion('home', int(direction), settings)
+
     def send_trajectory(self, times, positions):
         return self._motion('send_trajectory', list(times), list(positions))
 
@@ -523,12 +527,6 @@ class RemoteBackend:
             return self._final
         shared = self._process.shared()
         return shared.backend_lifecycle if shared is not None else 'unconfigured'
-
-    @property
-    def homed(self) -> bool:
-        """The backend's ``homed`` in the state last read (the node reads it every batch)."""
-        last = self._process.last
-        return last.backend_homed if last is not None else False
 
     def diagnostics(self) -> dict[str, str]:
         """The backend's own ``/diagnostics`` figures (a request to the loop process)."""
