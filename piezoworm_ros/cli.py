@@ -211,7 +211,7 @@ def cmd_home(args) -> int:
     """Reference the axes (``/stage/home``)."""
     with _client(args) as client:
         client.wait_ready(args.timeout)
-        res = _run_job(client, client.home_async(), 'homing', None)
+        res = _run_job(client, client.home_async(args.direction, args.speed), 'homing', None)
         print(f'homed: {res.message}')
     return 0
 
@@ -306,7 +306,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument('--log-dir', help='folder for the node logs (default: a temporary one)')
     p = command('state', cmd_state, 'the state of each axis and of the stage', 5.0)
     p.add_argument('--watch', action='store_true', help='refresh until Ctrl-C')
-    command('home', cmd_home, 'reference the axes')
+    p = command('home', cmd_home, 'reference the axes (x, then y) on their index marks', 120.0)
+    p.add_argument('--direction', type=int, choices=[-1, 0, 1], default=0,
+                   help="search direction, +1 or -1 (default 0: each axis' default, +1)")
+    p.add_argument('--speed', type=speed, default=0.0,
+                   help="search speed, m/s or 1mm/s (default: each axis' homing_velocity)")
     p = command('move', cmd_move, 'move to X Y (m, or with a unit: 1mm, 500um, 20nm)')
     p.add_argument('x', type=length, metavar='X')
     p.add_argument('y', type=length, metavar='Y')

@@ -21,6 +21,12 @@ and the new job plans from where they then hold). ``~/stop`` ends the active job
 axes. All callbacks run on one thread (a single-threaded executor): no locks, no thread per
 job, nothing waits on a service.
 
+``~/home`` (Home action) references the axes one after the other, in the order of ``axes``,
+through their own ``~/home`` actions (the goal's direction and velocity are passed on);
+it is refused while a job runs, and jobs are refused while it runs. It succeeds when every
+axis homed; otherwise its result names the axis that failed and why. A cancel or
+``~/stop`` ends it (the axis being homed stops, not homed).
+
 When an axis first reports, the node reads its limits from its parameter service; while the
 stage's own planning limits exceed an axis' limits, jobs are refused with that reason (and
 ``/diagnostics`` says so). The node measures each axis' clock offset (state receipt time minus
@@ -53,7 +59,8 @@ from std_msgs.msg import String
 from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
-from piezoworm_interfaces.action import FollowProfile, MoveStage
+from piezoworm_interfaces.action import FollowProfile, Home, MoveStage
+from piezoworm_ros.action_client import ActionClient
 from piezoworm_interfaces.msg import AxisSamples, AxisState, StageState
 from piezoworm_ros.core.planner import MoveLimits, PlanningError, TimedProfile, \
     time_parameterise_path
@@ -71,6 +78,7 @@ AGE_WINDOW = 1000          # receipts kept per axis for the age and clock-offset
 OFFSET_WINDOW = 1.0        # s of receipts over which the clock offset is taken (least age)
 SHUTDOWN_FLUSH = 0.2       # s spun after the last stop at shutdown, so that it leaves
 MAX_JOB_DURATION = 3600.0  # s, longest profile or path the stage takes
+HOMING_RUNS = 'the stage is homing: wait for ~/home to end, or call ~/stop'
 
 AXES_SPEC = ParamSpec('axes', ['x', 'y'], 'names of the axis nodes (the first is '
                       'StageState.x, the second y); also the joint names of profiles',
@@ -237,6 +245,18 @@ def _percentiles(values) -> str:
 
 
 @dataclass
+class StageHoming:
+    """A ~/home goal in progress: the axis being homed and what the others found."""
+
+    goal_handle: object
+    goal: object                     # Home.Goal, passed on to each axis
+    axis: int = 0                    # index of the axis being homed
+    axis_goal: object = None         # its goal handle on /<axis>/home (once accepted)
+    found: list = field(default_factory=list)   # (axis name, index position) so far
+    end_reason: str = ''             # set by a cancel or ~/stop
+
+
+@dataclass
 class ActiveJob:
     """A job and its goal handle (None for a topic job)."""
 
@@ -260,6 +280,7 @@ class StageNode(Node):
         self._late_chunks = 0
         self._worst_plan_deviation = 0.0
         self._closing = False
+        self._homing: StageHoming | None = None
 
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.declare_parameter(AXES_SPEC.name, AXES_SPEC.default, AXES_SPEC.descriptor())
@@ -302,7 +323,12 @@ class StageNode(Node):
                          goal_callback=lambda req: self._on_goal(req, 'follow_profile'),
                          handle_accepted_callback=self._on_accepted,
                          cancel_callback=self._on_cancel),
+            ActionServer(self, Home, '~/home', execute_callback=self._execute,
+                         goal_callback=self._on_home_goal,
+                         handle_accepted_callback=self._on_home_accepted,
+                         cancel_callback=self._on_home_cancel),
         ]
+        self._home_clients = [ActionClient(self, Home, f'/{a}/home') for a in self.axes]
         # always running (a no-op without a job): rclpy's events executor can miss a timer
         # that is reset after a cancel (the bug class of ros2/rclcpp#2889), and a job whose
         # step timer never fires would hang, accepted and never moving
@@ -505,6 +531,8 @@ class StageNode(Node):
     def _on_goal(self, request, action: str) -> GoalResponse:
         """Accept a goal only if a job can be made of it; else reject with the reason."""
         try:
+            if self._homing is not None:
+                raise PlanningError(HOMING_RUNS)
             job = (self._move_spec(request) if action == 'move_to'
                    else self._profile_spec(request.profile, 'follow_profile'))
             problem = self._axis_problem()
@@ -532,6 +560,8 @@ class StageNode(Node):
 
     @staticmethod
     def _result_type(goal_handle):
+        if isinstance(goal_handle.request, Home.Goal):
+            return Home.Result
         return (MoveStage.Result if isinstance(goal_handle.request, MoveStage.Goal)
                 else FollowProfile.Result)
 
@@ -555,6 +585,9 @@ class StageNode(Node):
     @staticmethod
     def _result(result_type, fin: Finish):
         f = fin.fields
+        if result_type is Home.Result:
+            return Home.Result(success=fin.outcome == 'succeed',
+                               index_position=f['index_position'], message=fin.message)
         if result_type is MoveStage.Result:
             pos = f['positions']
             return MoveStage.Result(success=fin.outcome == 'succeed', final_x=pos[0],
@@ -582,6 +615,8 @@ class StageNode(Node):
 
     def _topic_job(self, make, what: str) -> None:
         try:
+            if self._homing is not None:
+                raise PlanningError(HOMING_RUNS)
             job = make()
             problem = self._axis_problem()
             if problem:
@@ -594,10 +629,114 @@ class StageNode(Node):
     def _on_stop(self, request, response):
         if self._active is not None:
             self._end_active('stopped by ~/stop')
+        if self._homing is not None:
+            self._end_homing('stopped by ~/stop')
         self._stop_axes(range(len(self.axes)))
         response.success = True
         response.message = 'stage stopped: the axes stop (controlled) and hold'
         return response
+
+    # ------------------------------------------------------------------ homing
+
+    def _on_home_goal(self, request) -> GoalResponse:
+        """Accept ~/home unless a job or a homing runs or an axis offers no ~/home."""
+        reason = ''
+        if self._active is not None:
+            reason = f'a {self._active.job.source} job is running: stop it first'
+        elif self._homing is not None:
+            reason = HOMING_RUNS
+        elif request.direction not in (-1, 0, 1):
+            reason = f'direction: must be +1, -1 or 0, got {request.direction}'
+        else:
+            for name, client in zip(self.axes, self._home_clients):
+                if not client.server_is_ready():
+                    reason = f'axis {name}: no /{name}/home action server'
+                    break
+        if reason:
+            self._refuse('home goal', reason)
+            return GoalResponse.REJECT
+        return GoalResponse.ACCEPT
+
+    def _on_home_accepted(self, goal_handle) -> None:
+        self._homing = StageHoming(goal_handle, goal_handle.request)
+        self._home_next()
+
+    def _home_next(self) -> None:
+        """Send the goal of the current axis; its answers arrive as callbacks."""
+        homing = self._homing
+        name = self.axes[homing.axis]
+        goal = Home.Goal(direction=homing.goal.direction,
+                         max_velocity=homing.goal.max_velocity)
+
+        def feedback(msg, homing=homing):
+            if homing.goal_handle.is_active:
+                homing.goal_handle.publish_feedback(Home.Feedback(
+                    position=msg.feedback.position))
+        future = self._home_clients[homing.axis].send_goal_async(goal, feedback)
+        future.add_done_callback(lambda f, homing=homing, name=name:
+                                 self._on_axis_home_response(homing, name, f))
+
+    def _on_axis_home_response(self, homing: StageHoming, name: str, future) -> None:
+        if self._homing is not homing:
+            return
+        handle = future.result()
+        if handle is None or not handle.accepted:
+            self._home_finished(homing, 'abort', f'axis {name}: its ~/home goal was rejected')
+            return
+        homing.axis_goal = handle
+        if homing.end_reason:                       # stopped while the goal was on its way
+            handle.cancel_goal_async()
+        handle.get_result_async().add_done_callback(
+            lambda f, homing=homing, name=name: self._on_axis_home_result(homing, name, f))
+
+    def _on_axis_home_result(self, homing: StageHoming, name: str, future) -> None:
+        if self._homing is not homing:
+            return
+        result = future.result().result
+        if homing.end_reason:
+            outcome = 'cancel' if homing.goal_handle.is_cancel_requested else 'abort'
+            self._home_finished(homing, outcome, f'{homing.end_reason} while homing axis '
+                                f'{name} ({result.message})')
+            return
+        if not result.success:
+            self._home_finished(homing, 'abort', f'axis {name} failed to home: '
+                                f'{result.message}', result.index_position)
+            return
+        homing.found.append((name, result.index_position))
+        homing.axis += 1
+        if homing.axis < len(self.axes):
+            self._home_next()
+            return
+        found = ', '.join(f'{n} index at {p * 1e3:.6f} mm' for n, p in homing.found)
+        self._home_finished(homing, 'succeed', f'homed {found}', homing.found[-1][1])
+
+    def _on_home_cancel(self, goal_handle) -> CancelResponse:
+        homing = self._homing
+        if homing is None or homing.goal_handle is not goal_handle:
+            return CancelResponse.REJECT
+        self._end_homing('canceled')
+        return CancelResponse.ACCEPT
+
+    def _end_homing(self, reason: str) -> None:
+        """End the homing run: the axis being homed is stopped (cancel of its goal)."""
+        homing = self._homing
+        if homing.end_reason:
+            return
+        homing.end_reason = reason
+        if homing.axis_goal is not None:
+            homing.axis_goal.cancel_goal_async()
+
+    def _home_finished(self, homing: StageHoming, outcome: str, message: str,
+                       index_position: float = math.nan) -> None:
+        """The one terminal call of the ~/home goal (through its execute callback)."""
+        self._homing = None
+        if outcome != 'succeed':
+            self._last_abort = f'home: {message}'
+            self.get_logger().warning(f'home {outcome}: {message}')
+        else:
+            self.get_logger().info(f'home: {message}')
+        fin = Finish(outcome, message, {'index_position': float(index_position)})
+        homing.goal_handle.execute(lambda gh, fin=fin: self._complete(gh, fin))
 
     # ------------------------------------------------------------------ stepping
 
@@ -759,14 +898,16 @@ class StageNode(Node):
         self._diag_pub.publish(arr)
 
     def shutdown(self) -> None:
-        """End the active job (its goal aborted) and stop the axes."""
+        """End the active job (its goal aborted) or the homing run and stop the axes."""
         if self._active is not None:
             self._end_active('stage node shutting down')
+        if self._homing is not None:
+            self._end_homing('stage node shutting down')
 
     @property
     def busy(self) -> bool:
-        """Whether a job is active."""
-        return self._active is not None
+        """Whether a job or a homing run is active."""
+        return self._active is not None or self._homing is not None
 
 
 def _executor():

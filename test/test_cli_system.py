@@ -214,9 +214,9 @@ def test_a_refused_move_is_one_line(up):
 def test_stop_and_home(up):
     proc = run('stop')
     assert proc.returncode == 0, proc.stderr
-    proc = run('home')  # the stage has no homing yet: a clear error
-    assert proc.returncode == 1
-    assert 'no homing' in one_error_line(proc, 'home')
+    proc = run('home', '--speed', '1mm/s')
+    assert proc.returncode == 0, proc.stderr
+    assert 'homed: homed x index at' in proc.stdout
 
 
 def test_recording_a_20_s_circle_holds_every_state_and_the_report_links_its_files(

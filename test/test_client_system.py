@@ -171,9 +171,12 @@ def test_stop_aborts_the_running_job(stage):
     holding(stage)
 
 
-def test_home_without_homing_raises_clearly(stage):
-    with pytest.raises(StageClientError, match='no homing'):
-        stage.home()
+def test_home_references_both_axes(stage):
+    holding(stage)
+    res = stage.home(max_velocity=1e-3, timeout=30.0)
+    assert res.success, res.message
+    assert 'homed x index at' in res.message and 'y index at' in res.message
+    holding(stage)
 
 
 def test_an_absent_stage_times_out_clearly():

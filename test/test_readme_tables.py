@@ -42,7 +42,10 @@ STANDARD_SERVICES = PARAMETER_SERVICES + ('get_type_description',)
 STANDARD_TOPICS = ('/rosout', '/parameter_events')
 STANDARD_PARAMETERS = ('use_sim_time', 'start_type_description_service')
 #: README "Kind" -> the graph query it is checked against
-KINDS = ('publisher', 'subscription', 'service', 'action server', 'parameter client')
+KINDS = ('publisher', 'subscription', 'service', 'action server', 'parameter client',
+         'action client')
+#: the services an action client is a client of (``<action>/_action/<service>``)
+ACTION_SERVICES = ('send_goal', 'get_result', 'cancel_goal')
 GRAPH_SETTLE = 2.0  # s the graph of a node must stay unchanged to count as complete
 GRAPH_TIMEOUT = 30.0  # s
 
@@ -269,6 +272,13 @@ def test_every_documented_endpoint_exists(running):
                     problems.append(f'{row.where()}: node /{node} has no parameter client of '
                                     f'{name} (its clients: {sorted(graph["client"]) or "none"})')
                 continue
+            if kind == 'action client':
+                missing = [f'{name}/_action/{srv}' for srv in ACTION_SERVICES
+                           if f'{name}/_action/{srv}' not in graph['client']]
+                if missing:
+                    problems.append(f'{row.where()}: node /{node} is no action client of {name} '
+                                    f'(no client {", ".join(missing)})')
+                continue
             if name not in graph[kind]:
                 own = sorted(n for n in graph[kind] if not is_standard(kind, n, node))
                 problems.append(f'{row.where()}: node /{node} has no {kind} {name} '
@@ -291,8 +301,12 @@ def test_every_endpoint_is_documented(running):
                                     'in the README ROS interface table')
         # a parameter client of a node is a client of all its parameter services
         targets = {n.rsplit('/', 1)[0] for n in documented.get((node, 'parameter client'), {})}
+        actions = set(documented.get((node, 'action client'), {}))
         for name, types in sorted(graph.endpoints['client'].items()):
             target, _, service = name.rpartition('/')
+            action, _, internal = target.rpartition('/')
+            if internal == '_action' and action in actions and service in ACTION_SERVICES:
+                continue
             if not (target in targets and service in PARAMETER_SERVICES):
                 problems.append(f'node /{node}: client {name} ({", ".join(types)}) is not in '
                                 'the README ROS interface table')
