@@ -139,3 +139,37 @@ def test_homing_over_the_device_finds_the_index_and_sets_zero():
         true = emu.report('x')['position_m']
         assert_allclose(position, true - 21e-6, atol=50e-9)
         backend.deactivate()
+
+
+def test_the_loop_homes_twice_on_the_device_rearming_the_index_latch():
+    """AxisLoop.home on the device: the first run finds the mark (latched since ARM), the
+    second, back over it, re-arms the latch (DISARM, CLEAR_FAULT, ARM) and finds it at the
+    new zero; absolute moves are refused until the first one succeeded."""
+    params = AxisParameters()
+    settings = HomingSettings(velocity=1e-3, acceleration=0.05, max_travel=1e-3)
+    with emulator('--index-position', '1e-3', '--initial-position', '0.9e-3') as emu:
+        backend = DeviceBackend('127.0.0.1', emu.port, 'x', watchdog_timeout=WATCHDOG,
+                                connect_timeout=1.5, sample_timeout=1.0)
+        loop = AxisLoop(backend, params, name='x', require_homing=True)
+        loop.start()
+        try:
+            assert emu.wait_for('armed', channel='x')
+            with pytest.raises(Exception, match='axis x is not homed'):
+                loop.move_to(0.0)
+            for direction, index in ((1, 0.1e-3), (-1, 0.0)):
+                ticket = loop.home(direction, settings)
+                assert wait_until(lambda: (loop.snapshot().homing is not None and
+                                           loop.snapshot().homing.homing_id ==
+                                           ticket.homing_id and
+                                           loop.snapshot().homing.done), 60.0)
+                status = loop.snapshot().homing
+                assert status.success, status
+                # the device counts from where it powered up, 0.1 mm before the mark
+                assert_allclose(status.index_position, index, atol=1e-12)
+                assert loop.snapshot().homed and backend.homed and not loop.snapshot().fault
+            assert_allclose(backend.zero, 0.1e-3, atol=1e-12)
+            loop.move_to(0.0)
+            assert wait_until(lambda: loop.snapshot().move_settled, 60.0), loop.snapshot()
+            assert_allclose(emu.report('x')['position_m'], 1e-3, atol=100e-9)   # the mark
+        finally:
+            loop.stop()
