@@ -62,6 +62,7 @@ from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 from piezoworm_interfaces.action import FollowProfile, Home, MoveStage
 from piezoworm_ros.action_client import ActionClient
 from piezoworm_interfaces.msg import AxisSamples, AxisState, StageState
+from piezoworm_ros.core.errors import ParameterError
 from piezoworm_ros.core.planner import MoveLimits, PlanningError, TimedProfile, \
     time_parameterise_path
 from piezoworm_ros.core.stage_job import (MOVE, PROFILE, AxisView, Feedback, Finish,
@@ -225,16 +226,26 @@ class AxisLink:
     samples: list = field(default_factory=list)            # SampleBlocks not yet stepped
     state_ages: deque = field(default_factory=lambda: deque(maxlen=AGE_WINDOW))
     sample_ages: deque = field(default_factory=lambda: deque(maxlen=AGE_WINDOW))
-    receipts: deque = field(default_factory=lambda: deque(maxlen=AGE_WINDOW))  # (rx, age)
+    # (receipt, age) of the last OFFSET_WINDOW, ages increasing: its first is the least
+    offset_window: deque = field(default_factory=deque)
     used_ages: deque = field(default_factory=lambda: deque(maxlen=AGE_WINDOW))
     limits: dict | None = None                             # the axis node's own limits
     limits_asked: bool = False
     sample_gaps: int = 0
 
+    def note_receipt(self, received: float, age: float) -> None:
+        """Count a state received at ``received`` with ``age`` = receipt - stamp, s."""
+        window = self.offset_window
+        while window and window[-1][1] >= age:   # never the least while this one is newer
+            window.pop()
+        window.append((received, age))
+
     def clock_offset(self, now: float) -> float:
         """Least (receipt - stamp) of the states of the last OFFSET_WINDOW, s (nan: none)."""
-        recent = [age for rx, age in self.receipts if rx >= now - OFFSET_WINDOW]
-        return min(recent) if recent else math.nan
+        window = self.offset_window
+        while window and window[0][0] < now - OFFSET_WINDOW:
+            window.popleft()
+        return window[0][1] if window else math.nan
 
 
 def _percentiles(values) -> str:
@@ -285,8 +296,14 @@ class StageNode(Node):
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.declare_parameter(AXES_SPEC.name, AXES_SPEC.default, AXES_SPEC.descriptor())
         self.axes = list(self.get_parameter('axes').value)
-        self._schema = stage_schema(self.axes)
-        self._schema.declare(self)
+        schema = stage_schema(self.axes)
+        # declared with the descriptors' checks only (the callback has no schema yet), then
+        # the parameter file's values are checked together
+        schema.declare(self)
+        reason = schema.startup_reason(self)
+        if reason:
+            raise ParameterError(reason)
+        self._schema = schema
         self._links = [AxisLink(a) for a in self.axes]
 
         # chunks and stops: reliable, in order; a queue deep enough for a burst of chunks
@@ -393,7 +410,7 @@ class StageNode(Node):
         now = now_s(self)
         stamp = seconds(msg.header.stamp)
         link.state_ages.append(now - stamp)
-        link.receipts.append((now, now - stamp))
+        link.note_receipt(now, now - stamp)
         if link.view is not None and stamp <= link.view.stamp:
             return    # an older state handled late must not replace a newer one
         link.view = AxisView(stamp, now, msg.setpoint, msg.position, msg.mode, msg.fault)
@@ -934,7 +951,7 @@ def main(args=None) -> int:
         with ros_context(args, signal_handler_options=SignalHandlerOptions.NO):
             try:
                 node = StageNode()
-            except (InvalidParameterValueException, ParameterException) as exc:
+            except (InvalidParameterValueException, ParameterException, ParameterError) as exc:
                 print(f'stage_node: bad parameter: {exc}', file=sys.stderr)
                 return 2
             executor = _executor()

@@ -57,12 +57,12 @@ class SimulatedBackend(AxisBackend):
 
     settings_type = AxisParameters
     parameters = {
-        'seed': BackendParameter(0, 'seed of the simulated encoder noise; startup only'),
+        'seed': BackendParameter(0, 'seed of the simulated encoder noise'),
         'load_force': BackendParameter(0.0, 'simulated external force on the slide, N (live)',
                                        -1000.0, 1000.0, live=True),
         'index_position': BackendParameter(
             DEFAULT_INDEX_POSITION, 'where the simulated encoder index mark is, m from the '
-            "slide's start position (homing finds it); startup only", -1.0, 1.0),
+            "slide's start position (homing finds it)", -1.0, 1.0),
     }
 
     @classmethod
