@@ -212,7 +212,7 @@ def cmd_home(args) -> int:
     with _client(args) as client:
         client.wait_ready(args.timeout)
         res = _run_job(client, client.home_async(args.direction, args.speed), 'homing', None)
-        print(f'homed: {res.message}')
+        print(res.message)   # 'homed x index at ... mm, y index at ... mm'
     return 0
 
 

@@ -216,7 +216,7 @@ def test_stop_and_home(up):
     assert proc.returncode == 0, proc.stderr
     proc = run('home', '--speed', '1mm/s')
     assert proc.returncode == 0, proc.stderr
-    assert 'homed: homed x index at' in proc.stdout
+    assert proc.stdout.startswith('homed x index at'), proc.stdout
 
 
 def test_recording_a_20_s_circle_holds_every_state_and_the_report_links_its_files(
