@@ -9,6 +9,8 @@ import os
 import signal
 import subprocess
 import sys
+import threading
+import time
 from pathlib import Path
 
 import pytest
@@ -68,6 +70,23 @@ def spawn_python():
     yield spawn
     for proc in procs:
         kill(proc)
+
+
+def spin_in_threads(*executors):
+    """Spin each rclpy executor in a daemon thread of its own (``shutdown`` ends it)."""
+    threads = [threading.Thread(target=ex.spin, daemon=True) for ex in executors]
+    for thread in threads:
+        thread.start()
+    return threads
+
+
+def wait_for(predicate, what, timeout=10.0):
+    """Poll ``predicate`` every 10 ms; AssertionError naming ``what`` after ``timeout`` s."""
+    deadline = time.monotonic() + timeout
+    while not predicate():
+        if time.monotonic() > deadline:
+            raise AssertionError(f'{what} not reached within {timeout:g} s')
+        time.sleep(0.01)
 
 
 def kill(proc, timeout=5.0):

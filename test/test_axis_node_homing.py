@@ -1,6 +1,5 @@
 """The axis node's ~/home action and the require_homing refusals, on sim, over the middleware."""
 import math
-import threading
 import time
 
 import pytest
@@ -12,6 +11,7 @@ from std_msgs.msg import Float64
 from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
+from conftest import spin_in_threads, wait_for
 from piezoworm_interfaces.action import Home, MoveAxis
 from piezoworm_interfaces.msg import AxisState
 from piezoworm_ros.axis_node import AxisNode
@@ -34,13 +34,7 @@ def running():
     executor = MultiThreadedExecutor(num_threads=4, context=ctx)
     executor.add_node(node)
     executor.add_node(peer)
-    stop = threading.Event()
-
-    def spin():
-        while not stop.is_set() and rclpy.ok(context=ctx):
-            executor.spin_once(timeout_sec=0.05)
-    thread = threading.Thread(target=spin, daemon=True)
-    thread.start()
+    spin_in_threads(executor)
     states = []
     peer.create_subscription(AxisState, f'/{AXIS}/state', states.append, 10)
     home = ActionClient(peer, Home, f'/{AXIS}/home')
@@ -49,32 +43,21 @@ def running():
     try:
         yield node, peer, home, move, states
     finally:
-        stop.set()
-        thread.join(2.0)
         executor.shutdown(timeout_sec=1.0)
         node.destroy_node()
         peer.destroy_node()
         rclpy.try_shutdown(context=ctx)
 
 
-def wait(pred, timeout=10.0):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if pred():
-            return True
-        time.sleep(0.01)
-    return pred()
-
-
 def run_goal(client, goal, feedback=None, timeout=20.0):
     """Send a goal; (accepted, result) once it ended."""
     sent = client.send_goal_async(goal, feedback_callback=feedback)
-    assert wait(sent.done, timeout)
+    wait_for(sent.done, 'goal response', timeout)
     handle = sent.result()
     if not handle.accepted:
         return False, None
     result = handle.get_result_async()
-    assert wait(result.done, timeout)
+    wait_for(result.done, 'goal result', timeout)
     return True, result.result().result
 
 
@@ -82,30 +65,32 @@ def call(peer, name):
     cli = peer.create_client(Trigger, name)
     assert cli.wait_for_service(timeout_sec=5.0)
     future = cli.call_async(Trigger.Request())
-    assert wait(future.done, 5.0)
+    wait_for(future.done, 'service answer', 5.0)
     peer.destroy_client(cli)
     return future.result()
 
 
 def test_not_homed_refuses_absolute_motion_but_allows_stop(running):
     node, peer, _, move, states = running
-    assert wait(lambda: states and states[-1].mode == AxisState.MODE_HOLDING)
+    wait_for(lambda: states and states[-1].mode == AxisState.MODE_HOLDING, 'holding')
     assert states[-1].homed is False
     accepted, result = run_goal(move, MoveAxis.Goal(target=1e-4))
     assert accepted and not result.success
     assert result.message == f'refused: {NOT_HOMED}'
     pub = peer.create_publisher(Float64, f'/{AXIS}/setpoint', 10)
     traj = peer.create_publisher(JointTrajectory, f'/{AXIS}/trajectory', 10)
-    assert wait(lambda: pub.get_subscription_count() and traj.get_subscription_count())
+    wait_for(lambda: pub.get_subscription_count() and traj.get_subscription_count(),
+             'the node subscribed')
     before = dict(node._refused)
     pub.publish(Float64(data=1e-4))
-    assert wait(lambda: node._refused['setpoint'] == before['setpoint'] + 1)
+    wait_for(lambda: node._refused['setpoint'] == before['setpoint'] + 1, 'setpoint refused')
     assert NOT_HOMED in node._last_refusal
     msg = JointTrajectory(joint_names=[AXIS], points=[
         JointTrajectoryPoint(positions=[0.0], time_from_start=Duration(nanosec=10_000_000)),
         JointTrajectoryPoint(positions=[1e-6], time_from_start=Duration(nanosec=20_000_000))])
     traj.publish(msg)
-    assert wait(lambda: node._refused['trajectory'] == before['trajectory'] + 1)
+    wait_for(lambda: node._refused['trajectory'] == before['trajectory'] + 1,
+             'trajectory refused')
     assert NOT_HOMED in node._last_refusal
     assert call(peer, f'/{AXIS}/stop').success
     assert abs(node.loop.snapshot().position) < 1e-7      # nothing moved
@@ -132,7 +117,7 @@ def test_home_finds_the_index_then_absolute_moves_work(running):
     assert abs(result.index_position - 0.2e-3) < 1e-12
     assert 'homed: index mark at 0.200000 mm' in result.message
     assert feedback and max(feedback) > 0.1e-3              # it moved towards the mark
-    assert wait(lambda: states[-1].homed)
+    wait_for(lambda: states[-1].homed, 'homed state')
     # zero = index + home_offset: the slide stopped just past the mark, near -offset + overshoot
     assert -1e-5 < states[-1].position < 2e-5
     accepted, result = run_goal(move, MoveAxis.Goal(target=0.0))
@@ -144,12 +129,12 @@ def test_home_finds_the_index_then_absolute_moves_work(running):
 def test_stop_ends_a_homing_run_with_the_reason(running):
     _, peer, home, _, _ = running
     sent = home.send_goal_async(Home.Goal(direction=1, max_velocity=1e-4))
-    assert wait(sent.done)
+    wait_for(sent.done, 'goal response')
     handle = sent.result()
     assert handle.accepted
     time.sleep(0.3)
     assert call(peer, f'/{AXIS}/stop').success
     future = handle.get_result_async()
-    assert wait(future.done)
+    wait_for(future.done, 'goal result')
     result = future.result().result
     assert not result.success and result.message == 'stopped by ~/stop'

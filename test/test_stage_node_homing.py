@@ -4,7 +4,6 @@ The fake axes (``ha``, ``hb``) publish holding states and offer ``~/home``: each
 recorded, takes ``duration`` s (or until canceled) and then succeeds at ``index`` or fails
 with ``failure``.
 """
-import threading
 import time
 
 import pytest
@@ -16,6 +15,7 @@ from rclpy.executors import MultiThreadedExecutor, SingleThreadedExecutor
 from rclpy.parameter import Parameter
 from std_srvs.srv import Trigger
 
+from conftest import spin_in_threads, wait_for as until
 from piezoworm_interfaces.action import Home, MoveStage
 from piezoworm_interfaces.msg import AxisState
 from piezoworm_ros.action_client import ActionClient
@@ -24,7 +24,7 @@ from piezoworm_ros.stage_node import HOMING_RUNS, StageNode
 
 pytestmark = pytest.mark.node
 
-WAIT = 10.0
+WAIT = 10.0   # s, for every wait of the tests
 
 
 class FakeHomingAxis:
@@ -84,9 +84,7 @@ def rig():
                  SingleThreadedExecutor(context=context)]
     for ex, node in zip(executors, [stage, axes[0].node, axes[1].node, client]):
         ex.add_node(node)
-    threads = [threading.Thread(target=ex.spin, daemon=True) for ex in executors]
-    for t in threads:
-        t.start()
+    spin_in_threads(*executors)
     home = ActionClient(client, Home, '/stage_home/home')
     assert home.wait_for_server(timeout_sec=WAIT)
     until(lambda: all(link.view is not None for link in stage._links), 'axis states')
@@ -96,15 +94,6 @@ def rig():
     for ex in executors:
         ex.shutdown(timeout_sec=1.0)
     context.try_shutdown()
-
-
-def until(predicate, what):
-    deadline = time.monotonic() + WAIT
-    while time.monotonic() < deadline:
-        if predicate():
-            return
-        time.sleep(0.01)
-    raise AssertionError(f'{what} not reached within {WAIT} s')
 
 
 def send(client, goal):
