@@ -49,6 +49,7 @@ from piezoworm_ros.core.backend import AxisBackend, load_backend
 from piezoworm_ros.core.errors import ParameterError, PiezowormError
 from piezoworm_ros.core.homing import HomingSettings
 from piezoworm_ros.core.params import AxisParameters
+from piezoworm_ros.core.stage_job import CHUNK_QUEUE_DEPTH
 from piezoworm_ros.loop_process import LoopConfig, LoopProcess, RemoteBackend, RemoteLoop
 from piezoworm_ros.parameter_schema import ParameterSchema, ParamSpec
 from piezoworm_ros.ros_context import ros_context
@@ -105,6 +106,9 @@ NODE_SPECS = [
 REQUIRE_HOMING_DESCRIPTION = ('refuse absolute moves, setpoints and trajectories until ~/home '
                               "succeeded; default: the backend's (true for device, false for "
                               'sim)')
+#: A chunk that starts this much after the previous one's end is not its continuation, s
+#: (a sender's chunks share the join point, to the rounding of their stamps).
+STREAM_JOIN_SLACK = 1e-6
 #: How much of the sample stream the shared ring keeps for ~/samples, s.
 SAMPLE_MEMORY = 2.0
 #: Most ~/samples messages sent per samples period (two periods' worth each): a backlog
@@ -288,8 +292,10 @@ class AxisNode(LifecycleNode):
         self._diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
         self.create_subscription(Float64, '~/setpoint', self._on_setpoint, 10,
                                  callback_group=self._stream_cb)
-        self.create_subscription(JointTrajectory, '~/trajectory', self._on_trajectory, 10,
-                                 callback_group=self._stream_cb)
+        self.create_subscription(JointTrajectory, '~/trajectory', self._on_trajectory,
+                                 CHUNK_QUEUE_DEPTH, callback_group=self._stream_cb)
+        self._stream_end: float | None = None   # loop time of the streamed trajectory's end
+        self._stream_gaps = 0   # chunks that started after the one before them ended
         self.create_service(SetBool, '~/enable', self._on_enable, callback_group=self._cb)
         self.create_service(Trigger, '~/stop', self._on_stop, callback_group=self._cb)
         self.create_service(Trigger, '~/reset_fault', self._on_reset_fault,
@@ -592,6 +598,7 @@ class AxisNode(LifecycleNode):
             'switch_count': str(s.switch_count),
             'refused_setpoints': str(self._refused['setpoint']),
             'refused_trajectories': str(self._refused['trajectory']),
+            'trajectory_gaps': str(self._stream_gaps),
             'last_refusal': self._last_refusal,
         }
         if self.backend is not None and self._process is not None and self._process.alive:
@@ -634,6 +641,7 @@ class AxisNode(LifecycleNode):
                 # refused (MotionRefused with the reason) before it ends the active goal
                 self.loop.set_setpoint(msg.data)
             self._supersede_goal('superseded by a ~/setpoint message')
+            self._stream_end = None
             self.loop.set_setpoint(msg.data)
         except PiezowormError as exc:
             self._refuse('setpoint', str(exc))
@@ -644,6 +652,7 @@ class AxisNode(LifecycleNode):
                 # as joint_trajectory_controller: an empty trajectory stops (controlled)
                 # and drops what was streamed; it is ordered with the chunks before it
                 self._supersede_goal('stopped by an empty ~/trajectory')
+                self._stream_end = None
                 self.loop.stop_motion()
                 return
             if list(msg.joint_names) != [self.axis]:
@@ -663,10 +672,27 @@ class AxisNode(LifecycleNode):
             if times[0] < 0.0:
                 raise ParameterError(f'trajectory starts {-times[0]:.3g} s before the node '
                                      'started')
+            streaming = self.loop.snapshot().mode == MODE_TRACKING
             self.loop.send_trajectory(times, positions)   # validates (PlanningError)
             self._supersede_goal('superseded by a ~/trajectory message')
+            self._note_stream_join(streaming, times[0], times[-1])
         except PiezowormError as exc:
             self._refuse('trajectory', str(exc))
+
+    def _note_stream_join(self, streaming: bool, first: float, last: float) -> None:
+        """Count (and say) a chunk that starts after the one still in progress ends: a
+        chunk of the stream between them was lost or is late, and the reference is
+        interpolated across the hole."""
+        end, self._stream_end = self._stream_end, last
+        if not streaming or end is None or first <= end + STREAM_JOIN_SLACK:
+            return
+        sec, nanosec = divmod(self.get_clock().now().nanoseconds, 10**9)
+        if self.loop.to_loop_time(sec, nanosec) < end:   # the one before was still playing
+            self._stream_gaps += 1
+            self.get_logger().warning(
+                f'trajectory starts {first - end:.3g} s after the one in progress ends: a '
+                f'chunk of the stream was lost or is late; the reference is interpolated '
+                f'across the gap ({self._stream_gaps} such gaps so far)')
 
     # ------------------------------------------------------------------ services
     def _on_enable(self, request, response):
@@ -690,6 +716,7 @@ class AxisNode(LifecycleNode):
 
     def _on_stop(self, request, response):
         self._supersede_goal('stopped by ~/stop')
+        self._stream_end = None
         try:
             self.loop.stop_motion()
         except PiezowormError as exc:
@@ -786,6 +813,7 @@ class AxisNode(LifecycleNode):
         result = MoveAxis.Result(success=False)
         if spec.error:
             return self._finish(goal_handle, 'abort', result, f'refused: {spec.error}', t0)
+        self._stream_end = None
         try:
             ticket = self.loop.move_to(spec.target, spec.max_velocity, spec.tolerance,
                                        spec.settle_time)
