@@ -15,7 +15,7 @@ pytestmark = pytest.mark.unit
 SIM = axis_schema('sim', load_backend('sim'))
 DEFAULTS = SIM.defaults()
 STARTUP_ONLY_NODE = ('backend', 'sample_rate_hz', 'batch_period', 'autostart',
-                     'realtime_priority', 'loop_cpu')
+                     'realtime_priority', 'loop_cpu', 'require_homing')
 
 
 @pytest.mark.parametrize('backend', ['sim', 'device'])
@@ -47,8 +47,16 @@ def test_every_axis_parameter_but_sample_rate_is_declared_with_unit_range_and_li
         if meta['low'] is not None or meta['high'] is not None:
             assert spec.range == (meta['low'], meta['high'])
         assert spec.startup_only == (not name.startswith(LIVE_GROUPS + LAB_EFFECT_GROUPS))
-    assert set(SIM.specs) == ({s.name for s in NODE_SPECS} | {'sim.seed', 'sim.load_force'}
+    backend = {f'sim.{key}' for key in load_backend('sim').parameters}
+    assert set(SIM.specs) == ({s.name for s in NODE_SPECS} | {'require_homing'} | backend
                               | set(flat) - {'sample_rate'})
+
+
+@pytest.mark.parametrize('backend, required', [('sim', False), ('device', True)])
+def test_require_homing_defaults_to_the_backend_and_is_startup_only(backend, required):
+    spec = axis_schema(backend, load_backend(backend)).specs['require_homing']
+    assert spec.default is required and spec.startup_only
+    assert "the backend's (true for device, false for sim)" in spec.description
 
 
 def test_the_defaults_are_accepted_as_a_whole_at_startup_and_build_the_default_axis():
@@ -70,7 +78,7 @@ def test_axis_config_takes_the_sample_rate_and_the_limits_from_the_values():
                                                       'amplifier.clamp_slew_rate',
                                                       'encoder.noise_std'))
 def test_a_valid_change_of_a_startup_only_parameter_is_refused_with_that_reason(name):
-    value = {str: 'device', bool: False, int: 1}.get(type(DEFAULTS[name]))
+    value = {str: 'device', bool: not DEFAULTS[name], int: 1}.get(type(DEFAULTS[name]))
     value = DEFAULTS[name] * 1.01 if value is None else value
     assert SIM.check({name: value}, DEFAULTS, started=False) == ''
     reason = SIM.check({name: value}, DEFAULTS)
