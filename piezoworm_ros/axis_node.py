@@ -1,4 +1,5 @@
-"""axis_node: one piezoworm actuator under the composite controller, live.
+"""
+axis_node: one piezoworm actuator under the composite controller, live.
 
     ros2 run piezoworm_ros axis_node --ros-args -r __node:=x [--params-file config/stage.yaml]
 
@@ -17,6 +18,7 @@ and ``~/reset_fault`` (Trigger). See the README for the rules.
 from __future__ import annotations
 
 import array
+from dataclasses import dataclass, replace
 import faulthandler
 import math
 import os
@@ -24,27 +26,15 @@ import signal
 import sys
 import threading
 import time
-from dataclasses import dataclass, replace
 from typing import Any, Mapping
 
-import numpy as np
-import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from rcl_interfaces.msg import SetParametersResult
-from rclpy.action import ActionServer, CancelResponse, GoalResponse
-from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
-from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
-from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
-from sensor_msgs.msg import JointState
-from std_msgs.msg import Float64
-from std_srvs.srv import SetBool, Trigger
-from trajectory_msgs.msg import JointTrajectory
-
+import numpy as np
 from piezoworm_interfaces.action import Home, MoveAxis
 from piezoworm_interfaces.msg import AxisSamples, AxisState
-from piezoworm_ros.core.axis_loop import (HOMING_WHILE_MOVING, MODE_DISABLED, MODE_MOVING,
-                                          MODE_NAMES, MODE_TRACKING, LoopLimits, LoopStats,
-                                          MotionRefused, Snapshot, not_homed_reason)
+from piezoworm_ros.core.axis_loop import (HOMING_WHILE_MOVING, LoopLimits, LoopStats,
+                                          MODE_DISABLED, MODE_MOVING, MODE_NAMES, MODE_TRACKING,
+                                          MotionRefused, not_homed_reason, Snapshot)
 from piezoworm_ros.core.backend import AxisBackend, load_backend
 from piezoworm_ros.core.errors import ParameterError, PiezowormError
 from piezoworm_ros.core.homing import HomingSettings
@@ -54,6 +44,16 @@ from piezoworm_ros.loop_process import LoopConfig, LoopProcess, RemoteBackend, R
 from piezoworm_ros.parameter_schema import ParameterSchema, ParamSpec
 from piezoworm_ros.ros_context import ros_context
 from piezoworm_ros.ros_time import seconds, time_from_ns
+from rcl_interfaces.msg import SetParametersResult
+import rclpy
+from rclpy.action import ActionServer, CancelResponse, GoalResponse
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
+from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64
+from std_srvs.srv import SetBool, Trigger
+from trajectory_msgs.msg import JointTrajectory
 
 #: Which backend drives the axis; declared first, since the backend brings its own settings.
 BACKEND_SPEC = ParamSpec(
@@ -123,7 +123,8 @@ LAB_EFFECT_GROUPS = ('disturbance.', 'hysteresis.', 'glitch.', 'coupling.')
 
 
 def axis_schema(backend_name: str, backend_cls: type[AxisBackend]) -> ParameterSchema:
-    """The axis node's parameters with the backend ``backend_name`` (class ``backend_cls``).
+    """
+    Return the axis node's parameters with the backend ``backend_name`` (class ``backend_cls``).
 
     The node's own (:data:`NODE_SPECS`), the backend's settings as ``<backend>.<key>``
     (startup only unless ``live``) and every :class:`AxisParameters` flat name but
@@ -153,12 +154,13 @@ def axis_schema(backend_name: str, backend_cls: type[AxisBackend]) -> ParameterS
 
 
 def _range(low: float | None, high: float | None) -> tuple | None:
-    """A ParamSpec range from two optional ends (None: no range at all)."""
+    """Make a ParamSpec range from two optional ends (None: no range at all)."""
     return None if low is None and high is None else (low, high)
 
 
 def axis_config(values: Mapping[str, Any]) -> tuple[AxisParameters, LoopLimits]:
-    """The axis model and the loop limits from every parameter's value.
+    """
+    Return the axis model and the loop limits from every parameter's value.
 
     Raises
     ------
@@ -166,13 +168,14 @@ def axis_config(values: Mapping[str, Any]) -> tuple[AxisParameters, LoopLimits]:
         With the reason: a lab-model effect switched on (the simulated backend runs the
         ideal plant kernel), what :meth:`AxisParameters.from_flat` or :class:`LoopLimits`
         refuse (travel_min not below travel_max, inconsistent switching limits, ...).
+
     """
     off = AxisParameters().to_flat()
     flat = {name: values[name] for name in off if name != 'sample_rate'}
     for name, value in flat.items():
         if name.startswith(LAB_EFFECT_GROUPS) and value != off[name]:
             raise ParameterError(
-                f'{name}: the axis node simulates the ideal plant; the lab model\'s '
+                f"{name}: the axis node simulates the ideal plant; the lab model's "
                 f'effects (disturbance, hysteresis, glitch, coupling) run in '
                 f'piezoworm_bench --model lab, not here (leave {name} at {off[name]!r})')
     flat['sample_rate'] = values['sample_rate_hz']
@@ -182,7 +185,7 @@ def axis_config(values: Mapping[str, Any]) -> tuple[AxisParameters, LoopLimits]:
 
 
 def _axis_rules(values: Mapping[str, Any]) -> str:
-    """The axis schema's cross-parameter rules: why :func:`axis_config` refuses, or ''."""
+    """Check the axis schema's cross-parameter rules: why :func:`axis_config` refuses, or ''."""
     try:
         axis_config(values)
     except (ValueError, TypeError) as exc:   # ParameterError, or a dataclass refusing a type
@@ -191,14 +194,14 @@ def _axis_rules(values: Mapping[str, Any]) -> str:
 
 
 def _doubles(values) -> array.array:
-    """A float64 array as the ``array.array('d')`` a message's float64[] field takes as is."""
+    """Wrap a float64 array as the ``array.array('d')`` a message's float64[] field takes as is."""
     out = array.array('d')
     out.frombytes(np.ascontiguousarray(values, dtype=np.float64).tobytes())
     return out
 
 
 def _bytes(values) -> array.array:
-    """A uint8 array as the ``array.array('B')`` of a message's uint8[] field."""
+    """Wrap a uint8 array as the ``array.array('B')`` of a message's uint8[] field."""
     out = array.array('B')
     out.frombytes(np.ascontiguousarray(values, dtype=np.uint8).tobytes())
     return out
@@ -247,8 +250,10 @@ class _NoLoop:
 
 
 class AxisNode(LifecycleNode):
-    """One axis: a managed node with parameters, topics, the move_to action and services;
-    the loop runs in a process of its own (:mod:`piezoworm_ros.loop_process`).
+    """
+    One axis: a managed node with parameters, topics, the move_to action and services.
+
+    The loop runs in a process of its own (:mod:`piezoworm_ros.loop_process`).
 
     Lifecycle: configure = start the loop process, build the backend, connect and
     handshake; activate = arm and hold; deactivate = fail-safe (clamp 0 V); cleanup =
@@ -425,7 +430,7 @@ class AxisNode(LifecycleNode):
         self._schema.declare(self)
 
     def _startup_config(self) -> tuple[AxisParameters, LoopLimits]:
-        """The values read at startup checked together; raises ParameterError with why."""
+        """Check the values read at startup together; raises ParameterError with why."""
         reason = self._schema.startup_reason(self)
         if reason:
             raise ParameterError(reason)
@@ -459,14 +464,14 @@ class AxisNode(LifecycleNode):
         return SetParametersResult(successful=True)
 
     def _backend_key(self, name: str) -> str | None:
-        """The backend setting a parameter name is (``<backend>.<key>``), or None."""
+        """Return the backend setting a parameter name is (``<backend>.<key>``), or None."""
         prefix = self._backend_name + '.'
         if name.startswith(prefix) and name[len(prefix):] in self._backend_cls.parameters:
             return name[len(prefix):]
         return None
 
     def _backend_values(self, values: dict) -> dict:
-        """The backend's settings among the parameter values, keyed without prefix."""
+        """Return the backend's settings among the parameter values, keyed without prefix."""
         return {key: values[f'{self._backend_name}.{key}']
                 for key in self._backend_cls.parameters}
 
@@ -521,13 +526,18 @@ class AxisNode(LifecycleNode):
         self._joint_pub.publish(js)
 
     def _axis_homed(self) -> bool:
-        """AxisState.homed: the zero is referenced by ~/home, or homing is not required and
+        """
+        Compute AxisState.homed: whether the axis' zero means something.
+
+        It does when the zero is referenced by ~/home, or when homing is not required and
         the backend's zero means something (the simulated slide's does; a device's
-        incremental encoder's does only after homing)."""
+        incremental encoder's does only after homing).
+        """
         return self.loop.snapshot().homed
 
     def _publish_samples(self) -> None:
-        """The samples since the last message, in messages of at most two periods' worth.
+        """
+        Publish the samples since the last message, in messages of at most two periods' worth.
 
         A backlog (after a stall) goes out at most ``SAMPLES_CATCH_UP`` messages per period,
         so that the states in between stay on time; the ring holds ``SAMPLE_MEMORY`` s.
@@ -680,9 +690,12 @@ class AxisNode(LifecycleNode):
             self._refuse('trajectory', str(exc))
 
     def _note_stream_join(self, streaming: bool, first: float, last: float) -> None:
-        """Count (and say) a chunk that starts after the one still in progress ends: a
-        chunk of the stream between them was lost or is late, and the reference is
-        interpolated across the hole."""
+        """
+        Count (and say) a chunk that starts after the one still in progress ends.
+
+        A chunk of the stream between them was lost or is late, and the reference is
+        interpolated across the hole.
+        """
         end, self._stream_end = self._stream_end, last
         if not streaming or end is None or first <= end + STREAM_JOIN_SLACK:
             return
@@ -767,8 +780,11 @@ class AxisNode(LifecycleNode):
         self._accept(goal_handle, self._goal_spec(goal_handle.request))
 
     def _accept(self, goal_handle, spec) -> None:
-        """Keep the goal's spec; a valid goal becomes the active one (~/move_to and ~/home
-        share it: a newer goal of either preempts the older one)."""
+        """
+        Keep the goal's spec; a valid goal becomes the active one.
+
+        ~/move_to and ~/home share it: a newer goal of either preempts the older one.
+        """
         key = bytes(goal_handle.goal_id.uuid)
         self._goal_specs[key] = spec
         if not spec.error:
@@ -781,7 +797,7 @@ class AxisNode(LifecycleNode):
         goal_handle.execute()
 
     def _finish(self, goal_handle, how: str, result, message: str, t0: float):
-        """The single terminal call of a goal (under the goal lock)."""
+        """Make the single terminal call of a goal (under the goal lock)."""
         snap = self.loop.snapshot()
         spec = self._goal_specs.get(bytes(goal_handle.goal_id.uuid))
         target = spec.target if spec else 0.0
@@ -795,7 +811,7 @@ class AxisNode(LifecycleNode):
         return result
 
     def _end_goal(self, goal_handle, how: str) -> None:
-        """The goal's single terminal call (``succeed``, ``abort`` or ``canceled``)."""
+        """Make the goal's single terminal call (``succeed``, ``abort`` or ``canceled``)."""
         with self._goal_lock:
             if goal_handle.is_active:
                 try:
@@ -959,7 +975,8 @@ class AxisNode(LifecycleNode):
 
 
 def main(args=None) -> int:
-    """Console script ``axis_node``; returns the exit status.
+    """
+    Console script ``axis_node``; returns the exit status.
 
     Run as the console script (``args`` None), the process ends with ``os._exit`` once
     the node is down (loop stopped, backend deactivated, context shut down): on this

@@ -1,4 +1,5 @@
-"""``piezoworm``: the stage from a shell, on a plain machine (no ``ros2`` command needed).
+"""
+``piezoworm``: the stage from a shell, on a plain machine (no ``ros2`` command needed).
 
     piezoworm up [--backend sim|device] [--config FILE]   start x, y, stage; Ctrl-C stops them
     piezoworm state [--watch] [--timeout S]               one line per axis and the stage
@@ -19,11 +20,11 @@ from __future__ import annotations
 
 import argparse
 import os
+from pathlib import Path
 import signal
 import sys
 import threading
 import time
-from pathlib import Path
 from typing import Callable
 
 from piezoworm_ros.core.errors import PiezowormError
@@ -69,7 +70,7 @@ def _console():
 
 
 def _stop_on_signals() -> threading.Event:
-    """An event set by SIGINT or SIGTERM (instead of KeyboardInterrupt / termination)."""
+    """Return an event set by SIGINT or SIGTERM (instead of KeyboardInterrupt / termination)."""
     stop = threading.Event()
 
     def handler(signum, frame):
@@ -155,7 +156,8 @@ def _state_lines(snap) -> list[str]:
 
 
 def cmd_state(args) -> int:
-    """Print the axes' and the stage's state once, or until Ctrl-C with --watch.
+    """
+    Print the axes' and the stage's state once, or until Ctrl-C with --watch.
 
     On a terminal the lines are refreshed in place (5 Hz); otherwise a block of lines is
     printed every second.
@@ -183,7 +185,8 @@ def cmd_state(args) -> int:
 
 
 def _run_job(client, job, what: str, progress_of: Callable[[object], float] | None):
-    """Wait for ``job``, with a progress bar on a terminal; Ctrl-C / SIGTERM cancel it.
+    """
+    Wait for ``job``, with a progress bar on a terminal; Ctrl-C / SIGTERM cancel it.
 
     Returns the job's result; raises its StageClientError, or KeyboardInterrupt once the
     canceled job has ended.
@@ -208,7 +211,7 @@ def _run_job(client, job, what: str, progress_of: Callable[[object], float] | No
 
 
 def cmd_home(args) -> int:
-    """Reference the axes (``/stage/home``)."""
+    """Home the axes (``/stage/home``): reference their zero."""
     with _client(args) as client:
         client.wait_ready(args.timeout)
         res = _run_job(client, client.home_async(args.direction, args.speed), 'homing', None)
@@ -276,7 +279,7 @@ def cmd_record(args) -> int:
 
 
 def cmd_report(args) -> int:
-    """Plots, a table and index.html from BAG."""
+    """Write plots, a table and index.html from BAG."""
     from piezoworm_ros.report import default_report_dir, write_report
     index = write_report(args.bag, args.out or default_report_dir(args.bag), stage=args.stage)
     print(f'wrote {index}')
@@ -286,7 +289,7 @@ def cmd_report(args) -> int:
 # ----------------------------------------------------------------------------- parser
 
 def build_parser() -> argparse.ArgumentParser:
-    """The ``piezoworm`` argument parser."""
+    """Build the ``piezoworm`` argument parser."""
     length, speed = _units(parse_length), _units(parse_speed)
     parser = _Parser(prog='piezoworm', description='The piezoworm stage from a shell (no ros2 '
                      'command needed). Lengths in m, or with a unit: 1mm, 500um, 20nm.')

@@ -1,4 +1,5 @@
-"""Drive the stage from a Python script: a synchronous facade over the stage node.
+"""
+Drive the stage from a Python script: a synchronous facade over the stage node.
 
     from piezoworm_ros.client import StageClient
     with StageClient() as stage:
@@ -22,15 +23,14 @@ either it raises :class:`StageClientError` saying the stage has no homing.
 
 from __future__ import annotations
 
+from dataclasses import dataclass, field
 import math
 import os
 import threading
 import time
-from dataclasses import dataclass, field
 from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
-
 from piezoworm_ros.core.errors import PiezowormError
 
 __all__ = ['Job', 'Result', 'StageClient', 'StageClientError', 'StageSnapshot',
@@ -43,7 +43,8 @@ POLL = 0.005  # s
 
 
 class StageClientError(PiezowormError, RuntimeError):
-    """A stage request failed: aborted or refused goal, cancel, timeout, no server.
+    """
+    A stage request failed: aborted or refused goal, cancel, timeout, no server.
 
     ``result`` is the :class:`Result` of the failed job when there is one, else None.
     """
@@ -55,7 +56,8 @@ class StageClientError(PiezowormError, RuntimeError):
 
 @dataclass(frozen=True)
 class Result:
-    """The outcome of one request to the stage.
+    """
+    The outcome of one request to the stage.
 
     Attributes
     ----------
@@ -70,6 +72,7 @@ class Result:
         The numeric fields of the action result in SI units (``rms_error``, ``max_error``,
         ``duration``, ``samples`` of a profile; ``final_x``, ``final_y``, ``final_error``,
         ``elapsed`` of a move; ...), also readable as attributes (``result.rms_error``).
+
     """
 
     success: bool
@@ -94,12 +97,12 @@ class StageSnapshot:
 
     @property
     def mode_name(self) -> str:
-        """The stage's mode as a word (``IDLE``, ``HOLDING``, ``MOVING``, ``PROFILE``, ...)."""
+        """Stage mode as a word (``IDLE``, ``HOLDING``, ``MOVING``, ``PROFILE``, ...)."""
         return mode_name(type(self.stage), self.stage.mode)
 
 
 def mode_name(msg_type: type, mode: int) -> str:
-    """The ``MODE_*`` constant name of ``mode`` in ``msg_type`` without the prefix."""
+    """Return the ``MODE_*`` constant name of ``mode`` in ``msg_type`` without the prefix."""
     for name in dir(msg_type):
         if name.startswith('MODE_') and getattr(msg_type, name) == mode:
             return name[len('MODE_'):]
@@ -122,16 +125,17 @@ def _result_from_action(status: int, msg: Any) -> Result:
 
 def trajectory_from_arrays(t: Sequence[float], x: Sequence[float], y: Sequence[float],
                            joint_names: Sequence[str] = ('x', 'y')):
-    """A ``trajectory_msgs/JointTrajectory`` of two joints from times (s) and positions (m).
+    """
+    Build a ``trajectory_msgs/JointTrajectory`` of two joints from times (s) and positions (m).
 
     Raises
     ------
     StageClientError
         If the arrays are not one-dimensional of one length, or hold a non-finite value.
-    """
-    from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
+    """
     from piezoworm_ros.ros_time import to_duration
+    from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
     try:
         arrays = [np.asarray(a, dtype=float) for a in (t, x, y)]
     except (TypeError, ValueError):
@@ -156,7 +160,8 @@ def _trajectory_duration(msg) -> float:
 
 
 class Spinner:
-    """Spins one node's executor in a daemon thread until :meth:`stop` (then joined).
+    """
+    Spins one node's executor in a daemon thread until :meth:`stop` (then joined).
 
     rclpy 7.1's ``Executor.shutdown`` does not wait for the callback in progress, which then
     fails on destroyed entities (printed at exit as "exception was never retrieved"); here
@@ -185,7 +190,8 @@ class Spinner:
 
 
 class Job:
-    """A running request to the stage (a goal, or a service call).
+    """
+    A running request to the stage (a goal, or a service call).
 
     Made by the ``*_async`` methods of :class:`StageClient`; thread-safe.
     """
@@ -224,16 +230,17 @@ class Job:
 
     # -- the user's side
     def done(self) -> bool:
-        """True once the job has ended (succeeded, failed, canceled) or could not start."""
+        """Tell whether the job has ended (succeeded, failed, canceled) or could not start."""
         return self._done.is_set()
 
     def feedback(self):
-        """The latest action feedback message (None before the first or for a service)."""
+        """Return the latest action feedback message (None before the first or for a service)."""
         with self._lock:
             return self._feedback
 
     def cancel(self, timeout: float = DEFAULT_TIMEOUT) -> Result:
-        """Ask the stage to cancel the goal, wait until it has ended and return its result.
+        """
+        Ask the stage to cancel the goal, wait until it has ended and return its result.
 
         The stage stops both axes (controlled) and ends the goal canceled (``status``
         ``canceled``); a job that had already ended keeps its result. Raises
@@ -253,7 +260,8 @@ class Job:
             raise self._error
 
     def result(self, timeout: float | None = None) -> Result:
-        """Wait for the end of the job; its :class:`Result` if it succeeded.
+        """
+        Wait for the end of the job; its :class:`Result` if it succeeded.
 
         Raises :class:`StageClientError` if it failed (its ``result`` attribute holds the
         stage's answer) or has not ended within ``timeout`` s (default: the job's own
@@ -270,7 +278,8 @@ class Job:
 
 
 class StageClient:
-    """A synchronous client of the stage node (and its axes), see the module docstring.
+    """
+    A synchronous client of the stage node (and its axes), see the module docstring.
 
     Parameters
     ----------
@@ -284,20 +293,19 @@ class StageClient:
         planned duration) its result.
     node_name : str
         Name of the client's own node (a unique suffix is added).
+
     """
 
     def __init__(self, stage: str = 'stage', axes: Sequence[str] = ('x', 'y'),
                  timeout: float = DEFAULT_TIMEOUT, node_name: str = 'piezoworm_client') -> None:
+        from piezoworm_interfaces.action import FollowProfile, MoveStage
+        from piezoworm_interfaces.msg import AxisState, StageState
+        from piezoworm_ros.action_client import ActionClient
         import rclpy
         from rclpy.context import Context
         from rclpy.qos import QoSProfile, ReliabilityPolicy
         from rclpy.signals import SignalHandlerOptions
-
         from std_msgs.msg import String
-
-        from piezoworm_interfaces.action import FollowProfile, MoveStage
-        from piezoworm_interfaces.msg import AxisState, StageState
-        from piezoworm_ros.action_client import ActionClient
 
         os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
         self.stage_name = stage.strip('/')
@@ -344,7 +352,8 @@ class StageClient:
             self._refusal_arrived.notify_all()
 
     def _refusal_reason(self, action: str, since: float, wait: float) -> str:
-        """The stage's reason for rejecting an ``action`` goal sent at ``since``.
+        """
+        Return the stage's reason for rejecting an ``action`` goal sent at ``since``.
 
         The reason travels on ``~/refusals``, beside the goal response: wait up to ``wait``
         s for it; '' if none came.
@@ -397,7 +406,7 @@ class StageClient:
             time.sleep(POLL)
 
     def state(self, timeout: float = DISCOVERY_TIMEOUT) -> StageSnapshot:
-        """The latest stage and axis states (waits up to ``timeout`` s for the first ones)."""
+        """Return the latest stage and axis states (waiting up to ``timeout`` s for the first)."""
         def latest():
             with self._lock:
                 if self._stage_state is None or len(self._axis_state) < len(self.axes):
@@ -414,7 +423,8 @@ class StageClient:
         return snapshot
 
     def wait_ready(self, timeout: float | None = None) -> StageSnapshot:
-        """Wait until the stage's actions are up and it holds its axes; return the state.
+        """
+        Wait until the stage's actions are up and it holds its axes; return the state.
 
         Raises :class:`StageClientError` after ``timeout`` s (default: the client's), naming
         what is missing, or the stage's fault.
@@ -490,7 +500,7 @@ class StageClient:
         return job
 
     def _wait(self, job: Job, timeout: float | None) -> Result:
-        """The blocking form: the job's result; on timeout cancel it, then raise."""
+        """Wait for the job's result (the blocking form); on timeout cancel it, then raise."""
         try:
             return job.result(timeout)
         except StageClientError:
@@ -517,7 +527,8 @@ class StageClient:
 
     def move_to(self, x: float, y: float, max_velocity: float = 0.0, tolerance: float = 0.0,
                 timeout: float | None = None) -> Result:
-        """Move to (x, y) m, both axes starting and arriving together.
+        """
+        Move to (x, y) m, both axes starting and arriving together.
 
         ``max_velocity`` m/s (0: the stage's axis limits), ``tolerance`` m (0: the stage's
         default). Returns the result (``final_x``, ``final_y``, ``final_error``,
@@ -551,7 +562,8 @@ class StageClient:
                           f'{duration:g} s)', planned=duration)
 
     def follow(self, profile, timeout: float | None = None) -> Result:
-        """Follow a timed XY profile.
+        """
+        Follow a timed XY profile.
 
         ``profile`` is a ``JointTrajectory`` (joints = the axes), a tuple of arrays
         ``(t, x, y)`` (s from the start, m absolute) or an (N, 3) array of rows t, x, y.
@@ -563,13 +575,13 @@ class StageClient:
         return self._wait(self.follow_async(profile), timeout)
 
     def path_profile(self, points, speed: float):
-        """Time a polyline as the stage times its ``~/path``; a JointTrajectory.
+        """
+        Time a polyline as the stage times its ``~/path``; a JointTrajectory.
 
         ``points`` is an (N, 2) array (m), ``speed`` m/s: stop-at-corner timing within the
         stage's axis limits (read from the stage's parameters).
         """
-        from piezoworm_ros.core.planner import MoveLimits, PlanningError, \
-            time_parameterise_path
+        from piezoworm_ros.core.planner import MoveLimits, PlanningError, time_parameterise_path
         params = self._stage_parameters(
             [f'{a}.{p}' for a in self.axes for p in ('max_velocity', 'max_acceleration',
                                                      'max_jerk')] + ['point_period'])
@@ -594,7 +606,8 @@ class StageClient:
         return self.follow_async(self.path_profile(points, speed))
 
     def follow_path(self, points, speed: float, timeout: float | None = None) -> Result:
-        """Travel the polyline ``points`` ((N, 2) array of x, y in m) at ``speed`` m/s.
+        """
+        Travel the polyline ``points`` ((N, 2) array of x, y in m) at ``speed`` m/s.
 
         It stops at each corner and is sent as a profile, so the result has its RMS error.
         """
@@ -602,10 +615,9 @@ class StageClient:
 
     def home_async(self, direction: int = 0, max_velocity: float = 0.0) -> Job:
         """Start homing; see :meth:`home`."""
+        from piezoworm_interfaces.action import Home
         from rclpy.action import get_action_names_and_types
         from std_srvs.srv import Trigger
-
-        from piezoworm_interfaces.action import Home
         name = self._name('home')
 
         def offered():
@@ -631,7 +643,8 @@ class StageClient:
 
     def home(self, direction: int = 0, max_velocity: float = 0.0,
              timeout: float | None = None) -> Result:
-        """Reference the stage's axes through ``/<stage>/home`` (see the module docstring).
+        """
+        Home the stage's axes through ``/<stage>/home`` (see the module docstring).
 
         Raises :class:`StageClientError` if the stage has no homing or homing failed.
         """

@@ -1,4 +1,5 @@
-"""``piezoworm_device_emulator``: the stage's I/O device in Python, over UDP on 127.0.0.1.
+"""
+``piezoworm_device_emulator``: the stage's I/O device in Python, over UDP on 127.0.0.1.
 
 It speaks ``docs/device_protocol.md`` exactly: one device with one or two named channels,
 each an encoder counter with an index mark and two analogue outputs driving the core's
@@ -29,6 +30,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+from dataclasses import dataclass, fields, replace
 import json
 import math
 import queue
@@ -40,11 +42,9 @@ import subprocess
 import sys
 import threading
 import time
-from dataclasses import dataclass, fields, replace
 from typing import Callable
 
 import numpy as np
-
 from piezoworm_ros.core import device_protocol as dp
 from piezoworm_ros.core.errors import ParameterError, PiezowormError
 from piezoworm_ros.core.homing import DEFAULT_INDEX_POSITION, IndexMark
@@ -136,7 +136,7 @@ class Channel:
         return int(math.floor((self.plant.slide_position + noise) / self.resolution + 0.5))
 
     def latch(self) -> int:
-        """The encoder count latched now (noise drawn per latch, as the sim backend)."""
+        """Latch the encoder count now (noise drawn per latch, as the sim backend)."""
         if self.stuck_count is not None:
             return self.stuck_count
         if self.noise_index >= _NOISE_BLOCK:
@@ -174,7 +174,8 @@ class Channel:
                                    amp.max_output_voltage)) < 1e-9)
 
     def step(self, sample_rate: float) -> None:
-        """Advance the plant over one tick with the outputs held (the ramp of the safe state).
+        """
+        Advance the plant over one tick with the outputs held (the ramp of the safe state).
 
         A channel that is not armed and at rest is not stepped (nothing would change), which
         keeps an idle emulator cheap.
@@ -195,7 +196,8 @@ class Channel:
 
 
 class DeviceEmulator:
-    """The device: channels, the UDP socket, the tick loop and the fault injection.
+    """
+    The device: channels, the UDP socket, the tick loop and the fault injection.
 
     Parameters
     ----------
@@ -207,6 +209,7 @@ class DeviceEmulator:
         ``'realtime'`` or ``'lockstep'``.
     params : AxisParameters, optional
         Axis parameters of every channel (defaults: the sim backend's).
+
     """
 
     def __init__(self, channel_names: list[str], port: int = DEFAULT_PORT,
@@ -284,7 +287,7 @@ class DeviceEmulator:
         self._emit_line(record)
 
     def run(self) -> None:
-        """The device loop, until :meth:`stop` or a ``quit`` command."""
+        """Run the device loop, until :meth:`stop` or a ``quit`` command."""
         self.emit('started', port=self.port, pace=self.pace, sample_rate=self.sample_rate,
                   channels=[ch.name for ch in self.channels], boot_id=self.boot_id,
                   protocol_version=self.protocol_version,
@@ -496,7 +499,7 @@ class DeviceEmulator:
 
     def _session_channel(self, index: int, session: int, seq: int,
                          address: tuple) -> Channel | None:
-        """The channel if the frame belongs to its session (counted as foreign if not)."""
+        """Return the channel if the frame belongs to its session (counted as foreign if not)."""
         if index >= len(self.channels):
             self.bad_frames += 1
             return None
@@ -643,7 +646,7 @@ class DeviceEmulator:
             self.command(line)
 
     def command(self, line: str) -> None:
-        """Apply one run-time command (see the module docstring)."""
+        """Apply one run-time command: see the module docstring."""
         words = line.split()
         if not words:
             return
@@ -696,7 +699,7 @@ class DeviceEmulator:
 
 
 def _corrupted(data: bytes, rng: random.Random) -> bytes:
-    """``data`` with one random bit flipped."""
+    """Return ``data`` with one random bit flipped."""
     buf = bytearray(data)
     i = rng.randrange(len(buf))
     buf[i] ^= 1 << rng.randrange(8)
@@ -791,9 +794,9 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-
 def wait_until(predicate: Callable[[], bool], timeout: float, poll: float = 0.002) -> bool:
-    """Poll ``predicate`` until it is true or ``timeout`` s passed; its last value.
+    """
+    Poll ``predicate`` until it is true or ``timeout`` s passed; its last value.
 
     For scripts and tests that watch an emulator and the host side together.
     """
@@ -806,7 +809,8 @@ def wait_until(predicate: Callable[[], bool], timeout: float, poll: float = 0.00
 
 
 class EmulatorProcess:
-    """``piezoworm_device_emulator`` as a child process, for tests, benchmarks and the demo.
+    """
+    ``piezoworm_device_emulator`` as a child process, for tests, benchmarks and the demo.
 
     Starts it with ``args`` (``--port 0`` unless a port is given), waits for the
     ``started`` event and collects every event line in :attr:`events` from a thread.
@@ -819,6 +823,7 @@ class EmulatorProcess:
         The program to run; default: this module under the current interpreter.
     start_timeout : float
         s to wait for the ``started`` event.
+
     """
 
     def __init__(self, args: list[str] | None = None, executable: str | None = None,
@@ -850,11 +855,11 @@ class EmulatorProcess:
             self._stderr_tail.append(line)
 
     def stderr_tail(self) -> str:
-        """The emulator's last lines on stderr."""
+        """Return the emulator's last lines on stderr."""
         return ''.join(self._stderr_tail)[-2000:]
 
     def describe(self) -> str:
-        """Running or its exit status, the last events and stderr lines: for error messages."""
+        """Describe the emulator for error messages: running or exit status, events, stderr."""
         status = self.proc.poll()
         with self._cond:
             last = self.events[-5:]
@@ -872,13 +877,13 @@ class EmulatorProcess:
                 self._cond.notify_all()
 
     def command(self, line: str) -> None:
-        """Send one run-time command (``'stall 50'``, ``'report'``, ...)."""
+        """Send one run-time command, such as ``'stall 50'`` or ``'report'``."""
         self.proc.stdin.write(line.rstrip('\n') + '\n')
         self.proc.stdin.flush()
 
     def wait_for(self, event: str, timeout: float = 5.0, after: int = 0,
                  **match) -> dict | None:
-        """The first event named ``event`` (with the ``match`` values) at index >= ``after``."""
+        """Wait for the first event ``event`` (with the ``match`` values) at index >= ``after``."""
         deadline = time.monotonic() + timeout
         with self._cond:
             while True:
@@ -893,7 +898,7 @@ class EmulatorProcess:
                 self._cond.wait(remaining)
 
     def report(self, channel: str, timeout: float = 5.0) -> dict | None:
-        """The channel's ``state`` event after a ``report`` command."""
+        """Return the channel's ``state`` event after a ``report`` command."""
         mark = len(self.events)
         self.command('report')
         return self.wait_for('state', timeout, after=mark, channel=channel)

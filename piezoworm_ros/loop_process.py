@@ -1,4 +1,5 @@
-"""The axis' 10 kHz control loop in a process of its own, and the node's handle on it.
+"""
+The axis' 10 kHz control loop in a process of its own, and the node's handle on it.
 
 No rclpy here: the loop process (``python -m piezoworm_ros.loop_process``) imports only the
 core, the backend and the standard library, so no ROS executor thread, no DDS thread and no
@@ -29,9 +30,11 @@ outputs).
 
 from __future__ import annotations
 
+from dataclasses import dataclass, field, replace
 import gc
 import math
 import mmap
+from multiprocessing.connection import Connection
 import os
 import pickle
 import select
@@ -41,12 +44,10 @@ import subprocess
 import sys
 import threading
 import time
-from dataclasses import dataclass, field, replace
-from multiprocessing.connection import Connection
 from typing import Any
 
 from piezoworm_ros.core.errors import BackendError, PiezowormError
-from piezoworm_ros.core.sample_stream import SampleRing, ring_nbytes
+from piezoworm_ros.core.sample_stream import ring_nbytes, SampleRing
 from piezoworm_ros.core.shared_state import SharedBox
 
 _BOX_BYTES = 64 * 1024
@@ -154,7 +155,8 @@ class _Server:
         return info
 
     def _set_realtime(self) -> None:
-        """Run once in the loop thread (SCHED_FIFO is per thread on Linux).
+        """
+        Run once in the loop thread (SCHED_FIFO is per thread on Linux).
 
         The process' main thread (the requests) gets the same priority: it takes the GIL
         now and then, and preempted by ordinary work while holding it, it would stall the
@@ -257,7 +259,7 @@ class _Server:
             return ('err', _picklable(exc))
 
     def fail_safe(self, why: str) -> int:
-        """The node is gone: clamp 0 V, backend deactivated, say so, exit."""
+        """Fail safe when the node is gone: clamp 0 V, backend deactivated, say so, exit."""
         t_seen = time.monotonic() if self.node_gone_at is None else self.node_gone_at
         clamp = extender = math.nan
         if self.loop is not None:
@@ -294,8 +296,11 @@ def _picklable(exc: BaseException) -> BaseException:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m piezoworm_ros.loop_process CONN_FD SHM_FD CAPACITY LIFELINE_FD`` (started by
-    the node)."""
+    """
+    Run the loop process: ``python -m piezoworm_ros.loop_process`` (started by the node).
+
+    The arguments are ``CONN_FD SHM_FD CAPACITY LIFELINE_FD``.
+    """
     args = sys.argv[1:] if argv is None else argv
     conn_fd, shm_fd, capacity, lifeline = (int(a) for a in args[:4])
     # Ctrl-C in a terminal reaches the whole process group: the node decides, the loop
@@ -322,7 +327,8 @@ def main(argv: list[str] | None = None) -> int:
 
 # ====================================================================== node side
 class LoopProcess:
-    """The node's handle on its loop process: start, requests, the shared state.
+    """
+    The node's handle on its loop process: start, requests, the shared state.
 
     Parameters
     ----------
@@ -330,6 +336,7 @@ class LoopProcess:
         Axis name (for messages).
     sample_capacity : int
         Samples the shared stream holds.
+
     """
 
     def __init__(self, name: str, sample_capacity: int) -> None:
@@ -385,7 +392,7 @@ class LoopProcess:
         return value
 
     def shared(self) -> LoopShared | None:
-        """The latest snapshot, statistics and time base the loop published."""
+        """Return the latest snapshot, statistics and time base the loop published."""
         try:
             value = self.box.read()
         except TimeoutError:
@@ -424,9 +431,11 @@ class LoopProcess:
 
 
 class RemoteLoop:
-    """The node's view of the :class:`~piezoworm_ros.core.axis_loop.AxisLoop` in the loop
-    process: the same methods, run there; snapshot, statistics and samples from shared
-    memory."""
+    """
+    The node's view of the :class:`~piezoworm_ros.core.axis_loop.AxisLoop` in the loop process.
+
+    The same methods, run there; snapshot, statistics and samples from shared memory.
+    """
 
     def __init__(self, process: LoopProcess, limits: Any) -> None:
         self._process = process
@@ -477,7 +486,7 @@ class RemoteLoop:
 
     @property
     def info(self) -> dict:
-        """What the loop process reported about itself (pid, scheduling, affinity, gc)."""
+        """Report of the loop process about itself (pid, scheduling, affinity, gc)."""
         shared = self._process.shared()
         return dict(shared.info) if shared is not None else {}
 
@@ -529,11 +538,11 @@ class RemoteBackend:
         return shared.backend_lifecycle if shared is not None else 'unconfigured'
 
     def diagnostics(self) -> dict[str, str]:
-        """The backend's own ``/diagnostics`` figures (a request to the loop process)."""
+        """Return the backend's own ``/diagnostics`` figures (a request to the loop process)."""
         return self._process.request('backend', 'diagnostics', ())
 
     def ended(self, state: str) -> None:
-        """The loop process ended with the backend in ``state``."""
+        """Record that the loop process ended with the backend in ``state``."""
         self._final = state
 
     def apply_setting(self, key: str, value: Any) -> None:

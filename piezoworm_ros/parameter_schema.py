@@ -1,4 +1,5 @@
-"""One way to declare and validate a node's ROS parameters: a table of :class:`ParamSpec`.
+"""
+One way to declare and validate a node's ROS parameters: a table of :class:`ParamSpec`.
 
 A node lists its parameters once (name, default, description, range, whether read-only or
 read at startup only); :class:`ParameterSchema` builds the descriptors, declares them on the
@@ -22,12 +23,11 @@ either end leaves that end open.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
+import math
 from typing import Any, Callable, Iterable, Mapping
 
-from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
-                                ParameterType)
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType
 
 __all__ = ['ParamSpec', 'ParameterSchema']
 
@@ -43,7 +43,8 @@ STARTUP_ONLY_CONSTRAINT = ('read at startup only: a later change is refused; set
 
 @dataclass(frozen=True)
 class ParamSpec:
-    """One parameter.
+    """
+    One parameter.
 
     Parameters
     ----------
@@ -61,12 +62,13 @@ class ParamSpec:
         Read once at startup; a later change is refused with that reason (by
         :meth:`ParameterSchema.check`, so that the reason says so, unlike ROS's read-only
         refusal).
+
     """
 
     name: str
     default: Any
     description: str
-    range: tuple[float | None, float | None] | None = None
+    range: tuple[float | None, float | None] | None = None  # noqa: A003 (ROS's name)
     read_only: bool = False
     startup_only: bool = False
 
@@ -78,11 +80,11 @@ class ParamSpec:
 
     @property
     def kind(self) -> type:
-        """The Python type of the value (``list`` for arrays)."""
+        """Python type of the value (``list`` for arrays)."""
         return list if isinstance(self.default, (list, tuple)) else type(self.default)
 
     def descriptor(self) -> ParameterDescriptor:
-        """The ROS descriptor (type, description, range, read-only or startup-only)."""
+        """Build the ROS descriptor: type, description, range, read-only or startup-only."""
         if self.kind is list:
             if all(isinstance(v, str) for v in self.default):
                 ptype = ParameterType.PARAMETER_STRING_ARRAY
@@ -139,7 +141,8 @@ class ParamSpec:
 
 
 class ParameterSchema:
-    """A node's parameters: declared once, checked as a whole.
+    """
+    A node's parameters: declared once, checked as a whole.
 
     Parameters
     ----------
@@ -149,6 +152,7 @@ class ParameterSchema:
         ``rules(values) -> reason`` for what involves several parameters; ``values`` maps
         every name to the value it would have after the change (see :meth:`merged`); ''
         accepts. It runs only once every value has passed its own spec.
+
     """
 
     def __init__(self, specs: Iterable[ParamSpec],
@@ -165,7 +169,8 @@ class ParameterSchema:
         return {n: s.default for n, s in self.specs.items()}
 
     def declare(self, node) -> None:
-        """Declare every parameter on ``node`` (overrides from the parameter file apply).
+        """
+        Declare every parameter on ``node`` (overrides from the parameter file apply).
 
         A parameter declared already (one the node reads first to build its schema, such as
         the backend that brings its own settings) is left as it is.
@@ -175,8 +180,10 @@ class ParameterSchema:
                                      if not node.has_parameter(s.name)])
 
     def startup_reason(self, node) -> str:
-        """Why the values ``node`` holds after :meth:`declare` must be refused, checked as a
-        whole ('' to take them).
+        """
+        Say why the values ``node`` holds after :meth:`declare` must be refused ('' to take them).
+
+        The values are checked as a whole.
 
         Declaring calls a node's on-set-parameters callback once per parameter, so that the
         rules there would see a parameter file's values against the defaults of those not
@@ -189,8 +196,12 @@ class ParameterSchema:
         return {n: node.get_parameter(n).value for n in self.specs if node.has_parameter(n)}
 
     def merged(self, proposed: Mapping[str, Any], current: Mapping[str, Any]) -> dict:
-        """Every parameter's value after the change ``proposed`` to ``current`` (missing
-        ones take their defaults; an ``int`` given for a ``float`` becomes a ``float``)."""
+        """
+        Return every parameter's value after the change ``proposed`` to ``current``.
+
+        Missing ones take their defaults; an ``int`` given for a ``float`` becomes a
+        ``float``.
+        """
         merged = dict(self.defaults())
         merged.update(current)
         merged.update({n: (float(v) if n in self.specs and self.specs[n].kind is float
@@ -200,7 +211,8 @@ class ParameterSchema:
 
     def check(self, proposed: Mapping[str, Any], current: Mapping[str, Any],
               started: bool = True) -> str:
-        """Why the change ``proposed`` must be refused ('' to accept it whole).
+        """
+        Why the change ``proposed`` must be refused ('' to accept it whole).
 
         ``current`` are the values before it (missing ones take their defaults);
         ``started`` refuses changes of ``startup_only`` parameters.

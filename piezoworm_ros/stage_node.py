@@ -1,4 +1,5 @@
-"""``stage_node``: XY moves and profiles for the axis nodes, as actions and topics.
+"""
+``stage_node``: XY moves and profiles for the axis nodes, as actions and topics.
 
     ros2 run piezoworm_ros stage_node --ros-args -r __node:=stage [--params-file config/stage.yaml]
 
@@ -36,18 +37,31 @@ figure.
 
 from __future__ import annotations
 
+from collections import deque
+from dataclasses import dataclass, field
 import math
 import signal
 import sys
 import time
-from collections import deque
-from dataclasses import dataclass, field
 
-import numpy as np
-import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from nav_msgs.msg import Path
+import numpy as np
+from piezoworm_interfaces.action import FollowProfile, Home, MoveStage
+from piezoworm_interfaces.msg import AxisSamples, AxisState, StageState
+from piezoworm_ros.action_client import ActionClient
+from piezoworm_ros.core.errors import ParameterError
+from piezoworm_ros.core.planner import (MoveLimits, PlanningError, time_parameterise_path,
+                                        TimedProfile)
+from piezoworm_ros.core.stage_job import (AxisView, CHUNK_QUEUE_DEPTH, Feedback, Finish,
+                                          JobSettings, MOVE, PROFILE, SampleBlock, SendChunk,
+                                          StageJob, StopAxes)
+from piezoworm_ros.core.stage_planner import plan_stage_move, plan_stage_profile
+from piezoworm_ros.parameter_schema import ParameterSchema, ParamSpec
+from piezoworm_ros.ros_context import ros_context
+from piezoworm_ros.ros_time import now_s, seconds, to_duration, to_time
 from rcl_interfaces.msg import ParameterType, SetParametersResult
+import rclpy
 from rclpy.action import ActionServer, CancelResponse, GoalResponse
 from rclpy.exceptions import InvalidParameterValueException, ParameterException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
@@ -58,20 +72,6 @@ from rclpy.signals import SignalHandlerOptions
 from std_msgs.msg import String
 from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
-
-from piezoworm_interfaces.action import FollowProfile, Home, MoveStage
-from piezoworm_ros.action_client import ActionClient
-from piezoworm_interfaces.msg import AxisSamples, AxisState, StageState
-from piezoworm_ros.core.errors import ParameterError
-from piezoworm_ros.core.planner import MoveLimits, PlanningError, TimedProfile, \
-    time_parameterise_path
-from piezoworm_ros.core.stage_job import (CHUNK_QUEUE_DEPTH, MOVE, PROFILE, AxisView,
-                                          Feedback, Finish, JobSettings, SampleBlock,
-                                          SendChunk, StageJob, StopAxes)
-from piezoworm_ros.core.stage_planner import plan_stage_move, plan_stage_profile
-from piezoworm_ros.parameter_schema import ParameterSchema, ParamSpec
-from piezoworm_ros.ros_context import ros_context
-from piezoworm_ros.ros_time import now_s, seconds, to_duration, to_time
 
 STEP_PERIOD = 0.01         # s, period of the timer that steps the active job
 DIAGNOSTICS_PERIOD = 1.0   # s
@@ -95,18 +95,18 @@ _GLOBAL_SPECS = [
     ParamSpec('state_rate_hz', 50.0, 'rate of ~/state, Hz', (1.0, 1000.0)),
     ParamSpec('axis_timeout', 0.45, 'an axis with no state for this long is lost, s',
               (0.01, 60.0)),
-    ParamSpec('tolerance', 1e-7, 'default distance to a job\'s last point within which it has '
+    ParamSpec('tolerance', 1e-7, "default distance to a job's last point within which it has "
               'arrived, m', (1e-9, 1e-3)),
     ParamSpec('settle_time', 0.05, 'a job succeeds once within tolerance of its last point '
               'this long, s', (0.0, 10.0)),
     ParamSpec('settle_timeout', 2.0, 'a job aborts if not settled this long after the '
               'planned arrival, s', (0.01, 60.0)),
-    ParamSpec('approach_dwell', 0.2, 'hold at a profile\'s first point after an approach move '
+    ParamSpec('approach_dwell', 0.2, "hold at a profile's first point after an approach move "
               'before the profile starts, s', (0.0, 10.0)),
     ParamSpec('pair_tolerance', 0.01, 'largest time offset of paired x/y state samples for '
               'eq. 11 (used only without ~/samples), s', (1e-5, 1.0)),
-    ParamSpec('plan_tolerance', 1e-6, 'a job aborts when an axis\' setpoint stays further than '
-              'this from the streamed plan (at the states\' stamps) for 0.1 s, m',
+    ParamSpec('plan_tolerance', 1e-6, "a job aborts when an axis' setpoint stays further than "
+              "this from the streamed plan (at the states' stamps) for 0.1 s, m",
               (1e-10, 1e-3)),
     ParamSpec('max_clock_offset', 0.02, 'largest clock offset of an axis (state receipt '
               'minus stamp) the stage accepts jobs with, s', (1e-4, 1.0)),
@@ -127,7 +127,7 @@ MIN_GOAL_VELOCITY = 1e-9
 
 
 def _stage_rules(axes: list[str]):
-    """The cross-parameter rules of the stage's parameters."""
+    """Return the cross-parameter rules of the stage's parameters."""
     def rules(v) -> str:
         if v['lookahead'] < 2.0 * v['chunk_period']:
             return (f'lookahead ({v["lookahead"]!r} s) must be at least twice chunk_period '
@@ -145,7 +145,7 @@ def _stage_rules(axes: list[str]):
 
 
 def stage_schema(axes: list[str]) -> ParameterSchema:
-    """The stage node's parameters for ``axes`` (``axes`` itself is declared first)."""
+    """Return the stage node's parameters for ``axes`` (``axes`` itself is declared first)."""
     specs = list(_GLOBAL_SPECS)
     for axis in axes:
         specs += [ParamSpec(f'{axis}.{s.name}', s.default, f'axis {axis}: {s.description}',
@@ -155,7 +155,8 @@ def stage_schema(axes: list[str]) -> ParameterSchema:
 
 def profile_from_trajectory(msg: JointTrajectory, axes: list[str], limits,
                             travel) -> TimedProfile:
-    """A validated :class:`TimedProfile` (columns in ``axes`` order) from a trajectory.
+    """
+    Build a validated :class:`TimedProfile` (columns in ``axes`` order) from a trajectory.
 
     Joints must name exactly the axes (any order); each point needs one position per
     joint; ``time_from_start`` is relative to the profile's start (``header.stamp``, see
@@ -191,7 +192,8 @@ def profile_from_trajectory(msg: JointTrajectory, axes: list[str], limits,
 
 def profile_from_path(msg: Path, axes: list[str], speed: float, limits, travel,
                       point_period: float) -> TimedProfile:
-    """A :class:`TimedProfile` along a ``nav_msgs/Path`` (pose x, y -> the two axes) at ``speed``.
+    """
+    Build a :class:`TimedProfile` along a ``nav_msgs/Path`` (pose x, y -> the axes) at ``speed``.
 
     Stop-at-corner timing of :func:`time_parameterise_path`; orientation, z and the frame
     are ignored. The poses are checked (finite, within travel) and the duration bounded
@@ -382,7 +384,7 @@ class StageNode(Node):
         return SetParametersResult(successful=True)
 
     def limits(self, max_velocity: float = 0.0) -> list[MoveLimits]:
-        """The axes' MoveLimits from the parameters, velocity capped by ``max_velocity`` > 0."""
+        """Return the axes' MoveLimits (parameters), velocity capped by ``max_velocity`` if > 0."""
         out = []
         for a in self.axes:
             v = self._p(f'{a}.max_velocity')
@@ -394,11 +396,11 @@ class StageNode(Node):
         return out
 
     def travel(self) -> list[tuple[float, float]]:
-        """The axes' soft travel ranges, m."""
+        """Return the axes' soft travel ranges, m."""
         return [(self._p(f'{a}.travel_min'), self._p(f'{a}.travel_max')) for a in self.axes]
 
     def settings(self) -> JobSettings:
-        """The job parameters now."""
+        """Return the job parameters now."""
         names = ('chunk_period', 'lookahead', 'start_delay', 'axis_timeout', 'tolerance',
                  'settle_time', 'settle_timeout', 'pair_tolerance', 'plan_tolerance')
         return JobSettings(**{n: float(self._p(n)) for n in names})
@@ -426,8 +428,11 @@ class StageNode(Node):
                                             np.asarray(msg.error, dtype=float)))
 
     def _ask_limits(self, index: int) -> None:
-        """Read the axis node's limits once (asynchronously: the answer comes back as a
-        callback, nothing waits for it)."""
+        """
+        Read the axis node's limits once, asynchronously.
+
+        The answer comes back as a callback; nothing waits for it.
+        """
         link = self._links[index]
         client = self._param_clients[index]
         if not client.services_are_ready():
@@ -454,8 +459,12 @@ class StageNode(Node):
         return views
 
     def _axis_problem(self, stale: bool = False) -> str:
-        """Why a job cannot be taken now ('' if it can); ``stale``: an axis silent for
-        ``axis_timeout`` counts too (a job itself waits for fresh states before it plans)."""
+        """
+        Say why a job cannot be taken now ('' if it can).
+
+        ``stale``: an axis silent for ``axis_timeout`` counts too (a job itself waits for
+        fresh states before it plans).
+        """
         now = now_s(self)
         timeout = self._p('axis_timeout')
         limit = self._p('max_clock_offset')
@@ -486,8 +495,8 @@ class StageNode(Node):
             mine = self._p(f'{link.name}.{stage_name}')
             theirs = link.limits[axis_name]
             if sign * mine > sign * theirs:
-                return (f'{link.name}.{stage_name} = {mine:.6g} exceeds the axis node\'s '
-                        f'{axis_name} = {theirs:.6g}: lower it (or raise the axis\')')
+                return (f"{link.name}.{stage_name} = {mine:.6g} exceeds the axis node's "
+                        f"{axis_name} = {theirs:.6g}: lower it (or raise the axis')")
         return ''
 
     # ------------------------------------------------------------------ requests -> jobs
@@ -523,7 +532,7 @@ class StageNode(Node):
         return StageJob(MOVE, 'move_to', planner, self.settings(), len(axes), axes, tol)
 
     def _profile_job(self, prof: TimedProfile, source: str, start_stamp: float) -> StageJob:
-        """A profile job; ``start_stamp`` > 0 schedules its time 0 at that ROS time."""
+        """Make a profile job; ``start_stamp`` > 0 schedules its time 0 at that ROS time."""
         limits = self.limits()
         dwell, point_period = self._p('approach_dwell'), self._p('point_period')
 
@@ -533,9 +542,12 @@ class StageNode(Node):
         return StageJob(PROFILE, source, planner, self.settings(), len(self.axes), self.axes)
 
     def _profile_spec(self, msg: JointTrajectory, source: str) -> StageJob:
-        """A profile job from a trajectory (joint_trajectory_controller's conventions:
+        """
+        Make a profile job from a trajectory, by joint_trajectory_controller's conventions.
+
         ``header.stamp`` 0 starts as soon as possible, a later stamp schedules time 0 of the
-        profile at that ROS time, a profile wholly in the past is refused)."""
+        profile at that ROS time, a profile wholly in the past is refused.
+        """
         prof = profile_from_trajectory(msg, self.axes, self.limits(), self.travel())
         stamp = seconds(msg.header.stamp)
         if stamp > 0.0:
@@ -583,8 +595,11 @@ class StageNode(Node):
                 else FollowProfile.Result)
 
     def _execute(self, goal_handle):
-        """The action servers' default execute callback, which the node never triggers
-        (each goal is executed with its job's outcome, see :meth:`_complete`)."""
+        """
+        Serve as the action servers' default execute callback, which the node never triggers.
+
+        Each goal is executed with its job's outcome, see :meth:`_complete`.
+        """
         goal_handle.abort()
         return self._result_type(goal_handle)(success=False, message='not run by a job')
 
@@ -745,7 +760,7 @@ class StageNode(Node):
 
     def _home_finished(self, homing: StageHoming, outcome: str, message: str,
                        index_position: float = math.nan) -> None:
-        """The one terminal call of the ~/home goal (through its execute callback)."""
+        """Make the one terminal call of the ~/home goal (through its execute callback)."""
         self._homing = None
         if outcome != 'succeed':
             self._last_abort = f'home: {message}'
@@ -808,7 +823,7 @@ class StageNode(Node):
         self._chunks_sent += 1
 
     def _stop_axes(self, axes) -> None:
-        """A controlled stop: an empty trajectory, after the chunks already sent."""
+        """Stop the axes under control: an empty trajectory, after the chunks already sent."""
         for i in axes:
             self._traj_pub[i].publish(JointTrajectory(joint_names=[self.axes[i]]))
 
@@ -901,7 +916,7 @@ class StageNode(Node):
                                                 else 'unknown')
             values[f'{a} sample gaps'] = str(link.sample_gaps)
             values[f'{a} limits'] = ('unknown' if link.limits is None else
-                                     self._limit_problem(link) or 'within the axis\' own')
+                                     self._limit_problem(link) or "within the axis' own")
         status = DiagnosticStatus(name=f'{self.get_name()}: stage', hardware_id='piezoworm stage')
         if problem:
             status.level, status.message = DiagnosticStatus.ERROR, problem
@@ -928,8 +943,12 @@ class StageNode(Node):
 
 
 def _executor():
-    """rclpy's events executor (C++: about a fifth of the single-threaded executor's CPU
-    time per message) where this rclpy has it, else the single-threaded executor."""
+    """
+    Return rclpy's events executor where this rclpy has it, else the single-threaded one.
+
+    The events executor (C++) takes about a fifth of the single-threaded executor's CPU
+    time per message.
+    """
     try:
         from rclpy.experimental import EventsExecutor
     except ImportError:

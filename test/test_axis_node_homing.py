@@ -2,19 +2,18 @@
 import math
 import time
 
+from builtin_interfaces.msg import Duration
+from conftest import spin_in_threads, wait_for
+from piezoworm_interfaces.action import Home, MoveAxis
+from piezoworm_interfaces.msg import AxisState
+from piezoworm_ros.axis_node import AxisNode
 import pytest
 import rclpy
-from builtin_interfaces.msg import Duration
 from rclpy.action import ActionClient
 from rclpy.executors import MultiThreadedExecutor
 from std_msgs.msg import Float64
 from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
-
-from conftest import spin_in_threads, wait_for
-from piezoworm_interfaces.action import Home, MoveAxis
-from piezoworm_interfaces.msg import AxisState
-from piezoworm_ros.axis_node import AxisNode
 
 pytestmark = pytest.mark.node
 

@@ -3,15 +3,14 @@ import math
 import threading
 import time
 
+from piezoworm_interfaces.msg import AxisState
+from piezoworm_ros.axis_node import AxisNode
+from piezoworm_ros.core.errors import ParameterError
 import pytest
 import rclpy
 from rclpy.executors import MultiThreadedExecutor
 from rclpy.parameter import Parameter
 from std_msgs.msg import Float64
-
-from piezoworm_ros.axis_node import AxisNode
-from piezoworm_ros.core.errors import ParameterError
-from piezoworm_interfaces.msg import AxisState
 
 pytestmark = pytest.mark.node
 
@@ -165,11 +164,14 @@ def test_bad_setpoint_is_refused_and_counted(running):
 
 
 def test_a_hole_in_the_stream_is_counted_and_a_continuation_is_not(running):
-    """A chunk that starts after the one still playing ends (a chunk between them lost) is
-    counted in trajectory_gaps; one that starts where the previous one ends is not."""
-    from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
+    """
+    A hole in the chunk stream is counted in trajectory_gaps, a continuation is not.
 
+    A chunk that starts after the one still playing ends (a chunk between them lost) is
+    counted; one that starts where the previous one ends is not.
+    """
     from piezoworm_ros.ros_time import to_duration, to_time
+    from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
     node, peer = running
     pub = peer.create_publisher(JointTrajectory, '/inproc_x/trajectory', 10)
     try:

@@ -1,4 +1,5 @@
-"""System tests: the managed axis node and its loop process (the installed executable).
+"""
+System tests: the managed axis node and its loop process (the installed executable).
 
 Lifecycle transitions through the standard ``lifecycle_msgs`` services with their effects
 on the backend; ``autostart`` false; the loop process imports no rclpy; the node killed
@@ -11,14 +12,13 @@ import signal
 import subprocess
 import time
 
-import pytest
-from lifecycle_msgs.msg import State, Transition
+from conftest import child_env, TEST_DIR
+from lifecycle_msgs.msg import Transition
 from lifecycle_msgs.srv import ChangeState, GetState
-from std_msgs.msg import Float64
-
-from conftest import TEST_DIR, child_env
 from piezoworm_ros.launch_free import child_pids
-from test_axis_node_system import EXE, READY_TIMEOUT, Client, start_node, stop_process
+import pytest
+from std_msgs.msg import Float64
+from test_axis_node_system import Client, EXE, READY_TIMEOUT, start_node, stop_process
 
 pytestmark = pytest.mark.system
 
@@ -42,6 +42,7 @@ def wait_until(pred, timeout):
 
 
 class Lifecycle(Client):
+
     def __init__(self, axis):
         super().__init__(axis)
         self.change = self.node.create_client(ChangeState, f'/{axis}/change_state')
@@ -57,7 +58,7 @@ class Lifecycle(Client):
         return self.wait_future(self.change.call_async(req), timeout).success
 
     def diag(self, key, since):
-        """The newest value of ``key`` in this axis' /diagnostics received after ``since``."""
+        """Return the newest value of ``key`` in this axis' /diagnostics since ``since``."""
         with self.lock:
             for t, arr in reversed(self.diags):
                 if t < since:

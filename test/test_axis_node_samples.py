@@ -1,4 +1,5 @@
-"""~/samples over the real middleware: every control sample, in order, matching the loop.
+"""
+~/samples over the real middleware: every control sample, in order, matching the loop.
 
 An axis node runs in this process (so the test can read its loop's sample count); a second
 node subscribes to ``~/samples`` and ``~/state`` through DDS while the axis moves.
@@ -7,13 +8,12 @@ import threading
 import time
 
 import numpy as np
+from piezoworm_interfaces.msg import AxisSamples, AxisState
+from piezoworm_ros.axis_node import AxisNode
 import pytest
 import rclpy
 from rclpy.executors import MultiThreadedExecutor
 from std_msgs.msg import Float64
-
-from piezoworm_interfaces.msg import AxisSamples, AxisState
-from piezoworm_ros.axis_node import AxisNode
 
 pytestmark = pytest.mark.node
 
@@ -130,7 +130,7 @@ def test_every_sample_in_order_and_gaps_marked(recorded):
         assert m.first_index == prev.first_index + len(prev.position) + m.gap
         # one time grid for the whole stream: sample i at t0 + i * period
         assert _ns(m.first_sample_time) == t0 + round(m.first_index * 1e5)
-    before, after, loop = recorded['before'], recorded['after'], recorded['loop']
+    before, after = recorded['before'], recorded['after']
     skipped = after.skipped_samples - before.skipped_samples
     gaps = sum(m.gap for m in msgs[1:])
     # a pause of the loop's time base is a gap; every gap is counted in diagnostics

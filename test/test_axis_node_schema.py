@@ -1,14 +1,14 @@
 """The axis node's parameter schema without a node: its three sources, rules and reasons."""
 import math
 
-import pytest
-from hypothesis import given, settings, strategies as st
-
-from piezoworm_ros.axis_node import (LAB_EFFECT_GROUPS, LIVE_GROUPS, NODE_SPECS, axis_config,
-                                     axis_schema)
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from piezoworm_ros.axis_node import (axis_config, axis_schema, LAB_EFFECT_GROUPS, LIVE_GROUPS,
+                                     NODE_SPECS)
 from piezoworm_ros.core.backend import load_backend
 from piezoworm_ros.core.errors import ParameterError
 from piezoworm_ros.core.params import AxisParameters
+import pytest
 
 pytestmark = pytest.mark.unit
 

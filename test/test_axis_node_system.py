@@ -1,4 +1,5 @@
-"""System tests: the INSTALLED axis_node executable as a process, talked to over DDS.
+"""
+System tests: the INSTALLED axis_node executable as a process, talked to over DDS.
 
 The node is started exactly as a user would (``axis_node --ros-args -r __node:=x``), once
 for the module (module-scoped fixture); the shutdown tests start their own processes.
@@ -10,22 +11,21 @@ import subprocess
 import threading
 import time
 
-import pytest
-import rclpy
 from action_msgs.msg import GoalStatus
+from conftest import child_env, INSTALL_DIR
 from diagnostic_msgs.msg import DiagnosticArray
+from piezoworm_interfaces.action import MoveAxis
+from piezoworm_interfaces.msg import AxisState
+from piezoworm_ros.action_client import ActionClient
+import pytest
 from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
 from rcl_interfaces.srv import SetParameters
-from piezoworm_ros.action_client import ActionClient
+import rclpy
 from rclpy.executors import SingleThreadedExecutor
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64
 from std_srvs.srv import SetBool, Trigger
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
-
-from conftest import INSTALL_DIR, child_env
-from piezoworm_interfaces.action import MoveAxis
-from piezoworm_interfaces.msg import AxisState
 
 pytestmark = pytest.mark.system
 
@@ -261,12 +261,12 @@ def test_new_goal_preempts_the_old_one(node):
 
 
 @pytest.mark.parametrize('fields, words', [
-    (dict(target=math.nan), 'finite'),
-    (dict(target=math.inf), 'finite'),
-    (dict(target=0.03), 'outside the travel'),
-    (dict(target=0.0, max_velocity=-1e-3), 'max_velocity'),
-    (dict(target=0.0, tolerance=-1e-9), 'tolerance'),
-    (dict(target=0.0, settle_time=math.nan), 'settle_time'),
+    ({'target': math.nan}, 'finite'),
+    ({'target': math.inf}, 'finite'),
+    ({'target': 0.03}, 'outside the travel'),
+    ({'target': 0.0, 'max_velocity': -1e-3}, 'max_velocity'),
+    ({'target': 0.0, 'tolerance': -1e-9}, 'tolerance'),
+    ({'target': 0.0, 'settle_time': math.nan}, 'settle_time'),
 ])
 def test_bad_goals_are_refused_and_the_axis_does_not_move(node, fields, words):
     _, c = node

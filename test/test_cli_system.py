@@ -1,28 +1,28 @@
-"""The ``piezoworm`` console script, run as processes.
+"""
+The ``piezoworm`` console script, run as processes.
 
 Errors without nodes; then against nodes started by ``piezoworm up`` itself: each command, a
 recording of a 20 s mm circle (stopped with SIGTERM, read back, counts compared), a recording
 stopped with SIGINT, and the report of the circle's bag.
 """
+from collections import Counter
 import json
 import re
 import signal
 import subprocess
 import threading
 import time
-from collections import Counter
 
+from conftest import child_env, INSTALL_DIR, kill, REPO_ROOT
 import numpy as np
+from piezoworm_interfaces.msg import AxisState, StageState
+from piezoworm_ros.core.profiles import regime_profile
+from piezoworm_ros.recording import read_bag
 import pytest
 import rclpy
 from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.qos import QoSProfile, ReliabilityPolicy
-
-from conftest import INSTALL_DIR, REPO_ROOT, child_env, kill
-from piezoworm_interfaces.msg import AxisState, StageState
-from piezoworm_ros.core.profiles import regime_profile
-from piezoworm_ros.recording import read_bag
 
 pytestmark = [pytest.mark.system, pytest.mark.timeout(600)]
 

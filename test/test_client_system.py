@@ -1,18 +1,17 @@
-"""piezoworm_ros.client.StageClient against the installed x, y and stage nodes, as processes.
+"""
+piezoworm_ros.client.StageClient against the installed x, y and stage nodes, as processes.
 
 One node set for the module (launch-free, simulated backends). Every method is used once
 against the real nodes, plus a refused goal, a timeout, a cancel and a stage that is absent.
 """
 import time
 
-import numpy as np
-import pytest
-
 from conftest import REPO_ROOT
+import numpy as np
 from piezoworm_interfaces.msg import AxisState, StageState
-from piezoworm_ros.client import Job, Result, StageClient, StageClientError, \
-    trajectory_from_arrays
+from piezoworm_ros.client import Job, Result, StageClient, StageClientError, trajectory_from_arrays
 from piezoworm_ros.launch_free import NodeSet
+import pytest
 
 pytestmark = [pytest.mark.system, pytest.mark.timeout(300)]
 
@@ -52,7 +51,7 @@ def holding(stage):
 
 
 def wait_feedback(job):
-    """The job's first feedback (within 30 s)."""
+    """Wait for the job's first feedback (within 30 s)."""
     deadline = time.monotonic() + 30.0
     while job.feedback() is None and time.monotonic() < deadline:
         time.sleep(0.01)

@@ -1,4 +1,5 @@
-"""System test: the INSTALLED axis_node with ``backend: device`` on the installed emulator.
+"""
+System test: the INSTALLED axis_node with ``backend: device`` on the installed emulator.
 
 Both are processes; the test talks to the node over DDS and watches the emulator's events.
 The emulator runs in lockstep with a 0.2 s watchdog: this checks function (the node drives
@@ -13,15 +14,14 @@ import signal
 import subprocess
 import threading
 
-import pytest
-import rclpy
+from conftest import child_env, INSTALL_DIR
 from diagnostic_msgs.msg import DiagnosticArray
-from rclpy.executors import SingleThreadedExecutor
-from std_msgs.msg import Float64
-
-from conftest import INSTALL_DIR, child_env
 from piezoworm_interfaces.msg import AxisState
 from piezoworm_ros.device_emulator import EmulatorProcess, wait_until
+import pytest
+import rclpy
+from rclpy.executors import SingleThreadedExecutor
+from std_msgs.msg import Float64
 
 pytestmark = [pytest.mark.system, pytest.mark.timeout(240)]
 
@@ -53,7 +53,7 @@ class Watcher:
 
 
 def device_diagnostics(watcher):
-    """The newest /diagnostics values of axis x that carry the device's link figures."""
+    """Return the newest /diagnostics values of axis x that carry the device's link figures."""
     for arr in reversed(watcher.diags):
         for status in arr.status:
             keys = {kv.key: kv.value for kv in status.values}
@@ -63,7 +63,7 @@ def device_diagnostics(watcher):
 
 
 def start_node_on_emulator():
-    """The emulator, the installed axis node x on it, and a watcher; the node driving x."""
+    """Start the emulator, the installed axis node x on it, and a watcher; the node drives x."""
     assert EMULATOR, 'piezoworm_device_emulator is not installed (make setup)'
     emu = EmulatorProcess(['--pace', 'lockstep', '--channels', 'x,y'], executable=EMULATOR)
     cmd = [str(EXE), '--ros-args', '-r', '__node:=x', '-p', 'backend:=device',

@@ -1,19 +1,21 @@
-"""backend: device under the axis loop (ROS-free), and homing over the link, against the
-installed emulator as a process over UDP on 127.0.0.1."""
+"""
+Backend ``device`` under the axis loop (ROS-free), and homing over the link.
+
+Against the installed emulator as a process over UDP on 127.0.0.1.
+"""
 import shutil
 import time
 
-import pytest
 from numpy.testing import assert_allclose
-
 from piezoworm_ros.core import device_protocol as dp
-from piezoworm_ros.core.axis_loop import MODE_FAULT, AxisLoop
+from piezoworm_ros.core.axis_loop import AxisLoop, MODE_FAULT
 from piezoworm_ros.core.controller import CompositeController, controller_step
 from piezoworm_ros.core.device_backend import DeviceBackend
 from piezoworm_ros.core.errors import BackendError
 from piezoworm_ros.core.homing import HomingSearch, HomingSettings
 from piezoworm_ros.core.params import AxisParameters
 from piezoworm_ros.device_emulator import EmulatorProcess, wait_until
+import pytest
 
 pytestmark = [pytest.mark.system, pytest.mark.timeout(180)]
 
@@ -110,7 +112,7 @@ def test_sample_rate_mismatch_is_refused_at_configure():
 
 
 def test_homing_over_the_device_finds_the_index_and_sets_zero():
-    """HomingSearch drives the reference tick by tick; the device's index latch stops it."""
+    """The HomingSearch drives the reference tick by tick; the device's index latch stops it."""
     params = AxisParameters()
     with emulator('--index-position', '20e-6', '--initial-position', '0') as emu:
         backend = DeviceBackend('127.0.0.1', emu.port, 'x', watchdog_timeout=WATCHDOG,
@@ -142,9 +144,13 @@ def test_homing_over_the_device_finds_the_index_and_sets_zero():
 
 
 def test_the_loop_homes_twice_on_the_device_rearming_the_index_latch():
-    """AxisLoop.home on the device: the first run finds the mark (latched since ARM), the
-    second, back over it, re-arms the latch (DISARM, CLEAR_FAULT, ARM) and finds it at the
-    new zero; absolute moves are refused until the first one succeeded."""
+    """
+    AxisLoop.home on the device homes twice, the second run re-arming the index latch.
+
+    The first run finds the mark (latched since ARM), the second, back over it, re-arms the
+    latch (DISARM, CLEAR_FAULT, ARM) and finds it at the new zero; absolute moves are
+    refused until the first one succeeded.
+    """
     params = AxisParameters()
     settings = HomingSettings(velocity=1e-3, acceleration=0.05, max_travel=1e-3)
     with emulator('--index-position', '1e-3', '--initial-position', '0.9e-3') as emu:

@@ -1,4 +1,5 @@
-"""The host link against the installed emulator as a process, over real UDP on 127.0.0.1.
+"""
+The host link against the installed emulator as a process, over real UDP on 127.0.0.1.
 
 Functional checks run the emulator in lockstep (deterministic whatever the machine load);
 the late-command check in realtime. Timing figures are printed
@@ -7,14 +8,13 @@ by tools/bench_device_link.py, not asserted here.
 import shutil
 import time
 
-import pytest
 from numpy.testing import assert_allclose
-
 from piezoworm_ros.core import device_protocol as dp
 from piezoworm_ros.core.controller import CompositeController, controller_step
 from piezoworm_ros.core.device_link import ChannelConfig, DeviceLink, DeviceLinkError
 from piezoworm_ros.core.params import AxisParameters
 from piezoworm_ros.device_emulator import EmulatorProcess
+import pytest
 
 pytestmark = [pytest.mark.system, pytest.mark.timeout(120)]
 

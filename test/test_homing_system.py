@@ -1,4 +1,5 @@
-"""System test: homing end to end on the installed executables and the emulated device.
+"""
+System test: homing end to end on the installed executables and the emulated device.
 
 x and y (``backend: device``, ``require_homing`` by default) on one two-channel emulator in
 lockstep, the stage node, all processes over DDS: the stage's ``~/home`` homes x then y, a
@@ -15,11 +16,6 @@ second axis node started.
 import shutil
 import time
 
-import pytest
-import rclpy
-from rclpy.executors import SingleThreadedExecutor
-from std_srvs.srv import Trigger
-
 from conftest import child_env
 from piezoworm_interfaces.action import MoveAxis
 from piezoworm_interfaces.msg import AxisState
@@ -27,6 +23,10 @@ from piezoworm_ros.action_client import ActionClient
 from piezoworm_ros.client import StageClient
 from piezoworm_ros.device_emulator import EmulatorProcess, wait_until
 from piezoworm_ros.launch_free import NodeSet
+import pytest
+import rclpy
+from rclpy.executors import SingleThreadedExecutor
+from std_srvs.srv import Trigger
 
 pytestmark = [pytest.mark.system, pytest.mark.timeout(300)]
 

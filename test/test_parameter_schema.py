@@ -1,4 +1,5 @@
-"""ParameterSchema on a real node: declaration, descriptors, whole-change refusals over ROS.
+"""
+ParameterSchema on a real node: declaration, descriptors, whole-change refusals over ROS.
 
 The checks themselves, without a node: test_parameter_schema_checks.py.
 """
@@ -7,8 +8,7 @@ import pytest
 import rclpy
 from rclpy.context import Context
 from rclpy.parameter import Parameter
-
-from test_parameter_schema_checks import SCHEMA   # the schema the unit tests check
+from test_parameter_schema_checks import SCHEMA  # the schema the unit tests check
 
 pytestmark = pytest.mark.node
 

@@ -1,11 +1,11 @@
 """ParamSpec and ParameterSchema without a node: descriptors, per-value and whole checks."""
 import math
 
+from hypothesis import given
+from hypothesis import strategies as st
+from piezoworm_ros.parameter_schema import (ParameterSchema, ParamSpec, READ_ONLY_CONSTRAINT,
+                                            STARTUP_ONLY_CONSTRAINT)
 import pytest
-from hypothesis import given, strategies as st
-
-from piezoworm_ros.parameter_schema import (READ_ONLY_CONSTRAINT, STARTUP_ONLY_CONSTRAINT,
-                                            ParameterSchema, ParamSpec)
 
 pytestmark = pytest.mark.unit
 

@@ -1,4 +1,5 @@
-"""README.md's "ROS interface" and "Parameters" tables against the running nodes, both ways.
+"""
+README.md's "ROS interface" and "Parameters" tables against the running nodes, both ways.
 
 The installed x, y and stage executables run as processes (launch-free, ``config/stage.yaml``).
 Every row of the tables must name endpoints and parameters the nodes created, and every
@@ -14,21 +15,20 @@ interface table): :data:`STANDARD_SERVICES`, :data:`STANDARD_TOPICS`, action int
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
 import re
 import time
-from dataclasses import dataclass
-
-import pytest
-import rclpy
-from rclpy.action import get_action_server_names_and_types_by_node
-from rclpy.context import Context
-from rclpy.executors import SingleThreadedExecutor
-from rclpy._rclpy_pybind11 import NodeNameNonExistentError
-from rclpy.parameter_client import AsyncParameterClient
 
 from conftest import REPO_ROOT
 from piezoworm_interfaces.msg import StageState
 from piezoworm_ros.launch_free import NodeSet
+import pytest
+import rclpy
+from rclpy._rclpy_pybind11 import NodeNameNonExistentError
+from rclpy.action import get_action_server_names_and_types_by_node
+from rclpy.context import Context
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.parameter_client import AsyncParameterClient
 
 pytestmark = pytest.mark.system
 
@@ -60,12 +60,12 @@ class Row:
     cells: dict
 
     def where(self) -> str:
-        """The row for a failure message: its line and first three cells."""
+        """Return the row for a failure message: its line and first three cells."""
         return f'README.md line {self.line} ({" | ".join(list(self.cells.values())[:3])})'
 
 
 def table_after(heading: str) -> list[Row]:
-    """The rows of the first Markdown table after the ``## heading`` line."""
+    """Return the rows of the first Markdown table after the ``## heading`` line."""
     lines = README.read_text().splitlines()
     try:
         start = lines.index(f'## {heading}')
@@ -95,12 +95,12 @@ def table_after(heading: str) -> list[Row]:
 
 
 def code_spans(cell: str) -> list[str]:
-    """The `backticked` items of a cell."""
+    """Return the `backticked` items of a cell."""
     return re.findall(r'`([^`]+)`', cell)
 
 
 def row_nodes(row: Row) -> list[str]:
-    """The node names of a row's Node cell (``x``, ``y`` (``axis_node``) -> x, y)."""
+    """Return the node names of a row's Node cell (``x``, ``y`` (``axis_node``) -> x, y)."""
     names = code_spans(re.sub(r'\(.*?\)', '', row.cells['Node']))
     assert names, f'{row.where()}: no node named in the Node cell'
     for name in names:
@@ -114,7 +114,7 @@ def expand_axes(name: str, axes: list[str]) -> list[str]:
 
 
 def resolve(name: str, node: str) -> str:
-    """A README name as the graph shows it: ``~/x`` -> ``/<node>/x``."""
+    """Resolve a README name as the graph shows it: ``~/x`` -> ``/<node>/x``."""
     if name.startswith('~/'):
         return f'/{node}/{name[2:]}'
     return name if name.startswith('/') else f'/{name}'
@@ -150,7 +150,7 @@ def graph_of(probe, name: str) -> dict:
 
 
 def settled_graph(probe, name: str) -> dict:
-    """The node's endpoints once they have stopped changing for ``GRAPH_SETTLE`` s."""
+    """Return the node's endpoints once they have stopped changing for ``GRAPH_SETTLE`` s."""
     deadline = time.monotonic() + GRAPH_TIMEOUT
     last, since = None, time.monotonic()
     while time.monotonic() < deadline:
@@ -186,7 +186,7 @@ def declared_parameters(probe, executor, name: str) -> dict:
 
 @pytest.fixture(scope='module')
 def running(tmp_path_factory):
-    """name -> NodeGraph of the running x, y and stage nodes."""
+    """Start the x, y and stage nodes; name -> NodeGraph of each, running."""
     nodes = NodeSet(log_dir=tmp_path_factory.mktemp('readme_nodes'))
     nodes.add('axis_node', 'x', params_file=CONFIG)
     nodes.add('axis_node', 'y', params_file=CONFIG)
@@ -215,7 +215,7 @@ def running(tmp_path_factory):
 
 
 def stage_axes(running) -> list[str]:
-    """The stage's ``axes`` (what ``<axis>`` stands for), from its node's subscriptions."""
+    """Return the stage's ``axes`` (what ``<axis>`` stands for), from its node's subscriptions."""
     subs = running['stage'].endpoints['subscription']
     axes = sorted(n.split('/')[1] for n in subs if n.endswith('/state') and n != '/stage/state')
     assert axes, 'the stage subscribes to no /<axis>/state'
@@ -223,7 +223,7 @@ def stage_axes(running) -> list[str]:
 
 
 def is_standard(kind: str, name: str, node: str) -> bool:
-    """An endpoint every rclpy node (or action server) has, not listed in the README."""
+    """Tell whether every rclpy node (or action server) has this endpoint (not in the README)."""
     if '/_action/' in name:
         return True
     if kind in ('publisher', 'subscription'):
@@ -345,7 +345,7 @@ def documented_parameters(running) -> tuple[list, list[str]]:
 
 
 def covers(entry_name: str, parameter: str) -> bool:
-    """A README entry (a name, or a family prefix ending in '.') covers ``parameter``."""
+    """Tell whether a README entry (a name, or a prefix ending in '.') covers ``parameter``."""
     return parameter == entry_name or (entry_name.endswith('.')
                                        and parameter.startswith(entry_name))
 

@@ -1,4 +1,5 @@
-"""The stage node in this process against fake axis nodes in this process (real middleware).
+"""
+The stage node in this process against fake axis nodes in this process (real middleware).
 
 The fake axes (``fa``, ``fb``) declare the limit parameters an axis node has, publish
 holding states (optionally stamped in the past, as an axis with an offset clock would) and
@@ -8,6 +9,11 @@ import re
 import threading
 import time
 
+from piezoworm_interfaces.action import MoveStage
+from piezoworm_interfaces.msg import AxisState
+from piezoworm_ros.action_client import ActionClient
+from piezoworm_ros.ros_time import to_time
+from piezoworm_ros.stage_node import StageNode
 import pytest
 import rclpy
 from rclpy.context import Context
@@ -15,18 +21,13 @@ from rclpy.executors import SingleThreadedExecutor
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from trajectory_msgs.msg import JointTrajectory
 
-from piezoworm_interfaces.action import MoveStage
-from piezoworm_interfaces.msg import AxisState
-from piezoworm_ros.action_client import ActionClient
-from piezoworm_ros.ros_time import to_time
-from piezoworm_ros.stage_node import StageNode
-
 pytestmark = pytest.mark.node
 
 WAIT = 10.0
 
 
 class FakeAxis:
+
     def __init__(self, name, context, max_velocity=1e-3, clock_offset=0.0):
         self.node = rclpy.create_node(name, context=context)
         for pname, value in (('max_velocity', max_velocity), ('max_acceleration', 0.05),

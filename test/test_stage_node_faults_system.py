@@ -1,4 +1,5 @@
-"""The stage node when a process dies or stops: installed executables as processes, over DDS.
+"""
+The stage node when a process dies or stops: installed executables as processes, over DDS.
 
 Each test starts its own x, y and stage (config/stage.yaml; defaults, so `axis_timeout` is
 the configured one) and kills or stops one of them with a signal mid-job. Every wait is
@@ -9,21 +10,20 @@ import signal
 import threading
 import time
 
-import numpy as np
-import pytest
-import rclpy
 from action_msgs.msg import GoalStatus
-from rclpy.context import Context
-from rclpy.executors import SingleThreadedExecutor
-from rclpy.qos import QoSProfile, ReliabilityPolicy
-from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
-
 from conftest import REPO_ROOT
+import numpy as np
 from piezoworm_interfaces.action import FollowProfile, MoveStage
 from piezoworm_interfaces.msg import AxisState, StageState
 from piezoworm_ros.action_client import ActionClient
 from piezoworm_ros.launch_free import NodeSet
 from piezoworm_ros.ros_time import seconds, to_duration
+import pytest
+import rclpy
+from rclpy.context import Context
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 pytestmark = pytest.mark.system
 
@@ -34,6 +34,7 @@ AXIS_TIMEOUT = 0.45    # s, config/stage.yaml
 
 
 class Client:
+
     def __init__(self):
         self.context = Context()
         rclpy.init(context=self.context)
@@ -116,7 +117,7 @@ def rig(tmp_path):
 
 
 def ramp(client, distance=200e-6, duration=2.0):
-    """A y ramp from where the axes hold (1 kHz points)."""
+    """Build a y ramp from where the axes hold (1 kHz points)."""
     x0, y0 = client.latest('x').setpoint, client.latest('y').setpoint
     t = np.linspace(0.0, duration, int(duration * 1000) + 1)
     return t, np.full(t.size, x0), y0 + distance * t / duration
@@ -153,9 +154,13 @@ def test_axis_killed_mid_profile_aborts_with_the_reason_and_the_other_axis_holds
 
 
 def test_axis_stopped_for_2_s_does_not_move_on_the_aborted_job_when_it_resumes(rig):
-    """SIGSTOP of x's node for 2 s mid-move: the stage aborts the job; x's control loop, a
-    process of its own, runs on at most the points it already holds (the lookahead, as when
-    the stage dies) and then holds; when the node resumes, x does not move any further."""
+    """
+    SIGSTOP of x's node for 2 s mid-move: the stage aborts; x does not move on when resumed.
+
+    x's control loop, a process of its own, runs on at most the points it already holds
+    (the lookahead, as when the stage dies) and then holds; when the node resumes, x does
+    not move any further.
+    """
     nodes, client = rig
     x0 = client.latest('x').setpoint
     assert client.move.wait_for_server(timeout_sec=WAIT)

@@ -1,4 +1,5 @@
-"""The stage node's ~/home against fake axes with a ~/home action server (real middleware).
+"""
+The stage node's ~/home against fake axes with a ~/home action server (real middleware).
 
 The fake axes (``ha``, ``hb``) publish holding states and offer ``~/home``: each goal is
 recorded, takes ``duration`` s (or until canceled) and then succeeds at ``index`` or fails
@@ -6,6 +7,13 @@ with ``failure``.
 """
 import time
 
+from conftest import spin_in_threads
+from conftest import wait_for as until
+from piezoworm_interfaces.action import Home, MoveStage
+from piezoworm_interfaces.msg import AxisState
+from piezoworm_ros.action_client import ActionClient
+from piezoworm_ros.ros_time import to_time
+from piezoworm_ros.stage_node import HOMING_RUNS, StageNode
 import pytest
 import rclpy
 from rclpy.action import ActionServer, CancelResponse
@@ -15,19 +23,13 @@ from rclpy.executors import MultiThreadedExecutor, SingleThreadedExecutor
 from rclpy.parameter import Parameter
 from std_srvs.srv import Trigger
 
-from conftest import spin_in_threads, wait_for as until
-from piezoworm_interfaces.action import Home, MoveStage
-from piezoworm_interfaces.msg import AxisState
-from piezoworm_ros.action_client import ActionClient
-from piezoworm_ros.ros_time import to_time
-from piezoworm_ros.stage_node import HOMING_RUNS, StageNode
-
 pytestmark = pytest.mark.node
 
 WAIT = 10.0   # s, for every wait of the tests
 
 
 class FakeHomingAxis:
+
     def __init__(self, name, context, index):
         self.node = rclpy.create_node(name, context=context)
         for pname, value in (('max_velocity', 1e-3), ('max_acceleration', 0.05),

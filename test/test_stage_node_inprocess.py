@@ -1,4 +1,5 @@
-"""The stage node in this process (its own single-threaded executor), bounded waits.
+"""
+The stage node in this process (its own single-threaded executor), bounded waits.
 
 No axis nodes run here: what is tested needs none (parameter refusal, refusal of bad goals
 and messages with their reasons, the state topic saying the axes are missing).
@@ -7,25 +8,24 @@ import math
 import threading
 import time
 
-import numpy as np
-import pytest
-import rclpy
+from geometry_msgs.msg import PoseStamped
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Path
+import numpy as np
+from piezoworm_interfaces.action import FollowProfile, MoveStage
+from piezoworm_interfaces.msg import StageState
 from piezoworm_ros.action_client import ActionClient
+from piezoworm_ros.core.errors import ParameterError
+from piezoworm_ros.ros_time import to_duration, to_time
+from piezoworm_ros.stage_node import AxisLink, OFFSET_WINDOW, StageNode
+import pytest
+import rclpy
 from rclpy.context import Context
 from rclpy.exceptions import InvalidParameterValueException
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
-
-from piezoworm_interfaces.action import FollowProfile, MoveStage
-from piezoworm_interfaces.msg import StageState
-from piezoworm_ros.core.errors import ParameterError
-from piezoworm_ros.ros_time import to_duration, to_time
-from piezoworm_ros.stage_node import OFFSET_WINDOW, AxisLink, StageNode
 
 pytestmark = pytest.mark.node
 
@@ -67,7 +67,7 @@ def wait_future(future, timeout=WAIT):
 
 
 def send_goal(client, action, name, goal):
-    """The goal handle (accepted or not)."""
+    """Send a goal; return its handle (accepted or not)."""
     ac = ActionClient(client, action, name)
     try:
         assert ac.wait_for_server(timeout_sec=WAIT)
@@ -228,9 +228,12 @@ def test_profile_joints_in_any_order_and_path_conversion():
 
 
 def test_stream_stamps_are_exact_to_the_nanosecond_near_1_8e9_s():
-    """A stamp is its time to the nanosecond (t * 1e9 as one float near 1.8e18 rounds to
-    256 ns: chunk joins then carry up to 2.6e-4 of a 1 ms spacing, enough to refuse a
-    chunk planned at max_velocity)."""
+    """
+    A stamp is its time to the nanosecond.
+
+    t * 1e9 as one float near 1.8e18 rounds to 256 ns: chunk joins then carry up to
+    2.6e-4 of a 1 ms spacing, enough to refuse a chunk planned at max_velocity.
+    """
     for t in 1_797_280_728.0 + np.random.default_rng(0).uniform(0.0, 100.0, 500):
         st = to_time(float(t))
         whole = math.floor(t)

@@ -1,4 +1,5 @@
-"""The stage node against the INSTALLED axis and stage executables, as processes, over DDS.
+"""
+The stage node against the INSTALLED axis and stage executables, as processes, over DDS.
 
 One set of node processes (x, y: simulated backends; stage) for the whole module, started
 launch-free by :mod:`piezoworm_ros.launch_free`. The tests run in file order: the
@@ -11,31 +12,30 @@ import signal
 import threading
 import time
 
-import numpy as np
-import pytest
-import rclpy
 from action_msgs.msg import GoalStatus
+from conftest import REPO_ROOT
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Path
+import numpy as np
+from piezoworm_interfaces.action import FollowProfile, MoveStage
+from piezoworm_interfaces.msg import AxisSamples, AxisState, StageState
+from piezoworm_ros.action_client import ActionClient
+from piezoworm_ros.core.metrics import pooled_rms, rms, tracking_error
+from piezoworm_ros.core.planner import MoveLimits, time_parameterise_path, TimedProfile
+from piezoworm_ros.core.profiles import regime_profile
+from piezoworm_ros.launch_free import NodeSet
+from piezoworm_ros.ros_time import seconds, to_duration, to_time
+import pytest
 from rcl_interfaces.msg import Parameter as ParameterMsg
 from rcl_interfaces.msg import ParameterType, ParameterValue
 from rcl_interfaces.srv import SetParameters
-from piezoworm_ros.action_client import ActionClient
+import rclpy
 from rclpy.context import Context
 from rclpy.executors import MultiThreadedExecutor
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
-
-from conftest import REPO_ROOT
-from piezoworm_interfaces.action import FollowProfile, MoveStage
-from piezoworm_interfaces.msg import AxisSamples, AxisState, StageState
-from piezoworm_ros.core.metrics import pooled_rms, rms, tracking_error
-from piezoworm_ros.core.planner import MoveLimits, TimedProfile, time_parameterise_path
-from piezoworm_ros.core.profiles import regime_profile
-from piezoworm_ros.launch_free import NodeSet
-from piezoworm_ros.ros_time import seconds, to_duration, to_time
 
 pytestmark = pytest.mark.system
 
@@ -131,7 +131,7 @@ class Client:
         return res.status, res.result
 
     def last_refusal(self, since=0):
-        """The stage's 'last refusal' in the newest /diagnostics after the first ``since``."""
+        """Return the stage's 'last refusal' in the newest of /diagnostics[since:]."""
         with self.lock:
             arrays = list(self.diagnostics[since:])
         for arr in reversed(arrays):
@@ -192,7 +192,7 @@ class Client:
 
 @pytest.fixture(scope='module')
 def stage_nodes(tmp_path_factory):
-    """The x, y and stage processes (module scope; see ``stage``)."""
+    """Start the x, y and stage processes (module scope; see ``stage``)."""
     return NodeSet(log_dir=tmp_path_factory.mktemp('stage_nodes'))
 
 
@@ -226,8 +226,11 @@ def stage(stage_nodes):
 
 @pytest.fixture(autouse=True)
 def no_axis_left_in_fault(request):
-    """After each test: an axis left in fault fails that test (at teardown) and is reset,
-    so that one failure does not take the following tests with it."""
+    """
+    After each test: an axis left in fault fails that test (at teardown) and is reset.
+
+    So one failure does not take the following tests with it.
+    """
     yield
     if 'stage' not in request.fixturenames:
         return
@@ -242,7 +245,7 @@ def no_axis_left_in_fault(request):
 
 @pytest.fixture(scope='module')
 def bench():
-    """The core benchmark's in-process regime figures (same code as piezoworm_bench)."""
+    """Compute the core benchmark's in-process regime figures (same code as piezoworm_bench)."""
     from piezoworm_ros import bench as core_bench
     from piezoworm_ros.core.params import AxisParameters
     params = AxisParameters()
@@ -276,8 +279,12 @@ def regime_goal(scale, start):
 # ----------------------------------------------------------------------------- tests
 
 def test_nanometre_profile_tracks_without_a_clamp_switch(stage, bench):
-    """Three runs of the 0.2 s, 200 nm circle, pooled as the demo pools five (one run has
-    about 40 samples per axis at 200 Hz, and far fewer get paired on a loaded machine)."""
+    """
+    Three runs of the 0.2 s, 200 nm circle, pooled as the demo pools five.
+
+    One run has about 40 samples per axis at 200 Hz, and far fewer get paired on a loaded
+    machine.
+    """
     stage.holding()
     before = {a: stage.latest(a).switch_count for a in 'xy'}
     runs = []
@@ -460,11 +467,11 @@ BAD_PROFILES = [
     (('x', 'y'), [(0.0, 0, 0), (0.001, 1e-4, 0)], 'exceeding max_velocity'),
 ]
 BAD_MOVES = [
-    (dict(x=math.nan, y=0.0), 'target x must be finite'),
-    (dict(x=0.0, y=0.026), 'outside travel'),
-    (dict(x=0.0, y=0.0, max_velocity=-1e-3), 'max_velocity must be'),
-    (dict(x=0.0, y=0.0, tolerance=math.nan), 'tolerance must be'),
-    (dict(x=0.0, y=0.0, max_velocity=1e-300), 'max_velocity must be 0 (default)'),
+    ({'x': math.nan, 'y': 0.0}, 'target x must be finite'),
+    ({'x': 0.0, 'y': 0.026}, 'outside travel'),
+    ({'x': 0.0, 'y': 0.0, 'max_velocity': -1e-3}, 'max_velocity must be'),
+    ({'x': 0.0, 'y': 0.0, 'tolerance': math.nan}, 'tolerance must be'),
+    ({'x': 0.0, 'y': 0.0, 'max_velocity': 1e-300}, 'max_velocity must be 0 (default)'),
 ]
 
 
@@ -507,8 +514,11 @@ def test_every_bad_input_is_refused_with_a_message_and_nothing_moves(stage):
 
 
 def test_profile_stamped_in_the_future_starts_at_its_stamp(stage):
-    """header.stamp 2 s ahead: the axes' every-sample stream shows the setpoint leaving the
-    first point within 1 ms of the stamp (a ramp: the first sample off it is the start)."""
+    """
+    header.stamp 2 s ahead: the setpoint leaves the first point within 1 ms of the stamp.
+
+    Seen in the axes' every-sample stream (a ramp: the first sample off it is the start).
+    """
     stage.holding()
     x0, y0 = stage.here()
     samples = []
@@ -544,8 +554,11 @@ def test_profile_stamped_wholly_in_the_past_is_rejected(stage):
 
 
 def test_a_far_future_trajectory_on_an_axis_does_not_lock_the_stage_out(stage):
-    """/x/trajectory stamped 1000 s ahead leaves x tracking (waiting for it); the next stage
-    job stops it first (dropping those points) and runs."""
+    """
+    /x/trajectory stamped 1000 s ahead leaves x tracking (waiting for it).
+
+    The next stage job stops it first (dropping those points) and runs.
+    """
     stage.holding()
     x0, y0 = stage.here()
     pub = stage.node.create_publisher(JointTrajectory, '/x/trajectory', 10)
@@ -579,10 +592,14 @@ def test_profile_topic_is_executed(stage):
 
 
 def test_a_stalled_axis_aborts_the_move_off_plan_and_the_stage_recovers(stage, stage_nodes):
-    """x's process stopped for 1.5 s mid-move: its loop pauses 0.5 s of time base (beyond
+    """
+    A stalled axis aborts the move off plan, and the stage recovers.
+
+    x's process stopped for 1.5 s mid-move: its loop pauses 0.5 s of time base (beyond
     the 1 s it catches up) and runs the stream late; the stage sees it off the plan,
     aborts with the reason, stops both axes, and the next goal works. (axis_timeout 2 s for
-    this job: a lost axis is test_stage_node_faults_system's.)"""
+    this job: a lost axis is test_stage_node_faults_system's.)
+    """
     stage.holding()
     x0, y0 = stage.here()
     assert stage.set_parameter('stage', 'axis_timeout', 2.0).successful

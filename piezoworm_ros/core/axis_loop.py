@@ -1,4 +1,5 @@
-"""The live control loop of one axis, in its own thread, paced to the wall clock.
+"""
+The live control loop of one axis, in its own thread, paced to the wall clock.
 
 ROS-free. :class:`AxisLoop` drives an :class:`~piezoworm_ros.core.backend.AxisBackend` and a
 :class:`~piezoworm_ros.core.controller.CompositeController` and runs them at the sample
@@ -21,12 +22,13 @@ stay in step). If the loop falls further behind, it does not simulate that backl
 time base pauses for the excess (``t0`` and the ROS mapping shift by it; the dropped samples
 are counted in ``skipped_samples``), so plant and reference both see it as time that did
 not pass, with no jump in the reference; trajectory points already received then arrive
-that much later. With a
-``clocked`` backend (a real-time I/O link that paces the samples) the loop does not sleep.
+that much later. With a ``clocked`` backend (a real-time I/O link that paces the samples)
+the loop does not sleep.
 
-The mapping to ROS time is set at start (and shifts only by such gaps): ``loop_time = ros_time - ros_time_at_start``
-(:meth:`AxisLoop.to_loop_time`, :meth:`AxisLoop.to_ros_time`), with ``ros_time_at_start``
-the node clock's time at loop start. Trajectory stamps are mapped with it.
+The mapping to ROS time is set at start (and shifts only by such gaps):
+``loop_time = ros_time - ros_time_at_start`` (:meth:`AxisLoop.to_loop_time`,
+:meth:`AxisLoop.to_ros_time`), with ``ros_time_at_start`` the node clock's time at loop
+start. Trajectory stamps are mapped with it.
 
 Reference sources (one :class:`ReferenceGenerator`)
 ---------------------------------------------------
@@ -79,27 +81,26 @@ Threads: every command (move, setpoint, ...) is executed by the loop thread at t
 the next batch; the caller waits for it (a few ms) and gets its result or its exception.
 :meth:`AxisLoop.snapshot` and :meth:`AxisLoop.stats` return immutable objects replaced
 once per batch, so readers never block the loop.
+
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass, replace
 import math
 import threading
 import time
-from dataclasses import dataclass, replace
 from typing import Any, Callable
 
 import numpy as np
-
 from piezoworm_ros.core.backend import ACTIVE, AxisBackend
 from piezoworm_ros.core.controller import CompositeController, controller_step
-from piezoworm_ros.core.errors import (BackendError, ParameterError, PiezowormError,
-                                       finite_float)
-from piezoworm_ros.core.homing import FAILED, HOMED, SEARCHING, HomingSearch, HomingSettings
+from piezoworm_ros.core.errors import BackendError, finite_float, ParameterError, PiezowormError
+from piezoworm_ros.core.homing import FAILED, HOMED, HomingSearch, HomingSettings, SEARCHING
 from piezoworm_ros.core.params import AxisParameters
-from piezoworm_ros.core.planner import (MoveLimits, PlanningError, TimedProfile, plan_move,
-                                        plan_stop)
-from piezoworm_ros.core.sample_batch import RECORD_ROWS, SampleBatches, run_samples_per_sample
+from piezoworm_ros.core.planner import (MoveLimits, plan_move, plan_stop, PlanningError,
+                                        TimedProfile)
+from piezoworm_ros.core.sample_batch import RECORD_ROWS, run_samples_per_sample, SampleBatches
 from piezoworm_ros.core.sample_stream import SampleRing
 from piezoworm_ros.core.simulation import engaged_clamp
 
@@ -116,7 +117,8 @@ MODE_NAMES = {MODE_DISABLED: 'disabled', MODE_HOLDING: 'holding', MODE_TRACKING:
 
 def ros_to_loop_time(ros_time_at_start: float, ros_seconds: float,
                      nanoseconds: int = 0) -> float:
-    """A ROS time, ``ros_seconds`` (s) plus ``nanoseconds``, on a loop's time base.
+    """
+    Convert a ROS time, ``ros_seconds`` (s) plus ``nanoseconds``, to a loop's time base.
 
     Pass a stamp as its two fields (``sec``, ``nanosec``): the difference is then taken
     before any sum near 1.8e9 s is rounded to a float (0.24 us steps), so streamed points
@@ -182,7 +184,8 @@ class LoopLimits:
 
 @dataclass(frozen=True)
 class HomingStatus:
-    """The last homing run of an axis: its id, phase, and once ended, its outcome.
+    """
+    The last homing run of an axis: its id, phase, and once ended, its outcome.
 
     ``phase`` is one of :mod:`~piezoworm_ros.core.homing`'s ``SEARCHING``, ``STOPPING``,
     ``HOMED``, ``FAILED``; ``index_position`` (m, in the frame before homing) is nan until
@@ -293,7 +296,7 @@ class ReferenceGenerator:
 
     # -- what the reference is doing at time t ------------------------------------------
     def state_at(self, t: float) -> tuple[float, float, float]:
-        """Reference (position, velocity, acceleration) at loop time ``t``."""
+        """Return the reference (position, velocity, acceleration) at loop time ``t``."""
         if self.kind == PROFILE:
             p, v, a = self.profile.sample(np.array([t]))
             return float(p[0]), float(v[0]), float(a[0])
@@ -338,8 +341,12 @@ class ReferenceGenerator:
         return prof
 
     def follow(self, profile: Any) -> None:
-        """Follow ``profile`` (anything with ``sample``, ``end_time``, ``end_position``, e.g.
-        a homing search), then hold where it ends."""
+        """
+        Follow ``profile``, then hold where it ends.
+
+        ``profile`` is anything with ``sample``, ``end_time``, ``end_position``, e.g. a
+        homing search.
+        """
         self.kind, self.profile = PROFILE, profile
         self.trajectory = self.pending = None
 
@@ -382,7 +389,7 @@ class ReferenceGenerator:
 
     # -- sampling --------------------------------------------------------------------------
     def sample(self, times: np.ndarray) -> list[float]:
-        """Reference at each sample time of a batch (loop thread)."""
+        """Return the reference at each sample time of a batch (loop thread)."""
         if self.pending is not None and times[-1] >= self.pending.start_time:
             split = int(np.searchsorted(times, self.pending.start_time))
             first = self.sample(times[:split]) if split > 0 else []
@@ -452,7 +459,8 @@ class _Move:
 
 
 class AxisLoop:
-    """Live control loop of one axis (see the module docstring).
+    """
+    Live control loop of one axis (see the module docstring).
 
     Parameters
     ----------
@@ -482,6 +490,7 @@ class AxisLoop:
     require_homing : bool
         Refuse absolute motion until :meth:`home` succeeded (see Homing in the module
         docstring); without it the axis counts as homed when its backend does.
+
     """
 
     def __init__(self, backend: AxisBackend, params: AxisParameters,
@@ -550,7 +559,8 @@ class AxisLoop:
         self._homing: HomingSearch | None = None      # the search in progress
         self._homing_status: HomingStatus | None = None
         self._homing_counter = 0
-        self._record = np.zeros((RECORD_ROWS, max(1, int(round(self.max_chunk / self.sample_time)),
+        self._record = np.zeros((RECORD_ROWS,
+                                 max(1, int(round(self.max_chunk / self.sample_time)),
                                      int(round(self.batch_period / self.sample_time)))))
 
     # ------------------------------------------------------------------ time base
@@ -560,11 +570,12 @@ class AxisLoop:
         return self._ros_t0
 
     def now(self) -> float:
-        """Current loop time (s)."""
+        """Return the current loop time (s)."""
         return self.clock() - self._t0
 
     def to_loop_time(self, ros_seconds: float, nanoseconds: int = 0) -> float:
-        """Map a ROS time, ``ros_seconds`` (s) plus ``nanoseconds``, to the loop's time base.
+        """
+        Map a ROS time, ``ros_seconds`` (s) plus ``nanoseconds``, to the loop's time base.
 
         See :func:`ros_to_loop_time`.
         """
@@ -575,7 +586,8 @@ class AxisLoop:
         return loop_seconds + self._ros_t0
 
     def stream_index(self, k: int) -> int:
-        """Stream index of the loop's sample ``k``: ``k`` plus the samples skipped so far.
+        """
+        Stream index of the loop's sample ``k``: ``k`` plus the samples skipped so far.
 
         The stream numbers samples on the ROS time grid (sample ``i`` at
         :meth:`time_ns` ``(i)``), so a pause of the time base is a jump of the index.
@@ -597,7 +609,8 @@ class AxisLoop:
         self.backend.warm_up()
 
     def start(self, ros_time_at_start: float | Callable[[], float] = 0.0) -> None:
-        """Activate the backend, hold the current position and start the thread.
+        """
+        Activate the backend, hold the current position and start the thread.
 
         ``ros_time_at_start`` is the ROS time (s) of loop time 0, or a clock to read it
         from; a clock is read at the instant the loop's own clock starts (after warm-up
@@ -613,7 +626,8 @@ class AxisLoop:
         self._thread.start()
 
     def step(self, samples: int) -> Snapshot:
-        """Run ``samples`` samples now in the calling thread, on the loop's sample time.
+        """
+        Run ``samples`` samples now in the calling thread, on the loop's sample time.
 
         For offline use and tests on made-up time: no thread, no wall clock; commands
         (:meth:`move_to`, :meth:`home`, ...) called between steps apply at once. The first
@@ -677,8 +691,11 @@ class AxisLoop:
             self.on_batch()
 
     def write_fail_safe(self) -> None:
-        """Write the fail-safe now (clamp 0 V, extender held) and let the thread end after
-        this batch; from the loop thread itself (``on_batch``) too. :meth:`stop` follows."""
+        """
+        Write the fail-safe now (clamp 0 V, extender held); the thread ends after this batch.
+
+        Callable from the loop thread itself (``on_batch``) too. :meth:`stop` follows.
+        """
         self._stop_event.set()
         if self.backend.lifecycle_state == ACTIVE:
             try:
@@ -693,7 +710,7 @@ class AxisLoop:
         return self._snapshot
 
     def stats(self) -> LoopStats:
-        """Timing statistics (thread-safe, never blocks)."""
+        """Return the timing statistics (thread-safe, never blocks)."""
         return self._stats
 
     # ------------------------------------------------------------------ commands
@@ -712,7 +729,7 @@ class AxisLoop:
         return box[0] if box else None
 
     def _check_motion(self, absolute: bool = True) -> None:
-        """MotionRefused unless the axis may move now (``absolute``: to a position)."""
+        """Raise MotionRefused unless the axis may move now (``absolute``: to a position)."""
         if self._fault:
             raise MotionRefused(f'axis is in fault ({self._fault}); call reset_fault first')
         if not self._enabled:
@@ -725,11 +742,12 @@ class AxisLoop:
 
     @property
     def homed(self) -> bool:
-        """The axis' zero is referenced (or homing is not required and the backend's is)."""
+        """Whether the axis' zero is referenced (or homing not required and the backend's is)."""
         return self._is_homed()
 
     def home(self, direction: int = 1, settings: HomingSettings | None = None) -> HomingTicket:
-        """Start a search for the index mark from rest (see Homing); returns its ticket.
+        """
+        Start a search for the index mark from rest (see Homing); returns its ticket.
 
         ``direction`` is +1 or -1; ``settings`` the velocity (at most the axis'
         ``max_velocity``), acceleration, search range and ``home_offset``. Follow it in
@@ -806,7 +824,8 @@ class AxisLoop:
 
     def move_to(self, target: float, max_velocity: float | None = None,
                 tolerance: float = 50e-9, settle_time: float = 0.02) -> 'MoveTicket':
-        """Start a jerk-limited point-to-point move; returns its id, start and end time.
+        """
+        Start a jerk-limited point-to-point move; returns its id, start and end time.
 
         The move is settled (``snapshot().move_settled``) once the profile has ended and
         the batch-mean error stayed within ``tolerance`` for ``settle_time``.
@@ -873,7 +892,7 @@ class AxisLoop:
         self._call(apply)
 
     def stop_motion(self) -> None:
-        """Controlled (acceleration-limited) stop, then hold."""
+        """Stop under control (acceleration-limited), then hold."""
         def apply(t: float) -> None:
             self._move = None
             self._end_homing(t, 'stopped')
@@ -901,7 +920,8 @@ class AxisLoop:
         self._call(apply)
 
     def reset_fault(self) -> str:
-        """Clear the fault and hold where the axis is; returns a message.
+        """
+        Clear the fault and hold where the axis is; returns a message.
 
         Raises MotionRefused if the backend still reports an error.
         """
@@ -938,7 +958,7 @@ class AxisLoop:
         self._call(apply)
 
     def set_controller_parameters(self, params: AxisParameters) -> None:
-        """New regulator/supervisor coefficients, taken over without a jump."""
+        """Take over new regulator/supervisor coefficients without a jump."""
         def apply(t: float) -> None:
             new = CompositeController(params.regulator, params.supervisor,
                                       params.sample_time)
@@ -1128,7 +1148,7 @@ class AxisLoop:
         self._publish(t_end, m, self._ref.last, ctrl.switch_count)
 
     def _clamp_voltage(self, measured, clamp_signal):
-        """The measured clamp voltage, or (nan) the amplifier's output for the signal."""
+        """Return the measured clamp voltage, or (nan) the amplifier's output for the signal."""
         if not np.all(np.isnan(measured)):
             return measured
         amp = self.params.amplifier

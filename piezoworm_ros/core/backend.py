@@ -1,4 +1,5 @@
-"""The backend interface: one axis' actuator I/O, as a driver author implements it.
+"""
+The backend interface: one axis' actuator I/O, as a driver author implements it.
 
 ROS-free and light: this module imports only the standard library, so a driver package
 depends on nothing else of ours. :class:`AxisBackend` is shaped like ros2_control's
@@ -46,9 +47,9 @@ without editing ours::
 from __future__ import annotations
 
 import abc
-import math
 from dataclasses import dataclass
 from importlib import metadata
+import math
 from typing import Any, ClassVar, NamedTuple
 
 from piezoworm_ros.core.errors import BackendError
@@ -73,7 +74,8 @@ FAULT_BITS = STATUS_FAULT | STATUS_WATCHDOG_TRIPPED | STATUS_AMPLIFIER_FAULT
 
 
 class Reading(NamedTuple):
-    """One sample as the backend latched it.
+    """
+    One sample as the backend latched it.
 
     Attributes
     ----------
@@ -84,6 +86,7 @@ class Reading(NamedTuple):
     clamp_voltage : float
         Clamp amplifier output at the sample, V, if measured; ``nan`` if not (the loop
         then estimates it from the written clamp signal).
+
     """
 
     position: float
@@ -116,7 +119,7 @@ class BackendStatus:
 
     @classmethod
     def error(cls, reason: str) -> 'BackendStatus':
-        """An error status with its reason."""
+        """Make an error status with its reason."""
         return cls(False, str(reason))
 
     def __str__(self) -> str:
@@ -125,7 +128,8 @@ class BackendStatus:
 
 @dataclass(frozen=True)
 class BackendParameter:
-    """One driver setting as the node declares it (``<backend>.<name>``).
+    """
+    One driver setting as the node declares it (``<backend>.<name>``).
 
     ``default`` gives the type (bool, int, float or str); ``low``/``high`` bound a number;
     ``live`` settings may change while active (:meth:`AxisBackend.apply_setting`); the
@@ -140,7 +144,8 @@ class BackendParameter:
 
 
 class AxisBackend(abc.ABC):
-    """One axis' actuator I/O (see the module docstring).
+    """
+    One axis' actuator I/O (see the module docstring).
 
     Subclasses set :attr:`settings_type`, implement the ``_on_*`` hooks (each returns a
     :class:`HookResult`) and ``_read``/``_write``; the public methods enforce the
@@ -160,13 +165,17 @@ class AxisBackend(abc.ABC):
 
     @classmethod
     def create(cls, values: dict[str, Any], axis: str = '') -> 'AxisBackend':
-        """A new backend from the values of its :attr:`parameters` (keys without prefix)
-        for the axis named ``axis`` (the node's name)."""
+        """
+        Create a backend for the axis named ``axis`` (the node's name).
+
+        From the values of its :attr:`parameters` (keys without prefix).
+        """
         return cls()
 
     @classmethod
     def settings_from(cls, values: dict[str, Any], axis_parameters: Any) -> Any:
-        """The settings for ``configure`` from the parameter values and the axis model.
+        """
+        Build the settings for ``configure`` from the parameter values and the axis model.
 
         Default: the parameter values themselves (a dict); a backend with a settings class
         of its own builds it here and validates it (BackendError with the reason).
@@ -188,25 +197,25 @@ class AxisBackend(abc.ABC):
 
     @property
     def settings(self) -> Any:
-        """The settings of the last ``configure``."""
+        """Last ``configure``'s settings."""
         if self._settings is None:
             raise BackendError('backend is not configured')
         return self._settings
 
     @property
     def status(self) -> BackendStatus:
-        """Current health (ok, or error with a reason)."""
+        """Health now (ok, or error with a reason)."""
         return self._status
 
     @property
     def homed(self) -> bool:
-        """The position's zero means something (False: an incremental encoder not homed)."""
+        """Whether the position's zero means something (False: an unhomed incremental encoder)."""
         return True
 
     # -- homing (an encoder with an index mark) --------------------------------------
     @property
     def index_latched(self) -> bool:
-        """The encoder's index mark latched since :meth:`rearm_index` (or activation)."""
+        """Whether the index mark latched since :meth:`rearm_index` (or activation)."""
         return False
 
     @property
@@ -219,24 +228,25 @@ class AxisBackend(abc.ABC):
         raise BackendError(f'{type(self).__name__} has no encoder index: it cannot be homed')
 
     def set_zero(self, zero: float) -> None:
-        """Make ``zero`` (m, in the current frame) the axis' zero; the axis is homed.
+        """
+        Make ``zero`` (m, in the current frame) the axis' zero; the axis is homed.
 
         Positions read afterwards are ``old position - zero``.
         """
         raise BackendError(f'{type(self).__name__} has no encoder index: it cannot be homed')
 
     def diagnostics(self) -> dict[str, str]:
-        """The backend's own figures for the node's ``/diagnostics`` (name -> text)."""
+        """Return the backend's own figures for the node's ``/diagnostics`` (name -> text)."""
         return {}
 
     @property
     def last_clamp_signal(self) -> float:
-        """The clamp signal of the last ``write`` (V; 0 V after ``deactivate``)."""
+        """Clamp signal of the last ``write`` (V; 0 V after ``deactivate``)."""
         return self._last_clamp_signal
 
     @property
     def last_extender_signal(self) -> float:
-        """The extender signal of the last ``write`` (V)."""
+        """Signal of the extender at the last ``write`` (V)."""
         return self._last_extender_signal
 
     @staticmethod
@@ -272,7 +282,8 @@ class AxisBackend(abc.ABC):
         self._lifecycle = ACTIVE
 
     def deactivate(self) -> None:
-        """Fail-safe (clamp 0 V) and stop I/O; allowed only while active.
+        """
+        Fail-safe (clamp 0 V) and stop I/O; allowed only while active.
 
         The backend is inactive afterwards even if the hook reports a failure (which is
         raised after): the loop must not keep driving a backend that tried to stop.
@@ -300,7 +311,7 @@ class AxisBackend(abc.ABC):
 
     # -- I/O -------------------------------------------------------------------------
     def read(self, t: float) -> Reading:
-        """The sample latched at sample time ``t`` (s, loop time base)."""
+        """Return the sample latched at sample time ``t`` (s, loop time base)."""
         if self._lifecycle != ACTIVE:
             raise BackendError(f'read: backend is {self._lifecycle}, not active')
         return self._read(t)
@@ -342,7 +353,7 @@ class AxisBackend(abc.ABC):
 
     @abc.abstractmethod
     def _read(self, t: float) -> Reading:
-        """The latched sample."""
+        """Return the latched sample."""
 
     @abc.abstractmethod
     def _write(self, t: float, extender_signal: float, clamp_signal: float) -> None:
@@ -356,7 +367,7 @@ def backend_names() -> list[str]:
 
 
 def load_backend(name: str) -> type[AxisBackend]:
-    """The backend class registered as ``name``; BackendError with the choices if none."""
+    """Return the backend class registered as ``name``; BackendError with the choices if none."""
     found = [ep for ep in metadata.entry_points(group=ENTRY_POINT_GROUP) if ep.name == name]
     if not found:
         raise BackendError(f'unknown backend {name!r} (available: '

@@ -1,4 +1,5 @@
-"""Composite controller of one axis: supervisory clamp switching plus regulatory control.
+"""
+Composite controller of one axis: supervisory clamp switching plus regulatory control.
 
 Regulatory controller, eq. (10)
     ``u[k] = -a1 u[k-1] - a2 u[k-2] + s K (e[k] + b1 e[k-1] + b2 e[k-2])`` with ``s = +1``
@@ -18,9 +19,10 @@ Supervisory controller, eq. (8)
 Two options go beyond the paper (both off by default, on in :func:`improved_parameters`):
 ``feedforward_gain`` adds ``s * feedforward_gain * (r[k] - r[k-1])`` to the extender signal
 (the inverse of the plant's DC gain cancels the lag the integrator needs to follow a moving
-reference; a change faster than ``feedforward_max_speed`` is a step and gets none), and ``switch_hold_time`` holds the extender signal after a switch for as long
-as the clamps take to change over (both grip then; anything the regulator does in that
-time only strains the extender and comes back as the switching glitch).
+reference; a change faster than ``feedforward_max_speed`` is a step and gets none), and
+``switch_hold_time`` holds the extender signal after a switch for as long as the clamps
+take to change over (both grip then; anything the regulator does in that time only
+strains the extender and comes back as the switching glitch).
 
 Two more parts make the switching-aware controller (:func:`switching_aware_parameters`;
 both off by default): ``inverse_hysteresis_width`` passes the extender signal through the
@@ -41,9 +43,8 @@ it for Python callers.
 
 from __future__ import annotations
 
-import numpy as np
 from numba import njit
-
+import numpy as np
 from piezoworm_ros.core.hysteresis import pi_inverse, pi_vectors
 from piezoworm_ros.core.params import AxisParameters, RegulatorParameters, SupervisorParameters
 
@@ -107,7 +108,8 @@ def controller_vectors(regulator: RegulatorParameters, supervisor: SupervisorPar
 
 @njit(cache=True)
 def controller_step(c, k, reference, measured):
-    """One sample of the composite controller; returns (extender_signal, clamp_signal).
+    """
+    One sample of the composite controller; returns (extender_signal, clamp_signal).
 
     ``c`` (state) is updated in place. A frozen controller (``c[C_FROZEN] != 0``) holds
     its last extender signal and puts out the clamp signal stored in ``c[C_CLAMP]``.
@@ -166,7 +168,8 @@ def controller_step(c, k, reference, measured):
 
 @njit(cache=True)
 def _start_changeover(c, k, new_sign, at_upper):
-    """Start the change-over feedforward of the switch just commanded.
+    """
+    Start the change-over feedforward of the switch just commanded.
 
     It starts when the hold through the change-over ends: until the clamps have changed
     over, the extender still moves the slide through the old clamp, with the other sign.
@@ -177,8 +180,12 @@ def _start_changeover(c, k, new_sign, at_upper):
 
 @njit(cache=True)
 def _command(c, k, u, e):
-    """The extender command for the regulator's signal ``u``: plus the learnt change-over
-    feedforward, through the inverse hysteresis model (both identity when off)."""
+    """
+    Return the extender command for the regulator's signal ``u``.
+
+    That is ``u`` plus the learnt change-over feedforward, through the inverse hysteresis
+    model (both identity when off).
+    """
     samples = k[K_GLITCH_SAMPLES]
     out = u
     if c[C_SINCE_SWITCH] < 0.0:
@@ -201,7 +208,8 @@ def _command(c, k, u, e):
 
 
 class CompositeController:
-    """The paper's composite controller for one axis, stepped once per sample.
+    """
+    The paper's composite controller for one axis, stepped once per sample.
 
     Parameters
     ----------
@@ -209,6 +217,7 @@ class CompositeController:
         Coefficients of eq. (10).
     supervisor : SupervisorParameters
         Switching limits of eq. (8) and their hysteresis.
+
     """
 
     def __init__(self, regulator: RegulatorParameters | None = None,
@@ -236,7 +245,8 @@ class CompositeController:
         self.state[C_FROZEN] = 1.0
 
     def resume(self, reference: float, measured: float) -> None:
-        """Leave the frozen state without a jump: the regulator history restarts at rest.
+        """
+        Leave the frozen state without a jump: the regulator history restarts at rest.
 
         The error history is set to the current error so the next step applies no
         derivative kick, and the regulator continues on the clamp that holds now (the
@@ -252,13 +262,17 @@ class CompositeController:
         self.state[C_FROZEN] = 0.0
 
     def shift_frame(self, offset: float) -> None:
-        """Positions are now ``old + offset`` (m; a new zero): the reference history follows,
-        so the next step sees no reference step."""
+        """
+        Move the zero: positions are now ``old + offset`` (m).
+
+        The reference history follows, so the next step sees no reference step.
+        """
         self.state[C_REF1] += float(offset)
 
     def take_over(self, old: 'CompositeController', reference: float,
                   measured: float) -> None:
-        """Continue where ``old`` is (its signals, clamp, switch count), without a jump.
+        """
+        Continue where ``old`` is (its signals, clamp, switch count), without a jump.
 
         For new coefficients at run time: the extender and clamp signals and the switch
         count carry over, the regulator history restarts at rest as in :meth:`resume`,
@@ -277,7 +291,7 @@ class CompositeController:
 
     @property
     def frozen(self) -> bool:
-        """True while the controller holds its outputs."""
+        """Whether the controller holds its outputs."""
         return bool(self.state[C_FROZEN])
 
     @property
@@ -292,7 +306,7 @@ class CompositeController:
 
     @property
     def nu_engaged(self) -> bool:
-        """True while the regulator acts through the NU clamp."""
+        """Whether the regulator acts through the NU clamp."""
         return bool(self.state[C_SIGN] > 0)
 
     @property
@@ -302,7 +316,8 @@ class CompositeController:
 
 
 def improved_parameters(params: AxisParameters) -> AxisParameters:
-    """The paper's controller plus feedforward and a hold through each clamp switch.
+    """
+    Return the paper's controller plus feedforward and a hold through each clamp switch.
 
     The feedforward gain is the inverse of the linear plant's DC gain (from the plant
     parameters); the hold lasts one full clamp swing of the clamp amplifier.

@@ -1,4 +1,5 @@
-"""``backend: device``: one axis on a channel of the stage's I/O device (ROS-free).
+"""
+``backend: device``: one axis on a channel of the stage's I/O device (ROS-free).
 
 :class:`DeviceBackend` is an :class:`~piezoworm_ros.core.backend.AxisBackend` over a
 :class:`~piezoworm_ros.core.device_link.DeviceLink`. It is *clocked*: ``read`` blocks until
@@ -20,13 +21,12 @@ import math
 import time
 
 from piezoworm_ros.core import device_protocol as dp
-from piezoworm_ros.core.backend import (STATUS_AMPLIFIER_FAULT, STATUS_FAULT,
+from piezoworm_ros.core.backend import (AxisBackend, BackendParameter, BackendStatus, HookResult,
+                                        Reading, STATUS_AMPLIFIER_FAULT, STATUS_FAULT,
                                         STATUS_INDEX_LATCHED, STATUS_LIMIT_NEGATIVE,
-                                        STATUS_LIMIT_POSITIVE, STATUS_WATCHDOG_TRIPPED,
-                                        AxisBackend, BackendParameter, BackendStatus,
-                                        HookResult, Reading)
-from piezoworm_ros.core.device_link import (ChannelConfig, DeviceInfo, DeviceLink,
-                                            DeviceLinkError, LatchedSample, fault_reason)
+                                        STATUS_LIMIT_POSITIVE, STATUS_WATCHDOG_TRIPPED)
+from piezoworm_ros.core.device_link import (ChannelConfig, DeviceInfo, DeviceLink, DeviceLinkError,
+                                            fault_reason, LatchedSample)
 from piezoworm_ros.core.errors import BackendError, ParameterError
 from piezoworm_ros.core.params import AxisParameters
 
@@ -47,7 +47,7 @@ _FAULT_STATUS = dp.STATUS_FAULT_LATCHED | dp.STATUS_WATCHDOG_TRIPPED | dp.STATUS
 
 
 def _device_fault_code(status: int) -> int:
-    """The fault code a SAMPLE's status byte points to (the reason's wording)."""
+    """Return the fault code a SAMPLE's status byte points to (the reason's wording)."""
     if status & dp.STATUS_WATCHDOG_TRIPPED:
         return dp.FAULT_WATCHDOG
     if status & dp.STATUS_AMPLIFIER_FAULT:
@@ -56,7 +56,8 @@ def _device_fault_code(status: int) -> int:
 
 
 class DeviceBackend(AxisBackend):
-    """One channel of the I/O device as an axis backend.
+    """
+    One channel of the I/O device as an axis backend.
 
     Settings: :class:`AxisParameters` (sample rate, encoder resolution and output limits
     are checked against the device and sent in CONFIG); node parameters ``device.*``
@@ -76,6 +77,7 @@ class DeviceBackend(AxisBackend):
         s to wait for the handshake and each request (``device.connect_timeout``).
     sample_timeout : float
         s without a SAMPLE after which the link counts as lost (``device.sample_timeout``).
+
     """
 
     clocked = True
@@ -135,12 +137,12 @@ class DeviceBackend(AxisBackend):
 
     @property
     def params(self) -> AxisParameters:
-        """The axis model of the last ``configure``."""
+        """Axis model of the last ``configure``."""
         return self.settings
 
     @property
     def homed(self) -> bool:
-        """The axis' zero is set from the index mark (and the device did not reboot since)."""
+        """Whether the axis' zero is set from the index mark (and the device has not rebooted)."""
         return self._homed
 
     # -- lifecycle hooks -------------------------------------------------------------
@@ -256,7 +258,7 @@ class DeviceBackend(AxisBackend):
     # -- homing ----------------------------------------------------------------------
     @property
     def index_latched(self) -> bool:
-        """The index mark latched since the channel was armed."""
+        """Whether the index mark latched since the channel was armed."""
         return self._sample is not None and self._sample.index_latched
 
     @property

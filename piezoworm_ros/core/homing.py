@@ -1,4 +1,5 @@
-"""Homing on the encoder's index mark: the index model and the search procedure.
+"""
+Homing on the encoder's index mark: the index model and the search procedure.
 
 ROS-free, stepped on given time. An incremental encoder counts from wherever the slide was
 at power-up, so its zero means nothing until the axis has been *homed*: the slide moves
@@ -17,12 +18,11 @@ whole batch; the plan it samples changes when the mark latches (the search becom
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
+import math
 
 import numpy as np
-
-from piezoworm_ros.core.errors import ParameterError, finite_float
+from piezoworm_ros.core.errors import finite_float, ParameterError
 from piezoworm_ros.core.planner import MoveLimits, plan_move, plan_stop
 
 #: Default position of the index mark on the emulated and simulated scale (m).
@@ -35,7 +35,8 @@ FAILED = 'failed'
 
 
 class IndexMark:
-    """An encoder index mark at ``position`` (m) that latches once per arming.
+    """
+    An encoder index mark at ``position`` (m) that latches once per arming.
 
     Parameters
     ----------
@@ -43,6 +44,7 @@ class IndexMark:
         Where the mark is on the scale, m (in the encoder's power-up frame).
     resolution : float
         Encoder resolution, m: the latched value is the count of the mark's position.
+
     """
 
     def __init__(self, position: float = DEFAULT_INDEX_POSITION,
@@ -59,7 +61,8 @@ class IndexMark:
         self.latched = False
 
     def update(self, previous_position: float, position: float) -> bool:
-        """Latch if the slide went over the mark from ``previous_position`` to ``position``.
+        """
+        Latch if the slide went over the mark from ``previous_position`` to ``position``.
 
         Returns True when this call latched it (the first crossing since :meth:`rearm`).
         """
@@ -74,7 +77,8 @@ class IndexMark:
 
 @dataclass(frozen=True)
 class HomingSettings:
-    """How to search for the index mark.
+    """
+    How to search for the index mark.
 
     Attributes
     ----------
@@ -86,6 +90,7 @@ class HomingSettings:
         Give up after this distance without the mark, m.
     home_offset : float
         The axis' zero is this far from the index mark, m (zero = index + home_offset).
+
     """
 
     velocity: float = 1e-4
@@ -103,7 +108,8 @@ class HomingSettings:
 
 @dataclass(frozen=True)
 class HomingResult:
-    """The outcome of a finished search.
+    """
+    The outcome of a finished search.
 
     Attributes
     ----------
@@ -115,6 +121,7 @@ class HomingResult:
         The new zero in that frame, ``index_position + home_offset`` (nan if not found).
     message : str
         What happened, for the user.
+
     """
 
     success: bool
@@ -124,7 +131,8 @@ class HomingResult:
 
 
 class HomingSearch:
-    """Search for the index mark from rest at ``start_position``, stepped on given time.
+    """
+    Search for the index mark from rest at ``start_position``, stepped on given time.
 
     Parameters
     ----------
@@ -136,6 +144,7 @@ class HomingSearch:
         +1 or -1: which way to search.
     settings : HomingSettings
         Speed, acceleration, travel and offset.
+
     """
 
     def __init__(self, start_position: float, start_time: float, direction: int = 1,
@@ -156,7 +165,7 @@ class HomingSearch:
 
     @property
     def done(self) -> bool:
-        """True once the search ended (homed or failed)."""
+        """Whether the search ended (homed or failed)."""
         return self.phase in (HOMED, FAILED)
 
     @property
@@ -175,14 +184,16 @@ class HomingSearch:
         return self._profile.end_position
 
     def sample(self, t) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(position, velocity, acceleration) of the current plan at the times ``t`` (s).
+        """
+        (position, velocity, acceleration) of the current plan at the times ``t`` (s).
 
         Does not advance the search: :meth:`update` does.
         """
         return self._profile.sample(t)
 
     def update(self, t: float, index_latched: bool, index_position: float) -> float:
-        """Advance to time ``t``; returns the position reference for ``t`` (m).
+        """
+        Advance to time ``t``; returns the position reference for ``t`` (m).
 
         Parameters
         ----------
@@ -192,6 +203,7 @@ class HomingSearch:
             The index latch is set (it was re-armed when the search started).
         index_position : float
             The latched position, m (read only when ``index_latched``).
+
         """
         position, velocity, acceleration = (float(v) for v in self._profile.sample(t))
         if self.phase == SEARCHING:

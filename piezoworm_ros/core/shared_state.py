@@ -1,4 +1,5 @@
-"""A value shared between processes through one buffer, replaced whole, read without a lock.
+"""
+A value shared between processes through one buffer, replaced whole, read without a lock.
 
 ROS-free. :class:`SharedBox` keeps the latest of a small picklable value (the loop's
 snapshot and statistics) in a region of a shared buffer, under a sequence lock: the writer
@@ -19,7 +20,8 @@ _HEADER = 16   # int64 sequence number, int64 payload length
 
 
 class SharedBox:
-    """The latest value written, in ``buffer[offset:offset + size]``.
+    """
+    The latest value written, in ``buffer[offset:offset + size]``.
 
     Parameters
     ----------
@@ -27,6 +29,7 @@ class SharedBox:
         Shared by the writer and the readers (e.g. an ``mmap`` of a ``memfd``).
     offset, size : int
         The region (bytes) the box uses; ``size`` bounds the pickled value.
+
     """
 
     def __init__(self, buffer, offset: int, size: int) -> None:
@@ -49,7 +52,8 @@ class SharedBox:
         self._words[0] = seq + 2            # even: complete
 
     def read(self, timeout: float = 0.1) -> Any:
-        """The latest complete value (None before the first write).
+        """
+        Return the latest complete value (None before the first write).
 
         Retries while a write is in progress; TimeoutError after ``timeout`` s (a writer
         that died in the middle of a write).

@@ -1,4 +1,5 @@
-"""The simulated backend: the core's plant behind the backend interface.
+"""
+The simulated backend: the core's plant behind the backend interface.
 
 ROS-free. :class:`SimulatedBackend` drives :class:`~piezoworm_ros.core.plant.PiezowormPlant`:
 each ``write`` advances the plant by exactly one sample with the written signals held;
@@ -21,7 +22,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-
 from piezoworm_ros.core.backend import (ACTIVE, AxisBackend, BackendParameter, BackendStatus,
                                         HookResult, Reading)
 from piezoworm_ros.core.controller import CompositeController
@@ -36,7 +36,8 @@ _NOISE_BLOCK = 4096
 
 
 class SimulatedBackend(AxisBackend):
-    """The core's plant as a backend: each ``write`` advances it by one sample.
+    """
+    The core's plant as a backend: each ``write`` advances it by one sample.
 
     Settings: :class:`AxisParameters` (the plant, amplifiers and encoder it simulates);
     node parameters ``sim.seed`` (startup) and ``sim.load_force`` (live).
@@ -53,6 +54,7 @@ class SimulatedBackend(AxisBackend):
         External force on the slide (N).
     index_position : float
         Position of the encoder index mark on the slide's scale (m).
+
     """
 
     settings_type = AxisParameters
@@ -101,13 +103,13 @@ class SimulatedBackend(AxisBackend):
 
     @property
     def params(self) -> AxisParameters:
-        """The axis model of the last ``configure``."""
+        """Axis model of the last ``configure``."""
         return self.settings
 
     def _on_configure(self, params: AxisParameters, sample_rate: float | None) -> HookResult:
         if sample_rate is not None and sample_rate != params.sample_rate:
             return HookResult.failure(f'sample rate {sample_rate:g} Hz differs from the '
-                                      f'model\'s {params.sample_rate:g} Hz')
+                                      f"model's {params.sample_rate:g} Hz")
         sup = params.supervisor
         clamp = sup.signal_max if sup.start_on_nu else sup.signal_min
         self.plant = PiezowormPlant(params.plant, params.amplifier, params.sample_time,
@@ -181,8 +183,11 @@ class SimulatedBackend(AxisBackend):
     def run_samples(self, t0: float, sample_time: float, references: np.ndarray,
                     controller_state: np.ndarray, controller_params: np.ndarray,
                     error_limit: float, record: np.ndarray | None = None) -> SampleRun:
-        """:func:`~piezoworm_ros.core.sample_batch.run_samples_per_sample`, compiled (the
-        same encoder noise, the same plant steps, the same result)."""
+        """
+        Run :func:`~piezoworm_ros.core.sample_batch.run_samples_per_sample`, compiled.
+
+        The same encoder noise, the same plant steps, the same result.
+        """
         if self._lifecycle != ACTIVE:
             return SampleRun(0, math.nan, 0.0, error=BackendError(
                 f'read: backend is {self._lifecycle}, not active'))
@@ -228,7 +233,7 @@ class SimulatedBackend(AxisBackend):
     # -- homing ----------------------------------------------------------------------
     @property
     def index_latched(self) -> bool:
-        """The true slide crossed the index mark since :meth:`rearm_index` (or configure)."""
+        """Whether the true slide crossed the index mark since :meth:`rearm_index` or configure."""
         return self.mark.latched
 
     @property

@@ -3,15 +3,14 @@ import math
 import time
 
 import numpy as np
-import pytest
-
-from piezoworm_ros.core.axis_loop import (MODE_DISABLED, MODE_FAULT, MODE_HOLDING,
-                                          MODE_MOVING, MODE_TRACKING, AxisLoop, LoopLimits,
-                                          MotionRefused, ReferenceGenerator)
-from piezoworm_ros.core.sim_backend import SimulatedBackend
+from piezoworm_ros.core.axis_loop import (AxisLoop, LoopLimits, MODE_DISABLED, MODE_FAULT,
+                                          MODE_HOLDING, MODE_MOVING, MODE_TRACKING, MotionRefused,
+                                          ReferenceGenerator)
 from piezoworm_ros.core.errors import ParameterError
 from piezoworm_ros.core.params import AxisParameters
 from piezoworm_ros.core.planner import PlanningError, TimedProfile
+from piezoworm_ros.core.sim_backend import SimulatedBackend
+import pytest
 
 pytestmark = pytest.mark.unit
 
@@ -245,8 +244,12 @@ def test_ros_clock_is_read_when_the_loop_clock_starts():
 
 
 def _stallable_loop():
-    """A started loop (max_lag 1 s, ROS time 100 s at start) on the wall clock plus
-    ``offset[0]``: raising the offset stalls the loop by as much."""
+    """
+    Start a loop on the wall clock plus ``offset[0]``: raising the offset stalls it.
+
+    The loop has max_lag 1 s and ROS time 100 s at start; raising the offset stalls the
+    loop by as much.
+    """
     offset = [0.0]
 
     def clock():

@@ -2,15 +2,14 @@
 import math
 
 import numpy as np
-import pytest
 from numpy.testing import assert_allclose
-
-from piezoworm_ros.core.axis_loop import (MODE_FAULT, MODE_HOLDING, MODE_MOVING, AxisLoop,
-                                          LoopLimits, MotionRefused)
+from piezoworm_ros.core.axis_loop import (AxisLoop, LoopLimits, MODE_FAULT, MODE_HOLDING,
+                                          MODE_MOVING, MotionRefused)
 from piezoworm_ros.core.errors import ParameterError
-from piezoworm_ros.core.homing import FAILED, HOMED, SEARCHING, HomingSettings
+from piezoworm_ros.core.homing import FAILED, HOMED, HomingSettings, SEARCHING
 from piezoworm_ros.core.params import AxisParameters
 from piezoworm_ros.core.sim_backend import SimulatedBackend
+import pytest
 
 pytestmark = pytest.mark.unit
 

@@ -1,19 +1,22 @@
-"""The backend interface and the simulated backend: lifecycle, encoder model, one plant
-sample per write, batched samples (the compiled fast path equals the generic one)."""
+"""
+The backend interface and the simulated backend.
+
+Lifecycle, encoder model, one plant sample per write, batched samples (the compiled fast
+path equals the generic one).
+"""
 import math
 
 import numpy as np
-import pytest
 from numpy.testing import assert_allclose
-
-from piezoworm_ros.core.backend import (ACTIVE, INACTIVE, STATUS_INDEX_LATCHED,
-                                        STATUS_WATCHDOG_TRIPPED, UNCONFIGURED, AxisBackend,
-                                        BackendStatus, HookResult, Reading, load_backend)
-from piezoworm_ros.core.sample_batch import run_samples_per_sample
-from piezoworm_ros.core.sim_backend import SimulatedBackend
+from piezoworm_ros.core.backend import (ACTIVE, AxisBackend, BackendStatus, HookResult, INACTIVE,
+                                        load_backend, Reading, STATUS_INDEX_LATCHED,
+                                        STATUS_WATCHDOG_TRIPPED, UNCONFIGURED)
 from piezoworm_ros.core.controller import CompositeController
 from piezoworm_ros.core.errors import BackendError
 from piezoworm_ros.core.params import AxisParameters
+from piezoworm_ros.core.sample_batch import run_samples_per_sample
+from piezoworm_ros.core.sim_backend import SimulatedBackend
+import pytest
 
 pytestmark = pytest.mark.unit
 
@@ -111,7 +114,7 @@ def test_deactivate_leaves_the_fail_safe_clamp_signal(params):
 
 
 def _step_reference(params, n):
-    """A 30 um step and back: the controller switches clamps (the plant's events)."""
+    """Build a 30 um step and back: the controller switches clamps (the plant's events)."""
     ref = np.zeros(n)
     ref[n // 5:3 * n // 5] = 30e-6
     return ref
@@ -222,6 +225,7 @@ def test_a_driver_implements_only_io_with_explicit_hook_results():
 
 def test_the_generic_batch_path_faults_on_a_reading_with_a_fault_bit(params):
     class Faulty(_Recorder):
+
         def _read(self, t):
             if t > 2.5e-4:
                 self._status = BackendStatus.error('watchdog tripped')

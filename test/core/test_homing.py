@@ -2,15 +2,14 @@
 import math
 
 import numpy as np
-import pytest
 from numpy.testing import assert_allclose
-
-from piezoworm_ros.core.sim_backend import SimulatedBackend
 from piezoworm_ros.core.controller import CompositeController, controller_step
 from piezoworm_ros.core.errors import ParameterError
-from piezoworm_ros.core.homing import (FAILED, HOMED, SEARCHING, STOPPING, HomingSearch,
-                                       HomingSettings, IndexMark)
+from piezoworm_ros.core.homing import (FAILED, HOMED, HomingSearch, HomingSettings, IndexMark,
+                                       SEARCHING, STOPPING)
 from piezoworm_ros.core.params import AxisParameters
+from piezoworm_ros.core.sim_backend import SimulatedBackend
+import pytest
 
 pytestmark = pytest.mark.unit
 
@@ -35,7 +34,7 @@ def test_index_mark_latches_once_until_rearmed():
 
 
 def _run_ideal_axis(search, mark, dt=1e-4, t_end=60.0):
-    """An axis whose slide is exactly at the reference of the previous sample."""
+    """Run an axis whose slide is exactly at the reference of the previous sample."""
     previous = current = search.start_position
     t = search._profile.start_time
     positions = []
@@ -84,8 +83,8 @@ def test_phases_and_abort():
     assert search.phase == FAILED and search.result.message == 'stopped by the user'
 
 
-@pytest.mark.parametrize('kwargs', [dict(velocity=0.0), dict(acceleration=-1.0),
-                                    dict(max_travel=math.nan), dict(home_offset=math.inf)])
+@pytest.mark.parametrize('kwargs', [{'velocity': 0.0}, {'acceleration': -1.0},
+                                    {'max_travel': math.nan}, {'home_offset': math.inf}])
 def test_bad_settings_are_refused(kwargs):
     with pytest.raises(ParameterError):
         HomingSettings(**kwargs)
@@ -97,8 +96,11 @@ def test_bad_direction_is_refused():
 
 
 def test_homing_closed_loop_on_the_simulated_plant():
-    """The composite controller follows the search reference on the plant; the mark,
-    crossed by the true slide, stops it; the zero is the mark's position."""
+    """
+    The composite controller follows the search reference on the plant.
+
+    The mark, crossed by the true slide, stops it; the zero is the mark's position.
+    """
     params = AxisParameters()
     backend = SimulatedBackend(params, seed=3, initial_position=0.95e-3)
     backend.activate()
