@@ -26,6 +26,8 @@ os.environ['PIEZOWORM_TEST_DOMAIN_ID'] = os.environ['ROS_DOMAIN_ID']  # children
 REPO_ROOT = Path(__file__).resolve().parent.parent
 TEST_DIR = REPO_ROOT / 'test'
 INSTALL_DIR = REPO_ROOT / 'install'
+#: every Python file of the package (its code, tests, tools and setup.py): the lint tests' paths
+LINTED_PATHS = [str(REPO_ROOT / name) for name in ('piezoworm_ros', 'test', 'tools', 'setup.py')]
 
 
 def child_env(extra=None):
