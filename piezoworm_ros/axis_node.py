@@ -49,6 +49,7 @@ from piezoworm_ros.core.backend import AxisBackend, load_backend
 from piezoworm_ros.core.errors import ParameterError, PiezowormError
 from piezoworm_ros.core.homing import HomingSettings
 from piezoworm_ros.core.params import AxisParameters
+from piezoworm_ros.core.planner import PlanningError
 from piezoworm_ros.core.stage_job import CHUNK_QUEUE_DEPTH
 from piezoworm_ros.loop_process import LoopConfig, LoopProcess, RemoteBackend, RemoteLoop
 from piezoworm_ros.parameter_schema import ParameterSchema, ParamSpec
@@ -672,22 +673,28 @@ class AxisNode(LifecycleNode):
             if times[0] < 0.0:
                 raise ParameterError(f'trajectory starts {-times[0]:.3g} s before the node '
                                      'started')
+            now = self.loop.to_loop_time(*divmod(self.get_clock().now().nanoseconds, 10**9))
+            if times[-1] < now:
+                # refused here, as the loop would: a node that stalled works through its
+                # queue of stale chunks without a round trip to the loop process each
+                raise PlanningError(f'trajectory ends at t = {times[-1]:.6g} s, before now '
+                                    f'({now:.6g} s on the loop time base)')
             streaming = self.loop.snapshot().mode == MODE_TRACKING
             self.loop.send_trajectory(times, positions)   # validates (PlanningError)
             self._supersede_goal('superseded by a ~/trajectory message')
-            self._note_stream_join(streaming, times[0], times[-1])
+            self._note_stream_join(streaming, now, times[0], times[-1])
         except PiezowormError as exc:
             self._refuse('trajectory', str(exc))
 
-    def _note_stream_join(self, streaming: bool, first: float, last: float) -> None:
+    def _note_stream_join(self, streaming: bool, now: float, first: float,
+                          last: float) -> None:
         """Count (and say) a chunk that starts after the one still in progress ends: a
         chunk of the stream between them was lost or is late, and the reference is
         interpolated across the hole."""
         end, self._stream_end = self._stream_end, last
         if not streaming or end is None or first <= end + STREAM_JOIN_SLACK:
             return
-        sec, nanosec = divmod(self.get_clock().now().nanoseconds, 10**9)
-        if self.loop.to_loop_time(sec, nanosec) < end:   # the one before was still playing
+        if now < end:   # the one before was still playing
             self._stream_gaps += 1
             self.get_logger().warning(
                 f'trajectory starts {first - end:.3g} s after the one in progress ends: a '

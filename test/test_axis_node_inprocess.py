@@ -194,6 +194,12 @@ def test_a_hole_in_the_stream_is_counted_and_a_continuation_is_not(running):
                     return True
                 time.sleep(0.01)
             return False
+        chunk(-0.45, -0.25, p0, p0)                   # stale (a stalled node's queue)
+        deadline = time.monotonic() + 5.0
+        while node._refused['trajectory'] == refused and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert 'before now' in node._last_refusal, node._last_refusal
+        refused += 1
         chunk(0.0, 2.0, p0, p0 + 1e-7)
         chunk(2.5, 3.0, p0 + 1e-7, p0 + 2e-7)        # 2.0-2.5 s missing: a hole
         assert settled(gaps + 1), (node._stream_gaps, node._last_refusal)
