@@ -563,6 +563,10 @@ class StageJob:
                           samples=acc.count if acc else 0)
         if self.kind == PROFILE and outcome == 'succeed' and fields['samples'] == 0:
             outcome, message = 'abort', 'profile done but no samples for eq. 11'
+        if outcome == 'succeed' and all(v is not None for v in views):
+            # the last feedback before a success shows it done (progress 1, remaining 0),
+            # however the feedback period fell against the arrival
+            actions.append(self._feedback(views))
         self.finished = Finish(outcome, message, fields)
         self.phase = 'done'
         actions.append(self.finished)

@@ -8,6 +8,7 @@ drops what it holds for the future, a stream that runs dry holds its last point;
 state every ``state_period`` (delivered after ``latency``, optionally in bursts) and every
 control sample with it.
 """
+import dataclasses
 import math
 
 import numpy as np
@@ -229,6 +230,25 @@ def test_feedback_is_sent_during_a_profile_with_progress_to_1():
     h.run(profile_job(circle_profile()))
     progress = [a.progress for _, a in h.actions if isinstance(a, Feedback)]
     assert len(progress) > 10 and progress == sorted(progress) and progress[-1] == 1.0
+
+
+@pytest.mark.parametrize('kind', ['profile', 'move'])
+def test_the_last_feedback_before_a_success_shows_it_done(kind):
+    """However the feedback period falls against the arrival (here: once per 100 s)."""
+    axes = [FakeAxis(), FakeAxis()]
+    h = Harness(axes)
+    settings = dataclasses.replace(SETTINGS, feedback_period=100.0)
+    job = (profile_job(circle_profile(), settings) if kind == 'profile' else
+           move_job([20e-6, -10e-6], settings=settings))
+    fin = h.run(job)
+    assert fin.outcome == 'succeed', fin.message
+    actions = [a for _, a in h.actions]
+    last = actions[actions.index(fin) - 1]
+    assert isinstance(last, Feedback)
+    if kind == 'profile':
+        assert last.progress == 1.0
+    else:
+        assert last.remaining == pytest.approx(0.0, abs=1e-7)
 
 
 def test_stage_paused_near_the_end_never_reports_success_short_of_the_last_point():
