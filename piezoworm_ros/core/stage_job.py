@@ -55,9 +55,10 @@ MOVE, PROFILE = 'move', 'profile'
 #: how exactly an axis' final setpoint must equal the job's last point, m (float rounding)
 SETPOINT_EXACT = 1e-12
 #: Chunks the queue of an axis' stream holds at either end (the depth of the reliable
-#: ``/<axis>/trajectory`` topic): 2.5 s of 20 Hz chunks, so that an axis node that stalls
-#: for a second loses none (a lost chunk is a hole the next one is spliced across).
-CHUNK_QUEUE_DEPTH = 50
+#: ``/<axis>/trajectory`` topic): 1 s of 20 Hz chunks. With 50, while one axis node was
+#: stopped (SIGSTOP), the other axis got its chunks up to 0.5 s late; a chunk lost from a
+#: full queue is a hole, counted by the axis node (``trajectory_gaps``).
+CHUNK_QUEUE_DEPTH = 20
 
 
 @dataclass
