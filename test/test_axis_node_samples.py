@@ -148,12 +148,16 @@ def test_values_match_the_loops_state(recorded):
     table = _stream(recorded['samples'])
     msgs = recorded['samples']
     t0 = _ns(msgs[0].first_sample_time) - round(msgs[0].first_index * 1e5)
-    matched = 0
+    matched = in_range = 0
     moving = set()
+    newest = max(table)
     for s in recorded['states']:
         offset = _ns(s.header.stamp) - t0
         index = round(offset / 1e5)
         assert abs(offset - index * 1e5) <= 1   # ~/state is stamped with a sample's time
+        if index > newest:
+            continue   # a state newer than the last sample recorded (states go out first)
+        in_range += 1
         if index not in table:
             continue
         position, setpoint, error, extender, clamp, engaged = table[index]
@@ -162,5 +166,5 @@ def test_values_match_the_loops_state(recorded):
         if 1e-6 < setpoint < 499e-6:
             moving.add(index)
         matched += 1
-    assert matched >= 0.8 * len(recorded['states']) and matched >= 20
+    assert matched >= 0.8 * in_range and matched >= 20
     assert len(moving) >= 2   # some of the values compared were taken during the move
