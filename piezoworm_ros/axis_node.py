@@ -32,14 +32,14 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 import numpy as np
 from piezoworm_interfaces.action import Home, MoveAxis
 from piezoworm_interfaces.msg import AxisSamples, AxisState
-from piezoworm_ros.core.axis_loop import (HOMING_WHILE_MOVING, LoopLimits, LoopStats,
-                                          MODE_DISABLED, MODE_MOVING, MODE_NAMES, MODE_TRACKING,
-                                          MotionRefused, not_homed_reason, Snapshot)
+from piezoworm_ros.core.axis_loop import (check_not_ended, HOMING_WHILE_MOVING, LoopLimits,
+                                          LoopStats, MODE_DISABLED, MODE_MOVING, MODE_NAMES,
+                                          MODE_TRACKING, MotionRefused, not_homed_reason,
+                                          Snapshot)
 from piezoworm_ros.core.backend import AxisBackend, load_backend
 from piezoworm_ros.core.errors import ParameterError, PiezowormError
 from piezoworm_ros.core.homing import HomingSettings
 from piezoworm_ros.core.params import AxisParameters
-from piezoworm_ros.core.planner import PlanningError
 from piezoworm_ros.core.stage_job import CHUNK_QUEUE_DEPTH
 from piezoworm_ros.loop_process import LoopConfig, LoopProcess, RemoteBackend, RemoteLoop
 from piezoworm_ros.parameter_schema import ParameterSchema, ParamSpec
@@ -669,9 +669,11 @@ class AxisNode(LifecycleNode):
             if list(msg.joint_names) != [self.axis]:
                 raise ParameterError(f'joint_names must be [{self.axis!r}], got '
                                      f'{list(msg.joint_names)!r}')
+            now_sec, now_nanosec = divmod(self.get_clock().now().nanoseconds, 10**9)
+            now = self.loop.to_loop_time(now_sec, now_nanosec)
             sec, nanosec = msg.header.stamp.sec, msg.header.stamp.nanosec
             if sec == 0 and nanosec == 0:                           # 0 = start now
-                sec, nanosec = divmod(self.get_clock().now().nanoseconds, 10**9)
+                sec, nanosec = now_sec, now_nanosec
             t0 = self.loop.to_loop_time(sec, nanosec)
             times, positions = [], []
             for k, pt in enumerate(msg.points):
@@ -683,12 +685,9 @@ class AxisNode(LifecycleNode):
             if times[0] < 0.0:
                 raise ParameterError(f'trajectory starts {-times[0]:.3g} s before the node '
                                      'started')
-            now = self.loop.to_loop_time(*divmod(self.get_clock().now().nanoseconds, 10**9))
-            if times[-1] < now:
-                # refused here, as the loop would: a node that stalled works through its
-                # queue of stale chunks without a round trip to the loop process each
-                raise PlanningError(f'trajectory ends at t = {times[-1]:.6g} s, before now '
-                                    f'({now:.6g} s on the loop time base)')
+            # refused here, as the loop would: a node that stalled works through its
+            # queue of stale chunks without a round trip to the loop process each
+            check_not_ended(times[-1], now)
             streaming = self.loop.snapshot().mode == MODE_TRACKING
             self.loop.send_trajectory(times, positions)   # validates (PlanningError)
             self._supersede_goal('superseded by a ~/trajectory message')

@@ -128,6 +128,13 @@ def ros_to_loop_time(ros_time_at_start: float, ros_seconds: float,
     return (ros_seconds - whole) + (nanoseconds * 1e-9 - (ros_time_at_start - whole))
 
 
+def check_not_ended(end_time: float, now: float) -> None:
+    """Refuse a trajectory that ends at ``end_time`` before ``now`` (loop time, s)."""
+    if end_time < now:
+        raise PlanningError(f'trajectory ends at t = {end_time:.6g} s, before now '
+                            f'({now:.6g} s on the loop time base)')
+
+
 class MotionRefused(PiezowormError):
     """A motion command cannot be executed now (fault, disabled, bad input)."""
 
@@ -883,9 +890,7 @@ class AxisLoop:
 
         def apply(t: float) -> None:
             self._check_motion()
-            if profile.end_time < t:
-                raise PlanningError(f'trajectory ends at t = {profile.end_time:.6g} s, '
-                                    f'before now ({t:.6g} s on the loop time base)')
+            check_not_ended(profile.end_time, t)
             self._move = None
             self._ref.add_trajectory(t, profile, lim.join_tolerance)
             self._end_homing(t, 'superseded by a trajectory')
