@@ -375,8 +375,12 @@ class AxisNode(LifecycleNode):
 
     def on_activate(self, state) -> TransitionCallbackReturn:
         """Arm the backend and hold where the axis is."""
-        # loop time 0 = the ROS time when the loop's clock starts (CLOCK_MONOTONIC is shared)
-        offset = self.get_clock().now().nanoseconds * 1e-9 - time.monotonic()
+        # loop time 0 = the ROS time when the loop's clock starts (CLOCK_MONOTONIC is shared);
+        # on sim time the device publishes the clock, and its first sample's tick is time 0
+        if self.get_parameter('use_sim_time').value:
+            offset = None
+        else:
+            offset = self.get_clock().now().nanoseconds * 1e-9 - time.monotonic()
         try:
             self._process.request('activate', offset)
         except PiezowormError as exc:

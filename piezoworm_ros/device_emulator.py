@@ -14,6 +14,12 @@ it has), which makes functional tests deterministic and independent of machine l
 no channel armed, ticks follow the wall clock in both modes. The watchdog always counts
 wall-clock time.
 
+``--clock`` (lockstep only) makes the device the ROS clock, as a simulator is: it publishes
+its time (tick / sample rate, from 0 at start, continuing through a reboot) on ``/clock``
+every ``--clock-period`` of device time, so nodes on ``use_sim_time`` run on the device's
+ticks however fast the host keeps up (the axis nodes then stamp their samples with the
+ticks). This is the one part that imports rclpy.
+
 Fault injection, from the command line (``--drop`` ... and ``--at T:COMMAND``) and at run
 time (one command per line on stdin): ``drop RATE``, ``corrupt RATE``, ``duplicate RATE``,
 ``reorder RATE`` (each frame, either direction), ``delay MS`` (device -> host),
@@ -33,6 +39,7 @@ import collections
 from dataclasses import dataclass, fields, replace
 import json
 import math
+import os
 import queue
 import random
 import select
@@ -260,14 +267,20 @@ class DeviceEmulator:
         self._held: tuple | None = None
         self._stop = False
         self._silent_until = 0.0
+        #: publishes the device time on /clock (``--clock``), or None
+        self.ros_clock: RosClockPublisher | None = None
         self._boot(clock())
 
     # -- lifecycle -------------------------------------------------------------------
     def _boot(self, now: float) -> None:
         self.boot_id = random.SystemRandom().randrange(1, 1 << 32)
         self.t_start = getattr(self, 't_start', now)
-        self.t0 = now
-        self.tick = 0
+        if getattr(self, 'ros_clock', None) is not None:
+            # the device is the ROS clock: its time goes on through a reboot
+            self.t0 = now - self.tick / self.sample_rate
+        else:
+            self.t0 = now
+            self.tick = 0
         self.tick_time = now
         self.next_heartbeat = now
         self.next_summary = now + EVENT_SUMMARY_PERIOD
@@ -348,6 +361,9 @@ class DeviceEmulator:
         self.tick_time = now
         if self.pace == 'lockstep':
             self.t0 = now - self.tick / self.sample_rate
+        clock = self.ros_clock
+        if clock is not None and self.tick >= clock.next_tick:
+            clock.publish(self.tick)     # before the tick's samples: never behind them
         for ch in self.channels:
             if ch.armed:
                 self._send_sample(ch)
@@ -723,6 +739,48 @@ def _parse_at(text: str) -> tuple[float, str]:
     return float(at), command.strip()
 
 
+class RosClockPublisher:
+    """
+    Publish the device time on ``/clock`` (``rosgraph_msgs/Clock``), as a simulator does.
+
+    Parameters
+    ----------
+    period : float
+        Device time between two messages, s.
+    sample_rate : float
+        The device's tick rate, Hz.
+
+    """
+
+    def __init__(self, period: float, sample_rate: float) -> None:
+        os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'   # never off this machine
+        import rclpy
+        from rosgraph_msgs.msg import Clock
+        self._rclpy = rclpy
+        self._message = Clock()
+        self.context = rclpy.Context()
+        rclpy.init(context=self.context)
+        self.node = rclpy.create_node('piezoworm_device_clock', context=self.context)
+        self.publisher = self.node.create_publisher(Clock, '/clock', 10)
+        self.period_ticks = max(1, int(round(period * sample_rate)))
+        self.sample_rate = sample_rate
+        self.next_tick = 0
+
+    def publish(self, tick: int) -> None:
+        """Publish the time of ``tick`` (exact in integers at an integral rate)."""
+        rate = self.sample_rate
+        ns = (tick * 10**9 // int(rate) if float(rate).is_integer()
+              else round(tick * (1e9 / rate)))
+        self._message.clock.sec, self._message.clock.nanosec = divmod(ns, 10**9)
+        self.publisher.publish(self._message)
+        self.next_tick = (tick // self.period_ticks + 1) * self.period_ticks
+
+    def close(self) -> None:
+        """Destroy the node and shut its context down."""
+        self.node.destroy_node()
+        self.context.try_shutdown()
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog='piezoworm_device_emulator',
@@ -735,6 +793,11 @@ def build_parser() -> argparse.ArgumentParser:
                         help='comma-separated channel names, one or two (default x,y; the '
                              'first is the lower axis carrying the second)')
     parser.add_argument('--pace', choices=('realtime', 'lockstep'), default='realtime')
+    parser.add_argument('--clock', action='store_true',
+                        help='publish the device time on /clock (ROS, lockstep only): nodes '
+                             'on use_sim_time then run on the device ticks')
+    parser.add_argument('--clock-period', type=float, default=1e-3,
+                        help='device time between /clock messages, s (default 1e-3)')
     parser.add_argument('--index-position', type=float, default=DEFAULT_INDEX_POSITION,
                         help='index mark position on the scale, m (default 1e-3)')
     parser.add_argument('--initial-position', type=float, default=0.0,
@@ -782,6 +845,14 @@ def main(argv: list[str] | None = None) -> int:
                               args.delay_ms * 1e-3),
             protocol_version=args.protocol_version, layout_hash=args.layout_hash,
             device_id=args.device_id)
+        if args.clock:
+            if args.pace != 'lockstep':
+                raise ParameterError('--clock needs --pace lockstep (in realtime the wall '
+                                     'clock is the ROS clock)')
+            if not (math.isfinite(args.clock_period) and 0.0 < args.clock_period <= 1.0):
+                raise ParameterError(f'--clock-period must be in (0, 1] s, got '
+                                     f'{args.clock_period!r}')
+            emulator.ros_clock = RosClockPublisher(args.clock_period, params.sample_rate)
     except (PiezowormError, ValueError, OSError) as exc:
         print(f'piezoworm_device_emulator: {exc}', file=sys.stderr)
         return 2
@@ -790,7 +861,11 @@ def main(argv: list[str] | None = None) -> int:
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: emulator.stop())
     threading.Thread(target=_read_stdin, args=(emulator.control,), daemon=True).start()
-    emulator.run()
+    try:
+        emulator.run()
+    finally:
+        if emulator.ros_clock is not None:
+            emulator.ros_clock.close()
     return 0
 
 

@@ -12,7 +12,10 @@ Start the package's nodes as processes without ``launch``: for scripts and tests
 
 Each node is the installed console script ``<prefix>/lib/piezoworm_ros/<executable>``
 (where ``ros2 run`` looks), started as ``<exe> --ros-args -r __node:=NAME [--params-file F]
-[-p key:=value ...]``, with the environment of this process plus
+[-p key:=value ...]``. With a parameters file, ``parameters`` go into a second file under
+the node's name instead of ``-p`` (``<log_dir>/<name>.parameters.yaml``): ROS applies ``-p``
+as a ``/**`` entry, which the file's own section for the node overrides, so a ``-p`` would
+be silently ignored there. The environment is of this process plus
 ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` (forced: DDS never leaves this machine) and
 unbuffered output; stdout and stderr go to ``<log_dir>/<name>.log``. A node is *ready* when
 its first ``/<name>/state`` message arrives (and, if given, ``ready_when(msg)`` holds); the
@@ -37,6 +40,7 @@ PACKAGE = 'piezoworm_ros'
 READY_TIMEOUT = 60.0  # s
 
 __all__ = ['NodeProcess', 'NodeSet', 'executable_path', 'format_parameter', 'node_command',
+           'write_node_parameters',
            'wait_for_message']
 
 
@@ -76,14 +80,54 @@ def format_parameter(value: Any) -> str:
 
 def node_command(executable: str, name: str, parameters: Mapping[str, Any] | None = None,
                  params_file: str | os.PathLike | None = None,
-                 extra_ros_args: tuple[str, ...] = ()) -> list[str]:
-    """Build the command line that starts ``executable`` as node ``name``."""
+                 extra_ros_args: tuple[str, ...] = (),
+                 overrides_file: str | os.PathLike | None = None) -> list[str]:
+    """
+    Build the command line that starts ``executable`` as node ``name``.
+
+    With ``params_file`` and ``parameters``, ``overrides_file`` is where the parameters are
+    written (:func:`write_node_parameters`; needed then), read after ``params_file``.
+    """
     cmd = [str(executable_path(executable)), '--ros-args', '-r', f'__node:={name}']
     if params_file is not None:
         cmd += ['--params-file', str(params_file)]
+        if parameters:
+            if overrides_file is None:
+                raise ValueError('node_command: parameters with a params_file need an '
+                                 'overrides_file (a -p would lose to the file)')
+            write_node_parameters(overrides_file, name, parameters)
+            cmd += ['--params-file', str(overrides_file)]
+            parameters = None
     for key, value in (parameters or {}).items():
         cmd += ['-p', f'{key}:={format_parameter(value)}']
     return cmd + list(extra_ros_args)
+
+
+def write_node_parameters(path: str | os.PathLike, name: str,
+                          parameters: Mapping[str, Any]) -> Path:
+    """Write ``parameters`` (dotted names nested) as a parameters file section for ``name``."""
+    tree: dict = {}
+    for key, value in parameters.items():
+        *groups, leaf = key.split('.')
+        node = tree
+        for group in groups:
+            node = node.setdefault(group, {})
+        node[leaf] = value
+
+    def lines(branch: dict, indent: int) -> list[str]:
+        out = []
+        for key, value in branch.items():
+            if isinstance(value, dict):
+                out.append(f'{" " * indent}{key}:')
+                out += lines(value, indent + 2)
+            else:
+                out.append(f'{" " * indent}{key}: {format_parameter(value)}')
+        return out
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text('\n'.join([f'{name}:', '  ros__parameters:', *lines(tree, 4)]) + '\n')
+    return path
 
 
 def _message_type(type_name: str):
@@ -155,11 +199,12 @@ class NodeProcess:
                  ready_when: Callable[[Any], bool] | None = None) -> None:
         self.executable = executable
         self.name = name
-        self.command = node_command(executable, name, parameters, params_file, extra_ros_args)
+        self.log_dir = Path(log_dir or tempfile.mkdtemp(prefix='piezoworm_nodes_'))
+        self.command = node_command(executable, name, parameters, params_file, extra_ros_args,
+                                    self.log_dir / f'{name}.parameters.yaml')
         self.env = dict(os.environ if env is None else env)
         self.env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
         self.env['PYTHONUNBUFFERED'] = '1'
-        self.log_dir = Path(log_dir or tempfile.mkdtemp(prefix='piezoworm_nodes_'))
         self.log_path = self.log_dir / f'{name}.log'
         self.ready_when = ready_when
         self.proc: subprocess.Popen | None = None

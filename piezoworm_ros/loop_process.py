@@ -172,8 +172,19 @@ class _Server:
         except (OSError, AttributeError) as exc:
             self.info['scheduling'] = f'SCHED_FIFO refused ({exc}); SCHED_OTHER'
 
-    def activate(self, ros_minus_monotonic: float) -> None:
+    def activate(self, ros_minus_monotonic: float | None) -> None:
+        """
+        Start the loop; ROS time = monotonic + ``ros_minus_monotonic``.
+
+        None: the device is the ROS clock (the node runs on ``use_sim_time`` and the device
+        publishes ``/clock``), so loop time 0 is the device time of the first sample.
+        """
         loop = self.loop
+        backend = self.backend
+        if ros_minus_monotonic is None and not backend.clocked:
+            raise BackendError(
+                f'use_sim_time needs a backend that is the clock (the device emulator in '
+                f'lockstep with --clock); {type(backend).__name__} runs on the wall clock')
         first = [True]
         publish = self.publish
 
@@ -189,7 +200,10 @@ class _Server:
                     loop.write_fail_safe()
             publish()
         loop.on_batch = on_batch
-        loop.start(lambda: time.monotonic() + ros_minus_monotonic)
+        if ros_minus_monotonic is None:
+            loop.start(lambda: backend.device_time)
+        else:
+            loop.start(lambda: time.monotonic() + ros_minus_monotonic)
 
     def deactivate(self) -> None:
         self.loop.stop()

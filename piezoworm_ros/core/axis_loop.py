@@ -28,7 +28,9 @@ the loop does not sleep.
 The mapping to ROS time is set at start (and shifts only by such gaps):
 ``loop_time = ros_time - ros_time_at_start`` (:meth:`AxisLoop.to_loop_time`,
 :meth:`AxisLoop.to_ros_time`), with ``ros_time_at_start`` the node clock's time at loop
-start. Trajectory stamps are mapped with it.
+start, or, where the device is the ROS clock (``use_sim_time`` on an emulator in lockstep
+publishing ``/clock``), the device time of the first sample. Trajectory stamps are mapped
+with it.
 
 Reference sources (one :class:`ReferenceGenerator`)
 ---------------------------------------------------
@@ -615,13 +617,14 @@ class AxisLoop:
         controller_step(self.controller.state.copy(), self.controller.params, 0.0, 0.0)
         self.backend.warm_up()
 
-    def start(self, ros_time_at_start: float | Callable[[], float] = 0.0) -> None:
+    def start(self, ros_time_at_start: float | Callable[[], float | None] = 0.0) -> None:
         """
         Activate the backend, hold the current position and start the thread.
 
         ``ros_time_at_start`` is the ROS time (s) of loop time 0, or a clock to read it
-        from; a clock is read at the instant the loop's own clock starts (after warm-up
-        and activation, which take a while), so that loop time and ROS time agree.
+        from; a clock is read right after the first sample (after warm-up and activation,
+        which take a while), so that loop time and ROS time agree. A clock that gives None
+        (a device clock without a sample) faults the axis.
         """
         if self.running:
             raise BackendError('loop already running')
@@ -653,12 +656,27 @@ class AxisLoop:
             left -= n
         return self._snapshot
 
-    def _begin(self, ros_time_at_start: float | Callable[[], float]) -> None:
+    def _begin(self, ros_time_at_start: float | Callable[[], float | None]) -> None:
         """Activate the backend, set the time bases, hold where the axis is."""
         if self.backend.lifecycle_state != ACTIVE:
             self.backend.activate()
-        self._ros_t0 = float(ros_time_at_start() if callable(ros_time_at_start)
-                             else ros_time_at_start)
+        # the first sample (loop time 0) first: a clocked backend's read waits for the
+        # device's next tick, and a clock given as a callable (the device's own, or the
+        # wall clock) is read for that instant
+        fault = ''
+        try:
+            latched = self.backend.read(0.0)
+            position = latched.position
+            self._last_clamp_v = self._clamp_voltage(latched.clamp_voltage,
+                                                     self.controller.clamp_signal)
+        except BackendError as exc:
+            position = 0.0
+            fault = f'backend: {exc}'
+        ros_t0 = ros_time_at_start() if callable(ros_time_at_start) else ros_time_at_start
+        if ros_t0 is None or not math.isfinite(ros_t0):
+            fault = fault or 'no time for the first sample (the device clock gave none)'
+            ros_t0 = 0.0
+        self._ros_t0 = float(ros_t0)
         self._t0 = self.clock()
         ring = self.samples
         if ring.end_index == 0:
@@ -669,14 +687,8 @@ class AxisLoop:
             self._index_offset = max(ring.end_index, math.ceil(since))
         self._wall0 = self._t0
         self._k = 0
-        try:
-            latched = self.backend.read(0.0)
-            position = latched.position
-            self._last_clamp_v = self._clamp_voltage(latched.clamp_voltage,
-                                                     self.controller.clamp_signal)
-        except BackendError as exc:
-            position = 0.0
-            self._enter_fault(f'backend: {exc}', 0.0)
+        if fault:
+            self._enter_fault(fault, 0.0)
         self._ref.hold(position)
         self._last_m = position
         self._publish(0.0, position, position, 0)

@@ -26,7 +26,9 @@ A backend on a real-time I/O link must:
 
 * set ``clocked = True`` when the link paces the samples: ``read(t)`` then blocks until
   the encoder value latched at the link's next sample instant arrives, and the loop stops
-  pacing itself with ``time.monotonic``;
+  pacing itself with ``time.monotonic``; and give :attr:`AxisBackend.device_time`, the
+  device's time of the sample ``read`` returned last (where the device is the ROS clock,
+  as an emulator in lockstep publishing ``/clock``, the loop maps its time from it);
 * latch the encoder at the sample instant (not at the call), and apply ``write`` within the
   same sample period (the zero-order hold is the amplifier's); a missed deadline or a
   device fault is reported, not hidden: set the status bits of the :class:`Reading`
@@ -211,6 +213,16 @@ class AxisBackend(abc.ABC):
     def homed(self) -> bool:
         """Whether the position's zero means something (False: an unhomed incremental encoder)."""
         return True
+
+    @property
+    def device_time(self) -> float | None:
+        """
+        Device time of the sample ``read`` returned last, s (tick / sample rate).
+
+        None where the backend has no clock of its own (not ``clocked``) or before its
+        first sample.
+        """
+        return None
 
     # -- homing (an encoder with an index mark) --------------------------------------
     @property

@@ -131,6 +131,7 @@ class DeviceBackend(AxisBackend):
         self._homed = False
         self.notice = ''
         self._counts_per_metre = 1.0
+        self._sample_rate = 1.0
         self._clamp_gain = 1.0
         self._clamp_max = math.inf
         self._sample: LatchedSample | None = None
@@ -144,6 +145,12 @@ class DeviceBackend(AxisBackend):
     def homed(self) -> bool:
         """Whether the axis' zero is set from the index mark (and the device has not rebooted)."""
         return self._homed
+
+    @property
+    def device_time(self) -> float | None:
+        """Device time of the latest SAMPLE, s: its tick over the device's sample rate."""
+        sample = self._sample
+        return None if sample is None else sample.tick / self._sample_rate
 
     # -- lifecycle hooks -------------------------------------------------------------
     def _on_configure(self, params: AxisParameters, sample_rate: float | None) -> HookResult:
@@ -183,6 +190,7 @@ class DeviceBackend(AxisBackend):
             self.link.close()
             raise BackendError(str(exc)) from None
         self._counts_per_metre = info.counts_per_metre
+        self._sample_rate = info.sample_rate
         if self.link.rebooted:
             self._homed = False
             self.zero = 0.0

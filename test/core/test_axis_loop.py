@@ -243,6 +243,51 @@ def test_ros_clock_is_read_when_the_loop_clock_starts():
         lp.stop()
 
 
+class TickingBackend(SimulatedBackend):
+    """The simulation as a clocked device whose ticks start at 42 s (10 kHz)."""
+
+    clocked = True
+
+    def __init__(self, params, first_tick=420_000):
+        super().__init__(params, seed=5)
+        self.tick = None if first_tick is None else first_tick - 1
+
+    def _read(self, t):
+        if self.tick is not None:
+            self.tick += 1
+        return super()._read(t)
+
+    @property
+    def device_time(self):
+        return None if self.tick is None else self.tick / 10_000.0
+
+
+def test_a_device_clock_maps_loop_time_zero_to_the_first_samples_tick():
+    """On the device's clock (use_sim_time on an emulator's /clock) the first tick is time 0."""
+    params = AxisParameters()
+    backend = TickingBackend(params)
+    lp = AxisLoop(backend, params, LoopLimits(), name='x')
+    lp.start(ros_time_at_start=lambda: backend.device_time)
+    try:
+        assert lp.ros_time_at_start == 42.0
+        assert lp.samples.time_ns(0) == 42_000_000_000
+        assert not lp.snapshot().fault
+    finally:
+        lp.stop()
+
+
+def test_a_device_clock_without_a_time_faults_the_axis_with_the_reason():
+    params = AxisParameters()
+    backend = TickingBackend(params, first_tick=None)
+    lp = AxisLoop(backend, params, LoopLimits(), name='x')
+    lp.start(ros_time_at_start=lambda: backend.device_time)
+    try:
+        assert wait_for(lambda: lp.snapshot().mode == MODE_FAULT, 5.0)
+        assert 'device clock gave none' in lp.snapshot().fault
+    finally:
+        lp.stop()
+
+
 def _stallable_loop():
     """
     Start a loop on the wall clock plus ``offset[0]``: raising the offset stalls it.

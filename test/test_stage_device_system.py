@@ -1,0 +1,109 @@
+"""
+The stage over the emulated device: installed executables, DDS, the emulator as a process.
+
+x and y (``backend: device``) on one two-channel emulator in lockstep that is the ROS clock
+(``--clock``; every node on ``use_sim_time``), with the stage node: the stage homes both
+axes, then its 1 mm move, the micrometre circle (every sample, RMS against the core
+benchmark) and the bad-input checks of the simulated-stage tests (the same test, imported).
+
+In lockstep two Python hosts run the device at about a third of real time on this machine;
+on the device's clock that is invisible to the nodes, so the criteria are the simulated
+stage's.
+"""
+import shutil
+
+from action_msgs.msg import GoalStatus
+from conftest import child_env
+from piezoworm_interfaces.action import MoveStage
+from piezoworm_interfaces.msg import StageState
+from piezoworm_ros.client import StageClient
+from piezoworm_ros.core.profiles import regime_duration
+from piezoworm_ros.device_emulator import EmulatorProcess
+from piezoworm_ros.launch_free import NodeSet
+import pytest
+from test_stage_node_system import (bench, Client, CONFIG, regime_goal,  # noqa: F401
+                                    test_every_bad_input_is_refused_with_a_message_and_nothing_moves)
+
+pytestmark = [pytest.mark.system, pytest.mark.timeout(600)]
+
+EMULATOR = shutil.which('piezoworm_device_emulator')
+#: the slides start 0.1 mm before the index mark (1 mm): homing at 1 mm/s takes ~0.1 s
+START = 0.9e-3
+SAMPLE_RATE = 10_000.0
+
+
+def axis_parameters(port):
+    # the watchdog and sample timeouts count wall-clock time: generous, for a loaded machine
+    return {'backend': 'device', 'device.port': port, 'device.watchdog_timeout': 1.0,
+            'device.sample_timeout': 1.0, 'device.connect_timeout': 1.0,
+            'homing_velocity': 1e-3, 'homing_range': 2e-3, 'use_sim_time': True}
+
+
+@pytest.fixture(scope='module')
+def emulator():
+    assert EMULATOR, 'piezoworm_device_emulator is not installed (make setup)'
+    emu = EmulatorProcess(['--pace', 'lockstep', '--channels', 'x,y', '--clock',
+                           '--initial-position', str(START)], executable=EMULATOR)
+    yield emu
+    emu.kill()
+
+
+@pytest.fixture(scope='module')
+def stage(emulator, tmp_path_factory):
+    nodes = NodeSet(log_dir=tmp_path_factory.mktemp('stage_device_nodes'), env=child_env(),
+                    ready_timeout=120.0)
+    for axis in ('x', 'y'):
+        nodes.add('axis_node', axis, params_file=CONFIG,
+                  parameters=axis_parameters(emulator.port))
+    nodes.add('stage_node', 'stage', params_file=CONFIG, parameters={'use_sim_time': True},
+              ready_when=lambda m: m.mode == StageState.MODE_HOLDING)
+    client = None
+    try:
+        nodes.start()
+        with StageClient(stage='stage', timeout=30.0) as facade:
+            res = facade.home(timeout=120.0)
+            assert res.success, f'{res.message}; {emulator.describe()}'
+        client = Client()
+        client.until(lambda: client.stage and all(client.axis[a] for a in 'xy'),
+                     what='states at the client')
+        client.until(lambda: all(client.latest(a).homed for a in 'xy'), what='homed')
+        yield client
+    finally:
+        if client is not None:
+            client.close()
+        statuses = nodes.stop()
+    for name, status in statuses.items():
+        assert status == 0, f'{name} exited with {status}:\n{nodes[name].log()}'
+
+
+def test_the_stage_homed_both_axes_at_the_index_mark(stage, emulator):
+    # zero = the index mark (1 mm on the device's scale); the search stopped past it, at
+    # 1 mm/s and 0.05 m/s^2 (config/stage.yaml) v^2 / 2a = 10 um plus the detection
+    overshoot = 1e-3 ** 2 / (2 * 0.05)
+    for axis in 'xy':
+        position = stage.latest(axis).position
+        assert overshoot <= position < 2 * overshoot, stage.latest(axis)
+        assert emulator.report(axis)['position_m'] - 1e-3 == pytest.approx(position, abs=2e-7)
+
+
+def test_one_millimetre_move_arrives(stage, emulator):
+    stage.holding()
+    x0, y0 = stage.here()
+    target = (x0 + 1e-3, y0 + 0.5e-3)
+    status, res = stage.run(stage.move, MoveStage.Goal(x=target[0], y=target[1]),
+                            timeout=120.0)
+    assert status == GoalStatus.STATUS_SUCCEEDED, res.message
+    assert (res.final_x, res.final_y) == pytest.approx(target, abs=1e-7)
+    assert res.final_error <= 1e-7
+    # the device's own count agrees (its frame is 1 mm off: the zero is at the mark)
+    assert emulator.report('x')['position_m'] - 1e-3 == pytest.approx(target[0], abs=2e-7)
+    assert emulator.report('y')['position_m'] - 1e-3 == pytest.approx(target[1], abs=2e-7)
+
+
+def test_circle_over_the_device_tracks_every_sample_within_the_core_benchmark(stage, bench):
+    stage.holding()
+    status, res = stage.run(stage.follow, regime_goal('um', stage.here()), timeout=120.0)
+    assert status == GoalStatus.STATUS_SUCCEEDED, res.message
+    assert res.samples == round(regime_duration('um') * SAMPLE_RATE)
+    b = bench['um']['rms_error_m']
+    assert res.rms_error == pytest.approx(b, rel=0.02), (res.rms_error, b)
