@@ -9,6 +9,7 @@ PYTHON ?= python3.11
 VENV   := $(CURDIR)/.venv
 VPY    := $(VENV)/bin/python
 PYTEST_ARGS ?=
+BACKEND ?= sim
 
 REQ_STAMP   := $(VENV)/.stamp-requirements
 BUILD_STAMP := $(CURDIR)/install/.stamp-build
@@ -63,7 +64,8 @@ test-unit test-node test-system: test-%: setup
 	source ./env.sh && tools/run_tests.sh -m $* $(PYTEST_ARGS)
 
 demo: setup
-	source ./env.sh && ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST python tools/demo.py --record demo_out/bag
+	source ./env.sh && ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST python tools/demo.py --record demo_out/bag \
+	  --backend $(BACKEND)
 
 clean:
 	rm -rf build install log .venv .pytest_cache

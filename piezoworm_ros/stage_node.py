@@ -32,7 +32,9 @@ When an axis first reports, the node reads its limits from its parameter service
 stage's own planning limits exceed an axis' limits, jobs are refused with that reason (and
 ``/diagnostics`` says so). The node measures each axis' clock offset (state receipt time minus
 stamp, the least of the last second); beyond ``max_clock_offset`` jobs are refused with the
-figure.
+figure. On ``use_sim_time`` every node reads one ``/clock``, so there is no offset between
+clocks to measure (and a receipt time is only as fresh as the last ``/clock`` this node
+took, which a long callback delays): the check is off and diagnostics say so.
 """
 
 from __future__ import annotations
@@ -307,6 +309,8 @@ class StageNode(Node):
             raise ParameterError(reason)
         self._schema = schema
         self._links = [AxisLink(a) for a in self.axes]
+        # use_sim_time is ROS's own parameter (startup only here): one /clock for all nodes
+        self._sim_time = bool(self.get_parameter('use_sim_time').value)
 
         # chunks and stops: reliable, in order, as deep as the axis' queue
         reliable = QoSProfile(depth=CHUNK_QUEUE_DEPTH, reliability=ReliabilityPolicy.RELIABLE,
@@ -476,7 +480,7 @@ class StageNode(Node):
                 return f'axis {link.name}: no state for {now - v.received:.2f} s'
             if v.mode == AxisState.MODE_FAULT:
                 return f'axis {link.name} fault: {v.fault or "(no reason given)"}'
-            offset = link.clock_offset(now)
+            offset = math.nan if self._sim_time else link.clock_offset(now)
             if math.isfinite(offset) and abs(offset) > limit:
                 return (f'axis {link.name}: clock offset {offset * 1e3:+.1f} ms (state receipt '
                         f'minus stamp) exceeds max_clock_offset {limit * 1e3:g} ms: '
@@ -912,8 +916,9 @@ class StageNode(Node):
             values[f'{a} samples age median / p99 (ms)'] = _percentiles(link.sample_ages)
             values[f'{a} used state age median / p99 (ms)'] = _percentiles(link.used_ages)
             offset = link.clock_offset(now)
-            values[f'{a} clock offset (ms)'] = (f'{offset * 1e3:+.2f}' if math.isfinite(offset)
-                                                else 'unknown')
+            values[f'{a} clock offset (ms)'] = (
+                'none: one /clock (use_sim_time)' if self._sim_time else
+                f'{offset * 1e3:+.2f}' if math.isfinite(offset) else 'unknown')
             values[f'{a} sample gaps'] = str(link.sample_gaps)
             values[f'{a} limits'] = ('unknown' if link.limits is None else
                                      self._limit_problem(link) or "within the axis' own")

@@ -19,6 +19,7 @@ import rclpy
 from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rosgraph_msgs.msg import Clock
 from trajectory_msgs.msg import JointTrajectory
 
 pytestmark = pytest.mark.node
@@ -49,14 +50,20 @@ class FakeAxis:
 
 @pytest.fixture
 def rig(request):
-    options = getattr(request, 'param', {})
+    options = dict(getattr(request, 'param', {}))
+    sim_time = options.pop('sim_time', False)
     context = Context()
     rclpy.init(context=context)
     from rclpy.parameter import Parameter
-    stage = StageNode('stage_fake', context=context,
-                      parameter_overrides=[Parameter('axes', value=['fa', 'fb'])])
+    overrides = [Parameter('axes', value=['fa', 'fb'])]
+    if sim_time:   # the stage on /clock, which a node of the test's publishes (system time)
+        overrides.append(Parameter('use_sim_time', value=True))
+    stage = StageNode('stage_fake', context=context, parameter_overrides=overrides)
     axes = [FakeAxis('fa', context, **options), FakeAxis('fb', context)]
     client = rclpy.create_node('stage_fake_client', context=context)
+    if sim_time:
+        clock = client.create_publisher(Clock, '/clock', 10)
+        client.create_timer(0.001, lambda: clock.publish(Clock(clock=to_time(time.time()))))
     executors = [SingleThreadedExecutor(context=context) for _ in range(4)]
     for ex, node in zip(executors, [stage, axes[0].node, axes[1].node, client]):
         ex.add_node(node)
@@ -121,4 +128,16 @@ def test_an_axis_clock_offset_beyond_the_limit_is_refused_with_the_figure(rig):
     assert re.search(r'axis fa: clock offset \+20\d\.\d ms', stage._last_refusal), \
         stage._last_refusal
     assert 'exceeds max_clock_offset 20 ms' in stage._last_refusal
+    ac.destroy()
+
+
+@pytest.mark.parametrize('rig', [{'clock_offset': 0.2, 'sim_time': True}], indirect=True)
+def test_on_one_clock_there_is_no_offset_to_refuse(rig):
+    """use_sim_time: every node reads one /clock, so an offset check has nothing to check."""
+    stage, axes, client = rig
+    until(lambda: all(link.limits is not None and link.view is not None
+                      for link in stage._links), 'states and limits')
+    time.sleep(0.2)
+    ac, handle = send_move(client)
+    assert handle.accepted, stage._last_refusal
     ac.destroy()

@@ -3,6 +3,7 @@
 End-to-end demo: axis nodes x and y and the stage node as processes, over DDS, no launch.
 
     make demo                        # or: source env.sh && python tools/demo.py [--out DIR]
+    make demo BACKEND=device         # the same over the emulated I/O device (--backend device)
 
 1. Starts ``axis_node`` as ``x`` (its slide carrying y's mass, as in the benchmark's
    ``StageSimulation``) and ``y`` (simulated backends) and ``stage_node`` as
@@ -22,6 +23,14 @@ End-to-end demo: axis nodes x and y and the stage node as processes, over DDS, n
    benchmark's.
 4. Writes plots (XY path and tracking error against time per regime) into ``--out``
    (default ``demo_out/``) and stops the nodes (SIGINT; their exit statuses are checked).
+
+With ``--backend device`` the axes drive the emulated I/O device instead
+(``piezoworm_device_emulator --channels x,y --pace lockstep --clock``, one two-channel
+device as a process; its first channel carries the second's mass), every node runs on the
+device's clock (``use_sim_time``: the emulator publishes its ticks on ``/clock``), and the
+stage homes both axes (``~/home``) before the regimes. In lockstep two Python hosts run the
+device slower than real time on a small machine; on the device's clock the nodes do not
+see that, so the criteria are the same; only the wall-clock time grows.
 
 Exit status 0 only if every goal succeeded, every node started and stopped cleanly and every
 regime met the criterion.
@@ -48,6 +57,7 @@ from piezoworm_ros.core.params import AxisParameters  # noqa: E402
 from piezoworm_ros.core.profiles import regime_duration, regime_profile  # noqa: E402
 from piezoworm_ros.core.simulation import lower_axis_plant  # noqa: E402
 from piezoworm_ros.core.stage_planner import TrackingAccumulator  # noqa: E402
+from piezoworm_ros.device_emulator import EmulatorProcess  # noqa: E402
 from piezoworm_ros.launch_free import NodeSet  # noqa: E402
 from piezoworm_ros.recording import BagRecorder  # noqa: E402
 from piezoworm_ros.ros_time import seconds, to_duration  # noqa: E402
@@ -62,6 +72,14 @@ REGIMES = ('nm', 'um', 'mm')
 MOVE_TARGET = (1e-3, 0.5e-3)  # m
 AXIS_PARAMETERS: dict = {}   # the config's: eq. 11 comes from every sample (~/samples)
 SETTLE = 2.0  # s, wait after start-up before the first profile
+#: --backend device: the slides start 0.1 mm before the emulator's index mark (1 mm), and
+#: the search runs at 1 mm/s; the timeouts count wall-clock time (lockstep runs slower)
+DEVICE_START = 0.9e-3
+DEVICE_AXIS_PARAMETERS = {'backend': 'device', 'device.watchdog_timeout': 1.0,
+                          'device.sample_timeout': 1.0, 'device.connect_timeout': 1.0,
+                          'homing_velocity': 1e-3, 'homing_range': 2e-3, 'use_sim_time': True}
+#: wall-clock time allowed per second of device time in lockstep (about 3 here)
+DEVICE_SLOWDOWN = 6.0
 #: The lower axis x carries the upper axis y (as the benchmark's StageSimulation models it):
 #: its slide mass includes y's carried mass. Without it the nm circle's RMS is ~1 nm higher.
 X_CARRIES_Y = {'plant.slide_mass': lower_axis_plant(AxisParameters()).slide_mass}
@@ -211,6 +229,9 @@ def plot_regime(out: Path, scale: str, traces: dict, ros_rms: float) -> Path:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.strip().splitlines()[0])
     ap.add_argument('--out', default='demo_out', help='folder for the plots (default demo_out/)')
+    ap.add_argument('--backend', choices=('sim', 'device'), default='sim',
+                    help='axis backend: sim (default) or device (the emulated I/O device, '
+                         'on its clock)')
     ap.add_argument('--record', metavar='OUT', help='record a rosbag2 (MCAP) bag to OUT '
                     '(an earlier bag there is replaced) and write its report beside it')
     args = ap.parse_args(argv)
@@ -221,11 +242,23 @@ def main(argv=None) -> int:
     print('computing the core benchmark figures in-process ...', flush=True)
     bench = bench_figures()
 
-    nodes = NodeSet(log_dir=out / 'logs')
-    nodes.add('axis_node', 'x', params_file=CONFIG,
-              parameters=dict(AXIS_PARAMETERS, **X_CARRIES_Y))
-    nodes.add('axis_node', 'y', params_file=CONFIG, parameters=AXIS_PARAMETERS)
-    nodes.add('stage_node', 'stage', params_file=CONFIG,
+    device = args.backend == 'device'
+    emulator = None
+    slowdown = DEVICE_SLOWDOWN if device else 1.0
+    nodes = NodeSet(log_dir=out / 'logs', ready_timeout=120.0 if device else 60.0)
+    if device:
+        emulator = EmulatorProcess(['--channels', 'x,y', '--pace', 'lockstep', '--clock',
+                                    '--port', '0', '--initial-position', str(DEVICE_START)])
+        print(f'emulated device on 127.0.0.1:{emulator.port} (lockstep, its ticks on /clock)')
+        x_parameters = y_parameters = dict(DEVICE_AXIS_PARAMETERS, **{
+            'device.port': emulator.port})
+        stage_parameters = {'use_sim_time': True}
+    else:
+        x_parameters = dict(AXIS_PARAMETERS, **X_CARRIES_Y)
+        y_parameters, stage_parameters = AXIS_PARAMETERS, {}
+    nodes.add('axis_node', 'x', params_file=CONFIG, parameters=x_parameters)
+    nodes.add('axis_node', 'y', params_file=CONFIG, parameters=y_parameters)
+    nodes.add('stage_node', 'stage', params_file=CONFIG, parameters=stage_parameters,
               ready_when=lambda m: m.mode == StageState.MODE_HOLDING)
     results = {}
     skipped = {}
@@ -241,6 +274,11 @@ def main(argv=None) -> int:
         stage = StageClient(timeout=60.0, node_name='piezoworm_demo')
         rec = Recorder(stage.node)
         stage.wait_ready(20.0)
+        if device:
+            res = stage.home(timeout=120.0)
+            print(f'homing: {res.message}', flush=True)
+            if not res.success:
+                raise RuntimeError(f'homing failed: {res.message}')
         time.sleep(SETTLE)  # let the freshly started nodes settle (first DDS traffic, JIT)
 
         for scale in REGIMES:
@@ -254,7 +292,8 @@ def main(argv=None) -> int:
                       flush=True)
                 rec.start()
                 res, message = run_goal(
-                    lambda: stage.follow(profile, timeout=regime_duration(scale) + 60.0))
+                    lambda: stage.follow(profile,
+                                         timeout=(regime_duration(scale) + 60.0) * slowdown))
                 traces = rec.stop()
                 switches = {a: int(tr[-1, 4] - tr[0, 4]) if len(tr) else -1
                             for a, tr in traces.items()}
@@ -277,7 +316,7 @@ def main(argv=None) -> int:
 
         print(f'point-to-point move to ({fmt_len(MOVE_TARGET[0])}, {fmt_len(MOVE_TARGET[1])}) '
               '...', flush=True)
-        res, message = run_goal(lambda: stage.move_to(*MOVE_TARGET, timeout=60.0))
+        res, message = run_goal(lambda: stage.move_to(*MOVE_TARGET, timeout=60.0 * slowdown))
         if res is None or not res.success:
             failures.append(f'move_to: {message}')
             print(f'  FAILED: {message}')
@@ -294,7 +333,8 @@ def main(argv=None) -> int:
                       f'{kv.get(f"{a} state age median / p99 (ms)", "?")} ms, of the newest '
                       f'state a job step used {kv.get(f"{a} used state age median / p99 (ms)")}'
                       f' ms, samples age {kv.get(f"{a} samples age median / p99 (ms)")} ms, '
-                      f'clock offset {kv.get(f"{a} clock offset (ms)")} ms')
+                      f'clock offset {kv.get(f"{a} clock offset (ms)")}'
+                      f'{" ms" if not device else ""}')
         skipped = {a: d.get('skipped_samples', '?') for a, d in sorted(rec.axis_diag.items())}
         print(f'axis loops: skipped samples {skipped} (a loop more than 1 s behind pauses its '
               'time base; the stage then aborts the job: the axis is off the streamed plan)')
@@ -305,6 +345,9 @@ def main(argv=None) -> int:
         if stage is not None:
             stage.close()
         statuses = nodes.stop()
+        if emulator is not None:
+            if emulator.stop() != 0:
+                failures.append(f'the emulator: {emulator.describe()}')
     try:
         if recorder is not None:
             print(recorder.close_with_report())
