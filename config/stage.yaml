@@ -18,6 +18,7 @@ x:
     loop_cpu: -1                        # CPU the loop process is pinned to, -1 = any; startup only
     state_rate_hz: 200.0                # rate of ~/state and /joint_states, Hz
     samples_rate_hz: 100.0              # rate of ~/samples messages (every control sample in order), Hz
+    idle_rate_hz: 10.0                  # at rest (holding, no command for 0.5 s): ~/state and ~/samples at this rate (every sample still); any command: full rates at once; 0 = off, Hz
     feedback_rate_hz: 20.0              # rate of move_to feedback, Hz
     travel_min: -0.025                  # soft travel limit, low end, m
     travel_max: 0.025                   # soft travel limit, high end, m
@@ -104,6 +105,7 @@ y:
     loop_cpu: -1                        # CPU the loop process is pinned to, -1 = any; startup only
     state_rate_hz: 200.0                # rate of ~/state and /joint_states, Hz
     samples_rate_hz: 100.0              # rate of ~/samples messages (every control sample in order), Hz
+    idle_rate_hz: 10.0                  # at rest (holding, no command for 0.5 s): ~/state and ~/samples at this rate (every sample still); any command: full rates at once; 0 = off, Hz
     feedback_rate_hz: 20.0              # rate of move_to feedback, Hz
     travel_min: -0.025                  # soft travel limit, low end, m
     travel_max: 0.025                   # soft travel limit, high end, m
@@ -188,6 +190,7 @@ stage:
     point_period: 0.001     # s between streamed points
     start_delay: 0.1        # s from planning a job to its first motion
     state_rate_hz: 50.0     # ~/state rate
+    idle_rate_hz: 10.0      # ~/state rate while no job or homing ran for 0.5 s (an axis' new mode goes out at once); 0 = off
     axis_timeout: 0.45      # s without /<axis>/state during a job's motion: the axis is lost (fault)
     tolerance: 1.0e-7       # m, a job has arrived within this distance of its last point
     settle_time: 0.05       # s within tolerance (setpoint exactly the last point) before a job succeeds

@@ -33,14 +33,15 @@ import numpy as np
 from piezoworm_interfaces.action import Home, MoveAxis
 from piezoworm_interfaces.msg import AxisSamples, AxisState
 from piezoworm_ros.core.axis_loop import (check_not_ended, HOMING_WHILE_MOVING, LoopLimits,
-                                          LoopStats, MODE_DISABLED, MODE_MOVING, MODE_NAMES,
-                                          MODE_TRACKING, MotionRefused, not_homed_reason,
+                                          LoopStats, MODE_DISABLED, MODE_FAULT, MODE_HOLDING,
+                                          MODE_MOVING, MODE_NAMES, MODE_TRACKING,
+                                          MotionRefused, not_homed_reason,
                                           Snapshot)
 from piezoworm_ros.core.backend import AxisBackend, load_backend
 from piezoworm_ros.core.errors import ParameterError, PiezowormError
 from piezoworm_ros.core.homing import HomingSettings
 from piezoworm_ros.core.params import AxisParameters
-from piezoworm_ros.core.stage_job import CHUNK_QUEUE_DEPTH
+from piezoworm_ros.core.stage_job import CHUNK_QUEUE_DEPTH, IDLE_AFTER
 from piezoworm_ros.loop_process import LoopConfig, LoopProcess, RemoteBackend, RemoteLoop
 from piezoworm_ros.parameter_schema import ParameterSchema, ParamSpec
 from piezoworm_ros.ros_context import ros_context
@@ -78,6 +79,10 @@ NODE_SPECS = [
     ParamSpec('state_rate_hz', 200.0, 'rate of ~/state and /joint_states, Hz', (1.0, 1000.0)),
     ParamSpec('samples_rate_hz', 100.0, 'rate of ~/samples messages (every control sample in '
               'order: sample_rate_hz / samples_rate_hz per message), Hz', (1.0, 1000.0)),
+    ParamSpec('idle_rate_hz', 0.0, 'rate of ~/state, /joint_states and ~/samples (every '
+              'sample still, in larger messages) while the axis rests: holding, disabled or '
+              'in fault with no command for 0.5 s; any command brings the full rates back at '
+              'once; 0 = always the full rates, Hz', (0.0, 1000.0)),
     ParamSpec('feedback_rate_hz', 20.0, 'rate of move_to feedback, Hz', (10.0, 200.0)),
     ParamSpec('travel_min', -25e-3, 'soft travel limit, low end, m', (-1.0, 1.0)),
     ParamSpec('travel_max', 25e-3, 'soft travel limit, high end, m', (-1.0, 1.0)),
@@ -115,6 +120,8 @@ SAMPLE_MEMORY = 2.0
 #: Most ~/samples messages sent per samples period (two periods' worth each): a backlog
 #: drains at up to 20 times the sample rate, well within SAMPLE_MEMORY after a 1 s stall.
 SAMPLES_CATCH_UP = 10
+#: modes in which the axis rests (nothing moves it)
+RESTING_MODES = (MODE_HOLDING, MODE_DISABLED, MODE_FAULT)
 LIMIT_NAMES = ('travel_min', 'travel_max', 'max_velocity', 'max_acceleration', 'max_jerk',
                'following_error_limit', 'stall_time', 'stall_min_error', 'join_tolerance')
 LIVE_GROUPS = ('regulator.', 'supervisor.')   # AxisParameters groups that apply live
@@ -192,6 +199,11 @@ def _axis_rules(values: Mapping[str, Any]) -> str:
     except (ValueError, TypeError) as exc:   # ParameterError, or a dataclass refusing a type
         return str(exc)
     return ''
+
+
+def _period(rate_hz: float) -> float:
+    """Return the period of a rate, s (0 for a rate of 0: off)."""
+    return 1.0 / float(rate_hz) if rate_hz > 0.0 else 0.0
 
 
 def _doubles(values) -> array.array:
@@ -321,7 +333,10 @@ class AxisNode(LifecycleNode):
         # time.monotonic: rclpy timers in a busy MultiThreadedExecutor fall short of 200 Hz.
         self._state_period = 1.0 / float(self.get_parameter('state_rate_hz').value)
         self._samples_period = 1.0 / float(self.get_parameter('samples_rate_hz').value)
+        self._idle_period = _period(self.get_parameter('idle_rate_hz').value)
         self._state_stop = threading.Event()
+        self._active_until = time.monotonic() + IDLE_AFTER
+        self._published_rest: tuple = ()      # (mode, fault, homed) of the last ~/state
         self._state_thread = threading.Thread(target=self._state_loop,
                                               name=f'axis_state_{self.axis}', daemon=True)
         self._state_thread.start()
@@ -466,6 +481,9 @@ class AxisNode(LifecycleNode):
             self._state_period = 1.0 / float(changes['state_rate_hz'])
         if 'samples_rate_hz' in changes:
             self._samples_period = 1.0 / float(changes['samples_rate_hz'])
+        if 'idle_rate_hz' in changes:
+            self._idle_period = _period(changes['idle_rate_hz'])
+            self._wake()
         return SetParametersResult(successful=True)
 
     def _backend_key(self, name: str) -> str | None:
@@ -485,38 +503,66 @@ class AxisNode(LifecycleNode):
 
     # ------------------------------------------------------------------ state output
     def _state_loop(self) -> None:
-        """~/state at state_rate_hz and ~/samples at samples_rate_hz, on one thread."""
+        """
+        ~/state at state_rate_hz and ~/samples at samples_rate_hz, on one thread.
+
+        At rest for IDLE_AFTER both slow to idle_rate_hz (if set). The thread still wakes at
+        the full rates: a command (:meth:`_wake`) brings them back within a period, and a
+        change of mode, fault or homing is published at once.
+        """
         now = time.monotonic()
         next_state, next_samples = now + self._state_period, now + self._samples_period
+        last_state = last_samples = now
         while not self._state_stop.is_set():
             delay = min(next_state, next_samples) - time.monotonic()
             if delay > 0.0:
                 self._state_stop.wait(delay)
             now = time.monotonic()
+            idle = self._idle_period if now >= self._active_until else 0.0
             try:
                 # the state first: after a stall (a stopped process, a starved machine) the
                 # newest state is what a supervisor waits for; the samples catch up after
                 if now >= next_state:
-                    self._publish_state()
+                    if not idle or now - last_state >= idle or self._rest_changed():
+                        if self._publish_state() not in RESTING_MODES:
+                            self._active_until = now + IDLE_AFTER
+                        last_state = now
                     # fell behind: do not burst
                     next_state = max(next_state + self._state_period, now)
                 if now >= next_samples:
-                    self._publish_samples()
+                    if not idle or now - last_samples >= idle:
+                        self._publish_samples(max(self._samples_period, idle))
+                        last_samples = now
                     next_samples = max(next_samples + self._samples_period, now)
             except Exception:   # context shut down underneath: stop quietly
                 if not rclpy.ok(context=self.context):
                     return
 
-    def _publish_state(self) -> None:
+    def _wake(self) -> None:
+        """Note a command: the full output rates from now on (for IDLE_AFTER at least)."""
+        self._active_until = time.monotonic() + IDLE_AFTER
+
+    def _rest_changed(self) -> bool:
+        """Whether what a resting axis reports (mode, fault, homed) changed since published."""
+        s = self._reported_snapshot()
+        return (s.mode, s.fault, s.homed) != self._published_rest
+
+    def _reported_snapshot(self) -> Snapshot:
+        """Return the loop's snapshot as ~/state reports it (inactive: disabled)."""
+        s = self.loop.snapshot()
+        if not self.loop.accepting and not s.fault:   # inactive: nothing drives the axis
+            s = replace(s, mode=MODE_DISABLED)
+        return s
+
+    def _publish_state(self) -> int | None:
+        """Publish ~/state and /joint_states; return the mode published (None: nothing)."""
         if self._closing or self._process is None:
-            return
+            return None
         if not self._process.alive and not self._loop_lost:
             self._loop_lost = True
             self.get_logger().error(f'axis {self.axis}: the loop process is gone (exit status '
                                     f'{self._process.proc.poll()}); axis in fault')
-        s = self.loop.snapshot()
-        if not self.loop.accepting and not s.fault:   # inactive: nothing drives the axis
-            s = replace(s, mode=MODE_DISABLED)
+        s = self._reported_snapshot()
         stamp = time_from_ns(self.loop.time_ns(s.index))
         msg = AxisState(axis=self.axis, position=s.position, setpoint=s.setpoint,
                         error=s.error, velocity=s.velocity,
@@ -529,6 +575,8 @@ class AxisNode(LifecycleNode):
         js = JointState(name=[self.axis], position=[s.position], velocity=[s.velocity])
         js.header.stamp = stamp
         self._joint_pub.publish(js)
+        self._published_rest = (s.mode, s.fault, s.homed)
+        return s.mode
 
     def _axis_homed(self) -> bool:
         """
@@ -540,7 +588,7 @@ class AxisNode(LifecycleNode):
         """
         return self.loop.snapshot().homed
 
-    def _publish_samples(self) -> None:
+    def _publish_samples(self, period: float) -> None:
         """
         Publish the samples since the last message, in messages of at most two periods' worth.
 
@@ -552,7 +600,7 @@ class AxisNode(LifecycleNode):
         ring = self.loop.samples
         if ring is None:
             return
-        per_message = max(1, round(2.0 * self._samples_period / ring.sample_period))
+        per_message = max(1, round(2.0 * period / ring.sample_period))
         for _ in range(SAMPLES_CATCH_UP):
             block = ring.read_since(self._samples_next, limit=per_message)
             n = len(block)
@@ -648,6 +696,7 @@ class AxisNode(LifecycleNode):
             self._active_goal = None
 
     def _on_setpoint(self, msg: Float64) -> None:
+        self._wake()
         try:
             self.limits.check_position('setpoint', msg.data)
             snap = self.loop.snapshot()
@@ -662,6 +711,7 @@ class AxisNode(LifecycleNode):
             self._refuse('setpoint', str(exc))
 
     def _on_trajectory(self, msg: JointTrajectory) -> None:
+        self._wake()
         try:
             if not msg.points and list(msg.joint_names) in ([], [self.axis]):
                 # as joint_trajectory_controller: an empty trajectory stops (controlled)
@@ -719,6 +769,7 @@ class AxisNode(LifecycleNode):
 
     # ------------------------------------------------------------------ services
     def _on_enable(self, request, response):
+        self._wake()
         snap = self.loop.snapshot()
         if request.data and snap.fault:
             response.success = False
@@ -738,6 +789,7 @@ class AxisNode(LifecycleNode):
         return response
 
     def _on_stop(self, request, response):
+        self._wake()
         self._supersede_goal('stopped by ~/stop')
         self._stream_end = None
         try:
@@ -750,6 +802,7 @@ class AxisNode(LifecycleNode):
         return response
 
     def _on_reset_fault(self, request, response):
+        self._wake()
         try:
             response.message = self.loop.reset_fault()
             response.success = True
@@ -787,6 +840,7 @@ class AxisNode(LifecycleNode):
         return spec
 
     def _on_accepted(self, goal_handle) -> None:
+        self._wake()
         self._accept(goal_handle, self._goal_spec(goal_handle.request))
 
     def _accept(self, goal_handle, spec) -> None:
@@ -919,6 +973,7 @@ class AxisNode(LifecycleNode):
         return spec
 
     def _on_home_accepted(self, goal_handle) -> None:
+        self._wake()
         self._accept(goal_handle, self._home_spec(goal_handle.request))
 
     def _finish_home(self, goal_handle, how: str, result, message: str):

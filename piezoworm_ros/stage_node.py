@@ -56,6 +56,7 @@ from piezoworm_ros.core.errors import ParameterError
 from piezoworm_ros.core.planner import (MoveLimits, PlanningError, time_parameterise_path,
                                         TimedProfile)
 from piezoworm_ros.core.stage_job import (AxisView, CHUNK_QUEUE_DEPTH, Feedback, Finish,
+                                          IDLE_AFTER,
                                           JobSettings, MOVE, PROFILE, SampleBlock, SendChunk,
                                           StageJob, StopAxes)
 from piezoworm_ros.core.stage_planner import plan_stage_move, plan_stage_profile
@@ -95,6 +96,9 @@ _GLOBAL_SPECS = [
     ParamSpec('start_delay', 0.1, 'time from planning a job to its first motion, s',
               (0.01, 2.0)),
     ParamSpec('state_rate_hz', 50.0, 'rate of ~/state, Hz', (1.0, 1000.0)),
+    ParamSpec('idle_rate_hz', 0.0, 'rate of ~/state while the stage rests (no job or homing '
+              'for 0.5 s; a change of an axis mode is published at once), Hz; 0 = always '
+              'state_rate_hz', (0.0, 1000.0)),
     ParamSpec('axis_timeout', 0.45, 'an axis with no state for this long is lost, s',
               (0.01, 60.0)),
     ParamSpec('tolerance', 1e-7, "default distance to a job's last point within which it has "
@@ -252,6 +256,9 @@ class AxisLink:
         return window[0][1] if window else math.nan
 
 
+_MISSING = object()
+
+
 def _percentiles(values) -> str:
     if not values:
         return 'none'
@@ -308,6 +315,9 @@ class StageNode(Node):
         if reason:
             raise ParameterError(reason)
         self._schema = schema
+        # read on every state publish and job step: a dict, not a parameter service lookup
+        self._values = dict(schema.values(self))
+        self.add_post_set_parameters_callback(self._on_parameters_set)
         self._links = [AxisLink(a) for a in self.axes]
         # use_sim_time is ROS's own parameter (startup only here): one /clock for all nodes
         self._sim_time = bool(self.get_parameter('use_sim_time').value)
@@ -356,8 +366,11 @@ class StageNode(Node):
         # that is reset after a cancel (the bug class of ros2/rclcpp#2889), and a job whose
         # step timer never fires would hang, accepted and never moving
         self._step_timer = self.create_timer(STEP_PERIOD, self._step)
+        self._active_until = time.monotonic() + IDLE_AFTER
+        self._state_due = True
+        self._last_state_time = -math.inf
         self._state_timer = self.create_timer(1.0 / self._p('state_rate_hz'),
-                                              self._publish_state)
+                                              self._on_state_timer)
         self.create_timer(DIAGNOSTICS_PERIOD, self._publish_diagnostics)
         self.get_logger().info(f'stage on axes {self.axes}: streaming chunks every '
                                f'{self._p("chunk_period")} s, {self._p("lookahead")} s ahead')
@@ -365,7 +378,12 @@ class StageNode(Node):
     # ------------------------------------------------------------------ parameters
 
     def _p(self, name: str):
-        return self.get_parameter(name).value
+        value = getattr(self, '_values', {}).get(name, _MISSING)
+        return self.get_parameter(name).value if value is _MISSING else value
+
+    def _on_parameters_set(self, params) -> None:
+        for p in params:
+            self._values[p.name] = p.value
 
     def _on_set_parameters(self, params) -> SetParametersResult:
         proposed = {p.name: p.value for p in params}
@@ -384,7 +402,7 @@ class StageNode(Node):
         if 'state_rate_hz' in proposed and hasattr(self, '_state_timer'):
             self.destroy_timer(self._state_timer)
             self._state_timer = self.create_timer(1.0 / float(proposed['state_rate_hz']),
-                                                  self._publish_state)
+                                                  self._on_state_timer)
         return SetParametersResult(successful=True)
 
     def limits(self, max_velocity: float = 0.0) -> list[MoveLimits]:
@@ -419,6 +437,8 @@ class StageNode(Node):
         link.note_receipt(now, now - stamp)
         if link.view is not None and stamp <= link.view.stamp:
             return    # an older state handled late must not replace a newer one
+        if link.view is None or (link.view.mode, link.view.fault) != (msg.mode, msg.fault):
+            self._state_due = True     # at rest too: a new mode or fault goes out at once
         link.view = AxisView(stamp, now, msg.setpoint, msg.position, msg.mode, msg.fault)
         if not link.limits_asked:
             self._ask_limits(index)
@@ -860,6 +880,19 @@ class StageNode(Node):
             self.get_logger().warning(f'{job.source} {fin.outcome}: {fin.message}')
 
     # ------------------------------------------------------------------ state, diagnostics
+
+    def _on_state_timer(self) -> None:
+        """Publish ~/state at state_rate_hz, or at idle_rate_hz while the stage rests."""
+        now = time.monotonic()
+        if self.busy:
+            self._active_until = now + IDLE_AFTER
+        idle = self._p('idle_rate_hz')
+        if (idle > 0.0 and now >= self._active_until and not self._state_due
+                and now - self._last_state_time < 1.0 / idle):
+            return
+        self._state_due = False
+        self._last_state_time = now
+        self._publish_state()
 
     def _publish_state(self) -> None:
         if self._closing:

@@ -3,6 +3,7 @@ import math
 import threading
 import time
 
+import numpy as np
 from piezoworm_interfaces.msg import AxisState
 from piezoworm_ros.axis_node import AxisNode
 from piezoworm_ros.core.errors import ParameterError
@@ -213,3 +214,48 @@ def test_a_hole_in_the_stream_is_counted_and_a_continuation_is_not(running):
         peer.destroy_publisher(pub)
         stop = JointTrajectory(joint_names=['inproc_x'])
         node._on_trajectory(stop)   # the stream ends (controlled stop)
+
+
+def test_at_rest_the_outputs_slow_to_the_idle_rate_and_a_command_restores_them(running):
+    """idle_rate_hz: 10 Hz of states and of samples messages (every sample still) at rest."""
+    from piezoworm_interfaces.msg import AxisSamples
+    node, peer = running
+    states, samples, lock = [], [], threading.Lock()
+
+    def keep(store):
+        def cb(msg):
+            with lock:
+                store.append(msg)
+        return cb
+    subs = [peer.create_subscription(AxisState, '/inproc_x/state', keep(states), 100),
+            peer.create_subscription(AxisSamples, '/inproc_x/samples', keep(samples), 100)]
+    pub = peer.create_publisher(Float64, '/inproc_x/setpoint', 10)
+    try:
+        assert node.set_parameters([Parameter('idle_rate_hz', value=10.0)])[0].successful
+        time.sleep(0.5 + 0.3)            # IDLE_AFTER at rest, then some
+        with lock:
+            states.clear()
+            samples.clear()
+        time.sleep(1.5)
+        with lock:
+            idle_states, idle_samples = list(states), list(samples)
+        stamps = np.array([s.header.stamp.sec + s.header.stamp.nanosec * 1e-9
+                           for s in idle_states])
+        assert len(stamps) >= 5 and np.median(np.diff(stamps)) >= 0.08, np.diff(stamps)
+        sizes = [len(m.position) for m in idle_samples]
+        assert len(sizes) >= 5 and np.median(sizes) >= 800, sizes
+        for prev, m in zip(idle_samples, idle_samples[1:]):   # every sample still
+            assert m.first_index == prev.first_index + len(prev.position) and m.gap == 0
+        here = node.loop.snapshot().setpoint
+        with lock:
+            states.clear()
+        pub.publish(Float64(data=here + 10e-6))    # a command: the full rates again
+        time.sleep(0.3)
+        with lock:
+            moving = [s.header.stamp.sec + s.header.stamp.nanosec * 1e-9 for s in states]
+        assert len(moving) >= 10 and np.median(np.diff(moving)) <= 0.01, np.diff(moving)
+    finally:
+        assert node.set_parameters([Parameter('idle_rate_hz', value=0.0)])[0].successful
+        for sub in subs:
+            peer.destroy_subscription(sub)
+        peer.destroy_publisher(pub)

@@ -5,10 +5,9 @@ ROS applies ``-p`` as a ``/**`` entry, and a file's section for the node wins ov
 so beside a file the parameters go into a second file under the node's name. Checked by
 how rclpy itself reads the command line.
 """
-import rclpy
-
 from piezoworm_ros.launch_free import node_command, write_node_parameters
 import pytest
+import rclpy
 
 pytestmark = pytest.mark.node
 
@@ -25,7 +24,7 @@ x:
 
 
 def parameters_seen(args, names):
-    """The values rclpy gives a node started with ``args``."""
+    """Return the values rclpy gives a node started with ``args``."""
     context = rclpy.Context()
     rclpy.init(args=args, context=context)
     try:

@@ -21,8 +21,9 @@ from piezoworm_ros.core.profiles import regime_duration
 from piezoworm_ros.device_emulator import EmulatorProcess
 from piezoworm_ros.launch_free import NodeSet
 import pytest
-from test_stage_node_system import (bench, Client, CONFIG, regime_goal,  # noqa: F401
-                                    test_every_bad_input_is_refused_with_a_message_and_nothing_moves)
+from test_stage_node_system import bench, Client, CONFIG, regime_goal, WAIT  # noqa: F401
+from test_stage_node_system import \
+    test_every_bad_input_is_refused_with_a_message_and_nothing_moves  # noqa: F401
 
 pytestmark = [pytest.mark.system, pytest.mark.timeout(600)]
 
@@ -30,6 +31,24 @@ EMULATOR = shutil.which('piezoworm_device_emulator')
 #: the slides start 0.1 mm before the index mark (1 mm): homing at 1 mm/s takes ~0.1 s
 START = 0.9e-3
 SAMPLE_RATE = 10_000.0
+#: wall-clock time per second of device time the waits allow: two Python hosts keep the
+#: lockstep device at about 3.5 kHz here (0.35 of real time), slower on a loaded machine
+SLOWDOWN = 5.0
+
+
+class DeviceClient(Client):
+    """
+    The simulated-stage tests' client, its bounded waits stretched to device time.
+
+    Their bounds count the stage's periods (one /diagnostics a second, for one), and on the
+    device's clock a second lasts about three of the wall clock's.
+    """
+
+    def until(self, predicate, timeout=WAIT, what='condition'):
+        return super().until(predicate, timeout * SLOWDOWN, what)
+
+    def wait(self, future, timeout=WAIT):
+        return super().wait(future, timeout * SLOWDOWN)
 
 
 def axis_parameters(port):
@@ -63,7 +82,7 @@ def stage(emulator, tmp_path_factory):
         with StageClient(stage='stage', timeout=30.0) as facade:
             res = facade.home(timeout=120.0)
             assert res.success, f'{res.message}; {emulator.describe()}'
-        client = Client()
+        client = DeviceClient()
         client.until(lambda: client.stage and all(client.axis[a] for a in 'xy'),
                      what='states at the client')
         client.until(lambda: all(client.latest(a).homed for a in 'xy'), what='homed')
@@ -90,8 +109,7 @@ def test_one_millimetre_move_arrives(stage, emulator):
     stage.holding()
     x0, y0 = stage.here()
     target = (x0 + 1e-3, y0 + 0.5e-3)
-    status, res = stage.run(stage.move, MoveStage.Goal(x=target[0], y=target[1]),
-                            timeout=120.0)
+    status, res = stage.run(stage.move, MoveStage.Goal(x=target[0], y=target[1]))
     assert status == GoalStatus.STATUS_SUCCEEDED, res.message
     assert (res.final_x, res.final_y) == pytest.approx(target, abs=1e-7)
     assert res.final_error <= 1e-7
@@ -100,9 +118,10 @@ def test_one_millimetre_move_arrives(stage, emulator):
     assert emulator.report('y')['position_m'] - 1e-3 == pytest.approx(target[1], abs=2e-7)
 
 
-def test_circle_over_the_device_tracks_every_sample_within_the_core_benchmark(stage, bench):
+def test_circle_over_the_device_tracks_every_sample_within_the_core_benchmark(
+        stage, bench):  # noqa: F811
     stage.holding()
-    status, res = stage.run(stage.follow, regime_goal('um', stage.here()), timeout=120.0)
+    status, res = stage.run(stage.follow, regime_goal('um', stage.here()))
     assert status == GoalStatus.STATUS_SUCCEEDED, res.message
     assert res.samples == round(regime_duration('um') * SAMPLE_RATE)
     b = bench['um']['rms_error_m']

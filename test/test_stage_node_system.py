@@ -330,15 +330,29 @@ def test_coordinated_move_starts_and_arrives_together(stage):
         assert a0 - SYNC_SLACK <= b1 and b0 - SYNC_SLACK <= a1, (starts, ends)
 
 
-def test_stage_state_at_its_rate(stage):
+def stage_states_in_a_second(stage):
+    """Count the stage's states stamped in the next second of its clock."""
     # counted by stamp over one second of the stage's clock, once that second has arrived:
     # this process's executor can fall behind its subscriptions on a loaded machine
     start = time.time()
     stage.until(lambda: stamp(stage.stage_state()) > start + 1.0, 10.0, 'a second of states')
     with stage.lock:
         stamps = [stamp(m) for m in stage.stage]
-    in_window = [t for t in stamps if start <= t < start + 1.0]
-    assert len(in_window) >= 0.6 * 50.0, np.diff(in_window)  # state_rate_hz 50 (stage.yaml)
+    return [t for t in stamps if start <= t < start + 1.0]
+
+
+def test_stage_state_at_its_rate(stage):
+    # at rest the stage slows to idle_rate_hz (10 Hz in stage.yaml); without it, the full rate
+    result = stage.set_parameter('stage', 'idle_rate_hz', 0.0)
+    assert result.successful, result.reason
+    try:
+        in_window = stage_states_in_a_second(stage)
+        assert len(in_window) >= 0.6 * 50.0, np.diff(in_window)  # state_rate_hz 50
+    finally:
+        assert stage.set_parameter('stage', 'idle_rate_hz', 10.0).successful
+    time.sleep(0.6)   # at rest for IDLE_AFTER
+    resting = stage_states_in_a_second(stage)
+    assert 0.6 * 10.0 <= len(resting) <= 2 * 10.0, np.diff(resting)
     st = stage.stage_state()
     assert st.mode == StageState.MODE_HOLDING and st.fault == ''
     assert st.x == stage.latest('x').position or abs(st.x - stage.latest('x').position) < 1e-6
@@ -532,6 +546,11 @@ def test_profile_stamped_in_the_future_starts_at_its_stamp(stage):
         msg.header.stamp = to_time(start)
         status, res = stage.run(stage.follow, FollowProfile.Goal(profile=msg))
         assert status == GoalStatus.STATUS_SUCCEEDED, res.message
+        # the result can overtake the samples on their way to this process's executor (once:
+        # the newest sample received was 87 ms before the start when the result came)
+        end = start + 0.5
+        stage.until(lambda: samples and seconds(samples[-1].header.stamp) >= end, 15.0,
+                    "the samples of the profile's end")
     finally:
         stage.node.destroy_subscription(sub)
     times = np.concatenate([seconds(m.first_sample_time) + m.sample_period

@@ -59,6 +59,9 @@ SETPOINT_EXACT = 1e-12
 #: stopped (SIGSTOP), the other axis got its chunks up to 0.5 s late; a chunk lost from a
 #: full queue is a hole, counted by the axis node (``trajectory_gaps``).
 CHUNK_QUEUE_DEPTH = 20
+#: s at rest (no command, nothing moving; for the stage: no job) before the axis and stage
+#: nodes slow their outputs to their ``idle_rate_hz``
+IDLE_AFTER = 0.5
 
 
 @dataclass
