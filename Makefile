@@ -77,8 +77,9 @@ clean:
 bench-axis: setup
 	source ./env.sh && python tools/bench_axis_nodes.py $(BENCH_ARGS)
 
-# Two axes over the emulated I/O device (realtime, 60 s), then the fault figures.
+# x, y and the stage streaming the mm circle over the emulated I/O device (realtime, 60 s),
+# then the link's fault figures.
 .PHONY: bench-device
 bench-device: setup
-	source ./env.sh && python tools/bench_device_link.py $(BENCH_ARGS) && \
+	source ./env.sh && python tools/bench_axis_nodes.py --backend device $(BENCH_ARGS) && \
 	  python tools/bench_device_link.py --faults

@@ -94,8 +94,10 @@ class Channel:
     """One channel: plant, encoder (with index mark), outputs, session and latched fault."""
 
     def __init__(self, index: int, name: str, params: AxisParameters, seed: int,
-                 index_position: float, initial_position: float) -> None:
+                 index_position: float, initial_position: float,
+                 limit_switches: tuple[float, float] = (-math.inf, math.inf)) -> None:
         self.index = index
+        self.limit_switches = limit_switches   # (low, high) on the scale, m
         self.name = name
         self.params = params
         self.resolution = params.encoder.resolution
@@ -167,6 +169,11 @@ class Channel:
             s |= dp.STATUS_AMPLIFIER_FAULT
         if self.mark.latched:
             s |= dp.STATUS_INDEX_LATCHED
+        x = self.plant.slide_position
+        if x <= self.limit_switches[0]:
+            s |= dp.STATUS_LIMIT_NEGATIVE
+        if x >= self.limit_switches[1]:
+            s |= dp.STATUS_LIMIT_POSITIVE
         return s
 
     def at_rest(self) -> bool:
@@ -223,7 +230,9 @@ class DeviceEmulator:
                  pace: str = 'realtime', params: AxisParameters | None = None,
                  carried_mass: float = DEFAULT_CARRIED_MASS, seed: int = 0,
                  index_position: float = DEFAULT_INDEX_POSITION,
-                 initial_position: float = 0.0, faults: LinkFaults | None = None,
+                 initial_position: float = 0.0,
+                 limit_switches: tuple[float, float] = (-math.inf, math.inf),
+                 faults: LinkFaults | None = None,
                  protocol_version: int = dp.PROTOCOL_VERSION,
                  layout_hash: int = dp.LAYOUT_HASH, device_id: int = 1,
                  emit: Callable[[dict], None] | None = None,
@@ -250,7 +259,7 @@ class DeviceEmulator:
             if len(channel_names) == 2 and i == 0:
                 p = replace(params, plant=lower_axis_plant(params, carried_mass))
             self.channels.append(Channel(i, name, p, int(seeds[i].generate_state(1)[0]),
-                                         index_position, initial_position))
+                                         index_position, initial_position, limit_switches))
         self.by_name = {ch.name: ch for ch in self.channels}
         self.random = random.Random(seed)
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -732,6 +741,14 @@ def _read_stdin(control: queue.SimpleQueue) -> None:
         control.put(line)
 
 
+def _parse_pair(text: str) -> tuple[float, float]:
+    low, sep, high = text.partition(',')
+    pair = (float(low), float(high)) if sep else (math.nan, math.nan)
+    if not (pair[0] < pair[1]):
+        raise argparse.ArgumentTypeError(f'want LOW,HIGH with LOW < HIGH (m), got {text!r}')
+    return pair
+
+
 def _parse_at(text: str) -> tuple[float, str]:
     at, sep, command = text.partition(':')
     if not sep or not command.strip():
@@ -802,6 +819,10 @@ def build_parser() -> argparse.ArgumentParser:
                         help='index mark position on the scale, m (default 1e-3)')
     parser.add_argument('--initial-position', type=float, default=0.0,
                         help='slide position at start, m (the encoder counts from 0 there)')
+    parser.add_argument('--limit-switches', type=_parse_pair, default=(-math.inf, math.inf),
+                        metavar='LOW,HIGH',
+                        help='end-of-travel switches on the scale, m: the status bits are set '
+                             'at or beyond them (default: none)')
     parser.add_argument('--carried-mass', type=float, default=DEFAULT_CARRIED_MASS,
                         help='mass of the upper axis on the lower slide, kg')
     parser.add_argument('--seed', type=int, default=0, help='encoder noise and fault seed')
@@ -841,6 +862,7 @@ def main(argv: list[str] | None = None) -> int:
             [c.strip() for c in args.channels.split(',') if c.strip()], port=args.port,
             pace=args.pace, params=params, carried_mass=args.carried_mass, seed=args.seed,
             index_position=args.index_position, initial_position=args.initial_position,
+            limit_switches=args.limit_switches,
             faults=LinkFaults(args.drop, args.corrupt, args.duplicate, args.reorder,
                               args.delay_ms * 1e-3),
             protocol_version=args.protocol_version, layout_hash=args.layout_hash,

@@ -309,7 +309,8 @@ def test_a_recording_stopped_with_sigint_is_readable(up, tmp_path):
     counts = {}
     for topic, _, _ in read_bag(bag):
         counts[topic] = counts.get(topic, 0) + 1
-    assert counts.get('/x/state', 0) > 100, counts
+    # 2 s of a stage at rest: x publishes at its idle_rate_hz (10 Hz in config/stage.yaml)
+    assert counts.get('/x/state', 0) >= 0.5 * 2.0 * 10.0, counts
     for line in out.splitlines()[1:]:  # the counts printed are those in the bag
         parts = line.split()
         if len(parts) == 2 and parts[0].startswith('/'):

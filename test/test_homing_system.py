@@ -17,7 +17,7 @@ import shutil
 import time
 
 from conftest import child_env
-from piezoworm_interfaces.action import MoveAxis
+from piezoworm_interfaces.action import Home, MoveAxis
 from piezoworm_interfaces.msg import AxisState
 from piezoworm_ros.action_client import ActionClient
 from piezoworm_ros.client import StageClient
@@ -51,6 +51,7 @@ class Peer:
         self.states = []
         self.node.create_subscription(AxisState, '/x/state', self.states.append, 50)
         self.move = ActionClient(self.node, MoveAxis, '/x/move_to')
+        self.home_client = ActionClient(self.node, Home, '/x/home')
         self.reset = self.node.create_client(Trigger, '/x/reset_fault')
         self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)
@@ -65,8 +66,14 @@ class Peer:
         return future.result()
 
     def move_to(self, target):
-        assert self.move.wait_for_server(timeout_sec=5.0)
-        sent = self.move.send_goal_async(MoveAxis.Goal(target=target))
+        return self._run(self.move, MoveAxis.Goal(target=target))
+
+    def home(self):
+        return self._run(self.home_client, Home.Goal())
+
+    def _run(self, client, goal):
+        assert client.wait_for_server(timeout_sec=5.0)
+        sent = client.send_goal_async(goal)
         assert wait_until(sent.done, 10.0)
         future = sent.result().get_result_async()
         assert wait_until(future.done, 30.0)
@@ -123,6 +130,33 @@ def test_stage_homes_both_axes_moves_and_a_restarted_device_needs_homing_again(t
         assert not result.success
         assert result.message == 'refused: axis x is not homed: call ~/home first ' \
                                  '(require_homing)'
+    finally:
+        if peer is not None:
+            peer.close()
+        nodes.stop()
+        emu.kill()
+
+
+def test_a_limit_switch_before_the_index_mark_ends_homing_with_the_reason(tmp_path):
+    """The device's + switch at 0.95 mm, the mark at 1 mm: the search stops at the switch."""
+    assert EMULATOR, 'piezoworm_device_emulator is not installed (make setup)'
+    emu = EmulatorProcess(['--pace', 'lockstep', '--channels', 'x', '--initial-position',
+                           str(START), '--limit-switches', '-0.01,0.95e-3'], executable=EMULATOR)
+    nodes = NodeSet(log_dir=tmp_path, env=child_env(), ready_timeout=120.0)
+    nodes.add('axis_node', 'x', axis_parameters(emu.port))
+    peer = None
+    try:
+        nodes.start()
+        peer = Peer()
+        assert wait_until(lambda: peer.states, 30.0)
+        result = peer.home()
+        assert not result.success
+        assert 'the + limit switch was reached before the index mark' in result.message, \
+            result.message
+        assert wait_until(lambda: peer.states[-1].mode == AxisState.MODE_HOLDING, 10.0)
+        assert peer.states[-1].homed is False
+        # stopped just past the switch (v^2 / 2a = 10 um), well short of the mark
+        assert 0.95e-3 <= emu.report('x')['position_m'] < 0.95e-3 + 15e-6
     finally:
         if peer is not None:
             peer.close()

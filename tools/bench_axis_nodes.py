@@ -4,6 +4,7 @@ Benchmark (not a test): the axis loops while the stage streams the mm-regime cir
 
     source env.sh && python tools/bench_axis_nodes.py [--seconds 60]    (or: make bench-axis,
     make bench-axis BENCH_ARGS='--seconds 600' for the target run)
+    python tools/bench_axis_nodes.py --backend device [--pace realtime]   (make bench-device)
 
 Starts the installed ``axis_node`` as ``x`` and ``y`` and ``stage_node`` as ``stage`` with
 ``config/stage.yaml`` (:mod:`piezoworm_ros.launch_free`), then for ``--seconds`` sends the
@@ -20,6 +21,15 @@ mm-regime circle (``profiles.regime_profile('mm')``, 20 s, 2 mm across) to
   three nodes together, as % of one core (utime + stime from ``/proc/<pid>/stat``);
 * what the loop processes were granted (scheduling, CPU affinity), and the profiles run.
 
+``--backend device`` runs the axes on the emulated I/O device instead (one two-channel
+``piezoworm_device_emulator`` as a process, ``--pace realtime`` by default: its ticks on the
+wall clock, as deployed), homes them through the stage first, and adds per axis the link's
+figures from ``/diagnostics``: late commands (as the device counted them), ticks without a
+command (missed ticks and stale samples), per million ticks, and the round trip (median, p99,
+max), the emulator's watchdog trips and its CPU. ``--watchdog`` sets
+``device.watchdog_timeout`` (default 0.02 s: the deployed 2 ms trips all the time with a
+Python host here).
+
 DDS stays on this machine (ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST). Figures on a machine
 shared with other work are pessimistic: the load average is printed with them.
 """
@@ -35,12 +45,14 @@ import time
 os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from demo import CONFIG, regime_trajectory, run_goal  # noqa: E402
+from demo import (CONFIG, DEVICE_AXIS_PARAMETERS, DEVICE_START,  # noqa: E402
+                  regime_trajectory, run_goal)
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
 import numpy as np  # noqa: E402
 from piezoworm_interfaces.msg import AxisSamples, AxisState, StageState  # noqa: E402
 from piezoworm_ros.client import StageClient  # noqa: E402
 from piezoworm_ros.core.profiles import regime_duration  # noqa: E402
+from piezoworm_ros.device_emulator import EmulatorProcess  # noqa: E402
 from piezoworm_ros.launch_free import child_pids, NodeSet  # noqa: E402
 import rclpy  # noqa: E402
 from rclpy.executors import MultiThreadedExecutor, SingleThreadedExecutor  # noqa: E402
@@ -137,14 +149,32 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.strip().splitlines()[0])
     ap.add_argument('--seconds', type=float, default=60.0,
                     help='measured window, s (600 for the target run)')
+    ap.add_argument('--backend', choices=('sim', 'device'), default='sim',
+                    help='axis backend (device: the emulated I/O device)')
+    ap.add_argument('--pace', choices=('realtime', 'lockstep'), default='realtime',
+                    help="--backend device: the emulator's pacing (lockstep: on its /clock)")
+    ap.add_argument('--watchdog', type=float, default=0.02,
+                    help='--backend device: device.watchdog_timeout, s')
     ap.add_argument('--ages', type=float, default=None, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.ages is not None:
         return measure_ages(args.ages)
-    nodes = NodeSet()
+    device = args.backend == 'device'
+    emulator = None
+    nodes = NodeSet(ready_timeout=120.0)
+    parameters, stage_parameters = {}, {}
+    if device:
+        lockstep = args.pace == 'lockstep'
+        emulator = EmulatorProcess(['--channels', ','.join(AXES), '--pace', args.pace,
+                                    '--initial-position', str(DEVICE_START)]
+                                   + (['--clock'] if lockstep else []))
+        parameters = dict(DEVICE_AXIS_PARAMETERS, **{
+            'device.port': emulator.port, 'device.watchdog_timeout': args.watchdog,
+            'use_sim_time': lockstep})
+        stage_parameters = {'use_sim_time': lockstep}
     for a in AXES:
-        nodes.add('axis_node', a, params_file=CONFIG)
-    nodes.add('stage_node', 'stage', params_file=CONFIG,
+        nodes.add('axis_node', a, params_file=CONFIG, parameters=parameters)
+    nodes.add('stage_node', 'stage', params_file=CONFIG, parameters=stage_parameters,
               ready_when=lambda m: m.mode == StageState.MODE_HOLDING)
     rclpy.init()
     node = rclpy.create_node('bench_axis_nodes')
@@ -159,6 +189,9 @@ def main():
         nodes.start()
         stage = StageClient(timeout=60.0, node_name='bench_axis_driver')
         stage.wait_ready(20.0)
+        if device:
+            res = stage.home(timeout=120.0)
+            print(f'homing: {res.message}', flush=True)
         while watch.stage is None or any(not watch.diag_of(a) for a in AXES):
             time.sleep(0.05)
         time.sleep(2.0)
@@ -167,6 +200,9 @@ def main():
             for pid in child_pids(nodes[a].proc.pid):
                 procs[f'{a} loop'] = pid
         procs['stage node'] = nodes['stage'].proc.pid
+        if emulator is not None:
+            procs['emulator'] = emulator.proc.pid
+        events0 = len(emulator.events) if emulator is not None else 0
         stop, outcomes = threading.Event(), []
         driver = threading.Thread(target=drive, args=(stage, stop, outcomes),
                                   daemon=True)
@@ -212,6 +248,8 @@ def main():
                 seen = ages[f'{a} {kind}']
                 print(f'  ~/{kind:<8} age   median {pct(seen, 50) * 1e3:6.2f} ms, p99 '
                       f'{pct(seen, 99) * 1e3:6.2f} ms, n={len(seen)}')
+            if device:
+                print_link_figures(d0, d1)
         print('--- total')
         print(f'  control rate      {total_rate:9.1f} samples/s (two axes), '
               f'skipped {total_skipped}')
@@ -221,7 +259,13 @@ def main():
             if cpu0[name] is not None and cpu1[name] is not None:
                 cpu[name] = 100.0 * (cpu1[name] - cpu0[name]) / elapsed
         print('  CPU (% of one core) ' + ', '.join(f'{n} {v:.1f}' for n, v in cpu.items()))
-        print(f'  CPU of the three nodes together {sum(cpu.values()):.1f} % of one core')
+        nodes_cpu = sum(v for n, v in cpu.items() if n != 'emulator')
+        print(f'  CPU of the three nodes together {nodes_cpu:.1f} % of one core')
+        if emulator is not None:
+            events = emulator.events[events0:]
+            trips = sum(1 for e in events if e['event'] == 'watchdog_trip')
+            print(f'  emulator          {trips} watchdog trips in the window (watchdog '
+                  f'{args.watchdog * 1e3:g} ms), pace {args.pace}')
         ok = sum(1 for s, _ in outcomes if s)
         print(f'  profiles          {len(outcomes)} ended, {ok} succeeded' +
               (f'; failures: {[m for s, m in outcomes if not s][:3]}' if ok < len(outcomes)
@@ -233,7 +277,26 @@ def main():
         node.destroy_node()
         rclpy.try_shutdown()
         nodes.stop()
+        if emulator is not None:
+            emulator.stop()
     return 0
+
+
+def print_link_figures(d0, d1):
+    """Print the device link's counters over the window, per million ticks, and its round trip."""
+    def count(key):
+        try:
+            return int(d1.get(key, 0)) - int(d0.get(key, 0))
+        except ValueError:
+            return 0
+    ticks = max(1, count('link samples') + count('link missed ticks'))
+    per_m = 1e6 / ticks
+    late = count('link late commands') * per_m
+    uncommanded = (count('link missed ticks') + count('link stale samples')) * per_m
+    print(f'  link              {ticks} ticks; late commands {late:.0f}/M, ticks without a '
+          f'command {uncommanded:.0f}/M; '
+          f'round trip median {d1.get("round trip median (us)", "?")} us, p99 '
+          f'{d1.get("round trip p99 (us)", "?")} us, max {d1.get("round trip max (us)", "?")} us')
 
 
 if __name__ == '__main__':

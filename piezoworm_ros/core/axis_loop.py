@@ -815,7 +815,9 @@ class AxisLoop:
         """Hand the index latch to the search; on success set the zero there (loop thread)."""
         search = self._homing
         backend = self.backend
-        search.update(t, backend.index_latched, backend.index_position)
+        negative, positive = backend.limit_switches
+        search.update(t, backend.index_latched, backend.index_position,
+                      positive if search.direction > 0 else negative)
         status = replace(self._homing_status, phase=search.phase,
                          index_position=search.index_position)
         if search.done:

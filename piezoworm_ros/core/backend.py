@@ -224,6 +224,11 @@ class AxisBackend(abc.ABC):
         """
         return None
 
+    @property
+    def limit_switches(self) -> tuple[bool, bool]:
+        """(negative, positive): the end-of-travel switches active at the latest sample."""
+        return False, False
+
     # -- homing (an encoder with an index mark) --------------------------------------
     @property
     def index_latched(self) -> bool:

@@ -263,6 +263,12 @@ class DeviceBackend(AxisBackend):
             self.link.send_command(extender_signal, clamp_signal)
         # not armed: the device holds its safe state; the error was raised by read
 
+    @property
+    def limit_switches(self) -> tuple[bool, bool]:
+        """(negative, positive) end-of-travel switches, from the latest SAMPLE's status."""
+        status = self._sample.status if self._sample is not None else 0
+        return bool(status & dp.STATUS_LIMIT_NEGATIVE), bool(status & dp.STATUS_LIMIT_POSITIVE)
+
     # -- homing ----------------------------------------------------------------------
     @property
     def index_latched(self) -> bool:

@@ -162,6 +162,7 @@ class HomingSearch:
         self.phase = SEARCHING
         self.result: HomingResult | None = None
         self._index_position = math.nan
+        self._failure = ''      # why the stop under way ends the search without a zero
 
     @property
     def done(self) -> bool:
@@ -191,7 +192,8 @@ class HomingSearch:
         """
         return self._profile.sample(t)
 
-    def update(self, t: float, index_latched: bool, index_position: float) -> float:
+    def update(self, t: float, index_latched: bool, index_position: float,
+               limit_reached: bool = False) -> float:
         """
         Advance to time ``t``; returns the position reference for ``t`` (m).
 
@@ -203,6 +205,10 @@ class HomingSearch:
             The index latch is set (it was re-armed when the search started).
         index_position : float
             The latched position, m (read only when ``index_latched``).
+        limit_reached : bool
+            The end-of-travel switch in the search direction is active: the search stops
+            there and fails (before homing the soft travel limits mean nothing, the switches
+            are what bounds the search besides ``max_travel``).
 
         """
         position, velocity, acceleration = (float(v) for v in self._profile.sample(t))
@@ -210,11 +216,19 @@ class HomingSearch:
             if index_latched:
                 self._index_position = finite_float('index position', index_position)
                 self._begin_stop(t, position, velocity, acceleration, STOPPING)
+            elif limit_reached:
+                sign = '+' if self.direction > 0 else '-'
+                self._failure = (f'the {sign} limit switch was reached before the index mark: '
+                                 f'home in the other direction, or check the index signal '
+                                 f'wiring')
+                self._begin_stop(t, position, velocity, acceleration, STOPPING)
             elif t >= self._profile.end_time:
                 s = self.settings
                 self._finish(False, f'no index mark within {s.max_travel * 1e3:g} mm in the '
                              f'{"+" if self.direction > 0 else "-"} direction: check the '
                              'index signal wiring, or home in the other direction')
+        elif t >= self._profile.end_time and self._failure and not self.done:
+            self._finish(False, self._failure)
         elif t >= self._profile.end_time and not self.done:
             zero = self._index_position + self.settings.home_offset
             self._finish(True, f'homed: index mark at {self._index_position * 1e3:.6f} mm, '

@@ -79,9 +79,12 @@ class SimulatedBackend(AxisBackend):
 
     def __init__(self, params: AxisParameters | None = None, seed: int = 0,
                  initial_position: float = 0.0, load_force: float = 0.0,
-                 index_position: float = DEFAULT_INDEX_POSITION) -> None:
+                 index_position: float = DEFAULT_INDEX_POSITION,
+                 limit_switches: tuple[float, float] = (-math.inf, math.inf)) -> None:
         super().__init__()
         self.index_position_on_scale = float(index_position)
+        #: Where the end-of-travel switches are on the slide's scale (low, high), m.
+        self.limit_positions = (float(limit_switches[0]), float(limit_switches[1]))
         self.mark = IndexMark(self.index_position_on_scale)
         #: The axis' zero on the slide's scale, m (set by homing): reading = slide - zero.
         self.zero = 0.0
@@ -229,6 +232,15 @@ class SimulatedBackend(AxisBackend):
             if abs(references[done - 1] - zero - reading) > error_limit:
                 return SampleRun(done, reading, total, limit_exceeded=True)
         return SampleRun(done, reading, total)
+
+    @property
+    def limit_switches(self) -> tuple[bool, bool]:
+        """(negative, positive): the true slide at or beyond a switch's position."""
+        if self.plant is None:
+            return False, False
+        x = self.true_position
+        low, high = self.limit_positions
+        return x <= low, x >= high
 
     # -- homing ----------------------------------------------------------------------
     @property

@@ -190,3 +190,27 @@ def test_stopping_the_loop_ends_homing_and_a_restart_holds():
     snap = loop.step(200)                   # activates again and holds where it is
     assert snap.homing.phase == FAILED and snap.homing.message == 'axis loop stopped'
     assert snap.mode == MODE_HOLDING and not snap.homed and backend.zero == 0.0
+
+
+@pytest.mark.parametrize('direction, switches, words', [
+    (1, (-1.0, 0.9e-3), 'the + limit switch was reached'),
+    (-1, (0.7e-3, 1.0), 'the - limit switch was reached'),
+])
+def test_a_limit_switch_before_the_mark_ends_homing_stopped_and_unhomed(direction, switches,
+                                                                        words):
+    params = AxisParameters()
+    index = 1e-3 if direction > 0 else 0.5e-3
+    backend = SimulatedBackend(params, seed=2, initial_position=0.8e-3, index_position=index,
+                               limit_switches=switches)
+    loop = AxisLoop(backend, params, LoopLimits(), name='x', require_homing=True)
+    loop.step(20)
+    loop.home(direction, SETTINGS)
+    run_until_done(loop)
+    snap = loop.snapshot()
+    assert snap.homing.phase == FAILED and words in snap.homing.message, snap.homing
+    assert not snap.homed and backend.zero == 0.0
+    loop.step(500)
+    # it held just past the switch (v^2 / 2a = 10 um at 1 mm/s, 0.05 m/s^2), not at the mark
+    beyond = (backend.true_position - switches[0 if direction < 0 else 1]) * direction
+    assert 0.0 <= beyond < 15e-6
+    assert loop.snapshot().mode == MODE_HOLDING

@@ -125,3 +125,17 @@ def test_homing_closed_loop_on_the_simulated_plant():
     assert_allclose(search.result.zero, 1e-3, atol=1e-12)
     assert max(abs(e) for e in errors) < 2e-6
     assert backend.true_position - 1e-3 < 1e-3 ** 2 / (2 * 2e-2) + 2e-6
+
+
+def test_a_limit_switch_in_the_search_direction_stops_and_fails_the_search():
+    settings = HomingSettings(velocity=1e-3, acceleration=1e-2, max_travel=5e-3)
+    search = HomingSearch(0.0, 0.0, 1, settings)
+    t, position = 0.0, 0.0
+    while not search.done and t < 10.0:
+        position = search.update(t, False, math.nan, limit_reached=position >= 0.5e-3)
+        t += 1e-4
+    assert search.phase == FAILED and not search.result.success
+    assert math.isnan(search.result.zero)
+    assert 'the + limit switch was reached before the index mark' in search.result.message
+    # stopped at the acceleration limit past the switch: v^2 / 2a = 50 um, not max_travel
+    assert 0.5e-3 < position <= 0.5e-3 + (1e-3) ** 2 / (2 * 1e-2) + 1e-6
