@@ -141,7 +141,7 @@ def test_a_limit_switch_before_the_index_mark_ends_homing_with_the_reason(tmp_pa
     """The device's + switch at 0.95 mm, the mark at 1 mm: the search stops at the switch."""
     assert EMULATOR, 'piezoworm_device_emulator is not installed (make setup)'
     emu = EmulatorProcess(['--pace', 'lockstep', '--channels', 'x', '--initial-position',
-                           str(START), '--limit-switches', '-0.01,0.95e-3'], executable=EMULATOR)
+                           str(START), '--limit-switches=-0.01,0.95e-3'], executable=EMULATOR)
     nodes = NodeSet(log_dir=tmp_path, env=child_env(), ready_timeout=120.0)
     nodes.add('axis_node', 'x', axis_parameters(emu.port))
     peer = None
