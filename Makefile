@@ -78,8 +78,8 @@ bench-axis: setup
 	source ./env.sh && python tools/bench_axis_nodes.py $(BENCH_ARGS)
 
 # x, y and the stage streaming the mm circle over the emulated I/O device (realtime, 60 s),
-# then the link's fault figures.
+# then the link's fault figures (lockstep, 20 ms watchdog: a Python host cannot hold 2 ms).
 .PHONY: bench-device
 bench-device: setup
 	source ./env.sh && python tools/bench_axis_nodes.py --backend device $(BENCH_ARGS) && \
-	  python tools/bench_device_link.py --faults
+	  python tools/bench_device_link.py --faults --pace lockstep --watchdog-ms 20

@@ -50,7 +50,7 @@ from demo import (CONFIG, DEVICE_AXIS_PARAMETERS, DEVICE_START,  # noqa: E402
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
 import numpy as np  # noqa: E402
 from piezoworm_interfaces.msg import AxisSamples, AxisState, StageState  # noqa: E402
-from piezoworm_ros.client import StageClient  # noqa: E402
+from piezoworm_ros.client import StageClient, StageClientError  # noqa: E402
 from piezoworm_ros.core.profiles import regime_duration  # noqa: E402
 from piezoworm_ros.device_emulator import EmulatorProcess  # noqa: E402
 from piezoworm_ros.launch_free import child_pids, NodeSet  # noqa: E402
@@ -174,8 +174,10 @@ def main():
         stage_parameters = {'use_sim_time': lockstep}
     for a in AXES:
         nodes.add('axis_node', a, params_file=CONFIG, parameters=parameters)
+    # over a realtime device the axes may be in fault from the start (a Python host cannot
+    # hold the 10 kHz exchange here): then the figures say so, the bench does not wait
     nodes.add('stage_node', 'stage', params_file=CONFIG, parameters=stage_parameters,
-              ready_when=lambda m: m.mode == StageState.MODE_HOLDING)
+              ready_when=None if device else lambda m: m.mode == StageState.MODE_HOLDING)
     rclpy.init()
     node = rclpy.create_node('bench_axis_nodes')
     watch = Watch(node)
@@ -188,10 +190,18 @@ def main():
         print('starting x, y, stage ...', flush=True)
         nodes.start()
         stage = StageClient(timeout=60.0, node_name='bench_axis_driver')
-        stage.wait_ready(20.0)
+        try:
+            stage.wait_ready(20.0)
+        except StageClientError as exc:
+            if not device:
+                raise
+            print(f'the stage is not ready: {exc}', flush=True)
         if device:
-            res = stage.home(timeout=120.0)
-            print(f'homing: {res.message}', flush=True)
+            try:
+                res = stage.home(timeout=120.0)
+                print(f'homing: {res.message}', flush=True)
+            except StageClientError as exc:
+                print(f'homing: {exc}', flush=True)
         while watch.stage is None or any(not watch.diag_of(a) for a in AXES):
             time.sleep(0.05)
         time.sleep(2.0)
