@@ -85,6 +85,12 @@ def spin_in_threads(*executors):
     return threads
 
 
+def assert_exited_cleanly(nodes, statuses):
+    """Assert that every node of ``nodes`` (a NodeSet) stopped with status 0 (log if not)."""
+    for name, status in statuses.items():
+        assert status == 0, f'{name} exited with {status}:\n{nodes[name].log()}'
+
+
 def wait_for(predicate, what, timeout=10.0):
     """Poll ``predicate`` every 10 ms; AssertionError naming ``what`` after ``timeout`` s."""
     deadline = time.monotonic() + timeout

@@ -6,7 +6,7 @@ against the real nodes, plus a refused goal, a timeout, a cancel and a stage tha
 """
 import time
 
-from conftest import REPO_ROOT
+from conftest import assert_exited_cleanly, REPO_ROOT
 import numpy as np
 from piezoworm_interfaces.msg import AxisState, StageState
 from piezoworm_ros.client import Job, Result, StageClient, StageClientError, trajectory_from_arrays
@@ -34,8 +34,7 @@ def stage(tmp_path_factory):
         if client is not None:
             client.close()
         statuses = nodes.stop()
-    for name, status in statuses.items():
-        assert status == 0, f'{name} exited with {status}:\n{nodes[name].log()}'
+    assert_exited_cleanly(nodes, statuses)
 
 
 def holding(stage):

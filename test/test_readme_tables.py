@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import re
 import time
 
-from conftest import REPO_ROOT
+from conftest import assert_exited_cleanly, REPO_ROOT
 from piezoworm_interfaces.msg import StageState
 from piezoworm_ros.launch_free import NodeSet
 import pytest
@@ -209,8 +209,7 @@ def running(tmp_path_factory):
     finally:
         context.try_shutdown()
         statuses = nodes.stop()
-    for name, status in statuses.items():
-        assert status == 0, f'{name} exited with {status}:\n{nodes[name].log()}'
+    assert_exited_cleanly(nodes, statuses)
     return graphs
 
 

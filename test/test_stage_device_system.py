@@ -13,7 +13,7 @@ stage's.
 import shutil
 
 from action_msgs.msg import GoalStatus
-from conftest import child_env
+from conftest import assert_exited_cleanly, child_env
 from piezoworm_interfaces.action import MoveStage
 from piezoworm_interfaces.msg import StageState
 from piezoworm_ros.client import StageClient
@@ -91,8 +91,7 @@ def stage(emulator, tmp_path_factory):
         if client is not None:
             client.close()
         statuses = nodes.stop()
-    for name, status in statuses.items():
-        assert status == 0, f'{name} exited with {status}:\n{nodes[name].log()}'
+    assert_exited_cleanly(nodes, statuses)
 
 
 def test_the_stage_homed_both_axes_at_the_index_mark(stage, emulator):

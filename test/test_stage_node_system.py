@@ -13,7 +13,7 @@ import threading
 import time
 
 from action_msgs.msg import GoalStatus
-from conftest import REPO_ROOT
+from conftest import assert_exited_cleanly, REPO_ROOT
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Path
@@ -220,8 +220,7 @@ def stage(stage_nodes):
         if client is not None:
             client.close()
         statuses = nodes.stop()
-    for name, status in statuses.items():
-        assert status == 0, f'{name} exited with {status}:\n{nodes[name].log()}'
+    assert_exited_cleanly(nodes, statuses)
 
 
 @pytest.fixture(autouse=True)
