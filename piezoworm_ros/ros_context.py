@@ -1,6 +1,7 @@
 """One way for the nodes' ``main()`` to enter and leave an rclpy context."""
 
 import contextlib
+import gc
 from typing import Any, Iterator
 
 import rclpy
@@ -24,3 +25,16 @@ def ros_context(args: Any = None, **init_kwargs: Any) -> Iterator[None]:
         yield
     finally:
         rclpy.try_shutdown()
+
+
+def freeze_heap() -> None:
+    """
+    Take what the process has allocated so far out of the cycle collector's reach.
+
+    Call it once a node is up. rclpy, numpy, numba and the message types make a large heap,
+    and a full collection of it stopped the stage node for 200-250 ms in the middle of jobs
+    (seen with ``gc.callbacks``), long enough to send a job's first chunk after its start.
+    Objects made later are still collected.
+    """
+    gc.collect()
+    gc.freeze()
