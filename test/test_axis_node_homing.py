@@ -115,7 +115,11 @@ def test_home_finds_the_index_then_absolute_moves_work(running):
     assert accepted and result.success, result.message
     assert abs(result.index_position - 0.2e-3) < 1e-12
     assert 'homed: index mark at 0.200000 mm' in result.message
-    assert feedback and max(feedback) > 0.1e-3              # it moved towards the mark
+    # it moved towards the mark (+), never back. How far the feedback got is not asserted:
+    # it is sampled by the goal's thread, and on a loaded CI run the last one received before
+    # the result was at 98.65 um (the search latched at 0.2 mm)
+    assert len(feedback) >= 2 and feedback[-1] > feedback[0], feedback
+    assert all(b >= a - 1e-9 for a, b in zip(feedback, feedback[1:])), feedback
     wait_for(lambda: states[-1].homed, 'homed state')
     # zero = index + home_offset: the slide stopped just past the mark, near -offset + overshoot
     assert -1e-5 < states[-1].position < 2e-5
