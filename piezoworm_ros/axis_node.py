@@ -44,7 +44,7 @@ from piezoworm_ros.core.params import AxisParameters
 from piezoworm_ros.core.stage_job import CHUNK_QUEUE_DEPTH, IDLE_AFTER
 from piezoworm_ros.loop_process import LoopConfig, LoopProcess, RemoteBackend, RemoteLoop
 from piezoworm_ros.parameter_schema import ParameterSchema, ParamSpec
-from piezoworm_ros.ros_context import freeze_heap, ros_context
+from piezoworm_ros.ros_context import ACTION_RESULT_TIMEOUT, freeze_heap, ros_context
 from piezoworm_ros.ros_time import seconds, time_from_ns
 from rcl_interfaces.msg import SetParametersResult
 import rclpy
@@ -120,8 +120,6 @@ SAMPLE_MEMORY = 2.0
 #: Most ~/samples messages sent per samples period (two periods' worth each): a backlog
 #: drains at up to 20 times the sample rate, well within SAMPLE_MEMORY after a 1 s stall.
 SAMPLES_CATCH_UP = 10
-#: s an action server keeps an ended goal for a late result request (rclpy's default: 900)
-RESULT_TIMEOUT = 60.0
 #: modes in which the axis rests (nothing moves it)
 RESTING_MODES = (MODE_HOLDING, MODE_DISABLED, MODE_FAULT)
 LIMIT_NAMES = ('travel_min', 'travel_max', 'max_velocity', 'max_acceleration', 'max_jerk',
@@ -325,13 +323,13 @@ class AxisNode(LifecycleNode):
             goal_callback=lambda goal: GoalResponse.ACCEPT,
             handle_accepted_callback=self._on_accepted,
             cancel_callback=lambda handle: CancelResponse.ACCEPT, callback_group=self._cb,
-            result_timeout=RESULT_TIMEOUT)
+            result_timeout=ACTION_RESULT_TIMEOUT)
         self._home_action = ActionServer(
             self, Home, '~/home', execute_callback=self._execute_home,
             goal_callback=lambda goal: GoalResponse.ACCEPT,
             handle_accepted_callback=self._on_home_accepted,
             cancel_callback=lambda handle: CancelResponse.ACCEPT, callback_group=self._cb,
-            result_timeout=RESULT_TIMEOUT)
+            result_timeout=ACTION_RESULT_TIMEOUT)
 
         # ~/state and /joint_states come from a thread of their own, paced with
         # time.monotonic: rclpy timers in a busy MultiThreadedExecutor fall short of 200 Hz.
@@ -572,7 +570,7 @@ class AxisNode(LifecycleNode):
                         error=s.error, velocity=s.velocity,
                         extender_signal=s.extender_signal, clamp_signal=s.clamp_signal,
                         engaged_clamp=s.engaged_clamp, switch_count=s.switch_count,
-                        mode=s.mode, fault=s.fault, homed=self._axis_homed())
+                        mode=s.mode, fault=s.fault, homed=s.homed)
         msg.header.stamp = stamp
         msg.header.frame_id = self.axis
         self._state_pub.publish(msg)

@@ -773,7 +773,6 @@ class RosClockPublisher:
         os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'   # never off this machine
         import rclpy
         from rosgraph_msgs.msg import Clock
-        self._rclpy = rclpy
         self._message = Clock()
         self.context = rclpy.Context()
         rclpy.init(context=self.context)

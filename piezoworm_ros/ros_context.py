@@ -27,6 +27,12 @@ def ros_context(args: Any = None, **init_kwargs: Any) -> Iterator[None]:
         rclpy.try_shutdown()
 
 
+#: s an action server keeps an ended goal (and its request: a profile of up to 100,000
+#: points) for a late result request. rclpy's default, 900 s, kept every profile of the last
+#: quarter hour, a heap whose full collections stopped the stage node for 200 ms.
+ACTION_RESULT_TIMEOUT = 60.0
+
+
 def freeze_heap() -> None:
     """
     Take what the process has allocated so far out of the cycle collector's reach.

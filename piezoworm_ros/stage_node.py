@@ -61,7 +61,7 @@ from piezoworm_ros.core.stage_job import (AxisView, CHUNK_QUEUE_DEPTH, Feedback,
                                           StageJob, StopAxes)
 from piezoworm_ros.core.stage_planner import plan_stage_move, plan_stage_profile
 from piezoworm_ros.parameter_schema import ParameterSchema, ParamSpec
-from piezoworm_ros.ros_context import freeze_heap, ros_context
+from piezoworm_ros.ros_context import ACTION_RESULT_TIMEOUT, freeze_heap, ros_context
 from piezoworm_ros.ros_time import now_s, seconds, to_duration, to_time
 from rcl_interfaces.msg import ParameterType, SetParametersResult
 import rclpy
@@ -78,10 +78,6 @@ from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 STEP_PERIOD = 0.01         # s, period of the timer that steps the active job
 DIAGNOSTICS_PERIOD = 1.0   # s
-#: s an action server keeps an ended goal (and its request: a profile of up to 100,000
-#: points) for a late result request; rclpy's 900 s kept every profile of the last quarter
-#: hour, a heap whose full collections stopped the node for 200 ms
-RESULT_TIMEOUT = 60.0
 AGE_WINDOW = 1000          # receipts kept per axis for the age and clock-offset figures
 OFFSET_WINDOW = 1.0        # s of receipts over which the clock offset is taken (least age)
 SHUTDOWN_FLUSH = 0.2       # s spun after the last stop at shutdown, so that it leaves
@@ -260,9 +256,6 @@ class AxisLink:
         return window[0][1] if window else math.nan
 
 
-_MISSING = object()
-
-
 def _percentiles(values) -> str:
     if not values:
         return 'none'
@@ -319,9 +312,6 @@ class StageNode(Node):
         if reason:
             raise ParameterError(reason)
         self._schema = schema
-        # read on every state publish and job step: a dict, not a parameter service lookup
-        self._values = dict(schema.values(self))
-        self.add_post_set_parameters_callback(self._on_parameters_set)
         self._links = [AxisLink(a) for a in self.axes]
         # use_sim_time is ROS's own parameter (startup only here): one /clock for all nodes
         self._sim_time = bool(self.get_parameter('use_sim_time').value)
@@ -355,16 +345,16 @@ class StageNode(Node):
             ActionServer(self, MoveStage, '~/move_to', execute_callback=self._execute,
                          goal_callback=lambda req: self._on_goal(req, 'move_to'),
                          handle_accepted_callback=self._on_accepted,
-                         cancel_callback=self._on_cancel, result_timeout=RESULT_TIMEOUT),
+                         cancel_callback=self._on_cancel, result_timeout=ACTION_RESULT_TIMEOUT),
             ActionServer(self, FollowProfile, '~/follow_profile', execute_callback=self._execute,
                          goal_callback=lambda req: self._on_goal(req, 'follow_profile'),
                          handle_accepted_callback=self._on_accepted,
-                         cancel_callback=self._on_cancel, result_timeout=RESULT_TIMEOUT),
+                         cancel_callback=self._on_cancel, result_timeout=ACTION_RESULT_TIMEOUT),
             ActionServer(self, Home, '~/home', execute_callback=self._execute,
                          goal_callback=self._on_home_goal,
                          handle_accepted_callback=self._on_home_accepted,
                          cancel_callback=self._on_home_cancel,
-                         result_timeout=RESULT_TIMEOUT),
+                         result_timeout=ACTION_RESULT_TIMEOUT),
         ]
         self._home_clients = [ActionClient(self, Home, f'/{a}/home') for a in self.axes]
         # always running (a no-op without a job): rclpy's events executor can miss a timer
@@ -383,12 +373,7 @@ class StageNode(Node):
     # ------------------------------------------------------------------ parameters
 
     def _p(self, name: str):
-        value = getattr(self, '_values', {}).get(name, _MISSING)
-        return self.get_parameter(name).value if value is _MISSING else value
-
-    def _on_parameters_set(self, params) -> None:
-        for p in params:
-            self._values[p.name] = p.value
+        return self.get_parameter(name).value
 
     def _on_set_parameters(self, params) -> SetParametersResult:
         proposed = {p.name: p.value for p in params}
