@@ -10,8 +10,6 @@ In lockstep two Python hosts run the device at about a third of real time on thi
 on the device's clock that is invisible to the nodes, so the criteria are the simulated
 stage's.
 """
-import shutil
-
 from action_msgs.msg import GoalStatus
 from conftest import assert_exited_cleanly, child_env
 from piezoworm_interfaces.action import MoveStage
@@ -21,15 +19,13 @@ from piezoworm_ros.core.profiles import regime_duration
 from piezoworm_ros.device_emulator import EmulatorProcess
 from piezoworm_ros.launch_free import NodeSet
 import pytest
+from test_homing_system import axis_parameters as homing_axis_parameters, EMULATOR, START
 from test_stage_node_system import bench, Client, CONFIG, regime_goal, WAIT  # noqa: F401
 from test_stage_node_system import \
     test_every_bad_input_is_refused_with_a_message_and_nothing_moves  # noqa: F401
 
 pytestmark = [pytest.mark.system, pytest.mark.timeout(600)]
 
-EMULATOR = shutil.which('piezoworm_device_emulator')
-#: the slides start 0.1 mm before the index mark (1 mm): homing at 1 mm/s takes ~0.1 s
-START = 0.9e-3
 SAMPLE_RATE = 10_000.0
 #: wall-clock time per second of device time the waits allow: two Python hosts keep the
 #: lockstep device at about 3.5 kHz here (0.35 of real time), slower on a loaded machine
@@ -52,10 +48,8 @@ class DeviceClient(Client):
 
 
 def axis_parameters(port):
-    # the watchdog and sample timeouts count wall-clock time: generous, for a loaded machine
-    return {'backend': 'device', 'device.port': port, 'device.watchdog_timeout': 1.0,
-            'device.sample_timeout': 1.0, 'device.connect_timeout': 1.0,
-            'homing_velocity': 1e-3, 'homing_range': 2e-3, 'use_sim_time': True}
+    """Return the homing test's device axis parameters, on the device's clock."""
+    return dict(homing_axis_parameters(port), use_sim_time=True)
 
 
 @pytest.fixture(scope='module')
