@@ -738,12 +738,13 @@ class AxisNode(LifecycleNode):
                                          f'expected 1 (joint {self.axis!r})')
                 times.append(t0 + seconds(pt.time_from_start))
                 positions.append(pt.positions[0])
+            # refused here, as the loop would: a node that stalled works through its
+            # queue of stale chunks without a round trip to the loop process each. A stale
+            # chunk is said to be stale even when it also starts before the node did.
+            check_not_ended(times[-1], now)
             if times[0] < 0.0:
                 raise ParameterError(f'trajectory starts {-times[0]:.3g} s before the node '
                                      'started')
-            # refused here, as the loop would: a node that stalled works through its
-            # queue of stale chunks without a round trip to the loop process each
-            check_not_ended(times[-1], now)
             streaming = self.loop.snapshot().mode == MODE_TRACKING
             self.loop.send_trajectory(times, positions)   # validates (PlanningError)
             self._supersede_goal('superseded by a ~/trajectory message')

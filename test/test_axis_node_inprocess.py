@@ -216,6 +216,23 @@ def test_a_hole_in_the_stream_is_counted_and_a_continuation_is_not(running):
         node._on_trajectory(stop)   # the stream ends (controlled stop)
 
 
+def test_a_chunk_from_before_the_node_started_is_refused_with_that_reason(running):
+    """A chunk that is still current but starts before the node's time base is refused."""
+    from piezoworm_ros.ros_time import to_duration, to_time
+    from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
+    node, _ = running
+    p0 = node.loop.snapshot().setpoint
+    refused = node._refused['trajectory']
+    msg = JointTrajectory(joint_names=['inproc_x'])
+    msg.header.stamp = to_time(time.time() - 1000.0)
+    msg.points = [JointTrajectoryPoint(positions=[p0], time_from_start=to_duration(d))
+                  for d in (0.0, 1000.5)]
+    node._on_trajectory(msg)
+    assert node._refused['trajectory'] == refused + 1
+    assert 'before the node started' in node._last_refusal, node._last_refusal
+    assert node.loop.snapshot().mode == AxisState.MODE_HOLDING
+
+
 def test_at_rest_the_outputs_slow_to_the_idle_rate_and_a_command_restores_them(running):
     """idle_rate_hz: 10 Hz of states and of samples messages (every sample still) at rest."""
     from piezoworm_interfaces.msg import AxisSamples
