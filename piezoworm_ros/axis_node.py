@@ -565,7 +565,13 @@ class AxisNode(LifecycleNode):
             self.get_logger().error(f'axis {self.axis}: the loop process is gone (exit status '
                                     f'{self._process.proc.poll()}); axis in fault')
         s = self._reported_snapshot()
-        stamp = time_from_ns(self.loop.time_ns(s.index))
+        ring = self.loop.samples
+        if ring is None or ring.end_index == 0:
+            # no control sample yet (configured, not yet active): the state is of now, not
+            # of a sample on a time base that does not exist yet (it read as 1970)
+            stamp = self.get_clock().now().to_msg()
+        else:
+            stamp = time_from_ns(self.loop.time_ns(s.index))
         msg = AxisState(axis=self.axis, position=s.position, setpoint=s.setpoint,
                         error=s.error, velocity=s.velocity,
                         extender_signal=s.extender_signal, clamp_signal=s.clamp_signal,

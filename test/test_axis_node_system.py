@@ -170,8 +170,8 @@ class Client:
 
 @pytest.fixture(scope='module')
 def node():
+    client = Client('x')     # first: it sees the node's first states
     proc = start_node('x')
-    client = Client('x')
     try:
         first = client.wait_state(lambda s: True, READY_TIMEOUT)
         if first is None:
@@ -192,6 +192,10 @@ def test_starts_enabled_and_holding(node):
     s = c.wait_state(holding)
     assert s is not None and s.axis == 'x' and s.fault == ''
     assert s.header.frame_id == 'x'
+    # every state since start-up (those from before the loop ran included) is of now
+    with c.lock:
+        stamps = [m.header.stamp.sec + m.header.stamp.nanosec * 1e-9 for _, m in c.states]
+    assert abs(time.time() - min(stamps)) < READY_TIMEOUT + 10.0, min(stamps)
 
 
 def test_state_and_joint_states_rates(node):
