@@ -298,3 +298,59 @@ def test_the_clock_offset_is_the_least_age_of_the_last_window(steps, query_every
             expected = min(recent) if recent else math.nan
             got = link.clock_offset(now)
             assert got == expected or (math.isnan(got) and math.isnan(expected))
+
+
+class CountingJob:
+    """Stands in for a StageJob: counts the steps and the stamps they were given."""
+
+    kind = 'move'
+    worst_plan_deviation = 0.0
+
+    def __init__(self):
+        self.stamps = []
+
+    def step(self, now, views):
+        self.stamps.append(tuple(v.stamp for v in views))
+        return []
+
+
+def test_the_active_job_steps_when_every_axis_has_a_fresh_state():
+    """
+    A set of fresh states (one newer than the last step used, from every axis) steps the job.
+
+    The node is not spun, so its step timer never fires here; the rate limit is shown by
+    putting the last step in the future.
+    """
+    from piezoworm_interfaces.msg import AxisState
+    from piezoworm_ros.stage_node import ActiveJob, SILENT_STEP_GAP
+    context = Context()
+    rclpy.init(context=context)
+    node = StageNode('stage_pairs', context=context)
+    try:
+        job = CountingJob()
+        node._active = ActiveJob(job)
+
+        def state(index, t):
+            msg = AxisState(axis=node.axes[index], mode=AxisState.MODE_HOLDING)
+            msg.header.stamp = to_time(t)
+            node._on_axis_state(index, msg)
+        t0 = time.time()
+        state(0, t0)
+        assert job.stamps == []                      # no state of y yet
+        state(1, t0 + 1e-4)
+        assert job.stamps == [(t0, t0 + 1e-4)]
+        state(0, t0 + 5e-3)
+        assert len(job.stamps) == 1                  # y's state was used already
+        node._last_step = time.monotonic() + 100.0   # as if it had just stepped
+        state(1, t0 + 5e-3)
+        assert len(job.stamps) == 1                  # at most once per PAIR_STEP_GAP
+        node._on_step_timer()
+        assert len(job.stamps) == 1                  # the timer: only after silence
+        node._last_step = time.monotonic() - SILENT_STEP_GAP
+        node._on_step_timer()
+        assert len(job.stamps) == 2
+        np.testing.assert_allclose(job.stamps[-1], (t0 + 5e-3, t0 + 5e-3), atol=1e-6)
+    finally:
+        node._active = None
+        node.destroy_node()
+        context.try_shutdown()
