@@ -262,17 +262,6 @@ class _NoLoop:
         return refuse
 
 
-def next_on_clock_grid(now: float, wall: float, period: float) -> float:
-    """
-    Return the first time after ``now`` that is a multiple of ``period`` on the system clock.
-
-    ``now`` is a ``time.monotonic()`` time and ``wall`` the system clock (``time.time()``,
-    which chrony or PTP keep in step across machines) at the same instant, s; the result is
-    on ``now``'s time base.
-    """
-    return now + period - math.fmod(wall, period)
-
-
 class AxisNode(LifecycleNode):
     """
     One axis: a managed node with parameters, topics, the move_to action and services.
@@ -519,17 +508,12 @@ class AxisNode(LifecycleNode):
         """
         ~/state at state_rate_hz and ~/samples at samples_rate_hz, on one thread.
 
-        The states go out at multiples of their period on the system clock
-        (:func:`next_on_clock_grid`), so that every axis node on synchronised clocks publishes
-        at the same instants and a subscriber gets the axes' states together.
-
         At rest for IDLE_AFTER both slow to idle_rate_hz (if set). The thread still wakes at
         the full rates: a command (:meth:`_wake`) brings them back within a period, and a
         change of mode, fault or homing is published at once.
         """
         now = time.monotonic()
-        next_state = next_on_clock_grid(now, time.time(), self._state_period)
-        next_samples = now + self._samples_period
+        next_state, next_samples = now + self._state_period, now + self._samples_period
         last_state = last_samples = now
         while not self._state_stop.is_set():
             delay = min(next_state, next_samples) - time.monotonic()
@@ -545,9 +529,8 @@ class AxisNode(LifecycleNode):
                         if self._publish_state() not in RESTING_MODES:
                             self._active_until = now + IDLE_AFTER
                         last_state = now
-                    # the next point of the grid after now: after a stall, no burst
-                    next_state = next_on_clock_grid(time.monotonic(), time.time(),
-                                                    self._state_period)
+                    # fell behind: do not burst
+                    next_state = max(next_state + self._state_period, now)
                 if now >= next_samples:
                     if not idle or now - last_samples >= idle:
                         self._publish_samples(max(self._samples_period, idle))

@@ -76,12 +76,7 @@ from std_msgs.msg import String
 from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
-STEP_PERIOD = 0.01         # s, the active job's step period
-# A job steps when every axis has a state newer than the last step used, at most once per
-# PAIR_STEP_GAP (the axes publish their states together, on one clock grid, so the step
-# sees them fresh); the timer steps it when no such set came for SILENT_STEP_GAP.
-PAIR_STEP_GAP = 0.75 * STEP_PERIOD
-SILENT_STEP_GAP = 1.5 * STEP_PERIOD
+STEP_PERIOD = 0.01         # s, period of the timer that steps the active job
 DIAGNOSTICS_PERIOD = 1.0   # s
 AGE_WINDOW = 1000          # receipts kept per axis for the age and clock-offset figures
 OFFSET_WINDOW = 1.0        # s of receipts over which the clock offset is taken (least age)
@@ -242,7 +237,6 @@ class AxisLink:
     # (receipt, age) of the last OFFSET_WINDOW, ages increasing: its first is the least
     offset_window: deque = field(default_factory=deque)
     used_ages: deque = field(default_factory=lambda: deque(maxlen=AGE_WINDOW))
-    used_stamp: float = -math.inf                          # of the state the last step used
     limits: dict | None = None                             # the axis node's own limits
     limits_asked: bool = False
     sample_gaps: int = 0
@@ -366,8 +360,7 @@ class StageNode(Node):
         # always running (a no-op without a job): rclpy's events executor can miss a timer
         # that is reset after a cancel (the bug class of ros2/rclcpp#2889), and a job whose
         # step timer never fires would hang, accepted and never moving
-        self._step_timer = self.create_timer(STEP_PERIOD, self._on_step_timer)
-        self._last_step = -math.inf                        # time.monotonic() of the last step
+        self._step_timer = self.create_timer(STEP_PERIOD, self._step)
         self._active_until = time.monotonic() + IDLE_AFTER
         self._state_due = True
         self._last_state_time = -math.inf
@@ -439,10 +432,6 @@ class StageNode(Node):
         link.view = AxisView(stamp, now, msg.setpoint, msg.position, msg.mode, msg.fault)
         if not link.limits_asked:
             self._ask_limits(index)
-        if (self._active is not None and time.monotonic() - self._last_step >= PAIR_STEP_GAP
-                and all(k.view is not None and k.view.stamp > k.used_stamp
-                        for k in self._links)):
-            self._step()
 
     def _on_axis_samples(self, index: int, msg: AxisSamples) -> None:
         link = self._links[index]
@@ -810,21 +799,15 @@ class StageNode(Node):
         active.job.preempt(reason)
         self._carry_out(active, active.job.step(now_s(self), self._views()))
 
-    def _on_step_timer(self) -> None:
-        if time.monotonic() - self._last_step >= SILENT_STEP_GAP:
-            self._step()
-
     def _step(self) -> None:
         active = self._active
         if active is None:
             return
-        self._last_step = time.monotonic()
         now = now_s(self)
         views = self._views()
         for link, v in zip(self._links, views):
             if v is not None:
                 link.used_ages.append(now - v.stamp)
-                link.used_stamp = v.stamp
         self._carry_out(active, active.job.step(now, views))
 
     def _carry_out(self, active: ActiveJob, actions: list) -> None:

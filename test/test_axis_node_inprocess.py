@@ -276,15 +276,3 @@ def test_at_rest_the_outputs_slow_to_the_idle_rate_and_a_command_restores_them(r
         for sub in subs:
             peer.destroy_subscription(sub)
         peer.destroy_publisher(pub)
-
-
-@pytest.mark.parametrize('period', [1e-3, 5e-3, 0.1])
-def test_states_are_scheduled_on_a_grid_of_the_system_clock(period):
-    """Nodes that start apart publish at the same multiples of the period."""
-    from piezoworm_ros.axis_node import next_on_clock_grid
-    rng = np.random.default_rng(1)
-    for now, wall in zip(rng.uniform(0.0, 1e5, 50), rng.uniform(1.7e9, 1.8e9, 50)):
-        due = next_on_clock_grid(now, wall, period)
-        assert now < due <= now + period
-        phase = math.fmod(wall + (due - now), period)
-        assert min(phase, period - phase) < 1e-6, phase
