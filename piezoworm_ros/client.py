@@ -11,10 +11,10 @@ Drive the stage from a Python script: a synchronous facade over the stage node.
 The client has its own rclpy context, node and executor thread (nothing for the caller to
 spin; rclpy need not be initialised). Each blocking method returns a :class:`Result` or raises
 :class:`StageClientError` (goal aborted, refused, canceled, no answer in time); its ``*_async``
-form returns a :class:`Job` handle at once (``done()``, ``feedback()``, ``cancel()``,
-``result(timeout)``). A blocking call that times out cancels its goal before raising, so the
-stage is never left running a job nobody waits for. Actions go through the project's
-race-free :class:`piezoworm_ros.action_client.ActionClient`.
+form returns a :class:`Job` handle at once (``done()``, ``wait_accepted()``, ``feedback()``,
+``feedback_history()``, ``cancel()``, ``result(timeout)``). A blocking call that times out
+cancels its goal before raising, so the stage is never left running a job nobody waits for.
+Actions go through the project's race-free :class:`piezoworm_ros.action_client.ActionClient`.
 
 Homing: ``home()`` sends a ``piezoworm_interfaces/action/Home`` goal to ``/stage/home`` (or, if
 the stage offers a ``std_srvs/Trigger`` service of that name instead, calls it); without
@@ -23,6 +23,7 @@ either it raises :class:`StageClientError` saying the stage has no homing.
 
 from __future__ import annotations
 
+from collections import deque
 from dataclasses import dataclass, field
 import math
 import os
@@ -40,6 +41,7 @@ DEFAULT_TIMEOUT = 60.0  # s: goal answers, results beyond a job's planned durati
 DISCOVERY_TIMEOUT = 5.0  # s: how long a server that exists takes to be seen
 REFUSAL_WAIT = 1.0  # s: how long a rejected goal waits for its reason on ~/refusals
 POLL = 0.005  # s
+FEEDBACK_KEPT = 10000  # feedback messages a Job keeps: over 16 min at the stage's 10 Hz
 
 
 class StageClientError(PiezowormError, RuntimeError):
@@ -194,16 +196,32 @@ class Job:
     A running request to the stage (a goal, or a service call).
 
     Made by the ``*_async`` methods of :class:`StageClient`; thread-safe.
+
+    Parameters
+    ----------
+    what : str
+        The request in words, for error messages (``move_to (0.001, 0)``, ...).
+    default_timeout : float
+        s, the bound :meth:`result` waits by default (a job's planned duration plus the
+        client's timeout).
+    answer_timeout : float
+        s, the bound :meth:`wait_accepted` waits by default (the client's timeout).
+
     """
 
-    def __init__(self, what: str, default_timeout: float) -> None:
+    def __init__(self, what: str, default_timeout: float,
+                 answer_timeout: float = DEFAULT_TIMEOUT) -> None:
         self.what = what
         self.default_timeout = default_timeout
+        self.answer_timeout = answer_timeout
         self._lock = threading.Lock()
         self._done = threading.Event()
+        self._answered = threading.Event()  # accepted, or ended without being accepted
+        self._accepted = False
         self._result: Result | None = None
         self._error: StageClientError | None = None
         self._feedback = None
+        self._feedback_history: deque[Any] = deque(maxlen=FEEDBACK_KEPT)
         self._goal_handle = None
         self._cancel_requested = False
 
@@ -211,12 +229,16 @@ class Job:
     def _set_feedback(self, msg) -> None:
         with self._lock:
             self._feedback = msg.feedback
+            self._feedback_history.append(msg.feedback)
 
-    def _set_goal_handle(self, handle) -> None:
+    def _set_accepted(self, handle=None) -> None:
+        """Mark the goal accepted (its ``handle``), or a service request sent (None)."""
         with self._lock:
             self._goal_handle = handle
+            self._accepted = True
             cancel = self._cancel_requested
-        if cancel:
+        self._answered.set()
+        if cancel and handle is not None:
             handle.cancel_goal_async()
 
     def _finish(self, result: Result | None = None,
@@ -227,16 +249,61 @@ class Job:
             self._result = result if result is not None else getattr(error, 'result', None)
             self._error = error
         self._done.set()
+        self._answered.set()
 
     # -- the user's side
     def done(self) -> bool:
         """Tell whether the job has ended (succeeded, failed, canceled) or could not start."""
         return self._done.is_set()
 
+    def wait_accepted(self, timeout: float | None = None) -> None:
+        """
+        Wait until the stage has accepted the goal.
+
+        It returns once the goal runs, or has already ended (:meth:`result` tells how). A
+        service request (``stop``, a ``Trigger`` home) counts as accepted once sent. A
+        timeout leaves the job as it is.
+
+        Parameters
+        ----------
+        timeout : float, optional
+            s to wait for the stage's answer (default: the client's timeout).
+
+        Raises
+        ------
+        StageClientError
+            If the stage rejected the goal (the message gives the stage's reason, the
+            error's ``result.status`` is ``rejected``), it could not be sent (no server), or
+            no answer came within ``timeout`` s (then the error's ``result`` is None).
+
+        """
+        timeout = self.answer_timeout if timeout is None else timeout
+        if not self._answered.wait(timeout):
+            raise StageClientError(f'{self.what}: no answer to the goal within {timeout:g} s')
+        with self._lock:
+            if self._accepted:
+                return
+            raise self._error
+
     def feedback(self):
         """Return the latest action feedback message (None before the first or for a service)."""
         with self._lock:
             return self._feedback
+
+    def feedback_history(self) -> list[Any]:
+        """
+        Return the action feedback messages received so far, oldest first.
+
+        Returns
+        -------
+        list
+            The feedback messages (``MoveStage.Feedback``, ``FollowProfile.Feedback``, ...)
+            in the order received, at most the newest ``FEEDBACK_KEPT`` (10000); empty
+            before the first and for a service.
+
+        """
+        with self._lock:
+            return list(self._feedback_history)
 
     def cancel(self, timeout: float = DEFAULT_TIMEOUT) -> Result:
         """
@@ -338,6 +405,10 @@ class StageClient:
             self._move = ActionClient(self.node, MoveStage, self._name('move_to'))
             self._follow = ActionClient(self.node, FollowProfile, self._name('follow_profile'))
             self._home_action = None
+            # service clients kept for the client's life: a fresh one would have to be
+            # discovered again on every call, and stop() should not wait for that
+            self._services: dict[str, Any] = {}
+            self._services_lock = threading.Lock()
             self._spinner = Spinner(self.node, self._context, 'piezoworm_client')
         except Exception:
             self._context.try_shutdown()
@@ -424,18 +495,23 @@ class StageClient:
 
     def wait_ready(self, timeout: float | None = None) -> StageSnapshot:
         """
-        Wait until the stage's actions are up and it holds its axes; return the state.
+        Wait until the stage's actions and ``~/stop`` are up and it holds its axes.
 
-        Raises :class:`StageClientError` after ``timeout`` s (default: the client's), naming
-        what is missing, or the stage's fault.
+        Returns the state. Raises :class:`StageClientError` after ``timeout`` s (default:
+        the client's), naming what is missing, or the stage's fault.
         """
         from piezoworm_interfaces.msg import StageState
+        from std_srvs.srv import Trigger
         timeout = self.timeout if timeout is None else float(timeout)
         deadline = time.monotonic() + timeout
         for client in (self._move, self._follow):
             if not client.wait_for_server(timeout_sec=max(0.0, deadline - time.monotonic())):
                 raise StageClientError(f'{client._action_name}: no action server within '
                                        f'{timeout:g} s (is the stage node running?)')
+        stop = self._service(Trigger, self._name('stop'))
+        if not stop.wait_for_service(timeout_sec=max(0.0, deadline - time.monotonic())):
+            raise StageClientError(f'{self._name("stop")}: no service within {timeout:g} s '
+                                   '(is the stage node running?)')
         snapshot = self.state(max(0.0, deadline - time.monotonic()))
 
         def ready():
@@ -454,7 +530,7 @@ class StageClient:
 
     def _send(self, client, goal, what: str, planned: float = 0.0) -> Job:
         """Send ``goal`` through ``client``; the job ends when its result arrives."""
-        job = Job(what, planned + self.timeout)
+        job = Job(what, planned + self.timeout, self.timeout)
         if not client.wait_for_server(timeout_sec=min(self.timeout, DISCOVERY_TIMEOUT)):
             job._finish(error=StageClientError(
                 f'{what}: no action server {client._action_name} (is the stage node running?)'))
@@ -493,7 +569,7 @@ class StageClient:
                 # not in this (the spin) thread: the reason arrives on another topic
                 threading.Thread(target=rejected, daemon=True).start()
                 return
-            job._set_goal_handle(handle)
+            job._set_accepted(handle)
             handle.get_result_async().add_done_callback(on_result)
 
         future.add_done_callback(on_goal)
@@ -652,11 +728,18 @@ class StageClient:
 
     # ------------------------------------------------------------------ services
 
+    def _service(self, srv_type, name: str):
+        """Return the client's service client of ``name`` (made at the first use)."""
+        with self._services_lock:
+            cli = self._services.get(name)
+            if cli is None:
+                cli = self._services[name] = self.node.create_client(srv_type, name)
+            return cli
+
     def _call_trigger(self, srv_type, name: str, what: str) -> Job:
-        job = Job(what, self.timeout)
-        cli = self.node.create_client(srv_type, name)
+        job = Job(what, self.timeout, self.timeout)
+        cli = self._service(srv_type, name)
         if not cli.wait_for_service(timeout_sec=min(self.timeout, DISCOVERY_TIMEOUT)):
-            self.node.destroy_client(cli)
             job._finish(error=StageClientError(f'{what}: no service {name} '
                                                '(is the stage node running?)'))
             return job
@@ -672,6 +755,8 @@ class StageClient:
                 job._finish(result)
             else:
                 job._finish(error=StageClientError(f'{what} failed: {result.message}', result))
+        # accepted before the call: its answer may come (in the spin thread) at once
+        job._set_accepted()
         cli.call_async(srv_type.Request()).add_done_callback(done)
         return job
 

@@ -89,6 +89,7 @@ def test_move_to_async_gives_feedback_then_the_result(stage):
     x0, y0 = holding(stage)
     job = stage.move_to_async(x0 - 2e-4, y0)
     assert isinstance(job, Job)
+    job.wait_accepted(30.0)
     assert wait_feedback(job).remaining >= 0.0
     res = job.result(30.0)
     assert job.done() and res.success
@@ -127,6 +128,35 @@ def test_a_refused_goal_raises_with_the_stage_reason(stage):
         stage.move_to(1.0, 0.0)  # 1 m: beyond the 25 mm soft travel
     assert exc.value.result is not None
     assert exc.value.result.status == 'rejected' and not exc.value.result.success
+
+
+def test_wait_accepted_raises_for_a_rejected_goal_with_the_stage_reason(stage):
+    holding(stage)
+    job = stage.move_to_async(1.0, 0.0)  # beyond the soft travel
+    with pytest.raises(StageClientError, match='travel') as exc:
+        job.wait_accepted(30.0)
+    assert exc.value.result is not None and exc.value.result.status == 'rejected'
+    assert job.done()
+    with pytest.raises(StageClientError, match='travel'):
+        job.result(0.0)
+
+
+def test_the_feedback_history_is_every_feedback_in_order(stage):
+    start = holding(stage)
+    job = stage.follow_async(line_profile(start))  # 1 s
+    job.wait_accepted(30.0)
+    assert not job.done()  # accepted, running: the profile takes 1 s
+    res = job.result(30.0)
+    assert res.success, res.message
+    # the last feedback (progress 1) is sent before the result, on another channel
+    deadline = time.monotonic() + 2.0
+    while job.feedback().progress < 1.0 and time.monotonic() < deadline:
+        time.sleep(0.01)
+    history = job.feedback_history()
+    assert history[-1] is job.feedback()
+    progress = [f.progress for f in history]
+    assert progress == sorted(progress) and progress[-1] == pytest.approx(1.0, abs=1e-6)
+    assert len(history) >= 5, progress  # 10 Hz over the 1 s profile
 
 
 def test_a_bad_profile_raises_before_anything_is_sent(stage):
