@@ -3,27 +3,25 @@ The stage node when a process dies or stops: installed executables as processes,
 
 Each test starts its own x, y and stage (config/stage.yaml; defaults, so `axis_timeout` is
 the configured one) and kills or stops one of them with a signal mid-job. Every wait is
-bounded.
+bounded. Goals go through :class:`piezoworm_ros.client.StageClient`; the tests' own node only
+watches the states.
 """
 import os
 import signal
 import threading
 import time
 
-from action_msgs.msg import GoalStatus
 from conftest import REPO_ROOT
 import numpy as np
-from piezoworm_interfaces.action import FollowProfile, MoveStage
 from piezoworm_interfaces.msg import AxisState, StageState
-from piezoworm_ros.action_client import ActionClient
+from piezoworm_ros.client import StageClient, StageClientError
 from piezoworm_ros.launch_free import NodeSet
-from piezoworm_ros.ros_time import seconds, to_duration
+from piezoworm_ros.ros_time import seconds
 import pytest
 import rclpy
 from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.qos import QoSProfile, ReliabilityPolicy
-from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 pytestmark = pytest.mark.system
 
@@ -33,12 +31,13 @@ LOOKAHEAD = 0.5        # s, config/stage.yaml
 AXIS_TIMEOUT = 0.45    # s, config/stage.yaml
 
 
-class Client:
+class Watch:
+    """The tests' node in its own context: the axis states (with receipt times), the stage's."""
 
     def __init__(self):
         self.context = Context()
         rclpy.init(context=self.context)
-        self.node = rclpy.create_node('stage_faults_client', context=self.context)
+        self.node = rclpy.create_node('stage_faults_watch', context=self.context)
         self.lock = threading.Lock()
         self.states = {'x': [], 'y': []}     # (receipt time, AxisState)
         self.stage = None
@@ -47,8 +46,6 @@ class Client:
             self.node.create_subscription(AxisState, f'/{a}/state',
                                           lambda m, a=a: self._on_state(a, m), qos)
         self.node.create_subscription(StageState, '/stage/state', self._on_stage, 10)
-        self.follow = ActionClient(self.node, FollowProfile, '/stage/follow_profile')
-        self.move = ActionClient(self.node, MoveStage, '/stage/move_to')
         self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)
         self.thread = threading.Thread(target=self.executor.spin, daemon=True)
@@ -74,23 +71,7 @@ class Client:
             time.sleep(0.005)
         raise AssertionError(f'{what} not reached within {timeout} s')
 
-    def wait(self, future, timeout=WAIT):
-        self.until(future.done, timeout, 'answer')
-        return future.result()
-
-    def send_profile(self, t, xs, ys):
-        goal = FollowProfile.Goal(profile=JointTrajectory(joint_names=['x', 'y']))
-        goal.profile.points = [JointTrajectoryPoint(positions=[float(a), float(b)],
-                                                    time_from_start=to_duration(float(ti)))
-                               for ti, a, b in zip(t, xs, ys)]
-        assert self.follow.wait_for_server(timeout_sec=WAIT)
-        handle = self.wait(self.follow.send_goal_async(goal))
-        assert handle.accepted
-        return handle
-
     def close(self):
-        self.follow.destroy()
-        self.move.destroy()
         self.executor.shutdown(timeout_sec=1.0)
         self.node.destroy_node()
         self.context.try_shutdown()
@@ -98,59 +79,79 @@ class Client:
 
 @pytest.fixture
 def rig(tmp_path):
+    """Start x, y and the stage; (the NodeSet, a Watch, a StageClient)."""
     nodes = NodeSet(log_dir=tmp_path)
     for a in 'xy':
         nodes.add('axis_node', a, params_file=CONFIG)
     nodes.add('stage_node', 'stage', params_file=CONFIG,
               ready_when=lambda m: m.mode == StageState.MODE_HOLDING)
-    client = None
+    watch = stage = None
     try:
         nodes.start()
-        client = Client()
-        client.until(lambda: client.stage is not None and all(client.states[a] for a in 'xy'),
-                     what='states')
-        yield nodes, client
+        watch = Watch()
+        watch.until(lambda: watch.stage is not None and all(watch.states[a] for a in 'xy'),
+                    what='states')
+        stage = StageClient(timeout=WAIT, node_name='stage_faults_client')
+        stage.wait_ready(WAIT)
+        yield nodes, watch, stage
     finally:
-        if client is not None:
-            client.close()
+        if stage is not None:
+            stage.close()
+        if watch is not None:
+            watch.close()
         nodes.stop()
 
 
-def ramp(client, distance=200e-6, duration=2.0):
+def ramp(watch, distance=200e-6, duration=2.0):
     """Build a y ramp from where the axes hold (1 kHz points)."""
-    x0, y0 = client.latest('x').setpoint, client.latest('y').setpoint
+    x0, y0 = watch.latest('x').setpoint, watch.latest('y').setpoint
     t = np.linspace(0.0, duration, int(duration * 1000) + 1)
     return t, np.full(t.size, x0), y0 + distance * t / duration
 
 
-def started(client, axis='y', by=5e-6, since=None):
-    base = client.latest(axis).setpoint if since is None else since
-    client.until(lambda: abs(client.latest(axis).setpoint - base) > by, 10.0, 'motion')
+def accepted(job):
+    """Return ``job`` once the stage has accepted its goal (StageClientError if not)."""
+    job.wait_accepted(WAIT)
+    return job
+
+
+def outcome(job, timeout):
+    """Wait for the end of ``job``; the stage's Result, whether it succeeded or not."""
+    try:
+        return job.result(timeout)
+    except StageClientError as exc:
+        assert exc.result is not None, f'no answer within {timeout} s: {exc}'
+        return exc.result
+
+
+def started(watch, axis='y', by=5e-6, since=None):
+    base = watch.latest(axis).setpoint if since is None else since
+    watch.until(lambda: abs(watch.latest(axis).setpoint - base) > by, 10.0, 'motion')
 
 
 def test_axis_killed_mid_profile_aborts_with_the_reason_and_the_other_axis_holds(rig):
-    nodes, client = rig
-    t, xs, ys = ramp(client)
-    handle = client.send_profile(t, xs, ys + 0.0)
-    started(client, 'y')
+    nodes, watch, stage = rig
+    t, xs, ys = ramp(watch)
+    job = accepted(stage.follow_async((t, xs, ys + 0.0)))
+    started(watch, 'y')
     time.sleep(0.5)
     nodes['x'].proc.kill()
     killed, killed_at = time.monotonic(), time.time()
-    res = client.wait(handle.get_result_async(), 10.0)
+    res = outcome(job, 10.0)
     took = time.monotonic() - killed
-    assert res.status == GoalStatus.STATUS_ABORTED
-    assert res.result.message.startswith('axis x: no state for'), res.result.message
+    assert res.status == 'aborted'
+    assert res.message.startswith('axis x: no state for'), res.message
     print(f'goal aborted {took:.3f} s after the SIGKILL of x')
     # the stage's log stamps say whether it saw the silence late or its answer came late
-    assert took <= AXIS_TIMEOUT + 0.1, (took, res.result.message, f'killed at {killed_at:.3f}',
+    assert took <= AXIS_TIMEOUT + 0.1, (took, res.message, f'killed at {killed_at:.3f}',
                                         nodes['stage'].log(1000))
     # y was stopped: it holds short of the end
-    client.until(lambda: client.latest('y').mode == AxisState.MODE_HOLDING, 5.0, 'y holding')
-    held = client.latest('y').setpoint
+    watch.until(lambda: watch.latest('y').mode == AxisState.MODE_HOLDING, 5.0, 'y holding')
+    held = watch.latest('y').setpoint
     time.sleep(0.5)
-    assert client.latest('y').setpoint == held and held < ys[-1] - 1e-6
-    client.until(lambda: client.stage.mode == StageState.MODE_FAULT, 5.0, 'stage fault')
-    assert client.stage.fault.startswith('axis x: no state for')
+    assert watch.latest('y').setpoint == held and held < ys[-1] - 1e-6
+    watch.until(lambda: watch.stage.mode == StageState.MODE_FAULT, 5.0, 'stage fault')
+    assert watch.stage.fault.startswith('axis x: no state for')
 
 
 def test_axis_stopped_for_2_s_does_not_move_on_the_aborted_job_when_it_resumes(rig):
@@ -161,33 +162,30 @@ def test_axis_stopped_for_2_s_does_not_move_on_the_aborted_job_when_it_resumes(r
     (the lookahead, as when the stage dies) and then holds; when the node resumes, x does
     not move any further.
     """
-    nodes, client = rig
-    x0 = client.latest('x').setpoint
-    assert client.move.wait_for_server(timeout_sec=WAIT)
-    handle = client.wait(client.move.send_goal_async(
-        MoveStage.Goal(x=x0 + 2e-3, y=client.latest('y').setpoint)))
-    assert handle.accepted
-    started(client, 'x', by=2e-4, since=x0)
+    nodes, watch, stage = rig
+    x0 = watch.latest('x').setpoint
+    job = accepted(stage.move_to_async(x0 + 2e-3, watch.latest('y').setpoint))
+    started(watch, 'x', by=2e-4, since=x0)
     pid = nodes['x'].proc.pid
     os.kill(pid, signal.SIGSTOP)
     try:
-        at_stop = client.latest('x').setpoint
-        res = client.wait(handle.get_result_async(), 5.0)
+        at_stop = watch.latest('x').setpoint
+        res = outcome(job, 5.0)
         time.sleep(2.0 - AXIS_TIMEOUT)
     finally:
         os.kill(pid, signal.SIGCONT)
     resumed = time.time()
-    assert res.status == GoalStatus.STATUS_ABORTED
-    assert res.result.message.startswith('axis x: no state for'), res.result.message
+    assert res.status == 'aborted'
+    assert res.message.startswith('axis x: no state for'), res.message
     # by its stamp, not its receipt: a state published just before the SIGSTOP can still be
     # in the node's send queue and arrive after the resume, with the position of then
-    client.until(lambda: seconds(client.latest('x').header.stamp) > resumed, 10.0,
-                 'a state sampled after resuming')
-    at_resume = client.latest('x').setpoint
-    client.until(lambda: client.latest('x').mode == AxisState.MODE_HOLDING
-                 and client.states['x'][-1][0] > time.time() - 0.05, 10.0, 'x holding')
+    watch.until(lambda: seconds(watch.latest('x').header.stamp) > resumed, 10.0,
+                'a state sampled after resuming')
+    at_resume = watch.latest('x').setpoint
+    watch.until(lambda: watch.latest('x').mode == AxisState.MODE_HOLDING
+                and watch.states['x'][-1][0] > time.time() - 0.05, 10.0, 'x holding')
     time.sleep(0.3)
-    after = client.latest('x').setpoint
+    after = watch.latest('x').setpoint
     # nothing of the aborted job after the resume: at most the controlled stop (at 1 mm/s
     # and 0.05 m/s^2: 10 um) if the loop was still on the stream when the stop came in
     assert abs(after - at_resume) <= 11e-6, (at_resume, after)
@@ -197,42 +195,42 @@ def test_axis_stopped_for_2_s_does_not_move_on_the_aborted_job_when_it_resumes(r
 
 
 def test_stage_stopped_near_a_profile_end_never_reports_a_false_success(rig):
-    nodes, client = rig
+    nodes, watch, stage = rig
     outcomes = []
     for trial in range(3):
-        t, xs, ys = ramp(client, 200e-6 if trial % 2 == 0 else -200e-6)
-        handle = client.send_profile(t, xs, ys)
-        started(client, 'y')
+        t, xs, ys = ramp(watch, 200e-6 if trial % 2 == 0 else -200e-6)
+        job = accepted(stage.follow_async((t, xs, ys)))
+        started(watch, 'y')
         # the profile started about now: stop the stage 0.55 s before its end, for 0.7 s
         time.sleep(max(0.0, t[-1] - 0.55 - 0.05))
         pid = nodes['stage'].proc.pid
         os.kill(pid, signal.SIGSTOP)
         time.sleep(0.7)
         os.kill(pid, signal.SIGCONT)
-        res = client.wait(handle.get_result_async(), 20.0)
+        res = outcome(job, 20.0)
         time.sleep(0.2)
-        y = client.latest('y')
-        if res.status == GoalStatus.STATUS_SUCCEEDED:
+        y = watch.latest('y')
+        if res.status == 'succeeded':
             assert y.setpoint == pytest.approx(ys[-1], abs=1e-12)
             assert abs(y.position - ys[-1]) <= 1e-7
         else:
-            assert res.result.message
-        outcomes.append((res.status, res.result.message, y.setpoint - ys[-1]))
-        client.until(lambda: client.stage.mode == StageState.MODE_HOLDING, 10.0, 'holding')
+            assert res.message
+        outcomes.append((res.status, res.message, y.setpoint - ys[-1]))
+        watch.until(lambda: watch.stage.mode == StageState.MODE_HOLDING, 10.0, 'holding')
     print(outcomes)
 
 
 def test_stage_killed_mid_profile_the_axes_hold_within_the_lookahead(rig):
-    nodes, client = rig
-    t, xs, ys = ramp(client, 300e-6, 3.0)
-    client.send_profile(t, xs, ys)
-    started(client, 'y')
+    nodes, watch, stage = rig
+    t, xs, ys = ramp(watch, 300e-6, 3.0)
+    accepted(stage.follow_async((t, xs, ys)))
+    started(watch, 'y')
     time.sleep(0.5)
     nodes['stage'].proc.kill()
     killed = time.time()
     time.sleep(LOOKAHEAD + 1.0)
-    with client.lock:
-        seen = [(rx, m) for rx, m in client.states['y'] if rx >= killed - 0.01]
+    with watch.lock:
+        seen = [(rx, m) for rx, m in watch.states['y'] if rx >= killed - 0.01]
     stamps = np.array([seconds(m.header.stamp) for _, m in seen])
     sp = np.array([m.setpoint for _, m in seen])
     moving = np.flatnonzero(np.abs(np.diff(sp)) > 0.0)

@@ -5,6 +5,10 @@ One set of node processes (x, y: simulated backends; stage) for the whole module
 launch-free by :mod:`piezoworm_ros.launch_free`. The tests run in file order: the
 nanometre-scale profile comes first, from the axes' start-up state (extender mid-stroke, as
 in the core benchmark), and the axis-fault test comes last. Every wait is bounded.
+
+Goals, cancels and ``/stage/stop`` go through :class:`piezoworm_ros.client.StageClient`, the
+one way to drive the stage from Python; the tests' own node only watches (states,
+diagnostics, samples), publishes on the topic interfaces and sets parameters.
 """
 import math
 import os
@@ -12,15 +16,13 @@ import signal
 import threading
 import time
 
-from action_msgs.msg import GoalStatus
 from conftest import assert_exited_cleanly, REPO_ROOT
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Path
 import numpy as np
-from piezoworm_interfaces.action import FollowProfile, MoveStage
 from piezoworm_interfaces.msg import AxisSamples, AxisState, StageState
-from piezoworm_ros.action_client import ActionClient
+from piezoworm_ros.client import StageClient, StageClientError
 from piezoworm_ros.core.metrics import pooled_rms, rms, tracking_error
 from piezoworm_ros.core.planner import MoveLimits, time_parameterise_path, TimedProfile
 from piezoworm_ros.core.profiles import regime_profile
@@ -58,8 +60,12 @@ def stamp(msg):
     return msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
 
 
-class Client:
-    """A client node in its own context, spun by a MultiThreadedExecutor in a thread."""
+class Observer:
+    """
+    The tests' node in its own context, spun by a MultiThreadedExecutor in a thread.
+
+    It watches and publishes on the topic interfaces; ``client`` (a StageClient) drives.
+    """
 
     def __init__(self):
         self.context = Context()
@@ -76,15 +82,13 @@ class Client:
         self.node.create_subscription(StageState, '/stage/state',
                                       lambda m: self._add(self.stage, m), 50)
         self.node.create_subscription(DiagnosticArray, '/diagnostics', self._on_diag, 50)
-        self.follow = ActionClient(self.node, FollowProfile, '/stage/follow_profile')
-        self.move = ActionClient(self.node, MoveStage, '/stage/move_to')
-        self.stop_cli = self.node.create_client(Trigger, '/stage/stop')
         self.profile_pub = self.node.create_publisher(JointTrajectory, '/stage/profile', 10)
         self.path_pub = self.node.create_publisher(Path, '/stage/path', 10)
         self.executor = MultiThreadedExecutor(num_threads=4, context=self.context)
         self.executor.add_node(self.node)
         self.thread = threading.Thread(target=self.executor.spin, daemon=True)
         self.thread.start()
+        self.client = StageClient(timeout=WAIT, node_name='stage_system_client')
 
     def _on_diag(self, msg):
         self._add(self.diagnostics, msg)
@@ -96,6 +100,7 @@ class Client:
                 del store[:50000]
 
     def close(self):
+        self.client.close()
         self.executor.remove_node(self.node)
         time.sleep(0.05)
         self.node.destroy_node()
@@ -117,18 +122,6 @@ class Client:
                 return
             time.sleep(0.01)
         raise AssertionError(f'{what} not reached within {timeout} s')
-
-    def send(self, client, goal, feedback=None):
-        assert client.wait_for_server(timeout_sec=WAIT)
-        handle = self.wait(client.send_goal_async(
-            goal, feedback_callback=None if feedback is None else feedback.append))
-        assert handle.accepted
-        return handle
-
-    def run(self, client, goal, timeout=WAIT, feedback=None):
-        handle = self.send(client, goal, feedback)
-        res = self.wait(handle.get_result_async(), timeout)
-        return res.status, res.result
 
     def last_refusal(self, since=0):
         """Return the stage's 'last refusal' in the newest of /diagnostics[since:]."""
@@ -181,8 +174,9 @@ class Client:
         finally:
             self.node.destroy_client(cli)
 
-    def call_trigger(self, service):
-        cli = self.node.create_client(Trigger, service)
+    def reset_fault(self, axis):
+        """Call ``/<axis>/reset_fault``: an axis' own service (the stage has no reset)."""
+        cli = self.node.create_client(Trigger, f'/{axis}/reset_fault')
         try:
             assert cli.wait_for_service(timeout_sec=WAIT)
             return self.wait(cli.call_async(Trigger.Request()))
@@ -211,9 +205,10 @@ def stage(stage_nodes):
     client = None
     try:
         nodes.start()
-        client = Client()
+        client = Observer()
         client.until(lambda: client.stage and all(client.axis[a] for a in 'xy'),
                      what='states at the client')
+        client.client.wait_ready(WAIT)   # the actions and ~/stop discovered once, here
         time.sleep(2.0)  # let the fresh nodes settle before the first (nm) profile
         yield client
     finally:
@@ -238,7 +233,7 @@ def no_axis_left_in_fault(request):
               if client.latest(a).mode == AxisState.MODE_FAULT}
     for a in faults:
         client.set_parameter(a, 'sim.load_force', 0.0)
-        client.call_trigger(f'/{a}/reset_fault')
+        client.reset_fault(a)
     assert not faults, f'the test left axes in fault (now reset): {faults}'
 
 
@@ -270,9 +265,36 @@ def event_window(t, after):
     return (t[k - 1] if k > 0 else -math.inf), t[k]
 
 
-def regime_goal(scale, start):
+def regime(scale, start):
+    """Build the core's regime circle from ``start``: (t, x, y) for StageClient.follow."""
     t, x, y = regime_profile(scale, PROFILE_RATE)
-    return FollowProfile.Goal(profile=trajectory(t, start[0] + x, start[1] + y))
+    return t, start[0] + x, start[1] + y
+
+
+def started(job):
+    """Return ``job`` once the stage has accepted its goal (StageClientError if not)."""
+    job.wait_accepted(WAIT)
+    return job
+
+
+def failure(job, timeout=WAIT):
+    """Wait for ``job`` to end unsuccessfully; the stage's Result (its status, its message)."""
+    try:
+        res = job.result(timeout)
+    except StageClientError as exc:
+        assert exc.result is not None, f'no answer within {timeout} s: {exc}'
+        return exc.result
+    raise AssertionError(f'{job.what} {res.status}: {res.message}')
+
+
+def rejected(request, what=''):
+    """Call ``request`` (a StageClient call); assert the stage rejected the goal up front."""
+    try:
+        res = request()
+    except StageClientError as exc:
+        assert exc.result is not None and exc.result.status == 'rejected', (what, str(exc))
+        return
+    raise AssertionError(f'{what}: accepted, {res.status}: {res.message}')
 
 
 # ----------------------------------------------------------------------------- tests
@@ -288,8 +310,7 @@ def test_nanometre_profile_tracks_without_a_clamp_switch(stage, bench):
     before = {a: stage.latest(a).switch_count for a in 'xy'}
     runs = []
     for _ in range(3):
-        status, res = stage.run(stage.follow, regime_goal('nm', stage.here()))
-        assert status == GoalStatus.STATUS_SUCCEEDED, res.message
+        res = stage.client.follow(regime('nm', stage.here()))   # raises unless it succeeded
         assert res.duration == pytest.approx(0.2, abs=1e-3)
         assert res.max_error >= res.rms_error
         runs.append((res.rms_error, res.samples))
@@ -307,8 +328,7 @@ def test_coordinated_move_starts_and_arrives_together(stage):
     x0, y0 = stage.here()
     target = (x0 + 2e-4, y0 - 1e-4)
     mark = stage.mark()
-    status, res = stage.run(stage.move, MoveStage.Goal(x=target[0], y=target[1]))
-    assert status == GoalStatus.STATUS_SUCCEEDED, res.message
+    res = stage.client.move_to(*target)
     assert res.final_error <= 1e-7
     assert (res.final_x, res.final_y) == pytest.approx(target, abs=1e-7)
     try:
@@ -359,14 +379,14 @@ def test_stage_state_at_its_rate(stage):
 
 def test_circle_profile_rms_within_the_core_benchmark(stage, bench):
     stage.holding()
-    feedback = []
-    started = time.monotonic()
-    status, res = stage.run(stage.follow, regime_goal('um', stage.here()), feedback=feedback)
-    elapsed = time.monotonic() - started
-    assert status == GoalStatus.STATUS_SUCCEEDED, res.message
+    began = time.monotonic()
+    job = stage.client.follow_async(regime('um', stage.here()))
+    res = job.result()
+    elapsed = time.monotonic() - began
+    feedback = job.feedback_history()
     assert len(feedback) >= 10.0 * 0.8 * elapsed, (len(feedback), elapsed)  # >= 10 Hz
     # the final feedback (progress 1) is sent before the result, on another channel
-    stage.until(lambda: feedback[-1].feedback.progress == pytest.approx(1.0, abs=1e-6), 2.0,
+    stage.until(lambda: job.feedback().progress == pytest.approx(1.0, abs=1e-6), 2.0,
                 'final feedback')
     b = bench['um']['rms_error_m']
     assert res.rms_error <= 1.1 * b, (res.rms_error, b)
@@ -387,9 +407,7 @@ def test_polyline_profile_rms_within_the_core_simulation_of_it(stage):
             pts.append(corners[k] + u * (corners[k + 1] - corners[k]))
     times, pts = np.array(times), np.array(pts)
     expected = in_process_rms(times, pts[:, 0], pts[:, 1])
-    goal = FollowProfile.Goal(profile=trajectory(times, x0 + pts[:, 0], y0 + pts[:, 1]))
-    status, res = stage.run(stage.follow, goal)
-    assert status == GoalStatus.STATUS_SUCCEEDED, res.message
+    res = stage.client.follow((times, x0 + pts[:, 0], y0 + pts[:, 1]))
     assert res.rms_error <= 1.1 * expected + 2e-9, (res.rms_error, expected)
     stage.until(lambda: stage.here() == pytest.approx((x0, y0), abs=1e-12), 5.0, 'back')
 
@@ -432,25 +450,23 @@ def test_path_at_a_speed(stage):
 def test_new_goal_preempts_the_active_one(stage):
     stage.holding()
     x0, y0 = stage.here()
-    first = stage.send(stage.move, MoveStage.Goal(x=x0 + 2e-3, y=y0, max_velocity=5e-4))
+    first = started(stage.client.move_to_async(x0 + 2e-3, y0, max_velocity=5e-4))
     stage.until(lambda: stage.latest('x').setpoint > x0 + 2e-5, 10.0, 'moving')
-    status, res = stage.run(stage.move, MoveStage.Goal(x=x0, y=y0 + 1e-5))
-    old = stage.wait(first.get_result_async())
-    assert old.status == GoalStatus.STATUS_ABORTED
-    assert 'preempted' in old.result.message
-    assert status == GoalStatus.STATUS_SUCCEEDED, res.message
+    res = stage.client.move_to(x0, y0 + 1e-5)   # raises unless it succeeded
+    old = failure(first)
+    assert old.status == 'aborted'
+    assert 'preempted' in old.message
     assert (res.final_x, res.final_y) == pytest.approx((x0, y0 + 1e-5), abs=1e-7)
 
 
 def test_cancel_stops_both_axes_controlled(stage):
     stage.holding()
     x0, y0 = stage.here()
-    handle = stage.send(stage.move, MoveStage.Goal(x=x0 + 2e-3, y=y0 + 2e-3, max_velocity=5e-4))
+    job = started(stage.client.move_to_async(x0 + 2e-3, y0 + 2e-3, max_velocity=5e-4))
     stage.until(lambda: stage.latest('x').setpoint > x0 + 5e-5, 10.0, 'moving')
-    stage.wait(handle.cancel_goal_async())
-    res = stage.wait(handle.get_result_async())
-    assert res.status == GoalStatus.STATUS_CANCELED
-    assert 'canceled' in res.result.message
+    res = job.cancel(WAIT)
+    assert res.status == 'canceled'
+    assert 'canceled' in res.message
     stage.holding()
     here = stage.here()
     time.sleep(0.3)
@@ -461,13 +477,13 @@ def test_cancel_stops_both_axes_controlled(stage):
 def test_stop_service_aborts_the_goal(stage):
     stage.holding()
     x0, y0 = stage.here()
-    handle = stage.send(stage.move, MoveStage.Goal(x=x0 - 1e-3, y=y0, max_velocity=5e-4))
+    job = started(stage.client.move_to_async(x0 - 1e-3, y0, max_velocity=5e-4))
     stage.until(lambda: stage.latest('x').setpoint < x0 - 2e-5, 10.0, 'moving')
-    answer = stage.call_trigger('/stage/stop')
+    answer = stage.client.stop()   # raises if the stage answers it failed
     assert answer.success, answer.message
-    res = stage.wait(handle.get_result_async())
-    assert res.status == GoalStatus.STATUS_ABORTED
-    assert 'stopped by ~/stop' in res.result.message
+    res = failure(job)
+    assert res.status == 'aborted'
+    assert 'stopped by ~/stop' in res.message
     stage.holding()
 
 
@@ -491,15 +507,16 @@ BAD_MOVES = [
 def test_every_bad_input_is_refused_with_a_message_and_nothing_moves(stage):
     stage.holding()
     here = stage.here()
-    goals = [(stage.follow, FollowProfile.Goal(profile=trajectory(
-        [p[0] for p in pts], [p[1] for p in pts], [p[2] for p in pts], names)), reason)
-        for names, pts, reason in BAD_PROFILES]
-    goals += [(stage.move, MoveStage.Goal(**fields), reason) for fields, reason in BAD_MOVES]
-    for client, goal, reason in goals:
+    # the profiles as messages (built here, not by the client, which refuses a non-finite
+    # point before sending it): the stage's checks are under test
+    goals = [(lambda msg=trajectory([p[0] for p in pts], [p[1] for p in pts],
+                                    [p[2] for p in pts], names): stage.client.follow(msg),
+              reason) for names, pts, reason in BAD_PROFILES]
+    goals += [(lambda fields=fields: stage.client.move_to(**fields), reason)
+              for fields, reason in BAD_MOVES]
+    for request, reason in goals:
         n = len(stage.diagnostics)
-        assert client.wait_for_server(timeout_sec=WAIT)
-        handle = stage.wait(client.send_goal_async(goal))
-        assert not handle.accepted, reason
+        rejected(request, reason)
         stage.until(lambda: stage.last_refusal(n).endswith(reason) or reason in
                     stage.last_refusal(n), 5.0, f'refusal {reason!r} in /diagnostics')
     # topics: refused, counted in /diagnostics
@@ -543,8 +560,7 @@ def test_profile_stamped_in_the_future_starts_at_its_stamp(stage):
         msg = trajectory(t, np.full(t.size, x0), y0 + 20e-6 * t / 0.5)
         start = time.time() + 2.0
         msg.header.stamp = to_time(start)
-        status, res = stage.run(stage.follow, FollowProfile.Goal(profile=msg))
-        assert status == GoalStatus.STATUS_SUCCEEDED, res.message
+        stage.client.follow(msg)   # raises unless it succeeded
         # the result can overtake the samples on their way to this process's executor (once:
         # the newest sample received was 87 ms before the start when the result came)
         end = start + 0.5
@@ -566,8 +582,7 @@ def test_profile_stamped_wholly_in_the_past_is_rejected(stage):
     msg = trajectory(t, np.full(t.size, x0), np.full(t.size, y0))
     msg.header.stamp = to_time(time.time() - 5.0)
     n = len(stage.diagnostics)
-    handle = stage.wait(stage.follow.send_goal_async(FollowProfile.Goal(profile=msg)))
-    assert not handle.accepted
+    rejected(lambda: stage.client.follow(msg))
     stage.until(lambda: 'ended' in stage.last_refusal(n), 5.0, 'refusal shown')
 
 
@@ -591,10 +606,8 @@ def test_a_far_future_trajectory_on_an_axis_does_not_lock_the_stage_out(stage):
         stage.until(lambda: stage.latest('x').mode == AxisState.MODE_TRACKING, 5.0, 'pending')
     finally:
         stage.node.destroy_publisher(pub)
-    status, res = stage.run(stage.move, MoveStage.Goal(x=x0 + 1e-5, y=y0))
-    assert status == GoalStatus.STATUS_SUCCEEDED, res.message
-    status, res = stage.run(stage.move, MoveStage.Goal(x=x0, y=y0))
-    assert status == GoalStatus.STATUS_SUCCEEDED, res.message
+    stage.client.move_to(x0 + 1e-5, y0)   # each raises unless it succeeded
+    stage.client.move_to(x0, y0)
 
 
 def test_profile_topic_is_executed(stage):
@@ -621,9 +634,8 @@ def test_a_stalled_axis_aborts_the_move_off_plan_and_the_stage_recovers(stage, s
     stage.holding()
     x0, y0 = stage.here()
     assert stage.set_parameter('stage', 'axis_timeout', 2.0).successful
-    try:
-        handle = stage.send(stage.move, MoveStage.Goal(x=x0 + 1e-3, y=y0 + 5e-4,
-                                                       max_velocity=5e-4))
+    try:   # accepted: the job is created, with the setting
+        job = started(stage.client.move_to_async(x0 + 1e-3, y0 + 5e-4, max_velocity=5e-4))
     finally:   # a job keeps the settings it was created with
         assert stage.set_parameter('stage', 'axis_timeout', 0.45).successful
     stage.until(lambda: stage.latest('x').setpoint > x0 + 5e-5, 10.0, 'moving')
@@ -633,42 +645,40 @@ def test_a_stalled_axis_aborts_the_move_off_plan_and_the_stage_recovers(stage, s
         time.sleep(1.5)
     finally:
         os.kill(pid, signal.SIGCONT)
-    res = stage.wait(handle.get_result_async())
-    assert res.status == GoalStatus.STATUS_ABORTED
-    assert 'axis x is off the streamed plan' in res.result.message, res.result.message
+    res = failure(job)
+    assert res.status == 'aborted'
+    assert 'axis x is off the streamed plan' in res.message, res.message
     stage.holding()
-    status, res = stage.run(stage.move, MoveStage.Goal(x=x0, y=y0))
-    assert status == GoalStatus.STATUS_SUCCEEDED, res.message
+    stage.client.move_to(x0, y0)   # raises unless it succeeded
 
 
 def test_axis_fault_during_a_profile_aborts_with_the_reason(stage):
     """Last test of the module: the overloaded simulated slide slides away in the fault."""
     stage.holding()
     x0, y0 = stage.here()
-    handle = stage.send(stage.follow, regime_goal('um', (x0, y0)))
+    job = started(stage.client.follow_async(regime('um', (x0, y0))))
     time.sleep(0.5)
     try:
         assert stage.set_parameter('x', 'sim.load_force', 20.0).successful
         stage.until(lambda: stage.latest('x').mode == AxisState.MODE_FAULT, 10.0, 'x fault')
     finally:   # off again at once: the unclamped slide slides while the load is on
         stage.set_parameter('x', 'sim.load_force', 0.0)
-    res = stage.wait(handle.get_result_async(), 10.0)
-    assert res.status == GoalStatus.STATUS_ABORTED
+    res = failure(job, 10.0)
+    assert res.status == 'aborted'
     # the load drags x's setpoint off the plan (its loop falls behind) before the
     # following error faults it: either is the reason, naming x
-    assert res.result.message.startswith(('axis x fault', 'axis x is off the streamed plan')), \
-        res.result.message
+    assert res.message.startswith(('axis x fault', 'axis x is off the streamed plan')), \
+        res.message
     stage.until(lambda: stage.stage_state().mode == StageState.MODE_FAULT, 5.0, 'stage fault')
     assert stage.stage_state().fault.startswith('axis x fault')
     stage.until(lambda: stage.latest('y').mode == AxisState.MODE_HOLDING, 5.0, 'y stopped')
     # a goal while x is faulted is rejected with the reason
     n = len(stage.diagnostics)
-    handle = stage.wait(stage.move.send_goal_async(MoveStage.Goal(x=x0, y=y0)))
-    assert not handle.accepted
+    rejected(lambda: stage.client.move_to(x0, y0))
     stage.until(lambda: 'axis x fault' in stage.last_refusal(n), 5.0, 'refusal shown')
     # after the reset the stage holds again
     stage.until(lambda: abs(stage.latest('x').velocity) < 1e-6, 5.0, 'x at rest')
-    answer = stage.call_trigger('/x/reset_fault')
+    answer = stage.reset_fault('x')
     assert answer.success, answer.message
     reset_at = time.time()   # the axes stamp their states with the system (ROS) clock
     stage.until(lambda: stamp(stage.latest('x')) > reset_at

@@ -5,7 +5,9 @@ Starts x, y and the stage (config/stage.yaml) as processes, optionally runs prof
 ``/stage/follow_profile`` meanwhile, and prints for each axis the age (receipt time minus the
 stamp of the newest sample) median / p99 / max, the largest gap between states, and the
 stage's own figures from ``/diagnostics`` (ages of what it received and what its job steps
-used, clock offset), and the CPU time of the stage process (idle and during profiles).
+used, clock offset), and the CPU time of the stage process (idle and during profiles). The
+profiles go through :class:`piezoworm_ros.client.StageClient`, made once the idle figures are
+taken (its own subscriptions would be load on this process while they are measured).
 
     python tools/bench_stage_timing.py [--seconds 20] [--axis-rate 200] [--profiles 3]
 """
@@ -24,12 +26,11 @@ sys.path.insert(0, str(REPO))
 
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
 import numpy as np  # noqa: E402
-from piezoworm_interfaces.action import FollowProfile  # noqa: E402
 from piezoworm_interfaces.msg import AxisSamples, AxisState, StageState  # noqa: E402
-from piezoworm_ros.action_client import ActionClient  # noqa: E402
+from piezoworm_ros.client import StageClient, StageClientError  # noqa: E402
 from piezoworm_ros.core.profiles import regime_profile  # noqa: E402
 from piezoworm_ros.launch_free import NodeSet  # noqa: E402
-from piezoworm_ros.ros_time import seconds, to_duration  # noqa: E402
+from piezoworm_ros.ros_time import seconds  # noqa: E402
 import rclpy  # noqa: E402
 from rclpy.context import Context  # noqa: E402
 from rclpy.executors import SingleThreadedExecutor  # noqa: E402
@@ -79,8 +80,8 @@ def main() -> int:
     last_rx = dict.fromkeys('xy')
     gaps = dict.fromkeys('xy', 0.0)
     diag = {}
-    latest = {}
     context = Context()
+    stage = None
     nodes.start()
     try:
         rclpy.init(context=context)
@@ -94,7 +95,6 @@ def main() -> int:
                 if last_rx[a] is not None:
                     gaps[a] = max(gaps[a], now - last_rx[a])
                 last_rx[a] = now
-                latest[a] = msg
 
         def on_samples(a, msg):
             with lock:
@@ -133,31 +133,17 @@ def main() -> int:
                 sample_ages[a].clear()
                 gaps[a] = 0.0
         if args.profiles:
-            follow = ActionClient(node, FollowProfile, '/stage/follow_profile')
-            assert follow.wait_for_server(timeout_sec=10.0)
+            stage = StageClient(timeout=60.0, node_name='stage_timing_driver')
+            stage.wait_ready(10.0)
             c0, t0 = cpu_seconds(pid), time.monotonic()
             for k in range(args.profiles):
-                with lock:
-                    x0, y0 = latest['x'].setpoint, latest['y'].setpoint
+                axes = stage.state().axes
+                x0, y0 = axes['x'].setpoint, axes['y'].setpoint
                 t, x, y = regime_profile(10e-6, 1000.0)
-                goal = FollowProfile.Goal()
-                goal.profile.joint_names = ['x', 'y']
-                from trajectory_msgs.msg import JointTrajectoryPoint
-                goal.profile.points = [JointTrajectoryPoint(
-                    positions=[float(x0 + a), float(y0 + b)], time_from_start=to_duration(
-                        float(ti))) for ti, a, b in zip(t, x, y)]
-                fut = follow.send_goal_async(goal)
-                while not fut.done():
-                    time.sleep(0.01)
-                handle = fut.result()
-                if not handle.accepted:
-                    print(f'profile {k}: rejected ({diag.get("last refusal")})')
-                    continue
-                res = handle.get_result_async()
-                while not res.done():
-                    time.sleep(0.01)
-                r = res.result().result
-                print(f'profile {k}: {r.message}')
+                try:
+                    print(f'profile {k}: {stage.follow((t, x0 + x, y0 + y)).message}')
+                except StageClientError as exc:   # rejected (the stage's reason), aborted
+                    print(f'profile {k}: {exc}')
             busy_cpu = (cpu_seconds(pid) - c0) / (time.monotonic() - t0)
             print(f'stage during profiles: CPU {busy_cpu * 100:.1f} % of a core')
             with lock:
@@ -172,6 +158,8 @@ def main() -> int:
         executor.shutdown(timeout_sec=1.0)
         node.destroy_node()
     finally:
+        if stage is not None:
+            stage.close()
         context.try_shutdown()
         print(f'exit statuses {nodes.stop()}')
     return 0

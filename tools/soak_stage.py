@@ -13,7 +13,8 @@ Prints one line per profile and the counts.
 move is sent every 30 s; prints the figures and the change from the first to the last.
 
 Starts x, y and the stage (config/stage.yaml) as processes; ROS_DOMAIN_ID from the
-environment.
+environment. Goals go through :class:`piezoworm_ros.client.StageClient`, whose node also
+carries the soak's ``/diagnostics`` subscription and ``/stage/profile`` publisher.
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ from pathlib import Path
 import sys
 import threading
 import time
+from typing import Callable
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
@@ -31,16 +33,11 @@ sys.path.insert(0, str(REPO / 'tools'))
 from bench_stage_timing import rss_mb  # noqa: E402
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
 import numpy as np  # noqa: E402
-from piezoworm_interfaces.action import FollowProfile, MoveStage  # noqa: E402
-from piezoworm_interfaces.msg import AxisState, StageState  # noqa: E402
-from piezoworm_ros.action_client import ActionClient  # noqa: E402
+from piezoworm_interfaces.msg import StageState  # noqa: E402
+from piezoworm_ros.client import (  # noqa: E402
+    StageClient, StageClientError, trajectory_from_arrays)
 from piezoworm_ros.launch_free import NodeSet  # noqa: E402
-from piezoworm_ros.ros_time import to_duration  # noqa: E402
-import rclpy  # noqa: E402
-from rclpy.context import Context  # noqa: E402
-from rclpy.executors import SingleThreadedExecutor  # noqa: E402
-from rclpy.qos import QoSProfile, ReliabilityPolicy  # noqa: E402
-from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint  # noqa: E402
+from trajectory_msgs.msg import JointTrajectory  # noqa: E402
 
 CONFIG = REPO / 'config' / 'stage.yaml'
 POSITION_TOLERANCE = 100e-9   # m, a success ends with both axes this close to the last point
@@ -48,44 +45,30 @@ POINT_RATE = 1000.0           # Hz, points of the random profiles
 
 
 class Client:
-    """States, stage state and diagnostics seen by the soak."""
+    """The soak's StageClient, the stage's diagnostics and the ``/stage/profile`` publisher."""
 
     def __init__(self) -> None:
-        self.context = Context()
-        rclpy.init(context=self.context)
-        self.node = rclpy.create_node('stage_soak', context=self.context)
+        # the axis states come from the StageClient (stage.state()); the subscription and
+        # the publisher live on its node, spun by its thread
+        self.stage = StageClient(timeout=30.0, node_name='stage_soak')
         self.lock = threading.Lock()
-        self.axis = {}
-        self.stage = None
         self.diag = {}
-        qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT)
-        for a in 'xy':
-            self.node.create_subscription(AxisState, f'/{a}/state',
-                                          lambda m, a=a: self._set_axis(a, m), qos)
-        self.node.create_subscription(StageState, '/stage/state', self._set_stage, 10)
-        self.node.create_subscription(DiagnosticArray, '/diagnostics', self._on_diag, 10)
-        self.profile_pub = self.node.create_publisher(JointTrajectory, '/stage/profile', 10)
-        self.follow = ActionClient(self.node, FollowProfile, '/stage/follow_profile')
-        self.move = ActionClient(self.node, MoveStage, '/stage/move_to')
-        self.executor = SingleThreadedExecutor(context=self.context)
-        self.executor.add_node(self.node)
-        threading.Thread(target=self.executor.spin, daemon=True).start()
+        self.stage.node.create_subscription(DiagnosticArray, '/diagnostics', self._on_diag, 10)
+        self.profile_pub = self.stage.node.create_publisher(JointTrajectory, '/stage/profile',
+                                                            10)
 
-    def _set_axis(self, a, m):
-        with self.lock:
-            self.axis[a] = m
-
-    def _set_stage(self, m):
-        with self.lock:
-            self.stage = m
-
-    def _on_diag(self, msg):
+    def _on_diag(self, msg) -> None:
         for st in msg.status:
             if st.name.startswith('stage'):
                 with self.lock:
                     self.diag = {v.key: v.value for v in st.values}
 
-    def until(self, predicate, timeout):
+    def setpoints(self) -> tuple[float, float]:
+        """Return the axes' latest setpoints, m: a pair x, y."""
+        axes = self.stage.state().axes
+        return axes['x'].setpoint, axes['y'].setpoint
+
+    def until(self, predicate: Callable[[], object], timeout: float) -> bool:
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
             if predicate():
@@ -93,15 +76,8 @@ class Client:
             time.sleep(0.01)
         return False
 
-    def wait(self, future, timeout=60.0):
-        return future.result() if self.until(future.done, timeout) else None
-
-    def close(self):
-        self.follow.destroy()
-        self.move.destroy()
-        self.executor.shutdown(timeout_sec=1.0)
-        self.node.destroy_node()
-        self.context.try_shutdown()
+    def close(self) -> None:
+        self.stage.close()
 
 
 def random_profile(rng, start) -> tuple[np.ndarray, np.ndarray]:
@@ -119,19 +95,11 @@ def random_profile(rng, start) -> tuple[np.ndarray, np.ndarray]:
     return t, np.column_stack([x, y])
 
 
-def trajectory(t, pos) -> JointTrajectory:
-    msg = JointTrajectory(joint_names=['x', 'y'])
-    msg.points = [JointTrajectoryPoint(positions=[float(p[0]), float(p[1])],
-                                       time_from_start=to_duration(float(ti)))
-                  for ti, p in zip(t, pos)]
-    return msg
-
-
 def at_last_point(client, last) -> str:
     """'' if both axes hold ``last`` (setpoint exact, position within tolerance), else why."""
     time.sleep(0.05)
-    with client.lock:
-        states = [client.axis[a] for a in 'xy']
+    axes = client.stage.state().axes
+    states = [axes[a] for a in 'xy']
     problems = []
     for a, st, value in zip('xy', states, last):
         if abs(st.setpoint - value) > 1e-12:
@@ -147,29 +115,29 @@ def run_profiles(client, count: int, seed: int) -> int:
     counts = {'success': 0, 'success off the last point': 0, 'failure with a reason': 0,
               'failure without a reason': 0}
     for k in range(count):
-        with client.lock:
-            start = (client.axis['x'].setpoint, client.axis['y'].setpoint)
-        t, pos = random_profile(rng, start)
+        t, pos = random_profile(rng, client.setpoints())
+        profile = trajectory_from_arrays(t, pos[:, 0], pos[:, 1])
         via = 'action' if k % 2 == 0 else 'topic'
         time.sleep(1.2)   # /diagnostics (1 Hz) now counts the previous job: the baseline
         if via == 'action':
-            handle = client.wait(client.follow.send_goal_async(
-                FollowProfile.Goal(profile=trajectory(t, pos))))
-            if handle is None or not handle.accepted:
-                time.sleep(1.1)
-                ok, why = False, f'rejected: {client.diag.get("last refusal", "")}'
+            try:   # bounded by the profile's duration + 30 s (then the goal is canceled)
+                res = client.stage.follow(profile)
+            except StageClientError as exc:
+                res = exc.result   # the stage's answer; None if there was none
+            if res is None:
+                ok, why = False, ''
+            elif res.status == 'rejected':   # the stage's reason, from its ~/refusals
+                ok, why = False, f'rejected: {res.message}'
             else:
-                res = client.wait(handle.get_result_async(), t[-1] + 30.0)
-                ok = res is not None and res.result.success
-                why = res.result.message if res is not None else ''
+                ok, why = res.success, res.message
                 if ok:
-                    why += f' (samples {res.result.samples})'
+                    why += f' (samples {res.samples})'
         else:
             with client.lock:
                 done_before = client.diag.get('jobs done')
                 abort_before = client.diag.get('last abort', '')
                 refusal_before = client.diag.get('last refusal', '')
-            client.profile_pub.publish(trajectory(t, pos))
+            client.profile_pub.publish(profile)
             finished = client.until(lambda: client.diag.get('jobs done') != done_before,
                                     t[-1] + 30.0)
             with client.lock:
@@ -200,7 +168,7 @@ def run_rss(client, pid: int, minutes: float, warmup: float) -> int:
     while time.monotonic() - t0 < minutes * 60.0:
         if time.monotonic() >= next_move:
             target = 1e-4 if k % 2 == 0 else 0.0
-            client.move.send_goal_async(MoveStage.Goal(x=target, y=target))
+            client.stage.move_to_async(target, target)   # not waited for
             k += 1
             next_move += 30.0
         figures.append((time.monotonic() - t0, rss_mb(pid)))
@@ -231,8 +199,8 @@ def main() -> int:
     nodes.start()
     client = Client()
     try:
-        client.until(lambda: len(client.axis) == 2 and client.diag, 10.0)
-        assert client.follow.wait_for_server(timeout_sec=10.0)
+        client.stage.wait_ready(10.0)
+        client.until(lambda: client.diag, 10.0)
         if args.what == 'profiles':
             rc = run_profiles(client, args.count, args.seed)
         else:
