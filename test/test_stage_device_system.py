@@ -10,9 +10,7 @@ In lockstep two Python hosts run the device at about a third of real time on thi
 on the device's clock that is invisible to the nodes, so the criteria are the simulated
 stage's.
 """
-from action_msgs.msg import GoalStatus
 from conftest import assert_exited_cleanly, child_env
-from piezoworm_interfaces.action import MoveStage
 from piezoworm_interfaces.msg import StageState
 from piezoworm_ros.client import StageClient
 from piezoworm_ros.core.profiles import regime_duration
@@ -20,7 +18,7 @@ from piezoworm_ros.device_emulator import EmulatorProcess
 from piezoworm_ros.launch_free import NodeSet
 import pytest
 from test_homing_system import axis_parameters as homing_axis_parameters, EMULATOR, START
-from test_stage_node_system import bench, Client, CONFIG, regime_goal, WAIT  # noqa: F401
+from test_stage_node_system import bench, CONFIG, Observer, regime, WAIT  # noqa: F401
 from test_stage_node_system import \
     test_every_bad_input_is_refused_with_a_message_and_nothing_moves  # noqa: F401
 
@@ -32,13 +30,16 @@ SAMPLE_RATE = 10_000.0
 SLOWDOWN = 5.0
 
 
-class DeviceClient(Client):
+class DeviceClient(Observer):
     """
-    The simulated-stage tests' client, its bounded waits stretched to device time.
+    The simulated-stage tests' observer and client, their bounded waits stretched to device time.
 
     Their bounds count the stage's periods (one /diagnostics a second, for one), and on the
     device's clock a second lasts about three of the wall clock's.
     """
+
+    def __init__(self):
+        super().__init__(timeout=WAIT * SLOWDOWN)
 
     def until(self, predicate, timeout=WAIT, what='condition'):
         return super().until(predicate, timeout * SLOWDOWN, what)
@@ -80,6 +81,7 @@ def stage(emulator, tmp_path_factory):
         client.until(lambda: client.stage and all(client.axis[a] for a in 'xy'),
                      what='states at the client')
         client.until(lambda: all(client.latest(a).homed for a in 'xy'), what='homed')
+        client.client.wait_ready(WAIT * SLOWDOWN)   # the actions and ~/stop, found once
         yield client
     finally:
         if client is not None:
@@ -102,8 +104,8 @@ def test_one_millimetre_move_arrives(stage, emulator):
     stage.holding()
     x0, y0 = stage.here()
     target = (x0 + 1e-3, y0 + 0.5e-3)
-    status, res = stage.run(stage.move, MoveStage.Goal(x=target[0], y=target[1]))
-    assert status == GoalStatus.STATUS_SUCCEEDED, res.message
+    res = stage.client.move_to(*target)      # raises unless it succeeded
+    assert res.status == 'succeeded', res.message
     assert (res.final_x, res.final_y) == pytest.approx(target, abs=1e-7)
     assert res.final_error <= 1e-7
     # the device's own count agrees (its frame is 1 mm off: the zero is at the mark)
@@ -114,8 +116,8 @@ def test_one_millimetre_move_arrives(stage, emulator):
 def test_circle_over_the_device_tracks_every_sample_within_the_core_benchmark(
         stage, bench):  # noqa: F811
     stage.holding()
-    status, res = stage.run(stage.follow, regime_goal('um', stage.here()))
-    assert status == GoalStatus.STATUS_SUCCEEDED, res.message
+    res = stage.client.follow(regime('um', stage.here()))
+    assert res.status == 'succeeded', res.message
     assert res.samples == round(regime_duration('um') * SAMPLE_RATE)
     b = bench['um']['rms_error_m']
     assert res.rms_error == pytest.approx(b, rel=0.02), (res.rms_error, b)

@@ -67,7 +67,7 @@ class Observer:
     It watches and publishes on the topic interfaces; ``client`` (a StageClient) drives.
     """
 
-    def __init__(self):
+    def __init__(self, timeout=WAIT):
         self.context = Context()
         rclpy.init(context=self.context)
         self.node = rclpy.create_node('stage_system_test', context=self.context)
@@ -88,7 +88,7 @@ class Observer:
         self.executor.add_node(self.node)
         self.thread = threading.Thread(target=self.executor.spin, daemon=True)
         self.thread.start()
-        self.client = StageClient(timeout=WAIT, node_name='stage_system_client')
+        self.client = StageClient(timeout=timeout, node_name='stage_system_client')
 
     def _on_diag(self, msg):
         self._add(self.diagnostics, msg)
