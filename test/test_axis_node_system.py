@@ -348,12 +348,14 @@ def test_fault_by_overload_and_reset(node):
     res = c.set_param('sim.load_force', 15.0)         # clamps hold about 9.6 N
     assert res.successful, res.reason
     s = c.wait_state(lambda s: s.mode == AxisState.MODE_FAULT, 3.0)
+    # the load off first: the overloaded slide slides on (tens of mm in 0.1 s), and past
+    # the travel limits no move could bring it back to test the reset with
+    assert c.set_param('sim.load_force', 0.0).successful
     assert s is not None and s.fault
     assert s.clamp_signal == 0.0
     status, result, _ = c.move(0.0)
     assert status == GoalStatus.STATUS_ABORTED and 'fault' in result.message
     assert not c.call('enable').success
-    assert c.set_param('sim.load_force', 0.0).successful
     assert c.wait_state(lambda s: abs(s.velocity) < 1e-6, 5.0) is not None
     time.sleep(0.1)
     reply = c.call('reset_fault')
@@ -376,7 +378,8 @@ def test_bad_parameter_is_refused_over_ros(node):
 def test_disable_stop_and_enable(node):
     _, c = node
     start = c.wait_state(holding).setpoint
-    handle, _ = c.send_goal(start + 5e-3)
+    # towards the middle: the overload test leaves the slide wherever it slid to
+    handle, _ = c.send_goal(start + (5e-3 if start < 0.0 else -5e-3))
     time.sleep(0.2)
     assert c.call('stop').success
     status, result = c.result(handle)
