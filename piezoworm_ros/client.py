@@ -256,9 +256,9 @@ class Job:
         """Tell whether the job has ended (succeeded, failed, canceled) or could not start."""
         return self._done.is_set()
 
-    def wait_accepted(self, timeout: float | None = None) -> None:
+    def wait_accepted(self, timeout: float | None = None) -> Job:
         """
-        Wait until the stage has accepted the goal.
+        Wait until the stage has accepted the goal; return the job.
 
         It returns once the goal runs, or has already ended (:meth:`result` tells how). A
         service request (``stop``, a ``Trigger`` home) counts as accepted once sent. A
@@ -268,6 +268,11 @@ class Job:
         ----------
         timeout : float, optional
             s to wait for the stage's answer (default: the client's timeout).
+
+        Returns
+        -------
+        Job
+            This job (``job = client.move_to_async(...).wait_accepted()``).
 
         Raises
         ------
@@ -282,7 +287,7 @@ class Job:
             raise StageClientError(f'{self.what}: no answer to the goal within {timeout:g} s')
         with self._lock:
             if self._accepted:
-                return
+                return self
             raise self._error
 
     def feedback(self):

@@ -100,6 +100,16 @@ def wait_for(predicate, what, timeout=10.0):
         time.sleep(0.01)
 
 
+def outcome(job, timeout):
+    """Wait for the end of a StageClient ``job``; the stage's Result, succeeded or not."""
+    from piezoworm_ros.client import StageClientError
+    try:
+        return job.result(timeout)
+    except StageClientError as exc:
+        assert exc.result is not None, f'no answer within {timeout} s: {exc}'
+        return exc.result
+
+
 def kill(proc, timeout=5.0):
     """Terminate ``proc`` (SIGINT, then SIGKILL); return (stdout, stderr)."""
     if proc.poll() is None:

@@ -89,7 +89,7 @@ def test_move_to_async_gives_feedback_then_the_result(stage):
     x0, y0 = holding(stage)
     job = stage.move_to_async(x0 - 2e-4, y0)
     assert isinstance(job, Job)
-    job.wait_accepted(30.0)
+    assert job.wait_accepted(30.0) is job
     assert wait_feedback(job).remaining >= 0.0
     res = job.result(30.0)
     assert job.done() and res.success

@@ -11,10 +11,10 @@ import signal
 import threading
 import time
 
-from conftest import REPO_ROOT
+from conftest import outcome, REPO_ROOT
 import numpy as np
 from piezoworm_interfaces.msg import AxisState, StageState
-from piezoworm_ros.client import StageClient, StageClientError
+from piezoworm_ros.client import StageClient
 from piezoworm_ros.launch_free import NodeSet
 from piezoworm_ros.ros_time import seconds
 import pytest
@@ -109,21 +109,6 @@ def ramp(watch, distance=200e-6, duration=2.0):
     return t, np.full(t.size, x0), y0 + distance * t / duration
 
 
-def accepted(job):
-    """Return ``job`` once the stage has accepted its goal (StageClientError if not)."""
-    job.wait_accepted(WAIT)
-    return job
-
-
-def outcome(job, timeout):
-    """Wait for the end of ``job``; the stage's Result, whether it succeeded or not."""
-    try:
-        return job.result(timeout)
-    except StageClientError as exc:
-        assert exc.result is not None, f'no answer within {timeout} s: {exc}'
-        return exc.result
-
-
 def started(watch, axis='y', by=5e-6, since=None):
     base = watch.latest(axis).setpoint if since is None else since
     watch.until(lambda: abs(watch.latest(axis).setpoint - base) > by, 10.0, 'motion')
@@ -132,7 +117,7 @@ def started(watch, axis='y', by=5e-6, since=None):
 def test_axis_killed_mid_profile_aborts_with_the_reason_and_the_other_axis_holds(rig):
     nodes, watch, stage = rig
     t, xs, ys = ramp(watch)
-    job = accepted(stage.follow_async((t, xs, ys + 0.0)))
+    job = stage.follow_async((t, xs, ys + 0.0)).wait_accepted(WAIT)
     started(watch, 'y')
     time.sleep(0.5)
     nodes['x'].proc.kill()
@@ -164,7 +149,7 @@ def test_axis_stopped_for_2_s_does_not_move_on_the_aborted_job_when_it_resumes(r
     """
     nodes, watch, stage = rig
     x0 = watch.latest('x').setpoint
-    job = accepted(stage.move_to_async(x0 + 2e-3, watch.latest('y').setpoint))
+    job = stage.move_to_async(x0 + 2e-3, watch.latest('y').setpoint).wait_accepted(WAIT)
     started(watch, 'x', by=2e-4, since=x0)
     pid = nodes['x'].proc.pid
     os.kill(pid, signal.SIGSTOP)
@@ -199,7 +184,7 @@ def test_stage_stopped_near_a_profile_end_never_reports_a_false_success(rig):
     outcomes = []
     for trial in range(3):
         t, xs, ys = ramp(watch, 200e-6 if trial % 2 == 0 else -200e-6)
-        job = accepted(stage.follow_async((t, xs, ys)))
+        job = stage.follow_async((t, xs, ys)).wait_accepted(WAIT)
         started(watch, 'y')
         # the profile started about now: stop the stage 0.55 s before its end, for 0.7 s
         time.sleep(max(0.0, t[-1] - 0.55 - 0.05))
@@ -223,7 +208,7 @@ def test_stage_stopped_near_a_profile_end_never_reports_a_false_success(rig):
 def test_stage_killed_mid_profile_the_axes_hold_within_the_lookahead(rig):
     nodes, watch, stage = rig
     t, xs, ys = ramp(watch, 300e-6, 3.0)
-    accepted(stage.follow_async((t, xs, ys)))
+    stage.follow_async((t, xs, ys)).wait_accepted(WAIT)
     started(watch, 'y')
     time.sleep(0.5)
     nodes['stage'].proc.kill()

@@ -16,7 +16,7 @@ import signal
 import threading
 import time
 
-from conftest import assert_exited_cleanly, REPO_ROOT
+from conftest import assert_exited_cleanly, outcome, REPO_ROOT
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Path
@@ -271,20 +271,11 @@ def regime(scale, start):
     return t, start[0] + x, start[1] + y
 
 
-def started(job):
-    """Return ``job`` once the stage has accepted its goal (StageClientError if not)."""
-    job.wait_accepted(WAIT)
-    return job
-
-
 def failure(job, timeout=WAIT):
     """Wait for ``job`` to end unsuccessfully; the stage's Result (its status, its message)."""
-    try:
-        res = job.result(timeout)
-    except StageClientError as exc:
-        assert exc.result is not None, f'no answer within {timeout} s: {exc}'
-        return exc.result
-    raise AssertionError(f'{job.what} {res.status}: {res.message}')
+    res = outcome(job, timeout)
+    assert not res.success, f'{job.what} {res.status}: {res.message}'
+    return res
 
 
 def rejected(request, what=''):
@@ -450,7 +441,7 @@ def test_path_at_a_speed(stage):
 def test_new_goal_preempts_the_active_one(stage):
     stage.holding()
     x0, y0 = stage.here()
-    first = started(stage.client.move_to_async(x0 + 2e-3, y0, max_velocity=5e-4))
+    first = stage.client.move_to_async(x0 + 2e-3, y0, max_velocity=5e-4).wait_accepted(WAIT)
     stage.until(lambda: stage.latest('x').setpoint > x0 + 2e-5, 10.0, 'moving')
     res = stage.client.move_to(x0, y0 + 1e-5)   # raises unless it succeeded
     old = failure(first)
@@ -462,7 +453,7 @@ def test_new_goal_preempts_the_active_one(stage):
 def test_cancel_stops_both_axes_controlled(stage):
     stage.holding()
     x0, y0 = stage.here()
-    job = started(stage.client.move_to_async(x0 + 2e-3, y0 + 2e-3, max_velocity=5e-4))
+    job = stage.client.move_to_async(x0 + 2e-3, y0 + 2e-3, max_velocity=5e-4).wait_accepted(WAIT)
     stage.until(lambda: stage.latest('x').setpoint > x0 + 5e-5, 10.0, 'moving')
     res = job.cancel(WAIT)
     assert res.status == 'canceled'
@@ -477,7 +468,7 @@ def test_cancel_stops_both_axes_controlled(stage):
 def test_stop_service_aborts_the_goal(stage):
     stage.holding()
     x0, y0 = stage.here()
-    job = started(stage.client.move_to_async(x0 - 1e-3, y0, max_velocity=5e-4))
+    job = stage.client.move_to_async(x0 - 1e-3, y0, max_velocity=5e-4).wait_accepted(WAIT)
     stage.until(lambda: stage.latest('x').setpoint < x0 - 2e-5, 10.0, 'moving')
     answer = stage.client.stop()   # raises if the stage answers it failed
     assert answer.success, answer.message
@@ -635,7 +626,8 @@ def test_a_stalled_axis_aborts_the_move_off_plan_and_the_stage_recovers(stage, s
     x0, y0 = stage.here()
     assert stage.set_parameter('stage', 'axis_timeout', 2.0).successful
     try:   # accepted: the job is created, with the setting
-        job = started(stage.client.move_to_async(x0 + 1e-3, y0 + 5e-4, max_velocity=5e-4))
+        job = stage.client.move_to_async(x0 + 1e-3, y0 + 5e-4,
+                                         max_velocity=5e-4).wait_accepted(WAIT)
     finally:   # a job keeps the settings it was created with
         assert stage.set_parameter('stage', 'axis_timeout', 0.45).successful
     stage.until(lambda: stage.latest('x').setpoint > x0 + 5e-5, 10.0, 'moving')
@@ -656,7 +648,7 @@ def test_axis_fault_during_a_profile_aborts_with_the_reason(stage):
     """Last test of the module: the overloaded simulated slide slides away in the fault."""
     stage.holding()
     x0, y0 = stage.here()
-    job = started(stage.client.follow_async(regime('um', (x0, y0))))
+    job = stage.client.follow_async(regime('um', (x0, y0))).wait_accepted(WAIT)
     time.sleep(0.5)
     try:
         assert stage.set_parameter('x', 'sim.load_force', 20.0).successful
