@@ -120,6 +120,7 @@ class Channel:
         """State after power-up: no session, safe outputs, FAULT_POWER_UP latched, counter 0."""
         self.token = 0
         self.address: tuple | None = None
+        self.hello_nonce = 0      # the nonce of the HELLO that opened the session
         self.seq_out = 0
         self.last_seq_in = 0
         self.config: dp.Config | None = None
@@ -549,15 +550,24 @@ class DeviceEmulator:
         elif ch.armed:
             result = dp.RESULT_CHANNEL_BUSY
         token = 0
-        if result == dp.RESULT_OK:
+        repeated = ch is not None and ch.token != 0 and hello.nonce == ch.hello_nonce \
+            and address == ch.address
+        if repeated:
+            # A retransmission of the HELLO that opened this session (the host resends every
+            # 50 ms until it reads an answer): the same session again, so that whichever
+            # HELLO_ACK the host reads first holds the token the channel keeps.
+            result, token = dp.RESULT_OK, ch.token
+            if dp.seq_gap(ch.last_seq_in, frame.seq) >= 0:
+                ch.last_seq_in = frame.seq
+        elif result == dp.RESULT_OK:
             token = self.random.randrange(1, 1 << 32)
-            ch.token, ch.address = token, address
+            ch.token, ch.address, ch.hello_nonce = token, address, hello.nonce
             ch.seq_out, ch.last_seq_in = 0, frame.seq
             ch.config = None
             ch.late = ch.foreign = ch.reported_late = ch.reported_foreign = 0
         self.emit('hello', channel=hello.channel_name, result=dp.RESULT_NAMES[result],
                   host=f'{address[0]}:{address[1]}', host_version=hello.protocol_version,
-                  host_layout_hash=f'{hello.layout_hash:#010x}')
+                  host_layout_hash=f'{hello.layout_hash:#010x}', repeated=repeated)
         ack = dp.HelloAck(self.protocol_version, result, len(self.channels), 1,
                           self.layout_hash, token, hello.nonce, self.device_id,
                           FIRMWARE_VERSION, self.boot_id, self.sample_rate,

@@ -171,6 +171,28 @@ def test_late_commands_are_counted_and_never_applied(controller_compiled):
         assert link.counters.late_commands == 1
 
 
+def test_hellos_retransmitted_while_the_device_is_busy_open_one_session():
+    """
+    A device that answers late gets the host's retransmitted HELLOs all at once.
+
+    It must answer them with one session: the host takes the first HELLO_ACK it reads, and a
+    later token would make every request after it foreign (no reply within the timeout).
+    """
+    with emulator('--pace', 'lockstep', '--channels', 'x') as emu:
+        mark = len(emu.events)
+        emu.command('stall 300')
+        assert emu.wait_for('stall', after=mark) is not None
+        link = DeviceLink('127.0.0.1', emu.port, 'x', connect_timeout=5.0)
+        link.open()                  # HELLO sent about 6 times before the device reads them
+        link.configure(ChannelConfig(watchdog_timeout=LOCKSTEP_WATCHDOG))
+        link.clear_fault()
+        link.arm()
+        hellos = [e for e in emu.events[mark:] if e.get('event') == 'hello']
+        assert len(hellos) >= 2, hellos       # the device did read the retransmissions
+        assert [e['repeated'] for e in hellos] == [False] + [True] * (len(hellos) - 1)
+        assert emu.report('x')['foreign_frames'] == 0
+
+
 def test_stall_of_50_ms_faults_the_link_and_trips_the_watchdog(controller_compiled):
     """Lockstep with a 30 ms watchdog: the 50 ms stall outlasts it whatever the load."""
     with emulator('--pace', 'lockstep', '--channels', 'x') as emu:
