@@ -12,7 +12,7 @@ x:
   ros__parameters:
     backend: "sim"                      # axis backend: sim (the simulated plant) or device (the I/O device); startup only
     sample_rate_hz: 10000.0             # control sample rate, Hz (AxisParameters.sample_rate); startup only
-    batch_period: 0.002                 # wall-clock period of the loop batches, s; startup only
+    batch_period: 0.005                 # wall-clock period of the loop batches, s; startup only
     autostart: true                     # walk the managed node to active at start; false: unconfigured until asked; startup only
     realtime_priority: 10               # SCHED_FIFO priority of the loop thread (1-99), 0 = normal scheduling; startup only
     loop_cpu: -1                        # CPU the loop process is pinned to, -1 = any; startup only
@@ -99,7 +99,7 @@ y:
   ros__parameters:
     backend: "sim"                      # axis backend: sim (the simulated plant) or device (the I/O device); startup only
     sample_rate_hz: 10000.0             # control sample rate, Hz (AxisParameters.sample_rate); startup only
-    batch_period: 0.002                 # wall-clock period of the loop batches, s; startup only
+    batch_period: 0.005                 # wall-clock period of the loop batches, s; startup only
     autostart: true                     # walk the managed node to active at start; false: unconfigured until asked; startup only
     realtime_priority: 10               # SCHED_FIFO priority of the loop thread (1-99), 0 = normal scheduling; startup only
     loop_cpu: -1                        # CPU the loop process is pinned to, -1 = any; startup only
@@ -188,7 +188,7 @@ stage:
     chunk_period: 0.05      # s between streamed trajectory chunks
     lookahead: 0.5          # s of future points the axes hold (>= 2 chunk_period)
     point_period: 0.001     # s between streamed points
-    start_delay: 0.1        # s from planning a job to its first motion
+    start_delay: 0.3        # s from planning a job to its first motion (the first chunks' lead)
     state_rate_hz: 50.0     # ~/state rate
     idle_rate_hz: 10.0      # ~/state rate while no job or homing ran for 0.5 s (an axis' new mode goes out at once); 0 = off
     axis_timeout: 0.45      # s without /<axis>/state during a job's motion: the axis is lost (fault)

@@ -93,7 +93,7 @@ _GLOBAL_SPECS = [
     ParamSpec('lookahead', 0.5, 'how far ahead of now the streamed points reach, s '
               '(>= 2 chunk_period)', (0.02, 10.0)),
     ParamSpec('point_period', 1e-3, 'spacing of the streamed points, s', (1e-4, 0.1)),
-    ParamSpec('start_delay', 0.1, 'time from planning a job to its first motion, s',
+    ParamSpec('start_delay', 0.3, 'time from planning a job to its first motion, s',
               (0.01, 2.0)),
     ParamSpec('state_rate_hz', 50.0, 'rate of ~/state, Hz', (1.0, 1000.0)),
     ParamSpec('idle_rate_hz', 0.0, 'rate of ~/state while the stage rests (no job or homing '

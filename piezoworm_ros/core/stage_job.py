@@ -105,7 +105,7 @@ class JobSettings:
 
     chunk_period: float = 0.05
     lookahead: float = 0.5
-    start_delay: float = 0.1
+    start_delay: float = 0.3
     axis_timeout: float = 0.45
     tolerance: float = 1e-7
     settle_time: float = 0.05
