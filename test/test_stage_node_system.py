@@ -26,7 +26,7 @@ from piezoworm_ros.client import StageClient, StageClientError
 from piezoworm_ros.core.metrics import pooled_rms, rms, tracking_error
 from piezoworm_ros.core.planner import MoveLimits, time_parameterise_path, TimedProfile
 from piezoworm_ros.core.profiles import regime_profile
-from piezoworm_ros.launch_free import NodeSet
+from piezoworm_ros.launch_free import child_pids, NodeSet
 from piezoworm_ros.ros_time import seconds, to_duration, to_time
 import pytest
 from rcl_interfaces.msg import Parameter as ParameterMsg
@@ -617,10 +617,11 @@ def test_a_stalled_axis_aborts_the_move_off_plan_and_the_stage_recovers(stage, s
     """
     A stalled axis aborts the move off plan, and the stage recovers.
 
-    x's process stopped for 1.5 s mid-move: its loop pauses 0.5 s of time base (beyond
-    the 1 s it catches up) and runs the stream late; the stage sees it off the plan,
-    aborts with the reason, stops both axes, and the next goal works. (axis_timeout 2 s for
-    this job: a lost axis is test_stage_node_faults_system's.)
+    x's node and loop processes stopped for 1.5 s mid-move: its loop pauses 0.5 s of time
+    base (beyond the 1 s it catches up) and runs the stream late; the stage sees it off the
+    plan, aborts with the reason, stops both axes, and the next goal works. (axis_timeout 2 s
+    for this job: a lost axis is test_stage_node_faults_system's. Stopping the node alone
+    leaves its loop running the points it holds, then holding: test_stage_node_faults_system.)
     """
     stage.holding()
     x0, y0 = stage.here()
@@ -631,12 +632,15 @@ def test_a_stalled_axis_aborts_the_move_off_plan_and_the_stage_recovers(stage, s
     finally:   # a job keeps the settings it was created with
         assert stage.set_parameter('stage', 'axis_timeout', 0.45).successful
     stage.until(lambda: stage.latest('x').setpoint > x0 + 5e-5, 10.0, 'moving')
-    pid = stage_nodes['x'].proc.pid
-    os.kill(pid, signal.SIGSTOP)
+    node_pid = stage_nodes['x'].proc.pid
+    pids = [node_pid] + child_pids(node_pid)       # the node and its loop process
+    for pid in pids:
+        os.kill(pid, signal.SIGSTOP)
     try:
         time.sleep(1.5)
     finally:
-        os.kill(pid, signal.SIGCONT)
+        for pid in reversed(pids):
+            os.kill(pid, signal.SIGCONT)
     res = failure(job)
     assert res.status == 'aborted'
     assert 'axis x is off the streamed plan' in res.message, res.message
