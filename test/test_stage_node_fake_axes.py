@@ -128,6 +128,8 @@ def test_an_axis_clock_offset_beyond_the_limit_is_refused_with_the_figure(rig):
     assert re.search(r'axis fa: clock offset \+20\d\.\d ms', stage._last_refusal), \
         stage._last_refusal
     assert 'exceeds max_clock_offset 20 ms' in stage._last_refusal
+    # states stamped 0.2 s before their receipt: a clock behind, or a delay; both are named
+    assert 'or every state of the last second arrived that late' in stage._last_refusal
     ac.destroy()
 
 
