@@ -214,6 +214,10 @@ def test_stage_killed_mid_profile_the_axes_hold_within_the_lookahead(rig):
     nodes['stage'].proc.kill()
     killed = time.time()
     time.sleep(LOOKAHEAD + 1.0)
+    # judged on y's states up to 1 s after the kill, once they are here (this process may
+    # receive them late)
+    watch.until(lambda: seconds(watch.latest('y').header.stamp) > killed + LOOKAHEAD + 0.5,
+                10.0, 'y states after the lookahead')
     with watch.lock:
         seen = [(rx, m) for rx, m in watch.states['y'] if rx >= killed - 0.01]
     stamps = np.array([seconds(m.header.stamp) for _, m in seen])

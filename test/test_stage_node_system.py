@@ -627,7 +627,9 @@ def test_a_stalled_axis_aborts_the_move_off_plan_and_the_stage_recovers(stage, s
     x0, y0 = stage.here()
     assert stage.set_parameter('stage', 'axis_timeout', 2.0).successful
     try:   # accepted: the job is created, with the setting
-        job = stage.client.move_to_async(x0 + 1e-3, y0 + 5e-4,
+        # 6.7 s long: this process may see the motion start a second or two late, and the
+        # stall must still come mid-move
+        job = stage.client.move_to_async(x0 + 3e-3, y0 + 1.5e-3,
                                          max_velocity=5e-4).wait_accepted(WAIT)
     finally:   # a job keeps the settings it was created with
         assert stage.set_parameter('stage', 'axis_timeout', 0.45).successful
