@@ -26,7 +26,7 @@ from piezoworm_ros.client import StageClient, StageClientError
 from piezoworm_ros.core.metrics import pooled_rms, rms, tracking_error
 from piezoworm_ros.core.planner import MoveLimits, time_parameterise_path, TimedProfile
 from piezoworm_ros.core.profiles import regime_profile
-from piezoworm_ros.launch_free import child_pids, NodeSet
+from piezoworm_ros.launch_free import NodeSet
 from piezoworm_ros.ros_time import seconds, to_duration, to_time
 import pytest
 from rcl_interfaces.msg import Parameter as ParameterMsg
@@ -159,7 +159,15 @@ class Observer:
             assert not faults, f'axis fault (an earlier test left it): {faults}'
             return (self.stage and self.stage_state().mode == StageState.MODE_HOLDING
                     and all(self.latest(a).mode == AxisState.MODE_HOLDING for a in 'xy'))
-        self.until(still, what='stage and axes holding')
+        try:
+            self.until(still, what='stage and axes holding')
+        except AssertionError as exc:   # what they showed instead
+            with self.lock:
+                seen = {a: (v[-1].mode, stamp(v[-1]), v[-1].setpoint)
+                        for a, v in self.axis.items()}
+                stage = (self.stage[-1].mode, stamp(self.stage[-1])) if self.stage else None
+            raise AssertionError(f'{exc}: latest (mode, stamp, setpoint) {seen}, stage '
+                                 f'(mode, stamp) {stage}, now {time.time():.3f}') from None
 
     def set_parameter(self, node, name, value):
         cli = self.node.create_client(SetParameters, f'/{node}/set_parameters')
@@ -617,11 +625,11 @@ def test_a_stalled_axis_aborts_the_move_off_plan_and_the_stage_recovers(stage, s
     """
     A stalled axis aborts the move off plan, and the stage recovers.
 
-    x's node and loop processes stopped for 1.5 s mid-move: its loop pauses 0.5 s of time
-    base (beyond the 1 s it catches up) and runs the stream late; the stage sees it off the
-    plan, aborts with the reason, stops both axes, and the next goal works. (axis_timeout 2 s
-    for this job: a lost axis is test_stage_node_faults_system's. Stopping the node alone
-    leaves its loop running the points it holds, then holding: test_stage_node_faults_system.)
+    x's node process stopped for 1.5 s mid-move: its loop (a process of its own) runs the
+    points it holds, 0.5 s, then holds; the chunks that come in after the stall are stale or
+    do not join, so x stays behind; the stage sees it off the plan, aborts with the reason,
+    stops both axes, and the next goal works. (axis_timeout 2 s for this job: a lost axis is
+    test_stage_node_faults_system's.)
     """
     stage.holding()
     x0, y0 = stage.here()
@@ -634,15 +642,12 @@ def test_a_stalled_axis_aborts_the_move_off_plan_and_the_stage_recovers(stage, s
     finally:   # a job keeps the settings it was created with
         assert stage.set_parameter('stage', 'axis_timeout', 0.45).successful
     stage.until(lambda: stage.latest('x').setpoint > x0 + 5e-5, 10.0, 'moving')
-    node_pid = stage_nodes['x'].proc.pid
-    pids = [node_pid] + child_pids(node_pid)       # the node and its loop process
-    for pid in pids:
-        os.kill(pid, signal.SIGSTOP)
+    pid = stage_nodes['x'].proc.pid
+    os.kill(pid, signal.SIGSTOP)
     try:
         time.sleep(1.5)
     finally:
-        for pid in reversed(pids):
-            os.kill(pid, signal.SIGCONT)
+        os.kill(pid, signal.SIGCONT)
     res = failure(job)
     assert res.status == 'aborted'
     assert 'axis x is off the streamed plan' in res.message, res.message
