@@ -14,7 +14,7 @@ valid at that sample's own time (the reference is computed vectorised for the ba
 :func:`~piezoworm_ros.core.sample_batch.run_samples_per_sample` does ``read -> controller ->
 write`` per sample, or the backend's own equivalent if it offers one: the simulated backend
 runs it compiled). A batch that starts
-more than ``batch_period`` after its slot counts as *late*; the largest delay is the worst
+more than ``LATE_AFTER`` (1 ms) after its slot counts as *late*; the largest delay is the worst
 lateness. A backlog of up to ``max_lag`` (1 s) is caught up: the loop runs the
 overdue samples faster than real time, at most ``max_chunk`` (10 ms of samples) per
 iteration without sleeping, so the axis stays on the ROS time base (both axes of a stage
@@ -285,6 +285,9 @@ class _Chain:
 
 HOLD, SETPOINT, PROFILE, TRAJECTORY = 'hold', 'setpoint', 'profile', 'trajectory'
 #: How much of a streamed trajectory's past the reference keeps (state_at looks 1 ms back), s.
+#: s behind its slot beyond which a batch counts as late (``late_batches``), whatever the
+#: batch period: the lateness a hardware loop would have to keep under
+LATE_AFTER = 1e-3
 TRAJECTORY_MEMORY = 0.1
 
 
@@ -1031,7 +1034,7 @@ class AxisLoop:
                         self._worst = lateness
                     if lateness > self._worst_window:
                         self._worst_window = lateness
-                    if lateness > bp:
+                    if lateness > LATE_AFTER:
                         self._late += 1
                     next_wake += bp
                     if next_wake <= now:
