@@ -66,7 +66,7 @@ NODE_SPECS = [
     BACKEND_SPEC,
     ParamSpec('sample_rate_hz', 10_000.0, 'control sample rate, Hz (AxisParameters.sample_rate)',
               (100.0, 100_000.0), startup_only=True),
-    ParamSpec('batch_period', 5e-3, 'wall-clock period of the loop batches, s', (1e-4, 0.01),
+    ParamSpec('batch_period', 2e-3, 'wall-clock period of the loop batches, s', (1e-4, 0.01),
               startup_only=True),
     ParamSpec('autostart', True, 'walk the managed node to active at start (configure, '
               'activate); false: unconfigured until asked through the lifecycle services',
