@@ -285,10 +285,10 @@ class _Chain:
 
 HOLD, SETPOINT, PROFILE, TRAJECTORY = 'hold', 'setpoint', 'profile', 'trajectory'
 #: How much of a streamed trajectory's past the reference keeps (state_at looks 1 ms back), s.
+TRAJECTORY_MEMORY = 0.1
 #: s behind its slot beyond which a batch counts as late (``late_batches``), whatever the
 #: batch period: the lateness a hardware loop would have to keep under
 LATE_AFTER = 1e-3
-TRAJECTORY_MEMORY = 0.1
 
 
 class ReferenceGenerator:
