@@ -492,14 +492,16 @@ class StageNode(Node):
                 return f'axis {link.name} fault: {v.fault or "(no reason given)"}'
             offset = math.nan if self._sim_time else link.clock_offset(now)
             if math.isfinite(offset) and abs(offset) > limit:
-                # the least receipt - stamp of a second cannot tell a clock offset from a
-                # delay that every state had (a starved machine): the reason names both
-                late = ' or every state of the last second arrived that late' if offset > 0 \
-                    else ''
+                if offset > 0:
+                    # the least receipt - stamp of a second cannot tell a clock offset from
+                    # a delay that every state had (a starved machine): both are named
+                    cause = ('the clocks differ or every state of the last second arrived '
+                             'that late; synchronise the clocks (chrony or PTP) or relieve '
+                             'the machine')
+                else:
+                    cause = 'the clocks differ; synchronise the clocks (chrony or PTP)'
                 return (f'axis {link.name}: clock offset {offset * 1e3:+.1f} ms (state receipt '
-                        f'minus stamp) exceeds max_clock_offset {limit * 1e3:g} ms: the '
-                        f'clocks differ{late}; synchronise the clocks (chrony or PTP)'
-                        f'{" or relieve the machine" if late else ""}')
+                        f'minus stamp) exceeds max_clock_offset {limit * 1e3:g} ms: {cause}')
             reason = self._limit_problem(link)
             if reason:
                 return reason
