@@ -52,8 +52,9 @@ Reference sources (one :class:`ReferenceGenerator`)
 Homing
 ------
 :meth:`AxisLoop.home` searches for the backend's encoder index mark: the reference moves
-at the homing velocity for at most the search range; once per batch the loop hands the
-backend's index latch to the search, which turns into a stop when the mark latched. When
+at the homing velocity for at most the search range; every ``HOMING_STEP`` (1 ms of
+samples, however long the batches) the loop hands the backend's index latch and limit switch
+to the search, which turns into a stop when the mark latched. When
 the axis has stopped, the backend's zero is set at the latched index position plus
 ``home_offset`` (:meth:`AxisBackend.set_zero`), every position from then on is in the new
 frame, the axis holds where it is and :attr:`Snapshot.homed` becomes true. A stop, a fault,
@@ -289,6 +290,9 @@ TRAJECTORY_MEMORY = 0.1
 #: s behind its slot beyond which a batch counts as late (``late_batches``), whatever the
 #: batch period: the lateness a hardware loop would have to keep under
 LATE_AFTER = 1e-3
+#: s of samples between two looks at the index latch and the limit switch while homing,
+#: whatever the batch period: the search reacts within that much travel
+HOMING_STEP = 1e-3
 
 
 class ReferenceGenerator:
@@ -1095,6 +1099,16 @@ class AxisLoop:
                 done.set()
 
     def _batch(self, n: int) -> None:
+        # A search looks at the index latch and the limit switch once a step, so while one
+        # runs the batch goes in steps of HOMING_STEP: its stop is then as prompt with
+        # 5 ms batches as with 1 ms ones.
+        step = max(1, int(round(HOMING_STEP / self.sample_time)))
+        while n > step and self._homing is not None:
+            self._run_batch(step)
+            n -= step
+        self._run_batch(n)
+
+    def _run_batch(self, n: int) -> None:
         ts = self.sample_time
         k0 = self._k
         t0 = k0 * ts

@@ -3,8 +3,8 @@ import math
 
 import numpy as np
 from numpy.testing import assert_allclose
-from piezoworm_ros.core.axis_loop import (AxisLoop, LoopLimits, MODE_FAULT, MODE_HOLDING,
-                                          MODE_MOVING, MotionRefused)
+from piezoworm_ros.core.axis_loop import (AxisLoop, HOMING_STEP, LoopLimits, MODE_FAULT,
+                                          MODE_HOLDING, MODE_MOVING, MotionRefused)
 from piezoworm_ros.core.errors import ParameterError
 from piezoworm_ros.core.homing import FAILED, HOMED, HomingSettings, SEARCHING
 from piezoworm_ros.core.params import AxisParameters
@@ -214,3 +214,33 @@ def test_a_limit_switch_before_the_mark_ends_homing_stopped_and_unhomed(directio
     beyond = (backend.true_position - switches[0 if direction < 0 else 1]) * direction
     assert 0.0 <= beyond < 15e-6
     assert loop.snapshot().mode == MODE_HOLDING
+
+
+def stop_past_the_switch(batch_period, switch=0.9e-3):
+    """Home towards a + switch in batches of ``batch_period``; how far past it the axis held."""
+    params = AxisParameters()
+    backend = SimulatedBackend(params, seed=2, initial_position=0.8e-3, index_position=1e-3,
+                               limit_switches=(-1.0, switch))
+    loop = AxisLoop(backend, params, LoopLimits(), name='x', require_homing=True,
+                    batch_period=batch_period)
+    per_batch = max(1, int(round(batch_period * params.sample_rate)))
+    loop.step(per_batch)
+    loop.home(1, SETTINGS)
+    for _ in range(int(1.0 / batch_period)):
+        snap = loop.step(per_batch)
+        if snap.homing.done:
+            break
+    assert snap.homing.phase == FAILED and 'the + limit switch' in snap.homing.message
+    loop.step(5000)
+    return backend.true_position - switch
+
+
+@pytest.mark.parametrize('batch_period', [2e-3, 5e-3, 10e-3])
+def test_the_search_stops_as_promptly_at_a_switch_with_long_batches(batch_period):
+    """The switch is looked at every HOMING_STEP, not once a batch: the same stop at any."""
+    promptest = stop_past_the_switch(1e-4)   # a batch of one sample: the switch every sample
+    assert 0.0 < promptest < 15e-6
+    # at most one step of travel (1 um at 1 mm/s) further; once a batch it would be 10 um
+    # for 10 ms batches
+    assert 0.0 <= stop_past_the_switch(batch_period) - promptest \
+        <= SETTINGS.velocity * HOMING_STEP + 1e-8
