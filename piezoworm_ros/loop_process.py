@@ -34,7 +34,7 @@ from dataclasses import dataclass, field, replace
 import gc
 import math
 import mmap
-from multiprocessing.connection import Connection
+from multiprocessing.connection import Connection, wait
 import os
 import pickle
 import select
@@ -51,8 +51,9 @@ from piezoworm_ros.core.sample_stream import ring_nbytes, SampleRing
 from piezoworm_ros.core.shared_state import SharedBox
 
 _BOX_BYTES = 64 * 1024
-#: How often the loop process checks that the node is still there, s.
-WATCH_PERIOD = 0.005
+#: How often the loop process' request thread checks that its parent is still the node, s
+#: (a backstop: the node's death closes the lifeline, which wakes that thread at once).
+WATCH_PERIOD = 0.5
 
 
 @dataclass(frozen=True)
@@ -230,14 +231,16 @@ class _Server:
     def serve(self) -> int:
         conn = self.conn
         while True:
+            # asleep until a request comes or the lifeline closes: no periodic wake-up
+            # competes with the loop thread for the GIL
+            ready = wait((conn, self.lifeline), WATCH_PERIOD)
+            if self.lifeline in ready:   # readable = EOF: the node is gone
+                return self.fail_safe('the node closed its lifeline (node process gone)')
             try:
-                ready = conn.poll(WATCH_PERIOD)
                 request = conn.recv() if ready else None
             except (EOFError, OSError):
                 return self.fail_safe('the node closed its link (node process gone)')
             if request is None:
-                if self.node_gone_at is not None:
-                    return self.fail_safe('the node closed its lifeline (node process gone)')
                 if os.getppid() != self.parent:
                     return self.fail_safe('the node process is gone')
                 continue
