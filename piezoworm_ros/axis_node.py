@@ -28,6 +28,7 @@ import threading
 import time
 from typing import Any, Mapping
 
+from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 import numpy as np
 from piezoworm_interfaces.action import Home, MoveAxis
@@ -314,6 +315,11 @@ class AxisNode(LifecycleNode):
                                  CHUNK_QUEUE_DEPTH, callback_group=self._stream_cb)
         self._stream_end: float | None = None   # loop time of the streamed trajectory's end
         self._stream_gaps = 0   # chunks that started after the one before them ended
+        # The stamp of the newest stop carried out (AxisState.stop_stamp), and a newer one
+        # with the stream index of the first sample the loop ran under it: the states of
+        # the samples before it, still to be published, must not report it.
+        self._stop_stamp = Time()
+        self._pending_stop: tuple[Time, int] | None = None
         self.create_service(SetBool, '~/enable', self._on_enable, callback_group=self._cb)
         self.create_service(Trigger, '~/stop', self._on_stop, callback_group=self._cb)
         self.create_service(Trigger, '~/reset_fault', self._on_reset_fault,
@@ -572,11 +578,15 @@ class AxisNode(LifecycleNode):
             stamp = self.get_clock().now().to_msg()
         else:
             stamp = time_from_ns(self.loop.time_ns(s.index))
+        pending = self._pending_stop
+        if pending is not None and s.index >= pending[1]:
+            self._stop_stamp, self._pending_stop = pending[0], None
         msg = AxisState(axis=self.axis, position=s.position, setpoint=s.setpoint,
                         error=s.error, velocity=s.velocity,
                         extender_signal=s.extender_signal, clamp_signal=s.clamp_signal,
                         engaged_clamp=s.engaged_clamp, switch_count=s.switch_count,
-                        mode=s.mode, fault=s.fault, homed=s.homed)
+                        mode=s.mode, fault=s.fault, homed=s.homed,
+                        stop_stamp=self._stop_stamp)
         msg.header.stamp = stamp
         msg.header.frame_id = self.axis
         self._state_pub.publish(msg)
@@ -726,7 +736,11 @@ class AxisNode(LifecycleNode):
                 # and drops what was streamed; it is ordered with the chunks before it
                 self._supersede_goal('stopped by an empty ~/trajectory')
                 self._stream_end = None
-                self.loop.stop_motion()
+                first_index = self.loop.stop_motion()
+                stamp = msg.header.stamp
+                if stamp.sec == 0 and stamp.nanosec == 0:
+                    stamp = self.get_clock().now().to_msg()
+                self._pending_stop = (stamp, first_index)
                 return
             if list(msg.joint_names) != [self.axis]:
                 raise ParameterError(f'joint_names must be [{self.axis!r}], got '

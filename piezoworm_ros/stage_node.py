@@ -429,7 +429,8 @@ class StageNode(Node):
             return    # an older state handled late must not replace a newer one
         if link.view is None or (link.view.mode, link.view.fault) != (msg.mode, msg.fault):
             self._state_due = True     # at rest too: a new mode or fault goes out at once
-        link.view = AxisView(stamp, now, msg.setpoint, msg.position, msg.mode, msg.fault)
+        link.view = AxisView(stamp, now, msg.setpoint, msg.position, msg.mode, msg.fault,
+                             stop_stamp=seconds(msg.stop_stamp))
         if not link.limits_asked:
             self._ask_limits(index)
 
@@ -844,9 +845,17 @@ class StageNode(Node):
         self._chunks_sent += 1
 
     def _stop_axes(self, axes) -> None:
-        """Stop the axes under control: an empty trajectory, after the chunks already sent."""
+        """
+        Stop the axes under control: an empty trajectory, after the chunks already sent.
+
+        Stamped now (after the job step that asked for it): each axis reports the stamp of
+        the newest stop it carried out, which tells the job its stop is done.
+        """
+        stamp = to_time(now_s(self))
         for i in axes:
-            self._traj_pub[i].publish(JointTrajectory(joint_names=[self.axes[i]]))
+            msg = JointTrajectory(joint_names=[self.axes[i]])
+            msg.header.stamp = stamp
+            self._traj_pub[i].publish(msg)
 
     def _feedback(self, active: ActiveJob, fb: Feedback) -> None:
         gh = active.goal_handle

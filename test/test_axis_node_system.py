@@ -343,6 +343,35 @@ def test_setpoint_and_trajectory_move_the_axis(node):
     assert s is not None                              # dry stream: last point held
 
 
+def test_a_stop_reports_its_stamp_once_carried_out_and_not_before(node):
+    """An empty ~/trajectory stops a streamed move; the states after it carry its stamp."""
+    _, c = node
+    start = c.wait_state(holding).setpoint
+    traj = JointTrajectory(joint_names=['x'])        # 1 s to 100 um: still moving at the stop
+    for k in range(11):
+        pt = JointTrajectoryPoint(positions=[start + k * 10e-6])
+        pt.time_from_start.nanosec = 100_000_000 * k if k < 10 else 0
+        pt.time_from_start.sec = 1 if k == 10 else 0
+        traj.points.append(pt)
+    c.traj_pub.publish(traj)
+    tracking = c.wait_state(lambda s: s.mode == AxisState.MODE_TRACKING, 2.0)
+    assert tracking is not None
+    assert (tracking.stop_stamp.sec, tracking.stop_stamp.nanosec) == (0, 0)
+    stop = JointTrajectory(joint_names=['x'])
+    stop.header.stamp.sec, stop.header.stamp.nanosec = 1234, 5678
+    c.traj_pub.publish(stop)
+    acked = c.wait_state(lambda s: (s.stop_stamp.sec, s.stop_stamp.nanosec) == (1234, 5678),
+                         3.0)
+    assert acked is not None
+    s = c.wait_state(holding, 3.0)
+    assert s is not None and start < s.setpoint < start + 100e-6   # stopped short of the end
+    with c.lock:
+        states = [m for _, m in c.states]
+    # no state reports the stop before one shows the stop's effect (no longer tracking)
+    first = next(i for i, m in enumerate(states) if m.stop_stamp.sec == 1234)
+    assert states[first].mode != AxisState.MODE_TRACKING
+
+
 def test_fault_by_overload_and_reset(node):
     proc, c = node
     res = c.set_param('sim.load_force', 15.0)         # clamps hold about 9.6 N

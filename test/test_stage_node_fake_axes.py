@@ -9,6 +9,7 @@ import re
 import threading
 import time
 
+from builtin_interfaces.msg import Time
 from piezoworm_interfaces.action import MoveStage
 from piezoworm_interfaces.msg import AxisState
 from piezoworm_ros.action_client import ActionClient
@@ -39,11 +40,17 @@ class FakeAxis:
         self.received = []
         self.pub = self.node.create_publisher(
             AxisState, '~/state', QoSProfile(depth=5, reliability=ReliabilityPolicy.RELIABLE))
-        self.node.create_subscription(JointTrajectory, '~/trajectory', self.received.append, 50)
+        self.stop_stamp = Time()
+        self.node.create_subscription(JointTrajectory, '~/trajectory', self.on_trajectory, 50)
         self.node.create_timer(0.005, self.publish)
 
+    def on_trajectory(self, msg):
+        self.received.append(msg)
+        if not msg.points:   # a stop, carried out at once: reported as an axis node does
+            self.stop_stamp = msg.header.stamp
+
     def publish(self):
-        msg = AxisState(axis=self.name, mode=AxisState.MODE_HOLDING)
+        msg = AxisState(axis=self.name, mode=AxisState.MODE_HOLDING, stop_stamp=self.stop_stamp)
         msg.header.stamp = to_time(time.time() - self.clock_offset)
         self.pub.publish(msg)
 

@@ -179,6 +179,63 @@ def test_axis_stopped_for_2_s_does_not_move_on_the_aborted_job_when_it_resumes(r
     assert after - at_stop <= LOOKAHEAD * 1e-3 + 30e-6, (at_stop, after)
 
 
+def loop_pid(nodes, axis):
+    """Return the pid of an axis node's loop process (its one child)."""
+    pid = nodes[axis].proc.pid
+    with open(f'/proc/{pid}/task/{pid}/children') as f:
+        children = [int(c) for c in f.read().split()]
+    assert len(children) == 1, children
+    return children[0]
+
+
+def test_axis_node_and_loop_stopped_for_2_s_then_the_next_move_starts_from_the_stop(rig):
+    """
+    SIGSTOP of x's node *and* its loop for 2 s mid-move: the stage aborts; the next move works.
+
+    On resume the loop catches up (up to 1 s) on the points it holds, then pauses its time
+    base; the node then works through the chunks and the stop queued for it. The next job
+    plans only once x reports its own stop carried out, so it starts from where x stopped,
+    not from a hold that chunks still queued for x then move on from.
+    """
+    nodes, watch, stage = rig
+    x0, y0 = watch.latest('x').setpoint, watch.latest('y').setpoint
+    job = stage.move_to_async(x0 + 2e-3, y0 + 1e-3).wait_accepted(WAIT)
+    started(watch, 'x', by=2e-4, since=x0)
+    pids = [nodes['x'].proc.pid, loop_pid(nodes, 'x')]
+    for pid in pids:
+        os.kill(pid, signal.SIGSTOP)
+    try:
+        at_stop = watch.latest('x').setpoint
+        res = outcome(job, 5.0)
+        time.sleep(2.0 - AXIS_TIMEOUT)
+    finally:
+        for pid in reversed(pids):
+            os.kill(pid, signal.SIGCONT)
+    resumed = time.time()
+    assert res.status == 'aborted'
+    assert res.message.startswith('axis x: no state for'), res.message
+    # x's states are late while its loop catches up, and the stage refuses jobs until a
+    # second of them has come in on time (max_clock_offset): wait for that, as a lab
+    # script would on that refusal
+    watch.until(lambda: seconds(watch.latest('x').header.stamp) > resumed + 1.2
+                and watch.latest('x').mode == AxisState.MODE_HOLDING, 10.0,
+                'x holding, on time')
+    result = stage.move_to(x0, y0)   # raises unless it succeeded
+    assert result.success
+    x = watch.latest('x')
+    assert x.setpoint == pytest.approx(x0, abs=1e-12) and abs(x.position - x0) <= 1e-7
+    # x reports the stop the stage sent it for the move back (stamped on the stage's clock)
+    assert seconds(x.stop_stamp) > resumed
+    # x ran no further than the stream it held: the lookahead at 1 mm/s
+    assert seen_max(watch, 'x') - at_stop <= LOOKAHEAD * 1e-3 + 30e-6
+
+
+def seen_max(watch, axis):
+    """Return the largest setpoint of the axis' states received so far."""
+    with watch.lock:
+        return max(m.setpoint for _, m in watch.states[axis])
+
+
 def test_stage_stopped_near_a_profile_end_never_reports_a_false_success(rig):
     nodes, watch, stage = rig
     outcomes = []

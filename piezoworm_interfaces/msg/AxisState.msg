@@ -25,3 +25,4 @@ uint32 switch_count       # number of clamp switches since start
 uint8 mode                # one of MODE_*
 string fault              # empty when healthy
 bool homed                # axis zero referenced (index found by ~/home); true where homing is not required
+builtin_interfaces/Time stop_stamp  # header stamp of the newest stop (an empty ~/trajectory) this axis has carried out (its receipt time if the stop had none); zero before the first. A streamer that stamps its stops knows from it that a stop, and every chunk it sent before, are done with

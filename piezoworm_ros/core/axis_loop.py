@@ -917,14 +917,20 @@ class AxisLoop:
             self._end_homing(t, 'superseded by a trajectory')
         self._call(apply)
 
-    def stop_motion(self) -> None:
-        """Stop under control (acceleration-limited), then hold."""
-        def apply(t: float) -> None:
+    def stop_motion(self) -> int:
+        """
+        Stop under control (acceleration-limited), then hold.
+
+        Returns the stream index of the first sample run under the stop: a snapshot with an
+        :attr:`Snapshot.index` at or above it shows the stop's effect.
+        """
+        def apply(t: float) -> int:
             self._move = None
             self._end_homing(t, 'stopped')
             if not self._fault and self._enabled:
                 self._ref.stop(t, self.limits.move_limits())
-        self._call(apply)
+            return self.stream_index(self._k)
+        return self._call(apply)
 
     def set_enabled(self, enabled: bool) -> None:
         """Enable (hold where the axis is) or disable (freeze, clamp 0 V)."""

@@ -16,7 +16,9 @@ Phases of a job:
 
 1. *stop*: every axis is told to stop (this also drops points an axis holds for the future),
    and the job waits (``hold_wait``) for states stamped after that showing every axis
-   holding; it then plans from their setpoints, the motion starting ``start_delay`` later.
+   holding and reporting that stop as carried out (``AxisView.stop_stamp``: an axis whose
+   node stalled may hold while chunks sent before the stop still wait in its queue); it
+   then plans from their setpoints, the motion starting ``start_delay`` later.
 2. *stream*: every ``chunk_period`` the points up to ``lookahead`` ahead of now are sent
    (the first chunk only to ``2 chunk_period`` past the start, so that it is small and
    arrives in time). Each state is compared with the plan at its own stamp: an axis whose
@@ -54,6 +56,9 @@ __all__ = ['CHUNK_QUEUE_DEPTH', 'AxisView', 'SampleBlock', 'JobSettings', 'SendC
 MOVE, PROFILE = 'move', 'profile'
 #: how exactly an axis' final setpoint must equal the job's last point, m (float rounding)
 SETPOINT_EXACT = 1e-12
+#: how exactly an axis' stop stamp must match a stop's time, s: float seconds of ROS time
+#: (2e-7 s apart near 2e9 s) through a message's ns and back
+STOP_STAMP_EXACT = 1e-6
 #: Chunks the queue of an axis' stream holds at either end (the depth of the reliable
 #: ``/<axis>/trajectory`` topic): 1 s of 20 Hz chunks. With 50, while one axis node was
 #: stopped (SIGSTOP), the other axis got its chunks up to 0.5 s late; a chunk lost from a
@@ -83,6 +88,8 @@ class AxisView:
     ``stamp`` is the axis' time of its newest state, ``received`` the stage's time when that
     state arrived (both on the stage's clock time base, s). ``samples`` are the control
     samples received since the previous step (may be empty; each is given once).
+    ``stop_stamp`` is the time the stage gave the newest stop this axis has carried out
+    (:class:`StopAxes`; -inf: none).
     """
 
     stamp: float
@@ -92,6 +99,7 @@ class AxisView:
     mode: int = MODE_HOLDING
     fault: str = ''
     samples: list[SampleBlock] = field(default_factory=list)
+    stop_stamp: float = -math.inf
 
     @property
     def error(self) -> float:
@@ -127,7 +135,12 @@ class SendChunk:
 
 @dataclass
 class StopAxes:
-    """Controlled stop of the axes with these indices."""
+    """
+    Controlled stop of the axes with these indices.
+
+    Stamped with the time of the step that asked for it (or later): an axis reports the
+    stamp of the newest stop it carried out (:attr:`AxisView.stop_stamp`).
+    """
 
     axes: list[int]
 
@@ -481,6 +494,7 @@ class StageJob:
 
     def _holding(self, views: list) -> bool:
         return all(v is not None and v.stamp > self._stop_time
+                   and v.stop_stamp >= self._stop_time - STOP_STAMP_EXACT
                    and v.mode in (MODE_HOLDING, MODE_DISABLED) for v in views)
 
     def _off_plan(self, views: list) -> str:
@@ -514,6 +528,8 @@ class StageJob:
                     f'{v.setpoint:.9g} m, position {v.position:.9g} m')
             if now is not None:
                 text += f', latest state {now - v.stamp:.3f} s old'
+                if v.stop_stamp < self._stop_time - STOP_STAMP_EXACT:
+                    text += ', the stop not carried out yet'
             if target is not None:
                 text += f' (last point {target[i]:.9g} m)'
             parts.append(text)

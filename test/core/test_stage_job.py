@@ -6,7 +6,8 @@ A fake axis behaves as the axis node does towards the stage: it takes chunks in 
 held reference within the join tolerance is refused), a stop holds where the reference is and
 drops what it holds for the future, a stream that runs dry holds its last point; it sends a
 state every ``state_period`` (delivered after ``latency``, optionally in bursts) and every
-control sample with it.
+control sample with it, and reports the stamp of the newest stop it carried out. Its node
+can stall on its own (``node_paused_until``): the commands wait while the loop runs on.
 """
 import dataclasses
 import math
@@ -48,6 +49,8 @@ class FakeAxis:
         self.refused = 0
         self.silent = False
         self.paused_until = -math.inf
+        self.node_paused_until = -math.inf   # the node stalled, its loop not: commands wait
+        self.stop_stamp = -math.inf
         self.fault = ''
         self.offset = 0.0              # setpoint off the reference (an axis off its plan)
         self.next_state = state_period
@@ -63,8 +66,9 @@ class FakeAxis:
         return self.hold
 
     def command(self, t, cmd):
-        if cmd is None:                             # stop
+        if not isinstance(cmd, tuple):              # stop, with the stage's stamp
             self.hold, self.traj = self.reference(t), None
+            self.stop_stamp = cmd
             return
         times, pos = cmd
         if self.traj is not None and t < self.traj[0][-1]:
@@ -85,7 +89,7 @@ class FakeAxis:
             self.next_state += self.state_period
             if ts < self.paused_until:
                 continue                    # SIGSTOP: nothing runs, commands wait
-            while self.inbox and self.inbox[0][0] <= ts:
+            while self.inbox and self.inbox[0][0] <= ts and ts >= self.node_paused_until:
                 self.command(ts, self.inbox.pop(0)[1])
             if self.silent:
                 continue
@@ -100,12 +104,12 @@ class FakeAxis:
             if self.burst:
                 deliver = math.ceil(deliver / self.burst) * self.burst
             self.outbox.append((deliver, AxisView(ts, deliver, sp, sp - self.error, mode,
-                                                  self.fault, [block])))
+                                                  self.fault, [block], self.stop_stamp)))
         while self.outbox and self.outbox[0][0] <= now:
             view = self.outbox.pop(0)[1]
             self.new_samples += view.samples
             self.view = AxisView(view.stamp, view.received, view.setpoint, view.position,
-                                 view.mode, view.fault)
+                                 view.mode, view.fault, stop_stamp=view.stop_stamp)
 
     def take_view(self):
         if self.view is None:
@@ -132,7 +136,7 @@ class Harness:
                 ax.inbox.append((self.t + self.transport, (action.times, action.positions[i])))
         elif isinstance(action, StopAxes):
             for i in action.axes:
-                self.axes[i].inbox.append((self.t + self.transport, None))
+                self.axes[i].inbox.append((self.t + self.transport, self.t))
 
     def warm(self, duration):
         """Let the axes run (and their states arrive) before a job."""
@@ -212,6 +216,24 @@ def test_a_job_starts_with_a_stop_and_plans_from_where_the_axes_hold():
     t_first = next(t for t, a in h.actions if isinstance(a, SendChunk))
     assert t_first < job.plan.start_time
     assert chunks[0].times[-1] <= job.plan.start_time + 2 * SETTINGS.chunk_period + 1e-9
+
+
+def test_a_job_plans_only_once_every_axis_has_carried_out_its_stop():
+    """
+    The node of x stalls with the stop in its queue while its loop holds and reports so.
+
+    The job must not take that hold for the stop's: it plans once x reports the stop done
+    (x's chunks would otherwise start before its node reads them and be refused).
+    """
+    axes = [FakeAxis(), FakeAxis()]
+    h = Harness(axes)
+    h.warm(0.2)
+    axes[0].node_paused_until = 0.8
+    job = move_job([50e-6, 50e-6])
+    result = h.run(job)
+    assert result.outcome == 'succeed', result.message
+    assert job.plan.start_time >= 0.8 + SETTINGS.start_delay - 0.05
+    assert axes[0].refused == 0
 
 
 def test_profile_result_counts_every_sample_of_the_window():
