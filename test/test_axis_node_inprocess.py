@@ -18,6 +18,13 @@ pytestmark = pytest.mark.node
 
 @pytest.fixture(scope='module')
 def running():
+    """
+    Start the node and a peer node, spun by one executor.
+
+    Tests leave the publishers and subscriptions they create on the peer to the teardown:
+    rclpy's executor thread can die (InvalidHandle, ros2/rclpy#1142) when one is destroyed
+    while it builds its wait set.
+    """
     ctx = rclpy.Context()
     rclpy.init(context=ctx)
     node = AxisNode(context=ctx, cli_args=['--ros-args', '-r', '__node:=inproc_x'])
@@ -211,7 +218,6 @@ def test_a_hole_in_the_stream_is_counted_and_a_continuation_is_not(running):
         assert settled(gaps + 1), (node._stream_gaps, node._last_refusal)
         assert node._stream_gaps == gaps + 1
     finally:
-        peer.destroy_publisher(pub)
         stop = JointTrajectory(joint_names=['inproc_x'])
         node._on_trajectory(stop)   # the stream ends (controlled stop)
 
@@ -238,14 +244,16 @@ def test_at_rest_the_outputs_slow_to_the_idle_rate_and_a_command_restores_them(r
     from piezoworm_interfaces.msg import AxisSamples
     node, peer = running
     states, samples, lock = [], [], threading.Lock()
+    done = threading.Event()
 
     def keep(store):
         def cb(msg):
             with lock:
-                store.append(msg)
+                if not done.is_set():
+                    store.append(msg)
         return cb
-    subs = [peer.create_subscription(AxisState, '/inproc_x/state', keep(states), 100),
-            peer.create_subscription(AxisSamples, '/inproc_x/samples', keep(samples), 100)]
+    peer.create_subscription(AxisState, '/inproc_x/state', keep(states), 100)
+    peer.create_subscription(AxisSamples, '/inproc_x/samples', keep(samples), 100)
     pub = peer.create_publisher(Float64, '/inproc_x/setpoint', 10)
     try:
         assert node.set_parameters([Parameter('idle_rate_hz', value=10.0)])[0].successful
@@ -273,6 +281,4 @@ def test_at_rest_the_outputs_slow_to_the_idle_rate_and_a_command_restores_them(r
         assert len(moving) >= 10 and np.median(np.diff(moving)) <= 0.01, np.diff(moving)
     finally:
         assert node.set_parameters([Parameter('idle_rate_hz', value=0.0)])[0].successful
-        for sub in subs:
-            peer.destroy_subscription(sub)
-        peer.destroy_publisher(pub)
+        done.set()   # the subscriptions stay: see the fixture

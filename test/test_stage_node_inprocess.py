@@ -34,6 +34,13 @@ WAIT = 10.0  # s, bound on every wait
 
 @pytest.fixture(scope='module')
 def ros():
+    """
+    Start the stage node and a client node, each spun by an executor of its own.
+
+    Tests leave the publishers and subscriptions they create on the client to the teardown:
+    rclpy's executor thread can die (InvalidHandle, ros2/rclpy#1142) when one is destroyed
+    while it builds its wait set.
+    """
     context = Context()
     rclpy.init(context=context)
     node = StageNode('stage_inproc', context=context)
@@ -187,7 +194,7 @@ def test_good_goal_without_axes_is_rejected_saying_which_axis_is_missing(ros):
 def test_bad_topic_messages_are_counted_and_state_shows_missing_axes(ros):
     node, client = ros
     states = []
-    sub = client.create_subscription(StageState, '/stage_inproc/state', states.append, 10)
+    client.create_subscription(StageState, '/stage_inproc/state', states.append, 10)
     prof_pub = client.create_publisher(JointTrajectory, '/stage_inproc/profile', 10)
     path_pub = client.create_publisher(Path, '/stage_inproc/path', 10)
     before = node._refused
@@ -206,7 +213,6 @@ def test_bad_topic_messages_are_counted_and_state_shows_missing_axes(ros):
     while not states and time.monotonic() < deadline:
         time.sleep(0.01)
     assert states and states[-1].mode == StageState.MODE_IDLE
-    client.destroy_subscription(sub)
 
 
 def test_profile_joints_in_any_order_and_path_conversion():
@@ -280,7 +286,6 @@ def test_a_path_message_at_1e6_m_is_refused_and_the_node_lives_on(ros):
     handle = send_goal(client, MoveStage, '/stage_inproc/move_to',
                        MoveStage.Goal(x=math.nan, y=0.0))
     assert not handle.accepted       # still answering
-    client.destroy_publisher(pub)
 
 
 @settings(max_examples=200, deadline=None)

@@ -84,6 +84,14 @@ class Observer:
         self.node.create_subscription(DiagnosticArray, '/diagnostics', self._on_diag, 50)
         self.profile_pub = self.node.create_publisher(JointTrajectory, '/stage/profile', 10)
         self.path_pub = self.node.create_publisher(Path, '/stage/path', 10)
+        # Publishers and subscriptions live as long as the node: rclpy's executor thread
+        # dies (InvalidHandle, ros2/rclpy#1142) when one is destroyed while it builds its
+        # wait set, and every later wait of the module then fails.
+        self.x_trajectory_pub = self.node.create_publisher(JointTrajectory, '/x/trajectory', 10)
+        self.y_samples = None   # a list while kept (keep_y_samples), else None
+        self.node.create_subscription(
+            AxisSamples, '/y/samples', self._on_y_samples,
+            QoSProfile(depth=200, reliability=ReliabilityPolicy.RELIABLE))
         self.executor = MultiThreadedExecutor(num_threads=4, context=self.context)
         self.executor.add_node(self.node)
         self.thread = threading.Thread(target=self.executor.spin, daemon=True)
@@ -92,6 +100,17 @@ class Observer:
 
     def _on_diag(self, msg):
         self._add(self.diagnostics, msg)
+
+    def _on_y_samples(self, msg):
+        with self.lock:
+            if self.y_samples is not None:
+                self.y_samples.append(msg)
+
+    def keep_y_samples(self, keep):
+        """Start keeping /y/samples in a new list (returned), or (False) stop."""
+        with self.lock:
+            self.y_samples = [] if keep else None
+            return self.y_samples
 
     def _add(self, store, msg):
         with self.lock:
@@ -550,10 +569,7 @@ def test_profile_stamped_in_the_future_starts_at_its_stamp(stage):
     """
     stage.holding()
     x0, y0 = stage.here()
-    samples = []
-    sub = stage.node.create_subscription(
-        AxisSamples, '/y/samples', samples.append,
-        QoSProfile(depth=200, reliability=ReliabilityPolicy.RELIABLE))
+    samples = stage.keep_y_samples(True)
     try:
         t = np.linspace(0.0, 0.5, 501)
         msg = trajectory(t, np.full(t.size, x0), y0 + 20e-6 * t / 0.5)
@@ -566,7 +582,7 @@ def test_profile_stamped_in_the_future_starts_at_its_stamp(stage):
         stage.until(lambda: samples and seconds(samples[-1].header.stamp) >= end, 15.0,
                     "the samples of the profile's end")
     finally:
-        stage.node.destroy_subscription(sub)
+        stage.keep_y_samples(False)
     times = np.concatenate([seconds(m.first_sample_time) + m.sample_period
                             * np.arange(len(m.setpoint)) for m in samples])
     setpoint = np.concatenate([np.asarray(m.setpoint) for m in samples])
@@ -593,18 +609,14 @@ def test_a_far_future_trajectory_on_an_axis_does_not_lock_the_stage_out(stage):
     """
     stage.holding()
     x0, y0 = stage.here()
-    pub = stage.node.create_publisher(JointTrajectory, '/x/trajectory', 10)
-    try:
-        stage.until(lambda: pub.get_subscription_count() > 0, 5.0, '/x/trajectory subscriber')
-        msg = JointTrajectory(joint_names=['x'])
-        msg.header.stamp = to_time(time.time() + 1000.0)
-        msg.points = [JointTrajectoryPoint(positions=[x0], time_from_start=to_duration(0.0)),
-                      JointTrajectoryPoint(positions=[x0 + 1e-6],
-                                           time_from_start=to_duration(1.0))]
-        pub.publish(msg)
-        stage.until(lambda: stage.latest('x').mode == AxisState.MODE_TRACKING, 5.0, 'pending')
-    finally:
-        stage.node.destroy_publisher(pub)
+    pub = stage.x_trajectory_pub
+    stage.until(lambda: pub.get_subscription_count() > 0, 5.0, '/x/trajectory subscriber')
+    msg = JointTrajectory(joint_names=['x'])
+    msg.header.stamp = to_time(time.time() + 1000.0)
+    msg.points = [JointTrajectoryPoint(positions=[x0], time_from_start=to_duration(0.0)),
+                  JointTrajectoryPoint(positions=[x0 + 1e-6], time_from_start=to_duration(1.0))]
+    pub.publish(msg)
+    stage.until(lambda: stage.latest('x').mode == AxisState.MODE_TRACKING, 5.0, 'pending')
     stage.client.move_to(x0 + 1e-5, y0)   # each raises unless it succeeded
     stage.client.move_to(x0, y0)
 
