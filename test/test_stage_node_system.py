@@ -172,12 +172,19 @@ class Observer:
             return {a: list(v[mark[a]:]) for a, v in self.axis.items()}
 
     def holding(self):
+        """Wait until the stage and both axes hold, seen in states stamped from now on."""
+        # stamped after the call: this process can receive the states late, and a hold
+        # between the runs of the previous test, received after it ended, is not this one
+        now = time.time()
+
         def still():
             faults = {a: self.latest(a).fault for a in 'xy'
                       if self.latest(a).mode == AxisState.MODE_FAULT}
             assert not faults, f'axis fault (an earlier test left it): {faults}'
             return (self.stage and self.stage_state().mode == StageState.MODE_HOLDING
-                    and all(self.latest(a).mode == AxisState.MODE_HOLDING for a in 'xy'))
+                    and stamp(self.stage_state()) > now
+                    and all(self.latest(a).mode == AxisState.MODE_HOLDING
+                            and stamp(self.latest(a)) > now for a in 'xy'))
         try:
             self.until(still, what='stage and axes holding')
         except AssertionError as exc:   # what they showed instead
