@@ -39,7 +39,7 @@ class DeviceClient(Observer):
     """
 
     def __init__(self):
-        super().__init__(timeout=WAIT * SLOWDOWN)
+        super().__init__(timeout=WAIT * SLOWDOWN, use_sim_time=True)
 
     def until(self, predicate, timeout=WAIT, what='condition'):
         return super().until(predicate, timeout * SLOWDOWN, what)

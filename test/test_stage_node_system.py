@@ -35,6 +35,7 @@ from rcl_interfaces.srv import SetParameters
 import rclpy
 from rclpy.context import Context
 from rclpy.executors import MultiThreadedExecutor
+from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
@@ -67,10 +68,13 @@ class Observer:
     It watches and publishes on the topic interfaces; ``client`` (a StageClient) drives.
     """
 
-    def __init__(self, timeout=WAIT):
+    def __init__(self, timeout=WAIT, use_sim_time=False):
         self.context = Context()
         rclpy.init(context=self.context)
-        self.node = rclpy.create_node('stage_system_test', context=self.context)
+        # on the clock the nodes stamp with: the system's, or (use_sim_time) /clock
+        self.node = rclpy.create_node(
+            'stage_system_test', context=self.context,
+            parameter_overrides=[Parameter('use_sim_time', value=use_sim_time)])
         self.lock = threading.Lock()
         self.axis = {'x': [], 'y': []}
         self.stage = []
@@ -175,7 +179,7 @@ class Observer:
         """Wait until the stage and both axes hold, seen in states stamped from now on."""
         # stamped after the call: this process can receive the states late, and a hold
         # between the runs of the previous test, received after it ended, is not this one
-        now = time.time()
+        now = self.node.get_clock().now().nanoseconds * 1e-9
 
         def still():
             faults = {a: self.latest(a).fault for a in 'xy'
