@@ -261,7 +261,8 @@ def _plot_job(out: Path, job: Job, data: BagData) -> list[str]:
                 ax.vlines(win[a].switches - job.start, 0.01 + 0.06 * row, 0.06 + 0.06 * row,
                           transform=ax.get_xaxis_transform(), color=color, lw=0.5,
                           label=f'{a} clamp switches ({win[a].switches.size})')
-        ax.legend(loc='upper right', fontsize='small')
+        if ax.get_legend_handles_labels()[0]:   # a job without samples plots nothing
+            ax.legend(loc='upper right', fontsize='small')
     ax.set_xlabel('time from the job start (s)')
     ax.set_title(f'job {job.index}: tracking error (eq. 11), clamp switches marked')
     fig.tight_layout()
