@@ -139,6 +139,29 @@ def test_axis_killed_mid_profile_aborts_with_the_reason_and_the_other_axis_holds
     assert watch.stage.fault.startswith('axis x: no state for')
 
 
+def stall_x_mid_move(rig, pids):
+    """
+    Move x 2 mm (y holds) and stop the processes ``pids`` with SIGSTOP for 2 s mid-move.
+
+    Returns x's and y's setpoints before the move, x's setpoint at the stop, the job's
+    result and the time of the resume (SIGCONT, in reverse order).
+    """
+    nodes, watch, stage = rig
+    x0, y0 = watch.latest('x').setpoint, watch.latest('y').setpoint
+    job = stage.move_to_async(x0 + 2e-3, y0).wait_accepted(WAIT)
+    started(watch, 'x', by=2e-4, since=x0)
+    for pid in pids:
+        os.kill(pid, signal.SIGSTOP)
+    try:
+        at_stop = watch.latest('x').setpoint
+        res = outcome(job, 5.0)
+        time.sleep(2.0 - AXIS_TIMEOUT)
+    finally:
+        for pid in reversed(pids):
+            os.kill(pid, signal.SIGCONT)
+    return x0, y0, at_stop, res, time.time()
+
+
 def test_axis_stopped_for_2_s_does_not_move_on_the_aborted_job_when_it_resumes(rig):
     """
     SIGSTOP of x's node for 2 s mid-move: the stage aborts; x does not move on when resumed.
@@ -148,18 +171,7 @@ def test_axis_stopped_for_2_s_does_not_move_on_the_aborted_job_when_it_resumes(r
     not move any further.
     """
     nodes, watch, stage = rig
-    x0 = watch.latest('x').setpoint
-    job = stage.move_to_async(x0 + 2e-3, watch.latest('y').setpoint).wait_accepted(WAIT)
-    started(watch, 'x', by=2e-4, since=x0)
-    pid = nodes['x'].proc.pid
-    os.kill(pid, signal.SIGSTOP)
-    try:
-        at_stop = watch.latest('x').setpoint
-        res = outcome(job, 5.0)
-        time.sleep(2.0 - AXIS_TIMEOUT)
-    finally:
-        os.kill(pid, signal.SIGCONT)
-    resumed = time.time()
+    _, _, at_stop, res, resumed = stall_x_mid_move(rig, [nodes['x'].proc.pid])
     assert res.status == 'aborted'
     assert res.message.startswith('axis x: no state for'), res.message
     # by its stamp, not its receipt: a state published just before the SIGSTOP can still be
@@ -198,20 +210,8 @@ def test_axis_node_and_loop_stopped_for_2_s_then_the_next_move_starts_from_the_s
     not from a hold that chunks still queued for x then move on from.
     """
     nodes, watch, stage = rig
-    x0, y0 = watch.latest('x').setpoint, watch.latest('y').setpoint
-    job = stage.move_to_async(x0 + 2e-3, y0 + 1e-3).wait_accepted(WAIT)
-    started(watch, 'x', by=2e-4, since=x0)
-    pids = [nodes['x'].proc.pid, loop_pid(nodes, 'x')]
-    for pid in pids:
-        os.kill(pid, signal.SIGSTOP)
-    try:
-        at_stop = watch.latest('x').setpoint
-        res = outcome(job, 5.0)
-        time.sleep(2.0 - AXIS_TIMEOUT)
-    finally:
-        for pid in reversed(pids):
-            os.kill(pid, signal.SIGCONT)
-    resumed = time.time()
+    x0, y0, at_stop, res, resumed = stall_x_mid_move(
+        rig, [nodes['x'].proc.pid, loop_pid(nodes, 'x')])
     assert res.status == 'aborted'
     assert res.message.startswith('axis x: no state for'), res.message
     # x's states are late while its loop catches up, and the stage refuses jobs until a
