@@ -1108,10 +1108,11 @@ class AxisLoop:
         # A search looks at the index latch and the limit switch once a step, so while one
         # runs the batch goes in steps of HOMING_STEP: its stop is then as prompt with
         # 5 ms batches as with 1 ms ones.
-        step = max(1, int(round(HOMING_STEP / self.sample_time)))
-        while n > step and self._homing is not None:
-            self._run_batch(step)
-            n -= step
+        if self._homing is not None:
+            step = max(1, int(round(HOMING_STEP / self.sample_time)))
+            while n > step and self._homing is not None:
+                self._run_batch(step)
+                n -= step
         self._run_batch(n)
 
     def _run_batch(self, n: int) -> None:
