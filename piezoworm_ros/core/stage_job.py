@@ -492,9 +492,12 @@ class StageJob:
                                f'(axis_timeout {s.axis_timeout:g} s)')
         return '; '.join(reasons), bad
 
+    def _stop_done(self, v: AxisView) -> bool:
+        """Whether the axis reports the job's latest stop as carried out."""
+        return v.stop_stamp >= self._stop_time - STOP_STAMP_EXACT
+
     def _holding(self, views: list) -> bool:
-        return all(v is not None and v.stamp > self._stop_time
-                   and v.stop_stamp >= self._stop_time - STOP_STAMP_EXACT
+        return all(v is not None and v.stamp > self._stop_time and self._stop_done(v)
                    and v.mode in (MODE_HOLDING, MODE_DISABLED) for v in views)
 
     def _off_plan(self, views: list) -> str:
@@ -528,7 +531,7 @@ class StageJob:
                     f'{v.setpoint:.9g} m, position {v.position:.9g} m')
             if now is not None:
                 text += f', latest state {now - v.stamp:.3f} s old'
-                if v.stop_stamp < self._stop_time - STOP_STAMP_EXACT:
+                if not self._stop_done(v):
                     text += ', the stop not carried out yet'
             if target is not None:
                 text += f' (last point {target[i]:.9g} m)'
