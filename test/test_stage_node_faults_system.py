@@ -15,7 +15,7 @@ from conftest import outcome, REPO_ROOT
 import numpy as np
 from piezoworm_interfaces.msg import AxisState, StageState
 from piezoworm_ros.client import StageClient
-from piezoworm_ros.launch_free import NodeSet
+from piezoworm_ros.launch_free import child_pids, NodeSet
 from piezoworm_ros.ros_time import seconds
 import pytest
 import rclpy
@@ -193,9 +193,7 @@ def test_axis_stopped_for_2_s_does_not_move_on_the_aborted_job_when_it_resumes(r
 
 def loop_pid(nodes, axis):
     """Return the pid of an axis node's loop process (its one child)."""
-    pid = nodes[axis].proc.pid
-    with open(f'/proc/{pid}/task/{pid}/children') as f:
-        children = [int(c) for c in f.read().split()]
+    children = child_pids(nodes[axis].proc.pid)
     assert len(children) == 1, children
     return children[0]
 
