@@ -6,6 +6,7 @@ rclpy, so the tests are safe however pytest is started. Child processes
 inherit them through ``os.environ`` (see the ``run_python`` / ``spawn_python``
 fixtures, which also pass the same environment explicitly).
 """
+import contextlib
 import os
 from pathlib import Path
 import signal
@@ -83,6 +84,49 @@ def spin_in_threads(*executors):
     for thread in threads:
         thread.start()
     return threads
+
+
+@contextlib.contextmanager
+def received(msg_type, topic, depth=200):
+    """
+    Collect ``topic`` (RELIABLE) into a list while the ``with`` block runs.
+
+    The subscription is on a node of its own context, spun by a thread of its own that
+    stops before the node is destroyed: rclpy's executor dies (InvalidHandle,
+    ros2/rclpy#1142) when an entity is destroyed while it spins. Yields ``(messages,
+    lock)``.
+    """
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    node = rclpy.create_node('received_' + topic.strip('/').replace('/', '_'),
+                             context=context)
+    messages, lock = [], threading.Lock()
+
+    def keep(msg):
+        with lock:
+            messages.append(msg)
+    node.create_subscription(msg_type, topic, keep,
+                             QoSProfile(depth=depth, reliability=ReliabilityPolicy.RELIABLE))
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(node)
+    stop = threading.Event()
+
+    def spin():
+        while not stop.is_set():
+            executor.spin_once(timeout_sec=0.05)
+    thread = threading.Thread(target=spin, daemon=True)
+    thread.start()
+    try:
+        yield messages, lock
+    finally:
+        stop.set()
+        thread.join(5.0)
+        executor.shutdown(timeout_sec=1.0)
+        node.destroy_node()
+        context.try_shutdown()
 
 
 def assert_exited_cleanly(nodes, statuses):

@@ -16,7 +16,7 @@ import signal
 import threading
 import time
 
-from conftest import assert_exited_cleanly, outcome, REPO_ROOT
+from conftest import assert_exited_cleanly, outcome, received, REPO_ROOT
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Path
@@ -92,10 +92,6 @@ class Observer:
         # dies (InvalidHandle, ros2/rclpy#1142) when one is destroyed while it builds its
         # wait set, and every later wait of the module then fails.
         self.x_trajectory_pub = self.node.create_publisher(JointTrajectory, '/x/trajectory', 10)
-        self.y_samples = None   # a list while kept (keep_y_samples), else None
-        self.node.create_subscription(
-            AxisSamples, '/y/samples', self._on_y_samples,
-            QoSProfile(depth=200, reliability=ReliabilityPolicy.RELIABLE))
         self.executor = MultiThreadedExecutor(num_threads=4, context=self.context)
         self.executor.add_node(self.node)
         self.thread = threading.Thread(target=self.executor.spin, daemon=True)
@@ -104,17 +100,6 @@ class Observer:
 
     def _on_diag(self, msg):
         self._add(self.diagnostics, msg)
-
-    def _on_y_samples(self, msg):
-        with self.lock:
-            if self.y_samples is not None:
-                self.y_samples.append(msg)
-
-    def keep_y_samples(self, keep):
-        """Start keeping /y/samples in a new list (returned), or (False) stop."""
-        with self.lock:
-            self.y_samples = [] if keep else None
-            return self.y_samples
 
     def _add(self, store, msg):
         with self.lock:
@@ -580,23 +565,27 @@ def test_profile_stamped_in_the_future_starts_at_its_stamp(stage):
     """
     stage.holding()
     x0, y0 = stage.here()
-    samples = stage.keep_y_samples(True)
-    try:
+    with received(AxisSamples, '/y/samples') as (samples, lock):
+        # matched before the profile is sent: its first samples must not be missed
+        stage.until(lambda: len(samples) > 0, 10.0, '/y/samples received')
         t = np.linspace(0.0, 0.5, 501)
         msg = trajectory(t, np.full(t.size, x0), y0 + 20e-6 * t / 0.5)
         start = time.time() + 2.0
         msg.header.stamp = to_time(start)
         stage.client.follow(msg)   # raises unless it succeeded
-        # the result can overtake the samples on their way to this process's executor (once:
-        # the newest sample received was 87 ms before the start when the result came)
+        # the result can overtake the samples on their way to this process (once: the
+        # newest sample received was 87 ms before the start when the result came)
         end = start + 0.5
-        stage.until(lambda: samples and seconds(samples[-1].header.stamp) >= end, 15.0,
-                    "the samples of the profile's end")
-    finally:
-        stage.keep_y_samples(False)
+
+        def at_end():
+            with lock:
+                return samples and seconds(samples[-1].header.stamp) >= end
+        stage.until(at_end, 15.0, "the samples of the profile's end")
+        with lock:
+            kept = list(samples)
     times = np.concatenate([seconds(m.first_sample_time) + m.sample_period
-                            * np.arange(len(m.setpoint)) for m in samples])
-    setpoint = np.concatenate([np.asarray(m.setpoint) for m in samples])
+                            * np.arange(len(m.setpoint)) for m in kept])
+    setpoint = np.concatenate([np.asarray(m.setpoint) for m in kept])
     first_off = times[np.argmax(np.abs(setpoint - y0) > 1e-12)]
     print(f'first sample off the first point {(first_off - start) * 1e3:+.3f} ms from the stamp')
     assert abs(first_off - start) <= 1e-3, first_off - start
