@@ -143,23 +143,32 @@ def stall_x_mid_move(rig, pids):
     """
     Move x 2 mm (y holds) and stop the processes ``pids`` with SIGSTOP for 2 s mid-move.
 
-    Returns x's and y's setpoints before the move, x's setpoint at the stop, the job's
-    result and the time of the resume (SIGCONT, in reverse order).
+    Returns x's and y's setpoints before the move, x's setpoint at the stop (of its newest
+    state stamped before the SIGSTOP), the job's result and the time of the resume (SIGCONT,
+    in reverse order).
     """
     nodes, watch, stage = rig
     x0, y0 = watch.latest('x').setpoint, watch.latest('y').setpoint
     job = stage.move_to_async(x0 + 2e-3, y0).wait_accepted(WAIT)
     started(watch, 'x', by=2e-4, since=x0)
+    stopped = time.time()
     for pid in pids:
         os.kill(pid, signal.SIGSTOP)
     try:
-        at_stop = watch.latest('x').setpoint
         res = outcome(job, 5.0)
         time.sleep(2.0 - AXIS_TIMEOUT)
     finally:
         for pid in reversed(pids):
             os.kill(pid, signal.SIGCONT)
-    return x0, y0, at_stop, res, time.time()
+    resumed = time.time()
+    # by stamp, once the states sent before the stop are in: this process can receive the
+    # states late, and its newest one at the SIGSTOP can be from well before it
+    watch.until(lambda: seconds(watch.latest('x').header.stamp) > resumed, 10.0,
+                'a state sampled after resuming')
+    with watch.lock:
+        at_stop = [m.setpoint for _, m in watch.states['x']
+                   if seconds(m.header.stamp) <= stopped][-1]
+    return x0, y0, at_stop, res, resumed
 
 
 def test_axis_stopped_for_2_s_does_not_move_on_the_aborted_job_when_it_resumes(rig):
@@ -174,11 +183,12 @@ def test_axis_stopped_for_2_s_does_not_move_on_the_aborted_job_when_it_resumes(r
     _, _, at_stop, res, resumed = stall_x_mid_move(rig, [nodes['x'].proc.pid])
     assert res.status == 'aborted'
     assert res.message.startswith('axis x: no state for'), res.message
-    # by its stamp, not its receipt: a state published just before the SIGSTOP can still be
-    # in the node's send queue and arrive after the resume, with the position of then
-    watch.until(lambda: seconds(watch.latest('x').header.stamp) > resumed, 10.0,
-                'a state sampled after resuming')
-    at_resume = watch.latest('x').setpoint
+    # the first state stamped after the resume (stall_x_mid_move waits for it), not the
+    # first received: a state published just before the SIGSTOP can still be in the node's
+    # send queue and arrive after the resume, with the position of then
+    with watch.lock:
+        at_resume = next(m.setpoint for _, m in watch.states['x']
+                         if seconds(m.header.stamp) > resumed)
     watch.until(lambda: watch.latest('x').mode == AxisState.MODE_HOLDING
                 and watch.states['x'][-1][0] > time.time() - 0.05, 10.0, 'x holding')
     time.sleep(0.3)
@@ -187,7 +197,8 @@ def test_axis_stopped_for_2_s_does_not_move_on_the_aborted_job_when_it_resumes(r
     # and 0.05 m/s^2: 10 um) if the loop was still on the stream when the stop came in
     assert abs(after - at_resume) <= 11e-6, (at_resume, after)
     # during the stop the loop ran no further than the stream it held: the lookahead at
-    # 1 mm/s (the stop point is the newest state before the SIGSTOP, up to 20 ms old)
+    # 1 mm/s (the stop point is the newest state stamped before the SIGSTOP, 5 ms old at
+    # 200 Hz, more if best-effort lost some)
     assert after - at_stop <= LOOKAHEAD * 1e-3 + 30e-6, (at_stop, after)
 
 
