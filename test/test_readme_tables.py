@@ -83,7 +83,11 @@ def table_after(heading: str) -> list[Row]:
         cells = [c.strip() for c in line.strip().strip('|').split('|')]
         if header is None:
             header = cells
-        elif set(line) <= set('|- '):
+        elif set(line) <= set('|-: '):
+            # GitHub renders no table whose delimiter row has another number of cells
+            assert len(cells) == len(header), (
+                f'README.md line {number}: a delimiter row of {len(cells)} cells under a '
+                f'header of {len(header)} ({" | ".join(header)})')
             continue
         else:
             assert len(cells) == len(header), (
