@@ -58,7 +58,7 @@ from piezoworm_ros.core.planner import (MoveLimits, PlanningError, time_paramete
 from piezoworm_ros.core.stage_job import (AxisView, CHUNK_QUEUE_DEPTH, Feedback, Finish,
                                           IDLE_AFTER,
                                           JobSettings, MOVE, PROFILE, SampleBlock, SendChunk,
-                                          StageJob, StopAxes)
+                                          StageJob, STEP_PERIOD, StepSchedule, StopAxes)
 from piezoworm_ros.core.stage_planner import plan_stage_move, plan_stage_profile
 from piezoworm_ros.parameter_schema import ParameterSchema, ParamSpec
 from piezoworm_ros.ros_context import ACTION_RESULT_TIMEOUT, freeze_heap, ros_context
@@ -76,7 +76,6 @@ from std_msgs.msg import String
 from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
-STEP_PERIOD = 0.01         # s, period of the timer that steps the active job
 DIAGNOSTICS_PERIOD = 1.0   # s
 AGE_WINDOW = 1000          # receipts kept per axis for the age and clock-offset figures
 OFFSET_WINDOW = 1.0        # s of receipts over which the clock offset is taken (least age)
@@ -357,10 +356,12 @@ class StageNode(Node):
                          result_timeout=ACTION_RESULT_TIMEOUT),
         ]
         self._home_clients = [ActionClient(self, Home, f'/{a}/home') for a in self.axes]
+        # a job steps on fresh axis states, or on this timer when none come
+        self._step_schedule = StepSchedule()
         # always running (a no-op without a job): rclpy's events executor can miss a timer
         # that is reset after a cancel (the bug class of ros2/rclcpp#2889), and a job whose
         # step timer never fires would hang, accepted and never moving
-        self._step_timer = self.create_timer(STEP_PERIOD, self._step)
+        self._step_timer = self.create_timer(STEP_PERIOD, self._on_step_timer)
         self._active_until = time.monotonic() + IDLE_AFTER
         self._state_due = True
         self._last_state_time = -math.inf
@@ -433,6 +434,10 @@ class StageNode(Node):
                              stop_stamp=seconds(msg.stop_stamp))
         if not link.limits_asked:
             self._ask_limits(index)
+        if self._active is not None and self._step_schedule.on_state(
+                now, [lk.view.received if lk.view is not None else -math.inf
+                      for lk in self._links]):
+            self._step()
 
     def _on_axis_samples(self, index: int, msg: AxisSamples) -> None:
         link = self._links[index]
@@ -807,11 +812,16 @@ class StageNode(Node):
         active.job.preempt(reason)
         self._carry_out(active, active.job.step(now_s(self), self._views()))
 
+    def _on_step_timer(self) -> None:
+        if self._step_schedule.on_timer(now_s(self)):
+            self._step()
+
     def _step(self) -> None:
         active = self._active
         if active is None:
             return
         now = now_s(self)
+        self._step_schedule.stepped(now)
         views = self._views()
         for link, v in zip(self._links, views):
             if v is not None:

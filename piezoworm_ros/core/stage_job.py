@@ -51,7 +51,8 @@ from piezoworm_ros.core.planner import PlanningError
 from piezoworm_ros.core.stage_planner import StagePlan, TrackingAccumulator
 
 __all__ = ['CHUNK_QUEUE_DEPTH', 'AxisView', 'SampleBlock', 'JobSettings', 'SendChunk',
-           'StopAxes', 'Feedback', 'Finish', 'StageJob', 'SampleTracker', 'MOVE', 'PROFILE']
+           'StopAxes', 'Feedback', 'Finish', 'StageJob', 'SampleTracker', 'StepSchedule',
+           'MOVE', 'PROFILE']
 
 MOVE, PROFILE = 'move', 'profile'
 #: how exactly an axis' final setpoint must equal the job's last point, m (float rounding)
@@ -67,6 +68,56 @@ CHUNK_QUEUE_DEPTH = 20
 #: s at rest (no command, nothing moving; for the stage: no job) before the axis and stage
 #: nodes slow their outputs to their ``idle_rate_hz``
 IDLE_AFTER = 0.5
+#: s, about how often the stage node steps its active job (:class:`StepSchedule`)
+STEP_PERIOD = 0.01
+#: s, how close to now every axis' newest state must have arrived for a step on a state's
+#: arrival: 0.6 of the 200 Hz state period, so that two axes publishing out of phase give
+#: such a moment in every period
+FRESH_WITHIN = 0.003
+
+
+class StepSchedule:
+    """
+    When the stage node steps its active job: on the state that makes every view fresh.
+
+    A job stepped on a fixed timer judges the axes on states of random age: their delivery
+    plus up to a state period (5 ms at 200 Hz) since they arrived. Stepped instead on the
+    arrival of a state that leaves every axis' newest state received within
+    ``fresh_within`` of now (and at least ``0.8 period`` after the last step), it judges them
+    on states about as old as their delivery. A timer that calls :meth:`on_timer` every
+    ``period`` steps the job when no such state came for ``1.5 period``: an axis gone
+    silent must still time out, and axes slower than 200 Hz still get their steps.
+
+    Parameters
+    ----------
+    period : float
+        About how often a job is stepped, s.
+    fresh_within : float
+        How recently every axis' newest state must have arrived for a step on a state, s.
+
+    """
+
+    def __init__(self, period: float = STEP_PERIOD, fresh_within: float = FRESH_WITHIN):
+        self.period = period
+        self.fresh_within = fresh_within
+        self.last_step = -math.inf
+
+    def on_state(self, now: float, received: Sequence[float]) -> bool:
+        """
+        Say whether a state that arrived at ``now`` should step the job now.
+
+        ``received``: the arrival time of each axis' newest state (-inf: none yet), s.
+        """
+        return (now - self.last_step >= 0.8 * self.period
+                and all(now - r <= self.fresh_within for r in received))
+
+    def on_timer(self, now: float) -> bool:
+        """Say whether the timer should step the job at ``now`` (no fresh states came)."""
+        return now - self.last_step >= 1.5 * self.period
+
+    def stepped(self, now: float) -> None:
+        """Record that the job was stepped at ``now``."""
+        self.last_step = now
 
 
 @dataclass
