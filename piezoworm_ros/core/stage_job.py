@@ -231,7 +231,11 @@ class SampleTracker:
     Eq. (11) sample by sample over a window, on the axes' common sample grid.
 
     Sample k of the grid is at ``start + k period`` for ``0 <= k < n`` with
-    ``n = round((end - start) / period)``; an axis' sample is put on the nearest grid point.
+    ``n = round((end - start) / period)``; an axis' sample is put on the nearest grid point,
+    and a block that continues the axis' previous one (its first sample one period after
+    that block's last) goes on the grid points right after it. An axis whose samples fall
+    halfway between two grid points would otherwise be rounded to either from block to
+    block (float seconds of ROS time resolve 0.24 us), leaving a grid point without it.
     A grid point counts once every axis has a sample there; one that an axis skipped (a
     gap) counts in :attr:`missing`. Memory is bounded by the spread between the axes.
     """
@@ -245,6 +249,8 @@ class SampleTracker:
         self.n = max(0, int(round((end - start) / period)))
         self._blocks: list[list[tuple[int, np.ndarray]]] = [[] for _ in range(n_axes)]
         self._covered = [-1] * n_axes      # highest grid index received per axis
+        # per axis: (time of the sample after its newest block, its grid index)
+        self._next: list[tuple[float, int] | None] = [None] * n_axes
         self._done = 0                     # grid points [0, _done) are counted
         self.sum_sq = 0.0
         self.count = 0
@@ -268,6 +274,11 @@ class SampleTracker:
         if err.size == 0:
             return
         k0 = int(round((block.t0 - self.start) / self.period))
+        follows = self._next[axis]
+        if follows is not None and abs(block.t0 - follows[0]) < 0.25 * self.period:
+            k0 = follows[1]
+        if follows is None or k0 + err.size > follows[1]:   # not an older, repeated block
+            self._next[axis] = (block.t0 + err.size * block.period, k0 + err.size)
         ks = k0 + np.arange(err.size)
         keep = (ks > self._covered[axis]) & (ks >= self._done) & (ks < self.n)
         if np.any(keep):

@@ -508,3 +508,21 @@ def test_sample_tracker_in_any_block_order_across_axes_gives_the_same_figures():
                 tr.add(axis, SampleBlock(k * 1e-4, 1e-4, e[axis, k:k + 50]))
         assert tr.count == 300 and tr.missing == 0
         np.testing.assert_allclose(tr.rms, expected, rtol=1e-12)
+
+
+@pytest.mark.parametrize('start', [1797810000.123456, 1797810123.7, 1797810555.55555])
+def test_sample_tracker_counts_every_sample_of_an_axis_halfway_between_grid_points(start):
+    """
+    Axis 1's samples fall halfway between the grid's points, stamped as ROS time in ns.
+
+    In float seconds (0.24 us resolution near 1.8e9 s) its blocks round to either
+    neighbour; consecutive blocks must still cover consecutive grid points.
+    """
+    period, n = 1e-4, 2000
+    tr = SampleTracker(2, start, start + n * period, period)
+    start_ns = round(start * 1e9)
+    for axis, offset in ((0, 0.0), (1, 0.5)):
+        for b in range(-1, 21):
+            t0_ns = start_ns + round((b * 100 + offset) * period * 1e9)
+            tr.add(axis, SampleBlock(t0_ns * 1e-9, period, np.full(100, 1e-9)))
+    assert tr.complete and tr.missing == 0 and tr.count == n
