@@ -112,21 +112,36 @@ def received(msg_type, topic, depth=200):
                              QoSProfile(depth=depth, reliability=ReliabilityPolicy.RELIABLE))
     executor = SingleThreadedExecutor(context=context)
     executor.add_node(node)
+    try:
+        with spinning(executor, context):
+            yield messages, lock
+    finally:
+        executor.shutdown(timeout_sec=1.0)
+        node.destroy_node()
+        context.try_shutdown()
+
+
+@contextlib.contextmanager
+def spinning(executor, context, join_timeout=5.0):
+    """
+    Spin ``executor`` in a thread of its own (bounded spins) while the ``with`` block runs.
+
+    The thread has stopped when the block is left, so the executor's nodes and their
+    entities can then be destroyed (ros2/rclpy#1142: not while it spins).
+    """
+    import rclpy
     stop = threading.Event()
 
     def spin():
-        while not stop.is_set():
+        while not stop.is_set() and rclpy.ok(context=context):
             executor.spin_once(timeout_sec=0.05)
     thread = threading.Thread(target=spin, daemon=True)
     thread.start()
     try:
-        yield messages, lock
+        yield
     finally:
         stop.set()
-        thread.join(5.0)
-        executor.shutdown(timeout_sec=1.0)
-        node.destroy_node()
-        context.try_shutdown()
+        thread.join(join_timeout)
 
 
 def assert_exited_cleanly(nodes, statuses):

@@ -3,6 +3,7 @@ import math
 import threading
 import time
 
+from conftest import spinning
 import numpy as np
 from piezoworm_interfaces.msg import AxisState
 from piezoworm_ros.axis_node import AxisNode
@@ -32,18 +33,10 @@ def running():
     executor = MultiThreadedExecutor(num_threads=4, context=ctx)
     executor.add_node(node)
     executor.add_node(peer)
-    stop = threading.Event()
-
-    def spin():
-        while not stop.is_set() and rclpy.ok(context=ctx):
-            executor.spin_once(timeout_sec=0.05)   # bounded spins
-    thread = threading.Thread(target=spin, daemon=True)
-    thread.start()
     try:
-        yield node, peer
+        with spinning(executor, ctx, join_timeout=2.0):
+            yield node, peer
     finally:
-        stop.set()
-        thread.join(2.0)
         executor.shutdown(timeout_sec=1.0)
         node.destroy_node()
         assert node.backend.lifecycle_state == 'inactive'

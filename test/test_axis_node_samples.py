@@ -7,6 +7,7 @@ node subscribes to ``~/samples`` and ``~/state`` through DDS while the axis move
 import threading
 import time
 
+from conftest import spinning
 import numpy as np
 from piezoworm_interfaces.msg import AxisSamples, AxisState
 from piezoworm_ros.axis_node import AxisNode
@@ -46,42 +47,34 @@ def recorded():
     executor = MultiThreadedExecutor(num_threads=4, context=ctx)
     executor.add_node(node)
     executor.add_node(peer)
-    stop = threading.Event()
-
-    def spin():
-        while not stop.is_set() and rclpy.ok(context=ctx):
-            executor.spin_once(timeout_sec=0.05)
-    thread = threading.Thread(target=spin, daemon=True)
-    thread.start()
     try:
-        deadline = time.monotonic() + 10.0
-        while setpoint.get_subscription_count() == 0 and time.monotonic() < deadline:
-            time.sleep(0.01)
-        time.sleep(0.3)   # the subscriptions are matched too
-        loop = node.loop
-        recording.set()
-        time.sleep(0.1)
-        before = loop.stats()
-        setpoint.publish(Float64(data=500e-6))   # a move: values that change every sample
-        time.sleep(SECONDS)
-        after = loop.stats()
-        # the last messages of the window arrive: on a loaded machine the publisher and this
-        # process's executor can trail the loop by a second or more
-        last = after.samples + after.skipped_samples - 1
+        with spinning(executor, ctx, join_timeout=2.0):
+            deadline = time.monotonic() + 10.0
+            while setpoint.get_subscription_count() == 0 and time.monotonic() < deadline:
+                time.sleep(0.01)
+            time.sleep(0.3)   # the subscriptions are matched too
+            loop = node.loop
+            recording.set()
+            time.sleep(0.1)
+            before = loop.stats()
+            setpoint.publish(Float64(data=500e-6))   # a move: values that change every sample
+            time.sleep(SECONDS)
+            after = loop.stats()
+            # the last messages of the window arrive: on a loaded machine the publisher and this
+            # process's executor can trail the loop by a second or more
+            last = after.samples + after.skipped_samples - 1
 
-        def covered():
+            def covered():
+                with lock:
+                    return any(m.first_index + len(m.position) > last for m in samples[-50:])
+            deadline = time.monotonic() + 15.0
+            while not covered() and time.monotonic() < deadline:
+                time.sleep(0.02)
+            recording.clear()
             with lock:
-                return any(m.first_index + len(m.position) > last for m in samples[-50:])
-        deadline = time.monotonic() + 15.0
-        while not covered() and time.monotonic() < deadline:
-            time.sleep(0.02)
-        recording.clear()
-        with lock:
-            yield {'samples': list(samples), 'states': list(states), 'before': before,
-                   'after': after, 'loop': loop, 'node': node}
+                yield {'samples': list(samples), 'states': list(states), 'before': before,
+                       'after': after, 'loop': loop, 'node': node}
     finally:
-        stop.set()
-        thread.join(2.0)
         executor.shutdown(timeout_sec=1.0)
         node.destroy_node()
         peer.destroy_node()
