@@ -8,15 +8,26 @@ and result requests. :class:`ActionClient` here holds one lock around sending an
 registering a request and takes it before handling any response, as rclpy's later fix
 (ros2/rclpy#1308) does. Use it wherever a client sends from one thread while an executor
 spins in another (tests, the demo, lab scripts).
+
+rclpy also forgets a goal's feedback callback once the goal's result has come in. The
+feedback and the result travel apart (a topic and a service), so feedback published just
+before the result (the stage's final "done" feedback) can be handled after it, and rclpy
+drops it. :class:`ActionClient` keeps the feedback callbacks of the last
+``FINISHED_GOALS_KEPT`` finished goals and hands such late feedback to them.
 """
 
 from __future__ import annotations
 
+from collections import OrderedDict
 import threading
 
 from rclpy.action import ActionClient as _RclpyActionClient
+from rclpy.executors import await_or_execute
 
-__all__ = ['ActionClient']
+__all__ = ['ActionClient', 'FINISHED_GOALS_KEPT']
+
+#: finished goals whose feedback callback is kept for feedback that comes after the result
+FINISHED_GOALS_KEPT = 32
 
 
 class ActionClient(_RclpyActionClient):
@@ -28,6 +39,7 @@ class ActionClient(_RclpyActionClient):
 
     def __init__(self, *args, **kwargs) -> None:
         self._request_lock = threading.RLock()
+        self._finished_feedback: OrderedDict = OrderedDict()   # goal uuid -> callback
         super().__init__(*args, **kwargs)
 
     def send_goal_async(self, *args, **kwargs):
@@ -43,8 +55,26 @@ class ActionClient(_RclpyActionClient):
         with self._request_lock:
             return super()._get_result_async(*args, **kwargs)
 
+    def _remove_pending_result_request(self, future):
+        with self._request_lock:
+            callbacks = dict(self._feedback_callbacks)
+            super()._remove_pending_result_request(future)
+            for goal_uuid, callback in callbacks.items():
+                if goal_uuid not in self._feedback_callbacks:
+                    self._finished_feedback[goal_uuid] = callback
+                    while len(self._finished_feedback) > FINISHED_GOALS_KEPT:
+                        self._finished_feedback.popitem(last=False)
+
     async def execute(self, taken_data):
-        """Handle responses once no request is half-registered."""
+        """Handle responses once no request is half-registered, and late feedback."""
         with self._request_lock:
             pass
-        return await super().execute(taken_data)
+        await super().execute(taken_data)
+        feedback = taken_data.get('feedback')
+        if feedback is not None:
+            goal_uuid = bytes(feedback.goal_id.uuid)
+            with self._request_lock:
+                late = (None if goal_uuid in self._feedback_callbacks
+                        else self._finished_feedback.get(goal_uuid))
+            if late is not None:
+                await await_or_execute(late, feedback)
