@@ -13,7 +13,8 @@ rclpy also forgets a goal's feedback callback once the goal's result has come in
 feedback and the result travel apart (a topic and a service), so feedback published just
 before the result (the stage's final "done" feedback) can be handled after it, and rclpy
 drops it. :class:`ActionClient` keeps the feedback callbacks of the last
-``FINISHED_GOALS_KEPT`` finished goals and hands such late feedback to them.
+``FINISHED_GOALS_KEPT`` goals whose result it asked for and hands such late feedback to
+them.
 """
 
 from __future__ import annotations
@@ -26,7 +27,8 @@ from rclpy.executors import await_or_execute
 
 __all__ = ['ActionClient', 'FINISHED_GOALS_KEPT']
 
-#: finished goals whose feedback callback is kept for feedback that comes after the result
+#: goals (the latest whose result was asked for) whose feedback callback is kept for
+#: feedback that comes after the result
 FINISHED_GOALS_KEPT = 32
 
 
@@ -39,7 +41,7 @@ class ActionClient(_RclpyActionClient):
 
     def __init__(self, *args, **kwargs) -> None:
         self._request_lock = threading.RLock()
-        self._finished_feedback: OrderedDict = OrderedDict()   # goal uuid -> callback
+        self._kept_feedback: OrderedDict = OrderedDict()   # goal uuid -> callback
         super().__init__(*args, **kwargs)
 
     def send_goal_async(self, *args, **kwargs):
@@ -51,19 +53,17 @@ class ActionClient(_RclpyActionClient):
         with self._request_lock:
             return super()._cancel_goal_async(*args, **kwargs)
 
-    def _get_result_async(self, *args, **kwargs):
+    def _get_result_async(self, goal_handle):
         with self._request_lock:
-            return super()._get_result_async(*args, **kwargs)
-
-    def _remove_pending_result_request(self, future):
-        with self._request_lock:
-            callbacks = dict(self._feedback_callbacks)
-            super()._remove_pending_result_request(future)
-            for goal_uuid, callback in callbacks.items():
-                if goal_uuid not in self._feedback_callbacks:
-                    self._finished_feedback[goal_uuid] = callback
-                    while len(self._finished_feedback) > FINISHED_GOALS_KEPT:
-                        self._finished_feedback.popitem(last=False)
+            # rclpy drops the goal's feedback callback when this result comes in
+            goal_uuid = bytes(goal_handle.goal_id.uuid)
+            callback = self._feedback_callbacks.get(goal_uuid)
+            if callback is not None:
+                self._kept_feedback[goal_uuid] = callback
+                self._kept_feedback.move_to_end(goal_uuid)
+                while len(self._kept_feedback) > FINISHED_GOALS_KEPT:
+                    self._kept_feedback.popitem(last=False)
+            return super()._get_result_async(goal_handle)
 
     async def execute(self, taken_data):
         """Handle responses once no request is half-registered, and late feedback."""
@@ -75,6 +75,6 @@ class ActionClient(_RclpyActionClient):
             goal_uuid = bytes(feedback.goal_id.uuid)
             with self._request_lock:
                 late = (None if goal_uuid in self._feedback_callbacks
-                        else self._finished_feedback.get(goal_uuid))
+                        else self._kept_feedback.get(goal_uuid))
             if late is not None:
                 await await_or_execute(late, feedback)
