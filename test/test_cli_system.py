@@ -269,9 +269,13 @@ def test_recording_a_20_s_circle_holds_every_state_and_the_report_links_its_file
     if result == 'succeeded':   # an aborted job ran less; its samples are checked above
         assert min(samples.values()) >= 20 * 10000, samples  # 20 s at 10 kHz, at least
     for topic, stamps in in_bag.items():
-        assert len(stamps) > 1000 if topic != '/stage/state' else len(stamps) > 500
-        lo, hi = stamps[0], stamps[-1]
+        lo, hi = (stamps[0], stamps[-1]) if stamps else (0, -1)
         seen = Counter(s for s in counter.stamps[topic] if lo <= s <= hi)
+        # how many this process received in the same span tells "not published" (both few)
+        # from "not recorded" (the bag alone short)
+        assert len(stamps) > (1000 if topic != '/stage/state' else 500), (
+            f'{topic}: {len(stamps)} in the bag over {(hi - lo) * 1e-9:.1f} s, '
+            f'{sum(seen.values())} received by this process in that span')
         # the messages another subscriber received in the bag's span are in the bag (as
         # often: a starved axis loop publishes its last sample's stamp more than once).
         # Completeness is promised by the sample streams (checked above by their indices);
