@@ -168,11 +168,15 @@ class Spinner:
     rclpy 7.1's ``Executor.shutdown`` does not wait for the callback in progress, which then
     fails on destroyed entities (printed at exit as "exception was never retrieved"); here
     the thread is stopped and joined first, so nothing runs when the node is destroyed.
+    The executor is the events executor where rclpy has it: a client or a recorder takes in
+    the axes' 200 Hz states, and during a 20 s profile the single-threaded executor made
+    ``piezoworm follow`` take 15 % of a core and ``piezoworm record`` 18-20 %, this one 7-8 %
+    and 9-10 %.
     """
 
     def __init__(self, node, context, name: str) -> None:
-        from rclpy.executors import SingleThreadedExecutor
-        self.executor = SingleThreadedExecutor(context=context)
+        from piezoworm_ros.ros_context import events_executor
+        self.executor = events_executor(context)
         self.executor.add_node(node)
         self._node = node
         self._stop = threading.Event()

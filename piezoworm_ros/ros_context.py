@@ -5,6 +5,8 @@ import gc
 from typing import Any, Iterator
 
 import rclpy
+from rclpy.context import Context
+from rclpy.executors import Executor, SingleThreadedExecutor
 
 
 @contextlib.contextmanager
@@ -44,3 +46,18 @@ def freeze_heap() -> None:
     """
     gc.collect()
     gc.freeze()
+
+
+def events_executor(context: Context | None = None) -> Executor:
+    """
+    Return rclpy's events executor where this rclpy has it, else the single-threaded one.
+
+    The events executor (C++) takes about a fifth of the single-threaded executor's CPU
+    time per message: for a process that takes in the axes' 200 Hz states, the difference
+    between a fifth of a core and a few percent.
+    """
+    try:
+        from rclpy.experimental import EventsExecutor
+    except ImportError:
+        return SingleThreadedExecutor(context=context)
+    return EventsExecutor(context=context)

@@ -61,13 +61,14 @@ from piezoworm_ros.core.stage_job import (AxisView, CHUNK_QUEUE_DEPTH, Feedback,
                                           StageJob, STEP_PERIOD, StepSchedule, StopAxes)
 from piezoworm_ros.core.stage_planner import plan_stage_move, plan_stage_profile
 from piezoworm_ros.parameter_schema import ParameterSchema, ParamSpec
-from piezoworm_ros.ros_context import ACTION_RESULT_TIMEOUT, freeze_heap, ros_context
+from piezoworm_ros.ros_context import (ACTION_RESULT_TIMEOUT, events_executor, freeze_heap,
+                                       ros_context)
 from piezoworm_ros.ros_time import now_s, seconds, to_duration, to_time
 from rcl_interfaces.msg import ParameterType, SetParametersResult
 import rclpy
 from rclpy.action import ActionServer, CancelResponse, GoalResponse
 from rclpy.exceptions import InvalidParameterValueException, ParameterException
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.parameter_client import AsyncParameterClient
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -996,20 +997,6 @@ class StageNode(Node):
         return self._active is not None or self._homing is not None
 
 
-def _executor():
-    """
-    Return rclpy's events executor where this rclpy has it, else the single-threaded one.
-
-    The events executor (C++) takes about a fifth of the single-threaded executor's CPU
-    time per message.
-    """
-    try:
-        from rclpy.experimental import EventsExecutor
-    except ImportError:
-        return SingleThreadedExecutor()
-    return EventsExecutor()
-
-
 def main(args=None) -> int:
     """Entry point of the ``stage_node`` console script (SIGINT / SIGTERM: clean exit 0)."""
     stop = []
@@ -1027,7 +1014,7 @@ def main(args=None) -> int:
             except (InvalidParameterValueException, ParameterException, ParameterError) as exc:
                 print(f'stage_node: bad parameter: {exc}', file=sys.stderr)
                 return 2
-            executor = _executor()
+            executor = events_executor()
             executor.add_node(node)
             freeze_heap()
             try:

@@ -16,12 +16,12 @@ import time
 from conftest import child_env, INSTALL_DIR, kill, REPO_ROOT
 import numpy as np
 from piezoworm_interfaces.msg import AxisState, StageState
+from piezoworm_ros.client import Spinner
 from piezoworm_ros.core.profiles import regime_profile
 from piezoworm_ros.recording import read_bag
 import pytest
 import rclpy
 from rclpy.context import Context
-from rclpy.executors import SingleThreadedExecutor
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 
 pytestmark = [pytest.mark.system, pytest.mark.timeout(600)]
@@ -119,18 +119,16 @@ class StateCounter:
                             ('/stage/state', StageState)):
             self.node.create_subscription(kind, topic,
                                           lambda m, topic=topic: self._add(topic, m), qos)
-        self.executor = SingleThreadedExecutor(context=self.context)
-        self.executor.add_node(self.node)
-        self.thread = threading.Thread(target=self.executor.spin, daemon=True)
-        self.thread.start()
+        # the client's spinner (the events executor): the test process takes less of the
+        # machine the nodes run on
+        self.spinner = Spinner(self.node, self.context, 'cli_test_counter')
 
     def _add(self, topic, msg):
         with self.lock:
             self.stamps[topic].append(msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec)
 
     def close(self):
-        self.executor.remove_node(self.node)
-        self.executor.shutdown(timeout_sec=2.0)
+        self.spinner.stop()
         self.node.destroy_node()
         self.context.try_shutdown()
 
