@@ -56,9 +56,9 @@ from piezoworm_ros.core.errors import ParameterError
 from piezoworm_ros.core.planner import (MoveLimits, PlanningError, time_parameterise_path,
                                         TimedProfile)
 from piezoworm_ros.core.stage_job import (AxisView, CHUNK_QUEUE_DEPTH, Feedback, Finish,
-                                          IDLE_AFTER,
                                           JobSettings, MOVE, PROFILE, SampleBlock, SendChunk,
-                                          StageJob, STEP_PERIOD, StepSchedule, StopAxes)
+                                          StageJob, StateSchedule, STEP_PERIOD, StepSchedule,
+                                          StopAxes)
 from piezoworm_ros.core.stage_planner import plan_stage_move, plan_stage_profile
 from piezoworm_ros.parameter_schema import ParameterSchema, ParamSpec
 from piezoworm_ros.ros_context import (ACTION_RESULT_TIMEOUT, events_executor, freeze_heap,
@@ -363,11 +363,11 @@ class StageNode(Node):
         # that is reset after a cancel (the bug class of ros2/rclcpp#2889), and a job whose
         # step timer never fires would hang, accepted and never moving
         self._step_timer = self.create_timer(STEP_PERIOD, self._on_step_timer)
-        self._active_until = time.monotonic() + IDLE_AFTER
+        # ~/state on the axis states it is made of, and on this timer when none come
+        self._state_schedule = StateSchedule(now=time.monotonic())
         self._state_due = True
-        self._last_state_time = -math.inf
         self._state_timer = self.create_timer(1.0 / self._p('state_rate_hz'),
-                                              self._on_state_timer)
+                                              self._publish_state_if_due)
         self.create_timer(DIAGNOSTICS_PERIOD, self._publish_diagnostics)
         self.get_logger().info(f'stage on axes {self.axes}: streaming chunks every '
                                f'{self._p("chunk_period")} s, {self._p("lookahead")} s ahead')
@@ -394,7 +394,7 @@ class StageNode(Node):
         if 'state_rate_hz' in proposed and hasattr(self, '_state_timer'):
             self.destroy_timer(self._state_timer)
             self._state_timer = self.create_timer(1.0 / float(proposed['state_rate_hz']),
-                                                  self._on_state_timer)
+                                                  self._publish_state_if_due)
         return SetParametersResult(successful=True)
 
     def limits(self, max_velocity: float = 0.0) -> list[MoveLimits]:
@@ -422,6 +422,10 @@ class StageNode(Node):
     # ------------------------------------------------------------------ axes
 
     def _on_axis_state(self, index: int, msg: AxisState) -> None:
+        self._take_axis_state(index, msg)
+        self._publish_state_if_due()
+
+    def _take_axis_state(self, index: int, msg: AxisState) -> None:
         link = self._links[index]
         now = now_s(self)
         stamp = seconds(msg.header.stamp)
@@ -898,18 +902,13 @@ class StageNode(Node):
 
     # ------------------------------------------------------------------ state, diagnostics
 
-    def _on_state_timer(self) -> None:
-        """Publish ~/state at state_rate_hz, or at idle_rate_hz while the stage rests."""
-        now = time.monotonic()
-        if self.busy:
-            self._active_until = now + IDLE_AFTER
-        idle = self._p('idle_rate_hz')
-        if (idle > 0.0 and now >= self._active_until and not self._state_due
-                and now - self._last_state_time < 1.0 / idle):
-            return
-        self._state_due = False
-        self._last_state_time = now
-        self._publish_state()
+    def _publish_state_if_due(self) -> None:
+        """Publish ~/state if due: state_rate_hz, idle_rate_hz at rest, a change at once."""
+        if self._state_schedule.due(time.monotonic(), self._p('state_rate_hz'),
+                                    self._p('idle_rate_hz'), busy=self.busy,
+                                    changed=self._state_due):
+            self._state_due = False
+            self._publish_state()
 
     def _publish_state(self) -> None:
         if self._closing:

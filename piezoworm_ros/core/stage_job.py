@@ -52,6 +52,7 @@ from piezoworm_ros.core.stage_planner import StagePlan, TrackingAccumulator
 
 __all__ = ['CHUNK_QUEUE_DEPTH', 'AxisView', 'SampleBlock', 'JobSettings', 'SendChunk',
            'StopAxes', 'Feedback', 'Finish', 'StageJob', 'SampleTracker', 'StepSchedule',
+           'StateSchedule',
            'MOVE', 'PROFILE']
 
 MOVE, PROFILE = 'move', 'profile'
@@ -118,6 +119,68 @@ class StepSchedule:
     def stepped(self, now: float) -> None:
         """Record that the job was stepped at ``now``."""
         self.last_step = now
+
+
+class StateSchedule:
+    """
+    When the stage node publishes its ``~/state``: at its rate, slower at rest, on a change.
+
+    A change of what it reports (an axis' mode or fault) goes out at once. The node asks on every axis state it takes in, and on a timer at the full rate for when
+    no states come. The timer alone does not keep the rate on a loaded machine: rclpy's
+    events executor takes a timer's tick through its event queue up to three times (the
+    check that finds it due, the dispatch, the check that re-arms it), so behind a backlog
+    of ``Q`` s of queued messages a timer of period ``P`` ticks about every
+    ``max(P, 3 Q)``. The axis states are handled at their throughput.
+
+    Publication times keep to a grid of the period while the node asks often enough: the
+    mean rate is the rate, and after a pause one state goes out, not a burst.
+
+    Parameters
+    ----------
+    now : float
+        The time at start, s: the full rate holds for ``idle_after`` from it.
+    idle_after : float
+        How long the stage must be at rest (no job or homing) before the idle rate, s.
+
+    """
+
+    def __init__(self, now: float = -math.inf, idle_after: float = IDLE_AFTER):
+        self.idle_after = idle_after
+        self.active_until = now + idle_after
+        self.last = -math.inf
+
+    def due(self, now: float, rate_hz: float, idle_rate_hz: float = 0.0,
+            busy: bool = False, changed: bool = False) -> bool:
+        """
+        Say whether a state should go out at ``now`` (and if so, count it as sent).
+
+        Parameters
+        ----------
+        now : float
+            Time of asking, s.
+        rate_hz : float
+            Full rate, Hz.
+        idle_rate_hz : float
+            Rate at rest, Hz; 0: the full rate always.
+        busy : bool
+            Whether a job or a homing run is active.
+        changed : bool
+            Whether what the state reports changed (an axis' mode or fault): due at once.
+
+        """
+        if busy:
+            self.active_until = now + self.idle_after
+        resting = idle_rate_hz > 0.0 and now >= self.active_until
+        period = 1.0 / (idle_rate_hz if resting else rate_hz)
+        nominal = self.last + period
+        if now >= nominal:
+            # on the grid unless a period or more behind: then from now, without a burst
+            self.last = nominal if now - nominal < period else now
+            return True
+        if changed:
+            self.last = now
+            return True
+        return False
 
 
 @dataclass
