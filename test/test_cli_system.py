@@ -269,9 +269,13 @@ def test_recording_a_20_s_circle_holds_every_state_and_the_report_links_its_file
     for topic, stamps in in_bag.items():
         lo, hi = (stamps[0], stamps[-1]) if stamps else (0, -1)
         seen = Counter(s for s in counter.stamps[topic] if lo <= s <= hi)
+        # the job done: 20 s of states at their rates (the axes 200 Hz, the stage 50 Hz).
+        # Aborted, it may have run a second or two, the rest at the idle rate (10 Hz): then
+        # only enough for the comparison below to mean something.
+        least = (1000 if topic != '/stage/state' else 500) if result == 'succeeded' else 20
         # how many this process received in the same span tells "not published" (both few)
         # from "not recorded" (the bag alone short)
-        assert len(stamps) > (1000 if topic != '/stage/state' else 500), (
+        assert len(stamps) > least, (
             f'{topic}: {len(stamps)} in the bag over {(hi - lo) * 1e-9:.1f} s, '
             f'{sum(seen.values())} received by this process in that span')
         # the messages another subscriber received in the bag's span are in the bag (as
