@@ -125,12 +125,13 @@ class StateSchedule:
     """
     When the stage node publishes its ``~/state``: at its rate, slower at rest, on a change.
 
-    A change of what it reports (an axis' mode or fault) goes out at once. The node asks on every axis state it takes in, and on a timer at the full rate for when
-    no states come. The timer alone does not keep the rate on a loaded machine: rclpy's
-    events executor takes a timer's tick through its event queue up to three times (the
-    check that finds it due, the dispatch, the check that re-arms it), so behind a backlog
-    of ``Q`` s of queued messages a timer of period ``P`` ticks about every
-    ``max(P, 3 Q)``. The axis states are handled at their throughput.
+    A change of what it reports (an axis' mode or fault) goes out at once. The node asks
+    on every axis state it takes in, and on a timer at the full rate for when no states
+    come. The timer alone does not keep the rate on a loaded machine: rclpy's events
+    executor takes a timer's tick through its event queue up to three times (the check that
+    finds it due, the dispatch, the check that re-arms it), so behind a backlog of ``Q`` s
+    of queued messages a timer of period ``P`` ticks about every ``max(P, 3 Q)``. The axis
+    states are handled at their throughput.
 
     Publication times keep to a grid of the period while the node asks often enough: the
     mean rate is the rate, and after a pause one state goes out, not a burst.
