@@ -53,8 +53,8 @@ def events_executor(context: Context | None = None) -> Executor:
     Return rclpy's events executor where this rclpy has it, else the single-threaded one.
 
     The events executor (C++) takes about a fifth of the single-threaded executor's CPU
-    time per message: for a process that takes in the axes' 200 Hz states, the difference
-    between a fifth of a core and a few percent.
+    time per message (figures for the client and the recorder at
+    :class:`piezoworm_ros.client.Spinner`).
     """
     try:
         from rclpy.experimental import EventsExecutor
