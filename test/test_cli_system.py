@@ -159,7 +159,10 @@ def up(tmp_path_factory):
 
 
 def test_state_prints_a_line_per_axis_and_the_stage(up):
-    proc = run('state')
+    # what is printed, not how soon: a new process' first state of each node came 0-2.8 s
+    # after its client was made (14 runs here), and once more than the default 5 s
+    # (DDS matching); the timeout itself is tested with a stage that does not exist
+    proc = run('state', '--timeout', '30')
     assert proc.returncode == 0, proc.stderr
     lines = proc.stdout.strip().splitlines()
     assert [ln.split()[0] for ln in lines] == ['x', 'y', 'stage'], proc.stdout
