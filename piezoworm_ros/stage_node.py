@@ -99,8 +99,10 @@ _GLOBAL_SPECS = [
     ParamSpec('idle_rate_hz', 0.0, 'rate of ~/state while the stage rests (no job or homing '
               'for 0.5 s; a change of an axis mode is published at once), Hz; 0 = always '
               'state_rate_hz', (0.0, 1000.0)),
-    ParamSpec('axis_timeout', 0.45, 'an axis with no state for this long is lost, s',
-              (0.01, 60.0)),
+    ParamSpec('axis_timeout', 0.45, 'an axis with no state for this long while a job moves '
+              'it is lost, s', (0.01, 60.0)),
+    ParamSpec('lone_axis_timeout', 0.25, 'an axis with no state for this long while the '
+              'other axes kept reporting is lost sooner, s (<= axis_timeout)', (0.01, 60.0)),
     ParamSpec('tolerance', 1e-7, "default distance to a job's last point within which it has "
               'arrived, m', (1e-9, 1e-3)),
     ParamSpec('settle_time', 0.05, 'a job succeeds once within tolerance of its last point '
@@ -138,6 +140,9 @@ def _stage_rules(axes: list[str]):
         if v['lookahead'] < 2.0 * v['chunk_period']:
             return (f'lookahead ({v["lookahead"]!r} s) must be at least twice chunk_period '
                     f'({v["chunk_period"]!r} s) so that the axes never run dry')
+        if v['lone_axis_timeout'] > v['axis_timeout']:
+            return (f'lone_axis_timeout ({v["lone_axis_timeout"]!r} s) must not exceed '
+                    f'axis_timeout ({v["axis_timeout"]!r} s)')
         if v['point_period'] > v['chunk_period']:
             return (f'point_period ({v["point_period"]!r} s) must not exceed chunk_period '
                     f'({v["chunk_period"]!r} s)')
@@ -415,8 +420,9 @@ class StageNode(Node):
 
     def settings(self) -> JobSettings:
         """Return the job parameters now."""
-        names = ('chunk_period', 'lookahead', 'start_delay', 'axis_timeout', 'tolerance',
-                 'settle_time', 'settle_timeout', 'pair_tolerance', 'plan_tolerance')
+        names = ('chunk_period', 'lookahead', 'start_delay', 'axis_timeout',
+                 'lone_axis_timeout', 'tolerance', 'settle_time', 'settle_timeout',
+                 'pair_tolerance', 'plan_tolerance')
         return JobSettings(**{n: float(self._p(n)) for n in names})
 
     # ------------------------------------------------------------------ axes

@@ -1,10 +1,10 @@
 """
 The stage node when a process dies or stops: installed executables as processes, over DDS.
 
-Each test starts its own x, y and stage (config/stage.yaml; defaults, so `axis_timeout` is
-the configured one) and kills or stops one of them with a signal mid-job. Every wait is
-bounded. Goals go through :class:`piezoworm_ros.client.StageClient`; the tests' own node only
-watches the states.
+Each test starts its own x, y and stage (config/stage.yaml; defaults, so `axis_timeout` and
+`lone_axis_timeout` are the configured ones) and kills or stops one of them with a signal
+mid-job. Every wait is bounded. Goals go through :class:`piezoworm_ros.client.StageClient`;
+the tests' own node only watches the states.
 """
 import os
 import signal
@@ -29,6 +29,7 @@ CONFIG = REPO_ROOT / 'config' / 'stage.yaml'
 WAIT = 30.0
 LOOKAHEAD = 0.5        # s, config/stage.yaml
 AXIS_TIMEOUT = 0.45    # s, config/stage.yaml
+ABORTED_WITHIN = 0.5   # s from an axis' SIGKILL to the goal's result at the client
 
 
 class Watch:
@@ -128,8 +129,8 @@ def test_axis_killed_mid_profile_aborts_with_the_reason_and_the_other_axis_holds
     assert res.message.startswith('axis x: no state for'), res.message
     print(f'goal aborted {took:.3f} s after the SIGKILL of x')
     # the stage's log stamps say whether it saw the silence late or its answer came late
-    assert took <= AXIS_TIMEOUT + 0.1, (took, res.message, f'killed at {killed_at:.3f}',
-                                        nodes['stage'].log(1000))
+    assert took <= ABORTED_WITHIN, (took, res.message, f'killed at {killed_at:.3f}',
+                                   nodes['stage'].log(1000))
     # y was stopped: it holds short of the end
     watch.until(lambda: watch.latest('y').mode == AxisState.MODE_HOLDING, 5.0, 'y holding')
     held = watch.latest('y').setpoint

@@ -98,6 +98,8 @@ def trajectory(names, points):
     ('x.travel_min', 0.03, 'must be below x.travel_max'),
     ('y.max_velocity', -1.0, 'y.max_velocity'),
     ('point_period', 0.09, 'must not exceed chunk_period'),
+    ('lone_axis_timeout', 0.5, 'must not exceed axis_timeout'),
+    ('axis_timeout', 0.2, 'must not exceed axis_timeout'),
 ])
 def test_bad_parameters_are_refused_with_a_reason(ros, name, value, reason):
     node, _ = ros
@@ -126,6 +128,7 @@ def test_good_parameter_is_taken(ros):
     # consistent only together: each against the other's default would be refused
     ({'chunk_period': 0.3, 'lookahead': 0.8}, ''),
     ({'x.travel_min': 0.03, 'x.travel_max': 0.04}, ''),
+    ({'axis_timeout': 0.2, 'lone_axis_timeout': 0.1}, ''),
     ({'lookahead': 0.06}, 'at least twice chunk_period'),
     ({'x.travel_max': -0.03}, 'must be below x.travel_max'),
     ({'path_speed': math.nan}, 'out of range'),   # the descriptor's range, as declared

@@ -539,6 +539,7 @@ def test_every_bad_input_is_refused_with_a_message_and_nothing_moves(stage):
     stage.path_pub.publish(Path())
     for name, value, reason in (('lookahead', 0.05, 'twice chunk_period'),
                                 ('axis_timeout', -1.0, 'axis_timeout'),
+                                ('lone_axis_timeout', 1.0, 'must not exceed axis_timeout'),
                                 ('path_speed', 'fast', 'type')):
         result = stage.set_parameter('stage', name, value)
         assert not result.successful and reason in result.reason, result.reason
@@ -640,18 +641,20 @@ def test_a_stalled_axis_aborts_the_move_off_plan_and_the_stage_recovers(stage, s
     x's node process stopped for 1.5 s mid-move: its loop (a process of its own) runs the
     points it holds, 0.5 s, then holds; the chunks that come in after the stall are stale or
     do not join, so x stays behind; the stage sees it off the plan, aborts with the reason,
-    stops both axes, and the next goal works. (axis_timeout 2 s for this job: a lost axis is
-    test_stage_node_faults_system's.)
+    stops both axes, and the next goal works. (axis_timeout and lone_axis_timeout 2 s for
+    this job: a lost axis is test_stage_node_faults_system's.)
     """
     stage.holding()
     x0, y0 = stage.here()
     assert stage.set_parameter('stage', 'axis_timeout', 2.0).successful
+    assert stage.set_parameter('stage', 'lone_axis_timeout', 2.0).successful
     try:   # accepted: the job is created, with the setting
         # 6.7 s long: this process may see the motion start a second or two late, and the
         # stall must still come mid-move
         job = stage.client.move_to_async(x0 + 3e-3, y0 + 1.5e-3,
                                          max_velocity=5e-4).wait_accepted(WAIT)
     finally:   # a job keeps the settings it was created with
+        assert stage.set_parameter('stage', 'lone_axis_timeout', 0.25).successful
         assert stage.set_parameter('stage', 'axis_timeout', 0.45).successful
     stage.until(lambda: stage.latest('x').setpoint > x0 + 5e-5, 10.0, 'moving')
     pid = stage_nodes['x'].proc.pid

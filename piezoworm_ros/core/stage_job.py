@@ -30,8 +30,9 @@ Phases of a job:
    the planned end, it aborts with what the axes showed.
 
 At any time: an axis that reports a fault, or (while streaming or arriving) that has sent
-no state for ``axis_timeout`` while the stage itself was stepped regularly, aborts the job
-and the other axes are stopped; :meth:`StageJob.cancel` and :meth:`StageJob.preempt` stop
+no state for ``axis_timeout``, or for ``lone_axis_timeout`` while another axis kept
+reporting, with the stage itself stepped regularly, aborts the job and the other axes are
+stopped; :meth:`StageJob.cancel` and :meth:`StageJob.preempt` stop
 every axis and end the job (``cancel`` once the axes hold, bounded by ``hold_wait``).
 
 Eq. (11) over a profile's window is accumulated from every control sample of the axes
@@ -230,6 +231,7 @@ class JobSettings:
     lookahead: float = 0.5
     start_delay: float = 0.3
     axis_timeout: float = 0.45
+    lone_axis_timeout: float = 0.25
     tolerance: float = 1e-7
     settle_time: float = 0.05
     settle_timeout: float = 2.0
@@ -601,6 +603,7 @@ class StageJob:
         s = self.settings
         bad, reasons = set(), []
         stepped_late = self._stepped_late
+        heard = [v.received for v in views if v is not None]
         for i, v in enumerate(views):
             if v is None:
                 bad.add(i)
@@ -608,14 +611,23 @@ class StageJob:
             elif v.mode == MODE_FAULT:
                 bad.add(i)
                 reasons.append(f'axis {self.names[i]} fault: {v.fault or "(no reason given)"}')
-            elif (now - v.received > s.axis_timeout and not stepped_late
-                  and self.phase in ('stream', 'arrive')):
+            elif not stepped_late and self.phase in ('stream', 'arrive'):
                 # a stage that was itself not stepped for a while has not read its queue
                 # yet: it judges silence at the next regular step. Before the motion the
                 # stop phase waits for fresh states instead (bounded by hold_wait)
+                silent = now - v.received
+                # the other axes heard from since: not a stage or a machine that is slow
+                # for every axis alike, so this one is lost sooner
+                alone = max(heard) - v.received
+                if silent > s.axis_timeout:
+                    why = f'(axis_timeout {s.axis_timeout:g} s)'
+                elif alone > s.lone_axis_timeout:
+                    why = (f'while the other axes reported (lone_axis_timeout '
+                           f'{s.lone_axis_timeout:g} s)')
+                else:
+                    continue
                 bad.add(i)
-                reasons.append(f'axis {self.names[i]}: no state for {now - v.received:.2f} s '
-                               f'(axis_timeout {s.axis_timeout:g} s)')
+                reasons.append(f'axis {self.names[i]}: no state for {silent:.2f} s {why}')
         return '; '.join(reasons), bad
 
     def _stop_done(self, v: AxisView) -> bool:

@@ -24,8 +24,8 @@ pytestmark = pytest.mark.unit
 
 LIM = [MoveLimits(1e-3, 1e-2, 1.0), MoveLimits(1e-3, 1e-2, 1.0)]
 SETTINGS = JobSettings(chunk_period=0.05, lookahead=0.5, start_delay=0.1, axis_timeout=0.3,
-                       tolerance=1e-7, settle_time=0.05, settle_timeout=2.0,
-                       plan_tolerance=1e-6, hold_wait=1.0)
+                       lone_axis_timeout=0.15, tolerance=1e-7, settle_time=0.05,
+                       settle_timeout=2.0, plan_tolerance=1e-6, hold_wait=1.0)
 DT = 0.01          # s, the stage's step period
 SAMPLE = 1e-3      # s, the fake axes' control sample period (coarse, to keep tests fast)
 
@@ -345,7 +345,7 @@ def test_small_transient_off_plan_is_tolerated():
     finished_ok(fin, axes, [0.0, 1e-3])
 
 
-def test_silent_axis_aborts_within_its_timeout_and_the_other_is_stopped():
+def test_silent_axis_aborts_within_its_lone_timeout_and_the_other_is_stopped():
     axes = [FakeAxis(), FakeAxis()]
     h = Harness(axes)
     lost = {}
@@ -355,10 +355,43 @@ def test_silent_axis_aborts_within_its_timeout_and_the_other_is_stopped():
         lost['t'] = h.t
     fin = h.run(profile_job(ramp_profile()), hooks=[(1.0, kill_x)])
     t_end = h.actions[-1][0]
-    assert fin.outcome == 'abort' and 'axis x: no state for' in fin.message
-    assert t_end - lost['t'] <= SETTINGS.axis_timeout + 2 * DT
+    assert fin.outcome == 'abort' and fin.message.startswith('axis x: no state for')
+    assert 'while the other axes reported (lone_axis_timeout 0.15 s)' in fin.message
+    # y kept reporting: x is lost after lone_axis_timeout, well before axis_timeout
+    # (its last state came up to a state period before the silence began)
+    lone = SETTINGS.lone_axis_timeout
+    assert lone - DT < t_end - lost['t'] <= lone + 2 * DT
     stops = [a for _, a in h.actions if isinstance(a, StopAxes)]
     assert stops[-1].axes == [1]
+
+
+def test_every_axis_silent_aborts_after_axis_timeout_not_the_lone_one():
+    axes = [FakeAxis(), FakeAxis()]
+    h = Harness(axes)
+    lost = {}
+
+    def kill_both(h):
+        axes[0].silent = axes[1].silent = True
+        lost['t'] = h.t
+    fin = h.run(profile_job(ramp_profile()), hooks=[(1.0, kill_both)])
+    t_end = h.actions[-1][0]
+    assert fin.outcome == 'abort' and '(axis_timeout 0.3 s)' in fin.message
+    assert 'axis x: no state for' in fin.message and 'axis y: no state for' in fin.message
+    assert SETTINGS.axis_timeout - DT < t_end - lost['t'] <= SETTINGS.axis_timeout + 2 * DT
+
+
+@pytest.mark.parametrize('gap', [0.1, 0.14])
+def test_one_axis_silent_shorter_than_its_lone_timeout_is_not_lost(gap):
+    axes = [FakeAxis(), FakeAxis()]
+    h = Harness(axes)
+
+    def mute(h):
+        axes[0].silent = True
+
+    def unmute(h):
+        axes[0].silent = False
+    fin = h.run(profile_job(ramp_profile()), hooks=[(1.0, mute), (1.0 + gap, unmute)])
+    finished_ok(fin, axes, [0.0, 200e-6])
 
 
 def test_axis_fault_aborts_with_its_reason_and_the_other_is_stopped():
