@@ -31,9 +31,10 @@ Phases of a job:
 
 At any time: an axis that reports a fault, or (while streaming or arriving) that has sent
 no state for ``axis_timeout``, or for ``lone_axis_timeout`` while another axis kept
-reporting, with the stage itself stepped regularly, aborts the job and the other axes are
-stopped; :meth:`StageJob.cancel` and :meth:`StageJob.preempt` stop
-every axis and end the job (``cancel`` once the axes hold, bounded by ``hold_wait``).
+reporting, aborts the job and the other axes are stopped (not judged at the first step
+after a pause of the stage itself, whose queue is still unread);
+:meth:`StageJob.cancel` and :meth:`StageJob.preempt` stop every axis and end the job
+(``cancel`` once the axes hold, bounded by ``hold_wait``).
 
 Eq. (11) over a profile's window is accumulated from every control sample of the axes
 (:class:`SampleBlock`, on the axes' common sample grid) when they send them, else from
@@ -86,9 +87,12 @@ class StepSchedule:
     plus up to a state period (5 ms at 200 Hz) since they arrived. Stepped instead on the
     arrival of a state that leaves every axis' newest state received within
     ``fresh_within`` of now (and at least ``0.8 period`` after the last step), it judges them
-    on states about as old as their delivery. A timer that calls :meth:`on_timer` every
-    ``period`` steps the job when no such state came for ``1.5 period``: an axis gone
-    silent must still time out, and axes slower than 200 Hz still get their steps.
+    on states about as old as their delivery. When no such state came for ``1.5 period``
+    (an axis gone silent, axes slower than 200 Hz), the next state of any axis steps the
+    job, and so does a timer that calls :meth:`on_timer` every ``period`` for when no state
+    comes at all: an axis gone silent must still time out. The other axes' states must
+    step the job then, not the timer alone: rclpy's events executor delays a timer behind a
+    backlog of messages (see :class:`StateSchedule`).
 
     Parameters
     ----------
@@ -110,8 +114,11 @@ class StepSchedule:
 
         ``received``: the arrival time of each axis' newest state (-inf: none yet), s.
         """
-        return (now - self.last_step >= 0.8 * self.period
-                and all(now - r <= self.fresh_within for r in received))
+        since = now - self.last_step
+        if not all(math.isfinite(r) for r in received):
+            return False
+        return since >= 1.5 * self.period or (
+            since >= 0.8 * self.period and all(now - r <= self.fresh_within for r in received))
 
     def on_timer(self, now: float) -> bool:
         """Say whether the timer should step the job at ``now`` (no fresh states came)."""
@@ -434,7 +441,8 @@ class StageJob:
         self._last_chunk = -math.inf
         self._last_feedback = -math.inf
         self._last_step = None
-        self._stepped_late = False
+        self._stepped_late = False     # this step comes after a pause of the stage
+        self._late_before = False      # and so did the one before it
         self._off_since: dict[int, float] = {}
         self._settled_since: float | None = None
         self._last_stamp = [-math.inf] * n_axes
@@ -465,8 +473,13 @@ class StageJob:
         if self.created is None:
             self.created = now
         actions: list = []
-        self._stepped_late = self._last_step is not None and (
+        late = self._last_step is not None and (
             now - self._last_step > 0.5 * self.settings.axis_timeout)
+        # the first step after a pause of the stage itself judges no silence (its queue is
+        # still unread); a stage stepped late time after time is reading its queue, and
+        # must still see an axis that went silent
+        self._stepped_late = late and not self._late_before
+        self._late_before = late
         self._last_step = now
         try:
             self._step(now, list(views), actions)

@@ -423,6 +423,22 @@ def test_late_or_bursty_states_still_end_at_the_last_point(latency, burst):
     assert fin.fields['samples'] == round(1.0 / SAMPLE)
 
 
+def test_an_axis_silent_while_the_stage_steps_only_rarely_still_aborts():
+    """A stage stepped every 0.2 s (every step late) must still see the silent axis."""
+    axes = [FakeAxis(), FakeAxis()]
+    h = Harness(axes)
+    h.stage_paused += [(k * 0.2 + 0.005, k * 0.2 + 0.195) for k in range(3, 100)]
+    lost = {}
+
+    def kill_x(h):
+        axes[0].silent = True
+        lost['t'] = h.t
+    fin = h.run(profile_job(ramp_profile()), hooks=[(1.0, kill_x)])
+    assert fin.outcome == 'abort' and fin.message.startswith('axis x: no state for')
+    # judged at the second late step after the silence is long enough: not skipped forever
+    assert h.actions[-1][0] - lost['t'] <= SETTINGS.lone_axis_timeout + 2 * 0.2
+
+
 def test_stage_stepped_late_does_not_take_its_own_pause_for_a_lost_axis():
     axes = [FakeAxis(), FakeAxis()]
     h = Harness(axes)

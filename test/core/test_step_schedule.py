@@ -30,18 +30,23 @@ def arrivals(phases, state_period=0.005, silent_after=None, seed=1):
     return sorted(events)
 
 
-def run(events, n_axes=2, schedule=None, tick_phase=TICK_PHASE):
+def run(events, n_axes=2, schedule=None, tick_phase=TICK_PHASE, tick_period=STEP_PERIOD):
     """
-    Step as the node does; return (step times, per-step view ages, which steps were timed).
+    Step as the node does; return (step times, per-step view ages, steps not on a fresh moment).
+
+    A step is not on a fresh moment when the timer made it, or a state while the other
+    axes' newest states were older than FRESH_WITHIN.
 
     ``schedule`` None: the plain fixed timer (a step at every tick), for comparison.
+    ``tick_period``: how often the timer really ticks (an events executor behind a backlog
+    ticks a 10 ms timer far less often).
     """
     received = [-np.inf] * n_axes
     stamp = [-np.inf] * n_axes
-    ticks = np.arange(tick_phase, DURATION, STEP_PERIOD)
+    ticks = np.arange(tick_phase, DURATION, tick_period)
     merged = sorted([(t, 'state', e) for t, *e in events] + [(t, 'tick', None) for t in ticks],
                     key=lambda item: item[0])
-    steps, ages, by_timer = [], [], []
+    steps, ages, not_fresh = [], [], []
     for now, kind, event in merged:
         if kind == 'state':
             axis, stamped = event
@@ -54,14 +59,14 @@ def run(events, n_axes=2, schedule=None, tick_phase=TICK_PHASE):
                 schedule.stepped(now)
             steps.append(now)
             ages.append([now - s for s in stamp])
-            by_timer.append(kind == 'tick')
-    return np.array(steps), np.array(ages), np.array(by_timer)
+            not_fresh.append(kind == 'tick' or any(now - r > FRESH_WITHIN for r in received))
+    return np.array(steps), np.array(ages), np.array(not_fresh)
 
 
 @pytest.mark.parametrize('phase_b', [0.0, 0.001, 0.0025, 0.0039, 0.0049])
 def test_steps_judge_the_axes_on_states_about_as_old_as_their_delivery(phase_b):
     events = arrivals([0.0, phase_b])
-    steps, ages, by_timer = run(events, schedule=StepSchedule())
+    steps, ages, not_fresh = run(events, schedule=StepSchedule())
     # a fixed timer's phase against the states is arbitrary (and drifts): over all of them
     timer_median = np.mean([np.median(run(events, tick_phase=p)[1])
                             for p in np.linspace(0.0, STEP_PERIOD, 20, endpoint=False)])
@@ -71,20 +76,31 @@ def test_steps_judge_the_axes_on_states_about_as_old_as_their_delivery(phase_b):
     assert intervals.max() <= 1.5 * STEP_PERIOD + STEP_PERIOD
     assert steps.size >= 0.8 * DURATION / STEP_PERIOD
     # out of phase or not, two 200 Hz axes give a fresh moment in (nearly) every period
-    assert by_timer.mean() <= 0.05, by_timer.mean()
+    assert not_fresh.mean() <= 0.05, not_fresh.mean()
     # a step on a state: each newest state arrived within FRESH_WITHIN, after its delivery
     worst = FRESH_WITHIN + LATENCY + JITTER / 2
-    assert ages[~by_timer].max() <= worst + 1e-12, ages[~by_timer].max()
+    assert ages[~not_fresh].max() <= worst + 1e-12, ages[~not_fresh].max()
     # and younger than on a fixed timer, whose states are up to a state period older
     assert np.median(ages) < timer_median - 0.5e-3, (np.median(ages), timer_median)
 
 
-def test_an_axis_gone_silent_still_gets_the_job_stepped_by_the_timer():
+@pytest.mark.parametrize('tick_period', [STEP_PERIOD, 0.3, 10.0])
+def test_an_axis_gone_silent_still_gets_the_job_stepped_every_period_or_two(tick_period):
     events = arrivals([0.0, 0.002], silent_after=0.5)
-    steps, _, by_timer = run(events, schedule=StepSchedule())
+    steps, _, not_fresh = run(events, schedule=StepSchedule(), tick_period=tick_period)
     after = steps > 0.5 + LATENCY + JITTER
-    assert by_timer[after].all()
-    # the job keeps being stepped (it must see the silence and time the axis out)
+    # the job keeps being stepped (it must see the silence and time the axis out), on the
+    # other axis' states even when the timer is held up
+    assert np.diff(steps[after]).max() <= 1.5 * STEP_PERIOD + 0.005 + JITTER
+    assert steps[-1] >= DURATION - 2.5 * STEP_PERIOD
+
+
+def test_no_state_at_all_still_gets_the_job_stepped_by_the_timer():
+    events = arrivals([0.0, 0.002], state_period=0.005)
+    events = [e for e in events if e[0] < 0.5]       # both axes (or the transport) silent
+    steps, _, not_fresh = run(events, schedule=StepSchedule())
+    after = steps > 0.5
+    assert not_fresh[after].all()
     assert np.diff(steps[after]).max() <= 1.5 * STEP_PERIOD + STEP_PERIOD
     assert steps[-1] >= DURATION - 2.5 * STEP_PERIOD
 
