@@ -14,13 +14,12 @@ import time
 from conftest import outcome, REPO_ROOT
 import numpy as np
 from piezoworm_interfaces.msg import AxisState, StageState
-from piezoworm_ros.client import StageClient
+from piezoworm_ros.client import Spinner, StageClient
 from piezoworm_ros.launch_free import child_pids, NodeSet
 from piezoworm_ros.ros_time import seconds
 import pytest
 import rclpy
 from rclpy.context import Context
-from rclpy.executors import SingleThreadedExecutor
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 
 pytestmark = pytest.mark.system
@@ -47,10 +46,7 @@ class Watch:
             self.node.create_subscription(AxisState, f'/{a}/state',
                                           lambda m, a=a: self._on_state(a, m), qos)
         self.node.create_subscription(StageState, '/stage/state', self._on_stage, 10)
-        self.executor = SingleThreadedExecutor(context=self.context)
-        self.executor.add_node(self.node)
-        self.thread = threading.Thread(target=self.executor.spin, daemon=True)
-        self.thread.start()
+        self.spinner = Spinner(self.node, self.context, 'stage_faults_watch')
 
     def _on_state(self, a, m):
         with self.lock:
@@ -73,7 +69,7 @@ class Watch:
         raise AssertionError(f'{what} not reached within {timeout} s')
 
     def close(self):
-        self.executor.shutdown(timeout_sec=1.0)
+        self.spinner.stop()
         self.node.destroy_node()
         self.context.try_shutdown()
 
@@ -130,7 +126,7 @@ def test_axis_killed_mid_profile_aborts_with_the_reason_and_the_other_axis_holds
     print(f'goal aborted {took:.3f} s after the SIGKILL of x')
     # the stage's log stamps say whether it saw the silence late or its answer came late
     assert took <= ABORTED_WITHIN, (took, res.message, f'killed at {killed_at:.3f}',
-                                   nodes['stage'].log(1000))
+                                    nodes['stage'].log(1000))
     # y was stopped: it holds short of the end
     watch.until(lambda: watch.latest('y').mode == AxisState.MODE_HOLDING, 5.0, 'y holding')
     held = watch.latest('y').setpoint
