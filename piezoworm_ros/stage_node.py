@@ -82,6 +82,9 @@ AGE_WINDOW = 1000          # receipts kept per axis for the age and clock-offset
 OFFSET_WINDOW = 1.0        # s of receipts over which the clock offset is taken (least age)
 SHUTDOWN_FLUSH = 0.2       # s spun after the last stop at shutdown, so that it leaves
 MAX_JOB_DURATION = 3600.0  # s, longest profile or path the stage takes
+# s: a publish to one axis held this long while those to the others went at once means the
+# axis is gone (Fast DDS holds it 1 s on a shared-memory lock its killed process held)
+BLOCKED_PUBLISH = 0.3
 HOMING_RUNS = 'the stage is homing: wait for ~/home to end, or call ~/stop'
 
 AXES_SPEC = ParamSpec('axes', ['x', 'y'], 'names of the axis nodes (the first is '
@@ -245,6 +248,7 @@ class AxisLink:
     limits: dict | None = None                             # the axis node's own limits
     limits_asked: bool = False
     sample_gaps: int = 0
+    blocked: float = 0.0          # s the last message to it was held (0: none since a state)
 
     def note_receipt(self, received: float, age: float) -> None:
         """Count a state received at ``received`` with ``age`` = receipt - stamp, s."""
@@ -443,6 +447,7 @@ class StageNode(Node):
             self._state_due = True     # at rest too: a new mode or fault goes out at once
         link.view = AxisView(stamp, now, msg.setpoint, msg.position, msg.mode, msg.fault,
                              stop_stamp=seconds(msg.stop_stamp))
+        link.blocked = 0.0
         if not link.limits_asked:
             self._ask_limits(index)
         if self._active is not None and self._step_schedule.on_state(
@@ -486,6 +491,7 @@ class StageNode(Node):
         for link in self._links:
             if link.view is not None:
                 link.view.samples, link.samples = link.samples, []
+                link.view.blocked = link.blocked
             views.append(link.view)
         return views
 
@@ -855,15 +861,38 @@ class StageNode(Node):
     def _send_chunk(self, chunk: SendChunk) -> None:
         stamp = float(chunk.times[0])
         offsets = [to_duration(t - stamp) for t in chunk.times]
-        for i, pub in enumerate(self._traj_pub):
+        messages = []
+        for i in range(len(self._traj_pub)):
             msg = JointTrajectory()
             msg.header.stamp = to_time(stamp)
             msg.header.frame_id = 'stage'
             msg.joint_names = [self.axes[i]]
             msg.points = [JointTrajectoryPoint(positions=[float(p)], time_from_start=d)
                           for p, d in zip(chunk.positions[i], offsets)]
-            pub.publish(msg)
+            messages.append(msg)
+        self._publish_to_axes(list(range(len(messages))), messages)
         self._chunks_sent += 1
+
+    def _publish_to_axes(self, axes: list[int], messages: list[JointTrajectory]) -> None:
+        """
+        Publish ``messages[k]`` on axis ``axes[k]``'s trajectory topic, timing each.
+
+        rclpy holds the GIL in ``publish``, so a message that Fast DDS holds on a lock of a
+        killed axis' shared memory stops this whole process; one held while the others went
+        at once names that axis (:attr:`AxisLink.blocked`, read by the job at its next step).
+        """
+        took = []
+        for i, msg in zip(axes, messages):
+            start = time.monotonic()
+            self._traj_pub[i].publish(msg)
+            took.append(time.monotonic() - start)
+        for k, i in enumerate(axes):
+            others = took[:k] + took[k + 1:]
+            if took[k] > BLOCKED_PUBLISH and all(t < 0.1 * took[k] for t in others):
+                self._links[i].blocked = took[k]
+                self.get_logger().warning(
+                    f'a message to axis {self.axes[i]} was held {took[k]:.2f} s in the '
+                    'middleware (its process died or stopped)')
 
     def _stop_axes(self, axes) -> None:
         """
@@ -873,10 +902,12 @@ class StageNode(Node):
         the newest stop it carried out, which tells the job its stop is done.
         """
         stamp = to_time(now_s(self))
+        messages = []
         for i in axes:
             msg = JointTrajectory(joint_names=[self.axes[i]])
             msg.header.stamp = stamp
-            self._traj_pub[i].publish(msg)
+            messages.append(msg)
+        self._publish_to_axes(list(axes), messages)
 
     def _feedback(self, active: ActiveJob, fb: Feedback) -> None:
         gh = active.goal_handle
