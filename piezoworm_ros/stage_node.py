@@ -248,7 +248,6 @@ class AxisLink:
     limits: dict | None = None                             # the axis node's own limits
     limits_asked: bool = False
     sample_gaps: int = 0
-    blocked: float = 0.0          # s the last message to it was held (0: none since a state)
 
     def note_receipt(self, received: float, age: float) -> None:
         """Count a state received at ``received`` with ``age`` = receipt - stamp, s."""
@@ -447,7 +446,6 @@ class StageNode(Node):
             self._state_due = True     # at rest too: a new mode or fault goes out at once
         link.view = AxisView(stamp, now, msg.setpoint, msg.position, msg.mode, msg.fault,
                              stop_stamp=seconds(msg.stop_stamp))
-        link.blocked = 0.0
         if not link.limits_asked:
             self._ask_limits(index)
         if self._active is not None and self._step_schedule.on_state(
@@ -491,7 +489,6 @@ class StageNode(Node):
         for link in self._links:
             if link.view is not None:
                 link.view.samples, link.samples = link.samples, []
-                link.view.blocked = link.blocked
             views.append(link.view)
         return views
 
@@ -861,7 +858,7 @@ class StageNode(Node):
     def _send_chunk(self, chunk: SendChunk) -> None:
         stamp = float(chunk.times[0])
         offsets = [to_duration(t - stamp) for t in chunk.times]
-        messages = []
+        messages = {}
         for i in range(len(self._traj_pub)):
             msg = JointTrajectory()
             msg.header.stamp = to_time(stamp)
@@ -869,29 +866,31 @@ class StageNode(Node):
             msg.joint_names = [self.axes[i]]
             msg.points = [JointTrajectoryPoint(positions=[float(p)], time_from_start=d)
                           for p, d in zip(chunk.positions[i], offsets)]
-            messages.append(msg)
-        self._publish_to_axes(list(range(len(messages))), messages)
+            messages[i] = msg
+        self._publish_to_axes(messages)
         self._chunks_sent += 1
 
-    def _publish_to_axes(self, axes: list[int], messages: list[JointTrajectory]) -> None:
+    def _publish_to_axes(self, messages: dict[int, JointTrajectory]) -> None:
         """
-        Publish ``messages[k]`` on axis ``axes[k]``'s trajectory topic, timing each.
+        Publish ``messages[i]`` on axis i's trajectory topic, timing each.
 
         rclpy holds the GIL in ``publish``, so a message that Fast DDS holds on a lock of a
         killed axis' shared memory stops this whole process; one held while the others went
-        at once names that axis (:attr:`AxisLink.blocked`, read by the job at its next step).
+        at once names that axis: its view's ``blocked`` (a newer state replaces the view),
+        read by the job at its next step.
         """
-        took = []
-        for i, msg in zip(axes, messages):
+        took = {}
+        for i, msg in messages.items():
             start = time.monotonic()
             self._traj_pub[i].publish(msg)
-            took.append(time.monotonic() - start)
-        for k, i in enumerate(axes):
-            others = took[:k] + took[k + 1:]
-            if took[k] > BLOCKED_PUBLISH and all(t < 0.1 * took[k] for t in others):
-                self._links[i].blocked = took[k]
+            took[i] = time.monotonic() - start
+        for i, held in took.items():
+            view = self._links[i].view
+            if (held > BLOCKED_PUBLISH and view is not None
+                    and all(t < 0.1 * held for j, t in took.items() if j != i)):
+                view.blocked = held
                 self.get_logger().warning(
-                    f'a message to axis {self.axes[i]} was held {took[k]:.2f} s in the '
+                    f'a message to axis {self.axes[i]} was held {held:.2f} s in the '
                     'middleware (its process died or stopped)')
 
     def _stop_axes(self, axes) -> None:
@@ -902,12 +901,12 @@ class StageNode(Node):
         the newest stop it carried out, which tells the job its stop is done.
         """
         stamp = to_time(now_s(self))
-        messages = []
+        messages = {}
         for i in axes:
             msg = JointTrajectory(joint_names=[self.axes[i]])
             msg.header.stamp = stamp
-            messages.append(msg)
-        self._publish_to_axes(list(axes), messages)
+            messages[i] = msg
+        self._publish_to_axes(messages)
 
     def _feedback(self, active: ActiveJob, fb: Feedback) -> None:
         gh = active.goal_handle

@@ -214,7 +214,7 @@ class AxisView:
     ``stop_stamp`` is the time the stage gave the newest stop this axis has carried out
     (:class:`StopAxes`; -inf: none). ``blocked`` is how long the middleware held the
     stage's last message to this axis while its messages to the other axes went at once,
-    since the axis' newest state (0: not held), s.
+    after this state (0: not held), s.
     """
 
     stamp: float
