@@ -639,23 +639,33 @@ def test_a_stalled_axis_aborts_the_move_off_plan_and_the_stage_recovers(stage, s
     A stalled axis aborts the move off plan, and the stage recovers.
 
     x's node process stopped for 1.5 s mid-move: its loop (a process of its own) runs the
-    points it holds, 0.5 s, then holds; the chunks that come in after the stall are stale or
-    do not join, so x stays behind; the stage sees it off the plan, aborts with the reason,
-    stops both axes, and the next goal works. (axis_timeout and lone_axis_timeout 2 s for
-    this job: a lost axis is test_stage_node_faults_system's.)
+    points it holds, 1.3 s (the job's lookahead), then holds; the chunks that come in after
+    the stall are stale or do not join, so x stays behind; the stage sees it off the plan,
+    aborts with the reason, stops both axes, and the next goal works. (axis_timeout and
+    lone_axis_timeout 2 s for this job: a lost axis is test_stage_node_faults_system's.)
+
+    The lookahead outlasts a freeze of y's node: a process stopped while it writes to a
+    reader's Fast DDS shared-memory port holds that port's lock, y's next message to the
+    same reader (the stage) waits 1 s for it, and rclpy holds the GIL meanwhile, so y takes
+    in no chunk for 1 s. With the default 0.5 s y ran dry and was named off the plan in
+    about one trial in 12 (with the defaults the stage names the silent x before that). A
+    longer stop is no better: after a 2.5 s stop Fast DDS gave up x's port for good in one
+    trial of 12, and x never heard the stage again.
     """
     stage.holding()
     x0, y0 = stage.here()
-    assert stage.set_parameter('stage', 'axis_timeout', 2.0).successful
-    assert stage.set_parameter('stage', 'lone_axis_timeout', 2.0).successful
-    try:   # accepted: the job is created, with the setting
+    settings = (('axis_timeout', 2.0, 0.45), ('lone_axis_timeout', 2.0, 0.25),
+                ('lookahead', 1.3, 0.5))
+    for name, value, _ in settings:
+        assert stage.set_parameter('stage', name, value).successful
+    try:   # accepted: the job is created, with the settings
         # 6.7 s long: this process may see the motion start a second or two late, and the
         # stall must still come mid-move
         job = stage.client.move_to_async(x0 + 3e-3, y0 + 1.5e-3,
                                          max_velocity=5e-4).wait_accepted(WAIT)
     finally:   # a job keeps the settings it was created with
-        assert stage.set_parameter('stage', 'lone_axis_timeout', 0.25).successful
-        assert stage.set_parameter('stage', 'axis_timeout', 0.45).successful
+        for name, _, default in reversed(settings):
+            assert stage.set_parameter('stage', name, default).successful
     stage.until(lambda: stage.latest('x').setpoint > x0 + 5e-5, 10.0, 'moving')
     pid = stage_nodes['x'].proc.pid
     os.kill(pid, signal.SIGSTOP)
