@@ -75,12 +75,17 @@ class Watch:
 
 
 @pytest.fixture
-def rig(tmp_path):
-    """Start x, y and the stage; (the NodeSet, a Watch, a StageClient)."""
+def rig(request, tmp_path):
+    """
+    Start x, y and the stage; (the NodeSet, a Watch, a StageClient).
+
+    Parametrised indirectly, the parameter is a dict of stage parameters over
+    ``config/stage.yaml``.
+    """
     nodes = NodeSet(log_dir=tmp_path)
     for a in 'xy':
         nodes.add('axis_node', a, params_file=CONFIG)
-    nodes.add('stage_node', 'stage', params_file=CONFIG,
+    nodes.add('stage_node', 'stage', getattr(request, 'param', None), params_file=CONFIG,
               ready_when=lambda m: m.mode == StageState.MODE_HOLDING)
     watch = stage = None
     try:
@@ -266,6 +271,32 @@ def test_stage_stopped_near_a_profile_end_never_reports_a_false_success(rig):
         outcomes.append((res.status, res.message, y.setpoint - ys[-1]))
         watch.until(lambda: watch.stage.mode == StageState.MODE_HOLDING, 10.0, 'holding')
     print(outcomes)
+
+
+@pytest.mark.parametrize('rig', [{'lookahead': 1.3}], indirect=True)
+def test_stage_stopped_for_1_s_mid_move_rides_it_out_with_a_lookahead_over_1_s(rig):
+    """
+    SIGSTOP of the stage for 1 s mid-move, with a lookahead of 1.3 s: the move succeeds.
+
+    The 1 s is how long Fast DDS holds a process whose message meets a shared-memory port
+    locked by a process that died or stopped; the axes run on the points they hold, and the
+    stage, resumed, streams on from where it was and judges the axes on fresh states.
+    """
+    nodes, watch, stage = rig
+    x0, y0 = watch.latest('x').setpoint, watch.latest('y').setpoint
+    job = stage.move_to_async(x0 + 2e-3, y0).wait_accepted(WAIT)
+    started(watch, 'x', by=2e-4, since=x0)
+    pid = nodes['stage'].proc.pid
+    os.kill(pid, signal.SIGSTOP)
+    try:
+        time.sleep(1.0)
+    finally:
+        os.kill(pid, signal.SIGCONT)
+    res = outcome(job, 10.0)
+    assert res.status == 'succeeded', res.message
+    x = watch.latest('x')
+    assert x.setpoint == pytest.approx(x0 + 2e-3, abs=1e-12)
+    assert abs(x.position - (x0 + 2e-3)) <= 1e-7
 
 
 def test_stage_killed_mid_profile_the_axes_hold_within_the_lookahead(rig):

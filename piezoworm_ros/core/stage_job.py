@@ -444,8 +444,10 @@ class StageJob:
         self._last_chunk = -math.inf
         self._last_feedback = -math.inf
         self._last_step = None
-        self._stepped_late = False     # this step comes after a pause of the stage
-        self._late_before = False      # and so did the one before it
+        # the first step after a pause of the stage itself (a late step after a late one
+        # is the same pause); silence is counted from then
+        self._resumed_at = -math.inf
+        self._late_before = False
         self._off_since: dict[int, float] = {}
         self._settled_since: float | None = None
         self._last_stamp = [-math.inf] * n_axes
@@ -478,10 +480,13 @@ class StageJob:
         actions: list = []
         late = self._last_step is not None and (
             now - self._last_step > 0.5 * self.settings.axis_timeout)
-        # the first step after a pause of the stage itself judges no silence (its queue is
-        # still unread); a stage stepped late time after time is reading its queue, and
-        # must still see an axis that went silent
-        self._stepped_late = late and not self._late_before
+        # after a pause of the stage itself its queue is unread: the node takes in each
+        # axis' backlog in turn, stepping the job in between, so an axis' silence counts
+        # only from the end of the pause. A stage stepped late time after time is reading
+        # its queue and must still see an axis that went silent: the first late step of a
+        # run counts
+        if late and not self._late_before:
+            self._resumed_at = now
         self._late_before = late
         self._last_step = now
         try:
@@ -618,7 +623,6 @@ class StageJob:
     def _axis_problem(self, now: float, views: list) -> tuple[str, set]:
         s = self.settings
         bad, reasons = set(), []
-        stepped_late = self._stepped_late
         heard = [v.received for v in views if v is not None]
         for i, v in enumerate(views):
             if v is None:
@@ -635,23 +639,24 @@ class StageJob:
                 reasons.append(f'axis {self.names[i]}: no state for {now - v.received:.2f} s '
                                f'and a message to it held {v.blocked:.2f} s in the middleware '
                                '(its process died or stopped)')
-            elif not stepped_late and self.phase in ('stream', 'arrive'):
-                # a stage that was itself not stepped for a while has not read its queue
-                # yet: it judges silence at the next regular step. Before the motion the
-                # stop phase waits for fresh states instead (bounded by hold_wait)
-                silent = now - v.received
+            elif self.phase in ('stream', 'arrive'):
+                # before the motion the stop phase waits for fresh states instead (bounded
+                # by hold_wait)
+                since = max(v.received, self._resumed_at)
+                silent = now - since
                 # the other axes heard from since: not a stage or a machine that is slow
-                # for every axis alike, so this one is lost sooner
-                alone = max(heard) - v.received
+                # for every axis alike, so this one is lost sooner; but not within
+                # axis_timeout of a pause, while the backlogs are read one after the other
+                alone = max(heard) - since
                 if silent > s.axis_timeout:
                     why = f'(axis_timeout {s.axis_timeout:g} s)'
-                elif alone > s.lone_axis_timeout:
+                elif alone > s.lone_axis_timeout and now - self._resumed_at > s.axis_timeout:
                     why = (f'while the other axes reported (lone_axis_timeout '
                            f'{s.lone_axis_timeout:g} s)')
                 else:
                     continue
                 bad.add(i)
-                reasons.append(f'axis {self.names[i]}: no state for {silent:.2f} s {why}')
+                reasons.append(f'axis {self.names[i]}: no state for {now - v.received:.2f} s {why}')
         return '; '.join(reasons), bad
 
     def _stop_done(self, v: AxisView) -> bool:

@@ -126,7 +126,14 @@ class Harness:
         self.transport = transport
         self.actions = []
         self.stage_paused = []         # (from, to): the stage is not stepped (SIGSTOP)
+        # after a pause the node takes in each axis' queued states in turn: axis i's
+        # backlog is read this long after the pause (until then the stage has the view it
+        # had before the pause; those states are received when read)
+        self.backlog_read = [0.0] * len(axes)
         self.drop_chunks_after = math.inf
+        self._paused_from = None       # the stage's pause going on, or the last one
+        self._paused_views = None
+        self._resumed = None
 
     def deliver(self, action):
         if isinstance(action, SendChunk):
@@ -137,6 +144,18 @@ class Harness:
         elif isinstance(action, StopAxes):
             for i in action.axes:
                 self.axes[i].inbox.append((self.t + self.transport, self.t))
+
+    def read_view(self, i, ax):
+        """Return the stage's view of axis ``i`` at a step, its backlog read as the node does."""
+        if self._resumed is None:
+            return ax.take_view()
+        read_at = self._resumed + self.backlog_read[i]
+        if self.t < read_at:
+            return self._paused_views[i]
+        view = ax.take_view()
+        if view is not None and self._paused_from <= view.received < read_at:
+            view.received = read_at
+        return view
 
     def warm(self, duration):
         """Let the axes run (and their states arrive) before a job."""
@@ -155,8 +174,13 @@ class Harness:
             for ax in self.axes:
                 ax.advance(self.t)
             if any(a <= self.t < b for a, b in self.stage_paused):
+                if self._paused_from is None or self._resumed is not None:
+                    self._paused_from, self._resumed = self.t, None
+                    self._paused_views = [ax.view for ax in self.axes]
                 continue
-            views = [ax.take_view() for ax in self.axes]
+            if self._paused_from is not None and self._resumed is None:
+                self._resumed = self.t
+            views = [self.read_view(i, ax) for i, ax in enumerate(self.axes)]
             for action in job.step(self.t, views):
                 self.actions.append((self.t, action))
                 self.deliver(action)
@@ -452,9 +476,38 @@ def test_an_axis_whose_message_the_middleware_held_is_lost_at_the_next_step():
     assert fin.outcome == 'abort'
     assert fin.message.startswith('axis x: no state for'), fin.message
     assert 'held 1.00 s in the middleware' in fin.message
-    # at the first step after the freeze, which judges no silence (a pause of the stage)
+    # at the first step after the freeze, where no silence counts yet (a pause of the stage)
     assert h.actions[-1][0] == pytest.approx(2.0)
     assert [a for _, a in h.actions if isinstance(a, StopAxes)][-1].axes == [1]
+
+
+@pytest.mark.parametrize('backlog_read', [[0.0, 0.0], [0.05, 0.0], [0.0, 0.2]])
+def test_a_stage_resumed_from_a_1_s_pause_rides_it_out_with_a_long_lookahead(backlog_read):
+    """The axes' backlogs are read one after the other: no axis is taken for lost."""
+    axes = [FakeAxis(), FakeAxis()]
+    h = Harness(axes)
+    h.stage_paused.append((1.0, 2.0))
+    h.backlog_read = backlog_read
+    settings = dataclasses.replace(SETTINGS, lookahead=1.3)
+    fin = h.run(profile_job(ramp_profile(duration=3.0), settings))
+    finished_ok(fin, axes, [0.0, 200e-6])
+
+
+def test_an_axis_lost_during_a_pause_of_the_stage_is_named_after_it():
+    axes = [FakeAxis(), FakeAxis()]
+    h = Harness(axes)
+    h.stage_paused.append((1.0, 2.0))
+    h.backlog_read = [0.0, 0.05]
+
+    def kill_x(h):
+        axes[0].silent = True
+    settings = dataclasses.replace(SETTINGS, lookahead=1.3)
+    fin = h.run(profile_job(ramp_profile(duration=3.0), settings), hooks=[(1.5, kill_x)])
+    assert fin.outcome == 'abort'
+    assert fin.message.startswith('axis x: no state for'), fin.message
+    assert 'axis y' not in fin.message
+    # silence counted from the end of the pause, and axis_timeout allowed for the backlogs
+    assert 2.0 + SETTINGS.axis_timeout < h.actions[-1][0] <= 2.0 + SETTINGS.axis_timeout + 2 * DT
 
 
 def test_stage_stepped_late_does_not_take_its_own_pause_for_a_lost_axis():
