@@ -656,7 +656,8 @@ class StageJob:
                 else:
                     continue
                 bad.add(i)
-                reasons.append(f'axis {self.names[i]}: no state for {now - v.received:.2f} s {why}')
+                reasons.append(f'axis {self.names[i]}: no state for '
+                               f'{now - v.received:.2f} s {why}')
         return '; '.join(reasons), bad
 
     def _stop_done(self, v: AxisView) -> bool:
