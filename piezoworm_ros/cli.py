@@ -134,9 +134,10 @@ def _installed_config() -> Path:
         return Path(__file__).resolve().parent.parent / 'config' / 'stage.yaml'
 
 
-def _client(args):
+def _client(args, axis_states: bool = False):
+    """Return a StageClient; the axis states only for the commands that print them."""
     from piezoworm_ros.client import StageClient
-    return StageClient(stage=args.stage, timeout=args.timeout)
+    return StageClient(stage=args.stage, timeout=args.timeout, axis_states=axis_states)
 
 
 def _state_lines(snap) -> list[str]:
@@ -162,7 +163,7 @@ def cmd_state(args) -> int:
     On a terminal the lines are refreshed in place (5 Hz); otherwise a block of lines is
     printed every second.
     """
-    with _client(args) as client:
+    with _client(args, axis_states=True) as client:
         snap = client.state(args.timeout)
         if not args.watch:
             print('\n'.join(_state_lines(snap)))

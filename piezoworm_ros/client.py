@@ -369,11 +369,16 @@ class StageClient:
         planned duration) its result.
     node_name : str
         Name of the client's own node (a unique suffix is added).
+    axis_states : bool
+        Subscribe to the axes' ``~/state`` (for :meth:`state`). A script that only sends
+        jobs and reads the stage's state can do without: it then takes in none of the
+        axes' 200 Hz states, and ``state().axes`` is empty.
 
     """
 
     def __init__(self, stage: str = 'stage', axes: Sequence[str] = ('x', 'y'),
-                 timeout: float = DEFAULT_TIMEOUT, node_name: str = 'piezoworm_client') -> None:
+                 timeout: float = DEFAULT_TIMEOUT, node_name: str = 'piezoworm_client',
+                 axis_states: bool = True) -> None:
         from piezoworm_interfaces.action import FollowProfile, MoveStage
         from piezoworm_interfaces.msg import AxisState, StageState
         from piezoworm_ros.action_client import ActionClient
@@ -386,6 +391,7 @@ class StageClient:
         os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
         self.stage_name = stage.strip('/')
         self.axes = tuple(axes)
+        self._watched_axes = self.axes if axis_states else ()
         self.timeout = float(timeout)
         self._lock = threading.Lock()
         self._stage_state = None
@@ -403,7 +409,7 @@ class StageClient:
             qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT)
             self.node.create_subscription(StageState, self._name('state'), self._on_stage,
                                           qos)
-            for a in self.axes:
+            for a in self._watched_axes:
                 self.node.create_subscription(AxisState, f'/{a}/state',
                                               lambda m, a=a: self._on_axis(a, m), qos)
             self._refusals: list[tuple[float, str]] = []   # (monotonic receipt, text)
@@ -486,18 +492,23 @@ class StageClient:
             time.sleep(POLL)
 
     def state(self, timeout: float = DISCOVERY_TIMEOUT) -> StageSnapshot:
-        """Return the latest stage and axis states (waiting up to ``timeout`` s for the first)."""
+        """
+        Return the latest stage and axis states (waiting up to ``timeout`` s for the first).
+
+        The axis states only if the client was made with ``axis_states`` (else none).
+        """
+        axes = self._watched_axes
+
         def latest():
             with self._lock:
-                if self._stage_state is None or len(self._axis_state) < len(self.axes):
+                if self._stage_state is None or len(self._axis_state) < len(axes):
                     return None
-                return StageSnapshot(self._stage_state,
-                                     {a: self._axis_state[a] for a in self.axes})
+                return StageSnapshot(self._stage_state, {a: self._axis_state[a] for a in axes})
         snapshot = self._until(latest, timeout)
         if snapshot is None:
             with self._lock:
                 missing = ([self._name('state')] if self._stage_state is None else []) + [
-                    f'/{a}/state' for a in self.axes if a not in self._axis_state]
+                    f'/{a}/state' for a in axes if a not in self._axis_state]
             raise StageClientError(f'no state from {", ".join(missing)} within {timeout:g} s '
                                    '(are the nodes running, on this ROS_DOMAIN_ID?)')
         return snapshot

@@ -73,6 +73,19 @@ def test_wait_ready_and_state(stage):
     assert state.axes['x'].axis == 'x' and state.axes['y'].axis == 'y'
 
 
+def test_a_client_without_axis_states_moves_and_takes_no_axis_state(stage):
+    x0, y0 = holding(stage)
+    with StageClient(timeout=30.0, node_name='no_axis_states', axis_states=False) as lean:
+        snap = lean.wait_ready(60.0)
+        assert snap.stage.mode == StageState.MODE_HOLDING and snap.axes == {}
+        topics = {sub.topic_name for sub in lean.node.subscriptions}
+        assert '/stage/state' in topics
+        assert not topics & {'/x/state', '/y/state'}, topics
+        res = lean.move_to(x0 + 2e-6, y0)
+        assert res.success and res.final_x == pytest.approx(x0 + 2e-6, abs=1e-7)
+    stage.move_to(x0, y0)
+
+
 def test_move_to_arrives_and_reports_figures(stage):
     x0, y0 = holding(stage)
     target = (x0 + 1e-4, y0 - 5e-5)
