@@ -278,7 +278,7 @@ def main():
                   f'{args.watchdog * 1e3:g} ms), pace {args.pace}')
         ok = sum(1 for s, _ in outcomes if s)
         print(f'  profiles          {len(outcomes)} ended, {ok} succeeded' +
-              (f'; failures: {[m for s, m in outcomes if not s][:3]}' if ok < len(outcomes)
+              (f'; failures: {[m for s, m in outcomes if not s]}' if ok < len(outcomes)
                else ''))
     finally:
         if stage is not None:
