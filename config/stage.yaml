@@ -186,7 +186,7 @@ stage:
     axes: ["x", "y"]        # axis node names (read-only); StageState.x is the first
     path_speed: 1.0e-4      # m/s along a ~/path
     chunk_period: 0.05      # s between streamed trajectory chunks
-    lookahead: 1.3          # s of future points the axes hold (>= 2 chunk_period; over 1 s rides out a 1 s middleware freeze)
+    lookahead: 0.5          # s of future points the axes hold (>= 2 chunk_period)
     point_period: 0.001     # s between streamed points
     start_delay: 0.3        # s from planning a job to its first motion (the first chunks' lead)
     state_rate_hz: 50.0     # ~/state rate

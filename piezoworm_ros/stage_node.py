@@ -93,7 +93,7 @@ AXES_SPEC = ParamSpec('axes', ['x', 'y'], 'names of the axis nodes (the first is
 _GLOBAL_SPECS = [
     ParamSpec('path_speed', 1e-4, 'speed along a ~/path, m/s', (1e-9, 0.1)),
     ParamSpec('chunk_period', 0.05, 'period of the streamed trajectory chunks, s', (0.005, 1.0)),
-    ParamSpec('lookahead', 1.3, 'how far ahead of now the streamed points reach, s '
+    ParamSpec('lookahead', 0.5, 'how far ahead of now the streamed points reach, s '
               '(>= 2 chunk_period)', (0.02, 10.0)),
     ParamSpec('point_period', 1e-3, 'spacing of the streamed points, s', (1e-4, 0.1)),
     ParamSpec('start_delay', 0.3, 'time from planning a job to its first motion, s',

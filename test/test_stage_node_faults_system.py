@@ -26,7 +26,7 @@ pytestmark = pytest.mark.system
 
 CONFIG = REPO_ROOT / 'config' / 'stage.yaml'
 WAIT = 30.0
-LOOKAHEAD = 1.3        # s, config/stage.yaml
+LOOKAHEAD = 0.5        # s, config/stage.yaml
 AXIS_TIMEOUT = 0.45    # s, config/stage.yaml
 ABORTED_WITHIN = 0.5   # s from an axis' SIGKILL to the goal's result at the client
 
@@ -75,12 +75,17 @@ class Watch:
 
 
 @pytest.fixture
-def rig(tmp_path):
-    """Start x, y and the stage; (the NodeSet, a Watch, a StageClient)."""
+def rig(request, tmp_path):
+    """
+    Start x, y and the stage; (the NodeSet, a Watch, a StageClient).
+
+    Parametrised indirectly, the parameter is a dict of stage parameters over
+    ``config/stage.yaml``.
+    """
     nodes = NodeSet(log_dir=tmp_path)
     for a in 'xy':
         nodes.add('axis_node', a, params_file=CONFIG)
-    nodes.add('stage_node', 'stage', params_file=CONFIG,
+    nodes.add('stage_node', 'stage', getattr(request, 'param', None), params_file=CONFIG,
               ready_when=lambda m: m.mode == StageState.MODE_HOLDING)
     watch = stage = None
     try:
@@ -243,24 +248,17 @@ def seen_max(watch, axis):
 
 
 def test_stage_stopped_near_a_profile_end_never_reports_a_false_success(rig):
-    """
-    SIGSTOP of the stage near a 2 s ramp's end: a success only with y at the last point.
-
-    Stopped 0.55 s before the end for 0.7 s, the axes already hold every point (the
-    lookahead); stopped 1.8 s before the end for 1.6 s, they run dry and refuse the late
-    chunks, and the stage must not report a success short of the end.
-    """
     nodes, watch, stage = rig
     outcomes = []
-    for trial, (before_end, stopped) in enumerate([(0.55, 0.7), (1.8, 1.6), (1.8, 1.6)]):
+    for trial in range(3):
         t, xs, ys = ramp(watch, 200e-6 if trial % 2 == 0 else -200e-6)
         job = stage.follow_async((t, xs, ys)).wait_accepted(WAIT)
         started(watch, 'y')
-        # the profile started about now
-        time.sleep(max(0.0, t[-1] - before_end - 0.05))
+        # the profile started about now: stop the stage 0.55 s before its end, for 0.7 s
+        time.sleep(max(0.0, t[-1] - 0.55 - 0.05))
         pid = nodes['stage'].proc.pid
         os.kill(pid, signal.SIGSTOP)
-        time.sleep(stopped)
+        time.sleep(0.7)
         os.kill(pid, signal.SIGCONT)
         res = outcome(job, 20.0)
         time.sleep(0.2)
@@ -275,9 +273,10 @@ def test_stage_stopped_near_a_profile_end_never_reports_a_false_success(rig):
     print(outcomes)
 
 
-def test_stage_stopped_for_1_s_mid_move_rides_it_out(rig):
+@pytest.mark.parametrize('rig', [{'lookahead': 1.3}], indirect=True)
+def test_stage_stopped_for_1_s_mid_move_rides_it_out_with_a_lookahead_over_1_s(rig):
     """
-    SIGSTOP of the stage for 1 s mid-move: the move succeeds (the lookahead is 1.3 s).
+    SIGSTOP of the stage for 1 s mid-move, with a lookahead of 1.3 s: the move succeeds.
 
     The 1 s is how long Fast DDS holds a process whose message meets a shared-memory port
     locked by a process that died or stopped; the axes run on the points they hold, and the

@@ -639,7 +639,7 @@ def test_a_stalled_axis_aborts_the_move_off_plan_and_the_stage_recovers(stage, s
     A stalled axis aborts the move off plan, and the stage recovers.
 
     x's node process stopped for 1.5 s mid-move: its loop (a process of its own) runs the
-    points it holds, 1.3 s (the lookahead), then holds; the chunks that come in after
+    points it holds, 1.3 s (the job's lookahead), then holds; the chunks that come in after
     the stall are stale or do not join, so x stays behind; the stage sees it off the plan,
     aborts with the reason, stops both axes, and the next goal works. (axis_timeout and
     lone_axis_timeout 2 s for this job: a lost axis is test_stage_node_faults_system's.)
@@ -647,14 +647,15 @@ def test_a_stalled_axis_aborts_the_move_off_plan_and_the_stage_recovers(stage, s
     The lookahead outlasts a freeze of y's node: a process stopped while it writes to a
     reader's Fast DDS shared-memory port holds that port's lock, y's next message to the
     same reader (the stage) waits 1 s for it, and rclpy holds the GIL meanwhile, so y takes
-    in no chunk for 1 s. With a lookahead of 0.5 s y ran dry and was named off the plan in
-    about one trial in 12 (with the default timeouts the stage names the silent x first). A
+    in no chunk for 1 s. With the default 0.5 s y ran dry and was named off the plan in
+    about one trial in 12 (with the defaults the stage names the silent x before that). A
     longer stop is no better: after a 2.5 s stop Fast DDS gave up x's port for good in one
     trial of 12, and x never heard the stage again.
     """
     stage.holding()
     x0, y0 = stage.here()
-    settings = (('axis_timeout', 2.0, 0.45), ('lone_axis_timeout', 2.0, 0.25))
+    settings = (('axis_timeout', 2.0, 0.45), ('lone_axis_timeout', 2.0, 0.25),
+                ('lookahead', 1.3, 0.5))
     for name, value, _ in settings:
         assert stage.set_parameter('stage', name, value).successful
     try:   # accepted: the job is created, with the settings

@@ -238,7 +238,7 @@ class JobSettings:
     """The parameters a job runs with (read once, when the job is created)."""
 
     chunk_period: float = 0.05
-    lookahead: float = 1.3
+    lookahead: float = 0.5
     start_delay: float = 0.3
     axis_timeout: float = 0.45
     lone_axis_timeout: float = 0.25
