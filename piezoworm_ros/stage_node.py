@@ -84,7 +84,6 @@ SHUTDOWN_FLUSH = 0.2       # s spun after the last stop at shutdown, so that it 
 MAX_JOB_DURATION = 3600.0  # s, longest profile or path the stage takes
 # s: a publish to one axis held this long while those to the others went at once means the
 # axis is gone (Fast DDS holds it 1 s on a shared-memory lock its killed process held)
-BLOCKED_PUBLISH = 0.3
 HOMING_RUNS = 'the stage is homing: wait for ~/home to end, or call ~/stop'
 
 AXES_SPEC = ParamSpec('axes', ['x', 'y'], 'names of the axis nodes (the first is '
@@ -871,27 +870,9 @@ class StageNode(Node):
         self._chunks_sent += 1
 
     def _publish_to_axes(self, messages: dict[int, JointTrajectory]) -> None:
-        """
-        Publish ``messages[i]`` on axis i's trajectory topic, timing each.
-
-        rclpy holds the GIL in ``publish``, so a message that Fast DDS holds on a lock of a
-        killed axis' shared memory stops this whole process; one held while the others went
-        at once names that axis: its view's ``blocked`` (a newer state replaces the view),
-        read by the job at its next step.
-        """
-        took = {}
+        """Publish ``messages[i]`` on axis i's trajectory topic."""
         for i, msg in messages.items():
-            start = time.monotonic()
             self._traj_pub[i].publish(msg)
-            took[i] = time.monotonic() - start
-        for i, held in took.items():
-            view = self._links[i].view
-            if (held > BLOCKED_PUBLISH and view is not None
-                    and all(t < 0.1 * held for j, t in took.items() if j != i)):
-                view.blocked = held
-                self.get_logger().warning(
-                    f'a message to axis {self.axes[i]} was held {held:.2f} s in the '
-                    'middleware (its process died or stopped)')
 
     def _stop_axes(self, axes) -> None:
         """

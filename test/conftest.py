@@ -169,6 +169,15 @@ def outcome(job, timeout):
         return exc.result
 
 
+def stop_process(pid, seconds):
+    """Stop process ``pid`` (SIGSTOP) for ``seconds`` s; SIGCONT even if interrupted."""
+    os.kill(pid, signal.SIGSTOP)
+    try:
+        time.sleep(seconds)
+    finally:
+        os.kill(pid, signal.SIGCONT)
+
+
 def kill(proc, timeout=5.0):
     """Terminate ``proc`` (SIGINT, then SIGKILL); return (stdout, stderr)."""
     if proc.poll() is None:

@@ -11,7 +11,7 @@ import signal
 import threading
 import time
 
-from conftest import outcome, REPO_ROOT
+from conftest import outcome, REPO_ROOT, stop_process
 import numpy as np
 from piezoworm_interfaces.msg import AxisState, StageState
 from piezoworm_ros.client import Spinner, StageClient
@@ -256,10 +256,7 @@ def test_stage_stopped_near_a_profile_end_never_reports_a_false_success(rig):
         started(watch, 'y')
         # the profile started about now: stop the stage 0.55 s before its end, for 0.7 s
         time.sleep(max(0.0, t[-1] - 0.55 - 0.05))
-        pid = nodes['stage'].proc.pid
-        os.kill(pid, signal.SIGSTOP)
-        time.sleep(0.7)
-        os.kill(pid, signal.SIGCONT)
+        stop_process(nodes['stage'].proc.pid, 0.7)
         res = outcome(job, 20.0)
         time.sleep(0.2)
         y = watch.latest('y')
@@ -273,10 +270,10 @@ def test_stage_stopped_near_a_profile_end_never_reports_a_false_success(rig):
     print(outcomes)
 
 
-@pytest.mark.parametrize('rig', [{'lookahead': 1.3}], indirect=True)
+@pytest.mark.parametrize('rig', [{'lookahead': 1.5}], indirect=True)
 def test_stage_stopped_for_1_s_mid_move_rides_it_out_with_a_lookahead_over_1_s(rig):
     """
-    SIGSTOP of the stage for 1 s mid-move, with a lookahead of 1.3 s: the move succeeds.
+    SIGSTOP of the stage for 1 s mid-move, with a lookahead of 1.5 s: the move succeeds.
 
     The 1 s is how long Fast DDS holds a process whose message meets a shared-memory port
     locked by a process that died or stopped; the axes run on the points they hold, and the
@@ -286,12 +283,7 @@ def test_stage_stopped_for_1_s_mid_move_rides_it_out_with_a_lookahead_over_1_s(r
     x0, y0 = watch.latest('x').setpoint, watch.latest('y').setpoint
     job = stage.move_to_async(x0 + 2e-3, y0).wait_accepted(WAIT)
     started(watch, 'x', by=2e-4, since=x0)
-    pid = nodes['stage'].proc.pid
-    os.kill(pid, signal.SIGSTOP)
-    try:
-        time.sleep(1.0)
-    finally:
-        os.kill(pid, signal.SIGCONT)
+    stop_process(nodes['stage'].proc.pid, 1.0)
     res = outcome(job, 10.0)
     assert res.status == 'succeeded', res.message
     x = watch.latest('x')

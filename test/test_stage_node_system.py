@@ -11,12 +11,10 @@ one way to drive the stage from Python; the tests' own node only watches (states
 diagnostics, samples), publishes on the topic interfaces and sets parameters.
 """
 import math
-import os
-import signal
 import threading
 import time
 
-from conftest import assert_exited_cleanly, outcome, received, REPO_ROOT
+from conftest import assert_exited_cleanly, outcome, received, REPO_ROOT, stop_process
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Path
@@ -667,12 +665,7 @@ def test_a_stalled_axis_aborts_the_move_off_plan_and_the_stage_recovers(stage, s
         for name, _, default in reversed(settings):
             assert stage.set_parameter('stage', name, default).successful
     stage.until(lambda: stage.latest('x').setpoint > x0 + 5e-5, 10.0, 'moving')
-    pid = stage_nodes['x'].proc.pid
-    os.kill(pid, signal.SIGSTOP)
-    try:
-        time.sleep(1.5)
-    finally:
-        os.kill(pid, signal.SIGCONT)
+    stop_process(stage_nodes['x'].proc.pid, 1.5)
     res = failure(job)
     assert res.status == 'aborted'
     assert 'axis x is off the streamed plan' in res.message, res.message

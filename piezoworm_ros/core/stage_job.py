@@ -212,9 +212,7 @@ class AxisView:
     state arrived (both on the stage's clock time base, s). ``samples`` are the control
     samples received since the previous step (may be empty; each is given once).
     ``stop_stamp`` is the time the stage gave the newest stop this axis has carried out
-    (:class:`StopAxes`; -inf: none). ``blocked`` is how long the middleware held the
-    stage's last message to this axis while its messages to the other axes went at once,
-    after this state (0: not held), s.
+    (:class:`StopAxes`; -inf: none).
     """
 
     stamp: float
@@ -225,7 +223,6 @@ class AxisView:
     fault: str = ''
     samples: list[SampleBlock] = field(default_factory=list)
     stop_stamp: float = -math.inf
-    blocked: float = 0.0
 
     @property
     def error(self) -> float:
@@ -631,14 +628,6 @@ class StageJob:
             elif v.mode == MODE_FAULT:
                 bad.add(i)
                 reasons.append(f'axis {self.names[i]} fault: {v.fault or "(no reason given)"}')
-            elif v.blocked > 0.0 and self.phase in ('stream', 'arrive'):
-                # Fast DDS waits 1 s on a shared-memory lock that a killed process held, and
-                # again at the next message: the axis is as good as lost, and waiting for
-                # its silence to be judged would cost the other axes a second more each time
-                bad.add(i)
-                reasons.append(f'axis {self.names[i]}: no state for {now - v.received:.2f} s '
-                               f'and a message to it held {v.blocked:.2f} s in the middleware '
-                               '(its process died or stopped)')
             elif self.phase in ('stream', 'arrive'):
                 # before the motion the stop phase waits for fresh states instead (bounded
                 # by hold_wait)

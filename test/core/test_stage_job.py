@@ -463,24 +463,6 @@ def test_an_axis_silent_while_the_stage_steps_only_rarely_still_aborts():
     assert h.actions[-1][0] - lost['t'] <= SETTINGS.lone_axis_timeout + 2 * 0.2
 
 
-def test_an_axis_whose_message_the_middleware_held_is_lost_at_the_next_step():
-    """The stage's next message to a killed x is held 1 s (the stage frozen meanwhile)."""
-    axes = [FakeAxis(), FakeAxis()]
-    h = Harness(axes)
-    h.stage_paused.append((1.0, 2.0))
-
-    def kill_x(h):
-        axes[0].silent = True
-        axes[0].view.blocked = 1.0
-    fin = h.run(profile_job(ramp_profile()), hooks=[(1.0, kill_x)])
-    assert fin.outcome == 'abort'
-    assert fin.message.startswith('axis x: no state for'), fin.message
-    assert 'held 1.00 s in the middleware' in fin.message
-    # at the first step after the freeze, where no silence counts yet (a pause of the stage)
-    assert h.actions[-1][0] == pytest.approx(2.0)
-    assert [a for _, a in h.actions if isinstance(a, StopAxes)][-1].axes == [1]
-
-
 @pytest.mark.parametrize('backlog_read', [[0.0, 0.0], [0.05, 0.0], [0.0, 0.2]])
 def test_a_stage_resumed_from_a_1_s_pause_rides_it_out_with_a_long_lookahead(backlog_read):
     """The axes' backlogs are read one after the other: no axis is taken for lost."""
