@@ -464,6 +464,12 @@ class StageClient:
             return
         self._closed = True
         self._spinner.stop()
+        # the node does not destroy its action clients: left to the garbage collector,
+        # they were destroyed later in whatever thread ran it, and Fast DDS deadlocked
+        # there (deleting a reader of a participant that was shutting down)
+        for client in (self._move, self._follow, self._home_action):
+            if client is not None:
+                client.destroy()
         self.node.destroy_node()
         self._context.try_shutdown()
 
