@@ -82,8 +82,6 @@ AGE_WINDOW = 1000          # receipts kept per axis for the age and clock-offset
 OFFSET_WINDOW = 1.0        # s of receipts over which the clock offset is taken (least age)
 SHUTDOWN_FLUSH = 0.2       # s spun after the last stop at shutdown, so that it leaves
 MAX_JOB_DURATION = 3600.0  # s, longest profile or path the stage takes
-# s: a publish to one axis held this long while those to the others went at once means the
-# axis is gone (Fast DDS holds it 1 s on a shared-memory lock its killed process held)
 HOMING_RUNS = 'the stage is homing: wait for ~/home to end, or call ~/stop'
 
 AXES_SPEC = ParamSpec('axes', ['x', 'y'], 'names of the axis nodes (the first is '
