@@ -3,10 +3,10 @@ import math
 import threading
 import time
 
-from conftest import spinning
+from conftest import spinning, wait_for
 import numpy as np
 from piezoworm_interfaces.msg import AxisState
-from piezoworm_ros.axis_node import AxisNode
+from piezoworm_ros.axis_node import AxisNode, RESTING_MODES
 from piezoworm_ros.core.errors import ParameterError
 import pytest
 import rclpy
@@ -245,12 +245,19 @@ def test_at_rest_the_outputs_slow_to_the_idle_rate_and_a_command_restores_them(r
                 if not done.is_set():
                     store.append(msg)
         return cb
+
+    def command_taken():
+        with lock:
+            return any(s.mode not in RESTING_MODES for s in states)
+
     peer.create_subscription(AxisState, '/inproc_x/state', keep(states), 100)
     peer.create_subscription(AxisSamples, '/inproc_x/samples', keep(samples), 100)
     pub = peer.create_publisher(Float64, '/inproc_x/setpoint', 10)
     try:
         assert node.set_parameters([Parameter('idle_rate_hz', value=10.0)])[0].successful
-        time.sleep(0.5 + 0.3)            # IDLE_AFTER at rest, then some
+        # idle once the axis has rested for IDLE_AFTER: an earlier test's stop may still run
+        wait_for(lambda: node.loop.snapshot().mode in RESTING_MODES
+                 and time.monotonic() > node._active_until + 0.2, 'the axis at rest, idle')
         with lock:
             states.clear()
             samples.clear()
@@ -259,15 +266,18 @@ def test_at_rest_the_outputs_slow_to_the_idle_rate_and_a_command_restores_them(r
             idle_states, idle_samples = list(states), list(samples)
         stamps = np.array([s.header.stamp.sec + s.header.stamp.nanosec * 1e-9
                            for s in idle_states])
-        assert len(stamps) >= 5 and np.median(np.diff(stamps)) >= 0.08, np.diff(stamps)
+        modes = [s.mode for s in idle_states]
+        assert len(stamps) >= 5 and np.median(np.diff(stamps)) >= 0.08, (np.diff(stamps), modes)
         sizes = [len(m.position) for m in idle_samples]
-        assert len(sizes) >= 5 and np.median(sizes) >= 800, sizes
+        assert len(sizes) >= 5 and np.median(sizes) >= 800, (sizes, modes)
         for prev, m in zip(idle_samples, idle_samples[1:]):   # every sample still
             assert m.first_index == prev.first_index + len(prev.position) and m.gap == 0
         here = node.loop.snapshot().setpoint
+        pub.publish(Float64(data=here + 10e-6))    # a command: the full rates again
+        # from the first state that reports the command taken (its delivery is not timed here)
+        wait_for(command_taken, 'a state of the command taken', timeout=5.0)
         with lock:
             states.clear()
-        pub.publish(Float64(data=here + 10e-6))    # a command: the full rates again
         time.sleep(0.3)
         with lock:
             moving = [s.header.stamp.sec + s.header.stamp.nanosec * 1e-9 for s in states]
