@@ -45,7 +45,8 @@ from piezoworm_ros.core.params import AxisParameters
 from piezoworm_ros.core.stage_job import CHUNK_QUEUE_DEPTH, IDLE_AFTER
 from piezoworm_ros.loop_process import LoopConfig, LoopProcess, RemoteBackend, RemoteLoop
 from piezoworm_ros.parameter_schema import ParameterSchema, ParamSpec
-from piezoworm_ros.ros_context import ACTION_RESULT_TIMEOUT, freeze_heap, ros_context
+from piezoworm_ros.ros_context import (ACTION_RESULT_TIMEOUT, destroy_waitables, freeze_heap,
+                                       ros_context)
 from piezoworm_ros.ros_time import seconds, time_from_ns
 from rcl_interfaces.msg import SetParametersResult
 import rclpy
@@ -1059,6 +1060,7 @@ class AxisNode(LifecycleNode):
 
     def destroy_node(self) -> None:
         self.close()
+        destroy_waitables(self)
         super().destroy_node()
 
 

@@ -163,11 +163,8 @@ def _trajectory_duration(msg) -> float:
 
 class Spinner:
     """
-    Spins one node's executor in a daemon thread until :meth:`stop` (then joined).
+    Spins one node's executor in a daemon thread until :meth:`stop` (a ``SpinThread``).
 
-    rclpy 7.1's ``Executor.shutdown`` does not wait for the callback in progress, which then
-    fails on destroyed entities (printed at exit as "exception was never retrieved"); here
-    the thread is stopped and joined first, so nothing runs when the node is destroyed.
     The executor is the events executor where rclpy has it: a client or a recorder takes in
     the axes' 200 Hz states, and during a 20 s profile the single-threaded executor made
     ``piezoworm follow`` take 15 % of a core and ``piezoworm record`` 18-20 %, this one 7-8 %
@@ -175,22 +172,15 @@ class Spinner:
     """
 
     def __init__(self, node, context, name: str) -> None:
-        from piezoworm_ros.ros_context import events_executor
+        from piezoworm_ros.ros_context import events_executor, SpinThread
         self.executor = events_executor(context)
         self.executor.add_node(node)
         self._node = node
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._spin, daemon=True, name=name)
-        self._thread.start()
-
-    def _spin(self) -> None:
-        while not self._stop.is_set():
-            self.executor.spin_once(timeout_sec=0.05)
+        self._thread = SpinThread(self.executor, name)
 
     def stop(self) -> None:
         """Stop spinning and wait for the thread; the node can be destroyed after this."""
-        self._stop.set()
-        self._thread.join(5.0)
+        self._thread.stop()
         self.executor.remove_node(self._node)
         self.executor.shutdown(timeout_sec=0.0)
 
@@ -464,12 +454,8 @@ class StageClient:
             return
         self._closed = True
         self._spinner.stop()
-        # the node does not destroy its action clients: left to the garbage collector,
-        # they were destroyed later in whatever thread ran it, and Fast DDS deadlocked
-        # there (deleting a reader of a participant that was shutting down)
-        for client in (self._move, self._follow, self._home_action):
-            if client is not None:
-                client.destroy()
+        from piezoworm_ros.ros_context import destroy_waitables
+        destroy_waitables(self.node)
         self.node.destroy_node()
         self._context.try_shutdown()
 

@@ -1,12 +1,14 @@
-"""One way for the nodes' ``main()`` to enter and leave an rclpy context."""
+"""One way for the nodes' ``main()`` to enter and leave an rclpy context, and a node."""
 
 import contextlib
 import gc
+import threading
 from typing import Any, Iterator
 
 import rclpy
 from rclpy.context import Context
 from rclpy.executors import Executor, SingleThreadedExecutor
+from rclpy.node import Node
 
 
 @contextlib.contextmanager
@@ -35,6 +37,21 @@ def ros_context(args: Any = None, **init_kwargs: Any) -> Iterator[None]:
 ACTION_RESULT_TIMEOUT = 60.0
 
 
+def destroy_waitables(node: Node) -> None:
+    """
+    Destroy ``node``'s action clients and servers (call it before ``node.destroy_node()``).
+
+    ``Node.destroy_node`` leaves them to the garbage collector, which ran them down later
+    in whatever thread it happened to run, after the context's end too: a Fast DDS deadlock
+    (deleting a reader of a participant that was shutting down) and crashes in executor
+    threads. Call it once no executor spins the node.
+    """
+    for waitable in list(node.waitables):
+        destroy = getattr(waitable, 'destroy', None)
+        if destroy is not None:
+            destroy()
+
+
 def freeze_heap() -> None:
     """
     Take what the process has allocated so far out of the cycle collector's reach.
@@ -46,6 +63,41 @@ def freeze_heap() -> None:
     """
     gc.collect()
     gc.freeze()
+
+
+class SpinThread:
+    """
+    Spin ``executor`` in a daemon thread of its own, in bounded spins, until :meth:`stop`.
+
+    Do not end an ``executor.spin()`` in another thread with ``executor.shutdown()``:
+    rclpy 7.1's ``shutdown`` does not wait for that spin, it destroys the guard condition the
+    spin waits on (the thread dies in ``gc.trigger``) and the callback in progress fails on
+    destroyed entities ("exception was never retrieved"). Stopped and joined here first,
+    nothing runs when the executor is shut down and its nodes are destroyed.
+
+    Parameters
+    ----------
+    executor : rclpy.executors.Executor
+        The executor, its nodes added.
+    name : str, optional
+        The thread's name.
+
+    """
+
+    def __init__(self, executor: Executor, name: str | None = None) -> None:
+        self.executor = executor
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._spin, daemon=True, name=name)
+        self._thread.start()
+
+    def _spin(self) -> None:
+        while not self._stop.is_set() and self.executor.context.ok():
+            self.executor.spin_once(timeout_sec=0.05)
+
+    def stop(self, timeout: float = 5.0) -> None:
+        """Stop spinning and wait (up to ``timeout`` s) for the thread to end."""
+        self._stop.set()
+        self._thread.join(timeout)
 
 
 def events_executor(context: Context | None = None) -> Executor:

@@ -61,8 +61,8 @@ from piezoworm_ros.core.stage_job import (AxisView, CHUNK_QUEUE_DEPTH, Feedback,
                                           StopAxes)
 from piezoworm_ros.core.stage_planner import plan_stage_move, plan_stage_profile
 from piezoworm_ros.parameter_schema import ParameterSchema, ParamSpec
-from piezoworm_ros.ros_context import (ACTION_RESULT_TIMEOUT, events_executor, freeze_heap,
-                                       ros_context)
+from piezoworm_ros.ros_context import (ACTION_RESULT_TIMEOUT, destroy_waitables, events_executor,
+                                       freeze_heap, ros_context)
 from piezoworm_ros.ros_time import now_s, seconds, to_duration, to_time
 from rcl_interfaces.msg import ParameterType, SetParametersResult
 import rclpy
@@ -1004,6 +1004,10 @@ class StageNode(Node):
             self._end_active('stage node shutting down')
         if self._homing is not None:
             self._end_homing('stage node shutting down')
+
+    def destroy_node(self) -> None:
+        destroy_waitables(self)
+        super().destroy_node()
 
     @property
     def busy(self) -> bool:

@@ -78,12 +78,30 @@ def spawn_python():
         kill(proc)
 
 
-def spin_in_threads(*executors):
-    """Spin each rclpy executor in a daemon thread of its own (``shutdown`` ends it)."""
-    threads = [threading.Thread(target=ex.spin, daemon=True) for ex in executors]
-    for thread in threads:
-        thread.start()
-    return threads
+class Spinners:
+    """
+    Spin rclpy executors, each in a thread of its own (``SpinThread``: bounded spins).
+
+    :meth:`close` stops and joins the threads before it shuts the executors down (see
+    ``SpinThread`` for why); do not destroy a node's entities while its executor spins
+    either (InvalidHandle, ros2/rclpy#1142).
+    """
+
+    def __init__(self, *executors):
+        from piezoworm_ros.ros_context import SpinThread
+        self.executors = executors
+        self._threads = [SpinThread(ex) for ex in executors]
+
+    def stop(self, join_timeout=5.0):
+        """Stop the spins and wait for their threads (the executors stay usable)."""
+        for thread in self._threads:
+            thread.stop(join_timeout)
+
+    def close(self, join_timeout=5.0):
+        """Stop the spins, then shut the executors down."""
+        self.stop(join_timeout)
+        for executor in self.executors:
+            executor.shutdown(timeout_sec=1.0)
 
 
 @contextlib.contextmanager
@@ -113,7 +131,7 @@ def received(msg_type, topic, depth=200):
     executor = SingleThreadedExecutor(context=context)
     executor.add_node(node)
     try:
-        with spinning(executor, context):
+        with spinning(executor):
             yield messages, lock
     finally:
         executor.shutdown(timeout_sec=1.0)
@@ -122,26 +140,18 @@ def received(msg_type, topic, depth=200):
 
 
 @contextlib.contextmanager
-def spinning(executor, context, join_timeout=5.0):
+def spinning(executor, join_timeout=5.0):
     """
     Spin ``executor`` in a thread of its own (bounded spins) while the ``with`` block runs.
 
     The thread has stopped when the block is left, so the executor's nodes and their
-    entities can then be destroyed (ros2/rclpy#1142: not while it spins).
+    entities can then be destroyed (see :class:`Spinners`).
     """
-    import rclpy
-    stop = threading.Event()
-
-    def spin():
-        while not stop.is_set() and rclpy.ok(context=context):
-            executor.spin_once(timeout_sec=0.05)
-    thread = threading.Thread(target=spin, daemon=True)
-    thread.start()
+    spinners = Spinners(executor)
     try:
         yield
     finally:
-        stop.set()
-        thread.join(join_timeout)
+        spinners.stop(join_timeout)
 
 
 def assert_exited_cleanly(nodes, statuses):

@@ -32,7 +32,7 @@ def peers():
         goal_handle.publish_feedback(FollowProfile.Feedback(progress=0.5))
         goal_handle.succeed()
         return FollowProfile.Result(success=True, message='done')
-    ActionServer(server_node, FollowProfile, ACTION, execute_callback=execute)
+    server = ActionServer(server_node, FollowProfile, ACTION, execute_callback=execute)
     client = ActionClient(client_node, FollowProfile, ACTION)
     # the feedback topic of the action, written directly: feedback that arrives late
     late_pub = server_node.create_publisher(FollowProfile.Impl.FeedbackMessage,
@@ -41,11 +41,13 @@ def peers():
     executor.add_node(server_node)
     executor.add_node(client_node)
     try:
-        with spinning(executor, ctx):
+        with spinning(executor):
             assert client.wait_for_server(timeout_sec=10.0)
             yield client, late_pub
     finally:
         executor.shutdown(timeout_sec=1.0)
+        client.destroy()   # destroy_node leaves action entities to the garbage collector
+        server.destroy()
         server_node.destroy_node()
         client_node.destroy_node()
         ctx.try_shutdown()

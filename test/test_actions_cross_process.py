@@ -92,7 +92,7 @@ def test_action_across_processes(name, spawn_python):
     proc = spawn_python(SERVER, name, '--name', action_name, '--lifetime', 120)
     context = Context()
     rclpy.init(context=context)
-    node = None
+    node = client = None
     try:
         wait_ready(proc, WAIT)
         node = rclpy.create_node('action_client_%s' % name.lower(), context=context)
@@ -122,8 +122,9 @@ def test_action_across_processes(name, spawn_python):
         assert isinstance(wrapped.result, action.Result)
         print('%s: %d feedback messages' % (name, len(feedback)))
         check_result(name, goal, wrapped.result, feedback)
-        client.destroy()
     finally:
+        if client is not None:   # destroy_node leaves it to the garbage collector
+            client.destroy()
         if node is not None:
             node.destroy_node()
         rclpy.shutdown(context=context)

@@ -3,7 +3,7 @@ import math
 import time
 
 from builtin_interfaces.msg import Duration
-from conftest import spin_in_threads, wait_for
+from conftest import Spinners, wait_for
 from piezoworm_interfaces.action import Home, MoveAxis
 from piezoworm_interfaces.msg import AxisState
 from piezoworm_ros.axis_node import AxisNode
@@ -33,7 +33,7 @@ def running():
     executor = MultiThreadedExecutor(num_threads=4, context=ctx)
     executor.add_node(node)
     executor.add_node(peer)
-    spin_in_threads(executor)
+    spinners = Spinners(executor)
     states = []
     peer.create_subscription(AxisState, f'/{AXIS}/state', states.append, 10)
     home = ActionClient(peer, Home, f'/{AXIS}/home')
@@ -42,7 +42,9 @@ def running():
     try:
         yield node, peer, home, move, states
     finally:
-        executor.shutdown(timeout_sec=1.0)
+        spinners.close()
+        home.destroy()   # destroy_node leaves action clients to the garbage collector
+        move.destroy()
         node.destroy_node()
         peer.destroy_node()
         rclpy.try_shutdown(context=ctx)

@@ -34,7 +34,7 @@ def running():
     executor.add_node(node)
     executor.add_node(peer)
     try:
-        with spinning(executor, ctx, join_timeout=2.0):
+        with spinning(executor, join_timeout=2.0):
             yield node, peer
     finally:
         executor.shutdown(timeout_sec=1.0)

@@ -48,7 +48,7 @@ def recorded():
     executor.add_node(node)
     executor.add_node(peer)
     try:
-        with spinning(executor, ctx, join_timeout=2.0):
+        with spinning(executor, join_timeout=2.0):
             deadline = time.monotonic() + 10.0
             while setpoint.get_subscription_count() == 0 and time.monotonic() < deadline:
                 time.sleep(0.01)

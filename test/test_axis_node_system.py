@@ -12,7 +12,7 @@ import threading
 import time
 
 from action_msgs.msg import GoalStatus
-from conftest import child_env, INSTALL_DIR
+from conftest import child_env, INSTALL_DIR, Spinners
 from diagnostic_msgs.msg import DiagnosticArray
 from piezoworm_interfaces.action import MoveAxis
 from piezoworm_interfaces.msg import AxisState
@@ -79,14 +79,7 @@ class Client:
         self.param_client = n.create_client(SetParameters, f'/{axis}/set_parameters')
         self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(n)
-        self.thread = threading.Thread(target=self._spin, daemon=True)
-        self.thread.start()
-
-    def _spin(self):
-        try:
-            self.executor.spin()
-        except Exception:
-            pass
+        self.spinners = Spinners(self.executor)
 
     def _add(self, store):
         def cb(msg):
@@ -97,10 +90,10 @@ class Client:
         return cb
 
     def close(self):
-        self.executor.shutdown(timeout_sec=1.0)
+        self.spinners.close()
+        self.move_client.destroy()   # destroy_node leaves it to the garbage collector
         self.node.destroy_node()
         rclpy.try_shutdown(context=self.context)
-        self.thread.join(2.0)
 
     # -- helpers -----------------------------------------------------------------
     def state(self):

@@ -12,9 +12,8 @@ import os
 import shutil
 import signal
 import subprocess
-import threading
 
-from conftest import child_env, INSTALL_DIR
+from conftest import child_env, INSTALL_DIR, Spinners
 from diagnostic_msgs.msg import DiagnosticArray
 from piezoworm_interfaces.msg import AxisState
 from piezoworm_ros.device_emulator import EmulatorProcess, wait_until
@@ -43,11 +42,10 @@ class Watcher:
         self.setpoint = self.node.create_publisher(Float64, '/x/setpoint', 10)
         self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)
-        self.thread = threading.Thread(target=self.executor.spin, daemon=True)
-        self.thread.start()
+        self.spinners = Spinners(self.executor)
 
     def close(self):
-        self.executor.shutdown()
+        self.spinners.close()
         self.node.destroy_node()
         rclpy.shutdown(context=self.context)
 

@@ -9,7 +9,7 @@ import shutil
 import subprocess
 import threading
 
-from conftest import child_env, spin_in_threads, wait_for
+from conftest import child_env, Spinners, wait_for
 from piezoworm_ros.core.controller import CompositeController, controller_step
 from piezoworm_ros.core.device_link import ChannelConfig, DeviceLink
 from piezoworm_ros.core.params import AxisParameters
@@ -41,7 +41,7 @@ class ClockListener:
             QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE))
         self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)
-        spin_in_threads(self.executor)
+        self.spinners = Spinners(self.executor)
 
     def _on_clock(self, msg):
         with self.lock:
@@ -52,7 +52,7 @@ class ClockListener:
             return self.times[-1] if self.times else None
 
     def close(self):
-        self.executor.shutdown()
+        self.spinners.close()
         self.node.destroy_node()
         self.context.try_shutdown()
 

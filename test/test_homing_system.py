@@ -16,7 +16,7 @@ second axis node started.
 import shutil
 import time
 
-from conftest import child_env
+from conftest import child_env, Spinners
 from piezoworm_interfaces.action import Home, MoveAxis
 from piezoworm_interfaces.msg import AxisState
 from piezoworm_ros.action_client import ActionClient
@@ -55,9 +55,7 @@ class Peer:
         self.reset = self.node.create_client(Trigger, '/x/reset_fault')
         self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)
-        import threading
-        self.thread = threading.Thread(target=self.executor.spin, daemon=True)
-        self.thread.start()
+        self.spinners = Spinners(self.executor)
 
     def call_reset(self):
         assert self.reset.wait_for_service(timeout_sec=5.0)
@@ -80,7 +78,9 @@ class Peer:
         return future.result().result
 
     def close(self):
-        self.executor.shutdown()
+        self.spinners.close()
+        self.move.destroy()   # destroy_node leaves action clients to the garbage collector
+        self.home_client.destroy()
         self.node.destroy_node()
         rclpy.shutdown(context=self.context)
 

@@ -6,13 +6,14 @@ holding states (optionally stamped in the past, as an axis with an offset clock 
 record what reaches their ``~/trajectory``.
 """
 import re
-import threading
 import time
 
 from builtin_interfaces.msg import Time
+from conftest import Spinners
 from piezoworm_interfaces.action import MoveStage
 from piezoworm_interfaces.msg import AxisState
 from piezoworm_ros.action_client import ActionClient
+from piezoworm_ros.ros_context import destroy_waitables
 from piezoworm_ros.ros_time import to_time
 from piezoworm_ros.stage_node import StageNode
 import pytest
@@ -74,13 +75,13 @@ def rig(request):
     executors = [SingleThreadedExecutor(context=context) for _ in range(4)]
     for ex, node in zip(executors, [stage, axes[0].node, axes[1].node, client]):
         ex.add_node(node)
-    threads = [threading.Thread(target=ex.spin, daemon=True) for ex in executors]
-    for t in threads:
-        t.start()
+    spinners = Spinners(*executors)
     yield stage, axes, client
     stage._closing = True
-    for ex in executors:
-        ex.shutdown(timeout_sec=1.0)
+    spinners.close()
+    destroy_waitables(client)
+    for node in (stage, axes[0].node, axes[1].node, client):
+        node.destroy_node()
     context.try_shutdown()
 
 

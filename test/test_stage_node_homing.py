@@ -7,11 +7,12 @@ with ``failure``.
 """
 import time
 
-from conftest import spin_in_threads
+from conftest import Spinners
 from conftest import wait_for as until
 from piezoworm_interfaces.action import Home, MoveStage
 from piezoworm_interfaces.msg import AxisState
 from piezoworm_ros.action_client import ActionClient
+from piezoworm_ros.ros_context import destroy_waitables
 from piezoworm_ros.ros_time import to_time
 from piezoworm_ros.stage_node import HOMING_RUNS, StageNode
 import pytest
@@ -86,15 +87,18 @@ def rig():
                  SingleThreadedExecutor(context=context)]
     for ex, node in zip(executors, [stage, axes[0].node, axes[1].node, client]):
         ex.add_node(node)
-    spin_in_threads(*executors)
+    spinners = Spinners(*executors)
     home = ActionClient(client, Home, '/stage_home/home')
     assert home.wait_for_server(timeout_sec=WAIT)
     until(lambda: all(link.view is not None for link in stage._links), 'axis states')
     until(lambda: all(c.server_is_ready() for c in stage._home_clients), 'axis ~/home')
     yield stage, axes, client, home
     stage._closing = True
-    for ex in executors:
-        ex.shutdown(timeout_sec=1.0)
+    spinners.close()
+    for node in (client, axes[0].node, axes[1].node):
+        destroy_waitables(node)
+    for node in (stage, axes[0].node, axes[1].node, client):
+        node.destroy_node()
     context.try_shutdown()
 
 

@@ -5,9 +5,9 @@ No axis nodes run here: what is tested needs none (parameter refusal, refusal of
 and messages with their reasons, the state topic saying the axes are missing).
 """
 import math
-import threading
 import time
 
+from conftest import Spinners
 from geometry_msgs.msg import PoseStamped
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -48,21 +48,13 @@ def ros():
     executors = [SingleThreadedExecutor(context=context) for _ in range(2)]
     executors[0].add_node(node)
     executors[1].add_node(client)
-    spinners = [threading.Thread(target=ex.spin, daemon=True) for ex in executors]
-    for spinner in spinners:
-        spinner.start()
+    spinners = Spinners(*executors)
     yield node, client
     node._closing = True
-    for ex, n in zip(executors, (node, client)):
-        ex.remove_node(n)
-    time.sleep(0.05)
+    spinners.close()
     node.destroy_node()
     client.destroy_node()
-    for ex in executors:
-        ex.shutdown(timeout_sec=2.0)
     context.try_shutdown()
-    for spinner in spinners:
-        spinner.join(timeout=2.0)
 
 
 def wait_future(future, timeout=WAIT):

@@ -14,7 +14,7 @@ import math
 import threading
 import time
 
-from conftest import assert_exited_cleanly, outcome, received, REPO_ROOT, stop_process
+from conftest import assert_exited_cleanly, outcome, received, REPO_ROOT, Spinners, stop_process
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Path
@@ -92,8 +92,7 @@ class Observer:
         self.x_trajectory_pub = self.node.create_publisher(JointTrajectory, '/x/trajectory', 10)
         self.executor = MultiThreadedExecutor(num_threads=4, context=self.context)
         self.executor.add_node(self.node)
-        self.thread = threading.Thread(target=self.executor.spin, daemon=True)
-        self.thread.start()
+        self.spinners = Spinners(self.executor)
         self.client = StageClient(timeout=timeout, node_name='stage_system_client')
 
     def _on_diag(self, msg):
@@ -107,10 +106,8 @@ class Observer:
 
     def close(self):
         self.client.close()
-        self.executor.remove_node(self.node)
-        time.sleep(0.05)
+        self.spinners.close()
         self.node.destroy_node()
-        self.executor.shutdown(timeout_sec=2.0)
         self.context.try_shutdown()
 
     # -- helpers

@@ -54,6 +54,7 @@ from piezoworm_ros.client import StageClient, StageClientError  # noqa: E402
 from piezoworm_ros.core.profiles import regime_duration  # noqa: E402
 from piezoworm_ros.device_emulator import EmulatorProcess  # noqa: E402
 from piezoworm_ros.launch_free import child_pids, NodeSet  # noqa: E402
+from piezoworm_ros.ros_context import SpinThread  # noqa: E402
 import rclpy  # noqa: E402
 from rclpy.executors import MultiThreadedExecutor, SingleThreadedExecutor  # noqa: E402
 
@@ -184,8 +185,7 @@ def main():
     stage = None
     executor = MultiThreadedExecutor(num_threads=3)
     executor.add_node(node)
-    spin = threading.Thread(target=executor.spin, daemon=True)
-    spin.start()
+    spin = SpinThread(executor)
     try:
         print('starting x, y, stage ...', flush=True)
         nodes.start()
@@ -283,6 +283,7 @@ def main():
     finally:
         if stage is not None:
             stage.close()
+        spin.stop()
         executor.shutdown(timeout_sec=1.0)
         node.destroy_node()
         rclpy.try_shutdown()

@@ -30,6 +30,7 @@ from piezoworm_interfaces.msg import AxisSamples, AxisState, StageState  # noqa:
 from piezoworm_ros.client import StageClient, StageClientError  # noqa: E402
 from piezoworm_ros.core.profiles import regime_profile  # noqa: E402
 from piezoworm_ros.launch_free import NodeSet  # noqa: E402
+from piezoworm_ros.ros_context import SpinThread  # noqa: E402
 from piezoworm_ros.ros_time import seconds  # noqa: E402
 import rclpy  # noqa: E402
 from rclpy.context import Context  # noqa: E402
@@ -113,7 +114,7 @@ def main() -> int:
         node.create_subscription(DiagnosticArray, '/diagnostics', on_diag, 10)
         executor = SingleThreadedExecutor(context=context)
         executor.add_node(node)
-        threading.Thread(target=executor.spin, daemon=True).start()
+        spin = SpinThread(executor)
         pid = nodes['stage'].proc.pid
         time.sleep(2.0)
         with lock:
@@ -155,6 +156,7 @@ def main() -> int:
             for key, value in sorted(diag.items()):
                 if 'age' in key or 'offset' in key or 'gaps' in key:
                     print(f'stage diagnostics: {key}: {value}')
+        spin.stop()
         executor.shutdown(timeout_sec=1.0)
         node.destroy_node()
     finally:
