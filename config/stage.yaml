@@ -192,7 +192,7 @@ stage:
     state_rate_hz: 50.0     # ~/state rate
     idle_rate_hz: 10.0      # ~/state rate while no job or homing ran for 0.5 s (an axis' new mode goes out at once); 0 = off
     axis_timeout: 0.45      # s without /<axis>/state during a job's motion: the axis is lost (fault)
-    lone_axis_timeout: 0.25 # s without /<axis>/state during a job's motion while the other axes kept reporting: lost sooner
+    lone_axis_timeout: 0.35 # s without /<axis>/state during a job's motion while the other axes kept reporting: lost sooner
     tolerance: 1.0e-7       # m, a job has arrived within this distance of its last point
     settle_time: 0.05       # s within tolerance (setpoint exactly the last point) before a job succeeds
     settle_timeout: 2.0     # s after the planned arrival before a job that has not arrived aborts

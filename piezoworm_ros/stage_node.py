@@ -101,7 +101,7 @@ _GLOBAL_SPECS = [
               'state_rate_hz', (0.0, 1000.0)),
     ParamSpec('axis_timeout', 0.45, 'an axis with no state for this long while a job moves '
               'it is lost, s', (0.01, 60.0)),
-    ParamSpec('lone_axis_timeout', 0.25, 'an axis with no state for this long while the '
+    ParamSpec('lone_axis_timeout', 0.35, 'an axis with no state for this long while the '
               'other axes kept reporting is lost sooner, s (<= axis_timeout)', (0.01, 60.0)),
     ParamSpec('tolerance', 1e-7, "default distance to a job's last point within which it has "
               'arrived, m', (1e-9, 1e-3)),

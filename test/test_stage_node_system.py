@@ -649,7 +649,7 @@ def test_a_stalled_axis_aborts_the_move_off_plan_and_the_stage_recovers(stage, s
     """
     stage.holding()
     x0, y0 = stage.here()
-    settings = (('axis_timeout', 2.0, 0.45), ('lone_axis_timeout', 2.0, 0.25),
+    settings = (('axis_timeout', 2.0, 0.45), ('lone_axis_timeout', 2.0, 0.35),
                 ('lookahead', 1.3, 0.5))
     for name, value, _ in settings:
         assert stage.set_parameter('stage', name, value).successful

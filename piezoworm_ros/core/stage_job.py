@@ -238,7 +238,7 @@ class JobSettings:
     lookahead: float = 0.5
     start_delay: float = 0.3
     axis_timeout: float = 0.45
-    lone_axis_timeout: float = 0.25
+    lone_axis_timeout: float = 0.35
     tolerance: float = 1e-7
     settle_time: float = 0.05
     settle_timeout: float = 2.0
