@@ -156,6 +156,8 @@ def main():
                     help="--backend device: the emulator's pacing (lockstep: on its /clock)")
     ap.add_argument('--watchdog', type=float, default=0.02,
                     help='--backend device: device.watchdog_timeout, s')
+    ap.add_argument('--batch-period', type=float, default=None,
+                    help="the axes' batch_period, s (default: config/stage.yaml's)")
     ap.add_argument('--ages', type=float, default=None, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.ages is not None:
@@ -173,6 +175,8 @@ def main():
             'device.port': emulator.port, 'device.watchdog_timeout': args.watchdog,
             'use_sim_time': lockstep})
         stage_parameters = {'use_sim_time': lockstep}
+    if args.batch_period is not None:
+        parameters = dict(parameters, batch_period=args.batch_period)
     for a in AXES:
         nodes.add('axis_node', a, params_file=CONFIG, parameters=parameters)
     # over a realtime device the axes may be in fault from the start (a Python host cannot
