@@ -1,4 +1,4 @@
-"""One way for the nodes' ``main()`` to enter and leave an rclpy context, and a node."""
+"""How the package enters and leaves rclpy: the context, spin threads, a node's teardown."""
 
 import contextlib
 import gc
@@ -41,10 +41,10 @@ def destroy_waitables(node: Node) -> None:
     """
     Destroy ``node``'s action clients and servers (call it before ``node.destroy_node()``).
 
-    ``Node.destroy_node`` leaves them to the garbage collector, which ran them down later
-    in whatever thread it happened to run, after the context's end too: a Fast DDS deadlock
-    (deleting a reader of a participant that was shutting down) and crashes in executor
-    threads. Call it once no executor spins the node.
+    ``Node.destroy_node`` leaves them to the garbage collector, which runs them down later
+    in whatever thread it happens to run in, after the context's end too; Fast DDS was seen
+    to deadlock there (deleting a reader of a participant that was shutting down). Call it
+    once no executor spins the node.
     """
     for waitable in list(node.waitables):
         destroy = getattr(waitable, 'destroy', None)
