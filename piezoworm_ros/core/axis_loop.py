@@ -43,7 +43,8 @@ Reference sources (one :class:`ReferenceGenerator`)
   A trajectory that follows another source must start where the reference is (within
   ``join_tolerance``, 1 um: a larger step of the reference makes the supervisor switch
   clamps hard and can fault the axis), otherwise it is refused; so is one that arrives
-  after its first point's time once the reference it would join has moved on by more;
+  after its first point's time once the reference it would join has moved on by more,
+  and one spliced late into the trajectory in progress that disagrees with it by more now;
 * move: :func:`~piezoworm_ros.core.planner.plan_move` (jerk-limited) from the reference's
   state; if the reference is moving, a :func:`plan_stop` comes first, then the move;
 * stop: :func:`plan_stop` (acceleration-limited) from the reference's state, then hold;
@@ -383,25 +384,35 @@ class ReferenceGenerator:
     def add_trajectory(self, t: float, newer: TimedProfile, jump_limit: float) -> None:
         if self.kind == TRAJECTORY:
             # the past beyond TRAJECTORY_MEMORY is dropped (splicing stays O(chunk))
-            self.trajectory = self.trajectory.spliced(newer, t - TRAJECTORY_MEMORY)
+            spliced = self.trajectory.spliced(newer, t - TRAJECTORY_MEMORY)
+            if newer.start_time < t:
+                # it arrived after its first point: the splice moves the reference at once
+                # by what the two disagree on now (nothing for a late chunk of one plan)
+                self._check_join(t, t, spliced, newer, jump_limit)
+            self.trajectory = spliced
             return
         if self.pending is not None:
             newer = self.pending.spliced(newer)
         t_switch = max(t, newer.start_time)
-        p_now = self.state_at(t_switch)[0] if t_switch > t else self.state_at(t)[0]
-        jump = abs(float(newer.sample(t_switch)[0]) - p_now)
-        if jump > jump_limit:
-            late = f' (it arrived {t - newer.start_time:.3g} s after its first point)' if (
-                newer.start_time < t) else ''
-            raise PlanningError(
-                f'trajectory starts {jump:.3g} m away from the reference ({p_now:.9g} m) at '
-                f't = {t_switch:.6g} s{late}; more than join_tolerance {jump_limit:.3g} m')
+        self._check_join(t, t_switch, newer, newer, jump_limit)
         if newer.start_time <= t:
             self.kind, self.trajectory = TRAJECTORY, newer
             self.profile = None
             self.pending = None
         else:
             self.pending = newer
+
+    def _check_join(self, t: float, t_switch: float, joined: TimedProfile,
+                    newer: TimedProfile, jump_limit: float) -> None:
+        """Refuse ``newer`` if ``joined`` steps the reference by more than ``jump_limit``."""
+        p_now = self.state_at(t_switch)[0] if t_switch > t else self.state_at(t)[0]
+        jump = abs(float(joined.sample(t_switch)[0]) - p_now)
+        if jump > jump_limit:
+            late = f' (it arrived {t - newer.start_time:.3g} s after its first point)' if (
+                newer.start_time < t) else ''
+            raise PlanningError(
+                f'trajectory starts {jump:.3g} m away from the reference ({p_now:.9g} m) at '
+                f't = {t_switch:.6g} s{late}; more than join_tolerance {jump_limit:.3g} m')
 
     # -- sampling --------------------------------------------------------------------------
     def sample(self, times: np.ndarray) -> list[float]:

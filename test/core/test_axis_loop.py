@@ -125,6 +125,37 @@ def test_a_trajectory_that_arrives_late_joins_only_within_join_tolerance(loop):
     assert wait_for(lambda: loop.snapshot().mode == MODE_TRACKING, 1.0)
 
 
+def ramp_chunk(start, end, at_start, speed=10e-6, spacing=1e-3):
+    """Return a streamed chunk at ``speed`` (m/s), points every ``spacing`` s, as the stage's."""
+    times = np.arange(start, end + spacing / 2, spacing)
+    return TimedProfile(times, (at_start + speed * (times - start)).reshape(-1, 1))
+
+
+@pytest.mark.parametrize('other_plan, refused', [(False, False), (True, True)])
+def test_a_late_chunk_into_a_playing_trajectory_joins_only_if_it_agrees_now(
+        other_plan, refused):
+    """
+    A chunk whose first point is past, spliced into the trajectory in progress, must agree.
+
+    A late chunk of the same plan changes nothing now; one of another plan would step the
+    reference at once by what the two differ on (here 5 um: the supervisor switches the
+    clamps hard, and the axis can fault), so it is refused as a join from a hold is.
+    """
+    gen = ReferenceGenerator(0.0, LoopLimits(), 1e-4)
+    gen.add_trajectory(0.0, ramp_chunk(0.0, 1.0, 0.0), 1e-6)
+    gen.sample(np.arange(0, 5000) * 1e-4)                    # now 0.5 s: at 5 um
+    offset = 5e-6 if other_plan else 0.0
+    late = ramp_chunk(0.4, 2.0, 4e-6 + offset)               # its first point 0.1 s ago
+    if refused:
+        with pytest.raises(PlanningError, match=r'5e-06 m away .*arrived 0\.1 s after'):
+            gen.add_trajectory(0.5, late, 1e-6)
+    else:
+        gen.add_trajectory(0.5, late, 1e-6)
+    # either way no step of the reference now, and the plan that plays is the right one
+    np.testing.assert_allclose(gen.sample(np.array([0.5, 0.9])), [5e-6, 9e-6], atol=1e-12)
+    assert gen.trajectory.end_time == pytest.approx(1.0 if refused else 2.0)
+
+
 def test_setpoint_is_rate_limited(loop):
     loop.set_setpoint(100e-6)
     time.sleep(0.02)
