@@ -25,6 +25,7 @@ from piezoworm_ros.core.metrics import pooled_rms, rms, tracking_error
 from piezoworm_ros.core.planner import MoveLimits, time_parameterise_path, TimedProfile
 from piezoworm_ros.core.profiles import regime_profile
 from piezoworm_ros.launch_free import NodeSet
+from piezoworm_ros.ros_context import events_executor
 from piezoworm_ros.ros_time import seconds, to_duration, to_time
 import pytest
 from rcl_interfaces.msg import Parameter as ParameterMsg
@@ -32,7 +33,6 @@ from rcl_interfaces.msg import ParameterType, ParameterValue
 from rcl_interfaces.srv import SetParameters
 import rclpy
 from rclpy.context import Context
-from rclpy.executors import MultiThreadedExecutor
 from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from std_srvs.srv import Trigger
@@ -61,9 +61,12 @@ def stamp(msg):
 
 class Observer:
     """
-    The tests' node in its own context, spun by a MultiThreadedExecutor in a thread.
+    The tests' node in its own context, spun by an events executor in a thread.
 
-    It watches and publishes on the topic interfaces; ``client`` (a StageClient) drives.
+    It watches and publishes on the topic interfaces; ``client`` (a StageClient, without
+    an axis-state subscription of its own) drives. This process shares two cores with the
+    five it tests: with a multi-threaded executor and the client's subscriptions to both
+    axes' 200 Hz states as well, it took 33-39 % of a core.
     """
 
     def __init__(self, timeout=WAIT, use_sim_time=False):
@@ -90,10 +93,11 @@ class Observer:
         # dies (InvalidHandle, ros2/rclpy#1142) when one is destroyed while it builds its
         # wait set, and every later wait of the module then fails.
         self.x_trajectory_pub = self.node.create_publisher(JointTrajectory, '/x/trajectory', 10)
-        self.executor = MultiThreadedExecutor(num_threads=4, context=self.context)
+        self.executor = events_executor(self.context)
         self.executor.add_node(self.node)
         self.spinners = Spinners(self.executor)
-        self.client = StageClient(timeout=timeout, node_name='stage_system_client')
+        self.client = StageClient(timeout=timeout, node_name='stage_system_client',
+                                  axis_states=False)
 
     def _on_diag(self, msg):
         self._add(self.diagnostics, msg)
