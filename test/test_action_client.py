@@ -11,6 +11,7 @@ import time
 from conftest import spinning, wait_for
 from piezoworm_interfaces.action import FollowProfile
 from piezoworm_ros.action_client import ActionClient, FINISHED_GOALS_KEPT
+from piezoworm_ros.ros_context import destroy_waitables
 import pytest
 import rclpy
 from rclpy.action import ActionServer
@@ -32,7 +33,7 @@ def peers():
         goal_handle.publish_feedback(FollowProfile.Feedback(progress=0.5))
         goal_handle.succeed()
         return FollowProfile.Result(success=True, message='done')
-    server = ActionServer(server_node, FollowProfile, ACTION, execute_callback=execute)
+    ActionServer(server_node, FollowProfile, ACTION, execute_callback=execute)
     client = ActionClient(client_node, FollowProfile, ACTION)
     # the feedback topic of the action, written directly: feedback that arrives late
     late_pub = server_node.create_publisher(FollowProfile.Impl.FeedbackMessage,
@@ -46,8 +47,8 @@ def peers():
             yield client, late_pub
     finally:
         executor.shutdown(timeout_sec=1.0)
-        client.destroy()   # destroy_node leaves action entities to the garbage collector
-        server.destroy()
+        destroy_waitables(client_node)
+        destroy_waitables(server_node)
         server_node.destroy_node()
         client_node.destroy_node()
         ctx.try_shutdown()

@@ -15,6 +15,7 @@ from builtin_interfaces.msg import Duration
 from conftest import kill, TEST_DIR
 from piezoworm_interfaces.action import FollowProfile, MoveAxis, MoveStage
 from piezoworm_ros.action_client import ActionClient
+from piezoworm_ros.ros_context import destroy_waitables
 import pytest
 import rclpy
 from rclpy.context import Context
@@ -92,7 +93,7 @@ def test_action_across_processes(name, spawn_python):
     proc = spawn_python(SERVER, name, '--name', action_name, '--lifetime', 120)
     context = Context()
     rclpy.init(context=context)
-    node = client = None
+    node = None
     try:
         wait_ready(proc, WAIT)
         node = rclpy.create_node('action_client_%s' % name.lower(), context=context)
@@ -123,9 +124,8 @@ def test_action_across_processes(name, spawn_python):
         print('%s: %d feedback messages' % (name, len(feedback)))
         check_result(name, goal, wrapped.result, feedback)
     finally:
-        if client is not None:   # destroy_node leaves it to the garbage collector
-            client.destroy()
         if node is not None:
+            destroy_waitables(node)
             node.destroy_node()
         rclpy.shutdown(context=context)
         out, err = kill(proc)

@@ -7,6 +7,7 @@ from conftest import Spinners, wait_for
 from piezoworm_interfaces.action import Home, MoveAxis
 from piezoworm_interfaces.msg import AxisState
 from piezoworm_ros.axis_node import AxisNode
+from piezoworm_ros.ros_context import destroy_waitables
 import pytest
 import rclpy
 from rclpy.action import ActionClient
@@ -43,8 +44,7 @@ def running():
         yield node, peer, home, move, states
     finally:
         spinners.close()
-        home.destroy()   # destroy_node leaves action clients to the garbage collector
-        move.destroy()
+        destroy_waitables(peer)
         node.destroy_node()
         peer.destroy_node()
         rclpy.try_shutdown(context=ctx)

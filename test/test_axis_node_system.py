@@ -17,6 +17,7 @@ from diagnostic_msgs.msg import DiagnosticArray
 from piezoworm_interfaces.action import MoveAxis
 from piezoworm_interfaces.msg import AxisState
 from piezoworm_ros.action_client import ActionClient
+from piezoworm_ros.ros_context import destroy_waitables
 import pytest
 from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
 from rcl_interfaces.srv import SetParameters
@@ -91,7 +92,7 @@ class Client:
 
     def close(self):
         self.spinners.close()
-        self.move_client.destroy()   # destroy_node leaves it to the garbage collector
+        destroy_waitables(self.node)
         self.node.destroy_node()
         rclpy.try_shutdown(context=self.context)
 

@@ -23,6 +23,7 @@ from piezoworm_ros.action_client import ActionClient
 from piezoworm_ros.client import StageClient
 from piezoworm_ros.device_emulator import EmulatorProcess, wait_until
 from piezoworm_ros.launch_free import NodeSet
+from piezoworm_ros.ros_context import destroy_waitables
 import pytest
 import rclpy
 from rclpy.executors import SingleThreadedExecutor
@@ -79,8 +80,7 @@ class Peer:
 
     def close(self):
         self.spinners.close()
-        self.move.destroy()   # destroy_node leaves action clients to the garbage collector
-        self.home_client.destroy()
+        destroy_waitables(self.node)
         self.node.destroy_node()
         rclpy.shutdown(context=self.context)
 
