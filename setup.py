@@ -29,16 +29,16 @@ setup(
     tests_require=['pytest'],
     entry_points={
         'console_scripts': [
-            'axis_node = piezoworm_ros.axis_node:main',
-            'stage_node = piezoworm_ros.stage_node:main',
-            'piezoworm_bench = piezoworm_ros.bench:main',
-            'piezoworm = piezoworm_ros.cli:main',
-            'piezoworm_device_emulator = piezoworm_ros.device_emulator:main',
+            'axis_node = piezoworm_ros.nodes.axis_node:main',
+            'stage_node = piezoworm_ros.nodes.stage_node:main',
+            'piezoworm_bench = piezoworm_ros.lab.bench:main',
+            'piezoworm = piezoworm_ros.lab.cli:main',
+            'piezoworm_device_emulator = piezoworm_ros.emulator.device_emulator:main',
         ],
-        # the backend registry (piezoworm_ros.core.backend.load_backend): name = module:class
+        # the backend registry (piezoworm_ros.core.backends.base.load_backend): name = module:class
         'piezoworm_ros.backends': [
-            'sim = piezoworm_ros.core.sim_backend:SimulatedBackend',
-            'device = piezoworm_ros.core.device_backend:DeviceBackend',
+            'sim = piezoworm_ros.core.backends.sim:SimulatedBackend',
+            'device = piezoworm_ros.core.backends.device:DeviceBackend',
         ],
     },
 )

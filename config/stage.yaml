@@ -47,7 +47,7 @@ x:
       watchdog_timeout: 0.002           # no command for this long: the device's safe state (clamp 0 V), s; startup only
       connect_timeout: 1.0              # wait for the handshake and each request, s (<= 1.5); startup only
       sample_timeout: 0.02              # no SAMPLE for this long faults the axis (link lost), s; startup only
-    # Model and controller (piezoworm_ros/core/params.py, AxisParameters flat names
+    # Model and controller (piezoworm_ros/core/model/params.py, AxisParameters flat names
     # <group>.<field>); the defaults come from the core, uncomment to override. plant,
     # amplifier, encoder: startup only; regulator, supervisor: applied live.
     # plant:
@@ -134,7 +134,7 @@ y:
       watchdog_timeout: 0.002           # no command for this long: the device's safe state (clamp 0 V), s; startup only
       connect_timeout: 1.0              # wait for the handshake and each request, s (<= 1.5); startup only
       sample_timeout: 0.02              # no SAMPLE for this long faults the axis (link lost), s; startup only
-    # Model and controller (piezoworm_ros/core/params.py, AxisParameters flat names
+    # Model and controller (piezoworm_ros/core/model/params.py, AxisParameters flat names
     # <group>.<field>); the defaults come from the core, uncomment to override. plant,
     # amplifier, encoder: startup only; regulator, supervisor: applied live.
     # plant:

@@ -25,6 +25,10 @@ else:
 os.environ['PIEZOWORM_TEST_DOMAIN_ID'] = os.environ['ROS_DOMAIN_ID']  # children: same domain
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
+# TEMPORARY (layout move): cross-directory test imports until test/support exists
+for _d in sorted(Path(__file__).resolve().parent.rglob('test_*.py')):
+    if str(_d.parent) not in sys.path:
+        sys.path.insert(0, str(_d.parent))
 TEST_DIR = REPO_ROOT / 'test'
 INSTALL_DIR = REPO_ROOT / 'install'
 #: every Python file of the package (its code, tests, tools and setup.py): the lint tests' paths
@@ -88,7 +92,7 @@ class Spinners:
     """
 
     def __init__(self, *executors):
-        from piezoworm_ros.ros_context import SpinThread
+        from piezoworm_ros.ros.context import SpinThread
         self.executors = executors
         self._threads = [SpinThread(ex) for ex in executors]
 
@@ -171,7 +175,7 @@ def wait_for(predicate, what, timeout=10.0):
 
 def outcome(job, timeout):
     """Wait for the end of a StageClient ``job``; the stage's Result, succeeded or not."""
-    from piezoworm_ros.client import StageClientError
+    from piezoworm_ros.lab.client import StageClientError
     try:
         return job.result(timeout)
     except StageClientError as exc:

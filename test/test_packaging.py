@@ -62,10 +62,10 @@ def test_setup_py_version_as_setuptools_sees_it():
 
 def test_setup_py_declares_the_console_scripts():
     text = (REPO_ROOT / 'setup.py').read_text()
-    for script, target in [('axis_node', 'piezoworm_ros.axis_node:main'),
-                           ('stage_node', 'piezoworm_ros.stage_node:main'),
-                           ('piezoworm_bench', 'piezoworm_ros.bench:main'),
-                           ('piezoworm', 'piezoworm_ros.cli:main')]:
+    for script, target in [('axis_node', 'piezoworm_ros.nodes.axis_node:main'),
+                           ('stage_node', 'piezoworm_ros.nodes.stage_node:main'),
+                           ('piezoworm_bench', 'piezoworm_ros.lab.bench:main'),
+                           ('piezoworm', 'piezoworm_ros.lab.cli:main')]:
         assert "'%s = %s'" % (script, target) in text
 
 

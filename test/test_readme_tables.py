@@ -21,7 +21,7 @@ import time
 
 from conftest import assert_exited_cleanly, REPO_ROOT
 from piezoworm_interfaces.msg import StageState
-from piezoworm_ros.launch_free import NodeSet
+from piezoworm_ros.lab.launch_free import NodeSet
 import pytest
 import rclpy
 from rclpy._rclpy_pybind11 import NodeNameNonExistentError

@@ -7,7 +7,7 @@ Benchmark (not a test): the axis loops while the stage streams the mm-regime cir
     python tools/bench_axis_nodes.py --backend device [--pace realtime]   (make bench-device)
 
 Starts the installed ``axis_node`` as ``x`` and ``y`` and ``stage_node`` as ``stage`` with
-``config/stage.yaml`` (:mod:`piezoworm_ros.launch_free`), then for ``--seconds`` sends the
+``config/stage.yaml`` (:mod:`piezoworm_ros.lab.launch_free`), then for ``--seconds`` sends the
 mm-regime circle (``profiles.regime_profile('mm')``, 20 s, 2 mm across) to
 ``/stage/follow_profile`` again and again, and reports over that window:
 
@@ -50,11 +50,11 @@ from demo import (CONFIG, DEVICE_AXIS_PARAMETERS, DEVICE_START,  # noqa: E402
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
 import numpy as np  # noqa: E402
 from piezoworm_interfaces.msg import AxisSamples, AxisState, StageState  # noqa: E402
-from piezoworm_ros.client import StageClient, StageClientError  # noqa: E402
-from piezoworm_ros.core.profiles import regime_duration  # noqa: E402
-from piezoworm_ros.device_emulator import EmulatorProcess  # noqa: E402
-from piezoworm_ros.launch_free import child_pids, NodeSet  # noqa: E402
-from piezoworm_ros.ros_context import SpinThread  # noqa: E402
+from piezoworm_ros.core.planning.paper_profiles import regime_duration  # noqa: E402
+from piezoworm_ros.emulator.device_emulator import EmulatorProcess  # noqa: E402
+from piezoworm_ros.lab.client import StageClient, StageClientError  # noqa: E402
+from piezoworm_ros.lab.launch_free import child_pids, NodeSet  # noqa: E402
+from piezoworm_ros.ros.context import SpinThread  # noqa: E402
 import rclpy  # noqa: E402
 from rclpy.executors import MultiThreadedExecutor, SingleThreadedExecutor  # noqa: E402
 

@@ -31,12 +31,12 @@ import sys
 import time
 
 import numpy as np
-from piezoworm_ros.core.axis_loop import AxisLoop, LoopLimits, MODE_FAULT
-from piezoworm_ros.core.device_backend import DeviceBackend
+from piezoworm_ros.core.axis.loop import AxisLoop, LoopLimits, MODE_FAULT
+from piezoworm_ros.core.backends.device import DeviceBackend
 from piezoworm_ros.core.errors import BackendError, PiezowormError
-from piezoworm_ros.core.params import AxisParameters
-from piezoworm_ros.core.profiles import regime_profile
-from piezoworm_ros.device_emulator import EmulatorProcess, wait_until
+from piezoworm_ros.core.model.params import AxisParameters
+from piezoworm_ros.core.planning.paper_profiles import regime_profile
+from piezoworm_ros.emulator.device_emulator import EmulatorProcess, wait_until
 
 TICKS = os.sysconf('SC_CLK_TCK')
 EMULATOR = shutil.which('piezoworm_device_emulator')

@@ -6,7 +6,7 @@ Starts x, y and the stage (config/stage.yaml) as processes, optionally runs prof
 stamp of the newest sample) median / p99 / max, the largest gap between states, and the
 stage's own figures from ``/diagnostics`` (ages of what it received and what its job steps
 used, clock offset), and the CPU time of the stage process (idle and during profiles). The
-profiles go through :class:`piezoworm_ros.client.StageClient`, made once the idle figures are
+profiles go through :class:`piezoworm_ros.lab.client.StageClient`, made once the idle figures are
 taken (its own subscriptions would be load on this process while they are measured).
 
     python tools/bench_stage_timing.py [--seconds 20] [--axis-rate 200] [--profiles 3]
@@ -27,11 +27,11 @@ sys.path.insert(0, str(REPO))
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
 import numpy as np  # noqa: E402
 from piezoworm_interfaces.msg import AxisSamples, AxisState, StageState  # noqa: E402
-from piezoworm_ros.client import StageClient, StageClientError  # noqa: E402
-from piezoworm_ros.core.profiles import regime_profile  # noqa: E402
-from piezoworm_ros.launch_free import NodeSet  # noqa: E402
-from piezoworm_ros.ros_context import SpinThread  # noqa: E402
-from piezoworm_ros.ros_time import seconds  # noqa: E402
+from piezoworm_ros.core.planning.paper_profiles import regime_profile  # noqa: E402
+from piezoworm_ros.lab.client import StageClient, StageClientError  # noqa: E402
+from piezoworm_ros.lab.launch_free import NodeSet  # noqa: E402
+from piezoworm_ros.ros.context import SpinThread  # noqa: E402
+from piezoworm_ros.ros.stamps import seconds  # noqa: E402
 import rclpy  # noqa: E402
 from rclpy.context import Context  # noqa: E402
 from rclpy.executors import SingleThreadedExecutor  # noqa: E402

@@ -7,12 +7,12 @@ End-to-end demo: axis nodes x and y and the stage node as processes, over DDS, n
 
 1. Starts ``axis_node`` as ``x`` (its slide carrying y's mass, as in the benchmark's
    ``StageSimulation``) and ``y`` (simulated backends) and ``stage_node`` as
-   ``stage`` with ``config/stage.yaml`` (:mod:`piezoworm_ros.launch_free`), waits for them.
+   ``stage`` with ``config/stage.yaml`` (:mod:`piezoworm_ros.lab.launch_free`), waits for them.
 2. Runs the core's three regime profiles (``profiles.regime_profile``: one circle at the
    'nm', 'um' and 'mm' scales, sent as a ``JointTrajectory`` sampled at 1 kHz from where
    the stage stands) through ``/stage/follow_profile``, the nm one first, from the axes'
    start-up state (as in the benchmark, whose nm run has no clamp switch), then a
-   point-to-point ``/stage/move_to``, both through :class:`piezoworm_ros.client.StageClient`
+   point-to-point ``/stage/move_to``, both through :class:`piezoworm_ros.lab.client.StageClient`
    (``follow`` and ``move_to``). The 0.2 s nm circle is run ``REPEATS['nm']`` times and
    the samples of the runs are pooled (RMS over all of them): one run gives only a few
    dozen state samples.
@@ -50,17 +50,18 @@ os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'  # never leave this ma
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
 import numpy as np  # noqa: E402
 from piezoworm_interfaces.msg import AxisState, StageState  # noqa: E402
-from piezoworm_ros.bench import format_length as fmt_len  # noqa: E402
-from piezoworm_ros.client import Result, StageClient, StageClientError  # noqa: E402
-from piezoworm_ros.core.metrics import pooled_rms  # noqa: E402
-from piezoworm_ros.core.params import AxisParameters  # noqa: E402
-from piezoworm_ros.core.profiles import regime_duration, regime_profile  # noqa: E402
-from piezoworm_ros.core.simulation import lower_axis_plant  # noqa: E402
-from piezoworm_ros.core.stage_planner import TrackingAccumulator  # noqa: E402
-from piezoworm_ros.device_emulator import EmulatorProcess  # noqa: E402
-from piezoworm_ros.launch_free import NodeSet  # noqa: E402
-from piezoworm_ros.recording import BagRecorder  # noqa: E402
-from piezoworm_ros.ros_time import seconds, to_duration  # noqa: E402
+from piezoworm_ros.core.control.metrics import pooled_rms  # noqa: E402
+from piezoworm_ros.core.model.params import AxisParameters  # noqa: E402
+from piezoworm_ros.core.model.simulation import lower_axis_plant  # noqa: E402
+from piezoworm_ros.core.planning.paper_profiles import (regime_duration,  # noqa: E402
+                                                        regime_profile)
+from piezoworm_ros.core.planning.stage_plan import TrackingAccumulator  # noqa: E402
+from piezoworm_ros.emulator.device_emulator import EmulatorProcess  # noqa: E402
+from piezoworm_ros.lab.bench import format_length as fmt_len  # noqa: E402
+from piezoworm_ros.lab.client import Result, StageClient, StageClientError  # noqa: E402
+from piezoworm_ros.lab.launch_free import NodeSet  # noqa: E402
+from piezoworm_ros.lab.recording import BagRecorder  # noqa: E402
+from piezoworm_ros.ros.stamps import seconds, to_duration  # noqa: E402
 from rclpy.qos import QoSProfile, ReliabilityPolicy  # noqa: E402
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint  # noqa: E402
 
@@ -89,8 +90,8 @@ REPEATS = {'nm': 5}
 
 def bench_figures() -> dict:
     """Compute the core benchmark's regime figures in this process (same code as the bench)."""
-    from piezoworm_ros import bench
-    from piezoworm_ros.core.params import AxisParameters
+    from piezoworm_ros.core.model.params import AxisParameters
+    from piezoworm_ros.lab import bench
     params = AxisParameters()
     return {s: bench.run_regime(params, s, quick=False)[0] for s in REGIMES}
 

@@ -13,7 +13,7 @@ Prints one line per profile and the counts.
 move is sent every 30 s; prints the figures and the change from the first to the last.
 
 Starts x, y and the stage (config/stage.yaml) as processes; ROS_DOMAIN_ID from the
-environment. Goals go through :class:`piezoworm_ros.client.StageClient`, whose node also
+environment. Goals go through :class:`piezoworm_ros.lab.client.StageClient`, whose node also
 carries the soak's ``/diagnostics`` subscription and ``/stage/profile`` publisher.
 """
 
@@ -34,9 +34,9 @@ from bench_stage_timing import rss_mb  # noqa: E402
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
 import numpy as np  # noqa: E402
 from piezoworm_interfaces.msg import StageState  # noqa: E402
-from piezoworm_ros.client import (  # noqa: E402
+from piezoworm_ros.lab.client import (  # noqa: E402
     StageClient, StageClientError, trajectory_from_arrays)
-from piezoworm_ros.launch_free import NodeSet  # noqa: E402
+from piezoworm_ros.lab.launch_free import NodeSet  # noqa: E402
 from trajectory_msgs.msg import JointTrajectory  # noqa: E402
 
 CONFIG = REPO / 'config' / 'stage.yaml'

@@ -8,7 +8,7 @@ cache only notices changes to the file that defines the cached function itself. 
 an edited or upgraded kernel is never run from a stale cache, the cache directory is named
 after a hash of every kernel source file (``$PIEZOWORM_NUMBA_CACHE`` or
 ``$XDG_CACHE_HOME/piezoworm_ros``, default ``~/.cache/piezoworm_ros``). numba is not
-imported here (a driver that imports only :mod:`piezoworm_ros.core.backend` stays light):
+imported here (a driver that imports only :mod:`piezoworm_ros.core.backends.base` stays light):
 the directory goes to ``NUMBA_CACHE_DIR``, which numba reads when it is first imported.
 """
 
@@ -17,7 +17,8 @@ import os
 from pathlib import Path
 import sys
 
-_KERNEL_SOURCES = ('plant.py', 'controller.py', 'simulation.py')
+_KERNEL_SOURCES = ('model/plant.py', 'model/hysteresis.py', 'model/lab_model.py',
+                   'model/simulation.py', 'control/controller.py')
 
 
 def _kernel_cache_dir() -> str:

@@ -6,8 +6,8 @@ Registered through the ``piezoworm_ros.backends`` entry point of the dist-info b
 every reading is the ``position`` setting, with ``STATUS_INDEX_LATCHED`` so a test can see
 that the node runs on this backend's readings.
 """
-from piezoworm_ros.core.backend import (AxisBackend, BackendParameter, HookResult, Reading,
-                                        STATUS_INDEX_LATCHED)
+from piezoworm_ros.core.backends.base import (AxisBackend, BackendParameter, HookResult, Reading,
+                                              STATUS_INDEX_LATCHED)
 
 
 class FixedSlideBackend(AxisBackend):

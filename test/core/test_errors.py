@@ -3,7 +3,7 @@ import math
 
 import numpy as np
 from piezoworm_ros.core.errors import BackendError, finite_float, ParameterError
-from piezoworm_ros.core.planner import PlanningError
+from piezoworm_ros.core.planning.planner import PlanningError
 import pytest
 
 pytestmark = pytest.mark.unit

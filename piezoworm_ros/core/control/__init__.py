@@ -1,0 +1,5 @@
+"""
+The composite controller.
+
+Its linearisation, iterative learning and the paper's metrics.
+"""

@@ -1,0 +1,1 @@
+"""The I/O device's framed protocol and the host's link to it."""

@@ -1,0 +1,5 @@
+"""
+Motion planning.
+
+Moves, timed profiles, paths, the paper's profiles, profile files and the stage's plan.
+"""

@@ -1,0 +1,5 @@
+"""
+The ROS layer shared by the nodes and the lab tools.
+
+Context, stamps, parameter schema and action helpers.
+"""

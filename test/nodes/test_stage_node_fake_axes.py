@@ -1,0 +1,153 @@
+"""
+The stage node in this process against fake axis nodes in this process (real middleware).
+
+The fake axes (``fa``, ``fb``) declare the limit parameters an axis node has, publish
+holding states (optionally stamped in the past, as an axis with an offset clock would) and
+record what reaches their ``~/trajectory``.
+"""
+import re
+import time
+
+from builtin_interfaces.msg import Time
+from conftest import Spinners
+from piezoworm_interfaces.action import MoveStage
+from piezoworm_interfaces.msg import AxisState
+from piezoworm_ros.nodes.stage_node import StageNode
+from piezoworm_ros.ros.action_client import ActionClient
+from piezoworm_ros.ros.context import destroy_waitables
+from piezoworm_ros.ros.stamps import to_time
+import pytest
+import rclpy
+from rclpy.context import Context
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rosgraph_msgs.msg import Clock
+from trajectory_msgs.msg import JointTrajectory
+
+pytestmark = pytest.mark.node
+
+WAIT = 10.0
+
+
+class FakeAxis:
+
+    def __init__(self, name, context, max_velocity=1e-3, clock_offset=0.0):
+        self.node = rclpy.create_node(name, context=context)
+        for pname, value in (('max_velocity', max_velocity), ('max_acceleration', 0.05),
+                             ('travel_min', -0.025), ('travel_max', 0.025)):
+            self.node.declare_parameter(pname, value)
+        self.name = name
+        self.clock_offset = clock_offset
+        self.received = []
+        self.pub = self.node.create_publisher(
+            AxisState, '~/state', QoSProfile(depth=5, reliability=ReliabilityPolicy.RELIABLE))
+        self.stop_stamp = Time()
+        self.node.create_subscription(JointTrajectory, '~/trajectory', self.on_trajectory, 50)
+        self.node.create_timer(0.005, self.publish)
+
+    def on_trajectory(self, msg):
+        self.received.append(msg)
+        if not msg.points:   # a stop, carried out at once: reported as an axis node does
+            self.stop_stamp = msg.header.stamp
+
+    def publish(self):
+        msg = AxisState(axis=self.name, mode=AxisState.MODE_HOLDING, stop_stamp=self.stop_stamp)
+        msg.header.stamp = to_time(time.time() - self.clock_offset)
+        self.pub.publish(msg)
+
+
+@pytest.fixture
+def rig(request):
+    options = dict(getattr(request, 'param', {}))
+    sim_time = options.pop('sim_time', False)
+    context = Context()
+    rclpy.init(context=context)
+    from rclpy.parameter import Parameter
+    overrides = [Parameter('axes', value=['fa', 'fb'])]
+    if sim_time:   # the stage on /clock, which a node of the test's publishes (system time)
+        overrides.append(Parameter('use_sim_time', value=True))
+    stage = StageNode('stage_fake', context=context, parameter_overrides=overrides)
+    axes = [FakeAxis('fa', context, **options), FakeAxis('fb', context)]
+    client = rclpy.create_node('stage_fake_client', context=context)
+    if sim_time:
+        clock = client.create_publisher(Clock, '/clock', 10)
+        client.create_timer(0.001, lambda: clock.publish(Clock(clock=to_time(time.time()))))
+    executors = [SingleThreadedExecutor(context=context) for _ in range(4)]
+    for ex, node in zip(executors, [stage, axes[0].node, axes[1].node, client]):
+        ex.add_node(node)
+    spinners = Spinners(*executors)
+    yield stage, axes, client
+    stage._closing = True
+    spinners.close()
+    destroy_waitables(client)
+    for node in (stage, axes[0].node, axes[1].node, client):
+        node.destroy_node()
+    context.try_shutdown()
+
+
+def until(predicate, what):
+    deadline = time.monotonic() + WAIT
+    while time.monotonic() < deadline:
+        if predicate():
+            return
+        time.sleep(0.01)
+    raise AssertionError(f'{what} not reached within {WAIT} s')
+
+
+def send_move(client, x=1e-5, y=0.0):
+    ac = ActionClient(client, MoveStage, '/stage_fake/move_to')
+    assert ac.wait_for_server(timeout_sec=WAIT)
+    future = ac.send_goal_async(MoveStage.Goal(x=x, y=y))
+    until(future.done, 'goal response')
+    return ac, future.result()
+
+
+def test_a_job_stops_the_axes_first_then_streams_in_the_same_channel(rig):
+    stage, axes, client = rig
+    until(lambda: all(link.limits is not None for link in stage._links), 'axis limits read')
+    ac, handle = send_move(client)
+    assert handle.accepted
+    until(lambda: len(axes[0].received) >= 2, 'stop and a chunk')
+    first, second = axes[0].received[:2]
+    assert first.points == [] and list(first.joint_names) == ['fa']     # the stop
+    assert len(second.points) >= 2 and list(second.joint_names) == ['fa']
+    ac.destroy()
+
+
+@pytest.mark.parametrize('rig', [{'max_velocity': 5e-4}], indirect=True)
+def test_planning_limits_above_an_axis_own_are_refused_with_the_reason(rig):
+    stage, axes, client = rig
+    until(lambda: stage._links[0].limits is not None, 'axis limits read')
+    ac, handle = send_move(client)
+    assert not handle.accepted
+    assert "fa.max_velocity = 0.001 exceeds the axis node's max_velocity = 0.0005" in \
+        stage._last_refusal
+    assert axes[0].received == []
+    ac.destroy()
+
+
+@pytest.mark.parametrize('rig', [{'clock_offset': 0.2}], indirect=True)
+def test_an_axis_clock_offset_beyond_the_limit_is_refused_with_the_figure(rig):
+    stage, axes, client = rig
+    until(lambda: stage._links[0].view is not None, 'states')
+    time.sleep(0.2)
+    ac, handle = send_move(client)
+    assert not handle.accepted
+    assert re.search(r'axis fa: clock offset \+20\d\.\d ms', stage._last_refusal), \
+        stage._last_refusal
+    assert 'exceeds max_clock_offset 20 ms' in stage._last_refusal
+    # states stamped 0.2 s before their receipt: a clock behind, or a delay; both are named
+    assert 'or every state of the last second arrived that late' in stage._last_refusal
+    ac.destroy()
+
+
+@pytest.mark.parametrize('rig', [{'clock_offset': 0.2, 'sim_time': True}], indirect=True)
+def test_on_one_clock_there_is_no_offset_to_refuse(rig):
+    """use_sim_time: every node reads one /clock, so an offset check has nothing to check."""
+    stage, axes, client = rig
+    until(lambda: all(link.limits is not None and link.view is not None
+                      for link in stage._links), 'states and limits')
+    time.sleep(0.2)
+    ac, handle = send_move(client)
+    assert handle.accepted, stage._last_refusal
+    ac.destroy()
