@@ -1,17 +1,15 @@
 """
-README.md's "ROS interface" and "Parameters" tables against the running nodes, both ways.
+docs/interfaces.md's endpoint table against the running nodes, both ways.
 
 The installed x, y and stage executables run as processes (launch-free, ``config/stage.yaml``).
-Every row of the tables must name endpoints and parameters the nodes created, and every
-endpoint and parameter they created must be in a row, so that the tables cannot drift.
+Every row of the table must name endpoints the nodes created, and every endpoint they created
+must be in a row, so that the table cannot drift.
 
 Row forms understood: a Name cell with several names (``/<axis>/state``, ``/<axis>/samples``),
-``~/name`` resolved per node, ``<axis>`` expanded to the stage's ``axes``; a Parameter cell
-with several names (``tolerance``, ``settle_time``), ``<axis>.name`` and families
-(``plant.*``: at least one parameter, and it covers every parameter with that prefix). The
-endpoints and parameters every rclpy node has are left out (the README says which, below the
-interface table): :data:`STANDARD_SERVICES`, :data:`STANDARD_TOPICS`, action internals
-(``.../_action/...``), :data:`STANDARD_PARAMETERS`.
+``~/name`` resolved per node, ``<axis>`` expanded to the stage's ``axes``. The endpoints every
+rclpy node has are left out (the page says which, above the table): :data:`STANDARD_SERVICES`,
+:data:`STANDARD_TOPICS`, action internals (``.../_action/...``). The parameters are checked
+where they are documented, against the schema that generates docs/parameters.md.
 """
 from __future__ import annotations
 
@@ -27,12 +25,11 @@ import rclpy
 from rclpy._rclpy_pybind11 import NodeNameNonExistentError
 from rclpy.action import get_action_server_names_and_types_by_node
 from rclpy.context import Context
-from rclpy.executors import SingleThreadedExecutor
-from rclpy.parameter_client import AsyncParameterClient
 
 pytestmark = pytest.mark.system
 
-README = REPO_ROOT / 'README.md'
+DOC = REPO_ROOT / 'docs' / 'interfaces.md'
+HEADING = 'Endpoints'  # the section of DOC that holds the table
 CONFIG = REPO_ROOT / 'config' / 'stage.yaml'
 NODES = ('x', 'y', 'stage')
 #: the parameter services every rclpy node offers (and an AsyncParameterClient is a client of)
@@ -40,8 +37,7 @@ PARAMETER_SERVICES = ('describe_parameters', 'get_parameter_types', 'get_paramet
                       'list_parameters', 'set_parameters', 'set_parameters_atomically')
 STANDARD_SERVICES = PARAMETER_SERVICES + ('get_type_description',)
 STANDARD_TOPICS = ('/rosout', '/parameter_events')
-STANDARD_PARAMETERS = ('use_sim_time', 'start_type_description_service')
-#: README "Kind" -> the graph query it is checked against
+#: the table's "Kind" -> the graph query it is checked against
 KINDS = ('publisher', 'subscription', 'service', 'action server', 'parameter client',
          'action client')
 #: the services an action client is a client of (``<action>/_action/<service>``)
@@ -50,27 +46,27 @@ GRAPH_SETTLE = 2.0  # s the graph of a node must stay unchanged to count as comp
 GRAPH_TIMEOUT = 30.0  # s
 
 
-# ---------------------------------------------------------------------------- README parsing
+# ---------------------------------------------------------------------------- the page's table
 
 @dataclass(frozen=True)
 class Row:
-    """One table row: its line number in README.md and its cells by column header."""
+    """One table row: its line number in docs/interfaces.md and its cells by column header."""
 
     line: int
     cells: dict
 
     def where(self) -> str:
         """Return the row for a failure message: its line and first three cells."""
-        return f'README.md line {self.line} ({" | ".join(list(self.cells.values())[:3])})'
+        return f'docs/interfaces.md line {self.line} ({" | ".join(list(self.cells.values())[:3])})'
 
 
 def table_after(heading: str) -> list[Row]:
     """Return the rows of the first Markdown table after the ``## heading`` line."""
-    lines = README.read_text().splitlines()
+    lines = DOC.read_text().splitlines()
     try:
         start = lines.index(f'## {heading}')
     except ValueError:
-        pytest.fail(f'README.md has no "## {heading}" section')
+        pytest.fail(f'docs/interfaces.md has no "## {heading}" section')
     header = None
     rows = []
     for number, line in enumerate(lines[start + 1:], start + 2):
@@ -86,15 +82,15 @@ def table_after(heading: str) -> list[Row]:
         elif set(line) <= set('|-: '):
             # GitHub renders no table whose delimiter row has another number of cells
             assert len(cells) == len(header), (
-                f'README.md line {number}: a delimiter row of {len(cells)} cells under a '
+                f'docs/interfaces.md line {number}: a delimiter row of {len(cells)} cells under a '
                 f'header of {len(header)} ({" | ".join(header)})')
             continue
         else:
             assert len(cells) == len(header), (
-                f'README.md line {number}: {len(cells)} cells, the "{heading}" table has '
+                f'docs/interfaces.md line {number}: {len(cells)} cells, the "{heading}" table has '
                 f'{len(header)} columns ({" | ".join(header)})')
             rows.append(Row(number, dict(zip(header, cells))))
-    assert rows, f'README.md: no table under "## {heading}"'
+    assert rows, f'docs/interfaces.md: no table under "## {heading}"'
     return rows
 
 
@@ -118,14 +114,14 @@ def expand_axes(name: str, axes: list[str]) -> list[str]:
 
 
 def resolve(name: str, node: str) -> str:
-    """Resolve a README name as the graph shows it: ``~/x`` -> ``/<node>/x``."""
+    """Resolve a documented name as the graph shows it: ``~/x`` -> ``/<node>/x``."""
     if name.startswith('~/'):
         return f'/{node}/{name[2:]}'
     return name if name.startswith('/') else f'/{name}'
 
 
 def type_matches(documented: str, actual: str) -> bool:
-    """``pkg/Name`` or ``Name`` (README) against ``pkg/msg/Name`` (graph)."""
+    """``pkg/Name`` or ``Name`` (the table) against ``pkg/msg/Name`` (graph)."""
     pkg, _, leaf = actual.rpartition('/')
     if '/' in documented:
         return documented == f'{pkg.split("/")[0]}/{leaf}'
@@ -133,14 +129,6 @@ def type_matches(documented: str, actual: str) -> bool:
 
 
 # ---------------------------------------------------------------------------- the running nodes
-
-@dataclass
-class NodeGraph:
-    """What one node created, by kind: resolved name -> list of types."""
-
-    endpoints: dict
-    parameters: dict  # name -> ParameterType value
-
 
 def graph_of(probe, name: str) -> dict:
     """Node ``/name``'s endpoints as the probe sees them now: kind -> {name: types}."""
@@ -170,28 +158,10 @@ def settled_graph(probe, name: str) -> dict:
     pytest.fail(f'the ROS graph of node /{name} did not settle within {GRAPH_TIMEOUT:g} s')
 
 
-def wait_future(executor, future, what: str, timeout: float = 10.0):
-    """Spin until ``future`` is done; its result (fails the test naming ``what``)."""
-    executor.spin_until_future_complete(future, timeout_sec=timeout)
-    assert future.done(), f'{what}: no answer within {timeout:g} s'
-    return future.result()
-
-
-def declared_parameters(probe, executor, name: str) -> dict:
-    """Every parameter node ``name`` declared: name -> ParameterType."""
-    client = AsyncParameterClient(probe, name)  # its clients go with the probe node
-    assert client.wait_for_services(10.0), f'/{name}: no parameter services'
-    names = list(wait_future(executor, client.list_parameters([], 0),
-                             f'/{name}/list_parameters').result.names)
-    described = wait_future(executor, client.describe_parameters(names),
-                            f'/{name}/describe_parameters').descriptors
-    return {d.name: d.type for d in described}
-
-
 @pytest.fixture(scope='module')
 def running(tmp_path_factory):
-    """Start the x, y and stage nodes; name -> NodeGraph of each, running."""
-    nodes = NodeSet(log_dir=tmp_path_factory.mktemp('readme_nodes'))
+    """Start the x, y and stage nodes; name -> the endpoints of each, by kind, running."""
+    nodes = NodeSet(log_dir=tmp_path_factory.mktemp('interface_nodes'))
     nodes.add('axis_node', 'x', params_file=CONFIG)
     nodes.add('axis_node', 'y', params_file=CONFIG)
     nodes.add('stage_node', 'stage', params_file=CONFIG,
@@ -201,14 +171,10 @@ def running(tmp_path_factory):
     try:
         nodes.start()
         rclpy.init(context=context)
-        probe = rclpy.create_node('readme_tables_probe', context=context,
+        probe = rclpy.create_node('interface_table_probe', context=context,
                                   start_parameter_services=False, enable_rosout=False)
-        executor = SingleThreadedExecutor(context=context)
-        executor.add_node(probe)
         for name in NODES:
-            graphs[name] = NodeGraph(settled_graph(probe, name),
-                                     declared_parameters(probe, executor, name))
-        executor.shutdown(timeout_sec=1.0)
+            graphs[name] = settled_graph(probe, name)
         probe.destroy_node()
     finally:
         context.try_shutdown()
@@ -219,14 +185,14 @@ def running(tmp_path_factory):
 
 def stage_axes(running) -> list[str]:
     """Return the stage's ``axes`` (what ``<axis>`` stands for), from its node's subscriptions."""
-    subs = running['stage'].endpoints['subscription']
+    subs = running['stage']['subscription']
     axes = sorted(n.split('/')[1] for n in subs if n.endswith('/state') and n != '/stage/state')
     assert axes, 'the stage subscribes to no /<axis>/state'
     return axes
 
 
 def is_standard(kind: str, name: str, node: str) -> bool:
-    """Tell whether every rclpy node (or action server) has this endpoint (not in the README)."""
+    """Tell whether every rclpy node (or action server) has this endpoint (not in the table)."""
     if '/_action/' in name:
         return True
     if kind in ('publisher', 'subscription'):
@@ -239,11 +205,11 @@ def is_standard(kind: str, name: str, node: str) -> bool:
 # ---------------------------------------------------------------------------- the checks
 
 def documented_endpoints(running) -> tuple[dict, list[str]]:
-    """(node, kind) -> {resolved name: (row, type or None)} from the ROS interface table."""
+    """(node, kind) -> {resolved name: (row, type or None)} from the endpoint table."""
     axes = stage_axes(running)
     documented: dict = {}
     problems = []
-    for row in table_after('ROS interface'):
+    for row in table_after(HEADING):
         kind = row.cells['Kind']
         names = code_spans(row.cells['Name'])
         if not names:  # a row of notes on the rows above (no endpoint of its own)
@@ -263,10 +229,11 @@ def documented_endpoints(running) -> tuple[dict, list[str]]:
     return documented, problems
 
 
-def test_every_documented_endpoint_exists(running):
-    documented, problems = documented_endpoints(running)
+def missing_endpoints(documented: dict, running) -> list[str]:
+    """Return a line for each documented endpoint that the nodes did not create."""
+    problems = []
     for (node, kind), entries in sorted(documented.items()):
-        graph = running[node].endpoints
+        graph = running[node]
         for name, (row, typ) in sorted(entries.items()):
             if kind == 'parameter client':
                 target = name.rsplit('/', 1)[0]
@@ -288,99 +255,62 @@ def test_every_documented_endpoint_exists(running):
                                 f'(its {kind}s, standard ones left out: {own or "none"})')
             elif typ is not None and not any(type_matches(typ, t) for t in graph[kind][name]):
                 problems.append(f'{row.where()}: node /{node} {kind} {name} has type '
-                                f'{graph[kind][name]}, the README says {typ}')
-    if problems:
-        pytest.fail('README ROS interface table vs the nodes:\n  ' + '\n  '.join(problems))
+                                f'{graph[kind][name]}, the table says {typ}')
+    return problems
 
 
-def test_every_endpoint_is_documented(running):
-    documented, problems = documented_endpoints(running)
+def undocumented_endpoints(documented: dict, running) -> list[str]:
+    """Return a line for each endpoint the nodes created that no row of the table names."""
+    problems = []
     for node, graph in running.items():
         for kind in ('publisher', 'subscription', 'service', 'action server'):
             listed = documented.get((node, kind), {})
-            for name, types in sorted(graph.endpoints[kind].items()):
+            for name, types in sorted(graph[kind].items()):
                 if name not in listed and not is_standard(kind, name, node):
                     problems.append(f'node /{node}: {kind} {name} ({", ".join(types)}) is not '
-                                    'in the README ROS interface table')
+                                    'in the table')
         # a parameter client of a node is a client of all its parameter services
         targets = {n.rsplit('/', 1)[0] for n in documented.get((node, 'parameter client'), {})}
         actions = set(documented.get((node, 'action client'), {}))
-        for name, types in sorted(graph.endpoints['client'].items()):
+        for name, types in sorted(graph['client'].items()):
             target, _, service = name.rpartition('/')
             action, _, internal = target.rpartition('/')
             if internal == '_action' and action in actions and service in ACTION_SERVICES:
                 continue
             if not (target in targets and service in PARAMETER_SERVICES):
                 problems.append(f'node /{node}: client {name} ({", ".join(types)}) is not in '
-                                'the README ROS interface table')
+                                'the table')
+    return problems
+
+
+def fail_on(problems: list[str]) -> None:
+    """Fail the test with every problem found, one a line."""
     if problems:
-        pytest.fail('README ROS interface table vs the nodes:\n  ' + '\n  '.join(problems))
+        pytest.fail('docs/interfaces.md endpoint table vs the nodes:\n  '
+                    + '\n  '.join(problems))
 
 
-PARAMETER_TYPES = {  # README Type -> rcl_interfaces ParameterType values
-    'bool': 1, 'integer': 2, 'double': 3, 'string': 4, 'bool[]': 6, 'integer[]': 7,
-    'double[]': 8, 'string[]': 9,
-}
-TYPE_NAMES = {v: k for k, v in PARAMETER_TYPES.items()}
+def test_every_documented_endpoint_exists(running):
+    documented, problems = documented_endpoints(running)
+    fail_on(problems + missing_endpoints(documented, running))
 
 
-def documented_parameters(running) -> tuple[list, list[str]]:
-    """[(row, node, name or family prefix ending in '.', allowed types)], problems."""
-    axes = stage_axes(running)
-    entries, problems = [], []
-    for row in table_after('Parameters'):
-        allowed = set()
-        for word in row.cells['Type'].split('/'):
-            if word.strip() not in PARAMETER_TYPES:
-                problems.append(f'{row.where()}: unknown Type {word.strip()!r} '
-                                f'(one of {", ".join(PARAMETER_TYPES)}, or several with /)')
-            else:
-                allowed.add(PARAMETER_TYPES[word.strip()])
-        names = code_spans(row.cells['Parameter'])
-        if not names:
-            problems.append(f'{row.where()}: no parameter named')
-        for node in row_nodes(row):
-            for name in names:
-                for one in expand_axes(name, axes):
-                    entries.append((row, node, one[:-1] if one.endswith('.*') else one,
-                                    allowed))
-    return entries, problems
+def test_every_endpoint_is_documented(running):
+    documented, problems = documented_endpoints(running)
+    fail_on(problems + undocumented_endpoints(documented, running))
 
 
-def covers(entry_name: str, parameter: str) -> bool:
-    """Tell whether a README entry (a name, or a prefix ending in '.') covers ``parameter``."""
-    return parameter == entry_name or (entry_name.endswith('.')
-                                       and parameter.startswith(entry_name))
-
-
-def test_every_documented_parameter_is_declared(running):
-    entries, problems = documented_parameters(running)
-    for row, node, name, allowed in entries:
-        declared = running[node].parameters
-        matching = {p: t for p, t in declared.items() if covers(name, p)}
-        shown = name + '*' if name.endswith('.') else name
-        if not matching:
-            problems.append(f'{row.where()}: node /{node} declares no parameter {shown}')
-            continue
-        wrong = sorted(p for p, t in matching.items() if t not in allowed)
-        if wrong:
-            problems.append(f'{row.where()}: node /{node} parameter(s) {", ".join(wrong)} have '
-                            f'type {sorted({TYPE_NAMES[matching[p]] for p in wrong})}, '
-                            'the README says '
-                            f'{row.cells["Type"]}')
-    if problems:
-        pytest.fail('README Parameters table vs the nodes:\n  ' + '\n  '.join(problems))
-
-
-def test_every_declared_parameter_is_documented(running):
-    entries, problems = documented_parameters(running)
-    for node, graph in running.items():
-        names = [name for _, n, name, _ in entries if n == node]
-        for parameter in sorted(graph.parameters):
-            if parameter in STANDARD_PARAMETERS:
-                continue
-            if not any(covers(name, parameter) for name in names):
-                problems.append(f'node /{node}: parameter {parameter} is not in the README '
-                                'Parameters table')
-    if problems:
-        pytest.fail('README Parameters table vs the nodes:\n  ' + '\n  '.join(problems))
+@pytest.mark.parametrize('kind', ['publisher', 'subscription', 'service', 'action server',
+                                  'action client', 'parameter client'])
+def test_an_endpoint_left_out_of_the_table_is_named(running, kind):
+    """Each kind of row, taken out of the table, leaves its endpoints reported undocumented."""
+    documented, _ = documented_endpoints(running)
+    keys = sorted(k for k in documented if k[1] == kind)
+    assert keys, f'the table has no {kind} row'
+    node, _ = keys[0]
+    name = sorted(documented[keys[0]])[0]
+    del documented[keys[0]][name]
+    problems = undocumented_endpoints(documented, running)
+    shown = name.rsplit('/', 1)[0] if kind == 'parameter client' else name
+    assert any(f'node /{node}:' in p and shown in p for p in problems), (
+        f'{kind} {name} of /{node} left out, but no problem names it: {problems}')
