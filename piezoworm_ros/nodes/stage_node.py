@@ -55,10 +55,12 @@ from piezoworm_ros.core.errors import ParameterError
 from piezoworm_ros.core.planning.planner import (MoveLimits, PlanningError, time_parameterise_path,
                                                  TimedProfile)
 from piezoworm_ros.core.planning.stage_plan import plan_stage_move, plan_stage_profile
-from piezoworm_ros.core.stage.job import (AxisView, CHUNK_QUEUE_DEPTH, Feedback, Finish,
-                                          JobSettings, MOVE, PROFILE, SampleBlock, SendChunk,
-                                          StageJob, StateSchedule, STEP_PERIOD, StepSchedule,
-                                          StopAxes)
+from piezoworm_ros.core.stage.homing_sequence import (CancelAxisHoming, HomeAxis,
+                                                      HomingSequence)
+from piezoworm_ros.core.stage.job import (axis_problem, AxisView, CHUNK_QUEUE_DEPTH, Feedback,
+                                          Finish, JobSettings, MOVE, PROFILE, SampleBlock,
+                                          SendChunk, StageJob, StateSchedule, STEP_PERIOD,
+                                          StepSchedule, StopAxes)
 from piezoworm_ros.ros.action_client import ActionClient
 from piezoworm_ros.ros.context import (ACTION_RESULT_TIMEOUT, destroy_waitables, events_executor,
                                        freeze_heap, ros_context)
@@ -270,14 +272,11 @@ def _percentiles(values) -> str:
 
 @dataclass
 class StageHoming:
-    """A ~/home goal in progress: the axis being homed and what the others found."""
+    """A ~/home goal in progress: its sequence and the goal handles it is carried out with."""
 
     goal_handle: object
-    goal: object                     # Home.Goal, passed on to each axis
-    axis: int = 0                    # index of the axis being homed
-    axis_goal: object = None         # its goal handle on /<axis>/home (once accepted)
-    found: list = field(default_factory=list)   # (axis name, index position) so far
-    end_reason: str = ''             # set by a cancel or ~/stop
+    sequence: HomingSequence
+    axis_goal: object = None         # the goal handle on /<axis>/home of the axis being homed
 
 
 @dataclass
@@ -497,29 +496,14 @@ class StageNode(Node):
         fresh states before it plans).
         """
         now = now_s(self)
-        timeout = self._p('axis_timeout')
+        timeout = self._p('axis_timeout') if stale else math.inf
         limit = self._p('max_clock_offset')
         for link in self._links:
-            v = link.view
-            if v is None:
-                return f'axis {link.name}: no state received on /{link.name}/state yet'
-            if stale and now - v.received > timeout:
-                return f'axis {link.name}: no state for {now - v.received:.2f} s'
-            if v.mode == AxisState.MODE_FAULT:
-                return f'axis {link.name} fault: {v.fault or "(no reason given)"}'
             offset = math.nan if self._sim_time else link.clock_offset(now)
-            if math.isfinite(offset) and abs(offset) > limit:
-                if offset > 0:
-                    # the least receipt - stamp of a second cannot tell a clock offset from
-                    # a delay that every state had (a starved machine): both are named
-                    cause = ('the clocks differ or every state of the last second arrived '
-                             'that late; synchronise the clocks (chrony or PTP) or relieve '
-                             'the machine')
-                else:
-                    cause = 'the clocks differ; synchronise the clocks (chrony or PTP)'
-                return (f'axis {link.name}: clock offset {offset * 1e3:+.1f} ms (state receipt '
-                        f'minus stamp) exceeds max_clock_offset {limit * 1e3:g} ms: {cause}')
-            reason = self._limit_problem(link)
+            reason = (axis_problem(link.name, link.view, now, where=f' on /{link.name}/state',
+                                   timeout=timeout, clock_offset=offset,
+                                   max_clock_offset=limit)
+                      or self._limit_problem(link))
             if reason:
                 return reason
         return ''
@@ -728,84 +712,71 @@ class StageNode(Node):
         return GoalResponse.ACCEPT
 
     def _on_home_accepted(self, goal_handle) -> None:
-        self._homing = StageHoming(goal_handle, goal_handle.request)
-        self._home_next()
+        goal = goal_handle.request
+        homing = StageHoming(goal_handle,
+                             HomingSequence(self.axes, goal.direction, goal.max_velocity))
+        self._homing = homing
+        self._carry_out_homing(homing, homing.sequence.start())
 
-    def _home_next(self) -> None:
-        """Send the goal of the current axis; its answers arrive as callbacks."""
-        homing = self._homing
-        name = self.axes[homing.axis]
-        goal = Home.Goal(direction=homing.goal.direction,
-                         max_velocity=homing.goal.max_velocity)
+    def _carry_out_homing(self, homing: StageHoming, actions: list) -> None:
+        for action in actions:
+            if isinstance(action, HomeAxis):
+                self._send_home_goal(homing, action)
+            elif isinstance(action, CancelAxisHoming):
+                homing.axis_goal.cancel_goal_async()
+            elif isinstance(action, Finish):
+                self._home_finished(homing, action)
+
+    def _send_home_goal(self, homing: StageHoming, action: HomeAxis) -> None:
+        """Send an axis its ~/home goal; its answers arrive as callbacks."""
+        goal = Home.Goal(direction=action.direction, max_velocity=action.max_velocity)
 
         def feedback(msg, homing=homing):
             if homing.goal_handle.is_active:
                 homing.goal_handle.publish_feedback(Home.Feedback(
                     position=msg.feedback.position))
-        future = self._home_clients[homing.axis].send_goal_async(goal, feedback)
-        future.add_done_callback(lambda f, homing=homing, name=name:
-                                 self._on_axis_home_response(homing, name, f))
+        future = self._home_clients[action.axis].send_goal_async(goal, feedback)
+        future.add_done_callback(lambda f, homing=homing: self._on_axis_home_response(homing, f))
 
-    def _on_axis_home_response(self, homing: StageHoming, name: str, future) -> None:
+    def _on_axis_home_response(self, homing: StageHoming, future) -> None:
         if self._homing is not homing:
             return
         handle = future.result()
-        if handle is None or not handle.accepted:
-            self._home_finished(homing, 'abort', f'axis {name}: its ~/home goal was rejected')
-            return
-        homing.axis_goal = handle
-        if homing.end_reason:                       # stopped while the goal was on its way
-            handle.cancel_goal_async()
-        handle.get_result_async().add_done_callback(
-            lambda f, homing=homing, name=name: self._on_axis_home_result(homing, name, f))
+        accepted = handle is not None and handle.accepted
+        if accepted:
+            homing.axis_goal = handle
+        self._carry_out_homing(homing, homing.sequence.on_goal_response(accepted))
+        if accepted:
+            handle.get_result_async().add_done_callback(
+                lambda f, homing=homing: self._on_axis_home_result(homing, f))
 
-    def _on_axis_home_result(self, homing: StageHoming, name: str, future) -> None:
+    def _on_axis_home_result(self, homing: StageHoming, future) -> None:
         if self._homing is not homing:
             return
         result = future.result().result
-        if homing.end_reason:
-            outcome = 'cancel' if homing.goal_handle.is_cancel_requested else 'abort'
-            self._home_finished(homing, outcome, f'{homing.end_reason} while homing axis '
-                                f'{name} ({result.message})')
-            return
-        if not result.success:
-            self._home_finished(homing, 'abort', f'axis {name} failed to home: '
-                                f'{result.message}', result.index_position)
-            return
-        homing.found.append((name, result.index_position))
-        homing.axis += 1
-        if homing.axis < len(self.axes):
-            self._home_next()
-            return
-        found = ', '.join(f'{n} index at {p * 1e3:.6f} mm' for n, p in homing.found)
-        self._home_finished(homing, 'succeed', f'homed {found}', homing.found[-1][1])
+        self._carry_out_homing(homing, homing.sequence.on_result(
+            result.success, result.index_position, result.message))
 
     def _on_home_cancel(self, goal_handle) -> CancelResponse:
         homing = self._homing
         if homing is None or homing.goal_handle is not goal_handle:
             return CancelResponse.REJECT
-        self._end_homing('canceled')
+        self._carry_out_homing(homing, homing.sequence.cancel())
         return CancelResponse.ACCEPT
 
     def _end_homing(self, reason: str) -> None:
         """End the homing run: the axis being homed is stopped (cancel of its goal)."""
         homing = self._homing
-        if homing.end_reason:
-            return
-        homing.end_reason = reason
-        if homing.axis_goal is not None:
-            homing.axis_goal.cancel_goal_async()
+        self._carry_out_homing(homing, homing.sequence.end(reason))
 
-    def _home_finished(self, homing: StageHoming, outcome: str, message: str,
-                       index_position: float = math.nan) -> None:
+    def _home_finished(self, homing: StageHoming, fin: Finish) -> None:
         """Make the one terminal call of the ~/home goal (through its execute callback)."""
         self._homing = None
-        if outcome != 'succeed':
-            self._last_abort = f'home: {message}'
-            self.get_logger().warning(f'home {outcome}: {message}')
+        if fin.outcome != 'succeed':
+            self._last_abort = f'home: {fin.message}'
+            self.get_logger().warning(f'home {fin.outcome}: {fin.message}')
         else:
-            self.get_logger().info(f'home: {message}')
-        fin = Finish(outcome, message, {'index_position': float(index_position)})
+            self.get_logger().info(f'home: {fin.message}')
         homing.goal_handle.execute(lambda gh, fin=fin: self._complete(gh, fin))
 
     # ------------------------------------------------------------------ stepping

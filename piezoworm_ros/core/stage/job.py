@@ -52,10 +52,9 @@ from piezoworm_ros.core.axis.loop import MODE_DISABLED, MODE_FAULT, MODE_HOLDING
 from piezoworm_ros.core.planning.planner import PlanningError
 from piezoworm_ros.core.planning.stage_plan import StagePlan, TrackingAccumulator
 
-__all__ = ['CHUNK_QUEUE_DEPTH', 'AxisView', 'SampleBlock', 'JobSettings', 'SendChunk',
-           'StopAxes', 'Feedback', 'Finish', 'StageJob', 'SampleTracker', 'StepSchedule',
-           'StateSchedule',
-           'MOVE', 'PROFILE']
+__all__ = ['CHUNK_QUEUE_DEPTH', 'AxisView', 'axis_problem', 'no_state_for', 'SampleBlock',
+           'JobSettings', 'SendChunk', 'StopAxes', 'Feedback', 'Finish', 'StageJob',
+           'SampleTracker', 'StepSchedule', 'StateSchedule', 'MOVE', 'PROFILE']
 
 MOVE, PROFILE = 'move', 'profile'
 #: how exactly an axis' final setpoint must equal the job's last point, m (float rounding)
@@ -228,6 +227,64 @@ class AxisView:
     def error(self) -> float:
         """Setpoint - position, m."""
         return self.setpoint - self.position
+
+
+def axis_problem(name: str, view: AxisView | None, now: float, *, where: str = '',
+                 timeout: float = math.inf, clock_offset: float = math.nan,
+                 max_clock_offset: float = math.inf) -> str:
+    """
+    Say why axis ``name`` cannot take part in a job now ('' if it can).
+
+    In this order: no state yet, no state for more than ``timeout``, a fault, a clock offset
+    beyond ``max_clock_offset``. The stage node checks an axis with it before it takes a
+    job, and :class:`StageJob` while one runs.
+
+    Parameters
+    ----------
+    name : str
+        The axis, for the message.
+    view : AxisView or None
+        What the stage knows of the axis (None: no state received yet).
+    now : float
+        Time on the views' time base, s.
+    where : str, optional
+        Where its states come from, for the message (e.g. ``' on /x/state'``).
+    timeout : float, optional
+        Longest silence (now - :attr:`AxisView.received`) taken, s (inf: not checked).
+    clock_offset : float, optional
+        The axis' clock offset (state receipt minus stamp), s (nan: not measured).
+    max_clock_offset : float, optional
+        Largest ``abs(clock_offset)`` taken, s.
+
+    Returns
+    -------
+    str
+        The reason, or ''.
+
+    """
+    if view is None:
+        return f'axis {name}: no state received{where} yet'
+    if now - view.received > timeout:
+        return no_state_for(name, now - view.received)
+    if view.mode == MODE_FAULT:
+        return f'axis {name} fault: {view.fault or "(no reason given)"}'
+    if math.isfinite(clock_offset) and abs(clock_offset) > max_clock_offset:
+        if clock_offset > 0:
+            # the least receipt - stamp of a second cannot tell a clock offset from a delay
+            # that every state had (a starved machine): both are named
+            cause = ('the clocks differ or every state of the last second arrived that '
+                     'late; synchronise the clocks (chrony or PTP) or relieve the machine')
+        else:
+            cause = 'the clocks differ; synchronise the clocks (chrony or PTP)'
+        return (f'axis {name}: clock offset {clock_offset * 1e3:+.1f} ms (state receipt '
+                f'minus stamp) exceeds max_clock_offset {max_clock_offset * 1e3:g} ms: '
+                f'{cause}')
+    return ''
+
+
+def no_state_for(name: str, silent: float, why: str = '') -> str:
+    """Say that axis ``name`` sent no state for ``silent`` s (``why``: which limit, if any)."""
+    return f'axis {name}: no state for {silent:.2f} s' + (f' {why}' if why else '')
 
 
 @dataclass(frozen=True)
@@ -618,36 +675,36 @@ class StageJob:
     # ------------------------------------------------------------------ checks
 
     def _axis_problem(self, now: float, views: list) -> tuple[str, set]:
-        s = self.settings
+        """Say what is wrong with which axes: (the reasons joined, their indices)."""
         bad, reasons = set(), []
         heard = [v.received for v in views if v is not None]
         for i, v in enumerate(views):
-            if v is None:
+            reason = axis_problem(self.names[i], v, now) or self._silence(now, i, v, heard)
+            if reason:
                 bad.add(i)
-                reasons.append(f'axis {self.names[i]}: no state received yet')
-            elif v.mode == MODE_FAULT:
-                bad.add(i)
-                reasons.append(f'axis {self.names[i]} fault: {v.fault or "(no reason given)"}')
-            elif self.phase in ('stream', 'arrive'):
-                # before the motion the stop phase waits for fresh states instead (bounded
-                # by hold_wait)
-                since = max(v.received, self._resumed_at)
-                silent = now - since
-                # the other axes heard from since: not a stage or a machine that is slow
-                # for every axis alike, so this one is lost sooner; but not within
-                # axis_timeout of a pause, while the backlogs are read one after the other
-                alone = max(heard) - since
-                if silent > s.axis_timeout:
-                    why = f'(axis_timeout {s.axis_timeout:g} s)'
-                elif alone > s.lone_axis_timeout and now - self._resumed_at > s.axis_timeout:
-                    why = (f'while the other axes reported (lone_axis_timeout '
-                           f'{s.lone_axis_timeout:g} s)')
-                else:
-                    continue
-                bad.add(i)
-                reasons.append(f'axis {self.names[i]}: no state for '
-                               f'{now - v.received:.2f} s {why}')
+                reasons.append(reason)
         return '; '.join(reasons), bad
+
+    def _silence(self, now: float, i: int, v: AxisView, heard: list) -> str:
+        """Say that axis i is lost while streaming or arriving ('' if it is not)."""
+        s = self.settings
+        if self.phase not in ('stream', 'arrive'):
+            # before the motion the stop phase waits for fresh states instead (bounded by
+            # hold_wait)
+            return ''
+        since = max(v.received, self._resumed_at)
+        silent = now - since
+        # the other axes heard from since: not a stage or a machine that is slow for every
+        # axis alike, so this one is lost sooner; but not within axis_timeout of a pause,
+        # while the backlogs are read one after the other
+        alone = max(heard) - since
+        if silent > s.axis_timeout:
+            why = f'(axis_timeout {s.axis_timeout:g} s)'
+        elif alone > s.lone_axis_timeout and now - self._resumed_at > s.axis_timeout:
+            why = f'while the other axes reported (lone_axis_timeout {s.lone_axis_timeout:g} s)'
+        else:
+            return ''
+        return no_state_for(self.names[i], now - v.received, why)
 
     def _stop_done(self, v: AxisView) -> bool:
         """Whether the axis reports the job's latest stop as carried out."""
