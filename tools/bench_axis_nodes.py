@@ -27,8 +27,8 @@ wall clock, as deployed), homes them through the stage first, and adds per axis 
 figures from ``/diagnostics``: late commands (as the device counted them), ticks without a
 command (missed ticks and stale samples), per million ticks, and the round trip (median, p99,
 max), the emulator's watchdog trips and its CPU. ``--watchdog`` sets
-``device.watchdog_timeout`` (default 0.02 s: the deployed 2 ms trips all the time with a
-Python host here).
+``device.watchdog_timeout`` (default 0.02 s: a Python host does not keep the deployed 2 ms
+watchdog fed; docs/benchmarks.md).
 
 DDS stays on this machine (ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST). Figures on a machine
 shared with other work are pessimistic: the load average is printed with them.
@@ -179,8 +179,8 @@ def main():
         parameters = dict(parameters, batch_period=args.batch_period)
     for a in AXES:
         nodes.add('axis_node', a, params_file=CONFIG, parameters=parameters)
-    # over a realtime device the axes may be in fault from the start (a Python host cannot
-    # hold the 10 kHz exchange here): then the figures say so, the bench does not wait
+    # over a realtime device the axes may be in fault from the start (a Python host may not
+    # hold the 10 kHz exchange): then the figures say so, the bench does not wait
     nodes.add('stage_node', 'stage', params_file=CONFIG, parameters=stage_parameters,
               ready_when=None if device else lambda m: m.mode == StageState.MODE_HOLDING)
     rclpy.init()

@@ -28,9 +28,9 @@ With ``--backend device`` the axes drive the emulated I/O device instead
 (``piezoworm_device_emulator --channels x,y --pace lockstep --clock``, one two-channel
 device as a process; its first channel carries the second's mass), every node runs on the
 device's clock (``use_sim_time``: the emulator publishes its ticks on ``/clock``), and the
-stage homes both axes (``~/home``) before the regimes. In lockstep two Python hosts run the
-device slower than real time on a small machine; on the device's clock the nodes do not
-see that, so the criteria are the same; only the wall-clock time grows.
+stage homes both axes (``~/home``) before the regimes. In lockstep the device runs only as
+fast as its two Python hosts answer; on the device's clock the nodes do not see that, so
+the criteria are the same; only the wall-clock time grows.
 
 Exit status 0 only if every goal succeeded, every node started and stopped cleanly and every
 regime met the criterion.
@@ -79,10 +79,11 @@ DEVICE_START = 0.9e-3
 DEVICE_AXIS_PARAMETERS = {'backend': 'device', 'device.watchdog_timeout': 1.0,
                           'device.sample_timeout': 1.0, 'device.connect_timeout': 1.0,
                           'homing_velocity': 1e-3, 'homing_range': 2e-3, 'use_sim_time': True}
-#: wall-clock time allowed per second of device time in lockstep (about 3 here)
+#: wall-clock time allowed per second of device time in lockstep, with a margin over the
+#: slowdown docs/benchmarks.md gives
 DEVICE_SLOWDOWN = 6.0
 #: The lower axis x carries the upper axis y (as the benchmark's StageSimulation models it):
-#: its slide mass includes y's carried mass. Without it the nm circle's RMS is ~1 nm higher.
+#: its slide mass includes y's carried mass, so that the ROS figures compare with the bench.
 X_CARRIES_Y = {'plant.slide_mass': lower_axis_plant(AxisParameters()).slide_mass}
 #: runs of a regime, their samples pooled: the 0.2 s nm circle gives few state samples per run
 REPEATS = {'nm': 5}

@@ -4,7 +4,7 @@ Fix up the ROS 2 Jazzy PyPI wheels so CMake can use them (idempotent).
 
 The wheels' exported CMake files (``<prefix>/share/*/cmake/*.cmake``) name the
 manylinux build prefix ``/opt/python/cp311-cp311`` for the Python and NumPy
-include directories.  Those paths do not exist here, so CMake stops with
+include directories.  Those paths exist only in the build image, so CMake stops with
 "includes non-existent path".  This rewrites them to the running interpreter's
 include directory and site-packages, in those files only.
 

@@ -111,11 +111,37 @@ class PlantParameters:
         return self.extender_stiffness * self.extender_free_stroke / self.max_voltage
 
     def nu_capacity(self, clamp_voltage: float) -> float:
-        """Friction capacity of the NU clamp at a clamp voltage, eq. (7a) (N)."""
+        """
+        Friction capacity of the NU clamp at a clamp voltage, eq. (7a).
+
+        Parameters
+        ----------
+        clamp_voltage : float
+            Common clamp voltage (V).
+
+        Returns
+        -------
+        float
+            The capacity (N), 0 below the threshold.
+
+        """
         return max(0.0, self.nu_friction_slope * (clamp_voltage - self.nu_threshold_voltage))
 
     def nc_capacity(self, clamp_voltage: float) -> float:
-        """Friction capacity of the NC clamp at a clamp voltage, eq. (7b) (N)."""
+        """
+        Friction capacity of the NC clamp at a clamp voltage, eq. (7b).
+
+        Parameters
+        ----------
+        clamp_voltage : float
+            Common clamp voltage (V).
+
+        Returns
+        -------
+        float
+            The capacity (N), 0 above the threshold.
+
+        """
         return max(0.0, self.nc_friction_slope * (clamp_voltage - self.nc_threshold_voltage))
 
 
@@ -149,13 +175,10 @@ class EncoderParameters:
 
     resolution: float = _param(10e-9, 'm', 'encoder resolution (quantisation step)',
                                low=_POSITIVE)
-    # 0.5 nm: with it the paper's controller gives 7.4 nm RMS on the nanometre-regime
-    # profile (the paper: 8 nm), dominated, as there, by the +-1 count (10 nm) limit cycle
-    # of the quantised loop, and a +-10 nm steady state after the 1 um step (the paper:
-    # +-10 nm, "the resolution of the encoder"). White noise much above that is amplified
-    # about 2.4 times into real slide motion by the paper's high-gain regulator (3 nm gives
-    # 10.4 nm RMS and a 1 um step that never stays within +-10 nm); the paper's +-20 nm
-    # floor is building vibration and air, which this white-noise model does not claim.
+    # 0.5 nm: small enough that the +-1 count limit cycle of the quantised loop dominates
+    # the error, as in the paper (nm-regime RMS and the 1 um step's +-10 nm steady state);
+    # the high-gain regulator turns larger white noise into real slide motion. The paper's
+    # +-20 nm floor is vibration and air (DisturbanceParameters). Figures: docs/benchmarks.md.
     noise_std: float = _param(0.5e-9, 'm', 'standard deviation of white position noise '
                               'before quantisation', low=0.0)
 
@@ -286,9 +309,9 @@ class HysteresisParameters:
     """
     Rate-independent hysteresis of the extender stack (lab model).
 
-    A Prandtl-Ishlinskii operator on the extender signal (:mod:`~piezoworm_ros.core.
-    hysteresis`); ``width`` is the major loop's width at mid-stroke as a fraction of the
-    stroke. ``width = 0`` is off (the ideal model).
+    A Prandtl-Ishlinskii operator on the extender signal
+    (:mod:`~piezoworm_ros.core.model.hysteresis`); ``width`` is the major loop's width at
+    mid-stroke as a fraction of the stroke. ``width = 0`` is off (the ideal model).
     """
 
     width: float = _param(0.0, '1', 'major-loop width of the extender hysteresis, fraction '
@@ -390,6 +413,18 @@ class AxisParameters:
                   base: 'AxisParameters | None' = None) -> 'AxisParameters':
         """
         Build parameters from dotted names, starting from ``base`` (defaults if None).
+
+        Parameters
+        ----------
+        values : mapping
+            ``{'group.field': value}`` (and ``sample_rate``) to change.
+        base : AxisParameters, optional
+            The parameters the changes apply to.
+
+        Returns
+        -------
+        AxisParameters
+            ``base`` with the changes, validated.
 
         Raises
         ------

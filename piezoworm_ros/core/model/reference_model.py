@@ -9,7 +9,7 @@ with the amplifier break points at their exact times (the fast integrator rounds
 open loop through both integrators and comparing slide positions measures the fast
 integrator's error alone (with no controller to hide it).
 
-Slow (seconds per simulated 10 ms); meant for tests and the benchmark, not for control.
+Far slower than real time (docs/benchmarks.md): for tests and the benchmark, not for control.
 """
 
 from __future__ import annotations

@@ -63,9 +63,9 @@ SETPOINT_EXACT = 1e-12
 #: (2e-7 s apart near 2e9 s) through a message's ns and back
 STOP_STAMP_EXACT = 1e-6
 #: Chunks the queue of an axis' stream holds at either end (the depth of the reliable
-#: ``/<axis>/trajectory`` topic): 1 s of 20 Hz chunks. With 50, while one axis node was
-#: stopped (SIGSTOP), the other axis got its chunks up to 0.5 s late; a chunk lost from a
-#: full queue is a hole, counted by the axis node (``trajectory_gaps``).
+#: ``/<axis>/trajectory`` topic): 1 s of 20 Hz chunks. Deeper, a stalled axis node delays
+#: the other axis' chunks (docs/reliability.md); a chunk lost from a full queue is a hole,
+#: counted by the axis node (``trajectory_gaps``).
 CHUNK_QUEUE_DEPTH = 20
 #: s at rest (no command, nothing moving; for the stage: no job) before the axis and stage
 #: nodes slow their outputs to their ``idle_rate_hz``
