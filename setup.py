@@ -33,7 +33,7 @@ setup(
             'stage_node = piezoworm_ros.nodes.stage_node:main',
             'piezoworm_bench = piezoworm_ros.lab.bench:main',
             'piezoworm = piezoworm_ros.lab.cli:main',
-            'piezoworm_device_emulator = piezoworm_ros.emulator.device_emulator:main',
+            'piezoworm_device_emulator = piezoworm_ros.emulator.cli:main',
         ],
         # the backend registry (piezoworm_ros.core.backends.base.load_backend): name = module:class
         'piezoworm_ros.backends': [

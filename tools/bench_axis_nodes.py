@@ -51,7 +51,7 @@ from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
 import numpy as np  # noqa: E402
 from piezoworm_interfaces.msg import AxisSamples, AxisState, StageState  # noqa: E402
 from piezoworm_ros.core.planning.paper_profiles import regime_duration  # noqa: E402
-from piezoworm_ros.emulator.device_emulator import EmulatorProcess  # noqa: E402
+from piezoworm_ros.emulator.process import EmulatorProcess  # noqa: E402
 from piezoworm_ros.lab.client import StageClient, StageClientError  # noqa: E402
 from piezoworm_ros.lab.launch_free import child_pids, NodeSet  # noqa: E402
 from piezoworm_ros.ros.context import SpinThread  # noqa: E402

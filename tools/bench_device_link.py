@@ -36,7 +36,7 @@ from piezoworm_ros.core.backends.device import DeviceBackend
 from piezoworm_ros.core.errors import BackendError, PiezowormError
 from piezoworm_ros.core.model.params import AxisParameters
 from piezoworm_ros.core.planning.paper_profiles import regime_profile
-from piezoworm_ros.emulator.device_emulator import EmulatorProcess, wait_until
+from piezoworm_ros.emulator.process import EmulatorProcess, wait_until
 
 TICKS = os.sysconf('SC_CLK_TCK')
 EMULATOR = shutil.which('piezoworm_device_emulator')

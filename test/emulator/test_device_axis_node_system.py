@@ -16,7 +16,7 @@ import subprocess
 from conftest import child_env, INSTALL_DIR, Spinners
 from diagnostic_msgs.msg import DiagnosticArray
 from piezoworm_interfaces.msg import AxisState
-from piezoworm_ros.emulator.device_emulator import EmulatorProcess, wait_until
+from piezoworm_ros.emulator.process import EmulatorProcess, wait_until
 import pytest
 import rclpy
 from rclpy.executors import SingleThreadedExecutor

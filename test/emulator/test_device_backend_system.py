@@ -14,7 +14,7 @@ from piezoworm_ros.core.control.controller import CompositeController, controlle
 from piezoworm_ros.core.device import protocol as dp
 from piezoworm_ros.core.errors import BackendError
 from piezoworm_ros.core.model.params import AxisParameters
-from piezoworm_ros.emulator.device_emulator import EmulatorProcess, wait_until
+from piezoworm_ros.emulator.process import EmulatorProcess, wait_until
 import pytest
 
 pytestmark = [pytest.mark.system, pytest.mark.timeout(180)]

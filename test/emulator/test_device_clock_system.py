@@ -13,7 +13,7 @@ from conftest import child_env, Spinners, wait_for
 from piezoworm_ros.core.control.controller import CompositeController, controller_step
 from piezoworm_ros.core.device.link import ChannelConfig, DeviceLink
 from piezoworm_ros.core.model.params import AxisParameters
-from piezoworm_ros.emulator.device_emulator import EmulatorProcess
+from piezoworm_ros.emulator.process import EmulatorProcess
 import pytest
 import rclpy
 from rclpy.executors import SingleThreadedExecutor

@@ -13,7 +13,7 @@ from piezoworm_ros.core.control.controller import CompositeController, controlle
 from piezoworm_ros.core.device import protocol as dp
 from piezoworm_ros.core.device.link import ChannelConfig, DeviceLink, DeviceLinkError
 from piezoworm_ros.core.model.params import AxisParameters
-from piezoworm_ros.emulator.device_emulator import EmulatorProcess
+from piezoworm_ros.emulator.process import EmulatorProcess
 import pytest
 
 pytestmark = [pytest.mark.system, pytest.mark.timeout(120)]

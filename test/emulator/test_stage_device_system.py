@@ -13,7 +13,7 @@ stage's.
 from conftest import assert_exited_cleanly, child_env
 from piezoworm_interfaces.msg import StageState
 from piezoworm_ros.core.planning.paper_profiles import regime_duration
-from piezoworm_ros.emulator.device_emulator import EmulatorProcess
+from piezoworm_ros.emulator.process import EmulatorProcess
 from piezoworm_ros.lab.client import StageClient
 from piezoworm_ros.lab.launch_free import NodeSet
 import pytest

@@ -19,7 +19,7 @@ import time
 from conftest import child_env, Spinners
 from piezoworm_interfaces.action import Home, MoveAxis
 from piezoworm_interfaces.msg import AxisState
-from piezoworm_ros.emulator.device_emulator import EmulatorProcess, wait_until
+from piezoworm_ros.emulator.process import EmulatorProcess, wait_until
 from piezoworm_ros.lab.client import StageClient
 from piezoworm_ros.lab.launch_free import NodeSet
 from piezoworm_ros.ros.action_client import ActionClient
