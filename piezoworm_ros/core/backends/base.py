@@ -105,10 +105,12 @@ class HookResult:
 
     @classmethod
     def success(cls) -> 'HookResult':
+        """Make the result of a hook that did its work."""
         return cls(True, '')
 
     @classmethod
     def failure(cls, reason: str) -> 'HookResult':
+        """Make the result of a hook that failed, with the reason the caller raises."""
         return cls(False, str(reason))
 
 
@@ -170,7 +172,18 @@ class AxisBackend(abc.ABC):
         """
         Create a backend for the axis named ``axis`` (the node's name).
 
-        From the values of its :attr:`parameters` (keys without prefix).
+        Parameters
+        ----------
+        values : dict
+            Values of its :attr:`parameters` (keys without the prefix).
+        axis : str
+            The axis' name.
+
+        Returns
+        -------
+        AxisBackend
+            The backend, unconfigured.
+
         """
         return cls()
 
@@ -181,6 +194,19 @@ class AxisBackend(abc.ABC):
 
         Default: the parameter values themselves (a dict); a backend with a settings class
         of its own builds it here and validates it (BackendError with the reason).
+
+        Parameters
+        ----------
+        values : dict
+            Values of its :attr:`parameters` (keys without the prefix).
+        axis_parameters : AxisParameters
+            The axis model the node runs.
+
+        Returns
+        -------
+        object
+            An instance of :attr:`settings_type`.
+
         """
         return dict(values)
 
@@ -246,9 +272,15 @@ class AxisBackend(abc.ABC):
 
     def set_zero(self, zero: float) -> None:
         """
-        Make ``zero`` (m, in the current frame) the axis' zero; the axis is homed.
+        Make ``zero`` the axis' zero; the axis is homed.
 
         Positions read afterwards are ``old position - zero``.
+
+        Parameters
+        ----------
+        zero : float
+            The new zero (m, in the current frame).
+
         """
         raise BackendError(f'{type(self).__name__} has no encoder index: it cannot be homed')
 
@@ -274,7 +306,17 @@ class AxisBackend(abc.ABC):
             raise BackendError(f'{what}: {result.reason}')
 
     def configure(self, settings: Any, sample_rate: float | None = None) -> None:
-        """Take the settings (and the control rate, Hz); allowed while not active."""
+        """
+        Take the settings and connect; allowed while not active.
+
+        Parameters
+        ----------
+        settings : object
+            An instance of :attr:`settings_type`.
+        sample_rate : float, optional
+            The loop's control rate (Hz), for a backend to check against its own.
+
+        """
         if self._lifecycle == ACTIVE:
             raise BackendError('configure: backend is active; deactivate it first')
         if not isinstance(settings, self.settings_type):
@@ -320,7 +362,17 @@ class AxisBackend(abc.ABC):
         return self._status
 
     def apply_setting(self, key: str, value: Any) -> None:
-        """Change a ``live`` setting (:attr:`parameters`) now; BackendError if refused."""
+        """
+        Change a ``live`` setting (:attr:`parameters`) now; BackendError if refused.
+
+        Parameters
+        ----------
+        key : str
+            The setting's key (without the prefix).
+        value : object
+            Its new value.
+
+        """
         spec = self.parameters.get(key)
         if spec is None or not spec.live:
             raise BackendError(f'{key}: not a live setting of this backend')
@@ -328,13 +380,36 @@ class AxisBackend(abc.ABC):
 
     # -- I/O -------------------------------------------------------------------------
     def read(self, t: float) -> Reading:
-        """Return the sample latched at sample time ``t`` (s, loop time base)."""
+        """
+        Return the sample latched at sample time ``t``.
+
+        Parameters
+        ----------
+        t : float
+            Sample time (s, the loop's time base).
+
+        Returns
+        -------
+        Reading
+            Position, status bits and clamp voltage at the sample.
+
+        """
         if self._lifecycle != ACTIVE:
             raise BackendError(f'read: backend is {self._lifecycle}, not active')
         return self._read(t)
 
     def write(self, t: float, extender_signal: float, clamp_signal: float) -> None:
-        """Apply the signals (V) for the sample starting at ``t`` (zero-order hold)."""
+        """
+        Apply the signals for the sample starting at ``t`` (zero-order hold).
+
+        Parameters
+        ----------
+        t : float
+            Sample time (s, the loop's time base).
+        extender_signal, clamp_signal : float
+            Amplifier inputs (V).
+
+        """
         if self._lifecycle != ACTIVE:
             raise BackendError(f'write: backend is {self._lifecycle}, not active')
         self._last_clamp_signal = clamp_signal
@@ -384,7 +459,25 @@ def backend_names() -> list[str]:
 
 
 def load_backend(name: str) -> type[AxisBackend]:
-    """Return the backend class registered as ``name``; BackendError with the choices if none."""
+    """
+    Return the backend class registered as ``name``.
+
+    Parameters
+    ----------
+    name : str
+        The entry point's name in :data:`ENTRY_POINT_GROUP`.
+
+    Returns
+    -------
+    type
+        The :class:`AxisBackend` subclass.
+
+    Raises
+    ------
+    BackendError
+        With the registered names, if none is ``name`` or it cannot be loaded.
+
+    """
     found = [ep for ep in metadata.entry_points(group=ENTRY_POINT_GROUP) if ep.name == name]
     if not found:
         raise BackendError(f'unknown backend {name!r} (available: '

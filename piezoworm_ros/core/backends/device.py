@@ -102,13 +102,15 @@ class DeviceBackend(AxisBackend):
 
     @classmethod
     def create(cls, values: dict, axis: str = '') -> 'DeviceBackend':
+        """Create the backend from ``device.*`` (see :meth:`AxisBackend.create`)."""
         v = {key: values.get(key, spec.default) for key, spec in cls.parameters.items()}
         return cls(str(v['host']), v['port'], str(v['channel']) or axis,
                    v['watchdog_timeout'], v['connect_timeout'], v['sample_timeout'])
 
     @classmethod
     def settings_from(cls, values: dict, axis_parameters: AxisParameters) -> AxisParameters:
-        return axis_parameters   # the device's figures are checked against the axis model
+        """Return the axis model: ``configure`` checks the device against it."""
+        return axis_parameters
 
     def __init__(self, host: str = '127.0.0.1', port: int = 47000, channel: str = 'x',
                  watchdog_timeout: float = 2e-3, connect_timeout: float = 1.0,

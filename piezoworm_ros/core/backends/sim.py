@@ -70,13 +70,15 @@ class SimulatedBackend(AxisBackend):
 
     @classmethod
     def create(cls, values: dict, axis: str = '') -> 'SimulatedBackend':
+        """Create the backend from ``sim.*`` (see :meth:`AxisBackend.create`)."""
         return cls(seed=int(values.get('seed', 0)),
                    load_force=float(values.get('load_force', 0.0)),
                    index_position=float(values.get('index_position', DEFAULT_INDEX_POSITION)))
 
     @classmethod
     def settings_from(cls, values: dict, axis_parameters: AxisParameters) -> AxisParameters:
-        return axis_parameters   # the simulated plant is the axis model
+        """Return the axis model: the simulated plant is the axis model."""
+        return axis_parameters
 
     def __init__(self, params: AxisParameters | None = None, seed: int = 0,
                  initial_position: float = 0.0, load_force: float = 0.0,
@@ -188,9 +190,30 @@ class SimulatedBackend(AxisBackend):
                     controller_state: np.ndarray, controller_params: np.ndarray,
                     error_limit: float, record: np.ndarray | None = None) -> SampleRun:
         """
-        Run :func:`~piezoworm_ros.core.axis.sample_batch.run_samples_per_sample`, compiled.
+        Run ``run_samples_per_sample`` (:mod:`sample_batch`), compiled.
 
         The same encoder noise, the same plant steps, the same result.
+
+        Parameters
+        ----------
+        t0 : float
+            Time of the first sample (s).
+        sample_time : float
+            Sample period (s).
+        references : ndarray
+            Reference of each sample (m, in the current frame).
+        controller_state, controller_params : ndarray
+            The controller's vectors (:func:`controller_step`); the state is updated.
+        error_limit : float
+            Following error that ends the run after its sample (m).
+        record : ndarray, optional
+            Receives per completed sample the rows of ``RECORD_ROWS`` (sample_batch).
+
+        Returns
+        -------
+        SampleRun
+            Samples run, last reading, sum of the readings, and why it stopped early.
+
         """
         if self._lifecycle != ACTIVE:
             return SampleRun(0, math.nan, 0.0, error=BackendError(
@@ -269,7 +292,15 @@ class SimulatedBackend(AxisBackend):
 
     # -- simulation only -------------------------------------------------------------
     def set_load_force(self, newtons: float) -> None:
-        """External force on the slide (N) from the next sample on (fault tests)."""
+        """
+        Set the external force on the slide from the next sample on (fault tests).
+
+        Parameters
+        ----------
+        newtons : float
+            The force (N), finite.
+
+        """
         value = float(newtons)
         if not math.isfinite(value):
             raise BackendError(f'set_load_force: must be finite, got {value!r}')

@@ -75,7 +75,24 @@ GLITCH_FORGETTING = 0.05
 
 def controller_vectors(regulator: RegulatorParameters, supervisor: SupervisorParameters,
                        sample_time: float = 1e-4) -> tuple[np.ndarray, np.ndarray]:
-    """Return (parameter vector, initial state vector) for :func:`controller_step`."""
+    """
+    Return (parameter vector, initial state vector) for :func:`controller_step`.
+
+    Parameters
+    ----------
+    regulator : RegulatorParameters
+        Coefficients of eq. (10) and the feedforward options.
+    supervisor : SupervisorParameters
+        Switching limits of eq. (8) and the switching options.
+    sample_time : float
+        Sample period (s): turns the times and speeds into samples.
+
+    Returns
+    -------
+    k, c : ndarray
+        The parameter vector (``K_*``) and the initial state (``C_*``).
+
+    """
     hyst_k, hyst_plays = pi_vectors(regulator.inverse_hysteresis_width,
                                     regulator.inverse_hysteresis_operators,
                                     supervisor.signal_max, supervisor.initial_extender_signal)
@@ -218,6 +235,8 @@ class CompositeController:
         Coefficients of eq. (10).
     supervisor : SupervisorParameters
         Switching limits of eq. (8) and their hysteresis.
+    sample_time : float
+        Sample period (s).
 
     """
 
@@ -231,7 +250,20 @@ class CompositeController:
                                                      sample_time)
 
     def step(self, reference: float, measured: float) -> tuple[float, float]:
-        """Compute (extender_signal, clamp_signal) in volts from positions in metres."""
+        """
+        Run one sample of the controller.
+
+        Parameters
+        ----------
+        reference, measured : float
+            Reference and encoder reading (m).
+
+        Returns
+        -------
+        extender_signal, clamp_signal : float
+            The signals to apply (V).
+
+        """
         return controller_step(self.state, self.params, float(reference), float(measured))
 
     def reset(self) -> None:
@@ -240,7 +272,15 @@ class CompositeController:
                                                         self.sample_time)
 
     def freeze(self, clamp_signal: float | None = None) -> None:
-        """Hold the extender signal; put out ``clamp_signal`` (default: keep the current one)."""
+        """
+        Hold the extender signal and put out a fixed clamp signal.
+
+        Parameters
+        ----------
+        clamp_signal : float, optional
+            Clamp signal to put out (V); None keeps the current one.
+
+        """
         if clamp_signal is not None:
             self.state[C_CLAMP] = clamp_signal
         self.state[C_FROZEN] = 1.0
@@ -252,6 +292,12 @@ class CompositeController:
         The error history is set to the current error so the next step applies no
         derivative kick, and the regulator continues on the clamp that holds now (the
         clamp signal is not switched, so a fault's fail-safe NC clamp stays engaged).
+
+        Parameters
+        ----------
+        reference, measured : float
+            Reference and encoder reading now (m).
+
         """
         error = float(reference) - float(measured)
         self.state[C_E1] = self.state[C_E2] = error
@@ -267,6 +313,12 @@ class CompositeController:
         Move the zero: positions are now ``old + offset`` (m).
 
         The reference history follows, so the next step sees no reference step.
+
+        Parameters
+        ----------
+        offset : float
+            The shift of the zero (m).
+
         """
         self.state[C_REF1] += float(offset)
 
@@ -278,6 +330,14 @@ class CompositeController:
         For new coefficients at run time: the extender and clamp signals and the switch
         count carry over, the regulator history restarts at rest as in :meth:`resume`,
         and a frozen ``old`` stays frozen.
+
+        Parameters
+        ----------
+        old : CompositeController
+            The controller this one replaces.
+        reference, measured : float
+            Reference and encoder reading now (m).
+
         """
         self.state[C_U1] = self.state[C_U2] = old.state[C_U1]
         self.state[C_COMMAND] = old.state[C_COMMAND]
@@ -322,6 +382,18 @@ def improved_parameters(params: AxisParameters) -> AxisParameters:
 
     The feedforward gain is the inverse of the linear plant's DC gain (from the plant
     parameters); the hold lasts one full clamp swing of the clamp amplifier.
+
+    Parameters
+    ----------
+    params : AxisParameters
+        The axis with the paper's controller.
+
+    Returns
+    -------
+    AxisParameters
+        ``params`` with ``regulator.feedforward_gain`` and ``supervisor.switch_hold_time``
+        set.
+
     """
     import dataclasses
 

@@ -81,7 +81,20 @@ class ReferenceLearning:
         return self.profile + self.correction
 
     def update(self, measured: np.ndarray) -> np.ndarray:
-        """Learn from one pass' encoder readings; return the next pass' reference (m)."""
+        """
+        Learn from one pass' encoder readings.
+
+        Parameters
+        ----------
+        measured : ndarray
+            The pass' encoder reading at each profile sample (m).
+
+        Returns
+        -------
+        ndarray
+            The next pass' reference (m).
+
+        """
         measured = np.asarray(measured, dtype=float)
         if measured.shape != self.profile.shape or not np.all(np.isfinite(measured)):
             raise ParameterError('measured: one finite value per profile sample needed')

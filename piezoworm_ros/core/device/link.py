@@ -79,6 +79,7 @@ class LinkCounters:
     late_commands: int = 0       # as reported by the device
 
     def as_dict(self) -> dict[str, int]:
+        """Return the counters by name (for diagnostics)."""
         return dict(vars(self))
 
 
@@ -90,11 +91,13 @@ class RoundTripStats:
         self._n = 0
 
     def add(self, value: float) -> None:
+        """Keep one round trip (s), dropping the oldest beyond ``size``."""
         self._values[self._n % len(self._values)] = value
         self._n += 1
 
     @property
     def count(self) -> int:
+        """Round trips added since the last :meth:`reset`."""
         return self._n
 
     def summary(self) -> dict[str, float]:
@@ -106,6 +109,7 @@ class RoundTripStats:
                 'max': float(v.max())}
 
     def reset(self) -> None:
+        """Forget every kept round trip."""
         self._n = 0
 
 
@@ -122,6 +126,7 @@ class LatchedSample:
 
     @property
     def index_latched(self) -> bool:
+        """Whether ``index_count`` holds a latched index position."""
         return bool(self.status & dp.STATUS_INDEX_LATCHED)
 
 
@@ -139,6 +144,7 @@ class ChannelConfig:
     extender_safe: float = 5.0
 
     def message(self) -> dp.Config:
+        """Return the CONFIG payload of these settings."""
         return dp.Config(int(round(self.watchdog_timeout * 1e6)), self.extender_min,
                          self.extender_max, self.clamp_min, self.clamp_max,
                          dp.SAFE_EXTENDER_RAMP if self.ramp_extender else dp.SAFE_EXTENDER_HOLD,
@@ -146,7 +152,24 @@ class ChannelConfig:
 
 
 def fault_reason(code: int, status: int, text: str = '') -> str:
-    """Return a user-facing reason for a device fault code."""
+    """
+    Return a user-facing reason for a device fault code.
+
+    Parameters
+    ----------
+    code : int
+        A ``FAULT_*`` code of the protocol.
+    status : int
+        The device's status bits with it.
+    text : str
+        The device's own short reason (FAULT), added where it says more.
+
+    Returns
+    -------
+    str
+        What happened and what to do, then the status in words.
+
+    """
     what = {
         dp.FAULT_WATCHDOG: 'device watchdog tripped: no command reached the device in time '
                            '(host overloaded or link interrupted); the clamp holds the slide',
@@ -214,6 +237,7 @@ class DeviceLink:
     # -- connection ------------------------------------------------------------------
     @property
     def connected(self) -> bool:
+        """Whether a session is open (socket and session token)."""
         return self._sock is not None and self.token != 0
 
     @property
@@ -248,6 +272,7 @@ class DeviceLink:
         return info
 
     def close(self) -> None:
+        """Close the socket and forget the session (nothing is sent to the device)."""
         if self._sock is not None:
             self._sock.close()
         self._sock = None
@@ -312,7 +337,15 @@ class DeviceLink:
 
     # -- requests --------------------------------------------------------------------
     def configure(self, config: ChannelConfig) -> None:
-        """Send CONFIG (watchdog, limits, safe state); DeviceLinkError if refused."""
+        """
+        Send CONFIG (watchdog, limits, safe state); DeviceLinkError if refused.
+
+        Parameters
+        ----------
+        config : ChannelConfig
+            The channel's settings.
+
+        """
         self._request(config.message())
 
     def clear_fault(self) -> int:
@@ -328,7 +361,15 @@ class DeviceLink:
         self._answered_tick = -1
 
     def disarm(self, timeout: float | None = None) -> None:
-        """Safe state on the device now (clamp 0 V)."""
+        """
+        Put the channel in its safe state now (clamp 0 V).
+
+        Parameters
+        ----------
+        timeout : float, optional
+            How long to wait for the REPLY (s); default ``connect_timeout``.
+
+        """
         self.armed = False
         self._request(dp.Disarm(), timeout)
 
@@ -458,7 +499,15 @@ class DeviceLink:
         return LatchedSample(tick, count, index, status, ext, clamp)
 
     def send_command(self, extender_signal: float, clamp_signal: float) -> None:
-        """Answer the last SAMPLE with the signals (V) for its tick."""
+        """
+        Answer the last SAMPLE with the signals for its tick.
+
+        Parameters
+        ----------
+        extender_signal, clamp_signal : float
+            Amplifier inputs (V).
+
+        """
         self.seq = (self.seq + 1) & 0xFFFFFFFF
         data = dp.encode_command(self.index, self.token, self.seq, self.last_seq_in,
                                  self.last_tick, self.last_tick, extender_signal, clamp_signal)

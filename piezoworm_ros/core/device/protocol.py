@@ -120,7 +120,20 @@ class CrcError(ProtocolError):
 
 
 def crc16(data: bytes | bytearray | memoryview) -> int:
-    """CRC-16/CCITT-FALSE (poly 0x1021, init 0xFFFF, no reflection, no final xor)."""
+    """
+    CRC-16/CCITT-FALSE (poly 0x1021, init 0xFFFF, no reflection, no final xor).
+
+    Parameters
+    ----------
+    data : bytes-like
+        The bytes covered (header and payload).
+
+    Returns
+    -------
+    int
+        The CRC (16 bits).
+
+    """
     return binascii.crc_hqx(data, 0xFFFF)
 
 
@@ -442,7 +455,25 @@ def _encode_payload(message: Message) -> bytes:
 
 
 def encode(frame: Frame) -> bytes:
-    """Encode ``frame`` as a datagram; ProtocolError if a field does not fit its layout."""
+    """
+    Encode ``frame`` as a datagram.
+
+    Parameters
+    ----------
+    frame : Frame
+        Header fields and message.
+
+    Returns
+    -------
+    bytes
+        The datagram, CRC included.
+
+    Raises
+    ------
+    ProtocolError
+        If a field does not fit its layout.
+
+    """
     if not isinstance(frame.message, Message) or frame.message.TYPE not in MESSAGE_TYPES:
         raise ProtocolError(f'not a protocol message: {frame.message!r}')
     payload = _encode_payload(frame.message)
@@ -476,7 +507,25 @@ def _check_envelope(data: bytes) -> tuple:
 
 
 def decode(data: bytes) -> Frame:
-    """Decode the frame in ``data``; ProtocolError for anything that is not a valid frame."""
+    """
+    Decode the frame in ``data``.
+
+    Parameters
+    ----------
+    data : bytes
+        One datagram.
+
+    Returns
+    -------
+    Frame
+        The header fields and the message.
+
+    Raises
+    ------
+    ProtocolError
+        For anything that is not a valid frame.
+
+    """
     head = _check_envelope(data)
     _, version, type_id, channel, flags, length, session, seq, ack, tick = head
     cls = MESSAGE_TYPES.get(type_id)
@@ -528,6 +577,21 @@ def encode_command(channel: int, session: int, seq: int, ack: int, tick: int, fo
     Encode a COMMAND datagram (same bytes as :func:`encode` of a :class:`Command` frame).
 
     The signals must be finite (the caller, the controller, guarantees it).
+
+    Parameters
+    ----------
+    channel, session, seq, ack, tick : int
+        The header fields (:class:`Frame`).
+    for_tick : int
+        The tick the signals are for.
+    extender_signal, clamp_signal : float
+        The signals (V).
+
+    Returns
+    -------
+    bytes
+        The datagram.
+
     """
     body = _COMMAND_BODY.pack(MAGIC, PROTOCOL_VERSION, COMMAND, channel, 0, _COMMAND_LAYOUT.size,
                               session, seq, ack, tick, for_tick, extender_signal, clamp_signal)
@@ -539,9 +603,18 @@ def decode_sample(data: bytes) -> tuple[int, int, int, int, int, int, int, int, 
     """
     Decode a SAMPLE datagram as a tuple, without building objects.
 
-    Returns ``(channel, session, seq, ack, tick, encoder_count, index_count, status,
-    fault_code, extender_signal, clamp_signal, late_commands)``; use :func:`decode` for
-    any frame that is not a SAMPLE.
+    Use :func:`decode` for any frame that is not a SAMPLE.
+
+    Parameters
+    ----------
+    data : bytes
+        One datagram.
+
+    Returns
+    -------
+    tuple
+        ``(channel, session, seq, ack, tick, encoder_count, index_count, status,
+        fault_code, extender_signal, clamp_signal, late_commands)``.
 
     Raises
     ------
@@ -563,7 +636,24 @@ def decode_sample(data: bytes) -> tuple[int, int, int, int, int, int, int, int, 
 def encode_sample(channel: int, session: int, seq: int, ack: int, tick: int,
                   encoder_count: int, index_count: int, status: int, fault_code: int,
                   extender_signal: float, clamp_signal: float, late_commands: int) -> bytes:
-    """Encode a SAMPLE datagram (same bytes as :func:`encode` of a :class:`Sample` frame)."""
+    """
+    Encode a SAMPLE datagram (same bytes as :func:`encode` of a :class:`Sample` frame).
+
+    Parameters
+    ----------
+    channel, session, seq, ack, tick : int
+        The header fields (:class:`Frame`).
+    encoder_count, index_count, status, fault_code, late_commands : int
+        The payload's integer fields (:class:`Sample`).
+    extender_signal, clamp_signal : float
+        The signals the device applies (V).
+
+    Returns
+    -------
+    bytes
+        The datagram.
+
+    """
     body = _SAMPLE_BODY.pack(MAGIC, PROTOCOL_VERSION, SAMPLE, channel, 0, _SAMPLE_LAYOUT.size,
                              session, seq, ack, tick, encoder_count, index_count, status,
                              fault_code, extender_signal, clamp_signal, late_commands)
@@ -574,8 +664,21 @@ def decode_command(data: bytes) -> tuple[int, int, int, int, int, int, float, fl
     """
     Decode a COMMAND datagram as a tuple, without building objects.
 
-    The tuple is ``(channel, session, seq, ack, tick, for_tick, extender_signal,
-    clamp_signal)``; ProtocolError if ``data`` is not a valid COMMAND frame.
+    Parameters
+    ----------
+    data : bytes
+        One datagram.
+
+    Returns
+    -------
+    tuple
+        ``(channel, session, seq, ack, tick, for_tick, extender_signal, clamp_signal)``.
+
+    Raises
+    ------
+    ProtocolError
+        If ``data`` is not a valid COMMAND frame.
+
     """
     head = _fast_header(data, COMMAND, _COMMAND_FRAME_SIZE)
     for_tick, ext, clamp = _COMMAND_LAYOUT.unpack_from(data, HEADER_SIZE)
@@ -586,9 +689,24 @@ def decode_command(data: bytes) -> tuple[int, int, int, int, int, int, float, fl
 
 def decode_or_none(decoder, data: bytes, on_error):
     """
-    ``decoder(data)``; on a ProtocolError ``on_error(is_crc_failure)`` and None.
+    Decode, or report a bad frame and return None.
 
     For receivers that count bad frames (CRC failures apart) and drop them.
+
+    Parameters
+    ----------
+    decoder : callable
+        :func:`decode`, :func:`decode_sample` or :func:`decode_command`.
+    data : bytes
+        One datagram.
+    on_error : callable
+        Called with ``is_crc_failure`` (bool) on a ProtocolError.
+
+    Returns
+    -------
+    object or None
+        ``decoder(data)``, or None for a bad frame.
+
     """
     try:
         return decoder(data)
@@ -598,18 +716,57 @@ def decode_or_none(decoder, data: bytes, on_error):
 
 
 def frame_type(data: bytes) -> int:
-    """Return the type byte of a datagram (-1 if too short to have one); no validation."""
+    """
+    Return the type byte of a datagram, without validating it.
+
+    Parameters
+    ----------
+    data : bytes
+        One datagram.
+
+    Returns
+    -------
+    int
+        The type byte; -1 if the datagram is too short to have one.
+
+    """
     return data[3] if len(data) >= 4 else -1
 
 
 def status_text(status: int) -> str:
-    """Spell the status bits as words (``'armed, configured'``; ``'none'`` if no bit is set)."""
+    """
+    Spell the status bits as words.
+
+    Parameters
+    ----------
+    status : int
+        ``STATUS_*`` bits.
+
+    Returns
+    -------
+    str
+        For example ``'armed, configured'``; ``'none'`` if no bit is set.
+
+    """
     words = [name for bit, name in STATUS_BITS.items() if status & bit]
     return ', '.join(words) if words else 'none'
 
 
 def seq_gap(previous: int, current: int) -> int:
-    """Frames missing between two sequence numbers (mod 2**32; < 0: old or duplicate)."""
+    """
+    Frames missing between two sequence numbers (mod 2**32).
+
+    Parameters
+    ----------
+    previous, current : int
+        The last sequence number received and the new one.
+
+    Returns
+    -------
+    int
+        Frames missing between them; < 0 for an old or duplicate frame.
+
+    """
     d = (current - previous) & 0xFFFFFFFF
     if d >= 0x80000000:
         return d - 0x100000000

@@ -50,7 +50,27 @@ H_HEADER = 5
 
 
 def pi_weights(width: float, operators: int) -> tuple[float, float]:
-    """Linear weight ``w0`` and play weight ``w`` for a loop ``width`` (fraction of stroke)."""
+    """
+    Linear weight ``w0`` and play weight ``w`` for a loop ``width`` (fraction of stroke).
+
+    Parameters
+    ----------
+    width : float
+        Major-loop width at mid-input, fraction of the stroke.
+    operators : int
+        Number of play operators ``n`` (>= 1).
+
+    Returns
+    -------
+    w0, w : float
+        The weights of the module docstring.
+
+    Raises
+    ------
+    ParameterError
+        For fewer than one operator, or a width that leaves ``w0 <= 0``.
+
+    """
     if operators < 1:
         raise ParameterError(f'hysteresis operators: must be >= 1, got {operators!r}')
     w = 4.0 * width / (operators + 1)
@@ -66,7 +86,24 @@ def pi_vectors(width: float, operators: int, span: float,
     """
     Parameter vector and initial play state of a PI operator (see the module docstring).
 
-    ``width == 0`` gives the identity (``n = 0``, no state).
+    Parameters
+    ----------
+    width : float
+        Major-loop width, fraction of the stroke; 0 gives the identity (``n = 0``).
+    operators : int
+        Number of play operators.
+    span : float
+        Input span ``U`` (signal volts).
+    initial_signal : float
+        Input at start (V); the output equals it there.
+
+    Returns
+    -------
+    k : ndarray
+        Parameter vector ``[n, w0, w, c, U, r_1 .. r_n]``.
+    plays : ndarray
+        Initial play state (one element for the identity).
+
     """
     if width == 0.0:
         return np.zeros(H_HEADER), np.zeros(1)
@@ -80,7 +117,22 @@ def pi_vectors(width: float, operators: int, span: float,
 
 
 def major_loop_width(width: float, span: float) -> float:
-    """Width of the major loop at mid-input (signal volts): ``width * span``."""
+    """
+    Width of the major loop at mid-input (signal volts).
+
+    Parameters
+    ----------
+    width : float
+        Loop width, fraction of the stroke.
+    span : float
+        Input span (V).
+
+    Returns
+    -------
+    float
+        ``width * span`` (V).
+
+    """
     return width * span
 
 

@@ -64,7 +64,20 @@ N_INPUTS = 4               # V_EXT (piezo volts), slip force NU, slip force NC, 
 
 
 def mode_index(nu_contact: int, nc_contact: int) -> int:
-    """Index of a contact mode in the tables (0: both slip ... 3: both stuck)."""
+    """
+    Index of a contact mode in the tables (0: both slip ... 3: both stuck).
+
+    Parameters
+    ----------
+    nu_contact, nc_contact : int
+        ``STUCK`` or ``SLIP`` for each clamp.
+
+    Returns
+    -------
+    int
+        ``nu_contact + 2 nc_contact``.
+
+    """
     return nu_contact + 2 * nc_contact
 
 
@@ -139,6 +152,20 @@ def build_tables(plant: PlantParameters, sample_time: float) -> dict[str, np.nda
 
     For mode ``m`` and level ``j`` (step ``d = sample_time / 2**j``) the tables give
     ``q(d) = PHI q(0) + G1B u0 + G2B u1`` for an input ``u(t) = u0 + u1 t``.
+
+    Parameters
+    ----------
+    plant : PlantParameters
+        Model parameters.
+    sample_time : float
+        Sample period ``h`` (s).
+
+    Returns
+    -------
+    dict of str to ndarray
+        ``phi``, ``g1b``, ``g2b`` (mode, level, ...) and the friction maps ``fq``, ``fu``
+        (mode, ...) of :func:`contact_mode_matrices`.
+
     """
     phi = np.zeros((4, N_LEVELS, 6, 6))
     g1b = np.zeros((4, N_LEVELS, 6, N_INPUTS))
@@ -165,7 +192,24 @@ def build_tables(plant: PlantParameters, sample_time: float) -> dict[str, np.nda
 
 def scalar_vector(plant: PlantParameters, amplifier: AmplifierParameters,
                   sample_time: float) -> np.ndarray:
-    """Pack the scalars the compiled kernel needs."""
+    """
+    Pack the scalars the compiled kernel needs.
+
+    Parameters
+    ----------
+    plant : PlantParameters
+        Model parameters.
+    amplifier : AmplifierParameters
+        Gain, saturation and slew of the amplifiers.
+    sample_time : float
+        Sample period (s).
+
+    Returns
+    -------
+    ndarray
+        ``float64[N_SCALARS]``, indexed by the ``P_*`` constants.
+
+    """
     s = np.zeros(N_SCALARS)
     s[P_SAMPLE_TIME] = sample_time
     s[P_EXT_SLEW] = amplifier.extender_slew_rate
@@ -505,7 +549,17 @@ class PiezowormPlant:
 
     def reset(self, extender_signal: float = 5.0, clamp_signal: float = 10.0,
               slide_position: float = 0.0) -> None:
-        """Put the plant at rest in its static equilibrium for the given signals."""
+        """
+        Put the plant at rest in its static equilibrium for the given signals.
+
+        Parameters
+        ----------
+        extender_signal, clamp_signal : float
+            Amplifier inputs (signal volts, 0-10) held at rest.
+        slide_position : float
+            Slide position (m).
+
+        """
         p = self.parameters
         v_ext = float(np.clip(extender_signal * self.amplifier.gain, 0.0,
                               self.amplifier.max_output_voltage))
@@ -523,7 +577,17 @@ class PiezowormPlant:
                  cap_nu, cap_nc, 0.0)
 
     def step(self, extender_signal: float, clamp_signal: float, load_force: float = 0.0) -> None:
-        """Advance one sample with the signals (V) held and an external load force (N)."""
+        """
+        Advance one sample with the signals held.
+
+        Parameters
+        ----------
+        extender_signal, clamp_signal : float
+            Amplifier inputs for the sample (signal volts).
+        load_force : float
+            External force on the slide (N).
+
+        """
         advance_sample(self.state, self.contact, self.scalars, self.phi, self.g1b, self.g2b,
                        self.fq, self.fu, self.work, float(extender_signal), float(clamp_signal),
                        float(load_force))

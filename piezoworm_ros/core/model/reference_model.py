@@ -48,7 +48,15 @@ class ReferencePlant:
         self.atol = np.array([1e-16, 1e-12, 1e-16, 1e-12, 1e-16, 1e-12])
 
     def load_state(self, other: PiezowormPlant) -> None:
-        """Start from the state and contact mode of a fast plant."""
+        """
+        Start from the state and contact mode of a fast plant.
+
+        Parameters
+        ----------
+        other : PiezowormPlant
+            The plant to copy (not modified).
+
+        """
         self.fast.state[:] = other.state
         self.fast.contact[:] = other.contact
 
@@ -90,7 +98,17 @@ class ReferencePlant:
         return pieces, final
 
     def step(self, extender_signal: float, clamp_signal: float, load: float = 0.0) -> None:
-        """Advance one sample with the signals (V) held, like :meth:`PiezowormPlant.step`."""
+        """
+        Advance one sample with the signals held, like :meth:`PiezowormPlant.step`.
+
+        Parameters
+        ----------
+        extender_signal, clamp_signal : float
+            Amplifier inputs for the sample (signal volts).
+        load : float
+            External force on the slide (N).
+
+        """
         s = self.fast.scalars
         contact = self.fast.contact
         pieces, final = self._pieces(extender_signal, clamp_signal)

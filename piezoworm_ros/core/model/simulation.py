@@ -78,7 +78,18 @@ def engaged_clamp(clamp_voltage: np.ndarray | float, nu_threshold: float,
     """
     Which clamp holds at a clamp voltage: CLAMP_NU, CLAMP_NC or CLAMP_SWITCHING (both).
 
-    An array (uint8) for an array of voltages, an int for one float.
+    Parameters
+    ----------
+    clamp_voltage : float or ndarray
+        Clamp amplifier output(s) (V).
+    nu_threshold, nc_threshold : float
+        The clamps' gap thresholds (V).
+
+    Returns
+    -------
+    int or ndarray
+        An int for one float, an array (uint8) for an array of voltages.
+
     """
     if isinstance(clamp_voltage, float):   # one voltage (the live loop, every batch)
         if clamp_voltage >= nc_threshold:
@@ -323,9 +334,22 @@ class AxisSimulation:
 def lower_axis_plant(params: AxisParameters,
                      carried_mass: float = DEFAULT_CARRIED_MASS) -> PlantParameters:
     """
-    Return the lower axis' plant: its slide also carries the upper axis (``carried_mass``, kg).
+    Return the lower axis' plant: its slide also carries the upper axis.
 
     The ROS nodes get the same through the parameter ``plant.slide_mass`` of axis x.
+
+    Parameters
+    ----------
+    params : AxisParameters
+        The lower axis as if alone.
+    carried_mass : float
+        Mass of the upper axis on the lower slide (kg, >= 0).
+
+    Returns
+    -------
+    PlantParameters
+        ``params.plant`` with the slide mass increased by ``carried_mass``.
+
     """
     if not np.isfinite(carried_mass) or carried_mass < 0.0:
         raise ParameterError(f'carried_mass: must be finite and >= 0, got {carried_mass!r}')
@@ -363,7 +387,20 @@ class StageSimulation:
 
     def run(self, reference_x: np.ndarray,
             reference_y: np.ndarray) -> tuple[AxisTrace, AxisTrace]:
-        """Run both axes over their references (m, one value per sample each)."""
+        """
+        Run both axes over their references, coupled, continuing from the current state.
+
+        Parameters
+        ----------
+        reference_x, reference_y : ndarray
+            Position reference of each axis (m), one value per sample, same length.
+
+        Returns
+        -------
+        trace_x, trace_y : AxisTrace
+            The samples of this run.
+
+        """
         if np.shape(reference_x) != np.shape(reference_y):
             raise ParameterError('reference_x and reference_y must have the same length')
         ref_x, noise_x, force_x = self.x._inputs(reference_x, 0.0)
@@ -388,6 +425,17 @@ def stage_coupling(params_y: AxisParameters) -> float:
 
     ``m_y`` is the upper axis' slide mass and ``angle`` its ``coupling.non_orthogonality``:
     the off-diagonal term of the stage's mass matrix, the same both ways.
+
+    Parameters
+    ----------
+    params_y : AxisParameters
+        The upper axis.
+
+    Returns
+    -------
+    float
+        The coefficient (kg).
+
     """
     return params_y.plant.slide_mass * math.sin(params_y.coupling.non_orthogonality)
 
@@ -400,8 +448,24 @@ def measure_realtime_factor(params: AxisParameters | None = None, seconds: float
     The run includes clamp switches (the expensive events); compilation is excluded.
     ``seconds`` of simulation are split into ``repeats`` consecutive runs and the median
     speed is returned, so that one burst of load from another process on a shared machine
-    does not decide the figure. ``clock`` may be ``time.thread_time`` to count only this
-    thread's CPU time.
+    does not decide the figure.
+
+    Parameters
+    ----------
+    params : AxisParameters, optional
+        The axis (defaults: the paper's).
+    seconds : float
+        Simulated time in all (s, > 0).
+    repeats : int
+        Runs it is split into (>= 1).
+    clock : callable
+        Time source (s); ``time.thread_time`` counts only this thread's CPU time.
+
+    Returns
+    -------
+    float
+        Median of the runs' simulated seconds per clock second.
+
     """
     if repeats < 1 or not seconds > 0:
         raise ParameterError('measure_realtime_factor: seconds > 0 and repeats >= 1 needed')

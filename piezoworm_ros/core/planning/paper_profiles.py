@@ -176,7 +176,20 @@ def sine(amplitude: float, frequency: float, duration: float, sample_rate: float
 
 
 def regime_extent(scale: str | float) -> float:
-    """Extent (circle diameter, m) of a named regime or of a float scale in metres."""
+    """
+    Extent (circle diameter) of a named regime or of a float scale in metres.
+
+    Parameters
+    ----------
+    scale : {'nm', 'um', 'mm'} or float
+        Named regime, or the extent itself (m, > 0).
+
+    Returns
+    -------
+    float
+        The extent (m).
+
+    """
     if isinstance(scale, str):
         try:
             return REGIME_EXTENTS[scale]
@@ -187,7 +200,20 @@ def regime_extent(scale: str | float) -> float:
 
 
 def regime_duration(scale: str | float) -> float:
-    """Duration (s) of the regime profile: ``2 s * sqrt(extent / 20 um)``."""
+    """
+    Duration of the regime profile: ``2 s * sqrt(extent / 20 um)``.
+
+    Parameters
+    ----------
+    scale : {'nm', 'um', 'mm'} or float
+        Named regime, or the extent (m).
+
+    Returns
+    -------
+    float
+        The duration (s).
+
+    """
     return _REFERENCE_DURATION * math.sqrt(regime_extent(scale) / _REFERENCE_EXTENT)
 
 

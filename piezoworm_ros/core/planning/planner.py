@@ -658,6 +658,29 @@ class TimedProfile:
                  travel: Sequence[tuple[float, float]] | None = None,
                  *, axis_names: Sequence[str] | None = None,
                  velocities: np.ndarray | None = None) -> None:
+        t, p, names = self._check_points(times, positions, axis_names)
+        self._travel = None
+        if travel is not None:
+            self._travel = self._check_travel(travel, p, t, names)
+        self._limits = None
+        if limits is not None:
+            self._limits = _check_limits_list(limits, p.shape[1])
+            self._check_feasible(t, p, self._limits, names)
+        t.flags.writeable = False
+        p.flags.writeable = False
+        self._times = t
+        self._positions = p
+        self._axis_names = None if axis_names is None else tuple(axis_names)
+        if velocities is None:
+            self._slopes = _pchip_slopes(t, p)
+        else:
+            self._slopes = self._check_velocities(velocities, p, names)
+
+    @staticmethod
+    def _check_points(times: np.ndarray, positions: np.ndarray,
+                      axis_names: Sequence[str] | None
+                      ) -> tuple[np.ndarray, np.ndarray, list[str]]:
+        """Check times and positions; return them as new float arrays and the axes' names."""
         try:
             t = np.array(times, dtype=float)
             p = np.array(positions, dtype=float)
@@ -694,39 +717,29 @@ class TimedProfile:
             raise PlanningError(
                 f'times must be strictly increasing: times[{k}] = {float(t[k])!r} s is not after '
                 f'times[{k - 1}] = {float(t[k - 1])!r} s')
-        self._travel = None
-        if travel is not None:
-            self._travel = self._check_travel(travel, p, t, names)
-        self._limits = None
-        if limits is not None:
-            self._limits = _check_limits_list(limits, n_axes)
-            self._check_feasible(t, p, self._limits, names)
-        t.flags.writeable = False
-        p.flags.writeable = False
-        self._times = t
-        self._positions = p
-        self._axis_names = None if axis_names is None else tuple(axis_names)
-        if velocities is None:
-            self._slopes = _pchip_slopes(t, p)
-        else:
-            v = np.array(velocities, dtype=float)
-            if v.shape != p.shape:
-                raise PlanningError(f'velocities must have the shape of positions {p.shape}, '
-                                    f'got {v.shape}')
-            bad_k, bad_i = np.nonzero(~np.isfinite(v))
-            if bad_k.size:
-                raise PlanningError(f'velocity of point {bad_k[0]} on {names[bad_i[0]]} must '
-                                    f'be finite, got {float(v[bad_k[0], bad_i[0]])!r}')
-            if limits is not None:
-                vmax = np.array([lim.max_velocity for lim in self._limits])
-                over_k, over_i = np.nonzero(np.abs(v) > vmax)
-                if over_k.size:
-                    k, i = over_k[0], over_i[0]
-                    raise PlanningError(f'velocity of point {k} on {names[i]} '
-                                        f'{float(v[k, i]):.6g} m/s exceeds max_velocity '
-                                        f'{vmax[i]:.6g} m/s')
-            v.flags.writeable = False
-            self._slopes = v
+        return t, p, names
+
+    def _check_velocities(self, velocities: np.ndarray, p: np.ndarray,
+                          names: list[str]) -> np.ndarray:
+        """Check the given knot velocities against the limits; return them read-only."""
+        v = np.array(velocities, dtype=float)
+        if v.shape != p.shape:
+            raise PlanningError(f'velocities must have the shape of positions {p.shape}, '
+                                f'got {v.shape}')
+        bad_k, bad_i = np.nonzero(~np.isfinite(v))
+        if bad_k.size:
+            raise PlanningError(f'velocity of point {bad_k[0]} on {names[bad_i[0]]} must '
+                                f'be finite, got {float(v[bad_k[0], bad_i[0]])!r}')
+        if self._limits is not None:
+            vmax = np.array([lim.max_velocity for lim in self._limits])
+            over_k, over_i = np.nonzero(np.abs(v) > vmax)
+            if over_k.size:
+                k, i = over_k[0], over_i[0]
+                raise PlanningError(f'velocity of point {k} on {names[i]} '
+                                    f'{float(v[k, i]):.6g} m/s exceeds max_velocity '
+                                    f'{vmax[i]:.6g} m/s')
+        v.flags.writeable = False
+        return v
 
     @staticmethod
     def _check_travel(travel: Sequence[tuple[float, float]], p: np.ndarray, t: np.ndarray,

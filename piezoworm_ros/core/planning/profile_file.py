@@ -42,7 +42,27 @@ def _arrays(rows: list[tuple[float, float, float]], where: str):
 
 
 def parse_profile_csv(text: str, where: str = 'CSV'):
-    """``(t, x, y)`` arrays from CSV text (see the module docstring)."""
+    """
+    Read ``(t, x, y)`` arrays from CSV text (see the module docstring).
+
+    Parameters
+    ----------
+    text : str
+        The CSV text.
+    where : str
+        What the text is, for the messages (a file name).
+
+    Returns
+    -------
+    t, x, y : ndarray
+        Times (s) and positions (m), at least two points.
+
+    Raises
+    ------
+    ProfileFileError
+        Naming the line of the first problem.
+
+    """
     rows = []
     for lineno, row in enumerate(csv.reader(text.splitlines()), start=1):
         cells = [c.strip() for c in row]
@@ -65,7 +85,27 @@ def _seconds(value: object, where: str) -> float:
 
 
 def parse_profile_json(text: str, where: str = 'JSON'):
-    """``(t, x, y)`` arrays from JSON text (see the module docstring)."""
+    """
+    Read ``(t, x, y)`` arrays from JSON text (see the module docstring).
+
+    Parameters
+    ----------
+    text : str
+        The JSON text.
+    where : str
+        What the text is, for the messages (a file name).
+
+    Returns
+    -------
+    t, x, y : ndarray
+        Times (s) and positions (m), at least two points.
+
+    Raises
+    ------
+    ProfileFileError
+        Naming the place of the first problem.
+
+    """
     try:
         data = json.loads(text)
     except json.JSONDecodeError as exc:
@@ -99,7 +139,25 @@ def parse_profile_json(text: str, where: str = 'JSON'):
 
 
 def read_profile(path: str | Path):
-    """``(t, x, y)`` arrays from a ``.csv`` or ``.json`` file (by its suffix)."""
+    """
+    Read ``(t, x, y)`` arrays from a ``.csv`` or ``.json`` file (by its suffix).
+
+    Parameters
+    ----------
+    path : str or Path
+        The file.
+
+    Returns
+    -------
+    t, x, y : ndarray
+        Times (s) and positions (m).
+
+    Raises
+    ------
+    ProfileFileError
+        If the file cannot be read or parsed, or its suffix is neither.
+
+    """
     path = Path(path)
     try:
         text = path.read_text()

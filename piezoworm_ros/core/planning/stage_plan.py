@@ -94,7 +94,20 @@ class StagePlan:
         return self.end_time - self.start_time
 
     def sample(self, t: float | np.ndarray) -> np.ndarray:
-        """Positions at absolute time(s) ``t``, shape ``(n_axes,) + np.shape(t)``, m."""
+        """
+        Positions at absolute time(s) ``t``.
+
+        Parameters
+        ----------
+        t : float or ndarray
+            Absolute time(s) (s).
+
+        Returns
+        -------
+        ndarray
+            Positions (m), shape ``(n_axes,) + np.shape(t)``.
+
+        """
         t = np.asarray(t, dtype=float)
         out = np.asarray(self.approach.sample(t)[0], dtype=float)
         if self.profile is not None:
@@ -108,7 +121,20 @@ class StagePlan:
         return out
 
     def progress(self, t: float) -> float:
-        """Fraction done at time ``t``: of the profile if there is one, else of the move."""
+        """
+        Fraction done at time ``t``: of the profile if there is one, else of the move.
+
+        Parameters
+        ----------
+        t : float
+            Absolute time (s).
+
+        Returns
+        -------
+        float
+            0 to 1.
+
+        """
         start, end = ((self.start_time, self.end_time) if self.profile is None
                       else (self.track_start, self.track_end))
         if end <= start:
@@ -116,7 +142,20 @@ class StagePlan:
         return float(min(1.0, max(0.0, (t - start) / (end - start))))
 
     def grid_index(self, t: float) -> int:
-        """Index of the last grid point at or before ``t`` (grid points: origin + k period)."""
+        """
+        Index of the last grid point at or before ``t`` (grid points: origin + k period).
+
+        Parameters
+        ----------
+        t : float
+            Absolute time (s).
+
+        Returns
+        -------
+        int
+            The grid index ``k``.
+
+        """
         return int(math.floor((t - self._grid_origin) / self.point_period + 1e-9))
 
     def first_index(self) -> int:
@@ -133,6 +172,13 @@ class StagePlan:
 
         At least two points are returned (``k_from`` and the next), never beyond
         :meth:`last_index`.
+
+        Parameters
+        ----------
+        k_from : int
+            Grid index of the first point (the previous chunk's last).
+        t_to : float
+            Absolute time up to which to stream (s).
 
         Returns
         -------
@@ -166,8 +212,33 @@ def plan_stage_move(start: Sequence[float], target: Sequence[float],
     """
     Plan a coordinated point-to-point move of all axes from ``start`` to ``target``.
 
-    ``target`` is checked against ``travel`` (per-axis ``(low, high)``, m) first; the
-    message names the axis.
+    ``target`` is checked against ``travel`` first; the message names the axis.
+
+    Parameters
+    ----------
+    start, target : sequence of float
+        Where the axes are and where they go (m), one per axis.
+    limits : sequence of MoveLimits
+        Limits, one per axis.
+    start_time : float
+        Absolute time the move starts (s).
+    travel : sequence of (low, high), optional
+        Per-axis travel range (m).
+    axis_names : sequence of str, optional
+        Names for the messages.
+    point_period : float
+        Spacing of the streamed points (s).
+
+    Returns
+    -------
+    StagePlan
+        The move, without a profile.
+
+    Raises
+    ------
+    PlanningError
+        For a target that is not finite or outside travel, or a bad start or limit.
+
     """
     target_arr = np.asarray(target, dtype=float).reshape(-1)
     names = list(axis_names) if axis_names is not None else [
@@ -195,8 +266,36 @@ def plan_stage_profile(start: Sequence[float], profile: TimedProfile,
     With ``start`` already at the first point (the approach has zero length) there is no
     dwell: the profile's time 0 is ``start_time``. With ``profile_origin`` the profile's
     time 0 is put there instead (a profile scheduled at a given time), the approach ending
-    ``dwell`` before it; PlanningError if the approach, started at ``start_time``, cannot be
-    done by then.
+    ``dwell`` before it.
+
+    Parameters
+    ----------
+    start : sequence of float
+        Where the axes are (m), one per axis.
+    profile : TimedProfile
+        The profile (times from its own 0).
+    limits : sequence of MoveLimits
+        Limits of the approach, one per axis.
+    start_time : float
+        Absolute time the approach starts (s).
+    dwell : float
+        Hold at the first point before the profile (s).
+    point_period : float
+        Spacing of the streamed points (s).
+    profile_origin : float, optional
+        Absolute time of the profile's time 0 (s).
+
+    Returns
+    -------
+    StagePlan
+        Approach, dwell and profile.
+
+    Raises
+    ------
+    PlanningError
+        If the approach, started at ``start_time``, cannot end by ``profile_origin``, or
+        for a bad start or limit.
+
     """
     start_arr = _check_start(start, profile.n_axes)
     move = plan_coordinated_move(start_arr, profile.positions[0], limits, start_time)
@@ -263,7 +362,19 @@ class TrackingAccumulator:
         return math.sqrt(self.sum_sq / self.count) if self.count else 0.0
 
     def add(self, axis: int, t: float, error: float) -> None:
-        """Add one state sample (its time, s, and its error = setpoint - position, m)."""
+        """
+        Add one state sample of an axis.
+
+        Parameters
+        ----------
+        axis : int
+            Index of the axis.
+        t : float
+            Stamp of the state (s).
+        error : float
+            Its error, setpoint - position (m).
+
+        """
         if t <= self._last_time[axis] or not math.isfinite(error):
             return
         self._last_time[axis] = t

@@ -111,7 +111,18 @@ class StepSchedule:
         """
         Say whether a state that arrived at ``now`` should step the job now.
 
-        ``received``: the arrival time of each axis' newest state (-inf: none yet), s.
+        Parameters
+        ----------
+        now : float
+            Arrival time of the state (s).
+        received : sequence of float
+            Arrival time of each axis' newest state (s; -inf: none yet).
+
+        Returns
+        -------
+        bool
+            Whether to step the job (then call :meth:`stepped`).
+
         """
         since = now - self.last_step
         if not all(math.isfinite(r) for r in received):
@@ -399,7 +410,17 @@ class SampleTracker:
         return self._done >= self.n
 
     def add(self, axis: int, block: SampleBlock) -> None:
-        """Add one axis' samples (in time order; older or repeated ones are ignored)."""
+        """
+        Add one axis' samples (in time order; older or repeated ones are ignored).
+
+        Parameters
+        ----------
+        axis : int
+            Index of the axis.
+        block : SampleBlock
+            Its next samples.
+
+        """
         err = np.asarray(block.error, dtype=float)
         if err.size == 0:
             return
@@ -509,12 +530,28 @@ class StageJob:
     # ------------------------------------------------------------------ requests
 
     def cancel(self, reason: str = 'canceled') -> None:
-        """End the job canceled at the next step (the axes are stopped first)."""
+        """
+        End the job canceled at the next step (the axes are stopped first).
+
+        Parameters
+        ----------
+        reason : str
+            The outcome's message (before ``': axes stopped'``).
+
+        """
         if self._end_request is None:
             self._end_request = ('cancel', reason)
 
     def preempt(self, reason: str) -> None:
-        """End the job aborted with ``reason`` at the next step (the axes are stopped)."""
+        """
+        End the job aborted at the next step (the axes are stopped).
+
+        Parameters
+        ----------
+        reason : str
+            The outcome's message.
+
+        """
         if self._end_request is None:
             self._end_request = ('abort', reason)
 
@@ -526,7 +563,23 @@ class StageJob:
     # ------------------------------------------------------------------ stepping
 
     def step(self, now: float, views: Sequence[AxisView | None]) -> list:
-        """Advance the job to time ``now`` (s) given the axes; the actions to carry out."""
+        """
+        Advance the job to time ``now`` given what is known of the axes.
+
+        Parameters
+        ----------
+        now : float
+            The stage's time (s).
+        views : sequence of AxisView or None
+            Each axis' newest state (None: none received yet).
+
+        Returns
+        -------
+        list
+            The actions to carry out, in order (:class:`SendChunk`, :class:`StopAxes`,
+            :class:`Feedback`, :class:`Finish`); empty once the job is done.
+
+        """
         if self.finished is not None:
             return []
         if self.created is None:
