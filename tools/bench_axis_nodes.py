@@ -163,26 +163,7 @@ def main():
     if args.ages is not None:
         return measure_ages(args.ages)
     device = args.backend == 'device'
-    emulator = None
-    nodes = NodeSet(ready_timeout=120.0)
-    parameters, stage_parameters = {}, {}
-    if device:
-        lockstep = args.pace == 'lockstep'
-        emulator = EmulatorProcess(['--channels', ','.join(AXES), '--pace', args.pace,
-                                    '--initial-position', str(DEVICE_START)]
-                                   + (['--clock'] if lockstep else []))
-        parameters = dict(DEVICE_AXIS_PARAMETERS, **{
-            'device.port': emulator.port, 'device.watchdog_timeout': args.watchdog,
-            'use_sim_time': lockstep})
-        stage_parameters = {'use_sim_time': lockstep}
-    if args.batch_period is not None:
-        parameters = dict(parameters, batch_period=args.batch_period)
-    for a in AXES:
-        nodes.add('axis_node', a, params_file=CONFIG, parameters=parameters)
-    # over a realtime device the axes may be in fault from the start (a Python host may not
-    # hold the 10 kHz exchange): then the figures say so, the bench does not wait
-    nodes.add('stage_node', 'stage', params_file=CONFIG, parameters=stage_parameters,
-              ready_when=None if device else lambda m: m.mode == StageState.MODE_HOLDING)
+    nodes, emulator = node_set(args, device)
     rclpy.init()
     node = rclpy.create_node('bench_axis_nodes')
     watch = Watch(node)
@@ -216,74 +197,7 @@ def main():
         procs['stage node'] = nodes['stage'].proc.pid
         if emulator is not None:
             procs['emulator'] = emulator.proc.pid
-        events0 = len(emulator.events) if emulator is not None else 0
-        stop, outcomes = threading.Event(), []
-        driver = threading.Thread(target=drive, args=(stage, stop, outcomes),
-                                  daemon=True)
-        driver.start()
-        time.sleep(1.0)                      # the first profile is under way
-        ages_proc = subprocess.Popen([sys.executable, __file__, '--ages', str(args.seconds)],
-                                     stdout=subprocess.PIPE, text=True)
-        cpu0 = {name: cpu_seconds(pid) for name, pid in procs.items()}
-        t0 = time.monotonic()
-        time.sleep(args.seconds)
-        t1 = time.monotonic()
-        elapsed = t1 - t0
-        cpu1 = {name: cpu_seconds(pid) for name, pid in procs.items()}
-        time.sleep(1.2)                      # one more diagnostics message
-        stop.set()
-        ages = json.loads(ages_proc.communicate(timeout=60.0)[0].strip().splitlines()[-1])
-
-        print(f'two axes and the stage streaming the mm circle, {elapsed:.1f} s, '
-              f'{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.2f} (1 min)')
-        total_samples = total_late = total_skipped = 0
-        worst = 0.0
-        total_rate = 0.0
-        for a in AXES:
-            diags = watch.window(a, t0, t1)
-            (ta, d0), (tb, d1) = diags[0], diags[-1]
-            run = int(d1['samples']) - int(d0['samples'])
-            rate = run / (tb - ta)           # between two diagnostics of the loop
-            late = int(d1['late_batches']) - int(d0['late_batches'])
-            skipped = int(d1['skipped_samples']) - int(d0['skipped_samples'])
-            worst_a = max(float(v['worst_lateness_last_s_ms']) for _, v in diags[1:])
-            total_samples, total_late, total_skipped = (total_samples + run,
-                                                        total_late + late,
-                                                        total_skipped + skipped)
-            total_rate += rate
-            worst = max(worst, worst_a)
-            print(f'--- axis {a}: loop process {procs.get(f"{a} loop", "?")}, '
-                  f'{d1.get("loop_scheduling", "?")}, CPUs {d1.get("loop_cpu_affinity", "?")}')
-            print(f'  control rate      {rate:9.1f} samples/s (nominal '
-                  f'{float(d1["nominal_rate_hz"]):.0f}; {run} samples in {tb - ta:.1f} s), '
-                  f'skipped {skipped}')
-            print(f'  late batches      {late} (> 1 ms), worst lateness {worst_a:.3f} ms')
-            for kind in ('state', 'samples'):
-                seen = ages[f'{a} {kind}']
-                print(f'  ~/{kind:<8} age   median {pct(seen, 50) * 1e3:6.2f} ms, p99 '
-                      f'{pct(seen, 99) * 1e3:6.2f} ms, n={len(seen)}')
-            if device:
-                print_link_figures(d0, d1)
-        print('--- total')
-        print(f'  control rate      {total_rate:9.1f} samples/s (two axes), '
-              f'skipped {total_skipped}')
-        print(f'  late batches      {total_late} (> 1 ms), worst lateness {worst:.3f} ms')
-        cpu = {}
-        for name in procs:
-            if cpu0[name] is not None and cpu1[name] is not None:
-                cpu[name] = 100.0 * (cpu1[name] - cpu0[name]) / elapsed
-        print('  CPU (% of one core) ' + ', '.join(f'{n} {v:.1f}' for n, v in cpu.items()))
-        nodes_cpu = sum(v for n, v in cpu.items() if n != 'emulator')
-        print(f'  CPU of the three nodes together {nodes_cpu:.1f} % of one core')
-        if emulator is not None:
-            events = emulator.events[events0:]
-            trips = sum(1 for e in events if e['event'] == 'watchdog_trip')
-            print(f'  emulator          {trips} watchdog trips in the window (watchdog '
-                  f'{args.watchdog * 1e3:g} ms), pace {args.pace}')
-        ok = sum(1 for s, _ in outcomes if s)
-        print(f'  profiles          {len(outcomes)} ended, {ok} succeeded' +
-              (f'; failures: {[m for s, m in outcomes if not s]}' if ok < len(outcomes)
-               else ''))
+        report(args, watch, procs, emulator, measure(args, stage, procs, emulator))
     finally:
         if stage is not None:
             stage.close()
@@ -295,6 +209,112 @@ def main():
         if emulator is not None:
             emulator.stop()
     return 0
+
+
+def node_set(args, device):
+    """Make the axis and stage nodes to start and, with ``device``, the emulator they drive."""
+    emulator = None
+    nodes = NodeSet(ready_timeout=120.0)
+    parameters, stage_parameters = {}, {}
+    if device:
+        lockstep = args.pace == 'lockstep'
+        emulator = EmulatorProcess(['--channels', ','.join(AXES), '--pace', args.pace,
+                                    '--initial-position', str(DEVICE_START)]
+                                   + (['--clock'] if lockstep else []))
+        parameters = dict(DEVICE_AXIS_PARAMETERS, **{
+            'device.port': emulator.port, 'device.watchdog_timeout': args.watchdog,
+            'use_sim_time': lockstep})
+        stage_parameters = {'use_sim_time': lockstep}
+    if args.batch_period is not None:
+        parameters = dict(parameters, batch_period=args.batch_period)
+    for a in AXES:
+        nodes.add('axis_node', a, params_file=CONFIG, parameters=parameters)
+    # over a realtime device the axes may be in fault from the start (a Python host may not
+    # hold the 10 kHz exchange): then the figures say so, the bench does not wait
+    nodes.add('stage_node', 'stage', params_file=CONFIG, parameters=stage_parameters,
+              ready_when=None if device else lambda m: m.mode == StageState.MODE_HOLDING)
+    return nodes, emulator
+
+
+def measure(args, stage, procs, emulator):
+    """Drive the circles for ``--seconds``; the window's times, CPU, ages and outcomes."""
+    events0 = len(emulator.events) if emulator is not None else 0
+    stop, outcomes = threading.Event(), []
+    driver = threading.Thread(target=drive, args=(stage, stop, outcomes),
+                              daemon=True)
+    driver.start()
+    time.sleep(1.0)                      # the first profile is under way
+    ages_proc = subprocess.Popen([sys.executable, __file__, '--ages', str(args.seconds)],
+                                 stdout=subprocess.PIPE, text=True)
+    cpu0 = {name: cpu_seconds(pid) for name, pid in procs.items()}
+    t0 = time.monotonic()
+    time.sleep(args.seconds)
+    t1 = time.monotonic()
+    elapsed = t1 - t0
+    cpu1 = {name: cpu_seconds(pid) for name, pid in procs.items()}
+    time.sleep(1.2)                      # one more diagnostics message
+    stop.set()
+    ages = json.loads(ages_proc.communicate(timeout=60.0)[0].strip().splitlines()[-1])
+    return {'t0': t0, 't1': t1, 'elapsed': elapsed, 'cpu0': cpu0, 'cpu1': cpu1,
+            'ages': ages, 'outcomes': outcomes, 'events0': events0}
+
+
+def report(args, watch, procs, emulator, window):
+    """Print the figures of the measured window, per axis and in total."""
+    device = emulator is not None
+    t0, t1, elapsed = window['t0'], window['t1'], window['elapsed']
+    cpu0, cpu1, ages, outcomes = (window['cpu0'], window['cpu1'], window['ages'],
+                                  window['outcomes'])
+    print(f'two axes and the stage streaming the mm circle, {elapsed:.1f} s, '
+          f'{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.2f} (1 min)')
+    total_samples = total_late = total_skipped = 0
+    worst = 0.0
+    total_rate = 0.0
+    for a in AXES:
+        diags = watch.window(a, t0, t1)
+        (ta, d0), (tb, d1) = diags[0], diags[-1]
+        run = int(d1['samples']) - int(d0['samples'])
+        rate = run / (tb - ta)           # between two diagnostics of the loop
+        late = int(d1['late_batches']) - int(d0['late_batches'])
+        skipped = int(d1['skipped_samples']) - int(d0['skipped_samples'])
+        worst_a = max(float(v['worst_lateness_last_s_ms']) for _, v in diags[1:])
+        total_samples, total_late, total_skipped = (total_samples + run,
+                                                    total_late + late,
+                                                    total_skipped + skipped)
+        total_rate += rate
+        worst = max(worst, worst_a)
+        print(f'--- axis {a}: loop process {procs.get(f"{a} loop", "?")}, '
+              f'{d1.get("loop_scheduling", "?")}, CPUs {d1.get("loop_cpu_affinity", "?")}')
+        print(f'  control rate      {rate:9.1f} samples/s (nominal '
+              f'{float(d1["nominal_rate_hz"]):.0f}; {run} samples in {tb - ta:.1f} s), '
+              f'skipped {skipped}')
+        print(f'  late batches      {late} (> 1 ms), worst lateness {worst_a:.3f} ms')
+        for kind in ('state', 'samples'):
+            seen = ages[f'{a} {kind}']
+            print(f'  ~/{kind:<8} age   median {pct(seen, 50) * 1e3:6.2f} ms, p99 '
+                  f'{pct(seen, 99) * 1e3:6.2f} ms, n={len(seen)}')
+        if device:
+            print_link_figures(d0, d1)
+    print('--- total')
+    print(f'  control rate      {total_rate:9.1f} samples/s (two axes), '
+          f'skipped {total_skipped}')
+    print(f'  late batches      {total_late} (> 1 ms), worst lateness {worst:.3f} ms')
+    cpu = {}
+    for name in procs:
+        if cpu0[name] is not None and cpu1[name] is not None:
+            cpu[name] = 100.0 * (cpu1[name] - cpu0[name]) / elapsed
+    print('  CPU (% of one core) ' + ', '.join(f'{n} {v:.1f}' for n, v in cpu.items()))
+    nodes_cpu = sum(v for n, v in cpu.items() if n != 'emulator')
+    print(f'  CPU of the three nodes together {nodes_cpu:.1f} % of one core')
+    if emulator is not None:
+        events = emulator.events[window['events0']:]
+        trips = sum(1 for e in events if e['event'] == 'watchdog_trip')
+        print(f'  emulator          {trips} watchdog trips in the window (watchdog '
+              f'{args.watchdog * 1e3:g} ms), pace {args.pace}')
+    ok = sum(1 for s, _ in outcomes if s)
+    print(f'  profiles          {len(outcomes)} ended, {ok} succeeded' +
+          (f'; failures: {[m for s, m in outcomes if not s]}' if ok < len(outcomes)
+           else ''))
 
 
 def print_link_figures(d0, d1):

@@ -63,6 +63,45 @@ def stats(values) -> str:
     return f'median {np.median(a):.2f} ms, p99 {np.percentile(a, 99):.2f} ms, max {a.max():.1f} ms'
 
 
+class Timing:
+    """What the bench receives: the axes' state and sample ages, state gaps, stage diagnostics."""
+
+    def __init__(self) -> None:
+        self.lock = threading.Lock()
+        self.ages = {a: [] for a in 'xy'}
+        self.sample_ages = {a: [] for a in 'xy'}
+        self.last_rx = dict.fromkeys('xy')
+        self.gaps = dict.fromkeys('xy', 0.0)
+        self.diag = {}
+
+    def subscribe(self, node, qos) -> None:
+        """Subscribe ``node`` to both axes' state and samples and to ``/diagnostics``."""
+        for a in 'xy':
+            node.create_subscription(AxisState, f'/{a}/state',
+                                     lambda m, a=a: self.on_state(a, m), qos)
+            node.create_subscription(AxisSamples, f'/{a}/samples',
+                                     lambda m, a=a: self.on_samples(a, m), qos)
+        node.create_subscription(DiagnosticArray, '/diagnostics', self.on_diag, 10)
+
+    def on_state(self, a, msg) -> None:
+        now = time.time()
+        with self.lock:
+            self.ages[a].append(now - seconds(msg.header.stamp))
+            if self.last_rx[a] is not None:
+                self.gaps[a] = max(self.gaps[a], now - self.last_rx[a])
+            self.last_rx[a] = now
+
+    def on_samples(self, a, msg) -> None:
+        with self.lock:
+            self.sample_ages[a].append(time.time() - seconds(msg.header.stamp))
+
+    def on_diag(self, msg) -> None:
+        for st in msg.status:
+            if st.name.startswith('stage'):
+                with self.lock:
+                    self.diag.update({v.key: v.value for v in st.values})
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.strip().splitlines()[0])
     ap.add_argument('--seconds', type=float, default=20.0, help='idle measurement, s')
@@ -75,12 +114,7 @@ def main() -> int:
         nodes.add('axis_node', a, params_file=CONFIG, parameters={'state_rate_hz': args.axis_rate})
     nodes.add('stage_node', 'stage', params_file=CONFIG,
               ready_when=lambda m: m.mode == StageState.MODE_HOLDING)
-    lock = threading.Lock()
-    ages = {a: [] for a in 'xy'}
-    sample_ages = {a: [] for a in 'xy'}
-    last_rx = dict.fromkeys('xy')
-    gaps = dict.fromkeys('xy', 0.0)
-    diag = {}
+    timing = Timing()
     context = Context()
     stage = None
     nodes.start()
@@ -88,72 +122,20 @@ def main() -> int:
         rclpy.init(context=context)
         node = rclpy.create_node('stage_timing', context=context)
         qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT)
-
-        def on_state(a, msg):
-            now = time.time()
-            with lock:
-                ages[a].append(now - seconds(msg.header.stamp))
-                if last_rx[a] is not None:
-                    gaps[a] = max(gaps[a], now - last_rx[a])
-                last_rx[a] = now
-
-        def on_samples(a, msg):
-            with lock:
-                sample_ages[a].append(time.time() - seconds(msg.header.stamp))
-
-        def on_diag(msg):
-            for st in msg.status:
-                if st.name.startswith('stage'):
-                    with lock:
-                        diag.update({v.key: v.value for v in st.values})
-        for a in 'xy':
-            node.create_subscription(AxisState, f'/{a}/state',
-                                     lambda m, a=a: on_state(a, m), qos)
-            node.create_subscription(AxisSamples, f'/{a}/samples',
-                                     lambda m, a=a: on_samples(a, m), qos)
-        node.create_subscription(DiagnosticArray, '/diagnostics', on_diag, 10)
+        timing.subscribe(node, qos)
         executor = SingleThreadedExecutor(context=context)
         executor.add_node(node)
         spin = SpinThread(executor)
         pid = nodes['stage'].proc.pid
         time.sleep(2.0)
-        with lock:
-            for a in 'xy':
-                ages[a].clear()
-                gaps[a] = 0.0
-        c0, t0, m0 = cpu_seconds(pid), time.monotonic(), rss_mb(pid)
-        time.sleep(args.seconds)
-        idle_cpu = (cpu_seconds(pid) - c0) / (time.monotonic() - t0)
-        print(f'stage idle: CPU {idle_cpu * 100:.1f} % of a core over {args.seconds:g} s, '
-              f'RSS {m0:.1f} -> {rss_mb(pid):.1f} MB')
-        with lock:
-            for a in 'xy':
-                print(f'{a} idle: state age at a separate subscriber {stats(ages[a])}; '
-                      f'largest gap {gaps[a] * 1e3:.1f} ms; samples age {stats(sample_ages[a])}')
-                ages[a].clear()
-                sample_ages[a].clear()
-                gaps[a] = 0.0
+        measure_idle(args, timing, pid)
         if args.profiles:
             stage = StageClient(timeout=60.0, node_name='stage_timing_driver')
             stage.wait_ready(10.0)
-            c0, t0 = cpu_seconds(pid), time.monotonic()
-            for k in range(args.profiles):
-                axes = stage.state().axes
-                x0, y0 = axes['x'].setpoint, axes['y'].setpoint
-                t, x, y = regime_profile(10e-6, 1000.0)
-                try:
-                    print(f'profile {k}: {stage.follow((t, x0 + x, y0 + y)).message}')
-                except StageClientError as exc:   # rejected (the stage's reason), aborted
-                    print(f'profile {k}: {exc}')
-            busy_cpu = (cpu_seconds(pid) - c0) / (time.monotonic() - t0)
-            print(f'stage during profiles: CPU {busy_cpu * 100:.1f} % of a core')
-            with lock:
-                for a in 'xy':
-                    print(f'{a} during profiles: state age {stats(ages[a])}; largest gap '
-                          f'{gaps[a] * 1e3:.1f} ms; samples age {stats(sample_ages[a])}')
+            measure_profiles(args, timing, stage, pid)
         time.sleep(1.2)
-        with lock:
-            for key, value in sorted(diag.items()):
+        with timing.lock:
+            for key, value in sorted(timing.diag.items()):
                 if 'age' in key or 'offset' in key or 'gaps' in key:
                     print(f'stage diagnostics: {key}: {value}')
         spin.stop()
@@ -165,6 +147,46 @@ def main() -> int:
         context.try_shutdown()
         print(f'exit statuses {nodes.stop()}')
     return 0
+
+
+def measure_idle(args, timing: Timing, pid: int) -> None:
+    """Print the stage's CPU and RSS and the axes' ages and gaps over ``--seconds`` at rest."""
+    with timing.lock:
+        for a in 'xy':
+            timing.ages[a].clear()
+            timing.gaps[a] = 0.0
+    c0, t0, m0 = cpu_seconds(pid), time.monotonic(), rss_mb(pid)
+    time.sleep(args.seconds)
+    idle_cpu = (cpu_seconds(pid) - c0) / (time.monotonic() - t0)
+    print(f'stage idle: CPU {idle_cpu * 100:.1f} % of a core over {args.seconds:g} s, '
+          f'RSS {m0:.1f} -> {rss_mb(pid):.1f} MB')
+    with timing.lock:
+        for a in 'xy':
+            print(f'{a} idle: state age at a separate subscriber {stats(timing.ages[a])}; '
+                  f'largest gap {timing.gaps[a] * 1e3:.1f} ms; samples age '
+                  f'{stats(timing.sample_ages[a])}')
+            timing.ages[a].clear()
+            timing.sample_ages[a].clear()
+            timing.gaps[a] = 0.0
+
+
+def measure_profiles(args, timing: Timing, stage, pid: int) -> None:
+    """Run ``--profiles`` um circles; print the stage's CPU and the axes' ages meanwhile."""
+    c0, t0 = cpu_seconds(pid), time.monotonic()
+    for k in range(args.profiles):
+        axes = stage.state().axes
+        x0, y0 = axes['x'].setpoint, axes['y'].setpoint
+        t, x, y = regime_profile(10e-6, 1000.0)
+        try:
+            print(f'profile {k}: {stage.follow((t, x0 + x, y0 + y)).message}')
+        except StageClientError as exc:   # rejected (the stage's reason), aborted
+            print(f'profile {k}: {exc}')
+    busy_cpu = (cpu_seconds(pid) - c0) / (time.monotonic() - t0)
+    print(f'stage during profiles: CPU {busy_cpu * 100:.1f} % of a core')
+    with timing.lock:
+        for a in 'xy':
+            print(f'{a} during profiles: state age {stats(timing.ages[a])}; largest gap '
+                  f'{timing.gaps[a] * 1e3:.1f} ms; samples age {stats(timing.sample_ages[a])}')
 
 
 if __name__ == '__main__':

@@ -245,23 +245,8 @@ def main(argv=None) -> int:
     bench = bench_figures()
 
     device = args.backend == 'device'
-    emulator = None
     slowdown = DEVICE_SLOWDOWN if device else 1.0
-    nodes = NodeSet(log_dir=out / 'logs', ready_timeout=120.0 if device else 60.0)
-    if device:
-        emulator = EmulatorProcess(['--channels', 'x,y', '--pace', 'lockstep', '--clock',
-                                    '--port', '0', '--initial-position', str(DEVICE_START)])
-        print(f'emulated device on 127.0.0.1:{emulator.port} (lockstep, its ticks on /clock)')
-        x_parameters = y_parameters = dict(DEVICE_AXIS_PARAMETERS, **{
-            'device.port': emulator.port})
-        stage_parameters = {'use_sim_time': True}
-    else:
-        x_parameters = dict(AXIS_PARAMETERS, **X_CARRIES_Y)
-        y_parameters, stage_parameters = AXIS_PARAMETERS, {}
-    nodes.add('axis_node', 'x', params_file=CONFIG, parameters=x_parameters)
-    nodes.add('axis_node', 'y', params_file=CONFIG, parameters=y_parameters)
-    nodes.add('stage_node', 'stage', params_file=CONFIG, parameters=stage_parameters,
-              ready_when=lambda m: m.mode == StageState.MODE_HOLDING)
+    nodes, emulator = node_set(out, device)
     results = {}
     skipped = {}
     stage = None
@@ -282,64 +267,9 @@ def main(argv=None) -> int:
             if not res.success:
                 raise RuntimeError(f'homing failed: {res.message}')
         time.sleep(SETTLE)  # let the freshly started nodes settle (first DDS traffic, JIT)
-
-        for scale in REGIMES:
-            runs = []
-            for rep in range(REPEATS.get(scale, 1)):
-                st = stage.state().stage
-                start = (st.setpoint_x, st.setpoint_y)
-                profile = regime_trajectory(scale, start)
-                print(f'{scale} regime{f" run {rep + 1}" if REPEATS.get(scale, 1) > 1 else ""}: '
-                      f'{len(profile.points)} points, {regime_duration(scale):.3g} s ...',
-                      flush=True)
-                rec.start()
-                res, message = run_goal(
-                    lambda: stage.follow(profile,
-                                         timeout=(regime_duration(scale) + 60.0) * slowdown))
-                traces = rec.stop()
-                switches = {a: int(tr[-1, 4] - tr[0, 4]) if len(tr) else -1
-                            for a, tr in traces.items()}
-                if res is None or not res.success:
-                    if REPEATS.get(scale, 1) > 1 and 'no samples for eq. 11' in message:
-                        print(f'  no eq. 11 samples in this run ({message}); not pooled')
-                        continue  # measurement starved (loaded machine); the others count
-                    failures.append(f'{scale} regime: {message}')
-                    print(f'  FAILED: {message}')
-                    break
-                runs.append((res, switches))
-                print(f'  {message}; clamp switches x {switches["x"]}, y {switches["y"]}')
-                if rep == 0:
-                    print(f'  wrote {plot_regime(out, scale, traces, res.rms_error)}')
-            else:
-                if len(runs) >= max(1, REPEATS.get(scale, 1) // 2 + 1):
-                    results[scale] = pooled(runs)
-                else:
-                    failures.append(f'{scale} regime: only {len(runs)} run(s) with samples')
-
-        print(f'point-to-point move to ({fmt_len(MOVE_TARGET[0])}, {fmt_len(MOVE_TARGET[1])}) '
-              '...', flush=True)
-        res, message = run_goal(lambda: stage.move_to(*MOVE_TARGET, timeout=60.0 * slowdown))
-        if res is None or not res.success:
-            failures.append(f'move_to: {message}')
-            print(f'  FAILED: {message}')
-        else:
-            print(f'  {message}: final ({fmt_len(res.final_x)}, {fmt_len(res.final_y)}), '
-                  f'error {fmt_len(res.final_error)}, {res.elapsed:.3f} s')
-        diag = rec.stage_diag
-        if diag is not None:
-            kv = {v.key: v.value for v in diag.values}
-            print(f'stage diagnostics: {diag.message}; chunks sent {kv.get("chunks sent")}, '
-                  f'late {kv.get("late chunks")}')
-            for a in 'xy':
-                print(f'  {a}: state age on receipt median / p99 '
-                      f'{kv.get(f"{a} state age median / p99 (ms)", "?")} ms, of the newest '
-                      f'state a job step used {kv.get(f"{a} used state age median / p99 (ms)")}'
-                      f' ms, samples age {kv.get(f"{a} samples age median / p99 (ms)")} ms, '
-                      f'clock offset {kv.get(f"{a} clock offset (ms)")}'
-                      f'{" ms" if not device else ""}')
-        skipped = {a: d.get('skipped_samples', '?') for a, d in sorted(rec.axis_diag.items())}
-        print(f'axis loops: skipped samples {skipped} (a loop more than 1 s behind pauses its '
-              'time base; the stage then aborts the job: the axis is off the streamed plan)')
+        run_regimes(stage, rec, out, slowdown, results, failures)
+        run_move(stage, slowdown, failures)
+        skipped = print_diagnostics(rec, device)
     except Exception as exc:  # report, stop the nodes, fail
         failures.append(f'{type(exc).__name__}: {exc}')
         print(f'demo error: {exc}', file=sys.stderr)
@@ -358,7 +288,107 @@ def main(argv=None) -> int:
     for name, status in statuses.items():
         if status != 0:
             failures.append(f'node {name} exited with status {status}')
+    print_table(bench, results, skipped, failures)
+    print(f'plots in {out}/; node exit statuses {statuses}')
+    if failures:
+        print('FAILED:\n  ' + '\n  '.join(failures))
+        return 1
+    print('demo OK')
+    return 0
 
+
+def node_set(out: Path, device: bool):
+    """Make the nodes to start (x, y, stage) and, with ``device``, the emulator they drive."""
+    emulator = None
+    nodes = NodeSet(log_dir=out / 'logs', ready_timeout=120.0 if device else 60.0)
+    if device:
+        emulator = EmulatorProcess(['--channels', 'x,y', '--pace', 'lockstep', '--clock',
+                                    '--port', '0', '--initial-position', str(DEVICE_START)])
+        print(f'emulated device on 127.0.0.1:{emulator.port} (lockstep, its ticks on /clock)')
+        x_parameters = y_parameters = dict(DEVICE_AXIS_PARAMETERS, **{
+            'device.port': emulator.port})
+        stage_parameters = {'use_sim_time': True}
+    else:
+        x_parameters = dict(AXIS_PARAMETERS, **X_CARRIES_Y)
+        y_parameters, stage_parameters = AXIS_PARAMETERS, {}
+    nodes.add('axis_node', 'x', params_file=CONFIG, parameters=x_parameters)
+    nodes.add('axis_node', 'y', params_file=CONFIG, parameters=y_parameters)
+    nodes.add('stage_node', 'stage', params_file=CONFIG, parameters=stage_parameters,
+              ready_when=lambda m: m.mode == StageState.MODE_HOLDING)
+    return nodes, emulator
+
+
+def run_regimes(stage, rec, out: Path, slowdown: float, results: dict, failures: list) -> None:
+    """Run the regime circles through the stage, into ``results`` (pooled) and ``failures``."""
+    for scale in REGIMES:
+        runs = []
+        for rep in range(REPEATS.get(scale, 1)):
+            st = stage.state().stage
+            start = (st.setpoint_x, st.setpoint_y)
+            profile = regime_trajectory(scale, start)
+            print(f'{scale} regime{f" run {rep + 1}" if REPEATS.get(scale, 1) > 1 else ""}: '
+                  f'{len(profile.points)} points, {regime_duration(scale):.3g} s ...',
+                  flush=True)
+            rec.start()
+            res, message = run_goal(
+                lambda: stage.follow(profile,
+                                     timeout=(regime_duration(scale) + 60.0) * slowdown))
+            traces = rec.stop()
+            switches = {a: int(tr[-1, 4] - tr[0, 4]) if len(tr) else -1
+                        for a, tr in traces.items()}
+            if res is None or not res.success:
+                if REPEATS.get(scale, 1) > 1 and 'no samples for eq. 11' in message:
+                    print(f'  no eq. 11 samples in this run ({message}); not pooled')
+                    continue  # measurement starved (loaded machine); the others count
+                failures.append(f'{scale} regime: {message}')
+                print(f'  FAILED: {message}')
+                break
+            runs.append((res, switches))
+            print(f'  {message}; clamp switches x {switches["x"]}, y {switches["y"]}')
+            if rep == 0:
+                print(f'  wrote {plot_regime(out, scale, traces, res.rms_error)}')
+        else:
+            if len(runs) >= max(1, REPEATS.get(scale, 1) // 2 + 1):
+                results[scale] = pooled(runs)
+            else:
+                failures.append(f'{scale} regime: only {len(runs)} run(s) with samples')
+
+
+def run_move(stage, slowdown: float, failures: list) -> None:
+    """Run the point-to-point move through the stage; a failure goes into ``failures``."""
+    print(f'point-to-point move to ({fmt_len(MOVE_TARGET[0])}, {fmt_len(MOVE_TARGET[1])}) '
+          '...', flush=True)
+    res, message = run_goal(lambda: stage.move_to(*MOVE_TARGET, timeout=60.0 * slowdown))
+    if res is None or not res.success:
+        failures.append(f'move_to: {message}')
+        print(f'  FAILED: {message}')
+    else:
+        print(f'  {message}: final ({fmt_len(res.final_x)}, {fmt_len(res.final_y)}), '
+              f'error {fmt_len(res.final_error)}, {res.elapsed:.3f} s')
+
+
+def print_diagnostics(rec, device: bool) -> dict:
+    """Print the stage's and the axes' diagnostics; return the axes' skipped samples."""
+    diag = rec.stage_diag
+    if diag is not None:
+        kv = {v.key: v.value for v in diag.values}
+        print(f'stage diagnostics: {diag.message}; chunks sent {kv.get("chunks sent")}, '
+              f'late {kv.get("late chunks")}')
+        for a in 'xy':
+            print(f'  {a}: state age on receipt median / p99 '
+                  f'{kv.get(f"{a} state age median / p99 (ms)", "?")} ms, of the newest '
+                  f'state a job step used {kv.get(f"{a} used state age median / p99 (ms)")}'
+                  f' ms, samples age {kv.get(f"{a} samples age median / p99 (ms)")} ms, '
+                  f'clock offset {kv.get(f"{a} clock offset (ms)")}'
+                  f'{" ms" if not device else ""}')
+    skipped = {a: d.get('skipped_samples', '?') for a, d in sorted(rec.axis_diag.items())}
+    print(f'axis loops: skipped samples {skipped} (a loop more than 1 s behind pauses its '
+          'time base; the stage then aborts the job: the axis is off the streamed plan)')
+    return skipped
+
+
+def print_table(bench: dict, results: dict, skipped: dict, failures: list) -> None:
+    """Print the regimes' table; a regime off the criterion goes into ``failures``."""
     rows = [('regime', 'ROS follow_profile RMS', 'samples', 'switches x/y',
              'core bench RMS', 'difference', 'criterion', 'ok', 'paper')]
     for scale in REGIMES:
@@ -388,12 +418,6 @@ def main(argv=None) -> int:
         print('  '.join(c.ljust(w) for c, w in zip(r, widths)))
         if k == 0:
             print('  '.join('-' * w for w in widths))
-    print(f'plots in {out}/; node exit statuses {statuses}')
-    if failures:
-        print('FAILED:\n  ' + '\n  '.join(failures))
-        return 1
-    print('demo OK')
-    return 0
 
 
 if __name__ == '__main__':
