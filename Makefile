@@ -31,7 +31,7 @@ endif
 ROS_ENV := AMENT_PREFIX_PATH=$(VENV) CMAKE_PREFIX_PATH=$(VENV) \
            PATH=$(VENV)/bin:$$PATH ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST
 
-.PHONY: setup test test-unit test-node test-system demo clean
+.PHONY: setup test test-unit test-node test-system demo docs clean
 
 setup: $(BUILD_STAMP)
 
@@ -66,6 +66,11 @@ test-unit test-node test-system: test-%: setup
 demo: setup
 	source ./env.sh && ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST python tools/demo.py --record demo_out/bag \
 	  --backend $(BACKEND)
+
+# docs/parameters.md from the parameter schema (piezoworm_ros/nodes/parameters.py); the unit
+# tier checks that it is current.
+docs: setup
+	source ./env.sh && python tools/gen_parameters_doc.py
 
 clean:
 	rm -rf build install log .venv .pytest_cache

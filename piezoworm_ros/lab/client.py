@@ -25,7 +25,6 @@ from __future__ import annotations
 
 from collections import deque
 from dataclasses import dataclass, field
-import math
 import os
 import threading
 import time
@@ -33,6 +32,7 @@ from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 from piezoworm_ros.core.errors import PiezowormError
+from piezoworm_ros.core.parameters import jerk_limit
 
 __all__ = ['Job', 'Result', 'StageClient', 'StageClientError', 'StageSnapshot',
            'trajectory_from_arrays']
@@ -676,10 +676,9 @@ class StageClient:
                                                      'max_jerk')] + ['point_period'])
         limits = []
         for a in self.axes:
-            jerk = params[f'{a}.max_jerk']
             limits.append(MoveLimits(params[f'{a}.max_velocity'],
                                      params[f'{a}.max_acceleration'],
-                                     jerk if jerk > 0.0 else math.inf))
+                                     jerk_limit(params[f'{a}.max_jerk'])))
         try:
             prof = time_parameterise_path(points, speed, limits,
                                           sample_period=params['point_period'])

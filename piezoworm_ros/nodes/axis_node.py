@@ -26,7 +26,6 @@ import signal
 import sys
 import threading
 import time
-from typing import Any, Mapping
 
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
@@ -43,9 +42,10 @@ from piezoworm_ros.core.backends.base import AxisBackend, load_backend
 from piezoworm_ros.core.errors import ParameterError, PiezowormError
 from piezoworm_ros.core.model.params import AxisParameters
 from piezoworm_ros.core.stage.job import CHUNK_QUEUE_DEPTH, IDLE_AFTER
+from piezoworm_ros.nodes.parameters import axis_config, axis_schema, BACKEND_SPEC, LIVE_GROUPS
 from piezoworm_ros.ros.context import (ACTION_RESULT_TIMEOUT, destroy_waitables, freeze_heap,
                                        ros_context)
-from piezoworm_ros.ros.parameter_schema import ParameterSchema, ParamSpec
+from piezoworm_ros.ros.parameter_schema import declare, node_values, startup_reason
 from piezoworm_ros.ros.stamps import seconds, time_from_ns
 from rcl_interfaces.msg import SetParametersResult
 import rclpy
@@ -58,61 +58,6 @@ from std_msgs.msg import Float64
 from std_srvs.srv import SetBool, Trigger
 from trajectory_msgs.msg import JointTrajectory
 
-#: Which backend drives the axis; declared first, since the backend brings its own settings.
-BACKEND_SPEC = ParamSpec(
-    'backend', 'sim', 'axis backend, a name registered in the piezoworm_ros.backends entry '
-    'points (sim: the simulated plant); its settings are <backend>.<name>', startup_only=True)
-#: The node's own parameters (axis_schema adds the backend's settings and AxisParameters).
-NODE_SPECS = [
-    BACKEND_SPEC,
-    ParamSpec('sample_rate_hz', 10_000.0, 'control sample rate, Hz (AxisParameters.sample_rate)',
-              (100.0, 100_000.0), startup_only=True),
-    ParamSpec('batch_period', 2e-3, 'wall-clock period of the loop batches, s', (1e-4, 0.01),
-              startup_only=True),
-    ParamSpec('autostart', True, 'walk the managed node to active at start (configure, '
-              'activate); false: unconfigured until asked through the lifecycle services',
-              startup_only=True),
-    ParamSpec('realtime_priority', 10, 'SCHED_FIFO priority of the loop thread in the loop '
-              'process (1-99), 0 = normal scheduling; granted or refused is in /diagnostics',
-              (0, 99), startup_only=True),
-    ParamSpec('loop_cpu', -1, 'CPU the loop process is pinned to, -1 = any', (-1, 1023),
-              startup_only=True),
-    ParamSpec('state_rate_hz', 200.0, 'rate of ~/state and /joint_states, Hz', (1.0, 1000.0)),
-    ParamSpec('samples_rate_hz', 100.0, 'rate of ~/samples messages (every control sample in '
-              'order: sample_rate_hz / samples_rate_hz per message), Hz', (1.0, 1000.0)),
-    ParamSpec('idle_rate_hz', 0.0, 'rate of ~/state, /joint_states and ~/samples (every '
-              'sample still, in larger messages) while the axis rests: holding, disabled or '
-              'in fault with no command for 0.5 s; any command brings the full rates back at '
-              'once; 0 = always the full rates, Hz', (0.0, 1000.0)),
-    ParamSpec('feedback_rate_hz', 20.0, 'rate of move_to feedback, Hz', (10.0, 200.0)),
-    ParamSpec('travel_min', -25e-3, 'soft travel limit, low end, m', (-1.0, 1.0)),
-    ParamSpec('travel_max', 25e-3, 'soft travel limit, high end, m', (-1.0, 1.0)),
-    ParamSpec('max_velocity', 1e-3, 'default and highest move velocity, m/s', (1e-9, 1.0)),
-    ParamSpec('max_acceleration', 0.05, 'move and stop acceleration, m/s^2', (1e-6, 100.0)),
-    ParamSpec('max_jerk', 5.0, 'move jerk, m/s^3', (1e-3, 1e6)),
-    ParamSpec('tolerance', 50e-9, 'default move_to tolerance, m', (1e-10, 1e-3)),
-    ParamSpec('settle_time', 0.05, 'default move_to settle time, s', (0.0, 10.0)),
-    ParamSpec('settle_timeout', 2.0, 'move_to aborts if not settled this long after the '
-              'planned arrival, s', (0.01, 60.0)),
-    ParamSpec('following_error_limit', 20e-6, 'following error that faults the axis, m',
-              (1e-9, 1e-2)),
-    ParamSpec('stall_time', 0.1, 'window of the stall check, s', (1e-3, 10.0)),
-    ParamSpec('stall_min_error', 1e-6, 'error above which the stall check runs, m',
-              (1e-9, 1e-2)),
-    ParamSpec('join_tolerance', 1e-6, 'a trajectory that follows another source (hold, move) '
-              'must start within this of the reference, m', (1e-9, 1e-2)),
-    ParamSpec('home_offset', 0.0, "the axis' zero is this far from the index mark (zero = "
-              'index + home_offset), m', (-1.0, 1.0)),
-    ParamSpec('homing_velocity', 1e-4, '~/home search velocity (goal max_velocity 0), m/s; at '
-              'most max_velocity', (1e-9, 1.0)),
-    ParamSpec('homing_range', 0.03, 'how far ~/home searches for the index mark before it '
-              'fails, m', (1e-6, 1.0)),
-]
-#: Refuse absolute motion until ~/home succeeded; its default is the backend's
-#: (:attr:`AxisBackend.requires_homing`), so :func:`axis_schema` builds it.
-REQUIRE_HOMING_DESCRIPTION = ('refuse absolute moves, setpoints and trajectories until ~/home '
-                              "succeeded; default: the backend's (true for device, false for "
-                              'sim)')
 #: A chunk that starts this much after the previous one's end is not its continuation, s
 #: (a sender's chunks share the join point, to the rounding of their stamps).
 STREAM_JOIN_SLACK = 1e-6
@@ -123,83 +68,6 @@ SAMPLE_MEMORY = 2.0
 SAMPLES_CATCH_UP = 10
 #: modes in which the axis rests (nothing moves it)
 RESTING_MODES = (MODE_HOLDING, MODE_DISABLED, MODE_FAULT)
-LIMIT_NAMES = ('travel_min', 'travel_max', 'max_velocity', 'max_acceleration', 'max_jerk',
-               'following_error_limit', 'stall_time', 'stall_min_error', 'join_tolerance')
-LIVE_GROUPS = ('regulator.', 'supervisor.')   # AxisParameters groups that apply live
-#: The lab model's plant effects (core/lab_model.py): the simulated backend runs the ideal
-#: plant kernel, so these are refused away from their defaults (off) instead of ignored.
-LAB_EFFECT_GROUPS = ('disturbance.', 'hysteresis.', 'glitch.', 'coupling.')
-
-
-def axis_schema(backend_name: str, backend_cls: type[AxisBackend]) -> ParameterSchema:
-    """
-    Return the axis node's parameters with the backend ``backend_name`` (class ``backend_cls``).
-
-    The node's own (:data:`NODE_SPECS`), the backend's settings as ``<backend>.<key>``
-    (startup only unless ``live``) and every :class:`AxisParameters` flat name but
-    ``sample_rate`` (that is ``sample_rate_hz``), startup only outside :data:`LIVE_GROUPS`
-    and :data:`LAB_EFFECT_GROUPS`; the rules are :func:`axis_config`'s refusals.
-    """
-    specs = list(NODE_SPECS)
-    specs.append(ParamSpec('require_homing', bool(backend_cls.requires_homing),
-                           REQUIRE_HOMING_DESCRIPTION, startup_only=True))
-    for key, setting in backend_cls.parameters.items():
-        specs.append(ParamSpec(f'{backend_name}.{key}', setting.default, setting.description,
-                               _range(setting.low, setting.high),
-                               startup_only=not setting.live))
-    describe = AxisParameters.describe()
-    for name, default in AxisParameters().to_flat().items():
-        if name == 'sample_rate':
-            continue
-        meta = describe[name]
-        unit = f' [{meta["unit"]}]' if meta.get('unit') else ''
-        # the lab effects are not startup only: they cannot be switched on at all, and the
-        # rules say why
-        specs.append(ParamSpec(name, default, meta['description'] + unit,
-                               _range(meta.get('low'), meta.get('high')),
-                               startup_only=not name.startswith(LIVE_GROUPS
-                                                                + LAB_EFFECT_GROUPS)))
-    return ParameterSchema(specs, _axis_rules)
-
-
-def _range(low: float | None, high: float | None) -> tuple | None:
-    """Make a ParamSpec range from two optional ends (None: no range at all)."""
-    return None if low is None and high is None else (low, high)
-
-
-def axis_config(values: Mapping[str, Any]) -> tuple[AxisParameters, LoopLimits]:
-    """
-    Return the axis model and the loop limits from every parameter's value.
-
-    Raises
-    ------
-    ParameterError
-        With the reason: a lab-model effect switched on (the simulated backend runs the
-        ideal plant kernel), what :meth:`AxisParameters.from_flat` or :class:`LoopLimits`
-        refuse (travel_min not below travel_max, inconsistent switching limits, ...).
-
-    """
-    off = AxisParameters().to_flat()
-    flat = {name: values[name] for name in off if name != 'sample_rate'}
-    for name, value in flat.items():
-        if name.startswith(LAB_EFFECT_GROUPS) and value != off[name]:
-            raise ParameterError(
-                f"{name}: the axis node simulates the ideal plant; the lab model's "
-                f'effects (disturbance, hysteresis, glitch, coupling) run in '
-                f'piezoworm_bench --model lab, not here (leave {name} at {off[name]!r})')
-    flat['sample_rate'] = values['sample_rate_hz']
-    params = AxisParameters.from_flat(flat)
-    limits = LoopLimits(**{name: float(values[name]) for name in LIMIT_NAMES})
-    return params, limits
-
-
-def _axis_rules(values: Mapping[str, Any]) -> str:
-    """Check the axis schema's cross-parameter rules: why :func:`axis_config` refuses, or ''."""
-    try:
-        axis_config(values)
-    except (ValueError, TypeError) as exc:   # ParameterError, or a dataclass refusing a type
-        return str(exc)
-    return ''
 
 
 def _period(rate_hz: float) -> float:
@@ -366,7 +234,7 @@ class AxisNode(LifecycleNode):
         cpu = int(self._param('loop_cpu'))
         return LoopConfig(
             name=self.axis, backend=self._backend_name,
-            backend_values=self._backend_values(self._schema.values(self)),
+            backend_values=self._backend_values(node_values(self, self._schema)),
             axis_parameters=self.axis_params, limits=self.limits,
             batch_period=float(self._param('batch_period')),
             sample_memory=SAMPLE_MEMORY,
@@ -447,26 +315,25 @@ class AxisNode(LifecycleNode):
     # ------------------------------------------------------------------ parameters
     def _declare(self) -> None:
         """Declare the backend parameter, then the schema its backend completes."""
-        self.declare_parameter(BACKEND_SPEC.name, BACKEND_SPEC.default,
-                               BACKEND_SPEC.descriptor())
+        declare(self, [BACKEND_SPEC])
         self._backend_name = str(self._param('backend'))
         try:
             self._backend_cls: type[AxisBackend] = load_backend(self._backend_name)
         except PiezowormError as exc:
             raise ParameterError(f'backend: {exc}') from None
         self._schema = axis_schema(self._backend_name, self._backend_cls)
-        self._schema.declare(self)
+        declare(self, self._schema)
 
     def _startup_config(self) -> tuple[AxisParameters, LoopLimits]:
         """Check the values read at startup together; raises ParameterError with why."""
-        reason = self._schema.startup_reason(self)
+        reason = startup_reason(self, self._schema)
         if reason:
             raise ParameterError(reason)
-        return axis_config(self._schema.merged(self._schema.values(self), {}))
+        return axis_config(self._schema.merged(node_values(self, self._schema), {}))
 
     def _on_set_parameters(self, params) -> SetParametersResult:
         changes = {p.name: p.value for p in params}
-        current = self._schema.values(self)
+        current = node_values(self, self._schema)
         reason = self._schema.check(changes, current)
         if reason:
             return SetParametersResult(successful=False, reason=reason)

@@ -52,6 +52,7 @@ import numpy as np
 from piezoworm_interfaces.action import FollowProfile, Home, MoveStage
 from piezoworm_interfaces.msg import AxisSamples, AxisState, StageState
 from piezoworm_ros.core.errors import ParameterError
+from piezoworm_ros.core.parameters import jerk_limit
 from piezoworm_ros.core.planning.planner import (MoveLimits, PlanningError, time_parameterise_path,
                                                  TimedProfile)
 from piezoworm_ros.core.planning.stage_plan import plan_stage_move, plan_stage_profile
@@ -61,10 +62,11 @@ from piezoworm_ros.core.stage.job import (axis_problem, AxisView, CHUNK_QUEUE_DE
                                           Finish, JobSettings, MOVE, PROFILE, SampleBlock,
                                           SendChunk, StageJob, StateSchedule, STEP_PERIOD,
                                           StepSchedule, StopAxes)
+from piezoworm_ros.nodes.parameters import AXES_SPEC, stage_schema
 from piezoworm_ros.ros.action_client import ActionClient
 from piezoworm_ros.ros.context import (ACTION_RESULT_TIMEOUT, destroy_waitables, events_executor,
                                        freeze_heap, ros_context)
-from piezoworm_ros.ros.parameter_schema import ParameterSchema, ParamSpec
+from piezoworm_ros.ros.parameter_schema import declare, node_values, startup_reason
 from piezoworm_ros.ros.stamps import now_s, seconds, to_duration, to_time
 from rcl_interfaces.msg import ParameterType, SetParametersResult
 import rclpy
@@ -86,84 +88,11 @@ SHUTDOWN_FLUSH = 0.2       # s spun after the last stop at shutdown, so that it 
 MAX_JOB_DURATION = 3600.0  # s, longest profile or path the stage takes
 HOMING_RUNS = 'the stage is homing: wait for ~/home to end, or call ~/stop'
 
-AXES_SPEC = ParamSpec('axes', ['x', 'y'], 'names of the axis nodes (the first is '
-                      'StageState.x, the second y); also the joint names of profiles',
-                      read_only=True)
-_GLOBAL_SPECS = [
-    ParamSpec('path_speed', 1e-4, 'speed along a ~/path, m/s', (1e-9, 0.1)),
-    ParamSpec('chunk_period', 0.05, 'period of the streamed trajectory chunks, s', (0.005, 1.0)),
-    ParamSpec('lookahead', 0.5, 'how far ahead of now the streamed points reach, s '
-              '(>= 2 chunk_period)', (0.02, 10.0)),
-    ParamSpec('point_period', 1e-3, 'spacing of the streamed points, s', (1e-4, 0.1)),
-    ParamSpec('start_delay', 0.3, 'time from planning a job to its first motion, s',
-              (0.01, 2.0)),
-    ParamSpec('state_rate_hz', 50.0, 'rate of ~/state, Hz', (1.0, 1000.0)),
-    ParamSpec('idle_rate_hz', 0.0, 'rate of ~/state while the stage rests (no job or homing '
-              'for 0.5 s; a change of an axis mode is published at once), Hz; 0 = always '
-              'state_rate_hz', (0.0, 1000.0)),
-    ParamSpec('axis_timeout', 0.45, 'an axis with no state for this long while a job moves '
-              'it is lost, s', (0.01, 60.0)),
-    ParamSpec('lone_axis_timeout', 0.35, 'an axis with no state for this long while the '
-              'other axes kept reporting is lost sooner, s (<= axis_timeout)', (0.01, 60.0)),
-    ParamSpec('tolerance', 1e-7, "default distance to a job's last point within which it has "
-              'arrived, m', (1e-9, 1e-3)),
-    ParamSpec('settle_time', 0.05, 'a job succeeds once within tolerance of its last point '
-              'this long, s', (0.0, 10.0)),
-    ParamSpec('settle_timeout', 2.0, 'a job aborts if not settled this long after the '
-              'planned arrival, s', (0.01, 60.0)),
-    ParamSpec('approach_dwell', 0.2, "hold at a profile's first point after an approach move "
-              'before the profile starts, s', (0.0, 10.0)),
-    ParamSpec('pair_tolerance', 0.01, 'largest time offset of paired x/y state samples for '
-              'eq. 11 (used only without ~/samples), s', (1e-5, 1.0)),
-    ParamSpec('plan_tolerance', 1e-6, "a job aborts when an axis' setpoint stays further than "
-              "this from the streamed plan (at the states' stamps) for 0.1 s, m",
-              (1e-10, 1e-3)),
-    ParamSpec('max_clock_offset', 0.02, 'largest clock offset of an axis (state receipt '
-              'minus stamp) the stage accepts jobs with, s', (1e-4, 1.0)),
-]
-#: per-axis parameters, declared as <axis>.<name>
-_AXIS_SPECS = [
-    ParamSpec('max_velocity', 1e-3, 'velocity limit, m/s', (1e-6, 1.0)),
-    ParamSpec('max_acceleration', 1e-2, 'acceleration limit, m/s^2', (1e-6, 100.0)),
-    ParamSpec('max_jerk', 1.0, 'jerk limit, m/s^3; 0 = acceleration-limited', (0.0, 1e6)),
-    ParamSpec('travel_min', -0.025, 'lower soft travel limit, m', (-1.0, 1.0)),
-    ParamSpec('travel_max', 0.025, 'upper soft travel limit, m', (-1.0, 1.0)),
-]
 #: the axis node's parameters that bound the stage's: (axis parameter, stage parameter, sign)
 _AXIS_LIMITS = [('max_velocity', 'max_velocity', 1), ('max_acceleration', 'max_acceleration', 1),
                 ('travel_min', 'travel_min', -1), ('travel_max', 'travel_max', 1)]
 #: smallest goal max_velocity taken (below, a move would take longer than MAX_JOB_DURATION)
 MIN_GOAL_VELOCITY = 1e-9
-
-
-def _stage_rules(axes: list[str]):
-    """Return the cross-parameter rules of the stage's parameters."""
-    def rules(v) -> str:
-        if v['lookahead'] < 2.0 * v['chunk_period']:
-            return (f'lookahead ({v["lookahead"]!r} s) must be at least twice chunk_period '
-                    f'({v["chunk_period"]!r} s) so that the axes never run dry')
-        if v['lone_axis_timeout'] > v['axis_timeout']:
-            return (f'lone_axis_timeout ({v["lone_axis_timeout"]!r} s) must not exceed '
-                    f'axis_timeout ({v["axis_timeout"]!r} s)')
-        if v['point_period'] > v['chunk_period']:
-            return (f'point_period ({v["point_period"]!r} s) must not exceed chunk_period '
-                    f'({v["chunk_period"]!r} s)')
-        for axis in axes:
-            lo, hi = v[f'{axis}.travel_min'], v[f'{axis}.travel_max']
-            if not lo < hi:
-                return (f'{axis}.travel_min ({lo!r} m) must be below {axis}.travel_max '
-                        f'({hi!r} m)')
-        return ''
-    return rules
-
-
-def stage_schema(axes: list[str]) -> ParameterSchema:
-    """Return the stage node's parameters for ``axes`` (``axes`` itself is declared first)."""
-    specs = list(_GLOBAL_SPECS)
-    for axis in axes:
-        specs += [ParamSpec(f'{axis}.{s.name}', s.default, f'axis {axis}: {s.description}',
-                            s.range) for s in _AXIS_SPECS]
-    return ParameterSchema(specs, _stage_rules(axes))
 
 
 def profile_from_trajectory(msg: JointTrajectory, axes: list[str], limits,
@@ -306,13 +235,13 @@ class StageNode(Node):
         self._homing: StageHoming | None = None
 
         self.add_on_set_parameters_callback(self._on_set_parameters)
-        self.declare_parameter(AXES_SPEC.name, AXES_SPEC.default, AXES_SPEC.descriptor())
+        declare(self, [AXES_SPEC])
         self.axes = list(self.get_parameter('axes').value)
         schema = stage_schema(self.axes)
         # declared with the descriptors' checks only (the callback has no schema yet), then
         # the parameter file's values are checked together
-        schema.declare(self)
-        reason = schema.startup_reason(self)
+        declare(self, schema)
+        reason = startup_reason(self, schema)
         if reason:
             raise ParameterError(reason)
         self._schema = schema
@@ -392,7 +321,7 @@ class StageNode(Node):
                     f'digits, _), got {axes}')
         schema = getattr(self, '_schema', None)
         if schema is not None:
-            reason = schema.check(proposed, schema.values(self))
+            reason = schema.check(proposed, node_values(self, schema))
             if reason:
                 return SetParametersResult(successful=False, reason=reason)
         if 'state_rate_hz' in proposed and hasattr(self, '_state_timer'):
@@ -408,9 +337,8 @@ class StageNode(Node):
             v = self._p(f'{a}.max_velocity')
             if max_velocity > 0.0:
                 v = min(v, max_velocity)
-            jerk = self._p(f'{a}.max_jerk')
             out.append(MoveLimits(v, self._p(f'{a}.max_acceleration'),
-                                  jerk if jerk > 0.0 else math.inf))
+                                  jerk_limit(self._p(f'{a}.max_jerk'))))
         return out
 
     def travel(self) -> list[tuple[float, float]]:

@@ -1,4 +1,8 @@
-"""The axis node's parameter schema without a node: its three sources, rules and reasons."""
+"""
+The nodes' parameter schemas without a node: the axis' sources, rules and reasons; shared names.
+
+The running nodes against the same schemas: test_node_parameters_system.py.
+"""
 import math
 
 from hypothesis import given, settings
@@ -6,8 +10,9 @@ from hypothesis import strategies as st
 from piezoworm_ros.core.backends.base import load_backend
 from piezoworm_ros.core.errors import ParameterError
 from piezoworm_ros.core.model.params import AxisParameters
-from piezoworm_ros.nodes.axis_node import (axis_config, axis_schema, LAB_EFFECT_GROUPS,
-                                           LIVE_GROUPS, NODE_SPECS)
+from piezoworm_ros.nodes.parameters import (axis_config, axis_schema, AXIS_SPECS,
+                                            LAB_EFFECT_GROUPS, LIMIT_MEANINGS, LIVE_GROUPS,
+                                            STAGE_AXIS_SPECS, stage_schema, STAGE_SPECS)
 import pytest
 
 pytestmark = pytest.mark.unit
@@ -26,29 +31,25 @@ def test_the_backend_settings_are_declared_with_its_prefix_range_and_liveness(ba
     for key, setting in cls.parameters.items():
         spec = schema.specs[f'{backend}.{key}']
         assert spec.default == setting.default and spec.startup_only == (not setting.live)
-        assert spec.description == setting.description
-        if setting.low is not None or setting.high is not None:
-            assert spec.range == (setting.low, setting.high)
+        assert (spec.description, spec.unit, spec.range) == (setting.description, setting.unit,
+                                                             setting.range)
     assert not any(n.startswith('sim.') for n in schema.specs) or backend == 'sim'
 
 
 def test_every_axis_parameter_but_sample_rate_is_declared_with_unit_range_and_liveness():
-    describe = AxisParameters.describe()
     flat = AxisParameters().to_flat()
-    for name, default in flat.items():
+    for model in AxisParameters.specs():
+        name = model.name
         if name == 'sample_rate':
             assert name not in SIM.specs     # it is sample_rate_hz
             continue
-        spec, meta = SIM.specs[name], describe[name]
-        assert spec.default == default and type(spec.default) is type(default)
-        assert meta['description'] in spec.description
-        if meta['unit']:
-            assert f'[{meta["unit"]}]' in spec.description
-        if meta['low'] is not None or meta['high'] is not None:
-            assert spec.range == (meta['low'], meta['high'])
+        spec = SIM.specs[name]
+        assert spec.default == flat[name] and type(spec.default) is type(flat[name])
+        assert (spec.description, spec.unit, spec.range) == (model.description, model.unit,
+                                                             model.range)
         assert spec.startup_only == (not name.startswith(LIVE_GROUPS + LAB_EFFECT_GROUPS))
     backend = {f'sim.{key}' for key in load_backend('sim').parameters}
-    assert set(SIM.specs) == ({s.name for s in NODE_SPECS} | {'require_homing'} | backend
+    assert set(SIM.specs) == ({s.name for s in AXIS_SPECS} | {'require_homing'} | backend
                               | set(flat) - {'sample_rate'})
 
 
@@ -134,3 +135,39 @@ def test_axis_config_raises_the_reason_the_rules_give():
     values = SIM.merged({'travel_min': 0.03}, {})
     with pytest.raises(ParameterError, match='travel_min'):
         axis_config(values)
+
+
+def test_max_jerk_zero_is_no_jerk_limit_on_the_axis_as_on_the_stage():
+    assert SIM.check({'max_jerk': 0.0}, DEFAULTS) == ''
+    assert 'max_jerk = -1.0 is outside' in SIM.check({'max_jerk': -1.0}, DEFAULTS)
+    _, limits = axis_config(SIM.merged({'max_jerk': 0.0}, {}))
+    assert limits.max_jerk == math.inf and limits.move_limits().max_jerk == math.inf
+    _, limits = axis_config(SIM.merged({}, {}))
+    assert limits.max_jerk == 5.0
+
+
+def test_a_limit_both_nodes_have_means_the_same_on_both():
+    axis = {s.name: s for s in AXIS_SPECS}
+    stage = stage_schema(['x', 'y']).specs
+    for name, (what, unit, zero) in LIMIT_MEANINGS.items():
+        for spec in (axis[name], stage[f'x.{name}']):
+            assert spec.unit == unit and spec.description.startswith((what, f'axis x: {what}'))
+            assert spec.description.endswith(zero), spec
+        assert axis[name].range[1] == stage[f'x.{name}'].range[1]
+    assert axis['max_jerk'].range == stage['x.max_jerk'].range == (0.0, 1e6)
+
+
+def _figures(value):
+    """Return the ways a description may write ``value``."""
+    return {repr(value), f'{value:g}', f'{value:g}'.replace('e-0', 'e-')}
+
+
+def test_where_the_nodes_defaults_differ_a_description_says_why():
+    axis = {s.name: s for s in AXIS_SPECS}
+    stage = {s.name: s for s in STAGE_SPECS + STAGE_AXIS_SPECS}
+    differ = [n for n in set(axis) & set(stage) if axis[n].default != stage[n].default]
+    assert sorted(differ) == ['max_acceleration', 'max_jerk', 'state_rate_hz', 'tolerance']
+    for name in differ:
+        a, s = axis[name], stage[name]
+        assert (any(f in s.description for f in _figures(a.default))
+                or any(f in a.description for f in _figures(s.default))), name

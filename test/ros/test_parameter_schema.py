@@ -1,14 +1,16 @@
 """
-ParameterSchema on a real node: declaration, descriptors, whole-change refusals over ROS.
+A parameter schema on a real node: declaration, descriptors, whole-change refusals over ROS.
 
-The checks themselves, without a node: test_parameter_schema_checks.py.
+The checks themselves, without a node: test/core/test_parameters.py; the descriptors:
+test_parameter_schema_checks.py.
 """
 
+from piezoworm_ros.ros.parameter_schema import declare, descriptor, node_values, startup_reason
 import pytest
 import rclpy
 from rclpy.context import Context
 from rclpy.parameter import Parameter
-from test_parameter_schema_checks import SCHEMA  # the schema the unit tests check
+from support.schemas import SCHEMA
 
 pytestmark = pytest.mark.node
 
@@ -19,7 +21,7 @@ def test_declared_on_a_node_with_descriptors_and_refusal():
     try:
         node = rclpy.create_node('schema_test', context=context)
         node.add_on_set_parameters_callback(lambda params: _callback(node, params))
-        SCHEMA.declare(node)
+        declare(node, SCHEMA)
         d = node.describe_parameter('low')
         assert d.floating_point_range[0].from_value == -1.0 and 'low end' in d.description
         assert node.describe_parameter('names').read_only
@@ -47,7 +49,7 @@ def test_declared_on_a_node_with_descriptors_and_refusal():
 
 def _callback(node, params):
     from rcl_interfaces.msg import SetParametersResult
-    reason = SCHEMA.check({p.name: p.value for p in params}, SCHEMA.values(node))
+    reason = SCHEMA.check({p.name: p.value for p in params}, node_values(node, SCHEMA))
     return SetParametersResult(successful=not reason, reason=reason)
 
 
@@ -58,10 +60,10 @@ def test_declare_leaves_a_parameter_declared_first_as_it_is():
         node = rclpy.create_node('schema_first_test', context=context,
                                  parameter_overrides=[Parameter('mode', value='hw')])
         spec = SCHEMA.specs['mode']
-        node.declare_parameter(spec.name, spec.default, spec.descriptor())
-        SCHEMA.declare(node)
+        node.declare_parameter(spec.name, spec.default, descriptor(spec))
+        declare(node, SCHEMA)
         assert node.get_parameter('mode').value == 'hw'
-        assert set(SCHEMA.values(node)) == set(SCHEMA.specs)
+        assert set(node_values(node, SCHEMA)) == set(SCHEMA.specs)
         node.destroy_node()
     finally:
         context.try_shutdown()
@@ -79,9 +81,9 @@ def test_startup_reason_checks_the_declared_values_as_a_whole(overrides, reason)
     try:
         node = rclpy.create_node('schema_startup_test', context=context, parameter_overrides=[
             Parameter(n, value=v) for n, v in overrides.items()])
-        SCHEMA.declare(node)
-        assert reason in SCHEMA.startup_reason(node) and bool(reason) == bool(
-            SCHEMA.startup_reason(node))
+        declare(node, SCHEMA)
+        assert reason in startup_reason(node, SCHEMA) and bool(reason) == bool(
+            startup_reason(node, SCHEMA))
         node.destroy_node()
     finally:
         context.try_shutdown()

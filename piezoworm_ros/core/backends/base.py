@@ -55,6 +55,7 @@ import math
 from typing import Any, ClassVar, NamedTuple
 
 from piezoworm_ros.core.errors import BackendError
+from piezoworm_ros.core.parameters import ParamSpec
 
 UNCONFIGURED = 'unconfigured'
 INACTIVE = 'inactive'
@@ -130,21 +131,26 @@ class BackendStatus:
         return 'ok' if self.ok else f'error: {self.reason}'
 
 
-@dataclass(frozen=True)
-class BackendParameter:
+class BackendParameter(ParamSpec):
     """
-    One driver setting as the node declares it (``<backend>.<name>``).
+    One driver setting as the node declares it (``<backend>.<key>``): a :class:`ParamSpec`.
 
+    Its name is its key in :attr:`AxisBackend.parameters` (the node adds the prefix).
     ``default`` gives the type (bool, int, float or str); ``low``/``high`` bound a number;
     ``live`` settings may change while active (:meth:`AxisBackend.apply_setting`); the
     others are read at startup only (the node marks them so in their descriptors).
     """
 
-    default: Any
-    description: str
-    low: float | None = None
-    high: float | None = None
-    live: bool = False
+    def __init__(self, default: Any, description: str, low: float | None = None,
+                 high: float | None = None, live: bool = False, unit: str = '') -> None:
+        super().__init__('', default, description,
+                         None if low is None and high is None else (low, high), unit,
+                         startup_only=not live)
+
+    @property
+    def live(self) -> bool:
+        """Whether the setting may change while the backend is active."""
+        return not self.startup_only
 
 
 class AxisBackend(abc.ABC):

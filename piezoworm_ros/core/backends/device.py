@@ -91,13 +91,13 @@ class DeviceBackend(AxisBackend):
                                     "node's name)"),
         'watchdog_timeout': BackendParameter(
             2e-3, "the device's watchdog: no command for this long puts the channel in its "
-            'safe state (clamp 0 V), s', 1e-4, 1.0),
+            'safe state (clamp 0 V)', 1e-4, 1.0, unit='s'),
         'connect_timeout': BackendParameter(
-            1.0, 'wait for the handshake and each request, s (~/reset_fault reconnects '
-            "within the loop's 2 s command timeout)", 1e-3, 1.5),
+            1.0, 'wait for the handshake and each request (~/reset_fault reconnects '
+            "within the loop's 2 s command timeout)", 1e-3, 1.5, unit='s'),
         'sample_timeout': BackendParameter(
-            0.02, 'no SAMPLE for this long faults the axis (link lost), s',
-            1e-3, 10.0),
+            0.02, 'no SAMPLE for this long faults the axis (link lost)',
+            1e-3, 10.0, unit='s'),
     }
 
     @classmethod

@@ -61,11 +61,11 @@ class SimulatedBackend(AxisBackend):
     settings_type = AxisParameters
     parameters = {
         'seed': BackendParameter(0, 'seed of the simulated encoder noise'),
-        'load_force': BackendParameter(0.0, 'simulated external force on the slide, N (live)',
-                                       -1000.0, 1000.0, live=True),
+        'load_force': BackendParameter(0.0, 'simulated external force on the slide',
+                                       -1000.0, 1000.0, live=True, unit='N'),
         'index_position': BackendParameter(
-            DEFAULT_INDEX_POSITION, 'where the simulated encoder index mark is, m from the '
-            "slide's start position (homing finds it)", -1.0, 1.0),
+            DEFAULT_INDEX_POSITION, 'where the simulated encoder index mark is, from the '
+            "slide's start position (homing finds it)", -1.0, 1.0, unit='m'),
     }
 
     @classmethod

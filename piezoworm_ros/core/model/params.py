@@ -1,9 +1,10 @@
 """
 Parameters of one piezoworm axis: plant, amplifiers, encoder, controller, sampling.
 
-Every number of the model is a field of a frozen dataclass, with its unit and a
-one-line description in the field's metadata (the ROS nodes build their parameter
-descriptors from it). Defaults are Table I of the paper as read in PAPER_NOTES.md,
+Every number of the model is a field of a frozen dataclass, with its
+:class:`~piezoworm_ros.core.parameters.ParamSpec` (unit, one-line description, range) in
+the field's metadata: :meth:`AxisParameters.specs`, from which the nodes declare and
+document them. Defaults are Table I of the paper as read in PAPER_NOTES.md,
 in SI units. Each class validates itself on construction and raises
 :class:`~piezoworm_ros.core.errors.ParameterError` naming the offending field.
 
@@ -20,13 +21,15 @@ import math
 from typing import Any, Mapping
 
 from piezoworm_ros.core.errors import ParameterError
+from piezoworm_ros.core.parameters import ParamSpec
 
 
 def _param(default: Any, unit: str, description: str, *, low: float | None = None,
            high: float | None = None) -> Any:
-    """Declare a dataclass field with its unit, description and documented range."""
-    return field(default=default, metadata={
-        'unit': unit, 'description': description, 'low': low, 'high': high})
+    """Declare a dataclass field with its spec (:meth:`AxisParameters.specs` names it)."""
+    spec = ParamSpec('', default, description,
+                     None if low is None and high is None else (low, high), unit)
+    return field(default=default, metadata={'spec': spec})
 
 
 def _require(name: str, ok: bool, message: str) -> None:
@@ -47,7 +50,8 @@ def _check_finite_fields(obj: Any, prefix: str) -> None:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             continue
         _require(name, math.isfinite(value), f'must be finite, got {value!r}')
-        low, high = f.metadata.get('low'), f.metadata.get('high')
+        spec = f.metadata.get('spec')
+        low, high = (spec.low, spec.high) if spec is not None else (None, None)
         if low is not None:
             _require(name, value >= low, f'must be >= {low:g}, got {value!r}')
         if high is not None:
@@ -449,15 +453,11 @@ class AxisParameters:
         return dataclasses.replace(base, **top, **groups)
 
     @classmethod
-    def describe(cls) -> dict[str, dict[str, Any]]:
-        """Return the unit, description and range of every flat parameter name."""
-        out: dict[str, dict[str, Any]] = {}
-        for f in dataclasses.fields(cls):
-            if f.name == 'sample_rate':
-                out['sample_rate'] = dict(f.metadata)
-        types = {f.name: f.default_factory for f in dataclasses.fields(cls)
-                 if f.name in cls._GROUPS}
+    def specs(cls) -> list[ParamSpec]:
+        """Return the spec of every flat name, in the order of :meth:`to_flat`."""
+        fields = {f.name: f for f in dataclasses.fields(cls)}
+        out = [fields['sample_rate'].metadata['spec'].replace(name='sample_rate')]
         for group in cls._GROUPS:
-            for f in dataclasses.fields(types[group]):
-                out[f'{group}.{f.name}'] = dict(f.metadata)
+            for f in dataclasses.fields(fields[group].default_factory):
+                out.append(f.metadata['spec'].replace(name=f'{group}.{f.name}'))
         return out

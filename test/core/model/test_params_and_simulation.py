@@ -44,9 +44,9 @@ def test_flat_names_round_trip_and_refuse_unknown():
     assert AxisParameters.from_flat(flat) == params
     with pytest.raises(ParameterError, match='plant.no_such'):
         AxisParameters.from_flat({'plant.no_such': 1.0})
-    described = AxisParameters.describe()
-    assert set(described) == set(flat)
-    assert described['plant.slide_mass']['unit'] == 'kg'
+    described = {s.name: s for s in AxisParameters.specs()}
+    assert list(described) == list(flat)
+    assert described['plant.slide_mass'].unit == 'kg'
 
 
 def test_simulation_is_reproducible_per_seed():
