@@ -228,7 +228,8 @@ def plot_regime(out: Path, scale: str, traces: dict, ros_rms: float) -> Path:
     return path
 
 
-def main(argv=None) -> int:
+def parse_args(argv=None) -> argparse.Namespace:
+    """Parse the command line (``--out``, ``--backend``, ``--record``)."""
     ap = argparse.ArgumentParser(description=__doc__.strip().splitlines()[0])
     ap.add_argument('--out', default='demo_out', help='folder for the plots (default demo_out/)')
     ap.add_argument('--backend', choices=('sim', 'device'), default='sim',
@@ -236,7 +237,11 @@ def main(argv=None) -> int:
                          'on its clock)')
     ap.add_argument('--record', metavar='OUT', help='record a rosbag2 (MCAP) bag to OUT '
                     '(an earlier bag there is replaced) and write its report beside it')
-    args = ap.parse_args(argv)
+    return ap.parse_args(argv)
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     failures = []
