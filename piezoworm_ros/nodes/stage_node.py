@@ -51,6 +51,7 @@ from nav_msgs.msg import Path
 import numpy as np
 from piezoworm_interfaces.action import FollowProfile, Home, MoveStage
 from piezoworm_interfaces.msg import AxisSamples, AxisState, StageState
+from piezoworm_ros.core.axis.interface import CHUNK_QUEUE_DEPTH
 from piezoworm_ros.core.errors import ParameterError
 from piezoworm_ros.core.parameters import jerk_limit
 from piezoworm_ros.core.planning.planner import (MoveLimits, PlanningError, time_parameterise_path,
@@ -58,10 +59,9 @@ from piezoworm_ros.core.planning.planner import (MoveLimits, PlanningError, time
 from piezoworm_ros.core.planning.stage_plan import plan_stage_move, plan_stage_profile
 from piezoworm_ros.core.stage.homing_sequence import (CancelAxisHoming, HomeAxis,
                                                       HomingSequence)
-from piezoworm_ros.core.stage.job import (axis_problem, AxisView, CHUNK_QUEUE_DEPTH, Feedback,
-                                          Finish, JobSettings, MOVE, PROFILE, SampleBlock,
-                                          SendChunk, StageJob, StateSchedule, STEP_PERIOD,
-                                          StepSchedule, StopAxes)
+from piezoworm_ros.core.stage.job import (axis_problem, AxisView, Feedback, Finish, JobSettings,
+                                          MOVE, PROFILE, SampleBlock, SendChunk, StageJob,
+                                          StateSchedule, STEP_PERIOD, StepSchedule, StopAxes)
 from piezoworm_ros.nodes.parameters import AXES_SPEC, stage_schema
 from piezoworm_ros.ros.action_client import ActionClient
 from piezoworm_ros.ros.context import (ACTION_RESULT_TIMEOUT, destroy_waitables, events_executor,
@@ -248,10 +248,16 @@ class StageNode(Node):
         self._links = [AxisLink(a) for a in self.axes]
         # use_sim_time is ROS's own parameter (startup only here): one /clock for all nodes
         self._sim_time = bool(self.get_parameter('use_sim_time').value)
-
         # chunks and stops: reliable, in order, as deep as the axis' queue
         reliable = QoSProfile(depth=CHUNK_QUEUE_DEPTH, reliability=ReliabilityPolicy.RELIABLE,
                               history=HistoryPolicy.KEEP_LAST)
+        self._create_axis_endpoints(reliable)
+        self._create_stage_endpoints(reliable)
+        self.get_logger().info(f'stage on axes {self.axes}: streaming chunks every '
+                               f'{self._p("chunk_period")} s, {self._p("lookahead")} s ahead')
+
+    def _create_axis_endpoints(self, reliable: QoSProfile) -> None:
+        """Create what talks to the axes: chunks out; states, samples, limits, ~/home in."""
         # states: only the newest matters; samples: every one (reliable, as the axes publish
         # them), two seconds deep
         latest = QoSProfile(depth=5, reliability=ReliabilityPolicy.BEST_EFFORT,
@@ -266,6 +272,10 @@ class StageNode(Node):
             self.create_subscription(AxisSamples, f'/{a}/samples',
                                      lambda msg, i=i: self._on_axis_samples(i, msg), every)
         self._param_clients = [AsyncParameterClient(self, a) for a in self.axes]
+        self._home_clients = [ActionClient(self, Home, f'/{a}/home') for a in self.axes]
+
+    def _create_stage_endpoints(self, reliable: QoSProfile) -> None:
+        """Create the stage's own topics, services, action servers and timers."""
         self._state_pub = self.create_publisher(StageState, '~/state', 10)
         self._diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
         # a rejected goal carries no reason on the wire: each refusal is published here
@@ -289,12 +299,11 @@ class StageNode(Node):
                          cancel_callback=self._on_home_cancel,
                          result_timeout=ACTION_RESULT_TIMEOUT),
         ]
-        self._home_clients = [ActionClient(self, Home, f'/{a}/home') for a in self.axes]
         # a job steps on fresh axis states, or on this timer when none come
         self._step_schedule = StepSchedule()
         # always running (a no-op without a job): rclpy's events executor can miss a timer
-        # that is reset after a cancel (the bug class of ros2/rclcpp#2889), and a job whose
-        # step timer never fires would hang, accepted and never moving
+        # that is reset after a cancel, and a job whose step timer never fires would hang,
+        # accepted and never moving
         self._step_timer = self.create_timer(STEP_PERIOD, self._on_step_timer)
         # ~/state on the axis states it is made of, and on this timer when none come
         self._state_schedule = StateSchedule(now=time.monotonic())
@@ -302,8 +311,6 @@ class StageNode(Node):
         self._state_timer = self.create_timer(1.0 / self._p('state_rate_hz'),
                                               self._publish_state_if_due)
         self.create_timer(DIAGNOSTICS_PERIOD, self._publish_diagnostics)
-        self.get_logger().info(f'stage on axes {self.axes}: streaming chunks every '
-                               f'{self._p("chunk_period")} s, {self._p("lookahead")} s ahead')
 
     # ------------------------------------------------------------------ parameters
 

@@ -30,6 +30,7 @@ def running():
         '--ros-args', '-r', f'__node:={AXIS}', '-p', 'require_homing:=true',
         '-p', 'sim.index_position:=0.2e-3', '-p', 'homing_velocity:=2.5e-4',
         '-p', 'homing_range:=0.5e-3', '-p', 'home_offset:=1e-5'])
+    node.start()
     peer = rclpy.create_node('home_peer', context=ctx)
     executor = MultiThreadedExecutor(num_threads=4, context=ctx)
     executor.add_node(node)

@@ -7,7 +7,8 @@ from conftest import spinning, wait_for
 import numpy as np
 from piezoworm_interfaces.msg import AxisState
 from piezoworm_ros.core.errors import ParameterError
-from piezoworm_ros.nodes.axis_node import AxisNode, RESTING_MODES
+from piezoworm_ros.nodes.axis_node import AxisNode
+from piezoworm_ros.nodes.axis_outputs import RESTING_MODES
 import pytest
 import rclpy
 from rclpy.executors import MultiThreadedExecutor
@@ -29,6 +30,7 @@ def running():
     ctx = rclpy.Context()
     rclpy.init(context=ctx)
     node = AxisNode(context=ctx, cli_args=['--ros-args', '-r', '__node:=inproc_x'])
+    node.start()
     peer = rclpy.create_node('inproc_peer', context=ctx)
     executor = MultiThreadedExecutor(num_threads=4, context=ctx)
     executor.add_node(node)
@@ -257,7 +259,7 @@ def test_at_rest_the_outputs_slow_to_the_idle_rate_and_a_command_restores_them(r
         assert node.set_parameters([Parameter('idle_rate_hz', value=10.0)])[0].successful
         # idle once the axis has rested for IDLE_AFTER: an earlier test's stop may still run
         wait_for(lambda: node.loop.snapshot().mode in RESTING_MODES
-                 and time.monotonic() > node._active_until + 0.2, 'the axis at rest, idle')
+                 and time.monotonic() > node._outputs.active_until + 0.2, 'the axis at rest, idle')
         with lock:
             states.clear()
             samples.clear()

@@ -31,6 +31,7 @@ def recorded():
     ctx = rclpy.Context()
     rclpy.init(context=ctx)
     node = AxisNode(context=ctx, cli_args=['--ros-args', '-r', f'__node:={NAME}'])
+    node.start()
     peer = rclpy.create_node('samples_peer', context=ctx)
     samples, states, lock = [], [], threading.Lock()
     recording = threading.Event()
@@ -127,7 +128,7 @@ def test_every_sample_in_order_and_gaps_marked(recorded):
     skipped = after.skipped_samples - before.skipped_samples
     gaps = sum(m.gap for m in msgs[1:])
     # a pause of the loop's time base is a gap; every gap is counted in diagnostics
-    assert skipped <= gaps <= recorded['node']._samples_gaps
+    assert skipped <= gaps <= recorded['node']._outputs.samples_gaps
     # every sample the loop ran in the window is on the wire, once
     first = before.samples + before.skipped_samples
     last = after.samples + after.skipped_samples

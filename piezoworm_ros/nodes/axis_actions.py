@@ -1,0 +1,324 @@
+"""
+The action servers of an axis node: ``~/move_to`` (MoveAxis) and ``~/home`` (Home).
+
+:class:`AxisActions` belongs to an :class:`~piezoworm_ros.nodes.axis_node.AxisNode`. As in
+ros2/examples' ``server_single_goal.py``, one goal is active at a time, under a lock: a newer
+valid goal of either action aborts the older one ('preempted by a newer goal'), and every
+goal gets exactly one terminal call (succeed, abort or canceled). A goal is read and checked
+once, at acceptance (:class:`GoalSpec`, :class:`HomeSpec`); a bad one is accepted and aborted
+at once with ``refused: <reason>`` in its result, so that the client reads why.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+import math
+import threading
+import time
+from typing import TYPE_CHECKING
+
+from piezoworm_interfaces.action import Home, MoveAxis
+from piezoworm_ros.core.axis.homing import HomingSettings
+from piezoworm_ros.core.axis.loop import (HOMING_WHILE_MOVING, MODE_MOVING, MODE_TRACKING,
+                                          not_homed_reason)
+from piezoworm_ros.core.errors import ParameterError, PiezowormError
+from piezoworm_ros.ros.context import ACTION_RESULT_TIMEOUT
+import rclpy
+from rclpy.action import ActionServer, CancelResponse, GoalResponse
+
+if TYPE_CHECKING:   # the node owns its actions: imported for the annotations only
+    from piezoworm_ros.nodes.axis_node import AxisNode
+
+#: how long :meth:`AxisActions.close` waits for the active goal to end, s
+CLOSE_WAIT = 0.5
+#: how long a canceled move_to waits for the controlled stop before it reports, s
+CANCEL_STOP_WAIT = 3.0
+#: poll period while a goal waits for a snapshot newer than its command, s
+SNAPSHOT_POLL = 0.002
+
+
+@dataclass
+class GoalSpec:
+    """A move_to goal as read at acceptance (parameters read once)."""
+
+    target: float = 0.0
+    max_velocity: float | None = None
+    tolerance: float = 0.0
+    settle_time: float = 0.0
+    settle_timeout: float = 0.0
+    error: str = ''
+
+
+@dataclass
+class HomeSpec:
+    """A ~/home goal as read at acceptance (parameters read once)."""
+
+    direction: int = 1
+    settings: HomingSettings | None = None
+    error: str = ''
+
+
+class AxisActions:
+    """
+    ``~/move_to`` and ``~/home`` of an axis node (see the module docstring).
+
+    The servers exist from construction; :meth:`supersede` ends the active goal (a command
+    that takes over the axis), :meth:`close` ends it for the node's shutdown.
+    """
+
+    def __init__(self, node: AxisNode, callback_group) -> None:
+        self._node = node
+        self._goal_lock = threading.Lock()
+        self._active_goal = None
+        self._goal_specs: dict[bytes, GoalSpec | HomeSpec] = {}
+        self._abort_reason: dict[bytes, str] = {}
+        self._closing = False
+        self._move_server = ActionServer(
+            node, MoveAxis, '~/move_to', execute_callback=self._execute_move,
+            goal_callback=lambda goal: GoalResponse.ACCEPT,
+            handle_accepted_callback=self._on_move_accepted,
+            cancel_callback=lambda handle: CancelResponse.ACCEPT, callback_group=callback_group,
+            result_timeout=ACTION_RESULT_TIMEOUT)
+        self._home_server = ActionServer(
+            node, Home, '~/home', execute_callback=self._execute_home,
+            goal_callback=lambda goal: GoalResponse.ACCEPT,
+            handle_accepted_callback=self._on_home_accepted,
+            cancel_callback=lambda handle: CancelResponse.ACCEPT, callback_group=callback_group,
+            result_timeout=ACTION_RESULT_TIMEOUT)
+
+    # ------------------------------------------------------------------ the active goal
+    def supersede(self, reason: str) -> None:
+        """End the active goal (aborted with ``reason``): another command takes the axis."""
+        with self._goal_lock:
+            gh = self._active_goal
+            if gh is not None and gh.is_active:
+                self._abort_reason[bytes(gh.goal_id.uuid)] = reason
+                gh.abort()
+            self._active_goal = None
+
+    def close(self) -> None:
+        """End the active goal ('node shutting down'); wait up to CLOSE_WAIT for it."""
+        self._closing = True
+        end = time.monotonic() + CLOSE_WAIT
+        while self._active_goal is not None and time.monotonic() < end:
+            time.sleep(0.01)
+
+    def _accept(self, goal_handle, spec: GoalSpec | HomeSpec) -> None:
+        """
+        Keep the goal's spec; a valid goal becomes the active one.
+
+        ~/move_to and ~/home share it: a newer goal of either preempts the older one.
+        """
+        key = bytes(goal_handle.goal_id.uuid)
+        self._goal_specs[key] = spec
+        if not spec.error:
+            with self._goal_lock:
+                old = self._active_goal
+                if old is not None and old.is_active:
+                    self._abort_reason[bytes(old.goal_id.uuid)] = 'preempted by a newer goal'
+                    old.abort()
+                self._active_goal = goal_handle
+        goal_handle.execute()
+
+    def _end_goal(self, goal_handle, how: str) -> None:
+        """Make the goal's single terminal call (``succeed``, ``abort`` or ``canceled``)."""
+        with self._goal_lock:
+            if goal_handle.is_active:
+                try:
+                    getattr(goal_handle, how)()
+                except Exception:   # context shut down underneath
+                    pass
+            if self._active_goal is goal_handle:
+                self._active_goal = None
+        self._goal_specs.pop(bytes(goal_handle.goal_id.uuid), None)
+
+    def _param(self, name: str):
+        return self._node.get_parameter(name).value
+
+    def _shutting_down(self) -> bool:
+        return self._closing or not rclpy.ok(context=self._node.context)
+
+    @staticmethod
+    def _check_axis(snap) -> None:
+        """Refuse a goal of an axis in fault or disabled (ParameterError with why)."""
+        if snap.fault:
+            raise ParameterError(f'axis is in fault ({snap.fault}); call ~/reset_fault')
+        if not snap.enabled:
+            raise ParameterError('axis is disabled; call ~/enable first')
+
+    # ------------------------------------------------------------------ ~/move_to
+    def _move_spec(self, goal) -> GoalSpec:
+        """Read the goal and the goal parameters once, at acceptance."""
+        node = self._node
+        spec = GoalSpec(settle_timeout=float(self._param('settle_timeout')))
+        try:
+            spec.target = node.limits.check_position('target', goal.target)
+            for name in ('max_velocity', 'tolerance', 'settle_time'):
+                v = float(getattr(goal, name))
+                if not math.isfinite(v):
+                    raise ParameterError(f'{name}: must be finite, got {v!r}')
+                if v < 0.0:
+                    raise ParameterError(f'{name}: must be >= 0 (0 = node default), got {v!r}')
+            if goal.max_velocity > node.limits.max_velocity:
+                raise ParameterError(f'max_velocity: {goal.max_velocity:g} m/s exceeds the '
+                                     f'axis limit {node.limits.max_velocity:g} m/s')
+            spec.max_velocity = goal.max_velocity or None
+            spec.tolerance = goal.tolerance or float(self._param('tolerance'))
+            spec.settle_time = goal.settle_time or float(self._param('settle_time'))
+            snap = node.loop.snapshot()
+            self._check_axis(snap)
+            if self._param('require_homing') and not snap.homed:
+                raise ParameterError(not_homed_reason(node.axis))
+        except (PiezowormError, ValueError) as exc:
+            spec.error = str(exc)
+        return spec
+
+    def _on_move_accepted(self, goal_handle) -> None:
+        self._node.wake()
+        self._accept(goal_handle, self._move_spec(goal_handle.request))
+
+    def _finish_move(self, goal_handle, how: str, result, message: str, t0: float):
+        """Fill the result in and make the goal's terminal call."""
+        snap = self._node.loop.snapshot()
+        spec = self._goal_specs.get(bytes(goal_handle.goal_id.uuid))
+        target = spec.target if spec else 0.0
+        result.final_position = snap.position
+        result.final_error = target - snap.position
+        result.elapsed = time.monotonic() - t0
+        result.message = message
+        self._end_goal(goal_handle, how)
+        if how != 'succeed':
+            self._node.get_logger().info(f'move_to {target:.9g} m: {message}')
+        return result
+
+    def _execute_move(self, goal_handle):
+        t0 = time.monotonic()
+        node = self._node
+        key = bytes(goal_handle.goal_id.uuid)
+        spec = self._goal_specs.get(key) or GoalSpec(error='goal was not accepted properly')
+        result = MoveAxis.Result(success=False)
+
+        def finish(how, message):
+            return self._finish_move(goal_handle, how, result, message, t0)
+        if spec.error:
+            return finish('abort', f'refused: {spec.error}')
+        node.end_stream()
+        try:
+            ticket = node.loop.move_to(spec.target, spec.max_velocity, spec.tolerance,
+                                       spec.settle_time)
+        except PiezowormError as exc:
+            return finish('abort', f'refused: {exc}')
+        deadline_loop = ticket.end_time + spec.settle_time + spec.settle_timeout
+        period = 1.0 / float(self._param('feedback_rate_hz'))
+        while True:
+            snap = node.loop.snapshot()
+            if not goal_handle.is_active:   # aborted by preemption, stop, setpoint, ...
+                return finish('abort', self._abort_reason.pop(key, 'aborted'))
+            if self._shutting_down():
+                return finish('abort', 'node shutting down')
+            if goal_handle.is_cancel_requested:
+                node.loop.stop_motion()
+                end = time.monotonic() + CANCEL_STOP_WAIT
+                while node.loop.snapshot().mode == MODE_MOVING and time.monotonic() < end:
+                    time.sleep(0.005)
+                return finish('canceled', f'canceled: controlled stop, holding at '
+                              f'{node.loop.snapshot().setpoint:.9g} m')
+            if snap.fault:
+                return finish('abort', f'fault: {snap.fault}')
+            if snap.time < ticket.start_time:   # snapshot older than the move's start
+                time.sleep(SNAPSHOT_POLL)
+                continue
+            if snap.move_id != ticket.move_id:
+                return finish('abort', self._abort_reason.pop(key,
+                                                              'superseded by another command'))
+            if snap.move_settled:
+                result.success = True
+                return finish('succeed', f'reached {spec.target:.9g} m within '
+                              f'{spec.tolerance:.3g} m')
+            if snap.time > deadline_loop:
+                return finish('abort', f'not settled within {spec.tolerance:.3g} m by '
+                              f'{spec.settle_timeout:g} s after arrival '
+                              f'(error {spec.target - snap.position:.3g} m)')
+            goal_handle.publish_feedback(MoveAxis.Feedback(
+                position=snap.position, error=spec.target - snap.position,
+                remaining=abs(spec.target - snap.position)))
+            time.sleep(period)
+
+    # ------------------------------------------------------------------ ~/home
+    def _home_spec(self, goal) -> HomeSpec:
+        """Read the ~/home goal and the homing parameters once, at acceptance."""
+        node = self._node
+        spec = HomeSpec()
+        try:
+            if goal.direction not in (-1, 0, 1):
+                raise ParameterError(f'direction: must be +1, -1 or 0 (default +1), got '
+                                     f'{goal.direction}')
+            spec.direction = goal.direction or 1
+            velocity = float(goal.max_velocity)
+            if not math.isfinite(velocity) or velocity < 0.0:
+                raise ParameterError(f'max_velocity: must be finite and >= 0 (0 = '
+                                     f'homing_velocity), got {velocity!r}')
+            velocity = velocity or float(self._param('homing_velocity'))
+            if velocity > node.limits.max_velocity:
+                raise ParameterError(f'max_velocity: {velocity:g} m/s exceeds the axis limit '
+                                     f'{node.limits.max_velocity:g} m/s')
+            spec.settings = HomingSettings(
+                velocity=velocity, acceleration=node.limits.max_acceleration,
+                max_travel=float(self._param('homing_range')),
+                home_offset=float(self._param('home_offset')))
+            snap = node.loop.snapshot()
+            self._check_axis(snap)
+            if snap.mode in (MODE_MOVING, MODE_TRACKING):
+                raise ParameterError(HOMING_WHILE_MOVING)
+        except (PiezowormError, ValueError) as exc:
+            spec.error = str(exc)
+        return spec
+
+    def _on_home_accepted(self, goal_handle) -> None:
+        self._node.wake()
+        self._accept(goal_handle, self._home_spec(goal_handle.request))
+
+    def _finish_home(self, goal_handle, how: str, result, message: str):
+        result.message = message
+        self._end_goal(goal_handle, how)
+        self._node.get_logger().info(f'home: {message}')
+        return result
+
+    def _execute_home(self, goal_handle):
+        node = self._node
+        key = bytes(goal_handle.goal_id.uuid)
+        spec = self._goal_specs.get(key) or HomeSpec(error='goal was not accepted properly')
+        result = Home.Result(success=False, index_position=math.nan)
+
+        def finish(how, message):
+            return self._finish_home(goal_handle, how, result, message)
+        if spec.error:
+            return finish('abort', f'refused: {spec.error}')
+        try:
+            ticket = node.loop.home(spec.direction, spec.settings)
+        except PiezowormError as exc:
+            return finish('abort', f'refused: {exc}')
+        period = 1.0 / float(self._param('feedback_rate_hz'))
+        while True:
+            snap = node.loop.snapshot()
+            if not goal_handle.is_active:   # preempted, stopped, superseded, deactivated
+                return finish('abort', self._abort_reason.pop(key, 'aborted'))
+            if self._shutting_down():
+                return finish('abort', 'node shutting down')
+            if goal_handle.is_cancel_requested:
+                node.loop.stop_motion()
+                return finish('canceled', 'canceled: controlled stop, not homed')
+            status = snap.homing
+            if status is None or status.homing_id < ticket.homing_id:
+                time.sleep(SNAPSHOT_POLL)   # the snapshot is older than the command
+                continue
+            if status.homing_id != ticket.homing_id:
+                return finish('abort', 'superseded by another homing run')
+            if status.done:
+                result.index_position = status.index_position
+                if status.success:
+                    result.success = True
+                    return finish('succeed', status.message)
+                return finish('abort', self._abort_reason.pop(key, status.message))
+            goal_handle.publish_feedback(Home.Feedback(position=snap.position))
+            time.sleep(period)
