@@ -31,7 +31,9 @@ import sys
 import time
 
 import numpy as np
-from piezoworm_ros.core.axis.loop import AxisLoop, LoopLimits, MODE_FAULT
+from piezoworm_ros.core.axis.interface import MODE_FAULT
+from piezoworm_ros.core.axis.limits import LoopLimits
+from piezoworm_ros.core.axis.loop import AxisLoop
 from piezoworm_ros.core.backends.device import DeviceBackend
 from piezoworm_ros.core.errors import BackendError, PiezowormError
 from piezoworm_ros.core.model.params import AxisParameters

@@ -5,8 +5,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from piezoworm_ros.core.axis.homing import IndexMark
 from piezoworm_ros.core.device import protocol as dp
+from piezoworm_ros.core.model.index_mark import IndexMark
 from piezoworm_ros.core.model.params import AxisParameters
 from piezoworm_ros.core.model.plant import PiezowormPlant
 

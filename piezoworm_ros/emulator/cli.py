@@ -13,9 +13,9 @@ import signal
 import sys
 import threading
 
-from piezoworm_ros.core.axis.homing import DEFAULT_INDEX_POSITION
 from piezoworm_ros.core.device import protocol as dp
 from piezoworm_ros.core.errors import ParameterError, PiezowormError
+from piezoworm_ros.core.model.index_mark import DEFAULT_INDEX_POSITION
 from piezoworm_ros.core.model.params import AxisParameters
 from piezoworm_ros.core.model.simulation import DEFAULT_CARRIED_MASS
 from piezoworm_ros.emulator.commands import CommandInterpreter

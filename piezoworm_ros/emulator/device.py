@@ -34,9 +34,9 @@ import time
 from typing import Callable, Protocol
 
 import numpy as np
-from piezoworm_ros.core.axis.homing import DEFAULT_INDEX_POSITION
 from piezoworm_ros.core.device import protocol as dp
 from piezoworm_ros.core.errors import ParameterError
+from piezoworm_ros.core.model.index_mark import DEFAULT_INDEX_POSITION
 from piezoworm_ros.core.model.params import AxisParameters
 from piezoworm_ros.core.model.simulation import DEFAULT_CARRIED_MASS, lower_axis_plant
 from piezoworm_ros.emulator.channel import Channel

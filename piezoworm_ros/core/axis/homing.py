@@ -1,78 +1,39 @@
 """
-Homing on the encoder's index mark: the index model and the search procedure.
+Homing on the encoder's index mark: the search procedure and the axis' homing runs.
 
 ROS-free, stepped on given time. An incremental encoder counts from wherever the slide was
 at power-up, so its zero means nothing until the axis has been *homed*: the slide moves
-slowly in one direction until the encoder's index mark latches the counter, stops, and the
+slowly in one direction until the encoder's index mark
+(:class:`~piezoworm_ros.core.model.index_mark.IndexMark`) latches the counter, stops, and the
 axis' zero is put at the latched position plus ``home_offset``.
 
-:class:`IndexMark` is the mark as the device and the simulation see it (the latched count
-is the count of the mark's position, as an index pulse latches the counter where it fires).
 :class:`HomingSearch` is the procedure: call :meth:`HomingSearch.update` once per sample
 (or batch) with the time and what the index latch says, and feed the returned position
 reference to the controller. It is also a profile (:meth:`HomingSearch.sample`,
 :attr:`HomingSearch.end_time`, :attr:`HomingSearch.end_position`, as
 :class:`~piezoworm_ros.core.planning.planner.MoveProfile`), so that a loop can sample it for a
 whole batch; the plan it samples changes when the mark latches (the search becomes a stop).
+:class:`AxisHoming` is the loop's side: the search in progress, the status of the last run,
+and whether a run set the zero. See docs/axis_loop.md.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 import math
 
 import numpy as np
-from piezoworm_ros.core.errors import finite_float, ParameterError
+from piezoworm_ros.core.errors import BackendError, finite_float, ParameterError
 from piezoworm_ros.core.planning.planner import MoveLimits, plan_move, plan_stop
-
-#: Default position of the index mark on the emulated and simulated scale (m).
-DEFAULT_INDEX_POSITION = 1e-3
 
 SEARCHING = 'searching'
 STOPPING = 'stopping'
 HOMED = 'homed'
 FAILED = 'failed'
 
-
-class IndexMark:
-    """
-    An encoder index mark at ``position`` (m) that latches once per arming.
-
-    Parameters
-    ----------
-    position : float
-        Where the mark is on the scale, m (in the encoder's power-up frame).
-    resolution : float
-        Encoder resolution, m: the latched value is the count of the mark's position.
-
-    """
-
-    def __init__(self, position: float = DEFAULT_INDEX_POSITION,
-                 resolution: float = 10e-9) -> None:
-        self.position = finite_float('index position', position)
-        self.resolution = finite_float('encoder resolution', resolution)
-        if self.resolution <= 0.0:
-            raise ParameterError(f'encoder resolution must be > 0, got {resolution!r}')
-        self.count = round(self.position / self.resolution)
-        self.latched = False
-
-    def rearm(self) -> None:
-        """Forget the latch (ARM, or the start of a homing search)."""
-        self.latched = False
-
-    def update(self, previous_position: float, position: float) -> bool:
-        """
-        Latch if the slide went over the mark from ``previous_position`` to ``position``.
-
-        Returns True when this call latched it (the first crossing since :meth:`rearm`).
-        """
-        if self.latched:
-            return False
-        low, high = min(previous_position, position), max(previous_position, position)
-        if low <= self.position <= high and low != high:
-            self.latched = True
-            return True
-        return False
+#: s of samples between two looks at the index latch and the limit switch while homing,
+#: whatever the batch period: the search reacts within that much travel
+HOMING_STEP = 1e-3
 
 
 @dataclass(frozen=True)
@@ -248,3 +209,117 @@ class HomingSearch:
         self.phase = HOMED if success else FAILED
         self.result = HomingResult(success, self._index_position if success else math.nan,
                                    zero, message)
+
+
+def check_home_request(direction: int, settings: HomingSettings | None,
+                       max_velocity: float) -> HomingSettings:
+    """Validate a homing request on an axis limited to ``max_velocity``; return its settings."""
+    if direction not in (1, -1):
+        raise ParameterError(f'direction: must be +1 or -1, got {direction!r}')
+    settings = settings if settings is not None else HomingSettings()
+    if not isinstance(settings, HomingSettings):
+        raise ParameterError(f'settings: expected HomingSettings, got {settings!r}')
+    if settings.velocity > max_velocity:
+        raise ParameterError(f'homing velocity {settings.velocity:g} m/s exceeds the axis '
+                             f'limit max_velocity {max_velocity:g} m/s')
+    return settings
+
+
+@dataclass(frozen=True)
+class HomingStatus:
+    """
+    The last homing run of an axis: its id, phase, and once ended, its outcome.
+
+    ``phase`` is one of ``SEARCHING``, ``STOPPING``, ``HOMED``, ``FAILED``;
+    ``index_position`` (m, in the frame before homing) is nan until the mark latched;
+    ``message`` says what happened (or why it failed).
+    """
+
+    homing_id: int
+    phase: str
+    index_position: float = math.nan
+    message: str = ''
+
+    @property
+    def done(self) -> bool:
+        return self.phase in (HOMED, FAILED)
+
+    @property
+    def success(self) -> bool:
+        return self.phase == HOMED
+
+
+@dataclass(frozen=True)
+class HomingTicket:
+    """A started homing run: its id (see :attr:`HomingStatus.homing_id`), start (loop time)."""
+
+    homing_id: int
+    start_time: float
+
+
+class AxisHoming:
+    """
+    The homing runs of one axis loop: the search in progress and the last run's status.
+
+    Stepped by the loop thread (:meth:`step` every :data:`HOMING_STEP` of samples while a
+    search runs); the loop follows the search as its reference and shifts its frame to the
+    zero :meth:`step` returns.
+    """
+
+    def __init__(self) -> None:
+        self.search: HomingSearch | None = None     # the search in progress
+        self.status: HomingStatus | None = None     # the last run (None: none yet)
+        self.homed_here = False    # a run set the zero (the backend may forget it: reboot)
+        self._counter = 0
+
+    @property
+    def searching(self) -> bool:
+        """Whether a search is in progress."""
+        return self.search is not None
+
+    def begin(self, position: float, t: float, direction: int,
+              settings: HomingSettings) -> tuple[HomingSearch, HomingTicket]:
+        """Start a search from rest at ``position`` at loop time ``t``; the loop follows it."""
+        search = HomingSearch(position, t, direction, settings)
+        self.search = search
+        self._counter += 1
+        self.status = HomingStatus(self._counter, SEARCHING)
+        return search, HomingTicket(self._counter, t)
+
+    def end(self, t: float, reason: str) -> None:
+        """End the search in progress (if any) without a zero, with ``reason``."""
+        search = self.search
+        if search is None:
+            return
+        search.abort(t, reason)
+        self.search = None
+        self.status = replace(self.status, phase=FAILED, index_position=search.index_position,
+                              message=reason)
+
+    def step(self, t: float, backend) -> float | None:
+        """
+        Hand the backend's index latch and limit switch to the search at loop time ``t``.
+
+        Once the search succeeded, sets the backend's zero; returns that zero (m, in the
+        frame before), or None while searching, after a failure or if the zero was refused.
+        """
+        search = self.search
+        negative, positive = backend.limit_switches
+        search.update(t, backend.index_latched, backend.index_position,
+                      positive if search.direction > 0 else negative)
+        status = replace(self.status, phase=search.phase, index_position=search.index_position)
+        zero = None
+        if search.done:
+            self.search = None
+            result = search.result
+            status = replace(status, message=result.message)
+            if result.success:
+                try:
+                    backend.set_zero(result.zero)
+                except BackendError as exc:
+                    status = replace(status, phase=FAILED, message=f'cannot set the zero: {exc}')
+                else:
+                    zero = result.zero
+                    self.homed_here = True
+        self.status = status
+        return zero

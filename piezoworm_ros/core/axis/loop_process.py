@@ -1,31 +1,11 @@
 """
-The axis' 10 kHz control loop in a process of its own, and the node's handle on it.
+The axis' control loop in a process of its own, and the node's handle on it.
 
 No rclpy here: the loop process (``python -m piezoworm_ros.core.axis.loop_process``) imports
-only the core, the backend and the standard library, so no ROS executor thread, no DDS
-thread and no ROS garbage shares its interpreter. The node starts it (:class:`LoopProcess`)
-and talks to it through
-
-* a socket pair (pickled requests and replies): configure, activate, deactivate, cleanup,
-  and every command of :class:`~piezoworm_ros.core.axis.loop.AxisLoop` (move, setpoint,
-  trajectory, ...), run by the loop at its next batch;
-* one shared-memory block (a ``memfd``, freed when both processes are gone): the latest
-  snapshot and statistics (:class:`~piezoworm_ros.core.axis.shared_box.SharedBox`, replaced
-  after every batch) and the stream of every sample
-  (:class:`~piezoworm_ros.core.axis.sample_stream.SampleRing`).
-
-In the loop process the garbage collector is frozen and disabled once the loop is built
-(the loop allocates no reference cycles; a collection would pause it), the loop thread asks
-for ``SCHED_FIFO`` at ``realtime_priority`` and for the CPUs of ``cpu_affinity``; what the
-OS granted or refused is reported (:attr:`LoopProcess.info`, the node's ``/diagnostics``).
-
-If the node process dies, the write end of a *lifeline* pipe that only the node holds
-closes: the loop thread itself checks the pipe after every batch (no lock, no GIL handoff
-to another thread) and writes the fail-safe (clamp signal 0 V) at once; the main thread
-(which also sees the request socket close, and watches its parent every 5 ms) then
-deactivates the backend, logs one line and exits. If the loop process
-dies, the node sees the socket close and faults the axis (a device's watchdog covers the
-outputs).
+only the core and the standard library, so no ROS thread or garbage shares its interpreter.
+The node starts it (:class:`LoopProcess`), sends it requests over a socket pair and reads
+its snapshot, statistics and samples from shared memory; a *lifeline* pipe makes the loop
+fail safe at once when the node dies. See docs/axis_loop.md (The loop process).
 """
 
 from __future__ import annotations
@@ -46,8 +26,13 @@ import threading
 import time
 from typing import Any
 
+from piezoworm_ros.core.axis.interface import MODE_DISABLED, MODE_FAULT
+from piezoworm_ros.core.axis.loop import AxisLoop, Snapshot
 from piezoworm_ros.core.axis.sample_stream import ring_nbytes, SampleRing
 from piezoworm_ros.core.axis.shared_box import SharedBox
+from piezoworm_ros.core.axis.supervisor import MotionRefused
+from piezoworm_ros.core.axis.timebase import ros_to_loop_time
+from piezoworm_ros.core.backends.base import load_backend
 from piezoworm_ros.core.errors import BackendError, PiezowormError
 
 _BOX_BYTES = 64 * 1024
@@ -115,8 +100,6 @@ class _Server:
 
     # -- requests ----------------------------------------------------------------------
     def configure(self, cfg: LoopConfig) -> dict:
-        from piezoworm_ros.core.axis.loop import AxisLoop
-        from piezoworm_ros.core.backends.base import load_backend
         cls = load_backend(cfg.backend)
         backend = cls.create(cfg.backend_values, cfg.name)
         backend.configure(cls.settings_from(cfg.backend_values, cfg.axis_parameters),
@@ -470,12 +453,11 @@ class RemoteLoop:
     def snapshot(self):
         shared = self._process.shared()
         if shared is None:
-            from piezoworm_ros.core.axis.loop import Snapshot
-            return Snapshot(mode=0, enabled=False, fault='loop process not started')
+            return Snapshot(mode=MODE_DISABLED, enabled=False, fault='loop process not started')
         snap = shared.snapshot
         if not self._process.alive:
             return replace(snap, running=False, fault=snap.fault or
-                           'the loop process is gone', mode=4)
+                           'the loop process is gone', mode=MODE_FAULT)
         return snap
 
     def stats(self):
@@ -489,7 +471,6 @@ class RemoteLoop:
         return self.samples.time_ns(index)
 
     def to_loop_time(self, ros_seconds: float, nanoseconds: int = 0) -> float:
-        from piezoworm_ros.core.axis.loop import ros_to_loop_time
         return ros_to_loop_time(self.ros_time_at_start, ros_seconds, nanoseconds)
 
     def _call(self, method: str, *args: Any) -> Any:
@@ -497,7 +478,6 @@ class RemoteLoop:
 
     def _motion(self, method: str, *args: Any) -> Any:
         if not self.accepting:
-            from piezoworm_ros.core.axis.loop import MotionRefused
             raise MotionRefused('axis node is inactive (lifecycle); activate it')
         return self._call(method, *args)
 

@@ -6,13 +6,14 @@ each ``write`` advances the plant by exactly one sample with the written signals
 ``read`` returns the slide position with seeded white noise, quantised to the encoder
 resolution. Its settings are the axis model itself (:class:`AxisParameters`).
 
-The loop asks it for its fast path (:class:`~piezoworm_ros.core.axis.sample_batch.SampleBatches`):
+The loop asks it for its fast path
+(:class:`~piezoworm_ros.core.backends.sample_batch.SampleBatches`):
 :meth:`SimulatedBackend.run_samples` runs a batch of closed-loop samples compiled, with
 the same encoder noise, plant steps and result as per-sample ``read``/``write``.
 
-The simulated scale has an encoder index mark (:class:`~piezoworm_ros.core.axis.homing.IndexMark`
-at ``sim.index_position``, by default
-:data:`~piezoworm_ros.core.axis.homing.DEFAULT_INDEX_POSITION`
+The simulated scale has an encoder index mark
+(:class:`~piezoworm_ros.core.model.index_mark.IndexMark` at ``sim.index_position``, by default
+:data:`~piezoworm_ros.core.model.index_mark.DEFAULT_INDEX_POSITION`
 as on the emulated device), latched when the true slide crosses it, so that an axis on the
 simulation can be homed: :meth:`SimulatedBackend.set_zero` then shifts every position read
 (and every reference the fast path compares with them) by the new zero.
@@ -23,12 +24,12 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from piezoworm_ros.core.axis.homing import DEFAULT_INDEX_POSITION, IndexMark
-from piezoworm_ros.core.axis.sample_batch import SampleRun
 from piezoworm_ros.core.backends.base import (ACTIVE, AxisBackend, BackendParameter, BackendStatus,
                                               HookResult, Reading)
+from piezoworm_ros.core.backends.sample_batch import SampleRun
 from piezoworm_ros.core.control.controller import CompositeController
 from piezoworm_ros.core.errors import BackendError
+from piezoworm_ros.core.model.index_mark import DEFAULT_INDEX_POSITION, IndexMark
 from piezoworm_ros.core.model.params import AxisParameters
 from piezoworm_ros.core.model.plant import PiezowormPlant, quantise
 from piezoworm_ros.core.model.simulation import closed_loop_kernel

@@ -48,11 +48,12 @@ import math
 from typing import Callable, Sequence
 
 import numpy as np
-from piezoworm_ros.core.axis.loop import MODE_DISABLED, MODE_FAULT, MODE_HOLDING, MODE_NAMES
+from piezoworm_ros.core.axis.interface import (IDLE_AFTER, MODE_DISABLED, MODE_FAULT,
+                                               MODE_HOLDING, MODE_NAMES)
 from piezoworm_ros.core.planning.planner import PlanningError
 from piezoworm_ros.core.planning.stage_plan import StagePlan, TrackingAccumulator
 
-__all__ = ['CHUNK_QUEUE_DEPTH', 'AxisView', 'axis_problem', 'no_state_for', 'SampleBlock',
+__all__ = ['AxisView', 'axis_problem', 'no_state_for', 'SampleBlock',
            'JobSettings', 'SendChunk', 'StopAxes', 'Feedback', 'Finish', 'StageJob',
            'SampleTracker', 'StepSchedule', 'StateSchedule', 'MOVE', 'PROFILE']
 
@@ -62,14 +63,6 @@ SETPOINT_EXACT = 1e-12
 #: how exactly an axis' stop stamp must match a stop's time, s: float seconds of ROS time
 #: (2e-7 s apart near 2e9 s) through a message's ns and back
 STOP_STAMP_EXACT = 1e-6
-#: Chunks the queue of an axis' stream holds at either end (the depth of the reliable
-#: ``/<axis>/trajectory`` topic): 1 s of 20 Hz chunks. Deeper, a stalled axis node delays
-#: the other axis' chunks (docs/reliability.md); a chunk lost from a full queue is a hole,
-#: counted by the axis node (``trajectory_gaps``).
-CHUNK_QUEUE_DEPTH = 20
-#: s at rest (no command, nothing moving; for the stage: no job) before the axis and stage
-#: nodes slow their outputs to their ``idle_rate_hz``
-IDLE_AFTER = 0.5
 #: s, about how often the stage node steps its active job (:class:`StepSchedule`)
 STEP_PERIOD = 0.01
 #: s, how close to now every axis' newest state must have arrived for a step on a state's

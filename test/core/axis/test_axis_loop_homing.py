@@ -3,9 +3,11 @@ import math
 
 import numpy as np
 from numpy.testing import assert_allclose
-from piezoworm_ros.core.axis.homing import FAILED, HOMED, HomingSettings, SEARCHING
-from piezoworm_ros.core.axis.loop import (AxisLoop, HOMING_STEP, LoopLimits, MODE_FAULT,
-                                          MODE_HOLDING, MODE_MOVING, MotionRefused)
+from piezoworm_ros.core.axis.homing import FAILED, HOMED, HOMING_STEP, HomingSettings, SEARCHING
+from piezoworm_ros.core.axis.interface import MODE_FAULT, MODE_HOLDING, MODE_MOVING
+from piezoworm_ros.core.axis.limits import LoopLimits
+from piezoworm_ros.core.axis.loop import AxisLoop
+from piezoworm_ros.core.axis.supervisor import MotionRefused
 from piezoworm_ros.core.backends.sim import SimulatedBackend
 from piezoworm_ros.core.errors import ParameterError
 from piezoworm_ros.core.model.params import AxisParameters

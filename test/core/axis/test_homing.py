@@ -1,36 +1,18 @@
-"""Homing: index mark latching and the search procedure, on made-up time and the plant."""
+"""Homing: the search procedure and the loop's homing runs, on made-up time and the plant."""
 import math
 
 import numpy as np
 from numpy.testing import assert_allclose
-from piezoworm_ros.core.axis.homing import (FAILED, HOMED, HomingSearch, HomingSettings, IndexMark,
-                                            SEARCHING, STOPPING)
+from piezoworm_ros.core.axis.homing import (AxisHoming, FAILED, HOMED, HomingSearch,
+                                            HomingSettings, SEARCHING, STOPPING)
 from piezoworm_ros.core.backends.sim import SimulatedBackend
 from piezoworm_ros.core.control.controller import CompositeController, controller_step
-from piezoworm_ros.core.errors import ParameterError
+from piezoworm_ros.core.errors import BackendError, ParameterError
+from piezoworm_ros.core.model.index_mark import IndexMark
 from piezoworm_ros.core.model.params import AxisParameters
 import pytest
 
 pytestmark = pytest.mark.unit
-
-
-@pytest.mark.parametrize('previous, now, latched', [
-    (0.9e-3, 1.1e-3, True), (1.1e-3, 0.9e-3, True), (1e-3, 1.0001e-3, True),
-    (0.5e-3, 0.9e-3, False), (1e-3, 1e-3, False),
-])
-def test_index_mark_latches_on_a_crossing(previous, now, latched):
-    mark = IndexMark(1e-3, 10e-9)
-    assert mark.update(previous, now) is latched
-    assert mark.latched is latched
-    assert mark.count == 100_000
-
-
-def test_index_mark_latches_once_until_rearmed():
-    mark = IndexMark(1e-3)
-    assert mark.update(0.0, 2e-3)
-    assert not mark.update(2e-3, 0.0)
-    mark.rearm()
-    assert mark.update(2e-3, 0.0)
 
 
 def _run_ideal_axis(search, mark, dt=1e-4, t_end=60.0):
@@ -139,3 +121,53 @@ def test_a_limit_switch_in_the_search_direction_stops_and_fails_the_search():
     assert 'the + limit switch was reached before the index mark' in search.result.message
     # stopped at the acceleration limit past the switch: v^2 / 2a = 50 um, not max_travel
     assert 0.5e-3 < position <= 0.5e-3 + (1e-3) ** 2 / (2 * 1e-2) + 1e-6
+
+
+class LatchedBackend:
+    """A backend whose index has latched at 1 mm; its zero can be refused."""
+
+    limit_switches = (False, False)
+    index_latched = True
+    index_position = 1e-3
+
+    def __init__(self, refuse=''):
+        self.refuse = refuse
+        self.zero = None
+
+    def set_zero(self, zero):
+        if self.refuse:
+            raise BackendError(self.refuse)
+        self.zero = zero
+
+
+@pytest.mark.parametrize('refuse', ['', 'device busy'])
+def test_axis_homing_sets_the_zero_or_says_why_not(refuse):
+    homing = AxisHoming()
+    search, ticket = homing.begin(0.9e-3, 0.0, 1, HomingSettings(velocity=1e-3))
+    assert homing.searching and ticket.homing_id == 1 and homing.status.phase == SEARCHING
+    backend = LatchedBackend(refuse)
+    zeros, t = [], 0.0
+    while homing.searching and t < 1.0:
+        zeros.append(homing.step(t, backend))
+        t += 1e-3
+    assert not homing.searching and homing.status.done and len(zeros) > 1
+    if refuse:
+        assert zeros == [None] * len(zeros) and not homing.homed_here
+        assert homing.status.phase == FAILED
+        assert homing.status.message == 'cannot set the zero: device busy'
+    else:
+        assert [z for z in zeros if z is not None] == [1e-3] and backend.zero == 1e-3
+        assert homing.homed_here and homing.status.success
+    assert_allclose(homing.status.index_position, 1e-3)
+
+
+def test_axis_homing_end_fails_the_run_with_the_reason_once():
+    homing = AxisHoming()
+    homing.end(0.0, 'nothing to end')
+    assert homing.status is None
+    homing.begin(0.0, 0.0, -1, HomingSettings())
+    homing.end(0.1, 'stopped')
+    assert homing.status.phase == FAILED and homing.status.message == 'stopped'
+    assert not homing.searching and not homing.homed_here
+    _, ticket = homing.begin(0.0, 0.2, 1, HomingSettings())
+    assert ticket.homing_id == 2 and ticket.start_time == 0.2

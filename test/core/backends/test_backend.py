@@ -8,11 +8,11 @@ import math
 
 import numpy as np
 from numpy.testing import assert_allclose
-from piezoworm_ros.core.axis.sample_batch import run_samples_per_sample
 from piezoworm_ros.core.backends.base import (ACTIVE, AxisBackend, BackendStatus, HookResult,
                                               INACTIVE, load_backend, Reading,
                                               STATUS_INDEX_LATCHED, STATUS_WATCHDOG_TRIPPED,
                                               UNCONFIGURED)
+from piezoworm_ros.core.backends.sample_batch import run_samples_per_sample
 from piezoworm_ros.core.backends.sim import SimulatedBackend
 from piezoworm_ros.core.control.controller import CompositeController
 from piezoworm_ros.core.errors import BackendError

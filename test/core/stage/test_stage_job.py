@@ -13,7 +13,7 @@ import dataclasses
 import math
 
 import numpy as np
-from piezoworm_ros.core.axis.loop import MODE_FAULT, MODE_HOLDING, MODE_TRACKING
+from piezoworm_ros.core.axis.interface import MODE_FAULT, MODE_HOLDING, MODE_TRACKING
 from piezoworm_ros.core.planning.planner import MoveLimits, PlanningError, TimedProfile
 from piezoworm_ros.core.planning.stage_plan import plan_stage_move, plan_stage_profile
 from piezoworm_ros.core.stage.job import (AxisView, Feedback, Finish, JobSettings, SampleBlock,

@@ -1,0 +1,233 @@
+"""
+The reference one axis follows: hold, setpoint, move, stop, streamed trajectory, homing.
+
+ROS-free. :class:`ReferenceGenerator` holds the source the reference comes from now and
+samples it for every sample of a batch; a newer streamed trajectory is spliced into the one
+in progress from its first point's time on (see docs/axis_loop.md).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+from piezoworm_ros.core.axis.interface import MODE_HOLDING, MODE_MOVING, MODE_TRACKING
+from piezoworm_ros.core.axis.limits import LoopLimits
+from piezoworm_ros.core.planning.planner import (MoveLimits, plan_move, plan_stop, PlanningError,
+                                                 TimedProfile)
+
+HOLD, SETPOINT, PROFILE, TRAJECTORY = 'hold', 'setpoint', 'profile', 'trajectory'
+#: How much of a streamed trajectory's past the reference keeps (state_at looks 1 ms back), s.
+TRAJECTORY_MEMORY = 0.1
+
+
+def check_not_ended(end_time: float, now: float) -> None:
+    """Refuse a trajectory that ends at ``end_time`` before ``now`` (loop time, s)."""
+    if end_time < now:
+        raise PlanningError(f'trajectory ends at t = {end_time:.6g} s, before now '
+                            f'({now:.6g} s on the loop time base)')
+
+
+def streamed_trajectory(times: Any, positions: Any, limits: LoopLimits,
+                        axis: str) -> TimedProfile:
+    """
+    Return a streamed trajectory as a profile, checked: finite, increasing, travel, speed.
+
+    The speed has 1e-4 to spare (a sender that plans at the limit rounds its times to the
+    nanosecond); the acceleration is the sender's business (finite differences of sparse
+    chunks would refuse good joins), hence a practically infinite one.
+    """
+    pos = np.asarray(positions, dtype=float).reshape(-1, 1)
+    return TimedProfile(np.asarray(times, dtype=float), pos,
+                        limits=[MoveLimits(limits.max_velocity * (1 + 1e-4), 1e12)],
+                        travel=[(limits.travel_min, limits.travel_max)],
+                        axis_names=[axis])
+
+
+class _Chain:
+    """MoveProfiles one after the other (a stop, then a move)."""
+
+    def __init__(self, *profiles: Any) -> None:
+        self.profiles = profiles
+        self.end_time = profiles[-1].end_time
+        self.end_position = profiles[-1].end_position
+
+    def sample(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        t = np.asarray(t, dtype=float)
+        pos, vel, acc = (np.array(a, dtype=float) for a in self.profiles[0].sample(t))
+        for prof in self.profiles[1:]:
+            mask = t >= prof.start_time
+            if np.any(mask):
+                p, v, a = prof.sample(t[mask])
+                pos[mask], vel[mask], acc[mask] = p, v, a
+        return pos, vel, acc
+
+
+class ReferenceGenerator:
+    """All reference sources of one axis; sampled by the loop thread only."""
+
+    def __init__(self, position: float, limits: LoopLimits, sample_time: float) -> None:
+        self.kind = HOLD
+        self.hold_position = float(position)
+        self.limits = limits
+        self.sample_time = sample_time
+        self.profile: Any = None          # MoveProfile or _Chain
+        self.trajectory: TimedProfile | None = None
+        self.pending: TimedProfile | None = None   # trajectory waiting for its first time
+        self.sp_pos = self.sp_vel = self.sp_target = 0.0
+        self.sp_vmax = limits.max_velocity
+        self.last = float(position)
+
+    # -- what the reference is doing at time t ------------------------------------------
+    def state_at(self, t: float) -> tuple[float, float, float]:
+        """Return the reference (position, velocity, acceleration) at loop time ``t``."""
+        if self.kind == PROFILE:
+            p, v, a = self.profile.sample(np.array([t]))
+            return float(p[0]), float(v[0]), float(a[0])
+        if self.kind == TRAJECTORY:
+            h = 1e-3
+            p = self.trajectory.sample(np.array([t - h, t, t + h]))[0]
+            return float(p[1]), float((p[2] - p[0]) / (2 * h)), \
+                float((p[2] - 2 * p[1] + p[0]) / h ** 2)
+        if self.kind == SETPOINT:
+            return self.sp_pos, self.sp_vel, 0.0
+        return self.hold_position, 0.0, 0.0
+
+    @property
+    def mode(self) -> int:
+        if self.kind == PROFILE:
+            return MODE_MOVING
+        if self.kind in (TRAJECTORY, SETPOINT) or self.pending is not None:
+            return MODE_TRACKING
+        return MODE_HOLDING
+
+    # -- source changes (loop thread) ----------------------------------------------------
+    def hold(self, position: float) -> None:
+        self.kind, self.hold_position = HOLD, float(position)
+        self.last = self.hold_position
+        self.profile = self.trajectory = self.pending = None
+
+    def _moving_state(self, t: float) -> tuple[float, float, float]:
+        p, v, a = self.state_at(t)
+        if abs(v) < 1e-12:
+            v = 0.0
+        return p, v, a
+
+    def move(self, t: float, target: float, limits: MoveLimits) -> Any:
+        p, v, a = self._moving_state(t)
+        if v != 0.0:
+            stop = plan_stop(p, v, a, limits, t)
+            prof = _Chain(stop, plan_move(stop.end_position, target, limits, stop.end_time))
+        else:
+            prof = plan_move(p, target, limits, t)
+        self.kind, self.profile = PROFILE, prof
+        self.trajectory = self.pending = None
+        return prof
+
+    def follow(self, profile: Any) -> None:
+        """
+        Follow ``profile``, then hold where it ends.
+
+        ``profile`` is anything with ``sample``, ``end_time``, ``end_position``, e.g. a
+        homing search.
+        """
+        self.kind, self.profile = PROFILE, profile
+        self.trajectory = self.pending = None
+
+    def stop(self, t: float, limits: MoveLimits) -> Any:
+        p, v, a = self._moving_state(t)
+        prof = plan_stop(p, v, a, limits, t)
+        self.kind, self.profile = PROFILE, prof
+        self.trajectory = self.pending = None
+        return prof
+
+    def setpoint(self, t: float, target: float, max_velocity: float) -> None:
+        p, v, _ = self._moving_state(t)
+        if self.kind != SETPOINT:
+            self.sp_pos, self.sp_vel = p, v
+        self.kind, self.sp_target, self.sp_vmax = SETPOINT, float(target), max_velocity
+        self.profile = self.trajectory = self.pending = None
+
+    def add_trajectory(self, t: float, newer: TimedProfile, jump_limit: float) -> None:
+        if self.kind == TRAJECTORY:
+            # the past beyond TRAJECTORY_MEMORY is dropped (splicing stays O(chunk))
+            spliced = self.trajectory.spliced(newer, t - TRAJECTORY_MEMORY)
+            if newer.start_time < t:
+                # it arrived after its first point: the splice moves the reference at once
+                # by what the two disagree on now (nothing for a late chunk of one plan)
+                self._check_join(t, t, spliced, newer, jump_limit)
+            self.trajectory = spliced
+            return
+        if self.pending is not None:
+            newer = self.pending.spliced(newer)
+        t_switch = max(t, newer.start_time)
+        self._check_join(t, t_switch, newer, newer, jump_limit)
+        if newer.start_time <= t:
+            self.kind, self.trajectory = TRAJECTORY, newer
+            self.profile = None
+            self.pending = None
+        else:
+            self.pending = newer
+
+    def _check_join(self, t: float, t_switch: float, joined: TimedProfile,
+                    newer: TimedProfile, jump_limit: float) -> None:
+        """Refuse ``newer`` if ``joined`` steps the reference by more than ``jump_limit``."""
+        p_now = self.state_at(t_switch)[0] if t_switch > t else self.state_at(t)[0]
+        jump = abs(float(joined.sample(t_switch)[0]) - p_now)
+        if jump > jump_limit:
+            late = f' (it arrived {t - newer.start_time:.3g} s after its first point)' if (
+                newer.start_time < t) else ''
+            raise PlanningError(
+                f'trajectory starts {jump:.3g} m away from the reference ({p_now:.9g} m) at '
+                f't = {t_switch:.6g} s{late}; more than join_tolerance {jump_limit:.3g} m')
+
+    # -- sampling --------------------------------------------------------------------------
+    def sample(self, times: np.ndarray) -> list[float]:
+        """Return the reference at each sample time of a batch (loop thread)."""
+        if self.pending is not None and times[-1] >= self.pending.start_time:
+            split = int(np.searchsorted(times, self.pending.start_time))
+            first = self.sample(times[:split]) if split > 0 else []
+            self.kind, self.trajectory, self.pending = TRAJECTORY, self.pending, None
+            self.profile = None
+            return first + self.sample(times[split:])
+        kind = self.kind
+        if kind == HOLD:
+            out = [self.hold_position] * len(times)
+        elif kind == PROFILE:
+            prof = self.profile
+            pos = prof.sample(times)[0]
+            out = pos.tolist()
+            if times[-1] >= prof.end_time:
+                self.hold(prof.end_position)
+        elif kind == TRAJECTORY:
+            traj = self.trajectory
+            out = traj.sample(times)[0].tolist()
+            if times[-1] >= traj.end_time:
+                self.hold(float(traj.positions[-1, 0]))   # the stream ran dry
+        else:
+            out = self._limit(len(times))
+        if out:
+            self.last = out[-1]
+        return out
+
+    def _limit(self, n: int) -> list[float]:
+        """Rate- and acceleration-limited approach to the setpoint, one step per sample."""
+        p, v, target = self.sp_pos, self.sp_vel, self.sp_target
+        vmax, amax, dt = self.sp_vmax, self.limits.max_acceleration, self.sample_time
+        dv = amax * dt
+        out = [0.0] * n
+        for i in range(n):
+            d = target - p
+            if abs(d) <= abs(v) * dt + 0.5 * dv * dt and abs(v) <= dv:
+                p, v = target, 0.0
+            else:
+                v_des = math.copysign(min(vmax, math.sqrt(2.0 * amax * abs(d))), d)
+                v_new = v + min(max(v_des - v, -dv), dv)
+                p += 0.5 * (v + v_new) * dt
+                v = v_new
+            out[i] = p
+        self.sp_pos, self.sp_vel = p, v
+        if p == target and v == 0.0:
+            self.hold(target)
+        return out
