@@ -19,8 +19,8 @@ from typing import TYPE_CHECKING
 
 from piezoworm_interfaces.action import Home, MoveAxis
 from piezoworm_ros.core.axis.homing import HomingSettings
-from piezoworm_ros.core.axis.loop import (HOMING_WHILE_MOVING, MODE_MOVING, MODE_TRACKING,
-                                          not_homed_reason)
+from piezoworm_ros.core.axis.interface import MODE_MOVING, MODE_TRACKING
+from piezoworm_ros.core.axis.supervisor import HOMING_WHILE_MOVING, not_homed_reason
 from piezoworm_ros.core.errors import ParameterError, PiezowormError
 from piezoworm_ros.ros.context import ACTION_RESULT_TIMEOUT
 import rclpy

@@ -27,13 +27,16 @@ import signal
 import sys
 import time
 
-from piezoworm_ros.core.axis.loop import (check_not_ended, LoopLimits, LoopStats, MODE_DISABLED,
-                                          MODE_TRACKING, MotionRefused, Snapshot)
+from piezoworm_ros.core.axis.interface import CHUNK_QUEUE_DEPTH, MODE_DISABLED, MODE_TRACKING
+from piezoworm_ros.core.axis.limits import LoopLimits
+from piezoworm_ros.core.axis.loop import Snapshot
 from piezoworm_ros.core.axis.loop_process import LoopConfig, LoopProcess, RemoteBackend, RemoteLoop
+from piezoworm_ros.core.axis.pacer import LoopStats
+from piezoworm_ros.core.axis.reference import check_not_ended
+from piezoworm_ros.core.axis.supervisor import MotionRefused
 from piezoworm_ros.core.backends.base import AxisBackend, load_backend
 from piezoworm_ros.core.errors import ParameterError, PiezowormError
 from piezoworm_ros.core.model.params import AxisParameters
-from piezoworm_ros.core.stage.job import CHUNK_QUEUE_DEPTH
 from piezoworm_ros.nodes.axis_actions import AxisActions
 from piezoworm_ros.nodes.axis_outputs import AxisOutputs
 from piezoworm_ros.nodes.parameters import axis_config, axis_schema, BACKEND_SPEC, LIVE_GROUPS

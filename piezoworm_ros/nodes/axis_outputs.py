@@ -21,11 +21,11 @@ from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 import numpy as np
 from piezoworm_interfaces.msg import AxisSamples, AxisState
-from piezoworm_ros.core.axis.loop import (MODE_DISABLED, MODE_FAULT, MODE_HOLDING, MODE_NAMES,
-                                          Snapshot)
+from piezoworm_ros.core.axis.interface import (IDLE_AFTER, MODE_DISABLED, MODE_FAULT, MODE_HOLDING,
+                                               MODE_NAMES)
+from piezoworm_ros.core.axis.loop import Snapshot
 from piezoworm_ros.core.axis.loop_process import RemoteLoop
 from piezoworm_ros.core.errors import PiezowormError
-from piezoworm_ros.core.stage.job import IDLE_AFTER
 from piezoworm_ros.ros.stamps import time_from_ns
 import rclpy
 from sensor_msgs.msg import JointState

@@ -8,7 +8,8 @@ import time
 
 from numpy.testing import assert_allclose
 from piezoworm_ros.core.axis.homing import HomingSearch, HomingSettings
-from piezoworm_ros.core.axis.loop import AxisLoop, MODE_FAULT
+from piezoworm_ros.core.axis.interface import MODE_FAULT
+from piezoworm_ros.core.axis.loop import AxisLoop
 from piezoworm_ros.core.backends.device import DeviceBackend
 from piezoworm_ros.core.control.controller import CompositeController, controller_step
 from piezoworm_ros.core.device import protocol as dp
