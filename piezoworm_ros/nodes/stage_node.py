@@ -26,7 +26,9 @@ job, nothing waits on a service.
 through their own ``~/home`` actions (the goal's direction and velocity are passed on);
 it is refused while a job runs, and jobs are refused while it runs. It succeeds when every
 axis homed; otherwise its result names the axis that failed and why. A cancel or
-``~/stop`` ends it (the axis being homed stops, not homed).
+``~/stop`` ends it (the axis being homed stops, not homed). The sequence is
+:class:`~piezoworm_ros.core.stage.homing_sequence.HomingSequence`; the node carries out its
+actions.
 
 When an axis first reports, the node reads its limits from its parameter service; while the
 stage's own planning limits exceed an axis' limits, jobs are refused with that reason (and
