@@ -56,8 +56,8 @@ from piezoworm_ros.core.model.simulation import lower_axis_plant  # noqa: E402
 from piezoworm_ros.core.planning.paper_profiles import (regime_duration,  # noqa: E402
                                                         regime_profile)
 from piezoworm_ros.core.planning.stage_plan import TrackingAccumulator  # noqa: E402
+from piezoworm_ros.core.units import format_length as fmt_len  # noqa: E402
 from piezoworm_ros.emulator.process import EmulatorProcess  # noqa: E402
-from piezoworm_ros.lab.bench import format_length as fmt_len  # noqa: E402
 from piezoworm_ros.lab.client import Result, StageClient, StageClientError  # noqa: E402
 from piezoworm_ros.lab.launch_free import NodeSet  # noqa: E402
 from piezoworm_ros.lab.recording import BagRecorder  # noqa: E402

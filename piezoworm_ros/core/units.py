@@ -1,10 +1,11 @@
 """
-Lengths and speeds typed by a person (``1mm``, ``500um``, ``20 nm``, ``1e-3``) to SI.
+Lengths and speeds typed by a person (``1mm``, ``500um``, ``20 nm``, ``1e-3``) to SI, and back.
 
 A bare number is SI (m, or m/s for a speed). A unit may follow, with or without a space:
 ``m``, ``mm``, ``um`` (also ``µm``, ``μm``), ``nm``; a speed may add ``/s``. Anything else
 (an unknown unit, an empty string, a non-finite number) is refused with a
-:class:`UnitError` that names the text and what is expected.
+:class:`UnitError` that names the text and what is expected. :func:`format_length` writes
+a length for a person (``0.001`` -> ``'1 mm'``).
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ import re
 
 from piezoworm_ros.core.errors import PiezowormError
 
-__all__ = ['LENGTH_UNITS', 'UnitError', 'parse_length', 'parse_speed']
+__all__ = ['LENGTH_UNITS', 'UnitError', 'format_length', 'parse_length', 'parse_speed']
 
 #: metres per unit
 LENGTH_UNITS = {'m': 1.0, 'mm': 1e-3, 'um': 1e-6, 'µm': 1e-6, 'μm': 1e-6, 'nm': 1e-9}
@@ -53,3 +54,15 @@ def parse_length(text: str) -> float:
 def parse_speed(text: str) -> float:
     """Parse a speed in m/s from ``text`` (``'1mm/s'`` or ``'1mm'`` -> 0.001, ``'1e-4'``)."""
     return _parse(text, 'speed', per_second=True)
+
+
+def format_length(value: float) -> str:
+    """Format a length in m as text in mm, um or nm with three significant digits."""
+    if not math.isfinite(value):
+        return str(value)
+    magnitude = abs(value)
+    if magnitude >= 1e-3:
+        return f'{value * 1e3:.3g} mm'
+    if magnitude >= 1e-6:
+        return f'{value * 1e6:.3g} um'
+    return f'{value * 1e9:.3g} nm'

@@ -46,17 +46,22 @@ import time as _time
 from typing import Any, Sequence
 
 import numpy as np
-from piezoworm_ros.core.control.controller import improved_parameters
+from piezoworm_ros.core.control.controller import improved_parameters, switching_aware_parameters
+from piezoworm_ros.core.control.ilc import ReferenceLearning
 from piezoworm_ros.core.control.linearise import dc_gain, discrete_plant_tf
 from piezoworm_ros.core.control.metrics import (peak_errors_at_and_between_switches, rms,
                                                 step_metrics, tracking_error)
-from piezoworm_ros.core.model.lab_model import model_parameters, MODELS, switching_aware_parameters
+from piezoworm_ros.core.model import simulation
+from piezoworm_ros.core.model.lab_model import model_parameters, MODELS
 from piezoworm_ros.core.model.params import AxisParameters
+from piezoworm_ros.core.model.plant import PiezowormPlant
+from piezoworm_ros.core.model.reference_model import replay
 from piezoworm_ros.core.planning.paper_profiles import (regime_duration, regime_profile,
                                                         sample_times, sine, step)
 from piezoworm_ros.core.planning.planner import MoveLimits, plan_move
+from piezoworm_ros.core.units import format_length
 
-__all__ = ['BenchResult', 'main', 'format_length', 'run_benchmark', 'run_regime']
+__all__ = ['BenchResult', 'main', 'run_benchmark', 'run_regime']
 
 EQ9_NUM = (0.0, 0.282, 0.363, 0.315, 0.139)
 EQ9_DEN = (1.0, -0.407, 0.436, 0.102, 0.544)
@@ -93,12 +98,6 @@ class BenchResult:
     traces: dict[str, Any] = field(default_factory=dict)
 
 
-def _simulation():
-    # Imported here so that ``--help`` and the table code work without compiling the model.
-    from piezoworm_ros.core.model import simulation
-    return simulation
-
-
 def _switches(trace) -> int:
     counts = np.asarray(trace.switch_count)
     return int(counts[-1] - counts[0]) if counts.size else 0
@@ -119,7 +118,7 @@ def _run_step_1um(params: AxisParameters, quick: bool) -> tuple[dict[str, Any], 
     duration = 0.06 if quick else 0.1
     metrics, measured, switches, traces = [], [], [], []
     for seed in SEEDS:
-        sim = _simulation().AxisSimulation(params, seed=seed)
+        sim = simulation.AxisSimulation(params, seed=seed)
         trace = sim.run(step(1e-6, duration, sim.sample_rate, delay=STEP_DELAY))
         metrics.append(step_metrics(trace.time, trace.position, 1e-6, step_time=STEP_DELAY,
                                     start_position=0.0))
@@ -147,7 +146,7 @@ def _run_step_100um(params: AxisParameters, quick: bool) -> tuple[dict[str, Any]
     duration = move.end_time + (0.05 if quick else 0.1)
     finals, switches, traces = [], [], []
     for seed in SEEDS:
-        sim = _simulation().AxisSimulation(params, seed=seed)
+        sim = simulation.AxisSimulation(params, seed=seed)
         reference = move.sample(sample_times(duration, sim.sample_rate))[0]
         trace = sim.run(reference)
         tail = int(round(FINAL_WINDOW * sim.sample_rate))
@@ -165,7 +164,7 @@ def _run_step_100um(params: AxisParameters, quick: bool) -> tuple[dict[str, Any]
 
 
 def _run_sine(params: AxisParameters, quick: bool) -> tuple[dict[str, Any], Any]:
-    sim = _simulation().AxisSimulation(params, seed=0)
+    sim = simulation.AxisSimulation(params, seed=0)
     duration = 1.0 if quick else 2.0
     trace = sim.run(sine(20e-6, 1.0, duration, sim.sample_rate))
     at, between = peak_errors_at_and_between_switches(trace.time, trace.error,
@@ -186,7 +185,7 @@ def run_regime(params: AxisParameters, scale: str, quick: bool) -> tuple[dict[st
     The figures are the ones ``piezoworm_bench`` reports (RMS of eq. 11 over the measured
     error, its true-position twin, extent, switches); the demo compares the ROS path to them.
     """
-    sim = _simulation().StageSimulation(params, params, seed=0)
+    sim = simulation.StageSimulation(params, params, seed=0)
     t, x, y = regime_profile(scale, params.sample_rate)
     extent = float(max(np.ptp(x), np.ptp(y)))
     if quick and scale == 'mm':
@@ -228,12 +227,10 @@ def run_ilc(params: AxisParameters, scale: str = 'um',
     (eq. 11) of those passes' errors about their mean error, the part of the error that
     differs from pass to pass.
     """
-    from piezoworm_ros.core.control.ilc import ReferenceLearning
-
     _, x, y = regime_profile(scale, params.sample_rate)
 
     def repeat(learn: bool) -> tuple[list[float], np.ndarray, np.ndarray]:
-        sim = _simulation().StageSimulation(params, params, seed=0)
+        sim = simulation.StageSimulation(params, params, seed=0)
         learn_x = ReferenceLearning(x, params.sample_rate, **ILC_SETTINGS)
         learn_y = ReferenceLearning(y, params.sample_rate, **ILC_SETTINGS)
         errors, ex, ey = [], [], []
@@ -266,9 +263,6 @@ def reference_integration(params: AxisParameters, samples: int = 300) -> dict[st
     replayed open loop through both integrators from the same initial state. Returns the
     RMS and maximum difference of slide position (m) and the switches covered.
     """
-    from piezoworm_ros.core.model.plant import PiezowormPlant
-    from piezoworm_ros.core.model.reference_model import replay
-
     move = plan_move(0.0, 100e-6, STEP_100UM_LIMITS, start_time=STEP_DELAY)
     rate = params.sample_rate
     duration = samples / rate
@@ -276,7 +270,7 @@ def reference_integration(params: AxisParameters, samples: int = 300) -> dict[st
              'sine_1hz_20um': sine(20e-6, 1.0, duration, rate)}
     out: dict[str, Any] = {}
     for name, reference in cases.items():
-        sim = _simulation().AxisSimulation(params, seed=0)
+        sim = simulation.AxisSimulation(params, seed=0)
         start = PiezowormPlant(params.plant, params.amplifier, params.sample_time)
         start.state[:], start.contact[:] = sim.plant.state, sim.plant.contact
         trace = sim.run(reference)
@@ -311,7 +305,6 @@ def run_benchmark(params: AxisParameters | None = None, quick: bool = False,
 
     """
     params = AxisParameters() if params is None else params
-    simulation = _simulation()
     summary: dict[str, Any] = {'plant_tf': _run_plant_tf(params)}
     traces: dict[str, Any] = {}
 
@@ -327,18 +320,6 @@ def run_benchmark(params: AxisParameters | None = None, quick: bool = False,
         params, seconds=1.0 if quick else 2.0, clock=_time.thread_time))
     summary['quick'] = bool(quick)
     return BenchResult(summary, traces if keep_traces else {})
-
-
-def format_length(value: float) -> str:
-    """Format a length in m as text in mm, um or nm with three significant digits."""
-    if not math.isfinite(value):
-        return str(value)
-    magnitude = abs(value)
-    if magnitude >= 1e-3:
-        return f'{value * 1e3:.3g} mm'
-    if magnitude >= 1e-6:
-        return f'{value * 1e6:.3g} um'
-    return f'{value * 1e9:.3g} nm'
 
 
 def _fmt_time(value: float) -> str:

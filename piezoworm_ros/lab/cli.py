@@ -28,7 +28,10 @@ import time
 from typing import Callable
 
 from piezoworm_ros.core.errors import PiezowormError
-from piezoworm_ros.core.units import parse_length, parse_speed
+from piezoworm_ros.core.units import format_length as fmt_len, parse_length, parse_speed
+
+# Each command imports what only it needs (ROS, numpy, rich, the client, the recorder, the
+# report) when it runs, so that `piezoworm --help` and a usage error answer at once.
 
 __all__ = ['main']
 
@@ -57,11 +60,6 @@ def _units(parse: Callable[[str], float]) -> Callable[[str], float]:
             raise argparse.ArgumentTypeError(str(exc)) from None
     convert.__name__ = parse.__name__.replace('parse_', '')
     return convert
-
-
-def _fmt(value: float) -> str:
-    from piezoworm_ros.lab.bench import format_length
-    return format_length(value)
 
 
 def _console():
@@ -145,13 +143,14 @@ def _state_lines(snap) -> list[str]:
     lines = []
     for name, s in snap.axes.items():
         fault = f'  fault: {s.fault}' if s.fault else ''
-        lines.append(f'{name:<6} {mode_name(type(s), s.mode):<9} position {_fmt(s.position):>10}'
-                     f'  setpoint {_fmt(s.setpoint):>10}  error {_fmt(s.error):>10}'
+        lines.append(f'{name:<6} {mode_name(type(s), s.mode):<9}'
+                     f' position {fmt_len(s.position):>10}  setpoint {fmt_len(s.setpoint):>10}'
+                     f'  error {fmt_len(s.error):>10}'
                      f'  switches {s.switch_count}{"" if s.homed else "  not homed"}{fault}')
     st = snap.stage
     fault = f'  fault: {st.fault}' if st.fault else ''
-    lines.append(f'{"stage":<6} {snap.mode_name:<9} x {_fmt(st.x)}, y {_fmt(st.y)}'
-                 f'  tracking error {_fmt(st.tracking_error)}  last RMS {_fmt(st.rms_error)}'
+    lines.append(f'{"stage":<6} {snap.mode_name:<9} x {fmt_len(st.x)}, y {fmt_len(st.y)}'
+                 f'  tracking error {fmt_len(st.tracking_error)}  last RMS {fmt_len(st.rms_error)}'
                  f'  progress {st.progress:.0%}{fault}')
     return lines
 
@@ -228,10 +227,10 @@ def cmd_move(args) -> int:
                                + (args.y - start.setpoint_y) ** 2) ** 0.5)
         job = client.move_to_async(args.x, args.y, max_velocity=args.speed,
                                    tolerance=args.tolerance)
-        res = _run_job(client, job, f'move to ({_fmt(args.x)}, {_fmt(args.y)})',
+        res = _run_job(client, job, f'move to ({fmt_len(args.x)}, {fmt_len(args.y)})',
                        lambda fb: 1.0 - fb.remaining / distance)
-        print(f'{res.message}: at ({_fmt(res.final_x)}, {_fmt(res.final_y)}), error '
-              f'{_fmt(res.final_error)}, {res.elapsed:.3f} s')
+        print(f'{res.message}: at ({fmt_len(res.final_x)}, {fmt_len(res.final_y)}), error '
+              f'{fmt_len(res.final_error)}, {res.elapsed:.3f} s')
     return 0
 
 
@@ -244,7 +243,7 @@ def cmd_follow(args) -> int:
         job = client.follow_async((t, x, y))
         res = _run_job(client, job, f'{Path(args.file).name} ({t[-1] - t[0]:.3g} s)',
                        lambda fb: fb.progress)
-        print(f'{res.status}: RMS {_fmt(res.rms_error)}, max {_fmt(res.max_error)} (eq. 11) '
+        print(f'{res.status}: RMS {fmt_len(res.rms_error)}, max {fmt_len(res.max_error)} (eq. 11) '
               f'over {res.duration:.3g} s, {res.samples} samples')
     return 0
 

@@ -31,8 +31,24 @@ import time
 from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
+from piezoworm_interfaces.action import FollowProfile, Home, MoveStage
+from piezoworm_interfaces.msg import AxisState, StageState
 from piezoworm_ros.core.errors import PiezowormError
 from piezoworm_ros.core.parameters import jerk_limit
+from piezoworm_ros.core.planning.planner import MoveLimits, PlanningError, time_parameterise_path
+from piezoworm_ros.ros.action_client import ActionClient
+from piezoworm_ros.ros.context import destroy_waitables, NodeSpinner
+from piezoworm_ros.ros.stamps import seconds, to_duration
+from rcl_interfaces.msg import ParameterType
+from rcl_interfaces.srv import GetParameters
+import rclpy
+from rclpy.action import get_action_names_and_types
+from rclpy.context import Context
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rclpy.signals import SignalHandlerOptions
+from std_msgs.msg import String
+from std_srvs.srv import Trigger
+from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 __all__ = ['Job', 'Result', 'StageClient', 'StageClientError', 'StageSnapshot',
            'trajectory_from_arrays']
@@ -136,8 +152,6 @@ def trajectory_from_arrays(t: Sequence[float], x: Sequence[float], y: Sequence[f
         If the arrays are not one-dimensional of one length, or hold a non-finite value.
 
     """
-    from piezoworm_ros.ros.stamps import to_duration
-    from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
     try:
         arrays = [np.asarray(a, dtype=float) for a in (t, x, y)]
     except (TypeError, ValueError):
@@ -157,32 +171,7 @@ def trajectory_from_arrays(t: Sequence[float], x: Sequence[float], y: Sequence[f
 
 
 def _trajectory_duration(msg) -> float:
-    from piezoworm_ros.ros.stamps import seconds
     return seconds(msg.points[-1].time_from_start) if msg.points else 0.0
-
-
-class Spinner:
-    """
-    Spins one node's executor in a daemon thread until :meth:`stop` (a ``SpinThread``).
-
-    The executor is the events executor where rclpy has it: a client or a recorder takes in
-    the axes' 200 Hz states, and during a 20 s profile the single-threaded executor made
-    ``piezoworm follow`` take 15 % of a core and ``piezoworm record`` 18-20 %, this one 7-8 %
-    and 9-10 %.
-    """
-
-    def __init__(self, node, context, name: str) -> None:
-        from piezoworm_ros.ros.context import events_executor, SpinThread
-        self.executor = events_executor(context)
-        self.executor.add_node(node)
-        self._node = node
-        self._thread = SpinThread(self.executor, name)
-
-    def stop(self) -> None:
-        """Stop spinning and wait for the thread; the node can be destroyed after this."""
-        self._thread.stop()
-        self.executor.remove_node(self._node)
-        self.executor.shutdown(timeout_sec=0.0)
 
 
 class Job:
@@ -369,15 +358,6 @@ class StageClient:
     def __init__(self, stage: str = 'stage', axes: Sequence[str] = ('x', 'y'),
                  timeout: float = DEFAULT_TIMEOUT, node_name: str = 'piezoworm_client',
                  axis_states: bool = True) -> None:
-        from piezoworm_interfaces.action import FollowProfile, MoveStage
-        from piezoworm_interfaces.msg import AxisState, StageState
-        from piezoworm_ros.ros.action_client import ActionClient
-        import rclpy
-        from rclpy.context import Context
-        from rclpy.qos import QoSProfile, ReliabilityPolicy
-        from rclpy.signals import SignalHandlerOptions
-        from std_msgs.msg import String
-
         os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
         self.stage_name = stage.strip('/')
         self.axes = tuple(axes)
@@ -414,7 +394,7 @@ class StageClient:
             # discovered again on every call, and stop() should not wait for that
             self._services: dict[str, Any] = {}
             self._services_lock = threading.Lock()
-            self._spinner = Spinner(self.node, self._context, 'piezoworm_client')
+            self._spinner = NodeSpinner(self.node, self._context, 'piezoworm_client')
         except Exception:
             self._context.try_shutdown()
             raise
@@ -454,7 +434,6 @@ class StageClient:
             return
         self._closed = True
         self._spinner.stop()
-        from piezoworm_ros.ros.context import destroy_waitables
         destroy_waitables(self.node)
         self.node.destroy_node()
         self._context.try_shutdown()
@@ -512,8 +491,6 @@ class StageClient:
         Returns the state. Raises :class:`StageClientError` after ``timeout`` s (default:
         the client's), naming what is missing, or the stage's fault.
         """
-        from piezoworm_interfaces.msg import StageState
-        from std_srvs.srv import Trigger
         timeout = self.timeout if timeout is None else float(timeout)
         deadline = time.monotonic() + timeout
         for client in (self._move, self._follow):
@@ -605,7 +582,6 @@ class StageClient:
     def move_to_async(self, x: float, y: float, max_velocity: float = 0.0,
                       tolerance: float = 0.0) -> Job:
         """Start a coordinated XY move to (x, y) m; see :meth:`move_to`."""
-        from piezoworm_interfaces.action import MoveStage
         try:
             goal = MoveStage.Goal(x=float(x), y=float(y), max_velocity=float(max_velocity),
                                   tolerance=float(tolerance))
@@ -626,8 +602,6 @@ class StageClient:
         return self._wait(self.move_to_async(x, y, max_velocity, tolerance), timeout)
 
     def _profile_goal(self, profile):
-        from piezoworm_interfaces.action import FollowProfile
-        from trajectory_msgs.msg import JointTrajectory
         if isinstance(profile, JointTrajectory):
             msg = profile
         elif isinstance(profile, np.ndarray) and profile.ndim == 2 and profile.shape[1] == 3:
@@ -669,8 +643,6 @@ class StageClient:
         ``points`` is an (N, 2) array (m), ``speed`` m/s: stop-at-corner timing within the
         stage's axis limits (read from the stage's parameters).
         """
-        from piezoworm_ros.core.planning.planner import (MoveLimits, PlanningError,
-                                                         time_parameterise_path)
         params = self._stage_parameters(
             [f'{a}.{p}' for a in self.axes for p in ('max_velocity', 'max_acceleration',
                                                      'max_jerk')] + ['point_period'])
@@ -703,9 +675,6 @@ class StageClient:
 
     def home_async(self, direction: int = 0, max_velocity: float = 0.0) -> Job:
         """Start homing; see :meth:`home`."""
-        from piezoworm_interfaces.action import Home
-        from rclpy.action import get_action_names_and_types
-        from std_srvs.srv import Trigger
         name = self._name('home')
 
         def offered():
@@ -723,7 +692,6 @@ class StageClient:
         if kind == 'service':
             return self._call_trigger(Trigger, name, 'home')
         if self._home_action is None:
-            from piezoworm_ros.ros.action_client import ActionClient
             self._home_action = ActionClient(self.node, Home, name)
         return self._send(self._home_action, Home.Goal(direction=int(direction),
                                                        max_velocity=float(max_velocity)),
@@ -774,12 +742,9 @@ class StageClient:
 
     def stop(self, timeout: float | None = None) -> Result:
         """Abort the stage's job and hold (``/<stage>/stop``); the service's answer."""
-        from std_srvs.srv import Trigger
         return self._call_trigger(Trigger, self._name('stop'), 'stop').result(timeout)
 
     def _stage_parameters(self, names: Sequence[str]) -> dict[str, Any]:
-        from rcl_interfaces.msg import ParameterType
-        from rcl_interfaces.srv import GetParameters
         cli = self.node.create_client(GetParameters, self._name('get_parameters'))
         try:
             if not cli.wait_for_service(timeout_sec=min(self.timeout, DISCOVERY_TIMEOUT)):

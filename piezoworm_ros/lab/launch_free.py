@@ -36,6 +36,12 @@ import tempfile
 import time
 from typing import Any, Callable, Mapping
 
+from ament_index_python.packages import get_package_prefix
+import rclpy
+from rclpy.context import Context
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+
 PACKAGE = 'piezoworm_ros'
 READY_TIMEOUT = 60.0  # s
 
@@ -47,7 +53,6 @@ __all__ = ['NodeProcess', 'NodeSet', 'executable_path', 'format_parameter', 'nod
 def executable_path(executable: str) -> Path:
     """Return the path of console script ``<prefix of piezoworm_ros>/lib/piezoworm_ros/<exe>``."""
     try:
-        from ament_index_python.packages import get_package_prefix
         prefix = Path(get_package_prefix(PACKAGE))
     except Exception:  # not found through the ament index: this checkout's install/
         prefix = Path(__file__).resolve().parent.parent / 'install' / PACKAGE
@@ -144,11 +149,6 @@ def wait_for_message(topic: str, timeout: float, msg_type=None,
     Uses its own rclpy context, so it works whether or not the caller initialised rclpy.
     ``alive()`` returning False ends the wait early (the publisher's process died).
     """
-    import rclpy
-    from rclpy.context import Context
-    from rclpy.executors import SingleThreadedExecutor
-    from rclpy.qos import QoSProfile, ReliabilityPolicy
-
     context = Context()
     rclpy.init(context=context)
     got = []

@@ -1,5 +1,5 @@
 """
-Record the stage's topics to a rosbag2 directory in MCAP storage, and read one back.
+Record the stage's topics to a rosbag2 directory in MCAP storage.
 
     from piezoworm_ros.lab.recording import BagRecorder
     with BagRecorder('run1') as rec:    # records until the block ends
@@ -8,10 +8,11 @@ Record the stage's topics to a rosbag2 directory in MCAP storage, and read one b
 
 The bag is written with ``rosbags`` (pure Python, maintained; it writes the rosbag2
 directory itself, ``metadata.yaml`` included, with the MCAP storage plugin and each topic's
-message definition embedded as its schema, and reads it back through the same type system),
-so ``ros2 bag info/play``, PlotJuggler and Foxglove open it. Messages are taken raw (CDR, as
-published; no deserialisation in the recorder), stamped with their receive time and written by
-a writer thread, so that a subscription callback never waits for the disk.
+message definition embedded as its schema), so ``ros2 bag info/play``, PlotJuggler and
+Foxglove open it; :mod:`piezoworm_ros.lab.bag` reads it back through the same type system.
+Messages are taken raw (CDR, as published; no deserialisation in the recorder), stamped with
+their receive time and written by a writer thread, so that a subscription callback never
+waits for the disk.
 
 What is recorded (:func:`wanted_topics`): per axis ``/<axis>/samples`` (every control
 sample, once the axis node publishes it), ``/<axis>/state`` and ``/<axis>/trajectory`` (the
@@ -27,25 +28,29 @@ then on. Each subscription has the reliability of the topic's publishers and a d
 from __future__ import annotations
 
 import importlib
+import json
 import os
 from pathlib import Path
 import queue
 import shutil
 import threading
 import time
-from typing import Callable, Iterable, Iterator, Sequence
+from typing import Callable, Iterable, Sequence
 
-from piezoworm_ros.lab.client import Spinner
+from ament_index_python.packages import get_package_share_directory
+from piezoworm_ros.lab.bag import ACTIONS, bag_typestore, RecordingError
+from piezoworm_ros.lab.report import default_report_dir, write_report
+from piezoworm_ros.ros.context import NodeSpinner
+import rclpy
+from rclpy.context import Context
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.signals import SignalHandlerOptions
+from rosbags.rosbag2 import StoragePlugin, Writer, WriterError
 
-__all__ = ['BagRecorder', 'RecordingError', 'bag_typestore', 'read_bag', 'wanted_topics']
+__all__ = ['BagRecorder', 'wanted_topics']
 
 SCAN_PERIOD = 0.5  # s between scans of the ROS graph for topics to record
 QUEUE_DEPTH = 1000  # messages a subscription keeps while the recorder catches up
-ACTIONS = ('move_to', 'follow_profile', 'home')
-
-
-class RecordingError(RuntimeError):
-    """A bag cannot be written or read."""
 
 
 def wanted_topics(axes: Sequence[str] = ('x', 'y'), stage: str = 'stage') -> list[str]:
@@ -57,26 +62,6 @@ def wanted_topics(axes: Sequence[str] = ('x', 'y'), stage: str = 'stage') -> lis
     topics += [f'/{stage}/{action}/_action/{stream}' for action in ACTIONS
                for stream in ('status', 'feedback')]
     return topics
-
-
-def bag_typestore():
-    """
-    Return the rosbags type store of ROS 2 Jazzy plus ``piezoworm_interfaces``.
-
-    The project's messages are read from their installed ``.msg`` files, so that the bag
-    embeds the real definitions.
-    """
-    from ament_index_python.packages import get_package_share_directory
-    from rosbags.typesys import get_types_from_msg, get_typestore, Stores
-
-    store = get_typestore(Stores.ROS2_JAZZY)
-    share = Path(get_package_share_directory('piezoworm_interfaces')) / 'msg'
-    types = {}
-    for path in sorted(share.glob('*.msg')):
-        types.update(get_types_from_msg(path.read_text(),
-                                        f'piezoworm_interfaces/msg/{path.stem}'))
-    store.register(types)
-    return store
 
 
 def _message_class(type_name: str):
@@ -98,9 +83,6 @@ def action_feedback_definition(type_name: str) -> tuple[str, str]:
     type after a separator line), made from the installed ``.action`` file; the hash is
     rosidl's own, from the installed type description (``<Action>.json``).
     """
-    import json
-
-    from ament_index_python.packages import get_package_share_directory
     pkg, _, name = type_name.split('/')
     action = name[:-len('_FeedbackMessage')]
     share = Path(get_package_share_directory(pkg)) / 'action'
@@ -138,8 +120,6 @@ class BagRecorder:
                  stage: str = 'stage', topics: Iterable[str] | None = None,
                  on_topic: Callable[[str, str], None] | None = None,
                  replace: bool = False) -> None:
-        from rosbags.rosbag2 import StoragePlugin, Writer, WriterError
-
         self.path = Path(path)
         self.axes, self.stage = tuple(axes), stage
         if replace and (self.path / 'metadata.yaml').is_file():
@@ -167,10 +147,6 @@ class BagRecorder:
     # ------------------------------------------------------------------ ROS side
 
     def _start_node(self) -> None:
-        import rclpy
-        from rclpy.context import Context
-        from rclpy.signals import SignalHandlerOptions
-
         os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
         self._context = Context()
         # the caller decides what SIGINT/SIGTERM do (piezoworm record: close the bag)
@@ -181,10 +157,9 @@ class BagRecorder:
         self._subscriptions = {}
         self._scan()
         self._timer = self.node.create_timer(SCAN_PERIOD, self._scan)
-        self._spinner = Spinner(self.node, self._context, 'bag_recorder')
+        self._spinner = NodeSpinner(self.node, self._context, 'bag_recorder')
 
     def _qos(self, topic: str):
-        from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
         infos = self.node.get_publishers_info_by_topic(topic)
         reliable = bool(infos) and all(
             i.qos_profile.reliability == ReliabilityPolicy.RELIABLE for i in infos)
@@ -275,7 +250,6 @@ class BagRecorder:
 
     def close_with_report(self) -> str:
         """Close the bag, write its report beside it; a line saying where both are."""
-        from piezoworm_ros.lab.report import default_report_dir, write_report
         total = sum(self.close().values())
         index = write_report(self.path, default_report_dir(self.path), self.axes, self.stage)
         return f'bag {self.path} ({total} messages), report {index}'
@@ -285,23 +259,3 @@ class BagRecorder:
 
     def __exit__(self, *exc) -> None:
         self.close()
-
-
-def read_bag(path: str | os.PathLike,
-             topics: Iterable[str] | None = None) -> Iterator[tuple[str, int, object]]:
-    """
-    Yield ``(topic, receive time ns, message)`` of a bag in time order.
-
-    Messages are deserialised with the definitions embedded in the bag (``rosbags`` message
-    classes, with the fields of the ROS messages).
-    """
-    from rosbags.highlevel import AnyReader, AnyReaderError
-    from rosbags.rosbag2 import ReaderError
-    try:
-        with AnyReader([Path(path)], default_typestore=bag_typestore()) as reader:
-            wanted = None if topics is None else set(topics)
-            conns = [c for c in reader.connections if wanted is None or c.topic in wanted]
-            for conn, stamp, raw in reader.messages(connections=conns):
-                yield conn.topic, stamp, reader.deserialize(raw, conn.msgtype)
-    except (AnyReaderError, ReaderError, FileNotFoundError) as exc:
-        raise RecordingError(f'{path}: not a readable bag ({exc})') from None

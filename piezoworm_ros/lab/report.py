@@ -28,7 +28,9 @@ from pathlib import Path
 from typing import Sequence
 
 import numpy as np
-from piezoworm_ros.lab.recording import ACTIONS, read_bag, RecordingError
+from piezoworm_ros.core.planning.stage_plan import TrackingAccumulator
+from piezoworm_ros.core.units import format_length
+from piezoworm_ros.lab.bag import ACTIONS, read_bag, RecordingError
 
 __all__ = ['AxisSeries', 'Job', 'default_report_dir', 'find_jobs', 'load_bag', 'write_report']
 
@@ -197,7 +199,6 @@ def _active_until(data: BagData, start: float) -> float:
 
 def tracking(x: AxisSeries, y: AxisSeries, t0: float, t1: float):
     """Return ``(times, eq. 11 errors, rms, max)`` of the x samples in [t0, t1] paired with y."""
-    from piezoworm_ros.core.planning.stage_plan import TrackingAccumulator
     acc = TrackingAccumulator(2, t0, t1, PAIR_TOLERANCE, keep=True)
     i = j = 0
     # feed both axes in time order, as they would arrive
@@ -291,7 +292,6 @@ def _plot_job(out: Path, job: Job, data: BagData) -> list[str]:
 
 
 def _fmt(value: float) -> str:
-    from piezoworm_ros.lab.bench import format_length
     return format_length(value) if math.isfinite(value) else '-'
 
 

@@ -32,8 +32,8 @@ def ros_context(args: Any = None, **init_kwargs: Any) -> Iterator[None]:
 
 
 #: s an action server keeps an ended goal (and its request: a profile of up to 100,000
-#: points) for a late result request. rclpy's default, 900 s, kept every profile of the last
-#: quarter hour, a heap whose full collections stopped the stage node for 200 ms.
+#: points) for a late result request: shorter than rclpy's 900 s, so that ended profiles do
+#: not grow the heap that full collections scan (docs/benchmarks.md, garbage collection).
 ACTION_RESULT_TIMEOUT = 60.0
 
 
@@ -41,10 +41,10 @@ def destroy_waitables(node: Node) -> None:
     """
     Destroy ``node``'s action clients and servers (call it before ``node.destroy_node()``).
 
-    ``Node.destroy_node`` leaves them to the garbage collector, which runs them down later
-    in whatever thread it happens to run in, after the context's end too; Fast DDS was seen
-    to deadlock there (deleting a reader of a participant that was shutting down). Call it
-    once no executor spins the node.
+    ``Node.destroy_node`` leaves them to the garbage collector, which may run them down in
+    any thread, after the context's end too, where Fast DDS can deadlock deleting a reader
+    of a participant that is shutting down (docs/reliability.md). Call it once no executor
+    spins the node.
     """
     for waitable in list(node.waitables):
         destroy = getattr(waitable, 'destroy', None)
@@ -56,10 +56,9 @@ def freeze_heap() -> None:
     """
     Take what the process has allocated so far out of the cycle collector's reach.
 
-    Call it once a node is up. rclpy, numpy, numba and the message types make a large heap,
-    and a full collection of it stopped the stage node for 200-250 ms in the middle of jobs
-    (seen with ``gc.callbacks``), long enough to send a job's first chunk after its start.
-    Objects made later are still collected.
+    Call it once a node is up. rclpy, numpy, numba and the message types make a large heap
+    whose full collections pause the node long enough to send a job's first chunk late
+    (docs/benchmarks.md, garbage collection). Objects made later are still collected.
     """
     gc.collect()
     gc.freeze()
@@ -69,11 +68,10 @@ class SpinThread:
     """
     Spin ``executor`` in a daemon thread of its own, in bounded spins, until :meth:`stop`.
 
-    Do not end an ``executor.spin()`` in another thread with ``executor.shutdown()``:
-    rclpy 7.1's ``shutdown`` does not wait for that spin, it destroys the guard condition the
-    spin waits on (the thread dies in ``gc.trigger``) and the callback in progress fails on
-    destroyed entities ("exception was never retrieved"). Stopped and joined here first,
-    nothing runs when the executor is shut down and its nodes are destroyed.
+    Do not end an ``executor.spin()`` in another thread with ``executor.shutdown()``: rclpy
+    7.1's ``shutdown`` does not wait for that spin but destroys the guard condition it waits
+    on, and the callback in progress then fails on destroyed entities. Stopped and joined
+    here first, nothing runs when the executor is shut down and its nodes are destroyed.
 
     Parameters
     ----------
@@ -104,12 +102,42 @@ def events_executor(context: Context | None = None) -> Executor:
     """
     Return rclpy's events executor where this rclpy has it, else the single-threaded one.
 
-    The events executor (C++) takes about a fifth of the single-threaded executor's CPU
-    time per message (figures for the client and the recorder at
-    :class:`piezoworm_ros.lab.client.Spinner`).
+    The events executor (C++) costs much less CPU time per message than the single-threaded
+    one (docs/benchmarks.md, stage, client and recorder CPU).
     """
     try:
         from rclpy.experimental import EventsExecutor
     except ImportError:
         return SingleThreadedExecutor(context=context)
     return EventsExecutor(context=context)
+
+
+class NodeSpinner:
+    """
+    Spin one node on an executor of its own (:func:`events_executor`) in a :class:`SpinThread`.
+
+    For a process that takes in many messages besides its own work, such as the lab client
+    and the bag recorder; :meth:`stop` ends it in the order :class:`SpinThread` asks for.
+
+    Parameters
+    ----------
+    node : rclpy.node.Node
+        The node to spin.
+    context : rclpy.context.Context
+        The node's context.
+    name : str
+        The thread's name.
+
+    """
+
+    def __init__(self, node: Node, context: Context, name: str) -> None:
+        self.executor = events_executor(context)
+        self.executor.add_node(node)
+        self._node = node
+        self._thread = SpinThread(self.executor, name)
+
+    def stop(self) -> None:
+        """Stop spinning and wait for the thread; the node can be destroyed after this."""
+        self._thread.stop()
+        self.executor.remove_node(self._node)
+        self.executor.shutdown(timeout_sec=0.0)

@@ -3,6 +3,8 @@
 import json
 import math
 
+from piezoworm_ros.core.control.controller import switching_aware_parameters
+from piezoworm_ros.core.model.lab_model import model_parameters
 from piezoworm_ros.lab import bench
 import pytest
 
@@ -156,8 +158,6 @@ def test_model_option_nests_the_same_layout(capsys, monkeypatch):
 
 def test_ilc_repeats_with_and_without_learning():
     """Pass 1 is the same run either way; later passes differ only by what was learnt."""
-    from piezoworm_ros.core.model.lab_model import model_parameters, switching_aware_parameters
-
     ilc = bench.run_ilc(switching_aware_parameters(model_parameters('ideal')), 'um', passes=2)
     assert ilc['passes'] == 2 and len(ilc['rms_error_m']) == 2
     assert len(ilc['rms_error_no_learning_m']) == 2

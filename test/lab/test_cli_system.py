@@ -17,8 +17,8 @@ from conftest import child_env, INSTALL_DIR, kill, REPO_ROOT
 import numpy as np
 from piezoworm_interfaces.msg import AxisState, StageState
 from piezoworm_ros.core.planning.paper_profiles import regime_profile
-from piezoworm_ros.lab.client import Spinner
-from piezoworm_ros.lab.recording import read_bag
+from piezoworm_ros.lab.bag import read_bag
+from piezoworm_ros.ros.context import NodeSpinner
 import pytest
 import rclpy
 from rclpy.context import Context
@@ -121,7 +121,7 @@ class StateCounter:
                                           lambda m, topic=topic: self._add(topic, m), qos)
         # the client's spinner (the events executor): the test process takes less of the
         # machine the nodes run on
-        self.spinner = Spinner(self.node, self.context, 'cli_test_counter')
+        self.spinner = NodeSpinner(self.node, self.context, 'cli_test_counter')
 
     def _add(self, topic, msg):
         with self.lock:

@@ -14,7 +14,8 @@ from action_msgs.msg import GoalStatus, GoalStatusArray
 import numpy as np
 from numpy.testing import assert_allclose
 from piezoworm_interfaces.msg import AxisSamples, AxisState, StageState
-from piezoworm_ros.lab.recording import BagRecorder, read_bag, RecordingError, wanted_topics
+from piezoworm_ros.lab.bag import read_bag, RecordingError
+from piezoworm_ros.lab.recording import BagRecorder, wanted_topics
 from piezoworm_ros.lab.report import write_report
 import pytest
 import rclpy

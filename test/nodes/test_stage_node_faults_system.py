@@ -14,8 +14,9 @@ import time
 from conftest import outcome, REPO_ROOT, stop_process
 import numpy as np
 from piezoworm_interfaces.msg import AxisState, StageState
-from piezoworm_ros.lab.client import Spinner, StageClient
+from piezoworm_ros.lab.client import StageClient
 from piezoworm_ros.lab.launch_free import child_pids, NodeSet
+from piezoworm_ros.ros.context import NodeSpinner
 from piezoworm_ros.ros.stamps import seconds
 import pytest
 import rclpy
@@ -46,7 +47,7 @@ class Watch:
             self.node.create_subscription(AxisState, f'/{a}/state',
                                           lambda m, a=a: self._on_state(a, m), qos)
         self.node.create_subscription(StageState, '/stage/state', self._on_stage, 10)
-        self.spinner = Spinner(self.node, self.context, 'stage_faults_watch')
+        self.spinner = NodeSpinner(self.node, self.context, 'stage_faults_watch')
 
     def _on_state(self, a, m):
         with self.lock:

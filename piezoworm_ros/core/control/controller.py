@@ -43,8 +43,11 @@ it for Python callers.
 
 from __future__ import annotations
 
+import dataclasses
+
 from numba import njit
 import numpy as np
+from piezoworm_ros.core.control.linearise import dc_gain, discrete_plant_tf
 from piezoworm_ros.core.model.hysteresis import pi_inverse, pi_vectors
 from piezoworm_ros.core.model.params import (AxisParameters, RegulatorParameters,
                                              SupervisorParameters)
@@ -395,12 +398,58 @@ def improved_parameters(params: AxisParameters) -> AxisParameters:
         set.
 
     """
-    import dataclasses
-
-    from piezoworm_ros.core.control.linearise import dc_gain, discrete_plant_tf
     num, den = discrete_plant_tf(params.plant, params.amplifier.gain, params.sample_time)
     metres_per_volt = dc_gain(num, den) * 1e-6
     regulator = dataclasses.replace(params.regulator, feedforward_gain=1.0 / metres_per_volt)
     supervisor = dataclasses.replace(params.supervisor,
                                      switch_hold_time=params.amplifier.clamp_switch_time)
     return dataclasses.replace(params, regulator=regulator, supervisor=supervisor)
+
+
+# ------------------------------------------------------------ switching-aware control
+
+#: Extender signal learnt per switch, as a fraction of the inverse plant DC gain times
+#: the error (docs/lab_model.md).
+GLITCH_LEARNING_FRACTION = 0.1
+#: Fraction of the identified hysteresis width the controller inverts (docs/lab_model.md:
+#: the whole width speeds the small-signal loop up to a limit cycle that slows the 1 um
+#: step's settling).
+INVERSE_HYSTERESIS_FRACTION = 0.5
+
+
+def switching_aware_parameters(params: AxisParameters, inverse_hysteresis: bool = True,
+                               glitch_learning: bool = False,
+                               improved: bool = True) -> AxisParameters:
+    """
+    Build the switching-aware controller for ``params``' plant, each part switchable.
+
+    Parameters
+    ----------
+    params : AxisParameters
+        The axis (its plant, hysteresis and controller).
+    inverse_hysteresis : bool
+        Invert ``INVERSE_HYSTERESIS_FRACTION`` of the extender's hysteresis as
+        feedforward, the model identified as the plant's own (``hysteresis``; nothing to
+        invert on the ideal model).
+    glitch_learning : bool
+        Learn the change-over feedforward of each kind of switch from the axis' errors
+        (off by default: on ``lab`` it did not lower the error at switches, see
+        docs/lab_model.md).
+    improved : bool
+        Start from :func:`improved_parameters` (reference feedforward and the hold through
+        each change-over).
+
+    """
+    out = improved_parameters(params) if improved else params
+    regulator, supervisor = out.regulator, out.supervisor
+    if inverse_hysteresis:
+        regulator = dataclasses.replace(
+            regulator,
+            inverse_hysteresis_width=INVERSE_HYSTERESIS_FRACTION * params.hysteresis.width,
+            inverse_hysteresis_operators=params.hysteresis.operators)
+    if glitch_learning:
+        num, den = discrete_plant_tf(params.plant, params.amplifier.gain, params.sample_time)
+        volts_per_metre = 1.0 / (dc_gain(num, den) * 1e-6)
+        supervisor = dataclasses.replace(
+            supervisor, glitch_learning_gain=GLITCH_LEARNING_FRACTION * volts_per_metre)
+    return dataclasses.replace(out, regulator=regulator, supervisor=supervisor)

@@ -5,14 +5,13 @@ import math
 
 import numpy as np
 from numpy.testing import assert_allclose
-from piezoworm_ros.core.control.controller import CompositeController
+from piezoworm_ros.core.control.controller import CompositeController, switching_aware_parameters
 from piezoworm_ros.core.control.metrics import (peak_errors_at_and_between_switches, rms,
                                                 step_metrics, tracking_error)
 from piezoworm_ros.core.errors import ParameterError
 from piezoworm_ros.core.model.hysteresis import pi_apply, pi_inverse, pi_vectors, pi_weights
 from piezoworm_ros.core.model.lab_model import (BandLimitedDisturbance, glitch_force,
-                                                glitch_vector, lab_parameters, model_parameters,
-                                                switching_aware_parameters)
+                                                glitch_vector, lab_parameters, model_parameters)
 from piezoworm_ros.core.model.params import (AxisParameters, CouplingParameters,
                                              DisturbanceParameters, GlitchParameters,
                                              HysteresisParameters)

@@ -8,7 +8,8 @@ import numpy as np
 from numpy.testing import assert_allclose
 from piezoworm_ros.core.planning.profile_file import (parse_profile_csv, parse_profile_json,
                                                       ProfileFileError, read_profile)
-from piezoworm_ros.core.units import LENGTH_UNITS, parse_length, parse_speed, UnitError
+from piezoworm_ros.core.units import (format_length, LENGTH_UNITS, parse_length, parse_speed,
+                                      UnitError)
 import pytest
 
 pytestmark = pytest.mark.unit
@@ -32,6 +33,20 @@ def test_bad_lengths_are_refused_with_the_text(text):
         parse_length(text)
     assert repr(text) in str(exc.value)
     assert '\n' not in str(exc.value)
+
+
+@pytest.mark.parametrize('metres, text', [
+    (1e-3, '1 mm'), (-2.5e-3, '-2.5 mm'), (0.999e-3, '999 um'), (1e-6, '1 um'),
+    (1.23456e-7, '123 nm'), (0.0, '0 nm'), (math.inf, 'inf'), (math.nan, 'nan'),
+])
+def test_format_length(metres, text):
+    assert format_length(metres) == text
+
+
+@given(st.floats(min_value=1e-9, max_value=1.0))
+def test_a_formatted_length_reads_back_to_three_digits(metres):
+    assert parse_length(format_length(metres).replace(' ', '')) == pytest.approx(metres,
+                                                                                 rel=5e-3)
 
 
 @pytest.mark.parametrize('text, speed', [('1mm/s', 1e-3), ('1mm', 1e-3), ('100 um / s', 1e-4),
