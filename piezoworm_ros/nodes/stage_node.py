@@ -41,60 +41,47 @@ took, which a long callback delays): the check is off and diagnostics say so.
 
 from __future__ import annotations
 
-from collections import deque
-from dataclasses import dataclass, field
-import math
+from dataclasses import dataclass
 import signal
 import sys
 import time
 
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from nav_msgs.msg import Path
-import numpy as np
 from piezoworm_interfaces.action import FollowProfile, Home, MoveStage
-from piezoworm_interfaces.msg import AxisSamples, AxisState, StageState
+from piezoworm_interfaces.msg import AxisState
 from piezoworm_ros.core.axis.interface import CHUNK_QUEUE_DEPTH
 from piezoworm_ros.core.errors import ParameterError
 from piezoworm_ros.core.parameters import jerk_limit
-from piezoworm_ros.core.planning.planner import (MoveLimits, PlanningError, time_parameterise_path,
-                                                 TimedProfile)
-from piezoworm_ros.core.planning.stage_plan import plan_stage_move, plan_stage_profile
+from piezoworm_ros.core.planning.planner import MoveLimits, PlanningError, TimedProfile
+from piezoworm_ros.core.stage.admission import (check_move_goal, check_profile_start, move_job,
+                                                profile_along_path, profile_from_points,
+                                                profile_job)
 from piezoworm_ros.core.stage.homing_sequence import (CancelAxisHoming, HomeAxis,
                                                       HomingSequence)
-from piezoworm_ros.core.stage.job import (axis_problem, AxisView, Feedback, Finish, JobSettings,
-                                          MOVE, PROFILE, SampleBlock, SendChunk, StageJob,
-                                          StateSchedule, STEP_PERIOD, StepSchedule, StopAxes)
+from piezoworm_ros.core.stage.job import (Feedback, Finish, JobSettings, MOVE, PROFILE,
+                                          SendChunk, StageJob, STEP_PERIOD, StepSchedule,
+                                          StopAxes)
 from piezoworm_ros.nodes.parameters import AXES_SPEC, stage_schema
-from piezoworm_ros.ros.action_client import ActionClient
+from piezoworm_ros.nodes.stage_axes import StageAxes
+from piezoworm_ros.nodes.stage_outputs import StageOutputs, StageRecord
 from piezoworm_ros.ros.context import (ACTION_RESULT_TIMEOUT, destroy_waitables, events_executor,
                                        freeze_heap, ros_context)
 from piezoworm_ros.ros.parameter_schema import declare, node_values, startup_reason
-from piezoworm_ros.ros.stamps import now_s, seconds, to_duration, to_time
-from rcl_interfaces.msg import ParameterType, SetParametersResult
+from piezoworm_ros.ros.stamps import now_s, seconds
+from rcl_interfaces.msg import SetParametersResult
 import rclpy
 from rclpy.action import ActionServer, CancelResponse, GoalResponse
 from rclpy.exceptions import InvalidParameterValueException, ParameterException
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
-from rclpy.parameter_client import AsyncParameterClient
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
 from std_msgs.msg import String
 from std_srvs.srv import Trigger
-from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
+from trajectory_msgs.msg import JointTrajectory
 
-DIAGNOSTICS_PERIOD = 1.0   # s
-AGE_WINDOW = 1000          # receipts kept per axis for the age and clock-offset figures
-OFFSET_WINDOW = 1.0        # s of receipts over which the clock offset is taken (least age)
 SHUTDOWN_FLUSH = 0.2       # s spun after the last stop at shutdown, so that it leaves
-MAX_JOB_DURATION = 3600.0  # s, longest profile or path the stage takes
 HOMING_RUNS = 'the stage is homing: wait for ~/home to end, or call ~/stop'
-
-#: the axis node's parameters that bound the stage's: (axis parameter, stage parameter, sign)
-_AXIS_LIMITS = [('max_velocity', 'max_velocity', 1), ('max_acceleration', 'max_acceleration', 1),
-                ('travel_min', 'travel_min', -1), ('travel_max', 'travel_max', 1)]
-#: smallest goal max_velocity taken (below, a move would take longer than MAX_JOB_DURATION)
-MIN_GOAL_VELOCITY = 1e-9
 
 
 def profile_from_trajectory(msg: JointTrajectory, axes: list[str], limits,
@@ -102,36 +89,16 @@ def profile_from_trajectory(msg: JointTrajectory, axes: list[str], limits,
     """
     Build a validated :class:`TimedProfile` (columns in ``axes`` order) from a trajectory.
 
-    Joints must name exactly the axes (any order); each point needs one position per
-    joint; ``time_from_start`` is relative to the profile's start (``header.stamp``, see
-    :meth:`StageNode._profile_spec`). When every point carries one velocity per joint the
-    profile is the cubic Hermite through them, otherwise PCHIP; accelerations are ignored.
-    Raises PlanningError with the reason.
+    The points unpacked for :func:`~piezoworm_ros.core.stage.admission.profile_from_points`:
+    ``time_from_start`` is relative to the profile's start (``header.stamp``, see
+    :meth:`StageNode._profile_spec`); accelerations are ignored. Raises PlanningError with
+    the reason.
     """
-    names = list(msg.joint_names)
-    if len(names) != len(set(names)) or sorted(names) != sorted(axes):
-        raise PlanningError(f'joint_names {names} must name the axes {axes} once each '
-                            f'(any order)')
-    if len(msg.points) < 2:
-        raise PlanningError(f'a profile needs at least 2 points, got {len(msg.points)}')
-    order = [names.index(a) for a in axes]
-    n = len(msg.points)
-    times = np.empty(n)
-    pos = np.empty((n, len(axes)))
-    with_velocities = all(len(pt.velocities) == len(names) for pt in msg.points)
-    vel = np.empty((n, len(axes))) if with_velocities else None
-    for k, pt in enumerate(msg.points):
-        if len(pt.positions) != len(names):
-            raise PlanningError(f'point {k} has {len(pt.positions)} positions for '
-                                f'{len(names)} joints')
-        times[k] = seconds(pt.time_from_start)
-        pos[k] = [pt.positions[i] for i in order]
-        if vel is not None:
-            vel[k] = [pt.velocities[i] for i in order]
-    if times[-1] - times[0] > MAX_JOB_DURATION:
-        raise PlanningError(f'the profile lasts {times[-1] - times[0]:.6g} s, more than '
-                            f'{MAX_JOB_DURATION:g} s')
-    return TimedProfile(times, pos, limits, travel, axis_names=axes, velocities=vel)
+    points = msg.points
+    return profile_from_points(msg.joint_names, axes,
+                               [seconds(pt.time_from_start) for pt in points],
+                               [pt.positions for pt in points],
+                               [pt.velocities for pt in points], limits, travel)
 
 
 def profile_from_path(msg: Path, axes: list[str], speed: float, limits, travel,
@@ -139,66 +106,12 @@ def profile_from_path(msg: Path, axes: list[str], speed: float, limits, travel,
     """
     Build a :class:`TimedProfile` along a ``nav_msgs/Path`` (pose x, y -> the axes) at ``speed``.
 
-    Stop-at-corner timing of :func:`time_parameterise_path`; orientation, z and the frame
-    are ignored. The poses are checked (finite, within travel) and the duration bounded
-    before any point is built. Raises PlanningError with the reason.
+    The poses' x, y unpacked for :func:`~piezoworm_ros.core.stage.admission.profile_along_path`
+    (checked before any point is built); orientation, z and the frame are ignored. Raises
+    PlanningError with the reason.
     """
-    if len(axes) != 2:
-        raise PlanningError(f'a path needs exactly 2 axes, the stage has {len(axes)}')
-    if len(msg.poses) < 2:
-        raise PlanningError(f'a path needs at least 2 poses, got {len(msg.poses)}')
-    pts = np.array([[p.pose.position.x, p.pose.position.y] for p in msg.poses], dtype=float)
-    for k, row in enumerate(pts):
-        for i, (value, (low, high)) in enumerate(zip(row, travel)):
-            if not (math.isfinite(value) and low <= value <= high):
-                raise PlanningError(f'pose {k}: {axes[i]} = {float(value)!r} m is not within '
-                                    f'travel [{low:.9g}, {high:.9g}] m')
-    length = float(np.sum(np.hypot(*np.diff(pts, axis=0).T)))
-    if length / speed > MAX_JOB_DURATION:
-        raise PlanningError(f'the path ({length:.6g} m at {speed:.3g} m/s) would last '
-                            f'{length / speed:.6g} s, more than {MAX_JOB_DURATION:g} s')
-    prof = time_parameterise_path(pts, speed, limits, sample_period=point_period)
-    if prof.times.size < 2:
-        raise PlanningError('a path needs at least 2 distinct poses')
-    return TimedProfile(prof.times, prof.positions, limits, travel, axis_names=axes)
-
-
-@dataclass
-class AxisLink:
-    """What the node knows of one axis."""
-
-    name: str
-    view: AxisView | None = None
-    samples: list = field(default_factory=list)            # SampleBlocks not yet stepped
-    state_ages: deque = field(default_factory=lambda: deque(maxlen=AGE_WINDOW))
-    sample_ages: deque = field(default_factory=lambda: deque(maxlen=AGE_WINDOW))
-    # (receipt, age) of the last OFFSET_WINDOW, ages increasing: its first is the least
-    offset_window: deque = field(default_factory=deque)
-    used_ages: deque = field(default_factory=lambda: deque(maxlen=AGE_WINDOW))
-    limits: dict | None = None                             # the axis node's own limits
-    limits_asked: bool = False
-    sample_gaps: int = 0
-
-    def note_receipt(self, received: float, age: float) -> None:
-        """Count a state received at ``received`` with ``age`` = receipt - stamp, s."""
-        window = self.offset_window
-        while window and window[-1][1] >= age:   # never the least while this one is newer
-            window.pop()
-        window.append((received, age))
-
-    def clock_offset(self, now: float) -> float:
-        """Least (receipt - stamp) of the states of the last OFFSET_WINDOW, s (nan: none)."""
-        window = self.offset_window
-        while window and window[0][0] < now - OFFSET_WINDOW:
-            window.popleft()
-        return window[0][1] if window else math.nan
-
-
-def _percentiles(values) -> str:
-    if not values:
-        return 'none'
-    arr = np.asarray(values)
-    return f'{np.median(arr) * 1e3:.2f} / {np.percentile(arr, 99) * 1e3:.2f}'
+    points = [(p.pose.position.x, p.pose.position.y) for p in msg.poses]
+    return profile_along_path(points, axes, speed, limits, travel, point_period)
 
 
 @dataclass
@@ -224,16 +137,8 @@ class StageNode(Node):
     def __init__(self, node_name: str = 'stage', **kwargs) -> None:
         super().__init__(node_name, **kwargs)
         self._active: ActiveJob | None = None
-        self._last_job: StageJob | None = None
         self._pending_specs: dict[int, StageJob] = {}      # by id(goal request)
-        self._refused = 0
-        self._last_refusal = ''
-        self._last_abort = ''
-        self._jobs_done = 0
-        self._chunks_sent = 0
-        self._late_chunks = 0
-        self._worst_plan_deviation = 0.0
-        self._closing = False
+        self.record = StageRecord()
         self._homing: StageHoming | None = None
 
         self.add_on_set_parameters_callback(self._on_set_parameters)
@@ -247,39 +152,17 @@ class StageNode(Node):
         if reason:
             raise ParameterError(reason)
         self._schema = schema
-        self._links = [AxisLink(a) for a in self.axes]
-        # use_sim_time is ROS's own parameter (startup only here): one /clock for all nodes
-        self._sim_time = bool(self.get_parameter('use_sim_time').value)
         # chunks and stops: reliable, in order, as deep as the axis' queue
         reliable = QoSProfile(depth=CHUNK_QUEUE_DEPTH, reliability=ReliabilityPolicy.RELIABLE,
                               history=HistoryPolicy.KEEP_LAST)
-        self._create_axis_endpoints(reliable)
+        self._stage_axes = StageAxes(self, self.axes, reliable, on_state=self._on_axis_state,
+                                     keep_samples=self._profile_running)
         self._create_stage_endpoints(reliable)
         self.get_logger().info(f'stage on axes {self.axes}: streaming chunks every '
                                f'{self._p("chunk_period")} s, {self._p("lookahead")} s ahead')
 
-    def _create_axis_endpoints(self, reliable: QoSProfile) -> None:
-        """Create what talks to the axes: chunks out; states, samples, limits, ~/home in."""
-        # states: only the newest matters; samples: every one (reliable, as the axes publish
-        # them), two seconds deep
-        latest = QoSProfile(depth=5, reliability=ReliabilityPolicy.BEST_EFFORT,
-                            history=HistoryPolicy.KEEP_LAST)
-        every = QoSProfile(depth=200, reliability=ReliabilityPolicy.RELIABLE,
-                           history=HistoryPolicy.KEEP_LAST)
-        self._traj_pub = [self.create_publisher(JointTrajectory, f'/{a}/trajectory', reliable)
-                          for a in self.axes]
-        for i, a in enumerate(self.axes):
-            self.create_subscription(AxisState, f'/{a}/state',
-                                     lambda msg, i=i: self._on_axis_state(i, msg), latest)
-            self.create_subscription(AxisSamples, f'/{a}/samples',
-                                     lambda msg, i=i: self._on_axis_samples(i, msg), every)
-        self._param_clients = [AsyncParameterClient(self, a) for a in self.axes]
-        self._home_clients = [ActionClient(self, Home, f'/{a}/home') for a in self.axes]
-
     def _create_stage_endpoints(self, reliable: QoSProfile) -> None:
         """Create the stage's own topics, services, action servers and timers."""
-        self._state_pub = self.create_publisher(StageState, '~/state', 10)
-        self._diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
         # a rejected goal carries no reason on the wire: each refusal is published here
         # as it happens, so that a client can tell its user why
         self._refusal_pub = self.create_publisher(String, '~/refusals', reliable)
@@ -307,12 +190,8 @@ class StageNode(Node):
         # that is reset after a cancel, and a job whose step timer never fires would hang,
         # accepted and never moving
         self._step_timer = self.create_timer(STEP_PERIOD, self._on_step_timer)
-        # ~/state on the axis states it is made of, and on this timer when none come
-        self._state_schedule = StateSchedule(now=time.monotonic())
-        self._state_due = True
-        self._state_timer = self.create_timer(1.0 / self._p('state_rate_hz'),
-                                              self._publish_state_if_due)
-        self.create_timer(DIAGNOSTICS_PERIOD, self._publish_diagnostics)
+        self._outputs = StageOutputs(self, self._stage_axes, self.record,
+                                     active_job=self._active_job, busy=lambda: self.busy)
 
     # ------------------------------------------------------------------ parameters
 
@@ -333,10 +212,8 @@ class StageNode(Node):
             reason = schema.check(proposed, node_values(self, schema))
             if reason:
                 return SetParametersResult(successful=False, reason=reason)
-        if 'state_rate_hz' in proposed and hasattr(self, '_state_timer'):
-            self.destroy_timer(self._state_timer)
-            self._state_timer = self.create_timer(1.0 / float(proposed['state_rate_hz']),
-                                                  self._publish_state_if_due)
+        if 'state_rate_hz' in proposed and hasattr(self, '_outputs'):
+            self._outputs.set_state_rate(proposed['state_rate_hz'])
         return SetParametersResult(successful=True)
 
     def limits(self, max_velocity: float = 0.0) -> list[MoveLimits]:
@@ -364,141 +241,30 @@ class StageNode(Node):
     # ------------------------------------------------------------------ axes
 
     def _on_axis_state(self, index: int, msg: AxisState) -> None:
-        self._take_axis_state(index, msg)
-        self._publish_state_if_due()
-
-    def _take_axis_state(self, index: int, msg: AxisState) -> None:
-        link = self._links[index]
-        now = now_s(self)
-        stamp = seconds(msg.header.stamp)
-        link.state_ages.append(now - stamp)
-        link.note_receipt(now, now - stamp)
-        if link.view is not None and stamp <= link.view.stamp:
-            return    # an older state handled late must not replace a newer one
-        if link.view is None or (link.view.mode, link.view.fault) != (msg.mode, msg.fault):
-            self._state_due = True     # at rest too: a new mode or fault goes out at once
-        link.view = AxisView(stamp, now, msg.setpoint, msg.position, msg.mode, msg.fault,
-                             stop_stamp=seconds(msg.stop_stamp))
-        if not link.limits_asked:
-            self._ask_limits(index)
-        if self._active is not None and self._step_schedule.on_state(
-                now, [lk.view.received if lk.view is not None else -math.inf
-                      for lk in self._links]):
-            self._step()
-
-    def _on_axis_samples(self, index: int, msg: AxisSamples) -> None:
-        link = self._links[index]
-        link.sample_ages.append(now_s(self) - seconds(msg.header.stamp))
-        link.sample_gaps += msg.gap
-        if self._active is not None and self._active.job.kind == PROFILE:
-            link.samples.append(SampleBlock(seconds(msg.first_sample_time), msg.sample_period,
-                                            np.asarray(msg.error, dtype=float)))
-
-    def _ask_limits(self, index: int) -> None:
-        """
-        Read the axis node's limits once, asynchronously.
-
-        The answer comes back as a callback; nothing waits for it.
-        """
-        link = self._links[index]
-        client = self._param_clients[index]
-        if not client.services_are_ready():
-            return
-        link.limits_asked = True
-        names = [name for name, _, _ in _AXIS_LIMITS]
-
-        def done(future, link=link, names=names):
-            try:
-                values = future.result().values
-            except Exception:   # the axis went away: ask again when it is back
-                link.limits_asked = False
-                return
-            link.limits = {n: v.double_value for n, v in zip(names, values)
-                           if v.type == ParameterType.PARAMETER_DOUBLE}
-        client.get_parameters(names).add_done_callback(done)
-
-    def _views(self) -> list[AxisView | None]:
-        views = []
-        for link in self._links:
-            if link.view is not None:
-                link.view.samples, link.samples = link.samples, []
-            views.append(link.view)
-        return views
-
-    def _axis_problem(self, stale: bool = False) -> str:
-        """
-        Say why a job cannot be taken now ('' if it can).
-
-        ``stale``: an axis silent for ``axis_timeout`` counts too (a job itself waits for
-        fresh states before it plans).
-        """
-        now = now_s(self)
-        timeout = self._p('axis_timeout') if stale else math.inf
-        limit = self._p('max_clock_offset')
-        for link in self._links:
-            offset = math.nan if self._sim_time else link.clock_offset(now)
-            reason = (axis_problem(link.name, link.view, now, where=f' on /{link.name}/state',
-                                   timeout=timeout, clock_offset=offset,
-                                   max_clock_offset=limit)
-                      or self._limit_problem(link))
-            if reason:
-                return reason
-        return ''
-
-    def _limit_problem(self, link: AxisLink) -> str:
-        if link.limits is None:
-            return ''
-        for axis_name, stage_name, sign in _AXIS_LIMITS:
-            if axis_name not in link.limits:
-                continue
-            mine = self._p(f'{link.name}.{stage_name}')
-            theirs = link.limits[axis_name]
-            if sign * mine > sign * theirs:
-                return (f"{link.name}.{stage_name} = {mine:.6g} exceeds the axis node's "
-                        f"{axis_name} = {theirs:.6g}: lower it (or raise the axis')")
-        return ''
+        taken = self._stage_axes.take_state(index, msg)
+        if taken is not None:
+            now, changed = taken
+            if changed:
+                self._outputs.state_changed()
+            if self._active is not None and self._step_schedule.on_state(
+                    now, self._stage_axes.receipts()):
+                self._step()
+        self._outputs.publish_state_if_due()
 
     # ------------------------------------------------------------------ requests -> jobs
 
-    def _move_spec(self, req) -> tuple:
-        """(job, None) for a MoveStage request; PlanningError with the reason if bad."""
-        if len(self.axes) != 2:
-            raise PlanningError(f'MoveStage needs 2 axes, the stage has {len(self.axes)}')
+    def _move_spec(self, req) -> StageJob:
+        """Make the job of a MoveStage request; PlanningError with the reason if bad."""
         target = [float(req.x), float(req.y)]
         v, tol = float(req.max_velocity), float(req.tolerance)
-        if not (math.isfinite(v) and (v == 0.0 or v >= MIN_GOAL_VELOCITY)):
-            raise PlanningError(f'max_velocity must be 0 (default) or finite and >= '
-                                f'{MIN_GOAL_VELOCITY:g} m/s, got {v!r} m/s')
-        if not (math.isfinite(tol) and tol >= 0.0):
-            raise PlanningError(f'tolerance must be finite and >= 0 (0 = default), '
-                                f'got {tol!r} m')
-        for a, value, (lo, hi) in zip(self.axes, target, self.travel()):
-            if not math.isfinite(value):
-                raise PlanningError(f'target {a} must be finite, got {value!r}')
-            if not lo <= value <= hi:
-                raise PlanningError(f'target {a} = {value:.9g} m is outside travel '
-                                    f'[{lo:.9g}, {hi:.9g}] m')
-        limits, travel = self.limits(v), self.travel()
-        point_period = self._p('point_period')
-        axes = self.axes
-
-        def planner(start, t0):
-            plan = plan_stage_move(start, target, limits, t0, travel, axes, point_period)
-            if plan.duration > MAX_JOB_DURATION:
-                raise PlanningError(f'the move would last {plan.duration:.6g} s, more than '
-                                    f'{MAX_JOB_DURATION:g} s (max_velocity {v:g} m/s)')
-            return plan
-        return StageJob(MOVE, 'move_to', planner, self.settings(), len(axes), axes, tol)
+        check_move_goal(self.axes, target, v, tol, self.travel())
+        return move_job(target, v, tol, self.axes, self.limits(v), self.travel(),
+                        self._p('point_period'), self.settings())
 
     def _profile_job(self, prof: TimedProfile, source: str, start_stamp: float) -> StageJob:
         """Make a profile job; ``start_stamp`` > 0 schedules its time 0 at that ROS time."""
-        limits = self.limits()
-        dwell, point_period = self._p('approach_dwell'), self._p('point_period')
-
-        def planner(start, t0):
-            return plan_stage_profile(start, prof, limits, t0, dwell, point_period,
-                                      start_stamp if start_stamp > 0.0 else None)
-        return StageJob(PROFILE, source, planner, self.settings(), len(self.axes), self.axes)
+        return profile_job(prof, source, start_stamp, self.axes, self.limits(),
+                           self._p('approach_dwell'), self._p('point_period'), self.settings())
 
     def _profile_spec(self, msg: JointTrajectory, source: str) -> StageJob:
         """
@@ -509,11 +275,7 @@ class StageNode(Node):
         """
         prof = profile_from_trajectory(msg, self.axes, self.limits(), self.travel())
         stamp = seconds(msg.header.stamp)
-        if stamp > 0.0:
-            now = now_s(self)
-            if stamp + prof.end_time < now:
-                raise PlanningError(f'the profile stamped {stamp:.6f} s ended '
-                                    f'{now - stamp - prof.end_time:.3f} s ago')
+        check_profile_start(stamp, prof.end_time, now_s(self))
         return self._profile_job(prof, source, stamp)
 
     def _on_goal(self, request, action: str) -> GoalResponse:
@@ -523,7 +285,7 @@ class StageNode(Node):
                 raise PlanningError(HOMING_RUNS)
             job = (self._move_spec(request) if action == 'move_to'
                    else self._profile_spec(request.profile, 'follow_profile'))
-            problem = self._axis_problem()
+            problem = self._stage_axes.problem()
             if problem:
                 raise PlanningError(problem)
         except PlanningError as exc:
@@ -589,9 +351,9 @@ class StageNode(Node):
                                     samples=int(f['samples']), message=fin.message)
 
     def _refuse(self, what: str, reason: str) -> None:
-        self._refused += 1
-        self._last_refusal = f'{what}: {reason}'
-        self._refusal_pub.publish(String(data=self._last_refusal))
+        self.record.refused += 1
+        self.record.last_refusal = f'{what}: {reason}'
+        self._refusal_pub.publish(String(data=self.record.last_refusal))
         self.get_logger().warning(f'refused {what}: {reason}', throttle_duration_sec=1.0)
 
     def _on_profile_msg(self, msg: JointTrajectory) -> None:
@@ -609,7 +371,7 @@ class StageNode(Node):
             if self._homing is not None:
                 raise PlanningError(HOMING_RUNS)
             job = make()
-            problem = self._axis_problem()
+            problem = self._stage_axes.problem()
             if problem:
                 raise PlanningError(problem)
         except PlanningError as exc:
@@ -622,7 +384,7 @@ class StageNode(Node):
             self._end_active('stopped by ~/stop')
         if self._homing is not None:
             self._end_homing('stopped by ~/stop')
-        self._stop_axes(range(len(self.axes)))
+        self._stage_axes.stop(range(len(self.axes)))
         response.success = True
         response.message = 'stage stopped: the axes stop (controlled) and hold'
         return response
@@ -639,7 +401,7 @@ class StageNode(Node):
         elif request.direction not in (-1, 0, 1):
             reason = f'direction: must be +1, -1 or 0, got {request.direction}'
         else:
-            for name, client in zip(self.axes, self._home_clients):
+            for name, client in zip(self.axes, self._stage_axes.home_clients):
                 if not client.server_is_ready():
                     reason = f'axis {name}: no /{name}/home action server'
                     break
@@ -672,7 +434,7 @@ class StageNode(Node):
             if homing.goal_handle.is_active:
                 homing.goal_handle.publish_feedback(Home.Feedback(
                     position=msg.feedback.position))
-        future = self._home_clients[action.axis].send_goal_async(goal, feedback)
+        future = self._stage_axes.home_clients[action.axis].send_goal_async(goal, feedback)
         future.add_done_callback(lambda f, homing=homing: self._on_axis_home_response(homing, f))
 
     def _on_axis_home_response(self, homing: StageHoming, future) -> None:
@@ -710,7 +472,7 @@ class StageNode(Node):
         """Make the one terminal call of the ~/home goal (through its execute callback)."""
         self._homing = None
         if fin.outcome != 'succeed':
-            self._last_abort = f'home: {fin.message}'
+            self.record.last_abort = f'home: {fin.message}'
             self.get_logger().warning(f'home {fin.outcome}: {fin.message}')
         else:
             self.get_logger().info(f'home: {fin.message}')
@@ -729,7 +491,7 @@ class StageNode(Node):
         """End the active job now (aborted with ``reason``), stopping the axes."""
         active = self._active
         active.job.preempt(reason)
-        self._carry_out(active, active.job.step(now_s(self), self._views()))
+        self._carry_out(active, active.job.step(now_s(self), self._stage_axes.views()))
 
     def _on_step_timer(self) -> None:
         if self._step_schedule.on_timer(now_s(self)):
@@ -741,59 +503,23 @@ class StageNode(Node):
             return
         now = now_s(self)
         self._step_schedule.stepped(now)
-        views = self._views()
-        for link, v in zip(self._links, views):
-            if v is not None:
-                link.used_ages.append(now - v.stamp)
+        views = self._stage_axes.views()
+        self._stage_axes.count_used(now, views)
         self._carry_out(active, active.job.step(now, views))
 
     def _carry_out(self, active: ActiveJob, actions: list) -> None:
         job = active.job
         for action in actions:
             if isinstance(action, SendChunk):
-                self._send_chunk(action)
+                self._stage_axes.send_chunk(action)
             elif isinstance(action, StopAxes):
-                self._stop_axes(action.axes)
+                self._stage_axes.stop(action.axes)
             elif isinstance(action, Feedback):
                 self._feedback(active, action)
             elif isinstance(action, Finish):
                 self._finished(active, action)
-        self._worst_plan_deviation = max(self._worst_plan_deviation, job.worst_plan_deviation)
-
-    def _send_chunk(self, chunk: SendChunk) -> None:
-        stamp = float(chunk.times[0])
-        offsets = [to_duration(t - stamp) for t in chunk.times]
-        messages = {}
-        for i in range(len(self._traj_pub)):
-            msg = JointTrajectory()
-            msg.header.stamp = to_time(stamp)
-            msg.header.frame_id = 'stage'
-            msg.joint_names = [self.axes[i]]
-            msg.points = [JointTrajectoryPoint(positions=[float(p)], time_from_start=d)
-                          for p, d in zip(chunk.positions[i], offsets)]
-            messages[i] = msg
-        self._publish_to_axes(messages)
-        self._chunks_sent += 1
-
-    def _publish_to_axes(self, messages: dict[int, JointTrajectory]) -> None:
-        """Publish ``messages[i]`` on axis i's trajectory topic."""
-        for i, msg in messages.items():
-            self._traj_pub[i].publish(msg)
-
-    def _stop_axes(self, axes) -> None:
-        """
-        Stop the axes under control: an empty trajectory, after the chunks already sent.
-
-        Stamped now (after the job step that asked for it): each axis reports the stamp of
-        the newest stop it carried out, which tells the job its stop is done.
-        """
-        stamp = to_time(now_s(self))
-        messages = {}
-        for i in axes:
-            msg = JointTrajectory(joint_names=[self.axes[i]])
-            msg.header.stamp = stamp
-            messages[i] = msg
-        self._publish_to_axes(messages)
+        self.record.worst_plan_deviation = max(self.record.worst_plan_deviation,
+                                               job.worst_plan_deviation)
 
     def _feedback(self, active: ActiveJob, fb: Feedback) -> None:
         gh = active.goal_handle
@@ -811,100 +537,17 @@ class StageNode(Node):
         job = active.job
         if self._active is active:
             self._active = None
-        self._last_job = job
-        self._jobs_done += 1
-        self._late_chunks += job.late_chunks
+        self.record.last_job = job
+        self.record.jobs_done += 1
+        self.record.late_chunks += job.late_chunks
         if fin.outcome != 'succeed':
-            self._last_abort = f'{job.source}: {fin.message}'
+            self.record.last_abort = f'{job.source}: {fin.message}'
         if active.goal_handle is not None:
             active.goal_handle.execute(lambda gh, fin=fin: self._complete(gh, fin))
         if fin.outcome == 'succeed':
             self.get_logger().info(f'{job.source}: {fin.message}')
         else:
             self.get_logger().warning(f'{job.source} {fin.outcome}: {fin.message}')
-
-    # ------------------------------------------------------------------ state, diagnostics
-
-    def _publish_state_if_due(self) -> None:
-        """Publish ~/state if due: state_rate_hz, idle_rate_hz at rest, a change at once."""
-        if self._state_schedule.due(time.monotonic(), self._p('state_rate_hz'),
-                                    self._p('idle_rate_hz'), busy=self.busy,
-                                    changed=self._state_due):
-            self._state_due = False
-            self._publish_state()
-
-    def _publish_state(self) -> None:
-        if self._closing:
-            return
-        views = [link.view for link in self._links]
-        msg = StageState()
-        msg.header.stamp = self.get_clock().now().to_msg()
-        msg.header.frame_id = 'stage'
-        if len(views) >= 2 and views[0] is not None and views[1] is not None:
-            msg.x, msg.y = views[0].position, views[1].position
-            msg.setpoint_x, msg.setpoint_y = views[0].setpoint, views[1].setpoint
-            msg.error_x, msg.error_y = views[0].error, views[1].error
-            msg.tracking_error = math.hypot(msg.error_x, msg.error_y)
-        job = self._active.job if self._active is not None else None
-        shown = job or self._last_job
-        if shown is not None:
-            acc = shown.samples if shown.samples is not None else shown.states
-            msg.rms_error = acc.rms if acc is not None else 0.0
-            if shown.plan is not None:
-                msg.progress = shown.plan.progress(now_s(self))
-        problem = self._axis_problem(stale=True)
-        if any(v is None for v in views):
-            msg.mode = StageState.MODE_IDLE
-        elif problem:
-            msg.mode, msg.fault = StageState.MODE_FAULT, problem
-        elif job is not None:
-            msg.mode = StageState.MODE_MOVING if job.kind == MOVE else StageState.MODE_PROFILE
-        else:
-            msg.mode = StageState.MODE_HOLDING
-        self._state_pub.publish(msg)
-
-    def _publish_diagnostics(self) -> None:
-        if self._closing:
-            return
-        problem = self._axis_problem(stale=True)
-        job = self._active.job if self._active is not None else None
-        values = {
-            'axes': ','.join(self.axes),
-            'active job': job.source if job else 'none',
-            'jobs done': str(self._jobs_done),
-            'chunks sent': str(self._chunks_sent),
-            'late chunks': str(self._late_chunks),
-            'refused messages': str(self._refused),
-            'last refusal': self._last_refusal,
-            'last abort': self._last_abort,
-            'worst plan deviation (m)': f'{self._worst_plan_deviation:.3g}',
-        }
-        now = now_s(self)
-        for link in self._links:
-            a = link.name
-            age = now - link.view.received if link.view is not None else math.inf
-            values[f'{a} state age (s)'] = f'{age:.3f}' if math.isfinite(age) else 'never'
-            values[f'{a} state age median / p99 (ms)'] = _percentiles(link.state_ages)
-            values[f'{a} samples age median / p99 (ms)'] = _percentiles(link.sample_ages)
-            values[f'{a} used state age median / p99 (ms)'] = _percentiles(link.used_ages)
-            offset = link.clock_offset(now)
-            values[f'{a} clock offset (ms)'] = (
-                'none: one /clock (use_sim_time)' if self._sim_time else
-                f'{offset * 1e3:+.2f}' if math.isfinite(offset) else 'unknown')
-            values[f'{a} sample gaps'] = str(link.sample_gaps)
-            values[f'{a} limits'] = ('unknown' if link.limits is None else
-                                     self._limit_problem(link) or "within the axis' own")
-        status = DiagnosticStatus(name=f'{self.get_name()}: stage', hardware_id='piezoworm stage')
-        if problem:
-            status.level, status.message = DiagnosticStatus.ERROR, problem
-        elif self._late_chunks:
-            status.level, status.message = DiagnosticStatus.WARN, 'late trajectory chunks'
-        else:
-            status.level, status.message = DiagnosticStatus.OK, 'ok'
-        status.values = [KeyValue(key=k, value=v) for k, v in values.items()]
-        arr = DiagnosticArray(status=[status])
-        arr.header.stamp = self.get_clock().now().to_msg()
-        self._diag_pub.publish(arr)
 
     def shutdown(self) -> None:
         """End the active job (its goal aborted) or the homing run and stop the axes."""
@@ -913,9 +556,20 @@ class StageNode(Node):
         if self._homing is not None:
             self._end_homing('stage node shutting down')
 
+    def close(self) -> None:
+        """Publish no more ~/state nor /diagnostics: the node is about to be destroyed."""
+        self._outputs.close()
+
     def destroy_node(self) -> None:
         destroy_waitables(self)
         super().destroy_node()
+
+    def _active_job(self) -> StageJob | None:
+        return self._active.job if self._active is not None else None
+
+    def _profile_running(self) -> bool:
+        """Whether a profile job is active (its axes' samples are tracked)."""
+        return self._active is not None and self._active.job.kind == PROFILE
 
     @property
     def busy(self) -> bool:
@@ -951,7 +605,7 @@ def main(args=None) -> int:
                 deadline = time.monotonic() + SHUTDOWN_FLUSH
                 while time.monotonic() < deadline and rclpy.ok():
                     executor.spin_once(timeout_sec=0.02)   # the aborted goal's result
-                node._closing = True
+                node.close()
                 executor.remove_node(node)
                 node.destroy_node()
                 executor.shutdown(timeout_sec=0.5)

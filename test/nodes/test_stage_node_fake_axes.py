@@ -77,7 +77,7 @@ def rig(request):
         ex.add_node(node)
     spinners = Spinners(*executors)
     yield stage, axes, client
-    stage._closing = True
+    stage.close()
     spinners.close()
     destroy_waitables(client)
     for node in (stage, axes[0].node, axes[1].node, client):
@@ -104,7 +104,8 @@ def send_move(client, x=1e-5, y=0.0):
 
 def test_a_job_stops_the_axes_first_then_streams_in_the_same_channel(rig):
     stage, axes, client = rig
-    until(lambda: all(link.limits is not None for link in stage._links), 'axis limits read')
+    until(lambda: all(link.limits is not None for link in stage._stage_axes.links),
+          'axis limits read')
     ac, handle = send_move(client)
     assert handle.accepted
     until(lambda: len(axes[0].received) >= 2, 'stop and a chunk')
@@ -117,11 +118,11 @@ def test_a_job_stops_the_axes_first_then_streams_in_the_same_channel(rig):
 @pytest.mark.parametrize('rig', [{'max_velocity': 5e-4}], indirect=True)
 def test_planning_limits_above_an_axis_own_are_refused_with_the_reason(rig):
     stage, axes, client = rig
-    until(lambda: stage._links[0].limits is not None, 'axis limits read')
+    until(lambda: stage._stage_axes.links[0].limits is not None, 'axis limits read')
     ac, handle = send_move(client)
     assert not handle.accepted
     assert "fa.max_velocity = 0.001 exceeds the axis node's max_velocity = 0.0005" in \
-        stage._last_refusal
+        stage.record.last_refusal
     assert axes[0].received == []
     ac.destroy()
 
@@ -129,15 +130,15 @@ def test_planning_limits_above_an_axis_own_are_refused_with_the_reason(rig):
 @pytest.mark.parametrize('rig', [{'clock_offset': 0.2}], indirect=True)
 def test_an_axis_clock_offset_beyond_the_limit_is_refused_with_the_figure(rig):
     stage, axes, client = rig
-    until(lambda: stage._links[0].view is not None, 'states')
+    until(lambda: stage._stage_axes.links[0].view is not None, 'states')
     time.sleep(0.2)
     ac, handle = send_move(client)
     assert not handle.accepted
-    assert re.search(r'axis fa: clock offset \+20\d\.\d ms', stage._last_refusal), \
-        stage._last_refusal
-    assert 'exceeds max_clock_offset 20 ms' in stage._last_refusal
+    assert re.search(r'axis fa: clock offset \+20\d\.\d ms', stage.record.last_refusal), \
+        stage.record.last_refusal
+    assert 'exceeds max_clock_offset 20 ms' in stage.record.last_refusal
     # states stamped 0.2 s before their receipt: a clock behind, or a delay; both are named
-    assert 'or every state of the last second arrived that late' in stage._last_refusal
+    assert 'or every state of the last second arrived that late' in stage.record.last_refusal
     ac.destroy()
 
 
@@ -146,8 +147,8 @@ def test_on_one_clock_there_is_no_offset_to_refuse(rig):
     """use_sim_time: every node reads one /clock, so an offset check has nothing to check."""
     stage, axes, client = rig
     until(lambda: all(link.limits is not None and link.view is not None
-                      for link in stage._links), 'states and limits')
+                      for link in stage._stage_axes.links), 'states and limits')
     time.sleep(0.2)
     ac, handle = send_move(client)
-    assert handle.accepted, stage._last_refusal
+    assert handle.accepted, stage.record.last_refusal
     ac.destroy()

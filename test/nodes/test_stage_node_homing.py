@@ -90,10 +90,10 @@ def rig():
     spinners = Spinners(*executors)
     home = ActionClient(client, Home, '/stage_home/home')
     assert home.wait_for_server(timeout_sec=WAIT)
-    until(lambda: all(link.view is not None for link in stage._links), 'axis states')
-    until(lambda: all(c.server_is_ready() for c in stage._home_clients), 'axis ~/home')
+    until(lambda: all(link.view is not None for link in stage._stage_axes.links), 'axis states')
+    until(lambda: all(c.server_is_ready() for c in stage._stage_axes.home_clients), 'axis ~/home')
     yield stage, axes, client, home
-    stage._closing = True
+    stage.close()
     spinners.close()
     for node in (client, axes[0].node, axes[1].node):
         destroy_waitables(node)
@@ -138,7 +138,7 @@ def test_the_axis_that_fails_is_named_and_the_rest_is_not_homed(rig):
     assert result.message == ('axis ha failed to home: no index mark within 30 mm in the + '
                               'direction: check the wiring')
     assert axes[1].goals == []
-    assert stage._last_abort.startswith('home: axis ha failed')
+    assert stage.record.last_abort.startswith('home: axis ha failed')
 
 
 def test_jobs_are_refused_while_homing_and_homing_while_a_job_runs(rig):
@@ -149,9 +149,9 @@ def test_jobs_are_refused_while_homing_and_homing_while_a_job_runs(rig):
     move = ActionClient(client, MoveStage, '/stage_home/move_to')
     assert move.wait_for_server(timeout_sec=WAIT)
     assert not send(move, MoveStage.Goal(x=1e-5, y=0.0)).accepted
-    assert stage._last_refusal == f'move_to goal: {HOMING_RUNS}'
+    assert stage.record.last_refusal == f'move_to goal: {HOMING_RUNS}'
     assert not send(home, Home.Goal()).accepted          # one homing at a time
-    assert stage._last_refusal == f'home goal: {HOMING_RUNS}'
+    assert stage.record.last_refusal == f'home goal: {HOMING_RUNS}'
     cancel = handle.cancel_goal_async()
     until(cancel.done, 'cancel response')
     result = result_of(handle)
@@ -161,7 +161,7 @@ def test_jobs_are_refused_while_homing_and_homing_while_a_job_runs(rig):
     job = send(move, MoveStage.Goal(x=1e-5, y=0.0))
     assert job.accepted
     assert not send(home, Home.Goal()).accepted
-    assert 'job is running: stop it first' in stage._last_refusal
+    assert 'job is running: stop it first' in stage.record.last_refusal
 
 
 def test_stop_ends_homing_with_the_reason(rig):

@@ -16,7 +16,8 @@ import numpy as np
 from piezoworm_interfaces.action import FollowProfile, MoveStage
 from piezoworm_interfaces.msg import StageState
 from piezoworm_ros.core.errors import ParameterError
-from piezoworm_ros.nodes.stage_node import AxisLink, OFFSET_WINDOW, StageNode
+from piezoworm_ros.nodes.stage_axes import AxisLink, OFFSET_WINDOW
+from piezoworm_ros.nodes.stage_node import StageNode
 from piezoworm_ros.ros.action_client import ActionClient
 from piezoworm_ros.ros.stamps import to_duration, to_time
 import pytest
@@ -50,7 +51,7 @@ def ros():
     executors[1].add_node(client)
     spinners = Spinners(*executors)
     yield node, client
-    node._closing = True
+    node.close()
     spinners.close()
     node.destroy_node()
     client.destroy_node()
@@ -160,8 +161,8 @@ def test_bad_profile_goal_is_rejected_with_the_reason(ros, names, points, reason
     goal = FollowProfile.Goal(profile=trajectory(names, points))
     handle = send_goal(client, FollowProfile, '/stage_inproc/follow_profile', goal)
     assert not handle.accepted
-    assert node._last_refusal.startswith('follow_profile goal: ')
-    assert reason in node._last_refusal
+    assert node.record.last_refusal.startswith('follow_profile goal: ')
+    assert reason in node.record.last_refusal
 
 
 @pytest.mark.parametrize('goal, reason', [
@@ -176,14 +177,14 @@ def test_bad_move_goal_is_rejected_with_the_reason(ros, goal, reason):
     node, client = ros
     handle = send_goal(client, MoveStage, '/stage_inproc/move_to', goal)
     assert not handle.accepted
-    assert reason in node._last_refusal
+    assert reason in node.record.last_refusal
 
 
 def test_good_goal_without_axes_is_rejected_saying_which_axis_is_missing(ros):
     node, client = ros
     handle = send_goal(client, MoveStage, '/stage_inproc/move_to', MoveStage.Goal(x=1e-6, y=0.0))
     assert not handle.accepted
-    assert 'axis x: no state received on /x/state' in node._last_refusal
+    assert 'axis x: no state received on /x/state' in node.record.last_refusal
 
 
 def test_bad_topic_messages_are_counted_and_state_shows_missing_axes(ros):
@@ -192,7 +193,7 @@ def test_bad_topic_messages_are_counted_and_state_shows_missing_axes(ros):
     client.create_subscription(StageState, '/stage_inproc/state', states.append, 10)
     prof_pub = client.create_publisher(JointTrajectory, '/stage_inproc/profile', 10)
     path_pub = client.create_publisher(Path, '/stage_inproc/path', 10)
-    before = node._refused
+    before = node.record.refused
     deadline = time.monotonic() + WAIT
     while (prof_pub.get_subscription_count() == 0 or path_pub.get_subscription_count() == 0) \
             and time.monotonic() < deadline:
@@ -201,10 +202,10 @@ def test_bad_topic_messages_are_counted_and_state_shows_missing_axes(ros):
     path = Path()
     path.poses = [PoseStamped()]
     path_pub.publish(path)
-    while node._refused < before + 2 and time.monotonic() < deadline:
+    while node.record.refused < before + 2 and time.monotonic() < deadline:
         time.sleep(0.01)
-    assert node._refused == before + 2
-    assert 'at least 2 poses' in node._last_refusal
+    assert node.record.refused == before + 2
+    assert 'at least 2 poses' in node.record.last_refusal
     while not states and time.monotonic() < deadline:
         time.sleep(0.01)
     assert states and states[-1].mode == StageState.MODE_IDLE
@@ -268,16 +269,16 @@ def test_a_path_message_at_1e6_m_is_refused_and_the_node_lives_on(ros):
     deadline = time.monotonic() + WAIT
     while pub.get_subscription_count() == 0 and time.monotonic() < deadline:
         time.sleep(0.01)
-    before = node._refused
+    before = node.record.refused
     path = Path()
     for px in (0.0, 1e6):
         pose = PoseStamped()
         pose.pose.position.x = px
         path.poses.append(pose)
     pub.publish(path)
-    while node._refused == before and time.monotonic() < deadline:
+    while node.record.refused == before and time.monotonic() < deadline:
         time.sleep(0.01)
-    assert 'not within travel' in node._last_refusal
+    assert 'not within travel' in node.record.last_refusal
     handle = send_goal(client, MoveStage, '/stage_inproc/move_to',
                        MoveStage.Goal(x=math.nan, y=0.0))
     assert not handle.accepted       # still answering
