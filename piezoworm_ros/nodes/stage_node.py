@@ -27,8 +27,8 @@ through their own ``~/home`` actions (the goal's direction and velocity are pass
 it is refused while a job runs, and jobs are refused while it runs. It succeeds when every
 axis homed; otherwise its result names the axis that failed and why. A cancel or
 ``~/stop`` ends it (the axis being homed stops, not homed). The sequence is
-:class:`~piezoworm_ros.core.stage.homing_sequence.HomingSequence`; the node carries out its
-actions.
+:class:`~piezoworm_ros.core.stage.homing_sequence.HomingSequence`, carried out by
+:class:`~piezoworm_ros.nodes.stage_homing.StageHomer`.
 
 When an axis first reports, the node reads its limits from its parameter service; while the
 stage's own planning limits exceed an axis' limits, jobs are refused with that reason (and
@@ -37,6 +37,12 @@ stamp, the least of the last second); beyond ``max_clock_offset`` jobs are refus
 figure. On ``use_sim_time`` every node reads one ``/clock``, so there is no offset between
 clocks to measure (and a receipt time is only as fresh as the last ``/clock`` this node
 took, which a long callback delays): the check is off and diagnostics say so.
+
+The node is its lifecycle, its goals and its jobs; it owns its parts: the links to the axes
+(:class:`~piezoworm_ros.nodes.stage_axes.StageAxes`), ``~/state`` and ``/diagnostics``
+(:class:`~piezoworm_ros.nodes.stage_outputs.StageOutputs`) and the ``~/home`` runs
+(:class:`~piezoworm_ros.nodes.stage_homing.StageHomer`); a request's checks are
+:mod:`piezoworm_ros.core.stage.admission`.
 """
 
 from __future__ import annotations
@@ -56,13 +62,12 @@ from piezoworm_ros.core.planning.planner import MoveLimits, PlanningError, Timed
 from piezoworm_ros.core.stage.admission import (check_move_goal, check_profile_start, move_job,
                                                 profile_along_path, profile_from_points,
                                                 profile_job)
-from piezoworm_ros.core.stage.homing_sequence import (CancelAxisHoming, HomeAxis,
-                                                      HomingSequence)
 from piezoworm_ros.core.stage.job import (Feedback, Finish, JobSettings, MOVE, PROFILE,
                                           SendChunk, StageJob, STEP_PERIOD, StepSchedule,
                                           StopAxes)
 from piezoworm_ros.nodes.parameters import AXES_SPEC, stage_schema
 from piezoworm_ros.nodes.stage_axes import StageAxes
+from piezoworm_ros.nodes.stage_homing import HOMING_RUNS, StageHomer
 from piezoworm_ros.nodes.stage_outputs import StageOutputs, StageRecord
 from piezoworm_ros.ros.context import (ACTION_RESULT_TIMEOUT, destroy_waitables, events_executor,
                                        freeze_heap, ros_context)
@@ -81,7 +86,6 @@ from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory
 
 SHUTDOWN_FLUSH = 0.2       # s spun after the last stop at shutdown, so that it leaves
-HOMING_RUNS = 'the stage is homing: wait for ~/home to end, or call ~/stop'
 
 
 def profile_from_trajectory(msg: JointTrajectory, axes: list[str], limits,
@@ -115,15 +119,6 @@ def profile_from_path(msg: Path, axes: list[str], speed: float, limits, travel,
 
 
 @dataclass
-class StageHoming:
-    """A ~/home goal in progress: its sequence and the goal handles it is carried out with."""
-
-    goal_handle: object
-    sequence: HomingSequence
-    axis_goal: object = None         # the goal handle on /<axis>/home of the axis being homed
-
-
-@dataclass
 class ActiveJob:
     """A job and its goal handle (None for a topic job)."""
 
@@ -139,7 +134,6 @@ class StageNode(Node):
         self._active: ActiveJob | None = None
         self._pending_specs: dict[int, StageJob] = {}      # by id(goal request)
         self.record = StageRecord()
-        self._homing: StageHoming | None = None
 
         self.add_on_set_parameters_callback(self._on_set_parameters)
         declare(self, [AXES_SPEC])
@@ -157,6 +151,9 @@ class StageNode(Node):
                               history=HistoryPolicy.KEEP_LAST)
         self._stage_axes = StageAxes(self, self.axes, reliable, on_state=self._on_axis_state,
                                      keep_samples=self._profile_running)
+        self._homer = StageHomer(self, self.axes, self._stage_axes.home_clients, self.record,
+                                 active_job=self._active_job, refuse=self._refuse,
+                                 complete=self._complete)
         self._create_stage_endpoints(reliable)
         self.get_logger().info(f'stage on axes {self.axes}: streaming chunks every '
                                f'{self._p("chunk_period")} s, {self._p("lookahead")} s ahead')
@@ -179,9 +176,9 @@ class StageNode(Node):
                          handle_accepted_callback=self._on_accepted,
                          cancel_callback=self._on_cancel, result_timeout=ACTION_RESULT_TIMEOUT),
             ActionServer(self, Home, '~/home', execute_callback=self._execute,
-                         goal_callback=self._on_home_goal,
-                         handle_accepted_callback=self._on_home_accepted,
-                         cancel_callback=self._on_home_cancel,
+                         goal_callback=self._homer.on_goal,
+                         handle_accepted_callback=self._homer.on_accepted,
+                         cancel_callback=self._homer.on_cancel,
                          result_timeout=ACTION_RESULT_TIMEOUT),
         ]
         # a job steps on fresh axis states, or on this timer when none come
@@ -281,7 +278,7 @@ class StageNode(Node):
     def _on_goal(self, request, action: str) -> GoalResponse:
         """Accept a goal only if a job can be made of it; else reject with the reason."""
         try:
-            if self._homing is not None:
+            if self._homer.running:
                 raise PlanningError(HOMING_RUNS)
             job = (self._move_spec(request) if action == 'move_to'
                    else self._profile_spec(request.profile, 'follow_profile'))
@@ -368,7 +365,7 @@ class StageNode(Node):
 
     def _topic_job(self, make, what: str) -> None:
         try:
-            if self._homing is not None:
+            if self._homer.running:
                 raise PlanningError(HOMING_RUNS)
             job = make()
             problem = self._stage_axes.problem()
@@ -382,101 +379,12 @@ class StageNode(Node):
     def _on_stop(self, request, response):
         if self._active is not None:
             self._end_active('stopped by ~/stop')
-        if self._homing is not None:
-            self._end_homing('stopped by ~/stop')
+        if self._homer.running:
+            self._homer.end('stopped by ~/stop')
         self._stage_axes.stop(range(len(self.axes)))
         response.success = True
         response.message = 'stage stopped: the axes stop (controlled) and hold'
         return response
-
-    # ------------------------------------------------------------------ homing
-
-    def _on_home_goal(self, request) -> GoalResponse:
-        """Accept ~/home unless a job or a homing runs or an axis offers no ~/home."""
-        reason = ''
-        if self._active is not None:
-            reason = f'a {self._active.job.source} job is running: stop it first'
-        elif self._homing is not None:
-            reason = HOMING_RUNS
-        elif request.direction not in (-1, 0, 1):
-            reason = f'direction: must be +1, -1 or 0, got {request.direction}'
-        else:
-            for name, client in zip(self.axes, self._stage_axes.home_clients):
-                if not client.server_is_ready():
-                    reason = f'axis {name}: no /{name}/home action server'
-                    break
-        if reason:
-            self._refuse('home goal', reason)
-            return GoalResponse.REJECT
-        return GoalResponse.ACCEPT
-
-    def _on_home_accepted(self, goal_handle) -> None:
-        goal = goal_handle.request
-        homing = StageHoming(goal_handle,
-                             HomingSequence(self.axes, goal.direction, goal.max_velocity))
-        self._homing = homing
-        self._carry_out_homing(homing, homing.sequence.start())
-
-    def _carry_out_homing(self, homing: StageHoming, actions: list) -> None:
-        for action in actions:
-            if isinstance(action, HomeAxis):
-                self._send_home_goal(homing, action)
-            elif isinstance(action, CancelAxisHoming):
-                homing.axis_goal.cancel_goal_async()
-            elif isinstance(action, Finish):
-                self._home_finished(homing, action)
-
-    def _send_home_goal(self, homing: StageHoming, action: HomeAxis) -> None:
-        """Send an axis its ~/home goal; its answers arrive as callbacks."""
-        goal = Home.Goal(direction=action.direction, max_velocity=action.max_velocity)
-
-        def feedback(msg, homing=homing):
-            if homing.goal_handle.is_active:
-                homing.goal_handle.publish_feedback(Home.Feedback(
-                    position=msg.feedback.position))
-        future = self._stage_axes.home_clients[action.axis].send_goal_async(goal, feedback)
-        future.add_done_callback(lambda f, homing=homing: self._on_axis_home_response(homing, f))
-
-    def _on_axis_home_response(self, homing: StageHoming, future) -> None:
-        if self._homing is not homing:
-            return
-        handle = future.result()
-        accepted = handle is not None and handle.accepted
-        if accepted:
-            homing.axis_goal = handle
-        self._carry_out_homing(homing, homing.sequence.on_goal_response(accepted))
-        if accepted:
-            handle.get_result_async().add_done_callback(
-                lambda f, homing=homing: self._on_axis_home_result(homing, f))
-
-    def _on_axis_home_result(self, homing: StageHoming, future) -> None:
-        if self._homing is not homing:
-            return
-        result = future.result().result
-        self._carry_out_homing(homing, homing.sequence.on_result(
-            result.success, result.index_position, result.message))
-
-    def _on_home_cancel(self, goal_handle) -> CancelResponse:
-        homing = self._homing
-        if homing is None or homing.goal_handle is not goal_handle:
-            return CancelResponse.REJECT
-        self._carry_out_homing(homing, homing.sequence.cancel())
-        return CancelResponse.ACCEPT
-
-    def _end_homing(self, reason: str) -> None:
-        """End the homing run: the axis being homed is stopped (cancel of its goal)."""
-        homing = self._homing
-        self._carry_out_homing(homing, homing.sequence.end(reason))
-
-    def _home_finished(self, homing: StageHoming, fin: Finish) -> None:
-        """Make the one terminal call of the ~/home goal (through its execute callback)."""
-        self._homing = None
-        if fin.outcome != 'succeed':
-            self.record.last_abort = f'home: {fin.message}'
-            self.get_logger().warning(f'home {fin.outcome}: {fin.message}')
-        else:
-            self.get_logger().info(f'home: {fin.message}')
-        homing.goal_handle.execute(lambda gh, fin=fin: self._complete(gh, fin))
 
     # ------------------------------------------------------------------ stepping
 
@@ -553,8 +461,8 @@ class StageNode(Node):
         """End the active job (its goal aborted) or the homing run and stop the axes."""
         if self._active is not None:
             self._end_active('stage node shutting down')
-        if self._homing is not None:
-            self._end_homing('stage node shutting down')
+        if self._homer.running:
+            self._homer.end('stage node shutting down')
 
     def close(self) -> None:
         """Publish no more ~/state nor /diagnostics: the node is about to be destroyed."""
@@ -574,7 +482,7 @@ class StageNode(Node):
     @property
     def busy(self) -> bool:
         """Whether a job or a homing run is active."""
-        return self._active is not None or self._homing is not None
+        return self._active is not None or self._homer.running
 
 
 def main(args=None) -> int:
