@@ -17,7 +17,6 @@ from dataclasses import dataclass
 import re
 import time
 
-from conftest import assert_exited_cleanly, REPO_ROOT
 from piezoworm_interfaces.msg import StageState
 from piezoworm_ros.lab.launch_free import NodeSet
 import pytest
@@ -25,12 +24,13 @@ import rclpy
 from rclpy._rclpy_pybind11 import NodeNameNonExistentError
 from rclpy.action import get_action_server_names_and_types_by_node
 from rclpy.context import Context
+from support.paths import CONFIG, REPO_ROOT
+from support.processes import assert_exited_cleanly
 
 pytestmark = pytest.mark.system
 
 DOC = REPO_ROOT / 'docs' / 'interfaces.md'
 HEADING = 'Endpoints'  # the section of DOC that holds the table
-CONFIG = REPO_ROOT / 'config' / 'stage.yaml'
 NODES = ('x', 'y', 'stage')
 #: the parameter services every rclpy node offers (and an AsyncParameterClient is a client of)
 PARAMETER_SERVICES = ('describe_parameters', 'get_parameter_types', 'get_parameters',

@@ -8,8 +8,8 @@ and numba leave behind) crashed one of them with a segmentation fault.
 import subprocess
 import sys
 
-from conftest import LINTED_PATHS, REPO_ROOT
 import pytest
+from support.paths import LINTED_PATHS, REPO_ROOT
 
 pytestmark = pytest.mark.unit
 

@@ -5,8 +5,9 @@ import os
 import subprocess
 import xml.etree.ElementTree as ET
 
-from conftest import child_env, INSTALL_DIR, REPO_ROOT
 import pytest
+from support.paths import INSTALL_DIR, REPO_ROOT
+from support.processes import child_env
 
 pytestmark = pytest.mark.system
 

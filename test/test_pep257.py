@@ -1,7 +1,7 @@
 """PEP 257 docstrings over the whole package as ament_pep257 checks them (ament_python lint)."""
 from ament_pep257.main import main
-from conftest import LINTED_PATHS
 import pytest
+from support.paths import LINTED_PATHS
 
 pytestmark = pytest.mark.unit
 

@@ -9,23 +9,23 @@ the device watchdog; the clamp goes to 0 V either way), not timing
 (tools/bench_device_link.py prints the figures).
 """
 import os
-import shutil
 import signal
 import subprocess
 
-from conftest import child_env, INSTALL_DIR, Spinners
 from diagnostic_msgs.msg import DiagnosticArray
 from piezoworm_interfaces.msg import AxisState
-from piezoworm_ros.emulator.process import EmulatorProcess, wait_until
+from piezoworm_ros.emulator.process import EmulatorProcess
 import pytest
 import rclpy
 from rclpy.executors import SingleThreadedExecutor
 from std_msgs.msg import Float64
+from support.devices import EMULATOR
+from support.processes import AXIS_NODE, child_env
+from support.ros import Spinners
+from support.waiting import wait_until
 
 pytestmark = [pytest.mark.system, pytest.mark.timeout(240)]
 
-EXE = INSTALL_DIR / 'piezoworm_ros' / 'lib' / 'piezoworm_ros' / 'axis_node'
-EMULATOR = shutil.which('piezoworm_device_emulator')
 WATCHDOG = 0.2
 
 
@@ -64,7 +64,7 @@ def start_node_on_emulator():
     """Start the emulator, the installed axis node x on it, and a watcher; the node drives x."""
     assert EMULATOR, 'piezoworm_device_emulator is not installed (make setup)'
     emu = EmulatorProcess(['--pace', 'lockstep', '--channels', 'x,y'], executable=EMULATOR)
-    cmd = [str(EXE), '--ros-args', '-r', '__node:=x', '-p', 'backend:=device',
+    cmd = [str(AXIS_NODE), '--ros-args', '-r', '__node:=x', '-p', 'backend:=device',
            '-p', f'device.port:={emu.port}', '-p', f'device.watchdog_timeout:={WATCHDOG}',
            '-p', 'device.sample_timeout:=1.0',
            '-p', 'require_homing:=false']   # it drives the unhomed axis (homing: its own test)

@@ -15,8 +15,9 @@ from piezoworm_ros.core.control.controller import CompositeController, controlle
 from piezoworm_ros.core.device import protocol as dp
 from piezoworm_ros.core.errors import BackendError
 from piezoworm_ros.core.model.params import AxisParameters
-from piezoworm_ros.emulator.process import EmulatorProcess, wait_until
+from piezoworm_ros.emulator.process import EmulatorProcess
 import pytest
+from support.waiting import wait_until
 
 pytestmark = [pytest.mark.system, pytest.mark.timeout(180)]
 

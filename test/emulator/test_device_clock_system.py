@@ -9,7 +9,6 @@ import shutil
 import subprocess
 import threading
 
-from conftest import child_env, Spinners, wait_for
 from piezoworm_ros.core.control.controller import CompositeController, controller_step
 from piezoworm_ros.core.device.link import ChannelConfig, DeviceLink
 from piezoworm_ros.core.model.params import AxisParameters
@@ -19,6 +18,9 @@ import rclpy
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock
+from support.processes import child_env
+from support.ros import Spinners
+from support.waiting import wait_for
 
 pytestmark = [pytest.mark.system, pytest.mark.timeout(120)]
 

@@ -4,23 +4,23 @@ The stage over the emulated device: installed executables, DDS, the emulator as 
 x and y (``backend: device``) on one two-channel emulator in lockstep that is the ROS clock
 (``--clock``; every node on ``use_sim_time``), with the stage node: the stage homes both
 axes, then its 1 mm move, the micrometre circle (every sample, RMS against the core
-benchmark) and the bad-input checks of the simulated-stage tests (the same test, imported).
+benchmark) and the bad-input checks of the simulated-stage tests (the same check).
 
 In lockstep two Python hosts run the device at about a third of real time on this machine;
 on the device's clock that is invisible to the nodes, so the criteria are the simulated
 stage's.
 """
-from conftest import assert_exited_cleanly, child_env
 from piezoworm_interfaces.msg import StageState
 from piezoworm_ros.core.planning.paper_profiles import regime_duration
 from piezoworm_ros.emulator.process import EmulatorProcess
 from piezoworm_ros.lab.client import StageClient
 from piezoworm_ros.lab.launch_free import NodeSet
 import pytest
-from test_homing_system import axis_parameters as homing_axis_parameters, EMULATOR, START
-from test_stage_node_system import bench, CONFIG, Observer, regime, WAIT  # noqa: F401
-from test_stage_node_system import \
-    test_every_bad_input_is_refused_with_a_message_and_nothing_moves  # noqa: F401
+from support import devices
+from support.devices import EMULATOR, START
+from support.observers import check_every_bad_input_is_refused, regime, StageObserver, WAIT
+from support.paths import CONFIG
+from support.processes import assert_exited_cleanly, child_env
 
 pytestmark = [pytest.mark.system, pytest.mark.timeout(600)]
 
@@ -30,7 +30,7 @@ SAMPLE_RATE = 10_000.0
 SLOWDOWN = 5.0
 
 
-class DeviceClient(Observer):
+class DeviceClient(StageObserver):
     """
     The simulated-stage tests' observer and client, their bounded waits stretched to device time.
 
@@ -50,7 +50,7 @@ class DeviceClient(Observer):
 
 def axis_parameters(port):
     """Return the homing test's device axis parameters, on the device's clock."""
-    return dict(homing_axis_parameters(port), use_sim_time=True)
+    return dict(devices.axis_parameters(port), use_sim_time=True)
 
 
 @pytest.fixture(scope='module')
@@ -90,6 +90,10 @@ def stage(emulator, tmp_path_factory):
     assert_exited_cleanly(nodes, statuses)
 
 
+def test_every_bad_input_is_refused_with_a_message_and_nothing_moves(stage):
+    check_every_bad_input_is_refused(stage)
+
+
 def test_the_stage_homed_both_axes_at_the_index_mark(stage, emulator):
     # zero = the index mark (1 mm on the device's scale); the search stopped past it, at
     # 1 mm/s and 0.05 m/s^2 (config/stage.yaml) v^2 / 2a = 10 um plus the detection
@@ -113,8 +117,7 @@ def test_one_millimetre_move_arrives(stage, emulator):
     assert emulator.report('y')['position_m'] - 1e-3 == pytest.approx(target[1], abs=2e-7)
 
 
-def test_circle_over_the_device_tracks_every_sample_within_the_core_benchmark(
-        stage, bench):  # noqa: F811
+def test_circle_over_the_device_tracks_every_sample_within_the_core_benchmark(stage, bench):
     stage.holding()
     res = stage.client.follow(regime('um', stage.here()))
     assert res.status == 'succeeded', res.message

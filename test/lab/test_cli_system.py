@@ -13,7 +13,6 @@ import subprocess
 import threading
 import time
 
-from conftest import child_env, INSTALL_DIR, kill, REPO_ROOT
 import numpy as np
 from piezoworm_interfaces.msg import AxisState, StageState
 from piezoworm_ros.core.planning.paper_profiles import regime_profile
@@ -23,11 +22,12 @@ import pytest
 import rclpy
 from rclpy.context import Context
 from rclpy.qos import QoSProfile, ReliabilityPolicy
+from support.paths import CONFIG, installed_executable, REPO_ROOT
+from support.processes import child_env, kill
 
 pytestmark = [pytest.mark.system, pytest.mark.timeout(600)]
 
-EXE = INSTALL_DIR / 'piezoworm_ros' / 'lib' / 'piezoworm_ros' / 'piezoworm'
-CONFIG = REPO_ROOT / 'config' / 'stage.yaml'
+EXE = installed_executable('piezoworm')
 
 
 def run(*args, timeout=120.0):

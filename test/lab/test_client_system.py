@@ -6,17 +6,17 @@ against the real nodes, plus a refused goal, a timeout, a cancel and a stage tha
 """
 import time
 
-from conftest import assert_exited_cleanly, REPO_ROOT
 import numpy as np
 from piezoworm_interfaces.msg import AxisState, StageState
 from piezoworm_ros.lab.client import (Job, Result, StageClient, StageClientError,
                                       trajectory_from_arrays)
 from piezoworm_ros.lab.launch_free import NodeSet
 import pytest
+from support.paths import CONFIG
+from support.processes import assert_exited_cleanly
+from support.waiting import wait_for, wait_until
 
 pytestmark = [pytest.mark.system, pytest.mark.timeout(300)]
-
-CONFIG = REPO_ROOT / 'config' / 'stage.yaml'
 
 
 @pytest.fixture(scope='module')
@@ -40,22 +40,19 @@ def stage(tmp_path_factory):
 
 def holding(stage):
     """Wait until the stage holds again; the current setpoints (x, y)."""
-    deadline = time.monotonic() + 30.0
-    while time.monotonic() < deadline:
+    def held():
         snap = stage.state()
-        if snap.stage.mode == StageState.MODE_HOLDING and all(
-                s.mode == AxisState.MODE_HOLDING for s in snap.axes.values()):
-            return snap.axes['x'].setpoint, snap.axes['y'].setpoint
-        time.sleep(0.05)
-    raise AssertionError(f'stage not holding: {stage.state().mode_name}')
+        return snap if snap.stage.mode == StageState.MODE_HOLDING and all(
+            s.mode == AxisState.MODE_HOLDING for s in snap.axes.values()) else None
+    snap = wait_until(held, 30.0)
+    if snap is None:
+        raise AssertionError(f'stage not holding: {stage.state().mode_name}')
+    return snap.axes['x'].setpoint, snap.axes['y'].setpoint
 
 
 def wait_feedback(job):
     """Wait for the job's first feedback (within 30 s)."""
-    deadline = time.monotonic() + 30.0
-    while job.feedback() is None and time.monotonic() < deadline:
-        time.sleep(0.01)
-    assert job.feedback() is not None, 'no feedback within 30 s'
+    wait_for(lambda: job.feedback() is not None, 'feedback', 30.0)
     return job.feedback()
 
 

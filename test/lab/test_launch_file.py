@@ -8,8 +8,8 @@ installed tree and the parameter file.
 import re
 import xml.etree.ElementTree as ET
 
-from conftest import INSTALL_DIR, REPO_ROOT
 import pytest
+from support.paths import INSTALL_DIR, REPO_ROOT
 import yaml
 
 pytestmark = pytest.mark.system

@@ -22,6 +22,7 @@ import rclpy
 from rclpy.context import Context
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import Header
+from support.waiting import wait_until
 
 pytestmark = [pytest.mark.node, pytest.mark.timeout(120)]
 
@@ -40,14 +41,10 @@ def publisher_node():
 
 
 def wait_subscribed(recorder, topics, timeout=10.0):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if all(t in recorder.counts for t in topics) and all(
-                recorder.node.count_publishers(t) for t in topics):
-            time.sleep(0.3)  # let the new subscriptions match their publishers
-            return
-        time.sleep(0.05)
-    raise AssertionError(f'not subscribed to {topics}: {recorder.counts}')
+    if not wait_until(lambda: all(t in recorder.counts for t in topics) and all(
+            recorder.node.count_publishers(t) for t in topics), timeout, period=0.05):
+        raise AssertionError(f'not subscribed to {topics}: {recorder.counts}')
+    time.sleep(0.3)  # let the new subscriptions match their publishers
 
 
 def stamp(t):

@@ -3,7 +3,6 @@ import math
 import time
 
 from builtin_interfaces.msg import Duration
-from conftest import Spinners, wait_for
 from piezoworm_interfaces.action import Home, MoveAxis
 from piezoworm_interfaces.msg import AxisState
 from piezoworm_ros.nodes.axis_node import AxisNode
@@ -14,6 +13,8 @@ from rclpy.action import ActionClient
 from rclpy.executors import MultiThreadedExecutor
 from std_msgs.msg import Float64
 from std_srvs.srv import Trigger
+from support.ros import Spinners
+from support.waiting import wait_for
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 pytestmark = pytest.mark.node

@@ -3,7 +3,6 @@ import math
 import threading
 import time
 
-from conftest import spinning, wait_for
 import numpy as np
 from piezoworm_interfaces.msg import AxisState
 from piezoworm_ros.core.errors import ParameterError
@@ -14,6 +13,8 @@ import rclpy
 from rclpy.executors import MultiThreadedExecutor
 from rclpy.parameter import Parameter
 from std_msgs.msg import Float64
+from support.ros import spinning
+from support.waiting import wait_for
 
 pytestmark = pytest.mark.node
 

@@ -12,13 +12,15 @@ import signal
 import subprocess
 import time
 
-from conftest import child_env, TEST_DIR
 from lifecycle_msgs.msg import Transition
 from lifecycle_msgs.srv import ChangeState, GetState
 from piezoworm_ros.lab.launch_free import child_pids
 import pytest
 from std_msgs.msg import Float64
-from test_axis_node_system import Client, EXE, READY_TIMEOUT, start_node, stop_process
+from support.observers import AxisClient
+from support.paths import TEST_DIR
+from support.processes import AXIS_NODE, child_env, READY_TIMEOUT, start_node, stop_process
+from support.waiting import wait_until
 
 pytestmark = pytest.mark.system
 
@@ -31,17 +33,7 @@ def alive(pid):
         return False
 
 
-def wait_until(pred, timeout):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        value = pred()
-        if value:
-            return value
-        time.sleep(0.01)
-    return pred()
-
-
-class Lifecycle(Client):
+class Lifecycle(AxisClient):
 
     def __init__(self, axis):
         super().__init__(axis)
@@ -159,7 +151,7 @@ PLUGIN_DIR = TEST_DIR / 'backend_plugin'
 
 
 def start_with_plugin(name, *params):
-    cmd = [str(EXE), '--ros-args', '-r', f'__node:={name}', '-p', 'backend:=test_double']
+    cmd = [str(AXIS_NODE), '--ros-args', '-r', f'__node:={name}', '-p', 'backend:=test_double']
     for p in params:
         cmd += ['-p', p]
     path = os.pathsep.join([str(PLUGIN_DIR)] + [p for p in [os.environ.get('PYTHONPATH')]

@@ -7,7 +7,6 @@ node subscribes to ``~/samples`` and ``~/state`` through DDS while the axis move
 import threading
 import time
 
-from conftest import spinning
 import numpy as np
 from piezoworm_interfaces.msg import AxisSamples, AxisState
 from piezoworm_ros.nodes.axis_node import AxisNode
@@ -15,6 +14,7 @@ import pytest
 import rclpy
 from rclpy.executors import MultiThreadedExecutor
 from std_msgs.msg import Float64
+from support.ros import spinning
 
 pytestmark = pytest.mark.node
 

@@ -7,164 +7,26 @@ DDS stays on this machine and on the tests' own domain (conftest).
 """
 import math
 import signal
-import subprocess
-import threading
 import time
 
 from action_msgs.msg import GoalStatus
-from conftest import child_env, INSTALL_DIR, Spinners
-from diagnostic_msgs.msg import DiagnosticArray
-from piezoworm_interfaces.action import MoveAxis
 from piezoworm_interfaces.msg import AxisState
-from piezoworm_ros.ros.action_client import ActionClient
-from piezoworm_ros.ros.context import destroy_waitables
 import pytest
-from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
-from rcl_interfaces.srv import SetParameters
-import rclpy
-from rclpy.executors import SingleThreadedExecutor
-from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64
-from std_srvs.srv import SetBool, Trigger
+from std_srvs.srv import SetBool
+from support.observers import AxisClient
+from support.paths import INSTALL_DIR
+from support.processes import READY_TIMEOUT, start_node, stop_process
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 pytestmark = pytest.mark.system
 
-EXE = INSTALL_DIR / 'piezoworm_ros' / 'lib' / 'piezoworm_ros' / 'axis_node'
 CONFIG = INSTALL_DIR / 'piezoworm_ros' / 'share' / 'piezoworm_ros' / 'config' / 'stage.yaml'
-READY_TIMEOUT = 60.0   # numba compiles the kernels on the first run
-
-
-def start_node(name='x', *params, params_file=None):
-    cmd = [str(EXE), '--ros-args', '-r', f'__node:={name}']
-    if params_file is not None:
-        cmd += ['--params-file', str(params_file)]
-    for p in params:
-        cmd += ['-p', p]
-    return subprocess.Popen(cmd, env=child_env({'PYTHONUNBUFFERED': '1'}),
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-
-
-def stop_process(proc, sig=signal.SIGINT, timeout=5.0):
-    """Send ``sig``; return (seconds to exit, output)."""
-    t0 = time.monotonic()
-    if proc.poll() is None:
-        proc.send_signal(sig)
-    try:
-        out, _ = proc.communicate(timeout=timeout)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        out, _ = proc.communicate(timeout=5.0)
-    return time.monotonic() - t0, out
-
-
-class Client:
-    """A test-side ROS node spun in a background thread."""
-
-    def __init__(self, axis='x'):
-        self.axis = axis
-        self.context = rclpy.Context()
-        rclpy.init(context=self.context)
-        self.node = rclpy.create_node(f'test_client_{axis}', context=self.context)
-        self.states, self.joints, self.diags = [], [], []
-        self.lock = threading.Lock()
-        n = self.node
-        n.create_subscription(AxisState, f'/{axis}/state', self._add(self.states), 50)
-        n.create_subscription(JointState, '/joint_states', self._add(self.joints), 50)
-        n.create_subscription(DiagnosticArray, '/diagnostics', self._add(self.diags), 10)
-        self.setpoint_pub = n.create_publisher(Float64, f'/{axis}/setpoint', 10)
-        self.traj_pub = n.create_publisher(JointTrajectory, f'/{axis}/trajectory', 10)
-        self.move_client = ActionClient(n, MoveAxis, f'/{axis}/move_to')
-        self.services = {name: n.create_client(kind, f'/{axis}/{name}') for name, kind in
-                         (('enable', SetBool), ('stop', Trigger), ('reset_fault', Trigger))}
-        self.param_client = n.create_client(SetParameters, f'/{axis}/set_parameters')
-        self.executor = SingleThreadedExecutor(context=self.context)
-        self.executor.add_node(n)
-        self.spinners = Spinners(self.executor)
-
-    def _add(self, store):
-        def cb(msg):
-            with self.lock:
-                store.append((time.monotonic(), msg))
-                if len(store) > 5000:
-                    del store[:1000]
-        return cb
-
-    def close(self):
-        self.spinners.close()
-        destroy_waitables(self.node)
-        self.node.destroy_node()
-        rclpy.try_shutdown(context=self.context)
-
-    # -- helpers -----------------------------------------------------------------
-    def state(self):
-        with self.lock:
-            return self.states[-1][1] if self.states else None
-
-    def wait_state(self, pred, timeout=5.0):
-        end = time.monotonic() + timeout
-        while time.monotonic() < end:
-            s = self.state()
-            if s is not None and pred(s):
-                return s
-            time.sleep(0.005)
-        return None
-
-    @staticmethod
-    def wait_future(future, timeout=10.0):
-        end = time.monotonic() + timeout
-        while not future.done() and time.monotonic() < end:
-            time.sleep(0.002)
-        assert future.done(), 'no answer within %g s' % timeout
-        return future.result()
-
-    def send_goal(self, target, **fields):
-        assert self.move_client.wait_for_server(timeout_sec=10.0)
-        feedback = []
-        fut = self.move_client.send_goal_async(MoveAxis.Goal(target=target, **fields),
-                                               feedback_callback=feedback.append)
-        handle = self.wait_future(fut)
-        assert handle.accepted
-        return handle, feedback
-
-    def result(self, handle, timeout=30.0):
-        res = self.wait_future(handle.get_result_async(), timeout)
-        return res.status, res.result
-
-    def move(self, target, timeout=30.0, **fields):
-        handle, feedback = self.send_goal(target, **fields)
-        status, result = self.result(handle, timeout)
-        return status, result, feedback
-
-    def call(self, name, request=None, timeout=5.0):
-        client = self.services[name]
-        assert client.wait_for_service(timeout_sec=5.0)
-        if request is None:
-            request = SetBool.Request(data=True) if name == 'enable' else Trigger.Request()
-        return self.wait_future(client.call_async(request), timeout)
-
-    def set_param(self, name, value):
-        assert self.param_client.wait_for_service(timeout_sec=5.0)
-        if isinstance(value, float):
-            pv = ParameterValue(type=ParameterType.PARAMETER_DOUBLE, double_value=value)
-        else:
-            pv = ParameterValue(type=ParameterType.PARAMETER_STRING, string_value=str(value))
-        req = SetParameters.Request(parameters=[Parameter(name=name, value=pv)])
-        return self.wait_future(self.param_client.call_async(req)).results[0]
-
-    def diag_values(self, since):
-        with self.lock:
-            items = [m for t, m in self.diags if t >= since]
-        for msg in reversed(items):
-            for st in msg.status:
-                if st.hardware_id == self.axis:
-                    return {kv.key: kv.value for kv in st.values}
-        return None
 
 
 @pytest.fixture(scope='module')
 def node():
-    client = Client('x')     # first: it sees the node's first states
+    client = AxisClient('x')     # first: it sees the node's first states
     proc = start_node('x')
     try:
         first = client.wait_state(lambda s: True, READY_TIMEOUT)
@@ -426,7 +288,7 @@ def test_shutdown_is_clean_and_fast(sig, tmp_path):
     params_file = tmp_path / 'stage.yaml'
     params_file.write_text(text.replace('\nx:\n', '\n%s:\n' % name, 1))
     proc = start_node(name, params_file=params_file)
-    client = Client(name)
+    client = AxisClient(name)
     try:
         first = client.wait_state(lambda s: True, READY_TIMEOUT)
         assert first is not None, stop_process(proc)[1]

@@ -13,13 +13,11 @@ stage's clock (by tens of seconds after a minute) and the stage refuses jobs for
 offset, as it should. The watchdog is 1 s for the same reason: 0.2 s tripped while the
 second axis node started.
 """
-import shutil
 import time
 
-from conftest import child_env, Spinners
 from piezoworm_interfaces.action import Home, MoveAxis
 from piezoworm_interfaces.msg import AxisState
-from piezoworm_ros.emulator.process import EmulatorProcess, wait_until
+from piezoworm_ros.emulator.process import EmulatorProcess
 from piezoworm_ros.lab.client import StageClient
 from piezoworm_ros.lab.launch_free import NodeSet
 from piezoworm_ros.ros.action_client import ActionClient
@@ -28,18 +26,12 @@ import pytest
 import rclpy
 from rclpy.executors import SingleThreadedExecutor
 from std_srvs.srv import Trigger
+from support.devices import axis_parameters, EMULATOR, START
+from support.processes import child_env
+from support.ros import Spinners
+from support.waiting import wait_until
 
 pytestmark = [pytest.mark.system, pytest.mark.timeout(300)]
-
-EMULATOR = shutil.which('piezoworm_device_emulator')
-#: the slides start 0.1 mm before the index mark (1 mm): homing at 1 mm/s takes ~0.1 s
-START = 0.9e-3
-
-
-def axis_parameters(port):
-    return {'backend': 'device', 'device.port': port, 'device.watchdog_timeout': 1.0,
-            'device.sample_timeout': 1.0, 'device.connect_timeout': 1.0,
-            'homing_velocity': 1e-3, 'homing_range': 2e-3}
 
 
 class Peer:

@@ -9,7 +9,6 @@ import re
 import time
 
 from builtin_interfaces.msg import Time
-from conftest import Spinners
 from piezoworm_interfaces.action import MoveStage
 from piezoworm_interfaces.msg import AxisState
 from piezoworm_ros.nodes.stage_node import StageNode
@@ -22,6 +21,8 @@ from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock
+from support.ros import Spinners
+from support.waiting import wait_for as until
 from trajectory_msgs.msg import JointTrajectory
 
 pytestmark = pytest.mark.node
@@ -83,15 +84,6 @@ def rig(request):
     for node in (stage, axes[0].node, axes[1].node, client):
         node.destroy_node()
     context.try_shutdown()
-
-
-def until(predicate, what):
-    deadline = time.monotonic() + WAIT
-    while time.monotonic() < deadline:
-        if predicate():
-            return
-        time.sleep(0.01)
-    raise AssertionError(f'{what} not reached within {WAIT} s')
 
 
 def send_move(client, x=1e-5, y=0.0):

@@ -11,7 +11,6 @@ import signal
 import threading
 import time
 
-from conftest import outcome, REPO_ROOT, stop_process
 import numpy as np
 from piezoworm_interfaces.msg import AxisState, StageState
 from piezoworm_ros.lab.client import StageClient
@@ -22,10 +21,13 @@ import pytest
 import rclpy
 from rclpy.context import Context
 from rclpy.qos import QoSProfile, ReliabilityPolicy
+from support.observers import outcome
+from support.paths import CONFIG
+from support.processes import pause_process
+from support.waiting import wait_for
 
 pytestmark = pytest.mark.system
 
-CONFIG = REPO_ROOT / 'config' / 'stage.yaml'
 WAIT = 30.0
 LOOKAHEAD = 0.5        # s, config/stage.yaml
 AXIS_TIMEOUT = 0.45    # s, config/stage.yaml
@@ -62,12 +64,7 @@ class Watch:
             return self.states[a][-1][1]
 
     def until(self, predicate, timeout=WAIT, what='condition'):
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            if predicate():
-                return
-            time.sleep(0.005)
-        raise AssertionError(f'{what} not reached within {timeout} s')
+        wait_for(predicate, what, timeout)
 
     def close(self):
         self.spinner.stop()
@@ -257,7 +254,7 @@ def test_stage_stopped_near_a_profile_end_never_reports_a_false_success(rig):
         started(watch, 'y')
         # the profile started about now: stop the stage 0.55 s before its end, for 0.7 s
         time.sleep(max(0.0, t[-1] - 0.55 - 0.05))
-        stop_process(nodes['stage'].proc.pid, 0.7)
+        pause_process(nodes['stage'].proc.pid, 0.7)
         res = outcome(job, 20.0)
         time.sleep(0.2)
         y = watch.latest('y')
@@ -284,7 +281,7 @@ def test_stage_stopped_for_1_s_mid_move_rides_it_out_with_a_lookahead_over_1_s(r
     x0, y0 = watch.latest('x').setpoint, watch.latest('y').setpoint
     job = stage.move_to_async(x0 + 2e-3, y0).wait_accepted(WAIT)
     started(watch, 'x', by=2e-4, since=x0)
-    stop_process(nodes['stage'].proc.pid, 1.0)
+    pause_process(nodes['stage'].proc.pid, 1.0)
     res = outcome(job, 10.0)
     assert res.status == 'succeeded', res.message
     x = watch.latest('x')

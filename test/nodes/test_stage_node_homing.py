@@ -7,8 +7,6 @@ with ``failure``.
 """
 import time
 
-from conftest import Spinners
-from conftest import wait_for as until
 from piezoworm_interfaces.action import Home, MoveStage
 from piezoworm_interfaces.msg import AxisState
 from piezoworm_ros.nodes.stage_node import HOMING_RUNS, StageNode
@@ -23,6 +21,8 @@ from rclpy.context import Context
 from rclpy.executors import MultiThreadedExecutor, SingleThreadedExecutor
 from rclpy.parameter import Parameter
 from std_srvs.srv import Trigger
+from support.ros import Spinners
+from support.waiting import wait_for as until
 
 pytestmark = pytest.mark.node
 

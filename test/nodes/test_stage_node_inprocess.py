@@ -7,7 +7,6 @@ and messages with their reasons, the state topic saying the axes are missing).
 import math
 import time
 
-from conftest import Spinners
 from geometry_msgs.msg import PoseStamped
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -26,6 +25,8 @@ from rclpy.context import Context
 from rclpy.exceptions import InvalidParameterValueException
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter
+from support.ros import Spinners
+from support.waiting import wait_future
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 pytestmark = pytest.mark.node
@@ -56,14 +57,6 @@ def ros():
     node.destroy_node()
     client.destroy_node()
     context.try_shutdown()
-
-
-def wait_future(future, timeout=WAIT):
-    deadline = time.monotonic() + timeout
-    while not future.done() and time.monotonic() < deadline:
-        time.sleep(0.01)
-    assert future.done(), 'timed out'
-    return future.result()
 
 
 def send_goal(client, action, name, goal):

@@ -11,11 +11,8 @@ one way to drive the stage from Python; the tests' own node only watches (states
 diagnostics, samples), publishes on the topic interfaces and sets parameters.
 """
 import math
-import threading
 import time
 
-from conftest import assert_exited_cleanly, outcome, received, REPO_ROOT, Spinners, stop_process
-from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Path
 import numpy as np
@@ -23,187 +20,20 @@ from piezoworm_interfaces.msg import AxisSamples, AxisState, StageState
 from piezoworm_ros.core.control.metrics import pooled_rms, rms, tracking_error
 from piezoworm_ros.core.planning.paper_profiles import regime_profile
 from piezoworm_ros.core.planning.planner import MoveLimits, time_parameterise_path, TimedProfile
-from piezoworm_ros.lab.client import StageClient, StageClientError
 from piezoworm_ros.lab.launch_free import NodeSet
-from piezoworm_ros.ros.context import events_executor
 from piezoworm_ros.ros.stamps import seconds, to_duration, to_time
 import pytest
-from rcl_interfaces.msg import Parameter as ParameterMsg
-from rcl_interfaces.msg import ParameterType, ParameterValue
-from rcl_interfaces.srv import SetParameters
-import rclpy
-from rclpy.context import Context
-from rclpy.parameter import Parameter
-from rclpy.qos import QoSProfile, ReliabilityPolicy
-from std_srvs.srv import Trigger
+from support.observers import (check_every_bad_input_is_refused, outcome, regime, rejected,
+                               StageObserver, stamp, trajectory, WAIT)
+from support.paths import CONFIG
+from support.processes import assert_exited_cleanly, pause_process
+from support.ros import received
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 pytestmark = pytest.mark.system
 
-CONFIG = REPO_ROOT / 'config' / 'stage.yaml'
 AXIS_RATE = 200.0    # Hz, axis state rate used here (the default; less load)
-WAIT = 30.0          # s, bound on goal acceptance, results after their planned duration
-PROFILE_RATE = 1000.0
 SYNC_SLACK = 0.03     # s, see test_coordinated_move_starts_and_arrives_together
-
-
-def trajectory(times, xs, ys, names=('x', 'y')):
-    msg = JointTrajectory(joint_names=list(names))
-    msg.points = [JointTrajectoryPoint(positions=[float(a), float(b)],
-                                       time_from_start=to_duration(float(t)))
-                  for t, a, b in zip(times, xs, ys)]
-    return msg
-
-
-def stamp(msg):
-    return msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
-
-
-class Observer:
-    """
-    The tests' node in its own context, spun by an events executor in a thread.
-
-    It watches and publishes on the topic interfaces; ``client`` (a StageClient, without
-    an axis-state subscription of its own) drives. This process shares two cores with the
-    five it tests: with a multi-threaded executor and the client's subscriptions to both
-    axes' 200 Hz states as well, it took 33-39 % of a core.
-    """
-
-    def __init__(self, timeout=WAIT, use_sim_time=False):
-        self.context = Context()
-        rclpy.init(context=self.context)
-        # on the clock the nodes stamp with: the system's, or (use_sim_time) /clock
-        self.node = rclpy.create_node(
-            'stage_system_test', context=self.context,
-            parameter_overrides=[Parameter('use_sim_time', value=use_sim_time)])
-        self.lock = threading.Lock()
-        self.axis = {'x': [], 'y': []}
-        self.stage = []
-        self.diagnostics = []
-        qos = QoSProfile(depth=200, reliability=ReliabilityPolicy.BEST_EFFORT)
-        for a in ('x', 'y'):
-            self.node.create_subscription(AxisState, f'/{a}/state',
-                                          lambda m, a=a: self._add(self.axis[a], m), qos)
-        self.node.create_subscription(StageState, '/stage/state',
-                                      lambda m: self._add(self.stage, m), 50)
-        self.node.create_subscription(DiagnosticArray, '/diagnostics', self._on_diag, 50)
-        self.profile_pub = self.node.create_publisher(JointTrajectory, '/stage/profile', 10)
-        self.path_pub = self.node.create_publisher(Path, '/stage/path', 10)
-        # Publishers and subscriptions live as long as the node: rclpy's executor thread
-        # dies (InvalidHandle, ros2/rclpy#1142) when one is destroyed while it builds its
-        # wait set, and every later wait of the module then fails.
-        self.x_trajectory_pub = self.node.create_publisher(JointTrajectory, '/x/trajectory', 10)
-        self.executor = events_executor(self.context)
-        self.executor.add_node(self.node)
-        self.spinners = Spinners(self.executor)
-        self.client = StageClient(timeout=timeout, node_name='stage_system_client',
-                                  axis_states=False)
-
-    def _on_diag(self, msg):
-        self._add(self.diagnostics, msg)
-
-    def _add(self, store, msg):
-        with self.lock:
-            store.append(msg)
-            if len(store) > 100000:
-                del store[:50000]
-
-    def close(self):
-        self.client.close()
-        self.spinners.close()
-        self.node.destroy_node()
-        self.context.try_shutdown()
-
-    # -- helpers
-    def wait(self, future, timeout=WAIT):
-        deadline = time.monotonic() + timeout
-        while not future.done() and time.monotonic() < deadline:
-            time.sleep(0.005)
-        assert future.done(), f'no answer within {timeout} s'
-        return future.result()
-
-    def until(self, predicate, timeout=WAIT, what='condition'):
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            if predicate():
-                return
-            time.sleep(0.01)
-        raise AssertionError(f'{what} not reached within {timeout} s')
-
-    def last_refusal(self, since=0):
-        """Return the stage's 'last refusal' in the newest of /diagnostics[since:]."""
-        with self.lock:
-            arrays = list(self.diagnostics[since:])
-        for arr in reversed(arrays):
-            for st in arr.status:
-                if st.name.startswith('stage'):
-                    return {v.key: v.value for v in st.values}.get('last refusal', '')
-        return ''
-
-    def latest(self, axis):
-        with self.lock:
-            return self.axis[axis][-1]
-
-    def stage_state(self):
-        with self.lock:
-            return self.stage[-1]
-
-    def here(self):
-        return self.latest('x').setpoint, self.latest('y').setpoint
-
-    def mark(self):
-        with self.lock:
-            return {a: len(v) for a, v in self.axis.items()}
-
-    def since(self, mark):
-        with self.lock:
-            return {a: list(v[mark[a]:]) for a, v in self.axis.items()}
-
-    def holding(self):
-        """Wait until the stage and both axes hold, seen in states stamped from now on."""
-        # stamped after the call: this process can receive the states late, and a hold
-        # between the runs of the previous test, received after it ended, is not this one
-        now = self.node.get_clock().now().nanoseconds * 1e-9
-
-        def still():
-            faults = {a: self.latest(a).fault for a in 'xy'
-                      if self.latest(a).mode == AxisState.MODE_FAULT}
-            assert not faults, f'axis fault (an earlier test left it): {faults}'
-            return (self.stage and self.stage_state().mode == StageState.MODE_HOLDING
-                    and stamp(self.stage_state()) > now
-                    and all(self.latest(a).mode == AxisState.MODE_HOLDING
-                            and stamp(self.latest(a)) > now for a in 'xy'))
-        try:
-            self.until(still, what='stage and axes holding')
-        except AssertionError as exc:   # what they showed instead
-            with self.lock:
-                seen = {a: (v[-1].mode, stamp(v[-1]), v[-1].setpoint)
-                        for a, v in self.axis.items()}
-                stage = (self.stage[-1].mode, stamp(self.stage[-1])) if self.stage else None
-            raise AssertionError(f'{exc}: latest (mode, stamp, setpoint) {seen}, stage '
-                                 f'(mode, stamp) {stage}, now {time.time():.3f}') from None
-
-    def set_parameter(self, node, name, value):
-        cli = self.node.create_client(SetParameters, f'/{node}/set_parameters')
-        try:
-            assert cli.wait_for_service(timeout_sec=WAIT)
-            if isinstance(value, float):
-                pv = ParameterValue(type=ParameterType.PARAMETER_DOUBLE, double_value=value)
-            else:
-                pv = ParameterValue(type=ParameterType.PARAMETER_STRING, string_value=str(value))
-            req = SetParameters.Request(parameters=[ParameterMsg(name=name, value=pv)])
-            return self.wait(cli.call_async(req)).results[0]
-        finally:
-            self.node.destroy_client(cli)
-
-    def reset_fault(self, axis):
-        """Call ``/<axis>/reset_fault``: an axis' own service (the stage has no reset)."""
-        cli = self.node.create_client(Trigger, f'/{axis}/reset_fault')
-        try:
-            assert cli.wait_for_service(timeout_sec=WAIT)
-            return self.wait(cli.call_async(Trigger.Request()))
-        finally:
-            self.node.destroy_client(cli)
 
 
 @pytest.fixture(scope='module')
@@ -227,7 +57,7 @@ def stage(stage_nodes):
     client = None
     try:
         nodes.start()
-        client = Observer()
+        client = StageObserver()
         client.until(lambda: client.stage and all(client.axis[a] for a in 'xy'),
                      what='states at the client')
         client.client.wait_ready(WAIT)   # the actions and ~/stop discovered once, here
@@ -259,15 +89,6 @@ def no_axis_left_in_fault(request):
     assert not faults, f'the test left axes in fault (now reset): {faults}'
 
 
-@pytest.fixture(scope='module')
-def bench():
-    """Compute the core benchmark's in-process regime figures (same code as piezoworm_bench)."""
-    from piezoworm_ros.core.model.params import AxisParameters
-    from piezoworm_ros.lab import bench as core_bench
-    params = AxisParameters()
-    return {s: core_bench.run_regime(params, s, quick=False)[0] for s in ('nm', 'um')}
-
-
 def in_process_rms(times, xs, ys):
     """RMS of eq. 11 of the same profile on the core's StageSimulation (10 kHz, from rest)."""
     from piezoworm_ros.core.model.params import AxisParameters
@@ -287,27 +108,11 @@ def event_window(t, after):
     return (t[k - 1] if k > 0 else -math.inf), t[k]
 
 
-def regime(scale, start):
-    """Build the core's regime circle from ``start``: (t, x, y) for StageClient.follow."""
-    t, x, y = regime_profile(scale, PROFILE_RATE)
-    return t, start[0] + x, start[1] + y
-
-
 def failure(job, timeout=WAIT):
     """Wait for ``job`` to end unsuccessfully; the stage's Result (its status, its message)."""
     res = outcome(job, timeout)
     assert not res.success, f'{job.what} {res.status}: {res.message}'
     return res
-
-
-def rejected(request, what=''):
-    """Call ``request`` (a StageClient call); assert the stage rejected the goal up front."""
-    try:
-        res = request()
-    except StageClientError as exc:
-        assert exc.result is not None and exc.result.status == 'rejected', (what, str(exc))
-        return
-    raise AssertionError(f'{what}: accepted, {res.status}: {res.message}')
 
 
 # ----------------------------------------------------------------------------- tests
@@ -500,61 +305,8 @@ def test_stop_service_aborts_the_goal(stage):
     stage.holding()
 
 
-BAD_PROFILES = [
-    (('x', 'z'), [(0.0, 0, 0), (1.0, 1e-6, 0)], 'must name the axes'),
-    (('x', 'y'), [(0.0, 0, 0)], 'at least 2 points'),
-    (('x', 'y'), [(0.0, 0, 0), (1.0, math.inf, 0)], 'must be finite'),
-    (('x', 'y'), [(0.0, 0, 0), (1.0, 1e-6, 0), (0.5, 0, 0)], 'strictly increasing'),
-    (('x', 'y'), [(0.0, 0, 0), (1.0, 0.0, -0.03)], 'outside travel'),
-    (('x', 'y'), [(0.0, 0, 0), (0.001, 1e-4, 0)], 'exceeding max_velocity'),
-]
-BAD_MOVES = [
-    ({'x': math.nan, 'y': 0.0}, 'target x must be finite'),
-    ({'x': 0.0, 'y': 0.026}, 'outside travel'),
-    ({'x': 0.0, 'y': 0.0, 'max_velocity': -1e-3}, 'max_velocity must be'),
-    ({'x': 0.0, 'y': 0.0, 'tolerance': math.nan}, 'tolerance must be'),
-    ({'x': 0.0, 'y': 0.0, 'max_velocity': 1e-300}, 'max_velocity must be 0 (default)'),
-]
-
-
 def test_every_bad_input_is_refused_with_a_message_and_nothing_moves(stage):
-    stage.holding()
-    here = stage.here()
-    # the profiles as messages (built here, not by the client, which refuses a non-finite
-    # point before sending it): the stage's checks are under test
-    goals = [(lambda msg=trajectory([p[0] for p in pts], [p[1] for p in pts],
-                                    [p[2] for p in pts], names): stage.client.follow(msg),
-              reason) for names, pts, reason in BAD_PROFILES]
-    goals += [(lambda fields=fields: stage.client.move_to(**fields), reason)
-              for fields, reason in BAD_MOVES]
-    for request, reason in goals:
-        n = len(stage.diagnostics)
-        rejected(request, reason)
-        stage.until(lambda: stage.last_refusal(n).endswith(reason) or reason in
-                    stage.last_refusal(n), 5.0, f'refusal {reason!r} in /diagnostics')
-    # topics: refused, counted in /diagnostics
-    n = len(stage.diagnostics)
-    stage.profile_pub.publish(trajectory([0.0, 1.0], [0, 1e-6], [0, 0], ('y', 'q')))
-    stage.path_pub.publish(Path())
-    for name, value, reason in (('lookahead', 0.05, 'twice chunk_period'),
-                                ('axis_timeout', -1.0, 'axis_timeout'),
-                                ('lone_axis_timeout', 1.0, 'must not exceed axis_timeout'),
-                                ('path_speed', 'fast', 'type')):
-        result = stage.set_parameter('stage', name, value)
-        assert not result.successful and reason in result.reason, result.reason
-
-    def refused():
-        for arr in stage.diagnostics[n:]:
-            for s in arr.status:
-                kv = {v.key: v.value for v in s.values}
-                if int(kv.get('refused messages', 0)) >= 2 and 'at least 2 poses' in kv.get(
-                        'last refusal', ''):
-                    return True
-        return False
-    stage.until(refused, 5.0, 'refusals counted in /diagnostics')
-    time.sleep(0.2)
-    assert stage.here() == here
-    assert stage.stage_state().mode == StageState.MODE_HOLDING
+    check_every_bad_input_is_refused(stage)
 
 
 def test_profile_stamped_in_the_future_starts_at_its_stamp(stage):
@@ -666,7 +418,7 @@ def test_a_stalled_axis_aborts_the_move_off_plan_and_the_stage_recovers(stage, s
         for name, _, default in reversed(settings):
             assert stage.set_parameter('stage', name, default).successful
     stage.until(lambda: stage.latest('x').setpoint > x0 + 5e-5, 10.0, 'moving')
-    stop_process(stage_nodes['x'].proc.pid, 1.5)
+    pause_process(stage_nodes['x'].proc.pid, 1.5)
     res = failure(job)
     assert res.status == 'aborted'
     assert 'axis x is off the streamed plan' in res.message, res.message

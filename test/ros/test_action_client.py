@@ -8,7 +8,6 @@ feedback callback when the result comes in; the project's client must still deli
 import threading
 import time
 
-from conftest import spinning, wait_for
 from piezoworm_interfaces.action import FollowProfile
 from piezoworm_ros.ros.action_client import ActionClient, FINISHED_GOALS_KEPT
 from piezoworm_ros.ros.context import destroy_waitables
@@ -16,6 +15,8 @@ import pytest
 import rclpy
 from rclpy.action import ActionServer
 from rclpy.executors import MultiThreadedExecutor
+from support.ros import spinning
+from support.waiting import wait_for
 
 pytestmark = pytest.mark.node
 

@@ -1,7 +1,7 @@
 """
 An action server in a child process and a client here talk over DDS, per action type.
 
-The server is test/action_server_child.py; it derives its feedback and result
+The server is test/ros/action_server_child.py; it derives its feedback and result
 from the goal, so the checks below see data cross the process boundary both ways.
 All waits are bounded; the child is always stopped in a ``finally``.
 """
@@ -12,7 +12,6 @@ import time
 
 from action_msgs.msg import GoalStatus
 from builtin_interfaces.msg import Duration
-from conftest import kill, TEST_DIR
 from piezoworm_interfaces.action import FollowProfile, MoveAxis, MoveStage
 from piezoworm_ros.ros.action_client import ActionClient
 from piezoworm_ros.ros.context import destroy_waitables
@@ -20,11 +19,13 @@ import pytest
 import rclpy
 from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
+from support.paths import TEST_DIR
+from support.processes import kill
 from trajectory_msgs.msg import JointTrajectoryPoint
 
 pytestmark = pytest.mark.system
 
-SERVER = TEST_DIR / 'action_server_child.py'
+SERVER = TEST_DIR / 'ros' / 'action_server_child.py'
 WAIT = 20.0  # s, upper bound for each stage (start, discovery, goal, result)
 
 

@@ -14,7 +14,7 @@ from piezoworm_ros.core.device import protocol as dp
 from piezoworm_ros.core.errors import BackendError, ParameterError
 from piezoworm_ros.core.model.params import AxisParameters
 import pytest
-from test_device_link import ARMED, in_thread, ScriptedDevice
+from support.devices import ARMED, in_thread, ScriptedDevice
 
 pytestmark = [pytest.mark.unit, pytest.mark.timeout(60)]
 

@@ -5,70 +5,14 @@ Checked: the handshake checks, and how each odd SAMPLE stream is counted.
 """
 import dataclasses
 import re
-import socket
-import threading
 import time
 
 from piezoworm_ros.core.device import protocol as dp
 from piezoworm_ros.core.device.link import ChannelConfig, DeviceLink, DeviceLinkError
 import pytest
+from support.devices import in_thread, ScriptedDevice, TOKEN
 
 pytestmark = [pytest.mark.unit, pytest.mark.timeout(60)]
-
-TOKEN = 0xC0FFEE
-ARMED = dp.STATUS_ARMED | dp.STATUS_CONFIGURED
-
-
-class ScriptedDevice:
-    """The device side, one frame at a time, driven by the test."""
-
-    def __init__(self):
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.bind(('127.0.0.1', 0))
-        self.sock.settimeout(5.0)
-        self.port = self.sock.getsockname()[1]
-        self.host = None
-        self.seq = 0
-
-    def receive(self):
-        data, self.host = self.sock.recvfrom(2048)
-        return dp.decode(data)
-
-    def send(self, message, seq=None, session=TOKEN, channel=0, tick=0, raw=None):
-        if seq is None:
-            self.seq += 1
-            seq = self.seq
-        data = raw if raw is not None else dp.encode(
-            dp.Frame(message, channel, session, seq, 0, tick))
-        self.sock.sendto(data, self.host)
-
-    def sample(self, tick, seq=None, count=0, status=ARMED, fault=dp.FAULT_NONE, **kw):
-        self.send(dp.Sample(count, 0, status, fault, 5.0, 10.0, 0), seq=seq, tick=tick, **kw)
-
-    def answer_handshake(self, ack=None, requests=3):
-        hello = self.receive().message
-        assert isinstance(hello, dp.Hello) and hello.channel_name == 'x'
-        self.send(ack or dp.HelloAck(dp.PROTOCOL_VERSION, dp.RESULT_OK, 1, 1, dp.LAYOUT_HASH,
-                                     TOKEN, hello.nonce, 7, 0x010203, 99, 10_000.0, 1e8, 'x'),
-                  session=0)
-        for _ in range(requests):    # CONFIG, CLEAR_FAULT, ARM
-            frame = self.receive()
-            assert frame.session == TOKEN
-            self.send(dp.Reply(frame.message.TYPE, dp.RESULT_OK, ARMED))
-
-
-def in_thread(fn):
-    box = []
-    thread = threading.Thread(target=lambda: box.append(_call(fn)), daemon=True)
-    thread.start()
-    return thread, box
-
-
-def _call(fn):
-    try:
-        return fn()
-    except Exception as exc:      # handed to the test
-        return exc
 
 
 @pytest.fixture

@@ -1,0 +1,15 @@
+"""The repository's directories and the files the tests read."""
+from pathlib import Path
+
+REPO_ROOT = Path(__file__).resolve().parents[2]
+TEST_DIR = REPO_ROOT / 'test'
+INSTALL_DIR = REPO_ROOT / 'install'
+#: every Python file of the package (its code, tests, tools and setup.py): the lint tests' paths
+LINTED_PATHS = [str(REPO_ROOT / name) for name in ('piezoworm_ros', 'test', 'tools', 'setup.py')]
+#: the stage's parameters for the nodes the system tests start
+CONFIG = REPO_ROOT / 'config' / 'stage.yaml'
+
+
+def installed_executable(name):
+    """Return the path of the package's installed executable ``name`` (colcon install)."""
+    return INSTALL_DIR / 'piezoworm_ros' / 'lib' / 'piezoworm_ros' / name

@@ -1,0 +1,76 @@
+"""
+Child processes of the tests: their environment, the axis node started as a user would, stops.
+
+ROS-free, so ``conftest.py`` (and the unit tier) can import it.
+"""
+import os
+import signal
+import subprocess
+import time
+
+from support.paths import installed_executable
+
+#: the installed axis node
+AXIS_NODE = installed_executable('axis_node')
+#: s for a fresh axis node's first state: numba compiles the kernels on the first run
+READY_TIMEOUT = 60.0
+
+
+def child_env(extra=None):
+    """Return the environment for child processes: this one, plus ``extra``."""
+    env = dict(os.environ)
+    env.update(extra or {})
+    return env
+
+
+def start_node(name='x', *params, params_file=None):
+    """Start the installed axis node as ``name`` with ``-p`` ``params``; output on stdout."""
+    cmd = [str(AXIS_NODE), '--ros-args', '-r', f'__node:={name}']
+    if params_file is not None:
+        cmd += ['--params-file', str(params_file)]
+    for p in params:
+        cmd += ['-p', p]
+    return subprocess.Popen(cmd, env=child_env({'PYTHONUNBUFFERED': '1'}),
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+def stop_process(proc, sig=signal.SIGINT, timeout=5.0):
+    """Send ``sig`` (SIGKILL after ``timeout`` s); return (seconds to exit, output)."""
+    t0 = time.monotonic()
+    if proc.poll() is None:
+        proc.send_signal(sig)
+    try:
+        out, _ = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        out, _ = proc.communicate(timeout=5.0)
+    return time.monotonic() - t0, out
+
+
+def kill(proc, timeout=5.0):
+    """Terminate ``proc`` (SIGINT, then SIGKILL); return (stdout, stderr), empty if unreadable."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)
+        try:
+            return proc.communicate(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+    try:
+        return proc.communicate(timeout=timeout)
+    except (subprocess.TimeoutExpired, ValueError):
+        return '', ''
+
+
+def pause_process(pid, seconds):
+    """Stop process ``pid`` (SIGSTOP) for ``seconds`` s; SIGCONT even if interrupted."""
+    os.kill(pid, signal.SIGSTOP)
+    try:
+        time.sleep(seconds)
+    finally:
+        os.kill(pid, signal.SIGCONT)
+
+
+def assert_exited_cleanly(nodes, statuses):
+    """Assert that every node of ``nodes`` (a NodeSet) stopped with status 0 (log if not)."""
+    for name, status in statuses.items():
+        assert status == 0, f'{name} exited with {status}:\n{nodes[name].log()}'

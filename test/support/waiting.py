@@ -1,0 +1,41 @@
+"""
+The tests' bounded waits: poll a condition (or an rclpy future) until it holds or time is up.
+
+Two flavours: :func:`wait_for` and :func:`wait_future` fail the test (AssertionError) when
+the time is up; :func:`wait_until` returns the condition's last value, for a test that
+asserts on it itself or tells the timeout apart from other failures.
+"""
+import time
+
+#: s between two looks at the condition: short next to every bound the tests set
+POLL = 0.005
+
+
+def wait_until(predicate, timeout, period=POLL):
+    """
+    Poll ``predicate`` until it returns a true value or ``timeout`` s have passed.
+
+    Returns that value, or the (false) value of a last look after the timeout.
+    """
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(period)
+    return predicate()
+
+
+def wait_for(predicate, what='condition', timeout=10.0, period=POLL):
+    """Poll ``predicate`` until true; its value. AssertionError naming ``what`` on timeout."""
+    value = wait_until(predicate, timeout, period)
+    if not value:
+        raise AssertionError(f'{what} not reached within {timeout:g} s')
+    return value
+
+
+def wait_future(future, timeout=10.0, what='answer', period=POLL):
+    """Wait for ``future`` (spun by another thread) to be done; its result."""
+    if not wait_until(future.done, timeout, period):
+        raise AssertionError(f'no {what} within {timeout:g} s')
+    return future.result()
