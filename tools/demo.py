@@ -52,10 +52,10 @@ import numpy as np  # noqa: E402
 from piezoworm_interfaces.msg import AxisState, StageState  # noqa: E402
 from piezoworm_ros.core.control.metrics import pooled_rms  # noqa: E402
 from piezoworm_ros.core.model.params import AxisParameters  # noqa: E402
-from piezoworm_ros.core.model.simulation import lower_axis_plant  # noqa: E402
 from piezoworm_ros.core.planning.paper_profiles import (regime_duration,  # noqa: E402
                                                         regime_profile)
 from piezoworm_ros.core.planning.stage_plan import TrackingAccumulator  # noqa: E402
+from piezoworm_ros.core.simulation import lower_axis_plant  # noqa: E402
 from piezoworm_ros.core.units import format_length as fmt_len  # noqa: E402
 from piezoworm_ros.emulator.process import EmulatorProcess  # noqa: E402
 from piezoworm_ros.lab.client import Result, StageClient, StageClientError  # noqa: E402

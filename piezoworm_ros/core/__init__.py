@@ -18,7 +18,7 @@ from pathlib import Path
 import sys
 
 _KERNEL_SOURCES = ('model/plant.py', 'model/hysteresis.py', 'model/lab_model.py',
-                   'model/simulation.py', 'control/controller.py')
+                   'simulation.py', 'control/controller.py')
 
 
 def _kernel_cache_dir() -> str:

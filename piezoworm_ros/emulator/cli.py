@@ -17,7 +17,7 @@ from piezoworm_ros.core.device import protocol as dp
 from piezoworm_ros.core.errors import ParameterError, PiezowormError
 from piezoworm_ros.core.model.index_mark import DEFAULT_INDEX_POSITION
 from piezoworm_ros.core.model.params import AxisParameters
-from piezoworm_ros.core.model.simulation import DEFAULT_CARRIED_MASS
+from piezoworm_ros.core.simulation import DEFAULT_CARRIED_MASS
 from piezoworm_ros.emulator.commands import CommandInterpreter
 from piezoworm_ros.emulator.device import DEFAULT_PORT, DeviceEmulator
 from piezoworm_ros.emulator.link import LinkFaults

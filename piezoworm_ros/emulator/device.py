@@ -5,7 +5,7 @@ It speaks ``docs/device_protocol.md`` exactly: one device with one or two named 
 each an encoder counter with an index mark and two analogue outputs driving the core's
 simulated plant (the parameters of the sim backend; with two channels the first is the
 lower axis and its slide carries the second:
-:func:`~piezoworm_ros.core.model.simulation.lower_axis_plant`).
+:func:`~piezoworm_ros.core.simulation.lower_axis_plant`).
 
 Pacing: ``realtime`` takes a tick every 1/sample_rate of wall-clock time (the device is the
 clock, as deployed); ``lockstep`` takes the next tick when every armed channel's COMMAND for
@@ -38,7 +38,7 @@ from piezoworm_ros.core.device import protocol as dp
 from piezoworm_ros.core.errors import ParameterError
 from piezoworm_ros.core.model.index_mark import DEFAULT_INDEX_POSITION
 from piezoworm_ros.core.model.params import AxisParameters
-from piezoworm_ros.core.model.simulation import DEFAULT_CARRIED_MASS, lower_axis_plant
+from piezoworm_ros.core.simulation import DEFAULT_CARRIED_MASS, lower_axis_plant
 from piezoworm_ros.emulator.channel import Channel
 from piezoworm_ros.emulator.link import DeviceLink, LinkFaults
 

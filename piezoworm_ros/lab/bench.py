@@ -46,12 +46,12 @@ import time as _time
 from typing import Any, Sequence
 
 import numpy as np
+from piezoworm_ros.core import simulation
 from piezoworm_ros.core.control.controller import improved_parameters, switching_aware_parameters
 from piezoworm_ros.core.control.ilc import ReferenceLearning
 from piezoworm_ros.core.control.linearise import dc_gain, discrete_plant_tf
 from piezoworm_ros.core.control.metrics import (peak_errors_at_and_between_switches, rms,
                                                 step_metrics, tracking_error)
-from piezoworm_ros.core.model import simulation
 from piezoworm_ros.core.model.lab_model import model_parameters, MODELS
 from piezoworm_ros.core.model.params import AxisParameters
 from piezoworm_ros.core.model.plant import PiezowormPlant

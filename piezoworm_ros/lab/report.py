@@ -28,6 +28,7 @@ from pathlib import Path
 from typing import Sequence
 
 import numpy as np
+from piezoworm_interfaces.msg import StageState
 from piezoworm_ros.core.planning.stage_plan import TrackingAccumulator
 from piezoworm_ros.core.units import format_length
 from piezoworm_ros.lab.bag import ACTIONS, read_bag, RecordingError
@@ -36,7 +37,7 @@ __all__ = ['AxisSeries', 'Job', 'default_report_dir', 'find_jobs', 'load_bag', '
 
 PAIR_TOLERANCE = 0.01  # s, as the stage's pair_tolerance default
 _GOAL_STATUS = {4: 'succeeded', 5: 'canceled', 6: 'aborted'}
-_ACTIVE_STAGE_MODES = (2, 3)  # StageState MODE_MOVING, MODE_PROFILE
+_ACTIVE_STAGE_MODES = (StageState.MODE_MOVING, StageState.MODE_PROFILE)
 
 
 def _seconds(stamp) -> float:

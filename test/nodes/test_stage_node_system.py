@@ -46,7 +46,7 @@ def stage_nodes(tmp_path_factory):
 def stage(stage_nodes):
     nodes = stage_nodes
     from piezoworm_ros.core.model.params import AxisParameters
-    from piezoworm_ros.core.model.simulation import lower_axis_plant
+    from piezoworm_ros.core.simulation import lower_axis_plant
     for axis in ('x', 'y'):
         params = {'state_rate_hz': AXIS_RATE}
         if axis == 'x':  # x carries y, as in the core's StageSimulation
@@ -92,7 +92,7 @@ def no_axis_left_in_fault(request):
 def in_process_rms(times, xs, ys):
     """RMS of eq. 11 of the same profile on the core's StageSimulation (10 kHz, from rest)."""
     from piezoworm_ros.core.model.params import AxisParameters
-    from piezoworm_ros.core.model.simulation import StageSimulation
+    from piezoworm_ros.core.simulation import StageSimulation
     params = AxisParameters()
     prof = TimedProfile(times, np.column_stack([xs, ys]))
     t = np.arange(0.0, times[-1] + 1e-12, params.sample_time)

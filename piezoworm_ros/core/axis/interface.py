@@ -3,7 +3,7 @@ What the axis promises the layers above it: its modes and the limits of its traj
 
 ROS-free. The modes equal ``piezoworm_interfaces/msg/AxisState.msg``'s ``MODE_*`` (a unit
 test reads the message file and checks that they agree); the engaged-clamp states
-``CLAMP_*`` live with the plant model, in :mod:`piezoworm_ros.core.model.simulation`.
+``CLAMP_*`` live with the plant model, in :mod:`piezoworm_ros.core.simulation`.
 """
 
 MODE_DISABLED = 0

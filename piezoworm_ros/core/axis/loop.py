@@ -35,7 +35,7 @@ from piezoworm_ros.core.backends.sample_batch import run_samples_per_sample, Sam
 from piezoworm_ros.core.control.controller import CompositeController, controller_step
 from piezoworm_ros.core.errors import BackendError
 from piezoworm_ros.core.model.params import AxisParameters
-from piezoworm_ros.core.model.simulation import engaged_clamp
+from piezoworm_ros.core.simulation import engaged_clamp
 
 
 @dataclass(frozen=True)

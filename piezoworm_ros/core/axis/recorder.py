@@ -14,7 +14,7 @@ import numpy as np
 from piezoworm_ros.core.axis.sample_stream import SampleRing
 from piezoworm_ros.core.backends.sample_batch import RECORD_ROWS
 from piezoworm_ros.core.model.params import AmplifierParameters, AxisParameters
-from piezoworm_ros.core.model.simulation import engaged_clamp
+from piezoworm_ros.core.simulation import engaged_clamp
 
 
 def clamp_voltage(measured, clamp_signal, amplifier: AmplifierParameters):

@@ -32,7 +32,7 @@ from piezoworm_ros.core.errors import BackendError
 from piezoworm_ros.core.model.index_mark import DEFAULT_INDEX_POSITION, IndexMark
 from piezoworm_ros.core.model.params import AxisParameters
 from piezoworm_ros.core.model.plant import PiezowormPlant, quantise
-from piezoworm_ros.core.model.simulation import closed_loop_kernel
+from piezoworm_ros.core.simulation import closed_loop_kernel
 
 _NOISE_BLOCK = 4096
 

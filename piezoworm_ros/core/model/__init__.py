@@ -1,6 +1,6 @@
 """
 The plant model.
 
-Parameters, plant, hysteresis, lab effects, the reference integrator and the closed-loop
-simulation.
+Parameters, plant, hysteresis, lab effects, the encoder's index mark and the reference
+integrator.
 """

@@ -13,7 +13,7 @@ switches on, each as its own parameter group:
 - ``glitch``: the clamps' change-over glitch, each pad's preload pushing the slide while
   it grips or lets go (:func:`glitch_vector`, :func:`glitch_force`);
 - ``coupling``: the stacked axes' non-orthogonality, each slide's acceleration pushing the
-  other (two-axis stage only, :class:`~piezoworm_ros.core.model.simulation.StageSimulation`).
+  other (two-axis stage only, :class:`~piezoworm_ros.core.simulation.StageSimulation`).
 
 Every value of :func:`lab_parameters` and its reason is in ``docs/lab_model.md``.
 """

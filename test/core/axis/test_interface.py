@@ -1,8 +1,8 @@
 """The axis' shared constants agree with the message definitions (read as text, no ROS)."""
 import re
 
+from piezoworm_ros.core import simulation
 from piezoworm_ros.core.axis import interface
-from piezoworm_ros.core.model import simulation
 import pytest
 from support.paths import REPO_ROOT
 

@@ -7,7 +7,7 @@ from piezoworm_ros.core.axis.interface import MODE_FAULT
 from piezoworm_ros.core.axis.recorder import StreamRecorder
 from piezoworm_ros.core.axis.sample_stream import SampleRing
 from piezoworm_ros.core.model.params import AxisParameters
-from piezoworm_ros.core.model.simulation import CLAMP_NC, CLAMP_NU
+from piezoworm_ros.core.simulation import CLAMP_NC, CLAMP_NU
 import pytest
 
 pytestmark = pytest.mark.unit

@@ -16,9 +16,9 @@ from piezoworm_ros.core.model.params import (AxisParameters, CouplingParameters,
                                              DisturbanceParameters, GlitchParameters,
                                              HysteresisParameters)
 from piezoworm_ros.core.model.plant import PiezowormPlant
-from piezoworm_ros.core.model.simulation import (AxisSimulation, closed_loop_kernel,
-                                                 stage_coupling, StageSimulation)
 from piezoworm_ros.core.planning.paper_profiles import regime_profile, sine, step
+from piezoworm_ros.core.simulation import (AxisSimulation, closed_loop_kernel, stage_coupling,
+                                           StageSimulation)
 import pytest
 import scipy.signal
 

@@ -7,8 +7,8 @@ from piezoworm_ros.core.errors import ParameterError
 from piezoworm_ros.core.model.params import (AmplifierParameters, AxisParameters,
                                              EncoderParameters, PlantParameters,
                                              SupervisorParameters)
-from piezoworm_ros.core.model.simulation import (AxisSimulation, CLAMP_NC, CLAMP_NU,
-                                                 CLAMP_SWITCHING, engaged_clamp, StageSimulation)
+from piezoworm_ros.core.simulation import (AxisSimulation, CLAMP_NC, CLAMP_NU, CLAMP_SWITCHING,
+                                           engaged_clamp, StageSimulation)
 import pytest
 
 pytestmark = pytest.mark.unit
@@ -100,8 +100,8 @@ def test_stage_lower_axis_carries_the_upper_axis():
 
 
 def test_lower_axis_plant_adds_the_carried_mass_and_the_stage_uses_it():
-    from piezoworm_ros.core.model.simulation import (DEFAULT_CARRIED_MASS, lower_axis_plant,
-                                                     StageSimulation)
+    from piezoworm_ros.core.simulation import (DEFAULT_CARRIED_MASS, lower_axis_plant,
+                                               StageSimulation)
     params = AxisParameters()
     lower = lower_axis_plant(params)
     assert lower.slide_mass == params.plant.slide_mass + DEFAULT_CARRIED_MASS
