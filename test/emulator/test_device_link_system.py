@@ -19,7 +19,7 @@ import pytest
 pytestmark = [pytest.mark.system, pytest.mark.timeout(120)]
 
 EXECUTABLE = shutil.which('piezoworm_device_emulator')
-# Lockstep: the watchdog counts wall-clock time, and this machine is shared; generous
+# Lockstep: the watchdog counts wall-clock time, which a shared machine stretches; generous
 # timeouts keep the functional checks about function.
 LOCKSTEP_WATCHDOG = 0.5
 SAMPLE_TIMEOUT = 1.0

@@ -6,9 +6,8 @@ x and y (``backend: device``) on one two-channel emulator in lockstep that is th
 axes, then its 1 mm move, the micrometre circle (every sample, RMS against the core
 benchmark) and the bad-input checks of the simulated-stage tests (the same check).
 
-In lockstep two Python hosts run the device at about a third of real time on this machine;
-on the device's clock that is invisible to the nodes, so the criteria are the simulated
-stage's.
+In lockstep the Python hosts run the device slower than real time; on the device's clock
+that is invisible to the nodes, so the criteria are the simulated stage's.
 """
 from piezoworm_interfaces.msg import StageState
 from piezoworm_ros.core.planning.paper_profiles import regime_duration

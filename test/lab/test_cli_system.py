@@ -286,7 +286,7 @@ def test_recording_a_20_s_circle_holds_every_state_and_the_report_links_its_file
         # Completeness is promised by the sample streams (checked above by their indices);
         # ~/state keeps 10 messages at its publisher (50 ms at 200 Hz), so a reader whose
         # DDS threads are starved longer than that loses one at the DDS level, whichever
-        # reader it is: seen on this loaded 2-core machine, 1 message in 5600.
+        # reader it is (docs/reliability.md).
         missing = sum((seen - Counter(stamps)).values())
         assert missing <= sum(seen.values()) // 1000, f'{topic}: {missing} missing'
 

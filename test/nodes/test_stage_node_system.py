@@ -325,8 +325,7 @@ def test_profile_stamped_in_the_future_starts_at_its_stamp(stage):
         start = time.time() + 2.0
         msg.header.stamp = to_time(start)
         stage.client.follow(msg)   # raises unless it succeeded
-        # the result can overtake the samples on their way to this process (once: the
-        # newest sample received was 87 ms before the start when the result came)
+        # the result can overtake the samples on their way to this process
         end = start + 0.5
 
         def at_end():
