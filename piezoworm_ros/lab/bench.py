@@ -437,23 +437,32 @@ def write_plots(result: BenchResult, directory: str | Path) -> list[Path]:
         The files written.
 
     """
+    # matplotlib only when figures are asked for: the bench without --plot never loads it
     import matplotlib
     matplotlib.use('Agg')
     import matplotlib.pyplot as plt
 
     out = Path(directory)
     out.mkdir(parents=True, exist_ok=True)
+    figures = [('step_1um.png', _plot_step_1um(plt, result.traces['step_1um'])),
+               ('step_100um.png', _plot_steps_100um(plt, result.traces['step_100um'])),
+               ('sine_1hz_20um.png', _plot_sine(plt, result.traces['sine_1hz_20um']))]
+    figures += [(f'regime_{scale}.png',
+                 _plot_regime(plt, scale, *result.traces[f'regime_{scale}']))
+                for scale in REGIMES]
     written: list[Path] = []
-    um, nm, ms = 1e6, 1e9, 1e3
-
-    def save(fig, name):
+    for name, fig in figures:
         path = out / name
         fig.tight_layout()
         fig.savefig(path, dpi=120)
         plt.close(fig)
         written.append(path)
+    return written
 
-    tr = result.traces['step_1um']
+
+def _plot_step_1um(plt, tr):
+    """Plot the 1 um closed-loop step (cf. Fig. 8): position and error."""
+    um, nm, ms = 1e6, 1e9, 1e3
     fig, (ax1, ax2) = plt.subplots(2, 1, sharex=True, figsize=(7, 6))
     ax1.plot(tr.time * ms, tr.reference * um, 'k--', label='reference')
     ax1.plot(tr.time * ms, tr.measured * um, lw=0.8, label='encoder')
@@ -469,10 +478,14 @@ def write_plots(result: BenchResult, directory: str | Path) -> list[Path]:
     ax2.set_xlabel('time (ms)')
     ax2.set_ylabel('error (nm)')
     ax2.legend()
-    save(fig, 'step_1um.png')
+    return fig
 
+
+def _plot_steps_100um(plt, traces):
+    """Plot the five 100 um steps (cf. Fig. 9): positions and true errors."""
+    um, nm, ms = 1e6, 1e9, 1e3
     fig, (ax1, ax2) = plt.subplots(2, 1, sharex=True, figsize=(7, 6))
-    for seed, tr in zip(SEEDS, result.traces['step_100um']):
+    for seed, tr in zip(SEEDS, traces):
         ax1.plot(tr.time * ms, tr.position * um, lw=1, label=f'seed {seed}')
         ax2.plot(tr.time * ms, tr.true_error * nm, lw=0.8)
     ax1.plot(tr.time * ms, tr.reference * um, 'k--', lw=0.8, label='reference')
@@ -482,9 +495,12 @@ def write_plots(result: BenchResult, directory: str | Path) -> list[Path]:
     ax2.set_ylim(-100, 100)
     ax2.set_xlabel('time (ms)')
     ax2.set_ylabel('true error (nm)')
-    save(fig, 'step_100um.png')
+    return fig
 
-    tr = result.traces['sine_1hz_20um']
+
+def _plot_sine(plt, tr):
+    """Plot the 1 Hz, 20 um sine (cf. Fig. 10): position, errors and the clamp switches."""
+    um, nm = 1e6, 1e9
     fig, (ax1, ax2) = plt.subplots(2, 1, sharex=True, figsize=(7, 6))
     ax1.plot(tr.time, tr.reference * um, 'k--', label='reference')
     ax1.plot(tr.time, tr.measured * um, lw=0.8, label='encoder')
@@ -498,32 +514,33 @@ def write_plots(result: BenchResult, directory: str | Path) -> list[Path]:
     ax2.set_xlabel('time (s)')
     ax2.set_ylabel('error (nm)')
     ax2.legend(loc='upper right')
-    save(fig, 'sine_1hz_20um.png')
+    return fig
 
-    for scale in REGIMES:
-        tx, ty = result.traces[f'regime_{scale}']
-        unit, label = (nm, 'nm') if scale == 'nm' else ((um, 'um') if scale == 'um'
-                                                        else (ms, 'mm'))
-        fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4.8))
-        ax1.plot(tx.reference * unit, ty.reference * unit, 'k--', label='reference')
-        ax1.plot(tx.measured * unit, ty.measured * unit, lw=0.4, alpha=0.6, label='encoder')
-        ax1.plot(tx.position * unit, ty.position * unit, lw=1.0, label='true position')
-        ax1.set_aspect('equal', adjustable='datalim')
-        ax1.set_xlabel(f'x ({label})')
-        ax1.set_ylabel(f'y ({label})')
-        ax1.legend()
-        ax1.set_title(f'{scale} regime: XY path')
-        err = tracking_error(tx.error, ty.error)
-        scale_e, unit_e = (nm, 'nm') if scale == 'nm' else (um, 'um')
-        ax2.plot(tx.time, err * scale_e, lw=0.6)
-        ax2.axhline(rms(err) * scale_e, color='r', ls='--', label=f'RMS {rms(err) * scale_e:.3g} '
-                    f'{unit_e}')
-        ax2.set_xlabel('time (s)')
-        ax2.set_ylabel(f'tracking error, eq. 11 ({unit_e})')
-        ax2.legend()
-        ax2.set_title(f'{scale} regime: tracking error')
-        save(fig, f'regime_{scale}.png')
-    return written
+
+def _plot_regime(plt, scale, tx, ty):
+    """Plot one regime circle: the XY path and the tracking error of eq. 11."""
+    um, nm, ms = 1e6, 1e9, 1e3
+    unit, label = (nm, 'nm') if scale == 'nm' else ((um, 'um') if scale == 'um'
+                                                    else (ms, 'mm'))
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4.8))
+    ax1.plot(tx.reference * unit, ty.reference * unit, 'k--', label='reference')
+    ax1.plot(tx.measured * unit, ty.measured * unit, lw=0.4, alpha=0.6, label='encoder')
+    ax1.plot(tx.position * unit, ty.position * unit, lw=1.0, label='true position')
+    ax1.set_aspect('equal', adjustable='datalim')
+    ax1.set_xlabel(f'x ({label})')
+    ax1.set_ylabel(f'y ({label})')
+    ax1.legend()
+    ax1.set_title(f'{scale} regime: XY path')
+    err = tracking_error(tx.error, ty.error)
+    scale_e, unit_e = (nm, 'nm') if scale == 'nm' else (um, 'um')
+    ax2.plot(tx.time, err * scale_e, lw=0.6)
+    ax2.axhline(rms(err) * scale_e, color='r', ls='--', label=f'RMS {rms(err) * scale_e:.3g} '
+                f'{unit_e}')
+    ax2.set_xlabel('time (s)')
+    ax2.set_ylabel(f'tracking error, eq. 11 ({unit_e})')
+    ax2.legend()
+    ax2.set_title(f'{scale} regime: tracking error')
+    return fig
 
 
 def _finite_json(value: Any) -> Any:
@@ -535,6 +552,36 @@ def _finite_json(value: Any) -> Any:
     if isinstance(value, list):
         return [_finite_json(v) for v in value]
     return value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """Return the ``piezoworm_bench`` argument parser."""
+    parser = argparse.ArgumentParser(
+        prog='piezoworm_bench',
+        description="Run the paper's tests on the simulated piezoworm stage and print our "
+                    "figures beside the paper's.")
+    parser.add_argument('--json', action='store_true',
+                        help='print one JSON object (SI units) instead of the table')
+    parser.add_argument('--plot', metavar='DIR', help='write PNG figures into DIR')
+    parser.add_argument('--quick', action='store_true', help='shorter runs')
+    parser.add_argument('--reference', action='store_true',
+                        help='also check the fast integrator against a solve_ivp reference '
+                             'integration (slow: about a minute)')
+    parser.add_argument('--controller', choices=('paper', 'improved', 'switching_aware', 'both',
+                                                 'all'), default='all',
+                        help="controller(s) to test: the paper's composite controller, the "
+                             'improved one (feedforward and a hold through clamp switches), '
+                             'the switching-aware one (improved plus inverse-hysteresis '
+                             'feedforward; both in piezoworm_ros.core.control.controller), '
+                             "'both' (paper and improved) or "
+                             "'all' (default; the JSON then has the improved figures under "
+                             "'improved' and the switching-aware ones under "
+                             "'switching_aware')")
+    parser.add_argument('--model', choices=(*MODELS, 'both'), default='ideal',
+                        help="plant model: 'ideal' (default, the paper's lumped model), "
+                             "'lab' (with the rig's error sources, docs/lab_model.md) or "
+                             "'both' (the JSON then nests them as {'ideal': ..., 'lab': ...})")
+    return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -552,33 +599,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         Exit status: 0 on success.
 
     """
-    parser = argparse.ArgumentParser(
-        prog='piezoworm_bench',
-        description="Run the paper's tests on the simulated piezoworm stage and print our "
-                    "figures beside the paper's.")
-    parser.add_argument('--json', action='store_true',
-                        help='print one JSON object (SI units) instead of the table')
-    parser.add_argument('--plot', metavar='DIR', help='write PNG figures into DIR')
-    parser.add_argument('--quick', action='store_true', help='shorter runs')
-    parser.add_argument('--reference', action='store_true',
-                        help='also check the fast integrator against a solve_ivp reference '
-                             'integration (slow: about a minute)')
-    parser.add_argument('--controller', choices=('paper', 'improved', 'switching_aware', 'both',
-                                                 'all'), default='all',
-                        help="controller(s) to test: the paper's composite controller, the "
-                             'improved one (feedforward and a hold through clamp switches, '
-                             'see piezoworm_ros.core.control.controller), the switching-aware one '
-                             '(improved plus inverse-hysteresis feedforward, see '
-                             "piezoworm_ros.core.model.lab_model), 'both' (paper and improved) or "
-                             "'all' (default; the JSON then has the improved figures under "
-                             "'improved' and the switching-aware ones under "
-                             "'switching_aware')")
-    parser.add_argument('--model', choices=(*MODELS, 'both'), default='ideal',
-                        help="plant model: 'ideal' (default, the paper's lumped model), "
-                             "'lab' (with the rig's error sources, docs/lab_model.md) or "
-                             "'both' (the JSON then nests them as {'ideal': ..., 'lab': ...})")
-    args = parser.parse_args(argv)
-
+    args = build_parser().parse_args(argv)
     started = _time.perf_counter()
     models = MODELS if args.model == 'both' else (args.model,)
     results = {model: run_models_controllers(model, args.controller, args.quick,
@@ -591,12 +612,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     for result, _ in results.values():
         result.summary['wall_time_s'] = wall
     if args.plot:
-        files = write_plots(results[models[0]][0], args.plot)
-        if 'lab' in results:
-            files.append(write_switching_plot(results['lab'][1], args.plot))
-            ilc = results['lab'][0].summary.get('switching_aware', {}).get('ilc_um')
-            if ilc:
-                files.append(write_ilc_plot(ilc, args.plot))
+        files = _write_all_plots(results, models[0], args.plot)
         if not args.json:
             print(f'wrote {len(files)} figures to {args.plot}', file=sys.stderr)
     if args.json:
@@ -605,26 +621,40 @@ def main(argv: Sequence[str] | None = None) -> int:
                          allow_nan=False))
     else:
         for model, (result, _) in results.items():
-            summary = result.summary
             if args.model == 'both':
                 print(f'== {model} model ==')
-            print(format_table(summary, summary.get('improved'),
-                               summary.get('switching_aware'),
-                               model if args.model != 'ideal' else ''))
-            ilc = summary.get('switching_aware', {}).get('ilc_um')
-            if ilc:
-                print('switching-aware + ILC, um circle repeated: RMS eq. 11 per pass ' +
-                      ', '.join(format_length(v) for v in ilc['rms_error_m']))
-                print('  the same passes without learning: ' +
-                      ', '.join(format_length(v) for v in ilc['rms_error_no_learning_m']) +
-                      f"; their non-repeatable part {format_length(ilc['non_repeatable_rms_m'])}")
-            for name, r in summary.get('reference_integration', {}).items():
-                print(f'fast vs solve_ivp reference, {name} ({r["samples"]} samples, '
-                      f'{r["switches"]} switches, {format_length(r["travel_m"])} travel): '
-                      f'RMS {format_length(r["rms_difference_m"])}, '
-                      f'max {format_length(r["max_difference_m"])}')
+            _print_summary(result.summary, model if args.model != 'ideal' else '')
         print(f'(wall time {wall:.1f} s)')
     return 0
+
+
+def _write_all_plots(results: dict, first_model: str, out_dir: str) -> list[str]:
+    """Write the figures of ``results`` (by model) into ``out_dir``; the files written."""
+    files = write_plots(results[first_model][0], out_dir)
+    if 'lab' in results:
+        files.append(write_switching_plot(results['lab'][1], out_dir))
+        ilc = results['lab'][0].summary.get('switching_aware', {}).get('ilc_um')
+        if ilc:
+            files.append(write_ilc_plot(ilc, out_dir))
+    return files
+
+
+def _print_summary(summary: dict, model_label: str) -> None:
+    """Print one model's table, its learning passes and its reference check."""
+    print(format_table(summary, summary.get('improved'), summary.get('switching_aware'),
+                       model_label))
+    ilc = summary.get('switching_aware', {}).get('ilc_um')
+    if ilc:
+        print('switching-aware + ILC, um circle repeated: RMS eq. 11 per pass ' +
+              ', '.join(format_length(v) for v in ilc['rms_error_m']))
+        print('  the same passes without learning: ' +
+              ', '.join(format_length(v) for v in ilc['rms_error_no_learning_m']) +
+              f"; their non-repeatable part {format_length(ilc['non_repeatable_rms_m'])}")
+    for name, r in summary.get('reference_integration', {}).items():
+        print(f'fast vs solve_ivp reference, {name} ({r["samples"]} samples, '
+              f'{r["switches"]} switches, {format_length(r["travel_m"])} travel): '
+              f'RMS {format_length(r["rms_difference_m"])}, '
+              f'max {format_length(r["max_difference_m"])}')
 
 
 def run_models_controllers(model: str, controllers: str, quick: bool,
