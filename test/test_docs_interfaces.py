@@ -17,8 +17,7 @@ from dataclasses import dataclass
 import re
 import time
 
-from piezoworm_interfaces.msg import StageState
-from piezoworm_ros.lab.launch_free import NodeSet
+from piezoworm_ros.lab.launch_free import stage_node_set
 import pytest
 import rclpy
 from rclpy._rclpy_pybind11 import NodeNameNonExistentError
@@ -161,11 +160,7 @@ def settled_graph(probe, name: str) -> dict:
 @pytest.fixture(scope='module')
 def running(tmp_path_factory):
     """Start the x, y and stage nodes; name -> the endpoints of each, by kind, running."""
-    nodes = NodeSet(log_dir=tmp_path_factory.mktemp('interface_nodes'))
-    nodes.add('axis_node', 'x', params_file=CONFIG)
-    nodes.add('axis_node', 'y', params_file=CONFIG)
-    nodes.add('stage_node', 'stage', params_file=CONFIG,
-              ready_when=lambda m: m.mode == StageState.MODE_HOLDING)
+    nodes = stage_node_set(CONFIG, log_dir=tmp_path_factory.mktemp('interface_nodes'))
     context = Context()
     graphs = {}
     try:

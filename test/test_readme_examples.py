@@ -13,8 +13,7 @@ import re
 import subprocess
 import sys
 
-from piezoworm_interfaces.msg import StageState
-from piezoworm_ros.lab.launch_free import NodeSet
+from piezoworm_ros.lab.launch_free import stage_node_set
 import pytest
 from support.paths import CONFIG, installed_executable, REPO_ROOT
 from support.processes import assert_exited_cleanly, child_env
@@ -91,11 +90,7 @@ def environment() -> dict:
 @pytest.fixture(scope='module')
 def stage(tmp_path_factory):
     """Start x, y and the stage as ``piezoworm up`` does, for the whole module."""
-    nodes = NodeSet(log_dir=tmp_path_factory.mktemp('readme_nodes'))
-    nodes.add('axis_node', 'x', params_file=CONFIG)
-    nodes.add('axis_node', 'y', params_file=CONFIG)
-    nodes.add('stage_node', 'stage', params_file=CONFIG,
-              ready_when=lambda m: m.mode == StageState.MODE_HOLDING)
+    nodes = stage_node_set(CONFIG, log_dir=tmp_path_factory.mktemp('readme_nodes'))
     try:
         nodes.start()
         yield nodes

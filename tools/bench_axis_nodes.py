@@ -53,7 +53,7 @@ from piezoworm_interfaces.msg import AxisSamples, AxisState, StageState  # noqa:
 from piezoworm_ros.core.planning.paper_profiles import regime_duration  # noqa: E402
 from piezoworm_ros.emulator.process import EmulatorProcess  # noqa: E402
 from piezoworm_ros.lab.client import StageClient, StageClientError  # noqa: E402
-from piezoworm_ros.lab.launch_free import child_pids, NodeSet  # noqa: E402
+from piezoworm_ros.lab.launch_free import child_pids, stage_node_set  # noqa: E402
 from piezoworm_ros.ros.context import SpinThread  # noqa: E402
 import rclpy  # noqa: E402
 from rclpy.executors import MultiThreadedExecutor, SingleThreadedExecutor  # noqa: E402
@@ -214,7 +214,6 @@ def main():
 def node_set(args, device):
     """Make the axis and stage nodes to start and, with ``device``, the emulator they drive."""
     emulator = None
-    nodes = NodeSet(ready_timeout=120.0)
     parameters, stage_parameters = {}, {}
     if device:
         lockstep = args.pace == 'lockstep'
@@ -227,12 +226,11 @@ def node_set(args, device):
         stage_parameters = {'use_sim_time': lockstep}
     if args.batch_period is not None:
         parameters = dict(parameters, batch_period=args.batch_period)
-    for a in AXES:
-        nodes.add('axis_node', a, params_file=CONFIG, parameters=parameters)
     # over a realtime device the axes may be in fault from the start (a Python host may not
     # hold the 10 kHz exchange): then the figures say so, the bench does not wait
-    nodes.add('stage_node', 'stage', params_file=CONFIG, parameters=stage_parameters,
-              ready_when=None if device else lambda m: m.mode == StageState.MODE_HOLDING)
+    nodes = stage_node_set(CONFIG, axes=AXES, axis_parameters={a: parameters for a in AXES},
+                           stage_parameters=stage_parameters, wait_for_holding=not device,
+                           ready_timeout=120.0)
     return nodes, emulator
 
 

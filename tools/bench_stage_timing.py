@@ -26,10 +26,10 @@ sys.path.insert(0, str(REPO))
 
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
 import numpy as np  # noqa: E402
-from piezoworm_interfaces.msg import AxisSamples, AxisState, StageState  # noqa: E402
+from piezoworm_interfaces.msg import AxisSamples, AxisState  # noqa: E402
 from piezoworm_ros.core.planning.paper_profiles import regime_profile  # noqa: E402
 from piezoworm_ros.lab.client import StageClient, StageClientError  # noqa: E402
-from piezoworm_ros.lab.launch_free import NodeSet  # noqa: E402
+from piezoworm_ros.lab.launch_free import stage_node_set  # noqa: E402
 from piezoworm_ros.ros.context import SpinThread  # noqa: E402
 from piezoworm_ros.ros.stamps import seconds  # noqa: E402
 import rclpy  # noqa: E402
@@ -109,11 +109,9 @@ def main() -> int:
     ap.add_argument('--profiles', type=int, default=3, help='um circles run after idling')
     args = ap.parse_args()
 
-    nodes = NodeSet(log_dir=REPO / 'demo_out' / 'timing_logs')
-    for a in 'xy':
-        nodes.add('axis_node', a, params_file=CONFIG, parameters={'state_rate_hz': args.axis_rate})
-    nodes.add('stage_node', 'stage', params_file=CONFIG,
-              ready_when=lambda m: m.mode == StageState.MODE_HOLDING)
+    rate = {'state_rate_hz': args.axis_rate}
+    nodes = stage_node_set(CONFIG, axis_parameters={'x': rate, 'y': rate},
+                           log_dir=REPO / 'demo_out' / 'timing_logs')
     timing = Timing()
     context = Context()
     stage = None

@@ -49,7 +49,7 @@ os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'  # never leave this ma
 
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
 import numpy as np  # noqa: E402
-from piezoworm_interfaces.msg import AxisState, StageState  # noqa: E402
+from piezoworm_interfaces.msg import AxisState  # noqa: E402
 from piezoworm_ros.core.control.metrics import pooled_rms  # noqa: E402
 from piezoworm_ros.core.model.params import AxisParameters  # noqa: E402
 from piezoworm_ros.core.planning.paper_profiles import (regime_duration,  # noqa: E402
@@ -59,7 +59,7 @@ from piezoworm_ros.core.simulation import lower_axis_plant  # noqa: E402
 from piezoworm_ros.core.units import format_length as fmt_len  # noqa: E402
 from piezoworm_ros.emulator.process import EmulatorProcess  # noqa: E402
 from piezoworm_ros.lab.client import Result, StageClient, StageClientError  # noqa: E402
-from piezoworm_ros.lab.launch_free import NodeSet  # noqa: E402
+from piezoworm_ros.lab.launch_free import stage_node_set  # noqa: E402
 from piezoworm_ros.lab.recording import BagRecorder  # noqa: E402
 from piezoworm_ros.ros.stamps import seconds, to_duration  # noqa: E402
 from rclpy.qos import QoSProfile, ReliabilityPolicy  # noqa: E402
@@ -305,7 +305,6 @@ def main(argv=None) -> int:
 def node_set(out: Path, device: bool):
     """Make the nodes to start (x, y, stage) and, with ``device``, the emulator they drive."""
     emulator = None
-    nodes = NodeSet(log_dir=out / 'logs', ready_timeout=120.0 if device else 60.0)
     if device:
         emulator = EmulatorProcess(['--channels', 'x,y', '--pace', 'lockstep', '--clock',
                                     '--port', '0', '--initial-position', str(DEVICE_START)])
@@ -316,10 +315,9 @@ def node_set(out: Path, device: bool):
     else:
         x_parameters = dict(AXIS_PARAMETERS, **X_CARRIES_Y)
         y_parameters, stage_parameters = AXIS_PARAMETERS, {}
-    nodes.add('axis_node', 'x', params_file=CONFIG, parameters=x_parameters)
-    nodes.add('axis_node', 'y', params_file=CONFIG, parameters=y_parameters)
-    nodes.add('stage_node', 'stage', params_file=CONFIG, parameters=stage_parameters,
-              ready_when=lambda m: m.mode == StageState.MODE_HOLDING)
+    nodes = stage_node_set(CONFIG, axis_parameters={'x': x_parameters, 'y': y_parameters},
+                           stage_parameters=stage_parameters, log_dir=out / 'logs',
+                           ready_timeout=120.0 if device else 60.0)
     return nodes, emulator
 
 

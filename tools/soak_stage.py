@@ -33,10 +33,9 @@ sys.path.insert(0, str(REPO / 'tools'))
 from bench_stage_timing import rss_mb  # noqa: E402
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
 import numpy as np  # noqa: E402
-from piezoworm_interfaces.msg import StageState  # noqa: E402
 from piezoworm_ros.lab.client import (  # noqa: E402
     StageClient, StageClientError, trajectory_from_arrays)
-from piezoworm_ros.lab.launch_free import NodeSet  # noqa: E402
+from piezoworm_ros.lab.launch_free import stage_node_set  # noqa: E402
 from trajectory_msgs.msg import JointTrajectory  # noqa: E402
 
 CONFIG = REPO / 'config' / 'stage.yaml'
@@ -191,11 +190,7 @@ def main() -> int:
     r.add_argument('--warmup', type=float, default=60.0)
     args = ap.parse_args()
 
-    nodes = NodeSet(log_dir=REPO / 'demo_out' / 'soak_logs')
-    for a in 'xy':
-        nodes.add('axis_node', a, params_file=CONFIG)
-    nodes.add('stage_node', 'stage', params_file=CONFIG,
-              ready_when=lambda m: m.mode == StageState.MODE_HOLDING)
+    nodes = stage_node_set(CONFIG, log_dir=REPO / 'demo_out' / 'soak_logs')
     nodes.start()
     client = Client()
     try:

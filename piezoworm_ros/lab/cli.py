@@ -82,18 +82,15 @@ def _stop_on_signals() -> threading.Event:
 
 def cmd_up(args) -> int:
     """Start x, y and stage as processes, wait until ready, stop them on Ctrl-C / SIGTERM."""
-    from piezoworm_interfaces.msg import StageState
-    from piezoworm_ros.lab.launch_free import NodeSet
+    from piezoworm_ros.lab.launch_free import stage_node_set
 
     config = Path(args.config) if args.config else _installed_config()
     if not config.is_file():
         raise CliError(f'no such config file: {config}')
     stop = _stop_on_signals()
-    nodes = NodeSet(log_dir=args.log_dir)
-    for axis in ('x', 'y'):
-        nodes.add('axis_node', axis, params_file=config, parameters={'backend': args.backend})
-    nodes.add('stage_node', args.stage, params_file=config,
-              ready_when=lambda m: m.mode == StageState.MODE_HOLDING)
+    backend = {'backend': args.backend}
+    nodes = stage_node_set(config, stage=args.stage, axis_parameters={'x': backend, 'y': backend},
+                           log_dir=args.log_dir)
     print(f'starting x, y ({args.backend} backend) and {args.stage} with {config} '
           f'(logs in {nodes.log_dir}) ...', flush=True)
     try:

@@ -10,6 +10,9 @@ Start the package's nodes as processes without ``launch``: for scripts and tests
         ...
     # leaving the block stops them: SIGINT, then SIGTERM, then SIGKILL after timeouts
 
+:func:`stage_node_set` describes the whole stage (x, y, then the stage, ready once it holds),
+as ``piezoworm up``, the demo and the tests start it.
+
 Each node is the installed console script ``<prefix>/lib/piezoworm_ros/<executable>``
 (where ``ros2 run`` looks), started as ``<exe> --ros-args -r __node:=NAME [--params-file F]
 [-p key:=value ...]``. With a parameters file, ``parameters`` go into a second file under
@@ -37,6 +40,7 @@ import time
 from typing import Any, Callable, Mapping
 
 from ament_index_python.packages import get_package_prefix
+from piezoworm_interfaces.msg import StageState
 import rclpy
 from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
@@ -46,8 +50,7 @@ PACKAGE = 'piezoworm_ros'
 READY_TIMEOUT = 60.0  # s
 
 __all__ = ['NodeProcess', 'NodeSet', 'executable_path', 'format_parameter', 'node_command',
-           'write_node_parameters',
-           'wait_for_message']
+           'stage_node_set', 'write_node_parameters', 'wait_for_message']
 
 
 def executable_path(executable: str) -> Path:
@@ -320,3 +323,43 @@ class NodeSet:
 
     def __exit__(self, *exc) -> None:
         self.stop()
+
+
+def stage_node_set(params_file: str | os.PathLike, *, axes: tuple[str, ...] = ('x', 'y'),
+                   stage: str = 'stage',
+                   axis_parameters: Mapping[str, Mapping[str, Any]] | None = None,
+                   stage_parameters: Mapping[str, Any] | None = None,
+                   wait_for_holding: bool = True, **node_set_args) -> NodeSet:
+    """
+    Describe the whole stage: one axis node per axis, then the stage node (not started yet).
+
+    Parameters
+    ----------
+    params_file : path
+        The parameters file of every node (``config/stage.yaml`` or the user's).
+    axes, stage : str
+        The axis nodes' names, in order, and the stage node's.
+    axis_parameters : mapping, optional
+        Parameters by axis name, over the file's (an axis not named gets none).
+    stage_parameters : mapping, optional
+        The stage node's parameters over the file's.
+    wait_for_holding : bool
+        The stage is ready only once it holds (both axes seen at rest); else at its first
+        state.
+    **node_set_args
+        ``log_dir``, ``env``, ``ready_timeout`` of :class:`NodeSet`.
+
+    Returns
+    -------
+    NodeSet
+        The nodes, to be started with :meth:`NodeSet.start`.
+
+    """
+    nodes = NodeSet(**node_set_args)
+    for axis in axes:
+        nodes.add('axis_node', axis, params_file=params_file,
+                  parameters=(axis_parameters or {}).get(axis))
+    ready = (lambda m: m.mode == StageState.MODE_HOLDING) if wait_for_holding else None
+    nodes.add('stage_node', stage, params_file=params_file, parameters=stage_parameters,
+              ready_when=ready)
+    return nodes

@@ -9,11 +9,10 @@ benchmark) and the bad-input checks of the simulated-stage tests (the same check
 In lockstep the Python hosts run the device slower than real time; on the device's clock
 that is invisible to the nodes, so the criteria are the simulated stage's.
 """
-from piezoworm_interfaces.msg import StageState
 from piezoworm_ros.core.planning.paper_profiles import regime_duration
 from piezoworm_ros.emulator.process import EmulatorProcess
 from piezoworm_ros.lab.client import StageClient
-from piezoworm_ros.lab.launch_free import NodeSet
+from piezoworm_ros.lab.launch_free import stage_node_set
 import pytest
 from support import devices
 from support.devices import EMULATOR, START
@@ -63,13 +62,11 @@ def emulator():
 
 @pytest.fixture(scope='module')
 def stage(emulator, tmp_path_factory):
-    nodes = NodeSet(log_dir=tmp_path_factory.mktemp('stage_device_nodes'), env=child_env(),
-                    ready_timeout=120.0)
-    for axis in ('x', 'y'):
-        nodes.add('axis_node', axis, params_file=CONFIG,
-                  parameters=axis_parameters(emulator.port))
-    nodes.add('stage_node', 'stage', params_file=CONFIG, parameters={'use_sim_time': True},
-              ready_when=lambda m: m.mode == StageState.MODE_HOLDING)
+    nodes = stage_node_set(CONFIG, axis_parameters={a: axis_parameters(emulator.port)
+                                                    for a in ('x', 'y')},
+                           stage_parameters={'use_sim_time': True},
+                           log_dir=tmp_path_factory.mktemp('stage_device_nodes'), env=child_env(),
+                           ready_timeout=120.0)
     client = None
     try:
         nodes.start()

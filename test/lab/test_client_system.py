@@ -10,7 +10,7 @@ import numpy as np
 from piezoworm_interfaces.msg import AxisState, StageState
 from piezoworm_ros.lab.client import (Job, Result, StageClient, StageClientError,
                                       trajectory_from_arrays)
-from piezoworm_ros.lab.launch_free import NodeSet
+from piezoworm_ros.lab.launch_free import stage_node_set
 import pytest
 from support.paths import CONFIG
 from support.processes import assert_exited_cleanly
@@ -21,11 +21,7 @@ pytestmark = [pytest.mark.system, pytest.mark.timeout(300)]
 
 @pytest.fixture(scope='module')
 def stage(tmp_path_factory):
-    nodes = NodeSet(log_dir=tmp_path_factory.mktemp('client_nodes'))
-    nodes.add('axis_node', 'x', params_file=CONFIG)
-    nodes.add('axis_node', 'y', params_file=CONFIG)
-    nodes.add('stage_node', 'stage', params_file=CONFIG,
-              ready_when=lambda m: m.mode == StageState.MODE_HOLDING)
+    nodes = stage_node_set(CONFIG, log_dir=tmp_path_factory.mktemp('client_nodes'))
     client = None
     try:
         nodes.start()

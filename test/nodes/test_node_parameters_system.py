@@ -8,9 +8,8 @@ schema gives, and hold the parameter file's value, or the default where it sets 
 """
 from __future__ import annotations
 
-from piezoworm_interfaces.msg import StageState
 from piezoworm_ros.core.backends.base import backend_names, load_backend
-from piezoworm_ros.lab.launch_free import NodeSet
+from piezoworm_ros.lab.launch_free import stage_node_set
 from piezoworm_ros.nodes.parameters import AXES_SPEC, axis_schema, backend_specs, stage_schema
 from piezoworm_ros.ros.parameter_schema import descriptor
 import pytest
@@ -49,11 +48,7 @@ def declared(node, name: str) -> dict:
 @pytest.fixture(scope='module')
 def running(tmp_path_factory):
     """Start the x, y and stage nodes; name -> what each declared, while running."""
-    nodes = NodeSet(log_dir=tmp_path_factory.mktemp('parameter_nodes'))
-    nodes.add('axis_node', 'x', params_file=CONFIG)
-    nodes.add('axis_node', 'y', params_file=CONFIG)
-    nodes.add('stage_node', 'stage', params_file=CONFIG,
-              ready_when=lambda m: m.mode == StageState.MODE_HOLDING)
+    nodes = stage_node_set(CONFIG, log_dir=tmp_path_factory.mktemp('parameter_nodes'))
     context = Context()
     found = {}
     try:
