@@ -126,7 +126,7 @@ def _installed_config() -> Path:
         from ament_index_python.packages import get_package_share_directory
         return Path(get_package_share_directory('piezoworm_ros')) / 'config' / 'stage.yaml'
     except Exception:  # not installed: this checkout's config
-        return Path(__file__).resolve().parent.parent / 'config' / 'stage.yaml'
+        return Path(__file__).resolve().parents[2] / 'config' / 'stage.yaml'
 
 
 def _client(args, axis_states: bool = False):

@@ -58,7 +58,7 @@ def executable_path(executable: str) -> Path:
     try:
         prefix = Path(get_package_prefix(PACKAGE))
     except Exception:  # not found through the ament index: this checkout's install/
-        prefix = Path(__file__).resolve().parent.parent / 'install' / PACKAGE
+        prefix = Path(__file__).resolve().parents[2] / 'install' / PACKAGE
     path = prefix / 'lib' / PACKAGE / executable
     if not path.is_file():
         raise FileNotFoundError(f'{path} not found: build the workspace (make setup)')
