@@ -18,9 +18,8 @@ import time
 from typing import TYPE_CHECKING
 
 from piezoworm_interfaces.action import Home, MoveAxis
-from piezoworm_ros.core.axis.homing import HomingSettings
+from piezoworm_ros.core.axis.homing import HOMING_WHILE_MOVING, HomingSettings, not_homed_reason
 from piezoworm_ros.core.axis.interface import MODE_MOVING, MODE_TRACKING
-from piezoworm_ros.core.axis.supervisor import HOMING_WHILE_MOVING, not_homed_reason
 from piezoworm_ros.core.errors import ParameterError, PiezowormError
 from piezoworm_ros.ros.context import ACTION_RESULT_TIMEOUT
 import rclpy

@@ -211,6 +211,15 @@ class HomingSearch:
                                    zero, message)
 
 
+#: Why homing is refused while the reference moves.
+HOMING_WHILE_MOVING = 'axis is moving: stop it (or let the motion end) before homing'
+
+
+def not_homed_reason(axis: str) -> str:
+    """Why absolute motion is refused on an axis that must be homed first."""
+    return f'axis {axis} is not homed: call ~/home first (require_homing)'
+
+
 def check_home_request(direction: int, settings: HomingSettings | None,
                        max_velocity: float) -> HomingSettings:
     """Validate a homing request on an axis limited to ``max_velocity``; return its settings."""

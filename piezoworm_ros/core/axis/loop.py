@@ -19,7 +19,8 @@ from typing import Any, Callable
 import numpy as np
 from piezoworm_ros.core.axis.commands import CommandQueue
 from piezoworm_ros.core.axis.homing import (AxisHoming, check_home_request, HOMING_STEP,
-                                            HomingSettings, HomingStatus, HomingTicket)
+                                            HOMING_WHILE_MOVING, HomingSettings, HomingStatus,
+                                            HomingTicket, not_homed_reason)
 from piezoworm_ros.core.axis.interface import MODE_HOLDING
 from piezoworm_ros.core.axis.limits import LoopLimits
 from piezoworm_ros.core.axis.pacer import LoopStats, Pacer
@@ -27,8 +28,7 @@ from piezoworm_ros.core.axis.recorder import clamp_voltage, StreamRecorder
 from piezoworm_ros.core.axis.reference import (check_not_ended, ReferenceGenerator,
                                                streamed_trajectory)
 from piezoworm_ros.core.axis.sample_stream import SampleRing
-from piezoworm_ros.core.axis.supervisor import (HOMING_WHILE_MOVING, MotionRefused, MoveTicket,
-                                                Supervisor)
+from piezoworm_ros.core.axis.supervisor import MotionRefused, MoveTicket, Supervisor
 from piezoworm_ros.core.axis.timebase import TimeBase
 from piezoworm_ros.core.backends.base import ACTIVE, AxisBackend
 from piezoworm_ros.core.backends.sample_batch import run_samples_per_sample, SampleBatches
@@ -112,9 +112,6 @@ class AxisLoop:
         self.params = params
         self.limits = limits or LoopLimits()
         self.name = name
-        self.batch_period = float(batch_period)
-        self.max_lag = float(max_lag)
-        self.max_chunk = float(max_chunk)
         self.clock = clock
         self.sample_time = params.sample_time
         if backend.lifecycle_state == 'unconfigured':
@@ -139,12 +136,10 @@ class AxisLoop:
         self._supervisor = Supervisor()
         self._homing = AxisHoming()
         self._time = TimeBase(clock, self.sample_time)
-        self._pacer = Pacer(self.sample_time, self.batch_period, self.max_lag, self.max_chunk,
-                            backend.clocked)
+        self._pacer = Pacer(self.sample_time, float(batch_period), float(max_lag),
+                            float(max_chunk), backend.clocked)
         self._commands = CommandQueue(name)
-        self._recorder = StreamRecorder(self.samples, max(
-            int(round(self.max_chunk / self.sample_time)),
-            int(round(self.batch_period / self.sample_time))))
+        self._recorder = StreamRecorder(self.samples, self._pacer.max_chunk_samples)
         self._sleep = sleep
         self._thread: threading.Thread | None = None
         self._stop_event = threading.Event()
@@ -324,8 +319,9 @@ class AxisLoop:
 
     def _check_motion(self, absolute: bool = True) -> None:
         """Raise MotionRefused unless the axis may move now (``absolute``: to a position)."""
-        self._supervisor.check_motion(self.name, absolute, self.require_homing,
-                                      self._is_homed)
+        self._supervisor.check_motion()
+        if absolute and self.require_homing and not self._is_homed():
+            raise MotionRefused(not_homed_reason(self.name))
 
     def home(self, direction: int = 1, settings: HomingSettings | None = None) -> HomingTicket:
         """

@@ -11,23 +11,14 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 import math
-from typing import Callable
 
 from piezoworm_ros.core.axis.interface import MODE_DISABLED, MODE_FAULT
 from piezoworm_ros.core.axis.limits import LoopLimits
 from piezoworm_ros.core.errors import PiezowormError
 
-#: Why homing is refused while the reference moves.
-HOMING_WHILE_MOVING = 'axis is moving: stop it (or let the motion end) before homing'
-
 
 class MotionRefused(PiezowormError):
     """A motion command cannot be executed now (fault, disabled, bad input)."""
-
-
-def not_homed_reason(axis: str) -> str:
-    """Why absolute motion is refused on an axis that must be homed first."""
-    return f'axis {axis} is not homed: call ~/home first (require_homing)'
 
 
 @dataclass(frozen=True)
@@ -77,15 +68,12 @@ class Supervisor:
         """Return the following-error limit of the closed loop now (m; inf: not checked)."""
         return limits.following_error_limit if self.supervising else math.inf
 
-    def check_motion(self, axis: str, absolute: bool, require_homing: bool,
-                     homed: Callable[[], bool]) -> None:
-        """Raise MotionRefused unless the axis may move now (``absolute``: to a position)."""
+    def check_motion(self) -> None:
+        """Raise MotionRefused unless the axis may move now (not in fault, enabled)."""
         if self.fault:
             raise MotionRefused(f'axis is in fault ({self.fault}); call reset_fault first')
         if not self.enabled:
             raise MotionRefused('axis is disabled; enable it first')
-        if absolute and require_homing and not homed():
-            raise MotionRefused(not_homed_reason(axis))
 
     # -- state changes -------------------------------------------------------------------------
     def enter_fault(self, reason: str) -> bool:

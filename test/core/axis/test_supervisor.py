@@ -4,7 +4,7 @@ from types import SimpleNamespace
 from piezoworm_ros.core.axis.interface import (MODE_DISABLED, MODE_FAULT, MODE_HOLDING,
                                                MODE_MOVING)
 from piezoworm_ros.core.axis.limits import LoopLimits
-from piezoworm_ros.core.axis.supervisor import MotionRefused, not_homed_reason, Supervisor
+from piezoworm_ros.core.axis.supervisor import MotionRefused, Supervisor
 import pytest
 
 pytestmark = pytest.mark.unit
@@ -34,24 +34,13 @@ def test_the_following_error_is_checked_only_while_supervising():
 
 def test_motion_is_refused_with_the_reason():
     sup = Supervisor()
-    asked = []
-
-    def homed():
-        asked.append(True)
-        return False
-
-    sup.check_motion('x', absolute=False, require_homing=True, homed=homed)
-    sup.check_motion('x', absolute=True, require_homing=False, homed=homed)
-    assert asked == []                       # homing is asked about only when it matters
-    with pytest.raises(MotionRefused) as err:
-        sup.check_motion('x', absolute=True, require_homing=True, homed=homed)
-    assert str(err.value) == not_homed_reason('x')
+    sup.check_motion()                       # healthy and enabled: may move
     sup.enabled = False
     with pytest.raises(MotionRefused, match='disabled'):
-        sup.check_motion('x', absolute=False, require_homing=False, homed=homed)
+        sup.check_motion()
     sup.enter_fault('stall')
     with pytest.raises(MotionRefused, match=r'in fault \(stall\); call reset_fault'):
-        sup.check_motion('x', absolute=False, require_homing=False, homed=homed)
+        sup.check_motion()
 
 
 def test_a_move_settles_after_its_end_once_within_tolerance_for_the_settle_time():
