@@ -20,8 +20,7 @@ from piezoworm_ros.core.backends.base import ENTRY_POINT_GROUP, load_backend
 from piezoworm_ros.core.model.params import AxisParameters
 from piezoworm_ros.core.parameters import LIVE, ParamSpec, READ_ONLY, STARTUP_ONLY
 from piezoworm_ros.nodes.parameters import (AXES_SPEC, AXIS_SPECS, backend_specs, model_specs,
-                                            REQUIRE_HOMING_DESCRIPTION, STAGE_AXIS_SPECS,
-                                            STAGE_SPECS)
+                                            require_homing_spec, STAGE_AXIS_SPECS, STAGE_SPECS)
 
 DOC = Path(__file__).resolve().parents[1] / 'docs' / 'parameters.md'
 COLUMNS = ('Parameter', 'Type', 'Default', 'Range', 'Unit', 'Access', 'Description')
@@ -112,16 +111,16 @@ def _summary(cls: type) -> str:
 
 def render() -> str:
     """Return docs/parameters.md as the schema gives it now."""
-    homing = ParamSpec('require_homing', False, REQUIRE_HOMING_DESCRIPTION, startup_only=True)
-    backends = own_backends()
+    backends = {name: load_backend(name) for name in own_backends()}
+    # its default is the backend's: the Default cell lists them all
+    homing = require_homing_spec(next(iter(backends.values())))
     parts = [INTRO, '## axis_node (`x`, `y`)\n',
              "The node's own parameters; the backend's settings and the model follow.\n",
              table(AXIS_SPECS + [homing],
                    {'require_homing': "backend's: " + ', '.join(
-                       f'`{str(load_backend(b).requires_homing).lower()}` ({b})'
-                       for b in backends)})]
-    for name in backends:
-        cls = load_backend(name)
+                       f'`{str(cls.requires_homing).lower()}` ({name})'
+                       for name, cls in backends.items())})]
+    for name, cls in backends.items():
         parts += [f'### Backend `{name}` (`backend: {name}`)\n',
                   f'{_summary(cls)} Declared only with `backend: {name}`.\n',
                   table(backend_specs(name, cls))]

@@ -61,6 +61,11 @@ def jerk_limit(max_jerk: float) -> float:
     return math.inf if max_jerk == NO_LIMIT else float(max_jerk)
 
 
+def value_range(low: float | None, high: float | None) -> tuple | None:
+    """Return the ``range`` of a spec bounded by ``low`` and ``high`` (None: no range)."""
+    return None if low is None and high is None else (low, high)
+
+
 @dataclass(frozen=True)
 class ParamSpec:
     """

@@ -18,6 +18,7 @@ makes it the planner's ``math.inf``); where the defaults differ, the description
 
 from __future__ import annotations
 
+from dataclasses import fields
 from typing import Any, Mapping
 
 from piezoworm_ros.core.axis.limits import LoopLimits
@@ -102,12 +103,11 @@ AXIS_SPECS = [
 ]
 #: Refuse absolute motion until ~/home succeeded; its default is the backend's
 #: (:attr:`AxisBackend.requires_homing`), so :func:`require_homing_spec` builds it.
-REQUIRE_HOMING_DESCRIPTION = ('refuse absolute moves, setpoints and trajectories until ~/home '
-                              "succeeded; default: the backend's (true for device, false for "
-                              'sim)')
-#: The axis node's parameters that make its LoopLimits.
-LIMIT_NAMES = ('travel_min', 'travel_max', 'max_velocity', 'max_acceleration', 'max_jerk',
-               'following_error_limit', 'stall_time', 'stall_min_error', 'join_tolerance')
+_REQUIRE_HOMING_DESCRIPTION = ('refuse absolute moves, setpoints and trajectories until ~/home '
+                               "succeeded; default: the backend's (true for device, false for "
+                               'sim)')
+#: The axis node's parameters that make its LoopLimits: its fields, same names.
+LIMIT_NAMES = tuple(f.name for f in fields(LoopLimits))
 LIVE_GROUPS = ('regulator.', 'supervisor.')   # AxisParameters groups that apply live
 #: The lab model's plant effects (core/model/lab_model.py): the simulated backend runs the
 #: ideal plant kernel, so these are refused away from their defaults (off) instead of ignored.
@@ -117,7 +117,7 @@ LAB_EFFECT_GROUPS = ('disturbance.', 'hysteresis.', 'glitch.', 'coupling.')
 def require_homing_spec(backend_cls: type[AxisBackend]) -> ParamSpec:
     """Return ``require_homing`` with the default of the backend class ``backend_cls``."""
     return ParamSpec('require_homing', bool(backend_cls.requires_homing),
-                     REQUIRE_HOMING_DESCRIPTION, startup_only=True)
+                     _REQUIRE_HOMING_DESCRIPTION, startup_only=True)
 
 
 def backend_specs(backend_name: str, backend_cls: type[AxisBackend]) -> list[ParamSpec]:

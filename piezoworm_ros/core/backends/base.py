@@ -55,7 +55,7 @@ import math
 from typing import Any, ClassVar, NamedTuple
 
 from piezoworm_ros.core.errors import BackendError
-from piezoworm_ros.core.parameters import ParamSpec
+from piezoworm_ros.core.parameters import ParamSpec, value_range
 
 UNCONFIGURED = 'unconfigured'
 INACTIVE = 'inactive'
@@ -143,8 +143,7 @@ class BackendParameter(ParamSpec):
 
     def __init__(self, default: Any, description: str, low: float | None = None,
                  high: float | None = None, live: bool = False, unit: str = '') -> None:
-        super().__init__('', default, description,
-                         None if low is None and high is None else (low, high), unit,
+        super().__init__('', default, description, value_range(low, high), unit,
                          startup_only=not live)
 
     @property

@@ -21,14 +21,13 @@ import math
 from typing import Any, Mapping
 
 from piezoworm_ros.core.errors import ParameterError
-from piezoworm_ros.core.parameters import ParamSpec
+from piezoworm_ros.core.parameters import ParamSpec, value_range
 
 
 def _param(default: Any, unit: str, description: str, *, low: float | None = None,
            high: float | None = None) -> Any:
     """Declare a dataclass field with its spec (:meth:`AxisParameters.specs` names it)."""
-    spec = ParamSpec('', default, description,
-                     None if low is None and high is None else (low, high), unit)
+    spec = ParamSpec('', default, description, value_range(low, high), unit)
     return field(default=default, metadata={'spec': spec})
 
 
