@@ -109,9 +109,8 @@ class AxisNode(LifecycleNode):
         self._process: LoopProcess | None = None
         self.loop = _NoLoop('axis node is unconfigured (lifecycle); configure and activate it')
         self.backend: RemoteBackend | None = None
-        self._process_info: dict = {}
         self.add_on_set_parameters_callback(self._on_set_parameters)
-        self.closing = False
+        self._closing = False
         self._refused = {'setpoint': 0, 'trajectory': 0}
         self._last_refusal = ''
         self._stream_end: float | None = None   # loop time of the streamed trajectory's end
@@ -174,8 +173,8 @@ class AxisNode(LifecycleNode):
         capacity = int(round(SAMPLE_MEMORY * self.axis_params.sample_rate))
         process = LoopProcess(self.axis, capacity)
         try:
-            self._process_info = process.request('configure', self._loop_config(),
-                                                 timeout=120.0)   # first run compiles
+            process.request('configure', self._loop_config(),
+                            timeout=120.0)   # first run compiles
         except (PiezowormError, ValueError) as exc:
             process.close()
             return self._fail('configure', exc)
@@ -450,9 +449,9 @@ class AxisNode(LifecycleNode):
     # ------------------------------------------------------------------ shutdown
     def close(self) -> None:
         """Stop the outputs, end the goal, stop the loop and deactivate the backend."""
-        if self.closing:
+        if self._closing:
             return
-        self.closing = True
+        self._closing = True
         self._outputs.close()
         self._actions.close()
         self._end_process('exit')   # the loop stops in the fail-safe, the backend inactive

@@ -5,8 +5,8 @@ The stage node's links to its axes: chunks and stops out; states, samples and li
 it publishes ``/<axis>/trajectory`` (one ordered, reliable channel; a stop is an empty
 ``JointTrajectory``), takes ``/<axis>/state`` and ``/<axis>/samples`` into an
 :class:`AxisLink` (the newest :class:`~piezoworm_ros.core.stage.job.AxisView`, the samples a
-job has still to step, the receipt ages and the clock offset), reads the axis node's limits
-once from its parameter service and holds the client of its ``~/home`` action.
+job has still to step, the receipt ages and the clock offset) and reads the axis node's limits
+once from its parameter service.
 """
 
 from __future__ import annotations
@@ -17,11 +17,9 @@ import math
 from typing import Callable, Sequence
 
 import numpy as np
-from piezoworm_interfaces.action import Home
 from piezoworm_interfaces.msg import AxisSamples, AxisState
 from piezoworm_ros.core.stage.admission import AXIS_LIMITS, limit_problem
 from piezoworm_ros.core.stage.job import axis_problem, AxisView, SampleBlock, SendChunk
-from piezoworm_ros.ros.action_client import ActionClient
 from piezoworm_ros.ros.stamps import now_s, seconds, to_duration, to_time
 from rcl_interfaces.msg import ParameterType
 from rclpy.node import Node
@@ -96,7 +94,6 @@ class StageAxes:
             node.create_subscription(AxisSamples, f'/{a}/samples',
                                      lambda msg, i=i: self._on_samples(i, msg), every)
         self._param_clients = [AsyncParameterClient(node, a) for a in self.axes]
-        self.home_clients = [ActionClient(node, Home, f'/{a}/home') for a in self.axes]
 
     def _p(self, name: str):
         return self._node.get_parameter(name).value
@@ -207,22 +204,15 @@ class StageAxes:
         """Publish a job's chunk: one trajectory per axis, stamped at its first point."""
         stamp = float(chunk.times[0])
         offsets = [to_duration(t - stamp) for t in chunk.times]
-        messages = {}
-        for i in range(len(self._traj_pub)):
+        for i, publisher in enumerate(self._traj_pub):
             msg = JointTrajectory()
             msg.header.stamp = to_time(stamp)
             msg.header.frame_id = 'stage'
             msg.joint_names = [self.axes[i]]
             msg.points = [JointTrajectoryPoint(positions=[float(p)], time_from_start=d)
                           for p, d in zip(chunk.positions[i], offsets)]
-            messages[i] = msg
-        self._publish(messages)
+            publisher.publish(msg)
         self.chunks_sent += 1
-
-    def _publish(self, messages: dict[int, JointTrajectory]) -> None:
-        """Publish ``messages[i]`` on axis i's trajectory topic."""
-        for i, msg in messages.items():
-            self._traj_pub[i].publish(msg)
 
     def stop(self, axes) -> None:
         """
@@ -232,9 +222,7 @@ class StageAxes:
         the newest stop it carried out, which tells the job its stop is done.
         """
         stamp = to_time(now_s(self._node))
-        messages = {}
         for i in axes:
             msg = JointTrajectory(joint_names=[self.axes[i]])
             msg.header.stamp = stamp
-            messages[i] = msg
-        self._publish(messages)
+            self._traj_pub[i].publish(msg)

@@ -43,13 +43,14 @@ class StageHomer:
     callback that makes a goal's terminal call.
     """
 
-    def __init__(self, node: Node, axes: Sequence[str], home_clients: Sequence[ActionClient],
-                 record: StageRecord, *, active_job: Callable[[], StageJob | None],
+    def __init__(self, node: Node, axes: Sequence[str], record: StageRecord, *,
+                 active_job: Callable[[], StageJob | None],
                  refuse: Callable[[str, str], None],
                  complete: Callable[[object, Finish], object]) -> None:
         self._node = node
         self._axes = list(axes)
-        self._clients = list(home_clients)
+        #: the axes' ~/home clients, in the order of ``axes``
+        self.clients = [ActionClient(node, Home, f'/{a}/home') for a in self._axes]
         self._record = record
         self._active_job = active_job
         self._refuse = refuse
@@ -74,7 +75,7 @@ class StageHomer:
         elif request.direction not in (-1, 0, 1):
             reason = f'direction: must be +1, -1 or 0, got {request.direction}'
         else:
-            for name, client in zip(self._axes, self._clients):
+            for name, client in zip(self._axes, self.clients):
                 if not client.server_is_ready():
                     reason = f'axis {name}: no /{name}/home action server'
                     break
@@ -123,7 +124,7 @@ class StageHomer:
             if run.goal_handle.is_active:
                 run.goal_handle.publish_feedback(Home.Feedback(
                     position=msg.feedback.position))
-        future = self._clients[action.axis].send_goal_async(goal, feedback)
+        future = self.clients[action.axis].send_goal_async(goal, feedback)
         future.add_done_callback(lambda f, run=run: self._on_axis_response(run, f))
 
     def _on_axis_response(self, run: HomingRun, future) -> None:

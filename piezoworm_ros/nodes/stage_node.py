@@ -151,7 +151,7 @@ class StageNode(Node):
                               history=HistoryPolicy.KEEP_LAST)
         self._stage_axes = StageAxes(self, self.axes, reliable, on_state=self._on_axis_state,
                                      keep_samples=self._profile_running)
-        self._homer = StageHomer(self, self.axes, self._stage_axes.home_clients, self.record,
+        self._homer = StageHomer(self, self.axes, self.record,
                                  active_job=self._active_job, refuse=self._refuse,
                                  complete=self._complete)
         self._create_stage_endpoints(reliable)

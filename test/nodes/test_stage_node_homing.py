@@ -91,7 +91,7 @@ def rig():
     home = ActionClient(client, Home, '/stage_home/home')
     assert home.wait_for_server(timeout_sec=WAIT)
     until(lambda: all(link.view is not None for link in stage._stage_axes.links), 'axis states')
-    until(lambda: all(c.server_is_ready() for c in stage._stage_axes.home_clients), 'axis ~/home')
+    until(lambda: all(c.server_is_ready() for c in stage._homer.clients), 'axis ~/home')
     yield stage, axes, client, home
     stage.close()
     spinners.close()
