@@ -40,7 +40,7 @@ from piezoworm_ros.core.model.index_mark import DEFAULT_INDEX_POSITION
 from piezoworm_ros.core.model.params import AxisParameters
 from piezoworm_ros.core.simulation import DEFAULT_CARRIED_MASS, lower_axis_plant
 from piezoworm_ros.emulator.channel import Channel
-from piezoworm_ros.emulator.link import DeviceLink, LinkFaults
+from piezoworm_ros.emulator.link import DeviceSocket, LinkFaults
 
 DEFAULT_PORT = 47000
 HEARTBEAT_PERIOD = 0.1
@@ -63,7 +63,9 @@ class TickClock(Protocol):
 
 class DeviceEmulator:
     """
-    The device: its channels, the tick loop and the protocol's sessions over a :class:`DeviceLink`.
+    The device: its channels, the tick loop and the protocol's sessions.
+
+    Its frames come and go through a :class:`DeviceSocket`.
 
     Parameters
     ----------
@@ -113,8 +115,8 @@ class DeviceEmulator:
                                          index_position, initial_position, limit_switches))
         self.by_name = {ch.name: ch for ch in self.channels}
         self.random = random.Random(seed)
-        self.link = DeviceLink(port, faults if faults is not None else LinkFaults(),
-                               self.random, clock)
+        self.link = DeviceSocket(port, faults if faults is not None else LinkFaults(),
+                                 self.random, clock)
         self.port = self.link.port
         self.crc_errors = 0
         self.bad_frames = 0

@@ -33,7 +33,7 @@ class LinkFaults:
             setattr(self, f.name, value)
 
 
-class DeviceLink:
+class DeviceSocket:
     """
     The device's UDP socket on 127.0.0.1, passing every frame through :attr:`faults`.
 

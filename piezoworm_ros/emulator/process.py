@@ -8,21 +8,23 @@ import subprocess
 import sys
 import threading
 import time
-from typing import Callable
+from typing import Any, Callable
 
 
-def wait_until(predicate: Callable[[], bool], timeout: float, poll: float = 0.002) -> bool:
+def wait_until(predicate: Callable[[], Any], timeout: float, poll: float = 0.002) -> Any:
     """
-    Poll ``predicate`` until it is true or ``timeout`` s passed; its last value.
+    Poll ``predicate`` until it returns a true value or ``timeout`` s passed.
 
-    For scripts and tests that watch an emulator and the host side together.
+    Returns that value, or the (false) value of a last look after the timeout. For scripts
+    and tests that watch an emulator and the host side together.
     """
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
-        if predicate():
-            return True
+        value = predicate()
+        if value:
+            return value
         time.sleep(poll)
-    return bool(predicate())
+    return predicate()
 
 
 class EmulatorProcess:

@@ -39,7 +39,6 @@ from typing import Callable, Iterable, Sequence
 
 from ament_index_python.packages import get_package_share_directory
 from piezoworm_ros.lab.bag import ACTIONS, bag_typestore, RecordingError
-from piezoworm_ros.lab.report import default_report_dir, write_report
 from piezoworm_ros.ros.context import NodeSpinner
 import rclpy
 from rclpy.context import Context
@@ -250,6 +249,8 @@ class BagRecorder:
 
     def close_with_report(self) -> str:
         """Close the bag, write its report beside it; a line saying where both are."""
+        # the report (numpy, plots) only when asked for: `piezoworm record` stays light
+        from piezoworm_ros.lab.report import default_report_dir, write_report
         total = sum(self.close().values())
         index = write_report(self.path, default_report_dir(self.path), self.axes, self.stage)
         return f'bag {self.path} ({total} messages), report {index}'

@@ -32,16 +32,13 @@ from piezoworm_interfaces.msg import StageState
 from piezoworm_ros.core.planning.stage_plan import TrackingAccumulator
 from piezoworm_ros.core.units import format_length
 from piezoworm_ros.lab.bag import ACTIONS, read_bag, RecordingError
+from piezoworm_ros.ros.stamps import seconds
 
 __all__ = ['AxisSeries', 'Job', 'default_report_dir', 'find_jobs', 'load_bag', 'write_report']
 
 PAIR_TOLERANCE = 0.01  # s, as the stage's pair_tolerance default
 _GOAL_STATUS = {4: 'succeeded', 5: 'canceled', 6: 'aborted'}
 _ACTIVE_STAGE_MODES = (StageState.MODE_MOVING, StageState.MODE_PROFILE)
-
-
-def _seconds(stamp) -> float:
-    return stamp.sec + stamp.nanosec * 1e-9
 
 
 @dataclass
@@ -94,7 +91,7 @@ def _series_from_samples(msgs) -> AxisSeries:
     last_clamp = None
     for m in msgs:
         n = len(m.position)
-        t0 = _seconds(m.first_sample_time)
+        t0 = seconds(m.first_sample_time)
         t.append(t0 + m.sample_period * np.arange(n))
         for name in ('position', 'setpoint', 'error', 'extender_signal', 'clamp_signal'):
             cols[name].append(np.asarray(getattr(m, name), dtype=float))
@@ -115,7 +112,7 @@ def _series_from_samples(msgs) -> AxisSeries:
 
 
 def _series_from_states(msgs) -> AxisSeries:
-    t = np.array([_seconds(m.header.stamp) for m in msgs])
+    t = np.array([seconds(m.header.stamp) for m in msgs])
     count = np.array([m.switch_count for m in msgs], dtype=float)
     # one entry per switch: a state may count several since the previous one
     sw = np.repeat(t[1:], np.clip(np.diff(count), 0, None).astype(int)) if len(count) > 1 \
@@ -140,14 +137,14 @@ def load_bag(path: str | os.PathLike, axes: Sequence[str] = ('x', 'y'),
         elif len(parts) == 2 and parts[0] in axes and parts[1] == 'state':
             states[parts[0]].append(msg)
         elif topic == f'/{stage}/state':
-            stage_t.append(_seconds(msg.header.stamp))
+            stage_t.append(seconds(msg.header.stamp))
             stage_mode.append(msg.mode)
             stage_rms.append(msg.rms_error)
         elif topic in status_topics:
             for st in msg.status_list:
                 goal = bytes(st.goal_info.goal_id.uuid).hex()
                 statuses[status_topics[topic]].append(
-                    (_seconds(st.goal_info.stamp), goal, int(st.status)))
+                    (seconds(st.goal_info.stamp), goal, int(st.status)))
     series = {}
     for a in axes:
         if samples[a]:

@@ -5,7 +5,7 @@ Two flavours: :func:`wait_for` and :func:`wait_future` fail the test (AssertionE
 the time is up; :func:`wait_until` returns the condition's last value, for a test that
 asserts on it itself or tells the timeout apart from other failures.
 """
-import time
+from piezoworm_ros.emulator import process
 
 #: s between two looks at the condition: short next to every bound the tests set
 POLL = 0.005
@@ -17,13 +17,7 @@ def wait_until(predicate, timeout, period=POLL):
 
     Returns that value, or the (false) value of a last look after the timeout.
     """
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(period)
-    return predicate()
+    return process.wait_until(predicate, timeout, period)
 
 
 def wait_for(predicate, what='condition', timeout=10.0, period=POLL):
