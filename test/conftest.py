@@ -19,8 +19,8 @@ import pytest
 pytest.register_assert_rewrite('support')
 
 import support  # noqa: E402
-from support.paths import REPO_ROOT, TEST_DIR  # noqa: E402
-from support.processes import child_env, kill  # noqa: E402
+from support.paths import CONFIG, REPO_ROOT, TEST_DIR  # noqa: E402
+from support.processes import assert_exited_cleanly, child_env, kill  # noqa: E402
 
 os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
 if os.environ.get('PIEZOWORM_TEST_DOMAIN_ID'):
@@ -75,13 +75,31 @@ def spawn_python():
         kill(proc)
 
 
-@pytest.fixture(scope='module')
+@pytest.fixture(scope='session')
 def bench():
     """Compute the core benchmark's in-process regime figures (same code as piezoworm_bench)."""
     from piezoworm_ros.core.model.params import AxisParameters
     from piezoworm_ros.lab import bench as core_bench
     params = AxisParameters()
     return {s: core_bench.run_regime(params, s, quick=False)[0] for s in ('nm', 'um')}
+
+
+@pytest.fixture(scope='session')
+def simulated_stage(tmp_path_factory):
+    """
+    Start the x, y and stage nodes once (``config/stage.yaml``); yield the running NodeSet.
+
+    For probes that only read them (the graph, the declared parameters): a test that moves
+    the stage starts its own.
+    """
+    from piezoworm_ros.lab.launch_free import stage_node_set
+    nodes = stage_node_set(CONFIG, log_dir=tmp_path_factory.mktemp('simulated_stage'))
+    try:
+        nodes.start()
+        yield nodes
+    finally:
+        statuses = nodes.stop()
+    assert_exited_cleanly(nodes, statuses)
 
 
 TIERS = ('unit', 'node', 'system')

@@ -17,14 +17,12 @@ from dataclasses import dataclass
 import re
 import time
 
-from piezoworm_ros.lab.launch_free import stage_node_set
 import pytest
 import rclpy
 from rclpy._rclpy_pybind11 import NodeNameNonExistentError
 from rclpy.action import get_action_server_names_and_types_by_node
 from rclpy.context import Context
-from support.paths import CONFIG, REPO_ROOT
-from support.processes import assert_exited_cleanly
+from support.paths import REPO_ROOT
 
 pytestmark = pytest.mark.system
 
@@ -158,13 +156,11 @@ def settled_graph(probe, name: str) -> dict:
 
 
 @pytest.fixture(scope='module')
-def running(tmp_path_factory):
-    """Start the x, y and stage nodes; name -> the endpoints of each, by kind, running."""
-    nodes = stage_node_set(CONFIG, log_dir=tmp_path_factory.mktemp('interface_nodes'))
+def running(simulated_stage):
+    """Probe the running x, y and stage nodes; name -> the endpoints of each, by kind."""
     context = Context()
     graphs = {}
     try:
-        nodes.start()
         rclpy.init(context=context)
         probe = rclpy.create_node('interface_table_probe', context=context,
                                   start_parameter_services=False, enable_rosout=False)
@@ -173,8 +169,6 @@ def running(tmp_path_factory):
         probe.destroy_node()
     finally:
         context.try_shutdown()
-        statuses = nodes.stop()
-    assert_exited_cleanly(nodes, statuses)
     return graphs
 
 

@@ -42,35 +42,46 @@ class Block:
         return f'README.md line {self.line} (```{self.lang})'
 
 
-def blocks() -> list[Block]:
-    """Return README.md's fenced blocks, in order; a fence of another language fails."""
-    found, lang, start, body = [], None, 0, []
+@dataclass(frozen=True)
+class Readme:
+    """README.md parsed: its closed fenced blocks, in order, and what is wrong with its fences."""
+
+    blocks: tuple[Block, ...]
+    #: (line, language) of each fence neither run nor shown
+    unknown: tuple[tuple[int, str], ...]
+    #: the first line of a block that is never closed, or None
+    unclosed: int | None
+
+
+def parse() -> Readme:
+    """Parse README.md's fenced blocks (no check: the tests report what is wrong)."""
+    found, unknown, lang, start, body = [], [], None, 0, []
     for number, line in enumerate(README.read_text().splitlines(), 1):
         if line.startswith('```'):
             if lang is None:
                 lang, start, body = line[3:].strip(), number + 1, []
-                assert lang in RUN + NOT_RUN, (
-                    f'README.md line {number}: a block fenced ```{lang}: run ({RUN}) or '
-                    f'shown ({NOT_RUN})?')
+                if lang not in RUN + NOT_RUN:
+                    unknown.append((number, lang))
             else:
                 found.append(Block(lang, start, '\n'.join(body) + '\n'))
                 lang = None
         elif lang is not None:
             body.append(line)
-    assert lang is None, f'README.md line {start - 1}: a block that is never closed'
-    return found
+    return Readme(tuple(found), tuple(unknown), start - 1 if lang is not None else None)
+
+
+#: README.md, parsed once for the module (at collection, by the parametrizations)
+PARSED = parse()
 
 
 def runnable(lang: str) -> list[Block]:
-    """Return the run blocks of one fence language (the README must have some)."""
-    chosen = [b for b in blocks() if b.lang == lang]
-    assert chosen, f'README.md has no ```{lang} block to run'
-    return chosen
+    """Return the run blocks of one fence language."""
+    return [b for b in PARSED.blocks if b.lang == lang]
 
 
 def printed_after(block: Block) -> Block | None:
     """Return the ```text block that follows ``block`` (what it prints), if any."""
-    following = [b for b in blocks() if b.line > block.line]
+    following = [b for b in PARSED.blocks if b.line > block.line]
     return following[0] if following and following[0].lang == 'text' else None
 
 
@@ -100,13 +111,17 @@ def stage(tmp_path_factory):
 
 
 def test_every_block_is_fenced_to_be_run_or_shown():
-    langs = {b.lang for b in blocks()}
+    for number, lang in PARSED.unknown:
+        pytest.fail(f'README.md line {number}: a block fenced ```{lang}: run ({RUN}) or '
+                    f'shown ({NOT_RUN})?')
+    assert PARSED.unclosed is None, (
+        f'README.md line {PARSED.unclosed}: a block that is never closed')
+    langs = {b.lang for b in PARSED.blocks}
     assert set(RUN) <= langs, f'README.md runs no ```{set(RUN) - langs} block'
 
 
-@pytest.mark.parametrize('index', range(len(runnable('python'))))
-def test_python_block(stage, tmp_path, index):
-    block = runnable('python')[index]
+@pytest.mark.parametrize('block', runnable('python'), ids=lambda b: f'line{b.line}')
+def test_python_block(stage, tmp_path, block):
     proc = subprocess.run([sys.executable, '-c', block.text], cwd=tmp_path, env=environment(),
                           capture_output=True, text=True, timeout=TIMEOUT)
     assert proc.returncode == 0, f'{block.where()} failed:\n{proc.stdout}\n{proc.stderr}'
@@ -121,9 +136,8 @@ def test_python_block(stage, tmp_path, index):
                 f'{block.where()} printed {printed!r}, the README shows {shown!r}')
 
 
-@pytest.mark.parametrize('index', range(len(runnable('sh'))))
-def test_shell_block(stage, tmp_path, index):
-    block = runnable('sh')[index]
+@pytest.mark.parametrize('block', runnable('sh'), ids=lambda b: f'line{b.line}')
+def test_shell_block(stage, tmp_path, block):
     commands = [c for c in block.text.splitlines() if c.strip() and not c.startswith('#')]
     assert commands, f'{block.where()}: no command'
     for command in commands:

@@ -3,7 +3,6 @@ Backend ``device`` under the axis loop (ROS-free), and homing over the link.
 
 Against the installed emulator as a process over UDP on 127.0.0.1.
 """
-import shutil
 import time
 
 from numpy.testing import assert_allclose
@@ -17,18 +16,18 @@ from piezoworm_ros.core.errors import BackendError
 from piezoworm_ros.core.model.params import AxisParameters
 from piezoworm_ros.emulator.process import EmulatorProcess
 import pytest
+from support.devices import EMULATOR
 from support.waiting import wait_until
 
 pytestmark = [pytest.mark.system, pytest.mark.timeout(180)]
 
-EXECUTABLE = shutil.which('piezoworm_device_emulator')
 WATCHDOG = 0.5          # lockstep: the watchdog counts wall-clock time on a shared machine
 
 
 def emulator(*args):
-    assert EXECUTABLE, 'piezoworm_device_emulator is not installed (make setup)'
+    assert EMULATOR, 'piezoworm_device_emulator is not installed (make setup)'
     return EmulatorProcess(['--pace', 'lockstep', '--channels', 'x', *args],
-                           executable=EXECUTABLE)
+                           executable=EMULATOR)
 
 
 def test_loop_holds_and_moves_on_the_device_and_disarms_at_stop():

@@ -5,7 +5,6 @@ The installed emulator as a process, a host link over UDP on 127.0.0.1 and a sub
 of the test's own. In lockstep the device time advances only with the host's commands, so
 ``/clock`` stops with them and resumes exactly where the ticks are.
 """
-import shutil
 import subprocess
 import threading
 
@@ -18,13 +17,13 @@ import rclpy
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock
+from support.devices import EMULATOR
 from support.processes import child_env
 from support.ros import Spinners
 from support.waiting import wait_for
 
 pytestmark = [pytest.mark.system, pytest.mark.timeout(120)]
 
-EXECUTABLE = shutil.which('piezoworm_device_emulator')
 TICK_NS = 100_000          # 10 kHz
 PERIOD_NS = 1_000_000      # --clock-period default, 1 ms
 
@@ -67,10 +66,10 @@ def listener():
 
 
 def test_the_lockstep_device_time_is_on_clock_and_stops_with_the_host(listener):
-    assert EXECUTABLE, 'piezoworm_device_emulator is not installed (make setup)'
+    assert EMULATOR, 'piezoworm_device_emulator is not installed (make setup)'
     params = AxisParameters()
     with EmulatorProcess(['--pace', 'lockstep', '--channels', 'x', '--clock'],
-                         executable=EXECUTABLE) as emu:
+                         executable=EMULATOR) as emu:
         # nothing armed: the ticks follow the wall clock
         wait_for(lambda: (listener.newest() or 0) >= 20 * PERIOD_NS, '20 ms on /clock', 30.0)
         link = DeviceLink('127.0.0.1', emu.port, 'x', connect_timeout=5.0, sample_timeout=1.0)
@@ -108,8 +107,8 @@ def test_the_lockstep_device_time_is_on_clock_and_stops_with_the_host(listener):
     (['--pace', 'lockstep', '--clock', '--clock-period', '0'], '--clock-period must be in'),
 ])
 def test_a_clock_without_lockstep_or_with_a_bad_period_is_refused(args, words):
-    assert EXECUTABLE, 'piezoworm_device_emulator is not installed (make setup)'
-    proc = subprocess.run([EXECUTABLE, '--port', '0', *args], env=child_env(),
+    assert EMULATOR, 'piezoworm_device_emulator is not installed (make setup)'
+    proc = subprocess.run([EMULATOR, '--port', '0', *args], env=child_env(),
                           capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2, proc.stderr
     assert words in proc.stderr

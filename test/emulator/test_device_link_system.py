@@ -5,7 +5,6 @@ Functional checks run the emulator in lockstep (deterministic whatever the machi
 the late-command check in realtime. Timing figures are printed
 by tools/bench_device_link.py, not asserted here.
 """
-import shutil
 import time
 
 from numpy.testing import assert_allclose
@@ -15,10 +14,10 @@ from piezoworm_ros.core.device.link import ChannelConfig, DeviceLink, DeviceLink
 from piezoworm_ros.core.model.params import AxisParameters
 from piezoworm_ros.emulator.process import EmulatorProcess
 import pytest
+from support.devices import EMULATOR
 
 pytestmark = [pytest.mark.system, pytest.mark.timeout(120)]
 
-EXECUTABLE = shutil.which('piezoworm_device_emulator')
 # Lockstep: the watchdog counts wall-clock time, which a shared machine stretches; generous
 # timeouts keep the functional checks about function.
 LOCKSTEP_WATCHDOG = 0.5
@@ -34,8 +33,8 @@ def controller_compiled():
 
 
 def emulator(*args):
-    assert EXECUTABLE, 'piezoworm_device_emulator is not installed (make setup)'
-    return EmulatorProcess(list(args), executable=EXECUTABLE)
+    assert EMULATOR, 'piezoworm_device_emulator is not installed (make setup)'
+    return EmulatorProcess(list(args), executable=EMULATOR)
 
 
 def armed_link(emu, channel='x', watchdog=LOCKSTEP_WATCHDOG, sample_timeout=SAMPLE_TIMEOUT):

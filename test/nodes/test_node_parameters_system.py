@@ -9,7 +9,6 @@ schema gives, and hold the parameter file's value, or the default where it sets 
 from __future__ import annotations
 
 from piezoworm_ros.core.backends.base import backend_names, load_backend
-from piezoworm_ros.lab.launch_free import stage_node_set
 from piezoworm_ros.nodes.parameters import AXES_SPEC, axis_schema, backend_specs, stage_schema
 from piezoworm_ros.ros.parameter_schema import descriptor
 import pytest
@@ -19,7 +18,6 @@ from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import parameter_value_to_python
 from rclpy.parameter_client import AsyncParameterClient
 from support.paths import CONFIG
-from support.processes import assert_exited_cleanly
 from support.ros import spinning
 from support.waiting import wait_future
 import yaml
@@ -46,13 +44,11 @@ def declared(node, name: str) -> dict:
 
 
 @pytest.fixture(scope='module')
-def running(tmp_path_factory):
-    """Start the x, y and stage nodes; name -> what each declared, while running."""
-    nodes = stage_node_set(CONFIG, log_dir=tmp_path_factory.mktemp('parameter_nodes'))
+def running(simulated_stage):
+    """Probe the running x, y and stage nodes; name -> what each declared."""
     context = Context()
     found = {}
     try:
-        nodes.start()
         rclpy.init(context=context)
         probe = rclpy.create_node('parameter_schema_probe', context=context,
                                   start_parameter_services=False, enable_rosout=False)
@@ -65,8 +61,6 @@ def running(tmp_path_factory):
         probe.destroy_node()
     finally:
         context.try_shutdown()
-        statuses = nodes.stop()
-    assert_exited_cleanly(nodes, statuses)
     return found
 
 

@@ -14,7 +14,7 @@ import time
 import numpy as np
 from piezoworm_interfaces.msg import AxisState, StageState
 from piezoworm_ros.lab.client import StageClient
-from piezoworm_ros.lab.launch_free import child_pids, NodeSet
+from piezoworm_ros.lab.launch_free import child_pids, stage_node_set
 from piezoworm_ros.ros.context import NodeSpinner
 from piezoworm_ros.ros.stamps import seconds
 import pytest
@@ -80,11 +80,8 @@ def rig(request, tmp_path):
     Parametrised indirectly, the parameter is a dict of stage parameters over
     ``config/stage.yaml``.
     """
-    nodes = NodeSet(log_dir=tmp_path)
-    for a in 'xy':
-        nodes.add('axis_node', a, params_file=CONFIG)
-    nodes.add('stage_node', 'stage', getattr(request, 'param', None), params_file=CONFIG,
-              ready_when=lambda m: m.mode == StageState.MODE_HOLDING)
+    nodes = stage_node_set(CONFIG, stage_parameters=getattr(request, 'param', None),
+                           log_dir=tmp_path)
     watch = stage = None
     try:
         nodes.start()

@@ -20,7 +20,7 @@ from piezoworm_interfaces.msg import AxisSamples, AxisState, StageState
 from piezoworm_ros.core.control.metrics import pooled_rms, rms, tracking_error
 from piezoworm_ros.core.planning.paper_profiles import regime_profile
 from piezoworm_ros.core.planning.planner import MoveLimits, time_parameterise_path, TimedProfile
-from piezoworm_ros.lab.launch_free import NodeSet
+from piezoworm_ros.lab.launch_free import stage_node_set
 from piezoworm_ros.ros.stamps import seconds, to_duration, to_time
 import pytest
 from support.observers import (check_every_bad_input_is_refused, outcome, regime, rejected,
@@ -38,22 +38,19 @@ SYNC_SLACK = 0.03     # s, see test_coordinated_move_starts_and_arrives_together
 
 @pytest.fixture(scope='module')
 def stage_nodes(tmp_path_factory):
-    """Start the x, y and stage processes (module scope; see ``stage``)."""
-    return NodeSet(log_dir=tmp_path_factory.mktemp('stage_nodes'))
+    """Describe the x, y and stage processes (module scope; started by ``stage``)."""
+    from piezoworm_ros.core.model.params import AxisParameters
+    from piezoworm_ros.core.simulation import lower_axis_plant
+    axis_parameters = {axis: {'state_rate_hz': AXIS_RATE} for axis in ('x', 'y')}
+    # x carries y, as in the core's StageSimulation
+    axis_parameters['x']['plant.slide_mass'] = lower_axis_plant(AxisParameters()).slide_mass
+    return stage_node_set(CONFIG, axis_parameters=axis_parameters,
+                          log_dir=tmp_path_factory.mktemp('stage_nodes'))
 
 
 @pytest.fixture(scope='module')
 def stage(stage_nodes):
     nodes = stage_nodes
-    from piezoworm_ros.core.model.params import AxisParameters
-    from piezoworm_ros.core.simulation import lower_axis_plant
-    for axis in ('x', 'y'):
-        params = {'state_rate_hz': AXIS_RATE}
-        if axis == 'x':  # x carries y, as in the core's StageSimulation
-            params['plant.slide_mass'] = lower_axis_plant(AxisParameters()).slide_mass
-        nodes.add('axis_node', axis, params_file=CONFIG, parameters=params)
-    nodes.add('stage_node', 'stage', params_file=CONFIG,
-              ready_when=lambda m: m.mode == StageState.MODE_HOLDING)
     client = None
     try:
         nodes.start()

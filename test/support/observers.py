@@ -16,7 +16,7 @@ from piezoworm_interfaces.msg import AxisState, StageState
 from piezoworm_ros.core.planning.paper_profiles import regime_profile
 from piezoworm_ros.lab.client import StageClient, StageClientError
 from piezoworm_ros.ros.action_client import ActionClient
-from piezoworm_ros.ros.context import destroy_waitables, events_executor
+from piezoworm_ros.ros.context import destroy_waitables, NodeSpinner
 from piezoworm_ros.ros.stamps import to_duration
 from rcl_interfaces.msg import Parameter as ParameterMsg
 from rcl_interfaces.msg import ParameterType, ParameterValue
@@ -37,6 +37,15 @@ from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 WAIT = 30.0
 #: Hz, the points of the regime profiles the stage follows
 PROFILE_RATE = 1000.0
+
+
+def set_parameters_request(name, value):
+    """Build the SetParameters request of one parameter: a float as a double, else a string."""
+    if isinstance(value, float):
+        pv = ParameterValue(type=ParameterType.PARAMETER_DOUBLE, double_value=value)
+    else:
+        pv = ParameterValue(type=ParameterType.PARAMETER_STRING, string_value=str(value))
+    return SetParameters.Request(parameters=[ParameterMsg(name=name, value=pv)])
 
 
 class AxisClient:
@@ -123,11 +132,7 @@ class AxisClient:
 
     def set_param(self, name, value):
         assert self.param_client.wait_for_service(timeout_sec=5.0)
-        if isinstance(value, float):
-            pv = ParameterValue(type=ParameterType.PARAMETER_DOUBLE, double_value=value)
-        else:
-            pv = ParameterValue(type=ParameterType.PARAMETER_STRING, string_value=str(value))
-        req = SetParameters.Request(parameters=[ParameterMsg(name=name, value=pv)])
+        req = set_parameters_request(name, value)
         return self.wait_future(self.param_client.call_async(req)).results[0]
 
     def diag_values(self, since):
@@ -188,9 +193,7 @@ class StageObserver:
         # dies (InvalidHandle, ros2/rclpy#1142) when one is destroyed while it builds its
         # wait set, and every later wait of the module then fails.
         self.x_trajectory_pub = self.node.create_publisher(JointTrajectory, '/x/trajectory', 10)
-        self.executor = events_executor(self.context)
-        self.executor.add_node(self.node)
-        self.spinners = Spinners(self.executor)
+        self.spinner = NodeSpinner(self.node, self.context, 'stage_system_test')
         self.client = StageClient(timeout=timeout, node_name='stage_system_client',
                                   axis_states=False)
 
@@ -205,7 +208,7 @@ class StageObserver:
 
     def close(self):
         self.client.close()
-        self.spinners.close()
+        self.spinner.stop()
         self.node.destroy_node()
         self.context.try_shutdown()
 
@@ -273,12 +276,7 @@ class StageObserver:
         cli = self.node.create_client(SetParameters, f'/{node}/set_parameters')
         try:
             assert cli.wait_for_service(timeout_sec=WAIT)
-            if isinstance(value, float):
-                pv = ParameterValue(type=ParameterType.PARAMETER_DOUBLE, double_value=value)
-            else:
-                pv = ParameterValue(type=ParameterType.PARAMETER_STRING, string_value=str(value))
-            req = SetParameters.Request(parameters=[ParameterMsg(name=name, value=pv)])
-            return self.wait(cli.call_async(req)).results[0]
+            return self.wait(cli.call_async(set_parameters_request(name, value))).results[0]
         finally:
             self.node.destroy_client(cli)
 
@@ -343,8 +341,8 @@ def check_every_bad_input_is_refused(stage):
     for request, reason in goals:
         n = len(stage.diagnostics)
         rejected(request, reason)
-        stage.until(lambda: stage.last_refusal(n).endswith(reason) or reason in
-                    stage.last_refusal(n), 5.0, f'refusal {reason!r} in /diagnostics')
+        stage.until(lambda: reason in stage.last_refusal(n), 5.0,
+                    f'refusal {reason!r} in /diagnostics')
     # topics: refused, counted in /diagnostics
     n = len(stage.diagnostics)
     stage.profile_pub.publish(trajectory([0.0, 1.0], [0, 1e-6], [0, 0], ('y', 'q')))

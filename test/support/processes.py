@@ -34,29 +34,32 @@ def start_node(name='x', *params, params_file=None):
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 
 
-def stop_process(proc, sig=signal.SIGINT, timeout=5.0):
-    """Send ``sig`` (SIGKILL after ``timeout`` s); return (seconds to exit, output)."""
-    t0 = time.monotonic()
+def _end(proc, sig, timeout, after_kill):
+    """
+    Send ``sig`` to ``proc`` if it runs; its (stdout, stderr) once it has exited.
+
+    SIGKILL if it has not within ``timeout`` s, then ``after_kill`` s more for the output.
+    """
     if proc.poll() is None:
         proc.send_signal(sig)
     try:
-        out, _ = proc.communicate(timeout=timeout)
+        return proc.communicate(timeout=timeout)
     except subprocess.TimeoutExpired:
         proc.kill()
-        out, _ = proc.communicate(timeout=5.0)
+    return proc.communicate(timeout=after_kill)
+
+
+def stop_process(proc, sig=signal.SIGINT, timeout=5.0):
+    """Send ``sig`` (SIGKILL after ``timeout`` s); return (seconds to exit, output)."""
+    t0 = time.monotonic()
+    out, _ = _end(proc, sig, timeout, 5.0)
     return time.monotonic() - t0, out
 
 
 def kill(proc, timeout=5.0):
     """Terminate ``proc`` (SIGINT, then SIGKILL); return (stdout, stderr), empty if unreadable."""
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGINT)
-        try:
-            return proc.communicate(timeout=timeout)
-        except subprocess.TimeoutExpired:
-            proc.kill()
     try:
-        return proc.communicate(timeout=timeout)
+        return _end(proc, signal.SIGINT, timeout, timeout)
     except (subprocess.TimeoutExpired, ValueError):
         return '', ''
 

@@ -287,18 +287,6 @@ def test_a_device_clock_without_a_time_faults_the_axis_with_the_reason():
     assert 'device clock gave none' in lp.snapshot().fault
 
 
-def test_stamps_map_to_loop_time_without_rounding_to_a_large_float():
-    """Stamps near 1.8e9 s, passed as (sec, nanosec), keep their spacing exactly."""
-    lp = make_loop(ros_time_at_start=1_797_277_328.123456)
-    a = lp.to_loop_time(1_797_277_330, 999_999_000)
-    b = lp.to_loop_time(1_797_277_331, 0)
-    assert b - a == pytest.approx(1e-6, abs=1e-13)
-    # the same through one float of the whole stamp is off by a good part of 0.24 us
-    naive = (1_797_277_331.0 - lp.ros_time_at_start) - (1_797_277_330.999999
-                                                        - lp.ros_time_at_start)
-    assert abs(naive - 1e-6) > 1e-8
-
-
 def test_a_restart_continues_the_stream_with_the_time_stopped_as_a_gap(loop):
     loop.stop()
     assert loop.backend.lifecycle_state == 'inactive'

@@ -4,14 +4,9 @@ import threading
 from piezoworm_ros.core.axis.commands import CommandQueue
 from piezoworm_ros.core.errors import BackendError
 import pytest
+from support.waiting import wait_for
 
 pytestmark = pytest.mark.unit
-
-
-def spin_until(condition):
-    """Busy-wait (no sleep) for another thread's step; its outcome is never timed."""
-    while not condition():
-        pass
 
 
 def test_the_caller_gets_the_result_or_the_exception_from_the_loop_thread():
@@ -47,7 +42,7 @@ def test_closing_answers_a_waiting_caller_with_the_error():
             answers.append(str(exc))
     thread = threading.Thread(target=caller)
     thread.start()
-    spin_until(lambda: queue.pending)
+    wait_for(lambda: queue.pending, 'the command queued', 5.0)
     queue.close(BackendError('axis loop x stopped'))
     thread.join()
     assert answers == ['axis loop x stopped'] and not queue.pending
