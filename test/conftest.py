@@ -84,15 +84,15 @@ def bench():
     return {s: core_bench.run_regime(params, s, quick=False)[0] for s in ('nm', 'um')}
 
 
-@pytest.fixture(scope='session')
+@pytest.fixture(scope='module')
 def simulated_stage(tmp_path_factory):
     """
-    Start the x, y and stage nodes once (``config/stage.yaml``); yield the running NodeSet.
+    Start the x, y and stage nodes for one module (``config/stage.yaml``); yield the NodeSet.
 
-    For probes that only read them (the graph, the declared parameters): a test that moves
-    the stage starts its own.
+    For probes that only read them (the graph, the declared parameters). Module scope, not
+    session: the nodes' names are fixed, so a set left running would meet the next module's.
     """
-    from piezoworm_ros.lab.launch_free import stage_node_set
+    from piezoworm_ros.lab.launch_free import stage_node_set  # rclpy after the env is set
     nodes = stage_node_set(CONFIG, log_dir=tmp_path_factory.mktemp('simulated_stage'))
     try:
         nodes.start()
