@@ -1,0 +1,420 @@
+"""
+StreamingLoop against an in-process streaming device, on made-up time.
+
+The fake device is what the design asks of the firmware, kept small: the core's AxisLoop on
+the simulated plant, stepped a batch at a time on its own tick grid; setpoint blocks applied
+in sequence order as a streamed trajectory (late ones counted, never applied); an underrun
+or a silent host stops it with the ramp and holds. Each ``service()`` of the host is one
+batch of the device, and the host's clock is the device's time plus the link's delay.
+"""
+import math
+
+import numpy as np
+from piezoworm_ros.core.axis.homing import HomingSettings
+from piezoworm_ros.core.axis.interface import MODE_FAULT, MODE_HOLDING, MODE_MOVING
+from piezoworm_ros.core.axis.limits import LoopLimits
+from piezoworm_ros.core.axis.loop import AxisLoop
+from piezoworm_ros.core.axis.supervisor import MotionRefused
+from piezoworm_ros.core.backends.sim import SimulatedBackend
+from piezoworm_ros.core.device import streaming as st
+from piezoworm_ros.core.device.streaming import DeviceBatch, StreamingLoop
+from piezoworm_ros.core.errors import ParameterError
+from piezoworm_ros.core.model.params import AxisParameters
+from piezoworm_ros.core.planning.planner import PlanningError
+import pytest
+
+pytestmark = pytest.mark.unit
+
+RATE = 10_000.0
+TS = 1.0 / RATE
+BATCH = 10
+DELAY = 150e-6               # s, the link's delay of a batch
+ROS_MINUS_CLOCK_NS = 1_700_000_000 * 10**9 + 123_456_789
+TICK0 = 500_000              # the device's tick at its loop's sample 0 (it ran before)
+
+
+class FakeClock:
+
+    def __init__(self):
+        self.t = 100.0
+
+    def __call__(self):
+        return self.t
+
+
+class FakeDevice:
+    """A streaming device channel (see the module docstring); also the host's transport."""
+
+    def __init__(self, clock, require_homing=False, start=0.0, index=1e-3,
+                 link_timeout=0.05, hold_timeout=1.0):
+        self.clock = clock
+        params = AxisParameters()
+        self.backend = SimulatedBackend(params, seed=3, initial_position=start,
+                                        index_position=index)
+        self.loop = AxisLoop(self.backend, params, LoopLimits(), name='x',
+                             require_homing=require_homing)
+        self.t0 = clock.t - TICK0 * TS        # host time of tick 0
+        self.seq = 0
+        self.applied = 0
+        self.waiting = {}                     # blocks ahead of their turn, by seq
+        self.inbox = []
+        self.outbox = []
+        self.buffer_end = -1
+        self.state = st.IDLE
+        self.last_frame = clock.t
+        self.link_timeout, self.hold_timeout = link_timeout, hold_timeout
+        self.hold_since = math.nan
+        self.events = []
+        self.counts = {'late': 0, 'duplicate': 0, 'underruns': 0}
+        self.drop_block = lambda block: False
+        self.drop_batch = lambda seq: False
+        self.silent = False
+        self.armed = False
+        self.read_index = 0
+        self.sent = []
+        self.refused = 0
+        self.rebooted_by = 0      # ticks the count restarted lower (a reboot)
+
+    @property
+    def tick(self):
+        """Return the next tick the device runs."""
+        return TICK0 + self.loop._k - self.rebooted_by
+
+    # -- the transport --------------------------------------------------------------------
+    def start_stream(self, settings):
+        self.settings = settings
+        self.loop.step(BATCH)                 # armed: holds where it is
+        self.armed = True
+
+    def configure_stream(self, settings):
+        self.settings = settings
+
+    def stop_stream(self):
+        self.armed = False
+        self.events.append('disarmed')
+
+    def send_block(self, block):
+        self.sent.append(block)
+        if not self.drop_block(block):
+            self.inbox.append(block)
+
+    def command(self, name, *args):
+        self.last_frame = self.clock.t
+        self.events.append(name)
+        if name == 'stop':
+            self.loop.stop_motion()
+        elif name == 'home':
+            self.loop.home(*args)
+            self.state = st.HOMING
+        elif name in ('enable', 'disable'):
+            self.loop.set_enabled(name == 'enable')
+        self.buffer_end = -1
+        return 'ok'
+
+    def receive(self, timeout):
+        if not self.outbox:
+            self.run(BATCH * TS)
+        out, self.outbox = self.outbox, []
+        if out:
+            self.clock.t = max(self.clock.t, self.t0 + (out[-1].last_tick + 1) * TS + DELAY)
+        return out
+
+    def keepalive(self):
+        self.last_frame = self.clock.t
+
+    def recover(self):
+        self.loop.reset_fault()
+        self.state = st.IDLE
+        self.buffer_end = -1
+        self.inbox.clear()
+        self.outbox.clear()
+        self.last_frame = self.clock.t
+        return ''
+
+    def diagnostics(self):
+        return {}
+
+    def close(self):
+        pass
+
+    # -- the device -----------------------------------------------------------------------
+    def run(self, seconds):
+        """Run the device for ``seconds`` (its batches queue up for the host)."""
+        for _ in range(int(round(seconds / (BATCH * TS)))):
+            self._batch()
+
+    def _apply(self):
+        for block in self.inbox:
+            self.last_frame = self.clock.t
+            if block.seq <= self.applied or block.seq in self.waiting:
+                self.counts['duplicate'] += 1
+                continue
+            self.waiting[block.seq] = block
+        self.inbox = []
+        while self.applied + 1 in self.waiting:
+            block = self.waiting.pop(self.applied + 1)
+            self.applied = block.seq
+            n = len(block.positions)
+            stopped = self.state in (st.UNDERRUN, st.LINK_HOLD, st.SAFE, st.HOMING)
+            if block.first_tick < self.tick or stopped or n == 0:
+                self.counts['late'] += block.first_tick < self.tick
+                continue
+            times = (block.first_tick + self.rebooted_by - TICK0 + np.arange(n)) * TS
+            try:
+                self.loop.send_trajectory(times, block.positions)
+            except MotionRefused:
+                self.refused += 1
+                continue
+            end = block.first_tick + n - 1
+            self.buffer_end = end if block.replace else max(self.buffer_end, end)
+            self.state = st.STREAMING
+
+    def _batch(self):
+        now = self.t0 + self.tick * TS
+        self.clock.t = max(self.clock.t, now)
+        self._apply()
+        silent_for = self.clock.t - self.last_frame
+        if self.state in (st.STREAMING, st.IDLE) and silent_for > self.link_timeout:
+            self.loop.stop_motion()
+            self.state, self.hold_since = st.LINK_HOLD, self.clock.t
+            self.events.append('link_hold')
+        elif self.state == st.LINK_HOLD and self.clock.t - self.hold_since > self.hold_timeout:
+            self.loop.trigger_fault('safe state')
+            self.state = st.SAFE
+            self.events.append('safe_state')
+        snap = self.loop.step(BATCH)
+        if self.state == st.STREAMING and self.tick > self.buffer_end + 1:
+            self.loop.stop_motion()
+            self.state = st.UNDERRUN
+            self.counts['underruns'] += 1
+            self.events.append('underrun')
+        homing = snap.homing
+        if self.state == st.HOMING and homing is not None and homing.done:
+            self.state = st.IDLE
+        block = self.loop.samples.read_since(self.read_index)
+        self.read_index = block.first_index + len(block)
+        self.seq += 1
+        batch = DeviceBatch(
+            self.seq, TICK0 + block.first_index - self.rebooted_by, block.position,
+            block.setpoint, block.extender_signal, block.clamp_signal, block.engaged_clamp,
+            block.mode, state=self.state,
+            fault=snap.fault if self.state not in st.STREAM_FAULTS else '',
+            buffer_end_tick=self.buffer_end, last_block_seq=self.applied, homed=snap.homed,
+            homing_phase=homing.phase if homing is not None else '',
+            index_position=homing.index_position if homing is not None else math.nan,
+            late_blocks=self.counts['late'], duplicate_blocks=self.counts['duplicate'],
+            underruns=self.counts['underruns'])
+        if not self.silent and not self.drop_batch(self.seq):
+            self.outbox.append(batch)
+
+
+def make(require_homing=False, **device):
+    clock = FakeClock()
+    device = FakeDevice(clock, require_homing=require_homing, **device)
+    loop = StreamingLoop(device, AxisParameters(), LoopLimits(), name='x',
+                         require_homing=require_homing, clock=clock,
+                         ros_minus_clock_ns=ROS_MINUS_CLOCK_NS)
+    loop.start(thread=False)
+    return loop, device, clock
+
+
+def serve(loop, seconds, until=None):
+    """Run the host for ``seconds`` of batches (or until ``until(snapshot)``)."""
+    for _ in range(int(round(seconds / (BATCH * TS)))):
+        loop.service()
+        if until is not None and until(loop.snapshot()):
+            return True
+    return until is None
+
+
+def test_the_stream_keeps_the_lookahead_queued_and_stamps_on_the_device_grid():
+    loop, device, clock = make()
+    serve(loop, 0.5)
+    level = device.buffer_end - (device.tick - 1)
+    assert 450 <= level <= 560, level
+    assert device.state == st.STREAMING and device.counts == {'late': 0, 'duplicate': 0,
+                                                              'underruns': 0}
+    snap = loop.snapshot()
+    assert snap.mode == MODE_HOLDING and not snap.fault and snap.running
+    assert loop.counters.lost_batches == 0 and loop.counters.resent_blocks == 0
+    # every tick in the ring, each stamped with the earliest its batch arrives (the end of
+    # the batch on the device's grid plus the link's least delay)
+    block = loop.samples.read_since(0)
+    assert block.gap == 0 and len(block) == loop.samples.end_index
+    last_tick = device.tick - 1
+    expected_ns = ROS_MINUS_CLOCK_NS + round((device.t0 + (last_tick + 1) * TS + DELAY) * 1e9)
+    assert abs(loop.time_ns(snap.index) - expected_ns) < 20_000
+    ros_s, ros_ns = divmod(expected_ns, 10**9)
+    assert loop.to_loop_time(ros_s, ros_ns) == pytest.approx(last_tick * TS, abs=20e-6)
+    assert loop.stats().samples == loop.samples.end_index
+
+
+def test_a_move_is_planned_here_streamed_and_settled_on_the_devices_readings():
+    loop, device, _ = make()
+    serve(loop, 0.05)
+    ticket = loop.move_to(50e-6, None, 50e-9, 0.02)
+    assert ticket.end_time > ticket.start_time > loop.snapshot().time
+    assert serve(loop, 0.05, lambda s: s.mode == MODE_MOVING)
+    assert serve(loop, 1.0, lambda s: s.move_settled and s.move_id == ticket.move_id)
+    snap = loop.snapshot()
+    assert abs(snap.position - 50e-6) <= 50e-9 and snap.mode == MODE_HOLDING
+    assert device.counts['late'] == 0 and device.counts['underruns'] == 0
+    assert abs(device.loop.snapshot().position - 50e-6) <= 50e-9
+
+
+def test_a_streamed_trajectory_reaches_the_device_tick_for_tick():
+    loop, device, _ = make()
+    serve(loop, 0.05)
+    t0 = loop.snapshot().time + 0.02
+    times = t0 + np.arange(0, 0.3, 0.01)
+    positions = 20e-6 * np.sin(2 * np.pi * 2 * (times - t0))
+    loop.send_trajectory(times, positions)
+    serve(loop, 0.4)
+    block = loop.samples.read_since(0)
+    ticks = device.loop.samples.read_since(0)
+    # the device followed exactly what the host sampled, on the same ticks
+    profile = st.streamed_trajectory(times, positions, LoopLimits(), 'x')
+    index_t0 = int(round(t0 / TS)) - loop._tick_base
+    inside = slice(index_t0, index_t0 + 2900)
+    expected = profile.sample((loop._tick_base + np.arange(len(block)))[inside] * TS)[0]
+    np.testing.assert_allclose(block.setpoint[inside], expected, atol=1e-12)
+    assert np.max(np.abs(block.error[inside])) < 1e-6
+    assert len(ticks) >= len(block)
+    assert device.counts['late'] == 0 and loop.counters.replaced_from >= 2
+
+
+def test_a_stop_replaces_what_was_streamed_from_the_tick_it_takes_effect():
+    loop, device, _ = make()
+    serve(loop, 0.05)
+    loop.move_to(1e-3)
+    serve(loop, 0.1)
+    moving_at = loop.snapshot().setpoint
+    index = loop.stop_motion()
+    assert serve(loop, 0.5, lambda s: s.mode == MODE_HOLDING)
+    block = loop.samples.read_since(index)
+    assert block.first_index == index and block.gap == 0
+    steps = np.diff(block.setpoint)
+    assert np.all(steps >= -1e-15)                   # it decelerates, never turns back
+    assert steps[-1] == 0.0 and block.setpoint[-1] < 0.5e-3
+    assert block.setpoint[-1] > moving_at
+    assert device.counts['late'] == 0 and device.state == st.STREAMING
+
+
+def test_lost_blocks_are_resent_and_the_device_never_runs_dry():
+    loop, device, _ = make()
+    dropped = set()
+
+    def drop(block):
+        if 20 <= block.seq <= 23 and block.seq not in dropped:
+            dropped.add(block.seq)
+            return True
+        return False
+    device.drop_block = drop
+    loop.move_to(100e-6)
+    assert serve(loop, 1.0, lambda s: s.move_settled)
+    assert dropped == {20, 21, 22, 23}
+    assert loop.counters.resent_blocks >= 4
+    assert device.counts['underruns'] == 0 and device.counts['late'] == 0
+    assert not loop.snapshot().fault
+
+
+def test_lost_batches_are_gaps_counted_and_marked():
+    loop, device, _ = make()
+    device.drop_batch = lambda seq: seq in (40, 41, 42)
+    serve(loop, 0.1)
+    assert loop.counters.lost_batches == 3 and loop.stats().skipped_samples == 3 * BATCH
+    gaps, since = 0, 0
+    while True:
+        block = loop.samples.read_since(since)
+        if not len(block):
+            break
+        gaps += block.gap
+        since = block.first_index + len(block)
+    assert gaps == 3 * BATCH
+    assert not loop.snapshot().fault
+
+
+def test_a_host_stall_runs_the_device_dry_it_holds_and_the_host_faults_until_reset():
+    loop, device, _ = make(link_timeout=1.0)
+    loop.move_to(1e-3)
+    serve(loop, 0.05)
+    device.run(0.2)                       # the host stalls: the device runs on, dry
+    assert device.events[-1] == 'underrun'
+    serve(loop, 0.02)
+    snap = loop.snapshot()
+    assert snap.mode == MODE_FAULT and 'underrun' in snap.fault
+    with pytest.raises(MotionRefused, match='underrun'):
+        loop.move_to(0.0)
+    held = device.loop.snapshot().setpoint
+    serve(loop, 0.1)                      # nothing streams: the device keeps holding
+    assert device.loop.snapshot().setpoint == held
+    assert 'fault reset' in loop.reset_fault()
+    serve(loop, 0.1)
+    snap = loop.snapshot()
+    assert not snap.fault and snap.mode == MODE_HOLDING
+    assert snap.setpoint == pytest.approx(held, abs=1e-12)
+    assert device.state == st.STREAMING
+    loop.move_to(0.0)
+    assert serve(loop, 2.0, lambda s: s.move_settled)
+
+
+def test_homing_runs_on_the_device_and_the_host_holds_where_it_ends():
+    loop, device, _ = make(require_homing=True, start=0.8e-3, index=1e-3)
+    serve(loop, 0.02)
+    with pytest.raises(MotionRefused, match='not homed'):
+        loop.move_to(0.0)
+    ticket = loop.home(1, HomingSettings(velocity=1e-3, acceleration=1e-2))
+    serve(loop, 0.01)
+    assert loop.snapshot().homing.homing_id == ticket.homing_id
+    assert loop.snapshot().mode == MODE_MOVING and device.state == st.HOMING
+    assert serve(loop, 2.0, lambda s: s.homing.done)
+    snap = loop.snapshot()
+    assert snap.homing.success and snap.homed, snap.homing
+    assert snap.homing.index_position == pytest.approx(1e-3, abs=1e-9)
+    assert 'home' in device.events
+    serve(loop, 0.05)
+    assert device.state == st.STREAMING and not loop.snapshot().fault
+    loop.move_to(-10e-6)
+    assert serve(loop, 1.0, lambda s: s.move_settled)
+    assert device.loop.snapshot().position == pytest.approx(-10e-6, abs=50e-9)
+
+
+def test_a_device_that_rebooted_faults_the_axis():
+    loop, device, _ = make()
+    serve(loop, 0.05)
+    device.rebooted_by = 400_000          # its ticks start again from a lower count
+    serve(loop, 0.01)
+    assert loop.snapshot().fault == st.REBOOTED
+
+
+def test_a_silent_device_faults_the_axis_with_the_reason():
+    loop, device, _ = make()
+    serve(loop, 0.05)
+    device.silent = True
+    serve(loop, 0.03)
+    assert 'no sample batch from the device for 20 ms' in loop.snapshot().fault
+
+
+def test_bad_commands_are_refused_before_they_reach_the_device():
+    loop, device, _ = make()
+    serve(loop, 0.02)
+    with pytest.raises(PlanningError):
+        loop.send_trajectory([1.0, 0.5], [0.0, 0.0])
+    with pytest.raises(PlanningError, match='before now'):
+        loop.send_trajectory([0.0, 0.001], [0.0, 0.0])
+    with pytest.raises(ParameterError, match='shorter than a setpoint block'):
+        StreamingLoop(device, AxisParameters(), LoopLimits(), lookahead=1e-3)
+    loop.accepting = False
+    with pytest.raises(MotionRefused, match='inactive'):
+        loop.move_to(0.0)
+
+
+def test_a_silent_host_gets_a_link_hold_then_the_safe_state_and_the_axis_says_so():
+    loop, device, _ = make(link_timeout=0.02, hold_timeout=0.2)
+    loop.move_to(1e-3)
+    serve(loop, 0.05)
+    device.run(0.3)                       # the host is silent (no block, no keepalive)
+    assert device.events[-2:] == ['link_hold', 'safe_state']
+    serve(loop, 0.01)
+    snap = loop.snapshot()
+    assert snap.mode == MODE_FAULT and 'link hold' in snap.fault
