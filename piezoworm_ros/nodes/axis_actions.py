@@ -21,6 +21,7 @@ from piezoworm_interfaces.action import Home, MoveAxis
 from piezoworm_ros.core.axis.homing import HOMING_WHILE_MOVING, HomingSettings, not_homed_reason
 from piezoworm_ros.core.axis.interface import MODE_MOVING, MODE_TRACKING
 from piezoworm_ros.core.errors import ParameterError, PiezowormError
+from piezoworm_ros.core.planning.planner import check_rate
 from piezoworm_ros.ros.context import ACTION_RESULT_TIMEOUT
 import rclpy
 from rclpy.action import ActionServer, CancelResponse, GoalResponse
@@ -34,6 +35,14 @@ CLOSE_WAIT = 0.5
 CANCEL_STOP_WAIT = 3.0
 #: poll period while a goal waits for a snapshot newer than its command, s
 SNAPSHOT_POLL = 0.002
+
+
+def error_reason(exc: BaseException) -> str:
+    """Return the text of an error for a goal's message, never empty."""
+    text = str(exc)
+    if isinstance(exc, PiezowormError) and text:
+        return text
+    return f'{type(exc).__name__}: {text}' if text else type(exc).__name__
 
 
 @dataclass
@@ -152,16 +161,15 @@ class AxisActions:
         spec = GoalSpec(settle_timeout=float(self._param('settle_timeout')))
         try:
             spec.target = node.limits.check_position('target', goal.target)
-            for name in ('max_velocity', 'tolerance', 'settle_time'):
+            velocity = check_rate('max_velocity', goal.max_velocity,
+                                  maximum=node.limits.max_velocity, default='the axis limit')
+            for name in ('tolerance', 'settle_time'):
                 v = float(getattr(goal, name))
                 if not math.isfinite(v):
                     raise ParameterError(f'{name}: must be finite, got {v!r}')
                 if v < 0.0:
                     raise ParameterError(f'{name}: must be >= 0 (0 = node default), got {v!r}')
-            if goal.max_velocity > node.limits.max_velocity:
-                raise ParameterError(f'max_velocity: {goal.max_velocity:g} m/s exceeds the '
-                                     f'axis limit {node.limits.max_velocity:g} m/s')
-            spec.max_velocity = goal.max_velocity or None
+            spec.max_velocity = velocity or None
             spec.tolerance = goal.tolerance or float(self._param('tolerance'))
             spec.settle_time = goal.settle_time or float(self._param('settle_time'))
             snap = node.loop.snapshot()
@@ -205,8 +213,8 @@ class AxisActions:
         try:
             ticket = node.loop.move_to(spec.target, spec.max_velocity, spec.tolerance,
                                        spec.settle_time)
-        except PiezowormError as exc:
-            return finish('abort', f'refused: {exc}')
+        except Exception as exc:   # whatever the loop raised is the goal's reason
+            return finish('abort', f'refused: {error_reason(exc)}')
         deadline_loop = ticket.end_time + spec.settle_time + spec.settle_timeout
         period = 1.0 / float(self._param('feedback_rate_hz'))
         while True:
@@ -253,14 +261,10 @@ class AxisActions:
                 raise ParameterError(f'direction: must be +1, -1 or 0 (default +1), got '
                                      f'{goal.direction}')
             spec.direction = goal.direction or 1
-            velocity = float(goal.max_velocity)
-            if not math.isfinite(velocity) or velocity < 0.0:
-                raise ParameterError(f'max_velocity: must be finite and >= 0 (0 = '
-                                     f'homing_velocity), got {velocity!r}')
-            velocity = velocity or float(self._param('homing_velocity'))
-            if velocity > node.limits.max_velocity:
-                raise ParameterError(f'max_velocity: {velocity:g} m/s exceeds the axis limit '
-                                     f'{node.limits.max_velocity:g} m/s')
+            velocity = check_rate('max_velocity', goal.max_velocity,
+                                  maximum=node.limits.max_velocity, default='homing_velocity')
+            velocity = check_rate('max_velocity', velocity or self._param('homing_velocity'),
+                                  maximum=node.limits.max_velocity)
             spec.settings = HomingSettings(
                 velocity=velocity, acceleration=node.limits.max_acceleration,
                 max_travel=float(self._param('homing_range')),
@@ -295,8 +299,8 @@ class AxisActions:
             return finish('abort', f'refused: {spec.error}')
         try:
             ticket = node.loop.home(spec.direction, spec.settings)
-        except PiezowormError as exc:
-            return finish('abort', f'refused: {exc}')
+        except Exception as exc:   # whatever the loop raised is the goal's reason
+            return finish('abort', f'refused: {error_reason(exc)}')
         period = 1.0 / float(self._param('feedback_rate_hz'))
         while True:
             snap = node.loop.snapshot()
@@ -318,6 +322,7 @@ class AxisActions:
                 if status.success:
                     result.success = True
                     return finish('succeed', status.message)
-                return finish('abort', self._abort_reason.pop(key, status.message))
+                reason = status.message or 'homing failed (no reason given)'
+                return finish('abort', self._abort_reason.pop(key, reason))
             goal_handle.publish_feedback(Home.Feedback(position=snap.position))
             time.sleep(period)

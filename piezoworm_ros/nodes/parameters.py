@@ -197,6 +197,8 @@ STAGE_SPECS = [
               (1e-4, 0.1), 's'),
     ParamSpec('start_delay', 0.3, 'time from planning a job to its first motion', (0.01, 2.0),
               's'),
+    ParamSpec('max_start_delay', 60.0, 'furthest ahead of now a profile may be stamped to '
+              'start (header.stamp); a later stamp is refused', (0.0, 3600.0), 's'),
     ParamSpec('state_rate_hz', 50.0, "rate of ~/state; below the axis nodes' (200 Hz), since "
               'only observers take it', (1.0, 1000.0), 'Hz'),
     ParamSpec('idle_rate_hz', 0.0, 'rate of ~/state while the stage rests (no job or homing '

@@ -47,7 +47,9 @@ The node is its lifecycle, its goals and its jobs; it owns its parts: the links 
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
+import queue
 import signal
 import sys
 import time
@@ -59,7 +61,8 @@ from piezoworm_ros.core.axis.interface import CHUNK_QUEUE_DEPTH
 from piezoworm_ros.core.errors import ParameterError
 from piezoworm_ros.core.parameters import jerk_limit
 from piezoworm_ros.core.planning.planner import MoveLimits, PlanningError, TimedProfile
-from piezoworm_ros.core.stage.admission import (check_move_goal, check_profile_start, move_job,
+from piezoworm_ros.core.stage.admission import (check_move_goal, check_point_count,
+                                                check_pose_count, check_profile_start, move_job,
                                                 profile_along_path, profile_from_points,
                                                 profile_job)
 from piezoworm_ros.core.stage.job import (Feedback, Finish, JobSettings, MOVE, PROFILE,
@@ -69,10 +72,11 @@ from piezoworm_ros.nodes.parameters import AXES_SPEC, stage_schema
 from piezoworm_ros.nodes.stage_axes import StageAxes
 from piezoworm_ros.nodes.stage_homing import HOMING_RUNS, StageHomer
 from piezoworm_ros.nodes.stage_outputs import StageOutputs, StageRecord
+from piezoworm_ros.ros.cdr import path_pose_count, trajectory_counts
 from piezoworm_ros.ros.context import (ACTION_RESULT_TIMEOUT, destroy_waitables, events_executor,
                                        freeze_heap, ros_context)
 from piezoworm_ros.ros.parameter_schema import declare, node_values, startup_reason
-from piezoworm_ros.ros.stamps import now_s, seconds
+from piezoworm_ros.ros.stamps import checked_seconds, now_s
 from rcl_interfaces.msg import SetParametersResult
 import rclpy
 from rclpy.action import ActionServer, CancelResponse, GoalResponse
@@ -80,6 +84,7 @@ from rclpy.exceptions import InvalidParameterValueException, ParameterException
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.serialization import deserialize_message
 from rclpy.signals import SignalHandlerOptions
 from std_msgs.msg import String
 from std_srvs.srv import Trigger
@@ -93,16 +98,20 @@ def profile_from_trajectory(msg: JointTrajectory, axes: list[str], limits,
     """
     Build a validated :class:`TimedProfile` (columns in ``axes`` order) from a trajectory.
 
-    The points unpacked for :func:`~piezoworm_ros.core.stage.admission.profile_from_points`:
-    ``time_from_start`` is relative to the profile's start (``header.stamp``, see
-    :meth:`StageNode._profile_spec`); accelerations are ignored. Raises PlanningError with
-    the reason.
+    The points unpacked for :func:`~piezoworm_ros.core.stage.admission.profile_from_points`
+    (their count checked first): ``time_from_start`` is relative to the profile's start
+    (``header.stamp``, see :meth:`StageNode._profile_spec`); accelerations and efforts are
+    checked, not used. Raises PlanningError with the reason.
     """
     points = msg.points
-    return profile_from_points(msg.joint_names, axes,
-                               [seconds(pt.time_from_start) for pt in points],
-                               [pt.positions for pt in points],
-                               [pt.velocities for pt in points], limits, travel)
+    check_point_count(len(points))
+    return profile_from_points(
+        msg.joint_names, axes,
+        [checked_seconds(pt.time_from_start, f'point {k}: time_from_start', PlanningError)
+         for k, pt in enumerate(points)],
+        [pt.positions for pt in points], [pt.velocities for pt in points], limits, travel,
+        accelerations=[pt.accelerations for pt in points],
+        efforts=[pt.effort for pt in points])
 
 
 def profile_from_path(msg: Path, axes: list[str], speed: float, limits, travel,
@@ -114,6 +123,7 @@ def profile_from_path(msg: Path, axes: list[str], speed: float, limits, travel,
     (checked before any point is built); orientation, z and the frame are ignored. Raises
     PlanningError with the reason.
     """
+    check_pose_count(len(msg.poses))
     points = [(p.pose.position.x, p.pose.position.y) for p in msg.poses]
     return profile_along_path(points, axes, speed, limits, travel, point_period)
 
@@ -133,6 +143,10 @@ class StageNode(Node):
         super().__init__(node_name, **kwargs)
         self._active: ActiveJob | None = None
         self._pending_specs: dict[int, StageJob] = {}      # by id(goal request)
+        # a topic's message is decoded and planned on this worker, its job handed back
+        # through _planned, so that a large one never holds up the executor's callbacks
+        self._planner = ThreadPoolExecutor(max_workers=1, thread_name_prefix='stage-plan')
+        self._planned: queue.SimpleQueue = queue.SimpleQueue()
         self.record = StageRecord()
 
         self.add_on_set_parameters_callback(self._on_set_parameters)
@@ -163,8 +177,10 @@ class StageNode(Node):
         # a rejected goal carries no reason on the wire: each refusal is published here
         # as it happens, so that a client can tell its user why
         self._refusal_pub = self.create_publisher(String, '~/refusals', reliable)
-        self.create_subscription(JointTrajectory, '~/profile', self._on_profile_msg, 10)
-        self.create_subscription(Path, '~/path', self._on_path_msg, 10)
+        # taken raw: the size is checked on the bytes before anything is decoded
+        self.create_subscription(JointTrajectory, '~/profile', self._on_profile_msg, 10,
+                                 raw=True)
+        self.create_subscription(Path, '~/path', self._on_path_msg, 10, raw=True)
         self.create_service(Trigger, '~/stop', self._on_stop)
         self._servers = [
             ActionServer(self, MoveStage, '~/move_to', execute_callback=self._execute,
@@ -271,8 +287,8 @@ class StageNode(Node):
         profile at that ROS time, a profile wholly in the past is refused.
         """
         prof = profile_from_trajectory(msg, self.axes, self.limits(), self.travel())
-        stamp = seconds(msg.header.stamp)
-        check_profile_start(stamp, prof.end_time, now_s(self))
+        stamp = checked_seconds(msg.header.stamp, 'header.stamp', PlanningError)
+        check_profile_start(stamp, prof.end_time, now_s(self), self._p('max_start_delay'))
         return self._profile_job(prof, source, stamp)
 
     def _on_goal(self, request, action: str) -> GoalResponse:
@@ -353,21 +369,60 @@ class StageNode(Node):
         self._refusal_pub.publish(String(data=self.record.last_refusal))
         self.get_logger().warning(f'refused {what}: {reason}', throttle_duration_sec=1.0)
 
-    def _on_profile_msg(self, msg: JointTrajectory) -> None:
-        self._topic_job(lambda: self._profile_spec(msg, 'profile topic'), '~/profile message')
+    def _on_profile_msg(self, data: bytes) -> None:
+        def count():
+            joints, points = trajectory_counts(data, max_joints=len(self.axes))
+            if joints != len(self.axes):
+                raise PlanningError(f'joint_names has {joints} names for the axes {self.axes}')
+            check_point_count(points)
 
-    def _on_path_msg(self, msg: Path) -> None:
         def make():
-            prof = profile_from_path(msg, self.axes, self._p('path_speed'), self.limits(),
-                                     self.travel(), self._p('point_period'))
-            return self._profile_job(prof, 'path topic', 0.0)
-        self._topic_job(make, '~/path message')
+            return self._profile_spec(deserialize_message(data, JointTrajectory),
+                                      'profile topic')
+        self._topic_job(count, make, '~/profile message')
 
-    def _topic_job(self, make, what: str) -> None:
+    def _on_path_msg(self, data: bytes) -> None:
+        def make():
+            prof = profile_from_path(deserialize_message(data, Path), self.axes,
+                                     self._p('path_speed'), self.limits(), self.travel(),
+                                     self._p('point_period'))
+            return self._profile_job(prof, 'path topic', 0.0)
+        self._topic_job(lambda: check_pose_count(path_pose_count(data)), make, '~/path message')
+
+    def _topic_job(self, count, make, what: str) -> None:
+        """Check a topic message's size (``count``) now, plan it (``make``) on the worker."""
         try:
+            count()
+        except (PlanningError, ValueError) as exc:
+            self._refuse(what, str(exc))
+            return
+
+        def plan():
+            try:
+                self._planned.put((what, make()))
+            except Exception as exc:   # every reason reaches the refusal, never the log only
+                self._planned.put((what, exc))
+        try:
+            self._planner.submit(plan)
+        except RuntimeError:   # closed: the node is ending, the message goes with it
+            pass
+
+    def _take_planned(self) -> None:
+        """Activate (or refuse) the topic jobs the worker has planned, in their order."""
+        while True:
+            try:
+                what, job = self._planned.get_nowait()
+            except queue.Empty:
+                return
+            self._topic_planned(what, job)
+
+    def _topic_planned(self, what: str, job) -> None:
+        try:
+            if isinstance(job, Exception):
+                raise PlanningError(str(job) if isinstance(job, PlanningError)
+                                    else f'{type(job).__name__}: {job}')
             if self._homer.running:
                 raise PlanningError(HOMING_RUNS)
-            job = make()
             problem = self._stage_axes.problem()
             if problem:
                 raise PlanningError(problem)
@@ -402,6 +457,7 @@ class StageNode(Node):
         self._carry_out(active, active.job.step(now_s(self), self._stage_axes.views()))
 
     def _on_step_timer(self) -> None:
+        self._take_planned()
         if self._step_schedule.on_timer(now_s(self)):
             self._step()
 
@@ -465,10 +521,12 @@ class StageNode(Node):
             self._homer.end('stage node shutting down')
 
     def close(self) -> None:
-        """Publish no more ~/state nor /diagnostics: the node is about to be destroyed."""
+        """Publish no more ~/state nor /diagnostics, plan nothing more: the node ends."""
+        self._planner.shutdown(wait=False, cancel_futures=True)
         self._outputs.close()
 
     def destroy_node(self) -> None:
+        self._planner.shutdown(wait=False, cancel_futures=True)
         destroy_waitables(self)
         super().destroy_node()
 

@@ -12,7 +12,8 @@ import math
 
 from builtin_interfaces.msg import Duration, Time
 
-__all__ = ['split_ns', 'to_time', 'time_from_ns', 'to_duration', 'seconds', 'now_s']
+__all__ = ['split_ns', 'to_time', 'time_from_ns', 'to_duration', 'seconds', 'checked_seconds',
+           'now_s']
 
 
 def split_ns(t: float) -> tuple[int, int]:
@@ -43,6 +44,18 @@ def to_duration(t: float) -> Duration:
 def seconds(stamp) -> float:
     """Seconds of a ``Time`` or ``Duration`` message."""
     return stamp.sec + stamp.nanosec * 1e-9
+
+
+def checked_seconds(stamp, name: str, error: type[Exception] = ValueError) -> float:
+    """
+    Seconds of a received ``Time`` or ``Duration``, refused unless ``nanosec`` < 1e9.
+
+    A sender's ``nanosec`` of a second or more is a malformed stamp (every ROS client
+    normalises it), not a later time: it is refused with ``error`` naming ``name``.
+    """
+    if not 0 <= stamp.nanosec < 1_000_000_000:
+        raise error(f'{name}.nanosec must be in [0, 1e9), got {stamp.nanosec}')
+    return seconds(stamp)
 
 
 def now_s(node) -> float:

@@ -101,7 +101,9 @@ def test_not_homed_refuses_absolute_motion_but_allows_stop(running):
 
 @pytest.mark.parametrize('goal, words', [
     (Home.Goal(direction=2), 'direction: must be +1, -1 or 0'),
-    (Home.Goal(max_velocity=math.nan), 'max_velocity: must be finite'),
+    (Home.Goal(max_velocity=math.nan), 'max_velocity must be 0 (homing_velocity) or finite'),
+    (Home.Goal(max_velocity=1e-300), 'max_velocity must be 0 (homing_velocity) or finite and '
+                                     '>= 1e-09 m/s'),
     (Home.Goal(max_velocity=0.5), 'exceeds the axis limit'),
 ])
 def test_invalid_home_goals_are_refused_with_the_reason(running, goal, words):

@@ -125,6 +125,9 @@ def test_new_goal_preempts_the_old_one(node):
     ({'target': math.inf}, 'finite'),
     ({'target': 0.03}, 'outside the travel'),
     ({'target': 0.0, 'max_velocity': -1e-3}, 'max_velocity'),
+    ({'target': 1e-4, 'max_velocity': 1e-300}, 'max_velocity must be 0 (the axis limit) or '
+                                               'finite and >= 1e-09 m/s, got 1e-300'),
+    ({'target': 1e-4, 'max_velocity': 5e-324}, 'finite and >= 1e-09 m/s, got 5e-324'),
     ({'target': 0.0, 'tolerance': -1e-9}, 'tolerance'),
     ({'target': 0.0, 'settle_time': math.nan}, 'settle_time'),
 ])

@@ -24,7 +24,8 @@ import math
 
 import numpy as np
 from piezoworm_ros.core.errors import BackendError, finite_float, ParameterError
-from piezoworm_ros.core.planning.planner import MoveLimits, plan_move, plan_stop
+from piezoworm_ros.core.planning.planner import (check_rate, MIN_ACCELERATION, MoveLimits,
+                                                 plan_move, plan_stop, PlanningError)
 
 SEARCHING = 'searching'
 STOPPING = 'stopping'
@@ -60,10 +61,15 @@ class HomingSettings:
     home_offset: float = 0.0
 
     def __post_init__(self) -> None:
-        for name in ('velocity', 'acceleration', 'max_travel'):
-            value = finite_float(f'homing {name}', getattr(self, name))
-            if value <= 0.0:
-                raise ParameterError(f'homing {name} must be > 0, got {value!r}')
+        try:   # the planner's bounds, as for every goal's velocity
+            check_rate('homing velocity', self.velocity)
+            check_rate('homing acceleration', self.acceleration, minimum=MIN_ACCELERATION,
+                       unit='m/s^2')
+        except PlanningError as exc:
+            raise ParameterError(str(exc)) from None
+        value = finite_float('homing max_travel', self.max_travel)
+        if value <= 0.0:
+            raise ParameterError(f'homing max_travel must be > 0, got {value!r}')
         finite_float('home_offset', self.home_offset)
 
 

@@ -12,7 +12,7 @@ import math
 from typing import Any
 
 from piezoworm_ros.core.errors import finite_float, ParameterError
-from piezoworm_ros.core.planning.planner import MoveLimits
+from piezoworm_ros.core.planning.planner import check_rate, MoveLimits, PlanningError
 
 
 @dataclass(frozen=True)
@@ -67,11 +67,9 @@ class LoopLimits:
         if settle_time < 0.0:
             raise ParameterError(f'settle_time: must be >= 0, got {settle_time!r} s')
         if max_velocity is not None:
-            max_velocity = finite_float('max_velocity', max_velocity)
-            if max_velocity <= 0.0:
-                raise ParameterError(f'max_velocity: must be > 0, got {max_velocity!r} m/s')
-            if max_velocity > self.max_velocity:
-                raise ParameterError(
-                    f'max_velocity: {max_velocity:g} m/s exceeds the axis limit '
-                    f'{self.max_velocity:g} m/s')
+            try:
+                max_velocity = check_rate('max_velocity', max_velocity,
+                                          maximum=self.max_velocity)
+            except PlanningError as exc:   # the loop's commands raise ParameterError
+                raise ParameterError(str(exc)) from None
         return target, max_velocity, tolerance, settle_time

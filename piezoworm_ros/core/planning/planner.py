@@ -41,6 +41,9 @@ from piezoworm_ros.core.errors import finite_float, PiezowormError
 
 __all__ = [
     'PlanningError',
+    'MIN_VELOCITY',
+    'MIN_ACCELERATION',
+    'check_rate',
     'MoveLimits',
     'MoveProfile',
     'CoordinatedMove',
@@ -66,6 +69,63 @@ class PlanningError(PiezowormError, ValueError):
 def _finite_float(name: str, value: object) -> float:
     """Return ``value`` as a float, or raise :class:`PlanningError` naming ``name``."""
     return finite_float(name, value, PlanningError)
+
+
+#: slowest velocity a goal may ask for, m/s: slower, a move over the travel would outlast any
+#: job and its segment times overflow the planner's arithmetic
+MIN_VELOCITY = 1e-9
+#: smallest acceleration a goal may ask for, m/s^2 (same reason)
+MIN_ACCELERATION = 1e-9
+
+
+def check_rate(name: str, value: object, *, minimum: float = MIN_VELOCITY, unit: str = 'm/s',
+               maximum: float = math.inf, default: str = '',
+               limit: str = 'the axis limit') -> float:
+    """
+    Check a velocity or acceleration that a goal asks for; the one check of every entry.
+
+    Parameters
+    ----------
+    name : str
+        The field, for the message.
+    value : object
+        The value asked for.
+    minimum : float, optional
+        Least value taken (:data:`MIN_VELOCITY`, or :data:`MIN_ACCELERATION` with
+        ``unit='m/s^2'``).
+    unit : str, optional
+        Unit of the value, for the message.
+    maximum : float, optional
+        Greatest value taken (``math.inf``: no bound here, the caller caps it).
+    default : str, optional
+        What 0 stands for; empty: 0 is refused.
+    limit : str, optional
+        What ``maximum`` is, for the message.
+
+    Returns
+    -------
+    float
+        The value (0.0 for the default).
+
+    Raises
+    ------
+    PlanningError
+        Naming the field, the bounds and the value.
+
+    """
+    try:
+        v = float(value) if not isinstance(value, bool) else math.nan
+    except (TypeError, ValueError):
+        v = math.nan
+    if default and v == 0.0:
+        return 0.0
+    if not (math.isfinite(v) and v >= minimum):
+        zero = f'0 ({default}) or ' if default else ''
+        raise PlanningError(f'{name} must be {zero}finite and >= {minimum:g} {unit}, '
+                            f'got {value!r} {unit}')
+    if v > maximum:
+        raise PlanningError(f'{name}: {v:g} {unit} exceeds {limit} {maximum:g} {unit}')
+    return v
 
 
 # --------------------------------------------------------------------------------------
@@ -372,8 +432,15 @@ def plan_move(start: float, target: float, limits: MoveLimits,
     if not math.isfinite(distance):
         raise PlanningError(f'move from {start!r} m to {target!r} m overflows')
     sign = 1.0 if distance >= 0.0 else -1.0
-    segments = [(dt, sign * a, sign * j) for dt, a, j in _scurve_segments(abs(distance), limits)]
-    return MoveProfile(start_time, start, 0.0, segments, end_position=target)
+    try:   # limits far below what a goal may ask for (see check_rate) overflow here
+        segments = [(dt, sign * a, sign * j)
+                    for dt, a, j in _scurve_segments(abs(distance), limits)]
+        if all(math.isfinite(dt) for dt, _, _ in segments):
+            return MoveProfile(start_time, start, 0.0, segments, end_position=target)
+    except OverflowError:
+        pass
+    raise PlanningError(f'a move of {distance:.6g} m at {limits.max_velocity:g} m/s cannot '
+                        f'be planned: ask for a velocity >= {MIN_VELOCITY:g} m/s')
 
 
 def plan_stop(position: float, velocity: float, acceleration: float, limits: MoveLimits,

@@ -13,19 +13,25 @@ import math
 from typing import Callable, Mapping, Sequence
 
 import numpy as np
-from piezoworm_ros.core.planning.planner import (MoveLimits, PlanningError, time_parameterise_path,
+from piezoworm_ros.core.planning.planner import (check_rate, MIN_VELOCITY, MoveLimits,
+                                                 PlanningError, time_parameterise_path,
                                                  TimedProfile)
 from piezoworm_ros.core.planning.stage_plan import plan_stage_move, plan_stage_profile
 from piezoworm_ros.core.stage.job import JobSettings, MOVE, PROFILE, StageJob
 
-__all__ = ['MAX_JOB_DURATION', 'MIN_GOAL_VELOCITY', 'AXIS_LIMITS', 'check_move_goal',
+__all__ = ['MAX_JOB_DURATION', 'MIN_GOAL_VELOCITY', 'MAX_PATH_POSES', 'MAX_PROFILE_POINTS',
+           'AXIS_LIMITS', 'check_move_goal', 'check_pose_count', 'check_point_count',
            'move_job', 'profile_job', 'check_profile_start', 'profile_from_points',
            'profile_along_path', 'limit_problem']
 
 #: longest move, profile or path the stage takes, s
 MAX_JOB_DURATION = 3600.0
-#: smallest goal max_velocity taken, m/s (below, a move would take longer than MAX_JOB_DURATION)
-MIN_GOAL_VELOCITY = 1e-9
+#: smallest goal max_velocity taken, m/s (the planner's, for every entry)
+MIN_GOAL_VELOCITY = MIN_VELOCITY
+#: most poses a path may have: its planning (off the node's executor) stays within seconds
+MAX_PATH_POSES = 10_000
+#: most points a profile (JointTrajectory) may have, for the same reason
+MAX_PROFILE_POINTS = 10_000
 #: the axis node's parameters that bound the stage's: (axis parameter, stage parameter, sign)
 AXIS_LIMITS = [('max_velocity', 'max_velocity', 1), ('max_acceleration', 'max_acceleration', 1),
                ('travel_min', 'travel_min', -1), ('travel_max', 'travel_max', 1)]
@@ -57,10 +63,8 @@ def check_move_goal(axes: Sequence[str], target: Sequence[float], max_velocity: 
     """
     if len(axes) != 2:
         raise PlanningError(f'MoveStage needs 2 axes, the stage has {len(axes)}')
-    v, tol = max_velocity, tolerance
-    if not (math.isfinite(v) and (v == 0.0 or v >= MIN_GOAL_VELOCITY)):
-        raise PlanningError(f'max_velocity must be 0 (default) or finite and >= '
-                            f'{MIN_GOAL_VELOCITY:g} m/s, got {v!r} m/s')
+    check_rate('max_velocity', max_velocity, default='default')
+    tol = tolerance
     if not (math.isfinite(tol) and tol >= 0.0):
         raise PlanningError(f'tolerance must be finite and >= 0 (0 = default), '
                             f'got {tol!r} m')
@@ -70,6 +74,34 @@ def check_move_goal(axes: Sequence[str], target: Sequence[float], max_velocity: 
         if not lo <= value <= hi:
             raise PlanningError(f'target {a} = {value:.9g} m is outside travel '
                                 f'[{lo:.9g}, {hi:.9g}] m')
+
+
+def check_pose_count(count: int) -> None:
+    """
+    Refuse a path of more than :data:`MAX_PATH_POSES` poses, before anything else of it is read.
+
+    Raises
+    ------
+    PlanningError
+        With the bound.
+
+    """
+    if count > MAX_PATH_POSES:
+        raise PlanningError(f'the path has {count} poses, more than {MAX_PATH_POSES}')
+
+
+def check_point_count(count: int) -> None:
+    """
+    Refuse a profile of more than :data:`MAX_PROFILE_POINTS` points, before anything else.
+
+    Raises
+    ------
+    PlanningError
+        With the bound.
+
+    """
+    if count > MAX_PROFILE_POINTS:
+        raise PlanningError(f'the profile has {count} points, more than {MAX_PROFILE_POINTS}')
 
 
 def move_job(target: Sequence[float], max_velocity: float, tolerance: float,
@@ -152,9 +184,10 @@ def profile_job(prof: TimedProfile, source: str, start_stamp: float, axes: Seque
     return StageJob(PROFILE, source, planner, settings, len(axes), axes)
 
 
-def check_profile_start(stamp: float, end_time: float, now: float) -> None:
+def check_profile_start(stamp: float, end_time: float, now: float,
+                        max_start_delay: float = math.inf) -> None:
     """
-    Refuse a profile scheduled wholly in the past.
+    Refuse a profile scheduled wholly in the past, or further ahead than ``max_start_delay``.
 
     Parameters
     ----------
@@ -164,28 +197,72 @@ def check_profile_start(stamp: float, end_time: float, now: float) -> None:
         The profile's end on its own time, s.
     now : float
         Time now, on the time base of ``stamp``, s.
+    max_start_delay : float, optional
+        Furthest ahead of ``now`` the stamp may be, s (a stamp beyond is a mistake more
+        often than a plan, and would hold the stage idle and busy).
 
     Raises
     ------
     PlanningError
-        If the profile ended before ``now``.
+        If the profile ended before ``now`` or starts too far ahead.
 
     """
     if stamp > 0.0 and stamp + end_time < now:
         raise PlanningError(f'the profile stamped {stamp:.6f} s ended '
                             f'{now - stamp - end_time:.3f} s ago')
+    if stamp > 0.0 and stamp - now > max_start_delay:
+        raise PlanningError(f'the profile stamped {stamp:.6f} s starts {stamp - now:.6g} s '
+                            f'ahead, more than max_start_delay {max_start_delay:g} s')
+
+
+def _optional_fields(field: str, rows: Sequence[Sequence[float]], joints: int) -> bool:
+    """
+    Check one optional field of every point (velocities, accelerations or effort).
+
+    Each point's must be empty or have one finite value per joint, the same on every point.
+
+    Returns
+    -------
+    bool
+        Whether the points carry it.
+
+    Raises
+    ------
+    PlanningError
+        Naming the field and the first point that breaks the rule.
+
+    """
+    present = None
+    for k, row in enumerate(rows):
+        n = len(row)
+        if n not in (0, joints):
+            raise PlanningError(f'point {k} has {n} {field} for {joints} joints (give none '
+                                f'or one per joint)')
+        if present is None:
+            present = n > 0
+        elif present != (n > 0):
+            raise PlanningError(f'point {k} {"lacks" if present else "has"} {field}: give '
+                                f'them on every point or on none')
+        for i, value in enumerate(row):
+            if not math.isfinite(value):
+                raise PlanningError(f'point {k}: {field}[{i}] must be finite, got {value!r}')
+    return bool(present)
 
 
 def profile_from_points(joint_names: Sequence[str], axes: Sequence[str],
                         times: Sequence[float], positions: Sequence[Sequence[float]],
                         velocities: Sequence[Sequence[float]], limits: Sequence[MoveLimits],
-                        travel: Sequence[tuple[float, float]]) -> TimedProfile:
+                        travel: Sequence[tuple[float, float]],
+                        accelerations: Sequence[Sequence[float]] = (),
+                        efforts: Sequence[Sequence[float]] = ()) -> TimedProfile:
     """
     Build a validated :class:`TimedProfile` (columns in ``axes`` order) from trajectory points.
 
-    Joints must name exactly the axes (any order); each point needs one position per joint.
-    When every point carries one velocity per joint the profile is the cubic Hermite through
-    them, otherwise PCHIP.
+    At most :data:`MAX_PROFILE_POINTS` points (checked first). Joints must name exactly the
+    axes (any order); each point needs one position per joint. Velocities, accelerations and
+    efforts are optional, but each is on every point or on none, with one finite value per
+    joint. With velocities the profile is the cubic Hermite through them, otherwise PCHIP;
+    accelerations and efforts are checked, not used.
 
     Parameters
     ----------
@@ -201,6 +278,8 @@ def profile_from_points(joint_names: Sequence[str], axes: Sequence[str],
         Per axis, checked along the profile.
     travel : sequence of (float, float)
         Each axis' soft travel range, m.
+    accelerations, efforts : sequence of sequence of float, optional
+        Each point's, per joint (m/s^2; effort in the joint's unit), or empty.
 
     Returns
     -------
@@ -212,6 +291,7 @@ def profile_from_points(joint_names: Sequence[str], axes: Sequence[str],
         With the reason.
 
     """
+    check_point_count(len(times))
     axes = list(axes)
     names = list(joint_names)
     if len(names) != len(set(names)) or sorted(names) != sorted(axes):
@@ -222,7 +302,9 @@ def profile_from_points(joint_names: Sequence[str], axes: Sequence[str],
     order = [names.index(a) for a in axes]
     n = len(times)
     pos = np.empty((n, len(axes)))
-    with_velocities = all(len(v) == len(names) for v in velocities)
+    with_velocities = _optional_fields('velocities', velocities, len(names))
+    _optional_fields('accelerations', accelerations, len(names))
+    _optional_fields('effort', efforts, len(names))
     vel = np.empty((n, len(axes))) if with_velocities else None
     for k, row in enumerate(positions):
         if len(row) != len(names):
@@ -245,8 +327,9 @@ def profile_along_path(points: Sequence[tuple[float, float]], axes: Sequence[str
     """
     Build a :class:`TimedProfile` along a path of (x, y) points at ``speed``.
 
-    Stop-at-corner timing of :func:`time_parameterise_path`. The points are checked (finite,
-    within travel) and the duration bounded before any point of the profile is built.
+    Stop-at-corner timing of :func:`time_parameterise_path`. At most :data:`MAX_PATH_POSES`
+    points (checked first); the points are checked (finite, within travel) and the duration
+    bounded before any point of the profile is built.
 
     Parameters
     ----------
@@ -273,6 +356,7 @@ def profile_along_path(points: Sequence[tuple[float, float]], axes: Sequence[str
         With the reason.
 
     """
+    check_pose_count(len(points))
     axes = list(axes)
     if len(axes) != 2:
         raise PlanningError(f'a path needs exactly 2 axes, the stage has {len(axes)}')

@@ -88,12 +88,12 @@ def slope(prof, t, h=1e-5):
     return ((prof.sample(t + h) - prof.sample(t - h)) / (2 * h)).tolist()
 
 
-def test_profile_velocities_are_taken_only_when_every_point_has_one_per_joint():
+def test_profile_velocities_are_taken_when_every_point_has_one_per_joint():
     positions = [(0.0, 0.0), (1e-6, 2e-6), (2e-6, 4e-6)]      # (y, x): a straight line
     with_v = profile_from_points(['y', 'x'], AXES, [0.0, 1.0, 2.0], positions,
                                  [(0.0, 0.0), (0.0, 0.0), (0.0, 0.0)], LIM, TRAVEL)
     without = profile_from_points(['y', 'x'], AXES, [0.0, 1.0, 2.0], positions,
-                                  [(0.0, 0.0), (0.0,), (0.0, 0.0)], LIM, TRAVEL)
+                                  [(), (), ()], LIM, TRAVEL)
     assert slope(with_v, 1.0) == pytest.approx([0.0, 0.0], abs=1e-10)
     assert slope(without, 1.0) == pytest.approx([2e-6, 1e-6], abs=1e-10)
 
