@@ -1,23 +1,26 @@
 """
 StreamingLoop against an in-process streaming device, on made-up time.
 
-The fake device is what the design asks of the firmware, kept small: the core's AxisLoop on
-the simulated plant, stepped a batch at a time on its own tick grid; setpoint blocks applied
-in sequence order as a streamed trajectory (late ones counted, never applied); an underrun
-or a silent host stops it with the ramp and holds. Each ``service()`` of the host is one
-batch of the device, and the host's clock is the device's time plus the link's delay.
+The fake device is what docs/device_protocol.md (section 9) asks of the firmware, kept
+small: the core's AxisLoop on the simulated plant, stepped a batch at a time on its own tick
+grid; setpoint blocks applied in sequence order as a streamed trajectory (late ones counted,
+never applied); an underrun or a silent host stops it with the ramp and holds. Each
+``service()`` of the host is one batch of the device, and the host's clock is the device's
+time plus the link's delay.
 """
 import math
 
 import numpy as np
+from piezoworm_ros.core.axis.device_loop import StreamingLoop
 from piezoworm_ros.core.axis.homing import HomingSettings
 from piezoworm_ros.core.axis.interface import MODE_FAULT, MODE_HOLDING, MODE_MOVING
 from piezoworm_ros.core.axis.limits import LoopLimits
 from piezoworm_ros.core.axis.loop import AxisLoop
+from piezoworm_ros.core.axis.reference import streamed_trajectory
 from piezoworm_ros.core.axis.supervisor import MotionRefused
 from piezoworm_ros.core.backends.sim import SimulatedBackend
 from piezoworm_ros.core.device import streaming as st
-from piezoworm_ros.core.device.streaming import DeviceBatch, StreamingLoop
+from piezoworm_ros.core.device.streaming import DeviceBatch
 from piezoworm_ros.core.errors import ParameterError
 from piezoworm_ros.core.model.params import AxisParameters
 from piezoworm_ros.core.planning.planner import PlanningError
@@ -101,15 +104,17 @@ class FakeDevice:
     def command(self, name, *args):
         self.last_frame = self.clock.t
         self.events.append(name)
+        value = 0
         if name == 'stop':
             self.loop.stop_motion()
+            self.state = st.IDLE
         elif name == 'home':
-            self.loop.home(*args)
+            value = self.loop.home(*args).homing_id
             self.state = st.HOMING
         elif name in ('enable', 'disable'):
             self.loop.set_enabled(name == 'enable')
         self.buffer_end = -1
-        return 'ok'
+        return value
 
     def receive(self, timeout):
         if not self.outbox:
@@ -201,6 +206,7 @@ class FakeDevice:
             fault=snap.fault if self.state not in st.STREAM_FAULTS else '',
             buffer_end_tick=self.buffer_end, last_block_seq=self.applied, homed=snap.homed,
             homing_phase=homing.phase if homing is not None else '',
+            homing_id=homing.homing_id if homing is not None else 0,
             index_position=homing.index_position if homing is not None else math.nan,
             late_blocks=self.counts['late'], duplicate_blocks=self.counts['duplicate'],
             underruns=self.counts['underruns'])
@@ -273,7 +279,7 @@ def test_a_streamed_trajectory_reaches_the_device_tick_for_tick():
     block = loop.samples.read_since(0)
     ticks = device.loop.samples.read_since(0)
     # the device followed exactly what the host sampled, on the same ticks
-    profile = st.streamed_trajectory(times, positions, LoopLimits(), 'x')
+    profile = streamed_trajectory(times, positions, LoopLimits(), 'x')
     index_t0 = int(round(t0 / TS)) - loop._tick_base
     inside = slice(index_t0, index_t0 + 2900)
     expected = profile.sample((loop._tick_base + np.arange(len(block)))[inside] * TS)[0]

@@ -1,0 +1,779 @@
+"""
+The host's handle on a device that closes the axis loop: setpoints ahead, batches back.
+
+ROS-free. With ``device.control: device`` the device runs the core's
+:class:`~piezoworm_ros.core.axis.loop.AxisLoop` on its own tick grid and the host streams the
+reference ahead of it. :class:`StreamingLoop` has the methods and properties the axis node
+uses on :class:`~piezoworm_ros.core.axis.loop_process.RemoteLoop`, so the node barely changes:
+
+* the reference is the core's :class:`~piezoworm_ros.core.axis.reference.ReferenceGenerator`,
+  sampled on the device's tick grid (loop time = tick / sample rate); the sender keeps
+  ``lookahead`` of setpoints queued on the device in blocks of consecutive ticks, numbered,
+  resent until the device acknowledges them, and a command (move, stop, trajectory,
+  setpoint) replaces the stream from a tick the device has not reached yet (REPLACE);
+* snapshots, statistics and the sample ring are filled from the device's batches; a lost
+  batch is a gap of the ring, counted; stamps come from the
+  :class:`~piezoworm_ros.core.device.clock_model.ClockModel`;
+* what the device reports about the stream (an underrun, a link hold, its safe state, a
+  fault of its loop) latches a fault here, with the reason; nothing streams again until
+  :meth:`StreamingLoop.reset_fault`. Homing runs on the device; the host follows it in the
+  batches and holds where it ends.
+
+All I/O with the device goes through a
+:class:`~piezoworm_ros.core.device.streaming.StreamTransport` (the device link, or a fake in
+tests) and runs in one thread, :meth:`StreamingLoop.service`; commands from other threads are
+handed to it (:class:`~piezoworm_ros.core.axis.commands.CommandQueue`).
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass, field, replace
+import math
+import threading
+import time
+from typing import Any, Callable
+
+import numpy as np
+from piezoworm_ros.core.axis.commands import CommandQueue
+from piezoworm_ros.core.axis.homing import (check_home_request, FAILED, HOMED,
+                                            HOMING_WHILE_MOVING, HomingSettings, HomingStatus,
+                                            HomingTicket, not_homed_reason, SEARCHING)
+from piezoworm_ros.core.axis.interface import MODE_DISABLED, MODE_FAULT, MODE_HOLDING
+from piezoworm_ros.core.axis.limits import LoopLimits
+from piezoworm_ros.core.axis.loop import Snapshot
+from piezoworm_ros.core.axis.pacer import LATE_AFTER, LoopStats
+from piezoworm_ros.core.axis.reference import (check_not_ended, ReferenceGenerator,
+                                               streamed_trajectory)
+from piezoworm_ros.core.axis.sample_stream import SampleRing
+from piezoworm_ros.core.axis.supervisor import MotionRefused, MoveTicket, Supervisor
+from piezoworm_ros.core.device.clock_model import ClockModel
+from piezoworm_ros.core.device.streaming import (DeviceBatch, HOMING, IDLE, REBOOTED,
+                                                 SetpointBlock, STREAM_FAULTS, STREAMING,
+                                                 StreamSettings, StreamTransport)
+from piezoworm_ros.core.errors import BackendError, ParameterError, PiezowormError
+from piezoworm_ros.core.model.params import AxisParameters
+
+
+@dataclass
+class StreamCounters:
+    """What the host saw of the stream since it started."""
+
+    batches: int = 0
+    lost_batches: int = 0        # gaps in the batches' seq (their ticks are ring gaps)
+    lost_ticks: int = 0
+    blocks: int = 0
+    resent_blocks: int = 0
+    replaced_from: int = 0       # splices (REPLACE blocks) sent
+    buffer_min: float = math.inf  # least buffer level seen while streaming, s
+    device: dict = field(default_factory=dict)   # the device's counters, as reported
+
+    def as_dict(self) -> dict[str, str]:
+        """Return the counters as diagnostics strings."""
+        out = {k: str(v) for k, v in vars(self).items() if k not in ('device', 'buffer_min')}
+        out['buffer_min_ms'] = (f'{self.buffer_min * 1e3:.1f}' if math.isfinite(self.buffer_min)
+                                else 'n/a')
+        out.update({f'device_{k}': str(v) for k, v in self.device.items()})
+        return out
+
+
+class StreamingLoop:
+    """
+    The node's handle on the device's loop (see the module docstring).
+
+    Parameters
+    ----------
+    transport : StreamTransport
+        The link to the device.
+    params : AxisParameters
+        Sample rate (the device's tick rate), controller and supervisor (sent to it).
+    limits : LoopLimits
+        Travel, motion and following-error limits (the host plans with them, the device
+        supervises with them).
+    name : str
+        Axis name (messages).
+    lookahead : float
+        Setpoints kept queued on the device ahead of its tick (s).
+    block_ticks : int
+        Ticks per setpoint block.
+    batch_ticks : int
+        Ticks per sample batch of the device.
+    splice_margin : float
+        How far ahead of the device's tick (as the clock model puts it) a command takes
+        effect: a block whose first tick the device has passed is never applied (s).
+    resend_after : float
+        A block not acknowledged this long after it was sent is sent again (s).
+    batch_timeout : float
+        No batch for this long faults the axis (link lost, s).
+    link_timeout, hold_timeout : float
+        The device's own: host silent -> hold; held that long -> safe state (s).
+    require_homing : bool
+        Refuse absolute motion until the axis is homed.
+    sample_memory : float
+        How much of the sample stream :attr:`samples` keeps (s).
+    clock : callable
+        Monotonic host clock (s); the clock model maps ticks onto it.
+    ros_minus_clock_ns : int
+        ROS time minus ``clock``, ns (stamps are ROS time).
+
+    """
+
+    def __init__(self, transport: StreamTransport, params: AxisParameters,
+                 limits: LoopLimits, name: str = 'axis', lookahead: float = 0.05,
+                 block_ticks: int = 50, batch_ticks: int = 10, splice_margin: float = 3e-3,
+                 resend_after: float = 4e-3, batch_timeout: float = 0.02,
+                 link_timeout: float = 0.05, hold_timeout: float = 1.0,
+                 require_homing: bool = False, sample_memory: float = 2.0,
+                 clock: Callable[[], float] = time.monotonic,
+                 ros_minus_clock_ns: int = 0) -> None:
+        self.transport = transport
+        self.params = params
+        self.limits = limits
+        self.name = name
+        self.ts = params.sample_time
+        rate = params.sample_rate
+        self.lookahead_ticks = int(round(lookahead * rate))
+        self.block_ticks = int(block_ticks)
+        if self.block_ticks < 1 or self.lookahead_ticks < self.block_ticks:
+            raise ParameterError(f'stream_lookahead {lookahead:g} s is shorter than a '
+                                 f'setpoint block ({self.block_ticks} ticks)')
+        self.batch_ticks = int(batch_ticks)
+        self.margin_ticks = max(1, int(math.ceil(splice_margin * rate)))
+        self.resend_after = float(resend_after)
+        self.batch_timeout = float(batch_timeout)
+        self.link_timeout = float(link_timeout)
+        self.hold_timeout = float(hold_timeout)
+        self.require_homing = bool(require_homing)
+        self.clock = clock
+        self.ros_minus_clock_ns = int(ros_minus_clock_ns)
+        self.samples = SampleRing(max(1, int(round(sample_memory * rate))))
+        self.model = ClockModel(rate)
+        self.counters = StreamCounters()
+        #: Motion commands are taken (the node is active); otherwise refused with the reason.
+        self.accepting = True
+        self.lifecycle_state = 'inactive'
+        self._sup = Supervisor()
+        self._commands = CommandQueue(name)
+        self._ref = ReferenceGenerator(0.0, limits, self.ts)
+        self._thread: threading.Thread | None = None
+        self._stop_event = threading.Event()
+        self._streaming = False       # the host sends blocks (not homing, faulted, ...)
+        self._next_tick = 0           # first tick not sent yet
+        self._replace = False         # the next block replaces the stream
+        self._seq = 0
+        self._marks: list[tuple[int, ReferenceGenerator]] = []   # state at block starts
+        self._modes: list[tuple[int, int]] = []       # (tick, reference mode from it on)
+        self._unacked: list[list] = []                # [block, last sent]
+        self._tick = -1                # the newest tick a batch reported
+        self._tick_base = 0            # device tick of stream index index_offset
+        self._index_offset = 0
+        self._batch_seq: int | None = None
+        self._last_batch_at = math.nan
+        self._started_at = math.nan
+        self._last: DeviceBatch | None = None
+        self._switches = 0
+        self._velocity = 0.0
+        self._last_mean: float | None = None
+        self._homing_id = 0
+        self._homing: HomingStatus | None = None
+        self._device_homing_id = -1    # the device's id of the run in progress
+        self._info: dict = {}
+        self._snapshot = Snapshot(mode=MODE_DISABLED, enabled=False, fault='',
+                                  running=False)
+        self._stats = LoopStats(nominal_rate=rate)
+        self._window = (math.nan, 0, 0)          # host time, ticks, late batches then
+        self._late = 0
+        self._worst = 0.0
+        self._worst_window = 0.0
+        self._resync_pending = False   # stream again from the next fresh batch
+
+    # ------------------------------------------------------------------ lifecycle
+    def start(self, timeout: float = 1.0, thread: bool = True) -> None:
+        """
+        Configure and arm the device's loop, wait for its first batch, start streaming.
+
+        ``thread`` False leaves :meth:`service` to the caller (tests on made-up time).
+        """
+        self.transport.start_stream(self._settings())
+        self._started_at = self.clock()
+        deadline = self._started_at + timeout
+        while self._last is None:
+            if self.clock() >= deadline:
+                raise BackendError(f'axis {self.name}: no sample batch from the device '
+                                   f'within {timeout:g} s of arming it')
+            self._receive(min(0.01, timeout))
+        self.lifecycle_state = 'active'
+        if not self._sup.fault:
+            self._resync(self._last)
+        if thread:
+            self._stop_event.clear()
+            self._thread = threading.Thread(target=self._run, name=f'stream_{self.name}',
+                                            daemon=True)
+            self._thread.start()
+
+    def stop(self, timeout: float = 1.0) -> None:
+        """Stop streaming and disarm the device (its safe state: clamp 0 V)."""
+        self._stop_event.set()
+        if self._thread is not None:
+            self._thread.join(timeout)
+        self._thread = None
+        self._homing_end('streaming stopped')
+        if self.lifecycle_state == 'active':
+            try:
+                self.transport.stop_stream()
+            except PiezowormError:
+                pass      # the device's link_timeout and hold_timeout get there anyway
+        self.lifecycle_state = 'inactive'
+        self._streaming = False
+        self._snapshot = replace(self._snapshot, running=False)
+
+    def close(self) -> None:
+        """Stop and end the session."""
+        self.stop()
+        self.transport.close()
+        self.lifecycle_state = 'unconfigured'
+
+    @property
+    def running(self) -> bool:
+        return self._thread is not None and self._thread.is_alive()
+
+    @property
+    def alive(self) -> bool:
+        """Whether the stream's thread runs (the node's check that its loop is there)."""
+        return self.running
+
+    def _settings(self) -> StreamSettings:
+        return StreamSettings(self.params, self.limits, self.batch_ticks, self.link_timeout,
+                              self.hold_timeout, self.require_homing)
+
+    def _run(self) -> None:
+        try:
+            while not self._stop_event.is_set():
+                try:
+                    self.service()
+                except Exception as exc:   # a bug here must not leave the stream unwatched
+                    self._fault(f'internal error in the stream: {exc!r}')
+                    self._stop_event.wait(self.ts * self.batch_ticks)
+        finally:
+            self._commands.close(BackendError(f'axis {self.name}: the stream stopped'))
+
+    # ------------------------------------------------------------------ one iteration
+    def service(self, timeout: float | None = None) -> None:
+        """
+        Receive the batches, run the waiting commands, top the device's buffer up.
+
+        The stream's thread calls it in a loop; ``timeout`` (default a batch period) is
+        how long it waits for a batch.
+        """
+        self._receive(self.ts * self.batch_ticks if timeout is None else timeout)
+        now = self.clock()
+        if now - self._last_batch_at > self.batch_timeout and not self._sup.fault:
+            self._fault(f'no sample batch from the device for {self.batch_timeout * 1e3:g} '
+                        f'ms: link lost, device stalled or powered off (the device holds, '
+                        f'then goes to its safe state); reset the fault to reconnect')
+        if self._commands.pending:
+            self._commands.run(self._splice_tick(now) * self.ts)
+        if self._streaming:
+            self._top_up(now)
+        self.transport.keepalive()
+
+    def _receive(self, timeout: float) -> None:
+        for batch in self.transport.receive(timeout):
+            self._take(batch, self.clock())
+
+    # ------------------------------------------------------------------ batches in
+    def _take(self, b: DeviceBatch, now: float) -> None:
+        """Take one batch: clock model, ring, snapshot, the device's stream state."""
+        n = len(b.position)
+        if n == 0:
+            return
+        c = self.counters
+        if self._batch_seq is not None:
+            gap = (b.seq - self._batch_seq) & 0xFFFFFFFF
+            if gap == 0 or gap >= 1 << 31:   # a duplicate, or older than the newest
+                return
+            c.lost_batches += gap - 1
+        self._batch_seq = b.seq
+        c.batches += 1
+        why = self.model.observe(b.last_tick, now)
+        if why == 'rebooted' or (self._tick >= 0 and b.first_tick < self._tick - n):
+            # the ticks went back: the device restarted, its zero is gone
+            self._index_offset = self.samples.end_index + 1
+            self._tick_base = b.first_tick
+            self._fault(REBOOTED)
+        elif self._tick >= 0 and b.first_tick > self._tick + 1:
+            c.lost_ticks += b.first_tick - self._tick - 1
+        self._tick = max(self._tick, b.last_tick) if why != 'rebooted' else b.last_tick
+        if self._last is None:
+            self._tick_base = b.first_tick
+        self._last_batch_at = now
+        self._stamp_batch(now, n)
+        self._record(b)
+        self._last = b
+        self._acknowledge(b)
+        self._follow_device(b)
+        self._publish(b)
+
+    def _stamp_batch(self, now: float, n: int) -> None:
+        """Stats of the arrivals: rate, and how late against the clock model."""
+        late = now - self.model.host_time(self._tick)
+        if late > self._worst:
+            self._worst = late
+        self._worst_window = max(self._worst_window, late)
+        if late > LATE_AFTER:
+            self._late += 1
+        w_t, w_k, w_late = self._window
+        st = self._stats
+        samples = st.samples + n
+        rate, win_late, win_worst = st.achieved_rate, st.window_late_batches, \
+            st.window_worst_lateness
+        if math.isnan(w_t):
+            self._window = (now, samples, self._late)
+        elif now - w_t >= 1.0:
+            rate = (samples - w_k) / (now - w_t)
+            win_late, win_worst = self._late - w_late, self._worst_window
+            self._window = (now, samples, self._late)
+            self._worst_window = 0.0
+        self._stats = LoopStats(self.params.sample_rate, rate, samples, self.counters.batches,
+                                self._late, self._worst, self.counters.lost_ticks,
+                                now - self._started_at, win_late, win_worst)
+
+    def _record(self, b: DeviceBatch) -> None:
+        """Write the batch to the sample ring, on the clock model's grid."""
+        ring = self.samples
+        index = b.first_tick - self._tick_base + self._index_offset
+        if index < ring.end_index:   # overlaps what is there (a re-sent batch): the rest
+            skip = ring.end_index - index
+            if skip >= len(b.position):
+                return
+            b = replace(b, first_tick=b.first_tick + skip, position=b.position[skip:],
+                        setpoint=b.setpoint[skip:], extender_signal=b.extender_signal[skip:],
+                        clamp_signal=b.clamp_signal[skip:],
+                        engaged_clamp=b.engaged_clamp[skip:], mode=b.mode[skip:])
+            index = ring.end_index
+        engaged = np.asarray(b.engaged_clamp, dtype=np.uint8)
+        if b.switch_count >= 0:    # the device's own count
+            switches = np.full(len(engaged), b.switch_count)
+        else:
+            changes = np.concatenate(([0], (np.diff(engaged.astype(np.int16)) != 0)))
+            switches = self._switches + np.cumsum(changes)
+        self._switches = int(switches[-1])
+        modes = self._modes_of(b)
+        model = self.model
+        ring.set_time_base(self.ros_minus_clock_ns
+                           + round(model.host_time(self._tick_base - self._index_offset)
+                                   * 1e9), model.seconds_per_tick)
+        ring.write(index, b.position, b.setpoint, b.extender_signal, b.clamp_signal, engaged,
+                   modes, switches)
+
+    def _modes_of(self, b: DeviceBatch) -> np.ndarray:
+        """Each tick's mode: the host's reference where it streams, else the device's."""
+        device = np.asarray(b.mode, dtype=np.uint8)
+        if not self._streaming or not self._modes:
+            return device
+        ticks = b.first_tick + np.arange(len(device))
+        starts = np.array([t for t, _ in self._modes])
+        modes = np.array([m for _, m in self._modes], dtype=np.uint8)
+        pos = np.searchsorted(starts, ticks, side='right') - 1
+        host = np.where(pos >= 0, modes[np.maximum(pos, 0)], device)
+        # the device's own fault or disabled state shows as it is
+        return np.where((device == MODE_FAULT) | (device == MODE_DISABLED), device, host)
+
+    def _acknowledge(self, b: DeviceBatch) -> None:
+        """Forget the blocks the device applied; keep the newest mode marks."""
+        self._unacked = [u for u in self._unacked if u[0].seq > b.last_block_seq]
+        tick = b.last_tick
+        keep = [m for m in self._modes if m[0] > tick]
+        older = [m for m in self._modes if m[0] <= tick]
+        self._modes = older[-1:] + keep
+        c = self.counters
+        c.device = {'late_blocks': b.late_blocks, 'duplicate_blocks': b.duplicate_blocks,
+                    'foreign_blocks': b.foreign_blocks, 'underruns': b.underruns,
+                    'lateness_ms': round(b.lateness * 1e3, 3)}
+        if self._streaming and b.state == STREAMING:
+            level = (b.buffer_end_tick - tick) * self.ts
+            c.buffer_min = min(c.buffer_min, level)
+
+    def _follow_device(self, b: DeviceBatch) -> None:
+        """Latch what the device says about the stream; follow its homing run."""
+        reason = b.fault or STREAM_FAULTS.get(b.state, '')
+        if not reason and int(b.mode[-1]) == MODE_FAULT:
+            reason = 'device: its loop is in fault (no reason given)'
+        if reason and not self._sup.fault and not self._resync_pending:
+            self._fault(reason)
+        if self._resync_pending and not reason and b.state in (IDLE, STREAMING):
+            self._resync_pending = False
+            if not self._sup.fault and self._sup.enabled:
+                self._resync(b)
+        status = self._homing
+        if status is not None and not status.done and b.homing_id == self._device_homing_id:
+            phase = b.homing_phase
+            if b.state != HOMING and phase in (HOMED, FAILED):
+                ok = phase == HOMED and b.homed
+                where = (f'index mark at {b.index_position * 1e3:.6f} mm'
+                         if math.isfinite(b.index_position) else 'index mark found')
+                self._homing = replace(status, phase=HOMED if ok else FAILED,
+                                       index_position=b.index_position,
+                                       message=(f'homed on the device: {where}' if ok else
+                                                b.fault or 'homing failed on the device'))
+                if not self._sup.fault and self._sup.enabled:
+                    self._resync(b)
+            elif phase in (SEARCHING, 'stopping'):
+                self._homing = replace(status, phase=phase, index_position=b.index_position)
+
+    def _publish(self, b: DeviceBatch) -> None:
+        sup = self._sup
+        pos, sp = float(b.position[-1]), float(b.setpoint[-1])
+        mean = float(np.mean(b.position))
+        n = len(b.position)
+        if self._last_mean is not None:
+            raw = (mean - self._last_mean) / (n * self.ts)
+            self._velocity += 0.2 * (raw - self._velocity)
+        self._last_mean = mean
+        t = b.last_tick * self.ts
+        if sup.move is not None:
+            sup._settle(t, mean)   # the host's move: settled on the device's readings
+        mode = int(self._modes_of(b)[-1])
+        self._snapshot = Snapshot(
+            time=t, position=pos, setpoint=sp, error=sp - pos, velocity=self._velocity,
+            extender_signal=float(b.extender_signal[-1]),
+            clamp_signal=float(b.clamp_signal[-1]), engaged_clamp=int(b.engaged_clamp[-1]),
+            switch_count=self._switches, mode=sup.mode(mode), fault=sup.fault,
+            enabled=sup.enabled, move_id=sup.move_id, move_settled=sup.move_settled,
+            backend_status=b.state, running=True,
+            index=self.samples.end_index - 1, homed=self._homed(b), homing=self._homing)
+
+    def _homed(self, b: DeviceBatch | None = None) -> bool:
+        b = b or self._last
+        return bool(b is not None and b.homed)
+
+    # ------------------------------------------------------------------ blocks out
+    def _estimated_tick(self, now: float) -> float:
+        """Return the device's tick now by the clock model (never before the newest seen)."""
+        return max(float(self._tick), self.model.tick_at(now)) if self.model.ready else \
+            float(self._tick)
+
+    def _splice_tick(self, now: float) -> int:
+        """Return the first tick a command given now can take effect at."""
+        return int(math.ceil(self._estimated_tick(now))) + self.margin_ticks
+
+    def _top_up(self, now: float) -> None:
+        """Resend what is overdue, then send blocks until ``lookahead`` is queued."""
+        for entry in self._unacked:
+            block, sent = entry
+            if now - sent >= self.resend_after and block.first_tick > self._tick:
+                self.transport.send_block(block)
+                entry[1] = now
+                self.counters.resent_blocks += 1
+        # a device that fell behind (the buffer ran out under it) restarts from the margin
+        horizon = self._splice_tick(now)
+        if self._next_tick < horizon:
+            self._rewind(horizon)
+        target = int(self._estimated_tick(now)) + self.lookahead_ticks
+        while self._next_tick < target:
+            self._send_next(now)
+
+    def _send_next(self, now: float) -> None:
+        first = self._next_tick
+        self._marks.append((first, copy.copy(self._ref)))
+        if len(self._marks) > 4 * (self.lookahead_ticks // self.block_ticks + 2):
+            del self._marks[0]
+        positions = np.empty(self.block_ticks)
+        k = 0
+        while k < self.block_ticks:   # in batches: the mode marks to the batch
+            n = min(self.batch_ticks, self.block_ticks - k)
+            times = (first + k + np.arange(n)) * self.ts
+            positions[k:k + n] = self._ref.sample(times)
+            mode = self._ref.mode
+            if not self._modes or self._modes[-1][1] != mode:
+                self._modes.append((first + k + n, mode))
+            k += n
+        self._seq = (self._seq + 1) & 0xFFFFFFFF
+        block = SetpointBlock(self._seq, first, positions, replace=self._replace)
+        if self._replace:
+            self.counters.replaced_from += 1
+        self._replace = False
+        self._next_tick = first + self.block_ticks
+        self.transport.send_block(block)
+        self._unacked.append([block, now])
+        self.counters.blocks += 1
+
+    def _rewind(self, tick: int) -> None:
+        """
+        Make ``tick`` the next tick to send, with the reference as it was there.
+
+        The reference is restored from the start of the block that holds ``tick`` and
+        sampled up to it; what was sent from ``tick`` on is replaced (REPLACE) and no
+        longer resent.
+        """
+        if tick < self._next_tick:
+            marks = [m for m in self._marks if m[0] <= tick]
+            if marks:
+                start, ref = marks[-1]
+                self._ref = copy.copy(ref)
+                if tick > start:
+                    self._ref.sample((start + np.arange(tick - start)) * self.ts)
+            self._marks = [m for m in self._marks if m[0] < tick]
+            self._modes = [m for m in self._modes if m[0] <= tick]
+            if self._modes and self._modes[-1][0] == tick:
+                self._modes.pop()
+            self._modes.append((tick, self._ref.mode))
+            kept = []
+            for entry in self._unacked:
+                block = entry[0]
+                if block.first_tick < tick:
+                    kept.append([block.truncated(tick), entry[1]])
+            self._unacked = [e for e in kept if len(e[0].positions)]
+        elif tick - self._next_tick <= 10 * self.lookahead_ticks:
+            # the device ran past what was sent: the reference goes on as if it had been
+            self._ref.sample((self._next_tick + np.arange(tick - self._next_tick)) * self.ts)
+        self._next_tick = tick
+        self._replace = True
+
+    def _resync(self, b: DeviceBatch) -> None:
+        """Hold where the device's reference is and stream again from the margin on."""
+        self._ref = ReferenceGenerator(float(b.setpoint[-1]), self.limits, self.ts)
+        self._marks.clear()
+        self._unacked.clear()
+        self._modes = [(b.last_tick + 1, MODE_HOLDING)]
+        self._next_tick = self._splice_tick(self.clock())
+        # an idle device takes an appended block at any future tick; one that streams, a
+        # replacement
+        self._replace = b.state == STREAMING
+        # a device that must be homed takes no setpoints before it is
+        self._streaming = self._homed(b) or not self.require_homing
+
+    # ------------------------------------------------------------------ commands
+    def _call(self, fn: Callable[[float], Any], timeout: float = 2.0) -> Any:
+        """Run ``fn(t_splice)`` in the stream's thread (now, without one)."""
+        if not self.running:
+            return fn(self._splice_tick(self.clock()) * self.ts)
+        return self._commands.submit(fn, timeout)
+
+    def _motion(self, fn: Callable[[float], Any]) -> Any:
+        if not self.accepting:
+            raise MotionRefused('axis node is inactive (lifecycle); activate it')
+        return self._call(fn)
+
+    def _check_motion(self, absolute: bool = True) -> None:
+        self._sup.check_motion()
+        if self._homing is not None and not self._homing.done:
+            raise MotionRefused('axis is homing on the device: stop it (~/stop) first')
+        if absolute and self.require_homing and not self._homed():
+            raise MotionRefused(not_homed_reason(self.name))
+        if absolute and not self._streaming:
+            raise MotionRefused('the device is not streaming (reset the fault)')
+
+    def _splice(self, t: float) -> None:
+        """Commands take effect at loop time ``t``: rewind the sender to that tick."""
+        self._rewind(int(round(t / self.ts)))
+
+    def move_to(self, target: float, max_velocity: float | None = None,
+                tolerance: float = 50e-9, settle_time: float = 0.02) -> MoveTicket:
+        """Start a jerk-limited move (planned here, streamed); see AxisLoop.move_to."""
+        target, max_velocity, tolerance, settle_time = self.limits.check_move(
+            target, max_velocity, tolerance, settle_time)
+
+        def apply(t: float) -> MoveTicket:
+            self._check_motion()
+            self._splice(t)
+            prof = self._ref.move(t, target, self.limits.move_limits(max_velocity))
+            move_id = self._sup.begin_move(target, tolerance, settle_time, prof.end_time)
+            return MoveTicket(move_id, t, prof.end_time)
+        return self._motion(apply)
+
+    def set_setpoint(self, position: float) -> None:
+        """Go to ``position`` now, rate- and acceleration-limited."""
+        position = self.limits.check_position('setpoint', position)
+
+        def apply(t: float) -> None:
+            self._check_motion()
+            self._splice(t)
+            self._sup.move = None
+            self._ref.setpoint(t, position, self.limits.max_velocity)
+        self._motion(apply)
+
+    def send_trajectory(self, times: Any, positions: Any) -> None:
+        """Stream a trajectory: ``times`` on the loop time base (s), ``positions`` (m)."""
+        lim = self.limits
+        profile = streamed_trajectory(times, positions, lim, self.name)
+
+        def apply(t: float) -> None:
+            self._check_motion()
+            check_not_ended(profile.end_time, t)
+            self._splice(t)
+            self._sup.move = None
+            self._ref.add_trajectory(t, profile, lim.join_tolerance)
+        self._motion(apply)
+
+    def stop_motion(self) -> int:
+        """Stop under control, then hold; returns the stream index from which it shows."""
+        def apply(t: float) -> int:
+            self._sup.move = None
+            if self._homing is not None and not self._homing.done:
+                self.transport.command('stop')
+                self._homing_end('stopped')
+            elif self._sup.supervising and self._streaming:
+                self._splice(t)
+                self._ref.stop(t, self.limits.move_limits())
+            return int(round(t / self.ts)) - self._tick_base + self._index_offset
+        return self._motion(apply)
+
+    def home(self, direction: int = 1, settings: HomingSettings | None = None) -> HomingTicket:
+        """Start a homing run on the device; follow it in ``snapshot().homing``."""
+        settings = check_home_request(direction, settings, self.limits.max_velocity)
+
+        def apply(t: float) -> HomingTicket:
+            self._check_motion(absolute=False)
+            p, v, _ = self._ref.state_at(t)
+            if abs(v) > 1e-12 or self._ref.pending is not None or \
+                    self._ref.mode != MODE_HOLDING or \
+                    self._mode_at(int(round(t / self.ts))) != MODE_HOLDING:
+                raise MotionRefused(HOMING_WHILE_MOVING)
+            try:   # from rest with nothing queued: a stop first empties the queue
+                self.transport.command('stop')
+                device_id = self.transport.command('home', int(direction), settings)
+            except PiezowormError as exc:
+                raise MotionRefused(f'cannot home: {exc}') from None
+            self._streaming = False
+            self._unacked.clear()
+            self._sup.move = None
+            self._homing_id += 1
+            self._homing = HomingStatus(self._homing_id, SEARCHING)
+            self._device_homing_id = int(device_id)
+            return HomingTicket(self._homing_id, t)
+        return self._motion(apply)
+
+    def _mode_at(self, tick: int) -> int:
+        """Return the reference's mode at ``tick`` as it was streamed."""
+        modes = [m for t, m in self._modes if t <= tick]
+        return modes[-1] if modes else self._ref.mode
+
+    def _homing_end(self, reason: str) -> None:
+        status = self._homing
+        if status is not None and not status.done:
+            self._homing = replace(status, phase=FAILED, message=reason)
+
+    def set_enabled(self, enabled: bool) -> None:
+        """Enable (hold where the axis is) or disable (the device freezes, clamp 0 V)."""
+        def apply(t: float) -> None:
+            sup = self._sup
+            if bool(enabled) == sup.enabled:
+                return
+            self.transport.command('enable' if enabled else 'disable')
+            sup.enabled = bool(enabled)
+            sup.move = None
+            self._homing_end('axis disabled')
+            if enabled and not sup.fault and self._last is not None:
+                self._resync(self._last)
+            elif not enabled:
+                self._streaming = False
+        self._motion(apply)
+
+    def reset_fault(self) -> str:
+        """Clear the fault on the device and here, and hold where the axis is."""
+        def apply(t: float) -> str:
+            sup = self._sup
+            if not sup.fault:
+                return 'no fault to reset'
+            try:
+                notice = self.transport.recover()
+            except PiezowormError as exc:
+                raise MotionRefused(f'backend still in error: {exc}') from None
+            old = sup.fault
+            sup.clear_fault()
+            self._last_batch_at = self.clock()
+            self._resync_pending = True   # from the device's first batch after it
+            held = self._last.setpoint[-1] if self._last is not None else math.nan
+            extra = f' ({notice})' if notice else ''
+            return f'fault reset (was: {old}); holding at {held:.9g} m{extra}'
+        return self._motion(apply)
+
+    def trigger_fault(self, reason: str) -> None:
+        """Put the axis in fault from outside: the device stops and holds, nothing streams."""
+        self._call(lambda t: self._fault(str(reason), tell_device=True))
+
+    def _fault(self, reason: str, tell_device: bool = False) -> None:
+        """
+        Latch ``reason``; stop streaming (the device runs dry: it ramps to a stop and holds).
+
+        ``tell_device``: stop it at once with a command (a fault the device does not know).
+        """
+        if not self._sup.enter_fault(reason):
+            return
+        self._homing_end(f'fault: {reason}')
+        if tell_device and self._streaming and self._last is not None:
+            try:
+                self.transport.command('stop')
+            except PiezowormError:
+                pass      # the device runs dry and holds by itself
+        self._streaming = False
+        self._unacked.clear()
+        if self._last is not None:
+            self._snapshot = replace(self._snapshot, fault=reason, mode=MODE_FAULT,
+                                     move_id=0, move_settled=False, homing=self._homing)
+
+    def set_limits(self, limits: LoopLimits) -> None:
+        """Replace the limits here and on the device."""
+        def apply(t: float) -> None:
+            old = self.limits
+            self.limits = limits
+            try:
+                self.transport.configure_stream(self._settings())
+            except PiezowormError:
+                self.limits = old
+                raise
+            self._ref.limits = limits
+        self._call(apply)
+
+    def set_controller_parameters(self, params: AxisParameters) -> None:
+        """Send new controller and supervisor coefficients to the device."""
+        def apply(t: float) -> None:
+            old = self.params
+            self.params = params
+            try:
+                self.transport.configure_stream(self._settings())
+            except PiezowormError:
+                self.params = old
+                raise
+        self._call(apply)
+
+    # ------------------------------------------------------------------ reading
+    def snapshot(self) -> Snapshot:
+        """State after the last batch (thread-safe, never blocks)."""
+        snap = self._snapshot
+        if self.lifecycle_state == 'active' and self._thread is not None and not self.running:
+            return replace(snap, running=False, mode=MODE_FAULT,
+                           fault=snap.fault or 'the stream to the device stopped')
+        return snap
+
+    def stats(self) -> LoopStats:
+        """Return the arrival statistics of the batches."""
+        return self._stats
+
+    @property
+    def ros_time_at_start(self) -> float:
+        """ROS time (s) of loop time 0 (device tick 0), as the clock model puts it."""
+        return self.ros_minus_clock_ns * 1e-9 + self.model.host_time(0)
+
+    def time_ns(self, index: int) -> int:
+        """ROS time (ns) of stream sample ``index``."""
+        return self.samples.time_ns(index)
+
+    def to_loop_time(self, ros_seconds: float, nanoseconds: int = 0) -> float:
+        """Map a ROS time (s plus ns) to loop time (device tick / sample rate)."""
+        if isinstance(ros_seconds, int) and isinstance(nanoseconds, int):
+            host = (ros_seconds * 10**9 + nanoseconds - self.ros_minus_clock_ns) * 1e-9
+        else:
+            host = ros_seconds + nanoseconds * 1e-9 - self.ros_minus_clock_ns * 1e-9
+        return self.model.tick_at(host) * self.ts
+
+    @property
+    def info(self) -> dict:
+        """Return what the stream says about itself (diagnostics)."""
+        b = self._last
+        level = (b.buffer_end_tick - b.last_tick) * self.ts if b is not None else math.nan
+        return {'control': 'device (setpoints streamed)', 'buffer_ms': f'{level * 1e3:.1f}',
+                'clock_drift_ppm': f'{self.model.drift * 1e6:.2f}',
+                'clock_uncertainty_us': f'{self.model.uncertainty * 1e6:.1f}',
+                'clock_restarts': str(self.model.restarts), **self.counters.as_dict()}
