@@ -18,7 +18,9 @@ Phases of a job:
    and the job waits (``hold_wait``) for states stamped after that showing every axis
    holding and reporting that stop as carried out (``AxisView.stop_stamp``: an axis whose
    node stalled may hold while chunks sent before the stop still wait in its queue); it
-   then plans from their setpoints, the motion starting ``start_delay`` later.
+   then plans from their setpoints, the motion starting ``start_delay`` after the request
+   (:attr:`StageJob.created`), so that the stop's round trip does not delay it, but never
+   less than ``FIRST_CHUNK_LEAD * start_delay`` after the planning: the first chunk's lead.
 2. *stream*: every ``chunk_period`` the points up to ``lookahead`` ahead of now are sent
    (the first chunk only to ``2 chunk_period`` past the start, so that it is small and
    arrives in time). Each state is compared with the plan at its own stamp: an axis whose
@@ -53,7 +55,7 @@ from piezoworm_ros.core.axis.interface import (IDLE_AFTER, MODE_DISABLED, MODE_F
 from piezoworm_ros.core.planning.planner import PlanningError
 from piezoworm_ros.core.planning.stage_plan import StagePlan, TrackingAccumulator
 
-__all__ = ['AxisView', 'axis_problem', 'no_state_for', 'SampleBlock',
+__all__ = ['AxisView', 'axis_problem', 'no_state_for', 'SampleBlock', 'FIRST_CHUNK_LEAD',
            'JobSettings', 'SendChunk', 'StopAxes', 'Feedback', 'Finish', 'StageJob',
            'SampleTracker', 'StepSchedule', 'StateSchedule', 'MOVE', 'PROFILE']
 
@@ -65,6 +67,10 @@ SETPOINT_EXACT = 1e-12
 STOP_STAMP_EXACT = 1e-6
 #: s, about how often the stage node steps its active job (:class:`StepSchedule`)
 STEP_PERIOD = 0.01
+#: the least lead of a job's first chunk, as a fraction of ``start_delay``: the stop's round
+#: trip before the planning has just shown the axes taking commands, so the chunk that follows
+#: needs less than the whole delay
+FIRST_CHUNK_LEAD = 0.5
 #: s, how close to now every axis' newest state must have arrived for a step on a state's
 #: arrival: 0.6 of the 200 Hz state period, so that two axes publishing out of phase give
 #: such a moment in every period
@@ -499,6 +505,8 @@ class StageJob:
         self.plan: StagePlan | None = None
         self.phase = 'new'
         self.finished: Finish | None = None
+        #: the request's time (s, the stage's clock): set by the caller when it took the
+        #: request in, else the first step's; ``start_delay`` and ``elapsed`` count from it
         self.created: float | None = None
         self.worst_plan_deviation = 0.0
         self.late_chunks = 0
@@ -650,8 +658,10 @@ class StageJob:
     # ------------------------------------------------------------------ phases
 
     def _start(self, now: float, views: list) -> None:
+        s = self.settings
         start = [v.setpoint for v in views]
-        self.plan = self.planner(start, now + self.settings.start_delay)
+        self.plan = self.planner(start, max(self.created + s.start_delay,
+                                            now + FIRST_CHUNK_LEAD * s.start_delay))
         plan = self.plan
         self._k_next = plan.first_index()
         self._k_end = plan.last_index()
