@@ -151,7 +151,7 @@ class StreamingLoop:
         self.counters = StreamCounters()
         #: Motion commands are taken (the node is active); otherwise refused with the reason.
         self.accepting = True
-        self.lifecycle_state = 'inactive'
+        self.lifecycle_state = 'unconfigured'
         self._sup = Supervisor()
         self._commands = CommandQueue(name)
         self._ref = ReferenceGenerator(0.0, limits, self.ts)
@@ -226,6 +226,11 @@ class StreamingLoop:
         self.lifecycle_state = 'inactive'
         self._streaming = False
         self._snapshot = replace(self._snapshot, running=False)
+
+    def configure(self) -> None:
+        """Open the session (handshake); the channel stays disarmed."""
+        self.transport.open()
+        self.lifecycle_state = 'inactive'
 
     def close(self) -> None:
         """Stop and end the session."""
@@ -777,3 +782,85 @@ class StreamingLoop:
                 'clock_drift_ppm': f'{self.model.drift * 1e6:.2f}',
                 'clock_uncertainty_us': f'{self.model.uncertainty * 1e6:.1f}',
                 'clock_restarts': str(self.model.restarts), **self.counters.as_dict()}
+
+
+class StreamHandle:
+    """
+    What the axis node holds in place of its loop process when the device runs the loop.
+
+    The node drives the lifecycle through :meth:`request` and :meth:`close` as it does a
+    :class:`~piezoworm_ros.core.axis.loop_process.LoopProcess`, and reads the backend's
+    state and diagnostics as from a
+    :class:`~piezoworm_ros.core.axis.loop_process.RemoteBackend`; there is no process.
+    """
+
+    #: The loop process' id in the node's diagnostics: none, the device closes the loop.
+    pid = 'none (the device closes the loop)'
+
+    def __init__(self, loop: StreamingLoop) -> None:
+        self.loop = loop
+        self.proc = self          # ``proc.poll()``: no exit status, nothing ended
+        self.closed = False
+        self._final: str | None = None
+
+    def poll(self) -> None:
+        """Return no exit status: there is no process."""
+        return None
+
+    @property
+    def alive(self) -> bool:
+        """Whether the stream is there: configured, and its thread running while active."""
+        loop = self.loop
+        return not self.closed and (loop.lifecycle_state != 'active' or loop.running)
+
+    @property
+    def lifecycle_state(self) -> str:
+        """Return the device channel's lifecycle state (as a backend's)."""
+        return self._final or self.loop.lifecycle_state
+
+    def request(self, kind: str, *args: Any, timeout: float = 5.0) -> Any:
+        """
+        Run a lifecycle request of the node: ``activate`` (ROS minus monotonic, s), ``deactivate``.
+
+        ``activate`` with None (the node on ``use_sim_time``) is refused: the streaming
+        device publishes no clock.
+        """
+        loop = self.loop
+        if kind == 'activate':
+            offset = args[0] if args else 0.0
+            if offset is None:
+                raise BackendError('use_sim_time: a device that closes the loop (device.control '
+                                   'device) runs in real time and publishes no /clock; use '
+                                   'device.control host with the lockstep emulator')
+            loop.ros_minus_clock_ns = int(round(offset * 1e9))
+            loop.accepting = True
+            return loop.start(timeout=max(1.0, timeout / 5.0))
+        if kind == 'deactivate':
+            return loop.stop()
+        raise BackendError(f'stream: unknown request {kind!r}')
+
+    def close(self, kind: str = 'exit', timeout: float = 2.0) -> str:
+        """Stop the stream (the device disarms: clamp 0 V) and end the session."""
+        if not self.closed:
+            self.closed = True
+            self.loop.close()
+        return self.loop.lifecycle_state
+
+    # -- the backend's view -------------------------------------------------------------
+    def diagnostics(self) -> dict[str, str]:
+        """Return the link's and the stream's figures for ``/diagnostics``."""
+        out = dict(self.loop.transport.diagnostics())
+        out.update({f'stream {k.replace("_", " ")}': v for k, v in self.loop.info.items()})
+        return out
+
+    def ended(self, state: str) -> None:
+        """Record the channel's state after the node ended the stream."""
+        self._final = state
+
+    def apply_setting(self, key: str, value: Any) -> None:
+        """Refuse: the device's settings are read at startup only."""
+        raise ParameterError(f'device.{key} is read at startup only')
+
+    def call(self, method: str, *args: Any) -> Any:
+        """Refuse: there is no backend object on the host."""
+        raise BackendError(f'{method}: the device closes the loop; no backend on the host')

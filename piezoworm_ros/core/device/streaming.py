@@ -108,6 +108,9 @@ class StreamSettings:
 class StreamTransport(Protocol):
     """The device's side of the stream as the host sees it (the device link, or a fake)."""
 
+    def open(self) -> Any:  # noqa: A003 (as a socket's)
+        """Open the session (handshake); the channel stays disarmed."""
+
     def start_stream(self, settings: StreamSettings) -> None:
         """Configure the device's loop and arm it; it holds where the axis is."""
 

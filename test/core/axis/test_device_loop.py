@@ -84,6 +84,9 @@ class FakeDevice:
         return TICK0 + self.loop._k - self.rebooted_by
 
     # -- the transport --------------------------------------------------------------------
+    def open(self):  # noqa: A003 (the transport's name)
+        return None
+
     def start_stream(self, settings):
         self.settings = settings
         self.loop.step(BATCH)                 # armed: holds where it is
