@@ -263,6 +263,8 @@ class StageNode(Node):
                     now, self._stage_axes.receipts()):
                 self._step()
         self._outputs.publish_state_if_due()
+        # the worker's jobs are taken on the states too: the step timer lags behind a backlog
+        self._take_planned()
 
     # ------------------------------------------------------------------ requests -> jobs
 
@@ -391,6 +393,9 @@ class StageNode(Node):
 
     def _topic_job(self, count, make, what: str) -> None:
         """Check a topic message's size (``count``) now, plan it (``make``) on the worker."""
+        # start_delay counts from here: the decoding, the planning and the hand-over do not
+        # delay the motion (StageJob.created)
+        received = now_s(self)
         try:
             count()
         except (PlanningError, ValueError) as exc:
@@ -399,7 +404,9 @@ class StageNode(Node):
 
         def plan():
             try:
-                self._planned.put((what, make()))
+                job = make()
+                job.created = received
+                self._planned.put((what, job))
             except Exception as exc:   # every reason reaches the refusal, never the log only
                 self._planned.put((what, exc))
         try:
