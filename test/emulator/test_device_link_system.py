@@ -94,7 +94,7 @@ def test_closed_loop_step_over_the_link(controller_compiled):
 
 @pytest.mark.parametrize('option, value, words', [
     ('--layout-hash', '0x12345678', ['layout hash 0x12345678', f'{dp.LAYOUT_HASH:#010x}']),
-    ('--protocol-version', '2', ['protocol version 2', f'speaks version {dp.PROTOCOL_VERSION}']),
+    ('--protocol-version', '1', ['protocol version 1', f'speaks version {dp.PROTOCOL_VERSION}']),
 ])
 def test_version_or_layout_mismatch_is_refused_naming_both(option, value, words):
     with emulator('--pace', 'lockstep', option, value) as emu:

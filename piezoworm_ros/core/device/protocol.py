@@ -7,6 +7,11 @@ little-endian, fixed layouts::
 
     header (28 bytes) | payload (fixed per message type) | CRC-16/CCITT-FALSE (2 bytes)
 
+Version 2 has two modes per channel: *per-tick* (CONFIG, then a SAMPLE and a COMMAND every
+tick: the host closes the loop) and *streaming* (STREAM_CONFIG, then SETPOINT_BLOCKs ahead of
+time from the host and a SAMPLE_BATCH every ``batch_ticks`` from the device: the device
+closes the loop).
+
 Every malformed input (wrong length, magic, version, type, CRC, a non-finite number, an
 out-of-range enumeration, a channel name that is not ASCII) raises :class:`ProtocolError`
 and nothing else, so a receiver needs one ``except`` to count and drop a bad datagram.
@@ -30,7 +35,7 @@ from piezoworm_ros.core.errors import PiezowormError
 
 #: First two bytes of every frame: ASCII ``PW`` (0x50, 0x57), read as a little-endian u16.
 MAGIC = 0x5750
-PROTOCOL_VERSION = 1
+PROTOCOL_VERSION = 2
 
 # -- header: magic u16, version u8, type u8, channel u8, flags u8, payload length u16,
 #    session u32, seq u32, ack u32, tick u64
@@ -38,7 +43,11 @@ HEADER = struct.Struct('<HBBBBHIIIQ')
 CRC = struct.Struct('<H')
 HEADER_SIZE = HEADER.size   # 28
 CRC_SIZE = CRC.size         # 2
-MAX_FRAME_SIZE = 128
+MAX_FRAME_SIZE = 512
+#: Setpoints a SETPOINT_BLOCK carries at most (consecutive ticks).
+BLOCK_TICKS = 50
+#: Ticks a SAMPLE_BATCH carries at most (STREAM_CONFIG.batch_ticks is 1 to this).
+BATCH_TICKS = 10
 
 # -- message types
 HELLO = 0x01
@@ -52,6 +61,12 @@ SAMPLE = 0x10
 COMMAND = 0x11
 HEARTBEAT = 0x12
 FAULT = 0x13
+STREAM_CONFIG = 0x20
+STREAM_CONFIG_ACK = 0x21
+SETPOINT_BLOCK = 0x22
+SAMPLE_BATCH = 0x23
+STREAM_COMMAND = 0x24
+STREAM_RESULT = 0x25
 
 # -- status bits (SAMPLE, HEARTBEAT, REPLY, FAULT)
 STATUS_ARMED = 1 << 0
@@ -77,11 +92,15 @@ FAULT_LIMIT = 3
 FAULT_POWER_UP = 4
 FAULT_INTERNAL = 5
 FAULT_DISARMED = 6
+FAULT_HOLD_TIMEOUT = 7
+FAULT_LOOP = 8
 FAULT_NAMES = {
     FAULT_NONE: 'none', FAULT_WATCHDOG: 'watchdog: no valid COMMAND within the timeout',
     FAULT_AMPLIFIER: 'amplifier fault', FAULT_LIMIT: 'limit switch',
     FAULT_POWER_UP: 'power-up (device started or rebooted)', FAULT_INTERNAL: 'internal error',
     FAULT_DISARMED: 'disarmed by the host',
+    FAULT_HOLD_TIMEOUT: 'host silent for the hold timeout: safe state',
+    FAULT_LOOP: "the device's axis loop faulted",
 }
 
 # -- HELLO_ACK.result and REPLY.result
@@ -93,6 +112,9 @@ RESULT_NOT_CONFIGURED = 4
 RESULT_FAULT_LATCHED = 5
 RESULT_BAD_CONFIG = 6
 RESULT_CAUSE_PRESENT = 7
+RESULT_REFUSED = 8
+RESULT_UNSUPPORTED = 9
+RESULT_WRONG_MODE = 10
 RESULT_NAMES = {
     RESULT_OK: 'ok', RESULT_UNKNOWN_CHANNEL: 'unknown channel',
     RESULT_CHANNEL_BUSY: 'channel armed by another host',
@@ -101,6 +123,9 @@ RESULT_NAMES = {
     RESULT_FAULT_LATCHED: 'fault latched (send CLEAR_FAULT first)',
     RESULT_BAD_CONFIG: 'configuration out of range',
     RESULT_CAUSE_PRESENT: "the fault's cause is still present",
+    RESULT_REFUSED: 'refused by the axis loop',
+    RESULT_UNSUPPORTED: 'the device cannot run these settings',
+    RESULT_WRONG_MODE: 'the channel is not in that mode',
 }
 REQUEST_NAMES = {CONFIG: 'CONFIG', ARM: 'ARM', DISARM: 'DISARM', CLEAR_FAULT: 'CLEAR_FAULT'}
 
@@ -145,6 +170,10 @@ class Message:
 
     TYPE: ClassVar[int] = -1
     LAYOUT: ClassVar[struct.Struct] = struct.Struct('<')
+    #: Fields that are fixed-length arrays (tuples on this side): name -> length.
+    ARRAYS: ClassVar[dict[str, int]] = {}
+    #: Bytes of the ``text`` field, if the message has one.
+    TEXT_SIZE: ClassVar[int] = 32
 
     def _values(self) -> tuple:
         return tuple(getattr(self, f.name) for f in dataclasses.fields(self))
@@ -380,9 +409,416 @@ class Fault(Message):
         _one_of('FAULT.code', self.code, FAULT_NAMES)
 
 
+# ----------------------------------------------------------------------------- streaming
+
+#: SETPOINT_BLOCK.flags: splice from ``first_tick`` on (drop what was queued from there).
+BLOCK_REPLACE = 1 << 0
+#: SETPOINT_BLOCK.flags: the stream ends with this block (no underrun after it: hold).
+BLOCK_END = 1 << 1
+BLOCK_FLAGS = BLOCK_REPLACE | BLOCK_END
+
+# -- SAMPLE_BATCH.stream_state
+STREAM_IDLE = 0
+STREAM_STREAMING = 1
+STREAM_UNDERRUN = 2
+STREAM_LINK_HOLD = 3
+STREAM_SAFE = 4
+STREAM_HOMING = 5
+STREAM_STATE_NAMES = {
+    STREAM_IDLE: 'idle', STREAM_STREAMING: 'streaming', STREAM_UNDERRUN: 'underrun',
+    STREAM_LINK_HOLD: 'link hold', STREAM_SAFE: 'safe', STREAM_HOMING: 'homing',
+}
+
+# -- SAMPLE_BATCH.homing_phase (the last homing run on the device)
+HOMING_NONE = 0
+HOMING_SEARCHING = 1
+HOMING_STOPPING = 2
+HOMING_HOMED = 3
+HOMING_FAILED = 4
+HOMING_PHASE_NAMES = {
+    HOMING_NONE: 'none', HOMING_SEARCHING: 'searching', HOMING_STOPPING: 'stopping',
+    HOMING_HOMED: 'homed', HOMING_FAILED: 'failed',
+}
+
+# -- SAMPLE_BATCH.loop_flags
+LOOP_ENABLED = 1 << 0
+LOOP_HOMED = 1 << 1
+LOOP_FLAGS = LOOP_ENABLED | LOOP_HOMED
+
+# -- STREAM_COMMAND.command
+CMD_STOP = 1
+CMD_ENABLE = 2
+CMD_DISABLE = 3
+CMD_HOME = 4
+CMD_RESUME = 5
+COMMAND_NAMES = {CMD_STOP: 'STOP', CMD_ENABLE: 'ENABLE', CMD_DISABLE: 'DISABLE',
+                 CMD_HOME: 'HOME', CMD_RESUME: 'RESUME'}
+
+#: STREAM_CONFIG's controller fields: ``regulator_<name>`` for each RegulatorParameters
+#: field, ``supervisor_<name>`` for each SupervisorParameters field and ``limit_<name>``
+#: for each LoopLimits field (a unit test keeps these lists equal to the dataclasses).
+REGULATOR_FIELDS = ('gain', 'numerator_1', 'numerator_2', 'denominator_1', 'denominator_2',
+                    'feedforward_gain', 'feedforward_max_speed', 'inverse_hysteresis_width',
+                    'inverse_hysteresis_operators')
+SUPERVISOR_FIELDS = ('signal_min', 'signal_max', 'lower_limit', 'upper_limit',
+                     'widened_lower', 'widened_upper', 'restore_margin',
+                     'initial_extender_signal', 'start_on_nu', 'switch_hold_time',
+                     'glitch_learning_gain', 'glitch_window')
+LIMIT_FIELDS = ('travel_min', 'travel_max', 'max_velocity', 'max_acceleration', 'max_jerk',
+                'following_error_limit', 'stall_time', 'stall_min_error', 'join_tolerance')
+_INTEGER_CONFIG_FIELDS = ('regulator_inverse_hysteresis_operators', 'supervisor_start_on_nu')
+
+
+def _flags(name: str, value: int, allowed: int) -> None:
+    if value & ~allowed:
+        raise ProtocolError(f'{name}: unknown bits {value & ~allowed:#x}')
+
+
+def _all_finite(name: str, values) -> None:
+    for v in values:
+        if not math.isfinite(v):
+            raise ProtocolError(f'{name} must be finite, got {v!r}')
+
+
+@dataclass(frozen=True)
+class StreamConfig(Message):
+    """
+    Host -> device: put the channel in streaming mode with these loop settings.
+
+    Answered by STREAM_CONFIG_ACK. The device runs the axis loop with the controller, the
+    supervisor and the limits given here (SI units; signals in V) at ``sample_rate`` (must
+    equal the device's), reports every ``batch_ticks`` ticks, holds after ``link_timeout_us``
+    without a valid frame from the host and goes to the safe state after
+    ``hold_timeout_us`` of such a hold. Sent again while armed it changes the controller and
+    the limits without a jump (the timing fields must then be unchanged).
+    """
+
+    TYPE: ClassVar[int] = STREAM_CONFIG
+    LAYOUT: ClassVar[struct.Struct] = struct.Struct('<dHBxII8dB8dB3d9d')
+    sample_rate: float = 10_000.0
+    batch_ticks: int = BATCH_TICKS
+    require_homing: int = 0
+    link_timeout_us: int = 50_000
+    hold_timeout_us: int = 1_000_000
+    regulator_gain: float = 3.132e6
+    regulator_numerator_1: float = -1.5192
+    regulator_numerator_2: float = 0.5772
+    regulator_denominator_1: float = -0.8357
+    regulator_denominator_2: float = -0.1643
+    regulator_feedforward_gain: float = 0.0
+    regulator_feedforward_max_speed: float = 5e-3
+    regulator_inverse_hysteresis_width: float = 0.0
+    regulator_inverse_hysteresis_operators: int = 8
+    supervisor_signal_min: float = 0.0
+    supervisor_signal_max: float = 10.0
+    supervisor_lower_limit: float = 2.0
+    supervisor_upper_limit: float = 8.0
+    supervisor_widened_lower: float = 0.0
+    supervisor_widened_upper: float = 10.0
+    supervisor_restore_margin: float = 1.0
+    supervisor_initial_extender_signal: float = 5.0
+    supervisor_start_on_nu: int = 1
+    supervisor_switch_hold_time: float = 0.0
+    supervisor_glitch_learning_gain: float = 0.0
+    supervisor_glitch_window: float = 10e-3
+    limit_travel_min: float = -25e-3
+    limit_travel_max: float = 25e-3
+    limit_max_velocity: float = 1e-3
+    limit_max_acceleration: float = 0.05
+    limit_max_jerk: float = 5.0
+    limit_following_error_limit: float = 20e-6
+    limit_stall_time: float = 0.1
+    limit_stall_min_error: float = 1e-6
+    limit_join_tolerance: float = 1e-6
+
+    def _check(self) -> None:
+        _one_of('STREAM_CONFIG.require_homing', self.require_homing, (0, 1))
+        _one_of('STREAM_CONFIG.supervisor_start_on_nu', self.supervisor_start_on_nu, (0, 1))
+        for f in dataclasses.fields(self):
+            if f.name in _INTEGER_CONFIG_FIELDS or f.type != 'float':
+                continue
+            value = getattr(self, f.name)
+            if f.name == 'limit_max_jerk' and value == math.inf:
+                continue            # no jerk limit
+            _finite(f'STREAM_CONFIG.{f.name}', value)
+
+    def group(self, prefix: str) -> dict:
+        """
+        Return the fields ``<prefix>_<name>`` as ``{name: value}``.
+
+        Parameters
+        ----------
+        prefix : str
+            ``'regulator'``, ``'supervisor'`` or ``'limit'``.
+
+        Returns
+        -------
+        dict
+            Keyword arguments of RegulatorParameters, SupervisorParameters or LoopLimits.
+
+        """
+        names = {'regulator': REGULATOR_FIELDS, 'supervisor': SUPERVISOR_FIELDS,
+                 'limit': LIMIT_FIELDS}[prefix]
+        out = {name: getattr(self, f'{prefix}_{name}') for name in names}
+        if prefix == 'supervisor':
+            out['start_on_nu'] = bool(out['start_on_nu'])
+        return out
+
+
+def stream_config(regulator, supervisor, limits, **timing) -> StreamConfig:
+    """
+    Build a STREAM_CONFIG from the loop's settings objects.
+
+    Parameters
+    ----------
+    regulator, supervisor, limits : dataclass
+        RegulatorParameters, SupervisorParameters and LoopLimits (read by field name).
+    **timing
+        ``sample_rate``, ``batch_ticks``, ``require_homing``, ``link_timeout_us``,
+        ``hold_timeout_us`` (defaults: :class:`StreamConfig`'s).
+
+    Returns
+    -------
+    StreamConfig
+        The message (checked when encoded).
+
+    """
+    values = dict(timing)
+    if 'require_homing' in values:
+        values['require_homing'] = int(bool(values['require_homing']))
+    for prefix, obj, names in (('regulator', regulator, REGULATOR_FIELDS),
+                               ('supervisor', supervisor, SUPERVISOR_FIELDS),
+                               ('limit', limits, LIMIT_FIELDS)):
+        for name in names:
+            value = getattr(obj, name)
+            values[f'{prefix}_{name}'] = int(value) if isinstance(value, bool) else value
+    return StreamConfig(**values)
+
+
+@dataclass(frozen=True)
+class StreamConfigAck(Message):
+    """
+    Device -> host: the outcome of STREAM_CONFIG.
+
+    On a refusal ``field`` is the 1-based index of the offending StreamConfig field (0: none
+    in particular) and ``text`` says why; ``buffer_ticks`` is how many ticks of setpoints
+    ahead of the current tick the device can queue.
+    """
+
+    TYPE: ClassVar[int] = STREAM_CONFIG_ACK
+    LAYOUT: ClassVar[struct.Struct] = struct.Struct('<BBHHHI48s')
+    TEXT_SIZE: ClassVar[int] = 48
+    result: int = RESULT_OK
+    stream_state: int = STREAM_SAFE
+    field: int = 0
+    batch_ticks: int = BATCH_TICKS
+    block_ticks: int = BLOCK_TICKS
+    buffer_ticks: int = 10_000
+    text: str = ''
+
+    def _check(self) -> None:
+        _one_of('STREAM_CONFIG_ACK.result', self.result, RESULT_NAMES)
+        _one_of('STREAM_CONFIG_ACK.stream_state', self.stream_state, STREAM_STATE_NAMES)
+        if self.field > len(dataclasses.fields(StreamConfig)):
+            raise ProtocolError(f'STREAM_CONFIG_ACK.field: no field {self.field}')
+
+
+@dataclass(frozen=True)
+class SetpointBlock(Message):
+    """
+    Host -> device: position setpoints (m) for ``count`` consecutive ticks from ``first_tick``.
+
+    ``block_seq`` numbers the blocks of the session (+1 each); a block whose ``block_seq``
+    was applied already is a duplicate and is ignored, one whose ``first_tick`` is not after
+    the last tick run is late and never applied. ``positions`` beyond ``count`` are 0.
+    """
+
+    TYPE: ClassVar[int] = SETPOINT_BLOCK
+    LAYOUT: ClassVar[struct.Struct] = struct.Struct(f'<IBxHQ{BLOCK_TICKS}d')
+    ARRAYS: ClassVar[dict[str, int]] = {'positions': BLOCK_TICKS}
+    block_seq: int = 0
+    flags: int = 0
+    count: int = 1
+    first_tick: int = 0
+    positions: tuple = (0.0,) * BLOCK_TICKS
+
+    def _check(self) -> None:
+        _flags('SETPOINT_BLOCK.flags', self.flags, BLOCK_FLAGS)
+        if not 1 <= self.count <= BLOCK_TICKS:
+            raise ProtocolError(f'SETPOINT_BLOCK.count must be 1-{BLOCK_TICKS}, '
+                                f'got {self.count}')
+        _all_finite('SETPOINT_BLOCK.positions', self.positions)
+
+
+def setpoint_block(block_seq: int, first_tick: int, positions, flags: int = 0) -> SetpointBlock:
+    """
+    Build a SETPOINT_BLOCK from 1 to :data:`BLOCK_TICKS` positions (m).
+
+    Parameters
+    ----------
+    block_seq : int
+        The block's sequence number.
+    first_tick : int
+        Device tick of ``positions[0]``.
+    positions : sequence of float
+        Setpoints of consecutive ticks.
+    flags : int
+        ``BLOCK_REPLACE`` and/or ``BLOCK_END``.
+
+    Returns
+    -------
+    SetpointBlock
+        The message (checked when encoded).
+
+    """
+    values = tuple(float(p) for p in positions)
+    if not 1 <= len(values) <= BLOCK_TICKS:
+        raise ProtocolError(f'a block has 1-{BLOCK_TICKS} positions, got {len(values)}')
+    return SetpointBlock(block_seq, flags, len(values), first_tick,
+                         values + (0.0,) * (BLOCK_TICKS - len(values)))
+
+
+@dataclass(frozen=True)
+class SampleBatch(Message):
+    """
+    Device -> host, every ``batch_ticks`` of a streaming channel: its ticks and its state.
+
+    Per tick ``i < count`` (tick ``first_tick + i``): the position read and the setpoint
+    (m), the error (setpoint - position, m), the extender and clamp signals (V), the engaged
+    clamp (``CLAMP_*``) and the loop mode (``MODE_*``); entries beyond ``count`` are 0.
+    ``batch_seq`` is +1 per batch (a gap is lost batches). The rest is the state after the
+    last tick: the stream, the fault, the setpoint buffer's end (the last tick with a
+    setpoint; the buffer level is ``buffer_end_tick - (first_tick + count - 1)``), the last
+    block applied, the counters since the session opened, how late the device's ticks ran
+    behind its clock (``lateness_us``; 0 on hardware) and the homing state.
+    """
+
+    TYPE: ClassVar[int] = SAMPLE_BATCH
+    LAYOUT: ClassVar[struct.Struct] = struct.Struct(
+        f'<IHBBBBHHQQ10Id{BATCH_TICKS}d{BATCH_TICKS}d{BATCH_TICKS}f{BATCH_TICKS}f'
+        f'{BATCH_TICKS}f{BATCH_TICKS}B{BATCH_TICKS}B')
+    ARRAYS: ClassVar[dict[str, int]] = {
+        'position': BATCH_TICKS, 'setpoint': BATCH_TICKS, 'error': BATCH_TICKS,
+        'extender_signal': BATCH_TICKS, 'clamp_signal': BATCH_TICKS,
+        'engaged_clamp': BATCH_TICKS, 'mode': BATCH_TICKS}
+    batch_seq: int = 0
+    count: int = 1
+    stream_state: int = STREAM_IDLE
+    fault_code: int = FAULT_NONE
+    loop_flags: int = 0
+    homing_phase: int = HOMING_NONE
+    status: int = 0
+    homing_id: int = 0
+    first_tick: int = 0
+    buffer_end_tick: int = 0
+    last_block_seq: int = 0
+    late_blocks: int = 0
+    duplicate_blocks: int = 0
+    refused_blocks: int = 0
+    foreign_frames: int = 0
+    crc_errors: int = 0
+    underruns: int = 0
+    switch_count: int = 0
+    lateness_us: int = 0
+    clock_slip_us: int = 0
+    homing_index_position: float = math.nan
+    position: tuple = (0.0,) * BATCH_TICKS
+    setpoint: tuple = (0.0,) * BATCH_TICKS
+    error: tuple = (0.0,) * BATCH_TICKS
+    extender_signal: tuple = (0.0,) * BATCH_TICKS
+    clamp_signal: tuple = (0.0,) * BATCH_TICKS
+    engaged_clamp: tuple = (0,) * BATCH_TICKS
+    mode: tuple = (0,) * BATCH_TICKS
+
+    def _check(self) -> None:
+        if not 1 <= self.count <= BATCH_TICKS:
+            raise ProtocolError(f'SAMPLE_BATCH.count must be 1-{BATCH_TICKS}, '
+                                f'got {self.count}')
+        _one_of('SAMPLE_BATCH.stream_state', self.stream_state, STREAM_STATE_NAMES)
+        _one_of('SAMPLE_BATCH.fault_code', self.fault_code, FAULT_NAMES)
+        _one_of('SAMPLE_BATCH.homing_phase', self.homing_phase, HOMING_PHASE_NAMES)
+        _flags('SAMPLE_BATCH.loop_flags', self.loop_flags, LOOP_FLAGS)
+        if math.isinf(self.homing_index_position):   # nan: the mark has not latched
+            raise ProtocolError('SAMPLE_BATCH.homing_index_position must not be infinite')
+        for name in ('position', 'setpoint', 'error', 'extender_signal', 'clamp_signal'):
+            _all_finite(f'SAMPLE_BATCH.{name}', getattr(self, name))
+        for name in ('engaged_clamp', 'mode'):
+            for v in getattr(self, name):
+                if not 0 <= v <= 4:
+                    raise ProtocolError(f'SAMPLE_BATCH.{name}: unknown value {v}')
+
+    @property
+    def last_tick(self) -> int:
+        """The batch's last tick."""
+        return self.first_tick + self.count - 1
+
+    def __eq__(self, other) -> bool:
+        """Field by field, NaN equal to NaN (a batch equals its decoded copy)."""
+        if not isinstance(other, SampleBatch):
+            return NotImplemented
+        mine, theirs = self._values(), other._values()
+        return all(a == b or (isinstance(a, float) and math.isnan(a) and math.isnan(b))
+                   for a, b in zip(mine, theirs))
+
+    __hash__ = None
+
+
+@dataclass(frozen=True)
+class StreamCommand(Message):
+    """
+    Host -> device: a command to the device's axis loop (answered by STREAM_RESULT).
+
+    ``request_id`` is echoed in the result (a repeated id is answered again, not run again).
+    HOME uses ``direction`` (+1/-1) and ``args`` = (velocity m/s, acceleration m/s^2,
+    max_travel m, home_offset m); the other commands ignore them (0).
+    """
+
+    TYPE: ClassVar[int] = STREAM_COMMAND
+    LAYOUT: ClassVar[struct.Struct] = struct.Struct('<IBbxx4d')
+    ARRAYS: ClassVar[dict[str, int]] = {'args': 4}
+    request_id: int = 0
+    command: int = CMD_STOP
+    direction: int = 0
+    args: tuple = (0.0,) * 4
+
+    def _check(self) -> None:
+        _one_of('STREAM_COMMAND.command', self.command, COMMAND_NAMES)
+        _one_of('STREAM_COMMAND.direction', self.direction, (-1, 0, 1))
+        _all_finite('STREAM_COMMAND.args', self.args)
+
+
+@dataclass(frozen=True)
+class StreamResult(Message):
+    """
+    Device -> host: the outcome of a STREAM_COMMAND.
+
+    ``tick`` is the device tick from which the command acts (STOP: the first tick under the
+    stop); ``value`` a command-specific number (HOME: the homing run's id); ``text`` the
+    loop's reason for a refusal.
+    """
+
+    TYPE: ClassVar[int] = STREAM_RESULT
+    LAYOUT: ClassVar[struct.Struct] = struct.Struct('<IBBxxQI48s')
+    TEXT_SIZE: ClassVar[int] = 48
+    request_id: int = 0
+    command: int = CMD_STOP
+    result: int = RESULT_OK
+    tick: int = 0
+    value: int = 0
+    text: str = ''
+
+    def _check(self) -> None:
+        _one_of('STREAM_RESULT.command', self.command, COMMAND_NAMES)
+        _one_of('STREAM_RESULT.result', self.result, RESULT_NAMES)
+
+
 MESSAGE_TYPES: dict[int, type[Message]] = {
     cls.TYPE: cls for cls in (Hello, HelloAck, Config, Arm, Disarm, ClearFault, Reply, Sample,
-                              Command, Heartbeat, Fault)}
+                              Command, Heartbeat, Fault, StreamConfig, StreamConfigAck,
+                              SetpointBlock, SampleBatch, StreamCommand, StreamResult)}
+#: The messages of the streaming mode (version 2).
+STREAMING_TYPES = (STREAM_CONFIG, STREAM_CONFIG_ACK, SETPOINT_BLOCK, SAMPLE_BATCH,
+                   STREAM_COMMAND, STREAM_RESULT)
 #: HELLO and HELLO_ACK keep their layout in every protocol version, so that two ends of
 #: different versions can still tell each other which version they speak.
 VERSION_FREE_TYPES = (HELLO, HELLO_ACK)
@@ -443,14 +879,21 @@ class Frame:
 def _encode_payload(message: Message) -> bytes:
     message._check()
     values = []
+    arrays = message.ARRAYS
     for f in dataclasses.fields(message):
         value = getattr(message, f.name)
+        if f.name in arrays:
+            if not isinstance(value, (tuple, list)) or len(value) != arrays[f.name]:
+                raise ProtocolError(f'{type(message).__name__}.{f.name} has '
+                                    f'{arrays[f.name]} elements, got {len(value)}')
+            values.extend(value)
+            continue
         values.append(_name_bytes(value) if f.name == 'channel_name'
-                      else value.encode('ascii', 'replace')[:32] if f.name == 'text'
-                      else value)
+                      else value.encode('ascii', 'replace')[:message.TEXT_SIZE]
+                      if f.name == 'text' else value)
     try:
         return message.LAYOUT.pack(*values)
-    except struct.error as exc:
+    except (struct.error, OverflowError) as exc:
         raise ProtocolError(f'{type(message).__name__}: {exc}') from None
 
 
@@ -536,13 +979,22 @@ def decode(data: bytes) -> Frame:
                             f'{PROTOCOL_VERSION})')
     if length != cls.LAYOUT.size:
         raise ProtocolError(f'{cls.__name__} payload is {cls.LAYOUT.size} bytes, got {length}')
-    values = list(cls.LAYOUT.unpack_from(data, HEADER_SIZE))
-    fields = dataclasses.fields(cls)
-    for i, f in enumerate(fields):
+    flat = cls.LAYOUT.unpack_from(data, HEADER_SIZE)
+    values = []
+    i = 0
+    for f in dataclasses.fields(cls):
+        n = cls.ARRAYS.get(f.name)
+        if n is not None:
+            values.append(flat[i:i + n])
+            i += n
+            continue
+        value = flat[i]
+        i += 1
         if f.name == 'channel_name':
-            values[i] = _name_str(values[i])
+            value = _name_str(value)
         elif f.name == 'text':
-            values[i] = values[i].rstrip(b'\0').decode('ascii', 'replace')
+            value = value.rstrip(b'\0').decode('ascii', 'replace')
+        values.append(value)
     message = cls(*values)
     message._check()
     return Frame(message, channel, session, seq, ack, tick, version, flags)

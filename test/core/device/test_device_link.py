@@ -118,10 +118,10 @@ def test_a_fault_frame_while_streaming_is_raised(armed):
 
 
 @pytest.mark.parametrize('ack, words', [
-    (dp.HelloAck(2, dp.RESULT_VERSION_MISMATCH, 1, 1, 0xABCD, 0, 0, 1, 0, 1, 1e4, 1e8, 'x'),
-     'speaks protocol version 2 \\(layout hash 0x0000abcd\\), this host speaks version 1'),
-    (dp.HelloAck(1, dp.RESULT_CHANNEL_BUSY, 1, 1, dp.LAYOUT_HASH, 0, 0, 1, 0, 1, 1e4, 1e8,
-                 'x'), 'armed by another host'),
+    (dp.HelloAck(1, dp.RESULT_VERSION_MISMATCH, 1, 1, 0xABCD, 0, 0, 1, 0, 1, 1e4, 1e8, 'x'),
+     'speaks protocol version 1 \\(layout hash 0x0000abcd\\), this host speaks version 2'),
+    (dp.HelloAck(dp.PROTOCOL_VERSION, dp.RESULT_CHANNEL_BUSY, 1, 1, dp.LAYOUT_HASH, 0, 0, 1,
+                 0, 1, 1e4, 1e8, 'x'), 'armed by another host'),
 ])
 def test_handshake_refusals_name_the_cause(ack, words):
     device = ScriptedDevice()

@@ -60,7 +60,9 @@ FRAMES = st.builds(dp.Frame, message=MESSAGES, channel=U8, session=U32, seq=U32,
 
 
 def test_every_message_type_is_covered_by_the_strategy():
-    assert set(MESSAGE_STRATEGIES) == set(dp.MESSAGE_TYPES.values())
+    # the streaming messages have their own strategies (test_device_protocol_v2.py)
+    per_tick = {cls for t, cls in dp.MESSAGE_TYPES.items() if t not in dp.STREAMING_TYPES}
+    assert set(MESSAGE_STRATEGIES) == per_tick
 
 
 @settings(max_examples=2000, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -154,13 +156,13 @@ def _reframe(body: bytes) -> bytes:
 
 def test_other_version_is_refused_except_for_the_handshake():
     sample = bytearray(dp.encode(dp.Frame(dp.Sample())))[:-2]
-    sample[2] = 2
-    with pytest.raises(dp.ProtocolError, match='protocol version 2 .*speaks 1'):
+    sample[2] = 1
+    with pytest.raises(dp.ProtocolError, match='protocol version 1 .*speaks 2'):
         dp.decode(_reframe(bytes(sample)))
-    ack = bytearray(dp.encode(dp.Frame(dp.HelloAck(protocol_version=2, channel_name='x'))))[:-2]
-    ack[2] = 2
+    ack = bytearray(dp.encode(dp.Frame(dp.HelloAck(protocol_version=1, channel_name='x'))))[:-2]
+    ack[2] = 1
     frame = dp.decode(_reframe(bytes(ack)))
-    assert frame.version == 2 and frame.message.protocol_version == 2
+    assert frame.version == 1 and frame.message.protocol_version == 1
 
 
 @pytest.mark.parametrize('message', [
