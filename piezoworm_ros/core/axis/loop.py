@@ -511,7 +511,9 @@ class AxisLoop:
                 if n <= 0:
                     continue
                 if skip:
-                    now -= self._time.pause(skip)
+                    gap = self._time.pause(skip)
+                    self._ref.pause(gap)
+                    now -= gap
                 self._guarded_batch(n, now)
                 wall = self.clock()
                 self._stats = pacer.count(wall, self._k, self.params.sample_rate,

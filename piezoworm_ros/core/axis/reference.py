@@ -75,6 +75,10 @@ class ReferenceGenerator:
         self.profile: Any = None          # MoveProfile or _Chain
         self.trajectory: TimedProfile | None = None
         self.pending: TimedProfile | None = None   # trajectory waiting for its first time
+        # loop time past which the streamed trajectory is not followed: the newest chunk's
+        # end, brought forward by every pause of the time base since (the sender's stamps
+        # are ROS time, and a pause shifts loop time against it)
+        self.stream_end = math.inf
         self.sp_pos = self.sp_vel = self.sp_target = 0.0
         self.sp_vmax = limits.max_velocity
         self.last = float(position)
@@ -149,7 +153,21 @@ class ReferenceGenerator:
         self.kind, self.sp_target, self.sp_vmax = SETPOINT, float(target), max_velocity
         self.profile = self.trajectory = self.pending = None
 
+    def pause(self, gap: float) -> None:
+        """
+        Take a pause of the loop's time base by ``gap`` s (the samples it skipped).
+
+        The streamed points still to come keep their loop times, which now fall ``gap``
+        later in ROS time: the stream ends ``gap`` earlier, so that the axis never runs
+        past the ROS time up to which its sender streamed.
+        """
+        self.stream_end -= gap
+
     def add_trajectory(self, t: float, newer: TimedProfile, jump_limit: float) -> None:
+        self._add_trajectory(t, newer, jump_limit)
+        self.stream_end = newer.end_time
+
+    def _add_trajectory(self, t: float, newer: TimedProfile, jump_limit: float) -> None:
         if self.kind == TRAJECTORY:
             # the past beyond TRAJECTORY_MEMORY is dropped (splicing stays O(chunk))
             spliced = self.trajectory.spliced(newer, t - TRAJECTORY_MEMORY)
@@ -202,9 +220,10 @@ class ReferenceGenerator:
                 self.hold(prof.end_position)
         elif kind == TRAJECTORY:
             traj = self.trajectory
-            out = traj.sample(times)[0].tolist()
-            if times[-1] >= traj.end_time:
-                self.hold(float(traj.positions[-1, 0]))   # the stream ran dry
+            end = min(traj.end_time, self.stream_end)
+            out = traj.sample(np.minimum(times, end))[0].tolist()
+            if times[-1] >= end:
+                self.hold(out[-1])   # the stream ran dry
         else:
             out = self._limit(len(times))
         if out:
