@@ -188,7 +188,7 @@ stage:
     chunk_period: 0.05      # s between streamed trajectory chunks
     lookahead: 0.5          # s of future points the axes hold (>= 2 chunk_period)
     point_period: 0.001     # s between streamed points
-    start_delay: 0.3        # s from planning a job to its first motion (the first chunks' lead)
+    start_delay: 0.3        # s from a request to its first motion (at least 0.8 of it: the first chunk's lead)
     state_rate_hz: 50.0     # ~/state rate
     idle_rate_hz: 10.0      # ~/state rate while no job or homing ran for 0.5 s (an axis' new mode goes out at once); 0 = off
     axis_timeout: 0.45      # s without /<axis>/state during a job's motion: the axis is lost (fault)

@@ -195,8 +195,8 @@ STAGE_SPECS = [
               '(>= 2 chunk_period)', (0.02, 10.0), 's'),
     ParamSpec('point_period', 1e-3, 'spacing of the streamed points (<= chunk_period)',
               (1e-4, 0.1), 's'),
-    ParamSpec('start_delay', 0.3, 'time from planning a job to its first motion', (0.01, 2.0),
-              's'),
+    ParamSpec('start_delay', 0.3, 'time from a request to its first motion (the first chunk '
+              'keeps at least 0.8 of it as its lead)', (0.01, 2.0), 's'),
     ParamSpec('max_start_delay', 60.0, 'furthest ahead of now a profile may be stamped to '
               'start (header.stamp); a later stamp is refused', (0.0, 3600.0), 's'),
     ParamSpec('state_rate_hz', 50.0, "rate of ~/state; below the axis nodes' (200 Hz), since "

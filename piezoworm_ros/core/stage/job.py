@@ -69,8 +69,9 @@ STOP_STAMP_EXACT = 1e-6
 STEP_PERIOD = 0.01
 #: the least lead of a job's first chunk, as a fraction of ``start_delay``: the stop's round
 #: trip before the planning has just shown the axes taking commands, so the chunk that follows
-#: needs less than the whole delay
-FIRST_CHUNK_LEAD = 0.5
+#: can do with a little less than the whole delay, and the start need not slip on a quiet
+#: machine
+FIRST_CHUNK_LEAD = 0.8
 #: s, how close to now every axis' newest state must have arrived for a step on a state's
 #: arrival: 0.6 of the 200 Hz state period, so that two axes publishing out of phase give
 #: such a moment in every period

@@ -35,7 +35,7 @@ def planned_after(job, stop_at, round_trip):
     return done
 
 
-@pytest.mark.parametrize('round_trip', [0.01, 0.08, 0.119])
+@pytest.mark.parametrize('round_trip', [0.005, 0.015, 0.029])
 def test_the_motion_starts_start_delay_after_the_request_whatever_the_stop_took(round_trip):
     """The stop's round trip and the time before the first step come out of the lead."""
     job = move_job(created=10.0)
@@ -43,7 +43,7 @@ def test_the_motion_starts_start_delay_after_the_request_whatever_the_stop_took(
     assert job.plan.start_time == pytest.approx(10.0 + SETTINGS.start_delay, abs=1e-12)
 
 
-@pytest.mark.parametrize('round_trip', [0.16, 0.5])
+@pytest.mark.parametrize('round_trip', [0.061, 0.5])
 def test_the_first_chunk_keeps_its_lead_when_the_stop_takes_long(round_trip):
     job = move_job(created=10.0)
     done = planned_after(job, 10.0, round_trip)
