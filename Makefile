@@ -27,9 +27,11 @@ $(shell mkdir -p $(dir $(LIST_STAMP)) && echo '$(BUILD_SOURCES)' > $(LIST_STAMP)
 endif
 endif
 
-# Underlay = the venv prefix (ROS_WHEELS.md fix-up 1); DDS stays on this machine.
-ROS_ENV := AMENT_PREFIX_PATH=$(VENV) CMAKE_PREFIX_PATH=$(VENV) \
-           PATH=$(VENV)/bin:$$PATH ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST
+# Underlay = the venv prefix (ROS_WHEELS.md fix-up 1); DDS stays on this machine (loopback
+# UDP profile unless the shell names its own, as env.sh; docs/network.md).
+ROS_ENV := AMENT_PREFIX_PATH=$(VENV) CMAKE_PREFIX_PATH=$(VENV) PATH=$(VENV)/bin:$$PATH \
+           FASTRTPS_DEFAULT_PROFILES_FILE=$${FASTRTPS_DEFAULT_PROFILES_FILE:-$(CURDIR)/config/fastdds_loopback.xml} \
+           ROS_AUTOMATIC_DISCOVERY_RANGE=$${ROS_AUTOMATIC_DISCOVERY_RANGE:-SYSTEM_DEFAULT}
 
 .PHONY: setup test test-unit test-node test-system demo docs clean
 
@@ -64,7 +66,7 @@ test-unit test-node test-system: test-%: setup
 	source ./env.sh && tools/run_tests.sh -m $* $(PYTEST_ARGS)
 
 demo: setup
-	source ./env.sh && ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST python tools/demo.py --record demo_out/bag \
+	source ./env.sh && python tools/demo.py --record demo_out/bag \
 	  --backend $(BACKEND)
 
 # docs/parameters.md from the parameter schema (piezoworm_ros/nodes/parameters.py); the unit

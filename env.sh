@@ -1,7 +1,8 @@
 # Source from bash:  source env.sh   (from any directory; works under set -u)
 # Gives a working shell: the .venv, the ROS underlay paths (the venv prefix),
 # the colcon overlay install/setup.bash (if built), the package's executables on PATH
-# and local-only DDS discovery.
+# and DDS on loopback UDP only: the package's Fast DDS profile, unless this shell names a
+# profile (FASTRTPS_DEFAULT_PROFILES_FILE) or a discovery range of its own (docs/network.md).
 _pw_root="$(cd "$(dirname "${BASH_SOURCE[0]:-$0}")" && pwd)"
 if [ ! -x "$_pw_root/.venv/bin/python" ]; then
   echo "env.sh: $_pw_root/.venv missing; run 'make setup' first" >&2
@@ -37,5 +38,13 @@ else
   unset _pw_bin
   unset _pw_prefix
 fi
-export ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST
+if [ -z "${FASTRTPS_DEFAULT_PROFILES_FILE:-}" ]; then
+  _pw_profile="$_pw_root/install/piezoworm_ros/share/piezoworm_ros/config/fastdds_loopback.xml"
+  [ -f "$_pw_profile" ] || _pw_profile="$_pw_root/config/fastdds_loopback.xml"
+  export FASTRTPS_DEFAULT_PROFILES_FILE="$_pw_profile"
+  unset _pw_profile
+fi
+# SYSTEM_DEFAULT: rmw_fastrtps leaves the transports to the profile (LOCALHOST would add
+# shared memory)
+export ROS_AUTOMATIC_DISCOVERY_RANGE="${ROS_AUTOMATIC_DISCOVERY_RANGE:-SYSTEM_DEFAULT}"
 unset _pw_root

@@ -15,8 +15,10 @@ setup(
     data_files=[
         ('share/ament_index/resource_index/packages', ['resource/' + PACKAGE]),
         ('share/' + PACKAGE, ['package.xml']),
+        # the parameters and the Fast DDS profiles (piezoworm_ros/ros/network.py)
         (os.path.join('share', PACKAGE, 'config'),
-         [f for f in glob('config/*.yaml') if os.path.exists(f)]),
+         [f for f in sorted(glob('config/*.yaml') + glob('config/fastdds_*.xml'))
+          if os.path.exists(f)]),
         (os.path.join('share', PACKAGE, 'launch'),
          [f for f in glob('launch/*.launch.xml') if os.path.exists(f)]),
     ],

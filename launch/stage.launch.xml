@@ -6,6 +6,12 @@
   <arg name="backend" default="sim" description="axis backend: sim (simulated plant) or device"/>
   <arg name="config" default="$(find-pkg-share piezoworm_ros)/config/stage.yaml"
        description="parameters file, one section per node (x, y, stage)"/>
+  <!-- DDS on loopback UDP only, no shared memory (the package's Fast DDS profile), unless
+       the environment names a profile or a discovery range of its own (docs/network.md) -->
+  <set_env name="FASTRTPS_DEFAULT_PROFILES_FILE"
+           value="$(env FASTRTPS_DEFAULT_PROFILES_FILE $(find-pkg-share piezoworm_ros)/config/fastdds_loopback.xml)"/>
+  <set_env name="ROS_AUTOMATIC_DISCOVERY_RANGE"
+           value="$(env ROS_AUTOMATIC_DISCOVERY_RANGE SYSTEM_DEFAULT)"/>
   <node pkg="piezoworm_ros" exec="axis_node" name="x" output="screen">
     <param from="$(var config)"/>
     <param name="backend" value="$(var backend)"/>

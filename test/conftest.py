@@ -12,6 +12,7 @@ from pathlib import Path
 import subprocess
 import sys
 
+from piezoworm_ros.ros.network import configure_dds
 import pytest
 
 # pytest rewrites the asserts of test modules only: the shared helpers' asserts explain a
@@ -22,7 +23,9 @@ import support  # noqa: E402
 from support.paths import CONFIG, REPO_ROOT, TEST_DIR  # noqa: E402
 from support.processes import assert_exited_cleanly, child_env, kill  # noqa: E402
 
-os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+# the package's loopback profile whatever the developer's shell names: tests never leave
+# this machine (docs/network.md)
+configure_dds(override=True)
 if os.environ.get('PIEZOWORM_TEST_DOMAIN_ID'):
     os.environ['ROS_DOMAIN_ID'] = str(int(os.environ['PIEZOWORM_TEST_DOMAIN_ID']))
 else:

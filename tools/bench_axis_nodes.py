@@ -30,7 +30,7 @@ max), the emulator's watchdog trips and its CPU. ``--watchdog`` sets
 ``device.watchdog_timeout`` (default 0.02 s: a Python host does not keep the deployed 2 ms
 watchdog fed; docs/benchmarks.md).
 
-DDS stays on this machine (ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST). Figures on a machine
+DDS stays on this machine (piezoworm_ros.ros.network, docs/network.md). Figures on a machine
 shared with other work are pessimistic: the load average is printed with them.
 """
 import argparse
@@ -42,7 +42,6 @@ import sys
 import threading
 import time
 
-os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from demo import (CONFIG, DEVICE_AXIS_PARAMETERS, DEVICE_START,  # noqa: E402
@@ -55,8 +54,11 @@ from piezoworm_ros.emulator.process import EmulatorProcess  # noqa: E402
 from piezoworm_ros.lab.client import StageClient, StageClientError  # noqa: E402
 from piezoworm_ros.lab.launch_free import child_pids, stage_node_set  # noqa: E402
 from piezoworm_ros.ros.context import SpinThread  # noqa: E402
+from piezoworm_ros.ros.network import configure_dds  # noqa: E402
 import rclpy  # noqa: E402
 from rclpy.executors import MultiThreadedExecutor, SingleThreadedExecutor  # noqa: E402
+
+configure_dds()   # DDS on loopback unless the user's profile says otherwise
 
 AXES = ('x', 'y')
 TICKS = os.sysconf('SC_CLK_TCK')

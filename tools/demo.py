@@ -39,31 +39,31 @@ from __future__ import annotations
 
 import argparse
 import math
-import os
 from pathlib import Path
 import sys
 import threading
 import time
 
-os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'  # never leave this machine
-
-from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
-import numpy as np  # noqa: E402
-from piezoworm_interfaces.msg import AxisState  # noqa: E402
-from piezoworm_ros.core.control.metrics import pooled_rms  # noqa: E402
-from piezoworm_ros.core.model.params import AxisParameters  # noqa: E402
-from piezoworm_ros.core.planning.paper_profiles import (regime_duration,  # noqa: E402
+from diagnostic_msgs.msg import DiagnosticArray
+import numpy as np
+from piezoworm_interfaces.msg import AxisState
+from piezoworm_ros.core.control.metrics import pooled_rms
+from piezoworm_ros.core.model.params import AxisParameters
+from piezoworm_ros.core.planning.paper_profiles import (regime_duration,
                                                         regime_profile)
-from piezoworm_ros.core.planning.stage_plan import TrackingAccumulator  # noqa: E402
-from piezoworm_ros.core.simulation import lower_axis_plant  # noqa: E402
-from piezoworm_ros.core.units import format_length as fmt_len  # noqa: E402
-from piezoworm_ros.emulator.process import EmulatorProcess  # noqa: E402
-from piezoworm_ros.lab.client import Result, StageClient, StageClientError  # noqa: E402
-from piezoworm_ros.lab.launch_free import stage_node_set  # noqa: E402
-from piezoworm_ros.lab.recording import BagRecorder  # noqa: E402
-from piezoworm_ros.ros.stamps import seconds, to_duration  # noqa: E402
-from rclpy.qos import QoSProfile, ReliabilityPolicy  # noqa: E402
-from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint  # noqa: E402
+from piezoworm_ros.core.planning.stage_plan import TrackingAccumulator
+from piezoworm_ros.core.simulation import lower_axis_plant
+from piezoworm_ros.core.units import format_length as fmt_len
+from piezoworm_ros.emulator.process import EmulatorProcess
+from piezoworm_ros.lab.client import Result, StageClient, StageClientError
+from piezoworm_ros.lab.launch_free import stage_node_set
+from piezoworm_ros.lab.recording import BagRecorder
+from piezoworm_ros.ros.network import configure_dds
+from piezoworm_ros.ros.stamps import seconds, to_duration
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
+
+configure_dds()   # DDS on loopback unless the user's profile says otherwise
 
 REPO = Path(__file__).resolve().parent.parent
 CONFIG = REPO / 'config' / 'stage.yaml'

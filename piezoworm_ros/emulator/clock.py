@@ -6,8 +6,7 @@ run on the device's ticks however fast the host keeps up (the axis nodes then st
 samples with the ticks).
 """
 
-import os
-
+from piezoworm_ros.ros.network import configure_dds
 import rclpy
 from rosgraph_msgs.msg import Clock
 
@@ -26,7 +25,7 @@ class RosClockPublisher:
     """
 
     def __init__(self, period: float, sample_rate: float) -> None:
-        os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'   # never off this machine
+        configure_dds()   # DDS on loopback unless the user's profile says otherwise
         self._message = Clock()
         self.context = rclpy.Context()
         rclpy.init(context=self.context)

@@ -13,13 +13,13 @@
 Every command that talks to the stage uses :class:`piezoworm_ros.lab.client.StageClient`. An error
 is one line on stderr (``piezoworm CMD: error: ...``) and a non-zero exit status: 1 for a
 failed request, 2 for bad arguments, 130 after Ctrl-C. Long operations show a progress bar on
-stderr. DDS stays on this machine (``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` unless set).
+stderr. DDS stays on this machine: the package's loopback profile unless the user names one
+(:func:`piezoworm_ros.ros.network.configure_dds`, docs/network.md).
 """
 
 from __future__ import annotations
 
 import argparse
-import os
 from pathlib import Path
 import signal
 import sys
@@ -29,6 +29,7 @@ from typing import Callable
 
 from piezoworm_ros.core.errors import PiezowormError
 from piezoworm_ros.core.units import format_length as fmt_len, parse_length, parse_speed
+from piezoworm_ros.ros.network import configure_dds
 
 # Each command imports what only it needs (ROS, numpy, rich, the client, the recorder, the
 # report) when it runs, so that `piezoworm --help` and a usage error answer at once.
@@ -332,10 +333,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     """Run one ``piezoworm`` command; returns the exit status."""
-    os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
     args = build_parser().parse_args(argv)
     prog = f'piezoworm {args.command}'
     try:
+        configure_dds()   # before any command's rclpy.init, and for the nodes `up` starts
         return args.func(args)
     except KeyboardInterrupt:
         sys.stderr.write(f'{prog}: interrupted\n')

@@ -18,11 +18,12 @@ Each node is the installed console script ``<prefix>/lib/piezoworm_ros/<executab
 [-p key:=value ...]``. With a parameters file, ``parameters`` go into a second file under
 the node's name instead of ``-p`` (``<log_dir>/<name>.parameters.yaml``): ROS applies ``-p``
 as a ``/**`` entry, which the file's own section for the node overrides, so a ``-p`` would
-be silently ignored there. The environment is of this process plus
-``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` (forced: DDS never leaves this machine) and
-unbuffered output; stdout and stderr go to ``<log_dir>/<name>.log``. A node is *ready* when
-its first ``/<name>/state`` message arrives (and, if given, ``ready_when(msg)`` holds); the
-message type is found from the ROS graph. The default timeout is generous (60 s) because
+be silently ignored there. The environment is of this process (or ``env``), completed by
+:func:`piezoworm_ros.ros.network.configure_dds` (the package's loopback profile unless the
+user named one: DDS does not leave this machine unasked), plus unbuffered output; stdout
+and stderr go to ``<log_dir>/<name>.log``. A node is *ready* when its first
+``/<name>/state`` message arrives (and, if given, ``ready_when(msg)`` holds); the message
+type is found from the ROS graph. The default timeout is generous (60 s) because
 numba compiles the simulation kernels on first use.
 """
 
@@ -41,6 +42,7 @@ from typing import Any, Callable, Mapping
 
 from ament_index_python.packages import get_package_prefix
 from piezoworm_interfaces.msg import StageState
+from piezoworm_ros.ros.network import configure_dds
 import rclpy
 from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
@@ -152,6 +154,7 @@ def wait_for_message(topic: str, timeout: float, msg_type=None,
     Uses its own rclpy context, so it works whether or not the caller initialised rclpy.
     ``alive()`` returning False ends the wait early (the publisher's process died).
     """
+    configure_dds()
     context = Context()
     rclpy.init(context=context)
     got = []
@@ -206,7 +209,7 @@ class NodeProcess:
         self.command = node_command(executable, name, parameters, params_file, extra_ros_args,
                                     self.log_dir / f'{name}.parameters.yaml')
         self.env = dict(os.environ if env is None else env)
-        self.env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+        configure_dds(self.env)
         self.env['PYTHONUNBUFFERED'] = '1'
         self.log_path = self.log_dir / f'{name}.log'
         self.ready_when = ready_when

@@ -40,6 +40,7 @@ from typing import Callable, Iterable, Sequence
 from ament_index_python.packages import get_package_share_directory
 from piezoworm_ros.lab.bag import ACTIONS, bag_typestore, RecordingError
 from piezoworm_ros.ros.context import NodeSpinner
+from piezoworm_ros.ros.network import configure_dds
 import rclpy
 from rclpy.context import Context
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
@@ -146,7 +147,7 @@ class BagRecorder:
     # ------------------------------------------------------------------ ROS side
 
     def _start_node(self) -> None:
-        os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+        configure_dds()   # DDS on loopback unless the user's profile says otherwise
         self._context = Context()
         # the caller decides what SIGINT/SIGTERM do (piezoworm record: close the bag)
         rclpy.init(context=self._context, signal_handler_options=SignalHandlerOptions.NO)

@@ -5,6 +5,7 @@ import gc
 import threading
 from typing import Any, Iterator
 
+from piezoworm_ros.ros.network import configure_dds
 import rclpy
 from rclpy.context import Context
 from rclpy.executors import Executor, SingleThreadedExecutor
@@ -20,6 +21,7 @@ def ros_context(args: Any = None, **init_kwargs: Any) -> Iterator[None]:
     so the context is shut down here on exit. ``init_kwargs`` go to ``rclpy.init`` (for
     example ``signal_handler_options``).
     """
+    configure_dds()   # DDS on loopback unless the user's profile says otherwise
     handle = rclpy.init(args=args, **init_kwargs)
     if hasattr(handle, '__enter__'):
         with handle:

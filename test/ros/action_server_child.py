@@ -12,16 +12,16 @@ what crossed the process boundary in both directions.
 """
 import argparse
 import math
-import os
 import sys
 import time
 
-os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+from piezoworm_interfaces.action import FollowProfile, MoveAxis, MoveStage
+from piezoworm_ros.ros.network import configure_dds
+import rclpy
+from rclpy.action import ActionServer
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 
-from piezoworm_interfaces.action import FollowProfile, MoveAxis, MoveStage  # noqa: E402
-import rclpy  # noqa: E402
-from rclpy.action import ActionServer  # noqa: E402
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor  # noqa: E402
+configure_dds()   # the tests' environment has it already; run by hand, loopback too
 
 ACTIONS = {'MoveAxis': MoveAxis, 'MoveStage': MoveStage, 'FollowProfile': FollowProfile}
 FEEDBACK_COUNT = 10
