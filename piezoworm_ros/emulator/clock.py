@@ -6,8 +6,7 @@ run on the device's ticks however fast the host keeps up (the axis nodes then st
 samples with the ticks).
 """
 
-from piezoworm_ros.ros.network import configure_dds
-import rclpy
+from piezoworm_ros.ros.context import RosOwner
 from rosgraph_msgs.msg import Clock
 
 
@@ -25,11 +24,11 @@ class RosClockPublisher:
     """
 
     def __init__(self, period: float, sample_rate: float) -> None:
-        configure_dds()   # DDS on loopback unless the user's profile says otherwise
         self._message = Clock()
-        self.context = rclpy.Context()
-        rclpy.init(context=self.context)
-        self.node = rclpy.create_node('piezoworm_device_clock', context=self.context)
+        # the owner destroys the node before the context, at interpreter exit too
+        self._ros = RosOwner()
+        self.context = self._ros.context
+        self.node = self._ros.create_node('piezoworm_device_clock')
         self.publisher = self.node.create_publisher(Clock, '/clock', 10)
         self.period_ticks = max(1, int(round(period * sample_rate)))
         self.sample_rate = sample_rate
@@ -45,6 +44,5 @@ class RosClockPublisher:
         self.next_tick = (tick // self.period_ticks + 1) * self.period_ticks
 
     def close(self) -> None:
-        """Destroy the node and shut its context down."""
-        self.node.destroy_node()
-        self.context.try_shutdown()
+        """Destroy the node and shut its context down (idempotent)."""
+        self._ros.close()

@@ -9,10 +9,12 @@ Drive the stage from a Python script: a synchronous facade over the stage node.
         print(res.rms_error)
 
 The client has its own rclpy context, node and executor thread (nothing for the caller to
-spin; rclpy need not be initialised). Each blocking method returns a :class:`Result` or raises
-:class:`StageClientError` (goal aborted, refused, canceled, no answer in time); its ``*_async``
-form returns a :class:`Job` handle at once (``done()``, ``wait_accepted()``, ``feedback()``,
-``feedback_history()``, ``cancel()``, ``result(timeout)``). A blocking call that times out
+spin; rclpy need not be initialised); ``close()`` (or the ``with`` block) takes them down, and
+interpreter exit does it for a script that does not. Each blocking method returns a
+:class:`Result` or raises :class:`StageClientError` (goal aborted, refused, canceled, no answer
+in time); its ``*_async`` form returns a :class:`Job` handle at once (``done()``,
+``wait_accepted()``, ``feedback()``, ``feedback_history()``, ``cancel()``, ``result(timeout)``).
+A blocking call that times out
 cancels its goal before raising, so the stage is never left running a job nobody waits for.
 Actions go through the project's race-free :class:`piezoworm_ros.ros.action_client.ActionClient`.
 
@@ -37,14 +39,11 @@ from piezoworm_ros.core.errors import PiezowormError
 from piezoworm_ros.core.parameters import jerk_limit
 from piezoworm_ros.core.planning.planner import MoveLimits, PlanningError, time_parameterise_path
 from piezoworm_ros.ros.action_client import ActionClient
-from piezoworm_ros.ros.context import destroy_waitables, NodeSpinner
-from piezoworm_ros.ros.network import configure_dds
+from piezoworm_ros.ros.context import RosOwner
 from piezoworm_ros.ros.stamps import seconds, to_duration
 from rcl_interfaces.msg import ParameterType
 from rcl_interfaces.srv import GetParameters
-import rclpy
 from rclpy.action import get_action_names_and_types
-from rclpy.context import Context
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
 from std_msgs.msg import String
@@ -359,7 +358,6 @@ class StageClient:
     def __init__(self, stage: str = 'stage', axes: Sequence[str] = ('x', 'y'),
                  timeout: float = DEFAULT_TIMEOUT, node_name: str = 'piezoworm_client',
                  axis_states: bool = True) -> None:
-        configure_dds()   # DDS on loopback unless the user's profile says otherwise
         self.stage_name = stage.strip('/')
         self.axes = tuple(axes)
         self._watched_axes = self.axes if axis_states else ()
@@ -369,14 +367,13 @@ class StageClient:
         self._axis_state: dict[str, Any] = {}
         self._state_listeners: list[Callable[[Any], None]] = []
         self._closed = False
-        self._context = Context()
         # no rclpy signal handlers: Ctrl-C stays the caller's KeyboardInterrupt and the
-        # context stays up, so that the caller can still cancel its job
-        rclpy.init(context=self._context, signal_handler_options=SignalHandlerOptions.NO)
+        # context stays up, so that the caller can still cancel its job. The owner takes
+        # the node down in order, at interpreter exit too if close() is never called.
+        self._ros = RosOwner(signal_handler_options=SignalHandlerOptions.NO)
         try:
-            self.node = rclpy.create_node(f'{node_name}_{os.getpid()}_{id(self) % 100000}',
-                                          context=self._context,
-                                          start_parameter_services=False)
+            self.node = self._ros.create_node(f'{node_name}_{os.getpid()}_{id(self) % 100000}',
+                                              start_parameter_services=False)
             qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT)
             self.node.create_subscription(StageState, self._name('state'), self._on_stage,
                                           qos)
@@ -395,9 +392,9 @@ class StageClient:
             # discovered again on every call, and stop() should not wait for that
             self._services: dict[str, Any] = {}
             self._services_lock = threading.Lock()
-            self._spinner = NodeSpinner(self.node, self._context, 'piezoworm_client')
+            self._ros.spin(self.node, name='piezoworm_client')
         except Exception:
-            self._context.try_shutdown()
+            self._ros.close()
             raise
 
     def _name(self, leaf: str) -> str:
@@ -430,14 +427,15 @@ class StageClient:
     # ------------------------------------------------------------------ life cycle
 
     def close(self) -> None:
-        """Destroy the node and its context (idempotent); pending jobs are left to the stage."""
+        """
+        Destroy the node and its context (idempotent); pending jobs are left to the stage.
+
+        Interpreter exit calls it if the script did not.
+        """
         if self._closed:
             return
         self._closed = True
-        self._spinner.stop()
-        destroy_waitables(self.node)
-        self.node.destroy_node()
-        self._context.try_shutdown()
+        self._ros.close()
 
     def __enter__(self) -> StageClient:
         return self

@@ -39,10 +39,7 @@ from typing import Callable, Iterable, Sequence
 
 from ament_index_python.packages import get_package_share_directory
 from piezoworm_ros.lab.bag import ACTIONS, bag_typestore, RecordingError
-from piezoworm_ros.ros.context import NodeSpinner
-from piezoworm_ros.ros.network import configure_dds
-import rclpy
-from rclpy.context import Context
+from piezoworm_ros.ros.context import RosOwner
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
 from rosbags.rosbag2 import StoragePlugin, Writer, WriterError
@@ -147,17 +144,20 @@ class BagRecorder:
     # ------------------------------------------------------------------ ROS side
 
     def _start_node(self) -> None:
-        configure_dds()   # DDS on loopback unless the user's profile says otherwise
-        self._context = Context()
-        # the caller decides what SIGINT/SIGTERM do (piezoworm record: close the bag)
-        rclpy.init(context=self._context, signal_handler_options=SignalHandlerOptions.NO)
-        self.node = rclpy.create_node(f'piezoworm_recorder_{os.getpid()}',
-                                      context=self._context, start_parameter_services=False,
-                                      enable_rosout=False)
-        self._subscriptions = {}
-        self._scan()
-        self._timer = self.node.create_timer(SCAN_PERIOD, self._scan)
-        self._spinner = NodeSpinner(self.node, self._context, 'bag_recorder')
+        # the caller decides what SIGINT/SIGTERM do (piezoworm record: close the bag); a
+        # recorder never closed closes its bag at interpreter exit, its node then
+        self._ros = RosOwner(on_exit=self.close, signal_handler_options=SignalHandlerOptions.NO)
+        try:
+            self.node = self._ros.create_node(f'piezoworm_recorder_{os.getpid()}',
+                                              start_parameter_services=False,
+                                              enable_rosout=False)
+            self._subscriptions = {}
+            self._scan()
+            self._timer = self.node.create_timer(SCAN_PERIOD, self._scan)
+            self._ros.spin(self.node, name='bag_recorder')
+        except Exception:
+            self._ros.close()
+            raise
 
     def _qos(self, topic: str):
         infos = self.node.get_publishers_info_by_topic(topic)
@@ -236,10 +236,8 @@ class BagRecorder:
             return self.counts
         self._closed = True
         try:
-            self._spinner.stop()
-            self.node.destroy_node()
+            self._ros.close()
         finally:
-            self._context.try_shutdown()
             self._queue.put(None)
             self._writer_thread.join()
             self._writer.close()

@@ -483,10 +483,10 @@ def _run(args=None) -> int:
     faulthandler.register(signal.SIGUSR1, all_threads=True)   # debugging aid: dump stacks
     node = None
     try:
-        with ros_context(args=args):
+        with ros_context(args=args) as ros:   # destroys the node, then the context
             executor = MultiThreadedExecutor(num_threads=6)
             try:
-                node = AxisNode()
+                node = ros.own(AxisNode())
                 node.start()
             except Exception as exc:   # bad parameters, a failed autostart: say why and exit
                 if not rclpy.ok():
@@ -500,7 +500,6 @@ def _run(args=None) -> int:
             finally:
                 node.close()
                 executor.shutdown(timeout_sec=0.5)
-                node.destroy_node()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except Exception:

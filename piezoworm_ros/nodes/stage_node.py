@@ -73,8 +73,8 @@ from piezoworm_ros.nodes.stage_axes import StageAxes
 from piezoworm_ros.nodes.stage_homing import HOMING_RUNS, StageHomer
 from piezoworm_ros.nodes.stage_outputs import StageOutputs, StageRecord
 from piezoworm_ros.ros.cdr import path_pose_count, trajectory_counts
-from piezoworm_ros.ros.context import (ACTION_RESULT_TIMEOUT, destroy_waitables, events_executor,
-                                       freeze_heap, ros_context)
+from piezoworm_ros.ros.context import (ACTION_RESULT_TIMEOUT, destroy_waitables, freeze_heap,
+                                       ros_context)
 from piezoworm_ros.ros.parameter_schema import declare, node_values, startup_reason
 from piezoworm_ros.ros.stamps import checked_seconds, now_s
 from rcl_interfaces.msg import SetParametersResult
@@ -561,14 +561,14 @@ def main(args=None) -> int:
     try:
         # rclpy's own signal handlers stay off: main() handles SIGINT and SIGTERM itself, so
         # that a signal ends the spin loop between callbacks
-        with ros_context(args, signal_handler_options=SignalHandlerOptions.NO):
+        with ros_context(args, signal_handler_options=SignalHandlerOptions.NO) as ros:
             try:
-                node = StageNode()
+                node = ros.own(StageNode())
             except (InvalidParameterValueException, ParameterException, ParameterError) as exc:
                 print(f'stage_node: bad parameter: {exc}', file=sys.stderr)
                 return 2
-            executor = events_executor()
-            executor.add_node(node)
+            # the owner removes the node, destroys it, then the executor and the context
+            executor = ros.executor(node)
             freeze_heap()
             try:
                 while not stop and rclpy.ok():
@@ -579,9 +579,6 @@ def main(args=None) -> int:
                 while time.monotonic() < deadline and rclpy.ok():
                     executor.spin_once(timeout_sec=0.02)   # the aborted goal's result
                 node.close()
-                executor.remove_node(node)
-                node.destroy_node()
-                executor.shutdown(timeout_sec=0.5)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
