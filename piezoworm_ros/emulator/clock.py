@@ -7,6 +7,7 @@ samples with the ticks).
 """
 
 from piezoworm_ros.ros.context import RosOwner
+from piezoworm_ros.ros.network import configure_dds
 from rosgraph_msgs.msg import Clock
 
 
@@ -24,6 +25,7 @@ class RosClockPublisher:
     """
 
     def __init__(self, period: float, sample_rate: float) -> None:
+        configure_dds()   # DDS on loopback unless the user's profile says otherwise
         self._message = Clock()
         # the owner destroys the node before the context, at interpreter exit too
         self._ros = RosOwner()

@@ -40,6 +40,7 @@ from piezoworm_ros.core.parameters import jerk_limit
 from piezoworm_ros.core.planning.planner import MoveLimits, PlanningError, time_parameterise_path
 from piezoworm_ros.ros.action_client import ActionClient
 from piezoworm_ros.ros.context import RosOwner
+from piezoworm_ros.ros.network import configure_dds
 from piezoworm_ros.ros.stamps import seconds, to_duration
 from rcl_interfaces.msg import ParameterType
 from rcl_interfaces.srv import GetParameters
@@ -358,6 +359,7 @@ class StageClient:
     def __init__(self, stage: str = 'stage', axes: Sequence[str] = ('x', 'y'),
                  timeout: float = DEFAULT_TIMEOUT, node_name: str = 'piezoworm_client',
                  axis_states: bool = True) -> None:
+        configure_dds()   # DDS on loopback unless the user's profile says otherwise
         self.stage_name = stage.strip('/')
         self.axes = tuple(axes)
         self._watched_axes = self.axes if axis_states else ()

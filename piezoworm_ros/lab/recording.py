@@ -40,6 +40,7 @@ from typing import Callable, Iterable, Sequence
 from ament_index_python.packages import get_package_share_directory
 from piezoworm_ros.lab.bag import ACTIONS, bag_typestore, RecordingError
 from piezoworm_ros.ros.context import RosOwner
+from piezoworm_ros.ros.network import configure_dds
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
 from rosbags.rosbag2 import StoragePlugin, Writer, WriterError
@@ -144,6 +145,7 @@ class BagRecorder:
     # ------------------------------------------------------------------ ROS side
 
     def _start_node(self) -> None:
+        configure_dds()   # DDS on loopback unless the user's profile says otherwise
         # the caller decides what SIGINT/SIGTERM do (piezoworm record: close the bag); a
         # recorder never closed closes its bag at interpreter exit, its node then
         self._ros = RosOwner(on_exit=self.close, signal_handler_options=SignalHandlerOptions.NO)
