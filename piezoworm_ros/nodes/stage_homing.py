@@ -14,6 +14,7 @@ from dataclasses import dataclass
 from typing import Callable, Sequence
 
 from piezoworm_interfaces.action import Home
+from piezoworm_ros.core.planning.planner import check_rate, PlanningError
 from piezoworm_ros.core.stage.homing_sequence import (CancelAxisHoming, HomeAxis,
                                                       HomingSequence)
 from piezoworm_ros.core.stage.job import Finish, StageJob
@@ -75,6 +76,12 @@ class StageHomer:
         elif request.direction not in (-1, 0, 1):
             reason = f'direction: must be +1, -1 or 0, got {request.direction}'
         else:
+            try:   # the axes' own check, said here before any axis is sent off
+                check_rate('max_velocity', request.max_velocity,
+                           default="the axes' homing_velocity")
+            except PlanningError as exc:
+                reason = str(exc)
+        if not reason:
             for name, client in zip(self._axes, self.clients):
                 if not client.server_is_ready():
                     reason = f'axis {name}: no /{name}/home action server'
