@@ -13,6 +13,12 @@ hold where the axis is; it never moves by itself.
 Positions are ``encoder_count / counts_per_metre - zero``; :meth:`DeviceBackend.set_zero`
 sets ``zero`` after homing. A device that rebooted (another ``boot_id`` at the reconnect)
 has lost its count: the backend is then no longer homed and :attr:`notice` says so.
+
+That is the per-tick mode (``device.control: host``), which needs a realtime host. With
+``device.control: device`` (the default) the device closes the loop itself and the axis node
+streams setpoints to it instead (:class:`~piezoworm_ros.core.axis.device_loop.StreamingLoop`
+over :class:`~piezoworm_ros.core.device.link.DeviceStream`); the settings here configure both
+(:meth:`DeviceBackend.streams`, :func:`check_device`).
 """
 
 from __future__ import annotations
@@ -27,7 +33,7 @@ from piezoworm_ros.core.backends.base import (AxisBackend, BackendParameter, Bac
                                               STATUS_WATCHDOG_TRIPPED)
 from piezoworm_ros.core.device import protocol as dp
 from piezoworm_ros.core.device.link import (ChannelConfig, DeviceInfo, DeviceLink, DeviceLinkError,
-                                            fault_reason, LatchedSample)
+                                            DeviceStream, fault_reason, LatchedSample)
 from piezoworm_ros.core.errors import BackendError, ParameterError
 from piezoworm_ros.core.model.params import AxisParameters
 
@@ -45,6 +51,32 @@ _DEVICE_TO_READING = ((dp.STATUS_FAULT_LATCHED, STATUS_FAULT),
 READING_STATUS = tuple(sum(ours for theirs, ours in _DEVICE_TO_READING if byte & theirs)
                        for byte in range(256))
 _FAULT_STATUS = dp.STATUS_FAULT_LATCHED | dp.STATUS_WATCHDOG_TRIPPED | dp.STATUS_AMPLIFIER_FAULT
+#: Who closes the axis loop (``device.control``).
+CONTROL_MODES = ('device', 'host')
+
+
+def check_device(info: DeviceInfo, params: AxisParameters) -> None:
+    """
+    Raise DeviceLinkError unless the device fits the axis model (sample rate, encoder).
+
+    Parameters
+    ----------
+    info : DeviceInfo
+        What the handshake said.
+    params : AxisParameters
+        The axis model (``sample_rate_hz``, ``encoder.resolution``).
+
+    """
+    if not math.isclose(info.sample_rate, params.sample_rate, rel_tol=1e-9):
+        raise DeviceLinkError(f'the device samples at {info.sample_rate:g} Hz but '
+                              f'sample_rate_hz is {params.sample_rate:g} Hz; set '
+                              f'sample_rate_hz to {info.sample_rate:g}')
+    resolution = 1.0 / info.counts_per_metre
+    if not math.isclose(resolution, params.encoder.resolution, rel_tol=1e-6):
+        raise DeviceLinkError(
+            f'the device counts {info.counts_per_metre:g} counts/m '
+            f'({resolution:g} m per count) but encoder.resolution is '
+            f'{params.encoder.resolution:g} m; set encoder.resolution to match')
 
 
 def _device_fault_code(status: int) -> int:
@@ -96,9 +128,50 @@ class DeviceBackend(AxisBackend):
             1.0, 'wait for the handshake and each request (~/reset_fault reconnects '
             "within the loop's 2 s command timeout)", 1e-3, 1.5, unit='s'),
         'sample_timeout': BackendParameter(
-            0.02, 'no SAMPLE for this long faults the axis (link lost)',
+            0.02, 'control host: no SAMPLE for this long faults the axis (link lost)',
             1e-3, 10.0, unit='s'),
+        'control': BackendParameter(
+            'device', "who closes the 10 kHz loop: 'device' (the device runs it, the node "
+            "streams setpoints stream_lookahead ahead) or 'host' (per-tick SAMPLE/COMMAND "
+            'exchange, watchdog_timeout; needs a realtime host)'),
+        'stream_lookahead': BackendParameter(
+            0.05, 'control device: setpoints kept queued on the device ahead of its tick (the '
+            "stage's lookahead stays above it)", 0.01, 0.5, unit='s'),
+        'link_timeout': BackendParameter(
+            0.05, 'control device: no frame from the host for this long and the device stops '
+            'with the ramp and holds under closed loop; no sample batch for this long plus '
+            'stream_lookahead faults the axis (link lost)', 1e-3, 10.0, unit='s'),
+        'hold_timeout': BackendParameter(
+            1.0, 'control device: held that long without the host, the device goes to its '
+            'safe state (clamp 0 V, fault latched)', 0.0, 60.0, unit='s'),
     }
+
+    @classmethod
+    def streams(cls, values: dict) -> bool:
+        """Whether ``device.*`` values put the device in charge of the loop (control device)."""
+        control = values.get('control', cls.parameters['control'].default)
+        if control not in CONTROL_MODES:
+            raise ParameterError(f'device.control must be one of {", ".join(CONTROL_MODES)}, '
+                                 f'got {control!r}')
+        return control == 'device'
+
+    @classmethod
+    def stream_transport(cls, values: dict, axis: str, params: AxisParameters) -> DeviceStream:
+        """Return the streaming session's transport from ``device.*`` (not open yet)."""
+        v = {key: values.get(key, spec.default) for key, spec in cls.parameters.items()}
+        link = DeviceLink(str(v['host']), v['port'], str(v['channel']) or axis,
+                          v['connect_timeout'], v['sample_timeout'])
+        return DeviceStream(link, lambda info: check_device(info, params))
+
+    @classmethod
+    def stream_options(cls, values: dict) -> dict:
+        """Return the StreamingLoop settings among ``device.*`` (keyword arguments)."""
+        v = {key: values.get(key, spec.default) for key, spec in cls.parameters.items()}
+        return {'lookahead': float(v['stream_lookahead']),
+                'link_timeout': float(v['link_timeout']),
+                'hold_timeout': float(v['hold_timeout']),
+                # by then a device that got no block ran dry: its silence is no hiccup
+                'batch_timeout': float(v['link_timeout']) + float(v['stream_lookahead'])}
 
     @classmethod
     def create(cls, values: dict, axis: str = '') -> 'DeviceBackend':
@@ -158,16 +231,9 @@ class DeviceBackend(AxisBackend):
     # -- lifecycle hooks -------------------------------------------------------------
     def _on_configure(self, params: AxisParameters, sample_rate: float | None) -> HookResult:
         try:
-            info = self._connect(params)
+            self._connect(params)
         except BackendError as exc:
             return HookResult.failure(str(exc))
-        resolution = 1.0 / info.counts_per_metre
-        if not math.isclose(resolution, params.encoder.resolution, rel_tol=1e-6):
-            self.link.close()
-            return HookResult.failure(
-                f'the device counts {info.counts_per_metre:g} counts/m '
-                f'({resolution:g} m per count) but encoder.resolution is '
-                f'{params.encoder.resolution:g} m; set encoder.resolution to match')
         amp = params.amplifier
         self._clamp_gain, self._clamp_max = amp.gain, amp.max_output_voltage
         return HookResult.success()
@@ -178,11 +244,11 @@ class DeviceBackend(AxisBackend):
             info = self.link.open()
         except DeviceLinkError as exc:
             raise BackendError(str(exc)) from None
-        if not math.isclose(info.sample_rate, params.sample_rate, rel_tol=1e-9):
+        try:
+            check_device(info, params)
+        except DeviceLinkError as exc:
             self.link.close()
-            raise BackendError(f'the device samples at {info.sample_rate:g} Hz but '
-                               f'sample_rate_hz is {params.sample_rate:g} Hz; set '
-                               f'sample_rate_hz to {info.sample_rate:g}')
+            raise BackendError(str(exc)) from None
         sup = params.supervisor
         try:
             self.link.configure(ChannelConfig(

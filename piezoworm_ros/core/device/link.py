@@ -16,6 +16,7 @@ wait for the next tick, so it is at most a sample period plus the two network ho
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 import ipaddress
 import math
@@ -26,6 +27,7 @@ from typing import Callable
 
 import numpy as np
 from piezoworm_ros.core.device import protocol as dp
+from piezoworm_ros.core.device.streaming import DeviceBatch, StreamSettings
 from piezoworm_ros.core.errors import BackendError
 
 REQUEST_RETRY = 0.05     # s between retransmissions of HELLO and requests
@@ -179,6 +181,10 @@ def fault_reason(code: int, status: int, text: str = '') -> str:
         dp.FAULT_POWER_UP: 'device rebooted: the axis must be homed again',
         dp.FAULT_INTERNAL: 'device internal error: power-cycle the device',
         dp.FAULT_DISARMED: 'channel disarmed on the device',
+        dp.FAULT_HOLD_TIMEOUT: 'device in its safe state: no frame from the host for its '
+                               'link_timeout plus hold_timeout (clamp 0 V, the clamp holds the '
+                               'slide); reset the fault',
+        dp.FAULT_LOOP: "the device's axis loop faulted",
     }.get(code, f'device fault code {code}')
     detail = f' ({text})' if text and text not in what else ''
     return f'{what}{detail}; device status: {dp.status_text(status)}'
@@ -588,3 +594,273 @@ class DeviceLink:
                 self.armed = False
                 raise DeviceLinkError(fault_reason(m.fault_code, m.status))
         return frame
+
+
+# ====================================================================== streaming mode
+#: The host's names of the device's stream states.
+_STREAM_STATES = {dp.STREAM_IDLE: 'idle', dp.STREAM_STREAMING: 'streaming',
+                  dp.STREAM_UNDERRUN: 'underrun', dp.STREAM_LINK_HOLD: 'link_hold',
+                  dp.STREAM_SAFE: 'safe', dp.STREAM_HOMING: 'homing'}
+_HOMING_PHASES = {dp.HOMING_NONE: '', dp.HOMING_SEARCHING: 'searching',
+                  dp.HOMING_STOPPING: 'stopping', dp.HOMING_HOMED: 'homed',
+                  dp.HOMING_FAILED: 'failed'}
+_COMMANDS = {'stop': dp.CMD_STOP, 'enable': dp.CMD_ENABLE, 'disable': dp.CMD_DISABLE,
+             'home': dp.CMD_HOME, 'resume': dp.CMD_RESUME}
+
+
+class DeviceStream:
+    """
+    The streaming session of one channel: the device runs the loop, the host streams.
+
+    The :class:`~piezoworm_ros.core.device.streaming.StreamTransport` of
+    :class:`~piezoworm_ros.core.device.streaming.StreamingLoop` over a :class:`DeviceLink`
+    (its socket, session and requests; docs/device_protocol.md, section 9). One thread uses
+    it: the batches that arrive while a request waits for its answer are kept for the next
+    :meth:`receive`, so a command loses none.
+
+    Parameters
+    ----------
+    link : DeviceLink
+        The channel's link (not open yet).
+    check : callable
+        ``check(info)`` after every handshake: raises DeviceLinkError if the device does not
+        fit the axis (its sample rate, its encoder).
+
+    """
+
+    def __init__(self, link: DeviceLink, check: Callable[[DeviceInfo], None]) -> None:
+        self.link = link
+        self._check = check
+        self._settings = None
+        self._pending: list = []
+        self._fault_text = ''          # the last FAULT frame's reason
+        self._request_id = 0
+        self._armed_at_seq: int | None = None   # batches before the ARM's answer are old
+        self._sent_since_batch = False
+        self._last_sent = 0.0
+        self.state = 'safe'            # the newest batch's stream state
+        self.notice = ''
+
+    # -- session -----------------------------------------------------------------------
+    def open(self) -> DeviceInfo:  # noqa: A003 (as DeviceLink.open)
+        """Handshake (the channel stays disarmed); DeviceLinkError if it does not fit."""
+        info = self.link.open()
+        try:
+            self._check(info)
+        except DeviceLinkError:
+            self.link.close()
+            raise
+        if self.link.rebooted:
+            self.notice = 'device rebooted: the axis must be homed again'
+        return info
+
+    def close(self) -> None:
+        """Close the session (nothing is sent; a disarmed channel stays safe)."""
+        self.link.close()
+
+    def start_stream(self, settings: StreamSettings) -> None:
+        """STREAM_CONFIG, clear the power-up (or latched) fault, ARM: the device holds."""
+        if not self.link.connected:
+            self.open()
+        self._configure(settings)
+        self._arm()
+
+    def configure_stream(self, settings: StreamSettings) -> None:
+        """Send new loop settings (controller, limits) while streaming."""
+        self._configure(settings)
+
+    def stop_stream(self) -> None:
+        """DISARM: the device goes to its safe state (clamp 0 V)."""
+        if self.link.connected:
+            self.link.disarm(timeout=0.2)
+
+    def recover(self) -> str:
+        """
+        Bring the channel back to holding under closed loop; '' or a notice.
+
+        After an underrun or a link hold: RESUME. After the safe state or a fault: CLEAR_FAULT
+        and ARM. A lost session (no batch, the device gone or rebooted): a new session with
+        STREAM_CONFIG first.
+        """
+        self.notice = ''
+        fresh = self._fresh_batch(0.1)
+        if fresh is None:
+            self.open()
+            self._configure(self._settings)
+            self._arm()
+        elif fresh.state in ('underrun', 'link_hold'):
+            self.command('resume')
+        else:
+            self._arm()
+        return self.notice
+
+    def _fresh_batch(self, timeout: float):
+        """Return the newest batch that arrives within ``timeout`` (None: none)."""
+        if not self.link.connected:
+            return None
+        batches = self.receive(timeout)
+        return batches[-1] if batches else None
+
+    def _configure(self, settings: StreamSettings) -> None:
+        params, limits = settings.axis_parameters, settings.limits
+        message = dp.stream_config(
+            params.regulator, params.supervisor, limits, sample_rate=params.sample_rate,
+            batch_ticks=settings.batch_ticks, require_homing=settings.require_homing,
+            link_timeout_us=int(round(settings.link_timeout * 1e6)),
+            hold_timeout_us=int(round(settings.hold_timeout * 1e6)))
+        ack = self._exchange(message, lambda m: isinstance(m, dp.StreamConfigAck),
+                             'STREAM_CONFIG')
+        if ack.result != dp.RESULT_OK:
+            names = [f.name for f in dataclasses.fields(dp.StreamConfig)]
+            where = f' ({names[ack.field - 1]})' if 0 < ack.field <= len(names) else ''
+            raise DeviceLinkError(
+                f'the device cannot run this loop{where}: '
+                f'{dp.RESULT_NAMES.get(ack.result, ack.result)}'
+                f'{": " + ack.text if ack.text else ""}')
+        self._settings = settings
+
+    def _arm(self) -> None:
+        link = self.link
+        link.clear_fault()
+        link.arm()
+        # the batches say what the stream does: a FAULT frame is read for its reason, not
+        # raised as in the per-tick exchange
+        link.armed = False
+        self._armed_at_seq = link.last_seq_in
+        self._pending = []
+        self._fault_text = ''
+
+    # -- the stream --------------------------------------------------------------------
+    def send_block(self, block) -> None:
+        """Send one :class:`~piezoworm_ros.core.device.streaming.SetpointBlock`."""
+        flags = ((dp.BLOCK_REPLACE if block.replace else 0)
+                 | (dp.BLOCK_END if block.end else 0))
+        self._send(dp.setpoint_block(block.seq, block.first_tick, block.positions, flags))
+
+    def command(self, name: str, *args) -> int:
+        """Run a STREAM_COMMAND (stop, enable, disable, home, resume); returns its value."""
+        code = _COMMANDS[name]
+        direction, values = 0, (0.0,) * 4
+        if name == 'home':
+            direction, settings = int(args[0]), args[1]
+            values = (settings.velocity, settings.acceleration, settings.max_travel,
+                      settings.home_offset)
+        self._request_id = (self._request_id + 1) & 0xFFFFFFFF
+        rid = self._request_id
+        result = self._exchange(dp.StreamCommand(rid, code, direction, values),
+                                lambda m: isinstance(m, dp.StreamResult)
+                                and m.request_id == rid, dp.COMMAND_NAMES[code])
+        if result.result != dp.RESULT_OK:
+            raise DeviceLinkError(f'{dp.COMMAND_NAMES[code]} refused by the device: '
+                                  f'{dp.RESULT_NAMES.get(result.result, result.result)}'
+                                  f'{": " + result.text if result.text else ""}')
+        return int(result.value)
+
+    def keepalive(self) -> None:
+        """Answer the newest batch with a HEARTBEAT if nothing else did (liveness, lockstep)."""
+        if not self._sent_since_batch and self.link.connected:
+            self._send(dp.Heartbeat())
+
+    def receive(self, timeout: float) -> list[DeviceBatch]:
+        """Return the batches that arrived, waiting up to ``timeout`` s for the first."""
+        out = []
+        frames, self._pending = self._pending, []
+        if not frames and self.link.connected:
+            frame = self._frame(timeout)
+            if frame is not None:
+                frames.append(frame)
+        while self.link.connected:
+            frame = self._frame(0.0)
+            if frame is None:
+                break
+            frames.append(frame)
+        for frame in frames:
+            m = frame.message
+            if self._armed_at_seq is not None and dp.seq_gap(self._armed_at_seq,
+                                                             frame.seq) < 0:
+                continue      # sent before the ARM took effect
+            n = m.count
+            state = _STREAM_STATES[m.stream_state]
+            self.state = state
+            fault = ''
+            if m.fault_code != dp.FAULT_NONE:
+                fault = fault_reason(m.fault_code, m.status, self._fault_text)
+            out.append(DeviceBatch(
+                m.batch_seq, m.first_tick, np.array(m.position[:n]),
+                np.array(m.setpoint[:n]), np.array(m.extender_signal[:n]),
+                np.array(m.clamp_signal[:n]), np.array(m.engaged_clamp[:n], dtype=np.uint8),
+                np.array(m.mode[:n], dtype=np.uint8), state=state, fault=fault,
+                buffer_end_tick=m.buffer_end_tick, last_block_seq=m.last_block_seq,
+                homed=bool(m.loop_flags & dp.LOOP_HOMED),
+                homing_phase=_HOMING_PHASES[m.homing_phase],
+                index_position=m.homing_index_position, homing_id=m.homing_id,
+                switch_count=m.switch_count, late_blocks=m.late_blocks,
+                duplicate_blocks=m.duplicate_blocks, refused_blocks=m.refused_blocks,
+                foreign_blocks=m.foreign_frames, underruns=m.underruns,
+                lateness=m.lateness_us * 1e-6))
+        if out:
+            self._sent_since_batch = False
+            self.link.last_tick = out[-1].last_tick
+        return out
+
+    def diagnostics(self) -> dict[str, str]:
+        """Return the link's figures for ``/diagnostics``."""
+        link = self.link
+        out = {f'link {k.replace("_", " ")}': str(v)
+               for k, v in link.counters.as_dict().items()}
+        if link.info is not None:
+            i = link.info
+            out.update({'device': f'{i.host}:{i.port} id {i.device_id} firmware {i.firmware}',
+                        'device boot id': f'{i.boot_id:#010x}'})
+        out['device stream state'] = self.state
+        if self.notice:
+            out['notice'] = self.notice
+        return out
+
+    # -- frames ------------------------------------------------------------------------
+    def _send(self, message) -> None:
+        self.link._send(message)
+        self._sent_since_batch = True
+        self._last_sent = self.link.clock()
+
+    def _frame(self, timeout: float):
+        """One SAMPLE_BATCH frame of the session, or None; FAULT frames keep their reason."""
+        link = self.link
+        deadline = link.clock() + timeout
+        while True:
+            frame = link._receive_frame(max(0.0, deadline - link.clock()))
+            if frame is None:
+                return None
+            if isinstance(frame.message, dp.SampleBatch):
+                link.counters.samples += 1
+                return frame
+            if isinstance(frame.message, dp.Fault):
+                self._fault_text = frame.message.text
+            if link.clock() >= deadline:
+                return None
+
+    def _exchange(self, message, matches, name: str):
+        """Send ``message`` until an answer that ``matches`` arrives; keep the batches."""
+        link = self.link
+        if not link.connected:
+            raise DeviceLinkError(f'{name}: not connected to the device')
+        timeout = link.connect_timeout
+        deadline = link.clock() + timeout
+        next_send = 0.0
+        while True:
+            now = link.clock()
+            if now >= deadline:
+                raise DeviceLinkError(f'{name}: no answer from the device at {link.host}:'
+                                      f'{link.port} within {timeout:g} s')
+            if now >= next_send:
+                self._send(message)
+                next_send = now + REQUEST_RETRY
+            frame = link._receive_frame(min(next_send, deadline) - now)
+            if frame is None:
+                continue
+            if isinstance(frame.message, dp.SampleBatch):
+                self._pending.append(frame)
+            elif isinstance(frame.message, dp.Fault):
+                self._fault_text = frame.message.text
+            elif matches(frame.message):
+                return frame.message

@@ -37,7 +37,8 @@ def test_the_registry_finds_the_device_backend_and_its_startup_settings():
     assert load_backend('device') is DeviceBackend
     params = DeviceBackend.parameters
     assert set(params) == {'host', 'port', 'channel', 'watchdog_timeout', 'connect_timeout',
-                           'sample_timeout'}
+                           'sample_timeout', 'control', 'stream_lookahead', 'link_timeout',
+                           'hold_timeout'}
     assert all(isinstance(p, BackendParameter) and not p.live for p in params.values())
 
 
@@ -125,3 +126,10 @@ def test_a_device_of_another_rate_fails_configure_with_the_remedy():
         assert backend.lifecycle_state == 'unconfigured' and not backend.link.connected
     finally:
         device.sock.close()
+
+
+def test_control_says_who_closes_the_loop_and_refuses_anything_else():
+    assert DeviceBackend.streams({}) is True               # the default: the device
+    assert DeviceBackend.streams({'control': 'host'}) is False
+    with pytest.raises(ParameterError, match='device.control must be one of device, host'):
+        DeviceBackend.streams({'control': 'Device'})
