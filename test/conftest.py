@@ -26,10 +26,26 @@ from support.processes import assert_exited_cleanly, child_env, kill  # noqa: E4
 # the package's loopback profile whatever the developer's shell names: tests never leave
 # this machine (docs/network.md)
 configure_dds(override=True)
-if os.environ.get('PIEZOWORM_TEST_DOMAIN_ID'):
-    os.environ['ROS_DOMAIN_ID'] = str(int(os.environ['PIEZOWORM_TEST_DOMAIN_ID']))
-else:
-    os.environ['ROS_DOMAIN_ID'] = str(os.getpid() % 100 + 1)  # 1..100
+
+
+def _test_domain_id() -> int:
+    """
+    The run's domain (``PIEZOWORM_TEST_DOMAIN_ID``, else from the pid), one more per xdist worker.
+
+    Workers inherit the controller's domain; each moves to its own, so the nodes of parallel
+    modules (fixed names: x, y, stage) never meet.
+    """
+    base = os.environ.get('PIEZOWORM_TEST_DOMAIN_ID')
+    domain = int(base) if base else os.getpid() % 100 + 1         # 1..100
+    worker = os.environ.get('PYTEST_XDIST_WORKER', '')           # 'gw0', 'gw1', ...
+    if worker.startswith('gw'):
+        domain += 1 + int(worker[2:])
+    if not 0 <= domain <= 232:                                    # Fast DDS' port range
+        raise pytest.UsageError(f'test domain id {domain} is outside 0..232')
+    return domain
+
+
+os.environ['ROS_DOMAIN_ID'] = str(_test_domain_id())
 os.environ['PIEZOWORM_TEST_DOMAIN_ID'] = os.environ['ROS_DOMAIN_ID']  # children: same domain
 
 # a module of the same name imported first (a plugin, an installed package) would stand in
