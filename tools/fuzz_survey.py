@@ -297,8 +297,10 @@ def main(argv=None) -> int:
     parser.add_argument('--seed', type=int, default=1)
     parser.add_argument('--run', type=float, default=1.0,
                         help='s an accepted goal runs before it is stopped')
+    parser.add_argument('--ready-timeout', type=float, default=180.0,
+                        help='s a node may take to start (numba compiles on first use)')
     args = parser.parse_args(argv)
-    nodes = stage_node_set(CONFIG)
+    nodes = stage_node_set(CONFIG, ready_timeout=args.ready_timeout)
     counts: Counter = Counter()
     notes = []
     fuzzer = None

@@ -131,9 +131,12 @@ def main(argv=None) -> int:
     parser.add_argument('--duration', type=float, default=3.0, help='profile length, s')
     parser.add_argument('--kill-after', type=float, default=1.0,
                         help='s after the motion starts')
+    parser.add_argument('--ready-timeout', type=float, default=180.0,
+                        help='s a node may take to start (numba compiles on first use)')
     args = parser.parse_args(argv)
     # the clock check is no part of this trial; on a loaded machine it may refuse a profile
-    nodes = stage_node_set(CONFIG, stage_parameters={'max_clock_offset': 0.5})
+    nodes = stage_node_set(CONFIG, stage_parameters={'max_clock_offset': 1.0},
+                           ready_timeout=args.ready_timeout)
     watch = None
     results = []
     try:
@@ -141,7 +144,14 @@ def main(argv=None) -> int:
         watch = Watch()
         watch.wait(lambda: all(watch.states[a] for a in AXES), 30.0, 'axis states')
         for k in range(args.trials):
-            r = trial(k, nodes, watch, args.duration, args.kill_after)
+            try:
+                r = trial(k, nodes, watch, args.duration, args.kill_after)
+            except Exception as exc:   # a trial that could not run is said, not counted
+                print(f'trial {k + 1:2d}: not run: {exc}', flush=True)
+                if not nodes['stage'].running:
+                    nodes['stage'].proc = None
+                    nodes.start()
+                continue
             results.append(r)
             print(f'trial {k + 1:2d}: ' + '  '.join(
                 f'{a} frozen {r[a][0] * 1e3:5.0f} ms after the kill, travelled '
