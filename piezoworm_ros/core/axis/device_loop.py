@@ -102,7 +102,8 @@ class StreamingLoop:
         How far ahead of the device's tick (as the clock model puts it) a command takes
         effect: a block whose first tick the device has passed is never applied (s).
     resend_after : float
-        A block not acknowledged this long after it was sent is sent again (s).
+        A block not acknowledged this long after it was sent is sent again (s); sooner when
+        the device refused a block after it (a hole in its queue: a block was lost).
     batch_timeout : float
         No batch for this long faults the axis (link lost, s).
     link_timeout, hold_timeout : float
@@ -121,7 +122,7 @@ class StreamingLoop:
     def __init__(self, transport: StreamTransport, params: AxisParameters,
                  limits: LoopLimits, name: str = 'axis', lookahead: float = 0.05,
                  block_ticks: int = 50, batch_ticks: int = 10, splice_margin: float = 3e-3,
-                 resend_after: float = 4e-3, batch_timeout: float = 0.02,
+                 resend_after: float = 0.02, batch_timeout: float = 0.1,
                  link_timeout: float = 0.05, hold_timeout: float = 1.0,
                  require_homing: bool = False, sample_memory: float = 2.0,
                  clock: Callable[[], float] = time.monotonic,
@@ -164,6 +165,7 @@ class StreamingLoop:
         self._marks: list[tuple[int, ReferenceGenerator]] = []   # state at block starts
         self._modes: list[tuple[int, int]] = []       # (tick, reference mode from it on)
         self._unacked: list[list] = []                # [block, last sent]
+        self._refused = 0              # the device's count of refused blocks, as last seen
         self._tick = -1                # the newest tick a batch reported
         self._tick_base = 0            # device tick of stream index index_offset
         self._index_offset = 0
@@ -464,9 +466,16 @@ class StreamingLoop:
 
     def _top_up(self, now: float) -> None:
         """Resend what is overdue, then send blocks until ``lookahead`` is queued."""
+        refused = self._last.refused_blocks if self._last is not None else 0
+        # a refusal is a hole in the device's queue: the blocks after the last one applied
+        # go again, once each per batch period at most
+        lost = refused != self._refused
+        self._refused = refused
+        soon = self.ts * self.batch_ticks
         for entry in self._unacked:
             block, sent = entry
-            if now - sent >= self.resend_after and block.first_tick > self._tick:
+            due = now - sent >= (soon if lost else self.resend_after)
+            if due and block.first_tick > self._tick:
                 self.transport.send_block(block)
                 entry[1] = now
                 self.counters.resent_blocks += 1

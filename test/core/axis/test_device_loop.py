@@ -70,6 +70,9 @@ class FakeDevice:
         self.events = []
         self.counts = {'late': 0, 'duplicate': 0, 'underruns': 0}
         self.drop_block = lambda block: False
+        self.apply_delay = 0.0                # s a block takes to reach the device
+        self.ack_lag = 0                      # batches the acknowledgements lag behind
+        self.acks = []
         self.drop_batch = lambda seq: False
         self.silent = False
         self.armed = False
@@ -102,7 +105,7 @@ class FakeDevice:
     def send_block(self, block):
         self.sent.append(block)
         if not self.drop_block(block):
-            self.inbox.append(block)
+            self.inbox.append((self.clock.t + self.apply_delay, block))
 
     def command(self, name, *args):
         self.last_frame = self.clock.t
@@ -152,13 +155,14 @@ class FakeDevice:
             self._batch()
 
     def _apply(self):
-        for block in self.inbox:
+        arrived = [b for t, b in self.inbox if t <= self.clock.t]
+        self.inbox = [(t, b) for t, b in self.inbox if t > self.clock.t]
+        for block in arrived:
             self.last_frame = self.clock.t
             if block.seq <= self.applied or block.seq in self.waiting:
                 self.counts['duplicate'] += 1
                 continue
             self.waiting[block.seq] = block
-        self.inbox = []
         while self.applied + 1 in self.waiting:
             block = self.waiting.pop(self.applied + 1)
             self.applied = block.seq
@@ -176,6 +180,10 @@ class FakeDevice:
             end = block.first_tick + n - 1
             self.buffer_end = end if block.replace else max(self.buffer_end, end)
             self.state = st.STREAMING
+
+    def _ack(self):
+        self.acks.append(self.applied)
+        return self.acks[max(0, len(self.acks) - 1 - self.ack_lag)]
 
     def _batch(self):
         now = self.t0 + self.tick * TS
@@ -207,7 +215,7 @@ class FakeDevice:
             block.setpoint, block.extender_signal, block.clamp_signal, block.engaged_clamp,
             block.mode, state=self.state,
             fault=snap.fault if self.state not in st.STREAM_FAULTS else '',
-            buffer_end_tick=self.buffer_end, last_block_seq=self.applied, homed=snap.homed,
+            buffer_end_tick=self.buffer_end, last_block_seq=self._ack(), homed=snap.homed,
             homing_phase=homing.phase if homing is not None else '',
             homing_id=homing.homing_id if homing is not None else 0,
             index_position=homing.index_position if homing is not None else math.nan,
@@ -322,9 +330,19 @@ def test_lost_blocks_are_resent_and_the_device_never_runs_dry():
     loop.move_to(100e-6)
     assert serve(loop, 1.0, lambda s: s.move_settled)
     assert dropped == {20, 21, 22, 23}
-    assert loop.counters.resent_blocks >= 4
+    assert 4 <= loop.counters.resent_blocks <= 4 + 10
     assert device.counts['underruns'] == 0 and device.counts['late'] == 0
     assert not loop.snapshot().fault
+
+
+def test_blocks_acknowledged_late_are_not_resent():
+    loop, device, _ = make()
+    device.apply_delay = 1e-3             # slow paths both ways, nothing lost
+    device.ack_lag = 8
+    loop.move_to(100e-6)
+    assert serve(loop, 1.0, lambda s: s.move_settled)
+    assert loop.counters.resent_blocks == 0 and device.counts['duplicate'] == 0
+    assert device.counts['underruns'] == 0 and device.counts['late'] == 0
 
 
 def test_lost_batches_are_gaps_counted_and_marked():
@@ -400,8 +418,10 @@ def test_a_silent_device_faults_the_axis_with_the_reason():
     loop, device, _ = make()
     serve(loop, 0.05)
     device.silent = True
-    serve(loop, 0.03)
-    assert 'no sample batch from the device for 20 ms' in loop.snapshot().fault
+    serve(loop, 0.09)
+    assert not loop.snapshot().fault      # a hiccup of the link: the device streams on
+    serve(loop, 0.02)
+    assert 'no sample batch from the device for 100 ms' in loop.snapshot().fault
 
 
 def test_bad_commands_are_refused_before_they_reach_the_device():
