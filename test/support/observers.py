@@ -178,12 +178,13 @@ class StageObserver:
             parameter_overrides=[Parameter('use_sim_time', value=use_sim_time)])
         self.lock = threading.Lock()
         self.axis = {'x': [], 'y': []}
+        self.arrivals = {'x': [], 'y': []}     # time.monotonic() of each axis state's arrival
         self.stage = []
         self.diagnostics = []
         qos = QoSProfile(depth=200, reliability=ReliabilityPolicy.BEST_EFFORT)
         for a in ('x', 'y'):
             self.node.create_subscription(AxisState, f'/{a}/state',
-                                          lambda m, a=a: self._add(self.axis[a], m), qos)
+                                          lambda m, a=a: self._on_axis_state(a, m), qos)
         self.node.create_subscription(StageState, '/stage/state',
                                       lambda m: self._add(self.stage, m), 50)
         self.node.create_subscription(DiagnosticArray, '/diagnostics', self._on_diag, 50)
@@ -199,6 +200,10 @@ class StageObserver:
 
     def _on_diag(self, msg):
         self._add(self.diagnostics, msg)
+
+    def _on_axis_state(self, axis, msg):
+        self._add(self.arrivals[axis], time.monotonic())
+        self._add(self.axis[axis], msg)
 
     def _add(self, store, msg):
         with self.lock:
