@@ -30,7 +30,7 @@ configure_dds(override=True)
 
 def _test_domain_id() -> int:
     """
-    The run's domain (``PIEZOWORM_TEST_DOMAIN_ID``, else from the pid), one more per xdist worker.
+    Return the run's domain (``PIEZOWORM_TEST_DOMAIN_ID`` or from the pid), +1 per xdist worker.
 
     Workers inherit the controller's domain; each moves to its own, so the nodes of parallel
     modules (fixed names: x, y, stage) never meet.
