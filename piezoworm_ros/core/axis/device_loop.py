@@ -204,7 +204,6 @@ class StreamingLoop:
                 raise BackendError(f'axis {self.name}: no sample batch from the device '
                                    f'within {timeout:g} s of arming it')
             self._receive(min(0.01, timeout))
-        self.lifecycle_state = 'active'
         if not self._sup.fault:
             self._resync(self._last)
         if thread:
@@ -212,6 +211,7 @@ class StreamingLoop:
             self._thread = threading.Thread(target=self._run, name=f'stream_{self.name}',
                                             daemon=True)
             self._thread.start()
+        self.lifecycle_state = 'active'   # after the thread: active means it runs
 
     def stop(self, timeout: float = 1.0) -> None:
         """Stop streaming and disarm the device (its safe state: clamp 0 V)."""
@@ -456,13 +456,25 @@ class StreamingLoop:
 
     # ------------------------------------------------------------------ blocks out
     def _estimated_tick(self, now: float) -> float:
-        """Return the device's tick now by the clock model (never before the newest seen)."""
-        return max(float(self._tick), self.model.tick_at(now)) if self.model.ready else \
-            float(self._tick)
+        """
+        Return the device's tick now by the clock model.
+
+        Never before the newest tick seen, nor more than ``lookahead`` after it: a device
+        that stalls does not run ahead of what it reports by more than its queue.
+        """
+        seen = float(self._tick)
+        if not self.model.ready:
+            return seen
+        return min(max(seen, self.model.tick_at(now)), seen + self.lookahead_ticks)
 
     def _splice_tick(self, now: float) -> int:
-        """Return the first tick a command given now can take effect at."""
-        return int(math.ceil(self._estimated_tick(now))) + self.margin_ticks
+        """
+        Return the first tick a command given now can take effect at.
+
+        At most the first tick not sent yet: a replacement must join what the device holds.
+        """
+        tick = int(math.ceil(self._estimated_tick(now))) + self.margin_ticks
+        return min(tick, self._next_tick) if self._streaming else tick
 
     def _top_up(self, now: float) -> None:
         """Resend what is overdue, then send blocks until ``lookahead`` is queued."""

@@ -297,7 +297,7 @@ def test_a_streamed_trajectory_reaches_the_device_tick_for_tick():
     np.testing.assert_allclose(block.setpoint[inside], expected, atol=1e-12)
     assert np.max(np.abs(block.error[inside])) < 1e-6
     assert len(ticks) >= len(block)
-    assert device.counts['late'] == 0 and loop.counters.replaced_from >= 2
+    assert device.counts['late'] == 0 and loop.counters.replaced_from == 1   # the splice
 
 
 def test_a_stop_replaces_what_was_streamed_from_the_tick_it_takes_effect():
