@@ -224,7 +224,8 @@ def node_set(args, device):
                                    + (['--clock'] if lockstep else []))
         parameters = dict(DEVICE_AXIS_PARAMETERS, **{
             'device.port': emulator.port, 'device.watchdog_timeout': args.watchdog,
-            'use_sim_time': lockstep})
+            # on the lockstep emulator's /clock: the per-tick mode; in real time it streams
+            'device.control': 'host' if lockstep else 'device', 'use_sim_time': lockstep})
         stage_parameters = {'use_sim_time': lockstep}
     if args.batch_period is not None:
         parameters = dict(parameters, batch_period=args.batch_period)

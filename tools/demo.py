@@ -76,7 +76,8 @@ SETTLE = 2.0  # s, wait after start-up before the first profile
 #: --backend device: the slides start 0.1 mm before the emulator's index mark (1 mm), and
 #: the search runs at 1 mm/s; the timeouts count wall-clock time (lockstep runs slower)
 DEVICE_START = 0.9e-3
-DEVICE_AXIS_PARAMETERS = {'backend': 'device', 'device.watchdog_timeout': 1.0,
+DEVICE_AXIS_PARAMETERS = {'backend': 'device', 'device.control': 'host',
+                          'device.watchdog_timeout': 1.0,
                           'device.sample_timeout': 1.0, 'device.connect_timeout': 1.0,
                           'homing_velocity': 1e-3, 'homing_range': 2e-3, 'use_sim_time': True}
 #: wall-clock time allowed per second of device time in lockstep, with a margin over the

@@ -5,7 +5,10 @@ axis_node: one piezoworm actuator under the composite controller, live.
 
 The node name is the axis name (joint name in ``/joint_states``, ``AxisState.axis``). The
 10 kHz loop (:class:`~piezoworm_ros.core.axis.loop.AxisLoop`) runs in a process of its own;
-the ROS side only exchanges commands and snapshots with it. With the simulated backend
+the ROS side only exchanges commands and snapshots with it. With ``backend: device`` and
+``device.control: device`` (the default) the device runs the loop and the node streams
+setpoints to it (:class:`~piezoworm_ros.core.axis.device_loop.StreamingLoop`, no loop
+process). With the simulated backend
 (``backend: sim``) the node starts enabled and holding the slide where it is (0 m).
 
 Interface (relative to the node): ``~/state`` (AxisState, ``state_rate_hz``),
@@ -27,6 +30,7 @@ import signal
 import sys
 import time
 
+from piezoworm_ros.core.axis.device_loop import StreamHandle, StreamingLoop
 from piezoworm_ros.core.axis.interface import CHUNK_QUEUE_DEPTH, MODE_DISABLED, MODE_TRACKING
 from piezoworm_ros.core.axis.limits import LoopLimits
 from piezoworm_ros.core.axis.loop import Snapshot
@@ -106,7 +110,7 @@ class AxisNode(LifecycleNode):
         self._stream_cb = MutuallyExclusiveCallbackGroup()
         self._declare()
         self.axis_params, self.limits = self._startup_config()
-        self._process: LoopProcess | None = None
+        self._process: LoopProcess | StreamHandle | None = None
         self.loop = _NoLoop('axis node is unconfigured (lifecycle); configure and activate it')
         self.backend: RemoteBackend | None = None
         self.add_on_set_parameters_callback(self._on_set_parameters)
@@ -170,6 +174,13 @@ class AxisNode(LifecycleNode):
 
     def on_configure(self, state) -> TransitionCallbackReturn:
         """Start the loop process; it builds the backend, connects and handshakes."""
+        values = self._backend_values(node_values(self, self._schema))
+        streams = getattr(self._backend_cls, 'streams', None)
+        try:
+            if streams is not None and streams(values):
+                return self._configure_stream(values)
+        except PiezowormError as exc:
+            return self._fail('configure', exc)
         capacity = int(round(SAMPLE_MEMORY * self.axis_params.sample_rate))
         process = LoopProcess(self.axis, capacity)
         try:
@@ -183,6 +194,19 @@ class AxisNode(LifecycleNode):
         loop = RemoteLoop(process, self.limits)
         loop.accepting = False
         self.loop = loop
+        return TransitionCallbackReturn.SUCCESS
+
+    def _configure_stream(self, values: dict) -> TransitionCallbackReturn:
+        """Stream to a device that closes the loop (no loop process): connect and handshake."""
+        cls = self._backend_cls
+        loop = StreamingLoop(cls.stream_transport(values, self.axis, self.axis_params),
+                             self.axis_params, self.limits, name=self.axis,
+                             require_homing=bool(self._param('require_homing')),
+                             sample_memory=SAMPLE_MEMORY, **cls.stream_options(values))
+        loop.configure()   # the handshake; raises with the reason
+        loop.accepting = False
+        handle = StreamHandle(loop)
+        self._process, self.backend, self.loop = handle, handle, loop
         return TransitionCallbackReturn.SUCCESS
 
     def on_activate(self, state) -> TransitionCallbackReturn:
@@ -296,7 +320,7 @@ class AxisNode(LifecycleNode):
 
     # ------------------------------------------------------------------ for the outputs, actions
     @property
-    def process(self) -> LoopProcess | None:
+    def process(self) -> LoopProcess | StreamHandle | None:
         """Return the handle of the loop process; None while unconfigured."""
         return self._process
 

@@ -65,7 +65,8 @@ def start_node_on_emulator():
     assert EMULATOR, 'piezoworm_device_emulator is not installed (make setup)'
     emu = EmulatorProcess(['--pace', 'lockstep', '--channels', 'x,y'], executable=EMULATOR)
     cmd = [str(AXIS_NODE), '--ros-args', '-r', '__node:=x', '-p', 'backend:=device',
-           '-p', f'device.port:={emu.port}', '-p', f'device.watchdog_timeout:={WATCHDOG}',
+           '-p', 'device.control:=host', '-p', f'device.port:={emu.port}',
+           '-p', f'device.watchdog_timeout:={WATCHDOG}',
            '-p', 'device.sample_timeout:=1.0',
            '-p', 'require_homing:=false']   # it drives the unhomed axis (homing: its own test)
     node = subprocess.Popen(cmd, env=child_env({'PYTHONUNBUFFERED': '1'}),

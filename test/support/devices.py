@@ -76,7 +76,8 @@ def _call(fn):
 
 
 def axis_parameters(port):
-    """Return an axis node's parameters on the emulator at ``port``, for homing near START."""
-    return {'backend': 'device', 'device.port': port, 'device.watchdog_timeout': 1.0,
+    """Return per-tick (control host) axis parameters on the emulator at ``port``, near START."""
+    return {'backend': 'device', 'device.port': port, 'device.control': 'host',
+            'device.watchdog_timeout': 1.0,
             'device.sample_timeout': 1.0, 'device.connect_timeout': 1.0,
             'homing_velocity': 1e-3, 'homing_range': 2e-3}
