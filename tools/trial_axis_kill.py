@@ -24,6 +24,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 import numpy as np  # noqa: E402
+from piezoworm_interfaces.msg import AxisState  # noqa: E402
 from piezoworm_ros.lab.client import StageClient, StageClientError  # noqa: E402
 from piezoworm_ros.lab.launch_free import stage_node_set  # noqa: E402
 
@@ -84,29 +85,46 @@ def trial(nodes, client: StageClient, k: int, args) -> tuple[float, str]:
     return took, text
 
 
-def restart_x(nodes, client: StageClient) -> None:
+def restart_x(nodes, client: StageClient) -> bool:
     """
     Start x again, wait until the stage holds with it, and move x by 1 um and back.
 
     The stage's stop before a job reaches the new x only once discovery has matched the
     stage's writer with the new node's reader: the moves (tried up to 5 times) show the
-    channel up before the next trial.
+    channel up before the next trial. Returns whether one succeeded.
     """
     nodes['x'].proc.wait(5.0)
     nodes['x'].start()
     nodes['x'].wait_ready(nodes.ready_timeout)
     client.wait_ready(WAIT)
+    deadline = time.monotonic() + WAIT    # its first states come before it is active
+    while client.state().axes['x'].mode != AxisState.MODE_HOLDING:
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.05)
     for attempt in range(5):
         snap = client.state()
         x0, y0 = snap.axes['x'].setpoint, snap.axes['y'].setpoint
         try:
             client.move_to(x0 + 1e-6, y0)
             client.move_to(x0, y0)
-            return
+            return True
         except StageClientError as exc:
             print(f'  x restarted, warm-up move {attempt + 1} failed: {exc}', flush=True)
             client.wait_ready(WAIT)
-    raise RuntimeError('the restarted x takes no move from the stage')
+            time.sleep(1.0)
+    return False
+
+
+def start_nodes(log_dir: Path):
+    """Start x, y and the stage (a loaded machine starts a node slowly: 120 s each)."""
+    nodes = stage_node_set(CONFIG, log_dir=log_dir, ready_timeout=120.0)
+    try:
+        nodes.start()
+    except Exception:
+        nodes.stop()
+        raise
+    return nodes
 
 
 def main(argv=None) -> int:
@@ -121,11 +139,10 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
 
     log_dir = Path(tempfile.mkdtemp(prefix='trial_axis_kill_'))
-    nodes = stage_node_set(CONFIG, log_dir=log_dir, ready_timeout=120.0)
+    nodes = start_nodes(log_dir)
     client = None
-    took, bad, skipped = [], [], []
+    took, bad, skipped, fresh = [], [], [], 0
     try:
-        nodes.start()
         client = StageClient(timeout=WAIT, node_name='trial_axis_kill')
         client.wait_ready(WAIT)
         for k in range(args.trials):
@@ -141,7 +158,13 @@ def main(argv=None) -> int:
             if not named or seconds > args.limit:
                 bad.append(k)
             print(f'trial {k + 1}/{args.trials}: {seconds * 1e3:.0f} ms, {text}', flush=True)
-            restart_x(nodes, client)
+            if not restart_x(nodes, client):
+                # the restarted x never took the stage's stops: a fresh set of nodes
+                fresh += 1
+                print('  the stage and y restarted too', flush=True)
+                nodes.stop()
+                nodes = start_nodes(log_dir / f'fresh_{fresh}')
+                client.wait_ready(WAIT)
     finally:
         if client is not None:
             client.close()
@@ -156,7 +179,8 @@ def main(argv=None) -> int:
           f'p90 {np.percentile(a, 90):.0f} ms, max {a.max():.0f} ms; '
           f'{within}/{len(took)} within {args.limit * 1e3:.0f} ms; '
           f'{len(took) - len(bad)}/{len(took)} within it and naming x; '
-          f'{len(skipped)} profiles did not start (logs: {log_dir})')
+          f'{len(skipped)} profiles did not start; {fresh} times the restarted x took no '
+          f'stop and every node was restarted (logs: {log_dir})')
     return 0 if not bad and not skipped else 1
 
 
