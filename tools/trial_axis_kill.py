@@ -55,7 +55,8 @@ def trial(nodes, client: StageClient, k: int, args) -> tuple[float, str]:
     """
     Run one trial; (seconds from the kill to the result, its status and message).
 
-    nan seconds: the profile did not start moving, x was not killed (the message says why).
+    nan seconds: the profile was refused or did not start moving, x was not killed (the
+    message says why).
     """
     snap = client.state()
     x0, y0 = snap.axes['x'].setpoint, snap.axes['y'].setpoint
@@ -70,8 +71,10 @@ def trial(nodes, client: StageClient, k: int, args) -> tuple[float, str]:
         except StageClientError as exc:
             # a loaded machine delivers states late, and the stage refuses jobs until they
             # come on time again: the trial waits for that, as a lab script would
-            if 'clock offset' not in str(exc) or time.monotonic() > deadline:
+            if 'clock offset' not in str(exc):
                 raise
+            if time.monotonic() > deadline:
+                return math.nan, f'refused for {WAIT:g} s: {exc}'
             time.sleep(0.5)
     if not moving(client, 'y', y0, 5e-6, 10.0):
         res = outcome(job, 10.0)
