@@ -4,6 +4,7 @@ Benchmark (not a test): two axes over the emulated I/O device, and the fault fig
 
     source env.sh && python tools/bench_device_link.py [--seconds 60] [--pace realtime]
     source env.sh && python tools/bench_device_link.py --faults        (or: make bench-device)
+    source env.sh && python tools/bench_device_link.py --streaming [--seconds 30]
 
 Default run: starts ``piezoworm_device_emulator --channels x,y`` and one host process per
 axis, each running the axis loop (``AxisLoop``) on ``DeviceBackend`` in a process of its
@@ -19,13 +20,20 @@ while moving (watchdog trip after the last command, slide drift in the second af
 device killed (time to the axis fault, then ``reset_fault`` after a restart: unhomed),
 5 % drop + 1 % corruption (counters, tracking), a 50 ms stall (fault, clamp 0 V), a
 different layout hash (the refusal). Everything binds to 127.0.0.1.
+
+``--streaming`` (protocol version 2): the emulator closes the loop of both channels and a
+scripted host in this process streams the mm circle to them ``--lookahead-ms`` ahead; it
+prints per axis the batches, lost batches, underruns, blocks not applied, the emulator's
+lateness and the stream's bytes and frames per second each way, and the emulator's CPU.
 """
 import argparse
 import json
 import math
 import os
+import select
 import shutil
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -35,6 +43,7 @@ from piezoworm_ros.core.axis.interface import MODE_FAULT
 from piezoworm_ros.core.axis.limits import LoopLimits
 from piezoworm_ros.core.axis.loop import AxisLoop
 from piezoworm_ros.core.backends.device import DeviceBackend
+from piezoworm_ros.core.device import protocol as dp
 from piezoworm_ros.core.errors import BackendError, PiezowormError
 from piezoworm_ros.core.model.params import AxisParameters
 from piezoworm_ros.core.planning.paper_profiles import regime_profile
@@ -312,6 +321,182 @@ def fault_hash(args):
         emu.stop()
 
 
+# ----------------------------------------------------------------------------- version 2
+
+class StreamHost:
+    """A minimal scripted streaming host for one channel (protocol version 2, no ROS)."""
+
+    def __init__(self, port, channel, index, lookahead_ticks):
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(('127.0.0.1', 0))
+        self.sock.connect(('127.0.0.1', port))
+        self.sock.setblocking(False)
+        self.channel, self.index = channel, index
+        self.lookahead = lookahead_ticks
+        self.seq = self.ack = self.token = 0
+        self.rx_bytes = self.tx_bytes = self.rx_frames = self.tx_frames = 0
+        self.batches = 0
+        self.lost = 0
+        self.last_batch_seq = None
+        self.last = None
+        self.max_lateness_us = 0
+        self.blocks = {}            # block_seq -> (first_tick, positions, flags, sent at)
+        self.block_seq = 0
+        self.sent_end = -1          # last tick sent
+        self.profile = None
+        self.last_send = 0.0
+
+    def send(self, message):
+        self.seq += 1
+        tick = self.last.first_tick if self.last else 0
+        data = dp.encode(dp.Frame(message, self.index, self.token, self.seq, self.ack, tick))
+        self.sock.send(data)
+        self.last_send = time.monotonic()
+        self.tx_bytes += len(data)
+        self.tx_frames += 1
+
+    def receive(self):
+        out = []
+        while True:
+            try:
+                data = self.sock.recv(2048)
+            except BlockingIOError:
+                return out
+            frame = dp.decode_or_none(dp.decode, data, lambda crc: None)
+            if frame is None:
+                continue
+            self.rx_bytes += len(data)
+            self.rx_frames += 1
+            self.ack = frame.seq
+            if isinstance(frame.message, dp.SampleBatch):
+                self._batch(frame.message)
+            out.append(frame)
+
+    def _batch(self, b):
+        if self.last_batch_seq is not None and dp.seq_gap(self.last_batch_seq, b.batch_seq) > 0:
+            self.lost += dp.seq_gap(self.last_batch_seq, b.batch_seq)
+        self.last_batch_seq = b.batch_seq
+        self.last = b
+        self.batches += 1
+        self.max_lateness_us = max(self.max_lateness_us, b.lateness_us)
+
+    def request(self, message, answer_type, timeout=5.0):
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            self.send(message)
+            end = time.monotonic() + 0.05
+            while time.monotonic() < end:
+                select.select([self.sock], [], [], 0.01)
+                for f in self.receive():
+                    if isinstance(f.message, answer_type):
+                        return f
+        raise RuntimeError(f'{self.channel}: no answer to {type(message).__name__}')
+
+    def start(self):
+        self.token = 0
+        ack = self.request(dp.Hello(dp.PROTOCOL_VERSION, 0, dp.LAYOUT_HASH, 1, self.channel),
+                           dp.HelloAck)
+        self.token = ack.session
+        self.index = ack.channel
+        result = self.request(dp.StreamConfig(), dp.StreamConfigAck).message
+        assert result.result == dp.RESULT_OK, result
+        self.request(dp.ClearFault(), dp.Reply)
+        assert self.request(dp.Arm(), dp.Reply).message.result == dp.RESULT_OK
+        while self.last is None or self.last.stream_state != dp.STREAM_IDLE:
+            select.select([self.sock], [], [], 0.01)
+            self.receive()
+
+    def plan(self, times, positions, rate):
+        """Put the profile on the tick grid, 60 ms after the last batch, from the hold."""
+        b = self.last
+        held = b.setpoint[b.count - 1]
+        n = int(times[-1] * rate)
+        self.first_tick = b.first_tick + b.count + 600
+        self.profile = held + np.interp(np.arange(n) / rate, times, positions) - positions[0]
+        self.sent_end = self.first_tick - 1
+
+    def pump(self):
+        """Keep the lookahead queued; resend what the device did not take."""
+        b = self.last
+        if b is None or self.profile is None:
+            return
+        now = time.monotonic()
+        for seq in [q for q in self.blocks if q > b.last_block_seq][:4]:
+            first, pos, flags, sent = self.blocks[seq]
+            if now - sent > 0.02 and first > b.first_tick + b.count + 20:
+                # not applied 20 ms after sending: lost (or refused after a loss), resent
+                self.blocks[seq] = (first, pos, flags, now)
+                self.send(dp.setpoint_block(seq, first, pos, flags))
+        if now - self.last_send > 0.01:
+            self.send(dp.Heartbeat())       # the link stays alive between blocks
+        horizon = b.first_tick + b.count - 1 + self.lookahead
+        end = self.first_tick + len(self.profile) - 1
+        while self.sent_end < min(horizon, end):
+            first = self.sent_end + 1
+            i = first - self.first_tick
+            pos = self.profile[i:i + dp.BLOCK_TICKS]
+            flags = dp.BLOCK_END if first + len(pos) - 1 >= end else 0
+            self.block_seq += 1
+            self.blocks[self.block_seq] = (first, pos, flags, time.monotonic())
+            self.send(dp.setpoint_block(self.block_seq, first, pos, flags))
+            self.sent_end = first + len(pos) - 1
+        for s in [s for s in self.blocks if s < b.last_block_seq - 50]:
+            del self.blocks[s]
+
+
+def bench_streaming(args):
+    """Run two streaming channels in realtime: emulator CPU and lateness, bytes per second."""
+    emu = EmulatorProcess(['--channels', 'x,y', '--pace', args.pace], executable=EMULATOR)
+    rate = 10_000.0
+    try:
+        hosts = [StreamHost(emu.port, name, i, int(args.lookahead_ms * rate / 1e3))
+                 for i, name in enumerate(('x', 'y'))]
+        for h in hosts:
+            h.start()
+        for h, axis in zip(hosts, ('x', 'y')):
+            times, positions = circle(axis, args.seconds)
+            h.plan(times, positions, rate)
+        emu_pid = emu.proc.pid
+        cpu0, host0, w0 = cpu_seconds(emu_pid), time.process_time(), time.monotonic()
+        counts0 = [(h.rx_bytes, h.tx_bytes, h.rx_frames, h.tx_frames) for h in hosts]
+        while time.monotonic() - w0 < args.seconds:
+            select.select([h.sock for h in hosts], [], [], 0.002)
+            for h in hosts:
+                h.receive()
+                h.pump()
+        window = time.monotonic() - w0
+        cpu = (cpu_seconds(emu_pid) - cpu0) / window
+        host_cpu = (time.process_time() - host0) / window
+        report = {h.channel: emu.report(h.channel) for h in hosts}
+    finally:
+        emu.stop()
+    underruns = [e for e in emu.events if e['event'] == 'underrun']
+    holds = [e for e in emu.events if e['event'] in ('link_hold', 'safe_state', 'loop_fault')]
+    for e in holds[:4]:
+        print('  ', json.dumps(e)[:300])
+    slips = [e for e in emu.events if e['event'] == 'clock_slip']
+    print(f'\nstreaming device bench (protocol 2): pace {args.pace}, {window:.1f} s, mm circle '
+          f'on x and y, lookahead {args.lookahead_ms:g} ms (load average '
+          f'{os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs)')
+    print('axis  batches  lost  underruns  late/dup/refused blocks  max lateness  '
+          'rx B/s    tx B/s   rx fr/s  tx fr/s')
+    for h, c0 in zip(hosts, counts0):
+        b = h.last
+        print(f'{h.channel:<5} {h.batches:<8d} {h.lost:<5d} {b.underruns:<10d} '
+              f'{b.late_blocks}/{b.duplicate_blocks}/{b.refused_blocks:<18} '
+              f'{h.max_lateness_us / 1e3:<7.2f} ms   {(h.rx_bytes - c0[0]) / window:<9.0f} '
+              f'{(h.tx_bytes - c0[1]) / window:<8.0f} {(h.rx_frames - c0[2]) / window:<8.0f} '
+              f'{(h.tx_frames - c0[3]) / window:<8.0f}')
+    print(f'emulator CPU {cpu * 100:.0f} % of one core; clock slip '
+          f'{slips[-1]["total_ms"] if slips else 0.0:g} ms in {len(slips)} slips; '
+          f'{len(underruns)} underruns, {len(holds)} holds/faults; scripted host CPU '
+          f'{host_cpu * 100:.0f} %')
+    for name, r in report.items():
+        if r:
+            print(f'  {name}: {r.get("stream_state")}, max lateness {r.get("max_lateness_ms")} '
+                  f'ms, clock slip {r.get("clock_slip_ms")} ms')
+
+
 SCENARIOS = {'hash': fault_hash, 'device-kill': fault_device_kill,
              'lossy': fault_lossy_link, 'stall': fault_stall, 'host-kill': fault_host_kill}
 
@@ -322,6 +507,10 @@ def main():
     parser.add_argument('--pace', choices=('realtime', 'lockstep'), default='realtime')
     parser.add_argument('--watchdog-ms', type=float, default=2.0)
     parser.add_argument('--faults', action='store_true', help='run the fault scenarios')
+    parser.add_argument('--streaming', action='store_true',
+                        help='protocol 2: two channels streamed by a scripted host (no ROS)')
+    parser.add_argument('--lookahead-ms', type=float, default=50.0,
+                        help='with --streaming: setpoints queued ahead on the device, ms')
     parser.add_argument('--scenario', action='append', choices=sorted(SCENARIOS),
                         help='with --faults: only these scenarios (repeatable)')
     parser.add_argument('--host-axis', help=argparse.SUPPRESS)
@@ -331,6 +520,8 @@ def main():
         sys.exit('piezoworm_device_emulator is not installed: run make setup and source env.sh')
     if args.host_axis:
         host_main(args)
+    elif args.streaming:
+        bench_streaming(args)
     elif args.faults:
         for name in args.scenario or SCENARIOS:
             SCENARIOS[name](args)

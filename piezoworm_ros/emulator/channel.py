@@ -49,6 +49,9 @@ class Channel:
         self.last_seq_in = 0
         self.config: dp.Config | None = None
         self.armed = False
+        #: the streaming mode's state (:mod:`.streaming`; None: per-tick mode); a power-up
+        #: loses it with the zero the loop's homing set
+        self.stream = None
         self.fault = dp.FAULT_POWER_UP
         self.watchdog_tripped = False
         self.extender_out = self.safe_extender
@@ -65,6 +68,11 @@ class Channel:
         self.mark.rearm()
         self.index_count = 0
         self.last_latched = 0
+
+    @property
+    def ticking(self) -> bool:
+        """Armed in per-tick mode: a SAMPLE and a COMMAND every tick."""
+        return self.armed and self.stream is None
 
     def raw_count(self, noise: float) -> int:
         return int(math.floor((self.plant.slide_position + noise) / self.resolution + 0.5))

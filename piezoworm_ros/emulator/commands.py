@@ -4,8 +4,9 @@ The emulator's run-time commands: fault injection and reports, one command per l
 They come from stdin and from ``--at T:COMMAND`` and run between two ticks:
 ``drop RATE``, ``corrupt RATE``, ``duplicate RATE``, ``reorder RATE`` (each frame, either
 direction), ``delay MS`` (device -> host), ``stall MS``, ``silence MS`` (send nothing; 0 ends
-it), ``reboot``, ``amp_fault CH``, ``amp_ok CH``, ``stuck CH``, ``unstuck CH``, ``report``,
-``quit``. A command that does not parse is an ``error`` event, never an exit.
+it), ``starve CH MS`` (a streaming channel ignores the host's setpoint blocks, so its stream
+runs dry), ``reboot``, ``amp_fault CH``, ``amp_ok CH``, ``stuck CH``, ``unstuck CH``,
+``report``, ``quit``. A command that does not parse is an ``error`` event, never an exit.
 """
 
 from __future__ import annotations
@@ -17,6 +18,20 @@ from piezoworm_ros.core.device import protocol as dp
 from piezoworm_ros.core.errors import PiezowormError
 from piezoworm_ros.emulator.device import DeviceEmulator
 from piezoworm_ros.emulator.link import LinkFaults
+
+
+def _stream_report(ch, device: DeviceEmulator) -> dict:
+    """Return a streaming channel's state and counters for the ``report`` command."""
+    st = ch.stream
+    if st is None:
+        return {'mode': 'per-tick'}
+    return {'mode': 'streaming', 'stream_state': dp.STREAM_STATE_NAMES[st.state],
+            'buffer_end_tick': st.buffer_end_tick, 'last_block_seq': st.last_block_seq,
+            'late_blocks': st.late_blocks, 'duplicate_blocks': st.duplicate_blocks,
+            'refused_blocks': st.refused_blocks, 'underruns': st.underruns,
+            'starved_blocks': device.starved_blocks,
+            'max_lateness_ms': round(device.max_lateness * 1e3, 3),
+            'clock_slip_ms': round(device.clock_slip * 1e3, 3)}
 
 
 class CommandInterpreter:
@@ -78,6 +93,13 @@ class CommandInterpreter:
             ms = float(args[0])
             device.link.silence(now, ms * 1e-3)
             device.emit('silence', ms=ms)
+        elif name == 'starve':
+            ch = device.by_name[args[0]]
+            if ch.stream is None:
+                raise ValueError(f'channel {ch.name} is not in streaming mode')
+            ms = float(args[1])
+            ch.stream.starve_until = device.timer_now() + ms * 1e-3
+            device.emit('starve', channel=ch.name, ms=ms)
         elif name == 'reboot':
             device.reboot(now)
         elif name in ('amp_fault', 'amp_ok', 'stuck', 'unstuck'):
@@ -98,7 +120,8 @@ class CommandInterpreter:
                             velocity=ch.plant.slide_velocity, extender_signal=ch.extender_out,
                             clamp_signal=ch.clamp_out, clamp_voltage=ch.plant.clamp_voltage,
                             armed=ch.armed, fault=ch.fault, late_commands=ch.late,
-                            foreign_frames=ch.foreign, crc_errors=device.crc_errors)
+                            foreign_frames=ch.foreign, crc_errors=device.crc_errors,
+                            **_stream_report(ch, device))
         elif name == 'quit':
             device.stop()
         else:

@@ -20,7 +20,16 @@ goes out on every tick the clock asks for, before that tick's samples.
 Every event is one JSON object per line on stdout (``{"t": s, "tick": n, "event": ...}``):
 started, hello, configured, armed, disarmed, fault_cleared, watchdog_trip (with
 ``since_last_command_ms``), fault, late_commands, foreign_frames, bad_frames, reboot,
-stall, silence, overrun, injected, state, error, stopped.
+stall, silence, overrun, injected, state, error, stopped; in streaming mode also
+stream_configured, underrun, link_hold, safe_state, loop_fault, resumed, homing,
+stream_command, block_refused, late_blocks, duplicate_blocks, refused_blocks, starve,
+clock_slip.
+
+Streaming mode (:mod:`.streaming`): a channel configured with STREAM_CONFIG runs the core's
+AxisLoop on its plant; while no channel is armed per tick the device runs its ticks in
+chunks of whole batches (``realtime``: on the wall clock, catching up to
+:data:`MAX_STREAM_CATCH_UP` behind, then letting its tick clock slip; ``lockstep``: each
+batch once the hosts acknowledged the previous one).
 """
 
 from __future__ import annotations
@@ -41,6 +50,8 @@ from piezoworm_ros.core.model.params import AxisParameters
 from piezoworm_ros.core.simulation import DEFAULT_CARRIED_MASS, lower_axis_plant
 from piezoworm_ros.emulator.channel import Channel
 from piezoworm_ros.emulator.link import DeviceSocket, LinkFaults
+from piezoworm_ros.emulator.streaming import (BUFFER_TICKS, check_stream_config, ConfigRefused,
+                                              StreamChannel)
 
 DEFAULT_PORT = 47000
 HEARTBEAT_PERIOD = 0.1
@@ -48,7 +59,12 @@ LOCKSTEP_RESEND = 1e-3
 MAX_CATCH_UP = 0.01           # s of ticks run back to back before the emulator skips ahead
 EVENT_SUMMARY_PERIOD = 0.5    # s between late/foreign/bad frame summaries
 IDLE_WAKE = 1e-3              # s: with no channel armed the loop wakes this often
-FIRMWARE_VERSION = 0x010000
+FIRMWARE_VERSION = 0x020000
+#: s behind its clock a streaming emulator catches up by running batches back to back; beyond
+#: it the tick clock slips by the excess
+MAX_STREAM_CATCH_UP = 0.2
+#: stream states in which a lockstep device waits for the host's acknowledgement of a batch
+_FOLLOWING = (dp.STREAM_IDLE, dp.STREAM_STREAMING, dp.STREAM_HOMING)
 
 
 class TickClock(Protocol):
@@ -120,6 +136,9 @@ class DeviceEmulator:
         self.port = self.link.port
         self.crc_errors = 0
         self.bad_frames = 0
+        self.clock_slip = 0.0         # s the streaming tick clock slipped behind real time
+        self.max_lateness = 0.0       # s, the latest a batch ran behind its clock
+        self.starved_blocks = 0       # blocks ignored under the ``starve`` fault injection
         self._reported_bad = 0
         self._stop = False
         #: publishes the device time on /clock (``--clock``), or None
@@ -179,13 +198,22 @@ class DeviceEmulator:
                 poll(now)
             self._check_watchdogs(now)
             self.link.flush_delayed(now)
+            if self._streaming():
+                if self._stream_due(now):
+                    self._advance_stream(now)
+                    self._receive(0.0)
+                    continue
+                if self.pace == 'lockstep' and now - self.last_sample_sent >= LOCKSTEP_RESEND:
+                    self._resend_batches(now)
+                self._receive(max(0.0, min(self._stream_wait(now), 0.002)))
+                continue
             if self._tick_due(now):
                 self._advance_tick(now)
                 self._receive(0.0)      # even when behind: never starve the host's frames
                 continue
             if self.pace == 'lockstep' and now - self.last_sample_sent >= LOCKSTEP_RESEND:
                 self._resend_samples(now)
-            if not any(ch.armed for ch in self.channels):
+            if not any(ch.ticking for ch in self.channels):
                 # nothing streams: run the ticks in small bursts (frames still wake it)
                 wait = max(self._next_tick_time() - now, IDLE_WAKE)
             elif self.pace == 'realtime':
@@ -202,12 +230,12 @@ class DeviceEmulator:
 
     def _wall_paced(self) -> bool:
         """Ticks follow the wall clock: realtime, or lockstep with no channel armed."""
-        return self.pace == 'realtime' or not any(ch.armed for ch in self.channels)
+        return self.pace == 'realtime' or not any(ch.ticking for ch in self.channels)
 
     def _tick_due(self, now: float) -> bool:
         if self._wall_paced():
             return now >= self._next_tick_time()
-        return all(ch.commanded_tick == self.tick for ch in self.channels if ch.armed)
+        return all(ch.commanded_tick == self.tick for ch in self.channels if ch.ticking)
 
     def _advance_tick(self, now: float) -> None:
         behind = now - self._next_tick_time()
@@ -218,12 +246,15 @@ class DeviceEmulator:
             skipped = int(behind * self.sample_rate)
             for _ in range(min(skipped, 1000)):
                 for ch in self.channels:
-                    ch.step(self.sample_rate)
+                    if ch.stream is None:
+                        ch.step(self.sample_rate)
+            for ch in self.channels:
+                if ch.stream is not None:
+                    ch.stream.run(skipped)   # the loop's ticks stay the device's ticks
             self.tick += skipped
             if self.pace == 'realtime':
                 self.emit('overrun', skipped_ticks=skipped, behind_ms=round(behind * 1e3, 3))
-        for ch in self.channels:
-            ch.step(self.sample_rate)
+        self._step_channels(1)
         self.tick += 1
         self.tick_time = now
         if self.pace == 'lockstep':
@@ -232,13 +263,14 @@ class DeviceEmulator:
         if clock is not None and self.tick >= clock.next_tick:
             clock.publish(self.tick)     # before the tick's samples: never behind them
         for ch in self.channels:
-            if ch.armed:
+            if ch.ticking:
                 self._send_sample(ch)
+        self._after_stream_ticks(0.0)
         self.last_sample_sent = now
         if now >= self.next_heartbeat:
             self.next_heartbeat = now + HEARTBEAT_PERIOD
             for ch in self.channels:
-                if ch.token and not ch.armed:
+                if ch.token and not ch.armed and ch.stream is None:
                     self._send(ch, dp.Heartbeat(ch.status(), ch.fault, ch.late, ch.foreign,
                                                 self.crc_errors))
         if now >= self.next_summary:
@@ -255,7 +287,7 @@ class DeviceEmulator:
 
     def _resend_samples(self, now: float) -> None:
         for ch in self.channels:
-            if ch.armed and ch.commanded_tick != self.tick:
+            if ch.ticking and ch.commanded_tick != self.tick:
                 ch.seq_out = (ch.seq_out + 1) & 0xFFFFFFFF
                 # the same latched count: the tick has not changed
                 data = dp.encode_sample(ch.index, ch.token, ch.seq_out, ch.last_seq_in,
@@ -267,6 +299,13 @@ class DeviceEmulator:
 
     def _summaries(self) -> None:
         for ch in self.channels:
+            st = ch.stream
+            if st is not None:
+                for name, seen in st.reported.items():
+                    total = getattr(st, name)
+                    if total != seen:
+                        self.emit(name, channel=ch.name, new=total - seen, total=total)
+                        st.reported[name] = total
             if ch.late != ch.reported_late:
                 self.emit('late_commands', channel=ch.name, new=ch.late - ch.reported_late,
                           total=ch.late)
@@ -281,9 +320,28 @@ class DeviceEmulator:
             self._reported_bad = bad
 
     # -- watchdog and faults ---------------------------------------------------------
+    def timer_now(self) -> float:
+        """
+        Return the time the streaming timeouts count (s).
+
+        In realtime the device's own time, its ticks (a device's timers run on its clock,
+        and a late emulator is not the host's fault); in lockstep the wall clock, since the
+        ticks wait for the host.
+        """
+        return self.tick / self.sample_rate if self.pace == 'realtime' else self.clock()
+
     def _check_watchdogs(self, now: float) -> None:
+        timer = self.timer_now()
         for ch in self.channels:
-            if ch.armed and now - ch.last_command > ch.config.watchdog_timeout_us * 1e-6:
+            st = ch.stream
+            if st is not None and ch.armed and st.check_link(timer) == 'safe':
+                silent = timer - st.last_heard
+                self.latch_fault(ch, dp.FAULT_HOLD_TIMEOUT, value_us=int(silent * 1e6),
+                                 text='host silent: hold timeout',
+                                 silent_ms=round(silent * 1e3, 3),
+                                 hold_timeout_ms=st.config.hold_timeout_us / 1e3)
+        for ch in self.channels:
+            if ch.ticking and now - ch.last_command > ch.config.watchdog_timeout_us * 1e-6:
                 since = now - ch.last_command
                 self.latch_fault(ch, dp.FAULT_WATCHDOG, value_us=int(since * 1e6),
                                  text='no COMMAND within the watchdog timeout',
@@ -296,12 +354,18 @@ class DeviceEmulator:
         was_armed = ch.armed
         ch.armed = False
         ch.clamp_out = 0.0
-        ch.ramp = ch.config is not None and ch.config.safe_extender == dp.SAFE_EXTENDER_RAMP
+        if ch.stream is not None:
+            # the loop's own safe state: frozen extender, clamp 0 V
+            ch.stream.safe_state(text or dp.FAULT_NAMES[code])
+            event['stream_state'] = dp.STREAM_STATE_NAMES[ch.stream.state]
+        ch.ramp = ch.stream is None and ch.config is not None and \
+            ch.config.safe_extender == dp.SAFE_EXTENDER_RAMP
         if code == dp.FAULT_WATCHDOG:
             ch.watchdog_tripped = True
         if ch.fault == dp.FAULT_NONE or code != dp.FAULT_DISARMED:
             ch.fault = code
-        name = {dp.FAULT_WATCHDOG: 'watchdog_trip', dp.FAULT_DISARMED: 'disarmed'}.get(
+        name = {dp.FAULT_WATCHDOG: 'watchdog_trip', dp.FAULT_DISARMED: 'disarmed',
+                dp.FAULT_HOLD_TIMEOUT: 'safe_state', dp.FAULT_LOOP: 'loop_fault'}.get(
             code, 'fault')
         self.emit(name, channel=ch.name, code=code, reason=dp.FAULT_NAMES[code],
                   was_armed=was_armed, position_m=ch.plant.slide_position, **event)
@@ -321,7 +385,7 @@ class DeviceEmulator:
                 return
             index, session, seq, _, _, for_tick, ext, clamp = command
             ch = self._session_channel(index, session, seq, address)
-            if ch is None or not ch.armed:
+            if ch is None or not ch.ticking:
                 return
             if for_tick < self.tick:
                 ch.late += 1          # never applied late
@@ -344,7 +408,16 @@ class DeviceEmulator:
         ch = self._session_channel(frame.channel, frame.session, frame.seq, address)
         if ch is None:
             return
-        if isinstance(message, dp.Config):
+        st = ch.stream
+        if st is not None and st.in_session:
+            st.heard(self.timer_now(), frame.ack)
+        if isinstance(message, dp.SetpointBlock):
+            self._block(ch, message, self.timer_now())
+        elif isinstance(message, dp.StreamCommand):
+            self._stream_command(ch, message)
+        elif isinstance(message, dp.StreamConfig):
+            self._stream_config(ch, message, now)
+        elif isinstance(message, dp.Config):
             self._reply(ch, dp.CONFIG, self._configure(ch, message))
         elif isinstance(message, dp.Arm):
             self._reply(ch, dp.ARM, self._arm(ch, now))
@@ -407,6 +480,8 @@ class DeviceEmulator:
             ch.seq_out, ch.last_seq_in = 0, frame.seq
             ch.config = None
             ch.late = ch.foreign = ch.reported_late = ch.reported_foreign = 0
+            if ch.stream is not None:
+                ch.stream.new_session()
         self.emit('hello', channel=hello.channel_name, result=dp.RESULT_NAMES[result],
                   host=f'{address[0]}:{address[1]}', host_version=hello.protocol_version,
                   host_layout_hash=f'{hello.layout_hash:#010x}', repeated=repeated)
@@ -432,12 +507,24 @@ class DeviceEmulator:
             self.emit('error', channel=ch.name, reason=f'CONFIG refused: {cfg}')
             return dp.RESULT_BAD_CONFIG
         ch.config = cfg
+        ch.stream = None            # per-tick mode from now on
         self.emit('configured', channel=ch.name, watchdog_timeout_ms=cfg.watchdog_timeout_us / 1e3,
                   safe_extender='ramp' if cfg.safe_extender else 'hold')
         return dp.RESULT_OK
 
     def _arm(self, ch: Channel, now: float) -> int:
         if ch.armed:
+            return dp.RESULT_OK
+        if ch.stream is not None and ch.stream.in_session:
+            if ch.fault != dp.FAULT_NONE or ch.amplifier_fault:
+                return dp.RESULT_FAULT_LATCHED
+            why = ch.stream.arm(self.timer_now())
+            if why:
+                self.emit('error', channel=ch.name, reason=f'ARM refused by the loop: {why}')
+                return dp.RESULT_REFUSED
+            ch.armed = True
+            self.emit('armed', channel=ch.name, mode='streaming',
+                      position_m=ch.plant.slide_position)
             return dp.RESULT_OK
         if ch.config is None:
             return dp.RESULT_NOT_CONFIGURED
@@ -462,6 +549,158 @@ class DeviceEmulator:
 
     def _reply(self, ch: Channel, request: int, result: int) -> None:
         self._send(ch, dp.Reply(request, result, ch.status()))
+
+    # -- streaming -------------------------------------------------------------------
+    def _streaming(self) -> bool:
+        """Tell whether the ticks run in batches: a channel streams, none is armed per tick."""
+        return any(ch.stream is not None for ch in self.channels) and \
+            not any(ch.ticking for ch in self.channels)
+
+    def _stream_chunk(self) -> int:
+        """Ticks to run in one go: to the end of whole batches of every streaming channel."""
+        return max(1, min(ch.stream.ticks_to_step_end() for ch in self.channels
+                          if ch.stream is not None))
+
+    def _awaiting_host(self) -> list[Channel]:
+        """Return the armed streaming channels whose host paces a lockstep device."""
+        return [ch for ch in self.channels if ch.armed and ch.stream is not None
+                and ch.stream.state in _FOLLOWING]
+
+    def _stream_due(self, now: float) -> bool:
+        if self.pace == 'lockstep':
+            waiting = self._awaiting_host()
+            if waiting:
+                return all(ch.stream.acked for ch in waiting)
+        return now >= self.t0 + (self.tick + self._stream_chunk()) / self.sample_rate
+
+    def _stream_wait(self, now: float) -> float:
+        if self.pace == 'lockstep' and self._awaiting_host():
+            return LOCKSTEP_RESEND
+        return self.t0 + (self.tick + self._stream_chunk()) / self.sample_rate - now
+
+    def advance_batch(self) -> None:
+        """
+        Check the timeouts and run the next chunk of ticks now (see :meth:`run`).
+
+        For tests that drive a streaming device on its own ticks (with a ``clock`` that
+        follows them): no sockets are waited on.
+        """
+        now = self.clock()
+        self._check_watchdogs(now)
+        self._advance_stream(now)
+
+    def _advance_stream(self, now: float) -> None:
+        chunk = self._stream_chunk()
+        behind = now - (self.t0 + (self.tick + chunk) / self.sample_rate)
+        if self.pace == 'realtime' and behind > MAX_STREAM_CATCH_UP:
+            slip = behind - MAX_STREAM_CATCH_UP
+            self.t0 += slip
+            self.clock_slip += slip
+            behind -= slip
+            self.emit('clock_slip', slip_ms=round(slip * 1e3, 3),
+                      total_ms=round(self.clock_slip * 1e3, 3))
+        self._step_channels(chunk)
+        self.tick += chunk
+        self.tick_time = now
+        if self.pace == 'lockstep':
+            self.t0 = now - self.tick / self.sample_rate
+        lateness = max(0.0, behind) if self.pace == 'realtime' else 0.0
+        self.max_lateness = max(self.max_lateness, lateness)
+        self._after_stream_ticks(lateness)
+        self.last_sample_sent = now
+        if now >= self.next_summary:
+            self.next_summary = now + EVENT_SUMMARY_PERIOD
+            self._summaries()
+
+    def _step_channels(self, n: int) -> None:
+        """Run ``n`` ticks: a streaming channel's loop, or the held outputs (per tick)."""
+        for ch in self.channels:
+            if ch.stream is not None:
+                ch.stream.run(n)
+            else:
+                for _ in range(n):
+                    ch.step(self.sample_rate)
+
+    def _after_stream_ticks(self, lateness: float) -> None:
+        """Latch the loops' faults; send the batches that are complete."""
+        for ch in self.channels:
+            st = ch.stream
+            if st is None:
+                continue
+            if ch.armed and st.fault:
+                self.latch_fault(ch, dp.FAULT_LOOP, text=st.fault[:32], loop_reason=st.fault)
+            st.lateness_us = int(lateness * 1e6)
+            while st.batch_ready:
+                self._send_batch(ch)
+
+    def _send_batch(self, ch: Channel) -> None:
+        st = ch.stream
+        batch = st.batch(ch.fault, ch.status(), self.crc_errors, ch.foreign,
+                         min(int(self.clock_slip * 1e6), 0xFFFFFFFF))
+        if not st.in_session:
+            return
+        st.last_batch = batch
+        ch.seq_out = (ch.seq_out + 1) & 0xFFFFFFFF
+        st.last_batch_frame_seq = ch.seq_out
+        st.acked = False
+        self.link.transmit(dp.encode(dp.Frame(batch, ch.index, ch.token, ch.seq_out,
+                                              ch.last_seq_in, self.tick)), ch.address)
+
+    def _resend_batches(self, now: float) -> None:
+        """Lockstep: the last batch again (same batch_seq) to a host that did not answer it."""
+        for ch in self._awaiting_host():
+            st = ch.stream
+            if not st.acked and st.last_batch is not None:
+                self._send(ch, st.last_batch)
+        self.last_sample_sent = now
+
+    def _stream_config(self, ch: Channel, message: dp.StreamConfig, now: float) -> None:
+        result, field, text = dp.RESULT_OK, 0, ''
+        try:
+            if ch.ticking:
+                raise ConfigRefused(dp.RESULT_CHANNEL_BUSY, '', 'armed in per-tick mode')
+            params, limits = check_stream_config(message, self.sample_rate, ch.params)
+            if ch.stream is None:
+                ch.stream = StreamChannel(ch, message, params, limits, self.tick, self.emit)
+            else:
+                ch.stream.reconfigure(message, params, limits, ch.armed)
+            ch.stream.in_session = True
+            self.emit('stream_configured', channel=ch.name, batch_ticks=message.batch_ticks,
+                      link_timeout_ms=message.link_timeout_us / 1e3,
+                      hold_timeout_ms=message.hold_timeout_us / 1e3,
+                      require_homing=bool(message.require_homing), armed=ch.armed)
+        except ConfigRefused as exc:
+            result, field, text = exc.result, exc.field, exc.text
+            self.emit('error', channel=ch.name, reason=f'STREAM_CONFIG refused: {text}')
+        st = ch.stream
+        self._send(ch, dp.StreamConfigAck(
+            result, st.state if st is not None else dp.STREAM_SAFE, field,
+            st.config.batch_ticks if st is not None else message.batch_ticks,
+            dp.BLOCK_TICKS, BUFFER_TICKS, text[:48]))
+
+    def _block(self, ch: Channel, message: dp.SetpointBlock, now: float) -> None:
+        st = ch.stream
+        if st is None or not st.in_session:
+            self.bad_frames += 1            # not in streaming mode: nothing to apply it to
+            return
+        if not ch.armed:
+            st.refused_blocks += 1
+            return
+        if st.block(message, now) == 'starved':
+            self.starved_blocks += 1
+
+    def _stream_command(self, ch: Channel, message: dp.StreamCommand) -> None:
+        st = ch.stream
+        if st is None or not st.in_session or not ch.armed:
+            answer = dp.StreamResult(message.request_id, message.command,
+                                     dp.RESULT_WRONG_MODE, self.tick, 0,
+                                     'not armed in streaming mode')
+        else:
+            answer = st.command(message)
+            self.emit('stream_command', channel=ch.name,
+                      command=dp.COMMAND_NAMES[message.command],
+                      result=dp.RESULT_NAMES[answer.result], reason=answer.text)
+        self._send(ch, answer)
 
     # -- sending ---------------------------------------------------------------------
     def _send(self, ch: Channel, message: dp.Message) -> None:

@@ -72,7 +72,7 @@ def test_handshake_reports_the_device(controller_compiled):
         assert info.channel_count == 2 and info.index_support
         assert info.sample_rate == 10_000.0 and info.counts_per_metre == pytest.approx(1e8)
         assert info.protocol_version == dp.PROTOCOL_VERSION
-        assert info.layout_hash == dp.LAYOUT_HASH and info.firmware == '1.0.0'
+        assert info.layout_hash == dp.LAYOUT_HASH and info.firmware == '2.0.0'
         assert emu.wait_for('hello', channel='y', result='ok')
         link.close()
 
