@@ -199,24 +199,28 @@ class RosOwner:
             self._nodes.append(node)
         return node
 
-    def executor(self, *nodes: Node, events: bool = True) -> Executor:
+    def executor(self, *nodes: Node, events: bool = True,
+                 executor: Executor | None = None) -> Executor:
         """
-        Return a new executor of the owner's context with ``nodes`` added, shut down on close.
+        Return an executor of the owner's context with ``nodes`` added, shut down on close.
 
-        The events executor where this rclpy has it (:func:`events_executor`), else (or
-        with ``events`` False) the single-threaded one.
+        ``executor`` if given (made in the owner's context), else the events executor where
+        this rclpy has it (:func:`events_executor`), else (or with ``events`` False) the
+        single-threaded one.
         """
-        executor = (events_executor(self.context) if events
-                    else SingleThreadedExecutor(context=self.context))
+        if executor is None:
+            executor = (events_executor(self.context) if events
+                        else SingleThreadedExecutor(context=self.context))
         for node in nodes:
             executor.add_node(node)
         with self._lock:
             self._executors.append(executor)
         return executor
 
-    def spin(self, *nodes: Node, name: str | None = None, events: bool = True) -> Executor:
-        """Spin ``nodes`` on a new executor (:meth:`executor`) in a :class:`SpinThread`."""
-        executor = self.executor(*nodes, events=events)
+    def spin(self, *nodes: Node, name: str | None = None, events: bool = True,
+             executor: Executor | None = None) -> Executor:
+        """Spin ``nodes`` on an executor (:meth:`executor`) in a :class:`SpinThread`."""
+        executor = self.executor(*nodes, events=events, executor=executor)
         thread = SpinThread(executor, name)
         with self._lock:
             self._threads.append(thread)

@@ -6,14 +6,12 @@ from builtin_interfaces.msg import Duration
 from piezoworm_interfaces.action import Home, MoveAxis
 from piezoworm_interfaces.msg import AxisState
 from piezoworm_ros.nodes.axis_node import AxisNode
-from piezoworm_ros.ros.context import destroy_waitables
+from piezoworm_ros.ros.context import RosOwner
 import pytest
-import rclpy
 from rclpy.action import ActionClient
 from rclpy.executors import MultiThreadedExecutor
 from std_msgs.msg import Float64
 from std_srvs.srv import Trigger
-from support.ros import Spinners
 from support.waiting import wait_for
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
@@ -25,31 +23,20 @@ NOT_HOMED = f'axis {AXIS} is not homed: call ~/home first (require_homing)'
 
 @pytest.fixture(scope='module')
 def running():
-    ctx = rclpy.Context()
-    rclpy.init(context=ctx)
-    node = AxisNode(context=ctx, cli_args=[
-        '--ros-args', '-r', f'__node:={AXIS}', '-p', 'require_homing:=true',
-        '-p', 'sim.index_position:=0.2e-3', '-p', 'homing_velocity:=2.5e-4',
-        '-p', 'homing_range:=0.5e-3', '-p', 'home_offset:=1e-5'])
-    node.start()
-    peer = rclpy.create_node('home_peer', context=ctx)
-    executor = MultiThreadedExecutor(num_threads=4, context=ctx)
-    executor.add_node(node)
-    executor.add_node(peer)
-    spinners = Spinners(executor)
-    states = []
-    peer.create_subscription(AxisState, f'/{AXIS}/state', states.append, 10)
-    home = ActionClient(peer, Home, f'/{AXIS}/home')
-    move = ActionClient(peer, MoveAxis, f'/{AXIS}/move_to')
-    assert home.wait_for_server(timeout_sec=10.0) and move.wait_for_server(timeout_sec=10.0)
-    try:
+    with RosOwner() as ros:   # everything destroyed in order, a failed setup too
+        node = ros.own(AxisNode(context=ros.context, cli_args=[
+            '--ros-args', '-r', f'__node:={AXIS}', '-p', 'require_homing:=true',
+            '-p', 'sim.index_position:=0.2e-3', '-p', 'homing_velocity:=2.5e-4',
+            '-p', 'homing_range:=0.5e-3', '-p', 'home_offset:=1e-5']))
+        node.start()
+        peer = ros.create_node('home_peer')
+        ros.spin(node, peer, executor=MultiThreadedExecutor(num_threads=4, context=ros.context))
+        states = []
+        peer.create_subscription(AxisState, f'/{AXIS}/state', states.append, 10)
+        home = ActionClient(peer, Home, f'/{AXIS}/home')
+        move = ActionClient(peer, MoveAxis, f'/{AXIS}/move_to')
+        assert home.wait_for_server(timeout_sec=10.0) and move.wait_for_server(timeout_sec=10.0)
         yield node, peer, home, move, states
-    finally:
-        spinners.close()
-        destroy_waitables(peer)
-        node.destroy_node()
-        peer.destroy_node()
-        rclpy.try_shutdown(context=ctx)
 
 
 def run_goal(client, goal, feedback=None, timeout=20.0):

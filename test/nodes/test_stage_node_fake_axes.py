@@ -13,15 +13,11 @@ from piezoworm_interfaces.action import MoveStage
 from piezoworm_interfaces.msg import AxisState
 from piezoworm_ros.nodes.stage_node import StageNode
 from piezoworm_ros.ros.action_client import ActionClient
-from piezoworm_ros.ros.context import destroy_waitables
+from piezoworm_ros.ros.context import RosOwner
 from piezoworm_ros.ros.stamps import to_time
 import pytest
-import rclpy
-from rclpy.context import Context
-from rclpy.executors import SingleThreadedExecutor
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock
-from support.ros import Spinners
 from support.waiting import wait_for as until
 from trajectory_msgs.msg import JointTrajectory
 
@@ -32,8 +28,8 @@ WAIT = 10.0
 
 class FakeAxis:
 
-    def __init__(self, name, context, max_velocity=1e-3, clock_offset=0.0):
-        self.node = rclpy.create_node(name, context=context)
+    def __init__(self, name, ros, max_velocity=1e-3, clock_offset=0.0):
+        self.node = ros.create_node(name)
         for pname, value in (('max_velocity', max_velocity), ('max_acceleration', 0.05),
                              ('travel_min', -0.025), ('travel_max', 0.025)):
             self.node.declare_parameter(pname, value)
@@ -61,29 +57,25 @@ class FakeAxis:
 def rig(request):
     options = dict(getattr(request, 'param', {}))
     sim_time = options.pop('sim_time', False)
-    context = Context()
-    rclpy.init(context=context)
     from rclpy.parameter import Parameter
     overrides = [Parameter('axes', value=['fa', 'fb'])]
     if sim_time:   # the stage on /clock, which a node of the test's publishes (system time)
         overrides.append(Parameter('use_sim_time', value=True))
-    stage = StageNode('stage_fake', context=context, parameter_overrides=overrides)
-    axes = [FakeAxis('fa', context, **options), FakeAxis('fb', context)]
-    client = rclpy.create_node('stage_fake_client', context=context)
-    if sim_time:
-        clock = client.create_publisher(Clock, '/clock', 10)
-        client.create_timer(0.001, lambda: clock.publish(Clock(clock=to_time(time.time()))))
-    executors = [SingleThreadedExecutor(context=context) for _ in range(4)]
-    for ex, node in zip(executors, [stage, axes[0].node, axes[1].node, client]):
-        ex.add_node(node)
-    spinners = Spinners(*executors)
-    yield stage, axes, client
-    stage.close()
-    spinners.close()
-    destroy_waitables(client)
-    for node in (stage, axes[0].node, axes[1].node, client):
-        node.destroy_node()
-    context.try_shutdown()
+    with RosOwner() as ros:   # everything destroyed in order, a failed setup too
+        stage = ros.own(StageNode('stage_fake', context=ros.context,
+                                  parameter_overrides=overrides))
+        try:
+            axes = [FakeAxis('fa', ros, **options), FakeAxis('fb', ros)]
+            client = ros.create_node('stage_fake_client')
+            if sim_time:
+                clock = client.create_publisher(Clock, '/clock', 10)
+                client.create_timer(0.001,
+                                    lambda: clock.publish(Clock(clock=to_time(time.time()))))
+            for node in (stage, axes[0].node, axes[1].node, client):
+                ros.spin(node, events=False)
+            yield stage, axes, client
+        finally:
+            stage.close()
 
 
 def send_move(client, x=1e-5, y=0.0):

@@ -11,17 +11,14 @@ from piezoworm_interfaces.action import Home, MoveStage
 from piezoworm_interfaces.msg import AxisState
 from piezoworm_ros.nodes.stage_node import HOMING_RUNS, StageNode
 from piezoworm_ros.ros.action_client import ActionClient
-from piezoworm_ros.ros.context import destroy_waitables
+from piezoworm_ros.ros.context import RosOwner
 from piezoworm_ros.ros.stamps import to_time
 import pytest
-import rclpy
 from rclpy.action import ActionServer, CancelResponse
 from rclpy.callback_groups import ReentrantCallbackGroup
-from rclpy.context import Context
-from rclpy.executors import MultiThreadedExecutor, SingleThreadedExecutor
+from rclpy.executors import MultiThreadedExecutor
 from rclpy.parameter import Parameter
 from std_srvs.srv import Trigger
-from support.ros import Spinners
 from support.waiting import wait_for as until
 
 pytestmark = pytest.mark.node
@@ -31,8 +28,8 @@ WAIT = 10.0   # s, for every wait of the tests
 
 class FakeHomingAxis:
 
-    def __init__(self, name, context, index):
-        self.node = rclpy.create_node(name, context=context)
+    def __init__(self, name, ros, index):
+        self.node = ros.create_node(name)
         for pname, value in (('max_velocity', 1e-3), ('max_acceleration', 0.05),
                              ('travel_min', -0.025), ('travel_max', 0.025)):
             self.node.declare_parameter(pname, value)
@@ -75,31 +72,25 @@ class FakeHomingAxis:
 
 @pytest.fixture
 def rig():
-    context = Context()
-    rclpy.init(context=context)
-    stage = StageNode('stage_home', context=context,
-                      parameter_overrides=[Parameter('axes', value=['ha', 'hb'])])
-    axes = [FakeHomingAxis('ha', context, 1e-3), FakeHomingAxis('hb', context, 2e-3)]
-    client = rclpy.create_node('stage_home_client', context=context)
-    executors = [SingleThreadedExecutor(context=context),
-                 MultiThreadedExecutor(num_threads=3, context=context),
-                 MultiThreadedExecutor(num_threads=3, context=context),
-                 SingleThreadedExecutor(context=context)]
-    for ex, node in zip(executors, [stage, axes[0].node, axes[1].node, client]):
-        ex.add_node(node)
-    spinners = Spinners(*executors)
-    home = ActionClient(client, Home, '/stage_home/home')
-    assert home.wait_for_server(timeout_sec=WAIT)
-    until(lambda: all(link.view is not None for link in stage._stage_axes.links), 'axis states')
-    until(lambda: all(c.server_is_ready() for c in stage._homer.clients), 'axis ~/home')
-    yield stage, axes, client, home
-    stage.close()
-    spinners.close()
-    for node in (client, axes[0].node, axes[1].node):
-        destroy_waitables(node)
-    for node in (stage, axes[0].node, axes[1].node, client):
-        node.destroy_node()
-    context.try_shutdown()
+    with RosOwner() as ros:   # everything destroyed in order, a failed setup too
+        stage = ros.own(StageNode('stage_home', context=ros.context,
+                                  parameter_overrides=[Parameter('axes', value=['ha', 'hb'])]))
+        try:
+            axes = [FakeHomingAxis('ha', ros, 1e-3), FakeHomingAxis('hb', ros, 2e-3)]
+            client = ros.create_node('stage_home_client')
+            ros.spin(stage, events=False)
+            for axis in axes:
+                ros.spin(axis.node, executor=MultiThreadedExecutor(num_threads=3,
+                                                                   context=ros.context))
+            ros.spin(client, events=False)
+            home = ActionClient(client, Home, '/stage_home/home')
+            assert home.wait_for_server(timeout_sec=WAIT)
+            until(lambda: all(link.view is not None for link in stage._stage_axes.links),
+                  'axis states')
+            until(lambda: all(c.server_is_ready() for c in stage._homer.clients), 'axis ~/home')
+            yield stage, axes, client, home
+        finally:
+            stage.close()
 
 
 def send(client, goal):

@@ -18,14 +18,11 @@ from piezoworm_ros.core.errors import ParameterError
 from piezoworm_ros.nodes.stage_axes import AxisLink, OFFSET_WINDOW
 from piezoworm_ros.nodes.stage_node import StageNode
 from piezoworm_ros.ros.action_client import ActionClient
+from piezoworm_ros.ros.context import RosOwner
 from piezoworm_ros.ros.stamps import to_duration, to_time
 import pytest
-import rclpy
-from rclpy.context import Context
 from rclpy.exceptions import InvalidParameterValueException
-from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter
-from support.ros import Spinners
 from support.waiting import wait_future
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
@@ -43,20 +40,15 @@ def ros():
     rclpy's executor thread can die (InvalidHandle, ros2/rclpy#1142) when one is destroyed
     while it builds its wait set.
     """
-    context = Context()
-    rclpy.init(context=context)
-    node = StageNode('stage_inproc', context=context)
-    client = rclpy.create_node('stage_inproc_client', context=context)
-    executors = [SingleThreadedExecutor(context=context) for _ in range(2)]
-    executors[0].add_node(node)
-    executors[1].add_node(client)
-    spinners = Spinners(*executors)
-    yield node, client
-    node.close()
-    spinners.close()
-    node.destroy_node()
-    client.destroy_node()
-    context.try_shutdown()
+    with RosOwner() as ros:   # everything destroyed in order, a failed setup too
+        node = ros.own(StageNode('stage_inproc', context=ros.context))
+        try:
+            client = ros.create_node('stage_inproc_client')
+            ros.spin(node, events=False)
+            ros.spin(client, events=False)
+            yield node, client
+        finally:
+            node.close()
 
 
 def send_goal(client, action, name, goal):
@@ -120,19 +112,15 @@ def test_good_parameter_is_taken(ros):
     ({'path_speed': math.nan}, 'out of range'),   # the descriptor's range, as declared
 ])
 def test_startup_parameters_are_checked_as_a_whole(overrides, reason):
-    context = Context()
-    rclpy.init(context=context)
-    try:
+    with RosOwner() as ros:
         params = [Parameter(n, value=v) for n, v in overrides.items()]
         if reason:
             with pytest.raises((ParameterError, InvalidParameterValueException), match=reason):
-                StageNode('stage_startup', context=context, parameter_overrides=params)
+                StageNode('stage_startup', context=ros.context, parameter_overrides=params)
             return
-        node = StageNode('stage_startup', context=context, parameter_overrides=params)
+        node = ros.own(StageNode('stage_startup', context=ros.context,
+                                 parameter_overrides=params))
         assert {n: node.get_parameter(n).value for n in overrides} == overrides
-        node.destroy_node()
-    finally:
-        context.try_shutdown()
 
 
 GOOD = [(0.0, (0.0, 0.0)), (0.5, (1e-6, 1e-6)), (1.0, (0.0, 0.0))]

@@ -2,9 +2,7 @@
 import contextlib
 import threading
 
-from piezoworm_ros.ros.context import SpinThread
-import rclpy
-from rclpy.executors import SingleThreadedExecutor
+from piezoworm_ros.ros.context import RosOwner, SpinThread
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 
 
@@ -53,28 +51,19 @@ def received(msg_type, topic, depth=200):
     """
     Collect ``topic`` (RELIABLE) into a list while the ``with`` block runs.
 
-    The subscription is on a node of its own context, spun by a thread of its own that
-    stops before the node is destroyed: rclpy's executor dies (InvalidHandle,
-    ros2/rclpy#1142) when an entity is destroyed while it spins. Yields ``(messages,
-    lock)``.
+    The subscription is on a node of its own context, whose owner (``RosOwner``) stops the
+    spin thread before it destroys the node, then the executor and the context: rclpy's
+    executor dies (InvalidHandle, ros2/rclpy#1142) when an entity is destroyed while it
+    spins. Yields ``(messages, lock)``.
     """
-    context = rclpy.Context()
-    rclpy.init(context=context)
-    node = rclpy.create_node('received_' + topic.strip('/').replace('/', '_'),
-                             context=context)
     messages, lock = [], threading.Lock()
 
     def keep(msg):
         with lock:
             messages.append(msg)
-    node.create_subscription(msg_type, topic, keep,
-                             QoSProfile(depth=depth, reliability=ReliabilityPolicy.RELIABLE))
-    executor = SingleThreadedExecutor(context=context)
-    executor.add_node(node)
-    try:
-        with spinning(executor):
-            yield messages, lock
-    finally:
-        executor.shutdown(timeout_sec=1.0)
-        node.destroy_node()
-        context.try_shutdown()
+    with RosOwner() as ros:
+        node = ros.create_node('received_' + topic.strip('/').replace('/', '_'))
+        node.create_subscription(msg_type, topic, keep,
+                                 QoSProfile(depth=depth, reliability=ReliabilityPolicy.RELIABLE))
+        ros.spin(node, events=False)
+        yield messages, lock
