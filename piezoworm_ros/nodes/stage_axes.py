@@ -183,12 +183,17 @@ class StageAxes:
         now = now_s(self._node)
         timeout = self._p('axis_timeout') if stale else math.inf
         limit = self._p('max_clock_offset')
-        for link in self.links:
+        for link, pub in zip(self.links, self._traj_pub):
             offset = math.nan if self.sim_time else link.clock_offset(now)
             reason = (axis_problem(link.name, link.view, now, where=f' on /{link.name}/state',
                                    timeout=timeout, clock_offset=offset,
                                    max_clock_offset=limit)
                       or self.limit_problem(link))
+            # its states reaching us do not prove our trajectories reach it: the two
+            # directions are matched apart, and a chunk sent before the match is lost
+            if not reason and pub.get_subscription_count() == 0:
+                reason = (f'axis {link.name}: nothing subscribes to /{link.name}/trajectory '
+                          f'yet (its node is starting or gone)')
             if reason:
                 return reason
         return ''

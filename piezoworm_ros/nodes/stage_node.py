@@ -369,6 +369,8 @@ class StageNode(Node):
         self.record.refused += 1
         self.record.last_refusal = f'{what}: {reason}'
         self._refusal_pub.publish(String(data=self.record.last_refusal))
+        if hasattr(self, '_outputs'):   # /diagnostics shows it now, not at the next period
+            self._outputs.publish_diagnostics()
         self.get_logger().warning(f'refused {what}: {reason}', throttle_duration_sec=1.0)
 
     def _on_profile_msg(self, data: bytes) -> None:
