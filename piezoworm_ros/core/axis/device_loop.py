@@ -188,6 +188,7 @@ class StreamingLoop:
         self._worst = 0.0
         self._worst_window = 0.0
         self._resync_pending = False   # stream again from the next fresh batch
+        self._regrid = False           # the next batch starts a new tick grid
 
     # ------------------------------------------------------------------ lifecycle
     def start(self, timeout: float = 1.0, thread: bool = True) -> None:
@@ -311,8 +312,11 @@ class StreamingLoop:
         elif self._tick >= 0 and b.first_tick > self._tick + 1:
             c.lost_ticks += b.first_tick - self._tick - 1
         self._tick = max(self._tick, b.last_tick) if why != 'rebooted' else b.last_tick
-        if self._last is None:
+        if self._last is None or self._regrid:
+            if self._regrid:
+                self._index_offset = self.samples.end_index + 1
             self._tick_base = b.first_tick
+            self._regrid = False
         self._last_batch_at = now
         self._stamp_batch(now, n)
         self._record(b)
@@ -709,11 +713,20 @@ class StreamingLoop:
             old = sup.fault
             sup.clear_fault()
             self._last_batch_at = self.clock()
+            if notice:   # a new session on a rebooted device: its ticks start afresh
+                self._new_grid()
             self._resync_pending = True   # from the device's first batch after it
             held = self._last.setpoint[-1] if self._last is not None else math.nan
             extra = f' ({notice})' if notice else ''
             return f'fault reset (was: {old}); holding at {held:.9g} m{extra}'
         return self._motion(apply)
+
+    def _new_grid(self) -> None:
+        """Take the next batch's ticks as a new grid: a new clock model, a gap in the ring."""
+        self.model = ClockModel(self.params.sample_rate)
+        self._tick = -1
+        self._batch_seq = None
+        self._regrid = True
 
     def trigger_fault(self, reason: str) -> None:
         """Put the axis in fault from outside: the device stops and holds, nothing streams."""
@@ -855,7 +868,7 @@ class StreamHandle:
                                    'device.control host with the lockstep emulator')
             loop.ros_minus_clock_ns = int(round(offset * 1e9))
             loop.accepting = True
-            return loop.start(timeout=max(1.0, timeout / 5.0))
+            return loop.start(timeout=timeout)
         if kind == 'deactivate':
             return loop.stop()
         raise BackendError(f'stream: unknown request {kind!r}')

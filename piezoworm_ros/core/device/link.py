@@ -683,23 +683,28 @@ class DeviceStream:
         STREAM_CONFIG first.
         """
         self.notice = ''
-        fresh = self._fresh_batch(0.1)
-        if fresh is None:
+        state = self._fresh_state(0.1)
+        if state is None:
             self.open()
             self._configure(self._settings)
             self._arm()
-        elif fresh.state in ('underrun', 'link_hold'):
+        elif state in ('underrun', 'link_hold'):
             self.command('resume')
-        else:
+        elif state == 'safe':
             self._arm()
         return self.notice
 
-    def _fresh_batch(self, timeout: float):
-        """Return the newest batch that arrives within ``timeout`` (None: none)."""
+    def _fresh_state(self, timeout: float) -> str | None:
+        """Return the stream state of the newest batch within ``timeout`` (kept for receive)."""
         if not self.link.connected:
             return None
-        batches = self.receive(timeout)
-        return batches[-1] if batches else None
+        newest = None
+        frame = self._frame(timeout)
+        while frame is not None:
+            self._pending.append(frame)
+            newest = frame
+            frame = self._frame(0.0)
+        return None if newest is None else _STREAM_STATES[newest.message.stream_state]
 
     def _configure(self, settings: StreamSettings) -> None:
         params, limits = settings.axis_parameters, settings.limits

@@ -79,6 +79,7 @@ class FakeDevice:
         self.read_index = 0
         self.sent = []
         self.refused = 0
+        self.notice = ''              # what a reconnect found (recover)
         self.rebooted_by = 0      # ticks the count restarted lower (a reboot)
 
     @property
@@ -140,7 +141,7 @@ class FakeDevice:
         self.inbox.clear()
         self.outbox.clear()
         self.last_frame = self.clock.t
-        return ''
+        return self.notice
 
     def diagnostics(self):
         return {}
@@ -412,6 +413,22 @@ def test_a_device_that_rebooted_faults_the_axis():
     device.rebooted_by = 400_000          # its ticks start again from a lower count
     serve(loop, 0.01)
     assert loop.snapshot().fault == st.REBOOTED
+
+
+def test_after_a_reboot_the_reset_streams_on_the_devices_new_ticks():
+    loop, device, _ = make()
+    serve(loop, 0.05)
+    device.rebooted_by = 400_000
+    serve(loop, 0.01)
+    assert loop.snapshot().fault == st.REBOOTED
+    device.notice = st.REBOOTED           # the reconnect saw a new boot id
+    assert loop.reset_fault().endswith(f'({st.REBOOTED})')
+    serve(loop, 0.1)
+    assert not loop.snapshot().fault and device.state == st.STREAMING
+    loop.move_to(10e-6)
+    assert serve(loop, 1.0, lambda s: s.move_settled)
+    block = loop.samples.read_since(loop.samples.end_index - 100)
+    assert block.gap == 0 and len(block) == 100
 
 
 def test_a_silent_device_faults_the_axis_with_the_reason():
