@@ -604,6 +604,10 @@ _STREAM_STATES = {dp.STREAM_IDLE: 'idle', dp.STREAM_STREAMING: 'streaming',
 _HOMING_PHASES = {dp.HOMING_NONE: '', dp.HOMING_SEARCHING: 'searching',
                   dp.HOMING_STOPPING: 'stopping', dp.HOMING_HOMED: 'homed',
                   dp.HOMING_FAILED: 'failed'}
+#: s the device may take to answer STREAM_CONFIG (it builds its loop: compiled on first use)
+STREAM_CONFIG_TIMEOUT = 30.0
+#: s between retransmissions of STREAM_CONFIG (each one configures the loop again)
+STREAM_CONFIG_RETRY = 0.2
 _COMMANDS = {'stop': dp.CMD_STOP, 'enable': dp.CMD_ENABLE, 'disable': dp.CMD_DISABLE,
              'home': dp.CMD_HOME, 'resume': dp.CMD_RESUME}
 
@@ -714,7 +718,8 @@ class DeviceStream:
             link_timeout_us=int(round(settings.link_timeout * 1e6)),
             hold_timeout_us=int(round(settings.hold_timeout * 1e6)))
         ack = self._exchange(message, lambda m: isinstance(m, dp.StreamConfigAck),
-                             'STREAM_CONFIG')
+                             'STREAM_CONFIG', max(self.link.connect_timeout,
+                                                  STREAM_CONFIG_TIMEOUT), STREAM_CONFIG_RETRY)
         if ack.result != dp.RESULT_OK:
             names = [f.name for f in dataclasses.fields(dp.StreamConfig)]
             where = f' ({names[ack.field - 1]})' if 0 < ack.field <= len(names) else ''
@@ -844,12 +849,13 @@ class DeviceStream:
             if link.clock() >= deadline:
                 return None
 
-    def _exchange(self, message, matches, name: str):
+    def _exchange(self, message, matches, name: str, timeout: float | None = None,
+                  retry: float = REQUEST_RETRY):
         """Send ``message`` until an answer that ``matches`` arrives; keep the batches."""
         link = self.link
         if not link.connected:
             raise DeviceLinkError(f'{name}: not connected to the device')
-        timeout = link.connect_timeout
+        timeout = link.connect_timeout if timeout is None else timeout
         deadline = link.clock() + timeout
         next_send = 0.0
         while True:
@@ -859,7 +865,7 @@ class DeviceStream:
                                       f'{link.port} within {timeout:g} s')
             if now >= next_send:
                 self._send(message)
-                next_send = now + REQUEST_RETRY
+                next_send = now + retry
             frame = link._receive_frame(min(next_send, deadline) - now)
             if frame is None:
                 continue
