@@ -155,10 +155,11 @@ class Fuzzer:
         return future.result()
 
     # ------------------------------------------------------------------ topics
-    def topic(self, publish, what: str) -> tuple[str, str]:
-        """Publish; a refusal naming ``what`` or the stage running a job, within ANSWER."""
+    def topic(self, pub, make, what: str) -> tuple[str, str]:
+        """Publish ``make()``; a refusal naming ``what`` or a job running, within ANSWER."""
+        msg = make()   # built before the clock starts: a large one takes a while here
         sent = time.monotonic()
-        publish()
+        pub.publish(msg)
         end = sent + ANSWER
         while time.monotonic() < end:
             with self.lock:
@@ -245,14 +246,13 @@ def survey_cases(f: Fuzzer):
         yield (f'follow_profile {case}', lambda case=case: f.stage_goal(
             lambda: f.client.follow_async(corrupt(profile(f.here()), rng, case))))
         yield (f'profile topic {case}', lambda case=case: f.topic(
-            lambda: f.profile_pub.publish(corrupt(profile(f.here()), rng, case)),
-            '~/profile message'))
+            f.profile_pub, lambda: corrupt(profile(f.here()), rng, case), '~/profile message'))
     yield ('path of 100000 poses (zigzag)', lambda: f.topic(
-        lambda: f.path_pub.publish(path(f.here(), 100_000)), '~/path message'))
+        f.path_pub, lambda: path(f.here(), 100_000), '~/path message'))
     yield ('path of 100000 random poses', lambda: f.topic(
-        lambda: f.path_pub.publish(path(f.here(), 100_000, rng)), '~/path message'))
+        f.path_pub, lambda: path(f.here(), 100_000, rng), '~/path message'))
     yield ('profile topic of 100000 points', lambda: f.topic(
-        lambda: f.profile_pub.publish(profile(f.here(), 100_000, 100.0)), '~/profile message'))
+        f.profile_pub, lambda: profile(f.here(), 100_000, 100.0), '~/profile message'))
 
 
 def random_cases(f: Fuzzer, count: int, seed: int):
@@ -284,11 +284,11 @@ def random_cases(f: Fuzzer, count: int, seed: int):
                        lambda make=make: f.stage_goal(lambda: f.client.follow_async(make())))
             else:
                 yield (f'{k}: profile topic {case} n={n}', lambda make=make: f.topic(
-                    lambda: f.profile_pub.publish(make()), '~/profile message'))
+                    f.profile_pub, make, '~/profile message'))
         else:
             n = rng.choice([0, 1, 2, 5, 1000, 10_001, 20_000])
             yield (f'{k}: path topic n={n}', lambda n=n: f.topic(
-                lambda: f.path_pub.publish(path(f.here(), n, rng)), '~/path message'))
+                f.path_pub, lambda: path(f.here(), n, rng), '~/path message'))
 
 
 def main(argv=None) -> int:

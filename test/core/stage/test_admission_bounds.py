@@ -127,8 +127,8 @@ TIMES = [0.0, 1.0, 2.0]
 @pytest.mark.parametrize('field, rows, reason', [
     ('velocities', [(0.0,), (0.0,), (0.0,)], 'point 0 has 1 velocities for 2 joints'),
     ('velocities', [(0.0,) * 3] * 3, 'point 0 has 3 velocities for 2 joints'),
-    ('velocities', [(0.0, 0.0), (), (0.0, 0.0)], 'point 1 lacks velocities: give them on '
-                                                  'every point or on none'),
+    ('velocities', [(0.0, 0.0), (), (0.0, 0.0)],
+     'point 1 lacks velocities: give them on every point or on none'),
     ('velocities', [(), (0.0, 0.0), ()], 'point 1 has velocities: give them on every point'),
     ('velocities', [(0.0, 0.0), (math.nan, 0.0), (0.0, 0.0)],
      r'point 1: velocities\[0\] must be finite, got nan'),
