@@ -400,11 +400,10 @@ class StreamHost:
         self.index = ack.channel
         result = self.request(dp.StreamConfig(), dp.StreamConfigAck).message
         assert result.result == dp.RESULT_OK, result
+
+    def arm(self):
         self.request(dp.ClearFault(), dp.Reply)
         assert self.request(dp.Arm(), dp.Reply).message.result == dp.RESULT_OK
-        while self.last is None or self.last.stream_state != dp.STREAM_IDLE:
-            select.select([self.sock], [], [], 0.01)
-            self.receive()
 
     def plan(self, times, positions, rate):
         """Put the profile on the tick grid, 60 ms after the last batch, from the hold."""
@@ -452,7 +451,15 @@ def bench_streaming(args):
         hosts = [StreamHost(emu.port, name, i, int(args.lookahead_ms * rate / 1e3))
                  for i, name in enumerate(('x', 'y'))]
         for h in hosts:
-            h.start()
+            h.start()               # both configured before either is armed: no silence
+        for h in hosts:
+            h.arm()
+        # every armed host answers every batch (lockstep) until both hold, then plans
+        while any(h.last is None or h.last.stream_state != dp.STREAM_IDLE for h in hosts):
+            select.select([h.sock for h in hosts], [], [], 0.005)
+            for h in hosts:
+                h.receive()
+                h.send(dp.Heartbeat())
         for h, axis in zip(hosts, ('x', 'y')):
             times, positions = circle(axis, args.seconds)
             h.plan(times, positions, rate)

@@ -196,6 +196,9 @@ class DeviceEmulator:
             now = self.clock()
             if poll is not None:
                 poll(now)
+            if self._streaming():
+                # what came while the emulator itself was held up is not the host's silence
+                self._receive(0.0)
             self._check_watchdogs(now)
             self.link.flush_delayed(now)
             if self._streaming():
