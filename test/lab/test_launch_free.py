@@ -6,8 +6,8 @@ so beside a file the parameters go into a second file under the node's name. Che
 how rclpy itself reads the command line.
 """
 from piezoworm_ros.lab.launch_free import node_command, write_node_parameters
+from piezoworm_ros.ros.context import RosOwner
 import pytest
-import rclpy
 
 pytestmark = pytest.mark.node
 
@@ -25,16 +25,10 @@ x:
 
 def parameters_seen(args, names):
     """Return the values rclpy gives a node started with ``args``."""
-    context = rclpy.Context()
-    rclpy.init(args=args, context=context)
-    try:
-        node = rclpy.create_node('q', context=context,
-                                 automatically_declare_parameters_from_overrides=True)
+    with RosOwner(args=args) as ros:
+        node = ros.create_node('q', automatically_declare_parameters_from_overrides=True)
         values = {n: node.get_parameter(n).value for n in names}
-        node.destroy_node()
         return values
-    finally:
-        context.try_shutdown()
 
 
 def test_parameters_beside_a_file_override_the_nodes_own_section(tmp_path):

@@ -17,9 +17,8 @@ from piezoworm_interfaces.msg import AxisSamples, AxisState, StageState
 from piezoworm_ros.lab.bag import read_bag, RecordingError
 from piezoworm_ros.lab.recording import BagRecorder, wanted_topics
 from piezoworm_ros.lab.report import write_report
+from piezoworm_ros.ros.context import RosOwner
 import pytest
-import rclpy
-from rclpy.context import Context
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import Header
 from support.waiting import wait_until
@@ -32,12 +31,8 @@ PER_MESSAGE = 100
 
 @pytest.fixture
 def publisher_node():
-    context = Context()
-    rclpy.init(context=context)
-    node = rclpy.create_node('recording_test_publisher', context=context)
-    yield node
-    node.destroy_node()
-    context.try_shutdown()
+    with RosOwner() as ros:
+        yield ros.create_node('recording_test_publisher')
 
 
 def wait_subscribed(recorder, topics, timeout=10.0):

@@ -8,12 +8,11 @@ from piezoworm_interfaces.msg import AxisState
 from piezoworm_ros.core.errors import ParameterError
 from piezoworm_ros.nodes.axis_node import AxisNode
 from piezoworm_ros.nodes.axis_outputs import RESTING_MODES
+from piezoworm_ros.ros.context import RosOwner
 import pytest
-import rclpy
 from rclpy.executors import MultiThreadedExecutor
 from rclpy.parameter import Parameter
 from std_msgs.msg import Float64
-from support.ros import spinning
 from support.waiting import wait_for
 
 pytestmark = pytest.mark.node
@@ -28,23 +27,14 @@ def running():
     rclpy's executor thread can die (InvalidHandle, ros2/rclpy#1142) when one is destroyed
     while it builds its wait set.
     """
-    ctx = rclpy.Context()
-    rclpy.init(context=ctx)
-    node = AxisNode(context=ctx, cli_args=['--ros-args', '-r', '__node:=inproc_x'])
-    node.start()
-    peer = rclpy.create_node('inproc_peer', context=ctx)
-    executor = MultiThreadedExecutor(num_threads=4, context=ctx)
-    executor.add_node(node)
-    executor.add_node(peer)
-    try:
-        with spinning(executor, join_timeout=2.0):
-            yield node, peer
-    finally:
-        executor.shutdown(timeout_sec=1.0)
-        node.destroy_node()
-        assert node.backend.lifecycle_state == 'inactive'
-        peer.destroy_node()
-        rclpy.try_shutdown(context=ctx)
+    with RosOwner() as ros:   # everything destroyed in order, a failed setup too
+        node = ros.own(AxisNode(context=ros.context,
+                                cli_args=['--ros-args', '-r', '__node:=inproc_x']))
+        node.start()
+        peer = ros.create_node('inproc_peer')
+        ros.spin(node, peer, executor=MultiThreadedExecutor(num_threads=4, context=ros.context))
+        yield node, peer
+    assert node.backend.lifecycle_state == 'inactive'
 
 
 def test_name_descriptors_and_defaults(running):
@@ -107,35 +97,28 @@ def test_a_mixed_change_leaves_both_unchanged(running, name, value, words):
     ({'backend': 'no_such_backend'}, 'backend: '),
 ])
 def test_startup_values_the_schema_refuses_stop_the_node_with_the_reason(overrides, words):
-    ctx = rclpy.Context()
-    rclpy.init(context=ctx)
-    try:
+    with RosOwner() as ros:
         with pytest.raises(ParameterError) as info:
-            AxisNode(context=ctx, cli_args=['--ros-args', '-r', '__node:=inproc_bad'],
-                     parameter_overrides=[Parameter(n, value=v) for n, v in
-                                          dict(overrides, autostart=False).items()])
+            ros.own(AxisNode(context=ros.context,
+                             cli_args=['--ros-args', '-r', '__node:=inproc_bad'],
+                             parameter_overrides=[Parameter(n, value=v) for n, v in
+                                                  dict(overrides, autostart=False).items()]))
         assert words in str(info.value)
-    finally:
-        rclpy.try_shutdown(context=ctx)
 
 
 def test_startup_values_are_checked_as_a_whole():
     """travel_min 0.03 is refused against the default travel_max, taken with its own."""
-    ctx = rclpy.Context()
-    rclpy.init(context=ctx)
-    try:
-        node = AxisNode(context=ctx, cli_args=['--ros-args', '-r', '__node:=inproc_whole'],
-                        parameter_overrides=[Parameter('autostart', value=False),
-                                             Parameter('travel_max', value=0.04),
-                                             Parameter('travel_min', value=0.03)])
+    with RosOwner() as ros:
+        node = ros.own(AxisNode(context=ros.context,
+                                cli_args=['--ros-args', '-r', '__node:=inproc_whole'],
+                                parameter_overrides=[Parameter('autostart', value=False),
+                                                     Parameter('travel_max', value=0.04),
+                                                     Parameter('travel_min', value=0.03)]))
         assert (node.limits.travel_min, node.limits.travel_max) == (0.03, 0.04)
         d = node.describe_parameter('plant.slide_mass')
         assert d.description.endswith('; startup only') and 'restart' in \
             d.additional_constraints
         assert not node.describe_parameter('regulator.gain').additional_constraints
-        node.destroy_node()
-    finally:
-        rclpy.try_shutdown(context=ctx)
 
 
 def test_good_parameter_applies_live(running):

@@ -10,11 +10,10 @@ import time
 import numpy as np
 from piezoworm_interfaces.msg import AxisSamples, AxisState
 from piezoworm_ros.nodes.axis_node import AxisNode
+from piezoworm_ros.ros.context import RosOwner
 import pytest
-import rclpy
 from rclpy.executors import MultiThreadedExecutor
 from std_msgs.msg import Float64
-from support.ros import spinning
 
 pytestmark = pytest.mark.node
 
@@ -28,58 +27,49 @@ def _ns(stamp) -> int:
 
 @pytest.fixture(scope='module')
 def recorded():
-    ctx = rclpy.Context()
-    rclpy.init(context=ctx)
-    node = AxisNode(context=ctx, cli_args=['--ros-args', '-r', f'__node:={NAME}'])
-    node.start()
-    peer = rclpy.create_node('samples_peer', context=ctx)
-    samples, states, lock = [], [], threading.Lock()
-    recording = threading.Event()
+    with RosOwner() as ros:   # everything destroyed in order, a failed setup too
+        node = ros.own(AxisNode(context=ros.context,
+                                cli_args=['--ros-args', '-r', f'__node:={NAME}']))
+        node.start()
+        peer = ros.create_node('samples_peer')
+        samples, states, lock = [], [], threading.Lock()
+        recording = threading.Event()
 
-    def keep(store):
-        def cb(msg):
-            if recording.is_set():
-                with lock:
-                    store.append(msg)
-        return cb
-    peer.create_subscription(AxisSamples, f'/{NAME}/samples', keep(samples), 1000)
-    peer.create_subscription(AxisState, f'/{NAME}/state', keep(states), 1000)
-    setpoint = peer.create_publisher(Float64, f'/{NAME}/setpoint', 10)
-    executor = MultiThreadedExecutor(num_threads=4, context=ctx)
-    executor.add_node(node)
-    executor.add_node(peer)
-    try:
-        with spinning(executor, join_timeout=2.0):
-            deadline = time.monotonic() + 10.0
-            while setpoint.get_subscription_count() == 0 and time.monotonic() < deadline:
-                time.sleep(0.01)
-            time.sleep(0.3)   # the subscriptions are matched too
-            loop = node.loop
-            recording.set()
-            time.sleep(0.1)
-            before = loop.stats()
-            setpoint.publish(Float64(data=500e-6))   # a move: values that change every sample
-            time.sleep(SECONDS)
-            after = loop.stats()
-            # the last messages of the window arrive: on a loaded machine the publisher and this
-            # process's executor can trail the loop by a second or more
-            last = after.samples + after.skipped_samples - 1
+        def keep(store):
+            def cb(msg):
+                if recording.is_set():
+                    with lock:
+                        store.append(msg)
+            return cb
+        peer.create_subscription(AxisSamples, f'/{NAME}/samples', keep(samples), 1000)
+        peer.create_subscription(AxisState, f'/{NAME}/state', keep(states), 1000)
+        setpoint = peer.create_publisher(Float64, f'/{NAME}/setpoint', 10)
+        ros.spin(node, peer, executor=MultiThreadedExecutor(num_threads=4, context=ros.context))
+        deadline = time.monotonic() + 10.0
+        while setpoint.get_subscription_count() == 0 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        time.sleep(0.3)   # the subscriptions are matched too
+        loop = node.loop
+        recording.set()
+        time.sleep(0.1)
+        before = loop.stats()
+        setpoint.publish(Float64(data=500e-6))   # a move: values that change every sample
+        time.sleep(SECONDS)
+        after = loop.stats()
+        # the last messages of the window arrive: on a loaded machine the publisher and this
+        # process's executor can trail the loop by a second or more
+        last = after.samples + after.skipped_samples - 1
 
-            def covered():
-                with lock:
-                    return any(m.first_index + len(m.position) > last for m in samples[-50:])
-            deadline = time.monotonic() + 15.0
-            while not covered() and time.monotonic() < deadline:
-                time.sleep(0.02)
-            recording.clear()
+        def covered():
             with lock:
-                yield {'samples': list(samples), 'states': list(states), 'before': before,
-                       'after': after, 'loop': loop, 'node': node}
-    finally:
-        executor.shutdown(timeout_sec=1.0)
-        node.destroy_node()
-        peer.destroy_node()
-        rclpy.try_shutdown(context=ctx)
+                return any(m.first_index + len(m.position) > last for m in samples[-50:])
+        deadline = time.monotonic() + 15.0
+        while not covered() and time.monotonic() < deadline:
+            time.sleep(0.02)
+        recording.clear()
+        with lock:
+            yield {'samples': list(samples), 'states': list(states), 'before': before,
+                   'after': after, 'loop': loop, 'node': node}
 
 
 def _stream(msgs):

@@ -17,12 +17,9 @@ from piezoworm_interfaces.msg import StageState
 from piezoworm_ros.core.stage.admission import MAX_PATH_POSES, MAX_PROFILE_POINTS
 from piezoworm_ros.nodes.stage_node import StageNode
 from piezoworm_ros.ros.action_client import ActionClient
+from piezoworm_ros.ros.context import RosOwner
 from piezoworm_ros.ros.stamps import to_duration, to_time
 import pytest
-import rclpy
-from rclpy.context import Context
-from rclpy.executors import SingleThreadedExecutor
-from support.ros import Spinners
 from support.waiting import wait_for, wait_future
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
@@ -38,29 +35,26 @@ NAME = 'stage_bad'
 @pytest.fixture(scope='module')
 def ros():
     """Start the stage node and a client node, each spun by an executor of its own."""
-    context = Context()
-    rclpy.init(context=context)
-    node = StageNode(NAME, context=context)
-    client = rclpy.create_node('stage_bad_client', context=context)
-    executors = [SingleThreadedExecutor(context=context) for _ in range(2)]
-    executors[0].add_node(node)
-    executors[1].add_node(client)
-    spinners = Spinners(*executors)
     states, lock = [], threading.Lock()
 
     def keep(msg):
         with lock:
             states.append(msg)
-    client.create_subscription(StageState, f'/{NAME}/state', keep, 100)
-    pubs = {'path': client.create_publisher(Path, f'/{NAME}/path', 10),
-            'profile': client.create_publisher(JointTrajectory, f'/{NAME}/profile', 10)}
-    wait_for(lambda: all(p.get_subscription_count() for p in pubs.values()), 'matched', WAIT)
-    yield node, client, pubs, (states, lock)
-    node.close()
-    spinners.close()
-    node.destroy_node()
-    client.destroy_node()
-    context.try_shutdown()
+    with RosOwner() as owner:   # everything destroyed in order, a failed setup too
+        node = owner.own(StageNode(NAME, context=owner.context))
+        try:
+            client = owner.create_node('stage_bad_client')
+            owner.spin(node, events=False)
+            owner.spin(client, events=False)
+            client.create_subscription(StageState, f'/{NAME}/state', keep, 100)
+            pubs = {'path': client.create_publisher(Path, f'/{NAME}/path', 10),
+                    'profile': client.create_publisher(JointTrajectory, f'/{NAME}/profile',
+                                                       10)}
+            wait_for(lambda: all(p.get_subscription_count() for p in pubs.values()), 'matched',
+                     WAIT)
+            yield node, client, pubs, (states, lock)
+        finally:
+            node.close()
 
 
 def refused_goal(ros, action, leaf, goal, reason):

@@ -16,12 +16,9 @@ import sys
 import time
 
 from piezoworm_interfaces.action import FollowProfile, MoveAxis, MoveStage
-from piezoworm_ros.ros.network import configure_dds
-import rclpy
+from piezoworm_ros.ros.context import ros_context
 from rclpy.action import ActionServer
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
-
-configure_dds()   # the tests' environment has it already; run by hand, loopback too
+from rclpy.executors import ExternalShutdownException
 
 ACTIONS = {'MoveAxis': MoveAxis, 'MoveStage': MoveStage, 'FollowProfile': FollowProfile}
 FEEDBACK_COUNT = 10
@@ -67,9 +64,6 @@ def main():
     args = ap.parse_args()
     action = ACTIONS[args.action]
 
-    rclpy.init()
-    node = rclpy.create_node('action_server_child')
-
     def execute(handle):
         for k in range(1, FEEDBACK_COUNT + 1):
             handle.publish_feedback(feedback_for(action, handle.request, k))
@@ -77,21 +71,19 @@ def main():
         handle.succeed()
         return result_for(action, handle.request)
 
-    server = ActionServer(node, action, args.name, execute)
-    executor = SingleThreadedExecutor()
-    executor.add_node(node)
-    print('READY', flush=True)
-    deadline = time.monotonic() + args.lifetime
-    try:
-        while rclpy.ok() and time.monotonic() < deadline:
-            executor.spin_once(timeout_sec=0.1)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        server.destroy()
-        node.destroy_node()
-        if rclpy.ok():
-            rclpy.shutdown()
+    # the owner (DDS on loopback unless the environment says otherwise) destroys the
+    # server, the node, the executor and the context in order, however the loop ends
+    with ros_context() as ros:
+        node = ros.create_node('action_server_child')
+        ActionServer(node, action, args.name, execute)
+        executor = ros.executor(node, events=False)
+        print('READY', flush=True)
+        deadline = time.monotonic() + args.lifetime
+        try:
+            while ros.context.ok() and time.monotonic() < deadline:
+                executor.spin_once(timeout_sec=0.1)
+        except (KeyboardInterrupt, ExternalShutdownException):
+            pass
     return 0
 
 

@@ -10,12 +10,10 @@ import time
 
 from piezoworm_interfaces.action import FollowProfile
 from piezoworm_ros.ros.action_client import ActionClient, FINISHED_GOALS_KEPT
-from piezoworm_ros.ros.context import destroy_waitables
+from piezoworm_ros.ros.context import RosOwner
 import pytest
-import rclpy
 from rclpy.action import ActionServer
 from rclpy.executors import MultiThreadedExecutor
-from support.ros import spinning
 from support.waiting import wait_for
 
 pytestmark = pytest.mark.node
@@ -25,34 +23,22 @@ ACTION = 'late_feedback_test'
 
 @pytest.fixture
 def peers():
-    ctx = rclpy.Context()
-    rclpy.init(context=ctx)
-    server_node = rclpy.create_node('late_feedback_server', context=ctx)
-    client_node = rclpy.create_node('late_feedback_client', context=ctx)
-
     def execute(goal_handle):
         goal_handle.publish_feedback(FollowProfile.Feedback(progress=0.5))
         goal_handle.succeed()
         return FollowProfile.Result(success=True, message='done')
-    ActionServer(server_node, FollowProfile, ACTION, execute_callback=execute)
-    client = ActionClient(client_node, FollowProfile, ACTION)
-    # the feedback topic of the action, written directly: feedback that arrives late
-    late_pub = server_node.create_publisher(FollowProfile.Impl.FeedbackMessage,
-                                            f'/{ACTION}/_action/feedback', 10)
-    executor = MultiThreadedExecutor(num_threads=2, context=ctx)
-    executor.add_node(server_node)
-    executor.add_node(client_node)
-    try:
-        with spinning(executor):
-            assert client.wait_for_server(timeout_sec=10.0)
-            yield client, late_pub
-    finally:
-        executor.shutdown(timeout_sec=1.0)
-        destroy_waitables(client_node)
-        destroy_waitables(server_node)
-        server_node.destroy_node()
-        client_node.destroy_node()
-        ctx.try_shutdown()
+    with RosOwner() as ros:   # everything destroyed in order, a failed setup too
+        server_node = ros.create_node('late_feedback_server')
+        client_node = ros.create_node('late_feedback_client')
+        ActionServer(server_node, FollowProfile, ACTION, execute_callback=execute)
+        client = ActionClient(client_node, FollowProfile, ACTION)
+        # the feedback topic of the action, written directly: feedback that arrives late
+        late_pub = server_node.create_publisher(FollowProfile.Impl.FeedbackMessage,
+                                                f'/{ACTION}/_action/feedback', 10)
+        ros.spin(server_node, client_node,
+                 executor=MultiThreadedExecutor(num_threads=2, context=ros.context))
+        assert client.wait_for_server(timeout_sec=10.0)
+        yield client, late_pub
 
 
 def run_goal(client, received):

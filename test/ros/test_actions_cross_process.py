@@ -14,11 +14,8 @@ from action_msgs.msg import GoalStatus
 from builtin_interfaces.msg import Duration
 from piezoworm_interfaces.action import FollowProfile, MoveAxis, MoveStage
 from piezoworm_ros.ros.action_client import ActionClient
-from piezoworm_ros.ros.context import destroy_waitables
+from piezoworm_ros.ros.context import RosOwner
 import pytest
-import rclpy
-from rclpy.context import Context
-from rclpy.executors import SingleThreadedExecutor
 from support.paths import TEST_DIR
 from support.processes import kill
 from trajectory_msgs.msg import JointTrajectoryPoint
@@ -92,42 +89,35 @@ def test_action_across_processes(name, spawn_python):
     action = {'MoveAxis': MoveAxis, 'MoveStage': MoveStage, 'FollowProfile': FollowProfile}[name]
     action_name = 'piezoworm_test_%s' % name.lower()
     proc = spawn_python(SERVER, name, '--name', action_name, '--lifetime', 120)
-    context = Context()
-    rclpy.init(context=context)
-    node = None
     try:
-        wait_ready(proc, WAIT)
-        node = rclpy.create_node('action_client_%s' % name.lower(), context=context)
-        executor = SingleThreadedExecutor(context=context)
-        executor.add_node(node)
-        client = ActionClient(node, action, action_name)
-        assert client.wait_for_server(timeout_sec=WAIT), 'server not discovered'
+        with RosOwner() as ros:   # everything destroyed in order, a failed test too
+            wait_ready(proc, WAIT)
+            node = ros.create_node('action_client_%s' % name.lower())
+            executor = ros.executor(node, events=False)
+            client = ActionClient(node, action, action_name)
+            assert client.wait_for_server(timeout_sec=WAIT), 'server not discovered'
 
-        feedback = []
-        goal = make_goal(name)
-        send = client.send_goal_async(goal, feedback_callback=lambda m: feedback.append(
-            m.feedback))
-        executor.spin_until_future_complete(send, timeout_sec=WAIT)
-        assert send.done(), 'no answer to the goal'
-        handle = send.result()
-        assert handle.accepted, 'goal rejected'
+            feedback = []
+            goal = make_goal(name)
+            send = client.send_goal_async(goal, feedback_callback=lambda m: feedback.append(
+                m.feedback))
+            executor.spin_until_future_complete(send, timeout_sec=WAIT)
+            assert send.done(), 'no answer to the goal'
+            handle = send.result()
+            assert handle.accepted, 'goal rejected'
 
-        result_future = handle.get_result_async()
-        executor.spin_until_future_complete(result_future, timeout_sec=WAIT)
-        assert result_future.done(), 'no result'
-        wrapped = result_future.result()
-        assert wrapped.status == GoalStatus.STATUS_SUCCEEDED
-        # Feedback may still be in flight behind the result; give it a moment.
-        deadline = time.monotonic() + 1.0
-        while not feedback and time.monotonic() < deadline:
-            executor.spin_once(timeout_sec=0.05)
-        assert isinstance(wrapped.result, action.Result)
-        print('%s: %d feedback messages' % (name, len(feedback)))
-        check_result(name, goal, wrapped.result, feedback)
+            result_future = handle.get_result_async()
+            executor.spin_until_future_complete(result_future, timeout_sec=WAIT)
+            assert result_future.done(), 'no result'
+            wrapped = result_future.result()
+            assert wrapped.status == GoalStatus.STATUS_SUCCEEDED
+            # Feedback may still be in flight behind the result; give it a moment.
+            deadline = time.monotonic() + 1.0
+            while not feedback and time.monotonic() < deadline:
+                executor.spin_once(timeout_sec=0.05)
+            assert isinstance(wrapped.result, action.Result)
+            print('%s: %d feedback messages' % (name, len(feedback)))
+            check_result(name, goal, wrapped.result, feedback)
     finally:
-        if node is not None:
-            destroy_waitables(node)
-            node.destroy_node()
-        rclpy.shutdown(context=context)
         out, err = kill(proc)
         print(out, err, file=sys.stderr)

@@ -5,10 +5,9 @@ The checks themselves, without a node: test/core/test_parameters.py; the descrip
 test_parameter_schema_checks.py.
 """
 
+from piezoworm_ros.ros.context import RosOwner
 from piezoworm_ros.ros.parameter_schema import declare, descriptor, node_values, startup_reason
 import pytest
-import rclpy
-from rclpy.context import Context
 from rclpy.parameter import Parameter
 from support.schemas import SCHEMA
 
@@ -16,10 +15,8 @@ pytestmark = pytest.mark.node
 
 
 def test_declared_on_a_node_with_descriptors_and_refusal():
-    context = Context()
-    rclpy.init(context=context)
-    try:
-        node = rclpy.create_node('schema_test', context=context)
+    with RosOwner() as ros:
+        node = ros.create_node('schema_test')
         node.add_on_set_parameters_callback(lambda params: _callback(node, params))
         declare(node, SCHEMA)
         d = node.describe_parameter('low')
@@ -42,9 +39,6 @@ def test_declared_on_a_node_with_descriptors_and_refusal():
                                               Parameter('low', value=1.0)])
         assert not res.successful and 'below high' in res.reason
         assert node.get_parameter('count').value == 3
-        node.destroy_node()
-    finally:
-        context.try_shutdown()
 
 
 def _callback(node, params):
@@ -54,19 +48,14 @@ def _callback(node, params):
 
 
 def test_declare_leaves_a_parameter_declared_first_as_it_is():
-    context = Context()
-    rclpy.init(context=context)
-    try:
-        node = rclpy.create_node('schema_first_test', context=context,
-                                 parameter_overrides=[Parameter('mode', value='hw')])
+    with RosOwner() as ros:
+        node = ros.create_node('schema_first_test',
+                               parameter_overrides=[Parameter('mode', value='hw')])
         spec = SCHEMA.specs['mode']
         node.declare_parameter(spec.name, spec.default, descriptor(spec))
         declare(node, SCHEMA)
         assert node.get_parameter('mode').value == 'hw'
         assert set(node_values(node, SCHEMA)) == set(SCHEMA.specs)
-        node.destroy_node()
-    finally:
-        context.try_shutdown()
 
 
 @pytest.mark.parametrize('overrides, reason', [
@@ -76,14 +65,9 @@ def test_declare_leaves_a_parameter_declared_first_as_it_is():
     ({'gain': float('nan')}, 'gain must be finite'),   # no range: only the check refuses it
 ])
 def test_startup_reason_checks_the_declared_values_as_a_whole(overrides, reason):
-    context = Context()
-    rclpy.init(context=context)
-    try:
-        node = rclpy.create_node('schema_startup_test', context=context, parameter_overrides=[
+    with RosOwner() as ros:
+        node = ros.create_node('schema_startup_test', parameter_overrides=[
             Parameter(n, value=v) for n, v in overrides.items()])
         declare(node, SCHEMA)
         assert reason in startup_reason(node, SCHEMA) and bool(reason) == bool(
             startup_reason(node, SCHEMA))
-        node.destroy_node()
-    finally:
-        context.try_shutdown()
