@@ -155,7 +155,7 @@ def test_the_axis_node_streams_homes_moves_and_follows_a_trajectory(tmp_path):
         assert wait_until(lambda: peer.values() is not None, 5.0)
         values = peer.values()
         assert values['loop_process'] == 'none (the device closes the loop)'
-        assert values['stream device_underruns'] == '0', values
+        assert values['stream device underruns'] == '0', values
         assert not any(e['event'] in ('underrun', 'link_hold', 'safe_state')
                        for e in emu.events), [e for e in emu.events if e.get('channel') == 'x']
     finally:
