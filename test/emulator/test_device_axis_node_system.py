@@ -15,13 +15,11 @@ import subprocess
 from diagnostic_msgs.msg import DiagnosticArray
 from piezoworm_interfaces.msg import AxisState
 from piezoworm_ros.emulator.process import EmulatorProcess
+from piezoworm_ros.ros.context import RosOwner
 import pytest
-import rclpy
-from rclpy.executors import SingleThreadedExecutor
 from std_msgs.msg import Float64
 from support.devices import EMULATOR
 from support.processes import AXIS_NODE, child_env
-from support.ros import Spinners
 from support.waiting import wait_until
 
 pytestmark = [pytest.mark.system, pytest.mark.timeout(240)]
@@ -33,21 +31,21 @@ class Watcher:
     """Subscribes to /x/state and /diagnostics in a background thread."""
 
     def __init__(self):
-        self.context = rclpy.Context()
-        rclpy.init(context=self.context)
-        self.node = rclpy.create_node('device_test_client', context=self.context)
         self.states, self.diags = [], []
-        self.node.create_subscription(AxisState, '/x/state', self.states.append, 50)
-        self.node.create_subscription(DiagnosticArray, '/diagnostics', self.diags.append, 10)
-        self.setpoint = self.node.create_publisher(Float64, '/x/setpoint', 10)
-        self.executor = SingleThreadedExecutor(context=self.context)
-        self.executor.add_node(self.node)
-        self.spinners = Spinners(self.executor)
+        self.ros = RosOwner()
+        try:
+            self.node = self.ros.create_node('device_test_client')
+            self.node.create_subscription(AxisState, '/x/state', self.states.append, 50)
+            self.node.create_subscription(DiagnosticArray, '/diagnostics', self.diags.append,
+                                          10)
+            self.setpoint = self.node.create_publisher(Float64, '/x/setpoint', 10)
+            self.ros.spin(self.node, events=False)
+        except BaseException:
+            self.ros.close()   # what was made, destroyed in order
+            raise
 
     def close(self):
-        self.spinners.close()
-        self.node.destroy_node()
-        rclpy.shutdown(context=self.context)
+        self.ros.close()
 
 
 def device_diagnostics(watcher):

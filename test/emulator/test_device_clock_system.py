@@ -12,14 +12,12 @@ from piezoworm_ros.core.control.controller import CompositeController, controlle
 from piezoworm_ros.core.device.link import ChannelConfig, DeviceLink
 from piezoworm_ros.core.model.params import AxisParameters
 from piezoworm_ros.emulator.process import EmulatorProcess
+from piezoworm_ros.ros.context import RosOwner
 import pytest
-import rclpy
-from rclpy.executors import SingleThreadedExecutor
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock
 from support.devices import EMULATOR
 from support.processes import child_env
-from support.ros import Spinners
 from support.waiting import wait_for
 
 pytestmark = [pytest.mark.system, pytest.mark.timeout(120)]
@@ -32,17 +30,18 @@ class ClockListener:
     """Collects /clock in nanoseconds, in a context of its own."""
 
     def __init__(self):
-        self.context = rclpy.Context()
-        rclpy.init(context=self.context)
-        self.node = rclpy.create_node('clock_listener', context=self.context)
         self.lock = threading.Lock()
         self.times = []
-        self.node.create_subscription(
-            Clock, '/clock', self._on_clock,
-            QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE))
-        self.executor = SingleThreadedExecutor(context=self.context)
-        self.executor.add_node(self.node)
-        self.spinners = Spinners(self.executor)
+        self.ros = RosOwner()
+        try:
+            self.node = self.ros.create_node('clock_listener')
+            self.node.create_subscription(
+                Clock, '/clock', self._on_clock,
+                QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE))
+            self.ros.spin(self.node, events=False)
+        except BaseException:
+            self.ros.close()   # what was made, destroyed in order
+            raise
 
     def _on_clock(self, msg):
         with self.lock:
@@ -53,9 +52,7 @@ class ClockListener:
             return self.times[-1] if self.times else None
 
     def close(self):
-        self.spinners.close()
-        self.node.destroy_node()
-        self.context.try_shutdown()
+        self.ros.close()
 
 
 @pytest.fixture
