@@ -17,11 +17,10 @@ from dataclasses import dataclass
 import re
 import time
 
+from piezoworm_ros.ros.context import RosOwner
 import pytest
-import rclpy
 from rclpy._rclpy_pybind11 import NodeNameNonExistentError
 from rclpy.action import get_action_server_names_and_types_by_node
-from rclpy.context import Context
 from support.paths import REPO_ROOT
 
 pytestmark = pytest.mark.system
@@ -158,17 +157,12 @@ def settled_graph(probe, name: str) -> dict:
 @pytest.fixture(scope='module')
 def running(simulated_stage):
     """Probe the running x, y and stage nodes; name -> the endpoints of each, by kind."""
-    context = Context()
     graphs = {}
-    try:
-        rclpy.init(context=context)
-        probe = rclpy.create_node('interface_table_probe', context=context,
-                                  start_parameter_services=False, enable_rosout=False)
+    with RosOwner() as ros:
+        probe = ros.create_node('interface_table_probe',
+                                start_parameter_services=False, enable_rosout=False)
         for name in NODES:
             graphs[name] = settled_graph(probe, name)
-        probe.destroy_node()
-    finally:
-        context.try_shutdown()
     return graphs
 
 

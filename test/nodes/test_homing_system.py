@@ -21,14 +21,11 @@ from piezoworm_ros.emulator.process import EmulatorProcess
 from piezoworm_ros.lab.client import StageClient
 from piezoworm_ros.lab.launch_free import NodeSet
 from piezoworm_ros.ros.action_client import ActionClient
-from piezoworm_ros.ros.context import destroy_waitables
+from piezoworm_ros.ros.context import RosOwner
 import pytest
-import rclpy
-from rclpy.executors import SingleThreadedExecutor
 from std_srvs.srv import Trigger
 from support.devices import axis_parameters, EMULATOR, START
 from support.processes import child_env
-from support.ros import Spinners
 from support.waiting import wait_until
 
 pytestmark = [pytest.mark.system, pytest.mark.timeout(300)]
@@ -38,17 +35,18 @@ class Peer:
     """A node of the test's own: /x/state, /x/reset_fault, /x/move_to."""
 
     def __init__(self):
-        self.context = rclpy.Context()
-        rclpy.init(context=self.context)
-        self.node = rclpy.create_node('homing_test_peer', context=self.context)
-        self.states = []
-        self.node.create_subscription(AxisState, '/x/state', self.states.append, 50)
-        self.move = ActionClient(self.node, MoveAxis, '/x/move_to')
-        self.home_client = ActionClient(self.node, Home, '/x/home')
-        self.reset = self.node.create_client(Trigger, '/x/reset_fault')
-        self.executor = SingleThreadedExecutor(context=self.context)
-        self.executor.add_node(self.node)
-        self.spinners = Spinners(self.executor)
+        self.ros = RosOwner()
+        try:
+            self.node = self.ros.create_node('homing_test_peer')
+            self.states = []
+            self.node.create_subscription(AxisState, '/x/state', self.states.append, 50)
+            self.move = ActionClient(self.node, MoveAxis, '/x/move_to')
+            self.home_client = ActionClient(self.node, Home, '/x/home')
+            self.reset = self.node.create_client(Trigger, '/x/reset_fault')
+            self.ros.spin(self.node, events=False)
+        except BaseException:
+            self.ros.close()   # what was made, destroyed in order
+            raise
 
     def call_reset(self):
         assert self.reset.wait_for_service(timeout_sec=5.0)
@@ -71,10 +69,7 @@ class Peer:
         return future.result().result
 
     def close(self):
-        self.spinners.close()
-        destroy_waitables(self.node)
-        self.node.destroy_node()
-        rclpy.shutdown(context=self.context)
+        self.ros.close()
 
 
 def test_stage_homes_both_axes_moves_and_a_restarted_device_needs_homing_again(tmp_path):

@@ -10,15 +10,12 @@ from __future__ import annotations
 
 from piezoworm_ros.core.backends.base import backend_names, load_backend
 from piezoworm_ros.nodes.parameters import AXES_SPEC, axis_schema, backend_specs, stage_schema
+from piezoworm_ros.ros.context import RosOwner
 from piezoworm_ros.ros.parameter_schema import descriptor
 import pytest
-import rclpy
-from rclpy.context import Context
-from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import parameter_value_to_python
 from rclpy.parameter_client import AsyncParameterClient
 from support.paths import CONFIG
-from support.ros import spinning
 from support.waiting import wait_future
 import yaml
 
@@ -46,21 +43,13 @@ def declared(node, name: str) -> dict:
 @pytest.fixture(scope='module')
 def running(simulated_stage):
     """Probe the running x, y and stage nodes; name -> what each declared."""
-    context = Context()
     found = {}
-    try:
-        rclpy.init(context=context)
-        probe = rclpy.create_node('parameter_schema_probe', context=context,
-                                  start_parameter_services=False, enable_rosout=False)
-        executor = SingleThreadedExecutor(context=context)
-        executor.add_node(probe)
-        with spinning(executor):
-            for name in NODES:
-                found[name] = declared(probe, name)
-        executor.shutdown(timeout_sec=1.0)
-        probe.destroy_node()
-    finally:
-        context.try_shutdown()
+    with RosOwner() as ros:
+        probe = ros.create_node('parameter_schema_probe',
+                                start_parameter_services=False, enable_rosout=False)
+        ros.spin(probe, events=False)
+        for name in NODES:
+            found[name] = declared(probe, name)
     return found
 
 
