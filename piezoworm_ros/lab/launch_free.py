@@ -42,10 +42,8 @@ from typing import Any, Callable, Mapping
 
 from ament_index_python.packages import get_package_prefix
 from piezoworm_interfaces.msg import StageState
+from piezoworm_ros.ros.context import RosOwner
 from piezoworm_ros.ros.network import configure_dds
-import rclpy
-from rclpy.context import Context
-from rclpy.executors import SingleThreadedExecutor
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 
 PACKAGE = 'piezoworm_ros'
@@ -154,16 +152,11 @@ def wait_for_message(topic: str, timeout: float, msg_type=None,
     Uses its own rclpy context, so it works whether or not the caller initialised rclpy.
     ``alive()`` returning False ends the wait early (the publisher's process died).
     """
-    configure_dds()
-    context = Context()
-    rclpy.init(context=context)
     got = []
-    node = executor = None
-    try:
-        node = rclpy.create_node('launch_free_wait_%d' % os.getpid(), context=context,
-                                 enable_rosout=False, start_parameter_services=False)
-        executor = SingleThreadedExecutor(context=context)
-        executor.add_node(node)
+    with RosOwner() as ros:   # the node (its DDS participant) destroyed before the context
+        node = ros.create_node('launch_free_wait_%d' % os.getpid(),
+                               enable_rosout=False, start_parameter_services=False)
+        executor = ros.executor(node, events=False)
         deadline = time.monotonic() + timeout
         while msg_type is None and time.monotonic() < deadline:
             if alive is not None and not alive():
@@ -187,12 +180,6 @@ def wait_for_message(topic: str, timeout: float, msg_type=None,
                 return None
             executor.spin_once(timeout_sec=0.1)
         return got[0] if got else None
-    finally:  # destroy the node (its DDS participant) before the context
-        if executor is not None:
-            executor.shutdown(timeout_sec=1.0)
-        if node is not None:
-            node.destroy_node()
-        context.try_shutdown()
 
 
 class NodeProcess:
