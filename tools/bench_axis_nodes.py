@@ -53,10 +53,10 @@ from piezoworm_ros.core.planning.paper_profiles import regime_duration  # noqa: 
 from piezoworm_ros.emulator.process import EmulatorProcess  # noqa: E402
 from piezoworm_ros.lab.client import StageClient, StageClientError  # noqa: E402
 from piezoworm_ros.lab.launch_free import child_pids, stage_node_set  # noqa: E402
-from piezoworm_ros.ros.context import SpinThread  # noqa: E402
+from piezoworm_ros.ros.context import ros_context, RosOwner  # noqa: E402
 from piezoworm_ros.ros.network import configure_dds  # noqa: E402
 import rclpy  # noqa: E402
-from rclpy.executors import MultiThreadedExecutor, SingleThreadedExecutor  # noqa: E402
+from rclpy.executors import MultiThreadedExecutor  # noqa: E402
 
 configure_dds()   # DDS on loopback unless the user's profile says otherwise
 
@@ -80,26 +80,23 @@ def stamp_ns(stamp):
 
 def measure_ages(seconds: float) -> int:
     """``--ages SECONDS``: subscribe for that long, print the ages (s) as JSON."""
-    rclpy.init()
-    node = rclpy.create_node('bench_axis_ages')
     ages = {f'{a} {kind}': [] for a in AXES for kind in ('state', 'samples')}
+    with ros_context() as ros:   # the node, its executor and the context destroyed in order
+        node = ros.create_node('bench_axis_ages')
 
-    def keep(key):
-        def cb(msg):
-            now = node.get_clock().now().nanoseconds
-            ages[key].append((now - stamp_ns(msg.header.stamp)) * 1e-9)
-        return cb
-    for a in AXES:
-        node.create_subscription(AxisState, f'/{a}/state', keep(f'{a} state'), 100)
-        node.create_subscription(AxisSamples, f'/{a}/samples', keep(f'{a} samples'), 100)
-    executor = SingleThreadedExecutor()
-    executor.add_node(node)
-    end = time.monotonic() + seconds
-    while time.monotonic() < end:
-        executor.spin_once(timeout_sec=0.05)
-    print(json.dumps(ages), flush=True)
-    node.destroy_node()
-    rclpy.try_shutdown()
+        def keep(key):
+            def cb(msg):
+                now = node.get_clock().now().nanoseconds
+                ages[key].append((now - stamp_ns(msg.header.stamp)) * 1e-9)
+            return cb
+        for a in AXES:
+            node.create_subscription(AxisState, f'/{a}/state', keep(f'{a} state'), 100)
+            node.create_subscription(AxisSamples, f'/{a}/samples', keep(f'{a} samples'), 100)
+        executor = ros.executor(node, events=False)
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            executor.spin_once(timeout_sec=0.05)
+        print(json.dumps(ages), flush=True)
     return 0
 
 
@@ -166,14 +163,12 @@ def main():
         return measure_ages(args.ages)
     device = args.backend == 'device'
     nodes, emulator = node_set(args, device)
-    rclpy.init()
-    node = rclpy.create_node('bench_axis_nodes')
-    watch = Watch(node)
+    ros = RosOwner(rclpy.get_default_context())
     stage = None
-    executor = MultiThreadedExecutor(num_threads=3)
-    executor.add_node(node)
-    spin = SpinThread(executor)
     try:
+        node = ros.create_node('bench_axis_nodes')
+        watch = Watch(node)
+        ros.spin(node, executor=MultiThreadedExecutor(num_threads=3, context=ros.context))
         print('starting x, y, stage ...', flush=True)
         nodes.start()
         stage = StageClient(timeout=60.0, node_name='bench_axis_driver')
@@ -203,10 +198,7 @@ def main():
     finally:
         if stage is not None:
             stage.close()
-        spin.stop()
-        executor.shutdown(timeout_sec=1.0)
-        node.destroy_node()
-        rclpy.try_shutdown()
+        ros.close()   # the node, its executor and the context, in order
         nodes.stop()
         if emulator is not None:
             emulator.stop()

@@ -30,11 +30,8 @@ from piezoworm_interfaces.msg import AxisSamples, AxisState  # noqa: E402
 from piezoworm_ros.core.planning.paper_profiles import regime_profile  # noqa: E402
 from piezoworm_ros.lab.client import StageClient, StageClientError  # noqa: E402
 from piezoworm_ros.lab.launch_free import stage_node_set  # noqa: E402
-from piezoworm_ros.ros.context import SpinThread  # noqa: E402
+from piezoworm_ros.ros.context import RosOwner  # noqa: E402
 from piezoworm_ros.ros.stamps import seconds  # noqa: E402
-import rclpy  # noqa: E402
-from rclpy.context import Context  # noqa: E402
-from rclpy.executors import SingleThreadedExecutor  # noqa: E402
 from rclpy.qos import QoSProfile, ReliabilityPolicy  # noqa: E402
 
 CONFIG = REPO / 'config' / 'stage.yaml'
@@ -113,36 +110,29 @@ def main() -> int:
     nodes = stage_node_set(CONFIG, axis_parameters={'x': rate, 'y': rate},
                            log_dir=REPO / 'demo_out' / 'timing_logs')
     timing = Timing()
-    context = Context()
     stage = None
     nodes.start()
     try:
-        rclpy.init(context=context)
-        node = rclpy.create_node('stage_timing', context=context)
-        qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT)
-        timing.subscribe(node, qos)
-        executor = SingleThreadedExecutor(context=context)
-        executor.add_node(node)
-        spin = SpinThread(executor)
-        pid = nodes['stage'].proc.pid
-        time.sleep(2.0)
-        measure_idle(args, timing, pid)
-        if args.profiles:
-            stage = StageClient(timeout=60.0, node_name='stage_timing_driver')
-            stage.wait_ready(10.0)
-            measure_profiles(args, timing, stage, pid)
-        time.sleep(1.2)
-        with timing.lock:
-            for key, value in sorted(timing.diag.items()):
-                if 'age' in key or 'offset' in key or 'gaps' in key:
-                    print(f'stage diagnostics: {key}: {value}')
-        spin.stop()
-        executor.shutdown(timeout_sec=1.0)
-        node.destroy_node()
+        with RosOwner() as ros:   # the node, its executor and the context destroyed in order
+            node = ros.create_node('stage_timing')
+            qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT)
+            timing.subscribe(node, qos)
+            ros.spin(node, events=False)
+            pid = nodes['stage'].proc.pid
+            time.sleep(2.0)
+            measure_idle(args, timing, pid)
+            if args.profiles:
+                stage = StageClient(timeout=60.0, node_name='stage_timing_driver')
+                stage.wait_ready(10.0)
+                measure_profiles(args, timing, stage, pid)
+            time.sleep(1.2)
+            with timing.lock:
+                for key, value in sorted(timing.diag.items()):
+                    if 'age' in key or 'offset' in key or 'gaps' in key:
+                        print(f'stage diagnostics: {key}: {value}')
     finally:
         if stage is not None:
             stage.close()
-        context.try_shutdown()
         print(f'exit statuses {nodes.stop()}')
     return 0
 

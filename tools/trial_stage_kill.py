@@ -28,10 +28,8 @@ import numpy as np  # noqa: E402
 from piezoworm_interfaces.msg import AxisState  # noqa: E402
 from piezoworm_ros.lab.client import StageClient  # noqa: E402
 from piezoworm_ros.lab.launch_free import stage_node_set  # noqa: E402
-from piezoworm_ros.ros.context import NodeSpinner  # noqa: E402
+from piezoworm_ros.ros.context import RosOwner  # noqa: E402
 from piezoworm_ros.ros.stamps import seconds  # noqa: E402
-import rclpy  # noqa: E402
-from rclpy.context import Context  # noqa: E402
 from rclpy.qos import QoSProfile, ReliabilityPolicy  # noqa: E402
 
 CONFIG = REPO / 'config' / 'stage.yaml'
@@ -44,16 +42,19 @@ class Watch:
     """The axis states with their stamps, in a context of its own."""
 
     def __init__(self) -> None:
-        self.context = Context()
-        rclpy.init(context=self.context)
-        self.node = rclpy.create_node('trial_stage_kill_watch', context=self.context)
         self.lock = threading.Lock()
         self.states: dict[str, list] = {a: [] for a in AXES}
-        qos = QoSProfile(depth=100, reliability=ReliabilityPolicy.BEST_EFFORT)
-        for a in AXES:
-            self.node.create_subscription(AxisState, f'/{a}/state',
-                                          lambda m, a=a: self._on_state(a, m), qos)
-        self.spinner = NodeSpinner(self.node, self.context, 'trial_stage_kill_watch')
+        self.ros = RosOwner()
+        try:
+            self.node = self.ros.create_node('trial_stage_kill_watch')
+            qos = QoSProfile(depth=100, reliability=ReliabilityPolicy.BEST_EFFORT)
+            for a in AXES:
+                self.node.create_subscription(AxisState, f'/{a}/state',
+                                              lambda m, a=a: self._on_state(a, m), qos)
+            self.ros.spin(self.node, name='trial_stage_kill_watch')
+        except BaseException:
+            self.ros.close()   # what was made, destroyed in order
+            raise
 
     def _on_state(self, axis: str, msg: AxisState) -> None:
         with self.lock:
@@ -77,9 +78,7 @@ class Watch:
             time.sleep(0.01)
 
     def close(self) -> None:
-        self.spinner.stop()
-        self.node.destroy_node()
-        self.context.try_shutdown()
+        self.ros.close()
 
 
 def after_kill(rows: np.ndarray, killed: float) -> tuple[float, float, float]:

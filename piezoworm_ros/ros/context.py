@@ -115,37 +115,6 @@ def events_executor(context: Context | None = None) -> Executor:
     return EventsExecutor(context=context)
 
 
-class NodeSpinner:
-    """
-    Spin one node on an executor of its own (:func:`events_executor`) in a :class:`SpinThread`.
-
-    For a process that takes in many messages besides its own work, such as the lab client
-    and the bag recorder; :meth:`stop` ends it in the order :class:`SpinThread` asks for.
-
-    Parameters
-    ----------
-    node : rclpy.node.Node
-        The node to spin.
-    context : rclpy.context.Context
-        The node's context.
-    name : str
-        The thread's name.
-
-    """
-
-    def __init__(self, node: Node, context: Context, name: str) -> None:
-        self.executor = events_executor(context)
-        self.executor.add_node(node)
-        self._node = node
-        self._thread = SpinThread(self.executor, name)
-
-    def stop(self) -> None:
-        """Stop spinning and wait for the thread; the node can be destroyed after this."""
-        self._thread.stop()
-        self.executor.remove_node(self._node)
-        self.executor.shutdown(timeout_sec=0.0)
-
-
 class RosOwner:
     """
     The one owner of an rclpy context and of what is made in it: nodes, executors, spins.

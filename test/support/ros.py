@@ -32,21 +32,6 @@ class Spinners:
 
 
 @contextlib.contextmanager
-def spinning(executor, join_timeout=5.0):
-    """
-    Spin ``executor`` in a thread of its own (bounded spins) while the ``with`` block runs.
-
-    The thread has stopped when the block is left, so the executor's nodes and their
-    entities can then be destroyed (see :class:`Spinners`).
-    """
-    spinners = Spinners(executor)
-    try:
-        yield
-    finally:
-        spinners.stop(join_timeout)
-
-
-@contextlib.contextmanager
 def received(msg_type, topic, depth=200):
     """
     Collect ``topic`` (RELIABLE) into a list while the ``with`` block runs.
