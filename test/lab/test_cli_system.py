@@ -17,10 +17,8 @@ import numpy as np
 from piezoworm_interfaces.msg import AxisState, StageState
 from piezoworm_ros.core.planning.paper_profiles import regime_profile
 from piezoworm_ros.lab.bag import read_bag
-from piezoworm_ros.ros.context import NodeSpinner
+from piezoworm_ros.ros.context import RosOwner
 import pytest
-import rclpy
-from rclpy.context import Context
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from support.paths import CONFIG, installed_executable, REPO_ROOT
 from support.processes import child_env, kill
@@ -109,28 +107,29 @@ class StateCounter:
     """Header stamps of every /x/state, /y/state and /stage/state this process receives."""
 
     def __init__(self):
-        self.context = Context()
-        rclpy.init(context=self.context)
-        self.node = rclpy.create_node('cli_test_counter', context=self.context)
         self.lock = threading.Lock()
         self.stamps = {t: [] for t in ('/x/state', '/y/state', '/stage/state')}
-        qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
-        for topic, kind in (('/x/state', AxisState), ('/y/state', AxisState),
-                            ('/stage/state', StageState)):
-            self.node.create_subscription(kind, topic,
-                                          lambda m, topic=topic: self._add(topic, m), qos)
-        # the client's spinner (the events executor): the test process takes less of the
-        # machine the nodes run on
-        self.spinner = NodeSpinner(self.node, self.context, 'cli_test_counter')
+        self.ros = RosOwner()
+        try:
+            self.node = self.ros.create_node('cli_test_counter')
+            qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
+            for topic, kind in (('/x/state', AxisState), ('/y/state', AxisState),
+                                ('/stage/state', StageState)):
+                self.node.create_subscription(kind, topic,
+                                              lambda m, topic=topic: self._add(topic, m), qos)
+            # the events executor, as the client's: the test process takes less of the
+            # machine the nodes run on
+            self.ros.spin(self.node, name='cli_test_counter')
+        except BaseException:
+            self.ros.close()   # what was made, destroyed in order
+            raise
 
     def _add(self, topic, msg):
         with self.lock:
             self.stamps[topic].append(msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec)
 
     def close(self):
-        self.spinner.stop()
-        self.node.destroy_node()
-        self.context.try_shutdown()
+        self.ros.close()
 
 
 @pytest.fixture(scope='module')

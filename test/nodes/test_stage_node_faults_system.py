@@ -15,11 +15,9 @@ import numpy as np
 from piezoworm_interfaces.msg import AxisState, StageState
 from piezoworm_ros.lab.client import StageClient
 from piezoworm_ros.lab.launch_free import child_pids, stage_node_set
-from piezoworm_ros.ros.context import NodeSpinner
+from piezoworm_ros.ros.context import RosOwner
 from piezoworm_ros.ros.stamps import seconds
 import pytest
-import rclpy
-from rclpy.context import Context
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from support.observers import outcome
 from support.paths import CONFIG
@@ -38,18 +36,21 @@ class Watch:
     """The tests' node in its own context: the axis states (with receipt times), the stage's."""
 
     def __init__(self):
-        self.context = Context()
-        rclpy.init(context=self.context)
-        self.node = rclpy.create_node('stage_faults_watch', context=self.context)
         self.lock = threading.Lock()
         self.states = {'x': [], 'y': []}     # (receipt time, AxisState)
         self.stage = None
-        qos = QoSProfile(depth=50, reliability=ReliabilityPolicy.BEST_EFFORT)
-        for a in 'xy':
-            self.node.create_subscription(AxisState, f'/{a}/state',
-                                          lambda m, a=a: self._on_state(a, m), qos)
-        self.node.create_subscription(StageState, '/stage/state', self._on_stage, 10)
-        self.spinner = NodeSpinner(self.node, self.context, 'stage_faults_watch')
+        self.ros = RosOwner()
+        try:
+            self.node = self.ros.create_node('stage_faults_watch')
+            qos = QoSProfile(depth=50, reliability=ReliabilityPolicy.BEST_EFFORT)
+            for a in 'xy':
+                self.node.create_subscription(AxisState, f'/{a}/state',
+                                              lambda m, a=a: self._on_state(a, m), qos)
+            self.node.create_subscription(StageState, '/stage/state', self._on_stage, 10)
+            self.ros.spin(self.node, name='stage_faults_watch')
+        except BaseException:
+            self.ros.close()   # what was made, destroyed in order
+            raise
 
     def _on_state(self, a, m):
         with self.lock:
@@ -67,9 +68,7 @@ class Watch:
         wait_for(predicate, what, timeout)
 
     def close(self):
-        self.spinner.stop()
-        self.node.destroy_node()
-        self.context.try_shutdown()
+        self.ros.close()
 
 
 @pytest.fixture
