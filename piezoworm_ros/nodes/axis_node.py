@@ -507,8 +507,9 @@ def _run(args=None) -> int:
     faulthandler.register(signal.SIGUSR1, all_threads=True)   # debugging aid: dump stacks
     node = None
     try:
-        with ros_context(args=args) as ros:   # destroys the node, then the context
-            executor = MultiThreadedExecutor(num_threads=6)
+        with ros_context(args=args) as ros:   # destroys the node, the executor, the context
+            executor = ros.executor(executor=MultiThreadedExecutor(num_threads=6,
+                                                                   context=ros.context))
             try:
                 node = ros.own(AxisNode())
                 node.start()
@@ -523,7 +524,6 @@ def _run(args=None) -> int:
                 executor.spin()
             finally:
                 node.close()
-                executor.shutdown(timeout_sec=0.5)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except Exception:
