@@ -16,20 +16,16 @@ from piezoworm_interfaces.msg import AxisState, StageState
 from piezoworm_ros.core.planning.paper_profiles import regime_profile
 from piezoworm_ros.lab.client import StageClient, StageClientError
 from piezoworm_ros.ros.action_client import ActionClient
-from piezoworm_ros.ros.context import destroy_waitables, NodeSpinner
+from piezoworm_ros.ros.context import RosOwner
 from piezoworm_ros.ros.stamps import to_duration
 from rcl_interfaces.msg import Parameter as ParameterMsg
 from rcl_interfaces.msg import ParameterType, ParameterValue
 from rcl_interfaces.srv import SetParameters
-import rclpy
-from rclpy.context import Context
-from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64
 from std_srvs.srv import SetBool, Trigger
-from support.ros import Spinners
 from support.waiting import wait_for, wait_future, wait_until
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
@@ -58,9 +54,15 @@ class AxisClient:
 
     def __init__(self, axis='x'):
         self.axis = axis
-        self.context = rclpy.Context()
-        rclpy.init(context=self.context)
-        self.node = rclpy.create_node(f'test_client_{axis}', context=self.context)
+        self.ros = RosOwner()
+        try:
+            self._build(axis)
+        except BaseException:
+            self.ros.close()   # what was made, destroyed in order
+            raise
+
+    def _build(self, axis):
+        self.node = self.ros.create_node(f'test_client_{axis}')
         self.states, self.joints, self.diags = [], [], []
         self.lock = threading.Lock()
         n = self.node
@@ -73,9 +75,7 @@ class AxisClient:
         self.services = {name: n.create_client(kind, f'/{axis}/{name}') for name, kind in
                          (('enable', SetBool), ('stop', Trigger), ('reset_fault', Trigger))}
         self.param_client = n.create_client(SetParameters, f'/{axis}/set_parameters')
-        self.executor = SingleThreadedExecutor(context=self.context)
-        self.executor.add_node(n)
-        self.spinners = Spinners(self.executor)
+        self.ros.spin(n, events=False)
 
     def _add(self, store):
         def cb(msg):
@@ -86,10 +86,7 @@ class AxisClient:
         return cb
 
     def close(self):
-        self.spinners.close()
-        destroy_waitables(self.node)
-        self.node.destroy_node()
-        rclpy.try_shutdown(context=self.context)
+        self.ros.close()
 
     # -- helpers -----------------------------------------------------------------
     def state(self):
@@ -170,11 +167,18 @@ class StageObserver:
     """
 
     def __init__(self, timeout=WAIT, use_sim_time=False):
-        self.context = Context()
-        rclpy.init(context=self.context)
+        self.client = None
+        self.ros = RosOwner()
+        try:
+            self._build(timeout, use_sim_time)
+        except BaseException:
+            self.close()   # what was made, destroyed in order
+            raise
+
+    def _build(self, timeout, use_sim_time):
         # on the clock the nodes stamp with: the system's, or (use_sim_time) /clock
-        self.node = rclpy.create_node(
-            'stage_system_test', context=self.context,
+        self.node = self.ros.create_node(
+            'stage_system_test',
             parameter_overrides=[Parameter('use_sim_time', value=use_sim_time)])
         self.lock = threading.Lock()
         self.axis = {'x': [], 'y': []}
@@ -194,7 +198,7 @@ class StageObserver:
         # dies (InvalidHandle, ros2/rclpy#1142) when one is destroyed while it builds its
         # wait set, and every later wait of the module then fails.
         self.x_trajectory_pub = self.node.create_publisher(JointTrajectory, '/x/trajectory', 10)
-        self.spinner = NodeSpinner(self.node, self.context, 'stage_system_test')
+        self.ros.spin(self.node, name='stage_system_test')
         self.client = StageClient(timeout=timeout, node_name='stage_system_client',
                                   axis_states=False)
 
@@ -212,10 +216,11 @@ class StageObserver:
                 del store[:50000]
 
     def close(self):
-        self.client.close()
-        self.spinner.stop()
-        self.node.destroy_node()
-        self.context.try_shutdown()
+        try:
+            if self.client is not None:
+                self.client.close()
+        finally:
+            self.ros.close()
 
     # -- helpers
     def wait(self, future, timeout=WAIT):
