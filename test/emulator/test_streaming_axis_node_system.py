@@ -18,13 +18,10 @@ from piezoworm_interfaces.msg import AxisState
 from piezoworm_ros.emulator.process import EmulatorProcess
 from piezoworm_ros.lab.launch_free import NodeSet
 from piezoworm_ros.ros.action_client import ActionClient
-from piezoworm_ros.ros.context import destroy_waitables
+from piezoworm_ros.ros.context import RosOwner
 import pytest
-import rclpy
-from rclpy.executors import SingleThreadedExecutor
 from support.devices import EMULATOR, START
 from support.processes import child_env
-from support.ros import Spinners
 from support.waiting import wait_until
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
@@ -44,18 +41,20 @@ class StreamPeer:
     """A node of the test's own: /x/state (and its stamps' ages), the actions, /diagnostics."""
 
     def __init__(self):
-        self.context = rclpy.Context()
-        rclpy.init(context=self.context)
-        self.node = rclpy.create_node('streaming_test_peer', context=self.context)
         self.states, self.ages, self.diags = [], [], []
-        self.node.create_subscription(AxisState, '/x/state', self._state, 50)
-        self.node.create_subscription(DiagnosticArray, '/diagnostics', self.diags.append, 10)
-        self.trajectory = self.node.create_publisher(JointTrajectory, '/x/trajectory', 10)
-        self.move_client = ActionClient(self.node, MoveAxis, '/x/move_to')
-        self.home_client = ActionClient(self.node, Home, '/x/home')
-        self.executor = SingleThreadedExecutor(context=self.context)
-        self.executor.add_node(self.node)
-        self.spinners = Spinners(self.executor)
+        self.ros = RosOwner()
+        try:
+            self.node = self.ros.create_node('streaming_test_peer')
+            self.node.create_subscription(AxisState, '/x/state', self._state, 50)
+            self.node.create_subscription(DiagnosticArray, '/diagnostics', self.diags.append,
+                                          10)
+            self.trajectory = self.node.create_publisher(JointTrajectory, '/x/trajectory', 10)
+            self.move_client = ActionClient(self.node, MoveAxis, '/x/move_to')
+            self.home_client = ActionClient(self.node, Home, '/x/home')
+            self.ros.spin(self.node, events=False)
+        except BaseException:
+            self.ros.close()   # what was made, destroyed in order
+            raise
 
     def move_to(self, target):
         return self._run(self.move_client, MoveAxis.Goal(target=target))
@@ -72,10 +71,7 @@ class StreamPeer:
         return future.result().result
 
     def close(self):
-        self.spinners.close()
-        destroy_waitables(self.node)
-        self.node.destroy_node()
-        rclpy.shutdown(context=self.context)
+        self.ros.close()
 
     def _state(self, msg):
         self.states.append(msg)

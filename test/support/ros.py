@@ -1,34 +1,9 @@
-"""Spin rclpy executors in threads of their own; collect a topic while a block runs."""
+"""Collect a topic while a ``with`` block runs, on a node of its own owner."""
 import contextlib
 import threading
 
-from piezoworm_ros.ros.context import RosOwner, SpinThread
+from piezoworm_ros.ros.context import RosOwner
 from rclpy.qos import QoSProfile, ReliabilityPolicy
-
-
-class Spinners:
-    """
-    Spin rclpy executors, each in a thread of its own (``SpinThread``: bounded spins).
-
-    :meth:`close` stops and joins the threads before it shuts the executors down (see
-    ``SpinThread`` for why); do not destroy a node's entities while its executor spins
-    either (InvalidHandle, ros2/rclpy#1142).
-    """
-
-    def __init__(self, *executors):
-        self.executors = executors
-        self._threads = [SpinThread(ex) for ex in executors]
-
-    def stop(self, join_timeout=5.0):
-        """Stop the spins and wait for their threads (the executors stay usable)."""
-        for thread in self._threads:
-            thread.stop(join_timeout)
-
-    def close(self, join_timeout=5.0):
-        """Stop the spins, then shut the executors down."""
-        self.stop(join_timeout)
-        for executor in self.executors:
-            executor.shutdown(timeout_sec=1.0)
 
 
 @contextlib.contextmanager
