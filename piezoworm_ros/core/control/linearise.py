@@ -34,11 +34,21 @@ import math
 import numpy as np
 from piezoworm_ros.core.errors import ParameterError
 from piezoworm_ros.core.model.params import PlantParameters
-from scipy.signal import cont2discrete, ss2tf
+import scipy.linalg
 
 __all__ = ['continuous_state_space', 'discrete_plant_tf', 'dc_gain']
 
 _CLAMPS = ('NU', 'NC')
+
+
+def _zero_order_hold(a: np.ndarray, b: np.ndarray, sample_time: float
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """Discretise ``dx/dt = a x + b u`` with the input held over ``sample_time`` (ZOH)."""
+    n, m = a.shape[0], b.shape[1]
+    block = np.zeros((n + m, n + m))
+    block[:n, :n], block[:n, n:] = a, b
+    phi = scipy.linalg.expm(block * sample_time)
+    return phi[:n, :n], phi[:n, n:]
 
 
 def _check_positive(name: str, value: float) -> None:
@@ -141,10 +151,13 @@ def discrete_plant_tf(
     """
     _check_positive('sample_time', sample_time)
     a, b, c, d = continuous_state_space(plant, amplifier_gain, engaged_clamp, output_scale=1e6)
-    ad, bd, cd, dd, _ = cont2discrete((a, b, c, d), sample_time, method='zoh')
-    num, den = ss2tf(ad, bd, cd, dd)
-    num = np.asarray(num, dtype=float).reshape(-1)
-    den = np.asarray(den, dtype=float).reshape(-1)
+    ad, bd = _zero_order_hold(np.asarray(a, dtype=float), np.asarray(b, dtype=float),
+                              sample_time)
+    cd, dd = np.asarray(c, dtype=float), np.asarray(d, dtype=float)
+    # single input, single output: den = det(zI - Ad), num = det(zI - Ad + Bd Cd) + (D - 1) den
+    # (scipy.signal.ss2tf's formula; scipy.signal itself costs every process a second to import)
+    den = np.poly(ad)
+    num = np.poly(ad - bd @ cd) + (float(dd.reshape(-1)[0]) - 1.0) * den
     num, den = num / den[0], den / den[0]
     num[0] = 0.0  # exactly zero for a strictly proper ZOH model; remove round-off
     return num, den

@@ -30,7 +30,6 @@ from piezoworm_ros.core.model.params import (AmplifierParameters, AxisParameters
                                              CouplingParameters, DisturbanceParameters,
                                              GlitchParameters, HysteresisParameters,
                                              PlantParameters)
-import scipy.signal
 
 __all__ = ['MODELS', 'BandLimitedDisturbance', 'glitch_force', 'glitch_vector',
            'lab_parameters', 'model_parameters']
@@ -139,10 +138,13 @@ class BandLimitedDisturbance:
         if not 0.0 < low < high < 0.5 * sample_rate:
             raise ParameterError(f'disturbance: band {low:g}-{high:g} Hz does not fit below '
                                  f'the Nyquist frequency {0.5 * sample_rate:g} Hz')
-        self.b, self.a = scipy.signal.butter(1, [low, high], btype='bandpass', fs=sample_rate)
+        # imported here: scipy.signal costs every process that imports the model a second
+        from scipy.signal import butter, lfilter
+        self._lfilter = lfilter
+        self.b, self.a = butter(1, [low, high], btype='bandpass', fs=sample_rate)
         impulse = np.zeros(int(20 * sample_rate / params.bandwidth) + 1000)
         impulse[0] = 1.0
-        gain = math.sqrt(float(np.sum(scipy.signal.lfilter(self.b, self.a, impulse) ** 2)))
+        gain = math.sqrt(float(np.sum(lfilter(self.b, self.a, impulse) ** 2)))
         self.scale = rms / gain
         self.zi = np.zeros(max(len(self.a), len(self.b)) - 1)
         self.sample(int(sample_rate * max(1.0, 5.0 / params.bandwidth)))
@@ -150,5 +152,5 @@ class BandLimitedDisturbance:
     def sample(self, n: int) -> np.ndarray:
         """Draw the next ``n`` values."""
         white = self.rng.normal(0.0, 1.0, n)
-        out, self.zi = scipy.signal.lfilter(self.b, self.a, white, zi=self.zi)
+        out, self.zi = self._lfilter(self.b, self.a, white, zi=self.zi)
         return self.scale * out
