@@ -178,9 +178,10 @@ def test_a_path_over_the_bound_is_refused_at_once(ros):
 
 def test_a_profile_over_the_bound_is_refused_at_once(ros):
     msg = profile()
-    msg.points = [JointTrajectoryPoint(positions=[0.0, 0.0]) for _ in range(100_000)]
+    n = 2 * MAX_PROFILE_POINTS
+    msg.points = [JointTrajectoryPoint(positions=[0.0, 0.0]) for _ in range(n)]
     refused_message(ros, 'profile', msg,
-                    f'the profile has 100000 points, more than {MAX_PROFILE_POINTS}',
+                    f'the profile has {n} points, more than {MAX_PROFILE_POINTS}',
                     REFUSED_WITHIN)
 
 

@@ -30,8 +30,9 @@ MAX_JOB_DURATION = 3600.0
 MIN_GOAL_VELOCITY = MIN_VELOCITY
 #: most poses a path may have: its planning (off the node's executor) stays within seconds
 MAX_PATH_POSES = 10_000
-#: most points a profile (JointTrajectory) may have, for the same reason
-MAX_PROFILE_POINTS = 10_000
+#: most points a profile (JointTrajectory) may have: 100 s at 1 kHz (the mm circle, 20 s at
+#: 1 kHz, has 20,001), decoded and checked off the node's executor within seconds
+MAX_PROFILE_POINTS = 100_000
 #: the axis node's parameters that bound the stage's: (axis parameter, stage parameter, sign)
 AXIS_LIMITS = [('max_velocity', 'max_velocity', 1), ('max_acceleration', 'max_acceleration', 1),
                ('travel_min', 'travel_min', -1), ('travel_max', 'travel_max', 1)]
