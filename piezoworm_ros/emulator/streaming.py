@@ -226,7 +226,7 @@ class StreamChannel:
     # -- time -----------------------------------------------------------------------
     @property
     def next_tick(self) -> int:
-        """The next tick the loop runs."""
+        """Return the next tick the loop runs."""
         return self.tick0 + self.loop._k
 
     def _loop_time(self, tick: int) -> float:
@@ -240,7 +240,7 @@ class StreamChannel:
 
     @property
     def batch_ready(self) -> bool:
-        """A whole batch has been run and not yet sent."""
+        """Say whether a whole batch has been run and not yet sent."""
         return self.next_tick - self.batch_first >= self.config.batch_ticks
 
     # -- configuration and arming -----------------------------------------------------

@@ -749,7 +749,7 @@ class SampleBatch(Message):
 
     @property
     def last_tick(self) -> int:
-        """The batch's last tick."""
+        """Return the batch's last tick."""
         return self.first_tick + self.count - 1
 
     def __eq__(self, other) -> bool:
