@@ -14,6 +14,7 @@ from piezoworm_ros.ros.action_client import ActionClient
 from piezoworm_ros.ros.context import RosOwner
 from piezoworm_ros.ros.stamps import to_time
 import pytest
+from trajectory_msgs.msg import JointTrajectory
 from rclpy.action import ActionServer, CancelResponse
 from rclpy.callback_groups import ReentrantCallbackGroup
 from rclpy.executors import MultiThreadedExecutor
@@ -39,6 +40,8 @@ class FakeHomingAxis:
         self.failure = ''
         self.goals = []              # (monotonic start, goal, how it ended)
         self.pub = self.node.create_publisher(AxisState, '~/state', 5)
+        # listens where the stage streams, as an axis node does (the stage waits for it)
+        self.node.create_subscription(JointTrajectory, '~/trajectory', lambda msg: None, 10)
         self.node.create_timer(0.01, self.publish)
         ActionServer(self.node, Home, '~/home', execute_callback=self.execute,
                      cancel_callback=lambda gh: CancelResponse.ACCEPT,
@@ -150,7 +153,7 @@ def test_jobs_are_refused_while_homing_and_homing_while_a_job_runs(rig):
     assert axes[0].goals[0][2] == 'canceled' and axes[1].goals == []
     # a job now: ~/home is refused while it runs
     job = send(move, MoveStage.Goal(x=1e-5, y=0.0))
-    assert job.accepted
+    assert job.accepted, stage.record.last_refusal
     assert not send(home, Home.Goal()).accepted
     assert 'job is running: stop it first' in stage.record.last_refusal
 
