@@ -72,7 +72,8 @@ from piezoworm_ros.nodes.parameters import AXES_SPEC, stage_schema
 from piezoworm_ros.nodes.stage_axes import StageAxes
 from piezoworm_ros.nodes.stage_homing import HOMING_RUNS, StageHomer
 from piezoworm_ros.nodes.stage_outputs import StageOutputs, StageRecord
-from piezoworm_ros.ros.cdr import path_pose_count, trajectory_counts
+from piezoworm_ros.ros.cdr import (path_points, path_pose_count, read_joint_trajectory,
+                                   trajectory_counts)
 from piezoworm_ros.ros.context import (ACTION_RESULT_TIMEOUT, destroy_waitables, freeze_heap,
                                        ros_context)
 from piezoworm_ros.ros.parameter_schema import declare, node_values, startup_reason
@@ -84,7 +85,6 @@ from rclpy.exceptions import InvalidParameterValueException, ParameterException
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
-from rclpy.serialization import deserialize_message
 from rclpy.signals import SignalHandlerOptions
 from std_msgs.msg import String
 from std_srvs.srv import Trigger
@@ -381,15 +381,13 @@ class StageNode(Node):
             check_point_count(points)
 
         def make():
-            return self._profile_spec(deserialize_message(data, JointTrajectory),
-                                      'profile topic')
+            return self._profile_spec(read_joint_trajectory(data), 'profile topic')
         self._topic_job(count, make, '~/profile message')
 
     def _on_path_msg(self, data: bytes) -> None:
         def make():
-            prof = profile_from_path(deserialize_message(data, Path), self.axes,
-                                     self._p('path_speed'), self.limits(), self.travel(),
-                                     self._p('point_period'))
+            prof = profile_along_path(path_points(data), self.axes, self._p('path_speed'),
+                                      self.limits(), self.travel(), self._p('point_period'))
             return self._profile_job(prof, 'path topic', 0.0)
         self._topic_job(lambda: check_pose_count(path_pose_count(data)), make, '~/path message')
 

@@ -203,4 +203,6 @@ def test_a_path_of_the_bound_plans_while_the_state_stream_goes_on(ros):
     window = [t for t in stamps if started <= t <= ended]
     gaps = [b - a for a, b in zip([started] + window, window + [ended])]
     assert ended - started > 3 * STATE_GAP, 'the plan was too short to tell anything'
-    assert max(gaps) <= STATE_GAP, (max(gaps), ended - started)
+    worst = max(range(len(gaps)), key=gaps.__getitem__)
+    gap_at = ([started] + window)[worst] - started
+    assert max(gaps) <= STATE_GAP, (max(gaps), 'at', gap_at, 'of', ended - started)

@@ -34,6 +34,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 import math
+import time
 from typing import Sequence
 
 import numpy as np
@@ -60,6 +61,8 @@ __all__ = [
 _LIMIT_RTOL = 1e-9
 # Two consecutive path directions closer than this (1 - cos angle) count as collinear.
 _COLLINEAR_TOL = 1e-12
+#: path segments planned between two yields of the interpreter lock (time_parameterise_path)
+YIELD_EVERY = 50
 
 
 class PlanningError(PiezowormError, ValueError):
@@ -1070,7 +1073,11 @@ def time_parameterise_path(points: np.ndarray, speed: float, limits: Sequence[Mo
     all_times = [np.zeros(1)]
     all_pos = [vertices[:1]]
     t_offset = 0.0
-    for a, b in zip(vertices[:-1], vertices[1:]):
+    for k, (a, b) in enumerate(zip(vertices[:-1], vertices[1:])):
+        if k % YIELD_EVERY == YIELD_EVERY - 1:
+            # many short numpy calls, each releasing and retaking the interpreter lock, keep
+            # the other threads of the process (a node's executor) from it: let them run
+            time.sleep(0)
         length = float(np.linalg.norm(b - a))
         u = (b - a) / length
         v_path, a_path, j_path = speed, math.inf, math.inf
