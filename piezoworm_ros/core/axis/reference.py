@@ -82,6 +82,7 @@ class ReferenceGenerator:
         self.sp_pos = self.sp_vel = self.sp_target = 0.0
         self.sp_vmax = limits.max_velocity
         self.last = float(position)
+        self.last_time = -math.inf       # loop time of the newest sample out
 
     # -- what the reference is doing at time t ------------------------------------------
     def state_at(self, t: float) -> tuple[float, float, float]:
@@ -221,13 +222,18 @@ class ReferenceGenerator:
         elif kind == TRAJECTORY:
             traj = self.trajectory
             end = min(traj.end_time, self.stream_end)
-            out = traj.sample(np.minimum(times, end))[0].tolist()
+            if end < self.last_time:
+                # a pause took the rest of the stream: stop where the reference is, never
+                # back to where the stream's end now falls (the axis played past it)
+                out = [self.last] * len(times)
+            else:
+                out = traj.sample(np.minimum(times, end))[0].tolist()
             if times[-1] >= end:
                 self.hold(out[-1])   # the stream ran dry
         else:
             out = self._limit(len(times))
         if out:
-            self.last = out[-1]
+            self.last, self.last_time = out[-1], float(times[-1])
         return out
 
     def _limit(self, n: int) -> list[float]:

@@ -49,3 +49,13 @@ def test_without_a_pause_the_stream_plays_to_its_last_point():
     gen.add_trajectory(0.0, ramp(0.0, 0.5), 1e-6)
     out = gen.sample(np.arange(0, 6000) * SAMPLE)
     assert gen.kind == HOLD and out[-1] == pytest.approx(SPEED * 0.5, abs=1e-12)
+
+
+def test_a_pause_longer_than_the_stream_left_holds_where_the_reference_is_never_back():
+    gen = ReferenceGenerator(0.0, LoopLimits(), SAMPLE)
+    gen.add_trajectory(0.0, ramp(0.0, 0.5), 1e-6)
+    played = gen.sample(np.arange(0, 3000) * SAMPLE)  # 0.3 s along (a catch-up, say)
+    gen.pause(0.4)                                    # the stream now ends at 0.1 s
+    out = np.array(gen.sample(np.arange(3000, 4000) * SAMPLE))
+    assert gen.kind == HOLD
+    assert np.all(out == played[-1])                  # not back to the position at 0.1 s
