@@ -128,6 +128,14 @@ def pytest_configure(config):
     config.addinivalue_line('markers', 'unit: ROS-free core on made-up time, no processes')
     config.addinivalue_line('markers', 'node: ROS nodes in this process, over the real middleware')
     config.addinivalue_line('markers', 'system: installed executables as processes, over DDS')
+    config.addinivalue_line('markers', 'timing: asserts wall-clock bounds; run alone on the '
+                                       'machine (tools/run_tests.sh: after the parallel part)')
+
+
+def pytest_addoption(parser):
+    parser.addoption('--timing', choices=('all', 'skip', 'only'), default='all',
+                     help="tests marked 'timing': run them too (all), leave them out (skip) "
+                          'or run only them (only)')
 
 
 def pytest_collection_modifyitems(config, items):
@@ -144,3 +152,9 @@ def pytest_collection_modifyitems(config, items):
     if wrong:
         raise pytest.UsageError('each test needs exactly one of the markers %s:\n  %s'
                                 % (', '.join(TIERS), '\n  '.join(wrong)))
+    phase = config.getoption('--timing')
+    if phase != 'all':
+        keep = [it for it in items
+                if (it.get_closest_marker('timing') is not None) == (phase == 'only')]
+        config.hook.pytest_deselected(items=[it for it in items if it not in keep])
+        items[:] = keep

@@ -2,5 +2,14 @@
 # The test suite as `make test` (and so CI) runs it; arguments go to pytest.
 # Test files run in parallel (PIEZOWORM_TEST_WORKERS, default 2), a whole file to one worker so
 # its module-scoped node sets stay together; each worker has its own ROS domain (conftest.py).
+# The tests marked `timing` assert wall-clock bounds: they run after, one at a time, alone.
 set -uo pipefail
-pytest test/ -n "${PIEZOWORM_TEST_WORKERS:-2}" --dist loadfile "$@"
+pytest test/ -n "${PIEZOWORM_TEST_WORKERS:-2}" --dist loadfile --timing skip "$@"
+parallel=$?
+pytest test/ --timing only "$@"
+alone=$?
+# 5 = nothing selected: fine for one part, not for both
+if [ "$parallel" -eq 5 ] && [ "$alone" -eq 5 ]; then exit 5; fi
+[ "$parallel" -eq 5 ] && parallel=0
+[ "$alone" -eq 5 ] && alone=0
+exit $(( parallel != 0 ? parallel : alone ))

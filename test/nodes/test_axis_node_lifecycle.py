@@ -119,6 +119,7 @@ def test_lifecycle_transitions_drive_the_backend():
         stop_process(proc)
 
 
+@pytest.mark.timing
 def test_autostart_walks_to_active_and_a_killed_node_leaves_the_axis_fail_safe():
     proc = start_node('kill_x')
     client = Lifecycle('kill_x')

@@ -185,6 +185,7 @@ def test_a_profile_over_the_bound_is_refused_at_once(ros):
                     REFUSED_WITHIN)
 
 
+@pytest.mark.timing
 def test_a_path_of_the_bound_plans_while_the_state_stream_goes_on(ros):
     node, _, pubs, (states, lock) = ros
     msg = zigzag_path(MAX_PATH_POSES)

@@ -24,7 +24,7 @@ from support.paths import CONFIG
 from support.processes import pause_process
 from support.waiting import wait_for
 
-pytestmark = pytest.mark.system
+pytestmark = [pytest.mark.system, pytest.mark.timing]
 
 WAIT = 30.0
 LOOKAHEAD = 0.5        # s, config/stage.yaml

@@ -14,13 +14,13 @@ from piezoworm_ros.ros.action_client import ActionClient
 from piezoworm_ros.ros.context import RosOwner
 from piezoworm_ros.ros.stamps import to_time
 import pytest
-from trajectory_msgs.msg import JointTrajectory
 from rclpy.action import ActionServer, CancelResponse
 from rclpy.callback_groups import ReentrantCallbackGroup
 from rclpy.executors import MultiThreadedExecutor
 from rclpy.parameter import Parameter
 from std_srvs.srv import Trigger
 from support.waiting import wait_for as until
+from trajectory_msgs.msg import JointTrajectory
 
 pytestmark = pytest.mark.node
 

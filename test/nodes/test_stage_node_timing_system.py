@@ -20,7 +20,7 @@ from support.processes import assert_exited_cleanly, pause_process
 from support.waiting import wait_for, wait_until
 import yaml
 
-pytestmark = pytest.mark.system
+pytestmark = [pytest.mark.system, pytest.mark.timing]
 
 #: the stage's start_delay in the parameters file the nodes run with, s
 START_DELAY = yaml.safe_load(CONFIG.read_text())['stage']['ros__parameters']['start_delay']
