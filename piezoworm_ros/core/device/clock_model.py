@@ -118,6 +118,11 @@ class ClockModel:
             self._win_min = (x, r)
         if not self._windows:   # until a window closes: the earliest arrival so far
             self._intercept, self._drift = self._win_min[1], 0.0
+        elif r < self._line(x):
+            # earlier than the model: the line goes below this arrival at once, so that no
+            # tick is stamped later than its batch was received (the next fit keeps that:
+            # the arrival is its window's minimum)
+            self._intercept -= self._line(x) - r
         return why
 
     def _xr(self, tick: int, host_time: float) -> tuple[float, float]:

@@ -100,3 +100,17 @@ def test_bad_settings_are_refused():
         ClockModel(RATE, window=0.0)
     with pytest.raises(ParameterError, match='step_windows'):
         ClockModel(RATE, step_windows=0)
+
+
+@pytest.mark.parametrize('drift', [-2e-3, 0.0, 3e-3])
+def test_no_tick_is_stamped_later_than_its_batch_arrived(drift):
+    # a device that falls behind, then catches up at once (an emulator that slipped, a
+    # device whose batches queued): a sawtooth of lateness, each tooth's drop an early arrival
+    rng = np.random.default_rng(7)
+    model = ClockModel(RATE)
+    for k in range(1, 20_001):
+        tick = k * BATCH
+        lateness = (k % 400) * 10e-6 + rng.exponential(50e-6)   # up to 4 ms, then back
+        host = 100.0 + tick / RATE * (1.0 + drift) + lateness
+        model.observe(tick, host)
+        assert model.host_time(tick) <= host + 1e-12, (k, model.host_time(tick) - host)
