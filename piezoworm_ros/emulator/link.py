@@ -12,6 +12,8 @@ from typing import Callable
 from piezoworm_ros.core.errors import ParameterError
 
 BIND_ADDRESS = '127.0.0.1'
+#: Datagrams taken in one pass of the device loop at most (the rest wait for the next pass)
+MAX_FRAMES_PER_PASS = 32
 
 
 @dataclass
@@ -74,14 +76,16 @@ class DeviceSocket:
         Wait up to ``timeout`` s for datagrams and pass each that survives the faults on.
 
         ``handle(data, address)`` runs for one datagram before the next is read, so that its
-        replies draw their faults in the order the frames came. Returns whether any came.
+        replies draw their faults in the order the frames came. At most
+        :data:`MAX_FRAMES_PER_PASS` are taken in one call: a flood of frames delays the
+        device's ticks by one pass, never stops them. Returns whether any came.
         """
         if timeout > 0.0:
             ready, _, _ = select.select([self.sock], [], [], timeout)
             if not ready:
                 return False
         got = False
-        while True:
+        for _ in range(MAX_FRAMES_PER_PASS):
             try:
                 data, address = self.sock.recvfrom(2048)
             except (BlockingIOError, InterruptedError):
@@ -93,6 +97,7 @@ class DeviceSocket:
             if f.corrupt and self._rng.random() < f.corrupt:
                 data = _corrupted(data, self._rng)
             handle(data, address)
+        return got
 
     def transmit(self, data: bytes, address: tuple | None) -> None:
         """Send through the injected link faults (device -> host); no address: nowhere."""

@@ -39,10 +39,6 @@ BUFFER_TICKS = 10_000
 #: The longest run of the loop in one go (s): the emulator's chunks are never longer, and one
 #: ``AxisLoop.step`` then runs a chunk as one batch
 STEP_PERIOD = 0.01
-#: Ticks the emulator runs in one go at most (whole batches): the loop's cost is mostly per
-#: run, and the link and hold timeouts are checked between runs (a device checks them every
-#: tick)
-STEP_TICKS = 20
 LINK_TIMEOUT_RANGE_US = (1_000, 10_000_000)
 HOLD_TIMEOUT_RANGE_US = (0, 60_000_000)
 _HOMING_PHASES = {SEARCHING: dp.HOMING_SEARCHING, STOPPING: dp.HOMING_STOPPING,
@@ -232,11 +228,15 @@ class StreamChannel:
     def _loop_time(self, tick: int) -> float:
         return (tick - self.tick0) * self.sample_time
 
-    def ticks_to_step_end(self) -> int:
-        """Ticks left to run in this go: up to the end of whole batches, at most STEP_TICKS."""
-        per = self.config.batch_ticks
-        step = max(per, STEP_TICKS // per * per)
-        return self.batch_first + step - self.next_tick
+    def ticks_to_batch_end(self) -> int:
+        """
+        Ticks left to run in this go: to the end of the batch being filled.
+
+        One batch per go: a batch's header (stream state, homing phase, flags) is the state
+        right after its last tick, so a homing run's new zero never shows in the header of a
+        batch whose samples are in the old frame.
+        """
+        return self.batch_first + self.config.batch_ticks - self.next_tick
 
     @property
     def batch_ready(self) -> bool:
@@ -336,8 +336,8 @@ class StreamChannel:
         queued = self.state == dp.STREAM_STREAMING and self.buffer_end_tick >= next_tick
         ok = (self.state in (dp.STREAM_IDLE, dp.STREAM_STREAMING)
               and last - next_tick <= BUFFER_TICKS
-              and (first <= self.buffer_end_tick + 1 if replace_
-                   else not queued or first == self.buffer_end_tick + 1))
+              and (not queued or (first <= self.buffer_end_tick + 1 if replace_
+                                  else first == self.buffer_end_tick + 1)))
         if ok:
             times = (np.arange(block.count) + (first - self.tick0)) * self.sample_time
             try:

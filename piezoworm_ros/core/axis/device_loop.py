@@ -65,6 +65,7 @@ class StreamCounters:
     blocks: int = 0
     resent_blocks: int = 0
     replaced_from: int = 0       # splices (REPLACE blocks) sent
+    missed_blocks: int = 0       # blocks the device passed unapplied (late): streamed again
     buffer_min: float = math.inf  # least buffer level seen while streaming, s
     device: dict = field(default_factory=dict)   # the device's counters, as reported
 
@@ -166,6 +167,7 @@ class StreamingLoop:
         self._modes: list[tuple[int, int]] = []       # (tick, reference mode from it on)
         self._unacked: list[list] = []                # [block, last sent]
         self._refused = 0              # the device's count of refused blocks, as last seen
+        self._rejected = 0             # its late + refused blocks at the last re-send
         self._tick = -1                # the newest tick a batch reported
         self._tick_base = 0            # device tick of stream index index_offset
         self._index_offset = 0
@@ -495,9 +497,21 @@ class StreamingLoop:
                 self.transport.send_block(block)
                 entry[1] = now
                 self.counters.resent_blocks += 1
-        # a device that fell behind (the buffer ran out under it) restarts from the margin
         horizon = self._splice_tick(now)
-        if self._next_tick < horizon:
+        b = self._last
+        rejected = b.late_blocks + b.refused_blocks if b is not None else 0
+        if self._unacked and self._unacked[0][0].first_tick <= self._tick and \
+                rejected != self._rejected:
+            # the device ran past a block it never applied (it came late): the blocks after
+            # it cannot join its queue, so the stream goes again, replacing from the margin
+            # or from the end of what the device holds (a join it refuses runs it dry: held,
+            # and the fault says so)
+            self._rejected = rejected
+            self._unacked.clear()
+            self.counters.missed_blocks += 1
+            self._rewind(min(horizon, self._last.buffer_end_tick + 1))
+        elif self._next_tick < horizon:
+            # a device that fell behind (the buffer ran out under it) restarts from the margin
             self._rewind(horizon)
         target = int(self._estimated_tick(now)) + self.lookahead_ticks
         while self._next_tick < target:

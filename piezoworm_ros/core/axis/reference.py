@@ -204,6 +204,8 @@ class ReferenceGenerator:
     # -- sampling --------------------------------------------------------------------------
     def sample(self, times: np.ndarray) -> list[float]:
         """Return the reference at each sample time of a batch (loop thread)."""
+        if len(times) == 0:   # a splice at the first tick not yet sampled: nothing to run
+            return []
         if self.pending is not None and times[-1] >= self.pending.start_time:
             split = int(np.searchsorted(times, self.pending.start_time))
             first = self.sample(times[:split]) if split > 0 else []

@@ -59,10 +59,9 @@ class FakeDevice:
         self.t0 = clock.t - TICK0 * TS        # host time of tick 0
         self.seq = 0
         self.applied = 0
-        self.waiting = {}                     # blocks ahead of their turn, by seq
         self.inbox = []
         self.outbox = []
-        self.buffer_end = -1
+        self.buffer_end = TICK0 - 1           # an empty queue ends before the next tick
         self.state = st.IDLE
         self.last_frame = clock.t
         self.link_timeout, self.hold_timeout = link_timeout, hold_timeout
@@ -120,7 +119,7 @@ class FakeDevice:
             self.state = st.HOMING
         elif name in ('enable', 'disable'):
             self.loop.set_enabled(name == 'enable')
-        self.buffer_end = -1
+        self.buffer_end = self.tick - 1      # an empty queue ends before the next tick
         return value
 
     def receive(self, timeout):
@@ -137,7 +136,7 @@ class FakeDevice:
     def recover(self):
         self.loop.reset_fault()
         self.state = st.IDLE
-        self.buffer_end = -1
+        self.buffer_end = self.tick - 1      # an empty queue ends before the next tick
         self.inbox.clear()
         self.outbox.clear()
         self.last_frame = self.clock.t
@@ -156,30 +155,33 @@ class FakeDevice:
             self._batch()
 
     def _apply(self):
+        """Take the blocks that arrived by the device's rules (docs/device_protocol.md 9.4)."""
         arrived = [b for t, b in self.inbox if t <= self.clock.t]
         self.inbox = [(t, b) for t, b in self.inbox if t > self.clock.t]
         for block in arrived:
             self.last_frame = self.clock.t
-            if block.seq <= self.applied or block.seq in self.waiting:
+            if block.seq <= self.applied:
                 self.counts['duplicate'] += 1
                 continue
-            self.waiting[block.seq] = block
-        while self.applied + 1 in self.waiting:
-            block = self.waiting.pop(self.applied + 1)
-            self.applied = block.seq
             n = len(block.positions)
-            stopped = self.state in (st.UNDERRUN, st.LINK_HOLD, st.SAFE, st.HOMING)
-            if block.first_tick < self.tick or stopped or n == 0:
-                self.counts['late'] += block.first_tick < self.tick
+            if block.first_tick < self.tick:
+                self.counts['late'] += 1      # never applied late
                 continue
-            times = (block.first_tick + self.rebooted_by - TICK0 + np.arange(n)) * TS
-            try:
-                self.loop.send_trajectory(times, block.positions)
-            except MotionRefused:
-                self.refused += 1
+            queued = self.state == st.STREAMING and self.buffer_end >= self.tick
+            ok = (self.state in (st.IDLE, st.STREAMING) and n > 0
+                  and (not queued or (block.first_tick <= self.buffer_end + 1 if block.replace
+                                      else block.first_tick == self.buffer_end + 1)))
+            if ok:
+                times = (block.first_tick + self.rebooted_by - TICK0 + np.arange(n)) * TS
+                try:
+                    self.loop.send_trajectory(times, block.positions)
+                except MotionRefused:
+                    ok = False
+            if not ok:
+                self.refused += 1             # a hole before it, or a join refused
                 continue
-            end = block.first_tick + n - 1
-            self.buffer_end = end if block.replace else max(self.buffer_end, end)
+            self.applied = block.seq
+            self.buffer_end = block.first_tick + n - 1
             self.state = st.STREAMING
 
     def _ack(self):
@@ -221,7 +223,7 @@ class FakeDevice:
             homing_id=homing.homing_id if homing is not None else 0,
             index_position=homing.index_position if homing is not None else math.nan,
             late_blocks=self.counts['late'], duplicate_blocks=self.counts['duplicate'],
-            underruns=self.counts['underruns'])
+            refused_blocks=self.refused, underruns=self.counts['underruns'])
         if not self.silent and not self.drop_batch(self.seq):
             self.outbox.append(batch)
 
@@ -333,6 +335,24 @@ def test_lost_blocks_are_resent_and_the_device_never_runs_dry():
     assert dropped == {20, 21, 22, 23}
     assert 4 <= loop.counters.resent_blocks <= 4 + 10
     assert device.counts['underruns'] == 0 and device.counts['late'] == 0
+    assert not loop.snapshot().fault
+
+
+def test_a_splice_the_device_passed_unapplied_is_streamed_again_from_the_margin():
+    loop, device, _ = make()
+    serve(loop, 0.05)
+    lost = []
+
+    def drop(block):   # the move's REPLACE block and its resends: its first tick passes
+        if block.replace and not lost:
+            lost.append(block.seq)
+        return block.seq in lost
+    device.drop_block = drop
+    loop.move_to(100e-6)
+    assert serve(loop, 1.0, lambda s: s.move_settled)
+    assert lost and loop.counters.missed_blocks == 1, loop.counters
+    assert device.counts['underruns'] == 0 and device.refused > 0
+    assert abs(device.loop.snapshot().position - 100e-6) <= 50e-9
     assert not loop.snapshot().fault
 
 

@@ -99,3 +99,17 @@ def test_streamed_trajectories_are_checked_against_the_limits():
     check_not_ended(1.0, 1.0)
     with pytest.raises(PlanningError, match='before now'):
         check_not_ended(1.0, 1.0001)
+
+
+@pytest.mark.parametrize('plan', ['move', 'pending trajectory', 'hold'])
+def test_sampling_no_time_changes_nothing(plan):
+    # a splice at the first tick not yet sampled asks for no samples
+    limits = LoopLimits()
+    gen = ReferenceGenerator(1e-6, limits, SAMPLE)
+    if plan == 'move':
+        gen.move(0.0, 5e-3, limits.move_limits())
+    elif plan == 'pending trajectory':
+        gen.add_trajectory(0.0, ramp_chunk(0.01, 0.05, 1e-6), limits.join_tolerance)
+    before = (gen.kind, gen.mode, gen.last)
+    assert gen.sample(np.arange(0) * SAMPLE) == []
+    assert (gen.kind, gen.mode, gen.last) == before
