@@ -26,8 +26,8 @@ stream_command, block_refused, late_blocks, duplicate_blocks, refused_blocks, st
 clock_slip.
 
 Streaming mode (:mod:`.streaming`): a channel configured with STREAM_CONFIG runs the core's
-AxisLoop on its plant; while no channel is armed per tick the device runs its ticks in
-chunks of whole batches (``realtime``: on the wall clock, catching up to
+AxisLoop on its plant; while no channel is armed per tick the device runs its ticks a
+batch at a time (``realtime``: on the wall clock, catching up to
 :data:`MAX_STREAM_CATCH_UP` behind, then letting its tick clock slip; ``lockstep``: each
 batch once the hosts acknowledged the previous one).
 """
@@ -560,8 +560,8 @@ class DeviceEmulator:
             not any(ch.ticking for ch in self.channels)
 
     def _stream_chunk(self) -> int:
-        """Ticks to run in one go: to the end of whole batches of every streaming channel."""
-        return max(1, min(ch.stream.ticks_to_step_end() for ch in self.channels
+        """Ticks to run in one go: to the end of the batch of every streaming channel."""
+        return max(1, min(ch.stream.ticks_to_batch_end() for ch in self.channels
                           if ch.stream is not None))
 
     def _awaiting_host(self) -> list[Channel]:
