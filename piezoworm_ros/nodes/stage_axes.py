@@ -18,6 +18,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 from piezoworm_interfaces.msg import AxisSamples, AxisState
+from piezoworm_ros.core.axis.interface import MODE_DISABLED, MODE_HOLDING
 from piezoworm_ros.core.stage.admission import AXIS_LIMITS, limit_problem
 from piezoworm_ros.core.stage.job import axis_problem, AxisView, SampleBlock, SendChunk
 from piezoworm_ros.ros.stamps import now_s, seconds, to_duration, to_time
@@ -164,6 +165,30 @@ class StageAxes:
                 link.view.samples, link.samples = link.samples, []
             views.append(link.view)
         return views
+
+    def move_start(self, still: bool,
+                   settle: float) -> tuple[list[float], list[float]] | None:
+        """
+        Say where a new job would plan from: each axis' newest setpoint and its reach, m.
+
+        The reach is how far the axis may still move before the job plans: 0 for an axis
+        holding while ``still`` (no job of the stage runs), else its own velocity limit over
+        the age of its state and ``settle`` s (inf while its limits are not known). None
+        while an axis has not reported.
+        """
+        now = now_s(self._node)
+        setpoints, reach = [], []
+        for link in self.links:
+            view = link.view
+            if view is None:
+                return None
+            setpoints.append(view.setpoint)
+            if still and view.mode in (MODE_HOLDING, MODE_DISABLED):
+                reach.append(0.0)
+            else:
+                speed = (link.limits or {}).get('max_velocity', math.inf)
+                reach.append(speed * (max(0.0, now - view.stamp) + settle))
+        return setpoints, reach
 
     def count_used(self, now: float, views: list[AxisView | None]) -> None:
         """Count the age at ``now`` of each state a job step uses."""

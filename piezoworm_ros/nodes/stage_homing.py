@@ -11,7 +11,7 @@ goal's one terminal call when it finishes.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Callable, Sequence
+from typing import Callable, Mapping, Sequence
 
 from piezoworm_interfaces.action import Home
 from piezoworm_ros.core.planning.planner import check_rate, PlanningError
@@ -41,13 +41,15 @@ class StageHomer:
 
     ``active_job()`` is the job running (a ~/home goal is refused while there is one),
     ``refuse(what, reason)`` the node's refusal, ``complete(goal_handle, fin)`` the execute
-    callback that makes a goal's terminal call.
+    callback that makes a goal's terminal call, ``axis_limits(index)`` the limits the stage
+    has read from an axis node (None: not yet).
     """
 
     def __init__(self, node: Node, axes: Sequence[str], record: StageRecord, *,
                  active_job: Callable[[], StageJob | None],
                  refuse: Callable[[str, str], None],
-                 complete: Callable[[object, Finish], object]) -> None:
+                 complete: Callable[[object, Finish], object],
+                 axis_limits: Callable[[int], Mapping[str, float] | None]) -> None:
         self._node = node
         self._axes = list(axes)
         #: the axes' ~/home clients, in the order of ``axes``
@@ -56,6 +58,7 @@ class StageHomer:
         self._active_job = active_job
         self._refuse = refuse
         self._complete = complete
+        self._axis_limits = axis_limits
         self._run: HomingRun | None = None
 
     @property
@@ -76,11 +79,7 @@ class StageHomer:
         elif request.direction not in (-1, 0, 1):
             reason = f'direction: must be +1, -1 or 0, got {request.direction}'
         else:
-            try:   # the axes' own check, said here before any axis is sent off
-                check_rate('max_velocity', request.max_velocity,
-                           default="the axes' homing_velocity")
-            except PlanningError as exc:
-                reason = str(exc)
+            reason = self._velocity_problem(request.max_velocity)
         if not reason:
             for name, client in zip(self._axes, self.clients):
                 if not client.server_is_ready():
@@ -90,6 +89,28 @@ class StageHomer:
             self._refuse('home goal', reason)
             return GoalResponse.REJECT
         return GoalResponse.ACCEPT
+
+    def _velocity_problem(self, velocity: float) -> str:
+        """
+        Say why the axes would refuse ``velocity`` ('' if they would not, or if not known).
+
+        The axes' own check, said here before any axis is sent off: against each axis' velocity
+        limit once the stage has read it (an axis not read yet checks it when its turn comes).
+        """
+        try:
+            check_rate('max_velocity', velocity, default="the axes' homing_velocity")
+        except PlanningError as exc:
+            return str(exc)
+        for i, name in enumerate(self._axes):
+            limit = (self._axis_limits(i) or {}).get('max_velocity')
+            if limit is None:
+                continue
+            try:
+                check_rate('max_velocity', velocity, default="the axes' homing_velocity",
+                           maximum=limit)
+            except PlanningError as exc:
+                return f'axis {name}: {exc}'
+        return ''
 
     def on_accepted(self, goal_handle) -> None:
         """Start the run of an accepted ~/home goal."""

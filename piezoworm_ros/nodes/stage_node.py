@@ -16,11 +16,13 @@ job and carries out its actions:
   is logged.
 
 Goals are checked before they are accepted (a bad goal is rejected, the reason logged and
-shown in ``/diagnostics`` as the last refusal). One job at a time: a new accepted goal or
-message preempts the active job (its goal is aborted with the reason, the axes are stopped,
-and the new job plans from where they then hold). ``~/stop`` ends the active job and stops the
-axes. All callbacks run on one thread (a single-threaded executor): no locks, no thread per
-job, nothing waits on a service.
+shown in ``/diagnostics`` as the last refusal); so is a move that would last more than the
+longest job even from where the axes can be when it starts, and a ``~/home`` whose velocity
+exceeds an axis' limit (once the node has read the axis' limits). One job at a time: a new
+accepted goal or message preempts the active job (its goal is aborted with the reason, the
+axes are stopped, and the new job plans from where they then hold). ``~/stop`` ends the active
+job and stops the axes. All callbacks run on one thread (a single-threaded executor): no
+locks, no thread per job, nothing waits on a service.
 
 ``~/home`` (Home action) references the axes one after the other, in the order of ``axes``,
 through their own ``~/home`` actions (the goal's direction and velocity are passed on);
@@ -61,8 +63,9 @@ from piezoworm_ros.core.axis.interface import CHUNK_QUEUE_DEPTH
 from piezoworm_ros.core.errors import ParameterError
 from piezoworm_ros.core.parameters import jerk_limit
 from piezoworm_ros.core.planning.planner import MoveLimits, PlanningError, TimedProfile
-from piezoworm_ros.core.stage.admission import (check_move_goal, check_point_count,
-                                                check_pose_count, check_profile_start, move_job,
+from piezoworm_ros.core.stage.admission import (check_move_duration, check_move_goal,
+                                                check_point_count, check_pose_count,
+                                                check_profile_start, move_job,
                                                 profile_along_path, profile_from_points,
                                                 profile_job)
 from piezoworm_ros.core.stage.job import (Feedback, Finish, JobSettings, MOVE, PROFILE,
@@ -167,7 +170,8 @@ class StageNode(Node):
                                      keep_samples=self._profile_running)
         self._homer = StageHomer(self, self.axes, self.record,
                                  active_job=self._active_job, refuse=self._refuse,
-                                 complete=self._complete)
+                                 complete=self._complete,
+                                 axis_limits=lambda i: self._stage_axes.links[i].limits)
         self._create_stage_endpoints(reliable)
         self.get_logger().info(f'stage on axes {self.axes}: streaming chunks every '
                                f'{self._p("chunk_period")} s, {self._p("lookahead")} s ahead')
@@ -273,8 +277,15 @@ class StageNode(Node):
         target = [float(req.x), float(req.y)]
         v, tol = float(req.max_velocity), float(req.tolerance)
         check_move_goal(self.axes, target, v, tol, self.travel())
+        settings = self.settings()
+        # a lower bound: the job plans where the axes hold after its stop, within hold_wait
+        # of it (else it aborts); axis_timeout is the margin for the stop's own delay
+        start = self._stage_axes.move_start(self._active is None,
+                                            settings.hold_wait + settings.axis_timeout)
+        if start is not None:   # else an axis has not reported: the job is refused for it
+            check_move_duration(start[0], target, self.limits(v), v, start[1])
         return move_job(target, v, tol, self.axes, self.limits(v), self.travel(),
-                        self._p('point_period'), self.settings())
+                        self._p('point_period'), settings)
 
     def _profile_job(self, prof: TimedProfile, source: str, start_stamp: float) -> StageJob:
         """Make a profile job; ``start_stamp`` > 0 schedules its time 0 at that ROS time."""

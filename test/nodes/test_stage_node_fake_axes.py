@@ -78,10 +78,10 @@ def rig(request):
             stage.close()
 
 
-def send_move(client, x=1e-5, y=0.0):
+def send_move(client, x=1e-5, y=0.0, v=0.0):
     ac = ActionClient(client, MoveStage, '/stage_fake/move_to')
     assert ac.wait_for_server(timeout_sec=WAIT)
-    future = ac.send_goal_async(MoveStage.Goal(x=x, y=y))
+    future = ac.send_goal_async(MoveStage.Goal(x=x, y=y, max_velocity=v))
     until(future.done, 'goal response')
     return ac, future.result()
 
@@ -97,6 +97,32 @@ def test_a_job_stops_the_axes_first_then_streams_in_the_same_channel(rig):
     assert first.points == [] and list(first.joint_names) == ['fa']     # the stop
     assert len(second.points) >= 2 and list(second.joint_names) == ['fa']
     ac.destroy()
+
+
+def test_a_move_too_long_is_refused_up_front_and_nothing_moves(rig):
+    stage, axes, client = rig
+    until(lambda: all(link.limits is not None and link.view is not None
+                      for link in stage._stage_axes.links), 'states and limits')
+    ac, handle = send_move(client, x=1e-3, v=1e-8)      # 1 mm at 10 nm/s, from 0
+    assert not handle.accepted
+    assert stage.record.last_refusal == ('move_to goal: the move would last 100000 s, more '
+                                         'than 3600 s (max_velocity 1e-08 m/s)')
+    assert axes[0].received == [] and axes[1].received == []   # not even a stop
+    ac.destroy()
+    ac, handle = send_move(client, x=3e-5, v=1e-8)      # 3000 s: it fits, it is taken
+    assert handle.accepted, stage.record.last_refusal
+    until(lambda: stage.busy, 'the job active')
+    # while that job runs the axes may yet move at their limit (1 mm/s) for the states' age
+    # and 1.45 s: 20 mm is refused from the least of what is left (18.5 mm: 1.85e6 s)
+    refused = stage.record.refused
+    ac2, handle = send_move(client, x=20e-3, v=1e-8)
+    assert not handle.accepted
+    assert re.fullmatch(r'move_to goal: the move would last at least 1\.8\d*e\+06 s, more '
+                        r'than 3600 s \(max_velocity 1e-08 m/s\)', stage.record.last_refusal), \
+        stage.record.last_refusal
+    assert stage.record.refused == refused + 1 and stage.busy   # the first job goes on
+    ac.destroy()
+    ac2.destroy()
 
 
 @pytest.mark.parametrize('rig', [{'max_velocity': 5e-4}], indirect=True)

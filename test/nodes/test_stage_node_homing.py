@@ -29,9 +29,9 @@ WAIT = 10.0   # s, for every wait of the tests
 
 class FakeHomingAxis:
 
-    def __init__(self, name, ros, index):
+    def __init__(self, name, ros, index, max_velocity=1e-3):
         self.node = ros.create_node(name)
-        for pname, value in (('max_velocity', 1e-3), ('max_acceleration', 0.05),
+        for pname, value in (('max_velocity', max_velocity), ('max_acceleration', 0.05),
                              ('travel_min', -0.025), ('travel_max', 0.025)):
             self.node.declare_parameter(pname, value)
         self.name = name
@@ -74,12 +74,14 @@ class FakeHomingAxis:
 
 
 @pytest.fixture
-def rig():
+def rig(request):
+    hb_velocity = getattr(request, 'param', {}).get('hb_max_velocity', 1e-3)
     with RosOwner() as ros:   # everything destroyed in order, a failed setup too
         stage = ros.own(StageNode('stage_home', context=ros.context,
                                   parameter_overrides=[Parameter('axes', value=['ha', 'hb'])]))
         try:
-            axes = [FakeHomingAxis('ha', ros, 1e-3), FakeHomingAxis('hb', ros, 2e-3)]
+            axes = [FakeHomingAxis('ha', ros, 1e-3),
+                    FakeHomingAxis('hb', ros, 2e-3, max_velocity=hb_velocity)]
             client = ros.create_node('stage_home_client')
             ros.spin(stage, events=False)
             for axis in axes:
@@ -133,6 +135,20 @@ def test_the_axis_that_fails_is_named_and_the_rest_is_not_homed(rig):
                               'direction: check the wiring')
     assert axes[1].goals == []
     assert stage.record.last_abort.startswith('home: axis ha failed')
+
+
+@pytest.mark.parametrize('rig', [{'hb_max_velocity': 5e-4}], indirect=True)
+def test_a_homing_velocity_above_an_axis_limit_is_refused_up_front_naming_it(rig):
+    stage, axes, _, home = rig
+    until(lambda: all(link.limits is not None for link in stage._stage_axes.links),
+          'axis limits read')
+    assert not send(home, Home.Goal(max_velocity=8e-4)).accepted
+    assert stage.record.last_refusal == ('home goal: axis hb: max_velocity: 0.0008 m/s exceeds '
+                                         'the axis limit 0.0005 m/s')
+    assert axes[0].goals == [] and axes[1].goals == []    # neither axis was sent off
+    handle = send(home, Home.Goal(max_velocity=5e-4))       # at the limit: taken
+    assert handle.accepted, stage.record.last_refusal
+    assert result_of(handle).success
 
 
 def test_jobs_are_refused_while_homing_and_homing_while_a_job_runs(rig):

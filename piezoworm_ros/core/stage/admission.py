@@ -4,7 +4,8 @@ Goal admission: a stage request checked and turned into a :class:`StageJob`, ROS
 The stage node unpacks a ``~/move_to`` or ``~/follow_profile`` goal or a ``~/profile`` /
 ``~/path`` message into numbers and hands them here; a bad request raises
 :class:`~piezoworm_ros.core.planning.planner.PlanningError` with the reason the node refuses
-it with. :func:`limit_problem` says when the stage's own planning limits exceed an axis'.
+it with. :func:`check_move_duration` refuses a move too long from where the axes are, at goal
+time; :func:`limit_problem` says when the stage's own planning limits exceed an axis'.
 """
 
 from __future__ import annotations
@@ -14,15 +15,15 @@ from typing import Callable, Mapping, Sequence
 
 import numpy as np
 from piezoworm_ros.core.planning.planner import (check_rate, MIN_VELOCITY, MoveLimits,
-                                                 PlanningError, time_parameterise_path,
-                                                 TimedProfile)
+                                                 plan_coordinated_move, PlanningError,
+                                                 time_parameterise_path, TimedProfile)
 from piezoworm_ros.core.planning.stage_plan import plan_stage_move, plan_stage_profile
 from piezoworm_ros.core.stage.job import JobSettings, MOVE, PROFILE, StageJob
 
 __all__ = ['MAX_JOB_DURATION', 'MIN_GOAL_VELOCITY', 'MAX_PATH_POSES', 'MAX_PROFILE_POINTS',
-           'AXIS_LIMITS', 'check_move_goal', 'check_pose_count', 'check_point_count',
-           'move_job', 'profile_job', 'check_profile_start', 'profile_from_points',
-           'profile_along_path', 'limit_problem']
+           'AXIS_LIMITS', 'check_move_goal', 'check_move_duration', 'check_pose_count',
+           'check_point_count', 'move_job', 'profile_job', 'check_profile_start',
+           'profile_from_points', 'profile_along_path', 'limit_problem']
 
 #: longest move, profile or path the stage takes, s
 MAX_JOB_DURATION = 3600.0
@@ -75,6 +76,52 @@ def check_move_goal(axes: Sequence[str], target: Sequence[float], max_velocity: 
         if not lo <= value <= hi:
             raise PlanningError(f'target {a} = {value:.9g} m is outside travel '
                                 f'[{lo:.9g}, {hi:.9g}] m')
+
+
+def _check_job_duration(duration: float, max_velocity: float, at_least: bool = False) -> None:
+    """Refuse a move lasting more than :data:`MAX_JOB_DURATION`, naming the velocity asked."""
+    if duration > MAX_JOB_DURATION:
+        cap = (f'max_velocity {max_velocity:g} m/s' if max_velocity > 0.0
+               else "the stage's max_velocity")
+        raise PlanningError(f'the move would last {"at least " if at_least else ""}'
+                            f'{duration:.6g} s, more than {MAX_JOB_DURATION:g} s ({cap})')
+
+
+def check_move_duration(start: Sequence[float], target: Sequence[float],
+                        limits: Sequence[MoveLimits], max_velocity: float,
+                        reach: Sequence[float]) -> None:
+    """
+    Refuse, at goal time, a checked move (:func:`check_move_goal`) too long from any start near.
+
+    The job plans from where the axes hold when it starts, which is known only within
+    ``reach`` of where they are now: the bound is the plan from the start within reach
+    nearest the target on each axis (a move's duration grows with its distance), so a move
+    that would fit is never refused; the job's planner checks its own plan again.
+
+    Parameters
+    ----------
+    start : sequence of float
+        Each axis' setpoint now, m.
+    target : sequence of float
+        The goal's position per axis, m.
+    limits : sequence of MoveLimits
+        Per axis, velocity already capped by the goal's (as for :func:`move_job`).
+    max_velocity : float
+        The goal's velocity cap, m/s (0: the stage's limits), for the message.
+    reach : sequence of float
+        How far each axis may still move before the job plans, m (0: it holds; inf: not
+        known, no bound on that axis).
+
+    Raises
+    ------
+    PlanningError
+        If even that plan lasts more than :data:`MAX_JOB_DURATION`.
+
+    """
+    near = [g if abs(g - s) <= r else s + math.copysign(r, g - s)
+            for s, g, r in zip(start, target, reach)]
+    duration = plan_coordinated_move(near, target, limits).duration
+    _check_job_duration(duration, max_velocity, at_least=any(r > 0.0 for r in reach))
 
 
 def check_pose_count(count: int) -> None:
@@ -135,16 +182,15 @@ def move_job(target: Sequence[float], max_velocity: float, tolerance: float,
     -------
     StageJob
         Its planner raises PlanningError when the move would last more than
-        ``MAX_JOB_DURATION``.
+        ``MAX_JOB_DURATION`` (the start may differ from the one checked at goal time, see
+        :func:`check_move_duration`).
 
     """
     axes = list(axes)
 
     def planner(start, t0):
         plan = plan_stage_move(start, target, limits, t0, travel, axes, point_period)
-        if plan.duration > MAX_JOB_DURATION:
-            raise PlanningError(f'the move would last {plan.duration:.6g} s, more than '
-                                f'{MAX_JOB_DURATION:g} s (max_velocity {max_velocity:g} m/s)')
+        _check_job_duration(plan.duration, max_velocity)
         return plan
     return StageJob(MOVE, 'move_to', planner, settings, len(axes), axes, tolerance)
 

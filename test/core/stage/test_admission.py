@@ -7,8 +7,9 @@ import math
 
 import numpy as np
 from piezoworm_ros.core.planning.planner import MoveLimits, PlanningError
-from piezoworm_ros.core.stage.admission import (check_move_goal, check_profile_start,
-                                                limit_problem, MAX_JOB_DURATION,
+from piezoworm_ros.core.stage.admission import (check_move_duration, check_move_goal,
+                                                check_profile_start, limit_problem,
+                                                MAX_JOB_DURATION,
                                                 MIN_GOAL_VELOCITY, move_job, profile_along_path,
                                                 profile_from_points, profile_job)
 from piezoworm_ros.core.stage.job import JobSettings, MOVE, PROFILE
@@ -72,6 +73,31 @@ def test_a_move_longer_than_the_longest_job_is_refused_when_planned():
     with pytest.raises(PlanningError, match=r'the move would last 2\d{4}(\.\d+)? s, more than '
                                             r'3600 s \(max_velocity 1e-06 m/s\)'):
         job.planner([0.0, 0.0], 0.0)
+
+
+def test_a_move_too_long_from_where_the_axes_hold_is_refused_as_its_plan_would_be():
+    slow = [MoveLimits(1e-8, 1e-2, 1.0)] * 2    # 1 mm at 10 nm/s: 100000 s
+    with pytest.raises(PlanningError) as up_front:
+        check_move_duration([0.0, 0.0], [1e-3, 0.0], slow, 1e-8, [0.0, 0.0])
+    with pytest.raises(PlanningError) as planned:
+        move_job([1e-3, 0.0], 1e-8, 0.0, AXES, slow, TRAVEL, 1e-3, SETTINGS).planner(
+            [0.0, 0.0], 0.0)
+    assert str(up_front.value) == str(planned.value) == (
+        'the move would last 100000 s, more than 3600 s (max_velocity 1e-08 m/s)')
+
+
+def test_a_move_that_fits_from_a_start_within_reach_is_never_refused():
+    slow = [MoveLimits(1e-7, 1e-2, 1.0)] * 2    # 1 mm: 10000 s from 0, 1000 s from 0.9 mm
+    check_move_duration([0.0, 0.0], [1e-3, 0.0], slow, 1e-7, [0.9e-3, 0.0])
+    check_move_duration([2e-3, 0.0], [1e-3, 0.0], slow, 1e-7, [0.9e-3, 0.0])
+    check_move_duration([0.0, 0.0], [1e-3, 0.0], slow, 1e-7, [math.inf, math.inf])
+    check_move_duration([0.0, 0.0], [1e-3, 0.0], slow, 1e-7, [2e-3, 0.0])   # beyond: there
+    with pytest.raises(PlanningError, match=r'the move would last at least 5000 s, more than '
+                                            r'3600 s \(max_velocity 1e-07 m/s\)'):
+        check_move_duration([0.0, 0.0], [1e-3, 0.0], slow, 1e-7, [0.5e-3, 0.0])
+    with pytest.raises(PlanningError, match=r'at least 5000 s, more than 3600 s \(the '
+                                            r"stage's max_velocity\)"):
+        check_move_duration([0.0, 2e-3], [0.0, 1e-3], slow, 0.0, [math.inf, 0.5e-3])
 
 
 # ------------------------------------------------------------------ profiles
