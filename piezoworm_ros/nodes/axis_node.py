@@ -149,6 +149,10 @@ class AxisNode(LifecycleNode):
             if step() != TransitionCallbackReturn.SUCCESS:
                 self.close()
                 raise PiezowormError(f'autostart: {self._transition_error}')
+            if step == self.trigger_configure:
+                # the full collection's pause comes before the loop runs, never during it
+                # (a streaming device holds when the host is silent for its link_timeout)
+                freeze_heap()
         self.get_logger().info(
             f'axis {self.axis}: backend {self._backend_name}, '
             f'{self.axis_params.sample_rate:g} Hz, loop process {self.process.pid}, '
@@ -202,6 +206,7 @@ class AxisNode(LifecycleNode):
         loop = StreamingLoop(cls.stream_transport(values, self.axis, self.axis_params),
                              self.axis_params, self.limits, name=self.axis,
                              require_homing=bool(self._param('require_homing')),
+                             realtime_priority=int(self._param('realtime_priority')),
                              sample_memory=SAMPLE_MEMORY, **cls.stream_options(values))
         loop.configure()   # the handshake; raises with the reason
         loop.accepting = False
@@ -512,6 +517,7 @@ def _run(args=None) -> int:
                                                                    context=ros.context))
             try:
                 node = ros.own(AxisNode())
+                freeze_heap()
                 node.start()
             except Exception as exc:   # bad parameters, a failed autostart: say why and exit
                 if not rclpy.ok():
@@ -520,7 +526,6 @@ def _run(args=None) -> int:
                 return 1
             try:
                 executor.add_node(node)
-                freeze_heap()
                 executor.spin()
             finally:
                 node.close()

@@ -62,7 +62,8 @@ AXIS_SPECS = [
               'activate); false: unconfigured until asked through the lifecycle services',
               startup_only=True),
     ParamSpec('realtime_priority', 10, 'SCHED_FIFO priority of the loop thread in the loop '
-              'process (1-99), 0 = normal scheduling; granted or refused is in /diagnostics',
+              "process, or of the stream's thread when the device closes the loop (1-99), "
+              '0 = normal scheduling; granted or refused is in /diagnostics',
               (0, 99), startup_only=True),
     ParamSpec('loop_cpu', -1, 'CPU the loop process is pinned to, -1 = any', (-1, 1023),
               startup_only=True),

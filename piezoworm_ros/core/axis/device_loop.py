@@ -27,6 +27,7 @@ handed to it (:class:`~piezoworm_ros.core.axis.commands.CommandQueue`).
 
 from __future__ import annotations
 
+from collections import deque
 import copy
 from dataclasses import dataclass, field, replace
 import math
@@ -42,7 +43,7 @@ from piezoworm_ros.core.axis.homing import (check_home_request, FAILED, HOMED,
 from piezoworm_ros.core.axis.interface import MODE_DISABLED, MODE_FAULT, MODE_HOLDING
 from piezoworm_ros.core.axis.limits import LoopLimits
 from piezoworm_ros.core.axis.loop import Snapshot
-from piezoworm_ros.core.axis.pacer import LATE_AFTER, LoopStats
+from piezoworm_ros.core.axis.pacer import LATE_AFTER, LoopStats, set_fifo
 from piezoworm_ros.core.axis.reference import (check_not_ended, ReferenceGenerator,
                                                streamed_trajectory)
 from piezoworm_ros.core.axis.sample_stream import SampleRing
@@ -53,6 +54,20 @@ from piezoworm_ros.core.device.streaming import (DeviceBatch, HOMING, IDLE, REBO
                                                  StreamSettings, StreamTransport)
 from piezoworm_ros.core.errors import BackendError, ParameterError, PiezowormError
 from piezoworm_ros.core.model.params import AxisParameters
+
+
+#: The fault when the batches stop (``ms``: the batch timeout)
+LINK_LOST = ('no sample batch from the device for {ms:g} ms: link lost, device stalled or '
+             'powered off (the device holds, then goes to its safe state); reset the fault '
+             'to reconnect')
+#: s between the HELLOs that ask a silent device whether it rebooted
+PROBE_PERIOD = 0.5
+#: s without a missed splice after which the splice margin halves (towards its base)
+MARGIN_DECAY = 10.0
+#: s of arrivals whose earliest bounds the device's tick for splices, in windows of
+#: OFFSET_WINDOW s (a crystal's drift over the span stays well inside the splice margin)
+OFFSET_SPAN = 10.0
+OFFSET_WINDOW = 0.5
 
 
 @dataclass
@@ -101,10 +116,13 @@ class StreamingLoop:
         Ticks per sample batch of the device.
     splice_margin : float
         How far ahead of the device's tick (as the clock model puts it) a command takes
-        effect: a block whose first tick the device has passed is never applied (s).
+        effect at least: a block whose first tick the device has passed is never applied (s).
+        A splice the device missed doubles the margin (up to half the lookahead); it halves
+        again after ``MARGIN_DECAY`` s without a miss.
     resend_after : float
-        A block not acknowledged this long after it was sent is sent again (s); sooner when
-        the device refused a block after it (a hole in its queue: a block was lost).
+        The oldest block not acknowledged this long after it was sent is sent again (s);
+        every block after the last one applied goes again, sooner, when the device refused
+        a block (a hole in its queue: a block was lost).
     batch_timeout : float
         No batch for this long faults the axis (link lost, s).
     link_timeout, hold_timeout : float
@@ -113,6 +131,9 @@ class StreamingLoop:
         Refuse absolute motion until the axis is homed.
     sample_memory : float
         How much of the sample stream :attr:`samples` keeps (s).
+    realtime_priority : int
+        SCHED_FIFO priority of the stream's thread (1-99; 0: normal scheduling): the thread
+        that keeps the device's link alive is the one the host must never make wait.
     clock : callable
         Monotonic host clock (s); the clock model maps ticks onto it.
     ros_minus_clock_ns : int
@@ -122,11 +143,11 @@ class StreamingLoop:
 
     def __init__(self, transport: StreamTransport, params: AxisParameters,
                  limits: LoopLimits, name: str = 'axis', lookahead: float = 0.05,
-                 block_ticks: int = 50, batch_ticks: int = 10, splice_margin: float = 3e-3,
+                 block_ticks: int = 50, batch_ticks: int = 10, splice_margin: float = 10e-3,
                  resend_after: float = 0.02, batch_timeout: float = 0.1,
                  link_timeout: float = 0.05, hold_timeout: float = 1.0,
                  require_homing: bool = False, sample_memory: float = 2.0,
-                 clock: Callable[[], float] = time.monotonic,
+                 realtime_priority: int = 0, clock: Callable[[], float] = time.monotonic,
                  ros_minus_clock_ns: int = 0) -> None:
         self.transport = transport
         self.params = params
@@ -140,16 +161,22 @@ class StreamingLoop:
             raise ParameterError(f'stream_lookahead {lookahead:g} s is shorter than a '
                                  f'setpoint block ({self.block_ticks} ticks)')
         self.batch_ticks = int(batch_ticks)
-        self.margin_ticks = max(1, int(math.ceil(splice_margin * rate)))
+        self.base_margin_ticks = max(1, int(math.ceil(splice_margin * rate)))
+        self.margin_ticks = self.base_margin_ticks
+        self._margin_since = math.nan      # host time of the last change of the margin
         self.resend_after = float(resend_after)
         self.batch_timeout = float(batch_timeout)
         self.link_timeout = float(link_timeout)
         self.hold_timeout = float(hold_timeout)
         self.require_homing = bool(require_homing)
+        self.realtime_priority = int(realtime_priority)
+        self.scheduling = 'not started'
         self.clock = clock
         self.ros_minus_clock_ns = int(ros_minus_clock_ns)
         self.samples = SampleRing(max(1, int(round(sample_memory * rate))))
         self.model = ClockModel(rate)
+        #: (host time, earliest host time - tick period) per OFFSET_WINDOW, OFFSET_SPAN long
+        self._offsets: deque = deque(maxlen=int(OFFSET_SPAN / OFFSET_WINDOW))
         self.counters = StreamCounters()
         #: Motion commands are taken (the node is active); otherwise refused with the reason.
         self.accepting = True
@@ -190,6 +217,7 @@ class StreamingLoop:
         self._worst = 0.0
         self._worst_window = 0.0
         self._resync_pending = False   # stream again from the next fresh batch
+        self._next_probe = math.inf    # host time of the next reboot probe (link lost)
         self._regrid = False           # the next batch starts a new tick grid
 
     # ------------------------------------------------------------------ lifecycle
@@ -257,6 +285,8 @@ class StreamingLoop:
                               self.hold_timeout, self.require_homing)
 
     def _run(self) -> None:
+        self.scheduling = (set_fifo(self.realtime_priority, 0) if self.realtime_priority > 0
+                           else 'not asked (realtime_priority 0); SCHED_OTHER')
         try:
             while not self._stop_event.is_set():
                 try:
@@ -277,10 +307,16 @@ class StreamingLoop:
         """
         self._receive(self.ts * self.batch_ticks if timeout is None else timeout)
         now = self.clock()
-        if now - self._last_batch_at > self.batch_timeout and not self._sup.fault:
-            self._fault(f'no sample batch from the device for {self.batch_timeout * 1e3:g} '
-                        f'ms: link lost, device stalled or powered off (the device holds, '
-                        f'then goes to its safe state); reset the fault to reconnect')
+        silent = now - self._last_batch_at > self.batch_timeout
+        if silent and not self._sup.fault:
+            self._fault(LINK_LOST.format(ms=self.batch_timeout * 1e3))
+            self._next_probe = now
+        if silent and self._sup.fault.startswith(LINK_LOST[:20]) and now >= self._next_probe:
+            # a device that answers again says whether it rebooted: the fault names it
+            self._next_probe = now + PROBE_PERIOD
+            if self.transport.probe_rebooted():
+                self._sup.fault = REBOOTED
+                self._snapshot = replace(self._snapshot, fault=REBOOTED)
         if self._commands.pending:
             self._commands.run(self._splice_tick(now) * self.ts)
         if self._streaming:
@@ -310,6 +346,7 @@ class StreamingLoop:
             # the ticks went back: the device restarted, its zero is gone
             self._index_offset = self.samples.end_index + 1
             self._tick_base = b.first_tick
+            self._offsets.clear()
             self._fault(REBOOTED)
         elif self._tick >= 0 and b.first_tick > self._tick + 1:
             c.lost_ticks += b.first_tick - self._tick - 1
@@ -320,12 +357,28 @@ class StreamingLoop:
             self._tick_base = b.first_tick
             self._regrid = False
         self._last_batch_at = now
+        self._note_offset(now, b)
         self._stamp_batch(now, n)
         self._record(b)
         self._last = b
         self._acknowledge(b)
         self._follow_device(b)
         self._publish(b)
+
+    def _note_offset(self, now: float, b: DeviceBatch) -> None:
+        """
+        Keep each window's earliest arrival offset from the device's grid.
+
+        The grid is where the device's ticks fall when it is on time: the batch's arrival less
+        its lateness and the device's clock slip (an emulator's; 0 on hardware) less its ticks.
+        """
+        offset = now - b.lateness - b.clock_slip - (b.last_tick + 1) * self.ts
+        windows = self._offsets
+        if windows and now - windows[-1][0] < OFFSET_WINDOW:
+            if offset < windows[-1][1]:
+                windows[-1] = (windows[-1][0], offset)
+        else:
+            windows.append((now, offset))
 
     def _stamp_batch(self, now: float, n: int) -> None:
         """Stats of the arrivals: rate, and how late against the clock model."""
@@ -471,7 +524,12 @@ class StreamingLoop:
         seen = float(self._tick)
         if not self.model.ready:
             return seen
-        return min(max(seen, self.model.tick_at(now)), seen + self.lookahead_ticks)
+        # the earliest grid of the last seconds, not only the model's: a device that ran
+        # late and caught up is back on it, ahead of a model that followed it late
+        earliest = min(m for _, m in self._offsets) if self._offsets else math.inf
+        slip = self._last.clock_slip if self._last is not None else 0.0
+        upper = (now - earliest - slip) / self.ts if math.isfinite(earliest) else seen
+        return min(max(seen, self.model.tick_at(now), upper), seen + self.lookahead_ticks)
 
     def _splice_tick(self, now: float) -> int:
         """
@@ -490,13 +548,16 @@ class StreamingLoop:
         lost = refused != self._refused
         self._refused = refused
         soon = self.ts * self.batch_ticks
-        for entry in self._unacked:
+        # without a refusal only the oldest goes again: acknowledgements that are merely late
+        # (a busy host) must not flood the device with copies of what it already holds
+        for entry in (self._unacked if lost else self._unacked[:1]):
             block, sent = entry
             due = now - sent >= (soon if lost else self.resend_after)
             if due and block.first_tick > self._tick:
                 self.transport.send_block(block)
                 entry[1] = now
                 self.counters.resent_blocks += 1
+        self._adapt_margin(now, missed=False)
         horizon = self._splice_tick(now)
         b = self._last
         rejected = b.late_blocks + b.refused_blocks if b is not None else 0
@@ -509,6 +570,8 @@ class StreamingLoop:
             self._rejected = rejected
             self._unacked.clear()
             self.counters.missed_blocks += 1
+            self._adapt_margin(now, missed=True)
+            horizon = self._splice_tick(now)
             self._rewind(min(horizon, self._last.buffer_end_tick + 1))
         elif self._next_tick < horizon:
             # a device that fell behind (the buffer ran out under it) restarts from the margin
@@ -516,6 +579,17 @@ class StreamingLoop:
         target = int(self._estimated_tick(now)) + self.lookahead_ticks
         while self._next_tick < target:
             self._send_next(now)
+
+    def _adapt_margin(self, now: float, missed: bool) -> None:
+        """Double the splice margin on a missed splice; halve it after a quiet while."""
+        if missed:
+            self.margin_ticks = min(2 * self.margin_ticks,
+                                    max(self.base_margin_ticks, self.lookahead_ticks // 2))
+            self._margin_since = now
+        elif self.margin_ticks > self.base_margin_ticks and \
+                now - self._margin_since >= MARGIN_DECAY:
+            self.margin_ticks = max(self.base_margin_ticks, self.margin_ticks // 2)
+            self._margin_since = now
 
     def _send_next(self, now: float) -> None:
         first = self._next_tick
@@ -738,6 +812,7 @@ class StreamingLoop:
     def _new_grid(self) -> None:
         """Take the next batch's ticks as a new grid: a new clock model, a gap in the ring."""
         self.model = ClockModel(self.params.sample_rate)
+        self._offsets.clear()
         self._tick = -1
         self._batch_seq = None
         self._regrid = True
@@ -829,7 +904,10 @@ class StreamingLoop:
         return {'control': 'device (setpoints streamed)', 'buffer_ms': f'{level * 1e3:.1f}',
                 'clock_drift_ppm': f'{self.model.drift * 1e6:.2f}',
                 'clock_uncertainty_us': f'{self.model.uncertainty * 1e6:.1f}',
-                'clock_restarts': str(self.model.restarts), **self.counters.as_dict()}
+                'clock_restarts': str(self.model.restarts),
+                'splice_margin_ms': f'{self.margin_ticks * self.ts * 1e3:.1f}',
+                'scheduling': self.scheduling,
+                **self.counters.as_dict()}
 
 
 class StreamHandle:

@@ -28,6 +28,7 @@ from typing import Any
 
 from piezoworm_ros.core.axis.interface import MODE_DISABLED, MODE_FAULT
 from piezoworm_ros.core.axis.loop import AxisLoop, Snapshot
+from piezoworm_ros.core.axis.pacer import set_fifo
 from piezoworm_ros.core.axis.sample_stream import ring_nbytes, SampleRing
 from piezoworm_ros.core.axis.shared_box import SharedBox
 from piezoworm_ros.core.axis.supervisor import MotionRefused
@@ -148,13 +149,8 @@ class _Server:
         """
         if self._priority <= 0:
             return
-        param = os.sched_param(self._priority)
-        try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, param)
-            os.sched_setscheduler(threading.main_thread().native_id, os.SCHED_FIFO, param)
-            self.info['scheduling'] = f'SCHED_FIFO priority {self._priority}'
-        except (OSError, AttributeError) as exc:
-            self.info['scheduling'] = f'SCHED_FIFO refused ({exc}); SCHED_OTHER'
+        self.info['scheduling'] = set_fifo(self._priority, 0,
+                                           threading.main_thread().native_id)
 
     def activate(self, ros_minus_monotonic: float | None) -> None:
         """

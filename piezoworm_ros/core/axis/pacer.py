@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 import math
+import os
 
 #: s behind its slot beyond which a batch counts as late (``late_batches``), whatever the
 #: batch period: the lateness a hardware loop would have to keep under
@@ -133,3 +134,19 @@ class Pacer:
             self._worst_window = 0.0
         return LoopStats(nominal_rate, self.rate, samples, self.batches, self.late, self.worst,
                          self.skipped, elapsed, *self._window_result)
+
+
+def set_fifo(priority: int, *thread_ids: int) -> str:
+    """
+    Give the threads (native ids; 0 = the calling one) SCHED_FIFO ``priority``.
+
+    Returns what was granted, in words for /diagnostics: Linux refuses it without
+    CAP_SYS_NICE (or an rtprio limit), and the threads then stay on SCHED_OTHER.
+    """
+    param = os.sched_param(int(priority))
+    try:
+        for tid in thread_ids:
+            os.sched_setscheduler(tid, os.SCHED_FIFO, param)
+    except (OSError, AttributeError) as exc:
+        return f'SCHED_FIFO refused ({exc}); SCHED_OTHER'
+    return f'SCHED_FIFO priority {int(priority)}'

@@ -698,6 +698,38 @@ class DeviceStream:
             self._arm()
         return self.notice
 
+    def probe_boot_id(self, timeout: float = 0.05) -> int | None:
+        """
+        Ask the device who it is (a HELLO); return its boot id, or None without an answer.
+
+        Safe while a session is open: an armed channel answers CHANNEL_BUSY and changes
+        nothing; a channel that lost its session (a rebooted device) opens one that the host
+        does not use (its next reconnect replaces it). Batches read meanwhile are kept.
+        """
+        link = self.link
+        if link._sock is None:
+            return None
+        nonce = link._random.randrange(1, 1 << 32)
+        link._send(dp.Hello(dp.PROTOCOL_VERSION, 0, dp.LAYOUT_HASH, nonce, link.channel),
+                   channel=0)
+        deadline = link.clock() + timeout
+        while True:
+            frame = link._receive_frame(max(0.0, deadline - link.clock()))
+            if frame is not None and isinstance(frame.message, dp.HelloAck):
+                if frame.message.nonce == nonce:
+                    return int(frame.message.boot_id)
+            elif frame is not None and isinstance(frame.message, dp.SampleBatch):
+                self._pending.append(frame)
+            if link.clock() >= deadline:
+                return None
+
+    def probe_rebooted(self, timeout: float = 0.05) -> bool | None:
+        """Tell whether the device rebooted since the session opened (None: no answer)."""
+        boot_id = self.probe_boot_id(timeout)
+        if boot_id is None or self.link.info is None:
+            return None
+        return boot_id != self.link.info.boot_id
+
     def _fresh_state(self, timeout: float) -> str | None:
         """Return the stream state of the newest batch within ``timeout`` (kept for receive)."""
         if not self.link.connected:
@@ -807,7 +839,7 @@ class DeviceStream:
                 switch_count=m.switch_count, late_blocks=m.late_blocks,
                 duplicate_blocks=m.duplicate_blocks, refused_blocks=m.refused_blocks,
                 foreign_blocks=m.foreign_frames, underruns=m.underruns,
-                lateness=m.lateness_us * 1e-6))
+                lateness=m.lateness_us * 1e-6, clock_slip=m.clock_slip_us * 1e-6))
         if out:
             self._sent_since_batch = False
             self.link.last_tick = out[-1].last_tick

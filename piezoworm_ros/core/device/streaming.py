@@ -60,7 +60,8 @@ class DeviceBatch:
     ``buffer_end_tick`` (the last tick with a setpoint), ``last_block_seq`` (the newest
     block applied, cumulative), ``homed`` and the homing run's ``homing_phase`` (''
     none, or a phase of :class:`~piezoworm_ros.core.axis.homing.HomingStatus`) with its
-    ``index_position`` (m), the device's block counters and its lateness (s).
+    ``index_position`` (m), the device's block counters, its lateness and how far its tick
+    clock slipped since power-up (s; both 0 on a hardware device).
     """
 
     seq: int
@@ -86,6 +87,7 @@ class DeviceBatch:
     foreign_blocks: int = 0
     underruns: int = 0
     lateness: float = 0.0
+    clock_slip: float = 0.0
 
     @property
     def last_tick(self) -> int:
@@ -134,6 +136,9 @@ class StreamTransport(Protocol):
 
     def recover(self) -> str:
         """Reconnect if need be, clear the device's fault, re-arm; '' or a notice."""
+
+    def probe_rebooted(self) -> bool | None:
+        """Ask who the device is: True if it rebooted since the session opened (None: silent)."""
 
     def diagnostics(self) -> dict[str, str]:
         """Return the link's own figures."""

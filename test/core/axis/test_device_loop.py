@@ -11,7 +11,7 @@ time plus the link's delay.
 import math
 
 import numpy as np
-from piezoworm_ros.core.axis.device_loop import StreamingLoop
+from piezoworm_ros.core.axis.device_loop import MARGIN_DECAY, StreamingLoop
 from piezoworm_ros.core.axis.homing import HomingSettings
 from piezoworm_ros.core.axis.interface import MODE_FAULT, MODE_HOLDING, MODE_MOVING
 from piezoworm_ros.core.axis.limits import LoopLimits
@@ -21,7 +21,7 @@ from piezoworm_ros.core.axis.supervisor import MotionRefused
 from piezoworm_ros.core.backends.sim import SimulatedBackend
 from piezoworm_ros.core.device import streaming as st
 from piezoworm_ros.core.device.streaming import DeviceBatch
-from piezoworm_ros.core.errors import ParameterError
+from piezoworm_ros.core.errors import ParameterError, PiezowormError
 from piezoworm_ros.core.model.params import AxisParameters
 from piezoworm_ros.core.planning.planner import PlanningError
 import pytest
@@ -74,6 +74,7 @@ class FakeDevice:
         self.acks = []
         self.drop_batch = lambda seq: False
         self.silent = False
+        self.hello_answer = None              # what a HELLO finds: None no answer, rebooted
         self.armed = False
         self.read_index = 0
         self.sent = []
@@ -142,6 +143,9 @@ class FakeDevice:
         self.last_frame = self.clock.t
         return self.notice
 
+    def probe_rebooted(self):
+        return self.hello_answer
+
     def diagnostics(self):
         return {}
 
@@ -175,7 +179,7 @@ class FakeDevice:
                 times = (block.first_tick + self.rebooted_by - TICK0 + np.arange(n)) * TS
                 try:
                     self.loop.send_trajectory(times, block.positions)
-                except MotionRefused:
+                except PiezowormError:         # the join, the limits: refused, as a device
                     ok = False
             if not ok:
                 self.refused += 1             # a hole before it, or a join refused
@@ -343,17 +347,44 @@ def test_a_splice_the_device_passed_unapplied_is_streamed_again_from_the_margin(
     serve(loop, 0.05)
     lost = []
 
-    def drop(block):   # the move's REPLACE block and its resends: its first tick passes
+    def drop(block):   # the trajectory's REPLACE block and its resends: its tick passes
         if block.replace and not lost:
             lost.append(block.seq)
         return block.seq in lost
     device.drop_block = drop
-    loop.move_to(100e-6)
-    assert serve(loop, 1.0, lambda s: s.move_settled)
+    t0 = loop.snapshot().time + 0.04   # after the second splice, before the queue ends
+    times = t0 + np.arange(0, 0.3, 0.01)
+    positions = 20e-6 * np.sin(2 * np.pi * 2 * (times - t0))
+    loop.send_trajectory(times, positions)
+    serve(loop, 0.4)
     assert lost and loop.counters.missed_blocks == 1, loop.counters
     assert device.counts['underruns'] == 0 and device.refused > 0
-    assert abs(device.loop.snapshot().position - 100e-6) <= 50e-9
     assert not loop.snapshot().fault
+    # the device played the whole trajectory, spliced again while it still held
+    block = loop.samples.read_since(0)
+    profile = streamed_trajectory(times, positions, LoopLimits(), 'x')
+    index_t0 = int(round(t0 / TS)) - loop._tick_base
+    inside = slice(index_t0, index_t0 + 2900)
+    expected = profile.sample((loop._tick_base + np.arange(len(block)))[inside] * TS)[0]
+    np.testing.assert_allclose(block.setpoint[inside], expected, atol=1e-12)
+    # the next splice lands further ahead; after a quiet while the margin comes back
+    assert loop.margin_ticks == 2 * loop.base_margin_ticks
+    serve(loop, MARGIN_DECAY + 0.1)
+    assert loop.margin_ticks == loop.base_margin_ticks
+
+
+def test_a_device_that_ran_late_and_caught_up_gets_its_splice_ahead_of_its_tick():
+    loop, device, clock = make()
+    serve(loop, 1.0)                      # on time: the earliest grid is known
+    late = 0.05
+    device.t0 += late                     # the device falls behind its own grid ...
+    serve(loop, 2.0)                      # ... long enough for the model to follow it late
+    device.t0 -= late                     # it runs its missed ticks back to back
+    device.run(late)
+    loop.move_to(50e-6)                   # spliced before the host saw the caught-up ticks
+    assert serve(loop, 1.0, lambda s: s.move_settled)
+    assert device.counts['late'] == 0 and loop.counters.missed_blocks == 0, device.counts
+    assert device.counts['underruns'] == 0 and not loop.snapshot().fault
 
 
 def test_blocks_acknowledged_late_are_not_resent():
@@ -459,6 +490,17 @@ def test_a_silent_device_faults_the_axis_with_the_reason():
     assert not loop.snapshot().fault      # a hiccup of the link: the device streams on
     serve(loop, 0.02)
     assert 'no sample batch from the device for 100 ms' in loop.snapshot().fault
+
+
+def test_a_device_that_went_silent_and_answers_a_hello_as_rebooted_faults_so():
+    loop, device, _ = make()
+    serve(loop, 0.05)
+    device.silent = True                  # its session gone: no batches
+    serve(loop, 0.11)
+    assert 'no sample batch from the device' in loop.snapshot().fault
+    device.hello_answer = True            # it answers a HELLO, with a new boot id
+    serve(loop, 0.6)                      # the next probe
+    assert loop.snapshot().fault == st.REBOOTED
 
 
 def test_bad_commands_are_refused_before_they_reach_the_device():
