@@ -4,9 +4,9 @@ The emulator's run-time commands: fault injection and reports, one command per l
 They come from stdin and from ``--at T:COMMAND`` and run between two ticks:
 ``drop RATE``, ``corrupt RATE``, ``duplicate RATE``, ``reorder RATE`` (each frame, either
 direction), ``delay MS`` (device -> host), ``stall MS``, ``silence MS`` (send nothing; 0 ends
-it), ``starve CH MS`` (a streaming channel ignores the host's setpoint blocks, so its stream
-runs dry), ``reboot``, ``amp_fault CH``, ``amp_ok CH``, ``stuck CH``, ``unstuck CH``,
-``report``, ``quit``. A command that does not parse is an ``error`` event, never an exit.
+it), ``cut MS`` (lose every frame both ways), ``starve CH MS`` (a streaming channel ignores the
+host's setpoint blocks, so its stream runs dry), ``reboot``, ``amp_fault CH``, ``amp_ok CH``,
+``stuck CH``, ``unstuck CH``, ``report``, ``quit``. A command that does not parse is an ``error`` event, never an exit.
 """
 
 from __future__ import annotations
@@ -93,6 +93,10 @@ class CommandInterpreter:
             ms = float(args[0])
             device.link.silence(now, ms * 1e-3)
             device.emit('silence', ms=ms)
+        elif name == 'cut':
+            ms = float(args[0])
+            device.link.cut(now, ms * 1e-3)
+            device.emit('cut', ms=ms)
         elif name == 'starve':
             ch = device.by_name[args[0]]
             if ch.stream is None:

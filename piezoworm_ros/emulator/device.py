@@ -61,8 +61,9 @@ EVENT_SUMMARY_PERIOD = 0.5    # s between late/foreign/bad frame summaries
 IDLE_WAKE = 1e-3              # s: with no channel armed the loop wakes this often
 FIRMWARE_VERSION = 0x020000
 #: s behind its clock a streaming emulator catches up by running batches back to back; beyond
-#: it the tick clock slips by the excess
-MAX_STREAM_CATCH_UP = 0.2
+#: it the tick clock slips by the excess. Well inside the stream's lookahead: a device's ticks
+#: never run ahead of the grid the host has seen by more than this
+MAX_STREAM_CATCH_UP = 0.02
 #: stream states in which a lockstep device waits for the host's acknowledgement of a batch
 _FOLLOWING = (dp.STREAM_IDLE, dp.STREAM_STREAMING, dp.STREAM_HOMING)
 
@@ -137,6 +138,7 @@ class DeviceEmulator:
         self.crc_errors = 0
         self.bad_frames = 0
         self.clock_slip = 0.0         # s the streaming tick clock slipped behind real time
+        self._reported_slip = 0.0
         self.max_lateness = 0.0       # s, the latest a batch ran behind its clock
         self.starved_blocks = 0       # blocks ignored under the ``starve`` fault injection
         self._reported_bad = 0
@@ -158,6 +160,7 @@ class DeviceEmulator:
             self.t0 = now
             self.tick = 0
         self.tick_time = now
+        self.clock_slip = self._reported_slip = 0.0    # since power-up
         self.next_heartbeat = now
         self.next_summary = now + EVENT_SUMMARY_PERIOD
         self.last_sample_sent = now
@@ -317,6 +320,10 @@ class DeviceEmulator:
                 self.emit('foreign_frames', channel=ch.name,
                           new=ch.foreign - ch.reported_foreign, total=ch.foreign)
                 ch.reported_foreign = ch.foreign
+        if self.clock_slip != self._reported_slip:   # one event per period, not per batch
+            self.emit('clock_slip', slip_ms=round((self.clock_slip - self._reported_slip) * 1e3,
+                                                  3), total_ms=round(self.clock_slip * 1e3, 3))
+            self._reported_slip = self.clock_slip
         bad = self.crc_errors + self.bad_frames
         if bad != self._reported_bad:
             self.emit('bad_frames', crc_errors=self.crc_errors, malformed=self.bad_frames)
@@ -600,8 +607,6 @@ class DeviceEmulator:
             self.t0 += slip
             self.clock_slip += slip
             behind -= slip
-            self.emit('clock_slip', slip_ms=round(slip * 1e3, 3),
-                      total_ms=round(self.clock_slip * 1e3, 3))
         self._step_channels(chunk)
         self.tick += chunk
         self.tick_time = now

@@ -66,10 +66,15 @@ class DeviceSocket:
         self._delayed: collections.deque = collections.deque()
         self._held: tuple | None = None
         self._silent_until = 0.0
+        self._deaf_until = 0.0
 
     def silence(self, now: float, duration: float) -> None:
         """Send nothing for ``duration`` s from ``now`` (0 ends a silence)."""
         self._silent_until = now + duration
+
+    def cut(self, now: float, duration: float) -> None:
+        """Lose every frame both ways for ``duration`` s from ``now`` (a pulled cable)."""
+        self._silent_until = self._deaf_until = now + duration
 
     def receive(self, timeout: float, handle: Callable[[bytes, tuple], None]) -> bool:
         """
@@ -92,6 +97,8 @@ class DeviceSocket:
                 return got
             got = True
             f = self.faults
+            if self._deaf_until and self._clock() < self._deaf_until:
+                continue
             if f.drop and self._rng.random() < f.drop:
                 continue
             if f.corrupt and self._rng.random() < f.corrupt:

@@ -292,7 +292,8 @@ class StreamChannel:
         self.state = state
         self._empty_queue()
         self._emit(event, channel=self.channel.name, stop_tick=self.tick0 + first,
-                   position_m=self.loop.snapshot().position, **values)
+                   position_m=self.loop.snapshot().position,
+                   slide_position_m=self.channel.plant.slide_position, **values)
 
     def check_link(self, now: float) -> str:
         """
