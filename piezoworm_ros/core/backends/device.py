@@ -131,10 +131,9 @@ class DeviceBackend(AxisBackend):
             0.02, 'control host: no SAMPLE for this long faults the axis (link lost)',
             1e-3, 10.0, unit='s'),
         'control': BackendParameter(
-            'host', "who closes the 10 kHz loop: 'host' (per-tick SAMPLE/COMMAND exchange, "
-            "watchdog_timeout; needs a realtime host) or 'device' (the device runs it, the "
-            'node streams setpoints stream_lookahead ahead; not yet the default: its system '
-            'test still fails)'),
+            'device', "who closes the 10 kHz loop: 'device' (the device runs it, the node "
+            "streams setpoints stream_lookahead ahead) or 'host' (per-tick SAMPLE/COMMAND "
+            'exchange, watchdog_timeout; needs a realtime host)'),
         'stream_lookahead': BackendParameter(
             0.05, 'control device: setpoints kept queued on the device ahead of its tick (the '
             "stage's lookahead stays above it)", 0.01, 0.5, unit='s'),

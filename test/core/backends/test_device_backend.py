@@ -129,8 +129,7 @@ def test_a_device_of_another_rate_fails_configure_with_the_remedy():
 
 
 def test_control_says_who_closes_the_loop_and_refuses_anything_else():
-    assert DeviceBackend.streams({}) is False              # the default: the host, per tick
-    assert DeviceBackend.streams({'control': 'device'}) is True
+    assert DeviceBackend.streams({}) is True               # the default: the device
     assert DeviceBackend.streams({'control': 'host'}) is False
     with pytest.raises(ParameterError, match='device.control must be one of device, host'):
         DeviceBackend.streams({'control': 'Device'})
