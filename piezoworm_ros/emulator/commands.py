@@ -6,7 +6,8 @@ They come from stdin and from ``--at T:COMMAND`` and run between two ticks:
 direction), ``delay MS`` (device -> host), ``stall MS``, ``silence MS`` (send nothing; 0 ends
 it), ``cut MS`` (lose every frame both ways), ``starve CH MS`` (a streaming channel ignores the
 host's setpoint blocks, so its stream runs dry), ``reboot``, ``amp_fault CH``, ``amp_ok CH``,
-``stuck CH``, ``unstuck CH``, ``report``, ``quit``. A command that does not parse is an ``error`` event, never an exit.
+``stuck CH``, ``unstuck CH``, ``report``, ``quit``. A command that does not parse is an
+``error`` event, never an exit.
 """
 
 from __future__ import annotations

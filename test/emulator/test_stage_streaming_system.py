@@ -91,8 +91,8 @@ def test_the_circle_streamed_in_real_time_tracks_every_sample_within_the_benchma
         assert report['underruns'] == 0 and report['late_blocks'] == 0, report
 
 
-def test_lossy_link_the_circle_succeeds_close_to_clean_or_fails_naming_why(stage, bench,
-                                                                              emulator):
+def test_lossy_link_the_circle_succeeds_close_to_clean_or_fails_naming_why(
+        stage, bench, emulator):
     clean_faults(stage)
     emulator.command('drop 0.05')
     emulator.command('corrupt 0.01')

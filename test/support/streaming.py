@@ -17,10 +17,10 @@ from piezoworm_ros.emulator.process import EmulatorProcess
 from piezoworm_ros.lab.launch_free import NodeSet
 from piezoworm_ros.ros.action_client import ActionClient
 from piezoworm_ros.ros.context import RosOwner
+from std_srvs.srv import Trigger
 from support.devices import EMULATOR, START
 from support.processes import child_env
 from support.waiting import wait_until
-from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 #: The streaming axis' parameters: homing near START, as the per-tick tests do.
