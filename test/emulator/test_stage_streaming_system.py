@@ -23,12 +23,12 @@ from support.processes import child_env
 from support.streaming import PARAMETERS
 
 pytestmark = [pytest.mark.system, pytest.mark.timeout(600),
-              # an open defect, not the machine's speed: on this 2-core machine the stage's
-              # first chunks are refused by the streaming axes (a join 5 um off, a segment
-              # over max_velocity) and the stage aborts "off the streamed plan", or refuses
-              # the job for the axes' clock offset (47 ms); see CHANGELOG
-              pytest.mark.skip(reason='stage over the streaming device: chunks refused at '
-                                      'the join (open defect)')]
+              # an open defect, not the machine's speed: the streaming axes refuse the
+              # stage's first chunk (a join 5 um off, or a segment over max_velocity) and the
+              # stage aborts "off the streamed plan", or it refuses the job for the axes'
+              # clock offset (43-47 ms); see CHANGELOG
+              pytest.mark.skip(reason='stage over the streaming device: its first chunk is '
+                                      'refused by the axes (open defect)')]
 
 SAMPLE_RATE = 10_000.0
 

@@ -324,7 +324,7 @@ def test_starve_runs_the_stream_dry(host):
 
 @pytest.mark.parametrize('change, result, field', [
     ({'sample_rate': 5000.0}, dp.RESULT_UNSUPPORTED, 'sample_rate'),
-    ({'batch_ticks': 11}, dp.RESULT_BAD_CONFIG, 'batch_ticks'),
+    ({'batch_ticks': dp.BATCH_TICKS + 1}, dp.RESULT_BAD_CONFIG, 'batch_ticks'),
     ({'link_timeout_us': 10}, dp.RESULT_BAD_CONFIG, 'link_timeout_us'),
     ({'supervisor_upper_limit': 1.0}, dp.RESULT_BAD_CONFIG, 'supervisor_upper_limit'),
     ({'limit_max_velocity': -1.0}, dp.RESULT_BAD_CONFIG, 'limit_max_velocity'),

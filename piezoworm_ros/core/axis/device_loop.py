@@ -49,6 +49,7 @@ from piezoworm_ros.core.axis.reference import (check_not_ended, ReferenceGenerat
 from piezoworm_ros.core.axis.sample_stream import SampleRing
 from piezoworm_ros.core.axis.supervisor import MotionRefused, MoveTicket, Supervisor
 from piezoworm_ros.core.device.clock_model import ClockModel
+from piezoworm_ros.core.device.protocol import BATCH_TICKS, BLOCK_TICKS
 from piezoworm_ros.core.device.streaming import (DeviceBatch, HOMING, IDLE, REBOOTED,
                                                  SetpointBlock, STREAM_FAULTS, STREAMING,
                                                  StreamSettings, StreamTransport)
@@ -143,8 +144,9 @@ class StreamingLoop:
 
     def __init__(self, transport: StreamTransport, params: AxisParameters,
                  limits: LoopLimits, name: str = 'axis', lookahead: float = 0.05,
-                 block_ticks: int = 50, batch_ticks: int = 10, splice_margin: float = 10e-3,
-                 resend_after: float = 0.02, batch_timeout: float = 0.1,
+                 block_ticks: int = BLOCK_TICKS, batch_ticks: int = BATCH_TICKS,
+                 splice_margin: float = 10e-3, resend_after: float = 0.02,
+                 batch_timeout: float = 0.1,
                  link_timeout: float = 0.05, hold_timeout: float = 1.0,
                  require_homing: bool = False, sample_memory: float = 2.0,
                  realtime_priority: int = 0, clock: Callable[[], float] = time.monotonic,

@@ -43,11 +43,12 @@ HEADER = struct.Struct('<HBBBBHIIIQ')
 CRC = struct.Struct('<H')
 HEADER_SIZE = HEADER.size   # 28
 CRC_SIZE = CRC.size         # 2
-MAX_FRAME_SIZE = 512
+MAX_FRAME_SIZE = 1024
 #: Setpoints a SETPOINT_BLOCK carries at most (consecutive ticks).
 BLOCK_TICKS = 50
-#: Ticks a SAMPLE_BATCH carries at most (STREAM_CONFIG.batch_ticks is 1 to this).
-BATCH_TICKS = 10
+#: Ticks a SAMPLE_BATCH carries at most (STREAM_CONFIG.batch_ticks is 1 to this): 2 ms at
+#: 10 kHz, so that a device and its host handle 500 frames a second per axis, not 1000
+BATCH_TICKS = 20
 
 # -- message types
 HELLO = 0x01

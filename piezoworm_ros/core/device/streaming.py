@@ -17,6 +17,7 @@ import math
 from typing import Any, Protocol
 
 import numpy as np
+from piezoworm_ros.core.device.protocol import BATCH_TICKS
 from piezoworm_ros.core.model.params import AxisParameters
 
 #: Stream states a device reports in its batches.
@@ -101,7 +102,7 @@ class StreamSettings:
 
     axis_parameters: AxisParameters
     limits: Any                   # LoopLimits
-    batch_ticks: int = 10
+    batch_ticks: int = BATCH_TICKS
     link_timeout: float = 0.05
     hold_timeout: float = 1.0
     require_homing: bool = False

@@ -235,7 +235,7 @@ class FakeDevice:
 def make(require_homing=False, **device):
     clock = FakeClock()
     device = FakeDevice(clock, require_homing=require_homing, **device)
-    loop = StreamingLoop(device, AxisParameters(), LoopLimits(), name='x',
+    loop = StreamingLoop(device, AxisParameters(), LoopLimits(), name='x', batch_ticks=BATCH,
                          require_homing=require_homing, clock=clock,
                          ros_minus_clock_ns=ROS_MINUS_CLOCK_NS)
     loop.start(thread=False)

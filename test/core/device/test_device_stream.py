@@ -75,7 +75,7 @@ def test_the_stream_config_carries_the_loop_and_the_timeouts():
     stream, thread, box, _ = open_stream(device)
     config = device.receive().message
     params = SETTINGS.axis_parameters
-    assert config.sample_rate == 10_000.0 and config.batch_ticks == 10
+    assert config.sample_rate == 10_000.0 and config.batch_ticks == dp.BATCH_TICKS
     assert config.require_homing == 1
     assert config.link_timeout_us == 80_000 and config.hold_timeout_us == 500_000
     assert config.regulator_gain == params.regulator.gain
@@ -94,14 +94,15 @@ def test_the_stream_config_carries_the_loop_and_the_timeouts():
 
 def test_batches_after_the_arm_are_read_as_the_host_sees_them(streaming):
     device, stream = streaming
+    n = dp.BATCH_TICKS
     device.send(batch(2, 110))
-    device.send(batch(3, 120))
+    device.send(batch(3, 110 + n))
     got = stream.receive(1.0)
     assert [b.seq for b in got] == [2, 3]    # the one from before ARM is dropped
     b = got[0]
-    assert b.first_tick == 110 and b.last_tick == 119 and b.state == 'streaming'
-    np.testing.assert_allclose(b.position, 1e-6 + np.arange(110, 120) * 1e-9)
-    assert b.engaged_clamp.dtype == np.uint8 and list(b.mode) == [2] * 10
+    assert b.first_tick == 110 and b.last_tick == 109 + n and b.state == 'streaming'
+    np.testing.assert_allclose(b.position, 1e-6 + np.arange(110, 110 + n) * 1e-9)
+    assert b.engaged_clamp.dtype == np.uint8 and list(b.mode) == [2] * n
     assert b.homed and b.buffer_end_tick == 619 and b.last_block_seq == 3 and not b.fault
     assert stream.receive(0.05) == []
 
