@@ -58,9 +58,19 @@ def stage(tmp_path_factory):
     assert_exited_cleanly(nodes, statuses)
 
 
+def _default_signals():
+    # as from a terminal: default handlers, not blocked. The scripts inherit what the test
+    # process has; in the fresh-clone runs a SIGINT test's script slept on through its
+    # SIGINT (exit 0 after 120 s) after the serial tier's earlier modules
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, signal.SIG_DFL)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, (signal.SIGINT, signal.SIGTERM))
+
+
 def spawn(*command):
     return subprocess.Popen(list(map(str, command)), cwd=str(REPO_ROOT), env=child_env(),
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=_default_signals)
 
 
 def script(code, *args):
