@@ -177,6 +177,7 @@ class StreamingLoop:
         self.ros_minus_clock_ns = int(ros_minus_clock_ns)
         self.samples = SampleRing(max(1, int(round(sample_memory * rate))))
         self.model = ClockModel(rate)
+        self._slip = 0.0               # the device's clock slip in its newest batch, s
         #: (host time, earliest host time - tick period) per OFFSET_WINDOW, OFFSET_SPAN long
         self._offsets: deque = deque(maxlen=int(OFFSET_SPAN / OFFSET_WINDOW))
         self.counters = StreamCounters()
@@ -220,6 +221,7 @@ class StreamingLoop:
         self._worst_window = 0.0
         self._resync_pending = False   # stream again from the next fresh batch
         self._next_probe = math.inf    # host time of the next reboot probe (link lost)
+        self._last_splice = 0          # the tick the last command took effect at
         self._regrid = False           # the next batch starts a new tick grid
 
     # ------------------------------------------------------------------ lifecycle
@@ -320,7 +322,7 @@ class StreamingLoop:
                 self._sup.fault = REBOOTED
                 self._snapshot = replace(self._snapshot, fault=REBOOTED)
         if self._commands.pending:
-            self._commands.run(self._splice_tick(now) * self.ts)
+            self._commands.run(self._command_tick(now) * self.ts)
         if self._streaming:
             self._top_up(now)
         self.transport.keepalive()
@@ -343,7 +345,10 @@ class StreamingLoop:
             c.lost_batches += gap - 1
         self._batch_seq = b.seq
         c.batches += 1
-        why = self.model.observe(b.last_tick, now)
+        # the model fits arrivals on the device's own grid; a device that reports its tick
+        # clock slipped (an emulator that fell behind) moves its ticks later by that at once
+        why = self.model.observe(b.last_tick, now - b.clock_slip)
+        self._slip = b.clock_slip
         if why == 'rebooted' or (self._tick >= 0 and b.first_tick < self._tick - n):
             # the ticks went back: the device restarted, its zero is gone
             self._index_offset = self.samples.end_index + 1
@@ -367,6 +372,14 @@ class StreamingLoop:
         self._follow_device(b)
         self._publish(b)
 
+    def _host_time(self, tick: float) -> float:
+        """Host time of device ``tick`` by the clock model, after the device's clock slip."""
+        return self.model.host_time(tick) + self._slip
+
+    def _tick_at(self, host_time: float) -> float:
+        """Device tick at ``host_time`` by the clock model, after the device's clock slip."""
+        return self.model.tick_at(host_time - self._slip)
+
     def _note_offset(self, now: float, b: DeviceBatch) -> None:
         """
         Keep each window's earliest arrival offset from the device's grid.
@@ -384,7 +397,7 @@ class StreamingLoop:
 
     def _stamp_batch(self, now: float, n: int) -> None:
         """Stats of the arrivals: rate, and how late against the clock model."""
-        late = now - self.model.host_time(self._tick)
+        late = now - self._host_time(self._tick)
         if late > self._worst:
             self._worst = late
         self._worst_window = max(self._worst_window, late)
@@ -429,7 +442,7 @@ class StreamingLoop:
         modes = self._modes_of(b)
         model = self.model
         ring.set_time_base(self.ros_minus_clock_ns
-                           + round(model.host_time(self._tick_base - self._index_offset)
+                           + round(self._host_time(self._tick_base - self._index_offset)
                                    * 1e9), model.seconds_per_tick)
         ring.write(index, b.position, b.setpoint, b.extender_signal, b.clamp_signal, engaged,
                    modes, switches)
@@ -531,7 +544,7 @@ class StreamingLoop:
         earliest = min(m for _, m in self._offsets) if self._offsets else math.inf
         slip = self._last.clock_slip if self._last is not None else 0.0
         upper = (now - earliest - slip) / self.ts if math.isfinite(earliest) else seen
-        return min(max(seen, self.model.tick_at(now), upper), seen + self.lookahead_ticks)
+        return min(max(seen, self._tick_at(now), upper), seen + self.lookahead_ticks)
 
     def _splice_tick(self, now: float) -> int:
         """
@@ -541,6 +554,15 @@ class StreamingLoop:
         """
         tick = int(math.ceil(self._estimated_tick(now))) + self.margin_ticks
         return min(tick, self._next_tick) if self._streaming else tick
+
+    def _command_tick(self, now: float) -> int:
+        """
+        Return the tick a command given now takes effect at: never before the last one's.
+
+        The sender restores the reference from the state at a block's start; a command
+        spliced before an earlier one would restore a state without it (a chunk lost).
+        """
+        return max(self._splice_tick(now), self._last_splice)
 
     def _top_up(self, now: float) -> None:
         """Resend what is overdue, then send blocks until ``lookahead`` is queued."""
@@ -574,7 +596,7 @@ class StreamingLoop:
             self.counters.missed_blocks += 1
             self._adapt_margin(now, missed=True)
             horizon = self._splice_tick(now)
-            self._rewind(min(horizon, self._last.buffer_end_tick + 1))
+            self._rewind(max(self._last_splice, min(horizon, self._last.buffer_end_tick + 1)))
         elif self._next_tick < horizon:
             # a device that fell behind (the buffer ran out under it) restarts from the margin
             self._rewind(horizon)
@@ -654,6 +676,7 @@ class StreamingLoop:
         """Hold where the device's reference is and stream again from the margin on."""
         self._ref = ReferenceGenerator(float(b.setpoint[-1]), self.limits, self.ts)
         self._marks.clear()
+        self._last_splice = 0
         self._unacked.clear()
         self._modes = [(b.last_tick + 1, MODE_HOLDING)]
         self._next_tick = self._splice_tick(self.clock())
@@ -667,7 +690,7 @@ class StreamingLoop:
     def _call(self, fn: Callable[[float], Any], timeout: float = 2.0) -> Any:
         """Run ``fn(t_splice)`` in the stream's thread (now, without one)."""
         if not self.running:
-            return fn(self._splice_tick(self.clock()) * self.ts)
+            return fn(self._command_tick(self.clock()) * self.ts)
         return self._commands.submit(fn, timeout)
 
     def _motion(self, fn: Callable[[float], Any]) -> Any:
@@ -686,7 +709,9 @@ class StreamingLoop:
 
     def _splice(self, t: float) -> None:
         """Commands take effect at loop time ``t``: rewind the sender to that tick."""
-        self._rewind(int(round(t / self.ts)))
+        tick = int(round(t / self.ts))
+        self._last_splice = max(self._last_splice, tick)
+        self._rewind(tick)
 
     def move_to(self, target: float, max_velocity: float | None = None,
                 tolerance: float = 50e-9, settle_time: float = 0.02) -> MoveTicket:
@@ -884,7 +909,7 @@ class StreamingLoop:
     @property
     def ros_time_at_start(self) -> float:
         """ROS time (s) of loop time 0 (device tick 0), as the clock model puts it."""
-        return self.ros_minus_clock_ns * 1e-9 + self.model.host_time(0)
+        return self.ros_minus_clock_ns * 1e-9 + self._host_time(0)
 
     def time_ns(self, index: int) -> int:
         """ROS time (ns) of stream sample ``index``."""
@@ -896,7 +921,7 @@ class StreamingLoop:
             host = (ros_seconds * 10**9 + nanoseconds - self.ros_minus_clock_ns) * 1e-9
         else:
             host = ros_seconds + nanoseconds * 1e-9 - self.ros_minus_clock_ns * 1e-9
-        return self.model.tick_at(host) * self.ts
+        return self._tick_at(host) * self.ts
 
     @property
     def info(self) -> dict:

@@ -75,6 +75,7 @@ class FakeDevice:
         self.drop_batch = lambda seq: False
         self.silent = False
         self.hello_answer = None              # what a HELLO finds: None no answer, rebooted
+        self.slip = 0.0                       # s its tick clock slipped (an emulator's)
         self.armed = False
         self.read_index = 0
         self.sent = []
@@ -227,7 +228,8 @@ class FakeDevice:
             homing_id=homing.homing_id if homing is not None else 0,
             index_position=homing.index_position if homing is not None else math.nan,
             late_blocks=self.counts['late'], duplicate_blocks=self.counts['duplicate'],
-            refused_blocks=self.refused, underruns=self.counts['underruns'])
+            refused_blocks=self.refused, underruns=self.counts['underruns'],
+            clock_slip=self.slip)
         if not self.silent and not self.drop_batch(self.seq):
             self.outbox.append(batch)
 
@@ -385,6 +387,19 @@ def test_a_device_that_ran_late_and_caught_up_gets_its_splice_ahead_of_its_tick(
     assert serve(loop, 1.0, lambda s: s.move_settled)
     assert device.counts['late'] == 0 and loop.counters.missed_blocks == 0, device.counts
     assert device.counts['underruns'] == 0 and not loop.snapshot().fault
+
+
+def test_a_device_whose_clock_slipped_is_stamped_on_its_new_grid_at_once():
+    loop, device, _ = make()
+    serve(loop, 1.0)
+    device.t0 += 0.03                     # its ticks 30 ms later from now on, and it says so
+    device.slip += 0.03
+    serve(loop, 0.05)
+    snap = loop.snapshot()
+    last_tick = device.tick - 1
+    expected_ns = ROS_MINUS_CLOCK_NS + round((device.t0 + (last_tick + 1) * TS + DELAY) * 1e9)
+    assert abs(loop.time_ns(snap.index) - expected_ns) < 100_000   # not 30 ms early
+    assert not snap.fault and device.counts['late'] == 0
 
 
 def test_blocks_acknowledged_late_are_not_resent():
