@@ -7,6 +7,7 @@ commands (:mod:`.commands`) come from stdin, one per line, and from ``--at T:COM
 """
 
 import argparse
+import gc
 import math
 import queue
 import signal
@@ -132,6 +133,8 @@ def main(argv: list[str] | None = None) -> int:
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: emulator.stop())
     threading.Thread(target=_read_stdin, args=(commands.lines,), daemon=True).start()
+    gc.collect()
+    gc.freeze()      # what start-up made is never scanned again (a device does not pause)
     try:
         emulator.run(poll=commands.poll)
     finally:

@@ -35,6 +35,7 @@ batch once the hosts acknowledged the previous one).
 from __future__ import annotations
 
 from dataclasses import replace
+import gc
 import json
 import math
 import random
@@ -670,6 +671,10 @@ class DeviceEmulator:
             params, limits = check_stream_config(message, self.sample_rate, ch.params)
             if ch.stream is None:
                 ch.stream = StreamChannel(ch, message, params, limits, self.tick, self.emit)
+                # the loop just built (numba, numpy) out of the collector's reach: a full
+                # collection while streaming would stop the ticks for tens of ms
+                gc.collect()
+                gc.freeze()
             else:
                 ch.stream.reconfigure(message, params, limits, ch.armed)
             ch.stream.in_session = True
