@@ -478,7 +478,12 @@ class DeviceEmulator:
         token = 0
         repeated = ch is not None and ch.token != 0 and hello.nonce == ch.hello_nonce \
             and address == ch.address
-        if repeated:
+        probe = bool(hello.flags & dp.HELLO_PROBE)
+        if probe:
+            # who the device is (its boot id), nothing else: no session opened or changed
+            if result == dp.RESULT_CHANNEL_BUSY:
+                result = dp.RESULT_OK
+        elif repeated:
             # A retransmission of the HELLO that opened this session (the host resends every
             # 50 ms until it reads an answer): the same session again, so that whichever
             # HELLO_ACK the host reads first holds the token the channel keeps.
@@ -495,7 +500,8 @@ class DeviceEmulator:
                 ch.stream.new_session()
         self.emit('hello', channel=hello.channel_name, result=dp.RESULT_NAMES[result],
                   host=f'{address[0]}:{address[1]}', host_version=hello.protocol_version,
-                  host_layout_hash=f'{hello.layout_hash:#010x}', repeated=repeated)
+                  host_layout_hash=f'{hello.layout_hash:#010x}', repeated=repeated,
+                  probe=probe)
         ack = dp.HelloAck(self.protocol_version, result, len(self.channels), 1,
                           self.layout_hash, token, hello.nonce, self.device_id,
                           FIRMWARE_VERSION, self.boot_id, self.sample_rate,

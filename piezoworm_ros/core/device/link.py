@@ -702,16 +702,15 @@ class DeviceStream:
         """
         Ask the device who it is (a HELLO); return its boot id, or None without an answer.
 
-        Safe while a session is open: an armed channel answers CHANNEL_BUSY and changes
-        nothing; a channel that lost its session (a rebooted device) opens one that the host
-        does not use (its next reconnect replaces it). Batches read meanwhile are kept.
+        A probe (``HELLO_PROBE``): the device answers with its boot id and opens or changes
+        no session, armed or not. Batches read meanwhile are kept.
         """
         link = self.link
         if link._sock is None:
             return None
         nonce = link._random.randrange(1, 1 << 32)
-        link._send(dp.Hello(dp.PROTOCOL_VERSION, 0, dp.LAYOUT_HASH, nonce, link.channel),
-                   channel=0)
+        link._send(dp.Hello(dp.PROTOCOL_VERSION, dp.HELLO_PROBE, dp.LAYOUT_HASH, nonce,
+                            link.channel), channel=0)
         deadline = link.clock() + timeout
         while True:
             frame = link._receive_frame(max(0.0, deadline - link.clock()))

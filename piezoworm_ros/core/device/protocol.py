@@ -211,19 +211,24 @@ def _one_of(name: str, value: int, allowed) -> None:
         raise ProtocolError(f'{name}: unknown value {value}')
 
 
+#: HELLO.flags bit 0: a probe (the answer's boot id), no session opened or changed
+HELLO_PROBE = 0x01
+
+
 @dataclass(frozen=True)
 class Hello(Message):
     """
     Host -> device: open a session on the channel named ``channel_name``.
 
     ``protocol_version`` and ``layout_hash`` are the host's; ``nonce`` is echoed in
-    HELLO_ACK so the host can match the answer to its request.
+    HELLO_ACK so the host can match the answer to its request. ``flags`` bit 0
+    (``HELLO_PROBE``): only ask who the device is; no session is opened or changed.
     """
 
     TYPE: ClassVar[int] = HELLO
     LAYOUT: ClassVar[struct.Struct] = struct.Struct('<HHII16s')
     protocol_version: int = PROTOCOL_VERSION
-    reserved: int = 0
+    flags: int = 0
     layout_hash: int = 0
     nonce: int = 0
     channel_name: str = ''

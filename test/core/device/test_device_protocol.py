@@ -30,7 +30,7 @@ def _builds(cls, **fields):
 
 
 MESSAGE_STRATEGIES = dict((
-    _builds(dp.Hello, protocol_version=U16, reserved=U16, layout_hash=U32, nonce=U32,
+    _builds(dp.Hello, protocol_version=U16, flags=U16, layout_hash=U32, nonce=U32,
             channel_name=NAME),
     _builds(dp.HelloAck, protocol_version=U16, result=RESULT, channel_count=U8,
             index_support=st.sampled_from([0, 1]),
