@@ -526,6 +526,7 @@ def _run(args=None) -> int:
                 return 1
             try:
                 executor.add_node(node)
+                freeze_heap()   # what activation made too; a short collection after the others
                 executor.spin()
             finally:
                 node.close()
