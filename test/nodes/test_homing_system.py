@@ -26,7 +26,7 @@ import pytest
 from std_srvs.srv import Trigger
 from support.devices import axis_parameters, EMULATOR, START
 from support.processes import child_env
-from support.waiting import wait_until
+from support.waiting import goal_result, wait_until
 
 pytestmark = [pytest.mark.system, pytest.mark.timeout(300)]
 
@@ -55,18 +55,10 @@ class Peer:
         return future.result()
 
     def move_to(self, target):
-        return self._run(self.move, MoveAxis.Goal(target=target))
+        return goal_result(self.move, MoveAxis.Goal(target=target))
 
     def home(self):
-        return self._run(self.home_client, Home.Goal())
-
-    def _run(self, client, goal):
-        assert client.wait_for_server(timeout_sec=5.0)
-        sent = client.send_goal_async(goal)
-        assert wait_until(sent.done, 10.0)
-        future = sent.result().get_result_async()
-        assert wait_until(future.done, 30.0)
-        return future.result().result
+        return goal_result(self.home_client, Home.Goal())
 
     def close(self):
         self.ros.close()

@@ -20,7 +20,7 @@ from piezoworm_ros.ros.context import RosOwner
 from std_srvs.srv import Trigger
 from support.devices import EMULATOR, START
 from support.processes import child_env
-from support.waiting import wait_until
+from support.waiting import goal_result, wait_until
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 #: The streaming axis' parameters: homing near START, as the per-tick tests do.
@@ -48,24 +48,16 @@ class StreamPeer:
             raise
 
     def move_to(self, target):
-        return self._run(self.move_client, MoveAxis.Goal(target=target))
+        return goal_result(self.move_client, MoveAxis.Goal(target=target))
 
     def home(self):
-        return self._run(self.home_client, Home.Goal())
+        return goal_result(self.home_client, Home.Goal())
 
     def reset_fault(self):
         assert self.reset_client.wait_for_service(timeout_sec=5.0)
         future = self.reset_client.call_async(Trigger.Request())
         assert wait_until(future.done, 10.0)
         return future.result()
-
-    def _run(self, client, goal):
-        assert client.wait_for_server(timeout_sec=5.0)
-        sent = client.send_goal_async(goal)
-        assert wait_until(sent.done, 10.0)
-        future = sent.result().get_result_async()
-        assert wait_until(future.done, 30.0)
-        return future.result().result
 
     def close(self):
         self.ros.close()

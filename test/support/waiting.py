@@ -33,3 +33,13 @@ def wait_future(future, timeout=10.0, what='answer', period=POLL):
     if not wait_until(future.done, timeout, period):
         raise AssertionError(f'no {what} within {timeout:g} s')
     return future.result()
+
+
+def goal_result(client, goal):
+    """Send ``goal`` on an action client; return its result (asserting each step in time)."""
+    assert client.wait_for_server(timeout_sec=5.0)
+    sent = client.send_goal_async(goal)
+    assert wait_until(sent.done, 10.0)
+    future = sent.result().get_result_async()
+    assert wait_until(future.done, 30.0)
+    return future.result().result
