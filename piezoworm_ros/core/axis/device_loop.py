@@ -69,6 +69,13 @@ MARGIN_DECAY = 10.0
 #: OFFSET_WINDOW s (a crystal's drift over the span stays well inside the splice margin)
 OFFSET_SPAN = 10.0
 OFFSET_WINDOW = 0.5
+#: Fastest rate (s per s) at which the ROS-time mapping follows a step of the clock model
+#: while the axis moves: a stream of chunks is mapped alike, so a step (an emulator's clock
+#: slip, a refit) does not open a jump at a join (at 1 mm/s and 50 ms chunks: 0.1 um)
+MAP_SLEW = 2e-3
+#: The same while the axis holds with nothing pending: fast, yet below 1 s/s, so that stamps
+#: never go back
+HOLD_SLEW = 0.1
 
 
 @dataclass
@@ -178,6 +185,7 @@ class StreamingLoop:
         self.samples = SampleRing(max(1, int(round(sample_memory * rate))))
         self.model = ClockModel(rate)
         self._slip = 0.0               # the device's clock slip in its newest batch, s
+        self._map_shift = 0.0          # ROS-time mapping minus the clock model's, s
         #: (host time, earliest host time - tick period) per OFFSET_WINDOW, OFFSET_SPAN long
         self._offsets: deque = deque(maxlen=int(OFFSET_SPAN / OFFSET_WINDOW))
         self.counters = StreamCounters()
@@ -347,8 +355,10 @@ class StreamingLoop:
         c.batches += 1
         # the model fits arrivals on the device's own grid; a device that reports its tick
         # clock slipped (an emulator that fell behind) moves its ticks later by that at once
+        before = self._host_time(b.last_tick) if self.model.ready else math.nan
         why = self.model.observe(b.last_tick, now - b.clock_slip)
         self._slip = b.clock_slip
+        self._follow_model(now, before - self._host_time(b.last_tick), why, b.last_tick)
         if why == 'rebooted' or (self._tick >= 0 and b.first_tick < self._tick - n):
             # the ticks went back: the device restarted, its zero is gone
             self._index_offset = self.samples.end_index + 1
@@ -379,6 +389,32 @@ class StreamingLoop:
     def _tick_at(self, host_time: float) -> float:
         """Device tick at ``host_time`` by the clock model, after the device's clock slip."""
         return self.model.tick_at(host_time - self._slip)
+
+    def _follow_model(self, now: float, step: float, why: str, tick: int) -> None:
+        """
+        Keep the ROS-time mapping continuous: stamps never jump, chunks join.
+
+        ``step`` is how far the model's host time of the newest tick moved with this batch.
+        The mapping takes it up and returns to the model at ``MAP_SLEW`` while the reference
+        moves (a stream of chunks mapped alike), at ``HOLD_SLEW`` while it holds with
+        nothing pending, and at once after a restart of the model (a new grid).
+        """
+        if why or not math.isfinite(step):
+            self._map_shift = 0.0
+            return
+        holding = self._ref.mode == MODE_HOLDING and self._mode_at(tick) == MODE_HOLDING
+        dt = now - self._last_batch_at if math.isfinite(self._last_batch_at) else 0.0
+        shift = self._map_shift + step
+        room = max(0.0, abs(shift) - (HOLD_SLEW if holding else MAP_SLEW) * max(0.0, dt))
+        self._map_shift = math.copysign(room, shift)
+
+    def _ros_host_time(self, tick: float) -> float:
+        """Host time of device ``tick`` on the ROS-time mapping (stamps, commands)."""
+        return self._host_time(tick) + self._map_shift
+
+    def _ros_tick_at(self, host_time: float) -> float:
+        """Device tick at ``host_time`` on the ROS-time mapping (stamps, commands)."""
+        return self._tick_at(host_time - self._map_shift)
 
     def _note_offset(self, now: float, b: DeviceBatch) -> None:
         """
@@ -442,7 +478,7 @@ class StreamingLoop:
         modes = self._modes_of(b)
         model = self.model
         ring.set_time_base(self.ros_minus_clock_ns
-                           + round(self._host_time(self._tick_base - self._index_offset)
+                           + round(self._ros_host_time(self._tick_base - self._index_offset)
                                    * 1e9), model.seconds_per_tick)
         ring.write(index, b.position, b.setpoint, b.extender_signal, b.clamp_signal, engaged,
                    modes, switches)
@@ -909,7 +945,7 @@ class StreamingLoop:
     @property
     def ros_time_at_start(self) -> float:
         """ROS time (s) of loop time 0 (device tick 0), as the clock model puts it."""
-        return self.ros_minus_clock_ns * 1e-9 + self._host_time(0)
+        return self.ros_minus_clock_ns * 1e-9 + self._ros_host_time(0)
 
     def time_ns(self, index: int) -> int:
         """ROS time (ns) of stream sample ``index``."""
@@ -921,7 +957,7 @@ class StreamingLoop:
             host = (ros_seconds * 10**9 + nanoseconds - self.ros_minus_clock_ns) * 1e-9
         else:
             host = ros_seconds + nanoseconds * 1e-9 - self.ros_minus_clock_ns * 1e-9
-        return self._tick_at(host) * self.ts
+        return self._ros_tick_at(host) * self.ts
 
     @property
     def info(self) -> dict:

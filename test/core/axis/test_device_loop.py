@@ -11,7 +11,8 @@ time plus the link's delay.
 import math
 
 import numpy as np
-from piezoworm_ros.core.axis.device_loop import MARGIN_DECAY, StreamingLoop
+from piezoworm_ros.core.axis.device_loop import (HOLD_SLEW, MAP_SLEW, MARGIN_DECAY,
+                                                 StreamingLoop)
 from piezoworm_ros.core.axis.homing import HomingSettings
 from piezoworm_ros.core.axis.interface import MODE_FAULT, MODE_HOLDING, MODE_MOVING
 from piezoworm_ros.core.axis.limits import LoopLimits
@@ -389,17 +390,54 @@ def test_a_device_that_ran_late_and_caught_up_gets_its_splice_ahead_of_its_tick(
     assert device.counts['underruns'] == 0 and not loop.snapshot().fault
 
 
-def test_a_device_whose_clock_slipped_is_stamped_on_its_new_grid_at_once():
-    loop, device, _ = make()
-    serve(loop, 1.0)
-    device.t0 += 0.03                     # its ticks 30 ms later from now on, and it says so
-    device.slip += 0.03
-    serve(loop, 0.05)
-    snap = loop.snapshot()
+def stamp_error(loop, device):
+    """Return the newest sample's stamp minus its arrival on the device's grid (s)."""
     last_tick = device.tick - 1
     expected_ns = ROS_MINUS_CLOCK_NS + round((device.t0 + (last_tick + 1) * TS + DELAY) * 1e9)
-    assert abs(loop.time_ns(snap.index) - expected_ns) < 100_000   # not 30 ms early
-    assert not snap.fault and device.counts['late'] == 0
+    return (loop.time_ns(loop.snapshot().index) - expected_ns) * 1e-9
+
+
+def test_a_device_whose_clock_slipped_is_stamped_on_its_new_grid_without_a_jump():
+    loop, device, _ = make()
+    serve(loop, 1.0)
+    stamps = [loop.time_ns(loop.snapshot().index)]
+    device.t0 += 0.03                     # its ticks 30 ms later from now on, and it says so
+    device.slip += 0.03
+    for _ in range(60):                   # 0.6 s
+        serve(loop, 0.01)
+        stamps.append(loop.time_ns(loop.snapshot().index))
+    # the stamps catch up at HOLD_SLEW of host time: no jump, never back (each step is
+    # 10 ms of ticks; the host waited 40 ms for the first one after the slip)
+    steps = np.diff(stamps) * 1e-9
+    assert np.all(steps > 0) and np.max(steps) <= 0.01 + HOLD_SLEW * 0.04 + 1e-5, steps.max()
+    assert abs(stamp_error(loop, device)) < 100e-6   # not 30 ms early
+    assert not loop.snapshot().fault and device.counts['late'] == 0
+
+
+def test_chunks_of_a_stream_join_across_a_clock_slip_and_the_stamps_follow_slowly():
+    loop, device, _ = make()
+    serve(loop, 0.5)
+    velocity, rise = 0.8e-3, 0.05         # m/s (about the stage's approach), s
+    ros0 = loop.time_ns(loop.snapshot().index) * 1e-9 + 0.03
+
+    def chunk(k):                         # 50 ms of a smooth ramp in ROS time, mapped now
+        ros = ros0 + k * 0.05 + np.arange(0, 0.0501, 0.005)
+        sec = ros[0] // 1
+        loop_times = [loop.to_loop_time(int(sec), int(round((r - sec) * 1e9))) for r in ros]
+        age = ros - ros0
+        loop.send_trajectory(loop_times, velocity * (age - rise * (1 - np.exp(-age / rise))))
+    chunk(0)
+    serve(loop, 0.02)
+    for k in range(1, 12):
+        if k == 4:
+            device.t0 += 0.005            # the device's clock slips 5 ms mid-stream
+            device.slip += 0.005
+        chunk(k)                          # refused (PlanningError) if a join jumped
+        serve(loop, 0.05)
+    # the mapping followed the slip at MAP_SLEW only: stamps within 5 ms, yet not on it
+    error = stamp_error(loop, device)
+    assert -5e-3 < error < -5e-3 + 10 * MAP_SLEW * 0.05 + 1e-4, error
+    assert not loop.snapshot().fault and device.counts['underruns'] == 0
 
 
 def test_blocks_acknowledged_late_are_not_resent():
