@@ -14,6 +14,7 @@ import signal
 import sys
 import threading
 
+from piezoworm_ros.core.axis.pacer import set_fifo
 from piezoworm_ros.core.device import protocol as dp
 from piezoworm_ros.core.errors import ParameterError, PiezowormError
 from piezoworm_ros.core.model.index_mark import DEFAULT_INDEX_POSITION
@@ -22,6 +23,9 @@ from piezoworm_ros.core.simulation import DEFAULT_CARRIED_MASS
 from piezoworm_ros.emulator.commands import CommandInterpreter
 from piezoworm_ros.emulator.device import DEFAULT_PORT, DeviceEmulator
 from piezoworm_ros.emulator.link import LinkFaults
+
+#: SCHED_FIFO priority of the device loop by default (the axis nodes' stream threads: 10)
+DEFAULT_PRIORITY = 20
 
 
 def _read_stdin(lines: queue.SimpleQueue) -> None:
@@ -90,6 +94,13 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument('--layout-hash', type=lambda s: int(s, 0), default=dp.LAYOUT_HASH,
                         help='layout hash to claim (tests of the layout check)')
     parser.add_argument('--device-id', type=int, default=1)
+    parser.add_argument('--realtime-priority', type=int, default=DEFAULT_PRIORITY,
+                        metavar='N',
+                        help='SCHED_FIFO priority of the device loop (1-99; 0: normal '
+                             f"scheduling; default {DEFAULT_PRIORITY}, above the axis nodes' "
+                             'stream threads): the board it stands in for is a realtime '
+                             'target; without the privilege it runs on normal scheduling '
+                             'and its "started" event says so')
     return parser
 
 
@@ -114,6 +125,9 @@ def main(argv: list[str] | None = None) -> int:
                               args.delay_ms * 1e-3),
             protocol_version=args.protocol_version, layout_hash=args.layout_hash,
             device_id=args.device_id)
+        if not 0 <= args.realtime_priority <= 99:
+            raise ParameterError(f'--realtime-priority must be in 0-99, got '
+                                 f'{args.realtime_priority}')
         if args.clock:
             if args.pace != 'lockstep':
                 raise ParameterError('--clock needs --pace lockstep (in realtime the wall '
@@ -135,6 +149,8 @@ def main(argv: list[str] | None = None) -> int:
     threading.Thread(target=_read_stdin, args=(commands.lines,), daemon=True).start()
     gc.collect()
     gc.freeze()      # what start-up made is never scanned again (a device does not pause)
+    emulator.scheduling = (set_fifo(args.realtime_priority, 0) if args.realtime_priority
+                           else 'SCHED_OTHER')
     try:
         emulator.run(poll=commands.poll)
     finally:

@@ -149,6 +149,8 @@ class DeviceEmulator:
         now = clock()
         self.t_start = now
         self.tick = 0
+        #: How the device loop is scheduled (the program sets it: SCHED_FIFO when allowed)
+        self.scheduling = 'SCHED_OTHER'
         self._boot(now)
 
     # -- lifecycle -------------------------------------------------------------------
@@ -195,7 +197,8 @@ class DeviceEmulator:
                   channels=[ch.name for ch in self.channels], boot_id=self.boot_id,
                   protocol_version=self.protocol_version,
                   layout_hash=f'{self.layout_hash:#010x}',
-                  index_position=self.channels[0].mark.position)
+                  index_position=self.channels[0].mark.position,
+                  scheduling=self.scheduling)
         while not self._stop:
             now = self.clock()
             if poll is not None:
