@@ -65,6 +65,9 @@ FIRMWARE_VERSION = 0x020000
 #: it the tick clock slips by the excess. Well inside the stream's lookahead: a device's ticks
 #: never run ahead of the grid the host has seen by more than this
 MAX_STREAM_CATCH_UP = 0.02
+#: s of ticks a streaming emulator runs at most between two checks of the link and hold
+#: timeouts (its batches can be longer: a hold begins at most this late)
+STREAM_CHECK_PERIOD = 2e-3
 #: stream states in which a lockstep device waits for the host's acknowledgement of a batch
 _FOLLOWING = (dp.STREAM_IDLE, dp.STREAM_STREAMING, dp.STREAM_HOMING)
 
@@ -577,9 +580,15 @@ class DeviceEmulator:
             not any(ch.ticking for ch in self.channels)
 
     def _stream_chunk(self) -> int:
-        """Ticks to run in one go: to the end of the batch of every streaming channel."""
-        return max(1, min(ch.stream.ticks_to_batch_end() for ch in self.channels
-                          if ch.stream is not None))
+        """
+        Return the ticks to run in one go.
+
+        To the end of the batch of every streaming channel, and ``STREAM_CHECK_PERIOD`` at
+        most: the link and hold timeouts are checked between.
+        """
+        most = max(1, int(round(STREAM_CHECK_PERIOD * self.sample_rate)))
+        return max(1, min([most] + [ch.stream.ticks_to_batch_end() for ch in self.channels
+                                    if ch.stream is not None]))
 
     def _awaiting_host(self) -> list[Channel]:
         """Return the armed streaming channels whose host paces a lockstep device."""

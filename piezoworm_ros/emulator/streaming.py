@@ -463,7 +463,6 @@ class StreamChannel:
             lateness_us=min(self.lateness_us, 0xFFFFFFFF), clock_slip_us=slip_us,
             homing_index_position=homing.index_position if homing else math.nan,
             position=column(block.position), setpoint=column(block.setpoint),
-            error=column(block.setpoint - block.position),
             extender_signal=column(block.extender_signal),
             clamp_signal=column(block.clamp_signal),
             engaged_clamp=column(block.engaged_clamp, int), mode=column(block.mode, int))

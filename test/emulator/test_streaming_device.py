@@ -58,7 +58,8 @@ class Host:
         ack = self.send(dp.Hello(dp.PROTOCOL_VERSION, 0, dp.LAYOUT_HASH, 7, 'x'), session=0)
         self.token = ack.session
         self.boot_id = ack.message.boot_id
-        answer = self.send(dp.StreamConfig(**config)).message
+        # 2 ms batches: the tests below count in them (the batch size is not their subject)
+        answer = self.send(dp.StreamConfig(**{'batch_ticks': 20, **config})).message
         assert answer.result == dp.RESULT_OK, answer
         self.arm()
 
@@ -291,7 +292,7 @@ def test_rebooted_device_answers_with_a_new_boot_id_and_the_power_up_fault(host)
     ack = h.send(dp.Hello(dp.PROTOCOL_VERSION, 0, dp.LAYOUT_HASH, 9, 'x'), session=0)
     assert ack.message.boot_id != first_boot
     h.token = ack.session
-    assert h.send(dp.StreamConfig()).message.result == dp.RESULT_OK
+    assert h.send(dp.StreamConfig(batch_ticks=20)).message.result == dp.RESULT_OK
     assert h.send(dp.Arm()).message.result == dp.RESULT_FAULT_LATCHED
     h.run(2)
     assert h.last.fault_code == dp.FAULT_POWER_UP and h.last.stream_state == dp.STREAM_SAFE

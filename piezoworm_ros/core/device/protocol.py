@@ -43,12 +43,14 @@ HEADER = struct.Struct('<HBBBBHIIIQ')
 CRC = struct.Struct('<H')
 HEADER_SIZE = HEADER.size   # 28
 CRC_SIZE = CRC.size         # 2
-MAX_FRAME_SIZE = 1024
+#: The largest UDP payload of a 1500-byte Ethernet frame: no frame is ever fragmented
+MAX_FRAME_SIZE = 1472
 #: Setpoints a SETPOINT_BLOCK carries at most (consecutive ticks).
 BLOCK_TICKS = 50
-#: Ticks a SAMPLE_BATCH carries at most (STREAM_CONFIG.batch_ticks is 1 to this): 2 ms at
-#: 10 kHz, so that a device and its host handle 500 frames a second per axis, not 1000
-BATCH_TICKS = 20
+#: Ticks a SAMPLE_BATCH carries at most (STREAM_CONFIG.batch_ticks is 1 to this): 5 ms at
+#: 10 kHz, so that a host handles 200 frames a second per axis (each costs it about 0.4 ms
+#: of Python), and the frame still fits MAX_FRAME_SIZE
+BATCH_TICKS = 50
 
 # -- message types
 HELLO = 0x01
@@ -481,6 +483,11 @@ def _flags(name: str, value: int, allowed: int) -> None:
 
 
 def _all_finite(name: str, values) -> None:
+    try:   # one C call for the common case; NaN or inf make the sum so
+        if math.isfinite(math.fsum(values)):
+            return
+    except (OverflowError, ValueError):   # finite values that overflow, or inf - inf
+        pass
     for v in values:
         if not math.isfinite(v):
             raise ProtocolError(f'{name} must be finite, got {v!r}')
@@ -677,7 +684,9 @@ def setpoint_block(block_seq: int, first_tick: int, positions, flags: int = 0) -
         The message (checked when encoded).
 
     """
-    values = tuple(float(p) for p in positions)
+    # an array's tolist() gives Python floats at once (the host's blocks are arrays)
+    values = tuple(positions.tolist() if hasattr(positions, 'tolist') else
+                   (float(p) for p in positions))
     if not 1 <= len(values) <= BLOCK_TICKS:
         raise ProtocolError(f'a block has 1-{BLOCK_TICKS} positions, got {len(values)}')
     return SetpointBlock(block_seq, flags, len(values), first_tick,
@@ -690,7 +699,7 @@ class SampleBatch(Message):
     Device -> host, every ``batch_ticks`` of a streaming channel: its ticks and its state.
 
     Per tick ``i < count`` (tick ``first_tick + i``): the position read and the setpoint
-    (m), the error (setpoint - position, m), the extender and clamp signals (V), the engaged
+    (m; the error is their difference), the extender and clamp signals (V), the engaged
     clamp (``CLAMP_*``) and the loop mode (``MODE_*``); entries beyond ``count`` are 0.
     ``batch_seq`` is +1 per batch (a gap is lost batches). The rest is the state after the
     last tick: the stream, the fault, the setpoint buffer's end (the last tick with a
@@ -702,10 +711,10 @@ class SampleBatch(Message):
     TYPE: ClassVar[int] = SAMPLE_BATCH
     LAYOUT: ClassVar[struct.Struct] = struct.Struct(
         f'<IHBBBBHHQQ10Id{BATCH_TICKS}d{BATCH_TICKS}d{BATCH_TICKS}f{BATCH_TICKS}f'
-        f'{BATCH_TICKS}f{BATCH_TICKS}B{BATCH_TICKS}B')
+        f'{BATCH_TICKS}B{BATCH_TICKS}B')
     ARRAYS: ClassVar[dict[str, int]] = {
-        'position': BATCH_TICKS, 'setpoint': BATCH_TICKS, 'error': BATCH_TICKS,
-        'extender_signal': BATCH_TICKS, 'clamp_signal': BATCH_TICKS,
+        'position': BATCH_TICKS, 'setpoint': BATCH_TICKS, 'extender_signal': BATCH_TICKS,
+        'clamp_signal': BATCH_TICKS,
         'engaged_clamp': BATCH_TICKS, 'mode': BATCH_TICKS}
     batch_seq: int = 0
     count: int = 1
@@ -730,7 +739,6 @@ class SampleBatch(Message):
     homing_index_position: float = math.nan
     position: tuple = (0.0,) * BATCH_TICKS
     setpoint: tuple = (0.0,) * BATCH_TICKS
-    error: tuple = (0.0,) * BATCH_TICKS
     extender_signal: tuple = (0.0,) * BATCH_TICKS
     clamp_signal: tuple = (0.0,) * BATCH_TICKS
     engaged_clamp: tuple = (0,) * BATCH_TICKS
@@ -746,7 +754,7 @@ class SampleBatch(Message):
         _flags('SAMPLE_BATCH.loop_flags', self.loop_flags, LOOP_FLAGS)
         if math.isinf(self.homing_index_position):   # nan: the mark has not latched
             raise ProtocolError('SAMPLE_BATCH.homing_index_position must not be infinite')
-        for name in ('position', 'setpoint', 'error', 'extender_signal', 'clamp_signal'):
+        for name in ('position', 'setpoint', 'extender_signal', 'clamp_signal'):
             _all_finite(f'SAMPLE_BATCH.{name}', getattr(self, name))
         for name in ('engaged_clamp', 'mode'):
             for v in getattr(self, name):

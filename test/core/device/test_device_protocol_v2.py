@@ -66,7 +66,7 @@ MESSAGE_STRATEGIES = {
         crc_errors=U32, underruns=U32, switch_count=U32, lateness_us=U32, clock_slip_us=U32,
         homing_index_position=F64 | st.just(math.nan),
         position=_tuple(F64, dp.BATCH_TICKS), setpoint=_tuple(F64, dp.BATCH_TICKS),
-        error=_tuple(F32, dp.BATCH_TICKS), extender_signal=_tuple(F32, dp.BATCH_TICKS),
+        extender_signal=_tuple(F32, dp.BATCH_TICKS),
         clamp_signal=_tuple(F32, dp.BATCH_TICKS),
         engaged_clamp=_tuple(st.integers(0, 2), dp.BATCH_TICKS),
         mode=_tuple(st.integers(0, 4), dp.BATCH_TICKS)),
@@ -189,7 +189,7 @@ REFUSED_FLOATS = [
     (dp.StreamConfig, 'regulator_gain'), (dp.StreamConfig, 'sample_rate'),
     (dp.StreamConfig, 'limit_travel_max'), (dp.StreamConfig, 'supervisor_glitch_window'),
     (dp.SetpointBlock, 'positions'), (dp.SampleBatch, 'position'),
-    (dp.SampleBatch, 'error'), (dp.SampleBatch, 'clamp_signal'), (dp.StreamCommand, 'args'),
+    (dp.SampleBatch, 'setpoint'), (dp.SampleBatch, 'clamp_signal'), (dp.StreamCommand, 'args'),
 ]
 
 
@@ -219,7 +219,7 @@ def test_the_only_non_finite_values_allowed():
     dp.SetpointBlock(flags=0x80), dp.SetpointBlock(positions=(0.0,) * 3),
     dp.SampleBatch(count=0), dp.SampleBatch(stream_state=9), dp.SampleBatch(fault_code=99),
     dp.SampleBatch(mode=(7,) * dp.BATCH_TICKS), dp.SampleBatch(loop_flags=0x80),
-    dp.SampleBatch(error=(1e39,) * dp.BATCH_TICKS),
+    dp.SampleBatch(clamp_signal=(1e39,) * dp.BATCH_TICKS),
     dp.StreamConfig(require_homing=2), dp.StreamConfig(batch_ticks=-1),
     dp.StreamCommand(command=0), dp.StreamCommand(direction=2),
     dp.StreamResult(result=200), dp.StreamConfigAck(field=999),
