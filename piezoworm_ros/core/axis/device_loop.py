@@ -188,6 +188,7 @@ class StreamingLoop:
         self._map_shift = 0.0          # ROS-time mapping minus the clock model's, s
         #: (host time, earliest host time - tick period) per OFFSET_WINDOW, OFFSET_SPAN long
         self._offsets: deque = deque(maxlen=int(OFFSET_SPAN / OFFSET_WINDOW))
+        self._earliest_offset = math.inf   # the least of them
         self.counters = StreamCounters()
         #: Motion commands are taken (the node is active); otherwise refused with the reason.
         self.accepting = True
@@ -214,6 +215,7 @@ class StreamingLoop:
         self._started_at = math.nan
         self._last: DeviceBatch | None = None
         self._switches = 0
+        self._batch_modes = np.zeros(0, dtype=np.uint8)   # each tick's mode, newest batch
         self._velocity = 0.0
         self._last_mean: float | None = None
         self._homing_id = 0
@@ -364,6 +366,7 @@ class StreamingLoop:
             self._index_offset = self.samples.end_index + 1
             self._tick_base = b.first_tick
             self._offsets.clear()
+            self._earliest_offset = math.inf
             self._fault(REBOOTED)
         elif self._tick >= 0 and b.first_tick > self._tick + 1:
             c.lost_ticks += b.first_tick - self._tick - 1
@@ -428,8 +431,10 @@ class StreamingLoop:
         if windows and now - windows[-1][0] < OFFSET_WINDOW:
             if offset < windows[-1][1]:
                 windows[-1] = (windows[-1][0], offset)
+                self._earliest_offset = min(self._earliest_offset, offset)
         else:
             windows.append((now, offset))
+            self._earliest_offset = min(m for _, m in windows)
 
     def _stamp_batch(self, now: float, n: int) -> None:
         """Stats of the arrivals: rate, and how late against the clock model."""
@@ -475,7 +480,7 @@ class StreamingLoop:
             changes = np.concatenate(([0], (np.diff(engaged.astype(np.int16)) != 0)))
             switches = self._switches + np.cumsum(changes)
         self._switches = int(switches[-1])
-        modes = self._modes_of(b)
+        modes = self._batch_modes = self._modes_of(b)
         model = self.model
         ring.set_time_base(self.ros_minus_clock_ns
                            + round(self._ros_host_time(self._tick_base - self._index_offset)
@@ -488,6 +493,11 @@ class StreamingLoop:
         device = np.asarray(b.mode, dtype=np.uint8)
         if not self._streaming or not self._modes:
             return device
+        marks = self._modes
+        if marks[0][0] <= b.first_tick and (len(marks) == 1 or marks[1][0] > b.last_tick):
+            # one mark covers the batch (most batches)
+            host = np.full(len(device), marks[0][1], dtype=np.uint8)
+            return np.where((device == MODE_FAULT) | (device == MODE_DISABLED), device, host)
         ticks = b.first_tick + np.arange(len(device))
         starts = np.array([t for t, _ in self._modes])
         modes = np.array([m for _, m in self._modes], dtype=np.uint8)
@@ -550,7 +560,7 @@ class StreamingLoop:
         t = b.last_tick * self.ts
         if sup.move is not None:
             sup._settle(t, mean)   # the host's move: settled on the device's readings
-        mode = int(self._modes_of(b)[-1])
+        mode = int(self._batch_modes[-1]) if len(self._batch_modes) else MODE_HOLDING
         self._snapshot = Snapshot(
             time=t, position=pos, setpoint=sp, error=sp - pos, velocity=self._velocity,
             extender_signal=float(b.extender_signal[-1]),
@@ -577,7 +587,7 @@ class StreamingLoop:
             return seen
         # the earliest grid of the last seconds, not only the model's: a device that ran
         # late and caught up is back on it, ahead of a model that followed it late
-        earliest = min(m for _, m in self._offsets) if self._offsets else math.inf
+        earliest = self._earliest_offset
         slip = self._last.clock_slip if self._last is not None else 0.0
         upper = (now - earliest - slip) / self.ts if math.isfinite(earliest) else seen
         return min(max(seen, self._tick_at(now), upper), seen + self.lookahead_ticks)
@@ -876,6 +886,7 @@ class StreamingLoop:
         """Take the next batch's ticks as a new grid: a new clock model, a gap in the ring."""
         self.model = ClockModel(self.params.sample_rate)
         self._offsets.clear()
+        self._earliest_offset = math.inf
         self._tick = -1
         self._batch_seq = None
         self._regrid = True
