@@ -96,9 +96,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument('--device-id', type=int, default=1)
     parser.add_argument('--realtime-priority', type=int, default=DEFAULT_PRIORITY,
                         metavar='N',
-                        help='SCHED_FIFO priority of the device loop (1-99; 0: normal '
-                             f"scheduling; default {DEFAULT_PRIORITY}, above the axis nodes' "
-                             'stream threads): the board it stands in for is a realtime '
+                        help='SCHED_FIFO priority of the device loop in realtime pace '
+                             '(1-99; 0: normal scheduling; default '
+                             f"{DEFAULT_PRIORITY}, above the axis nodes' stream threads; "
+                             'lockstep: normal): the board it stands in for is a realtime '
                              'target; without the privilege it runs on normal scheduling '
                              'and its "started" event says so')
     return parser
@@ -149,7 +150,10 @@ def main(argv: list[str] | None = None) -> int:
     threading.Thread(target=_read_stdin, args=(commands.lines,), daemon=True).start()
     gc.collect()
     gc.freeze()      # what start-up made is never scanned again (a device does not pause)
-    emulator.scheduling = (set_fifo(args.realtime_priority, 0) if args.realtime_priority
+    # lockstep has no deadline, and a FIFO device polling for its host's next frame would
+    # starve the host it waits for
+    emulator.scheduling = (set_fifo(args.realtime_priority, 0)
+                           if args.realtime_priority and args.pace == 'realtime'
                            else 'SCHED_OTHER')
     try:
         emulator.run(poll=commands.poll)

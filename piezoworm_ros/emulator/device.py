@@ -44,6 +44,7 @@ import time
 from typing import Callable, Protocol
 
 import numpy as np
+from piezoworm_ros.core.axis.limits import LoopLimits
 from piezoworm_ros.core.device import protocol as dp
 from piezoworm_ros.core.errors import ParameterError
 from piezoworm_ros.core.model.index_mark import DEFAULT_INDEX_POSITION
@@ -135,6 +136,12 @@ class DeviceEmulator:
             self.channels.append(Channel(i, name, p, int(seeds[i].generate_state(1)[0]),
                                          index_position, initial_position, limit_switches))
         self.by_name = {ch.name: ch for ch in self.channels}
+        # the first channel loop built in a process costs tens of ms (kernels, caches): paid
+        # here, on a scratch channel, not when a host configures one while another streams
+        scratch = Channel(0, 'warm-up', params, 0, index_position, initial_position)
+        warm = StreamChannel(scratch, dp.StreamConfig(), params, LoopLimits(), 0,
+                             lambda *args, **values: None)
+        warm.run(dp.BATCH_TICKS)
         self.random = random.Random(seed)
         self.link = DeviceSocket(port, faults if faults is not None else LinkFaults(),
                                  self.random, clock)
