@@ -71,11 +71,14 @@ OFFSET_SPAN = 10.0
 OFFSET_WINDOW = 0.5
 #: Fastest rate (s per s) at which the ROS-time mapping follows a step of the clock model
 #: while the axis moves: a stream of chunks is mapped alike, so a step (an emulator's clock
-#: slip, a refit) does not open a jump at a join (at 1 mm/s and 50 ms chunks: 0.1 um)
-MAP_SLEW = 2e-3
-#: The same while the axis holds with nothing pending: fast, yet below 1 s/s, so that stamps
-#: never go back
+#: slip, a refit) opens no jump at a join, and the stamps of a profile keep the sample
+#: period to 10 ppm (a crystal's own error), so that a window of ROS time holds every sample
+MAP_SLEW = 1e-5
+#: The same once the axis has held with nothing pending for ``HOLD_SETTLE`` s: fast, yet
+#: below 1 s/s, so that stamps never go back; the settling keeps the samples of a profile's
+#: end (published and checked after it) on the profile's grid
 HOLD_SLEW = 0.1
+HOLD_SETTLE = 1.0
 
 
 @dataclass
@@ -186,6 +189,7 @@ class StreamingLoop:
         self.model = ClockModel(rate)
         self._slip = 0.0               # the device's clock slip in its newest batch, s
         self._map_shift = 0.0          # ROS-time mapping minus the clock model's, s
+        self._held_since = math.nan    # host time since which the axis holds (nan: it moves)
         #: (host time, earliest host time - tick period) per OFFSET_WINDOW, OFFSET_SPAN long
         self._offsets: deque = deque(maxlen=int(OFFSET_SPAN / OFFSET_WINDOW))
         self._earliest_offset = math.inf   # the least of them
@@ -399,16 +403,21 @@ class StreamingLoop:
 
         ``step`` is how far the model's host time of the newest tick moved with this batch.
         The mapping takes it up and returns to the model at ``MAP_SLEW`` while the reference
-        moves (a stream of chunks mapped alike), at ``HOLD_SLEW`` while it holds with
-        nothing pending, and at once after a restart of the model (a new grid).
+        moves (a stream of chunks mapped alike), at ``HOLD_SLEW`` once it has held with
+        nothing pending for ``HOLD_SETTLE``; a model that restarted on a step is taken up
+        alike, one that restarted on a reboot starts a new grid (the fault says so).
         """
-        if why or not math.isfinite(step):
+        if why == 'rebooted' or not math.isfinite(step):
             self._map_shift = 0.0
             return
-        holding = self._ref.mode == MODE_HOLDING and self._mode_at(tick) == MODE_HOLDING
+        if self._ref.mode != MODE_HOLDING or self._mode_at(tick) != MODE_HOLDING:
+            self._held_since = math.nan
+        elif math.isnan(self._held_since):
+            self._held_since = now
+        settled = now - self._held_since >= HOLD_SETTLE
         dt = now - self._last_batch_at if math.isfinite(self._last_batch_at) else 0.0
         shift = self._map_shift + step
-        room = max(0.0, abs(shift) - (HOLD_SLEW if holding else MAP_SLEW) * max(0.0, dt))
+        room = max(0.0, abs(shift) - (HOLD_SLEW if settled else MAP_SLEW) * max(0.0, dt))
         self._map_shift = math.copysign(room, shift)
 
     def _ros_host_time(self, tick: float) -> float:

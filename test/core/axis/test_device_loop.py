@@ -11,7 +11,7 @@ time plus the link's delay.
 import math
 
 import numpy as np
-from piezoworm_ros.core.axis.device_loop import (HOLD_SLEW, MAP_SLEW, MARGIN_DECAY,
+from piezoworm_ros.core.axis.device_loop import (HOLD_SETTLE, HOLD_SLEW, MAP_SLEW, MARGIN_DECAY,
                                                  StreamingLoop)
 from piezoworm_ros.core.axis.homing import HomingSettings
 from piezoworm_ros.core.axis.interface import MODE_FAULT, MODE_HOLDING, MODE_MOVING
@@ -414,7 +414,7 @@ def test_a_device_whose_clock_slipped_is_stamped_on_its_new_grid_without_a_jump(
     assert not loop.snapshot().fault and device.counts['late'] == 0
 
 
-def test_chunks_of_a_stream_join_across_a_clock_slip_and_the_stamps_follow_slowly():
+def test_chunks_of_a_stream_join_across_a_clock_slip_and_the_stamps_follow_once_it_ends():
     loop, device, _ = make()
     serve(loop, 0.5)
     velocity, rise = 0.8e-3, 0.05         # m/s (about the stage's approach), s
@@ -434,10 +434,12 @@ def test_chunks_of_a_stream_join_across_a_clock_slip_and_the_stamps_follow_slowl
             device.slip += 0.005
         chunk(k)                          # refused (PlanningError) if a join jumped
         serve(loop, 0.05)
-    # the mapping followed the slip at MAP_SLEW only: stamps within 5 ms, yet not on it
+    # the mapping followed the slip at MAP_SLEW only: the stamps stay on the chunks' grid
     error = stamp_error(loop, device)
-    assert -5e-3 < error < -5e-3 + 10 * MAP_SLEW * 0.05 + 1e-4, error
+    assert -5e-3 - 2e-5 < error < -5e-3 + MAP_SLEW * 1.0 + 2e-5, error
     assert not loop.snapshot().fault and device.counts['underruns'] == 0
+    serve(loop, HOLD_SETTLE + 0.5)        # the stream ended: held a while, the stamps catch up
+    assert abs(stamp_error(loop, device)) < 1e-4
 
 
 def test_blocks_acknowledged_late_are_not_resent():
