@@ -11,6 +11,7 @@ mid-profile; the stage stopped (SIGSTOP) near a profile's end.
 import signal
 import time
 
+from piezoworm_interfaces.msg import AxisState
 from piezoworm_ros.core.planning.paper_profiles import regime_duration
 from piezoworm_ros.emulator.process import EmulatorProcess
 from piezoworm_ros.lab.client import StageClientError
@@ -23,12 +24,12 @@ from support.processes import child_env
 from support.streaming import PARAMETERS
 
 pytestmark = [pytest.mark.system, pytest.mark.timeout(600),
-              # an open defect, not the machine's speed: the streaming axes refuse the
-              # stage's first chunk (a join 5 um off, or a segment over max_velocity) and the
-              # stage aborts "off the streamed plan", or it refuses the job for the axes'
-              # clock offset (43-47 ms); see CHANGELOG
-              pytest.mark.skip(reason='stage over the streaming device: its first chunk is '
-                                      'refused by the axes (open defect)')]
+              # open defects, not the machine's speed (see CHANGELOG): an axis faults at
+              # start-up with no sample batch for 100 ms (1 start in about 5), and the stage
+              # counts 1-80 samples fewer than the circle has (3 runs in 6)
+              pytest.mark.skip(reason='stage over the streaming device: samples missing '
+                                      "from the stage's count, a start-up link fault "
+                                      '(open defects)')]
 
 SAMPLE_RATE = 10_000.0
 
@@ -74,6 +75,7 @@ def clean_faults(stage):
     for axis in 'xy':
         if stage.latest(axis).fault:
             assert stage.reset_fault(axis).success
+    stage.until(lambda: not any(stage.latest(a).fault for a in 'xy'), what='faults reset')
     stage.holding()
 
 
@@ -82,7 +84,8 @@ def test_the_circle_streamed_in_real_time_tracks_every_sample_within_the_benchma
     stage.holding()
     res = stage.client.follow(regime('um', stage.here()))
     assert res.status == 'succeeded', res.message
-    assert res.samples == round(regime_duration('um') * SAMPLE_RATE)
+    slips = [e for e in emulator.events if e['event'] in ('clock_slip', 'overrun')]
+    assert res.samples == round(regime_duration('um') * SAMPLE_RATE), (res, slips)
     b = bench['um']['rms_error_m']
     print(f'um circle streamed: RMS {res.rms_error * 1e9:.3f} nm, benchmark {b * 1e9:.3f} nm')
     assert res.rms_error == pytest.approx(b, rel=0.02), (res.rms_error, b)
@@ -113,7 +116,8 @@ def test_lossy_link_the_circle_succeeds_close_to_clean_or_fails_naming_why(
         print(f'5 % lost, 1 % corrupted: failed: {failure}')
         assert 'axis' in failure and len(failure) > 40, failure
     # never a wrong move: wherever it ended, each axis is where its own device says
-    stage.until(lambda: all(s.mode != 1 for s in (stage.latest('x'), stage.latest('y'))),
+    moving = (AxisState.MODE_TRACKING, AxisState.MODE_MOVING)
+    stage.until(lambda: all(stage.latest(a).mode not in moving for a in 'xy'),
                 what='the axes stopped')
     for axis in 'xy':
         state = stage.latest(axis)
