@@ -33,6 +33,7 @@ The hot loop is compiled with numba; :class:`PiezowormPlant` wraps it for Python
 
 from __future__ import annotations
 
+import functools
 import math
 
 from numba import njit
@@ -188,6 +189,13 @@ def build_tables(plant: PlantParameters, sample_time: float) -> dict[str, np.nda
                 g1b[m, j] = e[:6, 6:6 + N_INPUTS]
                 g2b[m, j] = e[:6, 6 + N_INPUTS:]
     return {'phi': phi, 'g1b': g1b, 'g2b': g2b, 'fq': fq, 'fu': fu}
+
+
+@functools.lru_cache(maxsize=16)
+def _tables(plant: PlantParameters, sample_time: float) -> dict[str, np.ndarray]:
+    # 92 matrix exponentials take about 0.1 s: once per parameter set and process (a device
+    # builds a channel's plant again whenever a host configures it; warm-ups build spares)
+    return build_tables(plant, sample_time)
 
 
 def scalar_vector(plant: PlantParameters, amplifier: AmplifierParameters,
@@ -538,7 +546,7 @@ class PiezowormPlant:
         self.parameters = plant
         self.amplifier = amplifier
         self.sample_time = float(sample_time)
-        tables = build_tables(plant, self.sample_time)
+        tables = {k: v.copy() for k, v in _tables(plant, self.sample_time).items()}
         self.phi, self.g1b, self.g2b = tables['phi'], tables['g1b'], tables['g2b']
         self.fq, self.fu = tables['fq'], tables['fu']
         self.scalars = scalar_vector(plant, amplifier, self.sample_time)

@@ -177,3 +177,15 @@ def test_fast_integrator_matches_reference_through_a_switch():
     assert np.ptp(reference) > 100e-9         # the slide did move
     rms = np.sqrt(np.mean((fast - reference) ** 2))
     assert rms < 1e-9
+
+
+def test_a_plant_with_known_parameters_reuses_their_tables_on_copies():
+    params = dataclasses.replace(PlantParameters(), slide_mass=0.123)   # a key of its own
+    before = P._tables.cache_info()
+    first = PiezowormPlant(params, AmplifierParameters(), 1e-4)
+    second = PiezowormPlant(params, AmplifierParameters(), 1e-4)
+    after = P._tables.cache_info()
+    assert after.misses == before.misses + 1 and after.hits == before.hits + 1
+    assert_allclose(first.phi, P.build_tables(params, 1e-4)['phi'])
+    first.phi[:] = 0.0                    # one plant's tables are its own
+    assert np.any(second.phi != 0.0)
