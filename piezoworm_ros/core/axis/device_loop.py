@@ -190,6 +190,7 @@ class StreamingLoop:
         self._slip = 0.0               # the device's clock slip in its newest batch, s
         self._map_shift = 0.0          # ROS-time mapping minus the clock model's, s
         self._held_since = math.nan    # host time since which the axis holds (nan: it moves)
+        self._mapped_at = -math.inf    # host time of the last ROS time mapped (to_loop_time)
         #: (host time, earliest host time - tick period) per OFFSET_WINDOW, OFFSET_SPAN long
         self._offsets: deque = deque(maxlen=int(OFFSET_SPAN / OFFSET_WINDOW))
         self._earliest_offset = math.inf   # the least of them
@@ -404,8 +405,9 @@ class StreamingLoop:
         ``step`` is how far the model's host time of the newest tick moved with this batch.
         The mapping takes it up and returns to the model at ``MAP_SLEW`` while the reference
         moves (a stream of chunks mapped alike), at ``HOLD_SLEW`` once it has held with
-        nothing pending for ``HOLD_SETTLE``; a model that restarted on a step is taken up
-        alike, one that restarted on a reboot starts a new grid (the fault says so).
+        nothing pending, and no ROS time was mapped, for ``HOLD_SETTLE``; a model that
+        restarted on a step is taken up alike, one that restarted on a reboot starts a new
+        grid (the fault says so).
         """
         if why == 'rebooted' or not math.isfinite(step):
             self._map_shift = 0.0
@@ -414,7 +416,10 @@ class StreamingLoop:
             self._held_since = math.nan
         elif math.isnan(self._held_since):
             self._held_since = now
-        settled = now - self._held_since >= HOLD_SETTLE
+        # nor within HOLD_SETTLE of a ROS time mapped for a command: the node maps a chunk's
+        # times in its own thread, and the command reaches this one a batch or so later
+        settled = (now - self._held_since >= HOLD_SETTLE
+                   and now - self._mapped_at >= HOLD_SETTLE)
         dt = now - self._last_batch_at if math.isfinite(self._last_batch_at) else 0.0
         shift = self._map_shift + step
         room = max(0.0, abs(shift) - (HOLD_SLEW if settled else MAP_SLEW) * max(0.0, dt))
@@ -977,6 +982,7 @@ class StreamingLoop:
             host = (ros_seconds * 10**9 + nanoseconds - self.ros_minus_clock_ns) * 1e-9
         else:
             host = ros_seconds + nanoseconds * 1e-9 - self.ros_minus_clock_ns * 1e-9
+        self._mapped_at = self.clock()
         return self._ros_tick_at(host) * self.ts
 
     @property
