@@ -24,12 +24,10 @@ from support.processes import child_env
 from support.streaming import PARAMETERS
 
 pytestmark = [pytest.mark.system, pytest.mark.timeout(600),
-              # open defects, not the machine's speed (see CHANGELOG): an axis faults at
-              # start-up with no sample batch for 100 ms (1 start in about 5), and the stage
-              # counts 1-80 samples fewer than the circle has (3 runs in 6)
-              pytest.mark.skip(reason='stage over the streaming device: samples missing '
-                                      "from the stage's count, a start-up link fault "
-                                      '(open defects)')]
+              # an open defect, not the machine's speed (see CHANGELOG): the stage counts one
+              # sample fewer than the circle has in about 2 runs of 3
+              pytest.mark.skip(reason='stage over the streaming device: one sample missing '
+                                      "from the stage's count (open defect)")]
 
 SAMPLE_RATE = 10_000.0
 
