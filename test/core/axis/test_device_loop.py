@@ -442,6 +442,19 @@ def test_chunks_of_a_stream_join_across_a_clock_slip_and_the_stamps_follow_once_
     assert abs(stamp_error(loop, device)) < 1e-4
 
 
+def test_a_ros_time_just_mapped_keeps_the_mapping_still_while_the_axis_holds():
+    loop, device, _ = make()
+    serve(loop, HOLD_SETTLE + 0.2)        # held long enough: steps are taken up at once
+    sec, nanosec = divmod(loop.time_ns(loop.snapshot().index), 10**9)
+    loop.to_loop_time(sec, nanosec)       # a chunk's times, mapped in the node's thread
+    device.t0 += 0.005                    # then the clock model steps 5 ms
+    device.slip += 0.005
+    serve(loop, 0.2)                      # the command would reach the stream by now
+    assert stamp_error(loop, device) < -5e-3 + 1e-4   # the chunk's grid: unchanged
+    serve(loop, HOLD_SETTLE)              # nothing mapped for a while: back on the model
+    assert abs(stamp_error(loop, device)) < 1e-4
+
+
 def test_blocks_acknowledged_late_are_not_resent():
     loop, device, _ = make()
     device.apply_delay = 1e-3             # slow paths both ways, nothing lost
