@@ -193,7 +193,6 @@ class StreamingLoop:
         self._mapped_at = -math.inf    # host time of the last ROS time mapped (to_loop_time)
         #: (host time, earliest host time - tick period) per OFFSET_WINDOW, OFFSET_SPAN long
         self._offsets: deque = deque(maxlen=int(OFFSET_SPAN / OFFSET_WINDOW))
-        self._earliest_offset = math.inf   # the least of them
         self.counters = StreamCounters()
         #: Motion commands are taken (the node is active); otherwise refused with the reason.
         self.accepting = True
@@ -220,7 +219,6 @@ class StreamingLoop:
         self._started_at = math.nan
         self._last: DeviceBatch | None = None
         self._switches = 0
-        self._batch_modes = np.zeros(0, dtype=np.uint8)   # each tick's mode, newest batch
         self._velocity = 0.0
         self._last_mean: float | None = None
         self._homing_id = 0
@@ -371,7 +369,6 @@ class StreamingLoop:
             self._index_offset = self.samples.end_index + 1
             self._tick_base = b.first_tick
             self._offsets.clear()
-            self._earliest_offset = math.inf
             self._fault(REBOOTED)
         elif self._tick >= 0 and b.first_tick > self._tick + 1:
             c.lost_ticks += b.first_tick - self._tick - 1
@@ -384,11 +381,12 @@ class StreamingLoop:
         self._last_batch_at = now
         self._note_offset(now, b)
         self._stamp_batch(now, n)
-        self._record(b)
+        modes = self._modes_of(b)
+        self._record(b, modes)
         self._last = b
         self._acknowledge(b)
         self._follow_device(b)
-        self._publish(b)
+        self._publish(b, int(modes[-1]))
 
     def _host_time(self, tick: float) -> float:
         """Host time of device ``tick`` by the clock model, after the device's clock slip."""
@@ -445,10 +443,8 @@ class StreamingLoop:
         if windows and now - windows[-1][0] < OFFSET_WINDOW:
             if offset < windows[-1][1]:
                 windows[-1] = (windows[-1][0], offset)
-                self._earliest_offset = min(self._earliest_offset, offset)
         else:
             windows.append((now, offset))
-            self._earliest_offset = min(m for _, m in windows)
 
     def _stamp_batch(self, now: float, n: int) -> None:
         """Stats of the arrivals: rate, and how late against the clock model."""
@@ -474,8 +470,8 @@ class StreamingLoop:
                                 self._late, self._worst, self.counters.lost_ticks,
                                 now - self._started_at, win_late, win_worst)
 
-    def _record(self, b: DeviceBatch) -> None:
-        """Write the batch to the sample ring, on the clock model's grid."""
+    def _record(self, b: DeviceBatch, modes: np.ndarray) -> None:
+        """Write the batch (and its ticks' ``modes``) to the sample ring, on the model's grid."""
         ring = self.samples
         index = b.first_tick - self._tick_base + self._index_offset
         if index < ring.end_index:   # overlaps what is there (a re-sent batch): the rest
@@ -486,6 +482,7 @@ class StreamingLoop:
                         setpoint=b.setpoint[skip:], extender_signal=b.extender_signal[skip:],
                         clamp_signal=b.clamp_signal[skip:],
                         engaged_clamp=b.engaged_clamp[skip:], mode=b.mode[skip:])
+            modes = modes[skip:]
             index = ring.end_index
         engaged = np.asarray(b.engaged_clamp, dtype=np.uint8)
         if b.switch_count >= 0:    # the device's own count
@@ -494,7 +491,6 @@ class StreamingLoop:
             changes = np.concatenate(([0], (np.diff(engaged.astype(np.int16)) != 0)))
             switches = self._switches + np.cumsum(changes)
         self._switches = int(switches[-1])
-        modes = self._batch_modes = self._modes_of(b)
         model = self.model
         ring.set_time_base(self.ros_minus_clock_ns
                            + round(self._ros_host_time(self._tick_base - self._index_offset)
@@ -562,7 +558,7 @@ class StreamingLoop:
             elif phase in (SEARCHING, 'stopping'):
                 self._homing = replace(status, phase=phase, index_position=b.index_position)
 
-    def _publish(self, b: DeviceBatch) -> None:
+    def _publish(self, b: DeviceBatch, mode: int) -> None:
         sup = self._sup
         pos, sp = float(b.position[-1]), float(b.setpoint[-1])
         mean = float(np.mean(b.position))
@@ -574,7 +570,6 @@ class StreamingLoop:
         t = b.last_tick * self.ts
         if sup.move is not None:
             sup._settle(t, mean)   # the host's move: settled on the device's readings
-        mode = int(self._batch_modes[-1]) if len(self._batch_modes) else MODE_HOLDING
         self._snapshot = Snapshot(
             time=t, position=pos, setpoint=sp, error=sp - pos, velocity=self._velocity,
             extender_signal=float(b.extender_signal[-1]),
@@ -601,9 +596,8 @@ class StreamingLoop:
             return seen
         # the earliest grid of the last seconds, not only the model's: a device that ran
         # late and caught up is back on it, ahead of a model that followed it late
-        earliest = self._earliest_offset
-        slip = self._last.clock_slip if self._last is not None else 0.0
-        upper = (now - earliest - slip) / self.ts if math.isfinite(earliest) else seen
+        earliest = min(m for _, m in self._offsets) if self._offsets else math.inf
+        upper = (now - earliest - self._slip) / self.ts if math.isfinite(earliest) else seen
         return min(max(seen, self._tick_at(now), upper), seen + self.lookahead_ticks)
 
     def _splice_tick(self, now: float) -> int:
@@ -900,7 +894,6 @@ class StreamingLoop:
         """Take the next batch's ticks as a new grid: a new clock model, a gap in the ring."""
         self.model = ClockModel(self.params.sample_rate)
         self._offsets.clear()
-        self._earliest_offset = math.inf
         self._tick = -1
         self._batch_seq = None
         self._regrid = True
