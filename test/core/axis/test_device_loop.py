@@ -155,6 +155,11 @@ class FakeDevice:
         pass
 
     # -- the device -----------------------------------------------------------------------
+    def slip_clock(self, seconds):
+        """Its tick clock slips: its ticks come ``seconds`` later from now on, and it says so."""
+        self.t0 += seconds
+        self.slip += seconds
+
     def run(self, seconds):
         """Run the device for ``seconds`` (its batches queue up for the host)."""
         for _ in range(int(round(seconds / (BATCH * TS)))):
@@ -401,8 +406,7 @@ def test_a_device_whose_clock_slipped_is_stamped_on_its_new_grid_without_a_jump(
     loop, device, _ = make()
     serve(loop, 1.0)
     stamps = [loop.time_ns(loop.snapshot().index)]
-    device.t0 += 0.03                     # its ticks 30 ms later from now on, and it says so
-    device.slip += 0.03
+    device.slip_clock(0.03)
     for _ in range(60):                   # 0.6 s
         serve(loop, 0.01)
         stamps.append(loop.time_ns(loop.snapshot().index))
@@ -430,8 +434,7 @@ def test_chunks_of_a_stream_join_across_a_clock_slip_and_the_stamps_follow_once_
     serve(loop, 0.02)
     for k in range(1, 12):
         if k == 4:
-            device.t0 += 0.005            # the device's clock slips 5 ms mid-stream
-            device.slip += 0.005
+            device.slip_clock(0.005)      # mid-stream
         chunk(k)                          # refused (PlanningError) if a join jumped
         serve(loop, 0.05)
     # the mapping followed the slip at MAP_SLEW only: the stamps stay on the chunks' grid
@@ -447,8 +450,7 @@ def test_a_ros_time_just_mapped_keeps_the_mapping_still_while_the_axis_holds():
     serve(loop, HOLD_SETTLE + 0.2)        # held long enough: steps are taken up at once
     sec, nanosec = divmod(loop.time_ns(loop.snapshot().index), 10**9)
     loop.to_loop_time(sec, nanosec)       # a chunk's times, mapped in the node's thread
-    device.t0 += 0.005                    # then the clock model steps 5 ms
-    device.slip += 0.005
+    device.slip_clock(0.005)              # then the clock model steps 5 ms
     serve(loop, 0.2)                      # the command would reach the stream by now
     assert stamp_error(loop, device) < -5e-3 + 1e-4   # the chunk's grid: unchanged
     serve(loop, HOLD_SETTLE)              # nothing mapped for a while: back on the model
