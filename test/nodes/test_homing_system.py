@@ -26,7 +26,7 @@ import pytest
 from std_srvs.srv import Trigger
 from support.devices import axis_parameters, EMULATOR, START
 from support.processes import child_env
-from support.waiting import goal_result, wait_until
+from support.waiting import goal_result, service_result, wait_until
 
 pytestmark = [pytest.mark.system, pytest.mark.timeout(300)]
 
@@ -49,10 +49,7 @@ class Peer:
             raise
 
     def call_reset(self):
-        assert self.reset.wait_for_service(timeout_sec=5.0)
-        future = self.reset.call_async(Trigger.Request())
-        assert wait_until(future.done, 10.0)
-        return future.result()
+        return service_result(self.reset, Trigger.Request())
 
     def move_to(self, target):
         return goal_result(self.move, MoveAxis.Goal(target=target))

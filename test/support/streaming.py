@@ -20,7 +20,7 @@ from piezoworm_ros.ros.context import RosOwner
 from std_srvs.srv import Trigger
 from support.devices import EMULATOR, START
 from support.processes import child_env
-from support.waiting import goal_result, wait_until
+from support.waiting import goal_result, service_result, wait_until
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 #: The streaming axis' parameters: homing near START, as the per-tick tests do.
@@ -54,10 +54,7 @@ class StreamPeer:
         return goal_result(self.home_client, Home.Goal())
 
     def reset_fault(self):
-        assert self.reset_client.wait_for_service(timeout_sec=5.0)
-        future = self.reset_client.call_async(Trigger.Request())
-        assert wait_until(future.done, 10.0)
-        return future.result()
+        return service_result(self.reset_client, Trigger.Request())
 
     def close(self):
         self.ros.close()

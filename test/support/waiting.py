@@ -35,11 +35,14 @@ def wait_future(future, timeout=10.0, what='answer', period=POLL):
     return future.result()
 
 
+def service_result(client, request):
+    """Call a service client with ``request``; return the answer (asserting it in time)."""
+    assert client.wait_for_service(timeout_sec=5.0)
+    return wait_future(client.call_async(request), 10.0, 'service answer')
+
+
 def goal_result(client, goal):
     """Send ``goal`` on an action client; return its result (asserting each step in time)."""
     assert client.wait_for_server(timeout_sec=5.0)
-    sent = client.send_goal_async(goal)
-    assert wait_until(sent.done, 10.0)
-    future = sent.result().get_result_async()
-    assert wait_until(future.done, 30.0)
-    return future.result().result
+    handle = wait_future(client.send_goal_async(goal), 10.0, 'goal answer')
+    return wait_future(handle.get_result_async(), 30.0, 'goal result').result
