@@ -109,6 +109,9 @@ def main(argv: list[str] | None = None) -> int:
     """Run the emulator until SIGINT, SIGTERM or ``quit``; 2 for bad options."""
     args = build_parser().parse_args(argv)
     try:
+        if not 0 <= args.realtime_priority <= 99:
+            raise ParameterError(f'--realtime-priority must be in 0-99, got '
+                                 f'{args.realtime_priority}')
         flat = {}
         for item in args.param:
             key, sep, value = item.partition('=')
@@ -126,9 +129,6 @@ def main(argv: list[str] | None = None) -> int:
                               args.delay_ms * 1e-3),
             protocol_version=args.protocol_version, layout_hash=args.layout_hash,
             device_id=args.device_id)
-        if not 0 <= args.realtime_priority <= 99:
-            raise ParameterError(f'--realtime-priority must be in 0-99, got '
-                                 f'{args.realtime_priority}')
         if args.clock:
             if args.pace != 'lockstep':
                 raise ParameterError('--clock needs --pace lockstep (in realtime the wall '

@@ -4,6 +4,7 @@ import math
 
 import numpy as np
 from piezoworm_ros.core.device import protocol as dp
+from piezoworm_ros.emulator import cli
 from piezoworm_ros.emulator.commands import CommandInterpreter
 from piezoworm_ros.emulator.device import DeviceEmulator
 from piezoworm_ros.emulator.streaming import UNDERRUN_MARGIN_TICKS
@@ -341,3 +342,9 @@ def test_a_stream_config_the_device_cannot_run_is_refused_naming_the_field(
     answer = h.send(dp.StreamConfig(**change)).message
     assert answer.result == result and names[answer.field - 1] == field, answer
     assert answer.text
+
+
+@pytest.mark.parametrize('priority', ['-1', '100'])
+def test_a_realtime_priority_out_of_range_is_refused_before_the_device_is_built(priority, capsys):
+    assert cli.main(['--port', '0', '--realtime-priority', priority]) == 2
+    assert '--realtime-priority must be in 0-99' in capsys.readouterr().err
