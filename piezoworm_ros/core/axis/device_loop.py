@@ -335,7 +335,7 @@ class StreamingLoop:
                 self._sup.fault = REBOOTED
                 self._snapshot = replace(self._snapshot, fault=REBOOTED)
         if self._commands.pending:
-            self._commands.run(self._command_tick(now) * self.ts)
+            self._commands.run(self._splice_tick(now) * self.ts)
         if self._streaming:
             self._top_up(now)
         self.transport.keepalive()
@@ -609,15 +609,6 @@ class StreamingLoop:
         tick = int(math.ceil(self._estimated_tick(now))) + self.margin_ticks
         return min(tick, self._next_tick) if self._streaming else tick
 
-    def _command_tick(self, now: float) -> int:
-        """
-        Return the tick a command given now takes effect at: never before the last one's.
-
-        The sender restores the reference from the state at a block's start; a command
-        spliced before an earlier one would restore a state without it (a chunk lost).
-        """
-        return max(self._splice_tick(now), self._last_splice)
-
     def _top_up(self, now: float) -> None:
         """Resend what is overdue, then send blocks until ``lookahead`` is queued."""
         refused = self._last.refused_blocks if self._last is not None else 0
@@ -744,7 +735,7 @@ class StreamingLoop:
     def _call(self, fn: Callable[[float], Any], timeout: float = 2.0) -> Any:
         """Run ``fn(t_splice)`` in the stream's thread (now, without one)."""
         if not self.running:
-            return fn(self._command_tick(self.clock()) * self.ts)
+            return fn(self._splice_tick(self.clock()) * self.ts)
         return self._commands.submit(fn, timeout)
 
     def _motion(self, fn: Callable[[float], Any]) -> Any:
@@ -761,11 +752,28 @@ class StreamingLoop:
         if absolute and not self._streaming:
             raise MotionRefused('the device is not streaming (reset the fault)')
 
-    def _splice(self, t: float) -> None:
-        """Commands take effect at loop time ``t``: rewind the sender to that tick."""
+    def _splice(self, t: float, first: float | None = None) -> float:
+        """
+        Rewind the sender to where a command given at loop time ``t`` takes effect; return it.
+
+        A command that replaces everything from ``t`` on (a stop, a move, a setpoint) takes
+        effect there. A trajectory (``first``: its first point's time) leaves what was sent
+        before it as it is, so that a chunk well ahead of the stream is appended, not sent
+        again from the margin; it is spliced early enough that a splice the device missed
+        is found (the device passed it) and made again from a doubled margin before the
+        first point. It never goes before the last command's tick: the sender restores the
+        reference from the state at a block's start, and a state from before an earlier
+        command would lose that command.
+        """
         tick = int(round(t / self.ts))
-        self._last_splice = max(self._last_splice, tick)
-        self._rewind(tick)
+        if first is not None:
+            lead = 2 * (self.margin_ticks + self.batch_ticks)
+            tick = max(tick, self._last_splice,
+                       min(int(math.floor(first / self.ts)) - lead, self._next_tick))
+        self._last_splice = tick
+        if first is None or tick != self._next_tick:
+            self._rewind(tick)
+        return tick * self.ts
 
     def move_to(self, target: float, max_velocity: float | None = None,
                 tolerance: float = 50e-9, settle_time: float = 0.02) -> MoveTicket:
@@ -800,7 +808,7 @@ class StreamingLoop:
         def apply(t: float) -> None:
             self._check_motion()
             check_not_ended(profile.end_time, t)
-            self._splice(t)
+            t = self._splice(t, profile.start_time)
             self._sup.move = None
             self._ref.add_trajectory(t, profile, lim.join_tolerance)
         self._motion(apply)

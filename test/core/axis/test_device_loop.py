@@ -315,6 +315,28 @@ def test_a_streamed_trajectory_reaches_the_device_tick_for_tick():
     assert device.counts['late'] == 0 and loop.counters.replaced_from == 1   # the splice
 
 
+def test_chunks_that_begin_beyond_the_stream_are_appended_never_sent_twice():
+    loop, device, _ = make()
+    serve(loop, 0.05)
+    t0 = loop.snapshot().time + 0.2
+    times = t0 + np.arange(0, 0.61, 0.01)
+    positions = 20e-6 * np.sin(2 * np.pi * 2 * (times - t0))
+    loop.send_trajectory(times[:31], positions[:31])
+    serve(loop, 0.25)                     # the first chunk plays; the next one is queued
+    loop.send_trajectory(times[30:], positions[30:])
+    serve(loop, 0.6)
+    assert loop.counters.replaced_from == 0 and loop.counters.resent_blocks == 0
+    firsts = [b.first_tick for b in device.sent]
+    assert len(firsts) == len(set(firsts))   # every tick went once
+    block = loop.samples.read_since(0)
+    profile = streamed_trajectory(times, positions, LoopLimits(), 'x')
+    index_t0 = int(round(t0 / TS)) - loop._tick_base
+    inside = slice(index_t0, index_t0 + 6000)
+    expected = profile.sample((loop._tick_base + np.arange(len(block)))[inside] * TS)[0]
+    np.testing.assert_allclose(block.setpoint[inside], expected, atol=1e-12)
+    assert device.counts['late'] == 0 and device.refused == 0
+
+
 def test_a_stop_replaces_what_was_streamed_from_the_tick_it_takes_effect():
     loop, device, _ = make()
     serve(loop, 0.05)
