@@ -5,9 +5,10 @@ ROS-free, stepped on given time. A streaming device sends a sample batch after t
 of each batch; the host notes when it arrives. The arrival is the tick's time plus a delay
 that is never negative and only sometimes large (a busy host, a queued datagram), so the
 model follows the *lower envelope* of the arrivals: the earliest arrival of each window of
-host time, then a least-squares line through those minima for the drift. A late packet moves
-nothing; a device that rebooted (its tick went back) or whose grid stepped (every window far
-from the line for a while) starts the model afresh.
+host time, then a least-squares line through the lower half of those minima for the drift,
+fitted once they span a few seconds. A late packet moves nothing; a device that rebooted (its
+tick went back) or whose grid stepped (every window far from the line for a while) starts
+the model afresh.
 
 Host times are whatever clock the caller uses (the node's monotonic clock); the model keeps
 them relative to its first observation so that the fit keeps sub-microsecond resolution.
@@ -36,7 +37,11 @@ class ClockModel:
     window : float
         Host time over which the earliest arrival is taken (s).
     fit_span : float
-        Host time of windows the drift is fitted over (s).
+        Host time of windows the drift is fitted over (s): long, so that a host whose
+        least delay wanders by 100 us over tens of seconds (a busy machine) still gives
+        the drift to a few ppm.
+    min_drift_span : float
+        Host time the windows must span before a drift is fitted (s; 0 until then).
     step_threshold : float
         An arrival this much earlier than the model, or windows whose earliest arrival is
         this much later for ``step_windows`` windows in a row, restart the model (s).
@@ -46,13 +51,17 @@ class ClockModel:
 
     """
 
-    def __init__(self, sample_rate: float, window: float = 0.1, fit_span: float = 20.0,
-                 step_threshold: float = 5e-3, step_windows: int = 10) -> None:
+    def __init__(self, sample_rate: float, window: float = 0.1, fit_span: float = 60.0,
+                 step_threshold: float = 5e-3, step_windows: int = 10,
+                 min_drift_span: float = 5.0) -> None:
         rate = finite_float('sample_rate', sample_rate)
         for name, value in (('sample_rate', rate), ('window', window), ('fit_span', fit_span),
                             ('step_threshold', step_threshold)):
             if not finite_float(name, value) > 0.0:
                 raise ParameterError(f'{name}: must be > 0, got {value!r}')
+        if not finite_float('min_drift_span', min_drift_span) >= 0.0:
+            raise ParameterError(f'min_drift_span: must be >= 0, got {min_drift_span!r}')
+        self.min_drift_span = float(min_drift_span)
         if int(step_windows) < 1:
             raise ParameterError(f'step_windows: must be >= 1, got {step_windows!r}')
         self.period = 1.0 / rate
@@ -146,11 +155,15 @@ class ClockModel:
     def _fit(self) -> None:
         pts = np.array(self._windows)
         xs, rs = pts[:, 0], pts[:, 1]
-        if len(pts) >= 3 and np.ptp(xs) > 0.0:
-            drift = float(np.polyfit(xs, rs, 1)[0])
-            drift = min(max(drift, -MAX_DRIFT), MAX_DRIFT)
-        else:
-            drift = 0.0
+        drift = 0.0
+        if len(pts) >= 3 and np.ptp(xs) >= max(self.min_drift_span, 1e-9):
+            slope, icpt = np.polyfit(xs, rs, 1)
+            # then through the windows at or below the median residual: the least delayed
+            # half, so that stretches a busy host received late tilt the line less
+            low = rs - (slope * xs + icpt) <= np.median(rs - (slope * xs + icpt))
+            if np.count_nonzero(low) >= 3 and np.ptp(xs[low]) > 0.0:
+                slope = np.polyfit(xs[low], rs[low], 1)[0]
+            drift = min(max(float(slope), -MAX_DRIFT), MAX_DRIFT)
         # the line goes through the lower envelope: late windows raise the fitted line
         # less than they would raise a mean
         dev = rs - drift * xs

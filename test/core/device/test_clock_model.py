@@ -114,3 +114,28 @@ def test_no_tick_is_stamped_later_than_its_batch_arrived(drift):
         host = 100.0 + tick / RATE * (1.0 + drift) + lateness
         model.observe(tick, host)
         assert model.host_time(tick) <= host + 1e-12, (k, model.host_time(tick) - host)
+
+
+def test_a_wandering_least_delay_and_a_late_stretch_barely_tilt_the_drift():
+    """A busy host: the least delay wanders 200 us over 20 s, and 3 s arrive 0.3-1.5 ms late."""
+    model = ClockModel(RATE)
+    rng = np.random.default_rng(8)
+    for tick in grid(0, 40.0):
+        t = tick / RATE
+        delay = FLOOR + 100e-6 * (1 + np.sin(2 * np.pi * t / 20.0)) + rng.exponential(150e-6)
+        if 25.0 <= t < 28.0:
+            delay += rng.uniform(0.3e-3, 1.5e-3)
+        model.observe(tick, true_time(tick) + delay)
+    assert model.restarts == 0
+    assert model.drift == pytest.approx(50e-6, abs=4e-6)
+
+
+def test_no_drift_is_fitted_before_the_windows_span_min_drift_span():
+    model = ClockModel(RATE, min_drift_span=5.0)
+    rng = np.random.default_rng(9)
+    feed(model, grid(0, 4.0), rng, drift=200e-6)
+    assert model.drift == 0.0
+    feed(model, grid(40_000, 6.0), rng, drift=200e-6)
+    assert model.drift == pytest.approx(200e-6, abs=10e-6)
+    with pytest.raises(ParameterError, match='min_drift_span'):
+        ClockModel(RATE, min_drift_span=-1.0)
