@@ -321,7 +321,7 @@ def test_starve_runs_the_stream_dry(host):
     h.run(60)
     assert h.named('starve') and h.named('underrun')
     assert h.last.stream_state == dp.STREAM_UNDERRUN
-    assert h.dev.starved_blocks == 6
+    assert h.dev.starved_blocks == -(-300 // dp.BLOCK_TICKS)   # every block of the ramp
 
 
 @pytest.mark.parametrize('change, result, field', [

@@ -74,11 +74,13 @@ OFFSET_WINDOW = 0.5
 #: slip, a refit) opens no jump at a join, and the stamps of a profile keep the sample
 #: period to 10 ppm (a crystal's own error), so that a window of ROS time holds every sample
 MAP_SLEW = 1e-5
-#: The same once the axis has held with nothing pending for ``HOLD_SETTLE`` s: fast, yet
-#: below 1 s/s, so that stamps never go back; the settling keeps the samples of a profile's
-#: end (published and checked after it) on the profile's grid
-HOLD_SLEW = 0.1
-HOLD_SETTLE = 1.0
+#: The same once the axis has held, and no ROS time was mapped, for ``HOLD_SETTLE`` s: fast
+#: (a 30 ms slip is taken back in the 0.12 s of hold between two of the stage's jobs), yet
+#: below 1 s/s, so that stamps never go back. The settling is well past the publishing of a
+#: profile's last samples (a batch after their tick) and the arrival of a command mapped in
+#: the node's thread (a batch or two)
+HOLD_SLEW = 0.25
+HOLD_SETTLE = 0.1
 
 
 @dataclass
@@ -358,10 +360,12 @@ class StreamingLoop:
             c.lost_batches += gap - 1
         self._batch_seq = b.seq
         c.batches += 1
-        # the model fits arrivals on the device's own grid; a device that reports its tick
-        # clock slipped (an emulator that fell behind) moves its ticks later by that at once
+        # the model fits arrivals on the device's own grid: a device that reports its tick
+        # clock slipped (an emulator that fell behind) moves its ticks later by that at once,
+        # and a batch it sent late (catching up) is put back on its grid, so that seconds of
+        # an emulator running behind read as neither drift nor a step
         before = self._host_time(b.last_tick) if self.model.ready else math.nan
-        why = self.model.observe(b.last_tick, now - b.clock_slip)
+        why = self.model.observe(b.last_tick, now - b.clock_slip - b.lateness)
         self._slip = b.clock_slip
         self._follow_model(now, before - self._host_time(b.last_tick), why, b.last_tick)
         if why == 'rebooted' or (self._tick >= 0 and b.first_tick < self._tick - n):
@@ -491,10 +495,13 @@ class StreamingLoop:
             changes = np.concatenate(([0], (np.diff(engaged.astype(np.int16)) != 0)))
             switches = self._switches + np.cumsum(changes)
         self._switches = int(switches[-1])
-        model = self.model
-        ring.set_time_base(self.ros_minus_clock_ns
-                           + round(self._ros_host_time(self._tick_base - self._index_offset)
-                                   * 1e9), model.seconds_per_tick)
+        # stamped on the clock model at this batch, at the nominal period: the drift a model
+        # estimates from arrivals is uncertain by ppm, and a window of N samples would
+        # count N(1 + error) of them; within a batch, or the few a reader takes at once,
+        # the drift moves a stamp by nanoseconds
+        ring.set_time_base(self.ros_minus_clock_ns + round(self._ros_host_time(b.first_tick)
+                                                           * 1e9)
+                           - round(index * self.ts * 1e9), self.ts)
         ring.write(index, b.position, b.setpoint, b.extender_signal, b.clamp_signal, engaged,
                    modes, switches)
 

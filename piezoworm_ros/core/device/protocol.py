@@ -45,8 +45,10 @@ HEADER_SIZE = HEADER.size   # 28
 CRC_SIZE = CRC.size         # 2
 #: The largest UDP payload of a 1500-byte Ethernet frame: no frame is ever fragmented
 MAX_FRAME_SIZE = 1472
-#: Setpoints a SETPOINT_BLOCK carries at most (consecutive ticks).
-BLOCK_TICKS = 50
+#: Setpoints a SETPOINT_BLOCK carries at most (consecutive ticks): 15 ms at 10 kHz, so that a
+#: device takes 67 blocks a second per axis (the emulator pays about 0.4 ms of Python for
+#: each), and the frame still fits MAX_FRAME_SIZE
+BLOCK_TICKS = 150
 #: Ticks a SAMPLE_BATCH carries at most (STREAM_CONFIG.batch_ticks is 1 to this): 5 ms at
 #: 10 kHz, so that a host handles 200 frames a second per axis (each costs it about 0.4 ms
 #: of Python), and the frame still fits MAX_FRAME_SIZE

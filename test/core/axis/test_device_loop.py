@@ -77,6 +77,8 @@ class FakeDevice:
         self.silent = False
         self.hello_answer = None              # what a HELLO finds: None no answer, rebooted
         self.slip = 0.0                       # s its tick clock slipped (an emulator's)
+        self.lateness = 0.0                   # s its batches run behind its grid (catching up)
+        self.rate_error = 0.0                 # its crystal: a tick lasts TS (1 + rate_error)
         self.armed = False
         self.read_index = 0
         self.sent = []
@@ -130,7 +132,9 @@ class FakeDevice:
             self.run(BATCH * TS)
         out, self.outbox = self.outbox, []
         if out:
-            self.clock.t = max(self.clock.t, self.t0 + (out[-1].last_tick + 1) * TS + DELAY)
+            self.clock.t = max(self.clock.t, self.t0 + (out[-1].last_tick + 1) * TS
+                               * (1 + self.rate_error) + DELAY
+                               + out[-1].lateness)
         return out
 
     def keepalive(self):
@@ -200,7 +204,7 @@ class FakeDevice:
         return self.acks[max(0, len(self.acks) - 1 - self.ack_lag)]
 
     def _batch(self):
-        now = self.t0 + self.tick * TS
+        now = self.t0 + self.tick * TS * (1 + self.rate_error)
         self.clock.t = max(self.clock.t, now)
         self._apply()
         silent_for = self.clock.t - self.last_frame
@@ -235,7 +239,7 @@ class FakeDevice:
             index_position=homing.index_position if homing is not None else math.nan,
             late_blocks=self.counts['late'], duplicate_blocks=self.counts['duplicate'],
             refused_blocks=self.refused, underruns=self.counts['underruns'],
-            clock_slip=self.slip)
+            lateness=self.lateness, clock_slip=self.slip)
         if not self.silent and not self.drop_batch(self.seq):
             self.outbox.append(batch)
 
@@ -359,15 +363,15 @@ def test_lost_blocks_are_resent_and_the_device_never_runs_dry():
     dropped = set()
 
     def drop(block):
-        if 20 <= block.seq <= 23 and block.seq not in dropped:
+        if 5 <= block.seq <= 7 and block.seq not in dropped:   # mid-move
             dropped.add(block.seq)
             return True
         return False
     device.drop_block = drop
     loop.move_to(100e-6)
     assert serve(loop, 1.0, lambda s: s.move_settled)
-    assert dropped == {20, 21, 22, 23}
-    assert 4 <= loop.counters.resent_blocks <= 4 + 10
+    assert dropped == {5, 6, 7}
+    assert 3 <= loop.counters.resent_blocks <= 3 + 10
     assert device.counts['underruns'] == 0 and device.counts['late'] == 0
     assert not loop.snapshot().fault
 
@@ -424,6 +428,39 @@ def stamp_error(loop, device):
     return (loop.time_ns(loop.snapshot().index) - expected_ns) * 1e-9
 
 
+def test_batches_a_device_sent_late_and_said_so_stay_stamped_on_its_grid():
+    loop, device, _ = make()
+    serve(loop, 1.0)
+    for k in range(200):                  # 2 s running further behind, up to 19.9 ms
+        device.lateness = k * 1e-4
+        serve(loop, 0.01)
+    assert abs(loop.model.drift) < 2e-6, loop.model.drift
+    assert abs(stamp_error(loop, device)) < 50e-6
+    device.lateness = 0.0                 # caught up
+    serve(loop, 0.5)
+    assert abs(stamp_error(loop, device)) < 50e-6
+    assert loop.model.restarts == 0 and not loop.snapshot().fault
+
+
+def test_a_drifting_device_is_stamped_on_its_ticks_at_the_nominal_period():
+    loop, device, _ = make()
+    device.t0 -= TICK0 * TS * 40e-6       # the same grid at TICK0, ticks 40 ppm long
+    device.rate_error = 40e-6
+    serve(loop, 12.0)
+    assert loop.model.drift == pytest.approx(40e-6, abs=5e-6)
+    # the stamps follow the device's ticks; the period is the nominal one, so that a window
+    # of ROS time counts its samples whatever the model's drift is uncertain by
+    last_tick = device.tick - 1
+    arrival = device.t0 + (last_tick + 1) * TS * (1 + 40e-6) + DELAY
+    assert abs(loop.time_ns(loop.snapshot().index) * 1e-9 - ROS_MINUS_CLOCK_NS * 1e-9
+               - arrival) < 50e-6
+    assert loop.samples.sample_period == TS
+    first = loop.time_ns(loop.snapshot().index - 2 * BATCH + 1)
+    serve(loop, BATCH * TS)               # the next batch's stamps join the last ones'
+    assert abs(loop.time_ns(loop.snapshot().index - 2 * BATCH + 1) - first
+               - round(BATCH * TS * 1e9)) < 100
+
+
 def test_a_device_whose_clock_slipped_is_stamped_on_its_new_grid_without_a_jump():
     loop, device, _ = make()
     serve(loop, 1.0)
@@ -473,7 +510,7 @@ def test_a_ros_time_just_mapped_keeps_the_mapping_still_while_the_axis_holds():
     sec, nanosec = divmod(loop.time_ns(loop.snapshot().index), 10**9)
     loop.to_loop_time(sec, nanosec)       # a chunk's times, mapped in the node's thread
     device.slip_clock(0.005)              # then the clock model steps 5 ms
-    serve(loop, 0.2)                      # the command would reach the stream by now
+    serve(loop, 0.05)                     # the command would reach the stream by now
     assert stamp_error(loop, device) < -5e-3 + 1e-4   # the chunk's grid: unchanged
     serve(loop, HOLD_SETTLE)              # nothing mapped for a while: back on the model
     assert abs(stamp_error(loop, device)) < 1e-4

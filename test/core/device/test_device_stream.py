@@ -113,7 +113,8 @@ def test_blocks_and_commands_go_out_and_batches_during_a_command_are_kept(stream
     block = device.receive().message
     assert isinstance(block, dp.SetpointBlock)
     assert block.block_seq == 4 and block.first_tick == 700 and block.count == 50
-    assert block.flags == dp.BLOCK_REPLACE and block.positions[-1] == pytest.approx(1e-6)
+    assert block.flags == dp.BLOCK_REPLACE
+    assert block.positions[block.count - 1] == pytest.approx(1e-6)
     thread, box = in_thread(lambda: stream.command('home', -1, type(
         'S', (), {'velocity': 1e-3, 'acceleration': 1e-2, 'max_travel': 2e-3,
                   'home_offset': 0.0})()))
