@@ -23,11 +23,7 @@ from support.paths import CONFIG
 from support.processes import child_env
 from support.streaming import PARAMETERS
 
-pytestmark = [pytest.mark.system, pytest.mark.timeout(600),
-              # an open defect, not the machine's speed (see CHANGELOG): the stage counts one
-              # sample fewer than the circle has in about 2 runs of 3
-              pytest.mark.skip(reason='stage over the streaming device: one sample missing '
-                                      "from the stage's count (open defect)")]
+pytestmark = [pytest.mark.system, pytest.mark.timeout(600)]
 
 SAMPLE_RATE = 10_000.0
 
