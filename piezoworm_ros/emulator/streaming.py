@@ -342,7 +342,8 @@ class StreamChannel:
         if ok:
             times = (np.arange(block.count) + (first - self.tick0)) * self.sample_time
             try:
-                self.loop.send_trajectory(times, block.positions[:block.count])
+                self.loop.send_trajectory(times, block.positions[:block.count],
+                                          speed_spare=dp.TICK_SPEED_SPARE)
             except (PiezowormError, ValueError) as exc:
                 ok = False
                 self._emit('block_refused', channel=self.channel.name,

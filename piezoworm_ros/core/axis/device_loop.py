@@ -69,16 +69,15 @@ MARGIN_DECAY = 10.0
 #: OFFSET_WINDOW s (a crystal's drift over the span stays well inside the splice margin)
 OFFSET_SPAN = 10.0
 OFFSET_WINDOW = 0.5
-#: Fastest rate (s per s) at which the ROS-time mapping follows a step of the clock model
-#: while the axis moves: a stream of chunks is mapped alike, so a step (an emulator's clock
-#: slip, a refit) opens no jump at a join, and the stamps of a profile keep the sample
-#: period to 10 ppm (a crystal's own error), so that a window of ROS time holds every sample
-MAP_SLEW = 1e-5
-#: The same once the axis has held, and no ROS time was mapped, for ``HOLD_SETTLE`` s: fast
-#: (a 30 ms slip is taken back in the 0.12 s of hold between two of the stage's jobs), yet
-#: below 1 s/s, so that stamps never go back. The settling is well past the publishing of a
-#: profile's last samples (a batch after their tick) and the arrival of a command mapped in
-#: the node's thread (a batch or two)
+#: Rate (s per s) at which the ROS-time mapping returns to the clock model once the axis has
+#: held, and no ROS time was mapped, for ``HOLD_SETTLE`` s. While it moves the mapping stays
+#: as it was (offset and rate): the chunks of a stream are mapped alike, so that a step or
+#: a refit of the model (an emulator's clock slip, a new drift) opens no jump at a join,
+#: where a plan at the speed limit has nothing to spare. Fast (a 30 ms slip is taken back
+#: in the 0.12 s of hold between two of the stage's jobs), yet below 1 s/s, so that stamps
+#: never go back. The settling is well past the publishing of a profile's last samples (a
+#: batch after their tick) and the arrival of a command mapped in the node's thread (a
+#: batch or two)
 HOLD_SLEW = 0.25
 HOLD_SETTLE = 0.1
 
@@ -190,7 +189,8 @@ class StreamingLoop:
         self.samples = SampleRing(max(1, int(round(sample_memory * rate))))
         self.model = ClockModel(rate)
         self._slip = 0.0               # the device's clock slip in its newest batch, s
-        self._map_shift = 0.0          # ROS-time mapping minus the clock model's, s
+        # the ROS-time mapping: (device tick, its host time, host s per tick); None: the model
+        self._anchor: tuple[int, float, float] | None = None
         self._held_since = math.nan    # host time since which the axis holds (nan: it moves)
         self._mapped_at = -math.inf    # host time of the last ROS time mapped (to_loop_time)
         #: (host time, earliest host time - tick period) per OFFSET_WINDOW, OFFSET_SPAN long
@@ -364,10 +364,9 @@ class StreamingLoop:
         # clock slipped (an emulator that fell behind) moves its ticks later by that at once,
         # and a batch it sent late (catching up) is put back on its grid, so that seconds of
         # an emulator running behind read as neither drift nor a step
-        before = self._host_time(b.last_tick) if self.model.ready else math.nan
         why = self.model.observe(b.last_tick, now - b.clock_slip - b.lateness)
         self._slip = b.clock_slip
-        self._follow_model(now, before - self._host_time(b.last_tick), why, b.last_tick)
+        self._follow_model(now, why, b.last_tick)
         if why == 'rebooted' or (self._tick >= 0 and b.first_tick < self._tick - n):
             # the ticks went back: the device restarted, its zero is gone
             self._index_offset = self.samples.end_index + 1
@@ -400,19 +399,20 @@ class StreamingLoop:
         """Device tick at ``host_time`` by the clock model, after the device's clock slip."""
         return self.model.tick_at(host_time - self._slip)
 
-    def _follow_model(self, now: float, step: float, why: str, tick: int) -> None:
+    def _follow_model(self, now: float, why: str, tick: int) -> None:
         """
         Keep the ROS-time mapping continuous: stamps never jump, chunks join.
 
-        ``step`` is how far the model's host time of the newest tick moved with this batch.
-        The mapping takes it up and returns to the model at ``MAP_SLEW`` while the reference
-        moves (a stream of chunks mapped alike), at ``HOLD_SLEW`` once it has held with
-        nothing pending, and no ROS time was mapped, for ``HOLD_SETTLE``; a model that
-        restarted on a step is taken up alike, one that restarted on a reboot starts a new
-        grid (the fault says so).
+        While the axis moves the mapping stays as it is; once it has held with nothing
+        pending, and no ROS time was mapped, for ``HOLD_SETTLE``, it is anchored again at the
+        newest ``tick`` with the model's rate and returns to the model's time at
+        ``HOLD_SLEW``. A model that restarted on a reboot starts a new grid (the fault says
+        so): the mapping is the model's at once.
         """
-        if why == 'rebooted' or not math.isfinite(step):
-            self._map_shift = 0.0
+        model_time = self._host_time(tick)
+        rate = self.model.seconds_per_tick
+        if why == 'rebooted' or self._anchor is None:
+            self._anchor = (tick, model_time, rate)
             return
         if self._ref.mode != MODE_HOLDING or self._mode_at(tick) != MODE_HOLDING:
             self._held_since = math.nan
@@ -420,20 +420,25 @@ class StreamingLoop:
             self._held_since = now
         # nor within HOLD_SETTLE of a ROS time mapped for a command: the node maps a chunk's
         # times in its own thread, and the command reaches this one a batch or so later
-        settled = (now - self._held_since >= HOLD_SETTLE
-                   and now - self._mapped_at >= HOLD_SETTLE)
-        dt = now - self._last_batch_at if math.isfinite(self._last_batch_at) else 0.0
-        shift = self._map_shift + step
-        room = max(0.0, abs(shift) - (HOLD_SLEW if settled else MAP_SLEW) * max(0.0, dt))
-        self._map_shift = math.copysign(room, shift)
+        if now - self._held_since >= HOLD_SETTLE and now - self._mapped_at >= HOLD_SETTLE:
+            dt = now - self._last_batch_at if math.isfinite(self._last_batch_at) else 0.0
+            mapped = self._ros_host_time(tick)
+            room = HOLD_SLEW * max(0.0, dt)
+            self._anchor = (tick, mapped + min(max(model_time - mapped, -room), room), rate)
 
     def _ros_host_time(self, tick: float) -> float:
         """Host time of device ``tick`` on the ROS-time mapping (stamps, commands)."""
-        return self._host_time(tick) + self._map_shift
+        if self._anchor is None:
+            return self._host_time(tick)
+        k, host, rate = self._anchor
+        return host + (tick - k) * rate
 
     def _ros_tick_at(self, host_time: float) -> float:
         """Device tick at ``host_time`` on the ROS-time mapping (stamps, commands)."""
-        return self._tick_at(host_time - self._map_shift)
+        if self._anchor is None:
+            return self._tick_at(host_time)
+        k, host, rate = self._anchor
+        return k + (host_time - host) / rate
 
     def _note_offset(self, now: float, b: DeviceBatch) -> None:
         """
@@ -908,6 +913,7 @@ class StreamingLoop:
     def _new_grid(self) -> None:
         """Take the next batch's ticks as a new grid: a new clock model, a gap in the ring."""
         self.model = ClockModel(self.params.sample_rate)
+        self._anchor = None
         self._offsets.clear()
         self._tick = -1
         self._batch_seq = None

@@ -26,7 +26,7 @@ from piezoworm_ros.core.axis.limits import LoopLimits
 from piezoworm_ros.core.axis.pacer import LoopStats, Pacer
 from piezoworm_ros.core.axis.recorder import clamp_voltage, StreamRecorder
 from piezoworm_ros.core.axis.reference import (check_not_ended, ReferenceGenerator,
-                                               streamed_trajectory)
+                                               SPEED_SPARE, streamed_trajectory)
 from piezoworm_ros.core.axis.sample_stream import SampleRing
 from piezoworm_ros.core.axis.supervisor import MotionRefused, MoveTicket, Supervisor
 from piezoworm_ros.core.axis.timebase import TimeBase
@@ -381,10 +381,15 @@ class AxisLoop:
             self._ref.setpoint(t, position, self.limits.max_velocity)
         self._call(apply)
 
-    def send_trajectory(self, times: Any, positions: Any) -> None:
-        """Stream a trajectory: ``times`` on the loop time base (s), ``positions`` (m)."""
+    def send_trajectory(self, times: Any, positions: Any,
+                        speed_spare: float = SPEED_SPARE) -> None:
+        """
+        Stream a trajectory: ``times`` on the loop time base (s), ``positions`` (m).
+
+        ``speed_spare``: the fraction its speed may exceed ``max_velocity`` by.
+        """
         lim = self.limits
-        profile = streamed_trajectory(times, positions, lim, self.name)
+        profile = streamed_trajectory(times, positions, lim, self.name, speed_spare)
 
         def apply(t: float) -> None:
             self._check_motion()

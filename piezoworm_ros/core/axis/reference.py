@@ -29,18 +29,22 @@ def check_not_ended(end_time: float, now: float) -> None:
                             f'({now:.6g} s on the loop time base)')
 
 
-def streamed_trajectory(times: Any, positions: Any, limits: LoopLimits,
-                        axis: str) -> TimedProfile:
+#: Speed a streamed trajectory may have above ``max_velocity`` (fraction): a sender that plans
+#: at the limit rounds its times to the nanosecond
+SPEED_SPARE = 1e-4
+
+
+def streamed_trajectory(times: Any, positions: Any, limits: LoopLimits, axis: str,
+                        speed_spare: float = SPEED_SPARE) -> TimedProfile:
     """
     Return a streamed trajectory as a profile, checked: finite, increasing, travel, speed.
 
-    The speed has 1e-4 to spare (a sender that plans at the limit rounds its times to the
-    nanosecond); the acceleration is the sender's business (finite differences of sparse
-    chunks would refuse good joins), hence a practically infinite one.
+    The speed has ``speed_spare`` to spare; the acceleration is the sender's business (finite
+    differences of sparse chunks would refuse good joins), hence a practically infinite one.
     """
     pos = np.asarray(positions, dtype=float).reshape(-1, 1)
     return TimedProfile(np.asarray(times, dtype=float), pos,
-                        limits=[MoveLimits(limits.max_velocity * (1 + 1e-4), 1e12)],
+                        limits=[MoveLimits(limits.max_velocity * (1 + speed_spare), 1e12)],
                         travel=[(limits.travel_min, limits.travel_max)],
                         axis_names=[axis])
 

@@ -49,6 +49,11 @@ MAX_FRAME_SIZE = 1472
 #: device takes 67 blocks a second per axis (the emulator pays about 0.4 ms of Python for
 #: each), and the frame still fits MAX_FRAME_SIZE
 BLOCK_TICKS = 150
+#: Speed a SETPOINT_BLOCK's setpoints may have above ``limit_max_velocity`` (fraction): they
+#: interpolate the host's planned points tick by tick, and between those points a monotone
+#: cubic runs up to a few per mille faster than the points themselves (0.07 % measured on a
+#: ramp up to the limit)
+TICK_SPEED_SPARE = 0.02
 #: Ticks a SAMPLE_BATCH carries at most (STREAM_CONFIG.batch_ticks is 1 to this): 5 ms at
 #: 10 kHz, so that a host handles 200 frames a second per axis (each costs it about 0.4 ms
 #: of Python), and the frame still fits MAX_FRAME_SIZE

@@ -11,7 +11,7 @@ time plus the link's delay.
 import math
 
 import numpy as np
-from piezoworm_ros.core.axis.device_loop import (HOLD_SETTLE, HOLD_SLEW, MAP_SLEW, MARGIN_DECAY,
+from piezoworm_ros.core.axis.device_loop import (HOLD_SETTLE, HOLD_SLEW, MARGIN_DECAY,
                                                  StreamingLoop)
 from piezoworm_ros.core.axis.homing import HomingSettings
 from piezoworm_ros.core.axis.interface import MODE_FAULT, MODE_HOLDING, MODE_MOVING
@@ -21,6 +21,7 @@ from piezoworm_ros.core.axis.reference import streamed_trajectory
 from piezoworm_ros.core.axis.supervisor import MotionRefused
 from piezoworm_ros.core.backends.sim import SimulatedBackend
 from piezoworm_ros.core.device import streaming as st
+from piezoworm_ros.core.device.protocol import TICK_SPEED_SPARE
 from piezoworm_ros.core.device.streaming import DeviceBatch
 from piezoworm_ros.core.errors import ParameterError, PiezowormError
 from piezoworm_ros.core.model.params import AxisParameters
@@ -189,7 +190,8 @@ class FakeDevice:
             if ok:
                 times = (block.first_tick + self.rebooted_by - TICK0 + np.arange(n)) * TS
                 try:
-                    self.loop.send_trajectory(times, block.positions)
+                    self.loop.send_trajectory(times, block.positions,
+                                              speed_spare=TICK_SPEED_SPARE)
                 except PiezowormError:         # the join, the limits: refused, as a device
                     ok = False
             if not ok:
@@ -496,12 +498,36 @@ def test_chunks_of_a_stream_join_across_a_clock_slip_and_the_stamps_follow_once_
             device.slip_clock(0.005)      # mid-stream
         chunk(k)                          # refused (PlanningError) if a join jumped
         serve(loop, 0.05)
-    # the mapping followed the slip at MAP_SLEW only: the stamps stay on the chunks' grid
+    # the mapping stayed as it was while the axis moved: the stamps stay on the chunks' grid
     error = stamp_error(loop, device)
-    assert -5e-3 - 2e-5 < error < -5e-3 + MAP_SLEW * 1.0 + 2e-5, error
+    assert abs(error + 5e-3) < 2e-5, error
     assert not loop.snapshot().fault and device.counts['underruns'] == 0
     serve(loop, HOLD_SETTLE + 0.5)        # the stream ended: held a while, the stamps catch up
     assert abs(stamp_error(loop, device)) < 1e-4
+
+
+def test_chunks_at_the_speed_limit_join_while_the_model_finds_a_drift():
+    loop, device, _ = make()
+    device.t0 -= TICK0 * TS * 40e-6       # ticks 40 ppm long: a drift from 5 s of arrivals
+    device.rate_error = 40e-6
+    serve(loop, 3.0)
+    assert loop.model.drift == 0.0
+    velocity = loop.limits.max_velocity
+    ros0 = loop.time_ns(loop.snapshot().index) * 1e-9 + 0.1
+
+    def chunk(k):                         # 50 ms, 1 ms points, mapped now: up to the speed
+        ros = ros0 + k * 0.05 + np.arange(0, 0.0505, 0.001)   # limit in 0.1 s, then on it
+        sec = ros[0] // 1
+        loop_times = [loop.to_loop_time(int(sec), int(round((r - sec) * 1e9))) for r in ros]
+        age = ros - ros0
+        loop.send_trajectory(loop_times, velocity * np.where(age < 0.1, age ** 2 / 0.2,
+                                                             age - 0.05))
+    for k in range(60):                   # 3 s: the model's drift goes from 0 to 40 ppm
+        chunk(k)                          # refused (PlanningError) if a join sped up
+        serve(loop, 0.05)
+    assert loop.model.drift == pytest.approx(40e-6, abs=10e-6)
+    assert device.refused == 0 and device.counts['underruns'] == 0
+    assert not loop.snapshot().fault
 
 
 def test_a_ros_time_just_mapped_keeps_the_mapping_still_while_the_axis_holds():
