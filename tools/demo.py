@@ -25,12 +25,12 @@ End-to-end demo: axis nodes x and y and the stage node as processes, over DDS, n
    (default ``demo_out/``) and stops the nodes (SIGINT; their exit statuses are checked).
 
 With ``--backend device`` the axes drive the emulated I/O device instead
-(``piezoworm_device_emulator --channels x,y --pace lockstep --clock``, one two-channel
-device as a process; its first channel carries the second's mass), every node runs on the
-device's clock (``use_sim_time``: the emulator publishes its ticks on ``/clock``), and the
-stage homes both axes (``~/home``) before the regimes. In lockstep the device runs only as
-fast as its two Python hosts answer; on the device's clock the nodes do not see that, so
-the criteria are the same; only the wall-clock time grows.
+(``piezoworm_device_emulator --channels x,y --pace realtime``, one two-channel device as a
+process; its first channel carries the second's mass) with the documented defaults of
+``backend: device``: the device closes the 10 kHz loop, the axis nodes stream their
+setpoints to it ahead of time and publish its sample batches. Everything runs in real time
+on the wall clock (no ``/clock``, no ``use_sim_time``); the stage homes both axes
+(``~/home``) before the regimes, and the criteria are the simulated demo's.
 
 Exit status 0 only if every goal succeeded, every node started and stopped cleanly and every
 regime met the criterion.
@@ -74,15 +74,10 @@ MOVE_TARGET = (1e-3, 0.5e-3)  # m
 AXIS_PARAMETERS: dict = {}   # the config's: eq. 11 comes from every sample (~/samples)
 SETTLE = 2.0  # s, wait after start-up before the first profile
 #: --backend device: the slides start 0.1 mm before the emulator's index mark (1 mm), and
-#: the search runs at 1 mm/s; the timeouts count wall-clock time (lockstep runs slower)
+#: the search runs at 1 mm/s
 DEVICE_START = 0.9e-3
-DEVICE_AXIS_PARAMETERS = {'backend': 'device', 'device.control': 'host',
-                          'device.watchdog_timeout': 1.0,
-                          'device.sample_timeout': 1.0, 'device.connect_timeout': 1.0,
-                          'homing_velocity': 1e-3, 'homing_range': 2e-3, 'use_sim_time': True}
-#: wall-clock time allowed per second of device time in lockstep, with a margin over the
-#: slowdown docs/benchmarks.md gives
-DEVICE_SLOWDOWN = 6.0
+DEVICE_AXIS_PARAMETERS = {'backend': 'device', 'homing_velocity': 1e-3,
+                          'homing_range': 2e-3}
 #: The lower axis x carries the upper axis y (as the benchmark's StageSimulation models it):
 #: its slide mass includes y's carried mass, so that the ROS figures compare with the bench.
 X_CARRIES_Y = {'plant.slide_mass': lower_axis_plant(AxisParameters()).slide_mass}
@@ -235,7 +230,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     ap.add_argument('--out', default='demo_out', help='folder for the plots (default demo_out/)')
     ap.add_argument('--backend', choices=('sim', 'device'), default='sim',
                     help='axis backend: sim (default) or device (the emulated I/O device, '
-                         'on its clock)')
+                         'in real time)')
     ap.add_argument('--record', metavar='OUT', help='record a rosbag2 (MCAP) bag to OUT '
                     '(an earlier bag there is replaced) and write its report beside it')
     return ap.parse_args(argv)
@@ -251,7 +246,6 @@ def main(argv=None) -> int:
     bench = bench_figures()
 
     device = args.backend == 'device'
-    slowdown = DEVICE_SLOWDOWN if device else 1.0
     nodes, emulator = node_set(out, device)
     results = {}
     skipped = {}
@@ -273,9 +267,9 @@ def main(argv=None) -> int:
             if not res.success:
                 raise RuntimeError(f'homing failed: {res.message}')
         time.sleep(SETTLE)  # let the freshly started nodes settle (first DDS traffic, JIT)
-        run_regimes(stage, rec, out, slowdown, results, failures)
-        run_move(stage, slowdown, failures)
-        skipped = print_diagnostics(rec, device)
+        run_regimes(stage, rec, out, results, failures)
+        run_move(stage, failures)
+        skipped = print_diagnostics(rec)
     except Exception as exc:  # report, stop the nodes, fail
         failures.append(f'{type(exc).__name__}: {exc}')
         print(f'demo error: {exc}', file=sys.stderr)
@@ -307,12 +301,12 @@ def node_set(out: Path, device: bool):
     """Make the nodes to start (x, y, stage) and, with ``device``, the emulator they drive."""
     emulator = None
     if device:
-        emulator = EmulatorProcess(['--channels', 'x,y', '--pace', 'lockstep', '--clock',
+        emulator = EmulatorProcess(['--channels', 'x,y', '--pace', 'realtime',
                                     '--port', '0', '--initial-position', str(DEVICE_START)])
-        print(f'emulated device on 127.0.0.1:{emulator.port} (lockstep, its ticks on /clock)')
+        print(f'emulated device on 127.0.0.1:{emulator.port} (real time)')
         x_parameters = y_parameters = dict(DEVICE_AXIS_PARAMETERS, **{
             'device.port': emulator.port})
-        stage_parameters = {'use_sim_time': True}
+        stage_parameters = {}
     else:
         x_parameters = dict(AXIS_PARAMETERS, **X_CARRIES_Y)
         y_parameters, stage_parameters = AXIS_PARAMETERS, {}
@@ -322,7 +316,7 @@ def node_set(out: Path, device: bool):
     return nodes, emulator
 
 
-def run_regimes(stage, rec, out: Path, slowdown: float, results: dict, failures: list) -> None:
+def run_regimes(stage, rec, out: Path, results: dict, failures: list) -> None:
     """Run the regime circles through the stage, into ``results`` (pooled) and ``failures``."""
     for scale in REGIMES:
         runs = []
@@ -335,8 +329,7 @@ def run_regimes(stage, rec, out: Path, slowdown: float, results: dict, failures:
                   flush=True)
             rec.start()
             res, message = run_goal(
-                lambda: stage.follow(profile,
-                                     timeout=(regime_duration(scale) + 60.0) * slowdown))
+                lambda: stage.follow(profile, timeout=regime_duration(scale) + 60.0))
             traces = rec.stop()
             switches = {a: int(tr[-1, 4] - tr[0, 4]) if len(tr) else -1
                         for a, tr in traces.items()}
@@ -358,11 +351,11 @@ def run_regimes(stage, rec, out: Path, slowdown: float, results: dict, failures:
                 failures.append(f'{scale} regime: only {len(runs)} run(s) with samples')
 
 
-def run_move(stage, slowdown: float, failures: list) -> None:
+def run_move(stage, failures: list) -> None:
     """Run the point-to-point move through the stage; a failure goes into ``failures``."""
     print(f'point-to-point move to ({fmt_len(MOVE_TARGET[0])}, {fmt_len(MOVE_TARGET[1])}) '
           '...', flush=True)
-    res, message = run_goal(lambda: stage.move_to(*MOVE_TARGET, timeout=60.0 * slowdown))
+    res, message = run_goal(lambda: stage.move_to(*MOVE_TARGET, timeout=60.0))
     if res is None or not res.success:
         failures.append(f'move_to: {message}')
         print(f'  FAILED: {message}')
@@ -371,7 +364,7 @@ def run_move(stage, slowdown: float, failures: list) -> None:
               f'error {fmt_len(res.final_error)}, {res.elapsed:.3f} s')
 
 
-def print_diagnostics(rec, device: bool) -> dict:
+def print_diagnostics(rec) -> dict:
     """Print the stage's and the axes' diagnostics; return the axes' skipped samples."""
     diag = rec.stage_diag
     if diag is not None:
@@ -383,8 +376,7 @@ def print_diagnostics(rec, device: bool) -> dict:
                   f'{kv.get(f"{a} state age median / p99 (ms)", "?")} ms, of the newest '
                   f'state a job step used {kv.get(f"{a} used state age median / p99 (ms)")}'
                   f' ms, samples age {kv.get(f"{a} samples age median / p99 (ms)")} ms, '
-                  f'clock offset {kv.get(f"{a} clock offset (ms)")}'
-                  f'{" ms" if not device else ""}')
+                  f'clock offset {kv.get(f"{a} clock offset (ms)")} ms')
     skipped = {a: d.get('skipped_samples', '?') for a, d in sorted(rec.axis_diag.items())}
     print(f'axis loops: skipped samples {skipped} (a loop more than 1 s behind pauses its '
           'time base; the stage then aborts the job: the axis is off the streamed plan)')
