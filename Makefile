@@ -84,9 +84,10 @@ clean:
 bench-axis: setup
 	source ./env.sh && python tools/bench_axis_nodes.py $(BENCH_ARGS)
 
-# x, y and the stage streaming the mm circle over the emulated I/O device (realtime, 60 s),
-# then the link's fault figures (lockstep, 20 ms watchdog: a Python host cannot hold 2 ms).
+# x, y and the stage streaming the mm circle over the emulated I/O device in real time for
+# 10 minutes (the device closes the loop; BENCH_ARGS='--seconds 60' for a short run), then
+# the stream alone for 30 s (a scripted host, no ROS): its bytes and frames per second.
 .PHONY: bench-device
 bench-device: setup
-	source ./env.sh && python tools/bench_axis_nodes.py --backend device $(BENCH_ARGS) && \
-	  python tools/bench_device_link.py --faults --pace lockstep --watchdog-ms 20
+	source ./env.sh && python tools/bench_axis_nodes.py --backend device --seconds 600 \
+	  $(BENCH_ARGS) && python tools/bench_device_link.py --streaming --seconds 30

@@ -22,13 +22,15 @@ mm-regime circle (``profiles.regime_profile('mm')``, 20 s, 2 mm across) to
 * what the loop processes were granted (scheduling, CPU affinity), and the profiles run.
 
 ``--backend device`` runs the axes on the emulated I/O device instead (one two-channel
-``piezoworm_device_emulator`` as a process, ``--pace realtime`` by default: its ticks on the
-wall clock, as deployed), homes them through the stage first, and adds per axis the link's
-figures from ``/diagnostics``: late commands (as the device counted them), ticks without a
-command (missed ticks and stale samples), per million ticks, and the round trip (median, p99,
-max), the emulator's watchdog trips and its CPU. ``--watchdog`` sets
-``device.watchdog_timeout`` (default 0.02 s: a Python host does not keep the deployed 2 ms
-watchdog fed; docs/benchmarks.md).
+``piezoworm_device_emulator`` as a process) and homes them through the stage first. In
+``--pace realtime`` (the default, as deployed) the axis nodes have the documented defaults of
+``backend: device``: the device closes the loop and the nodes stream setpoints ahead; the
+bench adds per axis the stream's figures from ``/diagnostics`` (batches, lost batches and
+ticks, blocks, resent and missed blocks, the device's underruns and late blocks, the lowest
+buffer level, the clock model's drift), and the emulator's events in the window (underruns,
+link holds, safe states, clock slips, overruns), its lateness and its CPU. ``--pace
+lockstep`` runs the per-tick mode (``device.control: host``) on the emulator's ``/clock``
+with ``--watchdog`` as ``device.watchdog_timeout``.
 
 DDS stays on this machine (piezoworm_ros.ros.network, docs/network.md). Figures on a machine
 shared with other work are pessimistic: the load average is printed with them.
@@ -214,11 +216,11 @@ def node_set(args, device):
         emulator = EmulatorProcess(['--channels', ','.join(AXES), '--pace', args.pace,
                                     '--initial-position', str(DEVICE_START)]
                                    + (['--clock'] if lockstep else []))
-        parameters = dict(DEVICE_AXIS_PARAMETERS, **{
-            'device.port': emulator.port, 'device.watchdog_timeout': args.watchdog,
-            # on the lockstep emulator's /clock: the per-tick mode; in real time it streams
-            'device.control': 'host' if lockstep else 'device', 'use_sim_time': lockstep})
-        stage_parameters = {'use_sim_time': lockstep}
+        parameters = dict(DEVICE_AXIS_PARAMETERS, **{'device.port': emulator.port})
+        if lockstep:   # on the emulator's /clock: the per-tick mode
+            parameters.update({'device.control': 'host', 'use_sim_time': True,
+                               'device.watchdog_timeout': args.watchdog})
+            stage_parameters = {'use_sim_time': True}
     if args.batch_period is not None:
         parameters = dict(parameters, batch_period=args.batch_period)
     # over a realtime device the axes may be in fault from the start (a Python host may not
@@ -286,8 +288,10 @@ def report(args, watch, procs, emulator, window):
             seen = ages[f'{a} {kind}']
             print(f'  ~/{kind:<8} age   median {pct(seen, 50) * 1e3:6.2f} ms, p99 '
                   f'{pct(seen, 99) * 1e3:6.2f} ms, n={len(seen)}')
-        if device:
+        if device and args.pace == 'lockstep':
             print_link_figures(d0, d1)
+        elif device:
+            print_stream_figures(d0, d1, emulator.report(a))
     print('--- total')
     print(f'  control rate      {total_rate:9.1f} samples/s (two axes), '
           f'skipped {total_skipped}')
@@ -301,13 +305,38 @@ def report(args, watch, procs, emulator, window):
     print(f'  CPU of the three nodes together {nodes_cpu:.1f} % of one core')
     if emulator is not None:
         events = emulator.events[window['events0']:]
-        trips = sum(1 for e in events if e['event'] == 'watchdog_trip')
-        print(f'  emulator          {trips} watchdog trips in the window (watchdog '
-              f'{args.watchdog * 1e3:g} ms), pace {args.pace}')
+        kinds = ('watchdog_trip', 'underrun', 'link_hold', 'safe_state', 'clock_slip',
+                 'overrun', 'block_refused')
+        counted = {k: sum(1 for e in events if e['event'] == k) for k in kinds}
+        print(f'  emulator          pace {args.pace}; events in the window: '
+              + ', '.join(f'{k} {n}' for k, n in counted.items()))
+        for e in events:
+            if e['event'] in kinds[:4]:
+                print(f'    {e}')
     ok = sum(1 for s, _ in outcomes if s)
     print(f'  profiles          {len(outcomes)} ended, {ok} succeeded' +
           (f'; failures: {[m for s, m in outcomes if not s]}' if ok < len(outcomes)
            else ''))
+
+
+def print_stream_figures(d0, d1, device_report):
+    """Print the stream's counters over the window (diagnostics) and the channel's report."""
+    def count(key):
+        try:
+            return int(d1.get(f'stream {key}', 0)) - int(d0.get(f'stream {key}', 0))
+        except ValueError:
+            return 0
+    print(f'  stream            {count("batches")} batches, lost {count("lost batches")} '
+          f'({count("lost ticks")} ticks); blocks {count("blocks")}, resent '
+          f'{count("resent blocks")}, missed {count("missed blocks")}, replaced from '
+          f'{count("replaced from")}; device underruns {count("device underruns")}, late '
+          f'blocks {count("device late blocks")}')
+    print(f'  stream            lowest buffer {d1.get("stream buffer min ms", "?")} ms, '
+          f'clock drift {d1.get("stream clock drift ppm", "?")} ppm, restarts '
+          f'{d1.get("stream clock restarts", "?")}; emulator channel: '
+          f'max lateness {device_report.get("max_lateness_ms")} ms, clock slip '
+          f'{device_report.get("clock_slip_ms")} ms (since start), state '
+          f'{device_report.get("stream_state")}')
 
 
 def print_link_figures(d0, d1):
