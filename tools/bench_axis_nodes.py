@@ -241,6 +241,8 @@ def measure(args, stage, procs, emulator):
     time.sleep(1.0)                      # the first profile is under way
     ages_proc = subprocess.Popen([sys.executable, __file__, '--ages', str(args.seconds)],
                                  stdout=subprocess.PIPE, text=True)
+    # the bench's own processes load the machine too: measured, not counted as the nodes'
+    procs['bench driver'], procs['age subscriber'] = os.getpid(), ages_proc.pid
     cpu0 = {name: cpu_seconds(pid) for name, pid in procs.items()}
     t0 = time.monotonic()
     time.sleep(args.seconds)
@@ -301,7 +303,8 @@ def report(args, watch, procs, emulator, window):
         if cpu0[name] is not None and cpu1[name] is not None:
             cpu[name] = 100.0 * (cpu1[name] - cpu0[name]) / elapsed
     print('  CPU (% of one core) ' + ', '.join(f'{n} {v:.1f}' for n, v in cpu.items()))
-    nodes_cpu = sum(v for n, v in cpu.items() if n != 'emulator')
+    nodes_cpu = sum(v for n, v in cpu.items()
+                    if n not in ('emulator', 'bench driver', 'age subscriber'))
     print(f'  CPU of the three nodes together {nodes_cpu:.1f} % of one core')
     if emulator is not None:
         events = emulator.events[window['events0']:]
