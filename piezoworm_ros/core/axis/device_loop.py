@@ -74,10 +74,10 @@ OFFSET_WINDOW = 0.5
 #: as it was (offset and rate): the chunks of a stream are mapped alike, so that a step or
 #: a refit of the model (an emulator's clock slip, a new drift) opens no jump at a join,
 #: where a plan at the speed limit has nothing to spare. Fast (a 30 ms slip is taken back
-#: in the 0.12 s of hold between two of the stage's jobs), yet below 1 s/s, so that stamps
-#: never go back. The settling is well past the publishing of a profile's last samples (a
-#: batch after their tick) and the arrival of a command mapped in the node's thread (a
-#: batch or two)
+#: within one of the 0.2-0.4 s holds between two of the stage's jobs), yet below 1 s/s, so
+#: that stamps never go back. The settling is well past the publishing of a profile's last
+#: samples (a batch after their tick) and the arrival of a command mapped in the node's
+#: thread (a batch or two)
 HOLD_SLEW = 0.25
 HOLD_SETTLE = 0.1
 
