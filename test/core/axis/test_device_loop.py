@@ -287,6 +287,16 @@ def test_the_stream_keeps_the_lookahead_queued_and_stamps_on_the_device_grid():
     assert loop.stats().samples == loop.samples.end_index
 
 
+def assert_setpoints_follow(loop, block, times, positions, n):
+    """Assert that ``n`` of the block's setpoints from ``times[0]`` are the trajectory's."""
+    profile = streamed_trajectory(times, positions, LoopLimits(), 'x')
+    index_t0 = int(round(times[0] / TS)) - loop._tick_base
+    inside = slice(index_t0, index_t0 + n)
+    expected = profile.sample((loop._tick_base + np.arange(len(block)))[inside] * TS)[0]
+    np.testing.assert_allclose(block.setpoint[inside], expected, atol=1e-12)
+    return inside
+
+
 def test_a_move_is_planned_here_streamed_and_settled_on_the_devices_readings():
     loop, device, _ = make()
     serve(loop, 0.05)
@@ -311,11 +321,7 @@ def test_a_streamed_trajectory_reaches_the_device_tick_for_tick():
     block = loop.samples.read_since(0)
     ticks = device.loop.samples.read_since(0)
     # the device followed exactly what the host sampled, on the same ticks
-    profile = streamed_trajectory(times, positions, LoopLimits(), 'x')
-    index_t0 = int(round(t0 / TS)) - loop._tick_base
-    inside = slice(index_t0, index_t0 + 2900)
-    expected = profile.sample((loop._tick_base + np.arange(len(block)))[inside] * TS)[0]
-    np.testing.assert_allclose(block.setpoint[inside], expected, atol=1e-12)
+    inside = assert_setpoints_follow(loop, block, times, positions, 2900)
     assert np.max(np.abs(block.error[inside])) < 1e-6
     assert len(ticks) >= len(block)
     assert device.counts['late'] == 0 and loop.counters.replaced_from == 1   # the splice
@@ -335,11 +341,7 @@ def test_chunks_that_begin_beyond_the_stream_are_appended_never_sent_twice():
     firsts = [b.first_tick for b in device.sent]
     assert len(firsts) == len(set(firsts))   # every tick went once
     block = loop.samples.read_since(0)
-    profile = streamed_trajectory(times, positions, LoopLimits(), 'x')
-    index_t0 = int(round(t0 / TS)) - loop._tick_base
-    inside = slice(index_t0, index_t0 + 6000)
-    expected = profile.sample((loop._tick_base + np.arange(len(block)))[inside] * TS)[0]
-    np.testing.assert_allclose(block.setpoint[inside], expected, atol=1e-12)
+    assert_setpoints_follow(loop, block, times, positions, 6000)
     assert device.counts['late'] == 0 and device.refused == 0
 
 
@@ -398,11 +400,7 @@ def test_a_splice_the_device_passed_unapplied_is_streamed_again_from_the_margin(
     assert not loop.snapshot().fault
     # the device played the whole trajectory, spliced again while it still held
     block = loop.samples.read_since(0)
-    profile = streamed_trajectory(times, positions, LoopLimits(), 'x')
-    index_t0 = int(round(t0 / TS)) - loop._tick_base
-    inside = slice(index_t0, index_t0 + 2900)
-    expected = profile.sample((loop._tick_base + np.arange(len(block)))[inside] * TS)[0]
-    np.testing.assert_allclose(block.setpoint[inside], expected, atol=1e-12)
+    assert_setpoints_follow(loop, block, times, positions, 2900)
     # the next splice lands further ahead; after a quiet while the margin comes back
     assert loop.margin_ticks == 2 * loop.base_margin_ticks
     serve(loop, MARGIN_DECAY + 0.1)
