@@ -160,7 +160,8 @@ class ClockModel:
             slope, icpt = np.polyfit(xs, rs, 1)
             # then through the windows at or below the median residual: the least delayed
             # half, so that stretches a busy host received late tilt the line less
-            low = rs - (slope * xs + icpt) <= np.median(rs - (slope * xs + icpt))
+            residual = rs - (slope * xs + icpt)
+            low = residual <= np.median(residual)
             if np.count_nonzero(low) >= 3 and np.ptp(xs[low]) > 0.0:
                 slope = np.polyfit(xs[low], rs[low], 1)[0]
             drift = min(max(float(slope), -MAX_DRIFT), MAX_DRIFT)
