@@ -1,5 +1,7 @@
 """
-Serialized messages read from their CDR bytes: the counts first, then the fields a node uses.
+Serialized messages read from and written as their CDR bytes, for the topics that carry many.
+
+Read: the counts first, then the fields a node uses.
 
 A subscription taken raw hands its callback the message as it came on the wire. Decoding a
 ``nav_msgs/Path`` of many poses into Python objects takes seconds, so a node checks the count
@@ -7,8 +9,11 @@ here first (a few fields, whatever the size) and decodes only a message it will 
 decodes it here, in Python: rclpy's decoder is one C call that holds the interpreter lock for
 the whole message (a large one would stall every other thread of the node), where this reader
 lets the others run between its steps.
+Written: a node that publishes hundreds of messages a second hands rclpy the bytes, which it
+sends as they are; building a message object and converting it costs several times more.
 Plain CDR (XCDR1, what rmw_fastrtps sends): a 4-byte encapsulation header whose second byte
-is odd for little endian, then each field aligned to its size from the end of the header.
+is odd for little endian, then each field aligned to its size from the end of the header
+(padding bytes are never read; an empty sequence has no alignment of its elements).
 """
 
 from __future__ import annotations
@@ -16,7 +21,16 @@ from __future__ import annotations
 import struct
 from types import SimpleNamespace
 
-__all__ = ['path_points', 'path_pose_count', 'read_joint_trajectory', 'trajectory_counts']
+import numpy as np
+
+__all__ = ['axis_samples_bytes', 'axis_state_bytes', 'joint_state_bytes',
+           'joint_trajectory_bytes', 'path_points', 'path_pose_count', 'read_axis_samples',
+           'read_axis_state', 'read_joint_trajectory', 'trajectory_counts']
+
+#: the encapsulation header of a little-endian plain-CDR message
+_LITTLE_ENDIAN = b'\x00\x01\x00\x00'
+_PAD = bytes(8)
+_NS = 1_000_000_000
 
 
 class _Reader:
@@ -42,6 +56,42 @@ class _Reader:
         (value,) = struct.unpack_from(self._order + 'i', self._data, self._at)
         self._at += 4
         return value
+
+    def uint8(self) -> int:
+        """Read the next 8-bit unsigned field (also a bool)."""
+        if self._at >= len(self._data):
+            raise ValueError('the CDR message ends inside a field')
+        value = self._data[self._at]
+        self._at += 1
+        return value
+
+    def uint64(self) -> int:
+        """Read the next 64-bit unsigned field."""
+        self._at = (self._at + 7) & ~7
+        (value,) = struct.unpack_from(self._order + 'Q', self._data, self._at)
+        self._at += 8
+        return value
+
+    def float64_array(self) -> np.ndarray:
+        """Read a sequence of 64-bit floats as a read-only numpy view of the message."""
+        n = self.uint32()
+        if n == 0:
+            return np.empty(0)
+        self._at = (self._at + 7) & ~7
+        if self._at + 8 * n > len(self._data):
+            raise ValueError('the CDR message ends inside a sequence')
+        values = np.frombuffer(self._data, dtype=self._order + 'f8', count=n, offset=self._at)
+        self._at += 8 * n
+        return values
+
+    def uint8_array(self) -> np.ndarray:
+        """Read a sequence of 8-bit unsigned integers as a read-only numpy view."""
+        n = self.uint32()
+        if self._at + n > len(self._data):
+            raise ValueError('the CDR message ends inside a sequence')
+        values = np.frombuffer(self._data, dtype=np.uint8, count=n, offset=self._at)
+        self._at += n
+        return values
 
     def float64s(self, n: int) -> tuple[float, ...]:
         """Read ``n`` consecutive 64-bit floats."""
@@ -158,3 +208,202 @@ def read_joint_trajectory(data: bytes) -> SimpleNamespace:
                                joint_names=names, points=points)
     except (struct.error, UnicodeDecodeError):
         raise ValueError('the CDR message is truncated or malformed') from None
+
+
+# ---------------------------------------------------------------------------- written
+class _Writer:
+    """Writes one little-endian plain-CDR message."""
+
+    __slots__ = ('buf',)
+
+    def __init__(self) -> None:
+        self.buf = bytearray(_LITTLE_ENDIAN)
+
+    def _align(self, size: int) -> None:
+        pad = -(len(self.buf) - 4) % size
+        if pad:
+            self.buf += _PAD[:pad]
+
+    def pack(self, size: int, fmt: str, *values) -> None:
+        """Append ``values`` packed by ``fmt`` (little endian), aligned to ``size`` bytes."""
+        self._align(size)
+        self.buf += struct.pack(fmt, *values)
+
+    def stamp(self, nanoseconds: int) -> None:
+        """Append a ``builtin_interfaces/Time`` of an integer count of nanoseconds."""
+        self.pack(4, '<iI', *divmod(int(nanoseconds), _NS))
+
+    def string(self, text: str) -> None:
+        data = text.encode('utf-8')
+        self.pack(4, '<I', len(data) + 1)   # with its terminating NUL
+        self.buf += data
+        self.buf += b'\x00'
+
+    def header(self, stamp_ns: int, frame_id: str) -> None:
+        """Append a ``std_msgs/Header``."""
+        self.stamp(stamp_ns)
+        self.string(frame_id)
+
+    def float64_sequence(self, values) -> None:
+        data = np.ascontiguousarray(values, dtype='<f8')
+        self.pack(4, '<I', data.size)
+        if data.size:
+            self._align(8)
+            self.buf += data.tobytes()
+
+    def uint8_sequence(self, values) -> None:
+        data = np.ascontiguousarray(values, dtype=np.uint8)
+        self.pack(4, '<I', data.size)
+        self.buf += data.tobytes()
+
+    def message(self) -> bytes:
+        """Return the message written."""
+        return bytes(self.buf)
+
+
+def axis_state_bytes(stamp_ns: int, axis: str, position: float, setpoint: float,
+                     error: float, velocity: float, extender_signal: float,
+                     clamp_signal: float, engaged_clamp: int, switch_count: int, mode: int,
+                     fault: str, homed: bool, stop_stamp: tuple[int, int]) -> bytes:
+    """
+    Return a ``piezoworm_interfaces/AxisState`` as CDR bytes (``header.frame_id`` = ``axis``).
+
+    ``stamp_ns`` is the header stamp in nanoseconds, ``stop_stamp`` (sec, nanosec).
+    """
+    w = _Writer()
+    w.header(stamp_ns, axis)
+    w.string(axis)
+    w.pack(8, '<6dB', position, setpoint, error, velocity, extender_signal, clamp_signal,
+           engaged_clamp)
+    w.pack(4, '<IB', switch_count, mode)
+    w.string(fault)
+    w.pack(1, '<?', homed)
+    w.pack(4, '<iI', *stop_stamp)
+    return w.message()
+
+
+def joint_state_bytes(stamp_ns: int, name: str, position: float, velocity: float) -> bytes:
+    """Return a one-joint ``sensor_msgs/JointState`` (no effort, no frame) as CDR bytes."""
+    w = _Writer()
+    w.header(stamp_ns, '')
+    w.pack(4, '<I', 1)
+    w.string(name)
+    w.pack(4, '<I', 1)
+    w.pack(8, '<d', position)
+    w.pack(4, '<I', 1)
+    w.pack(8, '<d', velocity)
+    w.pack(4, '<I', 0)
+    return w.message()
+
+
+def axis_samples_bytes(stamp_ns: int, axis: str, first_sample_ns: int, sample_period: float,
+                       first_index: int, gap: int, mode: int, homed: bool, switch_count: int,
+                       position, setpoint, error, extender_signal, clamp_signal,
+                       engaged_clamp) -> bytes:
+    """Return a ``piezoworm_interfaces/AxisSamples`` as CDR bytes (``frame_id`` = ``axis``)."""
+    w = _Writer()
+    w.header(stamp_ns, axis)
+    w.string(axis)
+    w.stamp(first_sample_ns)
+    w.pack(8, '<dQIB?', sample_period, first_index, gap, mode, homed)
+    w.pack(4, '<I', switch_count)
+    for values in (position, setpoint, error, extender_signal, clamp_signal):
+        w.float64_sequence(values)
+    w.uint8_sequence(engaged_clamp)
+    return w.message()
+
+
+#: a one-position trajectory point whose count starts 4 bytes past an 8-byte boundary (its
+#: position then needs no padding, and the next point starts the same way): positions (1),
+#: position, velocities, accelerations, effort (none), time_from_start
+_POINT = np.dtype([('count', '<u4'), ('position', '<f8'), ('empty', '<u4', (3,)),
+                   ('sec', '<i4'), ('nanosec', '<u4')])
+
+
+def joint_trajectory_bytes(stamp_ns: int, frame_id: str, joint: str, positions,
+                           offsets_ns) -> bytes:
+    """
+    Return a one-joint ``trajectory_msgs/JointTrajectory`` as CDR bytes.
+
+    Point k has the one position ``positions[k]`` (no velocities, accelerations or efforts)
+    at ``time_from_start`` ``offsets_ns[k]`` nanoseconds.
+    """
+    positions = np.asarray(positions, dtype=float)
+    sec, nanosec = np.divmod(np.asarray(offsets_ns, dtype=np.int64), _NS)
+    w = _Writer()
+    w.header(stamp_ns, frame_id)
+    w.pack(4, '<I', 1)
+    w.string(joint)
+    w.pack(4, '<I', len(positions))
+    start = 0
+    if len(positions) and (len(w.buf) - 4) % 8 == 0:   # the first point's position is padded
+        w.pack(4, '<I', 1)
+        w.pack(8, '<dIIIiI', positions[0], 0, 0, 0, sec[0], nanosec[0])
+        start = 1
+    points = np.zeros(len(positions) - start, dtype=_POINT)
+    points['count'] = 1
+    points['position'] = positions[start:]
+    points['sec'], points['nanosec'] = sec[start:], nanosec[start:]
+    w.buf += points.tobytes()
+    return w.message()
+
+
+# ----------------------------------------------------------------------- read, axes
+def read_axis_state(data: bytes) -> SimpleNamespace:
+    """
+    Return a serialized ``piezoworm_interfaces/AxisState`` as plain Python values.
+
+    The message's attribute names, with ``header.stamp`` and ``stop_stamp`` as (sec,
+    nanosec) namespaces. ValueError if truncated or malformed.
+    """
+    reader = _Reader(data)
+    try:
+        stamp = reader.stamp()
+        frame_id = reader.string()
+        axis = reader.string()
+        position, setpoint, error, velocity, extender, clamp = reader.float64s(6)
+        engaged = reader.uint8()
+        switch_count = reader.uint32()
+        mode = reader.uint8()
+        fault = reader.string()
+        homed = bool(reader.uint8())
+        stop_stamp = reader.stamp()
+    except (struct.error, UnicodeDecodeError):
+        raise ValueError('the CDR message is truncated or malformed') from None
+    return SimpleNamespace(header=SimpleNamespace(stamp=stamp, frame_id=frame_id), axis=axis,
+                           position=position, setpoint=setpoint, error=error,
+                           velocity=velocity, extender_signal=extender, clamp_signal=clamp,
+                           engaged_clamp=engaged, switch_count=switch_count, mode=mode,
+                           fault=fault, homed=homed, stop_stamp=stop_stamp)
+
+
+def read_axis_samples(data: bytes, arrays: bool = True) -> SimpleNamespace:
+    """
+    Return a serialized ``piezoworm_interfaces/AxisSamples`` as plain Python values.
+
+    The arrays (read-only numpy views of ``data``) only with ``arrays``; without, the
+    fields before them. ValueError if truncated or malformed.
+    """
+    reader = _Reader(data)
+    try:
+        stamp = reader.stamp()
+        frame_id = reader.string()
+        axis = reader.string()
+        first = reader.stamp()
+        (period,) = reader.float64s(1)
+        first_index = reader.uint64()
+        gap = reader.uint32()
+        mode = reader.uint8()
+        homed = bool(reader.uint8())
+        switch_count = reader.uint32()
+        out = SimpleNamespace(header=SimpleNamespace(stamp=stamp, frame_id=frame_id),
+                              axis=axis, first_sample_time=first, sample_period=period,
+                              first_index=first_index, gap=gap, mode=mode, homed=homed,
+                              switch_count=switch_count)
+        if arrays:
+            for name in ('position', 'setpoint', 'error', 'extender_signal', 'clamp_signal'):
+                setattr(out, name, reader.float64_array())
+            out.engaged_clamp = reader.uint8_array()
+    except (struct.error, UnicodeDecodeError):
+        raise ValueError('the CDR message is truncated or malformed') from None
+    return out

@@ -1,18 +1,25 @@
 """
-The counts read from a message's CDR bytes match the message; a malformed stamp is refused.
+The fields read from a message's CDR bytes match the message; a malformed stamp is refused.
 
 Serialized by rclpy itself, with frame ids and joint names of every length modulo 4 (the
-alignment the reader has to get right).
+alignment the reader has to get right); the messages written as bytes are read by rclpy.
 """
 from builtin_interfaces.msg import Duration, Time
 from geometry_msgs.msg import PoseStamped
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from nav_msgs.msg import Path
+import numpy as np
 from numpy.testing import assert_array_equal
-from piezoworm_ros.ros.cdr import (path_points, path_pose_count, read_joint_trajectory,
+from piezoworm_interfaces.msg import AxisSamples, AxisState
+from piezoworm_ros.ros.cdr import (axis_samples_bytes, axis_state_bytes, joint_state_bytes,
+                                   joint_trajectory_bytes, path_points, path_pose_count,
+                                   read_axis_samples, read_axis_state, read_joint_trajectory,
                                    trajectory_counts)
 from piezoworm_ros.ros.stamps import checked_seconds
 import pytest
-from rclpy.serialization import serialize_message
+from rclpy.serialization import deserialize_message, serialize_message
+from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 pytestmark = pytest.mark.unit
@@ -91,3 +98,95 @@ def test_a_truncated_message_is_refused_by_the_field_readers_or_read_whole():
             except ValueError:
                 refused += 1
         assert refused >= 40, refused
+
+
+# ---------------------------------------------------------------------------- written
+_names = st.text(alphabet='xyzé_0', max_size=6)
+_floats = st.floats(allow_nan=False, width=64)
+_stamps = st.integers(min_value=0, max_value=(2**31 - 1) * 10**9)
+
+
+@settings(max_examples=60, deadline=None)
+@given(stamp=_stamps, axis=_names, values=st.lists(_floats, min_size=6, max_size=6),
+       engaged=st.integers(0, 2), switches=st.integers(0, 2**32 - 1), mode=st.integers(0, 4),
+       fault=_names, homed=st.booleans(), stop=st.tuples(st.integers(0, 2**31 - 1),
+                                                         st.integers(0, 10**9 - 1)))
+def test_an_axis_state_written_as_bytes_is_the_message_rclpy_reads(
+        stamp, axis, values, engaged, switches, mode, fault, homed, stop):
+    data = axis_state_bytes(stamp, axis, *values, engaged, switches, mode, fault, homed, stop)
+    msg = deserialize_message(data, AxisState)
+    assert (msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec, msg.header.frame_id,
+            msg.axis) == (stamp, axis, axis)
+    assert [msg.position, msg.setpoint, msg.error, msg.velocity, msg.extender_signal,
+            msg.clamp_signal] == values
+    assert (msg.engaged_clamp, msg.switch_count, msg.mode, msg.fault, msg.homed,
+            (msg.stop_stamp.sec, msg.stop_stamp.nanosec)) == (engaged, switches, mode, fault,
+                                                              homed, stop)
+    read = read_axis_state(serialize_message(msg))   # and read back from rclpy's bytes
+    assert (read.header.stamp.sec, read.header.stamp.nanosec) == divmod(stamp, 10**9)
+    assert (read.axis, read.position, read.setpoint, read.mode, read.fault, read.homed) == (
+        axis, values[0], values[1], mode, fault, homed)
+    assert (read.stop_stamp.sec, read.stop_stamp.nanosec) == stop
+
+
+@settings(max_examples=40, deadline=None)
+@given(stamp=_stamps, name=_names, position=_floats, velocity=_floats)
+def test_a_joint_state_written_as_bytes_is_the_message_rclpy_reads(stamp, name, position,
+                                                                   velocity):
+    msg = deserialize_message(joint_state_bytes(stamp, name, position, velocity), JointState)
+    assert (msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec, msg.header.frame_id,
+            list(msg.name), list(msg.position), list(msg.velocity), list(msg.effort)) == (
+        stamp, '', [name], [position], [velocity], [])
+
+
+@settings(max_examples=40, deadline=None)
+@given(axis=_names, n=st.integers(0, 9), first_index=st.integers(0, 2**64 - 1),
+       gap=st.integers(0, 2**32 - 1), homed=st.booleans(), data=st.data())
+def test_axis_samples_written_as_bytes_are_the_message_rclpy_reads_and_read_back(
+        axis, n, first_index, gap, homed, data):
+    arrays = [np.array(data.draw(st.lists(_floats, min_size=n, max_size=n)))
+              for _ in range(5)]
+    engaged = np.arange(n, dtype=np.uint8) % 3
+    raw = axis_samples_bytes(7 * 10**9 + 5, axis, 6 * 10**9 + 9, 1e-4, first_index, gap, 3,
+                             homed, 11, *arrays, engaged)
+    msg = deserialize_message(raw, AxisSamples)
+    assert (msg.header.frame_id, msg.axis, msg.first_sample_time.nanosec, msg.sample_period,
+            msg.first_index, msg.gap, msg.mode, msg.homed, msg.switch_count) == (
+        axis, axis, 9, 1e-4, first_index, gap, 3, homed, 11)
+    for name, values in zip(('position', 'setpoint', 'error', 'extender_signal',
+                             'clamp_signal'), arrays):
+        assert_array_equal(np.array(getattr(msg, name)), values)
+    assert_array_equal(np.array(msg.engaged_clamp, dtype=np.uint8), engaged)
+    for source in (raw, serialize_message(msg)):
+        read = read_axis_samples(source)
+        assert (read.first_index, read.gap, read.homed, read.header.stamp.nanosec) == (
+            first_index, gap, homed, 5)
+        assert_array_equal(read.error, arrays[2])
+        assert_array_equal(read.engaged_clamp, engaged)
+        head = read_axis_samples(source, arrays=False)
+        assert head.gap == gap and not hasattr(head, 'error')
+
+
+@pytest.mark.parametrize('frame_id', ['', 'a', 'ab', 'abc', 'stage'])
+@pytest.mark.parametrize('n', [0, 1, 2, 51])
+def test_a_trajectory_written_as_bytes_is_the_message_rclpy_reads(frame_id, n):
+    positions = 1e-3 * np.sin(np.arange(n))
+    offsets = np.arange(n, dtype=np.int64) * 1_700_000_003
+    raw = joint_trajectory_bytes(1798 * 10**6 * 10**9 + 11, frame_id, 'x', positions, offsets)
+    msg = deserialize_message(raw, JointTrajectory)
+    assert (msg.header.stamp.sec, msg.header.stamp.nanosec, msg.header.frame_id,
+            list(msg.joint_names), len(msg.points)) == (1798 * 10**6, 11, frame_id, ['x'], n)
+    for k, point in enumerate(msg.points):
+        assert list(point.positions) == [positions[k]]
+        assert not (point.velocities or point.accelerations or point.effort)
+        assert point.time_from_start.sec * 10**9 + point.time_from_start.nanosec == offsets[k]
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.binary(max_size=200))
+def test_the_axis_readers_refuse_malformed_bytes_with_a_value_error_only(data):
+    for read in (read_axis_state, read_axis_samples):
+        try:
+            read(b'\x00\x01\x00\x00' + data)
+        except ValueError:
+            pass
