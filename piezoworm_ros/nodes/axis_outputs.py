@@ -11,7 +11,6 @@ from a 1 Hz timer of the node.
 
 from __future__ import annotations
 
-import array
 from dataclasses import replace
 import threading
 import time
@@ -19,14 +18,13 @@ from typing import TYPE_CHECKING
 
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-import numpy as np
 from piezoworm_interfaces.msg import AxisSamples, AxisState
 from piezoworm_ros.core.axis.interface import (IDLE_AFTER, MODE_DISABLED, MODE_FAULT, MODE_HOLDING,
                                                MODE_NAMES)
 from piezoworm_ros.core.axis.loop import Snapshot
 from piezoworm_ros.core.axis.loop_process import RemoteLoop
 from piezoworm_ros.core.errors import PiezowormError
-from piezoworm_ros.ros.stamps import time_from_ns
+from piezoworm_ros.ros import cdr
 import rclpy
 from sensor_msgs.msg import JointState
 
@@ -45,20 +43,6 @@ JOIN_TIMEOUT = 1.0
 def _period(rate_hz: float) -> float:
     """Return the period of a rate, s (0 for a rate of 0: off)."""
     return 1.0 / float(rate_hz) if rate_hz > 0.0 else 0.0
-
-
-def _doubles(values) -> array.array:
-    """Wrap a float64 array as the ``array.array('d')`` a message's float64[] field takes as is."""
-    out = array.array('d')
-    out.frombytes(np.ascontiguousarray(values, dtype=np.float64).tobytes())
-    return out
-
-
-def _bytes(values) -> array.array:
-    """Wrap a uint8 array as the ``array.array('B')`` of a message's uint8[] field."""
-    out = array.array('B')
-    out.frombytes(np.ascontiguousarray(values, dtype=np.uint8).tobytes())
-    return out
 
 
 class AxisOutputs:
@@ -193,24 +177,20 @@ class AxisOutputs:
         if ring is None or ring.end_index == 0:
             # no control sample yet (configured, not yet active): the state is of now, not
             # of a sample on a time base that does not exist yet (it read as 1970)
-            stamp = node.get_clock().now().to_msg()
+            stamp_ns = node.get_clock().now().nanoseconds
         else:
-            stamp = time_from_ns(node.loop.time_ns(s.index))
+            stamp_ns = node.loop.time_ns(s.index)
         pending = self._pending_stop
         if pending is not None and s.index >= pending[1]:
             self._stop_stamp, self._pending_stop = pending[0], None
-        msg = AxisState(axis=self.axis, position=s.position, setpoint=s.setpoint,
-                        error=s.error, velocity=s.velocity,
-                        extender_signal=s.extender_signal, clamp_signal=s.clamp_signal,
-                        engaged_clamp=s.engaged_clamp, switch_count=s.switch_count,
-                        mode=s.mode, fault=s.fault, homed=s.homed,
-                        stop_stamp=self._stop_stamp)
-        msg.header.stamp = stamp
-        msg.header.frame_id = self.axis
-        self._state_pub.publish(msg)
-        js = JointState(name=[self.axis], position=[s.position], velocity=[s.velocity])
-        js.header.stamp = stamp
-        self._joint_pub.publish(js)
+        stop = self._stop_stamp
+        # as bytes: hundreds a second, and a message object costs several times more
+        self._state_pub.publish(cdr.axis_state_bytes(
+            stamp_ns, self.axis, s.position, s.setpoint, s.error, s.velocity,
+            s.extender_signal, s.clamp_signal, s.engaged_clamp, s.switch_count, s.mode,
+            s.fault, s.homed, (stop.sec, stop.nanosec)))
+        self._joint_pub.publish(cdr.joint_state_bytes(stamp_ns, self.axis, s.position,
+                                                      s.velocity))
         self._published_rest = (s.mode, s.fault, s.homed)
         return s.mode
 
@@ -244,18 +224,12 @@ class AxisOutputs:
             if n == 0:
                 return
             last = block.first_index + n - 1
-            msg = AxisSamples(
-                axis=self.axis, sample_period=ring.sample_period,
-                first_index=block.first_index, gap=block.gap, mode=int(block.mode[-1]),
-                homed=self._axis_homed(), switch_count=int(block.switch_count[-1]),
-                position=_doubles(block.position), setpoint=_doubles(block.setpoint),
-                error=_doubles(block.error), extender_signal=_doubles(block.extender_signal),
-                clamp_signal=_doubles(block.clamp_signal),
-                engaged_clamp=_bytes(block.engaged_clamp))
-            msg.first_sample_time = time_from_ns(ring.time_ns(block.first_index))
-            msg.header.stamp = time_from_ns(ring.time_ns(last))
-            msg.header.frame_id = self.axis
-            self._samples_pub.publish(msg)
+            self._samples_pub.publish(cdr.axis_samples_bytes(
+                ring.time_ns(last), self.axis, ring.time_ns(block.first_index),
+                ring.sample_period, block.first_index, block.gap, int(block.mode[-1]),
+                self._axis_homed(), int(block.switch_count[-1]), block.position,
+                block.setpoint, block.error, block.extender_signal, block.clamp_signal,
+                block.engaged_clamp))
             self._samples_next = last + 1
             self.samples_gaps += block.gap
             if n < per_message:

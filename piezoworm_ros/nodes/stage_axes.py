@@ -14,6 +14,7 @@ from __future__ import annotations
 from collections import deque
 from dataclasses import dataclass, field
 import math
+from types import SimpleNamespace
 from typing import Callable, Sequence
 
 import numpy as np
@@ -21,12 +22,13 @@ from piezoworm_interfaces.msg import AxisSamples, AxisState
 from piezoworm_ros.core.axis.interface import MODE_DISABLED, MODE_HOLDING
 from piezoworm_ros.core.stage.admission import AXIS_LIMITS, limit_problem
 from piezoworm_ros.core.stage.job import axis_problem, AxisView, SampleBlock, SendChunk
-from piezoworm_ros.ros.stamps import now_s, seconds, to_duration, to_time
+from piezoworm_ros.ros import cdr
+from piezoworm_ros.ros.stamps import now_s, seconds, split_ns, to_time
 from rcl_interfaces.msg import ParameterType
 from rclpy.node import Node
 from rclpy.parameter_client import AsyncParameterClient
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
-from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
+from trajectory_msgs.msg import JointTrajectory
 
 AGE_WINDOW = 1000          # receipts kept per axis for the age and clock-offset figures
 OFFSET_WINDOW = 1.0        # s of receipts over which the clock offset is taken (least age)
@@ -69,10 +71,12 @@ class StageAxes:
 
     ``on_state(index, msg)`` is the node's callback for an axis state (it hands the state to
     :meth:`take_state`); samples are kept for the job only while ``keep_samples()`` says so.
+    Both are taken raw; a state is handed on as :func:`~piezoworm_ros.ros.cdr.read_axis_state`
+    reads it (the message's attribute names).
     """
 
     def __init__(self, node: Node, axes: Sequence[str], reliable: QoSProfile, *,
-                 on_state: Callable[[int, AxisState], None],
+                 on_state: Callable[[int, SimpleNamespace], None],
                  keep_samples: Callable[[], bool]) -> None:
         self._node = node
         self.axes = list(axes)
@@ -89,11 +93,14 @@ class StageAxes:
                            history=HistoryPolicy.KEEP_LAST)
         self._traj_pub = [node.create_publisher(JointTrajectory, f'/{a}/trajectory', reliable)
                           for a in self.axes]
+        # taken raw and read here: hundreds a second, of which the stage uses a few fields
         for i, a in enumerate(self.axes):
             node.create_subscription(AxisState, f'/{a}/state',
-                                     lambda msg, i=i: on_state(i, msg), latest)
+                                     lambda data, i=i: on_state(i, cdr.read_axis_state(data)),
+                                     latest, raw=True)
             node.create_subscription(AxisSamples, f'/{a}/samples',
-                                     lambda msg, i=i: self._on_samples(i, msg), every)
+                                     lambda data, i=i: self._on_samples(i, data), every,
+                                     raw=True)
         self._param_clients = [AsyncParameterClient(node, a) for a in self.axes]
 
     def _p(self, name: str):
@@ -101,7 +108,7 @@ class StageAxes:
 
     # ------------------------------------------------------------------ in
 
-    def take_state(self, index: int, msg: AxisState) -> tuple[float, bool] | None:
+    def take_state(self, index: int, msg: SimpleNamespace) -> tuple[float, bool] | None:
         """
         Take an axis state; ask the axis' limits if not yet asked.
 
@@ -122,13 +129,15 @@ class StageAxes:
             self._ask_limits(index)
         return now, changed
 
-    def _on_samples(self, index: int, msg: AxisSamples) -> None:
+    def _on_samples(self, index: int, data: bytes) -> None:
         link = self.links[index]
+        keep = self._keep_samples()
+        msg = cdr.read_axis_samples(data, arrays=keep)   # the arrays only for a job
         link.sample_ages.append(now_s(self._node) - seconds(msg.header.stamp))
         link.sample_gaps += msg.gap
-        if self._keep_samples():
+        if keep:
             link.samples.append(SampleBlock(seconds(msg.first_sample_time), msg.sample_period,
-                                            np.asarray(msg.error, dtype=float)))
+                                            msg.error))
 
     def _ask_limits(self, index: int) -> None:
         """
@@ -232,16 +241,15 @@ class StageAxes:
 
     def send_chunk(self, chunk: SendChunk) -> None:
         """Publish a job's chunk: one trajectory per axis, stamped at its first point."""
-        stamp = float(chunk.times[0])
-        offsets = [to_duration(t - stamp) for t in chunk.times]
+        times = np.asarray(chunk.times, dtype=float)
+        sec, nanosec = split_ns(float(times[0]))
+        # differences of nearby doubles are exact: each offset is rounded once, to 1 ns
+        offsets = np.rint((times - times[0]) * 1e9).astype(np.int64)
         for i, publisher in enumerate(self._traj_pub):
-            msg = JointTrajectory()
-            msg.header.stamp = to_time(stamp)
-            msg.header.frame_id = 'stage'
-            msg.joint_names = [self.axes[i]]
-            msg.points = [JointTrajectoryPoint(positions=[float(p)], time_from_start=d)
-                          for p, d in zip(chunk.positions[i], offsets)]
-            publisher.publish(msg)
+            # as bytes: a message object of its points costs more than ten times as much
+            publisher.publish(cdr.joint_trajectory_bytes(sec * 1_000_000_000 + nanosec, 'stage',
+                                                         self.axes[i], chunk.positions[i],
+                                                         offsets))
         self.chunks_sent += 1
 
     def stop(self, axes) -> None:

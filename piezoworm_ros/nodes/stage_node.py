@@ -55,10 +55,10 @@ import queue
 import signal
 import sys
 import time
+from types import SimpleNamespace
 
 from nav_msgs.msg import Path
 from piezoworm_interfaces.action import FollowProfile, Home, MoveStage
-from piezoworm_interfaces.msg import AxisState
 from piezoworm_ros.core.axis.interface import CHUNK_QUEUE_DEPTH
 from piezoworm_ros.core.errors import ParameterError
 from piezoworm_ros.core.parameters import jerk_limit
@@ -257,7 +257,7 @@ class StageNode(Node):
 
     # ------------------------------------------------------------------ axes
 
-    def _on_axis_state(self, index: int, msg: AxisState) -> None:
+    def _on_axis_state(self, index: int, msg: SimpleNamespace) -> None:
         taken = self._stage_axes.take_state(index, msg)
         if taken is not None:
             now, changed = taken
