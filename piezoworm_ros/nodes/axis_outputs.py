@@ -5,7 +5,9 @@ What an axis node publishes: ``~/state``, ``/joint_states``, ``~/samples`` and `
 its loop, loop process and backend as they are at each message (they change with the
 lifecycle). ``~/state`` and ``/joint_states`` (``state_rate_hz``) and ``~/samples``
 (``samples_rate_hz``) come from a thread of its own, paced with ``time.monotonic``: rclpy
-timers in a busy MultiThreadedExecutor fall short of those rates. ``/diagnostics`` comes
+timers in a busy MultiThreadedExecutor fall short of those rates. Over a device that closes
+the loop, a state goes out as each of its sample batches is taken (the newest tick, not up
+to a period old), and at ``state_rate_hz`` when none come. ``/diagnostics`` comes
 from a 1 Hz timer of the node.
 """
 
@@ -19,6 +21,7 @@ from typing import TYPE_CHECKING
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from piezoworm_interfaces.msg import AxisSamples, AxisState
+from piezoworm_ros.core.axis.device_loop import StreamingLoop
 from piezoworm_ros.core.axis.interface import (IDLE_AFTER, MODE_DISABLED, MODE_FAULT, MODE_HOLDING,
                                                MODE_NAMES)
 from piezoworm_ros.core.axis.loop import Snapshot
@@ -38,6 +41,9 @@ SAMPLES_CATCH_UP = 10
 RESTING_MODES = (MODE_HOLDING, MODE_DISABLED, MODE_FAULT)
 #: how long the output thread is waited for at close, s
 JOIN_TIMEOUT = 1.0
+#: a state is published on a batch's arrival when this fraction of a state period has passed
+#: since the last: batches faster than state_rate_hz are not all published
+BATCH_STATE_SPACING = 0.5
 
 
 def _period(rate_hz: float) -> float:
@@ -125,9 +131,17 @@ class AxisOutputs:
         last_state = last_samples = now
         while not self._stop.is_set():
             delay = min(next_state, next_samples) - time.monotonic()
-            if delay > 0.0:
+            # a loop that is told its samples in batches (a streaming device) says when one
+            # came: the state goes out then, as fresh as the batch, not up to a period later
+            loop = self._node.loop
+            fresh = False
+            if delay > 0.0 and isinstance(loop, StreamingLoop):
+                fresh = loop.wait_for_batch(delay)
+            elif delay > 0.0:
                 self._stop.wait(delay)
             now = time.monotonic()
+            if fresh and now - last_state >= BATCH_STATE_SPACING * self._state_period:
+                next_state = min(next_state, now)
             idle = self._idle_period if now >= self.active_until else 0.0
             try:
                 # the state first: after a stall (a stopped process, a starved machine) the

@@ -204,6 +204,7 @@ class StreamingLoop:
         self._ref = ReferenceGenerator(0.0, limits, self.ts)
         self._thread: threading.Thread | None = None
         self._stop_event = threading.Event()
+        self._batch_taken = threading.Event()
         self._streaming = False       # the host sends blocks (not homing, faulted, ...)
         self._next_tick = 0           # first tick not sent yet
         self._replace = False         # the next block replaces the stream
@@ -390,6 +391,17 @@ class StreamingLoop:
         self._acknowledge(b)
         self._follow_device(b)
         self._publish(b, int(modes[-1]))
+        self._batch_taken.set()
+
+    def wait_for_batch(self, timeout: float) -> bool:
+        """
+        Wait up to ``timeout`` s for a batch taken since the last call; whether one was.
+
+        The node's output thread publishes ``~/state`` as each batch comes.
+        """
+        taken = self._batch_taken.wait(timeout)
+        self._batch_taken.clear()
+        return taken
 
     def _host_time(self, tick: float) -> float:
         """Host time of device ``tick`` by the clock model, after the device's clock slip."""

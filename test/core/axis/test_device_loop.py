@@ -645,6 +645,18 @@ def test_a_silent_device_faults_the_axis_with_the_reason():
     assert 'no sample batch from the device for 100 ms' in loop.snapshot().fault
 
 
+def test_the_outputs_are_told_of_each_batch_taken_and_of_none_from_a_silent_device():
+    loop, device, _ = make()
+    serve(loop, 0.01)
+    assert loop.wait_for_batch(0.0)         # taken since the start
+    assert not loop.wait_for_batch(0.0)     # told once
+    loop.service()
+    assert loop.wait_for_batch(0.0)
+    device.silent = True
+    loop.service()
+    assert not loop.wait_for_batch(0.001)
+
+
 def test_a_device_that_went_silent_and_answers_a_hello_as_rebooted_faults_so():
     loop, device, _ = make()
     serve(loop, 0.05)
