@@ -506,12 +506,12 @@ class StreamingLoop:
             modes = modes[skip:]
             index = ring.end_index
         engaged = np.asarray(b.engaged_clamp, dtype=np.uint8)
-        if b.switch_count >= 0:    # the device's own count
-            switches = np.full(len(engaged), b.switch_count)
+        if b.switch_count >= 0:    # the device's own count, for the whole batch
+            switches = self._switches = int(b.switch_count)
         else:
             changes = np.concatenate(([0], (np.diff(engaged.astype(np.int16)) != 0)))
             switches = self._switches + np.cumsum(changes)
-        self._switches = int(switches[-1])
+            self._switches = int(switches[-1])
         # stamped on the clock model at this batch, at the nominal period: the drift a model
         # estimates from arrivals is uncertain by ppm, and a window of N samples would
         # count N(1 + error) of them; within a batch, or the few a reader takes at once,
@@ -686,19 +686,28 @@ class StreamingLoop:
 
     def _send_next(self, now: float) -> None:
         first = self._next_tick
-        self._marks.append((first, copy.copy(self._ref)))
+        mark = copy.copy(self._ref)
+        self._marks.append((first, mark))
         if len(self._marks) > 4 * (self.lookahead_ticks // self.block_ticks + 2):
             del self._marks[0]
-        positions = np.empty(self.block_ticks)
-        k = 0
-        while k < self.block_ticks:   # in batches: the mode marks to the batch
-            n = min(self.batch_ticks, self.block_ticks - k)
-            times = (first + k + np.arange(n)) * self.ts
-            positions[k:k + n] = self._ref.sample(times)
-            mode = self._ref.mode
+        mode = self._ref.mode
+        positions = np.asarray(self._ref.sample((first + np.arange(self.block_ticks)) * self.ts))
+        if self._ref.mode == mode:
+            # one mode throughout (most blocks): sampled at once, marked as batch by batch
             if not self._modes or self._modes[-1][1] != mode:
-                self._modes.append((first + k + n, mode))
-            k += n
+                self._modes.append((first + min(self.batch_ticks, self.block_ticks), mode))
+        else:
+            # the mode changes within the block: again batch by batch, each batch's marked
+            self._ref = copy.copy(mark)
+            k = 0
+            while k < self.block_ticks:
+                n = min(self.batch_ticks, self.block_ticks - k)
+                times = (first + k + np.arange(n)) * self.ts
+                positions[k:k + n] = self._ref.sample(times)
+                mode = self._ref.mode
+                if not self._modes or self._modes[-1][1] != mode:
+                    self._modes.append((first + k + n, mode))
+                k += n
         self._seq = (self._seq + 1) & 0xFFFFFFFF
         block = SetpointBlock(self._seq, first, positions, replace=self._replace)
         if self._replace:

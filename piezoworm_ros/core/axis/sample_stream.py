@@ -118,6 +118,7 @@ class SampleRing:
         self._clamp = np.ndarray((capacity,), np.uint8, buffer, offset)
         self._mode = np.ndarray((capacity,), np.uint8, buffer, offset + capacity)
         self._small = (self._switches, self._clamp, self._mode)
+        self._all_columns = self._columns + list(self._small)
         if self._header[_END] == 0:
             self._index[:] = -1   # no slot holds a sample yet
 
@@ -166,20 +167,23 @@ class SampleRing:
         if n == 0:
             return
         cap = self.capacity
-        values = [position, setpoint, extender_signal, clamp_signal,
-                  np.broadcast_to(switch_count, (n,)), engaged_clamp,
-                  np.broadcast_to(mode, (n,))]
+        values = [position, setpoint, extender_signal, clamp_signal, switch_count,
+                  engaged_clamp, mode]
         if n > cap:   # only the newest capacity samples can be kept
             first_index += n - cap
-            values = [v[n - cap:] for v in values]
+            values = [v[n - cap:] if isinstance(v, np.ndarray) else v for v in values]
             n = cap
         start = first_index % cap
         head = min(n, cap - start)
-        for column, v in zip(self._columns + list(self._small), values):
-            column[start:start + head] = v[:head]
-            column[:n - head] = v[head:]
+        # a single value (mode, switch count) fills its slots; the wrap only when there is one
+        for column, v in zip(self._all_columns, values):
+            whole = not isinstance(v, np.ndarray)
+            column[start:start + head] = v if whole else v[:head]
+            if head < n:
+                column[:n - head] = v if whole else v[head:]
         self._index[start:start + head] = np.arange(first_index, first_index + head)
-        self._index[:n - head] = np.arange(first_index + head, first_index + n)
+        if head < n:
+            self._index[:n - head] = np.arange(first_index + head, first_index + n)
         self._header[_WRITTEN] += n
         self._header[_END] = first_index + n   # published last: the samples are in place
 
