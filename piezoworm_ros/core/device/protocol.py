@@ -26,6 +26,7 @@ from __future__ import annotations
 import binascii
 import dataclasses
 from dataclasses import dataclass
+import functools
 import math
 import struct
 from typing import ClassVar
@@ -764,9 +765,10 @@ class SampleBatch(Message):
         for name in ('position', 'setpoint', 'extender_signal', 'clamp_signal'):
             _all_finite(f'SAMPLE_BATCH.{name}', getattr(self, name))
         for name in ('engaged_clamp', 'mode'):
-            for v in getattr(self, name):
-                if not 0 <= v <= 4:
-                    raise ProtocolError(f'SAMPLE_BATCH.{name}: unknown value {v}')
+            values = getattr(self, name)
+            if min(values) < 0 or max(values) > 4:   # in C: every batch is checked
+                bad = next(v for v in values if not 0 <= v <= 4)
+                raise ProtocolError(f'SAMPLE_BATCH.{name}: unknown value {bad}')
 
     @property
     def last_tick(self) -> int:
@@ -970,6 +972,17 @@ def _check_envelope(data: bytes) -> tuple:
     return head
 
 
+@functools.lru_cache(maxsize=None)
+def _field_plan(cls: type) -> tuple[tuple[str, int, int], ...]:
+    """(name, first value in the unpacked layout, array length or 0) of each field."""
+    plan, start = [], 0
+    for f in dataclasses.fields(cls):
+        n = cls.ARRAYS.get(f.name, 0)
+        plan.append((f.name, start, n))
+        start += n or 1
+    return tuple(plan)
+
+
 def decode(data: bytes) -> Frame:
     """
     Decode the frame in ``data``.
@@ -1002,18 +1015,14 @@ def decode(data: bytes) -> Frame:
         raise ProtocolError(f'{cls.__name__} payload is {cls.LAYOUT.size} bytes, got {length}')
     flat = cls.LAYOUT.unpack_from(data, HEADER_SIZE)
     values = []
-    i = 0
-    for f in dataclasses.fields(cls):
-        n = cls.ARRAYS.get(f.name)
-        if n is not None:
-            values.append(flat[i:i + n])
-            i += n
+    for name, start, n in _field_plan(cls):
+        if n:
+            values.append(flat[start:start + n])
             continue
-        value = flat[i]
-        i += 1
-        if f.name == 'channel_name':
+        value = flat[start]
+        if name == 'channel_name':
             value = _name_str(value)
-        elif f.name == 'text':
+        elif name == 'text':
             value = value.rstrip(b'\0').decode('ascii', 'replace')
         values.append(value)
     message = cls(*values)
