@@ -6,8 +6,8 @@ its loop, loop process and backend as they are at each message (they change with
 lifecycle). ``~/state`` and ``/joint_states`` (``state_rate_hz``) and ``~/samples``
 (``samples_rate_hz``) come from a thread of its own, paced with ``time.monotonic``: rclpy
 timers in a busy MultiThreadedExecutor fall short of those rates. Over a device that closes
-the loop, a state goes out as each of its sample batches is taken (the newest tick, not up
-to a period old), and at ``state_rate_hz`` when none come. ``/diagnostics`` comes
+the loop, a state goes out as each take of its sample batches (every 10 ms) is taken (the
+newest tick, not up to a period old), and on the clock only when none come. ``/diagnostics`` comes
 from a 1 Hz timer of the node.
 """
 
@@ -44,6 +44,9 @@ JOIN_TIMEOUT = 1.0
 #: a state is published on a batch's arrival when this fraction of a state period has passed
 #: since the last: batches faster than state_rate_hz are not all published
 BATCH_STATE_SPACING = 0.5
+#: over a streaming device, a state goes out on the clock when no batch was taken for this
+#: many take periods
+TAKES_MISSED = 1.5
 
 
 def _period(rate_hz: float) -> float:
@@ -134,14 +137,20 @@ class AxisOutputs:
             # a loop that is told its samples in batches (a streaming device) says when one
             # came: the state goes out then, as fresh as the batch, not up to a period later
             loop = self._node.loop
+            streaming = isinstance(loop, StreamingLoop)
+            state_period = self._state_period
             fresh = False
-            if delay > 0.0 and isinstance(loop, StreamingLoop):
+            if delay > 0.0 and streaming:
                 fresh = loop.wait_for_batch(delay)
             elif delay > 0.0:
                 self._stop.wait(delay)
             now = time.monotonic()
-            if fresh and now - last_state >= BATCH_STATE_SPACING * self._state_period:
-                next_state = min(next_state, now)
+            if streaming:
+                # a state per take of batches; on the clock only when none were taken (a
+                # state of the same tick again would only read older)
+                state_period = max(state_period, TAKES_MISSED * loop.take_period)
+                if fresh and now - last_state >= BATCH_STATE_SPACING * self._state_period:
+                    next_state = min(next_state, now)
             idle = self._idle_period if now >= self.active_until else 0.0
             try:
                 # the state first: after a stall (a stopped process, a starved machine) the
@@ -152,7 +161,7 @@ class AxisOutputs:
                             self.active_until = now + IDLE_AFTER
                         last_state = now
                     # fell behind: do not burst
-                    next_state = max(next_state + self._state_period, now)
+                    next_state = max(next_state + state_period, now)
                 if now >= next_samples:
                     if not idle or now - last_samples >= idle:
                         self._publish_samples(max(self._samples_period, idle))

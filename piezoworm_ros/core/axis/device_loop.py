@@ -50,9 +50,9 @@ from piezoworm_ros.core.axis.sample_stream import SampleRing
 from piezoworm_ros.core.axis.supervisor import MotionRefused, MoveTicket, Supervisor
 from piezoworm_ros.core.device.clock_model import ClockModel
 from piezoworm_ros.core.device.protocol import BATCH_TICKS, BLOCK_TICKS
-from piezoworm_ros.core.device.streaming import (DeviceBatch, HOMING, IDLE, REBOOTED,
-                                                 SetpointBlock, STREAM_FAULTS, STREAMING,
-                                                 StreamSettings, StreamTransport)
+from piezoworm_ros.core.device.streaming import (DeviceBatch, follows, HOMING, IDLE, merged,
+                                                 REBOOTED, SetpointBlock, STREAM_FAULTS,
+                                                 STREAMING, StreamSettings, StreamTransport)
 from piezoworm_ros.core.errors import BackendError, ParameterError, PiezowormError
 from piezoworm_ros.core.model.params import AxisParameters
 
@@ -63,6 +63,9 @@ LINK_LOST = ('no sample batch from the device for {ms:g} ms: link lost, device s
              'to reconnect')
 #: s between the HELLOs that ask a silent device whether it rebooted
 PROBE_PERIOD = 0.5
+#: The device's batches taken together: two (10 ms at its 50 ticks) halve what the host pays
+#: per take (ring, snapshot, stream checks, top-up, a state published)
+BATCHES_PER_TAKE = 2
 #: s without a missed splice after which the splice margin halves (towards its base)
 MARGIN_DECAY = 10.0
 #: s of arrivals whose earliest bounds the device's tick for splices, in windows of
@@ -126,6 +129,10 @@ class StreamingLoop:
         Ticks per setpoint block.
     batch_ticks : int
         Ticks per sample batch of the device.
+    batches_per_take : int
+        Consecutive batches taken together (ring, snapshot, the device's stream state, a
+        state published): the host's cost is mostly per take, not per tick. A batch waits
+        at most ``1.5 batch_ticks`` ticks for the next.
     splice_margin : float
         How far ahead of the device's tick (as the clock model puts it) a command takes
         effect at least: a block whose first tick the device has passed is never applied (s).
@@ -156,7 +163,8 @@ class StreamingLoop:
     def __init__(self, transport: StreamTransport, params: AxisParameters,
                  limits: LoopLimits, name: str = 'axis', lookahead: float = 0.05,
                  block_ticks: int = BLOCK_TICKS, batch_ticks: int = BATCH_TICKS,
-                 splice_margin: float = 10e-3, resend_after: float = 0.02,
+                 batches_per_take: int = BATCHES_PER_TAKE, splice_margin: float = 10e-3,
+                 resend_after: float = 0.02,
                  batch_timeout: float = 0.1,
                  link_timeout: float = 0.05, hold_timeout: float = 1.0,
                  require_homing: bool = False, sample_memory: float = 2.0,
@@ -174,6 +182,9 @@ class StreamingLoop:
             raise ParameterError(f'stream_lookahead {lookahead:g} s is shorter than a '
                                  f'setpoint block ({self.block_ticks} ticks)')
         self.batch_ticks = int(batch_ticks)
+        self.batches_per_take = max(1, int(batches_per_take))
+        self._hold_limit = 1.5 * self.batch_ticks * self.ts
+        self._held: list[tuple[DeviceBatch, float]] = []   # (batch, arrival) not taken yet
         self.base_margin_ticks = max(1, int(math.ceil(splice_margin * rate)))
         self.margin_ticks = self.base_margin_ticks
         self._margin_since = math.nan      # host time of the last change of the margin
@@ -270,6 +281,7 @@ class StreamingLoop:
         if self._thread is not None:
             self._thread.join(timeout)
         self._thread = None
+        self._held = []
         self._homing_end('streaming stopped')
         if self.lifecycle_state == 'active':
             try:
@@ -325,7 +337,11 @@ class StreamingLoop:
         The stream's thread calls it in a loop; ``timeout`` (default a batch period) is
         how long it waits for a batch.
         """
-        self._receive(self.ts * self.batch_ticks if timeout is None else timeout)
+        if timeout is None:
+            timeout = self.ts * self.batch_ticks
+        if self._held:   # the next batch, or what is held goes alone
+            timeout = min(timeout, max(0.0, self._held[0][1] + self._hold_limit - self.clock()))
+        taken = self._receive(timeout)
         now = self.clock()
         silent = now - self._last_batch_at > self.batch_timeout
         if silent and not self._sup.fault:
@@ -337,30 +353,57 @@ class StreamingLoop:
             if self.transport.probe_rebooted():
                 self._sup.fault = REBOOTED
                 self._snapshot = replace(self._snapshot, fault=REBOOTED)
-        if self._commands.pending:
+        ran = bool(self._commands.pending)
+        if ran:
             self._commands.run(self._splice_tick(now) * self.ts)
-        if self._streaming:
+        # the buffer is topped up as the batches are taken: a take is what moves the newest
+        # tick on (and a command what changes the stream)
+        if self._streaming and (taken or ran):
             self._top_up(now)
         self.transport.keepalive()
 
-    def _receive(self, timeout: float) -> None:
+    def _receive(self, timeout: float) -> bool:
+        """Receive the batches, take them ``batches_per_take`` at a time; whether any was."""
+        taken = False
         for batch in self.transport.receive(timeout):
-            self._take(batch, self.clock())
+            now = self.clock()
+            if not self._admit(batch):
+                continue
+            if self._held and not follows(batch, self._held[-1][0]):
+                taken = self._take_held()   # a gap or a new grid: what is held goes alone
+            self._held.append((batch, now))
+            if len(self._held) >= self.batches_per_take:
+                taken = self._take_held()
+        if self._held and self.clock() - self._held[0][1] >= self._hold_limit:
+            taken = self._take_held()
+        return taken
 
-    # ------------------------------------------------------------------ batches in
-    def _take(self, b: DeviceBatch, now: float) -> None:
-        """Take one batch: clock model, ring, snapshot, the device's stream state."""
-        n = len(b.position)
-        if n == 0:
-            return
+    def _admit(self, b: DeviceBatch) -> bool:
+        """Count a batch as it arrives; False for an empty, duplicate or older one (dropped)."""
+        if len(b.position) == 0:
+            return False
         c = self.counters
         if self._batch_seq is not None:
             gap = (b.seq - self._batch_seq) & 0xFFFFFFFF
             if gap == 0 or gap >= 1 << 31:   # a duplicate, or older than the newest
-                return
+                return False
             c.lost_batches += gap - 1
         self._batch_seq = b.seq
         c.batches += 1
+        return True
+
+    def _take_held(self) -> bool:
+        """Take the batches held as one, at the arrival of the last; True."""
+        batches, arrival = [b for b, _ in self._held], self._held[-1][1]
+        self._held = []
+        self._take(merged(batches), arrival)
+        return True
+
+    # ------------------------------------------------------------------ batches in
+    def _take(self, b: DeviceBatch, now: float) -> None:
+        """Take consecutive ticks of the device: clock model, ring, snapshot, its stream."""
+        n = len(b.position)
+        c = self.counters
         # the model fits arrivals on the device's own grid: a device that reports its tick
         # clock slipped (an emulator that fell behind) moves its ticks later by that at once,
         # and a batch it sent late (catching up) is put back on its grid, so that seconds of
@@ -392,6 +435,11 @@ class StreamingLoop:
         self._follow_device(b)
         self._publish(b, int(modes[-1]))
         self._batch_taken.set()
+
+    @property
+    def take_period(self) -> float:
+        """Return how often the batches are taken while they come, s."""
+        return self.ts * self.batch_ticks * self.batches_per_take
 
     def wait_for_batch(self, timeout: float) -> bool:
         """

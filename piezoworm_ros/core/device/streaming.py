@@ -96,6 +96,28 @@ class DeviceBatch:
         return self.first_tick + len(self.position) - 1
 
 
+def follows(batch: DeviceBatch, before: DeviceBatch) -> bool:
+    """Whether ``batch`` is the one right after ``before``: the next sequence number and tick."""
+    return (batch.seq == ((before.seq + 1) & 0xFFFFFFFF)
+            and batch.first_tick == before.last_tick + 1)
+
+
+def merged(batches: list[DeviceBatch]) -> DeviceBatch:
+    """
+    Return consecutive batches (each :func:`follows` the one before) as one.
+
+    Every tick of them in order; the stream's fields (state, counters, lateness, ...) are
+    the last one's, as they are after its last tick.
+    """
+    if len(batches) == 1:
+        return batches[0]
+    last = batches[-1]
+    return replace(last, first_tick=batches[0].first_tick, **{
+        name: np.concatenate([getattr(b, name) for b in batches])
+        for name in ('position', 'setpoint', 'extender_signal', 'clamp_signal',
+                     'engaged_clamp', 'mode')})
+
+
 @dataclass(frozen=True)
 class StreamSettings:
     """What the host configures the device's loop with (sent before the stream starts)."""

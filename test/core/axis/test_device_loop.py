@@ -456,9 +456,9 @@ def test_a_drifting_device_is_stamped_on_its_ticks_at_the_nominal_period():
                - arrival) < 50e-6
     assert loop.samples.sample_period == TS
     first = loop.time_ns(loop.snapshot().index - 2 * BATCH + 1)
-    serve(loop, BATCH * TS)               # the next batch's stamps join the last ones'
+    serve(loop, loop.take_period)         # the next take's stamps join the last ones'
     assert abs(loop.time_ns(loop.snapshot().index - 2 * BATCH + 1) - first
-               - round(BATCH * TS * 1e9)) < 100
+               - round(loop.take_period * 1e9)) < 100
 
 
 def test_a_device_whose_clock_slipped_is_stamped_on_its_new_grid_without_a_jump():
@@ -645,16 +645,41 @@ def test_a_silent_device_faults_the_axis_with_the_reason():
     assert 'no sample batch from the device for 100 ms' in loop.snapshot().fault
 
 
-def test_the_outputs_are_told_of_each_batch_taken_and_of_none_from_a_silent_device():
+def test_batches_are_taken_in_pairs_and_the_outputs_told_of_each_take():
     loop, device, _ = make()
     serve(loop, 0.01)
     assert loop.wait_for_batch(0.0)         # taken since the start
     assert not loop.wait_for_batch(0.0)     # told once
+    index = loop.snapshot().index
+    loop.service()                          # one batch: held for the next
+    assert not loop.wait_for_batch(0.0) and loop.snapshot().index == index
     loop.service()
-    assert loop.wait_for_batch(0.0)
+    assert loop.wait_for_batch(0.0) and loop.snapshot().index == index + 2 * BATCH
+    assert loop.counters.batches == device.seq and loop.counters.lost_batches == 0
+
+
+def test_a_batch_whose_next_is_late_or_lost_is_taken_alone():
+    loop, device, clock = make()
+    serve(loop, 0.01)
+    loop.wait_for_batch(0.0)
+    index = loop.snapshot().index
     device.silent = True
+    loop.service()                          # nothing comes
+    assert not loop.wait_for_batch(0.001) and loop.snapshot().index == index
+    device.silent = False
+    loop.service()                          # one batch, held
+    device.drop_batch = lambda seq: True
+    loop.service()                          # its next lost: held
+    assert not loop.wait_for_batch(0.0)
+    clock.t += 1.6 * BATCH * TS             # ... no longer than 1.5 batch periods
     loop.service()
-    assert not loop.wait_for_batch(0.001)
+    # taken alone: the batch lost while silent is a gap of its ticks before it
+    assert loop.wait_for_batch(0.0) and loop.snapshot().index == index + 2 * BATCH
+    assert loop.counters.lost_batches == 1
+    device.drop_batch = lambda seq: False
+    serve(loop, 0.02)
+    # one lost while silent, two while dropped (the service after the clock's step ran one)
+    assert loop.counters.lost_batches == 3 and loop.snapshot().index > index + 4 * BATCH
 
 
 def test_a_device_that_went_silent_and_answers_a_hello_as_rebooted_faults_so():
