@@ -15,8 +15,8 @@ mm-regime circle (``profiles.regime_profile('mm')``, 20 s, 2 mm across) to
   count in ``/diagnostics``), late batches (a batch more than 1 ms behind its slot) and the
   worst lateness, skipped samples;
 * the age of ``~/state`` and of ``~/samples`` at a separate subscriber (a process of its own
-  with a single-threaded executor, ``--ages``: receipt time on its ROS clock minus the
-  stamp of the newest sample): median and p99;
+  that takes the messages raw, ``--ages``: receipt time on its ROS clock minus the stamp of
+  the newest sample): median and p99;
 * CPU of every process (the axis nodes, their loop processes, the stage node) and of the
   three nodes together, as % of one core (utime + stime from ``/proc/<pid>/stat``);
 * what the loop processes were granted (scheduling, CPU affinity), and the profiles run.
@@ -39,6 +39,7 @@ import argparse
 import json
 import os
 from pathlib import Path
+import struct
 import subprocess
 import sys
 import threading
@@ -76,8 +77,8 @@ def cpu_seconds(pid):
     return (int(fields[11]) + int(fields[12])) / TICKS
 
 
-def stamp_ns(stamp):
-    return stamp.sec * 10**9 + stamp.nanosec
+#: a message's header stamp (sec, nanosec), little endian, after its 4-byte CDR header
+HEADER_STAMP = struct.Struct('<iI')
 
 
 def measure_ages(seconds: float) -> int:
@@ -87,14 +88,18 @@ def measure_ages(seconds: float) -> int:
         node = ros.create_node('bench_axis_ages')
 
         def keep(key):
-            def cb(msg):
+            def cb(data):
                 now = node.get_clock().now().nanoseconds
-                ages[key].append((now - stamp_ns(msg.header.stamp)) * 1e-9)
+                sec, nanosec = HEADER_STAMP.unpack_from(data, 4)   # after the CDR header
+                ages[key].append((now - sec * 10**9 - nanosec) * 1e-9)
             return cb
+        # raw, the stamps read from the bytes: the subscriber's own load is kept small
         for a in AXES:
-            node.create_subscription(AxisState, f'/{a}/state', keep(f'{a} state'), 100)
-            node.create_subscription(AxisSamples, f'/{a}/samples', keep(f'{a} samples'), 100)
-        executor = ros.executor(node, events=False)
+            node.create_subscription(AxisState, f'/{a}/state', keep(f'{a} state'), 100,
+                                     raw=True)
+            node.create_subscription(AxisSamples, f'/{a}/samples', keep(f'{a} samples'), 100,
+                                     raw=True)
+        executor = ros.executor(node)
         end = time.monotonic() + seconds
         while time.monotonic() < end:
             executor.spin_once(timeout_sec=0.05)

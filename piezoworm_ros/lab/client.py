@@ -46,6 +46,7 @@ from rcl_interfaces.msg import ParameterType
 from rcl_interfaces.srv import GetParameters
 from rclpy.action import get_action_names_and_types
 from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rclpy.serialization import deserialize_message
 from rclpy.signals import SignalHandlerOptions
 from std_msgs.msg import String
 from std_srvs.srv import Trigger
@@ -379,9 +380,11 @@ class StageClient:
             qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT)
             self.node.create_subscription(StageState, self._name('state'), self._on_stage,
                                           qos)
+            # taken raw and kept as bytes: hundreds a second, of which a script reads a few
             for a in self._watched_axes:
                 self.node.create_subscription(AxisState, f'/{a}/state',
-                                              lambda m, a=a: self._on_axis(a, m), qos)
+                                              lambda m, a=a: self._on_axis(a, m), qos,
+                                              raw=True)
             self._refusals: list[tuple[float, str]] = []   # (monotonic receipt, text)
             self._refusal_arrived = threading.Condition(self._lock)
             self.node.create_subscription(
@@ -475,7 +478,8 @@ class StageClient:
             with self._lock:
                 if self._stage_state is None or len(self._axis_state) < len(axes):
                     return None
-                return StageSnapshot(self._stage_state, {a: self._axis_state[a] for a in axes})
+                return StageSnapshot(self._stage_state, {
+                    a: deserialize_message(self._axis_state[a], AxisState) for a in axes})
         snapshot = self._until(latest, timeout)
         if snapshot is None:
             with self._lock:
