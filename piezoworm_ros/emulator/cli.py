@@ -12,7 +12,6 @@ import math
 import queue
 import signal
 import sys
-import threading
 
 from piezoworm_ros.core.axis.pacer import set_fifo
 from piezoworm_ros.core.device import protocol as dp
@@ -20,6 +19,7 @@ from piezoworm_ros.core.errors import ParameterError, PiezowormError
 from piezoworm_ros.core.model.index_mark import DEFAULT_INDEX_POSITION
 from piezoworm_ros.core.model.params import AxisParameters
 from piezoworm_ros.core.simulation import DEFAULT_CARRIED_MASS
+from piezoworm_ros.core.threads import start_thread
 from piezoworm_ros.emulator.commands import CommandInterpreter
 from piezoworm_ros.emulator.device import DEFAULT_PORT, DeviceEmulator
 from piezoworm_ros.emulator.link import LinkFaults
@@ -147,7 +147,7 @@ def main(argv: list[str] | None = None) -> int:
         commands.schedule(at, command)
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: emulator.stop())
-    threading.Thread(target=_read_stdin, args=(commands.lines,), daemon=True).start()
+    start_thread(_read_stdin, args=(commands.lines,))
     gc.collect()
     gc.freeze()      # what start-up made is never scanned again (a device does not pause)
     # lockstep has no deadline, and a FIFO device polling for its host's next frame would

@@ -10,6 +10,8 @@ import threading
 import time
 from typing import Any, Callable
 
+from piezoworm_ros.core.threads import start_thread
+
 
 def wait_until(predicate: Callable[[], Any], timeout: float, poll: float = 0.002) -> Any:
     """
@@ -56,12 +58,10 @@ class EmulatorProcess:
         self._cond = threading.Condition()
         self.proc = subprocess.Popen(cmd + args, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                                      stderr=subprocess.PIPE, text=True, bufsize=1)
-        self._reader = threading.Thread(target=self._read, daemon=True)
-        self._reader.start()
+        self._reader = start_thread(self._read)
         # stderr drained as well: a full pipe would block the emulator on its next write
         self._stderr_tail: collections.deque[str] = collections.deque(maxlen=40)
-        self._stderr_reader = threading.Thread(target=self._read_stderr, daemon=True)
-        self._stderr_reader.start()
+        self._stderr_reader = start_thread(self._read_stderr)
         started = self.wait_for('started', timeout=start_timeout)
         if started is None:
             self.kill()

@@ -38,6 +38,7 @@ from piezoworm_interfaces.msg import AxisState, StageState
 from piezoworm_ros.core.errors import PiezowormError
 from piezoworm_ros.core.parameters import jerk_limit
 from piezoworm_ros.core.planning.planner import MoveLimits, PlanningError, time_parameterise_path
+from piezoworm_ros.core.threads import start_thread
 from piezoworm_ros.ros.action_client import ActionClient
 from piezoworm_ros.ros.context import RosOwner
 from piezoworm_ros.ros.network import configure_dds
@@ -561,7 +562,7 @@ class StageClient:
                 return
             if not handle.accepted:
                 # not in this (the spin) thread: the reason arrives on another topic
-                threading.Thread(target=rejected, daemon=True).start()
+                start_thread(rejected)
                 return
             job._set_accepted(handle)
             handle.get_result_async().add_done_callback(on_result)

@@ -38,6 +38,7 @@ import time
 from typing import Callable, Iterable, Sequence
 
 from ament_index_python.packages import get_package_share_directory
+from piezoworm_ros.core.threads import start_thread
 from piezoworm_ros.lab.bag import ACTIONS, bag_typestore, RecordingError
 from piezoworm_ros.ros.context import RosOwner
 from piezoworm_ros.ros.network import configure_dds
@@ -137,9 +138,7 @@ class BagRecorder:
         self._lock = threading.Lock()
         self._closed = False
         self._write_error: Exception | None = None
-        self._writer_thread = threading.Thread(target=self._write_loop, daemon=True,
-                                               name='bag_writer')
-        self._writer_thread.start()
+        self._writer_thread = start_thread(self._write_loop, name='bag_writer')
         self._start_node()
 
     # ------------------------------------------------------------------ ROS side

@@ -27,6 +27,7 @@ from piezoworm_ros.core.axis.interface import (IDLE_AFTER, MODE_DISABLED, MODE_F
 from piezoworm_ros.core.axis.loop import Snapshot
 from piezoworm_ros.core.axis.loop_process import RemoteLoop
 from piezoworm_ros.core.errors import PiezowormError
+from piezoworm_ros.core.threads import start_thread
 from piezoworm_ros.ros import cdr
 import rclpy
 from sensor_msgs.msg import JointState
@@ -86,20 +87,19 @@ class AxisOutputs:
         self._published_rest: tuple = ()      # (mode, fault, homed) of the last ~/state
         self._closed = False
         self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name=f'axis_state_{self.axis}',
-                                        daemon=True)
+        self._thread: threading.Thread | None = None
         node.create_timer(1.0, self.publish_diagnostics, callback_group=callback_group)
 
     # ------------------------------------------------------------------ control
     def start(self) -> None:
         """Start the thread of ~/state, /joint_states and ~/samples."""
-        self._thread.start()
+        self._thread = start_thread(self._run, name=f'axis_state_{self.axis}')
 
     def close(self) -> None:
         """Publish nothing more; stop the thread (waited for up to ``JOIN_TIMEOUT``)."""
         self._closed = True
         self._stop.set()
-        if self._thread.ident is not None:
+        if self._thread is not None:
             self._thread.join(JOIN_TIMEOUT)
 
     def wake(self) -> None:

@@ -10,6 +10,7 @@ import sys
 import threading
 from typing import Any, Callable, Iterator
 
+from piezoworm_ros.core.threads import ending_signals_blocked
 from piezoworm_ros.ros.network import configure_dds
 import rclpy
 from rclpy.context import Context
@@ -148,7 +149,7 @@ class RosOwner:
                  on_exit: Callable[[], Any] | None = None, **init_kwargs: Any) -> None:
         self.context = Context() if context is None else context
         configure_dds()   # DDS on loopback unless the user's profile says otherwise
-        with _threads_born_deaf():
+        with ending_signals_blocked():
             rclpy.init(context=self.context, **init_kwargs)
         self._lock = threading.Lock()
         self._nodes: list[Node] = []
@@ -161,7 +162,7 @@ class RosOwner:
 
     def create_node(self, name: str, **kwargs: Any) -> Node:
         """Create a node in the owner's context (``rclpy.create_node`` arguments)."""
-        with _threads_born_deaf():   # the node's DDS participant starts its threads
+        with ending_signals_blocked():   # the node's DDS participant starts its threads
             return self.own(rclpy.create_node(name, context=self.context, **kwargs))
 
     def own(self, node: Node) -> Node:
@@ -179,7 +180,7 @@ class RosOwner:
         this rclpy has it (:func:`events_executor`), else (or with ``events`` False) the
         single-threaded one.
         """
-        with _threads_born_deaf():
+        with ending_signals_blocked():
             if executor is None:
                 executor = (events_executor(self.context) if events
                             else SingleThreadedExecutor(context=self.context))
@@ -193,7 +194,7 @@ class RosOwner:
              executor: Executor | None = None) -> Executor:
         """Spin ``nodes`` on an executor (:meth:`executor`) in a :class:`SpinThread`."""
         executor = self.executor(*nodes, events=events, executor=executor)
-        with _threads_born_deaf():
+        with ending_signals_blocked():
             thread = SpinThread(executor, name)
         with self._lock:
             self._threads.append(thread)
@@ -245,30 +246,6 @@ class RosOwner:
 
     def _at_exit(self) -> None:
         self._on_exit()
-
-
-#: The signals a process ends by: only the main thread takes them (below).
-_ENDING_SIGNALS = (signal.SIGINT, signal.SIGTERM)
-
-
-@contextlib.contextmanager
-def _threads_born_deaf() -> Iterator[None]:
-    """
-    Block SIGINT and SIGTERM while threads are made from the main thread (rclpy, Fast DDS).
-
-    A thread inherits its creator's signal mask. Linux gives a process' signal to any thread
-    that does not block it; one given to a DDS thread sets Python's flag but does not wake
-    the main thread from ``time.sleep`` or a blocking read, so Ctrl-C could wait for the
-    sleep's end. Threads made here block both, and the main thread takes them at once.
-    """
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    old = signal.pthread_sigmask(signal.SIG_BLOCK, _ENDING_SIGNALS)
-    try:
-        yield
-    finally:
-        signal.pthread_sigmask(signal.SIG_SETMASK, old)
 
 
 def _raise_exit(signum: int, frame: Any) -> None:

@@ -55,6 +55,7 @@ from piezoworm_ros.core.device.streaming import (DeviceBatch, follows, HOMING, I
                                                  STREAMING, StreamSettings, StreamTransport)
 from piezoworm_ros.core.errors import BackendError, ParameterError, PiezowormError
 from piezoworm_ros.core.model.params import AxisParameters
+from piezoworm_ros.core.threads import start_thread
 
 
 #: The fault when the batches stop (``ms``: the batch timeout)
@@ -270,9 +271,7 @@ class StreamingLoop:
             self._resync(self._last)
         if thread:
             self._stop_event.clear()
-            self._thread = threading.Thread(target=self._run, name=f'stream_{self.name}',
-                                            daemon=True)
-            self._thread.start()
+            self._thread = start_thread(self._run, name=f'stream_{self.name}')
         self.lifecycle_state = 'active'   # after the thread: active means it runs
 
     def stop(self, timeout: float = 1.0) -> None:

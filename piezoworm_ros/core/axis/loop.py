@@ -36,6 +36,7 @@ from piezoworm_ros.core.control.controller import CompositeController, controlle
 from piezoworm_ros.core.errors import BackendError
 from piezoworm_ros.core.model.params import AxisParameters
 from piezoworm_ros.core.simulation import engaged_clamp
+from piezoworm_ros.core.threads import start_thread
 
 
 @dataclass(frozen=True)
@@ -209,9 +210,7 @@ class AxisLoop:
         self.warm_up()
         self._begin(ros_time_at_start)
         self._stop_event.clear()
-        self._thread = threading.Thread(target=self._run, name=f'axis_loop_{self.name}',
-                                        daemon=True)
-        self._thread.start()
+        self._thread = start_thread(self._run, name=f'axis_loop_{self.name}')
 
     def step(self, samples: int,
              ros_time_at_start: float | Callable[[], float | None] = 0.0) -> Snapshot:
