@@ -109,6 +109,8 @@ class StagePlan:
 
         """
         t = np.asarray(t, dtype=float)
+        if self.profile is not None and np.all(t >= self.profile_origin):
+            return self.profile.sample(t - self.profile_origin)   # the approach is over
         out = np.asarray(self.approach.sample(t)[0], dtype=float)
         if self.profile is not None:
             late = t >= self.profile_origin

@@ -773,11 +773,14 @@ class StageJob:
 
     def _off_plan(self, views: list) -> str:
         s = self.settings
-        for i, v in enumerate(views):
-            if v.stamp <= self._last_stamp[i]:
-                continue    # no newer state: nothing new to judge
+        # only newer states: nothing new to judge in the others; the plan sampled once
+        fresh = [(i, v) for i, v in enumerate(views) if v.stamp > self._last_stamp[i]]
+        if not fresh:
+            return ''
+        planned = self.plan.sample(np.array([v.stamp for _, v in fresh]))
+        for k, (i, v) in enumerate(fresh):
             self._last_stamp[i] = v.stamp
-            expected = float(self.plan.sample(v.stamp)[i])
+            expected = float(planned[i, k])
             deviation = v.setpoint - expected
             self.worst_plan_deviation = max(self.worst_plan_deviation, abs(deviation))
             if abs(deviation) <= s.plan_tolerance:
