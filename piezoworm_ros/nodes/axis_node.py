@@ -29,7 +29,9 @@ import os
 import signal
 import sys
 import time
+from types import SimpleNamespace
 
+import numpy as np
 from piezoworm_ros.core.axis.device_loop import StreamHandle, StreamingLoop
 from piezoworm_ros.core.axis.interface import CHUNK_QUEUE_DEPTH, MODE_DISABLED, MODE_TRACKING
 from piezoworm_ros.core.axis.limits import LoopLimits
@@ -44,9 +46,9 @@ from piezoworm_ros.core.model.params import AxisParameters
 from piezoworm_ros.nodes.axis_actions import AxisActions
 from piezoworm_ros.nodes.axis_outputs import AxisOutputs
 from piezoworm_ros.nodes.parameters import axis_config, axis_schema, BACKEND_SPEC, LIVE_GROUPS
+from piezoworm_ros.ros import cdr
 from piezoworm_ros.ros.context import destroy_waitables, freeze_heap, ros_context
 from piezoworm_ros.ros.parameter_schema import declare, node_values, startup_reason
-from piezoworm_ros.ros.stamps import seconds
 from rcl_interfaces.msg import SetParametersResult
 import rclpy
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
@@ -123,8 +125,9 @@ class AxisNode(LifecycleNode):
         self._outputs = AxisOutputs(self, self._cb)
         self.create_subscription(Float64, '~/setpoint', self._on_setpoint, 10,
                                  callback_group=self._stream_cb)
+        # taken raw: the stage's chunks are read as arrays (cdr.read_one_joint_points)
         self.create_subscription(JointTrajectory, '~/trajectory', self._on_trajectory,
-                                 CHUNK_QUEUE_DEPTH, callback_group=self._stream_cb)
+                                 CHUNK_QUEUE_DEPTH, callback_group=self._stream_cb, raw=True)
         self.create_service(SetBool, '~/enable', self._on_enable, callback_group=self._cb)
         self.create_service(Trigger, '~/stop', self._on_stop, callback_group=self._cb)
         self.create_service(Trigger, '~/reset_fault', self._on_reset_fault,
@@ -370,10 +373,11 @@ class AxisNode(LifecycleNode):
         except PiezowormError as exc:
             self._refuse('setpoint', str(exc))
 
-    def _on_trajectory(self, msg: JointTrajectory) -> None:
+    def _on_trajectory(self, data: bytes) -> None:
         self.wake()
         try:
-            if not msg.points and list(msg.joint_names) in ([], [self.axis]):
+            msg = self._trajectory_points(data)
+            if not len(msg.positions) and list(msg.joint_names) in ([], [self.axis]):
                 # as joint_trajectory_controller: an empty trajectory stops (controlled)
                 # and drops what was streamed; it is ordered with the chunks before it
                 self._actions.supersede('stopped by an empty ~/trajectory')
@@ -387,19 +391,18 @@ class AxisNode(LifecycleNode):
             if list(msg.joint_names) != [self.axis]:
                 raise ParameterError(f'joint_names must be [{self.axis!r}], got '
                                      f'{list(msg.joint_names)!r}')
+            if msg.bad_point is not None:
+                k, n = msg.bad_point
+                raise ParameterError(f'point {k} has {n} positions, expected 1 (joint '
+                                     f'{self.axis!r})')
             now_sec, now_nanosec = divmod(self.get_clock().now().nanoseconds, 10**9)
             now = self.loop.to_loop_time(now_sec, now_nanosec)
             sec, nanosec = msg.header.stamp.sec, msg.header.stamp.nanosec
             if sec == 0 and nanosec == 0:                           # 0 = start now
                 sec, nanosec = now_sec, now_nanosec
             t0 = self.loop.to_loop_time(sec, nanosec)
-            times, positions = [], []
-            for k, pt in enumerate(msg.points):
-                if len(pt.positions) != 1:
-                    raise ParameterError(f'point {k} has {len(pt.positions)} positions, '
-                                         f'expected 1 (joint {self.axis!r})')
-                times.append(t0 + seconds(pt.time_from_start))
-                positions.append(pt.positions[0])
+            times = t0 + 1e-9 * np.asarray(msg.time_from_start, dtype=float)
+            positions = msg.positions
             # refused here, as the loop would: a node that stalled works through its
             # queue of stale chunks without a round trip to the loop process each. A stale
             # chunk is said to be stale even when it also starts before the node did.
@@ -413,6 +416,32 @@ class AxisNode(LifecycleNode):
             self._note_stream_join(streaming, now, times[0], times[-1])
         except PiezowormError as exc:
             self._refuse('trajectory', str(exc))
+
+    def _trajectory_points(self, data: bytes) -> SimpleNamespace:
+        """
+        Read a ``~/trajectory`` message taken raw (see :func:`cdr.read_one_joint_points`).
+
+        A chunk of the stage's (one position a point) is read as arrays; any other form
+        point by point, ``bad_point`` (index, positions) naming the first point that does not
+        hold exactly one position. ParameterError if malformed.
+        """
+        try:
+            msg = cdr.read_one_joint_points(data)
+            if msg is not None:
+                msg.bad_point = None
+                return msg
+            full = cdr.read_joint_trajectory(data)
+        except ValueError as exc:
+            raise ParameterError(f'malformed trajectory: {exc}') from None
+        points = full.points
+        bad = next(((k, len(p.positions)) for k, p in enumerate(points)
+                    if len(p.positions) != 1), None)
+        return SimpleNamespace(
+            header=full.header, joint_names=full.joint_names, bad_point=bad,
+            positions=np.array([p.positions[0] for p in points] if bad is None else [],
+                               dtype=float),
+            time_from_start=np.array([p.time_from_start.sec * 10**9 + p.time_from_start.nanosec
+                                      for p in points] if bad is None else [], dtype=np.int64))
 
     def _note_stream_join(self, streaming: bool, now: float, first: float,
                           last: float) -> None:

@@ -25,7 +25,8 @@ import numpy as np
 
 __all__ = ['axis_samples_bytes', 'axis_state_bytes', 'joint_state_bytes',
            'joint_trajectory_bytes', 'path_points', 'path_pose_count', 'read_axis_samples',
-           'read_axis_state', 'read_joint_trajectory', 'trajectory_counts']
+           'read_axis_state', 'read_joint_trajectory', 'read_one_joint_points',
+           'trajectory_counts']
 
 #: the encapsulation header of a little-endian plain-CDR message
 _LITTLE_ENDIAN = b'\x00\x01\x00\x00'
@@ -346,6 +347,39 @@ def joint_trajectory_bytes(stamp_ns: int, frame_id: str, joint: str, positions,
     points['sec'], points['nanosec'] = sec[start:], nanosec[start:]
     w.buf += points.tobytes()
     return w.message()
+
+
+def read_one_joint_points(data: bytes) -> SimpleNamespace | None:
+    """
+    Read a serialized ``trajectory_msgs/JointTrajectory`` whose points each hold one position.
+
+    Returns ``header`` (``stamp.sec`` / ``nanosec``, ``frame_id``), ``joint_names``, and as
+    arrays each point's ``positions`` (its one position, m) and ``time_from_start`` (ns), or
+    None when a point holds anything else (more or no positions, velocities, ...): then
+    :func:`read_joint_trajectory` reads it point by point. ValueError if truncated.
+    """
+    reader = _Reader(data)
+    try:
+        stamp = reader.stamp()
+        frame_id = reader.string()
+        names = [reader.string() for _ in range(reader.uint32())]
+        n = reader.uint32()
+    except (struct.error, UnicodeDecodeError):
+        raise ValueError('the CDR message is truncated or malformed') from None
+    at = reader._at
+    if n and at % 8 == 0:   # the first point's position padded: not the compact form
+        return None
+    points = reader._data[at:]
+    if len(points) < n * _POINT.itemsize:   # other points, or a truncated message
+        return None
+    # each point's counts say whether it is one of these (1 position and no more, in turn)
+    view = np.frombuffer(points, dtype=_POINT, count=n)
+    if n and (np.any(view['count'] != 1) or np.any(view['empty'] != 0)):
+        return None
+    return SimpleNamespace(
+        header=SimpleNamespace(stamp=stamp, frame_id=frame_id), joint_names=names,
+        positions=view['position'].astype(float),
+        time_from_start=view['sec'].astype(np.int64) * _NS + view['nanosec'])
 
 
 # ----------------------------------------------------------------------- read, axes

@@ -12,6 +12,7 @@ from piezoworm_ros.ros.context import RosOwner
 import pytest
 from rclpy.executors import MultiThreadedExecutor
 from rclpy.parameter import Parameter
+from rclpy.serialization import serialize_message
 from std_msgs.msg import Float64
 from support.waiting import wait_for
 
@@ -198,7 +199,7 @@ def test_a_hole_in_the_stream_is_counted_and_a_continuation_is_not(running):
         assert node._stream_gaps == gaps + 1
     finally:
         stop = JointTrajectory(joint_names=['inproc_x'])
-        node._on_trajectory(stop)   # the stream ends (controlled stop)
+        node._on_trajectory(serialize_message(stop))   # the stream ends (controlled stop)
 
 
 def test_a_chunk_from_before_the_node_started_is_refused_with_that_reason(running):
@@ -212,7 +213,7 @@ def test_a_chunk_from_before_the_node_started_is_refused_with_that_reason(runnin
     msg.header.stamp = to_time(time.time() - 1000.0)
     msg.points = [JointTrajectoryPoint(positions=[p0], time_from_start=to_duration(d))
                   for d in (0.0, 1000.5)]
-    node._on_trajectory(msg)
+    node._on_trajectory(serialize_message(msg))   # as the subscription takes it: raw
     assert node._refused['trajectory'] == refused + 1
     assert 'before the node started' in node._last_refusal, node._last_refusal
     assert node.loop.snapshot().mode == AxisState.MODE_HOLDING

@@ -15,7 +15,7 @@ from piezoworm_interfaces.msg import AxisSamples, AxisState
 from piezoworm_ros.ros.cdr import (axis_samples_bytes, axis_state_bytes, joint_state_bytes,
                                    joint_trajectory_bytes, path_points, path_pose_count,
                                    read_axis_samples, read_axis_state, read_joint_trajectory,
-                                   trajectory_counts)
+                                   read_one_joint_points, trajectory_counts)
 from piezoworm_ros.ros.stamps import checked_seconds
 import pytest
 from rclpy.serialization import deserialize_message, serialize_message
@@ -190,3 +190,45 @@ def test_the_axis_readers_refuse_malformed_bytes_with_a_value_error_only(data):
             read(b'\x00\x01\x00\x00' + data)
         except ValueError:
             pass
+
+
+@pytest.mark.parametrize('frame_id', ['', 'a', 'ab', 'abc', 'stage'])
+@pytest.mark.parametrize('n', [0, 1, 3])
+def test_one_position_points_are_read_as_arrays_any_other_form_is_left_to_the_full_reader(
+        frame_id, n):
+    positions = [1e-6 * k - 3e-4 for k in range(n)]
+    offsets = [k * 1_250_000_001 for k in range(n)]
+    traj = JointTrajectory(joint_names=['x'])
+    traj.header.frame_id = frame_id
+    traj.header.stamp = Time(sec=12, nanosec=34)
+    traj.points = [JointTrajectoryPoint(positions=[p], time_from_start=Duration(
+        sec=t // 10**9, nanosec=t % 10**9)) for p, t in zip(positions, offsets)]
+    for data in (serialize_message(traj),
+                 joint_trajectory_bytes(12 * 10**9 + 34, frame_id, 'x', positions, offsets)):
+        read = read_one_joint_points(data)
+        if read is None:   # the first position padded: only where the names end so
+            assert n and full_reader_agrees(data, positions, offsets)
+            continue
+        assert (read.header.stamp.sec, read.header.stamp.nanosec, read.header.frame_id,
+                read.joint_names) == (12, 34, frame_id, ['x'])
+        assert read.positions.tolist() == positions
+        assert read.time_from_start.tolist() == offsets
+    if n:
+        traj.points[-1].velocities = [0.0]
+        assert read_one_joint_points(serialize_message(traj)) is None
+        traj.points[-1].velocities = []
+        traj.points[0].positions = [0.0, 1.0]
+        assert read_one_joint_points(serialize_message(traj)) is None
+
+
+def full_reader_agrees(data, positions, offsets):
+    full = read_joint_trajectory(data)
+    return ([p.positions[0] for p in full.points] == positions and [
+        p.time_from_start.sec * 10**9 + p.time_from_start.nanosec for p in full.points]
+        == offsets)
+
+
+def test_the_stages_chunks_take_the_array_path():
+    data = joint_trajectory_bytes(5 * 10**9, 'stage', 'y', np.zeros(51),
+                                  np.arange(51) * 1_000_000)
+    assert read_one_joint_points(data) is not None
