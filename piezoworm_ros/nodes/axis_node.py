@@ -377,7 +377,7 @@ class AxisNode(LifecycleNode):
         self.wake()
         try:
             msg = self._trajectory_points(data)
-            if not len(msg.positions) and list(msg.joint_names) in ([], [self.axis]):
+            if not msg.point_count and list(msg.joint_names) in ([], [self.axis]):
                 # as joint_trajectory_controller: an empty trajectory stops (controlled)
                 # and drops what was streamed; it is ordered with the chunks before it
                 self._actions.supersede('stopped by an empty ~/trajectory')
@@ -423,12 +423,13 @@ class AxisNode(LifecycleNode):
 
         A chunk of the stage's (one position a point) is read as arrays; any other form
         point by point, ``bad_point`` (index, positions) naming the first point that does not
-        hold exactly one position. ParameterError if malformed.
+        hold exactly one position (then no arrays). ``point_count`` counts the points (0: a
+        stop). ParameterError if malformed.
         """
         try:
             msg = cdr.read_one_joint_points(data)
             if msg is not None:
-                msg.bad_point = None
+                msg.bad_point, msg.point_count = None, len(msg.positions)
                 return msg
             full = cdr.read_joint_trajectory(data)
         except ValueError as exc:
@@ -438,6 +439,7 @@ class AxisNode(LifecycleNode):
                     if len(p.positions) != 1), None)
         return SimpleNamespace(
             header=full.header, joint_names=full.joint_names, bad_point=bad,
+            point_count=len(points),
             positions=np.array([p.positions[0] for p in points] if bad is None else [],
                                dtype=float),
             time_from_start=np.array([p.time_from_start.sec * 10**9 + p.time_from_start.nanosec
