@@ -44,19 +44,20 @@ class _Reader:
         self._order = '<' if data[1] & 1 else '>'
         self._at = 0
 
+    def _scalar(self, code: str, size: int) -> int:
+        """Read the next field of struct ``code``, ``size`` bytes, aligned to its size."""
+        self._at = (self._at + size - 1) & ~(size - 1)
+        (value,) = struct.unpack_from(self._order + code, self._data, self._at)
+        self._at += size
+        return value
+
     def uint32(self) -> int:
         """Read the next 32-bit unsigned field (also a sequence's or a string's length)."""
-        self._at = (self._at + 3) & ~3
-        (value,) = struct.unpack_from(self._order + 'I', self._data, self._at)
-        self._at += 4
-        return value
+        return self._scalar('I', 4)
 
     def int32(self) -> int:
         """Read the next 32-bit signed field."""
-        self._at = (self._at + 3) & ~3
-        (value,) = struct.unpack_from(self._order + 'i', self._data, self._at)
-        self._at += 4
-        return value
+        return self._scalar('i', 4)
 
     def uint8(self) -> int:
         """Read the next 8-bit unsigned field (also a bool)."""
@@ -68,10 +69,7 @@ class _Reader:
 
     def uint64(self) -> int:
         """Read the next 64-bit unsigned field."""
-        self._at = (self._at + 7) & ~7
-        (value,) = struct.unpack_from(self._order + 'Q', self._data, self._at)
-        self._at += 8
-        return value
+        return self._scalar('Q', 8)
 
     def float64_array(self) -> np.ndarray:
         """Read a sequence of 64-bit floats as a read-only numpy view of the message."""
