@@ -40,10 +40,12 @@ setup: $(BUILD_STAMP)
 $(VPY):
 	$(PYTHON) -m venv $(VENV)
 
-# Install the pinned wheels only when requirements.txt changed, then apply
-# the CMake fix-up (ROS_WHEELS.md fix-up 2, idempotent).
-$(REQ_STAMP): requirements.txt tools/fix_ros_wheels.py | $(VPY)
-	$(VPY) -m pip install --disable-pip-version-check -q -r requirements.txt
+# Install the pinned wheels only when requirements.txt (or the bluesky extra's
+# requirements-bluesky.txt, which the tests need) changed, then apply the CMake fix-up
+# (ROS_WHEELS.md fix-up 2, idempotent).
+$(REQ_STAMP): requirements.txt requirements-bluesky.txt tools/fix_ros_wheels.py | $(VPY)
+	$(VPY) -m pip install --disable-pip-version-check -q -r requirements.txt \
+	  -r requirements-bluesky.txt
 	$(VPY) tools/fix_ros_wheels.py $(VENV)
 	touch $@
 

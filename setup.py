@@ -23,6 +23,8 @@ setup(
          [f for f in glob('launch/*.launch.xml') if os.path.exists(f)]),
     ],
     install_requires=['setuptools'],
+    # piezoworm_ros.bluesky: ophyd-async devices and plans (pinned set: requirements-bluesky.txt)
+    extras_require={'bluesky': ['bluesky>=1.15,<1.16', 'ophyd-async>=0.21,<0.22']},
     zip_safe=True,
     maintainer='piezoworm_ros developers',
     maintainer_email='dev@piezoworm.invalid',
