@@ -23,7 +23,7 @@ import math
 from typing import Any
 
 from bluesky.protocols import (EventPageCollectable, Flyable, Locatable, Location,
-                               Preparable, Reading, Stoppable, Subscribable)
+                               Preparable, Reading, Stageable, Stoppable, Subscribable)
 from event_model import DataKey, PartialEventPage
 import numpy as np
 from ophyd_async.core import (AsyncStatus, CalculatableTimeout, CALCULATE_TIMEOUT, Callback,
@@ -32,7 +32,7 @@ from ophyd_async.core import (AsyncStatus, CalculatableTimeout, CALCULATE_TIMEOU
                               WatcherUpdate)
 from ophyd_async.core import StandardReadableFormat as Format
 from piezoworm_interfaces.msg import AxisState
-from piezoworm_ros.bluesky.link import StageLink, STOP_TIMEOUT
+from piezoworm_ros.bluesky.link import StageLink, StageMoveStopped, STOP_TIMEOUT
 from piezoworm_ros.bluesky.samples import SampleGrid, samples_on_grid
 from piezoworm_ros.lab.client import (mode_name, Result, StageClient, StageClientError,
                                       trajectory_from_arrays)
@@ -43,8 +43,9 @@ from trajectory_msgs.msg import JointTrajectory
 __all__ = ['ProfileFlyer', 'Stage', 'StageAxis']
 
 #: s between the kickoff and the profile's time 0 (its goal's stamp) when the profile has no
-#: stamp of its own: the stage's ``start_delay`` (0.3 s) and a margin
-START_LEAD = 0.5
+#: stamp of its own: the stage aborts a profile it cannot start by its stamp, and on a loaded
+#: machine its stop, hold and planning took more than the 0.5 s once thought enough
+START_LEAD = 1.0
 #: s after the profile's result the flyer waits for the axes' last samples to arrive
 SAMPLES_WAIT = 2.0
 #: consecutive samples per event (row) of the collected samples: 10 ms at 10 kHz (an event
@@ -229,7 +230,7 @@ class Stage(StandardReadable, Locatable[tuple[float, float]], Stoppable):
         self.link.close()
 
 
-class ProfileFlyer(Device, Preparable, Flyable, EventPageCollectable, Stoppable):
+class ProfileFlyer(Device, Preparable, Flyable, EventPageCollectable, Stageable, Stoppable):
     """
     Fly a timed XY profile and collect every control sample of both axes.
 
@@ -266,6 +267,7 @@ class ProfileFlyer(Device, Preparable, Flyable, EventPageCollectable, Stoppable)
         self._job = None
         self._window: tuple[float, float] | None = None   # (start, duration) s
         self._grid: SampleGrid | None = None
+        self._stopped: bool | None = None   # stop(success) ended the running profile
         self.result: Result | None = None
         super().__init__(name=name, connector=_LinkConnector(self._link))
 
@@ -315,6 +317,7 @@ class ProfileFlyer(Device, Preparable, Flyable, EventPageCollectable, Stoppable)
         duration = seconds(msg.points[-1].time_from_start) - seconds(
             msg.points[0].time_from_start)
         self._window = (start, duration)
+        self._stopped = None
         self._link.start_recording()
         try:
             job = await self._link.call(self._link.client.follow_async, msg)
@@ -326,7 +329,12 @@ class ProfileFlyer(Device, Preparable, Flyable, EventPageCollectable, Stoppable)
 
     @AsyncStatus.wrap
     async def complete(self) -> None:
-        """Wait for the profile's end; fails with the stage's reason if it failed."""
+        """
+        Wait for the profile's end; fails with the stage's reason if it failed.
+
+        A profile canceled by :meth:`stop` (``success`` True, as the RunEngine's cleanup
+        asks) completes without error and without data; with ``success`` False it fails.
+        """
         if self._job is None or self._window is None:
             raise StageClientError(f'{self.name}: kickoff() before complete()')
         job, (start, duration) = self._job, self._window
@@ -337,6 +345,12 @@ class ProfileFlyer(Device, Preparable, Flyable, EventPageCollectable, Stoppable)
             while (self._link.recorded_until() < start + duration
                    and loop.time() < deadline):
                 await asyncio.sleep(0.01)
+        except StageClientError:
+            if self._stopped is None:
+                raise
+            if not self._stopped:
+                raise StageMoveStopped(f'{self.name}: profile stopped') from None
+            return
         finally:
             raw = self._link.stop_recording()
             self._job = None
@@ -347,7 +361,25 @@ class ProfileFlyer(Device, Preparable, Flyable, EventPageCollectable, Stoppable)
         """Cancel the running profile (the stage stops both axes and holds)."""
         job = self._job
         if job is not None and not job.done():
+            self._stopped = bool(success)
             await self._link.call(job.cancel, STOP_TIMEOUT)
+
+    @AsyncStatus.wrap
+    async def stage(self) -> None:
+        """Nothing to set up: a profile is prepared by :meth:`prepare`."""
+
+    @AsyncStatus.wrap
+    async def unstage(self) -> None:
+        """
+        Cancel a profile still running: the RunEngine unstages when a plan ends, aborted too.
+
+        The RunEngine stops what a plan moved (``set``), not its flyers: a plan that stages
+        the flyer (:func:`~piezoworm_ros.bluesky.plans.fly_profile` does) has its profile
+        ended by ``RE.abort()`` and ``RE.stop()`` as a move is.
+        """
+        await self.stop()
+        self._link.stop_recording()   # a kickoff that no complete() followed
+        self._job = None
 
     # ------------------------------------------------------------------ the documents
 

@@ -242,7 +242,10 @@ class StageLink:
             self._flush_pending = False
             latest = dict(self._latest)
         for axis, data in latest.items():
-            state = read_axis_state(data)
+            try:
+                state = read_axis_state(data)
+            except ValueError:   # a malformed message: the next one will do
+                continue
             for listener in self._listeners:
                 listener(axis, state)
 

@@ -15,6 +15,7 @@ from typing import Any
 
 import bluesky.plan_stubs as bps
 import bluesky.plans as bp
+import bluesky.preprocessors as bpp
 from ophyd_async.core import derived_signal_r, StandardReadable
 from ophyd_async.core import StandardReadableFormat as Format
 from piezoworm_ros.bluesky.devices import ProfileFlyer, Stage
@@ -26,11 +27,16 @@ def fly_profile(flyer: ProfileFlyer, profile: Any, md: dict | None = None):
     """
     Fly ``profile`` (the forms ``ProfileFlyer.prepare`` takes) in one run; its uid.
 
-    The flyer moves to the profile's first point (prepare), then ``bluesky.plans.fly``
-    kicks it off, completes and collects it: the run holds every sample and the result.
+    The flyer is staged, moves to the profile's first point (prepare), then
+    ``bluesky.plans.fly`` kicks it off, completes and collects it: the run holds every
+    sample and the result. Unstaged at the end, however the plan ends: ``RE.abort()`` or
+    ``RE.stop()`` during the profile cancels it (the stage stops and holds).
     """
-    yield from bps.prepare(flyer, profile, wait=True)
-    return (yield from bp.fly([flyer], md={'plan_name': 'fly_profile', **(md or {})}))
+    @bpp.stage_decorator([flyer])   # unstaged however the plan ends: an abort cancels it
+    def inner():
+        yield from bps.prepare(flyer, profile, wait=True)
+        return (yield from bp.fly([flyer], md={'plan_name': 'fly_profile', **(md or {})}))
+    return (yield from inner())
 
 
 def spot_intensity(x: float, y: float, x0: float, y0: float, width: float) -> float:

@@ -310,3 +310,22 @@ def test_interrupting_the_runengine_during_a_move_stops_the_stage(lab, how):
     assert lab.RE.state == 'idle'
     _, result = lab.run(bps.mv(lab.stage.x, x0))
     assert result.exit_status == 'success'
+
+
+def test_aborting_a_fly_scan_cancels_the_profile(lab):
+    x0, y0 = lab.holding()
+    t, cx, cy = regime_profile('um', 1000.0, duration=4.0)   # back at its start after 4 s
+    # prepare ~0.4 s, the profile 1 s after the kickoff: abort about 1 s into it
+    interrupt = threading.Timer(2.5, lab.RE.abort)
+    interrupt.start()
+    try:
+        with pytest.raises(RunEngineInterrupted):
+            lab.run(fly_profile(lab.flyer, (t, x0 + cx, y0 + cy)))
+    finally:
+        interrupt.join()
+    assert next(d for n, d in lab.docs if n == 'stop')['exit_status'] == 'abort'
+    # held on the circle, not back at its start as the whole profile would have ended
+    x_stop, y_stop = lab.holding()
+    assert math.hypot(x_stop - x0, y_stop - y0) > 2e-6, (x_stop - x0, y_stop - y0)
+    _, result = lab.run(bps.mv(lab.stage, (x0, y0)))
+    assert result.exit_status == 'success'
