@@ -169,6 +169,8 @@ class AxisNode(LifecycleNode):
             backend_values=self._backend_values(node_values(self, self._schema)),
             axis_parameters=self.axis_params, limits=self.limits,
             batch_period=float(self._param('batch_period')),
+            idle_batch_period=max(float(self._param('idle_batch_period')),
+                                  float(self._param('batch_period'))),
             sample_memory=SAMPLE_MEMORY,
             realtime_priority=int(self._param('realtime_priority')),
             cpu_affinity=() if cpu < 0 else (cpu,),

@@ -16,8 +16,9 @@ from piezoworm_ros.core.errors import BackendError
 class CommandQueue:
     """Commands ``fn(t_batch)`` for the loop thread of the axis loop ``name``."""
 
-    def __init__(self, name: str) -> None:
+    def __init__(self, name: str, on_submit: Callable[[], None] | None = None) -> None:
         self.name = name
+        self._on_submit = on_submit     # e.g. wakes the loop thread
         self._lock = threading.Lock()
         self._commands: list[tuple[Callable[[float], Any], threading.Event, list]] = []
 
@@ -32,6 +33,8 @@ class CommandQueue:
         box: list = []
         with self._lock:
             self._commands.append((fn, done, box))
+        if self._on_submit is not None:
+            self._on_submit()
         if not done.wait(timeout):
             raise BackendError(f'axis loop {self.name} did not answer within {timeout:g} s')
         if box and isinstance(box[0], BaseException):

@@ -21,7 +21,7 @@ from piezoworm_ros.core.axis.commands import CommandQueue
 from piezoworm_ros.core.axis.homing import (AxisHoming, check_home_request, HOMING_STEP,
                                             HOMING_WHILE_MOVING, HomingSettings, HomingStatus,
                                             HomingTicket, not_homed_reason)
-from piezoworm_ros.core.axis.interface import MODE_HOLDING
+from piezoworm_ros.core.axis.interface import MODE_DISABLED, MODE_FAULT, MODE_HOLDING
 from piezoworm_ros.core.axis.limits import LoopLimits
 from piezoworm_ros.core.axis.pacer import LoopStats, Pacer
 from piezoworm_ros.core.axis.recorder import clamp_voltage, StreamRecorder
@@ -37,6 +37,11 @@ from piezoworm_ros.core.errors import BackendError
 from piezoworm_ros.core.model.params import AxisParameters
 from piezoworm_ros.core.simulation import engaged_clamp
 from piezoworm_ros.core.threads import start_thread
+
+#: Loop time (s) an axis stays holding, disabled or in fault, with no command, before its
+#: batches take ``idle_batch_period``: a gap between two moves keeps the short batches
+REST_AFTER = 0.1
+RESTING = (MODE_HOLDING, MODE_DISABLED, MODE_FAULT)
 
 
 @dataclass(frozen=True)
@@ -79,6 +84,11 @@ class AxisLoop:
         Travel, default move limits, following-error and stall limits.
     batch_period : float
         Wall-clock period of the batches (s).
+    idle_batch_period : float, optional
+        Wall-clock period of the batches while the axis rests (holding, disabled or in fault
+        for :data:`REST_AFTER`, no command waiting; s, at most ``max_chunk``): the same
+        samples in fewer wake-ups. A command wakes the loop at once and the batches are
+        ``batch_period`` again. Default ``batch_period`` (no change at rest).
     max_lag : float
         Backlog that is caught up (s); beyond it the time base pauses for the excess.
     max_chunk : float
@@ -103,7 +113,8 @@ class AxisLoop:
 
     def __init__(self, backend: AxisBackend, params: AxisParameters,
                  limits: LoopLimits | None = None, batch_period: float = 2e-3,
-                 max_lag: float = 1.0, max_chunk: float = 0.01,
+                 idle_batch_period: float | None = None, max_lag: float = 1.0,
+                 max_chunk: float = 0.01,
                  clock: Callable[[], float] = time.monotonic, name: str = 'axis',
                  sample_memory: float = 2.0, sample_buffer=None,
                  on_batch: Callable[[], None] | None = None,
@@ -137,9 +148,16 @@ class AxisLoop:
         self._supervisor = Supervisor()
         self._homing = AxisHoming()
         self._time = TimeBase(clock, self.sample_time)
+        idle_period = batch_period if idle_batch_period is None else idle_batch_period
+        if not batch_period <= idle_period <= max(max_chunk, batch_period):
+            raise BackendError(f'idle_batch_period must be within batch_period ({batch_period:g}'
+                               f' s) and max_chunk ({max_chunk:g} s), got {idle_period:g} s')
         self._pacer = Pacer(self.sample_time, float(batch_period), float(max_lag),
-                            float(max_chunk), backend.clocked)
-        self._commands = CommandQueue(name)
+                            float(max_chunk), backend.clocked, float(idle_period))
+        # a command wakes a loop that sleeps through a long batch at rest
+        self._wake = threading.Event()
+        self._commands = CommandQueue(name, on_submit=self._wake.set)
+        self._rest_since: float | None = None   # loop time the axis came to rest
         self._recorder = StreamRecorder(self.samples, self._pacer.max_chunk_samples)
         self._sleep = sleep
         self._thread: threading.Thread | None = None
@@ -267,6 +285,7 @@ class AxisLoop:
     def stop(self, timeout: float = 1.0) -> None:
         """Stop the thread, write the fail-safe (clamp 0 V) and deactivate the backend."""
         self._stop_event.set()
+        self._wake.set()
         if self._thread is not None:
             self._thread.join(timeout)
         self._thread = None
@@ -285,6 +304,7 @@ class AxisLoop:
         Callable from the loop thread itself (``on_batch``) too. :meth:`stop` follows.
         """
         self._stop_event.set()
+        self._wake.set()
         if self.backend.lifecycle_state == ACTIVE:
             try:
                 self.backend.write(self.now(), self.controller.extender_signal,
@@ -504,14 +524,23 @@ class AxisLoop:
         """Run batches paced by the pacer until stopped (the loop thread)."""
         pacer = self._pacer
         pacer.begin(self.clock(), self._k)
+        # only a real sleep can be woken; made-up time (tests) sleeps as it is told
+        wakeable = self._sleep is time.sleep and pacer.idle_period > pacer.batch_period
+        idle = False
         try:
             while not self._stop_event.is_set():
                 now = self.now()
                 wait = pacer.wait(now)
                 if wait > 0.0:
-                    self._sleep(wait)
+                    if idle and wakeable:
+                        self._wake.clear()
+                        if not self._commands.pending:
+                            self._wake.wait(wait)
+                    else:
+                        self._sleep(wait)
                     now = self.now()
-                n, skip = pacer.pace(now, self._k)
+                idle = self._resting(now)
+                n, skip = pacer.pace(now, self._k, idle)
                 if n <= 0:
                     continue
                 if skip:
@@ -527,6 +556,15 @@ class AxisLoop:
         finally:
             # answer any waiting caller so nobody blocks on a dead loop
             self._commands.close(BackendError(f'axis loop {self.name} stopped'))
+
+    def _resting(self, now: float) -> bool:
+        """Whether the axis has rested for REST_AFTER and no command waits (loop thread)."""
+        if self._commands.pending or self._homing.searching or self._mode() not in RESTING:
+            self._rest_since = None
+            return False
+        if self._rest_since is None:
+            self._rest_since = now
+        return now - self._rest_since >= REST_AFTER
 
     def _guarded_batch(self, n: int, now: float) -> None:
         """Run a batch; a bug in it faults the axis instead of leaving it uncontrolled."""

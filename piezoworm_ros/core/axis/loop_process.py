@@ -53,6 +53,7 @@ class LoopConfig:
     limits: Any                        # LoopLimits
     batch_period: float
     sample_memory: float = 2.0
+    idle_batch_period: float | None = None   # AxisLoop(idle_batch_period=...)
     realtime_priority: int = 0         # SCHED_FIFO priority of the loop thread; 0 = no
     cpu_affinity: tuple = ()           # CPUs of the loop process; () = any
     require_homing: bool = False       # AxisLoop(require_homing=...)
@@ -107,7 +108,8 @@ class _Server:
                           cfg.axis_parameters.sample_rate)
         offset, _ = _layout(self.capacity)
         loop = AxisLoop(backend, cfg.axis_parameters, cfg.limits,
-                        batch_period=cfg.batch_period, name=cfg.name,
+                        batch_period=cfg.batch_period,
+                        idle_batch_period=cfg.idle_batch_period, name=cfg.name,
                         sample_memory=cfg.sample_memory,
                         sample_buffer=memoryview(self.shm)[offset:],
                         require_homing=cfg.require_homing)

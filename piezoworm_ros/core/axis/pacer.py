@@ -16,6 +16,8 @@ import os
 #: s behind its slot beyond which a batch counts as late (``late_batches``), whatever the
 #: batch period: the lateness a hardware loop would have to keep under
 LATE_AFTER = 1e-3
+#: s before its slot beyond which a wake-up counts as early (woken, not timed out)
+EARLY_AFTER = 1e-4
 
 
 @dataclass(frozen=True)
@@ -52,13 +54,18 @@ class Pacer:
     clocked : bool
         The backend paces the samples itself (its reads wait for the device): no sleeping,
         a batch period of samples per batch.
+    idle_period : float, optional
+        Period of the wake-ups while the loop says it is idle (s; default ``batch_period``):
+        fewer, longer batches of the same samples when nobody waits for them.
 
     """
 
     def __init__(self, sample_time: float, batch_period: float, max_lag: float,
-                 max_chunk: float, clocked: bool = False) -> None:
+                 max_chunk: float, clocked: bool = False,
+                 idle_period: float | None = None) -> None:
         self.sample_time = sample_time
         self.batch_period = batch_period
+        self.idle_period = batch_period if idle_period is None else idle_period
         self.clocked = clocked
         self.per_batch = max(1, int(round(batch_period / sample_time)))
         self.max_lag_samples = max(self.per_batch, int(round(max_lag / sample_time)))
@@ -86,16 +93,21 @@ class Pacer:
             return 0.0
         return self.next_wake - now
 
-    def pace(self, now: float, samples: int) -> tuple[int, int]:
+    def pace(self, now: float, samples: int, idle: bool = False) -> tuple[int, int]:
         """
         Pace the wake-up at loop time ``now``, ``samples`` run so far: (to run, to skip).
 
         To run is at most ``max_chunk`` and may be 0 or less (nothing due); to skip is what
-        lies beyond ``max_lag``, for the loop to pause its time base by.
+        lies beyond ``max_lag``, for the loop to pause its time base by. ``idle``: the next
+        wake-up is ``idle_period`` away instead of ``batch_period``. A wake-up before its
+        slot (the loop woken by a command) runs what is due and starts the grid again there.
         """
         if self.clocked:
             return self.per_batch, 0
-        ts, bp = self.sample_time, self.batch_period
+        ts = self.sample_time
+        bp = self.idle_period if idle else self.batch_period
+        if now < self.next_wake - EARLY_AFTER:
+            self.next_wake = now
         lateness = now - self.next_wake
         if lateness > self.worst:
             self.worst = lateness

@@ -9,13 +9,14 @@ import threading
 import time
 
 import numpy as np
+from numpy.testing import assert_allclose
 from piezoworm_ros.core.axis.interface import (MODE_DISABLED, MODE_FAULT, MODE_HOLDING,
                                                MODE_MOVING, MODE_TRACKING)
 from piezoworm_ros.core.axis.limits import LoopLimits
-from piezoworm_ros.core.axis.loop import AxisLoop
+from piezoworm_ros.core.axis.loop import AxisLoop, REST_AFTER
 from piezoworm_ros.core.axis.supervisor import MotionRefused
 from piezoworm_ros.core.backends.sim import SimulatedBackend
-from piezoworm_ros.core.errors import ParameterError
+from piezoworm_ros.core.errors import BackendError, ParameterError
 from piezoworm_ros.core.model.params import AxisParameters
 from piezoworm_ros.core.planning.planner import PlanningError
 import pytest
@@ -381,3 +382,51 @@ def test_real_thread_catches_up_to_max_lag_pauses_beyond_and_the_stream_shows_th
     assert count == min(ring.end_index - seen['before'] - gaps, ring.capacity)
     last = ring.read_since(snap.index)
     assert last.position[0] == snap.position and last.setpoint[0] == snap.setpoint
+
+
+def test_at_rest_the_batches_take_the_idle_period_and_a_move_brings_the_short_ones_back():
+    """On made-up time: 2 ms batches, 10 ms once resting for REST_AFTER, 2 ms while moving."""
+    clock = [0.0]
+
+    def sleep(seconds):
+        clock[0] += seconds
+
+    params = AxisParameters()
+    lp = AxisLoop(SimulatedBackend(params, seed=5), params, LoopLimits(), name='x',
+                  clock=lambda: clock[0], sleep=sleep, idle_batch_period=0.01)
+    batches = []                    # (loop time, samples run so far, mode)
+    done = threading.Event()
+    moved = {}
+
+    def on_batch():
+        if not lp.running or done.is_set():
+            return
+        snap = lp.snapshot()
+        batches.append((clock[0], lp.stats().samples, snap.mode))
+        if clock[0] > 0.5 and 'ticket' not in moved:
+            # from another thread, as the node does: the loop runs it at its next batch
+            threading.Thread(target=lambda: moved.setdefault(
+                'ticket', lp.move_to(1e-4))).start()
+        if clock[0] > 1.5:
+            done.set()
+    lp.on_batch = on_batch
+    lp.start(ros_time_at_start=100.0)
+    assert done.wait(60.0), 'the loop did not run 1.5 s of made-up time'
+    lp.stop(timeout=10.0)
+    gaps = np.diff([t for t, _, _ in batches])
+    times = np.array([t for t, _, _ in batches[1:]])
+    modes = np.array([m for _, _, m in batches[1:]])
+    at_rest = (times > REST_AFTER + 0.02) & (times < 0.5)
+    assert_allclose(gaps[at_rest], 0.01, atol=1e-9)
+    moving = modes == MODE_MOVING
+    assert moving.sum() > 10
+    assert_allclose(gaps[moving][1:], 0.002, atol=1e-9)
+    # every sample ran, at rest as in motion
+    assert batches[-1][1] == int(round(batches[-1][0] * RATE)) + 1
+
+
+def test_an_idle_batch_period_beyond_max_chunk_is_refused():
+    params = AxisParameters()
+    with pytest.raises(BackendError, match='idle_batch_period'):
+        AxisLoop(SimulatedBackend(params, seed=5), params, LoopLimits(), name='x',
+                 idle_batch_period=0.05)

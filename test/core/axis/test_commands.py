@@ -56,3 +56,21 @@ def test_an_unanswered_command_times_out_and_still_runs_at_the_next_batch():
     assert queue.pending
     queue.run(1.5)
     assert ran == [1.5] and not queue.pending
+
+
+def test_a_submitted_command_calls_on_submit_before_it_waits():
+    woken, submitted = [], threading.Event()
+
+    def on_submit():
+        woken.append(queue.pending)
+        submitted.set()
+    queue = CommandQueue('x', on_submit=on_submit)
+
+    def runner():
+        submitted.wait(5.0)
+        queue.run(0.5)
+    thread = threading.Thread(target=runner)
+    thread.start()
+    assert queue.submit(lambda t: t * 2, timeout=5.0) == 1.0
+    thread.join()
+    assert woken == [True]          # called once, with the command already queued

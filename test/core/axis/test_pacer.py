@@ -81,3 +81,15 @@ def test_statistics_count_batches_and_rate_over_a_wall_clock_window():
     st = pacer.count(2.0, 20_000, 10_000.0, 2.0)    # a window without a late batch
     assert st.window_late_batches == 0 and st.window_worst_lateness == 0.0
     assert st.late_batches == 1 and st.worst_lateness == pytest.approx(0.0015)
+
+
+def test_idle_wake_ups_come_every_idle_period_and_an_early_one_restarts_the_grid():
+    pacer = Pacer(TS, BP, max_lag=1.0, max_chunk=0.01, idle_period=0.01)
+    pacer.begin(0.0, 0)
+    assert pacer.pace(0.002, 0, idle=True) == (21, 0)
+    assert pacer.wait(0.002) == pytest.approx(0.01)           # the next slot at 12 ms
+    assert pacer.pace(0.012, 21, idle=True) == (100, 0)       # 10 ms of samples at once
+    # woken at 15 ms by a command, 7 ms before the slot: what is due runs, not late
+    assert pacer.pace(0.015, 121, idle=False) == (30, 0)
+    assert pacer.late == 0 and pacer.worst < LATE_AFTER
+    assert pacer.next_wake == pytest.approx(0.017)            # short batches from there
