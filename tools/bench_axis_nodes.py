@@ -164,6 +164,8 @@ def main():
                     help='--backend device: device.watchdog_timeout, s')
     ap.add_argument('--batch-period', type=float, default=None,
                     help="the axes' batch_period, s (default: config/stage.yaml's)")
+    ap.add_argument('--rest-seconds', type=float, default=10.0,
+                    help='window at rest (holding, nothing streamed) before the circles, s')
     ap.add_argument('--ages', type=float, default=None, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.ages is not None:
@@ -201,7 +203,9 @@ def main():
         procs['stage node'] = nodes['stage'].proc.pid
         if emulator is not None:
             procs['emulator'] = emulator.proc.pid
-        report(args, watch, procs, emulator, measure(args, stage, procs, emulator))
+        rest = measure_rest(args, procs)
+        window = measure(args, stage, procs, emulator)
+        report(args, watch, procs, emulator, window, rest)
     finally:
         if stage is not None:
             stage.close()
@@ -236,6 +240,25 @@ def node_set(args, device):
     return nodes, emulator
 
 
+def cpu_percent(procs, seconds):
+    """Each process' CPU over the next ``seconds``, % of one core (None: it is gone)."""
+    cpu0 = {name: cpu_seconds(pid) for name, pid in procs.items()}
+    t0 = time.monotonic()
+    time.sleep(seconds)
+    elapsed = time.monotonic() - t0
+    cpu1 = {name: cpu_seconds(pid) for name, pid in procs.items()}
+    return {name: (None if cpu0[name] is None or cpu1[name] is None
+                   else 100.0 * (cpu1[name] - cpu0[name]) / elapsed) for name in procs}
+
+
+def measure_rest(args, procs):
+    """Measure the nodes' CPU while the stage holds and nothing is streamed."""
+    if args.rest_seconds <= 0:
+        return {}
+    print(f'at rest for {args.rest_seconds:g} s ...', flush=True)
+    return cpu_percent(procs, args.rest_seconds)
+
+
 def measure(args, stage, procs, emulator):
     """Drive the circles for ``--seconds``; the window's times, CPU, ages and outcomes."""
     events0 = len(emulator.events) if emulator is not None else 0
@@ -261,8 +284,8 @@ def measure(args, stage, procs, emulator):
             'ages': ages, 'outcomes': outcomes, 'events0': events0}
 
 
-def report(args, watch, procs, emulator, window):
-    """Print the figures of the measured window, per axis and in total."""
+def report(args, watch, procs, emulator, window, rest):
+    """Print the figures of the measured windows, per axis and in total, and the verdict."""
     device = emulator is not None
     t0, t1, elapsed = window['t0'], window['t1'], window['elapsed']
     cpu0, cpu1, ages, outcomes = (window['cpu0'], window['cpu1'], window['ages'],
@@ -310,7 +333,7 @@ def report(args, watch, procs, emulator, window):
     print('  CPU (% of one core) ' + ', '.join(f'{n} {v:.1f}' for n, v in cpu.items()))
     nodes_cpu = sum(v for n, v in cpu.items()
                     if n not in ('emulator', 'bench driver', 'age subscriber'))
-    print(f'  CPU of the three nodes together {nodes_cpu:.1f} % of one core')
+    print(f'  CPU of the nodes (and their loop processes) together {nodes_cpu:.1f} % of one core')
     if emulator is not None:
         events = emulator.events[window['events0']:]
         kinds = ('watchdog_trip', 'underrun', 'link_hold', 'safe_state', 'clock_slip',
@@ -325,6 +348,38 @@ def report(args, watch, procs, emulator, window):
     print(f'  profiles          {len(outcomes)} ended, {ok} succeeded' +
           (f'; failures: {[m for s, m in outcomes if not s]}' if ok < len(outcomes)
            else ''))
+    at_rest = {}
+    if rest:
+        print(f'--- at rest ({args.rest_seconds:g} s, holding, nothing streamed)')
+        print('  CPU (% of one core) ' + ', '.join(f'{n} {v:.1f}' for n, v in rest.items()
+                                                   if v is not None))
+        at_rest = {'stage': rest.get('stage node') or 0.0}
+        at_rest.update({a: (rest.get(f'{a} node') or 0.0) + (rest.get(f'{a} loop') or 0.0)
+                        for a in AXES})
+    print_verdict(device, nodes_cpu, total_late, ages, ok == len(outcomes) > 0, at_rest)
+
+
+def print_verdict(device, nodes_cpu, late, ages, all_succeeded, at_rest):
+    """One line: the figures against the targets of the backend's bench (docs/benchmarks.md)."""
+    checks = []
+    state_ages = [ages[f'{a} state'] for a in AXES]
+    median = max(pct(seen, 50) for seen in state_ages) * 1e3
+    p99 = max(pct(seen, 99) for seen in state_ages) * 1e3
+    checks.append((f'CPU streaming {nodes_cpu:.1f} % <= {40 if device else 60} %',
+                   nodes_cpu <= (40.0 if device else 60.0)))
+    checks.append((f'~/state age median {median:.2f} ms <= 5 ms', median <= 5.0))
+    checks.append((f'p99 {p99:.2f} ms <= 20 ms', p99 <= 20.0))
+    checks.append(('every profile succeeded', all_succeeded))
+    if not device:
+        checks.append((f'{late} late batches == 0', late == 0))
+        if at_rest:
+            checks.append((f'stage at rest {at_rest["stage"]:.1f} % <= 5 %',
+                           at_rest['stage'] <= 5.0))
+            checks.extend((f'{a} at rest (node + loop) {at_rest[a]:.1f} % <= 12 %',
+                           at_rest[a] <= 12.0) for a in AXES)
+    missed = [text for text, met in checks if not met]
+    print('verdict: ' + ('every target met' if not missed else 'missed: ' + '; '.join(missed))
+          + ' (' + '; '.join(text for text, met in checks if met) + ')')
 
 
 def print_stream_figures(d0, d1, device_report):
