@@ -152,7 +152,10 @@ def build_tables(plant: PlantParameters, sample_time: float) -> dict[str, np.nda
     Precompute the exact step tables of every contact mode.
 
     For mode ``m`` and level ``j`` (step ``d = sample_time / 2**j``) the tables give
-    ``q(d) = PHI q(0) + G1B u0 + G2B u1`` for an input ``u(t) = u0 + u1 t``.
+    ``q(d) = PHI q(0) + G1B u0 + G2B u1`` for an input ``u(t) = u0 + u1 t``. The three
+    matrices are stored transposed, column by column (``phi[m, j, k, r] = PHI[r, k]``):
+    the kernel adds one state or input component's contribution to all six rows at once,
+    and a column is then contiguous.
 
     Parameters
     ----------
@@ -164,13 +167,13 @@ def build_tables(plant: PlantParameters, sample_time: float) -> dict[str, np.nda
     Returns
     -------
     dict of str to ndarray
-        ``phi``, ``g1b``, ``g2b`` (mode, level, ...) and the friction maps ``fq``, ``fu``
-        (mode, ...) of :func:`contact_mode_matrices`.
+        ``phi`` (mode, level, 6, 6), ``g1b``, ``g2b`` (mode, level, 4, 6), each transposed,
+        and the friction maps ``fq``, ``fu`` (mode, ...) of :func:`contact_mode_matrices`.
 
     """
     phi = np.zeros((4, N_LEVELS, 6, 6))
-    g1b = np.zeros((4, N_LEVELS, 6, N_INPUTS))
-    g2b = np.zeros((4, N_LEVELS, 6, N_INPUTS))
+    g1b = np.zeros((4, N_LEVELS, N_INPUTS, 6))
+    g2b = np.zeros((4, N_LEVELS, N_INPUTS, 6))
     fq = np.zeros((4, 2, 6))
     fu = np.zeros((4, 2, N_INPUTS))
     n = 6 + 2 * N_INPUTS
@@ -185,9 +188,9 @@ def build_tables(plant: PlantParameters, sample_time: float) -> dict[str, np.nda
             aug[6:6 + N_INPUTS, 6 + N_INPUTS:] = np.eye(N_INPUTS)
             for j in range(N_LEVELS):
                 e = scipy.linalg.expm(aug * (sample_time / 2.0 ** j))
-                phi[m, j] = e[:6, :6]
-                g1b[m, j] = e[:6, 6:6 + N_INPUTS]
-                g2b[m, j] = e[:6, 6 + N_INPUTS:]
+                phi[m, j] = e[:6, :6].T
+                g1b[m, j] = e[:6, 6:6 + N_INPUTS].T
+                g2b[m, j] = e[:6, 6 + N_INPUTS:].T
     return {'phi': phi, 'g1b': g1b, 'g2b': g2b, 'fq': fq, 'fu': fu}
 
 
@@ -238,7 +241,7 @@ def scalar_vector(plant: PlantParameters, amplifier: AmplifierParameters,
 
 # ----------------------------------------------------------------------------- kernel
 
-@njit(cache=True)
+@njit(cache=True, inline='always')
 def _capacity(scal, clamp_voltage):
     """Friction capacities (F_NUmax, F_NCmax) at a clamp voltage, eq. (7)."""
     nu = scal[P_NU_SLOPE] * (clamp_voltage - scal[P_NU_THRESHOLD])
@@ -246,7 +249,7 @@ def _capacity(scal, clamp_voltage):
     return max(nu, 0.0), max(nc, 0.0)
 
 
-@njit(cache=True)
+@njit(cache=True, inline='always')
 def _merge_velocities(q, contact, scal, clamp):
     """Stick ``clamp`` (0 NU, 1 NC) to the slide, conserving the group's momentum."""
     masses = (scal[P_M_NU], scal[P_M_NC])
@@ -264,7 +267,7 @@ def _merge_velocities(q, contact, scal, clamp):
             q[vel[i]] = v
 
 
-@njit(cache=True)
+@njit(cache=True, inline='always')
 def _friction(q, contact, fq, fu, v_ext, slip_nu, slip_nc, load):
     """Friction forces (F_NU, F_NC) in the current mode for state q and the inputs."""
     m = contact[CONTACT_NU] + 2 * contact[CONTACT_NC]
@@ -276,15 +279,6 @@ def _friction(q, contact, fq, fu, v_ext, slip_nu, slip_nc, load):
         out_nu += fq[m, 0, k] * q[k]
         out_nc += fq[m, 1, k] * q[k]
     return out_nu, out_nc
-
-
-@njit(cache=True)
-def _fill_inputs(u, v_ext, cap_nu, cap_nc, load, contact):
-    """Write the input vector [V_EXT, slip force NU, slip force NC, load] into u."""
-    u[0] = v_ext
-    u[1] = contact[SIGMA_NU] * cap_nu
-    u[2] = contact[SIGMA_NC] * cap_nc
-    u[3] = load
 
 
 @njit(cache=True)
@@ -337,50 +331,50 @@ def _resolve(q, contact, scal, fq, fu, v_ext, cap_nu, cap_nc, load):
             return
 
 
-@njit(cache=True)
-def _step(out, q, m, tables_phi, tables_g1b, tables_g2b, level, u0, u1):
-    """Exact step of length h / 2**level in mode m with input u0 + u1 t, into ``out``."""
-    for r in range(6):
-        acc = 0.0
-        for k in range(6):
-            acc += tables_phi[m, level, r, k] * q[k]
-        for k in range(N_INPUTS):
-            acc += tables_g1b[m, level, r, k] * u0[k] + tables_g2b[m, level, r, k] * u1[k]
-        out[r] = acc
+# The mode check at the start of every piece runs twice a sample: compiled into
+# :func:`advance_sample` rather than called (a call hands over five arrays, each with a
+# pair of atomic reference-count updates). Events, rare, call :func:`_resolve`.
+_resolve_inline = njit(inline='always')(_resolve.py_func)
 
 
-@njit(cache=True)
-def _event(q_new, contact, scal, fq, fu, v_ext, cap_nu, cap_nc, load):
-    """Tell whether the contact mode is no longer valid at the end of a step."""
-    f_nu, f_nc = _friction(q_new, contact, fq, fu, v_ext, contact[SIGMA_NU] * cap_nu,
-                           contact[SIGMA_NC] * cap_nc, load)
-    tol = scal[P_FORCE_TOL]
-    if contact[CONTACT_NU] == STUCK:
-        if abs(f_nu) > cap_nu + tol:
-            return True
-    elif cap_nu > 0.0 and (q_new[V_NU] - q_new[V_S]) * contact[SIGMA_NU] < 0.0:
-        return True
-    if contact[CONTACT_NC] == STUCK:
-        if abs(f_nc) > cap_nc + tol:
-            return True
-    elif cap_nc > 0.0 and (q_new[V_NC] - q_new[V_S]) * contact[SIGMA_NC] < 0.0:
-        return True
-    return False
+@njit(cache=True, inline='always')
+def _capacities(nu_slope, nu_threshold, nc_slope, nc_threshold, clamp_voltage):
+    """:func:`_capacity` from its scalars (no array crosses into the hot loop)."""
+    nu = nu_slope * (clamp_voltage - nu_threshold)
+    nc = nc_slope * (clamp_voltage - nc_threshold)
+    return max(nu, 0.0), max(nc, 0.0)
 
 
-@njit(cache=True)
+@njit(cache=True, inline='always')
 def _integrate_piece(state, contact, scal, phi, g1b, g2b, fq, fu, work, ticks,
                      v_ext0, v_ext_rate, v_c0, v_c_rate, load):
-    """Integrate over ``ticks`` finest steps with affine amplifier outputs (one piece)."""
+    """
+    Integrate over ``ticks`` finest steps with affine amplifier outputs (one piece).
+
+    The slide state is stepped in place in ``state[:6]``; ``work[:6]`` holds each trial
+    step. A step of level ``j`` in mode ``m`` with the input ``u0 + u1 t`` gives row
+    ``r`` of the new state as the sum, in this order, of ``PHI[r, k] q[k]`` (k = 0..5),
+    ``G1B[r, k] u0[k] + G2B[r, k] u1[k]`` (k = 0..2) and ``G1B[r, 3] load``; the end of
+    each step is checked for a contact change (a stuck clamp's force beyond its capacity,
+    a slipping clamp's relative velocity reversed). The sums are the ones this
+    integrator has always made, term for term and in the same order, so its results are
+    the same to the last bit; what it saves is work: inputs that are exact zeros are
+    left out, capacities are computed once per piece without a clamp slew, a force only
+    for a stuck clamp (in the common modes one clamp is open), and no array is handed to
+    a helper inside the loop (each array handed over costs a pair of atomic
+    reference-count updates).
+    """
     h = scal[P_SAMPLE_TIME]
+    tol = scal[P_FORCE_TOL]
+    nu_slope, nu_threshold = scal[P_NU_SLOPE], scal[P_NU_THRESHOLD]
+    nc_slope, nc_threshold = scal[P_NC_SLOPE], scal[P_NC_THRESHOLD]
     finest = h / 2.0 ** FINEST_LEVEL
     substep_ticks = 1 << (FINEST_LEVEL - SUBSTEP_LEVEL)
-    q = work[0:6]
-    q_new = work[6:12]
-    u0 = work[12:16]
-    u_end = work[16:20]
-    u1 = work[20:24]
-    q[:] = state[:6]
+    ramp_clamp = v_c_rate != 0.0
+    ramp = ramp_clamp or v_ext_rate != 0.0
+    cap_nu0, cap_nc0 = _capacities(nu_slope, nu_threshold, nc_slope, nc_threshold, v_c0)
+    cap_nu1, cap_nc1 = cap_nu0, cap_nc0
+    b0 = b1 = b2 = 0.0
     t = 0.0
     remaining = ticks
     # while an event is being located, steps stay at the level that last saw it
@@ -388,36 +382,99 @@ def _integrate_piece(state, contact, scal, phi, g1b, g2b, fq, fu, work, ticks,
     ignore_event = False
     while remaining > 0:
         # largest power-of-two step that fits the remaining piece and the check period
-        span = min(remaining, substep_ticks)
-        level = FINEST_LEVEL
-        while level > coarsest and (1 << (FINEST_LEVEL - level + 1)) <= span:
-            level -= 1
+        # (not below the coarsest level allowed), from the exponent of the span: a
+        # search from the finest level costs more than the step itself
+        level = coarsest
+        if remaining < substep_ticks:
+            level = max(coarsest, FINEST_LEVEL + 1 - math.frexp(float(remaining))[1])
         while True:
             n_ticks = 1 << (FINEST_LEVEL - level)
             dt = n_ticks * finest
             m = contact[CONTACT_NU] + 2 * contact[CONTACT_NC]
-            cap_nu0, cap_nc0 = _capacity(scal, v_c0 + v_c_rate * t)
-            cap_nu1, cap_nc1 = _capacity(scal, v_c0 + v_c_rate * (t + dt))
+            sigma_nu = contact[SIGMA_NU]
+            sigma_nc = contact[SIGMA_NC]
+            if ramp_clamp:
+                cap_nu0, cap_nc0 = _capacities(nu_slope, nu_threshold, nc_slope,
+                                               nc_threshold, v_c0 + v_c_rate * t)
+                cap_nu1, cap_nc1 = _capacities(nu_slope, nu_threshold, nc_slope,
+                                               nc_threshold, v_c0 + v_c_rate * (t + dt))
             v_ext_end = v_ext0 + v_ext_rate * (t + dt)
-            _fill_inputs(u0, v_ext0 + v_ext_rate * t, cap_nu0, cap_nc0, load, contact)
-            _fill_inputs(u_end, v_ext_end, cap_nu1, cap_nc1, load, contact)
-            for k in range(N_INPUTS):
-                u1[k] = (u_end[k] - u0[k]) / dt
-            _step(q_new, q, m, phi, g1b, g2b, level, u0, u1)
-            if ignore_event or not _event(q_new, contact, scal, fq, fu, v_ext_end,
-                                          cap_nu1, cap_nc1, load):
+            a0 = v_ext0 + v_ext_rate * t
+            a1 = sigma_nu * cap_nu0
+            a2 = sigma_nc * cap_nc0
+            if ramp:
+                b0 = (v_ext_end - a0) / dt
+                b1 = (sigma_nu * cap_nu1 - a1) / dt
+                b2 = (sigma_nc * cap_nc1 - a2) / dt
+            # the step, one column at a time into six sums (each row's terms in the
+            # order above; the tables hold the matrices column by column)
+            s0 = s1 = s2 = s3 = s4 = s5 = 0.0
+            for k in range(6):
+                x = state[k]
+                s0 += phi[m, level, k, 0] * x
+                s1 += phi[m, level, k, 1] * x
+                s2 += phi[m, level, k, 2] * x
+                s3 += phi[m, level, k, 3] * x
+                s4 += phi[m, level, k, 4] * x
+                s5 += phi[m, level, k, 5] * x
+            # the inputs' columns; a term whose input is an exact zero is left out, as
+            # adding it would not change a bit (``x + 0.0 == x``): without a slew the
+            # ramp terms are zeros, an open clamp's slip force is, and most loads are
+            for k in range(3):
+                x = a0 if k == 0 else (a1 if k == 1 else a2)
+                y = b0 if k == 0 else (b1 if k == 1 else b2)
+                if y != 0.0:
+                    s0 += g1b[m, level, k, 0] * x + g2b[m, level, k, 0] * y
+                    s1 += g1b[m, level, k, 1] * x + g2b[m, level, k, 1] * y
+                    s2 += g1b[m, level, k, 2] * x + g2b[m, level, k, 2] * y
+                    s3 += g1b[m, level, k, 3] * x + g2b[m, level, k, 3] * y
+                    s4 += g1b[m, level, k, 4] * x + g2b[m, level, k, 4] * y
+                    s5 += g1b[m, level, k, 5] * x + g2b[m, level, k, 5] * y
+                elif x != 0.0:
+                    s0 += g1b[m, level, k, 0] * x
+                    s1 += g1b[m, level, k, 1] * x
+                    s2 += g1b[m, level, k, 2] * x
+                    s3 += g1b[m, level, k, 3] * x
+                    s4 += g1b[m, level, k, 4] * x
+                    s5 += g1b[m, level, k, 5] * x
+            if load != 0.0:
+                s0 += g1b[m, level, 3, 0] * load
+                s1 += g1b[m, level, 3, 1] * load
+                s2 += g1b[m, level, 3, 2] * load
+                s3 += g1b[m, level, 3, 3] * load
+                s4 += g1b[m, level, 3, 4] * load
+                s5 += g1b[m, level, 3, 5] * load
+            work[0], work[1], work[2], work[3], work[4], work[5] = s0, s1, s2, s3, s4, s5
+            # is the contact mode still valid at the end of the step?
+            broken = False
+            if not ignore_event:
+                slip_nu = sigma_nu * cap_nu1
+                slip_nc = sigma_nc * cap_nc1
+                for i in range(2):
+                    cap = cap_nu1 if i == 0 else cap_nc1
+                    if contact[CONTACT_NU + i] == STUCK:
+                        f = fu[m, i, 0] * v_ext_end + fu[m, i, 1] * slip_nu \
+                            + fu[m, i, 2] * slip_nc + fu[m, i, 3] * load
+                        for k in range(6):
+                            f += fq[m, i, k] * work[k]
+                        broken = abs(f) > cap + tol
+                    elif cap > 0.0:
+                        v_rel = work[V_NU + 2 * i] - work[V_S]
+                        broken = v_rel * contact[SIGMA_NU + i] < 0.0
+                    if broken:
+                        break
+            if not broken:
                 ignore_event = False
                 break
             if level == FINEST_LEVEL:
                 # event located to one finest step: accept, then change mode
-                q[:] = q_new
+                for k in range(6):
+                    state[k] = work[k]
                 t += dt
                 remaining -= n_ticks
-                state[:6] = q
                 nu_before, nc_before = contact[CONTACT_NU], contact[CONTACT_NC]
                 sigma_before = contact[SIGMA_NU] + 2 * contact[SIGMA_NC]
                 _resolve(state, contact, scal, fq, fu, v_ext_end, cap_nu1, cap_nc1, load)
-                q[:] = state[:6]
                 # an event the mode logic does not act on (a force within the
                 # tolerance band) must not stall the integration: step over it once
                 ignore_event = (nu_before == contact[CONTACT_NU]
@@ -429,13 +486,13 @@ def _integrate_piece(state, contact, scal, phi, g1b, g2b, fq, fu, work, ticks,
             level += 1
             coarsest = level
         if n_ticks > 0:
-            q[:] = q_new
+            for k in range(6):
+                state[k] = work[k]
             t += dt
             remaining -= n_ticks
-    state[:6] = q
 
 
-@njit(cache=True)
+@njit(cache=True, inline='always')
 def _slew(v0, target, rate):
     """Return (rate, duration) of the slew from v0 towards target."""
     if target > v0:
@@ -505,7 +562,7 @@ def advance_sample(state, contact, scal, phi, g1b, g2b, fq, fu, work,
         ve_r = ve_rate if t_mid < ve_time else 0.0
         vc_r = vc_rate if t_mid < vc_time else 0.0
         cap_nu, cap_nc = _capacity(scal, vc_a)
-        _resolve(state, contact, scal, fq, fu, ve_a, cap_nu, cap_nc, load)
+        _resolve_inline(state, contact, scal, fq, fu, ve_a, cap_nu, cap_nc, load)
         _integrate_piece(state, contact, scal, phi, g1b, g2b, fq, fu, work, ticks,
                          ve_a, ve_r, vc_a, vc_r, load)
         done_ticks = end_ticks
@@ -514,7 +571,13 @@ def advance_sample(state, contact, scal, phi, g1b, g2b, fq, fu, work,
     state[V_C_OUT] = clamp_target if vc_time <= h else vc0 + vc_rate * h
 
 
-@njit(cache=True)
+# The closed-loop kernels compile the sample into their loop instead of calling it: a
+# call hands over nine arrays, each with an atomic reference-count update on the way in
+# and another on the way out.
+advance_sample_inline = njit(inline='always')(advance_sample.py_func)
+
+
+@njit(cache=True, inline='always')
 def quantise(position, noise, resolution):
     """Read the encoder: position plus noise, rounded to the encoder resolution."""
     return resolution * np.floor((position + noise) / resolution + 0.5)
