@@ -127,7 +127,7 @@ def controller_vectors(regulator: RegulatorParameters, supervisor: SupervisorPar
     return k, c
 
 
-@njit(cache=True)
+@njit(cache=True, inline='always')
 def controller_step(c, k, reference, measured):
     """
     One sample of the composite controller; returns (extender_signal, clamp_signal).
@@ -187,7 +187,7 @@ def controller_step(c, k, reference, measured):
     return _command(c, k, u, e), c[C_CLAMP]
 
 
-@njit(cache=True)
+@njit(cache=True, inline='always')
 def _start_changeover(c, k, new_sign, at_upper):
     """
     Start the change-over feedforward of the switch just commanded.
@@ -199,7 +199,7 @@ def _start_changeover(c, k, new_sign, at_upper):
     c[C_SWITCH_KIND] = 2.0 * (new_sign > 0.0) + at_upper
 
 
-@njit(cache=True)
+@njit(cache=True, inline='always')
 def _command(c, k, u, e):
     """
     Return the extender command for the regulator's signal ``u``.

@@ -150,7 +150,7 @@ def _output(k, plays, u, update):
     return k[H_W0] * u + k[H_W] * total + k[H_OFFSET]
 
 
-@njit(cache=True)
+@njit(cache=True, inline='always')
 def pi_apply(k, plays, u):
     """Advance the operator by one input sample ``u``; returns the output (identity if off)."""
     if k[H_COUNT] == 0.0:

@@ -82,13 +82,13 @@ def glitch_vector(glitch: GlitchParameters, plant: PlantParameters,
     return v
 
 
-@njit(cache=True)
+@njit(cache=True, inline='always')
 def _bump(capacity, full):
     g = min(max(capacity / full, 0.0), 1.0) if full > 0.0 else 0.0
     return 4.0 * g * (1.0 - g)
 
 
-@njit(cache=True)
+@njit(cache=True, inline='always')
 def glitch_force(g, clamp_voltage):
     """
     Force of the clamps' preload on the slide at a clamp voltage (N).
