@@ -414,9 +414,9 @@ def _rows(summary: dict[str, Any]) -> list[tuple[str, str, str]]:
                      f'{format_length(r["rms_error_m"])} ({r["switches"]} switches)',
                      format_length(PAPER[f'{scale}_rms_m'])))
     rows.append(('realtime factor, one axis (wall clock, median)',
-                 f'{summary["realtime_factor"]:.1f} x', '>= 20 x (issue)'))
+                 f'{summary["realtime_factor"]:.1f} x', '>= 100 x (issue)'))
     rows.append(('realtime factor, one axis (own CPU time, median)',
-                 f'{summary["realtime_factor_cpu"]:.1f} x', '>= 20 x (issue)'))
+                 f'{summary["realtime_factor_cpu"]:.1f} x', '>= 100 x (issue)'))
     return rows
 
 
