@@ -58,6 +58,15 @@ PAGE_ROWS = 1000
 class _StampedBackend(SoftSignalBackend):
     """A soft signal backend whose readings carry the time the stage measured them at."""
 
+    def __init__(self, datatype: type, initial: Any, units: str | None = None,
+                 source: str = '') -> None:
+        super().__init__(datatype, initial, units)
+        self._source = source
+
+    def source(self, name: str, read: bool) -> str:
+        """Name the ROS topic the values come from (the data key's ``source``)."""
+        return self._source or super().source(name, read)
+
     def set_stamped(self, value: Any, timestamp: float) -> None:
         """Set the value with its own ``timestamp`` (s since the epoch, ROS time)."""
         self.reading = Reading(value=self.converter.write_value(value), timestamp=timestamp,
@@ -66,9 +75,9 @@ class _StampedBackend(SoftSignalBackend):
             self.callback(self.reading)
 
 
-def _state_signal(datatype: type, initial: Any,
+def _state_signal(datatype: type, initial: Any, source: str,
                   units: str | None = None) -> tuple[SignalR, _StampedBackend]:
-    backend = _StampedBackend(datatype, initial, units)
+    backend = _StampedBackend(datatype, initial, units, source)
     return SignalR(backend=backend), backend
 
 
@@ -113,13 +122,17 @@ class StageAxis(StandardReadable, Locatable[float], Stoppable,
     def __init__(self, link: StageLink, axis: str, name: str = '') -> None:
         self._link = link
         self.axis = axis
+        source = f'ros:/{axis}/state'
         with self.add_children_as_readables(Format.HINTED_SIGNAL):
-            self.readback, self._readback = _state_signal(float, 0.0, 'm')
+            self.readback, self._readback = _state_signal(float, 0.0, f'{source}.position',
+                                                          'm')
         with self.add_children_as_readables(Format.UNCACHED_SIGNAL):
-            self.setpoint, self._setpoint = _state_signal(float, 0.0, 'm')
-            self.error, self._error = _state_signal(float, 0.0, 'm')
-            self.engaged_clamp, self._engaged_clamp = _state_signal(int, 0)
-            self.mode, self._mode = _state_signal(str, '')
+            self.setpoint, self._setpoint = _state_signal(float, 0.0, f'{source}.setpoint',
+                                                          'm')
+            self.error, self._error = _state_signal(float, 0.0, f'{source}.error', 'm')
+            self.engaged_clamp, self._engaged_clamp = _state_signal(
+                int, 0, f'{source}.engaged_clamp')
+            self.mode, self._mode = _state_signal(str, '', f'{source}.mode')
         with self.add_children_as_readables(Format.CONFIG_SIGNAL):
             self.velocity = soft_signal_rw(float, 0.0, units='m/s')
         super().__init__(name=name, connector=_LinkConnector(link))

@@ -31,7 +31,7 @@ from support.waiting import wait_until
 pytestmark = [pytest.mark.system, pytest.mark.timeout(300)]
 
 SPOT_WIDTH = 40e-6   # m
-READBACK_TOLERANCE = 100e-9   # m: the issue's bound on a step scan's readback
+READBACK_TOLERANCE = 100e-9   # m: how far a step scan's readback may be from its point
 SAMPLE_RATE = 10000.0   # Hz, the axes' control rate (config/stage.yaml)
 
 
@@ -173,6 +173,9 @@ def test_a_5x5_snaking_grid_scan_over_100um(lab):
     assert lab.link.goals_sent - sent == 25
     stop = next(d for n, d in docs if n == 'stop')
     assert stop['exit_status'] == 'success' and stop['num_events'] == {'primary': 25}
+    descriptor = next(d for n, d in docs if n == 'descriptor')
+    assert descriptor['data_keys']['stage-x']['source'] == 'ros:/x/state.position'
+    assert descriptor['data_keys']['stage-y-error']['units'] == 'm'
 
 
 def test_scan_and_list_scan_over_an_axis_with_a_detector(lab):
