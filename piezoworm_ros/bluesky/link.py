@@ -108,8 +108,9 @@ class StageLink:
         self._job: Job | None = None
         self._worker: asyncio.Task | None = None
         self._stops = 0   # stop() calls so far: a goal sent across one is canceled
-        #: ``/stage/move_to`` goals sent so far
+        #: ``/stage/move_to`` goals sent so far, and the result of the last that succeeded
         self.goals_sent = 0
+        self.last_result: Result | None = None
 
     # ------------------------------------------------------------------ life cycle
 
@@ -361,6 +362,7 @@ class StageLink:
                 for request in live:
                     _settle(request.future, error=exc)
             else:
+                self.last_result = result
                 for request in live:
                     _settle(request.future, result)
             finally:

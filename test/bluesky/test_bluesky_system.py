@@ -211,6 +211,23 @@ def test_the_stage_moves_both_axes_in_one_goal_and_locates(lab):
     assert config['stage-x-velocity']['value'] == 0.0
 
 
+def test_the_velocity_configuration_bounds_the_move(lab):
+    x0, y0 = lab.holding()
+    lab.run(bps.mv(lab.stage.x.velocity, 50e-6))   # 0.05 mm/s: 50 um take 1 s
+    try:
+        _, result = lab.run(bps.mv(lab.stage.x, x0 + 50e-6))
+        assert result.exit_status == 'success'
+        slow = lab.link.last_result.elapsed   # from the request: the start delay too
+        assert slow >= 1.0, lab.link.last_result
+        config = call_in_bluesky_event_loop(lab.stage.x.read_configuration())
+        assert config['stage-x-velocity']['value'] == 50e-6
+    finally:
+        lab.run(bps.mv(lab.stage.x.velocity, 0.0))
+    lab.run(bps.mv(lab.stage.x, x0))   # at the stage's own limit, 1 mm/s: 50 ms of motion
+    assert lab.link.last_result.elapsed < slow - 0.5, (slow, lab.link.last_result)
+    assert_allclose(lab.holding(), (x0, y0), atol=1e-12)
+
+
 def test_the_um_circle_flown_gives_every_sample_and_the_stage_rms(lab):
     x0, y0 = lab.holding()
     t, cx, cy = regime_profile('um', 1000.0)   # 20 um, 2 s
