@@ -118,19 +118,46 @@ IMPORT_KEYS = {'numpy': 'python3-numpy', 'scipy': 'python3-scipy', 'numba': 'pyt
                'rich': 'python3-rich'}
 
 
-def test_package_xml_names_every_module_the_package_imports():
-    import sys
-    keys = {d.text for d in package_xml() if d.tag in ('depend', 'exec_depend')}
+# optional extras (setup.py extras_require): subpackage -> the modules only it may import
+EXTRAS = {'bluesky': {'bluesky', 'event_model', 'ophyd_async'}}
+
+
+def imported_modules(paths):
+    """Return the top-level modules the files at ``paths`` import (absolute imports)."""
     imported = set()
-    for path in (REPO_ROOT / PKG).rglob('*.py'):
+    for path in paths:
         for node in ast.walk(ast.parse(path.read_text())):
             if isinstance(node, ast.Import):
                 imported |= {a.name.split('.')[0] for a in node.names}
             elif isinstance(node, ast.ImportFrom) and node.level == 0:
                 imported.add(node.module.split('.')[0])
+    return imported
+
+
+def test_package_xml_names_every_module_the_package_imports():
+    import sys
+    keys = {d.text for d in package_xml() if d.tag in ('depend', 'exec_depend')}
+    extras = [REPO_ROOT / PKG / name for name in EXTRAS]
+    paths = [p for p in (REPO_ROOT / PKG).rglob('*.py')
+             if not any(p.is_relative_to(e) for e in extras)]
+    imported = imported_modules(paths)
     missing = []
     for module in sorted(imported - set(sys.stdlib_module_names) - {PKG, '__future__'}):
         key = IMPORT_KEYS.get(module, module)  # ROS packages: the key is the package name
         if key not in keys:
             missing.append(f'{module} ({key})')
     assert not missing, f'package.xml lacks {missing}'
+
+
+@pytest.mark.parametrize('extra', sorted(EXTRAS))
+def test_an_extra_imports_only_its_own_requirements_beyond_the_package_xml(extra):
+    import sys
+    keys = {d.text for d in package_xml() if d.tag in ('depend', 'exec_depend')}
+    imported = imported_modules((REPO_ROOT / PKG / extra).rglob('*.py'))
+    outside = sorted(m for m in imported - set(sys.stdlib_module_names) - {PKG, '__future__'}
+                     - EXTRAS[extra] if IMPORT_KEYS.get(m, m) not in keys)
+    assert not outside, f'piezoworm_ros.{extra} imports {outside}: not its extra, not package.xml'
+    # the extra's distributions are the ones setup.py declares for it
+    setup = (REPO_ROOT / 'setup.py').read_text()
+    for module in EXTRAS[extra] - {'event_model'}:   # event_model comes with bluesky
+        assert module.replace('_', '-') in setup, f'setup.py extras_require lacks {module}'
