@@ -3,12 +3,14 @@
 import dataclasses
 
 import numpy as np
-from numpy.testing import assert_allclose
+from numpy.testing import assert_allclose, assert_array_equal
 from piezoworm_ros.core.control.linearise import discrete_plant_tf
 from piezoworm_ros.core.model import plant as P
 from piezoworm_ros.core.model.params import AmplifierParameters, PlantParameters
 from piezoworm_ros.core.model.plant import PiezowormPlant
 from piezoworm_ros.core.model.reference_model import replay
+from piezoworm_ros.core.planning.paper_profiles import sine
+from piezoworm_ros.core.simulation import AxisSimulation
 import pytest
 import scipy.signal
 
@@ -189,3 +191,18 @@ def test_a_plant_with_known_parameters_reuses_their_tables_on_copies():
     assert_allclose(first.phi, P.build_tables(params, 1e-4)['phi'])
     first.phi[:] = 0.0                    # one plant's tables are its own
     assert np.any(second.phi != 0.0)
+
+
+def test_plant_stepped_alone_matches_the_closed_loop_kernel_to_the_bit():
+    """The sample compiled into the kernels and the one called from Python are the same."""
+    sim = AxisSimulation(seed=3)
+    plant = PiezowormPlant(PlantParameters(), AmplifierParameters(), H)
+    plant.state[:], plant.contact[:] = sim.plant.state, sim.plant.contact
+    trace = sim.run(sine(20e-6, 1.0, 0.15, sim.sample_rate))   # with clamp switches
+    assert trace.switch_count[-1] > 0
+    positions = np.empty(len(trace.position))
+    for k, (extender, clamp) in enumerate(zip(trace.extender_signal, trace.clamp_signal)):
+        positions[k] = plant.slide_position
+        plant.step(extender, clamp)
+    assert_array_equal(positions, trace.position)
+    assert_array_equal(plant.state, sim.plant.state)
