@@ -331,10 +331,35 @@ def _resolve(q, contact, scal, fq, fu, v_ext, cap_nu, cap_nc, load):
             return
 
 
-# The mode check at the start of every piece runs twice a sample: compiled into
-# :func:`advance_sample` rather than called (a call hands over five arrays, each with a
-# pair of atomic reference-count updates). Events, rare, call :func:`_resolve`.
-_resolve_inline = njit(inline='always')(_resolve.py_func)
+@njit(cache=True, inline='always')
+def _mode_holds(q, contact, tol, fq, fu, v_ext, cap_nu, cap_nc, load):
+    """
+    Tell whether :func:`_resolve` would leave the contact mode and the state as they are.
+
+    It would when no slipping clamp has capacity and every stuck clamp has capacity for
+    the force it carries (within ``tol``), the forces summed as :func:`_friction` sums
+    them. This test runs at the start of every piece, twice a sample, and is compiled in;
+    a call of :func:`_resolve` hands over five arrays, each with a pair of atomic
+    reference-count updates, and is made only when the mode may change.
+    """
+    m = contact[CONTACT_NU] + 2 * contact[CONTACT_NC]
+    slip_nu = contact[SIGMA_NU] * cap_nu
+    slip_nc = contact[SIGMA_NC] * cap_nc
+    for i in range(2):
+        cap = cap_nu if i == 0 else cap_nc
+        if contact[CONTACT_NU + i] == SLIP:
+            if cap > 0.0:
+                return False
+            continue
+        if cap <= 0.0:
+            return False
+        f = fu[m, i, 0] * v_ext + fu[m, i, 1] * slip_nu + fu[m, i, 2] * slip_nc \
+            + fu[m, i, 3] * load
+        for k in range(6):
+            f += fq[m, i, k] * q[k]
+        if abs(f) - cap > tol:
+            return False
+    return True
 
 
 @njit(cache=True, inline='always')
@@ -562,19 +587,15 @@ def advance_sample(state, contact, scal, phi, g1b, g2b, fq, fu, work,
         ve_r = ve_rate if t_mid < ve_time else 0.0
         vc_r = vc_rate if t_mid < vc_time else 0.0
         cap_nu, cap_nc = _capacity(scal, vc_a)
-        _resolve_inline(state, contact, scal, fq, fu, ve_a, cap_nu, cap_nc, load)
+        if not _mode_holds(state, contact, scal[P_FORCE_TOL], fq, fu, ve_a, cap_nu, cap_nc,
+                           load):
+            _resolve(state, contact, scal, fq, fu, ve_a, cap_nu, cap_nc, load)
         _integrate_piece(state, contact, scal, phi, g1b, g2b, fq, fu, work, ticks,
                          ve_a, ve_r, vc_a, vc_r, load)
         done_ticks = end_ticks
         t_start = t_end
     state[V_EXT_OUT] = ext_target if ve_time <= h else ve0 + ve_rate * h
     state[V_C_OUT] = clamp_target if vc_time <= h else vc0 + vc_rate * h
-
-
-# The closed-loop kernels compile the sample into their loop instead of calling it: a
-# call hands over nine arrays, each with an atomic reference-count update on the way in
-# and another on the way out.
-advance_sample_inline = njit(inline='always')(advance_sample.py_func)
 
 
 @njit(cache=True, inline='always')
