@@ -35,8 +35,7 @@ from piezoworm_ros.core.model import plant as _plant
 from piezoworm_ros.core.model.hysteresis import pi_apply, pi_vectors
 from piezoworm_ros.core.model.lab_model import BandLimitedDisturbance, glitch_force, glitch_vector
 from piezoworm_ros.core.model.params import AxisParameters, PlantParameters
-from piezoworm_ros.core.model.plant import (advance_sample, advance_sample_inline,
-                                            PiezowormPlant, quantise)
+from piezoworm_ros.core.model.plant import advance_sample, PiezowormPlant, quantise
 
 CLAMP_NC = 0
 CLAMP_NU = 1
@@ -129,8 +128,8 @@ def closed_loop_kernel(state, contact, scal, phi, g1b, g2b, fq, fu, work, cstate
         out_extender[i] = u_ext
         out_clamp[i] = u_clamp
         out_switches[i] = cstate[C_SWITCHES]
-        advance_sample_inline(state, contact, scal, phi, g1b, g2b, fq, fu, work, u_ext,
-                              u_clamp, load[i])
+        advance_sample(state, contact, scal, phi, g1b, g2b, fq, fu, work, u_ext, u_clamp,
+                       load[i])
         following_error = reference[i] - measured
         if following_error > error_limit or following_error < -error_limit:
             return i + 1
@@ -145,14 +144,17 @@ _OUT_NAMES = ('position', 'measured', 'velocity', 'extender_signal', 'clamp_sign
               'clamp_voltage')
 
 
+# Compiled into the kernels that run it rather than called: a call hands over fifteen
+# arrays, each with a pair of atomic reference-count updates, every sample.
 @njit(cache=True, inline='always')
-def _lab_controls(i, state, cstate, cparams, resolution, reference, noise, force, hyst, plays,
-                  glitch, out):
+def lab_sample(i, state, contact, scal, phi, g1b, g2b, fq, fu, work, cstate, cparams,
+               resolution, reference, noise, force, hyst, plays, glitch, out):
     """
-    Run the sample of :func:`lab_sample` up to the plant step; write column ``i`` of ``out``.
+    One closed-loop sample with the lab effects; writes column ``i`` of ``out``.
 
-    Returns the plant's (extender signal, clamp signal, slide force) and the following
-    error.
+    As one sample of :func:`closed_loop_kernel`, except that the extender signal passes
+    the hysteresis operator (``hyst``, ``plays``) and the slide also feels ``force`` (N)
+    plus the clamps' glitch force. Returns the following error ``reference - measured``.
     """
     out[OUT_POSITION, i] = state[_plant.X_S]
     out[OUT_VELOCITY, i] = state[_plant.V_S]
@@ -164,25 +166,9 @@ def _lab_controls(i, state, cstate, cparams, resolution, reference, noise, force
     out[OUT_CLAMP, i] = u_clamp
     out[OUT_SWITCHES, i] = cstate[C_SWITCHES]
     force = force + glitch_force(glitch, state[_plant.V_C_OUT])
-    return pi_apply(hyst, plays, u_ext), u_clamp, force, reference - measured
-
-
-@njit(cache=True, inline='always')
-def lab_sample(i, state, contact, scal, phi, g1b, g2b, fq, fu, work, cstate, cparams,
-               resolution, reference, noise, force, hyst, plays, glitch, out):
-    """
-    One closed-loop sample with the lab effects; writes column ``i`` of ``out``.
-
-    As one sample of :func:`closed_loop_kernel`, except that the extender signal passes
-    the hysteresis operator (``hyst``, ``plays``) and the slide also feels ``force`` (N)
-    plus the clamps' glitch force. Returns the following error ``reference - measured``.
-    """
-    extender, clamp, force, error = _lab_controls(i, state, cstate, cparams, resolution,
-                                                  reference, noise, force, hyst, plays,
-                                                  glitch, out)
-    advance_sample_inline(state, contact, scal, phi, g1b, g2b, fq, fu, work, extender,
-                          clamp, force)
-    return error
+    advance_sample(state, contact, scal, phi, g1b, g2b, fq, fu, work,
+                   pi_apply(hyst, plays, u_ext), u_clamp, force)
+    return reference - measured
 
 
 @njit(cache=True)
@@ -215,19 +201,12 @@ def stage_closed_loop_kernel(px, py, cx, cy, resolution_x, resolution_y, ref_x, 
         ax = (vx - previous_velocity[0]) / h
         ay = (vy - previous_velocity[1]) / h
         previous_velocity[0], previous_velocity[1] = vx, vy
-        # lab_sample for each axis, with the plant step called rather than compiled in:
-        # two more compiled copies of it made this kernel's first compile about twice as
-        # long, and no live loop runs the stage
-        ext, clamp, force, _ = _lab_controls(i, px[0], cx[0], cx[1], resolution_x, ref_x[i],
-                                             noise_x[i], force_x[i] - coupling * ay, hyst_x,
-                                             plays_x, glitch_x, out_x)
-        advance_sample(px[0], px[1], px[2], px[3], px[4], px[5], px[6], px[7], px[8], ext,
-                       clamp, force)
-        ext, clamp, force, _ = _lab_controls(i, py[0], cy[0], cy[1], resolution_y, ref_y[i],
-                                             noise_y[i], force_y[i] - coupling * ax, hyst_y,
-                                             plays_y, glitch_y, out_y)
-        advance_sample(py[0], py[1], py[2], py[3], py[4], py[5], py[6], py[7], py[8], ext,
-                       clamp, force)
+        lab_sample(i, px[0], px[1], px[2], px[3], px[4], px[5], px[6], px[7], px[8],
+                   cx[0], cx[1], resolution_x, ref_x[i], noise_x[i],
+                   force_x[i] - coupling * ay, hyst_x, plays_x, glitch_x, out_x)
+        lab_sample(i, py[0], py[1], py[2], py[3], py[4], py[5], py[6], py[7], py[8],
+                   cy[0], cy[1], resolution_y, ref_y[i], noise_y[i],
+                   force_y[i] - coupling * ax, hyst_y, plays_y, glitch_y, out_y)
 
 
 class AxisSimulation:

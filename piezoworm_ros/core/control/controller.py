@@ -127,7 +127,7 @@ def controller_vectors(regulator: RegulatorParameters, supervisor: SupervisorPar
     return k, c
 
 
-@njit(cache=True, inline='always')
+@njit(cache=True)
 def controller_step(c, k, reference, measured):
     """
     One sample of the composite controller; returns (extender_signal, clamp_signal).
