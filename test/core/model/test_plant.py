@@ -194,7 +194,7 @@ def test_a_plant_with_known_parameters_reuses_their_tables_on_copies():
 
 
 def test_plant_stepped_alone_matches_the_closed_loop_kernel_to_the_bit():
-    """The sample compiled into the kernels and the one called from Python are the same."""
+    """The plant stepped from Python (as the emulator steps it) and in the kernel agree."""
     sim = AxisSimulation(seed=3)
     plant = PiezowormPlant(PlantParameters(), AmplifierParameters(), H)
     plant.state[:], plant.contact[:] = sim.plant.state, sim.plant.contact
