@@ -58,7 +58,7 @@ AXIS_SPECS = [
               (100.0, 100_000.0), 'Hz', startup_only=True),
     ParamSpec('batch_period', 2e-3, 'wall-clock period of the loop batches', (1e-4, 0.01), 's',
               startup_only=True),
-    ParamSpec('idle_batch_period', 0.01, 'wall-clock period of the loop batches while the '
+    ParamSpec('idle_batch_period', 0.005, 'wall-clock period of the loop batches while the '
               'axis rests (holding, disabled or in fault for 0.1 s, no command): every sample '
               'still runs, in fewer wake-ups; a command wakes the loop at once; at most '
               'batch_period is taken as batch_period', (1e-4, 0.01), 's', startup_only=True),
