@@ -48,6 +48,9 @@ BATCH_STATE_SPACING = 0.5
 #: over a streaming device, a state goes out on the clock when no batch was taken for this
 #: many take periods
 TAKES_MISSED = 1.5
+#: s between two looks at a resting axis' mode while its outputs run at idle_rate_hz: a
+#: fault or a mode change at rest goes out within it, a command (wake) at once
+REST_CHECK = 0.02
 
 
 def _period(rate_hz: float) -> float:
@@ -87,6 +90,7 @@ class AxisOutputs:
         self._published_rest: tuple = ()      # (mode, fault, homed) of the last ~/state
         self._closed = False
         self._stop = threading.Event()
+        self._woken = threading.Event()     # a command, or close: the thread looks at once
         self._thread: threading.Thread | None = None
         node.create_timer(1.0, self.publish_diagnostics, callback_group=callback_group)
 
@@ -99,12 +103,14 @@ class AxisOutputs:
         """Publish nothing more; stop the thread (waited for up to ``JOIN_TIMEOUT``)."""
         self._closed = True
         self._stop.set()
+        self._woken.set()
         if self._thread is not None:
             self._thread.join(JOIN_TIMEOUT)
 
     def wake(self) -> None:
         """Note a command: the full output rates from now on (for IDLE_AFTER at least)."""
         self.active_until = time.monotonic() + IDLE_AFTER
+        self._woken.set()
 
     def set_rates(self, state_rate_hz: float | None = None, samples_rate_hz: float | None = None,
                   idle_rate_hz: float | None = None) -> None:
@@ -125,14 +131,15 @@ class AxisOutputs:
         """
         ~/state at state_rate_hz and ~/samples at samples_rate_hz, on one thread.
 
-        At rest for IDLE_AFTER both slow to idle_rate_hz (if set). The thread still wakes at
-        the full rates: a command (:meth:`wake`) brings them back within a period, and a
-        change of mode, fault or homing is published at once.
+        At rest for IDLE_AFTER both slow to idle_rate_hz (if set), and the thread looks at
+        the axis every REST_CHECK: a command (:meth:`wake`) brings the full rates back at
+        once, a change of mode, fault or homing is published within REST_CHECK.
         """
         now = time.monotonic()
         next_state, next_samples = now + self._state_period, now + self._samples_period
         last_state = last_samples = now
         while not self._stop.is_set():
+            self._woken.clear()   # before looking: a wake from now on ends the wait below
             delay = min(next_state, next_samples) - time.monotonic()
             # a loop that is told its samples in batches (a streaming device) says when one
             # came: the state goes out then, as fresh as the batch, not up to a period later
@@ -142,6 +149,10 @@ class AxisOutputs:
             fresh = False
             if delay > 0.0 and streaming:
                 fresh = loop.wait_for_batch(delay)
+            elif delay > 0.0 and self._idle_period and time.monotonic() >= self.active_until:
+                # at rest: the idle publications on their time, a look every REST_CHECK
+                until_idle = min(last_state, last_samples) + self._idle_period - time.monotonic()
+                self._woken.wait(max(delay, min(REST_CHECK, until_idle)))
             elif delay > 0.0:
                 self._stop.wait(delay)
             now = time.monotonic()
