@@ -180,7 +180,8 @@ def main():
         ros.spin(node, executor=MultiThreadedExecutor(num_threads=3, context=ros.context))
         print('starting x, y, stage ...', flush=True)
         nodes.start()
-        stage = StageClient(timeout=60.0, node_name='bench_axis_driver')
+        # the driver reads the stage's state only: it is no third reader of the axes' states
+        stage = StageClient(timeout=60.0, node_name='bench_axis_driver', axis_states=False)
         try:
             stage.wait_ready(20.0)
         except StageClientError as exc:
