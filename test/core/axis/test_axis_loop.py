@@ -58,6 +58,19 @@ def loop():
     return make_loop()
 
 
+def loop_on_made_up_time(**kwargs):
+    """Return a loop whose clock moves only by its own sleeps, and that clock ([s])."""
+    clock = [0.0]
+
+    def sleep(seconds):
+        clock[0] += seconds
+
+    params = AxisParameters()
+    lp = AxisLoop(SimulatedBackend(params, seed=5), params, LoopLimits(), name='x',
+                  clock=lambda: clock[0], sleep=sleep, **kwargs)
+    return lp, clock
+
+
 def test_limits_validate():
     with pytest.raises(ParameterError, match='travel_min'):
         LoopLimits(travel_min=1e-3, travel_max=-1e-3)
@@ -331,14 +344,7 @@ def test_real_thread_catches_up_to_max_lag_pauses_beyond_and_the_stream_shows_th
     The made-up clock moves by the loop's own sleeps and by one stall in its 20th batch;
     the loop thread ends itself once it caught up, so every figure is of one moment.
     """
-    clock = [0.0]
-
-    def sleep(seconds):
-        clock[0] += seconds
-
-    params = AxisParameters()
-    lp = AxisLoop(SimulatedBackend(params, seed=5), params, LoopLimits(), name='x',
-                  clock=lambda: clock[0], sleep=sleep, max_lag=1.0)
+    lp, clock = loop_on_made_up_time(max_lag=1.0)
     batches = [0]
     caught_up = threading.Event()
     seen = {}
@@ -386,14 +392,7 @@ def test_real_thread_catches_up_to_max_lag_pauses_beyond_and_the_stream_shows_th
 
 def test_at_rest_the_batches_take_the_idle_period_and_a_move_brings_the_short_ones_back():
     """On made-up time: 2 ms batches, 10 ms once resting for REST_AFTER, 2 ms while moving."""
-    clock = [0.0]
-
-    def sleep(seconds):
-        clock[0] += seconds
-
-    params = AxisParameters()
-    lp = AxisLoop(SimulatedBackend(params, seed=5), params, LoopLimits(), name='x',
-                  clock=lambda: clock[0], sleep=sleep, idle_batch_period=0.01)
+    lp, clock = loop_on_made_up_time(idle_batch_period=0.01)
     batches = []                    # (loop time, samples run so far, mode)
     done = threading.Event()
     moved = {}
