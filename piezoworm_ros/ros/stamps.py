@@ -9,8 +9,10 @@ make ``stamp -> seconds -> stamp`` lose a nanosecond).
 from __future__ import annotations
 
 import math
+import time
 
 from builtin_interfaces.msg import Duration, Time
+from rclpy.clock import ClockType
 
 __all__ = ['split_ns', 'to_time', 'time_from_ns', 'to_duration', 'seconds', 'checked_seconds',
            'now_s']
@@ -60,4 +62,9 @@ def checked_seconds(stamp, name: str, error: type[Exception] = ValueError) -> fl
 
 def now_s(node) -> float:
     """Return the node's ROS clock now, s."""
-    return node.get_clock().now().nanoseconds * 1e-9
+    clock = node.get_clock()
+    if clock.clock_type == ClockType.ROS_TIME and not clock.ros_time_is_active:
+        # a ROS clock without /clock reads the system clock: the same value, without the
+        # Time object (the stage asks a couple of thousand times a second)
+        return time.time_ns() * 1e-9
+    return clock.now().nanoseconds * 1e-9
