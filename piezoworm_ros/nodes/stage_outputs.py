@@ -22,7 +22,8 @@ import numpy as np
 from piezoworm_interfaces.msg import StageState
 from piezoworm_ros.core.stage.job import MOVE, StageJob, StateSchedule
 from piezoworm_ros.nodes.stage_axes import StageAxes
-from piezoworm_ros.ros.stamps import now_s
+from piezoworm_ros.ros import cdr
+from piezoworm_ros.ros.stamps import now_ns, now_s
 from rclpy.node import Node
 
 DIAGNOSTICS_PERIOD = 1.0   # s
@@ -105,32 +106,36 @@ class StageOutputs:
         if self._closed:
             return
         node = self._node
+        stamp_ns = now_ns(node)
         views = [link.view for link in self._axes.links]
-        msg = StageState()
-        msg.header.stamp = node.get_clock().now().to_msg()
-        msg.header.frame_id = 'stage'
+        x = y = setpoint_x = setpoint_y = error_x = error_y = tracking = 0.0
         if len(views) >= 2 and views[0] is not None and views[1] is not None:
-            msg.x, msg.y = views[0].position, views[1].position
-            msg.setpoint_x, msg.setpoint_y = views[0].setpoint, views[1].setpoint
-            msg.error_x, msg.error_y = views[0].error, views[1].error
-            msg.tracking_error = math.hypot(msg.error_x, msg.error_y)
+            x, y = views[0].position, views[1].position
+            setpoint_x, setpoint_y = views[0].setpoint, views[1].setpoint
+            error_x, error_y = views[0].error, views[1].error
+            tracking = math.hypot(error_x, error_y)
+        rms = progress = 0.0
         job = self._active_job()
         shown = job or self._record.last_job
         if shown is not None:
             acc = shown.samples if shown.samples is not None else shown.states
-            msg.rms_error = acc.rms if acc is not None else 0.0
+            rms = acc.rms if acc is not None else 0.0
             if shown.plan is not None:
-                msg.progress = shown.plan.progress(now_s(node))
+                progress = shown.plan.progress(stamp_ns * 1e-9)
         problem = self._axes.problem(stale=True)
+        fault = ''
         if any(v is None for v in views):
-            msg.mode = StageState.MODE_IDLE
+            mode = StageState.MODE_IDLE
         elif problem:
-            msg.mode, msg.fault = StageState.MODE_FAULT, problem
+            mode, fault = StageState.MODE_FAULT, problem
         elif job is not None:
-            msg.mode = StageState.MODE_MOVING if job.kind == MOVE else StageState.MODE_PROFILE
+            mode = StageState.MODE_MOVING if job.kind == MOVE else StageState.MODE_PROFILE
         else:
-            msg.mode = StageState.MODE_HOLDING
-        self._state_pub.publish(msg)
+            mode = StageState.MODE_HOLDING
+        # as bytes: a message object costs several times more to convert and publish
+        self._state_pub.publish(cdr.stage_state_bytes(
+            stamp_ns, 'stage', (x, y, setpoint_x, setpoint_y, error_x, error_y, tracking, rms,
+                                progress), mode, fault))
 
     # ------------------------------------------------------------------ /diagnostics
 

@@ -26,7 +26,7 @@ import numpy as np
 __all__ = ['axis_samples_bytes', 'axis_state_bytes', 'joint_state_bytes',
            'joint_trajectory_bytes', 'path_points', 'path_pose_count', 'read_axis_samples',
            'read_axis_state', 'read_joint_trajectory', 'read_one_joint_points',
-           'trajectory_counts']
+           'stage_state_bytes', 'trajectory_counts']
 
 #: the encapsulation header of a little-endian plain-CDR message
 _LITTLE_ENDIAN = b'\x00\x01\x00\x00'
@@ -278,6 +278,20 @@ def axis_state_bytes(stamp_ns: int, axis: str, position: float, setpoint: float,
     w.string(fault)
     w.pack(1, '<?', homed)
     w.pack(4, '<iI', *stop_stamp)
+    return w.message()
+
+
+def stage_state_bytes(stamp_ns: int, frame_id: str, values, mode: int, fault: str) -> bytes:
+    """
+    Return a ``piezoworm_interfaces/StageState`` as CDR bytes.
+
+    ``values`` are its nine float64 fields in the message's order: x, y, setpoint_x,
+    setpoint_y, error_x, error_y, tracking_error, rms_error, progress.
+    """
+    w = _Writer()
+    w.header(stamp_ns, frame_id)
+    w.pack(8, '<9dB', *values, mode)
+    w.string(fault)
     return w.message()
 
 

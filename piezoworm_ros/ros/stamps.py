@@ -15,7 +15,7 @@ from builtin_interfaces.msg import Duration, Time
 from rclpy.clock import ClockType
 
 __all__ = ['split_ns', 'to_time', 'time_from_ns', 'to_duration', 'seconds', 'checked_seconds',
-           'now_s']
+           'now_ns', 'now_s']
 
 
 def split_ns(t: float) -> tuple[int, int]:
@@ -60,11 +60,16 @@ def checked_seconds(stamp, name: str, error: type[Exception] = ValueError) -> fl
     return seconds(stamp)
 
 
-def now_s(node) -> float:
-    """Return the node's ROS clock now, s."""
+def now_ns(node) -> int:
+    """Return the node's ROS clock now, ns."""
     clock = node.get_clock()
     if clock.clock_type == ClockType.ROS_TIME and not clock.ros_time_is_active:
         # a ROS clock without /clock reads the system clock: the same value, without the
         # Time object (the stage asks a couple of thousand times a second)
-        return time.time_ns() * 1e-9
-    return clock.now().nanoseconds * 1e-9
+        return time.time_ns()
+    return clock.now().nanoseconds
+
+
+def now_s(node) -> float:
+    """Return the node's ROS clock now, s."""
+    return now_ns(node) * 1e-9

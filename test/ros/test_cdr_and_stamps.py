@@ -11,11 +11,11 @@ from hypothesis import strategies as st
 from nav_msgs.msg import Path
 import numpy as np
 from numpy.testing import assert_array_equal
-from piezoworm_interfaces.msg import AxisSamples, AxisState
+from piezoworm_interfaces.msg import AxisSamples, AxisState, StageState
 from piezoworm_ros.ros.cdr import (axis_samples_bytes, axis_state_bytes, joint_state_bytes,
                                    joint_trajectory_bytes, path_points, path_pose_count,
                                    read_axis_samples, read_axis_state, read_joint_trajectory,
-                                   read_one_joint_points, trajectory_counts)
+                                   read_one_joint_points, stage_state_bytes, trajectory_counts)
 from piezoworm_ros.ros.stamps import checked_seconds
 import pytest
 from rclpy.serialization import deserialize_message, serialize_message
@@ -127,6 +127,21 @@ def test_an_axis_state_written_as_bytes_is_the_message_rclpy_reads(
     assert (read.axis, read.position, read.setpoint, read.mode, read.fault, read.homed) == (
         axis, values[0], values[1], mode, fault, homed)
     assert (read.stop_stamp.sec, read.stop_stamp.nanosec) == stop
+
+
+@settings(max_examples=60, deadline=None)
+@given(stamp=_stamps, frame_id=_names, values=st.lists(_floats, min_size=9, max_size=9),
+       mode=st.integers(0, 4), fault=_names)
+def test_a_stage_state_written_as_bytes_is_the_message_rclpy_reads(stamp, frame_id, values,
+                                                                   mode, fault):
+    msg = StageState(mode=mode, fault=fault)
+    msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(stamp, 10**9)
+    msg.header.frame_id = frame_id
+    (msg.x, msg.y, msg.setpoint_x, msg.setpoint_y, msg.error_x, msg.error_y,
+     msg.tracking_error, msg.rms_error, msg.progress) = values
+    # compared as messages: rclpy's own bytes leave the alignment padding unwritten
+    assert deserialize_message(stage_state_bytes(stamp, frame_id, values, mode, fault),
+                               StageState) == msg
 
 
 @settings(max_examples=40, deadline=None)
