@@ -5,9 +5,9 @@ import time
 
 import numpy as np
 from piezoworm_interfaces.msg import AxisState
+from piezoworm_ros.core.axis.interface import RESTING_MODES
 from piezoworm_ros.core.errors import ParameterError
 from piezoworm_ros.nodes.axis_node import AxisNode
-from piezoworm_ros.nodes.axis_outputs import RESTING_MODES
 from piezoworm_ros.ros.context import RosOwner
 import pytest
 from rclpy.executors import MultiThreadedExecutor

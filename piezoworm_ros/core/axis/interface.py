@@ -23,3 +23,5 @@ CHUNK_QUEUE_DEPTH = 20
 #: s at rest (no command, nothing moving; for the stage: no job) before the axis and stage
 #: nodes slow their outputs to their ``idle_rate_hz``
 IDLE_AFTER = 0.5
+#: the modes in which an axis rests (nothing moves it)
+RESTING_MODES = (MODE_HOLDING, MODE_DISABLED, MODE_FAULT)

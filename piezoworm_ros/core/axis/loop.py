@@ -21,7 +21,7 @@ from piezoworm_ros.core.axis.commands import CommandQueue
 from piezoworm_ros.core.axis.homing import (AxisHoming, check_home_request, HOMING_STEP,
                                             HOMING_WHILE_MOVING, HomingSettings, HomingStatus,
                                             HomingTicket, not_homed_reason)
-from piezoworm_ros.core.axis.interface import MODE_DISABLED, MODE_FAULT, MODE_HOLDING
+from piezoworm_ros.core.axis.interface import MODE_HOLDING, RESTING_MODES
 from piezoworm_ros.core.axis.limits import LoopLimits
 from piezoworm_ros.core.axis.pacer import LoopStats, Pacer
 from piezoworm_ros.core.axis.recorder import clamp_voltage, StreamRecorder
@@ -41,7 +41,6 @@ from piezoworm_ros.core.threads import start_thread
 #: Loop time (s) an axis stays holding, disabled or in fault, with no command, before its
 #: batches take ``idle_batch_period``: a gap between two moves keeps the short batches
 REST_AFTER = 0.1
-RESTING = (MODE_HOLDING, MODE_DISABLED, MODE_FAULT)
 
 
 @dataclass(frozen=True)
@@ -559,7 +558,8 @@ class AxisLoop:
 
     def _resting(self, now: float) -> bool:
         """Whether the axis has rested for REST_AFTER and no command waits (loop thread)."""
-        if self._commands.pending or self._homing.searching or self._mode() not in RESTING:
+        if (self._commands.pending or self._homing.searching
+                or self._mode() not in RESTING_MODES):
             self._rest_since = None
             return False
         if self._rest_since is None:
