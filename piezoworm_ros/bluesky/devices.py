@@ -36,7 +36,7 @@ from piezoworm_ros.bluesky.link import StageLink, StageMoveStopped, STOP_TIMEOUT
 from piezoworm_ros.bluesky.samples import SampleGrid, samples_on_grid
 from piezoworm_ros.lab.client import (mode_name, Result, StageClient, StageClientError,
                                       trajectory_from_arrays)
-from piezoworm_ros.ros.stamps import seconds
+from piezoworm_ros.ros.stamps import now_ns, now_s, seconds
 from std_msgs.msg import Header
 from trajectory_msgs.msg import JointTrajectory
 
@@ -320,7 +320,7 @@ class ProfileFlyer(Device, Preparable, Flyable, EventPageCollectable, Stageable,
             raise StageClientError(f'{self.name}: prepare() a profile before kickoff()')
         msg = self._profile
         if msg.header.stamp.sec == 0 and msg.header.stamp.nanosec == 0:
-            now = self._link.client.node.get_clock().now().nanoseconds
+            now = now_ns(self._link.client.node)
             # a whole millisecond: on the axes' sample grid, whatever its phase within it
             start = (now + int(self.start_lead * 1e9)) // 1_000_000 * 1_000_000
             msg = JointTrajectory(header=Header(frame_id=msg.header.frame_id),
@@ -469,5 +469,5 @@ class ProfileFlyer(Device, Preparable, Flyable, EventPageCollectable, Stageable,
         data = {f'{p}-{k}': [v] for k, v in figures.items()}
         for i, a in enumerate(axes):
             data[f'{p}-collected_{a}'] = [int(grid.present[i].sum())]
-        now = self._link.client.node.get_clock().now().nanoseconds * 1e-9
+        now = now_s(self._link.client.node)
         yield PartialEventPage(data=data, timestamps={key: [now] for key in data})

@@ -49,6 +49,7 @@ from piezoworm_ros.nodes.parameters import axis_config, axis_schema, BACKEND_SPE
 from piezoworm_ros.ros import cdr
 from piezoworm_ros.ros.context import destroy_waitables, freeze_heap, ros_context
 from piezoworm_ros.ros.parameter_schema import declare, node_values, startup_reason
+from piezoworm_ros.ros.stamps import now_ns, now_s
 from rcl_interfaces.msg import SetParametersResult
 import rclpy
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
@@ -226,7 +227,7 @@ class AxisNode(LifecycleNode):
         if self.get_parameter('use_sim_time').value:
             offset = None
         else:
-            offset = self.get_clock().now().nanoseconds * 1e-9 - time.monotonic()
+            offset = now_s(self) - time.monotonic()
         try:
             self._process.request('activate', offset)
         except PiezowormError as exc:
@@ -397,7 +398,7 @@ class AxisNode(LifecycleNode):
                 k, n = msg.bad_point
                 raise ParameterError(f'point {k} has {n} positions, expected 1 (joint '
                                      f'{self.axis!r})')
-            now_sec, now_nanosec = divmod(self.get_clock().now().nanoseconds, 10**9)
+            now_sec, now_nanosec = divmod(now_ns(self), 10**9)
             now = self.loop.to_loop_time(now_sec, now_nanosec)
             sec, nanosec = msg.header.stamp.sec, msg.header.stamp.nanosec
             if sec == 0 and nanosec == 0:                           # 0 = start now

@@ -22,13 +22,14 @@ from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from piezoworm_interfaces.msg import AxisSamples, AxisState
 from piezoworm_ros.core.axis.device_loop import StreamingLoop
-from piezoworm_ros.core.axis.interface import (IDLE_AFTER, MODE_DISABLED, MODE_FAULT, MODE_HOLDING,
-                                               MODE_NAMES)
+from piezoworm_ros.core.axis.interface import (IDLE_AFTER, MODE_DISABLED, MODE_NAMES,
+                                               RESTING_MODES)
 from piezoworm_ros.core.axis.loop import Snapshot
 from piezoworm_ros.core.axis.loop_process import RemoteLoop
 from piezoworm_ros.core.errors import PiezowormError
 from piezoworm_ros.core.threads import start_thread
 from piezoworm_ros.ros import cdr
+from piezoworm_ros.ros.stamps import now_ns
 import rclpy
 from sensor_msgs.msg import JointState
 
@@ -38,8 +39,6 @@ if TYPE_CHECKING:   # the node owns its outputs: imported for the annotations on
 #: Most ~/samples messages sent per samples period (two periods' worth each): a backlog
 #: drains at up to 20 times the sample rate, well within the ring's memory after a 1 s stall.
 SAMPLES_CATCH_UP = 10
-#: modes in which the axis rests (nothing moves it)
-RESTING_MODES = (MODE_HOLDING, MODE_DISABLED, MODE_FAULT)
 #: how long the output thread is waited for at close, s
 JOIN_TIMEOUT = 1.0
 #: a state is published on a batch's arrival when this fraction of a state period has passed
@@ -211,7 +210,7 @@ class AxisOutputs:
         if ring is None or ring.end_index == 0:
             # no control sample yet (configured, not yet active): the state is of now, not
             # of a sample on a time base that does not exist yet (it read as 1970)
-            stamp_ns = node.get_clock().now().nanoseconds
+            stamp_ns = now_ns(node)
         else:
             stamp_ns = node.loop.time_ns(s.index)
         pending = self._pending_stop
