@@ -193,15 +193,15 @@ class AxisNode(LifecycleNode):
             return self._fail('configure', exc)
         capacity = int(round(SAMPLE_MEMORY * self.axis_params.sample_rate))
         process = LoopProcess(self.axis, capacity)
+        config = self._loop_config()
         try:
-            process.request('configure', self._loop_config(),
-                            timeout=120.0)   # first run compiles
+            process.request('configure', config, timeout=120.0)   # first run compiles
         except (PiezowormError, ValueError) as exc:
             process.close()
             return self._fail('configure', exc)
         self._process = process
         self.backend = RemoteBackend(process)
-        loop = RemoteLoop(process, self.limits)
+        loop = RemoteLoop(process, self.limits, config.batch_period)
         loop.accepting = False
         self.loop = loop
         return TransitionCallbackReturn.SUCCESS

@@ -139,28 +139,38 @@ class AxisOutputs:
         last_state = last_samples = now
         while not self._stop.is_set():
             self._woken.clear()   # before looking: a wake from now on ends the wait below
-            delay = min(next_state, next_samples) - time.monotonic()
-            # a loop that is told its samples in batches (a streaming device) says when one
-            # came: the state goes out then, as fresh as the batch, not up to a period later
             loop = self._node.loop
-            streaming = isinstance(loop, StreamingLoop)
+            resting = bool(self._idle_period) and time.monotonic() >= self.active_until
+            # a loop that says when a batch came (a streaming device; the loop process while
+            # the axis does not rest) has the state go out then, as fresh as the batch, not
+            # up to a period later, and the samples with it: one wake-up a batch
+            on_batches = isinstance(loop, StreamingLoop) or (
+                not resting and isinstance(loop, RemoteLoop))
             state_period = self._state_period
+            if on_batches:
+                # a state per batch; on the clock only when no batch came (a state of the
+                # same sample again would only read older)
+                state_period = max(state_period, TAKES_MISSED * loop.take_period)
+                next_state = min(next_state, last_state + state_period)
+                delay = next_state - time.monotonic()
+            else:
+                delay = min(next_state, next_samples) - time.monotonic()
             fresh = False
-            if delay > 0.0 and streaming:
+            if delay > 0.0 and on_batches:
                 fresh = loop.wait_for_batch(delay)
-            elif delay > 0.0 and self._idle_period and time.monotonic() >= self.active_until:
+            elif delay > 0.0 and resting:
                 # at rest: the idle publications on their time, a look every REST_CHECK
                 until_idle = min(last_state, last_samples) + self._idle_period - time.monotonic()
                 self._woken.wait(max(delay, min(REST_CHECK, until_idle)))
             elif delay > 0.0:
                 self._stop.wait(delay)
             now = time.monotonic()
-            if streaming:
-                # a state per take of batches; on the clock only when none were taken (a
-                # state of the same tick again would only read older)
-                state_period = max(state_period, TAKES_MISSED * loop.take_period)
+            samples_due = next_samples
+            if on_batches:
                 if fresh and now - last_state >= BATCH_STATE_SPACING * self._state_period:
                     next_state = min(next_state, now)
+                # the samples go with the batch nearest their time
+                samples_due -= 0.5 * loop.take_period
             idle = self._idle_period if now >= self.active_until else 0.0
             try:
                 # the state first: after a stall (a stopped process, a starved machine) the
@@ -172,7 +182,7 @@ class AxisOutputs:
                         last_state = now
                     # fell behind: do not burst
                     next_state = max(next_state + state_period, now)
-                if now >= next_samples:
+                if now >= samples_due:
                     if not idle or now - last_samples >= idle:
                         self._publish_samples(max(self._samples_period, idle))
                         last_samples = now

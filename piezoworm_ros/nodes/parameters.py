@@ -56,9 +56,9 @@ AXIS_SPECS = [
     BACKEND_SPEC,
     ParamSpec('sample_rate_hz', 10_000.0, 'control sample rate (AxisParameters.sample_rate)',
               (100.0, 100_000.0), 'Hz', startup_only=True),
-    ParamSpec('batch_period', 2e-3, 'wall-clock period of the loop batches', (1e-4, 0.01), 's',
-              startup_only=True),
-    ParamSpec('idle_batch_period', 0.005, 'wall-clock period of the loop batches while the '
+    ParamSpec('batch_period', 5e-3, 'wall-clock period of the loop batches (each one '
+              'publishes ~/state as it ends)', (1e-4, 0.01), 's', startup_only=True),
+    ParamSpec('idle_batch_period', 0.01, 'wall-clock period of the loop batches while the '
               'axis rests (holding, disabled or in fault for 0.1 s, no command): every sample '
               'still runs, in fewer wake-ups; a command wakes the loop at once; at most '
               'batch_period is taken as batch_period', (1e-4, 0.01), 's', startup_only=True),

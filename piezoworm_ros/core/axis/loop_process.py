@@ -5,7 +5,8 @@ No rclpy here: the loop process (``python -m piezoworm_ros.core.axis.loop_proces
 only the core and the standard library, so no ROS thread or garbage shares its interpreter.
 The node starts it (:class:`LoopProcess`), sends it requests over a socket pair and reads
 its snapshot, statistics and samples from shared memory; a *lifeline* pipe makes the loop
-fail safe at once when the node dies. See docs/axis_loop.md (The loop process).
+fail safe at once when the node dies, and an eventfd tells the node of each batch (its
+``~/state`` goes out then, as fresh as the batch). See docs/axis_loop.md (The loop process).
 """
 
 from __future__ import annotations
@@ -80,9 +81,10 @@ class _Server:
     """The loop process: builds the backend and the loop, serves the node's requests."""
 
     def __init__(self, conn: Connection, shm: mmap.mmap, capacity: int,
-                 lifeline: int) -> None:
+                 lifeline: int, batch_signal: int = -1) -> None:
         self.conn = conn
         self.lifeline = lifeline
+        self.batch_signal = batch_signal   # eventfd: one count per batch published; -1 = none
         self.node_gone_at: float | None = None   # monotonic time the loop thread saw it
         self.shm = shm
         self.capacity = capacity
@@ -99,6 +101,11 @@ class _Server:
         with self.box_lock:
             self.box.write(LoopShared(loop.snapshot(), loop.stats(), loop.ros_time_at_start,
                                       self.backend.lifecycle_state, self.info))
+        if self.batch_signal >= 0:
+            try:
+                os.eventfd_write(self.batch_signal, 1)
+            except OSError:   # a counter at its maximum: the node has a batch to see anyway
+                pass
 
     # -- requests ----------------------------------------------------------------------
     def configure(self, cfg: LoopConfig) -> dict:
@@ -297,10 +304,10 @@ def main(argv: list[str] | None = None) -> int:
     """
     Run the loop process: ``python -m piezoworm_ros.core.axis.loop_process`` (started by the node).
 
-    The arguments are ``CONN_FD SHM_FD CAPACITY LIFELINE_FD``.
+    The arguments are ``CONN_FD SHM_FD CAPACITY LIFELINE_FD BATCH_SIGNAL_FD``.
     """
     args = sys.argv[1:] if argv is None else argv
-    conn_fd, shm_fd, capacity, lifeline = (int(a) for a in args[:4])
+    conn_fd, shm_fd, capacity, lifeline, batch_signal = (int(a) for a in args[:5])
     # Ctrl-C in a terminal reaches the whole process group: the node decides, the loop
     # follows (or notices the node gone). SIGTERM to this process alone: fail-safe, exit.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
@@ -311,7 +318,7 @@ def main(argv: list[str] | None = None) -> int:
     # on kernel locks that the node's own (ordinary priority) work may hold
     shm = mmap.mmap(shm_fd, _layout(capacity)[1],
                     flags=mmap.MAP_SHARED | getattr(mmap, 'MAP_POPULATE', 0))
-    server = _Server(conn, shm, capacity, lifeline)
+    server = _Server(conn, shm, capacity, lifeline, batch_signal)
 
     def on_term(signum, frame):
         raise SystemExit(server.fail_safe(f'signal {signum}'))
@@ -351,11 +358,12 @@ class LoopProcess:
         child_fd = theirs.detach()
         # the lifeline: only this process holds the write end; it closes when we die
         life_read, self._lifeline = os.pipe()
+        self._batch_signal = os.eventfd(0, os.EFD_NONBLOCK | os.EFD_CLOEXEC)
         self.proc = subprocess.Popen(
             [sys.executable, '-m', 'piezoworm_ros.core.axis.loop_process', str(child_fd),
-             str(self._shm_fd), str(self.capacity), str(life_read)],
-            pass_fds=(child_fd, self._shm_fd, life_read), env=dict(os.environ),
-            close_fds=True)
+             str(self._shm_fd), str(self.capacity), str(life_read), str(self._batch_signal)],
+            pass_fds=(child_fd, self._shm_fd, life_read, self._batch_signal),
+            env=dict(os.environ), close_fds=True)
         os.close(child_fd)
         os.close(life_read)
         self._lock = threading.Lock()
@@ -389,6 +397,16 @@ class LoopProcess:
             raise value
         return value
 
+    def wait_for_batch(self, timeout: float) -> bool:
+        """Wait up to ``timeout`` s for a batch published since the last call; whether one was."""
+        if not select.select((self._batch_signal,), (), (), max(timeout, 0.0))[0]:
+            return False
+        try:
+            os.eventfd_read(self._batch_signal)   # back to zero: the next call waits anew
+        except BlockingIOError:
+            return False
+        return True
+
     def shared(self) -> LoopShared | None:
         """Return the latest snapshot, statistics and time base the loop published."""
         try:
@@ -421,7 +439,7 @@ class LoopProcess:
         return state
 
     def __del__(self) -> None:
-        for fd in ('_shm_fd', '_lifeline'):
+        for fd in ('_shm_fd', '_lifeline', '_batch_signal'):
             try:
                 os.close(getattr(self, fd))
             except (OSError, AttributeError):
@@ -435,10 +453,13 @@ class RemoteLoop:
     The same methods, run there; snapshot, statistics and samples from shared memory.
     """
 
-    def __init__(self, process: LoopProcess, limits: Any) -> None:
+    def __init__(self, process: LoopProcess, limits: Any, batch_period: float) -> None:
         self._process = process
         self.limits = limits
         self.samples = process.samples
+        #: how often the loop publishes a batch while it runs (not at rest), s
+        self.take_period = float(batch_period)
+        self.wait_for_batch = process.wait_for_batch
         #: Motion commands are taken (the node is active); otherwise refused with the reason.
         self.accepting = True
 
