@@ -26,7 +26,8 @@ from piezoworm_ros.core.axis.limits import LoopLimits
 from piezoworm_ros.core.axis.pacer import LoopStats, Pacer
 from piezoworm_ros.core.axis.recorder import clamp_voltage, StreamRecorder
 from piezoworm_ros.core.axis.reference import (check_not_ended, ReferenceGenerator,
-                                               SPEED_SPARE, streamed_trajectory)
+                                               SPEED_SPARE, streamed_trajectory,
+                                               warm_up as warm_up_reference)
 from piezoworm_ros.core.axis.sample_stream import SampleRing
 from piezoworm_ros.core.axis.supervisor import MotionRefused, MoveTicket, Supervisor
 from piezoworm_ros.core.axis.timebase import TimeBase
@@ -211,6 +212,7 @@ class AxisLoop:
     def warm_up(self) -> None:
         """Compile the controller and backend kernels (numba; slow the first time)."""
         controller_step(self.controller.state.copy(), self.controller.params, 0.0, 0.0)
+        warm_up_reference()
         self.backend.warm_up()
 
     def start(self, ros_time_at_start: float | Callable[[], float | None] = 0.0) -> None:

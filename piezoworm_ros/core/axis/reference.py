@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 from typing import Any
 
+from numba import njit
 import numpy as np
 from piezoworm_ros.core.axis.interface import MODE_HOLDING, MODE_MOVING, MODE_TRACKING
 from piezoworm_ros.core.axis.limits import LoopLimits
@@ -47,6 +48,47 @@ def streamed_trajectory(times: Any, positions: Any, limits: LoopLimits, axis: st
                         limits=[MoveLimits(limits.max_velocity * (1 + speed_spare), 1e12)],
                         travel=[(limits.travel_min, limits.travel_max)],
                         axis_names=[axis])
+
+
+@njit(cache=True)
+def _hermite_until(times: np.ndarray, positions: np.ndarray, slopes: np.ndarray,
+                   t: np.ndarray, end: float) -> np.ndarray:
+    """
+    Sample a one-axis :class:`TimedProfile` at ``min(t, end)``, compiled.
+
+    The same arithmetic, in the same order, as :meth:`TimedProfile.sample` (so the same
+    numbers to the bit): a batch of a few dozen samples costs numpy's per-call overhead
+    many times over.
+    """
+    n = times.size
+    out = np.empty(t.size)
+    first, last = times[0], times[n - 1]
+    for j in range(t.size):
+        tj = min(t[j], end)
+        if n == 1 or tj >= last:
+            out[j] = positions[n - 1]
+            continue
+        tc = min(max(tj, first), last)
+        k = min(max(np.searchsorted(times, tc, side='right') - 1, 0), n - 2)
+        h = times[k + 1] - times[k]
+        s = (tc - times[k]) / h
+        s2, s3 = s * s, s * s * s
+        h00 = 2.0 * s3 - 3.0 * s2 + 1.0
+        h10 = s3 - 2.0 * s2 + s
+        h01 = -2.0 * s3 + 3.0 * s2
+        h11 = s3 - s2
+        out[j] = (h00 * positions[k] + h10 * h * slopes[k] + h01 * positions[k + 1]
+                  + h11 * h * slopes[k + 1])
+    return out
+
+
+def warm_up() -> None:
+    """Compile the trajectory sampling (numba: slow the first time, then cached on disk)."""
+    prof = TimedProfile(np.array([0.0, 1.0]), np.zeros((2, 1)))
+    fixed = prof.slopes.copy()
+    fixed.flags.writeable = False   # knot velocities given by the sender are read-only
+    for slopes in (prof.slopes, fixed):
+        _hermite_until(prof.times, prof.positions[:, 0], slopes[:, 0], np.zeros(1), 1.0)
 
 
 class _Chain:
@@ -233,7 +275,8 @@ class ReferenceGenerator:
                 # back to where the stream's end now falls (the axis played past it)
                 out = [self.last] * len(times)
             else:
-                out = traj.sample(np.minimum(times, end))[0].tolist()
+                out = _hermite_until(traj.times, traj.positions[:, 0], traj.slopes[:, 0],
+                                     np.asarray(times, dtype=float), end).tolist()
             if times[-1] >= end:
                 self.hold(out[-1])   # the stream ran dry
         else:

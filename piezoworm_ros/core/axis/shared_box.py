@@ -38,6 +38,9 @@ class SharedBox:
         self._words = np.ndarray((2,), np.int64, buffer, offset)
         self._data = np.ndarray((size - _HEADER,), np.uint8, buffer, offset + _HEADER)
         self.size = size
+        # (sequence number, value) of the last read: a value not replaced since is not
+        # unpickled again (one tuple, so that reader threads never see a torn pair)
+        self._last_read: tuple[int, Any] = (0, None)
 
     def write(self, value: Any) -> None:
         """Replace the value (one writer at a time)."""
@@ -56,18 +59,23 @@ class SharedBox:
         Return the latest complete value (None before the first write).
 
         Retries while a write is in progress; TimeoutError after ``timeout`` s (a writer
-        that died in the middle of a write).
+        that died in the middle of a write). The value is the same object until replaced.
         """
         deadline = None
         while True:
             seq = int(self._words[0])
             if seq == 0:
                 return None
+            last = self._last_read
+            if seq == last[0]:
+                return last[1]
             if not seq & 1:
                 n = int(self._words[1])
                 payload = self._data[:n].tobytes()
                 if int(self._words[0]) == seq:
-                    return pickle.loads(payload)
+                    value = pickle.loads(payload)
+                    self._last_read = (seq, value)
+                    return value
             if deadline is None:
                 deadline = time.monotonic() + timeout
             elif time.monotonic() > deadline:

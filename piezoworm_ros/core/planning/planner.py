@@ -886,6 +886,11 @@ class TimedProfile:
         return self._positions
 
     @property
+    def slopes(self) -> np.ndarray:
+        """Knot velocities of the interpolant, m/s, shape ``(N, n_axes)``."""
+        return self._slopes
+
+    @property
     def n_axes(self) -> int:
         """Axis count."""
         return self._positions.shape[1]

@@ -1,4 +1,6 @@
 """The reference an axis follows: moves, setpoints, streamed trajectories and their splicing."""
+from hypothesis import given, settings
+from hypothesis import strategies as st
 import numpy as np
 from piezoworm_ros.core.axis.interface import MODE_HOLDING, MODE_MOVING, MODE_TRACKING
 from piezoworm_ros.core.axis.limits import LoopLimits
@@ -113,3 +115,23 @@ def test_sampling_no_time_changes_nothing(plan):
     before = (gen.kind, gen.mode, gen.last)
     assert gen.sample(np.arange(0) * SAMPLE) == []
     assert (gen.kind, gen.mode, gen.last) == before
+
+
+@settings(max_examples=60, deadline=None)
+@given(points=st.integers(1, 40), seed=st.integers(0, 2**32 - 1),
+       end_fraction=st.floats(0.0, 1.2))
+def test_a_streamed_trajectory_samples_to_the_bit_as_its_profile(points, seed, end_fraction):
+    """The loop's compiled sampling of a trajectory is TimedProfile.sample, to the bit."""
+    rng = np.random.default_rng(seed)
+    times = 0.25 + np.cumsum(rng.uniform(1e-4, 2e-3, points))
+    positions = np.cumsum(rng.normal(0.0, 1e-7, points)) + 1e-3
+    gen = ReferenceGenerator(float(positions[0]), LoopLimits(), SAMPLE)
+    traj = TimedProfile(times, positions.reshape(-1, 1))
+    gen.add_trajectory(float(times[0]), traj, 1e-6)
+    end = float(times[0] + end_fraction * (times[-1] - times[0]))
+    gen.stream_end = end
+    t = np.arange(times[0] - 5e-4, times[-1] + 1e-3, SAMPLE)
+    t = t[t >= times[0]]
+    got = np.array(gen.sample(t))
+    want = traj.sample(np.minimum(t, min(end, times[-1])))[0]
+    np.testing.assert_array_equal(got, want)
