@@ -151,7 +151,6 @@ class AxisOutputs:
                 # a state per batch; on the clock only when no batch came (a state of the
                 # same sample again would only read older)
                 state_period = max(state_period, TAKES_MISSED * loop.take_period)
-                next_state = min(next_state, last_state + state_period)
                 delay = next_state - time.monotonic()
             else:
                 delay = min(next_state, next_samples) - time.monotonic()

@@ -45,7 +45,8 @@ from piezoworm_ros.core.axis.limits import LoopLimits
 from piezoworm_ros.core.axis.loop import Snapshot
 from piezoworm_ros.core.axis.pacer import LATE_AFTER, LoopStats, set_fifo
 from piezoworm_ros.core.axis.reference import (check_not_ended, ReferenceGenerator,
-                                               streamed_trajectory)
+                                               streamed_trajectory,
+                                               warm_up as warm_up_reference)
 from piezoworm_ros.core.axis.sample_stream import SampleRing
 from piezoworm_ros.core.axis.supervisor import MotionRefused, MoveTicket, Supervisor
 from piezoworm_ros.core.device.clock_model import ClockModel
@@ -293,6 +294,8 @@ class StreamingLoop:
 
     def configure(self) -> None:
         """Open the session (handshake); the channel stays disarmed."""
+        # compiled now, not at the first streamed chunk: that stall would starve the device
+        warm_up_reference()
         self.transport.open()
         self.lifecycle_state = 'inactive'
 
