@@ -134,8 +134,8 @@ def pytest_configure(config):
 
 def pytest_addoption(parser):
     parser.addoption('--timing', choices=('all', 'skip', 'only'), default='all',
-                     help="tests marked 'timing' or 'system': run them too (all), leave them "
-                          'out (skip) or run only them (only)')
+                     help="tests marked 'timing': run them too (all), leave them out (skip) "
+                          'or run only them (only)')
 
 
 def pytest_collection_modifyitems(config, items):
@@ -154,10 +154,7 @@ def pytest_collection_modifyitems(config, items):
                                 % (', '.join(TIERS), '\n  '.join(wrong)))
     phase = config.getoption('--timing')
     if phase != 'all':
-        # the system tier too: its node sets starve each other's 10 kHz loops beside another
-        # worker's (states late past lone_axis_timeout, an axis off the plan)
         keep = [it for it in items
-                if (it.get_closest_marker('timing') is not None
-                    or it.get_closest_marker('system') is not None) == (phase == 'only')]
+                if (it.get_closest_marker('timing') is not None) == (phase == 'only')]
         config.hook.pytest_deselected(items=[it for it in items if it not in keep])
         items[:] = keep

@@ -1,9 +1,8 @@
 #!/usr/bin/env bash
 # The test suite as `make test` (and so CI) runs it; arguments go to pytest.
-# The unit and node tiers run in parallel (PIEZOWORM_TEST_WORKERS, default 2), a whole file to
-# one worker; each worker has its own ROS domain (conftest.py). The system tier and the tests
-# marked `timing` (wall-clock bounds) run after, one at a time: beside another worker their
-# 10 kHz loops starve.
+# Every tier runs in parallel (PIEZOWORM_TEST_WORKERS, default 2), a whole file to one worker;
+# each worker has its own ROS domain (conftest.py). The tests marked `timing` (wall-clock
+# bounds) run after, one at a time.
 set -uo pipefail
 pytest test/ -n "${PIEZOWORM_TEST_WORKERS:-2}" --dist loadfile --timing skip "$@"
 parallel=$?
