@@ -1,4 +1,5 @@
 """The loop process from the node's side, without ROS: its batch signal."""
+from statistics import median
 import time
 
 from piezoworm_ros.core.axis.interface import RESTING_MODES
@@ -29,6 +30,11 @@ def remote():
         process.close()
 
 
+def index_steps(indices):
+    """Return the differences of consecutive snapshot indices."""
+    return [b - a for a, b in zip(indices, indices[1:])]
+
+
 def batches_seen(loop, seconds):
     """Count the batch signals seen in ``seconds``, and the snapshot index after each."""
     indices = []
@@ -39,18 +45,17 @@ def batches_seen(loop, seconds):
     return indices
 
 
-def test_each_batch_is_signalled_once_with_its_snapshot_published(remote):
+def test_each_batch_is_signalled_after_its_snapshot(remote):
     remote.wait_for_batch(0.1)   # what came before
     here = remote.snapshot().position
     remote.move_to(here + 1e-3)   # a move of about 1 s: no rest in the window
-    indices = batches_seen(remote, 0.5)
+    steps = index_steps(batches_seen(remote, 0.5))
     assert remote.take_period == BATCH
-    # a batch of about 50 samples every 5 ms (the waiter may take two at once when it runs
-    # late): the signal comes after its batch's snapshot, so each one sees a newer snapshot
-    steps = [b - a for a, b in zip(indices, indices[1:])]
-    assert 0.5 / BATCH * 0.6 <= len(indices) <= 0.5 / BATCH * 1.1, indices
-    assert all(s > 0 for s in steps), steps
-    assert 40 <= sorted(steps)[len(steps) // 2] <= 60, steps
+    # the signal comes after its batch's snapshot: each one sees a newer snapshot; a reader
+    # that runs late takes two batches at once, a loop that catches up runs 10 ms ones, but
+    # most batches are of 5 ms (about 50 samples)
+    assert len(steps) >= 10 and all(s > 0 for s in steps), steps
+    assert 40 <= median(steps) <= 60, steps
 
 
 def test_a_resting_loop_signals_its_longer_batches(remote):
@@ -58,8 +63,9 @@ def test_a_resting_loop_signals_its_longer_batches(remote):
     while remote.snapshot().mode not in RESTING_MODES and time.monotonic() < deadline:
         time.sleep(0.05)
     time.sleep(REST_AFTER + 0.05)
-    indices = batches_seen(remote, 0.5)
-    assert 0.5 / IDLE_BATCH * 0.6 <= len(indices) <= 0.5 / IDLE_BATCH * 1.1, indices
+    steps = index_steps(batches_seen(remote, 0.5))
+    assert len(steps) >= 10 and all(s > 0 for s in steps), steps
+    assert 90 <= median(steps) <= 110, steps   # 10 ms batches: about 100 samples
 
 
 def test_no_batch_no_signal(remote):
