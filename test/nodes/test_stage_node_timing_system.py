@@ -7,6 +7,7 @@ module. The tests' own node (:class:`support.observers.StageObserver`) publishes
 states at the full rate at rest too (``idle_rate_hz`` 0), so that a gap in its stream is a gap
 and not its idle rate.
 """
+import gc
 import time
 
 import numpy as np
@@ -116,9 +117,16 @@ def test_an_axis_node_stopped_for_2_s_leaves_the_other_axis_streaming(stage, dur
     if during == 'profile':
         job = stage.client.follow_async(ramp(x0, y0, 100e-6, 100e-6, 2.0)).wait_accepted(WAIT)
         wait_for(lambda: abs(stage.latest('y').setpoint - y0) > 5e-6, 'y moving', 10.0)
-    stopped = time.monotonic()
-    pause_process(stage.nodes['y'].proc.pid, PAUSE)
-    resumed, resumed_at = time.monotonic(), time.time()
+    # this process' own full collection (a module's worth of state messages: 90 ms on a
+    # quiet machine, twice that beside the nodes) would read as a gap in x's arrivals
+    gc.collect()
+    gc.freeze()
+    try:
+        stopped = time.monotonic()
+        pause_process(stage.nodes['y'].proc.pid, PAUSE)
+        resumed, resumed_at = time.monotonic(), time.time()
+    finally:
+        gc.unfreeze()
     # the second before the stop shows what the machine gives when nothing is stopped
     baseline = receipt_gaps(stage, 'x', stopped - 1.0, stopped)
     gap = receipt_gaps(stage, 'x', stopped, resumed)
