@@ -81,10 +81,10 @@ class _Server:
     """The loop process: builds the backend and the loop, serves the node's requests."""
 
     def __init__(self, conn: Connection, shm: mmap.mmap, capacity: int,
-                 lifeline: int, batch_signal: int = -1) -> None:
+                 lifeline: int, batch_signal: int) -> None:
         self.conn = conn
         self.lifeline = lifeline
-        self.batch_signal = batch_signal   # eventfd: one count per batch published; -1 = none
+        self.batch_signal = batch_signal   # eventfd: one count per batch published
         self.node_gone_at: float | None = None   # monotonic time the loop thread saw it
         self.shm = shm
         self.capacity = capacity
@@ -101,11 +101,10 @@ class _Server:
         with self.box_lock:
             self.box.write(LoopShared(loop.snapshot(), loop.stats(), loop.ros_time_at_start,
                                       self.backend.lifecycle_state, self.info))
-        if self.batch_signal >= 0:
-            try:
-                os.eventfd_write(self.batch_signal, 1)
-            except OSError:   # a counter at its maximum: the node has a batch to see anyway
-                pass
+        try:
+            os.eventfd_write(self.batch_signal, 1)
+        except OSError:   # a counter at its maximum: the node has a batch to see anyway
+            pass
 
     # -- requests ----------------------------------------------------------------------
     def configure(self, cfg: LoopConfig) -> dict:
