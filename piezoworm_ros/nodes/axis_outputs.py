@@ -5,10 +5,11 @@ What an axis node publishes: ``~/state``, ``/joint_states``, ``~/samples`` and `
 its loop, loop process and backend as they are at each message (they change with the
 lifecycle). ``~/state`` and ``/joint_states`` (``state_rate_hz``) and ``~/samples``
 (``samples_rate_hz``) come from a thread of its own, paced with ``time.monotonic``: rclpy
-timers in a busy MultiThreadedExecutor fall short of those rates. Over a device that closes
-the loop, a state goes out as each take of its sample batches (every 10 ms) is taken (the
-newest tick, not up to a period old), and on the clock only when none come. ``/diagnostics`` comes
-from a 1 Hz timer of the node.
+timers in a busy MultiThreadedExecutor fall short of those rates. A state goes out as each
+batch of the loop process comes (over a device that closes the loop: each take of its
+sample batches, every 10 ms), the newest sample, not up to a period old; on the clock only
+when no batch came for ``TAKES_MISSED`` batch periods. ``/diagnostics`` comes from a 1 Hz
+timer of the node.
 """
 
 from __future__ import annotations
@@ -44,9 +45,11 @@ JOIN_TIMEOUT = 1.0
 #: a state is published on a batch's arrival when this fraction of a state period has passed
 #: since the last: batches faster than state_rate_hz are not all published
 BATCH_STATE_SPACING = 0.5
-#: over a streaming device, a state goes out on the clock when no batch was taken for this
-#: many take periods
-TAKES_MISSED = 1.5
+#: a loop that says when a batch came (a streaming device; the loop process while the axis
+#: does not rest) has a state go out on the clock only when no batch came for this many of
+#: its current batch periods (a stalled loop is still seen): a state between two batches
+#: that are merely late would repeat the newest one's stamp and values
+TAKES_MISSED = 3.0
 #: s between two looks at a resting axis' mode while its outputs run at idle_rate_hz: a
 #: fault or a mode change at rest goes out within it, a command (wake) at once
 REST_CHECK = 0.02
@@ -87,6 +90,7 @@ class AxisOutputs:
                        idle_rate_hz=node.get_parameter('idle_rate_hz').value)
         self.active_until = time.monotonic() + IDLE_AFTER
         self._published_rest: tuple = ()      # (mode, fault, homed) of the last ~/state
+        self._published_index = -1            # the sample index of the last ~/state
         self._closed = False
         self._stop = threading.Event()
         self._woken = threading.Event()     # a command, or close: the thread looks at once
@@ -166,7 +170,10 @@ class AxisOutputs:
             now = time.monotonic()
             samples_due = next_samples
             if on_batches:
-                if fresh and now - last_state >= BATCH_STATE_SPACING * self._state_period:
+                # a signal can come for a snapshot already published (it was read before
+                # the signal was taken): only a new sample goes out at once
+                if (fresh and now - last_state >= BATCH_STATE_SPACING * self._state_period
+                        and loop.snapshot().index != self._published_index):
                     next_state = min(next_state, now)
                 # the samples go with the batch nearest their time
                 samples_due -= 0.5 * loop.take_period
@@ -179,8 +186,10 @@ class AxisOutputs:
                         if self._publish_state() not in RESTING_MODES:
                             self.active_until = now + IDLE_AFTER
                         last_state = now
-                    # fell behind: do not burst
-                    next_state = max(next_state + state_period, now)
+                    # fell behind (the thread ran late): no second state right after this
+                    # one, which could only repeat it
+                    next_state = max(next_state + state_period,
+                                     now + BATCH_STATE_SPACING * state_period)
                 if now >= samples_due:
                     if not idle or now - last_samples >= idle:
                         self._publish_samples(max(self._samples_period, idle))
@@ -234,6 +243,7 @@ class AxisOutputs:
         self._joint_pub.publish(cdr.joint_state_bytes(stamp_ns, self.axis, s.position,
                                                       s.velocity))
         self._published_rest = (s.mode, s.fault, s.homed)
+        self._published_index = s.index
         return s.mode
 
     def _axis_homed(self) -> bool:

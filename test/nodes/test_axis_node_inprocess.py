@@ -219,6 +219,39 @@ def test_a_chunk_from_before_the_node_started_is_refused_with_that_reason(runnin
     assert node.loop.snapshot().mode == AxisState.MODE_HOLDING
 
 
+def test_at_rest_at_the_full_rates_a_state_repeats_only_for_a_stalled_loop(running):
+    """
+    idle_rate_hz 0 at rest: a state per (longer) idle batch of the loop, not on the clock.
+
+    The loop runs idle_batch_period batches at rest; a state on the clock between two of
+    them would only repeat the newest sample's stamp (it did for 40 % of the states). A
+    repeat goes out only when no batch was seen for TAKES_MISSED batch periods, which on
+    this busy test process (its collector, its executor threads) happens about once in
+    100 states.
+    """
+    node, peer = running
+    stamps, lock = [], threading.Lock()
+
+    def keep(msg):
+        with lock:
+            stamps.append(msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec)
+
+    peer.create_subscription(AxisState, '/inproc_x/state', keep, 100)
+    assert node.get_parameter('idle_rate_hz').value == 0.0
+    assert node.get_parameter('idle_batch_period').value > \
+        node.get_parameter('batch_period').value   # what the test is about
+    wait_for(lambda: node.loop.snapshot().mode in RESTING_MODES, 'the axis at rest')
+    time.sleep(1.0)   # the loop's own rest (REST_AFTER) begins
+    with lock:
+        stamps.clear()
+    time.sleep(2.0)
+    with lock:
+        got = np.array(stamps)
+    assert len(got) >= 80, len(got)
+    repeats = int(np.count_nonzero(np.diff(got) <= 0))
+    assert repeats <= 0.05 * len(got), f'{repeats} of {len(got)} states repeat the one before'
+
+
 def test_at_rest_the_outputs_slow_to_the_idle_rate_and_a_command_restores_them(running):
     """idle_rate_hz: 10 Hz of states and of samples messages (every sample still) at rest."""
     from piezoworm_interfaces.msg import AxisSamples

@@ -168,6 +168,8 @@ class AxisLoop:
         self._last_m = 0.0               # the last reading, m
         self._snapshot = Snapshot()
         self._stats = LoopStats(nominal_rate=params.sample_rate)
+        #: wall-clock period of the batches now (idle_batch_period while the axis rests), s
+        self.current_batch_period = float(batch_period)
 
     # ------------------------------------------------------------------ time base
     @property
@@ -541,6 +543,7 @@ class AxisLoop:
                         self._sleep(wait)
                     now = self.now()
                 idle = self._resting(now)
+                self.current_batch_period = pacer.idle_period if idle else pacer.batch_period
                 n, skip = pacer.pace(now, self._k, idle)
                 if n <= 0:
                     continue

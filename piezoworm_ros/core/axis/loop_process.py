@@ -69,6 +69,7 @@ class LoopShared:
     ros_time_at_start: float
     backend_lifecycle: str
     info: dict = field(default_factory=dict)
+    batch_period: float = 0.0   # of the batches now (longer at rest), s; 0: not known
 
 
 def _layout(capacity: int) -> tuple[int, int]:
@@ -96,11 +97,15 @@ class _Server:
         self.parent = os.getppid()
 
     # -- shared state ------------------------------------------------------------------
-    def publish(self) -> None:
+    def publish(self, batch: bool = True) -> None:
+        """Replace the shared state; signal the node when a batch (a new sample) made it."""
         loop = self.loop
         with self.box_lock:
             self.box.write(LoopShared(loop.snapshot(), loop.stats(), loop.ros_time_at_start,
-                                      self.backend.lifecycle_state, self.info))
+                                      self.backend.lifecycle_state, self.info,
+                                      loop.current_batch_period))
+        if not batch:   # a backend request's answer: the node would publish a repeat state
+            return
         try:
             os.eventfd_write(self.batch_signal, 1)
         except OSError:   # a counter at its maximum: the node has a batch to see anyway
@@ -210,7 +215,7 @@ class _Server:
         if kind == 'backend':
             _, method, args = request
             result = getattr(self.backend, method)(*args)
-            self.publish()
+            self.publish(batch=False)
             return result
         raise BackendError(f'loop process: unknown request {kind!r}')
 
@@ -456,11 +461,17 @@ class RemoteLoop:
         self._process = process
         self.limits = limits
         self.samples = process.samples
-        #: how often the loop publishes a batch while it runs (not at rest), s
-        self.take_period = float(batch_period)
+        self._batch_period = float(batch_period)
         self.wait_for_batch = process.wait_for_batch
         #: Motion commands are taken (the node is active); otherwise refused with the reason.
         self.accepting = True
+
+    @property
+    def take_period(self) -> float:
+        """Return how often the loop publishes a batch now (idle_batch_period at rest), s."""
+        shared = self._process.shared()
+        return shared.batch_period if shared is not None and shared.batch_period > 0.0 \
+            else self._batch_period
 
     def _shared(self) -> LoopShared:
         shared = self._process.shared()
