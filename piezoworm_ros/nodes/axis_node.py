@@ -170,12 +170,25 @@ class AxisNode(LifecycleNode):
             backend_values=self._backend_values(node_values(self, self._schema)),
             axis_parameters=self.axis_params, limits=self.limits,
             batch_period=float(self._param('batch_period')),
-            idle_batch_period=max(float(self._param('idle_batch_period')),
-                                  float(self._param('batch_period'))),
+            idle_batch_period=self._rest_batch_period(),
             sample_memory=SAMPLE_MEMORY,
             realtime_priority=int(self._param('realtime_priority')),
             cpu_affinity=() if cpu < 0 else (cpu,),
             require_homing=bool(self._param('require_homing')))
+
+    def _rest_batch_period(self, idle_rate_hz: float | None = None,
+                           state_rate_hz: float | None = None) -> float:
+        """
+        Return the loop's batch period at rest: ``idle_batch_period``, at least batch_period.
+
+        With ``idle_rate_hz`` 0 (the full rates at rest too) at most a state period: a state
+        is published per batch, and one between two batches would only repeat the newest.
+        """
+        batch = float(self._param('batch_period'))
+        period = max(float(self._param('idle_batch_period')), batch)
+        idle = float(self._param('idle_rate_hz') if idle_rate_hz is None else idle_rate_hz)
+        state = float(self._param('state_rate_hz') if state_rate_hz is None else state_rate_hz)
+        return period if idle > 0.0 else max(batch, min(period, 1.0 / state))
 
     def _fail(self, what: str, exc: BaseException) -> TransitionCallbackReturn:
         self._transition_error = f'{what}: {exc}'
@@ -297,6 +310,9 @@ class AxisNode(LifecycleNode):
         # everything validated: apply all at once
         try:
             if self._process is not None:   # else taken at configure
+                if 'idle_rate_hz' in changes or 'state_rate_hz' in changes:
+                    self.loop.set_idle_batch_period(self._rest_batch_period(
+                        changes.get('idle_rate_hz'), changes.get('state_rate_hz')))
                 if any(n.startswith(LIVE_GROUPS) for n in changes):
                     self.loop.set_controller_parameters(new_params)
                 if new_limits != self.limits:

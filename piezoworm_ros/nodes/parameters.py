@@ -61,7 +61,9 @@ AXIS_SPECS = [
     ParamSpec('idle_batch_period', 0.01, 'wall-clock period of the loop batches while the '
               'axis rests (holding, disabled or in fault for 0.1 s, no command): every sample '
               'still runs, in fewer wake-ups; a command wakes the loop at once; at most '
-              'batch_period is taken as batch_period', (1e-4, 0.01), 's', startup_only=True),
+              'batch_period is taken as batch_period; with idle_rate_hz 0 (the full rates at '
+              'rest too) at most a state period is used, as a state goes out per batch',
+              (1e-4, 0.01), 's', startup_only=True),
     ParamSpec('autostart', True, 'walk the managed node to active at start (configure, '
               'activate); false: unconfigured until asked through the lifecycle services',
               startup_only=True),

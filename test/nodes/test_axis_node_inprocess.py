@@ -219,15 +219,17 @@ def test_a_chunk_from_before_the_node_started_is_refused_with_that_reason(runnin
     assert node.loop.snapshot().mode == AxisState.MODE_HOLDING
 
 
-def test_at_rest_at_the_full_rates_a_state_repeats_only_for_a_stalled_loop(running):
+def test_at_rest_at_the_full_rates_each_state_is_of_a_new_sample(running):
     """
-    idle_rate_hz 0 at rest: a state per (longer) idle batch of the loop, not on the clock.
+    idle_rate_hz 0 at rest: the loop's rest batches within a state period, no state repeated.
 
-    The loop runs idle_batch_period batches at rest; a state on the clock between two of
-    them would only repeat the newest sample's stamp (it did for 40 % of the states). A
-    repeat goes out only when no batch was seen for TAKES_MISSED batch periods, which on
-    this busy test process (its collector, its executor threads) happens about once in
-    100 states.
+    A state goes out per batch of the loop; with idle_batch_period's longer batches at rest
+    every other state repeated the one before (40 % of them did), so with the full rates at
+    rest the loop keeps its batch period, and takes idle_batch_period again once
+    idle_rate_hz is set. A repeat is sent only when no batch came for TAKES_MISSED batch
+    periods (a stalled loop is still seen), which on this busy test process (its
+    collector, its executor threads) happens about once in 100 states. The rate itself is
+    the system tier's (test_axis_node_system.py).
     """
     node, peer = running
     stamps, lock = [], threading.Lock()
@@ -236,20 +238,31 @@ def test_at_rest_at_the_full_rates_a_state_repeats_only_for_a_stalled_loop(runni
         with lock:
             stamps.append(msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec)
 
+    def rest_period():
+        wait_for(lambda: node.loop.snapshot().mode in RESTING_MODES, 'the axis at rest')
+        time.sleep(0.5)   # the loop's own rest (REST_AFTER) begins
+        return node.loop.take_period
+
     peer.create_subscription(AxisState, '/inproc_x/state', keep, 100)
+    batch = node.get_parameter('batch_period').value
+    idle_batch = node.get_parameter('idle_batch_period').value
     assert node.get_parameter('idle_rate_hz').value == 0.0
-    assert node.get_parameter('idle_batch_period').value > \
-        node.get_parameter('batch_period').value   # what the test is about
-    wait_for(lambda: node.loop.snapshot().mode in RESTING_MODES, 'the axis at rest')
-    time.sleep(1.0)   # the loop's own rest (REST_AFTER) begins
+    assert idle_batch > 1.0 / node.get_parameter('state_rate_hz').value >= batch
+    assert rest_period() == batch
     with lock:
         stamps.clear()
     time.sleep(2.0)
     with lock:
         got = np.array(stamps)
-    assert len(got) >= 80, len(got)
+    assert len(got) >= 20, len(got)
     repeats = int(np.count_nonzero(np.diff(got) <= 0))
     assert repeats <= 0.05 * len(got), f'{repeats} of {len(got)} states repeat the one before'
+    try:
+        assert node.set_parameters([Parameter('idle_rate_hz', value=10.0)])[0].successful
+        assert rest_period() == idle_batch
+    finally:
+        assert node.set_parameters([Parameter('idle_rate_hz', value=0.0)])[0].successful
+    assert rest_period() == batch
 
 
 def test_at_rest_the_outputs_slow_to_the_idle_rate_and_a_command_restores_them(running):

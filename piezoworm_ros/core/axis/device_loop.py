@@ -1014,6 +1014,9 @@ class StreamingLoop:
             self._snapshot = replace(self._snapshot, fault=reason, mode=MODE_FAULT,
                                      move_id=0, move_settled=False, homing=self._homing)
 
+    def set_idle_batch_period(self, period: float) -> None:
+        """Accept and ignore: the device's batches keep their period at rest."""
+
     def set_limits(self, limits: LoopLimits) -> None:
         """Replace the limits here and on the device."""
         def apply(t: float) -> None:

@@ -149,9 +149,7 @@ class AxisLoop:
         self._homing = AxisHoming()
         self._time = TimeBase(clock, self.sample_time)
         idle_period = batch_period if idle_batch_period is None else idle_batch_period
-        if not batch_period <= idle_period <= max(max_chunk, batch_period):
-            raise BackendError(f'idle_batch_period must be within batch_period ({batch_period:g}'
-                               f' s) and max_chunk ({max_chunk:g} s), got {idle_period:g} s')
+        self._check_idle_period(idle_period, batch_period, max_chunk)
         self._pacer = Pacer(self.sample_time, float(batch_period), float(max_lag),
                             float(max_chunk), backend.clocked, float(idle_period))
         # a command wakes a loop that sleeps through a long batch at rest
@@ -494,6 +492,29 @@ class AxisLoop:
             self._ref.limits = limits
         self._call(apply)
 
+    @staticmethod
+    def _check_idle_period(idle_period: float, batch_period: float, max_chunk: float) -> None:
+        if not batch_period <= idle_period <= max(max_chunk, batch_period):
+            raise BackendError(f'idle_batch_period must be within batch_period ({batch_period:g}'
+                               f' s) and max_chunk ({max_chunk:g} s), got {idle_period:g} s')
+
+    def set_idle_batch_period(self, period: float) -> None:
+        """
+        Replace the period of the batches at rest (from the next wake-up on).
+
+        Parameters
+        ----------
+        period : float
+            Wall-clock period of the batches while the axis rests (s), within the batch
+            period and ``max_chunk``; the batch period itself: no longer batches at rest.
+
+        """
+        pacer = self._pacer
+        self._check_idle_period(period, pacer.batch_period,
+                                pacer.max_chunk_samples * self.sample_time)
+        pacer.idle_period = float(period)
+        self._wake.set()   # a loop asleep through a longer rest batch takes it now
+
     def set_controller_parameters(self, params: AxisParameters) -> None:
         """Take over new regulator/supervisor coefficients without a jump."""
         def apply(t: float) -> None:
@@ -528,14 +549,14 @@ class AxisLoop:
         pacer = self._pacer
         pacer.begin(self.clock(), self._k)
         # only a real sleep can be woken; made-up time (tests) sleeps as it is told
-        wakeable = self._sleep is time.sleep and pacer.idle_period > pacer.batch_period
+        wakeable = self._sleep is time.sleep
         idle = False
         try:
             while not self._stop_event.is_set():
                 now = self.now()
                 wait = pacer.wait(now)
                 if wait > 0.0:
-                    if idle and wakeable:
+                    if idle and wakeable and pacer.idle_period > pacer.batch_period:
                         self._wake.clear()
                         if not self._commands.pending:
                             self._wake.wait(wait)

@@ -519,6 +519,9 @@ class RemoteLoop:
     def move_to(self, *args):
         return self._motion('move_to', *args)
 
+    def set_idle_batch_period(self, period: float) -> None:
+        self._call('set_idle_batch_period', float(period))
+
     def set_setpoint(self, position):
         return self._motion('set_setpoint', position)
 

@@ -429,3 +429,35 @@ def test_an_idle_batch_period_beyond_max_chunk_is_refused():
     with pytest.raises(BackendError, match='idle_batch_period'):
         AxisLoop(SimulatedBackend(params, seed=5), params, LoopLimits(), name='x',
                  idle_batch_period=0.05)
+
+
+def test_the_idle_batch_period_is_replaced_live_and_checked_as_at_start():
+    """On made-up time: 10 ms batches at rest, 2 ms (the batch period) once replaced."""
+    lp, clock = loop_on_made_up_time(idle_batch_period=0.01)
+    with pytest.raises(BackendError, match='idle_batch_period'):
+        lp.set_idle_batch_period(0.05)    # beyond max_chunk
+    with pytest.raises(BackendError, match='idle_batch_period'):
+        lp.set_idle_batch_period(0.001)   # below the batch period
+    times = []
+    done = threading.Event()
+
+    def on_batch():
+        if lp.running and not done.is_set():
+            times.append(clock[0])
+            if clock[0] > 0.6 and len(times) and 'replaced' not in moved:
+                moved['replaced'] = clock[0]
+                lp.set_idle_batch_period(0.002)
+            if clock[0] > 0.8:
+                done.set()
+    moved = {}
+    lp.on_batch = on_batch
+    lp.start(ros_time_at_start=100.0)
+    assert done.wait(60.0), 'the loop did not run 0.8 s of made-up time'
+    lp.stop(timeout=10.0)
+    t = np.array(times)
+    gaps = np.diff(t)
+    before = (t[1:] > REST_AFTER + 0.02) & (t[1:] < moved['replaced'])
+    after = t[1:] > moved['replaced'] + 0.011
+    assert before.sum() > 5 and after.sum() > 10
+    assert_allclose(gaps[before], 0.01, atol=1e-9)
+    assert_allclose(gaps[after], 0.002, atol=1e-9)
