@@ -51,10 +51,13 @@ def test_each_batch_is_signalled_after_its_snapshot(remote):
     remote.move_to(here + 1e-3)   # a move of about 1 s: no rest in the window
     steps = index_steps(batches_seen(remote, 0.5))
     assert remote.take_period == BATCH
-    # the signal comes after its batch's snapshot: each one sees a newer snapshot; a reader
-    # that runs late takes two batches at once, a loop that catches up runs 10 ms ones, but
-    # most batches are of 5 ms (about 50 samples)
-    assert len(steps) >= 10 and all(s > 0 for s in steps), steps
+    # the signal comes after its batch's snapshot: a signal never shows an older one. A
+    # reader can see the next batch's snapshot before it takes that batch's signal (the
+    # loop publishes between the reader's two steps): that signal then shows the same
+    # snapshot again, once in a while. A reader that runs late takes two batches at once,
+    # a loop that catches up runs 10 ms ones, but most batches are of 5 ms (50 samples).
+    assert len(steps) >= 10 and all(s >= 0 for s in steps), steps
+    assert steps.count(0) <= len(steps) // 10, steps
     assert 40 <= median(steps) <= 60, steps
 
 
@@ -64,7 +67,9 @@ def test_a_resting_loop_signals_its_longer_batches(remote):
         time.sleep(0.05)
     time.sleep(REST_AFTER + 0.05)
     steps = index_steps(batches_seen(remote, 0.5))
-    assert len(steps) >= 10 and all(s > 0 for s in steps), steps
+    # as above: now and then a signal shows the snapshot its reader saw already
+    assert len(steps) >= 10 and all(s >= 0 for s in steps), steps
+    assert steps.count(0) <= len(steps) // 10, steps
     assert 90 <= median(steps) <= 110, steps   # 10 ms batches: about 100 samples
 
 
