@@ -166,8 +166,6 @@ class AxisLoop:
         self._last_m = 0.0               # the last reading, m
         self._snapshot = Snapshot()
         self._stats = LoopStats(nominal_rate=params.sample_rate)
-        #: wall-clock period of the batches now (idle_batch_period while the axis rests), s
-        self.current_batch_period = float(batch_period)
 
     # ------------------------------------------------------------------ time base
     @property
@@ -314,6 +312,11 @@ class AxisLoop:
                 pass
 
     # ------------------------------------------------------------------ reading
+    @property
+    def current_batch_period(self) -> float:
+        """Return the wall-clock period of the batches now (longer while resting), s."""
+        return self._pacer.period
+
     def snapshot(self) -> Snapshot:
         """State after the last batch (thread-safe, never blocks)."""
         return self._snapshot
@@ -564,7 +567,6 @@ class AxisLoop:
                         self._sleep(wait)
                     now = self.now()
                 idle = self._resting(now)
-                self.current_batch_period = pacer.idle_period if idle else pacer.batch_period
                 n, skip = pacer.pace(now, self._k, idle)
                 if n <= 0:
                     continue

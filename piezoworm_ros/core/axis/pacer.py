@@ -67,6 +67,8 @@ class Pacer:
         self.batch_period = batch_period
         self.idle_period = batch_period if idle_period is None else idle_period
         self.clocked = clocked
+        #: wall-clock period of the wake-up paced last (idle_period while idle), s
+        self.period = batch_period
         self.per_batch = max(1, int(round(batch_period / sample_time)))
         self.max_lag_samples = max(self.per_batch, int(round(max_lag / sample_time)))
         self.max_chunk_samples = max(self.per_batch, int(round(max_chunk / sample_time)))
@@ -105,7 +107,7 @@ class Pacer:
         if self.clocked:
             return self.per_batch, 0
         ts = self.sample_time
-        bp = self.idle_period if idle else self.batch_period
+        bp = self.period = self.idle_period if idle else self.batch_period
         if now < self.next_wake - EARLY_AFTER:
             self.next_wake = now
         lateness = now - self.next_wake
