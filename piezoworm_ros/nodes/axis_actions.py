@@ -22,6 +22,7 @@ from piezoworm_ros.core.axis.homing import HOMING_WHILE_MOVING, HomingSettings, 
 from piezoworm_ros.core.axis.interface import MODE_MOVING, MODE_TRACKING
 from piezoworm_ros.core.errors import ParameterError, PiezowormError
 from piezoworm_ros.core.planning.planner import check_rate
+from piezoworm_ros.core.threads import start_thread
 from piezoworm_ros.ros.context import ACTION_RESULT_TIMEOUT
 import rclpy
 from rclpy.action import ActionServer, CancelResponse, GoalResponse
@@ -29,7 +30,7 @@ from rclpy.action import ActionServer, CancelResponse, GoalResponse
 if TYPE_CHECKING:   # the node owns its actions: imported for the annotations only
     from piezoworm_ros.nodes.axis_node import AxisNode
 
-#: how long :meth:`AxisActions.close` waits for the active goal to end, s
+#: how long :meth:`AxisActions.close` waits for the goals' watchers to end, s
 CLOSE_WAIT = 0.5
 #: how long a canceled move_to waits for the controlled stop before it reports, s
 CANCEL_STOP_WAIT = 3.0
@@ -43,6 +44,13 @@ def error_reason(exc: BaseException) -> str:
     if isinstance(exc, PiezowormError) and text:
         return text
     return f'{type(exc).__name__}: {text}' if text else type(exc).__name__
+
+
+def _result_of(goal_handle):
+    """Return an empty result (not a success) of the goal's action."""
+    if isinstance(goal_handle.request, MoveAxis.Goal):
+        return MoveAxis.Result(success=False)
+    return Home.Result(success=False, index_position=math.nan)
 
 
 @dataclass
@@ -72,6 +80,11 @@ class AxisActions:
 
     The servers exist from construction; :meth:`supersede` ends the active goal (a command
     that takes over the axis), :meth:`close` ends it for the node's shutdown.
+
+    A goal is watched in a thread of its own and executed when it has ended, with its one
+    terminal call: the node's executor (rclpy's events executor, single-threaded) never
+    blocks on a goal, and an execute callback that awaited one would be polled by it at
+    every turn. Until then the goal is accepted (and canceling once a cancel is asked).
     """
 
     def __init__(self, node: AxisNode, callback_group) -> None:
@@ -80,15 +93,18 @@ class AxisActions:
         self._active_goal = None
         self._goal_specs: dict[bytes, GoalSpec | HomeSpec] = {}
         self._abort_reason: dict[bytes, str] = {}
+        self._told_to_end: set[bytes] = set()                   # preempted or superseded
+        self._wakes: dict[bytes, threading.Event] = {}          # set: look at the goal now
+        self._watchers: list[threading.Thread] = []
         self._closing = False
         self._move_server = ActionServer(
-            node, MoveAxis, '~/move_to', execute_callback=self._execute_move,
+            node, MoveAxis, '~/move_to', execute_callback=self._not_watched,
             goal_callback=lambda goal: GoalResponse.ACCEPT,
             handle_accepted_callback=self._on_move_accepted,
             cancel_callback=lambda handle: CancelResponse.ACCEPT, callback_group=callback_group,
             result_timeout=ACTION_RESULT_TIMEOUT)
         self._home_server = ActionServer(
-            node, Home, '~/home', execute_callback=self._execute_home,
+            node, Home, '~/home', execute_callback=self._not_watched,
             goal_callback=lambda goal: GoalResponse.ACCEPT,
             handle_accepted_callback=self._on_home_accepted,
             cancel_callback=lambda handle: CancelResponse.ACCEPT, callback_group=callback_group,
@@ -98,37 +114,78 @@ class AxisActions:
     def supersede(self, reason: str) -> None:
         """End the active goal (aborted with ``reason``): another command takes the axis."""
         with self._goal_lock:
-            gh = self._active_goal
-            if gh is not None and gh.is_active:
-                self._abort_reason[bytes(gh.goal_id.uuid)] = reason
-                gh.abort()
+            if self._active_goal is not None:
+                self._tell_to_end(self._active_goal, reason)
             self._active_goal = None
 
     def close(self) -> None:
-        """End the active goal ('node shutting down'); wait up to CLOSE_WAIT for it."""
+        """End the active goal ('node shutting down'); wait up to CLOSE_WAIT for its watcher."""
         self._closing = True
+        self.supersede('node shutting down')
         end = time.monotonic() + CLOSE_WAIT
-        while self._active_goal is not None and time.monotonic() < end:
-            time.sleep(0.01)
+        for watcher in list(self._watchers):
+            watcher.join(max(0.0, end - time.monotonic()))
 
-    def _accept(self, goal_handle, spec: GoalSpec | HomeSpec) -> None:
+    def _tell_to_end(self, goal_handle, reason: str) -> None:
+        """Have the goal's watcher abort it with ``reason`` (under the goal lock)."""
+        key = bytes(goal_handle.goal_id.uuid)
+        if key in self._told_to_end or key not in self._wakes:
+            return                      # told already, or ended
+        self._abort_reason[key] = reason
+        self._told_to_end.add(key)
+        self._wakes[key].set()
+
+    def _ended(self, key: bytes, goal_handle) -> bool:
+        """Whether the goal was told to end (preempted, superseded) or is over."""
+        return key in self._told_to_end or not goal_handle.is_active
+
+    def _pause(self, key: bytes, seconds: float) -> None:
+        """Wait ``seconds``, less if the goal is told to end meanwhile."""
+        wake = self._wakes.get(key)
+        if wake is None:
+            time.sleep(seconds)
+        else:
+            wake.wait(seconds)
+
+    def _accept(self, goal_handle, spec: GoalSpec | HomeSpec, watch) -> None:
         """
-        Keep the goal's spec; a valid goal becomes the active one.
+        Keep the goal's spec; a valid goal becomes the active one; start its watcher.
 
         ~/move_to and ~/home share it: a newer goal of either preempts the older one.
+        ``watch(goal_handle)`` follows the goal until it ends and returns (how, result).
         """
         key = bytes(goal_handle.goal_id.uuid)
         self._goal_specs[key] = spec
-        if not spec.error:
-            with self._goal_lock:
-                old = self._active_goal
-                if old is not None and old.is_active:
-                    self._abort_reason[bytes(old.goal_id.uuid)] = 'preempted by a newer goal'
-                    old.abort()
+        with self._goal_lock:
+            self._wakes[key] = threading.Event()
+            if not spec.error:
+                if self._active_goal is not None:
+                    self._tell_to_end(self._active_goal, 'preempted by a newer goal')
                 self._active_goal = goal_handle
-        goal_handle.execute()
+            self._watchers = [w for w in self._watchers if w.is_alive()]
+            self._watchers.append(start_thread(self._watch, f'goal_{self._node.axis}',
+                                               (goal_handle, watch)))
 
-    def _end_goal(self, goal_handle, how: str) -> None:
+    def _watch(self, goal_handle, watch) -> None:
+        """Follow the goal to its end, then have the executor execute it (its terminal call)."""
+        try:
+            how, result = watch(goal_handle)
+        except Exception as exc:   # a bug of ours: the goal still gets its one answer
+            how, result = 'abort', _result_of(goal_handle)
+            result.message = f'failed: {error_reason(exc)}'
+        try:
+            goal_handle.execute(lambda gh: self._end_goal(gh, how, result))
+        except Exception:   # context shut down underneath: nobody to answer
+            self._forget(goal_handle)
+
+    def _not_watched(self, goal_handle):
+        """Serve as the servers' default execute callback, which the node never triggers."""
+        goal_handle.abort()
+        result = _result_of(goal_handle)
+        result.message = 'not run by a watcher'
+        return result
+
+    def _end_goal(self, goal_handle, how: str, result):
         """Make the goal's single terminal call (``succeed``, ``abort`` or ``canceled``)."""
         with self._goal_lock:
             if goal_handle.is_active:
@@ -136,9 +193,19 @@ class AxisActions:
                     getattr(goal_handle, how)()
                 except Exception:   # context shut down underneath
                     pass
+        self._forget(goal_handle)
+        return result
+
+    def _forget(self, goal_handle) -> None:
+        """Drop what was kept of an ended goal."""
+        key = bytes(goal_handle.goal_id.uuid)
+        with self._goal_lock:
             if self._active_goal is goal_handle:
                 self._active_goal = None
-        self._goal_specs.pop(bytes(goal_handle.goal_id.uuid), None)
+            self._wakes.pop(key, None)
+            self._told_to_end.discard(key)
+            self._abort_reason.pop(key, None)
+        self._goal_specs.pop(key, None)
 
     def _param(self, name: str):
         return self._node.get_parameter(name).value
@@ -182,10 +249,10 @@ class AxisActions:
 
     def _on_move_accepted(self, goal_handle) -> None:
         self._node.wake()
-        self._accept(goal_handle, self._move_spec(goal_handle.request))
+        self._accept(goal_handle, self._move_spec(goal_handle.request), self._execute_move)
 
     def _finish_move(self, goal_handle, how: str, result, message: str, t0: float):
-        """Fill the result in and make the goal's terminal call."""
+        """Fill the result in; return (how, result) for the goal's terminal call."""
         snap = self._node.loop.snapshot()
         spec = self._goal_specs.get(bytes(goal_handle.goal_id.uuid))
         target = spec.target if spec else 0.0
@@ -193,12 +260,12 @@ class AxisActions:
         result.final_error = target - snap.position
         result.elapsed = time.monotonic() - t0
         result.message = message
-        self._end_goal(goal_handle, how)
         if how != 'succeed':
             self._node.get_logger().info(f'move_to {target:.9g} m: {message}')
-        return result
+        return how, result
 
     def _execute_move(self, goal_handle):
+        """Follow a move_to goal until it ends; return (how, result)."""
         t0 = time.monotonic()
         node = self._node
         key = bytes(goal_handle.goal_id.uuid)
@@ -219,8 +286,8 @@ class AxisActions:
         period = 1.0 / float(self._param('feedback_rate_hz'))
         while True:
             snap = node.loop.snapshot()
-            if not goal_handle.is_active:   # aborted by preemption, stop, setpoint, ...
-                return finish('abort', self._abort_reason.pop(key, 'aborted'))
+            if self._ended(key, goal_handle):   # preempted, stopped, setpoint, ...
+                return finish('abort', self._abort_reason.get(key, 'aborted'))
             if self._shutting_down():
                 return finish('abort', 'node shutting down')
             if goal_handle.is_cancel_requested:
@@ -233,10 +300,10 @@ class AxisActions:
             if snap.fault:
                 return finish('abort', f'fault: {snap.fault}')
             if snap.time < ticket.start_time:   # snapshot older than the move's start
-                time.sleep(SNAPSHOT_POLL)
+                self._pause(key, SNAPSHOT_POLL)
                 continue
             if snap.move_id != ticket.move_id:
-                return finish('abort', self._abort_reason.pop(key,
+                return finish('abort', self._abort_reason.get(key,
                                                               'superseded by another command'))
             if snap.move_settled:
                 result.success = True
@@ -249,7 +316,7 @@ class AxisActions:
             goal_handle.publish_feedback(MoveAxis.Feedback(
                 position=snap.position, error=spec.target - snap.position,
                 remaining=abs(spec.target - snap.position)))
-            time.sleep(period)
+            self._pause(key, period)
 
     # ------------------------------------------------------------------ ~/home
     def _home_spec(self, goal) -> HomeSpec:
@@ -279,15 +346,15 @@ class AxisActions:
 
     def _on_home_accepted(self, goal_handle) -> None:
         self._node.wake()
-        self._accept(goal_handle, self._home_spec(goal_handle.request))
+        self._accept(goal_handle, self._home_spec(goal_handle.request), self._execute_home)
 
     def _finish_home(self, goal_handle, how: str, result, message: str):
         result.message = message
-        self._end_goal(goal_handle, how)
         self._node.get_logger().info(f'home: {message}')
-        return result
+        return how, result
 
     def _execute_home(self, goal_handle):
+        """Follow a ~/home goal until it ends; return (how, result)."""
         node = self._node
         key = bytes(goal_handle.goal_id.uuid)
         spec = self._goal_specs.get(key) or HomeSpec(error='goal was not accepted properly')
@@ -304,8 +371,8 @@ class AxisActions:
         period = 1.0 / float(self._param('feedback_rate_hz'))
         while True:
             snap = node.loop.snapshot()
-            if not goal_handle.is_active:   # preempted, stopped, superseded, deactivated
-                return finish('abort', self._abort_reason.pop(key, 'aborted'))
+            if self._ended(key, goal_handle):   # preempted, stopped, superseded, deactivated
+                return finish('abort', self._abort_reason.get(key, 'aborted'))
             if self._shutting_down():
                 return finish('abort', 'node shutting down')
             if goal_handle.is_cancel_requested:
@@ -313,7 +380,7 @@ class AxisActions:
                 return finish('canceled', 'canceled: controlled stop, not homed')
             status = snap.homing
             if status is None or status.homing_id < ticket.homing_id:
-                time.sleep(SNAPSHOT_POLL)   # the snapshot is older than the command
+                self._pause(key, SNAPSHOT_POLL)   # the snapshot is older than the command
                 continue
             if status.homing_id != ticket.homing_id:
                 return finish('abort', 'superseded by another homing run')
@@ -323,6 +390,6 @@ class AxisActions:
                     result.success = True
                     return finish('succeed', status.message)
                 reason = status.message or 'homing failed (no reason given)'
-                return finish('abort', self._abort_reason.pop(key, reason))
+                return finish('abort', self._abort_reason.get(key, reason))
             goal_handle.publish_feedback(Home.Feedback(position=snap.position))
-            time.sleep(period)
+            self._pause(key, period)

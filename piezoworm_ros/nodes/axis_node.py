@@ -53,7 +53,7 @@ from piezoworm_ros.ros.stamps import now_ns, now_s
 from rcl_interfaces.msg import SetParametersResult
 import rclpy
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
-from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.executors import ExternalShutdownException
 from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
 from std_msgs.msg import Float64
 from std_srvs.srv import SetBool, Trigger
@@ -563,8 +563,10 @@ def _run(args=None) -> int:
     node = None
     try:
         with ros_context(args=args) as ros:   # destroys the node, the executor, the context
-            executor = ros.executor(executor=MultiThreadedExecutor(num_threads=6,
-                                                                   context=ros.context))
+            # the events executor: a Python one rebuilds its wait set of every entity (the
+            # services, two action servers, the QoS event handlers) three times a message;
+            # nothing waits on it (a goal is watched in a thread, see AxisActions)
+            executor = ros.executor()
             try:
                 node = ros.own(AxisNode())
                 freeze_heap()
@@ -577,7 +579,10 @@ def _run(args=None) -> int:
             try:
                 executor.add_node(node)
                 freeze_heap()   # what activation made too; a short collection after the others
-                executor.spin()
+                # bounded spins, as the stage node's: rclpy 7.1's events executor in spin()
+                # starved the node's other threads (its outputs, its goal watchers)
+                while rclpy.ok(context=ros.context):
+                    executor.spin_once(timeout_sec=0.1)
             finally:
                 node.close()
     except (KeyboardInterrupt, ExternalShutdownException):

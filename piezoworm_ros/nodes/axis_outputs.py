@@ -5,7 +5,7 @@ What an axis node publishes: ``~/state``, ``/joint_states``, ``~/samples`` and `
 its loop, loop process and backend as they are at each message (they change with the
 lifecycle). ``~/state`` and ``/joint_states`` (``state_rate_hz``) and ``~/samples``
 (``samples_rate_hz``) come from a thread of its own, paced with ``time.monotonic``: rclpy
-timers in a busy MultiThreadedExecutor fall short of those rates. A state goes out as each
+timers behind a busy executor fall short of those rates. A state goes out as each
 batch of the loop process comes (over a device that closes the loop: each take of its
 sample batches, every 10 ms), the newest sample, not up to a period old; on the clock only
 when no batch came for ``TAKES_MISSED`` batch periods. ``/diagnostics`` comes from a 1 Hz
