@@ -196,8 +196,10 @@ def test_setpoint_and_trajectory_move_the_axis(node):
         pt = JointTrajectoryPoint(positions=[start + 20e-6 - k * 2e-6])
         pt.time_from_start.nanosec = 20_000_000 * k
         traj.points.append(pt)
+    published = time.monotonic()
     c.traj_pub.publish(traj)
-    assert c.wait_state(lambda s: s.mode == AxisState.MODE_TRACKING, 2.0) is not None
+    # tracking lasts 0.2 s: any state of it received counts, not only the newest
+    assert c.wait_seen(lambda s: s.mode == AxisState.MODE_TRACKING, published, 2.0) is not None
     s = c.wait_state(lambda s: holding(s) and abs(s.setpoint - start) < 1e-12, 3.0)
     assert s is not None                              # dry stream: last point held
 

@@ -100,6 +100,18 @@ class AxisClient:
             return s if s is not None and pred(s) else None
         return wait_until(matching, timeout)
 
+    def wait_seen(self, pred, since, timeout=5.0):
+        """
+        Return the first state received from ``since`` (monotonic) on for which ``pred`` holds.
+
+        For a mode the axis is in only briefly: the newest state alone can have left it by
+        the time a loaded test process looks.
+        """
+        def seen():
+            with self.lock:
+                return next((m for t, m in self.states if t >= since and pred(m)), None)
+        return wait_until(seen, timeout)
+
     wait_future = staticmethod(wait_future)
 
     def send_goal(self, target, **fields):
