@@ -52,11 +52,16 @@ $(REQ_STAMP): requirements.txt requirements-bluesky.txt tools/fix_ros_wheels.py 
 $(LIST_STAMP): ;
 
 # --symlink-install: edits to existing Python files need no rebuild.
+# Then numba's cache holds the kernels as imported from both trees (test/support/
+# warm_kernels.py): the source tree's compiled while colcon builds, on the core it leaves.
 $(BUILD_STAMP): $(REQ_STAMP) $(LIST_STAMP) $(BUILD_SOURCES)
+	$(VPY) test/support/warm_kernels.py $(CURDIR) & warm=$$!; \
 	$(ROS_ENV) $(VENV)/bin/colcon build --symlink-install \
 	  --base-paths . piezoworm_interfaces \
 	  --event-handlers console_cohesion- summary+ status- \
-	  --cmake-args -DPython3_EXECUTABLE=$(VPY)
+	  --cmake-args -DPython3_EXECUTABLE=$(VPY) || { wait $$warm; exit 1; }; \
+	wait $$warm
+	$(VPY) test/support/warm_kernels.py $(CURDIR)/build/piezoworm_ros
 	touch $@
 
 test: setup
