@@ -83,11 +83,13 @@ def rig(request, tmp_path):
                            log_dir=tmp_path)
     watch = stage = None
     try:
-        nodes.start()
+        # the tests' participants first, matched as the nodes come up: made after, they
+        # took ~3 s more to see the nodes (DDS discovery)
         watch = Watch()
+        stage = StageClient(timeout=WAIT, node_name='stage_faults_client')
+        nodes.start()
         watch.until(lambda: watch.stage is not None and all(watch.states[a] for a in 'xy'),
                     what='states')
-        stage = StageClient(timeout=WAIT, node_name='stage_faults_client')
         stage.wait_ready(WAIT)
         yield nodes, watch, stage
     finally:

@@ -43,8 +43,10 @@ def stage(tmp_path_factory):
                            log_dir=tmp_path_factory.mktemp('timing_nodes'))
     observer = None
     try:
-        nodes.start()
+        # the tests' participants first, matched as the nodes come up: made after, they
+        # took ~3 s more to see the nodes (DDS discovery)
         observer = StageObserver()
+        nodes.start()
         observer.until(lambda: observer.stage and all(observer.axis[a] for a in 'xy'),
                        what='states at the observer')
         observer.client.wait_ready(WAIT)
