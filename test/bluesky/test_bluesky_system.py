@@ -87,9 +87,11 @@ def lab(tmp_path_factory):
                            ready_timeout=120.0)
     client = watcher = link = None
     try:
-        nodes.start()
+        # the tests' participants first, matched as the nodes come up: made after, they
+        # took ~3 s more to see the nodes (DDS discovery)
         client = StageClient(timeout=30.0, node_name='bluesky_devices')
         watcher = StageClient(timeout=30.0, node_name='bluesky_watcher')
+        nodes.start()
         watcher.wait_ready(60.0)
         lab = Lab(client, watcher)
         link = lab.link

@@ -24,8 +24,10 @@ def stage(tmp_path_factory):
     nodes = stage_node_set(CONFIG, log_dir=tmp_path_factory.mktemp('client_nodes'))
     client = None
     try:
-        nodes.start()
+        # the client first, matched as the nodes come up: made after, it took ~3 s more to
+        # see them (DDS discovery)
         client = StageClient(timeout=30.0)
+        nodes.start()
         yield client
     finally:
         if client is not None:

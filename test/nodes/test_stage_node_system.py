@@ -53,8 +53,10 @@ def stage(stage_nodes):
     nodes = stage_nodes
     client = None
     try:
-        nodes.start()
+        # the tests' participants first, matched as the nodes come up: made after, they
+        # took ~3 s more to see the nodes (DDS discovery)
         client = StageObserver()
+        nodes.start()
         client.until(lambda: client.stage and all(client.axis[a] for a in 'xy'),
                      what='states at the client')
         client.client.wait_ready(WAIT)   # the actions and ~/stop discovered once, here
