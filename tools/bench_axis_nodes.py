@@ -59,7 +59,6 @@ from piezoworm_ros.lab.launch_free import child_pids, stage_node_set  # noqa: E4
 from piezoworm_ros.ros.context import ros_context, RosOwner  # noqa: E402
 from piezoworm_ros.ros.network import configure_dds  # noqa: E402
 import rclpy  # noqa: E402
-from rclpy.executors import MultiThreadedExecutor  # noqa: E402
 
 configure_dds()   # DDS on loopback unless the user's profile says otherwise
 
@@ -177,7 +176,9 @@ def main():
     try:
         node = ros.create_node('bench_axis_nodes')
         watch = Watch(node)
-        ros.spin(node, executor=MultiThreadedExecutor(num_threads=3, context=ros.context))
+        # the events executor: a Python one took up to half a core for the stage's ~/state
+        # alone, beside the processes measured
+        ros.spin(node)
         print('starting x, y, stage ...', flush=True)
         nodes.start()
         # the driver reads the stage's state only: it is no third reader of the axes' states
