@@ -35,6 +35,16 @@
           <transport_id>piezoworm_loopback_udpv4</transport_id>
         </userTransports>
         <builtin>
+          <discovery_config>
+            <!-- a participant answers a newcomer only with its next announcement: every
+                 0.5 s rather than the default 3 s, a client or command that joins running
+                 nodes sees them within about half a second (a few dozen datagrams a second
+                 on loopback) -->
+            <leaseAnnouncement>
+              <sec>0</sec>
+              <nanosec>500000000</nanosec>
+            </leaseAnnouncement>
+          </discovery_config>
           <!-- unicast only: no multicast discovery locator, so nothing is sent to
                239.255.0.1 -->
           <metatrafficUnicastLocatorList>
