@@ -92,8 +92,7 @@ class AxisActions:
         self._goal_lock = threading.Lock()
         self._active_goal = None
         self._goal_specs: dict[bytes, GoalSpec | HomeSpec] = {}
-        self._abort_reason: dict[bytes, str] = {}
-        self._told_to_end: set[bytes] = set()                   # preempted or superseded
+        self._abort_reason: dict[bytes, str] = {}               # told to end: preempted, ...
         self._wakes: dict[bytes, threading.Event] = {}          # set: look at the goal now
         self._watchers: list[threading.Thread] = []
         self._closing = False
@@ -129,15 +128,14 @@ class AxisActions:
     def _tell_to_end(self, goal_handle, reason: str) -> None:
         """Have the goal's watcher abort it with ``reason`` (under the goal lock)."""
         key = bytes(goal_handle.goal_id.uuid)
-        if key in self._told_to_end or key not in self._wakes:
+        if key in self._abort_reason or key not in self._wakes:
             return                      # told already, or ended
         self._abort_reason[key] = reason
-        self._told_to_end.add(key)
         self._wakes[key].set()
 
     def _ended(self, key: bytes, goal_handle) -> bool:
         """Whether the goal was told to end (preempted, superseded) or is over."""
-        return key in self._told_to_end or not goal_handle.is_active
+        return key in self._abort_reason or not goal_handle.is_active
 
     def _pause(self, key: bytes, seconds: float) -> None:
         """Wait ``seconds``, less if the goal is told to end meanwhile."""
@@ -203,7 +201,6 @@ class AxisActions:
             if self._active_goal is goal_handle:
                 self._active_goal = None
             self._wakes.pop(key, None)
-            self._told_to_end.discard(key)
             self._abort_reason.pop(key, None)
         self._goal_specs.pop(key, None)
 
