@@ -22,6 +22,7 @@ pytest.register_assert_rewrite('support')
 import support  # noqa: E402
 from support.paths import CONFIG, REPO_ROOT, TEST_DIR  # noqa: E402
 from support.processes import assert_exited_cleanly, child_env, kill  # noqa: E402
+from support.tiers import tier_problems  # noqa: E402
 
 # the package's loopback profile whatever the developer's shell names: tests never leave
 # this machine (docs/network.md)
@@ -121,9 +122,6 @@ def simulated_stage(tmp_path_factory):
     assert_exited_cleanly(nodes, statuses)
 
 
-TIERS = ('unit', 'node', 'system')
-
-
 def pytest_configure(config):
     config.addinivalue_line('markers', 'unit: ROS-free core on made-up time, no processes')
     config.addinivalue_line('markers', 'node: ROS nodes in this process, over the real middleware')
@@ -139,19 +137,10 @@ def pytest_addoption(parser):
 
 
 def pytest_collection_modifyitems(config, items):
-    """
-    Refuse a test that is not in exactly one tier (module-level ``pytestmark``).
-
-    So ``make test-unit`` and friends select the whole suite between them.
-    """
-    wrong = []
-    for item in items:
-        tiers = {m.name for m in item.iter_markers() if m.name in TIERS}
-        if len(tiers) != 1:
-            wrong.append('%s: tiers %s' % (item.nodeid, sorted(tiers) or 'none'))
+    """Refuse tiers that are wrong (``support.tiers``); keep the tests of the ``--timing`` part."""
+    wrong = tier_problems(items)
     if wrong:
-        raise pytest.UsageError('each test needs exactly one of the markers %s:\n  %s'
-                                % (', '.join(TIERS), '\n  '.join(wrong)))
+        raise pytest.UsageError('the tiers of the suite:\n  ' + '\n  '.join(wrong))
     phase = config.getoption('--timing')
     if phase != 'all':
         keep = [it for it in items

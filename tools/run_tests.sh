@@ -6,8 +6,13 @@
 set -uo pipefail
 pytest test/ -n "${PIEZOWORM_TEST_WORKERS:-2}" --dist loadfile --timing skip "$@"
 parallel=$?
-pytest test/ --timing only "$@"
-alone=$?
+# the unit tier has no timing test (test/conftest.py refuses one): no second part to collect
+alone=5
+for arg in "$@"; do [ "$arg" = unit ] && [ "${previous:-}" = -m ] && unit_only=1; previous=$arg; done
+if [ -z "${unit_only:-}" ]; then
+  pytest test/ --timing only "$@"
+  alone=$?
+fi
 # 5 = nothing selected: fine for one part, not for both
 if [ "$parallel" -eq 5 ] && [ "$alone" -eq 5 ]; then exit 5; fi
 [ "$parallel" -eq 5 ] && parallel=0
