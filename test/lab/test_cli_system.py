@@ -2,8 +2,8 @@
 The ``piezoworm`` console script, run as processes.
 
 Errors without nodes; then against nodes started by ``piezoworm up`` itself: each command, a
-recording of a 20 s mm circle (stopped with SIGTERM, read back, counts compared), a recording
-stopped with SIGINT, and the report of the circle's bag.
+recording of a 5 s circle at the mm regime's speed (stopped with SIGTERM, read back, counts
+compared), a recording stopped with SIGINT, and the report of the circle's bag.
 """
 from collections import Counter
 import json
@@ -26,6 +26,8 @@ from support.processes import child_env, kill
 pytestmark = [pytest.mark.system, pytest.mark.timeout(600)]
 
 EXE = installed_executable('piezoworm')
+#: s of the recorded circle (at the mm regime's speed)
+CIRCLE_SECONDS = 5.0
 
 
 def run(*args, timeout=120.0):
@@ -219,7 +221,7 @@ def test_stop_and_home(up):
     assert proc.stdout.startswith('homed x index at'), proc.stdout
 
 
-def test_recording_a_20_s_circle_holds_every_state_and_the_report_links_its_files(
+def test_recording_a_5_s_circle_holds_every_state_and_the_report_links_its_files(
         up, tmp_path):
     counter = StateCounter()
     bag = tmp_path / 'circle'
@@ -228,7 +230,9 @@ def test_recording_a_20_s_circle_holds_every_state_and_the_report_links_its_file
         assert 'recording to' in recorder.stdout.readline()
         wait_recording(recorder, ['/x/state', '/y/state', '/stage/state', '/diagnostics'])
         time.sleep(0.5)  # the subscriptions match their publishers
-        t, cx, cy = regime_profile('mm', 1000.0)  # 2 mm circle in 20 s, from its origin
+        # the mm regime's speed (a 2 mm circle in 20 s) on a 0.5 mm circle in 5 s: the
+        # recorder's load per second as long as the regime's, a quarter of the test's time
+        t, cx, cy = regime_profile(0.5e-3, 1000.0, duration=CIRCLE_SECONDS)
         profile = tmp_path / 'circle.csv'
         # the circle from (100 um, -50 um), where test_move_with_units left the stage
         profile.write_text(''.join(f'{a},{1e-4 + b},{-5e-5 + c}\n'
@@ -267,14 +271,16 @@ def test_recording_a_20_s_circle_holds_every_state_and_the_report_links_its_file
     assert {'/x/samples', '/y/samples', '/x/state', '/y/state', '/stage/state', '/diagnostics',
             '/x/trajectory', '/stage/follow_profile/_action/status'} <= topics
     if result == 'succeeded':   # an aborted job ran less; its samples are checked above
-        assert min(samples.values()) >= 20 * 10000, samples  # 20 s at 10 kHz, at least
+        assert min(samples.values()) >= CIRCLE_SECONDS * 10000, samples  # at 10 kHz, at least
     for topic, stamps in in_bag.items():
         lo, hi = (stamps[0], stamps[-1]) if stamps else (0, -1)
         seen = Counter(s for s in counter.stamps[topic] if lo <= s <= hi)
-        # the job done: 20 s of states at their rates (the axes 200 Hz, the stage 50 Hz).
+        # the job done: CIRCLE_SECONDS of states at their rates (the axes 200 Hz, the stage
+        # 50 Hz), a quarter and a half of them at least.
         # Aborted, it may have run a second or two, the rest at the idle rate (10 Hz): then
         # only enough for the comparison below to mean something.
-        least = (1000 if topic != '/stage/state' else 500) if result == 'succeeded' else 20
+        least = (CIRCLE_SECONDS * (50 if topic != '/stage/state' else 25)
+                 if result == 'succeeded' else 20)
         # how many this process received in the same span tells "not published" (both few)
         # from "not recorded" (the bag alone short)
         assert len(stamps) > least, (
