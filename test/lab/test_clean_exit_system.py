@@ -15,13 +15,19 @@ from piezoworm_ros.lab.bag import read_bag
 from piezoworm_ros.lab.launch_free import stage_node_set
 import pytest
 from support.paths import CONFIG, installed_executable, REPO_ROOT
-from support.processes import assert_exited_cleanly, child_env, kill
+from support.processes import assert_exited_cleanly, child_env, describe_threads, kill
 
 pytestmark = [pytest.mark.system, pytest.mark.timeout(300)]
 
 ABORTS = ('terminate called', 'Fatal Python error', 'Segmentation fault', 'core dumped')
 
-CLIENT = """
+# a script that does not end tells why: SIGUSR1 prints its threads' Python stacks
+DUMP_ON_SIGUSR1 = """
+import faulthandler, signal
+faulthandler.register(signal.SIGUSR1, all_threads=True)
+"""
+
+CLIENT = DUMP_ON_SIGUSR1 + """
 import sys, time
 from piezoworm_ros.lab.client import StageClient
 c = StageClient(timeout=30.0)
@@ -34,7 +40,7 @@ if sys.argv[1] == 'wait':
     time.sleep(120.0)
 """
 
-RECORDER = """
+RECORDER = DUMP_ON_SIGUSR1 + """
 import sys, time
 from piezoworm_ros.lab.recording import BagRecorder
 rec = BagRecorder(sys.argv[1], topics=['/stage/state'])
@@ -92,7 +98,20 @@ def finish(proc, sig=None, after=None, wait=0.0):
                 out += line
             time.sleep(wait)
             proc.send_signal(sig)
-        more, err = proc.communicate(timeout=120.0)
+        try:
+            # the scripts that wait sleep 120 s: still running after half of it, a script
+            # slept through its signal, or hangs on its way out
+            more, err = proc.communicate(timeout=60.0)
+        except subprocess.TimeoutExpired:
+            threads = describe_threads(proc.pid)
+            proc.send_signal(signal.SIGUSR1)
+            try:
+                _, err = proc.communicate(timeout=5.0)
+            except subprocess.TimeoutExpired as exc:
+                err = (exc.stderr if isinstance(exc.stderr, str)
+                       else (exc.stderr or b'').decode(errors='replace'))
+            raise AssertionError(f'the script did not end within 60 s of {sig!r}\n'
+                                 f'{threads}\nits Python stacks (SIGUSR1):\n{err}') from None
     finally:
         kill(proc)
     assert not [a for a in ABORTS if a in err], err

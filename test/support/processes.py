@@ -64,6 +64,38 @@ def kill(proc, timeout=5.0):
         return '', ''
 
 
+def describe_threads(pid):
+    """
+    Describe each thread of process ``pid`` from ``/proc``, for a failure message.
+
+    Per thread: its id, name, state, kernel wait channel and blocked and pending signals
+    (hex masks); first the signals pending for the whole process and those it catches.
+    """
+    def field(text, key):
+        return text.split(key + ':', 1)[1].split('\n', 1)[0].strip() if key + ':' in text else '?'
+
+    def read(path):
+        try:
+            with open(path) as f:
+                return f.read()
+        except OSError:
+            return ''
+
+    status = read(f'/proc/{pid}/status')
+    lines = [f'process {pid}: pending {field(status, "ShdPnd")}, caught {field(status, "SigCgt")}']
+    try:
+        tids = sorted(os.listdir(f'/proc/{pid}/task'), key=int)
+    except OSError:
+        return f'process {pid}: gone'
+    for tid in tids:
+        task = f'/proc/{pid}/task/{tid}'
+        st = read(f'{task}/status')
+        lines.append(f'  {tid} {read(f"{task}/comm").strip()!r} {field(st, "State")} '
+                     f'wchan {read(f"{task}/wchan").strip() or "-"} blocked {field(st, "SigBlk")} '
+                     f'pending {field(st, "SigPnd")}')
+    return '\n'.join(lines)
+
+
 def pause_process(pid, seconds):
     """Stop process ``pid`` (SIGSTOP) for ``seconds`` s; SIGCONT even if interrupted."""
     os.kill(pid, signal.SIGSTOP)
