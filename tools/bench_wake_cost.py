@@ -45,6 +45,7 @@ class Stream:
         self.start = self.loop.now() + 0.01
         self.sent_until = self.start
         self.batches = 0
+        self.batches_per_chunk = round(CHUNK / (SAMPLES_PER_BATCH * self.loop.sample_time))
 
     def _send(self) -> None:
         t = self.sent_until + np.arange(0.0, CHUNK + 1e-9, 1e-3)
@@ -54,8 +55,7 @@ class Stream:
 
     def batch(self) -> float:
         """Return the CPU time (s) of one more batch, a chunk sent first when one is due."""
-        per_chunk = round(CHUNK / (SAMPLES_PER_BATCH * self.loop.sample_time))
-        if self.batches % per_chunk == 0:
+        if self.batches % self.batches_per_chunk == 0:
             self._send()
         self.batches += 1
         c0 = time.thread_time()

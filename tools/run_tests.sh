@@ -8,8 +8,13 @@ pytest test/ -n "${PIEZOWORM_TEST_WORKERS:-2}" --dist loadfile --timing skip "$@
 parallel=$?
 # the unit tier has no timing test (test/conftest.py refuses one): no second part to collect
 alone=5
-for arg in "$@"; do [ "$arg" = unit ] && [ "${previous:-}" = -m ] && unit_only=1; previous=$arg; done
-if [ -z "${unit_only:-}" ]; then
+unit_only=
+previous=
+for arg in "$@"; do
+  [ "$previous" = -m ] && [ "$arg" = unit ] && unit_only=1
+  previous=$arg
+done
+if [ -z "$unit_only" ]; then
   pytest test/ --timing only "$@"
   alone=$?
 fi

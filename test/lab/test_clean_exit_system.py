@@ -110,8 +110,11 @@ def finish(proc, sig=None, after=None, wait=0.0):
             except subprocess.TimeoutExpired as exc:
                 err = (exc.stderr if isinstance(exc.stderr, str)
                        else (exc.stderr or b'').decode(errors='replace'))
+            # a script already past Python's finalisation has no faulthandler: SIGUSR1
+            # ends it (status -10) and prints no stacks
             raise AssertionError(f'the script did not end within 60 s of {sig!r}\n'
-                                 f'{threads}\nits Python stacks (SIGUSR1):\n{err}') from None
+                                 f'{threads}\nits Python stacks (SIGUSR1; status then '
+                                 f'{proc.poll()}):\n{err}') from None
     finally:
         kill(proc)
     assert not [a for a in ABORTS if a in err], err
