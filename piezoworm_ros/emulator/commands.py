@@ -3,11 +3,12 @@ The emulator's run-time commands: fault injection and reports, one command per l
 
 They come from stdin and from ``--at T:COMMAND`` and run between two ticks:
 ``drop RATE``, ``corrupt RATE``, ``duplicate RATE``, ``reorder RATE`` (each frame, either
-direction), ``delay MS`` (device -> host), ``stall MS``, ``silence MS`` (send nothing; 0 ends
-it), ``cut MS`` (lose every frame both ways), ``starve CH MS`` (a streaming channel ignores the
-host's setpoint blocks, so its stream runs dry), ``reboot``, ``amp_fault CH``, ``amp_ok CH``,
-``stuck CH``, ``unstuck CH``, ``report``, ``quit``. A command that does not parse is an
-``error`` event, never an exit.
+direction), ``delay MS`` (device -> host), ``stall MS``, ``busy MS`` (read no frame, they
+queue in the socket, while the ticks go on; 0 ends it), ``silence MS`` (send nothing; 0 ends
+it), ``cut MS`` (lose every frame both ways), ``starve CH MS`` (a streaming channel ignores
+the host's setpoint blocks, so its stream runs dry), ``reboot``, ``amp_fault CH``,
+``amp_ok CH``, ``stuck CH``, ``unstuck CH``, ``report``, ``quit``. A command that does not
+parse is an ``error`` event, never an exit.
 """
 
 from __future__ import annotations
@@ -90,6 +91,10 @@ class CommandInterpreter:
             ms = float(args[0])
             device.emit('stall', ms=ms)
             time.sleep(ms * 1e-3)       # everything stops, the socket buffer fills
+        elif name == 'busy':
+            ms = float(args[0])
+            device.link.busy(now, ms * 1e-3)
+            device.emit('busy', ms=ms)
         elif name == 'silence':
             ms = float(args[0])
             device.link.silence(now, ms * 1e-3)

@@ -20,7 +20,7 @@ goes out on every tick the clock asks for, before that tick's samples.
 Every event is one JSON object per line on stdout (``{"t": s, "tick": n, "event": ...}``):
 started, hello, configured, armed, disarmed, fault_cleared, watchdog_trip (with
 ``since_last_command_ms``), fault, late_commands, foreign_frames, bad_frames, reboot,
-stall, silence, overrun, injected, state, error, stopped; in streaming mode also
+stall, busy, silence, overrun, injected, state, error, stopped; in streaming mode also
 stream_configured, underrun, link_hold, safe_state, loop_fault, resumed, homing,
 stream_command, block_refused, late_blocks, duplicate_blocks, refused_blocks, starve,
 clock_slip.

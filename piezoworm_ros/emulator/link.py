@@ -7,6 +7,7 @@ from dataclasses import dataclass, fields
 import random
 import select
 import socket
+import time
 from typing import Callable
 
 from piezoworm_ros.core.errors import ParameterError
@@ -67,6 +68,11 @@ class DeviceSocket:
         self._held: tuple | None = None
         self._silent_until = 0.0
         self._deaf_until = 0.0
+        self._busy_until = 0.0
+
+    def busy(self, now: float, duration: float) -> None:
+        """Read no frame for ``duration`` s from ``now``: they queue in the socket (0 ends it)."""
+        self._busy_until = now + duration
 
     def silence(self, now: float, duration: float) -> None:
         """Send nothing for ``duration`` s from ``now`` (0 ends a silence)."""
@@ -85,6 +91,10 @@ class DeviceSocket:
         :data:`MAX_FRAMES_PER_PASS` are taken in one call: a flood of frames delays the
         device's ticks by one pass, never stops them. Returns whether any came.
         """
+        if self._busy_until and self._clock() < self._busy_until:
+            if timeout > 0.0:
+                time.sleep(timeout)
+            return False
         if timeout > 0.0:
             ready, _, _ = select.select([self.sock], [], [], timeout)
             if not ready:

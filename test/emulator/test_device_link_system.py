@@ -5,6 +5,7 @@ Functional checks run the emulator in lockstep (deterministic whatever the machi
 the late-command check in realtime. Timing figures are printed
 by tools/bench_device_link.py, not asserted here.
 """
+import concurrent.futures
 import time
 
 from numpy.testing import assert_allclose
@@ -179,17 +180,27 @@ def test_hellos_retransmitted_while_the_device_is_busy_open_one_session():
     """
     with emulator('--pace', 'lockstep', '--channels', 'x') as emu:
         mark = len(emu.events)
-        emu.command('stall 300')
-        assert emu.wait_for('stall', after=mark) is not None
-        link = DeviceLink('127.0.0.1', emu.port, 'x', connect_timeout=5.0)
-        link.open()                  # HELLO sent about 6 times before the device reads them
+        emu.command('busy 60000')             # the device reads nothing until 'busy 0'
+        assert emu.wait_for('busy', after=mark) is not None
+        link = DeviceLink('127.0.0.1', emu.port, 'x', connect_timeout=30.0)
+        opening = concurrent.futures.ThreadPoolExecutor(1)
+        opened = opening.submit(link.open)
+        deadline = time.monotonic() + 20.0
+        while link.counters.hellos_sent < 3 and time.monotonic() < deadline \
+                and not opened.done():
+            time.sleep(0.01)
+        assert link.counters.hellos_sent >= 3 and not opened.done()
+        emu.command('busy 0')
+        opened.result(timeout=20.0)
+        opening.shutdown()
         link.configure(ChannelConfig(watchdog_timeout=LOCKSTEP_WATCHDOG))
         link.clear_fault()
         link.arm()
+        state = emu.report('x')               # its event comes after every HELLO's
         hellos = [e for e in emu.events[mark:] if e.get('event') == 'hello']
-        assert len(hellos) >= 2, hellos       # the device did read the retransmissions
+        assert len(hellos) == link.counters.hellos_sent, hellos   # each one queued was read
         assert [e['repeated'] for e in hellos] == [False] + [True] * (len(hellos) - 1)
-        assert emu.report('x')['foreign_frames'] == 0
+        assert state['foreign_frames'] == 0
 
 
 def test_stall_of_50_ms_faults_the_link_and_trips_the_watchdog(controller_compiled):

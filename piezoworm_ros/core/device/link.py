@@ -68,6 +68,7 @@ class DeviceInfo:
 class LinkCounters:
     """What the link saw since the session opened."""
 
+    hellos_sent: int = 0         # 1 + the HELLOs retransmitted before HELLO_ACK came
     samples: int = 0
     commands: int = 0
     sequence_gaps: int = 0       # frames from the device lost (gaps in its seq)
@@ -307,6 +308,7 @@ class DeviceLink:
                     f'device.host / device.port')
             if now >= next_send:
                 self._send(hello, channel=0)
+                self.counters.hellos_sent += 1
                 next_send = now + REQUEST_RETRY
             frame = self._receive_frame(min(next_send, deadline) - now)
             if frame is None or not isinstance(frame.message, dp.HelloAck) \
