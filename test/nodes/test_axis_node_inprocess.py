@@ -279,9 +279,12 @@ def test_at_rest_the_outputs_slow_to_the_idle_rate_and_a_command_restores_them(r
                     store.append(msg)
         return cb
 
+    commanded = [None]   # the setpoint sent: a state reports it from the command's batch on
+
     def command_taken():
+        # the setpoint, not a moving mode: a 28 ms ramp can run inside one late batch
         with lock:
-            return any(s.mode not in RESTING_MODES for s in states)
+            return any(abs(s.setpoint - commanded[0]) < 1e-9 for s in states)
 
     peer.create_subscription(AxisState, '/inproc_x/state', keep(states), 100)
     peer.create_subscription(AxisSamples, '/inproc_x/samples', keep(samples), 100)
@@ -305,8 +308,8 @@ def test_at_rest_the_outputs_slow_to_the_idle_rate_and_a_command_restores_them(r
         assert len(sizes) >= 5 and np.median(sizes) >= 800, (sizes, modes)
         for prev, m in zip(idle_samples, idle_samples[1:]):   # every sample still
             assert m.first_index == prev.first_index + len(prev.position) and m.gap == 0
-        here = node.loop.snapshot().setpoint
-        pub.publish(Float64(data=here + 10e-6))    # a command: the full rates again
+        commanded[0] = node.loop.snapshot().setpoint + 10e-6
+        pub.publish(Float64(data=commanded[0]))    # a command: the full rates again
         # from the first state that reports the command taken (its delivery is not timed here)
         wait_for(command_taken, 'a state of the command taken', timeout=5.0)
         with lock:
