@@ -41,11 +41,12 @@ $(VPY):
 	$(PYTHON) -m venv $(VENV)
 
 # Install the pinned wheels only when requirements.txt (or the bluesky extra's
-# requirements-bluesky.txt, which the tests need) changed, then apply the CMake fix-up
+# requirements-bluesky.txt, which the tests need) changed (with uv if it can be had, else
+# pip: tools/install_requirements.py), then apply the CMake fix-up
 # (ROS_WHEELS.md fix-up 2, idempotent).
-$(REQ_STAMP): requirements.txt requirements-bluesky.txt tools/fix_ros_wheels.py | $(VPY)
-	$(VPY) -m pip install --disable-pip-version-check -q -r requirements.txt \
-	  -r requirements-bluesky.txt
+$(REQ_STAMP): requirements.txt requirements-bluesky.txt tools/install_requirements.py \
+  tools/fix_ros_wheels.py | $(VPY)
+	$(VPY) tools/install_requirements.py -r requirements.txt -r requirements-bluesky.txt
 	$(VPY) tools/fix_ros_wheels.py $(VENV)
 	touch $@
 
