@@ -442,7 +442,9 @@ def test_the_idle_batch_period_is_replaced_live_and_checked_as_at_start():
     done = threading.Event()
 
     def on_batch():
-        if lp.running and not done.is_set():
+        # not lp.running: the thread runs batches of made-up time before start() has
+        # stored it, and those are the ones at rest that this test needs
+        if not done.is_set():
             times.append(clock[0])
             if clock[0] > 0.6 and len(times) and 'replaced' not in moved:
                 moved['replaced'] = clock[0]
