@@ -51,9 +51,10 @@ from piezoworm_ros.core.axis.sample_stream import SampleRing
 from piezoworm_ros.core.axis.supervisor import MotionRefused, MoveTicket, Supervisor
 from piezoworm_ros.core.device.clock_model import ClockModel
 from piezoworm_ros.core.device.protocol import BATCH_TICKS, BLOCK_TICKS
-from piezoworm_ros.core.device.streaming import (DeviceBatch, follows, HOMING, IDLE, merged,
-                                                 REBOOTED, SetpointBlock, STREAM_FAULTS,
-                                                 STREAMING, StreamSettings, StreamTransport)
+from piezoworm_ros.core.device.streaming import (DeviceBatch, follows, HOMING, IDLE,
+                                                 LINK_HOLD, merged, REBOOTED, SetpointBlock,
+                                                 STREAM_FAULTS, STREAMING, StreamSettings,
+                                                 StreamTransport, UNDERRUN)
 from piezoworm_ros.core.errors import BackendError, ParameterError, PiezowormError
 from piezoworm_ros.core.model.params import AxisParameters
 from piezoworm_ros.core.threads import start_thread
@@ -65,6 +66,9 @@ LINK_LOST = ('no sample batch from the device for {ms:g} ms: link lost, device s
              'to reconnect')
 #: s between the HELLOs that ask a silent device whether it rebooted
 PROBE_PERIOD = 0.5
+#: s after a stall of the stream's thread (and hold_timeout) in which a link hold or an
+#: underrun reported by the device is put down to it
+STALL_NAMED_FOR = 1.0
 #: The device's batches taken together: two (10 ms at its 50 ticks) halve what the host pays
 #: per take (ring, snapshot, stream checks, top-up, a state published)
 BATCHES_PER_TAKE = 2
@@ -99,13 +103,17 @@ class StreamCounters:
     replaced_from: int = 0       # splices (REPLACE blocks) sent
     missed_blocks: int = 0       # blocks the device passed unapplied (late): streamed again
     buffer_min: float = math.inf  # least buffer level seen while streaming, s
+    host_stalls: int = 0         # times the stream's thread did not run for a batch period
+    worst_host_stall: float = 0.0   # the longest of them, s
     device: dict = field(default_factory=dict)   # the device's counters, as reported
 
     def as_dict(self) -> dict[str, str]:
         """Return the counters as diagnostics strings."""
-        out = {k: str(v) for k, v in vars(self).items() if k not in ('device', 'buffer_min')}
+        out = {k: str(v) for k, v in vars(self).items()
+               if k not in ('device', 'buffer_min', 'worst_host_stall')}
         out['buffer_min_ms'] = (f'{self.buffer_min * 1e3:.1f}' if math.isfinite(self.buffer_min)
                                 else 'n/a')
+        out['worst_host_stall_ms'] = f'{self.worst_host_stall * 1e3:.1f}'
         out.update({f'device_{k}': str(v) for k, v in self.device.items()})
         return out
 
@@ -232,6 +240,11 @@ class StreamingLoop:
         self._index_offset = 0
         self._batch_seq: int | None = None
         self._last_batch_at = math.nan
+        self._heard_at = math.nan      # _last_batch_at less the time this thread was away
+        self._listened_at = math.inf   # when the last service() had received
+        # (when, how long) of the newest stall of this thread over link_timeout or the
+        # lookahead: the cause of a link hold or an underrun the device reports after it
+        self._long_stall = (-math.inf, 0.0)
         self._started_at = math.nan
         self._last: DeviceBatch | None = None
         self._switches = 0
@@ -345,7 +358,20 @@ class StreamingLoop:
             timeout = min(timeout, max(0.0, self._held[0][1] + self._hold_limit - self.clock()))
         taken = self._receive(timeout)
         now = self.clock()
-        silent = now - self._last_batch_at > self.batch_timeout
+        # only the time this thread listened counts as the device's silence: when it did
+        # not run (a starved host, a paused VM) the device may have been stopped with it,
+        # and this thread can look before the device has caught up and sent
+        away = now - self._listened_at - timeout - self.ts * self.batch_ticks
+        if away > 0.0:
+            c = self.counters
+            c.host_stalls += 1
+            c.worst_host_stall = max(c.worst_host_stall, away)
+            if not taken:
+                self._heard_at = min(now, self._heard_at + away)
+            if away > min(self.link_timeout, self.lookahead_ticks * self.ts):
+                self._long_stall = (now, away)
+        self._listened_at = now
+        silent = now - self._heard_at > self.batch_timeout
         if silent and not self._sup.fault:
             self._fault(LINK_LOST.format(ms=self.batch_timeout * 1e3))
             self._next_probe = now
@@ -427,7 +453,7 @@ class StreamingLoop:
                 self._index_offset = self.samples.end_index + 1
             self._tick_base = b.first_tick
             self._regrid = False
-        self._last_batch_at = now
+        self._last_batch_at = self._heard_at = now
         self._note_offset(now, b)
         self._stamp_batch(now, n)
         modes = self._modes_of(b)
@@ -608,6 +634,11 @@ class StreamingLoop:
     def _follow_device(self, b: DeviceBatch) -> None:
         """Latch what the device says about the stream; follow its homing run."""
         reason = b.fault or STREAM_FAULTS.get(b.state, '')
+        at, stall = self._long_stall
+        if b.state in (LINK_HOLD, UNDERRUN) and \
+                self.clock() - at < self.hold_timeout + STALL_NAMED_FOR:
+            reason += (f" (this host's stream thread did not run for {stall * 1e3:.0f} ms: "
+                       f'the host was starved or stopped)')
         if not reason and int(b.mode[-1]) == MODE_FAULT:
             reason = 'device: its loop is in fault (no reason given)'
         if reason and not self._sup.fault and not self._resync_pending:
@@ -972,7 +1003,7 @@ class StreamingLoop:
                 raise MotionRefused(f'backend still in error: {exc}') from None
             old = sup.fault
             sup.clear_fault()
-            self._last_batch_at = self.clock()
+            self._last_batch_at = self._heard_at = self.clock()
             if notice:   # a new session on a rebooted device: its ticks start afresh
                 self._new_grid()
             self._resync_pending = True   # from the device's first batch after it

@@ -645,6 +645,66 @@ def test_a_silent_device_faults_the_axis_with_the_reason():
     assert 'no sample batch from the device for 100 ms' in loop.snapshot().fault
 
 
+def pause_machine(loop, device, clock, seconds, monkeypatch):
+    """
+    Stop host and device together for ``seconds`` (a paused VM), then let the host look first.
+
+    The device's own time resumes with it; the host's first look after the pause finds
+    nothing, as the device has not run yet.
+    """
+    clock.t += seconds
+    device.t0 += seconds
+    device.last_frame += seconds
+    receive = device.receive
+    monkeypatch.setattr(device, 'receive', lambda timeout: [])
+    loop.service()
+    monkeypatch.setattr(device, 'receive', receive)
+
+
+def test_time_the_host_did_not_run_is_not_the_devices_silence(monkeypatch):
+    loop, device, clock = make()
+    serve(loop, 0.05)
+    device.silent = True                  # from now on the device sends nothing
+    pause_machine(loop, device, clock, 0.3, monkeypatch)
+    assert not loop.snapshot().fault
+    assert loop.counters.host_stalls == 1 and loop.counters.worst_host_stall >= 0.29
+    serve(loop, 0.09)                     # silent while the host listens: 90 ms
+    assert not loop.snapshot().fault
+    serve(loop, 0.02)                     # beyond 100 ms of listening
+    assert 'no sample batch from the device for 100 ms' in loop.snapshot().fault
+
+
+def test_a_device_paused_with_the_host_streams_on_when_both_resume(monkeypatch):
+    loop, device, clock = make()
+    serve(loop, 0.05)
+    pause_machine(loop, device, clock, 0.3, monkeypatch)
+    serve(loop, 0.1)
+    assert not loop.snapshot().fault and device.state == st.STREAMING
+    assert loop.counters.lost_batches == 0 and loop.counters.host_stalls == 1
+
+
+def test_a_link_hold_after_the_host_stalled_is_put_down_to_the_host(monkeypatch):
+    """The host's thread stopped for 150 ms after a receive while the device ran on."""
+    loop, device, clock = make()
+    serve(loop, 0.05)
+    receive = device.receive
+
+    def stalled_receive(timeout):
+        out = receive(timeout)
+        device.run(0.15)                  # its batches wait in the socket, unread
+        return out
+    monkeypatch.setattr(device, 'receive', stalled_receive)
+    loop.service()
+    monkeypatch.setattr(device, 'receive', receive)
+    assert not loop.snapshot().fault      # the silence was this thread's, not the device's
+    serve(loop, 0.02)
+    fault = loop.snapshot().fault
+    # the queue ran dry (the lookahead, 50 ms) as the device's link timeout (50 ms) ran out
+    assert ('underrun' in fault or 'link hold' in fault), fault
+    assert "this host's stream thread did not run for 14" in fault, fault
+    assert loop.counters.lost_batches == 0
+
+
 def test_batches_are_taken_in_pairs_and_the_outputs_told_of_each_take():
     loop, device, _ = make()
     serve(loop, 0.01)
