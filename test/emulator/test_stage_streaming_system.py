@@ -56,7 +56,14 @@ def stage(nodes, emulator):
     try:
         client.until(lambda: client.stage and all(client.axis[a] for a in 'xy'),
                      what='states at the client')
-        res = client.client.home(timeout=60.0)
+        try:
+            res = client.client.home(timeout=60.0)
+        except StageClientError as exc:
+            # the device's side (its lateness, overruns, slips) and the axes' own logs
+            late = [e for e in emulator.events
+                    if e.get('event') in ('overrun', 'clock_slip', 'link_hold', 'underrun')]
+            raise AssertionError(f'{exc}; {emulator.describe()}; its lateness events '
+                                 f'{late[-10:]}; y log {nodes["y"].log(1500)!r}') from exc
         assert res.success, f'{res.message}; {emulator.describe()}'
         client.until(lambda: all(client.latest(a).homed for a in 'xy'), what='homed')
         yield client
