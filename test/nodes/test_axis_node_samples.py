@@ -53,8 +53,13 @@ def recorded():
         recording.set()
         time.sleep(0.1)
         before = loop.stats()
+        start = time.monotonic()
         setpoint.publish(Float64(data=500e-6))   # a move: values that change every sample
-        time.sleep(SECONDS)
+        # the whole move (about 0.5 s) in the window, however late a loaded machine takes
+        # the message
+        while loop.snapshot().setpoint < 499.999e-6 and time.monotonic() < start + 30.0:
+            time.sleep(0.01)
+        time.sleep(max(0.2, SECONDS - (time.monotonic() - start)))
         after = loop.stats()
         # the last messages of the window arrive: on a loaded machine the publisher and this
         # process's executor can trail the loop by a second or more
