@@ -1,23 +1,12 @@
 """tools/install_requirements.py gives uv the package locations pip is configured with."""
-import importlib.util
 import subprocess
 
 import pytest
-from support.paths import REPO_ROOT
+from support.paths import import_tool
 
 pytestmark = pytest.mark.unit
 
-
-def _tool():
-    """Import tools/install_requirements.py (tools/ is no package)."""
-    path = REPO_ROOT / 'tools' / 'install_requirements.py'
-    spec = importlib.util.spec_from_file_location('install_requirements', path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-TOOL = _tool()
+TOOL = import_tool('install_requirements')
 
 
 def _pip_says(monkeypatch, listing: str) -> None:

@@ -1,26 +1,15 @@
 """docs/parameters.md is what tools/gen_parameters_doc.py writes from the schema now."""
 import difflib
-import importlib.util
 import re
 
 from piezoworm_ros.core.parameters import ParamSpec
 from piezoworm_ros.nodes import parameters as schema
 import pytest
-from support.paths import REPO_ROOT
+from support.paths import import_tool
 
 pytestmark = pytest.mark.unit
 
-
-def _generator():
-    """Import tools/gen_parameters_doc.py (tools/ is no package)."""
-    path = REPO_ROOT / 'tools' / 'gen_parameters_doc.py'
-    spec = importlib.util.spec_from_file_location('gen_parameters_doc', path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-GEN = _generator()
+GEN = import_tool('gen_parameters_doc')
 
 
 def test_the_page_is_what_the_schema_gives_now():

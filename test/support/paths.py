@@ -1,4 +1,5 @@
 """The repository's directories and the files the tests read."""
+import importlib.util
 from pathlib import Path
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
@@ -13,3 +14,11 @@ CONFIG = REPO_ROOT / 'config' / 'stage.yaml'
 def installed_executable(name):
     """Return the path of the package's installed executable ``name`` (colcon install)."""
     return INSTALL_DIR / 'piezoworm_ros' / 'lib' / 'piezoworm_ros' / name
+
+
+def import_tool(name):
+    """Import ``tools/<name>.py`` as a module (tools/ is no package)."""
+    spec = importlib.util.spec_from_file_location(name, REPO_ROOT / 'tools' / f'{name}.py')
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
