@@ -130,11 +130,14 @@ def test_a_stream_starved_mid_profile_aborts_the_stage_naming_the_underrun(stage
     job = stage.client.follow_async(regime('um', stage.here()))
     time.sleep(1.0)
     mark = len(emulator.events)
+    if job.done():   # ended before the starving: it says why (job.result raises it)
+        job.result(0.0)
+        pytest.fail('the profile ended within 1 s')
     emulator.command('starve x 1000')
     with pytest.raises(StageClientError) as failed:
         job.result(30.0)
-    assert emulator.wait_for('underrun', 2.0, after=mark, channel='x')
-    assert 'underrun' in str(failed.value), failed.value
+    assert 'underrun' in str(failed.value), (failed.value, emulator.events[mark:])
+    assert emulator.wait_for('underrun', 2.0, after=mark, channel='x'), emulator.events[mark:]
     print(f'starved x: the stage said: {failed.value}')
     clean_faults(stage)
 
