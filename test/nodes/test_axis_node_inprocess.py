@@ -265,6 +265,9 @@ def test_at_rest_at_the_full_rates_each_state_is_of_a_new_sample(running):
     assert rest_period() == batch
 
 
+# timing: the full rate after the command is a wall-clock bound (a fresh-clone run on the two
+# workers saw states 15 ms apart, the output thread starved, against the 5 ms batches)
+@pytest.mark.timing
 def test_at_rest_the_outputs_slow_to_the_idle_rate_and_a_command_restores_them(running):
     """idle_rate_hz: 10 Hz of states and of samples messages (every sample still) at rest."""
     from piezoworm_interfaces.msg import AxisSamples
