@@ -16,6 +16,7 @@ from piezoworm_ros.core.model.params import AxisParameters
 from piezoworm_ros.emulator.process import EmulatorProcess
 import pytest
 from support.devices import EMULATOR
+from support.waiting import wait_until
 
 pytestmark = [pytest.mark.system, pytest.mark.timeout(120)]
 
@@ -183,16 +184,12 @@ def test_hellos_retransmitted_while_the_device_is_busy_open_one_session():
         emu.command('busy 60000')             # the device reads nothing until 'busy 0'
         assert emu.wait_for('busy', after=mark) is not None
         link = DeviceLink('127.0.0.1', emu.port, 'x', connect_timeout=30.0)
-        opening = concurrent.futures.ThreadPoolExecutor(1)
-        opened = opening.submit(link.open)
-        deadline = time.monotonic() + 20.0
-        while link.counters.hellos_sent < 3 and time.monotonic() < deadline \
-                and not opened.done():
-            time.sleep(0.01)
-        assert link.counters.hellos_sent >= 3 and not opened.done()
-        emu.command('busy 0')
-        opened.result(timeout=20.0)
-        opening.shutdown()
+        with concurrent.futures.ThreadPoolExecutor(1) as opening:
+            opened = opening.submit(link.open)
+            wait_until(lambda: link.counters.hellos_sent >= 3 or opened.done(), 20.0)
+            assert link.counters.hellos_sent >= 3 and not opened.done()
+            emu.command('busy 0')
+            opened.result(timeout=20.0)
         link.configure(ChannelConfig(watchdog_timeout=LOCKSTEP_WATCHDOG))
         link.clear_fault()
         link.arm()

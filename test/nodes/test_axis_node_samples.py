@@ -14,6 +14,7 @@ from piezoworm_ros.ros.context import RosOwner
 import pytest
 from rclpy.executors import MultiThreadedExecutor
 from std_msgs.msg import Float64
+from support.waiting import wait_until
 
 pytestmark = pytest.mark.node
 
@@ -57,8 +58,7 @@ def recorded():
         setpoint.publish(Float64(data=500e-6))   # a move: values that change every sample
         # the whole move (about 0.5 s) in the window, however late a loaded machine takes
         # the message
-        while loop.snapshot().setpoint < 499.999e-6 and time.monotonic() < start + 30.0:
-            time.sleep(0.01)
+        wait_until(lambda: loop.snapshot().setpoint >= 499.999e-6, 30.0)
         time.sleep(max(0.2, SECONDS - (time.monotonic() - start)))
         after = loop.stats()
         # the last messages of the window arrive: on a loaded machine the publisher and this

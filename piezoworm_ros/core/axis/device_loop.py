@@ -460,7 +460,7 @@ class StreamingLoop:
         self._record(b, modes)
         self._last = b
         self._acknowledge(b)
-        self._follow_device(b)
+        self._follow_device(b, now)
         self._publish(b, int(modes[-1]))
         self._batch_taken.set()
 
@@ -631,12 +631,12 @@ class StreamingLoop:
             level = (b.buffer_end_tick - tick) * self.ts
             c.buffer_min = min(c.buffer_min, level)
 
-    def _follow_device(self, b: DeviceBatch) -> None:
-        """Latch what the device says about the stream; follow its homing run."""
+    def _follow_device(self, b: DeviceBatch, now: float) -> None:
+        """Latch what the device says about the stream (taken at ``now``); follow its homing."""
         reason = b.fault or STREAM_FAULTS.get(b.state, '')
         at, stall = self._long_stall
         if b.state in (LINK_HOLD, UNDERRUN) and \
-                self.clock() - at < self.hold_timeout + STALL_NAMED_FOR:
+                now - at < self.hold_timeout + STALL_NAMED_FOR:
             reason += (f" (this host's stream thread did not run for {stall * 1e3:.0f} ms: "
                        f'the host was starved or stopped)')
         if not reason and int(b.mode[-1]) == MODE_FAULT:
