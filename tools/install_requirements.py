@@ -65,7 +65,9 @@ def install_with_uv(requirements: list[str]) -> str:
     if config.get('cert'):
         env.setdefault('SSL_CERT_FILE', config['cert'])
     uv = os.path.join(os.path.dirname(sys.executable), 'uv')
-    command = [uv, 'pip', 'install', '--quiet', '--compile-bytecode',
+    # copies, not links into uv's cache: tools/fix_ros_wheels.py rewrites the CMake files of
+    # this venv in place, which through a hardlink rewrote the cache for every later venv
+    command = [uv, 'pip', 'install', '--quiet', '--compile-bytecode', '--link-mode', 'copy',
                '--python', sys.executable, *uv_arguments(config), *requirements]
     done = subprocess.run(command, env=env, capture_output=True, text=True)
     if done.returncode != 0:
