@@ -42,3 +42,20 @@ def test_the_core_is_forbidden_every_ros_package():
     assert {'rclpy', 'std_msgs', 'builtin_interfaces'} <= ros   # the search finds them
     assert ros | {'piezoworm_interfaces'} <= forbidden, \
         f'add to forbidden_modules in {CONTRACTS.name}: {sorted(ros - forbidden)}'
+
+
+@pytest.mark.parametrize('module', ['piezoworm_ros.nodes.axis_node',
+                                    'piezoworm_ros.nodes.stage_node',
+                                    'piezoworm_ros.lab.cli'])
+def test_a_node_or_the_command_line_starts_without_the_kernels(module):
+    """
+    Only the loop (its process, or the streaming loop) loads numba and scipy.
+
+    They are most of a process' start-up CPU time: a simulated axis' node, the stage and each
+    command would pay it for nothing.
+    """
+    run = subprocess.run([sys.executable, '-c', f'import sys, {module}; '
+                          'print(sorted({"numba", "scipy"} & set(sys.modules)))'],
+                         capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0, run.stderr
+    assert run.stdout.strip() == '[]', f'{module} imports {run.stdout.strip()}'

@@ -30,19 +30,19 @@ import signal
 import sys
 import time
 from types import SimpleNamespace
+from typing import TYPE_CHECKING
 
 import numpy as np
-from piezoworm_ros.core.axis.device_loop import StreamHandle, StreamingLoop
-from piezoworm_ros.core.axis.interface import CHUNK_QUEUE_DEPTH, MODE_DISABLED, MODE_TRACKING
+from piezoworm_ros.core.axis.interface import (CHUNK_QUEUE_DEPTH, MODE_DISABLED, MODE_TRACKING,
+                                               Snapshot)
 from piezoworm_ros.core.axis.limits import LoopLimits
-from piezoworm_ros.core.axis.loop import Snapshot
 from piezoworm_ros.core.axis.loop_process import LoopConfig, LoopProcess, RemoteBackend, RemoteLoop
 from piezoworm_ros.core.axis.pacer import LoopStats
-from piezoworm_ros.core.axis.reference import check_not_ended
 from piezoworm_ros.core.axis.supervisor import MotionRefused
 from piezoworm_ros.core.backends.base import AxisBackend, load_backend
 from piezoworm_ros.core.errors import ParameterError, PiezowormError
 from piezoworm_ros.core.model.params import AxisParameters
+from piezoworm_ros.core.planning.planner import check_not_ended
 from piezoworm_ros.nodes.axis_actions import AxisActions
 from piezoworm_ros.nodes.axis_outputs import AxisOutputs
 from piezoworm_ros.nodes.parameters import axis_config, axis_schema, BACKEND_SPEC, LIVE_GROUPS
@@ -58,6 +58,9 @@ from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
 from std_msgs.msg import Float64
 from std_srvs.srv import SetBool, Trigger
 from trajectory_msgs.msg import JointTrajectory
+
+if TYPE_CHECKING:
+    from piezoworm_ros.core.axis.device_loop import StreamHandle
 
 #: A chunk that starts this much after the previous one's end is not its continuation, s
 #: (a sender's chunks share the join point, to the rounding of their stamps).
@@ -80,6 +83,10 @@ class _NoLoop:
 
     def stats(self) -> LoopStats:
         return LoopStats()
+
+    @staticmethod
+    def signals_batches(resting: bool) -> bool:
+        return False
 
     def __getattr__(self, name: str):
         def refuse(*args, **kwargs):
@@ -221,6 +228,9 @@ class AxisNode(LifecycleNode):
 
     def _configure_stream(self, values: dict) -> TransitionCallbackReturn:
         """Stream to a device that closes the loop (no loop process): connect and handshake."""
+        # here, not at the top: the streaming loop's setpoint kernels (numba) cost a simulated
+        # axis' node a second of CPU time at its start, for nothing
+        from piezoworm_ros.core.axis.device_loop import StreamHandle, StreamingLoop
         cls = self._backend_cls
         loop = StreamingLoop(cls.stream_transport(values, self.axis, self.axis_params),
                              self.axis_params, self.limits, name=self.axis,

@@ -22,10 +22,8 @@ from typing import TYPE_CHECKING
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from piezoworm_interfaces.msg import AxisSamples, AxisState
-from piezoworm_ros.core.axis.device_loop import StreamingLoop
 from piezoworm_ros.core.axis.interface import (IDLE_AFTER, MODE_DISABLED, MODE_NAMES,
-                                               RESTING_MODES)
-from piezoworm_ros.core.axis.loop import Snapshot
+                                               RESTING_MODES, Snapshot)
 from piezoworm_ros.core.axis.loop_process import RemoteLoop
 from piezoworm_ros.core.errors import PiezowormError
 from piezoworm_ros.core.threads import start_thread
@@ -148,8 +146,7 @@ class AxisOutputs:
             # a loop that says when a batch came (a streaming device; the loop process while
             # the axis does not rest) has the state go out then, as fresh as the batch, not
             # up to a period later, and the samples with it: one wake-up a batch
-            on_batches = isinstance(loop, StreamingLoop) or (
-                not resting and isinstance(loop, RemoteLoop))
+            on_batches = loop.signals_batches(resting)
             state_period = self._state_period
             if on_batches:
                 # a state per batch; on the clock only when no batch came (a state of the

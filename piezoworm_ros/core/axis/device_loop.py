@@ -40,12 +40,10 @@ from piezoworm_ros.core.axis.commands import CommandQueue
 from piezoworm_ros.core.axis.homing import (check_home_request, FAILED, HOMED,
                                             HOMING_WHILE_MOVING, HomingSettings, HomingStatus,
                                             HomingTicket, not_homed_reason, SEARCHING)
-from piezoworm_ros.core.axis.interface import MODE_DISABLED, MODE_FAULT, MODE_HOLDING
+from piezoworm_ros.core.axis.interface import MODE_DISABLED, MODE_FAULT, MODE_HOLDING, Snapshot
 from piezoworm_ros.core.axis.limits import LoopLimits
-from piezoworm_ros.core.axis.loop import Snapshot
 from piezoworm_ros.core.axis.pacer import LATE_AFTER, LoopStats, set_fifo
-from piezoworm_ros.core.axis.reference import (check_not_ended, ReferenceGenerator,
-                                               streamed_trajectory,
+from piezoworm_ros.core.axis.reference import (ReferenceGenerator, streamed_trajectory,
                                                warm_up as warm_up_reference)
 from piezoworm_ros.core.axis.sample_stream import SampleRing
 from piezoworm_ros.core.axis.supervisor import MotionRefused, MoveTicket, Supervisor
@@ -57,6 +55,7 @@ from piezoworm_ros.core.device.streaming import (DeviceBatch, follows, HOMING, I
                                                  StreamTransport, UNDERRUN)
 from piezoworm_ros.core.errors import BackendError, ParameterError, PiezowormError
 from piezoworm_ros.core.model.params import AxisParameters
+from piezoworm_ros.core.planning.planner import check_not_ended
 from piezoworm_ros.core.threads import start_thread
 
 
@@ -463,6 +462,11 @@ class StreamingLoop:
         self._follow_device(b, now)
         self._publish(b, int(modes[-1]))
         self._batch_taken.set()
+
+    @staticmethod
+    def signals_batches(resting: bool) -> bool:
+        """Say whether the node should publish on the batch signal: always (the device paces)."""
+        return True
 
     @property
     def take_period(self) -> float:

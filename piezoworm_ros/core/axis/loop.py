@@ -10,7 +10,7 @@ sample stream (:mod:`.recorder`). The design is in docs/axis_loop.md.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import replace
 import math
 import threading
 import time
@@ -19,14 +19,14 @@ from typing import Any, Callable
 import numpy as np
 from piezoworm_ros.core.axis.commands import CommandQueue
 from piezoworm_ros.core.axis.homing import (AxisHoming, check_home_request, HOMING_STEP,
-                                            HOMING_WHILE_MOVING, HomingSettings, HomingStatus,
-                                            HomingTicket, not_homed_reason)
-from piezoworm_ros.core.axis.interface import MODE_HOLDING, RESTING_MODES
+                                            HOMING_WHILE_MOVING, HomingSettings, HomingTicket,
+                                            not_homed_reason)
+from piezoworm_ros.core.axis.interface import RESTING_MODES, Snapshot
 from piezoworm_ros.core.axis.limits import LoopLimits
 from piezoworm_ros.core.axis.pacer import LoopStats, Pacer
 from piezoworm_ros.core.axis.recorder import clamp_voltage, StreamRecorder
-from piezoworm_ros.core.axis.reference import (check_not_ended, ReferenceGenerator,
-                                               SPEED_SPARE, streamed_trajectory,
+from piezoworm_ros.core.axis.reference import (ReferenceGenerator, SPEED_SPARE,
+                                               streamed_trajectory,
                                                warm_up as warm_up_reference)
 from piezoworm_ros.core.axis.sample_stream import SampleRing
 from piezoworm_ros.core.axis.supervisor import MotionRefused, MoveTicket, Supervisor
@@ -36,37 +36,13 @@ from piezoworm_ros.core.backends.sample_batch import run_samples_per_sample, Sam
 from piezoworm_ros.core.control.controller import CompositeController, controller_step
 from piezoworm_ros.core.errors import BackendError
 from piezoworm_ros.core.model.params import AxisParameters
+from piezoworm_ros.core.planning.planner import check_not_ended
 from piezoworm_ros.core.simulation import engaged_clamp
 from piezoworm_ros.core.threads import start_thread
 
 #: Loop time (s) an axis stays holding, disabled or in fault, with no command, before its
 #: batches take ``idle_batch_period``: a gap between two moves keeps the short batches
 REST_AFTER = 0.1
-
-
-@dataclass(frozen=True)
-class Snapshot:
-    """State of the loop after its last batch (SI units; volts for signals)."""
-
-    time: float = 0.0
-    position: float = 0.0
-    setpoint: float = 0.0
-    error: float = 0.0
-    velocity: float = 0.0
-    extender_signal: float = 0.0
-    clamp_signal: float = 0.0
-    engaged_clamp: int = 0
-    switch_count: int = 0
-    mode: int = MODE_HOLDING
-    fault: str = ''
-    enabled: bool = True
-    move_id: int = 0
-    move_settled: bool = False
-    backend_status: str = 'ok'
-    running: bool = False
-    index: int = 0                   # stream index of this sample (see AxisLoop.samples)
-    homed: bool = False              # the zero is referenced, or homing is not required
-    homing: HomingStatus | None = None   # the last homing run (None: none since start)
 
 
 class AxisLoop:

@@ -27,8 +27,7 @@ import threading
 import time
 from typing import Any
 
-from piezoworm_ros.core.axis.interface import MODE_DISABLED, MODE_FAULT
-from piezoworm_ros.core.axis.loop import AxisLoop, Snapshot
+from piezoworm_ros.core.axis.interface import MODE_DISABLED, MODE_FAULT, Snapshot
 from piezoworm_ros.core.axis.pacer import set_fifo
 from piezoworm_ros.core.axis.sample_stream import ring_nbytes, SampleRing
 from piezoworm_ros.core.axis.shared_box import SharedBox
@@ -113,6 +112,9 @@ class _Server:
 
     # -- requests ----------------------------------------------------------------------
     def configure(self, cfg: LoopConfig) -> dict:
+        # here, not at the top: the node imports this module, and the loop's kernels (numba)
+        # are the loop process' to load
+        from piezoworm_ros.core.axis.loop import AxisLoop
         cls = load_backend(cfg.backend)
         backend = cls.create(cfg.backend_values, cfg.name)
         backend.configure(cls.settings_from(cfg.backend_values, cfg.axis_parameters),
@@ -465,6 +467,11 @@ class RemoteLoop:
         self.wait_for_batch = process.wait_for_batch
         #: Motion commands are taken (the node is active); otherwise refused with the reason.
         self.accepting = True
+
+    @staticmethod
+    def signals_batches(resting: bool) -> bool:
+        """Say whether the node should publish on the batch signal (not while the axis rests)."""
+        return not resting
 
     @property
     def take_period(self) -> float:

@@ -23,13 +23,6 @@ HOLD, SETPOINT, PROFILE, TRAJECTORY = 'hold', 'setpoint', 'profile', 'trajectory
 TRAJECTORY_MEMORY = 0.1
 
 
-def check_not_ended(end_time: float, now: float) -> None:
-    """Refuse a trajectory that ends at ``end_time`` before ``now`` (loop time, s)."""
-    if end_time < now:
-        raise PlanningError(f'trajectory ends at t = {end_time:.6g} s, before now '
-                            f'({now:.6g} s on the loop time base)')
-
-
 #: Speed a streamed trajectory may have above ``max_velocity`` (fraction): a sender that plans
 #: at the limit rounds its times to the nanosecond
 SPEED_SPARE = 1e-4

@@ -81,6 +81,13 @@ MIN_VELOCITY = 1e-9
 MIN_ACCELERATION = 1e-9
 
 
+def check_not_ended(end_time: float, now: float) -> None:
+    """Refuse a trajectory that ends at ``end_time`` before ``now`` (loop time, s)."""
+    if end_time < now:
+        raise PlanningError(f'trajectory ends at t = {end_time:.6g} s, before now '
+                            f'({now:.6g} s on the loop time base)')
+
+
 def check_rate(name: str, value: object, *, minimum: float = MIN_VELOCITY, unit: str = 'm/s',
                maximum: float = math.inf, default: str = '',
                limit: str = 'the axis limit') -> float:

@@ -4,9 +4,9 @@ from hypothesis import strategies as st
 import numpy as np
 from piezoworm_ros.core.axis.interface import MODE_HOLDING, MODE_MOVING, MODE_TRACKING
 from piezoworm_ros.core.axis.limits import LoopLimits
-from piezoworm_ros.core.axis.reference import (check_not_ended, HOLD, ReferenceGenerator,
+from piezoworm_ros.core.axis.reference import (HOLD, ReferenceGenerator,
                                                streamed_trajectory, TRAJECTORY)
-from piezoworm_ros.core.planning.planner import PlanningError, TimedProfile
+from piezoworm_ros.core.planning.planner import check_not_ended, PlanningError, TimedProfile
 import pytest
 
 pytestmark = pytest.mark.unit
