@@ -28,6 +28,23 @@ def _tuple(element, n):
     return st.lists(element, min_size=n, max_size=n).map(tuple)
 
 
+def _finite(value: float) -> float:
+    return value if math.isfinite(value) else 0.0
+
+
+def _packed(code: str, n: int, convert=_finite):
+    """
+    Draw ``n`` values of struct code ``code`` as one draw of raw bytes.
+
+    A batch's 50-value arrays cost one draw, not 50: drawn one by one, they were most of these
+    tests' time. Any bit pattern is a value (``convert`` turns NaN and infinities into 0.0 by
+    default, as the finite-float strategies did).
+    """
+    layout = struct.Struct(f'<{n}{code}')
+    return st.binary(min_size=layout.size, max_size=layout.size).map(
+        lambda raw: tuple(convert(v) for v in layout.unpack(raw)))
+
+
 def _stream_config():
     fields = {}
     for f in dataclasses.fields(dp.StreamConfig):
@@ -54,7 +71,7 @@ MESSAGE_STRATEGIES = {
     dp.SetpointBlock: st.builds(
         dp.SetpointBlock, block_seq=U32, flags=st.integers(0, dp.BLOCK_FLAGS),
         count=st.integers(1, dp.BLOCK_TICKS), first_tick=U64,
-        positions=_tuple(F64, dp.BLOCK_TICKS)),
+        positions=_packed('d', dp.BLOCK_TICKS)),
     dp.SampleBatch: st.builds(
         dp.SampleBatch, batch_seq=U32, count=st.integers(1, dp.BATCH_TICKS),
         stream_state=st.sampled_from(sorted(dp.STREAM_STATE_NAMES)),
@@ -65,11 +82,11 @@ MESSAGE_STRATEGIES = {
         late_blocks=U32, duplicate_blocks=U32, refused_blocks=U32, foreign_frames=U32,
         crc_errors=U32, underruns=U32, switch_count=U32, lateness_us=U32, clock_slip_us=U32,
         homing_index_position=F64 | st.just(math.nan),
-        position=_tuple(F64, dp.BATCH_TICKS), setpoint=_tuple(F64, dp.BATCH_TICKS),
-        extender_signal=_tuple(F32, dp.BATCH_TICKS),
-        clamp_signal=_tuple(F32, dp.BATCH_TICKS),
-        engaged_clamp=_tuple(st.integers(0, 2), dp.BATCH_TICKS),
-        mode=_tuple(st.integers(0, 4), dp.BATCH_TICKS)),
+        position=_packed('d', dp.BATCH_TICKS), setpoint=_packed('d', dp.BATCH_TICKS),
+        extender_signal=_packed('f', dp.BATCH_TICKS),
+        clamp_signal=_packed('f', dp.BATCH_TICKS),
+        engaged_clamp=_packed('B', dp.BATCH_TICKS, lambda v: v % 3),
+        mode=_packed('B', dp.BATCH_TICKS, lambda v: v % 5)),
     dp.StreamCommand: st.builds(
         dp.StreamCommand, request_id=U32, command=st.sampled_from(sorted(dp.COMMAND_NAMES)),
         direction=st.sampled_from([-1, 0, 1]), args=_tuple(F64, 4)),
