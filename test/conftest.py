@@ -22,7 +22,8 @@ pytest.register_assert_rewrite('support')
 import support  # noqa: E402
 from support.paths import CONFIG, REPO_ROOT, TEST_DIR  # noqa: E402
 from support.processes import assert_exited_cleanly, child_env, kill  # noqa: E402
-from support.tiers import tier_problems  # noqa: E402
+from support.tiers import (outside_timing_files, read_timing_files, tier_problems,  # noqa: E402
+                           timing_test_files, write_timing_files)
 
 # the package's loopback profile whatever the developer's shell names: tests never leave
 # this machine (docs/network.md)
@@ -134,6 +135,19 @@ def pytest_addoption(parser):
     parser.addoption('--timing', choices=('all', 'skip', 'only'), default='all',
                      help="tests marked 'timing': run them too (all), leave them out (skip) "
                           'or run only them (only)')
+    parser.addoption('--timing-files', metavar='PATH', default=None,
+                     help='with --timing skip: write here the test files that hold timing '
+                          'tests; with --timing only: collect only the files named there (if '
+                          'it exists), not the whole suite again')
+
+
+def pytest_ignore_collect(collection_path, config):
+    """With ``--timing only --timing-files``: leave out the test files with no timing test."""
+    if not hasattr(config, 'timing_files'):
+        path = config.getoption('--timing-files')
+        config.timing_files = (read_timing_files(path) if path is not None
+                               and config.getoption('--timing') == 'only' else None)
+    return outside_timing_files(collection_path, config.rootpath, config.timing_files) or None
 
 
 def pytest_collection_modifyitems(config, items):
@@ -146,4 +160,7 @@ def pytest_collection_modifyitems(config, items):
         keep = [it for it in items
                 if (it.get_closest_marker('timing') is not None) == (phase == 'only')]
         config.hook.pytest_deselected(items=[it for it in items if it not in keep])
+        path = config.getoption('--timing-files')
+        if phase == 'skip' and path is not None:
+            write_timing_files(path, timing_test_files(items, config.rootpath))
         items[:] = keep

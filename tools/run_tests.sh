@@ -4,7 +4,12 @@
 # each worker has its own ROS domain (conftest.py). The tests marked `timing` (wall-clock
 # bounds) run after, one at a time.
 set -uo pipefail
-pytest test/ -n "${PIEZOWORM_TEST_WORKERS:-2}" --dist loadfile --timing skip "$@"
+# the parallel part names the files that hold timing tests: the second part collects only those
+scratch=$(mktemp -d)
+trap 'rm -rf "$scratch"' EXIT
+timing_files="$scratch/timing_files"
+pytest test/ -n "${PIEZOWORM_TEST_WORKERS:-2}" --dist loadfile --timing skip \
+  --timing-files "$timing_files" "$@"
 parallel=$?
 # the unit tier has no timing test (test/conftest.py refuses one): no second part to collect
 alone=5
@@ -15,7 +20,7 @@ for arg in "$@"; do
   previous=$arg
 done
 if [ -z "$unit_only" ]; then
-  pytest test/ --timing only "$@"
+  pytest test/ --timing only --timing-files "$timing_files" "$@"
   alone=$?
 fi
 # 5 = nothing selected: fine for one part, not for both
