@@ -10,13 +10,16 @@ import signal
 import time
 
 from action_msgs.msg import GoalStatus
+import numpy as np
 from piezoworm_interfaces.msg import AxisState
+from piezoworm_ros.core.axis.interface import IDLE_AFTER
 import pytest
 from std_msgs.msg import Float64
 from std_srvs.srv import SetBool
 from support.observers import AxisClient
 from support.paths import INSTALL_DIR
 from support.processes import READY_TIMEOUT, start_node, stop_process
+from support.waiting import wait_for
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 pytestmark = pytest.mark.system
@@ -303,3 +306,62 @@ def test_shutdown_is_clean_and_fast(sig, tmp_path):
     assert proc.returncode == 0, out
     assert seconds < 2.0, (seconds, out)
     assert 'Traceback' not in out, out
+
+
+@pytest.fixture
+def idle_node():
+    """Start an axis node with ``idle_rate_hz`` 10; yield a client that takes its samples."""
+    client = AxisClient('x', samples=True)
+    proc = start_node('x', 'idle_rate_hz:=10.0')
+    try:
+        if client.wait_state(holding, READY_TIMEOUT) is None:
+            _, out = stop_process(proc)
+            pytest.fail(f'axis_node x not ready within {READY_TIMEOUT} s:\n{out}')
+        yield client
+    finally:
+        client.close()
+        stop_process(proc)
+
+
+def _received_since(store, lock, t0):
+    with lock:
+        return [m for t, m in store if t >= t0]
+
+
+# timing: the full rates after a command are a wall-clock bound. A process of its own: in the
+# test's process (node tier) the output thread's reads of the loop's shared memory and its
+# publishes stalled by up to a second when other threads ran, which a node process of its
+# own does not show.
+@pytest.mark.timing
+def test_at_rest_the_outputs_slow_to_the_idle_rate_and_a_command_restores_them(idle_node):
+    """idle_rate_hz: 10 Hz of states and of samples messages (every sample still) at rest."""
+    c = idle_node
+    # at rest from IDLE_AFTER after the last command (none since the start)
+    time.sleep(IDLE_AFTER + 0.3)
+    t0 = time.monotonic()
+    time.sleep(1.5)
+    states = _received_since(c.states, c.lock, t0)
+    samples = _received_since(c.samples, c.lock, t0)
+    stamps = np.array([m.header.stamp.sec + m.header.stamp.nanosec * 1e-9 for m in states])
+    modes = [m.mode for m in states]
+    assert len(stamps) >= 10 and np.median(np.diff(stamps)) >= 0.08, (np.diff(stamps), modes)
+    sizes = [len(m.position) for m in samples]
+    assert len(sizes) >= 10 and np.median(sizes) >= 800, (sizes, modes)
+    for prev, m in zip(samples, samples[1:]):   # every sample still
+        assert m.first_index == prev.first_index + len(prev.position) and m.gap == 0
+    commanded = states[-1].setpoint + 10e-6
+    sent = time.monotonic()
+    c.setpoint_pub.publish(Float64(data=commanded))    # a command: the full rates again
+    # from the first state that reports the command taken (a 28 ms ramp: its setpoint at the
+    # end), until the full rates may end (IDLE_AFTER after the command)
+    taken = c.wait_seen(lambda s: abs(s.setpoint - commanded) < 1e-9, sent, timeout=5.0)
+    assert taken is not None, 'no state reported the commanded setpoint'
+    with c.lock:
+        t_taken = next(t for t, m in c.states if m is taken)
+    assert t_taken - sent < 0.15, f'the command took {t_taken - sent:.3f} s to show in a state'
+    end = sent + IDLE_AFTER - 0.05
+    wait_for(lambda: time.monotonic() >= end, 'the full-rate window')
+    with c.lock:
+        full = np.array([t for t, m in c.states if t_taken < t < end])
+    # a state per loop batch (5 ms moving, 10 ms once the loop rests), never 10 Hz
+    assert len(full) >= 30 and np.diff(full).max() < 0.05, np.round(np.diff(full), 4)

@@ -12,7 +12,7 @@ import time
 from diagnostic_msgs.msg import DiagnosticArray
 from nav_msgs.msg import Path
 from piezoworm_interfaces.action import MoveAxis
-from piezoworm_interfaces.msg import AxisState, StageState
+from piezoworm_interfaces.msg import AxisSamples, AxisState, StageState
 from piezoworm_ros.core.planning.paper_profiles import regime_profile
 from piezoworm_ros.lab.client import StageClient, StageClientError
 from piezoworm_ros.ros.action_client import ActionClient
@@ -52,21 +52,23 @@ class AxisClient:
     calls its action, services and parameters.
     """
 
-    def __init__(self, axis='x'):
+    def __init__(self, axis='x', samples=False):
         self.axis = axis
         self.ros = RosOwner()
         try:
-            self._build(axis)
+            self._build(axis, samples)
         except BaseException:
             self.ros.close()   # what was made, destroyed in order
             raise
 
-    def _build(self, axis):
+    def _build(self, axis, samples):
         self.node = self.ros.create_node(f'test_client_{axis}')
-        self.states, self.joints, self.diags = [], [], []
+        self.states, self.joints, self.diags, self.samples = [], [], [], []
         self.lock = threading.Lock()
         n = self.node
         n.create_subscription(AxisState, f'/{axis}/state', self._add(self.states), 50)
+        if samples:   # 100 messages a second: only for the tests that read them
+            n.create_subscription(AxisSamples, f'/{axis}/samples', self._add(self.samples), 50)
         n.create_subscription(JointState, '/joint_states', self._add(self.joints), 50)
         n.create_subscription(DiagnosticArray, '/diagnostics', self._add(self.diags), 10)
         self.setpoint_pub = n.create_publisher(Float64, f'/{axis}/setpoint', 10)
