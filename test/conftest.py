@@ -129,6 +129,9 @@ def pytest_configure(config):
     config.addinivalue_line('markers', 'system: installed executables as processes, over DDS')
     config.addinivalue_line('markers', 'timing: asserts wall-clock bounds; run alone on the '
                                        'machine (tools/run_tests.sh: after the parallel part)')
+    path = config.getoption('--timing-files')
+    config.timing_files = (read_timing_files(path) if path is not None
+                           and config.getoption('--timing') == 'only' else None)
 
 
 def pytest_addoption(parser):
@@ -143,10 +146,6 @@ def pytest_addoption(parser):
 
 def pytest_ignore_collect(collection_path, config):
     """With ``--timing only --timing-files``: leave out the test files with no timing test."""
-    if not hasattr(config, 'timing_files'):
-        path = config.getoption('--timing-files')
-        config.timing_files = (read_timing_files(path) if path is not None
-                               and config.getoption('--timing') == 'only' else None)
     return outside_timing_files(collection_path, config.rootpath, config.timing_files) or None
 
 

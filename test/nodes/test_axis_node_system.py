@@ -19,7 +19,6 @@ from std_srvs.srv import SetBool
 from support.observers import AxisClient
 from support.paths import INSTALL_DIR
 from support.processes import READY_TIMEOUT, start_node, stop_process
-from support.waiting import wait_for
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 pytestmark = pytest.mark.system
@@ -323,11 +322,6 @@ def idle_node():
         stop_process(proc)
 
 
-def _received_since(store, lock, t0):
-    with lock:
-        return [m for t, m in store if t >= t0]
-
-
 # timing: the full rates after a command are a wall-clock bound. A process of its own: in the
 # test's process (node tier) the output thread's reads of the loop's shared memory and its
 # publishes stalled by up to a second when other threads ran, which a node process of its
@@ -340,8 +334,8 @@ def test_at_rest_the_outputs_slow_to_the_idle_rate_and_a_command_restores_them(i
     time.sleep(IDLE_AFTER + 0.3)
     t0 = time.monotonic()
     time.sleep(1.5)
-    states = _received_since(c.states, c.lock, t0)
-    samples = _received_since(c.samples, c.lock, t0)
+    states = c.received(c.states, t0)
+    samples = c.received(c.samples, t0)
     stamps = np.array([m.header.stamp.sec + m.header.stamp.nanosec * 1e-9 for m in states])
     modes = [m.mode for m in states]
     assert len(stamps) >= 10 and np.median(np.diff(stamps)) >= 0.08, (np.diff(stamps), modes)
@@ -360,7 +354,7 @@ def test_at_rest_the_outputs_slow_to_the_idle_rate_and_a_command_restores_them(i
         t_taken = next(t for t, m in c.states if m is taken)
     assert t_taken - sent < 0.15, f'the command took {t_taken - sent:.3f} s to show in a state'
     end = sent + IDLE_AFTER - 0.05
-    wait_for(lambda: time.monotonic() >= end, 'the full-rate window')
+    time.sleep(max(0.0, end - time.monotonic()))   # the whole full-rate window
     with c.lock:
         full = np.array([t for t, m in c.states if t_taken < t < end])
     # a state per loop batch (5 ms moving, 10 ms once the loop rests), never 10 Hz

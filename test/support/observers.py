@@ -146,10 +146,13 @@ class AxisClient:
         req = set_parameters_request(name, value)
         return self.wait_future(self.param_client.call_async(req)).results[0]
 
-    def diag_values(self, since):
+    def received(self, store, since):
+        """Return the messages of ``store`` (``self.states``, ...) received from ``since`` on."""
         with self.lock:
-            items = [m for t, m in self.diags if t >= since]
-        for msg in reversed(items):
+            return [m for t, m in store if t >= since]
+
+    def diag_values(self, since):
+        for msg in reversed(self.received(self.diags, since)):
             for st in msg.status:
                 if st.hardware_id == self.axis:
                     return {kv.key: kv.value for kv in st.values}
