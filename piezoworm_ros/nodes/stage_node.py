@@ -201,12 +201,13 @@ class StageNode(Node):
                          cancel_callback=self._homer.on_cancel,
                          result_timeout=ACTION_RESULT_TIMEOUT),
         ]
-        # a job steps on fresh axis states, or on this timer when none come
+        # a job steps on fresh axis states, or on the step timer when none come. The timer
+        # exists only while a job is active or a topic's job is planned (it takes the plan
+        # in): a resting stage does not wake for it. It is made anew each time, not reset
+        # after a cancel, which rclpy's events executor can miss (a job that never moved)
         self._step_schedule = StepSchedule()
-        # always running (a no-op without a job): rclpy's events executor can miss a timer
-        # that is reset after a cancel, and a job whose step timer never fires would hang,
-        # accepted and never moving
-        self._step_timer = self.create_timer(STEP_PERIOD, self._on_step_timer)
+        self._step_timer = None
+        self._plans_pending = 0
         self._outputs = StageOutputs(self, self._stage_axes, self.record,
                                      active_job=self._active_job, busy=lambda: self.busy)
 
@@ -229,8 +230,6 @@ class StageNode(Node):
             reason = schema.check(proposed, node_values(self, schema))
             if reason:
                 return SetParametersResult(successful=False, reason=reason)
-        if 'state_rate_hz' in proposed and hasattr(self, '_outputs'):
-            self._outputs.set_state_rate(proposed['state_rate_hz'])
         return SetParametersResult(successful=True)
 
     def limits(self, max_velocity: float = 0.0) -> list[MoveLimits]:
@@ -423,7 +422,9 @@ class StageNode(Node):
         try:
             self._planner.submit(plan)
         except RuntimeError:   # closed: the node is ending, the message goes with it
-            pass
+            return
+        self._plans_pending += 1
+        self._update_step_timer()
 
     def _take_planned(self) -> None:
         """Activate (or refuse) the topic jobs the worker has planned, in their order."""
@@ -431,8 +432,10 @@ class StageNode(Node):
             try:
                 what, job = self._planned.get_nowait()
             except queue.Empty:
-                return
+                break
+            self._plans_pending -= 1
             self._topic_planned(what, job)
+        self._update_step_timer()
 
     def _topic_planned(self, what: str, job) -> None:
         try:
@@ -466,6 +469,7 @@ class StageNode(Node):
         if self._active is not None:
             self._end_active(reason)
         self._active = active
+        self._update_step_timer()
         self._step()
 
     def _end_active(self, reason: str) -> None:
@@ -473,6 +477,15 @@ class StageNode(Node):
         active = self._active
         active.job.preempt(reason)
         self._carry_out(active, active.job.step(now_s(self), self._stage_axes.views()))
+
+    def _update_step_timer(self) -> None:
+        """Run the step timer while a job is active or a topic's job is being planned."""
+        needed = self._active is not None or self._plans_pending > 0
+        if needed and self._step_timer is None:
+            self._step_timer = self.create_timer(STEP_PERIOD, self._on_step_timer)
+        elif not needed and self._step_timer is not None:
+            self.destroy_timer(self._step_timer)
+            self._step_timer = None
 
     def _on_step_timer(self) -> None:
         self._take_planned()
@@ -519,6 +532,7 @@ class StageNode(Node):
         job = active.job
         if self._active is active:
             self._active = None
+            self._update_step_timer()
         self.record.last_job = job
         self.record.jobs_done += 1
         self.record.late_chunks += job.late_chunks

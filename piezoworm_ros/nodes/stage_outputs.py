@@ -3,8 +3,8 @@ What the stage node publishes of itself: ``~/state`` and ``/diagnostics``.
 
 :class:`StageOutputs` belongs to a :class:`~piezoworm_ros.nodes.stage_node.StageNode`.
 ``~/state`` goes out on the axis states it is made of (the node calls
-:meth:`StageOutputs.publish_state_if_due` on each) and on a timer at ``state_rate_hz`` when
-none come: at ``state_rate_hz`` while busy, ``idle_rate_hz`` at rest, a change of an axis'
+:meth:`StageOutputs.publish_state_if_due` on each) and on a timer for when none come: at
+``state_rate_hz`` while busy, ``idle_rate_hz`` at rest (the timer too), a change of an axis'
 mode or fault at once. ``/diagnostics`` comes from a 1 Hz timer. Both read the node's axes
 (:class:`~piezoworm_ros.nodes.stage_axes.StageAxes`) and its :class:`StageRecord` as they are
 at each message.
@@ -68,11 +68,12 @@ class StageOutputs:
         self._closed = False
         self._state_pub = node.create_publisher(StageState, '~/state', 10)
         self._diag_pub = node.create_publisher(DiagnosticArray, '/diagnostics', 10)
-        # ~/state on the axis states it is made of, and on this timer when none come
+        # ~/state on the axis states it is made of, and on this timer when none come; the
+        # timer runs at the rate of the moment (idle_rate_hz at rest), as each wake-up costs
         self._state_schedule = StateSchedule(now=time.monotonic())
         self._state_due = True
-        self._state_timer = node.create_timer(1.0 / self._p('state_rate_hz'),
-                                              self.publish_state_if_due)
+        self._timer_rate = self._p('state_rate_hz')
+        self._state_timer = node.create_timer(1.0 / self._timer_rate, self.publish_state_if_due)
         node.create_timer(DIAGNOSTICS_PERIOD, self.publish_diagnostics)
 
     def _p(self, name: str):
@@ -82,11 +83,14 @@ class StageOutputs:
         """Publish nothing more."""
         self._closed = True
 
-    def set_state_rate(self, rate_hz: float) -> None:
-        """Run the ~/state timer at ``rate_hz`` (a new state_rate_hz)."""
-        self._node.destroy_timer(self._state_timer)
-        self._state_timer = self._node.create_timer(1.0 / float(rate_hz),
-                                                    self.publish_state_if_due)
+    def _retime(self, rate_hz: float) -> None:
+        """Run the ~/state timer at ``rate_hz`` (the rate changed, or the stage rests)."""
+        rate_hz = float(rate_hz)
+        if rate_hz != self._timer_rate:
+            self._node.destroy_timer(self._state_timer)
+            self._timer_rate = rate_hz
+            self._state_timer = self._node.create_timer(1.0 / rate_hz,
+                                                        self.publish_state_if_due)
 
     def state_changed(self) -> None:
         """Note a change that ~/state reports at once, at rest too (an axis' mode or fault)."""
@@ -96,11 +100,12 @@ class StageOutputs:
 
     def publish_state_if_due(self) -> None:
         """Publish ~/state if due: state_rate_hz, idle_rate_hz at rest, a change at once."""
-        if self._state_schedule.due(time.monotonic(), self._p('state_rate_hz'),
-                                    self._p('idle_rate_hz'), busy=self._busy(),
-                                    changed=self._state_due):
+        now, busy = time.monotonic(), self._busy()
+        rate, idle_rate = self._p('state_rate_hz'), self._p('idle_rate_hz')
+        if self._state_schedule.due(now, rate, idle_rate, busy=busy, changed=self._state_due):
             self._state_due = False
             self._publish_state()
+        self._retime(self._state_schedule.rate(now, rate, idle_rate, busy))
 
     def _publish_state(self) -> None:
         if self._closed:

@@ -16,10 +16,10 @@ from piezoworm_interfaces.action import FollowProfile, Home, MoveStage
 from piezoworm_interfaces.msg import StageState
 from piezoworm_ros.core.stage.admission import MAX_PATH_POSES, MAX_PROFILE_POINTS
 from piezoworm_ros.nodes.stage_node import StageNode
-from piezoworm_ros.ros.action_client import ActionClient
 from piezoworm_ros.ros.context import RosOwner
 from piezoworm_ros.ros.stamps import to_duration, to_time
 import pytest
+from support.ros import action_client
 from support.waiting import wait_for, wait_future
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
@@ -60,13 +60,9 @@ def ros():
 def refused_goal(ros, action, leaf, goal, reason):
     """Send ``goal``; assert it is rejected with ``reason`` in the stage's refusal."""
     node, client, _, _ = ros
-    ac = ActionClient(client, action, f'/{NAME}/{leaf}')
-    try:
-        assert ac.wait_for_server(timeout_sec=WAIT)
-        before = node.record.refused
-        handle = wait_future(ac.send_goal_async(goal))
-    finally:
-        ac.destroy()
+    ac = action_client(client, action, f'/{NAME}/{leaf}', WAIT)
+    before = node.record.refused
+    handle = wait_future(ac.send_goal_async(goal))
     assert not handle.accepted
     assert node.record.refused == before + 1
     assert reason in node.record.last_refusal, node.record.last_refusal

@@ -11,13 +11,14 @@ import time
 from builtin_interfaces.msg import Time
 from piezoworm_interfaces.action import MoveStage
 from piezoworm_interfaces.msg import AxisState
+from piezoworm_ros.core.stage.job import STEP_PERIOD
 from piezoworm_ros.nodes.stage_node import StageNode
-from piezoworm_ros.ros.action_client import ActionClient
 from piezoworm_ros.ros.context import RosOwner
 from piezoworm_ros.ros.stamps import to_time
 import pytest
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock
+from support.ros import action_client
 from support.waiting import wait_for as until
 from trajectory_msgs.msg import JointTrajectory
 
@@ -59,6 +60,7 @@ def rig(request):
     sim_time = options.pop('sim_time', False)
     from rclpy.parameter import Parameter
     overrides = [Parameter('axes', value=['fa', 'fb'])]
+    overrides += [Parameter(n, value=v) for n, v in options.pop('stage', {}).items()]
     if sim_time:   # the stage on /clock, which a node of the test's publishes (system time)
         overrides.append(Parameter('use_sim_time', value=True))
     with RosOwner() as ros:   # everything destroyed in order, a failed setup too
@@ -79,8 +81,7 @@ def rig(request):
 
 
 def send_move(client, x=1e-5, y=0.0, v=0.0):
-    ac = ActionClient(client, MoveStage, '/stage_fake/move_to')
-    assert ac.wait_for_server(timeout_sec=WAIT)
+    ac = action_client(client, MoveStage, '/stage_fake/move_to', WAIT)
     future = ac.send_goal_async(MoveStage.Goal(x=x, y=y, max_velocity=v))
     until(future.done, 'goal response')
     return ac, future.result()
@@ -96,7 +97,6 @@ def test_a_job_stops_the_axes_first_then_streams_in_the_same_channel(rig):
     first, second = axes[0].received[:2]
     assert first.points == [] and list(first.joint_names) == ['fa']     # the stop
     assert len(second.points) >= 2 and list(second.joint_names) == ['fa']
-    ac.destroy()
 
 
 def test_a_move_too_long_is_refused_up_front_and_nothing_moves(rig):
@@ -108,7 +108,6 @@ def test_a_move_too_long_is_refused_up_front_and_nothing_moves(rig):
     assert stage.record.last_refusal == ('move_to goal: the move would last 100000 s, more '
                                          'than 3600 s (max_velocity 1e-08 m/s)')
     assert axes[0].received == [] and axes[1].received == []   # not even a stop
-    ac.destroy()
     ac, handle = send_move(client, x=3e-5, v=1e-8)      # 3000 s: it fits, it is taken
     assert handle.accepted, stage.record.last_refusal
     until(lambda: stage.busy, 'the job active')
@@ -121,8 +120,29 @@ def test_a_move_too_long_is_refused_up_front_and_nothing_moves(rig):
                         r'than 3600 s \(max_velocity 1e-08 m/s\)', stage.record.last_refusal), \
         stage.record.last_refusal
     assert stage.record.refused == refused + 1 and stage.busy   # the first job goes on
-    ac.destroy()
-    ac2.destroy()
+
+
+def timer_periods(node):
+    """Return the periods of ``node``'s timers, sorted, s."""
+    return sorted(round(t.timer_period_ns * 1e-9, 6) for t in node.timers)
+
+
+@pytest.mark.parametrize('rig', [{'stage': {'state_rate_hz': 50.0, 'idle_rate_hz': 10.0}}],
+                         indirect=True)
+def test_a_resting_stage_wakes_only_at_its_idle_rate_and_a_job_brings_the_step_timer(rig):
+    stage, axes, client = rig
+    until(lambda: all(link.limits is not None and link.view is not None
+                      for link in stage._stage_axes.links), 'states and limits')
+    # at rest: /diagnostics at 1 Hz and ~/state's timer at idle_rate_hz, no step timer
+    until(lambda: timer_periods(stage) == [0.1, 1.0], 'the timers of a resting stage')
+    ac, handle = send_move(client)
+    assert handle.accepted
+    # the job lasts its start_delay (0.3 s) and more: the fake axes never move, so it aborts
+    # off its plan; then the stage rests again
+    until(lambda: STEP_PERIOD in timer_periods(stage), 'the step timer of the job')
+    until(lambda: stage.record.jobs_done == 1, 'the job ended')
+    assert 'off the streamed plan' in stage.record.last_abort
+    until(lambda: timer_periods(stage) == [0.1, 1.0], 'the timers of a resting stage again')
 
 
 @pytest.mark.parametrize('rig', [{'max_velocity': 5e-4}], indirect=True)
@@ -134,7 +154,6 @@ def test_planning_limits_above_an_axis_own_are_refused_with_the_reason(rig):
     assert "fa.max_velocity = 0.001 exceeds the axis node's max_velocity = 0.0005" in \
         stage.record.last_refusal
     assert axes[0].received == []
-    ac.destroy()
 
 
 @pytest.mark.parametrize('rig', [{'clock_offset': 0.2}], indirect=True)
@@ -149,7 +168,6 @@ def test_an_axis_clock_offset_beyond_the_limit_is_refused_with_the_figure(rig):
     assert 'exceeds max_clock_offset 20 ms' in stage.record.last_refusal
     # states stamped 0.2 s before their receipt: a clock behind, or a delay; both are named
     assert 'or every state of the last second arrived that late' in stage.record.last_refusal
-    ac.destroy()
 
 
 @pytest.mark.parametrize('rig', [{'clock_offset': 0.2, 'sim_time': True}], indirect=True)
@@ -161,4 +179,3 @@ def test_on_one_clock_there_is_no_offset_to_refuse(rig):
     time.sleep(0.2)
     ac, handle = send_move(client)
     assert handle.accepted, stage.record.last_refusal
-    ac.destroy()

@@ -17,12 +17,12 @@ from piezoworm_interfaces.msg import StageState
 from piezoworm_ros.core.errors import ParameterError
 from piezoworm_ros.nodes.stage_axes import AxisLink, OFFSET_WINDOW
 from piezoworm_ros.nodes.stage_node import StageNode
-from piezoworm_ros.ros.action_client import ActionClient
 from piezoworm_ros.ros.context import RosOwner
 from piezoworm_ros.ros.stamps import to_duration, to_time
 import pytest
 from rclpy.exceptions import InvalidParameterValueException
 from rclpy.parameter import Parameter
+from support.ros import action_client
 from support.waiting import wait_future
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
@@ -53,12 +53,7 @@ def ros():
 
 def send_goal(client, action, name, goal):
     """Send a goal; return its handle (accepted or not)."""
-    ac = ActionClient(client, action, name)
-    try:
-        assert ac.wait_for_server(timeout_sec=WAIT)
-        return wait_future(ac.send_goal_async(goal))
-    finally:
-        ac.destroy()
+    return wait_future(action_client(client, action, name, WAIT).send_goal_async(goal))
 
 
 def trajectory(names, points):

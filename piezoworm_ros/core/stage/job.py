@@ -187,10 +187,7 @@ class StateSchedule:
             Whether what the state reports changed (an axis' mode or fault): due at once.
 
         """
-        if busy:
-            self.active_until = now + self.idle_after
-        resting = idle_rate_hz > 0.0 and now >= self.active_until
-        period = 1.0 / (idle_rate_hz if resting else rate_hz)
+        period = 1.0 / self.rate(now, rate_hz, idle_rate_hz, busy)
         nominal = self.last + period
         if now >= nominal:
             # on the grid unless a period or more behind: then from now, without a burst
@@ -200,6 +197,14 @@ class StateSchedule:
             self.last = now
             return True
         return False
+
+    def rate(self, now: float, rate_hz: float, idle_rate_hz: float = 0.0,
+             busy: bool = False) -> float:
+        """Return the rate at ``now``: ``idle_rate_hz`` at rest, else ``rate_hz`` (Hz)."""
+        if busy:
+            self.active_until = now + self.idle_after
+        resting = idle_rate_hz > 0.0 and now >= self.active_until
+        return idle_rate_hz if resting else rate_hz
 
 
 @dataclass

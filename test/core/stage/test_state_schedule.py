@@ -80,6 +80,16 @@ def test_at_rest_the_idle_rate_and_a_job_brings_the_full_rate_at_once():
     assert len(busy) == pytest.approx(2.0 * RATE, abs=1)
 
 
+@pytest.mark.parametrize('idle_rate_hz, at_rest', [(IDLE_RATE, IDLE_RATE), (0.0, RATE)])
+def test_the_rate_of_the_moment_is_the_idle_rate_only_once_at_rest(idle_rate_hz, at_rest):
+    schedule = StateSchedule(now=0.0)
+    assert schedule.rate(0.1, RATE, idle_rate_hz) == RATE              # just started
+    assert schedule.rate(IDLE_AFTER + 0.01, RATE, idle_rate_hz) == at_rest
+    assert schedule.rate(2.0, RATE, idle_rate_hz, busy=True) == RATE   # a job
+    assert schedule.rate(2.0 + IDLE_AFTER - 0.01, RATE, idle_rate_hz) == RATE
+    assert schedule.rate(2.0 + IDLE_AFTER + 0.01, RATE, idle_rate_hz) == at_rest
+
+
 def test_a_change_goes_out_at_once_even_at_rest():
     asks = np.arange(0.0, 3.0, 0.0025)
     change = asks[900]   # 2.25 s: at rest, between two idle states
