@@ -13,7 +13,7 @@ x:
     backend: "sim"                      # axis backend: sim (the simulated plant) or device (the I/O device); startup only
     sample_rate_hz: 10000.0             # control sample rate, Hz (AxisParameters.sample_rate); startup only
     batch_period: 0.005                 # wall-clock period of the loop batches (each one publishes ~/state as it ends), s; startup only
-    idle_batch_period: 0.01             # period of the loop batches while the axis rests, s (a command wakes the loop); startup only
+    idle_batch_period: 0.05             # period of the loop batches while the axis rests, s (a command wakes the loop); startup only
     autostart: true                     # walk the managed node to active at start; false: unconfigured until asked; startup only
     realtime_priority: 10               # SCHED_FIFO priority of the loop thread (1-99), 0 = normal scheduling; startup only
     loop_cpu: -1                        # CPU the loop process is pinned to, -1 = any; startup only
@@ -101,7 +101,7 @@ y:
     backend: "sim"                      # axis backend: sim (the simulated plant) or device (the I/O device); startup only
     sample_rate_hz: 10000.0             # control sample rate, Hz (AxisParameters.sample_rate); startup only
     batch_period: 0.005                 # wall-clock period of the loop batches (each one publishes ~/state as it ends), s; startup only
-    idle_batch_period: 0.01             # period of the loop batches while the axis rests, s (a command wakes the loop); startup only
+    idle_batch_period: 0.05             # period of the loop batches while the axis rests, s (a command wakes the loop); startup only
     autostart: true                     # walk the managed node to active at start; false: unconfigured until asked; startup only
     realtime_priority: 10               # SCHED_FIFO priority of the loop thread (1-99), 0 = normal scheduling; startup only
     loop_cpu: -1                        # CPU the loop process is pinned to, -1 = any; startup only

@@ -84,9 +84,7 @@ class _NoLoop:
     def stats(self) -> LoopStats:
         return LoopStats()
 
-    @staticmethod
-    def signals_batches(resting: bool) -> bool:
-        return False
+    signals_batches = False
 
     def __getattr__(self, name: str):
         def refuse(*args, **kwargs):
@@ -178,6 +176,7 @@ class AxisNode(LifecycleNode):
             axis_parameters=self.axis_params, limits=self.limits,
             batch_period=float(self._param('batch_period')),
             idle_batch_period=self._rest_batch_period(),
+            longest_idle_batch_period=float(self._param('idle_batch_period')),
             sample_memory=SAMPLE_MEMORY,
             realtime_priority=int(self._param('realtime_priority')),
             cpu_affinity=() if cpu < 0 else (cpu,),
@@ -188,14 +187,15 @@ class AxisNode(LifecycleNode):
         """
         Return the loop's batch period at rest: ``idle_batch_period``, at least batch_period.
 
-        With ``idle_rate_hz`` 0 (the full rates at rest too) at most a state period: a state
-        is published per batch, and one between two batches would only repeat the newest.
+        At most a period of the rate at rest (``idle_rate_hz``, or with 0 the full
+        ``state_rate_hz``): a state is published per batch, and one between two batches
+        would only repeat the newest.
         """
         batch = float(self._param('batch_period'))
         period = max(float(self._param('idle_batch_period')), batch)
         idle = float(self._param('idle_rate_hz') if idle_rate_hz is None else idle_rate_hz)
         state = float(self._param('state_rate_hz') if state_rate_hz is None else state_rate_hz)
-        return period if idle > 0.0 else max(batch, min(period, 1.0 / state))
+        return max(batch, min(period, 1.0 / (idle if idle > 0.0 else state)))
 
     def _fail(self, what: str, exc: BaseException) -> TransitionCallbackReturn:
         self._transition_error = f'{what}: {exc}'

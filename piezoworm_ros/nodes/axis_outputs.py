@@ -48,8 +48,9 @@ BATCH_STATE_SPACING = 0.5
 #: its current batch periods (a stalled loop is still seen): a state between two batches
 #: that are merely late would repeat the newest one's stamp and values
 TAKES_MISSED = 3.0
-#: s between two looks at a resting axis' mode while its outputs run at idle_rate_hz: a
-#: fault or a mode change at rest goes out within it, a command (wake) at once
+#: s between two looks at a resting axis' mode while its outputs run at idle_rate_hz, for
+#: a loop that does not signal its batches: a fault or a mode change at rest goes out
+#: within it, a command (wake) at once
 REST_CHECK = 0.02
 
 
@@ -133,8 +134,9 @@ class AxisOutputs:
         ~/state at state_rate_hz and ~/samples at samples_rate_hz, on one thread.
 
         At rest for IDLE_AFTER both slow to idle_rate_hz (if set), and the thread looks at
-        the axis every REST_CHECK: a command (:meth:`wake`) brings the full rates back at
-        once, a change of mode, fault or homing is published within REST_CHECK.
+        the axis at each batch of a loop that signals them, else every REST_CHECK: a
+        command (:meth:`wake`) brings the full rates back at once, a change of mode, fault
+        or homing is published at the next look.
         """
         now = time.monotonic()
         next_state, next_samples = now + self._state_period, now + self._samples_period
@@ -143,15 +145,16 @@ class AxisOutputs:
             self._woken.clear()   # before looking: a wake from now on ends the wait below
             loop = self._node.loop
             resting = bool(self._idle_period) and time.monotonic() >= self.active_until
-            # a loop that says when a batch came (a streaming device; the loop process while
-            # the axis does not rest) has the state go out then, as fresh as the batch, not
-            # up to a period later, and the samples with it: one wake-up a batch
-            on_batches = loop.signals_batches(resting)
+            # a loop that says when a batch came (a streaming device, the loop process) has
+            # the state go out then, as fresh as the batch, not up to a period later, and
+            # the samples with it: one wake-up a batch, at rest too
+            on_batches = loop.signals_batches
+            take_period = loop.take_period if on_batches else 0.0
             state_period = self._state_period
             if on_batches:
                 # a state per batch; on the clock only when no batch came (a state of the
                 # same sample again would only read older)
-                state_period = max(state_period, TAKES_MISSED * loop.take_period)
+                state_period = max(state_period, TAKES_MISSED * take_period)
                 delay = next_state - time.monotonic()
             else:
                 delay = min(next_state, next_samples) - time.monotonic()
@@ -173,13 +176,15 @@ class AxisOutputs:
                         and loop.snapshot().index != self._published_index):
                     next_state = min(next_state, now)
                 # the samples go with the batch nearest their time
-                samples_due -= 0.5 * loop.take_period
+                samples_due -= 0.5 * take_period
             idle = self._idle_period if now >= self.active_until else 0.0
+            # at rest too: the idle publications go with the batch nearest their time
+            idle_due = idle - 0.5 * take_period if idle else 0.0
             try:
                 # the state first: after a stall (a stopped process, a starved machine) the
                 # newest state is what a supervisor waits for; the samples catch up after
                 if now >= next_state:
-                    if not idle or now - last_state >= idle or self._rest_changed():
+                    if not idle or now - last_state >= idle_due or self._rest_changed():
                         if self._publish_state() not in RESTING_MODES:
                             self.active_until = now + IDLE_AFTER
                         last_state = now
@@ -188,7 +193,7 @@ class AxisOutputs:
                     next_state = max(next_state + state_period,
                                      now + BATCH_STATE_SPACING * state_period)
                 if now >= samples_due:
-                    if not idle or now - last_samples >= idle:
+                    if not idle or now - last_samples >= idle_due:
                         self._publish_samples(max(self._samples_period, idle))
                         last_samples = now
                     next_samples = max(next_samples + self._samples_period, now)

@@ -58,12 +58,13 @@ AXIS_SPECS = [
               (100.0, 100_000.0), 'Hz', startup_only=True),
     ParamSpec('batch_period', 5e-3, 'wall-clock period of the loop batches (each one '
               'publishes ~/state as it ends)', (1e-4, 0.01), 's', startup_only=True),
-    ParamSpec('idle_batch_period', 0.01, 'wall-clock period of the loop batches while the '
+    ParamSpec('idle_batch_period', 0.05, 'wall-clock period of the loop batches while the '
               'axis rests (holding, disabled or in fault for 0.1 s, no command): every sample '
-              'still runs, in fewer wake-ups; a command wakes the loop at once; at most '
-              'batch_period is taken as batch_period; with idle_rate_hz 0 (the full rates at '
-              'rest too) at most a state period is used, as a state goes out per batch',
-              (1e-4, 0.01), 's', startup_only=True),
+              'still runs, in fewer wake-ups, and a resting state goes out as a batch ends; a '
+              'command wakes the loop at once; at most batch_period is taken as batch_period; '
+              'at most a period of the rate at rest is used (idle_rate_hz, or state_rate_hz '
+              'with idle_rate_hz 0), as a state goes out per batch',
+              (1e-4, 0.1), 's', startup_only=True),
     ParamSpec('autostart', True, 'walk the managed node to active at start (configure, '
               'activate); false: unconfigured until asked through the lifecycle services',
               startup_only=True),

@@ -5,7 +5,7 @@ import time
 
 import numpy as np
 from piezoworm_interfaces.msg import AxisState
-from piezoworm_ros.core.axis.interface import RESTING_MODES
+from piezoworm_ros.core.axis.interface import IDLE_AFTER, RESTING_MODES
 from piezoworm_ros.core.errors import ParameterError
 from piezoworm_ros.nodes.axis_node import AxisNode
 from piezoworm_ros.ros.context import RosOwner
@@ -240,7 +240,7 @@ def test_at_rest_at_the_full_rates_each_state_is_of_a_new_sample(running):
 
     def rest_period():
         wait_for(lambda: node.loop.snapshot().mode in RESTING_MODES, 'the axis at rest')
-        time.sleep(0.5)   # the loop's own rest (REST_AFTER) begins
+        time.sleep(IDLE_AFTER + 0.2)   # the loop's own rest (REST_AFTER, as long) begins
         return node.loop.take_period
 
     peer.create_subscription(AxisState, '/inproc_x/state', keep, 100)

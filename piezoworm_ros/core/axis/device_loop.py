@@ -463,10 +463,8 @@ class StreamingLoop:
         self._publish(b, int(modes[-1]))
         self._batch_taken.set()
 
-    @staticmethod
-    def signals_batches(resting: bool) -> bool:
-        """Say whether the node should publish on the batch signal: always (the device paces)."""
-        return True
+    #: the node publishes on the batch signal (the device paces the batches)
+    signals_batches = True
 
     @property
     def take_period(self) -> float:

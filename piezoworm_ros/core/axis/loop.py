@@ -21,7 +21,7 @@ from piezoworm_ros.core.axis.commands import CommandQueue
 from piezoworm_ros.core.axis.homing import (AxisHoming, check_home_request, HOMING_STEP,
                                             HOMING_WHILE_MOVING, HomingSettings, HomingTicket,
                                             not_homed_reason)
-from piezoworm_ros.core.axis.interface import RESTING_MODES, Snapshot
+from piezoworm_ros.core.axis.interface import IDLE_AFTER, RESTING_MODES, Snapshot
 from piezoworm_ros.core.axis.limits import LoopLimits
 from piezoworm_ros.core.axis.pacer import LoopStats, Pacer
 from piezoworm_ros.core.axis.recorder import clamp_voltage, StreamRecorder
@@ -41,8 +41,11 @@ from piezoworm_ros.core.simulation import engaged_clamp
 from piezoworm_ros.core.threads import start_thread
 
 #: Loop time (s) an axis stays holding, disabled or in fault, with no command, before its
-#: batches take ``idle_batch_period``: a gap between two moves keeps the short batches
-REST_AFTER = 0.1
+#: batches take ``idle_batch_period``: a gap between two moves keeps the short batches. The
+#: node's outputs keep their full rates as long after motion, and a state goes out per batch
+REST_AFTER = IDLE_AFTER
+#: Default of the most samples one iteration runs while catching up, s of samples
+MAX_CHUNK = 0.01
 
 
 class AxisLoop:
@@ -67,8 +70,9 @@ class AxisLoop:
         ``batch_period`` again. Default ``batch_period`` (no change at rest).
     max_lag : float
         Backlog that is caught up (s); beyond it the time base pauses for the excess.
-    max_chunk : float
-        Most samples run in one iteration while catching up (s of samples).
+    max_chunk : float, optional
+        Most samples run in one iteration while catching up (s of samples). Default
+        :data:`MAX_CHUNK`, or ``idle_batch_period`` if longer: a batch at rest runs whole.
     clock : callable
         Monotonic clock (s).
     sample_memory : float
@@ -90,7 +94,7 @@ class AxisLoop:
     def __init__(self, backend: AxisBackend, params: AxisParameters,
                  limits: LoopLimits | None = None, batch_period: float = 2e-3,
                  idle_batch_period: float | None = None, max_lag: float = 1.0,
-                 max_chunk: float = 0.01,
+                 max_chunk: float | None = None,
                  clock: Callable[[], float] = time.monotonic, name: str = 'axis',
                  sample_memory: float = 2.0, sample_buffer=None,
                  on_batch: Callable[[], None] | None = None,
@@ -125,6 +129,8 @@ class AxisLoop:
         self._homing = AxisHoming()
         self._time = TimeBase(clock, self.sample_time)
         idle_period = batch_period if idle_batch_period is None else idle_batch_period
+        if max_chunk is None:
+            max_chunk = max(MAX_CHUNK, idle_period)
         self._check_idle_period(idle_period, batch_period, max_chunk)
         self._pacer = Pacer(self.sample_time, float(batch_period), float(max_lag),
                             float(max_chunk), backend.clocked, float(idle_period))

@@ -54,6 +54,7 @@ class LoopConfig:
     batch_period: float
     sample_memory: float = 2.0
     idle_batch_period: float | None = None   # AxisLoop(idle_batch_period=...)
+    longest_idle_batch_period: float = 0.0   # the longest the loop may be given live, s
     realtime_priority: int = 0         # SCHED_FIFO priority of the loop thread; 0 = no
     cpu_affinity: tuple = ()           # CPUs of the loop process; () = any
     require_homing: bool = False       # AxisLoop(require_homing=...)
@@ -114,7 +115,7 @@ class _Server:
     def configure(self, cfg: LoopConfig) -> dict:
         # here, not at the top: the node imports this module, and the loop's kernels (numba)
         # are the loop process' to load
-        from piezoworm_ros.core.axis.loop import AxisLoop
+        from piezoworm_ros.core.axis.loop import AxisLoop, MAX_CHUNK
         cls = load_backend(cfg.backend)
         backend = cls.create(cfg.backend_values, cfg.name)
         backend.configure(cls.settings_from(cfg.backend_values, cfg.axis_parameters),
@@ -123,6 +124,8 @@ class _Server:
         loop = AxisLoop(backend, cfg.axis_parameters, cfg.limits,
                         batch_period=cfg.batch_period,
                         idle_batch_period=cfg.idle_batch_period, name=cfg.name,
+                        max_chunk=max(MAX_CHUNK, cfg.idle_batch_period or 0.0,
+                                      cfg.longest_idle_batch_period),
                         sample_memory=cfg.sample_memory,
                         sample_buffer=memoryview(self.shm)[offset:],
                         require_homing=cfg.require_homing)
@@ -468,10 +471,9 @@ class RemoteLoop:
         #: Motion commands are taken (the node is active); otherwise refused with the reason.
         self.accepting = True
 
-    @staticmethod
-    def signals_batches(resting: bool) -> bool:
-        """Say whether the node should publish on the batch signal (not while the axis rests)."""
-        return not resting
+    #: the node publishes on the batch signal, at rest too: a resting axis' state is as
+    #: fresh as its batch, and the node wakes once an idle batch, not on a clock of its own
+    signals_batches = True
 
     @property
     def take_period(self) -> float:

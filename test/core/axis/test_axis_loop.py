@@ -13,7 +13,7 @@ from numpy.testing import assert_allclose
 from piezoworm_ros.core.axis.interface import (MODE_DISABLED, MODE_FAULT, MODE_HOLDING,
                                                MODE_MOVING, MODE_TRACKING)
 from piezoworm_ros.core.axis.limits import LoopLimits
-from piezoworm_ros.core.axis.loop import AxisLoop, REST_AFTER
+from piezoworm_ros.core.axis.loop import AxisLoop, MAX_CHUNK, REST_AFTER
 from piezoworm_ros.core.axis.supervisor import MotionRefused
 from piezoworm_ros.core.backends.sim import SimulatedBackend
 from piezoworm_ros.core.errors import BackendError, ParameterError
@@ -402,20 +402,21 @@ def test_at_rest_the_batches_take_the_idle_period_and_a_move_brings_the_short_on
             return
         snap = lp.snapshot()
         batches.append((clock[0], lp.stats().samples, snap.mode))
-        if clock[0] > 0.5 and 'ticket' not in moved:
+        if clock[0] > REST_AFTER + 0.3 and 'ticket' not in moved:
             # from another thread, as the node does: the loop runs it at its next batch
             threading.Thread(target=lambda: moved.setdefault(
                 'ticket', lp.move_to(1e-4))).start()
-        if clock[0] > 1.5:
+        if clock[0] > REST_AFTER + 1.3:
             done.set()
     lp.on_batch = on_batch
     lp.start(ros_time_at_start=100.0)
-    assert done.wait(60.0), 'the loop did not run 1.5 s of made-up time'
+    assert done.wait(60.0), 'the loop did not run its made-up time'
     lp.stop(timeout=10.0)
     gaps = np.diff([t for t, _, _ in batches])
     times = np.array([t for t, _, _ in batches[1:]])
     modes = np.array([m for _, _, m in batches[1:]])
-    at_rest = (times > REST_AFTER + 0.02) & (times < 0.5)
+    at_rest = (times > REST_AFTER + 0.02) & (times < REST_AFTER + 0.3)
+    assert at_rest.sum() >= 20
     assert_allclose(gaps[at_rest], 0.01, atol=1e-9)
     moving = modes == MODE_MOVING
     assert moving.sum() > 10
@@ -424,11 +425,36 @@ def test_at_rest_the_batches_take_the_idle_period_and_a_move_brings_the_short_on
     assert batches[-1][1] == int(round(batches[-1][0] * RATE)) + 1
 
 
-def test_an_idle_batch_period_beyond_max_chunk_is_refused():
+def test_an_idle_batch_period_beyond_a_given_max_chunk_is_refused():
     params = AxisParameters()
     with pytest.raises(BackendError, match='idle_batch_period'):
         AxisLoop(SimulatedBackend(params, seed=5), params, LoopLimits(), name='x',
-                 idle_batch_period=0.05)
+                 idle_batch_period=0.05, max_chunk=0.01)
+
+
+def test_a_rest_batch_longer_than_the_default_chunk_runs_whole():
+    """On made-up time: 50 ms batches at rest (beyond MAX_CHUNK), each one wake-up."""
+    assert MAX_CHUNK < 0.05
+    lp, clock = loop_on_made_up_time(idle_batch_period=0.05)
+    batches = []
+    done = threading.Event()
+
+    def on_batch():
+        if not done.is_set():
+            batches.append((clock[0], lp.stats().samples))
+            if clock[0] > REST_AFTER + 1.0:
+                done.set()
+    lp.on_batch = on_batch
+    lp.start(ros_time_at_start=100.0)
+    assert done.wait(60.0), 'the loop did not run its made-up time'
+    lp.stop(timeout=10.0)
+    times = np.array([t for t, _ in batches])
+    runs = np.diff([k for _, k in batches])
+    at_rest = times[1:] > REST_AFTER + 0.1
+    assert at_rest.sum() >= 10
+    assert_allclose(np.diff(times)[at_rest], 0.05, atol=1e-9)
+    assert np.all(runs[at_rest] == int(round(0.05 * RATE)))   # 500 samples, one batch
+    assert batches[-1][1] == int(round(batches[-1][0] * RATE)) + 1
 
 
 def test_the_idle_batch_period_is_replaced_live_and_checked_as_at_start():
@@ -446,20 +472,20 @@ def test_the_idle_batch_period_is_replaced_live_and_checked_as_at_start():
         # stored it, and those are the ones at rest that this test needs
         if not done.is_set():
             times.append(clock[0])
-            if clock[0] > 0.6 and len(times) and 'replaced' not in moved:
+            if clock[0] > REST_AFTER + 0.2 and len(times) and 'replaced' not in moved:
                 moved['replaced'] = clock[0]
                 lp.set_idle_batch_period(0.002)
-            if clock[0] > 0.8:
+            if clock[0] > REST_AFTER + 0.4:
                 done.set()
     moved = {}
     lp.on_batch = on_batch
     lp.start(ros_time_at_start=100.0)
-    assert done.wait(60.0), 'the loop did not run 0.8 s of made-up time'
+    assert done.wait(60.0), 'the loop did not run its made-up time'
     lp.stop(timeout=10.0)
     t = np.array(times)
     gaps = np.diff(t)
     before = (t[1:] > REST_AFTER + 0.02) & (t[1:] < moved['replaced'])
     after = t[1:] > moved['replaced'] + 0.011
-    assert before.sum() > 5 and after.sum() > 10
+    assert before.sum() > 10 and after.sum() > 10
     assert_allclose(gaps[before], 0.01, atol=1e-9)
     assert_allclose(gaps[after], 0.002, atol=1e-9)
