@@ -71,6 +71,14 @@ def loop_on_made_up_time(**kwargs):
     return lp, clock
 
 
+def run_on_made_up_time(lp, on_batch, event, what):
+    """Run ``lp`` (made-up time) with ``on_batch`` after each batch until ``event``; stop it."""
+    lp.on_batch = on_batch
+    lp.start(ros_time_at_start=100.0)
+    assert event.wait(60.0), f'the loop did not {what}'
+    lp.stop(timeout=10.0)
+
+
 def test_limits_validate():
     with pytest.raises(ParameterError, match='travel_min'):
         LoopLimits(travel_min=1e-3, travel_max=-1e-3)
@@ -359,10 +367,7 @@ def test_real_thread_catches_up_to_max_lag_pauses_beyond_and_the_stream_shows_th
         elif batches[0] > 20 and lp.stats().samples / RATE > lp.now() - 0.05:
             lp.write_fail_safe()   # ends the thread after this batch
             caught_up.set()
-    lp.on_batch = on_batch
-    lp.start(ros_time_at_start=100.0)
-    assert caught_up.wait(60.0), 'the loop did not catch up'
-    lp.stop(timeout=10.0)
+    run_on_made_up_time(lp, on_batch, caught_up, 'catch up')
     st = lp.stats()
     assert st.skipped_samples / RATE == pytest.approx(skipped, abs=0.01)
     assert st.late_batches == 1 and st.worst_lateness == pytest.approx(stall, abs=0.01)
@@ -408,10 +413,7 @@ def test_at_rest_the_batches_take_the_idle_period_and_a_move_brings_the_short_on
                 'ticket', lp.move_to(1e-4))).start()
         if clock[0] > REST_AFTER + 1.3:
             done.set()
-    lp.on_batch = on_batch
-    lp.start(ros_time_at_start=100.0)
-    assert done.wait(60.0), 'the loop did not run its made-up time'
-    lp.stop(timeout=10.0)
+    run_on_made_up_time(lp, on_batch, done, 'run its made-up time')
     gaps = np.diff([t for t, _, _ in batches])
     times = np.array([t for t, _, _ in batches[1:]])
     modes = np.array([m for _, _, m in batches[1:]])
@@ -444,10 +446,7 @@ def test_a_rest_batch_longer_than_the_default_chunk_runs_whole():
             batches.append((clock[0], lp.stats().samples))
             if clock[0] > REST_AFTER + 1.0:
                 done.set()
-    lp.on_batch = on_batch
-    lp.start(ros_time_at_start=100.0)
-    assert done.wait(60.0), 'the loop did not run its made-up time'
-    lp.stop(timeout=10.0)
+    run_on_made_up_time(lp, on_batch, done, 'run its made-up time')
     times = np.array([t for t, _ in batches])
     runs = np.diff([k for _, k in batches])
     at_rest = times[1:] > REST_AFTER + 0.1
@@ -478,10 +477,7 @@ def test_the_idle_batch_period_is_replaced_live_and_checked_as_at_start():
             if clock[0] > REST_AFTER + 0.4:
                 done.set()
     moved = {}
-    lp.on_batch = on_batch
-    lp.start(ros_time_at_start=100.0)
-    assert done.wait(60.0), 'the loop did not run its made-up time'
-    lp.stop(timeout=10.0)
+    run_on_made_up_time(lp, on_batch, done, 'run its made-up time')
     t = np.array(times)
     gaps = np.diff(t)
     before = (t[1:] > REST_AFTER + 0.02) & (t[1:] < moved['replaced'])
