@@ -59,7 +59,7 @@ AXIS_SPECS = [
     ParamSpec('batch_period', 5e-3, 'wall-clock period of the loop batches (each one '
               'publishes ~/state as it ends)', (1e-4, 0.01), 's', startup_only=True),
     ParamSpec('idle_batch_period', 0.05, 'wall-clock period of the loop batches while the '
-              'axis rests (holding, disabled or in fault for 0.1 s, no command): every sample '
+              'axis rests (holding, disabled or in fault for 0.5 s, no command): every sample '
               'still runs, in fewer wake-ups, and a resting state goes out as a batch ends; a '
               'command wakes the loop at once; at most batch_period is taken as batch_period; '
               'at most a period of the rate at rest is used (idle_rate_hz, or state_rate_hz '
