@@ -48,10 +48,6 @@ BATCH_STATE_SPACING = 0.5
 #: its current batch periods (a stalled loop is still seen): a state between two batches
 #: that are merely late would repeat the newest one's stamp and values
 TAKES_MISSED = 3.0
-#: s between two looks at a resting axis' mode while its outputs run at idle_rate_hz, for
-#: a loop that does not signal its batches: a fault or a mode change at rest goes out
-#: within it, a command (wake) at once
-REST_CHECK = 0.02
 
 
 def _period(rate_hz: float) -> float:
@@ -92,7 +88,6 @@ class AxisOutputs:
         self._published_index = -1            # the sample index of the last ~/state
         self._closed = False
         self._stop = threading.Event()
-        self._woken = threading.Event()     # a command, or close: the thread looks at once
         self._thread: threading.Thread | None = None
         node.create_timer(1.0, self.publish_diagnostics, callback_group=callback_group)
 
@@ -105,14 +100,12 @@ class AxisOutputs:
         """Publish nothing more; stop the thread (waited for up to ``JOIN_TIMEOUT``)."""
         self._closed = True
         self._stop.set()
-        self._woken.set()
         if self._thread is not None:
             self._thread.join(JOIN_TIMEOUT)
 
     def wake(self) -> None:
         """Note a command: the full output rates from now on (for IDLE_AFTER at least)."""
         self.active_until = time.monotonic() + IDLE_AFTER
-        self._woken.set()
 
     def set_rates(self, state_rate_hz: float | None = None, samples_rate_hz: float | None = None,
                   idle_rate_hz: float | None = None) -> None:
@@ -134,17 +127,15 @@ class AxisOutputs:
         ~/state at state_rate_hz and ~/samples at samples_rate_hz, on one thread.
 
         At rest for IDLE_AFTER both slow to idle_rate_hz (if set), and the thread looks at
-        the axis at each batch of a loop that signals them, else every REST_CHECK: a
-        command (:meth:`wake`) brings the full rates back at once, a change of mode, fault
-        or homing is published at the next look.
+        the axis at each batch: a command (:meth:`wake`) brings the full rates back at the
+        batch it wakes in the loop, a change of mode, fault or homing is published with the
+        batch that shows it.
         """
         now = time.monotonic()
         next_state, next_samples = now + self._state_period, now + self._samples_period
         last_state = last_samples = now
         while not self._stop.is_set():
-            self._woken.clear()   # before looking: a wake from now on ends the wait below
             loop = self._node.loop
-            resting = bool(self._idle_period) and time.monotonic() >= self.active_until
             # a loop that says when a batch came (a streaming device, the loop process) has
             # the state go out then, as fresh as the batch, not up to a period later, and
             # the samples with it: one wake-up a batch, at rest too
@@ -161,10 +152,6 @@ class AxisOutputs:
             fresh = False
             if delay > 0.0 and on_batches:
                 fresh = loop.wait_for_batch(delay)
-            elif delay > 0.0 and resting:
-                # at rest: the idle publications on their time, a look every REST_CHECK
-                until_idle = min(last_state, last_samples) + self._idle_period - time.monotonic()
-                self._woken.wait(max(delay, min(REST_CHECK, until_idle)))
             elif delay > 0.0:
                 self._stop.wait(delay)
             now = time.monotonic()
