@@ -184,9 +184,13 @@ class AxisOutputs:
                         self._publish_samples(max(self._samples_period, idle))
                         last_samples = now
                     next_samples = max(next_samples + self._samples_period, now)
-            except Exception:   # context shut down underneath: stop quietly
+            except Exception as exc:
                 if not rclpy.ok(context=self._node.context):
-                    return
+                    return   # context shut down underneath: stop quietly
+                # anything else is a bug that silences the axis: said, and tried again
+                self._node.get_logger().error(
+                    f'axis {self.axis}: publishing the outputs failed: {exc!r}',
+                    throttle_duration_sec=1.0)
 
     def _rest_changed(self) -> bool:
         """Whether what a resting axis reports (mode, fault, homed) changed since published."""

@@ -125,7 +125,8 @@ def test_lossy_link_the_circle_succeeds_close_to_clean_or_fails_naming_why(
         assert abs(state.position - (emulator.report(axis)['position_m'] - 1e-3)) < 2e-7
 
 
-def test_a_stream_starved_mid_profile_aborts_the_stage_naming_the_underrun(stage, emulator):
+def test_a_stream_starved_mid_profile_aborts_the_stage_naming_the_underrun(
+        stage, emulator, nodes):
     clean_faults(stage)
     job = stage.client.follow_async(regime('um', stage.here()))
     time.sleep(1.0)
@@ -136,7 +137,8 @@ def test_a_stream_starved_mid_profile_aborts_the_stage_naming_the_underrun(stage
     emulator.command('starve x 1000')
     with pytest.raises(StageClientError) as failed:
         job.result(30.0)
-    assert 'underrun' in str(failed.value), (failed.value, emulator.events[mark:])
+    assert 'underrun' in str(failed.value), (failed.value, emulator.events[mark:],
+                                             nodes['x'].log(3000))
     assert emulator.wait_for('underrun', 2.0, after=mark, channel='x'), emulator.events[mark:]
     print(f'starved x: the stage said: {failed.value}')
     clean_faults(stage)
