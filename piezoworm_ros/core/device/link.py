@@ -574,11 +574,11 @@ class DeviceLink:
     def _handle_other(self, data: bytes) -> dp.Frame | None:
         """Decode and count a frame that is not a SAMPLE; raise on a FAULT while armed."""
         c = self.counters
-        frame = self._decoded(dp.decode, data)
+        batch = dp.frame_type(data) == dp.SAMPLE_BATCH   # a streaming host's many frames
+        frame = self._decoded(dp.decode_sample_batch if batch else dp.decode, data)
         if frame is None:
             return None
-        m = frame.message
-        if isinstance(m, dp.HelloAck):
+        if not batch and isinstance(frame.message, dp.HelloAck):
             return frame
         if frame.session != self.token or frame.channel != self.index:
             c.foreign += 1
@@ -587,6 +587,9 @@ class DeviceLink:
             c.duplicates += 1
             return None
         self.last_seq_in = frame.seq
+        if batch:
+            return frame
+        m = frame.message
         if isinstance(m, dp.Fault) and self.armed:
             self.armed = False
             raise DeviceLinkError(fault_reason(m.code, m.status, m.text))
@@ -716,11 +719,11 @@ class DeviceStream:
         deadline = link.clock() + timeout
         while True:
             frame = link._receive_frame(max(0.0, deadline - link.clock()))
-            if frame is not None and isinstance(frame.message, dp.HelloAck):
+            if isinstance(frame, dp.BatchFrame):
+                self._pending.append(frame)
+            elif frame is not None and isinstance(frame.message, dp.HelloAck):
                 if frame.message.nonce == nonce:
                     return int(frame.message.boot_id)
-            elif frame is not None and isinstance(frame.message, dp.SampleBatch):
-                self._pending.append(frame)
             if link.clock() >= deadline:
                 return None
 
@@ -741,7 +744,7 @@ class DeviceStream:
             self._pending.append(frame)
             newest = frame
             frame = self._frame(0.0)
-        return None if newest is None else _STREAM_STATES[newest.message.stream_state]
+        return None if newest is None else _STREAM_STATES[newest.fields[2]]
 
     def _configure(self, settings: StreamSettings) -> None:
         params, limits = settings.axis_parameters, settings.limits
@@ -818,29 +821,28 @@ class DeviceStream:
                 break
             frames.append(frame)
         for frame in frames:
-            m = frame.message
             if self._armed_at_seq is not None and dp.seq_gap(self._armed_at_seq,
                                                              frame.seq) < 0:
                 continue      # sent before the ARM took effect
-            n = m.count
-            state = _STREAM_STATES[m.stream_state]
+            (batch_seq, _, stream_state, fault_code, loop_flags, homing_phase, status,
+             homing_id, first_tick, buffer_end_tick, last_block_seq, late_blocks,
+             duplicate_blocks, refused_blocks, foreign_frames, _, underruns, switch_count,
+             lateness_us, clock_slip_us, index_position) = frame.fields
+            state = _STREAM_STATES[stream_state]
             self.state = state
             fault = ''
-            if m.fault_code != dp.FAULT_NONE:
-                fault = fault_reason(m.fault_code, m.status, self._fault_text)
+            if fault_code != dp.FAULT_NONE:
+                fault = fault_reason(fault_code, status, self._fault_text)
             out.append(DeviceBatch(
-                m.batch_seq, m.first_tick, np.array(m.position[:n]),
-                np.array(m.setpoint[:n]), np.array(m.extender_signal[:n]),
-                np.array(m.clamp_signal[:n]), np.array(m.engaged_clamp[:n], dtype=np.uint8),
-                np.array(m.mode[:n], dtype=np.uint8), state=state, fault=fault,
-                buffer_end_tick=m.buffer_end_tick, last_block_seq=m.last_block_seq,
-                homed=bool(m.loop_flags & dp.LOOP_HOMED),
-                homing_phase=_HOMING_PHASES[m.homing_phase],
-                index_position=m.homing_index_position, homing_id=m.homing_id,
-                switch_count=m.switch_count, late_blocks=m.late_blocks,
-                duplicate_blocks=m.duplicate_blocks, refused_blocks=m.refused_blocks,
-                foreign_blocks=m.foreign_frames, underruns=m.underruns,
-                lateness=m.lateness_us * 1e-6, clock_slip=m.clock_slip_us * 1e-6))
+                batch_seq, first_tick, *frame.arrays, state=state, fault=fault,
+                buffer_end_tick=buffer_end_tick, last_block_seq=last_block_seq,
+                homed=bool(loop_flags & dp.LOOP_HOMED),
+                homing_phase=_HOMING_PHASES[homing_phase],
+                index_position=index_position, homing_id=homing_id,
+                switch_count=switch_count, late_blocks=late_blocks,
+                duplicate_blocks=duplicate_blocks, refused_blocks=refused_blocks,
+                foreign_blocks=foreign_frames, underruns=underruns,
+                lateness=lateness_us * 1e-6, clock_slip=clock_slip_us * 1e-6))
         if out:
             self._sent_since_batch = False
             self.link.last_tick = out[-1].last_tick
@@ -874,7 +876,7 @@ class DeviceStream:
             frame = link._receive_frame(max(0.0, deadline - link.clock()))
             if frame is None:
                 return None
-            if isinstance(frame.message, dp.SampleBatch):
+            if isinstance(frame, dp.BatchFrame):
                 link.counters.samples += 1
                 return frame
             if isinstance(frame.message, dp.Fault):
@@ -902,7 +904,7 @@ class DeviceStream:
             frame = link._receive_frame(min(next_send, deadline) - now)
             if frame is None:
                 continue
-            if isinstance(frame.message, dp.SampleBatch):
+            if isinstance(frame, dp.BatchFrame):
                 self._pending.append(frame)
             elif isinstance(frame.message, dp.Fault):
                 self._fault_text = frame.message.text

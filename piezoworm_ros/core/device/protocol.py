@@ -29,8 +29,10 @@ from dataclasses import dataclass
 import functools
 import math
 import struct
-from typing import ClassVar
+from typing import ClassVar, NamedTuple
 import zlib
+
+import numpy as np
 
 from piezoworm_ros.core.errors import PiezowormError
 
@@ -1040,10 +1042,10 @@ _SAMPLE_BODY = struct.Struct('<HBBBBHIIIQqqHBxffI')
 _COMMAND_FRAME_SIZE = _COMMAND_BODY.size + CRC_SIZE
 
 
-def _fast_header(data: bytes, type_id: int, frame_size: int) -> tuple:
+def _fast_header(data: bytes, type_id: int, frame_size: int, name: str = '') -> tuple:
     """Read the header of a frame that must be of ``type_id`` and ``frame_size`` bytes."""
     head = _check_envelope(data)
-    name = MESSAGE_TYPES[type_id].__name__.upper()
+    name = name or MESSAGE_TYPES[type_id].__name__.upper()
     if head[2] != type_id:
         raise ProtocolError(f'not a {name}: type {head[2]:#04x}')
     if head[1] != PROTOCOL_VERSION:
@@ -1167,6 +1169,98 @@ def decode_command(data: bytes) -> tuple[int, int, int, int, int, int, float, fl
     if not (math.isfinite(ext) and math.isfinite(clamp)):
         raise ProtocolError('COMMAND signals must be finite')
     return head[3], head[6], head[7], head[8], head[9], for_tick, ext, clamp
+
+
+_BATCH_HEAD = struct.Struct('<IHBBBBHHQQ10Id')   # SampleBatch.LAYOUT up to its arrays
+_BATCH_FRAME_SIZE = HEADER_SIZE + SampleBatch.LAYOUT.size + CRC_SIZE
+# the per-tick arrays come in pairs of one type: position and setpoint (float64), the two
+# signals (float32), the engaged clamp and the mode (uint8)
+_BATCH_F8_AT = HEADER_SIZE + _BATCH_HEAD.size
+_BATCH_F4_AT = _BATCH_F8_AT + 2 * 8 * BATCH_TICKS
+_BATCH_U1_AT = _BATCH_F4_AT + 2 * 4 * BATCH_TICKS
+_BATCH_PAIRS = (('position', 'setpoint'), ('extender_signal', 'clamp_signal'),
+                ('engaged_clamp', 'mode'))
+
+
+class BatchFrame(NamedTuple):
+    """
+    A SAMPLE_BATCH frame as :func:`decode_sample_batch` reads it.
+
+    ``fields`` are the :class:`SampleBatch` fields before its arrays, in their order
+    (``batch_seq`` to ``homing_index_position``); ``arrays`` its six per-tick arrays in their
+    order, ``count`` entries each (float64 for the positions and the signals, uint8 for the
+    codes; read-only).
+    """
+
+    channel: int
+    session: int
+    seq: int
+    ack: int
+    tick: int
+    fields: tuple
+    arrays: tuple
+    data: bytes
+
+    @property
+    def message(self) -> SampleBatch:
+        """Return the batch as :func:`decode` reads it (built on demand, at its cost)."""
+        return decode(self.data).message
+
+
+def decode_sample_batch(data: bytes) -> BatchFrame:
+    """
+    Decode a SAMPLE_BATCH datagram as tuples and arrays, without building objects.
+
+    Accepts and refuses exactly what :func:`decode` does for a SAMPLE_BATCH frame, at a
+    fraction of its cost (a host takes one every 5 ms per axis); use :func:`decode` for any
+    frame that is not a SAMPLE_BATCH.
+
+    Parameters
+    ----------
+    data : bytes
+        One datagram.
+
+    Returns
+    -------
+    BatchFrame
+        Its header, fields and arrays.
+
+    Raises
+    ------
+    ProtocolError
+        If ``data`` is not a valid SAMPLE_BATCH frame (including a valid frame of another
+        type).
+
+    """
+    head = _fast_header(data, SAMPLE_BATCH, _BATCH_FRAME_SIZE, 'SAMPLE_BATCH')
+    fields = _BATCH_HEAD.unpack_from(data, HEADER_SIZE)
+    count = fields[1]
+    if not 1 <= count <= BATCH_TICKS:
+        raise ProtocolError(f'SAMPLE_BATCH.count must be 1-{BATCH_TICKS}, got {count}')
+    _one_of('SAMPLE_BATCH.stream_state', fields[2], STREAM_STATE_NAMES)
+    _one_of('SAMPLE_BATCH.fault_code', fields[3], FAULT_NAMES)
+    _one_of('SAMPLE_BATCH.homing_phase', fields[5], HOMING_PHASE_NAMES)
+    _flags('SAMPLE_BATCH.loop_flags', fields[4], LOOP_FLAGS)
+    if math.isinf(fields[-1]):   # nan: the mark has not latched
+        raise ProtocolError('SAMPLE_BATCH.homing_index_position must not be infinite')
+    n = BATCH_TICKS
+    f8 = np.frombuffer(data, '<f8', 2 * n, _BATCH_F8_AT)
+    f4 = np.frombuffer(data, '<f4', 2 * n, _BATCH_F4_AT)
+    if not (np.isfinite(f8).all() and np.isfinite(f4).all()):
+        for names, values in zip(_BATCH_PAIRS, (f8, f4)):
+            bad = np.flatnonzero(~np.isfinite(values))
+            if len(bad):
+                raise ProtocolError(f'SAMPLE_BATCH.{names[bad[0] // n]} must be finite, '
+                                    f'got {values[bad[0]]!r}')
+    codes = data[_BATCH_U1_AT:_BATCH_U1_AT + 2 * n]
+    if max(codes) > 4:   # bytes: one C loop
+        bad = next(k for k, v in enumerate(codes) if v > 4)
+        raise ProtocolError(f'SAMPLE_BATCH.{_BATCH_PAIRS[2][bad // n]}: unknown value '
+                            f'{codes[bad]}')
+    u1 = np.frombuffer(codes, np.uint8)
+    arrays = (f8[:count], f8[n:n + count], f4[:count].astype(np.float64),
+              f4[n:n + count].astype(np.float64), u1[:count], u1[n:n + count])
+    return BatchFrame(head[3], head[6], head[7], head[8], head[9], fields, arrays, data)
 
 
 def decode_or_none(decoder, data: bytes, on_error):

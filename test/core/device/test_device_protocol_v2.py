@@ -279,3 +279,65 @@ def test_setpoint_block_helper_pads_and_checks():
 def test_streaming_frames_fit_one_datagram():
     for cls in MESSAGE_STRATEGIES:
         assert dp.HEADER_SIZE + cls.LAYOUT.size + dp.CRC_SIZE <= dp.MAX_FRAME_SIZE
+
+
+def _both_decoders(data: bytes):
+    """Decode ``data`` with decode and decode_sample_batch: (fields, arrays) or 'refused' each."""
+    try:
+        m = dp.decode(data).message
+        general = ([getattr(m, f.name) for f in dataclasses.fields(m)
+                    if f.name not in m.ARRAYS],
+                   [list(getattr(m, name)[:m.count]) for name in m.ARRAYS])
+    except dp.ProtocolError:
+        general = 'refused'
+    try:
+        frame = dp.decode_sample_batch(data)
+        fast = (list(frame.fields), [a.tolist() for a in frame.arrays])
+    except dp.ProtocolError:
+        fast = 'refused'
+    return general, fast
+
+
+def _same(a, b) -> bool:
+    """Equal, NaN equal to NaN (the homing index position before its mark latched)."""
+    if isinstance(a, list):
+        return isinstance(b, list) and len(a) == len(b) and all(map(_same, a, b))
+    return a == b or (isinstance(a, float) and math.isnan(a) and math.isnan(b))
+
+
+BATCH_FRAMES = st.builds(dp.Frame, message=MESSAGE_STRATEGIES[dp.SampleBatch], channel=U8,
+                         session=U32, seq=U32, ack=U32, tick=U64)
+# bit patterns that are NaN, infinite or out of range where a batch's arrays are
+SPECIAL = st.sampled_from([b'\x00\x00\x00\x00\x00\x00\xf0\x7f', b'\x00\x00\xc0\x7f',
+                           b'\x00\x00\x80\xff', b'\x05', b'\xff'])
+
+
+@settings(max_examples=2000, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(BATCH_FRAMES, st.lists(st.tuples(st.integers(0, 1500), U8 | SPECIAL), max_size=6),
+       st.booleans())
+def test_the_batch_fast_path_takes_and_refuses_what_decode_does(frame, edits, fix_crc):
+    data = bytearray(dp.encode(frame))
+    for position, value in edits:
+        at = position % len(data)
+        if isinstance(value, bytes):
+            data[at:at + len(value)] = value
+            data = data[:len(dp.encode(frame))]
+        else:
+            data[at] ^= value or 1
+    if fix_crc:
+        data = bytearray(_reframe(bytes(data[:-2])))
+    general, fast = _both_decoders(bytes(data))
+    assert (general == 'refused') == (fast == 'refused'), (general, fast)
+    assert general == 'refused' or _same(list(general), list(fast))
+
+
+def test_the_batch_fast_path_refuses_other_frames_and_names_a_bad_array_value():
+    with pytest.raises(dp.ProtocolError, match='not a SAMPLE_BATCH'):
+        dp.decode_sample_batch(dp.encode(dp.Frame(dp.Heartbeat())))
+    # the last clamp signal (float32, beyond count) infinite
+    body = bytearray(dp.encode(dp.Frame(dp.SampleBatch(count=3)))[:-2])
+    struct.pack_into('<f', body, dp.HEADER_SIZE + dp.SampleBatch.LAYOUT.size - 104, math.inf)
+    with pytest.raises(dp.ProtocolError, match='clamp_signal must be finite'):
+        dp.decode_sample_batch(_reframe(bytes(body)))
+    with pytest.raises(dp.ProtocolError, match='clamp_signal must be finite'):
+        dp.decode(_reframe(bytes(body)))
