@@ -261,7 +261,7 @@ class AxisOutputs:
         if self._closed:
             return
         ring = self._node.loop.samples
-        if ring is None:
+        if ring is None or ring.sample_period <= 0.0:   # no time base yet: no sample either
             return
         per_message = max(1, round(2.0 * period / ring.sample_period))
         for _ in range(SAMPLES_CATCH_UP):

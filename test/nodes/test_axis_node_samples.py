@@ -157,3 +157,19 @@ def test_values_match_the_loops_state(recorded):
         matched += 1
     assert matched >= 0.8 * in_range and matched >= 20
     assert len(moving) >= 2   # some of the values compared were taken during the move
+
+
+def test_no_samples_are_published_before_the_ring_has_a_time_base():
+    """A ring whose loop has not set its time base yet (period 0): nothing to publish, no error."""
+    from types import SimpleNamespace
+
+    from piezoworm_ros.core.axis.sample_stream import SampleRing
+    from piezoworm_ros.nodes.axis_outputs import AxisOutputs
+
+    published = []
+    outputs = AxisOutputs.__new__(AxisOutputs)   # the publishing step alone, without a node
+    outputs._closed, outputs._samples_next = False, 0
+    outputs._samples_pub = SimpleNamespace(publish=published.append)
+    outputs._node = SimpleNamespace(loop=SimpleNamespace(samples=SampleRing(100)))
+    outputs._publish_samples(0.01)
+    assert published == []
