@@ -678,14 +678,20 @@ class DeviceEmulator:
         st.last_batch_frame_seq = ch.seq_out
         st.acked = False
         self.link.transmit(dp.encode(dp.Frame(batch, ch.index, ch.token, ch.seq_out,
-                                              ch.last_seq_in, self.tick)), ch.address)
+                                              ch.last_seq_in, self.tick,
+                                              flags=self._batch_flags)), ch.address)
+
+    @property
+    def _batch_flags(self) -> int:
+        """Return the header flags of a batch: a lockstep device waits for the answer, so asks."""
+        return dp.FLAG_ACK_REQUEST if self.pace == 'lockstep' else 0
 
     def _resend_batches(self, now: float) -> None:
         """Lockstep: the last batch again (same batch_seq) to a host that did not answer it."""
         for ch in self._awaiting_host():
             st = ch.stream
             if not st.acked and st.last_batch is not None:
-                self._send(ch, st.last_batch)
+                self._send(ch, st.last_batch, self._batch_flags)
         self.last_sample_sent = now
 
     def _stream_config(self, ch: Channel, message: dp.StreamConfig, now: float) -> None:
@@ -741,10 +747,10 @@ class DeviceEmulator:
         self._send(ch, answer)
 
     # -- sending ---------------------------------------------------------------------
-    def _send(self, ch: Channel, message: dp.Message) -> None:
+    def _send(self, ch: Channel, message: dp.Message, flags: int = 0) -> None:
         ch.seq_out = (ch.seq_out + 1) & 0xFFFFFFFF
         data = dp.encode(dp.Frame(message, ch.index, ch.token, ch.seq_out, ch.last_seq_in,
-                                  self.tick))
+                                  self.tick, flags=flags))
         self.link.transmit(data, ch.address)
 
 

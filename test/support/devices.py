@@ -37,12 +37,12 @@ class ScriptedDevice:
         data, self.host = self.sock.recvfrom(2048)
         return dp.decode(data)
 
-    def send(self, message, seq=None, session=TOKEN, channel=0, tick=0, raw=None):
+    def send(self, message, seq=None, session=TOKEN, channel=0, tick=0, raw=None, flags=0):
         if seq is None:
             self.seq += 1
             seq = self.seq
         data = raw if raw is not None else dp.encode(
-            dp.Frame(message, channel, session, seq, 0, tick))
+            dp.Frame(message, channel, session, seq, 0, tick, flags=flags))
         self.sock.sendto(data, self.host)
 
     def sample(self, tick, seq=None, count=0, status=ARMED, fault=dp.FAULT_NONE, **kw):

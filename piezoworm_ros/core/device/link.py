@@ -646,6 +646,7 @@ class DeviceStream:
         self._request_id = 0
         self._armed_at_seq: int | None = None   # batches before the ARM's answer are old
         self._sent_since_batch = False
+        self._ack_requested = False    # the newest batch asks to be answered (lockstep)
         self._last_sent = 0.0
         self.state = 'safe'            # the newest batch's stream state
         self.notice = ''
@@ -803,8 +804,21 @@ class DeviceStream:
         return int(result.value)
 
     def keepalive(self) -> None:
-        """Answer the newest batch with a HEARTBEAT if nothing else did (liveness, lockstep)."""
-        if not self._sent_since_batch and self.link.connected:
+        """
+        Send a HEARTBEAT if the device needs one.
+
+        A batch that asks for an acknowledgement (a lockstep device) gets one if nothing else
+        answered it; otherwise a HEARTBEAT goes when nothing went to the device for a fifth
+        of its ``link_timeout`` (section 9.7).
+        """
+        if not self.link.connected:
+            return
+        if self._ack_requested:
+            due = not self._sent_since_batch
+        else:
+            period = (self._settings or StreamSettings).link_timeout / 5
+            due = self.link.clock() - self._last_sent >= period
+        if due:
             self._send(dp.Heartbeat())
 
     def receive(self, timeout: float) -> list[DeviceBatch]:
@@ -845,6 +859,7 @@ class DeviceStream:
                 lateness=lateness_us * 1e-6, clock_slip=clock_slip_us * 1e-6))
         if out:
             self._sent_since_batch = False
+            self._ack_requested = bool(frames[-1].flags & dp.FLAG_ACK_REQUEST)
             self.link.last_tick = out[-1].last_tick
         return out
 

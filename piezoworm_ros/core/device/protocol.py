@@ -225,6 +225,9 @@ def _one_of(name: str, value: int, allowed) -> None:
 
 #: HELLO.flags bit 0: a probe (the answer's boot id), no session opened or changed
 HELLO_PROBE = 0x01
+#: Header ``flags`` bit 0 of a SAMPLE_BATCH: the device runs its next batch only once the
+#: host acknowledged this one (a lockstep emulator), so the host answers it at once
+FLAG_ACK_REQUEST = 0x01
 
 
 @dataclass(frozen=True)
@@ -1197,6 +1200,7 @@ class BatchFrame(NamedTuple):
     seq: int
     ack: int
     tick: int
+    flags: int
     fields: tuple
     arrays: tuple
     data: bytes
@@ -1260,7 +1264,8 @@ def decode_sample_batch(data: bytes) -> BatchFrame:
     u1 = np.frombuffer(codes, np.uint8)
     arrays = (f8[:count], f8[n:n + count], f4[:count].astype(np.float64),
               f4[n:n + count].astype(np.float64), u1[:count], u1[n:n + count])
-    return BatchFrame(head[3], head[6], head[7], head[8], head[9], fields, arrays, data)
+    return BatchFrame(head[3], head[6], head[7], head[8], head[9], head[4], fields, arrays,
+                      data)
 
 
 def decode_or_none(decoder, data: bytes, on_error):

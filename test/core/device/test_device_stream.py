@@ -6,6 +6,7 @@ batches as the host reads them, the blocks and commands it sends, the batches th
 while a command waits (kept), a FAULT frame's reason on the batches after it.
 """
 import dataclasses
+import time
 
 import numpy as np
 from piezoworm_ros.core.axis.limits import LoopLimits
@@ -147,5 +148,38 @@ def test_a_fault_frame_gives_its_reason_to_the_batches_after_it(streaming):
     got = stream.receive(1.0)
     assert got[-1].state == 'safe'
     assert got[-1].fault.startswith("the device's axis loop faulted (following error 3e-05 m)")
-    stream.keepalive()                        # nothing sent since the batch: a heartbeat
-    assert isinstance(device.receive().message, dp.Heartbeat)
+
+
+def test_the_host_answers_each_batch_that_asks_and_else_keeps_the_link_alive(streaming):
+    device, stream = streaming
+    device.sock.setblocking(False)   # a datagram on the loopback is there when sent
+    period = SETTINGS.link_timeout / 5
+    now = [time.monotonic()]
+    stream.link.clock = lambda: now[0]     # made-up time from here: the keepalive's clock
+
+    def heartbeats(seconds):
+        """Call keepalive every made-up ms for ``seconds``; return the HEARTBEATs' times."""
+        times = []
+        for _ in range(round(seconds * 1e3)):
+            stream.keepalive()
+            try:
+                while True:
+                    assert isinstance(device.receive().message, dp.Heartbeat)
+                    times.append(now[0])
+            except BlockingIOError:
+                pass
+            now[0] += 1e-3
+        return times
+
+    # a realtime device's batches: a HEARTBEAT when nothing went for link_timeout / 5
+    device.send(batch(2, 110))
+    assert [b.seq for b in stream.receive(1.0)] == [2]
+    beats = heartbeats(10 * period)
+    gaps = np.diff(beats)     # at the first made-up ms at least a period after the last
+    assert len(beats) >= 9 and np.all((gaps > period - 1e-9) & (gaps < period + 1.5e-3)), gaps
+    # a lockstep device's: each answered at once, once
+    for seq in (3, 4):
+        device.send(batch(seq, 110 + (seq - 2) * dp.BATCH_TICKS), flags=dp.FLAG_ACK_REQUEST)
+        assert [b.seq for b in stream.receive(1.0)] == [seq]
+        asked = now[0]
+        assert heartbeats(0.5 * period) == [asked]
