@@ -72,9 +72,11 @@ STEP_PERIOD = 0.01
 #: can do with a little less than the whole delay, and the start need not slip on a quiet
 #: machine
 FIRST_CHUNK_LEAD = 0.8
-#: s, how close to now every axis' newest state must have arrived for a step on a state's
-#: arrival: 0.6 of the 200 Hz state period, so that two axes publishing out of phase give
-#: such a moment in every period
+#: How close to now every axis' newest state must have arrived for a step on a state's
+#: arrival, as a share of the slowest axis' state interval: two axes publishing out of phase
+#: give such a moment in every interval
+FRESH_SHARE = 0.6
+#: s, that window before the axes' state intervals are known (0.6 of 5 ms states)
 FRESH_WITHIN = 0.003
 
 
@@ -83,11 +85,12 @@ class StepSchedule:
     When the stage node steps its active job: on the state that makes every view fresh.
 
     A job stepped on a fixed timer judges the axes on states of random age: their delivery
-    plus up to a state period (5 ms at 200 Hz) since they arrived. Stepped instead on the
+    plus up to a state period since they arrived. Stepped instead on the
     arrival of a state that leaves every axis' newest state received within
-    ``fresh_within`` of now (and at least ``0.8 period`` after the last step), it judges them
-    on states about as old as their delivery. When no such state came for ``1.5 period``
-    (an axis gone silent, axes slower than 200 Hz), the next state of any axis steps the
+    ``FRESH_SHARE`` of the slowest axis' state interval (measured on the arrivals, at most
+    ``FRESH_SHARE period``) of now, and at least ``0.8 period`` after the last step, it judges
+    them on states about as old as their delivery. When no such state came for ``1.5 period``
+    (an axis gone silent, axes slower than the steps), the next state of any axis steps the
     job, and so does a timer that calls :meth:`on_timer` every ``period`` for when no state
     comes at all: an axis gone silent must still time out. The other axes' states must
     step the job then, not the timer alone: rclpy's events executor delays a timer behind a
@@ -98,7 +101,8 @@ class StepSchedule:
     period : float
         About how often a job is stepped, s.
     fresh_within : float
-        How recently every axis' newest state must have arrived for a step on a state, s.
+        How recently every axis' newest state must have arrived for a step on a state until
+        the axes' state intervals are known, s.
 
     """
 
@@ -106,6 +110,28 @@ class StepSchedule:
         self.period = period
         self.fresh_within = fresh_within
         self.last_step = -math.inf
+        self._previous: list[float] = []     # each axis' newest arrival, as last seen
+        self._intervals: list[float] = []    # each axis' mean interval between states (s)
+
+    @property
+    def window(self) -> float:
+        """How recently every axis' newest state must have arrived for a step on a state, s."""
+        known = [g for g in self._intervals if math.isfinite(g)]
+        if not known:
+            return self.fresh_within
+        return FRESH_SHARE * min(max(known), self.period)
+
+    def _note_arrivals(self, received: Sequence[float]) -> None:
+        """Follow each axis' interval between states (a running mean of its arrivals)."""
+        if len(self._previous) != len(received):
+            self._previous = list(received)
+            self._intervals = [math.nan] * len(received)
+            return
+        for i, (r, p) in enumerate(zip(received, self._previous)):
+            if r != p and math.isfinite(p) and math.isfinite(r):
+                g, mean = r - p, self._intervals[i]
+                self._intervals[i] = g if math.isnan(mean) else mean + 0.1 * (g - mean)
+        self._previous = list(received)
 
     def on_state(self, now: float, received: Sequence[float]) -> bool:
         """
@@ -124,11 +150,13 @@ class StepSchedule:
             Whether to step the job (then call :meth:`stepped`).
 
         """
+        self._note_arrivals(received)
         since = now - self.last_step
         if not all(math.isfinite(r) for r in received):
             return False
+        window = self.window
         return since >= 1.5 * self.period or (
-            since >= 0.8 * self.period and all(now - r <= self.fresh_within for r in received))
+            since >= 0.8 * self.period and all(now - r <= window for r in received))
 
     def on_timer(self, now: float) -> bool:
         """Say whether the timer should step the job at ``now`` (no fresh states came)."""

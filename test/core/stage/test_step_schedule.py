@@ -6,7 +6,7 @@ latency with jitter (seeded); the node's timer ticks every STEP_PERIOD. The figu
 ages (step time - stamp) of the newest states each step judged the axes on.
 """
 import numpy as np
-from piezoworm_ros.core.stage.job import FRESH_WITHIN, STEP_PERIOD, StepSchedule
+from piezoworm_ros.core.stage.job import FRESH_SHARE, STEP_PERIOD, StepSchedule
 import pytest
 
 pytestmark = pytest.mark.unit
@@ -35,7 +35,7 @@ def run(events, n_axes=2, schedule=None, tick_phase=TICK_PHASE, tick_period=STEP
     Step as the node does; return (step times, per-step view ages, steps not on a fresh moment).
 
     A step is not on a fresh moment when the timer made it, or a state while the other
-    axes' newest states were older than FRESH_WITHIN.
+    axes' newest states were older than the schedule's window.
 
     ``schedule`` None: the plain fixed timer (a step at every tick), for comparison.
     ``tick_period``: how often the timer really ticks (an events executor behind a backlog
@@ -59,13 +59,15 @@ def run(events, n_axes=2, schedule=None, tick_phase=TICK_PHASE, tick_period=STEP
                 schedule.stepped(now)
             steps.append(now)
             ages.append([now - s for s in stamp])
-            not_fresh.append(kind == 'tick' or any(now - r > FRESH_WITHIN for r in received))
+            window = schedule.window if schedule is not None else 0.0
+            not_fresh.append(kind == 'tick' or any(now - r > window for r in received))
     return np.array(steps), np.array(ages), np.array(not_fresh)
 
 
-@pytest.mark.parametrize('phase_b', [0.0, 0.001, 0.0025, 0.0039, 0.0049])
-def test_steps_judge_the_axes_on_states_about_as_old_as_their_delivery(phase_b):
-    events = arrivals([0.0, phase_b])
+@pytest.mark.parametrize('state_period', [0.01, 0.005])
+@pytest.mark.parametrize('phase_b', [0.0, 0.1, 0.25, 0.39, 0.49, 0.71, 0.98])
+def test_steps_judge_the_axes_on_states_about_as_old_as_their_delivery(phase_b, state_period):
+    events = arrivals([0.0, phase_b * state_period], state_period)
     steps, ages, not_fresh = run(events, schedule=StepSchedule())
     # a fixed timer's phase against the states is arbitrary (and drifts): over all of them
     timer_median = np.mean([np.median(run(events, tick_phase=p)[1])
@@ -75,10 +77,12 @@ def test_steps_judge_the_axes_on_states_about_as_old_as_their_delivery(phase_b):
     assert intervals.min() >= 0.8 * STEP_PERIOD - 1e-12
     assert intervals.max() <= 1.5 * STEP_PERIOD + STEP_PERIOD
     assert steps.size >= 0.8 * DURATION / STEP_PERIOD
-    # out of phase or not, two 200 Hz axes give a fresh moment in (nearly) every period
+    # out of phase or not, two 100 Hz (or faster) axes give a fresh moment in (nearly) every
+    # period
     assert not_fresh.mean() <= 0.05, not_fresh.mean()
-    # a step on a state: each newest state arrived within FRESH_WITHIN, after its delivery
-    worst = FRESH_WITHIN + LATENCY + JITTER / 2
+    # a step on a state: each newest state arrived within the window (FRESH_SHARE of the
+    # state period, as measured on the arrivals), after its delivery
+    worst = FRESH_SHARE * state_period * 1.05 + LATENCY + JITTER / 2
     assert ages[~not_fresh].max() <= worst + 1e-12, ages[~not_fresh].max()
     # and younger than on a fixed timer, whose states are up to a state period older
     assert np.median(ages) < timer_median - 0.5e-3, (np.median(ages), timer_median)
@@ -120,3 +124,16 @@ def test_no_step_before_every_axis_has_a_state():
     assert not schedule.on_state(1.0 + 0.5 * STEP_PERIOD, [1.005, 1.005])
     assert not schedule.on_timer(1.0 + STEP_PERIOD)
     assert schedule.on_timer(1.0 + 1.6 * STEP_PERIOD)
+
+
+@pytest.mark.parametrize('state_period', [0.005, 0.01, 0.3])
+def test_the_fresh_window_follows_the_slowest_axis_state_interval(state_period):
+    schedule = StepSchedule()
+    assert schedule.window == pytest.approx(0.003)   # before any interval is known
+    received = [-np.inf, -np.inf]
+    for now, axis, _ in arrivals([0.0, 0.4 * state_period], state_period=state_period):
+        received[axis] = now
+        schedule.on_state(now, received)
+    # FRESH_SHARE of the interval, within the jitter; never more than of a step period
+    expected = FRESH_SHARE * min(state_period, STEP_PERIOD)
+    assert schedule.window == pytest.approx(expected, abs=FRESH_SHARE * JITTER)
