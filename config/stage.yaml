@@ -12,12 +12,12 @@ x:
   ros__parameters:
     backend: "sim"                      # axis backend: sim (the simulated plant) or device (the I/O device); startup only
     sample_rate_hz: 10000.0             # control sample rate, Hz (AxisParameters.sample_rate); startup only
-    batch_period: 0.005                 # wall-clock period of the loop batches (each one publishes ~/state as it ends), s; startup only
+    batch_period: 0.01                  # wall-clock period of the loop batches (each one publishes ~/state as it ends), s; startup only
     idle_batch_period: 0.05             # period of the loop batches while the axis rests, s (a command wakes the loop); startup only
     autostart: true                     # walk the managed node to active at start; false: unconfigured until asked; startup only
     realtime_priority: 10               # SCHED_FIFO priority of the loop thread (1-99), 0 = normal scheduling; startup only
     loop_cpu: -1                        # CPU the loop process is pinned to, -1 = any; startup only
-    state_rate_hz: 200.0                # rate of ~/state and /joint_states, Hz
+    state_rate_hz: 100.0                # rate of ~/state and /joint_states, Hz
     samples_rate_hz: 100.0              # rate of ~/samples messages (every control sample in order), Hz
     idle_rate_hz: 10.0                  # at rest (holding, no command for 0.5 s): ~/state and ~/samples at this rate (every sample still); any command: full rates at once; 0 = off, Hz
     feedback_rate_hz: 20.0              # rate of move_to feedback, Hz
@@ -100,12 +100,12 @@ y:
   ros__parameters:
     backend: "sim"                      # axis backend: sim (the simulated plant) or device (the I/O device); startup only
     sample_rate_hz: 10000.0             # control sample rate, Hz (AxisParameters.sample_rate); startup only
-    batch_period: 0.005                 # wall-clock period of the loop batches (each one publishes ~/state as it ends), s; startup only
+    batch_period: 0.01                  # wall-clock period of the loop batches (each one publishes ~/state as it ends), s; startup only
     idle_batch_period: 0.05             # period of the loop batches while the axis rests, s (a command wakes the loop); startup only
     autostart: true                     # walk the managed node to active at start; false: unconfigured until asked; startup only
     realtime_priority: 10               # SCHED_FIFO priority of the loop thread (1-99), 0 = normal scheduling; startup only
     loop_cpu: -1                        # CPU the loop process is pinned to, -1 = any; startup only
-    state_rate_hz: 200.0                # rate of ~/state and /joint_states, Hz
+    state_rate_hz: 100.0                # rate of ~/state and /joint_states, Hz
     samples_rate_hz: 100.0              # rate of ~/samples messages (every control sample in order), Hz
     idle_rate_hz: 10.0                  # at rest (holding, no command for 0.5 s): ~/state and ~/samples at this rate (every sample still); any command: full rates at once; 0 = off, Hz
     feedback_rate_hz: 20.0              # rate of move_to feedback, Hz

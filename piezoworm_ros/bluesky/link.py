@@ -7,7 +7,7 @@ the client's own executor thread) for devices that live on the RunEngine's async
 - every blocking client call runs in a thread of its own and ends as an asyncio future on
   the loop (``loop.call_soon_threadsafe``), so a ROS wait never blocks the event loop;
 - the axes' ``~/state`` arrive raw on the client's node; the newest of each axis is handed
-  to the loop at most once per loop turn (coalesced: at 200 Hz per axis the loop sees the
+  to the loop at most once per loop turn (coalesced: at 100 Hz per axis the loop sees the
   latest, not a backlog) and passed to the devices' listeners as read by
   :func:`piezoworm_ros.ros.cdr.read_axis_state`;
 - the axes' ``~/samples`` (every 10 kHz control sample) are kept, raw, while a recording is

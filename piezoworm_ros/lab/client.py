@@ -354,7 +354,7 @@ class StageClient:
     axis_states : bool
         Subscribe to the axes' ``~/state`` (for :meth:`state`). A script that only sends
         jobs and reads the stage's state can do without: it then takes in none of the
-        axes' 200 Hz states, and ``state().axes`` is empty.
+        axes' 100 Hz states, and ``state().axes`` is empty.
 
     """
 

@@ -233,7 +233,7 @@ class AxisOutputs:
             stamp_ns, self.axis, s.position, s.setpoint, s.error, s.velocity,
             s.extender_signal, s.clamp_signal, s.engaged_clamp, s.switch_count, s.mode,
             s.fault, s.homed, (stop.sec, stop.nanosec)))
-        if self._joint_pub.get_subscription_count():   # often none: 200 Hz of nothing
+        if self._joint_pub.get_subscription_count():   # often none: 100 Hz of nothing
             self._joint_pub.publish(cdr.joint_state_bytes(stamp_ns, self.axis, s.position,
                                                           s.velocity))
         self._published_rest = (s.mode, s.fault, s.homed)

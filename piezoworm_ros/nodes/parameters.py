@@ -56,7 +56,7 @@ AXIS_SPECS = [
     BACKEND_SPEC,
     ParamSpec('sample_rate_hz', 10_000.0, 'control sample rate (AxisParameters.sample_rate)',
               (100.0, 100_000.0), 'Hz', startup_only=True),
-    ParamSpec('batch_period', 5e-3, 'wall-clock period of the loop batches (each one '
+    ParamSpec('batch_period', 0.01, 'wall-clock period of the loop batches (each one '
               'publishes ~/state as it ends)', (1e-4, 0.01), 's', startup_only=True),
     ParamSpec('idle_batch_period', 0.05, 'wall-clock period of the loop batches while the '
               'axis rests (holding, disabled or in fault for 0.5 s, no command): every sample '
@@ -74,7 +74,7 @@ AXIS_SPECS = [
               (0, 99), startup_only=True),
     ParamSpec('loop_cpu', -1, 'CPU the loop process is pinned to, -1 = any', (-1, 1023),
               startup_only=True),
-    ParamSpec('state_rate_hz', 200.0, "rate of ~/state and /joint_states; above the stage's "
+    ParamSpec('state_rate_hz', 100.0, "rate of ~/state and /joint_states; above the stage's "
               '(50 Hz), since the stage steps its jobs on these states', (1.0, 1000.0), 'Hz'),
     ParamSpec('samples_rate_hz', 100.0, 'rate of ~/samples messages (every control sample in '
               'order: sample_rate_hz / samples_rate_hz per message)', (1.0, 1000.0), 'Hz'),
@@ -207,7 +207,7 @@ STAGE_SPECS = [
               'keeps at least 0.8 of it as its lead)', (0.01, 2.0), 's'),
     ParamSpec('max_start_delay', 60.0, 'furthest ahead of now a profile may be stamped to '
               'start (header.stamp); a later stamp is refused', (0.0, 3600.0), 's'),
-    ParamSpec('state_rate_hz', 50.0, "rate of ~/state; below the axis nodes' (200 Hz), since "
+    ParamSpec('state_rate_hz', 50.0, "rate of ~/state; below the axis nodes' (100 Hz), since "
               'only observers take it', (1.0, 1000.0), 'Hz'),
     ParamSpec('idle_rate_hz', 0.0, 'rate of ~/state while the stage rests (no job or homing '
               'for 0.5 s; a change of an axis mode is published at once); 0 = always '

@@ -275,8 +275,8 @@ def test_recording_a_5_s_circle_holds_every_state_and_the_report_links_its_files
     for topic, stamps in in_bag.items():
         lo, hi = (stamps[0], stamps[-1]) if stamps else (0, -1)
         seen = Counter(s for s in counter.stamps[topic] if lo <= s <= hi)
-        # the job done: CIRCLE_SECONDS of states at their rates (the axes 200 Hz, the stage
-        # 50 Hz), a quarter and a half of them at least.
+        # the job done: CIRCLE_SECONDS of states at their rates (the axes 100 Hz, the stage
+        # 50 Hz), half of them at least.
         # Aborted, it may have run a second or two, the rest at the idle rate (10 Hz): then
         # only enough for the comparison below to mean something.
         least = (CIRCLE_SECONDS * (50 if topic != '/stage/state' else 25)
@@ -289,7 +289,7 @@ def test_recording_a_5_s_circle_holds_every_state_and_the_report_links_its_files
         # the messages another subscriber received in the bag's span are in the bag (as
         # often: a starved axis loop publishes its last sample's stamp more than once).
         # Completeness is promised by the sample streams (checked above by their indices);
-        # ~/state keeps 10 messages at its publisher (50 ms at 200 Hz), so a reader whose
+        # ~/state keeps 10 messages at its publisher (100 ms at 100 Hz), so a reader whose
         # DDS threads are starved longer than that loses one at the DDS level, whichever
         # reader it is (docs/reliability.md).
         missing = sum((seen - Counter(stamps)).values())

@@ -41,7 +41,7 @@ def running():
 def test_name_descriptors_and_defaults(running):
     node, _ = running
     assert node.axis == 'inproc_x'
-    assert node.get_parameter('state_rate_hz').value >= 200.0
+    assert node.get_parameter('state_rate_hz').value >= 100.0
     assert node.get_parameter('travel_min').value == -25e-3
     d = node.describe_parameter('plant.slide_mass')
     assert 'kg' in d.description and d.floating_point_range[0].from_value > 0.0

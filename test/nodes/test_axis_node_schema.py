@@ -80,7 +80,7 @@ def test_axis_config_takes_the_sample_rate_and_the_limits_from_the_values():
                                                       'encoder.noise_std'))
 def test_a_valid_change_of_a_startup_only_parameter_is_refused_with_that_reason(name):
     value = {str: 'device', bool: not DEFAULTS[name], int: 1}.get(type(DEFAULTS[name]))
-    value = DEFAULTS[name] * 1.01 if value is None else value
+    value = DEFAULTS[name] * 0.99 if value is None else value   # in range: some are at the top
     assert SIM.check({name: value}, DEFAULTS, started=False) == ''
     reason = SIM.check({name: value}, DEFAULTS)
     assert reason.startswith(f'{name}: read at startup only'), reason

@@ -64,9 +64,10 @@ def test_state_and_joint_states_rates(node):
     with c.lock:
         n_state = sum(1 for t, _ in c.states if t >= t0)
         joints = [m for t, m in c.joints if t >= t0 and list(m.name) == ['x']]
-    # state_rate_hz = 200; the bound leaves room for a loaded 2-core machine
-    assert n_state / 2.0 >= 120.0, n_state
-    assert len(joints) / 2.0 >= 120.0, len(joints)
+    # state_rate_hz = 100 (a state per 10 ms batch); the bound leaves room for a loaded
+    # 2-core machine
+    assert n_state / 2.0 >= 60.0, n_state
+    assert len(joints) / 2.0 >= 60.0, len(joints)
     assert len(joints[-1].position) == 1 and len(joints[-1].velocity) == 1
 
 

@@ -195,8 +195,8 @@ def test_axis_stopped_for_2_s_does_not_move_on_the_aborted_job_when_it_resumes(r
     # and 0.05 m/s^2: 10 um) if the loop was still on the stream when the stop came in
     assert abs(after - at_resume) <= 11e-6, (at_resume, after)
     # during the stop the loop ran no further than the stream it held: the lookahead at
-    # 1 mm/s (the stop point is the newest state stamped before the SIGSTOP, 5 ms old at
-    # 200 Hz, more if best-effort lost some)
+    # 1 mm/s (the stop point is the newest state stamped before the SIGSTOP, 10 ms old at
+    # 100 Hz, more if best-effort lost some)
     assert after - at_stop <= LOOKAHEAD * 1e-3 + 30e-6, (at_stop, after)
 
 

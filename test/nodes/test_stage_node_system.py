@@ -32,7 +32,7 @@ from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 pytestmark = pytest.mark.system
 
-AXIS_RATE = 200.0    # Hz, axis state rate used here (the default; less load)
+AXIS_RATE = 100.0    # Hz, axis state rate used here (the default; less load)
 SYNC_SLACK = 0.03     # s, see test_coordinated_move_starts_and_arrives_together
 
 
@@ -120,7 +120,7 @@ def test_nanometre_profile_tracks_without_a_clamp_switch(stage, bench):
     """
     Three runs of the 0.2 s, 200 nm circle, pooled as the demo pools five.
 
-    One run has about 40 samples per axis at 200 Hz, and far fewer get paired on a loaded
+    One run has about 20 states per axis at 100 Hz, and far fewer get paired on a loaded
     machine.
     """
     stage.holding()
