@@ -23,6 +23,9 @@
         </interfaceWhiteList>
         <!-- participants per machine announced to (the default, 4, is too few) -->
         <maxInitialPeersRange>32</maxInitialPeersRange>
+        <!-- as the loopback profile's: room for a reader that is off the CPU for a while -->
+        <sendBufferSize>2097152</sendBufferSize>
+        <receiveBufferSize>2097152</receiveBufferSize>
       </transport_descriptor>
     </transport_descriptors>
 

@@ -25,6 +25,12 @@
              recorder, test observers) needs an id below N, or two above it never meet.
              The default of 4 is far too few. -->
         <maxInitialPeersRange>32</maxInitialPeersRange>
+        <!-- socket buffers of 2 MiB (the kernel caps them at net.core.[rw]mem_max): with
+             the default 208 KiB a reader descheduled for some tens of ms overflowed and
+             the kernel dropped datagrams (about 100 a minute in make bench-axis), each
+             a lost state or a reliable message resent late -->
+        <sendBufferSize>2097152</sendBufferSize>
+        <receiveBufferSize>2097152</receiveBufferSize>
       </transport_descriptor>
     </transport_descriptors>
 
