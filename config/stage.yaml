@@ -18,7 +18,7 @@ x:
     realtime_priority: 10               # SCHED_FIFO priority of the loop thread (1-99), 0 = normal scheduling; startup only
     loop_cpu: -1                        # CPU the loop process is pinned to, -1 = any; startup only
     state_rate_hz: 100.0                # rate of ~/state and /joint_states, Hz
-    samples_rate_hz: 100.0              # rate of ~/samples messages (every control sample in order), Hz
+    samples_rate_hz: 50.0               # rate of ~/samples messages (every control sample in order), Hz
     idle_rate_hz: 10.0                  # at rest (holding, no command for 0.5 s): ~/state and ~/samples at this rate (every sample still); any command: full rates at once; 0 = off, Hz
     feedback_rate_hz: 20.0              # rate of move_to feedback, Hz
     travel_min: -0.025                  # soft travel limit, low end, m
@@ -106,7 +106,7 @@ y:
     realtime_priority: 10               # SCHED_FIFO priority of the loop thread (1-99), 0 = normal scheduling; startup only
     loop_cpu: -1                        # CPU the loop process is pinned to, -1 = any; startup only
     state_rate_hz: 100.0                # rate of ~/state and /joint_states, Hz
-    samples_rate_hz: 100.0              # rate of ~/samples messages (every control sample in order), Hz
+    samples_rate_hz: 50.0               # rate of ~/samples messages (every control sample in order), Hz
     idle_rate_hz: 10.0                  # at rest (holding, no command for 0.5 s): ~/state and ~/samples at this rate (every sample still); any command: full rates at once; 0 = off, Hz
     feedback_rate_hz: 20.0              # rate of move_to feedback, Hz
     travel_min: -0.025                  # soft travel limit, low end, m

@@ -5,7 +5,7 @@ Benchmark (not a test): what the axes' message traffic alone costs on this machi
     source env.sh && python tools/bench_dds_floor.py [--seconds 20] [--observers 1]
 
 The ROS interface fixes how many messages the stage's axes send: each axis ``~/state`` at
-``state_rate_hz`` (100 Hz) and ``~/samples`` at ``samples_rate_hz`` (100 Hz, 100 samples
+``state_rate_hz`` (100 Hz) and ``~/samples`` at ``samples_rate_hz`` (50 Hz, 200 samples
 each), taken by the stage and by the bench's separate age subscriber. This bench starts
 processes that do only that, with no control loop, no planning and no decoding: two
 "axes" publish bytes of the real messages' sizes (``cdr.axis_state_bytes``,
@@ -34,7 +34,7 @@ from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy  # noqa: E402
 
 AXES = ('x', 'y')
 STATE_RATE = 100.0     # Hz, the axis node's state_rate_hz
-SAMPLES_RATE = 100.0   # Hz, its samples_rate_hz
+SAMPLES_RATE = 50.0    # Hz, its samples_rate_hz
 SAMPLE_RATE = 10_000.0
 
 

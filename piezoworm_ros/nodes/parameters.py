@@ -76,8 +76,9 @@ AXIS_SPECS = [
               startup_only=True),
     ParamSpec('state_rate_hz', 100.0, "rate of ~/state and /joint_states; above the stage's "
               '(50 Hz), since the stage steps its jobs on these states', (1.0, 1000.0), 'Hz'),
-    ParamSpec('samples_rate_hz', 100.0, 'rate of ~/samples messages (every control sample in '
-              'order: sample_rate_hz / samples_rate_hz per message)', (1.0, 1000.0), 'Hz'),
+    ParamSpec('samples_rate_hz', 50.0, 'rate of ~/samples messages (every control sample in '
+              'order: sample_rate_hz / samples_rate_hz per message; fewer, larger messages '
+              'cost every reader less)', (1.0, 1000.0), 'Hz'),
     ParamSpec('idle_rate_hz', 0.0, 'rate of ~/state, /joint_states and ~/samples (every '
               'sample still, in larger messages) while the axis rests: holding, disabled or '
               'in fault with no command for 0.5 s; any command brings the full rates back at '

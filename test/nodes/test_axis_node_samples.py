@@ -90,7 +90,9 @@ def _stream(msgs):
 
 def test_messages_are_well_formed_and_stamped_on_the_sample_grid(recorded):
     msgs = recorded['samples']
-    assert len(msgs) >= 0.3 * SECONDS * 100   # 100 Hz, fewer on a starved machine
+    rate = recorded['node'].get_parameter('samples_rate_hz').value
+    per_message = round(1e4 / rate)   # samples of a message at 10 kHz
+    assert len(msgs) >= 0.3 * SECONDS * rate   # fewer on a starved machine
     sizes = []
     for m in msgs:
         n = len(m.position)
@@ -105,9 +107,10 @@ def test_messages_are_well_formed_and_stamped_on_the_sample_grid(recorded):
         # header.stamp = ROS time of the newest sample, on the grid of first_sample_time
         assert _ns(m.header.stamp) - _ns(m.first_sample_time) == round((n - 1) * 1e5)
         sizes.append(n)
-    # about 100 samples per message at 10 kHz; a late publisher sends at most two periods'
-    # worth per message (and then more messages)
-    assert 20 <= np.median(sizes) <= 200 and max(sizes) <= 200
+    # about a period's worth per message; a late publisher sends at most two periods' worth
+    # per message (and then more messages)
+    assert 0.2 * per_message <= np.median(sizes) <= 2 * per_message
+    assert max(sizes) <= 2 * per_message
 
 
 def test_every_sample_in_order_and_gaps_marked(recorded):

@@ -67,7 +67,7 @@ class AxisClient:
         self.lock = threading.Lock()
         n = self.node
         n.create_subscription(AxisState, f'/{axis}/state', self._add(self.states), 50)
-        if samples:   # 100 messages a second: only for the tests that read them
+        if samples:   # every control sample (400 kB a second): only for the tests that read them
             n.create_subscription(AxisSamples, f'/{axis}/samples', self._add(self.samples), 50)
         n.create_subscription(JointState, '/joint_states', self._add(self.joints), 50)
         n.create_subscription(DiagnosticArray, '/diagnostics', self._add(self.diags), 10)

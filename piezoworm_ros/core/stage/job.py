@@ -65,8 +65,10 @@ SETPOINT_EXACT = 1e-12
 #: how exactly an axis' stop stamp must match a stop's time, s: float seconds of ROS time
 #: (2e-7 s apart near 2e9 s) through a message's ns and back
 STOP_STAMP_EXACT = 1e-6
-#: s, about how often the stage node steps its active job (:class:`StepSchedule`)
-STEP_PERIOD = 0.01
+#: s, about how often the stage node steps its active job (:class:`StepSchedule`): every
+#: other state of 100 Hz axes; each step costs the stage's one thread, and chunks go out
+#: every chunk_period (50 ms), far ahead of their time
+STEP_PERIOD = 0.02
 #: the least lead of a job's first chunk, as a fraction of ``start_delay``: the stop's round
 #: trip before the planning has just shown the axes taking commands, so the chunk that follows
 #: can do with a little less than the whole delay, and the start need not slip on a quiet
