@@ -19,7 +19,10 @@ mm-regime circle (``profiles.regime_profile('mm')``, 20 s, 2 mm across) to
   the newest sample): median and p99;
 * CPU of every process (the axis nodes, their loop processes, the stage node) and of the
   three nodes together, as % of one core (utime + stime from ``/proc/<pid>/stat``);
-* what the loop processes were granted (scheduling, CPU affinity), and the profiles run.
+* what the loop processes were granted (scheduling, CPU affinity), and the profiles run;
+* with the loops on the host (``--backend sim``), the platform's floor under the late batches
+  over the same window: how often a compiled ``SCHED_FIFO`` thread that only sleeps to the
+  batch period's boundaries wakes more than 1 ms late (``tools/bench_wake_floor.py``).
 
 ``--backend device`` runs the axes on the emulated I/O device instead (one two-channel
 ``piezoworm_device_emulator`` as a process) and homes them through the stage first. In
@@ -59,6 +62,7 @@ from piezoworm_ros.lab.launch_free import child_pids, stage_node_set  # noqa: E4
 from piezoworm_ros.ros.context import ros_context, RosOwner  # noqa: E402
 from piezoworm_ros.ros.network import configure_dds  # noqa: E402
 import rclpy  # noqa: E402
+import yaml  # noqa: E402
 
 configure_dds()   # DDS on loopback unless the user's profile says otherwise
 
@@ -271,6 +275,13 @@ def measure(args, stage, procs, emulator):
     time.sleep(1.0)                      # the first profile is under way
     ages_proc = subprocess.Popen([sys.executable, __file__, '--ages', str(args.seconds)],
                                  stdout=subprocess.PIPE, text=True)
+    floor_proc = None
+    if args.backend == 'sim':   # a loop on the host: what a compiled one would do beside it
+        floor_proc = subprocess.Popen(
+            [sys.executable, os.path.join(os.path.dirname(__file__), 'bench_wake_floor.py'),
+             '--seconds', str(args.seconds), '--period', str(args.batch_period or
+                                                             config_batch_period())],
+            stdout=subprocess.PIPE, text=True)
     # the bench's own processes load the machine too: measured, not counted as the nodes'
     procs['bench driver'], procs['age subscriber'] = os.getpid(), ages_proc.pid
     cpu0 = {name: cpu_seconds(pid) for name, pid in procs.items()}
@@ -282,8 +293,15 @@ def measure(args, stage, procs, emulator):
     time.sleep(1.2)                      # one more diagnostics message
     stop.set()
     ages = json.loads(ages_proc.communicate(timeout=60.0)[0].strip().splitlines()[-1])
+    floor = floor_proc.communicate(timeout=60.0)[0].strip() if floor_proc else ''
     return {'t0': t0, 't1': t1, 'elapsed': elapsed, 'cpu0': cpu0, 'cpu1': cpu1,
-            'ages': ages, 'outcomes': outcomes, 'events0': events0}
+            'ages': ages, 'outcomes': outcomes, 'events0': events0, 'floor': floor}
+
+
+def config_batch_period() -> float:
+    """Return the axes' batch_period in config/stage.yaml (x's), s."""
+    with open(CONFIG) as f:
+        return float(yaml.safe_load(f)['x']['ros__parameters']['batch_period'])
 
 
 def report(args, watch, procs, emulator, window, rest):
@@ -328,6 +346,8 @@ def report(args, watch, procs, emulator, window, rest):
     print(f'  control rate      {total_rate:9.1f} samples/s (two axes), '
           f'skipped {total_skipped}')
     print(f'  late batches      {total_late} (> 1 ms), worst lateness {worst:.3f} ms')
+    if window['floor']:
+        print(f'  platform floor    a compiled sleeper beside: {window["floor"]}')
     cpu = {}
     for name in procs:
         if cpu0[name] is not None and cpu1[name] is not None:
