@@ -312,7 +312,7 @@ SPECIAL = st.sampled_from([b'\x00\x00\x00\x00\x00\x00\xf0\x7f', b'\x00\x00\xc0\x
                            b'\x00\x00\x80\xff', b'\x05', b'\xff'])
 
 
-@settings(max_examples=2000, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=800, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(BATCH_FRAMES, st.lists(st.tuples(st.integers(0, 1500), U8 | SPECIAL), max_size=6),
        st.booleans())
 def test_the_batch_fast_path_takes_and_refuses_what_decode_does(frame, edits, fix_crc):
@@ -328,6 +328,21 @@ def test_the_batch_fast_path_takes_and_refuses_what_decode_does(frame, edits, fi
         data = bytearray(_reframe(bytes(data[:-2])))
     general, fast = _both_decoders(bytes(data))
     assert (general == 'refused') == (fast == 'refused'), (general, fast)
+    assert general == 'refused' or _same(list(general), list(fast))
+
+
+# the batch's fields before its arrays, each byte checked on its own (a stream state, a fault
+# code, a flag): edits at random over the whole frame rarely land on a given one
+BATCH_FIELDS = range(dp.HEADER_SIZE, dp.HEADER_SIZE + struct.calcsize('<IHBBBBHHQQ10Id'))
+
+
+@settings(max_examples=600, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(BATCH_FRAMES, st.sampled_from(BATCH_FIELDS), U8)
+def test_the_batch_fast_path_checks_each_field_as_decode_does(frame, at, value):
+    data = bytearray(dp.encode(frame))
+    data[at] = value
+    general, fast = _both_decoders(_reframe(bytes(data[:-2])))
+    assert (general == 'refused') == (fast == 'refused'), (at, value, general, fast)
     assert general == 'refused' or _same(list(general), list(fast))
 
 
