@@ -1,0 +1,65 @@
+"""
+The package's DDS profile gives every participant's UDP sockets room for a reader off the CPU.
+
+A child process creates a node under the tests' DDS environment (the package's loopback
+profile) and reports the receive and send buffers of its own UDP sockets (``SO_RCVBUF``,
+``SO_SNDBUF`` of the file descriptors it holds). With the kernel's default 208 KiB, a reader
+kept off the CPU for tens of ms overflowed and lost datagrams (docs/network.md).
+"""
+import json
+import os
+
+import pytest
+
+pytestmark = pytest.mark.node
+
+#: what the profile asks for; Linux reports twice the size set, capped at net.core.*mem_max
+ASKED = 2 * 1024 * 1024
+
+CHILD = r"""
+import json, os, socket, stat
+import rclpy
+from std_msgs.msg import String
+rclpy.init()
+node = rclpy.create_node('socket_buffers_probe')
+node.create_subscription(String, 'probe', lambda m: None, 10)
+buffers = []
+for name in os.listdir('/proc/self/fd'):
+    fd = int(name)
+    try:
+        if not stat.S_ISSOCK(os.fstat(fd).st_mode):
+            continue
+        s = socket.socket(fileno=os.dup(fd))
+    except OSError:
+        continue
+    with s:
+        if s.type == socket.SOCK_DGRAM and s.family == socket.AF_INET:
+            buffers.append([s.getsockname()[1],
+                            s.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF),
+                            s.getsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF)])
+node.destroy_node()
+rclpy.shutdown()
+print(json.dumps(buffers))
+"""
+
+
+def _kernel_max(name: str) -> int:
+    with open(f'/proc/sys/net/core/{name}') as f:
+        return int(f.read())
+
+
+def test_every_dds_udp_socket_has_the_profiles_buffers(run_python):
+    done = run_python(CHILD, timeout=60.0)
+    assert done.returncode == 0, done.stderr[-2000:]
+    # sockets never bound (port 0) carry no DDS traffic: only the bound ones count
+    bound = [b for b in json.loads(done.stdout.strip().splitlines()[-1]) if b[0] != 0]
+    want_receive = 2 * min(ASKED, _kernel_max('rmem_max'))
+    want_send = 2 * min(ASKED, _kernel_max('wmem_max'))
+    # the participant's unicast receivers, metatraffic and user data: the RTPS well-known
+    # ports of the domain (participant ids 0-31)
+    base = 7400 + 250 * int(os.environ['ROS_DOMAIN_ID']) + 10
+    receivers = [b for b in bound if base <= b[0] < base + 64]
+    assert len(receivers) >= 2, bound
+    assert all(rb >= want_receive for _, rb, _ in receivers), (want_receive, bound)
+    # and the one it sends from: an ephemeral port, its send buffer the profile's
+    assert any(sb >= want_send for port, _, sb in bound if port >= 32768), (want_send, bound)
