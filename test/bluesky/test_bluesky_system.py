@@ -259,7 +259,15 @@ def test_the_um_circle_flown_gives_every_sample_and_the_stage_rms(lab):
     both = np.isfinite(ex) & np.isfinite(ey)
     rms = math.sqrt(np.mean(ex[both] ** 2 + ey[both] ** 2))
     assert_allclose(rms, answer.rms_error, rtol=1e-3)
-    assert_allclose(np.nanmax(column('flyer-tracking_error')), answer.max_error, rtol=1e-3)
+    tracking = column('flyer-tracking_error')
+
+    def shifted_max(shift):   # x paired with y `shift` samples on: what a misaligned grid gives
+        a, b = (ex[shift:], ey[:-shift]) if shift > 0 else (ex[:shift], ey[-shift:])
+        return float(np.nanmax(np.hypot(a, b)))
+    assert_allclose(np.nanmax(tracking), answer.max_error, rtol=1e-3, err_msg=(
+        f'at sample {int(np.nanargmax(tracking))} of {tracking.size}; samples {counts}, the '
+        f'stage {answer.samples}; the maximum with y 1 sample off: '
+        f'{shifted_max(1):.6g} / {shifted_max(-1):.6g}'))
     # each sample's time: its setpoint is the profile's at that time
     stamps = np.concatenate([np.asarray(p['timestamps']['flyer-x-setpoint']) for p in pages])
     times = (stamps[:, None] + np.arange(100) * data['sample_period']).reshape(-1)
