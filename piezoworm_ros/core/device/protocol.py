@@ -706,6 +706,23 @@ def setpoint_block(block_seq: int, first_tick: int, positions, flags: int = 0) -
                          values + (0.0,) * (BLOCK_TICKS - len(values)))
 
 
+#: largest code of a SAMPLE_BATCH's per-tick engaged clamp and mode
+BATCH_CODE_MAX = 4
+
+
+def _check_batch_fields(count: int, stream_state: int, fault_code: int, loop_flags: int,
+                        homing_phase: int, homing_index_position: float) -> None:
+    """Check a SAMPLE_BATCH's fields other than its arrays (:func:`decode_sample_batch` too)."""
+    if not 1 <= count <= BATCH_TICKS:
+        raise ProtocolError(f'SAMPLE_BATCH.count must be 1-{BATCH_TICKS}, got {count}')
+    _one_of('SAMPLE_BATCH.stream_state', stream_state, STREAM_STATE_NAMES)
+    _one_of('SAMPLE_BATCH.fault_code', fault_code, FAULT_NAMES)
+    _one_of('SAMPLE_BATCH.homing_phase', homing_phase, HOMING_PHASE_NAMES)
+    _flags('SAMPLE_BATCH.loop_flags', loop_flags, LOOP_FLAGS)
+    if math.isinf(homing_index_position):   # nan: the mark has not latched
+        raise ProtocolError('SAMPLE_BATCH.homing_index_position must not be infinite')
+
+
 @dataclass(frozen=True)
 class SampleBatch(Message):
     """
@@ -758,21 +775,15 @@ class SampleBatch(Message):
     mode: tuple = (0,) * BATCH_TICKS
 
     def _check(self) -> None:
-        if not 1 <= self.count <= BATCH_TICKS:
-            raise ProtocolError(f'SAMPLE_BATCH.count must be 1-{BATCH_TICKS}, '
-                                f'got {self.count}')
-        _one_of('SAMPLE_BATCH.stream_state', self.stream_state, STREAM_STATE_NAMES)
-        _one_of('SAMPLE_BATCH.fault_code', self.fault_code, FAULT_NAMES)
-        _one_of('SAMPLE_BATCH.homing_phase', self.homing_phase, HOMING_PHASE_NAMES)
-        _flags('SAMPLE_BATCH.loop_flags', self.loop_flags, LOOP_FLAGS)
-        if math.isinf(self.homing_index_position):   # nan: the mark has not latched
-            raise ProtocolError('SAMPLE_BATCH.homing_index_position must not be infinite')
+        _check_batch_fields(self.count, self.stream_state, self.fault_code, self.loop_flags,
+                            self.homing_phase, self.homing_index_position)
         for name in ('position', 'setpoint', 'extender_signal', 'clamp_signal'):
             _all_finite(f'SAMPLE_BATCH.{name}', getattr(self, name))
         for name in ('engaged_clamp', 'mode'):
             values = getattr(self, name)
-            if min(values) < 0 or max(values) > 4:   # in C: every batch is checked
-                bad = next(v for v in values if not 0 <= v <= 4)
+            # min and max in C: every batch is checked
+            if min(values) < 0 or max(values) > BATCH_CODE_MAX:
+                bad = next(v for v in values if not 0 <= v <= BATCH_CODE_MAX)
                 raise ProtocolError(f'SAMPLE_BATCH.{name}: unknown value {bad}')
 
     @property
@@ -1239,14 +1250,7 @@ def decode_sample_batch(data: bytes) -> BatchFrame:
     head = _fast_header(data, SAMPLE_BATCH, _BATCH_FRAME_SIZE, 'SAMPLE_BATCH')
     fields = _BATCH_HEAD.unpack_from(data, HEADER_SIZE)
     count = fields[1]
-    if not 1 <= count <= BATCH_TICKS:
-        raise ProtocolError(f'SAMPLE_BATCH.count must be 1-{BATCH_TICKS}, got {count}')
-    _one_of('SAMPLE_BATCH.stream_state', fields[2], STREAM_STATE_NAMES)
-    _one_of('SAMPLE_BATCH.fault_code', fields[3], FAULT_NAMES)
-    _one_of('SAMPLE_BATCH.homing_phase', fields[5], HOMING_PHASE_NAMES)
-    _flags('SAMPLE_BATCH.loop_flags', fields[4], LOOP_FLAGS)
-    if math.isinf(fields[-1]):   # nan: the mark has not latched
-        raise ProtocolError('SAMPLE_BATCH.homing_index_position must not be infinite')
+    _check_batch_fields(count, fields[2], fields[3], fields[4], fields[5], fields[-1])
     n = BATCH_TICKS
     f8 = np.frombuffer(data, '<f8', 2 * n, _BATCH_F8_AT)
     f4 = np.frombuffer(data, '<f4', 2 * n, _BATCH_F4_AT)
@@ -1257,8 +1261,8 @@ def decode_sample_batch(data: bytes) -> BatchFrame:
                 raise ProtocolError(f'SAMPLE_BATCH.{names[bad[0] // n]} must be finite, '
                                     f'got {values[bad[0]]!r}')
     codes = data[_BATCH_U1_AT:_BATCH_U1_AT + 2 * n]
-    if max(codes) > 4:   # bytes: one C loop
-        bad = next(k for k, v in enumerate(codes) if v > 4)
+    if max(codes) > BATCH_CODE_MAX:   # bytes: one C loop
+        bad = next(k for k, v in enumerate(codes) if v > BATCH_CODE_MAX)
         raise ProtocolError(f'SAMPLE_BATCH.{_BATCH_PAIRS[2][bad // n]}: unknown value '
                             f'{codes[bad]}')
     u1 = np.frombuffer(codes, np.uint8)
