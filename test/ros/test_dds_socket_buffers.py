@@ -8,13 +8,14 @@ kept off the CPU for tens of ms overflowed and lost datagrams (docs/network.md).
 """
 import json
 import os
+import xml.etree.ElementTree as ET
 
+from piezoworm_ros.ros.network import loopback_profile
 import pytest
+from support.paths import FASTDDS_PROFILE_NS as NS
 
 pytestmark = pytest.mark.node
 
-#: what the profile asks for; Linux reports twice the size set, capped at net.core.*mem_max
-ASKED = 2 * 1024 * 1024
 
 CHILD = r"""
 import json, os, socket, stat
@@ -48,13 +49,23 @@ def _kernel_max(name: str) -> int:
         return int(f.read())
 
 
+def _wanted(element: str, kernel_max: str) -> int:
+    """Return what a socket reports for the profile's ``element`` (Linux doubles it, capped)."""
+    found = ET.parse(loopback_profile()).find(f'.//f:{element}', NS)
+    assert found is not None, f'the profile asks for no {element}: the kernel default then'
+    asked = int(found.text)
+    return 2 * min(asked, _kernel_max(kernel_max))
+
+
 def test_every_dds_udp_socket_has_the_profiles_buffers(run_python):
     done = run_python(CHILD, timeout=60.0)
     assert done.returncode == 0, done.stderr[-2000:]
     # sockets never bound (port 0) carry no DDS traffic: only the bound ones count
     bound = [b for b in json.loads(done.stdout.strip().splitlines()[-1]) if b[0] != 0]
-    want_receive = 2 * min(ASKED, _kernel_max('rmem_max'))
-    want_send = 2 * min(ASKED, _kernel_max('wmem_max'))
+    want_receive = _wanted('receiveBufferSize', 'rmem_max')
+    want_send = _wanted('sendBufferSize', 'wmem_max')
+    # more than the kernel's default (208 KiB, reported doubled)
+    assert min(want_receive, want_send) > 2 * 212992, (want_receive, want_send)
     # the participant's unicast receivers, metatraffic and user data: the RTPS well-known
     # ports of the domain (participant ids 0-31)
     base = 7400 + 250 * int(os.environ['ROS_DOMAIN_ID']) + 10

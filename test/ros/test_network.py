@@ -14,11 +14,10 @@ from piezoworm_ros.ros import network
 from piezoworm_ros.ros.network import (configure_dds, DdsConfigurationError, loopback_profile,
                                        PROFILE_RANGE, PROFILE_VARIABLE, RANGE_VARIABLE)
 import pytest
-from support.paths import INSTALL_DIR, REPO_ROOT
+from support.paths import FASTDDS_PROFILE_NS as NS, INSTALL_DIR, REPO_ROOT
 
 pytestmark = pytest.mark.unit
 
-NS = {'f': 'http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles'}
 SOURCE = REPO_ROOT / 'config' / 'fastdds_loopback.xml'
 INSTALLED = (INSTALL_DIR / 'piezoworm_ros' / 'share' / 'piezoworm_ros' / 'config'
              / 'fastdds_loopback.xml')

@@ -9,6 +9,8 @@ INSTALL_DIR = REPO_ROOT / 'install'
 LINTED_PATHS = [str(REPO_ROOT / name) for name in ('piezoworm_ros', 'test', 'tools', 'setup.py')]
 #: the stage's parameters for the nodes the system tests start
 CONFIG = REPO_ROOT / 'config' / 'stage.yaml'
+#: the XML namespace of a Fast DDS profile (config/fastdds_*.xml), for ElementTree's finds
+FASTDDS_PROFILE_NS = {'f': 'http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles'}
 
 
 def installed_executable(name):
