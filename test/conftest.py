@@ -30,6 +30,14 @@ from support.tiers import (outside_timing_files, read_timing_files, tier_problem
 configure_dds(override=True)
 
 
+#: The highest domain whose DDS ports stay below Linux's ephemeral range (32768 on): above it
+#: a port the kernel hands to any socket can be the one a participant needs (ROS 2 docs, "The
+#: ROS_DOMAIN_ID")
+MAX_DOMAIN = 101
+#: xdist workers a run's domains leave room for (each worker one domain above the run's)
+MAX_WORKERS = 8
+
+
 def _test_domain_id() -> int:
     """
     Return the run's domain (``PIEZOWORM_TEST_DOMAIN_ID`` or from the pid), +1 per xdist worker.
@@ -38,12 +46,13 @@ def _test_domain_id() -> int:
     modules (fixed names: x, y, stage) never meet.
     """
     base = os.environ.get('PIEZOWORM_TEST_DOMAIN_ID')
-    domain = int(base) if base else os.getpid() % 100 + 1         # 1..100
+    domain = int(base) if base else os.getpid() % (MAX_DOMAIN - MAX_WORKERS) + 1   # 1..93
     worker = os.environ.get('PYTEST_XDIST_WORKER', '')           # 'gw0', 'gw1', ...
     if worker.startswith('gw'):
         domain += 1 + int(worker[2:])
-    if not 0 <= domain <= 232:                                    # Fast DDS' port range
-        raise pytest.UsageError(f'test domain id {domain} is outside 0..232')
+    if not 0 <= domain <= MAX_DOMAIN:
+        raise pytest.UsageError(f'test domain id {domain} is outside 0..{MAX_DOMAIN} (above '
+                                f'it DDS ports fall in the ephemeral port range)')
     return domain
 
 
