@@ -1,16 +1,14 @@
 #!/usr/bin/env bash
 # The test suite as `make test` (and so CI) runs it; arguments go to pytest.
-# Every tier runs in parallel (PIEZOWORM_TEST_WORKERS, default 3), a whole file to one worker;
-# each worker has its own ROS domain (conftest.py). Three workers on two cores: the system
-# tests wait on discovery and on their nodes, and two workers left a core idle a fifth of
-# the time (docs/benchmarks.md). The tests marked `timing` (wall-clock bounds) run after,
-# one at a time.
+# Every tier runs in parallel (PIEZOWORM_TEST_WORKERS, default 2), a whole file to one worker;
+# each worker has its own ROS domain (conftest.py). The tests marked `timing` (wall-clock
+# bounds) run after, one at a time.
 set -uo pipefail
 # the parallel part names the files that hold timing tests: the second part collects only those
 scratch=$(mktemp -d)
 trap 'rm -rf "$scratch"' EXIT
 timing_files="$scratch/timing_files"
-pytest test/ -n "${PIEZOWORM_TEST_WORKERS:-3}" --dist loadfile --timing skip \
+pytest test/ -n "${PIEZOWORM_TEST_WORKERS:-2}" --dist loadfile --timing skip \
   --timing-files "$timing_files" "$@"
 parallel=$?
 # the unit tier has no timing test (test/conftest.py refuses one): no second part to collect
