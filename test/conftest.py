@@ -20,6 +20,7 @@ import pytest
 pytest.register_assert_rewrite('support')
 
 import support  # noqa: E402
+from support.domains import run_domain_id  # noqa: E402
 from support.paths import CONFIG, REPO_ROOT, TEST_DIR  # noqa: E402
 from support.processes import assert_exited_cleanly, child_env, kill  # noqa: E402
 from support.tiers import (outside_timing_files, read_timing_files, tier_problems,  # noqa: E402
@@ -30,30 +31,13 @@ from support.tiers import (outside_timing_files, read_timing_files, tier_problem
 configure_dds(override=True)
 
 
-#: The highest domain whose DDS ports stay below Linux's ephemeral range (32768 on): above it
-#: a port the kernel hands to any socket can be the one a participant needs (ROS 2 docs, "The
-#: ROS_DOMAIN_ID")
-MAX_DOMAIN = 101
-#: xdist workers a run's domains leave room for (each worker one domain above the run's)
-MAX_WORKERS = 8
-
-
 def _test_domain_id() -> int:
-    """
-    Return the run's domain (``PIEZOWORM_TEST_DOMAIN_ID`` or from the pid), +1 per xdist worker.
-
-    Workers inherit the controller's domain; each moves to its own, so the nodes of parallel
-    modules (fixed names: x, y, stage) never meet.
-    """
-    base = os.environ.get('PIEZOWORM_TEST_DOMAIN_ID')
-    domain = int(base) if base else os.getpid() % (MAX_DOMAIN - MAX_WORKERS) + 1   # 1..93
-    worker = os.environ.get('PYTEST_XDIST_WORKER', '')           # 'gw0', 'gw1', ...
-    if worker.startswith('gw'):
-        domain += 1 + int(worker[2:])
-    if not 0 <= domain <= MAX_DOMAIN:
-        raise pytest.UsageError(f'test domain id {domain} is outside 0..{MAX_DOMAIN} (above '
-                                f'it DDS ports fall in the ephemeral port range)')
-    return domain
+    """Return this process' domain (``PIEZOWORM_TEST_DOMAIN_ID`` or from the pid, per worker)."""
+    try:
+        return run_domain_id(os.getpid(), os.environ.get('PIEZOWORM_TEST_DOMAIN_ID'),
+                             os.environ.get('PYTEST_XDIST_WORKER', ''))
+    except ValueError as exc:
+        raise pytest.UsageError(str(exc)) from None
 
 
 os.environ['ROS_DOMAIN_ID'] = str(_test_domain_id())
