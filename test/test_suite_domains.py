@@ -1,8 +1,14 @@
 """The ROS domains the suite's processes take (test/support/domains.py)."""
 import pytest
-from support.domains import MAX_DOMAIN, MAX_WORKERS, run_domain_id
+from support.domains import (EPHEMERAL_PORT_START, MAX_DOMAIN, MAX_WORKERS, run_domain_id,
+                             unicast_port)
 
 pytestmark = pytest.mark.unit
+
+
+def test_the_highest_domain_is_the_ros_docs_and_its_ports_are_below_the_ephemeral_range():
+    assert MAX_DOMAIN == 101       # "choose a domain ID between 0 and 101" (ROS 2 docs)
+    assert unicast_port(MAX_DOMAIN) + 1 < EPHEMERAL_PORT_START <= unicast_port(MAX_DOMAIN + 1)
 
 
 @pytest.mark.parametrize('worker', ['', 'gw0', f'gw{MAX_WORKERS - 1}'])

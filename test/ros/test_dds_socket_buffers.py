@@ -12,6 +12,7 @@ import xml.etree.ElementTree as ET
 
 from piezoworm_ros.ros.network import loopback_profile
 import pytest
+from support.domains import EPHEMERAL_PORT_START, unicast_port
 from support.paths import FASTDDS_PROFILE_NS as NS
 
 pytestmark = pytest.mark.node
@@ -68,9 +69,10 @@ def test_every_dds_udp_socket_has_the_profiles_buffers(run_python):
     assert min(want_receive, want_send) > 2 * 212992, (want_receive, want_send)
     # the participant's unicast receivers, metatraffic and user data: the RTPS well-known
     # ports of the domain (participant ids 0-31)
-    base = 7400 + 250 * int(os.environ['ROS_DOMAIN_ID']) + 10
-    receivers = [b for b in bound if base <= b[0] < base + 64]
+    domain = int(os.environ['ROS_DOMAIN_ID'])
+    receivers = [b for b in bound if unicast_port(domain) <= b[0] < unicast_port(domain, 32)]
     assert len(receivers) >= 2, bound
     assert all(rb >= want_receive for _, rb, _ in receivers), (want_receive, bound)
     # and the one it sends from: an ephemeral port, its send buffer the profile's
-    assert any(sb >= want_send for port, _, sb in bound if port >= 32768), (want_send, bound)
+    assert any(sb >= want_send for port, _, sb in bound if port >= EPHEMERAL_PORT_START), \
+        (want_send, bound)

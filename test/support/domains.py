@@ -1,9 +1,15 @@
 """The ROS domain of a test run and of each of its pytest-xdist workers (test/conftest.py)."""
 
-#: The highest domain whose DDS ports stay below Linux's ephemeral range (32768 on): above it
-#: a port the kernel hands to any socket can be the one a participant needs (ROS 2 docs, "The
-#: ROS_DOMAIN_ID")
-MAX_DOMAIN = 101
+#: The RTPS well-known ports (Fast DDS's defaults): participant ``p`` of a domain receives
+#: unicast metatraffic on PORT_BASE + DOMAIN_GAIN * domain + UNICAST_OFFSET + 2 p, user data
+#: one port above
+PORT_BASE, DOMAIN_GAIN, UNICAST_OFFSET = 7400, 250, 10
+#: The first port of Linux's ephemeral range (net.ipv4.ip_local_port_range's default)
+EPHEMERAL_PORT_START = 32768
+#: The highest domain whose first participant's ports stay below the ephemeral range: above
+#: it a port the kernel hands to any socket can be the one a participant needs (101, the ROS
+#: 2 docs' limit for Linux, "The ROS_DOMAIN_ID")
+MAX_DOMAIN = (EPHEMERAL_PORT_START - PORT_BASE - UNICAST_OFFSET) // DOMAIN_GAIN
 #: xdist workers a run's domains leave room for (each worker one domain above the run's)
 MAX_WORKERS = 8
 
@@ -29,3 +35,8 @@ def run_domain_id(pid: int, base: str | None = None, worker: str = '') -> int:
         raise ValueError(f'test domain id {domain} is outside 0..{MAX_DOMAIN} (above it '
                          f'DDS ports fall in the ephemeral port range)')
     return domain
+
+
+def unicast_port(domain: int, participant: int = 0) -> int:
+    """Return the port participant ``participant`` of ``domain`` receives metatraffic on."""
+    return PORT_BASE + DOMAIN_GAIN * domain + UNICAST_OFFSET + 2 * participant
