@@ -102,7 +102,9 @@ def engaged_clamp(clamp_voltage: np.ndarray | float, nu_threshold: float,
     return out
 
 
-@njit(cache=True)
+# The kernels below run without numba's reference counting (``_nrt=False``): they allocate
+# nothing, and counting every array they hand on took as long as the arithmetic.
+@njit(cache=True, _nrt=False)
 def closed_loop_kernel(state, contact, scal, phi, g1b, g2b, fq, fu, work, cstate, cparams,
                        resolution, reference, noise, load, error_limit, out_position,
                        out_measured, out_velocity, out_extender, out_clamp, out_clamp_voltage,
@@ -144,8 +146,7 @@ _OUT_NAMES = ('position', 'measured', 'velocity', 'extender_signal', 'clamp_sign
               'clamp_voltage')
 
 
-# Compiled into the kernels that run it rather than called: a call hands over fifteen
-# arrays, each with a pair of atomic reference-count updates, every sample.
+# Compiled into the kernels that run it rather than called (fifteen arguments a sample).
 @njit(cache=True, inline='always')
 def lab_sample(i, state, contact, scal, phi, g1b, g2b, fq, fu, work, cstate, cparams,
                resolution, reference, noise, force, hyst, plays, glitch, out):
@@ -171,7 +172,7 @@ def lab_sample(i, state, contact, scal, phi, g1b, g2b, fq, fu, work, cstate, cpa
     return reference - measured
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def lab_closed_loop_kernel(state, contact, scal, phi, g1b, g2b, fq, fu, work, cstate,
                            cparams, resolution, reference, noise, force, hyst, plays, glitch,
                            out):
@@ -181,7 +182,7 @@ def lab_closed_loop_kernel(state, contact, scal, phi, g1b, g2b, fq, fu, work, cs
                    resolution, reference[i], noise[i], force[i], hyst, plays, glitch, out)
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def stage_closed_loop_kernel(px, py, cx, cy, resolution_x, resolution_y, ref_x, ref_y,
                              noise_x, noise_y, force_x, force_y, hyst_x, plays_x, hyst_y,
                              plays_y, glitch_x, glitch_y, coupling, previous_velocity,

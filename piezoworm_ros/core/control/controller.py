@@ -127,7 +127,8 @@ def controller_vectors(regulator: RegulatorParameters, supervisor: SupervisorPar
     return k, c
 
 
-@njit(cache=True)
+# Without reference counting, as the plant's advance_sample (it allocates nothing).
+@njit(cache=True, _nrt=False)
 def controller_step(c, k, reference, measured):
     """
     One sample of the composite controller; returns (extender_signal, clamp_signal).

@@ -136,7 +136,8 @@ def major_loop_width(width: float, span: float) -> float:
     return width * span
 
 
-@njit(cache=True)
+# Without reference counting, as the plant's advance_sample (they allocate nothing).
+@njit(cache=True, _nrt=False)
 def _output(k, plays, u, update):
     """Output for input ``u`` from play state ``plays``; moves the plays when ``update``."""
     n = int(k[H_COUNT])
@@ -158,7 +159,7 @@ def pi_apply(k, plays, u):
     return _output(k, plays, u, True)
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def pi_inverse(k, plays, u_prev, target):
     """
     Input that makes the operator put out ``target`` from its state; moves the plays.

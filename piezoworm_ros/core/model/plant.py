@@ -386,8 +386,8 @@ def _integrate_piece(state, contact, scal, phi, g1b, g2b, fq, fu, work, ticks,
     the same to the last bit; what it saves is work: inputs that are exact zeros are
     left out, capacities are computed once per piece without a clamp slew, a force only
     for a stuck clamp (in the common modes one clamp is open), and no array is handed to
-    a helper inside the loop (each array handed over costs a pair of atomic
-    reference-count updates).
+    a helper inside the loop (to a helper compiled with reference counting, each
+    array handed over costs a pair of atomic count updates).
     """
     h = scal[P_SAMPLE_TIME]
     tol = scal[P_FORCE_TOL]
@@ -527,7 +527,9 @@ def _slew(v0, target, rate):
     return 0.0, 0.0
 
 
-@njit(cache=True)
+# Without numba's reference counting (``_nrt=False``): it allocates nothing, and the atomic
+# count updates for the arrays it is handed took as long as its arithmetic.
+@njit(cache=True, _nrt=False)
 def advance_sample(state, contact, scal, phi, g1b, g2b, fq, fu, work,
                    extender_signal, clamp_signal, load):
     """

@@ -4,8 +4,10 @@ import dataclasses
 
 import numpy as np
 from numpy.testing import assert_allclose, assert_array_equal
+from piezoworm_ros.core import simulation
+from piezoworm_ros.core.control.controller import controller_step
 from piezoworm_ros.core.control.linearise import discrete_plant_tf
-from piezoworm_ros.core.model import plant as P
+from piezoworm_ros.core.model import hysteresis, plant as P
 from piezoworm_ros.core.model.params import AmplifierParameters, PlantParameters
 from piezoworm_ros.core.model.plant import PiezowormPlant
 from piezoworm_ros.core.model.reference_model import replay
@@ -206,3 +208,17 @@ def test_plant_stepped_alone_matches_the_closed_loop_kernel_to_the_bit():
         plant.step(extender, clamp)
     assert_array_equal(positions, trace.position)
     assert_array_equal(plant.state, sim.plant.state)
+
+
+@pytest.mark.parametrize('kernel', [
+    P.advance_sample, controller_step, hysteresis._output, hysteresis.pi_inverse,
+    simulation.closed_loop_kernel, simulation.lab_closed_loop_kernel,
+    simulation.stage_closed_loop_kernel], ids=lambda k: k.__name__)
+def test_the_per_sample_kernels_are_compiled_without_reference_counting(kernel):
+    """
+    Each array a reference-counted kernel is handed costs a pair of atomic updates per call.
+
+    They took half of a sample's time; these kernels allocate nothing, so numba need not
+    count (a kernel that allocated would fail to compile without it).
+    """
+    assert kernel.targetoptions.get('_nrt') is False
