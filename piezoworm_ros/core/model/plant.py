@@ -281,7 +281,8 @@ def _friction(q, contact, fq, fu, v_ext, slip_nu, slip_nc, load):
     return out_nu, out_nc
 
 
-@njit(cache=True)
+# Without reference counting, as advance_sample below (it allocates nothing).
+@njit(cache=True, _nrt=False)
 def _resolve(q, contact, scal, fq, fu, v_ext, cap_nu, cap_nc, load):
     """Make the contact mode consistent with state, inputs and capacities (at one instant)."""
     caps = (cap_nu, cap_nc)
@@ -297,7 +298,8 @@ def _resolve(q, contact, scal, fq, fu, v_ext, cap_nu, cap_nc, load):
                 contact[SIGMA_NU + i] = 1 if v_rel > 0.0 else -1
             else:
                 # a slipping clamp with capacity at (near) zero relative speed tries to stick
-                saved = q.copy()
+                # only the velocities change in the trial (a copy would allocate)
+                saved = (q[V_NU], q[V_NC], q[V_S])
                 contact[CONTACT_NU + i] = STUCK
                 _merge_velocities(q, contact, scal, i)
                 f = _friction(q, contact, fq, fu, v_ext, contact[SIGMA_NU] * cap_nu,
@@ -308,7 +310,7 @@ def _resolve(q, contact, scal, fq, fu, v_ext, cap_nu, cap_nc, load):
                     # cannot hold: slip in the direction the contact force pushes
                     contact[CONTACT_NU + i] = SLIP
                     contact[SIGMA_NU + i] = 1 if f[i] > 0.0 else -1
-                    q[:] = saved
+                    q[V_NU], q[V_NC], q[V_S] = saved
                     if v_rel * contact[SIGMA_NU + i] < 0.0:
                         # remove the tiny opposite slip so the event test starts clean
                         _merge_velocities(q, contact, scal, i)
@@ -339,8 +341,7 @@ def _mode_holds(q, contact, tol, fq, fu, v_ext, cap_nu, cap_nc, load):
     It would when no slipping clamp has capacity and every stuck clamp has capacity for
     the force it carries (within ``tol``), the forces summed as :func:`_friction` sums
     them. This test runs at the start of every piece, twice a sample, and is compiled in;
-    a call of :func:`_resolve` hands over five arrays, each with a pair of atomic
-    reference-count updates, and is made only when the mode may change.
+    :func:`_resolve`, a call with its loop of trials, is made only when the mode may change.
     """
     m = contact[CONTACT_NU] + 2 * contact[CONTACT_NC]
     slip_nu = contact[SIGMA_NU] * cap_nu
@@ -385,9 +386,8 @@ def _integrate_piece(state, contact, scal, phi, g1b, g2b, fq, fu, work, ticks,
     integrator has always made, term for term and in the same order, so its results are
     the same to the last bit; what it saves is work: inputs that are exact zeros are
     left out, capacities are computed once per piece without a clamp slew, a force only
-    for a stuck clamp (in the common modes one clamp is open), and no array is handed to
-    a helper inside the loop (to a helper compiled with reference counting, each
-    array handed over costs a pair of atomic count updates).
+    for a stuck clamp (in the common modes one clamp is open), and no helper is called
+    inside the loop.
     """
     h = scal[P_SAMPLE_TIME]
     tol = scal[P_FORCE_TOL]

@@ -211,7 +211,7 @@ def test_plant_stepped_alone_matches_the_closed_loop_kernel_to_the_bit():
 
 
 @pytest.mark.parametrize('kernel', [
-    P.advance_sample, controller_step, hysteresis._output, hysteresis.pi_inverse,
+    P.advance_sample, P._resolve, controller_step, hysteresis._output, hysteresis.pi_inverse,
     simulation.closed_loop_kernel, simulation.lab_closed_loop_kernel,
     simulation.stage_closed_loop_kernel], ids=lambda k: k.__name__)
 def test_the_per_sample_kernels_are_compiled_without_reference_counting(kernel):
