@@ -22,7 +22,10 @@ mm-regime circle (``profiles.regime_profile('mm')``, 20 s, 2 mm across) to
 * what the loop processes were granted (scheduling, CPU affinity), and the profiles run;
 * with the loops on the host (``--backend sim``), the platform's floor under the late batches
   over the same window: how often a compiled ``SCHED_FIFO`` thread that only sleeps to the
-  batch period's boundaries wakes more than 1 ms late (``tools/bench_wake_floor.py``).
+  batch period's boundaries wakes more than 1 ms late (``tools/bench_wake_floor.py``),
+  and after the windows one simulated axis' realtime factor, as ``piezoworm_bench``
+  measures it (the ideal model, the 1 Hz sine; wall clock and own CPU time);
+* a one-line verdict against the targets (docs/benchmarks.md).
 
 ``--backend device`` runs the axes on the emulated I/O device instead (one two-channel
 ``piezoworm_device_emulator`` as a process) and homes them through the stage first. In
@@ -211,7 +214,9 @@ def main():
             procs['emulator'] = emulator.proc.pid
         rest = measure_rest(args, procs)
         window = measure(args, stage, procs, emulator)
-        report(args, watch, procs, emulator, window, rest)
+        # after the windows, so that it does not load the processes measured
+        factor = None if device else core_realtime_factor()
+        report(args, watch, procs, emulator, window, rest, factor)
     finally:
         if stage is not None:
             stage.close()
@@ -304,7 +309,14 @@ def config_batch_period() -> float:
         return float(yaml.safe_load(f)['x']['ros__parameters']['batch_period'])
 
 
-def report(args, watch, procs, emulator, window, rest):
+def core_realtime_factor() -> tuple[float, float]:
+    """Return one simulated axis' realtime factor as ``piezoworm_bench`` measures it: wall, CPU."""
+    from piezoworm_ros.core.simulation import measure_realtime_factor
+    return (measure_realtime_factor(seconds=2.0),
+            measure_realtime_factor(seconds=2.0, clock=time.thread_time))
+
+
+def report(args, watch, procs, emulator, window, rest, factor=None):
     """Print the figures of the measured windows, per axis and in total, and the verdict."""
     device = emulator is not None
     t0, t1, elapsed = window['t0'], window['t1'], window['elapsed']
@@ -378,10 +390,16 @@ def report(args, watch, procs, emulator, window, rest):
         at_rest = {'stage': rest.get('stage node') or 0.0}
         at_rest.update({a: (rest.get(f'{a} node') or 0.0) + (rest.get(f'{a} loop') or 0.0)
                         for a in AXES})
-    print_verdict(device, nodes_cpu, total_late, ages, ok == len(outcomes) > 0, at_rest)
+    if factor is not None:
+        print('--- the core simulation (one axis, ideal model, the 1 Hz sine; the nodes at rest '
+              'beside)')
+        print(f'  realtime factor   {factor[0]:.1f} x wall clock, {factor[1]:.1f} x own CPU time '
+              '(medians)')
+    print_verdict(device, nodes_cpu, total_late, ages, ok == len(outcomes) > 0, at_rest,
+                  factor)
 
 
-def print_verdict(device, nodes_cpu, late, ages, all_succeeded, at_rest):
+def print_verdict(device, nodes_cpu, late, ages, all_succeeded, at_rest, factor=None):
     """One line: the figures against the targets of the backend's bench (docs/benchmarks.md)."""
     checks = []
     state_ages = [ages[f'{a} state'] for a in AXES]
@@ -399,6 +417,8 @@ def print_verdict(device, nodes_cpu, late, ages, all_succeeded, at_rest):
                            at_rest['stage'] <= 5.0))
             checks.extend((f'{a} at rest (node + loop) {at_rest[a]:.1f} % <= 12 %',
                            at_rest[a] <= 12.0) for a in AXES)
+        if factor is not None:
+            checks.append((f'realtime factor {factor[0]:.1f} x >= 100 x', factor[0] >= 100.0))
     missed = [text for text, met in checks if not met]
     print('verdict: ' + ('every target met' if not missed else 'missed: ' + '; '.join(missed))
           + ' (' + '; '.join(text for text, met in checks if met) + ')')
