@@ -23,8 +23,9 @@ mm-regime circle (``profiles.regime_profile('mm')``, 20 s, 2 mm across) to
 * with the loops on the host (``--backend sim``), the platform's floor under the late batches
   over the same window: how often a compiled ``SCHED_FIFO`` thread that only sleeps to the
   batch period's boundaries wakes more than 1 ms late (``tools/bench_wake_floor.py``),
-  and after the windows one simulated axis' realtime factor, as ``piezoworm_bench``
-  measures it (the ideal model, the 1 Hz sine; wall clock and own CPU time);
+  and, after the windows with the nodes stopped, one simulated axis' realtime factor as
+  ``piezoworm_bench`` measures it (the ideal model, the 1 Hz sine; wall clock and own CPU
+  time);
 * a one-line verdict against the targets (docs/benchmarks.md).
 
 ``--backend device`` runs the axes on the emulated I/O device instead (one two-channel
@@ -214,8 +215,11 @@ def main():
             procs['emulator'] = emulator.proc.pid
         rest = measure_rest(args, procs)
         window = measure(args, stage, procs, emulator)
-        # after the windows, so that it does not load the processes measured
-        factor = None if device else core_realtime_factor()
+        factor = None
+        if not device:
+            # as piezoworm_bench measures it: after the windows, with the nodes stopped
+            nodes.stop()
+            factor = core_realtime_factor()
         report(args, watch, procs, emulator, window, rest, factor)
     finally:
         if stage is not None:
@@ -300,7 +304,8 @@ def measure(args, stage, procs, emulator):
     ages = json.loads(ages_proc.communicate(timeout=60.0)[0].strip().splitlines()[-1])
     floor = floor_proc.communicate(timeout=60.0)[0].strip() if floor_proc else ''
     return {'t0': t0, 't1': t1, 'elapsed': elapsed, 'cpu0': cpu0, 'cpu1': cpu1,
-            'ages': ages, 'outcomes': outcomes, 'events0': events0, 'floor': floor}
+            # the profiles that ended in the window: the one under way is cut off by the end
+            'ages': ages, 'outcomes': list(outcomes), 'events0': events0, 'floor': floor}
 
 
 def config_batch_period() -> float:
@@ -391,8 +396,8 @@ def report(args, watch, procs, emulator, window, rest, factor=None):
         at_rest.update({a: (rest.get(f'{a} node') or 0.0) + (rest.get(f'{a} loop') or 0.0)
                         for a in AXES})
     if factor is not None:
-        print('--- the core simulation (one axis, ideal model, the 1 Hz sine; the nodes at rest '
-              'beside)')
+        print('--- the core simulation (one axis, ideal model, the 1 Hz sine; the nodes '
+              'stopped)')
         print(f'  realtime factor   {factor[0]:.1f} x wall clock, {factor[1]:.1f} x own CPU time '
               '(medians)')
     print_verdict(device, nodes_cpu, total_late, ages, ok == len(outcomes) > 0, at_rest,
