@@ -138,6 +138,19 @@ def write_node_parameters(path: str | os.PathLike, name: str,
     return path
 
 
+def _describe_state(msg) -> str:
+    """Say a state message's mode (by its constant's name) and fault, if it has them."""
+    parts = []
+    mode = getattr(msg, 'mode', None)
+    if mode is not None:
+        names = [n for n in dir(type(msg)) if n.startswith('MODE_') and getattr(msg, n) == mode]
+        parts.append(f'mode {names[0] if names else mode}')
+    fault = getattr(msg, 'fault', '')
+    if fault:
+        parts.append(f'fault {fault!r}')
+    return ', '.join(parts) if parts else repr(msg)[:300]
+
+
 def _message_type(type_name: str):
     pkg, _, cls = type_name.split('/')
     return getattr(importlib.import_module(f'{pkg}.msg'), cls)
@@ -145,12 +158,14 @@ def _message_type(type_name: str):
 
 def wait_for_message(topic: str, timeout: float, msg_type=None,
                      predicate: Callable[[Any], bool] | None = None,
-                     alive: Callable[[], bool] | None = None):
+                     alive: Callable[[], bool] | None = None,
+                     on_reject: Callable[[Any], None] | None = None):
     """
     Wait for the first message on ``topic`` (satisfying ``predicate``); None after ``timeout``.
 
     Uses its own rclpy context, so it works whether or not the caller initialised rclpy.
-    ``alive()`` returning False ends the wait early (the publisher's process died).
+    ``alive()`` returning False ends the wait early (the publisher's process died);
+    ``on_reject(msg)`` is called with each message that arrived but failed ``predicate``.
     """
     got = []
     with RosOwner() as ros:   # the node (its DDS participant) destroyed before the context
@@ -172,6 +187,8 @@ def wait_for_message(topic: str, timeout: float, msg_type=None,
         def on_msg(msg):
             if predicate is None or predicate(msg):
                 got.append(msg)
+            elif on_reject is not None:
+                on_reject(msg)
 
         node.create_subscription(msg_type, topic, on_msg,
                                  QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT))
@@ -226,12 +243,27 @@ class NodeProcess:
             return ''
 
     def wait_ready(self, timeout: float = READY_TIMEOUT):
-        """Wait for the node's first ``/<name>/state`` message; raise if it does not come."""
+        """
+        Wait for the node's first ``/<name>/state`` message; raise if it does not come.
+
+        The error tells a node that published no state from one whose states never met
+        ``ready_when`` (for the stage: one that never held, an axis in fault), with the last.
+        """
+        rejected = {'count': 0, 'last': None}
+
+        def reject(state):
+            rejected['count'] += 1
+            rejected['last'] = state
         msg = wait_for_message(f'/{self.name}/state', timeout, predicate=self.ready_when,
-                               alive=lambda: self.running)
+                               alive=lambda: self.running, on_reject=reject)
         if msg is None:
-            why = (f'exited with status {self.proc.returncode}' if not self.running
-                   else f'no /{self.name}/state within {timeout:g} s')
+            if not self.running:
+                why = f'exited with status {self.proc.returncode}'
+            elif rejected['count']:
+                why = (f'{rejected["count"]} /{self.name}/state messages within {timeout:g} s, '
+                       f'none ready; the last: {_describe_state(rejected["last"])}')
+            else:
+                why = f'no /{self.name}/state within {timeout:g} s'
             raise RuntimeError(f'node {self.name} ({self.executable}) not ready: {why}\n'
                                f'--- {self.log_path} ---\n{self.log()}')
         return msg

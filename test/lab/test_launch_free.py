@@ -1,11 +1,16 @@
 """
-launch_free's command lines: parameters given with a parameters file override its entries.
+launch_free: command lines, and the readiness check's reasons.
 
-ROS applies ``-p`` as a ``/**`` entry, and a file's section for the node wins over that;
-so beside a file the parameters go into a second file under the node's name. Checked by
-how rclpy itself reads the command line.
+Parameters given with a parameters file override its entries: ROS applies ``-p`` as a
+``/**`` entry, and a file's section for the node wins over that; so beside a file the
+parameters go into a second file under the node's name. Checked by how rclpy itself reads
+the command line.
 """
-from piezoworm_ros.lab.launch_free import node_command, write_node_parameters
+import subprocess
+import sys
+
+from piezoworm_interfaces.msg import StageState
+from piezoworm_ros.lab.launch_free import node_command, NodeProcess, write_node_parameters
 from piezoworm_ros.ros.context import RosOwner
 import pytest
 
@@ -67,3 +72,37 @@ def test_the_written_section_nests_dotted_names(tmp_path):
                                  {'a.b': 1.0, 'a.c': 'on', 'd': [1, 2], 'e': True})
     assert path.read_text() == ('stage:\n  ros__parameters:\n    a:\n      b: 1.0\n'
                                 '      c: "on"\n    d: [1, 2]\n    e: true\n')
+
+
+@pytest.mark.parametrize('published', [True, False], ids=['states never ready', 'no state'])
+def test_a_node_not_ready_is_refused_saying_whether_it_published_and_its_last_state(
+        tmp_path, published):
+    """
+    A stage that publishes, but never holds (an axis in fault), is told from a silent one.
+
+    A stand-in process plays the node's (it only has to stay alive); the states come from
+    a publisher of the test's own, over DDS.
+    """
+    name = 'pw_ready_check'
+    node_process = NodeProcess('stage_node', name, log_dir=tmp_path,
+                               ready_when=lambda m: m.mode == StageState.MODE_HOLDING)
+    node_process.proc = subprocess.Popen([sys.executable, '-c', 'import time; time.sleep(60)'])
+    try:
+        with RosOwner() as ros:
+            node = ros.create_node(f'{name}_publisher')
+            if published:
+                pub = node.create_publisher(StageState, f'/{name}/state', 10)
+                state = StageState(mode=StageState.MODE_FAULT, fault='axis x: link lost')
+                node.create_timer(0.05, lambda: pub.publish(state))
+            ros.spin(node)
+            with pytest.raises(RuntimeError) as refused:
+                node_process.wait_ready(timeout=3.0)
+    finally:
+        node_process.proc.kill()
+        node_process.proc.wait()
+    text = str(refused.value).splitlines()[0]
+    if published:
+        assert 'none ready; the last: mode MODE_FAULT, fault ' in text, text
+        assert "'axis x: link lost'" in text, text
+    else:
+        assert text.endswith(f'not ready: no /{name}/state within 3 s'), text
