@@ -217,9 +217,11 @@ def main():
         window = measure(args, stage, procs, emulator)
         factor = None
         if not device:
-            # as piezoworm_bench measures it: after the windows, with the nodes stopped
+            # as piezoworm_bench measures it: after the windows, with the nodes stopped (and
+            # numba imported only now, outside the driver's measured CPU)
+            from piezoworm_ros.lab.bench import realtime_factors
             nodes.stop()
-            factor = core_realtime_factor()
+            factor = realtime_factors()
         report(args, watch, procs, emulator, window, rest, factor)
     finally:
         if stage is not None:
@@ -312,13 +314,6 @@ def config_batch_period() -> float:
     """Return the axes' batch_period in config/stage.yaml (x's), s."""
     with open(CONFIG) as f:
         return float(yaml.safe_load(f)['x']['ros__parameters']['batch_period'])
-
-
-def core_realtime_factor() -> tuple[float, float]:
-    """Return one simulated axis' realtime factor as ``piezoworm_bench`` measures it: wall, CPU."""
-    from piezoworm_ros.core.simulation import measure_realtime_factor
-    return (measure_realtime_factor(seconds=2.0),
-            measure_realtime_factor(seconds=2.0, clock=time.thread_time))
 
 
 def report(args, watch, procs, emulator, window, rest, factor=None):

@@ -314,12 +314,23 @@ def run_benchmark(params: AxisParameters | None = None, quick: bool = False,
     summary['regimes'] = {}
     for scale in REGIMES:
         summary['regimes'][scale], traces[f'regime_{scale}'] = run_regime(params, scale, quick)
-    summary['realtime_factor'] = float(
-        simulation.measure_realtime_factor(params, seconds=1.0 if quick else 2.0))
-    summary['realtime_factor_cpu'] = float(simulation.measure_realtime_factor(
-        params, seconds=1.0 if quick else 2.0, clock=_time.thread_time))
+    summary['realtime_factor'], summary['realtime_factor_cpu'] = realtime_factors(params, quick)
     summary['quick'] = bool(quick)
     return BenchResult(summary, traces if keep_traces else {})
+
+
+def realtime_factors(params: AxisParameters | None = None,
+                     quick: bool = False) -> tuple[float, float]:
+    """
+    Return one axis' realtime factor on the wall clock and on its own CPU time.
+
+    Both :func:`~piezoworm_ros.core.simulation.measure_realtime_factor` medians (1 s of
+    simulation with ``quick``, else 2 s), as the bench reports them.
+    """
+    seconds = 1.0 if quick else 2.0
+    return (float(simulation.measure_realtime_factor(params, seconds=seconds)),
+            float(simulation.measure_realtime_factor(params, seconds=seconds,
+                                                     clock=_time.thread_time)))
 
 
 def _fmt_time(value: float) -> str:

@@ -140,11 +140,11 @@ def write_node_parameters(path: str | os.PathLike, name: str,
 
 def _describe_state(msg) -> str:
     """Say a state message's mode (by its constant's name) and fault, if it has them."""
+    from piezoworm_ros.lab.client import mode_name   # only on this error's path
     parts = []
     mode = getattr(msg, 'mode', None)
     if mode is not None:
-        names = [n for n in dir(type(msg)) if n.startswith('MODE_') and getattr(msg, n) == mode]
-        parts.append(f'mode {names[0] if names else mode}')
+        parts.append(f'mode {mode_name(type(msg), mode)}')
     fault = getattr(msg, 'fault', '')
     if fault:
         parts.append(f'fault {fault!r}')

@@ -102,7 +102,7 @@ def test_a_node_not_ready_is_refused_saying_whether_it_published_and_its_last_st
         node_process.proc.wait()
     text = str(refused.value).splitlines()[0]
     if published:
-        assert 'none ready; the last: mode MODE_FAULT, fault ' in text, text
+        assert 'none ready; the last: mode FAULT, fault ' in text, text
         assert "'axis x: link lost'" in text, text
     else:
         assert text.endswith(f'not ready: no /{name}/state within 3 s'), text
