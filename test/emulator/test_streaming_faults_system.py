@@ -109,8 +109,13 @@ def test_the_node_gone_mid_profile_the_device_holds_then_goes_safe(tmp_path, how
 
 def test_the_link_cut_for_200_ms_the_device_holds_and_the_host_names_it(tmp_path):
     with streaming_axis(tmp_path, UNHOMED) as (emu, nodes, peer):
+        start = len(emu.events)
         start_profile(peer)
         mark = len(emu.events)
+        # a hold the device is already in gives no new link_hold: say so, not 'no hold'
+        stopped = [e for e in emu.events[start:mark]
+                   if e.get('event') in ('link_hold', 'underrun', 'safe_state')]
+        assert not stopped, f'x stopped before the cut: {stopped}'
         emu.command('cut 200')
         hold = emu.wait_for('link_hold', 2.0, after=mark, channel='x')
         assert hold is not None, emu.events[mark:]
